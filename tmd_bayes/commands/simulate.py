@@ -1,0 +1,123 @@
+"""``tmd-bayes simulate``: top-floor response for no TMD, the literature TMD and the paper's optimum."""
+
+from __future__ import annotations
+
+import argparse
+import csv
+
+import numpy as np
+
+from ..config import TMDCase, load_model
+from ..errors import UsageError
+from ..fileio import atomic_path, check_output_path
+from ..records import resolve_record
+from ..simulate import UnstableIntegrationError, simulate
+from ..structure import TONNE
+
+DEFAULT_CASES = ("none", "reference", "paper")
+
+
+def register(sub):
+    p = sub.add_parser("simulate", help="simulate the building under the record for several TMD designs",
+                       description="Top-floor displacement of the model's building under its record, one case "
+                                   "per --tmd; prints peak and RMS and the reduction against no TMD.")
+    p.add_argument("model", nargs="?", default=None, metavar="MODEL.toml",
+                   help="model file (default: models/paper_10story.toml)")
+    p.add_argument("--tmd", action="append", metavar="CASE",
+                   help="none | a case of the model file (reference, paper) | md=FRAC,kd=MN/m,cd=MN·s/m "
+                        "(md_t=TONNES instead of md); repeatable; default: none, reference, paper")
+    p.add_argument("--record", metavar="PATH", help="record file or shipped name instead of the model's")
+    p.add_argument("--units", help="units of --record values (g, m/s2, cm/s2)")
+    p.add_argument("--dt", type=float, help="time step of a one-column --record file, s")
+    p.add_argument("--method", choices=("rk4", "exact"), default=None,
+                   help="rk4 (paper) or exact first-order-hold discretization (default: the model's)")
+    p.add_argument("--substeps", type=int, default=None, help="RK4 steps per record sample")
+    p.add_argument("--out", metavar="FILE.csv", help="write time and the top-floor displacement of each case")
+    p.add_argument("--plot", metavar="FILE.png", help="draw the top-floor time histories (Figs. 7-8)")
+    p.set_defaults(func=run)
+
+
+def parse_case(text: str, model) -> TMDCase | None:
+    """``none``, a case name of the model, or ``md=..,kd=..,cd=..`` (paper units)."""
+    if text == "none":
+        return None
+    if "=" not in text:
+        if text not in model.cases:
+            raise UsageError(f"--tmd {text}: unknown case; use none, {', '.join(model.cases)} or md=..,kd=..,cd=..")
+        return model.cases[text]
+    vals = {}
+    for part in text.split(","):
+        key, _, val = part.partition("=")
+        key = key.strip()
+        if key not in ("md", "md_t", "kd", "cd"):
+            raise UsageError(f"--tmd {text}: unknown key {key!r}; use md (fraction) or md_t (t), kd (MN/m), cd (MN·s/m)")
+        try:
+            vals[key] = float(val)
+        except ValueError:
+            raise UsageError(f"--tmd {text}: {key} = {val!r} is not a number") from None
+    if ("md" in vals) == ("md_t" in vals) or "kd" not in vals or "cd" not in vals:
+        raise UsageError(f"--tmd {text}: give md (or md_t), kd and cd")
+    md = vals["md"] if "md" in vals else vals["md_t"] * TONNE / model.building.total_mass
+    for k, v in (("md", md), ("kd", vals["kd"])):
+        if not v > 0:
+            raise UsageError(f"--tmd {text}: {k} must be > 0")
+    if not vals["cd"] >= 0:
+        raise UsageError(f"--tmd {text}: cd must be >= 0")
+    return TMDCase(text, md, vals["kd"], vals["cd"], "command line")
+
+
+def run(args: argparse.Namespace) -> int:
+    model = load_model(args.model)
+    out = check_output_path(args.out, "--out") if args.out else None
+    plot = check_output_path(args.plot, "--plot") if args.plot else None
+    record = resolve_record(args.record, units=args.units, dt=args.dt) if args.record else model.record()
+    method = args.method or model.method
+    substeps = args.substeps if args.substeps is not None else model.substeps
+    if substeps < 1:
+        raise UsageError(f"--substeps {substeps}: must be >= 1")
+    names = args.tmd or list(DEFAULT_CASES)
+    cases = [(n, parse_case(n, model)) for n in names]
+    if not any(c is None for _, c in cases):
+        cases.insert(0, ("none", None))  # the baseline for reductions
+    print(f"building: {model.building.n_floors} floors, {model.building.total_mass / TONNE:g} t; record: "
+          f"{record.name} ({record.n} samples at {record.dt:g} s, PGA {record.pga:.3f} m/s^2); "
+          f"method: {method}" + (f" x{substeps}" if substeps > 1 else ""))
+    results = {}
+    for name, case in cases:
+        tmd = None if case is None else model.tmd(case)
+        results[name] = (case, simulate(model.building, tmd, record, method=method, substeps=substeps))
+    base = results["none"][1]
+    hdr = f"{'case':<12} {'m_d [-]':>8} {'m_d [t]':>8} {'k_d MN/m':>9} {'c_d MN·s/m':>10} {'peak [m]':>9} " \
+          f"{'RMS [m]':>9} {'peak red.':>9} {'RMS red.':>9}"
+    print(hdr)
+    print("-" * len(hdr))
+    series = {}
+    for name, (case, r) in results.items():
+        if case is None:
+            params = f"{'-':>8} {'-':>8} {'-':>9} {'-':>10}"
+        else:
+            mt = case.md_frac * model.building.total_mass / TONNE
+            params = f"{case.md_frac:8.4f} {mt:8.2f} {case.kd_MN_m:9.4f} {case.cd_MNs_m:10.4f}"
+        try:
+            pk, rms = r.peak(), r.rms()
+        except UnstableIntegrationError as e:
+            print(f"{name:<12} {params} unstable: {e}")
+            continue
+        red = "" if case is None else f" {100 * (1 - pk / base.peak()):8.1f}% {100 * (1 - rms / base.rms()):8.1f}%"
+        print(f"{name:<12} {params} {pk:9.4f} {rms:9.4f}{red}")
+        series[name] = r.top_disp
+    if out:
+        with atomic_path(out) as tmp, open(tmp, "w", newline="") as fh:
+            w = csv.writer(fh)
+            w.writerow(["time_s"] + [f"top_disp_m[{n}]" for n in series])
+            for i, t in enumerate(base.time):
+                w.writerow([f"{t:.6g}"] + [f"{series[n][i]:.9e}" for n in series])
+        print(f"wrote {out}")
+    if plot:
+        from ..plotting import plot_time_histories
+
+        fig = plot_time_histories(base.time, series, title=f"top floor under {record.name} ({method})")
+        with atomic_path(plot) as tmp:
+            fig.savefig(tmp, dpi=110, format="png")
+        print(f"wrote {plot}")
+    return 0

@@ -1,0 +1,343 @@
+"""The model file (TOML): building, record, TMD cases, likelihood, priors, sampler settings.
+
+Values are written in the paper's units, with the unit in the key name (``floor_mass_t``,
+``story_stiffness_MN_per_m``, ...); they are converted to SI once, here. Every section is read
+strictly: an unknown key (a typo such as ``sigma`` for ``sd``) is an error naming the file,
+the section and the key. See ``models/paper_10story.toml`` for the format.
+
+Sections
+--------
+``[building]``      floors, floor_mass_t, story_stiffness_MN_per_m, story_damping_MNs_per_m
+                    (numbers for a uniform building, or lists of length ``floors``)
+``[record]``        name = "elcentro"  or  path = "...", with optional units, dt, format
+``[simulation]``    method = "rk4" | "exact", substeps
+``[tmd]``           floor (optional, default top); sub-tables are named cases, each with
+                    mass_t or mass_fraction, stiffness_MN_per_m, damping_MNs_per_m, source
+``[likelihood]``    sigma_m (σ_data in m)
+``[priors.NAME]``   family + the family's parameters, for NAME in m_d, k_d, c_d
+``[sampler]``       iterations, burn, thin, chains, seed, initial.{m_d,k_d,c_d}, step.{...}
+"""
+
+from __future__ import annotations
+
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from .records import GroundMotion, RecordError, load_record, named_record
+from .structure import MEGA, TONNE, TMD, Building, StructureError
+
+__all__ = ["ConfigError", "ModelConfig", "TMDCase", "SamplerSettings", "load_model", "default_model_path",
+           "PARAM_NAMES", "PARAM_UNITS"]
+
+#: θ, in the paper's units
+PARAM_NAMES = ("m_d", "k_d", "c_d")
+PARAM_UNITS = {"m_d": "fraction of total building mass", "k_d": "MN/m", "c_d": "MN·s/m"}
+
+
+class ConfigError(ValueError):
+    """The model file is invalid; the message names the file, the field and the problem."""
+
+
+@dataclass(frozen=True)
+class TMDCase:
+    """A named damper design, in the paper's units (m_d as a fraction of the building mass)."""
+
+    name: str
+    md_frac: float
+    kd_MN_m: float
+    cd_MNs_m: float
+    source: str = ""
+
+    @property
+    def theta(self) -> tuple[float, float, float]:
+        return (self.md_frac, self.kd_MN_m, self.cd_MNs_m)
+
+
+@dataclass(frozen=True)
+class SamplerSettings:
+    """Metropolis-Hastings settings (Table I defaults)."""
+
+    iterations: int = 100_000
+    burn: float = 0.1
+    thin: int = 1
+    chains: int = 2
+    seed: int = 20230501
+    initial: tuple[float, float, float] = (0.03, 3.0, 0.12)
+    step: tuple[float, float, float] = (0.005, 0.005, 0.005)
+
+
+@dataclass(frozen=True, eq=False)
+class ModelConfig:
+    """Everything a run needs, in SI where it is physics."""
+
+    path: str
+    text: str
+    building: Building
+    record_spec: dict
+    method: str
+    substeps: int
+    tmd_floor: int | None
+    cases: dict[str, TMDCase]
+    sigma: float
+    priors: dict[str, dict]
+    sampler: SamplerSettings
+    extra: dict = field(default_factory=dict)
+
+    def record(self) -> GroundMotion:
+        """Load the record this model names."""
+        return _load_record(self.path, self.record_spec)
+
+    def tmd(self, case: str | TMDCase | tuple) -> TMD:
+        """A TMD (SI) from a case name, a case, or θ = (m_d fraction, k_d MN/m, c_d MN·s/m)."""
+        if isinstance(case, str):
+            if case not in self.cases:
+                raise ConfigError(f"{self.path}: no TMD case {case!r}; known: {', '.join(self.cases) or 'none'}")
+            case = self.cases[case]
+        theta = case.theta if isinstance(case, TMDCase) else tuple(case)
+        return TMD.from_paper_units(*theta, self.building, floor=self.tmd_floor)
+
+
+def default_model_path() -> Path:
+    """``models/paper_10story.toml`` of the source checkout."""
+    here = Path(__file__).resolve().parent
+    for cand in (here.parent / "models" / "paper_10story.toml", here / "models" / "paper_10story.toml"):
+        if cand.is_file():
+            return cand
+    raise ConfigError(f"cannot find models/paper_10story.toml next to {here}")
+
+
+class _Section:
+    """Strict reader for one TOML table: every key must be used, types are checked."""
+
+    def __init__(self, path, name, table):
+        self.path, self.name = path, name
+        if not isinstance(table, dict):
+            raise ConfigError(f"{path}: [{name}] must be a table")
+        self.table = table
+        self.used: set[str] = set()
+
+    def where(self, key):
+        return f"{self.path}: [{self.name}] {key}"
+
+    def has(self, key):
+        return key in self.table
+
+    def get(self, key, kind, default=..., *, check=None, what=""):
+        self.used.add(key)
+        if key not in self.table:
+            if default is ...:
+                raise ConfigError(f"{self.where(key)}: missing (required)")
+            return default
+        v = self.table[key]
+        if kind is float and isinstance(v, int) and not isinstance(v, bool):
+            v = float(v)
+        if kind is int and isinstance(v, float) and v.is_integer():
+            v = int(v)
+        if not isinstance(v, kind) or isinstance(v, bool) and kind is not bool:
+            tname = getattr(kind, "__name__", str(kind))
+            raise ConfigError(f"{self.where(key)}: expected {tname}, got {v!r}")
+        if check is not None and not check(v):
+            raise ConfigError(f"{self.where(key)} = {v!r}: {what}")
+        return v
+
+    def sub(self, key, required=True):
+        self.used.add(key)
+        if key not in self.table:
+            if required:
+                raise ConfigError(f"{self.path}: missing section [{self.name}.{key}]")
+            return None
+        return _Section(self.path, f"{self.name}.{key}", self.table[key])
+
+    def finish(self, known_extra=()):
+        unknown = set(self.table) - self.used - set(known_extra)
+        if unknown:
+            k = sorted(unknown)[0]
+            raise ConfigError(f"{self.where(k)}: unknown key (known: {', '.join(sorted(self.used | set(known_extra)))})")
+
+
+def _num_or_list(sec: _Section, key: str, n: int, scale: float, positive=True):
+    sec.used.add(key)
+    if key not in sec.table:
+        raise ConfigError(f"{sec.where(key)}: missing (required)")
+    v = sec.table[key]
+    vals = v if isinstance(v, list) else [v] * n
+    if len(vals) != n:
+        raise ConfigError(f"{sec.where(key)}: list has {len(vals)} values, the building has {n} floors")
+    out = []
+    for i, x in enumerate(vals):
+        if isinstance(x, bool) or not isinstance(x, (int, float)):
+            raise ConfigError(f"{sec.where(key)}: expected a number, got {x!r}")
+        if positive and not x > 0 or not positive and not x >= 0:
+            rel = "> 0" if positive else ">= 0"
+            idx = f"[{i}]" if isinstance(v, list) else ""
+            raise ConfigError(f"{sec.where(key)}{idx} = {x!r}: must be {rel}")
+        out.append(float(x) * scale)
+    return out
+
+
+def _load_record(path, spec: dict) -> GroundMotion:
+    try:
+        if "name" in spec:
+            return named_record(spec["name"])
+        rpath = Path(spec["path"])
+        if not rpath.is_absolute():
+            rpath = Path(path).resolve().parent / rpath
+        return load_record(rpath, fmt=spec.get("format"), units=spec.get("units"), dt=spec.get("dt"))
+    except RecordError:
+        raise
+    except (KeyError, TypeError) as e:  # pragma: no cover - guarded by validation
+        raise ConfigError(f"{path}: [record] invalid: {e}") from None
+
+
+def _read_building(path, doc) -> Building:
+    if "building" not in doc:
+        raise ConfigError(f"{path}: missing section [building]")
+    sec = _Section(path, "building", doc["building"])
+    n = sec.get("floors", int, check=lambda v: v >= 1, what="must be a positive integer")
+    m = _num_or_list(sec, "floor_mass_t", n, TONNE)
+    k = _num_or_list(sec, "story_stiffness_MN_per_m", n, MEGA)
+    c = _num_or_list(sec, "story_damping_MNs_per_m", n, MEGA, positive=False)
+    sec.finish()
+    try:
+        return Building(m, k, c)
+    except StructureError as e:
+        raise ConfigError(f"{path}: [building] {e}") from None
+
+
+def _read_record(path, doc) -> dict:
+    sec = _Section(path, "record", doc.get("record", {"name": "elcentro"}))
+    spec: dict[str, Any] = {}
+    if sec.has("name") and sec.has("path"):
+        raise ConfigError(f"{path}: [record] give either name or path, not both")
+    if sec.has("path"):
+        spec["path"] = sec.get("path", str)
+        for key, kind in (("units", str), ("format", str)):
+            if sec.has(key):
+                spec[key] = sec.get(key, kind)
+        if sec.has("dt"):
+            spec["dt"] = sec.get("dt", float, check=lambda v: v > 0, what="must be > 0")
+    else:
+        spec["name"] = sec.get("name", str, "elcentro")
+    sec.finish()
+    return spec
+
+
+def _read_cases(path, doc, building) -> tuple[int | None, dict[str, TMDCase]]:
+    sec = _Section(path, "tmd", doc.get("tmd", {}))
+    floor = sec.get("floor", int, None, check=lambda v: 1 <= v <= building.n_floors,
+                    what=f"must be a floor number 1..{building.n_floors}")
+    cases = {}
+    for name in [k for k in sec.table if k != "floor"]:
+        cs = sec.sub(name)
+        if cs.has("mass_t") == cs.has("mass_fraction"):
+            raise ConfigError(f"{path}: [tmd.{name}] give exactly one of mass_t, mass_fraction")
+        pos = dict(check=lambda v: v > 0, what="must be > 0")
+        if cs.has("mass_t"):
+            frac = cs.get("mass_t", float, **pos) * TONNE / building.total_mass
+        else:
+            frac = cs.get("mass_fraction", float, **pos)
+        kd = cs.get("stiffness_MN_per_m", float, **pos)
+        cd = cs.get("damping_MNs_per_m", float, check=lambda v: v >= 0, what="must be >= 0")
+        src = cs.get("source", str, "")
+        cs.finish()
+        cases[name] = TMDCase(name, frac, kd, cd, src)
+    sec.finish()
+    return floor, cases
+
+
+def _read_priors(path, doc) -> dict[str, dict]:
+    if "priors" not in doc:
+        return {}
+    sec = _Section(path, "priors", doc["priors"])
+    out = {}
+    for name in list(sec.table):
+        if name not in PARAM_NAMES:
+            raise ConfigError(f"{path}: [priors.{name}]: unknown parameter (known: {', '.join(PARAM_NAMES)})")
+        ps = sec.sub(name)
+        params = dict(ps.table)
+        if "family" not in params:
+            raise ConfigError(f"{path}: [priors.{name}] family: missing (required)")
+        out[name] = params
+    for name in PARAM_NAMES:
+        if out and name not in out:
+            raise ConfigError(f"{path}: missing section [priors.{name}]")
+    return out
+
+
+def _triple(sec: _Section, key, default, positive):
+    sec.used.add(key)
+    if key not in sec.table:
+        return default
+    v = sec.table[key]
+    if not isinstance(v, dict):
+        raise ConfigError(f"{sec.where(key)}: expected a table {{m_d = .., k_d = .., c_d = ..}}")
+    unknown = set(v) - set(PARAM_NAMES)
+    if unknown:
+        raise ConfigError(f"{sec.where(key)}.{sorted(unknown)[0]}: unknown parameter (known: {', '.join(PARAM_NAMES)})")
+    out = []
+    for i, p in enumerate(PARAM_NAMES):
+        x = v.get(p, default[i])
+        if isinstance(x, bool) or not isinstance(x, (int, float)):
+            raise ConfigError(f"{sec.where(key)}.{p}: expected a number, got {x!r}")
+        if positive and not x > 0:
+            raise ConfigError(f"{sec.where(key)}.{p} = {x!r}: must be > 0")
+        out.append(float(x))
+    return tuple(out)
+
+
+def _read_sampler(path, doc) -> SamplerSettings:
+    d = SamplerSettings()
+    sec = _Section(path, "sampler", doc.get("sampler", {}))
+    s = SamplerSettings(
+        iterations=sec.get("iterations", int, d.iterations, check=lambda v: v >= 1, what="must be >= 1"),
+        burn=sec.get("burn", float, d.burn, check=lambda v: 0 <= v < 1, what="must be in [0, 1)"),
+        thin=sec.get("thin", int, d.thin, check=lambda v: v >= 1, what="must be >= 1"),
+        chains=sec.get("chains", int, d.chains, check=lambda v: v >= 1, what="must be >= 1"),
+        seed=sec.get("seed", int, d.seed, check=lambda v: v >= 0, what="must be >= 0"),
+        initial=_triple(sec, "initial", d.initial, positive=False),
+        step=_triple(sec, "step", d.step, positive=True),
+    )
+    sec.finish()
+    return s
+
+
+KNOWN_SECTIONS = ("building", "record", "simulation", "tmd", "likelihood", "priors", "sampler", "pymc")
+
+
+def load_model(path: str | Path | None = None) -> ModelConfig:
+    """Read and validate a model file (default: ``models/paper_10story.toml``).
+
+    Raises
+    ------
+    ConfigError
+        One line naming the file, the field and the problem.
+    """
+    path = Path(path) if path is not None else default_model_path()
+    if not path.exists():
+        raise ConfigError(f"{path}: no such file")
+    if path.is_dir():
+        raise ConfigError(f"{path}: is a folder, not a model file")
+    text = path.read_text(encoding="utf-8", errors="replace")
+    try:
+        doc = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as e:
+        raise ConfigError(f"{path}: TOML syntax error: {e}") from None
+    unknown = set(doc) - set(KNOWN_SECTIONS)
+    if unknown:
+        raise ConfigError(f"{path}: [{sorted(unknown)[0]}]: unknown section (known: {', '.join(KNOWN_SECTIONS)})")
+    building = _read_building(path, doc)
+    record_spec = _read_record(path, doc)
+    sim = _Section(path, "simulation", doc.get("simulation", {}))
+    method = sim.get("method", str, "rk4", check=lambda v: v in ("rk4", "exact"), what="must be rk4 or exact")
+    substeps = sim.get("substeps", int, 1, check=lambda v: v >= 1, what="must be >= 1")
+    sim.finish()
+    floor, cases = _read_cases(path, doc, building)
+    lk = _Section(path, "likelihood", doc.get("likelihood", {}))
+    sigma = lk.get("sigma_m", float, 0.2, check=lambda v: v > 0, what="must be > 0")
+    lk.finish()
+    priors = _read_priors(path, doc)
+    sampler = _read_sampler(path, doc)
+    return ModelConfig(str(path), text, building, record_spec, method, substeps, floor, cases, sigma, priors,
+                       sampler, {"pymc": doc.get("pymc", {})})

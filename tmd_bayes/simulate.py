@@ -1,0 +1,124 @@
+"""Simulate a building (+ TMD) under a ground-motion record; a response object with helpers."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .integrators import foh_map, rk4_map, rk4_spectral_radius, run_map
+from .records import GroundMotion
+from .structure import TMD, Building, assemble, state_space, top_index
+
+__all__ = ["Response", "simulate", "UnstableIntegrationError", "METHODS"]
+
+METHODS = ("rk4", "exact")
+
+
+class UnstableIntegrationError(ArithmeticError):
+    """The RK4 one-step map has spectral radius > 1 for this system and step."""
+
+
+@dataclass(frozen=True, eq=False)
+class Response:
+    """Displacements and velocities of every DOF at the record's sample times.
+
+    Attributes
+    ----------
+    time : ndarray, shape (N,)  s
+    disp : ndarray, shape (N, ndof)  m, relative to the ground; floors 1..n then the damper
+    vel : ndarray, shape (N, ndof)  m/s
+    top : int
+        0-based index of the top floor in the DOF axis.
+    method : str
+        ``"rk4"`` or ``"exact"``.
+    spectral_radius : float
+        Of the one-step map (> 1 means the RK4 recurrence is unstable).
+    stable : bool
+        False when the RK4 map is unstable; then the arrays are NaN and the helpers raise.
+    """
+
+    time: np.ndarray
+    disp: np.ndarray
+    vel: np.ndarray
+    top: int
+    method: str
+    spectral_radius: float
+    stable: bool
+    dt: float
+    substeps: int = 1
+
+    def _check(self):
+        if not self.stable:
+            raise UnstableIntegrationError(
+                f"RK4 is unstable for this system at h = {self.dt / self.substeps:g} s (spectral radius "
+                f"of the one-step map {self.spectral_radius:.6g} > 1); use more substeps or method='exact'")
+
+    @property
+    def top_disp(self) -> np.ndarray:
+        """Top-floor displacement in m, shape (N,)."""
+        self._check()
+        return self.disp[:, self.top]
+
+    def peak(self, dof: int | None = None) -> float:
+        """max |x| in m of a DOF (default: the top floor)."""
+        self._check()
+        return float(np.max(np.abs(self.disp[:, self.top if dof is None else dof])))
+
+    def rms(self, dof: int | None = None) -> float:
+        """Root mean square of x in m over the record (default: the top floor)."""
+        self._check()
+        x = self.disp[:, self.top if dof is None else dof]
+        return float(np.sqrt(np.mean(x * x)))
+
+    def misfit(self, sigma: float) -> float:
+        """The paper's sum-of-squares misfit J = sum_n x_top[n]^2 / (2 sigma^2) (dimensionless)."""
+        x = self.top_disp
+        return float(np.dot(x, x) / (2.0 * sigma * sigma))
+
+
+def simulate(building: Building, tmd: TMD | None, record: GroundMotion, *, method: str = "rk4",
+             substeps: int = 1) -> Response:
+    """Response of the building (with an optional TMD) to the record.
+
+    Parameters
+    ----------
+    building : Building
+    tmd : TMD or None
+    record : GroundMotion
+        Ground acceleration in m/s^2.
+    method : {"rk4", "exact"}
+        ``rk4``: the paper's RK4 at the record's step (``substeps`` steps per sample, input linearly
+        interpolated). ``exact``: exact discretization for the linearly interpolated input.
+    substeps : int
+        RK4 steps per sample interval.
+
+    Returns
+    -------
+    Response
+        Zero initial conditions. If RK4 is unstable, ``stable`` is False and nothing is integrated.
+    """
+    if method not in METHODS:
+        raise ValueError(f"method must be one of {', '.join(METHODS)}, got {method!r}")
+    if int(substeps) != substeps or substeps < 1:
+        raise ValueError(f"substeps must be a positive integer, got {substeps!r}")
+    M, C, K = assemble(building, tmd)
+    A, B = state_space(M, C, K)
+    ndof = M.shape[0]
+    N = record.n
+    if method == "rk4":
+        rho = rk4_spectral_radius(A, record.dt, substeps)
+        stable = rho <= 1.0
+        maps = rk4_map(A, B, record.dt, substeps) if stable else None
+    else:
+        Phi, G0, G1 = maps = foh_map(A, B, record.dt)
+        rho = float(np.max(np.abs(np.linalg.eigvals(Phi))))
+        stable = True
+    if stable:
+        z = run_map(*maps, record.acc)
+        if not np.all(np.isfinite(z)):  # cannot happen for rho <= 1, but never return silent NaNs
+            stable = False
+    if not stable:
+        z = np.full((N, 2 * ndof), np.nan)
+    return Response(record.time, z[:, :ndof], z[:, ndof:], top_index(building), method, rho, stable,
+                    record.dt, int(substeps))
