@@ -20,6 +20,7 @@ Sections
 
 from __future__ import annotations
 
+import difflib
 import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -124,11 +125,17 @@ class _Section:
     def has(self, key):
         return key in self.table
 
+    def missing(self, key):
+        """The error for a missing required key, pointing at a likely typo among the other keys."""
+        close = difflib.get_close_matches(key, [k for k in self.table if k not in self.used], n=1, cutoff=0.6)
+        hint = f" (found unknown key {close[0]!r}: a typo?)" if close else ""
+        return ConfigError(f"{self.where(key)}: missing (required){hint}")
+
     def get(self, key, kind, default=..., *, check=None, what=""):
         self.used.add(key)
         if key not in self.table:
             if default is ...:
-                raise ConfigError(f"{self.where(key)}: missing (required)")
+                raise self.missing(key)
             return default
         v = self.table[key]
         if kind is float and isinstance(v, int) and not isinstance(v, bool):
@@ -158,9 +165,9 @@ class _Section:
 
 
 def _num_or_list(sec: _Section, key: str, n: int, scale: float, positive=True):
-    sec.used.add(key)
     if key not in sec.table:
-        raise ConfigError(f"{sec.where(key)}: missing (required)")
+        raise sec.missing(key)
+    sec.used.add(key)
     v = sec.table[key]
     vals = v if isinstance(v, list) else [v] * n
     if len(vals) != n:
