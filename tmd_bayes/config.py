@@ -15,7 +15,7 @@ Sections
                     mass_t or mass_fraction, stiffness_MN_per_m, damping_MNs_per_m, source
 ``[likelihood]``    sigma_m (σ_data in m)
 ``[priors.NAME]``   family + the family's parameters, for NAME in m_d, k_d, c_d
-``[sampler]``       iterations, burn, thin, chains, seed, initial.{m_d,k_d,c_d}, step.{...}
+``[sampler]``       iterations, burn, thin, chains, seed, adapt, bins, initial.{m_d,k_d,c_d}, step.{...}
 """
 
 from __future__ import annotations
@@ -26,6 +26,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from .priors import PriorError, make_prior
 from .records import GroundMotion, RecordError, load_record, named_record
 from .structure import MEGA, TONNE, TMD, Building, StructureError
 
@@ -67,6 +68,8 @@ class SamplerSettings:
     seed: int = 20230501
     initial: tuple[float, float, float] = (0.03, 3.0, 0.12)
     step: tuple[float, float, float] = (0.005, 0.005, 0.005)
+    adapt: bool = False
+    bins: int = 20
 
 
 @dataclass(frozen=True, eq=False)
@@ -266,7 +269,12 @@ def _read_priors(path, doc) -> dict[str, dict]:
         params = dict(ps.table)
         if "family" not in params:
             raise ConfigError(f"{path}: [priors.{name}] family: missing (required)")
-        out[name] = params
+        fam = params.pop("family")
+        try:
+            make_prior(fam, **params)  # validate once; unknown keys and bad values are errors
+        except PriorError as e:
+            raise ConfigError(f"{path}: [priors.{name}] {e}") from None
+        out[name] = {"family": fam, **params}
     for name in PARAM_NAMES:
         if out and name not in out:
             raise ConfigError(f"{path}: missing section [priors.{name}]")
@@ -305,6 +313,8 @@ def _read_sampler(path, doc) -> SamplerSettings:
         seed=sec.get("seed", int, d.seed, check=lambda v: v >= 0, what="must be >= 0"),
         initial=_triple(sec, "initial", d.initial, positive=False),
         step=_triple(sec, "step", d.step, positive=True),
+        adapt=sec.get("adapt", bool, d.adapt),
+        bins=sec.get("bins", int, d.bins, check=lambda v: v >= 1, what="must be >= 1"),
     )
     sec.finish()
     return s
