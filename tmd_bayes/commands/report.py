@@ -1,0 +1,84 @@
+"""``tmd-bayes report RUN.nc [--out DIR]``: an HTML diagnostic report of one run (MH or PyMC)."""
+
+from __future__ import annotations
+
+import argparse
+import os
+from pathlib import Path
+
+from ..errors import UsageError
+
+
+def register(sub):
+    p = sub.add_parser("report", help="write an HTML diagnostic report of a run file",
+                       description="ArviZ summary, convergence warnings, trace/rank/pair/marginal plots, the 3-D "
+                                   "mode-bin pick and the top-floor response of a run written by `tmd-bayes "
+                                   "sample --out RUN.nc`; index.html, summary.csv, designs.csv and PNG figures.")
+    p.add_argument("run", metavar="RUN.nc", help="run file (InferenceData netCDF)")
+    p.add_argument("--out", metavar="DIR", help="output folder (default: RUN's stem + _report/ beside RUN.nc); "
+                                                "an existing folder is replaced")
+    p.add_argument("--model", metavar="MODEL.toml",
+                   help="model file for the response section (default: the model stored in the run)")
+    p.add_argument("--bins", type=int, default=None, help="mode-bin bins per parameter (default: the model's)")
+    p.add_argument("--dpi", type=int, default=90, help="resolution of the PNG figures (default 90)")
+    p.set_defaults(func=run)
+
+
+def check_out_dir(path: Path, option: str = "--out") -> Path:
+    """Fail before any work when ``path`` cannot become an output folder."""
+    parent = path.parent if str(path.parent) else Path(".")
+    if not parent.is_dir():
+        raise UsageError(f"{option} {path}: folder {parent} does not exist")
+    if path.exists() and not path.is_dir():
+        raise UsageError(f"{option} {path}: exists and is not a folder")
+    if not os.access(parent, os.W_OK):
+        raise UsageError(f"{option} {path}: folder {parent} is not writable")
+    return path
+
+
+def load(path: Path):
+    """The run file as InferenceData (``tmd_bayes.runfile.load_run`` when present)."""
+    if not path.is_file():
+        raise UsageError(f"{path}: no such run file")
+    try:
+        from ..runfile import load_run
+    except ModuleNotFoundError:
+        load_run = None
+    if load_run is not None:
+        idata = load_run(path)
+    else:  # pragma: no cover - runfile.py ships with the MH sampler
+        import warnings
+
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", FutureWarning)
+            import arviz as az
+        try:
+            idata = az.from_netcdf(path)
+        except Exception:
+            raise UsageError(f"{path}: not a netCDF run file") from None
+    if "posterior" not in idata.groups() or any(v not in idata.posterior for v in ("m_d", "k_d", "c_d")):
+        raise UsageError(f"{path}: not a tmd-bayes run (needs posterior variables m_d, k_d, c_d)")
+    return idata
+
+
+def run(args: argparse.Namespace) -> int:
+    from ..config import load_model
+    from ..report import default_out_dir, write_report
+
+    run_path = Path(args.run)
+    out = check_out_dir(Path(args.out) if args.out else default_out_dir(run_path))
+    if args.bins is not None and args.bins < 1:
+        raise UsageError(f"--bins {args.bins}: must be >= 1")
+    if args.dpi < 20:
+        raise UsageError(f"--dpi {args.dpi}: must be >= 20")
+    model = load_model(args.model) if args.model else None
+    idata = load(run_path)
+    index, rep = write_report(idata, out, run_name=run_path.name, model=model, bins=args.bins, dpi=args.dpi)
+    print(f"wrote {index} ({len(rep.files)} files in {out})")
+    if rep.warnings:
+        print(f"{len(rep.warnings)} convergence warning(s):")
+        for w in rep.warnings:
+            print(f"  {w}")
+    else:
+        print("no convergence warnings")
+    return 0

@@ -1,0 +1,235 @@
+"""Figures of a run report. Each function takes InferenceData or arrays and returns a matplotlib Figure.
+
+Nothing here computes a statistic that the report prints (that is :mod:`tmd_bayes.report.compute`), and
+nothing calls ``show()``; the Agg backend is selected by :mod:`tmd_bayes.plotting`.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .. import plotting  # noqa: F401  (selects the Agg backend before pyplot is imported)
+import matplotlib.pyplot as plt  # noqa: E402
+
+from ..config import PARAM_NAMES  # noqa: E402
+
+__all__ = ["LABELS", "trace_figure", "rank_figure", "pair_figure", "marginals_figure", "modebin_figure",
+           "time_history_figure", "two_mass_figure"]
+
+#: axis labels of θ in the paper's units
+LABELS = {"m_d": "$m_d$ [fraction of building mass]", "k_d": "$k_d$ [MN/m]", "c_d": "$c_d$ [MN·s/m]"}
+_SHORT = {"m_d": "$m_d$ [-]", "k_d": "$k_d$ [MN/m]", "c_d": "$c_d$ [MN·s/m]"}
+#: marker style per point design (shared by the pair plot, the marginals and the mode-bin picture)
+MARKERS = {"mode bin": dict(marker="*", color="red", s=160), "posterior mean": dict(marker="o", color="k", s=40),
+           "max-lp draw": dict(marker="D", color="tab:green", s=36), "paper": dict(marker="X", color="m", s=70)}
+
+
+def _az():
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", FutureWarning)
+        import arviz as az
+    return az
+
+
+def trace_figure(idata, *, max_points=20_000):
+    """Trace (draw vs value, one line per chain) and per-chain density of m_d, k_d, c_d (arviz.plot_trace).
+
+    ``max_points`` per chain: longer chains are thinned for drawing only.
+    """
+    az = _az()
+    nd = idata.posterior.sizes["draw"]
+    step = max(1, int(np.ceil(nd / max_points)))
+    post = idata.posterior[list(PARAM_NAMES)].isel(draw=slice(None, None, step))
+    fig, axes = plt.subplots(3, 2, figsize=(10, 6.2), constrained_layout=True, squeeze=False)
+    az.plot_trace(post, var_names=list(PARAM_NAMES), compact=False, axes=axes,
+                  trace_kwargs=dict(linewidth=0.5, alpha=0.8), show=False)
+    for ax, p in zip(axes[:, 0], PARAM_NAMES):
+        ax.set_title(f"{p}: density per chain", fontsize=9)
+    for ax, p in zip(axes[:, 1], PARAM_NAMES):
+        ax.set_title(f"{p}: trace" + (f" (every {step}th draw)" if step > 1 else ""), fontsize=9)
+    return fig
+
+
+def rank_figure(idata):
+    """Rank histograms per chain (arviz.plot_rank): flat bars mean the chains mix."""
+    az = _az()
+    fig, axes = plt.subplots(1, 3, figsize=(10, 2.9), constrained_layout=True)
+    az.plot_rank(idata, var_names=list(PARAM_NAMES), ax=axes, show=False)
+    for ax, p in zip(axes, PARAM_NAMES):
+        ax.set_title(p, fontsize=10)
+    return fig
+
+
+def _limits(x, lo_q=0.001, hi_q=0.999, pad=0.05):
+    lo, hi = np.quantile(x, [lo_q, hi_q])
+    if not hi > lo:
+        lo, hi = lo - 0.5 * abs(lo) - 1e-9, hi + 0.5 * abs(hi) + 1e-9
+    w = hi - lo
+    return lo - pad * w, hi + pad * w
+
+
+def plot_limits(samples) -> dict[str, tuple[float, float]]:
+    """Plotting range of each parameter: the 0.1 %..99.9 % quantiles of the draws, padded 5 %.
+
+    ``samples`` : ndarray (n, 3) in θ order.
+    """
+    return {p: _limits(samples[:, i]) for i, p in enumerate(PARAM_NAMES)}
+
+
+def pair_figure(samples, *, points=None, bins=60, limits=None, title=None):
+    """Corner plot of θ (the paper's Fig. 9 triptych): 2-D histograms below, 1-D histograms on the diagonal.
+
+    Parameters
+    ----------
+    samples : ndarray, shape (n, 3)
+        Draws in θ order (m_d fraction, k_d MN/m, c_d MN·s/m).
+    points : dict name -> θ (3,), optional
+        Designs to mark (styles from ``MARKERS``).
+    bins : int
+        Histogram bins per axis. Lighter colour = visited more often, as in the paper.
+    """
+    samples = np.asarray(samples, float)
+    limits = limits or plot_limits(samples)
+    fig, axes = plt.subplots(3, 3, figsize=(8, 7.4), constrained_layout=True)
+    for i, pi in enumerate(PARAM_NAMES):
+        for j, pj in enumerate(PARAM_NAMES):
+            ax = axes[i, j]
+            if j > i:
+                ax.set_axis_off()
+                continue
+            if i == j:
+                ax.hist(samples[:, i], bins=bins, range=limits[pi], color="0.35", density=True)
+                ax.set_yticks([])
+                for name, th in (points or {}).items():
+                    st = MARKERS.get(name, {})
+                    ax.axvline(th[i], color=st.get("color", "C1"), lw=1.2, label=name)
+            else:
+                ax.hist2d(samples[:, j], samples[:, i], bins=bins, range=[limits[pj], limits[pi]],
+                          cmap="viridis", cmin=1)
+                ax.set_facecolor("#10002a")
+                for name, th in (points or {}).items():
+                    st = dict(MARKERS.get(name, dict(marker="+", color="C1", s=50)))
+                    ax.scatter([th[j]], [th[i]], edgecolors="white", linewidths=0.6, zorder=3, label=name, **st)
+                ax.set_ylim(limits[pi])
+            ax.set_xlim(limits[pj])
+            if i == 2:
+                ax.set_xlabel(_SHORT[pj])
+            if j == 0 and i > 0:
+                ax.set_ylabel(_SHORT[pi])
+    if points:
+        h, lab = axes[1, 0].get_legend_handles_labels()
+        axes[0, 2].legend(h, lab, loc="center", fontsize=9, frameon=False, title="designs")
+    if title:
+        fig.suptitle(title, fontsize=11)
+    return fig
+
+
+def marginals_figure(samples, priors: dict, *, points=None, grid=None, bins=60, limits=None, title=None):
+    """Marginal posterior histograms with the prior density drawn over them.
+
+    Parameters
+    ----------
+    samples : ndarray, shape (n, 3)
+    priors : dict name -> (x, pdf)
+        From :func:`tmd_bayes.report.compute.prior_curves` (same limits); missing names are skipped.
+    points : dict name -> θ (3,), optional
+    grid : dict name -> (x, pdf), optional
+        A ground-truth marginal (the grid posterior) to draw as a dashed line.
+    """
+    samples = np.asarray(samples, float)
+    limits = limits or plot_limits(samples)
+    fig, axes = plt.subplots(1, 3, figsize=(11, 3.2), constrained_layout=True)
+    for i, (p, ax) in enumerate(zip(PARAM_NAMES, axes)):
+        ax.hist(samples[:, i], bins=bins, range=limits[p], density=True, color="tab:blue", alpha=0.55,
+                label="posterior draws")
+        if p in priors:
+            x, pdf = priors[p]
+            ax.plot(x, pdf, color="tab:orange", lw=1.8, label="prior")
+        if grid and p in grid:
+            x, pdf = grid[p]
+            ax.plot(x, pdf, "k--", lw=1.2, label="grid posterior")
+        for name, th in (points or {}).items():
+            st = MARKERS.get(name, {})
+            ax.axvline(th[i], color=st.get("color", "C3"), lw=1, ls=":", label=name)
+        ax.set_xlim(limits[p])
+        ax.set_xlabel(LABELS[p])
+        ax.set_yticks([])
+    axes[0].set_ylabel("density")
+    axes[-1].legend(fontsize=7, loc="best")
+    if title:
+        fig.suptitle(title, fontsize=11)
+    return fig
+
+
+def modebin_figure(edges, counts, chosen_index, *, points=None, max_bins=4000, title=None):
+    """The paper's Fig. 10: occupied bins of the 3-D histogram of θ, coloured and sized by visit count.
+
+    Parameters
+    ----------
+    edges : sequence of 3 ndarrays
+        Bin edges per parameter (θ order), lengths b_i + 1.
+    counts : ndarray, shape (b_0, b_1, b_2)
+        Draws per bin.
+    chosen_index : tuple of 3 int
+        The most visited bin (drawn as a red cube outline with a star).
+    points : dict name -> θ (3,), optional
+        Other designs to mark.
+    max_bins : int
+        Only the ``max_bins`` most visited bins are drawn (the picture stays legible).
+    """
+    from mpl_toolkits.mplot3d import Axes3D  # noqa: F401  (registers the 3d projection)
+
+    counts = np.asarray(counts)
+    centres = [0.5 * (np.asarray(e[1:]) + np.asarray(e[:-1])) for e in edges]
+    idx = np.argwhere(counts > 0)
+    c = counts[counts > 0]
+    if len(c) > max_bins:
+        keep = np.argsort(c)[-max_bins:]
+        idx, c = idx[keep], c[keep]
+    order = np.argsort(c)  # most visited drawn last (on top)
+    idx, c = idx[order], c[order]
+    xyz = np.column_stack([centres[k][idx[:, k]] for k in range(3)]) if len(idx) else np.zeros((0, 3))
+    fig = plt.figure(figsize=(7.5, 6.2), constrained_layout=True)
+    ax = fig.add_subplot(projection="3d")
+    cmax = max(int(c.max()) if len(c) else 1, 1)
+    sc = ax.scatter(xyz[:, 0], xyz[:, 1], xyz[:, 2], c=c, cmap="viridis", s=4 + 60 * (c / cmax),
+                    alpha=0.55, depthshade=False, vmin=0, vmax=cmax)
+    ch = [centres[k][chosen_index[k]] for k in range(3)]
+    ax.scatter(*[[v] for v in ch], marker="*", s=320, color="red", edgecolors="k", label="most visited bin",
+               depthshade=False)
+    # outline of the chosen bin
+    lo = [edges[k][chosen_index[k]] for k in range(3)]
+    hi = [edges[k][chosen_index[k] + 1] for k in range(3)]
+    for a in range(3):
+        for b0 in (lo[(a + 1) % 3], hi[(a + 1) % 3]):
+            for b1 in (lo[(a + 2) % 3], hi[(a + 2) % 3]):
+                seg = np.zeros((2, 3))
+                seg[:, a] = (lo[a], hi[a])
+                seg[:, (a + 1) % 3] = b0
+                seg[:, (a + 2) % 3] = b1
+                ax.plot(seg[:, 0], seg[:, 1], seg[:, 2], color="red", lw=1)
+    for name, th in (points or {}).items():
+        if name == "mode bin":
+            continue
+        st = dict(MARKERS.get(name, dict(marker="+", color="C1", s=60)))
+        ax.scatter([th[0]], [th[1]], [th[2]], label=name, depthshade=False, edgecolors="w", **st)
+    ax.set_xlabel(_SHORT["m_d"])
+    ax.set_ylabel(_SHORT["k_d"])
+    ax.set_zlabel(_SHORT["c_d"])
+    fig.colorbar(sc, ax=ax, shrink=0.6, pad=0.1, label="draws in bin")
+    ax.legend(fontsize=8, loc="upper left")
+    if title:
+        ax.set_title(title, fontsize=10)
+    return fig
+
+
+def time_history_figure(time, series: dict, *, title=None):
+    """Top-floor displacement over time, one line per design (the paper's Figs. 7-8)."""
+    return plotting.plot_time_histories(time, series, title=title)
+
+
+def two_mass_figure(t, solutions: dict):
+    """The two-mass system of Eq. 1 (Fig. 6): x1 and x2 over time for each solver."""
+    return plotting.plot_two_mass(t, solutions)

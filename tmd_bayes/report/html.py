@@ -1,0 +1,161 @@
+"""A tiny, dependency-free HTML page writer, and atomic output folders.
+
+:class:`Page` collects blocks (headings, paragraphs, tables, figures, preformatted text, warnings) and renders
+one self-contained HTML document (inline CSS; figures are PNG files beside it, referenced relatively).
+Every piece of text is escaped here; callers pass plain strings.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import html
+import os
+import shutil
+import tempfile
+from dataclasses import dataclass, field
+from pathlib import Path
+
+__all__ = ["Page", "atomic_dir", "save_figure", "fmt"]
+
+_CSS = """
+body{font-family:system-ui,-apple-system,"Segoe UI",Roboto,sans-serif;max-width:1150px;margin:1.5em auto;
+padding:0 1em;color:#222;line-height:1.45}
+h1{font-size:1.6em;border-bottom:2px solid #446;padding-bottom:.2em}
+h2{font-size:1.3em;margin-top:1.8em;border-bottom:1px solid #ccd;padding-bottom:.15em}
+h3{font-size:1.08em;margin-top:1.3em}
+table{border-collapse:collapse;margin:.6em 0 1em 0;font-size:.9em}
+th,td{border:1px solid #ccd;padding:.25em .55em;text-align:right}
+th{background:#eef}
+td:first-child,th:first-child{text-align:left}
+pre{background:#f6f6f8;border:1px solid #ddd;padding:.6em;overflow-x:auto;font-size:.82em}
+figure{margin:.8em 0}
+figure img{max-width:100%;border:1px solid #ddd}
+figcaption{font-size:.88em;color:#444}
+.warn{background:#fff3cd;border-left:5px solid #e0a800;padding:.4em .8em;margin:.4em 0}
+.ok{background:#e8f5e9;border-left:5px solid #43a047;padding:.4em .8em;margin:.4em 0}
+.note{background:#eef3fb;border-left:5px solid #5b7db1;padding:.4em .8em;margin:.4em 0}
+nav ul{columns:2;font-size:.92em}
+"""
+
+
+def fmt(v, digits=4) -> str:
+    """A number for a table: ``digits`` significant digits, '-' for None, 'nan'/'inf' spelled out."""
+    if v is None:
+        return "-"
+    if isinstance(v, (bool,)):
+        return str(v)
+    if isinstance(v, (int,)) and not isinstance(v, bool):
+        return f"{v:,}" if abs(v) >= 10_000 else str(v)
+    try:
+        x = float(v)
+    except (TypeError, ValueError):
+        return str(v)
+    if x != x:
+        return "nan"
+    if x in (float("inf"), float("-inf")):
+        return str(x)
+    if x != 0 and (abs(x) >= 1e6 or abs(x) < 1e-4):
+        return f"{x:.{digits - 1}e}"
+    return f"{x:.{digits}g}" if abs(x) < 10 ** digits else f"{x:.0f}"
+
+
+@dataclass
+class Page:
+    """An HTML document built block by block.
+
+    Parameters
+    ----------
+    title : str
+        The ``<title>`` and the top heading.
+    """
+
+    title: str
+    blocks: list = field(default_factory=list)
+    images: list = field(default_factory=list)  # relative file names of every <img>
+    toc: list = field(default_factory=list)
+
+    def heading(self, text: str, level: int = 2, anchor: str | None = None):
+        a = anchor or f"s{len(self.blocks)}"
+        if level == 2:
+            self.toc.append((a, text))
+        self.blocks.append(f'<h{level} id="{html.escape(a)}">{html.escape(text)}</h{level}>')
+
+    def para(self, text: str, cls: str | None = None):
+        c = f' class="{cls}"' if cls else ""
+        self.blocks.append(f"<p{c}>{html.escape(text)}</p>")
+
+    def warning(self, text: str):
+        self.para(text, "warn")
+
+    def ok(self, text: str):
+        self.para(text, "ok")
+
+    def note(self, text: str):
+        self.para(text, "note")
+
+    def bullets(self, items):
+        lis = "".join(f"<li>{html.escape(str(i))}</li>" for i in items)
+        self.blocks.append(f"<ul>{lis}</ul>")
+
+    def table(self, header, rows, caption: str | None = None):
+        """``header``: column names; ``rows``: sequences of cells (numbers go through :func:`fmt`)."""
+        cap = f"<caption>{html.escape(caption)}</caption>" if caption else ""
+        th = "".join(f"<th>{html.escape(str(h))}</th>" for h in header)
+        body = "".join("<tr>" + "".join(f"<td>{html.escape(c if isinstance(c, str) else fmt(c))}</td>"
+                                        for c in row) + "</tr>" for row in rows)
+        self.blocks.append(f"<table>{cap}<thead><tr>{th}</tr></thead><tbody>{body}</tbody></table>")
+
+    def pre(self, text: str):
+        self.blocks.append(f"<pre>{html.escape(text)}</pre>")
+
+    def figure(self, filename: str, caption: str, alt: str | None = None):
+        """An image file beside the page (``filename`` relative to it)."""
+        self.images.append(filename)
+        src = html.escape(filename, quote=True)
+        self.blocks.append(f'<figure><img src="{src}" alt="{html.escape(alt or caption, quote=True)}">'
+                           f"<figcaption>{html.escape(caption)}</figcaption></figure>")
+
+    def render(self) -> str:
+        nav = ""
+        if len(self.toc) > 2:
+            items = "".join(f'<li><a href="#{html.escape(a)}">{html.escape(t)}</a></li>' for a, t in self.toc)
+            nav = f"<nav><ul>{items}</ul></nav>"
+        body = "\n".join(self.blocks)
+        return (f'<!DOCTYPE html>\n<html lang="en"><head><meta charset="utf-8">'
+                f"<title>{html.escape(self.title)}</title><style>{_CSS}</style></head>\n<body>\n"
+                f"<h1>{html.escape(self.title)}</h1>\n{nav}\n{body}\n</body></html>\n")
+
+
+def save_figure(fig, folder: Path, name: str, *, dpi=90) -> str:
+    """Save a Figure as ``folder/name`` (PNG), close it, and return ``name``."""
+    import matplotlib.pyplot as plt
+
+    fig.savefig(Path(folder) / name, dpi=dpi, format="png")
+    plt.close(fig)
+    return name
+
+
+@contextlib.contextmanager
+def atomic_dir(target: str | Path):
+    """Yield a fresh temporary folder beside ``target``; on success it replaces ``target``.
+
+    On an exception the temporary folder is removed and ``target`` is left as it was. An existing
+    ``target`` is moved aside first and deleted only after the new folder is in place.
+    """
+    target = Path(target)
+    parent = target.parent if str(target.parent) else Path(".")
+    tmp = Path(tempfile.mkdtemp(prefix=f".{target.name}.", suffix=".tmp", dir=parent))
+    try:
+        yield tmp
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    old = None
+    if target.exists():
+        old = parent / f".{target.name}.old.{os.getpid()}"
+        shutil.rmtree(old, ignore_errors=True)
+        os.replace(target, old)
+    os.replace(tmp, target)
+    os.chmod(target, 0o755)
+    if old is not None:
+        shutil.rmtree(old, ignore_errors=True)

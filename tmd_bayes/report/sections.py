@@ -1,0 +1,223 @@
+"""The sections of a run report, written into a :class:`~tmd_bayes.report.html.Page`.
+
+:func:`run_sections` is shared by ``tmd-bayes report`` (one run per page) and ``tmd-bayes reproduce``
+(several runs on one page, file names kept apart by a prefix): it computes with
+:mod:`~tmd_bayes.report.compute`, draws with :mod:`~tmd_bayes.report.figures` and writes PNG and CSV
+files into the page's folder.
+"""
+
+from __future__ import annotations
+
+import csv
+import platform
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from ..config import PARAM_NAMES, PARAM_UNITS
+from . import compute, figures
+from .html import Page, fmt, save_figure
+
+__all__ = ["RunReport", "run_sections", "write_summary_csv", "write_designs_csv", "versions"]
+
+
+@dataclass
+class RunReport:
+    """What :func:`run_sections` computed and wrote (file names relative to the page's folder)."""
+
+    summary: object
+    diagnostics: compute.SamplerDiagnostics
+    warnings: list
+    points: compute.PointEstimates
+    responses: list
+    files: list = field(default_factory=list)
+
+
+def versions() -> dict[str, str]:
+    """Versions of the software that made the report."""
+    import importlib.metadata as md
+
+    out = {"python": platform.python_version()}
+    for pkg in ("tmd-bayes", "numpy", "scipy", "arviz", "matplotlib", "pymc", "pytensor"):
+        try:
+            out[pkg] = md.version(pkg)
+        except md.PackageNotFoundError:
+            pass
+    return out
+
+
+def write_summary_csv(summary, path: Path):
+    """``summary`` (the ArviZ DataFrame) as CSV with full precision (``repr`` of each float)."""
+    summary.to_csv(path, float_format="%.17g", index_label="parameter")
+
+
+def write_designs_csv(points: compute.PointEstimates, responses: list, path: Path):
+    """Point designs (θ in paper units) and their top-floor response (m) as CSV."""
+    with open(path, "w", newline="") as fh:
+        w = csv.writer(fh)
+        w.writerow(["design", "m_d", "k_d_MN_per_m", "c_d_MNs_per_m", "peak_m", "rms_m", "misfit_J",
+                    "peak_reduction", "rms_reduction", "misfit_reduction", "draws_in_bin"])
+        for r in responses:
+            th = ["", "", ""] if r.theta is None else [f"{v:.10g}" for v in r.theta]
+            cnt = points.mode_count if r.name == "mode bin" else ""
+            w.writerow([r.name, *th, *(f"{v:.10g}" for v in (r.peak, r.rms, r.misfit, r.peak_reduction,
+                                                                 r.rms_reduction, r.misfit_reduction)), cnt])
+        for name, th in (("hdi_low", points.hdi_low), ("hdi_high", points.hdi_high)):
+            w.writerow([name, *(f"{v:.10g}" for v in th)] + [""] * 7)
+
+
+def _pct(x) -> str:
+    return "-" if x is None or not np.isfinite(x) else f"{100 * x:.1f} %"
+
+
+def run_sections(page: Page, idata, folder: Path, *, prefix: str = "", model=None, title: str | None = None,
+                 level: int = 2, compare: dict | None = None, bins=None, dpi: int = 90,
+                 grid_marginals: dict | None = None) -> RunReport:
+    """Append the full report of one run to ``page`` and write its figures and CSVs into ``folder``.
+
+    Parameters
+    ----------
+    page : Page
+    idata : InferenceData
+        A run in the shared layout (MH or PyMC).
+    folder : Path
+        Where the page will live; files are named ``{prefix}trace.png`` etc.
+    model : ModelConfig, optional
+        Default: rebuilt from the run's attrs (:func:`compute.model_from_run`).
+    compare : dict name -> θ or model case name, optional
+        Further designs for the point table and the time histories (e.g. ``{"paper": "paper"}``).
+    bins : int, optional
+        Mode-bin histogram bins per parameter (default: the model's ``[sampler] bins``).
+    grid_marginals : dict name -> (x, pdf), optional
+        Ground-truth marginals drawn over the sampler's.
+    """
+    folder = Path(folder)
+    model = model if model is not None else compute.model_from_run(idata)
+    attrs = compute.run_attrs(idata)
+    summ = compute.summary_table(idata)
+    diag = compute.sampler_diagnostics(idata)
+    warns = compute.convergence_warnings(summ, diag)
+    pts = compute.point_estimates(idata, bins=bins if bins is not None else model.sampler.bins)
+    x = compute.draws(idata).reshape(-1, 3)
+    x = x[np.all(np.isfinite(x), axis=1)]
+    files: list[str] = []
+    n_images = len(page.images)
+    sub = level + 1
+
+    if title:
+        page.heading(title, level)
+    page.para(f"Sampler {diag.sampler}, {diag.chains} chain(s) x {diag.draws:,} stored draws, seed "
+              f"{attrs.get('seed', '?')}, record {attrs.get('record_name', '?')}. Parameters: "
+              + "; ".join(f"{p} in {PARAM_UNITS[p]}" for p in PARAM_NAMES) + ".")
+
+    # -- convergence
+    page.heading("Convergence", sub)
+    if warns:
+        for w in warns:
+            page.warning("Warning: " + w)
+    else:
+        page.ok(f"No convergence warnings: every R-hat <= {compute.RHAT_MAX} and every bulk and tail ESS >= "
+                f"{compute.ESS_MIN}.")
+    cols = ["mean", "sd", "hdi_3%", "hdi_97%", "mcse_mean", "mcse_sd", "ess_bulk", "ess_tail", "r_hat"]
+    page.table(["parameter"] + cols, [[name] + [float(row[c]) for c in cols] for name, row in summ.iterrows()],
+               caption="ArviZ summary (94 % HDI); the full-precision table is in "
+                       f"{prefix}summary.csv")
+    name = f"{prefix}summary.csv"
+    write_summary_csv(summ, folder / name)
+    files.append(name)
+
+    rows = [["chains x stored draws", f"{diag.chains} x {diag.draws:,}"]]
+    if diag.acceptance is not None:
+        rows.append(["acceptance rate per chain", ", ".join(f"{a:.3f}" for a in diag.acceptance)])
+    if diag.divergences is not None:
+        rows.append(["divergent transitions", str(diag.divergences)])
+    if diag.step_size is not None:
+        rows.append(["mean step size per chain", ", ".join(f"{s:.4g}" for s in diag.step_size)])
+    for k, v in diag.status_all.items():
+        rows.append([f"{k} evaluations, all iterations (attrs)", "-" if v is None else f"{v:,}"])
+    for k, v in diag.status_stored.items():
+        rows.append([f"{k} proposals among stored draws", f"{v:,}"])
+    page.table(["sampler statistic", "value"], rows)
+
+    page.figure(save_figure(figures.trace_figure(idata), folder, f"{prefix}trace.png", dpi=dpi),
+                "Trace plots: left the density of each chain, right the draws in order. Chains that agree "
+                "and look like stationary noise are what a converged run looks like.")
+    page.figure(save_figure(figures.rank_figure(idata), folder, f"{prefix}rank.png", dpi=dpi),
+                "Rank plots: the histogram of each chain's ranks among all draws. Flat bars mean the chains "
+                "sample the same distribution; slopes or steps mean they do not.")
+
+    # -- posterior
+    page.heading("Posterior", sub)
+    limits = figures.plot_limits(x)
+    designs = pts.designs()
+    marks = dict(designs)
+    for k, v in (compare or {}).items():
+        th = model.cases[v].theta if isinstance(v, str) else tuple(v)
+        marks[k] = th
+    page.figure(save_figure(figures.pair_figure(x, points=marks, limits=limits), folder, f"{prefix}pair.png",
+                            dpi=dpi),
+                "Pair plot of the draws (the paper's Fig. 9 triptych): 2-D histograms, lighter = visited more "
+                "often; the diagonal holds each parameter's histogram.")
+    priors = compute.prior_curves(model, limits)
+    page.figure(save_figure(figures.marginals_figure(x, priors, points=marks, limits=limits,
+                                                     grid=grid_marginals),
+                            folder, f"{prefix}marginals.png", dpi=dpi),
+                "Marginal posteriors (blue) with the prior (orange) drawn over them: where they differ, the "
+                "record moved the prior." + (" Dashed: the grid posterior." if grid_marginals else ""))
+    mb = pts.bins
+    page.figure(save_figure(figures.modebin_figure(mb.edges, mb.counts, tuple(int(i) for i in mb.index),
+                                                   points=marks),
+                            folder, f"{prefix}modebin.png", dpi=dpi),
+                f"The 3-D histogram of the draws (the paper's Fig. 10): occupied bins coloured and sized by "
+                f"visit count; the star and red box mark the most visited bin ({pts.mode_count:,} draws), "
+                f"the paper's pick rule.")
+    rows = [[k, *v] for k, v in designs.items()]
+    rows.insert(2, ["HDI low (94 %)", *pts.hdi_low])
+    rows.insert(3, ["HDI high (94 %)", *pts.hdi_high])
+    for k, v in (compare or {}).items():
+        rows.append([k, *marks[k]])
+    page.table(["design", "m_d [-]", "k_d [MN/m]", "c_d [MN·s/m]"], rows,
+               caption="The mode-bin pick beside the posterior mean, the 94 % HDI and the highest-posterior draw")
+
+    # -- response
+    page.heading("Top-floor response", sub)
+    cases = {"no TMD": None}
+    if "reference" in model.cases:
+        cases["literature TMD"] = "reference"
+    for k, v in (compare or {}).items():
+        cases[k] = v
+    cases["mode bin"] = tuple(pts.mode_bin)
+    resp = compute.response_table(model, cases)
+    series = {r.name: r.top_disp for r in resp if r.stable}
+    t = next(r.time for r in resp if r.stable)
+    page.figure(save_figure(figures.time_history_figure(t, series, title="top floor under the record"),
+                            folder, f"{prefix}response.png", dpi=dpi),
+                "Top-floor displacement for no TMD, the literature TMD and this run's pick (the paper's "
+                "Figs. 7-8).")
+    page.table(["design", "m_d [-]", "k_d [MN/m]", "c_d [MN·s/m]", "peak [m]", "RMS [m]", "misfit J",
+                "peak red.", "RMS red.", "J red."],
+               [[r.name, *(r.theta or ("-", "-", "-")), r.peak, r.rms, r.misfit, _pct(r.peak_reduction),
+                 _pct(r.rms_reduction), _pct(r.misfit_reduction)] if r.stable else
+                [r.name, *r.theta, "RK4 unstable", "", "", "", "", ""] for r in resp],
+               caption=f"Misfit J = sum of x_top^2 / (2 sigma^2), sigma = {model.sigma:g} m; reductions vs "
+                       f"no TMD")
+    name = f"{prefix}designs.csv"
+    write_designs_csv(pts, resp, folder / name)
+    files.append(name)
+
+    # -- settings
+    page.heading("Run settings", sub)
+    page.table(["setting", "value"], compute.run_settings(idata))
+    page.table(["software (this report)", "version"], list(versions().items()))
+    text = attrs.get("model_toml")
+    if text:
+        page.para(f"Model file {attrs.get('model_path', '')} as stored in the run:")
+        page.pre(str(text))
+    files.extend(page.images[n_images:])
+    return RunReport(summ, diag, warns, pts, resp, files)
+
+
+def one_line(pts: compute.PointEstimates) -> str:
+    """``m_d = .., k_d = .., c_d = ..`` of the mode-bin pick."""
+    return ", ".join(f"{p} = {fmt(v)}" for p, v in zip(PARAM_NAMES, pts.mode_bin))
