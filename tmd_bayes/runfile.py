@@ -1,0 +1,158 @@
+"""Run files: ``arviz.InferenceData`` built from MH chains, saved as netCDF (h5netcdf), loaded back.
+
+Layout (shared by every sampler and the report)
+-----------------------------------------------
+``posterior``     m_d (fraction of total building mass), k_d (MN/m), c_d (MN·s/m); dims (chain, draw);
+                  each variable has attrs ``units``.
+``sample_stats``  accepted (bool), log_likelihood, log_prior, lp = log_likelihood + log_prior,
+                  status (int8 likelihood status of the proposal evaluated at that iteration).
+attrs             model_toml, model_path, seed, sampler, tmd_bayes_version, record_name, record_sha256,
+                  iterations, burn, thin, chains, n_unstable, n_nonfinite, n_out_of_support, created, and
+                  sampler-specific settings. Written on both groups.
+
+Attribute values are made netCDF-safe: booleans become 0/1, None becomes "", dicts become
+JSON text, sequences become numeric arrays (or "; "-joined text for strings).
+"""
+
+from __future__ import annotations
+
+import json
+import warnings
+from pathlib import Path
+from typing import Sequence
+
+import numpy as np
+
+from .errors import UsageError
+from .fileio import atomic_path
+
+__all__ = ["to_inference_data", "save_run", "load_run", "clean_attrs", "run_attrs_of"]
+
+STAT_NAMES = ("accepted", "log_likelihood", "log_prior", "lp", "status")
+
+
+def _units():
+    from .config import PARAM_UNITS
+
+    return PARAM_UNITS
+
+
+def clean_attrs(attrs: dict) -> dict:
+    """Attributes netCDF can store (see the module docstring)."""
+    out = {}
+    for k, v in attrs.items():
+        if v is None:
+            v = ""
+        elif isinstance(v, (bool, np.bool_)):
+            v = int(v)
+        elif isinstance(v, dict):
+            v = json.dumps(v, default=str)
+        elif isinstance(v, (list, tuple, np.ndarray)):
+            arr = np.asarray(v)
+            if arr.dtype.kind in "biuf":
+                v = arr.astype(float if arr.dtype.kind == "f" else np.int64).ravel()
+            else:
+                v = "; ".join(str(x) for x in np.ravel(arr))
+        elif isinstance(v, (np.integer,)):
+            v = int(v)
+        elif isinstance(v, (np.floating,)):
+            v = float(v)
+        elif not isinstance(v, (str, int, float)):
+            v = str(v)
+        out[str(k)] = v
+    return out
+
+
+def to_inference_data(chains: Sequence, attrs: dict, names: Sequence[str] | None = None):
+    """Build the run's InferenceData from a list of :class:`~tmd_bayes.mh.ChainResult`.
+
+    Chains of different lengths (only with ``keep_accepted_only``) are truncated to the shortest;
+    attrs ``draws_per_chain`` (the original lengths) and ``draws_common`` record it.
+
+    Parameters
+    ----------
+    chains : list of ChainResult
+        Each with ``draws`` (n, d), ``accepted``, ``log_likelihood``, ``log_prior``, ``status`` (n,).
+    attrs : dict
+        Run attributes (cleaned with :func:`clean_attrs`).
+    names : sequence of str, optional
+        Parameter names (default m_d, k_d, c_d).
+
+    Raises
+    ------
+    ValueError
+        No chains, or a chain with no kept draws.
+    """
+    import arviz as az
+
+    from .config import PARAM_NAMES
+
+    if not chains:
+        raise ValueError("no chains")
+    names = tuple(names or PARAM_NAMES)
+    lengths = [int(c.draws.shape[0]) for c in chains]
+    n = min(lengths)
+    if n == 0:
+        raise ValueError(f"a chain kept no draws (kept per chain: {lengths})")
+    d = chains[0].draws.shape[1]
+    if d != len(names):
+        raise ValueError(f"chains have {d} parameters, names {names}")
+    draws = np.stack([c.draws[:n] for c in chains])  # (chain, draw, d)
+    post = {nm: draws[:, :, k] for k, nm in enumerate(names)}
+    ll = np.stack([c.log_likelihood[:n] for c in chains])
+    lp = np.stack([c.log_prior[:n] for c in chains])
+    stats = {"accepted": np.stack([c.accepted[:n] for c in chains]).astype(bool), "log_likelihood": ll,
+             "log_prior": lp, "lp": ll + lp, "status": np.stack([c.status[:n] for c in chains]).astype(np.int8)}
+    a = dict(attrs)
+    a.setdefault("chains", len(chains))
+    a["draws_per_chain"] = lengths
+    a["draws_common"] = n
+    a = clean_attrs(a)
+    with warnings.catch_warnings():  # the layout keeps log_likelihood in sample_stats, on purpose
+        warnings.simplefilter("ignore", PendingDeprecationWarning)
+        idata = az.from_dict(posterior=post, sample_stats=stats, attrs=a)
+    units = _units()
+    for nm in names:
+        idata.posterior[nm].attrs["units"] = units.get(nm, "")
+    for g in ("posterior", "sample_stats"):
+        idata[g].attrs.update(a)
+    return idata
+
+
+def save_run(idata, path: str | Path) -> Path:
+    """Write ``idata`` to ``path`` (netCDF via h5netcdf) atomically: temp file, then rename."""
+    path = Path(path)
+    with atomic_path(path) as tmp:
+        idata.to_netcdf(str(tmp), engine="h5netcdf")
+    return path
+
+
+def load_run(path: str | Path):
+    """Open a run file.
+
+    Raises
+    ------
+    UsageError
+        ``RUN.nc: not a netCDF run file (...)`` when it is missing, not netCDF, or has no posterior.
+    """
+    import arviz as az
+
+    p = Path(path)
+    if not p.is_file():
+        raise UsageError(f"{p}: not a netCDF run file (no such file)")
+    with open(p, "rb") as fh:
+        head = fh.read(8)
+    if not (head.startswith(b"\x89HDF") or head.startswith(b"CDF")):
+        raise UsageError(f"{p}: not a netCDF run file")
+    try:
+        idata = az.from_netcdf(str(p), engine="h5netcdf")
+    except Exception as e:  # noqa: BLE001 - any reader failure is the file's fault here
+        raise UsageError(f"{p}: not a netCDF run file ({type(e).__name__})") from None
+    if "posterior" not in idata.groups():
+        raise UsageError(f"{p}: not a netCDF run file (no posterior group)")
+    return idata
+
+
+def run_attrs_of(idata) -> dict:
+    """The run attributes (from the posterior group)."""
+    return dict(idata.posterior.attrs)
