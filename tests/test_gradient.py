@@ -4,7 +4,8 @@ import numpy as np
 import pytest
 import scipy.stats
 
-from tmd_bayes.gradient import loglike_and_grad, rk4_map_derivatives, state_matrix_and_derivatives
+from tmd_bayes.gradient import (loglike_and_grad, rk4_map_derivatives, rk4_map_derivatives_blocks,
+                                state_matrix_and_derivatives)
 from tmd_bayes.integrators import rk4_map
 from tmd_bayes.likelihood import (STATUS_OK, STATUS_OUT_OF_SUPPORT, STATUS_UNSTABLE, Likelihood,
                                   theta_to_si)
@@ -117,20 +118,24 @@ def test_state_matrix_derivative_matches_finite_differences(paper_building):
         np.testing.assert_allclose(dA[j], fd, rtol=1e-6, atol=1e-7 * np.abs(dA[j]).max())
 
 
-def test_rk4_map_derivatives_match_finite_differences():
+@pytest.mark.parametrize("substeps", [1, 3])
+def test_rk4_map_derivatives_match_block_identity_and_finite_differences(substeps):
     rng = np.random.default_rng(SEED)
     d = 6
     A = rng.normal(size=(d, d))
     B = rng.normal(size=d)
     E = rng.normal(size=(2, d, d))
-    dt, substeps = 0.1, 3
-    Phi, G0, G1, dPhi, dG0, dG1 = rk4_map_derivatives(A, B, E, dt, substeps)
+    dt = 0.1
+    fast = rk4_map_derivatives(A, B, E, dt, substeps)
+    blocks = rk4_map_derivatives_blocks(A, B, E, dt, substeps)
     ref = rk4_map(A, B, dt, substeps)
-    for x, r in zip((Phi, G0, G1), ref):
-        np.testing.assert_array_equal(x, r)
+    for x, r in zip(fast[:3], ref):
+        np.testing.assert_allclose(x, r, rtol=1e-13, atol=1e-14)
+    for x, b in zip(fast, blocks):
+        np.testing.assert_allclose(x, b, rtol=1e-12, atol=1e-13)
     eps = 1e-5
     for j in range(2):
         plus = rk4_map(A + eps * E[j], B, dt, substeps)
         minus = rk4_map(A - eps * E[j], B, dt, substeps)
-        for got, p, m in zip((dPhi[j], dG0[j], dG1[j]), plus, minus):
+        for got, p, m in zip((fast[3][j], fast[4][j], fast[5][j]), plus, minus):
             np.testing.assert_allclose(got, (p - m) / (2 * eps), rtol=1e-7, atol=1e-9)

@@ -14,10 +14,10 @@ then for each parameter j::
                    = <dPhi_j, S> + dG0_j · s0 + dG1_j · s1,
     S = Σ λ[n+1] z[n]ᵀ,  s0 = Σ λ[n+1] u[n],  s1 = Σ λ[n+1] u[n+1].
 
-The derivatives of the matrix polynomials come from the block-triangular identity
-f([[A, E], [0, A]]) = [[f(A), Df(A)[E]], [0, f(A)]], which holds for any polynomial f: running
-the project's own ``rk4_map`` on the augmented pair ([[A, dA_j], [0, A]], [0; B]) gives
-(dPhi_j, dG0_j, dG1_j) in the upper blocks, so no second copy of the RK4 formulas exists.
+The derivatives of the matrix polynomials (dPhi_j, dG0_j, dG1_j) follow from dA_j by the product
+rule (:func:`rk4_map_derivatives`); they are checked against an independent route, the
+block-triangular identity f([[A, E], [0, A]]) = [[f(A), Df(A)[E]], [0, f(A)]] applied to the
+project's own ``rk4_map`` (:func:`rk4_map_derivatives_blocks`), and against finite differences.
 
 dA/dθ follows from A = [[0, I], [-M⁻¹K, -M⁻¹C]] and the chain rule to the paper units
 (m_d = fraction × total building mass, 1 MN = 1e6 N). Cost: one forward and one backward pass of
@@ -33,7 +33,8 @@ from .integrators import rk4_map, rk4_spectral_radius
 from .likelihood import (STATUS_NONFINITE, STATUS_OK, STATUS_OUT_OF_SUPPORT, STATUS_UNSTABLE, theta_to_si)
 from .structure import MEGA, TMD, assemble, state_space, top_index
 
-__all__ = ["state_matrix_and_derivatives", "rk4_map_derivatives", "loglike_and_grad", "in_support"]
+__all__ = ["state_matrix_and_derivatives", "rk4_map_derivatives", "rk4_map_derivatives_blocks", "loglike_and_grad",
+           "in_support"]
 
 
 def in_support(theta) -> bool:
@@ -85,6 +86,15 @@ def state_matrix_and_derivatives(building, theta, tmd_floor=None):
 def rk4_map_derivatives(A, B, dA, dt, substeps=1):
     """The RK4 one-step map and its derivatives along each direction dA[j].
 
+    The matrix polynomials of :func:`~tmd_bayes.integrators.rk4_map` differentiated by the
+    product rule, all p directions at once (batched matmuls)::
+
+        P  = I + hA (I + hA (I/2 + hA (I/6 + hA/24)))            (Horner; dP likewise)
+        ca = h/6 (B + v1 + v2/2 + v3/4),  cm = h/6 (4B + 2 v1 + v2/2),  cb = h/6 B,  v_k = (hA)^k B
+
+    then over the substeps Phi <- P Phi, G <- P G + (weights) (ca, cm, cb), with their derivatives.
+    :func:`rk4_map_derivatives_blocks` computes the same from ``rk4_map`` itself (the test reference).
+
     Parameters
     ----------
     A : ndarray, shape (d, d)
@@ -97,9 +107,55 @@ def rk4_map_derivatives(A, B, dA, dt, substeps=1):
     Returns
     -------
     Phi : ndarray, shape (d, d); G0, G1 : ndarray, shape (d,)
-        As :func:`~tmd_bayes.integrators.rk4_map`.
+        As ``rk4_map`` (equal to rounding).
     dPhi : ndarray, shape (p, d, d); dG0, dG1 : ndarray, shape (p, d)
         Their exact directional derivatives.
+    """
+    A = np.asarray(A, dtype=float)
+    B = np.asarray(B, dtype=float)
+    d = A.shape[0]
+    h = dt / substeps
+    hA = h * A
+    hE = h * np.asarray(dA, dtype=float)
+    I = np.eye(d)
+    Q = I / 6 + hA / 24
+    dQ = hE / 24
+    for c in (0.5, 1.0):
+        dQ = hE @ Q + hA @ dQ
+        Q = c * I + hA @ Q
+    dP = hE @ Q + hA @ dQ
+    P = I + hA @ Q
+    v1 = hA @ B
+    v2 = hA @ v1
+    v3 = hA @ v2
+    dv1 = hE @ B
+    dv2 = hE @ v1 + dv1 @ hA.T
+    dv3 = hE @ v2 + dv2 @ hA.T
+    w = h / 6
+    ca = w * (B + v1 + v2 / 2 + v3 / 4)
+    cm = w * (4 * B + 2 * v1 + v2 / 2)
+    cb = w * B
+    dca = w * (dv1 + dv2 / 2 + dv3 / 4)
+    dcm = w * (2 * dv1 + dv2 / 2)
+    Phi, dPhi = I.copy(), np.zeros_like(hE)
+    G0, G1 = np.zeros(d), np.zeros(d)
+    dG0, dG1 = np.zeros(hE.shape[:2]), np.zeros(hE.shape[:2])
+    for j in range(substeps):
+        fa, fm, fb = j / substeps, (j + 0.5) / substeps, (j + 1) / substeps
+        dPhi = dP @ Phi + P @ dPhi
+        Phi = P @ Phi
+        dG0 = dP @ G0 + dG0 @ P.T + dca * (1 - fa) + dcm * (1 - fm)
+        dG1 = dP @ G1 + dG1 @ P.T + dca * fa + dcm * fm
+        G0 = P @ G0 + ca * (1 - fa) + cm * (1 - fm) + cb * (1 - fb)
+        G1 = P @ G1 + ca * fa + cm * fm + cb * fb
+    return Phi, G0, G1, dPhi, dG0, dG1
+
+
+def rk4_map_derivatives_blocks(A, B, dA, dt, substeps=1):
+    """:func:`rk4_map_derivatives` from ``rk4_map`` on block-triangular pairs (slower; a check).
+
+    For any polynomial f, f([[A, E], [0, A]]) = [[f(A), Df(A)[E]], [0, f(A)]]; so ``rk4_map`` of
+    ([[A, dA_j], [0, A]], [0; B]) holds (dPhi_j, dG0_j, dG1_j) in its upper blocks.
     """
     A = np.asarray(A, dtype=float)
     B = np.asarray(B, dtype=float)
@@ -122,7 +178,7 @@ def rk4_map_derivatives(A, B, dA, dt, substeps=1):
     return Phi, G0, G1, dPhi, dG0, dG1
 
 
-def loglike_and_grad(likelihood, theta):
+def loglike_and_grad(likelihood, theta, *, check_stability=True):
     """Log-likelihood and its exact gradient for the RK4 recurrence.
 
     Parameters
@@ -131,6 +187,10 @@ def loglike_and_grad(likelihood, theta):
         Only its ``building``, ``record``, ``sigma``, ``tmd_floor`` and ``substeps`` are used.
     theta : array_like, shape (3,)
         (m_d fraction, k_d MN/m, c_d MN·s/m).
+    check_stability : bool
+        Test the RK4 spectral radius first (False: the caller already knows θ is stable, e.g.
+        ``likelihood.evaluate`` returned OK; an unstable θ then shows as STATUS_NONFINITE or a
+        huge value).
 
     Returns
     -------
@@ -149,7 +209,7 @@ def loglike_and_grad(likelihood, theta):
     building, record = likelihood.building, likelihood.record
     dt, substeps = record.dt, likelihood.substeps
     A, B, dA = state_matrix_and_derivatives(building, theta, likelihood.tmd_floor)
-    if rk4_spectral_radius(A, dt, substeps) > 1.0:
+    if check_stability and rk4_spectral_radius(A, dt, substeps) > 1.0:
         return -np.inf, zero, STATUS_UNSTABLE
     Phi, G0, G1, dPhi, dG0, dG1 = rk4_map_derivatives(A, B, dA, dt, substeps)
     u = np.ascontiguousarray(record.acc, dtype=float)
