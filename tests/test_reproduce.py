@@ -1,0 +1,114 @@
+"""``tmd-bayes reproduce --quick`` (issue 5): the whole pipeline runs and writes one complete report."""
+
+from __future__ import annotations
+
+import io
+import re
+import struct
+import warnings
+
+import numpy as np
+import pandas as pd
+import pytest
+
+with warnings.catch_warnings():
+    warnings.simplefilter("ignore", FutureWarning)
+    import arviz as az
+
+from tmd_bayes import reproduce as rp
+from tmd_bayes.cli import main
+from tmd_bayes.config import load_model
+from tmd_bayes.records import G
+
+PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
+
+
+@pytest.fixture(scope="module")
+def quick(tmp_path_factory):
+    """One ``reproduce --quick`` run (the heaviest test of the suite: a few tens of seconds)."""
+    d = tmp_path_factory.mktemp("repro")
+    out, runs = d / "paper", d / "runs"
+    rc = main(["reproduce", "--quick", "--out", str(out), "--runs", str(runs), "--no-progress", "--dpi", "50"])
+    assert rc == 0
+    return d, out, runs
+
+
+def test_quick_writes_the_report(quick):
+    d, out, runs = quick
+    index = out / "index.html"
+    text = index.read_text(encoding="utf-8")
+    imgs = re.findall(r'<img src="([^"]+)"', text)
+    # two-mass + building + 6 figures per sampler run (MH, listing, and PyMC when installed)
+    n_runs = 3 if "PyMC run: not available" not in text else 2
+    assert len(imgs) == 2 + 6 * n_runs
+    for src in imgs:
+        data = (out / src).read_bytes()
+        assert data[:8] == PNG_SIGNATURE and data[12:16] == b"IHDR", src
+        w, h = struct.unpack(">II", data[16:24])
+        assert w > 100 and h > 100 and len(data) > 2000, src
+    listed = set(imgs) | {"index.html", "results.csv"}
+    for prefix in ("mh_", "listing_") + (("pymc_",) if n_runs == 3 else ()):
+        listed |= {f"{prefix}summary.csv", f"{prefix}designs.csv"}
+    assert {p.name for p in out.iterdir()} == listed
+    assert sorted(p.name for p in d.iterdir()) == ["paper", "runs"]  # no temporary folder left behind
+    # the paper's published values are set beside ours, with the explanations
+    for needle in ("0.0453", "2.7758", "0.2124", "--quick scale", "Overview", "odeint", "literature TMD",
+                   "likely explanation", "prior-only acceptance", "samples the prior", "94 % HDI"):
+        assert needle in text, needle
+
+
+def test_quick_summary_csvs_equal_arviz_on_the_saved_runs(quick):
+    _, out, runs = quick
+    for name in ("mh", "listing"):
+        got = pd.read_csv(out / f"{name}_summary.csv", index_col=0)
+        ref = az.summary(az.from_netcdf(runs / f"{name}.nc"), var_names=["m_d", "k_d", "c_d"], round_to="none")
+        np.testing.assert_allclose(got.to_numpy(), ref.to_numpy(), rtol=1e-12)
+
+
+def test_quick_building_numbers(quick):
+    """results.csv holds the building table; the g-as-m/s^2 rows are exactly 1/G of the SI rows."""
+    _, out, _ = quick
+    res = pd.read_csv(out / "results.csv")
+    si = res[res.source == "building"].set_index("design")
+    as_g = res[res.source == "building, record in g as m/s^2"].set_index("design")
+    assert list(si.index) == ["no TMD", "literature TMD", "paper's optimum"]
+    np.testing.assert_allclose(as_g.peak_m.to_numpy() * G, si.peak_m.to_numpy(), rtol=1e-6)
+    np.testing.assert_allclose(as_g.misfit_J.to_numpy() * G ** 2, si.misfit_J.to_numpy(), rtol=1e-6)
+    assert 0.15 < si.peak_m["no TMD"] < 0.20 and si.peak_m["literature TMD"] < si.peak_m["no TMD"]
+    picks = res[res.design == "mode bin"]
+    assert set(picks.source) >= {"mh", "listing"}
+
+
+def test_failed_pipeline_leaves_no_half_written_report(tmp_path, monkeypatch):
+    out = tmp_path / "paper"
+    out.mkdir()
+    (out / "index.html").write_text("previous report")
+
+    def boom(*a, **k):
+        raise RuntimeError("sampler failed")
+
+    monkeypatch.setattr(rp, "_sample_mh", boom)
+    model = load_model()
+    s = rp.ReproduceSettings.quick_scale(model)
+    with pytest.raises(RuntimeError, match="sampler failed"):
+        rp.reproduce(model, s, out, progress=False, stream=io.StringIO())
+    assert [p.name for p in tmp_path.iterdir()] == ["paper"]
+    assert [p.name for p in out.iterdir()] == ["index.html"]
+    assert (out / "index.html").read_text() == "previous report"
+
+
+def test_settings_scales():
+    model = load_model()
+    paper = rp.ReproduceSettings.paper(model)
+    assert (paper.iterations, paper.burn, paper.chains, paper.seed) == (100_000, 0.1, 2, model.sampler.seed)
+    q = rp.ReproduceSettings.quick_scale(model, seed=7)
+    assert q.quick and q.iterations <= 5000 and q.chains >= 2 and q.seed == 7
+
+
+def test_cli_rejects_bad_options_before_work(tmp_path, capsys):
+    (tmp_path / "f").write_text("x")
+    assert main(["reproduce", "--quick", "--out", str(tmp_path / "f")]) == 2
+    assert "--out" in capsys.readouterr().err
+    assert main(["reproduce", "--quick", "--chains", "1", "--out", str(tmp_path / "o")]) == 2
+    assert "--chains 1" in capsys.readouterr().err
+    assert not (tmp_path / "o").exists()

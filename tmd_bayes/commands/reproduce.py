@@ -1,0 +1,60 @@
+"""``tmd-bayes reproduce``: run the paper's whole pipeline and write one report beside its published results."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from ..errors import UsageError
+
+
+def register(sub):
+    p = sub.add_parser("reproduce", help="run the paper's pipeline and write one HTML report",
+                       description="Two-mass system (Fig. 6), the building with no TMD / literature TMD / the "
+                                   "paper's optimum (Figs. 7-8), MH with Table I at the paper's scale, the same "
+                                   "with the listing's options, and a PyMC run; each result beside the paper's.")
+    p.add_argument("model", nargs="?", default=None, metavar="MODEL.toml",
+                   help="model file (default: models/paper_10story.toml)")
+    p.add_argument("--out", metavar="DIR", default="reports/paper",
+                   help="output folder (default: reports/paper); replaced when the pipeline succeeds")
+    p.add_argument("--quick", action="store_true",
+                   help="the same pipeline at a small scale (3,000 MH iterations, small PyMC run; < 1 min)")
+    p.add_argument("--seed", type=int, default=None, help="seed of every run (default: the model's [sampler] seed)")
+    p.add_argument("--iterations", type=int, default=None, help="MH iterations per chain (overrides the scale)")
+    p.add_argument("--chains", type=int, default=None, help="MH chains (>= 2; default 2)")
+    p.add_argument("--processes", type=int, default=None, help="MH worker processes (default: one per chain)")
+    p.add_argument("--runs", metavar="DIR", default=None,
+                   help="also save the runs as DIR/mh.nc, DIR/listing.nc, DIR/pymc.nc (for `tmd-bayes report`)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bars (stage lines still print)")
+    p.add_argument("--dpi", type=int, default=90, help="resolution of the PNG figures (default 90)")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    import dataclasses
+
+    from ..config import load_model
+    from ..reproduce import ReproduceSettings, reproduce
+    from .report import check_out_dir
+
+    out = check_out_dir(Path(args.out))
+    if args.runs is not None:
+        check_out_dir(Path(args.runs), "--runs")
+    if args.seed is not None and args.seed < 0:
+        raise UsageError(f"--seed {args.seed}: must be >= 0")
+    if args.iterations is not None and args.iterations < 10:
+        raise UsageError(f"--iterations {args.iterations}: must be >= 10")
+    if args.chains is not None and args.chains < 2:
+        raise UsageError(f"--chains {args.chains}: must be >= 2 (R-hat needs two chains)")
+    if args.processes is not None and args.processes < 1:
+        raise UsageError(f"--processes {args.processes}: must be >= 1")
+    if args.dpi < 20:
+        raise UsageError(f"--dpi {args.dpi}: must be >= 20")
+    model = load_model(args.model)
+    s = (ReproduceSettings.quick_scale if args.quick else ReproduceSettings.paper)(model, seed=args.seed)
+    over = {k: v for k, v in (("iterations", args.iterations), ("chains", args.chains),
+                              ("processes", args.processes)) if v is not None}
+    s = dataclasses.replace(s, **over)
+    index = reproduce(model, s, out, progress=not args.no_progress, dpi=args.dpi, runs_dir=args.runs)
+    print(f"open {index}")
+    return 0

@@ -1,0 +1,430 @@
+"""``tmd-bayes reproduce``: the paper's whole pipeline, one report beside the paper's published results.
+
+Stages (each prints one line with its wall time):
+
+1. the two-mass system of Eq. 1 / Fig. 6 with odeint and with RK4 (:mod:`tmd_bayes.twomass`);
+2. the building with no TMD, the literature TMD and the paper's optimum (:mod:`tmd_bayes.simulate`), and the
+   same with the record fed in g as if it were m/s² (the likely reason the paper's Figs. 7-8 are ten times
+   smaller);
+3. random-walk Metropolis-Hastings with Table I at the paper's scale (:func:`tmd_bayes.mh.sample_mh`);
+4. the same with the appendix listing's options (prior-only acceptance, accepted states only);
+5. a PyMC run (:func:`tmd_bayes.pymc_run.sample_pymc`) when that module is installed.
+
+The page reuses :func:`tmd_bayes.report.sections.run_sections` for every run. Everything is written into a
+temporary folder that replaces the output folder only when the whole pipeline succeeded.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import importlib
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from .config import PARAM_NAMES, ModelConfig
+from .records import G
+from .report import compute
+from .report.html import Page, atomic_dir, fmt, save_figure
+from .report.sections import one_line, run_sections
+
+__all__ = ["PAPER_PICK", "PAPER_FIG_PEAK", "ReproduceSettings", "reproduce"]
+
+#: the paper's MCMC optimum (section IV.2): m_d fraction, k_d MN/m, c_d MN·s/m
+PAPER_PICK = (0.0453, 2.7758, 0.2124)
+#: top-floor displacement without a damper near t = 10 s read off the paper's Figs. 7-8, m
+PAPER_FIG_PEAK = 0.008
+
+
+@dataclass(frozen=True)
+class ReproduceSettings:
+    """Scale of the pipeline.
+
+    Attributes
+    ----------
+    iterations : int
+        MH iterations per chain, burn-in included (paper: 1e5).
+    chains : int
+        MH chains (>= 2 so that R-hat exists).
+    burn : float
+        Burn-in fraction (paper: 0.1).
+    seed : int
+        Seed of every run (MH chains get SeedSequence(seed).spawn(chains)).
+    pymc_sampler, pymc_draws, pymc_tune, pymc_chains
+        The PyMC run.
+    two_mass_t_end, two_mass_dt : float
+        Time grid of the Fig. 6 system, s.
+    quick : bool
+        Marks the page as the --quick scale.
+    processes : int or None
+        MH worker processes (None: one per chain up to the CPU count).
+    """
+
+    iterations: int
+    chains: int
+    burn: float
+    seed: int
+    pymc_sampler: str = "nuts"
+    pymc_draws: int = 1000
+    pymc_tune: int = 1000
+    pymc_chains: int = 2
+    two_mass_t_end: float = 60.0
+    two_mass_dt: float = 0.01
+    quick: bool = False
+    processes: int | None = None
+
+    @classmethod
+    def paper(cls, model: ModelConfig, seed: int | None = None) -> "ReproduceSettings":
+        """The paper's scale: the model's [sampler] (Table I: 1e5 iterations, 10 % burn-in), >= 2 chains."""
+        s = model.sampler
+        return cls(s.iterations, max(2, s.chains), s.burn, s.seed if seed is None else seed)
+
+    @classmethod
+    def quick_scale(cls, model: ModelConfig, seed: int | None = None) -> "ReproduceSettings":
+        """A scale that finishes in well under a minute (CI, first-time users)."""
+        s = model.sampler
+        return cls(3000, 2, s.burn, s.seed if seed is None else seed, pymc_sampler="demetropolisz",
+                   pymc_draws=300, pymc_tune=300, pymc_chains=2, two_mass_t_end=30.0, quick=True)
+
+
+class _Log:
+    """One line per stage, with its wall time, to ``stream``."""
+
+    def __init__(self, stream, n):
+        self.stream, self.n, self.k, self.t0 = stream, n, 0, time.perf_counter()
+
+    def start(self, what):
+        self.k += 1
+        self.t = time.perf_counter()
+        print(f"[{self.k}/{self.n}] {what} ...", file=self.stream, flush=True)
+
+    def done(self, msg=""):
+        dt = time.perf_counter() - self.t
+        print(f"[{self.k}/{self.n}] done in {dt:.1f} s" + (f": {msg}" if msg else ""), file=self.stream, flush=True)
+        return dt
+
+
+def _pct(x):
+    return f"{100 * x:.1f} %"
+
+
+# --------------------------------------------------------------------------------------------- stages
+def _two_mass(page: Page, folder: Path, s: ReproduceSettings, dpi: int) -> dict:
+    from .twomass import solve_odeint, solve_rk4
+
+    t = np.arange(0.0, s.two_mass_t_end + 0.5 * s.two_mass_dt, s.two_mass_dt)
+    y_ode, y_rk4 = solve_odeint(t), solve_rk4(t)
+    diff = float(np.max(np.abs(y_ode - y_rk4)))
+    diff_x = float(np.max(np.abs(y_ode[:, [0, 2]] - y_rk4[:, [0, 2]])))
+    from .report.figures import two_mass_figure
+
+    page.heading("1. The two-mass system (Eq. 1, Fig. 6)", anchor="twomass")
+    page.para("m1 = 10, m2 = 0.3, k1 = 8, k2 = 3, b1 = 0.2, b2 = 0.8 (the paper's Eq. 5), m1 pulled one unit "
+              f"from rest, {t[-1]:g} s at a step of {s.two_mass_dt:g} s, solved with scipy's odeint (LSODA, "
+              "tolerance 1e-12) and with the classic RK4.")
+    page.figure(save_figure(two_mass_figure(t, {"odeint": y_ode, "RK4": y_rk4}), folder, "twomass.png", dpi=dpi),
+                "Displacements of the 'building' m1 and the damper m2 (the paper's Fig. 6), both solvers.")
+    page.table(["quantity", "value"], [
+        ["max |odeint - RK4| over the whole state", diff],
+        ["max |odeint - RK4| of the displacements", diff_x],
+        ["peak |x1|", float(np.max(np.abs(y_ode[:, 0])))],
+        [f"|x1| envelope over the last 5 s", float(np.max(np.abs(y_ode[t >= t[-1] - 5, 0])))],
+    ])
+    page.para(f"Paper: the figure only, no numbers; it shows m1 largest just after t = 0 and both masses "
+              f"decaying. Here: the same picture, and the two solvers agree to {diff:.1e} (RK4's global error "
+              f"at this step), so the figure does not depend on the solver.")
+    return {"max_diff": diff}
+
+
+def _building(page: Page, folder: Path, model: ModelConfig, dpi: int) -> dict:
+    from .report.figures import time_history_figure
+    from .simulate import simulate
+
+    record = model.record()
+    designs = {"literature TMD": "reference"} if "reference" in model.cases else {}
+    if "paper" in model.cases:
+        designs["paper's optimum"] = "paper"
+    else:
+        designs["paper's optimum"] = PAPER_PICK
+    rows = compute.response_table(model, designs, record=record)
+    as_g = dataclasses.replace(record, acc=record.acc / G, name=record.name + " (g read as m/s^2)")
+    rows_g = compute.response_table(model, designs, record=as_g)
+    t = rows[0].time
+    i10 = int(np.argmin(np.abs(t - 10.0)))
+    win = (t >= 9.0) & (t <= 11.0)
+    near10 = float(np.max(np.abs(rows[0].top_disp[win])))
+    near10_g = float(np.max(np.abs(rows_g[0].top_disp[win])))
+    page.heading("2. The building: no TMD, literature TMD, the paper's optimum (Figs. 7-8)", anchor="building")
+    page.para(f"{model.building.n_floors} floors of {model.building.masses[0] / 1e3:g} t, story stiffness "
+              f"{model.building.stiffnesses[0] / 1e6:g} MN/m and damping {model.building.dampings[0] / 1e6:g} "
+              f"MN·s/m, the damper on floor {model.tmd_floor or model.building.n_floors}, under {record.name} "
+              f"({record.n} samples at {record.dt:g} s, PGA {record.pga:.3f} m/s^2), {model.method} with "
+              f"{model.substeps} step(s) per sample.")
+    series = {r.name: r.top_disp for r in rows if r.stable}
+    page.figure(save_figure(time_history_figure(t, series, title=f"top floor under {record.name} (SI)"), folder,
+                            "building.png", dpi=dpi),
+                "Top-floor displacement in m with the record in m/s^2 (Figs. 7-8 of the paper).")
+    hdr = ["design", "m_d [-]", "k_d [MN/m]", "c_d [MN·s/m]", "peak [m]", "RMS [m]", "misfit J", "peak red.",
+           "RMS red.", "J red."]
+
+    def table_rows(rs):
+        return [[r.name, *(r.theta or ("-", "-", "-")), r.peak, r.rms, r.misfit,
+                 "-" if r.theta is None else _pct(r.peak_reduction),
+                 "-" if r.theta is None else _pct(r.rms_reduction),
+                 "-" if r.theta is None else _pct(r.misfit_reduction)] for r in rs]
+
+    page.table(hdr, table_rows(rows), caption="Record in m/s^2 (this model)")
+    page.table(hdr, table_rows(rows_g), caption="Record values in g fed as if they were m/s^2 (divided by "
+                                                f"{G})")
+    base, ref = rows[0], next((r for r in rows if r.name == "literature TMD"), None)
+    ratio = PAPER_FIG_PEAK / near10
+    page.para(
+        f"Paper: Figs. 7-8 show top-floor displacements of order 0.01 m, about {PAPER_FIG_PEAK} m near t = 10 s "
+        f"without a damper. Here: a peak of {base.peak:.3f} m without a damper"
+        + (f" and {ref.peak:.3f} m with the literature TMD" if ref else "")
+        + f"; near t = 10 s (9-11 s) the undamped top floor reaches {near10:.3f} m, {1 / ratio:.1f} times the "
+        f"paper's value. The record is tabulated in g; the system is linear, so feeding the g values as if they "
+        f"were m/s^2 divides every displacement by exactly {G}: that gives a peak of {rows_g[0].peak:.4f} m "
+        f"and {near10_g:.4f} m near t = 10 s, the paper's order of magnitude. We cannot see the paper's record "
+        f"handling, so this is the likely explanation, not a proven one. The reductions in percent are the same "
+        f"either way (a linear system), but the misfit J shrinks by {G ** 2:.1f}: with sigma = {model.sigma:g} m "
+        f"the likelihood is about a hundred times weaker in the paper's units and would hardly move the priors.")
+    return {"rows": rows, "rows_g": rows_g, "near10": near10, "near10_g": near10_g, "record": record}
+
+
+def _sample_mh(model, s: ReproduceSettings, progress: bool, **options):
+    from .mh import sample_mh
+
+    kw = dict(chains=s.chains, iterations=s.iterations, burn=s.burn, seed=s.seed, progress=progress, **options)
+    if s.processes is not None:
+        kw["processes"] = s.processes
+    return sample_mh(model, **kw)
+
+
+def _pick_vs_paper(page: Page, rep, label: str):
+    p = rep.points
+    rows = [["paper (section IV.2)", *PAPER_PICK]]
+    rows.append([f"{label}: mode bin", *p.mode_bin])
+    rows.append([f"{label}: posterior mean", *p.mean])
+    rows.append([f"{label}: 94 % HDI", *(f"{lo:.4g} .. {hi:.4g}" for lo, hi in zip(p.hdi_low, p.hdi_high))])
+    page.table(["", "m_d [-]", "k_d [MN/m]", "c_d [MN·s/m]"], rows, caption="This run beside the paper's pick")
+    inside = [lo <= v <= hi for v, lo, hi in zip(PAPER_PICK, p.hdi_low, p.hdi_high)]
+    return inside
+
+
+def _prior_stats(model):
+    from .priors import JointPrior
+
+    joint = JointPrior.from_config(model.priors)
+    out = {}
+    for name in PARAM_NAMES:
+        sp = joint.priors[name].to_scipy()
+        out[name] = (float(sp.mean()), float(sp.std()))
+    return out
+
+
+def _explain_mh(page: Page, rep, model, listing: bool):
+    p, summ = rep.points, rep.summary
+    pri = _prior_stats(model)
+    inside = _pick_vs_paper(page, rep, "this run")
+    shrink = {n: float(summ.loc[n, "sd"]) / pri[n][1] for n in PARAM_NAMES}
+    words = []
+    if listing:
+        words.append(
+            "With prior-only acceptance the listing's p_factor = exp(-J_new + J_old) multiplies both the new and "
+            "the old prior and cancels in their ratio, so the chain accepts on the prior alone: the record never "
+            "enters and the chain samples the prior. Its marginals lie on the orange prior curves ("
+            + "; ".join(f"{n}: posterior mean {float(summ.loc[n, 'mean']):.4g} vs prior mean {pri[n][0]:.4g}, sd "
+                        f"{float(summ.loc[n, 'sd']):.3g} vs {pri[n][1]:.3g}" for n in PARAM_NAMES)
+            + "). Keeping only accepted states (the listing's push_back inside the if) adds no information, it "
+              "only drops the repeats of rejected steps. A most-visited bin of a prior-shaped cloud sits near "
+              "the prior means (0.05, 3.7, 0.197) - which is why the paper's answer "
+            f"({', '.join(str(v) for v in PAPER_PICK)}) lies near them: its m_d and c_d are within about "
+            f"{abs(PAPER_PICK[0] - pri['m_d'][0]) / pri['m_d'][1]:.1f} and "
+            f"{abs(PAPER_PICK[2] - pri['c_d'][0]) / pri['c_d'][1]:.1f} prior sd of the prior means, and its k_d "
+            f"within {abs(PAPER_PICK[1] - pri['k_d'][0]) / pri['k_d'][1]:.1f} sd where the prior is broad (the "
+            f"paper itself says k is 'not well defined'). With a step of 0.005 per iteration the random walk "
+            f"moves k_d (prior sd 1.5 MN/m) very slowly, so the chains' k_d wanders and its mode bin is noisy.")
+    else:
+        words.append(
+            "Here the likelihood enters the acceptance ratio (the standard Metropolis-Hastings rule). The "
+            "posterior sd relative to the prior sd is "
+            + ", ".join(f"{n}: {shrink[n]:.2f}" for n in PARAM_NAMES)
+            + " (1 = the record taught nothing, small = the record pinned the parameter down).")
+        words.append(
+            "The paper's pick is "
+            + ", ".join(f"{n} {'inside' if ok else 'outside'}" for n, ok in zip(PARAM_NAMES, inside))
+            + " this run's 94 % HDI. Differences have three causes: (a) in this SI model the displacements are "
+              "about ten times the paper's (section 2), so the misfit with sigma = 0.2 m is about a hundred times "
+              "stronger and the likelihood moves the priors far more than in the paper's units; (b) the paper's "
+              "listing accepted on the prior alone (section 4), so its chain never saw the record; (c) the "
+              "mode-bin pick depends on the bin grid and, for a broad posterior, on Monte Carlo noise - compare "
+              "it with the posterior mean and the max-lp draw in the table above.")
+    for w in words:
+        page.note(w)
+
+
+def _pymc(page: Page, folder: Path, model, s: ReproduceSettings, progress: bool, dpi: int, log):
+    try:
+        pymc_run = importlib.import_module("tmd_bayes.pymc_run")
+    except ModuleNotFoundError as e:
+        if e.name not in ("tmd_bayes.pymc_run", "pymc", "pytensor"):
+            raise
+        page.heading("5. PyMC run", anchor="pymc")
+        page.note("PyMC run: not available (tmd_bayes.pymc_run is not installed in this build).")
+        return None
+    idata = pymc_run.sample_pymc(model, sampler=s.pymc_sampler, chains=s.pymc_chains, draws=s.pymc_draws,
+                                 tune=s.pymc_tune, seed=s.seed, cores=min(2, s.pymc_chains), progress=progress)
+    rep = run_sections(page, idata, folder, prefix="pymc_", model=model,
+                       title=f"5. PyMC run ({s.pymc_sampler}, {s.pymc_chains} x {s.pymc_draws} draws after "
+                             f"{s.pymc_tune} tuning)",
+                       compare={"paper": PAPER_PICK}, dpi=dpi)
+    return idata, rep
+
+
+# --------------------------------------------------------------------------------------------- pipeline
+def reproduce(model: ModelConfig, settings: ReproduceSettings, out_dir: str | Path, *, progress=True,
+              dpi: int = 90, stream=None, runs_dir: str | Path | None = None) -> Path:
+    """Run the paper's pipeline and write ``out_dir/index.html`` with its figures and CSVs.
+
+    Parameters
+    ----------
+    model : ModelConfig
+    settings : ReproduceSettings
+        :meth:`ReproduceSettings.paper` or :meth:`ReproduceSettings.quick_scale`.
+    out_dir : path
+        Replaced as a whole at the end; left untouched if anything fails.
+    progress : bool
+        tqdm bars from the samplers (stage lines are always printed).
+    stream : file, optional
+        Where the stage lines go (default: stderr).
+    runs_dir : path, optional
+        Also save each run as ``runs_dir/{mh,listing,pymc}.nc`` (``tmd-bayes report`` reads them).
+
+    Returns
+    -------
+    Path of ``index.html``.
+    """
+    stream = stream or sys.stderr
+    log = _Log(stream, 5)
+    s = settings
+    out_dir = Path(out_dir)
+    t_start = time.perf_counter()
+    page = Page("tmd-bayes reproduce: the paper's pipeline" + (" (--quick scale)" if s.quick else ""))
+    timings = {}
+    runs = {}
+    with atomic_dir(out_dir) as tmp:
+        log.start("two-mass system (Eq. 1, Fig. 6): odeint vs RK4")
+        tm = _two_mass(page, tmp, s, dpi)
+        timings["two-mass system"] = log.done(f"max |odeint - RK4| = {tm['max_diff']:.2e}")
+
+        log.start("building: no TMD / literature TMD / paper's optimum")
+        bd = _building(page, tmp, model, dpi)
+        timings["building"] = log.done(f"peak without TMD {bd['rows'][0].peak:.4f} m")
+
+        iters = f"{s.chains} chains x {s.iterations:,} iterations, {100 * s.burn:g} % burn-in, seed {s.seed}"
+        log.start(f"MH, Table I ({iters})")
+        mh = _sample_mh(model, s, progress)
+        page.heading(f"3. Metropolis-Hastings with Table I ({iters})", anchor="mh")
+        page.para("Random-walk Metropolis-Hastings on the posterior prior x likelihood, the paper's Table I "
+                  "(priors, initial guess, steps of 0.005), every iteration stored (rejections repeat the state).")
+        rep_mh = run_sections(page, mh, tmp, prefix="mh_", model=model, compare={"paper": PAPER_PICK},
+                              dpi=dpi, level=3)
+        page.heading("Compared with the paper", 3)
+        _explain_mh(page, rep_mh, model, listing=False)
+        runs["mh"] = (mh, rep_mh)
+        timings["MH (Table I)"] = log.done(f"mode bin {one_line(rep_mh.points)}")
+
+        log.start(f"MH with the listing's options ({iters}, prior-only acceptance, accepted states only)")
+        lst = _sample_mh(model, s, progress, prior_only_acceptance=True, keep_accepted_only=True)
+        page.heading("4. The same with the appendix listing's options", anchor="listing")
+        page.para("prior_only_acceptance = True (the acceptance probability is the prior ratio: the listing's "
+                  "p_factor cancels) and keep_accepted_only = True (only accepted states are stored, as the "
+                  "listing's push_back inside the if does).")
+        rep_l = run_sections(page, lst, tmp, prefix="listing_", model=model, compare={"paper": PAPER_PICK},
+                             dpi=dpi, level=3)
+        page.heading("Compared with the paper", 3)
+        _explain_mh(page, rep_l, model, listing=True)
+        runs["listing"] = (lst, rep_l)
+        timings["MH (listing's options)"] = log.done(f"mode bin {one_line(rep_l.points)}")
+
+        log.start(f"PyMC ({s.pymc_sampler}, {s.pymc_chains} chains x {s.pymc_draws} draws)")
+        py = _pymc(page, tmp, model, s, progress, dpi, log)
+        if py is not None:
+            runs["pymc"] = py
+            timings[f"PyMC ({s.pymc_sampler})"] = log.done(f"mode bin {one_line(py[1].points)}")
+        else:
+            timings["PyMC"] = log.done("not available")
+
+        total = time.perf_counter() - t_start
+        _overview(page, model, s, tm, bd, runs, timings, total)
+        (tmp / "index.html").write_text(page.render(), encoding="utf-8")
+        _write_overview_csv(tmp / "results.csv", bd, runs)
+        if runs_dir is not None:
+            from .runfile import save_run
+
+            rd = Path(runs_dir)
+            rd.mkdir(parents=True, exist_ok=True)
+            for name, (idata, _) in runs.items():
+                save_run(idata, rd / f"{name}.nc")
+    print(f"wrote {out_dir / 'index.html'} in {time.perf_counter() - t_start:.1f} s", file=stream, flush=True)
+    return out_dir / "index.html"
+
+
+def _overview(page: Page, model, s, tm, bd, runs, timings, total):
+    """Insert the overview (results beside the paper's) at the top of the page."""
+    top = Page(page.title)
+    top.heading("Overview: this reproduction beside the paper", anchor="overview")
+    top.para(f"Model file {model.path}; scale: {'--quick' if s.quick else 'the paper'} ({s.chains} MH chains x "
+             f"{s.iterations:,} iterations, seed {s.seed}); total wall time {total:.0f} s.")
+    rows = [["two-mass system (Fig. 6)", "figure only", f"odeint and RK4 agree to {tm['max_diff']:.1e}",
+             "same picture"]]
+    r0 = bd["rows"][0]
+    rows.append(["top-floor peak, no TMD (Figs. 7-8)", f"~0.01 m (about {PAPER_FIG_PEAK} m near 10 s)",
+                 f"{r0.peak:.3f} m ({bd['near10']:.3f} m near 10 s)",
+                 f"record in g read as m/s^2 gives {bd['rows_g'][0].peak:.4f} m ({bd['near10_g']:.4f} m): "
+                 f"likely the paper's unit slip"])
+    ref = next((r for r in bd["rows"] if r.name == "literature TMD"), None)
+    if ref is not None:
+        rows.append(["literature TMD (Table II)", "clear reduction after 5 s",
+                     f"peak {ref.peak:.3f} m, -{_pct(ref.peak_reduction)} peak, -{_pct(ref.rms_reduction)} RMS",
+                     "agrees"])
+    pp = next((r for r in bd["rows"] if r.name == "paper's optimum"), None)
+    if pp is not None:
+        rows.append(["paper's optimum as a design", "close to the literature TMD",
+                     f"-{_pct(pp.peak_reduction)} peak, -{_pct(pp.rms_reduction)} RMS",
+                     "weaker than the literature TMD here" if ref is not None and pp.rms > ref.rms else "agrees"])
+    labels = {"mh": "MH, Table I (likelihood in the acceptance)", "listing": "MH, listing's options",
+              "pymc": "PyMC"}
+    for key, (idata, rep) in runs.items():
+        p = rep.points
+        warn = f"{len(rep.warnings)} convergence warning(s)" if rep.warnings else "no convergence warnings"
+        rows.append([f"{labels[key]}: mode-bin pick", ", ".join(str(v) for v in PAPER_PICK),
+                     ", ".join(fmt(v) for v in p.mode_bin), f"{warn}; see section "
+                     + {"mh": "3", "listing": "4", "pymc": "5"}[key]])
+    top.table(["result", "paper", "this run", "comment"], rows)
+    top.table(["stage", "wall time [s]"], [[k, f"{v:.1f}"] for k, v in timings.items()])
+    top.para("Units: m_d is a fraction of the total building mass (3,600 t), k_d in MN/m, c_d in MN·s/m; "
+             "displacements in m.")
+    page.blocks[:0] = top.blocks
+    page.toc[:0] = top.toc
+
+
+def _write_overview_csv(path: Path, bd, runs):
+    import csv
+
+    with open(path, "w", newline="") as fh:
+        w = csv.writer(fh)
+        w.writerow(["source", "design", "m_d", "k_d_MN_per_m", "c_d_MNs_per_m", "peak_m", "rms_m", "misfit_J"])
+        w.writerow(["paper", "MCMC pick", *PAPER_PICK, "", "", ""])
+        for tag, rows in (("building", bd["rows"]), ("building, record in g as m/s^2", bd["rows_g"])):
+            for r in rows:
+                th = ("", "", "") if r.theta is None else r.theta
+                w.writerow([tag, r.name, *th, f"{r.peak:.8g}", f"{r.rms:.8g}", f"{r.misfit:.8g}"])
+        for key, (_, rep) in runs.items():
+            p = rep.points
+            for name, th in p.designs().items():
+                w.writerow([key, name, *(f"{v:.8g}" for v in th), "", "", ""])
