@@ -1,0 +1,127 @@
+"""``tmd-bayes sample`` end to end on a small model (3 stories, 3 s of El Centro), and its user errors."""
+
+import sys
+
+import arviz as az
+import numpy as np
+import pytest
+
+from tmd_bayes.cli import main
+from tmd_bayes.records import data_dir
+
+SMALL = """
+[building]
+floors = 3
+floor_mass_t = 360.0
+story_stiffness_MN_per_m = 650.0
+story_damping_MNs_per_m = 6.2
+
+[record]
+path = "short.csv"
+units = "g"
+
+[tmd.paper]
+mass_fraction = 0.0453
+stiffness_MN_per_m = 2.7758
+damping_MNs_per_m = 0.2124
+
+[priors.m_d]
+family = "truncnormal"
+mu = 0.05
+sd = 0.03
+
+[priors.k_d]
+family = "truncnormal"
+mu = 3.7
+sd = 1.5
+
+[priors.c_d]
+family = "truncnormal"
+mu = 0.197
+sd = 0.10
+
+[sampler]
+iterations = 400
+burn = 0.25
+chains = 2
+seed = 11
+initial = {{ m_d = {m0}, k_d = 3.0, c_d = 0.12 }}
+step = {{ m_d = 0.005, k_d = 0.05, c_d = 0.01 }}
+"""
+
+
+def _model(tmp_path, m0=0.03):
+    lines = (data_dir() / "elcentro_1940_ns_chopra.csv").read_text().splitlines()
+    (tmp_path / "short.csv").write_text("\n".join(lines[:151]) + "\n")
+    p = tmp_path / "small.toml"
+    p.write_text(SMALL.format(m0=m0))
+    return p
+
+
+def test_sample_prints_summary_pick_and_reduction_and_saves_run(tmp_path, capsys):
+    model = _model(tmp_path)
+    out = tmp_path / "run.nc"
+    assert main(["sample", str(model), "--out", str(out), "--processes", "1", "--no-progress", "--bins", "8"]) == 0
+    text = capsys.readouterr().out
+    for s in ("mean", "hdi_3%", "hdi_97%", "mcse_mean", "ess_bulk", "ess_tail", "r_hat", "acceptance rate per chain",
+              "RK4-unstable", "non-finite", "out of support", "mode bin", "max lp draw", "peak red.", "RMS red.",
+              f"wrote {out}", "of 8x8x8"):
+        assert s in text, s
+    idata = az.from_netcdf(str(out))
+    assert idata.posterior["m_d"].shape == (2, 300)
+    assert idata.posterior.attrs["seed"] == 11 and idata.posterior.attrs["sampler"] == "mh"
+    # the printed mode-bin centre is the one of the saved draws
+    from tmd_bayes.modebin import mode_bin
+
+    mb = mode_bin(idata, bins=8)
+    line = [ln for ln in text.splitlines() if ln.startswith("mode bin  ")][0]
+    assert f"{mb.center[0]:.4f}" in line and f"{mb.center[1]:.4f}" in line
+    # same seed, other process count -> identical file values
+    out2 = tmp_path / "run2.nc"
+    assert main(["sample", str(model), "--out", str(out2), "--processes", "2", "--no-progress"]) == 0
+    np.testing.assert_array_equal(az.from_netcdf(str(out2)).posterior["k_d"].values, idata.posterior["k_d"].values)
+
+
+def test_listing_options_and_no_out_writes_nothing(tmp_path, capsys):
+    model = _model(tmp_path)
+    before = set(tmp_path.iterdir())
+    assert main(["sample", str(model), "--iterations", "200", "--chains", "1", "--prior-only-acceptance",
+                 "--keep-accepted-only", "--no-progress"]) == 0
+    text = capsys.readouterr().out
+    assert "prior-only-acceptance" in text and "keep-accepted-only: accepted states kept per chain" in text
+    assert "(no file written; --out RUN.nc saves the run)" in text
+    assert set(tmp_path.iterdir()) == before
+
+
+@pytest.mark.parametrize("extra,msg", [
+    (["--burn", "1.0"], "--burn 1: must be a fraction in [0, 1)"),
+    (["--chains", "0"], "--chains 0: must be >= 1"),
+    (["--iterations", "-5"], "--iterations -5: must be >= 1"),
+    (["--bins", "0"], "--bins 0: must be >= 1"),
+    (["--seed", "-1"], "--seed -1: must be >= 0"),
+    (["--out", "nodir/run.nc"], "--out nodir/run.nc: folder nodir does not exist"),
+    (["--draws", "100"], "--draws applies to the PyMC samplers"),
+    (["--sampler", "nuts", "--adapt"], "--adapt applies to --sampler mh only"),
+    (["--sampler", "nuts", "--iterations", "10"], "--iterations applies to --sampler mh"),
+    (["--adapt", "--burn", "0"], "adapt needs a burn-in"),
+])
+def test_user_errors_exit_2_one_line(tmp_path, capsys, monkeypatch, extra, msg):
+    monkeypatch.chdir(tmp_path)
+    model = _model(tmp_path)
+    assert main(["sample", str(model), "--no-progress", *extra]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("tmd-bayes sample: error: ") and msg in err and err.count("\n") == 1, err
+
+
+def test_initial_point_outside_support_names_the_file(tmp_path, capsys):
+    model = _model(tmp_path, m0=-0.01)
+    assert main(["sample", str(model), "--no-progress"]) == 2
+    err = capsys.readouterr().err
+    assert f"{model}: [sampler] initial" in err and "outside the prior's support" in err
+
+
+def test_pymc_sampler_missing_is_a_clear_error(tmp_path, capsys, monkeypatch):
+    model = _model(tmp_path)
+    monkeypatch.setitem(sys.modules, "tmd_bayes.pymc_run", None)  # import fails as if not built
+    assert main(["sample", str(model), "--sampler", "nuts", "--no-progress"]) == 2
+    assert "--sampler nuts: the PyMC samplers are not installed in this build" in capsys.readouterr().err
