@@ -1,0 +1,604 @@
+"""Compiled (numba) kernels of the fast RK4 likelihood; see :mod:`tmd_bayes.fast` for the method.
+
+Everything here is serial (no ``parallel=True``: forked PyMC workers abort with it), ``cache=True`` and
+``nogil=True`` (the batch API may run two chunks on two threads).
+
+Layout of the building array ``bld`` (shape (7, n), SI, mass-scaled coordinates x~ = M^(1/2) x):
+
+* row 0  ``kd``: diagonal of K~ = M^-1/2 K M^-1/2, 1/s^2
+* row 1  ``cd``: diagonal of C~, 1/s
+* row 2  ``ko``: K~[j, j-1] (entry 0 unused), 1/s^2
+* row 3  ``co``: C~[j, j-1] (entry 0 unused), 1/s
+* row 4  ``sq``: sqrt(m_j), sqrt(kg)
+* row 5  ``kr``: row sums of |K~| (for the residual scale), 1/s^2
+* row 6  ``cr``: row sums of |C~|, 1/s
+
+The damper (mass md, stiffness kk, damping cc, SI) hangs from floor ``f`` (0-based). In scaled coordinates
+its diagonal entry is T_dd(l) = l^2 + (cc/md) l + kk/md, its coupling T_fd(l) = -(cc l + kk)/sqrt(m_f md),
+and it adds (cc l + kk)/m_f to T_ff(l). Eliminating the damper first (a leaf of the tree) and then
+floors 1..n gives the LDL^T pivots r_d, r_1..r_n of T(l) = l^2 I + l C~ + K~, det T = r_d prod r_j.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numba import njit
+
+# error_model="numpy": a division by zero gives inf/nan (caught by the finiteness checks), never raises
+_jit = njit(cache=True, nogil=True, error_model="numpy")
+
+# failure codes of the modal path (0 = fine); the caller falls back to the dense RK4 map
+FAIL_NONE = 0
+FAIL_NOT_CONVERGED = 1
+FAIL_CLOSE_EIGENVALUES = 2
+FAIL_RESIDUAL = 3
+FAIL_CONJUGATE_PAIRS = 4
+FAIL_MODAL_IDENTITY = 5
+FAIL_NONFINITE = 6
+FAIL_NAMES = {FAIL_NONE: "none", FAIL_NOT_CONVERGED: "Aberth iteration did not converge",
+              FAIL_CLOSE_EIGENVALUES: "nearly repeated eigenvalues",
+              FAIL_RESIDUAL: "eigenvector residual too large",
+              FAIL_CONJUGATE_PAIRS: "eigenvalues not in conjugate pairs",
+              FAIL_MODAL_IDENTITY: "modal basis ill-conditioned",
+              FAIL_NONFINITE: "non-finite eigen-solution"}
+
+# status codes, the same numbers as tmd_bayes.likelihood
+ST_OK = 0
+ST_UNSTABLE = 2
+ST_NONFINITE = 3
+
+MAXIT = 60
+CONV_TOL = 1e-13       # relative Aberth correction below which a root is final
+
+#: the modal path's acceptance tests, passed to the kernels as ``tol`` (index: meaning)
+#: 0 SEP: nearly repeated eigenvalues, |l_i - l_j| < SEP |l_i|
+#: 1 RES: relative eigenvector residual ||T(l) v|| / (||T(l)|| ||v||) allowed
+#: 2 IMAG: |Im l| <= IMAG |l| is a real eigenvalue
+#: 3 ID: modal identities sum R_i = 0, sum l_i R_i = -1, relative to sum |l_i^k R_i|
+#: 4 GROWTH: sum |l_i R_i| allowed (the identity's value is 1): cancellation in the modal sum
+DEFAULT_TOL = np.array([1e-6, 1e-11, 1e-9, 1e-9, 1e6])
+
+
+@_jit
+def _abs2(z):
+    return z.real * z.real + z.imag * z.imag
+
+
+@_jit
+def _inv(z):
+    d = z.real * z.real + z.imag * z.imag
+    return complex(z.real / d, -z.imag / d)
+
+
+@_jit
+def logdet_derivative(lam, bld, f, md, kk, cc):
+    """d/dl log det T(l) at the complex point ``lam`` (the Newton correction is its reciprocal)."""
+    n = bld.shape[1]
+    sf = bld[4, f]
+    cs = cc / (sf * np.sqrt(md))
+    ks = kk / (sf * np.sqrt(md))
+    rd = lam * lam + (cc / md) * lam + kk / md
+    rdp = 2.0 * lam + cc / md
+    ird = _inv(rd)
+    acc = rdp * ird
+    tfd = -(cs * lam + ks)
+    tfdp = -cs
+    pr = 1.0 + 0j
+    ipr = 1.0 + 0j
+    prp = 0j
+    for j in range(n):
+        t = lam * lam + bld[1, j] * lam + bld[0, j]
+        tp = 2.0 * lam + bld[1, j]
+        if j == f:
+            t += (cc * lam + kk) / (sf * sf) - tfd * tfd * ird
+            tp += cc / (sf * sf) - (2.0 * tfd * tfdp - tfd * tfd * rdp * ird) * ird
+        if j > 0:
+            o = bld[3, j] * lam + bld[2, j]
+            op = bld[3, j]
+            t -= o * o * ipr
+            tp -= (2.0 * o * op - o * o * prp * ipr) * ipr
+        it = _inv(t)
+        acc += tp * it
+        pr = t
+        ipr = it
+        prp = tp
+    return acc
+
+
+@_jit
+def aberth(lam, bld, f, md, kk, cc, maxit):
+    """All 2(n+1) roots of det T(l) by the Ehrlich-Aberth iteration, in place on the start ``lam``.
+
+    A root is final once its correction is below CONV_TOL relative (cubic convergence: it is then at the
+    rounding floor). Returns the number of sweeps, or -1 when it did not converge or went non-finite.
+    """
+    m = lam.size
+    done = np.zeros(m, dtype=np.bool_)
+    for it in range(maxit):
+        left = 0
+        for i in range(m):
+            if done[i]:
+                continue
+            li = lam[i]
+            ld = logdet_derivative(li, bld, f, md, kk, cc)
+            s = 0j
+            for k in range(m):
+                if k != i:
+                    s += _inv(li - lam[k])
+            nw = _inv(ld)
+            corr = nw * _inv(1.0 - nw * s)
+            new = li - corr
+            rel2 = _abs2(corr) / _abs2(new)
+            if not np.isfinite(rel2):
+                return -1
+            lam[i] = new
+            if rel2 < CONV_TOL * CONV_TOL:
+                done[i] = True
+            else:
+                left += 1
+        if left == 0:
+            return it + 1
+    return -1
+
+
+@_jit
+def aberth_conjugate(up, bld, f, md, kk, cc, maxit):
+    """Aberth iteration for a real polynomial whose roots are all non-real: iterates on the upper roots
+    ``up`` (n+1,) only, each conjugate taking part implicitly. Returns sweeps or -1 (then the caller runs
+    :func:`aberth` on all roots, e.g. when a conjugate pair must split into two real roots)."""
+    m = up.size
+    done = np.zeros(m, dtype=np.bool_)
+    for it in range(maxit):
+        left = 0
+        for i in range(m):
+            if done[i]:
+                continue
+            li = up[i]
+            ld = logdet_derivative(li, bld, f, md, kk, cc)
+            s = 0j
+            for k in range(m):
+                lk = up[k]
+                s += _inv(li - lk.conjugate())
+                if k != i:
+                    s += _inv(li - lk)
+            nw = _inv(ld)
+            corr = nw * _inv(1.0 - nw * s)
+            new = li - corr
+            rel2 = _abs2(corr) / _abs2(new)
+            if not np.isfinite(rel2) or new.imag <= 0.0:
+                return -1
+            up[i] = new
+            if rel2 < CONV_TOL * CONV_TOL:
+                done[i] = True
+            else:
+                left += 1
+        if left == 0:
+            return it + 1
+    return -1
+
+
+@_jit
+def eigenvalues(lam_b, md, kk, cc, bld, f, lam):
+    """The 2(n+1) damped eigenvalues into ``lam``: conjugate-pair iteration from the bare-building
+    eigenvalues and the damper-on-fixed-base pair; full Aberth from a start nudged off conjugate
+    symmetry when that fails or the damper alone is overdamped. Returns sweeps (-1: no convergence)."""
+    nb = lam_b.size
+    m = nb + 2
+    b = cc / md
+    disc = b * b - 4.0 * kk / md
+    sweeps = 0
+    if disc < 0.0:
+        up = np.empty(m // 2, dtype=np.complex128)
+        j = 0
+        for i in range(nb):
+            if lam_b[i].imag > 0.0 and j < m // 2 - 1:
+                up[j] = lam_b[i]
+                j += 1
+        if j == m // 2 - 1:
+            # off the damper's fixed-base root itself, where its pivot r_d vanishes
+            up[j] = complex(-0.5 * b, 0.5 * np.sqrt(-disc)) * (1.0 + 1e-3j)
+            sweeps = aberth_conjugate(up, bld, f, md, kk, cc, MAXIT)
+            if sweeps > 0:
+                for i in range(m // 2):
+                    lam[i] = up[i]
+                    lam[m // 2 + i] = up[i].conjugate()
+                return sweeps
+        sweeps = MAXIT if sweeps < 0 else 0
+    start_values(lam_b, md, kk, cc, lam)
+    s2 = aberth(lam, bld, f, md, kk, cc, MAXIT)
+    return -1 if s2 < 0 else sweeps + s2
+
+
+@_jit
+def _pivots(lam, bld, f, md, kk, cc, r):
+    """Pivots r[0..n-1] of the floors (after eliminating the damper) at ``lam``; returns r_d."""
+    n = bld.shape[1]
+    sf = bld[4, f]
+    tfd = -(cc * lam + kk) / (sf * np.sqrt(md))
+    rd = lam * lam + (cc / md) * lam + kk / md
+    pr = 1.0 + 0j
+    for j in range(n):
+        t = lam * lam + bld[1, j] * lam + bld[0, j]
+        if j == f:
+            t += (cc * lam + kk) / (sf * sf) - tfd * tfd * _inv(rd)
+        if j > 0:
+            o = bld[3, j] * lam + bld[2, j]
+            t -= o * o * _inv(pr)
+        r[j] = t
+        pr = t
+    return rd
+
+
+@_jit
+def _mode(lam, bld, f, md, kk, cc, r, v):
+    """Eigenvector (top floor = 1, damper last in ``v``), top-floor residue R and relative residual.
+
+    R = v_top beta / sqrt(m_top) with beta = -(v^T s)/(v^T T'(l) v), s = M^(1/2) r: the top-floor
+    displacement is sum_i R_i z_i where z_i' = l_i z_i + u. The residual is
+    ||T(l) v||_inf / ((|l|^2 + |l| ||C~|| + ||K~||) ||v||_inf).
+    """
+    n = bld.shape[1]
+    sf = bld[4, f]
+    sd = np.sqrt(md)
+    tfd = -(cc * lam + kk) / (sf * sd)
+    tfdp = -cc / (sf * sd)
+    rd = _pivots(lam, bld, f, md, kk, cc, r)
+    v[n - 1] = 1.0
+    for j in range(n - 2, -1, -1):
+        o = bld[3, j + 1] * lam + bld[2, j + 1]
+        v[j] = -o * v[j + 1] * _inv(r[j])
+    v[n] = -tfd * v[f] * _inv(rd)
+    # q = v^T T'(l) v, p = v^T s, residual T(l) v
+    q = v[n] * v[n] * (2.0 * lam + cc / md) + 2.0 * v[f] * v[n] * tfdp
+    p = v[n] * sd
+    res2 = 0.0
+    vmax2 = 0.0
+    cmax = 0.0
+    kmax = 0.0
+    l2 = lam * lam
+    for j in range(n):
+        dj = bld[1, j]
+        kj = bld[0, j]
+        if j == f:
+            dj += cc / (sf * sf)
+            kj += kk / (sf * sf)
+        q += v[j] * v[j] * (2.0 * lam + dj)
+        p += v[j] * bld[4, j]
+        tj = (l2 + dj * lam + kj) * v[j]
+        if j > 0:
+            tj += (bld[3, j] * lam + bld[2, j]) * v[j - 1]
+            q += 2.0 * v[j] * v[j - 1] * bld[3, j]
+        if j < n - 1:
+            tj += (bld[3, j + 1] * lam + bld[2, j + 1]) * v[j + 1]
+        if j == f:
+            tj += tfd * v[n]
+        res2 = max(res2, _abs2(tj))
+        vmax2 = max(vmax2, _abs2(v[j]))
+        cmax = max(cmax, bld[6, j])
+        kmax = max(kmax, bld[5, j])
+    td = tfd * v[f] + (l2 + (cc / md) * lam + kk / md) * v[n]
+    res2 = max(res2, _abs2(td))
+    vmax2 = max(vmax2, _abs2(v[n]))
+    cmax = max(2.0 * cc / md, cmax + 2.0 * cc / (sf * sf))
+    kmax = max(2.0 * kk / md, kmax + 2.0 * kk / (sf * sf))
+    al = np.sqrt(_abs2(lam))
+    scale = al * al + al * cmax + kmax
+    R = -p * _inv(q * bld[4, n - 1])
+    return R, np.sqrt(res2 / vmax2) / scale
+
+
+@_jit
+def rk4_scalar_map(x, h, substeps):
+    """RK4 over one sample interval for z' = l z + u, x = h l: returns (mu, g0, g1) with
+    z[n+1] = mu z[n] + g0 u[n] + g1 u[n+1] (the scalar form of integrators.rk4_map)."""
+    P = 1.0 + x * (1.0 + x * (0.5 + x * (1.0 / 6.0 + x / 24.0)))
+    k2a = x / 2.0
+    k3a = x / 2.0 * k2a
+    k4a = x * k3a
+    ca = h / 6.0 * (1.0 + 2.0 * k2a + 2.0 * k3a + k4a)
+    k3m = x / 2.0 + 1.0
+    k4m = x * k3m
+    cm = h / 6.0 * (2.0 + 2.0 * k3m + k4m)
+    cb = h / 6.0 + 0j
+    mu = 1.0 + 0j
+    g0 = 0j
+    g1 = 0j
+    for j in range(substeps):
+        fa = j / substeps
+        fm = (j + 0.5) / substeps
+        fb = (j + 1.0) / substeps
+        mu = P * mu
+        g0 = P * g0 + ca * (1.0 - fa) + cm * (1.0 - fm) + cb * (1.0 - fb)
+        g1 = P * g1 + ca * fa + cm * fm + cb * fb
+    return mu, g0, g1
+
+
+@_jit
+def modal_setup(lam_b, bld, f, md, kk, cc, h, substeps, coef, tol):
+    """Eigen-solve and RK4 modal coefficients for one damper.
+
+    Parameters
+    ----------
+    lam_b : complex array (2n,)
+        Eigenvalues of the bare building's state matrix, 1/s.
+    bld : (7, n) building array; f : damper floor (0-based); md, kk, cc : damper in SI.
+    h : float
+        RK4 step, s; substeps : RK4 steps per sample.
+    tol : float array (5,)
+        Acceptance tests of the modal path (see DEFAULT_TOL).
+    coef : float array (6, 2n+2), output
+        Rows mu.re, mu.im, c.re, c.im, b.re, b.im of the representative modes (one per conjugate pair,
+        one per real eigenvalue). With w_k[0] = -b_k u[0] and w_k[t+1] = mu_k w_k[t] + c_k u[t] the
+        top-floor displacement is y[t] = sum_k Re w_k[t] + (sum_k Re b_k) u[t] (the RK4 modal recurrence
+        z[t+1] = mu z[t] + a u[t] + b u[t+1] with w = z - b u, c = mu b + a).
+
+    Returns
+    -------
+    (n_modes, fail, rho, sweeps) : the used columns of ``coef``; fail code (FAIL_*); rho the RK4 spectral
+    radius max |mu|; Aberth sweeps.
+    """
+    SEP_TOL = tol[0]
+    RES_TOL = tol[1]
+    IMAG_TOL = tol[2]
+    ID_TOL = tol[3]
+    GROWTH_TOL = tol[4]
+    n = bld.shape[1]
+    m = lam_b.size + 2
+    lam = np.empty(m, dtype=np.complex128)
+    sweeps = eigenvalues(lam_b, md, kk, cc, bld, f, lam)
+    if sweeps < 0:
+        return 0, FAIL_NOT_CONVERGED, 0.0, MAXIT
+    nup = 0
+    nlo = 0
+    for i in range(m):
+        li = lam[i]
+        a2 = _abs2(li)
+        if li.imag * li.imag > IMAG_TOL * IMAG_TOL * a2:
+            if li.imag > 0:
+                nup += 1
+            else:
+                nlo += 1
+        for k in range(i + 1, m):
+            if _abs2(li - lam[k]) < SEP_TOL * SEP_TOL * a2:
+                return 0, FAIL_CLOSE_EIGENVALUES, 0.0, sweeps
+    if nup != nlo:
+        return 0, FAIL_CONJUGATE_PAIRS, 0.0, sweeps
+    r = np.empty(n, dtype=np.complex128)
+    v = np.empty(n + 1, dtype=np.complex128)
+    s0 = 0.0
+    s1 = 0.0
+    g0s = 0.0
+    g1s = 0.0
+    rho = 0.0
+    k = 0
+    for i in range(m):
+        li = lam[i]
+        a2 = _abs2(li)
+        w = 2.0
+        if li.imag * li.imag <= IMAG_TOL * IMAG_TOL * a2:
+            li = complex(li.real, 0.0)
+            w = 1.0
+        elif li.imag < 0:
+            continue
+        R, res = _mode(li, bld, f, md, kk, cc, r, v)
+        if not (np.isfinite(R.real) and np.isfinite(R.imag) and np.isfinite(res)):
+            return 0, FAIL_NONFINITE, 0.0, sweeps
+        if res > RES_TOL:
+            return 0, FAIL_RESIDUAL, 0.0, sweeps
+        if w == 1.0:
+            R = complex(R.real, 0.0)
+        s0 += w * R.real
+        s1 += w * (li * R).real
+        g0s += w * abs(R)
+        g1s += w * abs(li * R)
+        mu, g0, g1 = rk4_scalar_map(h * li, h, substeps)
+        rho = max(rho, abs(mu))
+        a = w * R * g0
+        bb = w * R * g1
+        c = mu * bb + a
+        if w == 1.0:
+            mu = complex(mu.real, 0.0)
+            c = complex(c.real, 0.0)
+            bb = complex(bb.real, 0.0)
+        coef[0, k] = mu.real
+        coef[1, k] = mu.imag
+        coef[2, k] = c.real
+        coef[3, k] = c.imag
+        coef[4, k] = bb.real
+        coef[5, k] = bb.imag
+        k += 1
+    if g1s > GROWTH_TOL or abs(s0) > ID_TOL * g0s or abs(s1 + 1.0) > ID_TOL * g1s:
+        return 0, FAIL_MODAL_IDENTITY, rho, sweeps
+    return k, FAIL_NONE, rho, sweeps
+
+
+@_jit
+def modal_run(coef, nm, u, y, want_y):
+    """Run the modal recurrences of :func:`modal_setup`; y (N,) gets the top-floor displacement (m)
+    when ``want_y``. Returns sum_t y[t]^2 (m^2)."""
+    mr = coef[0, :nm].copy()
+    mi = coef[1, :nm].copy()
+    cr = coef[2, :nm].copy()
+    ci = coef[3, :nm].copy()
+    zr = np.empty(nm)
+    zi = np.empty(nm)
+    sb = 0.0
+    u0 = u[0]
+    for k in range(nm):
+        sb += coef[4, k]
+        zr[k] = -coef[4, k] * u0
+        zi[k] = -coef[5, k] * u0
+    N = u.size
+    y0 = 0.0
+    for k in range(nm):
+        y0 += zr[k]
+    y0 += sb * u0
+    if want_y:
+        y[0] = y0
+    ss = y0 * y0
+    for t in range(N - 1):
+        u0 = u[t]
+        acc = sb * u[t + 1]
+        for k in range(nm):
+            xr = mr[k] * zr[k] - mi[k] * zi[k] + cr[k] * u0
+            zi[k] = mr[k] * zi[k] + mi[k] * zr[k] + ci[k] * u0
+            zr[k] = xr
+            acc += xr
+        if want_y:
+            y[t + 1] = acc
+        ss += acc * acc
+    return ss
+
+
+BATCH_CHUNK = 32
+
+
+@_jit
+def batch_run(C, nmax, u, ss, Y, want_y, row0):
+    """The modal recurrences of up to BATCH_CHUNK dampers at once, vectorised over the dampers.
+
+    C : (K, 6, Bc) coefficients (rows as in :func:`modal_setup`; unused modes all zero);
+    nmax : modes in use; ss (Bc,) gets sum y^2; Y (B, N) gets rows row0..row0+Bc-1 when ``want_y``.
+    """
+    Bc = C.shape[2]
+    Z = np.zeros((nmax, 2, Bc))
+    sb = np.zeros(Bc)
+    acc = np.empty(Bc)
+    u0 = u[0]
+    for k in range(nmax):
+        for b in range(Bc):
+            sb[b] += C[k, 4, b]
+            Z[k, 0, b] = -C[k, 4, b] * u0
+            Z[k, 1, b] = -C[k, 5, b] * u0
+    for b in range(Bc):
+        acc[b] = sb[b] * u0
+    for k in range(nmax):
+        for b in range(Bc):
+            acc[b] += Z[k, 0, b]
+    for b in range(Bc):
+        ss[b] = acc[b] * acc[b]
+        if want_y:
+            Y[row0 + b, 0] = acc[b]
+    for t in range(u.size - 1):
+        u0 = u[t]
+        u1 = u[t + 1]
+        for b in range(Bc):
+            acc[b] = sb[b] * u1
+        for k in range(nmax):
+            for b in range(Bc):
+                zr = Z[k, 0, b]
+                zi = Z[k, 1, b]
+                xr = C[k, 0, b] * zr - C[k, 1, b] * zi + C[k, 2, b] * u0
+                Z[k, 1, b] = C[k, 0, b] * zi + C[k, 1, b] * zr + C[k, 3, b] * u0
+                Z[k, 0, b] = xr
+                acc[b] += xr
+        for b in range(Bc):
+            ss[b] += acc[b] * acc[b]
+        if want_y:
+            for b in range(Bc):
+                Y[row0 + b, t + 1] = acc[b]
+
+
+@_jit
+def start_values(lam_b, md, kk, cc, out):
+    """Aberth start: bare-building eigenvalues + damper-on-fixed-base pair, nudged off conjugate
+    symmetry (a symmetric start cannot split a conjugate pair into two real roots)."""
+    nb = lam_b.size
+    for i in range(nb):
+        out[i] = lam_b[i]
+    b = cc / md
+    disc = b * b - 4.0 * kk / md
+    if disc >= 0.0:
+        sq = np.sqrt(disc)
+        out[nb] = complex(-0.5 * (b + sq), 0.0)
+        out[nb + 1] = complex((kk / md) / out[nb].real, 0.0)
+    else:
+        sq = np.sqrt(-disc)
+        out[nb] = complex(-0.5 * b, 0.5 * sq)
+        out[nb + 1] = complex(-0.5 * b, -0.5 * sq)
+    m = out.size
+    for i in range(m):
+        ang = 2.0 * np.pi * (i + 0.5) / m + 0.3
+        out[i] = out[i] * (1.0 + 1e-3 * complex(np.cos(ang), np.sin(ang)))
+
+
+@_jit
+def fast_one(theta_si, bld, f, lam_b, h, substeps, u, y, want_y, tol):
+    """One damper: (status, fail, sum y^2, rho, sweeps). status ST_OK/ST_UNSTABLE/ST_NONFINITE;
+    when ``fail`` != 0 the modal path gave up and the caller must use the dense fallback."""
+    coef = np.empty((6, lam_b.size + 2))
+    nm, fail, rho, sweeps = modal_setup(lam_b, bld, f, theta_si[0], theta_si[1], theta_si[2], h, substeps,
+                                        coef, tol)
+    if fail != FAIL_NONE:
+        return ST_OK, fail, 0.0, rho, sweeps
+    if rho > 1.0:
+        return ST_UNSTABLE, FAIL_NONE, 0.0, rho, sweeps
+    ss = modal_run(coef, nm, u, y, want_y)
+    if not np.isfinite(ss):
+        return ST_NONFINITE, FAIL_NONE, ss, rho, sweeps
+    return ST_OK, FAIL_NONE, ss, rho, sweeps
+
+
+@_jit
+def fast_batch(thetas_si, bld, f, lam_b, h, substeps, u, Y, want_y, status, fail, ss, rho, sweeps, tol):
+    """:func:`fast_one` over the rows of ``thetas_si`` (B, 3), the recurrences run BATCH_CHUNK at a time
+    (:func:`batch_run`). Fills status, fail, ss, rho, sweeps (B,) and Y (B, N) when ``want_y``; rows with
+    fail != 0 are left for the dense fallback. θ rows must be in the support."""
+    B = thetas_si.shape[0]
+    m = lam_b.size + 2
+    coef = np.empty((6, m))
+    C = np.zeros((m, 6, BATCH_CHUNK))
+    css = np.empty(BATCH_CHUNK)
+    for b0 in range(0, B, BATCH_CHUNK):
+        Bc = min(BATCH_CHUNK, B - b0)
+        C[:] = 0.0
+        nmax = 0
+        for j in range(Bc):
+            b = b0 + j
+            nm, fl, r, sw = modal_setup(lam_b, bld, f, thetas_si[b, 0], thetas_si[b, 1], thetas_si[b, 2], h,
+                                        substeps, coef, tol)
+            fail[b] = fl
+            rho[b] = r
+            sweeps[b] = sw
+            ss[b] = 0.0
+            status[b] = ST_OK
+            if fl != FAIL_NONE:
+                continue
+            if r > 1.0:
+                status[b] = ST_UNSTABLE
+                continue
+            for k in range(nm):
+                for q in range(6):
+                    C[k, q, j] = coef[q, k]
+            nmax = max(nmax, nm)
+        batch_run(C[:, :, :Bc], nmax, u, css[:Bc], Y, want_y, b0)
+        for j in range(Bc):
+            b = b0 + j
+            if fail[b] == FAIL_NONE and status[b] == ST_OK:
+                ss[b] = css[j]
+                if not np.isfinite(css[j]):
+                    status[b] = ST_NONFINITE
+
+
+@_jit
+def dense_run(Phi, G0, G1, u, top, y):
+    """The dense RK4 map z[n+1] = Phi z[n] + G0 u[n] + G1 u[n+1]; y (N,) gets z[:, top]. Returns sum y^2."""
+    d = Phi.shape[0]
+    z = np.zeros(d)
+    zn = np.zeros(d)
+    N = u.size
+    y[0] = 0.0
+    ss = 0.0
+    for t in range(N - 1):
+        u0 = u[t]
+        u1 = u[t + 1]
+        for i in range(d):
+            acc = G0[i] * u0 + G1[i] * u1
+            for j in range(d):
+                acc += Phi[i, j] * z[j]
+            zn[i] = acc
+        for i in range(d):
+            z[i] = zn[i]
+        y[t + 1] = z[top]
+        ss += z[top] * z[top]
+    return ss
