@@ -1,0 +1,247 @@
+"""Run PyMC's samplers on the model TOML and return InferenceData in the project's run-file layout.
+
+Samplers, by name (:data:`SAMPLERS`): ``nuts`` (gradient from the exact RK4 adjoint),
+``demetropolisz``, ``metropolis`` and ``smc``. The result has the same posterior variables
+(m_d, k_d, c_d in paper units, with ``units`` attrs), the same sample_stats where they overlap
+with the hand-written MH run (``accepted``, ``log_likelihood``, ``log_prior``, ``lp``,
+``status``) beside PyMC's own (diverging, step_size, energy, ... for NUTS), and the same attrs,
+so the report treats both alike.
+
+Per-draw statistics:
+
+* ``log_likelihood`` -- the likelihood at the draw (recorded by the model's deterministic);
+  ``log_prior`` -- ``JointPrior.logpdf`` at the draw (normalised, in paper units, no Jacobian);
+  ``lp`` -- their sum. These are the MH run's definitions.
+* ``accepted`` -- PyMC's own flag for Metropolis / DEMetropolisZ (a compound Metropolis step
+  counts as accepted when any coordinate moved); for NUTS and SMC, whether the draw differs from
+  the previous draw of its chain (first draw: True). The rule is in attrs ``accepted_meaning``.
+* ``status`` -- 0: PyMC does not expose the proposed points, and every stored draw has a finite
+  likelihood. The counts of unstable / non-finite / out-of-support evaluations in attrs come from
+  the Op, summed over the worker processes.
+"""
+
+from __future__ import annotations
+
+import datetime as _dt
+import tempfile
+import time
+import warnings
+
+import arviz as az
+import numpy as np
+import pymc as pm
+import xarray as xr
+
+from . import __version__
+from .config import PARAM_NAMES, PARAM_UNITS
+from .errors import UsageError
+from .likelihood import STATUS_NONFINITE, STATUS_OUT_OF_SUPPORT, STATUS_UNSTABLE, Likelihood
+from .priors import JointPrior
+from .pymc_model import DETERMINISTIC_LOGLIKE, StatusCounter, build_model, initial_values
+from .runfile import clean_attrs
+
+__all__ = ["SAMPLERS", "sample_pymc"]
+
+#: sampler name -> (needs the gradient, how ``accepted`` is defined)
+SAMPLERS = {
+    "nuts": (True, "draw differs from the previous draw of the chain"),
+    "demetropolisz": (False, "PyMC DEMetropolisZ 'accepted'"),
+    "metropolis": (False, "PyMC Metropolis 'accepted' (any coordinate moved)"),
+    "smc": (False, "draw differs from the previous draw of the chain"),
+}
+
+
+def _moved(x: np.ndarray) -> np.ndarray:
+    """(chain, draw, ...) -> (chain, draw) bool: the draw differs from the previous one."""
+    out = np.ones(x.shape[:2], dtype=bool)
+    diff = x[:, 1:] != x[:, :-1]
+    out[:, 1:] = diff.reshape(diff.shape[0], diff.shape[1], -1).any(axis=-1)
+    return out
+
+
+def _netcdf_safe(ds: xr.Dataset) -> xr.Dataset:
+    """Cast object / mixed-type variables (SMC's ``beta``, ``log_marginal_likelihood``) to float."""
+    out = {}
+    for name, var in ds.data_vars.items():
+        if var.dtype == object:
+            try:
+                out[name] = var.astype(float)
+            except (TypeError, ValueError):
+                out[name] = var.astype(str)
+        elif var.dtype.kind == "b" or var.dtype.kind in "iuf":
+            out[name] = var
+        else:
+            out[name] = var.astype(str)
+    return ds.assign(out)
+
+
+def _smc_stats(idata, chains: int) -> xr.Dataset:
+    """SMC's per-stage stats as float arrays (chain, smc_stage), NaN-padded, named ``smc_*``.
+
+    PyMC returns them as Python objects: a (chain, stage) array of scalars when every chain took
+    the same number of stages, else a (1, chain) array of per-chain lists. Neither writes to
+    netCDF ("mixed native types").
+    """
+    keep = {}
+    for name, var in idata.sample_stats.data_vars.items():
+        vals = np.asarray(var.values, dtype=object)
+        cells = list(vals.ravel())
+        if all(np.ndim(c) == 0 for c in cells):  # (chain, stage) scalars
+            per_chain = [list(row) for row in vals.reshape(chains, -1)]
+        else:  # one sequence per chain
+            per_chain = [list(np.ravel(np.asarray(c, dtype=object))) for c in cells]
+        width = max(len(c) for c in per_chain)
+        arr = np.full((len(per_chain), width), np.nan)
+        for i, row in enumerate(per_chain):
+            for j, v in enumerate(row):
+                try:
+                    arr[i, j] = float(v)
+                except (TypeError, ValueError):
+                    pass
+        keep[f"smc_{name}"] = (("chain", "smc_stage"), arr)
+    return xr.Dataset(keep)
+
+
+def _run(pm_model, sampler, *, chains, draws, tune, seed, cores, progress, initvals):
+    kw = dict(draws=draws, chains=chains, cores=cores, random_seed=seed, progressbar=progress,
+              compute_convergence_checks=False, return_inferencedata=True)
+    with pm_model:
+        if sampler == "smc":
+            return pm.sample_smc(**kw)
+        step = {"nuts": pm.NUTS, "demetropolisz": pm.DEMetropolisZ, "metropolis": pm.Metropolis}[sampler]()
+        return pm.sample(tune=tune, step=step, initvals=initvals, **kw)
+
+
+def sample_pymc(model, *, sampler: str = "nuts", chains: int | None = None, draws: int | None = None,
+                tune: int | None = None, seed: int | None = None, cores: int | None = None,
+                likelihood: Likelihood | None = None, progress: bool = True):
+    """Sample the model TOML's posterior with a PyMC sampler.
+
+    Parameters
+    ----------
+    model : ModelConfig
+        Priors, likelihood settings, [sampler] initial values and default chains / seed.
+    sampler : {"nuts", "demetropolisz", "metropolis", "smc"}
+    chains : int, optional
+        Default ``model.sampler.chains``.
+    draws : int, optional
+        Kept draws per chain (SMC: particles per chain). Default 1000.
+    tune : int, optional
+        Tuning (discarded) iterations per chain; ignored by SMC. Default 1000.
+    seed : int, optional
+        Default ``model.sampler.seed``. Same seed -> same draws.
+    cores : int, optional
+        Worker processes; default min(chains, 2). Chains run in separate processes when > 1.
+    likelihood : Likelihood, optional
+        Default ``Likelihood.from_model(model)`` (pass one on a record segment for quick runs).
+    progress : bool
+        PyMC's progress bar.
+
+    Returns
+    -------
+    arviz.InferenceData
+        posterior m_d, k_d, c_d (chain, draw) with ``units`` attrs; sample_stats
+        ``accepted``, ``log_likelihood``, ``log_prior``, ``lp``, ``status`` plus PyMC's own;
+        attrs as the MH run (``sampler``, ``seed``, ``model_toml``, ``record_sha256``,
+        ``n_unstable``, ...) plus ``tune``, ``draws``, ``cores``, ``wall_time_s``.
+    """
+    if sampler not in SAMPLERS:
+        raise UsageError(f"--sampler {sampler}: unknown (known: mh, {', '.join(SAMPLERS)})")
+    chains = int(chains if chains is not None else model.sampler.chains)
+    draws = int(draws if draws is not None else 1000)
+    tune = int(tune if tune is not None else 1000)
+    seed = int(seed if seed is not None else model.sampler.seed)
+    for opt, v, lo in (("--chains", chains, 1), ("--draws", draws, 1), ("--tune", tune, 0)):
+        if v < lo:
+            raise UsageError(f"{opt} {v}: must be >= {lo}")
+    if sampler == "smc" and chains < 2:
+        raise UsageError("--chains 1: SMC needs at least 2 chains for its diagnostics")
+    cores = int(cores if cores is not None else min(chains, 2))
+    likelihood = likelihood if likelihood is not None else Likelihood.from_model(model)
+    prior = JointPrior.from_config(model.priors)
+    needs_grad, accepted_meaning = SAMPLERS[sampler]
+    with tempfile.TemporaryDirectory(prefix="tmd-bayes-status-") as folder:
+        counter = StatusCounter(folder)
+        pm_model = build_model(model, likelihood=likelihood, prior=prior, gradient=needs_grad, counter=counter)
+        t0 = time.perf_counter()
+        with warnings.catch_warnings():
+            warnings.filterwarnings("ignore", category=FutureWarning)
+            warnings.filterwarnings("ignore", message=".*initvals.*")
+            idata = _run(pm_model, sampler, chains=chains, draws=draws, tune=tune, seed=seed, cores=cores,
+                         progress=progress, initvals=initial_values(model))
+        wall = time.perf_counter() - t0
+        counts = counter.collect()
+    return _to_layout(idata, model, likelihood, prior, sampler=sampler, accepted_meaning=accepted_meaning,
+                      counts=counts, chains=chains, draws=draws, tune=0 if sampler == "smc" else tune,
+                      seed=seed, cores=cores, wall=wall)
+
+
+def _to_layout(idata, model, likelihood, prior, *, sampler, accepted_meaning, counts, chains, draws, tune,
+               seed, cores, wall):
+    post = idata.posterior
+    theta = np.stack([post[n].values for n in PARAM_NAMES], axis=-1)  # (chain, draw, 3)
+    ll = post[DETERMINISTIC_LOGLIKE].values.astype(float)
+    lprior = prior.logpdf_batch(theta.reshape(-1, 3)).reshape(theta.shape[:2])
+    posterior = xr.Dataset({n: post[n].assign_attrs(units=PARAM_UNITS[n]) for n in PARAM_NAMES},
+                           attrs=dict(post.attrs))
+    dims = ("chain", "draw")
+    coords = {"chain": post.chain.values, "draw": post.draw.values}
+    if sampler == "smc":
+        pm_stats = _smc_stats(idata, chains)
+        stats = xr.Dataset(coords=coords)
+    else:
+        stats = _netcdf_safe(idata.sample_stats)
+        if "lp" in stats:  # PyMC's model logp (transformed space, with Jacobian): keep it renamed
+            stats = stats.rename_vars({"lp": "pymc_lp"})
+        pm_stats = None
+    if sampler in ("metropolis", "demetropolisz") and "accepted" in stats:
+        acc = stats["accepted"].values
+        acc = acc.reshape(acc.shape[0], acc.shape[1], -1).astype(float).max(axis=-1) > 0
+        stats = stats.drop_vars("accepted")
+        if "accepted_dim_0" in stats.dims:
+            stats = stats.drop_dims("accepted_dim_0", errors="ignore")
+    else:
+        acc = _moved(theta)
+    stats = stats.assign(
+        accepted=(dims, acc),
+        log_likelihood=(dims, ll),
+        log_prior=(dims, lprior),
+        lp=(dims, ll + lprior),
+        status=(dims, np.zeros(theta.shape[:2], dtype=np.int8)),
+    )
+    if pm_stats is not None:
+        stats = stats.assign(pm_stats.data_vars)
+    record = likelihood.record
+    attrs = {
+        "model_toml": model.text,
+        "model_path": str(model.path),
+        "seed": seed,
+        "sampler": sampler,
+        "tmd_bayes_version": __version__,
+        "pymc_version": pm.__version__,
+        "record_name": record.name,
+        "record_sha256": record.sha256 or "",
+        "record_n": int(record.n),
+        "record_dt": float(record.dt),
+        "priors": "; ".join(f"{n}: {d}" for n, d in prior.describe().items()),
+        "iterations": tune + draws,
+        "burn": tune / (tune + draws),
+        "thin": 1,
+        "chains": chains,
+        "draws": draws,
+        "tune": tune,
+        "cores": cores,
+        "n_unstable": int(counts.get(STATUS_UNSTABLE, 0)),
+        "n_nonfinite": int(counts.get(STATUS_NONFINITE, 0)),
+        "n_out_of_support": int(counts.get(STATUS_OUT_OF_SUPPORT, 0)),
+        "accepted_meaning": accepted_meaning,
+        "initial": np.asarray(model.sampler.initial, dtype=float),
+        "sigma_m": float(likelihood.sigma),
+        "substeps": int(likelihood.substeps),
+        "wall_time_s": float(wall),
+        "created": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
+    }
+    attrs = clean_attrs(attrs)
+    posterior.attrs.update(attrs)
+    stats.attrs.update(attrs)
+    return az.InferenceData(attrs=attrs, posterior=posterior, sample_stats=stats)
