@@ -304,3 +304,23 @@ def test_sample_mh_run_file_layout(paper_model, small_likelihood):
     assert ss["log_prior"].values[1, -1] == pytest.approx(paper_priors().logpdf(th), rel=1e-12)
     rate = float(ss["accepted"].mean())
     assert 0.0 < rate < 1.0
+
+
+def test_mh_posterior_of_real_model_matches_importance_sampling(paper_model):
+    """End to end on the physics: MH (adapted) vs self-normalised importance sampling from the prior,
+    an independent estimator of the same posterior mean; tolerance from both standard errors.
+    3 stories, 3 s of El Centro, σ = 0.01 m: a posterior clearly moved away from the prior."""
+    lk = Likelihood(Building.uniform(3, 360e3, 650e6, 6.2e6), paper_model.record().segment(3.0), sigma=0.01)
+    prior = paper_priors()
+    th = prior.sample(np.random.default_rng(SEED), 12_000)
+    ll, st = lk.loglike_batch(th)
+    w = np.exp(ll - ll.max())
+    w /= w.sum()
+    is_mean = w @ th
+    is_se = np.sqrt(w ** 2 @ (th - is_mean) ** 2)  # delta-method SE of the self-normalised estimator
+    assert abs(is_mean[1] - prior.mean[1]) > 10 * is_se[1]  # the data matter here
+    s = MHSettings(iterations=16_000, burn=0.2, step=(0.005, 0.05, 0.01), adapt=True)
+    r = run_chain(lk.evaluate, prior, (0.05, 3.7, 0.2), s, np.random.default_rng(SEED))
+    mh_mean = r.draws.mean(0)
+    mh_se = np.array([_mcse_mean(r.draws[:, k]) for k in range(3)])
+    np.testing.assert_array_less(np.abs(mh_mean - is_mean), 4 * np.sqrt(mh_se ** 2 + is_se ** 2))

@@ -40,8 +40,8 @@ def test_density_integrates_to_one(family, params):
     total = 0.0
     edges = [lo, a, *np.linspace(a, b, 9)[1:-1], b, hi]
     for x0, x1 in zip(edges[:-1], edges[1:]):
-        if x1 > x0:
-            total += integrate.quad(lambda x: math.exp(p.logpdf1(x)), x0, x1, limit=200)[0]
+        if x1 - x0 > 1e-9 * (b - a):  # (skip slivers holding ~1e-12 of the mass)
+            total += integrate.quad(lambda x: math.exp(p.logpdf1(x)), x0, x1, limit=200, epsabs=1e-13)[0]
     assert total == pytest.approx(1.0, abs=1e-6)
 
 

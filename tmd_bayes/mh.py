@@ -61,7 +61,7 @@ from __future__ import annotations
 import math
 import os
 import sys
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from typing import Callable
 
 import numpy as np
@@ -591,4 +591,3 @@ def run_attrs(model, likelihood, prior, settings: MHSettings, seed, chains, init
 
 
 __all__ += ["run_chains", "run_attrs"]
-_ = replace  # re-exported for callers that derive settings
