@@ -1,0 +1,177 @@
+"""Effective samples per second of NUTS, DEMetropolisZ and the hand-written MH on one model.
+
+Run as ``python -m tmd_bayes.compare_samplers [MODEL.toml]`` (default: the paper problem). Every
+sampler uses the same likelihood (:class:`~tmd_bayes.likelihood.Likelihood`), the same priors,
+the same start values and the same number of chains and worker processes; the wall time of each
+run includes its tuning / burn-in (but not the one-off compilation, which the warm-up run absorbs).
+
+Samplers (``--samplers``, comma separated):
+
+* ``nuts``           PyMC NUTS with the exact adjoint gradient of the RK4 recurrence;
+* ``demetropolisz``  PyMC DEMetropolisZ (gradient-free);
+* ``metropolis``     PyMC Metropolis (one coordinate at a time);
+* ``mh``             the hand-written MH with the paper's step 0.005 per parameter;
+* ``mh-adapt``       the same with covariance adaptation during burn-in.
+
+Printed: per sampler the wall time, the bulk ESS of each parameter, min ESS / s, R-hat and the
+number of divergences (NUTS); then the posterior mean, sd and 94 % HDI of every sampler side by
+side. ESS and R-hat are ArviZ's (rank-normalised).
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from dataclasses import dataclass
+
+import arviz as az
+import numpy as np
+
+from .config import PARAM_NAMES, load_model
+from .likelihood import Likelihood
+
+__all__ = ["SamplerRun", "run_sampler", "ess_table", "summary_table", "main"]
+
+DEFAULT_SAMPLERS = ("nuts", "demetropolisz", "mh", "mh-adapt")
+
+
+@dataclass(frozen=True)
+class SamplerRun:
+    """One sampler's run: its InferenceData, wall time (s) and the settings that produced it."""
+
+    name: str
+    idata: object
+    wall_s: float
+    settings: str
+
+
+def run_sampler(name, model, likelihood, *, chains, cores, seed, draws, tune, demz_draws, demz_tune,
+                mh_iterations, mh_burn) -> SamplerRun:
+    """Run one sampler by name; see the module docstring."""
+    t0 = time.perf_counter()
+    if name in ("mh", "mh-adapt"):
+        from .mh import sample_mh
+
+        idata = sample_mh(model, likelihood=likelihood, chains=chains, iterations=mh_iterations, burn=mh_burn,
+                          seed=seed, adapt=name == "mh-adapt", processes=cores, progress=False,
+                          step=(0.005, 0.005, 0.005))
+        settings = f"{mh_iterations} iterations, burn {mh_burn:g}, step 0.005" + (", adapted" if name != "mh" else "")
+    else:
+        from .pymc_run import sample_pymc
+
+        d, t = (demz_draws, demz_tune) if name == "demetropolisz" else (draws, tune)
+        idata = sample_pymc(model, sampler=name, chains=chains, draws=d, tune=t, seed=seed, cores=cores,
+                            likelihood=likelihood, progress=False)
+        settings = f"{t} tune + {d} draws"
+    return SamplerRun(name, idata, time.perf_counter() - t0, settings)
+
+
+def ess_table(runs) -> str:
+    """Wall time, bulk ESS per parameter, min ESS/s, max R-hat, divergences: one line per sampler."""
+    head = (f"{'sampler':<14} {'draws/chain':>11} {'wall s':>8} " + " ".join(f"{'ESS ' + n:>9}" for n in PARAM_NAMES)
+            + f" {'min ESS/s':>10} {'max R-hat':>9} {'diverg.':>7}  settings")
+    lines = [head, "-" * len(head)]
+    for r in runs:
+        ess = az.ess(r.idata, var_names=list(PARAM_NAMES), method="bulk")
+        rhat = az.rhat(r.idata, var_names=list(PARAM_NAMES))
+        e = [float(ess[n]) for n in PARAM_NAMES]
+        div = int(r.idata.sample_stats["diverging"].sum()) if "diverging" in r.idata.sample_stats else 0
+        ndraw = r.idata.posterior.sizes["draw"]
+        lines.append(f"{r.name:<14} {ndraw:>11d} {r.wall_s:>8.1f} " + " ".join(f"{x:>9.0f}" for x in e)
+                     + f" {min(e) / r.wall_s:>10.1f} {max(float(rhat[n]) for n in PARAM_NAMES):>9.3f}"
+                     + f" {div:>7d}  {r.settings}")
+    return "\n".join(lines)
+
+
+def summary_table(runs) -> str:
+    """Posterior mean ± sd and 94 % HDI of each parameter, the samplers side by side."""
+    lines = []
+    for n in PARAM_NAMES:
+        lines.append(f"{n}:")
+        for r in runs:
+            x = r.idata.posterior[n].values.ravel()
+            lo, hi = az.hdi(x, hdi_prob=0.94)
+            mcse = float(az.mcse(r.idata, var_names=[n])[n])
+            lines.append(f"  {r.name:<14} mean {x.mean():9.4f} ± {mcse:.4f} (MCSE)   sd {x.std(ddof=1):8.4f}"
+                         f"   94% HDI [{lo:8.4f}, {hi:8.4f}]")
+    return "\n".join(lines)
+
+
+def _parser():
+    p = argparse.ArgumentParser(prog="python -m tmd_bayes.compare_samplers", description=__doc__.split("\n\n")[0])
+    p.add_argument("model", nargs="?", default=None, help="model TOML (default models/paper_10story.toml)")
+    p.add_argument("--samplers", default=",".join(DEFAULT_SAMPLERS),
+                   help="comma-separated: nuts, demetropolisz, metropolis, mh, mh-adapt")
+    p.add_argument("--chains", type=int, default=2)
+    p.add_argument("--cores", type=int, default=2, help="worker processes for every sampler")
+    p.add_argument("--seed", type=int, default=None, help="default: the model's [sampler] seed")
+    p.add_argument("--draws", type=int, default=1000, help="NUTS / Metropolis draws per chain")
+    p.add_argument("--tune", type=int, default=1000, help="NUTS / Metropolis tuning iterations per chain")
+    p.add_argument("--demz-draws", type=int, default=10000)
+    p.add_argument("--demz-tune", type=int, default=5000)
+    p.add_argument("--mh-iterations", type=int, default=None, help="default: the model's [sampler] iterations")
+    p.add_argument("--mh-burn", type=float, default=None, help="default: the model's [sampler] burn")
+    p.add_argument("--segment", type=float, default=None, help="use only the first SEGMENT s of the record")
+    return p
+
+
+def main(argv=None) -> int:
+    args = _parser().parse_args(argv)
+    model = load_model(args.model)
+    likelihood = Likelihood.from_model(model)
+    if args.segment is not None:
+        likelihood = Likelihood(likelihood.building, likelihood.record.segment(args.segment), likelihood.sigma,
+                                likelihood.tmd_floor, likelihood.substeps)
+    names = [s.strip() for s in args.samplers.split(",") if s.strip()]
+    known = ("nuts", "demetropolisz", "metropolis", "mh", "mh-adapt")
+    bad = [s for s in names if s not in known]
+    if bad:
+        print(f"compare_samplers: error: --samplers {bad[0]}: unknown (known: {', '.join(known)})", file=sys.stderr)
+        return 2
+    seed = model.sampler.seed if args.seed is None else args.seed
+    kw = dict(chains=args.chains, cores=args.cores, seed=seed, draws=args.draws, tune=args.tune,
+              demz_draws=args.demz_draws, demz_tune=args.demz_tune,
+              mh_iterations=args.mh_iterations or model.sampler.iterations,
+              mh_burn=model.sampler.burn if args.mh_burn is None else args.mh_burn)
+    th = np.asarray(model.sampler.initial, dtype=float)
+    t0 = time.perf_counter()
+    likelihood.evaluate(th)
+    t_eval = time.perf_counter() - t0
+    from .gradient import loglike_and_grad
+
+    loglike_and_grad(likelihood, th)  # compile / load the kernels before timing
+    reps = 50
+    t0 = time.perf_counter()
+    for _ in range(reps):
+        likelihood.evaluate(th * 1.0001)
+    t_eval = (time.perf_counter() - t0) / reps
+    t0 = time.perf_counter()
+    for _ in range(reps):
+        loglike_and_grad(likelihood, th * 1.0001, check_stability=False)
+    t_grad = (time.perf_counter() - t0) / reps
+    print(f"model {model.path}; record {likelihood.record.name} ({likelihood.record.n} samples); "
+          f"{args.chains} chains on {args.cores} processes; seed {seed}")
+    print(f"one log-likelihood: {t_eval * 1e6:.0f} µs; log-likelihood + exact gradient: {t_grad * 1e6:.0f} µs")
+    # warm-up: compile the PyMC graphs / numba caches once so they are not charged to a sampler
+    pymc_names = [n for n in names if n in ("nuts", "demetropolisz", "metropolis")]
+    if pymc_names:
+        from .pymc_run import sample_pymc
+
+        for n in sorted(set(pymc_names) & {"nuts"}) or pymc_names[:1]:
+            sample_pymc(model, sampler=n, chains=1, draws=5, tune=5, seed=seed, cores=1, likelihood=likelihood,
+                        progress=False)
+    runs = []
+    for n in names:
+        print(f"running {n} ...", file=sys.stderr, flush=True)
+        runs.append(run_sampler(n, model, likelihood, **kw))
+    print()
+    print(ess_table(runs))
+    print()
+    print("posterior summaries (pooled chains):")
+    print(summary_table(runs))
+    return 0
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())
