@@ -1,14 +1,18 @@
 """Grid posterior: normalisation, convergence, bounds, the paper problem, files and the CLI."""
 
+import arviz as az
 import numpy as np
 import pytest
 from scipy import stats
 
 from tmd_bayes.cli import main
 from tmd_bayes.grid import (convergence_check, extend_bounds, fit_bounds, grid_from_log_density, grid_posterior,
-                            load_grid, log_posterior_batch, save_grid)
+                            load_grid, posterior_bounds, save_grid)
 from tmd_bayes.likelihood import Likelihood
+from tmd_bayes.mh import MHSettings, run_chain
 from tmd_bayes.priors import paper_priors
+
+SEED = 20231205
 
 MU = np.array([1.0, 2.0, 3.0])
 SD = np.array([0.5, 1.0, 0.2])
@@ -120,6 +124,48 @@ def test_paper_grid_holds_prior_times_likelihood(paper_model, short_problem):
     for i in range(3):
         assert np.sum(g.marginal(i)) * g.spacing[i] == pytest.approx(1.0, abs=1e-12)
     assert g.attrs["record_samples"] == L.record.n
+
+
+@pytest.fixture(scope="module")
+def segment_grid(paper_model, elcentro):
+    """The paper problem on the first 5 s of El Centro: likelihood, prior, fitted box, a converged grid."""
+    L = Likelihood(paper_model.building, elcentro.segment(5.0), paper_model.sigma)
+    prior = paper_priors()
+    box = posterior_bounds(paper_model, likelihood=L, prior=prior, n_pilot=12)
+    chk = convergence_check(lambda n: grid_posterior(paper_model, n, box, likelihood=L, prior=prior), 32, tol=0.01)
+    return L, prior, box, chk
+
+
+def test_paper_grid_converges_and_holds_its_mass(segment_grid):
+    _, _, box, chk = segment_grid
+    assert chk.passed, (chk.dmean, chk.dsd)  # 16 -> 32 cells per axis: means and sds move < 0.01 sd
+    g = chk.fine
+    assert np.all(g.edge_mass < 1e-6)
+    assert g.status_counts() == {"ok": 32 ** 3}
+    assert np.all(box[:, 0] == 0.0)  # the posterior reaches down to the support boundary on every axis
+    for i in range(3):
+        assert np.sum(g.marginal(i)) * g.spacing[i] == pytest.approx(1.0, abs=1e-12)
+    # the likelihood moves the posterior off the prior: k_d up, m_d tighter
+    assert g.means[1] > 3.7 + 1.0 and g.sds[0] < 0.6 * 0.03
+
+
+def test_mh_posterior_means_lie_within_4_mcse_of_the_grid_means(segment_grid):
+    L, prior, _, chk = segment_grid
+    g = chk.fine
+    settings = MHSettings(iterations=30_000, burn=0.1, step=(0.01, 0.5, 0.05), adapt=True)
+    seeds = np.random.SeedSequence(SEED).spawn(2)
+    chains = [run_chain(L.evaluate, prior, (0.03, 3.0, 0.12), settings, np.random.Generator(np.random.PCG64(ss)))
+              for ss in seeds]
+    draws = np.stack([c.draws for c in chains])  # (chain, draw, 3)
+    ds = az.convert_to_dataset({n: draws[..., i] for i, n in enumerate(g.names)})
+    mcse = np.array([float(az.mcse(ds, method="mean")[n]) for n in g.names])
+    ess = np.array([float(az.ess(ds)[n]) for n in g.names])
+    assert np.all(ess > 400), ess
+    mean = draws.reshape(-1, 3).mean(axis=0)
+    # grid error (< 0.01 sd, checked above) is far below the MCSE; 4 MCSE bounds the Monte Carlo error
+    assert np.all(np.abs(mean - g.means) < 4 * mcse + 0.01 * g.sds), (mean, g.means, mcse)
+    sd = draws.reshape(-1, 3).std(axis=0)
+    np.testing.assert_allclose(sd, g.sds, rtol=0.15)
 
 
 def test_grid_files_round_trip(tmp_path, paper_model, short_problem):
