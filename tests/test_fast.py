@@ -278,3 +278,23 @@ def test_building_arrays_are_the_scaled_matrices():
     assert np.allclose(bld[0], np.diag(Ks)) and np.allclose(bld[1], np.diag(Cs))
     assert np.allclose(bld[2, 1:], np.diag(Ks, -1)) and np.allclose(bld[3, 1:], np.diag(Cs, -1))
     assert np.allclose(bld[5], np.abs(Ks).sum(1)) and np.allclose(bld[6], np.abs(Cs).sum(1))
+
+
+def test_bench_prints_units_and_ratios(capsys):
+    from tmd_bayes.cli import main
+
+    assert main(["bench", "--repeats", "1", "--iterations", "300", "--batch", "40"]) == 0
+    out = capsys.readouterr().out
+    assert "single evaluation: reference loop" in out and "× faster" in out
+    assert "batch of 40 prior draws" in out and "MH chain, 300 iterations" in out
+    assert "peak memory" in out and "max RSS" in out
+    assert any(u in out for u in (" ms", " µs")) and "dense fallbacks" in out
+    line = next(ln for ln in out.splitlines() if "same answer" in ln)
+    assert float(line.rsplit("=", 1)[1]) < 1e-10
+
+
+def test_bench_bad_option_is_a_usage_error(capsys):
+    from tmd_bayes.cli import main
+
+    assert main(["bench", "--repeats", "0"]) == 2
+    assert "--repeats 0: must be >= 1" in capsys.readouterr().err

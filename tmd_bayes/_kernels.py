@@ -67,7 +67,15 @@ def _abs2(z):
 @_jit
 def _inv(z):
     d = z.real * z.real + z.imag * z.imag
-    return complex(z.real / d, -z.imag / d)
+    if d > 1e-290 and d < 1e290:
+        return complex(z.real / d, -z.imag / d)
+    a = max(abs(z.real), abs(z.imag))  # scaled near under/overflow; 1/0 = inf (caught by the callers)
+    if a == 0.0:
+        return complex(np.inf, 0.0)
+    zr = z.real / a
+    zi = z.imag / a
+    dd = zr * zr + zi * zi
+    return complex(zr / dd / a, -zi / dd / a)
 
 
 @_jit
@@ -106,6 +114,15 @@ def logdet_derivative(lam, bld, f, md, kk, cc):
 
 
 @_jit
+def _newton(li, bld, f, md, kk, cc):
+    """1 / (d/dl log det T) at li; 0 when li is a root to the last bit (log-derivative not finite)."""
+    ld = logdet_derivative(li, bld, f, md, kk, cc)
+    if np.isfinite(ld.real) and np.isfinite(ld.imag):
+        return _inv(ld)
+    return 0j
+
+
+@_jit
 def aberth(lam, bld, f, md, kk, cc, maxit):
     """All 2(n+1) roots of det T(l) by the Ehrlich-Aberth iteration, in place on the start ``lam``.
 
@@ -120,12 +137,11 @@ def aberth(lam, bld, f, md, kk, cc, maxit):
             if done[i]:
                 continue
             li = lam[i]
-            ld = logdet_derivative(li, bld, f, md, kk, cc)
+            nw = _newton(li, bld, f, md, kk, cc)
             s = 0j
             for k in range(m):
                 if k != i:
                     s += _inv(li - lam[k])
-            nw = _inv(ld)
             corr = nw * _inv(1.0 - nw * s)
             new = li - corr
             rel2 = _abs2(corr) / _abs2(new)
@@ -154,14 +170,13 @@ def aberth_conjugate(up, bld, f, md, kk, cc, maxit):
             if done[i]:
                 continue
             li = up[i]
-            ld = logdet_derivative(li, bld, f, md, kk, cc)
+            nw = _newton(li, bld, f, md, kk, cc)
             s = 0j
             for k in range(m):
                 lk = up[k]
                 s += _inv(li - lk.conjugate())
                 if k != i:
                     s += _inv(li - lk)
-            nw = _inv(ld)
             corr = nw * _inv(1.0 - nw * s)
             new = li - corr
             rel2 = _abs2(corr) / _abs2(new)

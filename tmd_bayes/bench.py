@@ -1,0 +1,219 @@
+"""Benchmark of the likelihood: the plain RK4 loop against the fast path, a batch of prior draws, an MH chain.
+
+``python -m tmd_bayes.bench`` or ``tmd-bayes bench``. It prints; it never fails on time. Measured on the model
+file's building and record (default: the paper's 10-story building under El Centro):
+
+* median wall time of one log-likelihood evaluation with the reference per-step numpy RK4 loop
+  (:func:`integrators.rk4_reference`) and with the fast path, and their ratio;
+* the time of one ``loglike_batch`` call on 1,000 parameter sets drawn from the model's priors;
+* the wall time of one Metropolis-Hastings chain (:func:`tmd_bayes.mh.run_chain`, ``--iterations``);
+* peak memory: Python allocations (tracemalloc) of a batch and of a chain segment, the stored chain's size,
+  and the process's maximum resident set size.
+"""
+
+from __future__ import annotations
+
+import argparse
+import resource
+import statistics
+import sys
+import time
+import tracemalloc
+
+import numpy as np
+
+from .config import load_model
+from .likelihood import STATUS_NAMES, STATUS_OK, Likelihood
+
+__all__ = ["run_bench", "format_time", "format_bytes", "main", "add_arguments"]
+
+TARGET_RATIO = 200.0
+TARGET_BATCH_S = 0.030
+TARGET_CHAIN_S = 15.0
+
+
+def format_time(seconds: float) -> str:
+    """A time with its unit: ns, µs, ms or s, 3 significant digits."""
+    for unit, scale in (("s", 1.0), ("ms", 1e-3), ("µs", 1e-6), ("ns", 1e-9)):
+        if seconds >= scale or unit == "ns":
+            return f"{seconds / scale:.3g} {unit}"
+    return f"{seconds:.3g} s"  # pragma: no cover
+
+
+def format_bytes(n: float) -> str:
+    for unit, scale in (("GB", 1e9), ("MB", 1e6), ("kB", 1e3)):
+        if n >= scale:
+            return f"{n / scale:.3g} {unit}"
+    return f"{int(n)} B"
+
+
+def _median_per_call(fn, repeats: int, number: int) -> float:
+    """Median over ``repeats`` blocks of the mean wall time per call of ``number`` calls."""
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        for _ in range(number):
+            fn()
+        times.append((time.perf_counter() - t0) / number)
+    return statistics.median(times)
+
+
+def _max_rss_bytes() -> int:
+    r = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    return int(r) * (1 if sys.platform == "darwin" else 1024)
+
+
+def run_bench(model_path=None, *, repeats: int = 7, iterations: int = 100_000, batch: int = 1000,
+              seed: int = 12345, out=print) -> dict:
+    """Run the benchmark and print it line by line through ``out``; returns the numbers (s, bytes).
+
+    Parameters
+    ----------
+    model_path : str or None
+        Model TOML (default: models/paper_10story.toml).
+    repeats : int
+        Timing repeats (medians are reported).
+    iterations : int
+        MH chain length (0 skips the chain).
+    batch : int
+        Parameter sets drawn from the prior for the batch timing.
+    seed : int
+        Seed of the prior draws and of the chain.
+    """
+    from .priors import JointPrior
+
+    model = load_model(model_path)
+    record = model.record()
+    fast = Likelihood.from_model(model)
+    ref = Likelihood.from_model(model, engine="reference")
+    prior = JointPrior.from_config(model.priors)
+    theta = np.array(model.sampler.initial, dtype=float)
+    if fast.evaluate(theta)[1] != STATUS_OK and "paper" in model.cases:
+        theta = np.array(model.cases["paper"].theta)
+    res: dict = {}
+    nstate = 2 * (model.building.n_floors + 1)
+    out(f"tmd-bayes bench: {model.path}; record {record.name} ({record.n} samples at {record.dt:g} s), "
+        f"{model.building.n_floors} floors + TMD ({nstate} states), RK4 substeps {model.substeps}")
+    out(f"  θ = (m_d {theta[0]:g}, k_d {theta[1]:g} MN/m, c_d {theta[2]:g} MN·s/m); repeats {repeats} "
+        f"(medians)")
+
+    # ---- single evaluations ---------------------------------------------------------------------
+    t0 = time.perf_counter()
+    fast.evaluate(theta)  # compile / load the kernels
+    fast.loglike_batch(np.tile(theta, (70, 1)))
+    res["warmup_s"] = time.perf_counter() - t0
+    y_ref, st_ref = ref.top_response(theta)
+    y_fast, st_fast = fast.top_response(theta)
+    res["agreement"] = (float(np.max(np.abs(y_fast - y_ref)) / np.max(np.abs(y_ref)))
+                        if st_ref == st_fast == STATUS_OK else float("nan"))
+    t_ref = _median_per_call(lambda: ref.evaluate(theta), repeats, 1)
+    n_fast = max(1, int(0.05 / max(_median_per_call(lambda: fast.evaluate(theta), 1, 20), 1e-7)))
+    t_fast = _median_per_call(lambda: fast.evaluate(theta), repeats, n_fast)
+    res.update(t_ref=t_ref, t_fast=t_fast, ratio=t_ref / t_fast)
+    out(f"single evaluation: reference loop {format_time(t_ref)}, fast path {format_time(t_fast)} "
+        f"-> {t_ref / t_fast:,.0f}× faster (target ≥ {TARGET_RATIO:.0f}×); kernels loaded in "
+        f"{format_time(res['warmup_s'])}")
+    out(f"  same answer: max |y_fast - y_ref| / max |y_ref| = {res['agreement']:.2e}")
+
+    # ---- batch ------------------------------------------------------------------------------------
+    rng = np.random.default_rng(seed)
+    thetas = prior.sample(rng, batch)
+    stats0 = (fast.fast_stats.evaluations, fast.fast_stats.fallbacks)
+    ll, st = fast.loglike_batch(thetas)
+    nfb = fast.fast_stats.fallbacks - stats0[1]
+    t_batch = _median_per_call(lambda: fast.loglike_batch(thetas), repeats, 1)
+    res.update(t_batch=t_batch, batch=batch, batch_fallbacks=nfb)
+    counts = ", ".join(f"{STATUS_NAMES[k]} {int(np.sum(st == k))}" for k in sorted(STATUS_NAMES) if np.any(st == k))
+    out(f"batch of {batch:,} prior draws: {format_time(t_batch)} ({format_time(t_batch / batch)} per set; "
+        f"target ≤ {format_time(TARGET_BATCH_S)} for 1,000); {counts}; dense fallbacks {nfb} of {batch:,}")
+    ll1 = np.array([fast.evaluate(t)[0] for t in thetas[:100]])
+    okm = np.isfinite(ll1)
+    res["batch_vs_single"] = float(np.max(np.abs(ll[:100][okm] - ll1[okm]) / np.abs(ll1[okm]))) if okm.any() else 0.0
+    out(f"  batch vs one at a time (first 100): max relative difference {res['batch_vs_single']:.1e}")
+
+    # ---- MH chain ---------------------------------------------------------------------------------
+    try:
+        from .mh import MHSettings, run_chain
+    except ImportError:
+        out("MH chain: not available yet")
+        run_chain = None
+    if run_chain is not None and iterations > 0:
+        settings = MHSettings(iterations=int(iterations), burn=0.1, step=tuple(model.sampler.step))
+        initial = np.array(model.sampler.initial, dtype=float)
+        t0 = time.perf_counter()
+        chain = run_chain(fast.evaluate, prior, initial, settings, np.random.default_rng(seed))
+        t_chain = time.perf_counter() - t0
+        stored = sum(np.asarray(getattr(chain, a)).nbytes
+                     for a in ("draws", "accepted", "log_likelihood", "log_prior", "status"))
+        res.update(t_chain=t_chain, chain_stored_bytes=stored, acceptance=chain.acceptance_rate,
+                   chain_counts=chain.counts)
+        out(f"MH chain, {iterations:,} iterations: {format_time(t_chain)} wall "
+            f"({format_time(t_chain / iterations)} per iteration; target ≤ {TARGET_CHAIN_S:g} s for 100,000); "
+            f"acceptance {chain.acceptance_rate:.3f}; statuses {chain.counts}")
+        out(f"  stored: {chain.n_kept:,} draws + per-draw stats = {format_bytes(stored)} "
+            f"({stored / max(chain.n_kept, 1):.0f} B per draw; no trajectories)")
+        # memory of a chain segment under tracemalloc (slower: not timed)
+        seg = MHSettings(iterations=min(10_000, int(iterations)), burn=0.1, step=tuple(model.sampler.step))
+        tracemalloc.start()
+        run_chain(fast.evaluate, prior, initial, seg, np.random.default_rng(seed))
+        _, peak_chain = tracemalloc.get_traced_memory()
+        tracemalloc.stop()
+        res["peak_chain_bytes"] = peak_chain
+    elif run_chain is not None:
+        out("MH chain: skipped (--iterations 0)")
+
+    # ---- memory -----------------------------------------------------------------------------------
+    tracemalloc.start()
+    fast.loglike_batch(thetas)
+    _, peak_batch = tracemalloc.get_traced_memory()
+    tracemalloc.stop()
+    res.update(peak_batch_bytes=peak_batch, max_rss_bytes=_max_rss_bytes())
+    parts = [f"batch of {batch:,} {format_bytes(peak_batch)}"]
+    if "peak_chain_bytes" in res:
+        parts.append(f"{min(10_000, int(iterations)):,}-iteration chain {format_bytes(res['peak_chain_bytes'])}")
+    out(f"peak memory: Python allocations (tracemalloc) {'; '.join(parts)}; process max RSS "
+        f"{format_bytes(res['max_rss_bytes'])}")
+    fs = fast.fast_stats
+    out(f"fast path: {fs.evaluations:,} modal evaluations in this run, {fs.fallbacks} dense fallbacks"
+        + (f" ({', '.join(f'{k}: {v}' for k, v in fs.reasons.items())})" if fs.reasons else ""))
+    return res
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("model", nargs="?", default=None, metavar="MODEL.toml",
+                   help="model file (default: models/paper_10story.toml)")
+    p.add_argument("--repeats", type=int, default=7, help="timing repeats; medians are printed (default 7)")
+    p.add_argument("--iterations", type=int, default=100_000,
+                   help="MH chain iterations (default 100000; 0 skips the chain)")
+    p.add_argument("--batch", type=int, default=1000, help="prior draws in the batch timing (default 1000)")
+    p.add_argument("--seed", type=int, default=12345, help="seed of the prior draws and the chain")
+
+
+def check_arguments(args) -> None:
+    from .errors import UsageError
+
+    if args.repeats < 1:
+        raise UsageError(f"--repeats {args.repeats}: must be >= 1")
+    if args.iterations < 0:
+        raise UsageError(f"--iterations {args.iterations}: must be >= 0")
+    if args.batch < 1:
+        raise UsageError(f"--batch {args.batch}: must be >= 1")
+
+
+def main(argv=None) -> int:
+    from .errors import USER_ERRORS
+
+    p = argparse.ArgumentParser(prog="python -m tmd_bayes.bench", description=__doc__.splitlines()[0])
+    add_arguments(p)
+    args = p.parse_args(argv)
+    try:
+        check_arguments(args)
+        run_bench(args.model, repeats=args.repeats, iterations=args.iterations, batch=args.batch, seed=args.seed)
+    except USER_ERRORS as e:
+        print(f"{p.prog}: error: {e}", file=sys.stderr)
+        return 2
+    return 0
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

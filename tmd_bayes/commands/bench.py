@@ -1,0 +1,23 @@
+"""``tmd-bayes bench``: the reference RK4 loop against the fast path, a batch of prior draws, an MH chain."""
+
+from __future__ import annotations
+
+import argparse
+
+from ..bench import add_arguments, check_arguments, run_bench
+
+
+def register(sub):
+    p = sub.add_parser("bench", help="time the likelihood: reference loop vs fast path, batch, MH chain",
+                       description="On the model's building and record: median time of one likelihood "
+                                   "evaluation with the plain RK4 loop and with the fast path (ratio), a "
+                                   "batch of prior draws, a Metropolis-Hastings chain, peak memory. Prints; "
+                                   "never fails on time.")
+    add_arguments(p)
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    check_arguments(args)
+    run_bench(args.model, repeats=args.repeats, iterations=args.iterations, batch=args.batch, seed=args.seed)
+    return 0
