@@ -38,16 +38,16 @@ def test_quick_writes_the_report(quick):
     index = out / "index.html"
     text = index.read_text(encoding="utf-8")
     imgs = re.findall(r'<img src="([^"]+)"', text)
-    # two-mass + building + 6 figures per sampler run (MH, listing, and PyMC when installed)
-    n_runs = 3 if "PyMC run: not available" not in text else 2
-    assert len(imgs) == 2 + 6 * n_runs
+    # two-mass + building + 6 figures per sampler run (MH, adapted MH, listing, and PyMC when installed)
+    prefixes = ("mh_", "adapt_", "listing_") + (("pymc_",) if "PyMC run: not available" not in text else ())
+    assert len(imgs) == 2 + 6 * len(prefixes)
     for src in imgs:
         data = (out / src).read_bytes()
         assert data[:8] == PNG_SIGNATURE and data[12:16] == b"IHDR", src
         w, h = struct.unpack(">II", data[16:24])
         assert w > 100 and h > 100 and len(data) > 2000, src
     listed = set(imgs) | {"index.html", "results.csv"}
-    for prefix in ("mh_", "listing_") + (("pymc_",) if n_runs == 3 else ()):
+    for prefix in prefixes:
         listed |= {f"{prefix}summary.csv", f"{prefix}designs.csv"}
     assert {p.name for p in out.iterdir()} == listed
     assert sorted(p.name for p in d.iterdir()) == ["paper", "runs"]  # no temporary folder left behind
@@ -59,7 +59,7 @@ def test_quick_writes_the_report(quick):
 
 def test_quick_summary_csvs_equal_arviz_on_the_saved_runs(quick):
     _, out, runs = quick
-    for name in ("mh", "listing"):
+    for name in ("mh", "adapt", "listing"):
         got = pd.read_csv(out / f"{name}_summary.csv", index_col=0)
         ref = az.summary(az.from_netcdf(runs / f"{name}.nc"), var_names=["m_d", "k_d", "c_d"], round_to="none")
         np.testing.assert_allclose(got.to_numpy(), ref.to_numpy(), rtol=1e-12)
@@ -76,7 +76,7 @@ def test_quick_building_numbers(quick):
     np.testing.assert_allclose(as_g.misfit_J.to_numpy() * G ** 2, si.misfit_J.to_numpy(), rtol=1e-6)
     assert 0.15 < si.peak_m["no TMD"] < 0.20 and si.peak_m["literature TMD"] < si.peak_m["no TMD"]
     picks = res[res.design == "mode bin"]
-    assert set(picks.source) >= {"mh", "listing"}
+    assert set(picks.source) >= {"mh", "adapt", "listing"}
 
 
 def test_failed_pipeline_leaves_no_half_written_report(tmp_path, monkeypatch):

@@ -6,9 +6,11 @@ Stages (each prints one line with its wall time):
 2. the building with no TMD, the literature TMD and the paper's optimum (:mod:`tmd_bayes.simulate`), and the
    same with the record fed in g as if it were m/s² (the likely reason the paper's Figs. 7-8 are ten times
    smaller);
-3. random-walk Metropolis-Hastings with Table I at the paper's scale (:func:`tmd_bayes.mh.sample_mh`);
-4. the same with the appendix listing's options (prior-only acceptance, accepted states only);
-5. a PyMC run (:func:`tmd_bayes.pymc_run.sample_pymc`) when that module is installed.
+3. the ground-truth posterior on a grid (:func:`tmd_bayes.grid.grid_posterior`), drawn over the samplers';
+4. random-walk Metropolis-Hastings with Table I at the paper's scale (:func:`tmd_bayes.mh.sample_mh`);
+5. the same with the proposal adapted during burn-in (``tmd-bayes sample --adapt``);
+6. the same with the appendix listing's options (prior-only acceptance, accepted states only);
+7. a PyMC run (:func:`tmd_bayes.pymc_run.sample_pymc`) when that module is installed.
 
 The page reuses :func:`tmd_bayes.report.sections.run_sections` for every run. Everything is written into a
 temporary folder that replaces the output folder only when the whole pipeline succeeded.
@@ -29,7 +31,7 @@ from .config import PARAM_NAMES, ModelConfig
 from .records import G
 from .report import compute
 from .report.html import Page, atomic_dir, fmt, save_figure
-from .report.sections import one_line, run_sections
+from .report.sections import analyse_run, one_line, run_sections
 
 __all__ = ["PAPER_PICK", "PAPER_FIG_PEAK", "ReproduceSettings", "reproduce"]
 
@@ -55,6 +57,8 @@ class ReproduceSettings:
         Seed of every run (MH chains get SeedSequence(seed).spawn(chains)).
     pymc_sampler, pymc_draws, pymc_tune, pymc_chains
         The PyMC run.
+    grid_n : int
+        Cells per axis of the ground-truth grid posterior (0: skip it).
     two_mass_t_end, two_mass_dt : float
         Time grid of the Fig. 6 system, s.
     quick : bool
@@ -71,6 +75,7 @@ class ReproduceSettings:
     pymc_draws: int = 1000
     pymc_tune: int = 1000
     pymc_chains: int = 2
+    grid_n: int = 32
     two_mass_t_end: float = 60.0
     two_mass_dt: float = 0.01
     quick: bool = False
@@ -87,7 +92,7 @@ class ReproduceSettings:
         """A scale that finishes in well under a minute (CI, first-time users)."""
         s = model.sampler
         return cls(3000, 2, s.burn, s.seed if seed is None else seed, pymc_sampler="demetropolisz",
-                   pymc_draws=300, pymc_tune=300, pymc_chains=2, two_mass_t_end=30.0, quick=True)
+                   pymc_draws=300, pymc_tune=300, pymc_chains=2, grid_n=16, two_mass_t_end=30.0, quick=True)
 
 
 class _Log:
@@ -195,6 +200,52 @@ def _building(page: Page, folder: Path, model: ModelConfig, dpi: int) -> dict:
     return {"rows": rows, "rows_g": rows_g, "near10": near10, "near10_g": near10_g, "record": record}
 
 
+def _grid(page: Page, model, s: ReproduceSettings) -> dict | None:
+    """The grid posterior (``tmd_bayes.grid``) as ground truth for the samplers, or None if unavailable."""
+    page.heading("3. Ground truth: the posterior on a grid", anchor="grid")
+    try:
+        from .grid import grid_posterior
+    except ModuleNotFoundError as e:
+        if e.name != "tmd_bayes.grid":
+            raise
+        page.note("Grid posterior: not available in this build.")
+        return None
+    if s.grid_n < 2:
+        page.note("Grid posterior: skipped (grid_n < 2).")
+        return None
+    g = grid_posterior(model, n=s.grid_n)
+    marg = {n: (np.asarray(g.centers[i]), np.asarray(g.marginal(i))) for i, n in enumerate(PARAM_NAMES)}
+    page.para(f"Prior x likelihood evaluated on {s.grid_n}^3 = {s.grid_n ** 3:,} cells over a box fitted so that "
+              f"each outer cell layer holds less than 1e-6 of the mass (largest edge mass here "
+              f"{float(np.max(g.edge_mass)):.1e}); no sampling, so no Monte Carlo error - only the cell size. "
+              f"Its marginals are drawn dashed over the sampler marginals below.")
+    page.table(["", "m_d [-]", "k_d [MN/m]", "c_d [MN·s/m]"],
+               [["grid mean", *g.means], ["grid sd", *g.sds], ["grid mode (cell centre)", *g.mode],
+                ["cell size", *g.spacing]], caption="Grid posterior")
+    return {"grid": g, "marginals": marg, "means": np.asarray(g.means), "sds": np.asarray(g.sds)}
+
+
+def _vs_grid(page: Page, rep, grid):
+    """Sampler means against the grid means, in units of the sampler's MCSE."""
+    if grid is None:
+        return
+    rows, far = [], []
+    for i, n in enumerate(PARAM_NAMES):
+        m, se = float(rep.summary.loc[n, "mean"]), float(rep.summary.loc[n, "mcse_mean"])
+        z = (m - grid["means"][i]) / se if se > 0 else np.nan
+        rows.append([n, grid["means"][i], m, se, z])
+        if not (np.isfinite(z) and abs(z) <= 4):
+            far.append(n)
+    page.table(["parameter", "grid mean", "sampler mean", "MCSE", "(sampler - grid) / MCSE"], rows,
+               caption="Sampler against the grid posterior")
+    if far:
+        page.note("The sampler's mean is more than 4 MCSE from the grid mean for " + ", ".join(far) + ": the run "
+                  "has not explored the posterior well enough (or its MCSE is too optimistic); see the warnings.")
+    else:
+        page.note("Every sampler mean is within 4 Monte Carlo standard errors of the grid mean: the sampler "
+                  "finds the same posterior as brute force.")
+
+
 def _sample_mh(model, s: ReproduceSettings, progress: bool, **options):
     from .mh import sample_mh
 
@@ -215,73 +266,160 @@ def _pick_vs_paper(page: Page, rep, label: str):
     return inside
 
 
-def _prior_stats(model):
+def _prior_stats(model) -> dict[str, tuple[float, float, float]]:
+    """(mean, sd, mode) of each marginal prior, paper units."""
     from .priors import JointPrior
 
     joint = JointPrior.from_config(model.priors)
     out = {}
     for name in PARAM_NAMES:
-        sp = joint.priors[name].to_scipy()
-        out[name] = (float(sp.mean()), float(sp.std()))
+        pr = joint.priors[name]
+        sp = pr.to_scipy()
+        x = np.linspace(*sp.ppf([1e-6, 1 - 1e-6]), 20001)
+        mode = float(x[int(np.argmax(pr.logpdf(x)))])
+        out[name] = (float(sp.mean()), float(sp.std()), mode)
     return out
 
 
-def _explain_mh(page: Page, rep, model, listing: bool):
-    p, summ = rep.points, rep.summary
+def _crossing(sd, step) -> float:
+    """Random-walk iterations to move one ``sd`` with Gaussian steps of ``step``: (sd / step)^2."""
+    return (sd / step) ** 2
+
+
+def _explain_mh(page: Page, rep, model, listing: bool, grid=None, iterations=None):
+    summ = rep.summary
     pri = _prior_stats(model)
+    step = dict(zip(PARAM_NAMES, model.sampler.step))
+    init = dict(zip(PARAM_NAMES, model.sampler.initial))
+    iterations = iterations or int(rep.attrs.get("iterations", model.sampler.iterations))
     inside = _pick_vs_paper(page, rep, "this run")
-    shrink = {n: float(summ.loc[n, "sd"]) / pri[n][1] for n in PARAM_NAMES}
     words = []
     if listing:
+        cross = {n: _crossing(pri[n][1], step[n]) for n in PARAM_NAMES}
+        slow = [n for n in PARAM_NAMES if cross[n] > iterations / 20]
+        fast = [n for n in PARAM_NAMES if n not in slow]
         words.append(
             "With prior-only acceptance the listing's p_factor = exp(-J_new + J_old) multiplies both the new and "
             "the old prior and cancels in their ratio, so the chain accepts on the prior alone: the record never "
-            "enters and the chain samples the prior. Its marginals lie on the orange prior curves ("
-            + "; ".join(f"{n}: posterior mean {float(summ.loc[n, 'mean']):.4g} vs prior mean {pri[n][0]:.4g}, sd "
-                        f"{float(summ.loc[n, 'sd']):.3g} vs {pri[n][1]:.3g}" for n in PARAM_NAMES)
-            + "). Keeping only accepted states (the listing's push_back inside the if) adds no information, it "
-              "only drops the repeats of rejected steps. A most-visited bin of a prior-shaped cloud sits near "
-              "the prior means (0.05, 3.7, 0.197) - which is why the paper's answer "
-            f"({', '.join(str(v) for v in PAPER_PICK)}) lies near them: its m_d and c_d are within about "
-            f"{abs(PAPER_PICK[0] - pri['m_d'][0]) / pri['m_d'][1]:.1f} and "
-            f"{abs(PAPER_PICK[2] - pri['c_d'][0]) / pri['c_d'][1]:.1f} prior sd of the prior means, and its k_d "
-            f"within {abs(PAPER_PICK[1] - pri['k_d'][0]) / pri['k_d'][1]:.1f} sd where the prior is broad (the "
-            f"paper itself says k is 'not well defined'). With a step of 0.005 per iteration the random walk "
-            f"moves k_d (prior sd 1.5 MN/m) very slowly, so the chains' k_d wanders and its mode bin is noisy.")
+            "enters and the chain samples the prior. Keeping only accepted states (the listing's push_back inside "
+            "the if) adds no information; it only drops the repeats of rejected steps (so the stored acceptance "
+            "rate is 1 by construction).")
+        words.append(
+            "It samples the prior only as far as its random walk gets. Steps of " +
+            ", ".join(f"{step[n]:g}" for n in PARAM_NAMES) + " need about (sd / step)^2 iterations to cross one "
+            "prior sd: " + ", ".join(f"{n} {cross[n]:,.0f}" for n in PARAM_NAMES) + f", against {iterations:,} "
+            "iterations per chain. "
+            + (("So " + " and ".join(fast) + " reach the prior (their marginals follow the orange curves: "
+                + "; ".join(f"{n} mean {float(summ.loc[n, 'mean']):.4g} vs prior {pri[n][0]:.4g}, sd "
+                            f"{float(summ.loc[n, 'sd']):.3g} vs {pri[n][1]:.3g}" for n in fast) + ")") if fast else "")
+            + ((", while " if fast else "") + " and ".join(slow) + " only wander" + ("s" if len(slow) == 1 else "")
+               + " about step x sqrt(iterations) from the initial guess ("
+               + ", ".join(f"{n}: {step[n] * np.sqrt(iterations):.3g} from {init[n]:g}" for n in slow)
+               + "), a random walk whose end point (and most-visited bin) is set by chance, not by the prior's "
+                 "shape" if slow else "")
+            + ".")
+        words.append(
+            f"This is why the paper's answer ({', '.join(str(v) for v in PAPER_PICK)}) sits where it does: its m_d "
+            f"and c_d are near the prior modes ({pri['m_d'][2]:.3g} and {pri['c_d'][2]:.3g}; "
+            f"{abs(PAPER_PICK[0] - pri['m_d'][2]) / pri['m_d'][1]:.2f} and "
+            f"{abs(PAPER_PICK[2] - pri['c_d'][2]) / pri['c_d'][1]:.2f} prior sd away), and its k_d = "
+            f"{PAPER_PICK[1]} is {abs(PAPER_PICK[1] - init['k_d']) / step['k_d'] / np.sqrt(iterations):.1f} "
+            f"random-walk lengths (step x sqrt(iterations)) from the initial guess {init['k_d']:g} and "
+            f"{abs(PAPER_PICK[1] - pri['k_d'][2]) / pri['k_d'][1]:.2f} prior sd from the prior mode "
+            f"{pri['k_d'][2]:.3g} - a chain that never saw the record and barely moved in k_d, which matches the "
+            f"paper's remark that k is 'not well defined'. The most-visited bin of such a chain is a noisy "
+            f"estimate of the prior's mode, not of an optimum.")
     else:
+        sds = grid["sds"] if grid else np.array([float(summ.loc[n, "sd"]) for n in PARAM_NAMES])
+        src = "grid posterior" if grid else "this run"
+        cross = {n: _crossing(sd, step[n]) for n, sd in zip(PARAM_NAMES, sds)}
+        slow = [n for n in PARAM_NAMES if cross[n] > iterations / 20]
         words.append(
             "Here the likelihood enters the acceptance ratio (the standard Metropolis-Hastings rule). The "
-            "posterior sd relative to the prior sd is "
-            + ", ".join(f"{n}: {shrink[n]:.2f}" for n in PARAM_NAMES)
-            + " (1 = the record taught nothing, small = the record pinned the parameter down).")
+            f"posterior sd ({src}) relative to the prior sd is "
+            + ", ".join(f"{n}: {sd / pri[n][1]:.2f}" for n, sd in zip(PARAM_NAMES, sds))
+            + " (1 = the record taught nothing, small = the record pinned the parameter down)"
+            + (", and the grid posterior's means (" + ", ".join(f"{n} {v:.4g}" for n, v in
+                                                                 zip(PARAM_NAMES, grid["means"]))
+               + ") are where the record moved the prior means (" + ", ".join(f"{pri[n][0]:.4g}" for n in
+                                                                              PARAM_NAMES) + ")." if grid else "."))
+        words.append(
+            "Table I's steps need about (sd / step)^2 iterations to cross one posterior sd: "
+            + ", ".join(f"{n} {cross[n]:,.0f}" for n in PARAM_NAMES) + f", against {iterations:,} iterations per "
+            "chain" + (": " + " and ".join(slow) + " cannot mix in this run, which is what the R-hat and ESS "
+                       "warnings say; a proposal scaled to the posterior (tmd-bayes sample --adapt) or a "
+                       "gradient-based sampler fixes it (sections 5 and 7)." if slow else "; all three can mix."))
         words.append(
             "The paper's pick is "
             + ", ".join(f"{n} {'inside' if ok else 'outside'}" for n, ok in zip(PARAM_NAMES, inside))
             + " this run's 94 % HDI. Differences have three causes: (a) in this SI model the displacements are "
               "about ten times the paper's (section 2), so the misfit with sigma = 0.2 m is about a hundred times "
               "stronger and the likelihood moves the priors far more than in the paper's units; (b) the paper's "
-              "listing accepted on the prior alone (section 4), so its chain never saw the record; (c) the "
-              "mode-bin pick depends on the bin grid and, for a broad posterior, on Monte Carlo noise - compare "
-              "it with the posterior mean and the max-lp draw in the table above.")
+              "listing accepted on the prior alone (section 6), so its chain never saw the record; (c) the "
+              "mode-bin pick depends on the bin grid and, for a chain that has not mixed, on where the chain "
+              "happened to wander - compare it with the posterior mean and the max-lp draw.")
     for w in words:
         page.note(w)
 
 
-def _pymc(page: Page, folder: Path, model, s: ReproduceSettings, progress: bool, dpi: int, log):
+def _explain_adapt(page: Page, rep, rep_mh, grid):
+    inside = _pick_vs_paper(page, rep, "adapted MH")
+    rh = max(float(v) for v in rep.summary["r_hat"])
+    ess = min(float(v) for v in rep.summary["ess_bulk"])
+    rh0 = max(float(v) for v in rep_mh.summary["r_hat"])
+    ess0 = min(float(v) for v in rep_mh.summary["ess_bulk"])
+    page.note(f"Scaling the proposal to the posterior is what Table I's fixed steps lack: the largest R-hat goes "
+              f"from {rh0:.3f} to {rh:.3f} and the smallest bulk ESS from {ess0:,.0f} to {ess:,.0f} at the same "
+              f"number of iterations" + (" and" if rep.warnings else ", with no convergence warnings, and")
+              + " the means are compared with the grid below. This is the posterior that the paper's model, "
+              "priors and sigma imply when the record is in m/s^2. The paper's pick is "
+              + ", ".join(f"{n} {'inside' if ok else 'outside'}" for n, ok in zip(PARAM_NAMES, inside))
+              + " its 94 % HDI; the posterior is broad (k_d especially), so a single most-visited 20-bin cell "
+                "is a rough summary - the table of designs below gives the response of each candidate.")
+
+
+def _explain_pymc(page: Page, rep, mh_rep):
+    _pick_vs_paper(page, rep, "PyMC")
+    a, b = rep.summary, mh_rep.summary
+    rows = []
+    for n in PARAM_NAMES:
+        d = float(a.loc[n, "mean"]) - float(b.loc[n, "mean"])
+        se = float(np.hypot(a.loc[n, "mcse_mean"], b.loc[n, "mcse_mean"]))
+        rows.append([n, float(b.loc[n, "mean"]), float(a.loc[n, "mean"]), d, se, d / se if se > 0 else np.nan])
+    page.table(["parameter", "MH mean", "PyMC mean", "difference", "combined MCSE", "difference / MCSE"], rows,
+               caption="Posterior means of the two samplers")
+    far = [r[0] for r in rows if np.isfinite(r[5]) and abs(r[5]) > 4]
+    if far:
+        page.note("The means differ by more than 4 combined Monte Carlo standard errors for " + ", ".join(far)
+                  + ": at least one of the two runs has not converged (see the warnings); trust neither "
+                    "mean until both runs are longer.")
+    else:
+        page.note("The two samplers agree on every posterior mean within 4 combined Monte Carlo standard "
+                  "errors: they sample the same posterior; the paper's pick is compared above.")
+
+
+def _pymc(page: Page, folder: Path, model, s: ReproduceSettings, progress: bool, dpi: int, mh_rep, grid):
     try:
         pymc_run = importlib.import_module("tmd_bayes.pymc_run")
     except ModuleNotFoundError as e:
         if e.name not in ("tmd_bayes.pymc_run", "pymc", "pytensor"):
             raise
-        page.heading("5. PyMC run", anchor="pymc")
+        page.heading("7. PyMC run", anchor="pymc")
         page.note("PyMC run: not available (tmd_bayes.pymc_run is not installed in this build).")
         return None
     idata = pymc_run.sample_pymc(model, sampler=s.pymc_sampler, chains=s.pymc_chains, draws=s.pymc_draws,
                                  tune=s.pymc_tune, seed=s.seed, cores=min(2, s.pymc_chains), progress=progress)
-    rep = run_sections(page, idata, folder, prefix="pymc_", model=model,
-                       title=f"5. PyMC run ({s.pymc_sampler}, {s.pymc_chains} x {s.pymc_draws} draws after "
-                             f"{s.pymc_tune} tuning)",
-                       compare={"paper": PAPER_PICK}, dpi=dpi)
+    rep = analyse_run(idata, model=model, compare={"paper": PAPER_PICK})
+    page.heading(f"7. PyMC run ({s.pymc_sampler}, {s.pymc_chains} x {s.pymc_draws} draws after {s.pymc_tune} "
+                 f"tuning)", anchor="pymc")
+    page.para("The same posterior (Table I priors x the RK4 misfit likelihood, the same Likelihood object as the "
+              "hand-written sampler) sampled by PyMC" + (" with NUTS, whose gradient is the exact adjoint of the "
+                                                          "RK4 recurrence." if s.pymc_sampler == "nuts" else "."))
+    page.heading("Compared with the paper and the hand-written MH", 3)
+    _explain_pymc(page, rep, mh_rep)
+    _vs_grid(page, rep, grid)
+    run_sections(page, idata, folder, prefix="pymc_", analysis=rep, dpi=dpi, level=3, collapse_model=True,
+                 grid_marginals=grid["marginals"] if grid else None)
     return idata, rep
 
 
@@ -302,14 +440,14 @@ def reproduce(model: ModelConfig, settings: ReproduceSettings, out_dir: str | Pa
     stream : file, optional
         Where the stage lines go (default: stderr).
     runs_dir : path, optional
-        Also save each run as ``runs_dir/{mh,listing,pymc}.nc`` (``tmd-bayes report`` reads them).
+        Also save each run as ``runs_dir/{mh,adapt,listing,pymc}.nc`` (``tmd-bayes report`` reads them).
 
     Returns
     -------
     Path of ``index.html``.
     """
     stream = stream or sys.stderr
-    log = _Log(stream, 5)
+    log = _Log(stream, 7)
     s = settings
     out_dir = Path(out_dir)
     t_start = time.perf_counter()
@@ -325,34 +463,59 @@ def reproduce(model: ModelConfig, settings: ReproduceSettings, out_dir: str | Pa
         bd = _building(page, tmp, model, dpi)
         timings["building"] = log.done(f"peak without TMD {bd['rows'][0].peak:.4f} m")
 
+        log.start(f"ground-truth grid posterior ({s.grid_n}^3 cells)")
+        gr = _grid(page, model, s)
+        timings["grid posterior"] = log.done("means " + ", ".join(f"{n} = {fmt(v)}" for n, v in
+                                                                   zip(PARAM_NAMES, gr["means"]))
+                                             if gr else "not available")
+        gm = gr["marginals"] if gr else None
+
         iters = f"{s.chains} chains x {s.iterations:,} iterations, {100 * s.burn:g} % burn-in, seed {s.seed}"
         log.start(f"MH, Table I ({iters})")
         mh = _sample_mh(model, s, progress)
-        page.heading(f"3. Metropolis-Hastings with Table I ({iters})", anchor="mh")
+        rep_mh = analyse_run(mh, model=model, compare={"paper": PAPER_PICK})
+        page.heading(f"4. Metropolis-Hastings with Table I ({iters})", anchor="mh")
         page.para("Random-walk Metropolis-Hastings on the posterior prior x likelihood, the paper's Table I "
                   "(priors, initial guess, steps of 0.005), every iteration stored (rejections repeat the state).")
-        rep_mh = run_sections(page, mh, tmp, prefix="mh_", model=model, compare={"paper": PAPER_PICK},
-                              dpi=dpi, level=3)
         page.heading("Compared with the paper", 3)
-        _explain_mh(page, rep_mh, model, listing=False)
+        _explain_mh(page, rep_mh, model, listing=False, grid=gr, iterations=s.iterations)
+        _vs_grid(page, rep_mh, gr)
+        run_sections(page, mh, tmp, prefix="mh_", analysis=rep_mh, dpi=dpi, level=3, collapse_model=True,
+                     grid_marginals=gm)
         runs["mh"] = (mh, rep_mh)
         timings["MH (Table I)"] = log.done(f"mode bin {one_line(rep_mh.points)}")
 
+        log.start(f"MH with an adapted proposal ({iters}, covariance adapted during burn-in)")
+        ad = _sample_mh(model, s, progress, adapt=True)
+        rep_a = analyse_run(ad, model=model, compare={"paper": PAPER_PICK})
+        page.heading("5. The same with an adapted proposal (tmd-bayes sample --adapt)", anchor="adapt")
+        page.para("Identical to section 4 except that during burn-in the proposal covariance is adapted to the "
+                  "chain (scaled empirical covariance, 2.38^2 / d) and then frozen, so the stored draws come from a "
+                  "fixed Metropolis-Hastings kernel.")
+        page.heading("Compared with the paper", 3)
+        _explain_adapt(page, rep_a, rep_mh, gr)
+        _vs_grid(page, rep_a, gr)
+        run_sections(page, ad, tmp, prefix="adapt_", analysis=rep_a, dpi=dpi, level=3, collapse_model=True,
+                     grid_marginals=gm)
+        runs["adapt"] = (ad, rep_a)
+        timings["MH (adapted)"] = log.done(f"mode bin {one_line(rep_a.points)}")
+
         log.start(f"MH with the listing's options ({iters}, prior-only acceptance, accepted states only)")
         lst = _sample_mh(model, s, progress, prior_only_acceptance=True, keep_accepted_only=True)
-        page.heading("4. The same with the appendix listing's options", anchor="listing")
+        rep_l = analyse_run(lst, model=model, compare={"paper": PAPER_PICK})
+        page.heading("6. The same with the appendix listing's options", anchor="listing")
         page.para("prior_only_acceptance = True (the acceptance probability is the prior ratio: the listing's "
                   "p_factor cancels) and keep_accepted_only = True (only accepted states are stored, as the "
                   "listing's push_back inside the if does).")
-        rep_l = run_sections(page, lst, tmp, prefix="listing_", model=model, compare={"paper": PAPER_PICK},
-                             dpi=dpi, level=3)
         page.heading("Compared with the paper", 3)
-        _explain_mh(page, rep_l, model, listing=True)
+        _explain_mh(page, rep_l, model, listing=True, iterations=s.iterations)
+        run_sections(page, lst, tmp, prefix="listing_", analysis=rep_l, dpi=dpi, level=3, collapse_model=True,
+                     grid_marginals=gm)
         runs["listing"] = (lst, rep_l)
         timings["MH (listing's options)"] = log.done(f"mode bin {one_line(rep_l.points)}")
 
         log.start(f"PyMC ({s.pymc_sampler}, {s.pymc_chains} chains x {s.pymc_draws} draws)")
-        py = _pymc(page, tmp, model, s, progress, dpi, log)
+        py = _pymc(page, tmp, model, s, progress, dpi, rep_mh, gr)
         if py is not None:
             runs["pymc"] = py
             timings[f"PyMC ({s.pymc_sampler})"] = log.done(f"mode bin {one_line(py[1].points)}")
@@ -397,14 +560,15 @@ def _overview(page: Page, model, s, tm, bd, runs, timings, total):
         rows.append(["paper's optimum as a design", "close to the literature TMD",
                      f"-{_pct(pp.peak_reduction)} peak, -{_pct(pp.rms_reduction)} RMS",
                      "weaker than the literature TMD here" if ref is not None and pp.rms > ref.rms else "agrees"])
-    labels = {"mh": "MH, Table I (likelihood in the acceptance)", "listing": "MH, listing's options",
+    labels = {"mh": "MH, Table I (likelihood in the acceptance)", "adapt": "MH, adapted proposal",
+              "listing": "MH, listing's options",
               "pymc": "PyMC"}
     for key, (idata, rep) in runs.items():
         p = rep.points
         warn = f"{len(rep.warnings)} convergence warning(s)" if rep.warnings else "no convergence warnings"
         rows.append([f"{labels[key]}: mode-bin pick", ", ".join(str(v) for v in PAPER_PICK),
                      ", ".join(fmt(v) for v in p.mode_bin), f"{warn}; see section "
-                     + {"mh": "3", "listing": "4", "pymc": "5"}[key]])
+                     + {"mh": "4", "adapt": "5", "listing": "6", "pymc": "7"}[key]])
     top.table(["result", "paper", "this run", "comment"], rows)
     top.table(["stage", "wall time [s]"], [[k, f"{v:.1f}"] for k, v in timings.items()])
     top.para("Units: m_d is a fraction of the total building mass (3,600 t), k_d in MN/m, c_d in MN·s/m; "

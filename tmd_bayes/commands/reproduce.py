@@ -24,7 +24,7 @@ def register(sub):
     p.add_argument("--chains", type=int, default=None, help="MH chains (>= 2; default 2)")
     p.add_argument("--processes", type=int, default=None, help="MH worker processes (default: one per chain)")
     p.add_argument("--runs", metavar="DIR", default=None,
-                   help="also save the runs as DIR/mh.nc, DIR/listing.nc, DIR/pymc.nc (for `tmd-bayes report`)")
+                   help="also save the runs as DIR/mh.nc, adapt.nc, listing.nc, pymc.nc (for `tmd-bayes report`)")
     p.add_argument("--no-progress", action="store_true", help="no progress bars (stage lines still print)")
     p.add_argument("--dpi", type=int, default=90, help="resolution of the PNG figures (default 90)")
     p.set_defaults(func=run)

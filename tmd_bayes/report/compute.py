@@ -78,6 +78,8 @@ class SamplerDiagnostics:
         Shape of the posterior.
     acceptance : tuple of float or None
         Fraction of stored iterations whose proposal was accepted, per chain (sample_stats ``accepted``).
+    acceptance_all : tuple of float or None
+        Over all iterations, burn-in included, as the sampler recorded it (attrs ``acceptance_rate``).
     divergences : int or None
         Number of divergent transitions (NUTS ``diverging``), over all chains.
     step_size : tuple of float or None
@@ -93,6 +95,7 @@ class SamplerDiagnostics:
     chains: int
     draws: int
     acceptance: tuple | None
+    acceptance_all: tuple | None
     divergences: int | None
     step_size: tuple | None
     status_stored: dict
@@ -124,11 +127,15 @@ def sampler_diagnostics(idata) -> SamplerDiagnostics:
             st = np.asarray(ss["status"].values)
             for code in _ATTR_COUNTS:
                 stored[STATUS_NAMES[code]] = int(np.sum(st == code))
+    acc_all = attrs.get("acceptance_rate")
+    if acc_all is not None:
+        acc_all = tuple(float(v) for v in np.atleast_1d(acc_all))
     all_counts = {}
     for code, key in _ATTR_COUNTS.items():
         v = attrs.get(key)
         all_counts[STATUS_NAMES[code]] = None if v is None else int(v)
-    return SamplerDiagnostics(str(attrs.get("sampler", "unknown")), nc, nd, acc, div, step, stored, all_counts)
+    return SamplerDiagnostics(str(attrs.get("sampler", "unknown")), nc, nd, acc, acc_all, div, step, stored,
+                              all_counts)
 
 
 def convergence_warnings(summary, diagnostics: SamplerDiagnostics | None = None, *, rhat_max=RHAT_MAX,
@@ -345,5 +352,9 @@ def run_settings(idata) -> list[tuple[str, str]]:
         v = attrs[k]
         if isinstance(v, np.ndarray):
             v = v.tolist()
+        if isinstance(v, (list, tuple)):
+            v = "[" + ", ".join(f"{e:.6g}" if isinstance(e, float) else str(e) for e in v) + "]"
+        elif isinstance(v, (float, np.floating)):
+            v = f"{float(v):.10g}"
         rows.append((k, str(v)))
     return rows

@@ -35,6 +35,10 @@ figcaption{font-size:.88em;color:#444}
 .ok{background:#e8f5e9;border-left:5px solid #43a047;padding:.4em .8em;margin:.4em 0}
 .note{background:#eef3fb;border-left:5px solid #5b7db1;padding:.4em .8em;margin:.4em 0}
 nav ul{columns:2;font-size:.92em}
+table.kv td,table.kv th{text-align:left}
+table.kv td:last-child{overflow-wrap:anywhere}
+details{margin:.5em 0}
+summary{cursor:pointer;color:#335}
 """
 
 
@@ -97,16 +101,31 @@ class Page:
         lis = "".join(f"<li>{html.escape(str(i))}</li>" for i in items)
         self.blocks.append(f"<ul>{lis}</ul>")
 
-    def table(self, header, rows, caption: str | None = None):
-        """``header``: column names; ``rows``: sequences of cells (numbers go through :func:`fmt`)."""
+    def table(self, header, rows, caption: str | None = None, cls: str | None = None):
+        """``header``: column names; ``rows``: sequences of cells (numbers go through :func:`fmt`).
+
+        ``cls="kv"`` left-aligns every cell (key/value tables).
+        """
         cap = f"<caption>{html.escape(caption)}</caption>" if caption else ""
+        c = f' class="{html.escape(cls)}"' if cls else ""
         th = "".join(f"<th>{html.escape(str(h))}</th>" for h in header)
         body = "".join("<tr>" + "".join(f"<td>{html.escape(c if isinstance(c, str) else fmt(c))}</td>"
                                         for c in row) + "</tr>" for row in rows)
-        self.blocks.append(f"<table>{cap}<thead><tr>{th}</tr></thead><tbody>{body}</tbody></table>")
+        self.blocks.append(f"<table{c}>{cap}<thead><tr>{th}</tr></thead><tbody>{body}</tbody></table>")
 
-    def pre(self, text: str):
-        self.blocks.append(f"<pre>{html.escape(text)}</pre>")
+    def pre(self, text: str, summary: str | None = None):
+        """Preformatted text; with ``summary``, inside a collapsed ``<details>`` block."""
+        block = f"<pre>{html.escape(text)}</pre>"
+        if summary:
+            block = f"<details><summary>{html.escape(summary)}</summary>{block}</details>"
+        self.blocks.append(block)
+
+    def open_details(self, summary: str):
+        """Start a collapsed block (closed by :meth:`close_details`)."""
+        self.blocks.append(f"<details><summary>{html.escape(summary)}</summary>")
+
+    def close_details(self):
+        self.blocks.append("</details>")
 
     def figure(self, filename: str, caption: str, alt: str | None = None):
         """An image file beside the page (``filename`` relative to it)."""

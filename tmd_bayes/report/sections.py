@@ -19,19 +19,53 @@ from ..config import PARAM_NAMES, PARAM_UNITS
 from . import compute, figures
 from .html import Page, fmt, save_figure
 
-__all__ = ["RunReport", "run_sections", "write_summary_csv", "write_designs_csv", "versions"]
+__all__ = ["RunReport", "analyse_run", "run_sections", "write_summary_csv", "write_designs_csv", "versions"]
 
 
 @dataclass
 class RunReport:
-    """What :func:`run_sections` computed and wrote (file names relative to the page's folder)."""
+    """What :func:`analyse_run` computed (and :func:`run_sections` wrote: ``files``, relative names)."""
 
     summary: object
     diagnostics: compute.SamplerDiagnostics
     warnings: list
     points: compute.PointEstimates
     responses: list
+    model: object = None
+    marks: dict = field(default_factory=dict)
+    attrs: dict = field(default_factory=dict)
     files: list = field(default_factory=list)
+
+
+def analyse_run(idata, *, model=None, compare: dict | None = None, bins=None) -> RunReport:
+    """Every number of a run report, nothing drawn or written.
+
+    Parameters
+    ----------
+    idata : InferenceData
+        A run in the shared layout (MH or PyMC).
+    model : ModelConfig, optional
+        Default: rebuilt from the run's attrs (:func:`compute.model_from_run`).
+    compare : dict name -> θ or model case name, optional
+        Further designs for the point table and the time histories (e.g. ``{"paper": "paper"}``).
+    bins : int, optional
+        Mode-bin histogram bins per parameter (default: the model's ``[sampler] bins``).
+    """
+    model = model if model is not None else compute.model_from_run(idata)
+    summ = compute.summary_table(idata)
+    diag = compute.sampler_diagnostics(idata)
+    warns = compute.convergence_warnings(summ, diag)
+    pts = compute.point_estimates(idata, bins=bins if bins is not None else model.sampler.bins)
+    marks = dict(pts.designs())
+    cases = {"no TMD": None}
+    if "reference" in model.cases:
+        cases["literature TMD"] = "reference"
+    for k, v in (compare or {}).items():
+        marks[k] = model.cases[v].theta if isinstance(v, str) else tuple(float(t) for t in v)
+        cases[k] = v
+    cases["mode bin"] = tuple(pts.mode_bin)
+    resp = compute.response_table(model, cases)
+    return RunReport(summ, diag, warns, pts, resp, model, marks, compute.run_attrs(idata))
 
 
 def versions() -> dict[str, str]:
@@ -73,7 +107,8 @@ def _pct(x) -> str:
 
 def run_sections(page: Page, idata, folder: Path, *, prefix: str = "", model=None, title: str | None = None,
                  level: int = 2, compare: dict | None = None, bins=None, dpi: int = 90,
-                 grid_marginals: dict | None = None) -> RunReport:
+                 grid_marginals: dict | None = None, analysis: RunReport | None = None,
+                 collapse_model: bool = False) -> RunReport:
     """Append the full report of one run to ``page`` and write its figures and CSVs into ``folder``.
 
     Parameters
@@ -83,22 +118,24 @@ def run_sections(page: Page, idata, folder: Path, *, prefix: str = "", model=Non
         A run in the shared layout (MH or PyMC).
     folder : Path
         Where the page will live; files are named ``{prefix}trace.png`` etc.
-    model : ModelConfig, optional
-        Default: rebuilt from the run's attrs (:func:`compute.model_from_run`).
-    compare : dict name -> θ or model case name, optional
-        Further designs for the point table and the time histories (e.g. ``{"paper": "paper"}``).
-    bins : int, optional
-        Mode-bin histogram bins per parameter (default: the model's ``[sampler] bins``).
+    model, compare, bins
+        As :func:`analyse_run` (ignored when ``analysis`` is given).
+    analysis : RunReport, optional
+        The result of :func:`analyse_run` for this run, if the caller already has it.
     grid_marginals : dict name -> (x, pdf), optional
         Ground-truth marginals drawn over the sampler's.
+    collapse_model : bool
+        Put the settings, versions and model file text in a collapsed block.
+
+    Returns
+    -------
+    RunReport
+        With ``files`` = the CSV and PNG names written.
     """
     folder = Path(folder)
-    model = model if model is not None else compute.model_from_run(idata)
-    attrs = compute.run_attrs(idata)
-    summ = compute.summary_table(idata)
-    diag = compute.sampler_diagnostics(idata)
-    warns = compute.convergence_warnings(summ, diag)
-    pts = compute.point_estimates(idata, bins=bins if bins is not None else model.sampler.bins)
+    rep = analysis if analysis is not None else analyse_run(idata, model=model, compare=compare, bins=bins)
+    model, attrs, summ, diag, warns, pts = rep.model, rep.attrs, rep.summary, rep.diagnostics, rep.warnings, \
+        rep.points
     x = compute.draws(idata).reshape(-1, 3)
     x = x[np.all(np.isfinite(x), axis=1)]
     files: list[str] = []
@@ -130,6 +167,9 @@ def run_sections(page: Page, idata, folder: Path, *, prefix: str = "", model=Non
     rows = [["chains x stored draws", f"{diag.chains} x {diag.draws:,}"]]
     if diag.acceptance is not None:
         rows.append(["acceptance rate per chain", ", ".join(f"{a:.3f}" for a in diag.acceptance)])
+    if diag.acceptance_all is not None:
+        rows.append(["acceptance rate per chain, all iterations (attrs)",
+                     ", ".join(f"{a:.3f}" for a in diag.acceptance_all)])
     if diag.divergences is not None:
         rows.append(["divergent transitions", str(diag.divergences)])
     if diag.step_size is not None:
@@ -151,10 +191,7 @@ def run_sections(page: Page, idata, folder: Path, *, prefix: str = "", model=Non
     page.heading("Posterior", sub)
     limits = figures.plot_limits(x)
     designs = pts.designs()
-    marks = dict(designs)
-    for k, v in (compare or {}).items():
-        th = model.cases[v].theta if isinstance(v, str) else tuple(v)
-        marks[k] = th
+    marks = rep.marks
     page.figure(save_figure(figures.pair_figure(x, points=marks, limits=limits), folder, f"{prefix}pair.png",
                             dpi=dpi),
                 "Pair plot of the draws (the paper's Fig. 9 triptych): 2-D histograms, lighter = visited more "
@@ -175,20 +212,15 @@ def run_sections(page: Page, idata, folder: Path, *, prefix: str = "", model=Non
     rows = [[k, *v] for k, v in designs.items()]
     rows.insert(2, ["HDI low (94 %)", *pts.hdi_low])
     rows.insert(3, ["HDI high (94 %)", *pts.hdi_high])
-    for k, v in (compare or {}).items():
-        rows.append([k, *marks[k]])
+    for k, v in marks.items():
+        if k not in designs:
+            rows.append([k, *v])
     page.table(["design", "m_d [-]", "k_d [MN/m]", "c_d [MN·s/m]"], rows,
                caption="The mode-bin pick beside the posterior mean, the 94 % HDI and the highest-posterior draw")
 
     # -- response
     page.heading("Top-floor response", sub)
-    cases = {"no TMD": None}
-    if "reference" in model.cases:
-        cases["literature TMD"] = "reference"
-    for k, v in (compare or {}).items():
-        cases[k] = v
-    cases["mode bin"] = tuple(pts.mode_bin)
-    resp = compute.response_table(model, cases)
+    resp = rep.responses
     series = {r.name: r.top_disp for r in resp if r.stable}
     t = next(r.time for r in resp if r.stable)
     page.figure(save_figure(figures.time_history_figure(t, series, title="top floor under the record"),
@@ -208,14 +240,19 @@ def run_sections(page: Page, idata, folder: Path, *, prefix: str = "", model=Non
 
     # -- settings
     page.heading("Run settings", sub)
-    page.table(["setting", "value"], compute.run_settings(idata))
-    page.table(["software (this report)", "version"], list(versions().items()))
+    if collapse_model:
+        page.open_details("Settings, software versions and model file of this run (click to open)")
+    page.table(["setting", "value"], compute.run_settings(idata), cls="kv")
+    page.table(["software (this report)", "version"], list(versions().items()), cls="kv")
     text = attrs.get("model_toml")
     if text:
         page.para(f"Model file {attrs.get('model_path', '')} as stored in the run:")
         page.pre(str(text))
+    if collapse_model:
+        page.close_details()
     files.extend(page.images[n_images:])
-    return RunReport(summ, diag, warns, pts, resp, files)
+    rep.files = files
+    return rep
 
 
 def one_line(pts: compute.PointEstimates) -> str:
