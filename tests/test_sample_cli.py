@@ -65,7 +65,7 @@ def test_sample_prints_summary_pick_and_reduction_and_saves_run(tmp_path, capsys
     text = capsys.readouterr().out
     for s in ("mean", "hdi_3%", "hdi_97%", "mcse_mean", "ess_bulk", "ess_tail", "r_hat", "acceptance rate per chain",
               "RK4-unstable", "non-finite", "out of support", "mode bin", "max lp draw", "peak red.", "RMS red.",
-              f"wrote {out}", "of 8x8x8"):
+              f"wrote {out}", "of 8x8x8", "warning: not converged (R-hat up to"):
         assert s in text, s
     idata = az.from_netcdf(str(out))
     assert idata.posterior["m_d"].shape == (2, 300)
@@ -125,3 +125,14 @@ def test_pymc_sampler_missing_is_a_clear_error(tmp_path, capsys, monkeypatch):
     monkeypatch.setitem(sys.modules, "tmd_bayes.pymc_run", None)  # import fails as if not built
     assert main(["sample", str(model), "--sampler", "nuts", "--no-progress"]) == 2
     assert "--sampler nuts: the PyMC samplers are not installed in this build" in capsys.readouterr().err
+
+
+def test_convergence_warning_thresholds():
+    import pandas as pd
+
+    from tmd_bayes.commands.sample import convergence_warning
+
+    ok = pd.DataFrame({"r_hat": [1.0, 1.005], "ess_bulk": [500.0, 2000.0]})
+    assert convergence_warning(ok) == ""
+    assert "R-hat up to 1.020" in convergence_warning(ok.assign(r_hat=[1.0, 1.02]))
+    assert "bulk ESS down to 399" in convergence_warning(ok.assign(ess_bulk=[399.0, 900.0]))

@@ -43,6 +43,13 @@ def register(sub):
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
     p.add_argument("--draws", type=int, help="PyMC samplers: draws per chain after tuning")
     p.add_argument("--tune", type=int, help="PyMC samplers: tuning steps per chain")
+    p.add_argument("--resume", metavar="RUN.nc",
+                   help="MH: continue the interrupted run in RUN.nc (model and settings from the file; the result "
+                        "is bit-identical to an uninterrupted run); writes RUN.nc unless --out is given")
+    p.add_argument("--checkpoint-every", type=int, default=0, metavar="N",
+                   help="MH with --out: also checkpoint every N iterations (default 0: by time only)")
+    p.add_argument("--checkpoint-seconds", type=float, default=None, metavar="T",
+                   help="MH with --out: checkpoint every T seconds (default 60; 0 = only on SIGINT/SIGTERM)")
     p.set_defaults(func=run)
 
 
@@ -59,6 +66,10 @@ def _check_args(args):
         raise UsageError(f"--burn {args.burn:g}: must be a fraction in [0, 1)")
     if args.seed is not None and args.seed < 0:
         raise UsageError(f"--seed {args.seed}: must be >= 0")
+    if args.checkpoint_every < 0:
+        raise UsageError(f"--checkpoint-every {args.checkpoint_every}: must be >= 0")
+    if args.checkpoint_seconds is not None and not args.checkpoint_seconds >= 0:
+        raise UsageError(f"--checkpoint-seconds {args.checkpoint_seconds:g}: must be >= 0")
     if args.sampler == "mh":
         for name in ("draws", "tune"):
             if getattr(args, name) is not None:
@@ -67,9 +78,43 @@ def _check_args(args):
         for name in ("iterations", "burn", "thin"):
             if getattr(args, name) is not None:
                 raise UsageError(f"--{name} applies to --sampler mh; for {args.sampler} use --draws and --tune")
-        for flag in ("adapt", "prior_only_acceptance", "keep_accepted_only"):
+        for flag in ("adapt", "prior_only_acceptance", "keep_accepted_only", "resume", "checkpoint_seconds"):
             if getattr(args, flag):
                 raise UsageError(f"--{flag.replace('_', '-')} applies to --sampler mh only")
+        if args.checkpoint_every:
+            raise UsageError("--checkpoint-every applies to --sampler mh only")
+
+
+def _check_resume(args, ck):
+    """Options given beside --resume must agree with the run's own settings."""
+    s = ck.settings
+    given = {"iterations": (args.iterations, s.iterations), "burn": (args.burn, s.burn), "thin": (args.thin, s.thin),
+             "chains": (args.chains, ck.chains), "seed": (args.seed, ck.seed)}
+    for name, (v, w) in given.items():
+        if v is not None and v != w:
+            raise UsageError(f"--resume {ck.path}: --{name} {v:g} differs from the run's {w:g}; a resumed run keeps "
+                             f"its settings")
+    for flag in ("adapt", "prior_only_acceptance", "keep_accepted_only"):
+        if getattr(args, flag) and not getattr(s, flag):
+            raise UsageError(f"--resume {ck.path}: --{flag.replace('_', '-')} was not set in the run; a resumed run "
+                             f"keeps its settings")
+
+
+def _resume_model(args, ck):
+    """The run's model: MODEL.toml if given, else the file the run was started with; its text must match."""
+    from pathlib import Path
+
+    if args.model is not None:
+        path = Path(args.model)
+    else:
+        path = Path(ck.model_path_abs or ck.attrs.get("model_path", ""))
+        if not path.is_file():
+            raise UsageError(f"{ck.path}: the run's model file {path} is missing; give it as MODEL.toml")
+    model = load_model(path)
+    if model.text != ck.attrs.get("model_toml"):
+        raise UsageError(f"{ck.path}: model file {path} differs from the one the run started with (model_toml in "
+                         f"the run file); restore it or start a new run")
+    return model
 
 
 def _check_initial(model, likelihood, prior, initial):
@@ -108,6 +153,18 @@ def print_summary(idata):
                          f"{v:>10.3f}" if c == "r_hat" else _fmt(v))
         print(f"{name:<5}" + "".join(cells))
     return df
+
+
+def convergence_warning(df, sampler="mh") -> str:
+    """One plain-words line when R-hat > 1.01 or bulk ESS < 400 for any parameter, else ""."""
+    rhat = float(df["r_hat"].max()) if "r_hat" in df else float("nan")
+    ess = float(df["ess_bulk"].min()) if "ess_bulk" in df else float("nan")
+    if (math.isfinite(rhat) and rhat > 1.01) or (math.isfinite(ess) and ess < 400):
+        hint = ("the random-walk steps are too small or too large for this posterior: try --adapt, other "
+                "[sampler] step values, or more --iterations") if sampler == "mh" else "run longer"
+        return (f"warning: not converged (R-hat up to {rhat:.3f}, bulk ESS down to {ess:.0f}); the numbers "
+                f"above are not reliable; {hint}")
+    return ""
 
 
 def print_sampler_stats(idata):
@@ -171,45 +228,80 @@ def print_reduction(model, picks):
 
 def run(args: argparse.Namespace) -> int:
     _check_args(args)
-    model = load_model(args.model)
-    out = check_output_path(args.out, "--out") if args.out else None
+    ck = None
+    if args.resume:
+        from ..checkpoint import read_checkpoint
+
+        ck = read_checkpoint(args.resume)
+        _check_resume(args, ck)
+        model = _resume_model(args, ck)
+        out = check_output_path(args.out or args.resume, "--out")
+    else:
+        model = load_model(args.model)
+        out = check_output_path(args.out, "--out") if args.out else None
     bins = args.bins if args.bins is not None else getattr(model.sampler, "bins", 20)
     chains = args.chains if args.chains is not None else model.sampler.chains
     seed = args.seed if args.seed is not None else model.sampler.seed
     t0 = time.perf_counter()
     if args.sampler == "mh":
+        from ..checkpoint import DEFAULT_CHECKPOINT_SECONDS, sample_mh_resumable
         from ..likelihood import Likelihood
-        from ..mh import MHSettings, sample_mh
+        from ..mh import MHSettings
         from ..priors import JointPrior
 
-        adapt = model.sampler.adapt if args.adapt is None else True
-        burn = model.sampler.burn if args.burn is None else args.burn
-        iterations = model.sampler.iterations if args.iterations is None else args.iterations
-        thin = model.sampler.thin if args.thin is None else args.thin
-        try:
-            MHSettings(iterations=iterations, burn=burn, thin=thin, step=model.sampler.step, adapt=adapt)
-        except ValueError as e:
-            raise UsageError(f"sampler settings: {e}") from None
+        if ck is not None:
+            settings, chains, seed, initial = ck.settings, ck.chains, ck.seed, ck.initial
+        else:
+            initial = model.sampler.initial
+            try:
+                settings = MHSettings(
+                    iterations=model.sampler.iterations if args.iterations is None else args.iterations,
+                    burn=model.sampler.burn if args.burn is None else args.burn,
+                    thin=model.sampler.thin if args.thin is None else args.thin, step=model.sampler.step,
+                    adapt=model.sampler.adapt if args.adapt is None else True,
+                    prior_only_acceptance=args.prior_only_acceptance, keep_accepted_only=args.keep_accepted_only)
+            except ValueError as e:
+                raise UsageError(f"sampler settings: {e}") from None
+        adapt, burn, iterations, thin = settings.adapt, settings.burn, settings.iterations, settings.thin
         likelihood = Likelihood.from_model(model)
+        if ck is not None and ck.attrs.get("record_sha256") and ck.attrs["record_sha256"] != likelihood.record.sha256:
+            raise UsageError(f"{ck.path}: the record {likelihood.record.source} differs from the one the run started "
+                             f"with (record_sha256); restore it or start a new run")
         prior = JointPrior.from_config(model.priors)
-        _check_initial(model, likelihood, prior, model.sampler.initial)
-        opts = [o for o, on in (("adapt", adapt), ("prior-only-acceptance", args.prior_only_acceptance),
-                                ("keep-accepted-only", args.keep_accepted_only)) if on]
+        _check_initial(model, likelihood, prior, initial)
+        opts = [o for o, on in (("adapt", adapt), ("prior-only-acceptance", settings.prior_only_acceptance),
+                                ("keep-accepted-only", settings.keep_accepted_only)) if on]
         print(f"Metropolis-Hastings: {chains} chain(s) x {iterations} iterations, burn-in {burn:g} "
               f"({int(burn * iterations)}), thin {thin}, seed {seed}" + (f", {', '.join(opts)}" if opts else ""))
         print(f"model {model.path}; record {likelihood.record.name} ({likelihood.record.n} samples at "
               f"{likelihood.record.dt:g} s); σ_data {likelihood.sigma:g} m; priors: "
               + "; ".join(f"{n} {d}" for n, d in prior.describe().items()))
-        if args.prior_only_acceptance:
+        if ck is not None:
+            print(f"resuming {ck.path} at iteration " + ", ".join(str(i) for i in ck.iterations_done)
+                  + f" of {iterations}")
+        if settings.prior_only_acceptance:
             print("note: --prior-only-acceptance reproduces the paper's listing: the likelihood does not steer the "
                   "chain, so this samples the prior, not the posterior")
-        if args.keep_accepted_only:
+        if settings.keep_accepted_only:
             print("note: --keep-accepted-only reproduces the paper's listing: rejected iterations are not stored, "
                   "which biases the histogram, the acceptance rate, ESS and R-hat")
-        idata = sample_mh(model, likelihood=likelihood, prior=prior, chains=chains, iterations=iterations, burn=burn,
-                          thin=thin, seed=seed, adapt=adapt, prior_only_acceptance=args.prior_only_acceptance,
-                          keep_accepted_only=args.keep_accepted_only, processes=args.processes,
-                          progress=not args.no_progress)
+        seconds = DEFAULT_CHECKPOINT_SECONDS if args.checkpoint_seconds is None else args.checkpoint_seconds
+        outcome = sample_mh_resumable(model, likelihood, prior, settings, seed=seed, chains=chains, initial=initial,
+                                      out=out, start=ck, processes=args.processes, progress=not args.no_progress,
+                                      checkpoint_every=args.checkpoint_every, checkpoint_seconds=seconds)
+        if not outcome.finished:
+            import signal
+            import sys
+
+            name = signal.Signals(outcome.signum).name
+            where = ", ".join(str(i) for i in outcome.iterations_done)
+            if out is not None:
+                msg = (f"checkpoint written to {out}; continue with: tmd-bayes sample --resume {out}")
+            else:
+                msg = "nothing saved (no --out RUN.nc)"
+            print(f"tmd-bayes sample: {name}: stopped at iteration {where} of {iterations}; {msg}", file=sys.stderr)
+            return 128 + int(outcome.signum)
+        idata = outcome.idata
     else:
         try:
             from ..pymc_run import sample_pymc
@@ -217,11 +309,14 @@ def run(args: argparse.Namespace) -> int:
             raise UsageError(f"--sampler {args.sampler}: the PyMC samplers are not installed in this build") from None
         print(f"PyMC {args.sampler}: {chains} chain(s), seed {seed}")
         idata = sample_pymc(model, sampler=args.sampler, chains=chains, draws=args.draws, tune=args.tune, seed=seed,
-                            cores=args.processes)
+                            cores=args.processes, progress=not args.no_progress)
     wall = time.perf_counter() - t0
     print(f"sampling wall time: {wall:.1f} s")
     print()
-    print_summary(idata)
+    df = print_summary(idata)
+    warn = convergence_warning(df, args.sampler)
+    if warn:
+        print(warn)
     print()
     print_sampler_stats(idata)
     print()
