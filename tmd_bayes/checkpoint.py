@@ -1,0 +1,531 @@
+"""Interrupted runs lose nothing: Metropolis-Hastings chains run in rounds, checkpointed to the run file.
+
+A run is driven by :func:`run_chains_resumable`. Each chain runs in *rounds*: a round ends at the next
+multiple of ``checkpoint_every`` iterations, after ``checkpoint_seconds`` seconds, at the end of the
+chain, or as soon as a stop is requested (SIGINT/SIGTERM, polled every :data:`tmd_bayes.mh.TICK`
+iterations). After every round that leaves work to do, the partial chains are handed to a checkpoint
+callback, which :func:`sample_mh_resumable` uses to write the run file atomically (temporary file, then
+rename). Because :func:`tmd_bayes.mh.run_chain` draws its noise in blocks aligned to absolute iteration
+numbers and its :class:`~tmd_bayes.mh.ChainState` holds everything else, where a chain is cut makes no
+difference: an interrupted and resumed run is bit-identical to an uninterrupted one, whatever the
+number of worker processes.
+
+Signals
+-------
+:class:`StopOnSignal` (a context manager, main thread) turns SIGINT and SIGTERM into a shared
+``multiprocessing`` event. Worker processes are started with the same event and set it themselves on
+SIGINT/SIGTERM (a terminal's Ctrl-C reaches the whole process group), so every worker stops cleanly at
+its next poll and returns its partial chain to the parent, which writes the checkpoint. A second
+signal raises ``KeyboardInterrupt`` at once (the run file is still whole: it is only ever replaced by
+a rename).
+
+Checkpoint file layout
+----------------------
+The run file of an unfinished run is an ordinary run file (``posterior``, ``sample_stats``, attrs) whose
+draws are the first ``draws_common`` kept draws that *every* chain has, with attrs ``complete = 0``,
+``iterations_done`` (per chain) and ``resume_with``, plus a group ``checkpoint``:
+
+``draws`` (chain, kept, param), ``accepted``, ``log_likelihood``, ``log_prior``, ``status`` (chain, kept)
+    every kept draw of every chain so far (padded after ``n_kept``);
+``n_kept`` (chain,)
+    kept draws per chain;
+attrs ``format`` (1), ``states`` (JSON: one :class:`~tmd_bayes.mh.ChainState` per chain, or null for a
+    chain not started: iteration, θ, its log-likelihood and log-prior, the bit generator's state,
+    proposal Cholesky factor, adaptation mean/M2/count, counters), ``metas`` (JSON), ``settings`` (JSON:
+    all :class:`~tmd_bayes.mh.MHSettings` fields), ``seed``, ``chains``, ``initial`` (JSON),
+    ``model_path_abs``.
+
+Floats go through JSON as ``repr`` (shortest round-trip), so θ and the log densities are restored
+exactly. The finished run file has the usual layout only, with ``complete = 1``.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import signal
+import sys
+import threading
+import time
+import warnings
+from dataclasses import dataclass, fields
+from pathlib import Path
+from typing import Callable, Sequence
+
+import numpy as np
+
+from .errors import UsageError
+from .mh import ChainResult, ChainState, MHSettings, chain_seeds, run_attrs, run_chain
+
+__all__ = ["CHECKPOINT_GROUP", "FORMAT", "state_to_dict", "state_from_dict", "settings_to_dict",
+           "settings_from_dict", "Checkpoint", "write_checkpoint", "read_checkpoint", "StopOnSignal",
+           "run_chains_resumable", "RunOutcome", "sample_mh_resumable", "DEFAULT_CHECKPOINT_SECONDS"]
+
+CHECKPOINT_GROUP = "checkpoint"
+FORMAT = 1
+#: default time between periodic checkpoints, s
+DEFAULT_CHECKPOINT_SECONDS = 60.0
+
+
+# --------------------------------------------------------------------------- state <-> JSON
+
+
+def _jsonable(x):
+    if isinstance(x, dict):
+        return {str(k): _jsonable(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_jsonable(v) for v in x]
+    if isinstance(x, np.ndarray):
+        return _jsonable(x.tolist())
+    if isinstance(x, (np.integer,)):
+        return int(x)
+    if isinstance(x, (np.floating,)):
+        return float(x)
+    if isinstance(x, (np.bool_,)):
+        return bool(x)
+    return x
+
+
+def state_to_dict(state: ChainState) -> dict:
+    """A :class:`~tmd_bayes.mh.ChainState` as plain JSON-able values (exact for floats and ints)."""
+    return {f.name: _jsonable(getattr(state, f.name)) for f in fields(state)}
+
+
+def state_from_dict(d: dict) -> ChainState:
+    """Inverse of :func:`state_to_dict`."""
+    return ChainState(
+        iteration=int(d["iteration"]), theta=np.array(d["theta"], dtype=float),
+        log_likelihood=float(d["log_likelihood"]), log_prior=float(d["log_prior"]),
+        rng_state=d["rng_state"], bit_generator=str(d["bit_generator"]),
+        proposal_chol=np.array(d["proposal_chol"], dtype=float), proposal_diagonal=bool(d["proposal_diagonal"]),
+        adapt_n=int(d["adapt_n"]), adapt_mean=np.array(d["adapt_mean"], dtype=float),
+        adapt_m2=np.array(d["adapt_m2"], dtype=float), n_accepted=int(d["n_accepted"]),
+        n_accepted_kept=int(d["n_accepted_kept"]), n_stored=int(d["n_stored"]),
+        status_counts=tuple(int(c) for c in d["status_counts"]))
+
+
+def settings_to_dict(s: MHSettings) -> dict:
+    """Every :class:`~tmd_bayes.mh.MHSettings` field (``cov`` as nested lists or None)."""
+    return {f.name: _jsonable(getattr(s, f.name)) for f in fields(s)}
+
+
+def settings_from_dict(d: dict) -> MHSettings:
+    """Inverse of :func:`settings_to_dict`."""
+    kw = dict(d)
+    kw["step"] = tuple(kw["step"])
+    if kw.get("cov") is not None:
+        kw["cov"] = np.array(kw["cov"], dtype=float)
+    return MHSettings(**kw)
+
+
+# --------------------------------------------------------------------------- the file
+
+
+@dataclass(frozen=True, eq=False)
+class Checkpoint:
+    """An unfinished run read back from its file.
+
+    Attributes
+    ----------
+    path : Path
+    attrs : dict
+        The run attributes (model_toml, model_path, seed, ...).
+    settings : MHSettings
+    seed, chains : int
+    initial : tuple of float, shape (d,)
+    partials : list of ChainResult or None, length ``chains``
+        None for a chain that had not started.
+    model_path_abs : str
+    """
+
+    path: Path
+    attrs: dict
+    settings: MHSettings
+    seed: int
+    chains: int
+    initial: tuple
+    partials: list
+    model_path_abs: str
+
+    @property
+    def iterations_done(self) -> list[int]:
+        return [0 if r is None else r.state.iteration for r in self.partials]
+
+
+class _Rows:
+    """The five per-draw arrays of a chain (duck-types ChainResult for ``to_inference_data``)."""
+
+    def __init__(self, draws, accepted, ll, lp, status):
+        self.draws, self.accepted, self.log_likelihood, self.log_prior, self.status = draws, accepted, ll, lp, status
+
+
+def _padded(partials: Sequence[ChainResult | None], d: int, n_max: int) -> dict:
+    c = len(partials)
+    out = {"draws": np.full((c, n_max, d), np.nan), "accepted": np.zeros((c, n_max), dtype=bool),
+           "log_likelihood": np.full((c, n_max), np.nan), "log_prior": np.full((c, n_max), np.nan),
+           "status": np.zeros((c, n_max), dtype=np.int8)}
+    for k, r in enumerate(partials):
+        if r is None:
+            continue
+        n = r.n_kept
+        out["draws"][k, :n] = r.draws
+        out["accepted"][k, :n] = r.accepted
+        out["log_likelihood"][k, :n] = r.log_likelihood
+        out["log_prior"][k, :n] = r.log_prior
+        out["status"][k, :n] = r.status
+    return out
+
+
+def write_checkpoint(path: str | Path, partials: Sequence[ChainResult | None], attrs: dict, *,
+                     settings: MHSettings, seed: int, initial, model_path_abs: str = "") -> Path:
+    """Write an unfinished run to ``path`` atomically (see the module docstring for the layout).
+
+    Parameters
+    ----------
+    partials : list of ChainResult or None, length chains
+        The chains so far (None: not started).
+    attrs : dict
+        Run attributes (as :func:`tmd_bayes.mh.run_attrs` gives them); ``complete``,
+        ``iterations_done``, ``draws_per_chain``, ``draws_common`` and ``resume_with`` are set here.
+    """
+    import xarray as xr
+
+    from .runfile import clean_attrs, to_inference_data
+    from .fileio import atomic_path
+
+    path = Path(path)
+    d = int(np.asarray(initial).size)
+    kept = [0 if r is None else r.n_kept for r in partials]
+    n_common, n_max = min(kept), max(kept)
+    arrays = _padded(partials, d, n_max + 1)  # one spare row: to_inference_data wants >= 1 draw
+    rows = [_Rows(arrays["draws"][k], arrays["accepted"][k], arrays["log_likelihood"][k], arrays["log_prior"][k],
+                  arrays["status"][k]) for k in range(len(partials))]
+    a = dict(attrs)
+    a.update(complete=0, iterations_done=[0 if r is None else int(r.state.iteration) for r in partials],
+             resume_with=f"tmd-bayes sample --resume {path}")
+    with warnings.catch_warnings():  # "more chains than draws" while few draws are kept: expected here
+        warnings.simplefilter("ignore", UserWarning)
+        idata = to_inference_data(rows, a).isel(draw=slice(0, n_common))
+    a.update(draws_per_chain=kept, draws_common=n_common)
+    a = clean_attrs(a)
+    for g in ("posterior", "sample_stats"):
+        idata[g].attrs.clear()
+        idata[g].attrs.update(a)
+    ck = xr.Dataset(
+        {"draws": (("chain", "kept", "param"), arrays["draws"][:, :n_max]),
+         "accepted": (("chain", "kept"), arrays["accepted"][:, :n_max]),
+         "log_likelihood": (("chain", "kept"), arrays["log_likelihood"][:, :n_max]),
+         "log_prior": (("chain", "kept"), arrays["log_prior"][:, :n_max]),
+         "status": (("chain", "kept"), arrays["status"][:, :n_max]),
+         "n_kept": (("chain",), np.array(kept, dtype=np.int64))},
+        coords={"chain": np.arange(len(partials))},
+        attrs={"format": FORMAT,
+               "states": json.dumps([None if r is None else state_to_dict(r.state) for r in partials]),
+               "metas": json.dumps([None if r is None else _jsonable(r.meta) for r in partials]),
+               "settings": json.dumps(settings_to_dict(settings)), "seed": int(seed), "chains": len(partials),
+               "initial": json.dumps([float(x) for x in np.ravel(initial)]), "model_path_abs": str(model_path_abs)})
+    with atomic_path(path) as tmp:
+        idata.to_netcdf(str(tmp), engine="h5netcdf")
+        ck.to_netcdf(str(tmp), group=CHECKPOINT_GROUP, mode="a", engine="h5netcdf")
+    return path
+
+
+def read_checkpoint(path: str | Path) -> Checkpoint:
+    """Read an unfinished run written by :func:`write_checkpoint`.
+
+    Raises
+    ------
+    UsageError
+        ``RUN.nc: not a netCDF run file``, ``RUN.nc: the run is complete ...`` (no checkpoint in it), or
+        ``RUN.nc: damaged checkpoint (...)``.
+    """
+    import xarray as xr
+
+    from .runfile import load_run
+
+    path = Path(path)
+    idata = load_run(path)  # UsageError: not a netCDF run file
+    attrs = dict(idata.posterior.attrs)
+    if CHECKPOINT_GROUP not in idata.groups():
+        state = "complete" if int(attrs.get("complete", 1)) else "not resumable"
+        raise UsageError(f"{path}: the run is {state} (no checkpoint in it); nothing to resume")
+    try:
+        ck = xr.open_dataset(str(path), group=CHECKPOINT_GROUP, engine="h5netcdf").load()
+        if int(ck.attrs["format"]) != FORMAT:
+            raise ValueError(f"checkpoint format {ck.attrs['format']}, this version reads {FORMAT}")
+        settings = settings_from_dict(json.loads(ck.attrs["settings"]))
+        states = json.loads(ck.attrs["states"])
+        metas = json.loads(ck.attrs["metas"])
+        chains = int(ck.attrs["chains"])
+        if len(states) != chains or ck["n_kept"].shape != (chains,):
+            raise ValueError(f"{len(states)} chain states for {chains} chains")
+        partials = []
+        for k, sd in enumerate(states):
+            if sd is None:
+                partials.append(None)
+                continue
+            n = int(ck["n_kept"].values[k])
+            st = state_from_dict(sd)
+            if st.n_stored != n:
+                raise ValueError(f"chain {k}: state says {st.n_stored} kept draws, the file holds {n}")
+            partials.append(ChainResult(
+                np.array(ck["draws"].values[k, :n], dtype=float), np.array(ck["accepted"].values[k, :n], dtype=bool),
+                np.array(ck["log_likelihood"].values[k, :n], dtype=float),
+                np.array(ck["log_prior"].values[k, :n], dtype=float),
+                np.array(ck["status"].values[k, :n], dtype=np.int8), st, settings, dict(metas[k] or {})))
+        initial = tuple(float(x) for x in json.loads(ck.attrs["initial"]))
+        return Checkpoint(path, attrs, settings, int(ck.attrs["seed"]), chains, initial, partials,
+                          str(ck.attrs.get("model_path_abs", "")))
+    except (KeyError, ValueError, TypeError) as e:
+        raise UsageError(f"{path}: damaged checkpoint ({type(e).__name__}: {e})") from None
+
+
+# --------------------------------------------------------------------------- signals
+
+
+def _mp_context():
+    import multiprocessing as mp
+
+    return mp.get_context("fork") if "fork" in mp.get_all_start_methods() else mp.get_context()
+
+
+class StopOnSignal:
+    """Context manager: SIGINT/SIGTERM set :attr:`event` (a multiprocessing Event) instead of killing.
+
+    ``signum`` is the first signal received (None if none). A second signal raises
+    ``KeyboardInterrupt``. Outside the main thread it only provides the event.
+    """
+
+    SIGNALS = (signal.SIGINT, signal.SIGTERM)
+
+    def __init__(self):
+        self.event = _mp_context().Event()
+        self.signum: int | None = None
+        self._old: dict = {}
+
+    def _handler(self, signum, frame):
+        if self.signum is not None:
+            raise KeyboardInterrupt
+        self.signum = signum
+        self.event.set()
+
+    def __enter__(self):
+        if threading.current_thread() is threading.main_thread():
+            for s in self.SIGNALS:
+                self._old[s] = signal.signal(s, self._handler)
+        return self
+
+    def __exit__(self, *exc):
+        for s, h in self._old.items():
+            signal.signal(s, h)
+        self._old.clear()
+        return False
+
+    @property
+    def stopped(self) -> bool:
+        return self.event.is_set()
+
+
+# --------------------------------------------------------------------------- rounds
+
+
+class _Worker:
+    """Runs one round of one chain; holds what is the same for every round (set once per process)."""
+
+    def __init__(self, loglike, prior, initial, settings, event, show_progress):
+        self.loglike, self.prior, self.initial, self.settings = loglike, prior, initial, settings
+        self.event, self.show = event, show_progress
+
+    def __call__(self, job):
+        k, start, ss, stop_after, seconds = job
+        if start is None and self.event.is_set():
+            return None  # stopped before this chain began: it stays "not started"
+        deadline = time.monotonic() + seconds if seconds and seconds > 0 else math.inf
+        event = self.event
+
+        def stop():
+            return event.is_set() or time.monotonic() >= deadline
+
+        bar = None
+        if self.show:
+            from tqdm import tqdm
+
+            bar = tqdm(total=self.settings.iterations, initial=0 if start is None else start.state.iteration,
+                       desc=f"chain {k}", position=k, file=sys.stderr, leave=False, mininterval=0.5, unit="it")
+        try:
+            if start is None:
+                meta = {"chain": k, "seed_entropy": str(ss.entropy), "spawn_key": list(ss.spawn_key)}
+                return run_chain(self.loglike, self.prior, self.initial, self.settings,
+                                 np.random.Generator(np.random.PCG64(ss)), progress=bar.update if bar else None,
+                                 stop=stop, stop_after=stop_after, meta=meta)
+            return run_chain(self.loglike, self.prior, None, self.settings, None, start=start,
+                             progress=bar.update if bar else None, stop=stop, stop_after=stop_after)
+        finally:
+            if bar is not None:
+                bar.close()
+
+
+_PROCESS_WORKER: _Worker | None = None  # set only inside pool worker processes, by _init_worker
+
+
+def _init_worker(worker: _Worker):
+    global _PROCESS_WORKER
+    _PROCESS_WORKER = worker
+    ev = worker.event
+
+    def _handler(signum, frame):
+        ev.set()
+
+    for s in StopOnSignal.SIGNALS:
+        signal.signal(s, _handler)
+
+
+def _pool_round(job):
+    return _PROCESS_WORKER(job)
+
+
+def _next_stop(partial: ChainResult | None, every: int) -> int | None:
+    if every <= 0:
+        return None
+    i = 0 if partial is None else partial.state.iteration
+    return (i // every + 1) * every
+
+
+def run_chains_resumable(loglike: Callable, prior, initial, settings: MHSettings, seed: int, chains: int, *,
+                         start: Sequence[ChainResult | None] | None = None, processes: int | None = None,
+                         checkpoint: Callable[[list], None] | None = None, checkpoint_every: int = 0,
+                         checkpoint_seconds: float = 0.0, stop_event=None,
+                         progress: bool = False) -> tuple[list, bool]:
+    """Run (or continue) ``chains`` MH chains in rounds, checkpointing between rounds.
+
+    Parameters
+    ----------
+    loglike, prior, initial, settings
+        As for :func:`tmd_bayes.mh.run_chain`.
+    seed : int
+        Chain k uses ``SeedSequence(seed).spawn(chains)[k]`` (as :func:`tmd_bayes.mh.run_chains`).
+    start : list of ChainResult or None, optional
+        Partial chains to continue (from :func:`read_checkpoint`).
+    processes : int, optional
+        Worker processes (default min(chains, CPUs)); results do not depend on it.
+    checkpoint : callable(list of ChainResult or None)
+        Called after every round that leaves work to do, and once more when stopped.
+    checkpoint_every : int
+        A round ends at the next multiple of this many iterations (0: no iteration limit).
+    checkpoint_seconds : float
+        A round ends after this many seconds (0: no time limit).
+    stop_event : multiprocessing Event, optional
+        Set (e.g. by :class:`StopOnSignal`) to stop every chain at its next poll.
+    progress : bool
+        tqdm bars on stderr when it is a terminal.
+
+    Returns
+    -------
+    (list of ChainResult or None, finished : bool)
+        ``finished`` is False when stopped by the event (then ``checkpoint`` has been called).
+    """
+    import os
+
+    seeds = chain_seeds(seed, chains)
+    partials = list(start) if start is not None else [None] * chains
+    if len(partials) != chains:
+        raise ValueError(f"{len(partials)} partial chains for {chains} chains")
+    event = stop_event if stop_event is not None else _mp_context().Event()
+    worker = _Worker(loglike, prior, initial, settings, event, bool(progress) and sys.stderr.isatty())
+    if processes is None:
+        processes = min(chains, os.cpu_count() or 1)
+    n_proc = max(1, min(int(processes), chains))
+
+    def todo():
+        return [k for k in range(chains) if partials[k] is None or not partials[k].finished]
+
+    def rounds(mapper):
+        while todo() and not event.is_set():
+            ks = todo()
+            jobs = [(k, partials[k], seeds[k], _next_stop(partials[k], checkpoint_every), checkpoint_seconds)
+                    for k in ks]
+            for k, r in zip(ks, mapper(jobs)):
+                if r is not None:
+                    partials[k] = r
+            if todo() and checkpoint is not None:
+                checkpoint(list(partials))
+
+    if n_proc <= 1:
+        rounds(lambda jobs: [worker(j) for j in jobs])
+    else:
+        from concurrent.futures import ProcessPoolExecutor
+
+        with ProcessPoolExecutor(max_workers=n_proc, mp_context=_mp_context(), initializer=_init_worker,
+                                 initargs=(worker,)) as ex:
+            rounds(lambda jobs: list(ex.map(_pool_round, jobs)))
+    finished = not todo()
+    return partials, finished
+
+
+# --------------------------------------------------------------------------- a whole run
+
+
+@dataclass(frozen=True, eq=False)
+class RunOutcome:
+    """What :func:`sample_mh_resumable` did.
+
+    ``idata`` is the finished run (None when interrupted); ``partials`` the chains as they are;
+    ``signum`` the signal that stopped the run (None when finished); ``checkpoint_path`` the file
+    written on interruption (None without ``out``).
+    """
+
+    idata: object
+    partials: list
+    finished: bool
+    signum: int | None
+    checkpoint_path: Path | None
+
+    @property
+    def iterations_done(self) -> list[int]:
+        return [0 if r is None else r.state.iteration for r in self.partials]
+
+
+def sample_mh_resumable(model, likelihood, prior, settings: MHSettings, *, seed: int, chains: int, initial,
+                        out: str | Path | None = None, start: Checkpoint | None = None, processes=None,
+                        progress=False, checkpoint_every: int = 0,
+                        checkpoint_seconds: float = DEFAULT_CHECKPOINT_SECONDS) -> RunOutcome:
+    """Run MH like :func:`tmd_bayes.mh.sample_mh`, checkpointing to ``out`` and stopping cleanly on a signal.
+
+    The finished InferenceData is the one :func:`~tmd_bayes.mh.sample_mh` gives for the same inputs (plus
+    attrs ``complete = 1`` and ``resumed``); it is returned, not written (the caller saves it).
+    With ``out`` None nothing is written and an interrupted run is lost.
+    """
+    from datetime import datetime, timezone
+
+    from . import __version__
+    from .runfile import to_inference_data
+
+    model_abs = str(Path(model.path).resolve())
+    resumed = int(start.attrs.get("resumed", 0)) + 1 if start is not None else 0
+    created = (start.attrs.get("created") if start is not None else None) or \
+        datetime.now(timezone.utc).isoformat(timespec="seconds")
+
+    def attrs_of(parts):
+        started = [r for r in parts if r is not None]
+        a = run_attrs(model, likelihood, prior, settings, seed, chains, initial, started)
+        a["created"] = created
+        a["tmd_bayes_version"] = __version__
+        a["resumed"] = resumed
+        return a
+
+    def save_checkpoint(parts):
+        if out is not None:
+            write_checkpoint(out, parts, attrs_of(parts), settings=settings, seed=seed, initial=initial,
+                             model_path_abs=model_abs)
+
+    with StopOnSignal() as stopper:
+        parts, finished = run_chains_resumable(
+            likelihood.evaluate, prior, initial, settings, seed, chains,
+            start=start.partials if start is not None else None, processes=processes,
+            checkpoint=save_checkpoint if out is not None else None, checkpoint_every=checkpoint_every,
+            checkpoint_seconds=checkpoint_seconds, stop_event=stopper.event, progress=progress)
+    if not finished:
+        return RunOutcome(None, parts, False, stopper.signum or signal.SIGINT, Path(out) if out else None)
+    a = attrs_of(parts)
+    a["complete"] = 1
+    return RunOutcome(to_inference_data(parts, a), parts, True, None, None)
