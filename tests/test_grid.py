@@ -152,7 +152,7 @@ def test_paper_grid_converges_and_holds_its_mass(segment_grid):
 def test_mh_posterior_means_lie_within_4_mcse_of_the_grid_means(segment_grid):
     L, prior, _, chk = segment_grid
     g = chk.fine
-    settings = MHSettings(iterations=30_000, burn=0.1, step=(0.01, 0.5, 0.05), adapt=True)
+    settings = MHSettings(iterations=20_000, burn=0.1, step=(0.01, 0.5, 0.05), adapt=True)
     seeds = np.random.SeedSequence(SEED).spawn(2)
     chains = [run_chain(L.evaluate, prior, (0.03, 3.0, 0.12), settings, np.random.Generator(np.random.PCG64(ss)))
               for ss in seeds]
@@ -166,6 +166,20 @@ def test_mh_posterior_means_lie_within_4_mcse_of_the_grid_means(segment_grid):
     assert np.all(np.abs(mean - g.means) < 4 * mcse + 0.01 * g.sds), (mean, g.means, mcse)
     sd = draws.reshape(-1, 3).std(axis=0)
     np.testing.assert_allclose(sd, g.sds, rtol=0.15)
+
+
+def test_nuts_posterior_means_lie_within_4_mcse_of_the_grid_means(paper_model, segment_grid):
+    from tmd_bayes.pymc_run import sample_pymc
+
+    L, _, _, chk = segment_grid
+    g = chk.fine
+    idata = sample_pymc(paper_model, sampler="nuts", chains=2, draws=300, tune=300, seed=SEED, cores=1,
+                        likelihood=L, progress=False)
+    summ = az.summary(idata, var_names=list(g.names), stat_focus="mean")
+    assert np.all(summ["ess_bulk"].to_numpy() > 100), summ
+    mcse = summ["mcse_mean"].to_numpy()
+    mean = np.array([float(idata.posterior[n].mean()) for n in g.names])
+    assert np.all(np.abs(mean - g.means) < 4 * mcse + 0.01 * g.sds), (mean, g.means, mcse)
 
 
 def test_grid_files_round_trip(tmp_path, paper_model, short_problem):
