@@ -317,7 +317,7 @@ def posterior_bounds(model, *, likelihood: Likelihood | None = None, prior=None,
     return fit_bounds(log_posterior_batch(L, prior), b0, prior.support, n_pilot=n_pilot, edge_tol=edge_tol)
 
 
-def grid_posterior(model, n=48, bounds=None, *, likelihood: Likelihood | None = None, prior=None,
+def grid_posterior(model, n=64, bounds=None, *, likelihood: Likelihood | None = None, prior=None,
                    edge_tol: float = 1e-6, chunk: int = 4096) -> GridPosterior:
     """The model's posterior (its priors x its misfit likelihood) on a grid.
 

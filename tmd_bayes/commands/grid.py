@@ -15,7 +15,7 @@ from ..likelihood import Likelihood
 from ..priors import JointPrior
 
 DEFAULT_N = 64
-DEFAULT_TOL = 0.02
+DEFAULT_TOL = 0.01
 
 
 def register(sub):
@@ -64,7 +64,10 @@ def run(args: argparse.Namespace) -> int:
     print(f"posterior on a grid: {model.building.n_floors} floors, record {record.name} ({record.n} samples), "
           f"sigma = {L.sigma:g} m; prior {prior!r}")
     t0 = time.perf_counter()
-    bounds = posterior_bounds(model, likelihood=L, prior=prior, edge_tol=args.edge_tol, n_pilot=args.pilot)
+    try:
+        bounds = posterior_bounds(model, likelihood=L, prior=prior, edge_tol=args.edge_tol, n_pilot=args.pilot)
+    except RuntimeError as e:  # the posterior does not fit in any reasonable box (improper, or very heavy tails)
+        raise UsageError(f"{model.path}: cannot fit a grid box: {e}; try a larger --edge-tol") from None
     t1 = time.perf_counter()
     print("box: " + ", ".join(f"{n} [{lo:.5g}, {hi:.5g}]" for n, (lo, hi) in zip(PARAM_NAMES, bounds))
           + f"  (fitted with {args.pilot}^3 pilot grids in {t1 - t0:.1f} s)")
