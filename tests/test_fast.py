@@ -183,6 +183,43 @@ def test_non_top_floor_and_nonuniform_building(elcentro):
         assert L.fast_stats.fallbacks == 0          # handled by the modal path, not the fallback
 
 
+def test_wide_parameter_range_and_random_buildings_against_dense_map(elcentro):
+    """Log-uniform θ far beyond the prior (m_d 1e-4..0.3, k_d 0.01..20 MN/m, c_d 1e-4..3 MN·s/m) on the
+    paper's and random buildings (any damper floor, 1-2 substeps): the modal path equals the dense RK4 map
+    (the one-step form of the plain loop, itself checked against it) or both report instability."""
+    rec = elcentro.segment(12.0)
+    rng = np.random.default_rng(SEED + 3)
+    lo, hi = np.log([1e-4, 0.01, 1e-4]), np.log([0.3, 20.0, 3.0])
+    cases = [(Building.paper(), None, 1, 300)]
+    for _ in range(3):
+        n = int(rng.integers(2, 15))
+        b = Building(rng.uniform(100e3, 600e3, n), rng.uniform(100e6, 1000e6, n), rng.uniform(0, 10e6, n))
+        cases.append((b, int(rng.integers(1, n + 1)), int(rng.integers(1, 3)), 120))
+    for b, floor, sub, m in cases:
+        fm = FastModel(b, rec, tmd_floor=floor, substeps=sub)
+        si = np.exp(rng.uniform(lo, hi, size=(m, 3))) * np.array([b.total_mass, MEGA, MEGA])
+        Y, st, _, fail = fm.run_batch(si, want_y=True)
+        assert np.count_nonzero(fail) <= 0.01 * m
+        for i in range(m):
+            yd, std, _, _ = fm.dense(si[i])
+            assert std == st[i]
+            if std == STATUS_OK:
+                assert rel_err(Y[i], yd) < REL_TOL
+
+
+def test_dense_fallback_equals_reference_loop(elcentro):
+    rec = elcentro.segment(5.0)
+    b = Building.paper()
+    fm = FastModel(b, rec, substeps=2)
+    for th in ([0.05, 3.7, 0.197], [0.2, 12.0, 0.5]):
+        si = np.array(th) * np.array([b.total_mass, MEGA, MEGA])
+        y, st, ss, _ = fm.dense(si)
+        M, C, K = assemble(b, TMD(*si))
+        A, B = state_space(M, C, K)
+        yr = rk4_reference(A, B, rec.acc, rec.dt, 2)[:, 9]
+        assert st == STATUS_OK and rel_err(y, yr) < 1e-12 and ss == pytest.approx(yr @ yr, rel=1e-12)
+
+
 def test_substeps_and_rk4_stability_edge(elcentro):
     rec = elcentro.segment(8.0)
     b = Building.paper()

@@ -225,28 +225,35 @@ def eigenvalues(lam_b, md, kk, cc, bld, f, lam):
 
 
 @_jit
-def _pivots(lam, bld, f, md, kk, cc, r):
-    """Pivots r[0..n-1] of the floors (after eliminating the damper) at ``lam``; returns r_d."""
+def _pivots(lam, bld, f, md, kk, cc, r, q, dg):
+    """Pivots of the floors' tridiagonal Schur complement S(l) (damper eliminated) at ``lam``.
+
+    r[j]: from the bottom (r_0 = S_00, r_j = S_jj - S_(j,j-1)^2 / r_(j-1)); q[j]: from the top; dg[j] = S_jj.
+    Returns the damper's pivot r_d = T_dd(l).
+    """
     n = bld.shape[1]
     sf = bld[4, f]
     tfd = -(cc * lam + kk) / (sf * np.sqrt(md))
     rd = lam * lam + (cc / md) * lam + kk / md
-    pr = 1.0 + 0j
     for j in range(n):
         t = lam * lam + bld[1, j] * lam + bld[0, j]
         if j == f:
             t += (cc * lam + kk) / (sf * sf) - tfd * tfd * _inv(rd)
-        if j > 0:
-            o = bld[3, j] * lam + bld[2, j]
-            t -= o * o * _inv(pr)
-        r[j] = t
-        pr = t
+        dg[j] = t
+    r[0] = dg[0]
+    for j in range(1, n):
+        o = bld[3, j] * lam + bld[2, j]
+        r[j] = dg[j] - o * o * _inv(r[j - 1])
+    q[n - 1] = dg[n - 1]
+    for j in range(n - 2, -1, -1):
+        o = bld[3, j + 1] * lam + bld[2, j + 1]
+        q[j] = dg[j] - o * o * _inv(q[j + 1])
     return rd
 
 
 @_jit
-def _mode(lam, bld, f, md, kk, cc, r, v):
-    """Eigenvector (top floor = 1, damper last in ``v``), top-floor residue R and relative residual.
+def _mode(lam, bld, f, md, kk, cc, r, qp, dg, v):
+    """Eigenvector (damper last in ``v``), top-floor residue R and relative residual.
 
     R = v_top beta / sqrt(m_top) with beta = -(v^T s)/(v^T T'(l) v), s = M^(1/2) r: the top-floor
     displacement is sum_i R_i z_i where z_i' = l_i z_i + u. The residual is
@@ -257,11 +264,23 @@ def _mode(lam, bld, f, md, kk, cc, r, v):
     sd = np.sqrt(md)
     tfd = -(cc * lam + kk) / (sf * sd)
     tfdp = -cc / (sf * sd)
-    rd = _pivots(lam, bld, f, md, kk, cc, r)
-    v[n - 1] = 1.0
-    for j in range(n - 2, -1, -1):
+    rd = _pivots(lam, bld, f, md, kk, cc, r, qp, dg)
+    # twisted factorisation: v[k] = 1 where |gamma_k| = |r_k + q_k - S_kk| is smallest, then
+    # substitution downwards with the bottom pivots and upwards with the top pivots
+    kt = 0
+    gbest = np.inf
+    for j in range(n):
+        g = _abs2(r[j] + qp[j] - dg[j])
+        if g < gbest:
+            gbest = g
+            kt = j
+    v[kt] = 1.0
+    for j in range(kt - 1, -1, -1):
         o = bld[3, j + 1] * lam + bld[2, j + 1]
         v[j] = -o * v[j + 1] * _inv(r[j])
+    for j in range(kt + 1, n):
+        o = bld[3, j] * lam + bld[2, j]
+        v[j] = -o * v[j - 1] * _inv(qp[j])
     v[n] = -tfd * v[f] * _inv(rd)
     # q = v^T T'(l) v, p = v^T s, residual T(l) v
     q = v[n] * v[n] * (2.0 * lam + cc / md) + 2.0 * v[f] * v[n] * tfdp
@@ -298,7 +317,7 @@ def _mode(lam, bld, f, md, kk, cc, r, v):
     kmax = max(2.0 * kk / md, kmax + 2.0 * kk / (sf * sf))
     al = np.sqrt(_abs2(lam))
     scale = al * al + al * cmax + kmax
-    R = -p * _inv(q * bld[4, n - 1])
+    R = -p * v[n - 1] * _inv(q * bld[4, n - 1])
     return R, np.sqrt(res2 / vmax2) / scale
 
 
@@ -350,7 +369,7 @@ def modal_setup(lam_b, bld, f, md, kk, cc, h, substeps, coef, tol):
     Returns
     -------
     (n_modes, fail, rho, sweeps) : the used columns of ``coef``; fail code (FAIL_*); rho the RK4 spectral
-    radius max |mu|; Aberth sweeps.
+    radius max |R(h l)|^substeps (when rho > 1 the modes are not computed: RK4 is unstable); Aberth sweeps.
     """
     SEP_TOL = tol[0]
     RES_TOL = tol[1]
@@ -378,13 +397,22 @@ def modal_setup(lam_b, bld, f, md, kk, cc, h, substeps, coef, tol):
                 return 0, FAIL_CLOSE_EIGENVALUES, 0.0, sweeps
     if nup != nlo:
         return 0, FAIL_CONJUGATE_PAIRS, 0.0, sweeps
+    # RK4 stability from the eigenvalues alone (as integrators.rk4_spectral_radius): no modes needed
+    rho = 0.0
+    for i in range(m):
+        x = h * lam[i]
+        P = 1.0 + x * (1.0 + x * (0.5 + x * (1.0 / 6.0 + x / 24.0)))
+        rho = max(rho, np.sqrt(_abs2(P)) ** substeps)
+    if rho > 1.0:
+        return 0, FAIL_NONE, rho, sweeps
     r = np.empty(n, dtype=np.complex128)
+    qp = np.empty(n, dtype=np.complex128)
+    dg = np.empty(n, dtype=np.complex128)
     v = np.empty(n + 1, dtype=np.complex128)
     s0 = 0.0
     s1 = 0.0
     g0s = 0.0
     g1s = 0.0
-    rho = 0.0
     k = 0
     for i in range(m):
         li = lam[i]
@@ -395,7 +423,7 @@ def modal_setup(lam_b, bld, f, md, kk, cc, h, substeps, coef, tol):
             w = 1.0
         elif li.imag < 0:
             continue
-        R, res = _mode(li, bld, f, md, kk, cc, r, v)
+        R, res = _mode(li, bld, f, md, kk, cc, r, qp, dg, v)
         if not (np.isfinite(R.real) and np.isfinite(R.imag) and np.isfinite(res)):
             return 0, FAIL_NONFINITE, 0.0, sweeps
         if res > RES_TOL:
@@ -407,7 +435,6 @@ def modal_setup(lam_b, bld, f, md, kk, cc, h, substeps, coef, tol):
         g0s += w * abs(R)
         g1s += w * abs(li * R)
         mu, g0, g1 = rk4_scalar_map(h * li, h, substeps)
-        rho = max(rho, abs(mu))
         a = w * R * g0
         bb = w * R * g1
         c = mu * bb + a
