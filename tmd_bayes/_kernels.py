@@ -496,11 +496,12 @@ BATCH_CHUNK = 32
 
 
 @_jit
-def batch_run(C, nmax, u, ss, Y, want_y, row0):
-    """The modal recurrences of up to BATCH_CHUNK dampers at once, vectorised over the dampers.
+def batch_run(C, nmax, u, ss, Y, want_y, row0, nvalid):
+    """The modal recurrences of BATCH_CHUNK dampers at once, vectorised over the dampers.
 
-    C : (K, 6, Bc) coefficients (rows as in :func:`modal_setup`; unused modes all zero);
-    nmax : modes in use; ss (Bc,) gets sum y^2; Y (B, N) gets rows row0..row0+Bc-1 when ``want_y``.
+    C : (K, 6, Bc) C-contiguous coefficients (rows as in :func:`modal_setup`; unused modes and columns
+    all zero); nmax : modes in use; ss (Bc,) gets sum y^2; Y (B, N) gets rows row0..row0+nvalid-1 when
+    ``want_y``.
     """
     Bc = C.shape[2]
     Z = np.zeros((nmax, 2, Bc))
@@ -519,7 +520,8 @@ def batch_run(C, nmax, u, ss, Y, want_y, row0):
             acc[b] += Z[k, 0, b]
     for b in range(Bc):
         ss[b] = acc[b] * acc[b]
-        if want_y:
+    if want_y:
+        for b in range(nvalid):
             Y[row0 + b, 0] = acc[b]
     for t in range(u.size - 1):
         u0 = u[t]
@@ -537,7 +539,7 @@ def batch_run(C, nmax, u, ss, Y, want_y, row0):
         for b in range(Bc):
             ss[b] += acc[b] * acc[b]
         if want_y:
-            for b in range(Bc):
+            for b in range(nvalid):
                 Y[row0 + b, t + 1] = acc[b]
 
 
@@ -613,7 +615,7 @@ def fast_batch(thetas_si, bld, f, lam_b, h, substeps, u, Y, want_y, status, fail
                 for q in range(6):
                     C[k, q, j] = coef[q, k]
             nmax = max(nmax, nm)
-        batch_run(C[:, :, :Bc], nmax, u, css[:Bc], Y, want_y, b0)
+        batch_run(C, nmax, u, css, Y, want_y, b0, Bc)
         for j in range(Bc):
             b = b0 + j
             if fail[b] == FAIL_NONE and status[b] == ST_OK:
