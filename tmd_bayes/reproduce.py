@@ -241,9 +241,12 @@ def _vs_grid(page: Page, rep, grid):
     if far:
         page.note("The sampler's mean is more than 4 MCSE from the grid mean for " + ", ".join(far) + ": the run "
                   "has not explored the posterior well enough (or its MCSE is too optimistic); see the warnings.")
+    elif rep.warnings:
+        page.note("Every sampler mean is within 4 MCSE of the grid mean, but only because this run's MCSE is "
+                  "large and itself unreliable (see the convergence warnings): this agreement proves little.")
     else:
-        page.note("Every sampler mean is within 4 Monte Carlo standard errors of the grid mean: the sampler "
-                  "finds the same posterior as brute force.")
+        page.note("Every sampler mean is within 4 Monte Carlo standard errors of the grid mean and the run has no "
+                  "convergence warnings: the sampler finds the same posterior as brute force.")
 
 
 def _sample_mh(model, s: ReproduceSettings, progress: bool, **options):
@@ -286,7 +289,7 @@ def _crossing(sd, step) -> float:
     return (sd / step) ** 2
 
 
-def _explain_mh(page: Page, rep, model, listing: bool, grid=None, iterations=None):
+def _explain_mh(page: Page, rep, model, listing: bool, grid=None, iterations=None, idata=None):
     summ = rep.summary
     pri = _prior_stats(model)
     step = dict(zip(PARAM_NAMES, model.sampler.step))
@@ -318,17 +321,19 @@ def _explain_mh(page: Page, rep, model, listing: bool, grid=None, iterations=Non
                + "), a random walk whose end point (and most-visited bin) is set by chance, not by the prior's "
                  "shape" if slow else "")
             + ".")
+        kd = np.asarray(idata.posterior["k_d"].values, dtype=float) if idata is not None else None
+        span = ("; this run's chains ranged over k_d " + ", ".join(f"{row.min():.2f}..{row.max():.2f}" for row in kd)
+                + " MN/m") if kd is not None else ""
         words.append(
             f"This is why the paper's answer ({', '.join(str(v) for v in PAPER_PICK)}) sits where it does: its m_d "
             f"and c_d are near the prior modes ({pri['m_d'][2]:.3g} and {pri['c_d'][2]:.3g}; "
             f"{abs(PAPER_PICK[0] - pri['m_d'][2]) / pri['m_d'][1]:.2f} and "
             f"{abs(PAPER_PICK[2] - pri['c_d'][2]) / pri['c_d'][1]:.2f} prior sd away), and its k_d = "
-            f"{PAPER_PICK[1]} is {abs(PAPER_PICK[1] - init['k_d']) / step['k_d'] / np.sqrt(iterations):.1f} "
-            f"random-walk lengths (step x sqrt(iterations)) from the initial guess {init['k_d']:g} and "
-            f"{abs(PAPER_PICK[1] - pri['k_d'][2]) / pri['k_d'][1]:.2f} prior sd from the prior mode "
-            f"{pri['k_d'][2]:.3g} - a chain that never saw the record and barely moved in k_d, which matches the "
-            f"paper's remark that k is 'not well defined'. The most-visited bin of such a chain is a noisy "
-            f"estimate of the prior's mode, not of an optimum.")
+            f"{PAPER_PICK[1]} lies within one random-walk length (step x sqrt(iterations) = "
+            f"{step['k_d'] * np.sqrt(iterations):.2f} MN/m) of the initial guess {init['k_d']:g} MN/m. Where such a "
+            f"chain's k_d ends up is chance{span}; that matches the paper's remark that k is 'not well defined'. "
+            f"The most-visited bin of such a chain is a noisy estimate of the prior's mode, not an optimum of the "
+            f"damper.")
     else:
         sds = grid["sds"] if grid else np.array([float(summ.loc[n, "sd"]) for n in PARAM_NAMES])
         src = "grid posterior" if grid else "this run"
@@ -386,10 +391,13 @@ def _explain_pymc(page: Page, rep, mh_rep):
         d = float(a.loc[n, "mean"]) - float(b.loc[n, "mean"])
         se = float(np.hypot(a.loc[n, "mcse_mean"], b.loc[n, "mcse_mean"]))
         rows.append([n, float(b.loc[n, "mean"]), float(a.loc[n, "mean"]), d, se, d / se if se > 0 else np.nan])
-    page.table(["parameter", "MH mean", "PyMC mean", "difference", "combined MCSE", "difference / MCSE"], rows,
-               caption="Posterior means of the two samplers")
+    page.table(["parameter", "adapted MH mean", "PyMC mean", "difference", "combined MCSE",
+                "difference / MCSE"], rows, caption="Posterior means of PyMC and the adapted MH (section 5)")
     far = [r[0] for r in rows if np.isfinite(r[5]) and abs(r[5]) > 4]
-    if far:
+    if not far and (rep.warnings or mh_rep.warnings):
+        page.note("The means agree within 4 combined MCSE, but at least one run has convergence warnings, so its "
+                  "MCSE is unreliable and the agreement proves little.")
+    elif far:
         page.note("The means differ by more than 4 combined Monte Carlo standard errors for " + ", ".join(far)
                   + ": at least one of the two runs has not converged (see the warnings); trust neither "
                     "mean until both runs are longer.")
@@ -415,7 +423,7 @@ def _pymc(page: Page, folder: Path, model, s: ReproduceSettings, progress: bool,
     page.para("The same posterior (Table I priors x the RK4 misfit likelihood, the same Likelihood object as the "
               "hand-written sampler) sampled by PyMC" + (" with NUTS, whose gradient is the exact adjoint of the "
                                                           "RK4 recurrence." if s.pymc_sampler == "nuts" else "."))
-    page.heading("Compared with the paper and the hand-written MH", 3)
+    page.heading("Compared with the paper and the adapted hand-written MH", 3)
     _explain_pymc(page, rep, mh_rep)
     _vs_grid(page, rep, grid)
     run_sections(page, idata, folder, prefix="pymc_", analysis=rep, dpi=dpi, level=3, collapse_model=True,
@@ -508,14 +516,14 @@ def reproduce(model: ModelConfig, settings: ReproduceSettings, out_dir: str | Pa
                   "p_factor cancels) and keep_accepted_only = True (only accepted states are stored, as the "
                   "listing's push_back inside the if does).")
         page.heading("Compared with the paper", 3)
-        _explain_mh(page, rep_l, model, listing=True, iterations=s.iterations)
+        _explain_mh(page, rep_l, model, listing=True, iterations=s.iterations, idata=lst)
         run_sections(page, lst, tmp, prefix="listing_", analysis=rep_l, dpi=dpi, level=3, collapse_model=True,
                      grid_marginals=gm)
         runs["listing"] = (lst, rep_l)
         timings["MH (listing's options)"] = log.done(f"mode bin {one_line(rep_l.points)}")
 
         log.start(f"PyMC ({s.pymc_sampler}, {s.pymc_chains} chains x {s.pymc_draws} draws)")
-        py = _pymc(page, tmp, model, s, progress, dpi, rep_mh, gr)
+        py = _pymc(page, tmp, model, s, progress, dpi, rep_a, gr)
         if py is not None:
             runs["pymc"] = py
             timings[f"PyMC ({s.pymc_sampler})"] = log.done(f"mode bin {one_line(py[1].points)}")
@@ -553,12 +561,12 @@ def _overview(page: Page, model, s, tm, bd, runs, timings, total):
     ref = next((r for r in bd["rows"] if r.name == "literature TMD"), None)
     if ref is not None:
         rows.append(["literature TMD (Table II)", "clear reduction after 5 s",
-                     f"peak {ref.peak:.3f} m, -{_pct(ref.peak_reduction)} peak, -{_pct(ref.rms_reduction)} RMS",
+                     f"peak {ref.peak:.3f} m; peak -{_pct(ref.peak_reduction)}, RMS -{_pct(ref.rms_reduction)}",
                      "agrees"])
     pp = next((r for r in bd["rows"] if r.name == "paper's optimum"), None)
     if pp is not None:
         rows.append(["paper's optimum as a design", "close to the literature TMD",
-                     f"-{_pct(pp.peak_reduction)} peak, -{_pct(pp.rms_reduction)} RMS",
+                     f"peak -{_pct(pp.peak_reduction)}, RMS -{_pct(pp.rms_reduction)}",
                      "weaker than the literature TMD here" if ref is not None and pp.rms > ref.rms else "agrees"])
     labels = {"mh": "MH, Table I (likelihood in the acceptance)", "adapt": "MH, adapted proposal",
               "listing": "MH, listing's options",
@@ -570,11 +578,57 @@ def _overview(page: Page, model, s, tm, bd, runs, timings, total):
                      ", ".join(fmt(v) for v in p.mode_bin), f"{warn}; see section "
                      + {"mh": "4", "adapt": "5", "listing": "6", "pymc": "7"}[key]])
     top.table(["result", "paper", "this run", "comment"], rows)
+    top.heading("Findings in plain words", 3)
+    top.bullets(_findings(bd, runs))
     top.table(["stage", "wall time [s]"], [[k, f"{v:.1f}"] for k, v in timings.items()])
     top.para("Units: m_d is a fraction of the total building mass (3,600 t), k_d in MN/m, c_d in MN·s/m; "
              "displacements in m.")
     page.blocks[:0] = top.blocks
     page.toc[:0] = top.toc
+
+
+def _findings(bd, runs) -> list[str]:
+    """The overview's conclusions, each from numbers computed in this run."""
+    out = []
+    r0, rg = bd["rows"][0], bd["rows_g"][0]
+    out.append(f"Displacements: this SI model's undamped top floor peaks at {r0.peak:.3f} m, about ten times the "
+               f"paper's figures; the record is tabulated in g, and reading g as m/s^2 gives {rg.peak:.4f} m, the "
+               f"paper's scale. That is the likely (not proven) reason; reductions in percent are unaffected.")
+    if "listing" in runs:
+        rep = runs["listing"][1]
+        out.append("The paper's pick (" + ", ".join(str(v) for v in PAPER_PICK) + ") is what its listing's sampler "
+                   "produces: the likelihood cancels in the acceptance ratio, so the chain samples the prior; m_d "
+                   "and c_d come out near the prior modes and k_d wherever a slow random walk from 3.0 MN/m drifted "
+                   f"(this run's listing-style mode bin: {one_line(rep.points)}; section 6).")
+    conv = [k for k in ("adapt", "pymc") if k in runs and not runs[k][1].warnings]
+    if "mh" in runs:
+        rep = runs["mh"][1]
+        rh = max(float(v) for v in rep.summary["r_hat"])
+        out.append(f"With the likelihood in the acceptance ratio and Table I's fixed steps of 0.005, the chains do "
+                   f"not mix in k_d within the paper's iterations (largest R-hat {rh:.2f}; section 4)"
+                   + (": the adapted MH" if "adapt" in conv else "")
+                   + (" and" if len(conv) == 2 else "") + (" NUTS" if "pymc" in conv else "")
+                   + (" converge" + ("" if len(conv) == 2 else "s") + " and agree with the grid posterior"
+                      if conv else "") + ".")
+    if conv:
+        rep = runs[conv[0]][1]
+        post = next(r for r in rep.responses if r.name == "mode bin")
+        ref = next((r for r in rep.responses if r.name == "literature TMD"), None)
+        pap = next((r for r in rep.responses if r.name == "paper"), None)
+        txt = (f"The posterior of the converged {'adapted MH' if conv[0] == 'adapt' else 'PyMC'} run has mean "
+               + ", ".join(f"{n} = {fmt(v)}" for n, v in zip(PARAM_NAMES, rep.points.mean))
+               + f"; its most-visited bin ({one_line(rep.points)}) reduces the top-floor peak by "
+               f"{_pct(post.peak_reduction)}, the RMS by {_pct(post.rms_reduction)} and the misfit J by "
+               f"{_pct(post.misfit_reduction)} against no TMD")
+        if ref is not None:
+            txt += (f", against {_pct(ref.peak_reduction)} / {_pct(ref.rms_reduction)} / "
+                    f"{_pct(ref.misfit_reduction)} for the literature TMD")
+        if pap is not None:
+            txt += f" and {_pct(pap.peak_reduction)} / {_pct(pap.rms_reduction)} / {_pct(pap.misfit_reduction)} " \
+                   f"for the paper's pick"
+        out.append(txt + ". The posterior is broad, so the mode-bin pick is a rough choice; the damper's response "
+                         "should be checked per design (tables in each section).")
+    return out
 
 
 def _write_overview_csv(path: Path, bd, runs):

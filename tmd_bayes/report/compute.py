@@ -142,26 +142,33 @@ def convergence_warnings(summary, diagnostics: SamplerDiagnostics | None = None,
                          ess_min=ESS_MIN) -> list[str]:
     """Plain-words warnings from an ArviZ summary table (and the sampler diagnostics).
 
-    One sentence per problem: R-hat > ``rhat_max`` (chains disagree), bulk or tail ESS < ``ess_min``
-    (too few effective draws for the summary to be precise), R-hat not computable (a single chain),
-    divergent transitions (NUTS). An empty list means nothing to warn about.
+    At most one sentence per parameter, naming every problem it has: R-hat > ``rhat_max`` (the chains
+    disagree), R-hat not computable (a single chain), bulk or tail ESS < ``ess_min`` (too few effective draws
+    for a precise mean / HDI); plus one for divergent transitions (NUTS). An empty list means nothing to warn
+    about.
     """
     out = []
     for name, row in summary.iterrows():
-        unit = PARAM_UNITS.get(name, "")
+        parts, advice = [], []
         r = float(row["r_hat"])
         if not np.isfinite(r):
-            out.append(f"{name}: R-hat could not be computed (it needs at least two chains of more than a few "
-                       f"draws); run more chains before trusting this run.")
+            parts.append("R-hat could not be computed (it needs at least two chains)")
+            advice.append("run more chains")
         elif r > rhat_max:
-            out.append(f"{name}: R-hat = {r:.3f} > {rhat_max}: the chains have not converged to the same "
-                       f"distribution ({unit}); run longer, tune the steps, or start the chains closer together.")
-        for col, what in (("ess_bulk", "bulk (centre)"), ("ess_tail", "tail (HDI ends)")):
+            parts.append(f"R-hat = {r:.3f} > {rhat_max}: the chains have not converged to the same distribution")
+            advice.append("tune the proposal steps or start the chains closer together")
+        low = []
+        for col, what, of in (("ess_bulk", "bulk", "mean"), ("ess_tail", "tail", "HDI")):
             e = float(row[col])
             if not np.isfinite(e) or e < ess_min:
-                shown = "undefined" if not np.isfinite(e) else f"{e:.0f}"
-                out.append(f"{name}: {what} effective sample size = {shown} < {ess_min}: too few independent "
-                           f"draws for a precise {'mean' if col == 'ess_bulk' else 'HDI'}; run longer.")
+                low.append((what, "undefined" if not np.isfinite(e) else f"{e:.0f}", of))
+        if low:
+            parts.append(" and ".join(f"{w} effective sample size = {v}" for w, v, _ in low) + f" < {ess_min}: "
+                         f"too few independent draws for a precise " + " and ".join(o for _, _, o in low))
+            advice.insert(0, "run longer")
+        if parts:
+            s = f"{name}: " + "; ".join(parts) + ". " + ", ".join(advice).capitalize() + "."
+            out.append(s.replace(", tune", "; tune"))
     if diagnostics is not None and diagnostics.divergences:
         out.append(f"{diagnostics.divergences} divergent transitions: NUTS could not follow the posterior "
                    f"everywhere; the draws may be biased (raise target_accept).")

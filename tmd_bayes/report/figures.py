@@ -33,7 +33,7 @@ def _az():
     return az
 
 
-def trace_figure(idata, *, max_points=20_000):
+def trace_figure(idata, *, max_points=10_000):
     """Trace (draw vs value, one line per chain) and per-chain density of m_d, k_d, c_d (arviz.plot_trace).
 
     ``max_points`` per chain: longer chains are thinned for drawing only.
@@ -157,13 +157,14 @@ def marginals_figure(samples, priors: dict, *, points=None, grid=None, bins=60, 
         ax.set_xlabel(LABELS[p])
         ax.set_yticks([])
     axes[0].set_ylabel("density")
-    axes[-1].legend(fontsize=7, loc="best")
+    h, lab = axes[0].get_legend_handles_labels()
+    fig.legend(h, lab, loc="outside lower center", ncol=min(len(lab), 7), fontsize=8, frameon=False)
     if title:
         fig.suptitle(title, fontsize=11)
     return fig
 
 
-def modebin_figure(edges, counts, chosen_index, *, points=None, max_bins=4000, title=None):
+def modebin_figure(edges, counts, chosen_index, *, points=None, max_bins=1500, title=None):
     """The paper's Fig. 10: occupied bins of the 3-D histogram of θ, coloured and sized by visit count.
 
     Parameters
@@ -193,12 +194,13 @@ def modebin_figure(edges, counts, chosen_index, *, points=None, max_bins=4000, t
     xyz = np.column_stack([centres[k][idx[:, k]] for k in range(3)]) if len(idx) else np.zeros((0, 3))
     fig = plt.figure(figsize=(7.5, 6.2), constrained_layout=True)
     ax = fig.add_subplot(projection="3d")
+    ax.computed_zorder = False  # draw in call order: the marks stay on top of the cloud
     cmax = max(int(c.max()) if len(c) else 1, 1)
-    sc = ax.scatter(xyz[:, 0], xyz[:, 1], xyz[:, 2], c=c, cmap="viridis", s=4 + 60 * (c / cmax),
-                    alpha=0.55, depthshade=False, vmin=0, vmax=cmax)
+    sc = ax.scatter(xyz[:, 0], xyz[:, 1], xyz[:, 2], c=c, cmap="viridis", s=3 + 60 * (c / cmax),
+                    alpha=0.5, depthshade=False, vmin=0, vmax=cmax, zorder=1)
     ch = [centres[k][chosen_index[k]] for k in range(3)]
-    ax.scatter(*[[v] for v in ch], marker="*", s=320, color="red", edgecolors="k", label="most visited bin",
-               depthshade=False)
+    ax.scatter(*[[v] for v in ch], marker="*", s=360, color="red", edgecolors="k", label="most visited bin",
+               depthshade=False, zorder=5)
     # outline of the chosen bin
     lo = [edges[k][chosen_index[k]] for k in range(3)]
     hi = [edges[k][chosen_index[k] + 1] for k in range(3)]
@@ -209,12 +211,12 @@ def modebin_figure(edges, counts, chosen_index, *, points=None, max_bins=4000, t
                 seg[:, a] = (lo[a], hi[a])
                 seg[:, (a + 1) % 3] = b0
                 seg[:, (a + 2) % 3] = b1
-                ax.plot(seg[:, 0], seg[:, 1], seg[:, 2], color="red", lw=1)
+                ax.plot(seg[:, 0], seg[:, 1], seg[:, 2], color="red", lw=1.2, zorder=4)
     for name, th in (points or {}).items():
         if name == "mode bin":
             continue
         st = dict(MARKERS.get(name, dict(marker="+", color="C1", s=60)))
-        ax.scatter([th[0]], [th[1]], [th[2]], label=name, depthshade=False, edgecolors="w", **st)
+        ax.scatter([th[0]], [th[1]], [th[2]], label=name, depthshade=False, edgecolors="w", zorder=6, **st)
     ax.set_xlabel(_SHORT["m_d"])
     ax.set_ylabel(_SHORT["k_d"])
     ax.set_zlabel(_SHORT["c_d"])

@@ -145,11 +145,28 @@ class Page:
                 f"<h1>{html.escape(self.title)}</h1>\n{nav}\n{body}\n</body></html>\n")
 
 
-def save_figure(fig, folder: Path, name: str, *, dpi=90) -> str:
-    """Save a Figure as ``folder/name`` (PNG), close it, and return ``name``."""
+def save_figure(fig, folder: Path, name: str, *, dpi=90, colors: int | None = 256) -> str:
+    """Save a Figure as ``folder/name`` (PNG), close it, and return ``name``.
+
+    ``colors``: store the PNG with a palette of at most this many colours (about a third of the bytes of
+    a full-colour PNG for these plots; None keeps full colour).
+    """
+    import io
+
     import matplotlib.pyplot as plt
 
-    fig.savefig(Path(folder) / name, dpi=dpi, format="png")
+    path = Path(folder) / name
+    if colors is None:
+        fig.savefig(path, dpi=dpi, format="png")
+    else:
+        from PIL import Image
+
+        buf = io.BytesIO()
+        fig.savefig(buf, dpi=dpi, format="png")
+        buf.seek(0)
+        with Image.open(buf) as im:
+            im.convert("RGB").quantize(colors=colors, method=Image.Quantize.MEDIANCUT).save(
+                path, format="PNG", optimize=True)
     plt.close(fig)
     return name
 
