@@ -47,15 +47,31 @@ def format_bytes(n: float) -> str:
     return f"{int(n)} B"
 
 
-def _median_per_call(fn, repeats: int, number: int) -> float:
-    """Median over ``repeats`` blocks of the mean wall time per call of ``number`` calls."""
-    times = []
+def _median_per_call(fn, repeats: int, number: int, cpu: list | None = None) -> float:
+    """Median over ``repeats`` blocks of the mean wall time per call of ``number`` calls (s).
+
+    The median CPU time per call of this process (all threads) is appended to ``cpu`` if given."""
+    times, cpus = [], []
     for _ in range(repeats):
+        c0 = time.process_time()
         t0 = time.perf_counter()
         for _ in range(number):
             fn()
         times.append((time.perf_counter() - t0) / number)
+        cpus.append((time.process_time() - c0) / number)
+    if cpu is not None:
+        cpu.append(statistics.median(cpus))
     return statistics.median(times)
+
+
+def _load() -> str:
+    try:
+        import os
+
+        one, five, _ = os.getloadavg()
+        return f"load average {one:.2f} on {os.cpu_count()} CPUs"
+    except (OSError, AttributeError):  # pragma: no cover
+        return "load average unknown"
 
 
 def _max_rss_bytes() -> int:
@@ -95,7 +111,7 @@ def run_bench(model_path=None, *, repeats: int = 7, iterations: int = 100_000, b
     out(f"tmd-bayes bench: {model.path}; record {record.name} ({record.n} samples at {record.dt:g} s), "
         f"{model.building.n_floors} floors + TMD ({nstate} states), RK4 substeps {model.substeps}")
     out(f"  θ = (m_d {theta[0]:g}, k_d {theta[1]:g} MN/m, c_d {theta[2]:g} MN·s/m); repeats {repeats} "
-        f"(medians)")
+        f"(medians); {_load()} (wall times stretch when other work shares the CPUs; CPU times shown too)")
 
     # ---- single evaluations ---------------------------------------------------------------------
     t0 = time.perf_counter()
@@ -106,13 +122,14 @@ def run_bench(model_path=None, *, repeats: int = 7, iterations: int = 100_000, b
     y_fast, st_fast = fast.top_response(theta)
     res["agreement"] = (float(np.max(np.abs(y_fast - y_ref)) / np.max(np.abs(y_ref)))
                         if st_ref == st_fast == STATUS_OK else float("nan"))
-    t_ref = _median_per_call(lambda: ref.evaluate(theta), repeats, 1)
+    cpu: list = []
+    t_ref = _median_per_call(lambda: ref.evaluate(theta), repeats, 1, cpu)
     n_fast = max(1, int(0.05 / max(_median_per_call(lambda: fast.evaluate(theta), 1, 20), 1e-7)))
-    t_fast = _median_per_call(lambda: fast.evaluate(theta), repeats, n_fast)
-    res.update(t_ref=t_ref, t_fast=t_fast, ratio=t_ref / t_fast)
+    t_fast = _median_per_call(lambda: fast.evaluate(theta), repeats, n_fast, cpu)
+    res.update(t_ref=t_ref, t_fast=t_fast, ratio=t_ref / t_fast, cpu_ref=cpu[0], cpu_fast=cpu[1])
     out(f"single evaluation: reference loop {format_time(t_ref)}, fast path {format_time(t_fast)} "
-        f"-> {t_ref / t_fast:,.0f}× faster (target ≥ {TARGET_RATIO:.0f}×); kernels loaded in "
-        f"{format_time(res['warmup_s'])}")
+        f"-> {t_ref / t_fast:,.0f}× faster (target ≥ {TARGET_RATIO:.0f}×); CPU {format_time(cpu[0])} vs "
+        f"{format_time(cpu[1])} -> {cpu[0] / cpu[1]:,.0f}×; kernels loaded in {format_time(res['warmup_s'])}")
     out(f"  same answer: max |y_fast - y_ref| / max |y_ref| = {res['agreement']:.2e}")
 
     # ---- batch ------------------------------------------------------------------------------------
@@ -121,11 +138,13 @@ def run_bench(model_path=None, *, repeats: int = 7, iterations: int = 100_000, b
     stats0 = (fast.fast_stats.evaluations, fast.fast_stats.fallbacks)
     ll, st = fast.loglike_batch(thetas)
     nfb = fast.fast_stats.fallbacks - stats0[1]
-    t_batch = _median_per_call(lambda: fast.loglike_batch(thetas), repeats, 1)
-    res.update(t_batch=t_batch, batch=batch, batch_fallbacks=nfb)
+    cpu = []
+    t_batch = _median_per_call(lambda: fast.loglike_batch(thetas), repeats, 1, cpu)
+    res.update(t_batch=t_batch, batch=batch, batch_fallbacks=nfb, cpu_batch=cpu[0])
     counts = ", ".join(f"{STATUS_NAMES[k]} {int(np.sum(st == k))}" for k in sorted(STATUS_NAMES) if np.any(st == k))
     out(f"batch of {batch:,} prior draws: {format_time(t_batch)} ({format_time(t_batch / batch)} per set; "
-        f"target ≤ {format_time(TARGET_BATCH_S)} for 1,000); {counts}; dense fallbacks {nfb} of {batch:,}")
+        f"target ≤ {format_time(TARGET_BATCH_S)} for 1,000; CPU {format_time(cpu[0])} over "
+        f"{fast.fast_model.threads} threads); {counts}; dense fallbacks {nfb} of {batch:,}")
     ll1 = np.array([fast.evaluate(t)[0] for t in thetas[:100]])
     okm = np.isfinite(ll1)
     res["batch_vs_single"] = float(np.max(np.abs(ll[:100][okm] - ll1[okm]) / np.abs(ll1[okm]))) if okm.any() else 0.0
@@ -140,14 +159,16 @@ def run_bench(model_path=None, *, repeats: int = 7, iterations: int = 100_000, b
     if run_chain is not None and iterations > 0:
         settings = MHSettings(iterations=int(iterations), burn=0.1, step=tuple(model.sampler.step))
         initial = np.array(model.sampler.initial, dtype=float)
+        c0 = time.process_time()
         t0 = time.perf_counter()
         chain = run_chain(fast.evaluate, prior, initial, settings, np.random.default_rng(seed))
         t_chain = time.perf_counter() - t0
+        c_chain = time.process_time() - c0
         stored = sum(np.asarray(getattr(chain, a)).nbytes
                      for a in ("draws", "accepted", "log_likelihood", "log_prior", "status"))
-        res.update(t_chain=t_chain, chain_stored_bytes=stored, acceptance=chain.acceptance_rate,
+        res.update(t_chain=t_chain, cpu_chain=c_chain, chain_stored_bytes=stored, acceptance=chain.acceptance_rate,
                    chain_counts=chain.counts)
-        out(f"MH chain, {iterations:,} iterations: {format_time(t_chain)} wall "
+        out(f"MH chain, {iterations:,} iterations: {format_time(t_chain)} wall, CPU {format_time(c_chain)} "
             f"({format_time(t_chain / iterations)} per iteration; target ≤ {TARGET_CHAIN_S:g} s for 100,000); "
             f"acceptance {chain.acceptance_rate:.3f}; statuses {chain.counts}")
         out(f"  stored: {chain.n_kept:,} draws + per-draw stats = {format_bytes(stored)} "
