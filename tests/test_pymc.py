@@ -179,12 +179,13 @@ def test_smc_run_writes_netcdf(paper_model, tiny_like, tmp_path):
 def test_nuts_and_hand_written_mh_agree(paper_model, tiny_like):
     from tmd_bayes.mh import sample_mh
 
-    nuts = sample_pymc(paper_model, sampler="nuts", chains=2, draws=1000, tune=500, seed=SEED, cores=1,
+    nuts = sample_pymc(paper_model, sampler="nuts", chains=2, draws=1200, tune=500, seed=SEED, cores=1,
                        likelihood=tiny_like, progress=False)
     mh = sample_mh(paper_model, likelihood=tiny_like, chains=2, iterations=12000, burn=0.2, seed=SEED,
                    adapt=True, progress=False, processes=1)
     names = ["m_d", "k_d", "c_d"]
-    a, b = az.summary(nuts, var_names=names), az.summary(mh, var_names=names)
+    a = az.summary(nuts, var_names=names, round_to="none")
+    b = az.summary(mh, var_names=names, round_to="none")
     assert (a["r_hat"] < 1.01).all() and (b["r_hat"] < 1.01).all(), (a, b)
     z = (a["mean"] - b["mean"]).abs() / np.sqrt(a["mcse_mean"] ** 2 + b["mcse_mean"] ** 2)
     assert (z < 4).all(), (a, b, z)

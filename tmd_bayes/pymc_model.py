@@ -12,7 +12,7 @@ in ``perform``:
 
 Where the likelihood is -inf (RK4 unstable, out of support, non-finite response) the gradient is
 zero: no NaN reaches the sampler. Each Op keeps a small memo of the last few θ (PyMC asks for
-the same point more than once: Metropolis per coordinate, the deterministic of each draw), and
+the same point more than once, e.g. Metropolis per coordinate), and
 counts the status of every evaluation (:class:`StatusCounter`), also across worker processes
 when given a folder.
 
@@ -40,11 +40,7 @@ from .gradient import loglike_and_grad
 from .likelihood import STATUS_NAMES, STATUS_OK, Likelihood
 from .priors import JointPrior
 
-__all__ = ["LogLikeOp", "LogLikeGradOp", "StatusCounter", "build_model", "pymc_prior", "initial_values",
-           "DETERMINISTIC_LOGLIKE"]
-
-#: name of the per-draw log-likelihood the model records (moved to sample_stats by pymc_run)
-DETERMINISTIC_LOGLIKE = "log_likelihood"
+__all__ = ["LogLikeOp", "LogLikeGradOp", "StatusCounter", "build_model", "pymc_prior", "initial_values"]
 
 
 class StatusCounter:
@@ -244,8 +240,9 @@ def build_model(model_config, *, likelihood: Likelihood | None = None, prior: Jo
     Returns
     -------
     pymc.Model
-        Free variables ``m_d``, ``k_d``, ``c_d``; potential ``loglike``; deterministic
-        ``log_likelihood`` (the per-draw log-likelihood). ``model.logp(jacobian=False)`` at a point
+        Free variables ``m_d``, ``k_d``, ``c_d`` and the potential ``loglike`` (no deterministic:
+        the per-draw log-likelihood is computed after sampling, in one batch, by
+        :mod:`tmd_bayes.pymc_run`, which is cheaper than the Op once per draw). ``model.logp(jacobian=False)`` at a point
         equals ``prior.logpdf(θ) + likelihood(θ)``: both are normalised the same way (the
         likelihood's Gaussian constant is dropped in both), with no constant offset; they agree
         to ~1e-8 (PyMC's truncated-normal normaliser differs from scipy's by a few 1e-9). With
@@ -263,7 +260,6 @@ def build_model(model_config, *, likelihood: Likelihood | None = None, prior: Jo
         theta = pt.stack(rvs)
         ll = op(theta)[0] if gradient else op(theta)
         pm.Potential("loglike", ll)
-        pm.Deterministic(DETERMINISTIC_LOGLIKE, ll)
     model.tmd_op = op
     model.tmd_units = dict(PARAM_UNITS)
     return model

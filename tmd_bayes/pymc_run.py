@@ -9,14 +9,15 @@ so the report treats both alike.
 
 Per-draw statistics:
 
-* ``log_likelihood`` -- the likelihood at the draw (recorded by the model's deterministic);
+* ``log_likelihood`` -- the likelihood at the draw (``Likelihood.loglike_batch`` over all draws
+  after sampling: cheaper than a deterministic through the Op at every draw);
   ``log_prior`` -- ``JointPrior.logpdf`` at the draw (normalised, in paper units, no Jacobian);
   ``lp`` -- their sum. These are the MH run's definitions.
 * ``accepted`` -- PyMC's own flag for Metropolis / DEMetropolisZ (a compound Metropolis step
   counts as accepted when any coordinate moved); for NUTS and SMC, whether the draw differs from
   the previous draw of its chain (first draw: True). The rule is in attrs ``accepted_meaning``.
-* ``status`` -- 0: PyMC does not expose the proposed points, and every stored draw has a finite
-  likelihood. The counts of unstable / non-finite / out-of-support evaluations in attrs come from
+* ``status`` -- the likelihood status at the draw itself (0 in practice: a stored draw has a finite
+  likelihood); PyMC does not expose its proposed points. The counts of unstable / non-finite / out-of-support evaluations in attrs come from
   the Op, summed over the worker processes.
 """
 
@@ -37,7 +38,7 @@ from .config import PARAM_NAMES, PARAM_UNITS
 from .errors import UsageError
 from .likelihood import STATUS_NONFINITE, STATUS_OUT_OF_SUPPORT, STATUS_UNSTABLE, Likelihood
 from .priors import JointPrior
-from .pymc_model import DETERMINISTIC_LOGLIKE, StatusCounter, build_model, initial_values
+from .pymc_model import StatusCounter, build_model, initial_values
 from .runfile import clean_attrs
 
 __all__ = ["SAMPLERS", "sample_pymc"]
@@ -180,7 +181,8 @@ def _to_layout(idata, model, likelihood, prior, *, sampler, accepted_meaning, co
                seed, cores, wall):
     post = idata.posterior
     theta = np.stack([post[n].values for n in PARAM_NAMES], axis=-1)  # (chain, draw, 3)
-    ll = post[DETERMINISTIC_LOGLIKE].values.astype(float)
+    ll_flat, st_flat = likelihood.loglike_batch(theta.reshape(-1, 3))
+    ll = ll_flat.reshape(theta.shape[:2])
     lprior = prior.logpdf_batch(theta.reshape(-1, 3)).reshape(theta.shape[:2])
     posterior = xr.Dataset({n: post[n].assign_attrs(units=PARAM_UNITS[n]) for n in PARAM_NAMES},
                            attrs=dict(post.attrs))
@@ -207,7 +209,7 @@ def _to_layout(idata, model, likelihood, prior, *, sampler, accepted_meaning, co
         log_likelihood=(dims, ll),
         log_prior=(dims, lprior),
         lp=(dims, ll + lprior),
-        status=(dims, np.zeros(theta.shape[:2], dtype=np.int8)),
+        status=(dims, np.asarray(st_flat, dtype=np.int8).reshape(theta.shape[:2])),
     )
     if pm_stats is not None:
         stats = stats.assign(pm_stats.data_vars)
