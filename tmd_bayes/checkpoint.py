@@ -177,7 +177,8 @@ def _padded(partials: Sequence[ChainResult | None], d: int, n_max: int) -> dict:
 
 
 def write_checkpoint(path: str | Path, partials: Sequence[ChainResult | None], attrs: dict, *,
-                     settings: MHSettings, seed: int, initial, model_path_abs: str = "") -> Path:
+                     settings: MHSettings, seed: int, initial, model_path_abs: str = "",
+                     names: Sequence[str] | None = None) -> Path:
     """Write an unfinished run to ``path`` atomically (see the module docstring for the layout).
 
     Parameters
@@ -187,6 +188,12 @@ def write_checkpoint(path: str | Path, partials: Sequence[ChainResult | None], a
     attrs : dict
         Run attributes (as :func:`tmd_bayes.mh.run_attrs` gives them); ``complete``,
         ``iterations_done``, ``draws_per_chain``, ``draws_common`` and ``resume_with`` are set here.
+    settings, seed, initial
+        What the chains were started with (stored for the resume).
+    model_path_abs : str
+        The model file, absolute (where ``--resume`` looks for it).
+    names : sequence of str, optional
+        Parameter names (default m_d, k_d, c_d).
     """
     import xarray as xr
 
@@ -205,7 +212,7 @@ def write_checkpoint(path: str | Path, partials: Sequence[ChainResult | None], a
              resume_with=f"tmd-bayes sample --resume {path}")
     with warnings.catch_warnings():  # "more chains than draws" while few draws are kept: expected here
         warnings.simplefilter("ignore", UserWarning)
-        idata = to_inference_data(rows, a).isel(draw=slice(0, n_common))
+        idata = to_inference_data(rows, a, names=names).isel(draw=slice(0, n_common))
     a.update(draws_per_chain=kept, draws_common=n_common)
     a = clean_attrs(a)
     for g in ("posterior", "sample_stats"):
