@@ -1,6 +1,7 @@
 """The fast RK4 likelihood (modal recurrence + dense fallback) against the plain per-step RK4 loop."""
 
 import pickle
+import warnings
 
 import numpy as np
 import pytest
@@ -261,6 +262,53 @@ def test_forced_fallback_is_exact_and_counted(elcentro, draws, reference_1000):
     # the fallback also detects instability
     y, st, _, _ = fm.run(np.array([1e-4 * b.total_mass, 3.7e6, 0.197e6]))
     assert st == STATUS_UNSTABLE and y is None
+
+
+def _exceptional_point(m, k, md):
+    """(k_d, c_d) in SI at which the 1-story building (m, k, no damping) + damper md has a double
+    eigenvalue (a defective, non-diagonalisable state matrix): det T and d/dl det T vanish together."""
+    from scipy.optimize import fsolve
+
+    def det_poly(kd, cd):
+        p1, p2, p3 = np.array([m, cd, k + kd]), np.array([md, cd, kd]), np.array([cd, kd])
+        return np.polysub(np.polymul(p1, p2), np.polymul(p3, p3))
+
+    w = np.sqrt(k / m)
+
+    def eqs(x):
+        p = det_poly(x[0] * MEGA, x[1] * MEGA)
+        lam = complex(x[2], x[3])
+        v = np.polyval(p, lam) / (m * md * w ** 4)
+        d = np.polyval(np.polyder(p), lam) / (m * md * w ** 3)
+        return [v.real, v.imag, d.real, d.imag]
+
+    kd0 = md * w ** 2 / 1.05 ** 2
+    with warnings.catch_warnings():  # "no further improvement": converged to rounding
+        warnings.simplefilter("ignore", RuntimeWarning)
+        x = fsolve(eqs, [kd0 / MEGA, 0.5 * np.sqrt(md * kd0) / MEGA, -0.1 * w, w], xtol=1e-14)
+    assert np.max(np.abs(eqs(x))) < 1e-12
+    return x[0] * MEGA, x[1] * MEGA
+
+
+def test_near_defective_damper_falls_back_and_stays_exact(elcentro):
+    """At and near an exceptional point (two eigenvalues merge; modal basis ill-conditioned) the modal
+    path must hand over to the dense map; everywhere the answer is the plain loop's to 1e-10."""
+    m, k, md = 3.6e5, 650e6, 0.05 * 3.6e5
+    b = Building([m], [k], [0.0])
+    kd, cd = _exceptional_point(m, k, md)
+    fm = FastModel(b, elcentro)
+    used = {}
+    for eps in (0.0, 1e-8, 1e-5, 1e-3, 1e-2, 1e-1):
+        th = np.array([md, kd, cd * (1 + eps)])
+        y, st, _, fail = fm.run(th)
+        M, C, K = assemble(b, TMD(*th))
+        A, B = state_space(M, C, K)
+        yr = rk4_reference(A, B, elcentro.acc, elcentro.dt)[:, 0]
+        assert st == STATUS_OK and rel_err(y, yr) < REL_TOL, (eps, fail, rel_err(y, yr))
+        used[eps] = fail
+    assert used[0.0] != kern.FAIL_NONE and used[1e-8] != kern.FAIL_NONE   # fallback at the defective point
+    assert used[1e-1] == kern.FAIL_NONE                                     # modal path away from it
+    assert fm.stats.fallbacks == sum(f != kern.FAIL_NONE for f in used.values())
 
 
 def test_overdamped_damper_uses_real_modes(elcentro):

@@ -56,7 +56,7 @@ CONV_TOL = 1e-13       # relative Aberth correction below which a root is final
 #: 2 IMAG: |Im l| <= IMAG |l| is a real eigenvalue
 #: 3 ID: modal identities sum R_i = 0, sum l_i R_i = -1, relative to sum |l_i^k R_i|
 #: 4 GROWTH: sum |l_i R_i| allowed (the identity's value is 1): cancellation in the modal sum
-DEFAULT_TOL = np.array([1e-6, 1e-11, 1e-9, 1e-9, 1e6])
+DEFAULT_TOL = np.array([1e-3, 1e-11, 1e-9, 1e-9, 20.0])
 
 
 @_jit
