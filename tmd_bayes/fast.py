@@ -1,27 +1,36 @@
 """The fast path of the RK4 likelihood: the same RK4 answer as :func:`integrators.rk4_reference`,
 decoupled in the damped modal coordinates of the building + TMD.
 
-Method (per parameter set θ, all O(n) except the Aberth sweep's O(n^2) root sum):
+Method (per parameter set θ; O(n) per eigenvalue except the Aberth sweep's O(n^2) root sum):
 
 1. Eigenvalues. The damped eigenvalues are the 2(n+1) roots of det T(l), T(l) = l^2 M + l C + K (mass-scaled:
    l^2 I + l C~ + K~). With the damper eliminated first (a leaf of the tree; the Schur complement on its
-   floor's diagonal entry), T is symmetric tridiagonal, and det T and d/dl log det T follow in O(n) from
-   the LDL^T pivot recurrence r_1 = T_11, r_j = T_jj - T_(j,j-1)^2 / r_(j-1). All roots come at once from the
-   Ehrlich-Aberth simultaneous iteration (cubic convergence), started from the bare building's eigenvalues
-   (computed once) and the damper-on-fixed-base pair.
-2. Modes. Eigenvector from the pivots (top floor = 1, back-substitution); T symmetric, so the left
-   eigenvector of the state matrix is (v^T (l M + C), v^T M) and the modal input is
-   beta = -(v^T M r)/(v^T (2 l M + C) v). Top-floor displacement y = sum_i R_i z_i with R_i = v_i[top] beta_i.
-3. RK4. RK4 acts on each modal coordinate as the scalar RK4 of z' = l z + u: mu = R(h l) (the RK4 stability
-   polynomial, composed over substeps), and the input weights g0, g1 of the scalar step. So
-   z[n+1] = mu z[n] + R g0 u[n] + R g1 u[n+1]: one complex recurrence per conjugate pair (one real one per
-   real, overdamped eigenvalue), summed on the fly. max |mu| > 1 means RK4 is unstable.
-4. Safe fallback. When Aberth does not converge, eigenvalues are nearly repeated, the eigenvector residual
-   ||T(l) v|| is not small, the roots are not in conjugate pairs, or the modal identities
-   sum_i R_i = 0 and sum_i l_i R_i = -1 (the displacement and velocity rows of B and A B) fail or cancel
-   heavily, the dense one-step map Phi, G0, G1 of :func:`integrators.rk4_map` is run instead (compiled).
+   floor's diagonal entry, so any damper floor works), T is symmetric tridiagonal, and det T and
+   d/dl log det T follow in O(n) from the LDL^T pivot recurrence r_1 = T_11, r_j = T_jj - T_(j,j-1)^2 / r_(j-1).
+   All roots come at once from the Ehrlich-Aberth simultaneous iteration (cubic convergence), on the upper
+   half-plane only (conjugates implicit), started from the bare building's eigenvalues (computed once) and
+   the damper-on-fixed-base pair; a full iteration from a start nudged off conjugate symmetry handles real
+   (overdamped) eigenvalues.
+2. Stability. RK4 is unstable iff max |R(h l)|^substeps > 1 (R the RK4 stability polynomial): decided from the
+   eigenvalues, as :func:`integrators.rk4_spectral_radius` does.
+3. Modes. Eigenvector from a twisted factorisation (pivots from the bottom and from the top, joined where
+   |gamma_k| is smallest; stable for modes localised anywhere). T is complex symmetric, so the left eigenvector
+   of the state matrix is (v^T (l M + C), v^T M) and the modal input is beta = -(v^T M r)/(v^T (2 l M + C) v).
+   Top-floor displacement y = sum_i R_i z_i with R_i = v_i[top] beta_i.
+4. RK4. RK4 acts on each modal coordinate as the scalar RK4 of z' = l z + u: mu = R(h l) (composed over
+   substeps) and the input weights g0, g1 of the scalar step with unit inputs, so
+   z[n+1] = mu z[n] + R g0 u[n] + R g1 u[n+1]; written with w = z - R g1 u as w[n+1] = mu w[n] + c u[n]. One
+   complex recurrence per conjugate pair (one real one per real eigenvalue), summed on the fly. The batch
+   API runs these recurrences for 32 parameter sets at once, vectorised over the sets.
+5. Safe fallback. When Aberth does not converge, eigenvalues are nearly repeated (relative separation
+   < 1e-3), an eigenvector residual ||T(l) v|| is not small (> 1e-11 relative), the roots are not in
+   conjugate pairs, or the modal identities sum_i R_i = 0 and sum_i l_i R_i = -1 (the displacement rows of B
+   and A B) fail or cancel heavily (sum |l_i R_i| > 20), the dense one-step map Phi, G0, G1 of
+   :func:`integrators.rk4_map` is run instead (compiled). The thresholds come from a sweep towards an
+   exceptional point (a defective state matrix), where the modal path degrades; :class:`FastStats` counts
+   the fallbacks.
 
-:class:`FastModel` holds what does not depend on θ; :class:`FastStats` counts evaluations and fallbacks.
+:class:`FastModel` holds what does not depend on θ.
 """
 
 from __future__ import annotations
