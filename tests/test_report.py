@@ -274,3 +274,54 @@ def test_default_out_dir_is_beside_the_run(tmp_path):
     from tmd_bayes.report import default_out_dir
 
     assert default_out_dir(tmp_path / "r1.nc") == tmp_path / "r1_report"
+
+
+# --------------------------------------------------------------------------- real runs of the MH sampler
+@pytest.fixture(scope="module")
+def segment():
+    """The paper's model with the likelihood on the first 4 s of the record (cheap)."""
+    from tmd_bayes.likelihood import Likelihood
+
+    model = load_model()
+    lk = Likelihood(model.building, model.record().segment(4.0), model.sigma, model.tmd_floor, model.substeps)
+    return model, lk
+
+
+def test_report_of_a_small_mh_run(tmp_path, segment):
+    from tmd_bayes.mh import sample_mh
+    from tmd_bayes.runfile import save_run
+
+    model, lk = segment
+    idata = sample_mh(model, likelihood=lk, chains=2, iterations=600, burn=0.2, seed=SEED, adapt=True,
+                      processes=1, progress=False)
+    run = tmp_path / "small.nc"
+    save_run(idata, run)
+    assert main(["report", str(run), "--dpi", "40"]) == 0
+    out = tmp_path / "small_report"
+    index = out / "index.html"
+    for src in images_of(index):
+        _png_size(out / src)
+    got = pd.read_csv(out / "summary.csv", index_col=0)
+    ref = az.summary(az.from_netcdf(run), var_names=list(PARAM_NAMES), round_to="none")
+    np.testing.assert_allclose(got.to_numpy(), ref.to_numpy(), rtol=1e-14)
+    text = index.read_text(encoding="utf-8")
+    acc = idata.sample_stats["accepted"].values.mean(axis=1)
+    assert f"{acc[0]:.3f}, {acc[1]:.3f}" in text  # acceptance rate per chain, from the stored draws
+
+
+def test_real_mh_chains_started_far_apart_get_warnings(segment):
+    from tmd_bayes.mh import MHSettings, run_attrs, run_chain
+    from tmd_bayes.priors import JointPrior
+    from tmd_bayes.runfile import to_inference_data
+
+    model, lk = segment
+    prior = JointPrior.from_config(model.priors)
+    settings = MHSettings(iterations=300, burn=0.0, step=(0.005,) * 3)
+    starts = [(0.01, 1.0, 0.05), (0.12, 8.0, 0.5)]
+    chains = [run_chain(lk.evaluate, prior, x0, settings, np.random.default_rng(SEED + i))
+              for i, x0 in enumerate(starts)]
+    attrs = run_attrs(model, lk, prior, settings, SEED, 2, starts[0], chains)
+    idata = to_inference_data(chains, attrs)
+    w = compute.convergence_warnings(compute.summary_table(idata))
+    assert {s.split(":")[0] for s in w} == set(PARAM_NAMES)
+    assert all("have not converged" in s for s in w)

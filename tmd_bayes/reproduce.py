@@ -577,7 +577,7 @@ def _overview(page: Page, model, s, tm, bd, runs, timings, total):
         rows.append([f"{labels[key]}: mode-bin pick", ", ".join(str(v) for v in PAPER_PICK),
                      ", ".join(fmt(v) for v in p.mode_bin), f"{warn}; see section "
                      + {"mh": "4", "adapt": "5", "listing": "6", "pymc": "7"}[key]])
-    top.table(["result", "paper", "this run", "comment"], rows)
+    top.table(["result", "paper", "this run", "comment"], rows, cls="kv")
     top.heading("Findings in plain words", 3)
     top.bullets(_findings(bd, runs))
     top.table(["stage", "wall time [s]"], [[k, f"{v:.1f}"] for k, v in timings.items()])
