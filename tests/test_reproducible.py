@@ -116,6 +116,12 @@ def test_api_chains_identical_for_any_processes_and_round_length(keep_accepted_o
                                                checkpoint_every=every, checkpoint=lambda p: None)
         assert finished
         variants.append(parts)
+    rounds = []  # rounds cut by time (every 10 ms), wherever the chains happen to be then
+    parts, finished = run_chains_resumable(Gauss2(), _prior(), (0.0, 0.0), s, SEED, 3, processes=2,
+                                           checkpoint_seconds=0.01, checkpoint=rounds.append)
+    assert finished and len(rounds) >= 2
+    assert len({tuple(r.state.iteration for r in p) for p in rounds}) == len(rounds)
+    variants.append(parts)
     for parts in variants:
         for r, q in zip(parts, ref):
             for f in ("draws", "accepted", "log_likelihood", "log_prior", "status"):

@@ -311,6 +311,11 @@ def run(args: argparse.Namespace) -> int:
         idata = sample_pymc(model, sampler=args.sampler, chains=chains, draws=args.draws, tune=args.tune, seed=seed,
                             cores=args.processes, progress=not args.no_progress)
     wall = time.perf_counter() - t0
+    if out is not None:  # saved first: an interrupt while summarising must not lose the finished run
+        from ..runfile import save_run
+
+        idata.posterior.attrs["wall_time_s"] = float(wall)
+        save_run(idata, out)
     print(f"sampling wall time: {wall:.1f} s")
     print()
     df = print_summary(idata)
@@ -332,10 +337,6 @@ def run(args: argparse.Namespace) -> int:
     print_reduction(model, picks)
     print()
     if out is not None:
-        from ..runfile import save_run
-
-        idata.posterior.attrs["wall_time_s"] = float(wall)
-        save_run(idata, out)
         print(f"wrote {out}")
     else:
         print("(no file written; --out RUN.nc saves the run)")
