@@ -193,3 +193,24 @@ def test_nuts_and_hand_written_mh_agree(paper_model, tiny_like):
     prior_mean = paper_priors().mean
     assert np.max(np.abs(b["mean"].values - prior_mean) / b["sd"].values) > 0.5
     assert int(nuts.sample_stats.diverging.sum()) < 20
+
+
+def test_compare_samplers_tables_and_bad_sampler_name(capsys):
+    from tmd_bayes.compare_samplers import SamplerRun, ess_table, main, summary_table
+
+    rng = np.random.default_rng(SEED)
+    post = {"m_d": 0.04 + 0.01 * rng.standard_normal((2, 2000)), "k_d": 5.0 + rng.standard_normal((2, 2000)),
+            "c_d": 0.27 + 0.08 * rng.standard_normal((2, 2000))}
+    idata = az.from_dict(posterior=post, sample_stats={"diverging": np.zeros((2, 2000), dtype=bool)})
+    run = SamplerRun("nuts", idata, 10.0, "test")
+    table = ess_table([run]).splitlines()
+    fields = table[2].split()
+    ess = [float(x) for x in fields[3:6]]
+    assert fields[0] == "nuts" and int(fields[1]) == 2000
+    assert all(3000 < e < 5500 for e in ess)             # iid draws: ESS ≈ 4000
+    assert float(fields[6]) == pytest.approx(min(ess) / 10.0, abs=0.1)
+    assert float(fields[7]) < 1.01 and int(fields[8]) == 0
+    summ = summary_table([run])
+    assert "m_d:" in summ and f"{post['k_d'].mean():9.4f}" in summ
+    assert main(["--samplers", "nuts,hmc"]) == 2
+    assert "--samplers hmc: unknown" in capsys.readouterr().err
