@@ -144,9 +144,12 @@ def test_nuts_stats_divergences_and_step_size():
     div[1, [3, 50, 70]] = True
     idata.sample_stats["diverging"] = (("chain", "draw"), div)
     idata.sample_stats["step_size"] = (("chain", "draw"), np.tile([[0.3], [0.5]], (1, x.shape[1])))
+    idata.sample_stats["tree_depth"] = (("chain", "draw"), np.full(x.shape[:2], 3))
+    idata.sample_stats["acceptance_rate"] = (("chain", "draw"), np.full(x.shape[:2], 0.8))
     d = compute.sampler_diagnostics(idata)
     assert d.divergences == 3
     assert d.step_size == pytest.approx((0.3, 0.5))
+    assert d.nuts == {"mean acceptance probability (NUTS)": pytest.approx(0.8), "mean tree depth": 3.0}
     w = compute.convergence_warnings(compute.summary_table(idata), d)
     assert any("3 divergent transitions" in s for s in w)
 
@@ -268,6 +271,16 @@ def test_cli_errors_are_one_line(tmp_path, capsys):
     assert "--out" in capsys.readouterr().err
     assert main(["report", str(run), "--out", str(tmp_path / "no" / "such")]) == 2
     assert "does not exist" in capsys.readouterr().err
+
+
+def test_grid_option_draws_the_grid_marginals(tmp_path, capsys):
+    run = tmp_path / "run.nc"
+    make_run(converged_draws(draws=200)).to_netcdf(run, engine="h5netcdf")
+    assert main(["report", str(run), "--grid", "8", "--dpi", "40"]) == 0
+    assert "grid posterior means: m_d = " in capsys.readouterr().out
+    assert "Dashed: the grid posterior" in (tmp_path / "run_report" / "index.html").read_text(encoding="utf-8")
+    assert main(["report", str(run), "--grid", "2"]) == 2
+    assert "--grid 2" in capsys.readouterr().err
 
 
 def test_default_out_dir_is_beside_the_run(tmp_path):

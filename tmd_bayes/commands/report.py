@@ -21,6 +21,9 @@ def register(sub):
                    help="model file for the response section (default: the model stored in the run)")
     p.add_argument("--bins", type=int, default=None, help="mode-bin bins per parameter (default: the model's)")
     p.add_argument("--dpi", type=int, default=90, help="resolution of the PNG figures (default 90)")
+    p.add_argument("--grid", type=int, default=0, metavar="N",
+                   help="also compute the posterior on an N^3 grid (tmd_bayes.grid) and draw its marginals over "
+                        "the run's (N = 24 takes a few seconds with the fast likelihood); default: off")
     p.set_defaults(func=run)
 
 
@@ -71,9 +74,21 @@ def run(args: argparse.Namespace) -> int:
         raise UsageError(f"--bins {args.bins}: must be >= 1")
     if args.dpi < 20:
         raise UsageError(f"--dpi {args.dpi}: must be >= 20")
+    if args.grid and args.grid < 4:
+        raise UsageError(f"--grid {args.grid}: need at least 4 cells per axis")
     model = load_model(args.model) if args.model else None
     idata = load(run_path)
-    index, rep = write_report(idata, out, run_name=run_path.name, model=model, bins=args.bins, dpi=args.dpi)
+    grid = None
+    if args.grid:
+        from ..config import PARAM_NAMES
+        from ..grid import grid_posterior
+        from ..report.compute import model_from_run
+
+        g = grid_posterior(model if model is not None else model_from_run(idata), n=args.grid)
+        grid = {n: (g.centers[i], g.marginal(i)) for i, n in enumerate(PARAM_NAMES)}
+        print("grid posterior means: " + ", ".join(f"{n} = {v:.4g}" for n, v in zip(PARAM_NAMES, g.means)))
+    index, rep = write_report(idata, out, run_name=run_path.name, model=model, bins=args.bins, dpi=args.dpi,
+                              grid_marginals=grid)
     print(f"wrote {index} ({len(rep.files)} files in {out})")
     if rep.warnings:
         print(f"{len(rep.warnings)} convergence warning(s):")

@@ -17,8 +17,11 @@ def default_out_dir(run_path: str | Path) -> Path:
     return p.with_name(p.stem + "_report")
 
 
-def write_report(idata, out_dir: str | Path, *, run_name: str = "run", model=None, bins=None, dpi=90):
+def write_report(idata, out_dir: str | Path, *, run_name: str = "run", model=None, bins=None, dpi=90,
+                 grid_marginals=None):
     """Write ``index.html``, ``summary.csv``, ``designs.csv`` and the PNG figures of one run into ``out_dir``.
+
+    ``grid_marginals`` (name -> (x, pdf)), if given, are drawn dashed over the marginal posteriors.
 
     The folder is written in a temporary place and moved onto ``out_dir`` at the end (an existing folder
     is replaced; a failure leaves it untouched).
@@ -34,7 +37,7 @@ def write_report(idata, out_dir: str | Path, *, run_name: str = "run", model=Non
     out_dir = Path(out_dir)
     page = Page(f"tmd-bayes run report: {run_name}")
     with atomic_dir(out_dir) as tmp:
-        rep = run_sections(page, idata, tmp, model=model, bins=bins, dpi=dpi)
+        rep = run_sections(page, idata, tmp, model=model, bins=bins, dpi=dpi, grid_marginals=grid_marginals)
         (tmp / "index.html").write_text(page.render(), encoding="utf-8")
     rep.files.append("index.html")
     return out_dir / "index.html", rep

@@ -84,6 +84,11 @@ class SamplerDiagnostics:
         Number of divergent transitions (NUTS ``diverging``), over all chains.
     step_size : tuple of float or None
         Mean step size per chain (NUTS ``step_size``).
+    nuts : dict
+        NUTS extras when present: mean ``acceptance_rate`` (the tree's mean Metropolis probability), mean
+        ``tree_depth``, number of draws that ``reached_max_treedepth``.
+    accepted_meaning : str
+        How the sampler defined ``accepted`` (attrs ``accepted_meaning``; "proposal accepted" for MH).
     status_stored : dict name -> int
         Likelihood status of the proposals over the stored draws (sample_stats ``status``).
     status_all : dict name -> int or None
@@ -100,6 +105,8 @@ class SamplerDiagnostics:
     step_size: tuple | None
     status_stored: dict
     status_all: dict
+    nuts: dict = field(default_factory=dict)
+    accepted_meaning: str = "proposal accepted"
 
 
 _ATTR_COUNTS = {STATUS_UNSTABLE: "n_unstable", STATUS_NONFINITE: "n_nonfinite",
@@ -113,6 +120,7 @@ def sampler_diagnostics(idata) -> SamplerDiagnostics:
     nc, nd = int(post.sizes["chain"]), int(post.sizes["draw"])
     ss = idata.sample_stats if "sample_stats" in idata.groups() else None
     acc = div = step = None
+    nuts = {}
     stored = {STATUS_NAMES[s]: 0 for s in _ATTR_COUNTS}
     if ss is not None:
         if "accepted" in ss:
@@ -123,6 +131,12 @@ def sampler_diagnostics(idata) -> SamplerDiagnostics:
         if "step_size" in ss:
             s = np.asarray(ss["step_size"].values, dtype=float).reshape(nc, -1)
             step = tuple(float(np.nanmean(row)) for row in s)
+        if "acceptance_rate" in ss:
+            nuts["mean acceptance probability (NUTS)"] = float(np.nanmean(ss["acceptance_rate"].values))
+        if "tree_depth" in ss:
+            nuts["mean tree depth"] = float(np.nanmean(ss["tree_depth"].values))
+        if "reached_max_treedepth" in ss:
+            nuts["draws that hit the maximum tree depth"] = int(np.sum(ss["reached_max_treedepth"].values))
         if "status" in ss:
             st = np.asarray(ss["status"].values)
             for code in _ATTR_COUNTS:
@@ -135,7 +149,7 @@ def sampler_diagnostics(idata) -> SamplerDiagnostics:
         v = attrs.get(key)
         all_counts[STATUS_NAMES[code]] = None if v is None else int(v)
     return SamplerDiagnostics(str(attrs.get("sampler", "unknown")), nc, nd, acc, acc_all, div, step, stored,
-                              all_counts)
+                              all_counts, nuts, str(attrs.get("accepted_meaning", "proposal accepted")))
 
 
 def convergence_warnings(summary, diagnostics: SamplerDiagnostics | None = None, *, rhat_max=RHAT_MAX,

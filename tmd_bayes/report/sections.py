@@ -166,7 +166,8 @@ def run_sections(page: Page, idata, folder: Path, *, prefix: str = "", model=Non
 
     rows = [["chains x stored draws", f"{diag.chains} x {diag.draws:,}"]]
     if diag.acceptance is not None:
-        rows.append(["acceptance rate per chain", ", ".join(f"{a:.3f}" for a in diag.acceptance)])
+        what = "" if diag.accepted_meaning == "proposal accepted" else f" ({diag.accepted_meaning})"
+        rows.append([f"acceptance rate per chain{what}", ", ".join(f"{a:.3f}" for a in diag.acceptance)])
     if diag.acceptance_all is not None:
         rows.append(["acceptance rate per chain, all iterations (attrs)",
                      ", ".join(f"{a:.3f}" for a in diag.acceptance_all)])
@@ -174,6 +175,8 @@ def run_sections(page: Page, idata, folder: Path, *, prefix: str = "", model=Non
         rows.append(["divergent transitions", str(diag.divergences)])
     if diag.step_size is not None:
         rows.append(["mean step size per chain", ", ".join(f"{s:.4g}" for s in diag.step_size)])
+    for k, v in diag.nuts.items():
+        rows.append([k, v])
     for k, v in diag.status_all.items():
         rows.append([f"{k} evaluations, all iterations (attrs)", "-" if v is None else f"{v:,}"])
     for k, v in diag.status_stored.items():
