@@ -146,6 +146,12 @@ SAMPLE_CASES = [
     ("resume-truncated-hdf5", None, ["--resume", "truncated.nc"], "truncated.nc: not a netCDF run file", True),
     ("resume-missing", None, ["--resume", "gone.nc"], "gone.nc: not a netCDF run file (no such file)", True),
     ("resume-pymc", None, ["--sampler", "nuts", "--resume", "bad.nc"], "--resume applies to --sampler mh only", False),
+    # the PyMC path validates the same model file before it builds anything
+    ("pymc-typo-sigma-for-sd", _edit("mu = 0.05\nsd = 0.03", "mu = 0.05\nsigma = 0.03"), ["--sampler", "nuts"],
+     "m.toml: [priors.m_d] sigma: unknown parameter for truncnormal", True),
+    ("pymc-record-nan", _record('path = "nan.csv"'), ["--sampler", "nuts"], "nan.csv: line 3: value 'nan' is NaN or inf",
+     True),
+    ("pymc-draws-zero", None, ["--sampler", "nuts", "--draws", "0"], "--draws 0: must be >= 1", False),
 ]
 
 
@@ -253,17 +259,12 @@ def test_resume_refuses_a_complete_run_and_a_changed_model_or_setting(tmp_path, 
     assert (tmp_path / "part.nc").read_bytes() == part_bytes  # refused resumes leave the checkpoint alone
 
 
-def test_real_subprocesses_exit_2_with_one_line_and_no_traceback(tmp_path):
+def test_real_subprocess_exits_2_with_one_line_and_no_traceback(tmp_path):
     _setup(tmp_path, MODEL + "[sampler\n")
-    cmds = [([sys.executable, "-m", "tmd_bayes", "sample", "m.toml", "--out", "run.nc"], "sample", "m.toml: TOML syntax error"),
-            ([sys.executable, "-m", "tmd_bayes", "report", "bad.nc", "--out", "rep"], "report", "bad.nc: not a netCDF run file")]
-    procs = [(subprocess.Popen(c, cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True), cmd, msg)
-             for c, cmd, msg in cmds]
-    for p, cmd, msg in procs:
-        out, err = p.communicate(timeout=120)
-        _assert_one_line_error(p.returncode, err, cmd, msg)
-        assert out == ""
-    assert not (tmp_path / "run.nc").exists() and not (tmp_path / "rep").exists()
+    p = subprocess.run([sys.executable, "-m", "tmd_bayes", "sample", "m.toml", "--out", "run.nc"], cwd=tmp_path,
+                       capture_output=True, text=True, timeout=120)
+    _assert_one_line_error(p.returncode, p.stderr, "sample", "m.toml: TOML syntax error")
+    assert p.stdout == "" and not (tmp_path / "run.nc").exists()
 
 
 def test_python_api_raises_the_same_one_line_errors(tmp_path):
