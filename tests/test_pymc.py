@@ -214,3 +214,19 @@ def test_compare_samplers_tables_and_bad_sampler_name(capsys):
     assert "m_d:" in summ and f"{post['k_d'].mean():9.4f}" in summ
     assert main(["--samplers", "nuts,hmc"]) == 2
     assert "--samplers hmc: unknown" in capsys.readouterr().err
+
+
+def test_pymc_table_of_the_model_file(tmp_path, paper_model):
+    from tmd_bayes.config import ConfigError, load_model
+    from tmd_bayes.pymc_run import pymc_defaults
+
+    assert pymc_defaults(paper_model) == {"draws": 1000, "tune": 1000}
+    good = tmp_path / "good.toml"
+    good.write_text(paper_model.text + "\n[pymc]\ndraws = 400\ntune = 0\n")
+    assert pymc_defaults(load_model(good)) == {"draws": 400, "tune": 0}
+    for body, msg in (("drawz = 4", r"\[pymc\] drawz: unknown key"), ("draws = 0", r"\[pymc\] draws = 0: must be"),
+                      ("tune = 1.5", r"\[pymc\] tune = 1.5: must be")):
+        bad = tmp_path / "bad.toml"
+        bad.write_text(paper_model.text + f"\n[pymc]\n{body}\n")
+        with pytest.raises(ConfigError, match=msg):
+            pymc_defaults(load_model(bad))

@@ -34,14 +34,14 @@ import pymc as pm
 import xarray as xr
 
 from . import __version__
-from .config import PARAM_NAMES, PARAM_UNITS
+from .config import PARAM_NAMES, PARAM_UNITS, ConfigError
 from .errors import UsageError
 from .likelihood import STATUS_NONFINITE, STATUS_OUT_OF_SUPPORT, STATUS_UNSTABLE, Likelihood
 from .priors import JointPrior
 from .pymc_model import StatusCounter, build_model, initial_values
 from .runfile import clean_attrs
 
-__all__ = ["SAMPLERS", "sample_pymc"]
+__all__ = ["SAMPLERS", "sample_pymc", "pymc_defaults", "PYMC_KEYS"]
 
 #: sampler name -> (needs the gradient, how ``accepted`` is defined)
 SAMPLERS = {
@@ -103,6 +103,30 @@ def _smc_stats(idata, chains: int) -> xr.Dataset:
     return xr.Dataset(keep)
 
 
+#: keys of the optional [pymc] table of the model TOML (defaults for sample_pymc)
+PYMC_KEYS = {"draws": 1000, "tune": 1000}
+
+
+def pymc_defaults(model) -> dict:
+    """``draws`` and ``tune`` from the model's optional ``[pymc]`` table (defaults 1000 and 1000).
+
+    Raises
+    ------
+    ConfigError
+        An unknown key or a value that is not an integer >= 1 (draws) / >= 0 (tune).
+    """
+    table = dict(getattr(model, "extra", {}).get("pymc", {}) or {})
+    out = dict(PYMC_KEYS)
+    for key, v in table.items():
+        if key not in PYMC_KEYS:
+            raise ConfigError(f"{model.path}: [pymc] {key}: unknown key (known: {', '.join(PYMC_KEYS)})")
+        lo = 1 if key == "draws" else 0
+        if isinstance(v, bool) or not isinstance(v, int) or v < lo:
+            raise ConfigError(f"{model.path}: [pymc] {key} = {v!r}: must be an integer >= {lo}")
+        out[key] = v
+    return out
+
+
 def _run(pm_model, sampler, *, chains, draws, tune, seed, cores, progress, initvals):
     kw = dict(draws=draws, chains=chains, cores=cores, random_seed=seed, progressbar=progress,
               compute_convergence_checks=False, return_inferencedata=True)
@@ -126,9 +150,9 @@ def sample_pymc(model, *, sampler: str = "nuts", chains: int | None = None, draw
     chains : int, optional
         Default ``model.sampler.chains``.
     draws : int, optional
-        Kept draws per chain (SMC: particles per chain). Default 1000.
+        Kept draws per chain (SMC: particles per chain). Default: the model's ``[pymc] draws``, else 1000.
     tune : int, optional
-        Tuning (discarded) iterations per chain; ignored by SMC. Default 1000.
+        Tuning (discarded) iterations per chain; ignored by SMC. Default: ``[pymc] tune``, else 1000.
     seed : int, optional
         Default ``model.sampler.seed``. Same seed -> same draws.
     cores : int, optional
@@ -148,9 +172,10 @@ def sample_pymc(model, *, sampler: str = "nuts", chains: int | None = None, draw
     """
     if sampler not in SAMPLERS:
         raise UsageError(f"--sampler {sampler}: unknown (known: mh, {', '.join(SAMPLERS)})")
+    defaults = pymc_defaults(model)
     chains = int(chains if chains is not None else model.sampler.chains)
-    draws = int(draws if draws is not None else 1000)
-    tune = int(tune if tune is not None else 1000)
+    draws = int(draws if draws is not None else defaults["draws"])
+    tune = int(tune if tune is not None else defaults["tune"])
     seed = int(seed if seed is not None else model.sampler.seed)
     for opt, v, lo in (("--chains", chains, 1), ("--draws", draws, 1), ("--tune", tune, 0)):
         if v < lo:
@@ -167,7 +192,6 @@ def sample_pymc(model, *, sampler: str = "nuts", chains: int | None = None, draw
         t0 = time.perf_counter()
         with warnings.catch_warnings():
             warnings.filterwarnings("ignore", category=FutureWarning)
-            warnings.filterwarnings("ignore", message=".*initvals.*")
             idata = _run(pm_model, sampler, chains=chains, draws=draws, tune=tune, seed=seed, cores=cores,
                          progress=progress, initvals=initial_values(model))
         wall = time.perf_counter() - t0
