@@ -273,13 +273,8 @@ def test_cli_errors_are_one_line(tmp_path, capsys):
     assert "does not exist" in capsys.readouterr().err
 
 
-def test_grid_option_draws_the_grid_marginals(tmp_path, capsys):
-    run = tmp_path / "run.nc"
-    make_run(converged_draws(draws=200)).to_netcdf(run, engine="h5netcdf")
-    assert main(["report", str(run), "--grid", "8", "--dpi", "40"]) == 0
-    assert "grid posterior means: m_d = " in capsys.readouterr().out
-    assert "Dashed: the grid posterior" in (tmp_path / "run_report" / "index.html").read_text(encoding="utf-8")
-    assert main(["report", str(run), "--grid", "2"]) == 2
+def test_grid_option_is_checked(tmp_path, capsys):
+    assert main(["report", str(tmp_path / "x.nc"), "--grid", "2"]) == 2
     assert "--grid 2" in capsys.readouterr().err
 
 
@@ -300,7 +295,7 @@ def segment():
     return model, lk
 
 
-def test_report_of_a_small_mh_run(tmp_path, segment):
+def test_report_of_a_small_mh_run(tmp_path, segment, capsys):
     from tmd_bayes.mh import sample_mh
     from tmd_bayes.runfile import save_run
 
@@ -309,7 +304,8 @@ def test_report_of_a_small_mh_run(tmp_path, segment):
                       processes=1, progress=False)
     run = tmp_path / "small.nc"
     save_run(idata, run)
-    assert main(["report", str(run), "--dpi", "40"]) == 0
+    assert main(["report", str(run), "--dpi", "40", "--grid", "8"]) == 0
+    assert "grid posterior means: m_d = " in capsys.readouterr().out
     out = tmp_path / "small_report"
     index = out / "index.html"
     for src in images_of(index):
@@ -320,6 +316,7 @@ def test_report_of_a_small_mh_run(tmp_path, segment):
     text = index.read_text(encoding="utf-8")
     acc = idata.sample_stats["accepted"].values.mean(axis=1)
     assert f"{acc[0]:.3f}, {acc[1]:.3f}" in text  # acceptance rate per chain, from the stored draws
+    assert "Dashed: the grid posterior" in text
 
 
 def test_real_mh_chains_started_far_apart_get_warnings(segment):
