@@ -56,7 +56,7 @@ class ReproduceSettings:
     seed : int
         Seed of every run (MH chains get SeedSequence(seed).spawn(chains)).
     pymc_sampler, pymc_draws, pymc_tune, pymc_chains
-        The PyMC run.
+        The PyMC run (draws / tune None: the model's ``[pymc]`` table, else 1000 each).
     grid_n : int
         Cells per axis of the ground-truth grid posterior (0: skip it).
     two_mass_t_end, two_mass_dt : float
@@ -72,8 +72,8 @@ class ReproduceSettings:
     burn: float
     seed: int
     pymc_sampler: str = "nuts"
-    pymc_draws: int = 1000
-    pymc_tune: int = 1000
+    pymc_draws: int | None = None
+    pymc_tune: int | None = None
     pymc_chains: int = 2
     grid_n: int = 32
     two_mass_t_end: float = 60.0
@@ -418,11 +418,13 @@ def _pymc(page: Page, folder: Path, model, s: ReproduceSettings, progress: bool,
     idata = pymc_run.sample_pymc(model, sampler=s.pymc_sampler, chains=s.pymc_chains, draws=s.pymc_draws,
                                  tune=s.pymc_tune, seed=s.seed, cores=min(2, s.pymc_chains), progress=progress)
     rep = analyse_run(idata, model=model, compare={"paper": PAPER_PICK})
-    page.heading(f"7. PyMC run ({s.pymc_sampler}, {s.pymc_chains} x {s.pymc_draws} draws after {s.pymc_tune} "
+    at = compute.run_attrs(idata)
+    page.heading(f"7. PyMC run ({s.pymc_sampler}, {s.pymc_chains} x {at.get('draws', '?')} draws after "
+                 f"{at.get('tune', '?')} "
                  f"tuning)", anchor="pymc")
     page.para("The same posterior (Table I priors x the RK4 misfit likelihood, the same Likelihood object as the "
-              "hand-written sampler) sampled by PyMC" + (" with NUTS, whose gradient is the exact adjoint of the "
-                                                          "RK4 recurrence." if s.pymc_sampler == "nuts" else "."))
+              "hand-written sampler) sampled by PyMC" + (" with NUTS, whose gradient is the exact derivative of the "
+                                                          "RK4 recurrence (tmd_bayes.gradient)." if s.pymc_sampler == "nuts" else "."))
     page.heading("Compared with the paper and the adapted hand-written MH", 3)
     _explain_pymc(page, rep, mh_rep)
     _vs_grid(page, rep, grid)
@@ -522,7 +524,8 @@ def reproduce(model: ModelConfig, settings: ReproduceSettings, out_dir: str | Pa
         runs["listing"] = (lst, rep_l)
         timings["MH (listing's options)"] = log.done(f"mode bin {one_line(rep_l.points)}")
 
-        log.start(f"PyMC ({s.pymc_sampler}, {s.pymc_chains} chains x {s.pymc_draws} draws)")
+        log.start(f"PyMC ({s.pymc_sampler}, {s.pymc_chains} chains"
+                  + (f" x {s.pymc_draws} draws)" if s.pymc_draws else ", draws from the model)"))
         py = _pymc(page, tmp, model, s, progress, dpi, rep_a, gr)
         if py is not None:
             runs["pymc"] = py
