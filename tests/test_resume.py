@@ -279,3 +279,27 @@ def test_damaged_checkpoint_is_a_one_line_error(tmp_path):
     d.to_netcdf(str(bad), group="checkpoint", mode="a", engine="h5netcdf")
     with pytest.raises(UsageError, match=r"bad.nc: damaged checkpoint \(ValueError: 1 chain states for 2 chains\)"):
         read_checkpoint(bad)
+
+
+def test_pymc_run_cut_short_is_saved_as_incomplete_not_as_a_finished_run(tmp_path, capsys, monkeypatch):
+    """PyMC swallows Ctrl-C and returns the draws it has; the CLI must not present that as a finished run."""
+    import types
+
+    def fake_sample_pymc(model, *, sampler, chains, draws, tune, seed, cores, progress):
+        rng = np.random.default_rng(seed)
+        post = {n: rng.random((chains, 40)) + 0.01 for n in ("m_d", "k_d", "c_d")}
+        idata = az.from_dict(posterior=post, sample_stats={"lp": rng.random((chains, 40))})
+        for g in ("posterior", "sample_stats"):
+            idata[g].attrs.update(draws=draws, sampler=sampler, seed=seed)
+        return idata
+
+    monkeypatch.setitem(sys.modules, "tmd_bayes.pymc_run", types.SimpleNamespace(sample_pymc=fake_sample_pymc))
+    model = _model(tmp_path, iterations=100)
+    out = tmp_path / "nuts.nc"
+    rc = main(["sample", str(model), "--sampler", "nuts", "--draws", "100", "--out", str(out), "--no-progress"])
+    err = capsys.readouterr().err
+    assert rc == 130
+    assert f"interrupted: PyMC returned 40 of 100 draws per chain; saved as an incomplete run (complete = 0) to {out}" \
+        in err
+    saved = az.from_netcdf(str(out))
+    assert int(saved.posterior.attrs["complete"]) == 0 and saved.posterior["k_d"].shape == (2, 40)

@@ -129,6 +129,18 @@ def _check_initial(model, likelihood, prior, initial):
         raise ConfigError(f"{where}: {STATUS_NAMES.get(int(st), st)} there; pick another starting point")
 
 
+def _pymc_short(idata, sampler):
+    """(got, wanted) draws per chain when PyMC stopped early (it returns what it has on Ctrl-C), else None;
+    sets attrs ``complete`` (0/1) on the posterior and sample_stats groups."""
+    if sampler in ("mh", "smc") or "draws" not in idata.posterior.attrs:
+        return None
+    got, want = int(idata.posterior.sizes.get("draw", 0)), int(idata.posterior.attrs["draws"])
+    for g in ("posterior", "sample_stats"):
+        if g in idata.groups():
+            idata[g].attrs["complete"] = int(got >= want)
+    return (got, want) if got < want else None
+
+
 def _fmt(v, width=10):
     if v is None or (isinstance(v, float) and not math.isfinite(v)):
         return f"{'nan':>{width}}"
@@ -311,11 +323,19 @@ def run(args: argparse.Namespace) -> int:
         idata = sample_pymc(model, sampler=args.sampler, chains=chains, draws=args.draws, tune=args.tune, seed=seed,
                             cores=args.processes, progress=not args.no_progress)
     wall = time.perf_counter() - t0
+    short = _pymc_short(idata, args.sampler)
     if out is not None:  # saved first: an interrupt while summarising must not lose the finished run
         from ..runfile import save_run
 
         idata.posterior.attrs["wall_time_s"] = float(wall)
         save_run(idata, out)
+    if short:
+        import sys
+
+        where = f"saved as an incomplete run (complete = 0) to {out}" if out is not None else "nothing saved"
+        print(f"tmd-bayes sample: interrupted: PyMC returned {short[0]} of {short[1]} draws per chain; {where}; "
+              f"PyMC runs cannot be resumed", file=sys.stderr)
+        return 130
     print(f"sampling wall time: {wall:.1f} s")
     print()
     df = print_summary(idata)
