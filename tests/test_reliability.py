@@ -241,6 +241,9 @@ def test_resume_refuses_a_complete_run_and_a_changed_model_or_setting(tmp_path, 
     write_checkpoint("part.nc", parts, run_attrs(m, lk, pr, s, 5, 2, m.sampler.initial, parts), settings=s, seed=5,
                      initial=m.sampler.initial, model_path_abs=str(model.resolve()))
     part_bytes = (tmp_path / "part.nc").read_bytes()
+    rc, _, err = _run_cli(["sample", "m.toml", "--no-progress", "--out", "part.nc"], capsys)  # a new run over it
+    _assert_one_line_error(rc, err, "sample", "--out part.nc: holds an interrupted run; continue it with --resume "
+                                             "part.nc, or remove the file to start over")
     for extra, message in [
         (["--iterations", "500"], "--resume part.nc: --iterations 500 differs from the run's 300"),
         (["--seed", "6"], "--resume part.nc: --seed 6 differs from the run's 5"),

@@ -58,7 +58,7 @@ from .errors import UsageError
 from .mh import ChainResult, ChainState, MHSettings, chain_seeds, run_attrs, run_chain
 
 __all__ = ["CHECKPOINT_GROUP", "FORMAT", "state_to_dict", "state_from_dict", "settings_to_dict",
-           "settings_from_dict", "Checkpoint", "write_checkpoint", "read_checkpoint", "StopOnSignal",
+           "settings_from_dict", "Checkpoint", "write_checkpoint", "read_checkpoint", "holds_checkpoint", "StopOnSignal",
            "run_chains_resumable", "RunOutcome", "sample_mh_resumable", "DEFAULT_CHECKPOINT_SECONDS"]
 
 CHECKPOINT_GROUP = "checkpoint"
@@ -285,6 +285,24 @@ def read_checkpoint(path: str | Path) -> Checkpoint:
                           str(ck.attrs.get("model_path_abs", "")))
     except (KeyError, ValueError, TypeError) as e:
         raise UsageError(f"{path}: damaged checkpoint ({type(e).__name__}: {e})") from None
+
+
+def holds_checkpoint(path: str | Path) -> bool:
+    """True when ``path`` is a run file of an unfinished run (has a ``checkpoint`` group); False for
+    anything else (missing, not netCDF, a finished run)."""
+    path = Path(path)
+    if not path.is_file():
+        return False
+    try:
+        with open(path, "rb") as fh:
+            if not fh.read(8).startswith(b"\x89HDF"):
+                return False
+        import h5netcdf
+
+        with h5netcdf.File(str(path), "r") as f:
+            return CHECKPOINT_GROUP in f.groups
+    except Exception:  # noqa: BLE001 - unreadable means "not a checkpoint" here
+        return False
 
 
 # --------------------------------------------------------------------------- signals

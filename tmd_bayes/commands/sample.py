@@ -251,6 +251,12 @@ def run(args: argparse.Namespace) -> int:
     else:
         model = load_model(args.model)
         out = check_output_path(args.out, "--out") if args.out else None
+        if out is not None:
+            from ..checkpoint import holds_checkpoint
+
+            if holds_checkpoint(out):
+                raise UsageError(f"--out {out}: holds an interrupted run; continue it with --resume {out}, or remove "
+                                 f"the file to start over")
     bins = args.bins if args.bins is not None else getattr(model.sampler, "bins", 20)
     chains = args.chains if args.chains is not None else model.sampler.chains
     seed = args.seed if args.seed is not None else model.sampler.seed
