@@ -7,16 +7,22 @@ from pathlib import Path
 
 from ..errors import UsageError
 
+#: where ``tmd-bayes reproduce`` writes without --out (relative to the working folder)
+DEFAULT_OUT = "reports/paper"
+
 
 def register(sub):
     p = sub.add_parser("reproduce", help="run the paper's pipeline and write one HTML report",
                        description="Two-mass system (Fig. 6), the building with no TMD / literature TMD / the "
-                                   "paper's optimum (Figs. 7-8), MH with Table I at the paper's scale, the same "
-                                   "with the listing's options, and a PyMC run; each result beside the paper's.")
+                                   "paper's optimum (Figs. 7-8), the grid posterior as ground truth, MH with "
+                                   "Table I at the paper's scale, the same with an adapted proposal and with the "
+                                   "listing's options, and a PyMC run; one HTML report that sets each result "
+                                   "beside the paper's and explains the differences.")
     p.add_argument("model", nargs="?", default=None, metavar="MODEL.toml",
                    help="model file (default: models/paper_10story.toml)")
-    p.add_argument("--out", metavar="DIR", default="reports/paper",
-                   help="output folder (default: reports/paper); replaced when the pipeline succeeds")
+    p.add_argument("--out", metavar="DIR", default=None,
+                   help="output folder (default: reports/paper, its parent created if needed); replaced when the "
+                        "pipeline succeeds")
     p.add_argument("--quick", action="store_true",
                    help="the same pipeline at a small scale (3,000 MH iterations, small PyMC run; < 1 min)")
     p.add_argument("--seed", type=int, default=None, help="seed of every run (default: the model's [sampler] seed)")
@@ -37,7 +43,6 @@ def run(args: argparse.Namespace) -> int:
     from ..reproduce import ReproduceSettings, reproduce
     from .report import check_out_dir
 
-    out = check_out_dir(Path(args.out))
     if args.runs is not None:
         check_out_dir(Path(args.runs), "--runs")
     if args.seed is not None and args.seed < 0:
@@ -51,6 +56,9 @@ def run(args: argparse.Namespace) -> int:
     if args.dpi < 20:
         raise UsageError(f"--dpi {args.dpi}: must be >= 20")
     model = load_model(args.model)
+    if args.out is None:
+        Path(DEFAULT_OUT).parent.mkdir(parents=True, exist_ok=True)
+    out = check_out_dir(Path(args.out or DEFAULT_OUT))
     s = (ReproduceSettings.quick_scale if args.quick else ReproduceSettings.paper)(model, seed=args.seed)
     over = {k: v for k, v in (("iterations", args.iterations), ("chains", args.chains),
                               ("processes", args.processes)) if v is not None}
