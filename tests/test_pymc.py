@@ -212,6 +212,9 @@ def test_compare_samplers_tables_and_bad_sampler_name(capsys):
     assert float(fields[7]) < 1.01 and int(fields[8]) == 0
     summ = summary_table([run])
     assert "m_d:" in summ and f"{post['k_d'].mean():9.4f}" in summ
+    ref = summary_table([run], ("grid", np.array([0.04, 5.0, 0.27]), np.array([0.01, 1.0, 0.08])))
+    z = [float(line.split("z vs grid")[1]) for line in ref.splitlines() if "z vs grid" in line]
+    assert len(z) == 3 and all(abs(v) < 4 for v in z)   # iid draws around the reference means
     assert main(["--samplers", "nuts,hmc"]) == 2
     assert "--samplers hmc: unknown" in capsys.readouterr().err
 

@@ -15,7 +15,8 @@ Samplers (``--samplers``, comma separated):
 
 Printed: per sampler the wall time, the bulk ESS of each parameter, min ESS / s, R-hat and the
 number of divergences (NUTS); then the posterior mean, sd and 94 % HDI of every sampler side by
-side. ESS and R-hat are ArviZ's (rank-normalised).
+side, beside the exact posterior mean and sd from a grid (:mod:`tmd_bayes.grid`, ``--grid N``)
+and each sampler's distance from it in MCSE. ESS and R-hat are ArviZ's (rank-normalised).
 """
 
 from __future__ import annotations
@@ -84,17 +85,31 @@ def ess_table(runs) -> str:
     return "\n".join(lines)
 
 
-def summary_table(runs) -> str:
-    """Posterior mean ± sd and 94 % HDI of each parameter, the samplers side by side."""
+def summary_table(runs, reference=None) -> str:
+    """Posterior mean ± MCSE, sd and 94 % HDI of each parameter, the samplers side by side.
+
+    Parameters
+    ----------
+    runs : list of SamplerRun
+    reference : (label, means (3,), sds (3,)), optional
+        An exact reference (the grid posterior); each sampler's line then ends with
+        z = (mean - reference mean) / MCSE.
+    """
     lines = []
-    for n in PARAM_NAMES:
+    for i, n in enumerate(PARAM_NAMES):
         lines.append(f"{n}:")
+        if reference is not None:
+            label, means, sds = reference
+            lines.append(f"  {label:<14} mean {means[i]:9.4f}                  sd {sds[i]:8.4f}")
         for r in runs:
             x = r.idata.posterior[n].values.ravel()
             lo, hi = az.hdi(x, hdi_prob=0.94)
             mcse = float(az.mcse(r.idata, var_names=[n])[n])
-            lines.append(f"  {r.name:<14} mean {x.mean():9.4f} ± {mcse:.4f} (MCSE)   sd {x.std(ddof=1):8.4f}"
-                         f"   94% HDI [{lo:8.4f}, {hi:8.4f}]")
+            line = (f"  {r.name:<14} mean {x.mean():9.4f} ± {mcse:.4f} (MCSE)   sd {x.std(ddof=1):8.4f}"
+                    f"   94% HDI [{lo:8.4f}, {hi:8.4f}]")
+            if reference is not None:
+                line += f"   z vs grid {(x.mean() - reference[1][i]) / mcse:+7.2f}"
+            lines.append(line)
     return "\n".join(lines)
 
 
@@ -113,6 +128,8 @@ def _parser():
     p.add_argument("--mh-iterations", type=int, default=None, help="default: the model's [sampler] iterations")
     p.add_argument("--mh-burn", type=float, default=None, help="default: the model's [sampler] burn")
     p.add_argument("--segment", type=float, default=None, help="use only the first SEGMENT s of the record")
+    p.add_argument("--grid", type=int, default=48, metavar="N",
+                   help="also tabulate the exact posterior on an N^3 grid as the reference (0: skip; default 48)")
     return p
 
 
@@ -167,9 +184,17 @@ def main(argv=None) -> int:
         runs.append(run_sampler(n, model, likelihood, **kw))
     print()
     print(ess_table(runs))
+    reference = None
+    if args.grid:
+        from .grid import grid_posterior
+
+        t0 = time.perf_counter()
+        g = grid_posterior(model, args.grid, likelihood=likelihood)
+        reference = (f"grid {args.grid}^3", np.asarray(g.means), np.asarray(g.sds))
+        print(f"grid reference: {args.grid}^3 cells in {time.perf_counter() - t0:.1f} s", file=sys.stderr)
     print()
-    print("posterior summaries (pooled chains):")
-    print(summary_table(runs))
+    print("posterior summaries (pooled chains" + ("; z = (mean - grid mean) / MCSE" if reference else "") + "):")
+    print(summary_table(runs, reference))
     return 0
 
 
