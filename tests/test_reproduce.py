@@ -53,7 +53,8 @@ def test_quick_writes_the_report(quick):
     assert sorted(p.name for p in d.iterdir()) == ["paper", "runs"]  # no temporary folder left behind
     # the paper's published values are set beside ours, with the explanations
     for needle in ("0.0453", "2.7758", "0.2124", "--quick scale", "Overview", "odeint", "literature TMD",
-                   "likely explanation", "prior-only acceptance", "samples the prior", "94 % HDI"):
+                   "likely explanation", "prior-only acceptance", "samples the prior", "94 % HDI",
+                   "with the g values read as m/s^2", "Findings in plain words"):
         assert needle in text, needle
 
 
@@ -75,6 +76,14 @@ def test_quick_building_numbers(quick):
     np.testing.assert_allclose(as_g.peak_m.to_numpy() * G, si.peak_m.to_numpy(), rtol=1e-6)
     np.testing.assert_allclose(as_g.misfit_J.to_numpy() * G ** 2, si.misfit_J.to_numpy(), rtol=1e-6)
     assert 0.15 < si.peak_m["no TMD"] < 0.20 and si.peak_m["literature TMD"] < si.peak_m["no TMD"]
+    # the grid posterior: the record moves the prior means far less when its g values are read as m/s^2
+    prior_mean = np.array([0.0531, 3.729, 0.2029])  # Table I truncated normals (mean of the truncated law)
+    prior_sd = np.array([0.0271, 1.46, 0.0939])
+    cols = ["m_d", "k_d_MN_per_m", "c_d_MNs_per_m"]
+    g_si = res[res.source == "grid"][cols].to_numpy(float)[0]
+    g_g = res[res.source == "grid, record in g as m/s^2"][cols].to_numpy(float)[0]
+    assert np.all(np.abs(g_g - prior_mean) / prior_sd < 0.1)
+    assert np.abs(g_si[1] - prior_mean[1]) / prior_sd[1] > 0.5
     picks = res[res.design == "mode bin"]
     assert set(picks.source) >= {"mh", "adapt", "listing"}
 

@@ -213,16 +213,34 @@ def _grid(page: Page, model, s: ReproduceSettings) -> dict | None:
     if s.grid_n < 2:
         page.note("Grid posterior: skipped (grid_n < 2).")
         return None
+    from .likelihood import Likelihood
+
     g = grid_posterior(model, n=s.grid_n)
     marg = {n: (np.asarray(g.centers[i]), np.asarray(g.marginal(i))) for i, n in enumerate(PARAM_NAMES)}
+    rec = model.record()
+    rec_g = dataclasses.replace(rec, acc=rec.acc / G, name=rec.name + " (g read as m/s^2)")
+    lk_g = Likelihood(model.building, rec_g, model.sigma, model.tmd_floor, model.substeps)
+    gg = grid_posterior(model, n=s.grid_n, likelihood=lk_g)
+    pri = _prior_stats(model)
     page.para(f"Prior x likelihood evaluated on {s.grid_n}^3 = {s.grid_n ** 3:,} cells over a box fitted so that "
               f"each outer cell layer holds less than 1e-6 of the mass (largest edge mass here "
               f"{float(np.max(g.edge_mass)):.1e}); no sampling, so no Monte Carlo error - only the cell size. "
               f"Its marginals are drawn dashed over the sampler marginals below.")
     page.table(["", "m_d [-]", "k_d [MN/m]", "c_d [MN·s/m]"],
-               [["grid mean", *g.means], ["grid sd", *g.sds], ["grid mode (cell centre)", *g.mode],
-                ["cell size", *g.spacing]], caption="Grid posterior")
-    return {"grid": g, "marginals": marg, "means": np.asarray(g.means), "sds": np.asarray(g.sds)}
+               [["prior mean", *(pri[n][0] for n in PARAM_NAMES)], ["prior sd", *(pri[n][1] for n in PARAM_NAMES)],
+                ["grid mean", *g.means], ["grid sd", *g.sds], ["grid mode (cell centre)", *g.mode],
+                ["cell size", *g.spacing],
+                ["grid mean, record in g read as m/s^2", *gg.means], ["grid sd, record in g read as m/s^2", *gg.sds]],
+               caption="Grid posterior (record in m/s^2, this model) and the same with the paper's likely units")
+    moved = [abs(g.means[i] - pri[n][0]) / pri[n][1] for i, n in enumerate(PARAM_NAMES)]
+    moved_g = [abs(gg.means[i] - pri[n][0]) / pri[n][1] for i, n in enumerate(PARAM_NAMES)]
+    page.note("How far the record moves the prior, in prior sd: " + ", ".join(
+        f"{n} {a:.2f}" for n, a in zip(PARAM_NAMES, moved)) + " with the record in m/s^2; " + ", ".join(
+        f"{n} {a:.2f}" for n, a in zip(PARAM_NAMES, moved_g)) + " with the g values read as m/s^2 (misfit "
+        f"{G ** 2:.0f} times weaker). In the paper's likely units the likelihood would hardly move the "
+        "priors, so even a correct sampler would have returned nearly the prior.")
+    return {"grid": g, "marginals": marg, "means": np.asarray(g.means), "sds": np.asarray(g.sds),
+            "means_g": np.asarray(gg.means), "moved": moved, "moved_g": moved_g}
 
 
 def _vs_grid(page: Page, rep, grid):
@@ -359,7 +377,8 @@ def _explain_mh(page: Page, rep, model, listing: bool, grid=None, iterations=Non
             + ", ".join(f"{n} {'inside' if ok else 'outside'}" for n, ok in zip(PARAM_NAMES, inside))
             + " this run's 94 % HDI. Differences have three causes: (a) in this SI model the displacements are "
               "about ten times the paper's (section 2), so the misfit with sigma = 0.2 m is about a hundred times "
-              "stronger and the likelihood moves the priors far more than in the paper's units; (b) the paper's "
+              "stronger and the likelihood moves the priors far more than in the paper's units (section 3 "
+              "measures both); (b) the paper's "
               "listing accepted on the prior alone (section 6), so its chain never saw the record; (c) the "
               "mode-bin pick depends on the bin grid and, for a chain that has not mixed, on where the chain "
               "happened to wander - compare it with the posterior mean and the max-lp draw.")
@@ -534,9 +553,9 @@ def reproduce(model: ModelConfig, settings: ReproduceSettings, out_dir: str | Pa
             timings["PyMC"] = log.done("not available")
 
         total = time.perf_counter() - t_start
-        _overview(page, model, s, tm, bd, runs, timings, total)
+        _overview(page, model, s, tm, bd, runs, timings, total, gr)
         (tmp / "index.html").write_text(page.render(), encoding="utf-8")
-        _write_overview_csv(tmp / "results.csv", bd, runs)
+        _write_overview_csv(tmp / "results.csv", bd, runs, gr)
         if runs_dir is not None:
             from .runfile import save_run
 
@@ -548,7 +567,7 @@ def reproduce(model: ModelConfig, settings: ReproduceSettings, out_dir: str | Pa
     return out_dir / "index.html"
 
 
-def _overview(page: Page, model, s, tm, bd, runs, timings, total):
+def _overview(page: Page, model, s, tm, bd, runs, timings, total, gr=None):
     """Insert the overview (results beside the paper's) at the top of the page."""
     top = Page(page.title)
     top.heading("Overview: this reproduction beside the paper", anchor="overview")
@@ -582,7 +601,7 @@ def _overview(page: Page, model, s, tm, bd, runs, timings, total):
                      + {"mh": "4", "adapt": "5", "listing": "6", "pymc": "7"}[key]])
     top.table(["result", "paper", "this run", "comment"], rows, cls="kv")
     top.heading("Findings in plain words", 3)
-    top.bullets(_findings(bd, runs))
+    top.bullets(_findings(bd, runs, gr))
     top.table(["stage", "wall time [s]"], [[k, f"{v:.1f}"] for k, v in timings.items()])
     top.para("Units: m_d is a fraction of the total building mass (3,600 t), k_d in MN/m, c_d in MN·s/m; "
              "displacements in m.")
@@ -590,7 +609,7 @@ def _overview(page: Page, model, s, tm, bd, runs, timings, total):
     page.toc[:0] = top.toc
 
 
-def _findings(bd, runs) -> list[str]:
+def _findings(bd, runs, gr=None) -> list[str]:
     """The overview's conclusions, each from numbers computed in this run."""
     out = []
     r0, rg = bd["rows"][0], bd["rows_g"][0]
@@ -599,10 +618,16 @@ def _findings(bd, runs) -> list[str]:
                f"paper's scale. That is the likely (not proven) reason; reductions in percent are unaffected.")
     if "listing" in runs:
         rep = runs["listing"][1]
-        out.append("The paper's pick (" + ", ".join(str(v) for v in PAPER_PICK) + ") is what its listing's sampler "
-                   "produces: the likelihood cancels in the acceptance ratio, so the chain samples the prior; m_d "
+        out.append("The paper's pick (" + ", ".join(str(v) for v in PAPER_PICK) + ") is consistent with what its "
+                   "listing's sampler produces: the likelihood cancels in the acceptance ratio, so the chain samples the prior; m_d "
                    "and c_d come out near the prior modes and k_d wherever a slow random walk from 3.0 MN/m drifted "
                    f"(this run's listing-style mode bin: {one_line(rep.points)}; section 6).")
+    if gr is not None:
+        out.append("In this model's units the record moves the prior means by " + ", ".join(
+            f"{n} {a:.2f}" for n, a in zip(PARAM_NAMES, gr["moved"])) + " prior sd (grid posterior); with the g "
+            "values read as m/s^2 only by " + ", ".join(f"{n} {a:.2f}" for n, a in zip(PARAM_NAMES, gr["moved_g"]))
+            + " prior sd: in the paper's likely units even a correct sampler would have returned nearly the prior "
+              "(section 3).")
     conv = [k for k in ("adapt", "pymc") if k in runs and not runs[k][1].warnings]
     if "mh" in runs:
         rep = runs["mh"][1]
@@ -634,7 +659,7 @@ def _findings(bd, runs) -> list[str]:
     return out
 
 
-def _write_overview_csv(path: Path, bd, runs):
+def _write_overview_csv(path: Path, bd, runs, gr=None):
     import csv
 
     with open(path, "w", newline="") as fh:
@@ -645,6 +670,10 @@ def _write_overview_csv(path: Path, bd, runs):
             for r in rows:
                 th = ("", "", "") if r.theta is None else r.theta
                 w.writerow([tag, r.name, *th, f"{r.peak:.8g}", f"{r.rms:.8g}", f"{r.misfit:.8g}"])
+        if gr is not None:
+            w.writerow(["grid", "posterior mean", *(f"{v:.8g}" for v in gr["means"]), "", "", ""])
+            w.writerow(["grid, record in g as m/s^2", "posterior mean", *(f"{v:.8g}" for v in gr["means_g"]),
+                        "", "", ""])
         for key, (_, rep) in runs.items():
             p = rep.points
             for name, th in p.designs().items():
