@@ -31,7 +31,8 @@ def register(sub):
     p.add_argument("--burn", type=float, help="MH burn-in fraction in [0, 1) (default: [sampler] burn)")
     p.add_argument("--thin", type=int, help="MH: keep every N-th draw after burn-in (default: [sampler] thin)")
     p.add_argument("--seed", type=int, help="seed; chain k uses SeedSequence(seed).spawn(chains)[k]")
-    p.add_argument("--out", metavar="RUN.nc", help="save the run (ArviZ InferenceData, netCDF)")
+    p.add_argument("--out", metavar="RUN.nc", help="save the run (ArviZ InferenceData, netCDF); MH runs are "
+                                                "checkpointed there periodically and on Ctrl-C/SIGTERM")
     p.add_argument("--adapt", action="store_true", default=None,
                    help="MH: adapt the proposal covariance during burn-in (frozen afterwards)")
     p.add_argument("--prior-only-acceptance", action="store_true",
