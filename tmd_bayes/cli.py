@@ -19,7 +19,8 @@ class _Parser(argparse.ArgumentParser):
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = _Parser(prog="tmd-bayes", description=__doc__.splitlines()[0] if __doc__ else None)
+    parser = _Parser(prog="tmd-bayes", description="Simulate a shear building with a tuned mass damper under an "
+                     "earthquake record (RK4) and design the damper by Bayesian sampling.")
     parser.add_argument("--version", action="version", version=f"tmd-bayes {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
     for name in COMMANDS:
