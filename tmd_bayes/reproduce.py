@@ -146,7 +146,6 @@ def _two_mass(page: Page, folder: Path, s: ReproduceSettings, dpi: int) -> dict:
 
 def _building(page: Page, folder: Path, model: ModelConfig, dpi: int) -> dict:
     from .report.figures import time_history_figure
-    from .simulate import simulate
 
     record = model.record()
     designs = {"literature TMD": "reference"} if "reference" in model.cases else {}

@@ -16,8 +16,8 @@ from pathlib import Path
 
 import numpy as np
 
-from ..config import PARAM_NAMES, PARAM_UNITS, ModelConfig, load_model
-from ..likelihood import STATUS_NAMES, STATUS_NONFINITE, STATUS_OK, STATUS_OUT_OF_SUPPORT, STATUS_UNSTABLE
+from ..config import PARAM_NAMES, ModelConfig, load_model
+from ..likelihood import STATUS_NAMES, STATUS_NONFINITE, STATUS_OUT_OF_SUPPORT, STATUS_UNSTABLE
 
 __all__ = ["RHAT_MAX", "ESS_MIN", "HDI_PROB", "run_attrs", "summary_table", "SamplerDiagnostics",
            "sampler_diagnostics", "convergence_warnings", "draws", "PointEstimates", "point_estimates",
