@@ -335,3 +335,23 @@ def test_real_mh_chains_started_far_apart_get_warnings(segment):
     w = compute.convergence_warnings(compute.summary_table(idata))
     assert {s.split(":")[0] for s in w} == set(PARAM_NAMES)
     assert all("have not converged" in s for s in w)
+
+
+def test_interrupted_run_with_draws_is_reported_with_a_warning(tmp_path):
+    run = tmp_path / "part.nc"
+    make_run(converged_draws(draws=300), extra_attrs=dict(complete=0, iterations_done=[1300, 1300])).to_netcdf(
+        run, engine="h5netcdf")
+    assert main(["report", str(run), "--out", str(tmp_path / "rep"), "--dpi", "40"]) == 0
+    html = (tmp_path / "rep" / "index.html").read_text()
+    assert "This run was interrupted after 1300/1300 iterations (per chain)" in html
+
+
+def test_interrupted_run_without_draws_is_a_one_line_error(tmp_path, capsys):
+    run = tmp_path / "burn.nc"
+    make_run(converged_draws(draws=1), extra_attrs=dict(complete=0, iterations_done=[40, 0])).to_netcdf(
+        run, engine="h5netcdf")
+    out = tmp_path / "rep"
+    assert main(["report", str(run), "--out", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert "fewer than 2 kept draws (interrupted after 40/0 iterations per chain, during burn-in)" in err
+    assert err.count("\n") == 1 and not out.exists()

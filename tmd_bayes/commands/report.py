@@ -6,6 +6,8 @@ import argparse
 import os
 from pathlib import Path
 
+import numpy as np
+
 from ..errors import UsageError
 
 
@@ -40,27 +42,22 @@ def check_out_dir(path: Path, option: str = "--out") -> Path:
 
 
 def load(path: Path):
-    """The run file as InferenceData (``tmd_bayes.runfile.load_run`` when present)."""
+    """The run file as InferenceData; refuses files that are not tmd-bayes runs or hold no draws."""
+    from ..runfile import load_run
+
     if not path.is_file():
         raise UsageError(f"{path}: no such run file")
-    try:
-        from ..runfile import load_run
-    except ModuleNotFoundError:
-        load_run = None
-    if load_run is not None:
-        idata = load_run(path)
-    else:  # pragma: no cover - runfile.py ships with the MH sampler
-        import warnings
-
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore", FutureWarning)
-            import arviz as az
-        try:
-            idata = az.from_netcdf(path)
-        except Exception:
-            raise UsageError(f"{path}: not a netCDF run file") from None
-    if "posterior" not in idata.groups() or any(v not in idata.posterior for v in ("m_d", "k_d", "c_d")):
+    idata = load_run(path)
+    if any(v not in idata.posterior for v in ("m_d", "k_d", "c_d")):
         raise UsageError(f"{path}: not a tmd-bayes run (needs posterior variables m_d, k_d, c_d)")
+    if idata.posterior.sizes.get("draw", 0) < 2:
+        from ..report.compute import run_attrs
+
+        done = run_attrs(idata).get("iterations_done")
+        done = "/".join(str(int(v)) for v in np.atleast_1d(done)) if done is not None else ""
+        when = f" (interrupted after {done} iterations per chain, during burn-in)" if done else ""
+        raise UsageError(f"{path}: the run holds fewer than 2 kept draws{when}; nothing to report yet — "
+                         f"continue it with tmd-bayes sample --resume {path}")
     return idata
 
 

@@ -55,6 +55,11 @@ def analyse_run(idata, *, model=None, compare: dict | None = None, bins=None) ->
     summ = compute.summary_table(idata)
     diag = compute.sampler_diagnostics(idata)
     warns = compute.convergence_warnings(summ, diag)
+    attrs = compute.run_attrs(idata)
+    if int(attrs.get("complete", 1)) == 0:
+        done = "/".join(str(int(v)) for v in np.atleast_1d(attrs.get("iterations_done", [])))
+        warns.insert(0, f"This run was interrupted after {done or '?'} iterations (per chain): the "
+                        f"report covers the draws kept so far. Continue it with `tmd-bayes sample --resume RUN.nc`.")
     pts = compute.point_estimates(idata, bins=bins if bins is not None else model.sampler.bins)
     marks = dict(pts.designs())
     cases = {"no TMD": None}
@@ -65,7 +70,7 @@ def analyse_run(idata, *, model=None, compare: dict | None = None, bins=None) ->
         cases[k] = v
     cases["mode bin"] = tuple(pts.mode_bin)
     resp = compute.response_table(model, cases)
-    return RunReport(summ, diag, warns, pts, resp, model, marks, compute.run_attrs(idata))
+    return RunReport(summ, diag, warns, pts, resp, model, marks, attrs)
 
 
 def versions() -> dict[str, str]:
