@@ -66,6 +66,8 @@ def test_lists_per_floor(tmp_path):
     (BASE + "[sampler]\nchains = -2\n", "[sampler] chains = -2: must be >= 1"),
     (BASE + "[sampler]\nstep = {m_d = 0.0}\n", "[sampler] step.m_d = 0.0: must be > 0"),
     (BASE + "[sampler]\nstep = {md = 0.1}\n", "[sampler] step.md: unknown parameter"),
+    (BASE + "[pymc]\ndraw = 10\n", "[pymc] draw: unknown key"),
+    (BASE + "[pymc]\ntune = -1\n", "[pymc] tune = -1: must be an integer >= 0"),
 ])
 def test_bad_model_files_name_file_and_field(tmp_path, text, message):
     f = _write(tmp_path, text)

@@ -60,7 +60,7 @@ def rk4_loop_batched(As, B, u, dt):
 
 
 def systems(building, thetas, floor=None):
-    As, rhos = [], []
+    As = []
     for th in thetas:
         M, C, K = assemble(building, TMD.from_paper_units(*th, building, floor=floor))
         A, B = state_space(M, C, K)

@@ -9,7 +9,7 @@ from tmd_bayes import twomass
 from tmd_bayes.integrators import (foh_map, rk4, rk4_map, rk4_polynomial, rk4_reference, rk4_spectral_radius,
                                    run_map)
 from tmd_bayes.simulate import UnstableIntegrationError, simulate
-from tmd_bayes.structure import TMD, Building, assemble, state_space
+from tmd_bayes.structure import TMD, assemble, state_space
 
 
 def _building_ss(building, tmd):

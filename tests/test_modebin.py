@@ -3,7 +3,6 @@
 import numpy as np
 import pytest
 
-from tmd_bayes.mh import ChainResult  # noqa: F401 - the type the run file is built from
 from tmd_bayes.modebin import mode_bin, point_summaries
 from tmd_bayes.runfile import to_inference_data
 

@@ -18,7 +18,8 @@ with warnings.catch_warnings():
 from tmd_bayes.cli import main
 from tmd_bayes.config import PARAM_NAMES, PARAM_UNITS, load_model
 from tmd_bayes.report import compute, write_report
-from tmd_bayes.report.html import Page, atomic_dir
+from tmd_bayes.fileio import atomic_dir
+from tmd_bayes.report.html import Page
 
 SEED = 20230501
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"

@@ -91,7 +91,6 @@ def logdet_derivative(lam, bld, f, md, kk, cc):
     acc = rdp * ird
     tfd = -(cs * lam + ks)
     tfdp = -cs
-    pr = 1.0 + 0j
     ipr = 1.0 + 0j
     prp = 0j
     for j in range(n):
@@ -107,7 +106,6 @@ def logdet_derivative(lam, bld, f, md, kk, cc):
             tp -= (2.0 * o * op - o * o * prp * ipr) * ipr
         it = _inv(t)
         acc += tp * it
-        pr = t
         ipr = it
         prp = tp
     return acc

@@ -320,6 +320,26 @@ def _read_sampler(path, doc) -> SamplerSettings:
     return s
 
 
+#: the optional [pymc] table: key -> (default, smallest allowed value)
+PYMC_KEYS = {"draws": (1000, 1), "tune": (1000, 0)}
+
+
+def _read_pymc(path, doc) -> dict:
+    """``[pymc]``: draws and tune for the PyMC samplers, defaults filled in."""
+    table = doc.get("pymc", {})
+    if not isinstance(table, dict):
+        raise ConfigError(f"{path}: [pymc] must be a table")
+    out = {key: default for key, (default, _) in PYMC_KEYS.items()}
+    for key, v in table.items():
+        if key not in PYMC_KEYS:
+            raise ConfigError(f"{path}: [pymc] {key}: unknown key (known: {', '.join(PYMC_KEYS)})")
+        lo = PYMC_KEYS[key][1]
+        if isinstance(v, bool) or not isinstance(v, int) or v < lo:
+            raise ConfigError(f"{path}: [pymc] {key} = {v!r}: must be an integer >= {lo}")
+        out[key] = v
+    return out
+
+
 KNOWN_SECTIONS = ("building", "record", "simulation", "tmd", "likelihood", "priors", "sampler", "pymc")
 
 
@@ -356,5 +376,6 @@ def load_model(path: str | Path | None = None) -> ModelConfig:
     lk.finish()
     priors = _read_priors(path, doc)
     sampler = _read_sampler(path, doc)
+    pymc = _read_pymc(path, doc)
     return ModelConfig(str(path), text, building, record_spec, method, substeps, floor, cases, sigma, priors,
-                       sampler, {"pymc": doc.get("pymc", {})})
+                       sampler, {"pymc": pymc})

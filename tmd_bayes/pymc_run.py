@@ -34,7 +34,7 @@ import pymc as pm
 import xarray as xr
 
 from . import __version__
-from .config import PARAM_NAMES, PARAM_UNITS, ConfigError
+from .config import PARAM_NAMES, PARAM_UNITS, PYMC_KEYS
 from .errors import UsageError
 from .likelihood import STATUS_NONFINITE, STATUS_OUT_OF_SUPPORT, STATUS_UNSTABLE, Likelihood
 from .priors import JointPrior
@@ -103,28 +103,10 @@ def _smc_stats(idata, chains: int) -> xr.Dataset:
     return xr.Dataset(keep)
 
 
-#: keys of the optional [pymc] table of the model TOML (defaults for sample_pymc)
-PYMC_KEYS = {"draws": 1000, "tune": 1000}
-
-
 def pymc_defaults(model) -> dict:
-    """``draws`` and ``tune`` from the model's optional ``[pymc]`` table (defaults 1000 and 1000).
-
-    Raises
-    ------
-    ConfigError
-        An unknown key or a value that is not an integer >= 1 (draws) / >= 0 (tune).
-    """
-    table = dict(getattr(model, "extra", {}).get("pymc", {}) or {})
-    out = dict(PYMC_KEYS)
-    for key, v in table.items():
-        if key not in PYMC_KEYS:
-            raise ConfigError(f"{model.path}: [pymc] {key}: unknown key (known: {', '.join(PYMC_KEYS)})")
-        lo = 1 if key == "draws" else 0
-        if isinstance(v, bool) or not isinstance(v, int) or v < lo:
-            raise ConfigError(f"{model.path}: [pymc] {key} = {v!r}: must be an integer >= {lo}")
-        out[key] = v
-    return out
+    """``draws`` and ``tune`` from the model's optional ``[pymc]`` table (validated by
+    :func:`tmd_bayes.config.load_model`; defaults 1000 and 1000)."""
+    return dict(getattr(model, "extra", {}).get("pymc") or {k: d for k, (d, _) in PYMC_KEYS.items()})
 
 
 def _run(pm_model, sampler, *, chains, draws, tune, seed, cores, progress, initvals):

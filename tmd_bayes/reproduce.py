@@ -30,7 +30,8 @@ import numpy as np
 from .config import PARAM_NAMES, ModelConfig
 from .records import G
 from .report import compute
-from .report.html import Page, atomic_dir, fmt, save_figure
+from .fileio import atomic_dir
+from .report.html import Page, fmt, save_figure
 from .report.sections import analyse_run, one_line, run_sections
 
 __all__ = ["PAPER_PICK", "PAPER_FIG_PEAK", "ReproduceSettings", "reproduce"]
@@ -136,7 +137,7 @@ def _two_mass(page: Page, folder: Path, s: ReproduceSettings, dpi: int) -> dict:
         ["max |odeint - RK4| over the whole state", diff],
         ["max |odeint - RK4| of the displacements", diff_x],
         ["peak |x1|", float(np.max(np.abs(y_ode[:, 0])))],
-        [f"|x1| envelope over the last 5 s", float(np.max(np.abs(y_ode[t >= t[-1] - 5, 0])))],
+        ["|x1| envelope over the last 5 s", float(np.max(np.abs(y_ode[t >= t[-1] - 5, 0])))],
     ])
     page.para(f"Paper: the figure only, no numbers; it shows m1 largest just after t = 0 and both masses "
               f"decaying. Here: the same picture, and the two solvers agree to {diff:.1e} (RK4's global error "
@@ -157,7 +158,6 @@ def _building(page: Page, folder: Path, model: ModelConfig, dpi: int) -> dict:
     as_g = dataclasses.replace(record, acc=record.acc / G, name=record.name + " (g read as m/s^2)")
     rows_g = compute.response_table(model, designs, record=as_g)
     t = rows[0].time
-    i10 = int(np.argmin(np.abs(t - 10.0)))
     win = (t >= 9.0) & (t <= 11.0)
     near10 = float(np.max(np.abs(rows[0].top_disp[win])))
     near10_g = float(np.max(np.abs(rows_g[0].top_disp[win])))

@@ -5,8 +5,6 @@ from __future__ import annotations
 import argparse
 import csv
 
-import numpy as np
-
 from ..config import TMDCase, load_model
 from ..errors import UsageError
 from ..fileio import atomic_path, check_output_path

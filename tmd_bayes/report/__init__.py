@@ -31,7 +31,8 @@ def write_report(idata, out_dir: str | Path, *, run_name: str = "run", model=Non
     (Path, RunReport)
         The ``index.html`` path and what was computed.
     """
-    from .html import Page, atomic_dir
+    from ..fileio import atomic_dir
+    from .html import Page
     from .sections import run_sections
 
     out_dir = Path(out_dir)

@@ -7,15 +7,11 @@ Every piece of text is escaped here; callers pass plain strings.
 
 from __future__ import annotations
 
-import contextlib
 import html
-import os
-import shutil
-import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 
-__all__ = ["Page", "atomic_dir", "save_figure", "fmt"]
+__all__ = ["Page", "save_figure", "fmt"]
 
 _CSS = """
 body{font-family:system-ui,-apple-system,"Segoe UI",Roboto,sans-serif;max-width:1150px;margin:1.5em auto;
@@ -171,27 +167,3 @@ def save_figure(fig, folder: Path, name: str, *, dpi=90, colors: int | None = 25
     return name
 
 
-@contextlib.contextmanager
-def atomic_dir(target: str | Path):
-    """Yield a fresh temporary folder beside ``target``; on success it replaces ``target``.
-
-    On an exception the temporary folder is removed and ``target`` is left as it was. An existing
-    ``target`` is moved aside first and deleted only after the new folder is in place.
-    """
-    target = Path(target)
-    parent = target.parent if str(target.parent) else Path(".")
-    tmp = Path(tempfile.mkdtemp(prefix=f".{target.name}.", suffix=".tmp", dir=parent))
-    try:
-        yield tmp
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
-    old = None
-    if target.exists():
-        old = parent / f".{target.name}.old.{os.getpid()}"
-        shutil.rmtree(old, ignore_errors=True)
-        os.replace(target, old)
-    os.replace(tmp, target)
-    os.chmod(target, 0o755)
-    if old is not None:
-        shutil.rmtree(old, ignore_errors=True)
