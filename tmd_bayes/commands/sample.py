@@ -184,7 +184,8 @@ def print_sampler_stats(idata):
     """Acceptance per chain and fault counts."""
     ss = idata.sample_stats if "sample_stats" in idata.groups() else None
     a = idata.posterior.attrs
-    if ss is not None and "accepted" in ss:
+    meaning = a.get("accepted_meaning", "")
+    if ss is not None and "accepted" in ss and a.get("sampler", "mh") in ("mh", "metropolis", "demetropolisz"):
         acc = np.asarray(ss["accepted"].values, dtype=float).mean(axis=1)
         print("acceptance rate per chain (kept draws): " + ", ".join(f"{x:.3f}" for x in acc))
         if "acceptance_rate" in a:
@@ -193,6 +194,10 @@ def print_sampler_stats(idata):
     elif ss is not None and "acceptance_rate" in ss:
         acc = np.asarray(ss["acceptance_rate"].values, dtype=float).mean(axis=1)
         print("mean acceptance probability per chain: " + ", ".join(f"{x:.3f}" for x in acc))
+    elif ss is not None and "accepted" in ss and meaning and a.get("sampler") != "smc":  # SMC: particles, no chain order
+        acc = np.asarray(ss["accepted"].values, dtype=float).mean(axis=1)
+        print(f"fraction of draws that differ from the previous one ({meaning}): "
+              + ", ".join(f"{x:.3f}" for x in acc))
     if ss is not None and "diverging" in ss:
         print(f"divergences: {int(np.asarray(ss['diverging'].values).sum())}")
     counts = {k: a.get(k) for k in ("n_unstable", "n_nonfinite", "n_out_of_support")}
