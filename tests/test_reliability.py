@@ -15,42 +15,11 @@ import pytest
 
 from tmd_bayes.cli import main
 from tmd_bayes.config import ConfigError, load_model
-from tmd_bayes.records import RecordError, data_dir, load_record
+from tmd_bayes.records import RecordError, load_record
 
-MODEL = """
-[building]
-floors = 3
-floor_mass_t = 360.0
-story_stiffness_MN_per_m = 650.0
-story_damping_MNs_per_m = 6.2
+from small_model import START_AND_STEPS, small_model_text, write_small_model
 
-[record]
-path = "short.csv"
-units = "g"
-
-[priors.m_d]
-family = "truncnormal"
-mu = 0.05
-sd = 0.03
-
-[priors.k_d]
-family = "truncnormal"
-mu = 3.7
-sd = 1.5
-
-[priors.c_d]
-family = "truncnormal"
-mu = 0.197
-sd = 0.10
-
-[sampler]
-iterations = 300
-burn = 0.1
-chains = 2
-seed = 5
-initial = { m_d = 0.03, k_d = 3.0, c_d = 0.12 }
-step = { m_d = 0.005, k_d = 0.05, c_d = 0.01 }
-"""
+MODEL = small_model_text("iterations = 300\nburn = 0.1\nchains = 2\nseed = 5\n" + START_AND_STEPS)
 
 AT2_HEAD = "PEER NGA STRONG MOTION DATABASE RECORD\nevent\nACCELERATION TIME SERIES IN UNITS OF G\n"
 
@@ -68,15 +37,12 @@ RECORDS = {
 
 
 def _setup(tmp_path, text=MODEL):
-    lines = (data_dir() / "elcentro_1940_ns_chopra.csv").read_text().splitlines()
-    (tmp_path / "short.csv").write_text("\n".join(lines[:151]) + "\n")
+    m = write_small_model(tmp_path, text, name="m.toml")
     for name, content in RECORDS.items():
         f = tmp_path / name
         f.write_bytes(content) if isinstance(content, bytes) else f.write_text(content)
     (tmp_path / "bad.nc").write_text("this is not netCDF\n")
     (tmp_path / "truncated.nc").write_bytes(b"\x89HDF\r\n\x1a\n" + b"\x00" * 40)  # HDF5 magic, then nothing
-    m = tmp_path / "m.toml"
-    m.write_text(text)
     return m
 
 

@@ -8,21 +8,11 @@ from tmd_bayes.checkpoint import run_chains_resumable
 from tmd_bayes.cli import main
 from tmd_bayes.mh import MHSettings, run_chains
 from tmd_bayes.priors import JointPrior, make_prior
-from tmd_bayes.records import data_dir
+from small_model import START_AND_STEPS, small_model_text, write_small_model
 
 SEED = 20231205
 
-MODEL = """
-[building]
-floors = 3
-floor_mass_t = 360.0
-story_stiffness_MN_per_m = 650.0
-story_damping_MNs_per_m = 6.2
-
-[record]
-path = "short.csv"
-units = "g"
-
+PRIORS = """
 [priors.m_d]
 family = "truncnormal"
 mu = 0.05
@@ -37,16 +27,6 @@ sigma = 0.4
 family = "gamma"
 alpha = 4.0
 beta = 20.0
-
-[sampler]
-iterations = 3000
-burn = 0.3
-thin = 2
-chains = 3
-seed = {seed}
-adapt = true
-initial = {{ m_d = 0.03, k_d = 3.0, c_d = 0.12 }}
-step = {{ m_d = 0.005, k_d = 0.05, c_d = 0.01 }}
 """
 
 # attrs that legitimately differ between two runs
@@ -54,11 +34,8 @@ VOLATILE = {"created", "created_at", "wall_time_s"}
 
 
 def _model(tmp_path, seed=11):
-    lines = (data_dir() / "elcentro_1940_ns_chopra.csv").read_text().splitlines()
-    (tmp_path / "short.csv").write_text("\n".join(lines[:151]) + "\n")
-    p = tmp_path / f"m{seed}.toml"
-    p.write_text(MODEL.format(seed=seed))
-    return p
+    sampler = f"iterations = 3000\nburn = 0.3\nthin = 2\nchains = 3\nseed = {seed}\nadapt = true\n" + START_AND_STEPS
+    return write_small_model(tmp_path, small_model_text(sampler, priors=PRIORS), name=f"m{seed}.toml")
 
 
 def _values(idata):

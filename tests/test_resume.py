@@ -19,53 +19,13 @@ from tmd_bayes.cli import main
 from tmd_bayes.errors import UsageError
 from tmd_bayes.mh import MHSettings, run_chains
 from tmd_bayes.priors import make_prior, JointPrior
-from tmd_bayes.records import data_dir
+from small_model import START_AND_STEPS, small_model_text, write_small_model
 
 SEED = 20231205
 
-SMALL = """
-[building]
-floors = 3
-floor_mass_t = 360.0
-story_stiffness_MN_per_m = 650.0
-story_damping_MNs_per_m = 6.2
-
-[record]
-path = "short.csv"
-units = "g"
-
-[priors.m_d]
-family = "truncnormal"
-mu = 0.05
-sd = 0.03
-
-[priors.k_d]
-family = "truncnormal"
-mu = 3.7
-sd = 1.5
-
-[priors.c_d]
-family = "truncnormal"
-mu = 0.197
-sd = 0.10
-
-[sampler]
-iterations = {iterations}
-burn = {burn}
-chains = 2
-seed = 7
-adapt = {adapt}
-initial = {{ m_d = 0.03, k_d = 3.0, c_d = 0.12 }}
-step = {{ m_d = 0.005, k_d = 0.05, c_d = 0.01 }}
-"""
-
-
 def _model(tmp_path, iterations, adapt=False, burn=0.02):
-    lines = (data_dir() / "elcentro_1940_ns_chopra.csv").read_text().splitlines()
-    (tmp_path / "short.csv").write_text("\n".join(lines[:151]) + "\n")
-    p = tmp_path / "small.toml"
-    p.write_text(SMALL.format(iterations=iterations, adapt=str(adapt).lower(), burn=burn))
-    return p
+    sampler = f"iterations = {iterations}\nburn = {burn}\nchains = 2\nseed = 7\nadapt = {str(adapt).lower()}\n"
+    return write_small_model(tmp_path, small_model_text(sampler + START_AND_STEPS))
 
 
 def _assert_same_chains(a, b):

@@ -7,55 +7,20 @@ import numpy as np
 import pytest
 
 from tmd_bayes.cli import main
-from tmd_bayes.records import data_dir
+from small_model import START_AND_STEPS, small_model_text, write_small_model
 
-SMALL = """
-[building]
-floors = 3
-floor_mass_t = 360.0
-story_stiffness_MN_per_m = 650.0
-story_damping_MNs_per_m = 6.2
-
-[record]
-path = "short.csv"
-units = "g"
-
+PAPER_CASE = """
 [tmd.paper]
 mass_fraction = 0.0453
 stiffness_MN_per_m = 2.7758
 damping_MNs_per_m = 0.2124
-
-[priors.m_d]
-family = "truncnormal"
-mu = 0.05
-sd = 0.03
-
-[priors.k_d]
-family = "truncnormal"
-mu = 3.7
-sd = 1.5
-
-[priors.c_d]
-family = "truncnormal"
-mu = 0.197
-sd = 0.10
-
-[sampler]
-iterations = 400
-burn = 0.25
-chains = 2
-seed = 11
-initial = {{ m_d = {m0}, k_d = 3.0, c_d = 0.12 }}
-step = {{ m_d = 0.005, k_d = 0.05, c_d = 0.01 }}
 """
 
 
 def _model(tmp_path, m0=0.03):
-    lines = (data_dir() / "elcentro_1940_ns_chopra.csv").read_text().splitlines()
-    (tmp_path / "short.csv").write_text("\n".join(lines[:151]) + "\n")
-    p = tmp_path / "small.toml"
-    p.write_text(SMALL.format(m0=m0))
-    return p
+    sampler = ("iterations = 400\nburn = 0.25\nchains = 2\nseed = 11\n"
+               + START_AND_STEPS.replace("m_d = 0.03", f"m_d = {m0}"))
+    return write_small_model(tmp_path, small_model_text(sampler, extra=PAPER_CASE))
 
 
 def test_sample_prints_summary_pick_and_reduction_and_saves_run(tmp_path, capsys):
