@@ -10,33 +10,9 @@ from __future__ import annotations
 import numba
 import numpy as np
 
+from ._kernels import dense_states as forward_states  # the one compiled dense RK4 recurrence
+
 __all__ = ["forward_states", "adjoint_states", "warm_up"]
-
-
-@numba.njit(cache=True, nogil=True)
-def forward_states(PhiT, G0, G1, u, Z):  # pragma: no cover - compiled
-    """Fill Z (N, d) with z[0] = 0, z[n+1] = Phi z[n] + G0 u[n] + G1 u[n+1].
-
-    PhiT (d, d) is Phi transposed, C-contiguous; G0, G1 (d,); u (N,).
-    """
-    d = PhiT.shape[0]
-    N = u.shape[0]
-    x = np.zeros(d)
-    xn = np.empty(d)
-    for i in range(d):
-        Z[0, i] = 0.0
-    for n in range(N - 1):
-        un = u[n]
-        un1 = u[n + 1]
-        for i in range(d):
-            xn[i] = G0[i] * un + G1[i] * un1
-        for j in range(d):
-            xj = x[j]
-            for i in range(d):
-                xn[i] += PhiT[j, i] * xj
-        for i in range(d):
-            x[i] = xn[i]
-            Z[n + 1, i] = xn[i]
 
 
 @numba.njit(cache=True, nogil=True)

@@ -623,24 +623,28 @@ def fast_batch(thetas_si, bld, f, lam_b, h, substeps, u, Y, want_y, status, fail
 
 
 @_jit
-def dense_run(Phi, G0, G1, u, top, y):
-    """The dense RK4 map z[n+1] = Phi z[n] + G0 u[n] + G1 u[n+1]; y (N,) gets z[:, top]. Returns sum y^2."""
-    d = Phi.shape[0]
-    z = np.zeros(d)
-    zn = np.zeros(d)
-    N = u.size
-    y[0] = 0.0
-    ss = 0.0
-    for t in range(N - 1):
-        u0 = u[t]
-        u1 = u[t + 1]
+def dense_states(PhiT, G0, G1, u, Z):
+    """The dense RK4 map: fill Z (N, d) with z[0] = 0, z[n+1] = Phi z[n] + G0 u[n] + G1 u[n+1].
+
+    PhiT (d, d) is Phi transposed, C-contiguous (the product is written as column updates so the inner
+    loop vectorises); G0, G1 (d,); u (N,). The dense fallback of the fast path and the forward pass of the
+    adjoint gradient (:mod:`tmd_bayes.gradient`) both run this one kernel.
+    """
+    d = PhiT.shape[0]
+    N = u.shape[0]
+    x = np.zeros(d)
+    xn = np.empty(d)
+    for i in range(d):
+        Z[0, i] = 0.0
+    for n in range(N - 1):
+        un = u[n]
+        un1 = u[n + 1]
         for i in range(d):
-            acc = G0[i] * u0 + G1[i] * u1
-            for j in range(d):
-                acc += Phi[i, j] * z[j]
-            zn[i] = acc
+            xn[i] = G0[i] * un + G1[i] * un1
+        for j in range(d):
+            xj = x[j]
+            for i in range(d):
+                xn[i] += PhiT[j, i] * xj
         for i in range(d):
-            z[i] = zn[i]
-        y[t + 1] = z[top]
-        ss += z[top] * z[top]
-    return ss
+            x[i] = xn[i]
+            Z[n + 1, i] = xn[i]

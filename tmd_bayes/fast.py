@@ -157,9 +157,11 @@ class FastModel:
         if rho > 1.0:
             return None, kern.ST_UNSTABLE, 0.0, rho
         Phi, G0, G1 = rk4_map(A, B, self.record.dt, self.substeps)
-        y = np.empty(self.n_samples)
+        Z = np.empty((self.n_samples, Phi.shape[0]))
         with np.errstate(all="ignore"):
-            ss = kern.dense_run(np.ascontiguousarray(Phi), G0, G1, self._u, top_index(self.building), y)
+            kern.dense_states(np.ascontiguousarray(Phi.T), G0, G1, self._u, Z)
+            y = Z[:, top_index(self.building)].copy()
+            ss = float(np.dot(y, y))
         if not (np.isfinite(ss) and np.all(np.isfinite(y))):
             return None, kern.ST_NONFINITE, ss, rho
         return (y if want_y else None), kern.ST_OK, ss, rho
