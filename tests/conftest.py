@@ -6,8 +6,8 @@ import pytest
 matplotlib.use("Agg")
 
 from tmd_bayes.config import load_model  # noqa: E402
-from tmd_bayes.records import named_record  # noqa: E402
-from tmd_bayes.structure import TMD, Building  # noqa: E402
+from tmd_bayes.physics.records import named_record  # noqa: E402
+from tmd_bayes.physics.structure import TMD, Building  # noqa: E402
 
 SEED = 20231205
 

@@ -6,7 +6,7 @@ writes it beside ``short.csv`` (the record segment it points to) and returns its
 
 from pathlib import Path
 
-from tmd_bayes.records import data_dir
+from tmd_bayes.physics.records import data_dir
 
 BUILDING = """
 [building]

@@ -4,11 +4,11 @@ import numpy as np
 import pytest
 import scipy.integrate
 
-from tmd_bayes.baselines import (DESIGN_NAMES, classical_tmd, den_hartog, first_mode, h2_norm2, h2_optimum,
+from tmd_bayes.design.baselines import (DESIGN_NAMES, classical_tmd, den_hartog, first_mode, h2_norm2, h2_optimum,
                                  map_estimate, misfit_optimum, warburton)
 from tmd_bayes.cli import main
-from tmd_bayes.likelihood import Likelihood
-from tmd_bayes.structure import MEGA, TMD, Building, assemble, state_space
+from tmd_bayes.inference.likelihood import Likelihood
+from tmd_bayes.physics.structure import MEGA, TMD, Building, assemble, state_space
 
 
 def test_den_hartog_textbook_values():

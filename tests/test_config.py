@@ -3,7 +3,7 @@
 import pytest
 
 from tmd_bayes.config import ConfigError, load_model
-from tmd_bayes.structure import MEGA, TONNE
+from tmd_bayes.physics.structure import MEGA, TONNE
 
 
 def test_paper_model_values_in_si(paper_model):

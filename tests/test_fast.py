@@ -7,12 +7,12 @@ import numpy as np
 import pytest
 from scipy.stats import truncnorm
 
-from tmd_bayes import _kernels as kern
-from tmd_bayes.fast import FastModel, building_arrays
-from tmd_bayes.integrators import rk4_reference, rk4_spectral_radius
-from tmd_bayes.likelihood import (STATUS_OK, STATUS_OUT_OF_SUPPORT, STATUS_UNSTABLE, Likelihood)
-from tmd_bayes.records import named_record
-from tmd_bayes.structure import MEGA, TMD, Building, assemble, state_space
+from tmd_bayes.physics import _kernels as kern
+from tmd_bayes.physics.fast import FastModel, building_arrays
+from tmd_bayes.physics.integrators import rk4_reference, rk4_spectral_radius
+from tmd_bayes.inference.likelihood import (STATUS_OK, STATUS_OUT_OF_SUPPORT, STATUS_UNSTABLE, Likelihood)
+from tmd_bayes.physics.records import named_record
+from tmd_bayes.physics.structure import MEGA, TMD, Building, assemble, state_space
 
 SEED = 20261213
 PRIOR_MEAN = np.array([0.05, 3.7, 0.197])   # m_d fraction, k_d MN/m, c_d MN s/m (paper Table I)

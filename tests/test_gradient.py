@@ -4,15 +4,15 @@ import numpy as np
 import pytest
 import scipy.stats
 
-from tmd_bayes.gradient import (loglike_and_grad, rk4_map_derivatives, rk4_map_derivatives_blocks,
+from tmd_bayes.inference.gradient import (loglike_and_grad, rk4_map_derivatives, rk4_map_derivatives_blocks,
                                 state_matrix_and_derivatives)
-from tmd_bayes.integrators import rk4_map
-from tmd_bayes.likelihood import (STATUS_OK, STATUS_OUT_OF_SUPPORT, STATUS_UNSTABLE, Likelihood,
+from tmd_bayes.physics.integrators import rk4_map
+from tmd_bayes.inference.likelihood import (STATUS_OK, STATUS_OUT_OF_SUPPORT, STATUS_UNSTABLE, Likelihood,
                                   theta_to_si)
-from tmd_bayes.structure import TMD, Building, assemble, state_space
+from tmd_bayes.physics.structure import TMD, Building, assemble, state_space
 
 SEED = 20231205
-#: Table I priors (truncated normals at 0), drawn here with scipy, independently of tmd_bayes.priors
+#: Table I priors (truncated normals at 0), drawn here with scipy, independently of tmd_bayes.inference.priors
 PRIOR_MEAN = np.array([0.05, 3.7, 0.197])
 PRIOR_SD = np.array([0.03, 1.5, 0.10])
 

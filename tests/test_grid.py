@@ -6,11 +6,11 @@ import pytest
 from scipy import stats
 
 from tmd_bayes.cli import main
-from tmd_bayes.grid import (convergence_check, extend_bounds, fit_bounds, grid_from_log_density, grid_posterior,
+from tmd_bayes.inference.grid import (convergence_check, extend_bounds, fit_bounds, grid_from_log_density, grid_posterior,
                             load_grid, posterior_bounds, save_grid)
-from tmd_bayes.likelihood import Likelihood
-from tmd_bayes.mh import MHSettings, run_chain
-from tmd_bayes.priors import paper_priors
+from tmd_bayes.inference.likelihood import Likelihood
+from tmd_bayes.inference.mh import MHSettings, run_chain
+from tmd_bayes.inference.priors import paper_priors
 
 SEED = 20231205
 
@@ -169,7 +169,7 @@ def test_mh_posterior_means_lie_within_4_mcse_of_the_grid_means(segment_grid):
 
 
 def test_nuts_posterior_means_lie_within_4_mcse_of_the_grid_means(paper_model, segment_grid):
-    from tmd_bayes.pymc_run import sample_pymc
+    from tmd_bayes.inference.pymc_run import sample_pymc
 
     L, _, _, chk = segment_grid
     g = chk.fine

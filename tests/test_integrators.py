@@ -5,11 +5,11 @@ import pytest
 import scipy.linalg
 from scipy.integrate import solve_ivp
 
-from tmd_bayes import twomass
-from tmd_bayes.integrators import (foh_map, rk4, rk4_map, rk4_polynomial, rk4_reference, rk4_spectral_radius,
+from tmd_bayes.physics import twomass
+from tmd_bayes.physics.integrators import (foh_map, rk4, rk4_map, rk4_polynomial, rk4_reference, rk4_spectral_radius,
                                    run_map)
-from tmd_bayes.simulate import UnstableIntegrationError, simulate
-from tmd_bayes.structure import TMD, assemble, state_space
+from tmd_bayes.physics.simulate import UnstableIntegrationError, simulate
+from tmd_bayes.physics.structure import TMD, assemble, state_space
 
 
 def _building_ss(building, tmd):

@@ -9,11 +9,11 @@ import numpy as np
 import pytest
 from scipy import stats
 
-from tmd_bayes.likelihood import STATUS_OK, STATUS_UNSTABLE, Likelihood
-from tmd_bayes.mh import BLOCK, MHSettings, chain_seeds, run_chain, run_chains, sample_mh
-from tmd_bayes.priors import JointPrior, make_prior, paper_priors
-from tmd_bayes.proposals import GaussianProposal, LogGaussianProposal
-from tmd_bayes.structure import Building
+from tmd_bayes.inference.likelihood import STATUS_OK, STATUS_UNSTABLE, Likelihood
+from tmd_bayes.inference.mh import BLOCK, MHSettings, chain_seeds, run_chain, run_chains, sample_mh
+from tmd_bayes.inference.priors import JointPrior, make_prior, paper_priors
+from tmd_bayes.inference.proposals import GaussianProposal, LogGaussianProposal
+from tmd_bayes.physics.structure import Building
 
 SEED = 20240611
 

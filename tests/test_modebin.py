@@ -3,8 +3,8 @@
 import numpy as np
 import pytest
 
-from tmd_bayes.modebin import mode_bin, point_summaries
-from tmd_bayes.runfile import to_inference_data
+from tmd_bayes.inference.modebin import mode_bin, point_summaries
+from tmd_bayes.inference.runfile import to_inference_data
 
 SEED = 20240611
 

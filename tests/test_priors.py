@@ -7,7 +7,7 @@ import pytest
 from scipy import integrate, stats
 
 from tmd_bayes.config import ConfigError, load_model, default_model_path
-from tmd_bayes.priors import (PRIORS, Eq4Literal, JointPrior, PriorError, TruncNormal, make_prior, paper_priors)
+from tmd_bayes.inference.priors import (PRIORS, Eq4Literal, JointPrior, PriorError, TruncNormal, make_prior, paper_priors)
 
 SEED = 20240611
 

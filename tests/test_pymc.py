@@ -9,13 +9,13 @@ import pytensor.tensor as pt
 import pytest
 
 from tmd_bayes.errors import UsageError
-from tmd_bayes.gradient import loglike_and_grad
-from tmd_bayes.likelihood import STATUS_OK, STATUS_OUT_OF_SUPPORT, STATUS_UNSTABLE, Likelihood
-from tmd_bayes.priors import JointPrior, make_prior, paper_priors
-from tmd_bayes.pymc_model import LogLikeGradOp, LogLikeOp, StatusCounter, build_model, initial_values
-from tmd_bayes.pymc_run import sample_pymc
-from tmd_bayes.runfile import load_run, save_run
-from tmd_bayes.structure import Building
+from tmd_bayes.inference.gradient import loglike_and_grad
+from tmd_bayes.inference.likelihood import STATUS_OK, STATUS_OUT_OF_SUPPORT, STATUS_UNSTABLE, Likelihood
+from tmd_bayes.inference.priors import JointPrior, make_prior, paper_priors
+from tmd_bayes.inference.pymc_model import LogLikeGradOp, LogLikeOp, StatusCounter, build_model, initial_values
+from tmd_bayes.inference.pymc_run import sample_pymc
+from tmd_bayes.inference.runfile import load_run, save_run
+from tmd_bayes.physics.structure import Building
 
 SEED = 20231205
 UNSTABLE = [0.001, 3.0, 5.0]        # 3.6 t damper with 5 MN s/m: h c/m >> 2.78
@@ -177,7 +177,7 @@ def test_smc_run_writes_netcdf(paper_model, tiny_like, tmp_path):
 
 
 def test_nuts_and_hand_written_mh_agree(paper_model, tiny_like):
-    from tmd_bayes.mh import sample_mh
+    from tmd_bayes.inference.mh import sample_mh
 
     nuts = sample_pymc(paper_model, sampler="nuts", chains=2, draws=1200, tune=500, seed=SEED, cores=1,
                        likelihood=tiny_like, progress=False)
@@ -196,7 +196,7 @@ def test_nuts_and_hand_written_mh_agree(paper_model, tiny_like):
 
 
 def test_compare_samplers_tables_and_bad_sampler_name(capsys):
-    from tmd_bayes.compare_samplers import SamplerRun, ess_table, main, summary_table
+    from tmd_bayes.workflows.compare_samplers import SamplerRun, ess_table, main, summary_table
 
     rng = np.random.default_rng(SEED)
     post = {"m_d": 0.04 + 0.01 * rng.standard_normal((2, 2000)), "k_d": 5.0 + rng.standard_normal((2, 2000)),
@@ -221,7 +221,7 @@ def test_compare_samplers_tables_and_bad_sampler_name(capsys):
 
 def test_pymc_table_of_the_model_file(tmp_path, paper_model):
     from tmd_bayes.config import ConfigError, load_model
-    from tmd_bayes.pymc_run import pymc_defaults
+    from tmd_bayes.inference.pymc_run import pymc_defaults
 
     assert pymc_defaults(paper_model) == {"draws": 1000, "tune": 1000}
     good = tmp_path / "good.toml"

@@ -5,7 +5,7 @@ import hashlib
 import numpy as np
 import pytest
 
-from tmd_bayes.records import G, GroundMotion, RecordError, data_dir, load_record, named_record, resolve_record
+from tmd_bayes.physics.records import G, GroundMotion, RecordError, data_dir, load_record, named_record, resolve_record
 
 
 def test_shipped_elcentro_csv(elcentro):

@@ -15,7 +15,7 @@ import pytest
 
 from tmd_bayes.cli import main
 from tmd_bayes.config import ConfigError, load_model
-from tmd_bayes.records import RecordError, load_record
+from tmd_bayes.physics.records import RecordError, load_record
 
 from small_model import START_AND_STEPS, small_model_text, write_small_model
 
@@ -194,10 +194,10 @@ def test_resume_refuses_a_complete_run_and_a_changed_model_or_setting(tmp_path, 
     _assert_one_line_error(rc, err, "sample", "done.nc: the run is complete (no checkpoint in it); nothing to resume")
 
     # an interrupted run: a checkpoint written by hand after 100 iterations
-    from tmd_bayes.checkpoint import write_checkpoint
-    from tmd_bayes.likelihood import Likelihood
-    from tmd_bayes.mh import MHSettings, chain_seeds, run_attrs, run_chain
-    from tmd_bayes.priors import JointPrior
+    from tmd_bayes.inference.checkpoint import write_checkpoint
+    from tmd_bayes.inference.likelihood import Likelihood
+    from tmd_bayes.inference.mh import MHSettings, chain_seeds, run_attrs, run_chain
+    from tmd_bayes.inference.priors import JointPrior
 
     m = load_model(model)
     lk, pr = Likelihood.from_model(m), JointPrior.from_config(m.priors)
@@ -244,9 +244,9 @@ def test_python_api_raises_the_same_one_line_errors(tmp_path):
     (tmp_path / "typo.toml").write_text(_edit("mu = 0.05\nsd = 0.03", "mu = 0.05\nsigma = 0.03"))
     with pytest.raises(ConfigError, match=r"typo.toml: \[priors.m_d\] sigma: unknown parameter for truncnormal"):
         load_model(tmp_path / "typo.toml")
-    from tmd_bayes.checkpoint import read_checkpoint
+    from tmd_bayes.inference.checkpoint import read_checkpoint
     from tmd_bayes.errors import UsageError
-    from tmd_bayes.mh import MHSettings
+    from tmd_bayes.inference.mh import MHSettings
 
     with pytest.raises(UsageError, match="bad.nc: not a netCDF run file"):
         read_checkpoint(tmp_path / "bad.nc")
@@ -283,7 +283,7 @@ def test_unstable_rk4_proposals_are_counted_and_printed(tmp_path, capsys, monkey
     assert int(idata.posterior.attrs["n_nonfinite"]) == int((status == 3).sum())
     assert not idata.sample_stats["accepted"].values[status == 2].any()  # unstable proposals are never accepted
     # the chain never sits where RK4 blows up: every stored state evaluates with status OK
-    from tmd_bayes.likelihood import Likelihood
+    from tmd_bayes.inference.likelihood import Likelihood
 
     lk = Likelihood.from_model(load_model(tmp_path / "m.toml"))
     states = np.unique(np.stack([idata.posterior[v].values.ravel() for v in ("m_d", "k_d", "c_d")], 1), axis=0)

@@ -193,7 +193,7 @@ def test_point_estimates_match_independent_computation():
 
 
 def test_response_table_reductions_against_simulate():
-    from tmd_bayes.simulate import simulate
+    from tmd_bayes.physics.simulate import simulate
 
     model = load_model()
     rec = model.record().segment(8.0)
@@ -289,7 +289,7 @@ def test_default_out_dir_is_beside_the_run(tmp_path):
 @pytest.fixture(scope="module")
 def segment():
     """The paper's model with the likelihood on the first 4 s of the record (cheap)."""
-    from tmd_bayes.likelihood import Likelihood
+    from tmd_bayes.inference.likelihood import Likelihood
 
     model = load_model()
     lk = Likelihood(model.building, model.record().segment(4.0), model.sigma, model.tmd_floor, model.substeps)
@@ -297,8 +297,8 @@ def segment():
 
 
 def test_report_of_a_small_mh_run(tmp_path, segment, capsys):
-    from tmd_bayes.mh import sample_mh
-    from tmd_bayes.runfile import save_run
+    from tmd_bayes.inference.mh import sample_mh
+    from tmd_bayes.inference.runfile import save_run
 
     model, lk = segment
     idata = sample_mh(model, likelihood=lk, chains=2, iterations=600, burn=0.2, seed=SEED, adapt=True,
@@ -321,9 +321,9 @@ def test_report_of_a_small_mh_run(tmp_path, segment, capsys):
 
 
 def test_real_mh_chains_started_far_apart_get_warnings(segment):
-    from tmd_bayes.mh import MHSettings, run_attrs, run_chain
-    from tmd_bayes.priors import JointPrior
-    from tmd_bayes.runfile import to_inference_data
+    from tmd_bayes.inference.mh import MHSettings, run_attrs, run_chain
+    from tmd_bayes.inference.priors import JointPrior
+    from tmd_bayes.inference.runfile import to_inference_data
 
     model, lk = segment
     prior = JointPrior.from_config(model.priors)

@@ -15,10 +15,10 @@ with warnings.catch_warnings():
     warnings.simplefilter("ignore", FutureWarning)
     import arviz as az
 
-from tmd_bayes import reproduce as rp
+from tmd_bayes.workflows import reproduce as rp
 from tmd_bayes.cli import main
 from tmd_bayes.config import load_model
-from tmd_bayes.records import G
+from tmd_bayes.physics.records import G
 
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 

@@ -4,10 +4,10 @@ import arviz as az
 import numpy as np
 import pytest
 
-from tmd_bayes.checkpoint import run_chains_resumable
+from tmd_bayes.inference.checkpoint import run_chains_resumable
 from tmd_bayes.cli import main
-from tmd_bayes.mh import MHSettings, run_chains
-from tmd_bayes.priors import JointPrior, make_prior
+from tmd_bayes.inference.mh import MHSettings, run_chains
+from tmd_bayes.inference.priors import JointPrior, make_prior
 from small_model import START_AND_STEPS, small_model_text, write_small_model
 
 SEED = 20231205

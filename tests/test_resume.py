@@ -13,12 +13,12 @@ import numpy as np
 import pytest
 import xarray as xr
 
-from tmd_bayes.checkpoint import (read_checkpoint, run_chains_resumable, settings_from_dict, settings_to_dict,
+from tmd_bayes.inference.checkpoint import (read_checkpoint, run_chains_resumable, settings_from_dict, settings_to_dict,
                                   state_from_dict, state_to_dict, write_checkpoint)
 from tmd_bayes.cli import main
 from tmd_bayes.errors import UsageError
-from tmd_bayes.mh import MHSettings, run_chains
-from tmd_bayes.priors import make_prior, JointPrior
+from tmd_bayes.inference.mh import MHSettings, run_chains
+from tmd_bayes.inference.priors import make_prior, JointPrior
 from small_model import START_AND_STEPS, small_model_text, write_small_model
 
 SEED = 20231205
@@ -157,7 +157,7 @@ def _prior2():
 @pytest.mark.parametrize("processes", [1, 2])
 def test_stop_event_checkpoint_file_round_trip_and_resume_equal_uninterrupted(tmp_path, processes):
     """Stopped after the first round (chain 1 not yet started in the serial case), written, read back, resumed in
-    several more rounds: identical to :func:`tmd_bayes.mh.run_chains` in one go."""
+    several more rounds: identical to :func:`tmd_bayes.inference.mh.run_chains` in one go."""
     import multiprocessing as mp
 
     s = MHSettings(iterations=5000, burn=0.2, thin=3, step=(0.8, 0.8), adapt=True)
@@ -253,7 +253,7 @@ def test_pymc_run_cut_short_is_saved_as_incomplete_not_as_a_finished_run(tmp_pat
             idata[g].attrs.update(draws=draws, sampler=sampler, seed=seed)
         return idata
 
-    monkeypatch.setitem(sys.modules, "tmd_bayes.pymc_run", types.SimpleNamespace(sample_pymc=fake_sample_pymc))
+    monkeypatch.setitem(sys.modules, "tmd_bayes.inference.pymc_run", types.SimpleNamespace(sample_pymc=fake_sample_pymc))
     model = _model(tmp_path, iterations=100)
     out = tmp_path / "nuts.nc"
     rc = main(["sample", str(model), "--sampler", "nuts", "--draws", "100", "--out", str(out), "--no-progress"])

@@ -5,9 +5,9 @@ import numpy as np
 import pytest
 
 from tmd_bayes.errors import UsageError
-from tmd_bayes.mh import MHSettings, run_chain
-from tmd_bayes.priors import paper_priors
-from tmd_bayes.runfile import clean_attrs, load_run, save_run, to_inference_data
+from tmd_bayes.inference.mh import MHSettings, run_chain
+from tmd_bayes.inference.priors import paper_priors
+from tmd_bayes.inference.runfile import clean_attrs, load_run, save_run, to_inference_data
 
 
 def _ll(t):

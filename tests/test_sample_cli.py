@@ -36,7 +36,7 @@ def test_sample_prints_summary_pick_and_reduction_and_saves_run(tmp_path, capsys
     assert idata.posterior["m_d"].shape == (2, 300)
     assert idata.posterior.attrs["seed"] == 11 and idata.posterior.attrs["sampler"] == "mh"
     # the printed mode-bin centre is the one of the saved draws
-    from tmd_bayes.modebin import mode_bin
+    from tmd_bayes.inference.modebin import mode_bin
 
     mb = mode_bin(idata, bins=8)
     line = [ln for ln in text.splitlines() if ln.startswith("mode bin  ")][0]
@@ -87,7 +87,7 @@ def test_initial_point_outside_support_names_the_file(tmp_path, capsys):
 
 def test_pymc_sampler_missing_is_a_clear_error(tmp_path, capsys, monkeypatch):
     model = _model(tmp_path)
-    monkeypatch.setitem(sys.modules, "tmd_bayes.pymc_run", None)  # import fails as if not built
+    monkeypatch.setitem(sys.modules, "tmd_bayes.inference.pymc_run", None)  # import fails as if not built
     assert main(["sample", str(model), "--sampler", "nuts", "--no-progress"]) == 2
     assert "--sampler nuts: the PyMC samplers are not installed in this build" in capsys.readouterr().err
 

@@ -4,9 +4,9 @@ import numpy as np
 import pytest
 from scipy import stats
 
-from tmd_bayes.likelihood import STATUS_OK, STATUS_OUT_OF_SUPPORT, Likelihood
-from tmd_bayes.priors import paper_priors
-from tmd_bayes.sbc import (DataLikelihood, SBCResult, SBCSettings, cheap_problem, rank_histogram_figure, run_sbc,
+from tmd_bayes.inference.likelihood import STATUS_OK, STATUS_OUT_OF_SUPPORT, Likelihood
+from tmd_bayes.inference.priors import paper_priors
+from tmd_bayes.inference.sbc import (DataLikelihood, SBCResult, SBCSettings, cheap_problem, rank_histogram_figure, run_sbc,
                            simulate_data)
 
 SEED = 20231205

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from tmd_bayes.cli import main
-from tmd_bayes.simulate import simulate
+from tmd_bayes.physics.simulate import simulate
 
 
 def _rows(out):

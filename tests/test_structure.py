@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from tmd_bayes.structure import TMD, Building, StructureError, assemble, modal_analysis, state_space
+from tmd_bayes.physics.structure import TMD, Building, StructureError, assemble, modal_analysis, state_space
 
 
 def test_three_story_matrices_equal_fig4_by_hand():

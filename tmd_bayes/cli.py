@@ -6,9 +6,9 @@ import argparse
 import importlib
 import sys
 
-from . import __version__
-from .commands import COMMANDS
-from .errors import USER_ERRORS
+from tmd_bayes._version import __version__
+from tmd_bayes.commands import COMMANDS
+from tmd_bayes.errors import USER_ERRORS
 
 __all__ = ["main", "build_parser"]
 

@@ -26,19 +26,16 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from .priors import PriorError, make_prior
-from .records import GroundMotion, RecordError, load_record, named_record
-from .structure import MEGA, TONNE, TMD, Building, StructureError
+from tmd_bayes.errors import UserError
+from tmd_bayes.inference.params import PARAM_NAMES, PARAM_UNITS, PYMC_KEYS
+from tmd_bayes.inference.priors import PriorError, make_prior
+from tmd_bayes.physics.records import GroundMotion, RecordError, load_record, named_record
+from tmd_bayes.physics.structure import MEGA, TONNE, TMD, Building, StructureError
 
 __all__ = ["ConfigError", "ModelConfig", "TMDCase", "SamplerSettings", "load_model", "default_model_path",
            "PARAM_NAMES", "PARAM_UNITS"]
 
-#: θ, in the paper's units
-PARAM_NAMES = ("m_d", "k_d", "c_d")
-PARAM_UNITS = {"m_d": "fraction of total building mass", "k_d": "MN/m", "c_d": "MN·s/m"}
-
-
-class ConfigError(ValueError):
+class ConfigError(UserError):
     """The model file is invalid; the message names the file, the field and the problem."""
 
 
@@ -318,10 +315,6 @@ def _read_sampler(path, doc) -> SamplerSettings:
     )
     sec.finish()
     return s
-
-
-#: the optional [pymc] table: key -> (default, smallest allowed value)
-PYMC_KEYS = {"draws": (1000, 1), "tune": (1000, 0)}
 
 
 def _read_pymc(path, doc) -> dict:

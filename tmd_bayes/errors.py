@@ -1,15 +1,19 @@
-"""The error types a user can cause; the CLI turns each into one line and exit status 2."""
+"""The error types a user can cause; the CLI turns each into one line and exit status 2.
+
+A leaf module: every layer's own input error (``RecordError``, ``StructureError``, ``ConfigError``,
+``PriorError``, ...) subclasses :class:`UserError`, so this module imports nothing of the package.
+"""
 
 from __future__ import annotations
 
-from .config import ConfigError
-from .records import RecordError
-from .structure import StructureError
+
+class UserError(ValueError):
+    """Bad input (a file, a field, an option): the message names the culprit."""
 
 
-class UsageError(ValueError):
+class UsageError(UserError):
     """A bad command-line value (the message names the option)."""
 
 
 #: exceptions that are the user's input, not a bug: one line, exit status 2
-USER_ERRORS: tuple[type[BaseException], ...] = (ConfigError, RecordError, StructureError, UsageError)
+USER_ERRORS: tuple[type[BaseException], ...] = (UserError,)

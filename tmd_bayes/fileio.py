@@ -8,7 +8,7 @@ import shutil
 import tempfile
 from pathlib import Path
 
-from .errors import UsageError
+from tmd_bayes.errors import UsageError
 
 __all__ = ["atomic_path", "atomic_dir", "check_output_path"]
 

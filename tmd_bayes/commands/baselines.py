@@ -7,12 +7,12 @@ import csv
 
 import numpy as np
 
-from ..baselines import baseline_designs, first_mode
-from ..config import load_model
-from ..errors import UsageError
-from ..fileio import atomic_path, check_output_path
-from ..likelihood import Likelihood
-from ..structure import TONNE
+from tmd_bayes.design.baselines import baseline_designs, first_mode
+from tmd_bayes.config import load_model
+from tmd_bayes.errors import UsageError
+from tmd_bayes.fileio import atomic_path, check_output_path
+from tmd_bayes.inference.likelihood import Likelihood
+from tmd_bayes.physics.structure import TONNE
 
 
 def register(sub):

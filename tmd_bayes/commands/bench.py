@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import argparse
 
-from ..bench import add_arguments, check_arguments, run_bench
+from tmd_bayes.workflows.bench import add_arguments, check_arguments, run_bench
 
 
 def register(sub):

@@ -7,12 +7,12 @@ import time
 
 import numpy as np
 
-from ..config import PARAM_NAMES, PARAM_UNITS, load_model
-from ..errors import UsageError
-from ..fileio import check_output_path
-from ..grid import convergence_check, grid_posterior, posterior_bounds, save_grid
-from ..likelihood import Likelihood
-from ..priors import JointPrior
+from tmd_bayes.config import PARAM_NAMES, PARAM_UNITS, load_model
+from tmd_bayes.errors import UsageError
+from tmd_bayes.fileio import check_output_path
+from tmd_bayes.inference.grid import convergence_check, grid_posterior, posterior_bounds, save_grid
+from tmd_bayes.inference.likelihood import Likelihood
+from tmd_bayes.inference.priors import JointPrior
 
 DEFAULT_N = 64
 DEFAULT_TOL = 0.01

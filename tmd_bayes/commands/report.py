@@ -8,7 +8,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..errors import UsageError
+from tmd_bayes.errors import UsageError
 
 
 def register(sub):
@@ -24,7 +24,7 @@ def register(sub):
     p.add_argument("--bins", type=int, default=None, help="mode-bin bins per parameter (default: the model's)")
     p.add_argument("--dpi", type=int, default=90, help="resolution of the PNG figures (default 90)")
     p.add_argument("--grid", type=int, default=0, metavar="N",
-                   help="also compute the posterior on an N^3 grid (tmd_bayes.grid) and draw its marginals over "
+                   help="also compute the posterior on an N^3 grid (tmd_bayes.inference.grid) and draw its marginals over "
                         "the run's (N = 24 takes a few seconds with the fast likelihood); default: off")
     p.set_defaults(func=run)
 
@@ -43,7 +43,7 @@ def check_out_dir(path: Path, option: str = "--out") -> Path:
 
 def load(path: Path):
     """The run file as InferenceData; refuses files that are not tmd-bayes runs or hold no draws."""
-    from ..runfile import load_run
+    from tmd_bayes.inference.runfile import load_run
 
     if not path.is_file():
         raise UsageError(f"{path}: no such run file")
@@ -51,7 +51,7 @@ def load(path: Path):
     if any(v not in idata.posterior for v in ("m_d", "k_d", "c_d")):
         raise UsageError(f"{path}: not a tmd-bayes run (needs posterior variables m_d, k_d, c_d)")
     if idata.posterior.sizes.get("draw", 0) < 2:
-        from ..report.compute import run_attrs
+        from tmd_bayes.report.compute import run_attrs
 
         done = run_attrs(idata).get("iterations_done")
         done = "/".join(str(int(v)) for v in np.atleast_1d(done)) if done is not None else ""
@@ -62,8 +62,8 @@ def load(path: Path):
 
 
 def run(args: argparse.Namespace) -> int:
-    from ..config import load_model
-    from ..report import default_out_dir, write_report
+    from tmd_bayes.config import load_model
+    from tmd_bayes.report import default_out_dir, write_report
 
     run_path = Path(args.run)
     out = check_out_dir(Path(args.out) if args.out else default_out_dir(run_path))
@@ -77,9 +77,9 @@ def run(args: argparse.Namespace) -> int:
     idata = load(run_path)
     grid = None
     if args.grid:
-        from ..config import PARAM_NAMES
-        from ..grid import grid_posterior
-        from ..report.compute import model_from_run
+        from tmd_bayes.config import PARAM_NAMES
+        from tmd_bayes.inference.grid import grid_posterior
+        from tmd_bayes.report.compute import model_from_run
 
         g = grid_posterior(model if model is not None else model_from_run(idata), n=args.grid)
         grid = {n: (g.centers[i], g.marginal(i)) for i, n in enumerate(PARAM_NAMES)}

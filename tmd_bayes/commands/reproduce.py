@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from ..errors import UsageError
+from tmd_bayes.errors import UsageError
 
 #: where ``tmd-bayes reproduce`` writes without --out (relative to the working folder)
 DEFAULT_OUT = "reports/paper"
@@ -39,9 +39,9 @@ def register(sub):
 def run(args: argparse.Namespace) -> int:
     import dataclasses
 
-    from ..config import load_model
-    from ..reproduce import ReproduceSettings, reproduce
-    from .report import check_out_dir
+    from tmd_bayes.config import load_model
+    from tmd_bayes.workflows.reproduce import ReproduceSettings, reproduce
+    from tmd_bayes.commands.report import check_out_dir
 
     if args.runs is not None:
         check_out_dir(Path(args.runs), "--runs")

@@ -9,9 +9,9 @@ import time
 
 import numpy as np
 
-from ..config import ConfigError, PARAM_NAMES, load_model
-from ..errors import UsageError
-from ..fileio import check_output_path
+from tmd_bayes.config import ConfigError, PARAM_NAMES, load_model
+from tmd_bayes.errors import UsageError
+from tmd_bayes.fileio import check_output_path
 
 SAMPLERS = ("mh", "nuts", "demetropolisz", "metropolis", "smc")
 SUMMARY_COLUMNS = ["mean", "sd", "hdi_3%", "hdi_97%", "mcse_mean", "mcse_sd", "ess_bulk", "ess_tail", "r_hat"]
@@ -123,7 +123,7 @@ def _check_initial(model, likelihood, prior, initial):
     where = f"{model.path}: [sampler] initial = {{m_d = {initial[0]:g}, k_d = {initial[1]:g}, c_d = {initial[2]:g}}}"
     if not prior.logpdf(np.asarray(initial, float)) > -math.inf:
         raise ConfigError(f"{where}: outside the prior's support")
-    from ..likelihood import STATUS_NAMES, STATUS_OK
+    from tmd_bayes.inference.likelihood import STATUS_NAMES, STATUS_OK
 
     _, st = likelihood.evaluate(np.asarray(initial, float))
     if st != STATUS_OK:
@@ -212,7 +212,7 @@ def print_sampler_stats(idata):
 
 def print_points(ps):
     """Mode-bin pick beside mean, 94 % HDI and the highest-posterior draw."""
-    from ..config import PARAM_UNITS
+    from tmd_bayes.config import PARAM_UNITS
 
     rows = ps.rows()
     print(f"{'':5}" + "".join(f"{lbl:>13}" for lbl, _ in rows) + "  units")
@@ -226,7 +226,7 @@ def print_points(ps):
 
 def print_reduction(model, picks):
     """Peak / RMS top-floor displacement and reduction vs no TMD for each (label, θ)."""
-    from ..simulate import simulate
+    from tmd_bayes.physics.simulate import simulate
 
     record = model.record()
     base = simulate(model.building, None, record, method=model.method, substeps=model.substeps)
@@ -248,7 +248,7 @@ def run(args: argparse.Namespace) -> int:
     _check_args(args)
     ck = None
     if args.resume:
-        from ..checkpoint import read_checkpoint
+        from tmd_bayes.inference.checkpoint import read_checkpoint
 
         ck = read_checkpoint(args.resume)
         _check_resume(args, ck)
@@ -258,7 +258,7 @@ def run(args: argparse.Namespace) -> int:
         model = load_model(args.model)
         out = check_output_path(args.out, "--out") if args.out else None
         if out is not None:
-            from ..checkpoint import holds_checkpoint
+            from tmd_bayes.inference.checkpoint import holds_checkpoint
 
             if holds_checkpoint(out):
                 raise UsageError(f"--out {out}: holds an interrupted run; continue it with --resume {out}, or remove "
@@ -268,10 +268,10 @@ def run(args: argparse.Namespace) -> int:
     seed = args.seed if args.seed is not None else model.sampler.seed
     t0 = time.perf_counter()
     if args.sampler == "mh":
-        from ..checkpoint import DEFAULT_CHECKPOINT_SECONDS, sample_mh_resumable
-        from ..likelihood import Likelihood
-        from ..mh import MHSettings
-        from ..priors import JointPrior
+        from tmd_bayes.inference.checkpoint import DEFAULT_CHECKPOINT_SECONDS, sample_mh_resumable
+        from tmd_bayes.inference.likelihood import Likelihood
+        from tmd_bayes.inference.mh import MHSettings
+        from tmd_bayes.inference.priors import JointPrior
 
         if ck is not None:
             settings, chains, seed, initial = ck.settings, ck.chains, ck.seed, ck.initial
@@ -328,7 +328,7 @@ def run(args: argparse.Namespace) -> int:
         idata = outcome.idata
     else:
         try:
-            from ..pymc_run import sample_pymc
+            from tmd_bayes.inference.pymc_run import sample_pymc
         except ImportError:
             raise UsageError(f"--sampler {args.sampler}: the PyMC samplers are not installed in this build") from None
         print(f"PyMC {args.sampler}: {chains} chain(s), seed {seed}")
@@ -337,7 +337,7 @@ def run(args: argparse.Namespace) -> int:
     wall = time.perf_counter() - t0
     short = _pymc_short(idata, args.sampler)
     if out is not None:  # saved first: an interrupt while summarising must not lose the finished run
-        from ..runfile import save_run
+        from tmd_bayes.inference.runfile import save_run
 
         idata.posterior.attrs["wall_time_s"] = float(wall)
         save_run(idata, out)
@@ -357,7 +357,7 @@ def run(args: argparse.Namespace) -> int:
     print()
     print_sampler_stats(idata)
     print()
-    from ..modebin import point_summaries
+    from tmd_bayes.inference.modebin import point_summaries
 
     ps = point_summaries(idata, bins=bins)
     print_points(ps)

@@ -5,12 +5,12 @@ from __future__ import annotations
 import argparse
 import csv
 
-from ..config import TMDCase, load_model
-from ..errors import UsageError
-from ..fileio import atomic_path, check_output_path
-from ..records import resolve_record
-from ..simulate import UnstableIntegrationError, simulate
-from ..structure import TONNE
+from tmd_bayes.config import TMDCase, load_model
+from tmd_bayes.errors import UsageError
+from tmd_bayes.fileio import atomic_path, check_output_path
+from tmd_bayes.physics.records import resolve_record
+from tmd_bayes.physics.simulate import UnstableIntegrationError, simulate
+from tmd_bayes.physics.structure import TONNE
 
 DEFAULT_CASES = ("none", "reference", "paper")
 
@@ -112,7 +112,7 @@ def run(args: argparse.Namespace) -> int:
                 w.writerow([f"{t:.6g}"] + [f"{series[n][i]:.9e}" for n in series])
         print(f"wrote {out}")
     if plot:
-        from ..plotting import plot_time_histories
+        from tmd_bayes.report.plotting import plot_time_histories
 
         fig = plot_time_histories(base.time, series, title=f"top floor under {record.name} ({method})")
         with atomic_path(plot) as tmp:

@@ -31,9 +31,9 @@ def write_report(idata, out_dir: str | Path, *, run_name: str = "run", model=Non
     (Path, RunReport)
         The ``index.html`` path and what was computed.
     """
-    from ..fileio import atomic_dir
-    from .html import Page
-    from .sections import run_sections
+    from tmd_bayes.fileio import atomic_dir
+    from tmd_bayes.report.html import Page
+    from tmd_bayes.report.sections import run_sections
 
     out_dir = Path(out_dir)
     page = Page(f"tmd-bayes run report: {run_name}")

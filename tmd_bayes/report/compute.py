@@ -16,8 +16,8 @@ from pathlib import Path
 
 import numpy as np
 
-from ..config import PARAM_NAMES, ModelConfig, load_model
-from ..likelihood import STATUS_NAMES, STATUS_NONFINITE, STATUS_OUT_OF_SUPPORT, STATUS_UNSTABLE
+from tmd_bayes.config import PARAM_NAMES, ModelConfig, load_model
+from tmd_bayes.inference.likelihood import STATUS_NAMES, STATUS_NONFINITE, STATUS_OUT_OF_SUPPORT, STATUS_UNSTABLE
 
 __all__ = ["RHAT_MAX", "ESS_MIN", "HDI_PROB", "run_attrs", "summary_table", "SamplerDiagnostics",
            "sampler_diagnostics", "convergence_warnings", "draws", "PointEstimates", "point_estimates",
@@ -205,7 +205,7 @@ class PointEstimates:
     mode_count : int
         Draws in that bin.
     bins : object
-        The :class:`tmd_bayes.modebin.ModeBin` itself (edges, counts) for the Fig. 10 picture.
+        The :class:`tmd_bayes.inference.modebin.ModeBin` itself (edges, counts) for the Fig. 10 picture.
     """
 
     mean: np.ndarray
@@ -223,7 +223,7 @@ class PointEstimates:
 
 
 def point_estimates(idata, *, bins=None) -> PointEstimates:
-    """Mode-bin pick beside the posterior mean, HDI and max-lp draw (``tmd_bayes.modebin.point_summaries``).
+    """Mode-bin pick beside the posterior mean, HDI and max-lp draw (``tmd_bayes.inference.modebin.point_summaries``).
 
     Parameters
     ----------
@@ -231,7 +231,7 @@ def point_estimates(idata, *, bins=None) -> PointEstimates:
     bins : int or sequence, optional
         Bins per parameter of the mode-bin histogram (``point_summaries``' default when None).
     """
-    from ..modebin import point_summaries
+    from tmd_bayes.inference.modebin import point_summaries
 
     kw = {} if bins is None else {"bins": bins}
     ps = point_summaries(idata, hdi_prob=HDI_PROB, **kw)
@@ -274,7 +274,7 @@ def response_table(model: ModelConfig, designs: dict, *, record=None) -> list[Re
     -------
     list of ResponseRow, no TMD first. An RK4-unstable design gets NaNs and ``stable=False``.
     """
-    from ..simulate import simulate
+    from tmd_bayes.physics.simulate import simulate
 
     record = record if record is not None else model.record()
     items = list(designs.items())
@@ -307,7 +307,7 @@ def prior_curves(model: ModelConfig, limits: dict, *, n=400) -> dict[str, tuple[
     Parameters
     ----------
     model : ModelConfig
-        Its ``[priors]`` section (``tmd_bayes.priors.JointPrior.from_config``; the paper's Table I priors
+        Its ``[priors]`` section (``tmd_bayes.inference.priors.JointPrior.from_config``; the paper's Table I priors
         when the section is absent).
     limits : dict name -> (lo, hi)
     n : int
@@ -317,7 +317,7 @@ def prior_curves(model: ModelConfig, limits: dict, *, n=400) -> dict[str, tuple[
     -------
     dict name -> (x (n,), pdf (n,))
     """
-    from ..priors import JointPrior
+    from tmd_bayes.inference.priors import JointPrior
 
     joint = JointPrior.from_config(model.priors)
     out = {}

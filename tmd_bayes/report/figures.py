@@ -1,17 +1,17 @@
 """Figures of a run report. Each function takes InferenceData or arrays and returns a matplotlib Figure.
 
 Nothing here computes a statistic that the report prints (that is :mod:`tmd_bayes.report.compute`), and
-nothing calls ``show()``; the Agg backend is selected by :mod:`tmd_bayes.plotting`.
+nothing calls ``show()``; the Agg backend is selected by :mod:`tmd_bayes.report.plotting`.
 """
 
 from __future__ import annotations
 
 import numpy as np
 
-from .. import plotting  # noqa: F401  (selects the Agg backend before pyplot is imported)
+from tmd_bayes.report import plotting  # noqa: F401  (selects the Agg backend before pyplot is imported)
 import matplotlib.pyplot as plt  # noqa: E402
 
-from ..config import PARAM_NAMES  # noqa: E402
+from tmd_bayes.config import PARAM_NAMES  # noqa: E402
 
 __all__ = ["LABELS", "trace_figure", "rank_figure", "pair_figure", "marginals_figure", "modebin_figure",
            "time_history_figure", "two_mass_figure"]

@@ -15,9 +15,9 @@ from pathlib import Path
 
 import numpy as np
 
-from ..config import PARAM_NAMES, PARAM_UNITS
-from . import compute, figures
-from .html import Page, fmt, save_figure
+from tmd_bayes.config import PARAM_NAMES, PARAM_UNITS
+from tmd_bayes.report import compute; from tmd_bayes.report import figures
+from tmd_bayes.report.html import Page, fmt, save_figure
 
 __all__ = ["RunReport", "analyse_run", "run_sections", "write_summary_csv", "write_designs_csv", "versions"]
 

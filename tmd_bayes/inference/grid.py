@@ -25,8 +25,8 @@ from functools import cached_property
 
 import numpy as np
 
-from .config import PARAM_NAMES, PARAM_UNITS
-from .likelihood import STATUS_NAMES, STATUS_OK, Likelihood
+from tmd_bayes.inference.params import PARAM_NAMES, PARAM_UNITS
+from tmd_bayes.inference.likelihood import STATUS_NAMES, STATUS_OK, Likelihood
 
 __all__ = ["GridPosterior", "grid_from_log_density", "grid_posterior", "default_bounds", "extend_bounds",
            "posterior_bounds", "fit_bounds", "log_posterior_batch",
@@ -254,7 +254,7 @@ def log_posterior_batch(likelihood: Likelihood, prior):
 
 
 def _parts(model, likelihood, prior):
-    from .priors import JointPrior
+    from tmd_bayes.inference.priors import JointPrior
 
     L = likelihood if likelihood is not None else Likelihood.from_model(model)
     prior = prior if prior is not None else JointPrior.from_config(model.priors)
@@ -421,7 +421,7 @@ def save_grid(g: GridPosterior, path, attrs: dict | None = None) -> None:
     """
     from pathlib import Path
 
-    from .fileio import atomic_path
+    from tmd_bayes.fileio import atomic_path
 
     path = Path(path)
     meta = {**g.attrs, **(attrs or {})}
@@ -435,7 +435,7 @@ def save_grid(g: GridPosterior, path, attrs: dict | None = None) -> None:
             np.savez(fh, **arrs)
         return
     if path.suffix != ".nc":
-        from .errors import UsageError
+        from tmd_bayes.errors import UsageError
 
         raise UsageError(f"--out {path}: give a .nc or .npz file name")
     import xarray as xr

@@ -2,11 +2,11 @@
 
 A run is driven by :func:`run_chains_resumable`. Each chain runs in *rounds*: a round ends at the next
 multiple of ``checkpoint_every`` iterations, after ``checkpoint_seconds`` seconds, at the end of the
-chain, or as soon as a stop is requested (SIGINT/SIGTERM, polled every :data:`tmd_bayes.mh.TICK`
+chain, or as soon as a stop is requested (SIGINT/SIGTERM, polled every :data:`tmd_bayes.inference.mh.TICK`
 iterations). After every round that leaves work to do, the partial chains are handed to a checkpoint
 callback, which :func:`sample_mh_resumable` uses to write the run file atomically (temporary file, then
-rename). Because :func:`tmd_bayes.mh.run_chain` draws its noise in blocks aligned to absolute iteration
-numbers and its :class:`~tmd_bayes.mh.ChainState` holds everything else, where a chain is cut makes no
+rename). Because :func:`tmd_bayes.inference.mh.run_chain` draws its noise in blocks aligned to absolute iteration
+numbers and its :class:`~tmd_bayes.inference.mh.ChainState` holds everything else, where a chain is cut makes no
 difference: an interrupted and resumed run is bit-identical to an uninterrupted one, whatever the
 number of worker processes.
 
@@ -29,10 +29,10 @@ draws are the first ``draws_common`` kept draws that *every* chain has, with att
     every kept draw of every chain so far (padded after ``n_kept``);
 ``n_kept`` (chain,)
     kept draws per chain;
-attrs ``format`` (1), ``states`` (JSON: one :class:`~tmd_bayes.mh.ChainState` per chain, or null for a
+attrs ``format`` (1), ``states`` (JSON: one :class:`~tmd_bayes.inference.mh.ChainState` per chain, or null for a
     chain not started: iteration, θ, its log-likelihood and log-prior, the bit generator's state,
     proposal Cholesky factor, adaptation mean/M2/count, counters), ``metas`` (JSON), ``settings`` (JSON:
-    all :class:`~tmd_bayes.mh.MHSettings` fields), ``seed``, ``chains``, ``initial`` (JSON),
+    all :class:`~tmd_bayes.inference.mh.MHSettings` fields), ``seed``, ``chains``, ``initial`` (JSON),
     ``model_path_abs``.
 
 Floats go through JSON as ``repr`` (shortest round-trip), so θ and the log densities are restored
@@ -54,8 +54,8 @@ from typing import Callable, Sequence
 
 import numpy as np
 
-from .errors import UsageError
-from .mh import ChainResult, ChainState, MHSettings, chain_seeds, run_attrs, run_chain
+from tmd_bayes.errors import UsageError
+from tmd_bayes.inference.mh import ChainResult, ChainState, MHSettings, chain_seeds, run_attrs, run_chain
 
 __all__ = ["CHECKPOINT_GROUP", "FORMAT", "state_to_dict", "state_from_dict", "settings_to_dict",
            "settings_from_dict", "Checkpoint", "write_checkpoint", "read_checkpoint", "holds_checkpoint", "StopOnSignal",
@@ -87,7 +87,7 @@ def _jsonable(x):
 
 
 def state_to_dict(state: ChainState) -> dict:
-    """A :class:`~tmd_bayes.mh.ChainState` as plain JSON-able values (exact for floats and ints)."""
+    """A :class:`~tmd_bayes.inference.mh.ChainState` as plain JSON-able values (exact for floats and ints)."""
     return {f.name: _jsonable(getattr(state, f.name)) for f in fields(state)}
 
 
@@ -105,7 +105,7 @@ def state_from_dict(d: dict) -> ChainState:
 
 
 def settings_to_dict(s: MHSettings) -> dict:
-    """Every :class:`~tmd_bayes.mh.MHSettings` field (``cov`` as nested lists or None)."""
+    """Every :class:`~tmd_bayes.inference.mh.MHSettings` field (``cov`` as nested lists or None)."""
     return {f.name: _jsonable(getattr(s, f.name)) for f in fields(s)}
 
 
@@ -186,7 +186,7 @@ def write_checkpoint(path: str | Path, partials: Sequence[ChainResult | None], a
     partials : list of ChainResult or None, length chains
         The chains so far (None: not started).
     attrs : dict
-        Run attributes (as :func:`tmd_bayes.mh.run_attrs` gives them); ``complete``,
+        Run attributes (as :func:`tmd_bayes.inference.mh.run_attrs` gives them); ``complete``,
         ``iterations_done``, ``draws_per_chain``, ``draws_common`` and ``resume_with`` are set here.
     settings, seed, initial
         What the chains were started with (stored for the resume).
@@ -197,8 +197,8 @@ def write_checkpoint(path: str | Path, partials: Sequence[ChainResult | None], a
     """
     import xarray as xr
 
-    from .runfile import clean_attrs, to_inference_data
-    from .fileio import atomic_path
+    from tmd_bayes.inference.runfile import clean_attrs, to_inference_data
+    from tmd_bayes.fileio import atomic_path
 
     path = Path(path)
     d = int(np.asarray(initial).size)
@@ -248,7 +248,7 @@ def read_checkpoint(path: str | Path) -> Checkpoint:
     """
     import xarray as xr
 
-    from .runfile import load_run
+    from tmd_bayes.inference.runfile import load_run
 
     path = Path(path)
     idata = load_run(path)  # UsageError: not a netCDF run file
@@ -426,9 +426,9 @@ def run_chains_resumable(loglike: Callable, prior, initial, settings: MHSettings
     Parameters
     ----------
     loglike, prior, initial, settings
-        As for :func:`tmd_bayes.mh.run_chain`.
+        As for :func:`tmd_bayes.inference.mh.run_chain`.
     seed : int
-        Chain k uses ``SeedSequence(seed).spawn(chains)[k]`` (as :func:`tmd_bayes.mh.run_chains`).
+        Chain k uses ``SeedSequence(seed).spawn(chains)[k]`` (as :func:`tmd_bayes.inference.mh.run_chains`).
     start : list of ChainResult or None, optional
         Partial chains to continue (from :func:`read_checkpoint`).
     processes : int, optional
@@ -514,16 +514,16 @@ def sample_mh_resumable(model, likelihood, prior, settings: MHSettings, *, seed:
                         out: str | Path | None = None, start: Checkpoint | None = None, processes=None,
                         progress=False, checkpoint_every: int = 0,
                         checkpoint_seconds: float = DEFAULT_CHECKPOINT_SECONDS) -> RunOutcome:
-    """Run MH like :func:`tmd_bayes.mh.sample_mh`, checkpointing to ``out`` and stopping cleanly on a signal.
+    """Run MH like :func:`tmd_bayes.inference.mh.sample_mh`, checkpointing to ``out`` and stopping cleanly on a signal.
 
-    The finished InferenceData is the one :func:`~tmd_bayes.mh.sample_mh` gives for the same inputs (plus
+    The finished InferenceData is the one :func:`~tmd_bayes.inference.mh.sample_mh` gives for the same inputs (plus
     attrs ``complete = 1`` and ``resumed``); it is returned, not written (the caller saves it).
     With ``out`` None nothing is written and an interrupted run is lost.
     """
     from datetime import datetime, timezone
 
-    from . import __version__
-    from .runfile import to_inference_data
+    from tmd_bayes._version import __version__
+    from tmd_bayes.inference.runfile import to_inference_data
 
     model_abs = str(Path(model.path).resolve())
     resumed = int(start.attrs.get("resumed", 0)) + 1 if start is not None else 0

@@ -53,7 +53,7 @@ class ModeBin:
 
 def pooled_draws(idata, names=None) -> np.ndarray:
     """Posterior draws of all chains pooled, shape (chains·draws, d), in the order of ``names``."""
-    from .config import PARAM_NAMES
+    from tmd_bayes.inference.params import PARAM_NAMES
 
     names = tuple(names or PARAM_NAMES)
     post = idata.posterior
@@ -115,7 +115,7 @@ def point_summaries(idata, bins=20, *, hdi_prob=0.94, names=None) -> PointSummar
     from sample_stats; the first one on ties) and the mode-bin centre."""
     import arviz as az
 
-    from .config import PARAM_NAMES
+    from tmd_bayes.inference.params import PARAM_NAMES
 
     names = tuple(names or PARAM_NAMES)
     x = pooled_draws(idata, names)

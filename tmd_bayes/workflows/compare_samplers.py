@@ -1,7 +1,7 @@
 """Effective samples per second of NUTS, DEMetropolisZ and the hand-written MH on one model.
 
-Run as ``python -m tmd_bayes.compare_samplers [MODEL.toml]`` (default: the paper problem). Every
-sampler uses the same likelihood (:class:`~tmd_bayes.likelihood.Likelihood`), the same priors,
+Run as ``tmd-bayes compare-samplers [MODEL.toml]`` (default: the paper problem). Every
+sampler uses the same likelihood (:class:`~tmd_bayes.inference.likelihood.Likelihood`), the same priors,
 the same start values and the same number of chains and worker processes; the wall time of each
 run includes its tuning / burn-in (but not the one-off compilation, which the warm-up run absorbs).
 
@@ -15,7 +15,7 @@ Samplers (``--samplers``, comma separated):
 
 Printed: per sampler the wall time, the bulk ESS of each parameter, min ESS / s, R-hat and the
 number of divergences (NUTS); then the posterior mean, sd and 94 % HDI of every sampler side by
-side, beside the exact posterior mean and sd from a grid (:mod:`tmd_bayes.grid`, ``--grid N``)
+side, beside the exact posterior mean and sd from a grid (:mod:`tmd_bayes.inference.grid`, ``--grid N``)
 and each sampler's distance from it in MCSE. ESS and R-hat are ArviZ's (rank-normalised).
 """
 
@@ -29,8 +29,8 @@ from dataclasses import dataclass
 import arviz as az
 import numpy as np
 
-from .config import PARAM_NAMES, load_model
-from .likelihood import Likelihood
+from tmd_bayes.config import PARAM_NAMES, load_model
+from tmd_bayes.inference.likelihood import Likelihood
 
 __all__ = ["SamplerRun", "run_sampler", "ess_table", "summary_table", "main"]
 
@@ -52,14 +52,14 @@ def run_sampler(name, model, likelihood, *, chains, cores, seed, draws, tune, de
     """Run one sampler by name; see the module docstring."""
     t0 = time.perf_counter()
     if name in ("mh", "mh-adapt"):
-        from .mh import sample_mh
+        from tmd_bayes.inference.mh import sample_mh
 
         idata = sample_mh(model, likelihood=likelihood, chains=chains, iterations=mh_iterations, burn=mh_burn,
                           seed=seed, adapt=name == "mh-adapt", processes=cores, progress=False,
                           step=(0.005, 0.005, 0.005))
         settings = f"{mh_iterations} iterations, burn {mh_burn:g}, step 0.005" + (", adapted" if name != "mh" else "")
     else:
-        from .pymc_run import sample_pymc
+        from tmd_bayes.inference.pymc_run import sample_pymc
 
         d, t = (demz_draws, demz_tune) if name == "demetropolisz" else (draws, tune)
         idata = sample_pymc(model, sampler=name, chains=chains, draws=d, tune=t, seed=seed, cores=cores,
@@ -113,8 +113,8 @@ def summary_table(runs, reference=None) -> str:
     return "\n".join(lines)
 
 
-def _parser():
-    p = argparse.ArgumentParser(prog="python -m tmd_bayes.compare_samplers", description=__doc__.split("\n\n")[0])
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    """The options of ``tmd-bayes compare-samplers`` (also ``python -m tmd_bayes.workflows.compare_samplers``)."""
     p.add_argument("model", nargs="?", default=None, help="model TOML (default models/paper_10story.toml)")
     p.add_argument("--samplers", default=",".join(DEFAULT_SAMPLERS),
                    help="comma-separated: nuts, demetropolisz, metropolis, mh, mh-adapt")
@@ -130,11 +130,16 @@ def _parser():
     p.add_argument("--segment", type=float, default=None, help="use only the first SEGMENT s of the record")
     p.add_argument("--grid", type=int, default=48, metavar="N",
                    help="also tabulate the exact posterior on an N^3 grid as the reference (0: skip; default 48)")
-    return p
 
 
 def main(argv=None) -> int:
-    args = _parser().parse_args(argv)
+    p = argparse.ArgumentParser(prog="tmd-bayes compare-samplers", description=__doc__.split("\n\n")[0])
+    add_arguments(p)
+    return run(p.parse_args(argv))
+
+
+def run(args: argparse.Namespace) -> int:
+    """Time every sampler in ``args.samplers`` on the model and print the ESS and summary tables."""
     model = load_model(args.model)
     likelihood = Likelihood.from_model(model)
     if args.segment is not None:
@@ -155,7 +160,7 @@ def main(argv=None) -> int:
     t0 = time.perf_counter()
     likelihood.evaluate(th)
     t_eval = time.perf_counter() - t0
-    from .gradient import loglike_and_grad
+    from tmd_bayes.inference.gradient import loglike_and_grad
 
     loglike_and_grad(likelihood, th)  # compile / load the kernels before timing
     reps = 50
@@ -173,7 +178,7 @@ def main(argv=None) -> int:
     # warm-up: compile the PyMC graphs / numba caches once so they are not charged to a sampler
     pymc_names = [n for n in names if n in ("nuts", "demetropolisz", "metropolis")]
     if pymc_names:
-        from .pymc_run import sample_pymc
+        from tmd_bayes.inference.pymc_run import sample_pymc
 
         for n in sorted(set(pymc_names) & {"nuts"}) or pymc_names[:1]:
             sample_pymc(model, sampler=n, chains=1, draws=5, tune=5, seed=seed, cores=1, likelihood=likelihood,
@@ -186,7 +191,7 @@ def main(argv=None) -> int:
     print(ess_table(runs))
     reference = None
     if args.grid:
-        from .grid import grid_posterior
+        from tmd_bayes.inference.grid import grid_posterior
 
         t0 = time.perf_counter()
         g = grid_posterior(model, args.grid, likelihood=likelihood)

@@ -20,6 +20,8 @@ from pathlib import Path
 
 import numpy as np
 
+from tmd_bayes.errors import UserError
+
 __all__ = [
     "G",
     "UNITS",
@@ -39,7 +41,7 @@ G = 9.80665
 UNITS: dict[str, float] = {"g": G, "m/s2": 1.0, "m/s^2": 1.0, "cm/s2": 0.01, "cm/s^2": 0.01, "gal": 0.01}
 
 
-class RecordError(ValueError):
+class RecordError(UserError):
     """A record file cannot be read; the message names the file and the problem."""
 
 
@@ -112,7 +114,7 @@ class GroundMotion:
 
 def data_dir() -> Path:
     """The project's ``data/`` folder (next to the package in a source checkout)."""
-    here = Path(__file__).resolve().parent
+    here = Path(__file__).resolve().parents[1]  # the package folder (this file is in physics/)
     for cand in (here.parent / "data", here / "data"):
         if cand.is_dir():
             return cand

@@ -36,13 +36,15 @@ from typing import ClassVar, Mapping
 import numpy as np
 from scipy import special, stats
 
+from tmd_bayes.errors import UserError
+
 __all__ = ["PriorError", "PRIORS", "make_prior", "TruncNormal", "Uniform", "LogNormal", "HalfNormal", "Gamma",
            "Eq4Literal", "JointPrior", "paper_priors", "PAPER_TABLE_I"]
 
 _LOG_SQRT_2PI = 0.5 * math.log(2.0 * math.pi)
 
 
-class PriorError(ValueError):
+class PriorError(UserError):
     """An invalid prior: unknown family, unknown/missing parameter, or a bad value.
 
     Attributes ``key`` (the parameter, or ``"family"``), ``value`` and ``problem`` let the
@@ -419,7 +421,7 @@ class JointPrior:
     """
 
     def __init__(self, priors: Mapping[str, _Prior]):
-        from .config import PARAM_NAMES
+        from tmd_bayes.inference.params import PARAM_NAMES
 
         if not priors:
             raise PriorError("priors", "no parameters")

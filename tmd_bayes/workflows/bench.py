@@ -1,12 +1,12 @@
 """Benchmark of the likelihood: the plain RK4 loop against the fast path, a batch of prior draws, an MH chain.
 
-``python -m tmd_bayes.bench`` or ``tmd-bayes bench``. It prints; it never fails on time. Measured on the model
+``python -m tmd_bayes.workflows.bench`` or ``tmd-bayes bench``. It prints; it never fails on time. Measured on the model
 file's building and record (default: the paper's 10-story building under El Centro):
 
 * median wall time of one log-likelihood evaluation with the reference per-step numpy RK4 loop
   (:func:`integrators.rk4_reference`) and with the fast path, and their ratio;
 * the time of one ``loglike_batch`` call on 1,000 parameter sets drawn from the model's priors;
-* the wall time of one Metropolis-Hastings chain (:func:`tmd_bayes.mh.run_chain`, ``--iterations``);
+* the wall time of one Metropolis-Hastings chain (:func:`tmd_bayes.inference.mh.run_chain`, ``--iterations``);
 * peak memory: Python allocations (tracemalloc) of a batch and of a chain segment, the stored chain's size,
   and the process's maximum resident set size.
 """
@@ -22,8 +22,8 @@ import tracemalloc
 
 import numpy as np
 
-from .config import load_model
-from .likelihood import STATUS_NAMES, STATUS_OK, Likelihood
+from tmd_bayes.config import load_model
+from tmd_bayes.inference.likelihood import STATUS_NAMES, STATUS_OK, Likelihood
 
 __all__ = ["run_bench", "format_time", "format_bytes", "main", "add_arguments"]
 
@@ -96,7 +96,7 @@ def run_bench(model_path=None, *, repeats: int = 7, iterations: int = 100_000, b
     seed : int
         Seed of the prior draws and of the chain.
     """
-    from .priors import JointPrior
+    from tmd_bayes.inference.priors import JointPrior
 
     model = load_model(model_path)
     record = model.record()
@@ -152,7 +152,7 @@ def run_bench(model_path=None, *, repeats: int = 7, iterations: int = 100_000, b
 
     # ---- MH chain ---------------------------------------------------------------------------------
     try:
-        from .mh import MHSettings, run_chain
+        from tmd_bayes.inference.mh import MHSettings, run_chain
     except ImportError:
         out("MH chain: not available yet")
         run_chain = None
@@ -211,7 +211,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def check_arguments(args) -> None:
-    from .errors import UsageError
+    from tmd_bayes.errors import UsageError
 
     if args.repeats < 1:
         raise UsageError(f"--repeats {args.repeats}: must be >= 1")
@@ -222,9 +222,9 @@ def check_arguments(args) -> None:
 
 
 def main(argv=None) -> int:
-    from .errors import USER_ERRORS
+    from tmd_bayes.errors import USER_ERRORS
 
-    p = argparse.ArgumentParser(prog="python -m tmd_bayes.bench", description=__doc__.splitlines()[0])
+    p = argparse.ArgumentParser(prog="python -m tmd_bayes.workflows.bench", description=__doc__.splitlines()[0])
     add_arguments(p)
     args = p.parse_args(argv)
     try:

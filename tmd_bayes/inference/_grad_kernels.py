@@ -1,4 +1,4 @@
-"""Numba kernels for the adjoint gradient (serial, cached; see :mod:`tmd_bayes.gradient`).
+"""Numba kernels for the adjoint gradient (serial, cached; see :mod:`tmd_bayes.inference.gradient`).
 
 Serial on purpose: numba ``parallel=True`` used in the parent process makes forked PyMC
 workers abort. The matrix-vector products are written as column updates (axpy) so that the
@@ -10,7 +10,7 @@ from __future__ import annotations
 import numba
 import numpy as np
 
-from ._kernels import dense_states as forward_states  # the one compiled dense RK4 recurrence
+from tmd_bayes.physics._kernels import dense_states as forward_states  # the one compiled dense RK4 recurrence
 
 __all__ = ["forward_states", "adjoint_states", "warm_up"]
 

@@ -2,7 +2,7 @@
 
 A proposal never sees the sampler or the model. ``propose(x, rng)`` draws its own noise;
 ``propose_noise(x, z)`` takes standard-normal noise ``z`` (shape (d,)) drawn in advance, which
-is how :mod:`tmd_bayes.mh` uses it (noise drawn in blocks from the chain's generator, so that a
+is how :mod:`tmd_bayes.inference.mh` uses it (noise drawn in blocks from the chain's generator, so that a
 chain split into segments is bit-identical to an unsplit one). ``log_q_ratio`` is
 ``log q(x | x_new) - log q(x_new | x)``: 0 for the symmetric Gaussian random walk, non-zero for
 moves on a log scale.

@@ -17,6 +17,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+
+from tmd_bayes.errors import UserError
 import scipy.linalg
 
 __all__ = ["Building", "TMD", "assemble", "state_space", "modal_analysis", "ModalResult", "top_index",
@@ -26,7 +28,7 @@ TONNE = 1.0e3  # kg
 MEGA = 1.0e6   # MN/m -> N/m, MN s/m -> N s/m
 
 
-class StructureError(ValueError):
+class StructureError(UserError):
     """Invalid structural parameters."""
 
 

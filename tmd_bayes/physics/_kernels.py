@@ -1,4 +1,4 @@
-"""Compiled (numba) kernels of the fast RK4 likelihood; see :mod:`tmd_bayes.fast` for the method.
+"""Compiled (numba) kernels of the fast RK4 likelihood; see :mod:`tmd_bayes.physics.fast` for the method.
 
 Everything here is serial (no ``parallel=True``: forked PyMC workers abort with it), ``cache=True`` and
 ``nogil=True`` (the batch API may run two chunks on two threads).
@@ -42,7 +42,7 @@ FAIL_NAMES = {FAIL_NONE: "none", FAIL_NOT_CONVERGED: "Aberth iteration did not c
               FAIL_MODAL_IDENTITY: "modal basis ill-conditioned",
               FAIL_NONFINITE: "non-finite eigen-solution"}
 
-# status codes, the same numbers as tmd_bayes.likelihood
+# status codes, the same numbers as tmd_bayes.inference.likelihood
 ST_OK = 0
 ST_UNSTABLE = 2
 ST_NONFINITE = 3
@@ -628,7 +628,7 @@ def dense_states(PhiT, G0, G1, u, Z):
 
     PhiT (d, d) is Phi transposed, C-contiguous (the product is written as column updates so the inner
     loop vectorises); G0, G1 (d,); u (N,). The dense fallback of the fast path and the forward pass of the
-    adjoint gradient (:mod:`tmd_bayes.gradient`) both run this one kernel.
+    adjoint gradient (:mod:`tmd_bayes.inference.gradient`) both run this one kernel.
     """
     d = PhiT.shape[0]
     N = u.shape[0]

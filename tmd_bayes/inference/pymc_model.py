@@ -1,13 +1,13 @@
 """The paper's Bayesian problem as a PyMC model: the project's likelihood as a black-box pytensor Op.
 
-Two thin Ops around the one log-likelihood (:class:`~tmd_bayes.likelihood.Likelihood`), numpy
+Two thin Ops around the one log-likelihood (:class:`~tmd_bayes.inference.likelihood.Likelihood`), numpy
 in ``perform``:
 
 * :class:`LogLikeOp` -- θ (3,) -> log L (scalar). Value only, for the gradient-free samplers
   (DEMetropolisZ, Metropolis, SMC); no gradient.
 * :class:`LogLikeGradOp` -- θ (3,) -> (log L, d log L/dθ (3,)). The value is
   ``Likelihood.evaluate``; the gradient is the exact adjoint of the RK4 recurrence
-  (:func:`tmd_bayes.gradient.loglike_and_grad`). Its ``grad()`` returns the second output, so
+  (:func:`tmd_bayes.inference.gradient.loglike_and_grad`). Its ``grad()`` returns the second output, so
   pytensor's ``grad`` works and NUTS can run. One Op for both is cheaper than two.
 
 Where the likelihood is -inf (RK4 unstable, out of support, non-finite response) the gradient is
@@ -35,10 +35,10 @@ from pytensor.gradient import DisconnectedType, grad_not_implemented
 from pytensor.graph.basic import Apply
 from pytensor.graph.op import Op
 
-from .config import PARAM_NAMES, PARAM_UNITS
-from .gradient import loglike_and_grad
-from .likelihood import STATUS_NAMES, STATUS_OK, Likelihood
-from .priors import JointPrior
+from tmd_bayes.inference.params import PARAM_NAMES, PARAM_UNITS
+from tmd_bayes.inference.gradient import loglike_and_grad
+from tmd_bayes.inference.likelihood import STATUS_NAMES, STATUS_OK, Likelihood
+from tmd_bayes.inference.priors import JointPrior
 
 __all__ = ["LogLikeOp", "LogLikeGradOp", "StatusCounter", "build_model", "pymc_prior", "initial_values"]
 
@@ -189,7 +189,7 @@ class LogLikeGradOp(_MemoOp):
 
 
 def pymc_prior(name: str, prior, **kwargs):
-    """A PyMC random variable for one :mod:`tmd_bayes.priors` prior (inside a model context).
+    """A PyMC random variable for one :mod:`tmd_bayes.inference.priors` prior (inside a model context).
 
     truncnormal -> TruncatedNormal(mu, sigma=sd, lower, upper); uniform -> Uniform;
     lognormal -> LogNormal(mu, sigma); halfnormal -> HalfNormal(sigma); gamma -> Gamma(alpha,
@@ -242,7 +242,7 @@ def build_model(model_config, *, likelihood: Likelihood | None = None, prior: Jo
     pymc.Model
         Free variables ``m_d``, ``k_d``, ``c_d`` and the potential ``loglike`` (no deterministic:
         the per-draw log-likelihood is computed after sampling, in one batch, by
-        :mod:`tmd_bayes.pymc_run`, which is cheaper than the Op once per draw). ``model.logp(jacobian=False)`` at a point
+        :mod:`tmd_bayes.inference.pymc_run`, which is cheaper than the Op once per draw). ``model.logp(jacobian=False)`` at a point
         equals ``prior.logpdf(θ) + likelihood(θ)``: both are normalised the same way (the
         likelihood's Gaussian constant is dropped in both), with no constant offset; they agree
         to ~1e-8 (PyMC's truncated-normal normaliser differs from scipy's by a few 1e-9). With

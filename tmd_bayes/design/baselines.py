@@ -39,9 +39,9 @@ import numpy as np
 import scipy.linalg
 import scipy.optimize
 
-from .likelihood import STATUS_OK, Likelihood
-from .simulate import simulate
-from .structure import MEGA, TMD, Building, assemble, state_space, top_index
+from tmd_bayes.inference.likelihood import STATUS_OK, Likelihood
+from tmd_bayes.physics.simulate import simulate
+from tmd_bayes.physics.structure import MEGA, TMD, Building, assemble, state_space, top_index
 
 __all__ = ["FirstMode", "first_mode", "den_hartog", "warburton", "CLASSICAL_RULES", "classical_tmd",
            "h2_norm2", "OptimumResult", "h2_optimum", "misfit_optimum", "scan_start", "map_estimate", "Design",
@@ -268,7 +268,7 @@ def map_estimate(likelihood: Likelihood, prior, starts) -> OptimumResult:
     Parameters
     ----------
     likelihood : Likelihood
-    prior : object with ``logpdf(theta (3,)) -> float`` (e.g. :class:`tmd_bayes.priors.JointPrior`)
+    prior : object with ``logpdf(theta (3,)) -> float`` (e.g. :class:`tmd_bayes.inference.priors.JointPrior`)
     starts : sequence of θ (3,)
 
     Returns
@@ -313,7 +313,7 @@ class Design:
 
 
 def evaluate_design(name: str, theta, likelihood: Likelihood, *, method: str = "rk4", note: str = "") -> Design:
-    """Peak, RMS (from :func:`~tmd_bayes.simulate.simulate` with ``method``) and J (from the likelihood's
+    """Peak, RMS (from :func:`~tmd_bayes.physics.simulate.simulate` with ``method``) and J (from the likelihood's
     RK4) of a design θ (paper units; None = no damper) under the likelihood's record."""
     L = likelihood
     tmd = None if theta is None else L.tmd(theta)
@@ -370,7 +370,7 @@ def baseline_designs(model, *, likelihood: Likelihood | None = None, md_frac: fl
     jopt = misfit_optimum(L, md_frac, starts)
     rows.append(evaluate_design("J-optimum (m_d fixed)", jopt.theta, L, method=method))
     if prior is None:
-        from .priors import JointPrior, paper_priors
+        from tmd_bayes.inference.priors import JointPrior, paper_priors
 
         prior = JointPrior.from_config(model.priors) if model.priors else paper_priors()
     map_starts = [jopt.theta] + [c.theta for c in model.cases.values()]

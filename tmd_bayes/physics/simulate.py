@@ -6,9 +6,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .integrators import foh_map, rk4_map, rk4_spectral_radius, run_map
-from .records import GroundMotion
-from .structure import TMD, Building, assemble, state_space, top_index
+from tmd_bayes.physics.integrators import foh_map, rk4_map, rk4_spectral_radius, run_map
+from tmd_bayes.physics.records import GroundMotion
+from tmd_bayes.physics.structure import TMD, Building, assemble, state_space, top_index
 
 __all__ = ["Response", "simulate", "UnstableIntegrationError", "METHODS"]
 

@@ -13,7 +13,7 @@ posterior and the baselines all call it.
 
 Engines (all give the same RK4 answer, to rounding):
 
-* ``"fast"`` (default): the modal RK4 recurrence of :mod:`tmd_bayes.fast` (compiled), with its dense
+* ``"fast"`` (default): the modal RK4 recurrence of :mod:`tmd_bayes.physics.fast` (compiled), with its dense
   fallback where the modal basis is not trustworthy;
 * ``"dense"``: the dense one-step RK4 map Phi, G0, G1 of :func:`integrators.rk4_map`, compiled;
 * ``"reference"``: the plain per-step numpy RK4 loop :func:`integrators.rk4_reference` (slow; tests and
@@ -27,10 +27,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .fast import FastModel, FastStats
-from .integrators import rk4_reference, rk4_spectral_radius
-from .records import GroundMotion
-from .structure import MEGA, TMD, Building, assemble, state_space, top_index
+from tmd_bayes.physics.fast import FastModel, FastStats
+from tmd_bayes.physics.integrators import rk4_reference, rk4_spectral_radius
+from tmd_bayes.physics.records import GroundMotion
+from tmd_bayes.physics.structure import MEGA, TMD, Building, assemble, state_space, top_index
 
 __all__ = ["Likelihood", "STATUS_OK", "STATUS_OUT_OF_SUPPORT", "STATUS_UNSTABLE", "STATUS_NONFINITE",
            "STATUS_NAMES", "theta_to_si", "ENGINES"]
@@ -69,7 +69,7 @@ class Likelihood:
 
     Notes
     -----
-    Picklable: the compiled-path data (:class:`~tmd_bayes.fast.FastModel`) is built lazily on first use
+    Picklable: the compiled-path data (:class:`~tmd_bayes.physics.fast.FastModel`) is built lazily on first use
     and is not pickled, so a worker process rebuilds its own.
     """
 

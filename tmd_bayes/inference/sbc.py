@@ -8,7 +8,7 @@ replicates:
 2. simulate data: the top-floor displacement of θ* plus Gaussian noise,
    ``y_obs = x_top(θ*) + σ ε``;
 3. sample the posterior ``p(θ | y_obs) ∝ p(θ) exp(-Σ (y_obs - x_top(θ))² / (2σ²))`` with
-   :func:`tmd_bayes.mh.run_chain`, thinned to L near-independent draws;
+   :func:`tmd_bayes.inference.mh.run_chain`, thinned to L near-independent draws;
 4. rank θ* among the L draws per parameter: ``r = #{draws < θ*}`` in 0..L.
 
 If the sampler is correct, each parameter's ranks are uniform on 0..L. The ranks are binned
@@ -33,8 +33,8 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy import stats
 
-from .likelihood import STATUS_OK, Likelihood
-from .mh import MHSettings, run_chain
+from tmd_bayes.inference.likelihood import STATUS_OK, Likelihood
+from tmd_bayes.inference.mh import MHSettings, run_chain
 
 __all__ = ["DataLikelihood", "simulate_data", "SBCSettings", "SBCResult", "run_sbc", "cheap_problem",
            "rank_histogram_figure"]
@@ -248,7 +248,7 @@ def _replicate(model: Likelihood, prior, settings: SBCSettings, ss: np.random.Se
 
 def run_sbc(model: Likelihood, prior, settings: SBCSettings = SBCSettings(), *, seed: int = 0,
             progress=None) -> SBCResult:
-    """Run SBC for :func:`tmd_bayes.mh.run_chain` on ``model``'s response with ``prior``.
+    """Run SBC for :func:`tmd_bayes.inference.mh.run_chain` on ``model``'s response with ``prior``.
 
     Parameters
     ----------
@@ -285,7 +285,7 @@ def run_sbc(model: Likelihood, prior, settings: SBCSettings = SBCSettings(), *, 
 def cheap_problem(record, *, floors: int = 3, t_end: float = 4.0) -> Likelihood:
     """The SBC problem: the paper's floors (360 t, 650 MN/m, 6.2 MN·s/m), ``floors`` of them, a
     damper on the top floor, the record up to ``t_end`` s."""
-    from .structure import MEGA, TONNE, Building
+    from tmd_bayes.physics.structure import MEGA, TONNE, Building
 
     b = Building.uniform(floors, 360 * TONNE, 650 * MEGA, 6.2 * MEGA)
     return Likelihood(b, record.segment(t_end))
@@ -312,59 +312,3 @@ def rank_histogram_figure(result: SBCResult, bins: int | None = None):
     np.atleast_1d(axes)[0].set_ylabel("replicates")
     fig.suptitle(f"SBC: {R} replicates, L = {result.draws} draws", fontsize=10)
     return fig
-
-
-def main(argv=None) -> int:
-    """``python -m tmd_bayes.sbc``: run SBC on the cheap problem and print the rank histograms."""
-    import argparse
-    import time
-
-    from .fileio import atomic_path, check_output_path
-    from .priors import paper_priors
-    from .records import named_record
-
-    d = SBCSettings()
-    p = argparse.ArgumentParser(prog="python -m tmd_bayes.sbc", description=__doc__.splitlines()[0])
-    p.add_argument("--replicates", type=int, default=d.replicates)
-    p.add_argument("--draws", type=int, default=d.draws, help="L, thinned posterior draws per replicate")
-    p.add_argument("--thin", type=int, default=d.thin)
-    p.add_argument("--burn", type=int, default=d.burn)
-    p.add_argument("--sigma", type=float, default=d.sigma, help="noise sd of the simulated data, m")
-    p.add_argument("--sigma-fit", type=float, default=None, help="sd the sampler assumes (negative control)")
-    p.add_argument("--floors", type=int, default=3)
-    p.add_argument("--t-end", type=float, default=4.0)
-    p.add_argument("--start", choices=("prior", "truth"), default=d.start)
-    p.add_argument("--bins", type=int, default=d.bins)
-    p.add_argument("--alpha", type=float, default=0.01)
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--plot", metavar="FILE.png")
-    a = p.parse_args(argv)
-    plot = check_output_path(a.plot, "--plot") if a.plot else None
-    s = SBCSettings(replicates=a.replicates, draws=a.draws, thin=a.thin, burn=a.burn, sigma=a.sigma,
-                    start=a.start, bins=a.bins, sigma_fit=a.sigma_fit)
-    model = cheap_problem(named_record("elcentro"), floors=a.floors, t_end=a.t_end)
-    prior = paper_priors()
-    t0 = time.perf_counter()
-    r = run_sbc(model, prior, s, seed=a.seed)
-    el = time.perf_counter() - t0
-    print(f"SBC of the MH sampler: {model.building.n_floors}-story building, record {model.record.name}, "
-          f"noise sigma = {s.sigma:g} m" + (f" (sampler assumes {s.sigma_fit:g} m)" if s.sigma_fit else "")
-          + f"; {s.replicates} replicates x L = {s.draws} draws (thin {s.thin}, burn {s.burn}, adapt "
-          f"{s.adapt}, start {s.start}); seed {a.seed}; {el:.1f} s")
-    print(f"post-burn-in acceptance: median {np.median(r.acceptance):.3f} (range {r.acceptance.min():.3f} .. "
-          f"{r.acceptance.max():.3f}); prior redraws {r.meta['prior_redraws']}, unstable proposals "
-          f"{r.meta['unstable_proposals']}")
-    stat, pv = r.chi2()
-    for name, row, st, pvi in zip(r.names, r.histogram(), stat, pv):
-        print(f"{name:<4} rank histogram {row.tolist()}  chi2 = {st:6.2f} (df {s.bins - 1}), p = {pvi:.4f}  "
-              f"{'ok' if pvi >= a.alpha else 'REJECTED'} at alpha = {a.alpha:g}")
-    if plot:
-        fig = rank_histogram_figure(r)
-        with atomic_path(plot) as tmp:
-            fig.savefig(tmp, dpi=110, format="png")
-        print(f"wrote {plot}")
-    return 0 if r.passed(a.alpha) else 1
-
-
-if __name__ == "__main__":  # pragma: no cover
-    raise SystemExit(main())

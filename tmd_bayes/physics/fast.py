@@ -40,10 +40,10 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from . import _kernels as kern
-from .integrators import rk4_map, rk4_spectral_radius
-from .records import GroundMotion
-from .structure import TMD, Building, assemble, state_space, top_index
+from tmd_bayes.physics import _kernels as kern
+from tmd_bayes.physics.integrators import rk4_map, rk4_spectral_radius
+from tmd_bayes.physics.records import GroundMotion
+from tmd_bayes.physics.structure import TMD, Building, assemble, state_space, top_index
 
 __all__ = ["FastModel", "FastStats", "FAIL_NAMES", "building_arrays"]
 

@@ -2,15 +2,15 @@
 
 Stages (each prints one line with its wall time):
 
-1. the two-mass system of Eq. 1 / Fig. 6 with odeint and with RK4 (:mod:`tmd_bayes.twomass`);
-2. the building with no TMD, the literature TMD and the paper's optimum (:mod:`tmd_bayes.simulate`), and the
+1. the two-mass system of Eq. 1 / Fig. 6 with odeint and with RK4 (:mod:`tmd_bayes.physics.twomass`);
+2. the building with no TMD, the literature TMD and the paper's optimum (:mod:`tmd_bayes.physics.simulate`), and the
    same with the record fed in g as if it were m/s² (the likely reason the paper's Figs. 7-8 are ten times
    smaller);
-3. the ground-truth posterior on a grid (:func:`tmd_bayes.grid.grid_posterior`), drawn over the samplers';
-4. random-walk Metropolis-Hastings with Table I at the paper's scale (:func:`tmd_bayes.mh.sample_mh`);
+3. the ground-truth posterior on a grid (:func:`tmd_bayes.inference.grid.grid_posterior`), drawn over the samplers';
+4. random-walk Metropolis-Hastings with Table I at the paper's scale (:func:`tmd_bayes.inference.mh.sample_mh`);
 5. the same with the proposal adapted during burn-in (``tmd-bayes sample --adapt``);
 6. the same with the appendix listing's options (prior-only acceptance, accepted states only);
-7. a PyMC run (:func:`tmd_bayes.pymc_run.sample_pymc`) when that module is installed.
+7. a PyMC run (:func:`tmd_bayes.inference.pymc_run.sample_pymc`) when that module is installed.
 
 The page reuses :func:`tmd_bayes.report.sections.run_sections` for every run. Everything is written into a
 temporary folder that replaces the output folder only when the whole pipeline succeeded.
@@ -27,12 +27,12 @@ from pathlib import Path
 
 import numpy as np
 
-from .config import PARAM_NAMES, ModelConfig
-from .records import G
-from .report import compute
-from .fileio import atomic_dir
-from .report.html import Page, fmt, save_figure
-from .report.sections import analyse_run, one_line, run_sections
+from tmd_bayes.config import PARAM_NAMES, ModelConfig
+from tmd_bayes.physics.records import G
+from tmd_bayes.report import compute
+from tmd_bayes.fileio import atomic_dir
+from tmd_bayes.report.html import Page, fmt, save_figure
+from tmd_bayes.report.sections import analyse_run, one_line, run_sections
 
 __all__ = ["PAPER_PICK", "PAPER_FIG_PEAK", "ReproduceSettings", "reproduce"]
 
@@ -119,13 +119,13 @@ def _pct(x):
 
 # --------------------------------------------------------------------------------------------- stages
 def _two_mass(page: Page, folder: Path, s: ReproduceSettings, dpi: int) -> dict:
-    from .twomass import solve_odeint, solve_rk4
+    from tmd_bayes.physics.twomass import solve_odeint, solve_rk4
 
     t = np.arange(0.0, s.two_mass_t_end + 0.5 * s.two_mass_dt, s.two_mass_dt)
     y_ode, y_rk4 = solve_odeint(t), solve_rk4(t)
     diff = float(np.max(np.abs(y_ode - y_rk4)))
     diff_x = float(np.max(np.abs(y_ode[:, [0, 2]] - y_rk4[:, [0, 2]])))
-    from .report.figures import two_mass_figure
+    from tmd_bayes.report.figures import two_mass_figure
 
     page.heading("1. The two-mass system (Eq. 1, Fig. 6)", anchor="twomass")
     page.para("m1 = 10, m2 = 0.3, k1 = 8, k2 = 3, b1 = 0.2, b2 = 0.8 (the paper's Eq. 5), m1 pulled one unit "
@@ -146,7 +146,7 @@ def _two_mass(page: Page, folder: Path, s: ReproduceSettings, dpi: int) -> dict:
 
 
 def _building(page: Page, folder: Path, model: ModelConfig, dpi: int) -> dict:
-    from .report.figures import time_history_figure
+    from tmd_bayes.report.figures import time_history_figure
 
     record = model.record()
     designs = {"literature TMD": "reference"} if "reference" in model.cases else {}
@@ -200,19 +200,19 @@ def _building(page: Page, folder: Path, model: ModelConfig, dpi: int) -> dict:
 
 
 def _grid(page: Page, model, s: ReproduceSettings) -> dict | None:
-    """The grid posterior (``tmd_bayes.grid``) as ground truth for the samplers, or None if unavailable."""
+    """The grid posterior (``tmd_bayes.inference.grid``) as ground truth for the samplers, or None if unavailable."""
     page.heading("3. Ground truth: the posterior on a grid", anchor="grid")
     try:
-        from .grid import grid_posterior
+        from tmd_bayes.inference.grid import grid_posterior
     except ModuleNotFoundError as e:
-        if e.name != "tmd_bayes.grid":
+        if e.name != "tmd_bayes.inference.grid":
             raise
         page.note("Grid posterior: not available in this build.")
         return None
     if s.grid_n < 2:
         page.note("Grid posterior: skipped (grid_n < 2).")
         return None
-    from .likelihood import Likelihood
+    from tmd_bayes.inference.likelihood import Likelihood
 
     g = grid_posterior(model, n=s.grid_n)
     marg = {n: (np.asarray(g.centers[i]), np.asarray(g.marginal(i))) for i, n in enumerate(PARAM_NAMES)}
@@ -267,7 +267,7 @@ def _vs_grid(page: Page, rep, grid):
 
 
 def _sample_mh(model, s: ReproduceSettings, progress: bool, **options):
-    from .mh import sample_mh
+    from tmd_bayes.inference.mh import sample_mh
 
     kw = dict(chains=s.chains, iterations=s.iterations, burn=s.burn, seed=s.seed, progress=progress, **options)
     if s.processes is not None:
@@ -288,7 +288,7 @@ def _pick_vs_paper(page: Page, rep, label: str):
 
 def _prior_stats(model) -> dict[str, tuple[float, float, float]]:
     """(mean, sd, mode) of each marginal prior, paper units."""
-    from .priors import JointPrior
+    from tmd_bayes.inference.priors import JointPrior
 
     joint = JointPrior.from_config(model.priors)
     out = {}
@@ -426,12 +426,12 @@ def _explain_pymc(page: Page, rep, mh_rep):
 
 def _pymc(page: Page, folder: Path, model, s: ReproduceSettings, progress: bool, dpi: int, mh_rep, grid):
     try:
-        pymc_run = importlib.import_module("tmd_bayes.pymc_run")
+        pymc_run = importlib.import_module("tmd_bayes.inference.pymc_run")
     except ModuleNotFoundError as e:
-        if e.name not in ("tmd_bayes.pymc_run", "pymc", "pytensor"):
+        if e.name not in ("tmd_bayes.inference.pymc_run", "pymc", "pytensor"):
             raise
         page.heading("7. PyMC run", anchor="pymc")
-        page.note("PyMC run: not available (tmd_bayes.pymc_run is not installed in this build).")
+        page.note("PyMC run: not available (tmd_bayes.inference.pymc_run is not installed in this build).")
         return None
     idata = pymc_run.sample_pymc(model, sampler=s.pymc_sampler, chains=s.pymc_chains, draws=s.pymc_draws,
                                  tune=s.pymc_tune, seed=s.seed, cores=min(2, s.pymc_chains), progress=progress)
@@ -442,7 +442,7 @@ def _pymc(page: Page, folder: Path, model, s: ReproduceSettings, progress: bool,
                  f"tuning)", anchor="pymc")
     page.para("The same posterior (Table I priors x the RK4 misfit likelihood, the same Likelihood object as the "
               "hand-written sampler) sampled by PyMC" + (" with NUTS, whose gradient is the exact derivative of the "
-                                                          "RK4 recurrence (tmd_bayes.gradient)." if s.pymc_sampler == "nuts" else "."))
+                                                          "RK4 recurrence (tmd_bayes.inference.gradient)." if s.pymc_sampler == "nuts" else "."))
     page.heading("Compared with the paper and the adapted hand-written MH", 3)
     _explain_pymc(page, rep, mh_rep)
     _vs_grid(page, rep, grid)
@@ -556,7 +556,7 @@ def reproduce(model: ModelConfig, settings: ReproduceSettings, out_dir: str | Pa
         (tmp / "index.html").write_text(page.render(), encoding="utf-8")
         _write_overview_csv(tmp / "results.csv", bd, runs, gr)
         if runs_dir is not None:
-            from .runfile import save_run
+            from tmd_bayes.inference.runfile import save_run
 
             rd = Path(runs_dir)
             rd.mkdir(parents=True, exist_ok=True)

@@ -33,13 +33,13 @@ import numpy as np
 import pymc as pm
 import xarray as xr
 
-from . import __version__
-from .config import PARAM_NAMES, PARAM_UNITS, PYMC_KEYS
-from .errors import UsageError
-from .likelihood import STATUS_NONFINITE, STATUS_OUT_OF_SUPPORT, STATUS_UNSTABLE, Likelihood
-from .priors import JointPrior
-from .pymc_model import StatusCounter, build_model, initial_values
-from .runfile import clean_attrs
+from tmd_bayes._version import __version__
+from tmd_bayes.inference.params import PARAM_NAMES, PARAM_UNITS, PYMC_KEYS
+from tmd_bayes.errors import UsageError
+from tmd_bayes.inference.likelihood import STATUS_NONFINITE, STATUS_OUT_OF_SUPPORT, STATUS_UNSTABLE, Likelihood
+from tmd_bayes.inference.priors import JointPrior
+from tmd_bayes.inference.pymc_model import StatusCounter, build_model, initial_values
+from tmd_bayes.inference.runfile import clean_attrs
 
 __all__ = ["SAMPLERS", "sample_pymc", "pymc_defaults", "PYMC_KEYS"]
 

@@ -13,7 +13,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.integrate import odeint
 
-from .integrators import rk4
+from tmd_bayes.physics.integrators import rk4
 
 __all__ = ["TwoMassParams", "rhs", "state_matrix", "equilibrium", "solve_odeint", "solve_rk4", "DEFAULT_Y0"]
 

@@ -5,7 +5,7 @@
     z[n+1] = Phi z[n] + G0 u[n] + G1 u[n+1],   z[0] = 0,   y[n] = z[n][top]
     log L  = -Σ_{n=0}^{N-1} y[n]^2 / (2 σ^2)
 
-with (Phi, G0, G1) = :func:`tmd_bayes.integrators.rk4_map` (A), polynomials in hA applied to B.
+with (Phi, G0, G1) = :func:`tmd_bayes.physics.integrators.rk4_map` (A), polynomials in hA applied to B.
 
 Adjoint (reverse) method: λ[N-1] = g[N-1], λ[n] = g[n] + Phiᵀ λ[n+1] with g[n] = -y[n] e_top / σ²;
 then for each parameter j::
@@ -28,10 +28,10 @@ from __future__ import annotations
 
 import numpy as np
 
-from . import _grad_kernels
-from .integrators import rk4_map, rk4_spectral_radius
-from .likelihood import (STATUS_NONFINITE, STATUS_OK, STATUS_OUT_OF_SUPPORT, STATUS_UNSTABLE, theta_to_si)
-from .structure import MEGA, TMD, assemble, state_space, top_index
+from tmd_bayes.inference import _grad_kernels
+from tmd_bayes.physics.integrators import rk4_map, rk4_spectral_radius
+from tmd_bayes.inference.likelihood import STATUS_NONFINITE, STATUS_OK, STATUS_OUT_OF_SUPPORT, STATUS_UNSTABLE, theta_to_si
+from tmd_bayes.physics.structure import MEGA, TMD, assemble, state_space, top_index
 
 __all__ = ["state_matrix_and_derivatives", "rk4_map_derivatives", "rk4_map_derivatives_blocks", "loglike_and_grad",
            "in_support"]
@@ -86,7 +86,7 @@ def state_matrix_and_derivatives(building, theta, tmd_floor=None):
 def rk4_map_derivatives(A, B, dA, dt, substeps=1):
     """The RK4 one-step map and its derivatives along each direction dA[j].
 
-    The matrix polynomials of :func:`~tmd_bayes.integrators.rk4_map` differentiated by the
+    The matrix polynomials of :func:`~tmd_bayes.physics.integrators.rk4_map` differentiated by the
     product rule, all p directions at once (batched matmuls)::
 
         P  = I + hA (I + hA (I/2 + hA (I/6 + hA/24)))            (Horner; dP likewise)

@@ -23,8 +23,8 @@ from typing import Sequence
 
 import numpy as np
 
-from .errors import UsageError
-from .fileio import atomic_path
+from tmd_bayes.errors import UsageError
+from tmd_bayes.fileio import atomic_path
 
 __all__ = ["to_inference_data", "save_run", "load_run", "clean_attrs", "run_attrs_of"]
 
@@ -32,7 +32,7 @@ STAT_NAMES = ("accepted", "log_likelihood", "log_prior", "lp", "status")
 
 
 def _units():
-    from .config import PARAM_UNITS
+    from tmd_bayes.inference.params import PARAM_UNITS
 
     return PARAM_UNITS
 
@@ -64,7 +64,7 @@ def clean_attrs(attrs: dict) -> dict:
 
 
 def to_inference_data(chains: Sequence, attrs: dict, names: Sequence[str] | None = None):
-    """Build the run's InferenceData from a list of :class:`~tmd_bayes.mh.ChainResult`.
+    """Build the run's InferenceData from a list of :class:`~tmd_bayes.inference.mh.ChainResult`.
 
     Chains of different lengths (only with ``keep_accepted_only``) are truncated to the shortest;
     attrs ``draws_per_chain`` (the original lengths) and ``draws_common`` record it.
@@ -85,7 +85,7 @@ def to_inference_data(chains: Sequence, attrs: dict, names: Sequence[str] | None
     """
     import arviz as az
 
-    from .config import PARAM_NAMES
+    from tmd_bayes.inference.params import PARAM_NAMES
 
     if not chains:
         raise ValueError("no chains")

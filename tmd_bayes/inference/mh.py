@@ -3,7 +3,7 @@
 One chain is :func:`run_chain`; several chains in parallel processes, exported as
 ``arviz.InferenceData``, are :func:`sample_mh`. The sampler imports no physics: it sees a
 ``loglike(theta) -> (float, status)`` callable (``Likelihood.evaluate``) and a prior with
-``logpdf(theta) -> float`` (:class:`~tmd_bayes.priors.JointPrior`).
+``logpdf(theta) -> float`` (:class:`~tmd_bayes.inference.priors.JointPrior`).
 
 Algorithm (per iteration)
 -------------------------
@@ -34,7 +34,7 @@ The published listing's behaviour (off by default, for comparison)
     moves quickly and corrupts acceptance rate, ESS and R-hat. Burn-in is still counted in
     iterations here (the listing's counter placement is ambiguous), and ``thin`` keeps every
     thin-th accepted state. Chains of different lengths are truncated to the shortest one when
-    exported (:func:`tmd_bayes.runfile.to_inference_data` records the original lengths).
+    exported (:func:`tmd_bayes.inference.runfile.to_inference_data` records the original lengths).
 
 Adaptation (``adapt=True``)
 ---------------------------
@@ -66,8 +66,8 @@ from typing import Callable
 
 import numpy as np
 
-from .likelihood import STATUS_NONFINITE, STATUS_OK, STATUS_OUT_OF_SUPPORT, STATUS_UNSTABLE
-from .proposals import GaussianProposal, haario_scale
+from tmd_bayes.inference.likelihood import STATUS_NONFINITE, STATUS_OK, STATUS_OUT_OF_SUPPORT, STATUS_UNSTABLE
+from tmd_bayes.inference.proposals import GaussianProposal, haario_scale
 
 __all__ = ["MHSettings", "ChainState", "ChainResult", "run_chain", "init_state", "sample_mh", "chain_seeds",
            "BLOCK", "TICK"]
@@ -545,14 +545,14 @@ def sample_mh(model, *, likelihood=None, prior=None, chains=None, iterations=Non
     Returns
     -------
     arviz.InferenceData
-        The run-file layout of :mod:`tmd_bayes.runfile`.
+        The run-file layout of :mod:`tmd_bayes.inference.runfile`.
     """
     from datetime import datetime, timezone
 
-    from . import __version__
-    from .likelihood import Likelihood
-    from .priors import JointPrior
-    from .runfile import to_inference_data
+    from tmd_bayes._version import __version__
+    from tmd_bayes.inference.likelihood import Likelihood
+    from tmd_bayes.inference.priors import JointPrior
+    from tmd_bayes.inference.runfile import to_inference_data
 
     sm = model.sampler
     lk = likelihood if likelihood is not None else Likelihood.from_model(model)
