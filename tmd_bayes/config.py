@@ -32,7 +32,8 @@ from tmd_bayes.inference.priors import PriorError, make_prior
 from tmd_bayes.physics.records import GroundMotion, RecordError, load_record, named_record
 from tmd_bayes.physics.structure import MEGA, TONNE, TMD, Building, StructureError
 
-__all__ = ["ConfigError", "ModelConfig", "TMDCase", "SamplerSettings", "load_model", "default_model_path",
+__all__ = ["ConfigError", "ModelConfig", "TMDCase", "SamplerSettings", "load_model", "load_model_text",
+           "load_model_dict", "parse_model_text", "apply_overrides", "dump_toml", "default_model_path",
            "PARAM_NAMES", "PARAM_UNITS"]
 
 class ConfigError(UserError):
@@ -336,8 +337,16 @@ def _read_pymc(path, doc) -> dict:
 KNOWN_SECTIONS = ("building", "record", "simulation", "tmd", "likelihood", "priors", "sampler", "pymc")
 
 
-def load_model(path: str | Path | None = None) -> ModelConfig:
+def load_model(path: str | Path | None = None, *, overrides: dict | None = None) -> ModelConfig:
     """Read and validate a model file (default: ``models/paper_10story.toml``).
+
+    Parameters
+    ----------
+    path : str or Path, optional
+        The model file.
+    overrides : dict, optional
+        Dotted key -> value (``{"building.floors": 20}``), applied before validation
+        (see :func:`apply_overrides`).
 
     Raises
     ------
@@ -350,10 +359,135 @@ def load_model(path: str | Path | None = None) -> ModelConfig:
     if path.is_dir():
         raise ConfigError(f"{path}: is a folder, not a model file")
     text = path.read_text(encoding="utf-8", errors="replace")
+    return load_model_text(text, path, overrides=overrides)
+
+
+def parse_model_text(text: str, path: str | Path) -> dict:
+    """The TOML document of a model file's text (``path`` names it in errors)."""
     try:
-        doc = tomllib.loads(text)
+        return tomllib.loads(text)
     except tomllib.TOMLDecodeError as e:
         raise ConfigError(f"{path}: TOML syntax error: {e}") from None
+
+
+def load_model_text(text: str, path: str | Path, *, overrides: dict | None = None) -> ModelConfig:
+    """A model from the text of a model file; ``path`` names it in errors and anchors relative record paths.
+
+    With ``overrides`` (dotted key -> value) the document is changed first and the model's ``text`` is the
+    changed document written back as TOML (:func:`dump_toml`), so it describes the model exactly.
+    """
+    doc = parse_model_text(text, path)
+    if overrides:
+        doc = apply_overrides(doc, overrides, path)
+        text = dump_toml(doc)
+    return load_model_dict(doc, path, text=text)
+
+
+def apply_overrides(doc: dict, overrides: dict, path: str | Path = "model") -> dict:
+    """A copy of the TOML document ``doc`` with each dotted key set to its value.
+
+    ``"sampler.iterations" = 2000`` sets ``doc["sampler"]["iterations"]``; missing tables on the way are
+    created, a value that is in the way and is not a table is an error naming the key. Keys are split on
+    dots only (model keys contain none). The result is validated by :func:`load_model_dict`, which names
+    any unknown key or bad value.
+
+    Raises
+    ------
+    ConfigError
+        ``path: "a.b.c": ...`` for an empty key part or a non-table in the way.
+    """
+    import copy
+
+    out = copy.deepcopy(doc)
+    for key, value in overrides.items():
+        parts = str(key).split(".")
+        if not all(p.strip() for p in parts):
+            raise ConfigError(f"{path}: {key!r}: not a dotted key of the model file (e.g. \"sampler.iterations\")")
+        node = out
+        for i, part in enumerate(parts[:-1]):
+            nxt = node.setdefault(part, {})
+            if not isinstance(nxt, dict):
+                where = ".".join(parts[: i + 1])
+                raise ConfigError(f"{path}: \"{key}\": {where} is a value ({nxt!r}), not a table")
+            node = nxt
+        node[parts[-1]] = copy.deepcopy(value)
+    return out
+
+
+def _toml_key(k: str) -> str:
+    import re
+
+    return k if re.fullmatch(r"[A-Za-z0-9_-]+", k) else _toml_str(k)
+
+
+def _toml_str(s: str) -> str:
+    import json
+
+    return json.dumps(s, ensure_ascii=False)
+
+
+def _toml_value(v) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, int):
+        return str(v)
+    if isinstance(v, float):
+        if v != v:
+            return "nan"
+        if v in (float("inf"), float("-inf")):
+            return "inf" if v > 0 else "-inf"
+        return repr(v)
+    if isinstance(v, str):
+        return _toml_str(v)
+    if isinstance(v, list):
+        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
+    if isinstance(v, dict):
+        return "{ " + ", ".join(f"{_toml_key(k)} = {_toml_value(x)}" for k, x in v.items()) + " }"
+    raise ConfigError(f"cannot write {v!r} ({type(v).__name__}) as TOML")
+
+
+def dump_toml(doc: dict) -> str:
+    """TOML text of a document made of tables, arrays, strings, numbers and booleans.
+
+    ``tomllib.loads(dump_toml(doc)) == doc`` (floats are written with ``repr``, so exactly); tables are
+    written as ``[a.b]`` headers, a table inside an array inline.
+    """
+    lines: list[str] = []
+
+    def table(prefix: list[str], t: dict):
+        scalars = [(k, v) for k, v in t.items() if not isinstance(v, dict)]
+        subs = [(k, v) for k, v in t.items() if isinstance(v, dict)]
+        if prefix and (scalars or not subs):
+            lines.append("[" + ".".join(_toml_key(p) for p in prefix) + "]")
+        for k, v in scalars:
+            lines.append(f"{_toml_key(k)} = {_toml_value(v)}")
+        if prefix and (scalars or not subs):
+            lines.append("")
+        for k, v in subs:
+            table(prefix + [k], v)
+
+    top = [(k, v) for k, v in doc.items() if not isinstance(v, dict)]
+    for k, v in top:
+        lines.append(f"{_toml_key(k)} = {_toml_value(v)}")
+    if top:
+        lines.append("")
+    table([], {k: v for k, v in doc.items() if isinstance(v, dict)})
+    return "\n".join(lines).rstrip("\n") + "\n"
+
+
+def load_model_dict(doc: dict, path: str | Path, *, text: str | None = None) -> ModelConfig:
+    """Validate a model file's TOML document (``tomllib`` output); ``path`` names it in errors.
+
+    ``text`` is kept as the model's ``text`` (default: the document written back as TOML).
+
+    Raises
+    ------
+    ConfigError
+        One line naming the file, the field and the problem.
+    """
+    path = Path(path)
+    if text is None:
+        text = dump_toml(doc)
     unknown = set(doc) - set(KNOWN_SECTIONS)
     if unknown:
         raise ConfigError(f"{path}: [{sorted(unknown)[0]}]: unknown section (known: {', '.join(KNOWN_SECTIONS)})")

@@ -1,0 +1,233 @@
+"""The study report: plots across a study's axes, from its ``study.nc`` Dataset.
+
+:func:`study_figures` computes nothing new: it draws the Dataset's variables against one axis (the
+floors axis when there is one, else the first axis) with one panel per value of a prior axis
+(a key under ``priors``) and one line per combination of the other axes. :func:`write_study_page`
+writes the PNGs and ``index.html`` (a table of every case, and a few sentences on how the design
+changes along the x axis, generated from the numbers).
+"""
+
+from __future__ import annotations
+
+import itertools
+import json
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+__all__ = ["study_layout", "study_figures", "write_study_page", "study_sentences"]
+
+
+def _axes_of(ds):
+    """[(name, key, dim)] of the study's axes, in file order."""
+    keys = json.loads(ds.attrs.get("axes", "[]"))
+    out = []
+    for name in ds.coords:
+        if name in ("param", "design", "units_param") or name.endswith("_value"):
+            continue
+        key = ds.coords[name].attrs.get("key")
+        if key in keys:
+            out.append((name, key, ds.coords[name].dims[0]))
+    return sorted(out, key=lambda t: keys.index(t[1]))
+
+
+def study_layout(ds):
+    """(x axis name or None, panel axis name or None, other dims) for the plots."""
+    axes = _axes_of(ds)
+    if not axes:
+        return None, None, []
+    x = next((a for a in axes if a[1].split(".")[-1] == "floors"), axes[0])
+    panel = next((a for a in axes if a[1].split(".")[0] == "priors" and a[2] != x[2]), None)
+    used = {x[2]} | ({panel[2]} if panel else set())
+    others = [d for d in ds["status"].dims if d not in used]
+    return x[0], panel[0] if panel else None, others
+
+
+def _label(v):
+    return f"{v:g}" if isinstance(v, (float, np.floating)) else str(v)
+
+
+def _series(ds, x, panel, others):
+    """[(panel label, [(line label, sub-dataset along x)])]."""
+    xdim = ds[x].dims[0] if x else None
+    panels = [(None, ds)] if panel is None else [
+        (_label(ds[panel].values[i]), ds.isel({ds[panel].dims[0]: i})) for i in range(ds[panel].size)]
+    out = []
+    for plabel, pds in panels:
+        lines = []
+        for combo in itertools.product(*[range(pds.sizes[d]) for d in others]):
+            sub = pds.isel(dict(zip(others, combo))) if others else pds
+            lab = ", ".join(f"{d}={_label(sub[d].values.item())}" if d in sub.coords else f"{d}={i}"
+                            for d, i in zip(others, combo))
+            lines.append((lab, sub))
+        out.append((plabel, lines))
+    return xdim, out
+
+
+def _xvals(sub, x):
+    v = sub[x].values
+    return (np.asarray(v, float), None) if v.dtype.kind in "iuf" else (np.arange(v.size, dtype=float), list(v))
+
+
+def study_figures(ds):
+    """[(file name, caption, Figure)] of the study's plots (none when the study has no axis)."""
+    x, panel, others = study_layout(ds)
+    if x is None:
+        return []
+    _, panels = _series(ds, x, panel, others)
+    ncol = len(panels)
+    figs = []
+
+    def grid(rows, title):
+        fig, axs = plt.subplots(len(rows), ncol, figsize=(3.6 * ncol + 1.2, 2.5 * len(rows) + 0.6),
+                                squeeze=False, constrained_layout=True, sharex="col")
+        fig.suptitle(title, fontsize=11)
+        for j, (plabel, lines) in enumerate(panels):
+            for i, (ylabel, draw) in enumerate(rows):
+                ax = axs[i, j]
+                ticks = None
+                for k, (llabel, sub) in enumerate(lines):
+                    xv, ticks = _xvals(sub, x)
+                    draw(ax, xv, sub, f"C{k % 10}", llabel)
+                if ticks is not None:
+                    ax.set_xticks(np.arange(len(ticks)), ticks, rotation=30, ha="right", fontsize=8)
+                elif x.split("-")[-1] == "floors" or (ds[x].attrs.get("key", "").endswith("floors")):
+                    ax.set_xscale("log")
+                    xv = np.asarray(ds[x].values, float)
+                    ax.set_xticks(xv, [f"{v:g}" for v in xv])
+                    ax.minorticks_off()
+                ax.grid(alpha=0.3)
+                if j == 0:
+                    ax.set_ylabel(ylabel, fontsize=9)
+                if i == 0 and plabel is not None:
+                    ax.set_title(f"{panel} = {plabel}", fontsize=9)
+                if i == len(rows) - 1:
+                    ax.set_xlabel(x)
+        handles, labels = axs[0, 0].get_legend_handles_labels()
+        if handles:
+            axs[0, 0].legend(fontsize=7, loc="best")
+        return fig
+
+    def design_line(var, with_mode=True):
+        def draw(ax, xv, sub, color, llabel):
+            y = sub[var].sel(design="mean").values
+            ax.plot(xv, y, "o-", color=color, label=("posterior mean" + (f" ({llabel})" if llabel else "")))
+            if with_mode:
+                ax.plot(xv, sub[var].sel(design="mode_bin").values, "s--", color=color, mfc="none", alpha=0.8,
+                        label="mode bin" + (f" ({llabel})" if llabel else ""))
+        return draw
+
+    def param_line(p):
+        def draw(ax, xv, sub, color, llabel):
+            m = sub["mean"].sel(param=p).values
+            lo, hi = sub["hdi_low"].sel(param=p).values, sub["hdi_high"].sel(param=p).values
+            ax.errorbar(xv, m, yerr=[m - lo, hi - m], fmt="o-", color=color, capsize=3,
+                        label="mean, 94 % HDI" + (f" ({llabel})" if llabel else ""))
+            ax.plot(xv, sub["mode_bin"].sel(param=p).values, "s--", color=color, mfc="none", alpha=0.8,
+                    label="mode bin")
+        return draw
+
+    figs.append(("study_design.png", "The chosen damper against the study's axis: tuning ratio "
+                 "sqrt(k_d/m_d)/ω₁ (ω₁ the bare building's first mode), mass (fraction of the building's mass, "
+                 "posterior mean with its 94 % HDI) and damping ratio c_d/(2 sqrt(k_d m_d)); solid: the "
+                 "posterior-mean design, dashed: the mode-bin pick.",
+                 grid([("tuning ratio f", design_line("tuning_ratio")), ("m_d [fraction]", param_line("m_d")),
+                       ("damping ratio ζ_d", design_line("damping_ratio"))], "design")))
+    figs.append(("study_reduction.png", "Top-floor peak and RMS displacement reduction against no TMD, "
+                 "for the posterior-mean design (solid) and the mode-bin pick (dashed).",
+                 grid([("peak reduction [%]", design_line("peak_reduction_pct")),
+                       ("RMS reduction [%]", design_line("rms_reduction_pct"))], "reduction")))
+    figs.append(("study_parameters.png", "Posterior mean and 94 % HDI of k_d [MN/m] and c_d [MN·s/m]; open "
+                 "squares: the mode-bin pick.",
+                 grid([("k_d [MN/m]", param_line("k_d")), ("c_d [MN·s/m]", param_line("c_d"))], "parameters")))
+    return figs
+
+
+def _fmt_range(vals, names, unit=""):
+    vals = np.asarray(vals, float)
+    ok = np.isfinite(vals)
+    if not ok.any():
+        return "n/a"
+    return " → ".join(f"{v:.3g}{unit}" for v in vals[ok]) if len(vals) <= 6 else \
+        f"{np.nanmin(vals):.3g}{unit} to {np.nanmax(vals):.3g}{unit}"
+
+
+def study_sentences(ds) -> list[str]:
+    """Plain sentences on how the design moves along the x axis, per panel and line (from the numbers)."""
+    x, panel, others = study_layout(ds)
+    if x is None:
+        return []
+    _, panels = _series(ds, x, panel, others)
+    out = []
+    for plabel, lines in panels:
+        for llabel, sub in lines:
+            where = ", ".join(s for s in ((f"{panel} = {plabel}" if plabel else ""), llabel) if s)
+            xs = [_label(v) for v in sub[x].values]
+            head = f"Along {x} = {', '.join(xs)}" + (f" ({where})" if where else "")
+            mean = sub["mean"]
+            out.append(
+                f"{head}: tuning ratio of the mean design {_fmt_range(sub['tuning_ratio'].sel(design='mean'), xs)}; "
+                f"m_d {_fmt_range(mean.sel(param='m_d'), xs)}; k_d {_fmt_range(mean.sel(param='k_d'), xs)} MN/m; "
+                f"damping ratio {_fmt_range(sub['damping_ratio'].sel(design='mean'), xs)}; peak reduction "
+                f"{_fmt_range(sub['peak_reduction_pct'].sel(design='mean'), xs, ' %')}, RMS reduction "
+                f"{_fmt_range(sub['rms_reduction_pct'].sel(design='mean'), xs, ' %')}; max R-hat "
+                f"{_fmt_range(sub['r_hat'].max('param'), xs)}.")
+    return out
+
+
+def _rows(ds):
+    """One table row per case, in the study's order."""
+    st = ds["status"]
+    rows = []
+    for idx in np.ndindex(*st.shape):
+        sel = dict(zip(st.dims, idx))
+        c = ds.isel(sel)
+        m = c["mean"].values
+        rows.append([str(c["case_id"].values), str(c["status"].values)] + [float(v) for v in m]
+                    + [float(v) for v in c["mode_bin"].values]
+                    + [float(c["tuning_ratio"].sel(design="mean")), float(c["damping_ratio"].sel(design="mean")),
+                       float(c["peak_reduction_pct"].sel(design="mean")),
+                       float(c["rms_reduction_pct"].sel(design="mean")),
+                       float(c["peak_reduction_pct"].sel(design="mode_bin")),
+                       float(np.nanmax(c["r_hat"].values)) if np.isfinite(c["r_hat"].values).any() else np.nan,
+                       float(np.nanmin(c["ess_bulk"].values)) if np.isfinite(c["ess_bulk"].values).any() else np.nan,
+                       float(c["run_time_s"])])
+    return rows
+
+
+def write_study_page(ds, out: str | Path, *, title="tmd-bayes study", description="", dpi=90) -> Path:
+    """Write the figures and ``index.html`` of a study into ``out``; returns the page's path."""
+    from tmd_bayes.fileio import atomic_path
+    from tmd_bayes.report.html import Page, save_figure
+
+    out = Path(out)
+    page = Page(title)
+    n_ok, n = int(ds.attrs.get("n_ok", 0)), int(ds.attrs.get("n_cases", 0))
+    page.para(f"{n} cases, {n_ok} finished; sampler {ds.attrs.get('sampler')}, study seed {ds.attrs.get('seed')} "
+              f"(each case's seed is derived from it and the case id). Data: study.nc; run files: cases/.")
+    if description:
+        page.note(description)
+    if n_ok < n:
+        bad = [str(c) for c, s in zip(np.ravel(ds["case_id"].values), np.ravel(ds["status"].values)) if s != "ok"]
+        page.warning(f"{n - n_ok} case(s) not finished: {', '.join(bad)}")
+    page.heading("How the design changes")
+    page.bullets(study_sentences(ds))
+    page.heading("Plots")
+    for name, caption, fig in study_figures(ds):
+        page.figure(save_figure(fig, out, name, dpi=dpi), caption)
+    page.heading("Every case")
+    page.table(["case", "status", "m_d mean", "k_d mean", "c_d mean", "m_d mode", "k_d mode", "c_d mode",
+                "tuning ratio", "ζ_d", "peak red. %", "RMS red. %", "peak red. % (mode)", "max R-hat",
+                "min ESS", "run time s"], _rows(ds),
+               caption="posterior mean and mode-bin pick (m_d fraction, k_d MN/m, c_d MN·s/m); tuning ratio, "
+                       "damping ratio and reductions of the posterior-mean design")
+    page.heading("Study file")
+    page.pre(str(ds.attrs.get("study_toml", "")), summary=f"{ds.attrs.get('study_path', '')}")
+    page.pre(str(ds.attrs.get("model_toml", "")), summary=f"base model {ds.attrs.get('model_path', '')}")
+    with atomic_path(out / "index.html") as tmp:
+        tmp.write_text(page.render(), encoding="utf-8")
+    return out / "index.html"

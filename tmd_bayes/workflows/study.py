@@ -1,0 +1,756 @@
+"""Studies: many cases of one model, each a sampling run, on Dask distributed.
+
+A study file (TOML, see ``models/study_heights.toml``)::
+
+    [study]
+    model = "paper_10story.toml"      # relative to the study file
+    sampler = "mh"                     # any sampler `tmd-bayes sample` accepts
+    seed = 2024                        # optional (default: the model's [sampler] seed)
+    zip = false                        # true: pair the axes' values instead of their product
+    [study.set]                        # dotted keys of the model file, set for every case
+    "sampler.iterations" = 20000
+    [study.axes]                       # dotted key -> list of values
+    "building.floors" = [10, 20, 50, 100]
+    [study.labels]                     # optional: readable labels for an axis' values
+    "priors" = ["Gaussian", "uniform"]
+
+The cases are the product of the axes in file order (the last axis varies fastest), or with
+``zip = true`` the i-th values of every axis together. Each case is the model file with the ``set``
+keys and its axis values applied (:func:`tmd_bayes.config.apply_overrides`) and ``sampler.seed``
+set to the case's seed, which comes from the study seed and the case id only
+(:func:`case_seed`), so a result does not depend on the number of workers or the order in
+which cases finish. Every case is validated before anything runs.
+
+Running (:func:`run_study`): one Dask task per unfinished case, :func:`run_case`, a pure function
+of the case's inputs (model text, overrides, sampler, seed) that returns the run file's bytes and
+a summary; the client writes ``DIR/cases/<case-id>.nc`` atomically as each case arrives. A case
+whose file is there (and was made from the same inputs, attr ``study_case_key``) is not run
+again. A worker that dies mid-case is replaced (a nanny restarts it) and the scheduler runs its
+case again elsewhere. When every case is done, ``DIR/study.nc`` (:func:`study_dataset`) and
+``DIR/index.html`` are written from the case files.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+import re
+import sys
+import time
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from tmd_bayes.config import ConfigError, load_model_text, parse_model_text
+from tmd_bayes.errors import UsageError
+
+__all__ = ["Axis", "Case", "Study", "CaseResult", "load_study", "case_seed", "run_case", "study_dataset",
+           "run_study", "StudyOutcome", "SAMPLERS", "STUDY_VERSION"]
+
+#: the samplers a case can use (as ``tmd-bayes sample --sampler``)
+SAMPLERS = ("mh", "nuts", "demetropolisz", "metropolis", "smc")
+#: bumped when what a case computes changes (part of every case key)
+STUDY_VERSION = 1
+_STUDY_KEYS = ("model", "sampler", "seed", "zip", "set", "axes", "labels", "title", "description")
+PARAMS = ("m_d", "k_d", "c_d")
+DESIGNS = ("mean", "mode_bin")
+
+
+class StudyError(ConfigError):
+    """The study file is invalid; the message names the file, the axis or key, and the case."""
+
+
+# --------------------------------------------------------------------------- labels and ids
+
+
+def _num_label(v) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, int):
+        return str(v)
+    s = f"{v:g}"
+    return s if float(s) == v else repr(v)
+
+
+def value_label(v) -> str:
+    """A short readable label of an axis value: numbers as written, a prior table as
+    ``family(p=..)``, a table of priors that share one family as that family's name."""
+    if isinstance(v, dict):
+        if "family" in v and isinstance(v["family"], str):
+            rest = ", ".join(f"{k}={value_label(x)}" for k, x in v.items() if k != "family")
+            return f"{v['family']}({rest})" if rest else v["family"]
+        subs = list(v.values())
+        if subs and all(isinstance(x, dict) and isinstance(x.get("family"), str) for x in subs):
+            fams = {x["family"] for x in subs}
+            if len(fams) == 1:
+                return fams.pop()
+        return ", ".join(f"{k}={value_label(x)}" for k, x in v.items())
+    if isinstance(v, list):
+        return "[" + ", ".join(value_label(x) for x in v) + "]"
+    if isinstance(v, (int, float)):
+        return _num_label(v)
+    return str(v)
+
+
+def _full_label(v) -> str:
+    return json.dumps(v, sort_keys=False, separators=(",", "="), default=str).replace('"', "")
+
+
+def _slug(s: str) -> str:
+    s = re.sub(r"[^A-Za-z0-9.+_-]+", "-", s).strip("-")
+    return s or "x"
+
+
+def case_seed(study_seed: int, case_id: str) -> int:
+    """The seed of a case: from the study seed and the case id only (63 bits, so it fits an int64).
+
+    ``SeedSequence(study_seed, spawn_key=<the case id's sha256 as 32-bit words>)``, first 64-bit word,
+    shifted right by one.
+    """
+    words = np.frombuffer(hashlib.sha256(case_id.encode()).digest(), dtype="<u4")
+    ss = np.random.SeedSequence(int(study_seed), spawn_key=tuple(int(w) for w in words))
+    return int(ss.generate_state(1, np.uint64)[0] >> np.uint64(1))
+
+
+# --------------------------------------------------------------------------- the study file
+
+
+@dataclass(frozen=True, eq=False)
+class Axis:
+    """One axis: a dotted key of the model file and its values.
+
+    ``name`` is the axis' short name (the last part of the key, or more of it when needed to be
+    unique): the dimension of ``study.nc`` and the prefix in case ids. ``labels`` are readable
+    labels of the values (unique within the axis).
+    """
+
+    key: str
+    values: tuple
+    name: str
+    labels: tuple
+
+    @property
+    def numeric(self) -> bool:
+        return all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in self.values)
+
+
+@dataclass(frozen=True, eq=False)
+class Case:
+    """One case: its id, its position on the study grid, the overrides that make it, its seed."""
+
+    id: str
+    index: tuple
+    values: dict
+    overrides: dict
+    seed: int
+    key: str
+
+
+@dataclass(frozen=True, eq=False)
+class Study:
+    """A validated study file."""
+
+    path: str
+    text: str
+    model_path: str
+    model_text: str
+    sampler: str
+    seed: int
+    zip: bool
+    set: dict
+    axes: tuple
+    cases: tuple
+    title: str = ""
+    description: str = ""
+
+    @property
+    def dims(self) -> tuple:
+        """Dimensions of ``study.nc``: one per axis, or with ``zip`` one shared by all axes (the first's name)."""
+        if not self.axes:
+            return ("case",)
+        return (self.axes[0].name,) if self.zip else tuple(a.name for a in self.axes)
+
+    @property
+    def shape(self) -> tuple:
+        if not self.axes:
+            return (1,)
+        return (len(self.axes[0].values),) if self.zip else tuple(len(a.values) for a in self.axes)
+
+
+#: names of study.nc's variables and other dimensions, which an axis may not take
+_RESERVED = {"param", "design", "units_param", "mean", "sd", "hdi_low", "hdi_high", "mode_bin", "r_hat",
+             "ess_bulk", "tuning_ratio", "damping_ratio", "peak_reduction_pct", "rms_reduction_pct", "peak_m",
+             "rms_m", "run_time_s", "omega1_rad_s", "total_mass_t", "no_tmd_peak_m", "no_tmd_rms_m", "n_floors",
+             "status", "error", "case_id", "case"}
+
+
+def _short_names(keys: list[str]) -> list[str]:
+    parts = [k.split(".") for k in keys]
+    depth = [1] * len(keys)
+    while True:
+        names = ["-".join(p[-d:]) for p, d in zip(parts, depth)]
+        names = [n if n not in _RESERVED else "-".join(p) + ("" if "-".join(p) not in _RESERVED else "-axis")
+                 for n, p in zip(names, parts)]
+        dup = {n for n in names if names.count(n) > 1}
+        if not dup:
+            return names
+        grew = False
+        for i, n in enumerate(names):
+            if n in dup and depth[i] < len(parts[i]):
+                depth[i] += 1
+                grew = True
+        if not grew:
+            return ["-".join(p) + (f"-{i}" if names.count(names[i]) > 1 else "") for i, p in enumerate(parts)]
+
+
+def _axis_labels(path, key, values, given) -> tuple:
+    if given is not None:
+        if not isinstance(given, list) or not all(isinstance(x, str) for x in given):
+            raise StudyError(f'{path}: [study.labels] "{key}": expected a list of strings')
+        if len(given) != len(values):
+            raise StudyError(f'{path}: [study.labels] "{key}": {len(given)} labels for {len(values)} values')
+        labels = list(given)
+    else:
+        labels = [value_label(v) for v in values]
+        if len(set(labels)) < len(labels):
+            labels = [_full_label(v) for v in values]
+    if len(set(labels)) < len(labels):
+        dup = next(x for x in labels if labels.count(x) > 1)
+        raise StudyError(f'{path}: [study.axes] "{key}": the value {dup!r} appears twice')
+    return tuple(labels)
+
+
+def _table(path, doc, name) -> dict:
+    t = doc.get(name, {})
+    if not isinstance(t, dict):
+        raise StudyError(f"{path}: [{name}] must be a table")
+    return t
+
+
+def case_key(model_text: str, overrides: dict, sampler: str, seed: int) -> str:
+    """sha256 of everything a case's result depends on (its inputs and :data:`STUDY_VERSION`)."""
+    blob = json.dumps({"model": model_text, "overrides": overrides, "sampler": sampler, "seed": int(seed),
+                       "version": STUDY_VERSION}, sort_keys=True, default=repr)
+    return hashlib.sha256(blob.encode()).hexdigest()
+
+
+def load_study(path: str | Path) -> Study:
+    """Read a study file and validate every case (the model with the case's overrides).
+
+    Raises
+    ------
+    StudyError, ConfigError
+        One line naming the file, the axis or key, and the case.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise StudyError(f"{path}: no such file" if not path.exists() else f"{path}: is a folder, not a study file")
+    text = path.read_text(encoding="utf-8", errors="replace")
+    try:
+        doc = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as e:
+        raise StudyError(f"{path}: TOML syntax error: {e}") from None
+    extra = sorted(set(doc) - {"study"})
+    if extra:
+        raise StudyError(f"{path}: [{extra[0]}]: unknown section (a study file has one table, [study])")
+    if "study" not in doc:
+        raise StudyError(f"{path}: missing section [study]")
+    st = _table(path, doc, "study")
+    for k in st:
+        if k not in _STUDY_KEYS:
+            raise StudyError(f"{path}: [study] {k}: unknown key (known: {', '.join(_STUDY_KEYS)})")
+    model_rel = st.get("model")
+    if not isinstance(model_rel, str) or not model_rel:
+        raise StudyError(f"{path}: [study] model: missing (required: the model file, relative to the study file)")
+    model_path = Path(model_rel) if Path(model_rel).is_absolute() else path.resolve().parent / model_rel
+    if not model_path.is_file():
+        raise StudyError(f"{path}: [study] model = {model_rel!r}: no such file ({model_path})")
+    model_text = model_path.read_text(encoding="utf-8", errors="replace")
+    sampler = st.get("sampler", "mh")
+    if sampler not in SAMPLERS:
+        raise StudyError(f"{path}: [study] sampler = {sampler!r}: unknown (known: {', '.join(SAMPLERS)})")
+    zipped = st.get("zip", False)
+    if not isinstance(zipped, bool):
+        raise StudyError(f"{path}: [study] zip = {zipped!r}: expected true or false")
+    for k in ("title", "description"):
+        if not isinstance(st.get(k, ""), str):
+            raise StudyError(f"{path}: [study] {k}: expected a string")
+    base_doc = parse_model_text(model_text, model_path)
+    seed = st.get("seed")
+    if seed is None:
+        seed = base_doc.get("sampler", {}).get("seed", 20230501) if isinstance(base_doc.get("sampler"), dict) \
+            else 20230501
+    if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
+        raise StudyError(f"{path}: [study] seed = {seed!r}: must be an integer >= 0")
+    sets = _table(path, st, "set")
+    axes_t = _table(path, st, "axes")
+    labels_t = _table(path, st, "labels")
+    for k in labels_t:
+        if k not in axes_t:
+            raise StudyError(f'{path}: [study.labels] "{k}": not an axis (axes: {", ".join(axes_t) or "none"})')
+    for k in sets:
+        if k in axes_t:
+            raise StudyError(f'{path}: [study.set] "{k}": also an axis; give it in one place')
+        if k == "sampler.seed":
+            raise StudyError(f'{path}: [study.set] "sampler.seed": the case seeds come from [study] seed')
+    keys = list(axes_t)
+    names = _short_names(keys)
+    axes = []
+    for key, name in zip(keys, names):
+        if key == "sampler.seed":
+            raise StudyError(f'{path}: [study.axes] "sampler.seed": the case seeds come from [study] seed and '
+                             f'the case id; vary [study] seed in separate studies')
+        vals = axes_t[key]
+        if not isinstance(vals, list) or not vals:
+            raise StudyError(f'{path}: [study.axes] "{key}": expected a non-empty list of values')
+        axes.append(Axis(key, tuple(vals), name, _axis_labels(path, key, vals, labels_t.get(key))))
+    if zipped and len({len(a.values) for a in axes}) > 1:
+        sizes = ", ".join(f'"{a.key}" {len(a.values)}' for a in axes)
+        raise StudyError(f"{path}: [study] zip = true needs axes of equal length ({sizes})")
+    if zipped:
+        grid = [tuple([i] * len(axes)) for i in range(len(axes[0].values))] if axes else [()]
+        positions = [(i,) for i in range(len(grid))] if axes else [(0,)]
+    else:
+        grid = [tuple(ix) for ix in np.ndindex(*[len(a.values) for a in axes])] if axes else [()]
+        positions = grid if axes else [(0,)]
+    cases = []
+    seen = {}
+    for ix, pos in zip(grid, positions):
+        cid = "__".join(f"{a.name}={_slug(a.labels[i])}" for a, i in zip(axes, ix)) or "base"
+        if cid in seen:
+            raise StudyError(f"{path}: cases {seen[cid]} and {pos} have the same id {cid!r}; give [study.labels]")
+        seen[cid] = pos
+        cseed = case_seed(seed, cid)
+        overrides = dict(sets)
+        values = {}
+        for a, i in zip(axes, ix):
+            overrides[a.key] = a.values[i]
+            values[a.name] = a.labels[i]
+        overrides["sampler.seed"] = cseed
+        try:
+            load_model_text(model_text, model_path, overrides=overrides)
+        except ConfigError as e:
+            culprit = _culprit(str(e), sets, axes, ix)
+            raise StudyError(f"{path}: {culprit} (case {cid}): {_strip_path(str(e), model_path)}") from None
+        cases.append(Case(cid, pos, values, overrides, cseed, case_key(model_text, overrides, sampler, cseed)))
+    return Study(str(path), text, str(model_path), model_text, sampler, int(seed), zipped, dict(sets), tuple(axes),
+                 tuple(cases), st.get("title", ""), st.get("description", ""))
+
+
+def _strip_path(msg: str, model_path) -> str:
+    p = f"{model_path}: "
+    return f"model {Path(model_path).name}: " + msg[len(p):] if msg.startswith(p) else msg
+
+
+def _culprit(msg: str, sets: dict, axes, ix) -> str:
+    """Which axis or [study.set] key a model error is about (the longest dotted key its message names)."""
+    cands = [(a.key, f'[study.axes] "{a.key}" = {value_label(a.values[i])}') for a, i in zip(axes, ix)]
+    cands += [(k, f'[study.set] "{k}"') for k in sets]
+
+    def mentioned(key):
+        parts = key.split(".")
+        sec, rest = ".".join(parts[:-1]), parts[-1]
+        return (f'"{key}"' in msg or (sec and f"[{sec}] {rest}" in msg) or f"[{key}]" in msg
+                or f"[{key}." in msg or (sec and f"[{sec}]" in msg and rest in msg))
+
+    hits = [c for c in cands if mentioned(c[0])]
+    if hits:
+        return max(hits, key=lambda c: len(c[0]))[1]
+    if len(cands) == 1:
+        return cands[0][1]
+    return "[study.axes]"
+
+
+# --------------------------------------------------------------------------- one case (runs on a worker)
+
+
+@dataclass(frozen=True, eq=False)
+class CaseResult:
+    """What :func:`run_case` returns: the run file's bytes and the case summary (plain floats)."""
+
+    case_id: str
+    netcdf: bytes
+    summary: dict
+
+
+def _summary(model, idata, wall: float) -> dict:
+    """Posterior mean, sd, 94 % HDI, mode bin, R-hat, bulk ESS; tuning ratio, mass and damping ratio and
+    peak / RMS reduction of the mean and mode-bin designs; all plain floats."""
+    import arviz as az
+
+    from tmd_bayes.inference.modebin import point_summaries
+    from tmd_bayes.physics.simulate import simulate
+    from tmd_bayes.physics.structure import modal_analysis
+
+    df = az.summary(idata, var_names=list(PARAMS), kind="all", hdi_prob=0.94, round_to="none")
+    ps = point_summaries(idata, bins=model.sampler.bins, hdi_prob=0.94)
+    b = model.building
+    w1 = float(modal_analysis(b).omega[0])
+    record = model.record()
+    base = simulate(b, None, record, method=model.method, substeps=model.substeps)
+    out = {"n_floors": int(b.n_floors), "total_mass_t": float(b.total_mass / 1e3), "omega1_rad_s": w1,
+           "run_time_s": float(wall), "mean": [float(df.loc[p, "mean"]) for p in PARAMS],
+           "sd": [float(df.loc[p, "sd"]) for p in PARAMS],
+           "hdi_low": [float(x) for x in ps.hdi[:, 0]], "hdi_high": [float(x) for x in ps.hdi[:, 1]],
+           "mode_bin": [float(x) for x in ps.mode.center],
+           "r_hat": [float(df.loc[p, "r_hat"]) for p in PARAMS],
+           "ess_bulk": [float(df.loc[p, "ess_bulk"]) for p in PARAMS],
+           "no_tmd_peak_m": base.peak(), "no_tmd_rms_m": base.rms()}
+    out["designs"] = {}
+    for name, th in (("mean", ps.mean), ("mode_bin", ps.mode.center)):
+        th = tuple(float(x) for x in th)
+        d = {"tuning_ratio": math.nan, "damping_ratio": math.nan, "peak_reduction_pct": math.nan,
+             "rms_reduction_pct": math.nan, "peak_m": math.nan, "rms_m": math.nan}
+        if all(x > 0 for x in th):
+            tmd = model.tmd(th)
+            d["tuning_ratio"] = math.sqrt(tmd.stiffness / tmd.mass) / w1
+            d["damping_ratio"] = tmd.damping / (2 * math.sqrt(tmd.stiffness * tmd.mass))
+            r = simulate(b, tmd, record, method=model.method, substeps=model.substeps)
+            if r.stable:
+                d.update(peak_m=r.peak(), rms_m=r.rms(), peak_reduction_pct=100 * (1 - r.peak() / base.peak()),
+                         rms_reduction_pct=100 * (1 - r.rms() / base.rms()))
+        out["designs"][name] = d
+    return out
+
+
+def run_case(case_id: str, model_text: str, model_path: str, overrides: dict, sampler: str) -> CaseResult:
+    """Run one case: the model text with ``overrides`` (its seed among them) sampled by ``sampler``.
+
+    A pure function of its arguments (the record is read from the path the model names, relative to
+    ``model_path``): it runs in a Dask worker process, its chains one after the other, and returns the
+    run file (netCDF bytes; posterior attrs ``study_case_id``, ``study_case_key``, ``study_summary``
+    (JSON) and ``wall_time_s``) for the client to write.
+    """
+    import os
+    import tempfile
+
+    from tmd_bayes.inference.runfile import save_run
+
+    t0 = time.perf_counter()
+    model = load_model_text(model_text, model_path, overrides=overrides)
+    if sampler == "mh":
+        from tmd_bayes.inference.mh import sample_mh
+
+        idata = sample_mh(model, processes=1, progress=False)
+    else:
+        from tmd_bayes.inference.pymc_run import sample_pymc
+
+        idata = sample_pymc(model, sampler=sampler, cores=1, progress=False)
+    sampling = time.perf_counter() - t0
+    summary = _summary(model, idata, sampling)
+    key = case_key(model_text, overrides, sampler, int(overrides["sampler.seed"]))
+    extra = {"study_case_id": case_id, "study_case_key": key, "study_summary": json.dumps(summary),
+             "study_overrides": json.dumps(overrides), "wall_time_s": float(sampling)}
+    for g in ("posterior", "sample_stats"):
+        if g in idata.groups():
+            idata[g].attrs.update(extra)
+    fd, tmp = tempfile.mkstemp(suffix=".nc")
+    os.close(fd)
+    try:
+        save_run(idata, tmp)
+        data = Path(tmp).read_bytes()
+    finally:
+        os.unlink(tmp)
+    return CaseResult(case_id, data, summary)
+
+
+# --------------------------------------------------------------------------- the study's files
+
+
+def case_path(out: Path, case: Case) -> Path:
+    return Path(out) / "cases" / f"{case.id}.nc"
+
+
+def read_case_attrs(path: Path) -> dict | None:
+    """``study_case_key`` and ``study_summary`` of a case file (None when it is not a finished case file)."""
+    try:
+        import h5netcdf
+
+        with h5netcdf.File(str(path), "r") as f:
+            a = dict(f.groups["posterior"].attrs)
+    except Exception:  # noqa: BLE001 - an unreadable file is not a finished case
+        return None
+    if "study_case_key" not in a or "study_summary" not in a:
+        return None
+    return {"key": str(a["study_case_key"]), "summary": json.loads(str(a["study_summary"]))}
+
+
+def _coord_values(axis: Axis):
+    vals = np.array(axis.values)
+    return vals.astype(float) if vals.dtype.kind == "f" else vals.astype(np.int64)
+
+
+def study_dataset(study: Study, summaries: dict, errors: dict | None = None):
+    """``study.nc``: one xarray Dataset over the study's dimensions (plus ``param`` and ``design``).
+
+    ``summaries`` maps case id -> :func:`run_case` summary; a case without one is NaN with ``status``
+    "failed" (``error`` holds its message) or "missing".
+    """
+    import xarray as xr
+
+    from tmd_bayes.inference.params import PARAM_UNITS
+
+    errors = errors or {}
+    dims, shape = study.dims, study.shape
+    P, D = len(PARAMS), len(DESIGNS)
+
+    def arr(*extra, dtype=float):
+        return np.full(shape + extra, np.nan if dtype is float else "", dtype=dtype)
+
+    per_param = {k: arr(P) for k in ("mean", "sd", "hdi_low", "hdi_high", "mode_bin", "r_hat", "ess_bulk")}
+    per_design = {k: arr(D) for k in ("tuning_ratio", "damping_ratio", "peak_reduction_pct", "rms_reduction_pct",
+                                      "peak_m", "rms_m")}
+    scalars = {k: arr() for k in ("run_time_s", "omega1_rad_s", "total_mass_t", "no_tmd_peak_m", "no_tmd_rms_m",
+                                  "n_floors")}
+    status, error, cid = arr(dtype=object), arr(dtype=object), arr(dtype=object)
+    for c in study.cases:
+        pos = c.index
+        cid[pos] = c.id
+        s = summaries.get(c.id)
+        if s is None:
+            status[pos] = "failed" if c.id in errors else "missing"
+            error[pos] = errors.get(c.id, "")
+            continue
+        status[pos], error[pos] = "ok", ""
+        for k in per_param:
+            per_param[k][pos] = s[k]
+        for k in per_design:
+            per_design[k][pos] = [s["designs"][d][k] for d in DESIGNS]
+        for k in scalars:
+            scalars[k][pos] = s[k]
+    units = {"tuning_ratio": "sqrt(k_d/m_d)/omega_1", "damping_ratio": "c_d/(2 sqrt(k_d m_d))",
+             "peak_reduction_pct": "% (top floor, vs no TMD)", "rms_reduction_pct": "% (top floor, vs no TMD)",
+             "peak_m": "m", "rms_m": "m", "run_time_s": "s (sampling wall time on its worker)",
+             "omega1_rad_s": "rad/s (bare building)", "total_mass_t": "t", "no_tmd_peak_m": "m",
+             "no_tmd_rms_m": "m", "n_floors": ""}
+    desc = {"mean": "posterior mean", "sd": "posterior sd", "hdi_low": "94 % HDI, lower end",
+            "hdi_high": "94 % HDI, upper end", "mode_bin": "centre of the most-visited bin (Fig. 10)",
+            "r_hat": "rank-normalised R-hat", "ess_bulk": "bulk effective sample size"}
+    data = {}
+    for k, v in per_param.items():
+        data[k] = (dims + ("param",), v, {"description": desc[k], "units": "paper units per param (see units_param)"
+                                          if k not in ("r_hat", "ess_bulk") else ""})
+    for k, v in per_design.items():
+        data[k] = (dims + ("design",), v, {"units": units[k]})
+    for k, v in scalars.items():
+        data[k] = (dims, v, {"units": units[k]})
+    data["status"] = (dims, status.astype(str), {"description": "ok | failed | missing"})
+    data["error"] = (dims, error.astype(str), {})
+    data["case_id"] = (dims, cid.astype(str), {"description": "file DIR/cases/<case_id>.nc"})
+    coords = {"param": list(PARAMS), "design": list(DESIGNS),
+              "units_param": ("param", [PARAM_UNITS.get(p, "") for p in PARAMS])}
+    for a in study.axes:
+        dim = dims[0] if study.zip else a.name
+        coords[a.name] = (dim, _coord_values(a) if a.numeric else np.array(a.labels, dtype=str), {"key": a.key})
+        if not a.numeric:
+            coords[a.name + "_value"] = (dim, np.array([json.dumps(v) for v in a.values], dtype=str),
+                                         {"description": f"the {a.key} value of each label, as JSON"})
+    ds = xr.Dataset(data, coords=coords)
+    from tmd_bayes._version import __version__
+
+    ds.attrs.update(study_path=str(study.path), study_toml=study.text, model_path=study.model_path,
+                    model_toml=study.model_text, sampler=study.sampler, seed=int(study.seed), zip=int(study.zip),
+                    axes=json.dumps([a.key for a in study.axes]), n_cases=len(study.cases),
+                    n_ok=int(sum(1 for c in study.cases if c.id in summaries)), tmd_bayes_version=__version__,
+                    hdi_prob=0.94)
+    return ds
+
+
+def save_dataset(ds, path: Path):
+    from tmd_bayes.fileio import atomic_path
+
+    with atomic_path(path) as tmp:
+        ds.to_netcdf(str(tmp), engine="h5netcdf")
+
+
+# --------------------------------------------------------------------------- the client
+
+
+@dataclass
+class StudyOutcome:
+    """What :func:`run_study` did."""
+
+    n_cases: int
+    skipped: list = field(default_factory=list)
+    ran: list = field(default_factory=list)
+    failed: dict = field(default_factory=dict)
+    interrupted: bool = False
+    dashboard: str | None = None
+
+
+def check_out_dir(study: Study, out: Path, resume: bool) -> tuple[list, list]:
+    """(finished, todo) cases; refuses a DIR whose case files come from other inputs (nothing written)."""
+    out = Path(out)
+    if out.exists() and not out.is_dir():
+        raise UsageError(f"--out {out}: is a file; give a folder")
+    parent = out.parent if str(out.parent) else Path(".")
+    if not parent.is_dir():
+        raise UsageError(f"--out {out}: folder {parent} does not exist")
+    if resume and not (out / "cases").is_dir():
+        raise UsageError(f"--resume: {out} holds no study (no {out / 'cases'}); run without --resume to start it")
+    for p in (Path(study.path), Path(study.model_path)):
+        if p.resolve().parent == out.resolve() or out.resolve() in p.resolve().parents:
+            raise UsageError(f"--out {out}: holds the input {p}; give another folder")
+    finished, todo = [], []
+    for c in study.cases:
+        p = case_path(out, c)
+        if not p.exists():
+            todo.append(c)
+            continue
+        a = read_case_attrs(p)
+        if a is None:
+            raise UsageError(f"{p}: not a finished case file of a study; remove it or use another --out")
+        if a["key"] != c.key:
+            raise UsageError(f"{p}: made from other inputs (the study, its model file or the package's case "
+                             f"version changed); remove {out / 'cases'} or use another --out")
+        finished.append(c)
+    return finished, todo
+
+
+class _Bar:
+    """One progress line for the study: done / total, running, failed."""
+
+    def __init__(self, total, done, show):
+        self.bar = None
+        if show:
+            from tqdm import tqdm
+
+            self.bar = tqdm(total=total, initial=done, desc="cases", unit="case", file=sys.stderr,
+                            dynamic_ncols=True, mininterval=0.5)
+        self.set(0, 0)
+
+    def set(self, running, failed):
+        if self.bar is not None:
+            self.bar.set_postfix_str(f"running {running}, failed {failed}", refresh=False)
+
+    def update(self, n=1):
+        if self.bar is not None:
+            self.bar.update(n)
+
+    def write(self, msg):
+        if self.bar is not None:
+            self.bar.write(msg, file=sys.stderr)
+        else:
+            print(msg, file=sys.stderr)
+
+    def close(self):
+        if self.bar is not None:
+            self.bar.close()
+
+
+def _write_case(out: Path, case: Case, res: CaseResult):
+    from tmd_bayes.fileio import atomic_path
+
+    with atomic_path(case_path(out, case)) as tmp:
+        tmp.write_bytes(res.netcdf)
+
+
+def run_study(study: Study, out: str | Path, *, scheduler: str | None = None, workers: int | None = None,
+              resume: bool = False, progress: bool = True, log=print) -> StudyOutcome:
+    """Run the study's unfinished cases on Dask and write ``DIR/study.nc`` and ``DIR/index.html``.
+
+    Parameters
+    ----------
+    study : Study
+        From :func:`load_study`.
+    out : path
+        The study folder; ``cases/`` inside holds one run file per case.
+    scheduler : str, optional
+        ``tcp://HOST:PORT`` of a running ``dask scheduler``; default a ``LocalCluster`` of ``workers``
+        worker processes (default min(unfinished cases, CPUs)), one thread each.
+    resume : bool
+        Require that ``out`` holds the study already (a plain run into it also skips finished cases).
+
+    Returns
+    -------
+    StudyOutcome
+        ``interrupted`` after Ctrl-C (finished case files are kept; nothing else is written).
+    """
+    out = Path(out)
+    finished, todo = check_out_dir(study, out, resume)
+    outcome = StudyOutcome(len(study.cases), skipped=[c.id for c in finished])
+    log(f"study {study.path}: {len(study.cases)} cases ({' x '.join(str(n) for n in study.shape)}"
+        f"{', zipped' if study.zip else ''}), sampler {study.sampler}, seed {study.seed}; "
+        f"{len(finished)} finished already, {len(todo)} to run")
+    (out / "cases").mkdir(parents=True, exist_ok=True)
+    if todo:
+        _run_cases(study, out, todo, outcome, scheduler=scheduler, workers=workers, progress=progress, log=log)
+        if outcome.interrupted:
+            return outcome
+    summaries = {}
+    for c in study.cases:
+        if c.id in outcome.failed:
+            continue
+        a = read_case_attrs(case_path(out, c))
+        if a is not None:
+            summaries[c.id] = a["summary"]
+    ds = study_dataset(study, summaries, outcome.failed)
+    save_dataset(ds, out / "study.nc")
+    from tmd_bayes.report.study import write_study_page
+
+    write_study_page(ds, out, title=study.title or f"tmd-bayes study: {Path(study.path).name}",
+                     description=study.description)
+    log(f"wrote {out / 'study.nc'} and {out / 'index.html'} ({len(summaries)} of {len(study.cases)} cases)")
+    return outcome
+
+
+def _run_cases(study, out, todo, outcome, *, scheduler, workers, progress, log):
+    from tmd_bayes.workflows.cluster import dask_client, executing
+
+    by_key = {}
+    bar = None
+    with dask_client(scheduler, workers=workers if workers else None, default_workers=len(todo)) as (client, link):
+        outcome.dashboard = link
+        if link:
+            log(f"Dask dashboard: {link}")
+        try:
+            futures = []
+            for c in todo:
+                f = client.submit(run_case, c.id, study.model_text, study.model_path, c.overrides, study.sampler,
+                                  key=f"tmd-case-{c.id}-{c.key[:16]}", pure=False, retries=0)
+                by_key[f.key] = (c, f)
+                futures.append(f)
+            bar = _Bar(len(study.cases), len(outcome.skipped), progress)
+            pending = set(futures)
+            last_poll = 0.0
+            running = 0
+            while pending:
+                done = [f for f in pending if f.done()]
+                if not done:
+                    time.sleep(0.2)
+                pending.difference_update(done)
+                for f in done:
+                    c, _ = by_key[f.key]
+                    if f.status == "finished":
+                        res = f.result()
+                        _write_case(out, c, res)
+                        outcome.ran.append(c.id)
+                        bar.update()
+                    else:
+                        exc = f.exception()
+                        msg = f"{type(exc).__name__}: {exc}".strip().splitlines()[0] if exc is not None \
+                            else f"task {f.status}"
+                        outcome.failed[c.id] = msg
+                        bar.write(f"case {c.id} failed: {msg}")
+                        bar.update()
+                    f.release()
+                now = time.monotonic()
+                if now - last_poll > 1.0 and pending:
+                    last_poll = now
+                    try:
+                        now_running = {k for ks in client.run_on_scheduler(executing).values() for k in ks}
+                        running = sum(1 for f in pending if str(f.key) in now_running)
+                    except Exception:  # noqa: BLE001 - the count is cosmetic
+                        pass
+                bar.set(running if pending else 0, len(outcome.failed))
+            bar.set(0, len(outcome.failed))
+        except KeyboardInterrupt:
+            outcome.interrupted = True
+            for _, f in by_key.values():
+                f.cancel()
+        finally:
+            if bar is not None:
+                bar.close()
