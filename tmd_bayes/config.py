@@ -9,11 +9,13 @@ Sections
 --------
 ``[building]``      floors, floor_mass_t, story_stiffness_MN_per_m, story_damping_MNs_per_m
                     (numbers for a uniform building, or lists of length ``floors``)
-``[record]``        name = "elcentro"  or  path = "...", with optional units, dt, format
+``[record]``        name = "elcentro"  or  path = "...", with optional units, dt, format;  or a suite:
+                    suite = "fema-p695-farfield" | "fema-p695-nearfield" | "folder/*.AT2" (glob), with
+                    components = "both" | "a" | "b" and scaling = "normalized" | "recorded" (FEMA sets)
 ``[simulation]``    method = "rk4" | "exact", substeps
 ``[tmd]``           floor (optional, default top); sub-tables are named cases, each with
                     mass_t or mass_fraction, stiffness_MN_per_m, damping_MNs_per_m, source
-``[likelihood]``    sigma_m (σ_data in m)
+``[likelihood]``    sigma_m (σ_data in m); aggregate = "normalized" | "sum" (suites only)
 ``[priors.NAME]``   family + the family's parameters, for NAME in m_d, k_d, c_d
 ``[sampler]``       iterations, burn, thin, chains, seed, adapt, bins, initial.{m_d,k_d,c_d}, step.{...}
 """
@@ -30,6 +32,7 @@ from tmd_bayes.errors import UserError
 from tmd_bayes.inference.params import PARAM_NAMES, PARAM_UNITS, PYMC_KEYS
 from tmd_bayes.inference.priors import PriorError, make_prior
 from tmd_bayes.physics.records import GroundMotion, RecordError, load_record, named_record
+from tmd_bayes.physics.suites import COMPONENTS, SCALINGS, RecordSuite, load_suite
 from tmd_bayes.physics.structure import MEGA, TONNE, TMD, Building, StructureError
 
 __all__ = ["ConfigError", "ModelConfig", "TMDCase", "SamplerSettings", "load_model", "default_model_path",
@@ -85,10 +88,32 @@ class ModelConfig:
     priors: dict[str, dict]
     sampler: SamplerSettings
     extra: dict = field(default_factory=dict)
+    aggregate: str = "normalized"
+
+    @property
+    def is_suite(self) -> bool:
+        """True when ``[record] suite`` names a record suite instead of one record."""
+        return "suite" in self.record_spec
 
     def record(self) -> GroundMotion:
-        """Load the record this model names."""
+        """Load the record this model names (a suite model: see :meth:`suite`)."""
+        if self.is_suite:
+            raise ConfigError(f"{self.path}: [record] suite = {self.record_spec['suite']!r} names a suite, not one "
+                              f"record; this command needs a single record ([record] name or path)")
         return _load_record(self.path, self.record_spec)
+
+    def suite(self, progress: bool = False) -> RecordSuite:
+        """Load the suite this model names (cached per model object)."""
+        if not self.is_suite:
+            raise ConfigError(f"{self.path}: [record] names one record, not a suite")
+        cached = self.__dict__.get("_suite")
+        if cached is None:
+            sp = self.record_spec
+            cached = load_suite(sp["suite"], base=Path(self.path).resolve().parent,
+                                components=sp.get("components", "both"), scaling=sp.get("scaling", "normalized"),
+                                units=sp.get("units"), dt=sp.get("dt"), fmt=sp.get("format"), progress=progress)
+            object.__setattr__(self, "_suite", cached)
+        return cached
 
     def tmd(self, case: str | TMDCase | tuple) -> TMD:
         """A TMD (SI) from a case name, a case, or θ = (m_d fraction, k_d MN/m, c_d MN·s/m)."""
@@ -218,7 +243,24 @@ def _read_record(path, doc) -> dict:
     spec: dict[str, Any] = {}
     if sec.has("name") and sec.has("path"):
         raise ConfigError(f"{path}: [record] give either name or path, not both")
-    if sec.has("path"):
+    if sec.has("suite") and (sec.has("name") or sec.has("path")):
+        raise ConfigError(f"{path}: [record] give one of name, path, suite")
+    if sec.has("suite"):
+        spec["suite"] = sec.get("suite", str, check=lambda v: bool(v.strip()), what="must not be empty")
+        fema = spec["suite"].startswith("fema-p695")
+        for key, choices in (("components", COMPONENTS), ("scaling", SCALINGS)):
+            if sec.has(key):
+                if not fema:
+                    raise ConfigError(f"{path}: [record] {key}: only for the FEMA P695 suites, not for files")
+                spec[key] = sec.get(key, str, check=lambda v, c=choices: v in c, what=f"use one of {', '.join(choices)}")
+        for key, kind in (("units", str), ("format", str)):
+            if sec.has(key):
+                if fema:
+                    raise ConfigError(f"{path}: [record] {key}: not for the FEMA P695 suites (they are in g)")
+                spec[key] = sec.get(key, kind)
+        if sec.has("dt"):
+            spec["dt"] = sec.get("dt", float, check=lambda v: v > 0, what="must be > 0")
+    elif sec.has("path"):
         spec["path"] = sec.get("path", str)
         for key, kind in (("units", str), ("format", str)):
             if sec.has(key):
@@ -366,9 +408,13 @@ def load_model(path: str | Path | None = None) -> ModelConfig:
     floor, cases = _read_cases(path, doc, building)
     lk = _Section(path, "likelihood", doc.get("likelihood", {}))
     sigma = lk.get("sigma_m", float, 0.2, check=lambda v: v > 0, what="must be > 0")
+    aggregate = lk.get("aggregate", str, "normalized", check=lambda v: v in ("sum", "normalized"),
+                       what="use sum or normalized")
+    if lk.has("aggregate") and "suite" not in record_spec:
+        raise ConfigError(f"{path}: [likelihood] aggregate: only for a record suite ([record] suite)")
     lk.finish()
     priors = _read_priors(path, doc)
     sampler = _read_sampler(path, doc)
     pymc = _read_pymc(path, doc)
     return ModelConfig(str(path), text, building, record_spec, method, substeps, floor, cases, sigma, priors,
-                       sampler, {"pymc": pymc})
+                       sampler, {"pymc": pymc}, aggregate)

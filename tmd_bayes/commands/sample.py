@@ -224,9 +224,37 @@ def print_points(ps):
           + ", ".join(f"{w:.4g}" for w in mb.widths))
 
 
+def _likelihood(model, args):
+    """The model's likelihood; a suite is loaded here (with a progress bar), before anything runs."""
+    from tmd_bayes.inference.suite import likelihood_for
+
+    if model.is_suite:
+        model.suite(progress=not args.no_progress)
+    return likelihood_for(model)
+
+
+def print_suite_reduction(model, picks):
+    """Over a suite: the per-design table of ``tmd-bayes simulate`` for each (label, θ)."""
+    from tmd_bayes.commands.simulate import suite_summary_lines
+    from tmd_bayes.design.robust import evaluate_designs
+    from tmd_bayes.inference.suite import SuiteLikelihood
+
+    suite = model.suite()
+    like = SuiteLikelihood(model.building, suite, model.sigma, model.tmd_floor, model.substeps)
+    ev = evaluate_designs(like, {lbl: tuple(float(x) for x in th) for lbl, th in picks}, method=model.method)
+    like.close()
+    print(f"top floor over {len(suite)} records of {suite.name} ({model.method}): median and 84th percentile "
+          f"over the records, reductions vs no TMD")
+    for line in suite_summary_lines(ev, model.building.total_mass):
+        print(line)
+
+
 def print_reduction(model, picks):
     """Peak / RMS top-floor displacement and reduction vs no TMD for each (label, θ)."""
     from tmd_bayes.physics.simulate import simulate
+
+    if model.is_suite:
+        return print_suite_reduction(model, picks)
 
     record = model.record()
     base = simulate(model.building, None, record, method=model.method, substeps=model.substeps)
@@ -269,7 +297,6 @@ def run(args: argparse.Namespace) -> int:
     t0 = time.perf_counter()
     if args.sampler == "mh":
         from tmd_bayes.inference.checkpoint import DEFAULT_CHECKPOINT_SECONDS, sample_mh_resumable
-        from tmd_bayes.inference.likelihood import Likelihood
         from tmd_bayes.inference.mh import MHSettings
         from tmd_bayes.inference.priors import JointPrior
 
@@ -287,7 +314,7 @@ def run(args: argparse.Namespace) -> int:
             except ValueError as e:
                 raise UsageError(f"sampler settings: {e}") from None
         adapt, burn, iterations, thin = settings.adapt, settings.burn, settings.iterations, settings.thin
-        likelihood = Likelihood.from_model(model)
+        likelihood = _likelihood(model, args)
         if ck is not None and ck.attrs.get("record_sha256") and ck.attrs["record_sha256"] != likelihood.record.sha256:
             raise UsageError(f"{ck.path}: the record {likelihood.record.source} differs from the one the run started "
                              f"with (record_sha256); restore it or start a new run")
@@ -297,8 +324,11 @@ def run(args: argparse.Namespace) -> int:
                                 ("keep-accepted-only", settings.keep_accepted_only)) if on]
         print(f"Metropolis-Hastings: {chains} chain(s) x {iterations} iterations, burn-in {burn:g} "
               f"({int(burn * iterations)}), thin {thin}, seed {seed}" + (f", {', '.join(opts)}" if opts else ""))
-        print(f"model {model.path}; record {likelihood.record.name} ({likelihood.record.n} samples at "
-              f"{likelihood.record.dt:g} s); σ_data {likelihood.sigma:g} m; priors: "
+        rec = likelihood.record
+        what = (f"suite {rec.name} ({len(rec)} records, {rec.n:,} samples at steps "
+                f"{', '.join(f'{x:g}' for x in rec.steps)} s; aggregate {likelihood.aggregate})" if model.is_suite
+                else f"record {rec.name} ({rec.n} samples at {rec.dt:g} s)")
+        print(f"model {model.path}; {what}; σ_data {likelihood.sigma:g} m; priors: "
               + "; ".join(f"{n} {d}" for n, d in prior.describe().items()))
         if ck is not None:
             print(f"resuming {ck.path} at iteration " + ", ".join(str(i) for i in ck.iterations_done)
@@ -332,9 +362,14 @@ def run(args: argparse.Namespace) -> int:
         except ImportError:
             raise UsageError(f"--sampler {args.sampler}: the PyMC samplers are not installed in this build") from None
         print(f"PyMC {args.sampler}: {chains} chain(s), seed {seed}")
+        likelihood = _likelihood(model, args)
         idata = sample_pymc(model, sampler=args.sampler, chains=chains, draws=args.draws, tune=args.tune, seed=seed,
-                            cores=args.processes, progress=not args.no_progress)
+                            cores=args.processes, progress=not args.no_progress, likelihood=likelihood)
     wall = time.perf_counter() - t0
+    if model.is_suite:  # per-record terms for arviz.loo: the run file's log_likelihood group
+        from tmd_bayes.inference.suite import attach_pointwise
+
+        attach_pointwise(idata, likelihood, progress=not args.no_progress)
     short = _pymc_short(idata, args.sampler)
     if out is not None:  # saved first: an interrupt while summarising must not lose the finished run
         from tmd_bayes.inference.runfile import save_run

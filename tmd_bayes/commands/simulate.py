@@ -68,6 +68,8 @@ def run(args: argparse.Namespace) -> int:
     model = load_model(args.model)
     out = check_output_path(args.out, "--out") if args.out else None
     plot = check_output_path(args.plot, "--plot") if args.plot else None
+    if model.is_suite and not args.record:
+        return run_suite(args, model, out, plot)
     record = resolve_record(args.record, units=args.units, dt=args.dt) if args.record else model.record()
     method = args.method or model.method
     substeps = args.substeps if args.substeps is not None else model.substeps
@@ -118,4 +120,71 @@ def run(args: argparse.Namespace) -> int:
         with atomic_path(plot) as tmp:
             fig.savefig(tmp, dpi=110, format="png")
         print(f"wrote {plot}")
+    return 0
+
+
+def suite_summary_lines(ev, total_mass) -> list[str]:
+    """The per-design table of a suite evaluation (median and 84th percentile over the records)."""
+    hdr = (f"{'case':<12} {'m_d [-]':>8} {'k_d MN/m':>9} {'c_d MN·s/m':>10} {'records':>8} "
+           f"{'peak med':>9} {'peak p84':>9} {'RMS med':>9} {'RMS p84':>9} "
+           f"{'red. pk med':>11} {'pk p84':>7} {'RMS med':>7} {'RMS p84':>7}")
+    lines = [hdr, "-" * len(hdr)]
+    for row in ev.summary():
+        th = row["theta"]
+        params = f"{'-':>8} {'-':>9} {'-':>10}" if th is None else f"{th[0]:8.4f} {th[1]:9.4f} {th[2]:10.4f}"
+        line = (f"{row['design']:<12} {params} {row['records']:>8d} {row['peak_median_m']:9.4f} "
+                f"{row['peak_p84_m']:9.4f} {row['rms_median_m']:9.4f} {row['rms_p84_m']:9.4f}")
+        if th is not None:
+            line += (f" {100 * row['peak_median_reduction']:10.1f}% {100 * row['peak_p84_reduction']:6.1f}% "
+                     f"{100 * row['rms_median_reduction']:6.1f}% {100 * row['rms_p84_reduction']:6.1f}%")
+        if row["unstable"]:
+            line += f"  ({row['unstable']} records RK4-unstable, left out)"
+        lines.append(line)
+    return lines
+
+
+def write_long_csv(path, ev) -> None:
+    """One row per record and design (``design.robust.CSV_COLUMNS``), written atomically."""
+    from tmd_bayes.design.robust import CSV_COLUMNS
+
+    with atomic_path(path) as tmp, open(tmp, "w", newline="") as fh:
+        w = csv.DictWriter(fh, fieldnames=list(CSV_COLUMNS))
+        w.writeheader()
+        for row in ev.long_rows():
+            w.writerow({k: (f"{v:.9g}" if isinstance(v, float) else v) for k, v in row.items()})
+
+
+def run_suite(args, model, out, plot) -> int:
+    """``simulate`` on a record suite: per design, statistics over the records; ``--out`` long format."""
+    from tmd_bayes.design.robust import evaluate_designs
+    from tmd_bayes.inference.suite import SuiteLikelihood
+
+    if plot:
+        raise UsageError(f"--plot {plot}: time histories are for one record; on a suite use --out FILE.csv "
+                         f"(or tmd-bayes robust for box plots)")
+    if args.units or args.dt:
+        raise UsageError("--units/--dt: only with --record")
+    method = args.method or model.method
+    substeps = args.substeps if args.substeps is not None else model.substeps
+    if substeps < 1:
+        raise UsageError(f"--substeps {substeps}: must be >= 1")
+    names = args.tmd or list(DEFAULT_CASES)
+    cases = [(n, parse_case(n, model)) for n in names]
+    suite = model.suite(progress=True)
+    like = SuiteLikelihood(model.building, suite, model.sigma, model.tmd_floor, substeps)
+    designs = {n: (None if c is None else c.theta) for n, c in cases}
+    ev = evaluate_designs(like, designs, method=method, progress=True)
+    like.close()
+    steps = ", ".join(f"{s:g}" for s in suite.steps)
+    print(f"building: {model.building.n_floors} floors, {model.building.total_mass / TONNE:g} t; suite: "
+          f"{suite.name} ({len(suite)} records, {suite.n:,} samples at steps {steps} s"
+          + (f", {suite.components} components, {suite.scaling}" if suite.scaling else "") + f"); method: {method}"
+          + (f" x{substeps}" if substeps > 1 else ""))
+    print(f"top-floor displacement over {len(suite)} records [m]: median and 84th percentile over the records; "
+          f"reductions of those against no TMD")
+    for line in suite_summary_lines(ev, model.building.total_mass):
+        print(line)
+    if out:
+        write_long_csv(out, ev)
+        print(f"wrote {out} ({len(ev.designs) * len(suite)} rows: one per record and design)")
     return 0

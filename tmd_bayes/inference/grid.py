@@ -27,6 +27,7 @@ import numpy as np
 
 from tmd_bayes.inference.params import PARAM_NAMES, PARAM_UNITS
 from tmd_bayes.inference.likelihood import STATUS_NAMES, STATUS_OK, Likelihood
+from tmd_bayes.inference.suite import likelihood_for
 
 __all__ = ["GridPosterior", "grid_from_log_density", "grid_posterior", "default_bounds", "extend_bounds",
            "posterior_bounds", "fit_bounds", "log_posterior_batch",
@@ -256,7 +257,7 @@ def log_posterior_batch(likelihood: Likelihood, prior):
 def _parts(model, likelihood, prior):
     from tmd_bayes.inference.priors import JointPrior
 
-    L = likelihood if likelihood is not None else Likelihood.from_model(model)
+    L = likelihood if likelihood is not None else likelihood_for(model)
     prior = prior if prior is not None else JointPrior.from_config(model.priors)
     return L, prior
 

@@ -550,12 +550,12 @@ def sample_mh(model, *, likelihood=None, prior=None, chains=None, iterations=Non
     from datetime import datetime, timezone
 
     from tmd_bayes._version import __version__
-    from tmd_bayes.inference.likelihood import Likelihood
     from tmd_bayes.inference.priors import JointPrior
     from tmd_bayes.inference.runfile import to_inference_data
+    from tmd_bayes.inference.suite import likelihood_for
 
     sm = model.sampler
-    lk = likelihood if likelihood is not None else Likelihood.from_model(model)
+    lk = likelihood if likelihood is not None else likelihood_for(model)
     pr = prior if prior is not None else JointPrior.from_config(model.priors)
     settings = MHSettings(iterations=sm.iterations if iterations is None else iterations,
                           burn=sm.burn if burn is None else burn, thin=sm.thin if thin is None else thin,

@@ -38,6 +38,7 @@ from pytensor.graph.op import Op
 from tmd_bayes.inference.params import PARAM_NAMES, PARAM_UNITS
 from tmd_bayes.inference.gradient import loglike_and_grad
 from tmd_bayes.inference.likelihood import STATUS_NAMES, STATUS_OK, Likelihood
+from tmd_bayes.inference.suite import likelihood_for
 from tmd_bayes.inference.priors import JointPrior
 
 __all__ = ["LogLikeOp", "LogLikeGradOp", "StatusCounter", "build_model", "pymc_prior", "initial_values"]
@@ -161,7 +162,11 @@ class LogLikeGradOp(_MemoOp):
         if status != STATUS_OK:
             return ll, np.zeros(theta.shape), status
         # the likelihood found θ stable: skip the second eigenvalue test (st2 != OK -> g = 0)
-        _, g, st2 = loglike_and_grad(self.likelihood, theta, check_stability=False)
+        suite_grad = getattr(self.likelihood, "loglike_and_grad", None)  # a SuiteLikelihood sums its records'
+        if suite_grad is not None:
+            _, g, st2 = suite_grad(theta, check_stability=False)
+        else:
+            _, g, st2 = loglike_and_grad(self.likelihood, theta, check_stability=False)
         return ll, g, status
 
     def evaluate(self, theta) -> tuple[float, np.ndarray, int]:
@@ -249,7 +254,7 @@ def build_model(model_config, *, likelihood: Likelihood | None = None, prior: Jo
         the Jacobian (the default, what the samplers use) PyMC adds log |dx/dv| of each
         variable's transform. The Op is ``model.tmd_op``.
     """
-    likelihood = likelihood if likelihood is not None else Likelihood.from_model(model_config)
+    likelihood = likelihood if likelihood is not None else likelihood_for(model_config)
     prior = prior if prior is not None else JointPrior.from_config(model_config.priors)
     if tuple(prior.names) != PARAM_NAMES:
         raise ValueError(f"the prior must be over {PARAM_NAMES}, got {prior.names}")

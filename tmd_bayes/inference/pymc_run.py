@@ -37,6 +37,7 @@ from tmd_bayes._version import __version__
 from tmd_bayes.inference.params import PARAM_NAMES, PARAM_UNITS, PYMC_KEYS
 from tmd_bayes.errors import UsageError
 from tmd_bayes.inference.likelihood import STATUS_NONFINITE, STATUS_OUT_OF_SUPPORT, STATUS_UNSTABLE, Likelihood
+from tmd_bayes.inference.suite import likelihood_for
 from tmd_bayes.inference.priors import JointPrior
 from tmd_bayes.inference.pymc_model import StatusCounter, build_model, initial_values
 from tmd_bayes.inference.runfile import clean_attrs
@@ -165,7 +166,7 @@ def sample_pymc(model, *, sampler: str = "nuts", chains: int | None = None, draw
     if sampler == "smc" and chains < 2:
         raise UsageError("--chains 1: SMC needs at least 2 chains for its diagnostics")
     cores = int(cores if cores is not None else min(chains, 2))
-    likelihood = likelihood if likelihood is not None else Likelihood.from_model(model)
+    likelihood = likelihood if likelihood is not None else likelihood_for(model)
     prior = JointPrior.from_config(model.priors)
     needs_grad, accepted_meaning = SAMPLERS[sampler]
     with tempfile.TemporaryDirectory(prefix="tmd-bayes-status-") as folder:

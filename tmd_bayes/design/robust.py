@@ -1,0 +1,151 @@
+"""Designs evaluated over a record suite: peak and RMS top-floor displacement per record and design, and the
+statistics an engineer reads off a suite (median and 84th percentile over the records, reductions vs no TMD).
+
+The response is the paper's RK4 at each record's own step (the compiled fast path of each record's
+:class:`~tmd_bayes.inference.likelihood.Likelihood`; no damper: the RK4 map of the bare building), or the
+exact first-order-hold discretization with ``method="exact"``.
+"""
+
+from __future__ import annotations
+
+import sys
+from dataclasses import dataclass
+
+import numpy as np
+
+from tmd_bayes.inference.suite import SuiteLikelihood
+from tmd_bayes.physics.simulate import simulate
+from tmd_bayes.physics.suites import META_COLUMNS
+
+__all__ = ["SuiteEvaluation", "evaluate_designs", "CSV_COLUMNS"]
+
+#: columns of the long-format table (one row per record and design)
+CSV_COLUMNS = ("record", "component", "dt", "n", "design", "peak_m", "rms_m", "peak_reduction", "rms_reduction",
+               "m_d_fraction", "k_d_MN_per_m", "c_d_MNs_per_m", "rsn", "earthquake", "year", "magnitude", "station")
+
+
+@dataclass(frozen=True, eq=False)
+class SuiteEvaluation:
+    """Peak and RMS top-floor displacement (m) of each design on each record.
+
+    Attributes
+    ----------
+    designs : list of str
+        Design names; ``"none"`` (no damper) is always first.
+    thetas : list of tuple or None
+        θ of each design (paper units), None for no damper.
+    records : list of GroundMotion
+    peak, rms : ndarray (D, R)
+        NaN where RK4 is unstable for that design and record's step.
+    """
+
+    designs: list
+    thetas: list
+    records: list
+    peak: np.ndarray
+    rms: np.ndarray
+
+    @property
+    def ids(self) -> list[str]:
+        return [r.name for r in self.records]
+
+    def index(self, design: str) -> int:
+        return self.designs.index(design)
+
+    @property
+    def peak_reduction(self) -> np.ndarray:
+        """1 - peak / peak without a damper, per design and record (D, R)."""
+        return 1.0 - self.peak / self.peak[0]
+
+    @property
+    def rms_reduction(self) -> np.ndarray:
+        return 1.0 - self.rms / self.rms[0]
+
+    def summary(self) -> list[dict]:
+        """Per design: median and 84th percentile over the records of peak and RMS, the reduction of each of
+        those against no TMD, the median per-record reductions, and the count of records."""
+        rows = []
+        p0 = {q: np.nanpercentile(self.peak[0], q) for q in (50, 84)}
+        r0 = {q: np.nanpercentile(self.rms[0], q) for q in (50, 84)}
+        for d, name in enumerate(self.designs):
+            ok = np.isfinite(self.peak[d])
+            row = {"design": name, "theta": self.thetas[d], "records": int(ok.sum()),
+                   "unstable": int((~ok).sum())}
+            for q, lab in ((50, "median"), (84, "p84")):
+                pk = float(np.nanpercentile(self.peak[d], q))
+                rm = float(np.nanpercentile(self.rms[d], q))
+                row[f"peak_{lab}_m"] = pk
+                row[f"rms_{lab}_m"] = rm
+                row[f"peak_{lab}_reduction"] = 1.0 - pk / p0[q]
+                row[f"rms_{lab}_reduction"] = 1.0 - rm / r0[q]
+            row["peak_reduction_median_of_records"] = float(np.nanmedian(self.peak_reduction[d]))
+            row["rms_reduction_median_of_records"] = float(np.nanmedian(self.rms_reduction[d]))
+            rows.append(row)
+        return rows
+
+    def long_rows(self) -> list[dict]:
+        """One row per record and design (columns :data:`CSV_COLUMNS`)."""
+        rows = []
+        pr, rr = self.peak_reduction, self.rms_reduction
+        for d, name in enumerate(self.designs):
+            th = self.thetas[d]
+            for i, rec in enumerate(self.records):
+                row = {"record": rec.name, "component": rec.meta.get("component", ""), "dt": rec.dt, "n": rec.n,
+                       "design": name, "peak_m": self.peak[d, i], "rms_m": self.rms[d, i],
+                       "peak_reduction": pr[d, i] if d else 0.0, "rms_reduction": rr[d, i] if d else 0.0,
+                       "m_d_fraction": "" if th is None else th[0], "k_d_MN_per_m": "" if th is None else th[1],
+                       "c_d_MNs_per_m": "" if th is None else th[2]}
+                row.update({k: rec.meta.get(k, "") for k in META_COLUMNS if k != "component"})
+                rows.append(row)
+        return rows
+
+
+def evaluate_designs(likelihood: SuiteLikelihood, designs, *, method: str = "rk4", progress: bool = False
+                     ) -> SuiteEvaluation:
+    """Every design on every record of ``likelihood.suite``.
+
+    Parameters
+    ----------
+    likelihood : SuiteLikelihood
+        Its building, damper floor, substeps and records (the aggregate plays no part).
+    designs : dict name -> θ (m_d fraction, k_d MN/m, c_d MN·s/m) or None
+        ``"none"`` (no damper) is added first when missing.
+    method : {"rk4", "exact"}
+    progress : bool
+        A tqdm bar over the designs.
+    """
+    items = list(dict(designs).items())
+    if not any(th is None for _, th in items):
+        items.insert(0, ("none", None))
+    items.sort(key=lambda kv: kv[1] is not None)  # no damper first
+    names = [n for n, _ in items]
+    if len(set(names)) != len(names):
+        raise ValueError(f"design names must be unique, got {names}")
+    recs = list(likelihood.suite)
+    D, R = len(items), len(recs)
+    peak = np.full((D, R), np.nan)
+    rms = np.full((D, R), np.nan)
+    it = range(D)
+    if progress and sys.stderr.isatty():
+        from tqdm.auto import tqdm
+
+        it = tqdm(it, desc="designs x records", unit="design", leave=False)
+    for d in it:
+        th = items[d][1]
+        if th is None or method != "rk4":
+            tmd = None if th is None else likelihood.tmd(th)
+
+            def one(i, tmd=tmd):
+                r = simulate(likelihood.building, tmd, recs[i], method=method, substeps=likelihood.substeps)
+                return r.top_disp if r.stable else None
+
+            ys = likelihood.map_records(one)
+        else:
+            ys = likelihood.top_responses(th)
+        for i, y in enumerate(ys):
+            if y is not None:
+                peak[d, i] = float(np.max(np.abs(y)))
+                rms[d, i] = float(np.sqrt(np.mean(y * y)))
+    thetas = [None if th is None else tuple(float(x) for x in th) for _, th in items]
+    return SuiteEvaluation(names, thetas, recs, peak, rms)
+

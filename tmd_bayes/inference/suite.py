@@ -1,0 +1,316 @@
+"""The likelihood over a record suite: one :class:`~tmd_bayes.inference.likelihood.Likelihood` per record,
+each at its own step, combined.
+
+Aggregates (``[likelihood] aggregate``)
+---------------------------------------
+``"sum"``         log L(θ) = Σ_r log L_r(θ) = -Σ_r Σ_n x_top,r[n]² / (2σ²): the paper's misfit summed over the
+                  records. A record counts by its number of samples and by the square of its amplitude, so
+                  a long, strong or finely sampled record dominates.
+``"normalized"``  log L(θ) = Σ_r log L_r(θ) / J0_r, J0_r = Σ_n x0_r[n]² / (2σ²) the record's misfit with no
+                  TMD: every record's term is -J_r(θ)/J0_r(θ), minus the ratio of its mean-square top
+                  displacement with the damper to that without, so each record has the same say whatever its
+                  strength, length or step (σ cancels). The default.
+
+The per-record terms (:meth:`SuiteLikelihood.pointwise`) are what the run file stores in its
+``log_likelihood`` group, with the record as the observation dimension, so ``arviz.loo`` tells which records
+drive the design. Their sum is the total the samplers see.
+
+Speed: the records are split once into ``threads`` groups of about equal sample count (largest first) and
+evaluated on a persistent thread pool; each record runs the compiled fast path of its ``Likelihood`` (the
+numba kernels release the GIL). The answer does not depend on the number of threads (each record's term is
+computed alone and the terms are summed in record order).
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import sys
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
+
+import numpy as np
+
+from tmd_bayes.inference.gradient import loglike_and_grad as _record_grad
+from tmd_bayes.inference.likelihood import (ENGINES, STATUS_OK, STATUS_OUT_OF_SUPPORT, Likelihood, theta_to_si)
+from tmd_bayes.physics.simulate import simulate
+from tmd_bayes.physics.structure import TMD, Building
+from tmd_bayes.physics.suites import RecordSuite
+
+__all__ = ["SuiteLikelihood", "AGGREGATES", "likelihood_for", "pointwise_for_draws", "partition", "attach_pointwise",
+           "POINTWISE_VAR"]
+
+AGGREGATES = ("sum", "normalized")
+#: the variable of the run file's ``log_likelihood`` group (dims chain, draw, record)
+POINTWISE_VAR = "top_displacement"
+
+
+def partition(sizes, groups: int) -> list[list[int]]:
+    """Indices 0..len(sizes)-1 in ``groups`` lists of about equal total size (largest first, greedy)."""
+    groups = max(1, min(int(groups), len(sizes)))
+    bins: list[list[int]] = [[] for _ in range(groups)]
+    load = [0] * groups
+    for i in sorted(range(len(sizes)), key=lambda i: (-sizes[i], i)):
+        k = int(np.argmin(load))
+        bins[k].append(i)
+        load[k] += sizes[i]
+    return [sorted(b) for b in bins if b]
+
+
+@dataclass(frozen=True, eq=False)
+class SuiteLikelihood:
+    """Misfit likelihood of the top-floor displacement over every record of a suite.
+
+    Parameters
+    ----------
+    building : Building
+    suite : RecordSuite
+    sigma : float
+        σ_data in m.
+    tmd_floor : int or None
+    substeps : int
+    engine : {"fast", "dense", "reference"}
+        Passed to each record's :class:`Likelihood`.
+    aggregate : {"normalized", "sum"}
+        See the module docstring.
+    threads : int
+        Threads over the records (1 = in the calling thread).
+
+    Notes
+    -----
+    Duck-compatible with :class:`Likelihood` where the samplers use it (``evaluate``, ``__call__``,
+    ``loglike_batch``, ``building``, ``record``, ``sigma``, ``substeps``, ``tmd_floor``, ``tmd``); ``record`` is
+    the suite (``name``, ``sha256``, ``n`` = total samples, ``dt`` = smallest step). Picklable: the thread pool
+    is made per process, on first use.
+    """
+
+    building: Building
+    suite: RecordSuite
+    sigma: float = 0.2
+    tmd_floor: int | None = None
+    substeps: int = 1
+    engine: str = "fast"
+    aggregate: str = "normalized"
+    threads: int = 2
+
+    def __post_init__(self):
+        if self.aggregate not in AGGREGATES:
+            raise ValueError(f"aggregate must be one of {', '.join(AGGREGATES)}, got {self.aggregate!r}")
+        if self.engine not in ENGINES:
+            raise ValueError(f"engine must be one of {', '.join(ENGINES)}, got {self.engine!r}")
+        if int(self.threads) < 1:
+            raise ValueError(f"threads must be >= 1, got {self.threads!r}")
+        members = tuple(Likelihood(self.building, r, self.sigma, self.tmd_floor, self.substeps, self.engine)
+                        for r in self.suite)
+        object.__setattr__(self, "members", members)
+        object.__setattr__(self, "_groups", partition([r.n for r in self.suite], int(self.threads)))
+        object.__setattr__(self, "_weights", None)
+
+    # ---- plumbing -------------------------------------------------------------------------------
+    def __getstate__(self):
+        state = dict(self.__dict__)
+        state.pop("_pool", None)
+        state.pop("_pool_pid", None)
+        return state
+
+    def __setstate__(self, state):
+        self.__dict__.update(state)
+
+    @classmethod
+    def from_model(cls, model, engine: str = "fast", *, suite: RecordSuite | None = None,
+                   aggregate: str | None = None, threads: int = 2) -> "SuiteLikelihood":
+        """From a :class:`~tmd_bayes.config.ModelConfig` that names a suite (or any model plus ``suite``)."""
+        suite = suite if suite is not None else model.suite()
+        agg = aggregate or getattr(model, "aggregate", "normalized")
+        return cls(model.building, suite, model.sigma, model.tmd_floor, model.substeps, engine, agg, threads)
+
+    def with_suite(self, suite: RecordSuite, **changes) -> "SuiteLikelihood":
+        """The same likelihood over other records (e.g. one component, or short segments)."""
+        kw = dict(building=self.building, suite=suite, sigma=self.sigma, tmd_floor=self.tmd_floor,
+                  substeps=self.substeps, engine=self.engine, aggregate=self.aggregate, threads=self.threads)
+        kw.update(changes)
+        return SuiteLikelihood(**kw)
+
+    @property
+    def record(self) -> RecordSuite:
+        return self.suite
+
+    @property
+    def ids(self) -> list[str]:
+        return self.suite.ids
+
+    def map_records(self, fn):
+        """Run fn(i) for every record index, on the pool's groups; results in record order."""
+        out = [None] * len(self.members)
+
+        def work(group):
+            for i in group:
+                out[i] = fn(i)
+
+        if len(self._groups) == 1:
+            work(self._groups[0])
+            return out
+        pool = self.__dict__.get("_pool")
+        if pool is None or self.__dict__.get("_pool_pid") != os.getpid():
+            pool = ThreadPoolExecutor(len(self._groups), thread_name_prefix="suite")
+            object.__setattr__(self, "_pool", pool)
+            object.__setattr__(self, "_pool_pid", os.getpid())
+        for f in [pool.submit(work, g) for g in self._groups]:
+            f.result()
+        return out
+
+    @property
+    def no_tmd_misfit(self) -> np.ndarray:
+        """J0_r = Σ_n x0_r[n]² / (2σ²) of each record with no damper (RK4 at the record's step), shape (R,)."""
+        w = self.__dict__.get("_j0")
+        if w is None:
+            def one(i):
+                r = simulate(self.building, None, self.suite[i], method="rk4", substeps=self.substeps)
+                return r.misfit(self.sigma)
+
+            w = np.array(self.map_records(one), dtype=float)
+            object.__setattr__(self, "_j0", w)
+        return w
+
+    @property
+    def weights(self) -> np.ndarray:
+        """Factor on each record's log-likelihood: 1 (sum) or 1 / J0_r (normalized), shape (R,)."""
+        w = self.__dict__.get("_weights")
+        if w is None:
+            w = np.ones(len(self.members)) if self.aggregate == "sum" else 1.0 / self.no_tmd_misfit
+            object.__setattr__(self, "_weights", w)
+        return w
+
+    def tmd(self, theta) -> TMD:
+        md, kd, cd = theta_to_si(theta, self.building.total_mass)
+        return TMD(md, kd, cd, self.tmd_floor)
+
+    # ---- evaluation -----------------------------------------------------------------------------
+    def pointwise(self, theta) -> tuple[np.ndarray, int]:
+        """Each record's weighted log-likelihood term, shape (R,), and one status (the first non-OK one in
+        record order); all -inf unless status is OK."""
+        w = self.weights
+        t = np.asarray(theta, dtype=float)
+        R = len(self.members)
+        if not (t.shape == (3,) and np.all(np.isfinite(t)) and np.all(t > 0)):
+            return np.full(R, -np.inf), STATUS_OUT_OF_SUPPORT
+        res = self.map_records(lambda i: self.members[i].evaluate(t))
+        ll = np.array([r[0] for r in res], dtype=float) * w
+        for _, st in res:
+            if st != STATUS_OK:
+                return np.full(R, -np.inf), int(st)
+        return ll, STATUS_OK
+
+    def evaluate(self, theta) -> tuple[float, int]:
+        """(log-likelihood, status): the sum of :meth:`pointwise` in record order; -inf unless OK."""
+        ll, st = self.pointwise(theta)
+        if st != STATUS_OK:
+            return -np.inf, st
+        total = float(np.sum(ll))
+        return (total, STATUS_OK) if math.isfinite(total) else (-np.inf, 3)
+
+    def __call__(self, theta) -> float:
+        return self.evaluate(theta)[0]
+
+    def pointwise_batch(self, thetas) -> tuple[np.ndarray, np.ndarray]:
+        """Rows of ``thetas`` (B, 3) -> (terms (B, R), status (B,) int8); rows not OK are -inf."""
+        t = np.asarray(thetas, dtype=float).reshape(-1, 3)
+        res = self.map_records(lambda i: self.members[i].loglike_batch(t))
+        ll = np.stack([r[0] for r in res], axis=1) * self.weights[None, :]
+        sts = np.stack([r[1] for r in res], axis=1)
+        status = np.zeros(t.shape[0], dtype=np.int8)
+        for b in np.flatnonzero(np.any(sts != STATUS_OK, axis=1)):
+            status[b] = sts[b][np.flatnonzero(sts[b] != STATUS_OK)[0]]
+            ll[b] = -np.inf
+        return ll, status
+
+    def loglike_batch(self, thetas) -> tuple[np.ndarray, np.ndarray]:
+        """Log-likelihood of B parameter sets: (B, 3) -> (loglike (B,), status (B,) int8)."""
+        ll, status = self.pointwise_batch(thetas)
+        with np.errstate(invalid="ignore"):
+            tot = np.sum(ll, axis=1)
+        tot[status != STATUS_OK] = -np.inf
+        return tot, status
+
+    def loglike_and_grad(self, theta, *, check_stability=True):
+        """(log-likelihood, gradient (3,), status): Σ_r w_r (log L_r, ∇ log L_r) with the exact adjoint
+        gradient of each record's RK4 recurrence (:func:`tmd_bayes.inference.gradient.loglike_and_grad`)."""
+        w = self.weights
+        res = self.map_records(lambda i: _record_grad(self.members[i], theta, check_stability=check_stability))
+        for _, _, st in res:
+            if st != STATUS_OK:
+                return -np.inf, np.zeros(3), int(st)
+        ll = float(sum(wi * r[0] for wi, r in zip(w, res)))
+        g = np.sum([wi * r[1] for wi, r in zip(w, res)], axis=0)
+        return ll, g, STATUS_OK
+
+    def top_responses(self, theta) -> list[np.ndarray | None]:
+        """Top-floor displacement of every record (m), None where not OK."""
+        t = np.asarray(theta, dtype=float)
+        return self.map_records(lambda i: self.members[i].top_response(t)[0])
+
+    def close(self) -> None:
+        """Stop the thread pool (it is also stopped at exit)."""
+        pool = self.__dict__.pop("_pool", None)
+        if pool is not None:
+            pool.shutdown(wait=True)
+
+
+def likelihood_for(model, engine: str = "fast", **kw):
+    """The model's likelihood: a :class:`SuiteLikelihood` when ``[record] suite`` is set, else
+    ``Likelihood.from_model``."""
+    if getattr(model, "is_suite", False):
+        return SuiteLikelihood.from_model(model, engine, **kw)
+    return Likelihood.from_model(model, engine=engine)
+
+
+def pointwise_for_draws(likelihood: SuiteLikelihood, draws: np.ndarray, *, progress: bool = False,
+                        chunk: int = 256) -> tuple[np.ndarray, np.ndarray]:
+    """Per-record log-likelihood terms of posterior draws (chain, draw, 3) -> (chain, draw, R), status.
+
+    Repeated rows (a rejected MH proposal repeats the state) are evaluated once."""
+    d = np.asarray(draws, dtype=float)
+    flat = d.reshape(-1, 3)
+    uniq, inv = np.unique(flat, axis=0, return_inverse=True)
+    inv = np.ravel(inv)
+    R = len(likelihood.members)
+    out = np.empty((uniq.shape[0], R))
+    st = np.empty(uniq.shape[0], dtype=np.int8)
+    starts = range(0, uniq.shape[0], chunk)
+    if progress and sys.stderr.isatty():
+        from tqdm.auto import tqdm
+
+        starts = tqdm(starts, desc="pointwise log-likelihood", unit="chunk", leave=False)
+    for lo in starts:
+        ll, s = likelihood.pointwise_batch(uniq[lo:lo + chunk])
+        out[lo:lo + chunk] = ll
+        st[lo:lo + chunk] = s
+    return out[inv].reshape(d.shape[:-1] + (R,)), st[inv].reshape(d.shape[:-1])
+
+
+def attach_pointwise(idata, likelihood: SuiteLikelihood, *, progress: bool = False):
+    """Add the per-record log-likelihood of every posterior draw as the ``log_likelihood`` group.
+
+    Variable :data:`POINTWISE_VAR` with dims (chain, draw, record), coordinate ``record`` = the suite's ids;
+    summed over ``record`` it equals ``sample_stats.log_likelihood`` (the per-draw total the sampler saw), so
+    ``arviz.loo(idata)`` works with the records as observations. Returns ``idata`` (changed in place).
+    """
+    import warnings
+
+    import xarray as xr
+
+    from tmd_bayes.inference.params import PARAM_NAMES
+
+    post = idata.posterior
+    theta = np.stack([post[n].values for n in PARAM_NAMES], axis=-1)
+    ll, _ = pointwise_for_draws(likelihood, theta, progress=progress)
+    ds = xr.Dataset({POINTWISE_VAR: (("chain", "draw", "record"), ll)},
+                    coords={"chain": post.chain.values, "draw": post.draw.values, "record": likelihood.ids})
+    ds.attrs.update(aggregate=likelihood.aggregate, suite=likelihood.suite.name,
+                    note="per-record log-likelihood terms; their sum over record is sample_stats.log_likelihood")
+    if "log_likelihood" in idata.groups():
+        del idata.log_likelihood
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        idata.add_groups(log_likelihood=ds)
+    return idata
