@@ -168,7 +168,7 @@ def run_suite(args, model, out, plot) -> int:
     substeps = args.substeps if args.substeps is not None else model.substeps
     if substeps < 1:
         raise UsageError(f"--substeps {substeps}: must be >= 1")
-    names = args.tmd or list(DEFAULT_CASES)
+    names = args.tmd or ["none", *model.cases]  # default: every case of the model file
     cases = [(n, parse_case(n, model)) for n in names]
     suite = model.suite(progress=True)
     like = SuiteLikelihood(model.building, suite, model.sigma, model.tmd_floor, substeps)
