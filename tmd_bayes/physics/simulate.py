@@ -8,15 +8,18 @@ import numpy as np
 
 from tmd_bayes.physics.integrators import foh_map, rk4_map, rk4_spectral_radius, run_map
 from tmd_bayes.physics.records import GroundMotion
+from tmd_bayes.physics.structural_integrators import DEFAULT_RHO_INF, STRUCTURAL_METHODS, integrate
 from tmd_bayes.physics.structure import TMD, Building, assemble, state_space, top_index
 
 __all__ = ["Response", "simulate", "UnstableIntegrationError", "METHODS"]
 
-METHODS = ("rk4", "exact")
+#: every time integrator :func:`simulate` knows; "rk4" (the paper's) is the default everywhere
+METHODS = ("rk4", "exact") + STRUCTURAL_METHODS
 
 
 class UnstableIntegrationError(ArithmeticError):
-    """The RK4 one-step map has spectral radius > 1 for this system and step."""
+    """The integrator's one-step map has spectral radius > 1 for this system and step (RK4, central
+    difference beyond h < 2/ω_max, Newmark linear acceleration beyond h < 2√3/ω_max)."""
 
 
 @dataclass(frozen=True, eq=False)
@@ -31,11 +34,13 @@ class Response:
     top : int
         0-based index of the top floor in the DOF axis.
     method : str
-        ``"rk4"`` or ``"exact"``.
+        One of :data:`METHODS`.
     spectral_radius : float
-        Of the one-step map (> 1 means the RK4 recurrence is unstable).
+        Of the one-step map (> 1 means the recurrence is unstable).
     stable : bool
-        False when the RK4 map is unstable; then the arrays are NaN and the helpers raise.
+        False when the map is unstable; then the arrays are NaN and the helpers raise.
+    reason : str
+        Why it is unstable, naming the method's stability limit ('' when stable or for RK4's own message).
     """
 
     time: np.ndarray
@@ -47,8 +52,11 @@ class Response:
     stable: bool
     dt: float
     substeps: int = 1
+    reason: str = ""
 
     def _check(self):
+        if not self.stable and self.reason:
+            raise UnstableIntegrationError(self.reason)
         if not self.stable:
             raise UnstableIntegrationError(
                 f"RK4 is unstable for this system at h = {self.dt / self.substeps:g} s (spectral radius "
@@ -78,7 +86,7 @@ class Response:
 
 
 def simulate(building: Building, tmd: TMD | None, record: GroundMotion, *, method: str = "rk4",
-             substeps: int = 1) -> Response:
+             substeps: int = 1, rho_inf: float = DEFAULT_RHO_INF) -> Response:
     """Response of the building (with an optional TMD) to the record.
 
     Parameters
@@ -87,11 +95,14 @@ def simulate(building: Building, tmd: TMD | None, record: GroundMotion, *, metho
     tmd : TMD or None
     record : GroundMotion
         Ground acceleration in m/s^2.
-    method : {"rk4", "exact"}
+    method : {"rk4", "exact", "newmark", "newmark-linear", "central-difference", "generalized-alpha"}
         ``rk4``: the paper's RK4 at the record's step (``substeps`` steps per sample, input linearly
-        interpolated). ``exact``: exact discretization for the linearly interpolated input.
+        interpolated). ``exact``: exact discretization for the linearly interpolated input. The others: the
+        structural integrators of :mod:`tmd_bayes.physics.structural_integrators` (plain per-step loops).
     substeps : int
-        RK4 steps per sample interval.
+        Integrator steps per sample interval (ignored by ``exact``).
+    rho_inf : float
+        Generalized-α's spectral radius at infinite frequency, in [0, 1] (other methods ignore it).
 
     Returns
     -------
@@ -106,6 +117,10 @@ def simulate(building: Building, tmd: TMD | None, record: GroundMotion, *, metho
     A, B = state_space(M, C, K)
     ndof = M.shape[0]
     N = record.n
+    if method in STRUCTURAL_METHODS:
+        res = integrate(method, M, C, K, record.acc, record.dt, int(substeps), rho_inf=rho_inf)
+        return Response(record.time, res.x, res.v, top_index(building), method, res.spectral_radius, res.stable,
+                        record.dt, int(substeps), res.reason)
     if method == "rk4":
         rho = rk4_spectral_radius(A, record.dt, substeps)
         stable = rho <= 1.0

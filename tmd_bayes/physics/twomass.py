@@ -15,7 +15,7 @@ from scipy.integrate import odeint
 
 from tmd_bayes.physics.integrators import rk4
 
-__all__ = ["TwoMassParams", "rhs", "state_matrix", "equilibrium", "solve_odeint", "solve_rk4", "DEFAULT_Y0"]
+__all__ = ["TwoMassParams", "rhs", "state_matrix", "matrices", "equilibrium", "solve_odeint", "solve_rk4", "DEFAULT_Y0"]
 
 #: initial state for the Fig. 6 run: m1 pulled 1 unit from rest, everything else at rest
 DEFAULT_Y0 = (1.0, 0.0, 0.0, 0.0)
@@ -52,6 +52,15 @@ def state_matrix(p: TwoMassParams) -> np.ndarray:
         [0, 0, 0, 1],
         [p.k2 / p.m2, 0, -p.k2 / p.m2, -p.b2 / p.m2],
     ], dtype=float)
+
+
+def matrices(p: TwoMassParams) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """M, C, K of Eq. 1 about the equilibrium (b1, b2 act on the absolute velocities; k2 couples the masses),
+    the second-order form the structural integrators take."""
+    M = np.diag([p.m1, p.m2]).astype(float)
+    C = np.diag([p.b1, p.b2]).astype(float)
+    K = np.array([[p.k1 + p.k2, -p.k2], [-p.k2, p.k2]], dtype=float)
+    return M, C, K
 
 
 def equilibrium(p: TwoMassParams) -> np.ndarray:
