@@ -4,16 +4,17 @@ print the ArviZ summary, acceptance, fault counts, the mode-bin pick and the res
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import math
-import time
+import signal
+import sys
 
 import numpy as np
 
-from tmd_bayes.config import ConfigError, PARAM_NAMES, load_model
 from tmd_bayes.errors import UsageError
-from tmd_bayes.fileio import check_output_path
-
-SAMPLERS = ("mh", "nuts", "demetropolisz", "metropolis", "smc")
+from tmd_bayes.inference.params import PARAM_UNITS
+from tmd_bayes.workflows.sampling import (SAMPLERS, SamplePlan, SampleRequest, convergence_warning,  # noqa: F401
+                                          run_sample, summarise)
 SUMMARY_COLUMNS = ["mean", "sd", "hdi_3%", "hdi_97%", "mcse_mean", "mcse_sd", "ess_bulk", "ess_tail", "r_hat"]
 
 
@@ -86,62 +87,6 @@ def _check_args(args):
             raise UsageError("--checkpoint-every applies to --sampler mh only")
 
 
-def _check_resume(args, ck):
-    """Options given beside --resume must agree with the run's own settings."""
-    s = ck.settings
-    given = {"iterations": (args.iterations, s.iterations), "burn": (args.burn, s.burn), "thin": (args.thin, s.thin),
-             "chains": (args.chains, ck.chains), "seed": (args.seed, ck.seed)}
-    for name, (v, w) in given.items():
-        if v is not None and v != w:
-            raise UsageError(f"--resume {ck.path}: --{name} {v:g} differs from the run's {w:g}; a resumed run keeps "
-                             f"its settings")
-    for flag in ("adapt", "prior_only_acceptance", "keep_accepted_only"):
-        if getattr(args, flag) and not getattr(s, flag):
-            raise UsageError(f"--resume {ck.path}: --{flag.replace('_', '-')} was not set in the run; a resumed run "
-                             f"keeps its settings")
-
-
-def _resume_model(args, ck):
-    """The run's model: MODEL.toml if given, else the file the run was started with; its text must match."""
-    from pathlib import Path
-
-    if args.model is not None:
-        path = Path(args.model)
-    else:
-        path = Path(ck.model_path_abs or ck.attrs.get("model_path", ""))
-        if not path.is_file():
-            raise UsageError(f"{ck.path}: the run's model file {path} is missing; give it as MODEL.toml")
-    model = load_model(path)
-    if model.text != ck.attrs.get("model_toml"):
-        raise UsageError(f"{ck.path}: model file {path} differs from the one the run started with (model_toml in "
-                         f"the run file); restore it or start a new run")
-    return model
-
-
-def _check_initial(model, likelihood, prior, initial):
-    """Fail before sampling when the starting point cannot start a chain."""
-    where = f"{model.path}: [sampler] initial = {{m_d = {initial[0]:g}, k_d = {initial[1]:g}, c_d = {initial[2]:g}}}"
-    if not prior.logpdf(np.asarray(initial, float)) > -math.inf:
-        raise ConfigError(f"{where}: outside the prior's support")
-    from tmd_bayes.inference.likelihood import STATUS_NAMES, STATUS_OK
-
-    _, st = likelihood.evaluate(np.asarray(initial, float))
-    if st != STATUS_OK:
-        raise ConfigError(f"{where}: {STATUS_NAMES.get(int(st), st)} there; pick another starting point")
-
-
-def _pymc_short(idata, sampler):
-    """(got, wanted) draws per chain when PyMC stopped early (it returns what it has on Ctrl-C), else None;
-    sets attrs ``complete`` (0/1) on the posterior and sample_stats groups."""
-    if sampler in ("mh", "smc") or "draws" not in idata.posterior.attrs:
-        return None
-    got, want = int(idata.posterior.sizes.get("draw", 0)), int(idata.posterior.attrs["draws"])
-    for g in ("posterior", "sample_stats"):
-        if g in idata.groups():
-            idata[g].attrs["complete"] = int(got >= want)
-    return (got, want) if got < want else None
-
-
 def _fmt(v, width=10):
     if v is None or (isinstance(v, float) and not math.isfinite(v)):
         return f"{'nan':>{width}}"
@@ -151,11 +96,8 @@ def _fmt(v, width=10):
     return f"{v:>{width}.4f}"
 
 
-def print_summary(idata):
-    """The ArviZ summary (mean, sd, 94 % HDI, MCSE, ESS, R-hat) of m_d, k_d, c_d."""
-    import arviz as az
-
-    df = az.summary(idata, var_names=list(PARAM_NAMES), kind="all", hdi_prob=0.94, round_to="none")
+def print_summary(df):
+    """The ArviZ summary table (mean, sd, 94 % HDI, MCSE, ESS, R-hat) of m_d, k_d, c_d."""
     cols = [c for c in SUMMARY_COLUMNS if c in df.columns]
     print(f"{'':5}" + "".join(f"{c:>10}" for c in cols))
     for name, row in df.iterrows():
@@ -165,19 +107,6 @@ def print_summary(idata):
             cells.append(f"{v:>10.0f}" if c.startswith("ess") and math.isfinite(v) else
                          f"{v:>10.3f}" if c == "r_hat" else _fmt(v))
         print(f"{name:<5}" + "".join(cells))
-    return df
-
-
-def convergence_warning(df, sampler="mh") -> str:
-    """One plain-words line when R-hat > 1.01 or bulk ESS < 400 for any parameter, else ""."""
-    rhat = float(df["r_hat"].max()) if "r_hat" in df else float("nan")
-    ess = float(df["ess_bulk"].min()) if "ess_bulk" in df else float("nan")
-    if (math.isfinite(rhat) and rhat > 1.01) or (math.isfinite(ess) and ess < 400):
-        hint = ("the random-walk steps are too small or too large for this posterior: try --adapt, other "
-                "[sampler] step values, or more --iterations") if sampler == "mh" else "run longer"
-        return (f"warning: not converged (R-hat up to {rhat:.3f}, bulk ESS down to {ess:.0f}); the numbers "
-                f"above are not reliable; {hint}")
-    return ""
 
 
 def print_sampler_stats(idata):
@@ -212,8 +141,6 @@ def print_sampler_stats(idata):
 
 def print_points(ps):
     """Mode-bin pick beside mean, 94 % HDI and the highest-posterior draw."""
-    from tmd_bayes.config import PARAM_UNITS
-
     rows = ps.rows()
     print(f"{'':5}" + "".join(f"{lbl:>13}" for lbl, _ in rows) + "  units")
     for k, n in enumerate(ps.names):
@@ -224,149 +151,79 @@ def print_points(ps):
           + ", ".join(f"{w:.4g}" for w in mb.widths))
 
 
-def print_reduction(model, picks):
-    """Peak / RMS top-floor displacement and reduction vs no TMD for each (label, θ)."""
-    from tmd_bayes.physics.simulate import simulate
-
-    record = model.record()
-    base = simulate(model.building, None, record, method=model.method, substeps=model.substeps)
-    print(f"top floor under {record.name} ({model.method}): no TMD peak {base.peak():.4f} m, RMS {base.rms():.4f} m")
+def print_reduction(base, rows):
+    """Peak / RMS top-floor displacement and reduction vs no TMD for each pick."""
+    record, method, peak0, rms0 = base
+    print(f"top floor under {record} ({method}): no TMD peak {peak0:.4f} m, RMS {rms0:.4f} m")
     print(f"{'design':<12} {'m_d':>8} {'k_d':>8} {'c_d':>8} {'peak [m]':>9} {'RMS [m]':>9} {'peak red.':>9} "
           f"{'RMS red.':>9}")
-    for label, th in picks:
-        r = simulate(model.building, model.tmd(tuple(float(x) for x in th)), record, method=model.method,
-                     substeps=model.substeps)
+    for label, th, peak, rms in rows:
         head = f"{label:<12} {th[0]:8.4f} {th[1]:8.4f} {th[2]:8.4f}"
-        if not r.stable:
+        if peak is None:
             print(f"{head} RK4 unstable")
             continue
-        print(f"{head} {r.peak():9.4f} {r.rms():9.4f} {100 * (1 - r.peak() / base.peak()):8.1f}% "
-              f"{100 * (1 - r.rms() / base.rms()):8.1f}%")
+        print(f"{head} {peak:9.4f} {rms:9.4f} {100 * (1 - peak / peak0):8.1f}% {100 * (1 - rms / rms0):8.1f}%")
+
+
+def announce(plan: SamplePlan) -> None:
+    """The run's header, printed once everything is checked and before sampling starts."""
+    if plan.sampler != "mh":
+        print(f"PyMC {plan.sampler}: {plan.chains} chain(s), seed {plan.seed}")
+        return
+    s, ck, lk = plan.settings, plan.checkpoint, plan.likelihood
+    opts = [o for o, on in (("adapt", s.adapt), ("prior-only-acceptance", s.prior_only_acceptance),
+                            ("keep-accepted-only", s.keep_accepted_only)) if on]
+    print(f"Metropolis-Hastings: {plan.chains} chain(s) x {s.iterations} iterations, burn-in {s.burn:g} "
+          f"({int(s.burn * s.iterations)}), thin {s.thin}, seed {plan.seed}" + (f", {', '.join(opts)}" if opts else ""))
+    print(f"model {plan.model.path}; record {lk.record.name} ({lk.record.n} samples at {lk.record.dt:g} s); "
+          f"σ_data {lk.sigma:g} m; priors: " + "; ".join(f"{n} {d}" for n, d in plan.prior.describe().items()))
+    if ck is not None:
+        print(f"resuming {ck.path} at iteration " + ", ".join(str(i) for i in ck.iterations_done)
+              + f" of {s.iterations}")
+    if s.prior_only_acceptance:
+        print("note: --prior-only-acceptance reproduces the paper's listing: the likelihood does not steer the "
+              "chain, so this samples the prior, not the posterior")
+    if s.keep_accepted_only:
+        print("note: --keep-accepted-only reproduces the paper's listing: rejected iterations are not stored, "
+              "which biases the histogram, the acceptance rate, ESS and R-hat")
+
+
+def request_from_args(args: argparse.Namespace) -> SampleRequest:
+    """The parsed options as the workflow's request (after :func:`_check_args`)."""
+    return SampleRequest(**{f.name: getattr(args, f.name) for f in dataclasses.fields(SampleRequest)
+                            if f.name != "progress"}, progress=not args.no_progress)
 
 
 def run(args: argparse.Namespace) -> int:
     _check_args(args)
-    ck = None
-    if args.resume:
-        from tmd_bayes.inference.checkpoint import read_checkpoint
-
-        ck = read_checkpoint(args.resume)
-        _check_resume(args, ck)
-        model = _resume_model(args, ck)
-        out = check_output_path(args.out or args.resume, "--out")
-    else:
-        model = load_model(args.model)
-        out = check_output_path(args.out, "--out") if args.out else None
-        if out is not None:
-            from tmd_bayes.inference.checkpoint import holds_checkpoint
-
-            if holds_checkpoint(out):
-                raise UsageError(f"--out {out}: holds an interrupted run; continue it with --resume {out}, or remove "
-                                 f"the file to start over")
-    bins = args.bins if args.bins is not None else getattr(model.sampler, "bins", 20)
-    chains = args.chains if args.chains is not None else model.sampler.chains
-    seed = args.seed if args.seed is not None else model.sampler.seed
-    t0 = time.perf_counter()
-    if args.sampler == "mh":
-        from tmd_bayes.inference.checkpoint import DEFAULT_CHECKPOINT_SECONDS, sample_mh_resumable
-        from tmd_bayes.inference.likelihood import Likelihood
-        from tmd_bayes.inference.mh import MHSettings
-        from tmd_bayes.inference.priors import JointPrior
-
-        if ck is not None:
-            settings, chains, seed, initial = ck.settings, ck.chains, ck.seed, ck.initial
-        else:
-            initial = model.sampler.initial
-            try:
-                settings = MHSettings(
-                    iterations=model.sampler.iterations if args.iterations is None else args.iterations,
-                    burn=model.sampler.burn if args.burn is None else args.burn,
-                    thin=model.sampler.thin if args.thin is None else args.thin, step=model.sampler.step,
-                    adapt=model.sampler.adapt if args.adapt is None else True,
-                    prior_only_acceptance=args.prior_only_acceptance, keep_accepted_only=args.keep_accepted_only)
-            except ValueError as e:
-                raise UsageError(f"sampler settings: {e}") from None
-        adapt, burn, iterations, thin = settings.adapt, settings.burn, settings.iterations, settings.thin
-        likelihood = Likelihood.from_model(model)
-        if ck is not None and ck.attrs.get("record_sha256") and ck.attrs["record_sha256"] != likelihood.record.sha256:
-            raise UsageError(f"{ck.path}: the record {likelihood.record.source} differs from the one the run started "
-                             f"with (record_sha256); restore it or start a new run")
-        prior = JointPrior.from_config(model.priors)
-        _check_initial(model, likelihood, prior, initial)
-        opts = [o for o, on in (("adapt", adapt), ("prior-only-acceptance", settings.prior_only_acceptance),
-                                ("keep-accepted-only", settings.keep_accepted_only)) if on]
-        print(f"Metropolis-Hastings: {chains} chain(s) x {iterations} iterations, burn-in {burn:g} "
-              f"({int(burn * iterations)}), thin {thin}, seed {seed}" + (f", {', '.join(opts)}" if opts else ""))
-        print(f"model {model.path}; record {likelihood.record.name} ({likelihood.record.n} samples at "
-              f"{likelihood.record.dt:g} s); σ_data {likelihood.sigma:g} m; priors: "
-              + "; ".join(f"{n} {d}" for n, d in prior.describe().items()))
-        if ck is not None:
-            print(f"resuming {ck.path} at iteration " + ", ".join(str(i) for i in ck.iterations_done)
-                  + f" of {iterations}")
-        if settings.prior_only_acceptance:
-            print("note: --prior-only-acceptance reproduces the paper's listing: the likelihood does not steer the "
-                  "chain, so this samples the prior, not the posterior")
-        if settings.keep_accepted_only:
-            print("note: --keep-accepted-only reproduces the paper's listing: rejected iterations are not stored, "
-                  "which biases the histogram, the acceptance rate, ESS and R-hat")
-        seconds = DEFAULT_CHECKPOINT_SECONDS if args.checkpoint_seconds is None else args.checkpoint_seconds
-        outcome = sample_mh_resumable(model, likelihood, prior, settings, seed=seed, chains=chains, initial=initial,
-                                      out=out, start=ck, processes=args.processes, progress=not args.no_progress,
-                                      checkpoint_every=args.checkpoint_every, checkpoint_seconds=seconds)
-        if not outcome.finished:
-            import signal
-            import sys
-
-            name = signal.Signals(outcome.signum).name
-            where = ", ".join(str(i) for i in outcome.iterations_done)
-            if out is not None:
-                msg = (f"checkpoint written to {out}; continue with: tmd-bayes sample --resume {out}")
-            else:
-                msg = "nothing saved (no --out RUN.nc)"
-            print(f"tmd-bayes sample: {name}: stopped at iteration {where} of {iterations}; {msg}", file=sys.stderr)
-            return 128 + int(outcome.signum)
-        idata = outcome.idata
-    else:
-        try:
-            from tmd_bayes.inference.pymc_run import sample_pymc
-        except ImportError:
-            raise UsageError(f"--sampler {args.sampler}: the PyMC samplers are not installed in this build") from None
-        print(f"PyMC {args.sampler}: {chains} chain(s), seed {seed}")
-        idata = sample_pymc(model, sampler=args.sampler, chains=chains, draws=args.draws, tune=args.tune, seed=seed,
-                            cores=args.processes, progress=not args.no_progress)
-    wall = time.perf_counter() - t0
-    short = _pymc_short(idata, args.sampler)
-    if out is not None:  # saved first: an interrupt while summarising must not lose the finished run
-        from tmd_bayes.inference.runfile import save_run
-
-        idata.posterior.attrs["wall_time_s"] = float(wall)
-        save_run(idata, out)
-    if short:
-        import sys
-
+    result = run_sample(request_from_args(args), announce=announce)
+    plan, out = result.plan, result.plan.out
+    if not result.finished:
+        name = signal.Signals(result.signum).name
+        where = ", ".join(str(i) for i in result.iterations_done)
+        msg = (f"checkpoint written to {out}; continue with: tmd-bayes sample --resume {out}" if out is not None
+               else "nothing saved (no --out RUN.nc)")
+        print(f"tmd-bayes sample: {name}: stopped at iteration {where} of {plan.settings.iterations}; {msg}",
+              file=sys.stderr)
+        return 128 + int(result.signum)
+    if result.pymc_short:
+        got, want = result.pymc_short
         where = f"saved as an incomplete run (complete = 0) to {out}" if out is not None else "nothing saved"
-        print(f"tmd-bayes sample: interrupted: PyMC returned {short[0]} of {short[1]} draws per chain; {where}; "
+        print(f"tmd-bayes sample: interrupted: PyMC returned {got} of {want} draws per chain; {where}; "
               f"PyMC runs cannot be resumed", file=sys.stderr)
         return 130
-    print(f"sampling wall time: {wall:.1f} s")
+    print(f"sampling wall time: {result.wall:.1f} s")
     print()
-    df = print_summary(idata)
-    warn = convergence_warning(df, args.sampler)
-    if warn:
-        print(warn)
+    summary = summarise(result, bins=args.bins)
+    print_summary(summary.summary)
+    if summary.warning:
+        print(summary.warning)
     print()
-    print_sampler_stats(idata)
+    print_sampler_stats(result.idata)
     print()
-    from tmd_bayes.inference.modebin import point_summaries
-
-    ps = point_summaries(idata, bins=bins)
-    print_points(ps)
+    print_points(summary.points)
     print()
-    picks = [("mode bin", ps.mode.center), ("mean", ps.mean), ("max lp draw", ps.max_lp)]
-    if "paper" in model.cases:
-        picks.append(("paper", np.array(model.cases["paper"].theta)))
-    picks = [(lbl, th) for lbl, th in picks if np.all(np.isfinite(th)) and np.all(np.asarray(th) > 0)]
-    print_reduction(model, picks)
+    print_reduction(summary.base, summary.reductions)
     print()
     if out is not None:
         print(f"wrote {out}")

@@ -1,0 +1,284 @@
+"""One sampling run, from validated settings to a saved run and its summary data.
+
+``tmd-bayes sample`` parses its options into a :class:`SampleRequest` and calls :func:`run_sample` once;
+everything between — loading the model (or rebuilding it from an interrupted run), the resume checks,
+the starting-point check, the Metropolis-Hastings or PyMC run with its checkpoints, saving the run file
+— happens here, and :func:`summarise` computes what the command prints (ArviZ summary, the mode-bin
+pick beside mean / HDI / max-lp draw, the response each pick gives). The command only formats.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+from tmd_bayes.config import ConfigError, ModelConfig, load_model
+from tmd_bayes.errors import UsageError
+from tmd_bayes.fileio import check_output_path
+from tmd_bayes.inference.params import PARAM_NAMES
+
+__all__ = ["SAMPLERS", "SampleRequest", "SamplePlan", "SampleResult", "SampleSummary", "run_sample", "summarise",
+           "convergence_warning"]
+
+SAMPLERS = ("mh", "nuts", "demetropolisz", "metropolis", "smc")
+
+
+@dataclass(frozen=True)
+class SampleRequest:
+    """What a user asked for; None means "the model file's value"."""
+
+    model: str | None = None
+    sampler: str = "mh"
+    chains: int | None = None
+    iterations: int | None = None
+    burn: float | None = None
+    thin: int | None = None
+    seed: int | None = None
+    out: str | None = None
+    adapt: bool | None = None
+    prior_only_acceptance: bool = False
+    keep_accepted_only: bool = False
+    bins: int | None = None
+    processes: int | None = None
+    progress: bool = True
+    draws: int | None = None
+    tune: int | None = None
+    resume: str | None = None
+    checkpoint_every: int = 0
+    checkpoint_seconds: float | None = None
+
+
+@dataclass
+class SamplePlan:
+    """The resolved run, known before sampling starts (what :func:`run_sample` announces)."""
+
+    model: ModelConfig
+    sampler: str
+    chains: int
+    seed: int
+    out: Path | None
+    settings: object = None          # MHSettings for mh
+    likelihood: object = None
+    prior: object = None
+    initial: tuple = ()
+    checkpoint: object = None        # the Checkpoint being resumed
+
+
+@dataclass
+class SampleResult:
+    """A finished (or stopped) run."""
+
+    plan: SamplePlan
+    idata: object = None
+    wall: float = 0.0
+    finished: bool = True
+    signum: int | None = None            # the signal that stopped an MH run
+    iterations_done: tuple = ()
+    pymc_short: tuple | None = None      # (got, wanted) draws per chain when PyMC stopped early
+
+
+@dataclass
+class SampleSummary:
+    """What ``tmd-bayes sample`` prints after a finished run."""
+
+    summary: object                      # arviz.summary DataFrame
+    warning: str
+    points: object                       # modebin.PointSummaries
+    base: tuple                          # (record name, method, no-TMD peak, no-TMD RMS)
+    reductions: list = field(default_factory=list)   # (label, θ, peak, rms) with peak None when unstable
+
+
+# ------------------------------------------------------------------------------------------- checks
+def _check_resume(req: SampleRequest, ck) -> None:
+    """Options given beside --resume must agree with the run's own settings."""
+    s = ck.settings
+    given = {"iterations": (req.iterations, s.iterations), "burn": (req.burn, s.burn), "thin": (req.thin, s.thin),
+             "chains": (req.chains, ck.chains), "seed": (req.seed, ck.seed)}
+    for name, (v, w) in given.items():
+        if v is not None and v != w:
+            raise UsageError(f"--resume {ck.path}: --{name} {v:g} differs from the run's {w:g}; a resumed run keeps "
+                             f"its settings")
+    for flag in ("adapt", "prior_only_acceptance", "keep_accepted_only"):
+        if getattr(req, flag) and not getattr(s, flag):
+            raise UsageError(f"--resume {ck.path}: --{flag.replace('_', '-')} was not set in the run; a resumed run "
+                             f"keeps its settings")
+
+
+def _resume_model(req: SampleRequest, ck) -> ModelConfig:
+    """The run's model: MODEL.toml if given, else the file the run was started with; its text must match."""
+    if req.model is not None:
+        path = Path(req.model)
+    else:
+        path = Path(ck.model_path_abs or ck.attrs.get("model_path", ""))
+        if not path.is_file():
+            raise UsageError(f"{ck.path}: the run's model file {path} is missing; give it as MODEL.toml")
+    model = load_model(path)
+    if model.text != ck.attrs.get("model_toml"):
+        raise UsageError(f"{ck.path}: model file {path} differs from the one the run started with (model_toml in "
+                         f"the run file); restore it or start a new run")
+    return model
+
+
+def check_initial(model, likelihood, prior, initial) -> None:
+    """Fail before sampling when the starting point cannot start a chain."""
+    where = f"{model.path}: [sampler] initial = {{m_d = {initial[0]:g}, k_d = {initial[1]:g}, c_d = {initial[2]:g}}}"
+    if not prior.logpdf(np.asarray(initial, float)) > -math.inf:
+        raise ConfigError(f"{where}: outside the prior's support")
+    from tmd_bayes.inference.likelihood import STATUS_NAMES, STATUS_OK
+
+    _, st = likelihood.evaluate(np.asarray(initial, float))
+    if st != STATUS_OK:
+        raise ConfigError(f"{where}: {STATUS_NAMES.get(int(st), st)} there; pick another starting point")
+
+
+def _pymc_short(idata, sampler):
+    """(got, wanted) draws per chain when PyMC stopped early (it returns what it has on Ctrl-C), else None;
+    sets attrs ``complete`` (0/1) on the posterior and sample_stats groups."""
+    if sampler in ("mh", "smc") or "draws" not in idata.posterior.attrs:
+        return None
+    got, want = int(idata.posterior.sizes.get("draw", 0)), int(idata.posterior.attrs["draws"])
+    for g in ("posterior", "sample_stats"):
+        if g in idata.groups():
+            idata[g].attrs["complete"] = int(got >= want)
+    return (got, want) if got < want else None
+
+
+# ------------------------------------------------------------------------------------------- the run
+def plan_run(req: SampleRequest) -> SamplePlan:
+    """Load and check everything the run needs; nothing is sampled or written."""
+    ck = None
+    if req.resume:
+        from tmd_bayes.inference.checkpoint import read_checkpoint
+
+        ck = read_checkpoint(req.resume)
+        _check_resume(req, ck)
+        model = _resume_model(req, ck)
+        out = check_output_path(req.out or req.resume, "--out")
+    else:
+        model = load_model(req.model)
+        out = check_output_path(req.out, "--out") if req.out else None
+        if out is not None:
+            from tmd_bayes.inference.checkpoint import holds_checkpoint
+
+            if holds_checkpoint(out):
+                raise UsageError(f"--out {out}: holds an interrupted run; continue it with --resume {out}, or remove "
+                                 f"the file to start over")
+    chains = req.chains if req.chains is not None else model.sampler.chains
+    seed = req.seed if req.seed is not None else model.sampler.seed
+    plan = SamplePlan(model=model, sampler=req.sampler, chains=chains, seed=seed, out=out, checkpoint=ck)
+    if req.sampler != "mh":
+        return plan
+    from tmd_bayes.inference.likelihood import Likelihood
+    from tmd_bayes.inference.mh import MHSettings
+    from tmd_bayes.inference.priors import JointPrior
+
+    if ck is not None:
+        plan.settings, plan.chains, plan.seed, plan.initial = ck.settings, ck.chains, ck.seed, ck.initial
+    else:
+        plan.initial = model.sampler.initial
+        try:
+            plan.settings = MHSettings(
+                iterations=model.sampler.iterations if req.iterations is None else req.iterations,
+                burn=model.sampler.burn if req.burn is None else req.burn,
+                thin=model.sampler.thin if req.thin is None else req.thin, step=model.sampler.step,
+                adapt=model.sampler.adapt if req.adapt is None else True,
+                prior_only_acceptance=req.prior_only_acceptance, keep_accepted_only=req.keep_accepted_only)
+        except ValueError as e:
+            raise UsageError(f"sampler settings: {e}") from None
+    plan.likelihood = Likelihood.from_model(model)
+    if ck is not None and ck.attrs.get("record_sha256") and ck.attrs["record_sha256"] != plan.likelihood.record.sha256:
+        raise UsageError(f"{ck.path}: the record {plan.likelihood.record.source} differs from the one the run started "
+                         f"with (record_sha256); restore it or start a new run")
+    plan.prior = JointPrior.from_config(model.priors)
+    check_initial(model, plan.likelihood, plan.prior, plan.initial)
+    return plan
+
+
+def run_sample(req: SampleRequest, *, announce: Callable[[SamplePlan], None] | None = None) -> SampleResult:
+    """Plan, run and save one sampling run.
+
+    ``announce(plan)`` is called once everything is checked, just before sampling starts (the command
+    prints the run's header there). A finished run is saved to ``plan.out`` (if any) before anything is
+    summarised, so an interrupt while summarising loses nothing; a stopped MH run has its checkpoint there.
+    """
+    plan = plan_run(req)
+    if announce is not None:
+        announce(plan)
+    t0 = time.perf_counter()
+    if plan.sampler == "mh":
+        from tmd_bayes.inference.checkpoint import DEFAULT_CHECKPOINT_SECONDS, sample_mh_resumable
+
+        seconds = DEFAULT_CHECKPOINT_SECONDS if req.checkpoint_seconds is None else req.checkpoint_seconds
+        outcome = sample_mh_resumable(plan.model, plan.likelihood, plan.prior, plan.settings, seed=plan.seed,
+                                      chains=plan.chains, initial=plan.initial, out=plan.out, start=plan.checkpoint,
+                                      processes=req.processes, progress=req.progress,
+                                      checkpoint_every=req.checkpoint_every, checkpoint_seconds=seconds)
+        if not outcome.finished:
+            return SampleResult(plan, finished=False, signum=int(outcome.signum),
+                                iterations_done=tuple(outcome.iterations_done), wall=time.perf_counter() - t0)
+        idata = outcome.idata
+    else:
+        try:
+            from tmd_bayes.inference.pymc_run import sample_pymc
+        except ImportError:
+            raise UsageError(f"--sampler {plan.sampler}: the PyMC samplers are not installed in this build") from None
+        idata = sample_pymc(plan.model, sampler=plan.sampler, chains=plan.chains, draws=req.draws, tune=req.tune,
+                            seed=plan.seed, cores=req.processes, progress=req.progress)
+    wall = time.perf_counter() - t0
+    result = SampleResult(plan, idata=idata, wall=wall, pymc_short=_pymc_short(idata, plan.sampler))
+    if plan.out is not None:
+        from tmd_bayes.inference.runfile import save_run
+
+        idata.posterior.attrs["wall_time_s"] = float(wall)
+        save_run(idata, plan.out)
+    return result
+
+
+# ------------------------------------------------------------------------------------------- summary
+def convergence_warning(df, sampler="mh") -> str:
+    """One plain-words line when R-hat > 1.01 or bulk ESS < 400 for any parameter, else ""."""
+    rhat = float(df["r_hat"].max()) if "r_hat" in df else float("nan")
+    ess = float(df["ess_bulk"].min()) if "ess_bulk" in df else float("nan")
+    if (math.isfinite(rhat) and rhat > 1.01) or (math.isfinite(ess) and ess < 400):
+        hint = ("the random-walk steps are too small or too large for this posterior: try --adapt, other "
+                "[sampler] step values, or more --iterations") if sampler == "mh" else "run longer"
+        return (f"warning: not converged (R-hat up to {rhat:.3f}, bulk ESS down to {ess:.0f}); the numbers "
+                f"above are not reliable; {hint}")
+    return ""
+
+
+def reductions(model: ModelConfig, picks) -> tuple[tuple, list]:
+    """Top-floor peak / RMS for no TMD and for each (label, θ): ((record, method, peak, rms), rows)."""
+    from tmd_bayes.physics.simulate import simulate
+
+    record = model.record()
+    base = simulate(model.building, None, record, method=model.method, substeps=model.substeps)
+    rows = []
+    for label, th in picks:
+        r = simulate(model.building, model.tmd(tuple(float(x) for x in th)), record, method=model.method,
+                     substeps=model.substeps)
+        rows.append((label, np.asarray(th, float), r.peak() if r.stable else None, r.rms() if r.stable else None))
+    return (record.name, model.method, base.peak(), base.rms()), rows
+
+
+def summarise(result: SampleResult, bins: int | None = None) -> SampleSummary:
+    """ArviZ summary, convergence warning, point summaries and the response of each pick."""
+    import arviz as az
+
+    from tmd_bayes.inference.modebin import point_summaries
+
+    model = result.plan.model
+    df = az.summary(result.idata, var_names=list(PARAM_NAMES), kind="all", hdi_prob=0.94, round_to="none")
+    bins = bins if bins is not None else getattr(model.sampler, "bins", 20)
+    ps = point_summaries(result.idata, bins=bins)
+    picks = [("mode bin", ps.mode.center), ("mean", ps.mean), ("max lp draw", ps.max_lp)]
+    if "paper" in model.cases:
+        picks.append(("paper", np.array(model.cases["paper"].theta)))
+    picks = [(lbl, th) for lbl, th in picks if np.all(np.isfinite(th)) and np.all(np.asarray(th) > 0)]
+    base, rows = reductions(model, picks)
+    return SampleSummary(df, convergence_warning(df, result.plan.sampler), ps, base, rows)
