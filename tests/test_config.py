@@ -59,7 +59,10 @@ def test_lists_per_floor(tmp_path):
     (BASE + "[tmd]\nfloor = 7\n", "[tmd] floor = 7: must be a floor number 1..3"),
     (BASE + "[likelihood]\nsigma_m = 0\n", "[likelihood] sigma_m = 0.0: must be > 0"),
     (BASE + "[likelihood]\nsigma = 0.2\n", "[likelihood] sigma: unknown key"),
-    (BASE + "[simulation]\nmethod = 'euler'\n", "[simulation] method = 'euler': must be rk4 or exact"),
+    (BASE + "[simulation]\nmethod = 'euler'\n", "[simulation] method = 'euler': must be one of rk4, exact, "
+                                                  "newmark, newmark-linear, central-difference, generalized-alpha"),
+    (BASE + "[simulation]\nmethod = 'generalized-alpha'\nrho_inf = 1.5\n",
+     "[simulation] rho_inf = 1.5: must be in [0, 1]"),
     (BASE + "[record]\nname = 'elcentro'\npath = 'x.csv'\n", "give either name or path, not both"),
     (BASE + "[sampler]\nburn = 1.0\n", "[sampler] burn = 1.0: must be in [0, 1)"),
     (BASE + "[sampler]\niterations = 0\n", "[sampler] iterations = 0: must be >= 1"),

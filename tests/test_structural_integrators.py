@@ -147,3 +147,78 @@ def test_simulate_structural_methods_near_exact_at_the_record_step(elcentro, pap
         assert 1e-4 < err < 0.03, (method, err)
         fine = simulate(paper_building, reference_tmd, rec, method=method, substeps=4)
         assert np.max(np.abs(fine.top_disp - e.top_disp)) / e.peak() < err / 12
+
+
+# --- the method as a user names it: model file, simulate command, likelihood -------------------------------
+
+def _lk(method, **kw):
+    from tmd_bayes.inference.likelihood import Likelihood
+
+    rec = __import__("tmd_bayes.physics.records", fromlist=["named_record"]).named_record("elcentro").segment(3.0)
+    return Likelihood(Building.uniform(3, 360e3, 650e6, 6.2e6), rec, sigma=0.05, method=method, **kw)
+
+
+@pytest.mark.parametrize("method", ["newmark", "generalized-alpha", "exact"])
+def test_likelihood_with_another_method_runs_that_method(method):
+    from tmd_bayes.inference.likelihood import STATUS_OK
+
+    theta = np.array([0.03, 0.3, 0.02])
+    lk = _lk(method)
+    ll, st = lk.evaluate(theta)
+    assert st == STATUS_OK and "RK4-only" in lk.note
+    r = simulate(lk.building, lk.tmd(theta), lk.record, method=method)
+    assert ll == pytest.approx(-np.sum(r.top_disp ** 2) / (2 * 0.05 ** 2), rel=1e-12)
+    assert ll != pytest.approx(_lk("rk4").evaluate(theta)[0], rel=1e-9)  # not silently RK4
+    lb, sb = lk.loglike_batch(np.array([theta, 2 * theta]))
+    assert lb[0] == pytest.approx(ll, rel=1e-12) and np.all(sb == STATUS_OK)
+    assert _lk("rk4").note == ""
+
+
+def test_likelihood_central_difference_beyond_its_limit_is_unstable_not_nan():
+    from tmd_bayes.inference.gradient import loglike_and_grad
+    from tmd_bayes.inference.likelihood import STATUS_OK, STATUS_UNSTABLE
+
+    lk = _lk("central-difference")
+    assert lk.evaluate([0.03, 0.3, 0.02])[1] == STATUS_OK
+    # a 0.1 kg damper on a 3 MN/m spring: omega ~ 5500 rad/s, 2/omega_max << 0.02 s
+    ll, st = lk.evaluate([0.1 / lk.building.total_mass, 3.0, 0.02])
+    assert ll == -np.inf and st == STATUS_UNSTABLE
+    with pytest.raises(ValueError, match="RK4 recurrence"):
+        loglike_and_grad(lk, [0.03, 0.3, 0.02])
+
+
+def test_model_file_method_reaches_simulate_and_the_likelihood(tmp_path, capsys):
+    from small_model import small_model_text, write_small_model
+
+    from tmd_bayes.cli import main
+    from tmd_bayes.config import load_model
+    from tmd_bayes.inference.likelihood import Likelihood
+
+    text = small_model_text("iterations = 100\n", extra='[simulation]\nmethod = "generalized-alpha"\nrho_inf = 0.5\n')
+    path = write_small_model(tmp_path, text)
+    m = load_model(path)
+    assert (m.method, m.rho_inf) == ("generalized-alpha", 0.5)
+    lk = Likelihood.from_model(m)
+    assert (lk.method, lk.rho_inf) == ("generalized-alpha", 0.5)
+    assert main(["simulate", str(path), "--tmd", "md=0.03,kd=0.3,cd=0.02"]) == 0
+    out = capsys.readouterr().out
+    assert "method: generalized-alpha (rho_inf 0.5)" in out
+    assert main(["simulate", str(path), "--method", "newmark", "--substeps", "2", "--tmd", "none"]) == 0
+    assert "method: newmark x2" in capsys.readouterr().out
+    assert main(["simulate", str(path), "--rho-inf", "2"]) == 2
+    assert "--rho-inf 2: must be in [0, 1]" in capsys.readouterr().err
+    assert main(["sample", str(path), "--sampler", "nuts"]) == 2
+    assert "NUTS needs the exact gradient" in capsys.readouterr().err
+
+
+def test_simulate_command_reports_central_difference_limit(tmp_path, capsys):
+    from small_model import small_model_text, write_small_model
+
+    from tmd_bayes.cli import main
+
+    path = write_small_model(tmp_path, small_model_text("iterations = 100\n").replace("story_stiffness_MN_per_m = 650.0",
+                                                                   "story_stiffness_MN_per_m = 6500.0"))
+    assert main(["simulate", str(path), "--method", "central-difference", "--tmd", "none"]) == 0
+    out = capsys.readouterr().out
+    assert "unstable: central-difference is unstable at h = 0.02 s: its stability limit is h < 2/omega_max" in out
+    assert "nan" not in out.lower()

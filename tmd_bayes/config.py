@@ -10,7 +10,8 @@ Sections
 ``[building]``      floors, floor_mass_t, story_stiffness_MN_per_m, story_damping_MNs_per_m
                     (numbers for a uniform building, or lists of length ``floors``)
 ``[record]``        name = "elcentro"  or  path = "...", with optional units, dt, format
-``[simulation]``    method = "rk4" | "exact", substeps
+``[simulation]``    method = "rk4" | "exact" | "newmark" | "newmark-linear" | "central-difference" |
+                    "generalized-alpha", substeps, rho_inf (generalized-α's ρ∞ in [0, 1])
 ``[tmd]``           floor (optional, default top); sub-tables are named cases, each with
                     mass_t or mass_fraction, stiffness_MN_per_m, damping_MNs_per_m, source
 ``[likelihood]``    sigma_m (σ_data in m)
@@ -30,6 +31,8 @@ from tmd_bayes.errors import UserError
 from tmd_bayes.inference.params import PARAM_NAMES, PARAM_UNITS, PYMC_KEYS
 from tmd_bayes.inference.priors import PriorError, make_prior
 from tmd_bayes.physics.records import GroundMotion, RecordError, load_record, named_record
+from tmd_bayes.physics.simulate import METHODS
+from tmd_bayes.physics.structural_integrators import DEFAULT_RHO_INF
 from tmd_bayes.physics.structure import MEGA, TONNE, TMD, Building, StructureError
 
 __all__ = ["ConfigError", "ModelConfig", "TMDCase", "SamplerSettings", "load_model", "default_model_path",
@@ -85,6 +88,7 @@ class ModelConfig:
     priors: dict[str, dict]
     sampler: SamplerSettings
     extra: dict = field(default_factory=dict)
+    rho_inf: float = DEFAULT_RHO_INF
 
     def record(self) -> GroundMotion:
         """Load the record this model names."""
@@ -360,8 +364,9 @@ def load_model(path: str | Path | None = None) -> ModelConfig:
     building = _read_building(path, doc)
     record_spec = _read_record(path, doc)
     sim = _Section(path, "simulation", doc.get("simulation", {}))
-    method = sim.get("method", str, "rk4", check=lambda v: v in ("rk4", "exact"), what="must be rk4 or exact")
+    method = sim.get("method", str, "rk4", check=lambda v: v in METHODS, what="must be one of " + ", ".join(METHODS))
     substeps = sim.get("substeps", int, 1, check=lambda v: v >= 1, what="must be >= 1")
+    rho_inf = sim.get("rho_inf", float, DEFAULT_RHO_INF, check=lambda v: 0 <= v <= 1, what="must be in [0, 1]")
     sim.finish()
     floor, cases = _read_cases(path, doc, building)
     lk = _Section(path, "likelihood", doc.get("likelihood", {}))
@@ -371,4 +376,4 @@ def load_model(path: str | Path | None = None) -> ModelConfig:
     sampler = _read_sampler(path, doc)
     pymc = _read_pymc(path, doc)
     return ModelConfig(str(path), text, building, record_spec, method, substeps, floor, cases, sigma, priors,
-                       sampler, {"pymc": pymc})
+                       sampler, {"pymc": pymc}, rho_inf)

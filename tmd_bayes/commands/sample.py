@@ -167,6 +167,9 @@ def print_reduction(base, rows):
 
 def announce(plan: SamplePlan) -> None:
     """The run's header, printed once everything is checked and before sampling starts."""
+    if plan.model.method != "rk4":
+        print(f"note: [simulation] method = {plan.model.method}: the likelihood runs that method's plain per-step "
+              f"loop (the fast path is RK4-only), tens of ms per evaluation")
     if plan.sampler != "mh":
         print(f"PyMC {plan.sampler}: {plan.chains} chain(s), seed {plan.seed}")
         return

@@ -9,7 +9,7 @@ from tmd_bayes.config import TMDCase, load_model
 from tmd_bayes.errors import UsageError
 from tmd_bayes.fileio import atomic_path, check_output_path
 from tmd_bayes.physics.records import resolve_record
-from tmd_bayes.physics.simulate import UnstableIntegrationError, simulate
+from tmd_bayes.physics.simulate import METHODS, UnstableIntegrationError, simulate
 from tmd_bayes.physics.structure import TONNE
 
 DEFAULT_CASES = ("none", "reference", "paper")
@@ -27,9 +27,13 @@ def register(sub):
     p.add_argument("--record", metavar="PATH", help="record file or shipped name instead of the model's")
     p.add_argument("--units", help="units of --record values (g, m/s2, cm/s2)")
     p.add_argument("--dt", type=float, help="time step of a one-column --record file, s")
-    p.add_argument("--method", choices=("rk4", "exact"), default=None,
-                   help="rk4 (paper) or exact first-order-hold discretization (default: the model's)")
-    p.add_argument("--substeps", type=int, default=None, help="RK4 steps per record sample")
+    p.add_argument("--method", choices=METHODS, default=None,
+                   help="rk4 (paper), exact first-order-hold discretization, newmark (average acceleration), "
+                        "newmark-linear, central-difference or generalized-alpha (default: the model's)")
+    p.add_argument("--substeps", type=int, default=None, help="integrator steps per record sample")
+    p.add_argument("--rho-inf", type=float, default=None, metavar="RHO",
+                   help="generalized-alpha's spectral radius at infinity, in [0, 1] (default: the model's "
+                        "[simulation] rho_inf, else 0.9)")
     p.add_argument("--out", metavar="FILE.csv", help="write time and the top-floor displacement of each case")
     p.add_argument("--plot", metavar="FILE.png", help="draw the top-floor time histories (Figs. 7-8)")
     p.set_defaults(func=run)
@@ -73,17 +77,22 @@ def run(args: argparse.Namespace) -> int:
     substeps = args.substeps if args.substeps is not None else model.substeps
     if substeps < 1:
         raise UsageError(f"--substeps {substeps}: must be >= 1")
+    rho_inf = args.rho_inf if args.rho_inf is not None else model.rho_inf
+    if not 0 <= rho_inf <= 1:
+        raise UsageError(f"--rho-inf {rho_inf:g}: must be in [0, 1]")
     names = args.tmd or list(DEFAULT_CASES)
     cases = [(n, parse_case(n, model)) for n in names]
     if not any(c is None for _, c in cases):
         cases.insert(0, ("none", None))  # the baseline for reductions
     print(f"building: {model.building.n_floors} floors, {model.building.total_mass / TONNE:g} t; record: "
           f"{record.name} ({record.n} samples at {record.dt:g} s, PGA {record.pga:.3f} m/s^2); "
-          f"method: {method}" + (f" x{substeps}" if substeps > 1 else ""))
+          f"method: {method}" + (f" x{substeps}" if substeps > 1 else "")
+          + (f" (rho_inf {rho_inf:g})" if method == "generalized-alpha" else ""))
     results = {}
     for name, case in cases:
         tmd = None if case is None else model.tmd(case)
-        results[name] = (case, simulate(model.building, tmd, record, method=method, substeps=substeps))
+        results[name] = (case, simulate(model.building, tmd, record, method=method, substeps=substeps,
+                                             rho_inf=rho_inf))
     base = results["none"][1]
     hdr = f"{'case':<12} {'m_d [-]':>8} {'m_d [t]':>8} {'k_d MN/m':>9} {'c_d MN·s/m':>10} {'peak [m]':>9} " \
           f"{'RMS [m]':>9} {'peak red.':>9} {'RMS red.':>9}"

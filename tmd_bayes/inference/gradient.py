@@ -202,6 +202,9 @@ def loglike_and_grad(likelihood, theta, *, check_stability=True):
     status : int
         The likelihood status code (STATUS_OK, STATUS_OUT_OF_SUPPORT, STATUS_UNSTABLE, STATUS_NONFINITE).
     """
+    if getattr(likelihood, "method", "rk4") != "rk4":
+        raise ValueError(f"the exact gradient is of the RK4 recurrence; this likelihood uses method = "
+                         f"{likelihood.method} (use method = rk4, or a gradient-free sampler)")
     zero = np.zeros(3)
     if not in_support(theta):
         return -np.inf, zero, STATUS_OUT_OF_SUPPORT

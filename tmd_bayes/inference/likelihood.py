@@ -18,6 +18,12 @@ Engines (all give the same RK4 answer, to rounding):
 * ``"dense"``: the dense one-step RK4 map Phi, G0, G1 of :func:`integrators.rk4_map`, compiled;
 * ``"reference"``: the plain per-step numpy RK4 loop :func:`integrators.rk4_reference` (slow; tests and
   the benchmark).
+
+RK4 is the default and the paper's method. ``method`` (the model file's ``[simulation] method``) may name another
+integrator of :data:`tmd_bayes.physics.simulate.METHODS` (``exact``, ``newmark``, ``newmark-linear``,
+``central-difference``, ``generalized-alpha``): the fast path and the exact gradient are RK4-only, so such a
+likelihood runs that method's plain per-step loop whatever the engine (tens of ms per evaluation; :attr:`note`
+says so), and an unstable step (central difference beyond h < 2/ω_max) is STATUS_UNSTABLE.
 """
 
 from __future__ import annotations
@@ -28,8 +34,10 @@ from dataclasses import dataclass
 import numpy as np
 
 from tmd_bayes.physics.fast import FastModel, FastStats
-from tmd_bayes.physics.integrators import rk4_reference, rk4_spectral_radius
+from tmd_bayes.physics.integrators import foh_map, rk4_reference, rk4_spectral_radius, run_map
 from tmd_bayes.physics.records import GroundMotion
+from tmd_bayes.physics.simulate import METHODS
+from tmd_bayes.physics.structural_integrators import DEFAULT_RHO_INF, STRUCTURAL_METHODS, integrate
 from tmd_bayes.physics.structure import MEGA, TMD, Building, assemble, state_space, top_index
 
 __all__ = ["Likelihood", "STATUS_OK", "STATUS_OUT_OF_SUPPORT", "STATUS_UNSTABLE", "STATUS_NONFINITE",
@@ -66,6 +74,10 @@ class Likelihood:
         RK4 steps per record sample.
     engine : {"fast", "dense", "reference"}
         How the RK4 recurrence is run (see the module docstring); same answer to rounding.
+    method : str
+        The time integrator (default ``"rk4"``, the paper's). Any other runs its plain per-step loop.
+    rho_inf : float
+        Generalized-α's ρ∞ (used only by ``method="generalized-alpha"``).
 
     Notes
     -----
@@ -79,10 +91,14 @@ class Likelihood:
     tmd_floor: int | None = None
     substeps: int = 1
     engine: str = "fast"
+    method: str = "rk4"
+    rho_inf: float = DEFAULT_RHO_INF
 
     def __post_init__(self):
         if self.engine not in ENGINES:
             raise ValueError(f"engine must be one of {', '.join(ENGINES)}, got {self.engine!r}")
+        if self.method not in METHODS:
+            raise ValueError(f"method must be one of {', '.join(METHODS)}, got {self.method!r}")
         if int(self.substeps) != self.substeps or self.substeps < 1:
             raise ValueError(f"substeps must be a positive integer, got {self.substeps!r}")
         TMD(1.0, 1.0, 0.0, self.tmd_floor).floor_index(self.building)  # a bad floor fails here, once
@@ -100,7 +116,18 @@ class Likelihood:
     @classmethod
     def from_model(cls, model, engine: str = "fast") -> "Likelihood":
         """From a :class:`~tmd_bayes.config.ModelConfig`."""
-        return cls(model.building, model.record(), model.sigma, model.tmd_floor, model.substeps, engine)
+        return cls(model.building, model.record(), model.sigma, model.tmd_floor, model.substeps, engine,
+                   model.method, getattr(model, "rho_inf", DEFAULT_RHO_INF))
+
+    @property
+    def note(self) -> str:
+        """'' for RK4; otherwise one line saying which slower path this likelihood takes."""
+        if self.method == "rk4":
+            return ""
+        what = "exact discretization (matrix exponential per θ)" if self.method == "exact" else \
+            f"{self.method} plain per-step loop"
+        return (f"likelihood: {what}, because [simulation] method = {self.method}; the fast path and the exact "
+                f"gradient are RK4-only, so each evaluation takes tens of ms instead of ~40 µs")
 
     @property
     def fast_model(self) -> FastModel:
@@ -134,8 +161,28 @@ class Likelihood:
             return None
         return t * self._scale
 
+    def _other_method(self, th_si):
+        """A method other than RK4, by its plain loop (or the exact map): (y or None, status)."""
+        M, C, K = assemble(self.building, TMD(*(float(x) for x in th_si), self.tmd_floor))
+        top = top_index(self.building)
+        with np.errstate(all="ignore"):
+            if self.method in STRUCTURAL_METHODS:
+                r = integrate(self.method, M, C, K, self.record.acc, self.record.dt, int(self.substeps),
+                              rho_inf=self.rho_inf)
+                if not r.stable:
+                    return None, STATUS_UNSTABLE if r.spectral_radius > 1 else STATUS_NONFINITE
+                y = r.x[:, top]
+            else:  # exact
+                A, B = state_space(M, C, K)
+                y = run_map(*foh_map(A, B, self.record.dt), self.record.acc)[:, top]
+        if not np.all(np.isfinite(y)):
+            return None, STATUS_NONFINITE
+        return y, STATUS_OK
+
     def _reference(self, th_si):
         """The plain per-step loop: (y or None, status)."""
+        if self.method != "rk4":
+            return self._other_method(th_si)
         M, C, K = assemble(self.building, TMD(*(float(x) for x in th_si), self.tmd_floor))
         A, B = state_space(M, C, K)
         if rk4_spectral_radius(A, self.record.dt, self.substeps) > 1.0:
@@ -151,7 +198,7 @@ class Likelihood:
         th = self._si(theta)
         if th is None:
             return None, STATUS_OUT_OF_SUPPORT
-        if self.engine == "reference":
+        if self.engine == "reference" or self.method != "rk4":
             return self._reference(th)
         y, st, _, _ = self.fast_model.run(th, want_y=True, force_dense=self.engine == "dense")
         return (y, STATUS_OK) if st == STATUS_OK else (None, int(st))
@@ -161,7 +208,7 @@ class Likelihood:
         th = self._si(theta)
         if th is None:
             return -np.inf, STATUS_OUT_OF_SUPPORT
-        if self.engine == "reference":
+        if self.engine == "reference" or self.method != "rk4":
             y, st = self._reference(th)
             ss = float(np.dot(y, y)) if st == STATUS_OK else 0.0
         else:
@@ -189,7 +236,7 @@ class Likelihood:
         ss = np.zeros(B)
         Y = np.full((B, self.record.n), np.nan) if want_y else None
         idx = np.flatnonzero(ok)
-        if self.engine == "fast":
+        if self.engine == "fast" and self.method == "rk4":
             y, st, s, _ = self.fast_model.run_batch(t[idx] * self._scale, want_y=want_y)
             status[idx] = st
             ss[idx] = s
@@ -197,7 +244,7 @@ class Likelihood:
                 Y[idx] = y
         else:
             for i in idx:
-                if self.engine == "reference":
+                if self.engine == "reference" or self.method != "rk4":
                     y, st = self._reference(t[i] * self._scale)
                     s = float(np.dot(y, y)) if st == STATUS_OK else 0.0
                 else:

@@ -171,6 +171,9 @@ def plan_run(req: SampleRequest) -> SamplePlan:
     chains = req.chains if req.chains is not None else model.sampler.chains
     seed = req.seed if req.seed is not None else model.sampler.seed
     plan = SamplePlan(model=model, sampler=req.sampler, chains=chains, seed=seed, out=out, checkpoint=ck)
+    if req.sampler == "nuts" and model.method != "rk4":
+        raise UsageError(f"{model.path}: [simulation] method = {model.method}: NUTS needs the exact gradient, which "
+                         f"is of the RK4 recurrence only; use method = rk4 or a gradient-free sampler")
     if req.sampler != "mh":
         return plan
     from tmd_bayes.inference.likelihood import Likelihood
