@@ -96,7 +96,7 @@ def test_failed_pipeline_leaves_no_half_written_report(tmp_path, monkeypatch):
     def boom(*a, **k):
         raise RuntimeError("sampler failed")
 
-    monkeypatch.setattr(rp, "_sample_mh", boom)
+    monkeypatch.setattr(rp, "mh_stage", boom)
     model = load_model()
     s = rp.ReproduceSettings.quick_scale(model)
     with pytest.raises(RuntimeError, match="sampler failed"):
