@@ -180,7 +180,11 @@ def run_suite(args, model, out, plot) -> int:
     names = args.tmd or ["none", *model.cases]  # default: every case of the model file
     cases = [(n, parse_case(n, model)) for n in names]
     suite = model.suite(progress=True)
-    like = SuiteLikelihood(model.building, suite, model.sigma, model.tmd_floor, substeps)
+    rho_inf = args.rho_inf if args.rho_inf is not None else model.rho_inf
+    if not 0 <= rho_inf <= 1:
+        raise UsageError(f"--rho-inf {rho_inf:g}: must be in [0, 1]")
+    like = SuiteLikelihood(model.building, suite, model.sigma, model.tmd_floor, substeps,
+                           method="rk4" if method == "exact" else method, rho_inf=rho_inf)
     designs = {n: (None if c is None else c.theta) for n, c in cases}
     ev = evaluate_designs(like, designs, method=method, progress=True)
     like.close()

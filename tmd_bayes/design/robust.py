@@ -132,11 +132,12 @@ def evaluate_designs(likelihood: SuiteLikelihood, designs, *, method: str = "rk4
         it = tqdm(it, desc="designs x records", unit="design", leave=False)
     for d in it:
         th = items[d][1]
-        if th is None or method != "rk4":
+        if th is None or method != "rk4" or likelihood.method != "rk4":
             tmd = None if th is None else likelihood.tmd(th)
 
             def one(i, tmd=tmd):
-                r = simulate(likelihood.building, tmd, recs[i], method=method, substeps=likelihood.substeps)
+                r = simulate(likelihood.building, tmd, recs[i], method=method, substeps=likelihood.substeps,
+                             rho_inf=likelihood.rho_inf)
                 return r.top_disp if r.stable else None
 
             ys = likelihood.map_records(one)

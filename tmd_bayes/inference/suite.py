@@ -34,6 +34,7 @@ import numpy as np
 from tmd_bayes.inference.gradient import loglike_and_grad as _record_grad
 from tmd_bayes.inference.likelihood import (ENGINES, STATUS_OK, STATUS_OUT_OF_SUPPORT, Likelihood, theta_to_si)
 from tmd_bayes.physics.simulate import simulate
+from tmd_bayes.physics.structural_integrators import DEFAULT_RHO_INF
 from tmd_bayes.physics.structure import TMD, Building
 from tmd_bayes.physics.suites import RecordSuite
 
@@ -75,6 +76,8 @@ class SuiteLikelihood:
         See the module docstring.
     threads : int
         Threads over the records (1 = in the calling thread).
+    method, rho_inf
+        Integrator of every record (as :class:`Likelihood`; the fast path is RK4's).
 
     Notes
     -----
@@ -92,6 +95,8 @@ class SuiteLikelihood:
     engine: str = "fast"
     aggregate: str = "normalized"
     threads: int = 2
+    method: str = "rk4"
+    rho_inf: float = DEFAULT_RHO_INF
 
     def __post_init__(self):
         if self.aggregate not in AGGREGATES:
@@ -100,8 +105,8 @@ class SuiteLikelihood:
             raise ValueError(f"engine must be one of {', '.join(ENGINES)}, got {self.engine!r}")
         if int(self.threads) < 1:
             raise ValueError(f"threads must be >= 1, got {self.threads!r}")
-        members = tuple(Likelihood(self.building, r, self.sigma, self.tmd_floor, self.substeps, self.engine)
-                        for r in self.suite)
+        members = tuple(Likelihood(self.building, r, self.sigma, self.tmd_floor, self.substeps, self.engine,
+                                   self.method, self.rho_inf) for r in self.suite)
         object.__setattr__(self, "members", members)
         object.__setattr__(self, "_groups", partition([r.n for r in self.suite], int(self.threads)))
         object.__setattr__(self, "_weights", None)
@@ -122,12 +127,14 @@ class SuiteLikelihood:
         """From a :class:`~tmd_bayes.config.ModelConfig` that names a suite (or any model plus ``suite``)."""
         suite = suite if suite is not None else model.suite()
         agg = aggregate or getattr(model, "aggregate", "normalized")
-        return cls(model.building, suite, model.sigma, model.tmd_floor, model.substeps, engine, agg, threads)
+        return cls(model.building, suite, model.sigma, model.tmd_floor, model.substeps, engine, agg, threads,
+                   model.method, getattr(model, "rho_inf", DEFAULT_RHO_INF))
 
     def with_suite(self, suite: RecordSuite, **changes) -> "SuiteLikelihood":
         """The same likelihood over other records (e.g. one component, or short segments)."""
         kw = dict(building=self.building, suite=suite, sigma=self.sigma, tmd_floor=self.tmd_floor,
-                  substeps=self.substeps, engine=self.engine, aggregate=self.aggregate, threads=self.threads)
+                  substeps=self.substeps, engine=self.engine, aggregate=self.aggregate, threads=self.threads,
+                  method=self.method, rho_inf=self.rho_inf)
         kw.update(changes)
         return SuiteLikelihood(**kw)
 
@@ -161,11 +168,13 @@ class SuiteLikelihood:
 
     @property
     def no_tmd_misfit(self) -> np.ndarray:
-        """J0_r = Σ_n x0_r[n]² / (2σ²) of each record with no damper (RK4 at the record's step), shape (R,)."""
+        """J0_r = Σ_n x0_r[n]² / (2σ²) of each record with no damper (the likelihood's integrator at the
+        record's step), shape (R,)."""
         w = self.__dict__.get("_j0")
         if w is None:
             def one(i):
-                r = simulate(self.building, None, self.suite[i], method="rk4", substeps=self.substeps)
+                r = simulate(self.building, None, self.suite[i], method=self.method, substeps=self.substeps,
+                             rho_inf=self.rho_inf)
                 return r.misfit(self.sigma)
 
             w = np.array(self.map_records(one), dtype=float)

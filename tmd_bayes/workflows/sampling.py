@@ -294,7 +294,7 @@ def summarise(result: SampleResult, bins: int | None = None) -> SampleSummary:
         from tmd_bayes.design.robust import evaluate_designs
         from tmd_bayes.inference.suite import SuiteLikelihood
 
-        like = SuiteLikelihood(model.building, model.suite(), model.sigma, model.tmd_floor, model.substeps)
+        like = SuiteLikelihood.from_model(model)
         ev = evaluate_designs(like, {lbl: tuple(float(x) for x in th) for lbl, th in picks}, method=model.method)
         like.close()
         return SampleSummary(df, convergence_warning(df, result.plan.sampler), ps, (), [], ev)
