@@ -43,6 +43,38 @@ def test_unstable_case_is_reported(capsys):
     assert "unstable" in capsys.readouterr().out
 
 
+def test_long_names_keep_the_columns_and_an_unstable_case_is_one_table_row(capsys):
+    long_ok, bad = "md=0.0453,kd=2.7758,cd=0.2124", "md=0.000001,kd=3,cd=0.2"
+    assert main(["simulate", "--tmd", long_ok, "--tmd", bad, "--tmd", "reference"]) == 0
+    lines = capsys.readouterr().out.splitlines()
+    head = lines[1]
+    assert lines[2] == "-" * len(head)
+    peak_end = head.index("peak [m]") + len("peak [m]")
+    rows = {ln.split()[0]: ln for ln in lines[3:] if ln.split() and ln.split()[0] in ("none", long_ok, bad, "reference")}
+    assert set(rows) == {"none", long_ok, bad, "reference"}
+    for name in ("none", long_ok, "reference"):  # the peak value ends under the header's "peak [m]"
+        assert rows[name][:peak_end].split()[-1].replace(".", "").isdigit(), rows[name]
+        assert rows[name][peak_end:peak_end + 1] == " "
+    assert len(rows[bad]) <= len(head) and "unstable" in rows[bad]
+    assert "1e-06" in rows[bad]  # a tiny m_d is not printed as 0.0000
+    note = [ln for ln in lines if ln.startswith(f"  {bad}:")]
+    assert note and "spectral radius" in note[0] and all(len(ln) <= 100 for ln in lines[3:] if ln not in rows.values())
+    assert "--substeps" in "\n".join(lines)
+
+
+def test_python_simulate_of_an_unstable_design_hands_out_no_array(paper_model, elcentro):
+    from tmd_bayes.physics.simulate import UnstableIntegrationError
+
+    r = simulate(paper_model.building, paper_model.tmd((1e-6, 3.0, 0.2)), elcentro)
+    assert not r.stable
+    for get in (lambda: r.disp, lambda: r.vel, lambda: r.top_disp, r.peak, r.rms, lambda: r.misfit(0.2)):
+        with pytest.raises(UnstableIntegrationError, match="spectral radius"):
+            get()
+    assert r._disp is None and r._vel is None  # nothing stored, so no NaN array can leak out
+    ok = simulate(paper_model.building, paper_model.tmd("reference"), elcentro)
+    assert ok.disp.shape == (elcentro.n, 11) and np.all(np.isfinite(ok.vel))
+
+
 @pytest.mark.parametrize("argv, message", [
     (["simulate", "--tmd", "best"], "--tmd best: unknown case"),
     (["simulate", "--tmd", "md=0.03,kd=3"], "give md (or md_t), kd and cd"),

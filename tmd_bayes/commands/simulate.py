@@ -4,12 +4,13 @@ from __future__ import annotations
 
 import argparse
 import csv
+import textwrap
 
 from tmd_bayes.config import TMDCase, load_model
 from tmd_bayes.errors import UsageError
 from tmd_bayes.fileio import atomic_path, check_output_path
 from tmd_bayes.physics.records import resolve_record
-from tmd_bayes.physics.simulate import UnstableIntegrationError, simulate
+from tmd_bayes.physics.simulate import simulate
 from tmd_bayes.physics.structure import TONNE
 
 DEFAULT_CASES = ("none", "reference", "paper")
@@ -64,6 +65,48 @@ def parse_case(text: str, model) -> TMDCase | None:
     return TMDCase(text, md, vals["kd"], vals["cd"], "command line")
 
 
+def _num(v: float, width: int, decimals: int) -> str:
+    """``v`` fixed-point in ``width`` characters; a value that would print as 0 or overflow in 3 significant
+    digits instead."""
+    txt = f"{v:{width}.{decimals}f}"
+    if (v != 0 and abs(v) < 0.5 * 10.0 ** -decimals) or len(txt) > width:
+        txt = f"{v:{width}.3g}"
+    return txt
+
+
+def unstable_note(name: str, r) -> str:
+    """One line saying why a case could not be integrated, with the options that help."""
+    why = r.reason or f"RK4 is unstable at h = {r.dt / r.substeps:g} s (spectral radius {r.spectral_radius:.3g} > 1)"
+    return textwrap.fill(f"{name}: {why}; try --substeps N or --method exact", width=100, initial_indent="  ",
+                         subsequent_indent="    ", break_on_hyphens=False)
+
+
+def format_table(results: dict, total_mass: float, base) -> tuple[list[str], list[str]]:
+    """The table's lines (the case column as wide as the longest name) and one note line per unstable case.
+
+    ``results``: name -> (TMDCase or None, Response); ``base``: the no-TMD Response.
+    """
+    w = max(12, *(len(n) for n in results))
+    hdr = f"{'case':<{w}} {'m_d [-]':>8} {'m_d [t]':>8} {'k_d MN/m':>9} {'c_d MN·s/m':>10} {'peak [m]':>9} " \
+          f"{'RMS [m]':>9} {'peak red.':>9} {'RMS red.':>9}"
+    lines, notes = [hdr, "-" * len(hdr)], []
+    for name, (case, r) in results.items():
+        if case is None:
+            params = f"{'-':>8} {'-':>8} {'-':>9} {'-':>10}"
+        else:
+            mt = case.md_frac * total_mass / TONNE
+            params = (f"{_num(case.md_frac, 8, 4)} {_num(mt, 8, 2)} {_num(case.kd_MN_m, 9, 4)} "
+                      f"{_num(case.cd_MNs_m, 10, 4)}")
+        if not r.stable:
+            lines.append(f"{name:<{w}} {params} {'unstable (see below)':>19}")
+            notes.append(unstable_note(name, r))
+            continue
+        pk, rms = r.peak(), r.rms()
+        red = "" if case is None else f" {100 * (1 - pk / base.peak()):8.1f}% {100 * (1 - rms / base.rms()):8.1f}%"
+        lines.append(f"{name:<{w}} {params} {pk:9.4f} {rms:9.4f}{red}")
+    return lines, notes
+
+
 def run(args: argparse.Namespace) -> int:
     model = load_model(args.model)
     out = check_output_path(args.out, "--out") if args.out else None
@@ -85,25 +128,12 @@ def run(args: argparse.Namespace) -> int:
         tmd = None if case is None else model.tmd(case)
         results[name] = (case, simulate(model.building, tmd, record, method=method, substeps=substeps))
     base = results["none"][1]
-    hdr = f"{'case':<12} {'m_d [-]':>8} {'m_d [t]':>8} {'k_d MN/m':>9} {'c_d MN·s/m':>10} {'peak [m]':>9} " \
-          f"{'RMS [m]':>9} {'peak red.':>9} {'RMS red.':>9}"
-    print(hdr)
-    print("-" * len(hdr))
-    series = {}
-    for name, (case, r) in results.items():
-        if case is None:
-            params = f"{'-':>8} {'-':>8} {'-':>9} {'-':>10}"
-        else:
-            mt = case.md_frac * model.building.total_mass / TONNE
-            params = f"{case.md_frac:8.4f} {mt:8.2f} {case.kd_MN_m:9.4f} {case.cd_MNs_m:10.4f}"
-        try:
-            pk, rms = r.peak(), r.rms()
-        except UnstableIntegrationError as e:
-            print(f"{name:<12} {params} unstable: {e}")
-            continue
-        red = "" if case is None else f" {100 * (1 - pk / base.peak()):8.1f}% {100 * (1 - rms / base.rms()):8.1f}%"
-        print(f"{name:<12} {params} {pk:9.4f} {rms:9.4f}{red}")
-        series[name] = r.top_disp
+    lines, notes = format_table(results, model.building.total_mass, base)
+    for line in lines:
+        print(line)
+    for note in notes:
+        print(note)
+    series = {name: r.top_disp for name, (_, r) in results.items() if r.stable}
     if out:
         with atomic_path(out) as tmp, open(tmp, "w", newline="") as fh:
             w = csv.writer(fh)

@@ -31,6 +31,8 @@ class Response:
     time : ndarray, shape (N,)  s
     disp : ndarray, shape (N, ndof)  m, relative to the ground; floors 1..n then the damper
     vel : ndarray, shape (N, ndof)  m/s
+        Both raise :class:`UnstableIntegrationError` when the integration is unstable (no array of
+        NaNs is ever handed out).
     top : int
         0-based index of the top floor in the DOF axis.
     method : str
@@ -38,14 +40,14 @@ class Response:
     spectral_radius : float
         Of the one-step map (> 1 means the recurrence is unstable).
     stable : bool
-        False when the map is unstable; then the arrays are NaN and the helpers raise.
+        False when the map is unstable; then nothing is stored, and ``disp``, ``vel`` and every helper raise.
     reason : str
         Why it is unstable, naming the method's stability limit ('' when stable or for RK4's own message).
     """
 
     time: np.ndarray
-    disp: np.ndarray
-    vel: np.ndarray
+    _disp: np.ndarray | None
+    _vel: np.ndarray | None
     top: int
     method: str
     spectral_radius: float
@@ -53,6 +55,23 @@ class Response:
     dt: float
     substeps: int = 1
     reason: str = ""
+
+    def __post_init__(self):
+        if not self.stable:  # an unstable integration keeps no (NaN) arrays
+            object.__setattr__(self, "_disp", None)
+            object.__setattr__(self, "_vel", None)
+
+    @property
+    def disp(self) -> np.ndarray:
+        """Displacements in m, shape (N, ndof); raises :class:`UnstableIntegrationError` when unstable."""
+        self._check()
+        return self._disp
+
+    @property
+    def vel(self) -> np.ndarray:
+        """Velocities in m/s, shape (N, ndof); raises :class:`UnstableIntegrationError` when unstable."""
+        self._check()
+        return self._vel
 
     def _check(self):
         if not self.stable and self.reason:
@@ -107,7 +126,8 @@ def simulate(building: Building, tmd: TMD | None, record: GroundMotion, *, metho
     Returns
     -------
     Response
-        Zero initial conditions. If RK4 is unstable, ``stable`` is False and nothing is integrated.
+        Zero initial conditions. If the integrator is unstable, ``stable`` is False, nothing is integrated
+        and ``disp``, ``vel``, ``peak()``, ... raise :class:`UnstableIntegrationError` (no NaN arrays).
     """
     if method not in METHODS:
         raise ValueError(f"method must be one of {', '.join(METHODS)}, got {method!r}")
@@ -116,7 +136,6 @@ def simulate(building: Building, tmd: TMD | None, record: GroundMotion, *, metho
     M, C, K = assemble(building, tmd)
     A, B = state_space(M, C, K)
     ndof = M.shape[0]
-    N = record.n
     if method in STRUCTURAL_METHODS:
         res = integrate(method, M, C, K, record.acc, record.dt, int(substeps), rho_inf=rho_inf)
         return Response(record.time, res.x, res.v, top_index(building), method, res.spectral_radius, res.stable,
@@ -134,6 +153,6 @@ def simulate(building: Building, tmd: TMD | None, record: GroundMotion, *, metho
         if not np.all(np.isfinite(z)):  # cannot happen for rho <= 1, but never return silent NaNs
             stable = False
     if not stable:
-        z = np.full((N, 2 * ndof), np.nan)
+        return Response(record.time, None, None, top_index(building), method, rho, False, record.dt, int(substeps))
     return Response(record.time, z[:, :ndof], z[:, ndof:], top_index(building), method, rho, stable,
                     record.dt, int(substeps))
