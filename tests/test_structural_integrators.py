@@ -220,5 +220,7 @@ def test_simulate_command_reports_central_difference_limit(tmp_path, capsys):
                                                                    "story_stiffness_MN_per_m = 6500.0"))
     assert main(["simulate", str(path), "--method", "central-difference", "--tmd", "none"]) == 0
     out = capsys.readouterr().out
-    assert "unstable: central-difference is unstable at h = 0.02 s: its stability limit is h < 2/omega_max" in out
+    words = " ".join(out.split())  # the note under the table is wrapped at 100 columns
+    assert "unstable (see below)" in out
+    assert "none: central-difference is unstable at h = 0.02 s: its stability limit is h < 2/omega_max" in words
     assert "nan" not in out.lower()

@@ -110,7 +110,8 @@ def format_table(results: dict, total_mass: float, base) -> tuple[list[str], lis
             notes.append(unstable_note(name, r))
             continue
         pk, rms = r.peak(), r.rms()
-        red = "" if case is None else f" {100 * (1 - pk / base.peak()):8.1f}% {100 * (1 - rms / base.rms()):8.1f}%"
+        red = "" if case is None or not base.stable else \
+            f" {100 * (1 - pk / base.peak()):8.1f}% {100 * (1 - rms / base.rms()):8.1f}%"
         lines.append(f"{name:<{w}} {params} {pk:9.4f} {rms:9.4f}{red}")
     return lines, notes
 
