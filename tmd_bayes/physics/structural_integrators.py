@@ -34,7 +34,7 @@ import scipy.linalg
 
 __all__ = ["STRUCTURAL_METHODS", "DEFAULT_RHO_INF", "Scheme", "scheme", "generalized_alpha_parameters",
            "omega_max", "critical_step", "amplification_matrix", "spectral_radius", "StructuralResult",
-           "integrate", "newmark_reference", "central_difference_reference"]
+           "integrate", "run_loop", "newmark_reference", "central_difference_reference"]
 
 STRUCTURAL_METHODS = ("newmark", "newmark-linear", "central-difference", "generalized-alpha")
 
@@ -274,6 +274,16 @@ class StructuralResult:
     reason: str = ""
 
 
+def run_loop(method: str, M, C, K, u, dt, substeps=1, *, rho_inf: float = DEFAULT_RHO_INF, r=None, x0=None,
+             v0=None):
+    """The plain loop of ``method`` with no stability check: (x, v, a), each (N, n). See :func:`integrate`."""
+    if method == "central-difference":
+        return central_difference_reference(M, C, K, u, dt, substeps, r=r, x0=x0, v0=v0)
+    s = scheme(method, rho_inf)
+    return newmark_reference(M, C, K, u, dt, substeps, gamma=s.gamma, beta=s.beta, alpha_m=s.alpha_m,
+                             alpha_f=s.alpha_f, r=r, x0=x0, v0=v0)
+
+
 def integrate(method: str, M, C, K, u, dt, substeps=1, *, rho_inf: float = DEFAULT_RHO_INF, r=None, x0=None,
               v0=None) -> StructuralResult:
     """Run ``method`` (one of :data:`STRUCTURAL_METHODS`) after checking its stability at h = dt / substeps.
@@ -291,11 +301,7 @@ def integrate(method: str, M, C, K, u, dt, substeps=1, *, rho_inf: float = DEFAU
     stable = rho <= 1.0 + _RHO_TOL
     reason = ""
     if stable:
-        if method == "central-difference":
-            X, V, A = central_difference_reference(M, C, K, u, dt, S, r=r, x0=x0, v0=v0)
-        else:
-            X, V, A = newmark_reference(M, C, K, u, dt, S, gamma=s.gamma, beta=s.beta, alpha_m=s.alpha_m,
-                                        alpha_f=s.alpha_f, r=r, x0=x0, v0=v0)
+        X, V, A = run_loop(method, M, C, K, u, dt, S, rho_inf=rho_inf, r=r, x0=x0, v0=v0)
         if not (np.all(np.isfinite(X)) and np.all(np.isfinite(V))):
             stable, reason = False, f"{method}: non-finite response at h = {h:g} s"
     else:

@@ -14,7 +14,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 from tmd_bayes.config import PARAM_NAMES  # noqa: E402
 
 __all__ = ["LABELS", "trace_figure", "rank_figure", "pair_figure", "marginals_figure", "modebin_figure",
-           "time_history_figure", "two_mass_figure"]
+           "time_history_figure", "two_mass_figure", "work_precision_figure"]
 
 #: axis labels of θ in the paper's units
 LABELS = {"m_d": "$m_d$ [fraction of building mass]", "k_d": "$k_d$ [MN/m]", "c_d": "$c_d$ [MN·s/m]"}
@@ -235,3 +235,52 @@ def time_history_figure(time, series: dict, *, title=None):
 def two_mass_figure(t, solutions: dict):
     """The two-mass system of Eq. 1 (Fig. 6): x1 and x2 over time for each solver."""
     return plotting.plot_two_mass(t, solutions)
+
+
+#: line style per integrator in the work-precision diagram
+_WP_STYLE = {"rk4": dict(color="k", marker="o"), "newmark": dict(color="tab:blue", marker="s"),
+             "newmark-linear": dict(color="tab:cyan", marker="^"),
+             "central-difference": dict(color="tab:orange", marker="v"),
+             "generalized-alpha": dict(color="tab:green", marker="D"),
+             "opensees-newmark": dict(color="tab:red", marker="x", linestyle="--")}
+
+
+def work_precision_figure(rows, *, title=None, floor=1e-16):
+    """Relative error of the top-floor peak, RMS and whole history (against the exact solution) vs CPU time,
+    one line per method over its substeps, the paper's RK4 at the record step starred.
+
+    ``rows``: objects with method, substeps, cpu_s, stable, peak_rel_err, rms_rel_err, max_rel_err
+    (:class:`tmd_bayes.workflows.work_precision.WPRow`). Errors below ``floor`` are drawn at ``floor``.
+    """
+    from matplotlib.ticker import LogLocator, NullFormatter
+
+    fig, axes = plt.subplots(1, 3, figsize=(13, 4.2), sharey=True)
+    methods = list(dict.fromkeys(r.method for r in rows))
+    for ax, key, what in ((axes[0], "peak_rel_err", "peak"), (axes[1], "rms_rel_err", "RMS"),
+                          (axes[2], "max_rel_err", "history: max |x - x_exact| / exact peak")):
+        for m in methods:
+            rs = [r for r in rows if r.method == m and r.stable and r.cpu_s > 0]
+            if not rs:
+                continue
+            x = np.array([r.cpu_s for r in rs])
+            y = np.maximum(np.array([getattr(r, key) for r in rs]), floor)
+            ax.loglog(x, y, label=m, ms=5, lw=1.2, **_WP_STYLE.get(m, {}))
+            for r, xi, yi in zip(rs, x, y):
+                if r.substeps in (1, 16):
+                    ax.annotate(f"×{r.substeps}", (xi, yi), textcoords="offset points", xytext=(4, 3), fontsize=7)
+        paper = [r for r in rows if r.method == "rk4" and r.substeps == 1 and r.stable]
+        if paper:
+            p = paper[0]
+            ax.scatter([p.cpu_s], [max(getattr(p, key), floor)], marker="*", s=220, color="gold", edgecolor="k",
+                       zorder=5, label="paper: RK4 at the record step")
+        ax.set_xlabel("CPU time of the plain per-step loop [s]")
+        ax.xaxis.set_major_locator(LogLocator(base=10))
+        ax.xaxis.set_minor_formatter(NullFormatter())
+        ax.set_title(what if what.startswith("history") else f"top-floor {what}", fontsize=10)
+        ax.grid(True, which="both", alpha=0.3)
+    axes[0].set_ylabel("relative error vs the exact solution")
+    axes[2].legend(fontsize=7, loc="lower left")
+    if title:
+        fig.suptitle(title, fontsize=10)
+    fig.tight_layout()
+    return fig
