@@ -370,3 +370,15 @@ def test_grid_and_pymc_accept_a_suite_model(tmp_path):
     np.testing.assert_allclose(gr, ref_g, rtol=1e-12)
     pm_model = build_model(model)  # default likelihood: the suite
     assert isinstance(pm_model.tmd_op.likelihood, SuiteLikelihood)
+
+
+def test_suite_bench_prints_cost_ratio_and_thread_lines(tmp_path, paper_model):
+    from tmd_bayes.workflows.suite_bench import suite_bench
+
+    model = load_model(_suite_model(tmp_path))
+    single = Likelihood(model.building, model.suite()[0], model.sigma)
+    lines = []
+    res = suite_bench(model, single, POINTS[0], model.suite(), repeats=1, out=lines.append)
+    text = "\n".join(lines)
+    assert "CPU per record-sample" in text and "from 2 threads" in text and "bit-identical" in text
+    assert res["suite_samples"] == model.suite().n and res["suite_cost_ratio"] > 0

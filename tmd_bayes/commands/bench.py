@@ -19,5 +19,6 @@ def register(sub):
 
 def run(args: argparse.Namespace) -> int:
     check_arguments(args)
-    run_bench(args.model, repeats=args.repeats, iterations=args.iterations, batch=args.batch, seed=args.seed)
+    run_bench(args.model, repeats=args.repeats, iterations=args.iterations, batch=args.batch, seed=args.seed,
+              suite=None if args.suite == "none" else args.suite)
     return 0

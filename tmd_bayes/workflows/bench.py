@@ -80,7 +80,7 @@ def _max_rss_bytes() -> int:
 
 
 def run_bench(model_path=None, *, repeats: int = 7, iterations: int = 100_000, batch: int = 1000,
-              seed: int = 12345, out=print) -> dict:
+              seed: int = 12345, out=print, suite: str | None = "fema-p695-farfield") -> dict:
     """Run the benchmark and print it line by line through ``out``; returns the numbers (s, bytes).
 
     Parameters
@@ -95,6 +95,8 @@ def run_bench(model_path=None, *, repeats: int = 7, iterations: int = 100_000, b
         Parameter sets drawn from the prior for the batch timing.
     seed : int
         Seed of the prior draws and of the chain.
+    suite : str or None
+        Record suite timed against the model's record (:mod:`tmd_bayes.workflows.suite_bench`); None skips.
     """
     from tmd_bayes.inference.priors import JointPrior
 
@@ -197,6 +199,10 @@ def run_bench(model_path=None, *, repeats: int = 7, iterations: int = 100_000, b
     fs = fast.fast_stats
     out(f"fast path: {fs.evaluations:,} modal evaluations in this run, {fs.fallbacks} dense fallbacks"
         + (f" ({', '.join(f'{k}: {v}' for k, v in fs.reasons.items())})" if fs.reasons else ""))
+    if suite:
+        from tmd_bayes.workflows.suite_bench import suite_bench
+
+        res.update(suite_bench(model, fast, theta, suite, repeats=repeats, out=out))
     return res
 
 
@@ -208,6 +214,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="MH chain iterations (default 100000; 0 skips the chain)")
     p.add_argument("--batch", type=int, default=1000, help="prior draws in the batch timing (default 1000)")
     p.add_argument("--seed", type=int, default=12345, help="seed of the prior draws and the chain")
+    p.add_argument("--suite", default="fema-p695-farfield",
+                   help="record suite timed against the model's record, 1 and 2 threads (default "
+                        "fema-p695-farfield; 'none' skips)")
 
 
 def check_arguments(args) -> None:
@@ -229,7 +238,8 @@ def main(argv=None) -> int:
     args = p.parse_args(argv)
     try:
         check_arguments(args)
-        run_bench(args.model, repeats=args.repeats, iterations=args.iterations, batch=args.batch, seed=args.seed)
+        run_bench(args.model, repeats=args.repeats, iterations=args.iterations, batch=args.batch, seed=args.seed,
+                  suite=None if args.suite == "none" else args.suite)
     except USER_ERRORS as e:
         print(f"{p.prog}: error: {e}", file=sys.stderr)
         return 2
