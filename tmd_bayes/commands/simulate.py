@@ -4,12 +4,13 @@ from __future__ import annotations
 
 import argparse
 import csv
+import textwrap
 
 from tmd_bayes.config import TMDCase, load_model
 from tmd_bayes.errors import UsageError
 from tmd_bayes.fileio import atomic_path, check_output_path
 from tmd_bayes.physics.records import resolve_record
-from tmd_bayes.physics.simulate import UnstableIntegrationError, simulate
+from tmd_bayes.physics.simulate import METHODS, simulate
 from tmd_bayes.physics.structure import TONNE
 
 DEFAULT_CASES = ("none", "reference", "paper")
@@ -27,9 +28,13 @@ def register(sub):
     p.add_argument("--record", metavar="PATH", help="record file or shipped name instead of the model's")
     p.add_argument("--units", help="units of --record values (g, m/s2, cm/s2)")
     p.add_argument("--dt", type=float, help="time step of a one-column --record file, s")
-    p.add_argument("--method", choices=("rk4", "exact"), default=None,
-                   help="rk4 (paper) or exact first-order-hold discretization (default: the model's)")
-    p.add_argument("--substeps", type=int, default=None, help="RK4 steps per record sample")
+    p.add_argument("--method", choices=METHODS, default=None,
+                   help="rk4 (paper), exact first-order-hold discretization, newmark (average acceleration), "
+                        "newmark-linear, central-difference or generalized-alpha (default: the model's)")
+    p.add_argument("--substeps", type=int, default=None, help="integrator steps per record sample")
+    p.add_argument("--rho-inf", type=float, default=None, metavar="RHO",
+                   help="generalized-alpha's spectral radius at infinity, in [0, 1] (default: the model's "
+                        "[simulation] rho_inf, else 0.9)")
     p.add_argument("--out", metavar="FILE.csv", help="write time and the top-floor displacement of each case")
     p.add_argument("--plot", metavar="FILE.png", help="draw the top-floor time histories (Figs. 7-8)")
     p.set_defaults(func=run)
@@ -64,46 +69,87 @@ def parse_case(text: str, model) -> TMDCase | None:
     return TMDCase(text, md, vals["kd"], vals["cd"], "command line")
 
 
+def _num(v: float, width: int, decimals: int) -> str:
+    """``v`` fixed-point in ``width`` characters; a value that would print as 0 or overflow in 3 significant
+    digits instead."""
+    txt = f"{v:{width}.{decimals}f}"
+    if (v != 0 and abs(v) < 0.5 * 10.0 ** -decimals) or len(txt) > width:
+        txt = f"{v:{width}.3g}"
+    return txt
+
+
+def unstable_note(name: str, r) -> str:
+    """One line saying why a case could not be integrated, with the options that help."""
+    if r.reason:  # the method's own stability limit, naming the substeps that help
+        text = f"{name}: {r.reason} (--substeps N; --method exact has no such limit)"
+    else:
+        text = (f"{name}: RK4 is unstable at h = {r.dt / r.substeps:g} s (spectral radius {r.spectral_radius:.3g} "
+                f"> 1); try --substeps N or --method exact")
+    return textwrap.fill(text, width=100, initial_indent="  ",
+                         subsequent_indent="    ", break_on_hyphens=False)
+
+
+def format_table(results: dict, total_mass: float, base) -> tuple[list[str], list[str]]:
+    """The table's lines (the case column as wide as the longest name) and one note line per unstable case.
+
+    ``results``: name -> (TMDCase or None, Response); ``base``: the no-TMD Response.
+    """
+    w = max(12, *(len(n) for n in results))
+    hdr = f"{'case':<{w}} {'m_d [-]':>8} {'m_d [t]':>8} {'k_d MN/m':>9} {'c_d MN·s/m':>10} {'peak [m]':>9} " \
+          f"{'RMS [m]':>9} {'peak red.':>9} {'RMS red.':>9}"
+    lines, notes = [hdr, "-" * len(hdr)], []
+    for name, (case, r) in results.items():
+        if case is None:
+            params = f"{'-':>8} {'-':>8} {'-':>9} {'-':>10}"
+        else:
+            mt = case.md_frac * total_mass / TONNE
+            params = (f"{_num(case.md_frac, 8, 4)} {_num(mt, 8, 2)} {_num(case.kd_MN_m, 9, 4)} "
+                      f"{_num(case.cd_MNs_m, 10, 4)}")
+        if not r.stable:
+            lines.append(f"{name:<{w}} {params} {'unstable (see below)':>19}")
+            notes.append(unstable_note(name, r))
+            continue
+        pk, rms = r.peak(), r.rms()
+        red = "" if case is None or not base.stable else \
+            f" {100 * (1 - pk / base.peak()):8.1f}% {100 * (1 - rms / base.rms()):8.1f}%"
+        lines.append(f"{name:<{w}} {params} {pk:9.4f} {rms:9.4f}{red}")
+    return lines, notes
+
+
 def run(args: argparse.Namespace) -> int:
     model = load_model(args.model)
     out = check_output_path(args.out, "--out") if args.out else None
     plot = check_output_path(args.plot, "--plot") if args.plot else None
+    if model.is_suite and not args.record:
+        return run_suite(args, model, out, plot)
     record = resolve_record(args.record, units=args.units, dt=args.dt) if args.record else model.record()
     method = args.method or model.method
     substeps = args.substeps if args.substeps is not None else model.substeps
     if substeps < 1:
         raise UsageError(f"--substeps {substeps}: must be >= 1")
+    rho_inf = args.rho_inf if args.rho_inf is not None else model.rho_inf
+    if not 0 <= rho_inf <= 1:
+        raise UsageError(f"--rho-inf {rho_inf:g}: must be in [0, 1]")
     names = args.tmd or list(DEFAULT_CASES)
     cases = [(n, parse_case(n, model)) for n in names]
     if not any(c is None for _, c in cases):
         cases.insert(0, ("none", None))  # the baseline for reductions
     print(f"building: {model.building.n_floors} floors, {model.building.total_mass / TONNE:g} t; record: "
           f"{record.name} ({record.n} samples at {record.dt:g} s, PGA {record.pga:.3f} m/s^2); "
-          f"method: {method}" + (f" x{substeps}" if substeps > 1 else ""))
+          f"method: {method}" + (f" x{substeps}" if substeps > 1 else "")
+          + (f" (rho_inf {rho_inf:g})" if method == "generalized-alpha" else ""))
     results = {}
     for name, case in cases:
         tmd = None if case is None else model.tmd(case)
-        results[name] = (case, simulate(model.building, tmd, record, method=method, substeps=substeps))
+        results[name] = (case, simulate(model.building, tmd, record, method=method, substeps=substeps,
+                                             rho_inf=rho_inf))
     base = results["none"][1]
-    hdr = f"{'case':<12} {'m_d [-]':>8} {'m_d [t]':>8} {'k_d MN/m':>9} {'c_d MN·s/m':>10} {'peak [m]':>9} " \
-          f"{'RMS [m]':>9} {'peak red.':>9} {'RMS red.':>9}"
-    print(hdr)
-    print("-" * len(hdr))
-    series = {}
-    for name, (case, r) in results.items():
-        if case is None:
-            params = f"{'-':>8} {'-':>8} {'-':>9} {'-':>10}"
-        else:
-            mt = case.md_frac * model.building.total_mass / TONNE
-            params = f"{case.md_frac:8.4f} {mt:8.2f} {case.kd_MN_m:9.4f} {case.cd_MNs_m:10.4f}"
-        try:
-            pk, rms = r.peak(), r.rms()
-        except UnstableIntegrationError as e:
-            print(f"{name:<12} {params} unstable: {e}")
-            continue
-        red = "" if case is None else f" {100 * (1 - pk / base.peak()):8.1f}% {100 * (1 - rms / base.rms()):8.1f}%"
-        print(f"{name:<12} {params} {pk:9.4f} {rms:9.4f}{red}")
-        series[name] = r.top_disp
+    lines, notes = format_table(results, model.building.total_mass, base)
+    for line in lines:
+        print(line)
+    for note in notes:
+        print(note)
+    series = {name: r.top_disp for name, (_, r) in results.items() if r.stable}
     if out:
         with atomic_path(out) as tmp, open(tmp, "w", newline="") as fh:
             w = csv.writer(fh)
@@ -118,4 +164,75 @@ def run(args: argparse.Namespace) -> int:
         with atomic_path(plot) as tmp:
             fig.savefig(tmp, dpi=110, format="png")
         print(f"wrote {plot}")
+    return 0
+
+
+def suite_summary_lines(ev, total_mass) -> list[str]:
+    """The per-design table of a suite evaluation (median and 84th percentile over the records)."""
+    hdr = (f"{'case':<12} {'m_d [-]':>8} {'k_d MN/m':>9} {'c_d MN·s/m':>10} {'records':>8} "
+           f"{'peak med':>9} {'peak p84':>9} {'RMS med':>9} {'RMS p84':>9} "
+           f"{'red. pk med':>11} {'pk p84':>7} {'RMS med':>7} {'RMS p84':>7}")
+    lines = [hdr, "-" * len(hdr)]
+    for row in ev.summary():
+        th = row["theta"]
+        params = f"{'-':>8} {'-':>9} {'-':>10}" if th is None else f"{th[0]:8.4f} {th[1]:9.4f} {th[2]:10.4f}"
+        line = (f"{row['design']:<12} {params} {row['records']:>8d} {row['peak_median_m']:9.4f} "
+                f"{row['peak_p84_m']:9.4f} {row['rms_median_m']:9.4f} {row['rms_p84_m']:9.4f}")
+        if th is not None:
+            line += (f" {100 * row['peak_median_reduction']:10.1f}% {100 * row['peak_p84_reduction']:6.1f}% "
+                     f"{100 * row['rms_median_reduction']:6.1f}% {100 * row['rms_p84_reduction']:6.1f}%")
+        if row["unstable"]:
+            line += f"  ({row['unstable']} records RK4-unstable, left out)"
+        lines.append(line)
+    return lines
+
+
+def write_long_csv(path, ev) -> None:
+    """One row per record and design (``design.robust.CSV_COLUMNS``), written atomically."""
+    from tmd_bayes.design.robust import CSV_COLUMNS
+
+    with atomic_path(path) as tmp, open(tmp, "w", newline="") as fh:
+        w = csv.DictWriter(fh, fieldnames=list(CSV_COLUMNS))
+        w.writeheader()
+        for row in ev.long_rows():
+            w.writerow({k: (f"{v:.9g}" if isinstance(v, float) else v) for k, v in row.items()})
+
+
+def run_suite(args, model, out, plot) -> int:
+    """``simulate`` on a record suite: per design, statistics over the records; ``--out`` long format."""
+    from tmd_bayes.design.robust import evaluate_designs
+    from tmd_bayes.inference.suite import SuiteLikelihood
+
+    if plot:
+        raise UsageError(f"--plot {plot}: time histories are for one record; on a suite use --out FILE.csv "
+                         f"(or tmd-bayes robust for box plots)")
+    if args.units or args.dt:
+        raise UsageError("--units/--dt: only with --record")
+    method = args.method or model.method
+    substeps = args.substeps if args.substeps is not None else model.substeps
+    if substeps < 1:
+        raise UsageError(f"--substeps {substeps}: must be >= 1")
+    names = args.tmd or ["none", *model.cases]  # default: every case of the model file
+    cases = [(n, parse_case(n, model)) for n in names]
+    suite = model.suite(progress=True)
+    rho_inf = args.rho_inf if args.rho_inf is not None else model.rho_inf
+    if not 0 <= rho_inf <= 1:
+        raise UsageError(f"--rho-inf {rho_inf:g}: must be in [0, 1]")
+    like = SuiteLikelihood(model.building, suite, model.sigma, model.tmd_floor, substeps,
+                           method="rk4" if method == "exact" else method, rho_inf=rho_inf)
+    designs = {n: (None if c is None else c.theta) for n, c in cases}
+    ev = evaluate_designs(like, designs, method=method, progress=True)
+    like.close()
+    steps = ", ".join(f"{s:g}" for s in suite.steps)
+    print(f"building: {model.building.n_floors} floors, {model.building.total_mass / TONNE:g} t; suite: "
+          f"{suite.name} ({len(suite)} records, {suite.n:,} samples at steps {steps} s"
+          + (f", {suite.components} components, {suite.scaling}" if suite.scaling else "") + f"); method: {method}"
+          + (f" x{substeps}" if substeps > 1 else ""))
+    print(f"top-floor displacement over {len(suite)} records [m]: median and 84th percentile over the records; "
+          f"reductions of those against no TMD")
+    for line in suite_summary_lines(ev, model.building.total_mass):
+        print(line)
+    if out:
+        write_long_csv(out, ev)
+        print(f"wrote {out} ({len(ev.designs) * len(suite)} rows: one per record and design)")
     return 0

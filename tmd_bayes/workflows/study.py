@@ -382,37 +382,68 @@ def _summary(model, idata, wall: float) -> dict:
     import arviz as az
 
     from tmd_bayes.inference.modebin import point_summaries
-    from tmd_bayes.physics.simulate import simulate
     from tmd_bayes.physics.structure import modal_analysis
 
     df = az.summary(idata, var_names=list(PARAMS), kind="all", hdi_prob=0.94, round_to="none")
     ps = point_summaries(idata, bins=model.sampler.bins, hdi_prob=0.94)
     b = model.building
     w1 = float(modal_analysis(b).omega[0])
-    record = model.record()
-    base = simulate(b, None, record, method=model.method, substeps=model.substeps)
     out = {"n_floors": int(b.n_floors), "total_mass_t": float(b.total_mass / 1e3), "omega1_rad_s": w1,
            "run_time_s": float(wall), "mean": [float(df.loc[p, "mean"]) for p in PARAMS],
            "sd": [float(df.loc[p, "sd"]) for p in PARAMS],
            "hdi_low": [float(x) for x in ps.hdi[:, 0]], "hdi_high": [float(x) for x in ps.hdi[:, 1]],
            "mode_bin": [float(x) for x in ps.mode.center],
            "r_hat": [float(df.loc[p, "r_hat"]) for p in PARAMS],
-           "ess_bulk": [float(df.loc[p, "ess_bulk"]) for p in PARAMS],
-           "no_tmd_peak_m": base.peak(), "no_tmd_rms_m": base.rms()}
-    out["designs"] = {}
-    for name, th in (("mean", ps.mean), ("mode_bin", ps.mode.center)):
-        th = tuple(float(x) for x in th)
+           "ess_bulk": [float(df.loc[p, "ess_bulk"]) for p in PARAMS], "designs": {}}
+    picks = {name: tuple(float(x) for x in th) for name, th in (("mean", ps.mean), ("mode_bin", ps.mode.center))}
+    response = _suite_response(model, picks) if model.is_suite else _record_response(model, picks)
+    out["no_tmd_peak_m"], out["no_tmd_rms_m"] = response.pop("none")
+    for name, th in picks.items():
         d = {"tuning_ratio": math.nan, "damping_ratio": math.nan, "peak_reduction_pct": math.nan,
              "rms_reduction_pct": math.nan, "peak_m": math.nan, "rms_m": math.nan}
         if all(x > 0 for x in th):
             tmd = model.tmd(th)
             d["tuning_ratio"] = math.sqrt(tmd.stiffness / tmd.mass) / w1
             d["damping_ratio"] = tmd.damping / (2 * math.sqrt(tmd.stiffness * tmd.mass))
-            r = simulate(b, tmd, record, method=model.method, substeps=model.substeps)
-            if r.stable:
-                d.update(peak_m=r.peak(), rms_m=r.rms(), peak_reduction_pct=100 * (1 - r.peak() / base.peak()),
-                         rms_reduction_pct=100 * (1 - r.rms() / base.rms()))
+            pk, rm = response[name]
+            if math.isfinite(pk):
+                d.update(peak_m=pk, rms_m=rm, peak_reduction_pct=100 * (1 - pk / out["no_tmd_peak_m"]),
+                         rms_reduction_pct=100 * (1 - rm / out["no_tmd_rms_m"]))
         out["designs"][name] = d
+    return out
+
+
+def _record_response(model, picks) -> dict:
+    """name -> (top-floor peak, RMS) in m under the model's record; "none" = no damper; NaN when unstable."""
+    from tmd_bayes.physics.simulate import simulate
+
+    record = model.record()
+    kw = dict(method=model.method, substeps=model.substeps, rho_inf=model.rho_inf)
+    base = simulate(model.building, None, record, **kw)
+    out = {"none": (base.peak(), base.rms())}
+    for name, th in picks.items():
+        out[name] = (math.nan, math.nan)
+        if all(x > 0 for x in th):
+            r = simulate(model.building, model.tmd(th), record, **kw)
+            if r.stable:
+                out[name] = (r.peak(), r.rms())
+    return out
+
+
+def _suite_response(model, picks) -> dict:
+    """The same for a record suite: the median over the records of the peak and of the RMS."""
+    from tmd_bayes.design.robust import evaluate_designs
+    from tmd_bayes.inference.suite import SuiteLikelihood
+
+    like = SuiteLikelihood.from_model(model)
+    try:
+        ok = {n: th for n, th in picks.items() if all(x > 0 for x in th)}
+        ev = evaluate_designs(like, ok, method=model.method)
+    finally:
+        like.close()
+    rows = {r["design"]: r for r in ev.summary()}
+    out = {n: (rows[n]["peak_median_m"], rows[n]["rms_median_m"]) if n in rows else (math.nan, math.nan)
+           for n in ["none", *picks]}
     return out
 
 
@@ -433,8 +464,13 @@ def run_case(case_id: str, model_text: str, model_path: str, overrides: dict, sa
     model = load_model_text(model_text, model_path, overrides=overrides)
     if sampler == "mh":
         from tmd_bayes.inference.mh import sample_mh
+        from tmd_bayes.inference.suite import likelihood_for
 
-        idata = sample_mh(model, processes=1, progress=False)
+        lk = likelihood_for(model)
+        try:
+            idata = sample_mh(model, likelihood=lk, processes=1, progress=False)
+        finally:
+            getattr(lk, "close", lambda: None)()
     else:
         from tmd_bayes.inference.pymc_run import sample_pymc
 
