@@ -102,7 +102,8 @@ def test_case_ids_and_seeds(folder):
     assert len({c.seed for c in s.cases}) == 4 and case_seed(12, ids[0]) != case_seed(11, ids[0])
     (folder / "zip.toml").write_text(study_text(2000).replace('seed = 11', 'seed = 11\nzip = true'))
     z = load_study(folder / "zip.toml")
-    assert [c.id for c in z.cases] == [ids[0], ids[3]] and z.dims == ("floors",)
+    assert [c.id for c in z.cases] == ["floors=2", "floors=3"] and z.dims == ("floors",)
+    assert z.cases[1].overrides["priors.k_d"]["family"] == "uniform"
 
 
 @pytest.mark.parametrize("axes, expect", [
@@ -144,7 +145,7 @@ def test_local_cluster_2_workers_equals_1_worker(folder, capsys):
     assert ds["mean"].dims == ("floors", "k_d", "param") and list(ds["floors"].values) == [2, 3]
     assert list(ds["k_d"].values) == ["truncnormal(mu=3.7, sd=1.5)", "uniform(lower=0.1, upper=12)"]
     assert (ds["r_hat"].values > 0.99).all() and (ds["run_time_s"].values > 0).all()
-    assert (folder / "local1" / "index.html").read_text().count("<img") == 3
+    assert (folder / "local1" / "index.html").read_text().count("<img") == 4
     # a plain re-run into the same DIR runs nothing and rewrites the same study.nc
     before = {p.name: p.stat().st_mtime_ns for p in (folder / "local1" / "cases").iterdir()}
     assert main(["study", str(folder / "fast.toml"), "--out", str(folder / "local1"), "--no-progress"]) == 0
@@ -281,3 +282,21 @@ def test_resume_needs_a_study_folder(folder, capsys):
     assert main(["study", str(folder / "fast.toml"), "--out", str(folder / "nothing"), "--resume"]) == 2
     assert "holds no study" in capsys.readouterr().err
     assert not (folder / "nothing").exists()
+
+
+def test_sample_chains_as_dask_tasks_equal_a_local_run(folder, cluster, capsys):
+    """`sample --scheduler`: the chains run as Dask tasks, in rounds of --checkpoint-seconds (the chain state
+    goes to the client and back between rounds); the draws equal a local run's bit for bit."""
+    model = str(folder / "small.toml")
+    common = ["sample", model, "--iterations", "20000", "--no-progress"]
+    assert main(common + ["--out", str(folder / "local.nc")]) == 0
+    assert main(common + ["--out", str(folder / "dask.nc"), "--scheduler", cluster,
+                          "--checkpoint-seconds", "0.2"]) == 0
+    capsys.readouterr()
+    for g in ("posterior", "sample_stats"):
+        with xr.open_dataset(folder / "local.nc", group=g, engine="h5netcdf") as a, \
+                xr.open_dataset(folder / "dask.nc", group=g, engine="h5netcdf") as b:
+            for v in a.data_vars:
+                assert np.array_equal(a[v].values, b[v].values), (g, v)
+    assert main(["sample", model, "--scheduler", cluster, "--processes", "2"]) == 2
+    assert "--processes applies to local runs" in capsys.readouterr().err

@@ -42,6 +42,9 @@ def register(sub):
                    help="MH: store accepted states only, as the paper's listing does (biased; for comparison)")
     p.add_argument("--bins", type=int, help="bins per parameter for the mode-bin pick (default: [sampler] bins)")
     p.add_argument("--processes", type=int, help="worker processes (default: min(chains, CPUs))")
+    p.add_argument("--scheduler", metavar="ADDRESS",
+                   help="MH: run the chains as tasks on a running Dask scheduler (tcp://HOST:PORT), in rounds of "
+                        "--checkpoint-seconds; the result is the same as a local run")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
     p.add_argument("--draws", type=int, help="PyMC samplers: draws per chain after tuning")
     p.add_argument("--tune", type=int, help="PyMC samplers: tuning steps per chain")
@@ -72,6 +75,8 @@ def _check_args(args):
         raise UsageError(f"--checkpoint-every {args.checkpoint_every}: must be >= 0")
     if args.checkpoint_seconds is not None and not args.checkpoint_seconds >= 0:
         raise UsageError(f"--checkpoint-seconds {args.checkpoint_seconds:g}: must be >= 0")
+    if args.scheduler and args.processes is not None:
+        raise UsageError("--processes applies to local runs; with --scheduler the cluster's workers run the chains")
     if args.sampler == "mh":
         for name in ("draws", "tune"):
             if getattr(args, name) is not None:
@@ -80,7 +85,8 @@ def _check_args(args):
         for name in ("iterations", "burn", "thin"):
             if getattr(args, name) is not None:
                 raise UsageError(f"--{name} applies to --sampler mh; for {args.sampler} use --draws and --tune")
-        for flag in ("adapt", "prior_only_acceptance", "keep_accepted_only", "resume", "checkpoint_seconds"):
+        for flag in ("adapt", "prior_only_acceptance", "keep_accepted_only", "resume", "checkpoint_seconds",
+                     "scheduler"):
             if getattr(args, flag):
                 raise UsageError(f"--{flag.replace('_', '-')} applies to --sampler mh only")
         if args.checkpoint_every:

@@ -363,13 +363,13 @@ class _Worker:
 
     def __call__(self, job):
         k, start, ss, stop_after, seconds = job
-        if start is None and self.event.is_set():
+        event = self.event  # None on a remote worker (a Dask task): there only the deadline ends a round
+        if start is None and event is not None and event.is_set():
             return None  # stopped before this chain began: it stays "not started"
         deadline = time.monotonic() + seconds if seconds and seconds > 0 else math.inf
-        event = self.event
 
         def stop():
-            return event.is_set() or time.monotonic() >= deadline
+            return (event is not None and event.is_set()) or time.monotonic() >= deadline
 
         bar = None
         if self.show:
@@ -420,7 +420,7 @@ def run_chains_resumable(loglike: Callable, prior, initial, settings: MHSettings
                          start: Sequence[ChainResult | None] | None = None, processes: int | None = None,
                          checkpoint: Callable[[list], None] | None = None, checkpoint_every: int = 0,
                          checkpoint_seconds: float = 0.0, stop_event=None,
-                         progress: bool = False) -> tuple[list, bool]:
+                         progress: bool = False, mapper: Callable | None = None) -> tuple[list, bool]:
     """Run (or continue) ``chains`` MH chains in rounds, checkpointing between rounds.
 
     Parameters
@@ -443,6 +443,10 @@ def run_chains_resumable(loglike: Callable, prior, initial, settings: MHSettings
         Set (e.g. by :class:`StopOnSignal`) to stop every chain at its next poll.
     progress : bool
         tqdm bars on stderr when it is a terminal.
+    mapper : callable(fn, jobs, stop_event) -> list, optional
+        Runs the round's jobs elsewhere, e.g. as Dask tasks (:func:`tmd_bayes.workflows.cluster.dask_mapper`):
+        ``fn`` is a picklable callable of one job returning the chain's partial result; the mapper returns one
+        result per job, None for a job it did not finish (stopped). ``processes`` is then ignored.
 
     Returns
     -------
@@ -475,7 +479,10 @@ def run_chains_resumable(loglike: Callable, prior, initial, settings: MHSettings
             if todo() and checkpoint is not None:
                 checkpoint(list(partials))
 
-    if n_proc <= 1:
+    if mapper is not None:
+        remote = _Worker(loglike, prior, initial, settings, None, False)
+        rounds(lambda jobs: mapper(remote, jobs, event))
+    elif n_proc <= 1:
         rounds(lambda jobs: [worker(j) for j in jobs])
     else:
         from concurrent.futures import ProcessPoolExecutor
@@ -513,7 +520,7 @@ class RunOutcome:
 def sample_mh_resumable(model, likelihood, prior, settings: MHSettings, *, seed: int, chains: int, initial,
                         out: str | Path | None = None, start: Checkpoint | None = None, processes=None,
                         progress=False, checkpoint_every: int = 0,
-                        checkpoint_seconds: float = DEFAULT_CHECKPOINT_SECONDS) -> RunOutcome:
+                        checkpoint_seconds: float = DEFAULT_CHECKPOINT_SECONDS, mapper=None) -> RunOutcome:
     """Run MH like :func:`tmd_bayes.inference.mh.sample_mh`, checkpointing to ``out`` and stopping cleanly on a signal.
 
     The finished InferenceData is the one :func:`~tmd_bayes.inference.mh.sample_mh` gives for the same inputs (plus
@@ -548,7 +555,7 @@ def sample_mh_resumable(model, likelihood, prior, settings: MHSettings, *, seed:
             likelihood.evaluate, prior, initial, settings, seed, chains,
             start=start.partials if start is not None else None, processes=processes,
             checkpoint=save_checkpoint if out is not None else None, checkpoint_every=checkpoint_every,
-            checkpoint_seconds=checkpoint_seconds, stop_event=stopper.event, progress=progress)
+            checkpoint_seconds=checkpoint_seconds, stop_event=stopper.event, progress=progress, mapper=mapper)
     if not finished:
         return RunOutcome(None, parts, False, stopper.signum or signal.SIGINT, Path(out) if out else None)
     a = attrs_of(parts)

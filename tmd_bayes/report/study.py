@@ -112,23 +112,26 @@ def study_figures(ds):
             axs[0, 0].legend(fontsize=7, loc="best")
         return fig
 
+    categorical = ds[x].values.dtype.kind not in "iuf"
+    solid, dashed = ("o", "s") if categorical else ("o-", "s--")
+
     def design_line(var, with_mode=True):
         def draw(ax, xv, sub, color, llabel):
             y = sub[var].sel(design="mean").values
-            ax.plot(xv, y, "o-", color=color, label=("posterior mean" + (f" ({llabel})" if llabel else "")))
+            ax.plot(xv, y, solid, color=color, label=("posterior mean" + (f" ({llabel})" if llabel else "")))
             if with_mode:
-                ax.plot(xv, sub[var].sel(design="mode_bin").values, "s--", color=color, mfc="none", alpha=0.8,
-                        label="mode bin" + (f" ({llabel})" if llabel else ""))
+                ax.plot(xv + (0.08 if categorical else 0), sub[var].sel(design="mode_bin").values, dashed,
+                        color=color, mfc="none", alpha=0.8, label="mode bin" + (f" ({llabel})" if llabel else ""))
         return draw
 
     def param_line(p):
         def draw(ax, xv, sub, color, llabel):
             m = sub["mean"].sel(param=p).values
             lo, hi = sub["hdi_low"].sel(param=p).values, sub["hdi_high"].sel(param=p).values
-            ax.errorbar(xv, m, yerr=[m - lo, hi - m], fmt="o-", color=color, capsize=3,
+            ax.errorbar(xv, m, yerr=[m - lo, hi - m], fmt=solid, color=color, capsize=3,
                         label="mean, 94 % HDI" + (f" ({llabel})" if llabel else ""))
-            ax.plot(xv, sub["mode_bin"].sel(param=p).values, "s--", color=color, mfc="none", alpha=0.8,
-                    label="mode bin")
+            ax.plot(xv + (0.08 if categorical else 0), sub["mode_bin"].sel(param=p).values, dashed, color=color,
+                    mfc="none", alpha=0.8, label="mode bin")
         return draw
 
     figs.append(("study_design.png", "The chosen damper against the study's axis: tuning ratio "
@@ -199,8 +202,34 @@ def _rows(ds):
     return rows
 
 
-def write_study_page(ds, out: str | Path, *, title="tmd-bayes study", description="", dpi=90) -> Path:
-    """Write the figures and ``index.html`` of a study into ``out``; returns the page's path."""
+def plot_marginals(marginals):
+    """One row of panels (m_d, k_d, c_d) per case: the posterior histogram with the prior's density over it.
+
+    ``marginals``: [(case id, {param: (edges, density, x, prior density)})]."""
+    units = {"m_d": "m_d [fraction]", "k_d": "k_d [MN/m]", "c_d": "c_d [MN·s/m]"}
+    n = len(marginals)
+    fig, axs = plt.subplots(n, 3, figsize=(10, 1.9 * n + 0.6), squeeze=False, constrained_layout=True)
+    for i, (cid, panel) in enumerate(marginals):
+        for j, (p, (edges, dens, x, pp)) in enumerate(panel.items()):
+            ax = axs[i, j]
+            ax.stairs(dens, edges, fill=True, alpha=0.45, color="C0", label="posterior")
+            ax.plot(x, pp, color="C3", lw=1.2, label="prior")
+            ax.set_yticks([])
+            if j == 0:
+                ax.set_ylabel(cid, fontsize=8, rotation=0, ha="right", va="center")
+            if i == n - 1:
+                ax.set_xlabel(units.get(p, p))
+            if i == 0 and j == 0:
+                ax.legend(fontsize=7)
+    return fig
+
+
+def write_study_page(ds, out: str | Path, *, title="tmd-bayes study", description="", dpi=90,
+                     marginals=None) -> Path:
+    """Write the figures and ``index.html`` of a study into ``out``; returns the page's path.
+
+    ``marginals`` (from :func:`tmd_bayes.workflows.study.case_marginals`), if given, adds one panel row per case
+    with its posterior marginals and priors."""
     from tmd_bayes.fileio import atomic_path
     from tmd_bayes.report.html import Page, save_figure
 
@@ -219,6 +248,10 @@ def write_study_page(ds, out: str | Path, *, title="tmd-bayes study", descriptio
     page.heading("Plots")
     for name, caption, fig in study_figures(ds):
         page.figure(save_figure(fig, out, name, dpi=dpi), caption)
+    if marginals:
+        page.figure(save_figure(plot_marginals(marginals), out, "study_marginals.png", dpi=dpi),
+                    "Posterior marginals of each case (histogram of the pooled kept draws) with the case's prior "
+                    "density (red): one panel row per case.")
     page.heading("Every case")
     page.table(["case", "status", "m_d mean", "k_d mean", "c_d mean", "m_d mode", "k_d mode", "c_d mode",
                 "tuning ratio", "ζ_d", "peak red. %", "RMS red. %", "peak red. % (mode)", "max R-hat",

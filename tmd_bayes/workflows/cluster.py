@@ -12,10 +12,11 @@ from __future__ import annotations
 import contextlib
 import logging
 import os
+import time
 
 from tmd_bayes.errors import UsageError
 
-__all__ = ["dask_client", "dashboard_link", "executing"]
+__all__ = ["dask_client", "dashboard_link", "executing", "dask_mapper"]
 
 
 def dashboard_link(client) -> str | None:
@@ -99,3 +100,32 @@ def dask_client(scheduler: str | None = None, *, workers: int | None = None, def
             client.close()
     finally:
         cluster.close()
+
+
+def dask_mapper(client, poll: float = 0.1):
+    """A ``mapper(fn, jobs, stop_event)`` for :func:`tmd_bayes.inference.checkpoint.run_chains_resumable`: each job
+    one Dask task (``client.submit(fn, job)``); returns the results in order. When ``stop_event`` is set
+    (Ctrl-C) the unfinished tasks are cancelled and their results are None. A task's error is raised."""
+
+    def mapper(fn, jobs, stop_event):
+        futures = [client.submit(fn, job, pure=False) for job in jobs]
+        try:
+            while not all(f.done() for f in futures):
+                if stop_event is not None and stop_event.is_set():
+                    client.cancel([f for f in futures if not f.done()])
+                    break
+                time.sleep(poll)
+            out = []
+            for f in futures:
+                if f.status == "finished":
+                    out.append(f.result())
+                elif f.status == "error":
+                    raise f.exception()
+                else:
+                    out.append(None)
+            return out
+        finally:
+            for f in futures:
+                f.release()
+
+    return mapper

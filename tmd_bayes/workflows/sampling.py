@@ -51,6 +51,7 @@ class SampleRequest:
     resume: str | None = None
     checkpoint_every: int = 0
     checkpoint_seconds: float | None = None
+    scheduler: str | None = None          # tcp://HOST:PORT: MH chains (in rounds) as Dask tasks there
 
 
 @dataclass
@@ -220,10 +221,19 @@ def run_sample(req: SampleRequest, *, announce: Callable[[SamplePlan], None] | N
         from tmd_bayes.inference.checkpoint import DEFAULT_CHECKPOINT_SECONDS, sample_mh_resumable
 
         seconds = DEFAULT_CHECKPOINT_SECONDS if req.checkpoint_seconds is None else req.checkpoint_seconds
-        outcome = sample_mh_resumable(plan.model, plan.likelihood, plan.prior, plan.settings, seed=plan.seed,
-                                      chains=plan.chains, initial=plan.initial, out=plan.out, start=plan.checkpoint,
-                                      processes=req.processes, progress=req.progress,
-                                      checkpoint_every=req.checkpoint_every, checkpoint_seconds=seconds)
+        kw = dict(seed=plan.seed, chains=plan.chains, initial=plan.initial, out=plan.out, start=plan.checkpoint,
+                  processes=req.processes, progress=req.progress, checkpoint_every=req.checkpoint_every,
+                  checkpoint_seconds=seconds)
+        if req.scheduler:
+            from tmd_bayes.workflows.cluster import dask_client, dask_mapper
+
+            with dask_client(req.scheduler) as (client, link):
+                if link and announce is not None:
+                    print(f"Dask dashboard: {link}")
+                outcome = sample_mh_resumable(plan.model, plan.likelihood, plan.prior, plan.settings,
+                                              mapper=dask_mapper(client), **kw)
+        else:
+            outcome = sample_mh_resumable(plan.model, plan.likelihood, plan.prior, plan.settings, **kw)
         if not outcome.finished:
             return SampleResult(plan, finished=False, signum=int(outcome.signum),
                                 iterations_done=tuple(outcome.iterations_done), wall=time.perf_counter() - t0)

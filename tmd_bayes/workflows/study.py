@@ -206,7 +206,7 @@ def _short_names(keys: list[str]) -> list[str]:
             return ["-".join(p) + (f"-{i}" if names.count(names[i]) > 1 else "") for i, p in enumerate(parts)]
 
 
-def _axis_labels(path, key, values, given) -> tuple:
+def _axis_labels(path, key, values, given, unique=True) -> tuple:
     if given is not None:
         if not isinstance(given, list) or not all(isinstance(x, str) for x in given):
             raise StudyError(f'{path}: [study.labels] "{key}": expected a list of strings')
@@ -215,9 +215,9 @@ def _axis_labels(path, key, values, given) -> tuple:
         labels = list(given)
     else:
         labels = [value_label(v) for v in values]
-        if len(set(labels)) < len(labels):
+        if len(set(labels)) < len(labels) and len(set(map(_full_label, values))) > len(set(labels)):
             labels = [_full_label(v) for v in values]
-    if len(set(labels)) < len(labels):
+    if unique and len(set(labels)) < len(labels):
         dup = next(x for x in labels if labels.count(x) > 1)
         raise StudyError(f'{path}: [study.axes] "{key}": the value {dup!r} appears twice')
     return tuple(labels)
@@ -306,7 +306,7 @@ def load_study(path: str | Path) -> Study:
         vals = axes_t[key]
         if not isinstance(vals, list) or not vals:
             raise StudyError(f'{path}: [study.axes] "{key}": expected a non-empty list of values')
-        axes.append(Axis(key, tuple(vals), name, _axis_labels(path, key, vals, labels_t.get(key))))
+        axes.append(Axis(key, tuple(vals), name, _axis_labels(path, key, vals, labels_t.get(key), not zipped)))
     if zipped and len({len(a.values) for a in axes}) > 1:
         sizes = ", ".join(f'"{a.key}" {len(a.values)}' for a in axes)
         raise StudyError(f"{path}: [study] zip = true needs axes of equal length ({sizes})")
@@ -316,10 +316,15 @@ def load_study(path: str | Path) -> Study:
     else:
         grid = [tuple(ix) for ix in np.ndindex(*[len(a.values) for a in axes])] if axes else [()]
         positions = grid if axes else [(0,)]
+    id_axes = len(axes)
+    if zipped:  # the fewest leading axes whose values tell the cases apart (usually the first alone)
+        id_axes = next((k for k in range(1, len(axes) + 1)
+                        if len({tuple(a.labels[i] for a in axes[:k]) for i in range(len(grid))}) == len(grid)),
+                       len(axes))
     cases = []
     seen = {}
     for ix, pos in zip(grid, positions):
-        cid = "__".join(f"{a.name}={_slug(a.labels[i])}" for a, i in zip(axes, ix)) or "base"
+        cid = "__".join(f"{a.name}={_slug(a.labels[i])}" for a, i in zip(axes[:id_axes], ix)) or "base"
         if cid in seen:
             raise StudyError(f"{path}: cases {seen[cid]} and {pos} have the same id {cid!r}; give [study.labels]")
         seen[cid] = pos
@@ -602,6 +607,42 @@ def save_dataset(ds, path: Path):
         ds.to_netcdf(str(tmp), engine="h5netcdf")
 
 
+def case_marginals(study: Study, out: Path, summaries: dict, *, bins: int = 40, max_cases: int = 12) -> list:
+    """[(case id, {param: (bin edges, posterior density, x, prior density)})] of the finished cases (at most
+    ``max_cases``), from their run files: what the report draws as one panel row per case."""
+    from tmd_bayes.inference.priors import JointPrior
+
+    rows = []
+    for c in study.cases:
+        if c.id not in summaries or len(rows) >= max_cases:
+            continue
+        try:
+            with xr_open(case_path(out, c), "posterior") as post:
+                draws = {p: np.asarray(post[p].values, float).ravel() for p in PARAMS}
+        except Exception:  # noqa: BLE001 - a plot is not worth failing the study
+            continue
+        model = load_model_text(study.model_text, study.model_path, overrides=c.overrides)
+        prior = JointPrior.from_config(model.priors)
+        panel = {}
+        for k, p in enumerate(PARAMS):
+            x = draws[p]
+            lo, hi = np.percentile(x, [0.1, 99.9])
+            pad = 0.15 * (hi - lo) or 1e-3
+            edges = np.linspace(lo, hi, bins + 1)
+            dens, _ = np.histogram(x, bins=edges, density=True)
+            grid = np.linspace(max(lo - pad, 0.0), hi + pad, 200)
+            pp = np.exp(np.asarray(prior.priors[p].logpdf(grid), float))
+            panel[p] = (edges, dens, grid, pp)
+        rows.append((c.id, panel))
+    return rows
+
+
+def xr_open(path, group):
+    import xarray as xr
+
+    return xr.open_dataset(path, group=group, engine="h5netcdf")
+
+
 # --------------------------------------------------------------------------- the client
 
 
@@ -728,7 +769,7 @@ def run_study(study: Study, out: str | Path, *, scheduler: str | None = None, wo
     from tmd_bayes.report.study import write_study_page
 
     write_study_page(ds, out, title=study.title or f"tmd-bayes study: {Path(study.path).name}",
-                     description=study.description)
+                     description=study.description, marginals=case_marginals(study, out, summaries))
     log(f"wrote {out / 'study.nc'} and {out / 'index.html'} ({len(summaries)} of {len(study.cases)} cases)")
     return outcome
 
@@ -781,7 +822,7 @@ def _run_cases(study, out, todo, outcome, *, scheduler, workers, progress, log):
                         running = sum(1 for f in pending if str(f.key) in now_running)
                     except Exception:  # noqa: BLE001 - the count is cosmetic
                         pass
-                bar.set(running if pending else 0, len(outcome.failed))
+                bar.set(min(running, len(pending)), len(outcome.failed))
             bar.set(0, len(outcome.failed))
         except KeyboardInterrupt:
             outcome.interrupted = True
