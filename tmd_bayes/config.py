@@ -8,12 +8,17 @@ the section and the key. See ``models/paper_10story.toml`` for the format.
 Sections
 --------
 ``[building]``      floors, floor_mass_t, story_stiffness_MN_per_m, story_damping_MNs_per_m
-                    (numbers for a uniform building, or lists of length ``floors``)
+                    (numbers for a uniform building, or lists of length ``floors``); optional
+                    story_height_m (number or list) for drift ratios
 ``[record]``        name = "elcentro"  or  path = "...", with optional units, dt, format
 ``[simulation]``    method = "rk4" | "exact", substeps
 ``[tmd]``           floor (optional, default top); sub-tables are named cases, each with
                     mass_t or mass_fraction, stiffness_MN_per_m, damping_MNs_per_m, source
-``[likelihood]``    sigma_m (σ_data in m)
+``[likelihood]``    sigma_m (σ_data in m, the paper's top-displacement objective), or
+                    quantity = "NAME" | ["NAME", ...] with a table [likelihood.NAME] per quantity holding
+                    its σ: sigma_m (top_displacement, displacement, stroke; drift in m), sigma_ratio
+                    (drift ratio, needs story_height_m), sigma_m_per_s2 (acceleration), sigma_MN
+                    (base_shear); optional stroke_limit_m (peak damper stroke allowed, m)
 ``[priors.NAME]``   family + the family's parameters, for NAME in m_d, k_d, c_d
 ``[sampler]``       iterations, burn, thin, chains, seed, adapt, bins, initial.{m_d,k_d,c_d}, step.{...}
 """
@@ -27,7 +32,9 @@ from pathlib import Path
 from typing import Any
 
 from tmd_bayes.errors import UserError
+from tmd_bayes.inference.objective import Objective, Term
 from tmd_bayes.inference.params import PARAM_NAMES, PARAM_UNITS, PYMC_KEYS
+from tmd_bayes.physics.quantities import QUANTITIES
 from tmd_bayes.inference.priors import PriorError, make_prior
 from tmd_bayes.physics.records import GroundMotion, RecordError, load_record, named_record
 from tmd_bayes.physics.structure import MEGA, TONNE, TMD, Building, StructureError
@@ -85,6 +92,8 @@ class ModelConfig:
     priors: dict[str, dict]
     sampler: SamplerSettings
     extra: dict = field(default_factory=dict)
+    objective: Objective | None = None
+    story_heights: tuple | None = None
 
     def record(self) -> GroundMotion:
         """Load the record this model names."""
@@ -198,6 +207,72 @@ def _load_record(path, spec: dict) -> GroundMotion:
         raise ConfigError(f"{path}: [record] invalid: {e}") from None
 
 
+def _read_story_heights(path, doc) -> tuple | None:
+    """``[building] story_height_m``: a number or one value per story, m (None when absent)."""
+    sec = doc.get("building", {})
+    if not isinstance(sec, dict) or "story_height_m" not in sec:
+        return None
+    n = sec.get("floors")
+    s = _Section(path, "building", {"story_height_m": sec["story_height_m"]})
+    return tuple(_num_or_list(s, "story_height_m", n, 1.0))
+
+
+#: the σ key of each quantity in [likelihood.NAME] (unit in the key name) and its factor to SI
+SIGMA_KEYS = {"top_displacement": {"sigma_m": 1.0}, "displacement": {"sigma_m": 1.0},
+              "drift": {"sigma_m": 1.0, "sigma_ratio": 1.0}, "acceleration": {"sigma_m_per_s2": 1.0},
+              "base_shear": {"sigma_MN": MEGA}, "stroke": {"sigma_m": 1.0}}
+
+
+def _read_likelihood(path, doc, story_heights) -> tuple[float, Objective]:
+    """``[likelihood]``: (σ of the top displacement in m, for display; the objective)."""
+    lk = _Section(path, "likelihood", doc.get("likelihood", {}))
+    lk.used.add("quantity")
+    q = lk.table.get("quantity", "top_displacement")
+    names = [q] if isinstance(q, str) else q
+    if not isinstance(names, list) or not names or not all(isinstance(x, str) for x in names):
+        raise ConfigError(f"{lk.where('quantity')}: expected a quantity name or a non-empty list of them, got {q!r}")
+    for x in names:
+        if x not in QUANTITIES:
+            raise ConfigError(f"{lk.where('quantity')}: unknown quantity {x!r} (known: {', '.join(QUANTITIES)})")
+    if len(set(names)) != len(names):
+        raise ConfigError(f"{lk.where('quantity')}: a quantity appears twice in {names}")
+    pos = dict(check=lambda v: v > 0, what="must be > 0")
+    limit = lk.get("stroke_limit_m", float, None, **pos)
+    paper_form = names == ["top_displacement"] and "top_displacement" not in lk.table
+    if lk.has("sigma_m") and not paper_form:
+        raise ConfigError(f"{lk.where('sigma_m')}: with quantity = {q!r} give each quantity's σ in its own table "
+                          f"[likelihood.NAME] (sigma_m here is the paper's top-displacement form only)")
+    terms = []
+    if paper_form:
+        terms.append(Term("top_displacement", lk.get("sigma_m", float, 0.2, **pos)))
+    else:
+        for name in names:
+            sub = lk.sub(name, required=False)
+            if sub is None:
+                keys = " or ".join(SIGMA_KEYS[name])
+                raise ConfigError(f"{path}: missing section [likelihood.{name}] (its σ: {keys})")
+            given = [k for k in SIGMA_KEYS[name] if sub.has(k)]
+            if len(given) != 1:
+                keys = " or ".join(SIGMA_KEYS[name])
+                if given:
+                    raise ConfigError(f"{path}: [likelihood.{name}] give one of {keys}, not both")
+                close = [k for k in sub.table if k not in SIGMA_KEYS[name]]
+                hint = f" (found unknown key {close[0]!r})" if close else ""
+                raise ConfigError(f"{path}: [likelihood.{name}] {keys}: missing (required){hint}")
+            key = given[0]
+            sig = sub.get(key, float, **pos) * SIGMA_KEYS[name][key]
+            if key == "sigma_ratio" and story_heights is None:
+                raise ConfigError(f"{sub.where(key)}: a drift ratio needs [building] story_height_m")
+            sub.finish()
+            terms.append(Term(name, sig, ratio=key == "sigma_ratio"))
+    extra = [k for k in lk.table if k not in ("quantity", "stroke_limit_m", "sigma_m") and k not in names]
+    if extra and extra[0] in QUANTITIES:
+        raise ConfigError(f"{path}: [likelihood.{extra[0]}]: {extra[0]!r} is not in [likelihood] quantity = {q!r}")
+    lk.finish()
+    sigma = next((t.sigma for t in terms if t.quantity == "top_displacement"), 0.2)
+    return sigma, Objective(tuple(terms), limit, story_heights)
+
+
 def _read_building(path, doc) -> Building:
     if "building" not in doc:
         raise ConfigError(f"{path}: missing section [building]")
@@ -206,6 +281,8 @@ def _read_building(path, doc) -> Building:
     m = _num_or_list(sec, "floor_mass_t", n, TONNE)
     k = _num_or_list(sec, "story_stiffness_MN_per_m", n, MEGA)
     c = _num_or_list(sec, "story_damping_MNs_per_m", n, MEGA, positive=False)
+    if sec.has("story_height_m"):
+        _num_or_list(sec, "story_height_m", n, 1.0)
     sec.finish()
     try:
         return Building(m, k, c)
@@ -364,11 +441,10 @@ def load_model(path: str | Path | None = None) -> ModelConfig:
     substeps = sim.get("substeps", int, 1, check=lambda v: v >= 1, what="must be >= 1")
     sim.finish()
     floor, cases = _read_cases(path, doc, building)
-    lk = _Section(path, "likelihood", doc.get("likelihood", {}))
-    sigma = lk.get("sigma_m", float, 0.2, check=lambda v: v > 0, what="must be > 0")
-    lk.finish()
+    story_heights = _read_story_heights(path, doc)
+    sigma, objective = _read_likelihood(path, doc, story_heights)
     priors = _read_priors(path, doc)
     sampler = _read_sampler(path, doc)
     pymc = _read_pymc(path, doc)
     return ModelConfig(str(path), text, building, record_spec, method, substeps, floor, cases, sigma, priors,
-                       sampler, {"pymc": pymc})
+                       sampler, {"pymc": pymc}, objective, story_heights)

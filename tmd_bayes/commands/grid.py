@@ -59,7 +59,7 @@ def run(args: argparse.Namespace) -> int:
         if not 2 * record.dt <= args.t_end:
             raise UsageError(f"--t-end {args.t_end}: must be at least two samples ({2 * record.dt:g} s)")
         record = record.segment(args.t_end)
-    L = Likelihood(model.building, record, model.sigma, model.tmd_floor, model.substeps)
+    L = Likelihood(model.building, record, model.sigma, model.tmd_floor, model.substeps, objective=model.objective)
     prior = JointPrior.from_config(model.priors)
     print(f"posterior on a grid: {model.building.n_floors} floors, record {record.name} ({record.n} samples), "
           f"sigma = {L.sigma:g} m; prior {prior!r}")

@@ -123,9 +123,13 @@ def _check_initial(model, likelihood, prior, initial):
     where = f"{model.path}: [sampler] initial = {{m_d = {initial[0]:g}, k_d = {initial[1]:g}, c_d = {initial[2]:g}}}"
     if not prior.logpdf(np.asarray(initial, float)) > -math.inf:
         raise ConfigError(f"{where}: outside the prior's support")
-    from tmd_bayes.inference.likelihood import STATUS_NAMES, STATUS_OK
+    from tmd_bayes.inference.likelihood import STATUS_NAMES, STATUS_OK, STATUS_STROKE
 
     _, st = likelihood.evaluate(np.asarray(initial, float))
+    if st == STATUS_STROKE:
+        limit = likelihood.objective.stroke_limit
+        raise ConfigError(f"{where}: peak damper stroke {likelihood.peak_stroke(np.asarray(initial, float)):.4g} m "
+                          f"there exceeds [likelihood] stroke_limit_m = {limit:g}; pick a starting point within it")
     if st != STATUS_OK:
         raise ConfigError(f"{where}: {STATUS_NAMES.get(int(st), st)} there; pick another starting point")
 
@@ -202,8 +206,9 @@ def print_sampler_stats(idata):
         print(f"divergences: {int(np.asarray(ss['diverging'].values).sum())}")
     counts = {k: a.get(k) for k in ("n_unstable", "n_nonfinite", "n_out_of_support")}
     if any(v is not None for v in counts.values()):
-        print("likelihood evaluations: {} RK4-unstable, {} non-finite, {} out of support (all iterations, "
-              "burn-in included)".format(*(int(v) if v is not None else "?" for v in counts.values())))
+        stroke = f", {int(a['n_stroke_limit'])} over the stroke limit" if a.get("n_stroke_limit") else ""
+        print("likelihood evaluations: {} RK4-unstable, {} non-finite, {} out of support{} (all iterations, "
+              "burn-in included)".format(*(int(v) if v is not None else "?" for v in counts.values()), stroke))
     if int(a.get("keep_accepted_only", 0)):
         lens = np.atleast_1d(a.get("draws_per_chain", []))
         print(f"keep-accepted-only: accepted states kept per chain {', '.join(str(int(x)) for x in lens)}; "
@@ -298,7 +303,9 @@ def run(args: argparse.Namespace) -> int:
         print(f"Metropolis-Hastings: {chains} chain(s) x {iterations} iterations, burn-in {burn:g} "
               f"({int(burn * iterations)}), thin {thin}, seed {seed}" + (f", {', '.join(opts)}" if opts else ""))
         print(f"model {model.path}; record {likelihood.record.name} ({likelihood.record.n} samples at "
-              f"{likelihood.record.dt:g} s); σ_data {likelihood.sigma:g} m; priors: "
+              f"{likelihood.record.dt:g} s); "
+              + (f"σ_data {likelihood.sigma:g} m" if likelihood.is_paper else
+                 f"objective {likelihood.objective.describe()}") + "; priors: "
               + "; ".join(f"{n} {d}" for n, d in prior.describe().items()))
         if ck is not None:
             print(f"resuming {ck.path} at iteration " + ", ".join(str(i) for i in ck.iterations_done)
@@ -331,6 +338,12 @@ def run(args: argparse.Namespace) -> int:
             from tmd_bayes.inference.pymc_run import sample_pymc
         except ImportError:
             raise UsageError(f"--sampler {args.sampler}: the PyMC samplers are not installed in this build") from None
+        from tmd_bayes.inference.likelihood import Likelihood
+        from tmd_bayes.inference.priors import JointPrior
+
+        if args.sampler != "smc":  # SMC starts from prior draws, the others from [sampler] initial
+            _check_initial(model, Likelihood.from_model(model), JointPrior.from_config(model.priors),
+                           model.sampler.initial)
         print(f"PyMC {args.sampler}: {chains} chain(s), seed {seed}")
         idata = sample_pymc(model, sampler=args.sampler, chains=chains, draws=args.draws, tune=args.tune, seed=seed,
                             cores=args.processes, progress=not args.no_progress)

@@ -12,7 +12,7 @@ import numpy as np
 
 from tmd_bayes.physics._kernels import dense_states as forward_states  # the one compiled dense RK4 recurrence
 
-__all__ = ["forward_states", "adjoint_states", "warm_up"]
+__all__ = ["forward_states", "adjoint_states", "adjoint_general", "warm_up"]
 
 
 @numba.njit(cache=True, nogil=True)
@@ -44,6 +44,33 @@ def adjoint_states(Phi, y, top, scale, Lam):  # pragma: no cover - compiled
             Lam[n, i] = ln[i]
 
 
+@numba.njit(cache=True, nogil=True)
+def adjoint_general(Phi, G, Lam):  # pragma: no cover - compiled
+    """Fill Lam (N, d) with the adjoint of a loss whose gradient in z[n] is G[n] (N, d):
+
+    lam[N-1] = G[N-1], lam[n] = G[n] + Phi^T lam[n+1] (n = N-2 .. 1), lam[0] = 0 (unused). Phi (d, d)
+    C-contiguous. (``adjoint_states`` is the special case G[n] = -scale y[n] e_top.)
+    """
+    d = Phi.shape[0]
+    N = G.shape[0]
+    lam = np.empty(d)
+    ln = np.empty(d)
+    for i in range(d):
+        Lam[0, i] = 0.0
+        lam[i] = G[N - 1, i]
+        Lam[N - 1, i] = lam[i]
+    for n in range(N - 2, 0, -1):
+        for i in range(d):
+            ln[i] = G[n, i]
+        for j in range(d):
+            lj = lam[j]
+            for i in range(d):
+                ln[i] += Phi[j, i] * lj
+        for i in range(d):
+            lam[i] = ln[i]
+            Lam[n, i] = ln[i]
+
+
 def warm_up() -> None:
     """Compile (or load from the cache) both kernels on a tiny problem."""
     Phi = np.eye(2) * 0.5
@@ -52,3 +79,4 @@ def warm_up() -> None:
     Z = np.empty((3, 2))
     forward_states(Phi, G, G, u, Z)
     adjoint_states(Phi, Z[:, 0].copy(), 0, 1.0, np.empty((3, 2)))
+    adjoint_general(Phi, Z.copy(), np.empty((3, 2)))

@@ -55,7 +55,7 @@ from typing import Callable, Sequence
 import numpy as np
 
 from tmd_bayes.errors import UsageError
-from tmd_bayes.inference.mh import ChainResult, ChainState, MHSettings, chain_seeds, run_attrs, run_chain
+from tmd_bayes.inference.mh import _N_STATUS, ChainResult, ChainState, MHSettings, chain_seeds, run_attrs, run_chain
 
 __all__ = ["CHECKPOINT_GROUP", "FORMAT", "state_to_dict", "state_from_dict", "settings_to_dict",
            "settings_from_dict", "Checkpoint", "write_checkpoint", "read_checkpoint", "holds_checkpoint", "StopOnSignal",
@@ -101,7 +101,13 @@ def state_from_dict(d: dict) -> ChainState:
         adapt_n=int(d["adapt_n"]), adapt_mean=np.array(d["adapt_mean"], dtype=float),
         adapt_m2=np.array(d["adapt_m2"], dtype=float), n_accepted=int(d["n_accepted"]),
         n_accepted_kept=int(d["n_accepted_kept"]), n_stored=int(d["n_stored"]),
-        status_counts=tuple(int(c) for c in d["status_counts"]))
+        status_counts=_pad_counts(d["status_counts"]))
+
+
+def _pad_counts(counts) -> tuple:
+    """Status counts of a checkpoint; one written before the stroke status existed has four."""
+    c = [int(x) for x in counts]
+    return tuple(c + [0] * (_N_STATUS - len(c)))
 
 
 def settings_to_dict(s: MHSettings) -> dict:

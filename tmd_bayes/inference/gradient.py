@@ -19,6 +19,17 @@ rule (:func:`rk4_map_derivatives`); they are checked against an independent rout
 block-triangular identity f([[A, E], [0, A]]) = [[f(A), Df(A)[E]], [0, f(A)]] applied to the
 project's own ``rk4_map`` (:func:`rk4_map_derivatives_blocks`), and against finite differences.
 
+Any objective (:mod:`tmd_bayes.inference.objective`): the misfit's rows are y[n] = C z[n] + D u[n] with
+C = S + P A (σ folded in, :class:`~tmd_bayes.physics.quantities.OutputRows`), log L = -Σ |y[n]|² / 2, so
+g[n] = -Cᵀ y[n] drives the same adjoint, and the rows' own dependence on θ (floor accelerations hold rows
+of A) adds the explicit term -Σ_n y[n]ᵀ (P dA_j) z[n] = -<P dA_j, Σ_n y[n] z[n]ᵀ>.
+
+The stroke limit is a hard wall: inside it the likelihood is the misfit's and so is the gradient (the
+indicator is flat); a θ beyond it has log L = -inf and gradient 0. NUTS (PyMC) treats a -inf log
+density met during a leapfrog trajectory as a divergence: the trajectory stops there and the draw comes
+from the states already inside, so no draw ever lies beyond the limit, but a posterior that presses on
+the wall shows divergences there (they flag the wall, not a bias) and a smaller step size.
+
 dA/dθ follows from A = [[0, I], [-M⁻¹K, -M⁻¹C]] and the chain rule to the paper units
 (m_d = fraction × total building mass, 1 MN = 1e6 N). Cost: one forward and one backward pass of
 the d × d recurrence (numba) plus three (2d × 2d) ``rk4_map`` calls.
@@ -30,7 +41,9 @@ import numpy as np
 
 from tmd_bayes.inference import _grad_kernels
 from tmd_bayes.physics.integrators import rk4_map, rk4_spectral_radius
-from tmd_bayes.inference.likelihood import STATUS_NONFINITE, STATUS_OK, STATUS_OUT_OF_SUPPORT, STATUS_UNSTABLE, theta_to_si
+from tmd_bayes.physics.quantities import output_rows
+from tmd_bayes.inference.likelihood import (STATUS_NONFINITE, STATUS_OK, STATUS_OUT_OF_SUPPORT, STATUS_STROKE,
+                                            STATUS_UNSTABLE, theta_to_si)
 from tmd_bayes.physics.structure import MEGA, TMD, assemble, state_space, top_index
 
 __all__ = ["state_matrix_and_derivatives", "rk4_map_derivatives", "rk4_map_derivatives_blocks", "loglike_and_grad",
@@ -215,6 +228,9 @@ def loglike_and_grad(likelihood, theta, *, check_stability=True):
     u = np.ascontiguousarray(record.acc, dtype=float)
     N, d = u.size, A.shape[0]
     Z = np.empty((N, d))
+    objective = getattr(likelihood, "objective", None)
+    if objective is not None and not objective.is_paper:
+        return _general(likelihood, objective, A, B, dA, Phi, G0, G1, dPhi, dG0, dG1, u, Z)
     with np.errstate(over="ignore", invalid="ignore"):
         _grad_kernels.forward_states(np.ascontiguousarray(Phi.T), G0, G1, u, Z)
         top = top_index(building)
@@ -230,6 +246,38 @@ def loglike_and_grad(likelihood, theta, *, check_stability=True):
         s0 = L1.T @ u[:-1]
         s1 = L1.T @ u[1:]
         grad = np.einsum("jab,ab->j", dPhi, S) + dG0 @ s0 + dG1 @ s1
+    if not np.all(np.isfinite(grad)):
+        return -np.inf, zero, STATUS_NONFINITE
+    return ll, grad, STATUS_OK
+
+
+def _general(likelihood, objective, A, B, dA, Phi, G0, G1, dPhi, dG0, dG1, u, Z):
+    """:func:`loglike_and_grad` for any objective (several quantities, the stroke limit)."""
+    zero = np.zeros(3)
+    rows = objective.weighted_rows(likelihood.building, likelihood.tmd_floor)
+    C, D = rows.matrices(A, B)
+    with np.errstate(over="ignore", invalid="ignore"):
+        _grad_kernels.forward_states(np.ascontiguousarray(Phi.T), G0, G1, u, Z)
+        if not np.all(np.isfinite(Z)):
+            return -np.inf, zero, STATUS_NONFINITE
+        if objective.stroke_limit is not None:
+            st = output_rows("stroke", likelihood.building, likelihood.tmd_floor).S[0]
+            if float(np.max(np.abs(Z @ st))) > objective.stroke_limit:
+                return -np.inf, zero, STATUS_STROKE
+        Y = Z @ C.T + u[:, None] * D
+        ll = -0.5 * float(np.sum(Y * Y))
+        if not np.isfinite(ll):
+            return -np.inf, zero, STATUS_NONFINITE
+        G = np.ascontiguousarray(-(Y @ C))
+        Lam = np.empty_like(Z)
+        _grad_kernels.adjoint_general(np.ascontiguousarray(Phi), G, Lam)
+        L1 = Lam[1:]
+        S = L1.T @ Z[:-1]
+        s0 = L1.T @ u[:-1]
+        s1 = L1.T @ u[1:]
+        grad = np.einsum("jab,ab->j", dPhi, S) + dG0 @ s0 + dG1 @ s1
+        dC = rows.derivative(dA)          # (3, r, d); nonzero only for acceleration rows
+        grad -= np.einsum("jra,ra->j", dC, Y.T @ Z)
     if not np.all(np.isfinite(grad)):
         return -np.inf, zero, STATUS_NONFINITE
     return ll, grad, STATUS_OK

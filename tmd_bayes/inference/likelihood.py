@@ -8,6 +8,10 @@ Desired top-floor displacement 0 with σ_data (m); over the record samples n = 0
 θ is converted to SI once, here. A θ outside the support (any component <= 0, or a
 non-finite value) or a θ for which RK4 is unstable gets -inf with a status code, never NaN.
 
+Other objectives (:mod:`tmd_bayes.inference.objective`): any response quantity of
+:mod:`tmd_bayes.physics.quantities` (drift, floor acceleration, base shear, stroke, ...), several at once each
+with its σ, and a stroke limit: θ whose peak damper stroke exceeds it gets -inf with STATUS_STROKE.
+
 This is the one likelihood of the project: the hand-written sampler, the PyMC Op, the grid
 posterior and the baselines all call it.
 
@@ -27,21 +31,25 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from tmd_bayes.inference.objective import Objective
+from tmd_bayes.physics import _kernels
 from tmd_bayes.physics.fast import FastModel, FastStats
-from tmd_bayes.physics.integrators import rk4_reference, rk4_spectral_radius
+from tmd_bayes.physics.integrators import rk4_map, rk4_reference, rk4_spectral_radius
+from tmd_bayes.physics.quantities import output_rows, plain_quantity
 from tmd_bayes.physics.records import GroundMotion
 from tmd_bayes.physics.structure import MEGA, TMD, Building, assemble, state_space, top_index
 
 __all__ = ["Likelihood", "STATUS_OK", "STATUS_OUT_OF_SUPPORT", "STATUS_UNSTABLE", "STATUS_NONFINITE",
-           "STATUS_NAMES", "theta_to_si", "ENGINES"]
+           "STATUS_STROKE", "STATUS_NAMES", "theta_to_si", "ENGINES", "Objective"]
 
 STATUS_OK = 0
 STATUS_OUT_OF_SUPPORT = 1
 STATUS_UNSTABLE = 2
 STATUS_NONFINITE = 3
+STATUS_STROKE = 4
 ENGINES = ("fast", "dense", "reference")
 STATUS_NAMES = {STATUS_OK: "ok", STATUS_OUT_OF_SUPPORT: "out of support", STATUS_UNSTABLE: "RK4 unstable",
-                STATUS_NONFINITE: "non-finite response"}
+                STATUS_NONFINITE: "non-finite response", STATUS_STROKE: "stroke limit exceeded"}
 
 
 def theta_to_si(theta, total_mass: float) -> np.ndarray:
@@ -66,6 +74,9 @@ class Likelihood:
         RK4 steps per record sample.
     engine : {"fast", "dense", "reference"}
         How the RK4 recurrence is run (see the module docstring); same answer to rounding.
+    objective : Objective, optional
+        The quantities of the misfit, their σ and the stroke limit; default the paper's (top-floor
+        displacement with ``sigma``). With another objective ``sigma`` is only informative.
 
     Notes
     -----
@@ -79,6 +90,7 @@ class Likelihood:
     tmd_floor: int | None = None
     substeps: int = 1
     engine: str = "fast"
+    objective: Objective | None = None
 
     def __post_init__(self):
         if self.engine not in ENGINES:
@@ -88,6 +100,17 @@ class Likelihood:
         TMD(1.0, 1.0, 0.0, self.tmd_floor).floor_index(self.building)  # a bad floor fails here, once
         object.__setattr__(self, "_scale", np.array([self.building.total_mass, MEGA, MEGA]))
         object.__setattr__(self, "_ll_factor", -1.0 / (2.0 * float(self.sigma) ** 2))
+        if self.objective is None:
+            object.__setattr__(self, "objective", Objective.paper(self.sigma))
+        obj = self.objective
+        if obj.is_paper and obj.terms[0].sigma != float(self.sigma):
+            raise ValueError(f"sigma = {self.sigma!r} and the objective's top-displacement σ = "
+                             f"{obj.terms[0].sigma!r} differ")
+        if not obj.is_paper:
+            rows = obj.weighted_rows(self.building, self.tmd_floor)
+            object.__setattr__(self, "_rows", rows)
+            stroke = output_rows("stroke", self.building, self.tmd_floor) if obj.stroke_limit is not None else None
+            object.__setattr__(self, "_stroke_rows", stroke)
 
     def __getstate__(self):
         state = dict(self.__dict__)
@@ -100,7 +123,18 @@ class Likelihood:
     @classmethod
     def from_model(cls, model, engine: str = "fast") -> "Likelihood":
         """From a :class:`~tmd_bayes.config.ModelConfig`."""
-        return cls(model.building, model.record(), model.sigma, model.tmd_floor, model.substeps, engine)
+        return cls(model.building, model.record(), model.sigma, model.tmd_floor, model.substeps, engine,
+                   getattr(model, "objective", None))
+
+    @property
+    def is_paper(self) -> bool:
+        """The paper's objective (top displacement alone, no stroke limit)."""
+        return self.objective.is_paper
+
+    def with_record(self, record) -> "Likelihood":
+        """The same likelihood on another record (e.g. a segment for quick runs)."""
+        return Likelihood(self.building, record, self.sigma, self.tmd_floor, self.substeps, self.engine,
+                          self.objective)
 
     @property
     def fast_model(self) -> FastModel:
@@ -156,11 +190,102 @@ class Likelihood:
         y, st, _, _ = self.fast_model.run(th, want_y=True, force_dense=self.engine == "dense")
         return (y, STATUS_OK) if st == STATUS_OK else (None, int(st))
 
+    # ---- any objective: quantities, several σ, the stroke limit ---------------------------------------
+    def _state_space(self, th_si):
+        M, C, K = assemble(self.building, TMD(*(float(x) for x in th_si), self.tmd_floor))
+        return state_space(M, C, K)
+
+    def states(self, theta):
+        """The RK4 state history z = (x, x') at the record samples, shape (N, 2 (n + 1)), and a status.
+
+        ``engine="reference"`` runs the plain per-step loop, the others the compiled dense map (the same
+        RK4 to rounding). None unless the status is OK."""
+        th = self._si(theta)
+        if th is None:
+            return None, STATUS_OUT_OF_SUPPORT
+        return self._states(th)
+
+    def _states(self, th_si):
+        A, B = self._state_space(th_si)
+        dt, sub = self.record.dt, self.substeps
+        if rk4_spectral_radius(A, dt, sub) > 1.0:
+            return None, STATUS_UNSTABLE
+        u = self.record.acc
+        with np.errstate(all="ignore"):
+            if self.engine == "reference":
+                Z = rk4_reference(A, B, u, dt, sub)
+            else:
+                Phi, G0, G1 = rk4_map(A, B, dt, sub)
+                Z = np.empty((u.size, A.shape[0]))
+                _kernels.dense_states(np.ascontiguousarray(Phi.T), G0, G1, np.ascontiguousarray(u, dtype=float), Z)
+        if not np.all(np.isfinite(Z)):
+            return None, STATUS_NONFINITE
+        return Z, STATUS_OK
+
+    def quantity(self, theta, name: str, story_heights=None) -> tuple[np.ndarray | None, int]:
+        """A response quantity (:mod:`~tmd_bayes.physics.quantities`) at θ: (N, rows) in SI and a status.
+
+        ``engine="reference"``: the plain per-step loop and the plain formulas (:func:`plain_quantity`);
+        otherwise the output rows C z + D u of the compiled RK4 state."""
+        th = self._si(theta)
+        if th is None:
+            return None, STATUS_OUT_OF_SUPPORT
+        Z, st = self._states(th)
+        if st != STATUS_OK:
+            return None, st
+        u = np.asarray(self.record.acc, dtype=float)
+        tmd = TMD(*(float(x) for x in th), self.tmd_floor)
+        nd = Z.shape[1] // 2
+        if self.engine == "reference":
+            return plain_quantity(name, self.building, tmd, Z[:, :nd], Z[:, nd:], u, story_heights=story_heights), st
+        A, B = self._state_space(th)
+        C, D = output_rows(name, self.building, self.tmd_floor, story_heights=story_heights).matrices(A, B)
+        return Z @ C.T + u[:, None] * D, st
+
+    def _general(self, th_si):
+        """(sum of weighted squares, peak stroke or nan, status) for a non-paper objective."""
+        Z, st = self._states(th_si)
+        if st != STATUS_OK:
+            return 0.0, np.nan, st
+        u = np.asarray(self.record.acc, dtype=float)
+        obj = self.objective
+        if self.engine == "reference":
+            tmd = TMD(*(float(x) for x in th_si), self.tmd_floor)
+            nd = Z.shape[1] // 2
+            x, v = Z[:, :nd], Z[:, nd:]
+            ss = 0.0
+            for t in obj.terms:
+                y = plain_quantity(t.quantity, self.building, tmd, x, v, u,
+                                   story_heights=obj.story_heights if t.ratio else None)
+                ss += float(np.sum(y * y)) / t.sigma ** 2
+            peak = float(np.max(np.abs(x[:, -1] - x[:, tmd.floor_index(self.building)]))) \
+                if obj.stroke_limit is not None else np.nan
+        else:
+            A, B = self._state_space(th_si)
+            C, D = self._rows.matrices(A, B)
+            Y = Z @ C.T + u[:, None] * D
+            ss = float(np.sum(Y * Y))
+            peak = float(np.max(np.abs(Z @ self._stroke_rows.S[0]))) if obj.stroke_limit is not None else np.nan
+        if obj.stroke_limit is not None and peak > obj.stroke_limit:
+            return ss, peak, STATUS_STROKE
+        return ss, peak, STATUS_OK
+
+    def peak_stroke(self, theta) -> float:
+        """max_n |x_d - x_f| in m at θ (nan where the response is not OK)."""
+        z, st = self.quantity(theta, "stroke")
+        return float(np.max(np.abs(z))) if st == STATUS_OK else float("nan")
+
     def evaluate(self, theta) -> tuple[float, int]:
         """(log-likelihood, status); -inf unless status is STATUS_OK."""
         th = self._si(theta)
         if th is None:
             return -np.inf, STATUS_OUT_OF_SUPPORT
+        if not self.objective.is_paper:
+            ss, _, st = self._general(th)
+            if st != STATUS_OK:
+                return -np.inf, int(st)
+            ll = -0.5 * ss
+            return (ll, STATUS_OK) if math.isfinite(ll) else (-np.inf, STATUS_NONFINITE)
         if self.engine == "reference":
             y, st = self._reference(th)
             ss = float(np.dot(y, y)) if st == STATUS_OK else 0.0
@@ -189,6 +314,16 @@ class Likelihood:
         ss = np.zeros(B)
         Y = np.full((B, self.record.n), np.nan) if want_y else None
         idx = np.flatnonzero(ok)
+        if not self.objective.is_paper:
+            for i in idx:
+                s, _, st = self._general(t[i] * self._scale)
+                status[i] = st
+                ss[i] = s
+                if want_y and st == STATUS_OK:
+                    y, _ = self.quantity(t[i], "top_displacement")
+                    Y[i] = y[:, 0]
+            # the callers multiply by _ll_factor = -1 / (2 sigma^2); the weighted sum already has its σ in it
+            return Y, status, ss * float(self.sigma) ** 2
         if self.engine == "fast":
             y, st, s, _ = self.fast_model.run_batch(t[idx] * self._scale, want_y=want_y)
             status[idx] = st

@@ -66,7 +66,8 @@ from typing import Callable
 
 import numpy as np
 
-from tmd_bayes.inference.likelihood import STATUS_NONFINITE, STATUS_OK, STATUS_OUT_OF_SUPPORT, STATUS_UNSTABLE
+from tmd_bayes.inference.likelihood import (STATUS_NONFINITE, STATUS_OK, STATUS_OUT_OF_SUPPORT, STATUS_STROKE,
+                                            STATUS_UNSTABLE)
 from tmd_bayes.inference.proposals import GaussianProposal, haario_scale
 
 __all__ = ["MHSettings", "ChainState", "ChainResult", "run_chain", "init_state", "sample_mh", "chain_seeds",
@@ -76,7 +77,7 @@ __all__ = ["MHSettings", "ChainState", "ChainResult", "run_chain", "init_state",
 BLOCK = 4096
 #: bookkeeping (progress, stop polling, adaptation, checkpoints) happens at multiples of this
 TICK = 256
-_N_STATUS = 4
+_N_STATUS = 5
 
 
 @dataclass(frozen=True, eq=False)
@@ -236,7 +237,7 @@ class ChainResult:
         """Status counts over all iterations run (burn-in included)."""
         c = self.state.status_counts
         return {"ok": c[STATUS_OK], "out_of_support": c[STATUS_OUT_OF_SUPPORT], "unstable": c[STATUS_UNSTABLE],
-                "nonfinite": c[STATUS_NONFINITE]}
+                "nonfinite": c[STATUS_NONFINITE], "stroke_limit": c[STATUS_STROKE]}
 
     @property
     def n_out_of_support(self) -> int:
@@ -249,6 +250,11 @@ class ChainResult:
     @property
     def n_nonfinite(self) -> int:
         return self.state.status_counts[STATUS_NONFINITE]
+
+    @property
+    def n_stroke_limit(self) -> int:
+        """Proposals whose peak damper stroke exceeded the stroke limit (zero likelihood)."""
+        return self.state.status_counts[STATUS_STROKE]
 
     @property
     def acceptance_rate(self) -> float:
@@ -584,6 +590,8 @@ def run_attrs(model, likelihood, prior, settings: MHSettings, seed, chains, init
                  n_unstable=int(sum(r.n_unstable for r in results)),
                  n_nonfinite=int(sum(r.n_nonfinite for r in results)),
                  n_out_of_support=int(sum(r.n_out_of_support for r in results)),
+                 n_stroke_limit=int(sum(r.n_stroke_limit for r in results)),
+                 objective=likelihood.objective.describe(),
                  acceptance_rate=[float(r.acceptance_rate) for r in results],
                  acceptance_rate_kept=[float(r.acceptance_rate_kept) for r in results])
     attrs.update(settings.as_attrs())

@@ -36,7 +36,8 @@ import xarray as xr
 from tmd_bayes._version import __version__
 from tmd_bayes.inference.params import PARAM_NAMES, PARAM_UNITS, PYMC_KEYS
 from tmd_bayes.errors import UsageError
-from tmd_bayes.inference.likelihood import STATUS_NONFINITE, STATUS_OUT_OF_SUPPORT, STATUS_UNSTABLE, Likelihood
+from tmd_bayes.inference.likelihood import (STATUS_NONFINITE, STATUS_OUT_OF_SUPPORT, STATUS_STROKE, STATUS_UNSTABLE,
+                                            Likelihood)
 from tmd_bayes.inference.priors import JointPrior
 from tmd_bayes.inference.pymc_model import StatusCounter, build_model, initial_values
 from tmd_bayes.inference.runfile import clean_attrs
@@ -242,6 +243,8 @@ def _to_layout(idata, model, likelihood, prior, *, sampler, accepted_meaning, co
         "n_unstable": int(counts.get(STATUS_UNSTABLE, 0)),
         "n_nonfinite": int(counts.get(STATUS_NONFINITE, 0)),
         "n_out_of_support": int(counts.get(STATUS_OUT_OF_SUPPORT, 0)),
+        "n_stroke_limit": int(counts.get(STATUS_STROKE, 0)),
+        "objective": likelihood.objective.describe(),
         "accepted_meaning": accepted_meaning,
         "initial": np.asarray(model.sampler.initial, dtype=float),
         "sigma_m": float(likelihood.sigma),

@@ -7,6 +7,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from tmd_bayes.physics.integrators import foh_map, rk4_map, rk4_spectral_radius, run_map
+from tmd_bayes.physics.quantities import UNITS, QuantitySummary, plain_quantity, row_labels, summarize
 from tmd_bayes.physics.records import GroundMotion
 from tmd_bayes.physics.structure import TMD, Building, assemble, state_space, top_index
 
@@ -47,6 +48,24 @@ class Response:
     stable: bool
     dt: float
     substeps: int = 1
+    building: Building | None = None
+    tmd: TMD | None = None
+    acc_g: np.ndarray | None = None
+
+    def quantity(self, name: str, story_heights=None) -> np.ndarray:
+        """A response quantity (:mod:`~tmd_bayes.physics.quantities`) computed the plain way from these
+        histories: shape (N, rows), SI (drift a ratio where ``story_heights`` in m are given)."""
+        self._check()
+        if self.building is None or self.acc_g is None:
+            raise ValueError("this Response was not made by simulate(): it has no building and record")
+        return plain_quantity(name, self.building, self.tmd, self.disp, self.vel, self.acc_g,
+                              story_heights=story_heights)
+
+    def summary(self, name: str, story_heights=None) -> QuantitySummary:
+        """Peak and RMS per row of a quantity, with the floor or story of the peak."""
+        y = self.quantity(name, story_heights)
+        unit = "-" if name == "drift" and story_heights is not None else UNITS[name]
+        return summarize(name, y, row_labels(name, self.building.n_floors), unit)
 
     def _check(self):
         if not self.stable:
@@ -121,4 +140,4 @@ def simulate(building: Building, tmd: TMD | None, record: GroundMotion, *, metho
     if not stable:
         z = np.full((N, 2 * ndof), np.nan)
     return Response(record.time, z[:, :ndof], z[:, ndof:], top_index(building), method, rho, stable,
-                    record.dt, int(substeps))
+                    record.dt, int(substeps), building, tmd, np.asarray(record.acc, dtype=float))

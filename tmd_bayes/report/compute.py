@@ -17,7 +17,8 @@ from pathlib import Path
 import numpy as np
 
 from tmd_bayes.config import PARAM_NAMES, ModelConfig, load_model
-from tmd_bayes.inference.likelihood import STATUS_NAMES, STATUS_NONFINITE, STATUS_OUT_OF_SUPPORT, STATUS_UNSTABLE
+from tmd_bayes.inference.likelihood import (STATUS_NAMES, STATUS_NONFINITE, STATUS_OUT_OF_SUPPORT, STATUS_STROKE,
+                                            STATUS_UNSTABLE)
 
 __all__ = ["RHAT_MAX", "ESS_MIN", "HDI_PROB", "run_attrs", "summary_table", "SamplerDiagnostics",
            "sampler_diagnostics", "convergence_warnings", "draws", "PointEstimates", "point_estimates",
@@ -110,7 +111,7 @@ class SamplerDiagnostics:
 
 
 _ATTR_COUNTS = {STATUS_UNSTABLE: "n_unstable", STATUS_NONFINITE: "n_nonfinite",
-                STATUS_OUT_OF_SUPPORT: "n_out_of_support"}
+                STATUS_OUT_OF_SUPPORT: "n_out_of_support", STATUS_STROKE: "n_stroke_limit"}
 
 
 def sampler_diagnostics(idata) -> SamplerDiagnostics:

@@ -143,8 +143,7 @@ def run(args: argparse.Namespace) -> int:
     model = load_model(args.model)
     likelihood = Likelihood.from_model(model)
     if args.segment is not None:
-        likelihood = Likelihood(likelihood.building, likelihood.record.segment(args.segment), likelihood.sigma,
-                                likelihood.tmd_floor, likelihood.substeps)
+        likelihood = likelihood.with_record(likelihood.record.segment(args.segment))
     names = [s.strip() for s in args.samplers.split(",") if s.strip()]
     known = ("nuts", "demetropolisz", "metropolis", "mh", "mh-adapt")
     bad = [s for s in names if s not in known]
