@@ -76,7 +76,8 @@ class Likelihood:
         How the RK4 recurrence is run (see the module docstring); same answer to rounding.
     objective : Objective, optional
         The quantities of the misfit, their σ and the stroke limit; default the paper's (top-floor
-        displacement with ``sigma``). With another objective ``sigma`` is only informative.
+        displacement with ``sigma``). The objective's σ is the one that counts: for the paper's objective
+        ``sigma`` is set to it; for another it is only informative.
 
     Notes
     -----
@@ -103,9 +104,9 @@ class Likelihood:
         if self.objective is None:
             object.__setattr__(self, "objective", Objective.paper(self.sigma))
         obj = self.objective
-        if obj.is_paper and obj.terms[0].sigma != float(self.sigma):
-            raise ValueError(f"sigma = {self.sigma!r} and the objective's top-displacement σ = "
-                             f"{obj.terms[0].sigma!r} differ")
+        if obj.is_paper and obj.terms[0].sigma != float(self.sigma):  # the objective's σ is the one that counts
+            object.__setattr__(self, "sigma", obj.terms[0].sigma)
+            object.__setattr__(self, "_ll_factor", -1.0 / (2.0 * float(self.sigma) ** 2))
         if not obj.is_paper:
             rows = obj.weighted_rows(self.building, self.tmd_floor)
             object.__setattr__(self, "_rows", rows)
