@@ -84,7 +84,7 @@ def test_memo_counter_and_pickle(short_like, tmp_path):
     op.evaluate([-1.0, 1.0, 1.0])
     op.evaluate(POINTS[0])        # evicted by the two above (memo_size 2): evaluated again
     assert counter.calls == 4
-    assert counter.collect() == {STATUS_OUT_OF_SUPPORT: 1, STATUS_UNSTABLE: 1, 3: 0}
+    assert counter.collect() == {STATUS_OUT_OF_SUPPORT: 1, STATUS_UNSTABLE: 1, 3: 0, 4: 0}
     clone = pickle.loads(pickle.dumps(op))
     assert clone.memo_hits == 0 and len(clone._memo) == 0 and clone.counter.calls == 0
     assert clone.counter.folder == str(tmp_path)

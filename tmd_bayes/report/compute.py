@@ -149,6 +149,9 @@ def sampler_diagnostics(idata) -> SamplerDiagnostics:
     for code, key in _ATTR_COUNTS.items():
         v = attrs.get(key)
         all_counts[STATUS_NAMES[code]] = None if v is None else int(v)
+    stroke = STATUS_NAMES[STATUS_STROKE]  # only runs with a stroke limit report it
+    if all_counts[stroke] is None and not stored[stroke]:
+        del all_counts[stroke], stored[stroke]
     return SamplerDiagnostics(str(attrs.get("sampler", "unknown")), nc, nd, acc, acc_all, div, step, stored,
                               all_counts, nuts, str(attrs.get("accepted_meaning", "proposal accepted")))
 
