@@ -10,7 +10,9 @@ Sections
 ``[building]``      floors, floor_mass_t, story_stiffness_MN_per_m, story_damping_MNs_per_m
                     (numbers for a uniform building, or lists of length ``floors``); optional
                     story_height_m (number or list) for drift ratios
-``[record]``        name = "elcentro"  or  path = "...", with optional units, dt, format
+``[record]``        name = "elcentro"  or  path = "...", with optional units, dt, format;  or a suite:
+                    suite = "fema-p695-farfield" | "fema-p695-nearfield" | "folder/*.AT2" (glob), with
+                    components = "both" | "a" | "b" and scaling = "normalized" | "recorded" (FEMA sets)
 ``[simulation]``    method = "rk4" | "exact" | "newmark" | "newmark-linear" | "central-difference" |
                     "generalized-alpha", substeps, rho_inf (generalized-α's ρ∞ in [0, 1])
 ``[tmd]``           floor (optional, default top); sub-tables are named cases, each with
@@ -19,7 +21,8 @@ Sections
                     quantity = "NAME" | ["NAME", ...] with a table [likelihood.NAME] per quantity holding
                     its σ: sigma_m (top_displacement, displacement, stroke; drift in m), sigma_ratio
                     (drift ratio, needs story_height_m), sigma_m_per_s2 (acceleration), sigma_MN
-                    (base_shear); optional stroke_limit_m (peak damper stroke allowed, m)
+                    (base_shear); optional stroke_limit_m (peak damper stroke allowed, m);
+                    aggregate = "normalized" | "sum" (suites only)
 ``[priors.NAME]``   family + the family's parameters, for NAME in m_d, k_d, c_d
 ``[sampler]``       iterations, burn, thin, chains, seed, adapt, bins, initial.{m_d,k_d,c_d}, step.{...}
 """
@@ -40,6 +43,7 @@ from tmd_bayes.inference.priors import PriorError, make_prior
 from tmd_bayes.physics.records import GroundMotion, RecordError, load_record, named_record
 from tmd_bayes.physics.simulate import METHODS
 from tmd_bayes.physics.structural_integrators import DEFAULT_RHO_INF
+from tmd_bayes.physics.suites import COMPONENTS, SCALINGS, RecordSuite, load_suite
 from tmd_bayes.physics.structure import MEGA, TONNE, TMD, Building, StructureError
 
 __all__ = ["ConfigError", "ModelConfig", "TMDCase", "SamplerSettings", "load_model", "default_model_path",
@@ -96,12 +100,34 @@ class ModelConfig:
     sampler: SamplerSettings
     extra: dict = field(default_factory=dict)
     rho_inf: float = DEFAULT_RHO_INF
+    aggregate: str = "normalized"
+
+    @property
+    def is_suite(self) -> bool:
+        """True when ``[record] suite`` names a record suite instead of one record."""
+        return "suite" in self.record_spec
     objective: Objective | None = None
     story_heights: tuple | None = None
 
     def record(self) -> GroundMotion:
-        """Load the record this model names."""
+        """Load the record this model names (a suite model: see :meth:`suite`)."""
+        if self.is_suite:
+            raise ConfigError(f"{self.path}: [record] suite = {self.record_spec['suite']!r} names a suite, not one "
+                              f"record; this command needs a single record ([record] name or path)")
         return _load_record(self.path, self.record_spec)
+
+    def suite(self, progress: bool = False) -> RecordSuite:
+        """Load the suite this model names (cached per model object)."""
+        if not self.is_suite:
+            raise ConfigError(f"{self.path}: [record] names one record, not a suite")
+        cached = self.__dict__.get("_suite")
+        if cached is None:
+            sp = self.record_spec
+            cached = load_suite(sp["suite"], base=Path(self.path).resolve().parent,
+                                components=sp.get("components", "both"), scaling=sp.get("scaling", "normalized"),
+                                units=sp.get("units"), dt=sp.get("dt"), fmt=sp.get("format"), progress=progress)
+            object.__setattr__(self, "_suite", cached)
+        return cached
 
     def tmd(self, case: str | TMDCase | tuple) -> TMD:
         """A TMD (SI) from a case name, a case, or θ = (m_d fraction, k_d MN/m, c_d MN·s/m)."""
@@ -227,9 +253,13 @@ SIGMA_KEYS = {"top_displacement": {"sigma_m": 1.0}, "displacement": {"sigma_m": 
               "base_shear": {"sigma_MN": MEGA}, "stroke": {"sigma_m": 1.0}}
 
 
-def _read_likelihood(path, doc, story_heights) -> tuple[float, Objective]:
-    """``[likelihood]``: (σ of the top displacement in m, for display; the objective)."""
+def _read_likelihood(path, doc, story_heights, record_spec) -> tuple[float, Objective, str]:
+    """``[likelihood]``: (σ of the top displacement in m, for display; the objective; the suite aggregate)."""
     lk = _Section(path, "likelihood", doc.get("likelihood", {}))
+    aggregate = lk.get("aggregate", str, "normalized", check=lambda v: v in ("sum", "normalized"),
+                       what="use sum or normalized")
+    if lk.has("aggregate") and "suite" not in record_spec:
+        raise ConfigError(f"{path}: [likelihood] aggregate: only for a record suite ([record] suite)")
     lk.used.add("quantity")
     q = lk.table.get("quantity", "top_displacement")
     names = [q] if isinstance(q, str) else q
@@ -269,12 +299,16 @@ def _read_likelihood(path, doc, story_heights) -> tuple[float, Objective]:
                 raise ConfigError(f"{sub.where(key)}: a drift ratio needs [building] story_height_m")
             sub.finish()
             terms.append(Term(name, sig, ratio=key == "sigma_ratio"))
-    extra = [k for k in lk.table if k not in ("quantity", "stroke_limit_m", "sigma_m") and k not in names]
+    extra = [k for k in lk.table if k not in ("quantity", "stroke_limit_m", "sigma_m", "aggregate") and k not in names]
     if extra and extra[0] in QUANTITIES:
         raise ConfigError(f"{path}: [likelihood.{extra[0]}]: {extra[0]!r} is not in [likelihood] quantity = {q!r}")
     lk.finish()
     sigma = next((t.sigma for t in terms if t.quantity == "top_displacement"), 0.2)
-    return sigma, Objective(tuple(terms), limit, story_heights)
+    objective = Objective(tuple(terms), limit, story_heights)
+    if "suite" in record_spec and not objective.is_paper:
+        raise ConfigError(f"{path}: [likelihood] quantity = {q!r}: a record suite's likelihood is the top "
+                          f"displacement's only (no other quantity or stroke limit yet); use one record")
+    return sigma, objective, aggregate
 
 
 def _read_building(path, doc) -> Building:
@@ -299,7 +333,24 @@ def _read_record(path, doc) -> dict:
     spec: dict[str, Any] = {}
     if sec.has("name") and sec.has("path"):
         raise ConfigError(f"{path}: [record] give either name or path, not both")
-    if sec.has("path"):
+    if sec.has("suite") and (sec.has("name") or sec.has("path")):
+        raise ConfigError(f"{path}: [record] give one of name, path, suite")
+    if sec.has("suite"):
+        spec["suite"] = sec.get("suite", str, check=lambda v: bool(v.strip()), what="must not be empty")
+        fema = spec["suite"].startswith("fema-p695")
+        for key, choices in (("components", COMPONENTS), ("scaling", SCALINGS)):
+            if sec.has(key):
+                if not fema:
+                    raise ConfigError(f"{path}: [record] {key}: only for the FEMA P695 suites, not for files")
+                spec[key] = sec.get(key, str, check=lambda v, c=choices: v in c, what=f"use one of {', '.join(choices)}")
+        for key, kind in (("units", str), ("format", str)):
+            if sec.has(key):
+                if fema:
+                    raise ConfigError(f"{path}: [record] {key}: not for the FEMA P695 suites (they are in g)")
+                spec[key] = sec.get(key, kind)
+        if sec.has("dt"):
+            spec["dt"] = sec.get("dt", float, check=lambda v: v > 0, what="must be > 0")
+    elif sec.has("path"):
         spec["path"] = sec.get("path", str)
         for key, kind in (("units", str), ("format", str)):
             if sec.has(key):
@@ -447,9 +498,9 @@ def load_model(path: str | Path | None = None) -> ModelConfig:
     sim.finish()
     floor, cases = _read_cases(path, doc, building)
     story_heights = _read_story_heights(path, doc)
-    sigma, objective = _read_likelihood(path, doc, story_heights)
+    sigma, objective, aggregate = _read_likelihood(path, doc, story_heights, record_spec)
     priors = _read_priors(path, doc)
     sampler = _read_sampler(path, doc)
     pymc = _read_pymc(path, doc)
     return ModelConfig(str(path), text, building, record_spec, method, substeps, floor, cases, sigma, priors,
-                       sampler, {"pymc": pymc}, rho_inf, objective, story_heights)
+                       sampler, {"pymc": pymc}, rho_inf, aggregate, objective, story_heights)
