@@ -580,6 +580,12 @@ def sample_mh(model, *, likelihood=None, prior=None, chains=None, iterations=Non
     return to_inference_data(results, attrs)
 
 
+def _objective_text(likelihood) -> str:
+    """What the likelihood asks of the response (a suite's: the top displacement's)."""
+    obj = getattr(likelihood, "objective", None)
+    return obj.describe() if obj is not None else f"top_displacement (σ {likelihood.sigma:g} m)"
+
+
 def run_attrs(model, likelihood, prior, settings: MHSettings, seed, chains, initial, results) -> dict:
     """The run-file attributes of an MH run (without ``created`` / version)."""
     attrs = dict(model_toml=model.text, model_path=str(model.path), seed=int(seed), sampler="mh",
@@ -591,7 +597,7 @@ def run_attrs(model, likelihood, prior, settings: MHSettings, seed, chains, init
                  n_nonfinite=int(sum(r.n_nonfinite for r in results)),
                  n_out_of_support=int(sum(r.n_out_of_support for r in results)),
                  n_stroke_limit=int(sum(r.n_stroke_limit for r in results)),
-                 objective=likelihood.objective.describe(),
+                 objective=_objective_text(likelihood),
                  acceptance_rate=[float(r.acceptance_rate) for r in results],
                  acceptance_rate_kept=[float(r.acceptance_rate_kept) for r in results])
     attrs.update(settings.as_attrs())

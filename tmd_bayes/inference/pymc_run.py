@@ -185,6 +185,12 @@ def sample_pymc(model, *, sampler: str = "nuts", chains: int | None = None, draw
                       seed=seed, cores=cores, wall=wall)
 
 
+def _objective_text(likelihood) -> str:
+    """What the likelihood asks of the response (a suite's: the top displacement's)."""
+    obj = getattr(likelihood, "objective", None)
+    return obj.describe() if obj is not None else f"top_displacement (σ {likelihood.sigma:g} m)"
+
+
 def _to_layout(idata, model, likelihood, prior, *, sampler, accepted_meaning, counts, chains, draws, tune,
                seed, cores, wall):
     post = idata.posterior
@@ -245,7 +251,7 @@ def _to_layout(idata, model, likelihood, prior, *, sampler, accepted_meaning, co
         "n_nonfinite": int(counts.get(STATUS_NONFINITE, 0)),
         "n_out_of_support": int(counts.get(STATUS_OUT_OF_SUPPORT, 0)),
         "n_stroke_limit": int(counts.get(STATUS_STROKE, 0)),
-        "objective": likelihood.objective.describe(),
+        "objective": _objective_text(likelihood),
         "accepted_meaning": accepted_meaning,
         "initial": np.asarray(model.sampler.initial, dtype=float),
         "sigma_m": float(likelihood.sigma),
