@@ -1,6 +1,7 @@
 """`tmd-bayes simulate`: default cases, custom TMDs, files written, bad input -> exit 2 + one line."""
 
 import csv
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -88,3 +89,46 @@ def test_bad_input_exit_2_one_line(capsys, argv, message):
     assert main(argv) == 2
     err = capsys.readouterr().err
     assert message in err and err.count("\n") == 1 and "Traceback" not in err
+
+
+def test_quantities_peak_rms_where_reduction_csv_and_envelope_plot(tmp_path, capsys, paper_model, elcentro):
+    out, png = tmp_path / "q.csv", tmp_path / "env.png"
+    assert main(["simulate", "--quantity", "drift", "--quantity", "acceleration", "--quantity", "stroke",
+                 "--quantity", "base_shear", "--out", str(out), "--plot", str(png)]) == 0
+    text = capsys.readouterr().out
+    assert "inter-story drift (every story) [mm]" in text and "damper stroke" in text and "base shear [MN]" in text
+    assert "peak [m]" not in text  # the top-displacement table only when asked for
+    ref = simulate(paper_model.building, paper_model.tmd("reference"), elcentro)
+    none = simulate(paper_model.building, None, elcentro)
+    blocks = text.split("\n\n")
+    drift = next(b for b in blocks if "inter-story drift" in b).splitlines()
+    row = next(line.split() for line in drift if line.startswith("reference"))
+    s, s0 = ref.summary("drift"), none.summary("drift")
+    assert float(row[1]) == pytest.approx(1e3 * s.peak, abs=0.006) and " ".join(row[2:4]) == s.peak_at
+    assert float(row[-2].rstrip("%")) == pytest.approx(100 * (1 - s.peak / s0.peak), abs=0.05)
+    stroke = next(b for b in blocks if "damper stroke" in b).splitlines()
+    assert next(line for line in stroke if line.startswith("none")).split()[1] == "-"
+    row = next(line.split() for line in stroke if line.startswith("reference"))
+    assert float(row[1]) == pytest.approx(ref.summary("stroke").peak, abs=6e-5)
+    with open(out) as fh:
+        rows = list(csv.reader(fh))
+    assert "acceleration_m_per_s2[floor 3][reference]" in rows[0] and "stroke_m[damper][paper]" in rows[0]
+    assert "stroke_m[damper][none]" not in rows[0]
+    j = rows[0].index("drift_m[story 4][reference]")
+    np.testing.assert_allclose([float(r[j]) for r in rows[1:]], ref.quantity("drift")[:, 3], rtol=1e-8, atol=1e-12)
+    assert png.stat().st_size > 10_000
+
+
+def test_drift_ratio_with_story_heights(tmp_path, capsys):
+    text = (Path(__file__).parents[1] / "models" / "paper_10story.toml").read_text()
+    text = text.replace("floors = 10\n", "floors = 10\nstory_height_m = 3.5\n")
+    m = tmp_path / "h.toml"
+    m.write_text(text)
+    assert main(["simulate", str(m), "--quantity", "drift", "--tmd", "reference"]) == 0
+    out = capsys.readouterr().out
+    assert "inter-story drift ratio (every story) [%]" in out
+    row = next(line.split() for line in out.splitlines() if line.startswith("none"))
+    from tmd_bayes.config import load_model
+
+    r = simulate(load_model(m).building, None, load_model(m).record())
+    assert float(row[1]) == pytest.approx(100 * r.summary("drift", 3.5).peak, abs=6e-4)

@@ -1,4 +1,6 @@
-"""``tmd-bayes simulate``: top-floor response for no TMD, the literature TMD and the paper's optimum."""
+"""``tmd-bayes simulate``: the response for no TMD, the literature TMD and the paper's optimum: the top-floor
+displacement by default, or any response quantity (``--quantity``: drift, floor acceleration, base shear,
+the damper's stroke, every floor's displacement)."""
 
 from __future__ import annotations
 
@@ -9,6 +11,7 @@ import textwrap
 from tmd_bayes.config import TMDCase, load_model
 from tmd_bayes.errors import UsageError
 from tmd_bayes.fileio import atomic_path, check_output_path
+from tmd_bayes.physics.quantities import QUANTITIES
 from tmd_bayes.physics.records import resolve_record
 from tmd_bayes.physics.simulate import METHODS, simulate
 from tmd_bayes.physics.structure import TONNE
@@ -35,8 +38,15 @@ def register(sub):
     p.add_argument("--rho-inf", type=float, default=None, metavar="RHO",
                    help="generalized-alpha's spectral radius at infinity, in [0, 1] (default: the model's "
                         "[simulation] rho_inf, else 0.9)")
-    p.add_argument("--out", metavar="FILE.csv", help="write time and the top-floor displacement of each case")
-    p.add_argument("--plot", metavar="FILE.png", help="draw the top-floor time histories (Figs. 7-8)")
+    p.add_argument("--quantity", action="append", choices=QUANTITIES, metavar="Q",
+                   help="response quantity: " + " | ".join(QUANTITIES) + "; repeatable; peak and RMS per case "
+                        "with the story or floor of the peak, and their reduction against no TMD (default: "
+                        "top_displacement, the paper's)")
+    p.add_argument("--out", metavar="FILE.csv", help="write time and the top-floor displacement of each case "
+                                                     "(with --quantity: every row of each quantity)")
+    p.add_argument("--plot", metavar="FILE.png", help="draw the top-floor time histories (Figs. 7-8); with a "
+                   "--quantity other than top_displacement: the peak-drift and peak-acceleration envelopes over "
+                   "the height")
     p.set_defaults(func=run)
 
 
@@ -145,10 +155,14 @@ def run(args: argparse.Namespace) -> int:
                                              rho_inf=rho_inf))
     base = results["none"][1]
     lines, notes = format_table(results, model.building.total_mass, base)
-    for line in lines:
-        print(line)
+    if args.quantity is None or "top_displacement" in args.quantity:
+        for line in lines:
+            print(line)
     for note in notes:
         print(note)
+    quantities = list(dict.fromkeys(args.quantity or ["top_displacement"]))
+    if quantities != ["top_displacement"]:
+        return _quantities(args, model, record, method, results, quantities, out, plot)
     series = {name: r.top_disp for name, (_, r) in results.items() if r.stable}
     if out:
         with atomic_path(out) as tmp, open(tmp, "w", newline="") as fh:
@@ -161,6 +175,92 @@ def run(args: argparse.Namespace) -> int:
         from tmd_bayes.report.plotting import plot_time_histories
 
         fig = plot_time_histories(base.time, series, title=f"top floor under {record.name} ({method})")
+        with atomic_path(plot) as tmp:
+            fig.savefig(tmp, dpi=110, format="png")
+        print(f"wrote {plot}")
+    return 0
+
+
+#: how each quantity is shown: (title, unit shown, factor from SI, decimals)
+SHOW = {"top_displacement": ("top-floor displacement", "m", 1.0, 4),
+        "displacement": ("floor displacement (every floor)", "m", 1.0, 4),
+        "drift": ("inter-story drift (every story)", "mm", 1e3, 2),
+        "drift_ratio": ("inter-story drift ratio (every story)", "%", 100.0, 3),
+        "acceleration": ("absolute floor acceleration (every floor)", "m/s^2", 1.0, 3),
+        "base_shear": ("base shear", "MN", 1e-6, 3),
+        "stroke": ("damper stroke (damper minus its floor)", "m", 1.0, 4)}
+
+
+def quantity_summaries(results: dict, quantities, story_heights) -> dict:
+    """``{quantity: {case: QuantitySummary or None}}`` (None: unstable, or a stroke without a damper)."""
+    out = {}
+    for q in quantities:
+        out[q] = {}
+        for name, (case, r) in results.items():
+            ok = r.stable and not (q == "stroke" and case is None)
+            out[q][name] = r.summary(q, story_heights if q == "drift" else None) if ok else None
+    return out
+
+
+def quantity_table(q: str, summaries: dict, base_name="none") -> list[str]:
+    """Peak and RMS of one quantity per case, the story or floor where each occurs, reductions vs no TMD."""
+    key = "drift_ratio" if q == "drift" and any(s is not None and s.unit == "-" for s in summaries.values()) else q
+    title, unit, f, dec = SHOW[key]
+    w = max(12, *(len(n) for n in summaries))
+    lines = [f"{title} [{unit}]: peak and RMS over time; 'at': the story or floor of the largest",
+             f"{'case':<{w}} {'peak':>10} {'at':>9} {'RMS':>10} {'at':>9} {'peak red.':>9} {'RMS red.':>9}"]
+    lines.append("-" * len(lines[-1]))
+    base = summaries.get(base_name)
+    for name, s in summaries.items():
+        if s is None:
+            lines.append(f"{name:<{w}} {'-':>10}")
+            continue
+        red = ""
+        if base is not None and name != base_name:
+            red = f" {100 * (1 - s.peak / base.peak):8.1f}% {100 * (1 - s.rms / base.rms):8.1f}%"
+        lines.append(f"{name:<{w}} {_num(s.peak * f, 10, dec)} {s.peak_at:>9} {_num(s.rms * f, 10, dec)} "
+                     f"{s.rms_at:>9}{red}")
+    return lines
+
+
+def _quantities(args, model, record, method, results, quantities, out, plot) -> int:
+    heights = model.story_heights
+    summaries = quantity_summaries(results, quantities, heights)
+    for q in quantities:
+        if q == "top_displacement":  # the table above
+            continue
+        print()
+        for line in quantity_table(q, summaries[q]):
+            print(line)
+    stable = {n: (c, r) for n, (c, r) in results.items() if r.stable}
+    if out:
+        cols, data = [], []
+        for q in quantities:
+            for name, (case, r) in stable.items():
+                if q == "stroke" and case is None:
+                    continue
+                y = r.quantity(q, heights if q == "drift" else None)
+                unit = "-" if q == "drift" and heights is not None else {"acceleration": "m_per_s2",
+                                                                         "base_shear": "N"}.get(q, "m")
+                for j, lab in enumerate(r.summary(q, heights if q == "drift" else None).labels):
+                    cols.append(f"{q}_{unit}[{lab}][{name}]")
+                    data.append(y[:, j])
+        base = next(iter(results.values()))[1]
+        with atomic_path(out) as tmp, open(tmp, "w", newline="") as fh:
+            w = csv.writer(fh)
+            w.writerow(["time_s"] + cols)
+            for i, t in enumerate(base.time):
+                w.writerow([f"{t:.6g}"] + [f"{c[i]:.9e}" for c in data])
+        print(f"wrote {out}")
+    if plot:
+        from tmd_bayes.report.plotting import plot_envelopes
+
+        env = {name: {"drift": r.summary("drift", heights).peak_rows,
+                      "acceleration": r.summary("acceleration").peak_rows} for name, (_, r) in stable.items()}
+        label, scale = ("peak inter-story drift ratio [%]", 100.0) if heights is not None else \
+            ("peak inter-story drift [mm]", 1e3)
+        fig = plot_envelopes(env, pga=record.pga, drift_label=label, drift_scale=scale,
+                             title=f"envelopes over the height under {record.name} ({method})")
         with atomic_path(plot) as tmp:
             fig.savefig(tmp, dpi=110, format="png")
         print(f"wrote {plot}")
