@@ -90,10 +90,10 @@ def test_report_writes_every_file_it_lists(converged_report):
     index = out / "index.html"
     assert index.is_file()
     for name in ("summary.csv", "designs.csv", "trace.png", "rank.png", "pair.png", "marginals.png",
-                 "modebin.png", "response.png"):
+                 "modebin.png", "response.png", "envelopes.png"):
         assert (out / name).is_file(), name
     imgs = images_of(index)
-    assert len(imgs) == 6
+    assert len(imgs) == 7
     for src in imgs:
         p = out / src
         assert p.is_file(), src
@@ -356,3 +356,33 @@ def test_interrupted_run_without_draws_is_a_one_line_error(tmp_path, capsys):
     err = capsys.readouterr().err
     assert "fewer than 2 kept draws (interrupted after 40/0 iterations per chain, during burn-in)" in err
     assert err.count("\n") == 1 and not out.exists()
+
+
+def test_report_shows_drift_acceleration_and_stroke_per_design(converged_report):
+    """designs.csv and the page hold each design's peak drift, floor acceleration, base shear and stroke,
+    equal to the simulated response's."""
+    import csv
+
+    from tmd_bayes.physics.simulate import simulate
+    from tmd_bayes.report.compute import model_from_run
+    from tmd_bayes.inference.runfile import load_run
+
+    run, out = converged_report
+    model = model_from_run(load_run(run))
+    with open(out / "designs.csv") as fh:
+        rows = {r["design"]: r for r in csv.DictReader(fh)}
+    checked = 0
+    for name, r in rows.items():
+        if not r["k_d_MN_per_m"] or name.startswith("hdi"):
+            continue
+        theta = tuple(float(r[k]) for k in ("m_d", "k_d_MN_per_m", "c_d_MNs_per_m"))
+        res = simulate(model.building, model.tmd(theta), model.record(), method=model.method)
+        assert float(r["peak_stroke_m"]) == pytest.approx(res.summary("stroke").peak, rel=1e-8)
+        assert float(r["peak_drift_m"]) == pytest.approx(res.summary("drift").peak, rel=1e-8)
+        assert r["peak_drift_story"] == res.summary("drift").peak_at
+        assert float(r["peak_acceleration_m_per_s2"]) == pytest.approx(res.summary("acceleration").peak, rel=1e-8)
+        assert float(r["peak_base_shear_N"]) == pytest.approx(res.summary("base_shear").peak, rel=1e-8)
+        checked += 1
+    assert checked >= 2
+    html = (out / "index.html").read_text()
+    assert "peak stroke [m]" in html and "peak floor acc." in html and "envelopes.png" in html

@@ -260,6 +260,16 @@ class ResponseRow:
     stable: bool = True
     time: np.ndarray | None = field(default=None, repr=False)
     top_disp: np.ndarray | None = field(default=None, repr=False)
+    #: what engineers design for, beside the top displacement (nan / None where unstable or no damper)
+    drift_peak: float = np.nan          # m, or a drift ratio where the model gives story heights
+    drift_at: str = ""                  # "story j" of the peak
+    acc_peak: float = np.nan            # m/s^2, absolute floor acceleration
+    acc_at: str = ""                    # "floor j"
+    stroke_peak: float = np.nan         # m, damper minus its floor (nan for no TMD)
+    base_shear_peak: float = np.nan     # N
+    drift_env: np.ndarray | None = field(default=None, repr=False)   # (n,) peak drift per story
+    acc_env: np.ndarray | None = field(default=None, repr=False)     # (n,) peak acceleration per floor
+    drift_is_ratio: bool = False
 
 
 def response_table(model: ModelConfig, designs: dict, *, record=None) -> list[ResponseRow]:
@@ -301,8 +311,26 @@ def response_table(model: ModelConfig, designs: dict, *, record=None) -> list[Re
         if base is None and d is None:
             base = (pk, rms, J)
         red = [np.nan] * 3 if d is None or base is None else [1 - v / b for v, b in zip((pk, rms, J), base)]
-        rows.append(ResponseRow(name, theta, pk, rms, J, *red, True, r.time, r.top_disp))
+        rows.append(ResponseRow(name, theta, pk, rms, J, *red, True, r.time, r.top_disp,
+                                **design_quantities(r, getattr(model, "story_heights", None))))
     return rows
+
+
+def design_quantities(response, story_heights=None) -> dict:
+    """Peak drift (ratio where story heights are given), peak absolute floor acceleration, the damper's peak
+    stroke and the peak base shear of one response, with the envelopes over the height (ResponseRow fields)."""
+    dr = response.summary("drift", story_heights)
+    ac = response.summary("acceleration")
+    stroke = response.summary("stroke").peak if response.tmd is not None else np.nan
+    return dict(drift_peak=dr.peak, drift_at=dr.peak_at, acc_peak=ac.peak, acc_at=ac.peak_at, stroke_peak=stroke,
+                base_shear_peak=response.summary("base_shear").peak, drift_env=dr.peak_rows, acc_env=ac.peak_rows,
+                drift_is_ratio=story_heights is not None)
+
+
+def envelopes(rows) -> dict[str, dict]:
+    """``{design: {"drift": (n,), "acceleration": (n,)}}`` of the stable rows (for the envelope figure)."""
+    return {r.name: {"drift": r.drift_env, "acceleration": r.acc_env} for r in rows
+            if r.stable and r.drift_env is not None}
 
 
 def prior_curves(model: ModelConfig, limits: dict, *, n=400) -> dict[str, tuple[np.ndarray, np.ndarray]]:

@@ -19,7 +19,8 @@ from tmd_bayes.config import PARAM_NAMES, PARAM_UNITS
 from tmd_bayes.report import compute; from tmd_bayes.report import figures
 from tmd_bayes.report.html import Page, fmt, save_figure
 
-__all__ = ["RunReport", "analyse_run", "run_sections", "write_summary_csv", "write_designs_csv", "versions"]
+__all__ = ["RunReport", "analyse_run", "run_sections", "write_summary_csv", "write_designs_csv", "versions",
+           "quantities_table"]
 
 
 @dataclass
@@ -95,19 +96,49 @@ def write_designs_csv(points: compute.PointEstimates, responses: list, path: Pat
     """Point designs (θ in paper units) and their top-floor response (m) as CSV."""
     with open(path, "w", newline="") as fh:
         w = csv.writer(fh)
+        ratio = any(r.drift_is_ratio for r in responses)
         w.writerow(["design", "m_d", "k_d_MN_per_m", "c_d_MNs_per_m", "peak_m", "rms_m", "misfit_J",
-                    "peak_reduction", "rms_reduction", "misfit_reduction", "draws_in_bin"])
+                    "peak_reduction", "rms_reduction", "misfit_reduction", "draws_in_bin",
+                    "peak_drift_ratio" if ratio else "peak_drift_m", "peak_drift_story", "peak_acceleration_m_per_s2",
+                    "peak_acceleration_floor", "peak_base_shear_N", "peak_stroke_m"])
         for r in responses:
             th = ["", "", ""] if r.theta is None else [f"{v:.10g}" for v in r.theta]
             cnt = points.mode_count if r.name == "mode bin" else ""
             w.writerow([r.name, *th, *(f"{v:.10g}" for v in (r.peak, r.rms, r.misfit, r.peak_reduction,
-                                                                 r.rms_reduction, r.misfit_reduction)), cnt])
+                                                                 r.rms_reduction, r.misfit_reduction)), cnt,
+                        f"{r.drift_peak:.10g}", r.drift_at, f"{r.acc_peak:.10g}", r.acc_at,
+                        f"{r.base_shear_peak:.10g}", f"{r.stroke_peak:.10g}"])
         for name, th in (("hdi_low", points.hdi_low), ("hdi_high", points.hdi_high)):
-            w.writerow([name, *(f"{v:.10g}" for v in th)] + [""] * 7)
+            w.writerow([name, *(f"{v:.10g}" for v in th)] + [""] * 13)
 
 
 def _pct(x) -> str:
     return "-" if x is None or not np.isfinite(x) else f"{100 * x:.1f} %"
+
+
+def quantities_table(page: Page, rows, *, caption_extra: str = "") -> None:
+    """Per design: peak top displacement, peak drift (and the story), peak absolute floor acceleration (and the
+    floor), peak base shear and the damper's peak stroke, with the stroke's ratio to the top displacement."""
+    ratio = any(r.drift_is_ratio for r in rows if r.stable)
+    dh = "peak drift ratio [%]" if ratio else "peak drift [mm]"
+    f = 100.0 if ratio else 1e3
+
+    def pair(v, at):
+        return f"{fmt(v)} ({at})" if np.isfinite(v) else "-"
+
+    body = []
+    for r in rows:
+        if not r.stable:
+            body.append([r.name, "RK4 unstable", "", "", "", "", ""])
+            continue
+        body.append([r.name, r.peak, pair(r.drift_peak * f, r.drift_at), pair(r.acc_peak, r.acc_at),
+                     r.base_shear_peak / 1e6, r.stroke_peak if np.isfinite(r.stroke_peak) else "-",
+                     f"{r.stroke_peak / r.peak:.2f}" if np.isfinite(r.stroke_peak) else "-"])
+    page.table(["design", "top peak [m]", dh, "peak floor acc. [m/s²]", "base shear [MN]", "peak stroke [m]",
+                "stroke / top"], body,
+               caption="What engineers design for, beside the top displacement: the largest drift over the stories "
+                       "and the largest absolute floor acceleration over the floors (where they occur), the base "
+                       "shear, and the damper's travel relative to its floor (its stroke)." + caption_extra)
 
 
 def run_sections(page: Page, idata, folder: Path, *, prefix: str = "", model=None, title: str | None = None,
@@ -242,6 +273,11 @@ def run_sections(page: Page, idata, folder: Path, *, prefix: str = "", model=Non
                 [r.name, *r.theta, "RK4 unstable", "", "", "", "", ""] for r in resp],
                caption=f"Misfit J = sum of x_top^2 / (2 sigma^2), sigma = {model.sigma:g} m; reductions vs "
                        f"no TMD")
+    page.figure(save_figure(figures.envelope_figure(resp, title="envelopes over the height"), folder,
+                            f"{prefix}envelopes.png", dpi=dpi),
+                "Peak inter-story drift of every story and peak absolute acceleration of every floor (floors "
+                "on the vertical axis), for each design.")
+    quantities_table(page, resp)
     name = f"{prefix}designs.csv"
     write_designs_csv(pts, resp, folder / name)
     files.append(name)

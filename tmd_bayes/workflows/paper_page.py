@@ -13,9 +13,9 @@ import numpy as np
 from tmd_bayes.inference.params import PARAM_NAMES
 from tmd_bayes.physics.records import G
 from tmd_bayes.report import compute
-from tmd_bayes.report.figures import time_history_figure, two_mass_figure
+from tmd_bayes.report.figures import envelope_figure, time_history_figure, two_mass_figure
 from tmd_bayes.report.html import Page, fmt, save_figure
-from tmd_bayes.report.sections import one_line, run_sections
+from tmd_bayes.report.sections import one_line, quantities_table, run_sections
 
 __all__ = ["PAPER_PICK", "PAPER_FIG_PEAK", "two_mass_section", "building_section", "grid_section", "mh_section",
            "pymc_section", "overview", "findings", "write_overview_csv"]
@@ -79,6 +79,12 @@ def building_section(page: Page, folder: Path, model, bd: dict, dpi: int) -> Non
                  "-" if r.theta is None else _pct(r.misfit_reduction)] for r in rs]
 
     page.table(hdr, table_rows(rows), caption="Record in m/s^2 (this model)")
+    page.figure(save_figure(envelope_figure(rows, pga=record.pga, title=f"envelopes over the height under "
+                                                                        f"{record.name}"), folder,
+                            "building_envelopes.png", dpi=dpi),
+                "Peak inter-story drift of every story and peak absolute acceleration of every floor (the ground's "
+                "is the PGA at floor 0), for each design: the plot engineers read first.")
+    quantities_table(page, rows)
     page.table(hdr, table_rows(rows_g), caption="Record values in g fed as if they were m/s^2 (divided by "
                                                 f"{G})")
     base, ref = rows[0], next((r for r in rows if r.name == "literature TMD"), None)
