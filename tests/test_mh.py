@@ -287,10 +287,10 @@ def test_sample_mh_run_file_layout(paper_model, small_likelihood):
     assert post["m_d"].dims == ("chain", "draw") and post["m_d"].shape == (2, 300)
     assert post["k_d"].attrs["units"] == "MN/m" and post["c_d"].attrs["units"] == "MN·s/m"
     assert post["m_d"].attrs["units"] == "fraction of total building mass"
-    for v in ("accepted", "log_likelihood", "log_prior", "lp", "status"):
+    for v in ("accepted", "lp_data", "log_prior", "lp", "status"):
         assert ss[v].dims == ("chain", "draw")
     assert ss["accepted"].dtype == bool and ss["status"].dtype == np.int8
-    np.testing.assert_allclose(ss["lp"], ss["log_likelihood"] + ss["log_prior"])
+    np.testing.assert_allclose(ss["lp"], ss["lp_data"] + ss["log_prior"])
     a = post.attrs
     for k in ("model_toml", "model_path", "seed", "sampler", "tmd_bayes_version", "record_name", "record_sha256",
               "iterations", "burn", "thin", "chains", "n_unstable", "n_nonfinite", "n_out_of_support", "created",
@@ -300,7 +300,7 @@ def test_sample_mh_run_file_layout(paper_model, small_likelihood):
     assert a["model_toml"] == paper_model.text and len(a["record_sha256"]) == 64
     # the stored log-likelihood is the likelihood of the stored state
     th = np.array([post[n].values[1, -1] for n in ("m_d", "k_d", "c_d")])
-    assert ss["log_likelihood"].values[1, -1] == pytest.approx(small_likelihood(th), rel=1e-12)
+    assert ss["lp_data"].values[1, -1] == pytest.approx(small_likelihood(th), rel=1e-12)
     assert ss["log_prior"].values[1, -1] == pytest.approx(paper_priors().logpdf(th), rel=1e-12)
     rate = float(ss["accepted"].mean())
     assert 0.0 < rate < 1.0

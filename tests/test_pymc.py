@@ -138,11 +138,11 @@ def _check_layout(idata, sampler, chains, draws):
     post, ss = idata.posterior, idata.sample_stats
     for n in ("m_d", "k_d", "c_d"):
         assert post[n].shape == (chains, draws) and post[n].attrs["units"]
-    for n in ("accepted", "log_likelihood", "log_prior", "lp", "status"):
+    for n in ("accepted", "lp_data", "log_prior", "lp", "status"):
         assert ss[n].shape == (chains, draws), n
     assert ss["accepted"].dtype == bool and ss["status"].dtype == np.int8
-    np.testing.assert_allclose(ss["lp"], ss["log_likelihood"] + ss["log_prior"])
-    assert np.all(np.isfinite(ss["log_likelihood"]))
+    np.testing.assert_allclose(ss["lp"], ss["lp_data"] + ss["log_prior"])
+    assert np.all(np.isfinite(ss["lp_data"]))
     for key in ("model_toml", "seed", "sampler", "tmd_bayes_version", "record_sha256", "n_unstable",
                 "n_nonfinite", "n_out_of_support", "created", "chains", "iterations", "burn"):
         assert key in post.attrs, key
@@ -155,7 +155,7 @@ def test_two_chains_in_two_processes_and_run_file(paper_model, tiny_like, tmp_pa
     _check_layout(idata, "demetropolisz", 2, 150)
     # the per-draw log-likelihood is the plain likelihood at the draw
     th = np.stack([idata.posterior[n].values for n in ("m_d", "k_d", "c_d")], -1)
-    np.testing.assert_allclose(idata.sample_stats.log_likelihood.values[1, -1], tiny_like(th[1, -1]), rtol=1e-12)
+    np.testing.assert_allclose(idata.sample_stats.lp_data.values[1, -1], tiny_like(th[1, -1]), rtol=1e-12)
     path = save_run(idata, tmp_path / "run.nc")
     back = az.from_netcdf(str(path))
     np.testing.assert_array_equal(back.posterior.k_d.values, idata.posterior.k_d.values)

@@ -35,7 +35,7 @@ def make_run(x, *, seed=SEED, lp=None, accepted=None, status=None, sampler="mh",
     if lp is None:
         lp = -0.5 * (((x - MU) / SD) ** 2).sum(-1)
     ss = dict(accepted=rng.random((nc, nd)) < 0.3 if accepted is None else accepted,
-              log_likelihood=lp, log_prior=np.zeros_like(lp), lp=lp,
+              lp_data=lp, log_prior=np.zeros_like(lp), lp=lp,
               status=np.zeros((nc, nd), np.int8) if status is None else status)
     attrs = dict(model_toml=model.text, model_path=model.path, seed=seed, sampler=sampler,
                  tmd_bayes_version="test", record_name="elcentro", record_sha256="0" * 64, iterations=nd,

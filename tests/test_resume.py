@@ -90,7 +90,7 @@ def test_sigint_subprocess_checkpoints_then_resume_is_bit_identical(tmp_path, ca
     assert ck.posterior["k_d"].shape == (2, n_common) and n_common > 0
     for v in ("m_d", "k_d", "c_d"):
         np.testing.assert_array_equal(ck.posterior[v].values, ref.posterior[v].values[:, :n_common])
-    for s in ("accepted", "log_likelihood", "log_prior", "lp", "status"):
+    for s in ("accepted", "lp_data", "log_prior", "lp", "status"):
         np.testing.assert_array_equal(ck.sample_stats[s].values, ref.sample_stats[s].values[:, :n_common])
     for c in range(2):
         n = int(kept[c])

@@ -30,7 +30,7 @@ def test_netcdf_round_trip_same_values_and_attrs(tmp_path, chains):
     for v in ("m_d", "k_d", "c_d"):
         np.testing.assert_array_equal(back.posterior[v].values, idata.posterior[v].values)
         assert back.posterior[v].attrs["units"] == idata.posterior[v].attrs["units"]
-    for v in ("accepted", "log_likelihood", "log_prior", "lp", "status"):
+    for v in ("accepted", "lp_data", "log_prior", "lp", "status"):
         np.testing.assert_array_equal(back.sample_stats[v].values, idata.sample_stats[v].values)
     assert back.sample_stats["status"].dtype == np.int8
     a = back.posterior.attrs
@@ -75,3 +75,37 @@ def test_clean_attrs_types():
     assert a["b"] == 1 and a["n"] == "" and a["s"] == "x; y" and a["d"] == '{"k": 1}'
     assert a["l"].dtype == np.int64 and a["f"].dtype == float
     assert type(a["np"]) is float and type(a["i"]) is int
+
+
+def test_per_draw_totals_are_not_mistaken_for_pointwise_log_likelihood(tmp_path, chains):
+    """ArviZ reads sample_stats.log_likelihood / a log_likelihood group as pointwise values; a per-draw total
+    there makes az.loo report one observation with a bad Pareto k. The total is lp_data, and ArviZ says plainly
+    that the run has no pointwise values."""
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", PendingDeprecationWarning)  # ArviZ's "log_likelihood in sample_stats"
+        idata = to_inference_data(chains, {"sampler": "mh"})
+    ss = idata.sample_stats
+    assert "log_likelihood" not in ss and "log_likelihood" not in idata.groups()
+    np.testing.assert_array_equal(ss["lp_data"].values[0], chains[0].log_likelihood)
+    np.testing.assert_allclose(ss["lp"], ss["lp_data"] + ss["log_prior"])
+    back = load_run(save_run(idata, tmp_path / "run.nc"))
+    with pytest.raises(TypeError, match="log likelihood not found"):
+        az.loo(back)
+
+
+def test_old_run_files_with_sample_stats_log_likelihood_are_read(tmp_path, chains):
+    """A run file written before the rename: its sample_stats.log_likelihood is read as lp_data."""
+    import warnings
+
+    new = to_inference_data(chains, {"sampler": "mh"})
+    ss = new.sample_stats.rename_vars({"lp_data": "log_likelihood"})
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", PendingDeprecationWarning)
+        old = az.InferenceData(posterior=new.posterior, sample_stats=ss)
+    path = tmp_path / "old.nc"
+    old.to_netcdf(str(path), engine="h5netcdf")
+    back = load_run(path)
+    assert "log_likelihood" not in back.sample_stats
+    np.testing.assert_array_equal(back.sample_stats["lp_data"].values, new.sample_stats["lp_data"].values)

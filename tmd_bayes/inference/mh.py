@@ -16,7 +16,8 @@ Algorithm (per iteration)
 5. Every iteration is a draw: a rejection repeats the current state. Burn-in (the first
    ``int(burn * iterations)`` iterations) is discarded, then every ``thin``-th draw is kept.
 
-Per kept draw we store ``accepted`` (of the iteration that produced it), ``log_likelihood`` and
+Per kept draw we store ``accepted`` (of the iteration that produced it), ``log_likelihood`` (exported as
+sample_stats ``lp_data``, see :mod:`tmd_bayes.inference.runfile`) and
 ``log_prior`` of the chain's state, and ``status`` of the proposal evaluated at that iteration.
 
 The published listing's behaviour (off by default, for comparison)

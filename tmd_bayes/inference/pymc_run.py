@@ -3,13 +3,13 @@
 Samplers, by name (:data:`SAMPLERS`): ``nuts`` (gradient from the exact RK4 adjoint),
 ``demetropolisz``, ``metropolis`` and ``smc``. The result has the same posterior variables
 (m_d, k_d, c_d in paper units, with ``units`` attrs), the same sample_stats where they overlap
-with the hand-written MH run (``accepted``, ``log_likelihood``, ``log_prior``, ``lp``,
+with the hand-written MH run (``accepted``, ``lp_data``, ``log_prior``, ``lp``,
 ``status``) beside PyMC's own (diverging, step_size, energy, ... for NUTS), and the same attrs,
 so the report treats both alike.
 
 Per-draw statistics:
 
-* ``log_likelihood`` -- the likelihood at the draw (``Likelihood.loglike_batch`` over all draws
+* ``lp_data`` -- the log-likelihood of the record at the draw (``Likelihood.loglike_batch`` over all draws
   after sampling: cheaper than a deterministic through the Op at every draw);
   ``log_prior`` -- ``JointPrior.logpdf`` at the draw (normalised, in paper units, no Jacobian);
   ``lp`` -- their sum. These are the MH run's definitions.
@@ -148,7 +148,7 @@ def sample_pymc(model, *, sampler: str = "nuts", chains: int | None = None, draw
     -------
     arviz.InferenceData
         posterior m_d, k_d, c_d (chain, draw) with ``units`` attrs; sample_stats
-        ``accepted``, ``log_likelihood``, ``log_prior``, ``lp``, ``status`` plus PyMC's own;
+        ``accepted``, ``lp_data``, ``log_prior``, ``lp``, ``status`` plus PyMC's own;
         attrs as the MH run (``sampler``, ``seed``, ``model_toml``, ``record_sha256``,
         ``n_unstable``, ...) plus ``tune``, ``draws``, ``cores``, ``wall_time_s``.
     """
@@ -212,7 +212,7 @@ def _to_layout(idata, model, likelihood, prior, *, sampler, accepted_meaning, co
         acc = _moved(theta)
     stats = stats.assign(
         accepted=(dims, acc),
-        log_likelihood=(dims, ll),
+        lp_data=(dims, ll),
         log_prior=(dims, lprior),
         lp=(dims, ll + lprior),
         status=(dims, np.asarray(st_flat, dtype=np.int8).reshape(theta.shape[:2])),

@@ -4,8 +4,16 @@ Layout (shared by every sampler and the report)
 -----------------------------------------------
 ``posterior``     m_d (fraction of total building mass), k_d (MN/m), c_d (MN·s/m); dims (chain, draw);
                   each variable has attrs ``units``.
-``sample_stats``  accepted (bool), log_likelihood, log_prior, lp = log_likelihood + log_prior,
-                  status (int8 likelihood status of the proposal evaluated at that iteration).
+``sample_stats``  accepted (bool), lp_data (the log-likelihood of the whole record at the draw: one total
+                  per draw), log_prior, lp = lp_data + log_prior, status (int8 likelihood status of the
+                  proposal evaluated at that iteration).
+no ``log_likelihood`` group for a single record: ArviZ reads that group (and, in older files, a
+                  ``sample_stats.log_likelihood``) as *pointwise* values for ``az.loo`` / ``az.waic``, and
+                  a per-draw total is one "observation" there, which gives a meaningless LOO with a bad
+                  Pareto k and a warning. Pointwise values are kept only where each one means something
+                  (one per record of a record suite). Files written before the rename (with
+                  ``sample_stats.log_likelihood``) are read by :func:`load_run` with that variable renamed
+                  to ``lp_data``.
 attrs             model_toml, model_path, seed, sampler, tmd_bayes_version, record_name, record_sha256,
                   iterations, burn, thin, chains, n_unstable, n_nonfinite, n_out_of_support, created, and
                   sampler-specific settings. Written on both groups.
@@ -17,7 +25,6 @@ JSON text, sequences become numeric arrays (or "; "-joined text for strings).
 from __future__ import annotations
 
 import json
-import warnings
 from pathlib import Path
 from typing import Sequence
 
@@ -26,9 +33,11 @@ import numpy as np
 from tmd_bayes.errors import UsageError
 from tmd_bayes.fileio import atomic_path
 
-__all__ = ["to_inference_data", "save_run", "load_run", "clean_attrs", "run_attrs_of"]
+__all__ = ["to_inference_data", "save_run", "load_run", "upgrade_layout", "clean_attrs", "run_attrs_of", "LP_DATA"]
 
-STAT_NAMES = ("accepted", "log_likelihood", "log_prior", "lp", "status")
+STAT_NAMES = ("accepted", "lp_data", "log_prior", "lp", "status")
+#: the per-draw log-likelihood total in sample_stats, and its name in files written before 0.1.1
+LP_DATA, OLD_LP_DATA = "lp_data", "log_likelihood"
 
 
 def _units():
@@ -101,16 +110,14 @@ def to_inference_data(chains: Sequence, attrs: dict, names: Sequence[str] | None
     post = {nm: draws[:, :, k] for k, nm in enumerate(names)}
     ll = np.stack([c.log_likelihood[:n] for c in chains])
     lp = np.stack([c.log_prior[:n] for c in chains])
-    stats = {"accepted": np.stack([c.accepted[:n] for c in chains]).astype(bool), "log_likelihood": ll,
+    stats = {"accepted": np.stack([c.accepted[:n] for c in chains]).astype(bool), LP_DATA: ll,
              "log_prior": lp, "lp": ll + lp, "status": np.stack([c.status[:n] for c in chains]).astype(np.int8)}
     a = dict(attrs)
     a.setdefault("chains", len(chains))
     a["draws_per_chain"] = lengths
     a["draws_common"] = n
     a = clean_attrs(a)
-    with warnings.catch_warnings():  # the layout keeps log_likelihood in sample_stats, on purpose
-        warnings.simplefilter("ignore", PendingDeprecationWarning)
-        idata = az.from_dict(posterior=post, sample_stats=stats, attrs=a)
+    idata = az.from_dict(posterior=post, sample_stats=stats, attrs=a)
     units = _units()
     for nm in names:
         idata.posterior[nm].attrs["units"] = units.get(nm, "")
@@ -150,6 +157,16 @@ def load_run(path: str | Path):
         raise UsageError(f"{p}: not a netCDF run file ({type(e).__name__})") from None
     if "posterior" not in idata.groups():
         raise UsageError(f"{p}: not a netCDF run file (no posterior group)")
+    return upgrade_layout(idata)
+
+
+def upgrade_layout(idata):
+    """A run in an older layout, in today's: ``sample_stats.log_likelihood`` (the per-draw total, before it
+    was renamed so that ArviZ does not read it as pointwise values) becomes ``lp_data``. In place; returned."""
+    if "sample_stats" in idata.groups():
+        ss = idata.sample_stats
+        if OLD_LP_DATA in ss and LP_DATA not in ss:
+            idata.sample_stats = ss.rename_vars({OLD_LP_DATA: LP_DATA})
     return idata
 
 
