@@ -39,6 +39,9 @@ from tmd_bayes.inference.params import PARAM_NAMES, PARAM_UNITS
 from tmd_bayes.inference.gradient import loglike_and_grad
 from tmd_bayes.inference.likelihood import STATUS_NAMES, STATUS_OK, Likelihood
 from tmd_bayes.inference.priors import JointPrior
+from tmd_bayes.inference.pytensor_config import configure_pytensor
+
+configure_pytensor()  # importing PyTensor compiles nothing; this runs before anything is compiled
 
 __all__ = ["LogLikeOp", "LogLikeGradOp", "StatusCounter", "build_model", "pymc_prior", "initial_values"]
 
