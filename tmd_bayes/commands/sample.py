@@ -165,6 +165,17 @@ def print_reduction(base, rows):
         print(f"{head} {peak:9.4f} {rms:9.4f} {100 * (1 - peak / peak0):8.1f}% {100 * (1 - rms / rms0):8.1f}%")
 
 
+def print_suite_reduction(model, ev):
+    """Over a suite: the per-design table of ``tmd-bayes simulate`` for the picks."""
+    from tmd_bayes.commands.simulate import suite_summary_lines
+
+    suite = model.suite()
+    print(f"top floor over {len(suite)} records of {suite.name} ({model.method}): median and 84th percentile "
+          f"over the records, reductions vs no TMD")
+    for line in suite_summary_lines(ev, model.building.total_mass):
+        print(line)
+
+
 def announce(plan: SamplePlan) -> None:
     """The run's header, printed once everything is checked and before sampling starts."""
     if plan.model.method != "rk4":
@@ -178,7 +189,11 @@ def announce(plan: SamplePlan) -> None:
                             ("keep-accepted-only", s.keep_accepted_only)) if on]
     print(f"Metropolis-Hastings: {plan.chains} chain(s) x {s.iterations} iterations, burn-in {s.burn:g} "
           f"({int(s.burn * s.iterations)}), thin {s.thin}, seed {plan.seed}" + (f", {', '.join(opts)}" if opts else ""))
-    print(f"model {plan.model.path}; record {lk.record.name} ({lk.record.n} samples at {lk.record.dt:g} s); "
+    rec = lk.record
+    what = (f"suite {rec.name} ({len(rec)} records, {rec.n:,} samples at steps {', '.join(f'{x:g}' for x in rec.steps)}"
+            f" s; aggregate {lk.aggregate})" if plan.model.is_suite else
+            f"record {rec.name} ({rec.n} samples at {rec.dt:g} s)")
+    print(f"model {plan.model.path}; {what}; "
           f"σ_data {lk.sigma:g} m; priors: " + "; ".join(f"{n} {d}" for n, d in plan.prior.describe().items()))
     if ck is not None:
         print(f"resuming {ck.path} at iteration " + ", ".join(str(i) for i in ck.iterations_done)
@@ -226,7 +241,10 @@ def run(args: argparse.Namespace) -> int:
     print()
     print_points(summary.points)
     print()
-    print_reduction(summary.base, summary.reductions)
+    if summary.suite_evaluation is not None:
+        print_suite_reduction(plan.model, summary.suite_evaluation)
+    else:
+        print_reduction(summary.base, summary.reductions)
     print()
     if out is not None:
         print(f"wrote {out}")
