@@ -338,7 +338,7 @@ def test_mh_run_on_a_suite_has_per_record_log_likelihood(tmp_path):
     idata = load_run(out)
     pw = idata.log_likelihood[POINTWISE_VAR]
     assert pw.dims == ("chain", "draw", "record") and list(pw.record.values) == ["r0", "r1"]
-    np.testing.assert_allclose(pw.sum("record").values, idata.sample_stats.log_likelihood.values, rtol=1e-12)
+    np.testing.assert_allclose(pw.sum("record").values, idata.sample_stats.lp_data.values, rtol=1e-12)
     model = load_model(p)
     L = likelihood_for(model)
     th = [float(idata.posterior[n].values[1, -1]) for n in ("m_d", "k_d", "c_d")]

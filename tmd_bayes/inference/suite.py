@@ -301,7 +301,7 @@ def attach_pointwise(idata, likelihood: SuiteLikelihood, *, progress: bool = Fal
     """Add the per-record log-likelihood of every posterior draw as the ``log_likelihood`` group.
 
     Variable :data:`POINTWISE_VAR` with dims (chain, draw, record), coordinate ``record`` = the suite's ids;
-    summed over ``record`` it equals ``sample_stats.log_likelihood`` (the per-draw total the sampler saw), so
+    summed over ``record`` it equals ``sample_stats.lp_data`` (the per-draw total the sampler saw), so
     ``arviz.loo(idata)`` works with the records as observations. Returns ``idata`` (changed in place).
     """
     import warnings
@@ -316,7 +316,7 @@ def attach_pointwise(idata, likelihood: SuiteLikelihood, *, progress: bool = Fal
     ds = xr.Dataset({POINTWISE_VAR: (("chain", "draw", "record"), ll)},
                     coords={"chain": post.chain.values, "draw": post.draw.values, "record": likelihood.ids})
     ds.attrs.update(aggregate=likelihood.aggregate, suite=likelihood.suite.name,
-                    note="per-record log-likelihood terms; their sum over record is sample_stats.log_likelihood")
+                    note="per-record log-likelihood terms; their sum over record is sample_stats.lp_data")
     if "log_likelihood" in idata.groups():
         del idata.log_likelihood
     with warnings.catch_warnings():
