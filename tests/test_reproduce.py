@@ -40,13 +40,13 @@ def test_quick_writes_the_report(quick):
     imgs = re.findall(r'<img src="([^"]+)"', text)
     # two-mass + building + 6 figures per sampler run (MH, adapted MH, listing, and PyMC when installed)
     prefixes = ("mh_", "adapt_", "listing_") + (("pymc_",) if "PyMC run: not available" not in text else ())
-    assert len(imgs) == 2 + 6 * len(prefixes)
+    assert len(imgs) == 2 + 6 * len(prefixes) + 1  # + the work-precision diagram (section 8)
     for src in imgs:
         data = (out / src).read_bytes()
         assert data[:8] == PNG_SIGNATURE and data[12:16] == b"IHDR", src
         w, h = struct.unpack(">II", data[16:24])
         assert w > 100 and h > 100 and len(data) > 2000, src
-    listed = set(imgs) | {"index.html", "results.csv"}
+    listed = set(imgs) | {"index.html", "results.csv", "work_precision.csv"}
     for prefix in prefixes:
         listed |= {f"{prefix}summary.csv", f"{prefix}designs.csv"}
     assert {p.name for p in out.iterdir()} == listed
@@ -54,7 +54,8 @@ def test_quick_writes_the_report(quick):
     # the paper's published values are set beside ours, with the explanations
     for needle in ("0.0453", "2.7758", "0.2124", "--quick scale", "Overview", "odeint", "literature TMD",
                    "likely explanation", "prior-only acceptance", "samples the prior", "94 % HDI",
-                   "with the g values read as m/s^2", "Findings in plain words"):
+                   "with the g values read as m/s^2", "Findings in plain words",
+                   "8. Integrators compared", "average-acceleration method"):
         assert needle in text, needle
 
 

@@ -13,12 +13,12 @@ import numpy as np
 from tmd_bayes.inference.params import PARAM_NAMES
 from tmd_bayes.physics.records import G
 from tmd_bayes.report import compute
-from tmd_bayes.report.figures import time_history_figure, two_mass_figure
+from tmd_bayes.report.figures import time_history_figure, two_mass_figure, work_precision_figure
 from tmd_bayes.report.html import Page, fmt, save_figure
 from tmd_bayes.report.sections import one_line, run_sections
 
 __all__ = ["PAPER_PICK", "PAPER_FIG_PEAK", "two_mass_section", "building_section", "grid_section", "mh_section",
-           "pymc_section", "overview", "findings", "write_overview_csv"]
+           "pymc_section", "integrators_section", "overview", "findings", "write_overview_csv"]
 
 #: the paper's MCMC optimum (section IV.2): m_d fraction, k_d MN/m, c_d MN·s/m
 PAPER_PICK = (0.0453, 2.7758, 0.2124)
@@ -321,6 +321,65 @@ def pymc_section(page: Page, folder: Path, s, py, mh_rep, grid, dpi: int) -> Non
     _vs_grid(page, rep, grid)
     run_sections(page, idata, folder, prefix="pymc_", analysis=rep, dpi=dpi, level=3, collapse_model=True,
                  grid_marginals=grid["marginals"] if grid else None)
+
+
+def integrators_section(page: Page, folder: Path, wp, dpi: int) -> None:
+    """Section 8 from :func:`tmd_bayes.workflows.reproduce.integrators_stage` (a WorkPrecision)."""
+    from tmd_bayes.workflows.work_precision import OPENSEES, write_csv
+
+    page.heading("8. Integrators compared: Newmark and friends beside RK4 (the paper's future work)",
+                 anchor="integrators")
+    rk, nm = wp.paper_row, wp.row("newmark", 1)
+    cd = wp.row("central-difference", 1)
+    subs = sorted({r.substeps for r in wp.rows})
+    reach = next((r.substeps for r in wp.rows if r.method == "newmark" and r.stable
+                  and r.peak_rel_err <= rk.peak_rel_err), None)
+    os_rows = [r for r in wp.rows if r.method == OPENSEES]
+    hc = next((r.note for r in wp.rows if r.method == "central-difference" and not r.stable), "")
+    words = (
+        f"The paper's last line of future work asks how other integration methods compare with RK4. Here every "
+        f"method integrates the same building ({wp.building}, {wp.tmd}) under the same record ({wp.record}), the "
+        f"record read as linear between samples, and is compared with the exact solution of that problem (the "
+        f"matrix-exponential discretization: peak {wp.exact_peak_m:.4f} m, RMS {wp.exact_rms_m:.4f} m). At the "
+        f"record's step of {rk.h_s:g} s the paper's RK4 has a relative error of {rk.peak_rel_err:.1e} in the "
+        f"top-floor peak and {rk.rms_rel_err:.1e} in the RMS: far below anything that matters for the design (the designs in "
+        f"section 2 differ by tens of percent). Newmark's average-acceleration method, the structural engineer's "
+        f"default, is off by {100 * nm.peak_rel_err:.2f} % in peak and {100 * nm.rms_rel_err:.2f} % in RMS at "
+        f"the same step, mostly because it lengthens the periods a little (the whole history is off by up to "
+        f"{100 * nm.max_rel_err:.1f} % of the peak); "
+        + (f"it needs {reach} substeps to be as accurate in peak as RK4 is at the record step. " if reach else
+           f"even {subs[-1]} substeps do not make it as accurate in peak as RK4 at the record step. ")
+        + f"Each halving of the step divides the Newmark, central-difference and generalized-alpha errors by "
+        f"about 4 (second order) and RK4's by about 16 (fourth order), and a step of each plain loop costs "
+        f"the same order of CPU time, so at equal CPU time RK4 is the most accurate method on this smooth, lightly damped, "
+        f"linear problem; the structural methods earn their place elsewhere (nonlinear springs, stiff systems, "
+        f"unconditional stability). Central difference is explicit and only conditionally stable: "
+        + (f"{hc}. " if hc else f"at {cd.h_s:g} s it is inside its limit h < 2/omega_max = {wp.cd_h_crit:.4f} s "
+           f"(omega_max = {wp.omega_max:.1f} rad/s, the building's highest mode), with a margin of only "
+           f"{100 * (wp.cd_h_crit / cd.h_s - 1):.0f} %; a much stiffer building or a very light damper breaks it, and "
+           f"then the method is reported unstable with that limit instead of running into NaN. ")
+        + (f"OpenSees ({wp.opensees}, the same building as zeroLength springs and dashpots, Newmark average "
+           f"acceleration at the same steps) gives the same numbers as the Newmark loop here (largest difference "
+           f"in peak {max(abs(r.peak_m - wp.row('newmark', r.substeps).peak_m) for r in os_rows):.1e} m), so a "
+           f"user who checks tmd-bayes against OpenSees should expect differences of about "
+           f"{100 * nm.peak_rel_err:.1f} % in peak at {rk.h_s:g} s from the integrator alone."
+           if os_rows and wp.row("newmark", os_rows[0].substeps) else
+           f"OpenSees is not part of this run ({wp.opensees}).")
+    )
+    page.para(words)
+    page.figure(save_figure(work_precision_figure(wp.rows, title=f"{wp.building}, {wp.tmd}, {wp.record}"),
+                            folder, "work_precision.png", dpi=dpi),
+                "Relative error of the top-floor peak, RMS and history against the exact solution vs the CPU time "
+                "of each method's plain per-step loop, at " + ", ".join(f"x{k}" for k in subs) + " substeps; "
+                "the star is the paper's RK4 at the record step. CPU times are from two shared cores: compare "
+                "the slopes and the order of magnitude, not the last digit.")
+    page.table(["method", "substeps", "h [s]", "CPU [s]", "peak [m]", "peak error", "RMS error",
+                "history error"],
+               [[r.method, r.substeps, f"{r.h_s:.5f}", f"{r.cpu_s:.3f}",
+                 f"{r.peak_m:.6f}" if r.stable else "unstable", *(f"{v:.2e}" if r.stable else "-" for v in
+                                                                 (r.peak_rel_err, r.rms_rel_err, r.max_rel_err))]
+                for r in wp.rows], caption="work_precision.csv (errors relative to the exact peak / RMS)")
+    write_csv(wp, folder / "work_precision.csv")
 
 
 def overview(page: Page, model, s, tm, bd, runs, timings, total, gr=None):

@@ -39,7 +39,7 @@ from tmd_bayes.workflows import paper_page as pp
 from tmd_bayes.workflows.paper_page import PAPER_FIG_PEAK, PAPER_PICK
 
 __all__ = ["PAPER_PICK", "PAPER_FIG_PEAK", "ReproduceSettings", "reproduce", "two_mass", "building", "grid_stage",
-           "prior_stats", "mh_stage", "pymc_stage"]
+           "prior_stats", "mh_stage", "pymc_stage", "integrators_stage"]
 
 
 @dataclass(frozen=True)
@@ -66,6 +66,10 @@ class ReproduceSettings:
         Marks the page as the --quick scale.
     processes : int or None
         MH worker processes (None: one per chain up to the CPU count).
+    integrator_substeps : tuple of int
+        Substeps of the work-precision diagram (section 8).
+    integrator_min_cpu : float
+        CPU seconds each work-precision timing is repeated for (the fastest run counts; 0: one run).
     """
 
     iterations: int
@@ -81,6 +85,8 @@ class ReproduceSettings:
     two_mass_dt: float = 0.01
     quick: bool = False
     processes: int | None = None
+    integrator_substeps: tuple = (1, 2, 4, 8, 16)
+    integrator_min_cpu: float = 0.05
 
     @classmethod
     def paper(cls, model: ModelConfig, seed: int | None = None) -> "ReproduceSettings":
@@ -93,7 +99,8 @@ class ReproduceSettings:
         """A scale that finishes in well under a minute (CI, first-time users)."""
         s = model.sampler
         return cls(3000, 2, s.burn, s.seed if seed is None else seed, pymc_sampler="demetropolisz",
-                   pymc_draws=300, pymc_tune=300, pymc_chains=2, grid_n=16, two_mass_t_end=30.0, quick=True)
+                   pymc_draws=300, pymc_tune=300, pymc_chains=2, grid_n=16, two_mass_t_end=30.0, quick=True,
+                   integrator_substeps=(1, 2, 4), integrator_min_cpu=0.0)
 
 
 class _Log:
@@ -203,6 +210,18 @@ def pymc_stage(model, s: ReproduceSettings, progress: bool):
     return idata, analyse_run(idata, model=model, compare={"paper": PAPER_PICK})
 
 
+def integrators_stage(model, s: ReproduceSettings):
+    """Stage 8: work-precision of RK4, Newmark, central difference and generalized-α (and OpenSeesPy's Newmark
+    when installed) on the model's building with the literature TMD (if the model has it) under its record."""
+    from tmd_bayes.workflows.work_precision import work_precision
+
+    name = "reference" if "reference" in model.cases else "none"
+    tmd = model.tmd(name) if name != "none" else None
+    return work_precision(model.building, tmd, model.record(), substeps=s.integrator_substeps,
+                          rho_inf=model.rho_inf, tmd_name="literature TMD" if tmd is not None else "none",
+                          min_cpu=s.integrator_min_cpu)
+
+
 # --------------------------------------------------------------------------------------------- pipeline
 def reproduce(model: ModelConfig, settings: ReproduceSettings, out_dir: str | Path, *, progress=True,
               dpi: int = 90, stream=None, runs_dir: str | Path | None = None) -> Path:
@@ -227,7 +246,7 @@ def reproduce(model: ModelConfig, settings: ReproduceSettings, out_dir: str | Pa
     Path of ``index.html``.
     """
     stream = stream or sys.stderr
-    log = _Log(stream, 7)
+    log = _Log(stream, 8)
     s = settings
     out_dir = Path(out_dir)
     t_start = time.perf_counter()
@@ -275,6 +294,11 @@ def reproduce(model: ModelConfig, settings: ReproduceSettings, out_dir: str | Pa
             timings[f"PyMC ({s.pymc_sampler})"] = log.done(f"mode bin {one_line(py[1].points)}")
         else:
             timings["PyMC"] = log.done("not available")
+
+        log.start("integrators compared: work-precision of RK4, Newmark, central difference, generalized-alpha")
+        wp = integrators_stage(model, s)
+        pp.integrators_section(page, tmp, wp, dpi)
+        timings["integrators"] = log.done(f"RK4 at the record step: peak error {wp.paper_row.peak_rel_err:.1e}")
 
         total = time.perf_counter() - t_start
         pp.overview(page, model, s, tm, bd, runs, timings, total, gr)

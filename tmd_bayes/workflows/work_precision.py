@@ -22,7 +22,8 @@ import numpy as np
 from tmd_bayes.physics import opensees
 from tmd_bayes.physics.integrators import foh_map, rk4_reference, rk4_spectral_radius, run_map
 from tmd_bayes.physics.records import GroundMotion
-from tmd_bayes.physics.structural_integrators import DEFAULT_RHO_INF, STRUCTURAL_METHODS, integrate, run_loop
+from tmd_bayes.physics.structural_integrators import (DEFAULT_RHO_INF, STRUCTURAL_METHODS, critical_step, integrate,
+                                                      omega_max, run_loop)
 from tmd_bayes.physics.structure import TMD, Building, assemble, state_space, top_index
 
 __all__ = ["WP_METHODS", "DEFAULT_SUBSTEPS", "OPENSEES", "WPRow", "WorkPrecision", "work_precision",
@@ -69,6 +70,8 @@ class WorkPrecision:
     exact_cpu_s: float
     rho_inf: float
     opensees: str  # "OpenSeesPy x.y" or why it is not there
+    omega_max: float = float("nan")  # rad/s, largest undamped natural frequency
+    cd_h_crit: float = float("nan")  # s, central difference's stability limit 2 / omega_max
 
     def row(self, method: str, substeps: int) -> WPRow | None:
         for r in self.rows:
@@ -151,7 +154,8 @@ def work_precision(building: Building, tmd: TMD | None, record: GroundMotion, *,
             add(OPENSEES, s, x[:, top], cpu, wall, True, "OpenSees Newmark(1/2, 1/4), zeroLength springs+dashpots")
     bname = f"{building.n_floors} floors, {building.total_mass / 1e3:g} t"
     return WorkPrecision(rows, bname, f"{record.name} ({record.n} samples at {dt:g} s)", tmd_name or
-                         ("none" if tmd is None else "damper"), pk_ex, rms_ex, cpu_ex, float(rho_inf), os_info)
+                         ("none" if tmd is None else "damper"), pk_ex, rms_ex, cpu_ex, float(rho_inf), os_info,
+                         omega_max(M, K), critical_step("central-difference", M, K))
 
 
 def _e(x):
