@@ -91,6 +91,7 @@ class SampleSummary:
     points: object                       # modebin.PointSummaries
     base: tuple                          # (record name, method, no-TMD peak, no-TMD RMS)
     reductions: list = field(default_factory=list)   # (label, θ, peak, rms) with peak None when unstable
+    suite_evaluation: object = None      # design.robust.SuiteEvaluation of the picks, for a suite model
 
 
 # ------------------------------------------------------------------------------------------- checks
@@ -174,10 +175,12 @@ def plan_run(req: SampleRequest) -> SamplePlan:
     if req.sampler == "nuts" and model.method != "rk4":
         raise UsageError(f"{model.path}: [simulation] method = {model.method}: NUTS needs the exact gradient, which "
                          f"is of the RK4 recurrence only; use method = rk4 or a gradient-free sampler")
+    if model.is_suite:  # load (and check) the suite now, before anything runs
+        model.suite(progress=req.progress)
     if req.sampler != "mh":
         return plan
-    from tmd_bayes.inference.likelihood import Likelihood
     from tmd_bayes.inference.mh import MHSettings
+    from tmd_bayes.inference.suite import likelihood_for
     from tmd_bayes.inference.priors import JointPrior
 
     if ck is not None:
@@ -193,7 +196,7 @@ def plan_run(req: SampleRequest) -> SamplePlan:
                 prior_only_acceptance=req.prior_only_acceptance, keep_accepted_only=req.keep_accepted_only)
         except ValueError as e:
             raise UsageError(f"sampler settings: {e}") from None
-    plan.likelihood = Likelihood.from_model(model)
+    plan.likelihood = likelihood_for(model)
     if ck is not None and ck.attrs.get("record_sha256") and ck.attrs["record_sha256"] != plan.likelihood.record.sha256:
         raise UsageError(f"{ck.path}: the record {plan.likelihood.record.source} differs from the one the run started "
                          f"with (record_sha256); restore it or start a new run")
@@ -233,6 +236,10 @@ def run_sample(req: SampleRequest, *, announce: Callable[[SamplePlan], None] | N
         idata = sample_pymc(plan.model, sampler=plan.sampler, chains=plan.chains, draws=req.draws, tune=req.tune,
                             seed=plan.seed, cores=req.processes, progress=req.progress)
     wall = time.perf_counter() - t0
+    if plan.model.is_suite:  # per-record terms for arviz.loo: the run file's log_likelihood group
+        from tmd_bayes.inference.suite import attach_pointwise, likelihood_for
+
+        attach_pointwise(idata, plan.likelihood or likelihood_for(plan.model), progress=req.progress)
     result = SampleResult(plan, idata=idata, wall=wall, pymc_short=_pymc_short(idata, plan.sampler))
     if plan.out is not None:
         from tmd_bayes.inference.runfile import save_run
@@ -283,5 +290,13 @@ def summarise(result: SampleResult, bins: int | None = None) -> SampleSummary:
     if "paper" in model.cases:
         picks.append(("paper", np.array(model.cases["paper"].theta)))
     picks = [(lbl, th) for lbl, th in picks if np.all(np.isfinite(th)) and np.all(np.asarray(th) > 0)]
+    if model.is_suite:
+        from tmd_bayes.design.robust import evaluate_designs
+        from tmd_bayes.inference.suite import SuiteLikelihood
+
+        like = SuiteLikelihood.from_model(model)
+        ev = evaluate_designs(like, {lbl: tuple(float(x) for x in th) for lbl, th in picks}, method=model.method)
+        like.close()
+        return SampleSummary(df, convergence_warning(df, result.plan.sampler), ps, (), [], ev)
     base, rows = reductions(model, picks)
     return SampleSummary(df, convergence_warning(df, result.plan.sampler), ps, base, rows)
