@@ -36,7 +36,8 @@ import xarray as xr
 from tmd_bayes._version import __version__
 from tmd_bayes.inference.params import PARAM_NAMES, PARAM_UNITS, PYMC_KEYS
 from tmd_bayes.errors import UsageError
-from tmd_bayes.inference.likelihood import STATUS_NONFINITE, STATUS_OUT_OF_SUPPORT, STATUS_UNSTABLE, Likelihood
+from tmd_bayes.inference.likelihood import (STATUS_NONFINITE, STATUS_OUT_OF_SUPPORT, STATUS_STROKE, STATUS_UNSTABLE,
+                                            Likelihood)
 from tmd_bayes.inference.suite import likelihood_for
 from tmd_bayes.inference.priors import JointPrior
 from tmd_bayes.inference.pymc_model import StatusCounter, build_model, initial_values
@@ -184,6 +185,12 @@ def sample_pymc(model, *, sampler: str = "nuts", chains: int | None = None, draw
                       seed=seed, cores=cores, wall=wall)
 
 
+def _objective_text(likelihood) -> str:
+    """What the likelihood asks of the response (a suite's: the top displacement's)."""
+    obj = getattr(likelihood, "objective", None)
+    return obj.describe() if obj is not None else f"top_displacement (σ {likelihood.sigma:g} m)"
+
+
 def _to_layout(idata, model, likelihood, prior, *, sampler, accepted_meaning, counts, chains, draws, tune,
                seed, cores, wall):
     post = idata.posterior
@@ -243,6 +250,8 @@ def _to_layout(idata, model, likelihood, prior, *, sampler, accepted_meaning, co
         "n_unstable": int(counts.get(STATUS_UNSTABLE, 0)),
         "n_nonfinite": int(counts.get(STATUS_NONFINITE, 0)),
         "n_out_of_support": int(counts.get(STATUS_OUT_OF_SUPPORT, 0)),
+        "n_stroke_limit": int(counts.get(STATUS_STROKE, 0)),
+        "objective": _objective_text(likelihood),
         "accepted_meaning": accepted_meaning,
         "initial": np.asarray(model.sampler.initial, dtype=float),
         "sigma_m": float(likelihood.sigma),

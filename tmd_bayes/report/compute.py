@@ -17,7 +17,8 @@ from pathlib import Path
 import numpy as np
 
 from tmd_bayes.config import PARAM_NAMES, ModelConfig, load_model
-from tmd_bayes.inference.likelihood import STATUS_NAMES, STATUS_NONFINITE, STATUS_OUT_OF_SUPPORT, STATUS_UNSTABLE
+from tmd_bayes.inference.likelihood import (STATUS_NAMES, STATUS_NONFINITE, STATUS_OUT_OF_SUPPORT, STATUS_STROKE,
+                                            STATUS_UNSTABLE)
 
 __all__ = ["RHAT_MAX", "ESS_MIN", "HDI_PROB", "run_attrs", "summary_table", "SamplerDiagnostics",
            "sampler_diagnostics", "convergence_warnings", "draws", "PointEstimates", "point_estimates",
@@ -110,7 +111,7 @@ class SamplerDiagnostics:
 
 
 _ATTR_COUNTS = {STATUS_UNSTABLE: "n_unstable", STATUS_NONFINITE: "n_nonfinite",
-                STATUS_OUT_OF_SUPPORT: "n_out_of_support"}
+                STATUS_OUT_OF_SUPPORT: "n_out_of_support", STATUS_STROKE: "n_stroke_limit"}
 
 
 def sampler_diagnostics(idata) -> SamplerDiagnostics:
@@ -148,6 +149,9 @@ def sampler_diagnostics(idata) -> SamplerDiagnostics:
     for code, key in _ATTR_COUNTS.items():
         v = attrs.get(key)
         all_counts[STATUS_NAMES[code]] = None if v is None else int(v)
+    stroke = STATUS_NAMES[STATUS_STROKE]  # only runs with a stroke limit report it
+    if all_counts[stroke] is None and not stored[stroke]:
+        del all_counts[stroke], stored[stroke]
     return SamplerDiagnostics(str(attrs.get("sampler", "unknown")), nc, nd, acc, acc_all, div, step, stored,
                               all_counts, nuts, str(attrs.get("accepted_meaning", "proposal accepted")))
 
