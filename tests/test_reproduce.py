@@ -41,13 +41,10 @@ def test_quick_writes_the_report(quick):
     # two-mass + building (time histories, envelopes) + 7 figures per sampler run (MH, adapted MH, listing,
     # and PyMC when installed)
     prefixes = ("mh_", "adapt_", "listing_") + (("pymc_",) if "PyMC run: not available" not in text else ())
-<<<<<<< HEAD
-    assert len(imgs) == 3 + 7 * len(prefixes)
+    # + the work-precision diagram (section 8)
+    assert len(imgs) == 3 + 7 * len(prefixes) + 1
     assert "building_envelopes.png" in imgs and all(f"{p}envelopes.png" in imgs for p in prefixes)
     assert text.count("peak stroke [m]") == 1 + len(prefixes)  # the building section and every run
-=======
-    assert len(imgs) == 2 + 6 * len(prefixes) + 1  # + the work-precision diagram (section 8)
->>>>>>> main
     for src in imgs:
         data = (out / src).read_bytes()
         assert data[:8] == PNG_SIGNATURE and data[12:16] == b"IHDR", src
