@@ -273,7 +273,8 @@ def work_precision_figure(rows, *, title=None, floor=1e-16):
             p = paper[0]
             ax.scatter([p.cpu_s], [max(getattr(p, key), floor)], marker="*", s=220, color="gold", edgecolor="k",
                        zorder=5, label="paper: RK4 at the record step")
-        ax.set_xlabel("CPU time of the plain per-step loop [s]")
+        ax.set_xlabel("CPU time [s] (numpy loops; OpenSees compiled)" if "opensees-newmark" in methods
+                      else "CPU time of the plain per-step loop [s]")
         ax.xaxis.set_major_locator(LogLocator(base=10))
         ax.xaxis.set_minor_formatter(NullFormatter())
         ax.set_title(what if what.startswith("history") else f"top-floor {what}", fontsize=10)

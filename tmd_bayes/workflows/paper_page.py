@@ -370,7 +370,8 @@ def integrators_section(page: Page, folder: Path, wp, dpi: int) -> None:
     page.figure(save_figure(work_precision_figure(wp.rows, title=f"{wp.building}, {wp.tmd}, {wp.record}"),
                             folder, "work_precision.png", dpi=dpi),
                 "Relative error of the top-floor peak, RMS and history against the exact solution vs the CPU time "
-                "of each method's plain per-step loop, at " + ", ".join(f"x{k}" for k in subs) + " substeps; "
+                "of each method's plain per-step numpy loop (OpenSees: its compiled analysis driven step by step "
+                "from Python), at " + ", ".join(f"x{k}" for k in subs) + " substeps; "
                 "the star is the paper's RK4 at the record step. CPU times are from two shared cores: compare "
                 "the slopes and the order of magnitude, not the last digit.")
     page.table(["method", "substeps", "h [s]", "CPU [s]", "peak [m]", "peak error", "RMS error",

@@ -86,7 +86,7 @@ class ReproduceSettings:
     quick: bool = False
     processes: int | None = None
     integrator_substeps: tuple = (1, 2, 4, 8, 16)
-    integrator_min_cpu: float = 0.05
+    integrator_min_cpu: float = 0.1
 
     @classmethod
     def paper(cls, model: ModelConfig, seed: int | None = None) -> "ReproduceSettings":
