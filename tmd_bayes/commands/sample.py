@@ -137,8 +137,9 @@ def print_sampler_stats(idata):
         print(f"divergences: {int(np.asarray(ss['diverging'].values).sum())}")
     counts = {k: a.get(k) for k in ("n_unstable", "n_nonfinite", "n_out_of_support")}
     if any(v is not None for v in counts.values()):
-        print("likelihood evaluations: {} RK4-unstable, {} non-finite, {} out of support (all iterations, "
-              "burn-in included)".format(*(int(v) if v is not None else "?" for v in counts.values())))
+        stroke = f", {int(a['n_stroke_limit'])} over the stroke limit" if a.get("n_stroke_limit") else ""
+        print("likelihood evaluations: {} RK4-unstable, {} non-finite, {} out of support{} (all iterations, "
+              "burn-in included)".format(*(int(v) if v is not None else "?" for v in counts.values()), stroke))
     if int(a.get("keep_accepted_only", 0)):
         lens = np.atleast_1d(a.get("draws_per_chain", []))
         print(f"keep-accepted-only: accepted states kept per chain {', '.join(str(int(x)) for x in lens)}; "
@@ -200,7 +201,8 @@ def announce(plan: SamplePlan) -> None:
             f" s; aggregate {lk.aggregate})" if plan.model.is_suite else
             f"record {rec.name} ({rec.n} samples at {rec.dt:g} s)")
     print(f"model {plan.model.path}; {what}; "
-          f"σ_data {lk.sigma:g} m; priors: " + "; ".join(f"{n} {d}" for n, d in plan.prior.describe().items()))
+          + (f"objective {lk.objective.describe()}" if not getattr(lk, "is_paper", True) else f"σ_data {lk.sigma:g} m")
+          + "; priors: " + "; ".join(f"{n} {d}" for n, d in plan.prior.describe().items()))
     if ck is not None:
         print(f"resuming {ck.path} at iteration " + ", ".join(str(i) for i in ck.iterations_done)
               + f" of {s.iterations}")

@@ -14,7 +14,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 from tmd_bayes.config import PARAM_NAMES  # noqa: E402
 
 __all__ = ["LABELS", "trace_figure", "rank_figure", "pair_figure", "marginals_figure", "modebin_figure",
-           "time_history_figure", "two_mass_figure", "work_precision_figure"]
+           "time_history_figure", "envelope_figure", "two_mass_figure", "work_precision_figure"]
 
 #: axis labels of θ in the paper's units
 LABELS = {"m_d": "$m_d$ [fraction of building mass]", "k_d": "$k_d$ [MN/m]", "c_d": "$c_d$ [MN·s/m]"}
@@ -227,6 +227,15 @@ def modebin_figure(edges, counts, chosen_index, *, points=None, max_bins=1500, t
     return fig
 
 
+def envelope_figure(rows, *, pga=None, title=None):
+    """Peak-drift and peak-acceleration envelopes over the height of each design (:func:`compute.envelopes`)."""
+    from tmd_bayes.report.compute import envelopes
+
+    ratio = any(r.drift_is_ratio for r in rows if r.stable)
+    label, scale = ("peak inter-story drift ratio [%]", 100.0) if ratio else ("peak inter-story drift [mm]", 1e3)
+    return plotting.plot_envelopes(envelopes(rows), pga=pga, drift_label=label, drift_scale=scale, title=title)
+
+
 def time_history_figure(time, series: dict, *, title=None):
     """Top-floor displacement over time, one line per design (the paper's Figs. 7-8)."""
     return plotting.plot_time_histories(time, series, title=title)
@@ -273,7 +282,8 @@ def work_precision_figure(rows, *, title=None, floor=1e-16):
             p = paper[0]
             ax.scatter([p.cpu_s], [max(getattr(p, key), floor)], marker="*", s=220, color="gold", edgecolor="k",
                        zorder=5, label="paper: RK4 at the record step")
-        ax.set_xlabel("CPU time of the plain per-step loop [s]")
+        ax.set_xlabel("CPU time [s] (numpy loops; OpenSees compiled)" if "opensees-newmark" in methods
+                      else "CPU time of the plain per-step loop [s]")
         ax.xaxis.set_major_locator(LogLocator(base=10))
         ax.xaxis.set_minor_formatter(NullFormatter())
         ax.set_title(what if what.startswith("history") else f"top-floor {what}", fontsize=10)

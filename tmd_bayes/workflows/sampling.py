@@ -131,9 +131,13 @@ def check_initial(model, likelihood, prior, initial) -> None:
     where = f"{model.path}: [sampler] initial = {{m_d = {initial[0]:g}, k_d = {initial[1]:g}, c_d = {initial[2]:g}}}"
     if not prior.logpdf(np.asarray(initial, float)) > -math.inf:
         raise ConfigError(f"{where}: outside the prior's support")
-    from tmd_bayes.inference.likelihood import STATUS_NAMES, STATUS_OK
+    from tmd_bayes.inference.likelihood import STATUS_NAMES, STATUS_OK, STATUS_STROKE
 
     _, st = likelihood.evaluate(np.asarray(initial, float))
+    if st == STATUS_STROKE:
+        limit = likelihood.objective.stroke_limit
+        raise ConfigError(f"{where}: peak damper stroke {likelihood.peak_stroke(np.asarray(initial, float)):.4g} m "
+                          f"there exceeds [likelihood] stroke_limit_m = {limit:g}; pick a starting point within it")
     if st != STATUS_OK:
         raise ConfigError(f"{where}: {STATUS_NAMES.get(int(st), st)} there; pick another starting point")
 
@@ -178,11 +182,14 @@ def plan_run(req: SampleRequest) -> SamplePlan:
                          f"is of the RK4 recurrence only; use method = rk4 or a gradient-free sampler")
     if model.is_suite:  # load (and check) the suite now, before anything runs
         model.suite(progress=req.progress)
-    if req.sampler != "mh":
-        return plan
     from tmd_bayes.inference.mh import MHSettings
     from tmd_bayes.inference.suite import likelihood_for
     from tmd_bayes.inference.priors import JointPrior
+
+    if req.sampler != "mh":
+        if req.sampler != "smc":  # SMC starts from prior draws, the others from [sampler] initial
+            check_initial(model, likelihood_for(model), JointPrior.from_config(model.priors), model.sampler.initial)
+        return plan
 
     if ck is not None:
         plan.settings, plan.chains, plan.seed, plan.initial = ck.settings, ck.chains, ck.seed, ck.initial
