@@ -797,7 +797,7 @@ def _run_cases(study, out, todo, outcome, *, scheduler, workers, progress, log):
             while pending:
                 done = [f for f in pending if f.done()]
                 if not done:
-                    time.sleep(0.2)
+                    time.sleep(0.25)
                 pending.difference_update(done)
                 for f in done:
                     c, _ = by_key[f.key]
@@ -815,7 +815,7 @@ def _run_cases(study, out, todo, outcome, *, scheduler, workers, progress, log):
                         bar.update()
                     f.release()
                 now = time.monotonic()
-                if now - last_poll > 1.0 and pending:
+                if now - last_poll > 2.0 and pending:
                     last_poll = now
                     try:
                         now_running = {k for ks in client.run_on_scheduler(executing).values() for k in ks}
