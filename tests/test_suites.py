@@ -382,3 +382,37 @@ def test_suite_bench_prints_cost_ratio_and_thread_lines(tmp_path, paper_model):
     text = "\n".join(lines)
     assert "CPU per record-sample" in text and "from 2 threads" in text and "bit-identical" in text
     assert res["suite_samples"] == model.suite().n and res["suite_cost_ratio"] > 0
+
+
+# ---- robust design (tiny scale) -----------------------------------------------------------------------
+def test_robust_workflow_writes_the_report(tmp_path, farfield):
+    import dataclasses
+
+    from tmd_bayes.workflows.robust import DESIGN_ORDER, RobustSettings, robust, write_page
+
+    model = load_model("models/fema_farfield.toml")
+    single = load_model()
+    s = dataclasses.replace(RobustSettings.from_model(model, quick=True), iterations=40, elcentro_iterations=200,
+                            segment=1.5, burn=0.25)
+    import io
+
+    log = io.StringIO()
+    res = robust(model, single, s, progress=False, stream=log)
+    assert res.n_records == 44 and "[5/5]" in log.getvalue()
+    assert set(DESIGN_ORDER) <= set(res.designs)
+    assert res.evaluation.designs[0] == "none" and res.evaluation.peak.shape == (6, 44)
+    assert res.cv["n_a"] == res.cv["n_b"] == 22 and res.cv["evaluation"].peak.shape[1] == 22
+    # the record-by-record numbers are the plain simulation's
+    from tmd_bayes.physics.simulate import simulate
+
+    rec = res.evaluation.records[5]
+    r = simulate(model.building, model.tmd(res.designs["H2"]), rec)
+    assert res.evaluation.peak[res.evaluation.index("H2"), 5] == pytest.approx(r.peak(), rel=1e-9)
+    out = tmp_path / "fema"
+    out.mkdir()
+    index = write_page(res, out, dpi=30)
+    text = index.read_text()
+    assert "In plain words" in text and "Cross-validation" in text and "boxplots.png" in text
+    rows = list(csv.DictReader((out / "records.csv").open()))
+    assert len(rows) == 6 * 44
+    assert (out / "designs.csv").read_text().count("\n") == 7

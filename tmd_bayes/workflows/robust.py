@@ -1,0 +1,462 @@
+"""Robust damper design over a record suite (``tmd-bayes robust``): the suite posterior, the designs side by
+side on every record, and a cross-validation between the two horizontal components.
+
+Stages (each prints a line; the samplers and the suite loading show tqdm bars on a terminal):
+
+1. the suite (default the FEMA P695 far-field set, 44 records) and the single-record model (El Centro);
+2. El Centro's posterior (adapted MH on the paper's problem) -> its design: the posterior mean;
+3. the suite's posterior (adapted MH on all records, the model's ``[likelihood] aggregate``) -> its design,
+   with the per-record log-likelihood of every draw and ``arviz.loo`` over the records;
+4. cross-validation: the posterior on the 22 "a" components -> design; evaluated on the 22 "b" components
+   beside El Centro's design, the classical designs, and the posterior on "b" itself (the in-sample best);
+5. every design (El Centro's, the suite's, the literature TMD, H2, Den Hartog) on every record: peak and RMS
+   reduction per record (box plots, record-by-record table), median and 84th percentile over the records.
+
+The posterior design is the posterior mean (the mode-bin pick of the paper is noisy on a broad posterior).
+Compute functions return data; :func:`write_page` only writes the page.
+"""
+
+from __future__ import annotations
+
+import csv
+import sys
+import time
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+
+import numpy as np
+
+from tmd_bayes.config import ConfigError, ModelConfig, load_model
+from tmd_bayes.design.baselines import classical_tmd, h2_optimum
+from tmd_bayes.design.robust import CSV_COLUMNS, SuiteEvaluation, evaluate_designs
+from tmd_bayes.fileio import atomic_dir
+from tmd_bayes.inference.params import PARAM_NAMES, PARAM_UNITS
+from tmd_bayes.inference.suite import POINTWISE_VAR, SuiteLikelihood, attach_pointwise
+from tmd_bayes.physics.simulate import simulate
+from tmd_bayes.physics.structure import MEGA, TONNE
+from tmd_bayes.report.html import Page, fmt, save_figure
+
+__all__ = ["RobustSettings", "RobustResult", "robust", "run_robust", "write_page", "DESIGN_ORDER"]
+
+#: the designs compared, in table order
+DESIGN_ORDER = ("El Centro posterior", "suite posterior", "literature TMD", "H2", "Den Hartog")
+
+
+@dataclass(frozen=True)
+class RobustSettings:
+    """Scale of the study.
+
+    ``iterations`` / ``chains`` / ``burn``: the suite posteriors (all records, "a", "b"); ``elcentro_iterations``:
+    El Centro's (one evaluation there costs ~1/100 of a suite's). ``segment``: cut every record at this many
+    seconds (None: whole records; tests use a few seconds).
+    """
+
+    iterations: int = 6000
+    chains: int = 2
+    burn: float = 0.25
+    elcentro_iterations: int = 40_000
+    seed: int = 20230501
+    segment: float | None = None
+    quick: bool = False
+    processes: int | None = None
+    threads: int = 2
+
+    @classmethod
+    def from_model(cls, model: ModelConfig, *, quick: bool = False, seed: int | None = None) -> "RobustSettings":
+        s = model.sampler
+        base = cls(iterations=s.iterations, chains=max(2, s.chains), burn=s.burn,
+                   seed=s.seed if seed is None else int(seed))
+        if quick:
+            base = replace(base, iterations=min(base.iterations, 1200), elcentro_iterations=6000, quick=True)
+        return base
+
+
+@dataclass
+class RobustResult:
+    """Everything the page shows."""
+
+    settings: RobustSettings
+    suite_name: str
+    n_records: int
+    n_samples: int
+    steps: list
+    aggregate: str
+    designs: dict                      # name -> θ (paper units)
+    evaluation: SuiteEvaluation        # all records, "none" + DESIGN_ORDER
+    elcentro: dict                     # name -> (peak, rms, peak red., rms red.) on El Centro
+    posteriors: dict                   # label -> summary DataFrame
+    draws: dict                        # label -> pooled draws (n, 3)
+    cv: dict                           # cross-validation: designs, evaluation on "b"
+    loo: object = None                 # arviz ELPDData (pointwise) of the suite posterior
+    timings: dict = field(default_factory=dict)
+
+
+def _log(msg, stream):
+    print(msg, file=stream, flush=True)
+
+
+def _posterior(model, likelihood, s: RobustSettings, *, iterations, seed, progress, step=None):
+    from tmd_bayes.inference.mh import sample_mh
+
+    return sample_mh(model, likelihood=likelihood, chains=s.chains, iterations=iterations, burn=s.burn,
+                     seed=seed, adapt=True, processes=s.processes, progress=progress, step=step)
+
+
+def _summary(idata):
+    import arviz as az
+
+    return az.summary(idata, var_names=list(PARAM_NAMES), kind="all", hdi_prob=0.94, round_to="none")
+
+
+def _pooled(idata):
+    return np.column_stack([idata.posterior[n].values.ravel() for n in PARAM_NAMES])
+
+
+def classical_designs(model: ModelConfig) -> dict:
+    """The literature TMD (the model's ``reference`` case), H2 and Den Hartog at the same damper mass."""
+    ref = model.cases.get("reference")
+    md_frac = ref.md_frac if ref is not None else 0.03
+    b, floor = model.building, model.tmd_floor
+    md_kg = md_frac * b.total_mass
+    out = {}
+    if ref is not None:
+        out["literature TMD"] = ref.theta
+    out["H2"] = tuple(float(x) for x in h2_optimum(b, md_kg, floor).theta)
+    dh = classical_tmd(b, md_kg, "den_hartog", floor)
+    out["Den Hartog"] = (md_frac, dh.stiffness / MEGA, dh.damping / MEGA)
+    return out
+
+
+def robust(model: ModelConfig, single: ModelConfig, s: RobustSettings, *, progress: bool = True,
+           stream=None) -> RobustResult:
+    """Run the study (see the module docstring); returns the data of the page."""
+    stream = stream or sys.stderr
+    t = {}
+    t0 = time.perf_counter()
+    _log("[1/5] loading the suite", stream)
+    suite = model.suite(progress=progress)
+    if s.segment is not None:
+        suite = suite.segment(s.segment)
+    like = SuiteLikelihood.from_model(model, suite=suite, threads=s.threads)
+    like.weights  # the no-TMD runs of the normalized aggregate, once, before the workers fork
+    t["load"] = time.perf_counter() - t0
+    _log(f"      {len(suite)} records, {suite.n:,} samples; aggregate {like.aggregate} ({t['load']:.1f} s)", stream)
+
+    from tmd_bayes.inference.likelihood import Likelihood
+
+    t1 = time.perf_counter()
+    _log(f"[2/5] El Centro posterior: adapted MH, {s.chains} x {s.elcentro_iterations:,} iterations", stream)
+    rec = single.record()
+    if s.segment is not None:
+        rec = rec.segment(s.segment)
+    lk_ec = Likelihood(single.building, rec, single.sigma, single.tmd_floor, single.substeps)
+    id_ec = _posterior(single, lk_ec, s, iterations=s.elcentro_iterations, seed=s.seed, progress=progress,
+                       step=model.sampler.step)
+    t["elcentro"] = time.perf_counter() - t1
+
+    t1 = time.perf_counter()
+    _log(f"[3/5] suite posterior: adapted MH, {s.chains} x {s.iterations:,} iterations over {len(suite)} records",
+         stream)
+    id_suite = _posterior(model, like, s, iterations=s.iterations, seed=s.seed + 1, progress=progress)
+    attach_pointwise(id_suite, like, progress=progress)
+    loo = None
+    try:
+        import warnings
+
+        import arviz as az
+
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            loo = az.loo(id_suite, pointwise=True, var_name=POINTWISE_VAR)
+    except Exception as e:  # noqa: BLE001 - a failed diagnostic is reported, not fatal
+        _log(f"      arviz.loo failed: {type(e).__name__}: {e}", stream)
+    t["suite"] = time.perf_counter() - t1
+
+    t1 = time.perf_counter()
+    _log("[4/5] cross-validation: posterior on the 'a' components, evaluated on the 'b' components", stream)
+    suite_a, suite_b = suite.select(component="a"), suite.select(component="b")
+    cv_runs = {}
+    for k, (lab, sub) in enumerate((("a", suite_a), ("b", suite_b))):
+        if len(sub) == 0:
+            continue
+        lk_sub = like.with_suite(sub)
+        cv_runs[lab] = _posterior(model, lk_sub, s, iterations=s.iterations, seed=s.seed + 2 + k, progress=progress)
+        lk_sub.close()
+    t["cv"] = time.perf_counter() - t1
+
+    t1 = time.perf_counter()
+    _log("[5/5] every design on every record", stream)
+    designs = {"El Centro posterior": tuple(_pooled(id_ec).mean(axis=0)),
+               "suite posterior": tuple(_pooled(id_suite).mean(axis=0))}
+    designs.update(classical_designs(model))
+    ev = evaluate_designs(like, designs, method="rk4", progress=progress)
+    ec = {}
+    base = simulate(single.building, None, rec, substeps=single.substeps)
+    for name, th in designs.items():
+        r = simulate(single.building, single.tmd(th), rec, substeps=single.substeps)
+        ec[name] = (r.peak(), r.rms(), 1 - r.peak() / base.peak(), 1 - r.rms() / base.rms()) if r.stable else None
+    ec["none"] = (base.peak(), base.rms(), 0.0, 0.0)
+    cv = {}
+    if "a" in cv_runs and len(suite_b):
+        cv_designs = {"'a' posterior": tuple(_pooled(cv_runs["a"]).mean(axis=0)),
+                      "El Centro posterior": designs["El Centro posterior"]}
+        if "b" in cv_runs:
+            cv_designs["'b' posterior (in-sample)"] = tuple(_pooled(cv_runs["b"]).mean(axis=0))
+        cv_designs.update(classical_designs(model))
+        lk_b = like.with_suite(suite_b)
+        cv = {"designs": cv_designs, "evaluation": evaluate_designs(lk_b, cv_designs), "n_a": len(suite_a),
+              "n_b": len(suite_b)}
+        lk_b.close()
+    t["designs"] = time.perf_counter() - t1
+    like.close()
+    t["total"] = time.perf_counter() - t0
+    posts = {"El Centro": _summary(id_ec), "suite": _summary(id_suite)}
+    draws = {"El Centro": _pooled(id_ec), f"suite ({len(suite)} records)": _pooled(id_suite)}
+    for lab, idata in cv_runs.items():
+        posts[f"'{lab}' components"] = _summary(idata)
+        draws[f"'{lab}' components"] = _pooled(idata)
+    return RobustResult(s, suite.name, len(suite), suite.n, suite.steps, like.aggregate, designs, ev, ec, posts,
+                        draws, cv, loo, t)
+
+
+# ------------------------------------------------------------------------------------------- tables
+def design_table(res: RobustResult) -> list[list]:
+    """The robust-design table: θ, then median / 84th-percentile reductions over the records, then El Centro."""
+    rows = []
+    summ = {r["design"]: r for r in res.evaluation.summary()}
+    for name in ["none", *[d for d in DESIGN_ORDER if d in res.designs]]:
+        r = summ[name]
+        th = r["theta"]
+        ec = res.elcentro.get(name)
+        rows.append([name, *(["-"] * 3 if th is None else [th[0], th[1], th[2]]),
+                     r["peak_median_m"], r["rms_median_m"],
+                     "-" if th is None else _pct(r["peak_reduction_median_of_records"]),
+                     "-" if th is None else _pct(r["rms_reduction_median_of_records"]),
+                     "-" if th is None else _pct(r["peak_p84_reduction"]),
+                     "-" if th is None else _pct(r["rms_p84_reduction"]),
+                     "-" if ec is None or th is None else _pct(ec[2]), "-" if ec is None or th is None else _pct(ec[3])])
+    return rows
+
+
+DESIGN_HEADER = ["design", "m_d [-]", "k_d [MN/m]", "c_d [MN·s/m]", "peak median [m]", "RMS median [m]",
+                 "peak red. (median of records)", "RMS red. (median of records)", "peak red. of the 84th pct.",
+                 "RMS red. of the 84th pct.", "El Centro peak red.", "El Centro RMS red."]
+
+
+def _pct(x):
+    return f"{100 * x:.1f} %"
+
+
+def cv_table(res: RobustResult) -> list[list]:
+    if not res.cv:
+        return []
+    ev = res.cv["evaluation"]
+    rows = []
+    for r in ev.summary():
+        th = r["theta"]
+        if th is None:
+            continue
+        rows.append([r["design"], th[0], th[1], th[2], _pct(r["peak_reduction_median_of_records"]),
+                     _pct(r["rms_reduction_median_of_records"]), _pct(r["peak_p84_reduction"]),
+                     _pct(r["rms_p84_reduction"])])
+    return rows
+
+
+CV_HEADER = ["design (fitted on)", "m_d [-]", "k_d [MN/m]", "c_d [MN·s/m]", "peak red. on 'b' (median)",
+             "RMS red. on 'b' (median)", "peak red. of the 84th pct.", "RMS red. of the 84th pct."]
+
+
+def plain_words(res: RobustResult) -> list[str]:
+    """How much a design for El Centro loses on the other earthquakes, in sentences."""
+    summ = {r["design"]: r for r in res.evaluation.summary()}
+    e, u = summ["El Centro posterior"], summ["suite posterior"]
+    ec = res.elcentro["El Centro posterior"]
+    ecu = res.elcentro["suite posterior"]
+    out = [f"On El Centro itself the El Centro design cuts the top-floor peak by {_pct(ec[2])} and the RMS by "
+           f"{_pct(ec[3])}; over the {res.n_records} records of the suite the median cut is {_pct(e['peak_reduction_median_of_records'])} "
+           f"(peak) and {_pct(e['rms_reduction_median_of_records'])} (RMS).",
+           f"The suite's design gives a median cut of {_pct(u['peak_reduction_median_of_records'])} (peak) and "
+           f"{_pct(u['rms_reduction_median_of_records'])} (RMS) over the same records, and {_pct(ecu[2])} / "
+           f"{_pct(ecu[3])} on El Centro.",
+           f"So the El Centro design loses {100 * (u['rms_reduction_median_of_records'] - e['rms_reduction_median_of_records']):.1f} "
+           f"percentage points of median RMS reduction and "
+           f"{100 * (u['peak_reduction_median_of_records'] - e['peak_reduction_median_of_records']):.1f} of median peak "
+           f"reduction against a design made for the suite (negative: it does better).",
+           f"Most of the drop from El Centro to the other records is the records, not the tuning: every design "
+           f"cuts El Centro's peak far more than the typical far-field record's (El Centro design "
+           f"{_pct(ec[2])} there against {_pct(e['peak_reduction_median_of_records'])} on the median record), "
+           f"and the suite design gains only the difference above.",
+           f"The designs differ in mass too: the suite posterior's mean damper is {res.designs['suite posterior'][0]:.4f} "
+           f"of the building mass against El Centro's {res.designs['El Centro posterior'][0]:.4f} (the classical "
+           f"designs are fixed at the literature's mass); the misfit rewards mass and only the prior on m_d holds it "
+           f"back, so part of the suite design's advantage is its heavier damper."]
+    if res.cv:
+        cvs = {r["design"]: r for r in res.cv["evaluation"].summary()}
+        a, ecb = cvs["'a' posterior"], cvs["El Centro posterior"]
+        line = (f"Cross-validation: designed on the {res.cv['n_a']} 'a' components and run on the {res.cv['n_b']} "
+                f"'b' components it never saw, the suite design keeps a median RMS cut of "
+                f"{_pct(a['rms_reduction_median_of_records'])} (peak {_pct(a['peak_reduction_median_of_records'])}); "
+                f"El Centro's design gets {_pct(ecb['rms_reduction_median_of_records'])} "
+                f"(peak {_pct(ecb['peak_reduction_median_of_records'])}) on the same records")
+        if "'b' posterior (in-sample)" in cvs:
+            b = cvs["'b' posterior (in-sample)"]
+            line += (f", and a design fitted on the 'b' records themselves {_pct(b['rms_reduction_median_of_records'])} "
+                     f"(peak {_pct(b['peak_reduction_median_of_records'])})")
+        out.append(line + ".")
+    return out
+
+
+def loo_rows(res: RobustResult, n: int = 10) -> list[list]:
+    """The records with the largest Pareto k (most influential on the posterior), then elpd_i."""
+    if res.loo is None:
+        return []
+    k = np.asarray(res.loo.pareto_k.values)
+    elpd = np.asarray(res.loo.loo_i.values)
+    recs = res.evaluation.records
+    order = np.argsort(-k)[:n]
+    return [[recs[i].name, recs[i].meta.get("earthquake", ""), recs[i].meta.get("station", ""), float(k[i]),
+             float(elpd[i])] for i in order]
+
+
+# ------------------------------------------------------------------------------------------- figures
+def boxplot_figure(ev: SuiteEvaluation, order, *, title=None):
+    """Peak and RMS reduction per design over the records (box plots, two panels)."""
+    import matplotlib.pyplot as plt
+
+    names = [d for d in order if d in ev.designs]
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4.2), sharey=True)
+    for ax, data, lab in ((axes[0], ev.peak_reduction, "peak"), (axes[1], ev.rms_reduction, "RMS")):
+        vals = [100 * data[ev.index(n)][np.isfinite(data[ev.index(n)])] for n in names]
+        ax.boxplot(vals, whis=(5, 95), showmeans=True)
+        ax.set_xticks(range(1, len(names) + 1), names, rotation=20, ha="right", fontsize=8)
+        ax.axhline(0, color="0.6", lw=0.8)
+        ax.set_title(f"top-floor {lab} reduction vs no TMD, {ev.peak.shape[1]} records")
+        ax.grid(axis="y", alpha=0.3)
+    axes[0].set_ylabel("reduction [%]  (box: quartiles, whiskers 5-95 %, triangle: mean)")
+    if title:
+        fig.suptitle(title)
+    fig.tight_layout()
+    return fig
+
+
+def posterior_figure(draws: dict, designs: dict):
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 3, figsize=(12, 3.4))
+    for k, (ax, n) in enumerate(zip(axes, PARAM_NAMES)):
+        allx = np.concatenate([d[:, k] for d in draws.values()])
+        lo, hi = np.quantile(allx, [0.002, 0.998])
+        bins = np.linspace(lo, hi, 60)
+        for lab, d in draws.items():
+            ax.hist(d[:, k], bins=bins, density=True, histtype="step", lw=1.3, label=lab)
+        ax.set_xlabel(f"{n} [{PARAM_UNITS[n]}]")
+        for name in ("literature TMD", "H2", "Den Hartog"):
+            if name in designs:
+                ax.axvline(designs[name][k], color="0.4", ls=":", lw=0.9)
+    axes[0].legend(fontsize=7)
+    axes[0].set_ylabel("posterior density (dotted: literature, H2, Den Hartog)")
+    fig.tight_layout()
+    return fig
+
+
+# ------------------------------------------------------------------------------------------- page
+def _write_csv(path, header, rows):
+    with open(path, "w", newline="") as fh:
+        w = csv.writer(fh)
+        w.writerow(header)
+        for r in rows:
+            w.writerow([f"{v:.9g}" if isinstance(v, float) else v for v in r])
+
+
+def write_page(res: RobustResult, folder: Path, *, dpi: int = 90, command: str = "") -> Path:
+    """index.html with its figures and CSVs in ``folder``."""
+    folder = Path(folder)
+    s = res.settings
+    page = Page(f"tmd-bayes robust: a damper designed for {res.n_records} records"
+                + (" (--quick scale)" if s.quick else ""))
+    page.para(f"Suite {res.suite_name}: {res.n_records} records, {res.n_samples:,} samples at steps "
+              + ", ".join(f"{x:g}" for x in res.steps) + f" s; likelihood aggregate '{res.aggregate}'. "
+              f"Posteriors by adapted Metropolis-Hastings ({s.chains} chains; suite: {s.iterations:,} iterations, "
+              f"El Centro: {s.elcentro_iterations:,}; burn-in {s.burn:g}); seed {s.seed}. The posterior design is "
+              f"the posterior mean. Whole run {res.timings.get('total', 0):.0f} s.")
+    if command:
+        page.pre(command, summary="command")
+    page.heading("In plain words")
+    for line in plain_words(res):
+        page.para(line)
+    page.heading("The designs side by side, on every record")
+    page.table(DESIGN_HEADER, design_table(res),
+               caption=f"median over the {res.n_records} records of the per-record reduction vs no TMD; 'of the 84th "
+                       f"pct.': reduction of the 84th-percentile response over the records; El Centro: the paper's record")
+    page.figure(save_figure(boxplot_figure(res.evaluation, ["El Centro posterior", "suite posterior", "literature TMD",
+                                                             "H2", "Den Hartog"]), folder, "boxplots.png", dpi=dpi),
+                "peak and RMS reduction per design over the records")
+    page.heading("Cross-validation: design on 'a', evaluate on 'b'")
+    if res.cv:
+        page.table(CV_HEADER, cv_table(res), caption=f"evaluated on the {res.cv['n_b']} 'b' components")
+        page.figure(save_figure(boxplot_figure(res.cv["evaluation"], list(res.cv["designs"]),
+                                               title="on the 'b' components"), folder, "cv_boxplots.png", dpi=dpi),
+                    "reductions on the 'b' components")
+    else:
+        page.para("The suite has no 'a'/'b' components (a folder of files): no cross-validation.")
+    page.heading("Posteriors")
+    for lab, df in res.posteriors.items():
+        page.table(["param", "mean", "sd", "hdi 3 %", "hdi 97 %", "ess bulk", "r_hat"],
+                   [[n, df.loc[n, "mean"], df.loc[n, "sd"], df.loc[n, "hdi_3%"], df.loc[n, "hdi_97%"],
+                     df.loc[n, "ess_bulk"], df.loc[n, "r_hat"]] for n in PARAM_NAMES], caption=lab)
+    page.figure(save_figure(posterior_figure(res.draws, res.designs), folder, "posteriors.png", dpi=dpi),
+                "marginal posteriors: El Centro, the suite, each component")
+    page.heading("Which records drive the suite design (arviz.loo over the records)")
+    if res.loo is not None:
+        page.para(f"elpd_loo {res.loo.elpd_loo:.3f} (se {res.loo.se:.3f}), p_loo {res.loo.p_loo:.3f}. The records with "
+                  f"the largest Pareto k are the ones whose removal moves the posterior most.")
+        page.table(["record", "earthquake", "station", "Pareto k", "elpd_i"], loo_rows(res))
+    page.heading("Record by record")
+    ev = res.evaluation
+    names = ev.designs
+    rows = []
+    for i, rec in enumerate(ev.records):
+        rows.append([rec.name, rec.meta.get("earthquake", ""), rec.meta.get("station", ""), rec.dt, rec.n,
+                     ev.peak[0, i], *[_pct(ev.peak_reduction[d, i]) for d in range(1, len(names))],
+                     ev.rms[0, i], *[_pct(ev.rms_reduction[d, i]) for d in range(1, len(names))]])
+    page.table(["record", "earthquake", "station", "dt [s]", "n", "peak, no TMD [m]",
+                *[f"peak red. {n}" for n in names[1:]], "RMS, no TMD [m]", *[f"RMS red. {n}" for n in names[1:]]],
+               rows)
+    # CSVs
+    _write_csv(folder / "designs.csv", DESIGN_HEADER, design_table(res))
+    _write_csv(folder / "cv.csv", CV_HEADER, cv_table(res))
+    _write_csv(folder / "loo.csv", ["record", "earthquake", "station", "pareto_k", "elpd_i"], loo_rows(res, 10 ** 6))
+    with open(folder / "records.csv", "w", newline="") as fh:
+        w = csv.DictWriter(fh, fieldnames=list(CSV_COLUMNS))
+        w.writeheader()
+        for row in ev.long_rows():
+            w.writerow({k: (f"{v:.9g}" if isinstance(v, float) else v) for k, v in row.items()})
+    page.para("Files: designs.csv (the table above), records.csv (one row per record and design, the layout of "
+              "`tmd-bayes simulate --out`), cv.csv, loo.csv; timings: "
+              + ", ".join(f"{k} {v:.1f} s" for k, v in res.timings.items()), "note")
+    index = folder / "index.html"
+    index.write_text(page.render(), encoding="utf-8")
+    return index
+
+
+def run_robust(model_path=None, out_dir="reports/fema", *, single_path=None, quick=False, seed=None,
+               iterations=None, segment=None, progress=True, dpi=90, stream=None, command="") -> Path:
+    """Load the models, run :func:`robust`, write the page into ``out_dir`` (replaced only on success)."""
+    from tmd_bayes.config import default_model_path
+
+    model = load_model(model_path or Path(default_model_path()).parent / "fema_farfield.toml")
+    if not model.is_suite:
+        raise ConfigError(f"{model.path}: [record] names one record; tmd-bayes robust needs a suite ([record] suite)")
+    single = load_model(single_path)
+    if single.is_suite:
+        raise ConfigError(f"{single.path}: the single-record model must name one record, not a suite")
+    model.suite(progress=progress)  # a bad suite fails here, before anything runs
+    s = RobustSettings.from_model(model, quick=quick, seed=seed)
+    if iterations is not None:
+        s = replace(s, iterations=int(iterations))
+    if segment is not None:
+        s = replace(s, segment=float(segment))
+    with atomic_dir(out_dir) as tmp:
+        res = robust(model, single, s, progress=progress, stream=stream)
+        write_page(res, tmp, dpi=dpi, command=command)
+    return Path(out_dir) / "index.html", res
