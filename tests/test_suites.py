@@ -416,3 +416,20 @@ def test_robust_workflow_writes_the_report(tmp_path, farfield):
     rows = list(csv.DictReader((out / "records.csv").open()))
     assert len(rows) == 6 * 44
     assert (out / "designs.csv").read_text().count("\n") == 7
+
+
+def test_nuts_samples_a_suite_model(tmp_path):
+    from tmd_bayes.inference.pymc_run import sample_pymc
+    from tmd_bayes.inference.suite import POINTWISE_VAR, attach_pointwise
+
+    model = load_model(_suite_model(tmp_path))
+    L = likelihood_for(model)
+    idata = sample_pymc(model, sampler="nuts", chains=1, draws=25, tune=25, seed=SEED, cores=1, likelihood=L,
+                        progress=False)
+    ss = idata.sample_stats
+    assert np.all(np.isfinite(ss.lp_data.values))
+    th = [float(idata.posterior[n].values[0, -1]) for n in ("m_d", "k_d", "c_d")]
+    assert ss.lp_data.values[0, -1] == pytest.approx(L.evaluate(th)[0], rel=1e-12)
+    attach_pointwise(idata, L)
+    np.testing.assert_allclose(idata.log_likelihood[POINTWISE_VAR].sum("record").values, ss.lp_data.values,
+                               rtol=1e-12)
