@@ -433,3 +433,12 @@ def test_nuts_samples_a_suite_model(tmp_path):
     attach_pointwise(idata, L)
     np.testing.assert_allclose(idata.log_likelihood[POINTWISE_VAR].sum("record").values, ss.lp_data.values,
                                rtol=1e-12)
+
+
+def test_grid_command_on_a_suite(tmp_path, capsys):
+    from tmd_bayes.cli import main
+
+    p = _suite_model(tmp_path)
+    assert main(["grid", str(p), "--n", "4", "--pilot", "4", "--tol", "10"]) == 0
+    out = capsys.readouterr().out
+    assert "suite recs/*.AT2 (2 records" in out and "converg" in out

@@ -54,14 +54,27 @@ def run(args: argparse.Namespace) -> int:
         raise UsageError(f"--tol {args.tol}: must be > 0")
     if not 0 < args.edge_tol < 1:
         raise UsageError(f"--edge-tol {args.edge_tol}: must be in (0, 1)")
-    record = model.record()
-    if args.t_end is not None:
-        if not 2 * record.dt <= args.t_end:
-            raise UsageError(f"--t-end {args.t_end}: must be at least two samples ({2 * record.dt:g} s)")
-        record = record.segment(args.t_end)
-    L = Likelihood(model.building, record, model.sigma, model.tmd_floor, model.substeps, objective=model.objective)
+    if model.is_suite:  # every cell is one evaluation over all the records: use a small --n
+        from tmd_bayes.inference.suite import SuiteLikelihood
+
+        record = model.suite(progress=True)
+        if args.t_end is not None:
+            if not 2 * max(r.dt for r in record) <= args.t_end:
+                raise UsageError(f"--t-end {args.t_end}: must be at least two samples of every record")
+            record = record.segment(args.t_end)
+        L = SuiteLikelihood.from_model(model, suite=record)
+    else:
+        record = model.record()
+        if args.t_end is not None:
+            if not 2 * record.dt <= args.t_end:
+                raise UsageError(f"--t-end {args.t_end}: must be at least two samples ({2 * record.dt:g} s)")
+            record = record.segment(args.t_end)
+        L = Likelihood(model.building, record, model.sigma, model.tmd_floor, model.substeps,
+                       objective=model.objective)
     prior = JointPrior.from_config(model.priors)
-    print(f"posterior on a grid: {model.building.n_floors} floors, record {record.name} ({record.n} samples), "
+    what = (f"suite {record.name} ({len(record)} records, {record.n:,} samples, aggregate {L.aggregate})"
+            if model.is_suite else f"record {record.name} ({record.n} samples)")
+    print(f"posterior on a grid: {model.building.n_floors} floors, {what}, "
           f"sigma = {L.sigma:g} m; prior {prior!r}")
     t0 = time.perf_counter()
     try:
