@@ -18,7 +18,7 @@ with warnings.catch_warnings():
 from tmd_bayes.cli import main
 from tmd_bayes.config import PARAM_NAMES, PARAM_UNITS, load_model
 from tmd_bayes.report import compute, write_report
-from tmd_bayes.fileio import atomic_dir
+from tmd_bayes.fileio import REPORT_MARKER, atomic_dir
 from tmd_bayes.report.html import Page
 
 SEED = 20230501
@@ -100,7 +100,8 @@ def test_report_writes_every_file_it_lists(converged_report):
         w, h = _png_size(p)
         assert w > 100 and h > 100 and p.stat().st_size > 2000
     # nothing but what the report lists, and no temporary folder left beside it
-    assert sorted(x.name for x in out.iterdir()) == sorted(["index.html", "summary.csv", "designs.csv"] + imgs)
+    assert sorted(x.name for x in out.iterdir()) == sorted(["index.html", "summary.csv", "designs.csv",
+                                                            REPORT_MARKER] + imgs)
     assert [x.name for x in out.parent.iterdir() if x.name.startswith(".")] == []
 
 
@@ -253,7 +254,7 @@ def test_atomic_dir_leaves_target_untouched_on_failure(tmp_path):
     assert [p.name for p in target.iterdir()] == ["old.txt"]
     with atomic_dir(target) as tmp:
         (tmp / "index.html").write_text("new")
-    assert [p.name for p in target.iterdir()] == ["index.html"]
+    assert sorted(p.name for p in target.iterdir()) == [REPORT_MARKER, "index.html"]
     assert sorted(p.name for p in tmp_path.iterdir()) == ["rep"]
 
 

@@ -27,6 +27,7 @@ from pathlib import Path
 from typing import Any
 
 from tmd_bayes.errors import UserError
+from tmd_bayes.fileio import read_input_text, require_memory
 from tmd_bayes.inference.params import PARAM_NAMES, PARAM_UNITS, PYMC_KEYS
 from tmd_bayes.inference.priors import PriorError, make_prior
 from tmd_bayes.physics.records import GroundMotion, RecordError, load_record, named_record
@@ -34,6 +35,18 @@ from tmd_bayes.physics.structure import MEGA, TONNE, TMD, Building, StructureErr
 
 __all__ = ["ConfigError", "ModelConfig", "TMDCase", "SamplerSettings", "load_model", "default_model_path",
            "PARAM_NAMES", "PARAM_UNITS"]
+
+#: σ_data in m: below a nanometre or above a kilometre it is not a displacement noise (and 1/σ² overflows)
+SIGMA_RANGE_M = (1e-9, 1e3)
+#: largest model file read
+MAX_MODEL_BYTES = 16 * 1024 ** 2
+
+
+def building_bytes(floors: int) -> float:
+    """Memory a building of ``floors`` stories needs, bytes: about twenty dense (2n)² float64 matrices
+    (M, C, K, the state matrix, the RK4 map and its powers, the exact discretization)."""
+    return 20 * 8 * (2.0 * floors) ** 2
+
 
 class ConfigError(UserError):
     """The model file is invalid; the message names the file, the field and the problem."""
@@ -89,6 +102,21 @@ class ModelConfig:
     def record(self) -> GroundMotion:
         """Load the record this model names."""
         return _load_record(self.path, self.record_spec)
+
+    def input_files(self) -> list[Path]:
+        """The files this model reads (itself and its record file): no output may replace them."""
+        files = [Path(self.path)]
+        try:
+            if "name" in self.record_spec:
+                from tmd_bayes.physics.records import NAMED_RECORDS, data_dir
+
+                files.append(data_dir() / NAMED_RECORDS[self.record_spec["name"]][0])
+            elif "path" in self.record_spec:
+                rpath = Path(self.record_spec["path"])
+                files.append(rpath if rpath.is_absolute() else Path(self.path).resolve().parent / rpath)
+        except (KeyError, RecordError):  # pragma: no cover - validated when read
+            pass
+        return files
 
     def tmd(self, case: str | TMDCase | tuple) -> TMD:
         """A TMD (SI) from a case name, a case, or θ = (m_d fraction, k_d MN/m, c_d MN·s/m)."""
@@ -203,6 +231,7 @@ def _read_building(path, doc) -> Building:
         raise ConfigError(f"{path}: missing section [building]")
     sec = _Section(path, "building", doc["building"])
     n = sec.get("floors", int, check=lambda v: v >= 1, what="must be a positive integer")
+    require_memory(building_bytes(n), f"{path}: [building] floors = {n}", error=ConfigError)
     m = _num_or_list(sec, "floor_mass_t", n, TONNE)
     k = _num_or_list(sec, "story_stiffness_MN_per_m", n, MEGA)
     c = _num_or_list(sec, "story_damping_MNs_per_m", n, MEGA, positive=False)
@@ -307,7 +336,8 @@ def _read_sampler(path, doc) -> SamplerSettings:
         burn=sec.get("burn", float, d.burn, check=lambda v: 0 <= v < 1, what="must be in [0, 1)"),
         thin=sec.get("thin", int, d.thin, check=lambda v: v >= 1, what="must be >= 1"),
         chains=sec.get("chains", int, d.chains, check=lambda v: v >= 1, what="must be >= 1"),
-        seed=sec.get("seed", int, d.seed, check=lambda v: v >= 0, what="must be >= 0"),
+        seed=sec.get("seed", int, d.seed, check=lambda v: 0 <= v <= 2 ** 63 - 1,
+                     what="must be in 0 .. 2^63-1 (the run file stores it as a 64-bit integer)"),
         initial=_triple(sec, "initial", d.initial, positive=False),
         step=_triple(sec, "step", d.step, positive=True),
         adapt=sec.get("adapt", bool, d.adapt),
@@ -349,7 +379,7 @@ def load_model(path: str | Path | None = None) -> ModelConfig:
         raise ConfigError(f"{path}: no such file")
     if path.is_dir():
         raise ConfigError(f"{path}: is a folder, not a model file")
-    text = path.read_text(encoding="utf-8", errors="replace")
+    text = read_input_text(path, "model file", max_bytes=MAX_MODEL_BYTES, error=ConfigError)  # FIFO, device: refused
     try:
         doc = tomllib.loads(text)
     except tomllib.TOMLDecodeError as e:
@@ -366,6 +396,9 @@ def load_model(path: str | Path | None = None) -> ModelConfig:
     floor, cases = _read_cases(path, doc, building)
     lk = _Section(path, "likelihood", doc.get("likelihood", {}))
     sigma = lk.get("sigma_m", float, 0.2, check=lambda v: v > 0, what="must be > 0")
+    if not SIGMA_RANGE_M[0] <= sigma <= SIGMA_RANGE_M[1]:
+        raise ConfigError(f"{lk.where('sigma_m')} = {sigma!r}: must be in [{SIGMA_RANGE_M[0]:g}, "
+                          f"{SIGMA_RANGE_M[1]:g}] m (a data noise sd; 1/sigma^2 must stay finite)")
     lk.finish()
     priors = _read_priors(path, doc)
     sampler = _read_sampler(path, doc)

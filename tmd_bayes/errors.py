@@ -15,5 +15,9 @@ class UsageError(UserError):
     """A bad command-line value (the message names the option)."""
 
 
+class OutputError(UserError):
+    """An output cannot be written (a full disk, an I/O error): the message names the output."""
+
+
 #: exceptions that are the user's input, not a bug: one line, exit status 2
 USER_ERRORS: tuple[type[BaseException], ...] = (UserError,)

@@ -10,7 +10,7 @@ import numpy as np
 from tmd_bayes.design.baselines import baseline_designs, first_mode
 from tmd_bayes.config import load_model
 from tmd_bayes.errors import UsageError
-from tmd_bayes.fileio import atomic_path, check_output_path
+from tmd_bayes.fileio import atomic_path, check_output_path, csv_kind
 from tmd_bayes.inference.likelihood import Likelihood
 from tmd_bayes.physics.structure import TONNE
 
@@ -29,6 +29,9 @@ def register(sub):
     p.add_argument("--out", metavar="FILE.csv", help="also write the table as CSV")
     p.set_defaults(func=run)
 
+
+#: the CSV ``--out`` writes (an existing file is replaced only when it is one of these)
+BASELINES_CSV = csv_kind("baselines", "design,m_d_fraction,")
 
 HEADER = ("design", "m_d [-]", "m_d [t]", "k_d [MN/m]", "c_d [MN·s/m]", "peak [m]", "RMS [m]", "J")
 
@@ -50,7 +53,7 @@ def format_table(rows, total_mass: float) -> list[str]:
 
 def run(args: argparse.Namespace) -> int:
     model = load_model(args.model)
-    out = check_output_path(args.out, "--out") if args.out else None
+    out = check_output_path(args.out, "--out", kind=BASELINES_CSV, inputs=model.input_files()) if args.out else None
     if args.md_fraction is not None and not 0 < args.md_fraction < 1:
         raise UsageError(f"--md-fraction {args.md_fraction}: must be in (0, 1)")
     L = Likelihood.from_model(model)

@@ -4,18 +4,21 @@ from __future__ import annotations
 
 import argparse
 import time
+from pathlib import Path
 
 import numpy as np
 
 from tmd_bayes.config import PARAM_NAMES, PARAM_UNITS, load_model
 from tmd_bayes.errors import UsageError
-from tmd_bayes.fileio import check_output_path
-from tmd_bayes.inference.grid import convergence_check, grid_posterior, posterior_bounds, save_grid
+from tmd_bayes.fileio import check_output_path, netcdf_kind, npz_kind, require_memory
+from tmd_bayes.inference.grid import convergence_check, grid_bytes, grid_posterior, posterior_bounds, save_grid
 from tmd_bayes.inference.likelihood import Likelihood
 from tmd_bayes.inference.priors import JointPrior
 
 DEFAULT_N = 64
 DEFAULT_TOL = 0.01
+#: what ``--out`` writes (an existing file is replaced only when it is a grid file of ours)
+GRID_KINDS = {".nc": netcdf_kind("grid", "tmd_bayes_kind", "grid"), ".npz": npz_kind("grid", ("log_density", "attrs_keys"))}
 
 
 def register(sub):
@@ -43,13 +46,16 @@ def register(sub):
 
 def run(args: argparse.Namespace) -> int:
     model = load_model(args.model)
-    out = check_output_path(args.out, "--out") if args.out else None
-    if out is not None and out.suffix not in (".nc", ".npz"):
-        raise UsageError(f"--out {out}: give a .nc or .npz file name")
+    if args.out and Path(args.out).suffix not in GRID_KINDS:
+        raise UsageError(f"--out {args.out}: give a .nc or .npz file name")
     if args.n < 4 or args.n % 2:
         raise UsageError(f"--n {args.n}: must be an even number >= 4")
+    require_memory(grid_bytes(args.n), f"--n {args.n}")
     if args.pilot < 4:
         raise UsageError(f"--pilot {args.pilot}: must be >= 4")
+    require_memory(grid_bytes(args.pilot), f"--pilot {args.pilot}")
+    out = (check_output_path(args.out, "--out", kind=GRID_KINDS[Path(args.out).suffix], inputs=model.input_files())
+           if args.out else None)
     if not args.tol > 0:
         raise UsageError(f"--tol {args.tol}: must be > 0")
     if not 0 < args.edge_tol < 1:

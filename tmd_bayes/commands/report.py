@@ -3,12 +3,12 @@
 from __future__ import annotations
 
 import argparse
-import os
 from pathlib import Path
 
 import numpy as np
 
 from tmd_bayes.errors import UsageError
+from tmd_bayes.fileio import check_output_dir, require_memory
 
 
 def register(sub):
@@ -29,23 +29,30 @@ def register(sub):
     p.set_defaults(func=run)
 
 
-def check_out_dir(path: Path, option: str = "--out") -> Path:
-    """Fail before any work when ``path`` cannot become an output folder."""
-    parent = path.parent if str(path.parent) else Path(".")
-    if not parent.is_dir():
-        raise UsageError(f"{option} {path}: folder {parent} does not exist")
-    if path.exists() and not path.is_dir():
-        raise UsageError(f"{option} {path}: exists and is not a folder")
-    if not os.access(parent, os.W_OK):
-        raise UsageError(f"{option} {path}: folder {parent} is not writable")
-    return path
+#: largest --dpi: matplotlib draws at most 2^16 pixels a side, and the widest figure is 11 in
+MAX_DPI = 2000
+#: peak bytes per dpi² of the largest figure (64 in², RGBA, the PNG encoder's and the palette's copies)
+FIGURE_BYTES_PER_DPI2 = 64 * 4 * 3
+
+
+def check_dpi(dpi: int, option: str = "--dpi") -> None:
+    """Refuse a resolution the figures cannot be drawn at (before any work)."""
+    if not 20 <= dpi <= MAX_DPI:
+        raise UsageError(f"{option} {dpi}: must be in 20 .. {MAX_DPI}")
+    require_memory(FIGURE_BYTES_PER_DPI2 * float(dpi) ** 2, f"{option} {dpi}")
+
+
+def check_out_dir(path: Path, option: str = "--out", inputs=()) -> Path:
+    """Fail before any work when ``path`` cannot become a report folder (see :func:`tmd_bayes.fileio.check_output_dir`:
+    an existing folder is replaced only when it holds a tmd-bayes report, and never when it holds an input)."""
+    return check_output_dir(path, option, inputs=inputs)
 
 
 def load(path: Path):
     """The run file as InferenceData; refuses files that are not tmd-bayes runs or hold no draws."""
     from tmd_bayes.inference.runfile import load_run
 
-    if not path.is_file():
+    if not path.exists():
         raise UsageError(f"{path}: no such run file")
     idata = load_run(path)
     if any(v not in idata.posterior for v in ("m_d", "k_d", "c_d")):
@@ -65,16 +72,28 @@ def run(args: argparse.Namespace) -> int:
     from tmd_bayes.config import load_model
     from tmd_bayes.report import default_out_dir, write_report
 
+    from tmd_bayes.inference.grid import grid_bytes
+    from tmd_bayes.inference.modebin import histogram_bytes
+
     run_path = Path(args.run)
-    out = check_out_dir(Path(args.out) if args.out else default_out_dir(run_path))
     if args.bins is not None and args.bins < 1:
         raise UsageError(f"--bins {args.bins}: must be >= 1")
-    if args.dpi < 20:
-        raise UsageError(f"--dpi {args.dpi}: must be >= 20")
+    if args.bins is not None:
+        require_memory(histogram_bytes(args.bins), f"--bins {args.bins}")
+    check_dpi(args.dpi)
     if args.grid and args.grid < 4:
         raise UsageError(f"--grid {args.grid}: need at least 4 cells per axis")
+    if args.grid:
+        require_memory(grid_bytes(args.grid), f"--grid {args.grid}")
     model = load_model(args.model) if args.model else None
+    inputs = [run_path, *(model.input_files() if model is not None else [])]
+    out = check_out_dir(Path(args.out) if args.out else default_out_dir(run_path), inputs=inputs)
     idata = load(run_path)
+    from tmd_bayes.report.compute import run_attrs
+
+    if model is None and not run_attrs(idata).get("model_toml"):
+        raise UsageError(f"{run_path}: the run file holds no model text (attribute model_toml); give the model "
+                         f"file with --model MODEL.toml")
     grid = None
     if args.grid:
         from tmd_bayes.config import PARAM_NAMES

@@ -12,6 +12,7 @@ import sys
 import numpy as np
 
 from tmd_bayes.errors import UsageError
+from tmd_bayes.inference.runfile import check_seed
 from tmd_bayes.inference.params import PARAM_UNITS
 from tmd_bayes.workflows.sampling import (SAMPLERS, SamplePlan, SampleRequest, convergence_warning,  # noqa: F401
                                           run_sample, summarise)
@@ -66,8 +67,7 @@ def _check_args(args):
         raise UsageError(f"--tune {args.tune}: must be >= 0")
     if args.burn is not None and not 0.0 <= args.burn < 1.0:
         raise UsageError(f"--burn {args.burn:g}: must be a fraction in [0, 1)")
-    if args.seed is not None and args.seed < 0:
-        raise UsageError(f"--seed {args.seed}: must be >= 0")
+    check_seed(args.seed)
     if args.checkpoint_every < 0:
         raise UsageError(f"--checkpoint-every {args.checkpoint_every}: must be >= 0")
     if args.checkpoint_seconds is not None and not args.checkpoint_seconds >= 0:

@@ -7,7 +7,10 @@ import time
 
 import numpy as np
 
-from tmd_bayes.fileio import atomic_path, check_output_path
+from tmd_bayes.config import building_bytes
+from tmd_bayes.errors import UsageError
+from tmd_bayes.fileio import PNG, atomic_path, check_output_path, require_memory
+from tmd_bayes.inference.runfile import check_seed
 from tmd_bayes.inference.priors import paper_priors
 from tmd_bayes.inference.sbc import SBCSettings, cheap_problem, rank_histogram_figure, run_sbc
 from tmd_bayes.physics.records import named_record
@@ -37,7 +40,18 @@ def register(sub):
 
 
 def run(a: argparse.Namespace) -> int:
-    plot = check_output_path(a.plot, "--plot") if a.plot else None
+    for name in ("replicates", "draws", "thin", "bins", "floors"):
+        if getattr(a, name) < 1:
+            raise UsageError(f"--{name} {getattr(a, name)}: must be >= 1")
+    if a.burn < 0:
+        raise UsageError(f"--burn {a.burn}: must be >= 0")
+    for name in ("sigma", "t_end"):
+        if not getattr(a, name) > 0:
+            raise UsageError(f"--{name.replace('_', '-')} {getattr(a, name):g}: must be > 0")
+    check_seed(a.seed)
+    require_memory(building_bytes(a.floors), f"--floors {a.floors}")
+    require_memory(8.0 * a.replicates * (a.draws * a.thin + a.burn), f"--replicates {a.replicates} x --draws {a.draws}")
+    plot = check_output_path(a.plot, "--plot", kind=PNG) if a.plot else None
     s = SBCSettings(replicates=a.replicates, draws=a.draws, thin=a.thin, burn=a.burn, sigma=a.sigma,
                     start=a.start, bins=a.bins, sigma_fit=a.sigma_fit)
     model = cheap_problem(named_record("elcentro"), floors=a.floors, t_end=a.t_end)

@@ -7,12 +7,14 @@ import csv
 
 from tmd_bayes.config import TMDCase, load_model
 from tmd_bayes.errors import UsageError
-from tmd_bayes.fileio import atomic_path, check_output_path
-from tmd_bayes.physics.records import resolve_record
+from tmd_bayes.fileio import PNG, atomic_path, check_output_path, csv_kind, same_target
+from tmd_bayes.physics.records import NAMED_RECORDS, resolve_record
 from tmd_bayes.physics.simulate import UnstableIntegrationError, simulate
 from tmd_bayes.physics.structure import TONNE
 
 DEFAULT_CASES = ("none", "reference", "paper")
+#: the CSV ``--out`` writes (an existing file is replaced only when it is one of these)
+SIMULATE_CSV = csv_kind("simulate", "time_s,top_disp_m[")
 
 
 def register(sub):
@@ -64,10 +66,18 @@ def parse_case(text: str, model) -> TMDCase | None:
     return TMDCase(text, md, vals["kd"], vals["cd"], "command line")
 
 
+def _reduction(value: float, base: float) -> str:
+    """``  42.6%`` (1 - value/base), or ``-`` when the baseline does not move."""
+    return f"{100 * (1 - value / base):8.1f}%" if base > 0 else f"{'-':>9}"
+
+
 def run(args: argparse.Namespace) -> int:
     model = load_model(args.model)
-    out = check_output_path(args.out, "--out") if args.out else None
-    plot = check_output_path(args.plot, "--plot") if args.plot else None
+    inputs = model.input_files() + ([args.record] if args.record and args.record not in NAMED_RECORDS else [])
+    if args.out and args.plot and same_target(args.out, args.plot):
+        raise UsageError(f"--plot {args.plot}: is also --out {args.out}; give two different files")
+    out = check_output_path(args.out, "--out", kind=SIMULATE_CSV, inputs=inputs) if args.out else None
+    plot = check_output_path(args.plot, "--plot", kind=PNG, inputs=inputs) if args.plot else None
     record = resolve_record(args.record, units=args.units, dt=args.dt) if args.record else model.record()
     method = args.method or model.method
     substeps = args.substeps if args.substeps is not None else model.substeps
@@ -101,7 +111,7 @@ def run(args: argparse.Namespace) -> int:
         except UnstableIntegrationError as e:
             print(f"{name:<12} {params} unstable: {e}")
             continue
-        red = "" if case is None else f" {100 * (1 - pk / base.peak()):8.1f}% {100 * (1 - rms / base.rms()):8.1f}%"
+        red = "" if case is None else f" {_reduction(pk, base.peak())} {_reduction(rms, base.rms())}"
         print(f"{name:<12} {params} {pk:9.4f} {rms:9.4f}{red}")
         series[name] = r.top_disp
     if out:

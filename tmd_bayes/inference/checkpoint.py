@@ -12,12 +12,13 @@ number of worker processes.
 
 Signals
 -------
-:class:`StopOnSignal` (a context manager, main thread) turns SIGINT and SIGTERM into a shared
+:class:`StopOnSignal` (a context manager, main thread) turns SIGINT, SIGTERM and SIGHUP into a shared
 ``multiprocessing`` event. Worker processes are started with the same event and set it themselves on
-SIGINT/SIGTERM (a terminal's Ctrl-C reaches the whole process group), so every worker stops cleanly at
+those signals (a terminal's Ctrl-C reaches the whole process group), so every worker stops cleanly at
 its next poll and returns its partial chain to the parent, which writes the checkpoint. A second
-signal raises ``KeyboardInterrupt`` at once (the run file is still whole: it is only ever replaced by
-a rename).
+signal raises ``KeyboardInterrupt`` (the run file is still whole: it is only ever replaced by a rename,
+with the signals held back while it is written). Workers die with their parent
+(:func:`tmd_bayes.procs.die_with_parent`), so a ``kill -9`` of the run leaves no worker behind.
 
 Checkpoint file layout
 ----------------------
@@ -55,6 +56,7 @@ from typing import Callable, Sequence
 import numpy as np
 
 from tmd_bayes.errors import UsageError
+from tmd_bayes.procs import STOP_SIGNALS
 from tmd_bayes.inference.mh import ChainResult, ChainState, MHSettings, chain_seeds, run_attrs, run_chain
 
 __all__ = ["CHECKPOINT_GROUP", "FORMAT", "state_to_dict", "state_from_dict", "settings_to_dict",
@@ -197,8 +199,9 @@ def write_checkpoint(path: str | Path, partials: Sequence[ChainResult | None], a
     """
     import xarray as xr
 
-    from tmd_bayes.inference.runfile import clean_attrs, to_inference_data
-    from tmd_bayes.fileio import atomic_path
+    from tmd_bayes.fileio import write_bytes_atomic
+    from tmd_bayes.inference.runfile import clean_attrs, idata_groups, netcdf_bytes, to_inference_data
+    from tmd_bayes.procs import signals_deferred
 
     path = Path(path)
     d = int(np.asarray(initial).size)
@@ -231,9 +234,8 @@ def write_checkpoint(path: str | Path, partials: Sequence[ChainResult | None], a
                "metas": json.dumps([None if r is None else _jsonable(r.meta) for r in partials]),
                "settings": json.dumps(settings_to_dict(settings)), "seed": int(seed), "chains": len(partials),
                "initial": json.dumps([float(x) for x in np.ravel(initial)]), "model_path_abs": str(model_path_abs)})
-    with atomic_path(path) as tmp:
-        idata.to_netcdf(str(tmp), engine="h5netcdf")
-        ck.to_netcdf(str(tmp), group=CHECKPOINT_GROUP, mode="a", engine="h5netcdf")
+    with signals_deferred():
+        write_bytes_atomic(path, netcdf_bytes(idata_groups(idata) + [(CHECKPOINT_GROUP, ck)]))
     return path
 
 
@@ -321,7 +323,7 @@ class StopOnSignal:
     ``KeyboardInterrupt``. Outside the main thread it only provides the event.
     """
 
-    SIGNALS = (signal.SIGINT, signal.SIGTERM)
+    SIGNALS = STOP_SIGNALS  # SIGINT, SIGTERM and SIGHUP (a closed terminal checkpoints like Ctrl-C)
 
     def __init__(self):
         self.event = _mp_context().Event()
@@ -393,8 +395,11 @@ class _Worker:
 _PROCESS_WORKER: _Worker | None = None  # set only inside pool worker processes, by _init_worker
 
 
-def _init_worker(worker: _Worker):
+def _init_worker(worker: _Worker, parent_pid: int | None = None):
     global _PROCESS_WORKER
+    from tmd_bayes.procs import die_with_parent
+
+    die_with_parent(parent_pid)  # a killed parent (kill -9 included) takes its workers with it
     _PROCESS_WORKER = worker
     ev = worker.event
 
@@ -481,7 +486,7 @@ def run_chains_resumable(loglike: Callable, prior, initial, settings: MHSettings
         from concurrent.futures import ProcessPoolExecutor
 
         with ProcessPoolExecutor(max_workers=n_proc, mp_context=_mp_context(), initializer=_init_worker,
-                                 initargs=(worker,)) as ex:
+                                 initargs=(worker, os.getpid())) as ex:
             rounds(lambda jobs: list(ex.map(_pool_round, jobs)))
     finished = not todo()
     return partials, finished

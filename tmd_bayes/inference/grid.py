@@ -317,6 +317,12 @@ def posterior_bounds(model, *, likelihood: Likelihood | None = None, prior=None,
     return fit_bounds(log_posterior_batch(L, prior), b0, prior.support, n_pilot=n_pilot, edge_tol=edge_tol)
 
 
+def grid_bytes(n: int) -> float:
+    """Peak memory of a grid posterior with ``n`` cells per axis and its half-spacing check, bytes (the log
+    density, status, log-likelihood and log-prior per cell, and their copies: about 64 B per cell)."""
+    return 64.0 * 1.125 * float(n) ** 3
+
+
 def grid_posterior(model, n=64, bounds=None, *, likelihood: Likelihood | None = None, prior=None,
                    edge_tol: float = 1e-6, chunk: int = 4096) -> GridPosterior:
     """The model's posterior (its priors x its misfit likelihood) on a grid.
@@ -424,7 +430,7 @@ def save_grid(g: GridPosterior, path, attrs: dict | None = None) -> None:
     from tmd_bayes.fileio import atomic_path
 
     path = Path(path)
-    meta = {**g.attrs, **(attrs or {})}
+    meta = {**g.attrs, **(attrs or {}), "tmd_bayes_kind": "grid"}
     meta = {k: (v if isinstance(v, (int, float, str)) else str(v)) for k, v in meta.items()}
     if path.suffix == ".npz":
         arrs = _arrays(g)
@@ -456,8 +462,12 @@ def save_grid(g: GridPosterior, path, attrs: dict | None = None) -> None:
     data["edge_mass"] = (["param", "side"], g.edge_mass)
     data["lower_is_support"] = (["param"], g.lower_is_support.astype(np.int8))
     ds = xr.Dataset(data, coords={**coords, "param": list(g.names), "side": ["lower", "upper"]}, attrs=meta)
-    with atomic_path(path) as tmp:
-        ds.to_netcdf(tmp, engine="h5netcdf")
+    from tmd_bayes.fileio import write_bytes_atomic
+    from tmd_bayes.inference.runfile import netcdf_bytes
+    from tmd_bayes.procs import signals_deferred
+
+    with signals_deferred():  # built in memory: HDF5 never writes to a disk that may be full
+        write_bytes_atomic(path, netcdf_bytes([("/", ds)]))
 
 
 def load_grid(path) -> GridPosterior:

@@ -516,7 +516,10 @@ def run_chains(loglike, prior, initial, settings: MHSettings, seed: int, chains:
     from concurrent.futures import ProcessPoolExecutor
 
     ctx = mp.get_context("fork") if "fork" in mp.get_all_start_methods() else mp.get_context()
-    with ProcessPoolExecutor(max_workers=min(processes, chains), mp_context=ctx) as ex:
+    from tmd_bayes.procs import die_with_parent
+
+    with ProcessPoolExecutor(max_workers=min(processes, chains), mp_context=ctx, initializer=die_with_parent,
+                             initargs=(os.getpid(),)) as ex:
         return list(ex.map(_run_one, jobs))
 
 

@@ -13,7 +13,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["ModeBin", "mode_bin", "PointSummaries", "point_summaries", "pooled_draws"]
+__all__ = ["ModeBin", "mode_bin", "PointSummaries", "point_summaries", "pooled_draws", "histogram_bytes"]
 
 
 @dataclass(frozen=True, eq=False)
@@ -58,6 +58,12 @@ def pooled_draws(idata, names=None) -> np.ndarray:
     names = tuple(names or PARAM_NAMES)
     post = idata.posterior
     return np.column_stack([np.asarray(post[n].values, dtype=float).reshape(-1) for n in names])
+
+
+def histogram_bytes(bins: int, d: int = 3) -> float:
+    """Peak memory of :func:`mode_bin` with ``bins`` bins per parameter, bytes: ``numpy.histogramdd``
+    counts ``(bins + 2)^d`` cells in int64, then converts them to float64 (about 24 B per cell)."""
+    return 24.0 * float(bins + 2) ** d
 
 
 def mode_bin(samples, bins=20, *, names=None) -> ModeBin:

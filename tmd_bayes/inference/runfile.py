@@ -24,11 +24,27 @@ from typing import Sequence
 import numpy as np
 
 from tmd_bayes.errors import UsageError
-from tmd_bayes.fileio import atomic_path
+from tmd_bayes.fileio import check_input_file, write_bytes_atomic
+from tmd_bayes.procs import signals_deferred
 
-__all__ = ["to_inference_data", "save_run", "load_run", "clean_attrs", "run_attrs_of"]
+__all__ = ["to_inference_data", "save_run", "load_run", "clean_attrs", "run_attrs_of", "netcdf_bytes",
+           "idata_groups", "MAX_SEED", "check_seed"]
+
+#: seeds must fit the run file's 64-bit integer attribute
+MAX_SEED = 2 ** 63 - 1
 
 STAT_NAMES = ("accepted", "log_likelihood", "log_prior", "lp", "status")
+
+
+def check_seed(seed, option: str = "--seed") -> None:
+    """Refuse a seed the run file cannot store (its attribute is a signed 64-bit integer)."""
+    if seed is None:
+        return
+    if seed < 0:
+        raise UsageError(f"{option} {seed}: must be >= 0")
+    if seed > MAX_SEED:
+        raise UsageError(f"{option} {seed}: must be in 0 .. 2^63-1 = {MAX_SEED} (the run file stores it as a "
+                         f"64-bit integer)")
 
 
 def _units():
@@ -119,11 +135,51 @@ def to_inference_data(chains: Sequence, attrs: dict, names: Sequence[str] | None
     return idata
 
 
+def idata_groups(idata) -> list:
+    """``(group, Dataset)`` pairs of an InferenceData, root attributes first (as ArviZ writes them)."""
+    import xarray as xr
+
+    out = []
+    if getattr(idata, "_attrs", None):
+        out.append(("/", xr.Dataset(attrs=dict(idata._attrs))))
+    out += [(g, idata[g]) for g in idata.groups()]
+    return out
+
+
+def netcdf_bytes(groups) -> bytes:
+    """A netCDF-4 (HDF5) file built in memory from ``(group, Dataset)`` pairs; numeric variables zlib-compressed.
+
+    HDF5 never touches the disk here: a failed write on a full disk cannot leave the library in a state
+    that crashes the process later (see :mod:`tmd_bayes.fileio`); the caller writes the bytes with
+    :func:`tmd_bayes.fileio.write_bytes_atomic`.
+    """
+    import io
+
+    buf = io.BytesIO()
+    mode = "w"
+    for group, ds in groups:
+        enc = {name: {"zlib": True} for name, v in ds.variables.items() if v.dtype.kind in "biufc"}
+        ds.to_netcdf(buf, mode=mode, group=None if group == "/" else group, engine="h5netcdf", encoding=enc)
+        mode = "a"
+    if mode == "w":  # nothing to write: an empty file
+        import xarray as xr
+
+        xr.Dataset().to_netcdf(buf, engine="h5netcdf")
+    return buf.getvalue()
+
+
 def save_run(idata, path: str | Path) -> Path:
-    """Write ``idata`` to ``path`` (netCDF via h5netcdf) atomically: temp file, then rename."""
+    """Write ``idata`` to ``path`` (netCDF via h5netcdf): built in memory, then written atomically
+    (temporary file, fsync, rename) with Ctrl-C/SIGTERM/SIGHUP held back until the file is in place.
+
+    Raises
+    ------
+    OutputError
+        ``no space left writing RUN.nc`` (or another write failure); ``path`` is then left as it was.
+    """
     path = Path(path)
-    with atomic_path(path) as tmp:
-        idata.to_netcdf(str(tmp), engine="h5netcdf")
+    with signals_deferred():
+        write_bytes_atomic(path, netcdf_bytes(idata_groups(idata)))
     return path
 
 
@@ -138,8 +194,9 @@ def load_run(path: str | Path):
     import arviz as az
 
     p = Path(path)
-    if not p.is_file():
+    if not p.exists():
         raise UsageError(f"{p}: not a netCDF run file (no such file)")
+    check_input_file(p, "netCDF run file", error=UsageError)
     with open(p, "rb") as fh:
         head = fh.read(8)
     if not (head.startswith(b"\x89HDF") or head.startswith(b"CDF")):

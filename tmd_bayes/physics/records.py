@@ -21,6 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from tmd_bayes.errors import UserError
+from tmd_bayes.fileio import check_input_file, decode_text, describe_os_error
 
 __all__ = [
     "G",
@@ -173,14 +174,20 @@ def _check_uniform(t: np.ndarray, path) -> float:
     dt = float((t[-1] - t[0]) / (t.size - 1))
     if np.any(d <= 0):
         raise RecordError(f"{path}: time column is not increasing")
+    # relative to dt (plus the rounding of the printed times): 0, 1e-10, 5e-10, ... is irregular
     dev = np.abs(d - dt)
-    if np.any(dev > 1e-6 * max(dt, 1.0) + 1e-9):
+    tol = 1e-6 * dt + 8 * np.finfo(float).eps * float(np.max(np.abs(t)))
+    if np.any(dev > tol):
         i = int(np.argmax(dev))
         raise RecordError(f"{path}: irregular time step: {d[i]:g} s between t={t[i]:g} and t={t[i + 1]:g} "
                           f"(expected {dt:g} s)")
-    if abs(t[0]) > 1e-9 * max(dt, 1.0):
+    if abs(t[0]) > 1e-6 * dt:
         raise RecordError(f"{path}: time column must start at 0, starts at {t[0]:g} s")
     return float(f"{dt:.12g}")  # 31.18/1559 -> 0.02, not 0.019999999999999574
+
+
+#: largest record file read (a record of a million samples is about 30 MB of text)
+MAX_RECORD_BYTES = 512 * 1024 ** 2
 
 
 def _read_text(path: Path) -> str:
@@ -188,13 +195,19 @@ def _read_text(path: Path) -> str:
         raise RecordError(f"{path}: no such file")
     if path.is_dir():
         raise RecordError(f"{path}: is a folder, not a record file")
-    raw = path.read_bytes()
+    check_input_file(path, "record file", max_bytes=MAX_RECORD_BYTES, error=RecordError)  # FIFO, /dev/zero, ...
+    try:
+        raw = path.read_bytes()
+    except OSError as e:
+        raise RecordError(f"{path}: cannot read ({describe_os_error(e)})") from None
     if not raw.strip():
         raise RecordError(f"{path}: file is empty")
-    try:
-        return raw.decode("utf-8")
-    except UnicodeDecodeError:
-        raise RecordError(f"{path}: not a text file") from None
+    text = decode_text(raw)  # a UTF-8 byte-order mark is dropped, not read as part of the first value
+    if text is None:
+        raise RecordError(f"{path}: not a text file")
+    if not text.strip():
+        raise RecordError(f"{path}: file is empty")
+    return text
 
 
 def _sha(path: Path) -> str:
@@ -256,8 +269,12 @@ def _load_at2(path: Path, text: str, units: str | None):
     m = re.search(r"NPTS\s*=\s*([0-9]+)\s*,?\s*DT\s*=\s*([0-9.eE+-]+)", lines[3], re.IGNORECASE)
     if not m:
         raise RecordError(f"{path}: line 4: AT2 header must read 'NPTS= N, DT= dt SEC', got {lines[3].strip()!r}")
-    npts, dt = int(m.group(1)), float(m.group(2))
-    if not dt > 0:
+    npts = int(m.group(1))
+    try:
+        dt = float(m.group(2))
+    except ValueError:
+        raise RecordError(f"{path}: line 4: DT {m.group(2)!r} is not a number") from None
+    if not (np.isfinite(dt) and dt > 0):
         raise RecordError(f"{path}: line 4: DT must be positive, got {dt}")
     if units is None:
         u = lines[2].upper()
@@ -327,4 +344,6 @@ def load_record(path: str | Path, *, fmt: str | None = None, units: str | None =
     else:
         units_in = units or "g"
         acc, step = _load_columns(path, text, units_in, dt, skip_header=True)
+    if not np.any(acc):
+        raise RecordError(f"{path}: the record has no motion (every acceleration value is 0)")
     return GroundMotion(acc, step, name or path.stem, str(path), units_in, _sha(path), meta)

@@ -340,8 +340,11 @@ def model_from_run(idata) -> ModelConfig:
     text, path = attrs.get("model_toml"), attrs.get("model_path")
     if path and Path(path).is_file() and (text is None or Path(path).read_text(encoding="utf-8") == text):
         return load_model(path)
-    if text is None:
-        return load_model(None)
+    if text is None:  # never silently the paper's model: the response section would be someone else's
+        from tmd_bayes.errors import UsageError
+
+        raise UsageError("the run file holds no model text (attribute model_toml); give the model file with "
+                         "--model MODEL.toml")
     with tempfile.TemporaryDirectory() as d:
         parent = Path(path).resolve().parent if path and Path(path).resolve().parent.is_dir() else None
         tmp = Path(d) / (Path(path).name if path else "model.toml")

@@ -19,7 +19,7 @@ import numpy as np
 
 from tmd_bayes.config import ConfigError, ModelConfig, load_model
 from tmd_bayes.errors import UsageError
-from tmd_bayes.fileio import check_output_path
+from tmd_bayes.fileio import RUN, check_output_path, require_memory
 from tmd_bayes.inference.params import PARAM_NAMES
 
 __all__ = ["SAMPLERS", "SampleRequest", "SamplePlan", "SampleResult", "SampleSummary", "run_sample", "summarise",
@@ -124,6 +124,39 @@ def _resume_model(req: SampleRequest, ck) -> ModelConfig:
     return model
 
 
+#: bytes held per kept draw per chain at the peak (store, result copy, InferenceData, the file in memory)
+BYTES_PER_DRAW_MH = 5 * 42
+#: the same for PyMC (its trace holds more statistics per draw)
+BYTES_PER_DRAW_PYMC = 600
+#: resident memory of one worker process (numpy, numba kernels, the record)
+BYTES_PER_PROCESS = 150e6
+
+
+def check_sizes(plan: SamplePlan, req: SampleRequest) -> None:
+    """Refuse, before any work, a run whose stored draws or worker processes cannot fit in memory."""
+    where = (lambda opt, key, v: f"--{opt} {v}" if getattr(req, opt.replace("-", "_"), None) is not None
+             else f"{plan.model.path}: [sampler] {key} = {v}")
+    if plan.sampler == "mh":
+        s = plan.settings
+        per = s.n_keep if not s.keep_accepted_only else s.iterations - s.n_burn
+        require_memory(plan.chains * per * BYTES_PER_DRAW_MH,
+                       f"{where('iterations', 'iterations', s.iterations)} ({plan.chains} chains x {per:,} kept draws)")
+    else:
+        pm = plan.model.extra.get("pymc", {})
+        draws = req.draws if req.draws is not None else pm.get("draws", 1000)
+        tune = req.tune if req.tune is not None else pm.get("tune", 1000)
+        require_memory(plan.chains * (draws + tune) * BYTES_PER_DRAW_PYMC,
+                       f"--draws {draws} ({plan.chains} chains x {draws + tune:,} draws and tuning steps)")
+    if req.processes is not None:
+        n = min(req.processes, plan.chains)
+        require_memory(n * BYTES_PER_PROCESS, f"--processes {req.processes} ({n} worker processes)")
+    bins = req.bins if req.bins is not None else plan.model.sampler.bins
+    from tmd_bayes.inference.modebin import histogram_bytes
+
+    require_memory(histogram_bytes(bins), f"--bins {bins}" if req.bins is not None else
+                   f"{plan.model.path}: [sampler] bins = {bins}")
+
+
 def check_initial(model, likelihood, prior, initial) -> None:
     """Fail before sampling when the starting point cannot start a chain."""
     where = f"{model.path}: [sampler] initial = {{m_d = {initial[0]:g}, k_d = {initial[1]:g}, c_d = {initial[2]:g}}}"
@@ -158,20 +191,17 @@ def plan_run(req: SampleRequest) -> SamplePlan:
         ck = read_checkpoint(req.resume)
         _check_resume(req, ck)
         model = _resume_model(req, ck)
-        out = check_output_path(req.out or req.resume, "--out")
+        out = check_output_path(req.out or req.resume, "--out", kind=RUN,
+                                inputs=[*model.input_files(), req.resume], continues=req.resume)
     else:
         model = load_model(req.model)
-        out = check_output_path(req.out, "--out") if req.out else None
-        if out is not None:
-            from tmd_bayes.inference.checkpoint import holds_checkpoint
-
-            if holds_checkpoint(out):
-                raise UsageError(f"--out {out}: holds an interrupted run; continue it with --resume {out}, or remove "
-                                 f"the file to start over")
+        # a run file replaces only a finished run file (an interrupted one is refused: continue it with --resume)
+        out = check_output_path(req.out, "--out", kind=RUN, inputs=model.input_files()) if req.out else None
     chains = req.chains if req.chains is not None else model.sampler.chains
     seed = req.seed if req.seed is not None else model.sampler.seed
     plan = SamplePlan(model=model, sampler=req.sampler, chains=chains, seed=seed, out=out, checkpoint=ck)
     if req.sampler != "mh":
+        check_sizes(plan, req)
         return plan
     from tmd_bayes.inference.likelihood import Likelihood
     from tmd_bayes.inference.mh import MHSettings
@@ -190,6 +220,7 @@ def plan_run(req: SampleRequest) -> SamplePlan:
                 prior_only_acceptance=req.prior_only_acceptance, keep_accepted_only=req.keep_accepted_only)
         except ValueError as e:
             raise UsageError(f"sampler settings: {e}") from None
+    check_sizes(plan, req)
     plan.likelihood = Likelihood.from_model(model)
     if ck is not None and ck.attrs.get("record_sha256") and ck.attrs["record_sha256"] != plan.likelihood.record.sha256:
         raise UsageError(f"{ck.path}: the record {plan.likelihood.record.source} differs from the one the run started "

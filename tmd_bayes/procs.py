@@ -1,0 +1,85 @@
+"""Processes: workers that end with their parent, and writes that a signal cannot cut in half.
+
+:func:`die_with_parent` is called first thing in every worker process (the pool initializers of
+:mod:`tmd_bayes.inference.checkpoint` and :mod:`tmd_bayes.inference.mh`; use it for any new pool): on Linux
+the kernel sends the worker SIGKILL when its parent dies (``prctl(PR_SET_PDEATHSIG)``), whatever killed
+the parent (``kill -9`` included); elsewhere a daemon thread polls ``os.getppid()`` twice a second.
+
+:func:`signals_deferred` blocks SIGINT, SIGTERM and SIGHUP while a file is being written, so a Ctrl-C
+never lands inside HDF5 or a half-done rename; the signal is delivered (and handled as usual) when the
+block ends.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import signal
+import sys
+import threading
+import time
+
+__all__ = ["die_with_parent", "signals_deferred", "STOP_SIGNALS"]
+
+#: the signals that stop a run cleanly (a checkpoint is written): Ctrl-C, kill, a closed terminal
+STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM) + ((signal.SIGHUP,) if hasattr(signal, "SIGHUP") else ())
+
+_PR_SET_PDEATHSIG = 1
+
+
+def _prctl_pdeathsig(sig: int) -> bool:
+    if not sys.platform.startswith("linux"):
+        return False
+    try:
+        import ctypes
+
+        libc = ctypes.CDLL(None, use_errno=True)
+        return libc.prctl(_PR_SET_PDEATHSIG, int(sig), 0, 0, 0) == 0
+    except (OSError, AttributeError):  # pragma: no cover - no libc prctl
+        return False
+
+
+def _watch_parent(parent_pid: int, interval: float) -> None:
+    while True:
+        if os.getppid() != parent_pid:
+            os._exit(1)
+        time.sleep(interval)
+
+
+def die_with_parent(parent_pid: int | None = None, *, interval: float = 0.5) -> str:
+    """Make this (worker) process end when its parent ends; returns the mechanism used.
+
+    Parameters
+    ----------
+    parent_pid : int, optional
+        The parent's pid as the parent saw it (pass ``os.getpid()`` from the parent in the pool's
+        ``initargs``); default ``os.getppid()`` now. If the parent is already gone the worker exits at once.
+    interval : float
+        Polling interval of the fallback watchdog thread, s.
+    """
+    ppid = os.getppid() if parent_pid is None else int(parent_pid)
+    if _prctl_pdeathsig(signal.SIGKILL):
+        if os.getppid() != ppid:  # the parent died before the prctl took effect
+            os._exit(1)
+        return "prctl"
+    if os.getppid() != ppid:
+        os._exit(1)
+    threading.Thread(target=_watch_parent, args=(ppid, interval), daemon=True, name="die-with-parent").start()
+    return "watchdog"
+
+
+@contextlib.contextmanager
+def signals_deferred(signals=STOP_SIGNALS):
+    """Block ``signals`` in this thread for the duration of the block (main thread only; elsewhere a no-op).
+
+    A signal that arrives meanwhile stays pending and is handled when the block ends, so the code inside
+    (writing a file) always runs to its end or to its own exception.
+    """
+    if threading.current_thread() is not threading.main_thread() or not hasattr(signal, "pthread_sigmask"):
+        yield
+        return
+    old = signal.pthread_sigmask(signal.SIG_BLOCK, signals)
+    try:
+        yield
+    finally:
+        signal.pthread_sigmask(signal.SIG_SETMASK, old)
