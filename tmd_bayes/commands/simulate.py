@@ -4,12 +4,13 @@ from __future__ import annotations
 
 import argparse
 import csv
+import textwrap
 
 from tmd_bayes.config import TMDCase, load_model
 from tmd_bayes.errors import UsageError
 from tmd_bayes.fileio import PNG, atomic_path, check_output_path, csv_kind, same_target
 from tmd_bayes.physics.records import NAMED_RECORDS, resolve_record
-from tmd_bayes.physics.simulate import UnstableIntegrationError, simulate
+from tmd_bayes.physics.simulate import METHODS, simulate
 from tmd_bayes.physics.structure import TONNE
 
 DEFAULT_CASES = ("none", "reference", "paper")
@@ -29,9 +30,13 @@ def register(sub):
     p.add_argument("--record", metavar="PATH", help="record file or shipped name instead of the model's")
     p.add_argument("--units", help="units of --record values (g, m/s2, cm/s2)")
     p.add_argument("--dt", type=float, help="time step of a one-column --record file, s")
-    p.add_argument("--method", choices=("rk4", "exact"), default=None,
-                   help="rk4 (paper) or exact first-order-hold discretization (default: the model's)")
-    p.add_argument("--substeps", type=int, default=None, help="RK4 steps per record sample")
+    p.add_argument("--method", choices=METHODS, default=None,
+                   help="rk4 (paper), exact first-order-hold discretization, newmark (average acceleration), "
+                        "newmark-linear, central-difference or generalized-alpha (default: the model's)")
+    p.add_argument("--substeps", type=int, default=None, help="integrator steps per record sample")
+    p.add_argument("--rho-inf", type=float, default=None, metavar="RHO",
+                   help="generalized-alpha's spectral radius at infinity, in [0, 1] (default: the model's "
+                        "[simulation] rho_inf, else 0.9)")
     p.add_argument("--out", metavar="FILE.csv", help="write time and the top-floor displacement of each case")
     p.add_argument("--plot", metavar="FILE.png", help="draw the top-floor time histories (Figs. 7-8)")
     p.set_defaults(func=run)
@@ -71,6 +76,52 @@ def _reduction(value: float, base: float) -> str:
     return f"{100 * (1 - value / base):8.1f}%" if base > 0 else f"{'-':>9}"
 
 
+def _num(v: float, width: int, decimals: int) -> str:
+    """``v`` fixed-point in ``width`` characters; a value that would print as 0 or overflow in 3 significant
+    digits instead."""
+    txt = f"{v:{width}.{decimals}f}"
+    if (v != 0 and abs(v) < 0.5 * 10.0 ** -decimals) or len(txt) > width:
+        txt = f"{v:{width}.3g}"
+    return txt
+
+
+def unstable_note(name: str, r) -> str:
+    """One line saying why a case could not be integrated, with the options that help."""
+    if r.reason:  # the method's own stability limit, naming the substeps that help
+        text = f"{name}: {r.reason} (--substeps N; --method exact has no such limit)"
+    else:
+        text = (f"{name}: RK4 is unstable at h = {r.dt / r.substeps:g} s (spectral radius {r.spectral_radius:.3g} "
+                f"> 1); try --substeps N or --method exact")
+    return textwrap.fill(text, width=100, initial_indent="  ",
+                         subsequent_indent="    ", break_on_hyphens=False)
+
+
+def format_table(results: dict, total_mass: float, base) -> tuple[list[str], list[str]]:
+    """The table's lines (the case column as wide as the longest name) and one note line per unstable case.
+
+    ``results``: name -> (TMDCase or None, Response); ``base``: the no-TMD Response.
+    """
+    w = max(12, *(len(n) for n in results))
+    hdr = f"{'case':<{w}} {'m_d [-]':>8} {'m_d [t]':>8} {'k_d MN/m':>9} {'c_d MN·s/m':>10} {'peak [m]':>9} " \
+          f"{'RMS [m]':>9} {'peak red.':>9} {'RMS red.':>9}"
+    lines, notes = [hdr, "-" * len(hdr)], []
+    for name, (case, r) in results.items():
+        if case is None:
+            params = f"{'-':>8} {'-':>8} {'-':>9} {'-':>10}"
+        else:
+            mt = case.md_frac * total_mass / TONNE
+            params = (f"{_num(case.md_frac, 8, 4)} {_num(mt, 8, 2)} {_num(case.kd_MN_m, 9, 4)} "
+                      f"{_num(case.cd_MNs_m, 10, 4)}")
+        if not r.stable:
+            lines.append(f"{name:<{w}} {params} {'unstable (see below)':>19}")
+            notes.append(unstable_note(name, r))
+            continue
+        pk, rms = r.peak(), r.rms()
+        red = "" if case is None or not base.stable else f" {_reduction(pk, base.peak())} {_reduction(rms, base.rms())}"
+        lines.append(f"{name:<{w}} {params} {pk:9.4f} {rms:9.4f}{red}")
+    return lines, notes
+
+
 def run(args: argparse.Namespace) -> int:
     model = load_model(args.model)
     inputs = model.input_files() + ([args.record] if args.record and args.record not in NAMED_RECORDS else [])
@@ -83,37 +134,29 @@ def run(args: argparse.Namespace) -> int:
     substeps = args.substeps if args.substeps is not None else model.substeps
     if substeps < 1:
         raise UsageError(f"--substeps {substeps}: must be >= 1")
+    rho_inf = args.rho_inf if args.rho_inf is not None else model.rho_inf
+    if not 0 <= rho_inf <= 1:
+        raise UsageError(f"--rho-inf {rho_inf:g}: must be in [0, 1]")
     names = args.tmd or list(DEFAULT_CASES)
     cases = [(n, parse_case(n, model)) for n in names]
     if not any(c is None for _, c in cases):
         cases.insert(0, ("none", None))  # the baseline for reductions
     print(f"building: {model.building.n_floors} floors, {model.building.total_mass / TONNE:g} t; record: "
           f"{record.name} ({record.n} samples at {record.dt:g} s, PGA {record.pga:.3f} m/s^2); "
-          f"method: {method}" + (f" x{substeps}" if substeps > 1 else ""))
+          f"method: {method}" + (f" x{substeps}" if substeps > 1 else "")
+          + (f" (rho_inf {rho_inf:g})" if method == "generalized-alpha" else ""))
     results = {}
     for name, case in cases:
         tmd = None if case is None else model.tmd(case)
-        results[name] = (case, simulate(model.building, tmd, record, method=method, substeps=substeps))
+        results[name] = (case, simulate(model.building, tmd, record, method=method, substeps=substeps,
+                                             rho_inf=rho_inf))
     base = results["none"][1]
-    hdr = f"{'case':<12} {'m_d [-]':>8} {'m_d [t]':>8} {'k_d MN/m':>9} {'c_d MN·s/m':>10} {'peak [m]':>9} " \
-          f"{'RMS [m]':>9} {'peak red.':>9} {'RMS red.':>9}"
-    print(hdr)
-    print("-" * len(hdr))
-    series = {}
-    for name, (case, r) in results.items():
-        if case is None:
-            params = f"{'-':>8} {'-':>8} {'-':>9} {'-':>10}"
-        else:
-            mt = case.md_frac * model.building.total_mass / TONNE
-            params = f"{case.md_frac:8.4f} {mt:8.2f} {case.kd_MN_m:9.4f} {case.cd_MNs_m:10.4f}"
-        try:
-            pk, rms = r.peak(), r.rms()
-        except UnstableIntegrationError as e:
-            print(f"{name:<12} {params} unstable: {e}")
-            continue
-        red = "" if case is None else f" {_reduction(pk, base.peak())} {_reduction(rms, base.rms())}"
-        print(f"{name:<12} {params} {pk:9.4f} {rms:9.4f}{red}")
-        series[name] = r.top_disp
+    lines, notes = format_table(results, model.building.total_mass, base)
+    for line in lines:
+        print(line)
+    for note in notes:
+        print(note)
+    series = {name: r.top_disp for name, (_, r) in results.items() if r.stable}
     if out:
         with atomic_path(out) as tmp, open(tmp, "w", newline="") as fh:
             w = csv.writer(fh)
