@@ -18,6 +18,7 @@ with warnings.catch_warnings():
 from tmd_bayes.workflows import reproduce as rp
 from tmd_bayes.cli import main
 from tmd_bayes.config import load_model
+from tmd_bayes.fileio import REPORT_MARKER
 from tmd_bayes.physics.records import G
 
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
@@ -46,7 +47,7 @@ def test_quick_writes_the_report(quick):
         assert data[:8] == PNG_SIGNATURE and data[12:16] == b"IHDR", src
         w, h = struct.unpack(">II", data[16:24])
         assert w > 100 and h > 100 and len(data) > 2000, src
-    listed = set(imgs) | {"index.html", "results.csv"}
+    listed = set(imgs) | {"index.html", "results.csv", REPORT_MARKER}
     for prefix in prefixes:
         listed |= {f"{prefix}summary.csv", f"{prefix}designs.csv"}
     assert {p.name for p in out.iterdir()} == listed
@@ -102,7 +103,7 @@ def test_failed_pipeline_leaves_no_half_written_report(tmp_path, monkeypatch):
     with pytest.raises(RuntimeError, match="sampler failed"):
         rp.reproduce(model, s, out, progress=False, stream=io.StringIO())
     assert [p.name for p in tmp_path.iterdir()] == ["paper"]
-    assert [p.name for p in out.iterdir()] == ["index.html"]
+    assert [p.name for p in out.iterdir()] == ["index.html"]  # the previous folder, untouched
     assert (out / "index.html").read_text() == "previous report"
 
 

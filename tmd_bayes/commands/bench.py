@@ -4,6 +4,9 @@ from __future__ import annotations
 
 import argparse
 
+from tmd_bayes.fileio import require_memory
+from tmd_bayes.inference.runfile import check_seed
+from tmd_bayes.workflows.sampling import BYTES_PER_DRAW_MH
 from tmd_bayes.workflows.bench import add_arguments, check_arguments, run_bench
 
 
@@ -19,5 +22,8 @@ def register(sub):
 
 def run(args: argparse.Namespace) -> int:
     check_arguments(args)
+    check_seed(args.seed)
+    require_memory(args.iterations * BYTES_PER_DRAW_MH, f"--iterations {args.iterations}")
+    require_memory(args.batch * 64e3, f"--batch {args.batch}")  # per θ: its trajectory and work arrays
     run_bench(args.model, repeats=args.repeats, iterations=args.iterations, batch=args.batch, seed=args.seed)
     return 0

@@ -8,8 +8,8 @@ from pathlib import Path
 
 from tmd_bayes.config import load_model
 from tmd_bayes.errors import UsageError
-from tmd_bayes.fileio import atomic_path, check_output_path
-from tmd_bayes.physics.records import resolve_record
+from tmd_bayes.fileio import PNG, atomic_path, check_output_path, csv_kind, same_target
+from tmd_bayes.physics.records import NAMED_RECORDS, resolve_record
 from tmd_bayes.workflows.work_precision import DEFAULT_SUBSTEPS, WP_METHODS, format_table, work_precision, write_csv
 
 
@@ -62,13 +62,21 @@ def run(args: argparse.Namespace) -> int:
     rho_inf = args.rho_inf if args.rho_inf is not None else model.rho_inf
     if not 0 <= rho_inf <= 1:
         raise UsageError(f"--rho-inf {rho_inf:g}: must be in [0, 1]")
-    plot = check_output_path(args.plot, "--plot") if args.plot else None
+    from dataclasses import fields
+
+    from tmd_bayes.workflows.work_precision import WPRow
+
+    inputs = model.input_files() + ([args.record] if args.record and args.record not in NAMED_RECORDS else [])
+    plot = check_output_path(args.plot, "--plot", kind=PNG, inputs=inputs) if args.plot else None
     out = None
     if args.out:
         out = Path(args.out)
         if not out.is_dir():
             raise UsageError(f"--out {out}: no such folder")
-        check_output_path(str(out / "work_precision.csv"), "--out")
+        wp_csv = csv_kind("work-precision", ",".join(f.name for f in fields(WPRow)))
+        check_output_path(out / "work_precision.csv", "--out", kind=wp_csv, inputs=inputs)
+        if plot is None or not same_target(plot, out / "work_precision.png"):
+            check_output_path(out / "work_precision.png", "--out", kind=PNG, inputs=inputs)
     record = resolve_record(args.record, units=args.units, dt=args.dt) if args.record else model.record()
     name = args.tmd or ("reference" if "reference" in model.cases else "none")
     case = parse_case(name, model)

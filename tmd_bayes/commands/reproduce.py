@@ -6,9 +6,14 @@ import argparse
 from pathlib import Path
 
 from tmd_bayes.errors import UsageError
+from tmd_bayes.fileio import RUN, check_output_path, require_memory, same_target
+from tmd_bayes.inference.runfile import check_seed
+from tmd_bayes.workflows.sampling import BYTES_PER_DRAW_MH
 
 #: where ``tmd-bayes reproduce`` writes without --out (relative to the working folder)
 DEFAULT_OUT = "reports/paper"
+#: the run files ``--runs DIR`` holds
+RUN_FILES = ("mh", "adapt", "listing", "pymc")
 
 
 def register(sub):
@@ -41,24 +46,36 @@ def run(args: argparse.Namespace) -> int:
 
     from tmd_bayes.config import load_model
     from tmd_bayes.workflows.reproduce import ReproduceSettings, reproduce
-    from tmd_bayes.commands.report import check_out_dir
+    from tmd_bayes.commands.report import check_dpi, check_out_dir
 
-    if args.runs is not None:
-        check_out_dir(Path(args.runs), "--runs")
-    if args.seed is not None and args.seed < 0:
-        raise UsageError(f"--seed {args.seed}: must be >= 0")
+    if args.seed is not None:
+        check_seed(args.seed)
     if args.iterations is not None and args.iterations < 10:
         raise UsageError(f"--iterations {args.iterations}: must be >= 10")
     if args.chains is not None and args.chains < 2:
         raise UsageError(f"--chains {args.chains}: must be >= 2 (R-hat needs two chains)")
     if args.processes is not None and args.processes < 1:
         raise UsageError(f"--processes {args.processes}: must be >= 1")
-    if args.dpi < 20:
-        raise UsageError(f"--dpi {args.dpi}: must be >= 20")
+    if args.iterations is not None:  # three MH runs are held at once
+        require_memory(3 * (args.chains or 2) * args.iterations * BYTES_PER_DRAW_MH, f"--iterations {args.iterations}")
+    check_dpi(args.dpi)
     model = load_model(args.model)
+    inputs = model.input_files()
     if args.out is None:
         Path(DEFAULT_OUT).parent.mkdir(parents=True, exist_ok=True)
-    out = check_out_dir(Path(args.out or DEFAULT_OUT))
+    out = check_out_dir(Path(args.out or DEFAULT_OUT), inputs=inputs)
+    if args.runs is not None:
+        runs = Path(args.runs)
+        parent = runs.parent if str(runs.parent) else Path(".")
+        if not parent.is_dir():
+            raise UsageError(f"--runs {runs}: folder {parent} does not exist")
+        if runs.exists() and not runs.is_dir():
+            raise UsageError(f"--runs {runs}: exists and is not a folder")
+        if same_target(runs, out) or runs.resolve().is_relative_to(out.resolve()):
+            raise UsageError(f"--runs {runs}: is inside --out {out}, which the report replaces; give another folder")
+        if runs.is_dir():  # each run file replaces only a finished run file of ours
+            for name in RUN_FILES:
+                check_output_path(runs / f"{name}.nc", "--runs", kind=RUN, inputs=inputs)
     s = (ReproduceSettings.quick_scale if args.quick else ReproduceSettings.paper)(model, seed=args.seed)
     over = {k: v for k, v in (("iterations", args.iterations), ("chains", args.chains),
                               ("processes", args.processes)) if v is not None}
