@@ -166,14 +166,15 @@ def main(argv: list[str] | None = None) -> int:
             with output_session():
                 return int(args.func(args) or 0)
         except KeyboardInterrupt:
-            if argv is None:  # a real process: nothing may interrupt its shutdown now
-                _ignore_interrupts()
             print(f"tmd-bayes {args.command}: interrupted", file=sys.stderr)
             return 130
         except (*USER_ERRORS, OSError, MemoryError, UnicodeError) as e:
             line = _error_line(args.command, e).replace("\r", " ").replace("\n", " ")  # one line, always
             print(f"tmd-bayes {args.command}: error: {line}", file=sys.stderr)
             return 2
+        finally:
+            if argv is None:  # a real process: no late Ctrl-C may interrupt its shutdown ("Exception ignored")
+                _ignore_interrupts()
 
 
 if __name__ == "__main__":  # pragma: no cover

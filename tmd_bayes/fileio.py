@@ -408,8 +408,9 @@ def _acquire(target: Path, option: str) -> None:
         except FileNotFoundError:
             same = False
         if same:
-            os.ftruncate(fd, 0)
-            os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
+            with contextlib.suppress(OSError):  # the pid is for the message only (a full disk may refuse it)
+                os.ftruncate(fd, 0)
+                os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
             _SESSION.locks[key] = (fd, lock)
             return
         os.close(fd)
@@ -634,11 +635,14 @@ def atomic_dir(target: str | Path, *, marker: str = "report"):
     """
     target = Path(target)
     parent = target.parent if str(target.parent) else Path(".")
+    tmp = None
     try:
         tmp = Path(tempfile.mkdtemp(prefix=_temp_prefix(target), suffix=".tmp", dir=parent))
         os.chmod(tmp, 0o777 & ~_umask())  # mkdtemp makes 0700
         (tmp / REPORT_MARKER).write_text(f"{marker}\n", encoding="utf-8")
     except OSError as e:
+        if tmp is not None:
+            shutil.rmtree(tmp, ignore_errors=True)
         err = _write_failure(e, target)
         if err is not None:
             raise err from None

@@ -5,9 +5,8 @@
 the kernel sends the worker SIGKILL when its parent dies (``prctl(PR_SET_PDEATHSIG)``), whatever killed
 the parent (``kill -9`` included); elsewhere a daemon thread polls ``os.getppid()`` twice a second.
 
-:func:`signals_deferred` blocks SIGINT, SIGTERM and SIGHUP while a file is being written, so a Ctrl-C
-never lands inside HDF5 or a half-done rename; the signal is delivered (and handled as usual) when the
-block ends.
+:func:`signals_deferred` holds SIGINT, SIGTERM and SIGHUP back while a file is being written, so a
+Ctrl-C never lands inside HDF5 or a half-done rename; the signal is handled as usual when the block ends.
 """
 
 from __future__ import annotations
@@ -70,16 +69,33 @@ def die_with_parent(parent_pid: int | None = None, *, interval: float = 0.5) -> 
 
 @contextlib.contextmanager
 def signals_deferred(signals=STOP_SIGNALS):
-    """Block ``signals`` in this thread for the duration of the block (main thread only; elsewhere a no-op).
+    """Hold ``signals`` back for the duration of the block (main thread only; elsewhere a no-op).
 
-    A signal that arrives meanwhile stays pending and is handled when the block ends, so the code inside
-    (writing a file) always runs to its end or to its own exception.
+    A signal that arrives meanwhile is recorded and, when the block ends, handed to the handler that was
+    installed before (``KeyboardInterrupt`` for Ctrl-C, the stop event of a sampling run, or the default
+    action), so the code inside (writing a file) always runs to its end or to its own exception. Done with
+    Python-level handlers, not the thread's signal mask: a process-directed signal may be delivered to any
+    thread, and Python runs its handler in the main thread wherever that thread is.
     """
-    if threading.current_thread() is not threading.main_thread() or not hasattr(signal, "pthread_sigmask"):
+    if threading.current_thread() is not threading.main_thread():
         yield
         return
-    old = signal.pthread_sigmask(signal.SIG_BLOCK, signals)
+    pending: list[int] = []
+
+    def hold(signum, frame):
+        pending.append(signum)
+
+    old = {}
     try:
+        for s in signals:
+            old[s] = signal.signal(s, hold)
         yield
     finally:
-        signal.pthread_sigmask(signal.SIG_SETMASK, old)
+        for s, h in old.items():
+            signal.signal(s, h)
+        for s in dict.fromkeys(pending):  # each signal once, in the order they came
+            h = old.get(s)
+            if callable(h):
+                h(s, None)
+            elif h == signal.SIG_DFL:
+                os.kill(os.getpid(), s)

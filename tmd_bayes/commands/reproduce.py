@@ -67,12 +67,12 @@ def run(args: argparse.Namespace) -> int:
     if args.runs is not None:
         runs = Path(args.runs)
         parent = runs.parent if str(runs.parent) else Path(".")
+        if same_target(runs, out) or runs.resolve().is_relative_to(out.resolve()):
+            raise UsageError(f"--runs {runs}: is inside --out {out}, which the report replaces; give another folder")
         if not parent.is_dir():
             raise UsageError(f"--runs {runs}: folder {parent} does not exist")
         if runs.exists() and not runs.is_dir():
             raise UsageError(f"--runs {runs}: exists and is not a folder")
-        if same_target(runs, out) or runs.resolve().is_relative_to(out.resolve()):
-            raise UsageError(f"--runs {runs}: is inside --out {out}, which the report replaces; give another folder")
         if runs.is_dir():  # each run file replaces only a finished run file of ours
             for name in RUN_FILES:
                 check_output_path(runs / f"{name}.nc", "--runs", kind=RUN, inputs=inputs)

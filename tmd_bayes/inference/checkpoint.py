@@ -15,9 +15,10 @@ Signals
 :class:`StopOnSignal` (a context manager, main thread) turns SIGINT, SIGTERM and SIGHUP into a shared
 ``multiprocessing`` event. Worker processes are started with the same event and set it themselves on
 those signals (a terminal's Ctrl-C reaches the whole process group), so every worker stops cleanly at
-its next poll and returns its partial chain to the parent, which writes the checkpoint. A second
-signal raises ``KeyboardInterrupt`` (the run file is still whole: it is only ever replaced by a rename,
-with the signals held back while it is written). Workers die with their parent
+its next poll and returns its partial chain to the parent, which writes the checkpoint. Further signals
+within :attr:`StopOnSignal.GRACE` seconds of the first are absorbed (the checkpoint is on its way); a
+later one raises ``KeyboardInterrupt`` (the run file is still whole: it is only ever replaced by a
+rename, with the signals held back while it is written). Workers die with their parent
 (:func:`tmd_bayes.procs.die_with_parent`), so a ``kill -9`` of the run leaves no worker behind.
 
 Checkpoint file layout
@@ -330,10 +331,16 @@ class StopOnSignal:
         self.signum: int | None = None
         self._old: dict = {}
 
+    #: s after the first signal during which further signals are absorbed (the checkpoint is being written)
+    GRACE = 3.0
+
     def _handler(self, signum, frame):
         if self.signum is not None:
+            if time.monotonic() - self._first < self.GRACE:
+                return  # the run is already stopping and writing its checkpoint (well under a second)
             raise KeyboardInterrupt
         self.signum = signum
+        self._first = time.monotonic()
         self.event.set()
 
     def __enter__(self):

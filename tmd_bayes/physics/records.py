@@ -176,12 +176,12 @@ def _check_uniform(t: np.ndarray, path) -> float:
         raise RecordError(f"{path}: time column is not increasing")
     # relative to dt (plus the rounding of the printed times): 0, 1e-10, 5e-10, ... is irregular
     dev = np.abs(d - dt)
-    tol = 1e-6 * dt + 8 * np.finfo(float).eps * float(np.max(np.abs(t)))
+    tol = 1e-3 * dt + 8 * np.finfo(float).eps * float(np.max(np.abs(t)))
     if np.any(dev > tol):
         i = int(np.argmax(dev))
         raise RecordError(f"{path}: irregular time step: {d[i]:g} s between t={t[i]:g} and t={t[i + 1]:g} "
                           f"(expected {dt:g} s)")
-    if abs(t[0]) > 1e-6 * dt:
+    if abs(t[0]) > 1e-3 * dt:
         raise RecordError(f"{path}: time column must start at 0, starts at {t[0]:g} s")
     return float(f"{dt:.12g}")  # 31.18/1559 -> 0.02, not 0.019999999999999574
 

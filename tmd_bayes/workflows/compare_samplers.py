@@ -26,7 +26,6 @@ import sys
 import time
 from dataclasses import dataclass
 
-import arviz as az
 import numpy as np
 
 from tmd_bayes.config import PARAM_NAMES, load_model
@@ -70,6 +69,8 @@ def run_sampler(name, model, likelihood, *, chains, cores, seed, draws, tune, de
 
 def ess_table(runs) -> str:
     """Wall time, bulk ESS per parameter, min ESS/s, max R-hat, divergences: one line per sampler."""
+    import arviz as az  # imported here: `tmd-bayes --help` and every other command start without it
+
     head = (f"{'sampler':<14} {'draws/chain':>11} {'wall s':>8} " + " ".join(f"{'ESS ' + n:>9}" for n in PARAM_NAMES)
             + f" {'min ESS/s':>10} {'max R-hat':>9} {'diverg.':>7}  settings")
     lines = [head, "-" * len(head)]
@@ -95,6 +96,8 @@ def summary_table(runs, reference=None) -> str:
         An exact reference (the grid posterior); each sampler's line then ends with
         z = (mean - reference mean) / MCSE.
     """
+    import arviz as az
+
     lines = []
     for i, n in enumerate(PARAM_NAMES):
         lines.append(f"{n}:")
