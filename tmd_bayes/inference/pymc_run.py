@@ -3,13 +3,13 @@
 Samplers, by name (:data:`SAMPLERS`): ``nuts`` (gradient from the exact RK4 adjoint),
 ``demetropolisz``, ``metropolis`` and ``smc``. The result has the same posterior variables
 (m_d, k_d, c_d in paper units, with ``units`` attrs), the same sample_stats where they overlap
-with the hand-written MH run (``accepted``, ``log_likelihood``, ``log_prior``, ``lp``,
+with the hand-written MH run (``accepted``, ``lp_data``, ``log_prior``, ``lp``,
 ``status``) beside PyMC's own (diverging, step_size, energy, ... for NUTS), and the same attrs,
 so the report treats both alike.
 
 Per-draw statistics:
 
-* ``log_likelihood`` -- the likelihood at the draw (``Likelihood.loglike_batch`` over all draws
+* ``lp_data`` -- the log-likelihood of the record at the draw (``Likelihood.loglike_batch`` over all draws
   after sampling: cheaper than a deterministic through the Op at every draw);
   ``log_prior`` -- ``JointPrior.logpdf`` at the draw (normalised, in paper units, no Jacobian);
   ``lp`` -- their sum. These are the MH run's definitions.
@@ -36,7 +36,8 @@ import xarray as xr
 from tmd_bayes._version import __version__
 from tmd_bayes.inference.params import PARAM_NAMES, PARAM_UNITS, PYMC_KEYS
 from tmd_bayes.errors import UsageError
-from tmd_bayes.inference.likelihood import STATUS_NONFINITE, STATUS_OUT_OF_SUPPORT, STATUS_UNSTABLE, Likelihood
+from tmd_bayes.inference.likelihood import (STATUS_NONFINITE, STATUS_OUT_OF_SUPPORT, STATUS_STROKE, STATUS_UNSTABLE,
+                                            Likelihood)
 from tmd_bayes.inference.suite import likelihood_for
 from tmd_bayes.inference.priors import JointPrior
 from tmd_bayes.inference.pymc_model import StatusCounter, build_model, initial_values
@@ -149,7 +150,7 @@ def sample_pymc(model, *, sampler: str = "nuts", chains: int | None = None, draw
     -------
     arviz.InferenceData
         posterior m_d, k_d, c_d (chain, draw) with ``units`` attrs; sample_stats
-        ``accepted``, ``log_likelihood``, ``log_prior``, ``lp``, ``status`` plus PyMC's own;
+        ``accepted``, ``lp_data``, ``log_prior``, ``lp``, ``status`` plus PyMC's own;
         attrs as the MH run (``sampler``, ``seed``, ``model_toml``, ``record_sha256``,
         ``n_unstable``, ...) plus ``tune``, ``draws``, ``cores``, ``wall_time_s``.
     """
@@ -184,6 +185,12 @@ def sample_pymc(model, *, sampler: str = "nuts", chains: int | None = None, draw
                       seed=seed, cores=cores, wall=wall)
 
 
+def _objective_text(likelihood) -> str:
+    """What the likelihood asks of the response (a suite's: the top displacement's)."""
+    obj = getattr(likelihood, "objective", None)
+    return obj.describe() if obj is not None else f"top_displacement (σ {likelihood.sigma:g} m)"
+
+
 def _to_layout(idata, model, likelihood, prior, *, sampler, accepted_meaning, counts, chains, draws, tune,
                seed, cores, wall):
     post = idata.posterior
@@ -213,7 +220,7 @@ def _to_layout(idata, model, likelihood, prior, *, sampler, accepted_meaning, co
         acc = _moved(theta)
     stats = stats.assign(
         accepted=(dims, acc),
-        log_likelihood=(dims, ll),
+        lp_data=(dims, ll),
         log_prior=(dims, lprior),
         lp=(dims, ll + lprior),
         status=(dims, np.asarray(st_flat, dtype=np.int8).reshape(theta.shape[:2])),
@@ -243,6 +250,8 @@ def _to_layout(idata, model, likelihood, prior, *, sampler, accepted_meaning, co
         "n_unstable": int(counts.get(STATUS_UNSTABLE, 0)),
         "n_nonfinite": int(counts.get(STATUS_NONFINITE, 0)),
         "n_out_of_support": int(counts.get(STATUS_OUT_OF_SUPPORT, 0)),
+        "n_stroke_limit": int(counts.get(STATUS_STROKE, 0)),
+        "objective": _objective_text(likelihood),
         "accepted_meaning": accepted_meaning,
         "initial": np.asarray(model.sampler.initial, dtype=float),
         "sigma_m": float(likelihood.sigma),
