@@ -43,13 +43,20 @@ def run(args: argparse.Namespace) -> int:
         raise UsageError(f"--iterations {args.iterations}: must be >= 20")
     if args.segment is not None and not args.segment > 0:
         raise UsageError(f"--segment {args.segment}: must be > 0")
-    if args.seed is not None and args.seed < 0:
-        raise UsageError(f"--seed {args.seed}: must be >= 0")
-    if args.dpi < 20:
-        raise UsageError(f"--dpi {args.dpi}: must be >= 20")
+    from tmd_bayes.commands.report import check_dpi
+    from tmd_bayes.config import load_model
+    from tmd_bayes.fileio import require_memory
+    from tmd_bayes.inference.runfile import check_seed
+    from tmd_bayes.workflows.sampling import BYTES_PER_DRAW_MH
+
+    check_seed(args.seed)
+    check_dpi(args.dpi)
+    if args.iterations is not None:  # a few suite posteriors are held at once
+        require_memory(4 * 2 * args.iterations * BYTES_PER_DRAW_MH, f"--iterations {args.iterations}")
+    inputs = [f for p in (args.model, args.single) if p for f in load_model(p).input_files()]
     if args.out is None:
         Path(DEFAULT_OUT).parent.mkdir(parents=True, exist_ok=True)
-    out = check_out_dir(Path(args.out or DEFAULT_OUT))
+    out = check_out_dir(Path(args.out or DEFAULT_OUT), inputs=inputs)
     cmd = "tmd-bayes robust " + " ".join(shlex.quote(a) for a in sys.argv[2:]) if len(sys.argv) > 1 else ""
     index, res = run_robust(args.model, out, single_path=args.single, quick=args.quick, seed=args.seed,
                             iterations=args.iterations, segment=args.segment, progress=not args.no_progress,
