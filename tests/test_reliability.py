@@ -1095,3 +1095,20 @@ def test_write_bytes_atomic_on_a_full_disk(full_disk):
         fileio.write_bytes_atomic(full_disk / "f.bin", b"x" * 100_000)
     assert (full_disk / "f.bin").read_bytes() == b"previous"
     assert sorted(os.listdir(full_disk)) == ["f.bin", "pad"]
+
+
+def test_workers_of_a_library_pool_end_with_their_parent(tmp_path):
+    """PyMC starts its own workers: through procs.parent_bound_context they die with the run (kill -9 of the
+    parent), like the hand-written sampler's pool workers."""
+    script = ("import sys, time\nfrom tmd_bayes.procs import parent_bound_context\n"
+              "p = parent_bound_context().Process(target=time.sleep, args=(120,), daemon=True)\np.start()\n"
+              "print(p.pid, flush=True)\ntime.sleep(120)\n")
+    parent = subprocess.Popen([sys.executable, "-c", script], stdout=subprocess.PIPE, text=True, cwd=tmp_path)
+    child = int(parent.stdout.readline())
+    assert _alive(child)
+    parent.kill()
+    parent.wait()
+    t0 = time.monotonic()
+    while _alive(child) and time.monotonic() - t0 < 5:
+        time.sleep(0.05)
+    assert not _alive(child)

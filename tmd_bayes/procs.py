@@ -1,7 +1,8 @@
 """Processes: workers that end with their parent, and writes that a signal cannot cut in half.
 
 :func:`die_with_parent` is called first thing in every worker process (the pool initializers of
-:mod:`tmd_bayes.inference.checkpoint` and :mod:`tmd_bayes.inference.mh`; use it for any new pool): on Linux
+:mod:`tmd_bayes.inference.checkpoint` and :mod:`tmd_bayes.inference.mh`, PyMC's workers through
+:func:`parent_bound_context`; use it for any new pool): on Linux
 the kernel sends the worker SIGKILL when its parent dies (``prctl(PR_SET_PDEATHSIG)``), whatever killed
 the parent (``kill -9`` included); elsewhere a daemon thread polls ``os.getppid()`` twice a second.
 
@@ -18,7 +19,7 @@ import sys
 import threading
 import time
 
-__all__ = ["die_with_parent", "signals_deferred", "STOP_SIGNALS"]
+__all__ = ["die_with_parent", "parent_bound_context", "signals_deferred", "STOP_SIGNALS"]
 
 #: the signals that stop a run cleanly (a checkpoint is written): Ctrl-C, kill, a closed terminal
 STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM) + ((signal.SIGHUP,) if hasattr(signal, "SIGHUP") else ())
@@ -65,6 +66,30 @@ def die_with_parent(parent_pid: int | None = None, *, interval: float = 0.5) -> 
         os._exit(1)
     threading.Thread(target=_watch_parent, args=(ppid, interval), daemon=True, name="die-with-parent").start()
     return "watchdog"
+
+
+def parent_bound_context(method: str | None = None):
+    """A ``multiprocessing`` context whose processes call :func:`die_with_parent` before their target runs.
+
+    For libraries that start their own worker processes and take a context (PyMC's ``pm.sample(mp_ctx=...)``
+    and ``pm.sample_smc(mp_ctx=...)``): their workers then end with the run, ``kill -9`` included.
+    """
+    import multiprocessing as mp
+
+    base = mp.get_context(method)
+
+    class ParentBoundProcess(base.Process):
+        def start(self):
+            self._tmd_parent = os.getpid()
+            super().start()
+
+        def run(self):
+            die_with_parent(getattr(self, "_tmd_parent", None))
+            super().run()
+
+    ctx = type(base)()
+    ctx.Process = ParentBoundProcess
+    return ctx
 
 
 @contextlib.contextmanager

@@ -112,8 +112,11 @@ def pymc_defaults(model) -> dict:
 
 
 def _run(pm_model, sampler, *, chains, draws, tune, seed, cores, progress, initvals):
+    from tmd_bayes.procs import parent_bound_context
+
     kw = dict(draws=draws, chains=chains, cores=cores, random_seed=seed, progressbar=progress,
-              compute_convergence_checks=False, return_inferencedata=True)
+              compute_convergence_checks=False, return_inferencedata=True,
+              mp_ctx=parent_bound_context())  # PyMC's workers end with the run (kill -9 included)
     with pm_model:
         if sampler == "smc":
             return pm.sample_smc(**kw)
