@@ -442,3 +442,19 @@ def test_grid_command_on_a_suite(tmp_path, capsys):
     assert main(["grid", str(p), "--n", "4", "--pilot", "4", "--tol", "10"]) == 0
     out = capsys.readouterr().out
     assert "suite recs/*.AT2 (2 records" in out and "converg" in out
+
+
+def test_robust_refuses_a_folder_that_is_not_a_report(tmp_path, capsys):
+    from tmd_bayes.cli import main
+
+    folder = tmp_path / "mine"
+    folder.mkdir()
+    (folder / "notes.txt").write_text("keep me\n")
+    assert main(["robust", "--out", str(folder), "--no-progress"]) == 2
+    err = capsys.readouterr().err
+    assert str(folder) in err and len(err.strip().splitlines()) == 1
+    assert (folder / "notes.txt").read_text() == "keep me\n"
+    # a glob suite's files are inputs of the model
+    p = _suite_model(tmp_path)
+    files = load_model(p).input_files()
+    assert {f.name for f in files} >= {"suite.toml", "r0.AT2", "r1.AT2"}

@@ -44,7 +44,7 @@ from tmd_bayes.inference.priors import PriorError, make_prior
 from tmd_bayes.physics.records import GroundMotion, RecordError, load_record, named_record
 from tmd_bayes.physics.simulate import METHODS
 from tmd_bayes.physics.structural_integrators import DEFAULT_RHO_INF
-from tmd_bayes.physics.suites import COMPONENTS, SCALINGS, RecordSuite, load_suite
+from tmd_bayes.physics.suites import COMPONENTS, FEMA_SUITES, SCALINGS, RecordSuite, load_suite
 from tmd_bayes.physics.structure import MEGA, TONNE, TMD, Building, StructureError
 
 __all__ = ["ConfigError", "ModelConfig", "TMDCase", "SamplerSettings", "load_model", "default_model_path",
@@ -140,6 +140,12 @@ class ModelConfig:
             elif "path" in self.record_spec:
                 rpath = Path(self.record_spec["path"])
                 files.append(rpath if rpath.is_absolute() else Path(self.path).resolve().parent / rpath)
+            elif "suite" in self.record_spec and self.record_spec["suite"] not in FEMA_SUITES:
+                import glob
+
+                pat = Path(self.record_spec["suite"])
+                pat = pat if pat.is_absolute() else Path(self.path).resolve().parent / pat
+                files.extend(sorted(Path(f) for f in glob.glob(str(pat), recursive=True) if Path(f).is_file()))
         except (KeyError, RecordError):  # pragma: no cover - validated when read
             pass
         return files

@@ -36,7 +36,8 @@ def register(sub):
 
 
 def run(args: argparse.Namespace) -> int:
-    from tmd_bayes.commands.report import check_out_dir
+    from tmd_bayes.commands.report import check_dpi, check_out_dir
+    from tmd_bayes.config import default_model_path, load_model
     from tmd_bayes.workflows.robust import design_table, run_robust
 
     if args.iterations is not None and args.iterations < 20:
@@ -45,11 +46,12 @@ def run(args: argparse.Namespace) -> int:
         raise UsageError(f"--segment {args.segment}: must be > 0")
     if args.seed is not None and args.seed < 0:
         raise UsageError(f"--seed {args.seed}: must be >= 0")
-    if args.dpi < 20:
-        raise UsageError(f"--dpi {args.dpi}: must be >= 20")
+    check_dpi(args.dpi)
+    inputs = load_model(args.model or Path(default_model_path()).parent / "fema_farfield.toml").input_files()
+    inputs += load_model(args.single).input_files()
     if args.out is None:
         Path(DEFAULT_OUT).parent.mkdir(parents=True, exist_ok=True)
-    out = check_out_dir(Path(args.out or DEFAULT_OUT))
+    out = check_out_dir(Path(args.out or DEFAULT_OUT), inputs=inputs)
     cmd = "tmd-bayes robust " + " ".join(shlex.quote(a) for a in sys.argv[2:]) if len(sys.argv) > 1 else ""
     index, res = run_robust(args.model, out, single_path=args.single, quick=args.quick, seed=args.seed,
                             iterations=args.iterations, segment=args.segment, progress=not args.no_progress,

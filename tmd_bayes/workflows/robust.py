@@ -289,7 +289,9 @@ def plain_words(res: RobustResult) -> list[str]:
            f"The designs differ in mass too: the suite posterior's mean damper is {res.designs['suite posterior'][0]:.4f} "
            f"of the building mass against El Centro's {res.designs['El Centro posterior'][0]:.4f} (the classical "
            f"designs are fixed at the literature's mass); the misfit rewards mass and only the prior on m_d holds it "
-           f"back, so part of the suite design's advantage is its heavier damper."]
+           f"back, so " + ("part of the suite design's advantage is its heavier damper."
+                           if res.designs['suite posterior'][0] > res.designs['El Centro posterior'][0] else
+                           "the suite design's result is not bought with a heavier damper.")]
     if res.cv:
         cvs = {r["design"]: r for r in res.cv["evaluation"].summary()}
         a, ecb = cvs["'a' posterior"], cvs["El Centro posterior"]
