@@ -155,3 +155,24 @@ def test_a_start_beyond_the_stroke_limit_is_one_clear_line(tmp_path, capsys):
         err = capsys.readouterr().err.strip()
         assert "\n" not in err
         assert f"peak damper stroke {s0:.4g} m" in err and "stroke_limit_m = 0.01" in err
+
+
+def test_comfort_model_loads_and_its_start_is_within_the_stroke_limit():
+    from pathlib import Path
+
+    m = load_model(Path(__file__).parents[1] / "models" / "paper_10story_comfort.toml")
+    o = m.objective
+    assert o.quantities == ("drift", "acceleration") and o.terms[0].ratio and o.stroke_limit == 0.25
+    L = Likelihood.from_model(m)
+    assert L.evaluate(m.sampler.initial)[1] == STATUS_OK and L.peak_stroke(m.sampler.initial) < 0.25
+    # the literature TMD breaks the limit under El Centro (0.285 m): the limit binds
+    assert L.evaluate(m.cases["reference"].theta)[1] == STATUS_STROKE
+
+
+@pytest.mark.parametrize("method", ["exact", "newmark"])
+def test_other_integrators_give_the_same_objective_on_every_engine(nonuniform, method):
+    b, rec = nonuniform
+    obj = Objective((Term("drift", 0.01), Term("acceleration", 1.5)), stroke_limit=1.0)
+    vals = [Likelihood(b, rec.segment(3.0), 0.2, 3, engine=e, method=method, objective=obj).evaluate(THETA)
+            for e in ("reference", "dense")]
+    assert vals[0][1] == vals[1][1] == STATUS_OK and vals[0][0] == pytest.approx(vals[1][0], rel=1e-10)

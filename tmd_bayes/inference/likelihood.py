@@ -38,7 +38,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from tmd_bayes.inference.objective import Objective
-from tmd_bayes.physics import _kernels
+from tmd_bayes.physics import _kernels, _output_kernels
 from tmd_bayes.physics.fast import FastModel, FastStats
 from tmd_bayes.physics.integrators import foh_map, rk4_map, rk4_reference, rk4_spectral_radius, run_map
 from tmd_bayes.physics.quantities import output_rows, plain_quantity
@@ -116,6 +116,7 @@ class Likelihood:
             raise ValueError(f"substeps must be a positive integer, got {self.substeps!r}")
         TMD(1.0, 1.0, 0.0, self.tmd_floor).floor_index(self.building)  # a bad floor fails here, once
         object.__setattr__(self, "_scale", np.array([self.building.total_mass, MEGA, MEGA]))
+        object.__setattr__(self, "_u", np.ascontiguousarray(self.record.acc, dtype=float))
         object.__setattr__(self, "_ll_factor", -1.0 / (2.0 * float(self.sigma) ** 2))
         if self.objective is None:
             object.__setattr__(self, "objective", Objective.paper(self.sigma))
@@ -300,13 +301,38 @@ class Likelihood:
         C, D = output_rows(name, self.building, self.tmd_floor, story_heights=story_heights).matrices(A, B)
         return Z @ C.T + u[:, None] * D, st
 
+    def _compiled(self, th_si):
+        """(weighted sum of squares, peak stroke) by the compiled dense RK4 map, no history stored;
+        (0, None) where RK4 is unstable."""
+        A, B = self._state_space(th_si)
+        dt, sub = self.record.dt, self.substeps
+        if rk4_spectral_radius(A, dt, sub) > 1.0:
+            return 0.0, None
+        Phi, G0, G1 = rk4_map(A, B, dt, sub)
+        C, D = self._rows.matrices(A, B)
+        nd = A.shape[0] // 2
+        sd, sf = (nd - 1, TMD(1.0, 1.0, 0.0, self.tmd_floor).floor_index(self.building)) \
+            if self.objective.stroke_limit is not None else (-1, -1)
+        with np.errstate(all="ignore"):
+            ss, peak = _output_kernels.dense_misfit(np.ascontiguousarray(Phi.T), G0, G1, self._u, C, D, sd, sf)
+        return float(ss), (float(peak) if sd >= 0 else np.nan)
+
     def _general(self, th_si):
         """(sum of weighted squares, peak stroke or nan, status) for a non-paper objective."""
+        obj = self.objective
+        if self.engine != "reference" and self.method == "rk4":
+            ss, peak = self._compiled(th_si)
+            if peak is None:
+                return 0.0, np.nan, STATUS_UNSTABLE
+            if not math.isfinite(ss):
+                return ss, peak, STATUS_NONFINITE
+            if obj.stroke_limit is not None and peak > obj.stroke_limit:
+                return ss, peak, STATUS_STROKE
+            return ss, peak, STATUS_OK
         Z, st = self._states(th_si)
         if st != STATUS_OK:
             return 0.0, np.nan, st
         u = np.asarray(self.record.acc, dtype=float)
-        obj = self.objective
         if self.engine == "reference":
             tmd = TMD(*(float(x) for x in th_si), self.tmd_floor)
             nd = Z.shape[1] // 2
@@ -318,7 +344,7 @@ class Likelihood:
                 ss += float(np.sum(y * y)) / t.sigma ** 2
             peak = float(np.max(np.abs(x[:, -1] - x[:, tmd.floor_index(self.building)]))) \
                 if obj.stroke_limit is not None else np.nan
-        else:
+        else:  # another integrator's states (the RK4 case is compiled above)
             A, B = self._state_space(th_si)
             C, D = self._rows.matrices(A, B)
             Y = Z @ C.T + u[:, None] * D

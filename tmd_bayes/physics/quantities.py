@@ -113,7 +113,8 @@ class OutputRows:
 
     def matrices(self, A, B) -> tuple[np.ndarray, np.ndarray]:
         """(C (r, 2 ndof), D (r,)) for the state matrix A and input column B of one damper."""
-        return self.S + self.P @ A, self.P @ B + self.d
+        # einsum, not @: these products are tiny, and a BLAS call on busy cores costs more than the work
+        return self.S + np.einsum("rk,kl->rl", self.P, A), np.einsum("rk,k->r", self.P, B) + self.d
 
     def derivative(self, dA) -> np.ndarray:
         """dC/dθ (p, r, 2 ndof) from dA/dθ (p, 2 ndof, 2 ndof); D does not depend on θ (B is constant)."""
