@@ -382,3 +382,63 @@ def test_suite_bench_prints_cost_ratio_and_thread_lines(tmp_path, paper_model):
     text = "\n".join(lines)
     assert "CPU per record-sample" in text and "from 2 threads" in text and "bit-identical" in text
     assert res["suite_samples"] == model.suite().n and res["suite_cost_ratio"] > 0
+
+
+# ---- robust design (tiny scale) -----------------------------------------------------------------------
+def test_robust_workflow_writes_the_report(tmp_path, farfield):
+    import dataclasses
+
+    from tmd_bayes.workflows.robust import DESIGN_ORDER, RobustSettings, robust, write_page
+
+    model = load_model("models/fema_farfield.toml")
+    single = load_model()
+    s = dataclasses.replace(RobustSettings.from_model(model, quick=True), iterations=40, elcentro_iterations=200,
+                            segment=1.5, burn=0.25)
+    import io
+
+    log = io.StringIO()
+    res = robust(model, single, s, progress=False, stream=log)
+    assert res.n_records == 44 and "[5/5]" in log.getvalue()
+    assert set(DESIGN_ORDER) <= set(res.designs)
+    assert res.evaluation.designs[0] == "none" and res.evaluation.peak.shape == (6, 44)
+    assert res.cv["n_a"] == res.cv["n_b"] == 22 and res.cv["evaluation"].peak.shape[1] == 22
+    # the record-by-record numbers are the plain simulation's
+    from tmd_bayes.physics.simulate import simulate
+
+    rec = res.evaluation.records[5]
+    r = simulate(model.building, model.tmd(res.designs["H2"]), rec)
+    assert res.evaluation.peak[res.evaluation.index("H2"), 5] == pytest.approx(r.peak(), rel=1e-9)
+    out = tmp_path / "fema"
+    out.mkdir()
+    index = write_page(res, out, dpi=30)
+    text = index.read_text()
+    assert "In plain words" in text and "Cross-validation" in text and "boxplots.png" in text
+    rows = list(csv.DictReader((out / "records.csv").open()))
+    assert len(rows) == 6 * 44
+    assert (out / "designs.csv").read_text().count("\n") == 7
+
+
+def test_nuts_samples_a_suite_model(tmp_path):
+    from tmd_bayes.inference.pymc_run import sample_pymc
+    from tmd_bayes.inference.suite import POINTWISE_VAR, attach_pointwise
+
+    model = load_model(_suite_model(tmp_path))
+    L = likelihood_for(model)
+    idata = sample_pymc(model, sampler="nuts", chains=1, draws=25, tune=25, seed=SEED, cores=1, likelihood=L,
+                        progress=False)
+    ss = idata.sample_stats
+    assert np.all(np.isfinite(ss.lp_data.values))
+    th = [float(idata.posterior[n].values[0, -1]) for n in ("m_d", "k_d", "c_d")]
+    assert ss.lp_data.values[0, -1] == pytest.approx(L.evaluate(th)[0], rel=1e-12)
+    attach_pointwise(idata, L)
+    np.testing.assert_allclose(idata.log_likelihood[POINTWISE_VAR].sum("record").values, ss.lp_data.values,
+                               rtol=1e-12)
+
+
+def test_grid_command_on_a_suite(tmp_path, capsys):
+    from tmd_bayes.cli import main
+
+    p = _suite_model(tmp_path)
+    assert main(["grid", str(p), "--n", "4", "--pilot", "4", "--tol", "10"]) == 0
+    out = capsys.readouterr().out
+    assert "suite recs/*.AT2 (2 records" in out and "converg" in out

@@ -10,13 +10,15 @@ import textwrap
 
 from tmd_bayes.config import TMDCase, load_model
 from tmd_bayes.errors import UsageError
-from tmd_bayes.fileio import atomic_path, check_output_path
+from tmd_bayes.fileio import PNG, atomic_path, check_output_path, csv_kind, same_target
 from tmd_bayes.physics.quantities import QUANTITIES
-from tmd_bayes.physics.records import resolve_record
+from tmd_bayes.physics.records import NAMED_RECORDS, resolve_record
 from tmd_bayes.physics.simulate import METHODS, simulate
 from tmd_bayes.physics.structure import TONNE
 
 DEFAULT_CASES = ("none", "reference", "paper")
+#: the CSV ``--out`` writes (an existing file is replaced only when it is one of these)
+SIMULATE_CSV = csv_kind("simulate", "time_s,")  # every simulate CSV: time, then one column per series
 
 
 def register(sub):
@@ -79,6 +81,11 @@ def parse_case(text: str, model) -> TMDCase | None:
     return TMDCase(text, md, vals["kd"], vals["cd"], "command line")
 
 
+def _reduction(value: float, base: float) -> str:
+    """``  42.6%`` (1 - value/base), or ``-`` when the baseline does not move."""
+    return f"{100 * (1 - value / base):8.1f}%" if base > 0 else f"{'-':>9}"
+
+
 def _num(v: float, width: int, decimals: int) -> str:
     """``v`` fixed-point in ``width`` characters; a value that would print as 0 or overflow in 3 significant
     digits instead."""
@@ -120,17 +127,26 @@ def format_table(results: dict, total_mass: float, base) -> tuple[list[str], lis
             notes.append(unstable_note(name, r))
             continue
         pk, rms = r.peak(), r.rms()
-        red = "" if case is None or not base.stable else \
-            f" {100 * (1 - pk / base.peak()):8.1f}% {100 * (1 - rms / base.rms()):8.1f}%"
+        red = "" if case is None or not base.stable else f" {_reduction(pk, base.peak())} {_reduction(rms, base.rms())}"
         lines.append(f"{name:<{w}} {params} {pk:9.4f} {rms:9.4f}{red}")
     return lines, notes
 
 
 def run(args: argparse.Namespace) -> int:
     model = load_model(args.model)
-    out = check_output_path(args.out, "--out") if args.out else None
-    plot = check_output_path(args.plot, "--plot") if args.plot else None
-    if model.is_suite and not args.record:
+    inputs = model.input_files() + ([args.record] if args.record and args.record not in NAMED_RECORDS else [])
+    if args.out and args.plot and same_target(args.out, args.plot):
+        raise UsageError(f"--plot {args.plot}: is also --out {args.out}; give two different files")
+    suite = model.is_suite and not args.record
+    if suite:
+        from tmd_bayes.design.robust import CSV_COLUMNS
+
+        kind = csv_kind("suite", ",".join(CSV_COLUMNS))  # the long format: one row per record and design
+    else:
+        kind = SIMULATE_CSV
+    out = check_output_path(args.out, "--out", kind=kind, inputs=inputs) if args.out else None
+    plot = check_output_path(args.plot, "--plot", kind=PNG, inputs=inputs) if args.plot else None
+    if suite:
         return run_suite(args, model, out, plot)
     record = resolve_record(args.record, units=args.units, dt=args.dt) if args.record else model.record()
     method = args.method or model.method
