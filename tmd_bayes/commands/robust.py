@@ -36,15 +36,14 @@ def register(sub):
 
 
 def run(args: argparse.Namespace) -> int:
-    from tmd_bayes.commands.report import check_out_dir
+    from tmd_bayes.commands.report import check_dpi, check_out_dir
+    from tmd_bayes.config import default_model_path, load_model
     from tmd_bayes.workflows.robust import design_table, run_robust
 
     if args.iterations is not None and args.iterations < 20:
         raise UsageError(f"--iterations {args.iterations}: must be >= 20")
     if args.segment is not None and not args.segment > 0:
         raise UsageError(f"--segment {args.segment}: must be > 0")
-    from tmd_bayes.commands.report import check_dpi
-    from tmd_bayes.config import load_model
     from tmd_bayes.fileio import require_memory
     from tmd_bayes.inference.runfile import check_seed
     from tmd_bayes.workflows.sampling import BYTES_PER_DRAW_MH
@@ -53,7 +52,8 @@ def run(args: argparse.Namespace) -> int:
     check_dpi(args.dpi)
     if args.iterations is not None:  # a few suite posteriors are held at once
         require_memory(4 * 2 * args.iterations * BYTES_PER_DRAW_MH, f"--iterations {args.iterations}")
-    inputs = [f for p in (args.model, args.single) if p for f in load_model(p).input_files()]
+    inputs = load_model(args.model or Path(default_model_path()).parent / "fema_farfield.toml").input_files()
+    inputs += load_model(args.single).input_files()
     if args.out is None:
         Path(DEFAULT_OUT).parent.mkdir(parents=True, exist_ok=True)
     out = check_out_dir(Path(args.out or DEFAULT_OUT), inputs=inputs)
