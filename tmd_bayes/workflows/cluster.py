@@ -4,7 +4,9 @@
 ``dask scheduler`` and fed by ``dask worker`` processes); ``dask_client(None, workers=N)`` starts a
 ``LocalCluster`` of N worker processes on this machine (one thread each: every task is a sampler that
 keeps one core busy). Either way the context manager yields ``(client, dashboard_link)``, the link None
-when the scheduler serves no dashboard (it needs bokeh), and closes what it started.
+when the scheduler serves no dashboard (it needs bokeh), and closes what it started. The client is not made
+Dask's default scheduler: tasks go to it explicitly (``client.submit``), and xarray, which would otherwise guard
+every netCDF write with a distributed lock, keeps its local locks.
 """
 
 from __future__ import annotations
@@ -76,7 +78,7 @@ def dask_client(scheduler: str | None = None, *, workers: int | None = None, def
             raise UsageError("--workers applies to the local cluster; an existing cluster has its own workers "
                              "(start more with `dask worker ADDRESS`)")
         try:
-            client = Client(scheduler, timeout=timeout)
+            client = Client(scheduler, timeout=timeout, set_as_default=False)
         except (OSError, TimeoutError, ValueError) as e:
             raise UsageError(f"--scheduler {scheduler}: cannot connect ({type(e).__name__}: {e})") from None
         try:
@@ -93,7 +95,7 @@ def dask_client(scheduler: str | None = None, *, workers: int | None = None, def
                            dashboard_address="127.0.0.1:0", silence_logs=logging.ERROR,
                            host="127.0.0.1")
     try:
-        client = Client(cluster)
+        client = Client(cluster, set_as_default=False)
         try:
             yield client, dashboard_link(client)
         finally:

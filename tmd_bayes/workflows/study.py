@@ -44,8 +44,9 @@ from pathlib import Path
 
 import numpy as np
 
-from tmd_bayes.config import ConfigError, load_model_text, parse_model_text
+from tmd_bayes.config import MAX_MODEL_BYTES, ConfigError, load_model_text, parse_model_text
 from tmd_bayes.errors import UsageError
+from tmd_bayes.fileio import read_input_text
 
 __all__ = ["Axis", "Case", "Study", "CaseResult", "load_study", "case_seed", "run_case", "study_dataset",
            "run_study", "StudyOutcome", "SAMPLERS", "STUDY_VERSION"]
@@ -248,7 +249,7 @@ def load_study(path: str | Path) -> Study:
     path = Path(path)
     if not path.is_file():
         raise StudyError(f"{path}: no such file" if not path.exists() else f"{path}: is a folder, not a study file")
-    text = path.read_text(encoding="utf-8", errors="replace")
+    text = read_input_text(path, "study file", max_bytes=MAX_MODEL_BYTES, error=StudyError)
     try:
         doc = tomllib.loads(text)
     except tomllib.TOMLDecodeError as e:
@@ -268,7 +269,7 @@ def load_study(path: str | Path) -> Study:
     model_path = Path(model_rel) if Path(model_rel).is_absolute() else path.resolve().parent / model_rel
     if not model_path.is_file():
         raise StudyError(f"{path}: [study] model = {model_rel!r}: no such file ({model_path})")
-    model_text = model_path.read_text(encoding="utf-8", errors="replace")
+    model_text = read_input_text(model_path, "model file", max_bytes=MAX_MODEL_BYTES, error=StudyError)
     sampler = st.get("sampler", "mh")
     if sampler not in SAMPLERS:
         raise StudyError(f"{path}: [study] sampler = {sampler!r}: unknown (known: {', '.join(SAMPLERS)})")
@@ -488,10 +489,15 @@ def run_case(case_id: str, model_text: str, model_path: str, overrides: dict, sa
     for g in ("posterior", "sample_stats"):
         if g in idata.groups():
             idata[g].attrs.update(extra)
+    import dask
+
     fd, tmp = tempfile.mkstemp(suffix=".nc")
     os.close(fd)
     try:
-        save_run(idata, tmp)
+        # inside a Dask worker xarray would guard the write with a distributed lock named after the file
+        # object, which fails for the in-memory buffer save_run writes through; a local lock is what we need
+        with dask.config.set(scheduler="synchronous"):
+            save_run(idata, tmp)
         data = Path(tmp).read_bytes()
     finally:
         os.unlink(tmp)
