@@ -408,11 +408,18 @@ def test_robust_workflow_writes_the_report(tmp_path, farfield):
     rec = res.evaluation.records[5]
     r = simulate(model.building, model.tmd(res.designs["H2"]), rec)
     assert res.evaluation.peak[res.evaluation.index("H2"), 5] == pytest.approx(r.peak(), rel=1e-9)
+    # and so are the drift, floor acceleration and stroke (what engineers design for)
+    ev, h2 = res.evaluation, res.evaluation.index("H2")
+    assert ev.stroke[h2, 5] == pytest.approx(r.summary("stroke").peak, rel=1e-9)
+    np.testing.assert_allclose(ev.drift_env[h2, 5], r.summary("drift").peak_rows, rtol=1e-9)
+    np.testing.assert_allclose(ev.acc_env[h2, 5], r.summary("acceleration").peak_rows, rtol=1e-9)
+    assert np.all(np.isnan(ev.stroke[0]))  # no damper, no stroke
     out = tmp_path / "fema"
     out.mkdir()
     index = write_page(res, out, dpi=30)
     text = index.read_text()
     assert "In plain words" in text and "Cross-validation" in text and "boxplots.png" in text
+    assert "envelopes.png" in text and "peak stroke, largest [m]" in text
     rows = list(csv.DictReader((out / "records.csv").open()))
     assert len(rows) == 6 * 44
     assert (out / "designs.csv").read_text().count("\n") == 7

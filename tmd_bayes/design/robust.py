@@ -14,6 +14,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from tmd_bayes.inference.suite import SuiteLikelihood
+from tmd_bayes.physics.quantities import plain_quantity
 from tmd_bayes.physics.simulate import simulate
 from tmd_bayes.physics.suites import META_COLUMNS
 
@@ -21,7 +22,8 @@ __all__ = ["SuiteEvaluation", "evaluate_designs", "CSV_COLUMNS"]
 
 #: columns of the long-format table (one row per record and design)
 CSV_COLUMNS = ("record", "component", "dt", "n", "design", "peak_m", "rms_m", "peak_reduction", "rms_reduction",
-               "m_d_fraction", "k_d_MN_per_m", "c_d_MNs_per_m", "rsn", "earthquake", "year", "magnitude", "station")
+               "m_d_fraction", "k_d_MN_per_m", "c_d_MNs_per_m", "rsn", "earthquake", "year", "magnitude", "station",
+               "peak_drift_m", "peak_acceleration_m_per_s2", "peak_stroke_m")
 
 
 @dataclass(frozen=True, eq=False)
@@ -37,6 +39,10 @@ class SuiteEvaluation:
     records : list of GroundMotion
     peak, rms : ndarray (D, R)
         NaN where RK4 is unstable for that design and record's step.
+    drift_env, acc_env : ndarray (D, R, n)
+        Peak inter-story drift of every story (m) and peak absolute acceleration of every floor (m/s^2).
+    stroke : ndarray (D, R)
+        The damper's peak stroke, m (NaN for no damper).
     """
 
     designs: list
@@ -44,6 +50,34 @@ class SuiteEvaluation:
     records: list
     peak: np.ndarray
     rms: np.ndarray
+    drift_env: np.ndarray | None = None
+    acc_env: np.ndarray | None = None
+    stroke: np.ndarray | None = None
+
+    def quantity_summary(self) -> list[dict]:
+        """Per design, the median over the records of the peak drift (over the stories), the peak floor
+        acceleration (over the floors) and the peak stroke, and the largest stroke over the records."""
+        rows = []
+        for d, name in enumerate(self.designs):
+            with np.errstate(all="ignore"):
+                dr = np.nanmax(self.drift_env[d], axis=1) if self.drift_env is not None else np.full(1, np.nan)
+                ac = np.nanmax(self.acc_env[d], axis=1) if self.acc_env is not None else np.full(1, np.nan)
+                st = self.stroke[d] if self.stroke is not None else np.full(1, np.nan)
+            finite = np.isfinite(st)
+            rows.append({"design": name, "drift_median_m": float(np.nanmedian(dr)),
+                         "acceleration_median_m_per_s2": float(np.nanmedian(ac)),
+                         "stroke_median_m": float(np.nanmedian(st)) if finite.any() else np.nan,
+                         "stroke_max_m": float(np.nanmax(st)) if finite.any() else np.nan})
+        return rows
+
+    def median_envelopes(self) -> dict[str, dict]:
+        """``{design: {"drift": (n,), "acceleration": (n,)}}``: the median over the records of each story's peak
+        drift and each floor's peak acceleration (for the envelope figure)."""
+        if self.drift_env is None:
+            return {}
+        return {name: {"drift": np.nanmedian(self.drift_env[d], axis=0),
+                       "acceleration": np.nanmedian(self.acc_env[d], axis=0)}
+                for d, name in enumerate(self.designs) if np.isfinite(self.drift_env[d]).any()}
 
     @property
     def ids(self) -> list[str]:
@@ -96,6 +130,10 @@ class SuiteEvaluation:
                        "m_d_fraction": "" if th is None else th[0], "k_d_MN_per_m": "" if th is None else th[1],
                        "c_d_MNs_per_m": "" if th is None else th[2]}
                 row.update({k: rec.meta.get(k, "") for k in META_COLUMNS if k != "component"})
+                if self.drift_env is not None:
+                    row.update(peak_drift_m=float(np.max(self.drift_env[d, i])),
+                               peak_acceleration_m_per_s2=float(np.max(self.acc_env[d, i])),
+                               peak_stroke_m="" if th is None else self.stroke[d, i])
                 rows.append(row)
         return rows
 
@@ -130,23 +168,39 @@ def evaluate_designs(likelihood: SuiteLikelihood, designs, *, method: str = "rk4
         from tqdm.auto import tqdm
 
         it = tqdm(it, desc="designs x records", unit="design", leave=False)
+    n = likelihood.building.n_floors
+    drift = np.full((D, R, n), np.nan)
+    acc = np.full((D, R, n), np.nan)
+    stroke = np.full((D, R), np.nan)
     for d in it:
         th = items[d][1]
-        if th is None or method != "rk4" or likelihood.method != "rk4":
-            tmd = None if th is None else likelihood.tmd(th)
+        tmd = None if th is None else likelihood.tmd(th)
 
-            def one(i, tmd=tmd):
-                r = simulate(likelihood.building, tmd, recs[i], method=method, substeps=likelihood.substeps,
+        def one(i, tmd=tmd, th=th):
+            b = likelihood.building
+            if tmd is None or method != "rk4" or likelihood.method != "rk4":
+                r = simulate(b, tmd, recs[i], method=method, substeps=likelihood.substeps,
                              rho_inf=likelihood.rho_inf)
-                return r.top_disp if r.stable else None
+                if not r.stable:
+                    return None
+                x, v = r.disp, r.vel
+            else:  # the compiled RK4 map of the record's own likelihood (the same RK4 to rounding)
+                z, st = likelihood.members[i].states(th)
+                if z is None:
+                    return None
+                x, v = z[:, : z.shape[1] // 2], z[:, z.shape[1] // 2:]
+            u = recs[i].acc
+            q = {name: np.max(np.abs(plain_quantity(name, b, tmd, x, v, u)), axis=0)
+                 for name in ("drift", "acceleration")}
+            stroke = float(np.max(np.abs(plain_quantity("stroke", b, tmd, x, v, u)))) if tmd is not None else np.nan
+            return x[:, b.n_floors - 1], q["drift"], q["acceleration"], stroke
 
-            ys = likelihood.map_records(one)
-        else:
-            ys = likelihood.top_responses(th)
-        for i, y in enumerate(ys):
-            if y is not None:
+        for i, res in enumerate(likelihood.map_records(one)):
+            if res is not None:
+                y = res[0]
                 peak[d, i] = float(np.max(np.abs(y)))
                 rms[d, i] = float(np.sqrt(np.mean(y * y)))
+                drift[d, i], acc[d, i], stroke[d, i] = res[1], res[2], res[3]
     thetas = [None if th is None else tuple(float(x) for x in th) for _, th in items]
-    return SuiteEvaluation(names, thetas, recs, peak, rms)
+    return SuiteEvaluation(names, thetas, recs, peak, rms, drift, acc, stroke)
 

@@ -14,7 +14,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 from tmd_bayes.config import PARAM_NAMES  # noqa: E402
 
 __all__ = ["LABELS", "trace_figure", "rank_figure", "pair_figure", "marginals_figure", "modebin_figure",
-           "time_history_figure", "envelope_figure", "two_mass_figure", "work_precision_figure"]
+           "time_history_figure", "envelope_figure", "envelope_figure_from", "two_mass_figure", "work_precision_figure"]
 
 #: axis labels of θ in the paper's units
 LABELS = {"m_d": "$m_d$ [fraction of building mass]", "k_d": "$k_d$ [MN/m]", "c_d": "$c_d$ [MN·s/m]"}
@@ -234,6 +234,13 @@ def envelope_figure(rows, *, pga=None, title=None):
     ratio = any(r.drift_is_ratio for r in rows if r.stable)
     label, scale = ("peak inter-story drift ratio [%]", 100.0) if ratio else ("peak inter-story drift [mm]", 1e3)
     return plotting.plot_envelopes(envelopes(rows), pga=pga, drift_label=label, drift_scale=scale, title=title)
+
+
+def envelope_figure_from(envelopes: dict, *, drift_is_ratio=False, pga=None, title=None):
+    """:func:`envelope_figure` from ``{design: {"drift": (n,), "acceleration": (n,)}}`` directly."""
+    label, scale = ("peak inter-story drift ratio [%]", 100.0) if drift_is_ratio else \
+        ("peak inter-story drift [mm]", 1e3)
+    return plotting.plot_envelopes(envelopes, pga=pga, drift_label=label, drift_scale=scale, title=title)
 
 
 def time_history_figure(time, series: dict, *, title=None):

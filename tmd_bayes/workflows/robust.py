@@ -360,6 +360,26 @@ def posterior_figure(draws: dict, designs: dict):
 
 
 # ------------------------------------------------------------------------------------------- page
+def quantity_section(page: Page, ev: SuiteEvaluation, folder: Path, *, dpi: int = 90) -> None:
+    """Drift and floor-acceleration envelopes (medians over the records) and the damper's stroke per design."""
+    from tmd_bayes.report.figures import envelope_figure_from
+
+    rows = ev.quantity_summary()
+    page.heading("Drift, floor acceleration and the damper's stroke", 3)
+    page.table(["design", "peak drift, median [mm]", "peak floor acc., median [m/s²]", "peak stroke, median [m]",
+                "peak stroke, largest [m]"],
+               [[r["design"], 1e3 * r["drift_median_m"], r["acceleration_median_m_per_s2"],
+                 "-" if not np.isfinite(r["stroke_median_m"]) else r["stroke_median_m"],
+                 "-" if not np.isfinite(r["stroke_max_m"]) else r["stroke_max_m"]] for r in rows],
+               caption=f"per record the largest drift over the stories, the largest absolute acceleration over the "
+                       f"floors and the damper's peak travel relative to its floor; median over the {len(ev.records)} "
+                       f"records, and the largest stroke any record asks (what the damper's rattle space must hold)")
+    page.figure(save_figure(envelope_figure_from(ev.median_envelopes(), title="median over the records"), folder,
+                            "envelopes.png", dpi=dpi),
+                "Envelopes over the height: each story's peak drift and each floor's peak absolute acceleration, the "
+                "median over the records, per design.")
+
+
 def _write_csv(path, header, rows):
     with open(path, "w", newline="") as fh:
         w = csv.writer(fh)
@@ -391,6 +411,7 @@ def write_page(res: RobustResult, folder: Path, *, dpi: int = 90, command: str =
     page.figure(save_figure(boxplot_figure(res.evaluation, ["El Centro posterior", "suite posterior", "literature TMD",
                                                              "H2", "Den Hartog"]), folder, "boxplots.png", dpi=dpi),
                 "peak and RMS reduction per design over the records")
+    quantity_section(page, res.evaluation, folder, dpi=dpi)
     page.heading("Cross-validation: design on 'a', evaluate on 'b'")
     if res.cv:
         page.table(CV_HEADER, cv_table(res), caption=f"evaluated on the {res.cv['n_b']} 'b' components")
