@@ -176,3 +176,18 @@ def test_other_integrators_give_the_same_objective_on_every_engine(nonuniform, m
     vals = [Likelihood(b, rec.segment(3.0), 0.2, 3, engine=e, method=method, objective=obj).evaluate(THETA)
             for e in ("reference", "dense")]
     assert vals[0][1] == vals[1][1] == STATUS_OK and vals[0][0] == pytest.approx(vals[1][0], rel=1e-10)
+
+
+def test_nuts_with_a_stroke_limit_never_draws_beyond_it(tmp_path):
+    """NUTS meets the wall (log L = -inf) inside a trajectory as a divergence: no draw lies beyond it."""
+    from tmd_bayes.inference.pymc_run import sample_pymc
+
+    p = write_small_model(tmp_path, small_model_text(
+        "seed = 3\n" + START_AND_STEPS, extra="\n[likelihood]\nsigma_m = 0.05\nstroke_limit_m = 0.08\n"))
+    m = load_model(p)
+    free = Likelihood(m.building, m.record(), 0.05)
+    idata = sample_pymc(m, sampler="nuts", chains=1, draws=150, tune=150, seed=3, cores=1, progress=False)
+    post = np.stack([idata.posterior[k].values.ravel() for k in ("m_d", "k_d", "c_d")], 1)
+    strokes = np.array([free.peak_stroke(x) for x in np.unique(post, axis=0)])
+    assert strokes.max() <= 0.08
+    assert int(idata.posterior.attrs["n_stroke_limit"]) > 0  # it did hit the wall
