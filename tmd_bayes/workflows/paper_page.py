@@ -79,14 +79,14 @@ def building_section(page: Page, folder: Path, model, bd: dict, dpi: int) -> Non
                  "-" if r.theta is None else _pct(r.misfit_reduction)] for r in rs]
 
     page.table(hdr, table_rows(rows), caption="Record in m/s^2 (this model)")
+    page.table(hdr, table_rows(rows_g), caption="Record values in g fed as if they were m/s^2 (divided by "
+                                                f"{G})")
     page.figure(save_figure(envelope_figure(rows, pga=record.pga, title=f"envelopes over the height under "
                                                                         f"{record.name}"), folder,
                             "building_envelopes.png", dpi=dpi),
                 "Peak inter-story drift of every story and peak absolute acceleration of every floor (the ground's "
                 "is the PGA at floor 0), for each design: the plot engineers read first.")
     quantities_table(page, rows)
-    page.table(hdr, table_rows(rows_g), caption="Record values in g fed as if they were m/s^2 (divided by "
-                                                f"{G})")
     base, ref = rows[0], next((r for r in rows if r.name == "literature TMD"), None)
     ratio = PAPER_FIG_PEAK / near10
     page.para(
