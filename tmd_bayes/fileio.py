@@ -541,12 +541,13 @@ def check_output_path(path: str | Path, option: str = "--out", *, kind: OutputKi
             raise UsageError(f"{option} {p}: is the input {inp}; an output never replaces an input")
         if kind.folder and exists and _inside(inp, p):
             raise UsageError(f"{option} {p}: holds the input {inp}; an output never replaces an input")
+    if _SESSION is not None:  # a running writer is named as such (its checkpoint would look "not ours" below)
+        _acquire(p, option)
     if exists and not (cont is not None and same_file(p, cont)):
         why = kind.refusal(p)
         if why is not None:
             raise UsageError(f"{option} {p}: {why}")
     if _SESSION is not None:
-        _acquire(p, option)
         remove_stale_temporaries(p)
     return p
 
