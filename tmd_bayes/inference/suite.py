@@ -32,7 +32,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from tmd_bayes.inference.gradient import loglike_and_grad as _record_grad
-from tmd_bayes.inference.likelihood import (ENGINES, STATUS_OK, STATUS_OUT_OF_SUPPORT, Likelihood, theta_to_si)
+from tmd_bayes.inference.likelihood import (ENGINES, STATUS_NONFINITE, STATUS_OK, STATUS_OUT_OF_SUPPORT, Likelihood,
+                                            theta_to_si)
 from tmd_bayes.physics.simulate import simulate
 from tmd_bayes.physics.structural_integrators import DEFAULT_RHO_INF
 from tmd_bayes.physics.structure import TMD, Building
@@ -216,7 +217,7 @@ class SuiteLikelihood:
         if st != STATUS_OK:
             return -np.inf, st
         total = float(np.sum(ll))
-        return (total, STATUS_OK) if math.isfinite(total) else (-np.inf, 3)
+        return (total, STATUS_OK) if math.isfinite(total) else (-np.inf, STATUS_NONFINITE)
 
     def __call__(self, theta) -> float:
         return self.evaluate(theta)[0]
