@@ -8,6 +8,7 @@ import pytest
 from scipy.stats import truncnorm
 
 from tmd_bayes.physics import _kernels as kern
+from tmd_bayes.physics import _secular as sec
 from tmd_bayes.physics.fast import FastModel, building_arrays
 from tmd_bayes.physics.integrators import rk4_reference, rk4_spectral_radius
 from tmd_bayes.inference.likelihood import (STATUS_OK, STATUS_OUT_OF_SUPPORT, STATUS_UNSTABLE, Likelihood)
@@ -158,7 +159,7 @@ def test_eigenvalues_match_numpy_and_spectral_radius(elcentro, draws):
     for th in draws[::50]:
         si = th * np.array([b.total_mass, MEGA, MEGA])
         lam, sweeps = fm.eigenvalues(si)
-        assert 0 < sweeps < kern.MAXIT
+        assert 0 < sweeps < sec.MAXIT
         M, C, K = assemble(b, TMD(*si))
         A, _ = state_space(M, C, K)
         ref = np.linalg.eigvals(A)
@@ -200,7 +201,10 @@ def test_wide_parameter_range_and_random_buildings_against_dense_map(elcentro):
         fm = FastModel(b, rec, tmd_floor=floor, substeps=sub)
         si = np.exp(rng.uniform(lo, hi, size=(m, 3))) * np.array([b.total_mass, MEGA, MEGA])
         Y, st, _, fail = fm.run_batch(si, want_y=True)
-        assert np.count_nonzero(fail) <= 0.01 * m
+        if fm.bare.lam.size:
+            assert np.count_nonzero(fail) <= 0.01 * m
+        else:  # a bare building with overdamped modes: every θ takes the tridiagonal fallback
+            assert np.all(fail == kern.FAIL_NO_BARE_MODES)
         for i in range(m):
             yd, std, _, _ = fm.dense(si[i])
             assert std == st[i]
@@ -208,7 +212,7 @@ def test_wide_parameter_range_and_random_buildings_against_dense_map(elcentro):
                 assert rel_err(Y[i], yd) < REL_TOL
 
 
-def test_dense_fallback_equals_reference_loop(elcentro):
+def test_dense_map_equals_reference_loop(elcentro):
     rec = elcentro.segment(5.0)
     b = Building.paper()
     fm = FastModel(b, rec, substeps=2)
@@ -247,8 +251,8 @@ def test_forced_fallback_is_exact_and_counted(elcentro, draws, reference_1000):
     Yref, rho = reference_1000
     idx = np.flatnonzero(rho <= 1.0)[:40]
     th = draws[idx] * np.array([b.total_mass, MEGA, MEGA])
-    # a separation test no pair of eigenvalues can pass: every θ goes to the dense fallback
-    fm = FastModel(b, elcentro, tolerances=(10.0, 1e-11, 1e-9, 1e-9, 1e6))
+    # a separation test no pair of eigenvalues can pass: every θ goes to the tridiagonal fallback
+    fm = FastModel(b, elcentro, tolerances=(10.0, 1e-9, 1e6))
     Y, st, ss, fail = fm.run_batch(th, want_y=True)
     assert np.all(fail == kern.FAIL_CLOSE_EIGENVALUES)
     assert fm.stats.fallbacks == len(idx) and fm.stats.evaluations == len(idx)
@@ -292,7 +296,7 @@ def _exceptional_point(m, k, md):
 
 def test_near_defective_damper_falls_back_and_stays_exact(elcentro):
     """At and near an exceptional point (two eigenvalues merge; modal basis ill-conditioned) the modal
-    path must hand over to the dense map; everywhere the answer is the plain loop's to 1e-10."""
+    path must hand over to the tridiagonal loop; everywhere the answer is the plain loop's to 1e-10."""
     m, k, md = 3.6e5, 650e6, 0.05 * 3.6e5
     b = Building([m], [k], [0.0])
     kd, cd = _exceptional_point(m, k, md)

@@ -8,7 +8,9 @@ the section and the key. See ``models/paper_10story.toml`` for the format.
 Sections
 --------
 ``[building]``      floors, floor_mass_t, story_stiffness_MN_per_m, story_damping_MNs_per_m
-                    (numbers for a uniform building, or lists of length ``floors``)
+                    (numbers for a uniform building, or lists of length ``floors``); or, instead of
+                    story_stiffness_MN_per_m, the height rule period_per_floor_s (T1 = period_per_floor_s ·
+                    floors, one story stiffness for all stories: ``Building.with_period``)
 ``[record]``        name = "elcentro"  or  path = "...", with optional units, dt, format
 ``[simulation]``    method = "rk4" | "exact", substeps
 ``[tmd]``           floor (optional, default top); sub-tables are named cases, each with
@@ -204,10 +206,19 @@ def _read_building(path, doc) -> Building:
     sec = _Section(path, "building", doc["building"])
     n = sec.get("floors", int, check=lambda v: v >= 1, what="must be a positive integer")
     m = _num_or_list(sec, "floor_mass_t", n, TONNE)
-    k = _num_or_list(sec, "story_stiffness_MN_per_m", n, MEGA)
+    rule = sec.has("period_per_floor_s")
+    if rule and sec.has("story_stiffness_MN_per_m"):
+        raise ConfigError(f"{sec.where('period_per_floor_s')}: give either story_stiffness_MN_per_m or "
+                          f"period_per_floor_s (the stiffness rule), not both")
+    if rule:
+        tpf = sec.get("period_per_floor_s", float, check=lambda v: v > 0, what="must be > 0")
+    else:
+        k = _num_or_list(sec, "story_stiffness_MN_per_m", n, MEGA)
     c = _num_or_list(sec, "story_damping_MNs_per_m", n, MEGA, positive=False)
     sec.finish()
     try:
+        if rule:
+            return Building.with_period(n, m, tpf * n, c)
         return Building(m, k, c)
     except StructureError as e:
         raise ConfigError(f"{path}: [building] {e}") from None

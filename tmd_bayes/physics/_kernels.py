@@ -3,7 +3,13 @@
 Everything here is serial (no ``parallel=True``: forked PyMC workers abort with it), ``cache=True`` and
 ``nogil=True`` (the batch API may run two chunks on two threads).
 
-Layout of the building array ``bld`` (shape (7, n), SI, mass-scaled coordinates x~ = M^(1/2) x):
+The modal path's eigen-solver is :mod:`tmd_bayes.physics._secular` (the damper's secular equation on the
+bare building's modes); here are the RK4 modal coefficients and recurrences, the O(n)-per-step tridiagonal
+RK4 loop that is the fallback, the dense RK4 map (``engine="dense"`` and the adjoint's forward pass), and the
+compact Aberth iteration on det T(l) (:func:`eigenvalues`), kept for the fallback's stability test.
+
+Layout of the building array ``bld`` of :func:`eigenvalues` (shape (7, n), SI, mass-scaled coordinates
+x~ = M^(1/2) x):
 
 * row 0  ``kd``: diagonal of K~ = M^-1/2 K M^-1/2, 1/s^2
 * row 1  ``cd``: diagonal of C~, 1/s
@@ -24,23 +30,27 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
+from tmd_bayes.physics import _secular as sec
+
 # error_model="numpy": a division by zero gives inf/nan (caught by the finiteness checks), never raises
 _jit = njit(cache=True, nogil=True, error_model="numpy")
 
-# failure codes of the modal path (0 = fine); the caller falls back to the dense RK4 map
+# failure codes of the modal path (0 = fine); the caller falls back to the tridiagonal RK4 loop
 FAIL_NONE = 0
 FAIL_NOT_CONVERGED = 1
 FAIL_CLOSE_EIGENVALUES = 2
-FAIL_RESIDUAL = 3
+FAIL_NO_BARE_MODES = 3
 FAIL_CONJUGATE_PAIRS = 4
 FAIL_MODAL_IDENTITY = 5
 FAIL_NONFINITE = 6
-FAIL_NAMES = {FAIL_NONE: "none", FAIL_NOT_CONVERGED: "Aberth iteration did not converge",
+FAIL_EIGEN_IDENTITY = 7
+FAIL_NAMES = {FAIL_NONE: "none", FAIL_NOT_CONVERGED: "eigen-iteration did not converge",
               FAIL_CLOSE_EIGENVALUES: "nearly repeated eigenvalues",
-              FAIL_RESIDUAL: "eigenvector residual too large",
+              FAIL_NO_BARE_MODES: "bare building has real (overdamped) modes",
               FAIL_CONJUGATE_PAIRS: "eigenvalues not in conjugate pairs",
               FAIL_MODAL_IDENTITY: "modal basis ill-conditioned",
-              FAIL_NONFINITE: "non-finite eigen-solution"}
+              FAIL_NONFINITE: "non-finite eigen-solution",
+              FAIL_EIGEN_IDENTITY: "trace/determinant identity of the eigenvalues fails"}
 
 # status codes, the same numbers as tmd_bayes.inference.likelihood
 ST_OK = 0
@@ -48,15 +58,13 @@ ST_UNSTABLE = 2
 ST_NONFINITE = 3
 
 MAXIT = 60
-CONV_TOL = 1e-13       # relative Aberth correction below which a root is final
+CONV_TOL = 1e-13       # relative Aberth correction below which a root is final (compact solver)
 
 #: the modal path's acceptance tests, passed to the kernels as ``tol`` (index: meaning)
-#: 0 SEP: nearly repeated eigenvalues, |l_i - l_j| < SEP |l_i|
-#: 1 RES: relative eigenvector residual ||T(l) v|| / (||T(l)|| ||v||) allowed
-#: 2 IMAG: |Im l| <= IMAG |l| is a real eigenvalue
-#: 3 ID: modal identities sum R_i = 0, sum l_i R_i = -1, relative to sum |l_i^k R_i|
-#: 4 GROWTH: sum |l_i R_i| allowed (the identity's value is 1): cancellation in the modal sum
-DEFAULT_TOL = np.array([1e-3, 1e-11, 1e-9, 1e-9, 20.0])
+#: 0 SEP: nearly repeated eigenvalues, |l_i - l_k| < SEP |l_i| for neighbours in frequency order
+#: 1 ID: modal identities sum R_i = 0, sum l_i R_i = -1, relative to sum |l_i^k R_i|
+#: 2 GROWTH: sum |l_i R_i| allowed (the identity's value is 1): cancellation in the modal sum
+DEFAULT_TOL = np.array([1e-10, 1e-9, 20.0])
 
 
 @_jit
@@ -223,103 +231,6 @@ def eigenvalues(lam_b, md, kk, cc, bld, f, lam):
 
 
 @_jit
-def _pivots(lam, bld, f, md, kk, cc, r, q, dg):
-    """Pivots of the floors' tridiagonal Schur complement S(l) (damper eliminated) at ``lam``.
-
-    r[j]: from the bottom (r_0 = S_00, r_j = S_jj - S_(j,j-1)^2 / r_(j-1)); q[j]: from the top; dg[j] = S_jj.
-    Returns the damper's pivot r_d = T_dd(l).
-    """
-    n = bld.shape[1]
-    sf = bld[4, f]
-    tfd = -(cc * lam + kk) / (sf * np.sqrt(md))
-    rd = lam * lam + (cc / md) * lam + kk / md
-    for j in range(n):
-        t = lam * lam + bld[1, j] * lam + bld[0, j]
-        if j == f:
-            t += (cc * lam + kk) / (sf * sf) - tfd * tfd * _inv(rd)
-        dg[j] = t
-    r[0] = dg[0]
-    for j in range(1, n):
-        o = bld[3, j] * lam + bld[2, j]
-        r[j] = dg[j] - o * o * _inv(r[j - 1])
-    q[n - 1] = dg[n - 1]
-    for j in range(n - 2, -1, -1):
-        o = bld[3, j + 1] * lam + bld[2, j + 1]
-        q[j] = dg[j] - o * o * _inv(q[j + 1])
-    return rd
-
-
-@_jit
-def _mode(lam, bld, f, md, kk, cc, r, qp, dg, v):
-    """Eigenvector (damper last in ``v``), top-floor residue R and relative residual.
-
-    R = v_top beta / sqrt(m_top) with beta = -(v^T s)/(v^T T'(l) v), s = M^(1/2) r: the top-floor
-    displacement is sum_i R_i z_i where z_i' = l_i z_i + u. The residual is
-    ||T(l) v||_inf / ((|l|^2 + |l| ||C~|| + ||K~||) ||v||_inf).
-    """
-    n = bld.shape[1]
-    sf = bld[4, f]
-    sd = np.sqrt(md)
-    tfd = -(cc * lam + kk) / (sf * sd)
-    tfdp = -cc / (sf * sd)
-    rd = _pivots(lam, bld, f, md, kk, cc, r, qp, dg)
-    # twisted factorisation: v[k] = 1 where |gamma_k| = |r_k + q_k - S_kk| is smallest, then
-    # substitution downwards with the bottom pivots and upwards with the top pivots
-    kt = 0
-    gbest = np.inf
-    for j in range(n):
-        g = _abs2(r[j] + qp[j] - dg[j])
-        if g < gbest:
-            gbest = g
-            kt = j
-    v[kt] = 1.0
-    for j in range(kt - 1, -1, -1):
-        o = bld[3, j + 1] * lam + bld[2, j + 1]
-        v[j] = -o * v[j + 1] * _inv(r[j])
-    for j in range(kt + 1, n):
-        o = bld[3, j] * lam + bld[2, j]
-        v[j] = -o * v[j - 1] * _inv(qp[j])
-    v[n] = -tfd * v[f] * _inv(rd)
-    # q = v^T T'(l) v, p = v^T s, residual T(l) v
-    q = v[n] * v[n] * (2.0 * lam + cc / md) + 2.0 * v[f] * v[n] * tfdp
-    p = v[n] * sd
-    res2 = 0.0
-    vmax2 = 0.0
-    cmax = 0.0
-    kmax = 0.0
-    l2 = lam * lam
-    for j in range(n):
-        dj = bld[1, j]
-        kj = bld[0, j]
-        if j == f:
-            dj += cc / (sf * sf)
-            kj += kk / (sf * sf)
-        q += v[j] * v[j] * (2.0 * lam + dj)
-        p += v[j] * bld[4, j]
-        tj = (l2 + dj * lam + kj) * v[j]
-        if j > 0:
-            tj += (bld[3, j] * lam + bld[2, j]) * v[j - 1]
-            q += 2.0 * v[j] * v[j - 1] * bld[3, j]
-        if j < n - 1:
-            tj += (bld[3, j + 1] * lam + bld[2, j + 1]) * v[j + 1]
-        if j == f:
-            tj += tfd * v[n]
-        res2 = max(res2, _abs2(tj))
-        vmax2 = max(vmax2, _abs2(v[j]))
-        cmax = max(cmax, bld[6, j])
-        kmax = max(kmax, bld[5, j])
-    td = tfd * v[f] + (l2 + (cc / md) * lam + kk / md) * v[n]
-    res2 = max(res2, _abs2(td))
-    vmax2 = max(vmax2, _abs2(v[n]))
-    cmax = max(2.0 * cc / md, cmax + 2.0 * cc / (sf * sf))
-    kmax = max(2.0 * kk / md, kmax + 2.0 * kk / (sf * sf))
-    al = np.sqrt(_abs2(lam))
-    scale = al * al + al * cmax + kmax
-    R = -p * v[n - 1] * _inv(q * bld[4, n - 1])
-    return R, np.sqrt(res2 / vmax2) / scale
-
-
-@_jit
 def rk4_scalar_map(x, h, substeps):
     """RK4 over one sample interval for z' = l z + u, x = h l: returns (mu, g0, g1) with
     z[n+1] = mu z[n] + g0 u[n] + g1 u[n+1] (the scalar form of integrators.rk4_map)."""
@@ -346,88 +257,75 @@ def rk4_scalar_map(x, h, substeps):
 
 
 @_jit
-def modal_setup(lam_b, bld, f, md, kk, cc, h, substeps, coef, tol):
-    """Eigen-solve and RK4 modal coefficients for one damper.
+def modal_setup(bare, mf, md, kk, cc, h, substeps, coef, tol, orow, lam_out):
+    """Eigen-solve (:func:`_secular.eigen`) and RK4 modal coefficients of output row ``orow`` for one damper.
 
     Parameters
     ----------
-    lam_b : complex array (2n,)
-        Eigenvalues of the bare building's state matrix, 1/s.
-    bld : (7, n) building array; f : damper floor (0-based); md, kk, cc : damper in SI.
+    bare : tuple (lam, W, lo, hi, H, D)
+        The bare building's modes and far-field data (:func:`tmd_bayes.physics.fast.bare_modes`); W has
+        rows w, q and then one row per output (row ``2 + orow`` is used here).
+    mf : mass of the damper's floor, kg; md, kk, cc : damper in SI.
     h : float
         RK4 step, s; substeps : RK4 steps per sample.
-    tol : float array (5,)
-        Acceptance tests of the modal path (see DEFAULT_TOL).
-    coef : float array (6, 2n+2), output
+    coef : float array (6, n+2), output
         Rows mu.re, mu.im, c.re, c.im, b.re, b.im of the representative modes (one per conjugate pair,
         one per real eigenvalue). With w_k[0] = -b_k u[0] and w_k[t+1] = mu_k w_k[t] + c_k u[t] the
-        top-floor displacement is y[t] = sum_k Re w_k[t] + (sum_k Re b_k) u[t] (the RK4 modal recurrence
+        output is y[t] = sum_k Re w_k[t] + (sum_k Re b_k) u[t] (the RK4 modal recurrence
         z[t+1] = mu z[t] + a u[t] + b u[t+1] with w = z - b u, c = mu b + a).
+    tol : float array (3,)
+        Acceptance tests of the modal path (see DEFAULT_TOL).
+    lam_out : complex array (n+2,), output
+        The representative eigenvalues (upper ones and real ones).
 
     Returns
     -------
     (n_modes, fail, rho, sweeps) : the used columns of ``coef``; fail code (FAIL_*); rho the RK4 spectral
-    radius max |R(h l)|^substeps (when rho > 1 the modes are not computed: RK4 is unstable); Aberth sweeps.
+    radius max |R(h l)|^substeps (-1 when the eigenvalues are not known; when rho > 1 the modes are not
+    used: RK4 is unstable); the eigen-iteration's sweeps.
     """
+    lam, W, lo, hi, H, D = bare
+    n = lam.size
+    if n == 0:
+        return 0, FAIL_NO_BARE_MODES, -1.0, 0
     SEP_TOL = tol[0]
-    RES_TOL = tol[1]
-    IMAG_TOL = tol[2]
-    ID_TOL = tol[3]
-    GROWTH_TOL = tol[4]
-    n = bld.shape[1]
-    m = lam_b.size + 2
-    lam = np.empty(m, dtype=np.complex128)
-    sweeps = eigenvalues(lam_b, md, kk, cc, bld, f, lam)
-    if sweeps < 0:
-        return 0, FAIL_NOT_CONVERGED, 0.0, MAXIT
-    nup = 0
-    nlo = 0
-    for i in range(m):
-        li = lam[i]
-        a2 = _abs2(li)
-        if li.imag * li.imag > IMAG_TOL * IMAG_TOL * a2:
-            if li.imag > 0:
-                nup += 1
-            else:
-                nlo += 1
-        for k in range(i + 1, m):
-            if _abs2(li - lam[k]) < SEP_TOL * SEP_TOL * a2:
-                return 0, FAIL_CLOSE_EIGENVALUES, 0.0, sweeps
-    if nup != nlo:
-        return 0, FAIL_CONJUGATE_PAIRS, 0.0, sweeps
+    ID_TOL = tol[1]
+    GROWTH_TOL = tol[2]
+    resid = np.empty((W.shape[0] - 2, n + 2), dtype=np.complex128)
+    count, fl, sweeps = sec.eigen(lam, W, lo, hi, H, D, mf, md, kk, cc, lam_out, resid)
+    if fl == sec.NOT_CONVERGED:
+        return 0, FAIL_NOT_CONVERGED, -1.0, sweeps
+    if fl == sec.IDENTITY:
+        return 0, FAIL_EIGEN_IDENTITY, -1.0, sweeps
+    if fl != sec.OK:
+        return 0, FAIL_NONFINITE, -1.0, sweeps
     # RK4 stability from the eigenvalues alone (as integrators.rk4_spectral_radius): no modes needed
     rho = 0.0
-    for i in range(m):
-        x = h * lam[i]
+    for i in range(count):
+        x = h * lam_out[i]
         P = 1.0 + x * (1.0 + x * (0.5 + x * (1.0 / 6.0 + x / 24.0)))
         rho = max(rho, np.sqrt(_abs2(P)) ** substeps)
+    if not np.isfinite(rho):
+        return 0, FAIL_NONFINITE, -1.0, sweeps
     if rho > 1.0:
         return 0, FAIL_NONE, rho, sweeps
-    r = np.empty(n, dtype=np.complex128)
-    qp = np.empty(n, dtype=np.complex128)
-    dg = np.empty(n, dtype=np.complex128)
-    v = np.empty(n + 1, dtype=np.complex128)
+    # distinct neighbours (roots come ordered by frequency)
+    for i in range(count - 1):
+        if _abs2(lam_out[i + 1] - lam_out[i]) < SEP_TOL * SEP_TOL * _abs2(lam_out[i]):
+            return 0, FAIL_CLOSE_EIGENVALUES, rho, sweeps
     s0 = 0.0
     s1 = 0.0
     g0s = 0.0
     g1s = 0.0
-    k = 0
-    for i in range(m):
-        li = lam[i]
-        a2 = _abs2(li)
+    for i in range(count):
+        li = lam_out[i]
+        R = resid[orow, i]
         w = 2.0
-        if li.imag * li.imag <= IMAG_TOL * IMAG_TOL * a2:
-            li = complex(li.real, 0.0)
+        if li.imag == 0.0:
             w = 1.0
-        elif li.imag < 0:
-            continue
-        R, res = _mode(li, bld, f, md, kk, cc, r, qp, dg, v)
-        if not (np.isfinite(R.real) and np.isfinite(R.imag) and np.isfinite(res)):
-            return 0, FAIL_NONFINITE, 0.0, sweeps
-        if res > RES_TOL:
-            return 0, FAIL_RESIDUAL, 0.0, sweeps
-        if w == 1.0:
             R = complex(R.real, 0.0)
+        if not (np.isfinite(R.real) and np.isfinite(R.imag)):
+            return 0, FAIL_NONFINITE, rho, sweeps
         s0 += w * R.real
         s1 += w * (li * R).real
         g0s += w * abs(R)
@@ -440,16 +338,15 @@ def modal_setup(lam_b, bld, f, md, kk, cc, h, substeps, coef, tol):
             mu = complex(mu.real, 0.0)
             c = complex(c.real, 0.0)
             bb = complex(bb.real, 0.0)
-        coef[0, k] = mu.real
-        coef[1, k] = mu.imag
-        coef[2, k] = c.real
-        coef[3, k] = c.imag
-        coef[4, k] = bb.real
-        coef[5, k] = bb.imag
-        k += 1
+        coef[0, i] = mu.real
+        coef[1, i] = mu.imag
+        coef[2, i] = c.real
+        coef[3, i] = c.imag
+        coef[4, i] = bb.real
+        coef[5, i] = bb.imag
     if g1s > GROWTH_TOL or abs(s0) > ID_TOL * g0s or abs(s1 + 1.0) > ID_TOL * g1s:
         return 0, FAIL_MODAL_IDENTITY, rho, sweeps
-    return k, FAIL_NONE, rho, sweeps
+    return count, FAIL_NONE, rho, sweeps
 
 
 @_jit
@@ -565,12 +462,15 @@ def start_values(lam_b, md, kk, cc, out):
 
 
 @_jit
-def fast_one(theta_si, bld, f, lam_b, h, substeps, u, y, want_y, tol):
+def fast_one(theta_si, bare, mf, h, substeps, u, y, want_y, tol):
     """One damper: (status, fail, sum y^2, rho, sweeps). status ST_OK/ST_UNSTABLE/ST_NONFINITE;
-    when ``fail`` != 0 the modal path gave up and the caller must use the dense fallback."""
-    coef = np.empty((6, lam_b.size + 2))
-    nm, fail, rho, sweeps = modal_setup(lam_b, bld, f, theta_si[0], theta_si[1], theta_si[2], h, substeps,
-                                        coef, tol)
+    when ``fail`` != 0 the modal path gave up and the caller must use the fallback (rho is then the RK4
+    spectral radius if the eigenvalues were found, else -1)."""
+    m = bare[0].size + 2
+    coef = np.empty((6, m))
+    lam = np.empty(m, dtype=np.complex128)
+    nm, fail, rho, sweeps = modal_setup(bare, mf, theta_si[0], theta_si[1], theta_si[2], h, substeps, coef, tol, 0,
+                                        lam)
     if fail != FAIL_NONE:
         return ST_OK, fail, 0.0, rho, sweeps
     if rho > 1.0:
@@ -582,23 +482,23 @@ def fast_one(theta_si, bld, f, lam_b, h, substeps, u, y, want_y, tol):
 
 
 @_jit
-def fast_batch(thetas_si, bld, f, lam_b, h, substeps, u, Y, want_y, status, fail, ss, rho, sweeps, tol):
-    """:func:`fast_one` over the rows of ``thetas_si`` (B, 3), the recurrences run BATCH_CHUNK at a time
-    (:func:`batch_run`). Fills status, fail, ss, rho, sweeps (B,) and Y (B, N) when ``want_y``; rows with
-    fail != 0 are left for the dense fallback. θ rows must be in the support."""
+def fast_batch(thetas_si, bare, mf, h, substeps, u, Y, want_y, status, fail, ss, rho, sweeps, tol):
+    """:func:`fast_one` over the rows of ``thetas_si`` (B, 3), the recurrences run up to BATCH_CHUNK at a
+    time (:func:`batch_run`, as wide as the chunk). Fills status, fail, ss, rho, sweeps (B,) and Y (B, N)
+    when ``want_y``; rows with fail != 0 are left for the fallback. θ rows must be in the support."""
     B = thetas_si.shape[0]
-    m = lam_b.size + 2
+    m = bare[0].size + 2
     coef = np.empty((6, m))
-    C = np.zeros((m, 6, BATCH_CHUNK))
-    css = np.empty(BATCH_CHUNK)
+    lam = np.empty(m, dtype=np.complex128)
     for b0 in range(0, B, BATCH_CHUNK):
         Bc = min(BATCH_CHUNK, B - b0)
-        C[:] = 0.0
+        C = np.zeros((m, 6, Bc))
+        css = np.empty(Bc)
         nmax = 0
         for j in range(Bc):
             b = b0 + j
-            nm, fl, r, sw = modal_setup(lam_b, bld, f, thetas_si[b, 0], thetas_si[b, 1], thetas_si[b, 2], h,
-                                        substeps, coef, tol)
+            nm, fl, r, sw = modal_setup(bare, mf, thetas_si[b, 0], thetas_si[b, 1], thetas_si[b, 2], h, substeps,
+                                        coef, tol, 0, lam)
             fail[b] = fl
             rho[b] = r
             sweeps[b] = sw
@@ -613,13 +513,97 @@ def fast_batch(thetas_si, bld, f, lam_b, h, substeps, u, Y, want_y, status, fail
                 for q in range(6):
                     C[k, q, j] = coef[q, k]
             nmax = max(nmax, nm)
-        batch_run(C, nmax, u, css, Y, want_y, b0, Bc)
+        if Bc == 1:
+            if fail[b0] == FAIL_NONE and status[b0] == ST_OK:
+                css[0] = modal_run(coef, nmax, u, Y[b0] if want_y else Y[0, :0], want_y)
+        else:
+            batch_run(C, nmax, u, css, Y, want_y, b0, Bc)
         for j in range(Bc):
             b = b0 + j
             if fail[b] == FAIL_NONE and status[b] == ST_OK:
                 ss[b] = css[j]
                 if not np.isfinite(css[j]):
                     status[b] = ST_NONFINITE
+
+
+@_jit
+def tridiag_rk4(m, k, c, f, md, kk, cc, dt, substeps, u, y, want_y):
+    """The fallback: the paper's RK4 on building + damper, O(n) per step (the stiffness and damping are
+    tridiagonal, the damper a border on floor ``f``). Same arithmetic as :func:`integrators.rk4_reference`
+    (input linearly interpolated, ``substeps`` RK4 steps per sample). Fills y (N,) with the top floor's
+    displacement when ``want_y``; returns sum_t y[t]^2.
+
+    m, k, c (n,) floor masses and story stiffnesses/dampings (SI); f the damper's floor (0-based).
+    """
+    n = m.size
+    d = n + 1
+    h = dt / substeps
+    x = np.zeros(d)
+    v = np.zeros(d)
+    xs = np.empty(d)
+    vs = np.empty(d)
+    ax = np.empty(d)   # accumulated increments
+    av = np.empty(d)
+    kv = np.empty(d)   # stage acceleration
+    st = np.empty(n + 1)
+    N = u.size
+    ss = 0.0
+    if want_y:
+        y[0] = 0.0
+    for t in range(N - 1):
+        u0 = u[t]
+        du = u[t + 1] - u[t]
+        for j in range(substeps):
+            for q in range(d):
+                ax[q] = 0.0
+                av[q] = 0.0
+            for stage in range(4):
+                if stage == 0:
+                    fr = j / substeps
+                    wgt = 1.0
+                elif stage == 3:
+                    fr = (j + 1.0) / substeps
+                    wgt = 1.0
+                else:
+                    fr = (j + 0.5) / substeps
+                    wgt = 2.0
+                ug = u0 + fr * du
+                # stage state (x + a * previous stage's derivative) is in xs, vs
+                if stage == 0:
+                    for q in range(d):
+                        xs[q] = x[q]
+                        vs[q] = v[q]
+                # story forces (story i between floor i-1 and floor i; floor -1 is the ground)
+                st[0] = k[0] * xs[0] + c[0] * vs[0]
+                for i in range(1, n):
+                    st[i] = k[i] * (xs[i] - xs[i - 1]) + c[i] * (vs[i] - vs[i - 1])
+                st[n] = 0.0
+                fd = kk * (xs[n] - xs[f]) + cc * (vs[n] - vs[f])
+                for i in range(n):
+                    kv[i] = (st[i + 1] - st[i]) / m[i] - ug
+                kv[f] += fd / m[f]
+                kv[n] = -fd / md - ug
+                # derivative of the stage: (vs, kv); accumulate and form the next stage state
+                if stage < 3:
+                    a2 = 0.5 * h if stage < 2 else h
+                    for q in range(d):
+                        ax[q] += wgt * vs[q]
+                        av[q] += wgt * kv[q]
+                        xn = x[q] + a2 * vs[q]
+                        vs[q] = v[q] + a2 * kv[q]
+                        xs[q] = xn
+                else:
+                    for q in range(d):
+                        ax[q] += vs[q]
+                        av[q] += kv[q]
+            for q in range(d):
+                x[q] += h / 6.0 * ax[q]
+                v[q] += h / 6.0 * av[q]
+        yt = x[n - 1]
+        if want_y:
+            y[t + 1] = yt
+        ss += yt * yt
+    return ss
 
 
 @_jit

@@ -1,34 +1,31 @@
 """The fast path of the RK4 likelihood: the same RK4 answer as :func:`integrators.rk4_reference`,
-decoupled in the damped modal coordinates of the building + TMD.
+decoupled in the damped modal coordinates of the building + TMD, for buildings of any height.
 
-Method (per parameter set θ; O(n) per eigenvalue except the Aberth sweep's O(n^2) root sum):
+Method (per parameter set θ; O(n) for the eigen-solve, O(n) per record sample for the recurrence):
 
-1. Eigenvalues. The damped eigenvalues are the 2(n+1) roots of det T(l), T(l) = l^2 M + l C + K (mass-scaled:
-   l^2 I + l C~ + K~). With the damper eliminated first (a leaf of the tree; the Schur complement on its
-   floor's diagonal entry, so any damper floor works), T is symmetric tridiagonal, and det T and
-   d/dl log det T follow in O(n) from the LDL^T pivot recurrence r_1 = T_11, r_j = T_jj - T_(j,j-1)^2 / r_(j-1).
-   All roots come at once from the Ehrlich-Aberth simultaneous iteration (cubic convergence), on the upper
-   half-plane only (conjugates implicit), started from the bare building's eigenvalues (computed once) and
-   the damper-on-fixed-base pair; a full iteration from a start nudged off conjugate symmetry handles real
-   (overdamped) eigenvalues.
+1. Eigenvalues. Once per building (:func:`bare_modes`): the bare building's damped modes (for story damping
+   proportional to story stiffness from the symmetric tridiagonal eigenproblem, otherwise from the state
+   matrix), and their weights at the damper's floor. Per θ, the damper is a rank-one change: the 2(n+1)
+   damped eigenvalues are the roots of its secular equation on the bare modes, found by a local
+   Ehrlich-Aberth iteration in which each root is an offset from its bare pole and each O(n) sum is split
+   into near poles (direct) and far poles (a Taylor series precomputed per building); see
+   :mod:`tmd_bayes.physics._secular`. The trace and determinant identities of the eigenvalues are checked.
 2. Stability. RK4 is unstable iff max |R(h l)|^substeps > 1 (R the RK4 stability polynomial): decided from the
    eigenvalues, as :func:`integrators.rk4_spectral_radius` does.
-3. Modes. Eigenvector from a twisted factorisation (pivots from the bottom and from the top, joined where
-   |gamma_k| is smallest; stable for modes localised anywhere). T is complex symmetric, so the left eigenvector
-   of the state matrix is (v^T (l M + C), v^T M) and the modal input is beta = -(v^T M r)/(v^T (2 l M + C) v).
-   Top-floor displacement y = sum_i R_i z_i with R_i = v_i[top] beta_i.
+3. Modes. The eigenvector of a root is T_b(l)^-1 e_f (floors) and -1/(m_d l^2) (damper), so an output (a
+   floor's displacement) has a per-mode coefficient from one more sum of weights; the modal input is
+   beta = (v^T M r) / F'(l). Output rows are rows of weights: :func:`bare_modes` takes the floors whose
+   displacement is wanted (the likelihood uses the top floor's).
 4. RK4. RK4 acts on each modal coordinate as the scalar RK4 of z' = l z + u: mu = R(h l) (composed over
    substeps) and the input weights g0, g1 of the scalar step with unit inputs, so
    z[n+1] = mu z[n] + R g0 u[n] + R g1 u[n+1]; written with w = z - R g1 u as w[n+1] = mu w[n] + c u[n]. One
    complex recurrence per conjugate pair (one real one per real eigenvalue), summed on the fly. The batch
-   API runs these recurrences for 32 parameter sets at once, vectorised over the sets.
-5. Safe fallback. When Aberth does not converge, eigenvalues are nearly repeated (relative separation
-   < 1e-3), an eigenvector residual ||T(l) v|| is not small (> 1e-11 relative), the roots are not in
-   conjugate pairs, or the modal identities sum_i R_i = 0 and sum_i l_i R_i = -1 (the displacement rows of B
-   and A B) fail or cancel heavily (sum |l_i R_i| > 20), the dense one-step map Phi, G0, G1 of
-   :func:`integrators.rk4_map` is run instead (compiled). The thresholds come from a sweep towards an
-   exceptional point (a defective state matrix), where the modal path degrades; :class:`FastStats` counts
-   the fallbacks.
+   API runs these recurrences for up to 32 parameter sets at once, vectorised over the sets.
+5. Safe fallback. When the eigen-iteration does not converge, the identities fail, neighbouring eigenvalues
+   coincide, or the modal identities sum_i R_i = 0 and sum_i l_i R_i = -1 (the displacement rows of B and
+   A B) fail or cancel heavily (sum |l_i R_i| > 20: near a defective state matrix), the RK4 is run as the
+   compiled tridiagonal loop :func:`_kernels.tridiag_rk4` (O(n) per step; no dense map, no LAPACK per call);
+   :class:`FastStats` counts the fallbacks.
 
 :class:`FastModel` holds what does not depend on θ.
 """
@@ -39,13 +36,16 @@ from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 
 import numpy as np
+import scipy.linalg
+from threadpoolctl import threadpool_limits
 
 from tmd_bayes.physics import _kernels as kern
+from tmd_bayes.physics import _secular as sec
 from tmd_bayes.physics.integrators import rk4_map, rk4_spectral_radius
 from tmd_bayes.physics.records import GroundMotion
 from tmd_bayes.physics.structure import TMD, Building, assemble, state_space, top_index
 
-__all__ = ["FastModel", "FastStats", "FAIL_NAMES", "building_arrays"]
+__all__ = ["FastModel", "FastStats", "FAIL_NAMES", "building_arrays", "bare_modes", "BareModes"]
 
 FAIL_NAMES = kern.FAIL_NAMES
 
@@ -70,6 +70,107 @@ def building_arrays(building: Building) -> np.ndarray:
     bld[5] = np.abs(bld[0]) + ko + np.append(ko[1:], 0.0)
     bld[6] = np.abs(bld[1]) + co + np.append(co[1:], 0.0)
     return bld
+
+
+@dataclass(frozen=True, eq=False)
+class BareModes:
+    """The bare building's upper damped eigenvalues ``lam`` (n,), sorted by frequency, and the secular
+    solver's data for a damper on floor ``f`` (0-based): weight rows W (2 + outputs, n), near windows lo, hi,
+    far-field Taylor coefficients H and radii D (:func:`_secular.far_field`); ``proportional`` tells whether
+    the tridiagonal eigenproblem was used. ``kernel_args`` is the tuple the kernels take."""
+
+    lam: np.ndarray
+    W: np.ndarray
+    lo: np.ndarray
+    hi: np.ndarray
+    H: np.ndarray
+    D: np.ndarray
+    f: int
+    outputs: tuple
+    proportional: bool
+
+    @property
+    def kernel_args(self) -> tuple:
+        return (self.lam, self.W, self.lo, self.hi, self.H, self.D)
+
+
+def _empty_bare(f, outputs) -> BareModes:
+    z = np.zeros(0, dtype=np.complex128)
+    return BareModes(z, np.zeros((2 + len(outputs), 0), dtype=np.complex128), np.zeros(0, dtype=np.int64),
+                     np.zeros(0, dtype=np.int64), np.zeros((0, 2 + len(outputs), sec.NTAY), dtype=np.complex128),
+                     np.zeros(0), f, tuple(outputs), False)
+
+
+def bare_modes(building: Building, f: int, outputs=None) -> BareModes:
+    """The bare building's damped modes and the secular solver's data for a damper on floor ``f`` (0-based).
+
+    Parameters
+    ----------
+    building : Building
+    f : int
+        0-based floor of the damper.
+    outputs : sequence of int, optional
+        0-based floors whose displacement is an output row (default: the top floor only).
+
+    Story damping proportional to story stiffness (c_j / k_j the same for every story, as in the paper and
+    the height family of the model files) has the undamped mode shapes: the symmetric tridiagonal
+    eigenproblem of M^-1/2 K M^-1/2 (scipy ``eigh_tridiagonal``, O(n^2)) gives them. Otherwise the modes come
+    from the 2n x 2n state matrix (LAPACK, once per building). Linear algebra here runs on one thread.
+    A bare building with real (overdamped) eigenvalues has no data (n = 0): every θ then takes the fallback.
+    """
+    outputs = (building.n_floors - 1,) if outputs is None else tuple(int(o) for o in outputs)
+    m, k, c = building.masses, building.stiffnesses, building.dampings
+    n = m.size
+    ratio = c / k
+    M, C, K = assemble(building)
+    prop = bool(np.all(np.abs(ratio - ratio[0]) <= 1e-12 * max(ratio[0], 1e-300)))
+    with threadpool_limits(1):
+        if prop:
+            a = float(ratio[0])
+            sq = np.sqrt(m)
+            d = (k + np.append(k[1:], 0.0)) / m
+            if n == 1:
+                w2, psi = d.copy(), np.ones((1, 1))
+            else:
+                w2, psi = scipy.linalg.eigh_tridiagonal(d, -k[1:] / (sq[1:] * sq[:-1]))
+            phi = (psi / sq[:, None]).astype(np.complex128)
+            disc = w2 - 0.25 * a * a * w2 * w2
+            if np.any(disc <= 0.0):
+                return _empty_bare(f, outputs)
+            lam = -0.5 * a * w2 + 1j * np.sqrt(disc)
+            anorm = 2.0 * lam + a * w2  # phi^T (2 l M + C) phi with phi^T M phi = 1, phi^T C phi = a w^2
+        else:
+            A, _ = state_space(M, C, K)
+            ev, V = np.linalg.eig(A)
+            up = ev.imag > 0
+            if int(up.sum()) != n:
+                return _empty_bare(f, outputs)
+            lam = ev[up]
+            phi = V[:n, up]
+            anorm = np.einsum("ij,ij->j", phi, 2.0 * lam[None, :] * m[:, None] * phi + C @ phi)
+    o = np.argsort(lam.imag, kind="stable")
+    lam, phi, anorm = np.ascontiguousarray(lam[o]), phi[:, o], anorm[o]
+    pf = phi[f] / anorm
+    W = np.empty((2 + len(outputs), n), dtype=np.complex128)
+    W[0] = phi[f] * pf
+    W[1] = (m @ phi) * pf
+    for i, r in enumerate(outputs):
+        W[2 + i] = phi[r] * pf
+    # partial fractions of T_b^-1 at the damper floor: sum over all 2n poles of w is 0, of l w is 1/m_f
+    s0 = 2.0 * W[0].real.sum()
+    s1 = 2.0 * (lam * W[0]).real.sum()
+    scale = 2.0 * np.abs(lam * W[0]).sum()
+    if not (np.all(np.isfinite(W)) and abs(s0) <= 1e-8 * scale and abs(s1 * m[f] - 1.0) <= 1e-8 * scale * m[f]):
+        return _empty_bare(f, outputs)
+    idx = np.arange(n)
+    lo = np.maximum(idx - sec.KWIN, 0).astype(np.int64)
+    hi = np.minimum(idx + sec.KWIN, n - 1).astype(np.int64)
+    H = np.zeros((n, W.shape[0], sec.NTAY), dtype=np.complex128)
+    D = np.zeros(n)
+    sec.far_field(lam, W, lo, hi, H, D)
+    if n <= 2 * sec.KWIN + 1:
+        D[:] = 0.0  # the far sum is the conjugates only: direct is cheaper than the series
+    return BareModes(lam, W, lo, hi, H, D, int(f), outputs, prop)
 
 
 @dataclass
@@ -115,10 +216,9 @@ class FastModel:
         RK4 steps per record sample.
     threads : int
         Threads for the batch API (each runs a serial compiled chunk without the GIL).
-    tolerances : tuple of 5 floats
-        Acceptance tests of the modal path (``_kernels.DEFAULT_TOL``: eigenvalue separation, eigenvector
-        residual, real-eigenvalue test, modal identities, cancellation growth); tighter values send more
-        θ to the dense fallback.
+    tolerances : tuple of 3 floats
+        Acceptance tests of the modal path (``_kernels.DEFAULT_TOL``: neighbouring-eigenvalue separation,
+        modal identities, cancellation growth); tighter values send more θ to the fallback.
     """
 
     building: Building
@@ -131,32 +231,41 @@ class FastModel:
 
     def __post_init__(self):
         b = self.building
-        object.__setattr__(self, "_bld", building_arrays(b))
         object.__setattr__(self, "_f", TMD(1.0, 1.0, 0.0, self.tmd_floor).floor_index(b))
-        M, C, K = assemble(b)
-        A, _ = state_space(M, C, K)
-        object.__setattr__(self, "_lam_b", np.ascontiguousarray(np.linalg.eigvals(A), dtype=np.complex128))
+        object.__setattr__(self, "_bare", bare_modes(b, self._f))
+        object.__setattr__(self, "_args", self._bare.kernel_args)
+        object.__setattr__(self, "_mf", float(b.masses[self._f]))
         object.__setattr__(self, "_u", np.ascontiguousarray(self.record.acc, dtype=float))
+        object.__setattr__(self, "_dt", float(self.record.dt))
         object.__setattr__(self, "_h", float(self.record.dt) / int(self.substeps))
         tol = np.array(self.tolerances, dtype=float)
-        if tol.shape != (5,):
-            raise ValueError(f"tolerances: need 5 values, got {self.tolerances!r}")
+        if tol.shape != (3,):
+            raise ValueError(f"tolerances: need 3 values, got {self.tolerances!r}")
         object.__setattr__(self, "_tol", tol)
+        object.__setattr__(self, "_mkc", (np.ascontiguousarray(b.masses), np.ascontiguousarray(b.stiffnesses),
+                                          np.ascontiguousarray(b.dampings)))
 
     @property
     def n_samples(self) -> int:
         return self._u.size
 
-    # ---- dense fallback -------------------------------------------------------------------------
+    @property
+    def bare(self) -> BareModes:
+        """The bare building's modes and the secular solver's data (:func:`bare_modes`)."""
+        return self._bare
+
+    # ---- fallbacks ------------------------------------------------------------------------------
     def dense(self, theta_si, want_y: bool = True):
-        """The dense compiled RK4 map for one θ (SI): (y or None, status, sum y^2, spectral radius)."""
+        """The dense compiled RK4 map for one θ (SI): (y or None, status, sum y^2, spectral radius).
+        ``engine="dense"`` (a cross-check); the fast path's fallback is :meth:`tridiagonal`."""
         md, kk, cc = (float(x) for x in theta_si)
         M, C, K = assemble(self.building, TMD(md, kk, cc, self.tmd_floor))
         A, B = state_space(M, C, K)
-        rho = rk4_spectral_radius(A, self.record.dt, self.substeps)
-        if rho > 1.0:
-            return None, kern.ST_UNSTABLE, 0.0, rho
-        Phi, G0, G1 = rk4_map(A, B, self.record.dt, self.substeps)
+        with threadpool_limits(1):
+            rho = rk4_spectral_radius(A, self.record.dt, self.substeps)
+            if rho > 1.0:
+                return None, kern.ST_UNSTABLE, 0.0, rho
+            Phi, G0, G1 = rk4_map(A, B, self.record.dt, self.substeps)
         Z = np.empty((self.n_samples, Phi.shape[0]))
         with np.errstate(all="ignore"):
             kern.dense_states(np.ascontiguousarray(Phi.T), G0, G1, self._u, Z)
@@ -166,12 +275,59 @@ class FastModel:
             return None, kern.ST_NONFINITE, ss, rho
         return (y if want_y else None), kern.ST_OK, ss, rho
 
-    def eigenvalues(self, theta_si):
-        """Damped eigenvalues (1/s) of building + damper by the Aberth iteration: (lam (2n+2,), sweeps);
-        sweeps = -1 if it did not converge."""
+    def spectral_radius(self, theta_si) -> float:
+        """RK4 spectral radius for one θ without the modal path: the compact compiled Aberth iteration on
+        det T(l) (O(n^2) per sweep), and LAPACK on one thread only if that does not converge."""
         md, kk, cc = (float(x) for x in theta_si)
+        if "_bld" not in self.__dict__:
+            M, C, K = assemble(self.building)
+            A, _ = state_space(M, C, K)
+            with threadpool_limits(1):
+                lam_b = np.ascontiguousarray(np.linalg.eigvals(A), dtype=np.complex128)
+            object.__setattr__(self, "_bld", building_arrays(self.building))
+            object.__setattr__(self, "_lam_b", lam_b)
         lam = np.empty(self._lam_b.size + 2, dtype=np.complex128)
         sweeps = kern.eigenvalues(self._lam_b, md, kk, cc, self._bld, self._f, lam)
+        if sweeps < 0:
+            M, C, K = assemble(self.building, TMD(md, kk, cc, self.tmd_floor))
+            A, _ = state_space(M, C, K)
+            with threadpool_limits(1):
+                return rk4_spectral_radius(A, self.record.dt, self.substeps)
+        x = self._h * lam
+        P = 1 + x * (1 + x * (1 / 2 + x * (1 / 6 + x / 24)))
+        return float(np.max(np.abs(P)) ** self.substeps)
+
+    def tridiagonal(self, theta_si, want_y: bool = True, rho: float = -1.0):
+        """The fallback for one θ (SI): the compiled tridiagonal RK4 loop, O(n) per step.
+        ``rho`` is the RK4 spectral radius if known (< 0: computed by :meth:`spectral_radius`).
+        Returns (y or None, status, sum y^2, rho)."""
+        md, kk, cc = (float(x) for x in theta_si)
+        if rho < 0.0:
+            rho = self.spectral_radius(theta_si)
+        if rho > 1.0:
+            return None, kern.ST_UNSTABLE, 0.0, rho
+        m, k, c = self._mkc
+        y = np.empty(self.n_samples)
+        with np.errstate(all="ignore"):
+            ss = kern.tridiag_rk4(m, k, c, self._f, md, kk, cc, self._dt, int(self.substeps), self._u, y, True)
+        if not (np.isfinite(ss) and np.all(np.isfinite(y))):
+            return None, kern.ST_NONFINITE, ss, rho
+        return (y if want_y else None), kern.ST_OK, float(ss), rho
+
+    def eigenvalues(self, theta_si):
+        """Damped eigenvalues (1/s) of building + damper by the secular solver: (lam (2n+2,), sweeps);
+        sweeps = -1 if it did not converge (or the identities failed)."""
+        md, kk, cc = (float(x) for x in theta_si)
+        n = self.building.n_floors
+        roots = np.empty(n + 2, dtype=np.complex128)
+        if self._bare.lam.size == 0:
+            return np.full(2 * n + 2, np.nan + 0j), -1
+        resid = np.empty((self._bare.W.shape[0] - 2, n + 2), dtype=np.complex128)
+        count, fail, sweeps = sec.eigen(*self._args, self._mf, md, kk, cc, roots, resid)
+        if fail != sec.OK:
+            return np.full(2 * n + 2, np.nan + 0j), -1
+        r = roots[:count]
+        lam = np.concatenate([r, r[r.imag != 0.0].conj()])
         return lam, int(sweeps)
 
     # ---- one θ ----------------------------------------------------------------------------------
@@ -187,18 +343,18 @@ class FastModel:
         sumsq : float
             sum_n y[n]^2 in m^2.
         fail : int
-            Why the modal path fell back to the dense map (0 = it did not).
+            Why the modal path fell back to the tridiagonal loop (0 = it did not).
         """
         th = np.ascontiguousarray(theta_si, dtype=float)
         if force_dense:
             y, st, ss, _ = self.dense(th, want_y)
             return y, st, ss, -1
         y = np.empty(self.n_samples) if want_y else np.empty(0)
-        st, fail, ss, _, _ = kern.fast_one(th, self._bld, self._f, self._lam_b, self._h, int(self.substeps),
-                                           self._u, y, want_y, self._tol)
+        st, fail, ss, rho, _ = kern.fast_one(th, self._args, self._mf, self._h, int(self.substeps), self._u, y,
+                                             want_y, self._tol)
         self.stats.add_one(fail)
         if fail != kern.FAIL_NONE:
-            y, st, ss, _ = self.dense(th, want_y)
+            y, st, ss, _ = self.tridiagonal(th, want_y, rho)
             return y, st, ss, fail
         if st != kern.ST_OK:
             return None, st, ss, fail
@@ -219,13 +375,13 @@ class FastModel:
         th = np.ascontiguousarray(np.asarray(thetas_si, dtype=float).reshape(-1, 3))
         B = th.shape[0]
         N = self.n_samples
-        Y = np.empty((B, N)) if want_y else np.empty((0, 0))
+        Y = np.empty((B, N)) if want_y else np.empty((1, 0))
         status = np.zeros(B, dtype=np.int64)
         fail = np.zeros(B, dtype=np.int64)
         ss = np.zeros(B)
         rho = np.zeros(B)
         sweeps = np.zeros(B, dtype=np.int64)
-        args = (self._bld, self._f, self._lam_b, self._h, int(self.substeps), self._u)
+        args = (self._args, self._mf, self._h, int(self.substeps), self._u)
 
         def chunk(lo, hi):
             kern.fast_batch(th[lo:hi], *args, Y[lo:hi] if want_y else Y, want_y, status[lo:hi], fail[lo:hi],
@@ -242,7 +398,7 @@ class FastModel:
                 list(ex.map(chunk, edges[:-1], edges[1:]))
         self.stats.add(fail)
         for i in np.flatnonzero(fail != kern.FAIL_NONE):
-            y, st, s, _ = self.dense(th[i], want_y)
+            y, st, s, _ = self.tridiagonal(th[i], want_y, float(rho[i]))
             status[i] = st
             ss[i] = s
             if want_y:

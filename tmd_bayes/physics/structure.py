@@ -85,6 +85,29 @@ class Building:
         return cls(np.full(n, float(mass)), np.full(n, float(stiffness)), np.full(n, float(damping)))
 
     @classmethod
+    def with_period(cls, n: int, mass, period: float, damping) -> "Building":
+        """n floors with the same story stiffness, chosen so that the fundamental period is ``period`` (s).
+
+        ``mass`` (kg) and ``damping`` (N s/m) are numbers or per-floor lists. The height family of the
+        model files uses ``period = 0.1 n`` (the approximate period T_a = 0.1 N of ASCE 7-16 Eq. 12.8-8):
+        with the paper's floors (360 t) that is a story stiffness of about 580 MN/m at any height (the
+        paper's 10 stories: 650 MN/m, T1 = 0.989 s). The stiffness is found by bisection on
+        the first eigenvalue of K - w^2 M (the first period scales as k^-1/2, exactly, for uniform k).
+        """
+        if int(n) != n or n < 1:
+            raise StructureError(f"floors: need a positive integer, got {n}")
+        n = int(n)
+        if not (np.isfinite(period) and period > 0):
+            raise StructureError(f"fundamental period = {period!r}: must be > 0")
+        m = np.broadcast_to(np.asarray(mass, dtype=float), (n,)).copy()
+        c = np.broadcast_to(np.asarray(damping, dtype=float), (n,)).copy()
+        probe = cls(m, np.ones(n), c)  # unit stiffness: periods scale as k^-1/2
+        M, _, K = assemble(probe)
+        w2 = float(scipy.linalg.eigh(K, M, eigvals_only=True, subset_by_index=[0, 0])[0])
+        k = (2.0 * np.pi / period) ** 2 / w2
+        return cls(m, np.full(n, k), c)
+
+    @classmethod
     def paper(cls) -> "Building":
         """The paper's building: 10 floors of 360 t, 650 MN/m, 6.2 MN s/m."""
         return cls.uniform(10, 360 * TONNE, 650 * MEGA, 6.2 * MEGA)

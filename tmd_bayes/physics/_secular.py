@@ -1,0 +1,471 @@
+"""Compiled (numba) eigen-solver of the fast path for buildings of any height: the secular equation of the
+damper on the bare building's damped modes. See :mod:`tmd_bayes.physics.fast` for where it is used.
+
+The bare building (no damper) has the quadratic pencil T_b(l) = l^2 M + l C + K with 2n damped eigenvalues
+l_i (conjugate pairs; the n upper ones are kept, sorted by frequency) and eigenvectors phi_i, normalised by
+a_i = phi_i^T T_b'(l_i) phi_i, so that T_b(mu)^-1 = sum_i phi_i phi_i^T / (a_i (mu - l_i)) over all 2n.
+None of that depends on the damper: it is computed once per building (:func:`fast.bare_modes`).
+
+The damper (mass md, link k(mu) = cc mu + kk to floor f) is a rank-one change of the pencil. Eliminating
+it, the damped eigenvalues of building + damper are the 2n + 2 roots of the secular function
+
+    F(mu) = 1/k(mu) + 1/(md mu^2) + g(mu),     g(mu) = sum_i w_i / (mu - l_i),  w_i = phi_i[f]^2 / a_i,
+
+and for a root mu the eigenvector is v = T_b(mu)^-1 e_f (floors), v_d = -1/(md mu^2) (damper), with
+v^T T'(mu) v = -F'(mu). The modal input of the ground acceleration is beta = (h_p(mu) - 1/mu^2) / F'(mu),
+h_p(mu) = sum_i q_i / (mu - l_i), q_i = (phi_i^T M r) phi_i[f] / a_i, and the output "floor r displacement"
+has the per-mode coefficient v_r = h_r(mu) = sum_i o_ri / (mu - l_i), o_ri = phi_i[r] phi_i[f] / a_i: an
+output is one row of weights, and the residue of mode mu in it is R = h_r(mu) beta.
+
+Every such sum is O(n) when written out; here each root mu_k = l_j + delta_k is kept as an offset from its
+anchor pole l_j and the sum is split into the poles near l_j (index window j-KWIN..j+KWIN, summed directly)
+and the far poles (the rest, and all the conjugates), whose sum is a Taylor series in delta with
+coefficients H[j, row, p] = sum_far c_i / (l_j - l_i)^(p+1) computed once per building. The series is used
+only where |delta| <= RHO_MAX times the distance to the nearest far pole (error below RHO_MAX^NTAY of the
+sum's scale); elsewhere the far sum is done directly. So one evaluation costs O(KWIN + NTAY), not O(n).
+
+Roots are found by a local Ehrlich-Aberth iteration: Newton on F(mu) prod_near (mu - l_i) / prod_(near
+roots) (mu - mu_l), the nearby poles divided out and the nearby roots deflated, started from the
+first-order shift of each pole (the damper root from its fixed-base frequency). The damper pair, when it
+leaves the upper half-plane (an overdamped damper), comes from the trace and determinant identities
+
+    sum(roots) - sum(poles) = -cc/md - cc/m_f,      prod(roots) / prod(poles) = kk/md,
+
+and a Newton polish. Both identities are then checked for every solution (a missed or doubled root breaks
+them), besides the modal identities of the caller.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numba import njit
+
+_jit = njit(cache=True, nogil=True, error_model="numpy")
+
+KWIN = 12          # poles each side of the anchor summed directly
+KROOT = 12         # roots each side deflated in the local Aberth correction
+NTAY = 24         # Taylor terms of the far-pole sums
+RHO_MAX = 0.2     # |delta| / (distance to the nearest far pole) allowed for the Taylor far field
+MAXIT = 60
+CONV_TOL = 2e-15  # relative correction below which a root is final
+IDENT_TOL = 1e-8  # trace and determinant identities, relative to their scale
+DUP_TOL = 1e-9    # two iterates closer than this (relative) sit on one root
+MAX_REPAIRS = 4
+
+# failure codes (the same numbers as tmd_bayes.physics._kernels)
+OK = 0
+NOT_CONVERGED = 1
+IDENTITY = 5
+NONFINITE = 6
+
+
+@_jit
+def _abs2(z):
+    return z.real * z.real + z.imag * z.imag
+
+
+@_jit
+def _inv(z):
+    """1/z for complex z; 1/0 = inf (numba raises on a complex division by zero)."""
+    d = z.real * z.real + z.imag * z.imag
+    if d > 1e-290 and d < 1e290:
+        return complex(z.real / d, -z.imag / d)
+    a = max(abs(z.real), abs(z.imag))
+    if a == 0.0:
+        return complex(np.inf, 0.0)
+    if a == np.inf:
+        return 0j
+    zr = z.real / a
+    zi = z.imag / a
+    dd = zr * zr + zi * zi
+    return complex(zr / dd / a, -zi / dd / a)
+
+
+@_jit
+def far_field(lam, W, lo, hi, H, D):
+    """Taylor coefficients of the far-pole sums (once per building).
+
+    lam (n,) upper poles; W (nw, n) weight rows; lo, hi (n,) the near window of each anchor; fills
+    H (n, nw, NTAY): H[j, r, p] = sum_far W[r, i] / (l_j - l_i)^(p+1) (far: upper poles outside the window
+    and every conjugate pole, with conjugate weights); D (n,): distance from l_j to its nearest far pole.
+    """
+    n = lam.size
+    nw = W.shape[0]
+    ntay = H.shape[2]
+    for j in range(n):
+        dmin = np.inf
+        for r in range(nw):
+            for p in range(ntay):
+                H[j, r, p] = 0j
+        for s in range(2):
+            for i in range(n):
+                if s == 0 and lo[j] <= i <= hi[j]:
+                    continue
+                li = lam[i] if s == 0 else lam[i].conjugate()
+                d = lam[j] - li
+                dmin = min(dmin, np.sqrt(_abs2(d)))
+                t = _inv(d)
+                for r in range(nw):
+                    c = W[r, i] if s == 0 else W[r, i].conjugate()
+                    pw = c * t
+                    for p in range(ntay):
+                        H[j, r, p] += pw
+                        pw *= t
+        ok = True
+        for r in range(nw):
+            for p in range(ntay):
+                if not (np.isfinite(H[j, r, p].real) and np.isfinite(H[j, r, p].imag)):
+                    ok = False
+        D[j] = dmin if ok else 0.0
+
+
+@_jit
+def _rest_sums(j, delta, mu, lam, W, lo, hi, H, D, nrows, val, der):
+    """Sums over all 2n poles except the anchor pole j, at mu = l_j + delta, for rows 0..nrows-1 into
+    val; the mu-derivative of row 0 into der[0]."""
+    n = lam.size
+    for r in range(nrows):
+        val[r] = 0j
+    d0 = 0j
+    # near poles, directly (l_j - l_i + delta keeps delta's precision)
+    for i in range(lo[j], hi[j] + 1):
+        if i == j:
+            continue
+        t = _inv((lam[j] - lam[i]) + delta)
+        for r in range(nrows):
+            val[r] += W[r, i] * t
+        d0 -= W[0, i] * t * t
+    ad = np.sqrt(_abs2(delta))
+    if ad <= RHO_MAX * D[j]:
+        x = -delta
+        ntay = H.shape[2]
+        for r in range(nrows):
+            acc = H[j, r, ntay - 1]
+            for p in range(ntay - 2, -1, -1):
+                acc = acc * x + H[j, r, p]
+            val[r] += acc
+        acc = (ntay - 1) * H[j, 0, ntay - 1]
+        for p in range(ntay - 2, 0, -1):
+            acc = acc * x + p * H[j, 0, p]
+        d0 -= acc
+    else:
+        for s in range(2):
+            for i in range(n):
+                if s == 0 and lo[j] <= i <= hi[j]:
+                    continue
+                if s == 0:
+                    t = _inv((lam[j] - lam[i]) + delta)
+                else:
+                    t = _inv(mu - lam[i].conjugate())
+                for r in range(nrows):
+                    c = W[r, i] if s == 0 else W[r, i].conjugate()
+                    val[r] += c * t
+                d0 -= (W[0, i] if s == 0 else W[0, i].conjugate()) * t * t
+    der[0] = d0
+
+
+@_jit
+def _all_sums(mu, lam, W, nrows, val, der):
+    """Sums over all 2n poles at mu directly (roots without an anchor pole: the damper's)."""
+    n = lam.size
+    for r in range(nrows):
+        val[r] = 0j
+    d0 = 0j
+    for s in range(2):
+        for i in range(n):
+            li = lam[i] if s == 0 else lam[i].conjugate()
+            t = _inv(mu - li)
+            for r in range(nrows):
+                c = W[r, i] if s == 0 else W[r, i].conjugate()
+                val[r] += c * t
+            d0 -= (W[0, i] if s == 0 else W[0, i].conjugate()) * t * t
+    der[0] = d0
+
+
+@_jit
+def _damper_terms(mu, md, kk, cc):
+    """1/k(mu) + 1/(md mu^2) and its derivative."""
+    k = cc * mu + kk
+    ik = _inv(k)
+    im2 = _inv(md * mu * mu)
+    return ik + im2, -cc * ik * ik - 2.0 * im2 * _inv(mu)
+
+
+@_jit
+def _nearest_pole(lam, z):
+    """Index of the pole nearest in frequency to Im z (poles sorted by imaginary part)."""
+    n = lam.size
+    best = 0
+    bd = np.inf
+    for i in range(n):
+        d = abs(lam[i].imag - z.imag)
+        if d < bd:
+            bd = d
+            best = i
+    return best
+
+
+@_jit
+def solve(lam, W, lo, hi, H, D, mf, md, kk, cc, mode, c0, anc, cen, dl, roots, resid, work):
+    """All 2n + 2 damped eigenvalues of building + damper and the residues of output rows.
+
+    Parameters
+    ----------
+    lam, W, lo, hi, H, D : the bare building's data (see :func:`far_field`); W rows 0 (w), 1 (q), 2.. outputs.
+    mf : mass of the damper floor (kg); md, kk, cc : the damper (SI).
+    mode : 1 the damper pair is complex (its upper root iterated from c0), 2 it is real (from the identities).
+    anc (n+2,) int, cen (n+2,) complex, dl (n+2,) complex : work arrays (anchor pole or -1, centre, offset).
+    roots (n+2,) complex, output: the representative roots: n + 1 upper ones and, when the damper pair is
+        real, two real roots (count returned).
+    resid (nw-2, n+2) complex, output: the residue of each output row for each representative root
+        (conjugate roots have the conjugate residue).
+    work (2, nw) complex scratch.
+
+    Returns
+    -------
+    (count, fail, sweeps, estimate): fail NOT_CONVERGED with mode 2 means the pair is complex after all,
+    and ``estimate`` is its upper root from the identities (a start for mode 1).
+    """
+    n = lam.size
+    nw = W.shape[0]
+    val = work[0]
+    der = work[1]
+    # ---- starts --------------------------------------------------------------------------------------
+    dcomplex = mode == 1
+    nr = n + 1 if dcomplex else n
+    # order: pole-anchored roots by pole index, the damper root inserted at its frequency
+    ins = n
+    if dcomplex:
+        ins = 0
+        while ins < n and lam[ins].imag < c0.imag:
+            ins += 1
+    k = 0
+    for i in range(nr):
+        if dcomplex and i == ins:
+            anc[i] = -1
+            cen[i] = c0
+            dl[i] = 0j
+            continue
+        j = k
+        k += 1
+        anc[i] = j
+        cen[i] = lam[j]
+        # first-order shift: F = w_j / delta + F_rest(l_j) = 0, limited to half the gap to a neighbour
+        _rest_sums(j, 0j, lam[j], lam, W, lo, hi, H, D, 1, val, der)
+        f0, _ = _damper_terms(lam[j], md, kk, cc)
+        d1 = -W[0, j] * _inv(val[0] + f0)
+        gap = lam[j].imag
+        if j > 0:
+            gap = min(gap, np.sqrt(_abs2(lam[j] - lam[j - 1])))
+        if j < n - 1:
+            gap = min(gap, np.sqrt(_abs2(lam[j + 1] - lam[j])))
+        a1 = np.sqrt(_abs2(d1))
+        if not np.isfinite(a1):
+            d1 = 0j
+        elif a1 > 0.5 * gap:
+            d1 = d1 * (0.5 * gap / a1)
+        dl[i] = d1
+    # near windows of the damper root (poles by frequency)
+    jd = _nearest_pole(lam, c0) if dcomplex else 0
+    dlo = max(0, jd - KWIN)
+    dhi = min(n - 1, jd + KWIN)
+    if dcomplex:
+        # the pole nearest the damper and the damper root split like a 2x2 problem (a tuned damper):
+        # F ~ w/x + D'(c0) (x + l - c0) + G = 0 with x = mu - l, D = 1/k + 1/(md mu^2) vanishing at c0
+        _rest_sums(jd, 0j, lam[jd], lam, W, lo, hi, H, D, 1, val, der)
+        _, dp = _damper_terms(c0, md, kk, cc)
+        qa = dp
+        qb = dp * (lam[jd] - c0) + val[0]
+        qc = W[0, jd]
+        sq = np.sqrt(qb * qb - 4.0 * qa * qc)
+        x1 = (-qb - sq) / (2.0 * qa)
+        if _abs2(-qb + sq) > _abs2(qb + sq):
+            x1 = (-qb + sq) / (2.0 * qa)
+        x2 = qc / (qa * x1)
+        if _abs2(x2) < _abs2(x1):
+            x1, x2 = x2, x1
+        if np.isfinite(x1.real) and np.isfinite(x1.imag) and np.isfinite(x2.real) and np.isfinite(x2.imag) \
+                and (lam[jd] + x2).imag > 0.0:
+            for i in range(nr):
+                if anc[i] == jd:
+                    dl[i] = x1
+                elif anc[i] < 0:
+                    dl[i] = lam[jd] + x2 - c0
+    # ---- local Aberth ----------------------------------------------------------------------------------
+    sweeps = -1
+    repairs = 0
+    done = np.zeros(nr, dtype=np.bool_)
+    for it in range(MAXIT):
+        left = 0
+        for i in range(nr):
+            if done[i]:
+                continue
+            d = dl[i]
+            mu = cen[i] + d
+            fd, fdp = _damper_terms(mu, md, kk, cc)
+            j = anc[i]
+            if j >= 0:
+                _rest_sums(j, d, mu, lam, W, lo, hi, H, D, 1, val, der)
+                Fr = val[0] + fd
+                Frp = der[0] + fdp
+                # correction 1 / (F'/F + 1/delta + S) written as den / (num + den S): no cancellation in
+                # F'/F + 1/delta = (Fr' delta + Fr) / (w + Fr delta), and den = 0 at an exact root
+                num = Frp * d + Fr
+                den = W[0, j] + Fr * d
+                S = 0j
+                for q in range(lo[j], hi[j] + 1):
+                    if q != j:
+                        S += _inv((lam[j] - lam[q]) + d)
+            else:
+                _all_sums(mu, lam, W, 1, val, der)
+                num = der[0] + fdp
+                den = val[0] + fd
+                S = 0j
+                for q in range(dlo, dhi + 1):
+                    S += _inv(mu - lam[q])
+            for l in range(max(0, i - KROOT), min(nr, i + KROOT + 1)):
+                if l != i:
+                    S -= _inv((cen[i] - cen[l]) + (d - dl[l]))
+            corr = den * _inv(num + den * S)
+            if not (np.isfinite(corr.real) and np.isfinite(corr.imag)):
+                return 0, NONFINITE, it, 0j
+            dn = d - corr
+            dl[i] = dn
+            mu = cen[i] + dn
+            if anc[i] < 0 and mu.imag <= 1e-6 * np.sqrt(_abs2(mu)):
+                return 0, NOT_CONVERGED, it, 0j  # the damper root heads for the real axis: caller retries
+            if _abs2(corr) <= CONV_TOL * CONV_TOL * _abs2(mu):
+                done[i] = True
+            else:
+                left += 1
+        if left == 0:
+            # two iterates on one root (a root missed): restart the one that moved further from its anchor
+            # from the far side of its pole; the deflation of the other keeps it off that root
+            redo = False
+            if repairs < MAX_REPAIRS:
+                for i in range(nr):
+                    for l in range(i + 1, min(nr, i + KROOT + 1)):
+                        dd2 = _abs2((cen[i] - cen[l]) + (dl[i] - dl[l]))
+                        if dd2 < DUP_TOL * DUP_TOL * _abs2(cen[i] + dl[i]):
+                            q = l if _abs2(dl[l]) >= _abs2(dl[i]) else i
+                            if anc[q] >= 0:
+                                dl[q] = -0.5 * dl[q]
+                            else:
+                                dl[q] = dl[q] + 0.1 * (cen[q] + dl[q])
+                            done[q] = False
+                            redo = True
+            if redo:
+                repairs += 1
+                continue
+            sweeps = it + 1
+            break
+    if sweeps < 0:
+        return 0, NOT_CONVERGED, MAXIT, 0j
+    # ---- the damper pair from the identities when it is not an upper root --------------------------------
+    ssum = 0.0     # sum over the pole-anchored roots of 2 Re delta
+    slog = 0.0     # sum of log |mu / l_j|^2
+    sscale = cc / md + cc / mf
+    for i in range(nr):
+        if anc[i] >= 0:
+            z = dl[i] / lam[anc[i]]
+            ssum += 2.0 * dl[i].real
+            slog += np.log1p(2.0 * z.real + _abs2(z))
+            sscale += 2.0 * np.sqrt(_abs2(dl[i]))
+    psum = -cc / md - cc / mf - ssum
+    pprod = (kk / md) * np.exp(-slog)
+    count = nr
+    if dcomplex:
+        for i in range(nr):
+            roots[i] = cen[i] + dl[i]
+    else:
+        for i in range(nr):
+            roots[i] = cen[i] + dl[i]
+        dd = 0.25 * psum * psum - pprod
+        if dd < 0.0:
+            # a complex pair after all: the caller retries with this complex start
+            return 0, NOT_CONVERGED, sweeps, complex(0.5 * psum, np.sqrt(-dd))
+        sq = np.sqrt(dd)
+        r1 = 0.5 * psum - sq if psum < 0 else 0.5 * psum + sq
+        r2 = pprod / r1
+        rr = (r1, r2)
+        for t in range(2):
+            x = rr[t]
+            xo = rr[1 - t]
+            for it2 in range(MAXIT):
+                mu = complex(x, 0.0)
+                fd, fdp = _damper_terms(mu, md, kk, cc)
+                _all_sums(mu, lam, W, 1, val, der)
+                L = (der[0] + fdp) * _inv(val[0] + fd) - _inv(mu - xo)
+                corr = _inv(L).real
+                if not np.isfinite(corr):
+                    return 0, NONFINITE, sweeps, 0j
+                x -= corr
+                if abs(corr) <= CONV_TOL * abs(x):
+                    break
+            roots[nr + t] = complex(x, 0.0)
+            anc[nr + t] = -1
+            cen[nr + t] = complex(x, 0.0)
+            dl[nr + t] = 0j
+        count = nr + 2
+    # ---- identities: a missed or doubled root breaks them -------------------------------------------------
+    tr = ssum + cc / md + cc / mf
+    lp = slog
+    for i in range(count):
+        if anc[i] < 0:
+            z = roots[i]
+            wgt = 2.0 if dcomplex else 1.0
+            tr += wgt * z.real
+            sscale += wgt * np.sqrt(_abs2(z))
+            lp += wgt * 0.5 * np.log(_abs2(z))
+    if abs(tr) > IDENT_TOL * sscale or abs(lp - np.log(kk / md)) > IDENT_TOL * (1.0 + abs(np.log(kk / md))):
+        return 0, IDENTITY, sweeps, 0j
+    # ---- residues: R = h_r(mu) beta, beta = (h_p(mu) - 1/mu^2) / F'(mu) ---------------------------------
+    for i in range(count):
+        d = dl[i]
+        mu = cen[i] + d
+        fd, fdp = _damper_terms(mu, md, kk, cc)
+        j = anc[i]
+        if j >= 0:
+            _rest_sums(j, d, mu, lam, W, lo, hi, H, D, nw, val, der)
+            # with the anchor pole's terms written over delta^2: no 0/0 when the damper barely moves it
+            den = -W[0, j] + d * d * (der[0] + fdp)
+            num_p = W[1, j] + d * (val[1] - _inv(mu * mu))
+            for r in range(2, nw):
+                resid[r - 2, i] = (W[r, j] + d * val[r]) * num_p * _inv(den)
+        else:
+            _all_sums(mu, lam, W, nw, val, der)
+            beta = (val[1] - _inv(mu * mu)) * _inv(der[0] + fdp)
+            for r in range(2, nw):
+                resid[r - 2, i] = val[r] * beta
+    return count, OK, sweeps, 0j
+
+
+@_jit
+def eigen(lam, W, lo, hi, H, D, mf, md, kk, cc, roots, resid):
+    """:func:`solve` with the damper pair's kind (complex or real) taken from its fixed-base roots, and
+    retried the other way when the coupled pair turns out otherwise. Returns (count, fail, sweeps)."""
+    n = lam.size
+    anc = np.empty(n + 2, dtype=np.int64)
+    cen = np.empty(n + 2, dtype=np.complex128)
+    dl = np.empty(n + 2, dtype=np.complex128)
+    work = np.empty((2, W.shape[0]), dtype=np.complex128)
+    b = cc / md
+    disc = b * b - 4.0 * kk / md
+    if disc < 0.0:
+        mode = 1
+        c0 = complex(-0.5 * b, 0.5 * np.sqrt(-disc))
+    else:
+        mode = 2
+        c0 = 0j
+    count, fail, sweeps, est = solve(lam, W, lo, hi, H, D, mf, md, kk, cc, mode, c0, anc, cen, dl, roots, resid,
+                                     work)
+    if fail == NOT_CONVERGED:
+        if mode == 1:
+            mode = 2
+        else:
+            mode = 1
+            c0 = est if est.imag > 0.0 else complex(-0.5 * b, 0.5 * np.sqrt(kk / md))
+        count, fail, s2, est = solve(lam, W, lo, hi, H, D, mf, md, kk, cc, mode, c0, anc, cen, dl, roots, resid,
+                                     work)
+        sweeps += s2
+    return count, fail, sweeps
