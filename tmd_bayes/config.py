@@ -8,14 +8,23 @@ the section and the key. See ``models/paper_10story.toml`` for the format.
 Sections
 --------
 ``[building]``      floors, floor_mass_t, story_stiffness_MN_per_m, story_damping_MNs_per_m
-                    (numbers for a uniform building, or lists of length ``floors``); or, instead of
+                    (numbers for a uniform building, or lists of length ``floors``); optional
+                    story_height_m (number or list) for drift ratios; or, instead of
                     story_stiffness_MN_per_m, the height rule period_per_floor_s (T1 = period_per_floor_s ·
                     floors, one story stiffness for all stories: ``Building.with_period``)
-``[record]``        name = "elcentro"  or  path = "...", with optional units, dt, format
-``[simulation]``    method = "rk4" | "exact", substeps
+``[record]``        name = "elcentro"  or  path = "...", with optional units, dt, format;  or a suite:
+                    suite = "fema-p695-farfield" | "fema-p695-nearfield" | "folder/*.AT2" (glob), with
+                    components = "both" | "a" | "b" and scaling = "normalized" | "recorded" (FEMA sets)
+``[simulation]``    method = "rk4" | "exact" | "newmark" | "newmark-linear" | "central-difference" |
+                    "generalized-alpha", substeps, rho_inf (generalized-α's ρ∞ in [0, 1])
 ``[tmd]``           floor (optional, default top); sub-tables are named cases, each with
                     mass_t or mass_fraction, stiffness_MN_per_m, damping_MNs_per_m, source
-``[likelihood]``    sigma_m (σ_data in m)
+``[likelihood]``    sigma_m (σ_data in m, the paper's top-displacement objective), or
+                    quantity = "NAME" | ["NAME", ...] with a table [likelihood.NAME] per quantity holding
+                    its σ: sigma_m (top_displacement, displacement, stroke; drift in m), sigma_ratio
+                    (drift ratio, needs story_height_m), sigma_m_per_s2 (acceleration), sigma_MN
+                    (base_shear); optional stroke_limit_m (peak damper stroke allowed, m);
+                    aggregate = "normalized" | "sum" (suites only)
 ``[priors.NAME]``   family + the family's parameters, for NAME in m_d, k_d, c_d
 ``[sampler]``       iterations, burn, thin, chains, seed, adapt, bins, initial.{m_d,k_d,c_d}, step.{...}
 """
@@ -29,13 +38,31 @@ from pathlib import Path
 from typing import Any
 
 from tmd_bayes.errors import UserError
+from tmd_bayes.fileio import read_input_text, require_memory
+from tmd_bayes.inference.objective import Objective, Term
 from tmd_bayes.inference.params import PARAM_NAMES, PARAM_UNITS, PYMC_KEYS
+from tmd_bayes.physics.quantities import QUANTITIES
 from tmd_bayes.inference.priors import PriorError, make_prior
 from tmd_bayes.physics.records import GroundMotion, RecordError, load_record, named_record
+from tmd_bayes.physics.simulate import METHODS
+from tmd_bayes.physics.structural_integrators import DEFAULT_RHO_INF
+from tmd_bayes.physics.suites import COMPONENTS, FEMA_SUITES, SCALINGS, RecordSuite, load_suite
 from tmd_bayes.physics.structure import MEGA, TONNE, TMD, Building, StructureError
 
 __all__ = ["ConfigError", "ModelConfig", "TMDCase", "SamplerSettings", "load_model", "default_model_path",
            "PARAM_NAMES", "PARAM_UNITS"]
+
+#: σ_data in m: below a nanometre or above a kilometre it is not a displacement noise (and 1/σ² overflows)
+SIGMA_RANGE_M = (1e-9, 1e3)
+#: largest model file read
+MAX_MODEL_BYTES = 16 * 1024 ** 2
+
+
+def building_bytes(floors: int) -> float:
+    """Memory a building of ``floors`` stories needs, bytes: about twenty dense (2n)² float64 matrices
+    (M, C, K, the state matrix, the RK4 map and its powers, the exact discretization)."""
+    return 20 * 8 * (2.0 * floors) ** 2
+
 
 class ConfigError(UserError):
     """The model file is invalid; the message names the file, the field and the problem."""
@@ -87,10 +114,56 @@ class ModelConfig:
     priors: dict[str, dict]
     sampler: SamplerSettings
     extra: dict = field(default_factory=dict)
+    rho_inf: float = DEFAULT_RHO_INF
+    aggregate: str = "normalized"
+
+    @property
+    def is_suite(self) -> bool:
+        """True when ``[record] suite`` names a record suite instead of one record."""
+        return "suite" in self.record_spec
+    objective: Objective | None = None
+    story_heights: tuple | None = None
 
     def record(self) -> GroundMotion:
-        """Load the record this model names."""
+        """Load the record this model names (a suite model: see :meth:`suite`)."""
+        if self.is_suite:
+            raise ConfigError(f"{self.path}: [record] suite = {self.record_spec['suite']!r} names a suite, not one "
+                              f"record; this command needs a single record ([record] name or path)")
         return _load_record(self.path, self.record_spec)
+
+    def input_files(self) -> list[Path]:
+        """The files this model reads (itself and its record file): no output may replace them."""
+        files = [Path(self.path)]
+        try:
+            if "name" in self.record_spec:
+                from tmd_bayes.physics.records import NAMED_RECORDS, data_dir
+
+                files.append(data_dir() / NAMED_RECORDS[self.record_spec["name"]][0])
+            elif "path" in self.record_spec:
+                rpath = Path(self.record_spec["path"])
+                files.append(rpath if rpath.is_absolute() else Path(self.path).resolve().parent / rpath)
+            elif "suite" in self.record_spec and self.record_spec["suite"] not in FEMA_SUITES:
+                import glob
+
+                pat = Path(self.record_spec["suite"])
+                pat = pat if pat.is_absolute() else Path(self.path).resolve().parent / pat
+                files.extend(sorted(Path(f) for f in glob.glob(str(pat), recursive=True) if Path(f).is_file()))
+        except (KeyError, RecordError):  # pragma: no cover - validated when read
+            pass
+        return files
+
+    def suite(self, progress: bool = False) -> RecordSuite:
+        """Load the suite this model names (cached per model object)."""
+        if not self.is_suite:
+            raise ConfigError(f"{self.path}: [record] names one record, not a suite")
+        cached = self.__dict__.get("_suite")
+        if cached is None:
+            sp = self.record_spec
+            cached = load_suite(sp["suite"], base=Path(self.path).resolve().parent,
+                                components=sp.get("components", "both"), scaling=sp.get("scaling", "normalized"),
+                                units=sp.get("units"), dt=sp.get("dt"), fmt=sp.get("format"), progress=progress)
+            object.__setattr__(self, "_suite", cached)
+        return cached
 
     def tmd(self, case: str | TMDCase | tuple) -> TMD:
         """A TMD (SI) from a case name, a case, or θ = (m_d fraction, k_d MN/m, c_d MN·s/m)."""
@@ -200,11 +273,91 @@ def _load_record(path, spec: dict) -> GroundMotion:
         raise ConfigError(f"{path}: [record] invalid: {e}") from None
 
 
+def _read_story_heights(path, doc) -> tuple | None:
+    """``[building] story_height_m``: a number or one value per story, m (None when absent)."""
+    sec = doc.get("building", {})
+    if not isinstance(sec, dict) or "story_height_m" not in sec:
+        return None
+    n = sec.get("floors")
+    s = _Section(path, "building", {"story_height_m": sec["story_height_m"]})
+    return tuple(_num_or_list(s, "story_height_m", n, 1.0))
+
+
+#: the σ key of each quantity in [likelihood.NAME] (unit in the key name) and its factor to SI
+SIGMA_KEYS = {"top_displacement": {"sigma_m": 1.0}, "displacement": {"sigma_m": 1.0},
+              "drift": {"sigma_m": 1.0, "sigma_ratio": 1.0}, "acceleration": {"sigma_m_per_s2": 1.0},
+              "base_shear": {"sigma_MN": MEGA}, "stroke": {"sigma_m": 1.0}}
+
+
+def _read_likelihood(path, doc, story_heights, record_spec) -> tuple[float, Objective, str]:
+    """``[likelihood]``: (σ of the top displacement in m, for display; the objective; the suite aggregate)."""
+    lk = _Section(path, "likelihood", doc.get("likelihood", {}))
+    aggregate = lk.get("aggregate", str, "normalized", check=lambda v: v in ("sum", "normalized"),
+                       what="use sum or normalized")
+    if lk.has("aggregate") and "suite" not in record_spec:
+        raise ConfigError(f"{path}: [likelihood] aggregate: only for a record suite ([record] suite)")
+    lk.used.add("quantity")
+    q = lk.table.get("quantity", "top_displacement")
+    names = [q] if isinstance(q, str) else q
+    if not isinstance(names, list) or not names or not all(isinstance(x, str) for x in names):
+        raise ConfigError(f"{lk.where('quantity')}: expected a quantity name or a non-empty list of them, got {q!r}")
+    for x in names:
+        if x not in QUANTITIES:
+            raise ConfigError(f"{lk.where('quantity')}: unknown quantity {x!r} (known: {', '.join(QUANTITIES)})")
+    if len(set(names)) != len(names):
+        raise ConfigError(f"{lk.where('quantity')}: a quantity appears twice in {names}")
+    pos = dict(check=lambda v: v > 0, what="must be > 0")
+    limit = lk.get("stroke_limit_m", float, None, **pos)
+    paper_form = names == ["top_displacement"] and "top_displacement" not in lk.table
+    if lk.has("sigma_m") and not paper_form:
+        raise ConfigError(f"{lk.where('sigma_m')}: with quantity = {q!r} give each quantity's σ in its own table "
+                          f"[likelihood.NAME] (sigma_m here is the paper's top-displacement form only)")
+    terms = []
+    if paper_form:
+        sigma_m = lk.get("sigma_m", float, 0.2, **pos)
+        if not SIGMA_RANGE_M[0] <= sigma_m <= SIGMA_RANGE_M[1]:
+            raise ConfigError(f"{lk.where('sigma_m')} = {sigma_m!r}: must be in [{SIGMA_RANGE_M[0]:g}, "
+                              f"{SIGMA_RANGE_M[1]:g}] m (a data noise sd; 1/sigma^2 must stay finite)")
+        terms.append(Term("top_displacement", sigma_m))
+    else:
+        for name in names:
+            sub = lk.sub(name, required=False)
+            if sub is None:
+                keys = " or ".join(SIGMA_KEYS[name])
+                raise ConfigError(f"{path}: missing section [likelihood.{name}] (its σ: {keys})")
+            given = [k for k in SIGMA_KEYS[name] if sub.has(k)]
+            if len(given) != 1:
+                keys = " or ".join(SIGMA_KEYS[name])
+                if given:
+                    raise ConfigError(f"{path}: [likelihood.{name}] give one of {keys}, not both")
+                close = [k for k in sub.table if k not in SIGMA_KEYS[name]]
+                hint = f" (found unknown key {close[0]!r})" if close else ""
+                raise ConfigError(f"{path}: [likelihood.{name}] {keys}: missing (required){hint}")
+            key = given[0]
+            sig = sub.get(key, float, check=lambda v: 1e-12 <= v <= 1e12, what="must be in [1e-12, 1e12] "
+                          "(a data noise sd; 1/sigma^2 must stay finite)") * SIGMA_KEYS[name][key]
+            if key == "sigma_ratio" and story_heights is None:
+                raise ConfigError(f"{sub.where(key)}: a drift ratio needs [building] story_height_m")
+            sub.finish()
+            terms.append(Term(name, sig, ratio=key == "sigma_ratio"))
+    extra = [k for k in lk.table if k not in ("quantity", "stroke_limit_m", "sigma_m", "aggregate") and k not in names]
+    if extra and extra[0] in QUANTITIES:
+        raise ConfigError(f"{path}: [likelihood.{extra[0]}]: {extra[0]!r} is not in [likelihood] quantity = {q!r}")
+    lk.finish()
+    sigma = next((t.sigma for t in terms if t.quantity == "top_displacement"), 0.2)
+    objective = Objective(tuple(terms), limit, story_heights)
+    if "suite" in record_spec and not objective.is_paper:
+        raise ConfigError(f"{path}: [likelihood] quantity = {q!r}: a record suite's likelihood is the top "
+                          f"displacement's only (no other quantity or stroke limit yet); use one record")
+    return sigma, objective, aggregate
+
+
 def _read_building(path, doc) -> Building:
     if "building" not in doc:
         raise ConfigError(f"{path}: missing section [building]")
     sec = _Section(path, "building", doc["building"])
     n = sec.get("floors", int, check=lambda v: v >= 1, what="must be a positive integer")
+    require_memory(building_bytes(n), f"{path}: [building] floors = {n}", error=ConfigError)
     m = _num_or_list(sec, "floor_mass_t", n, TONNE)
     rule = sec.has("period_per_floor_s")
     if rule and sec.has("story_stiffness_MN_per_m"):
@@ -215,6 +368,8 @@ def _read_building(path, doc) -> Building:
     else:
         k = _num_or_list(sec, "story_stiffness_MN_per_m", n, MEGA)
     c = _num_or_list(sec, "story_damping_MNs_per_m", n, MEGA, positive=False)
+    if sec.has("story_height_m"):
+        _num_or_list(sec, "story_height_m", n, 1.0)
     sec.finish()
     try:
         if rule:
@@ -229,7 +384,24 @@ def _read_record(path, doc) -> dict:
     spec: dict[str, Any] = {}
     if sec.has("name") and sec.has("path"):
         raise ConfigError(f"{path}: [record] give either name or path, not both")
-    if sec.has("path"):
+    if sec.has("suite") and (sec.has("name") or sec.has("path")):
+        raise ConfigError(f"{path}: [record] give one of name, path, suite")
+    if sec.has("suite"):
+        spec["suite"] = sec.get("suite", str, check=lambda v: bool(v.strip()), what="must not be empty")
+        fema = spec["suite"].startswith("fema-p695")
+        for key, choices in (("components", COMPONENTS), ("scaling", SCALINGS)):
+            if sec.has(key):
+                if not fema:
+                    raise ConfigError(f"{path}: [record] {key}: only for the FEMA P695 suites, not for files")
+                spec[key] = sec.get(key, str, check=lambda v, c=choices: v in c, what=f"use one of {', '.join(choices)}")
+        for key, kind in (("units", str), ("format", str)):
+            if sec.has(key):
+                if fema:
+                    raise ConfigError(f"{path}: [record] {key}: not for the FEMA P695 suites (they are in g)")
+                spec[key] = sec.get(key, kind)
+        if sec.has("dt"):
+            spec["dt"] = sec.get("dt", float, check=lambda v: v > 0, what="must be > 0")
+    elif sec.has("path"):
         spec["path"] = sec.get("path", str)
         for key, kind in (("units", str), ("format", str)):
             if sec.has(key):
@@ -318,7 +490,8 @@ def _read_sampler(path, doc) -> SamplerSettings:
         burn=sec.get("burn", float, d.burn, check=lambda v: 0 <= v < 1, what="must be in [0, 1)"),
         thin=sec.get("thin", int, d.thin, check=lambda v: v >= 1, what="must be >= 1"),
         chains=sec.get("chains", int, d.chains, check=lambda v: v >= 1, what="must be >= 1"),
-        seed=sec.get("seed", int, d.seed, check=lambda v: v >= 0, what="must be >= 0"),
+        seed=sec.get("seed", int, d.seed, check=lambda v: 0 <= v <= 2 ** 63 - 1,
+                     what="must be in 0 .. 2^63-1 (the run file stores it as a 64-bit integer)"),
         initial=_triple(sec, "initial", d.initial, positive=False),
         step=_triple(sec, "step", d.step, positive=True),
         adapt=sec.get("adapt", bool, d.adapt),
@@ -360,7 +533,7 @@ def load_model(path: str | Path | None = None) -> ModelConfig:
         raise ConfigError(f"{path}: no such file")
     if path.is_dir():
         raise ConfigError(f"{path}: is a folder, not a model file")
-    text = path.read_text(encoding="utf-8", errors="replace")
+    text = read_input_text(path, "model file", max_bytes=MAX_MODEL_BYTES, error=ConfigError)  # FIFO, device: refused
     try:
         doc = tomllib.loads(text)
     except tomllib.TOMLDecodeError as e:
@@ -371,15 +544,15 @@ def load_model(path: str | Path | None = None) -> ModelConfig:
     building = _read_building(path, doc)
     record_spec = _read_record(path, doc)
     sim = _Section(path, "simulation", doc.get("simulation", {}))
-    method = sim.get("method", str, "rk4", check=lambda v: v in ("rk4", "exact"), what="must be rk4 or exact")
+    method = sim.get("method", str, "rk4", check=lambda v: v in METHODS, what="must be one of " + ", ".join(METHODS))
     substeps = sim.get("substeps", int, 1, check=lambda v: v >= 1, what="must be >= 1")
+    rho_inf = sim.get("rho_inf", float, DEFAULT_RHO_INF, check=lambda v: 0 <= v <= 1, what="must be in [0, 1]")
     sim.finish()
     floor, cases = _read_cases(path, doc, building)
-    lk = _Section(path, "likelihood", doc.get("likelihood", {}))
-    sigma = lk.get("sigma_m", float, 0.2, check=lambda v: v > 0, what="must be > 0")
-    lk.finish()
+    story_heights = _read_story_heights(path, doc)
+    sigma, objective, aggregate = _read_likelihood(path, doc, story_heights, record_spec)
     priors = _read_priors(path, doc)
     sampler = _read_sampler(path, doc)
     pymc = _read_pymc(path, doc)
     return ModelConfig(str(path), text, building, record_spec, method, substeps, floor, cases, sigma, priors,
-                       sampler, {"pymc": pymc})
+                       sampler, {"pymc": pymc}, rho_inf, aggregate, objective, story_heights)

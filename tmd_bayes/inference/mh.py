@@ -16,7 +16,8 @@ Algorithm (per iteration)
 5. Every iteration is a draw: a rejection repeats the current state. Burn-in (the first
    ``int(burn * iterations)`` iterations) is discarded, then every ``thin``-th draw is kept.
 
-Per kept draw we store ``accepted`` (of the iteration that produced it), ``log_likelihood`` and
+Per kept draw we store ``accepted`` (of the iteration that produced it), ``log_likelihood`` (exported as
+sample_stats ``lp_data``, see :mod:`tmd_bayes.inference.runfile`) and
 ``log_prior`` of the chain's state, and ``status`` of the proposal evaluated at that iteration.
 
 The published listing's behaviour (off by default, for comparison)
@@ -66,7 +67,8 @@ from typing import Callable
 
 import numpy as np
 
-from tmd_bayes.inference.likelihood import STATUS_NONFINITE, STATUS_OK, STATUS_OUT_OF_SUPPORT, STATUS_UNSTABLE
+from tmd_bayes.inference.likelihood import (STATUS_NONFINITE, STATUS_OK, STATUS_OUT_OF_SUPPORT, STATUS_STROKE,
+                                            STATUS_UNSTABLE)
 from tmd_bayes.inference.proposals import GaussianProposal, haario_scale
 
 __all__ = ["MHSettings", "ChainState", "ChainResult", "run_chain", "init_state", "sample_mh", "chain_seeds",
@@ -76,7 +78,7 @@ __all__ = ["MHSettings", "ChainState", "ChainResult", "run_chain", "init_state",
 BLOCK = 4096
 #: bookkeeping (progress, stop polling, adaptation, checkpoints) happens at multiples of this
 TICK = 256
-_N_STATUS = 4
+_N_STATUS = 5
 
 
 @dataclass(frozen=True, eq=False)
@@ -236,7 +238,7 @@ class ChainResult:
         """Status counts over all iterations run (burn-in included)."""
         c = self.state.status_counts
         return {"ok": c[STATUS_OK], "out_of_support": c[STATUS_OUT_OF_SUPPORT], "unstable": c[STATUS_UNSTABLE],
-                "nonfinite": c[STATUS_NONFINITE]}
+                "nonfinite": c[STATUS_NONFINITE], "stroke_limit": c[STATUS_STROKE]}
 
     @property
     def n_out_of_support(self) -> int:
@@ -249,6 +251,11 @@ class ChainResult:
     @property
     def n_nonfinite(self) -> int:
         return self.state.status_counts[STATUS_NONFINITE]
+
+    @property
+    def n_stroke_limit(self) -> int:
+        """Proposals whose peak damper stroke exceeded the stroke limit (zero likelihood)."""
+        return self.state.status_counts[STATUS_STROKE]
 
     @property
     def acceptance_rate(self) -> float:
@@ -516,7 +523,10 @@ def run_chains(loglike, prior, initial, settings: MHSettings, seed: int, chains:
     from concurrent.futures import ProcessPoolExecutor
 
     ctx = mp.get_context("fork") if "fork" in mp.get_all_start_methods() else mp.get_context()
-    with ProcessPoolExecutor(max_workers=min(processes, chains), mp_context=ctx) as ex:
+    from tmd_bayes.procs import die_with_parent
+
+    with ProcessPoolExecutor(max_workers=min(processes, chains), mp_context=ctx, initializer=die_with_parent,
+                             initargs=(os.getpid(),)) as ex:
         return list(ex.map(_run_one, jobs))
 
 
@@ -550,12 +560,12 @@ def sample_mh(model, *, likelihood=None, prior=None, chains=None, iterations=Non
     from datetime import datetime, timezone
 
     from tmd_bayes._version import __version__
-    from tmd_bayes.inference.likelihood import Likelihood
     from tmd_bayes.inference.priors import JointPrior
     from tmd_bayes.inference.runfile import to_inference_data
+    from tmd_bayes.inference.suite import likelihood_for
 
     sm = model.sampler
-    lk = likelihood if likelihood is not None else Likelihood.from_model(model)
+    lk = likelihood if likelihood is not None else likelihood_for(model)
     pr = prior if prior is not None else JointPrior.from_config(model.priors)
     settings = MHSettings(iterations=sm.iterations if iterations is None else iterations,
                           burn=sm.burn if burn is None else burn, thin=sm.thin if thin is None else thin,
@@ -574,6 +584,12 @@ def sample_mh(model, *, likelihood=None, prior=None, chains=None, iterations=Non
     return to_inference_data(results, attrs)
 
 
+def _objective_text(likelihood) -> str:
+    """What the likelihood asks of the response (a suite's: the top displacement's)."""
+    obj = getattr(likelihood, "objective", None)
+    return obj.describe() if obj is not None else f"top_displacement (σ {likelihood.sigma:g} m)"
+
+
 def run_attrs(model, likelihood, prior, settings: MHSettings, seed, chains, initial, results) -> dict:
     """The run-file attributes of an MH run (without ``created`` / version)."""
     attrs = dict(model_toml=model.text, model_path=str(model.path), seed=int(seed), sampler="mh",
@@ -584,6 +600,8 @@ def run_attrs(model, likelihood, prior, settings: MHSettings, seed, chains, init
                  n_unstable=int(sum(r.n_unstable for r in results)),
                  n_nonfinite=int(sum(r.n_nonfinite for r in results)),
                  n_out_of_support=int(sum(r.n_out_of_support for r in results)),
+                 n_stroke_limit=int(sum(r.n_stroke_limit for r in results)),
+                 objective=_objective_text(likelihood),
                  acceptance_rate=[float(r.acceptance_rate) for r in results],
                  acceptance_rate_kept=[float(r.acceptance_rate_kept) for r in results])
     attrs.update(settings.as_attrs())
