@@ -457,6 +457,10 @@ OUTPUT_CASES = [
      "--runs rep/runs: is inside --out rep"),
     ("reproduce-runs-foreign-run-name", ["reproduce", "m.toml", "--out", "rep", "--runs", "mydocs2"], "reproduce",
      "--runs mydocs2/mh.nc: exists and is not a tmd-bayes run file"),
+    ("robust-out-foreign-folder", ["robust", "m.toml", "--out", "mydocs"], "robust",
+     "--out mydocs: is a folder that does not hold a tmd-bayes report"),
+    ("robust-out-holds-model", ["robust", "withmodel/m2.toml", "--out", "withmodel"], "robust",
+     "--out withmodel: holds the input withmodel/m2.toml"),
     ("integrators-plot-foreign-png", ["integrators", "m.toml", "--plot", "photo.png"], "integrators",
      "--plot photo.png: exists and is not a figure drawn by tmd-bayes"),
     ("sbc-plot-foreign-png", ["sbc", "--plot", "photo.png"], "sbc",
@@ -571,6 +575,9 @@ VALIDATION_CASES = [
     ("reproduce-seed-2-70", ["reproduce", "m.toml", "--seed", str(2 ** 70), "--out", "rep"], "reproduce",
      "--seed 1180591620717411303424: must be in 0 .. 2^63-1"),
     ("sbc-seed-2-70", ["sbc", "--seed", str(2 ** 70)], "sbc", "--seed 1180591620717411303424: must be in"),
+    ("robust-seed-2-70", ["robust", "--seed", str(2 ** 70), "--out", "rep"], "robust",
+     "--seed 1180591620717411303424: must be in 0 .. 2^63-1"),
+    ("robust-dpi-100000", ["robust", "--dpi", "100000", "--out", "rep"], "robust", "--dpi 100000: must be in 20 .. 2000"),
     ("bench-seed-2-70", ["bench", "m.toml", "--seed", str(2 ** 70)], "bench", "--seed 1180591620717411303424: must"),
     ("compare-seed-2-70", ["compare-samplers", "m.toml", "--seed", str(2 ** 70)], "compare-samplers",
      "--seed 1180591620717411303424: must be in"),
@@ -1088,3 +1095,20 @@ def test_write_bytes_atomic_on_a_full_disk(full_disk):
         fileio.write_bytes_atomic(full_disk / "f.bin", b"x" * 100_000)
     assert (full_disk / "f.bin").read_bytes() == b"previous"
     assert sorted(os.listdir(full_disk)) == ["f.bin", "pad"]
+
+
+def test_workers_of_a_library_pool_end_with_their_parent(tmp_path):
+    """PyMC starts its own workers: through procs.parent_bound_context they die with the run (kill -9 of the
+    parent), like the hand-written sampler's pool workers."""
+    script = ("import sys, time\nfrom tmd_bayes.procs import parent_bound_context\n"
+              "p = parent_bound_context().Process(target=time.sleep, args=(120,), daemon=True)\np.start()\n"
+              "print(p.pid, flush=True)\ntime.sleep(120)\n")
+    parent = subprocess.Popen([sys.executable, "-c", script], stdout=subprocess.PIPE, text=True, cwd=tmp_path)
+    child = int(parent.stdout.readline())
+    assert _alive(child)
+    parent.kill()
+    parent.wait()
+    t0 = time.monotonic()
+    while _alive(child) and time.monotonic() - t0 < 5:
+        time.sleep(0.05)
+    assert not _alive(child)

@@ -44,9 +44,14 @@ def run(args: argparse.Namespace) -> int:
         raise UsageError(f"--iterations {args.iterations}: must be >= 20")
     if args.segment is not None and not args.segment > 0:
         raise UsageError(f"--segment {args.segment}: must be > 0")
-    if args.seed is not None and args.seed < 0:
-        raise UsageError(f"--seed {args.seed}: must be >= 0")
+    from tmd_bayes.fileio import require_memory
+    from tmd_bayes.inference.runfile import check_seed
+    from tmd_bayes.workflows.sampling import BYTES_PER_DRAW_MH
+
+    check_seed(args.seed)
     check_dpi(args.dpi)
+    if args.iterations is not None:  # a few suite posteriors are held at once
+        require_memory(4 * 2 * args.iterations * BYTES_PER_DRAW_MH, f"--iterations {args.iterations}")
     inputs = load_model(args.model or Path(default_model_path()).parent / "fema_farfield.toml").input_files()
     inputs += load_model(args.single).input_files()
     if args.out is None:
