@@ -9,7 +9,9 @@ Sections
 --------
 ``[building]``      floors, floor_mass_t, story_stiffness_MN_per_m, story_damping_MNs_per_m
                     (numbers for a uniform building, or lists of length ``floors``); optional
-                    story_height_m (number or list) for drift ratios
+                    story_height_m (number or list) for drift ratios; or, instead of
+                    story_stiffness_MN_per_m, the height rule period_per_floor_s (T1 = period_per_floor_s ·
+                    floors, one story stiffness for all stories: ``Building.with_period``)
 ``[record]``        name = "elcentro"  or  path = "...", with optional units, dt, format;  or a suite:
                     suite = "fema-p695-farfield" | "fema-p695-nearfield" | "folder/*.AT2" (glob), with
                     components = "both" | "a" | "b" and scaling = "normalized" | "recorded" (FEMA sets)
@@ -357,12 +359,21 @@ def _read_building(path, doc) -> Building:
     n = sec.get("floors", int, check=lambda v: v >= 1, what="must be a positive integer")
     require_memory(building_bytes(n), f"{path}: [building] floors = {n}", error=ConfigError)
     m = _num_or_list(sec, "floor_mass_t", n, TONNE)
-    k = _num_or_list(sec, "story_stiffness_MN_per_m", n, MEGA)
+    rule = sec.has("period_per_floor_s")
+    if rule and sec.has("story_stiffness_MN_per_m"):
+        raise ConfigError(f"{sec.where('period_per_floor_s')}: give either story_stiffness_MN_per_m or "
+                          f"period_per_floor_s (the stiffness rule), not both")
+    if rule:
+        tpf = sec.get("period_per_floor_s", float, check=lambda v: v > 0, what="must be > 0")
+    else:
+        k = _num_or_list(sec, "story_stiffness_MN_per_m", n, MEGA)
     c = _num_or_list(sec, "story_damping_MNs_per_m", n, MEGA, positive=False)
     if sec.has("story_height_m"):
         _num_or_list(sec, "story_height_m", n, 1.0)
     sec.finish()
     try:
+        if rule:
+            return Building.with_period(n, m, tpf * n, c)
         return Building(m, k, c)
     except StructureError as e:
         raise ConfigError(f"{path}: [building] {e}") from None
