@@ -222,10 +222,11 @@ def test_resume_refuses_a_complete_run_and_a_changed_model_or_setting(tmp_path, 
     rc, _, err = _run_cli(["sample", "--resume", "part.nc", "--no-progress"], capsys)
     _assert_one_line_error(rc, err, "sample", "part.nc: model file")
     assert "differs from the one the run started with" in err
-    model.unlink()
-    rc, _, err = _run_cli(["sample", "--resume", "part.nc", "--no-progress"], capsys)
-    _assert_one_line_error(rc, err, "sample", f"part.nc: the run's model file {model.resolve()} is missing")
     assert (tmp_path / "part.nc").read_bytes() == part_bytes  # refused resumes leave the checkpoint alone
+    model.unlink()  # a model file that is gone is rebuilt from the run's model_toml (and the command says so)
+    rc, out, err = _run_cli(["sample", "--resume", "part.nc", "--no-progress", "--out", "resumed.nc"], capsys)
+    assert rc == 0, err
+    assert f"the run's model file {model.resolve()} is gone; the model was rebuilt from the text stored" in out
 
 
 def test_real_subprocess_exits_2_with_one_line_and_no_traceback(tmp_path):

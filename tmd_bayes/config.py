@@ -46,7 +46,7 @@ from tmd_bayes.physics.structural_integrators import DEFAULT_RHO_INF
 from tmd_bayes.physics.suites import COMPONENTS, SCALINGS, RecordSuite, load_suite
 from tmd_bayes.physics.structure import MEGA, TONNE, TMD, Building, StructureError
 
-__all__ = ["ConfigError", "ModelConfig", "TMDCase", "SamplerSettings", "load_model", "default_model_path",
+__all__ = ["ConfigError", "ModelConfig", "TMDCase", "SamplerSettings", "load_model", "model_from_text", "default_model_path",
            "PARAM_NAMES", "PARAM_UNITS"]
 
 class ConfigError(UserError):
@@ -504,3 +504,28 @@ def load_model(path: str | Path | None = None) -> ModelConfig:
     pymc = _read_pymc(path, doc)
     return ModelConfig(str(path), text, building, record_spec, method, substeps, floor, cases, sigma, priors,
                        sampler, {"pymc": pymc}, rho_inf, aggregate, objective, story_heights)
+
+
+def model_from_text(text: str, path: str | Path) -> ModelConfig:
+    """The model whose file text is ``text``, as if it were read from ``path`` (which need not exist any more).
+
+    For a run whose model file has moved or gone (``tmd-bayes sample --resume``, reports): the run file stores
+    the model's text (attrs ``model_toml``) and its path. A relative record path still resolves beside ``path``.
+
+    Raises
+    ------
+    ConfigError
+        As :func:`load_model`, naming ``path`` "(as stored in the run)".
+    """
+    import dataclasses
+    import tempfile
+
+    path = Path(path)
+    with tempfile.TemporaryDirectory(prefix="tmd-bayes-model-") as d:
+        tmp = Path(d) / (path.name or "model.toml")
+        tmp.write_text(text, encoding="utf-8")
+        try:
+            model = load_model(tmp)
+        except ConfigError as e:
+            raise ConfigError(str(e).replace(str(tmp), f"{path} (as stored in the run)")) from None
+    return dataclasses.replace(model, path=str(path))

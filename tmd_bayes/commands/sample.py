@@ -179,6 +179,8 @@ def print_suite_reduction(model, ev):
 
 def announce(plan: SamplePlan) -> None:
     """The run's header, printed once everything is checked and before sampling starts."""
+    for note in plan.notes:
+        print(note)
     if plan.model.method != "rk4":
         print(f"note: [simulation] method = {plan.model.method}: the likelihood runs that method's plain per-step "
               f"loop (the fast path is RK4-only), tens of ms per evaluation")

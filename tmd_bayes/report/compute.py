@@ -10,13 +10,12 @@ paper's units, as stored in the run file).
 
 from __future__ import annotations
 
-import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
-from tmd_bayes.config import PARAM_NAMES, ModelConfig, load_model
+from tmd_bayes.config import PARAM_NAMES, ModelConfig, load_model, model_from_text
 from tmd_bayes.inference.likelihood import (STATUS_NAMES, STATUS_NONFINITE, STATUS_OUT_OF_SUPPORT, STATUS_STROKE,
                                             STATUS_UNSTABLE)
 
@@ -338,7 +337,8 @@ def model_from_run(idata) -> ModelConfig:
     """The model a run was made with, from its attrs (``model_toml``; ``model_path`` for relative paths).
 
     The file at ``model_path`` is used when its text equals the stored ``model_toml``; otherwise the stored
-    text is read from a temporary copy (a relative record path is then resolved beside ``model_path``).
+    text is read as if it were at ``model_path`` (:func:`tmd_bayes.config.model_from_text`: a relative record
+    path is resolved beside it).
     """
     attrs = run_attrs(idata)
     text, path = attrs.get("model_toml"), attrs.get("model_path")
@@ -346,20 +346,10 @@ def model_from_run(idata) -> ModelConfig:
         return load_model(path)
     if text is None:
         return load_model(None)
-    with tempfile.TemporaryDirectory() as d:
-        parent = Path(path).resolve().parent if path and Path(path).resolve().parent.is_dir() else None
-        tmp = Path(d) / (Path(path).name if path else "model.toml")
-        tmp.write_text(text, encoding="utf-8")
-        model = load_model(tmp)
-        if "path" in model.record_spec and parent is not None:
-            rec = model.record_spec["path"]
-            if not Path(rec).is_absolute():
-                spec = dict(model.record_spec, path=str(parent / rec))
-                import dataclasses
-
-                model = dataclasses.replace(model, record_spec=spec)
-        model.record()  # load it now, while a relative path still resolves
-        return model
+    model = model_from_text(str(text), path or "model.toml")
+    if not model.is_suite:
+        model.record()  # fail here, naming the record, if it cannot be found
+    return model
 
 
 _SETTING_KEYS = ("sampler", "seed", "chains", "iterations", "burn", "thin", "tune", "draws", "step", "adapt",

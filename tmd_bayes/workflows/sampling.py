@@ -17,7 +17,7 @@ from typing import Callable
 
 import numpy as np
 
-from tmd_bayes.config import ConfigError, ModelConfig, load_model
+from tmd_bayes.config import ConfigError, ModelConfig, load_model, model_from_text
 from tmd_bayes.errors import UsageError
 from tmd_bayes.fileio import check_output_path
 from tmd_bayes.inference.params import PARAM_NAMES
@@ -67,6 +67,7 @@ class SamplePlan:
     prior: object = None
     initial: tuple = ()
     checkpoint: object = None        # the Checkpoint being resumed
+    notes: list = field(default_factory=list)   # lines the command prints before sampling (e.g. model rebuilt)
 
 
 @dataclass
@@ -110,19 +111,30 @@ def _check_resume(req: SampleRequest, ck) -> None:
                              f"keeps its settings")
 
 
-def _resume_model(req: SampleRequest, ck) -> ModelConfig:
-    """The run's model: MODEL.toml if given, else the file the run was started with; its text must match."""
+def _resume_model(req: SampleRequest, ck) -> tuple[ModelConfig, list[str]]:
+    """The run's model and what to tell the user about it.
+
+    MODEL.toml if given, else the file the run was started with; its text must equal the text stored in
+    the run (attrs ``model_toml``). When that file is gone, the model is rebuilt from the stored text (a
+    relative record path still resolves beside the original path) and a note says so.
+    """
+    stored = ck.attrs.get("model_toml")
     if req.model is not None:
         path = Path(req.model)
     else:
         path = Path(ck.model_path_abs or ck.attrs.get("model_path", ""))
         if not path.is_file():
-            raise UsageError(f"{ck.path}: the run's model file {path} is missing; give it as MODEL.toml")
+            if not stored:
+                raise UsageError(f"{ck.path}: the run's model file {path} is missing and the run stores no model "
+                                 f"text; give it as MODEL.toml")
+            model = model_from_text(str(stored), path)
+            return model, [f"note: the run's model file {path} is gone; the model was rebuilt from the text stored "
+                           f"in {ck.path} (model_toml)"]
     model = load_model(path)
-    if model.text != ck.attrs.get("model_toml"):
+    if model.text != stored:
         raise UsageError(f"{ck.path}: model file {path} differs from the one the run started with (model_toml in "
                          f"the run file); restore it or start a new run")
-    return model
+    return model, []
 
 
 def check_initial(model, likelihood, prior, initial) -> None:
@@ -162,10 +174,10 @@ def plan_run(req: SampleRequest) -> SamplePlan:
 
         ck = read_checkpoint(req.resume)
         _check_resume(req, ck)
-        model = _resume_model(req, ck)
+        model, notes = _resume_model(req, ck)
         out = check_output_path(req.out or req.resume, "--out")
     else:
-        model = load_model(req.model)
+        model, notes = load_model(req.model), []
         out = check_output_path(req.out, "--out") if req.out else None
         if out is not None:
             from tmd_bayes.inference.checkpoint import holds_checkpoint
@@ -175,7 +187,8 @@ def plan_run(req: SampleRequest) -> SamplePlan:
                                  f"the file to start over")
     chains = req.chains if req.chains is not None else model.sampler.chains
     seed = req.seed if req.seed is not None else model.sampler.seed
-    plan = SamplePlan(model=model, sampler=req.sampler, chains=chains, seed=seed, out=out, checkpoint=ck)
+    plan = SamplePlan(model=model, sampler=req.sampler, chains=chains, seed=seed, out=out, checkpoint=ck,
+                      notes=notes)
     if req.sampler == "nuts" and model.method != "rk4":
         raise UsageError(f"{model.path}: [simulation] method = {model.method}: NUTS needs the exact gradient, which "
                          f"is of the RK4 recurrence only; use method = rk4 or a gradient-free sampler")
