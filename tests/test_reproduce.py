@@ -67,6 +67,15 @@ def test_quick_summary_csvs_equal_arviz_on_the_saved_runs(quick):
         np.testing.assert_allclose(got.to_numpy(), ref.to_numpy(), rtol=1e-12)
 
 
+def test_quick_mh_stages_keep_the_papers_start(quick, paper_model):
+    """reproduce's MH runs start every chain at Table I's initial guess, as the paper does (sample's default
+    with several chains is --init dispersed)."""
+    _, _, runs = quick
+    for name in ("mh", "adapt", "listing"):
+        a = az.from_netcdf(runs / f"{name}.nc").posterior.attrs
+        assert a["init"] == "paper" and list(a["initial"]) == list(paper_model.sampler.initial)
+
+
 def test_quick_building_numbers(quick):
     """results.csv holds the building table; the g-as-m/s^2 rows are exactly 1/G of the SI rows."""
     _, out, _ = quick

@@ -268,24 +268,27 @@ def test_pymc_run_cut_short_is_saved_as_incomplete_not_as_a_finished_run(tmp_pat
 def test_resume_when_the_model_file_is_gone_rebuilds_it_from_the_run_and_says_so(tmp_path, capsys):
     """--resume without the model file at its path: the model comes from the text stored in the run (model_toml),
     a relative record path still resolves beside the old path, the user is told, and the result is the same."""
-    from tmd_bayes.inference.mh import chain_seeds, run_attrs, run_chain
+    from tmd_bayes.inference.mh import chain_initial, chain_seeds, run_attrs, run_chain
     from tmd_bayes.workflows.sampling import SampleRequest, plan_run
 
     model = _model(tmp_path, iterations=1_200)
     full = tmp_path / "full.nc"
     assert main(["sample", str(model), "--out", str(full), "--no-progress", "--processes", "1"]) == 0
     plan = plan_run(SampleRequest(model=str(model)))
-    parts = [run_chain(plan.likelihood.evaluate, plan.prior, plan.initial, plan.settings,
+    assert plan.init == "dispersed" and np.asarray(plan.initial).shape == (2, 3)  # the default with 2 chains
+    parts = [run_chain(plan.likelihood.evaluate, plan.prior, chain_initial(plan.initial, k), plan.settings,
                        np.random.Generator(np.random.PCG64(ss)), stop_after=400,
                        meta={"chain": k, "seed_entropy": str(ss.entropy), "spawn_key": list(ss.spawn_key)})
              for k, ss in enumerate(chain_seeds(plan.seed, plan.chains))]
     run = tmp_path / "run.nc"
     attrs = run_attrs(plan.model, plan.likelihood, plan.prior, plan.settings, plan.seed, plan.chains, plan.initial,
-                      parts)
+                      parts, init=plan.init)
     write_checkpoint(run, parts, attrs, settings=plan.settings, seed=plan.seed, initial=plan.initial,
                      model_path_abs=str(model.resolve()))
     model.unlink()  # the model file is gone; its record (short.csv beside it) is still there
     capsys.readouterr()
+    assert main(["sample", "--resume", str(run), "--no-progress", "--init", "paper"]) == 2  # a resume keeps its starts
+    assert "--init paper differs from the run's dispersed" in capsys.readouterr().err
     assert main(["sample", "--resume", str(run), "--no-progress", "--processes", "1"]) == 0
     out = capsys.readouterr().out
     assert f"note: the run's model file {model.resolve()} is gone; the model was rebuilt from the text stored in " \

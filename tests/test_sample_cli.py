@@ -101,3 +101,57 @@ def test_convergence_warning_thresholds():
     assert convergence_warning(ok) == ""
     assert "R-hat up to 1.020" in convergence_warning(ok.assign(r_hat=[1.0, 1.02]))
     assert "bulk ESS down to 399" in convergence_warning(ok.assign(ess_bulk=[399.0, 900.0]))
+
+
+def test_init_points_paper_prior_dispersed(tmp_path):
+    """--init: paper = every chain at [sampler] initial; prior / dispersed = one seeded start per chain with a
+    finite likelihood, the same for the same seed; dispersed puts the chains in different strata of each
+    marginal prior."""
+    from tmd_bayes.config import load_model
+    from tmd_bayes.inference.likelihood import Likelihood
+    from tmd_bayes.inference.mh import initial_points
+    from tmd_bayes.inference.priors import JointPrior
+
+    m = load_model(_model(tmp_path))
+    L, prior = Likelihood.from_model(m), JointPrior.from_config(m.priors)
+    paper = initial_points("paper", prior, L.evaluate, m.sampler.initial, 11, 3)
+    np.testing.assert_array_equal(paper, np.tile(m.sampler.initial, (3, 1)))
+    for init in ("prior", "dispersed"):
+        pts = initial_points(init, prior, L.evaluate, m.sampler.initial, 11, 4)
+        assert pts.shape == (4, 3) and len({tuple(r) for r in pts}) == 4
+        for th in pts:
+            assert np.isfinite(prior.logpdf(th)) and L.evaluate(th)[1] == 0
+        np.testing.assert_array_equal(pts, initial_points(init, prior, L.evaluate, m.sampler.initial, 11, 4))
+        assert not np.array_equal(pts, initial_points(init, prior, L.evaluate, m.sampler.initial, 12, 4))
+    pts = initial_points("dispersed", prior, L.evaluate, m.sampler.initial, 11, 4)
+    for j, name in enumerate(prior.names):  # one chain in each quarter of every marginal
+        u = prior.priors[name].to_scipy().cdf(pts[:, j])
+        assert sorted(np.floor(4 * u).astype(int)) == [0, 1, 2, 3], (name, u)
+
+
+def test_sample_default_dispersed_with_two_chains_reproducible_whatever_processes(tmp_path, capsys):
+    model = _model(tmp_path)
+    runs = {}
+    for procs in ("1", "2"):
+        out = tmp_path / f"run{procs}.nc"
+        assert main(["sample", str(model), "--out", str(out), "--processes", procs, "--no-progress"]) == 0
+        runs[procs] = az.from_netcdf(str(out))
+    text = capsys.readouterr().out
+    assert "start (--init dispersed): spread over the prior" in text
+    a, b = runs["1"], runs["2"]
+    assert a.posterior.attrs["init"] == "dispersed" and len(a.posterior.attrs["initial"]) == 6
+    for v in ("m_d", "k_d", "c_d"):
+        np.testing.assert_array_equal(a.posterior[v].values, b.posterior[v].values)
+    start = np.asarray(a.posterior.attrs["initial"]).reshape(2, 3)
+    assert not np.array_equal(start[0], start[1])
+    out = tmp_path / "paper.nc"
+    assert main(["sample", str(model), "--out", str(out), "--processes", "1", "--no-progress", "--init", "paper"]) == 0
+    p = az.from_netcdf(str(out)).posterior
+    assert p.attrs["init"] == "paper" and list(p.attrs["initial"]) == [0.03, 3.0, 0.12]
+    assert not np.array_equal(p["k_d"].values, a.posterior["k_d"].values)
+
+
+def test_init_is_mh_only(tmp_path, capsys):
+    model = _model(tmp_path)
+    assert main(["sample", str(model), "--sampler", "nuts", "--init", "prior", "--no-progress"]) == 2
+    assert "--init applies to --sampler mh only" in capsys.readouterr().err

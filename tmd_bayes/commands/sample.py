@@ -40,6 +40,10 @@ def register(sub):
                    help="MH: accept on the prior ratio alone, as the paper's listing does (its p_factor cancels)")
     p.add_argument("--keep-accepted-only", action="store_true",
                    help="MH: store accepted states only, as the paper's listing does (biased; for comparison)")
+    p.add_argument("--init", choices=("paper", "prior", "dispersed"), default=None,
+                   help="MH: where the chains start: paper = all at [sampler] initial (Table I), prior = each at its "
+                        "own seeded prior draw, dispersed = spread over the prior, one stratum of every parameter per "
+                        "chain (default: dispersed with more than one chain, else paper)")
     p.add_argument("--bins", type=int, help="bins per parameter for the mode-bin pick (default: [sampler] bins)")
     p.add_argument("--processes", type=int, help="worker processes (default: min(chains, CPUs))")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
@@ -80,7 +84,7 @@ def _check_args(args):
         for name in ("iterations", "burn", "thin"):
             if getattr(args, name) is not None:
                 raise UsageError(f"--{name} applies to --sampler mh; for {args.sampler} use --draws and --tune")
-        for flag in ("adapt", "prior_only_acceptance", "keep_accepted_only", "resume", "checkpoint_seconds"):
+        for flag in ("adapt", "prior_only_acceptance", "keep_accepted_only", "resume", "checkpoint_seconds", "init"):
             if getattr(args, flag):
                 raise UsageError(f"--{flag.replace('_', '-')} applies to --sampler mh only")
         if args.checkpoint_every:
@@ -199,6 +203,11 @@ def announce(plan: SamplePlan) -> None:
     print(f"model {plan.model.path}; {what}; "
           + (f"objective {lk.objective.describe()}" if not getattr(lk, "is_paper", True) else f"σ_data {lk.sigma:g} m")
           + "; priors: " + "; ".join(f"{n} {d}" for n, d in plan.prior.describe().items()))
+    starts = np.atleast_2d(np.asarray(plan.initial, dtype=float))
+    how = {"paper": "every chain at [sampler] initial", "prior": "each chain at its own prior draw",
+           "dispersed": "spread over the prior (one stratum of each parameter per chain)"}.get(plan.init, plan.init)
+    print(f"start (--init {plan.init}): {how}: " + "; ".join(
+        "(" + ", ".join(f"{v:.4g}" for v in row) + ")" for row in starts))
     if ck is not None:
         print(f"resuming {ck.path} at iteration " + ", ".join(str(i) for i in ck.iterations_done)
               + f" of {s.iterations}")

@@ -32,7 +32,7 @@ draws are the first ``draws_common`` kept draws that *every* chain has, with att
 attrs ``format`` (1), ``states`` (JSON: one :class:`~tmd_bayes.inference.mh.ChainState` per chain, or null for a
     chain not started: iteration, θ, its log-likelihood and log-prior, the bit generator's state,
     proposal Cholesky factor, adaptation mean/M2/count, counters), ``metas`` (JSON), ``settings`` (JSON:
-    all :class:`~tmd_bayes.inference.mh.MHSettings` fields), ``seed``, ``chains``, ``initial`` (JSON),
+    all :class:`~tmd_bayes.inference.mh.MHSettings` fields), ``seed``, ``chains``, ``initial`` (JSON: one start, or one per chain),
     ``model_path_abs``.
 
 Floats go through JSON as ``repr`` (shortest round-trip), so θ and the log densities are restored
@@ -55,7 +55,8 @@ from typing import Callable, Sequence
 import numpy as np
 
 from tmd_bayes.errors import UsageError
-from tmd_bayes.inference.mh import _N_STATUS, ChainResult, ChainState, MHSettings, chain_seeds, run_attrs, run_chain
+from tmd_bayes.inference.mh import (_N_STATUS, ChainResult, ChainState, MHSettings, chain_initial, chain_seeds, run_attrs,
+                                    run_chain)
 
 __all__ = ["CHECKPOINT_GROUP", "FORMAT", "state_to_dict", "state_from_dict", "settings_to_dict",
            "settings_from_dict", "Checkpoint", "write_checkpoint", "read_checkpoint", "holds_checkpoint", "StopOnSignal",
@@ -138,7 +139,7 @@ class Checkpoint:
         The run attributes (model_toml, model_path, seed, ...).
     settings : MHSettings
     seed, chains : int
-    initial : tuple of float, shape (d,)
+    initial : tuple of float, shape (d,), or one such tuple per chain
     partials : list of ChainResult or None, length ``chains``
         None for a chain that had not started.
     model_path_abs : str
@@ -207,7 +208,7 @@ def write_checkpoint(path: str | Path, partials: Sequence[ChainResult | None], a
     from tmd_bayes.fileio import atomic_path
 
     path = Path(path)
-    d = int(np.asarray(initial).size)
+    d = int(np.asarray(initial, dtype=float).shape[-1])
     kept = [0 if r is None else r.n_kept for r in partials]
     n_common, n_max = min(kept), max(kept)
     arrays = _padded(partials, d, n_max + 1)  # one spare row: to_inference_data wants >= 1 draw
@@ -236,7 +237,7 @@ def write_checkpoint(path: str | Path, partials: Sequence[ChainResult | None], a
                "states": json.dumps([None if r is None else state_to_dict(r.state) for r in partials]),
                "metas": json.dumps([None if r is None else _jsonable(r.meta) for r in partials]),
                "settings": json.dumps(settings_to_dict(settings)), "seed": int(seed), "chains": len(partials),
-               "initial": json.dumps([float(x) for x in np.ravel(initial)]), "model_path_abs": str(model_path_abs)})
+               "initial": json.dumps(np.asarray(initial, dtype=float).tolist()), "model_path_abs": str(model_path_abs)})
     with atomic_path(path) as tmp:
         idata.to_netcdf(str(tmp), engine="h5netcdf")
         ck.to_netcdf(str(tmp), group=CHECKPOINT_GROUP, mode="a", engine="h5netcdf")
@@ -286,7 +287,8 @@ def read_checkpoint(path: str | Path) -> Checkpoint:
                 np.array(ck["log_likelihood"].values[k, :n], dtype=float),
                 np.array(ck["log_prior"].values[k, :n], dtype=float),
                 np.array(ck["status"].values[k, :n], dtype=np.int8), st, settings, dict(metas[k] or {})))
-        initial = tuple(float(x) for x in json.loads(ck.attrs["initial"]))
+        ini = np.asarray(json.loads(ck.attrs["initial"]), dtype=float)  # one start (d,) or one per chain (chains, d)
+        initial = tuple(float(x) for x in ini) if ini.ndim == 1 else tuple(tuple(float(x) for x in r) for r in ini)
         return Checkpoint(path, attrs, settings, int(ck.attrs["seed"]), chains, initial, partials,
                           str(ck.attrs.get("model_path_abs", "")))
     except (KeyError, ValueError, TypeError) as e:
@@ -386,7 +388,7 @@ class _Worker:
         try:
             if start is None:
                 meta = {"chain": k, "seed_entropy": str(ss.entropy), "spawn_key": list(ss.spawn_key)}
-                return run_chain(self.loglike, self.prior, self.initial, self.settings,
+                return run_chain(self.loglike, self.prior, chain_initial(self.initial, k), self.settings,
                                  np.random.Generator(np.random.PCG64(ss)), progress=bar.update if bar else None,
                                  stop=stop, stop_after=stop_after, meta=meta)
             return run_chain(self.loglike, self.prior, None, self.settings, None, start=start,
@@ -519,12 +521,14 @@ class RunOutcome:
 def sample_mh_resumable(model, likelihood, prior, settings: MHSettings, *, seed: int, chains: int, initial,
                         out: str | Path | None = None, start: Checkpoint | None = None, processes=None,
                         progress=False, checkpoint_every: int = 0,
-                        checkpoint_seconds: float = DEFAULT_CHECKPOINT_SECONDS) -> RunOutcome:
+                        checkpoint_seconds: float = DEFAULT_CHECKPOINT_SECONDS, init: str = "paper") -> RunOutcome:
     """Run MH like :func:`tmd_bayes.inference.mh.sample_mh`, checkpointing to ``out`` and stopping cleanly on a signal.
 
     The finished InferenceData is the one :func:`~tmd_bayes.inference.mh.sample_mh` gives for the same inputs (plus
     attrs ``complete = 1`` and ``resumed``); it is returned, not written (the caller saves it).
-    With ``out`` None nothing is written and an interrupted run is lost.
+    With ``out`` None nothing is written and an interrupted run is lost. ``initial`` is one start for every
+    chain or one per chain (:func:`~tmd_bayes.inference.mh.initial_points`); ``init`` names how it was chosen
+    (stored in attrs).
     """
     from datetime import datetime, timezone
 
@@ -538,7 +542,7 @@ def sample_mh_resumable(model, likelihood, prior, settings: MHSettings, *, seed:
 
     def attrs_of(parts):
         started = [r for r in parts if r is not None]
-        a = run_attrs(model, likelihood, prior, settings, seed, chains, initial, started)
+        a = run_attrs(model, likelihood, prior, settings, seed, chains, initial, started, init=init)
         a["created"] = created
         a["tmd_bayes_version"] = __version__
         a["resumed"] = resumed

@@ -481,6 +481,82 @@ def run_chain(loglike: Callable, prior, initial, settings: MHSettings, rng: np.r
     return store.result(make_state(), s, meta)
 
 
+#: how the chains start (``--init``): all at the paper's Table I point, each at its own prior draw, or spread
+#: over the prior in strata (one stratum of every marginal per chain)
+INIT_METHODS = ("paper", "prior", "dispersed")
+#: spawn key of the start points' own SeedSequence branch: the chains' noise streams are not touched
+_INIT_KEY = 0x696E6974
+
+
+def default_init(chains: int) -> str:
+    """``dispersed`` with more than one chain (so R-hat can see chains that disagree), else ``paper``."""
+    return "dispersed" if int(chains) > 1 else "paper"
+
+
+def initial_points(init: str, prior, loglike, initial, seed: int, chains: int, *, max_tries: int = 200) -> np.ndarray:
+    """Starting point of each chain, shape (chains, d).
+
+    Parameters
+    ----------
+    init : {"paper", "prior", "dispersed"}
+        ``paper``: every chain at ``initial`` (the model's ``[sampler] initial``, Table I).
+        ``prior``: chain k at its own draw from the prior.
+        ``dispersed``: an overdispersed start (Latin hypercube over the prior): each marginal is cut into
+        ``chains`` equal-probability strata, chain k gets one stratum of every parameter (a seeded permutation
+        per parameter) and a uniform point inside it, mapped through the prior's quantile function. Chains start
+        in different parts of the prior, which is wider than the posterior, so R-hat can tell whether they meet.
+    prior : JointPrior
+        ``logpdf``, ``sample``, ``priors`` (per-parameter ``to_scipy().ppf``).
+    loglike : callable
+        ``loglike(theta) -> (float, status)``; a drawn point must have status 0 and a finite value, else it is
+        drawn again (at most ``max_tries`` times per chain).
+    initial : array (d,)
+        The paper's start (``init="paper"``).
+    seed, chains : int
+        The run's seed and number of chains. The points come from ``SeedSequence(seed, spawn_key=(_INIT_KEY,))``,
+        a branch of their own: the same seed gives the same starts, whatever the number of worker processes, and
+        the chains' noise (``SeedSequence(seed).spawn(chains)``) is the same as with ``init="paper"``.
+
+    Raises
+    ------
+    ValueError
+        An unknown ``init``, or no point with a finite likelihood in ``max_tries`` draws.
+    """
+    base = np.asarray(initial, dtype=float).ravel()
+    if init == "paper":
+        return np.tile(base, (int(chains), 1))
+    if init not in INIT_METHODS:
+        raise ValueError(f"init = {init!r}: must be one of {', '.join(INIT_METHODS)}")
+    rng = np.random.Generator(np.random.PCG64(np.random.SeedSequence(int(seed), spawn_key=(_INIT_KEY,))))
+    d = base.size
+    margs = [prior.priors[n].to_scipy() for n in prior.names] if init == "dispersed" else None
+    perms = np.array([rng.permutation(chains) for _ in range(d)]) if init == "dispersed" else None
+    out = np.empty((int(chains), d))
+    for k in range(int(chains)):
+        for _ in range(max_tries):
+            if init == "prior":
+                th = np.asarray(prior.sample(rng, 1), dtype=float).reshape(d)
+            else:
+                u = (perms[:, k] + rng.random(d)) / chains
+                th = np.array([float(m.ppf(uj)) for m, uj in zip(margs, u)])
+            if not prior.logpdf(th) > -math.inf:
+                continue
+            ll, st = loglike(th)
+            if st == STATUS_OK and math.isfinite(float(ll)):
+                out[k] = th
+                break
+        else:
+            raise ValueError(f"init = {init!r}: no starting point with a finite likelihood for chain {k} in "
+                             f"{max_tries} draws from the prior")
+    return out
+
+
+def chain_initial(initial, k: int) -> np.ndarray:
+    """Chain k's start: ``initial`` is one point (d,) for every chain or one per chain (chains, d)."""
+    a = np.asarray(initial, dtype=float)
+    return a[k] if a.ndim == 2 else a
+
+
 def chain_seeds(seed: int, chains: int) -> list[np.random.SeedSequence]:
     """One SeedSequence per chain, ``SeedSequence(seed).spawn(chains)``."""
     return np.random.SeedSequence(int(seed)).spawn(int(chains))
@@ -514,7 +590,7 @@ def run_chains(loglike, prior, initial, settings: MHSettings, seed: int, chains:
     ``processes``."""
     seeds = chain_seeds(seed, chains)
     show = bool(progress) and sys.stderr.isatty()
-    jobs = [(loglike, prior, initial, settings, ss, k, show) for k, ss in enumerate(seeds)]
+    jobs = [(loglike, prior, chain_initial(initial, k), settings, ss, k, show) for k, ss in enumerate(seeds)]
     if processes is None:
         processes = min(chains, os.cpu_count() or 1)
     if processes <= 1 or chains == 1:
@@ -529,7 +605,7 @@ def run_chains(loglike, prior, initial, settings: MHSettings, seed: int, chains:
 
 def sample_mh(model, *, likelihood=None, prior=None, chains=None, iterations=None, burn=None, thin=None, seed=None,
               adapt=None, prior_only_acceptance=False, keep_accepted_only=False, processes=None, progress=True,
-              initial=None, step=None):
+              initial=None, step=None, init=None):
     """Sample the model's posterior with :func:`run_chain`; returns ``arviz.InferenceData``.
 
     Parameters
@@ -544,6 +620,9 @@ def sample_mh(model, *, likelihood=None, prior=None, chains=None, iterations=Non
         Override the model's ``[sampler]`` values.
     prior_only_acceptance, keep_accepted_only : bool
         The published listing's behaviour (see the module docstring).
+    init : {"paper", "prior", "dispersed"}, optional
+        Where the chains start (:func:`initial_points`); default :func:`default_init` (``dispersed`` with more
+        than one chain, else ``paper``). ``paper`` starts every chain at ``initial``.
     processes : int, optional
         Worker processes (default min(chains, CPUs)); results do not depend on it.
     progress : bool
@@ -571,11 +650,13 @@ def sample_mh(model, *, likelihood=None, prior=None, chains=None, iterations=Non
                           prior_only_acceptance=prior_only_acceptance, keep_accepted_only=keep_accepted_only)
     chains = sm.chains if chains is None else int(chains)
     seed = sm.seed if seed is None else int(seed)
-    init = sm.initial if initial is None else tuple(initial)
+    start = sm.initial if initial is None else tuple(initial)
     if chains < 1:
         raise ValueError(f"chains = {chains}: must be >= 1")
-    results = run_chains(lk.evaluate, pr, init, settings, seed, chains, processes=processes, progress=progress)
-    attrs = run_attrs(model, lk, pr, settings, seed, chains, init, results)
+    init = default_init(chains) if init is None else init
+    starts = tuple(start) if init == "paper" else initial_points(init, pr, lk.evaluate, start, seed, chains)
+    results = run_chains(lk.evaluate, pr, starts, settings, seed, chains, processes=processes, progress=progress)
+    attrs = run_attrs(model, lk, pr, settings, seed, chains, starts, results, init=init)
     attrs["created"] = datetime.now(timezone.utc).isoformat(timespec="seconds")
     attrs["tmd_bayes_version"] = __version__
     return to_inference_data(results, attrs)
@@ -587,12 +668,18 @@ def _objective_text(likelihood) -> str:
     return obj.describe() if obj is not None else f"top_displacement (σ {likelihood.sigma:g} m)"
 
 
-def run_attrs(model, likelihood, prior, settings: MHSettings, seed, chains, initial, results) -> dict:
-    """The run-file attributes of an MH run (without ``created`` / version)."""
+def run_attrs(model, likelihood, prior, settings: MHSettings, seed, chains, initial, results, *,
+              init: str = "paper") -> dict:
+    """The run-file attributes of an MH run (without ``created`` / version).
+
+    ``initial`` is the start of every chain (d,) or of each (chains, d); attrs ``initial`` holds it flattened
+    (chain-major) and ``init`` how it was chosen.
+    """
     attrs = dict(model_toml=model.text, model_path=str(model.path), seed=int(seed), sampler="mh",
                  record_name=likelihood.record.name, record_sha256=likelihood.record.sha256 or "",
                  record_n=int(likelihood.record.n), record_dt=float(likelihood.record.dt),
-                 sigma_m=float(likelihood.sigma), chains=int(chains), initial=[float(x) for x in initial],
+                 sigma_m=float(likelihood.sigma), chains=int(chains), init=str(init),
+                 initial=[float(x) for x in np.ravel(np.asarray(initial, dtype=float))],
                  priors="; ".join(f"{n}: {d}" for n, d in prior.describe().items()),
                  n_unstable=int(sum(r.n_unstable for r in results)),
                  n_nonfinite=int(sum(r.n_nonfinite for r in results)),
@@ -605,4 +692,4 @@ def run_attrs(model, likelihood, prior, settings: MHSettings, seed, chains, init
     return attrs
 
 
-__all__ += ["run_chains", "run_attrs"]
+__all__ += ["run_chains", "run_attrs", "INIT_METHODS", "default_init", "initial_points", "chain_initial"]

@@ -56,7 +56,7 @@ def run_sampler(name, model, likelihood, *, chains, cores, seed, draws, tune, de
 
         idata = sample_mh(model, likelihood=likelihood, chains=chains, iterations=mh_iterations, burn=mh_burn,
                           seed=seed, adapt=name == "mh-adapt", processes=cores, progress=False,
-                          step=(0.005, 0.005, 0.005))
+                          step=(0.005, 0.005, 0.005), init="paper")  # where PyMC's chains start too
         settings = f"{mh_iterations} iterations, burn {mh_burn:g}, step 0.005" + (", adapted" if name != "mh" else "")
     else:
         from tmd_bayes.inference.pymc_run import sample_pymc

@@ -190,7 +190,9 @@ def mh_stage(model, s: ReproduceSettings, progress: bool, **options):
     """Stages 4-6: one MH run at the pipeline's scale and its analysis: (idata, RunAnalysis)."""
     from tmd_bayes.inference.mh import sample_mh
 
-    kw = dict(chains=s.chains, iterations=s.iterations, burn=s.burn, seed=s.seed, progress=progress, **options)
+    # every chain from Table I's initial guess, as the paper does (tmd-bayes sample defaults to --init dispersed)
+    kw = dict(chains=s.chains, iterations=s.iterations, burn=s.burn, seed=s.seed, progress=progress, init="paper",
+              **options)
     if s.processes is not None:
         kw["processes"] = s.processes
     idata = sample_mh(model, **kw)

@@ -51,6 +51,7 @@ class SampleRequest:
     resume: str | None = None
     checkpoint_every: int = 0
     checkpoint_seconds: float | None = None
+    init: str | None = None          # paper | prior | dispersed (MH); None: dispersed with > 1 chain, else paper
 
 
 @dataclass
@@ -65,7 +66,8 @@ class SamplePlan:
     settings: object = None          # MHSettings for mh
     likelihood: object = None
     prior: object = None
-    initial: tuple = ()
+    initial: tuple = ()             # one start (d,) for every chain, or one per chain (chains, d)
+    init: str = "paper"              # how the starts were chosen
     checkpoint: object = None        # the Checkpoint being resumed
     notes: list = field(default_factory=list)   # lines the command prints before sampling (e.g. model rebuilt)
 
@@ -105,6 +107,10 @@ def _check_resume(req: SampleRequest, ck) -> None:
         if v is not None and v != w:
             raise UsageError(f"--resume {ck.path}: --{name} {v:g} differs from the run's {w:g}; a resumed run keeps "
                              f"its settings")
+    run_init = str(ck.attrs.get("init", "paper"))
+    if req.init is not None and req.init != run_init:
+        raise UsageError(f"--resume {ck.path}: --init {req.init} differs from the run's {run_init}; a resumed run "
+                         f"keeps its settings")
     for flag in ("adapt", "prior_only_acceptance", "keep_accepted_only"):
         if getattr(req, flag) and not getattr(s, flag):
             raise UsageError(f"--resume {ck.path}: --{flag.replace('_', '-')} was not set in the run; a resumed run "
@@ -221,7 +227,22 @@ def plan_run(req: SampleRequest) -> SamplePlan:
         raise UsageError(f"{ck.path}: the record {plan.likelihood.record.source} differs from the one the run started "
                          f"with (record_sha256); restore it or start a new run")
     plan.prior = JointPrior.from_config(model.priors)
+    if ck is not None:
+        plan.init = str(ck.attrs.get("init", "paper"))
+        if np.asarray(plan.initial).ndim == 1:
+            check_initial(model, plan.likelihood, plan.prior, plan.initial)
+        return plan
+    from tmd_bayes.inference.mh import default_init, initial_points
+
+    plan.init = req.init if req.init is not None else default_init(plan.chains)
+    # the model's own start is checked whatever --init says: it is the model file's claim (and PyMC's initvals)
     check_initial(model, plan.likelihood, plan.prior, plan.initial)
+    if plan.init != "paper":
+        try:
+            plan.initial = initial_points(plan.init, plan.prior, plan.likelihood.evaluate, model.sampler.initial,
+                                          plan.seed, plan.chains)
+        except ValueError as e:
+            raise ConfigError(f"{model.path}: [priors]: --init {plan.init}: {e}") from None
     return plan
 
 
@@ -243,7 +264,8 @@ def run_sample(req: SampleRequest, *, announce: Callable[[SamplePlan], None] | N
         outcome = sample_mh_resumable(plan.model, plan.likelihood, plan.prior, plan.settings, seed=plan.seed,
                                       chains=plan.chains, initial=plan.initial, out=plan.out, start=plan.checkpoint,
                                       processes=req.processes, progress=req.progress,
-                                      checkpoint_every=req.checkpoint_every, checkpoint_seconds=seconds)
+                                      checkpoint_every=req.checkpoint_every, checkpoint_seconds=seconds,
+                                      init=plan.init)
         if not outcome.finished:
             return SampleResult(plan, finished=False, signum=int(outcome.signum),
                                 iterations_done=tuple(outcome.iterations_done), wall=time.perf_counter() - t0)
