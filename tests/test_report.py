@@ -356,3 +356,22 @@ def test_interrupted_run_without_draws_is_a_one_line_error(tmp_path, capsys):
     err = capsys.readouterr().err
     assert "fewer than 2 kept draws (interrupted after 40/0 iterations per chain, during burn-in)" in err
     assert err.count("\n") == 1 and not out.exists()
+
+
+def test_reports_hold_no_absolute_paths_of_the_machine(tmp_path, capsys):
+    """A run whose model lives in a temporary folder: its report names the model file by its name alone and
+    holds neither that folder nor the repository's absolute path."""
+    from small_model import START_AND_STEPS, small_model_text, write_small_model
+
+    from tmd_bayes.report.html import REPO_ROOT
+
+    model = write_small_model(tmp_path, small_model_text("iterations = 600\nburn = 0.2\nchains = 2\nseed = 3\n"
+                                                         + START_AND_STEPS))
+    run = tmp_path / "run.nc"
+    assert main(["sample", str(model), "--out", str(run), "--no-progress", "--processes", "1"]) == 0
+    assert main(["report", str(run), "--dpi", "30"]) == 0
+    capsys.readouterr()
+    text = (tmp_path / "run_report" / "index.html").read_text(encoding="utf-8")
+    assert "small.toml" in text
+    for absolute in (str(tmp_path), str(tmp_path.resolve()), str(REPO_ROOT), "/tmp/"):
+        assert absolute not in text, absolute

@@ -51,6 +51,10 @@ def test_quick_writes_the_report(quick):
         listed |= {f"{prefix}summary.csv", f"{prefix}designs.csv"}
     assert {p.name for p in out.iterdir()} == listed
     assert sorted(p.name for p in d.iterdir()) == ["paper", "runs"]  # no temporary folder left behind
+    from tmd_bayes.report.html import REPO_ROOT
+
+    for absolute in (str(REPO_ROOT), str(d), "/tmp/"):  # no absolute path of this machine in the report
+        assert absolute not in text, absolute
     # the paper's published values are set beside ours, with the explanations
     for needle in ("0.0453", "2.7758", "0.2124", "--quick scale", "Overview", "odeint", "literature TMD",
                    "likely explanation", "prior-only acceptance", "samples the prior", "94 % HDI",

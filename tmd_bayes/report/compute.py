@@ -16,6 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from tmd_bayes.config import PARAM_NAMES, ModelConfig, load_model, model_from_text
+from tmd_bayes.report.html import shown_path
 from tmd_bayes.inference.likelihood import (STATUS_NAMES, STATUS_NONFINITE, STATUS_OUT_OF_SUPPORT, STATUS_STROKE,
                                             STATUS_UNSTABLE)
 
@@ -371,5 +372,10 @@ def run_settings(idata) -> list[tuple[str, str]]:
             v = "[" + ", ".join(f"{e:.6g}" if isinstance(e, float) else str(e) for e in v) + "]"
         elif isinstance(v, (float, np.floating)):
             v = f"{float(v):.10g}"
+        if k in ("model_path", "model_path_abs"):
+            v = shown_path(v)
+        elif k == "resume_with" and isinstance(v, str):
+            head, _, tail = v.rpartition(" ")
+            v = f"{head} {shown_path(tail)}"
         rows.append((k, str(v)))
     return rows

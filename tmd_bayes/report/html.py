@@ -38,6 +38,34 @@ summary{cursor:pointer;color:#335}
 """
 
 
+#: the source checkout (paths under it are shown relative to it)
+REPO_ROOT = Path(__file__).resolve().parents[2]
+
+
+def shown_path(path) -> str:
+    """How a report shows a file path: relative to the repository (or to the working folder) when under it,
+    else the file's name alone, so that no report carries the absolute paths of the machine it was made on."""
+    if path is None or str(path) == "":
+        return ""
+    p = Path(str(path))
+    if not p.is_absolute():
+        return p.as_posix()
+    for base in (REPO_ROOT, Path.cwd()):
+        try:
+            return p.resolve().relative_to(base.resolve()).as_posix()
+        except ValueError:
+            continue
+    return p.name
+
+
+def scrub_paths(text: str) -> str:
+    """``text`` with the repository's and the working folder's absolute prefixes removed."""
+    for base in sorted({str(REPO_ROOT.resolve()), str(Path.cwd().resolve())}, key=len, reverse=True):
+        if base != "/":
+            text = text.replace(base + "/", "")
+    return text
+
+
 def fmt(v, digits=4) -> str:
     """A number for a table: ``digits`` significant digits, '-' for None, 'nan'/'inf' spelled out."""
     if v is None:
@@ -135,7 +163,7 @@ class Page:
         if len(self.toc) > 2:
             items = "".join(f'<li><a href="#{html.escape(a)}">{html.escape(t)}</a></li>' for a, t in self.toc)
             nav = f"<nav><ul>{items}</ul></nav>"
-        body = "\n".join(self.blocks)
+        body = scrub_paths("\n".join(self.blocks))  # no absolute paths of this machine in a report
         return (f'<!DOCTYPE html>\n<html lang="en"><head><meta charset="utf-8">'
                 f"<title>{html.escape(self.title)}</title><style>{_CSS}</style></head>\n<body>\n"
                 f"<h1>{html.escape(self.title)}</h1>\n{nav}\n{body}\n</body></html>\n")

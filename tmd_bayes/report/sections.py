@@ -17,7 +17,7 @@ import numpy as np
 
 from tmd_bayes.config import PARAM_NAMES, PARAM_UNITS
 from tmd_bayes.report import compute; from tmd_bayes.report import figures
-from tmd_bayes.report.html import Page, fmt, save_figure
+from tmd_bayes.report.html import Page, fmt, save_figure, shown_path
 
 __all__ = ["RunReport", "analyse_run", "run_sections", "write_summary_csv", "write_designs_csv", "versions"]
 
@@ -254,7 +254,7 @@ def run_sections(page: Page, idata, folder: Path, *, prefix: str = "", model=Non
     page.table(["software (this report)", "version"], list(versions().items()), cls="kv")
     text = attrs.get("model_toml")
     if text:
-        page.para(f"Model file {attrs.get('model_path', '')} as stored in the run:")
+        page.para(f"Model file {shown_path(attrs.get('model_path', ''))} as stored in the run:")
         page.pre(str(text))
     if collapse_model:
         page.close_details()

@@ -14,7 +14,7 @@ from tmd_bayes.inference.params import PARAM_NAMES
 from tmd_bayes.physics.records import G
 from tmd_bayes.report import compute
 from tmd_bayes.report.figures import time_history_figure, two_mass_figure, work_precision_figure
-from tmd_bayes.report.html import Page, fmt, save_figure
+from tmd_bayes.report.html import Page, fmt, save_figure, shown_path
 from tmd_bayes.report.sections import one_line, run_sections
 
 __all__ = ["PAPER_PICK", "PAPER_FIG_PEAK", "two_mass_section", "building_section", "grid_section", "mh_section",
@@ -387,7 +387,7 @@ def overview(page: Page, model, s, tm, bd, runs, timings, total, gr=None):
     """Insert the overview (results beside the paper's) at the top of the page."""
     top = Page(page.title)
     top.heading("Overview: this reproduction beside the paper", anchor="overview")
-    top.para(f"Model file {model.path}; scale: {'--quick' if s.quick else 'the paper'} ({s.chains} MH chains x "
+    top.para(f"Model file {shown_path(model.path)}; scale: {'--quick' if s.quick else 'the paper'} ({s.chains} MH chains x "
              f"{s.iterations:,} iterations, seed {s.seed}); total wall time {total:.0f} s.")
     rows = [["two-mass system (Fig. 6)", "figure only", f"odeint and RK4 agree to {tm['max_diff']:.1e}",
              "same picture"]]
