@@ -59,6 +59,8 @@ def _spans(text):
 
 def _is_command(s):
     s = s.strip()
+    if re.match(r"^\S+ [\w-]+: ", s):  # a program's output ("tmd-bayes simulate: error: ..."), not a command
+        return False
     return re.match(r"^(\.venv/bin/)?(tmd-bayes|python3?|pip|pytest)(\s|$)", s) is not None
 
 
