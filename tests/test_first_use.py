@@ -64,3 +64,37 @@ def test_arviz_matplotlib_deprecations_are_filtered_narrowly(pytestconfig):
     filtered = draw(pytestconfig.getini("filterwarnings"))
     assert filtered == ["raised outside ArviZ"]
     assert len(unfiltered) >= len(filtered)  # (ArviZ's own ones, while ArviZ still raises them)
+
+
+def test_first_use_of_the_kernels_says_when_they_compile():
+    """A block that burns CPU past the threshold (as numba's compiler does on a cold cache) is announced on
+    the stream, then timed; one that only waits (as loading the cache on a busy machine does) is not; each key
+    once per process. The fast path's first use goes through it."""
+    import io
+    import time
+
+    from tmd_bayes.physics import compile_notice, fast
+    from tmd_bayes.physics.compile_notice import compiling
+
+    def burn(seconds):
+        c0 = time.process_time()
+        while time.process_time() - c0 < seconds:
+            sum(i * i for i in range(1000))
+
+    out = io.StringIO()
+    with compiling("test kernels", key="test-slow", stream=out, after=0.05):
+        burn(0.4)
+    text = out.getvalue()
+    assert text.startswith("tmd-bayes: compiling test kernels (once; numba caches them in tmd_bayes/physics/__pycache__")
+    assert "test kernels ready in" in text and text.count("\n") == 2
+    quiet = io.StringIO()
+    with compiling("test kernels", key="test-wait", stream=quiet, after=0.05):
+        time.sleep(0.4)
+    with compiling("test kernels", key="test-slow", stream=quiet, after=0.05):  # once per key
+        burn(0.2)
+    assert quiet.getvalue() == ""
+    from tmd_bayes.inference.likelihood import Likelihood
+    from tmd_bayes.config import load_model
+
+    Likelihood.from_model(load_model()).evaluate((0.03, 3.7129, 0.197))
+    assert fast._WARM and "fast" in compile_notice._started

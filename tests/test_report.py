@@ -406,3 +406,78 @@ def test_reports_hold_no_absolute_paths_of_the_machine(tmp_path, capsys):
     assert "small.toml" in text
     for absolute in (str(tmp_path), str(tmp_path.resolve()), str(REPO_ROOT), "/tmp/"):
         assert absolute not in text, absolute
+
+
+# ------------------------------------------------------------------ what a reader of a report trips on (issue 17)
+def test_ordinals_in_titles():
+    from tmd_bayes.report.figures import ordinal
+
+    assert [ordinal(n) for n in (1, 2, 3, 4, 11, 12, 13, 21, 22, 23, 101, 111, 112)] == [
+        "1st", "2nd", "3rd", "4th", "11th", "12th", "13th", "21st", "22nd", "23rd", "101st", "111th", "112th"]
+
+
+def test_trace_panels_have_units_a_chain_legend_and_ordinal_titles():
+    import matplotlib.pyplot as plt
+
+    from tmd_bayes.report.figures import trace_figure
+
+    fig = trace_figure(make_run(converged_draws(chains=3, draws=300)), max_points=150)  # every 2nd draw drawn
+    axes = np.array(fig.axes[:6]).reshape(3, 2)
+    for (dens, trace), p in zip(axes, PARAM_NAMES):
+        unit = {"m_d": "[-]", "k_d": "[MN/m]", "c_d": "[MN·s/m]"}[p]
+        assert unit in dens.get_xlabel() and unit in trace.get_ylabel()
+        assert trace.get_title() == f"{p}: trace (every 2nd draw)"
+    leg = axes[0, 1].get_legend()
+    assert leg is not None and [t.get_text() for t in leg.get_texts()] == ["chain 0", "chain 1", "chain 2"]
+    plt.close(fig)
+
+
+def test_marginals_show_the_whole_grid_curve():
+    from tmd_bayes.report.figures import cover_curves, plot_limits
+
+    x = converged_draws().reshape(-1, 3)
+    lim = plot_limits(x)
+    gx = np.linspace(0.0, 10.0, 401)  # a grid marginal for k_d much wider than the draws
+    gpdf = np.exp(-0.5 * ((gx - 5.0) / 1.5) ** 2)
+    out = cover_curves(lim, {"k_d": (gx, gpdf)})
+    visible = gx[gpdf >= 1e-3 * gpdf.max()]
+    assert out["k_d"][0] <= visible.min() and out["k_d"][1] >= visible.max()
+    assert out["m_d"] == lim["m_d"] and out["c_d"] == lim["c_d"]
+
+
+def test_advice_in_warnings_fits_the_sampler():
+    x = unconverged_draws()
+    for sampler, want, never in (("mh", "tune the proposal steps", "--tune"),
+                                 ("nuts", "tune longer (--tune)", "proposal steps"),
+                                 ("demetropolisz", "tune longer (--tune)", "proposal steps")):
+        idata = make_run(x, sampler=sampler)
+        w = " ".join(compute.convergence_warnings(compute.summary_table(idata), compute.sampler_diagnostics(idata)))
+        assert want in w and never not in w, (sampler, w)
+
+
+def test_modebin_picture_is_drawn_readably_whatever_dpi(tmp_path):
+    from tmd_bayes.report.figures import MODEBIN_MIN_DPI
+
+    index, rep = write_report(make_run(converged_draws(draws=400)), tmp_path / "rep", dpi=40)
+    data = (tmp_path / "rep" / "modebin.png").read_bytes()
+    w, h = struct.unpack(">II", data[16:24])
+    assert w >= 8 * MODEBIN_MIN_DPI and h >= 6 * MODEBIN_MIN_DPI
+    trace = (tmp_path / "rep" / "trace.png").read_bytes()
+    assert struct.unpack(">II", trace[16:24])[0] < w  # the others keep the asked resolution
+
+
+def test_response_section_keeps_the_papers_design_for_any_priors(tmp_path):
+    """A model with non-default priors and no [tmd.paper] case: the response section still has the paper's
+    design beside no TMD and the run's pick."""
+    from small_model import small_model_text, write_small_model
+
+    from tmd_bayes.report.sections import analyse_run
+
+    priors = ('[priors.m_d]\nfamily = "uniform"\nlower = 0.01\nupper = 0.1\n[priors.k_d]\nfamily = "lognormal"\n'
+              'mu = 1.3\nsigma = 0.5\n[priors.c_d]\nfamily = "gamma"\nalpha = 4.0\nbeta = 20.0\n')
+    model = load_model(write_small_model(tmp_path, small_model_text("iterations = 100\n", priors=priors)))
+    assert "paper" not in model.cases
+    rep = analyse_run(make_run(converged_draws(draws=300)), model=model)
+    rows = {r.name: r for r in rep.responses}
+    assert rows["paper"].theta == compute.PAPER_DESIGN and rows["paper"].stable
+    assert {"no TMD", "mode bin", "paper"} <= set(rows)

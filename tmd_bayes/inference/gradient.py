@@ -191,7 +191,24 @@ def rk4_map_derivatives_blocks(A, B, dA, dt, substeps=1):
     return Phi, G0, G1, dPhi, dG0, dG1
 
 
+_GRAD_WARM = False
+
+
 def loglike_and_grad(likelihood, theta, *, check_stability=True):
+    """Log-likelihood and its exact gradient (see :func:`_loglike_and_grad`); the first call in a process says
+    so on stderr if the gradient kernels compile (:func:`tmd_bayes.physics.compile_notice.compiling`)."""
+    global _GRAD_WARM
+    if _GRAD_WARM:
+        return _loglike_and_grad(likelihood, theta, check_stability=check_stability)
+    from tmd_bayes.physics.compile_notice import compiling
+
+    with compiling("the gradient kernels", key="gradient"):
+        out = _loglike_and_grad(likelihood, theta, check_stability=check_stability)
+    _GRAD_WARM = True
+    return out
+
+
+def _loglike_and_grad(likelihood, theta, *, check_stability=True):
     """Log-likelihood and its exact gradient for the RK4 recurrence.
 
     Parameters

@@ -101,6 +101,28 @@ class FastStats:
         return self.fallbacks / self.evaluations if self.evaluations else 0.0
 
 
+_WARM = False
+
+
+def _warm_up() -> None:
+    """Run every kernel of the fast path once on a tiny system, inside :func:`~tmd_bayes.physics.compile_notice.
+    compiling`, so the first (possibly compiling) use says so; once per process."""
+    global _WARM
+    if _WARM:
+        return
+    _WARM = True
+    from tmd_bayes.physics.compile_notice import compiling
+
+    b = Building(np.full(2, 3.6e5), np.full(2, 6.5e8), np.full(2, 6.2e6))
+    rec = GroundMotion(np.sin(0.14 * np.arange(8.0)), 0.02, "warm-up")
+    with compiling("the numba kernels", key="fast"):
+        fm = FastModel(b, rec)
+        th = np.array([1.0e4, 4.0e6, 2.0e5])
+        fm.run(th)
+        fm.run(th, force_dense=True)
+        fm.run_batch(np.tile(th, (2, 1)))
+
+
 @dataclass(frozen=True, eq=False)
 class FastModel:
     """θ-independent data of the fast RK4 path for one building, record, damper floor and substeps.
@@ -142,6 +164,7 @@ class FastModel:
         if tol.shape != (5,):
             raise ValueError(f"tolerances: need 5 values, got {self.tolerances!r}")
         object.__setattr__(self, "_tol", tol)
+        _warm_up()
 
     @property
     def n_samples(self) -> int:

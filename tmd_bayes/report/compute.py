@@ -20,7 +20,7 @@ from tmd_bayes.report.html import shown_path
 from tmd_bayes.inference.likelihood import (STATUS_NAMES, STATUS_NONFINITE, STATUS_OUT_OF_SUPPORT, STATUS_STROKE,
                                             STATUS_UNSTABLE)
 
-__all__ = ["RHAT_MAX", "ESS_MIN", "HDI_PROB", "run_attrs", "summary_table", "SamplerDiagnostics",
+__all__ = ["RHAT_MAX", "ESS_MIN", "HDI_PROB", "PAPER_DESIGN", "run_attrs", "summary_table", "SamplerDiagnostics",
            "sampler_diagnostics", "convergence_warnings", "draws", "PointEstimates", "point_estimates",
            "ResponseRow", "response_table", "prior_curves", "model_from_run", "run_settings"]
 
@@ -30,6 +30,9 @@ RHAT_MAX = 1.01
 ESS_MIN = 400
 #: credible mass of the HDI columns (ArviZ's default: hdi_3% .. hdi_97%)
 HDI_PROB = 0.94
+#: the paper's MCMC optimum (section IV.2): m_d fraction, k_d MN/m, c_d MN·s/m, for runs whose model has no
+#: [tmd.paper] case
+PAPER_DESIGN = (0.0453, 2.7758, 0.2124)
 
 
 def _az():
@@ -156,6 +159,17 @@ def sampler_diagnostics(idata) -> SamplerDiagnostics:
                               all_counts, nuts, str(attrs.get("accepted_meaning", "proposal accepted")))
 
 
+def _rhat_advice(sampler: str) -> str:
+    """What to try when the chains disagree, for this kind of sampler."""
+    if sampler == "mh":
+        return "tune the proposal steps (--adapt, or other [sampler] step values)"
+    if sampler == "nuts":
+        return "tune longer (--tune) and check the divergences below"
+    if sampler == "smc":
+        return "use more particles (--draws)"
+    return "tune longer (--tune)"
+
+
 def convergence_warnings(summary, diagnostics: SamplerDiagnostics | None = None, *, rhat_max=RHAT_MAX,
                          ess_min=ESS_MIN) -> list[str]:
     """Plain-words warnings from an ArviZ summary table (and the sampler diagnostics).
@@ -174,7 +188,7 @@ def convergence_warnings(summary, diagnostics: SamplerDiagnostics | None = None,
             advice.append("run more chains")
         elif r > rhat_max:
             parts.append(f"R-hat = {r:.3f} > {rhat_max}: the chains have not converged to the same distribution")
-            advice.append("tune the proposal steps or start the chains closer together")
+            advice.append(_rhat_advice(diagnostics.sampler if diagnostics is not None else "mh"))
         low = []
         for col, what, of in (("ess_bulk", "bulk", "mean"), ("ess_tail", "tail", "HDI")):
             e = float(row[col])

@@ -13,7 +13,8 @@ import matplotlib.pyplot as plt  # noqa: E402
 
 from tmd_bayes.config import PARAM_NAMES  # noqa: E402
 
-__all__ = ["LABELS", "trace_figure", "rank_figure", "pair_figure", "marginals_figure", "modebin_figure",
+__all__ = ["LABELS", "MODEBIN_MIN_DPI", "ordinal", "cover_curves", "plot_limits", "trace_figure", "rank_figure",
+           "pair_figure", "marginals_figure", "modebin_figure",
            "time_history_figure", "envelope_figure", "two_mass_figure", "work_precision_figure"]
 
 #: axis labels of θ in the paper's units
@@ -33,22 +34,66 @@ def _az():
     return az
 
 
-def trace_figure(idata, *, max_points=10_000):
-    """Trace (draw vs value, one line per chain) and per-chain density of m_d, k_d, c_d (arviz.plot_trace).
+#: the 3-D mode-bin picture is saved at least at this resolution (its labels are unreadable at 90 dpi)
+MODEBIN_MIN_DPI = 130
 
-    ``max_points`` per chain: longer chains are thinned for drawing only.
+
+def ordinal(n: int) -> str:
+    """1st, 2nd, 3rd, 4th, ..., 11th, 12th, 13th, 21st, ..."""
+    n = int(n)
+    suffix = "th" if 10 <= n % 100 <= 20 else {1: "st", 2: "nd", 3: "rd"}.get(n % 10, "th")
+    return f"{n}{suffix}"
+
+
+def cover_curves(limits: dict, curves: dict | None, *, rel=1e-3, pad=0.03) -> dict:
+    """``limits`` widened so that each curve (name -> (x, pdf)) is drawn wherever it is above ``rel`` of its
+    peak: a ground-truth marginal is not clipped by x-limits taken from the draws alone."""
+    if not curves:
+        return dict(limits)
+    out = dict(limits)
+    for name, (x, pdf) in curves.items():
+        if name not in out:
+            continue
+        x, pdf = np.asarray(x, float), np.asarray(pdf, float)
+        ok = np.isfinite(pdf) & (pdf >= rel * np.nanmax(pdf)) if np.any(np.isfinite(pdf)) else np.zeros(x.shape, bool)
+        if not ok.any():
+            continue
+        lo, hi = out[name]
+        clo, chi = float(x[ok].min()), float(x[ok].max())
+        w = max(hi, chi) - min(lo, clo)
+        out[name] = (min(lo, clo - pad * w), max(hi, chi + pad * w))
+    return out
+
+
+def trace_figure(idata, *, max_points=10_000):
+    """Trace (draw vs value, one line per chain) and per-chain density of m_d, k_d, c_d (arviz.plot_trace),
+    with the parameters' units on the axes and a legend of the chains.
+
+    ``max_points`` per chain: longer chains are thinned for drawing only (the titles say so).
     """
     az = _az()
     nd = idata.posterior.sizes["draw"]
+    nc = idata.posterior.sizes["chain"]
     step = max(1, int(np.ceil(nd / max_points)))
     post = idata.posterior[list(PARAM_NAMES)].isel(draw=slice(None, None, step))
-    fig, axes = plt.subplots(3, 2, figsize=(10, 6.2), constrained_layout=True, squeeze=False)
+    fig, axes = plt.subplots(3, 2, figsize=(10, 6.8), constrained_layout=True, squeeze=False)
     az.plot_trace(post, var_names=list(PARAM_NAMES), compact=False, axes=axes,
                   trace_kwargs=dict(linewidth=0.5, alpha=0.8), show=False)
     for ax, p in zip(axes[:, 0], PARAM_NAMES):
         ax.set_title(f"{p}: density per chain", fontsize=9)
+        ax.set_xlabel(_SHORT[p], fontsize=8)
     for ax, p in zip(axes[:, 1], PARAM_NAMES):
-        ax.set_title(f"{p}: trace" + (f" (every {step}th draw)" if step > 1 else ""), fontsize=9)
+        ax.set_title(f"{p}: trace" + (f" (every {ordinal(step)} draw)" if step > 1 else ""), fontsize=9)
+        ax.set_ylabel(_SHORT[p], fontsize=8)
+    axes[-1, 1].set_xlabel("draw (after burn-in)", fontsize=8)
+    lines = [ln for ln in axes[0, 1].get_lines() if len(ln.get_xdata()) > 1][:nc]
+    if lines:
+        from matplotlib.lines import Line2D
+
+        handles = [Line2D([], [], color=ln.get_color(), lw=1.5) for ln in lines]
+        chains = [str(c) for c in np.asarray(idata.posterior["chain"].values)][:len(handles)]
+        axes[0, 1].legend(handles, [f"chain {c}" for c in chains], fontsize=7, loc="upper right",
+                          ncol=min(len(handles), 4), framealpha=0.8)
     return fig
 
 
@@ -192,8 +237,13 @@ def modebin_figure(edges, counts, chosen_index, *, points=None, max_bins=1500, t
     order = np.argsort(c)  # most visited drawn last (on top)
     idx, c = idx[order], c[order]
     xyz = np.column_stack([centres[k][idx[:, k]] for k in range(3)]) if len(idx) else np.zeros((0, 3))
-    fig = plt.figure(figsize=(7.5, 6.2), constrained_layout=True)
+    fig = plt.figure(figsize=(8.5, 7.0), constrained_layout=True)
     ax = fig.add_subplot(projection="3d")
+    from matplotlib.ticker import MaxNLocator
+
+    for axis in (ax.xaxis, ax.yaxis, ax.zaxis):  # few, well spaced ticks: readable at the report's resolution
+        axis.set_major_locator(MaxNLocator(4))
+    ax.tick_params(labelsize=8, pad=1)
     ax.computed_zorder = False  # draw in call order: the marks stay on top of the cloud
     cmax = max(int(c.max()) if len(c) else 1, 1)
     sc = ax.scatter(xyz[:, 0], xyz[:, 1], xyz[:, 2], c=c, cmap="viridis", s=3 + 60 * (c / cmax),
@@ -217,9 +267,9 @@ def modebin_figure(edges, counts, chosen_index, *, points=None, max_bins=1500, t
             continue
         st = dict(MARKERS.get(name, dict(marker="+", color="C1", s=60)))
         ax.scatter([th[0]], [th[1]], [th[2]], label=name, depthshade=False, edgecolors="w", zorder=6, **st)
-    ax.set_xlabel(_SHORT["m_d"])
-    ax.set_ylabel(_SHORT["k_d"])
-    ax.set_zlabel(_SHORT["c_d"])
+    ax.set_xlabel(_SHORT["m_d"], labelpad=8)
+    ax.set_ylabel(_SHORT["k_d"], labelpad=8)
+    ax.set_zlabel(_SHORT["c_d"], labelpad=8)
     fig.colorbar(sc, ax=ax, shrink=0.6, pad=0.1, label="draws in bin")
     ax.legend(fontsize=8, loc="upper left")
     if title:

@@ -66,7 +66,10 @@ def analyse_run(idata, *, model=None, compare: dict | None = None, bins=None) ->
     cases = {"no TMD": None}
     if "reference" in model.cases:
         cases["literature TMD"] = "reference"
-    for k, v in (compare or {}).items():
+    compare = dict(compare or {})
+    if "paper" not in compare:  # the paper's design is always beside this run's, whatever the run's priors
+        compare["paper"] = "paper" if "paper" in model.cases else compute.PAPER_DESIGN
+    for k, v in compare.items():
         marks[k] = model.cases[v].theta if isinstance(v, str) else tuple(float(t) for t in v)
         cases[k] = v
     cases["mode bin"] = tuple(pts.mode_bin)
@@ -220,8 +223,9 @@ def run_sections(page: Page, idata, folder: Path, *, prefix: str = "", model=Non
     page.table(["sampler statistic", "value"], rows)
 
     page.figure(save_figure(figures.trace_figure(idata), folder, f"{prefix}trace.png", dpi=dpi),
-                "Trace plots: left the density of each chain, right the draws in order. Chains that agree "
-                "and look like stationary noise are what a converged run looks like.")
+                "Trace plots: left the density of each chain, right the draws in order (one colour per chain, "
+                "as in the legend). Chains that agree and look like stationary noise are what a converged run "
+                "looks like.")
     page.figure(save_figure(figures.rank_figure(idata), folder, f"{prefix}rank.png", dpi=dpi),
                 "Rank plots: the histogram of each chain's ranks among all draws. Flat bars mean the chains "
                 "sample the same distribution; slopes or steps mean they do not.")
@@ -229,14 +233,15 @@ def run_sections(page: Page, idata, folder: Path, *, prefix: str = "", model=Non
     # -- posterior
     page.heading("Posterior", sub)
     limits = figures.plot_limits(x)
+    mlimits = figures.cover_curves(limits, grid_marginals)  # the marginals show the whole grid curve
     designs = pts.designs()
     marks = rep.marks
     page.figure(save_figure(figures.pair_figure(x, points=marks, limits=limits), folder, f"{prefix}pair.png",
                             dpi=dpi),
                 "Pair plot of the draws (the paper's Fig. 9 triptych): 2-D histograms, lighter = visited more "
                 "often; the diagonal holds each parameter's histogram.")
-    priors = compute.prior_curves(model, limits)
-    page.figure(save_figure(figures.marginals_figure(x, priors, points=marks, limits=limits,
+    priors = compute.prior_curves(model, mlimits)
+    page.figure(save_figure(figures.marginals_figure(x, priors, points=marks, limits=mlimits,
                                                      grid=grid_marginals),
                             folder, f"{prefix}marginals.png", dpi=dpi),
                 "Marginal posteriors (blue) with the prior (orange) drawn over them: where they differ, the "
@@ -244,7 +249,7 @@ def run_sections(page: Page, idata, folder: Path, *, prefix: str = "", model=Non
     mb = pts.bins
     page.figure(save_figure(figures.modebin_figure(mb.edges, mb.counts, tuple(int(i) for i in mb.index),
                                                    points=marks),
-                            folder, f"{prefix}modebin.png", dpi=dpi),
+                            folder, f"{prefix}modebin.png", dpi=max(dpi, figures.MODEBIN_MIN_DPI)),
                 f"The 3-D histogram of the draws (the paper's Fig. 10): occupied bins coloured and sized by "
                 f"visit count; the star and red box mark the most visited bin ({pts.mode_count:,} draws), "
                 f"the paper's pick rule.")
