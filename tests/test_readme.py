@@ -25,7 +25,7 @@ README = (REPO / "README.md").read_text(encoding="utf-8")
 VENV_BIN = ".venv/bin/"
 #: what may run before the quick start made .venv (the quick start itself)
 BEFORE_VENV = ("python3 -m venv",)
-PLACEHOLDER = re.compile(r"\[|\||\.\.\.|\.\.,|\b(?:MODEL\.toml|RUN\.nc|FILE\.\w+|DIR|PATH|LIST|CASE|N|S|F|R|T)\b")
+PLACEHOLDER = re.compile(r"\[|\||\.\.\.|\.\.,|\b(?:MODEL\.toml|RUN\.nc|FILE\.\w+|DIR|PATH|LIST|CASE|NAME|N|S|F|R|T|Q)\b")
 
 
 def _code_blocks(text):
