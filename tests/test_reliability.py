@@ -634,6 +634,8 @@ VALIDATION_CASES = [
      "late.csv: time column must start at 0, starts at 0.001 s"),
     ("times-one-percent-jitter", ["simulate", "m.toml", "--tmd", "none", "--record", "jitter.csv"], "simulate",
      "jitter.csv: irregular time step: "),
+    ("report-run-model-bins-100000", ["report", "bigbins.nc", "--out", "rep"], "report",
+     "[sampler] bins = 100000 needs 24.0 PB of memory"),
     ("report-run-without-model-text", ["report", "nomodel.nc", "--out", "rep"], "report",
      "nomodel.nc: the run file holds no model text (attribute model_toml); give the model file with --model"),
 ]
@@ -672,6 +674,12 @@ def test_every_input_and_size_is_checked_before_the_work(tmp_path, capsys, monke
             attrs.pop("model_toml", None)
             attrs.pop("model_path", None)
         idata.to_netcdf(str(tmp_path / "nomodel.nc"), engine="h5netcdf")
+    if case == "report-run-model-bins-100000":
+        idata = az.from_netcdf(tmp_path / "good.nc")
+        for attrs in [idata[g].attrs for g in idata.groups()] + [getattr(idata, "attrs", None) or {}]:
+            if "model_toml" in attrs:
+                attrs["model_toml"] = attrs["model_toml"].replace("seed = 5", "seed = 5\nbins = 100000")
+        idata.to_netcdf(str(tmp_path / "bigbins.nc"), engine="h5netcdf")
     before = _snapshot(tmp_path)
     rc, _, err = _run_cli(argv, capsys)
     _assert_one_line_error(rc, err, command, message)

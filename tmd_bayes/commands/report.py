@@ -94,6 +94,11 @@ def run(args: argparse.Namespace) -> int:
     if model is None and not run_attrs(idata).get("model_toml"):
         raise UsageError(f"{run_path}: the run file holds no model text (attribute model_toml); give the model "
                          f"file with --model MODEL.toml")
+    if args.bins is None:  # the model's [sampler] bins, checked before any figure is drawn
+        from tmd_bayes.report.compute import model_from_run
+
+        model = model if model is not None else model_from_run(idata)
+        require_memory(histogram_bytes(model.sampler.bins), f"{model.path}: [sampler] bins = {model.sampler.bins}")
     grid = None
     if args.grid:
         from tmd_bayes.config import PARAM_NAMES
