@@ -54,7 +54,7 @@ from tmd_bayes.errors import OutputError, UsageError, UserError
 
 __all__ = ["atomic_path", "atomic_dir", "write_bytes_atomic", "check_output_path", "check_output_dir",
            "check_input_file", "read_input_text", "output_session", "release_outputs", "OutputKind", "RUN",
-           "PNG", "REPORT", "ANY", "csv_kind", "netcdf_kind", "npz_kind", "REPORT_MARKER", "require_memory",
+           "PNG", "HTML", "REPORT", "ANY", "csv_kind", "netcdf_kind", "npz_kind", "REPORT_MARKER", "require_memory",
            "format_bytes", "memory_limit", "describe_os_error", "remove_stale_temporaries", "same_file", "same_target",
            "decode_text"]
 
@@ -301,6 +301,13 @@ def _png_refusal(path: Path) -> str | None:
     return "exists and is not a figure drawn by tmd-bayes; not replacing it (remove it or choose another name)"
 
 
+def _html_refusal(path: Path) -> str | None:
+    head = _head(path, 8192)
+    if b'<meta name="generator" content="tmd-bayes">' in head or b"<title>tmd-bayes" in head:
+        return None
+    return "exists and is not a page written by tmd-bayes; not replacing it (remove it or choose another name)"
+
+
 def _report_refusal(path: Path) -> str | None:
     if not path.is_dir():
         return "exists and is not a folder"
@@ -324,6 +331,8 @@ def _any_refusal(path: Path) -> str | None:
 RUN = OutputKind("run", "a finished tmd-bayes run file", _run_refusal)
 #: a figure saved by a command (PNG written through matplotlib)
 PNG = OutputKind("png", "a figure drawn by tmd-bayes", _png_refusal)
+#: an HTML page written by :class:`tmd_bayes.report.html.Page` (``<meta name="generator" content="tmd-bayes">``)
+HTML = OutputKind("html", "a page written by tmd-bayes", _html_refusal)
 #: a report folder (index.html + files), marked with :data:`REPORT_MARKER`
 REPORT = OutputKind("report", "a tmd-bayes report folder", _report_refusal, folder=True)
 #: anything else: an existing file is never replaced

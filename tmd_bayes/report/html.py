@@ -137,6 +137,7 @@ class Page:
             nav = f"<nav><ul>{items}</ul></nav>"
         body = "\n".join(self.blocks)
         return (f'<!DOCTYPE html>\n<html lang="en"><head><meta charset="utf-8">'
+                f'<meta name="generator" content="tmd-bayes">'
                 f"<title>{html.escape(self.title)}</title><style>{_CSS}</style></head>\n<body>\n"
                 f"<h1>{html.escape(self.title)}</h1>\n{nav}\n{body}\n</body></html>\n")
 
