@@ -1120,3 +1120,14 @@ def test_workers_of_a_library_pool_end_with_their_parent(tmp_path):
     while _alive(child) and time.monotonic() - t0 < 5:
         time.sleep(0.05)
     assert not _alive(child)
+
+
+def test_html_kind_replaces_only_our_pages(tmp_path):
+    from tmd_bayes.report.html import Page
+
+    ours, theirs = tmp_path / "ours.html", tmp_path / "theirs.html"
+    ours.write_text(Page("tmd-bayes study").render())
+    theirs.write_text("<!DOCTYPE html><html><head><title>My homepage</title></head></html>\n")
+    assert fileio.check_output_path(ours, kind=fileio.HTML) == ours
+    with pytest.raises(UsageError, match="theirs.html: exists and is not a page written by tmd-bayes"):
+        fileio.check_output_path(theirs, kind=fileio.HTML)
