@@ -10,17 +10,17 @@ paper's units, as stored in the run file).
 
 from __future__ import annotations
 
-import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
-from tmd_bayes.config import PARAM_NAMES, ModelConfig, load_model
+from tmd_bayes.config import PARAM_NAMES, ModelConfig, load_model, model_from_text
+from tmd_bayes.report.html import shown_path
 from tmd_bayes.inference.likelihood import (STATUS_NAMES, STATUS_NONFINITE, STATUS_OUT_OF_SUPPORT, STATUS_STROKE,
                                             STATUS_UNSTABLE)
 
-__all__ = ["RHAT_MAX", "ESS_MIN", "HDI_PROB", "run_attrs", "summary_table", "SamplerDiagnostics",
+__all__ = ["RHAT_MAX", "ESS_MIN", "HDI_PROB", "PAPER_DESIGN", "run_attrs", "summary_table", "SamplerDiagnostics",
            "sampler_diagnostics", "convergence_warnings", "draws", "PointEstimates", "point_estimates",
            "ResponseRow", "response_table", "prior_curves", "model_from_run", "run_settings"]
 
@@ -30,6 +30,9 @@ RHAT_MAX = 1.01
 ESS_MIN = 400
 #: credible mass of the HDI columns (ArviZ's default: hdi_3% .. hdi_97%)
 HDI_PROB = 0.94
+#: the paper's MCMC optimum (section IV.2): m_d fraction, k_d MN/m, c_d MN·s/m, for runs whose model has no
+#: [tmd.paper] case
+PAPER_DESIGN = (0.0453, 2.7758, 0.2124)
 
 
 def _az():
@@ -156,6 +159,17 @@ def sampler_diagnostics(idata) -> SamplerDiagnostics:
                               all_counts, nuts, str(attrs.get("accepted_meaning", "proposal accepted")))
 
 
+def _rhat_advice(sampler: str) -> str:
+    """What to try when the chains disagree, for this kind of sampler."""
+    if sampler == "mh":
+        return "tune the proposal steps (--adapt, or other [sampler] step values)"
+    if sampler == "nuts":
+        return "tune longer (--tune) and check the divergences below"
+    if sampler == "smc":
+        return "use more particles (--draws)"
+    return "tune longer (--tune)"
+
+
 def convergence_warnings(summary, diagnostics: SamplerDiagnostics | None = None, *, rhat_max=RHAT_MAX,
                          ess_min=ESS_MIN) -> list[str]:
     """Plain-words warnings from an ArviZ summary table (and the sampler diagnostics).
@@ -174,7 +188,7 @@ def convergence_warnings(summary, diagnostics: SamplerDiagnostics | None = None,
             advice.append("run more chains")
         elif r > rhat_max:
             parts.append(f"R-hat = {r:.3f} > {rhat_max}: the chains have not converged to the same distribution")
-            advice.append("tune the proposal steps or start the chains closer together")
+            advice.append(_rhat_advice(diagnostics.sampler if diagnostics is not None else "mh"))
         low = []
         for col, what, of in (("ess_bulk", "bulk", "mean"), ("ess_tail", "tail", "HDI")):
             e = float(row[col])
@@ -366,7 +380,8 @@ def model_from_run(idata) -> ModelConfig:
     """The model a run was made with, from its attrs (``model_toml``; ``model_path`` for relative paths).
 
     The file at ``model_path`` is used when its text equals the stored ``model_toml``; otherwise the stored
-    text is read from a temporary copy (a relative record path is then resolved beside ``model_path``).
+    text is read as if it were at ``model_path`` (:func:`tmd_bayes.config.model_from_text`: a relative record
+    path is resolved beside it).
     """
     attrs = run_attrs(idata)
     text, path = attrs.get("model_toml"), attrs.get("model_path")
@@ -377,20 +392,10 @@ def model_from_run(idata) -> ModelConfig:
 
         raise UsageError("the run file holds no model text (attribute model_toml); give the model file with "
                          "--model MODEL.toml")
-    with tempfile.TemporaryDirectory() as d:
-        parent = Path(path).resolve().parent if path and Path(path).resolve().parent.is_dir() else None
-        tmp = Path(d) / (Path(path).name if path else "model.toml")
-        tmp.write_text(text, encoding="utf-8")
-        model = load_model(tmp)
-        if "path" in model.record_spec and parent is not None:
-            rec = model.record_spec["path"]
-            if not Path(rec).is_absolute():
-                spec = dict(model.record_spec, path=str(parent / rec))
-                import dataclasses
-
-                model = dataclasses.replace(model, record_spec=spec)
-        model.record()  # load it now, while a relative path still resolves
-        return model
+    model = model_from_text(str(text), path or "model.toml")
+    if not model.is_suite:
+        model.record()  # fail here, naming the record, if it cannot be found
+    return model
 
 
 _SETTING_KEYS = ("sampler", "seed", "chains", "iterations", "burn", "thin", "tune", "draws", "step", "adapt",
@@ -412,5 +417,10 @@ def run_settings(idata) -> list[tuple[str, str]]:
             v = "[" + ", ".join(f"{e:.6g}" if isinstance(e, float) else str(e) for e in v) + "]"
         elif isinstance(v, (float, np.floating)):
             v = f"{float(v):.10g}"
+        if k in ("model_path", "model_path_abs"):
+            v = shown_path(v)
+        elif k == "resume_with" and isinstance(v, str):
+            head, _, tail = v.rpartition(" ")
+            v = f"{head} {shown_path(tail)}"
         rows.append((k, str(v)))
     return rows
