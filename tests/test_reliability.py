@@ -222,10 +222,11 @@ def test_resume_refuses_a_complete_run_and_a_changed_model_or_setting(tmp_path, 
     rc, _, err = _run_cli(["sample", "--resume", "part.nc", "--no-progress"], capsys)
     _assert_one_line_error(rc, err, "sample", "part.nc: model file")
     assert "differs from the one the run started with" in err
-    model.unlink()
-    rc, _, err = _run_cli(["sample", "--resume", "part.nc", "--no-progress"], capsys)
-    _assert_one_line_error(rc, err, "sample", f"part.nc: the run's model file {model.resolve()} is missing")
     assert (tmp_path / "part.nc").read_bytes() == part_bytes  # refused resumes leave the checkpoint alone
+    model.unlink()  # a model file that is gone is rebuilt from the run's model_toml (and the command says so)
+    rc, out, err = _run_cli(["sample", "--resume", "part.nc", "--no-progress", "--out", "resumed.nc"], capsys)
+    assert rc == 0, err
+    assert f"the run's model file {model.resolve()} is gone; the model was rebuilt from the text stored" in out
 
 
 def test_real_subprocess_exits_2_with_one_line_and_no_traceback(tmp_path):
@@ -634,6 +635,8 @@ VALIDATION_CASES = [
      "late.csv: time column must start at 0, starts at 0.001 s"),
     ("times-one-percent-jitter", ["simulate", "m.toml", "--tmd", "none", "--record", "jitter.csv"], "simulate",
      "jitter.csv: irregular time step: "),
+    ("report-run-model-bins-100000", ["report", "bigbins.nc", "--out", "rep"], "report",
+     "[sampler] bins = 100000 needs 24.0 PB of memory"),
     ("report-run-without-model-text", ["report", "nomodel.nc", "--out", "rep"], "report",
      "nomodel.nc: the run file holds no model text (attribute model_toml); give the model file with --model"),
 ]
@@ -672,6 +675,12 @@ def test_every_input_and_size_is_checked_before_the_work(tmp_path, capsys, monke
             attrs.pop("model_toml", None)
             attrs.pop("model_path", None)
         idata.to_netcdf(str(tmp_path / "nomodel.nc"), engine="h5netcdf")
+    if case == "report-run-model-bins-100000":
+        idata = az.from_netcdf(tmp_path / "good.nc")
+        for attrs in [idata[g].attrs for g in idata.groups()] + [getattr(idata, "attrs", None) or {}]:
+            if "model_toml" in attrs:
+                attrs["model_toml"] = attrs["model_toml"].replace("seed = 5", "seed = 5\nbins = 100000")
+        idata.to_netcdf(str(tmp_path / "bigbins.nc"), engine="h5netcdf")
     before = _snapshot(tmp_path)
     rc, _, err = _run_cli(argv, capsys)
     _assert_one_line_error(rc, err, command, message)
@@ -1112,3 +1121,14 @@ def test_workers_of_a_library_pool_end_with_their_parent(tmp_path):
     while _alive(child) and time.monotonic() - t0 < 5:
         time.sleep(0.05)
     assert not _alive(child)
+
+
+def test_html_kind_replaces_only_our_pages(tmp_path):
+    from tmd_bayes.report.html import Page
+
+    ours, theirs = tmp_path / "ours.html", tmp_path / "theirs.html"
+    ours.write_text(Page("tmd-bayes study").render())
+    theirs.write_text("<!DOCTYPE html><html><head><title>My homepage</title></head></html>\n")
+    assert fileio.check_output_path(ours, kind=fileio.HTML) == ours
+    with pytest.raises(UsageError, match="theirs.html: exists and is not a page written by tmd-bayes"):
+        fileio.check_output_path(theirs, kind=fileio.HTML)

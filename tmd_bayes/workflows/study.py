@@ -474,7 +474,7 @@ def run_case(case_id: str, model_text: str, model_path: str, overrides: dict, sa
 
         lk = likelihood_for(model)
         try:
-            idata = sample_mh(model, likelihood=lk, processes=1, progress=False)
+            idata = sample_mh(model, likelihood=lk, processes=1, progress=False, init="paper")  # [sampler] initial
         finally:
             getattr(lk, "close", lambda: None)()
     else:
