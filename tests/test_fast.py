@@ -380,6 +380,9 @@ def test_bench_prints_units_and_ratios(capsys):
     assert any(u in out for u in (" ms", " µs")) and "dense fallbacks" in out
     line = next(ln for ln in out.splitlines() if "same answer" in ln)
     assert float(line.rsplit("=", 1)[1]) < 1e-10
+    line = next(ln for ln in out.splitlines() if ln.startswith("response quantities"))
+    assert "modal output rows" in line and "dense RK4 map" in line and "CPU per evaluation" in line
+    assert float(line.split("agrees to ")[1].split(";")[0]) < 1e-10
 
 
 def test_bench_bad_option_is_a_usage_error(capsys):

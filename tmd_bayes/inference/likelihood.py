@@ -17,8 +17,10 @@ posterior and the baselines all call it.
 
 Engines (all give the same RK4 answer, to rounding):
 
-* ``"fast"`` (default): the modal RK4 recurrence of :mod:`tmd_bayes.physics.fast` (compiled), with its dense
-  fallback where the modal basis is not trustworthy;
+* ``"fast"`` (default): the modal RK4 recurrence of :mod:`tmd_bayes.physics.fast` (compiled), with its
+  O(n)-per-step tridiagonal fallback where the modal basis is not trustworthy; other objectives: the modal
+  output rows of :mod:`tmd_bayes.physics.fast_outputs` (one coefficient per row and mode, Σ y² and the peak
+  stroke accumulated in the recurrence), with the same fallback rules;
 * ``"dense"``: the dense one-step RK4 map Phi, G0, G1 of :func:`integrators.rk4_map`, compiled;
 * ``"reference"``: the plain per-step numpy RK4 loop :func:`integrators.rk4_reference` (slow; tests and
   the benchmark).
@@ -40,6 +42,7 @@ import numpy as np
 from tmd_bayes.inference.objective import Objective
 from tmd_bayes.physics import _kernels, _output_kernels
 from tmd_bayes.physics.fast import FastModel, FastStats
+from tmd_bayes.physics.fast_outputs import FastOutputs
 from tmd_bayes.physics.integrators import foh_map, rk4_map, rk4_reference, rk4_spectral_radius, run_map
 from tmd_bayes.physics.quantities import output_rows, plain_quantity
 from tmd_bayes.physics.records import GroundMotion
@@ -133,6 +136,7 @@ class Likelihood:
     def __getstate__(self):
         state = dict(self.__dict__)
         state.pop("_fast", None)
+        state.pop("_fast_out", None)
         return state
 
     def __setstate__(self, state):
@@ -172,6 +176,16 @@ class Likelihood:
             fm = FastModel(self.building, self.record, self.tmd_floor, int(self.substeps))
             object.__setattr__(self, "_fast", fm)
         return fm
+
+    @property
+    def fast_outputs(self) -> FastOutputs:
+        """The θ-independent data of the modal output path of a non-paper objective (built on first use)."""
+        fo = self.__dict__.get("_fast_out")
+        if fo is None:
+            fo = FastOutputs(self.building, self.record, self._rows, self.tmd_floor, int(self.substeps),
+                             stroke=self.objective.stroke_limit is not None, fast_model=self.fast_model)
+            object.__setattr__(self, "_fast_out", fo)
+        return fo
 
     @property
     def fast_stats(self) -> FastStats:
@@ -320,7 +334,14 @@ class Likelihood:
     def _general(self, th_si):
         """(sum of weighted squares, peak stroke or nan, status) for a non-paper objective."""
         obj = self.objective
-        if self.engine != "reference" and self.method == "rk4":
+        if self.engine == "fast" and self.method == "rk4":
+            st, ss, peak, _ = self.fast_outputs.run(th_si)
+            if st != STATUS_OK:
+                return (ss, peak, st) if st == STATUS_NONFINITE else (0.0, np.nan, st)
+            if obj.stroke_limit is not None and peak > obj.stroke_limit:
+                return ss, peak, STATUS_STROKE
+            return ss, peak, STATUS_OK
+        if self.engine == "dense" and self.method == "rk4":
             ss, peak = self._compiled(th_si)
             if peak is None:
                 return 0.0, np.nan, STATUS_UNSTABLE

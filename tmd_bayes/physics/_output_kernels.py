@@ -1,4 +1,6 @@
-"""Compiled (numba) output kernels of the response quantities on the dense RK4 map.
+"""Compiled (numba) output kernels of the response quantities: on the dense RK4 map, in the damped modal
+coordinates of the fast path (:func:`modal_outputs_setup`, :func:`modal_outputs_run`) and on the O(n)-per-step
+tridiagonal RK4 loop that is the modal path's fallback (:func:`tridiag_misfit`).
 
 The likelihood of any objective needs, per θ, Σ_n |C z[n] + D u[n]|² (σ folded into C, D) and the peak
 damper stroke max_n |z[n]_d - z[n]_f|: computed on the fly during the recurrence, no state history stored
@@ -11,7 +13,9 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-__all__ = ["dense_misfit"]
+from tmd_bayes.physics import _secular as sec
+
+__all__ = ["dense_misfit", "modal_outputs_setup", "modal_outputs_run", "tridiag_misfit"]
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
@@ -49,6 +53,292 @@ def dense_misfit(PhiT, G0, G1, u, C, D, sd, sf):  # pragma: no cover - compiled
             ss += y * y
         if sd >= 0:
             s = abs(x[sd] - x[sf])
+            if s > peak or not s == s:
+                peak = s
+    return ss, peak
+
+
+# ---- the modal fast path for output rows ---------------------------------------------------------------
+# failure codes and status codes: the same numbers as tmd_bayes.physics._kernels
+_FAIL_NONE = 0
+_FAIL_NOT_CONVERGED = 1
+_FAIL_CLOSE = 2
+_FAIL_NO_BARE = 3
+_FAIL_MODAL_IDENTITY = 5
+_FAIL_NONFINITE = 6
+_FAIL_EIGEN_IDENTITY = 7
+_ST_OK = 0
+_ST_UNSTABLE = 2
+_ST_NONFINITE = 3
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def _rk4_scalar_map(x, h, substeps):  # pragma: no cover - compiled
+    """RK4 over one sample for q' = l q + u, x = h l: (mu, g0, g1), q[n+1] = mu q[n] + g0 u[n] + g1 u[n+1]
+    (the same arithmetic as :func:`tmd_bayes.physics._kernels.rk4_scalar_map`)."""
+    P = 1.0 + x * (1.0 + x * (0.5 + x * (1.0 / 6.0 + x / 24.0)))
+    k2a = x / 2.0
+    k3a = x / 2.0 * k2a
+    k4a = x * k3a
+    ca = h / 6.0 * (1.0 + 2.0 * k2a + 2.0 * k3a + k4a)
+    k3m = x / 2.0 + 1.0
+    k4m = x * k3m
+    cm = h / 6.0 * (2.0 + 2.0 * k3m + k4m)
+    cb = h / 6.0 + 0j
+    mu = 1.0 + 0j
+    g0 = 0j
+    g1 = 0j
+    for j in range(substeps):
+        fa = j / substeps
+        fm = (j + 0.5) / substeps
+        fb = (j + 1.0) / substeps
+        mu = P * mu
+        g0 = P * g0 + ca * (1.0 - fa) + cm * (1.0 - fm) + cb * (1.0 - fb)
+        g1 = P * g1 + ca * fa + cm * fm + cb * fb
+    return mu, g0, g1
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def modal_outputs_setup(bare, mf, md, kk, cc, h, substeps, E0, E1, E2, D, rf, tol,
+                        lam, coef, A, Bm, e, sA, sB):  # pragma: no cover - compiled
+    """Eigen-solve and the per-mode output coefficients of output rows for one damper.
+
+    The residue rows of ``bare`` (``fast.bare_modes(..., outputs=floors)``) give X_j,i, the displacement of
+    output floor j in mode i per unit modal input; the damper's is X_d = X_f k/(k + md l^2) (k = cc l + kk;
+    the eigenvector's damper entry -1/(md l^2) over its floor entry (T_b^-1)_ff = -(1/k + 1/(md l^2))), with
+    X_f the residue of row ``rf``. The state's modal vector is (X, l X), so a row y = S z + P z' + d u has the
+    per-mode coefficient c_r,i = sum_j X_j,i (E0 + l E1 + l^2 E2)[r, j] (E0 = S_x, E1 = P_x + S_v, E2 = P_v over
+    the columns: the output floors, then the damper as the last column) and the feed-through D = P B + d.
+
+    Modes (one per conjugate pair, one per real eigenvalue) are unit-input scalar RK4 recurrences
+    w[t+1] = mu w[t] + (mu g1 + g0) u[t], q = w + g1 u; the row is y_r[t] = sum_i (A_ri Re w_i + Bm_ri Im w_i)
+    + e_r u[t] (conjugates folded into A, Bm; e holds D and the g1 terms). sA, sB: the same for the stroke
+    x_d - x_f (the peak), when ``rf`` >= 0 and the damper column is present.
+
+    Outputs lam (n+2,) complex, coef (6, n+2) rows mu.re, mu.im, c.re, c.im, g1.re, g1.im; A, Bm (R, n+2); e (R + 1,) (the
+    last entry for the stroke); sA, sB (n+2,).
+    Returns (n_modes, fail, rho, sweeps) as :func:`tmd_bayes.physics._kernels.modal_setup`; the same
+    acceptance tests, applied to every output floor's residues and the damper's: sum_i X_i = 0 and
+    sum_i l_i X_i = -1 (rows of B and A B) within tol[1] of sum |l^k X|, sum |l X| <= tol[2], neighbours
+    apart by tol[0].
+    """
+    lamb, W, lo, hi, H, Dfar = bare
+    n = lamb.size
+    if n == 0:
+        return 0, _FAIL_NO_BARE, -1.0, 0
+    nf = W.shape[0] - 2
+    resid = np.empty((nf, n + 2), dtype=np.complex128)
+    count, fl, sweeps = sec.eigen(lamb, W, lo, hi, H, Dfar, mf, md, kk, cc, lam, resid)
+    if fl == sec.NOT_CONVERGED:
+        return 0, _FAIL_NOT_CONVERGED, -1.0, sweeps
+    if fl == sec.IDENTITY:
+        return 0, _FAIL_EIGEN_IDENTITY, -1.0, sweeps
+    if fl != sec.OK:
+        return 0, _FAIL_NONFINITE, -1.0, sweeps
+    rho = 0.0
+    for i in range(count):
+        x = h * lam[i]
+        P = 1.0 + x * (1.0 + x * (0.5 + x * (1.0 / 6.0 + x / 24.0)))
+        rho = max(rho, np.sqrt(P.real * P.real + P.imag * P.imag) ** substeps)
+    if not np.isfinite(rho):
+        return 0, _FAIL_NONFINITE, -1.0, sweeps
+    if rho > 1.0:
+        return 0, _FAIL_NONE, rho, sweeps
+    for i in range(count - 1):
+        dd = lam[i + 1] - lam[i]
+        if abs(dd) < tol[0] * abs(lam[i]):
+            return 0, _FAIL_CLOSE, rho, sweeps
+    R = E0.shape[0]
+    ncol = E0.shape[1]  # nf output floors (+ 1: the damper)
+    has_d = ncol > nf
+    X = np.empty(ncol, dtype=np.complex128)
+    s0 = np.zeros(ncol)
+    s1 = np.zeros(ncol)
+    g0s = np.zeros(ncol)
+    g1s = np.zeros(ncol)
+    for r in range(R + 1):
+        e[r] = D[r] if r < R else 0.0
+    for i in range(count):
+        li = lam[i]
+        real = li.imag == 0.0
+        w = 1.0 if real else 2.0
+        for j in range(nf):
+            X[j] = resid[j, i]
+        if has_d:
+            kl = cc * li + kk
+            X[nf] = X[rf] * kl / (kl + md * li * li)
+        for j in range(ncol):
+            if real:
+                X[j] = complex(X[j].real, 0.0)
+            if not (np.isfinite(X[j].real) and np.isfinite(X[j].imag)):
+                return 0, _FAIL_NONFINITE, rho, sweeps
+            s0[j] += w * X[j].real
+            s1[j] += w * (li * X[j]).real
+            g0s[j] += w * abs(X[j])
+            g1s[j] += w * abs(li * X[j])
+        mu, g0, g1 = _rk4_scalar_map(h * li, h, substeps)
+        c = mu * g1 + g0
+        if real:
+            mu = complex(mu.real, 0.0)
+            c = complex(c.real, 0.0)
+            g1 = complex(g1.real, 0.0)
+        coef[0, i] = mu.real
+        coef[1, i] = mu.imag
+        coef[2, i] = c.real
+        coef[3, i] = c.imag
+        coef[4, i] = g1.real
+        coef[5, i] = g1.imag
+        l2 = li * li
+        for r in range(R):
+            cr = 0j
+            for j in range(ncol):
+                cr += X[j] * (E0[r, j] + li * E1[r, j] + l2 * E2[r, j])
+            A[r, i] = w * cr.real
+            Bm[r, i] = -w * cr.imag
+            e[r] += w * (cr * g1).real
+        if has_d and rf >= 0:
+            cs = X[nf] - X[rf]
+            sA[i] = w * cs.real
+            sB[i] = -w * cs.imag
+            e[R] += w * (cs * g1).real
+    for j in range(ncol):
+        if g1s[j] > tol[2] or abs(s0[j]) > tol[1] * g0s[j] or abs(s1[j] + 1.0) > tol[1] * g1s[j]:
+            return 0, _FAIL_MODAL_IDENTITY, rho, sweeps
+    return count, _FAIL_NONE, rho, sweeps
+
+
+@njit(cache=True, nogil=True, error_model="numpy", fastmath={"reassoc", "contract"})
+def modal_outputs_run(coef, nm, A, Bm, e, sA, sB, stroke, u):  # pragma: no cover - compiled
+    """Run the unit-input modal recurrences of :func:`modal_outputs_setup` and accumulate, per sample,
+    sum_r y_r^2 and (``stroke``) the peak |x_d - x_f|; no history. Returns (sum of squares, peak)."""
+    R = A.shape[0]
+    mr = coef[0, :nm].copy()
+    mi = coef[1, :nm].copy()
+    cr = coef[2, :nm].copy()
+    ci = coef[3, :nm].copy()
+    Ar = np.ascontiguousarray(A[:, :nm])
+    Br = np.ascontiguousarray(Bm[:, :nm])
+    # q[0] = 0: w[0] = -g1 u[0] (every row is then its feed-through D u[0])
+    zr = -coef[4, :nm] * u[0]
+    zi = -coef[5, :nm] * u[0]
+    N = u.size
+    ss = 0.0
+    peak = 0.0
+    for t in range(N):
+        ut = u[t]
+        if t > 0:
+            up = u[t - 1]
+            for k in range(nm):
+                xr = mr[k] * zr[k] - mi[k] * zi[k] + cr[k] * up
+                zi[k] = mr[k] * zi[k] + mi[k] * zr[k] + ci[k] * up
+                zr[k] = xr
+        for r in range(R):
+            y = e[r] * ut
+            for k in range(nm):
+                y += Ar[r, k] * zr[k] + Br[r, k] * zi[k]
+            ss += y * y
+        if stroke:
+            s = e[R] * ut
+            for k in range(nm):
+                s += sA[k] * zr[k] + sB[k] * zi[k]
+            s = abs(s)
+            if s > peak or not s == s:
+                peak = s
+    return ss, peak
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def _accel(m, k, c, f, md, kk, cc, xs, vs, ug, st, kv):  # pragma: no cover - compiled
+    """Relative accelerations kv (n+1,) of floors and damper at (xs, vs) and ground acceleration ug."""
+    n = m.size
+    st[0] = k[0] * xs[0] + c[0] * vs[0]
+    for i in range(1, n):
+        st[i] = k[i] * (xs[i] - xs[i - 1]) + c[i] * (vs[i] - vs[i - 1])
+    st[n] = 0.0
+    fd = kk * (xs[n] - xs[f]) + cc * (vs[n] - vs[f])
+    for i in range(n):
+        kv[i] = (st[i + 1] - st[i]) / m[i] - ug
+    kv[f] += fd / m[f]
+    kv[n] = -fd / md - ug
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def tridiag_misfit(m, k, c, f, md, kk, cc, dt, substeps, u, Sp, Sc, Sv, Pp, Pc, Pv, d, sd, sf):  # pragma: no cover
+    """The fallback of the modal output path: the paper's RK4 on building + damper, O(n) per step (the
+    arithmetic of :func:`tmd_bayes.physics._kernels.tridiag_rk4`), and per sample the output rows
+    y = S z + P z' + d u (z' = A z + B u at the sample) from S and P in CSR form (row pointers Sp, columns Sc,
+    values Sv over z = (x floors, x_d, x' floors, x_d')); O(n + nonzeros) per sample.
+    Returns (sum_t sum_r y_r^2, peak |z_sd - z_sf|) (sd < 0: no stroke, peak 0)."""
+    n = m.size
+    nd = n + 1
+    h = dt / substeps
+    R = d.size
+    needP = Pp[R] > 0
+    z = np.zeros(2 * nd)   # x then v
+    zd = np.empty(2 * nd)  # v then a at the sample
+    xs = np.empty(nd)
+    vs = np.empty(nd)
+    ax = np.empty(nd)
+    av = np.empty(nd)
+    kv = np.empty(nd)
+    st = np.empty(n + 1)
+    N = u.size
+    ss = 0.0
+    peak = 0.0
+    for t in range(N):
+        if t > 0:
+            u0 = u[t - 1]
+            du = u[t] - u[t - 1]
+            for j in range(substeps):
+                for q in range(nd):
+                    ax[q] = 0.0
+                    av[q] = 0.0
+                    xs[q] = z[q]
+                    vs[q] = z[nd + q]
+                for stage in range(4):
+                    if stage == 0:
+                        fr = j / substeps
+                        wgt = 1.0
+                    elif stage == 3:
+                        fr = (j + 1.0) / substeps
+                        wgt = 1.0
+                    else:
+                        fr = (j + 0.5) / substeps
+                        wgt = 2.0
+                    _accel(m, k, c, f, md, kk, cc, xs, vs, u0 + fr * du, st, kv)
+                    if stage < 3:
+                        a2 = 0.5 * h if stage < 2 else h
+                        for q in range(nd):
+                            ax[q] += wgt * vs[q]
+                            av[q] += wgt * kv[q]
+                            xn = z[q] + a2 * vs[q]
+                            vs[q] = z[nd + q] + a2 * kv[q]
+                            xs[q] = xn
+                    else:
+                        for q in range(nd):
+                            ax[q] += vs[q]
+                            av[q] += kv[q]
+                for q in range(nd):
+                    z[q] += h / 6.0 * ax[q]
+                    z[nd + q] += h / 6.0 * av[q]
+        ut = u[t]
+        if needP:
+            for q in range(nd):
+                xs[q] = z[q]
+                vs[q] = z[nd + q]
+            _accel(m, k, c, f, md, kk, cc, xs, vs, ut, st, kv)
+            for q in range(nd):
+                zd[q] = z[nd + q]
+                zd[nd + q] = kv[q]
+        for r in range(R):
+            y = d[r] * ut
+            for p in range(Sp[r], Sp[r + 1]):
+                y += Sv[p] * z[Sc[p]]
+            for p in range(Pp[r], Pp[r + 1]):
+                y += Pv[p] * zd[Pc[p]]
+            ss += y * y
+        if sd >= 0:
+            s = abs(z[sd] - z[sf])
             if s > peak or not s == s:
                 peak = s
     return ss, peak

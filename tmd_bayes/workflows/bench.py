@@ -134,6 +134,9 @@ def run_bench(model_path=None, *, repeats: int = 7, iterations: int = 100_000, b
         f"{format_time(cpu[1])} -> {cpu[0] / cpu[1]:,.0f}×; kernels loaded in {format_time(res['warmup_s'])}")
     out(f"  same answer: max |y_fast - y_ref| / max |y_ref| = {res['agreement']:.2e}")
 
+    # ---- response-quantity objective: modal output rows vs the dense map, side by side ---------------
+    res.update(_quantity_bench(model, record, theta, repeats, out))
+
     # ---- batch ------------------------------------------------------------------------------------
     rng = np.random.default_rng(seed)
     thetas = prior.sample(rng, batch)
@@ -204,6 +207,35 @@ def run_bench(model_path=None, *, repeats: int = 7, iterations: int = 100_000, b
 
         res.update(suite_bench(model, fast, theta, suite, repeats=repeats, out=out))
     return res
+
+
+def _quantity_bench(model, record, theta, repeats, out) -> dict:
+    """One line: CPU per evaluation of a drift + acceleration objective (the comfort model's: drift ratio
+    σ 0.005 with 3.5 m stories, floor acceleration σ 3 m/s², stroke ≤ 0.25 m) on the modal output path
+    (``engine="fast"``) and on the compiled dense RK4 map (``engine="dense"``), measured in the same run."""
+    from tmd_bayes.inference.objective import Objective, Term
+
+    obj = Objective((Term("drift", 0.005, True), Term("acceleration", 3.0)), stroke_limit=0.25,
+                    story_heights=(3.5,) * model.building.n_floors)
+    kw = dict(objective=obj)
+    args = (model.building, record, model.sigma, model.tmd_floor, model.substeps)
+    modal = Likelihood(*args, "fast", **kw)
+    dense = Likelihood(*args, "dense", **kw)
+    th_si = np.asarray(theta, dtype=float) * modal._scale
+    ss_m, _, st_m = modal._general(th_si)
+    ss_d, _, st_d = dense._general(th_si)
+    agree = abs(ss_m - ss_d) / abs(ss_d) if st_m == st_d and ss_d else float("nan")
+    cpu: list = []
+    number = max(1, int(0.05 / max(_median_per_call(lambda: dense.evaluate(theta), 1, 5), 1e-7)))
+    t_d = _median_per_call(lambda: dense.evaluate(theta), repeats, number, cpu)
+    t_m = _median_per_call(lambda: modal.evaluate(theta), repeats, number, cpu)
+    rows = modal._rows.n_rows
+    fo = modal.fast_outputs.stats
+    out(f"response quantities (drift ratio + floor acceleration, {rows} rows, stroke ≤ 0.25 m): modal output "
+        f"rows {format_time(cpu[1])} CPU vs dense RK4 map {format_time(cpu[0])} CPU per evaluation -> "
+        f"{cpu[0] / cpu[1]:.1f}× (wall {format_time(t_m)} vs {format_time(t_d)}); status {st_m} = {st_d}, "
+        f"sum y² agrees to {agree:.0e}; fallbacks {fo.fallbacks} of {fo.evaluations:,}")
+    return dict(cpu_quantity_modal=cpu[1], cpu_quantity_dense=cpu[0], quantity_agreement=agree)
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
