@@ -138,3 +138,22 @@ def test_fallback_by_the_acceptance_tests_equals_reference(cases, name):
     # unstable θ through the fallback: the status from the fallback's own stability test
     st_u, _, _, _ = fo.run(np.array([0.01, 5000.0, 0.1]) * fast._scale, force_fallback=True)
     assert st_u == STATUS_UNSTABLE
+
+
+@pytest.mark.parametrize("floor", [1, 4])
+@pytest.mark.parametrize("theta", [(0.03, 3.0, 5.0), (0.001, 0.1, 0.001), (0.2, 20.0, 2.0)],
+                         ids=["overdamped-damper", "tiny-damper", "heavy-damper"])
+def test_lower_floor_and_real_damper_roots(elcentro, floor, theta):
+    """Paper building, damper on floor 1 or 4: an overdamped damper (c_d far above 2 sqrt(k_d m_d): the damper
+    pair of eigenvalues is real), a tiny one and a heavy one; every quantity at once, stroke included."""
+    qs = ("drift", "acceleration", "base_shear", "stroke")
+    obj = Objective(tuple(term(q, None) for q in qs), stroke_limit=10.0)
+    fast, ref = pair((Building.paper(), elcentro, floor, None, theta), obj)
+    th = np.asarray(theta) * fast._scale
+    ss_f, pk_f, st_f = fast._general(th)
+    ss_r, pk_r, st_r = ref._general(th)
+    assert st_f == st_r == STATUS_OK
+    assert ss_f == pytest.approx(ss_r, rel=1e-10, abs=0) and pk_f == pytest.approx(pk_r, rel=1e-10, abs=0)
+    assert fast.fast_outputs.stats.fallbacks == 0
+    if theta[2] == 5.0:
+        assert fast.fast_model.eigenvalues(th)[0].imag.tolist().count(0.0) == 2  # the real damper pair
