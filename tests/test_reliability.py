@@ -462,6 +462,10 @@ OUTPUT_CASES = [
      "--out mydocs: is a folder that does not hold a tmd-bayes report"),
     ("robust-out-holds-model", ["robust", "withmodel/m2.toml", "--out", "withmodel"], "robust",
      "--out withmodel: holds the input withmodel/m2.toml"),
+    ("study-out-foreign-index", ["study", "s.toml", "--out", "sdir"], "study",
+     "--out sdir/index.html: exists and is not a page written by tmd-bayes"),
+    ("study-out-foreign-study-nc", ["study", "s.toml", "--out", "sdir2"], "study",
+     "--out sdir2/study.nc: exists and is not a tmd-bayes study file"),
     ("integrators-plot-foreign-png", ["integrators", "m.toml", "--plot", "photo.png"], "integrators",
      "--plot photo.png: exists and is not a figure drawn by tmd-bayes"),
     ("sbc-plot-foreign-png", ["sbc", "--plot", "photo.png"], "sbc",
@@ -474,6 +478,13 @@ def test_output_never_replaces_an_input_or_a_file_not_ours(tmp_path, capsys, mon
                                                             command, message):
     monkeypatch.chdir(tmp_path)
     _workspace(tmp_path, stock)
+    if case.startswith("study-"):
+        (tmp_path / "s.toml").write_text('[study]\nmodel = "m.toml"\nseed = 11\n[study.set]\n'
+                                         '"sampler.iterations" = 200\n[study.axes]\n"building.floors" = [2, 3]\n')
+        for d in ("sdir", "sdir2"):
+            (tmp_path / d).mkdir()
+        (tmp_path / "sdir" / "index.html").write_text("<html><title>my page</title></html>\n")
+        (tmp_path / "sdir2" / "study.nc").write_bytes(stock["foreign.nc"])
     if case == "reproduce-runs-foreign-run-name":
         (tmp_path / "mydocs2").mkdir()
         (tmp_path / "mydocs2" / "mh.nc").write_text("not a run\n")

@@ -160,6 +160,21 @@ def netcdf_bytes(groups) -> bytes:
     that crashes the process later (see :mod:`tmd_bayes.fileio`); the caller writes the bytes with
     :func:`tmd_bayes.fileio.write_bytes_atomic`.
     """
+    with _local_scheduler():  # with a Dask client as the default scheduler xarray would take a distributed lock
+        return _netcdf_bytes(groups)  # named after the file object, which an in-memory buffer cannot have
+
+
+def _local_scheduler():
+    import contextlib
+
+    try:
+        import dask
+    except ImportError:  # pragma: no cover - dask comes with arviz/xarray here
+        return contextlib.nullcontext()
+    return dask.config.set(scheduler="synchronous")
+
+
+def _netcdf_bytes(groups) -> bytes:
     import io
 
     buf = io.BytesIO()

@@ -607,10 +607,13 @@ def study_dataset(study: Study, summaries: dict, errors: dict | None = None):
 
 
 def save_dataset(ds, path: Path):
-    from tmd_bayes.fileio import atomic_path
+    """Write the study's dataset atomically, built in memory (HDF5 never writes to a disk that may be full)."""
+    from tmd_bayes.fileio import write_bytes_atomic
+    from tmd_bayes.inference.runfile import netcdf_bytes
+    from tmd_bayes.procs import signals_deferred
 
-    with atomic_path(path) as tmp:
-        ds.to_netcdf(str(tmp), engine="h5netcdf")
+    with signals_deferred():
+        write_bytes_atomic(path, netcdf_bytes([("/", ds)]))
 
 
 def case_marginals(study: Study, out: Path, summaries: dict, *, bins: int = 40, max_cases: int = 12) -> list:
@@ -664,6 +667,16 @@ class StudyOutcome:
     dashboard: str | None = None
 
 
+def _study_dir_refusal(path: Path) -> str | None:
+    return None if path.is_dir() else "is a file; give a folder"
+
+
+def _study_dir_kind():
+    from tmd_bayes.fileio import OutputKind
+
+    return OutputKind("study", "a study folder", _study_dir_refusal, folder=True)
+
+
 def check_out_dir(study: Study, out: Path, resume: bool) -> tuple[list, list]:
     """(finished, todo) cases; refuses a DIR whose case files come from other inputs (nothing written)."""
     out = Path(out)
@@ -677,6 +690,15 @@ def check_out_dir(study: Study, out: Path, resume: bool) -> tuple[list, list]:
     for p in (Path(study.path), Path(study.model_path)):
         if p.resolve().parent == out.resolve() or out.resolve() in p.resolve().parents:
             raise UsageError(f"--out {out}: holds the input {p}; give another folder")
+    # the output rule (tmd_bayes.fileio): the folder is locked for this run (a second `study --out DIR` is
+    # refused while it runs), and its study.nc / index.html are replaced only when they are ours
+    from tmd_bayes.fileio import HTML, check_output_path, netcdf_kind
+
+    inputs = [study.path, study.model_path]
+    check_output_path(out, "--out", kind=_study_dir_kind(), inputs=inputs)
+    if out.is_dir():
+        check_output_path(out / "study.nc", "--out", kind=netcdf_kind("study", "study_toml"), inputs=inputs)
+        check_output_path(out / "index.html", "--out", kind=HTML, inputs=inputs)
     finished, todo = [], []
     for c in study.cases:
         p = case_path(out, c)
