@@ -26,5 +26,6 @@ def run(args: argparse.Namespace) -> int:
     require_memory(args.iterations * BYTES_PER_DRAW_MH, f"--iterations {args.iterations}")
     require_memory(args.batch * 64e3, f"--batch {args.batch}")  # per θ: its trajectory and work arrays
     run_bench(args.model, repeats=args.repeats, iterations=args.iterations, batch=args.batch, seed=args.seed,
-              suite=None if args.suite == "none" else args.suite)
+              suite=None if args.suite == "none" else args.suite, heights=args.heights_list,
+              batch_sizes_=args.batch_sizes_list)
     return 0

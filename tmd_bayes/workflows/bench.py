@@ -21,6 +21,7 @@ import time
 import tracemalloc
 
 import numpy as np
+from numba import njit
 
 from tmd_bayes.config import load_model
 from tmd_bayes.inference.likelihood import STATUS_NAMES, STATUS_OK, Likelihood
@@ -28,6 +29,8 @@ from tmd_bayes.inference.likelihood import STATUS_NAMES, STATUS_OK, Likelihood
 __all__ = ["run_bench", "format_time", "format_bytes", "main", "add_arguments"]
 
 TARGET_RATIO = 200.0
+HEIGHTS = (5, 10, 20, 50, 100, 200, 500, 1000)
+BATCH_SIZES = (1, 10, 100, 1000, 10000)
 TARGET_BATCH_S = 0.030
 TARGET_CHAIN_S = 15.0
 
@@ -80,7 +83,8 @@ def _max_rss_bytes() -> int:
 
 
 def run_bench(model_path=None, *, repeats: int = 7, iterations: int = 100_000, batch: int = 1000,
-              seed: int = 12345, out=print, suite: str | None = "fema-p695-farfield") -> dict:
+              seed: int = 12345, out=print, suite: str | None = "fema-p695-farfield", heights=HEIGHTS,
+              batch_sizes_=BATCH_SIZES) -> dict:
     """Run the benchmark and print it line by line through ``out``; returns the numbers (s, bytes).
 
     Parameters
@@ -97,6 +101,11 @@ def run_bench(model_path=None, *, repeats: int = 7, iterations: int = 100_000, b
         Seed of the prior draws and of the chain.
     suite : str or None
         Record suite timed against the model's record (:mod:`tmd_bayes.workflows.suite_bench`); None skips.
+    heights : sequence of int
+        Floors of the height sweep against the compiled tridiagonal RK4 loop (:func:`height_sweep`);
+        empty skips it.
+    batch_sizes_ : sequence of int
+        Batch sizes of the per-set timing (:func:`batch_sizes`); empty skips it.
     """
     from tmd_bayes.inference.priors import JointPrior
 
@@ -152,6 +161,11 @@ def run_bench(model_path=None, *, repeats: int = 7, iterations: int = 100_000, b
     res["batch_vs_single"] = float(np.max(np.abs(ll[:100][okm] - ll1[okm]) / np.abs(ll1[okm]))) if okm.any() else 0.0
     out(f"  batch vs one at a time (first 100): max relative difference {res['batch_vs_single']:.1e}")
 
+    if batch_sizes_:
+        res.update(batch_sizes(fast, prior, theta, batch_sizes_, seed=seed, out=out))
+    if heights:
+        res.update(height_sweep(record, heights, seed=seed, out=out))
+
     # ---- MH chain ---------------------------------------------------------------------------------
     try:
         from tmd_bayes.inference.mh import MHSettings, run_chain
@@ -206,6 +220,179 @@ def run_bench(model_path=None, *, repeats: int = 7, iterations: int = 100_000, b
     return res
 
 
+
+# ---- the headline peer: the compiled tridiagonal RK4 loop, written plainly ------------------------------
+# A shear building's M, C, K are tridiagonal (the damper a border on its floor), so one RK4 step costs O(n):
+# this is the strongest simple compiled competitor of the fast path (the same RK4, no modal trick).
+
+
+@njit(cache=True)
+def _peer_accel(x, v, m, k, c, f, md, kk, cc, ug, out):
+    """Accelerations of floors 0..n-1 and the damper (index n) for displacements x, velocities v."""
+    n = m.size
+    below_force = 0.0  # force in the story below floor i (story i), positive in tension
+    for i in range(n):
+        xb = x[i - 1] if i > 0 else 0.0
+        vb = v[i - 1] if i > 0 else 0.0
+        story = k[i] * (x[i] - xb) + c[i] * (v[i] - vb)
+        if i > 0:
+            out[i - 1] = (story - below_force) / m[i - 1] - ug
+        below_force = story
+    out[n - 1] = -below_force / m[n - 1] - ug
+    fd = kk * (x[n] - x[f]) + cc * (v[n] - v[f])
+    out[f] += fd / m[f]
+    out[n] = -fd / md - ug
+
+
+@njit(cache=True)
+def tridiagonal_rk4_peer(m, k, c, f, md, kk, cc, dt, u):
+    """The paper's RK4 (input linearly interpolated) on building + damper, O(n) per step; returns
+    sum_t x_top[t]^2 (m^2)."""
+    d = m.size + 1
+    x = np.zeros(d)
+    v = np.zeros(d)
+    a1, a2, a3, a4 = np.empty(d), np.empty(d), np.empty(d), np.empty(d)
+    xs, vs = np.empty(d), np.empty(d)
+    v2, v3, v4 = np.empty(d), np.empty(d), np.empty(d)
+    ss = 0.0
+    for t in range(u.size - 1):
+        ua, ub = u[t], u[t + 1]
+        um = 0.5 * (ua + ub)
+        _peer_accel(x, v, m, k, c, f, md, kk, cc, ua, a1)
+        for i in range(d):
+            xs[i] = x[i] + 0.5 * dt * v[i]
+            vs[i] = v[i] + 0.5 * dt * a1[i]
+            v2[i] = vs[i]
+        _peer_accel(xs, vs, m, k, c, f, md, kk, cc, um, a2)
+        for i in range(d):
+            xs[i] = x[i] + 0.5 * dt * v2[i]
+            vs[i] = v[i] + 0.5 * dt * a2[i]
+            v3[i] = vs[i]
+        _peer_accel(xs, vs, m, k, c, f, md, kk, cc, um, a3)
+        for i in range(d):
+            xs[i] = x[i] + dt * v3[i]
+            vs[i] = v[i] + dt * a3[i]
+            v4[i] = vs[i]
+        _peer_accel(xs, vs, m, k, c, f, md, kk, cc, ub, a4)
+        for i in range(d):
+            x[i] += dt / 6.0 * (v[i] + 2.0 * v2[i] + 2.0 * v3[i] + v4[i])
+            v[i] += dt / 6.0 * (a1[i] + 2.0 * a2[i] + 2.0 * a3[i] + a4[i])
+        ss += x[d - 2] * x[d - 2]
+    return ss
+
+
+TARGET_PEER_LOW = 5.0      # fast path / peer at <= 50 floors
+TARGET_PEER_ALL = 1.0      # at every height up to 1,000
+TARGET_EXPONENT = 1.3      # cost ~ n^p from 10 to 1,000 floors
+TARGET_10_FLOORS_S = 25e-6
+
+
+def _cpu_per_call(fn, min_seconds: float = 0.2, repeats: int = 3) -> float:
+    """Median CPU seconds per call of ``fn`` over ``repeats`` blocks of about ``min_seconds`` each."""
+    c0 = time.process_time()
+    fn()
+    one = max(time.process_time() - c0, 1e-6)
+    number = max(1, int(min_seconds / one))
+    cpus = []
+    for _ in range(repeats):
+        c0 = time.process_time()
+        for _ in range(number):
+            fn()
+        cpus.append((time.process_time() - c0) / number)
+    return statistics.median(cpus)
+
+
+def height_sweep(record, heights=HEIGHTS, *, sets: int = 20, seed: int = 12345, out=print) -> dict:
+    """The fast path against the compiled tridiagonal RK4 loop (:func:`tridiagonal_rk4_peer`) on the height
+    family (uniform floors of 360 t, T1 = 0.1 N s, 6.2 MN·s/m per story; Den Hartog damper of 3 % of the
+    mass on the top floor), one thread: CPU per evaluation of each, their ratio, fallbacks over ``sets``
+    parameter sets within ±50 % of Den Hartog's, and the fitted exponent of cost against floors."""
+    from threadpoolctl import threadpool_limits
+
+    from tmd_bayes.design.baselines import classical_tmd
+    from tmd_bayes.physics.fast import FastModel
+    from tmd_bayes.physics.structure import MEGA, TONNE, Building
+
+    rng = np.random.default_rng(seed)
+    u = np.ascontiguousarray(record.acc, dtype=float)
+    rows = []
+    out(f"height sweep (one thread; CPU per evaluation; {record.name}, {record.n} samples at {record.dt:g} s, "
+        f"RK4 at the record step; height family T1 = 0.1 N s, Den Hartog damper 3 % on the top floor):")
+    out(f"  {'floors':>6} {'fast path':>11} {'tridiag RK4':>12} {'ratio':>7} {'fallbacks':>10} {'setup':>8}")
+    with threadpool_limits(1):
+        for n in heights:
+            b = Building.with_period(n, 360 * TONNE, 0.1 * n, 6.2 * MEGA)
+            t0 = time.perf_counter()
+            fm = FastModel(b, record, threads=1)
+            setup = time.perf_counter() - t0
+            dh = classical_tmd(b, 0.03 * b.total_mass, "den_hartog")
+            th = np.array([dh.mass, dh.stiffness, dh.damping])
+            m, k, c = (np.ascontiguousarray(a) for a in (b.masses, b.stiffnesses, b.dampings))
+            f = n - 1
+            _, st, ss_fast, fail = fm.run(th, want_y=False)
+            ss_peer = tridiagonal_rk4_peer(m, k, c, f, th[0], th[1], th[2], record.dt, u)
+            agree = abs(ss_fast - ss_peer) / ss_peer
+            t_fast = _cpu_per_call(lambda: fm.run(th, want_y=False))
+            t_peer = _cpu_per_call(lambda: tridiagonal_rk4_peer(m, k, c, f, th[0], th[1], th[2], record.dt, u))
+            _, _, _, fails = fm.run_batch(th * rng.uniform(0.5, 1.5, size=(sets, 3)))
+            nfb = int(np.count_nonzero(fails)) + int(fail != 0)
+            rows.append((n, t_fast, t_peer, nfb, agree))
+            out(f"  {n:>6} {format_time(t_fast):>11} {format_time(t_peer):>12} {t_peer / t_fast:>6.1f}× "
+                f"{nfb:>4} of {sets + 1:<3} {format_time(setup):>8}   (sum y² agrees to {agree:.0e})")
+    ns = np.array([r[0] for r in rows], dtype=float)
+    tf = np.array([r[1] for r in rows])
+    tp = np.array([r[2] for r in rows])
+    sel = (ns >= 10) & (ns <= 1000)
+    res = {"heights": rows}
+    if np.count_nonzero(sel) >= 2:
+        pf = float(np.polyfit(np.log(ns[sel]), np.log(tf[sel]), 1)[0])
+        pp = float(np.polyfit(np.log(ns[sel]), np.log(tp[sel]), 1)[0])
+        res.update(exponent_fast=pf, exponent_peer=pp)
+        out(f"  cost ~ n^p from {int(ns[sel].min())} to {int(ns[sel].max())} floors: fast path p = {pf:.2f}, "
+            f"tridiagonal RK4 p = {pp:.2f}")
+    ratio = tp / tf
+    low = ns <= 50
+    out("targets:")
+    if low.any():
+        i = int(np.argmin(np.where(low, ratio, np.inf)))
+        ok = bool(np.all(ratio[low] >= TARGET_PEER_LOW))
+        out(f"  fast path ≥ {TARGET_PEER_LOW:g}× the tridiagonal RK4 at ≤ 50 floors: "
+            f"{'met' if ok else 'NOT met'} (lowest {ratio[i]:.1f}× at {int(ns[i])} floors)")
+    i = int(np.argmin(ratio))
+    ok = bool(np.all(ratio >= TARGET_PEER_ALL))
+    out(f"  fast path ≥ {TARGET_PEER_ALL:g}× the tridiagonal RK4 at every height: {'met' if ok else 'NOT met'} "
+        f"(lowest {ratio[i]:.1f}× at {int(ns[i])} floors)")
+    if "exponent_fast" in res:
+        out(f"  cost grows no faster than n^{TARGET_EXPONENT:g} from 10 to 1,000 floors: "
+            f"{'met' if res['exponent_fast'] <= TARGET_EXPONENT else 'NOT met'} (p = {res['exponent_fast']:.2f})")
+    if 10 in ns:
+        t10 = float(tf[ns == 10][0])
+        out(f"  10 floors ≤ {format_time(TARGET_10_FLOORS_S)} CPU per evaluation: "
+            f"{'met' if t10 <= TARGET_10_FLOORS_S else 'NOT met'} ({format_time(t10)})")
+    out(f"  fallbacks in the sweep: {sum(r[3] for r in rows)}")
+    return res
+
+
+def batch_sizes(fast, prior, theta, sizes=BATCH_SIZES, *, seed: int = 12345, out=print) -> dict:
+    """Per-set CPU time of ``loglike_batch`` at each batch size against one ``evaluate`` call (the same
+    θ drawn from the prior; CPU of all threads)."""
+    rng = np.random.default_rng(seed)
+    thetas = prior.sample(rng, max(sizes))
+    t_one = _cpu_per_call(lambda: fast.evaluate(theta))
+    out(f"batch sizes (CPU per parameter set, all threads; one evaluate() call: {format_time(t_one)}):")
+    rows = []
+    for B in sizes:
+        th = thetas[:B]
+        t = _cpu_per_call(lambda: fast.loglike_batch(th)) / B
+        rows.append((B, t))
+        out(f"  B = {B:>6,}: {format_time(t):>9} per set ({t / t_one:.2f}× the single call)")
+    worst = max(rows, key=lambda r: r[1])
+    ok = worst[1] <= t_one
+    out(f"  target: batch per-set time never above the single call: {'met' if ok else 'NOT met'} "
+        f"(highest {worst[1] / t_one:.2f}× at B = {worst[0]:,})")
+    return {"batch_sizes": rows, "single_cpu": t_one}
+
+
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("model", nargs="?", default=None, metavar="MODEL.toml",
                    help="model file (default: models/paper_10story.toml)")
@@ -214,6 +401,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="MH chain iterations (default 100000; 0 skips the chain)")
     p.add_argument("--batch", type=int, default=1000, help="prior draws in the batch timing (default 1000)")
     p.add_argument("--seed", type=int, default=12345, help="seed of the prior draws and the chain")
+    p.add_argument("--heights", default=",".join(map(str, HEIGHTS)),
+                   help="floors of the height sweep against the compiled tridiagonal RK4 loop, comma-separated "
+                        "(default 5,10,20,50,100,200,500,1000; 'none' skips)")
+    p.add_argument("--batch-sizes", default=",".join(map(str, BATCH_SIZES)),
+                   help="batch sizes of the per-set timing, comma-separated (default 1,10,100,1000,10000; "
+                        "'none' skips)")
     p.add_argument("--suite", default="fema-p695-farfield",
                    help="record suite timed against the model's record, 1 and 2 threads (default "
                         "fema-p695-farfield; 'none' skips)")
@@ -228,6 +421,24 @@ def check_arguments(args) -> None:
         raise UsageError(f"--iterations {args.iterations}: must be >= 0")
     if args.batch < 1:
         raise UsageError(f"--batch {args.batch}: must be >= 1")
+    for opt in ("heights", "batch_sizes"):
+        setattr(args, opt + "_list", parse_int_list(getattr(args, opt), "--" + opt.replace("_", "-"), hi=100_000))
+
+
+def parse_int_list(text: str, option: str, *, hi: int) -> tuple:
+    """'5,10,20' -> (5, 10, 20); 'none' -> (); anything else is a one-line UsageError naming the option."""
+    from tmd_bayes.errors import UsageError
+
+    if text.strip().lower() == "none":
+        return ()
+    try:
+        vals = tuple(int(x) for x in text.split(","))
+    except ValueError:
+        raise UsageError(f"{option} {text!r}: need comma-separated integers or 'none'") from None
+    bad = [v for v in vals if not 1 <= v <= hi]
+    if bad:
+        raise UsageError(f"{option} {text!r}: {bad[0]} is not in 1..{hi:,}")
+    return vals
 
 
 def main(argv=None) -> int:
@@ -239,7 +450,8 @@ def main(argv=None) -> int:
     try:
         check_arguments(args)
         run_bench(args.model, repeats=args.repeats, iterations=args.iterations, batch=args.batch, seed=args.seed,
-                  suite=None if args.suite == "none" else args.suite)
+                  suite=None if args.suite == "none" else args.suite, heights=args.heights_list,
+                  batch_sizes_=args.batch_sizes_list)
     except USER_ERRORS as e:
         print(f"{p.prog}: error: {e}", file=sys.stderr)
         return 2
