@@ -372,8 +372,18 @@ def test_building_arrays_are_the_scaled_matrices():
 def test_bench_prints_units_and_ratios(capsys):
     from tmd_bayes.cli import main
 
-    assert main(["bench", "--repeats", "1", "--iterations", "300", "--batch", "40"]) == 0
+    assert main(["bench", "--repeats", "1", "--iterations", "300", "--batch", "40", "--heights", "5,10",
+                 "--batch-sizes", "1,10", "--suite", "none"]) == 0
     out = capsys.readouterr().out
+    # the height sweep against the compiled tridiagonal RK4 loop, and the batch sizes, with their targets
+    rows = [ln.split() for ln in out.splitlines() if "(sum y² agrees to" in ln]
+    assert [r[0] for r in rows] == ["5", "10"]
+    for ln in out.splitlines():
+        if "(sum y² agrees to" in ln:
+            assert float(ln.rsplit("to", 1)[1].strip(" )")) < 1e-10
+    assert "fallbacks in the sweep: 0" in out
+    assert "fast path ≥ 5× the tridiagonal RK4 at ≤ 50 floors:" in out and "fitted over 10..10" not in out
+    assert "B =      1:" in out and "B =     10:" in out and "batch per-set time never above" in out
     assert "single evaluation: reference loop" in out and "× faster" in out
     assert "batch of 40 prior draws" in out and "MH chain, 300 iterations" in out
     assert "peak memory" in out and "max RSS" in out
@@ -387,3 +397,7 @@ def test_bench_bad_option_is_a_usage_error(capsys):
 
     assert main(["bench", "--repeats", "0"]) == 2
     assert "--repeats 0: must be >= 1" in capsys.readouterr().err
+    assert main(["bench", "--heights", "5,x"]) == 2
+    assert "--heights '5,x': need comma-separated integers or 'none'" in capsys.readouterr().err
+    assert main(["bench", "--batch-sizes", "0"]) == 2
+    assert "--batch-sizes '0': 0 is not in 1..100,000" in capsys.readouterr().err

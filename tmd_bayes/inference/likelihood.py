@@ -51,6 +51,7 @@ __all__ = ["Likelihood", "STATUS_OK", "STATUS_OUT_OF_SUPPORT", "STATUS_UNSTABLE"
            "STATUS_STROKE", "STATUS_NAMES", "theta_to_si", "ENGINES", "Objective"]
 
 STATUS_OK = 0
+SMALL_BATCH = 16  # loglike_batch runs up to this many sets one compiled call each
 STATUS_OUT_OF_SUPPORT = 1
 STATUS_UNSTABLE = 2
 STATUS_NONFINITE = 3
@@ -431,6 +432,30 @@ class Likelihood:
         """Log-likelihood of B parameter sets: thetas shape (B, 3) -> (loglike (B,), status (B,) int8).
 
         The same numbers as :meth:`evaluate` row by row (to rounding, < 1e-12 relative)."""
+        t = np.asarray(thetas, dtype=float)
+        if (t.ndim == 2 and t.shape[1] == 3 and t.shape[0] <= SMALL_BATCH and self.engine == "fast"
+                and self.objective.is_paper):
+            # a few sets: one compiled call for all, without the batch machinery's fixed cost
+            B = t.shape[0]
+            if B == 1:
+                v, st = self.evaluate(t[0])
+                return np.array([v]), np.array([st], dtype=np.int8)
+            ll = np.full(B, -np.inf)
+            ok = (t[:, 0] > 0.0) & (t[:, 1] > 0.0) & (t[:, 2] > 0.0) & np.isfinite(t.sum(axis=1))
+            status = np.full(B, STATUS_OUT_OF_SUPPORT, dtype=np.int8)
+            if ok.all():
+                st, s = self.fast_model.sumsq_few(t * self._scale)
+                status[:] = st
+            else:
+                st, s = self.fast_model.sumsq_few(t[ok] * self._scale)
+                status[ok] = st
+                s_full = np.zeros(B)
+                s_full[ok] = s
+                s = s_full
+            v = s * self._ll_factor
+            good = status == STATUS_OK
+            ll[good] = v[good]
+            return ll, status
         _, status, ss = self._batch(thetas, False)
         with np.errstate(all="ignore"):
             ll = ss * self._ll_factor

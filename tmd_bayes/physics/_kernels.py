@@ -34,6 +34,9 @@ from tmd_bayes.physics import _secular as sec
 
 # error_model="numpy": a division by zero gives inf/nan (caught by the finiteness checks), never raises
 _jit = njit(cache=True, nogil=True, error_model="numpy")
+# the recurrences: reassociation lets the sum over modes vectorise (rounding-level differences only; no
+# 'nnan'/'ninf' flags, so non-finite results stay detectable)
+_jit_sum = njit(cache=True, nogil=True, error_model="numpy", fastmath={"reassoc", "contract"})
 
 # failure codes of the modal path (0 = fine); the caller falls back to the tridiagonal RK4 loop
 FAIL_NONE = 0
@@ -349,7 +352,7 @@ def modal_setup(bare, mf, md, kk, cc, h, substeps, coef, tol, orow, lam_out):
     return count, FAIL_NONE, rho, sweeps
 
 
-@_jit
+@_jit_sum
 def modal_run(coef, nm, u, y, want_y):
     """Run the modal recurrences of :func:`modal_setup`; y (N,) gets the top-floor displacement (m)
     when ``want_y``. Returns sum_t y[t]^2 (m^2)."""
@@ -390,7 +393,7 @@ def modal_run(coef, nm, u, y, want_y):
 BATCH_CHUNK = 32
 
 
-@_jit
+@_jit_sum
 def batch_run(C, nmax, u, ss, Y, want_y, row0, nvalid):
     """The modal recurrences of BATCH_CHUNK dampers at once, vectorised over the dampers.
 

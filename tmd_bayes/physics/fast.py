@@ -242,6 +242,7 @@ class FastModel:
         if tol.shape != (3,):
             raise ValueError(f"tolerances: need 3 values, got {self.tolerances!r}")
         object.__setattr__(self, "_tol", tol)
+        object.__setattr__(self, "_noy", np.empty((1, 0)))
         object.__setattr__(self, "_mkc", (np.ascontiguousarray(b.masses), np.ascontiguousarray(b.stiffnesses),
                                           np.ascontiguousarray(b.dampings)))
 
@@ -359,6 +360,25 @@ class FastModel:
         if st != kern.ST_OK:
             return None, st, ss, fail
         return (y if want_y else None), st, ss, fail
+
+    def sumsq_few(self, thetas_si):
+        """A few θ rows (SI, in the support) in one compiled call: (status (B,) int8, sum y^2 (B,)), the
+        fallbacks handled as in :meth:`run_batch`; for small batches, without its fixed cost."""
+        B = thetas_si.shape[0]
+        status = np.empty(B, dtype=np.int64)
+        fail = np.empty(B, dtype=np.int64)
+        ss = np.empty(B)
+        rho = np.empty(B)
+        sweeps = np.empty(B, dtype=np.int64)
+        kern.fast_batch(thetas_si, self._args, self._mf, self._h, int(self.substeps), self._u, self._noy, False,
+                        status, fail, ss, rho, sweeps, self._tol)
+        if fail.any():
+            self.stats.add(fail)
+            for i in np.flatnonzero(fail):
+                _, status[i], ss[i], _ = self.tridiagonal(thetas_si[i], False, float(rho[i]))
+        else:
+            self.stats.evaluations += B
+        return status.astype(np.int8), ss
 
     # ---- many θ ---------------------------------------------------------------------------------
     def run_batch(self, thetas_si, want_y: bool = False):

@@ -363,7 +363,8 @@ def height_sweep(record, heights=HEIGHTS, *, sets: int = 20, seed: int = 12345, 
     out(f"  fast path ≥ {TARGET_PEER_ALL:g}× the tridiagonal RK4 at every height: {'met' if ok else 'NOT met'} "
         f"(lowest {ratio[i]:.1f}× at {int(ns[i])} floors)")
     if "exponent_fast" in res:
-        out(f"  cost grows no faster than n^{TARGET_EXPONENT:g} from 10 to 1,000 floors: "
+        out(f"  cost grows no faster than n^{TARGET_EXPONENT:g} from 10 to 1,000 floors (fitted over "
+            f"{int(ns[sel].min())}..{int(ns[sel].max())}): "
             f"{'met' if res['exponent_fast'] <= TARGET_EXPONENT else 'NOT met'} (p = {res['exponent_fast']:.2f})")
     if 10 in ns:
         t10 = float(tf[ns == 10][0])
