@@ -387,7 +387,7 @@ def test_bench_prints_units_and_ratios(capsys):
     assert "single evaluation: reference loop" in out and "× faster" in out
     assert "batch of 40 prior draws" in out and "MH chain, 300 iterations" in out
     assert "peak memory" in out and "max RSS" in out
-    assert any(u in out for u in (" ms", " µs")) and "dense fallbacks" in out
+    assert any(u in out for u in (" ms", " µs")) and "fallbacks 0 of 40" in out
     line = next(ln for ln in out.splitlines() if "same answer" in ln)
     assert float(line.rsplit("=", 1)[1]) < 1e-10
 

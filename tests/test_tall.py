@@ -171,3 +171,45 @@ def test_stiffness_rule_and_explicit_stiffness_are_exclusive(tmp_path):
                                                                   "period_per_floor_s = -1.0"))
     with pytest.raises(ConfigError, match=r"\[building\] period_per_floor_s = -1.0: must be > 0"):
         load_model(p)
+
+
+def test_rk4_modal_error_is_the_dense_error_and_picks_substeps():
+    """The modal RK4 error estimate equals RK4 against the exact (first-order-hold) map on the dense state
+    matrix; substeps_for_accuracy returns the fewest substeps under the tolerance."""
+    from tmd_bayes.physics.fast import rk4_modal_error, substeps_for_accuracy
+    from tmd_bayes.physics.integrators import foh_map, run_map
+
+    rec = named_record("elcentro").segment(12.0)
+    b = Building.paper()
+    M, C, K = assemble(b)
+    A, B = state_space(M, C, K)
+    ye = run_map(*foh_map(A, B, rec.dt), rec.acc)[:, 9]
+    errs = {}
+    for s in (1, 2, 3):
+        yr = rk4_reference(A, B, rec.acc, rec.dt, s)[:, 9]
+        errs[s] = rk4_modal_error(b, rec, s)
+        assert errs[s] == pytest.approx(rel_err(yr, ye), rel=1e-6)
+    tol = 0.5 * (errs[1] + errs[2])
+    assert substeps_for_accuracy(b, rec, tol) == (2, errs[2])
+    assert substeps_for_accuracy(b, rec, 1.0) == (1, errs[1])
+
+
+def test_simulate_prints_rk4_accuracy_and_warns(capsys):
+    from tmd_bayes.cli import main
+
+    assert main(["simulate", "models/paper_20story.toml", "--tmd", "reference"]) == 0
+    out = capsys.readouterr().out
+    assert "RK4 accuracy: top-floor error" in out and "warning: RK4" not in out
+
+    # a stiff building: RK4 at the record step is unstable on its high modes; the warning names the substeps
+    text = open("models/paper_10story.toml").read().replace("story_stiffness_MN_per_m = 650.0",
+                                                             "story_stiffness_MN_per_m = 2700.0")
+    import pathlib, tempfile
+
+    with tempfile.TemporaryDirectory() as d:
+        p = pathlib.Path(d) / "stiff.toml"
+        p.write_text(text)
+        assert main(["simulate", str(p), "--tmd", "none"]) == 0
+    out = capsys.readouterr().out
+    assert "RK4 accuracy: top-floor error inf" in out
+    assert "warning: RK4 at 1 substep(s) is inf off the exact solution on the top floor; substeps = 2" in out

@@ -132,6 +132,28 @@ def format_table(results: dict, total_mass: float, base) -> tuple[list[str], lis
     return lines, notes
 
 
+RK4_ACCURACY_TOL = 1e-3
+
+
+def _rk4_accuracy_note(building, record, substeps) -> None:
+    """One line: RK4's top-floor error on this record against the exact discretization (bare building's
+    modes, :func:`tmd_bayes.physics.fast.rk4_modal_error`), and a warning naming the substeps that would
+    bring it under RK4_ACCURACY_TOL when it is above."""
+    from tmd_bayes.physics.fast import rk4_modal_error, substeps_for_accuracy
+
+    try:
+        err = rk4_modal_error(building, record, substeps)
+    except ValueError:
+        return
+    print(f"RK4 accuracy: top-floor error {err:.1e} against the exact discretization on this record (bare "
+          f"building, {substeps} substep{'s' if substeps > 1 else ''})")
+    if err > RK4_ACCURACY_TOL:
+        s, e2 = substeps_for_accuracy(building, record, RK4_ACCURACY_TOL)
+        fix = (f"substeps = {s} ([simulation] or --substeps) would bring it to {e2:.1e}" if s is not None
+               else f"even 32 substeps leave {e2:.1e}")
+        print(f"warning: RK4 at {substeps} substep(s) is {err:.1e} off the exact solution on the top floor; {fix}")
+
+
 def run(args: argparse.Namespace) -> int:
     model = load_model(args.model)
     inputs = model.input_files() + ([args.record] if args.record and args.record not in NAMED_RECORDS else [])
@@ -164,6 +186,8 @@ def run(args: argparse.Namespace) -> int:
           f"{record.name} ({record.n} samples at {record.dt:g} s, PGA {record.pga:.3f} m/s^2); "
           f"method: {method}" + (f" x{substeps}" if substeps > 1 else "")
           + (f" (rho_inf {rho_inf:g})" if method == "generalized-alpha" else ""))
+    if method == "rk4":
+        _rk4_accuracy_note(model.building, record, substeps)
     results = {}
     for name, case in cases:
         tmd = None if case is None else model.tmd(case)

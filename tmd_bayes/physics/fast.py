@@ -426,3 +426,53 @@ class FastModel:
         if want_y:
             Y[status != kern.ST_OK] = np.nan
         return (Y if want_y else None), status.astype(np.int8), ss, fail.astype(np.int8)
+
+
+def rk4_modal_error(building: Building, record: GroundMotion, substeps: int) -> float:
+    """Error of RK4 (``substeps`` steps per sample) in the bare building's top-floor displacement under
+    ``record``, against the exact discretization of the same modes (first-order hold, the input linear
+    between samples): max |y_rk4 - y_exact| / max |y_exact|. Both run in the bare building's damped modes,
+    so this is the integrator's error on this record, not an estimate; O(n) per sample."""
+    top = building.n_floors - 1
+    bm = bare_modes(building, top)
+    if bm.lam.size == 0:
+        raise ValueError("the bare building has overdamped modes: no modal error estimate")
+    lam = bm.lam
+    R = -bm.W[1]  # top-floor residue of each bare mode (damper floor = top: o = w)
+    dt = float(record.dt)
+    h = dt / int(substeps)
+    mu_r = np.empty(lam.size, dtype=complex)
+    a_r = np.empty(lam.size, dtype=complex)
+    b_r = np.empty(lam.size, dtype=complex)
+    for i, li in enumerate(lam):
+        mu_r[i], a_r[i], b_r[i] = kern.rk4_scalar_map(complex(h * li), h, int(substeps))
+    x = lam * dt
+    mu_e = np.exp(x)
+    ga = (mu_e - 1.0) / lam
+    gb = (mu_e - 1.0 - x) / (lam * x)
+    a_e, b_e = ga - gb, gb
+    u = np.asarray(record.acc, dtype=float)
+    zr = np.zeros(lam.size, dtype=complex)
+    ze = np.zeros(lam.size, dtype=complex)
+    yr = np.zeros(u.size)
+    ye = np.zeros(u.size)
+    if np.max(np.abs(mu_r)) > 1.0:
+        return float("inf")  # RK4 unstable on the bare building at this step
+    for t in range(u.size - 1):
+        zr = mu_r * zr + a_r * u[t] + b_r * u[t + 1]
+        ze = mu_e * ze + a_e * u[t] + b_e * u[t + 1]
+        yr[t + 1] = 2.0 * np.dot(R, zr).real
+        ye[t + 1] = 2.0 * np.dot(R, ze).real
+    err = float(np.max(np.abs(yr - ye)) / np.max(np.abs(ye)))
+    return err if np.isfinite(err) else float("inf")
+
+
+def substeps_for_accuracy(building: Building, record: GroundMotion, tol: float = 1e-3, max_substeps: int = 32):
+    """The fewest RK4 substeps (1, 2, 3, ...) whose top-floor error (:func:`rk4_modal_error`, bare building)
+    is at most ``tol``; returns (substeps, error), or (None, error at max_substeps) if none up to it does."""
+    err = np.nan
+    for s in range(1, int(max_substeps) + 1):
+        err = rk4_modal_error(building, record, s)
+        if err <= tol:
+            return s, err
+    return None, err

@@ -155,7 +155,7 @@ def run_bench(model_path=None, *, repeats: int = 7, iterations: int = 100_000, b
     counts = ", ".join(f"{STATUS_NAMES[k]} {int(np.sum(st == k))}" for k in sorted(STATUS_NAMES) if np.any(st == k))
     out(f"batch of {batch:,} prior draws: {format_time(t_batch)} ({format_time(t_batch / batch)} per set; "
         f"target ≤ {format_time(TARGET_BATCH_S)} for 1,000; CPU {format_time(cpu[0])} over "
-        f"{fast.fast_model.threads} threads); {counts}; dense fallbacks {nfb} of {batch:,}")
+        f"{fast.fast_model.threads} threads); {counts}; fallbacks {nfb} of {batch:,}")
     ll1 = np.array([fast.evaluate(t)[0] for t in thetas[:100]])
     okm = np.isfinite(ll1)
     res["batch_vs_single"] = float(np.max(np.abs(ll[:100][okm] - ll1[okm]) / np.abs(ll1[okm]))) if okm.any() else 0.0
@@ -211,7 +211,7 @@ def run_bench(model_path=None, *, repeats: int = 7, iterations: int = 100_000, b
     out(f"peak memory: Python allocations (tracemalloc) {'; '.join(parts)}; process max RSS "
         f"{format_bytes(res['max_rss_bytes'])}")
     fs = fast.fast_stats
-    out(f"fast path: {fs.evaluations:,} modal evaluations in this run, {fs.fallbacks} dense fallbacks"
+    out(f"fast path: {fs.evaluations:,} modal evaluations in this run, {fs.fallbacks} fallbacks to the tridiagonal loop"
         + (f" ({', '.join(f'{k}: {v}' for k, v in fs.reasons.items())})" if fs.reasons else ""))
     if suite:
         from tmd_bayes.workflows.suite_bench import suite_bench
