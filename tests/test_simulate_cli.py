@@ -48,10 +48,12 @@ def test_long_names_keep_the_columns_and_an_unstable_case_is_one_table_row(capsy
     long_ok, bad = "md=0.0453,kd=2.7758,cd=0.2124", "md=0.000001,kd=3,cd=0.2"
     assert main(["simulate", "--tmd", long_ok, "--tmd", bad, "--tmd", "reference"]) == 0
     lines = capsys.readouterr().out.splitlines()
-    head = lines[1]
-    assert lines[2] == "-" * len(head)
+    h = next(i for i, ln in enumerate(lines) if ln.startswith("case "))  # after the building and RK4 lines
+    head = lines[h]
+    assert lines[h + 1] == "-" * len(head)
     peak_end = head.index("peak [m]") + len("peak [m]")
-    rows = {ln.split()[0]: ln for ln in lines[3:] if ln.split() and ln.split()[0] in ("none", long_ok, bad, "reference")}
+    rows = {ln.split()[0]: ln for ln in lines[h + 2:]
+            if ln.split() and ln.split()[0] in ("none", long_ok, bad, "reference")}
     assert set(rows) == {"none", long_ok, bad, "reference"}
     for name in ("none", long_ok, "reference"):  # the peak value ends under the header's "peak [m]"
         assert rows[name][:peak_end].split()[-1].replace(".", "").isdigit(), rows[name]
@@ -59,7 +61,7 @@ def test_long_names_keep_the_columns_and_an_unstable_case_is_one_table_row(capsy
     assert len(rows[bad]) <= len(head) and "unstable" in rows[bad]
     assert "1e-06" in rows[bad]  # a tiny m_d is not printed as 0.0000
     note = [ln for ln in lines if ln.startswith(f"  {bad}:")]
-    assert note and "spectral radius" in note[0] and all(len(ln) <= 100 for ln in lines[3:] if ln not in rows.values())
+    assert note and "spectral radius" in note[0] and all(len(ln) <= 100 for ln in lines[h + 2:] if ln not in rows.values())
     assert "--substeps" in "\n".join(lines)
 
 

@@ -434,7 +434,7 @@ class Likelihood:
         The same numbers as :meth:`evaluate` row by row (to rounding, < 1e-12 relative)."""
         t = np.asarray(thetas, dtype=float)
         if (t.ndim == 2 and t.shape[1] == 3 and t.shape[0] <= SMALL_BATCH and self.engine == "fast"
-                and self.objective.is_paper):
+                and self.method == "rk4" and self.objective.is_paper):
             # a few sets: one compiled call for all, without the batch machinery's fixed cost
             B = t.shape[0]
             if B == 1:
