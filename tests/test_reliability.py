@@ -222,10 +222,11 @@ def test_resume_refuses_a_complete_run_and_a_changed_model_or_setting(tmp_path, 
     rc, _, err = _run_cli(["sample", "--resume", "part.nc", "--no-progress"], capsys)
     _assert_one_line_error(rc, err, "sample", "part.nc: model file")
     assert "differs from the one the run started with" in err
-    model.unlink()
-    rc, _, err = _run_cli(["sample", "--resume", "part.nc", "--no-progress"], capsys)
-    _assert_one_line_error(rc, err, "sample", f"part.nc: the run's model file {model.resolve()} is missing")
     assert (tmp_path / "part.nc").read_bytes() == part_bytes  # refused resumes leave the checkpoint alone
+    model.unlink()  # a model file that is gone is rebuilt from the run's model_toml (and the command says so)
+    rc, out, err = _run_cli(["sample", "--resume", "part.nc", "--no-progress", "--out", "resumed.nc"], capsys)
+    assert rc == 0, err
+    assert f"the run's model file {model.resolve()} is gone; the model was rebuilt from the text stored" in out
 
 
 def test_real_subprocess_exits_2_with_one_line_and_no_traceback(tmp_path):
@@ -1120,3 +1121,14 @@ def test_workers_of_a_library_pool_end_with_their_parent(tmp_path):
     while _alive(child) and time.monotonic() - t0 < 5:
         time.sleep(0.05)
     assert not _alive(child)
+
+
+def test_html_kind_replaces_only_our_pages(tmp_path):
+    from tmd_bayes.report.html import Page
+
+    ours, theirs = tmp_path / "ours.html", tmp_path / "theirs.html"
+    ours.write_text(Page("tmd-bayes study").render())
+    theirs.write_text("<!DOCTYPE html><html><head><title>My homepage</title></head></html>\n")
+    assert fileio.check_output_path(ours, kind=fileio.HTML) == ours
+    with pytest.raises(UsageError, match="theirs.html: exists and is not a page written by tmd-bayes"):
+        fileio.check_output_path(theirs, kind=fileio.HTML)

@@ -56,6 +56,10 @@ def test_quick_writes_the_report(quick):
         listed |= {f"{prefix}summary.csv", f"{prefix}designs.csv"}
     assert {p.name for p in out.iterdir()} == listed
     assert sorted(p.name for p in d.iterdir()) == ["paper", "runs"]  # no temporary folder left behind
+    from tmd_bayes.report.html import REPO_ROOT
+
+    for absolute in (str(REPO_ROOT), str(d), "/tmp/"):  # no absolute path of this machine in the report
+        assert absolute not in text, absolute
     # the paper's published values are set beside ours, with the explanations
     for needle in ("0.0453", "2.7758", "0.2124", "--quick scale", "Overview", "odeint", "literature TMD",
                    "likely explanation", "prior-only acceptance", "samples the prior", "94 % HDI",
@@ -70,6 +74,15 @@ def test_quick_summary_csvs_equal_arviz_on_the_saved_runs(quick):
         got = pd.read_csv(out / f"{name}_summary.csv", index_col=0)
         ref = az.summary(az.from_netcdf(runs / f"{name}.nc"), var_names=["m_d", "k_d", "c_d"], round_to="none")
         np.testing.assert_allclose(got.to_numpy(), ref.to_numpy(), rtol=1e-12)
+
+
+def test_quick_mh_stages_keep_the_papers_start(quick, paper_model):
+    """reproduce's MH runs start every chain at Table I's initial guess, as the paper does (sample's default
+    with several chains is --init dispersed)."""
+    _, _, runs = quick
+    for name in ("mh", "adapt", "listing"):
+        a = az.from_netcdf(runs / f"{name}.nc").posterior.attrs
+        assert a["init"] == "paper" and list(a["initial"]) == list(paper_model.sampler.initial)
 
 
 def test_quick_building_numbers(quick):

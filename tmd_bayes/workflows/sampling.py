@@ -17,7 +17,7 @@ from typing import Callable
 
 import numpy as np
 
-from tmd_bayes.config import ConfigError, ModelConfig, load_model
+from tmd_bayes.config import ConfigError, ModelConfig, load_model, model_from_text
 from tmd_bayes.errors import UsageError
 from tmd_bayes.fileio import RUN, check_output_path, require_memory
 from tmd_bayes.inference.params import PARAM_NAMES
@@ -51,6 +51,7 @@ class SampleRequest:
     resume: str | None = None
     checkpoint_every: int = 0
     checkpoint_seconds: float | None = None
+    init: str | None = None          # paper | prior | dispersed (MH); None: dispersed with > 1 chain, else paper
 
 
 @dataclass
@@ -65,8 +66,10 @@ class SamplePlan:
     settings: object = None          # MHSettings for mh
     likelihood: object = None
     prior: object = None
-    initial: tuple = ()
+    initial: tuple = ()             # one start (d,) for every chain, or one per chain (chains, d)
+    init: str = "paper"              # how the starts were chosen
     checkpoint: object = None        # the Checkpoint being resumed
+    notes: list = field(default_factory=list)   # lines the command prints before sampling (e.g. model rebuilt)
 
 
 @dataclass
@@ -104,25 +107,40 @@ def _check_resume(req: SampleRequest, ck) -> None:
         if v is not None and v != w:
             raise UsageError(f"--resume {ck.path}: --{name} {v:g} differs from the run's {w:g}; a resumed run keeps "
                              f"its settings")
+    run_init = str(ck.attrs.get("init", "paper"))
+    if req.init is not None and req.init != run_init:
+        raise UsageError(f"--resume {ck.path}: --init {req.init} differs from the run's {run_init}; a resumed run "
+                         f"keeps its settings")
     for flag in ("adapt", "prior_only_acceptance", "keep_accepted_only"):
         if getattr(req, flag) and not getattr(s, flag):
             raise UsageError(f"--resume {ck.path}: --{flag.replace('_', '-')} was not set in the run; a resumed run "
                              f"keeps its settings")
 
 
-def _resume_model(req: SampleRequest, ck) -> ModelConfig:
-    """The run's model: MODEL.toml if given, else the file the run was started with; its text must match."""
+def _resume_model(req: SampleRequest, ck) -> tuple[ModelConfig, list[str]]:
+    """The run's model and what to tell the user about it.
+
+    MODEL.toml if given, else the file the run was started with; its text must equal the text stored in
+    the run (attrs ``model_toml``). When that file is gone, the model is rebuilt from the stored text (a
+    relative record path still resolves beside the original path) and a note says so.
+    """
+    stored = ck.attrs.get("model_toml")
     if req.model is not None:
         path = Path(req.model)
     else:
         path = Path(ck.model_path_abs or ck.attrs.get("model_path", ""))
         if not path.is_file():
-            raise UsageError(f"{ck.path}: the run's model file {path} is missing; give it as MODEL.toml")
+            if not stored:
+                raise UsageError(f"{ck.path}: the run's model file {path} is missing and the run stores no model "
+                                 f"text; give it as MODEL.toml")
+            model = model_from_text(str(stored), path)
+            return model, [f"note: the run's model file {path} is gone; the model was rebuilt from the text stored "
+                           f"in {ck.path} (model_toml)"]
     model = load_model(path)
-    if model.text != ck.attrs.get("model_toml"):
+    if model.text != stored:
         raise UsageError(f"{ck.path}: model file {path} differs from the one the run started with (model_toml in "
                          f"the run file); restore it or start a new run")
-    return model
+    return model, []
 
 
 #: bytes held per kept draw per chain at the peak (store, result copy, InferenceData, the file in memory)
@@ -195,16 +213,17 @@ def plan_run(req: SampleRequest) -> SamplePlan:
 
         ck = read_checkpoint(req.resume)
         _check_resume(req, ck)
-        model = _resume_model(req, ck)
+        model, notes = _resume_model(req, ck)
         out = check_output_path(req.out or req.resume, "--out", kind=RUN,
                                 inputs=[*model.input_files(), req.resume], continues=req.resume)
     else:
-        model = load_model(req.model)
+        model, notes = load_model(req.model), []
         # a run file replaces only a finished run file (an interrupted one is refused: continue it with --resume)
         out = check_output_path(req.out, "--out", kind=RUN, inputs=model.input_files()) if req.out else None
     chains = req.chains if req.chains is not None else model.sampler.chains
     seed = req.seed if req.seed is not None else model.sampler.seed
-    plan = SamplePlan(model=model, sampler=req.sampler, chains=chains, seed=seed, out=out, checkpoint=ck)
+    plan = SamplePlan(model=model, sampler=req.sampler, chains=chains, seed=seed, out=out, checkpoint=ck,
+                      notes=notes)
     if req.sampler == "nuts" and model.method != "rk4":
         raise UsageError(f"{model.path}: [simulation] method = {model.method}: NUTS needs the exact gradient, which "
                          f"is of the RK4 recurrence only; use method = rk4 or a gradient-free sampler")
@@ -239,7 +258,22 @@ def plan_run(req: SampleRequest) -> SamplePlan:
         raise UsageError(f"{ck.path}: the record {plan.likelihood.record.source} differs from the one the run started "
                          f"with (record_sha256); restore it or start a new run")
     plan.prior = JointPrior.from_config(model.priors)
+    if ck is not None:
+        plan.init = str(ck.attrs.get("init", "paper"))
+        if np.asarray(plan.initial).ndim == 1:
+            check_initial(model, plan.likelihood, plan.prior, plan.initial)
+        return plan
+    from tmd_bayes.inference.mh import default_init, initial_points
+
+    plan.init = req.init if req.init is not None else default_init(plan.chains)
+    # the model's own start is checked whatever --init says: it is the model file's claim (and PyMC's initvals)
     check_initial(model, plan.likelihood, plan.prior, plan.initial)
+    if plan.init != "paper":
+        try:
+            plan.initial = initial_points(plan.init, plan.prior, plan.likelihood.evaluate, model.sampler.initial,
+                                          plan.seed, plan.chains)
+        except ValueError as e:
+            raise ConfigError(f"{model.path}: [priors]: --init {plan.init}: {e}") from None
     return plan
 
 
@@ -261,7 +295,8 @@ def run_sample(req: SampleRequest, *, announce: Callable[[SamplePlan], None] | N
         outcome = sample_mh_resumable(plan.model, plan.likelihood, plan.prior, plan.settings, seed=plan.seed,
                                       chains=plan.chains, initial=plan.initial, out=plan.out, start=plan.checkpoint,
                                       processes=req.processes, progress=req.progress,
-                                      checkpoint_every=req.checkpoint_every, checkpoint_seconds=seconds)
+                                      checkpoint_every=req.checkpoint_every, checkpoint_seconds=seconds,
+                                      init=plan.init)
         if not outcome.finished:
             return SampleResult(plan, finished=False, signum=int(outcome.signum),
                                 iterations_done=tuple(outcome.iterations_done), wall=time.perf_counter() - t0)
