@@ -190,7 +190,7 @@ class Likelihood:
 
     @property
     def fast_stats(self) -> FastStats:
-        """Counts of modal evaluations and dense fallbacks of the fast engine (this process)."""
+        """Counts of modal evaluations and fallbacks (tridiagonal RK4 loop) of the fast engine (this process)."""
         return self.fast_model.stats
 
     def tmd(self, theta) -> TMD:

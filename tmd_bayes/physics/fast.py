@@ -175,7 +175,7 @@ def bare_modes(building: Building, f: int, outputs=None) -> BareModes:
 
 @dataclass
 class FastStats:
-    """Counters of one :class:`FastModel` (per process): modal evaluations, dense fallbacks by reason."""
+    """Counters of one :class:`FastModel` (per process): modal evaluations, fallbacks by reason."""
 
     evaluations: int = 0
     fallbacks: int = 0
