@@ -129,6 +129,7 @@ def test_bad_study_is_one_line_exit_2_nothing_written(folder, capsys, axes, expe
 # --------------------------------------------------------------------------- LocalCluster
 
 
+@pytest.mark.slow  # real Dask clusters (~75 s together): `pytest -m slow`, run by .ci/run
 def test_local_cluster_2_workers_equals_1_worker(folder, capsys):
     for n in (2, 1):
         assert main(["study", str(folder / "fast.toml"), "--out", str(folder / f"local{n}"), "--workers", str(n),
@@ -212,6 +213,7 @@ def ext(folder, cluster):
     return folder / "ext", rc
 
 
+@pytest.mark.slow  # real Dask clusters (~75 s together): `pytest -m slow`, run by .ci/run
 def test_external_cluster_finishes(ext, capsys):
     path, rc = ext
     assert rc == 0
@@ -219,6 +221,7 @@ def test_external_cluster_finishes(ext, capsys):
     assert (load(path / "study.nc")["status"].values == "ok").all()
 
 
+@pytest.mark.slow  # real Dask clusters (~75 s together): `pytest -m slow`, run by .ci/run
 def test_worker_killed_mid_study_still_finishes_the_same(folder, cluster, ext, capsys):
     import threading
 
@@ -251,6 +254,7 @@ def test_worker_killed_mid_study_still_finishes_the_same(folder, cluster, ext, c
     assert_same_study(folder / "ext_kill", ext[0])
 
 
+@pytest.mark.slow  # real Dask clusters (~75 s together): `pytest -m slow`, run by .ci/run
 def test_interrupted_study_resumes_only_unfinished_cases(folder, cluster, ext, capsys):
     out = folder / "ext_int"
     p = subprocess.Popen(TMD + ["study", str(folder / "slow.toml"), "--out", str(out), "--scheduler", cluster,
@@ -284,6 +288,7 @@ def test_resume_needs_a_study_folder(folder, capsys):
     assert not (folder / "nothing").exists()
 
 
+@pytest.mark.slow  # real Dask clusters (~75 s together): `pytest -m slow`, run by .ci/run
 def test_sample_chains_as_dask_tasks_equal_a_local_run(folder, cluster, capsys):
     """`sample --scheduler`: the chains run as Dask tasks, in rounds of --checkpoint-seconds (the chain state
     goes to the client and back between rounds); the draws equal a local run's bit for bit."""
