@@ -146,7 +146,8 @@ def test_local_cluster_2_workers_equals_1_worker(folder, capsys):
     assert ds["mean"].dims == ("floors", "k_d", "param") and list(ds["floors"].values) == [2, 3]
     assert list(ds["k_d"].values) == ["truncnormal(mu=3.7, sd=1.5)", "uniform(lower=0.1, upper=12)"]
     assert (ds["r_hat"].values > 0.99).all() and (ds["run_time_s"].values > 0).all()
-    assert (folder / "local1" / "index.html").read_text().count("<img") == 4
+    # design, reduction, drift/acceleration/stroke, parameters, envelopes over the height, marginals
+    assert (folder / "local1" / "index.html").read_text().count("<img") == 6
     # a plain re-run into the same DIR runs nothing and rewrites the same study.nc
     before = {p.name: p.stat().st_mtime_ns for p in (folder / "local1" / "cases").iterdir()}
     assert main(["study", str(folder / "fast.toml"), "--out", str(folder / "local1"), "--no-progress"]) == 0
@@ -305,3 +306,36 @@ def test_sample_chains_as_dask_tasks_equal_a_local_run(folder, cluster, capsys):
                 assert np.array_equal(a[v].values, b[v].values), (g, v)
     assert main(["sample", model, "--scheduler", cluster, "--processes", "2"]) == 2
     assert "--processes applies to local runs" in capsys.readouterr().err
+
+
+def test_study_dataset_holds_drift_acceleration_and_stroke_of_each_design(folder):
+    """Issue 15 in studies: each case's designs carry peak drift, floor acceleration and stroke, and the
+    envelopes over the height, equal to the plain simulation of that design (no Dask: run_case is pure)."""
+    from tmd_bayes.physics.simulate import simulate
+    from tmd_bayes.workflows.study import run_case, study_dataset
+
+    study = load_study(folder / "fast.toml")
+    summaries = {}
+    nfl = {c.id: load_model_text(study.model_text, study.model_path, overrides=c.overrides).building.n_floors
+           for c in study.cases}
+    picked = [next(c for c in study.cases if nfl[c.id] == n) for n in (2, 3)]
+    for case in picked:  # 2 and 3 floors: the envelopes are NaN-padded above the 2-story case
+        res = run_case(case.id, study.model_text, study.model_path, case.overrides, study.sampler)
+        summaries[case.id] = res.summary
+        model = load_model_text(study.model_text, study.model_path, overrides=case.overrides)
+        th = tuple(res.summary["mean"])
+        r = simulate(model.building, model.tmd(th), model.record(), method=model.method, substeps=model.substeps)
+        eng = res.summary["designs"]["mean"]["engineering"]
+        assert eng["peak_drift_m"] == pytest.approx(np.max(np.abs(r.quantity("drift"))), rel=1e-12)
+        assert eng["peak_accel_m_s2"] == pytest.approx(np.max(np.abs(r.quantity("acceleration"))), rel=1e-12)
+        x = r.disp
+        assert eng["peak_stroke_m"] == pytest.approx(np.max(np.abs(x[:, -1] - x[:, model.building.n_floors - 1])),
+                                                     rel=1e-12)
+        assert len(eng["drift_envelope_m"]) == model.building.n_floors
+    ds = study_dataset(study, summaries)
+    assert ds["drift_envelope_m"].sizes["story"] == 3
+    for c in picked:
+        env = ds["drift_envelope_m"].values[c.index + (0,)]
+        assert np.isfinite(env[:nfl[c.id]]).all() and np.isnan(env[nfl[c.id]:]).all()
+        assert ds["peak_drift_m"].values[c.index + (0,)] == pytest.approx(
+            summaries[c.id]["designs"]["mean"]["engineering"]["peak_drift_m"], rel=1e-15)

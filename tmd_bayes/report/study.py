@@ -144,6 +144,14 @@ def study_figures(ds):
                  "for the posterior-mean design (solid) and the mode-bin pick (dashed).",
                  grid([("peak reduction [%]", design_line("peak_reduction_pct")),
                        ("RMS reduction [%]", design_line("rms_reduction_pct"))], "reduction")))
+    if "peak_drift_m" in ds:
+        figs.append(("study_engineering.png", "What engineers design for, against the study's axis: the largest "
+                     "inter-story drift, the largest absolute floor acceleration and the damper's peak stroke "
+                     "(travel relative to its floor) under the record, for the posterior-mean design (solid) and "
+                     "the mode-bin pick (dashed); the no-TMD values are in study.nc.",
+                     grid([("peak drift [m]", design_line("peak_drift_m")),
+                           ("peak floor accel. [m/s²]", design_line("peak_accel_m_s2")),
+                           ("peak stroke [m]", design_line("peak_stroke_m"))], "drift, acceleration, stroke")))
     figs.append(("study_parameters.png", "Posterior mean and 94 % HDI of k_d [MN/m] and c_d [MN·s/m]; open "
                  "squares: the mode-bin pick.",
                  grid([("k_d [MN/m]", param_line("k_d")), ("c_d [MN·s/m]", param_line("c_d"))], "parameters")))
@@ -180,6 +188,35 @@ def study_sentences(ds) -> list[str]:
                 f"{_fmt_range(sub['rms_reduction_pct'].sel(design='mean'), xs, ' %')}; max R-hat "
                 f"{_fmt_range(sub['r_hat'].max('param'), xs)}.")
     return out
+
+
+def envelope_figure(ds):
+    """Peak-drift and peak-acceleration envelopes over the height (floors on the vertical axis), one line per
+    case for the posterior-mean design, no TMD dashed; None when the study has no envelopes."""
+    if "drift_envelope_m" not in ds or not np.isfinite(ds["drift_envelope_m"].values).any():
+        return None
+    st = ds["status"]
+    fig, axs = plt.subplots(1, 2, figsize=(9.5, 4.6), constrained_layout=True)
+    for k, idx in enumerate(np.ndindex(*st.shape)):
+        c = ds.isel(dict(zip(st.dims, idx)))
+        label = str(c["case_id"].values)
+        for ax, var in zip(axs, ("drift_envelope_m", "accel_envelope_m_s2")):
+            y = c[var].sel(design_or_none="mean").values
+            y0 = c[var].sel(design_or_none="none").values
+            ok = np.isfinite(y)
+            if not ok.any():
+                continue
+            floors = np.arange(1, int(ok.sum()) + 1)
+            ax.plot(y[ok], floors, "-", color=f"C{k % 10}", label=label)
+            ax.plot(y0[ok], floors, "--", color=f"C{k % 10}", alpha=0.6)
+    axs[0].set_xlabel("peak inter-story drift [m]")
+    axs[1].set_xlabel("peak absolute floor acceleration [m/s²]")
+    for ax in axs:
+        ax.set_ylabel("story / floor")
+        ax.grid(alpha=0.3)
+    axs[0].legend(fontsize=7, loc="best", title="posterior mean (solid), no TMD (dashed)", title_fontsize=7)
+    fig.suptitle("envelopes over the height", fontsize=11)
+    return fig
 
 
 def _rows(ds):
@@ -248,6 +285,12 @@ def write_study_page(ds, out: str | Path, *, title="tmd-bayes study", descriptio
     page.heading("Plots")
     for name, caption, fig in study_figures(ds):
         page.figure(save_figure(fig, out, name, dpi=dpi), caption)
+    env = envelope_figure(ds)
+    if env is not None:
+        page.figure(save_figure(env, out, "study_envelopes.png", dpi=dpi),
+                    "Peak inter-story drift and peak absolute floor acceleration over the height, per case: the "
+                    "posterior-mean design (solid) against no TMD (dashed). Engineers read these first: damage "
+                    "follows drift, comfort follows floor acceleration.")
     if marginals:
         page.figure(save_figure(plot_marginals(marginals), out, "study_marginals.png", dpi=dpi),
                     "Posterior marginals of each case (histogram of the pooled kept draws) with the case's prior "

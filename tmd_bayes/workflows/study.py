@@ -402,8 +402,11 @@ def _summary(model, idata, wall: float) -> dict:
            "r_hat": [float(df.loc[p, "r_hat"]) for p in PARAMS],
            "ess_bulk": [float(df.loc[p, "ess_bulk"]) for p in PARAMS], "designs": {}}
     picks = {name: tuple(float(x) for x in th) for name, th in (("mean", ps.mean), ("mode_bin", ps.mode.center))}
-    response = _suite_response(model, picks) if model.is_suite else _record_response(model, picks)
-    out["no_tmd_peak_m"], out["no_tmd_rms_m"] = response.pop("none")
+    if model.is_suite:  # medians over the records; the engineering quantities are the single-record report's
+        response = {n: (*v, {}) for n, v in _suite_response(model, picks).items()}
+    else:
+        response = _record_responses(model, picks)
+    out["no_tmd_peak_m"], out["no_tmd_rms_m"], out["no_tmd_engineering"] = response.pop("none")
     for name, th in picks.items():
         d = {"tuning_ratio": math.nan, "damping_ratio": math.nan, "peak_reduction_pct": math.nan,
              "rms_reduction_pct": math.nan, "peak_m": math.nan, "rms_m": math.nan}
@@ -411,7 +414,8 @@ def _summary(model, idata, wall: float) -> dict:
             tmd = model.tmd(th)
             d["tuning_ratio"] = math.sqrt(tmd.stiffness / tmd.mass) / w1
             d["damping_ratio"] = tmd.damping / (2 * math.sqrt(tmd.stiffness * tmd.mass))
-            pk, rm = response[name]
+            pk, rm, eng = response[name]
+            d["engineering"] = eng
             if math.isfinite(pk):
                 d.update(peak_m=pk, rms_m=rm, peak_reduction_pct=100 * (1 - pk / out["no_tmd_peak_m"]),
                          rms_reduction_pct=100 * (1 - rm / out["no_tmd_rms_m"]))
@@ -421,18 +425,38 @@ def _summary(model, idata, wall: float) -> dict:
 
 def _record_response(model, picks) -> dict:
     """name -> (top-floor peak, RMS) in m under the model's record; "none" = no damper; NaN when unstable."""
+    return {n: v[:2] for n, v in _record_responses(model, picks).items()}
+
+
+#: what engineers design for, per design: peak over the stories / floors of the drift (m) and the absolute floor
+#: acceleration (m/s^2), the damper's peak stroke (m), and the two envelopes over the height
+ENGINEERING = ("peak_drift_m", "peak_accel_m_s2", "peak_stroke_m")
+
+
+def _engineering(r) -> dict:
+    """Peak drift, absolute acceleration and stroke of one stable Response, with the envelopes over the height."""
+    drift, acc = r.summary("drift"), r.summary("acceleration")
+    out = {"peak_drift_m": drift.peak, "peak_accel_m_s2": acc.peak,
+           "drift_envelope_m": [float(v) for v in drift.peak_rows],
+           "accel_envelope_m_s2": [float(v) for v in acc.peak_rows],
+           "peak_stroke_m": r.summary("stroke").peak if r.tmd is not None else math.nan}
+    return out
+
+
+def _record_responses(model, picks) -> dict:
+    """name -> (peak, RMS, engineering dict) under the model's record; "none" = no damper; NaN when unstable."""
     from tmd_bayes.physics.simulate import simulate
 
     record = model.record()
     kw = dict(method=model.method, substeps=model.substeps, rho_inf=model.rho_inf)
     base = simulate(model.building, None, record, **kw)
-    out = {"none": (base.peak(), base.rms())}
+    out = {"none": (base.peak(), base.rms(), _engineering(base))}
     for name, th in picks.items():
-        out[name] = (math.nan, math.nan)
+        out[name] = (math.nan, math.nan, {})
         if all(x > 0 for x in th):
             r = simulate(model.building, model.tmd(th), record, **kw)
             if r.stable:
-                out[name] = (r.peak(), r.rms())
+                out[name] = (r.peak(), r.rms(), _engineering(r))
     return out
 
 
@@ -553,6 +577,9 @@ def study_dataset(study: Study, summaries: dict, errors: dict | None = None):
     scalars = {k: arr() for k in ("run_time_s", "omega1_rad_s", "total_mass_t", "no_tmd_peak_m", "no_tmd_rms_m",
                                   "n_floors")}
     status, error, cid = arr(dtype=object), arr(dtype=object), arr(dtype=object)
+    per_design.update({k: arr(D) for k in ENGINEERING})
+    nmax = max([int(s["n_floors"]) for s in summaries.values()] or [1])
+    env = {k: arr(D + 1, nmax) for k in ("drift_envelope_m", "accel_envelope_m_s2")}
     for c in study.cases:
         pos = c.index
         cid[pos] = c.id
@@ -565,14 +592,22 @@ def study_dataset(study: Study, summaries: dict, errors: dict | None = None):
         for k in per_param:
             per_param[k][pos] = s[k]
         for k in per_design:
-            per_design[k][pos] = [s["designs"][d][k] for d in DESIGNS]
+            per_design[k][pos] = [s["designs"][d].get(k, s["designs"][d].get("engineering", {}).get(k, np.nan))
+                                  for d in DESIGNS]
+        engs = [s["designs"][d].get("engineering", {}) for d in DESIGNS] + [s.get("no_tmd_engineering", {})]
+        for k in env:
+            for j, e in enumerate(engs):
+                v = e.get(k, [])
+                env[k][pos + (j, slice(0, len(v)))] = v
         for k in scalars:
             scalars[k][pos] = s[k]
     units = {"tuning_ratio": "sqrt(k_d/m_d)/omega_1", "damping_ratio": "c_d/(2 sqrt(k_d m_d))",
              "peak_reduction_pct": "% (top floor, vs no TMD)", "rms_reduction_pct": "% (top floor, vs no TMD)",
              "peak_m": "m", "rms_m": "m", "run_time_s": "s (sampling wall time on its worker)",
              "omega1_rad_s": "rad/s (bare building)", "total_mass_t": "t", "no_tmd_peak_m": "m",
-             "no_tmd_rms_m": "m", "n_floors": ""}
+             "no_tmd_rms_m": "m", "n_floors": "", "peak_drift_m": "m (largest inter-story drift over the stories)",
+             "peak_accel_m_s2": "m/s^2 (largest absolute floor acceleration over the floors)",
+             "peak_stroke_m": "m (damper displacement relative to its floor)"}
     desc = {"mean": "posterior mean", "sd": "posterior sd", "hdi_low": "94 % HDI, lower end",
             "hdi_high": "94 % HDI, upper end", "mode_bin": "centre of the most-visited bin (Fig. 10)",
             "r_hat": "rank-normalised R-hat", "ess_bulk": "bulk effective sample size"}
@@ -584,10 +619,16 @@ def study_dataset(study: Study, summaries: dict, errors: dict | None = None):
         data[k] = (dims + ("design",), v, {"units": units[k]})
     for k, v in scalars.items():
         data[k] = (dims, v, {"units": units[k]})
+    for k, v in env.items():
+        data[k] = (dims + ("design_or_none", "story"), v,
+                   {"units": "m/s^2" if k.startswith("accel") else "m",
+                    "description": "peak over time per story (drift, story 1 at the ground) or floor "
+                                   "(acceleration); NaN above a case's top; single-record models only"})
     data["status"] = (dims, status.astype(str), {"description": "ok | failed | missing"})
     data["error"] = (dims, error.astype(str), {})
     data["case_id"] = (dims, cid.astype(str), {"description": "file DIR/cases/<case_id>.nc"})
-    coords = {"param": list(PARAMS), "design": list(DESIGNS),
+    coords = {"param": list(PARAMS), "design": list(DESIGNS), "design_or_none": [*DESIGNS, "none"],
+              "story": np.arange(1, nmax + 1),
               "units_param": ("param", [PARAM_UNITS.get(p, "") for p in PARAMS])}
     for a in study.axes:
         dim = dims[0] if study.zip else a.name
