@@ -14,6 +14,9 @@ import numpy as np
 from numba import njit
 
 from tmd_bayes.physics import _secular as sec
+from tmd_bayes.physics._kernels import (FAIL_CLOSE_EIGENVALUES, FAIL_EIGEN_IDENTITY, FAIL_MODAL_IDENTITY,
+                                         FAIL_NO_BARE_MODES, FAIL_NONE, FAIL_NONFINITE, FAIL_NOT_CONVERGED,
+                                         rk4_scalar_map)
 
 __all__ = ["dense_misfit", "modal_outputs_setup", "modal_outputs_run", "tridiag_misfit"]
 
@@ -59,43 +62,7 @@ def dense_misfit(PhiT, G0, G1, u, C, D, sd, sf):  # pragma: no cover - compiled
 
 
 # ---- the modal fast path for output rows ---------------------------------------------------------------
-# failure codes and status codes: the same numbers as tmd_bayes.physics._kernels
-_FAIL_NONE = 0
-_FAIL_NOT_CONVERGED = 1
-_FAIL_CLOSE = 2
-_FAIL_NO_BARE = 3
-_FAIL_MODAL_IDENTITY = 5
-_FAIL_NONFINITE = 6
-_FAIL_EIGEN_IDENTITY = 7
-_ST_OK = 0
-_ST_UNSTABLE = 2
-_ST_NONFINITE = 3
-
-
-@njit(cache=True, nogil=True, error_model="numpy")
-def _rk4_scalar_map(x, h, substeps):  # pragma: no cover - compiled
-    """RK4 over one sample for q' = l q + u, x = h l: (mu, g0, g1), q[n+1] = mu q[n] + g0 u[n] + g1 u[n+1]
-    (the same arithmetic as :func:`tmd_bayes.physics._kernels.rk4_scalar_map`)."""
-    P = 1.0 + x * (1.0 + x * (0.5 + x * (1.0 / 6.0 + x / 24.0)))
-    k2a = x / 2.0
-    k3a = x / 2.0 * k2a
-    k4a = x * k3a
-    ca = h / 6.0 * (1.0 + 2.0 * k2a + 2.0 * k3a + k4a)
-    k3m = x / 2.0 + 1.0
-    k4m = x * k3m
-    cm = h / 6.0 * (2.0 + 2.0 * k3m + k4m)
-    cb = h / 6.0 + 0j
-    mu = 1.0 + 0j
-    g0 = 0j
-    g1 = 0j
-    for j in range(substeps):
-        fa = j / substeps
-        fm = (j + 0.5) / substeps
-        fb = (j + 1.0) / substeps
-        mu = P * mu
-        g0 = P * g0 + ca * (1.0 - fa) + cm * (1.0 - fm) + cb * (1.0 - fb)
-        g1 = P * g1 + ca * fa + cm * fm + cb * fb
-    return mu, g0, g1
+# failure and status codes, and the scalar RK4 step, are the top-displacement path's own
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
@@ -125,29 +92,29 @@ def modal_outputs_setup(bare, mf, md, kk, cc, h, substeps, E0, E1, E2, D, rf, to
     lamb, W, lo, hi, H, Dfar = bare
     n = lamb.size
     if n == 0:
-        return 0, _FAIL_NO_BARE, -1.0, 0
+        return 0, FAIL_NO_BARE_MODES, -1.0, 0
     nf = W.shape[0] - 2
     resid = np.empty((nf, n + 2), dtype=np.complex128)
     count, fl, sweeps = sec.eigen(lamb, W, lo, hi, H, Dfar, mf, md, kk, cc, lam, resid)
     if fl == sec.NOT_CONVERGED:
-        return 0, _FAIL_NOT_CONVERGED, -1.0, sweeps
+        return 0, FAIL_NOT_CONVERGED, -1.0, sweeps
     if fl == sec.IDENTITY:
-        return 0, _FAIL_EIGEN_IDENTITY, -1.0, sweeps
+        return 0, FAIL_EIGEN_IDENTITY, -1.0, sweeps
     if fl != sec.OK:
-        return 0, _FAIL_NONFINITE, -1.0, sweeps
+        return 0, FAIL_NONFINITE, -1.0, sweeps
     rho = 0.0
     for i in range(count):
         x = h * lam[i]
         P = 1.0 + x * (1.0 + x * (0.5 + x * (1.0 / 6.0 + x / 24.0)))
         rho = max(rho, np.sqrt(P.real * P.real + P.imag * P.imag) ** substeps)
     if not np.isfinite(rho):
-        return 0, _FAIL_NONFINITE, -1.0, sweeps
+        return 0, FAIL_NONFINITE, -1.0, sweeps
     if rho > 1.0:
-        return 0, _FAIL_NONE, rho, sweeps
+        return 0, FAIL_NONE, rho, sweeps
     for i in range(count - 1):
         dd = lam[i + 1] - lam[i]
         if abs(dd) < tol[0] * abs(lam[i]):
-            return 0, _FAIL_CLOSE, rho, sweeps
+            return 0, FAIL_CLOSE_EIGENVALUES, rho, sweeps
     R = E0.shape[0]
     ncol = E0.shape[1]  # nf output floors (+ 1: the damper)
     has_d = ncol > nf
@@ -171,12 +138,12 @@ def modal_outputs_setup(bare, mf, md, kk, cc, h, substeps, E0, E1, E2, D, rf, to
             if real:
                 X[j] = complex(X[j].real, 0.0)
             if not (np.isfinite(X[j].real) and np.isfinite(X[j].imag)):
-                return 0, _FAIL_NONFINITE, rho, sweeps
+                return 0, FAIL_NONFINITE, rho, sweeps
             s0[j] += w * X[j].real
             s1[j] += w * (li * X[j]).real
             g0s[j] += w * abs(X[j])
             g1s[j] += w * abs(li * X[j])
-        mu, g0, g1 = _rk4_scalar_map(h * li, h, substeps)
+        mu, g0, g1 = rk4_scalar_map(h * li, h, substeps)
         c = mu * g1 + g0
         if real:
             mu = complex(mu.real, 0.0)
@@ -203,8 +170,8 @@ def modal_outputs_setup(bare, mf, md, kk, cc, h, substeps, E0, E1, E2, D, rf, to
             e[R] += w * (cs * g1).real
     for j in range(ncol):
         if g1s[j] > tol[2] or abs(s0[j]) > tol[1] * g0s[j] or abs(s1[j] + 1.0) > tol[1] * g1s[j]:
-            return 0, _FAIL_MODAL_IDENTITY, rho, sweeps
-    return count, _FAIL_NONE, rho, sweeps
+            return 0, FAIL_MODAL_IDENTITY, rho, sweeps
+    return count, FAIL_NONE, rho, sweeps
 
 
 @njit(cache=True, nogil=True, error_model="numpy", fastmath={"reassoc", "contract"})

@@ -423,11 +423,6 @@ def _summary(model, idata, wall: float) -> dict:
     return out
 
 
-def _record_response(model, picks) -> dict:
-    """name -> (top-floor peak, RMS) in m under the model's record; "none" = no damper; NaN when unstable."""
-    return {n: v[:2] for n, v in _record_responses(model, picks).items()}
-
-
 #: what engineers design for, per design: peak over the stories / floors of the drift (m) and the absolute floor
 #: acceleration (m/s^2), the damper's peak stroke (m), and the two envelopes over the height
 ENGINEERING = ("peak_drift_m", "peak_accel_m_s2", "peak_stroke_m")
