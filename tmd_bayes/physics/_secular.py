@@ -51,6 +51,7 @@ CONV_TOL = 1e-11  # relative correction below which a root is final (applied: th
 IDENT_TOL = 1e-8  # trace and determinant identities, relative to their scale
 DUP_TOL = 1e-9    # two iterates closer than this (relative) sit on one root
 MAX_REPAIRS = 4
+LOG_RHO_MAX = np.log(RHO_MAX)
 
 # failure codes (the same numbers as tmd_bayes.physics._kernels)
 OK = 0
@@ -69,7 +70,8 @@ def _inv(z):
     """1/z for complex z; 1/0 = inf (numba raises on a complex division by zero)."""
     d = z.real * z.real + z.imag * z.imag
     if d > 1e-290 and d < 1e290:
-        return complex(z.real / d, -z.imag / d)
+        r = 1.0 / d  # one division, two products (the division is the slow part of every sum here)
+        return complex(z.real * r, -z.imag * r)
     a = max(abs(z.real), abs(z.imag))
     if a == 0.0:
         return complex(np.inf, 0.0)
@@ -120,34 +122,55 @@ def far_field(lam, W, lo, hi, H, D):
 
 
 @_jit
+def _taylor_terms(rho):
+    """Taylor terms needed at |delta| = rho * D: the fewest P with rho^P <= RHO_MAX^NTAY (the tail of the
+    far-pole series is below (sum |c_i / d_i|) rho^P / (1 - rho), the bound the full NTAY terms give at
+    the radius limit RHO_MAX); at least 2, at most NTAY."""
+    if rho <= 0.0:
+        return 2
+    p = int(np.ceil(NTAY * LOG_RHO_MAX / np.log(rho)))
+    return min(max(p, 2), NTAY)
+
+
+@_jit
 def _rest_sums(j, delta, mu, lam, W, lo, hi, H, D, nrows, val, der):
     """Sums over all 2n poles except the anchor pole j, at mu = l_j + delta, for rows 0..nrows-1 into
-    val; the mu-derivative of row 0 into der[0]."""
+    val; the mu-derivative of row 0 into der[0]; the sum of 1 / (mu - l_i) over the near poles (the
+    Aberth correction's own near term) into der[1]."""
     n = lam.size
     for r in range(nrows):
         val[r] = 0j
     d0 = 0j
+    sn = 0j
     # near poles, directly (l_j - l_i + delta keeps delta's precision)
     for i in range(lo[j], hi[j] + 1):
         if i == j:
             continue
         t = _inv((lam[j] - lam[i]) + delta)
+        sn += t
         for r in range(nrows):
             val[r] += W[r, i] * t
         d0 -= W[0, i] * t * t
+    der[1] = sn
     ad = np.sqrt(_abs2(delta))
     if ad <= RHO_MAX * D[j]:
         x = -delta
-        ntay = H.shape[2]
-        for r in range(nrows):
-            acc = H[j, r, ntay - 1]
-            for p in range(ntay - 2, -1, -1):
+        # one term more than the value needs, for the derivative (its tail starts at P rho^(P-1))
+        P = min(_taylor_terms(ad / D[j] if ad > 0.0 else 0.0) + 1, NTAY)
+        # value and derivative of row 0 in one loop (two independent Horner chains)
+        acc = H[j, 0, P - 1]
+        dac = (P - 1) * H[j, 0, P - 1]
+        for p in range(P - 2, 0, -1):
+            acc = acc * x + H[j, 0, p]
+            dac = dac * x + p * H[j, 0, p]
+        acc = acc * x + H[j, 0, 0]
+        val[0] += acc
+        d0 -= dac
+        for r in range(1, nrows):
+            acc = H[j, r, P - 1]
+            for p in range(P - 2, -1, -1):
                 acc = acc * x + H[j, r, p]
             val[r] += acc
-        acc = (ntay - 1) * H[j, 0, ntay - 1]
-        for p in range(ntay - 2, 0, -1):
-            acc = acc * x + p * H[j, 0, p]
-        d0 -= acc
     else:
         for s in range(2):
             for i in range(n):
@@ -219,7 +242,7 @@ def solve(lam, W, lo, hi, H, D, mf, md, kk, cc, mode, c0, anc, cen, dl, roots, r
         real, two real roots (count returned).
     resid (nw-2, n+2) complex, output: the residue of each output row for each representative root
         (conjugate roots have the conjugate residue).
-    work (2, nw) complex scratch.
+    work (2, max(nw, 2)) complex scratch.
 
     Returns
     -------
@@ -312,10 +335,7 @@ def solve(lam, W, lo, hi, H, D, mf, md, kk, cc, mode, c0, anc, cen, dl, roots, r
                 # F'/F + 1/delta = (Fr' delta + Fr) / (w + Fr delta), and den = 0 at an exact root
                 num = Frp * d + Fr
                 den = W[0, j] + Fr * d
-                S = 0j
-                for q in range(lo[j], hi[j] + 1):
-                    if q != j:
-                        S += _inv((lam[j] - lam[q]) + d)
+                S = der[1]  # sum over the near poles q != j of 1 / (mu - l_q), from _rest_sums
             else:
                 _all_sums(mu, lam, W, 1, val, der)
                 num = der[0] + fdp
@@ -448,7 +468,7 @@ def eigen(lam, W, lo, hi, H, D, mf, md, kk, cc, roots, resid):
     anc = np.empty(n + 2, dtype=np.int64)
     cen = np.empty(n + 2, dtype=np.complex128)
     dl = np.empty(n + 2, dtype=np.complex128)
-    work = np.empty((2, W.shape[0]), dtype=np.complex128)
+    work = np.empty((2, max(W.shape[0], 2)), dtype=np.complex128)
     b = cc / md
     disc = b * b - 4.0 * kk / md
     if disc < 0.0:
