@@ -456,27 +456,8 @@ class Likelihood:
         t = np.asarray(thetas, dtype=float)
         if (t.ndim == 2 and t.shape[1] == 3 and t.shape[0] <= SMALL_BATCH and self.engine == "fast"
                 and self.method == "rk4" and self.objective.is_paper):
-            # a few sets: one compiled call for all, without the batch machinery's fixed cost
-            B = t.shape[0]
-            if B == 1:
-                v, st = self.evaluate(t[0])
-                return np.array([v]), np.array([st], dtype=np.int8)
-            ll = np.full(B, -np.inf)
-            ok = (t[:, 0] > 0.0) & (t[:, 1] > 0.0) & (t[:, 2] > 0.0) & np.isfinite(t.sum(axis=1))
-            status = np.full(B, STATUS_OUT_OF_SUPPORT, dtype=np.int8)
-            if ok.all():
-                st, s = self.fast_model.sumsq_few(t * self._scale)
-                status[:] = st
-            else:
-                st, s = self.fast_model.sumsq_few(t[ok] * self._scale)
-                status[ok] = st
-                s_full = np.zeros(B)
-                s_full[ok] = s
-                s = s_full
-            v = s * self._ll_factor
-            good = status == STATUS_OK
-            ll[good] = v[good]
-            return ll, status
+            # a few sets: one compiled call for all (support check included), no batch machinery
+            return self.fast_model.scaled_few(t, self._scale, self._ll_factor)
         _, status, ss = self._batch(thetas, False)
         with np.errstate(all="ignore"):
             ll = ss * self._ll_factor

@@ -15,10 +15,13 @@ The per-record terms (:meth:`SuiteLikelihood.pointwise`) are what the run file s
 ``log_likelihood`` group, with the record as the observation dimension, so ``arviz.loo`` tells which records
 drive the design. Their sum is the total the samplers see.
 
-Speed: the records are split once into ``threads`` groups of about equal sample count (largest first) and
-evaluated on a persistent thread pool; each record runs the compiled fast path of its ``Likelihood`` (the
-numba kernels release the GIL). The answer does not depend on the number of threads (each record's term is
-computed alone and the terms are summed in record order).
+Speed: with the fast engine (RK4), one θ costs one eigen-solve of building + damper, shared by every record
+(:class:`~tmd_bayes.physics.fast.FastSuite`), then each record's RK4 coefficients at its own step and its
+modal recurrence. The records are split once into ``threads`` groups of about equal sample count (largest
+first), one compiled call per group without the GIL. Other engines, and any θ where the modal path gives up,
+evaluate each record on its own ``Likelihood`` on a persistent thread pool over the same groups. The answer
+does not depend on the number of threads (each record's term is computed alone and the terms are summed in
+record order).
 """
 
 from __future__ import annotations
@@ -34,6 +37,7 @@ import numpy as np
 from tmd_bayes.inference.gradient import loglike_and_grad as _record_grad
 from tmd_bayes.inference.likelihood import (ENGINES, STATUS_NONFINITE, STATUS_OK, STATUS_OUT_OF_SUPPORT, Likelihood,
                                             theta_to_si)
+from tmd_bayes.physics.fast import FastSuite, balanced_groups
 from tmd_bayes.physics.simulate import simulate
 from tmd_bayes.physics.structural_integrators import DEFAULT_RHO_INF
 from tmd_bayes.physics.structure import TMD, Building
@@ -49,14 +53,7 @@ POINTWISE_VAR = "top_displacement"
 
 def partition(sizes, groups: int) -> list[list[int]]:
     """Indices 0..len(sizes)-1 in ``groups`` lists of about equal total size (largest first, greedy)."""
-    groups = max(1, min(int(groups), len(sizes)))
-    bins: list[list[int]] = [[] for _ in range(groups)]
-    load = [0] * groups
-    for i in sorted(range(len(sizes)), key=lambda i: (-sizes[i], i)):
-        k = int(np.argmin(load))
-        bins[k].append(i)
-        load[k] += sizes[i]
-    return [sorted(b) for b in bins if b]
+    return balanced_groups(sizes, groups)
 
 
 @dataclass(frozen=True, eq=False)
@@ -117,6 +114,7 @@ class SuiteLikelihood:
         state = dict(self.__dict__)
         state.pop("_pool", None)
         state.pop("_pool_pid", None)
+        state.pop("_fast", None)
         return state
 
     def __setstate__(self, state):
@@ -168,6 +166,32 @@ class SuiteLikelihood:
         return out
 
     @property
+    def fast_suite(self) -> FastSuite | None:
+        """The shared-eigen-solve fast path over all records (:class:`~tmd_bayes.physics.fast.FastSuite`),
+        built on first use; None unless the engine is "fast" and the method RK4."""
+        if self.engine != "fast" or self.method != "rk4":
+            return None
+        fs = self.__dict__.get("_fast")
+        if fs is None:
+            fs = FastSuite(self.building, tuple(self.suite), self.tmd_floor, self.substeps, int(self.threads))
+            object.__setattr__(self, "_fast", fs)
+        return fs
+
+    def _fast_terms(self, t):
+        """Each record's unweighted log-likelihood by the fast suite path: (ll (R,), status (R,)), or None
+        when the modal path gave up for this θ (each record then runs its own fast path and fallback)."""
+        fs = self.fast_suite
+        if fs is None:
+            return None
+        status, ss, fail = fs.sumsq(t * self.members[0]._scale)
+        if fail:
+            return None
+        ll = ss * self.members[0]._ll_factor
+        status = status.copy()
+        status[(status == STATUS_OK) & ~np.isfinite(ll)] = STATUS_NONFINITE
+        return ll, status
+
+    @property
     def no_tmd_misfit(self) -> np.ndarray:
         """J0_r = Σ_n x0_r[n]² / (2σ²) of each record with no damper (the likelihood's integrator at the
         record's step), shape (R,)."""
@@ -204,6 +228,13 @@ class SuiteLikelihood:
         R = len(self.members)
         if not (t.shape == (3,) and np.all(np.isfinite(t)) and np.all(t > 0)):
             return np.full(R, -np.inf), STATUS_OUT_OF_SUPPORT
+        fast = self._fast_terms(t)
+        if fast is not None:
+            ll, sts = fast
+            bad = np.flatnonzero(sts != STATUS_OK)
+            if bad.size:
+                return np.full(R, -np.inf), int(sts[bad[0]])
+            return ll * w, STATUS_OK
         res = self.map_records(lambda i: self.members[i].evaluate(t))
         ll = np.array([r[0] for r in res], dtype=float) * w
         for _, st in res:
@@ -260,10 +291,13 @@ class SuiteLikelihood:
         return self.map_records(lambda i: self.members[i].top_response(t)[0])
 
     def close(self) -> None:
-        """Stop the thread pool (it is also stopped at exit)."""
+        """Stop the thread pools (they are also stopped at exit)."""
         pool = self.__dict__.pop("_pool", None)
         if pool is not None:
             pool.shutdown(wait=True)
+        fs = self.__dict__.get("_fast")
+        if fs is not None:
+            fs.close()
 
 
 def likelihood_for(model, engine: str = "fast", **kw):

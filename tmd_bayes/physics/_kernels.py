@@ -31,6 +31,7 @@ import numpy as np
 from numba import njit
 
 from tmd_bayes.physics import _secular as sec
+from tmd_bayes.physics import _spin as spin
 
 # error_model="numpy": a division by zero gives inf/nan (caught by the finiteness checks), never raises
 _jit = njit(cache=True, nogil=True, error_model="numpy")
@@ -57,6 +58,7 @@ FAIL_NAMES = {FAIL_NONE: "none", FAIL_NOT_CONVERGED: "eigen-iteration did not co
 
 # status codes, the same numbers as tmd_bayes.inference.likelihood
 ST_OK = 0
+ST_OUT_OF_SUPPORT = 1
 ST_UNSTABLE = 2
 ST_NONFINITE = 3
 
@@ -260,6 +262,96 @@ def rk4_scalar_map(x, h, substeps):
 
 
 @_jit
+def rk4_radius(lam, count, h, substeps):
+    """RK4 spectral radius max |R(h l)|^substeps over the representative eigenvalues lam[:count] (as
+    integrators.rk4_spectral_radius; no modes needed)."""
+    rho = 0.0
+    for i in range(count):
+        x = h * lam[i]
+        P = 1.0 + x * (1.0 + x * (0.5 + x * (1.0 / 6.0 + x / 24.0)))
+        rho = max(rho, np.sqrt(_abs2(P)) ** substeps)
+    return rho
+
+
+@_jit
+def modal_checks(lam, resid, count, orow, tol):
+    """The modal path's acceptance tests that do not depend on the step (FAIL_NONE or why not): distinct
+    neighbouring eigenvalues, finite residues, and the modal identities sum R_i = 0, sum l_i R_i = -1 with
+    little cancellation (``tol`` as DEFAULT_TOL)."""
+    SEP_TOL = tol[0]
+    ID_TOL = tol[1]
+    GROWTH_TOL = tol[2]
+    # distinct neighbours (roots come ordered by frequency)
+    for i in range(count - 1):
+        if _abs2(lam[i + 1] - lam[i]) < SEP_TOL * SEP_TOL * _abs2(lam[i]):
+            return FAIL_CLOSE_EIGENVALUES
+    s0 = 0.0
+    s1 = 0.0
+    g0s = 0.0
+    g1s = 0.0
+    for i in range(count):
+        li = lam[i]
+        R = resid[orow, i]
+        w = 2.0
+        if li.imag == 0.0:
+            w = 1.0
+            R = complex(R.real, 0.0)
+        if not (np.isfinite(R.real) and np.isfinite(R.imag)):
+            return FAIL_NONFINITE
+        s0 += w * R.real
+        s1 += w * (li * R).real
+        g0s += w * abs(R)
+        g1s += w * abs(li * R)
+    if g1s > GROWTH_TOL or abs(s0) > ID_TOL * g0s or abs(s1 + 1.0) > ID_TOL * g1s:
+        return FAIL_MODAL_IDENTITY
+    return FAIL_NONE
+
+
+@_jit
+def modal_coef(lam, resid, count, orow, h, substeps, coef):
+    """RK4 modal coefficients of output row ``orow`` at step ``h`` (``substeps`` per sample) into
+    coef[:, :count] (rows as in :func:`modal_setup`)."""
+    for i in range(count):
+        li = lam[i]
+        R = resid[orow, i]
+        w = 2.0
+        if li.imag == 0.0:
+            w = 1.0
+            R = complex(R.real, 0.0)
+        mu, g0, g1 = rk4_scalar_map(h * li, h, substeps)
+        a = w * R * g0
+        bb = w * R * g1
+        c = mu * bb + a
+        if w == 1.0:
+            mu = complex(mu.real, 0.0)
+            c = complex(c.real, 0.0)
+            bb = complex(bb.real, 0.0)
+        coef[0, i] = mu.real
+        coef[1, i] = mu.imag
+        coef[2, i] = c.real
+        coef[3, i] = c.imag
+        coef[4, i] = bb.real
+        coef[5, i] = bb.imag
+
+
+@_jit
+def modal_eigen(bare, mf, md, kk, cc, lam_out, resid):
+    """The eigen-solve of :func:`modal_setup` (:func:`_secular.eigen` on the bare modes): (count, fail,
+    sweeps), fail a FAIL_* code of the solver alone."""
+    lam, W, lo, hi, H, D = bare
+    if lam.size == 0:
+        return 0, FAIL_NO_BARE_MODES, 0
+    count, fl, sweeps = sec.eigen(lam, W, lo, hi, H, D, mf, md, kk, cc, lam_out, resid)
+    if fl == sec.NOT_CONVERGED:
+        return 0, FAIL_NOT_CONVERGED, sweeps
+    if fl == sec.IDENTITY:
+        return 0, FAIL_EIGEN_IDENTITY, sweeps
+    if fl != sec.OK:
+        return 0, FAIL_NONFINITE, sweeps
+    return count, FAIL_NONE, sweeps
+
+
+@_jit
 def modal_setup(bare, mf, md, kk, cc, h, substeps, coef, tol, orow, lam_out):
     """Eigen-solve (:func:`_secular.eigen`) and RK4 modal coefficients of output row ``orow`` for one damper.
 
@@ -286,159 +378,119 @@ def modal_setup(bare, mf, md, kk, cc, h, substeps, coef, tol, orow, lam_out):
     (n_modes, fail, rho, sweeps) : the used columns of ``coef``; fail code (FAIL_*); rho the RK4 spectral
     radius max |R(h l)|^substeps (-1 when the eigenvalues are not known; when rho > 1 the modes are not
     used: RK4 is unstable); the eigen-iteration's sweeps.
+
+    The steps are :func:`modal_eigen`, :func:`rk4_radius`, :func:`modal_checks` and :func:`modal_coef`; a
+    record suite runs the first and third once per θ and the others once per record step.
     """
-    lam, W, lo, hi, H, D = bare
-    n = lam.size
-    if n == 0:
-        return 0, FAIL_NO_BARE_MODES, -1.0, 0
-    SEP_TOL = tol[0]
-    ID_TOL = tol[1]
-    GROWTH_TOL = tol[2]
-    resid = np.empty((W.shape[0] - 2, n + 2), dtype=np.complex128)
-    count, fl, sweeps = sec.eigen(lam, W, lo, hi, H, D, mf, md, kk, cc, lam_out, resid)
-    if fl == sec.NOT_CONVERGED:
-        return 0, FAIL_NOT_CONVERGED, -1.0, sweeps
-    if fl == sec.IDENTITY:
-        return 0, FAIL_EIGEN_IDENTITY, -1.0, sweeps
-    if fl != sec.OK:
-        return 0, FAIL_NONFINITE, -1.0, sweeps
-    # RK4 stability from the eigenvalues alone (as integrators.rk4_spectral_radius): no modes needed
-    rho = 0.0
-    for i in range(count):
-        x = h * lam_out[i]
-        P = 1.0 + x * (1.0 + x * (0.5 + x * (1.0 / 6.0 + x / 24.0)))
-        rho = max(rho, np.sqrt(_abs2(P)) ** substeps)
+    n = bare[0].size
+    resid = np.empty((bare[1].shape[0] - 2, n + 2), dtype=np.complex128)
+    count, fail, sweeps = modal_eigen(bare, mf, md, kk, cc, lam_out, resid)
+    if fail != FAIL_NONE:
+        return 0, fail, -1.0, sweeps
+    rho = rk4_radius(lam_out, count, h, substeps)
     if not np.isfinite(rho):
         return 0, FAIL_NONFINITE, -1.0, sweeps
     if rho > 1.0:
         return 0, FAIL_NONE, rho, sweeps
-    # distinct neighbours (roots come ordered by frequency)
-    for i in range(count - 1):
-        if _abs2(lam_out[i + 1] - lam_out[i]) < SEP_TOL * SEP_TOL * _abs2(lam_out[i]):
-            return 0, FAIL_CLOSE_EIGENVALUES, rho, sweeps
-    s0 = 0.0
-    s1 = 0.0
-    g0s = 0.0
-    g1s = 0.0
-    for i in range(count):
-        li = lam_out[i]
-        R = resid[orow, i]
-        w = 2.0
-        if li.imag == 0.0:
-            w = 1.0
-            R = complex(R.real, 0.0)
-        if not (np.isfinite(R.real) and np.isfinite(R.imag)):
-            return 0, FAIL_NONFINITE, rho, sweeps
-        s0 += w * R.real
-        s1 += w * (li * R).real
-        g0s += w * abs(R)
-        g1s += w * abs(li * R)
-        mu, g0, g1 = rk4_scalar_map(h * li, h, substeps)
-        a = w * R * g0
-        bb = w * R * g1
-        c = mu * bb + a
-        if w == 1.0:
-            mu = complex(mu.real, 0.0)
-            c = complex(c.real, 0.0)
-            bb = complex(bb.real, 0.0)
-        coef[0, i] = mu.real
-        coef[1, i] = mu.imag
-        coef[2, i] = c.real
-        coef[3, i] = c.imag
-        coef[4, i] = bb.real
-        coef[5, i] = bb.imag
-    if g1s > GROWTH_TOL or abs(s0) > ID_TOL * g0s or abs(s1 + 1.0) > ID_TOL * g1s:
-        return 0, FAIL_MODAL_IDENTITY, rho, sweeps
+    fail = modal_checks(lam_out, resid, count, orow, tol)
+    if fail != FAIL_NONE:
+        return 0, fail, rho, sweeps
+    modal_coef(lam_out, resid, count, orow, h, substeps, coef)
     return count, FAIL_NONE, rho, sweeps
+
+
+#: the modal recurrences run on mode arrays padded with zero modes to a multiple of this (the vector width
+#: of the loop over modes: no scalar remainder)
+MODE_PAD = 4
 
 
 @_jit_sum
 def modal_run(coef, nm, u, y, want_y):
     """Run the modal recurrences of :func:`modal_setup`; y (N,) gets the top-floor displacement (m)
-    when ``want_y``. Returns sum_t y[t]^2 (m^2)."""
-    mr = coef[0, :nm].copy()
-    mi = coef[1, :nm].copy()
-    cr = coef[2, :nm].copy()
-    ci = coef[3, :nm].copy()
-    zr = np.empty(nm)
-    zi = np.empty(nm)
+    when ``want_y``. Returns sum_t y[t]^2 (m^2).
+
+    The loop over modes is the inner one, vectorised over modes padded to MODE_PAD with zero modes; four
+    time steps are taken per pass over the modes, so each mode's coefficients and state are loaded once
+    per four steps (the state stays in registers between them)."""
+    npad = ((nm + MODE_PAD - 1) // MODE_PAD) * MODE_PAD
+    mr = np.zeros(npad)
+    mi = np.zeros(npad)
+    cr = np.zeros(npad)
+    ci = np.zeros(npad)
+    zr = np.zeros(npad)
+    zi = np.zeros(npad)
     sb = 0.0
     u0 = u[0]
     for k in range(nm):
+        mr[k] = coef[0, k]
+        mi[k] = coef[1, k]
+        cr[k] = coef[2, k]
+        ci[k] = coef[3, k]
         sb += coef[4, k]
         zr[k] = -coef[4, k] * u0
         zi[k] = -coef[5, k] * u0
     N = u.size
-    y0 = 0.0
+    y0 = sb * u0
     for k in range(nm):
         y0 += zr[k]
-    y0 += sb * u0
     if want_y:
         y[0] = y0
     ss = y0 * y0
-    for t in range(N - 1):
-        u0 = u[t]
+    t = 0
+    while t + 4 < N:
+        ua = u[t]
+        ub = u[t + 1]
+        uc = u[t + 2]
+        ud = u[t + 3]
+        a1 = sb * ub
+        a2 = sb * uc
+        a3 = sb * ud
+        a4 = sb * u[t + 4]
+        for k in range(npad):
+            m_r = mr[k]
+            m_i = mi[k]
+            c_r = cr[k]
+            c_i = ci[k]
+            r0 = zr[k]
+            i0 = zi[k]
+            r1 = m_r * r0 - m_i * i0 + c_r * ua
+            i1 = m_r * i0 + m_i * r0 + c_i * ua
+            r2 = m_r * r1 - m_i * i1 + c_r * ub
+            i2 = m_r * i1 + m_i * r1 + c_i * ub
+            r3 = m_r * r2 - m_i * i2 + c_r * uc
+            i3 = m_r * i2 + m_i * r2 + c_i * uc
+            r4 = m_r * r3 - m_i * i3 + c_r * ud
+            i4 = m_r * i3 + m_i * r3 + c_i * ud
+            zr[k] = r4
+            zi[k] = i4
+            a1 += r1
+            a2 += r2
+            a3 += r3
+            a4 += r4
+        if want_y:
+            y[t + 1] = a1
+            y[t + 2] = a2
+            y[t + 3] = a3
+            y[t + 4] = a4
+        ss += a1 * a1 + a2 * a2 + a3 * a3 + a4 * a4
+        t += 4
+    while t + 1 < N:
+        ua = u[t]
         acc = sb * u[t + 1]
-        for k in range(nm):
-            xr = mr[k] * zr[k] - mi[k] * zi[k] + cr[k] * u0
-            zi[k] = mr[k] * zi[k] + mi[k] * zr[k] + ci[k] * u0
+        for k in range(npad):
+            xr = mr[k] * zr[k] - mi[k] * zi[k] + cr[k] * ua
+            zi[k] = mr[k] * zi[k] + mi[k] * zr[k] + ci[k] * ua
             zr[k] = xr
             acc += xr
         if want_y:
             y[t + 1] = acc
         ss += acc * acc
+        t += 1
     return ss
 
 
+#: rows of a batch per thread chunk (:meth:`tmd_bayes.physics.fast.FastModel.run_batch` splits on multiples)
 BATCH_CHUNK = 32
-
-
-@_jit_sum
-def batch_run(C, nmax, u, ss, Y, want_y, row0, nvalid):
-    """The modal recurrences of BATCH_CHUNK dampers at once, vectorised over the dampers.
-
-    C : (K, 6, Bc) C-contiguous coefficients (rows as in :func:`modal_setup`; unused modes and columns
-    all zero); nmax : modes in use; ss (Bc,) gets sum y^2; Y (B, N) gets rows row0..row0+nvalid-1 when
-    ``want_y``.
-    """
-    Bc = C.shape[2]
-    Z = np.zeros((nmax, 2, Bc))
-    sb = np.zeros(Bc)
-    acc = np.empty(Bc)
-    u0 = u[0]
-    for k in range(nmax):
-        for b in range(Bc):
-            sb[b] += C[k, 4, b]
-            Z[k, 0, b] = -C[k, 4, b] * u0
-            Z[k, 1, b] = -C[k, 5, b] * u0
-    for b in range(Bc):
-        acc[b] = sb[b] * u0
-    for k in range(nmax):
-        for b in range(Bc):
-            acc[b] += Z[k, 0, b]
-    for b in range(Bc):
-        ss[b] = acc[b] * acc[b]
-    if want_y:
-        for b in range(nvalid):
-            Y[row0 + b, 0] = acc[b]
-    for t in range(u.size - 1):
-        u0 = u[t]
-        u1 = u[t + 1]
-        for b in range(Bc):
-            acc[b] = sb[b] * u1
-        for k in range(nmax):
-            for b in range(Bc):
-                zr = Z[k, 0, b]
-                zi = Z[k, 1, b]
-                xr = C[k, 0, b] * zr - C[k, 1, b] * zi + C[k, 2, b] * u0
-                Z[k, 1, b] = C[k, 0, b] * zi + C[k, 1, b] * zr + C[k, 3, b] * u0
-                Z[k, 0, b] = xr
-                acc[b] += xr
-        for b in range(Bc):
-            ss[b] += acc[b] * acc[b]
-        if want_y:
-            for b in range(nvalid):
-                Y[row0 + b, t + 1] = acc[b]
 
 
 @_jit
@@ -485,48 +537,111 @@ def fast_one(theta_si, bare, mf, h, substeps, u, y, want_y, tol):
 
 
 @_jit
+def suite_sumsq(lam, resid, count, orow, recs, U, off, hs, substeps, ss, rho):
+    """The recurrences of one θ over several records that share the eigen-solve (a record suite on one
+    building): for each record r in ``recs``, its RK4 radius at its step hs[r] into rho[r] and, where RK4 is
+    stable there, sum_t y[t]^2 of its input U[off[r]:off[r+1]] into ss[r] (0 where unstable).
+
+    lam, resid, count : :func:`modal_eigen`'s output, already past :func:`modal_checks` (``orow``). Each
+    record gets exactly the numbers a single-record :func:`fast_one` gives (the same kernels in order).
+    """
+    coef = np.empty((6, max(count, 1)))
+    noy = np.empty(0)
+    for q in range(recs.size):
+        r = recs[q]
+        rr = rk4_radius(lam, count, hs[r], substeps)
+        rho[r] = rr
+        ss[r] = 0.0
+        if not (rr <= 1.0):
+            continue
+        modal_coef(lam, resid, count, orow, hs[r], substeps, coef)
+        ss[r] = modal_run(coef, count, U[off[r]:off[r + 1]], noy, False)
+
+
+@_jit
+def suite_serve(ctrl, last, limit, lam, resid, orow, recs, U, off, hs, substeps, ss, rho):
+    """A worker thread's serving loop for :func:`suite_sumsq` on its records ``recs``: spin for a job
+    posted after ``last`` in the control block ``ctrl`` (:mod:`tmd_bayes.physics._spin`; the job's mode
+    count in ctrl[C_ARG], its eigen-solution in lam, resid), run it, mark it done, and again; returns
+    (code, last) after ``limit`` spins without a job (code SERVE_TIMEOUT) or on C_STOP (SERVE_STOP)."""
+    while True:
+        j = spin.wait_posted(ctrl, last, limit)
+        if j == 0:
+            return spin.SERVE_TIMEOUT, last
+        if j < 0:
+            return spin.SERVE_STOP, last
+        count = ctrl[spin.C_ARG]
+        suite_sumsq(lam, resid, count, orow, recs, U, off, hs, substeps, ss, rho)
+        last = j
+        spin.store_release(ctrl, spin.C_DONE, j)
+
+
+@_jit
 def fast_batch(thetas_si, bare, mf, h, substeps, u, Y, want_y, status, fail, ss, rho, sweeps, tol):
-    """:func:`fast_one` over the rows of ``thetas_si`` (B, 3), the recurrences run up to BATCH_CHUNK at a
-    time (:func:`batch_run`, as wide as the chunk). Fills status, fail, ss, rho, sweeps (B,) and Y (B, N)
-    when ``want_y``; rows with fail != 0 are left for the fallback. θ rows must be in the support."""
+    """:func:`fast_one` over the rows of ``thetas_si`` (B, 3) in one compiled call: fills status, fail, ss,
+    rho, sweeps (B,) and Y (B, N) when ``want_y``; rows with fail != 0 are left for the fallback. θ rows
+    must be in the support. Each row gets exactly :func:`fast_one`'s numbers (the same kernels; a row's
+    recurrence is already vectorised over its modes, so batching saves the per-call overhead only)."""
     B = thetas_si.shape[0]
     m = bare[0].size + 2
     coef = np.empty((6, m))
     lam = np.empty(m, dtype=np.complex128)
-    for b0 in range(0, B, BATCH_CHUNK):
-        Bc = min(BATCH_CHUNK, B - b0)
-        C = np.zeros((m, 6, Bc))
-        css = np.empty(Bc)
-        nmax = 0
-        for j in range(Bc):
-            b = b0 + j
-            nm, fl, r, sw = modal_setup(bare, mf, thetas_si[b, 0], thetas_si[b, 1], thetas_si[b, 2], h, substeps,
-                                        coef, tol, 0, lam)
-            fail[b] = fl
-            rho[b] = r
-            sweeps[b] = sw
-            ss[b] = 0.0
-            status[b] = ST_OK
-            if fl != FAIL_NONE:
-                continue
-            if r > 1.0:
-                status[b] = ST_UNSTABLE
-                continue
-            for k in range(nm):
-                for q in range(6):
-                    C[k, q, j] = coef[q, k]
-            nmax = max(nmax, nm)
-        if Bc == 1:
-            if fail[b0] == FAIL_NONE and status[b0] == ST_OK:
-                css[0] = modal_run(coef, nmax, u, Y[b0] if want_y else Y[0, :0], want_y)
-        else:
-            batch_run(C, nmax, u, css, Y, want_y, b0, Bc)
-        for j in range(Bc):
-            b = b0 + j
-            if fail[b] == FAIL_NONE and status[b] == ST_OK:
-                ss[b] = css[j]
-                if not np.isfinite(css[j]):
-                    status[b] = ST_NONFINITE
+    noy = np.empty(0)
+    for b in range(B):
+        nm, fl, r, sw = modal_setup(bare, mf, thetas_si[b, 0], thetas_si[b, 1], thetas_si[b, 2], h, substeps,
+                                    coef, tol, 0, lam)
+        fail[b] = fl
+        rho[b] = r
+        sweeps[b] = sw
+        ss[b] = 0.0
+        status[b] = ST_OK
+        if fl != FAIL_NONE:
+            continue
+        if r > 1.0:
+            status[b] = ST_UNSTABLE
+            continue
+        s2 = modal_run(coef, nm, u, Y[b] if want_y else noy, want_y)
+        ss[b] = s2
+        if not np.isfinite(s2):
+            status[b] = ST_NONFINITE
+
+
+@_jit
+def fast_few(thetas, scale, factor, bare, mf, h, substeps, u, tol, v, status, fail, rho):
+    """A few parameter sets in one call, support check and scaling included (the small-batch path of the
+    likelihood, without per-row numpy overhead): row b of ``thetas`` (B, 3) in the caller's units, times
+    ``scale`` (3,) -> SI; v[b] = factor * sum y^2 where status[b] is ST_OK, else -inf. Rows outside the
+    support (a component <= 0 or not finite) get ST_OUT_OF_SUPPORT. Rows with fail[b] != 0 are left for
+    the fallback (status -1; rho[b] as :func:`fast_one`)."""
+    B = thetas.shape[0]
+    th = np.empty(3)
+    noy = np.empty(0)
+    for b in range(B):
+        a0 = thetas[b, 0]
+        a1 = thetas[b, 1]
+        a2 = thetas[b, 2]
+        fail[b] = FAIL_NONE
+        rho[b] = -1.0
+        v[b] = -np.inf
+        if not (a0 > 0.0 and a1 > 0.0 and a2 > 0.0 and np.isfinite(a0 + a1 + a2)):
+            status[b] = ST_OUT_OF_SUPPORT
+            continue
+        th[0] = a0 * scale[0]
+        th[1] = a1 * scale[1]
+        th[2] = a2 * scale[2]
+        st, fl, ss, r, _ = fast_one(th, bare, mf, h, substeps, u, noy, False, tol)
+        fail[b] = fl
+        rho[b] = r
+        if fl != FAIL_NONE:
+            status[b] = -1
+            continue
+        if st == ST_OK:
+            x = ss * factor
+            if np.isfinite(x):
+                v[b] = x
+            else:
+                st = ST_NONFINITE
+        status[b] = st
 
 
 @_jit

@@ -19,8 +19,9 @@ Method (per parameter set θ; O(n) for the eigen-solve, O(n) per record sample f
 4. RK4. RK4 acts on each modal coordinate as the scalar RK4 of z' = l z + u: mu = R(h l) (composed over
    substeps) and the input weights g0, g1 of the scalar step with unit inputs, so
    z[n+1] = mu z[n] + R g0 u[n] + R g1 u[n+1]; written with w = z - R g1 u as w[n+1] = mu w[n] + c u[n]. One
-   complex recurrence per conjugate pair (one real one per real eigenvalue), summed on the fly. The batch
-   API runs these recurrences for up to 32 parameter sets at once, vectorised over the sets.
+   complex recurrence per conjugate pair (one real one per real eigenvalue), summed on the fly; the loop over
+   modes is vectorised (modes padded to a multiple of 4) and four time steps are taken per pass. The batch
+   API runs many parameter sets in one compiled call (and chunks of them on two threads).
 5. Safe fallback. When the eigen-iteration does not converge, the identities fail, neighbouring eigenvalues
    coincide, or the modal identities sum_i R_i = 0 and sum_i l_i R_i = -1 (the displacement rows of B and
    A B) fail or cancel heavily (sum |l_i R_i| > 20: near a defective state matrix), the RK4 is run as the
@@ -45,7 +46,8 @@ from tmd_bayes.physics.integrators import rk4_map, rk4_spectral_radius
 from tmd_bayes.physics.records import GroundMotion
 from tmd_bayes.physics.structure import TMD, Building, assemble, state_space, top_index
 
-__all__ = ["FastModel", "FastStats", "FAIL_NAMES", "building_arrays", "bare_modes", "BareModes"]
+__all__ = ["FastModel", "FastStats", "FastSuite", "FAIL_NAMES", "building_arrays", "bare_modes", "BareModes",
+           "balanced_groups"]
 
 FAIL_NAMES = kern.FAIL_NAMES
 
@@ -384,24 +386,31 @@ class FastModel:
             return None, st, ss, fail
         return (y if want_y else None), st, ss, fail
 
-    def sumsq_few(self, thetas_si):
-        """A few θ rows (SI, in the support) in one compiled call: (status (B,) int8, sum y^2 (B,)), the
-        fallbacks handled as in :meth:`run_batch`; for small batches, without its fixed cost."""
-        B = thetas_si.shape[0]
+    def scaled_few(self, thetas, scale, factor: float):
+        """A few θ rows in the caller's units (B, 3), times ``scale`` (3,) -> SI, in one compiled call:
+        (factor * sum y^2 (B,), status (B,) int8). Rows not ST_OK get -inf; rows outside the support
+        ST_OUT_OF_SUPPORT; the fallbacks are handled as in :meth:`run_batch`. The small-batch path of the
+        likelihood: no per-row numpy work, so its cost per row is below one :meth:`run` call's."""
+        t = np.ascontiguousarray(thetas, dtype=float)
+        B = t.shape[0]
+        v = np.empty(B)
         status = np.empty(B, dtype=np.int64)
         fail = np.empty(B, dtype=np.int64)
-        ss = np.empty(B)
         rho = np.empty(B)
-        sweeps = np.empty(B, dtype=np.int64)
-        kern.fast_batch(thetas_si, self._args, self._mf, self._h, int(self.substeps), self._u, self._noy, False,
-                        status, fail, ss, rho, sweeps, self._tol)
-        if fail.any():
-            self.stats.add(fail)
-            for i in np.flatnonzero(fail):
-                _, status[i], ss[i], _ = self.tridiagonal(thetas_si[i], False, float(rho[i]))
-        else:
-            self.stats.evaluations += B
-        return status.astype(np.int8), ss
+        kern.fast_few(t, scale, float(factor), self._args, self._mf, self._h, int(self.substeps), self._u,
+                      self._tol, v, status, fail, rho)
+        if not fail.any():
+            self.stats.evaluations += int(np.count_nonzero(status != kern.ST_OUT_OF_SUPPORT))
+            return v, status.astype(np.int8)
+        self.stats.add(fail[status != kern.ST_OUT_OF_SUPPORT])
+        for i in np.flatnonzero(fail):
+            _, st, ss, _ = self.tridiagonal(t[i] * scale, False, float(rho[i]))
+            x = ss * factor
+            if st == kern.ST_OK and not np.isfinite(x):
+                st = kern.ST_NONFINITE
+            status[i] = st
+            v[i] = x if st == kern.ST_OK else -np.inf
+        return v, status.astype(np.int8)
 
     # ---- many θ ---------------------------------------------------------------------------------
     def run_batch(self, thetas_si, want_y: bool = False):
@@ -449,6 +458,208 @@ class FastModel:
         if want_y:
             Y[status != kern.ST_OK] = np.nan
         return (Y if want_y else None), status.astype(np.int8), ss, fail.astype(np.int8)
+
+
+class _SpinWorker:
+    """The worker thread of a :class:`FastSuite` with more than one group: it runs groups 1.. of every
+    evaluation (:func:`_kernels.suite_serve`) and hands off through a spin-then-sleep control block
+    (:mod:`tmd_bayes.physics._spin`), so back-to-back evaluations do not pay a thread wake-up each."""
+
+    _spins: float | None = None
+
+    def __init__(self, fs: "FastSuite"):
+        import os
+        import threading
+
+        from tmd_bayes.physics import _spin as spin
+
+        self.spin = spin
+        if _SpinWorker._spins is None:
+            _SpinWorker._spins = spin.spins_per_second()
+        self.limit = max(1000, int(spin.SPIN_SECONDS * _SpinWorker._spins))
+        self.pid = os.getpid()
+        self.buffers = fs._buffers()
+        self.ctrl = np.zeros(spin.C_SIZE, dtype=np.int64)
+        self.seq = 0
+        self.error: BaseException | None = None
+        self.event = threading.Event()
+        recs = np.ascontiguousarray(np.concatenate(fs._groups[1:]))
+        lam, resid, ss, rho = self.buffers
+        self.args = (lam, resid, 0, recs, fs._U, fs._off, fs._h, int(fs.substeps), ss, rho)
+        self.thread = threading.Thread(target=self._serve, name="fast-suite", daemon=True)
+        self.thread.start()
+
+    def _serve(self) -> None:
+        spin, ctrl = self.spin, self.ctrl
+        last = 0
+        try:
+            while True:
+                code, last = kern.suite_serve(ctrl, last, self.limit, *self.args)
+                if code == spin.SERVE_STOP:
+                    return
+                # no job for a while: sleep (the GIL is held from here to the wait, and by the poster)
+                ctrl[spin.C_SLEEPING] = 1
+                if ctrl[spin.C_POSTED] != last or ctrl[spin.C_STOP]:
+                    ctrl[spin.C_SLEEPING] = 0
+                    continue
+                self.event.wait()
+                self.event.clear()
+                ctrl[spin.C_SLEEPING] = 0
+        except BaseException as e:  # pragma: no cover - reported by run()
+            self.error = e
+
+    def run(self, count: int, own) -> None:
+        """Post one evaluation (``count`` modes in the shared buffers), run ``own`` (group 0) here, and
+        wait for the worker's groups."""
+        spin, ctrl = self.spin, self.ctrl
+        self.seq += 1
+        ctrl[spin.C_ARG] = int(count)
+        if spin.post(ctrl, self.seq):
+            self.event.set()
+        own()
+        if spin.wait_done(ctrl, self.seq, self.limit):
+            return
+        import time
+
+        while not spin.wait_done(ctrl, self.seq, 1):
+            if not self.thread.is_alive():
+                raise RuntimeError(f"the fast-suite worker thread stopped: {self.error!r}")
+            time.sleep(20e-6)
+
+    def stop(self) -> None:
+        self.ctrl[self.spin.C_STOP] = 1
+        self.event.set()
+        self.thread.join(timeout=5.0)
+
+
+def balanced_groups(sizes, groups: int) -> list[list[int]]:
+    """Indices 0..len(sizes)-1 in ``groups`` lists of about equal total size (largest first, greedy)."""
+    groups = max(1, min(int(groups), len(sizes)))
+    bins: list[list[int]] = [[] for _ in range(groups)]
+    load = [0] * groups
+    for i in sorted(range(len(sizes)), key=lambda i: (-sizes[i], i)):
+        k = int(np.argmin(load))
+        bins[k].append(i)
+        load[k] += sizes[i]
+    return [sorted(b) for b in bins if b]
+
+
+@dataclass(frozen=True, eq=False)
+class FastSuite:
+    """The fast path over several records on one building: per θ, one eigen-solve and one set of modal
+    checks shared by every record, then each record's RK4 coefficients (at its own step) and recurrence.
+
+    The records are split once into ``threads`` groups of about equal sample count; one compiled call per
+    group (without the GIL), the first group in the calling thread. Each record's sum of squares is
+    bit-identical to :meth:`FastModel.run` on that record, whatever the number of threads.
+
+    Parameters
+    ----------
+    building : Building
+    records : sequence of GroundMotion
+    tmd_floor : int or None
+        1-based floor of the damper (None = top).
+    substeps : int
+    threads : int
+    tolerances : tuple of 3 floats
+        As :class:`FastModel`.
+    """
+
+    building: Building
+    records: tuple
+    tmd_floor: int | None = None
+    substeps: int = 1
+    threads: int = 2
+    tolerances: tuple = tuple(kern.DEFAULT_TOL)
+    stats: FastStats = field(default_factory=FastStats, compare=False)
+
+    def __post_init__(self):
+        b = self.building
+        recs = tuple(self.records)
+        object.__setattr__(self, "records", recs)
+        f = TMD(1.0, 1.0, 0.0, self.tmd_floor).floor_index(b)
+        object.__setattr__(self, "_f", f)
+        object.__setattr__(self, "_bare", bare_modes(b, f))
+        object.__setattr__(self, "_args", self._bare.kernel_args)
+        object.__setattr__(self, "_mf", float(b.masses[f]))
+        sizes = [int(r.n) for r in recs]
+        off = np.zeros(len(recs) + 1, dtype=np.int64)
+        off[1:] = np.cumsum(sizes)
+        object.__setattr__(self, "_off", off)
+        object.__setattr__(self, "_U", np.ascontiguousarray(np.concatenate([np.asarray(r.acc, dtype=float)
+                                                                              for r in recs])))
+        object.__setattr__(self, "_h", np.array([float(r.dt) / int(self.substeps) for r in recs]))
+        groups = balanced_groups(sizes, int(self.threads))
+        object.__setattr__(self, "_groups", [np.array(g, dtype=np.int64) for g in groups])
+        tol = np.array(self.tolerances, dtype=float)
+        if tol.shape != (3,):
+            raise ValueError(f"tolerances: need 3 values, got {self.tolerances!r}")
+        object.__setattr__(self, "_tol", tol)
+        _warm_up()
+
+    def __getstate__(self):
+        state = dict(self.__dict__)
+        state.pop("_spin_worker", None)
+        return state
+
+    def __setstate__(self, state):
+        self.__dict__.update(state)
+
+    def _buffers(self):
+        """Work arrays of one evaluation: (eigenvalues, residues, sum y^2 (R,), RK4 radius (R,))."""
+        n = self.building.n_floors
+        R = len(self.records)
+        return (np.empty(n + 2, dtype=np.complex128),
+                np.empty((self._bare.W.shape[0] - 2, n + 2), dtype=np.complex128), np.zeros(R), np.zeros(R))
+
+    @property
+    def groups(self) -> list[list[int]]:
+        """The record indices of each thread's group."""
+        return [g.tolist() for g in self._groups]
+
+    def _worker(self) -> "_SpinWorker":
+        import os
+
+        w = self.__dict__.get("_spin_worker")
+        if w is None or w.pid != os.getpid():
+            w = _SpinWorker(self)
+            object.__setattr__(self, "_spin_worker", w)
+        return w
+
+    def close(self) -> None:
+        """Stop the worker thread (a daemon thread: it also ends with the process)."""
+        w = self.__dict__.pop("_spin_worker", None)
+        if w is not None:
+            w.stop()
+
+    def sumsq(self, theta_si):
+        """One θ in SI, in the support: (status (R,) int64, sum y^2 (R,), fail). ``fail`` != 0 when the
+        modal path gave up for this θ (then nothing was run: the caller evaluates each record on its own
+        :class:`FastModel`, whose fallback is the tridiagonal loop); status is ST_OK, ST_UNSTABLE (RK4
+        unstable at that record's step) or ST_NONFINITE."""
+        md, kk, cc = (float(x) for x in theta_si)
+        R = len(self.records)
+        w = self._worker() if len(self._groups) > 1 else None
+        lam, resid, ss, rho = w.buffers if w is not None else self._buffers()
+        count, fail, _ = kern.modal_eigen(self._args, self._mf, md, kk, cc, lam, resid)
+        if fail == kern.FAIL_NONE:
+            fail = kern.modal_checks(lam, resid, count, 0, self._tol)
+        self.stats.add_one(fail)
+        if fail != kern.FAIL_NONE:
+            return None, None, int(fail)
+        tail = (self._U, self._off, self._h, int(self.substeps), ss, rho)
+        if w is None:
+            kern.suite_sumsq(lam, resid, count, 0, self._groups[0], *tail)
+        else:
+            w.run(count, lambda: kern.suite_sumsq(lam, resid, count, 0, self._groups[0], *tail))
+        ss = ss.copy()
+        rho = rho.copy()
+        if not np.all(np.isfinite(rho)):
+            return None, None, kern.FAIL_NONFINITE  # as FastModel.run: a non-finite radius is the fallback's
+        status = np.full(R, kern.ST_OK, dtype=np.int64)
+        status[~np.isfinite(ss)] = kern.ST_NONFINITE
+        status[~(rho <= 1.0)] = kern.ST_UNSTABLE
+        return status, ss, 0
 
 
 def rk4_modal_error(building: Building, record: GroundMotion, substeps: int) -> float:

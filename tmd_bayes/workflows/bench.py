@@ -377,24 +377,47 @@ def height_sweep(record, heights=HEIGHTS, *, sets: int = 20, seed: int = 12345, 
     return res
 
 
+def _interleaved_cpu(fns, min_seconds: float = 0.15, repeats: int = 3) -> list[float]:
+    """Median CPU seconds per call of each of ``fns``, their blocks interleaved (a, b, a, b, ...) so that
+    all see the same machine load."""
+    number = []
+    for fn in fns:
+        c0 = time.process_time()
+        fn()
+        number.append(max(1, int(min_seconds / max(time.process_time() - c0, 1e-6))))
+    cpus = [[] for _ in fns]
+    for _ in range(repeats):
+        for k, fn in enumerate(fns):
+            c0 = time.process_time()
+            for _ in range(number[k]):
+                fn()
+            cpus[k].append((time.process_time() - c0) / number[k])
+    return [statistics.median(c) for c in cpus]
+
+
 def batch_sizes(fast, prior, theta, sizes=BATCH_SIZES, *, seed: int = 12345, out=print) -> dict:
-    """Per-set CPU time of ``loglike_batch`` at each batch size against one ``evaluate`` call (the same
-    θ drawn from the prior; CPU of all threads)."""
+    """Per-set CPU time of ``loglike_batch`` at each batch size B against ``evaluate`` called once per set on
+    the same B parameter sets (drawn from the prior), the two timed in interleaved blocks; CPU of all
+    threads."""
     rng = np.random.default_rng(seed)
     thetas = prior.sample(rng, max(sizes))
-    t_one = _cpu_per_call(lambda: fast.evaluate(theta))
-    out(f"batch sizes (CPU per parameter set, all threads; one evaluate() call: {format_time(t_one)}):")
+    out("batch sizes (CPU per parameter set, all threads; against evaluate() once per set on the same sets, "
+        "interleaved):")
     rows = []
     for B in sizes:
         th = thetas[:B]
-        t = _cpu_per_call(lambda: fast.loglike_batch(th)) / B
-        rows.append((B, t))
-        out(f"  B = {B:>6,}: {format_time(t):>9} per set ({t / t_one:.2f}× the single call)")
-    worst = max(rows, key=lambda r: r[1])
-    ok = worst[1] <= t_one
+        t_batch, t_loop = _interleaved_cpu([lambda: fast.loglike_batch(th),
+                                            lambda: [fast.evaluate(x) for x in th]])
+        t_batch /= B
+        t_loop /= B
+        rows.append((B, t_batch, t_loop))
+        out(f"  B = {B:>6,}: {format_time(t_batch):>9} per set vs {format_time(t_loop):>9} one call each "
+            f"({t_batch / t_loop:.2f}× the single call)")
+    worst = max(rows, key=lambda r: r[1] / r[2])
+    ok = all(r[1] <= r[2] for r in rows)
     out(f"  target: batch per-set time never above the single call: {'met' if ok else 'NOT met'} "
-        f"(highest {worst[1] / t_one:.2f}× at B = {worst[0]:,})")
-    return {"batch_sizes": rows, "single_cpu": t_one}
+        f"(highest {worst[1] / worst[2]:.2f}× at B = {worst[0]:,})")
+    return {"batch_sizes": rows}
 
 def _quantity_bench(model, record, theta, repeats, out) -> dict:
     """One line: CPU per evaluation of a drift + acceleration objective (the comfort model's: drift ratio
