@@ -128,6 +128,7 @@ class Likelihood:
         if obj.is_paper and obj.terms[0].sigma != float(self.sigma):  # the objective's σ is the one that counts
             object.__setattr__(self, "sigma", obj.terms[0].sigma)
             object.__setattr__(self, "_ll_factor", -1.0 / (2.0 * float(self.sigma) ** 2))
+        object.__setattr__(self, "_fast_paper", self.engine == "fast" and self.method == "rk4" and obj.is_paper)
         if not obj.is_paper:
             rows = obj.weighted_rows(self.building, self.tmd_floor)
             object.__setattr__(self, "_rows", rows)
@@ -454,8 +455,7 @@ class Likelihood:
 
         The same numbers as :meth:`evaluate` row by row (to rounding, < 1e-12 relative)."""
         t = np.asarray(thetas, dtype=float)
-        if (t.ndim == 2 and t.shape[1] == 3 and t.shape[0] <= SMALL_BATCH and self.engine == "fast"
-                and self.method == "rk4" and self.objective.is_paper):
+        if t.ndim == 2 and t.shape[1] == 3 and t.shape[0] <= SMALL_BATCH and self._fast_paper:
             # a few sets: one compiled call for all (support check included), no batch machinery
             return self.fast_model.scaled_few(t, self._scale, self._ll_factor)
         _, status, ss = self._batch(thetas, False)

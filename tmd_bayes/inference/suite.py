@@ -256,6 +256,14 @@ class SuiteLikelihood:
     def pointwise_batch(self, thetas) -> tuple[np.ndarray, np.ndarray]:
         """Rows of ``thetas`` (B, 3) -> (terms (B, R), status (B,) int8); rows not OK are -inf."""
         t = np.asarray(thetas, dtype=float).reshape(-1, 3)
+        if self.fast_suite is not None:
+            # row by row on the shared eigen-solve (one per θ instead of one per θ and record)
+            R = len(self.members)
+            ll = np.empty((t.shape[0], R))
+            status = np.empty(t.shape[0], dtype=np.int8)
+            for b in range(t.shape[0]):
+                ll[b], status[b] = self.pointwise(t[b])
+            return ll, status
         res = self.map_records(lambda i: self.members[i].loglike_batch(t))
         ll = np.stack([r[0] for r in res], axis=1) * self.weights[None, :]
         sts = np.stack([r[1] for r in res], axis=1)

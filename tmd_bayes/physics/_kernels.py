@@ -612,10 +612,12 @@ def fast_few(thetas, scale, factor, bare, mf, h, substeps, u, tol, v, status, fa
     likelihood, without per-row numpy overhead): row b of ``thetas`` (B, 3) in the caller's units, times
     ``scale`` (3,) -> SI; v[b] = factor * sum y^2 where status[b] is ST_OK, else -inf. Rows outside the
     support (a component <= 0 or not finite) get ST_OUT_OF_SUPPORT. Rows with fail[b] != 0 are left for
-    the fallback (status -1; rho[b] as :func:`fast_one`)."""
+    the fallback (status -1; rho[b] as :func:`fast_one`). Returns (rows in the support, rows to fall back)."""
     B = thetas.shape[0]
     th = np.empty(3)
     noy = np.empty(0)
+    n_in = 0
+    n_fail = 0
     for b in range(B):
         a0 = thetas[b, 0]
         a1 = thetas[b, 1]
@@ -626,6 +628,7 @@ def fast_few(thetas, scale, factor, bare, mf, h, substeps, u, tol, v, status, fa
         if not (a0 > 0.0 and a1 > 0.0 and a2 > 0.0 and np.isfinite(a0 + a1 + a2)):
             status[b] = ST_OUT_OF_SUPPORT
             continue
+        n_in += 1
         th[0] = a0 * scale[0]
         th[1] = a1 * scale[1]
         th[2] = a2 * scale[2]
@@ -634,6 +637,7 @@ def fast_few(thetas, scale, factor, bare, mf, h, substeps, u, tol, v, status, fa
         rho[b] = r
         if fl != FAIL_NONE:
             status[b] = -1
+            n_fail += 1
             continue
         if st == ST_OK:
             x = ss * factor
@@ -642,6 +646,7 @@ def fast_few(thetas, scale, factor, bare, mf, h, substeps, u, tol, v, status, fa
             else:
                 st = ST_NONFINITE
         status[b] = st
+    return n_in, n_fail
 
 
 @_jit

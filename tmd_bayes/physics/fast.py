@@ -262,6 +262,7 @@ class FastModel:
         object.__setattr__(self, "_u", np.ascontiguousarray(self.record.acc, dtype=float))
         object.__setattr__(self, "_dt", float(self.record.dt))
         object.__setattr__(self, "_h", float(self.record.dt) / int(self.substeps))
+        object.__setattr__(self, "_substeps", int(self.substeps))
         tol = np.array(self.tolerances, dtype=float)
         if tol.shape != (3,):
             raise ValueError(f"tolerances: need 3 values, got {self.tolerances!r}")
@@ -394,14 +395,14 @@ class FastModel:
         t = np.ascontiguousarray(thetas, dtype=float)
         B = t.shape[0]
         v = np.empty(B)
-        status = np.empty(B, dtype=np.int64)
+        status = np.empty(B, dtype=np.int8)
         fail = np.empty(B, dtype=np.int64)
         rho = np.empty(B)
-        kern.fast_few(t, scale, float(factor), self._args, self._mf, self._h, int(self.substeps), self._u,
-                      self._tol, v, status, fail, rho)
-        if not fail.any():
-            self.stats.evaluations += int(np.count_nonzero(status != kern.ST_OUT_OF_SUPPORT))
-            return v, status.astype(np.int8)
+        n_in, n_fail = kern.fast_few(t, scale, factor, self._args, self._mf, self._h, self._substeps, self._u,
+                                     self._tol, v, status, fail, rho)
+        if n_fail == 0:
+            self.stats.evaluations += n_in
+            return v, status
         self.stats.add(fail[status != kern.ST_OUT_OF_SUPPORT])
         for i in np.flatnonzero(fail):
             _, st, ss, _ = self.tridiagonal(t[i] * scale, False, float(rho[i]))
@@ -410,7 +411,7 @@ class FastModel:
                 st = kern.ST_NONFINITE
             status[i] = st
             v[i] = x if st == kern.ST_OK else -np.inf
-        return v, status.astype(np.int8)
+        return v, status
 
     # ---- many θ ---------------------------------------------------------------------------------
     def run_batch(self, thetas_si, want_y: bool = False):
