@@ -274,28 +274,41 @@ def rk4_radius(lam, count, h, substeps):
 
 
 @_jit
+def _mode_residue(lam, resid, orow, i):
+    """Representative mode i: (eigenvalue, residue in row ``orow``, weight): weight 2 for a conjugate pair
+    (its conjugate folded in), 1 and the residue's real part for a real eigenvalue."""
+    li = lam[i]
+    R = resid[orow, i]
+    if li.imag == 0.0:
+        return li, complex(R.real, 0.0), 1.0
+    return li, R, 2.0
+
+
+@_jit
+def distinct_neighbours(lam, count, sep):
+    """True unless two neighbouring eigenvalues (lam[:count], ordered by frequency) are within ``sep``
+    relative of each other."""
+    for i in range(count - 1):
+        if _abs2(lam[i + 1] - lam[i]) < sep * sep * _abs2(lam[i]):
+            return False
+    return True
+
+
+@_jit
 def modal_checks(lam, resid, count, orow, tol):
     """The modal path's acceptance tests that do not depend on the step (FAIL_NONE or why not): distinct
     neighbouring eigenvalues, finite residues, and the modal identities sum R_i = 0, sum l_i R_i = -1 with
     little cancellation (``tol`` as DEFAULT_TOL)."""
-    SEP_TOL = tol[0]
     ID_TOL = tol[1]
     GROWTH_TOL = tol[2]
-    # distinct neighbours (roots come ordered by frequency)
-    for i in range(count - 1):
-        if _abs2(lam[i + 1] - lam[i]) < SEP_TOL * SEP_TOL * _abs2(lam[i]):
-            return FAIL_CLOSE_EIGENVALUES
+    if not distinct_neighbours(lam, count, tol[0]):
+        return FAIL_CLOSE_EIGENVALUES
     s0 = 0.0
     s1 = 0.0
     g0s = 0.0
     g1s = 0.0
     for i in range(count):
-        li = lam[i]
-        R = resid[orow, i]
-        w = 2.0
-        if li.imag == 0.0:
-            w = 1.0
-            R = complex(R.real, 0.0)
+        li, R, w = _mode_residue(lam, resid, orow, i)
         if not (np.isfinite(R.real) and np.isfinite(R.imag)):
             return FAIL_NONFINITE
         s0 += w * R.real
@@ -312,12 +325,7 @@ def modal_coef(lam, resid, count, orow, h, substeps, coef):
     """RK4 modal coefficients of output row ``orow`` at step ``h`` (``substeps`` per sample) into
     coef[:, :count] (rows as in :func:`modal_setup`)."""
     for i in range(count):
-        li = lam[i]
-        R = resid[orow, i]
-        w = 2.0
-        if li.imag == 0.0:
-            w = 1.0
-            R = complex(R.real, 0.0)
+        li, R, w = _mode_residue(lam, resid, orow, i)
         mu, g0, g1 = rk4_scalar_map(h * li, h, substeps)
         a = w * R * g0
         bb = w * R * g1

@@ -13,10 +13,8 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-from tmd_bayes.physics import _secular as sec
-from tmd_bayes.physics._kernels import (FAIL_CLOSE_EIGENVALUES, FAIL_EIGEN_IDENTITY, FAIL_MODAL_IDENTITY,
-                                         FAIL_NO_BARE_MODES, FAIL_NONE, FAIL_NONFINITE, FAIL_NOT_CONVERGED,
-                                         rk4_scalar_map)
+from tmd_bayes.physics._kernels import (FAIL_CLOSE_EIGENVALUES, FAIL_MODAL_IDENTITY, FAIL_NONE, FAIL_NONFINITE,
+                                         distinct_neighbours, modal_eigen, rk4_radius, rk4_scalar_map)
 
 __all__ = ["dense_misfit", "modal_outputs_setup", "modal_outputs_run", "tridiag_misfit"]
 
@@ -89,32 +87,19 @@ def modal_outputs_setup(bare, mf, md, kk, cc, h, substeps, E0, E1, E2, D, rf, to
     sum_i l_i X_i = -1 (rows of B and A B) within tol[1] of sum |l^k X|, sum |l X| <= tol[2], neighbours
     apart by tol[0].
     """
-    lamb, W, lo, hi, H, Dfar = bare
-    n = lamb.size
-    if n == 0:
-        return 0, FAIL_NO_BARE_MODES, -1.0, 0
-    nf = W.shape[0] - 2
+    n = bare[0].size
+    nf = bare[1].shape[0] - 2
     resid = np.empty((nf, n + 2), dtype=np.complex128)
-    count, fl, sweeps = sec.eigen(lamb, W, lo, hi, H, Dfar, mf, md, kk, cc, lam, resid)
-    if fl == sec.NOT_CONVERGED:
-        return 0, FAIL_NOT_CONVERGED, -1.0, sweeps
-    if fl == sec.IDENTITY:
-        return 0, FAIL_EIGEN_IDENTITY, -1.0, sweeps
-    if fl != sec.OK:
-        return 0, FAIL_NONFINITE, -1.0, sweeps
-    rho = 0.0
-    for i in range(count):
-        x = h * lam[i]
-        P = 1.0 + x * (1.0 + x * (0.5 + x * (1.0 / 6.0 + x / 24.0)))
-        rho = max(rho, np.sqrt(P.real * P.real + P.imag * P.imag) ** substeps)
+    count, fl, sweeps = modal_eigen(bare, mf, md, kk, cc, lam, resid)
+    if fl != FAIL_NONE:
+        return 0, fl, -1.0, sweeps
+    rho = rk4_radius(lam, count, h, substeps)
     if not np.isfinite(rho):
         return 0, FAIL_NONFINITE, -1.0, sweeps
     if rho > 1.0:
         return 0, FAIL_NONE, rho, sweeps
-    for i in range(count - 1):
-        dd = lam[i + 1] - lam[i]
-        if abs(dd) < tol[0] * abs(lam[i]):
-            return 0, FAIL_CLOSE_EIGENVALUES, rho, sweeps
+    if not distinct_neighbours(lam, count, tol[0]):
+        return 0, FAIL_CLOSE_EIGENVALUES, rho, sweeps
     R = E0.shape[0]
     ncol = E0.shape[1]  # nf output floors (+ 1: the damper)
     has_d = ncol > nf

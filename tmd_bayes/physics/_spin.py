@@ -36,6 +36,13 @@ SERVE_TIMEOUT = 0
 SERVE_STOP = 1
 
 
+def _item_pointer(context, builder, signature, args):
+    """Pointer to element args[1] of the int64 array args[0] (code generation of the atomics below)."""
+    aty = signature.args[0]
+    ary = context.make_array(aty)(context, builder, args[0])
+    return cgutils.get_item_pointer(context, builder, aty, ary, [args[1]])
+
+
 @intrinsic
 def load_acquire(typingctx, arr, idx):
     """arr[idx] as an atomic load with acquire ordering (int64 arrays): never hoisted out of a loop."""
@@ -43,10 +50,7 @@ def load_acquire(typingctx, arr, idx):
         return None
 
     def codegen(context, builder, signature, args):
-        aty = signature.args[0]
-        ary = context.make_array(aty)(context, builder, args[0])
-        ptr = cgutils.get_item_pointer(context, builder, aty, ary, [args[1]])
-        return builder.load_atomic(ptr, "acquire", 8)
+        return builder.load_atomic(_item_pointer(context, builder, signature, args), "acquire", 8)
 
     return types.int64(arr, idx), codegen
 
@@ -58,11 +62,8 @@ def store_release(typingctx, arr, idx, val):
         return None
 
     def codegen(context, builder, signature, args):
-        aty = signature.args[0]
-        ary = context.make_array(aty)(context, builder, args[0])
-        ptr = cgutils.get_item_pointer(context, builder, aty, ary, [args[1]])
         v = context.cast(builder, args[2], signature.args[2], types.int64)
-        builder.store_atomic(v, ptr, "release", 8)
+        builder.store_atomic(v, _item_pointer(context, builder, signature, args), "release", 8)
         return context.get_dummy_value()
 
     return types.void(arr, idx, val), codegen
