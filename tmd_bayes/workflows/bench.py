@@ -377,17 +377,18 @@ def height_sweep(record, heights=HEIGHTS, *, sets: int = 20, seed: int = 12345, 
     return res
 
 
-def _interleaved_cpu(fns, min_seconds: float = 0.15, repeats: int = 3) -> list[float]:
-    """Median CPU seconds per call of each of ``fns``, their blocks interleaved (a, b, a, b, ...) so that
-    all see the same machine load."""
+def _interleaved_cpu(fns, min_seconds: float = 0.1, repeats: int = 5) -> list[float]:
+    """Median CPU seconds per call of each of ``fns``, their blocks interleaved and in alternating order
+    (a b, b a, a b, ...) so that all see the same machine load and none is always first after a pause."""
     number = []
     for fn in fns:
         c0 = time.process_time()
         fn()
         number.append(max(1, int(min_seconds / max(time.process_time() - c0, 1e-6))))
     cpus = [[] for _ in fns]
-    for _ in range(repeats):
-        for k, fn in enumerate(fns):
+    for rep in range(repeats):
+        order = list(enumerate(fns)) if rep % 2 == 0 else list(enumerate(fns))[::-1]
+        for k, fn in order:
             c0 = time.process_time()
             for _ in range(number[k]):
                 fn()
@@ -404,6 +405,7 @@ def batch_sizes(fast, prior, theta, sizes=BATCH_SIZES, *, seed: int = 12345, out
     out("batch sizes (CPU per parameter set, all threads; against evaluate() once per set on the same sets, "
         "interleaved):")
     rows = []
+    _interleaved_cpu([lambda: fast.loglike_batch(thetas[:1]), lambda: fast.evaluate(thetas[0])], repeats=2)  # warm-up
     for B in sizes:
         th = thetas[:B]
         t_batch, t_loop = _interleaved_cpu([lambda: fast.loglike_batch(th),
