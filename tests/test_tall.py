@@ -213,3 +213,46 @@ def test_simulate_prints_rk4_accuracy_and_warns(capsys):
     out = capsys.readouterr().out
     assert "RK4 accuracy: top-floor error inf" in out
     assert "warning: RK4 at 1 substep(s) is inf off the exact solution on the top floor; substeps = 2" in out
+
+
+@pytest.mark.parametrize("n", [40, 300])
+def test_truncated_far_field_series_matches_the_direct_pole_sums(n):
+    """The secular sums with as many Taylor terms as the offset needs (_secular._taylor_terms) against the
+    direct sums over all 2n poles but the anchor, at offsets from 1e-12 to just inside the series' radius:
+    values, the derivative of row 0 and the near-pole Aberth sum."""
+    from tmd_bayes.physics import _secular as sec
+    from tmd_bayes.physics.fast import bare_modes
+
+    rng = np.random.default_rng(31)
+    b = Building.with_period(n, 360 * TONNE, 0.1 * n, 6.2 * MEGA)
+    bm = bare_modes(b, n - 1, outputs=(n - 1, n // 2))
+    lam, W, lo, hi, H, D = bm.kernel_args
+    assert np.all(D > 0)  # the series is in use at these heights
+    nw = W.shape[0]
+    val = np.empty(nw, dtype=complex)
+    der = np.empty(max(nw, 2), dtype=complex)
+    worst = 0.0
+    dworst = 0.0
+    terms = []
+    for j in rng.choice(n, size=12, replace=False):
+        for rho in (1e-12, 1e-6, 1e-3, 0.05, 0.19):
+            delta = rho * D[j] * np.exp(1j * rng.uniform(0, 2 * np.pi))
+            mu = lam[j] + delta
+            sec._rest_sums(j, delta, mu, lam, W, lo, hi, H, D, nw, val, der)
+            others = np.arange(n) != j
+            t_up = 1.0 / (mu - lam[others])
+            t_lo = 1.0 / (mu - lam.conj())
+            ref = W[:, others] @ t_up + W.conj() @ t_lo
+            dref = -(W[0, others] @ t_up ** 2 + W[0].conj() @ t_lo ** 2)
+            near = np.arange(lo[j], hi[j] + 1)
+            near = near[near != j]
+            sref = np.sum(1.0 / (mu - lam[near]))
+            scale = np.abs(W[:, others]) @ np.abs(t_up) + np.abs(W) @ np.abs(t_lo)
+            dscale = np.abs(W[0, others]) @ np.abs(t_up) ** 2 + np.abs(W[0]) @ np.abs(t_lo) ** 2
+            worst = max(worst, float(np.max(np.abs(val - ref) / scale)))
+            dworst = max(dworst, abs(der[0] - dref) / dscale)
+            assert abs(der[1] - sref) <= 1e-13 * np.sum(np.abs(1.0 / (mu - lam[near])))
+            terms.append(sec._taylor_terms(rho))
+    # rounding of the precomputed coefficients (the series' tail left off is below 1e-17 of these scales)
+    assert worst < 1e-13 and dworst < 1e-12
+    assert min(terms) < 5 and max(terms) == sec.NTAY  # small offsets take few terms, the radius all of them
