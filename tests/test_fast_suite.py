@@ -198,3 +198,83 @@ def test_spin_primitives_time_out_and_stop():
     ctrl[spin.C_DONE] = 3
     assert spin.wait_done(ctrl, 3, 1) is True
     assert _SpinWorker._spins is None or _SpinWorker._spins > 1e4
+
+
+# ---- processes x threads <= cores: the thread cap of parallel chains and workers --------------------------
+def test_suite_threads_caps_by_cores_and_the_environment(monkeypatch):
+    from tmd_bayes.physics.fast import THREADS_ENV, available_cores, suite_threads
+
+    monkeypatch.delenv(THREADS_ENV, raising=False)
+    assert suite_threads(2) == min(2, available_cores())
+    assert suite_threads(64) == available_cores()
+    monkeypatch.setenv(THREADS_ENV, "1")
+    assert suite_threads(2) == 1
+    for junk in ("0", "-3", "two", ""):
+        monkeypatch.setenv(THREADS_ENV, junk)
+        assert suite_threads(1) == 1 and suite_threads(2) == min(2, available_cores())
+
+
+def test_a_capped_suite_runs_on_one_thread_with_the_same_numbers(setup, monkeypatch):
+    from tmd_bayes.physics.fast import THREADS_ENV
+
+    b, recs, thetas = setup
+    free = FastSuite(b, recs, None, 1, 2)
+    monkeypatch.setenv(THREADS_ENV, "1")
+    capped = FastSuite(b, recs, None, 1, 2)
+    assert len(capped.groups) == 1
+    for th in thetas[:5]:
+        np.testing.assert_array_equal(capped.sumsq(th)[1], free.sumsq(th)[1])
+    assert "_spin_worker" not in capped.__dict__  # no worker thread was started
+    free.close()
+
+
+def _env_loglike(theta):
+    """(log-likelihood, status) that reports the chain process's thread cap (picklable: module level)."""
+    import os
+
+    from tmd_bayes.physics.fast import THREADS_ENV
+
+    return -float(os.environ.get(THREADS_ENV, "0")) - 0.5 * float(np.sum(np.asarray(theta) ** 2)), 0
+
+
+def test_parallel_chains_share_the_cores(monkeypatch):
+    from tmd_bayes.inference.mh import MHSettings, run_chains
+    from tmd_bayes.inference.priors import JointPrior
+    from tmd_bayes.physics.fast import THREADS_ENV, available_cores
+
+    monkeypatch.delenv(THREADS_ENV, raising=False)
+    prior = JointPrior.from_config({"m_d": {"family": "uniform", "lower": 0.0, "upper": 1.0},
+                                    "k_d": {"family": "uniform", "lower": 0.0, "upper": 1.0},
+                                    "c_d": {"family": "uniform", "lower": 0.0, "upper": 1.0}})
+    st = MHSettings(iterations=20, burn=0.0, step=(0.01, 0.01, 0.01))
+    res = run_chains(_env_loglike, prior, (0.5, 0.5, 0.5), st, 1, 2, processes=2, progress=False)
+    cap = max(1, available_cores() // 2)
+    for r in res:
+        ll = np.asarray(r.log_likelihood)
+        draws = np.asarray(r.draws)
+        np.testing.assert_allclose(ll, -cap - 0.5 * np.sum(draws ** 2, axis=-1), rtol=1e-12)
+
+
+def _report_env(q):
+    import os
+
+    from tmd_bayes.physics.fast import THREADS_ENV
+
+    q.put(os.environ.get(THREADS_ENV))
+
+
+def test_pymc_worker_context_sets_the_thread_share(monkeypatch):
+    from tmd_bayes.physics.fast import THREADS_ENV
+    from tmd_bayes.procs import parent_bound_context
+
+    monkeypatch.delenv(THREADS_ENV, raising=False)
+    ctx = parent_bound_context(env={THREADS_ENV: 1})
+    q = ctx.Queue()
+    p = ctx.Process(target=_report_env, args=(q,))
+    p.start()
+    assert q.get(timeout=60) == "1"
+    p.join(timeout=60)
+    assert p.exitcode == 0
+    import os
+
+    assert THREADS_ENV not in os.environ  # the parent's environment is left alone

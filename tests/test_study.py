@@ -339,3 +339,23 @@ def test_study_dataset_holds_drift_acceleration_and_stroke_of_each_design(folder
         assert np.isfinite(env[:nfl[c.id]]).all() and np.isnan(env[nfl[c.id]:]).all()
         assert ds["peak_drift_m"].values[c.index + (0,)] == pytest.approx(
             summaries[c.id]["designs"]["mean"]["engineering"]["peak_drift_m"], rel=1e-15)
+
+
+def _suite_threads_here():
+    import os
+
+    from tmd_bayes.physics.fast import THREADS_ENV, suite_threads
+
+    return os.environ.get(THREADS_ENV), suite_threads(2)
+
+
+@pytest.mark.slow  # a real LocalCluster: `pytest -m slow`, run by .ci/run
+def test_local_cluster_workers_share_the_cores():
+    from tmd_bayes.physics.fast import available_cores
+    from tmd_bayes.workflows.cluster import dask_client
+
+    with dask_client(None, workers=2) as (client, _):
+        got = client.run(_suite_threads_here)
+    share = max(1, available_cores() // 2)
+    assert len(got) == 2
+    assert all(v == (str(share), min(2, share)) for v in got.values())

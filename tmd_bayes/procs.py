@@ -68,15 +68,17 @@ def die_with_parent(parent_pid: int | None = None, *, interval: float = 0.5) -> 
     return "watchdog"
 
 
-def parent_bound_context(method: str | None = None):
+def parent_bound_context(method: str | None = None, env: dict | None = None):
     """A ``multiprocessing`` context whose processes call :func:`die_with_parent` before their target runs.
 
     For libraries that start their own worker processes and take a context (PyMC's ``pm.sample(mp_ctx=...)``
-    and ``pm.sample_smc(mp_ctx=...)``): their workers then end with the run, ``kill -9`` included.
+    and ``pm.sample_smc(mp_ctx=...)``): their workers then end with the run, ``kill -9`` included. ``env``
+    (names to strings) is set in each worker's environment before its target runs.
     """
     import multiprocessing as mp
 
     base = mp.get_context(method)
+    extra = {str(k): str(v) for k, v in (env or {}).items()}
 
     class ParentBoundProcess(base.Process):
         def start(self):
@@ -85,6 +87,7 @@ def parent_bound_context(method: str | None = None):
 
         def run(self):
             die_with_parent(getattr(self, "_tmd_parent", None))
+            os.environ.update(extra)
             super().run()
 
     ctx = type(base)()

@@ -70,6 +70,7 @@ import numpy as np
 from tmd_bayes.inference.likelihood import (STATUS_NONFINITE, STATUS_OK, STATUS_OUT_OF_SUPPORT, STATUS_STROKE,
                                             STATUS_UNSTABLE)
 from tmd_bayes.inference.proposals import GaussianProposal, haario_scale
+from tmd_bayes.physics.fast import THREADS_ENV, available_cores
 
 __all__ = ["MHSettings", "ChainState", "ChainResult", "run_chain", "init_state", "sample_mh", "chain_seeds",
            "BLOCK", "TICK"]
@@ -599,11 +600,19 @@ def run_chains(loglike, prior, initial, settings: MHSettings, seed: int, chains:
     from concurrent.futures import ProcessPoolExecutor
 
     ctx = mp.get_context("fork") if "fork" in mp.get_all_start_methods() else mp.get_context()
+    workers = min(processes, chains)
+    with ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=_worker_init,
+                             initargs=(os.getpid(), max(1, available_cores() // workers))) as ex:
+        return list(ex.map(_run_one, jobs))
+
+
+def _worker_init(parent_pid: int, threads: int) -> None:
+    """A chain's worker process: it dies with its parent, and a record suite's evaluation in it uses at most
+    ``threads`` threads (the chains' processes share the cores: processes x threads <= cores)."""
     from tmd_bayes.procs import die_with_parent
 
-    with ProcessPoolExecutor(max_workers=min(processes, chains), mp_context=ctx, initializer=die_with_parent,
-                             initargs=(os.getpid(),)) as ex:
-        return list(ex.map(_run_one, jobs))
+    die_with_parent(parent_pid)
+    os.environ[THREADS_ENV] = str(int(threads))
 
 
 def sample_mh(model, *, likelihood=None, prior=None, chains=None, iterations=None, burn=None, thin=None, seed=None,

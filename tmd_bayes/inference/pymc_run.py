@@ -112,11 +112,14 @@ def pymc_defaults(model) -> dict:
 
 
 def _run(pm_model, sampler, *, chains, draws, tune, seed, cores, progress, initvals):
+    from tmd_bayes.physics.fast import THREADS_ENV, available_cores
     from tmd_bayes.procs import parent_bound_context
 
+    # PyMC's workers end with the run (kill -9 included); a record suite in each uses its share of the cores
+    env = {THREADS_ENV: max(1, available_cores() // max(1, min(int(cores), int(chains))))}
     kw = dict(draws=draws, chains=chains, cores=cores, random_seed=seed, progressbar=progress,
               compute_convergence_checks=False, return_inferencedata=True,
-              mp_ctx=parent_bound_context())  # PyMC's workers end with the run (kill -9 included)
+              mp_ctx=parent_bound_context(env=env))
     with pm_model:
         if sampler == "smc":
             return pm.sample_smc(**kw)

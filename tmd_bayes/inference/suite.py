@@ -37,7 +37,7 @@ import numpy as np
 from tmd_bayes.inference.gradient import loglike_and_grad as _record_grad
 from tmd_bayes.inference.likelihood import (ENGINES, STATUS_NONFINITE, STATUS_OK, STATUS_OUT_OF_SUPPORT, Likelihood,
                                             theta_to_si)
-from tmd_bayes.physics.fast import FastSuite, balanced_groups
+from tmd_bayes.physics.fast import FastSuite, balanced_groups, suite_threads
 from tmd_bayes.physics.simulate import simulate
 from tmd_bayes.physics.structural_integrators import DEFAULT_RHO_INF
 from tmd_bayes.physics.structure import TMD, Building
@@ -106,16 +106,24 @@ class SuiteLikelihood:
         members = tuple(Likelihood(self.building, r, self.sigma, self.tmd_floor, self.substeps, self.engine,
                                    self.method, self.rho_inf) for r in self.suite)
         object.__setattr__(self, "members", members)
-        object.__setattr__(self, "_groups", partition([r.n for r in self.suite], int(self.threads)))
         object.__setattr__(self, "_weights", None)
 
     # ---- plumbing -------------------------------------------------------------------------------
     def __getstate__(self):
         state = dict(self.__dict__)
-        state.pop("_pool", None)
-        state.pop("_pool_pid", None)
-        state.pop("_fast", None)
+        for k in ("_pool", "_pool_pid", "_fast", "_groups_pid"):
+            state.pop(k, None)
         return state
+
+    @property
+    def _groups(self) -> list[list[int]]:
+        """Record groups of the thread pool: :func:`~tmd_bayes.physics.fast.suite_threads` of ``threads``
+        (at most the available cores and ``$TMD_BAYES_SUITE_THREADS``), decided once per process."""
+        cached = self.__dict__.get("_groups_pid")
+        if cached is None or cached[0] != os.getpid():
+            cached = (os.getpid(), partition([r.n for r in self.suite], suite_threads(int(self.threads))))
+            object.__setattr__(self, "_groups_pid", cached)
+        return cached[1]
 
     def __setstate__(self, state):
         self.__dict__.update(state)

@@ -47,7 +47,7 @@ from tmd_bayes.physics.records import GroundMotion
 from tmd_bayes.physics.structure import TMD, Building, assemble, state_space, top_index
 
 __all__ = ["FastModel", "FastStats", "FastSuite", "FAIL_NAMES", "building_arrays", "bare_modes", "BareModes",
-           "balanced_groups"]
+           "balanced_groups", "suite_threads", "available_cores", "THREADS_ENV"]
 
 FAIL_NAMES = kern.FAIL_NAMES
 
@@ -533,6 +533,33 @@ class _SpinWorker:
         self.thread.join(timeout=5.0)
 
 
+#: environment variable capping the threads of every record-suite evaluation in this process (and the processes
+#: it starts); the launchers of parallel chains and Dask workers set it so that processes × threads <= cores
+THREADS_ENV = "TMD_BAYES_SUITE_THREADS"
+
+
+def available_cores() -> int:
+    """Cores this process may run on (its CPU affinity where the OS tells, else the CPU count)."""
+    import os
+
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except (AttributeError, OSError):  # pragma: no cover - macOS, Windows
+        return max(1, os.cpu_count() or 1)
+
+
+def suite_threads(requested: int) -> int:
+    """Threads a suite evaluation uses: ``requested``, at most the available cores and at most
+    ``$TMD_BAYES_SUITE_THREADS`` when that is a positive integer (anything else there is ignored)."""
+    import os
+
+    k = min(max(1, int(requested)), available_cores())
+    cap = os.environ.get(THREADS_ENV, "").strip()
+    if cap.isdigit() and int(cap) >= 1:
+        k = min(k, int(cap))
+    return k
+
+
 def balanced_groups(sizes, groups: int) -> list[list[int]]:
     """Indices 0..len(sizes)-1 in ``groups`` lists of about equal total size (largest first, greedy)."""
     groups = max(1, min(int(groups), len(sizes)))
@@ -550,9 +577,10 @@ class FastSuite:
     """The fast path over several records on one building: per θ, one eigen-solve and one set of modal
     checks shared by every record, then each record's RK4 coefficients (at its own step) and recurrence.
 
-    The records are split once into ``threads`` groups of about equal sample count; one compiled call per
-    group (without the GIL), the first group in the calling thread. Each record's sum of squares is
-    bit-identical to :meth:`FastModel.run` on that record, whatever the number of threads.
+    The records are split into ``threads`` groups of about equal sample count (at most the available cores
+    and ``$TMD_BAYES_SUITE_THREADS``: :func:`suite_threads`); one compiled call per group (without the GIL),
+    the first group in the calling thread. Each record's sum of squares is bit-identical to
+    :meth:`FastModel.run` on that record, whatever the number of threads.
 
     Parameters
     ----------
@@ -590,8 +618,7 @@ class FastSuite:
         object.__setattr__(self, "_U", np.ascontiguousarray(np.concatenate([np.asarray(r.acc, dtype=float)
                                                                               for r in recs])))
         object.__setattr__(self, "_h", np.array([float(r.dt) / int(self.substeps) for r in recs]))
-        groups = balanced_groups(sizes, int(self.threads))
-        object.__setattr__(self, "_groups", [np.array(g, dtype=np.int64) for g in groups])
+        object.__setattr__(self, "_sizes", sizes)
         tol = np.array(self.tolerances, dtype=float)
         if tol.shape != (3,):
             raise ValueError(f"tolerances: need 3 values, got {self.tolerances!r}")
@@ -601,6 +628,7 @@ class FastSuite:
     def __getstate__(self):
         state = dict(self.__dict__)
         state.pop("_spin_worker", None)
+        state.pop("_groups_pid", None)
         return state
 
     def __setstate__(self, state):
@@ -617,6 +645,18 @@ class FastSuite:
     def groups(self) -> list[list[int]]:
         """The record indices of each thread's group."""
         return [g.tolist() for g in self._groups]
+
+    @property
+    def _groups(self) -> list:
+        """Record groups, one per thread (:func:`suite_threads` of ``threads``, decided once per process)."""
+        import os
+
+        cached = self.__dict__.get("_groups_pid")
+        if cached is None or cached[0] != os.getpid():
+            k = suite_threads(int(self.threads))
+            cached = (os.getpid(), [np.array(g, dtype=np.int64) for g in balanced_groups(self._sizes, k)])
+            object.__setattr__(self, "_groups_pid", cached)
+        return cached[1]
 
     def _worker(self) -> "_SpinWorker":
         import os

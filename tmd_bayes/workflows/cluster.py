@@ -91,9 +91,12 @@ def dask_client(scheduler: str | None = None, *, workers: int | None = None, def
     n = workers if workers is not None else max(1, min(int(default_workers), os.cpu_count() or 1))
     if n < 1:
         raise UsageError(f"--workers {n}: must be >= 1")
+    from tmd_bayes.physics.fast import THREADS_ENV, available_cores
+
+    # each worker's record-suite evaluations get its share of the cores (workers x threads <= cores)
     cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True,
                            dashboard_address="127.0.0.1:0", silence_logs=logging.ERROR,
-                           host="127.0.0.1")
+                           host="127.0.0.1", env={THREADS_ENV: str(max(1, available_cores() // n))})
     try:
         client = Client(cluster, set_as_default=False)
         try:
