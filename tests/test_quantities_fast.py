@@ -157,3 +157,28 @@ def test_lower_floor_and_real_damper_roots(elcentro, floor, theta):
     assert fast.fast_outputs.stats.fallbacks == 0
     if theta[2] == 5.0:
         assert fast.fast_model.eigenvalues(th)[0].imag.tolist().count(0.0) == 2  # the real damper pair
+
+
+@pytest.mark.parametrize("N", [2, 3, 63, 64, 65, 130, 257])
+def test_block_edges_modal_equals_the_tridiagonal_loop(elcentro, N):
+    """The modal output kernel works on blocks of 64 samples: records shorter than, equal to and just past a
+    block (and the stroke's peak in the last, partial block) against the O(n) tridiagonal loop."""
+    from tmd_bayes.physics import _output_kernels as okern
+    from tmd_bayes.physics.fast_outputs import FastOutputs
+    from tmd_bayes.physics.records import GroundMotion
+
+    assert okern.OUT_BLOCK == 64
+    b = nonuniform()
+    acc = np.asarray(elcentro.acc[:N], dtype=float).copy()
+    acc[-1] = 40.0 * np.sign(acc[-1] or 1.0)  # a kick at the last sample: the peak stroke lies in the last block
+    rec = GroundMotion(acc, elcentro.dt, f"elcentro[:{N}]")
+    obj = Objective((term("drift", HEIGHTS), term("acceleration", HEIGHTS)), stroke_limit=10.0,
+                    story_heights=HEIGHTS)
+    fast = Likelihood(b, rec, 0.2, 3, 1, "fast", objective=obj)
+    fo = FastOutputs(b, rec, fast._rows, 3, 1, stroke=True)
+    th = np.array([40e3 / b.total_mass, 1.9, 0.09]) * fast._scale
+    st, ss, pk, fail = fo.run(th)
+    st_t, ss_t, pk_t, _ = fo.run(th, force_fallback=True)
+    assert fail == 0 and st == st_t == STATUS_OK
+    assert ss == pytest.approx(ss_t, rel=1e-11, abs=1e-300)
+    assert pk == pytest.approx(pk_t, rel=1e-11, abs=1e-12)  # m: at 2 samples the stroke is 0 to rounding

@@ -159,43 +159,86 @@ def modal_outputs_setup(bare, mf, md, kk, cc, h, substeps, E0, E1, E2, D, rf, to
     return count, FAIL_NONE, rho, sweeps
 
 
+#: samples per block of :func:`modal_outputs_run` (the modal states of a block are kept, then projected)
+OUT_BLOCK = 64
+
+
 @njit(cache=True, nogil=True, error_model="numpy", fastmath={"reassoc", "contract"})
 def modal_outputs_run(coef, nm, A, Bm, e, sA, sB, stroke, u):  # pragma: no cover - compiled
     """Run the unit-input modal recurrences of :func:`modal_outputs_setup` and accumulate, per sample,
-    sum_r y_r^2 and (``stroke``) the peak |x_d - x_f|; no history. Returns (sum of squares, peak)."""
+    sum_r y_r^2 and (``stroke``) the peak |x_d - x_f|; no history. Returns (sum of squares, peak).
+
+    Time-blocked: the modal states of OUT_BLOCK samples are stored mode by mode (modes padded to a multiple of
+    4), then each output row is formed for the whole block as a sum over modes of a coefficient times a
+    contiguous run of states (vectorised over the samples, no per-sample reduction over the modes; four modes
+    per pass over the block's outputs)."""
     R = A.shape[0]
-    mr = coef[0, :nm].copy()
-    mi = coef[1, :nm].copy()
-    cr = coef[2, :nm].copy()
-    ci = coef[3, :nm].copy()
-    Ar = np.ascontiguousarray(A[:, :nm])
-    Br = np.ascontiguousarray(Bm[:, :nm])
-    # q[0] = 0: w[0] = -g1 u[0] (every row is then its feed-through D u[0])
-    zr = -coef[4, :nm] * u[0]
-    zi = -coef[5, :nm] * u[0]
+    npad = ((nm + 3) // 4) * 4
+    K2 = 2 * npad
+    mr = np.zeros(npad)
+    mi = np.zeros(npad)
+    cr = np.zeros(npad)
+    ci = np.zeros(npad)
+    zr = np.zeros(npad)
+    zi = np.zeros(npad)
+    RR = R + 1 if stroke else R
+    M = np.zeros((RR, K2))  # row r on (Re w, Im w); the last row the stroke
+    u0 = u[0]
+    for k in range(nm):
+        mr[k] = coef[0, k]
+        mi[k] = coef[1, k]
+        cr[k] = coef[2, k]
+        ci[k] = coef[3, k]
+        # q[0] = 0: w[0] = -g1 u[0] (every row is then its feed-through D u[0])
+        zr[k] = -coef[4, k] * u0
+        zi[k] = -coef[5, k] * u0
+        for r in range(R):
+            M[r, k] = A[r, k]
+            M[r, npad + k] = Bm[r, k]
+        if stroke:
+            M[R, k] = sA[k]
+            M[R, npad + k] = sB[k]
     N = u.size
+    ZT = np.zeros((K2, OUT_BLOCK))
+    Y = np.empty(OUT_BLOCK)
     ss = 0.0
     peak = 0.0
-    for t in range(N):
-        ut = u[t]
-        if t > 0:
-            up = u[t - 1]
-            for k in range(nm):
-                xr = mr[k] * zr[k] - mi[k] * zi[k] + cr[k] * up
-                zi[k] = mr[k] * zi[k] + mi[k] * zr[k] + ci[k] * up
-                zr[k] = xr
-        for r in range(R):
-            y = e[r] * ut
-            for k in range(nm):
-                y += Ar[r, k] * zr[k] + Br[r, k] * zi[k]
-            ss += y * y
-        if stroke:
-            s = e[R] * ut
-            for k in range(nm):
-                s += sA[k] * zr[k] + sB[k] * zi[k]
-            s = abs(s)
-            if s > peak or not s == s:
-                peak = s
+    t0 = 0
+    while t0 < N:
+        T = min(OUT_BLOCK, N - t0)
+        for j in range(T):
+            t = t0 + j
+            if t > 0:
+                up = u[t - 1]
+                for k in range(npad):
+                    xr = mr[k] * zr[k] - mi[k] * zi[k] + cr[k] * up
+                    zi[k] = mr[k] * zi[k] + mi[k] * zr[k] + ci[k] * up
+                    zr[k] = xr
+            for k in range(npad):
+                ZT[k, j] = zr[k]
+                ZT[npad + k, j] = zi[k]
+        for r in range(RR):
+            er = e[r]
+            for j in range(T):
+                Y[j] = er * u[t0 + j]
+            for k in range(0, K2, 4):  # K2 is a multiple of 8: four modes' terms per pass over Y
+                m0 = M[r, k]
+                m1 = M[r, k + 1]
+                m2 = M[r, k + 2]
+                m3 = M[r, k + 3]
+                for j in range(T):
+                    Y[j] += m0 * ZT[k, j] + m1 * ZT[k + 1, j] + m2 * ZT[k + 2, j] + m3 * ZT[k + 3, j]
+            if r < R:
+                acc = 0.0
+                for j in range(T):
+                    acc += Y[j] * Y[j]
+                ss += acc
+            else:
+                for j in range(T):
+                    s = abs(Y[j])
+                    if s > peak or not s == s:
+                        peak = s
+        t0 += T
     return ss, peak
 
 
