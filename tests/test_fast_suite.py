@@ -202,16 +202,16 @@ def test_spin_primitives_time_out_and_stop():
 
 # ---- processes x threads <= cores: the thread cap of parallel chains and workers --------------------------
 def test_suite_threads_caps_by_cores_and_the_environment(monkeypatch):
-    from tmd_bayes.physics.fast import THREADS_ENV, available_cores, suite_threads
+    from tmd_bayes.physics.fast import THREADS_ENV, available_cores, compute_threads
 
     monkeypatch.delenv(THREADS_ENV, raising=False)
-    assert suite_threads(2) == min(2, available_cores())
-    assert suite_threads(64) == available_cores()
+    assert compute_threads(2) == min(2, available_cores())
+    assert compute_threads(64) == available_cores()
     monkeypatch.setenv(THREADS_ENV, "1")
-    assert suite_threads(2) == 1
+    assert compute_threads(2) == 1
     for junk in ("0", "-3", "two", ""):
         monkeypatch.setenv(THREADS_ENV, junk)
-        assert suite_threads(1) == 1 and suite_threads(2) == min(2, available_cores())
+        assert compute_threads(1) == 1 and compute_threads(2) == min(2, available_cores())
 
 
 def test_a_capped_suite_runs_on_one_thread_with_the_same_numbers(setup, monkeypatch):
@@ -278,3 +278,24 @@ def test_pymc_worker_context_sets_the_thread_share(monkeypatch):
     import os
 
     assert THREADS_ENV not in os.environ  # the parent's environment is left alone
+
+
+def test_batches_take_the_same_cap_and_pickle(setup, monkeypatch):
+    import pickle
+
+    from tmd_bayes.physics.fast import THREADS_ENV, available_cores
+
+    monkeypatch.delenv(THREADS_ENV, raising=False)
+    b, recs, thetas = setup
+    fm = FastModel(b, recs[0], threads=2)
+    many = np.tile(thetas, (12, 1))  # 300 rows: two threads when allowed
+    _, st2, ss2, _ = fm.run_batch(many)
+    assert ("_pool" in fm.__dict__) == (available_cores() > 1)
+    back = pickle.loads(pickle.dumps(fm))  # the thread pool is not pickled
+    np.testing.assert_array_equal(back.run_batch(many)[2], ss2)
+    monkeypatch.setenv(THREADS_ENV, "1")
+    capped = FastModel(b, recs[0], threads=2)
+    _, st1, ss1, _ = capped.run_batch(many)
+    assert "_pool" not in capped.__dict__
+    np.testing.assert_array_equal(st1, st2)
+    np.testing.assert_array_equal(ss1, ss2)

@@ -344,9 +344,9 @@ def test_study_dataset_holds_drift_acceleration_and_stroke_of_each_design(folder
 def _suite_threads_here():
     import os
 
-    from tmd_bayes.physics.fast import THREADS_ENV, suite_threads
+    from tmd_bayes.physics.fast import THREADS_ENV, compute_threads
 
-    return os.environ.get(THREADS_ENV), suite_threads(2)
+    return os.environ.get(THREADS_ENV), compute_threads(2)
 
 
 @pytest.mark.slow  # a real LocalCluster: `pytest -m slow`, run by .ci/run

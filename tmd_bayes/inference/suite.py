@@ -37,7 +37,7 @@ import numpy as np
 from tmd_bayes.inference.gradient import loglike_and_grad as _record_grad
 from tmd_bayes.inference.likelihood import (ENGINES, STATUS_NONFINITE, STATUS_OK, STATUS_OUT_OF_SUPPORT, Likelihood,
                                             theta_to_si)
-from tmd_bayes.physics.fast import FastSuite, balanced_groups, suite_threads
+from tmd_bayes.physics.fast import FastSuite, balanced_groups, compute_threads
 from tmd_bayes.physics.simulate import simulate
 from tmd_bayes.physics.structural_integrators import DEFAULT_RHO_INF
 from tmd_bayes.physics.structure import TMD, Building
@@ -117,11 +117,11 @@ class SuiteLikelihood:
 
     @property
     def _groups(self) -> list[list[int]]:
-        """Record groups of the thread pool: :func:`~tmd_bayes.physics.fast.suite_threads` of ``threads``
-        (at most the available cores and ``$TMD_BAYES_SUITE_THREADS``), decided once per process."""
+        """Record groups of the thread pool: :func:`~tmd_bayes.physics.fast.compute_threads` of ``threads``
+        (at most the available cores and ``$TMD_BAYES_THREADS``), decided once per process."""
         cached = self.__dict__.get("_groups_pid")
         if cached is None or cached[0] != os.getpid():
-            cached = (os.getpid(), partition([r.n for r in self.suite], suite_threads(int(self.threads))))
+            cached = (os.getpid(), partition([r.n for r in self.suite], compute_threads(int(self.threads))))
             object.__setattr__(self, "_groups_pid", cached)
         return cached[1]
 

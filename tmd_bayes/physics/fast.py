@@ -47,7 +47,7 @@ from tmd_bayes.physics.records import GroundMotion
 from tmd_bayes.physics.structure import TMD, Building, assemble, state_space, top_index
 
 __all__ = ["FastModel", "FastStats", "FastSuite", "FAIL_NAMES", "building_arrays", "bare_modes", "BareModes",
-           "balanced_groups", "suite_threads", "available_cores", "THREADS_ENV"]
+           "balanced_groups", "compute_threads", "available_cores", "THREADS_ENV"]
 
 FAIL_NAMES = kern.FAIL_NAMES
 
@@ -239,7 +239,8 @@ class FastModel:
     substeps : int
         RK4 steps per record sample.
     threads : int
-        Threads for the batch API (each runs a serial compiled chunk without the GIL).
+        Threads for the batch API (each runs a serial compiled chunk without the GIL; at most
+        :func:`compute_threads`).
     tolerances : tuple of 3 floats
         Acceptance tests of the modal path (``_kernels.DEFAULT_TOL``: neighbouring-eigenvalue separation,
         modal identities, cancellation growth); tighter values send more θ to the fallback.
@@ -275,6 +276,26 @@ class FastModel:
     @property
     def n_samples(self) -> int:
         return self._u.size
+
+    def __getstate__(self):
+        state = dict(self.__dict__)
+        state.pop("_pool", None)
+        state.pop("_pool_pid", None)
+        return state
+
+    def __setstate__(self, state):
+        self.__dict__.update(state)
+
+    def _executor(self) -> ThreadPoolExecutor:
+        """The batch API's thread pool, made once per process (the first chunk runs in the calling thread)."""
+        import os
+
+        pool = self.__dict__.get("_pool")
+        if pool is None or self.__dict__.get("_pool_pid") != os.getpid():
+            pool = ThreadPoolExecutor(max(1, int(self.threads) - 1), thread_name_prefix="fast-batch")
+            object.__setattr__(self, "_pool", pool)
+            object.__setattr__(self, "_pool_pid", os.getpid())
+        return pool
 
     @property
     def bare(self) -> BareModes:
@@ -440,15 +461,17 @@ class FastModel:
             kern.fast_batch(th[lo:hi], *args, Y[lo:hi] if want_y else Y, want_y, status[lo:hi], fail[lo:hi],
                             ss[lo:hi], rho[lo:hi], sweeps[lo:hi], self._tol)
 
-        nthreads = max(1, min(int(self.threads), B // (2 * kern.BATCH_CHUNK)))
+        nthreads = max(1, min(compute_threads(int(self.threads)), B // (2 * kern.BATCH_CHUNK)))
         if nthreads == 1:
             chunk(0, B)
         else:
             # chunk edges on multiples of BATCH_CHUNK so that threads see the same chunks as one thread
             nch = -(-B // kern.BATCH_CHUNK)
             edges = np.minimum(np.linspace(0, nch, nthreads + 1).astype(int) * kern.BATCH_CHUNK, B)
-            with ThreadPoolExecutor(nthreads) as ex:
-                list(ex.map(chunk, edges[:-1], edges[1:]))
+            futs = [self._executor().submit(chunk, lo, hi) for lo, hi in zip(edges[1:-1], edges[2:])]
+            chunk(edges[0], edges[1])
+            for fu in futs:
+                fu.result()
         self.stats.add(fail)
         for i in np.flatnonzero(fail != kern.FAIL_NONE):
             y, st, s, _ = self.tridiagonal(th[i], want_y, float(rho[i]))
@@ -533,9 +556,10 @@ class _SpinWorker:
         self.thread.join(timeout=5.0)
 
 
-#: environment variable capping the threads of every record-suite evaluation in this process (and the processes
-#: it starts); the launchers of parallel chains and Dask workers set it so that processes × threads <= cores
-THREADS_ENV = "TMD_BAYES_SUITE_THREADS"
+#: environment variable capping the threads of one evaluation (a record suite's) or one batch in this process
+#: (and the processes it starts); the launchers of parallel chains and Dask workers set it so that
+#: processes × threads <= cores
+THREADS_ENV = "TMD_BAYES_THREADS"
 
 
 def available_cores() -> int:
@@ -548,9 +572,9 @@ def available_cores() -> int:
         return max(1, os.cpu_count() or 1)
 
 
-def suite_threads(requested: int) -> int:
-    """Threads a suite evaluation uses: ``requested``, at most the available cores and at most
-    ``$TMD_BAYES_SUITE_THREADS`` when that is a positive integer (anything else there is ignored)."""
+def compute_threads(requested: int) -> int:
+    """Threads a record-suite evaluation or a batch uses: ``requested``, at most the available cores and at
+    most ``$TMD_BAYES_THREADS`` when that is a positive integer (anything else there is ignored)."""
     import os
 
     k = min(max(1, int(requested)), available_cores())
@@ -578,7 +602,7 @@ class FastSuite:
     checks shared by every record, then each record's RK4 coefficients (at its own step) and recurrence.
 
     The records are split into ``threads`` groups of about equal sample count (at most the available cores
-    and ``$TMD_BAYES_SUITE_THREADS``: :func:`suite_threads`); one compiled call per group (without the GIL),
+    and ``$TMD_BAYES_THREADS``: :func:`compute_threads`); one compiled call per group (without the GIL),
     the first group in the calling thread. Each record's sum of squares is bit-identical to
     :meth:`FastModel.run` on that record, whatever the number of threads.
 
@@ -648,12 +672,12 @@ class FastSuite:
 
     @property
     def _groups(self) -> list:
-        """Record groups, one per thread (:func:`suite_threads` of ``threads``, decided once per process)."""
+        """Record groups, one per thread (:func:`compute_threads` of ``threads``, decided once per process)."""
         import os
 
         cached = self.__dict__.get("_groups_pid")
         if cached is None or cached[0] != os.getpid():
-            k = suite_threads(int(self.threads))
+            k = compute_threads(int(self.threads))
             cached = (os.getpid(), [np.array(g, dtype=np.int64) for g in balanced_groups(self._sizes, k)])
             object.__setattr__(self, "_groups_pid", cached)
         return cached[1]
