@@ -139,14 +139,13 @@ def test_many_threads_calling_in_turn_and_a_dead_worker_is_an_error(setup):
     ref = FastSuite(b, recs, None, 1, 1)
     fs = FastSuite(b, recs, None, 1, 2)
     expected = [ref.sumsq(th)[1] for th in thetas[:8]]
-    lock = threading.Lock()  # FastSuite is not re-entrant: callers take turns, from any thread
     bad = []
 
     def call(i):
-        with lock:
+        for _ in range(20):  # concurrent callers take turns inside sumsq
             got = fs.sumsq(thetas[i])[1]
-        if not np.array_equal(got, expected[i]):
-            bad.append(i)
+            if not np.array_equal(got, expected[i]):
+                bad.append(i)
 
     ts = [threading.Thread(target=call, args=(i,)) for i in range(8)]
     for t in ts:

@@ -651,8 +651,8 @@ class FastSuite:
 
     def __getstate__(self):
         state = dict(self.__dict__)
-        state.pop("_spin_worker", None)
-        state.pop("_groups_pid", None)
+        for k in ("_spin_worker", "_groups_pid", "_lock_pid"):
+            state.pop(k, None)
         return state
 
     def __setstate__(self, state):
@@ -701,10 +701,26 @@ class FastSuite:
         """One θ in SI, in the support: (status (R,) int64, sum y^2 (R,), fail). ``fail`` != 0 when the
         modal path gave up for this θ (then nothing was run: the caller evaluates each record on its own
         :class:`FastModel`, whose fallback is the tridiagonal loop); status is ST_OK, ST_UNSTABLE (RK4
-        unstable at that record's step) or ST_NONFINITE."""
+        unstable at that record's step) or ST_NONFINITE. Safe to call from several threads (they take
+        turns)."""
+        if len(self._groups) > 1:
+            with self._lock():  # the worker's buffers and control block serve one evaluation at a time
+                return self._sumsq(theta_si, self._worker())
+        return self._sumsq(theta_si, None)
+
+    def _lock(self):
+        import os
+        import threading
+
+        cached = self.__dict__.get("_lock_pid")
+        if cached is None or cached[0] != os.getpid():  # a forked child never inherits a held lock
+            cached = (os.getpid(), threading.Lock())
+            object.__setattr__(self, "_lock_pid", cached)
+        return cached[1]
+
+    def _sumsq(self, theta_si, w):
         md, kk, cc = (float(x) for x in theta_si)
         R = len(self.records)
-        w = self._worker() if len(self._groups) > 1 else None
         lam, resid, ss, rho = w.buffers if w is not None else self._buffers()
         count, fail, _ = kern.modal_eigen(self._args, self._mf, md, kk, cc, lam, resid)
         if fail == kern.FAIL_NONE:
