@@ -8,6 +8,9 @@ the parent (``kill -9`` included); elsewhere a daemon thread polls ``os.getppid(
 
 :func:`signals_deferred` holds SIGINT, SIGTERM and SIGHUP back while a file is being written, so a
 Ctrl-C never lands inside HDF5 or a half-done rename; the signal is handled as usual when the block ends.
+
+:func:`per_process` keeps an object's threads, pools and locks per process: a forked child makes its own
+instead of using its parent's (whose threads do not exist in the child, and whose locks may be held).
 """
 
 from __future__ import annotations
@@ -19,7 +22,7 @@ import sys
 import threading
 import time
 
-__all__ = ["die_with_parent", "parent_bound_context", "signals_deferred", "STOP_SIGNALS"]
+__all__ = ["die_with_parent", "parent_bound_context", "signals_deferred", "per_process", "STOP_SIGNALS"]
 
 #: the signals that stop a run cleanly (a checkpoint is written): Ctrl-C, kill, a closed terminal
 STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM) + ((signal.SIGHUP,) if hasattr(signal, "SIGHUP") else ())
@@ -66,6 +69,17 @@ def die_with_parent(parent_pid: int | None = None, *, interval: float = 0.5) -> 
         os._exit(1)
     threading.Thread(target=_watch_parent, args=(ppid, interval), daemon=True, name="die-with-parent").start()
     return "watchdog"
+
+
+def per_process(obj, name: str, make):
+    """``make()``, made once per process and kept in ``obj.__dict__[name]`` as (pid, value) (frozen dataclasses
+    too); a forked child makes its own. Drop ``name`` when pickling ``obj``."""
+    pid = os.getpid()
+    cached = obj.__dict__.get(name)
+    if cached is None or cached[0] != pid:
+        cached = (pid, make())
+        object.__setattr__(obj, name, cached)
+    return cached[1]
 
 
 def parent_bound_context(method: str | None = None, env: dict | None = None):

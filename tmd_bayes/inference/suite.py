@@ -42,6 +42,7 @@ from tmd_bayes.physics.simulate import simulate
 from tmd_bayes.physics.structural_integrators import DEFAULT_RHO_INF
 from tmd_bayes.physics.structure import TMD, Building
 from tmd_bayes.physics.suites import RecordSuite
+from tmd_bayes.procs import per_process
 
 __all__ = ["SuiteLikelihood", "AGGREGATES", "likelihood_for", "pointwise_for_draws", "partition", "attach_pointwise",
            "POINTWISE_VAR"]
@@ -111,7 +112,7 @@ class SuiteLikelihood:
     # ---- plumbing -------------------------------------------------------------------------------
     def __getstate__(self):
         state = dict(self.__dict__)
-        for k in ("_pool", "_pool_pid", "_fast", "_groups_pid"):
+        for k in ("_pool", "_fast", "_groups_cache"):
             state.pop(k, None)
         return state
 
@@ -119,11 +120,8 @@ class SuiteLikelihood:
     def _groups(self) -> list[list[int]]:
         """Record groups of the thread pool: :func:`~tmd_bayes.physics.fast.compute_threads` of ``threads``
         (at most the available cores and ``$TMD_BAYES_THREADS``), decided once per process."""
-        cached = self.__dict__.get("_groups_pid")
-        if cached is None or cached[0] != os.getpid():
-            cached = (os.getpid(), partition([r.n for r in self.suite], compute_threads(int(self.threads))))
-            object.__setattr__(self, "_groups_pid", cached)
-        return cached[1]
+        return per_process(self, "_groups_cache",
+                           lambda: partition([r.n for r in self.suite], compute_threads(int(self.threads))))
 
     def __setstate__(self, state):
         self.__dict__.update(state)
@@ -164,11 +162,7 @@ class SuiteLikelihood:
         if len(self._groups) == 1:
             work(self._groups[0])
             return out
-        pool = self.__dict__.get("_pool")
-        if pool is None or self.__dict__.get("_pool_pid") != os.getpid():
-            pool = ThreadPoolExecutor(len(self._groups), thread_name_prefix="suite")
-            object.__setattr__(self, "_pool", pool)
-            object.__setattr__(self, "_pool_pid", os.getpid())
+        pool = per_process(self, "_pool", lambda: ThreadPoolExecutor(len(self._groups), thread_name_prefix="suite"))
         for f in [pool.submit(work, g) for g in self._groups]:
             f.result()
         return out
@@ -309,8 +303,8 @@ class SuiteLikelihood:
     def close(self) -> None:
         """Stop the thread pools (they are also stopped at exit)."""
         pool = self.__dict__.pop("_pool", None)
-        if pool is not None:
-            pool.shutdown(wait=True)
+        if pool is not None and pool[0] == os.getpid():
+            pool[1].shutdown(wait=True)
         fs = self.__dict__.get("_fast")
         if fs is not None:
             fs.close()

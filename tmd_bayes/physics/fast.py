@@ -33,6 +33,9 @@ Method (per parameter set θ; O(n) for the eigen-solve, O(n) per record sample f
 
 from __future__ import annotations
 
+import os
+import threading
+import time
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 
@@ -45,6 +48,7 @@ from tmd_bayes.physics import _secular as sec
 from tmd_bayes.physics.integrators import rk4_map, rk4_spectral_radius
 from tmd_bayes.physics.records import GroundMotion
 from tmd_bayes.physics.structure import TMD, Building, assemble, state_space, top_index
+from tmd_bayes.procs import per_process
 
 __all__ = ["FastModel", "FastStats", "FastSuite", "FAIL_NAMES", "building_arrays", "bare_modes", "BareModes",
            "balanced_groups", "compute_threads", "available_cores", "THREADS_ENV"]
@@ -280,7 +284,6 @@ class FastModel:
     def __getstate__(self):
         state = dict(self.__dict__)
         state.pop("_pool", None)
-        state.pop("_pool_pid", None)
         return state
 
     def __setstate__(self, state):
@@ -288,14 +291,8 @@ class FastModel:
 
     def _executor(self) -> ThreadPoolExecutor:
         """The batch API's thread pool, made once per process (the first chunk runs in the calling thread)."""
-        import os
-
-        pool = self.__dict__.get("_pool")
-        if pool is None or self.__dict__.get("_pool_pid") != os.getpid():
-            pool = ThreadPoolExecutor(max(1, int(self.threads) - 1), thread_name_prefix="fast-batch")
-            object.__setattr__(self, "_pool", pool)
-            object.__setattr__(self, "_pool_pid", os.getpid())
-        return pool
+        return per_process(self, "_pool", lambda: ThreadPoolExecutor(max(1, int(self.threads) - 1),
+                                                                     thread_name_prefix="fast-batch"))
 
     @property
     def bare(self) -> BareModes:
@@ -492,16 +489,12 @@ class _SpinWorker:
     _spins: float | None = None
 
     def __init__(self, fs: "FastSuite"):
-        import os
-        import threading
-
         from tmd_bayes.physics import _spin as spin
 
         self.spin = spin
         if _SpinWorker._spins is None:
             _SpinWorker._spins = spin.spins_per_second()
         self.limit = max(1000, int(spin.SPIN_SECONDS * _SpinWorker._spins))
-        self.pid = os.getpid()
         self.buffers = fs._buffers()
         self.ctrl = np.zeros(spin.C_SIZE, dtype=np.int64)
         self.seq = 0
@@ -543,8 +536,6 @@ class _SpinWorker:
         own()
         if spin.wait_done(ctrl, self.seq, self.limit):
             return
-        import time
-
         while not spin.wait_done(ctrl, self.seq, 1):
             if not self.thread.is_alive():
                 raise RuntimeError(f"the fast-suite worker thread stopped: {self.error!r}")
@@ -564,8 +555,6 @@ THREADS_ENV = "TMD_BAYES_THREADS"
 
 def available_cores() -> int:
     """Cores this process may run on (its CPU affinity where the OS tells, else the CPU count)."""
-    import os
-
     try:
         return max(1, len(os.sched_getaffinity(0)))
     except (AttributeError, OSError):  # pragma: no cover - macOS, Windows
@@ -575,8 +564,6 @@ def available_cores() -> int:
 def compute_threads(requested: int) -> int:
     """Threads a record-suite evaluation or a batch uses: ``requested``, at most the available cores and at
     most ``$TMD_BAYES_THREADS`` when that is a positive integer (anything else there is ignored)."""
-    import os
-
     k = min(max(1, int(requested)), available_cores())
     cap = os.environ.get(THREADS_ENV, "").strip()
     if cap.isdigit() and int(cap) >= 1:
@@ -651,7 +638,7 @@ class FastSuite:
 
     def __getstate__(self):
         state = dict(self.__dict__)
-        for k in ("_spin_worker", "_groups_pid", "_lock_pid"):
+        for k in ("_spin_worker", "_groups_cache", "_lock_cache"):
             state.pop(k, None)
         return state
 
@@ -673,29 +660,17 @@ class FastSuite:
     @property
     def _groups(self) -> list:
         """Record groups, one per thread (:func:`compute_threads` of ``threads``, decided once per process)."""
-        import os
-
-        cached = self.__dict__.get("_groups_pid")
-        if cached is None or cached[0] != os.getpid():
-            k = compute_threads(int(self.threads))
-            cached = (os.getpid(), [np.array(g, dtype=np.int64) for g in balanced_groups(self._sizes, k)])
-            object.__setattr__(self, "_groups_pid", cached)
-        return cached[1]
+        return per_process(self, "_groups_cache", lambda: [np.array(g, dtype=np.int64) for g in
+                                                     balanced_groups(self._sizes, compute_threads(int(self.threads)))])
 
     def _worker(self) -> "_SpinWorker":
-        import os
-
-        w = self.__dict__.get("_spin_worker")
-        if w is None or w.pid != os.getpid():
-            w = _SpinWorker(self)
-            object.__setattr__(self, "_spin_worker", w)
-        return w
+        return per_process(self, "_spin_worker", lambda: _SpinWorker(self))
 
     def close(self) -> None:
         """Stop the worker thread (a daemon thread: it also ends with the process)."""
         w = self.__dict__.pop("_spin_worker", None)
-        if w is not None:
-            w.stop()
+        if w is not None and w[0] == os.getpid():
+            w[1].stop()
 
     def sumsq(self, theta_si):
         """One θ in SI, in the support: (status (R,) int64, sum y^2 (R,), fail). ``fail`` != 0 when the
@@ -709,14 +684,7 @@ class FastSuite:
         return self._sumsq(theta_si, None)
 
     def _lock(self):
-        import os
-        import threading
-
-        cached = self.__dict__.get("_lock_pid")
-        if cached is None or cached[0] != os.getpid():  # a forked child never inherits a held lock
-            cached = (os.getpid(), threading.Lock())
-            object.__setattr__(self, "_lock_pid", cached)
-        return cached[1]
+        return per_process(self, "_lock_cache", threading.Lock)  # a forked child never inherits a held lock
 
     def _sumsq(self, theta_si, w):
         md, kk, cc = (float(x) for x in theta_si)
