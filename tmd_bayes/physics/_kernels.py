@@ -65,6 +65,10 @@ ST_NONFINITE = 3
 MAXIT = 60
 CONV_TOL = 1e-13       # relative Aberth correction below which a root is final (compact solver)
 
+#: the modal recurrences run on mode arrays padded with zero modes to a multiple of this (the vector width
+#: of the loop over modes: no scalar remainder)
+MODE_PAD = 4
+
 #: the modal path's acceptance tests, passed to the kernels as ``tol`` (index: meaning)
 #: 0 SEP: nearly repeated eigenvalues, |l_i - l_k| < SEP |l_i| for neighbours in frequency order
 #: 1 ID: modal identities sum R_i = 0, sum l_i R_i = -1, relative to sum |l_i^k R_i|
@@ -327,19 +331,45 @@ def modal_coef(lam, resid, count, orow, h, substeps, coef):
     for i in range(count):
         li, R, w = _mode_residue(lam, resid, orow, i)
         mu, g0, g1 = rk4_scalar_map(h * li, h, substeps)
-        a = w * R * g0
         bb = w * R * g1
-        c = mu * bb + a
-        if w == 1.0:
-            mu = complex(mu.real, 0.0)
-            c = complex(c.real, 0.0)
-            bb = complex(bb.real, 0.0)
-        coef[0, i] = mu.real
-        coef[1, i] = mu.imag
-        coef[2, i] = c.real
-        coef[3, i] = c.imag
-        coef[4, i] = bb.real
-        coef[5, i] = bb.imag
+        store_mode(coef, i, mu, mu * bb + w * R * g0, bb, w == 1.0)
+
+
+@_jit
+def store_mode(coef, i, mu, c, b, real):
+    """Column i of the modal coefficients: rows mu.re, mu.im, c.re, c.im, b.re, b.im (a real eigenvalue's
+    mode keeps the real parts only)."""
+    if real:
+        mu = complex(mu.real, 0.0)
+        c = complex(c.real, 0.0)
+        b = complex(b.real, 0.0)
+    coef[0, i] = mu.real
+    coef[1, i] = mu.imag
+    coef[2, i] = c.real
+    coef[3, i] = c.imag
+    coef[4, i] = b.real
+    coef[5, i] = b.imag
+
+
+@_jit
+def padded_modes(coef, nm, u0):
+    """The recurrences' arrays from coef[:, :nm], padded with zero modes to a multiple of MODE_PAD:
+    (npad, mu.re, mu.im, c.re, c.im, w.re, w.im) with the state at the first sample w = -b u0."""
+    npad = ((nm + MODE_PAD - 1) // MODE_PAD) * MODE_PAD
+    mr = np.zeros(npad)
+    mi = np.zeros(npad)
+    cr = np.zeros(npad)
+    ci = np.zeros(npad)
+    zr = np.zeros(npad)
+    zi = np.zeros(npad)
+    for k in range(nm):
+        mr[k] = coef[0, k]
+        mi[k] = coef[1, k]
+        cr[k] = coef[2, k]
+        ci[k] = coef[3, k]
+        zr[k] = -coef[4, k] * u0
+        zi[k] = -coef[5, k] * u0
+    return npad, mr, mi, cr, ci, zr, zi
 
 
 @_jit
@@ -407,11 +437,6 @@ def modal_setup(bare, mf, md, kk, cc, h, substeps, coef, tol, orow, lam_out):
     return count, FAIL_NONE, rho, sweeps
 
 
-#: the modal recurrences run on mode arrays padded with zero modes to a multiple of this (the vector width
-#: of the loop over modes: no scalar remainder)
-MODE_PAD = 4
-
-
 @_jit_sum
 def modal_run(coef, nm, u, y, want_y):
     """Run the modal recurrences of :func:`modal_setup`; y (N,) gets the top-floor displacement (m)
@@ -420,23 +445,11 @@ def modal_run(coef, nm, u, y, want_y):
     The loop over modes is the inner one, vectorised over modes padded to MODE_PAD with zero modes; four
     time steps are taken per pass over the modes, so each mode's coefficients and state are loaded once
     per four steps (the state stays in registers between them)."""
-    npad = ((nm + MODE_PAD - 1) // MODE_PAD) * MODE_PAD
-    mr = np.zeros(npad)
-    mi = np.zeros(npad)
-    cr = np.zeros(npad)
-    ci = np.zeros(npad)
-    zr = np.zeros(npad)
-    zi = np.zeros(npad)
-    sb = 0.0
     u0 = u[0]
+    npad, mr, mi, cr, ci, zr, zi = padded_modes(coef, nm, u0)
+    sb = 0.0
     for k in range(nm):
-        mr[k] = coef[0, k]
-        mi[k] = coef[1, k]
-        cr[k] = coef[2, k]
-        ci[k] = coef[3, k]
         sb += coef[4, k]
-        zr[k] = -coef[4, k] * u0
-        zi[k] = -coef[5, k] * u0
     N = u.size
     y0 = sb * u0
     for k in range(nm):

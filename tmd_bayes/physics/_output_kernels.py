@@ -14,7 +14,8 @@ import numpy as np
 from numba import njit
 
 from tmd_bayes.physics._kernels import (FAIL_CLOSE_EIGENVALUES, FAIL_MODAL_IDENTITY, FAIL_NONE, FAIL_NONFINITE,
-                                         distinct_neighbours, modal_eigen, rk4_radius, rk4_scalar_map)
+                                         distinct_neighbours, modal_eigen, padded_modes, rk4_radius,
+                                         rk4_scalar_map, store_mode)
 
 __all__ = ["dense_misfit", "modal_outputs_setup", "modal_outputs_run", "tridiag_misfit"]
 
@@ -129,17 +130,9 @@ def modal_outputs_setup(bare, mf, md, kk, cc, h, substeps, E0, E1, E2, D, rf, to
             g0s[j] += w * abs(X[j])
             g1s[j] += w * abs(li * X[j])
         mu, g0, g1 = rk4_scalar_map(h * li, h, substeps)
-        c = mu * g1 + g0
+        store_mode(coef, i, mu, mu * g1 + g0, g1, real)
         if real:
-            mu = complex(mu.real, 0.0)
-            c = complex(c.real, 0.0)
             g1 = complex(g1.real, 0.0)
-        coef[0, i] = mu.real
-        coef[1, i] = mu.imag
-        coef[2, i] = c.real
-        coef[3, i] = c.imag
-        coef[4, i] = g1.real
-        coef[5, i] = g1.imag
         l2 = li * li
         for r in range(R):
             cr = 0j
@@ -173,25 +166,12 @@ def modal_outputs_run(coef, nm, A, Bm, e, sA, sB, stroke, u):  # pragma: no cove
     contiguous run of states (vectorised over the samples, no per-sample reduction over the modes; four modes
     per pass over the block's outputs)."""
     R = A.shape[0]
-    npad = ((nm + 3) // 4) * 4
-    K2 = 2 * npad
-    mr = np.zeros(npad)
-    mi = np.zeros(npad)
-    cr = np.zeros(npad)
-    ci = np.zeros(npad)
-    zr = np.zeros(npad)
-    zi = np.zeros(npad)
+    # q[0] = 0: w[0] = -g1 u[0] (every row is then its feed-through D u[0])
+    npad, mr, mi, cr, ci, zr, zi = padded_modes(coef, nm, u[0])
+    K2 = 2 * npad  # npad is a multiple of 4 (_kernels.MODE_PAD)
     RR = R + 1 if stroke else R
     M = np.zeros((RR, K2))  # row r on (Re w, Im w); the last row the stroke
-    u0 = u[0]
     for k in range(nm):
-        mr[k] = coef[0, k]
-        mi[k] = coef[1, k]
-        cr[k] = coef[2, k]
-        ci[k] = coef[3, k]
-        # q[0] = 0: w[0] = -g1 u[0] (every row is then its feed-through D u[0])
-        zr[k] = -coef[4, k] * u0
-        zi[k] = -coef[5, k] * u0
         for r in range(R):
             M[r, k] = A[r, k]
             M[r, npad + k] = Bm[r, k]
