@@ -445,11 +445,25 @@ def modal_run(coef, nm, u, y, want_y):
     The loop over modes is the inner one, vectorised over modes padded to MODE_PAD with zero modes; four
     time steps are taken per pass over the modes, so each mode's coefficients and state are loaded once
     per four steps (the state stays in registers between them)."""
-    u0 = u[0]
-    npad, mr, mi, cr, ci, zr, zi = padded_modes(coef, nm, u0)
+    # the arrays of padded_modes, made here: with them made in a call, LLVM vectorises the recurrence's sums
+    # differently, which moves a few results by one ulp and, through NUTS's sensitivity, the committed reports
+    npad = ((nm + MODE_PAD - 1) // MODE_PAD) * MODE_PAD
+    mr = np.zeros(npad)
+    mi = np.zeros(npad)
+    cr = np.zeros(npad)
+    ci = np.zeros(npad)
+    zr = np.zeros(npad)
+    zi = np.zeros(npad)
     sb = 0.0
+    u0 = u[0]
     for k in range(nm):
+        mr[k] = coef[0, k]
+        mi[k] = coef[1, k]
+        cr[k] = coef[2, k]
+        ci[k] = coef[3, k]
         sb += coef[4, k]
+        zr[k] = -coef[4, k] * u0
+        zi[k] = -coef[5, k] * u0
     N = u.size
     y0 = sb * u0
     for k in range(nm):
