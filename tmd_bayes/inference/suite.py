@@ -52,9 +52,8 @@ AGGREGATES = ("sum", "normalized")
 POINTWISE_VAR = "top_displacement"
 
 
-def partition(sizes, groups: int) -> list[list[int]]:
-    """Indices 0..len(sizes)-1 in ``groups`` lists of about equal total size (largest first, greedy)."""
-    return balanced_groups(sizes, groups)
+#: indices 0..len(sizes)-1 in ``groups`` lists of about equal total size (the physics layer's helper)
+partition = balanced_groups
 
 
 @dataclass(frozen=True, eq=False)

@@ -76,23 +76,9 @@ MODE_PAD = 4
 DEFAULT_TOL = np.array([1e-10, 1e-9, 20.0])
 
 
-@_jit
-def _abs2(z):
-    return z.real * z.real + z.imag * z.imag
-
-
-@_jit
-def _inv(z):
-    d = z.real * z.real + z.imag * z.imag
-    if d > 1e-290 and d < 1e290:
-        return complex(z.real / d, -z.imag / d)
-    a = max(abs(z.real), abs(z.imag))  # scaled near under/overflow; 1/0 = inf (caught by the callers)
-    if a == 0.0:
-        return complex(np.inf, 0.0)
-    zr = z.real / a
-    zi = z.imag / a
-    dd = zr * zr + zi * zi
-    return complex(zr / dd / a, -zi / dd / a)
+# complex helpers shared with the secular solver (one definition: _secular's)
+_abs2 = sec._abs2
+_inv = sec._inv
 
 
 @_jit
@@ -615,30 +601,16 @@ def suite_serve(ctrl, last, limit, lam, resid, orow, recs, U, off, hs, substeps,
 def fast_batch(thetas_si, bare, mf, h, substeps, u, Y, want_y, status, fail, ss, rho, sweeps, tol):
     """:func:`fast_one` over the rows of ``thetas_si`` (B, 3) in one compiled call: fills status, fail, ss,
     rho, sweeps (B,) and Y (B, N) when ``want_y``; rows with fail != 0 are left for the fallback. θ rows
-    must be in the support. Each row gets exactly :func:`fast_one`'s numbers (the same kernels; a row's
-    recurrence is already vectorised over its modes, so batching saves the per-call overhead only)."""
-    B = thetas_si.shape[0]
-    m = bare[0].size + 2
-    coef = np.empty((6, m))
-    lam = np.empty(m, dtype=np.complex128)
+    must be in the support. Each row is :func:`fast_one` itself (a row's recurrence is already vectorised
+    over its modes, so batching saves the per-call overhead only)."""
     noy = np.empty(0)
-    for b in range(B):
-        nm, fl, r, sw = modal_setup(bare, mf, thetas_si[b, 0], thetas_si[b, 1], thetas_si[b, 2], h, substeps,
-                                    coef, tol, 0, lam)
+    for b in range(thetas_si.shape[0]):
+        st, fl, s2, r, sw = fast_one(thetas_si[b], bare, mf, h, substeps, u, Y[b] if want_y else noy, want_y, tol)
+        status[b] = st
         fail[b] = fl
+        ss[b] = s2
         rho[b] = r
         sweeps[b] = sw
-        ss[b] = 0.0
-        status[b] = ST_OK
-        if fl != FAIL_NONE:
-            continue
-        if r > 1.0:
-            status[b] = ST_UNSTABLE
-            continue
-        s2 = modal_run(coef, nm, u, Y[b] if want_y else noy, want_y)
-        ss[b] = s2
-        if not np.isfinite(s2):
-            status[b] = ST_NONFINITE
 
 
 @_jit
