@@ -23,6 +23,7 @@ from tmd_bayes._version import __version__
 from tmd_bayes.commands import COMMANDS
 from tmd_bayes.errors import USER_ERRORS
 from tmd_bayes.fileio import describe_os_error, format_bytes, output_session
+from tmd_bayes.procs import single_threaded_linalg
 
 __all__ = ["main", "build_parser"]
 
@@ -162,6 +163,7 @@ def main(argv: list[str] | None = None) -> int:
         if not getattr(args, "func", None):
             parser.print_help()
             return 2
+        single_threaded_linalg()  # no BLAS pool of this process or of the workers it starts fights for the cores
         try:
             with output_session():
                 return int(args.func(args) or 0)

@@ -11,6 +11,15 @@ Ctrl-C never lands inside HDF5 or a half-done rename; the signal is handled as u
 
 :func:`per_process` keeps an object's threads, pools and locks per process: a forked child makes its own
 instead of using its parent's (whose threads do not exist in the child, and whose locks may be held).
+
+:func:`single_threaded_linalg` caps every BLAS / OpenMP thread pool of the process at one thread
+(threadpoolctl), whatever the environment says, and sets the thread variables for the processes it starts.
+It is called once per process wherever a likelihood or a gradient is evaluated (the likelihoods call it, so
+a forked or spawned worker applies it at its first evaluation), in every worker the package starts (the MH
+and checkpoint pools' initializers, PyMC's chain processes through :func:`parent_bound_context`, Dask workers
+through their tasks) and by the command line. Several chains, suite threads or Dask workers on two cores
+then never run BLAS pools of their own on top of each other: with OpenBLAS's default threads, two PyMC
+chain processes under load spent 30 ms a gradient instead of 0.9 ms.
 """
 
 from __future__ import annotations
@@ -22,7 +31,15 @@ import sys
 import threading
 import time
 
-__all__ = ["die_with_parent", "parent_bound_context", "signals_deferred", "per_process", "STOP_SIGNALS"]
+__all__ = ["die_with_parent", "parent_bound_context", "signals_deferred", "per_process", "STOP_SIGNALS",
+           "single_threaded_linalg", "LINALG_THREAD_ENV"]
+
+#: environment variables that size the thread pools of BLAS / OpenMP libraries when they load (set to 1 by
+#: :func:`single_threaded_linalg`, so that a library loaded later, or a process started later, starts single-threaded)
+LINALG_THREAD_ENV = ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS", "BLIS_NUM_THREADS",
+                     "VECLIB_MAXIMUM_THREADS", "NUMEXPR_NUM_THREADS")
+
+_SINGLE_THREADED_PID: int | None = None  # the process in which single_threaded_linalg last took effect
 
 #: the signals that stop a run cleanly (a checkpoint is written): Ctrl-C, kill, a closed terminal
 STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM) + ((signal.SIGHUP,) if hasattr(signal, "SIGHUP") else ())
@@ -71,6 +88,33 @@ def die_with_parent(parent_pid: int | None = None, *, interval: float = 0.5) -> 
     return "watchdog"
 
 
+def single_threaded_linalg() -> bool:
+    """Run every linear-algebra thread pool of this process with one thread (once per process; cheap after).
+
+    Sets :data:`LINALG_THREAD_ENV` to ``"1"`` (libraries loaded later, and the processes this one starts, read
+    them) and limits the pools of the libraries already loaded — numpy's and scipy's OpenBLAS (scipy.linalg is
+    imported first so that its copy is loaded), MKL, OpenMP — with ``threadpoolctl.threadpool_limits(1)``,
+    which stays in force for the rest of the process. Returns True when it acted, False when this process was
+    already done (a forked child acts again: its pid differs).
+
+    The package's likelihoods call it on every evaluation (a comparison of pids after the first call), so it
+    holds in any process that evaluates one — the Python API's included, where it changes the BLAS threads of
+    the calling program too (a likelihood evaluation is cheaper single-threaded: the matrices are small).
+    """
+    global _SINGLE_THREADED_PID
+    pid = os.getpid()
+    if _SINGLE_THREADED_PID == pid:
+        return False
+    for name in LINALG_THREAD_ENV:
+        os.environ[name] = "1"
+    import scipy.linalg  # noqa: F401  (loads scipy's own OpenBLAS, so that it is limited too)
+    from threadpoolctl import threadpool_limits
+
+    threadpool_limits(limits=1)
+    _SINGLE_THREADED_PID = pid
+    return True
+
+
 def per_process(obj, name: str, make):
     """``make()``, made once per process and kept in ``obj.__dict__[name]`` as (pid, value) (frozen dataclasses
     too); a forked child makes its own. Drop ``name`` when pickling ``obj``."""
@@ -83,7 +127,8 @@ def per_process(obj, name: str, make):
 
 
 def parent_bound_context(method: str | None = None, env: dict | None = None):
-    """A ``multiprocessing`` context whose processes call :func:`die_with_parent` before their target runs.
+    """A ``multiprocessing`` context whose processes call :func:`die_with_parent` and
+    :func:`single_threaded_linalg` before their target runs.
 
     For libraries that start their own worker processes and take a context (PyMC's ``pm.sample(mp_ctx=...)``
     and ``pm.sample_smc(mp_ctx=...)``): their workers then end with the run, ``kill -9`` included. ``env``
@@ -102,6 +147,7 @@ def parent_bound_context(method: str | None = None, env: dict | None = None):
         def run(self):
             die_with_parent(getattr(self, "_tmd_parent", None))
             os.environ.update(extra)
+            single_threaded_linalg()
             super().run()
 
     ctx = type(base)()

@@ -412,9 +412,10 @@ _PROCESS_WORKER: _Worker | None = None  # set only inside pool worker processes,
 
 def _init_worker(worker: _Worker, parent_pid: int | None = None):
     global _PROCESS_WORKER
-    from tmd_bayes.procs import die_with_parent
+    from tmd_bayes.procs import die_with_parent, single_threaded_linalg
 
     die_with_parent(parent_pid)  # a killed parent (kill -9 included) takes its workers with it
+    single_threaded_linalg()
     _PROCESS_WORKER = worker
     ev = worker.event
 

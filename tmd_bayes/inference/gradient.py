@@ -45,6 +45,7 @@ from tmd_bayes.physics.quantities import output_rows
 from tmd_bayes.inference.likelihood import (STATUS_NONFINITE, STATUS_OK, STATUS_OUT_OF_SUPPORT, STATUS_STROKE,
                                             STATUS_UNSTABLE, theta_to_si)
 from tmd_bayes.physics.structure import MEGA, TMD, assemble, state_space, top_index
+from tmd_bayes.procs import single_threaded_linalg
 
 __all__ = ["state_matrix_and_derivatives", "rk4_map_derivatives", "rk4_map_derivatives_blocks", "loglike_and_grad",
            "in_support"]
@@ -198,6 +199,7 @@ def loglike_and_grad(likelihood, theta, *, check_stability=True):
     """Log-likelihood and its exact gradient (see :func:`_loglike_and_grad`); the first call in a process says
     so on stderr if the gradient kernels compile (:func:`tmd_bayes.physics.compile_notice.compiling`)."""
     global _GRAD_WARM
+    single_threaded_linalg()
     if _GRAD_WARM:
         return _loglike_and_grad(likelihood, theta, check_stability=check_stability)
     from tmd_bayes.physics.compile_notice import compiling

@@ -49,6 +49,7 @@ from tmd_bayes.physics.records import GroundMotion
 from tmd_bayes.physics.simulate import METHODS
 from tmd_bayes.physics.structural_integrators import DEFAULT_RHO_INF, STRUCTURAL_METHODS, integrate
 from tmd_bayes.physics.structure import MEGA, TMD, Building, assemble, state_space, top_index
+from tmd_bayes.procs import single_threaded_linalg
 
 __all__ = ["Likelihood", "STATUS_OK", "STATUS_OUT_OF_SUPPORT", "STATUS_UNSTABLE", "STATUS_NONFINITE",
            "STATUS_STROKE", "STATUS_NAMES", "theta_to_si", "ENGINES", "Objective"]
@@ -203,7 +204,9 @@ class Likelihood:
         return t.shape == (3,) and bool(np.all(np.isfinite(t))) and bool(np.all(t > 0))
 
     def _si(self, theta):
-        """θ -> SI array (3,), or None outside the support."""
+        """θ -> SI array (3,), or None outside the support. Every evaluation passes here: the process's
+        linear algebra is made single-threaded first (:func:`tmd_bayes.procs.single_threaded_linalg`)."""
+        single_threaded_linalg()
         t = np.asarray(theta, dtype=float)
         if t.shape != (3,):
             return None

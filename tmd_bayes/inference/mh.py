@@ -609,9 +609,10 @@ def run_chains(loglike, prior, initial, settings: MHSettings, seed: int, chains:
 def _worker_init(parent_pid: int, threads: int) -> None:
     """A chain's worker process: it dies with its parent, and a record suite's evaluation in it uses at most
     ``threads`` threads (the chains' processes share the cores: processes x threads <= cores)."""
-    from tmd_bayes.procs import die_with_parent
+    from tmd_bayes.procs import die_with_parent, single_threaded_linalg
 
     die_with_parent(parent_pid)
+    single_threaded_linalg()
     os.environ[THREADS_ENV] = str(int(threads))
 
 

@@ -42,7 +42,7 @@ from tmd_bayes.physics.simulate import simulate
 from tmd_bayes.physics.structural_integrators import DEFAULT_RHO_INF
 from tmd_bayes.physics.structure import TMD, Building
 from tmd_bayes.physics.suites import RecordSuite
-from tmd_bayes.procs import per_process
+from tmd_bayes.procs import per_process, single_threaded_linalg
 
 __all__ = ["SuiteLikelihood", "AGGREGATES", "likelihood_for", "pointwise_for_draws", "partition", "attach_pointwise",
            "POINTWISE_VAR"]
@@ -225,6 +225,7 @@ class SuiteLikelihood:
         """Each record's weighted log-likelihood term, shape (R,), and one status (the first non-OK one in
         record order); all -inf unless status is OK."""
         w = self.weights
+        single_threaded_linalg()
         t = np.asarray(theta, dtype=float)
         R = len(self.members)
         if not (t.shape == (3,) and np.all(np.isfinite(t)) and np.all(t > 0)):

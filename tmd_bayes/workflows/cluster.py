@@ -82,6 +82,7 @@ def dask_client(scheduler: str | None = None, *, workers: int | None = None, def
         except (OSError, TimeoutError, ValueError) as e:
             raise UsageError(f"--scheduler {scheduler}: cannot connect ({type(e).__name__}: {e})") from None
         try:
+            _prepare(client)
             yield client, dashboard_link(client)
         finally:
             client.close()
@@ -92,19 +93,49 @@ def dask_client(scheduler: str | None = None, *, workers: int | None = None, def
     if n < 1:
         raise UsageError(f"--workers {n}: must be >= 1")
     from tmd_bayes.physics.fast import THREADS_ENV, available_cores
+    from tmd_bayes.procs import LINALG_THREAD_ENV
 
-    # each worker's record-suite evaluations get its share of the cores (workers x threads <= cores)
+    # each worker's record-suite evaluations get its share of the cores (workers x threads <= cores), and its
+    # BLAS / OpenMP pools one thread (set again by single_threaded_linalg in every task)
+    env = {THREADS_ENV: str(max(1, available_cores() // n)), **{k: "1" for k in LINALG_THREAD_ENV}}
     cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True,
                            dashboard_address="127.0.0.1:0", silence_logs=logging.ERROR,
-                           host="127.0.0.1", env={THREADS_ENV: str(max(1, available_cores() // n))})
+                           host="127.0.0.1", env=env)
     try:
         client = Client(cluster, set_as_default=False)
         try:
+            _prepare(client)
             yield client, dashboard_link(client)
         finally:
             client.close()
     finally:
         cluster.close()
+
+
+class SingleThreadedLinalg:
+    """A Dask worker plugin: the worker's BLAS / OpenMP pools run one thread
+    (:func:`tmd_bayes.procs.single_threaded_linalg`), set when the worker takes the plugin — on every worker
+    of the cluster, those that join later included — before it runs any of the study's tasks."""
+
+    name = "tmd-bayes-single-threaded-linalg"
+    idempotent = True
+
+    def setup(self, worker=None):
+        from tmd_bayes.procs import single_threaded_linalg
+
+        single_threaded_linalg()
+
+    def teardown(self, worker=None):  # pragma: no cover - nothing to undo
+        pass
+
+
+def _prepare(client):
+    """What every client of the package's clusters does first: the single-threaded-linalg worker plugin."""
+    from distributed.diagnostics.plugin import WorkerPlugin
+
+    plugin = type("TmdBayesWorkerPlugin", (SingleThreadedLinalg, WorkerPlugin), {})()
+    client.register_plugin(plugin, name=SingleThreadedLinalg.name)
+    return client
 
 
 def dask_mapper(client, poll: float = 0.1):

@@ -47,6 +47,7 @@ import numpy as np
 from tmd_bayes.config import MAX_MODEL_BYTES, ConfigError, load_model_text, parse_model_text
 from tmd_bayes.errors import UsageError
 from tmd_bayes.fileio import read_input_text
+from tmd_bayes.procs import single_threaded_linalg
 
 __all__ = ["Axis", "Case", "Study", "CaseResult", "load_study", "case_seed", "run_case", "study_dataset",
            "run_study", "StudyOutcome", "SAMPLERS", "STUDY_VERSION"]
@@ -485,6 +486,7 @@ def run_case(case_id: str, model_text: str, model_path: str, overrides: dict, sa
 
     from tmd_bayes.inference.runfile import save_run
 
+    single_threaded_linalg()  # a Dask worker of any cluster, started by whoever started it
     t0 = time.perf_counter()
     model = load_model_text(model_text, model_path, overrides=overrides)
     if sampler == "mh":
