@@ -73,6 +73,10 @@ def run(args: argparse.Namespace) -> int:
         out = Path(args.out)
         if not out.is_dir():
             raise UsageError(f"--out {out}: no such folder")
+        held = next((i for i in inputs if same_target(Path(i).parent, out)), None)
+        if held is not None:  # as a report folder: an output folder never holds an input
+            raise UsageError(f"--out {out}: holds the input {held}; an output never replaces an input (give "
+                             f"another folder)")
         wp_csv = csv_kind("work-precision", ",".join(f.name for f in fields(WPRow)))
         check_output_path(out / "work_precision.csv", "--out", kind=wp_csv, inputs=inputs)
         if plot is None or not same_target(plot, out / "work_precision.png"):

@@ -79,6 +79,10 @@ def _check_args(args):
         raise UsageError(f"--checkpoint-every {args.checkpoint_every}: must be >= 0")
     if args.checkpoint_seconds is not None and not args.checkpoint_seconds >= 0:
         raise UsageError(f"--checkpoint-seconds {args.checkpoint_seconds:g}: must be >= 0")
+    if args.scheduler:  # a malformed address is refused before anything is read or written
+        from tmd_bayes.workflows.cluster import check_scheduler_address
+
+        check_scheduler_address(args.scheduler)
     if args.scheduler and args.processes is not None:
         raise UsageError("--processes applies to local runs; with --scheduler the cluster's workers run the chains")
     if args.sampler == "mh":

@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import argparse
+import math
+import signal
 import sys
 
 from tmd_bayes.errors import UsageError
@@ -22,6 +24,10 @@ def register(sub):
                    help="LocalCluster worker processes (default: min(cases to run, CPUs))")
     p.add_argument("--resume", action="store_true",
                    help="continue the study in DIR (a plain run into DIR also skips finished cases)")
+    p.add_argument("--timeout", type=float, metavar="SECONDS",
+                   help="how long to wait for the scheduler to answer and for a usable worker (none there, all lost, "
+                        "or restarting in a loop) before giving up, exit status 2 and the finished cases kept "
+                        "(default 60)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=run)
 
@@ -33,14 +39,22 @@ def run(args: argparse.Namespace) -> int:
         raise UsageError(f"--workers {args.workers}: must be >= 1")
     if args.workers is not None and args.scheduler:
         raise UsageError("--workers applies to the local cluster; an existing cluster has its own workers")
+    if args.timeout is not None and not (args.timeout > 0 and math.isfinite(args.timeout)):
+        raise UsageError(f"--timeout {args.timeout:g}: must be a number of seconds > 0")
+    if args.scheduler:  # a malformed address is refused before anything is read or written
+        from tmd_bayes.workflows.cluster import check_scheduler_address
+
+        check_scheduler_address(args.scheduler)
     study = load_study(args.study)
     outcome = run_study(study, args.out, scheduler=args.scheduler, workers=args.workers, resume=args.resume,
-                        progress=not args.no_progress)
+                        progress=not args.no_progress, timeout=args.timeout)
     if outcome.interrupted:
-        print(f"tmd-bayes study: interrupted: {len(outcome.skipped) + len(outcome.ran)} of {outcome.n_cases} cases "
+        signum = int(outcome.signum or signal.SIGINT)
+        print(f"tmd-bayes study: {signal.Signals(signum).name}: interrupted: "
+              f"{len(outcome.skipped) + len(outcome.ran)} of {outcome.n_cases} cases "
               f"finished (in {args.out}/cases); continue with: tmd-bayes study {args.study} --out {args.out} "
               f"--resume", file=sys.stderr)
-        return 130
+        return 128 + signum
     print(f"cases: {outcome.n_cases}; ran {len(outcome.ran)}, skipped {len(outcome.skipped)} (finished before), "
           f"failed {len(outcome.failed)}")
     for cid, msg in outcome.failed.items():

@@ -128,7 +128,8 @@ def study_figures(ds):
         def draw(ax, xv, sub, color, llabel):
             m = sub["mean"].sel(param=p).values
             lo, hi = sub["hdi_low"].sel(param=p).values, sub["hdi_high"].sel(param=p).values
-            ax.errorbar(xv, m, yerr=[m - lo, hi - m], fmt=solid, color=color, capsize=3,
+            # a mean outside its own HDI (a stuck chain) draws no bar on that side rather than failing the page
+            ax.errorbar(xv, m, yerr=[np.fmax(m - lo, 0), np.fmax(hi - m, 0)], fmt=solid, color=color, capsize=3,
                         label="mean, 94 % HDI" + (f" ({llabel})" if llabel else ""))
             ax.plot(xv + (0.08 if categorical else 0), sub["mode_bin"].sel(param=p).values, dashed, color=color,
                     mfc="none", alpha=0.8, label="mode bin")

@@ -7,6 +7,13 @@ keeps one core busy). Either way the context manager yields ``(client, dashboard
 when the scheduler serves no dashboard (it needs bokeh), and closes what it started. The client is not made
 Dask's default scheduler: tasks go to it explicitly (``client.submit``), and xarray, which would otherwise guard
 every netCDF write with a distributed lock, keeps its local locks.
+
+Every wait on a cluster is bounded. :func:`check_scheduler_address` refuses a malformed ``--scheduler`` at once;
+before the client is made, :func:`probe_scheduler` asks the address for its identity within ``timeout`` seconds, so
+a server that is not Dask, or that accepts a connection and never answers, is one line instead of a hang (Dask's own
+connect timeout does not cover its handshake). While tasks run, :class:`ClusterWatch` gives up with one line when the
+cluster has had no usable worker for ``timeout`` seconds (none ever came, all were lost, or they keep restarting),
+and :class:`ClusterError` names a lost scheduler.
 """
 
 from __future__ import annotations
@@ -14,11 +21,164 @@ from __future__ import annotations
 import contextlib
 import logging
 import os
+import re
 import time
 
-from tmd_bayes.errors import UsageError
+from tmd_bayes.errors import UsageError, UserError
+from tmd_bayes.fileio import describe_os_error
 
-__all__ = ["dask_client", "dashboard_link", "executing", "dask_mapper"]
+__all__ = ["dask_client", "dashboard_link", "executing", "dask_mapper", "check_scheduler_address", "probe_scheduler",
+           "ClusterError", "ClusterWatch", "quiet_distributed", "DEFAULT_TIMEOUT"]
+
+#: seconds a study waits for the scheduler to answer and for a usable worker before it gives up
+DEFAULT_TIMEOUT = 60.0
+#: the address schemes a remote scheduler can have (``inproc://`` lives in one process only)
+SCHEMES = ("tcp", "tls", "ws", "wss")
+
+
+class ClusterError(UserError):
+    """The cluster cannot run the tasks (no scheduler answers, no workers, workers or scheduler lost): one line."""
+
+
+def check_scheduler_address(address: str, option: str = "--scheduler") -> str:
+    """``address`` if it is ``[SCHEME://]HOST:PORT`` with a known scheme and a port in 1..65535, else UsageError.
+
+    Nothing is connected to: a malformed address (``not a url``, ``tcp://``, ``inproc://nothing``, port 99999) is
+    refused at once, before any input is read or any output touched.
+    """
+    text = str(address).strip()
+    scheme, sep, rest = text.partition("://")
+    if not sep:
+        scheme, rest = "tcp", text
+    scheme = scheme.lower()
+    if scheme not in SCHEMES:
+        raise UsageError(f"{option} {address}: unknown scheme {scheme + '://'!r}; give tcp://HOST:PORT (a running "
+                         f"`dask scheduler`)" if scheme != "inproc" else
+                         f"{option} {address}: an inproc:// scheduler lives inside one process; give tcp://HOST:PORT "
+                         f"of a running `dask scheduler`")
+    m = re.fullmatch(r"(\[[0-9A-Fa-f:.]+\]|[A-Za-z0-9._-]+):([0-9]{1,6})/?", rest)
+    if not m:
+        raise UsageError(f"{option} {address}: not an address; give {scheme}://HOST:PORT (e.g. tcp://127.0.0.1:8786)")
+    port = int(m.group(2))
+    if not 1 <= port <= 65535:
+        raise UsageError(f"{option} {address}: port {port} is not in 1..65535")
+    return f"{scheme}://{m.group(1)}:{port}"
+
+
+def probe_scheduler(address: str, timeout: float = DEFAULT_TIMEOUT, option: str = "--scheduler") -> dict:
+    """The scheduler's identity (``{"type": "Scheduler", "n_workers": ...}``), asked for within ``timeout`` s.
+
+    Raises
+    ------
+    ClusterError
+        One line: nothing listens there, it does not answer in time (a server that is not Dask, or one that
+        accepts connections and never replies), or it answers but is not a Dask scheduler.
+    """
+    import asyncio
+    import socket
+
+    from distributed.comm import connect
+
+    host, _, port = address.partition("://")[2].rpartition(":")
+    try:  # a plain TCP connect first: "connection refused" at once, where Dask would retry until its timeout
+        socket.create_connection((host.strip("[]"), int(port)), timeout=timeout).close()
+    except socket.timeout:
+        raise ClusterError(f"{option} {address}: cannot connect (no answer within {timeout:g} s)") from None
+    except OSError as e:
+        raise ClusterError(f"{option} {address}: cannot connect ({describe_os_error(e)})") from None
+
+    async def ask():
+        comm = await connect(address, timeout=timeout)
+        try:
+            await comm.write({"op": "identity", "reply": True})
+            return await comm.read()
+        finally:
+            comm.abort()
+
+    async def bounded():
+        return await asyncio.wait_for(ask(), timeout)
+
+    with quiet_distributed():
+        try:
+            ident = asyncio.run(bounded())
+        except (asyncio.TimeoutError, TimeoutError):
+            raise ClusterError(f"{option} {address}: no Dask scheduler answered within {timeout:g} s (the server "
+                               f"there accepts connections but does not speak Dask's protocol, or is stuck)") from None
+        except OSError as e:
+            why = str(e).splitlines()[0] if str(e) else type(e).__name__
+            raise ClusterError(f"{option} {address}: cannot connect ({why})") from None
+        except Exception as e:  # noqa: BLE001 - whatever the far end sent, it is not a scheduler's answer
+            raise ClusterError(f"{option} {address}: not a Dask scheduler (its answer could not be read: "
+                               f"{type(e).__name__})") from None
+    if not isinstance(ident, dict) or ident.get("type") != "Scheduler":
+        what = ident.get("type") if isinstance(ident, dict) else type(ident).__name__
+        raise ClusterError(f"{option} {address}: not a Dask scheduler (it says it is a {what}); give the "
+                           f"scheduler's address, not a worker's")
+    return ident
+
+
+@contextlib.contextmanager
+def quiet_distributed(level: int = logging.CRITICAL):
+    """distributed's and tornado's loggers at ``level`` within the block (their tracebacks about a lost
+    connection would follow the one line that says what is wrong)."""
+    names = ("distributed", "tornado")
+    old = {n: logging.getLogger(n).level for n in names}
+    try:
+        for n in names:
+            logging.getLogger(n).setLevel(level)
+        yield
+    finally:
+        for n, lv in old.items():
+            logging.getLogger(n).setLevel(lv)
+
+
+class ClusterWatch:
+    """Bounded waits on a cluster: call :meth:`poll` with the workers the scheduler has now, :meth:`progress`
+    when a task finishes; :meth:`poll` raises :class:`ClusterError` once ``timeout`` seconds have passed with
+    no usable worker.
+
+    A worker is usable once it has stayed connected for ``settle`` seconds (a worker restarting in a loop, for
+    instance over its memory limit, never is). The message says which: no worker ever came, all were lost, or
+    they keep leaving.
+    """
+
+    def __init__(self, address: str, timeout: float = DEFAULT_TIMEOUT, *, settle: float | None = None,
+                 clock=time.monotonic):
+        self.address, self.timeout, self.clock = address, float(timeout), clock
+        self.settle = min(5.0, self.timeout / 3) if settle is None else float(settle)
+        self.since: dict[str, float] = {}   # worker address -> when it was first seen (this connection)
+        self.joined = 0
+        self.left = 0
+        self.last_ok = clock()
+
+    def progress(self) -> None:
+        """A task finished: the cluster works."""
+        self.last_ok = self.clock()
+
+    def poll(self, workers) -> None:
+        now = self.clock()
+        workers = set(workers)
+        for w in workers - set(self.since):
+            self.since[w] = now
+            self.joined += 1
+        for w in set(self.since) - workers:
+            del self.since[w]
+            self.left += 1
+        if any(now - t >= self.settle for t in self.since.values()):
+            self.last_ok = now
+            return
+        if now - self.last_ok <= self.timeout:
+            return
+        wait = f"{self.timeout:g} s"
+        if not self.joined:
+            raise ClusterError(f"no workers: the scheduler {self.address} has had no worker for {wait}; start some "
+                               f"with `dask worker {self.address}`")
+        if not workers:
+            raise ClusterError(f"workers lost: all {self.joined} worker(s) of {self.address} left and none came back "
+                               f"within {wait}")
+        raise ClusterError(f"workers keep restarting: {self.joined} worker(s) joined {self.address} and {self.left} "
+                           f"left, none stayed up for {self.settle:g} s, in {wait} without a case finishing (a worker "
+                           f"over its memory limit?)")
 
 
 def dashboard_link(client) -> str | None:
@@ -77,14 +237,16 @@ def dask_client(scheduler: str | None = None, *, workers: int | None = None, def
         if workers is not None:
             raise UsageError("--workers applies to the local cluster; an existing cluster has its own workers "
                              "(start more with `dask worker ADDRESS`)")
+        scheduler = check_scheduler_address(scheduler)
+        probe_scheduler(scheduler, timeout)
         try:
             client = Client(scheduler, timeout=timeout, set_as_default=False)
         except (OSError, TimeoutError, ValueError) as e:
-            raise UsageError(f"--scheduler {scheduler}: cannot connect ({type(e).__name__}: {e})") from None
+            raise ClusterError(f"--scheduler {scheduler}: cannot connect ({type(e).__name__}: {e})") from None
         try:
             yield client, dashboard_link(client)
         finally:
-            client.close()
+            close_client(client, timeout)
         return
     from distributed import LocalCluster
 
@@ -102,9 +264,23 @@ def dask_client(scheduler: str | None = None, *, workers: int | None = None, def
         try:
             yield client, dashboard_link(client)
         finally:
-            client.close()
+            close_client(client, timeout)
     finally:
-        cluster.close()
+        with quiet_distributed():
+            cluster.close()
+
+
+def close_client(client, timeout: float = 20.0) -> None:
+    """Close ``client`` within ``timeout`` seconds whatever state its scheduler is in (gone, never answering),
+    quietly: no traceback from distributed after the line that said what went wrong, none from
+    ``Client.__del__`` at exit."""
+    with quiet_distributed():
+        try:
+            client.close(timeout=timeout)
+        except Exception:  # noqa: BLE001 - a client on a lost scheduler cannot close cleanly; it is closed anyway
+            pass
+        with contextlib.suppress(Exception):
+            client.status = "closed"  # Client.__del__ would try (and fail, loudly) to close it again
 
 
 def dask_mapper(client, poll: float = 0.1):

@@ -206,8 +206,11 @@ def _pymc_short(idata, sampler):
 
 
 # ------------------------------------------------------------------------------------------- the run
-def plan_run(req: SampleRequest) -> SamplePlan:
-    """Load and check everything the run needs; nothing is sampled or written."""
+def plan_run(req: SampleRequest, model: ModelConfig | None = None) -> SamplePlan:
+    """Load and check everything the run needs; nothing is sampled or written.
+
+    ``model``, if given, is used instead of loading ``req.model`` (a study checks each of its cases, a model text
+    with overrides, with the same checks as ``tmd-bayes sample``)."""
     ck = None
     if req.resume:
         from tmd_bayes.inference.checkpoint import read_checkpoint
@@ -218,7 +221,7 @@ def plan_run(req: SampleRequest) -> SamplePlan:
         out = check_output_path(req.out or req.resume, "--out", kind=RUN,
                                 inputs=[*model.input_files(), req.resume], continues=req.resume)
     else:
-        model, notes = load_model(req.model), []
+        model, notes = (model if model is not None else load_model(req.model)), []
         # a run file replaces only a finished run file (an interrupted one is refused: continue it with --resume)
         out = check_output_path(req.out, "--out", kind=RUN, inputs=model.input_files()) if req.out else None
     chains = req.chains if req.chains is not None else model.sampler.chains
@@ -235,9 +238,13 @@ def plan_run(req: SampleRequest) -> SamplePlan:
     from tmd_bayes.inference.priors import JointPrior
 
     if req.sampler != "mh":
+        if req.sampler == "smc" and chains < 2:
+            where = f"--chains {chains}" if req.chains is not None else f"{model.path}: [sampler] chains = {chains}"
+            raise UsageError(f"{where}: SMC needs at least 2 chains for its diagnostics")
         check_sizes(plan, req)
+        plan.likelihood = likelihood_for(model)
         if req.sampler != "smc":  # SMC starts from prior draws, the others from [sampler] initial
-            check_initial(model, likelihood_for(model), JointPrior.from_config(model.priors), model.sampler.initial)
+            check_initial(model, plan.likelihood, JointPrior.from_config(model.priors), model.sampler.initial)
         return plan
 
     if ck is not None:

@@ -28,15 +28,31 @@ whose file is there (and was made from the same inputs, attr ``study_case_key``)
 again. A worker that dies mid-case is replaced (a nanny restarts it) and the scheduler runs its
 case again elsewhere. When every case is done, ``DIR/study.nc`` (:func:`study_dataset`) and
 ``DIR/index.html`` are written from the case files.
+
+What can go wrong is refused before anything runs, in this process: every file name made from user text is
+slugged (axis names and labels become case ids, at most :data:`MAX_ID_CHARS` characters, always inside
+``DIR/cases``); a study of more than :data:`MAX_CASES` cases is refused with its size; every case to run passes
+``tmd-bayes sample``'s own checks (:func:`check_cases`: the record readable, sizes that fit in memory, a starting
+point inside the prior, stable and within the stroke limit, NUTS with RK4 only, SMC with two chains or more). A
+case's key (:func:`case_key`) hashes everything it reads: the model text, its overrides, the sampler and seed, the
+sha256 of its record or suite files and the package's version; a case file also stores a digest of its summary and
+its draws (``study_case_digest``), so an edited file is refused, never trusted. On a cluster every wait is bounded
+(:class:`tmd_bayes.workflows.cluster.ClusterWatch`): no workers, workers lost or restarting in a loop, a lost
+scheduler are one line and exit status 2, the finished cases kept for ``--resume``. SIGTERM and SIGHUP stop a study
+as Ctrl-C does.
 """
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
 import math
+import os
 import re
+import signal
 import sys
+import threading
 import time
 import tomllib
 from dataclasses import dataclass, field
@@ -45,16 +61,25 @@ from pathlib import Path
 import numpy as np
 
 from tmd_bayes.config import MAX_MODEL_BYTES, ConfigError, load_model_text, parse_model_text
-from tmd_bayes.errors import UsageError
+from tmd_bayes.errors import UsageError, UserError
 from tmd_bayes.fileio import read_input_text
 
 __all__ = ["Axis", "Case", "Study", "CaseResult", "load_study", "case_seed", "run_case", "study_dataset",
-           "run_study", "StudyOutcome", "SAMPLERS", "STUDY_VERSION"]
+           "run_study", "StudyOutcome", "SAMPLERS", "STUDY_VERSION", "check_cases", "case_key", "inputs_sha256",
+           "MAX_CASES", "MAX_LABEL_CHARS", "MAX_ID_CHARS", "STUDY_MARKER"]
 
 #: the samplers a case can use (as ``tmd-bayes sample --sampler``)
 SAMPLERS = ("mh", "nuts", "demetropolisz", "metropolis", "smc")
 #: bumped when what a case computes changes (part of every case key)
-STUDY_VERSION = 1
+STUDY_VERSION = 2
+#: the most cases a study may have (each is checked in this process before anything runs, then one Dask task)
+MAX_CASES = 10_000
+#: the longest label a value may have ([study.labels] or the value written out)
+MAX_LABEL_CHARS = 100
+#: the longest case id (its file name, ``<id>.nc``, and that file's temporaries must fit a file system's 255 bytes)
+MAX_ID_CHARS = 200
+#: the file that marks a folder as a study folder (a non-empty folder without it, or a study.nc of ours, is refused)
+STUDY_MARKER = ".tmd-bayes-study"
 _STUDY_KEYS = ("model", "sampler", "seed", "zip", "set", "axes", "labels", "title", "description")
 PARAMS = ("m_d", "k_d", "c_d")
 DESIGNS = ("mean", "mode_bin")
@@ -101,7 +126,8 @@ def _full_label(v) -> str:
 
 
 def _slug(s: str) -> str:
-    s = re.sub(r"[^A-Za-z0-9.+_-]+", "-", s).strip("-")
+    """A file-name-safe form of user text: letters, digits and ``.+_-`` only, no leading dot (never a path)."""
+    s = re.sub(r"[^A-Za-z0-9.+_-]+", "-", str(s)).strip("-.")
     return s or "x"
 
 
@@ -189,7 +215,7 @@ _RESERVED = {"param", "design", "units_param", "mean", "sd", "hdi_low", "hdi_hig
 
 
 def _short_names(keys: list[str]) -> list[str]:
-    parts = [k.split(".") for k in keys]
+    parts = [[_slug(x) for x in k.split(".")] for k in keys]  # names become case ids and file names
     depth = [1] * len(keys)
     while True:
         names = ["-".join(p[-d:]) for p, d in zip(parts, depth)]
@@ -218,6 +244,11 @@ def _axis_labels(path, key, values, given, unique=True) -> tuple:
         labels = [value_label(v) for v in values]
         if len(set(labels)) < len(labels) and len(set(map(_full_label, values))) > len(set(labels)):
             labels = [_full_label(v) for v in values]
+    for lab in labels:
+        if len(lab) > MAX_LABEL_CHARS:
+            where = "[study.labels]" if given is not None else "[study.axes]"
+            raise StudyError(f'{path}: {where} "{key}": the label {lab[:24]!r}... is {len(lab)} characters (at most '
+                             f'{MAX_LABEL_CHARS}){"" if given is not None else "; give shorter [study.labels]"}')
     if unique and len(set(labels)) < len(labels):
         dup = next(x for x in labels if labels.count(x) > 1)
         raise StudyError(f'{path}: [study.axes] "{key}": the value {dup!r} appears twice')
@@ -231,11 +262,42 @@ def _table(path, doc, name) -> dict:
     return t
 
 
-def case_key(model_text: str, overrides: dict, sampler: str, seed: int) -> str:
-    """sha256 of everything a case's result depends on (its inputs and :data:`STUDY_VERSION`)."""
+def case_key(model_text: str, overrides: dict, sampler: str, seed: int, data_sha256: str = "") -> str:
+    """sha256 of everything a case's result depends on: the model text, its overrides, the sampler, the seed, the
+    data it reads (``data_sha256``, :func:`inputs_sha256`), :data:`STUDY_VERSION` and the package's version."""
+    from tmd_bayes._version import __version__
+
     blob = json.dumps({"model": model_text, "overrides": overrides, "sampler": sampler, "seed": int(seed),
-                       "version": STUDY_VERSION}, sort_keys=True, default=repr)
+                       "data": data_sha256, "version": STUDY_VERSION, "package": __version__},
+                      sort_keys=True, default=repr)
     return hashlib.sha256(blob.encode()).hexdigest()
+
+
+def _file_sha256(path: Path, cache: dict | None) -> str:
+    from tmd_bayes.physics.records import MAX_RECORD_BYTES, RecordError
+    from tmd_bayes.fileio import check_input_file
+
+    p = check_input_file(path, "record file", max_bytes=MAX_RECORD_BYTES, error=RecordError)  # no FIFO, /dev/zero
+    st = p.stat()
+    k = (str(p.resolve()), st.st_mtime_ns, st.st_size)
+    if cache is not None and k in cache:
+        return cache[k]
+    h = hashlib.sha256()
+    with open(p, "rb") as fh:
+        for block in iter(lambda: fh.read(1 << 20), b""):
+            h.update(block)
+    if cache is not None:
+        cache[k] = h.hexdigest()
+    return h.hexdigest()
+
+
+def inputs_sha256(model, cache: dict | None = None) -> str:
+    """sha256 over the contents of the files a model reads besides itself (its record, or its suite's records;
+    a shipped suite is part of the package's version). ``cache`` keeps file hashes by (path, mtime, size)."""
+    h = hashlib.sha256()
+    for f in model.input_files()[1:]:
+        h.update(_file_sha256(Path(f), cache).encode())
+    return h.hexdigest()
 
 
 def load_study(path: str | Path) -> Study:
@@ -311,6 +373,11 @@ def load_study(path: str | Path) -> Study:
     if zipped and len({len(a.values) for a in axes}) > 1:
         sizes = ", ".join(f'"{a.key}" {len(a.values)}' for a in axes)
         raise StudyError(f"{path}: [study] zip = true needs axes of equal length ({sizes})")
+    n_cases = (len(axes[0].values) if zipped else math.prod(len(a.values) for a in axes)) if axes else 1
+    if n_cases > MAX_CASES:
+        shape = " x ".join(str(len(a.values)) for a in axes) + (" zipped" if zipped else "")
+        raise StudyError(f"{path}: {n_cases:,} cases ({shape}); a study holds at most {MAX_CASES:,}: split it into "
+                         f"smaller studies")
     if zipped:
         grid = [tuple([i] * len(axes)) for i in range(len(axes[0].values))] if axes else [()]
         positions = [(i,) for i in range(len(grid))] if axes else [(0,)]
@@ -324,8 +391,13 @@ def load_study(path: str | Path) -> Study:
                        len(axes))
     cases = []
     seen = {}
+    hashes = {}
     for ix, pos in zip(grid, positions):
         cid = "__".join(f"{a.name}={_slug(a.labels[i])}" for a, i in zip(axes[:id_axes], ix)) or "base"
+        if len(cid.encode()) > MAX_ID_CHARS:
+            longest = max(zip(axes[:id_axes], ix), key=lambda t: len(t[0].labels[t[1]]))
+            raise StudyError(f'{path}: case id {cid[:40]!r}... is {len(cid.encode())} characters (at most '
+                             f'{MAX_ID_CHARS}: it names the case file); give shorter [study.labels] "{longest[0].key}"')
         if cid in seen:
             raise StudyError(f"{path}: cases {seen[cid]} and {pos} have the same id {cid!r}; give [study.labels]")
         seen[cid] = pos
@@ -337,11 +409,12 @@ def load_study(path: str | Path) -> Study:
             values[a.name] = a.labels[i]
         overrides["sampler.seed"] = cseed
         try:
-            load_model_text(model_text, model_path, overrides=overrides)
-        except ConfigError as e:
-            culprit = _culprit(str(e), sets, axes, ix)
+            cmodel = load_model_text(model_text, model_path, overrides=overrides)
+            data = inputs_sha256(cmodel, hashes)
+        except UserError as e:
+            culprit = _culprit(str(e), sets, axes, overrides)
             raise StudyError(f"{path}: {culprit} (case {cid}): {_strip_path(str(e), model_path)}") from None
-        cases.append(Case(cid, pos, values, overrides, cseed, case_key(model_text, overrides, sampler, cseed)))
+        cases.append(Case(cid, pos, values, overrides, cseed, case_key(model_text, overrides, sampler, cseed, data)))
     return Study(str(path), text, str(model_path), model_text, sampler, int(seed), zipped, dict(sets), tuple(axes),
                  tuple(cases), st.get("title", ""), st.get("description", ""))
 
@@ -351,9 +424,9 @@ def _strip_path(msg: str, model_path) -> str:
     return f"model {Path(model_path).name}: " + msg[len(p):] if msg.startswith(p) else msg
 
 
-def _culprit(msg: str, sets: dict, axes, ix) -> str:
+def _culprit(msg: str, sets: dict, axes, overrides: dict) -> str:
     """Which axis or [study.set] key a model error is about (the longest dotted key its message names)."""
-    cands = [(a.key, f'[study.axes] "{a.key}" = {value_label(a.values[i])}') for a, i in zip(axes, ix)]
+    cands = [(a.key, f'[study.axes] "{a.key}" = {value_label(overrides[a.key])}') for a in axes]
     cands += [(k, f'[study.set] "{k}"') for k in sets]
 
     def mentioned(key):
@@ -502,9 +575,11 @@ def run_case(case_id: str, model_text: str, model_path: str, overrides: dict, sa
         idata = sample_pymc(model, sampler=sampler, cores=1, progress=False)
     sampling = time.perf_counter() - t0
     summary = _summary(model, idata, sampling)
-    key = case_key(model_text, overrides, sampler, int(overrides["sampler.seed"]))
-    extra = {"study_case_id": case_id, "study_case_key": key, "study_summary": json.dumps(summary),
-             "study_overrides": json.dumps(overrides), "wall_time_s": float(sampling)}
+    key = case_key(model_text, overrides, sampler, int(overrides["sampler.seed"]), inputs_sha256(model))
+    summary_json = json.dumps(summary)
+    digest = case_digest(key, summary_json, {p: idata.posterior[p].values for p in PARAMS})
+    extra = {"study_case_id": case_id, "study_case_key": key, "study_summary": summary_json,
+             "study_case_digest": digest, "study_overrides": json.dumps(overrides), "wall_time_s": float(sampling)}
     for g in ("posterior", "sample_stats"):
         if g in idata.groups():
             idata[g].attrs.update(extra)
@@ -527,21 +602,43 @@ def run_case(case_id: str, model_text: str, model_path: str, overrides: dict, sa
 
 
 def case_path(out: Path, case: Case) -> Path:
+    """``DIR/cases/<case id>.nc`` (case ids are slugged: never a path of their own)."""
     return Path(out) / "cases" / f"{case.id}.nc"
 
 
+def case_digest(key: str, summary_json: str, draws: dict) -> str:
+    """sha256 of a case file's key, its stored summary (the JSON text) and its posterior draws (float64): what ties
+    the summary a study reads to the draws it was computed from."""
+    h = hashlib.sha256(key.encode())
+    h.update(b"\0" + summary_json.encode() + b"\0")
+    for p in PARAMS:
+        a = np.ascontiguousarray(np.asarray(draws[p], dtype="<f8"))
+        h.update(str(a.shape).encode())
+        h.update(a.tobytes())
+    return h.hexdigest()
+
+
 def read_case_attrs(path: Path) -> dict | None:
-    """``study_case_key`` and ``study_summary`` of a case file (None when it is not a finished case file)."""
+    """``study_case_key`` and ``study_summary`` of a case file, and ``intact``: whether its digest matches its
+    summary and draws (None when it is not a finished case file)."""
     try:
         import h5netcdf
 
         with h5netcdf.File(str(path), "r") as f:
-            a = dict(f.groups["posterior"].attrs)
+            g = f.groups["posterior"]
+            a = dict(g.attrs)
+            if "study_case_key" not in a or "study_summary" not in a:
+                return None
+            draws = {p: np.asarray(g.variables[p][...]) for p in PARAMS if p in g.variables}
     except Exception:  # noqa: BLE001 - an unreadable file is not a finished case
         return None
-    if "study_case_key" not in a or "study_summary" not in a:
-        return None
-    return {"key": str(a["study_case_key"]), "summary": json.loads(str(a["study_summary"]))}
+    key, text = str(a["study_case_key"]), str(a["study_summary"])
+    intact = len(draws) == len(PARAMS) and str(a.get("study_case_digest", "")) == case_digest(key, text, draws)
+    try:
+        summary = json.loads(text)
+    except ValueError:
+        summary, intact = {}, False
+    return {"key": key, "summary": summary, "intact": intact}
 
 
 def _coord_values(axis: Axis):
@@ -701,10 +798,28 @@ class StudyOutcome:
     failed: dict = field(default_factory=dict)
     interrupted: bool = False
     dashboard: str | None = None
+    signum: int | None = None
 
 
 def _study_dir_refusal(path: Path) -> str | None:
-    return None if path.is_dir() else "is a file; give a folder"
+    if not path.is_dir():
+        return "is a file; give a folder"
+    if (path / STUDY_MARKER).is_file():
+        return None
+    try:
+        entries = [e for e in os.listdir(path) if not (e.startswith(".") and e.endswith(".lock"))]
+    except OSError as e:
+        from tmd_bayes.fileio import describe_os_error
+
+        return f"cannot be read ({describe_os_error(e)})"
+    if not entries:
+        return None
+    from tmd_bayes.fileio import netcdf_kind
+
+    if (path / "study.nc").is_file() and netcdf_kind("study", "study_toml").refusal(path / "study.nc") is None:
+        return None  # a study folder written before folders were marked
+    return (f"is a folder that does not hold a tmd-bayes study (no {STUDY_MARKER} in it); not writing into it "
+            f"(remove it or choose another name)")
 
 
 def _study_dir_kind():
@@ -713,8 +828,26 @@ def _study_dir_kind():
     return OutputKind("study", "a study folder", _study_dir_refusal, folder=True)
 
 
+_TMP_NAME = re.compile(r"^\.(?P<target>.+)\.(\d+-)?[A-Za-z0-9_]{8}\.tmp$")
+
+
+def _remove_stale_case_temporaries(cases: Path) -> list[Path]:
+    """The temporaries of case files left in ``cases/`` by a killed run (the study folder's lock is held)."""
+    from tmd_bayes.fileio import remove_stale_temporaries
+
+    try:
+        targets = {m.group("target") for m in map(_TMP_NAME.match, os.listdir(cases)) if m}
+    except OSError:
+        return []
+    removed = []
+    for t in sorted(targets):
+        removed += remove_stale_temporaries(cases / t)
+    return removed
+
+
 def check_out_dir(study: Study, out: Path, resume: bool) -> tuple[list, list]:
-    """(finished, todo) cases; refuses a DIR whose case files come from other inputs (nothing written)."""
+    """(finished, todo) cases; refuses a DIR whose case files come from other inputs or were edited (nothing
+    written), and removes the temporaries a killed run left in ``DIR/cases``."""
     out = Path(out)
     if out.exists() and not out.is_dir():
         raise UsageError(f"--out {out}: is a file; give a folder")
@@ -735,9 +868,15 @@ def check_out_dir(study: Study, out: Path, resume: bool) -> tuple[list, list]:
     if out.is_dir():
         check_output_path(out / "study.nc", "--out", kind=netcdf_kind("study", "study_toml"), inputs=inputs)
         check_output_path(out / "index.html", "--out", kind=HTML, inputs=inputs)
+    cases_dir = out / "cases"
+    if cases_dir.is_dir():
+        _remove_stale_case_temporaries(cases_dir)
+    inside = cases_dir.resolve()
     finished, todo = [], []
     for c in study.cases:
         p = case_path(out, c)
+        if p.resolve().parent != inside:  # case ids are slugged; this is the guard behind that rule
+            raise UsageError(f"case {c.id!r}: its file {p} would lie outside {cases_dir}")
         if not p.exists():
             todo.append(c)
             continue
@@ -745,10 +884,97 @@ def check_out_dir(study: Study, out: Path, resume: bool) -> tuple[list, list]:
         if a is None:
             raise UsageError(f"{p}: not a finished case file of a study; remove it or use another --out")
         if a["key"] != c.key:
-            raise UsageError(f"{p}: made from other inputs (the study, its model file or the package's case "
-                             f"version changed); remove {out / 'cases'} or use another --out")
+            raise UsageError(f"{p}: made from other inputs (the study, its model file, the record or suite data it "
+                             f"reads, or the package's version changed); remove {cases_dir} or use another --out")
+        if not a["intact"]:
+            raise UsageError(f"{p}: damaged case file (its stored summary does not match its draws); remove it to run "
+                             f"the case again")
         finished.append(c)
     return finished, todo
+
+
+def check_cases(study: Study, cases=None) -> None:
+    """``tmd-bayes sample``'s own checks (:func:`tmd_bayes.workflows.sampling.plan_run`) on each case, in this
+    process, before anything runs: the record or suite readable, the stored draws and the mode-bin histogram within
+    memory, MH settings valid, NUTS with RK4 only, SMC with two chains or more, the case's start inside the prior,
+    stable and within the stroke limit.
+
+    Raises
+    ------
+    StudyError
+        One line naming the study file, the axis or key, the case and sample's message.
+    """
+    from tmd_bayes.workflows.sampling import SampleRequest, plan_run
+
+    cases = study.cases if cases is None else cases
+    req = SampleRequest(sampler=study.sampler, progress=False, init="paper" if study.sampler == "mh" else None)
+    for c in cases:
+        lk = None
+        try:
+            model = load_model_text(study.model_text, study.model_path, overrides=c.overrides)
+            lk = plan_run(req, model=model).likelihood
+        except UserError as e:
+            culprit = _culprit(str(e), study.set, study.axes, c.overrides)
+            raise StudyError(f"{study.path}: {culprit} (case {c.id}): {_strip_path(str(e), study.model_path)}") \
+                from None
+        finally:
+            getattr(lk, "close", lambda: None)()
+
+
+def _worker_bytes() -> float:
+    """Resident memory of one LocalCluster worker with its nanny (two processes of ``BYTES_PER_PROCESS`` each)."""
+    from tmd_bayes.workflows.sampling import BYTES_PER_PROCESS
+
+    return 2 * BYTES_PER_PROCESS
+
+
+def local_workers(workers: int | None, n_todo: int) -> int:
+    """The LocalCluster's worker count: ``workers`` (default one per core) capped at the cases to run, checked
+    against memory as ``sample --processes`` is (a refusal names ``--workers``)."""
+    from tmd_bayes.fileio import require_memory
+
+    if workers is not None and workers < 1:
+        raise UsageError(f"--workers {workers}: must be >= 1")
+    n = max(1, min(workers if workers is not None else (os.cpu_count() or 1), max(1, n_todo)))
+    what = (f"--workers {workers} ({n} worker processes and their nannies for {n_todo} cases)" if workers is not None
+            else f"{n} local workers (one per core; give fewer with --workers)")
+    require_memory(n * _worker_bytes(), what)
+    return n
+
+
+class _Stopped(KeyboardInterrupt):
+    """A stop signal (SIGINT, SIGTERM, SIGHUP) during a study."""
+
+    def __init__(self, signum: int):
+        super().__init__(signum)
+        self.signum = int(signum)
+
+
+@contextlib.contextmanager
+def _stop_on_signals():
+    """SIGTERM and SIGHUP stop the study as Ctrl-C does (:class:`_Stopped`); a second signal during the shutdown
+    is ignored. Main thread only (elsewhere a no-op)."""
+    from tmd_bayes.procs import STOP_SIGNALS
+
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+
+    def stop(signum, frame):
+        for s in STOP_SIGNALS:
+            with contextlib.suppress(ValueError, OSError):
+                signal.signal(s, signal.SIG_IGN)
+        raise _Stopped(signum)
+
+    old = {}
+    try:
+        for s in STOP_SIGNALS:
+            old[s] = signal.signal(s, stop)
+        yield
+    finally:
+        for s, h in old.items():
+            with contextlib.suppress(ValueError, OSError):
+                signal.signal(s, h)
 
 
 class _Bar:
@@ -790,7 +1016,7 @@ def _write_case(out: Path, case: Case, res: CaseResult):
 
 
 def run_study(study: Study, out: str | Path, *, scheduler: str | None = None, workers: int | None = None,
-              resume: bool = False, progress: bool = True, log=print) -> StudyOutcome:
+              resume: bool = False, progress: bool = True, log=print, timeout: float | None = None) -> StudyOutcome:
     """Run the study's unfinished cases on Dask and write ``DIR/study.nc`` and ``DIR/index.html``.
 
     Parameters
@@ -804,49 +1030,98 @@ def run_study(study: Study, out: str | Path, *, scheduler: str | None = None, wo
         worker processes (default min(unfinished cases, CPUs)), one thread each.
     resume : bool
         Require that ``out`` holds the study already (a plain run into it also skips finished cases).
+    timeout : float, optional
+        Seconds to wait for the scheduler to answer and for a usable worker before giving up with
+        :class:`tmd_bayes.workflows.cluster.ClusterError` (default
+        :data:`tmd_bayes.workflows.cluster.DEFAULT_TIMEOUT`).
 
     Returns
     -------
     StudyOutcome
-        ``interrupted`` after Ctrl-C (finished case files are kept; nothing else is written).
+        ``interrupted`` (and ``signum``) after Ctrl-C, SIGTERM or SIGHUP (finished case files are kept; nothing
+        else is written).
+
+    Raises
+    ------
+    UserError
+        Before anything runs: a bad ``--out``, scheduler address or worker count, a case that ``sample`` would
+        refuse (:func:`check_cases`), a case file from other inputs or damaged. While running:
+        :class:`tmd_bayes.workflows.cluster.ClusterError` (no workers, workers lost, scheduler lost), the finished
+        cases kept for ``--resume``.
     """
+    from tmd_bayes.workflows.cluster import DEFAULT_TIMEOUT, ClusterError, check_scheduler_address, probe_scheduler
+
+    timeout = DEFAULT_TIMEOUT if timeout is None else float(timeout)
+    if not timeout > 0:
+        raise UsageError(f"--timeout {timeout:g}: must be > 0")
     out = Path(out)
+    if scheduler:
+        scheduler = check_scheduler_address(scheduler)
+        if workers is not None:
+            raise UsageError("--workers applies to the local cluster; an existing cluster has its own workers")
     finished, todo = check_out_dir(study, out, resume)
+    check_cases(study, todo)
+    n_workers = local_workers(workers, len(todo)) if not scheduler and todo else None
+    if scheduler and todo:  # an address nobody answers at leaves nothing behind
+        probe_scheduler(scheduler, timeout)
     outcome = StudyOutcome(len(study.cases), skipped=[c.id for c in finished])
     log(f"study {study.path}: {len(study.cases)} cases ({' x '.join(str(n) for n in study.shape)}"
         f"{', zipped' if study.zip else ''}), sampler {study.sampler}, seed {study.seed}; "
         f"{len(finished)} finished already, {len(todo)} to run")
-    (out / "cases").mkdir(parents=True, exist_ok=True)
-    if todo:
-        _run_cases(study, out, todo, outcome, scheduler=scheduler, workers=workers, progress=progress, log=log)
-        if outcome.interrupted:
-            return outcome
-    summaries = {}
-    for c in study.cases:
-        if c.id in outcome.failed:
-            continue
-        a = read_case_attrs(case_path(out, c))
-        if a is not None:
-            summaries[c.id] = a["summary"]
-    ds = study_dataset(study, summaries, outcome.failed)
-    save_dataset(ds, out / "study.nc")
-    from tmd_bayes.report.study import write_study_page
+    with _stop_on_signals():
+        try:
+            out.mkdir(exist_ok=True)
+            (out / STUDY_MARKER).write_text("study\n", encoding="utf-8")
+            (out / "cases").mkdir(exist_ok=True)
+            if todo:
+                try:
+                    _run_cases(study, out, todo, outcome, scheduler=scheduler, workers=n_workers, progress=progress,
+                               log=log, timeout=timeout)
+                except ClusterError as e:
+                    done = len(outcome.skipped) + len(outcome.ran)
+                    raise ClusterError(f"{e}; {done} of {outcome.n_cases} cases finished (kept in {out / 'cases'}); "
+                                       f"continue with: tmd-bayes study {study.path} --out {out} --resume") from None
+                if outcome.interrupted:
+                    return outcome
+            summaries = {}
+            for c in study.cases:
+                if c.id in outcome.failed:
+                    continue
+                a = read_case_attrs(case_path(out, c))
+                if a is not None:
+                    summaries[c.id] = a["summary"]
+            ds = study_dataset(study, summaries, outcome.failed)
+            # the page is never older than study.nc: the old one goes first (it is ours: checked above)
+            with contextlib.suppress(FileNotFoundError):
+                (out / "index.html").unlink()
+            save_dataset(ds, out / "study.nc")
+            from tmd_bayes.report.study import write_study_page
 
-    write_study_page(ds, out, title=study.title or f"tmd-bayes study: {Path(study.path).name}",
-                     description=study.description, marginals=case_marginals(study, out, summaries))
+            write_study_page(ds, out, title=study.title or f"tmd-bayes study: {Path(study.path).name}",
+                             description=study.description, marginals=case_marginals(study, out, summaries))
+        except _Stopped as e:
+            outcome.interrupted, outcome.signum = True, e.signum
+            return outcome
     log(f"wrote {out / 'study.nc'} and {out / 'index.html'} ({len(summaries)} of {len(study.cases)} cases)")
     return outcome
 
 
-def _run_cases(study, out, todo, outcome, *, scheduler, workers, progress, log):
-    from tmd_bayes.workflows.cluster import dask_client, executing
+def _failure_message(exc, status) -> str:
+    return f"{type(exc).__name__}: {exc}".strip().splitlines()[0] if exc is not None else f"task {status}"
+
+
+def _run_cases(study, out, todo, outcome, *, scheduler, workers, progress, log, timeout):
+    from tmd_bayes.workflows.cluster import ClusterError, ClusterWatch, dask_client, executing
 
     by_key = {}
     bar = None
-    with dask_client(scheduler, workers=workers if workers else None, default_workers=len(todo)) as (client, link):
+    where = scheduler or "the local cluster"
+    with dask_client(scheduler, workers=None if scheduler else workers, default_workers=len(todo),
+                     timeout=timeout) as (client, link):
         outcome.dashboard = link
         if link:
             log(f"Dask dashboard: {link}")
+        watch = ClusterWatch(where, timeout)
         try:
             futures = []
             for c in todo:
@@ -869,29 +1144,52 @@ def _run_cases(study, out, todo, outcome, *, scheduler, workers, progress, log):
                         res = f.result()
                         _write_case(out, c, res)
                         outcome.ran.append(c.id)
+                        watch.progress()
                         bar.update()
-                    else:
-                        exc = f.exception()
-                        msg = f"{type(exc).__name__}: {exc}".strip().splitlines()[0] if exc is not None \
-                            else f"task {f.status}"
-                        outcome.failed[c.id] = msg
-                        bar.write(f"case {c.id} failed: {msg}")
-                        bar.update()
+                        f.release()
+                        continue
+                    if f.status == "cancelled":  # not by us: the client lost its scheduler
+                        raise ClusterError(f"scheduler lost: the connection to {where} closed mid-study")
+                    exc = f.exception()
+                    if type(exc).__name__ == "KilledWorker":  # the worker running it died, again and again
+                        raise ClusterError(f"workers lost: case {c.id} was running on a worker that died each "
+                                           f"time it ran it (distributed's KilledWorker)")
+                    msg = _failure_message(exc, f.status)
+                    outcome.failed[c.id] = msg
+                    bar.write(f"case {c.id} failed: {msg}")
+                    bar.update()
                     f.release()
                 now = time.monotonic()
-                if now - last_poll > 2.0 and pending:
+                if now - last_poll > 1.0 and pending:
                     last_poll = now
+                    if client.status != "running":
+                        raise ClusterError(f"scheduler lost: the connection to {where} closed mid-study")
                     try:
-                        now_running = {k for ks in client.run_on_scheduler(executing).values() for k in ks}
-                        running = sum(1 for f in pending if str(f.key) in now_running)
-                    except Exception:  # noqa: BLE001 - the count is cosmetic
-                        pass
+                        ex = client.run_on_scheduler(executing)
+                    except Exception:  # noqa: BLE001 - unreachable now: the next poll or the futures tell
+                        continue
+                    watch.poll(ex.keys())
+                    now_running = {k for ks in ex.values() for k in ks}
+                    running = sum(1 for f in pending if str(f.key) in now_running)
                 bar.set(min(running, len(pending)), len(outcome.failed))
             bar.set(0, len(outcome.failed))
-        except KeyboardInterrupt:
+        except KeyboardInterrupt as e:  # Ctrl-C, SIGTERM, SIGHUP (_Stopped)
             outcome.interrupted = True
-            for _, f in by_key.values():
-                f.cancel()
+            outcome.signum = getattr(e, "signum", int(signal.SIGINT))
+            _cancel(client, by_key)
+        except ClusterError:
+            _cancel(client, by_key)
+            raise
         finally:
             if bar is not None:
                 bar.close()
+
+
+def _cancel(client, by_key) -> None:
+    """Cancel the study's unfinished tasks, quietly and only while the scheduler is there to hear it."""
+    from tmd_bayes.workflows.cluster import quiet_distributed
+
+    if client.status != "running":
+        return
+    with quiet_distributed(), contextlib.suppress(Exception):
+        client.cancel([f for _, f in by_key.values() if not f.done()])
