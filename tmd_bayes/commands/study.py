@@ -33,7 +33,7 @@ def register(sub):
 
 
 def run(args: argparse.Namespace) -> int:
-    from tmd_bayes.workflows.study import load_study, run_study
+    from tmd_bayes.workflows.study import StopSignal, load_study, run_study, stop_on_signals
 
     if args.workers is not None and args.workers < 1:
         raise UsageError(f"--workers {args.workers}: must be >= 1")
@@ -45,9 +45,14 @@ def run(args: argparse.Namespace) -> int:
         from tmd_bayes.workflows.cluster import check_scheduler_address
 
         check_scheduler_address(args.scheduler)
-    study = load_study(args.study)
-    outcome = run_study(study, args.out, scheduler=args.scheduler, workers=args.workers, resume=args.resume,
-                        progress=not args.no_progress, timeout=args.timeout)
+    with stop_on_signals():  # SIGTERM and SIGHUP as Ctrl-C, from the first check on
+        try:
+            study = load_study(args.study)
+            outcome = run_study(study, args.out, scheduler=args.scheduler, workers=args.workers, resume=args.resume,
+                                progress=not args.no_progress, timeout=args.timeout)
+        except StopSignal as e:
+            print(f"tmd-bayes study: {signal.Signals(e.signum).name}: interrupted before any case ran", file=sys.stderr)
+            return 128 + e.signum
     if outcome.interrupted:
         signum = int(outcome.signum or signal.SIGINT)
         print(f"tmd-bayes study: {signal.Signals(signum).name}: interrupted: "

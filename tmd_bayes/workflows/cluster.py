@@ -27,7 +27,7 @@ import time
 from tmd_bayes.errors import UsageError, UserError
 from tmd_bayes.fileio import describe_os_error
 
-__all__ = ["dask_client", "dashboard_link", "executing", "dask_mapper", "check_scheduler_address", "probe_scheduler",
+__all__ = ["dask_client", "dashboard_link", "executing", "cluster_state", "dask_mapper", "check_scheduler_address", "probe_scheduler",
            "ClusterError", "ClusterWatch", "quiet_distributed", "DEFAULT_TIMEOUT"]
 
 #: seconds a study waits for the scheduler to answer and for a usable worker before it gives up
@@ -121,7 +121,9 @@ def probe_scheduler(address: str, timeout: float = DEFAULT_TIMEOUT, option: str 
 def quiet_distributed(level: int = logging.CRITICAL):
     """distributed's and tornado's loggers at ``level`` within the block (their tracebacks about a lost
     connection would follow the one line that says what is wrong)."""
-    names = ("distributed", "tornado")
+    roots = ("distributed", "tornado")
+    names = set(roots) | {n for n in list(logging.root.manager.loggerDict)
+                          if n.split(".")[0] in roots}  # dask's config gives some children levels of their own
     old = {n: logging.getLogger(n).level for n in names}
     try:
         for n in names:
@@ -148,37 +150,46 @@ class ClusterWatch:
         self.settle = min(5.0, self.timeout / 3) if settle is None else float(settle)
         self.since: dict[str, float] = {}   # worker address -> when it was first seen (this connection)
         self.joined = 0
-        self.left = 0
+        self.join_times: list[float] = []
+        self._joins0 = None
         self.last_ok = clock()
 
     def progress(self) -> None:
         """A task finished: the cluster works."""
         self.last_ok = self.clock()
 
-    def poll(self, workers) -> None:
+    def poll(self, workers, joins: int = -1) -> None:
+        """``workers``: the addresses the scheduler has now; ``joins``: how many workers have joined it so far
+        (:func:`cluster_state`; -1 unknown)."""
         now = self.clock()
         workers = set(workers)
+        seen = 0
         for w in workers - set(self.since):
             self.since[w] = now
-            self.joined += 1
+            seen += 1
         for w in set(self.since) - workers:
             del self.since[w]
-            self.left += 1
+        if joins >= 0:
+            if self._joins0 is None:
+                self._joins0 = joins - len(workers)
+            seen = max(seen, joins - self._joins0 - self.joined)
+        self.joined += seen
+        self.join_times += [now] * seen
         if any(now - t >= self.settle for t in self.since.values()):
             self.last_ok = now
             return
         if now - self.last_ok <= self.timeout:
             return
         wait = f"{self.timeout:g} s"
+        recent = sum(1 for t in self.join_times if now - t <= self.timeout)
         if not self.joined:
             raise ClusterError(f"no workers: the scheduler {self.address} has had no worker for {wait}; start some "
                                f"with `dask worker {self.address}`")
-        if not workers:
-            raise ClusterError(f"workers lost: all {self.joined} worker(s) of {self.address} left and none came back "
-                               f"within {wait}")
-        raise ClusterError(f"workers keep restarting: {self.joined} worker(s) joined {self.address} and {self.left} "
-                           f"left, none stayed up for {self.settle:g} s, in {wait} without a case finishing (a worker "
-                           f"over its memory limit?)")
+        if recent >= 2 or workers:
+            raise ClusterError(f"workers keep restarting: workers joined {self.address} {recent} time(s) in the last "
+                               f"{wait} and none stayed up for {self.settle:g} s (a worker over its memory limit?)")
+        raise ClusterError(f"workers lost: all {self.joined} worker(s) of {self.address} left and none came back "
+                           f"within {wait}")
 
 
 def dashboard_link(client) -> str | None:
@@ -204,6 +215,17 @@ def executing(dask_scheduler=None) -> dict:
     """Run on the scheduler (``client.run_on_scheduler(executing)``): worker address -> keys of the tasks it
     is executing now (as of its last heartbeat; tasks queued on a worker are not counted)."""
     return {w: [str(ts.key) for ts in ws.executing] for w, ws in dask_scheduler.workers.items()}
+
+
+def cluster_state(dask_scheduler=None) -> tuple[dict, int]:
+    """Run on the scheduler: (:func:`executing`, how many workers have joined it so far, from its event log; -1
+    when the log cannot be read). A worker restarting in a loop joins again and again, however briefly."""
+    try:
+        joins = sum(1 for _, msg in dask_scheduler.get_events("all")
+                    if isinstance(msg, dict) and msg.get("action") == "add-worker")
+    except Exception:  # noqa: BLE001 - another distributed version: the watch counts what it sees itself
+        joins = -1
+    return executing(dask_scheduler), joins
 
 
 def _has_bokeh() -> bool:
@@ -239,14 +261,15 @@ def dask_client(scheduler: str | None = None, *, workers: int | None = None, def
                              "(start more with `dask worker ADDRESS`)")
         scheduler = check_scheduler_address(scheduler)
         probe_scheduler(scheduler, timeout)
-        try:
-            client = Client(scheduler, timeout=timeout, set_as_default=False)
-        except (OSError, TimeoutError, ValueError) as e:
-            raise ClusterError(f"--scheduler {scheduler}: cannot connect ({type(e).__name__}: {e})") from None
-        try:
-            yield client, dashboard_link(client)
-        finally:
-            close_client(client, timeout)
+        with quiet_distributed(logging.ERROR + 5):  # a lost scheduler is our one line, not distributed's tracebacks
+            try:
+                client = Client(scheduler, timeout=timeout, set_as_default=False)
+            except (OSError, TimeoutError, ValueError) as e:
+                raise ClusterError(f"--scheduler {scheduler}: cannot connect ({type(e).__name__}: {e})") from None
+            try:
+                yield client, dashboard_link(client)
+            finally:
+                close_client(client, timeout)
         return
     from distributed import LocalCluster
 

@@ -66,7 +66,8 @@ from tmd_bayes.fileio import read_input_text
 
 __all__ = ["Axis", "Case", "Study", "CaseResult", "load_study", "case_seed", "run_case", "study_dataset",
            "run_study", "StudyOutcome", "SAMPLERS", "STUDY_VERSION", "check_cases", "case_key", "inputs_sha256",
-           "MAX_CASES", "MAX_LABEL_CHARS", "MAX_ID_CHARS", "STUDY_MARKER"]
+           "MAX_CASES", "MAX_LABEL_CHARS", "MAX_ID_CHARS", "STUDY_MARKER", "StopSignal", "stop_on_signals",
+           "local_workers"]
 
 #: the samplers a case can use (as ``tmd-bayes sample --sampler``)
 SAMPLERS = ("mh", "nuts", "demetropolisz", "metropolis", "smc")
@@ -942,7 +943,7 @@ def local_workers(workers: int | None, n_todo: int) -> int:
     return n
 
 
-class _Stopped(KeyboardInterrupt):
+class StopSignal(KeyboardInterrupt):
     """A stop signal (SIGINT, SIGTERM, SIGHUP) during a study."""
 
     def __init__(self, signum: int):
@@ -951,9 +952,9 @@ class _Stopped(KeyboardInterrupt):
 
 
 @contextlib.contextmanager
-def _stop_on_signals():
-    """SIGTERM and SIGHUP stop the study as Ctrl-C does (:class:`_Stopped`); a second signal during the shutdown
-    is ignored. Main thread only (elsewhere a no-op)."""
+def stop_on_signals():
+    """Within the block SIGINT, SIGTERM and SIGHUP raise :class:`StopSignal` (a KeyboardInterrupt): a study stops on
+    any of them as on Ctrl-C; a second signal during the shutdown is ignored. Main thread only (elsewhere a no-op)."""
     from tmd_bayes.procs import STOP_SIGNALS
 
     if threading.current_thread() is not threading.main_thread():
@@ -964,7 +965,7 @@ def _stop_on_signals():
         for s in STOP_SIGNALS:
             with contextlib.suppress(ValueError, OSError):
                 signal.signal(s, signal.SIG_IGN)
-        raise _Stopped(signum)
+        raise StopSignal(signum)
 
     old = {}
     try:
@@ -1068,7 +1069,7 @@ def run_study(study: Study, out: str | Path, *, scheduler: str | None = None, wo
     log(f"study {study.path}: {len(study.cases)} cases ({' x '.join(str(n) for n in study.shape)}"
         f"{', zipped' if study.zip else ''}), sampler {study.sampler}, seed {study.seed}; "
         f"{len(finished)} finished already, {len(todo)} to run")
-    with _stop_on_signals():
+    with stop_on_signals():
         try:
             out.mkdir(exist_ok=True)
             (out / STUDY_MARKER).write_text("study\n", encoding="utf-8")
@@ -1099,7 +1100,7 @@ def run_study(study: Study, out: str | Path, *, scheduler: str | None = None, wo
 
             write_study_page(ds, out, title=study.title or f"tmd-bayes study: {Path(study.path).name}",
                              description=study.description, marginals=case_marginals(study, out, summaries))
-        except _Stopped as e:
+        except StopSignal as e:
             outcome.interrupted, outcome.signum = True, e.signum
             return outcome
     log(f"wrote {out / 'study.nc'} and {out / 'index.html'} ({len(summaries)} of {len(study.cases)} cases)")
@@ -1111,7 +1112,7 @@ def _failure_message(exc, status) -> str:
 
 
 def _run_cases(study, out, todo, outcome, *, scheduler, workers, progress, log, timeout):
-    from tmd_bayes.workflows.cluster import ClusterError, ClusterWatch, dask_client, executing
+    from tmd_bayes.workflows.cluster import ClusterError, ClusterWatch, cluster_state, dask_client
 
     by_key = {}
     bar = None
@@ -1165,15 +1166,15 @@ def _run_cases(study, out, todo, outcome, *, scheduler, workers, progress, log, 
                     if client.status != "running":
                         raise ClusterError(f"scheduler lost: the connection to {where} closed mid-study")
                     try:
-                        ex = client.run_on_scheduler(executing)
+                        ex, joins = client.run_on_scheduler(cluster_state)
                     except Exception:  # noqa: BLE001 - unreachable now: the next poll or the futures tell
                         continue
-                    watch.poll(ex.keys())
+                    watch.poll(ex.keys(), joins)
                     now_running = {k for ks in ex.values() for k in ks}
                     running = sum(1 for f in pending if str(f.key) in now_running)
                 bar.set(min(running, len(pending)), len(outcome.failed))
             bar.set(0, len(outcome.failed))
-        except KeyboardInterrupt as e:  # Ctrl-C, SIGTERM, SIGHUP (_Stopped)
+        except KeyboardInterrupt as e:  # Ctrl-C, SIGTERM, SIGHUP (StopSignal)
             outcome.interrupted = True
             outcome.signum = getattr(e, "signum", int(signal.SIGINT))
             _cancel(client, by_key)
