@@ -106,11 +106,18 @@ def no_page(monkeypatch):
 
 
 @pytest.fixture
-def ws(world, tmp_path, monkeypatch):
-    """A fresh copy of the world in tmp_path (cwd), with a tripwire instead of any Dask cluster."""
+def ws_real(world, tmp_path, monkeypatch):
+    """A fresh copy of the world in tmp_path (cwd)."""
     for p in world.iterdir():
         (shutil.copytree if p.is_dir() else shutil.copy2)(p, tmp_path / p.name)
     monkeypatch.chdir(tmp_path)
+    return tmp_path
+
+
+@pytest.fixture
+def ws(ws_real, monkeypatch):
+    """:func:`ws_real` with a tripwire instead of any Dask cluster."""
+    tmp_path = ws_real
 
     def tripwire(*a, **k):
         raise AssertionError("a Dask cluster was started")
@@ -568,11 +575,11 @@ def _advance(w, clock, seconds, workers, joins=-1, step=1.0):
 
 
 WATCH_CASES = [
-    ("cluster-watch-no-workers", [(11, set(), 0)], "no workers: the scheduler tcp://h:1 has had no worker for 10 s"),
-    ("cluster-watch-all-workers-lost", [(5, {"a", "b"}, 2), (11, set(), 2)],
+    ("cluster-watch-no-workers", [(12, set(), 0)], "no workers: the scheduler tcp://h:1 has had no worker for 10 s"),
+    ("cluster-watch-all-workers-lost", [(5, {"a", "b"}, 2), (12, set(), 2)],
      "workers lost: all 2 worker(s) of tcp://h:1 left"),
-    ("cluster-watch-restarting-loop", [(11, "flap", None)], "workers keep restarting"),
-    ("cluster-watch-restarting-seen-by-events", [(11, set(), "inc")], "workers keep restarting"),
+    ("cluster-watch-restarting-loop", [(12, "flap", None)], "workers keep restarting"),
+    ("cluster-watch-restarting-seen-by-events", [(12, set(), "inc")], "workers keep restarting"),
     ("cluster-watch-stable-worker-long-case", [(300, {"a"}, 1)], None),
     ("cluster-watch-worker-comes-in-time", [(8, set(), 0), (10, {"a"}, 1)], None),
 ]
@@ -761,7 +768,8 @@ class Dask:
 
 
 @pytest.fixture
-def dask_world(ws):
+def dask_world(ws_real):
+    ws = ws_real
     (ws / "slow.toml").write_text(SLOW_STUDY)
     d = Dask(ws)
     yield ws, d

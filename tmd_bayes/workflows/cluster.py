@@ -152,6 +152,7 @@ class ClusterWatch:
         self.joined = 0
         self.join_times: list[float] = []
         self._joins0 = None
+        self._polled = False
         self.last_ok = clock()
 
     def progress(self) -> None:
@@ -169,6 +170,8 @@ class ClusterWatch:
             seen += 1
         for w in set(self.since) - workers:
             del self.since[w]
+        if not self._polled:  # the wait starts at the first look at the cluster
+            self._polled, self.last_ok = True, now
         if joins >= 0:
             if self._joins0 is None:
                 self._joins0 = joins - len(workers)
