@@ -313,7 +313,8 @@ def test_labels_become_safe_file_names(ws, case, label):
     assert st.case_path(ws / "o", study.cases[0]).resolve().parent == (ws / "o" / "cases").resolve()
 
 
-def test_labels_at_the_limit_are_accepted(ws):
+@pytest.mark.parametrize("case", ["labels-100-characters-accepted"])
+def test_labels_at_the_limit_are_accepted(ws, case):
     (ws / "lab.toml").write_text(study_text('"building.floors" = [2]\n[study.labels]\n"building.floors" = ["'
                                             + "c" * st.MAX_LABEL_CHARS + '"]'))
     assert len(st.load_study(ws / "lab.toml").cases[0].id) == len("floors=") + st.MAX_LABEL_CHARS
@@ -415,7 +416,8 @@ def test_resume_never_mixes_inputs_or_trusts_an_edited_case(ws, capsys, monkeypa
     assert snapshot(ws) == before
 
 
-def test_resume_keys_hash_the_suite_members(ws):
+@pytest.mark.parametrize("case", ["resume-suite-member-changed"])
+def test_resume_keys_hash_the_suite_members(ws, case):
     """A glob suite: changing one member's bytes changes every case key (inputs_sha256 over the members)."""
     recs = ws / "recs"
     recs.mkdir()
@@ -432,7 +434,8 @@ def test_resume_keys_hash_the_suite_members(ws):
     assert len(m.input_files()) == 3
 
 
-def test_resume_with_every_case_finished_runs_no_cluster_and_cleans_stale_temporaries(ws, capsys, no_page):
+@pytest.mark.parametrize("case", ["resume-stale-temporaries-cleaned"])
+def test_resume_with_every_case_finished_runs_no_cluster_and_cleans_stale_temporaries(ws, capsys, no_page, case):
     """The temporaries a killed run left in cases/ go on resume (the folder's lock is held); the finished cases
     are kept byte for byte; a file not of ours in cases/ stays."""
     cases = ws / "done" / "cases"
@@ -448,7 +451,8 @@ def test_resume_with_every_case_finished_runs_no_cluster_and_cleans_stale_tempor
     assert not list(ws.glob(".done.lock")) and (ws / "done" / st.STUDY_MARKER).is_file()
 
 
-def test_check_out_dir_accepts_its_own_folders(ws):
+@pytest.mark.parametrize("case", ["paths-out-own-folders-accepted"])
+def test_check_out_dir_accepts_its_own_folders(ws, case):
     """An empty folder, a marked one, and one holding a study.nc of ours (written before folders were marked)."""
     study = st.load_study(ws / "s.toml")
     (ws / "empty").mkdir()
@@ -461,7 +465,8 @@ def test_check_out_dir_accepts_its_own_folders(ws):
 
 
 # =============================================================================================== workers
-def test_workers_are_capped_at_the_cases_and_checked_against_memory(monkeypatch):
+@pytest.mark.parametrize("case", ["prechecks-workers-capped-and-memory"])
+def test_workers_are_capped_at_the_cases_and_checked_against_memory(monkeypatch, case):
     from tmd_bayes import fileio
     from tmd_bayes.errors import UsageError
 
@@ -473,7 +478,8 @@ def test_workers_are_capped_at_the_cases_and_checked_against_memory(monkeypatch)
         st.local_workers(8, 10)
 
 
-def test_workers_memory_refusal_through_the_cli(ws, capsys, monkeypatch):
+@pytest.mark.parametrize("case", ["prechecks-workers-memory-cli"])
+def test_workers_memory_refusal_through_the_cli(ws, capsys, monkeypatch, case):
     from tmd_bayes import fileio
 
     monkeypatch.setattr(fileio, "memory_limit", lambda: int(1e8))
@@ -485,7 +491,8 @@ def test_workers_memory_refusal_through_the_cli(ws, capsys, monkeypatch):
 
 
 # =============================================================================================== other commands
-def test_integrators_out_onto_the_models_folder_is_refused(ws, capsys):
+@pytest.mark.parametrize("case", ["paths-integrators-out-model-folder"])
+def test_integrators_out_onto_the_models_folder_is_refused(ws, capsys, case):
     before = snapshot(ws)
     refused(["integrators", "small.toml", "--out", ".", "--no-opensees", "--substeps", "1"], capsys,
             "--out .: holds the input", command="integrators")
@@ -612,7 +619,8 @@ def test_cluster_watch_bounds_every_wait(case, phases, message):
             run()
 
 
-def test_cluster_watch_progress_resets_the_wait():
+@pytest.mark.parametrize("case", ["cluster-watch-progress-resets"])
+def test_cluster_watch_progress_resets_the_wait(case):
     w, clock = _watch()
     for _ in range(30):  # 30 s without a usable worker, but a case finishes every 5 s
         clock.t += 1.0
@@ -648,7 +656,8 @@ def test_a_stop_signal_while_running_is_ctrl_c(ws, capsys, monkeypatch, sig):
     assert signal.getsignal(signum) in (signal.default_int_handler, signal.SIG_DFL)  # handlers restored
 
 
-def test_a_stop_signal_during_the_checks(ws, capsys, monkeypatch):
+@pytest.mark.parametrize("case", ["signals-sigterm-during-checks"])
+def test_a_stop_signal_during_the_checks(ws, capsys, monkeypatch, case):
     def checking(*a, **k):
         os.kill(os.getpid(), signal.SIGTERM)
         time.sleep(5)
@@ -661,7 +670,8 @@ def test_a_stop_signal_during_the_checks(ws, capsys, monkeypatch):
     assert snapshot(ws) == before
 
 
-def test_a_second_signal_during_the_shutdown_is_ignored(ws, capsys, monkeypatch):
+@pytest.mark.parametrize("case", ["signals-second-signal-ignored"])
+def test_a_second_signal_during_the_shutdown_is_ignored(ws, capsys, monkeypatch, case):
     (ws / "done" / "cases" / sorted(os.listdir(ws / "done" / "cases"))[0]).unlink()
 
     def running(study, out, todo, outcome, **k):
@@ -684,7 +694,8 @@ def _summaries(root):
     return study, {c.id: st.read_case_attrs(st.case_path(root / "done", c))["summary"] for c in study.cases}
 
 
-def test_page_mean_outside_its_hdi_is_drawn(ws):
+@pytest.mark.parametrize("case", ["page-mean-outside-its-hdi"])
+def test_page_mean_outside_its_hdi_is_drawn(ws, case):
     """A stuck chain's summary (mean outside its own 94 % HDI) crashed the page with "'yerr' must not contain
     negative values" (in study_figures, where the HDI bars are drawn)."""
     import matplotlib.pyplot as plt
@@ -703,7 +714,8 @@ def test_page_mean_outside_its_hdi_is_drawn(ws):
     assert "study_parameters.png" in names and "study_design.png" in names
 
 
-def test_page_that_cannot_be_drawn_leaves_no_stale_index(ws, monkeypatch):
+@pytest.mark.parametrize("case", ["page-no-stale-index"])
+def test_page_that_cannot_be_drawn_leaves_no_stale_index(ws, monkeypatch, case):
     """The page is never older than study.nc: a failing page leaves study.nc new and no index.html."""
     import tmd_bayes.report.study as rs
 
@@ -803,13 +815,15 @@ def _cluster_fault(ws, address, capfd, message, *, during=None):
 
 
 @pytest.mark.slow  # a real dask scheduler (+ workers): `pytest -m slow`
-def test_cluster_real_scheduler_without_workers(dask_world, capfd):
+@pytest.mark.parametrize("case", ["cluster-real-no-workers"])
+def test_cluster_real_scheduler_without_workers(dask_world, capfd, case):
     ws, d = dask_world
     _cluster_fault(ws, d.address, capfd, ["no workers: the scheduler"])
 
 
 @pytest.mark.slow
-def test_cluster_real_all_workers_killed(dask_world, capfd):
+@pytest.mark.parametrize("case", ["cluster-real-all-workers-killed"])
+def test_cluster_real_all_workers_killed(dask_world, capfd, case):
     ws, d = dask_world
     w = d.worker()
     d.wait_workers(1)
@@ -818,14 +832,16 @@ def test_cluster_real_all_workers_killed(dask_world, capfd):
 
 
 @pytest.mark.slow
-def test_cluster_real_worker_restarting_in_a_loop(dask_world, capfd):
+@pytest.mark.parametrize("case", ["cluster-real-worker-restarting"])
+def test_cluster_real_worker_restarting_in_a_loop(dask_world, capfd, case):
     ws, d = dask_world
     d.worker("--memory-limit", "60MB")
     _cluster_fault(ws, d.address, capfd, ["workers keep restarting", "workers lost", "no workers"])
 
 
 @pytest.mark.slow
-def test_cluster_real_scheduler_killed(dask_world, capfd):
+@pytest.mark.parametrize("case", ["cluster-real-scheduler-killed"])
+def test_cluster_real_scheduler_killed(dask_world, capfd, case):
     """In a real subprocess: a killed scheduler is one line (not every case "failed: task cancelled" with
     distributed's tracebacks), exit 2, and nothing from Client.__del__ at exit."""
     ws, d = dask_world
