@@ -481,8 +481,9 @@ def test_output_never_replaces_an_input_or_a_file_not_ours(tmp_path, capsys, mon
     if case.startswith("study-"):
         (tmp_path / "s.toml").write_text('[study]\nmodel = "m.toml"\nseed = 11\n[study.set]\n'
                                          '"sampler.iterations" = 200\n[study.axes]\n"building.floors" = [2, 3]\n')
-        for d in ("sdir", "sdir2"):
+        for d in ("sdir", "sdir2"):  # study folders (marked), each holding one file that is not ours
             (tmp_path / d).mkdir()
+            (tmp_path / d / ".tmd-bayes-study").write_text("study\n")
         (tmp_path / "sdir" / "index.html").write_text("<html><title>my page</title></html>\n")
         (tmp_path / "sdir2" / "study.nc").write_bytes(stock["foreign.nc"])
     if case == "reproduce-runs-foreign-run-name":
