@@ -98,9 +98,29 @@ def probe_scheduler(address: str, timeout: float = DEFAULT_TIMEOUT, option: str 
     async def bounded():
         return await asyncio.wait_for(ask(), timeout)
 
+    def in_a_thread():  # its own event loop, whether or not the caller runs one (Jupyter)
+        import threading
+
+        box = {}
+
+        def target():
+            try:
+                box["ident"] = asyncio.run(bounded())
+            except BaseException as e:  # noqa: BLE001 - handed to the caller
+                box["error"] = e
+
+        t = threading.Thread(target=target, daemon=True, name="tmd-bayes-probe")
+        t.start()
+        t.join(timeout + 5.0)
+        if "error" in box:
+            raise box["error"]
+        if "ident" not in box:
+            raise TimeoutError
+        return box["ident"]
+
     with quiet_distributed():
         try:
-            ident = asyncio.run(bounded())
+            ident = in_a_thread()
         except (asyncio.TimeoutError, TimeoutError):
             raise ClusterError(f"{option} {address}: no Dask scheduler answered within {timeout:g} s (the server "
                                f"there accepts connections but does not speak Dask's protocol, or is stuck)") from None
