@@ -766,6 +766,20 @@ class Dask:
         return self._start([str(VENV_BIN / "dask"), "worker", self.address, "--nthreads", "1", "--no-dashboard",
                             "--host", "127.0.0.1", *extra])
 
+    def kill_workers(self):
+        """Kill every worker started here (the scheduler stays) and wait until the scheduler has none."""
+        from distributed import Client
+
+        for p in self.procs[1:]:
+            _kill_group(p)
+            p.wait(timeout=10)
+        del self.procs[1:]
+        with Client(self.address, timeout=30) as c:
+            t0 = time.monotonic()
+            while c.scheduler_info(n_workers=-1)["workers"]:
+                assert time.monotonic() - t0 < 30, "workers did not leave"
+                time.sleep(0.1)
+
     def wait_workers(self, n):
         from distributed import Client
 
@@ -779,8 +793,25 @@ class Dask:
             p.wait(timeout=10)
 
 
+@pytest.fixture(scope="module")
+def shared_dask(tmp_path_factory):
+    """One scheduler for the tests that leave it alive (each test's workers are killed after it)."""
+    d = Dask(tmp_path_factory.mktemp("dask"))
+    yield d
+    d.close()
+
+
 @pytest.fixture
-def dask_world(ws_real):
+def dask_world(ws_real, shared_dask):
+    ws = ws_real
+    (ws / "slow.toml").write_text(SLOW_STUDY)
+    yield ws, shared_dask
+    shared_dask.kill_workers()
+
+
+@pytest.fixture
+def own_dask(ws_real):
+    """A scheduler of this test's own (it kills it)."""
     ws = ws_real
     (ws / "slow.toml").write_text(SLOW_STUDY)
     d = Dask(ws)
@@ -822,53 +853,6 @@ def test_cluster_real_scheduler_without_workers(dask_world, capfd, case):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("case", ["cluster-real-all-workers-killed"])
-def test_cluster_real_all_workers_killed(dask_world, capfd, case):
-    ws, d = dask_world
-    w = d.worker()
-    d.wait_workers(1)
-    _cluster_fault(ws, d.address, capfd, ["workers lost"],
-                   during=lambda: (time.sleep(3), _kill_group(w)))
-
-
-@pytest.mark.slow
-@pytest.mark.parametrize("case", ["cluster-real-worker-restarting"])
-def test_cluster_real_worker_restarting_in_a_loop(dask_world, capfd, case):
-    ws, d = dask_world
-    d.worker("--memory-limit", "60MB")
-    _cluster_fault(ws, d.address, capfd, ["workers keep restarting", "workers lost", "no workers"])
-
-
-@pytest.mark.slow
-@pytest.mark.parametrize("case", ["cluster-real-scheduler-killed"])
-def test_cluster_real_scheduler_killed(dask_world, capfd, case):
-    """In a real subprocess: a killed scheduler is one line (not every case "failed: task cancelled" with
-    distributed's tracebacks), exit 2, and nothing from Client.__del__ at exit."""
-    ws, d = dask_world
-    d.worker()
-    d.wait_workers(1)
-    p = subprocess.Popen([sys.executable, "-m", "tmd_bayes", "study", "slow.toml", "--out", "o", "--scheduler",
-                          d.address, "--timeout", "4", "--no-progress"], cwd=ws, stdout=subprocess.PIPE,
-                         stderr=subprocess.PIPE, text=True)
-    try:
-        t0 = time.monotonic()
-        while not (ws / "o" / "cases").is_dir():
-            assert time.monotonic() - t0 < 60 and p.poll() is None, p.communicate()
-            time.sleep(0.05)
-        time.sleep(2)
-        _kill_group(d.scheduler)
-        _, err = p.communicate(timeout=60)
-    finally:
-        if p.poll() is None:
-            p.kill()
-            p.wait()
-    assert p.returncode == 2, err
-    lines = [ln for ln in err.splitlines() if ln.strip()]
-    assert len(lines) == 1 and "error: scheduler lost" in lines[0] and "--resume" in lines[0], err
-    st.check_out_dir(st.load_study(ws / "slow.toml"), ws / "o", resume=True)
-
-
-@pytest.mark.slow
 @pytest.mark.parametrize("sig", ["SIGTERM", "SIGHUP"], ids=["signals-real-sigterm", "signals-real-sighup"])
 def test_signals_real_process_waiting_on_a_cluster(dask_world, sig):
     """A real `tmd-bayes study` process waiting on a cluster with no workers: SIGTERM / SIGHUP is Ctrl-C (exit
@@ -893,3 +877,50 @@ def test_signals_real_process_waiting_on_a_cluster(dask_world, sig):
     assert f"{sig}: interrupted: 0 of 2 cases finished" in err and "--resume" in err
     assert "leaked" not in err and "Traceback" not in err, err
     assert not (ws / ".o.lock").exists()
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("case", ["cluster-real-all-workers-killed"])
+def test_cluster_real_all_workers_killed(dask_world, capfd, case):
+    ws, d = dask_world
+    w = d.worker()
+    d.wait_workers(1)
+    _cluster_fault(ws, d.address, capfd, ["workers lost"],
+                   during=lambda: (time.sleep(3), _kill_group(w)))
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("case", ["cluster-real-worker-restarting"])
+def test_cluster_real_worker_restarting_in_a_loop(dask_world, capfd, case):
+    ws, d = dask_world
+    d.worker("--memory-limit", "60MB")
+    _cluster_fault(ws, d.address, capfd, ["workers keep restarting", "workers lost", "no workers"])
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("case", ["cluster-real-scheduler-killed"])
+def test_cluster_real_scheduler_killed(own_dask, capfd, case):
+    """In a real subprocess: a killed scheduler is one line (not every case "failed: task cancelled" with
+    distributed's tracebacks), exit 2, and nothing from Client.__del__ at exit."""
+    ws, d = own_dask
+    d.worker()
+    d.wait_workers(1)
+    p = subprocess.Popen([sys.executable, "-m", "tmd_bayes", "study", "slow.toml", "--out", "o", "--scheduler",
+                          d.address, "--timeout", "4", "--no-progress"], cwd=ws, stdout=subprocess.PIPE,
+                         stderr=subprocess.PIPE, text=True)
+    try:
+        t0 = time.monotonic()
+        while not (ws / "o" / "cases").is_dir():
+            assert time.monotonic() - t0 < 60 and p.poll() is None, p.communicate()
+            time.sleep(0.05)
+        time.sleep(2)
+        _kill_group(d.scheduler)
+        _, err = p.communicate(timeout=60)
+    finally:
+        if p.poll() is None:
+            p.kill()
+            p.wait()
+    assert p.returncode == 2, err
+    lines = [ln for ln in err.splitlines() if ln.strip()]
+    assert len(lines) == 1 and "error: scheduler lost" in lines[0] and "--resume" in lines[0], err
+    st.check_out_dir(st.load_study(ws / "slow.toml"), ws / "o", resume=True)
