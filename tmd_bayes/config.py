@@ -26,6 +26,11 @@ Sections
                     (base_shear); optional stroke_limit_m (peak damper stroke allowed, m);
                     aggregate = "normalized" | "sum" (suites only)
 ``[priors.NAME]``   family + the family's parameters, for NAME in m_d, k_d, c_d
+``[structure.NAME]`` priors on the building as multipliers of [building]'s values, NAME in stiffness_scale,
+                    damping_scale, mass_scale: family + parameters, optional per_story = true (one multiplier
+                    per story): :mod:`tmd_bayes.inference.structure_prior`
+``[calibration]``   noise_sigma_m_per_s2 = {family, ...}: prior of each measured channel's noise σ, m/s^2
+                    (``tmd-bayes calibrate``)
 ``[sampler]``       iterations, burn, thin, chains, seed, adapt, bins, initial.{m_d,k_d,c_d}, step.{...}
 """
 
@@ -519,7 +524,45 @@ def _read_pymc(path, doc) -> dict:
     return out
 
 
-KNOWN_SECTIONS = ("building", "record", "simulation", "tmd", "likelihood", "priors", "sampler", "pymc")
+KNOWN_SECTIONS = ("building", "record", "simulation", "tmd", "likelihood", "priors", "sampler", "pymc", "structure",
+                  "calibration")
+
+
+def _read_structure(path, doc, building) -> dict:
+    """``[structure]`` (priors on the building's multipliers) and ``[calibration]`` (the noise prior):
+    ``{"structure": StructurePrior, "calibration": {"noise": prior}}``, entries only for the sections given."""
+    from tmd_bayes.inference.structure_prior import structure_prior_from_config
+
+    out = {}
+    if "structure" in doc:
+        if not isinstance(doc["structure"], dict):
+            raise ConfigError(f"{path}: [structure] must be a table")
+        try:
+            out["structure"] = structure_prior_from_config(doc["structure"], building, where=f"{path}: [structure]")
+        except ConfigError:
+            raise
+        except UserError as e:
+            raise ConfigError(str(e)) from None
+    if "calibration" in doc:
+        sec = _Section(path, "calibration", doc["calibration"])
+        cal = {}
+        ns = sec.sub("noise_sigma_m_per_s2", required=False)
+        if ns is not None:
+            params = dict(ns.table)
+            fam = params.pop("family", None)
+            if fam is None:
+                raise ConfigError(f"{path}: [calibration.noise_sigma_m_per_s2] family: missing (required)")
+            try:
+                prior = make_prior(fam, **params)
+            except PriorError as e:
+                raise ConfigError(f"{path}: [calibration.noise_sigma_m_per_s2] {e}") from None
+            if prior.support[0] < 0:
+                raise ConfigError(f"{path}: [calibration.noise_sigma_m_per_s2]: a noise σ must be > 0; the prior's "
+                                  f"support starts at {prior.support[0]:g}")
+            cal["noise"] = prior
+        sec.finish()
+        out["calibration"] = cal
+    return out
 
 
 def load_model(path: str | Path | None = None, *, overrides: dict | None = None) -> ModelConfig:
@@ -689,8 +732,9 @@ def load_model_dict(doc: dict, path: str | Path, *, text: str | None = None) -> 
     priors = _read_priors(path, doc)
     sampler = _read_sampler(path, doc)
     pymc = _read_pymc(path, doc)
+    structure = _read_structure(path, doc, building)
     return ModelConfig(str(path), text, building, record_spec, method, substeps, floor, cases, sigma, priors,
-                       sampler, {"pymc": pymc}, rho_inf, aggregate, objective, story_heights)
+                       sampler, {"pymc": pymc, **structure}, rho_inf, aggregate, objective, story_heights)
 
 
 def model_from_text(text: str, path: str | Path) -> ModelConfig:
