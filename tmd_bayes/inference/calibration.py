@@ -199,8 +199,10 @@ def write_calibration_csv(path: str | Path, data: CalibrationData) -> None:
             fh.write(",".join(repr(float(v)) for v in (t[i], data.ground[i], *data.acc[i])) + "\n")
 
 
-def state_matrix_derivatives(structure: StructurePrior, x) -> tuple[np.ndarray, np.ndarray, np.ndarray, Building]:
-    """The bare building's state matrix A (d, d), input B (d,) and dA/dx (P, d, d) at the multipliers x.
+def state_matrix_derivatives(structure: StructurePrior, x, derivatives: bool = True
+                             ) -> tuple[np.ndarray, np.ndarray, np.ndarray | None, Building]:
+    """The bare building's state matrix A (d, d), input B (d,) and dA/dx (P, d, d) at the multipliers x
+    (None unless ``derivatives``).
 
     K and C are linear in the story values and M⁻¹ scales as 1/m; ``derivative_factors`` gives each story
     value's relative derivative, so dK/dx_p = sum_j D[p, j] k_j L_j (L_j story j's pattern) and likewise C;
@@ -210,6 +212,8 @@ def state_matrix_derivatives(structure: StructurePrior, x) -> tuple[np.ndarray, 
     n = b.n_floors
     M, C, K = assemble(b)
     A, B = state_space(M, C, K)
+    if not derivatives:
+        return A, B, None, b
     F = structure.derivative_factors(x)
     P = structure.ndim
     minv = 1.0 / b.masses
@@ -308,7 +312,7 @@ class CalibrationLikelihood:
 
     # ---- the response ---------------------------------------------------------------------------
     def _maps(self, x, derivatives: bool):
-        A, B, dA, b = state_matrix_derivatives(self.structure, x)
+        A, B, dA, b = state_matrix_derivatives(self.structure, x, derivatives)
         dt = self.data.dt
         if self.method == "rk4":
             rho = rk4_spectral_radius(A, dt, self.substeps)

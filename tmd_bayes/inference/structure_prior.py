@@ -35,6 +35,7 @@ are learnt from a record, and the posterior of ``mass_scale`` is its prior along
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 
@@ -100,6 +101,10 @@ class StructurePrior:
 
     def joint(self) -> JointPrior:
         """The independent joint prior over the flat names."""
+        return self._joint
+
+    @cached_property
+    def _joint(self) -> JointPrior:
         return JointPrior({nm: g.prior for g in self.groups for nm in self._flat(g)})
 
     def _flat(self, g):
