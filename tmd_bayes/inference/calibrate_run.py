@@ -189,11 +189,14 @@ def to_idata(lik: CalibrationLikelihood, draws, stats: dict, attrs: dict):
     post["sigma"] = draws[:, :, lik.n_struct:]
     dims["sigma"] = ["channel"]
     flat = draws.reshape(nc * nd, -1)
-    T, Z = derived(lik, flat)
-    post["period"] = T.reshape(nc, nd, -1)
-    post["damping_ratio"] = Z.reshape(nc, nd, -1)
+    # a random-walk chain repeats its state on every rejection: each distinct draw is evaluated once
+    uniq, inv = np.unique(flat, axis=0, return_inverse=True)
+    inv = np.asarray(inv).ravel()
+    T, Z = derived(lik, uniq)
+    post["period"] = T[inv].reshape(nc, nd, -1)
+    post["damping_ratio"] = Z[inv].reshape(nc, nd, -1)
     dims["period"] = dims["damping_ratio"] = ["mode"]
-    ll = channel_loglikes(lik, flat).reshape(nc, nd, -1)
+    ll = channel_loglikes(lik, uniq)[inv].reshape(nc, nd, -1)
     dims["acceleration"] = ["channel"]
     coords = {"story": np.arange(1, sp.nominal.n_floors + 1), "channel": lik.data.channels,
               "mode": np.arange(1, N_MODES + 1)}
@@ -302,3 +305,50 @@ def calibrate(lik: CalibrationLikelihood, noise_prior=None, *, sampler: str = "m
     a.update(seed=int(seed), chains=int(chains), noise_prior=noise_prior.describe(),
              wall_time_s=time.perf_counter() - t0, cpu_time_s=time.process_time() - c0, **(attrs or {}))
     return to_idata(lik, flat, stats, a)
+
+
+def sbc_calibration(lik_of, structure, noise_prior, *, replicates: int = 100, draws: int = 19, thin: int = 10,
+                    burn: int = 200, seed: int = 0, bins: int = 5, progress=None):
+    """Simulation-based calibration of the calibration posterior (ranks as ``tmd-bayes sbc``).
+
+    Replicate r (``SeedSequence(seed).spawn(R)[r]``): θ* = (multipliers, σ) from the prior, data from
+    ``lik_of(θ*, rng)`` (a :class:`CalibrationLikelihood` of simulated data), one MH chain started at θ* (an
+    exact posterior draw given the data, so the chain is stationary) with the Laplace covariance at the MAP as
+    its proposal (a function of the data only), ``burn`` iterations, then ``draws`` kept every ``thin``-th;
+    the rank of each θ* component among the kept draws.
+
+    Returns
+    -------
+    SBCResult
+        ``passed()`` is the χ² test of rank uniformity of :mod:`tmd_bayes.inference.sbc`.
+    """
+    from tmd_bayes.inference.mh import MHSettings, run_chain
+    from tmd_bayes.inference.sbc import SBCResult, SBCSettings
+
+    R = int(replicates)
+    ranks, thetas, acc = [], [], []
+    names = None
+    for r, ss in enumerate(np.random.SeedSequence(int(seed)).spawn(R)):
+        rng = np.random.Generator(np.random.PCG64(ss))
+        x = structure.sample(rng, 1)[0]
+        lik = lik_of(x, rng)
+        prior = full_prior(lik, noise_prior)
+        names = lik.names
+        sig = np.asarray(noise_prior.sample(rng, lik.n_channels), dtype=float)
+        lik = lik_of((x, sig), rng)
+        truth = np.concatenate([x, sig])
+        th_map = find_map(lik, prior)
+        cov = laplace_cov(lik, prior, th_map)
+        d = truth.size
+        iters = burn + draws * thin
+        s = MHSettings(iterations=iters, burn=(burn + 0.5) / iters, thin=thin, cov=cov * 2.38 ** 2 / d)
+        res = run_chain(lik.evaluate, prior, truth, s, rng)
+        kept = res.draws[-draws:]
+        ranks.append(np.sum(kept < truth[None, :], axis=0))
+        thetas.append(truth)
+        acc.append(res.acceptance_rate_kept)
+        if progress is not None:
+            progress(r)
+    settings = SBCSettings(replicates=R, draws=draws, thin=thin, burn=burn, adapt=False, start="truth", bins=bins)
+    return SBCResult(np.array(ranks), draws, np.array(thetas), np.array(acc), tuple(names), settings,
+                     dict(seed=int(seed)))

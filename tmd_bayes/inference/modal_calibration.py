@@ -301,10 +301,12 @@ def calibrate_modal(lik: ModalLikelihood, *, sampler: str = "mh", chains: int = 
         if g.per_story:
             dims[g.name] = ["story"]
     flat = draws.reshape(nc * nd, -1)
-    T, Z = derived(lik, flat)
-    post["period"], post["damping_ratio"] = T.reshape(nc, nd, -1), Z.reshape(nc, nd, -1)
+    uniq, inv = np.unique(flat, axis=0, return_inverse=True)
+    inv = np.asarray(inv).ravel()
+    T, Z = derived(lik, uniq)
+    post["period"], post["damping_ratio"] = T[inv].reshape(nc, nd, -1), Z[inv].reshape(nc, nd, -1)
     dims["period"] = dims["damping_ratio"] = ["mode"]
-    ll = np.array([lik.mode_loglike(x)[0] for x in flat]).reshape(nc, nd, -1)
+    ll = np.array([lik.mode_loglike(x)[0] for x in uniq])[inv].reshape(nc, nd, -1)
     dims["modal"] = ["mode_data"]
     ll_chain = np.stack([r.log_likelihood[:n] for r in out])
     lp = np.stack([r.log_prior[:n] for r in out])
