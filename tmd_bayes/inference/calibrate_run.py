@@ -311,7 +311,8 @@ def sbc_calibration(lik_of, structure, noise_prior, *, replicates: int = 100, dr
                     burn: int = 200, seed: int = 0, bins: int = 5, progress=None):
     """Simulation-based calibration of the calibration posterior (ranks as ``tmd-bayes sbc``).
 
-    Replicate r (``SeedSequence(seed).spawn(R)[r]``): θ* = (multipliers, σ) from the prior, data from
+    Replicate r (``SeedSequence(seed).spawn(R)[r]``): θ* = (multipliers, σ) from the prior (multipliers redrawn
+    while ``lik_of`` raises a UserError: an unstable response, where the likelihood is -inf), data from
     ``lik_of(θ*, rng)`` (a :class:`CalibrationLikelihood` of simulated data), one MH chain started at θ* (an
     exact posterior draw given the data, so the chain is stationary) with the Laplace covariance at the MAP as
     its proposal (a function of the data only), ``burn`` iterations, then ``draws`` kept every ``thin``-th;
@@ -326,12 +327,23 @@ def sbc_calibration(lik_of, structure, noise_prior, *, replicates: int = 100, dr
     from tmd_bayes.inference.sbc import SBCResult, SBCSettings
 
     R = int(replicates)
+    from tmd_bayes.errors import UserError
+
     ranks, thetas, acc = [], [], []
     names = None
+    redraws = 0
     for r, ss in enumerate(np.random.SeedSequence(int(seed)).spawn(R)):
         rng = np.random.Generator(np.random.PCG64(ss))
-        x = structure.sample(rng, 1)[0]
-        lik = lik_of(x, rng)
+        for _try in range(1000):  # the prior restricted to stable responses (the likelihood is -inf elsewhere)
+            x = structure.sample(rng, 1)[0]
+            try:
+                lik = lik_of(x, rng)
+            except UserError:
+                redraws += 1
+                continue
+            break
+        else:
+            raise RuntimeError("no prior draw with a stable response in 1000 tries")
         prior = full_prior(lik, noise_prior)
         names = lik.names
         sig = np.asarray(noise_prior.sample(rng, lik.n_channels), dtype=float)
@@ -351,4 +363,4 @@ def sbc_calibration(lik_of, structure, noise_prior, *, replicates: int = 100, dr
             progress(r)
     settings = SBCSettings(replicates=R, draws=draws, thin=thin, burn=burn, adapt=False, start="truth", bins=bins)
     return SBCResult(np.array(ranks), draws, np.array(thetas), np.array(acc), tuple(names), settings,
-                     dict(seed=int(seed)))
+                     dict(seed=int(seed), prior_redraws=int(redraws)))

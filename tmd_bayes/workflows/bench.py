@@ -84,7 +84,7 @@ def _max_rss_bytes() -> int:
 
 def run_bench(model_path=None, *, repeats: int = 7, iterations: int = 100_000, batch: int = 1000,
               seed: int = 12345, out=print, suite: str | None = "fema-p695-farfield", heights=HEIGHTS,
-              batch_sizes_=BATCH_SIZES) -> dict:
+              batch_sizes_=BATCH_SIZES, buildings=(10, 50)) -> dict:
     """Run the benchmark and print it line by line through ``out``; returns the numbers (s, bytes).
 
     Parameters
@@ -106,6 +106,9 @@ def run_bench(model_path=None, *, repeats: int = 7, iterations: int = 100_000, b
         empty skips it.
     batch_sizes_ : sequence of int
         Batch sizes of the per-set timing (:func:`batch_sizes`); empty skips it.
+    buildings : sequence of int
+        Floors of the uncertain-building line (:func:`tmd_bayes.workflows.uncertain_bench.building_bench`);
+        empty skips it.
     """
     from tmd_bayes.inference.priors import JointPrior
 
@@ -168,6 +171,10 @@ def run_bench(model_path=None, *, repeats: int = 7, iterations: int = 100_000, b
         res.update(batch_sizes(fast, prior, theta, batch_sizes_, seed=seed, out=out))
     if heights:
         res.update(height_sweep(record, heights, seed=seed, out=out))
+    if buildings:
+        from tmd_bayes.workflows.uncertain_bench import building_bench
+
+        res.update(building_bench(record, buildings, seed=seed, out=out))
 
     # ---- MH chain ---------------------------------------------------------------------------------
     try:
@@ -464,6 +471,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--batch-sizes", default=",".join(map(str, BATCH_SIZES)),
                    help="batch sizes of the per-set timing, comma-separated (default 1,10,100,1000,10000; "
                         "'none' skips)")
+    p.add_argument("--buildings", default="10,50",
+                   help="floors of the uncertain-building line: per (θ, building draw) cost against one "
+                        "single-building evaluation, comma-separated (default 10,50; 'none' skips)")
     p.add_argument("--suite", default="fema-p695-farfield",
                    help="record suite timed against the model's record, 1 and 2 threads (default "
                         "fema-p695-farfield; 'none' skips)")
@@ -478,7 +488,7 @@ def check_arguments(args) -> None:
         raise UsageError(f"--iterations {args.iterations}: must be >= 0")
     if args.batch < 1:
         raise UsageError(f"--batch {args.batch}: must be >= 1")
-    for opt in ("heights", "batch_sizes"):
+    for opt in ("heights", "batch_sizes", "buildings"):
         setattr(args, opt + "_list", parse_int_list(getattr(args, opt), "--" + opt.replace("_", "-"), hi=100_000))
 
 
@@ -508,7 +518,7 @@ def main(argv=None) -> int:
         check_arguments(args)
         run_bench(args.model, repeats=args.repeats, iterations=args.iterations, batch=args.batch, seed=args.seed,
                   suite=None if args.suite == "none" else args.suite, heights=args.heights_list,
-                  batch_sizes_=args.batch_sizes_list)
+                  batch_sizes_=args.batch_sizes_list, buildings=args.buildings_list)
     except USER_ERRORS as e:
         print(f"{p.prog}: error: {e}", file=sys.stderr)
         return 2
