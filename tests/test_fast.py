@@ -373,8 +373,10 @@ def test_bench_prints_units_and_ratios(capsys):
     from tmd_bayes.cli import main
 
     assert main(["bench", "--repeats", "1", "--iterations", "300", "--batch", "40", "--heights", "5,10",
-                 "--batch-sizes", "1,10", "--suite", "none"]) == 0
+                 "--batch-sizes", "1,10", "--suite", "none", "--buildings", "10"]) == 0
     out = capsys.readouterr().out
+    line = next(ln for ln in out.splitlines() if ln.startswith("uncertain building, 10 floors"))
+    assert "per (θ, building draw) CPU" in line and "(target ≤ 1.2×" in line
     # the height sweep against the compiled tridiagonal RK4 loop, and the batch sizes, with their targets
     rows = [ln.split() for ln in out.splitlines() if "(sum y² agrees to" in ln]
     assert [r[0] for r in rows] == ["5", "10"]
