@@ -78,7 +78,7 @@ def print_calibration(idata, file=None) -> None:
     else:
         print(f"converged: max R-hat {rh:.3f}, min bulk ESS {es:.0f}", file=file)
     names = [v for v in idata.posterior.data_vars]
-    df = az.summary(idata, var_names=names, hdi_prob=0.94, kind="all" if idata.posterior.sizes["chain"] > 1
+    df = az.summary(idata, var_names=names, hdi_prob=0.94, round_to="none", kind="all" if idata.posterior.sizes["chain"] > 1
                     else "stats")
     cols = [c for c in ("mean", "sd", "hdi_3%", "hdi_97%", "ess_bulk", "r_hat") if c in df.columns]
     width = max(len(str(i)) for i in df.index) + 2
