@@ -235,3 +235,34 @@ def test_calibrate_cli_run_file(tmp_path, capsys):
     assert np.isfinite(loo.elpd_loo)
     # the output is a run file now; a second run replaces it, and the data file is never an output
     assert main(["calibrate", str(mpath), "--data", str(tmp_path / "d.csv"), "--out", str(tmp_path / "d.csv")]) == 2
+
+
+def test_modal_data_file_and_likelihood(tmp_path):
+    """Modal data: round trip through the CSV, the exact frequencies maximise the frequency term, bad files
+    are one-line DataErrors naming the file."""
+    from tmd_bayes.inference.calibration import DataError
+    from tmd_bayes.inference.modal_calibration import (ModalLikelihood, _modes, modal_data_of, read_modal_csv,
+                                                       write_modal_csv)
+
+    m = model(3, GLOBAL)
+    sp = m.extra["structure"]
+    md = modal_data_of(sp, [0.9, 1.3], (1, 2), (1, 3), 0.005, 0.01, np.random.default_rng(0))
+    write_modal_csv(tmp_path / "m.csv", md)
+    back = read_modal_csv(tmp_path / "m.csv", m.building)
+    np.testing.assert_array_equal(back.freq, md.freq)
+    np.testing.assert_array_equal(back.shape, md.shape)
+    f, phi = _modes(sp.building([0.9, 1.3]))
+    exact = type(md)(md.modes, f[:2], md.freq_sd, md.floors, -3.0 * phi[[0, 2]][:, :2].T, md.shape_sd)
+    lik = ModalLikelihood(sp, exact)
+    best = lik.evaluate([0.9, 1.3])[0]
+    assert best > lik.evaluate([0.905, 1.3])[0] and best > lik.evaluate([0.895, 1.3])[0]
+    assert lik.evaluate([0.9, 2.0])[0] == pytest.approx(best, abs=1e-9)  # damping does not enter
+    text = (tmp_path / "m.csv").read_text()
+    for bad, msg in ((text.replace("frequency_sd_Hz", "sd"), "missing column 'frequency_sd_Hz'"),
+                     (text.replace("shape_floor_3,", "shape_floor_7,").replace("shape_floor_3_sd", "shape_floor_7_sd"),
+                      "floor 7 is outside the building"),
+                     (text.replace("\n2,", "\n1,"), "a mode number appears twice")):
+        (tmp_path / "b.csv").write_text(bad)
+        with pytest.raises(DataError, match="b.csv") as e:
+            read_modal_csv(tmp_path / "b.csv", m.building)
+        assert msg in str(e.value)
