@@ -300,8 +300,10 @@ def calibrate(lik: CalibrationLikelihood, noise_prior=None, *, sampler: str = "m
     else:
         from tmd_bayes.inference.calibration_pymc import sample_nuts
 
+        theta0 = find_map(lik, prior)
         flat, stats, a = sample_nuts(lik, prior, chains=chains, draws=draws, tune=tune, seed=seed,
-                                     progress=progress, theta0=find_map(lik, prior))
+                                     progress=progress, theta0=theta0,
+                                     cov_log=laplace_cov(lik, prior, theta0, log_scale=True))
     a.update(seed=int(seed), chains=int(chains), noise_prior=noise_prior.describe(),
              wall_time_s=time.perf_counter() - t0, cpu_time_s=time.process_time() - c0, **(attrs or {}))
     return to_idata(lik, flat, stats, a)

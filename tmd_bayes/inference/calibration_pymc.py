@@ -114,29 +114,26 @@ def _log_transformed(prior) -> bool:
 
 
 def sample_nuts(lik: CalibrationLikelihood, prior, *, chains: int, draws: int, tune: int, seed: int,
-                progress: bool = False, theta0=None):
+                progress: bool = False, theta0=None, cov_log=None):
     """NUTS draws of θ (chain, draw, P + C) in ``lik.names`` order, sample stats and attrs.
 
-    Chains start at ``theta0`` (the MAP) jittered by the Laplace covariance (from ``seed``); the mass matrix
-    is the Laplace covariance of log θ there (dense, fixed; the step size adapts during ``tune``), or PyMC's
+    Chains start at ``theta0`` (the MAP) jittered by the Laplace covariance ``cov_log`` of log θ there (from
+    ``seed``); the mass matrix is ``cov_log`` (dense, fixed; the step size adapts during ``tune``), or PyMC's
     adapted diagonal one without ``theta0``. One process (the gradient runs single-threaded in it).
     """
     import warnings
 
-    from tmd_bayes.inference.calibrate_run import laplace_cov
-
     model = build_calibration_model(lik, prior)
     init = None
     step_kw = {}
-    if theta0 is not None and all(_log_transformed(p) for p in prior.priors.values()):
+    if cov_log is not None and all(_log_transformed(p) for p in prior.priors.values()):
         from pymc.step_methods.hmc.quadpotential import QuadPotentialFull
 
         # every free variable is log-transformed (positive priors): the Laplace covariance of log θ is the
         # mass matrix in PyMC's sampling space (value variables in the order of lik.names)
-        cov_v = laplace_cov(lik, prior, theta0, log_scale=True)
-        step_kw["potential"] = QuadPotentialFull(cov_v)
-    if theta0 is not None:
-        cov = laplace_cov(lik, prior, theta0)
+        step_kw["potential"] = QuadPotentialFull(cov_log)
+    if theta0 is not None and cov_log is not None:
+        cov = np.asarray(cov_log) * np.outer(theta0, theta0)
         L = np.linalg.cholesky(cov)
         rng = np.random.default_rng(np.random.SeedSequence([int(seed), 2]))
         init = []

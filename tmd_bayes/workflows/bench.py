@@ -174,7 +174,7 @@ def run_bench(model_path=None, *, repeats: int = 7, iterations: int = 100_000, b
     if buildings:
         from tmd_bayes.workflows.uncertain_bench import building_bench
 
-        res.update(building_bench(record, buildings, seed=seed, out=out))
+        res.update(building_bench(record, buildings, timer=_interleaved_cpu, fmt=format_time, seed=seed, out=out))
 
     # ---- MH chain ---------------------------------------------------------------------------------
     try:

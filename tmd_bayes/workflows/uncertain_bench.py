@@ -27,11 +27,13 @@ sigma = 0.15
 """
 
 
-def building_bench(record, floors=(10, 50), *, draws: int = 8, sets: int = 50, seed: int = 12345, out=print) -> dict:
+def building_bench(record, floors=(10, 50), *, timer, fmt, draws: int = 8, sets: int = 50, seed: int = 12345,
+                   out=print) -> dict:
     """CPU time per (θ, building draw) of :class:`EnsembleLikelihood` (S = ``draws`` lognormal(0, 0.15)
     stiffness draws, El Centro-style record given) against :meth:`Likelihood.evaluate` on the nominal building,
-    the same ``sets`` θ near the paper's optimum, measured interleaved in this process."""
-    from tmd_bayes.workflows.bench import _interleaved_cpu, format_time
+    the same ``sets`` θ near the paper's optimum, measured interleaved in this process by ``timer``
+    (``bench._interleaved_cpu``: median CPU seconds per call of each function) and printed with ``fmt``."""
+    _interleaved_cpu, format_time = timer, fmt
 
     res = {}
     for n in floors:
