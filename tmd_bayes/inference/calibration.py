@@ -42,6 +42,7 @@ from tmd_bayes.physics.integrators import foh_map, rk4_map, rk4_spectral_radius
 from tmd_bayes.physics.quantities import output_rows
 from tmd_bayes.physics.records import GroundMotion, RecordError, _check_uniform
 from tmd_bayes.physics.structure import Building, StructureError, assemble, state_space
+from tmd_bayes.procs import single_threaded_linalg
 
 __all__ = ["DataError", "CalibrationData", "CalibrationLikelihood", "read_calibration_csv", "write_calibration_csv",
            "METHODS", "MIN_SAMPLES", "state_matrix_derivatives", "simulate_measurement"]
@@ -54,20 +55,6 @@ MIN_SAMPLES = 10
 MAX_PLAUSIBLE_M_S2 = 50.0
 _FLOOR_COL = re.compile(r"^floor_(\d+)_(.+)$")
 _LOG_2PI = math.log(2.0 * math.pi)
-
-
-_CONTROLLER = None
-
-
-def _one_thread():
-    """BLAS/LAPACK limited to one thread for the block (a controller made once per process: building one
-    reads the process's library map, which costs more than a likelihood evaluation)."""
-    global _CONTROLLER
-    if _CONTROLLER is None:
-        from threadpoolctl import ThreadpoolController
-
-        _CONTROLLER = ThreadpoolController()
-    return _CONTROLLER.limit(limits=1)
 
 
 class DataError(UserError):
@@ -330,21 +317,21 @@ class CalibrationLikelihood:
         x = np.asarray(x, dtype=float)
         if not self.structure.in_support(x):
             return STATUS_OUT_OF_SUPPORT, None, None, None
-        with _one_thread():
-            try:
-                maps = self._maps(x, derivatives)
-            except StructureError:
-                return STATUS_OUT_OF_SUPPORT, None, None, None
-            if maps is None:
-                return STATUS_UNSTABLE, None, None, None
-            A, B, dA, Phi, G0, G1 = maps[:6]
-            Z = np.empty((self._u.size, A.shape[0]))
-            with np.errstate(all="ignore"):
-                _grad_kernels.forward_states(np.ascontiguousarray(Phi.T), G0, G1, self._u, Z)
-                C = self._P @ A
-                Y = Z @ C.T
-            if not np.all(np.isfinite(Y)):
-                return STATUS_NONFINITE, None, None, None
+        single_threaded_linalg()
+        try:
+            maps = self._maps(x, derivatives)
+        except StructureError:
+            return STATUS_OUT_OF_SUPPORT, None, None, None
+        if maps is None:
+            return STATUS_UNSTABLE, None, None, None
+        A, B, dA, Phi, G0, G1 = maps[:6]
+        Z = np.empty((self._u.size, A.shape[0]))
+        with np.errstate(all="ignore"):
+            _grad_kernels.forward_states(np.ascontiguousarray(Phi.T), G0, G1, self._u, Z)
+            C = self._P @ A
+            Y = Z @ C.T
+        if not np.all(np.isfinite(Y)):
+            return STATUS_NONFINITE, None, None, None
         return STATUS_OK, Z, Y, maps
 
     def predict(self, x):
@@ -372,7 +359,8 @@ class CalibrationLikelihood:
             return np.full(self.n_channels, np.inf), np.zeros(P), st
         A, B, dA, Phi, G0, G1, dPhi, dG0, dG1 = maps
         u = self._u
-        with _one_thread(), np.errstate(all="ignore"):
+        single_threaded_linalg()
+        with np.errstate(all="ignore"):
             r = self._d - Y
             sse = np.einsum("nc,nc->c", r, r)
             C = self._P @ A
