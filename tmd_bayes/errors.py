@@ -19,5 +19,10 @@ class OutputError(UserError):
     """An output cannot be written (a full disk, an I/O error): the message names the output."""
 
 
+class WorkError(UserError):
+    """The work asked for cannot finish in reasonable time (estimated before it starts); the message names
+    the option or field and the estimate."""
+
+
 #: exceptions that are the user's input, not a bug: one line, exit status 2
 USER_ERRORS: tuple[type[BaseException], ...] = (UserError,)

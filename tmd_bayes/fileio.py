@@ -50,12 +50,12 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable, Iterable
 
-from tmd_bayes.errors import OutputError, UsageError, UserError
+from tmd_bayes.errors import OutputError, UsageError, UserError, WorkError
 
 __all__ = ["atomic_path", "atomic_dir", "write_bytes_atomic", "check_output_path", "check_output_dir",
            "check_input_file", "read_input_text", "output_session", "release_outputs", "OutputKind", "RUN",
            "PNG", "HTML", "REPORT", "ANY", "csv_kind", "netcdf_kind", "npz_kind", "REPORT_MARKER", "require_memory",
-           "format_bytes", "memory_limit", "describe_os_error", "remove_stale_temporaries", "same_file", "same_target",
+           "format_bytes", "memory_limit", "require_time", "time_limit", "format_seconds", "describe_os_error", "remove_stale_temporaries", "same_file", "same_target",
            "decode_text"]
 
 #: the file that marks a folder as a report written by tmd-bayes (written by :func:`atomic_dir`)
@@ -122,6 +122,47 @@ def require_memory(nbytes: float, what: str, *, error: type[UserError] = UsageEr
     limit = memory_limit()
     if not nbytes <= limit:  # also refuses NaN
         raise error(f"{what} needs {format_bytes(nbytes)} of memory; this machine has {format_bytes(limit)}")
+
+
+#: the environment variable that sets :func:`time_limit` (seconds)
+TIME_LIMIT_ENV = "TMD_BAYES_TIME_LIMIT_S"
+#: default bound on one command's estimated work, s
+DEFAULT_TIME_LIMIT_S = 600.0
+
+
+def format_seconds(s: float) -> str:
+    """``5400`` -> ``"1.5 h"``; ``3e9`` -> ``"95 years"``."""
+    s = float(s)
+    if not s < 1e300:
+        return "forever"
+    for unit, size in (("years", 365.25 * 86400), ("days", 86400), ("h", 3600), ("min", 60)):
+        if s >= size:
+            v = s / size
+            return f"{v:.3g} {unit}" if v < 1e4 else f"{v:.1e} {unit}"
+    return f"{s:.3g} s"
+
+
+def time_limit() -> float:
+    """Seconds one command's estimated work may take: ``$TMD_BAYES_TIME_LIMIT_S``, else 600 (10 min)."""
+    raw = os.environ.get(TIME_LIMIT_ENV, "")
+    try:
+        v = float(raw)
+    except ValueError:
+        return DEFAULT_TIME_LIMIT_S
+    return v if v > 0 else DEFAULT_TIME_LIMIT_S
+
+
+def require_time(seconds: float, what: str, *, error: type[UserError] = WorkError) -> None:
+    """Refuse (``error``: one line) work whose estimated run time exceeds :func:`time_limit`.
+
+    ``what`` names the option or field and the work ("--substeps 1000000000: 3 cases of newmark, ...");
+    the message reads ``WHAT would take about 95 years (estimated); the limit is 10 min (set
+    TMD_BAYES_TIME_LIMIT_S to change it)``.
+    """
+    limit = time_limit()
+    if not seconds <= limit:  # also refuses NaN
+        raise error(f"{what} would take about {format_seconds(seconds)} (estimated before starting); the limit is "
+                    f"{format_seconds(limit)} (set {TIME_LIMIT_ENV} to change it)")
 
 
 # ----------------------------------------------------------------------------------------------- inputs

@@ -81,6 +81,13 @@ def run(args: argparse.Namespace) -> int:
     name = args.tmd or ("reference" if "reference" in model.cases else "none")
     case = parse_case(name, model)
     tmd = None if case is None else model.tmd(case)
+    from tmd_bayes.physics.simulate import check_work, estimate_seconds
+
+    ndof = model.building.n_floors + (tmd is not None)
+    work = estimate_seconds("exact", ndof, record.n) + sum(
+        estimate_seconds(m, ndof, record.n, s, loop=True) for m in methods for s in substeps)
+    check_work(work, f"--substeps {args.substeps}: {len(methods)} methods x {len(substeps)} substep counts on "
+                     f"{ndof} DOF over {record.n:,} samples")
     wp = work_precision(model.building, tmd, record, methods=methods, substeps=substeps, rho_inf=rho_inf,
                         with_opensees=not args.no_opensees, tmd_name=name)
     print(f"building: {wp.building}; TMD: {wp.tmd}; record: {wp.record}")

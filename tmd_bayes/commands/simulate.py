@@ -132,26 +132,27 @@ def format_table(results: dict, total_mass: float, base) -> tuple[list[str], lis
     return lines, notes
 
 
-RK4_ACCURACY_TOL = 1e-3
+def check_cases_work(building, record, method, substeps, cases) -> None:
+    """Refuse before anything runs when the cases cannot finish in reasonable time
+    (:func:`tmd_bayes.physics.simulate.estimate_seconds` summed over the cases, plus the accuracy check)."""
+    from tmd_bayes.physics.simulate import check_work, estimate_seconds
+
+    n = building.n_floors
+    total = sum(estimate_seconds(method, n + (c is not None), record.n, substeps) for c in cases)
+    total += estimate_seconds(method, n, record.n, substeps) if method != "exact" else 0.0  # the accuracy check
+    opt = f"--substeps {substeps}: " if substeps > 1 else f"[building] floors = {n}: "
+    check_work(total, f"{opt}{len(cases)} case{'s' if len(cases) > 1 else ''} of {method}"
+               + (f" x{substeps}" if substeps > 1 else "") + f" on {n} floors over {record.n:,} samples")
 
 
-def _rk4_accuracy_note(building, record, substeps) -> None:
-    """One line: RK4's top-floor error on this record against the exact discretization (bare building's
-    modes, :func:`tmd_bayes.physics.fast.rk4_modal_error`), and a warning naming the substeps that would
-    bring it under RK4_ACCURACY_TOL when it is above."""
-    from tmd_bayes.physics.fast import rk4_modal_error, substeps_for_accuracy
+def accuracy_note(method, building, record, substeps, rho_inf) -> None:
+    """Print the integrator's top-floor error on this record against the exact discretization (bare
+    building; :func:`tmd_bayes.physics.accuracy.accuracy_lines`), and a warning naming the substeps that would
+    meet the tolerance when it is above (every method but ``exact``)."""
+    from tmd_bayes.physics.accuracy import accuracy_lines
 
-    try:
-        err = rk4_modal_error(building, record, substeps)
-    except ValueError:
-        return
-    print(f"RK4 accuracy: top-floor error {err:.1e} against the exact discretization on this record (bare "
-          f"building, {substeps} substep{'s' if substeps > 1 else ''})")
-    if err > RK4_ACCURACY_TOL:
-        s, e2 = substeps_for_accuracy(building, record, RK4_ACCURACY_TOL)
-        fix = (f"substeps = {s} ([simulation] or --substeps) would bring it to {e2:.1e}" if s is not None
-               else f"even 32 substeps leave {e2:.1e}")
-        print(f"warning: RK4 at {substeps} substep(s) is {err:.1e} off the exact solution on the top floor; {fix}")
+    for line in accuracy_lines(method, building, record, substeps, rho_inf=rho_inf):
+        print(line)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -182,12 +183,12 @@ def run(args: argparse.Namespace) -> int:
     cases = [(n, parse_case(n, model)) for n in names]
     if not any(c is None for _, c in cases):
         cases.insert(0, ("none", None))  # the baseline for reductions
+    check_cases_work(model.building, record, method, substeps, [c for _, c in cases])
     print(f"building: {model.building.n_floors} floors, {model.building.total_mass / TONNE:g} t; record: "
           f"{record.name} ({record.n} samples at {record.dt:g} s, PGA {record.pga:.3f} m/s^2); "
           f"method: {method}" + (f" x{substeps}" if substeps > 1 else "")
           + (f" (rho_inf {rho_inf:g})" if method == "generalized-alpha" else ""))
-    if method == "rk4":
-        _rk4_accuracy_note(model.building, record, substeps)
+    accuracy_note(method, model.building, record, substeps, rho_inf)
     results = {}
     for name, case in cases:
         tmd = None if case is None else model.tmd(case)

@@ -51,7 +51,7 @@ from tmd_bayes.physics.structure import TMD, Building, assemble, state_space, to
 from tmd_bayes.procs import per_process
 
 __all__ = ["FastModel", "FastStats", "FastSuite", "FAIL_NAMES", "building_arrays", "bare_modes", "BareModes",
-           "balanced_groups", "compute_threads", "available_cores", "THREADS_ENV"]
+           "balanced_groups", "classical_modes", "compute_threads", "available_cores", "THREADS_ENV"]
 
 FAIL_NAMES = kern.FAIL_NAMES
 
@@ -107,6 +107,31 @@ def _empty_bare(f, outputs) -> BareModes:
                      np.zeros(0), f, tuple(outputs), False)
 
 
+def classical_modes(building: Building):
+    """The undamped modes of a building whose story damping is proportional to its story stiffness
+    (c_j / k_j the same for every story, as in the paper): then C = a K and the modes decouple.
+
+    Returns
+    -------
+    (a, w2, phi) or None
+        a = c_j / k_j in s; w2 (n,) the squared undamped frequencies in rad²/s², ascending; phi (n, n) the
+        mass-normalised mode shapes (phi^T M phi = I), one per column. None when the damping is not
+        proportional (the modes are then complex). O(n^2): scipy ``eigh_tridiagonal`` on M^-1/2 K M^-1/2.
+    """
+    m, k, c = building.masses, building.stiffnesses, building.dampings
+    ratio = c / k
+    if not bool(np.all(np.abs(ratio - ratio[0]) <= 1e-12 * max(ratio[0], 1e-300))):
+        return None
+    sq = np.sqrt(m)
+    d = (k + np.append(k[1:], 0.0)) / m
+    with threadpool_limits(1):
+        if m.size == 1:
+            w2, psi = d.copy(), np.ones((1, 1))
+        else:
+            w2, psi = scipy.linalg.eigh_tridiagonal(d, -k[1:] / (sq[1:] * sq[:-1]))
+    return float(ratio[0]), w2, psi / sq[:, None]
+
+
 def bare_modes(building: Building, f: int, outputs=None) -> BareModes:
     """The bare building's damped modes and the secular solver's data for a damper on floor ``f`` (0-based).
 
@@ -125,21 +150,15 @@ def bare_modes(building: Building, f: int, outputs=None) -> BareModes:
     A bare building with real (overdamped) eigenvalues has no data (n = 0): every θ then takes the fallback.
     """
     outputs = (building.n_floors - 1,) if outputs is None else tuple(int(o) for o in outputs)
-    m, k, c = building.masses, building.stiffnesses, building.dampings
+    m = building.masses
     n = m.size
-    ratio = c / k
     M, C, K = assemble(building)
-    prop = bool(np.all(np.abs(ratio - ratio[0]) <= 1e-12 * max(ratio[0], 1e-300)))
+    classical = classical_modes(building)
+    prop = classical is not None
     with threadpool_limits(1):
         if prop:
-            a = float(ratio[0])
-            sq = np.sqrt(m)
-            d = (k + np.append(k[1:], 0.0)) / m
-            if n == 1:
-                w2, psi = d.copy(), np.ones((1, 1))
-            else:
-                w2, psi = scipy.linalg.eigh_tridiagonal(d, -k[1:] / (sq[1:] * sq[:-1]))
-            phi = (psi / sq[:, None]).astype(np.complex128)
+            a, w2, phi = classical
+            phi = phi.astype(np.complex128)
             disc = w2 - 0.25 * a * a * w2 * w2
             if np.any(disc <= 0.0):
                 return _empty_bare(f, outputs)

@@ -12,7 +12,8 @@ from tmd_bayes.physics.records import GroundMotion
 from tmd_bayes.physics.structural_integrators import DEFAULT_RHO_INF, STRUCTURAL_METHODS, integrate
 from tmd_bayes.physics.structure import TMD, Building, assemble, state_space, top_index
 
-__all__ = ["Response", "simulate", "UnstableIntegrationError", "METHODS"]
+__all__ = ["Response", "simulate", "UnstableIntegrationError", "METHODS", "estimate_seconds", "check_work",
+           "check_simulate_args"]
 
 #: every time integrator :func:`simulate` knows; "rk4" (the paper's) is the default everywhere
 METHODS = ("rk4", "exact") + STRUCTURAL_METHODS
@@ -21,6 +22,77 @@ METHODS = ("rk4", "exact") + STRUCTURAL_METHODS
 class UnstableIntegrationError(ArithmeticError):
     """The integrator's one-step map has spectral radius > 1 for this system and step (RK4, central
     difference beyond h < 2/ω_max, Newmark linear acceleration beyond h < 2√3/ω_max)."""
+
+
+#: the work model of :func:`estimate_seconds`: dense d x d products (eigenvalues, expm, the RK4 map's powers)
+#: at this many d³ per second, a matrix-vector product per step at this many d² per second, and the
+#: Python loop's own cost per step. Measured on a loaded 2-core machine and rounded towards fast, so a
+#: refusal is a run that would clearly not finish, not a borderline one.
+CUBES_PER_S = 1.0e9
+SQUARES_PER_S = 5.0e8
+LOOP_STEP_S = 1.0e-5
+
+
+def estimate_seconds(method: str, ndof: int, n_samples: int, substeps: int = 1, *, loop: bool = False) -> float:
+    """Estimated CPU seconds of one :func:`simulate` call (``loop``: RK4 as the plain per-step loop
+    ``rk4_reference``, as ``tmd-bayes integrators`` runs it).
+
+    ``ndof`` is the number of DOF (floors, plus one with a damper), ``n_samples`` the record's length. The model
+    (see :data:`CUBES_PER_S`): ``exact`` ~ 25 d³ (eigenvalues, the augmented matrix exponential) + N d²;
+    ``rk4`` ~ 9 d³ + 2 S d³ (the one-step map composed over the substeps) + N d²; the structural integrators
+    ~ 25 (3n)³ (the amplification matrix's eigenvalues) + N S (12 n² + loop overhead); d = 2 ndof.
+    """
+    n, N, S = float(ndof), float(n_samples), float(substeps)
+    d = 2.0 * n
+    if method == "exact":
+        return 25 * d ** 3 / CUBES_PER_S + N * 2 * d * d / SQUARES_PER_S
+    if method == "rk4" and not loop:
+        return (9 + 2 * S) * d ** 3 / CUBES_PER_S + N * 2 * d * d / SQUARES_PER_S + N * LOOP_STEP_S
+    if method == "rk4":
+        return 9 * d ** 3 / CUBES_PER_S + N * S * (8 * d * d / SQUARES_PER_S + 4 * LOOP_STEP_S)
+    return 25 * (3 * n) ** 3 / CUBES_PER_S + N * S * (12 * n * n / SQUARES_PER_S + LOOP_STEP_S)
+
+
+def check_work(seconds: float, what: str) -> None:
+    """Refuse (:class:`~tmd_bayes.errors.WorkError`, one line naming ``what``) work estimated beyond
+    :func:`tmd_bayes.fileio.time_limit`."""
+    from tmd_bayes.fileio import require_time
+
+    require_time(seconds, what)
+
+
+def _int_arg(name: str, value, minimum: int = 1) -> int:
+    """``value`` as an int >= ``minimum``: TypeError for a non-integer type, ValueError for a bad value."""
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
+        if isinstance(value, (float, np.floating)) and float(value).is_integer():
+            value = int(value)
+        else:
+            raise TypeError(f"{name} must be an integer, got {type(value).__name__} {value!r}")
+    if value < minimum:
+        raise ValueError(f"{name} must be >= {minimum}, got {value!r}")
+    return int(value)
+
+
+def check_simulate_args(building, tmd, record, method, substeps, rho_inf) -> tuple[int, float]:
+    """The argument checks of :func:`simulate` (TypeError / ValueError naming the argument); returns
+    (substeps, rho_inf) as int and float."""
+    if not isinstance(building, Building):
+        raise TypeError(f"building must be a tmd_bayes.Building (e.g. tb.load_model(path).building), got "
+                        f"{type(building).__name__} {building!r:.60}")
+    if tmd is not None and not isinstance(tmd, TMD):
+        raise TypeError(f"tmd must be a tmd_bayes.TMD or None (e.g. model.tmd('reference') or "
+                        f"TMD.from_paper_units(md, kd, cd, building)), got {type(tmd).__name__} {tmd!r:.60}")
+    if not isinstance(record, GroundMotion):
+        raise TypeError(f"record must be a tmd_bayes.GroundMotion (e.g. tb.load_record(path) or model.record()), "
+                        f"got {type(record).__name__} {record!r:.60}")
+    if not isinstance(method, str) or method not in METHODS:
+        raise ValueError(f"method must be one of {', '.join(METHODS)}, got {method!r}")
+    substeps = _int_arg("substeps", substeps)
+    if isinstance(rho_inf, bool) or not isinstance(rho_inf, (int, float, np.integer, np.floating)):
+        raise TypeError(f"rho_inf must be a number in [0, 1], got {type(rho_inf).__name__} {rho_inf!r}")
+    if not 0.0 <= float(rho_inf) <= 1.0:
+        raise ValueError(f"rho_inf must be in [0, 1], got {rho_inf!r}")
+    return substeps, float(rho_inf)
 
 
 @dataclass(frozen=True, eq=False)
@@ -147,11 +219,19 @@ def simulate(building: Building, tmd: TMD | None, record: GroundMotion, *, metho
     Response
         Zero initial conditions. If the integrator is unstable, ``stable`` is False, nothing is integrated
         and ``disp``, ``vel``, ``peak()``, ... raise :class:`UnstableIntegrationError` (no NaN arrays).
+
+    Raises
+    ------
+    TypeError
+        An argument of the wrong type (a path instead of a Building, a tuple instead of a TMD), naming it.
+    ValueError
+        A bad method, substeps or rho_inf; :class:`~tmd_bayes.errors.WorkError` (a ValueError) when the
+        estimated work (:func:`estimate_seconds`) exceeds :func:`tmd_bayes.fileio.time_limit`.
     """
-    if method not in METHODS:
-        raise ValueError(f"method must be one of {', '.join(METHODS)}, got {method!r}")
-    if int(substeps) != substeps or substeps < 1:
-        raise ValueError(f"substeps must be a positive integer, got {substeps!r}")
+    substeps, rho_inf = check_simulate_args(building, tmd, record, method, substeps, rho_inf)
+    ndof = building.n_floors + (tmd is not None)
+    check_work(estimate_seconds(method, ndof, record.n, substeps),
+               f"simulate(method={method!r}, substeps={substeps}) of {ndof} DOF over {record.n:,} samples")
     M, C, K = assemble(building, tmd)
     A, B = state_space(M, C, K)
     ndof = M.shape[0]

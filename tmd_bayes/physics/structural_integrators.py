@@ -34,7 +34,7 @@ import scipy.linalg
 
 __all__ = ["STRUCTURAL_METHODS", "DEFAULT_RHO_INF", "Scheme", "scheme", "generalized_alpha_parameters",
            "omega_max", "critical_step", "amplification_matrix", "spectral_radius", "StructuralResult",
-           "integrate", "run_loop", "newmark_reference", "central_difference_reference"]
+           "integrate", "run_loop", "newmark_reference", "central_difference_reference", "sample_map"]
 
 STRUCTURAL_METHODS = ("newmark", "newmark-linear", "central-difference", "generalized-alpha")
 
@@ -315,3 +315,82 @@ def integrate(method: str, M, C, K, u, dt, substeps=1, *, rho_inf: float = DEFAU
     if not stable:
         X = V = A = np.full((u.size, M.shape[0]), np.nan)
     return StructuralResult(method, X, V, A, rho, stable, h, h_crit, wmax, reason)
+
+
+def _compose(A, g, S: int):
+    """Over S steps of z -> A z + g w_j (batched: A (..., D, D), g (..., D)): (A^S, s, t) with
+    s = sum_j A^(S-1-j) g and t = sum_j j A^(S-1-j) g, by binary splitting (O(log S) products)."""
+    D = A.shape[-1]
+    eye = np.broadcast_to(np.eye(D), A.shape).copy()
+    # result so far (P, s, t, m steps) and the current power-of-two block (Pb, sb, tb, mb)
+    P, s, t, m = eye, np.zeros_like(g), np.zeros_like(g), 0
+    Pb, sb, tb, mb = A.copy(), g.copy(), np.zeros_like(g), 1
+
+    def mv(X, y):
+        return np.einsum("...ij,...j->...i", X, y)
+
+    while S:
+        if S & 1:  # append the block after the steps so far: its step indices are offset by m
+            P, s, t = Pb @ P, mv(Pb, s) + sb, mv(Pb, t) + tb + m * sb
+            m += mb
+        S >>= 1
+        if S:
+            Pb, sb, tb = Pb @ Pb, mv(Pb, sb) + sb, mv(Pb, tb) + tb + mb * sb
+            mb *= 2
+    return P, s, t
+
+
+def sample_map(method: str, M, C, K, L, dt: float, substeps: int = 1, rho_inf: float = DEFAULT_RHO_INF):
+    """The exact sample-to-sample map of ``method`` with ``substeps`` steps per sample, for the load -L u(t).
+
+    ``M``, ``C``, ``K`` may be batched, shape (..., n, n) (e.g. one 1 x 1 system per mode), ``L`` (..., n) the
+    load's pattern (M r for the building). The integrator's loop (:func:`run_loop`) is a linear recurrence;
+    over one sample interval it is ``z[k+1] = Phi z[k] + G0 u[k] + G1 u[k+1]`` with the state z = (x, v, a)
+    for the Newmark family and (x[k], x[k-1]) for central difference, composed over the substeps by binary
+    splitting (O(log substeps) matrix products, so any substep count costs the same).
+
+    Returns
+    -------
+    Phi : ndarray (..., D, D); G0, G1 : ndarray (..., D); z0 : ndarray (..., D)
+        ``z0`` is the initial state per unit u[0] (at rest: the acceleration from equilibrium, and for central
+        difference the fictitious x[-1] = h²/2 a0). The displacement is ``z[..., :n]``.
+    """
+    M, C, K, L = (np.asarray(X, dtype=float) for X in (M, C, K, L))
+    S = int(substeps)
+    if S < 1:
+        raise ValueError(f"substeps must be a positive integer, got {substeps!r}")
+    n = M.shape[-1]
+    h = dt / S
+    inv = np.linalg.inv
+    a0 = -np.linalg.solve(M, L[..., None])[..., 0]  # M a0 = -L u0 at rest, per unit u0
+    if method == "central-difference":
+        Kh = inv(M / h ** 2 + C / (2 * h))
+        Kb, Ka = K - 2 * M / h ** 2, M / h ** 2 - C / (2 * h)
+        Z = np.zeros_like(M)
+        eye = np.broadcast_to(np.eye(n), M.shape)
+        A = np.concatenate([np.concatenate([-Kh @ Kb, -Kh @ Ka], -1), np.concatenate([eye, Z], -1)], -2)
+        g = np.concatenate([-np.einsum("...ij,...j->...i", Kh, L), np.zeros_like(L)], -1)
+        Phi, s, t = _compose(A, g, S)
+        G1 = t / S  # the load at substep j is at fraction j / S of the interval
+        z0 = np.concatenate([np.zeros_like(L), 0.5 * h * h * a0], -1)
+        return Phi, s - G1, G1, z0
+    sc = scheme(method, rho_inf)
+    af, am = sc.alpha_f, sc.alpha_m
+    Ki = inv((1 - am) * M + ((1 - af) * sc.gamma * h) * C + ((1 - af) * sc.beta * h * h) * K)
+    # one step (x, v, a) -> (x1, v1, a1) as matrices, the same algebra as _alpha_step
+    eye = np.broadcast_to(np.eye(n), M.shape)
+    Z = np.zeros_like(M)
+    Xp = np.concatenate([eye, h * eye, (h * h * (0.5 - sc.beta)) * eye], -1)   # x_pred from (x, v, a)
+    Vp = np.concatenate([Z, eye, (h * (1.0 - sc.gamma)) * eye], -1)             # v_pred
+    Xs = np.concatenate([eye, Z, Z], -1)
+    Vs = np.concatenate([Z, eye, Z], -1)
+    As = np.concatenate([Z, Z, eye], -1)
+    R = -am * (M @ As) - C @ ((1 - af) * Vp + af * Vs) - K @ ((1 - af) * Xp + af * Xs)
+    A1 = Ki @ R
+    A = np.concatenate([Xp + (sc.beta * h * h) * A1, Vp + (sc.gamma * h) * A1, A1], -2)
+    ga = -np.einsum("...ij,...j->...i", Ki, L)  # a1 per unit load value
+    g = np.concatenate([(sc.beta * h * h) * ga, (sc.gamma * h) * ga, ga], -1)
+    Phi, s, t = _compose(A, g, S)
+    G1 = (t + (1.0 - af) * s) / S  # the load at substep j is at fraction (j + 1 - alpha_f) / S
+    z0 = np.concatenate([np.zeros_like(L), np.zeros_like(L), a0], -1)
+    return Phi, s - G1, G1, z0

@@ -47,6 +47,36 @@ def _positive_array(name, values, allow_zero=False):
     return a
 
 
+#: bounds on one building's values, SI: outside them M, K and their eigenproblems lose every digit (a floor of
+#: 1e-300 t beside floors of 360 t, a story of 1e300 MN/m) and LAPACK fails or the integrators return NaN
+VALUE_RANGE = {"masses": (1e-6, 1e12), "stiffnesses": (1e-6, 1e15), "dampings": (0.0, 1e15)}
+#: the largest ratio of two floors' masses, or of two stories' stiffnesses, in one building
+MAX_SPREAD = 1e6
+_WHAT = {"masses": ("floor", "mass", "kg"), "stiffnesses": ("story", "stiffness", "N/m"),
+         "dampings": ("story", "damping", "N s/m")}
+
+
+def _check_range(name: str, a: np.ndarray) -> None:
+    """Refuse values outside :data:`VALUE_RANGE`, or (masses, stiffnesses) spread more than
+    :data:`MAX_SPREAD`, naming the floor or story (1-based) that is furthest out."""
+    lo, hi = VALUE_RANGE[name]
+    unit_of, what, unit = _WHAT[name]
+    out = (a > hi) | ((a < lo) if lo > 0 else np.zeros(a.shape, bool))
+    if out.any():
+        i = int(np.argmax(out))
+        raise StructureError(f"{name}[{i}] = {a[i]:g} {unit} ({unit_of} {i + 1} {what}): outside [{lo:g}, {hi:g}] "
+                             f"{unit}; not a physical building (the matrices would lose every digit)")
+    if name == "dampings" or a.size < 2:
+        return
+    ratio = a.max() / a.min()
+    if ratio > MAX_SPREAD:
+        logs = np.log(a)
+        i = int(np.argmax(np.abs(logs - np.median(logs))))
+        raise StructureError(f"{name}[{i}] = {a[i]:g} {unit} ({unit_of} {i + 1} {what}): the building's "
+                             f"{what}es span a factor {ratio:.3g}, more than {MAX_SPREAD:g}; the problem would be "
+                             f"numerically singular (no integrator or eigen-solver keeps its digits)")
+
+
 @dataclass(frozen=True, eq=False)
 class Building:
     """A shear building.
@@ -72,6 +102,8 @@ class Building:
         if not (m.size == k.size == c.size):
             raise StructureError(f"masses, stiffnesses and dampings need the same length, got "
                                  f"{m.size}, {k.size}, {c.size}")
+        for name, a in (("masses", m), ("stiffnesses", k), ("dampings", c)):
+            _check_range(name, a)
         object.__setattr__(self, "masses", m)
         object.__setattr__(self, "stiffnesses", k)
         object.__setattr__(self, "dampings", c)
