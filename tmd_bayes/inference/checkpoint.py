@@ -63,7 +63,7 @@ from tmd_bayes.inference.mh import (_N_STATUS, ChainResult, ChainState, MHSettin
 
 __all__ = ["CHECKPOINT_GROUP", "FORMAT", "state_to_dict", "state_from_dict", "settings_to_dict",
            "settings_from_dict", "Checkpoint", "write_checkpoint", "read_checkpoint", "holds_checkpoint", "StopOnSignal",
-           "run_chains_resumable", "RunOutcome", "sample_mh_resumable", "DEFAULT_CHECKPOINT_SECONDS"]
+           "run_chains_resumable", "RunOutcome", "sample_mh_resumable", "DEFAULT_CHECKPOINT_SECONDS", "verify_checkpoint"]
 
 CHECKPOINT_GROUP = "checkpoint"
 FORMAT = 1
@@ -292,10 +292,163 @@ def read_checkpoint(path: str | Path) -> Checkpoint:
                 np.array(ck["status"].values[k, :n], dtype=np.int8), st, settings, dict(metas[k] or {})))
         ini = np.asarray(json.loads(ck.attrs["initial"]), dtype=float)  # one start (d,) or one per chain (chains, d)
         initial = tuple(float(x) for x in ini) if ini.ndim == 1 else tuple(tuple(float(x) for x in r) for r in ini)
-        return Checkpoint(path, attrs, settings, int(ck.attrs["seed"]), chains, initial, partials,
+        seed = int(ck.attrs["seed"])
+        _check_fields(attrs, settings, seed, chains, ini, partials)
+        return Checkpoint(path, attrs, settings, seed, chains, initial, partials,
                           str(ck.attrs.get("model_path_abs", "")))
-    except (KeyError, ValueError, TypeError) as e:
+    except _Damaged as e:
+        raise UsageError(f"{path}: damaged checkpoint ({e})") from None
+    except (KeyError, ValueError, TypeError, AttributeError, IndexError, OverflowError) as e:
         raise UsageError(f"{path}: damaged checkpoint ({type(e).__name__}: {e})") from None
+
+
+class _Damaged(Exception):
+    """A checkpoint field that does not match the rest of the run (the text says which)."""
+
+
+def _expected_kept(iteration: int, s: MHSettings) -> int:
+    """Kept draws after ``iteration`` iterations (default mode): iterations i >= n_burn with (i - n_burn) % thin == 0."""
+    return max(0, -(-(iteration - s.n_burn) // s.thin))
+
+
+def _expected_rng_state(seed: int, chains: int, k: int, iteration: int, d: int) -> dict:
+    """Chain k's bit-generator state at the start of the noise block holding ``iteration``: the chain's own
+    ``SeedSequence(seed).spawn(chains)[k]`` advanced by the blocks before it (see :mod:`~tmd_bayes.inference.mh`)."""
+    from tmd_bayes.inference.mh import BLOCK
+
+    rng = np.random.Generator(np.random.PCG64(chain_seeds(seed, chains)[k]))
+    for _ in range(iteration // BLOCK):
+        rng.standard_normal((BLOCK, d))
+        rng.random(BLOCK)
+    return rng.bit_generator.state
+
+
+def _finite(name, a, shape=None):
+    a = np.asarray(a, dtype=float)
+    if shape is not None and a.shape != shape:
+        raise _Damaged(f"{name} has shape {a.shape}, expected {shape}")
+    if not np.all(np.isfinite(a)):
+        raise _Damaged(f"{name} is not finite")
+    return a
+
+
+def _check_fields(attrs: dict, s: MHSettings, seed: int, chains: int, ini: np.ndarray, partials) -> None:
+    """Every field of a checkpoint against the others and the run's attributes (no likelihood needed)."""
+    d = s.ndim
+    for key, have in (("iterations", s.iterations), ("burn", s.burn), ("thin", s.thin), ("seed", seed),
+                      ("chains", chains)):
+        if key in attrs and float(np.asarray(attrs[key]).ravel()[0]) != float(have):
+            raise _Damaged(f"settings say {key} = {have}, the run's attributes {attrs[key]}")
+    if chains < 1:
+        raise _Damaged(f"chains = {chains}")
+    if not (ini.shape == (d,) or ini.shape == (chains, d)):
+        raise _Damaged(f"initial has shape {ini.shape}, expected ({d},) or ({chains}, {d})")
+    _finite("initial", ini)
+    prop = s.proposal()
+    for k, r in enumerate(partials):
+        if r is None:
+            continue
+        st, where = r.state, f"chain {k}"
+        i = st.iteration
+        if not 0 <= i <= s.iterations:
+            raise _Damaged(f"{where}: iteration = {i}, outside [0, {s.iterations}]")
+        _finite(f"{where}: theta", st.theta, (d,))
+        for name, v in (("log_likelihood", st.log_likelihood), ("log_prior", st.log_prior)):
+            if not math.isfinite(v):
+                raise _Damaged(f"{where}: {name} = {v!r} is not finite")
+        want = (i - s.n_burn) if s.keep_accepted_only else _expected_kept(i, s)
+        if (s.keep_accepted_only and not 0 <= st.n_stored <= max(0, want)) or \
+                (not s.keep_accepted_only and st.n_stored != want):
+            raise _Damaged(f"{where}: {st.n_stored} kept draws after {i} iterations (expected "
+                           f"{'at most ' if s.keep_accepted_only else ''}{max(0, want)})")
+        counts = np.asarray(st.status_counts)
+        if np.any(counts < 0) or int(counts.sum()) != i:
+            raise _Damaged(f"{where}: status counts {list(st.status_counts)} do not add up to iteration = {i}")
+        if not 0 <= st.n_accepted <= i or not 0 <= st.n_accepted_kept <= min(st.n_accepted, max(0, i - s.n_burn)):
+            raise _Damaged(f"{where}: {st.n_accepted} accepted ({st.n_accepted_kept} after burn-in) in {i} iterations")
+        chol = _finite(f"{where}: proposal Cholesky factor", st.proposal_chol, (d, d))
+        if np.any(np.triu(chol, 1) != 0) or not np.all(np.diag(chol) > 0):
+            raise _Damaged(f"{where}: the proposal Cholesky factor is not lower triangular with a positive diagonal")
+        if st.proposal_diagonal and np.any(np.tril(chol, -1) != 0):
+            raise _Damaged(f"{where}: a diagonal proposal with off-diagonal terms")
+        if not s.adapt or i <= min(s.adapt_start, s.n_burn):
+            if not np.array_equal(chol, np.asarray(prop.chol)) or bool(st.proposal_diagonal) != bool(prop.diagonal):
+                raise _Damaged(f"{where}: the proposal differs from the settings' (no adaptation has happened)")
+        if not 0 <= st.adapt_n <= i or (not s.adapt and st.adapt_n != 0):
+            raise _Damaged(f"{where}: adaptation count {st.adapt_n} after {i} iterations")
+        _finite(f"{where}: adaptation mean", st.adapt_mean, (d,))
+        _finite(f"{where}: adaptation M2", st.adapt_m2, (d, d))
+        if st.bit_generator != "PCG64":
+            raise _Damaged(f"{where}: bit generator {st.bit_generator!r}, the runs use PCG64")
+        try:
+            expect = _expected_rng_state(seed, chains, k, i, d)
+        except Exception as e:  # noqa: BLE001 - a seed that cannot seed is damage too
+            raise _Damaged(f"{where}: the seed cannot be replayed ({type(e).__name__})") from None
+        if json.dumps(_jsonable(st.rng_state), sort_keys=True) != json.dumps(_jsonable(expect), sort_keys=True):
+            raise _Damaged(f"{where}: the random generator's state is not the one seed {seed} gives at iteration {i}")
+        n = r.n_kept
+        _finite(f"{where}: kept draws", r.draws, (n, d))
+        _finite(f"{where}: kept log-likelihoods", r.log_likelihood, (n,))
+        _finite(f"{where}: kept log-priors", r.log_prior, (n,))
+        if np.any((r.status < 0) | (r.status >= _N_STATUS)):
+            raise _Damaged(f"{where}: a kept status outside 0..{_N_STATUS - 1}")
+        if not s.keep_accepted_only and int(np.sum(r.accepted)) > st.n_accepted_kept:
+            raise _Damaged(f"{where}: {int(np.sum(r.accepted))} kept draws marked accepted, but "
+                           f"{st.n_accepted_kept} acceptances after burn-in")
+
+
+def verify_checkpoint(ck: Checkpoint, loglike: Callable, prior, *, n_draws: int = 8) -> None:
+    """Recompute, at each chain's stored θ, the log-likelihood and log-prior the checkpoint stores (and the
+    log-prior of every kept draw, the log-likelihood of ``n_draws`` of them); refuse a mismatch.
+
+    :func:`read_checkpoint` has checked every field against the others; this checks them against the model:
+    a hand-edited θ outside the prior's support, a stored log-likelihood that is not the model's (a chain that
+    would never move), draws that are not the model's.
+
+    Raises
+    ------
+    UsageError
+        ``RUN.nc: damaged checkpoint (chain 0: the stored log-likelihood 1000 is not the model's -12.3 at the
+        stored θ)``.
+    """
+    from tmd_bayes.inference.likelihood import STATUS_NAMES, STATUS_OK
+
+    def close(a, b):
+        return abs(a - b) <= 1e-9 * max(1.0, abs(a), abs(b))
+
+    def fail(msg):
+        raise UsageError(f"{ck.path}: damaged checkpoint ({msg})")
+
+    if getattr(prior, "ndim", ck.settings.ndim) != ck.settings.ndim:
+        fail(f"{ck.settings.ndim} parameters, the model's prior has {prior.ndim}")
+    for k, r in enumerate(ck.partials):
+        if r is None:
+            continue
+        st, where = r.state, f"chain {k}"
+        th = np.asarray(st.theta, dtype=float)
+        lp = float(prior.logpdf(th))
+        if not lp > -math.inf:
+            fail(f"{where}: the stored θ {th.tolist()} is outside the prior's support")
+        if not close(lp, st.log_prior):
+            fail(f"{where}: the stored log-prior {st.log_prior!r} is not the model's {lp!r} at the stored θ")
+        ll, status = loglike(th)
+        if status != STATUS_OK or not math.isfinite(float(ll)):
+            fail(f"{where}: the stored θ {th.tolist()} has no likelihood ({STATUS_NAMES.get(int(status), status)})")
+        if not close(float(ll), st.log_likelihood):
+            fail(f"{where}: the stored log-likelihood {st.log_likelihood!r} is not the model's {float(ll)!r} at the "
+                 f"stored θ")
+        if r.n_kept:
+            lps = np.array([prior.logpdf(x) for x in r.draws]) if r.n_kept <= 4096 else \
+                np.asarray(prior.logpdf_batch(r.draws), dtype=float)
+            bad = np.flatnonzero(~(np.abs(lps - r.log_prior) <= 1e-9 * np.maximum(1.0, np.abs(lps))))
+            if bad.size:
+                j = int(bad[0])
+                fail(f"{where}: kept draw {j} has log-prior {r.log_prior[j]!r}, the model's is {lps[j]!r}")
+            for j in np.unique(np.linspace(0, r.n_kept - 1, min(n_draws, r.n_kept)).astype(int)):
+                ll_j, st_j = loglike(np.asarray(r.draws[j], dtype=float))
+                if st_j != STATUS_OK or not close(float(ll_j), float(r.log_likelihood[j])):
+                    fail(f"{where}: kept draw {j} has log-likelihood {float(r.log_likelihood[j])!r}, the model's is "
+                         f"{float(ll_j)!r}")
 
 
 def holds_checkpoint(path: str | Path) -> bool:
@@ -556,6 +709,8 @@ def sample_mh_resumable(model, likelihood, prior, settings: MHSettings, *, seed:
     from tmd_bayes.inference.runfile import to_inference_data
 
     model_abs = str(Path(model.path).resolve())
+    if start is not None:
+        verify_checkpoint(start, likelihood.evaluate, prior)
     resumed = int(start.attrs.get("resumed", 0)) + 1 if start is not None else 0
     created = (start.attrs.get("created") if start is not None else None) or \
         datetime.now(timezone.utc).isoformat(timespec="seconds")

@@ -260,6 +260,9 @@ def plan_run(req: SampleRequest) -> SamplePlan:
                          f"with (record_sha256); restore it or start a new run")
     plan.prior = JointPrior.from_config(model.priors)
     if ck is not None:
+        from tmd_bayes.inference.checkpoint import verify_checkpoint
+
+        verify_checkpoint(ck, plan.likelihood.evaluate, plan.prior)  # before anything is announced or run
         plan.init = str(ck.attrs.get("init", "paper"))
         if np.asarray(plan.initial).ndim == 1:
             check_initial(model, plan.likelihood, plan.prior, plan.initial)
