@@ -24,12 +24,15 @@ from __future__ import annotations
 
 import glob as _glob
 import hashlib
+import os
+import stat
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Iterable, Sequence
 
 import numpy as np
 
+from tmd_bayes.fileio import check_input_file, describe_os_error
 from tmd_bayes.physics.records import G, GroundMotion, RecordError, load_record
 
 __all__ = ["RecordSuite", "load_suite", "load_fema", "load_glob", "FEMA_SUITES", "COMPONENTS", "SCALINGS",
@@ -260,7 +263,18 @@ def load_glob(pattern: str, *, base: str | Path | None = None, units: str | None
     pat = Path(pattern)
     if not pat.is_absolute() and base is not None:
         pat = Path(base) / pat
-    files = sorted(p for p in (Path(x) for x in _glob.glob(str(pat), recursive=True)) if p.is_file())
+    files = []
+    for p in sorted(Path(x) for x in _glob.glob(str(pat), recursive=True)):
+        try:
+            mode = os.stat(p).st_mode
+        except OSError as e:
+            raise RecordError(f"{p}: matched by the suite pattern {pattern}, but cannot be read "
+                              f"({describe_os_error(e)})") from None
+        if stat.S_ISDIR(mode):
+            continue  # a folder matched by the pattern (e.g. ** or *) holds no record itself
+        if not stat.S_ISREG(mode):  # a FIFO would hang the reader, a device never ends: refused, not dropped
+            check_input_file(p, f"record file (matched by the suite pattern {pattern})", error=RecordError)
+        files.append(p)
     if not files:
         raise RecordError(f"{pat}: no record file matches")
     recs = []

@@ -127,9 +127,49 @@ def classical_designs(model: ModelConfig) -> dict:
     return out
 
 
+def check_same_building(model: ModelConfig, single: ModelConfig) -> None:
+    """Refuse a single-record model of another building than the suite model's: the designs are compared as
+    fractions of one building's mass, on one building.
+
+    Raises
+    ------
+    ConfigError
+        Naming the single-record model and what differs (floors, a floor's mass, a story's stiffness or damping,
+        the damper's floor).
+    """
+    a, b = model.building, single.building
+
+    def desc(m):
+        return f"{m.building.n_floors} floors, {m.building.total_mass / TONNE:g} t"
+
+    why = None
+    if a.n_floors != b.n_floors:
+        why = f"{b.n_floors} floors against {a.n_floors}"
+    else:
+        for name, what in (("masses", "floor mass"), ("stiffnesses", "story stiffness"), ("dampings", "story damping")):
+            x, y = getattr(a, name), getattr(b, name)
+            bad = ~np.isclose(x, y, rtol=1e-9, atol=0.0)
+            if bad.any():
+                i = int(np.argmax(bad))
+                why = f"{what} {i + 1} is {y[i]:g} against {x[i]:g} (SI)"
+                break
+        if why is None and model.tmd_floor != single.tmd_floor:
+            why = f"the damper is on floor {single.tmd_floor} against {model.tmd_floor}"
+    if why is not None:
+        raise ConfigError(f"{single.path}: the single-record model's building ({desc(single)}) is not the suite "
+                          f"model's {model.path} ({desc(model)}): {why}; tmd-bayes robust compares designs as fractions "
+                          f"of one building's mass, so give a single-record model of the same building (--single)")
+
+
 def robust(model: ModelConfig, single: ModelConfig, s: RobustSettings, *, progress: bool = True,
            stream=None) -> RobustResult:
-    """Run the study (see the module docstring); returns the data of the page."""
+    """Run the study (see the module docstring); returns the data of the page.
+
+    ``single`` (the one-record model, El Centro by default) must describe the same building as ``model``
+    (:func:`check_same_building`); its likelihood is its own, as written (objective, stroke limit, method).
+    A suite without 'a'/'b' components (a folder of files) has no cross-validation (step 4 is skipped).
+    """
+    check_same_building(model, single)
     stream = stream or sys.stderr
     t = {}
     t0 = time.perf_counter()
@@ -149,7 +189,7 @@ def robust(model: ModelConfig, single: ModelConfig, s: RobustSettings, *, progre
     rec = single.record()
     if s.segment is not None:
         rec = rec.segment(s.segment)
-    lk_ec = Likelihood(single.building, rec, single.sigma, single.tmd_floor, single.substeps)
+    lk_ec = Likelihood.from_model(single).with_record(rec)  # the single model's objective and stroke limit
     id_ec = _posterior(single, lk_ec, s, iterations=s.elcentro_iterations, seed=s.seed, progress=progress,
                        step=model.sampler.step)
     t["elcentro"] = time.perf_counter() - t1
@@ -173,10 +213,17 @@ def robust(model: ModelConfig, single: ModelConfig, s: RobustSettings, *, progre
     t["suite"] = time.perf_counter() - t1
 
     t1 = time.perf_counter()
-    _log("[4/5] cross-validation: posterior on the 'a' components, evaluated on the 'b' components", stream)
-    suite_a, suite_b = suite.select(component="a"), suite.select(component="b")
+    comps = {r.meta.get("component") for r in suite}
     cv_runs = {}
-    for k, (lab, sub) in enumerate((("a", suite_a), ("b", suite_b))):
+    if {"a", "b"} <= comps:
+        _log("[4/5] cross-validation: posterior on the 'a' components, evaluated on the 'b' components", stream)
+        suite_a, suite_b = suite.select(component="a"), suite.select(component="b")
+        parts = (("a", suite_a), ("b", suite_b))
+    else:
+        _log("[4/5] cross-validation: skipped (the suite's records have no 'a'/'b' components)", stream)
+        suite_a = suite_b = ()
+        parts = ()
+    for k, (lab, sub) in enumerate(parts):
         if len(sub) == 0:
             continue
         lk_sub = like.with_suite(sub)
@@ -473,6 +520,7 @@ def run_robust(model_path=None, out_dir="reports/fema", *, single_path=None, qui
     single = load_model(single_path)
     if single.is_suite:
         raise ConfigError(f"{single.path}: the single-record model must name one record, not a suite")
+    check_same_building(model, single)
     model.suite(progress=progress)  # a bad suite fails here, before anything runs
     s = RobustSettings.from_model(model, quick=quick, seed=seed)
     if iterations is not None:
