@@ -538,6 +538,12 @@ def load_model(path: str | Path | None = None, *, overrides: dict | None = None)
     ConfigError
         One line naming the file, the field and the problem.
     """
+    if path is not None:
+        from tmd_bayes.argcheck import need_path
+
+        need_path("path", path)
+    if overrides is not None and not isinstance(overrides, dict):
+        raise TypeError(f"overrides must be a dict of dotted key -> value, got {type(overrides).__name__}")
     path = Path(path) if path is not None else default_model_path()
     if not path.exists():
         raise ConfigError(f"{path}: no such file")

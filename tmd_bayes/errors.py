@@ -19,6 +19,10 @@ class OutputError(UserError):
     """An output cannot be written (a full disk, an I/O error): the message names the output."""
 
 
+class ArgumentError(UserError):
+    """A bad value passed to a function of the Python API (the message names the argument); a ValueError."""
+
+
 class WorkError(UserError):
     """The work asked for cannot finish in reasonable time (estimated before it starts); the message names
     the option or field and the estimate."""

@@ -90,8 +90,9 @@ def run(args: argparse.Namespace) -> int:
     t1 = time.perf_counter()
     print("box: " + ", ".join(f"{n} [{lo:.5g}, {hi:.5g}]" for n, (lo, hi) in zip(PARAM_NAMES, bounds))
           + f"  (fitted with {args.pilot}^3 pilot grids in {t1 - t0:.1f} s)")
-    chk = convergence_check(lambda k: grid_posterior(model, k, bounds, likelihood=L, prior=prior), args.n,
-                            tol=args.tol)
+    chk = convergence_check(
+        lambda k: grid_posterior(model, k, bounds, likelihood=L, prior=prior, halved=k != args.n), args.n,
+        tol=args.tol)
     t2 = time.perf_counter()
     g = chk.fine
     evals = args.n ** 3 + (args.n // 2) ** 3

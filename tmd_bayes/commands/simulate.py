@@ -139,7 +139,7 @@ def check_cases_work(building, record, method, substeps, cases) -> None:
 
     n = building.n_floors
     total = sum(estimate_seconds(method, n + (c is not None), record.n, substeps) for c in cases)
-    total += estimate_seconds(method, n, record.n, substeps) if method != "exact" else 0.0  # the accuracy check
+    total += estimate_seconds(method, n, record.n, substeps, accuracy=True)  # the accuracy check
     opt = f"--substeps {substeps}: " if substeps > 1 else f"[building] floors = {n}: "
     check_work(total, f"{opt}{len(cases)} case{'s' if len(cases) > 1 else ''} of {method}"
                + (f" x{substeps}" if substeps > 1 else "") + f" on {n} floors over {record.n:,} samples")

@@ -346,6 +346,14 @@ def baseline_designs(model, *, likelihood: Likelihood | None = None, md_frac: fl
         For the MAP; default ``JointPrior.from_config(model.priors)`` or the paper's Table I priors
         when the model file has none.
     """
+    from tmd_bayes.argcheck import need_model, need_number, need_prior
+    from tmd_bayes.inference.params import PARAM_NAMES
+
+    need_model("model", model)
+    if md_frac is not None:
+        need_number("md_frac", md_frac, 0.0, 1.0, lo_open=True)
+    if prior is not None:
+        need_prior("prior", prior, PARAM_NAMES)
     L = likelihood if likelihood is not None else Likelihood.from_model(model)
     b, floor = L.building, L.tmd_floor
     ref = model.cases.get("reference")

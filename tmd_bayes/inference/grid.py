@@ -324,8 +324,36 @@ def grid_bytes(n: int) -> float:
     return 64.0 * 1.125 * float(n) ** 3
 
 
+def check_grid_n(n, name: str = "n", *, halved: bool = False) -> tuple[int, ...] | int:
+    """The cells per axis of a grid posterior, as ``tmd-bayes grid --n`` takes them: an integer (or one per
+    axis) that is even and >= 4, so the convergence check's half-spacing grid compares like with like, and
+    whose grid fits in memory. ``halved``: the coarse grid of that check (``n // 2`` of a good n: any n >= 2).
+
+    Raises
+    ------
+    TypeError
+        Not an integer (``n=5.5``, ``n="64"``).
+    ArgumentError
+        Odd, too small, not one per axis, or too large for memory (a ValueError).
+    """
+    from tmd_bayes.argcheck import need_int
+    from tmd_bayes.errors import ArgumentError
+    from tmd_bayes.fileio import require_memory
+
+    ns = (n,) if np.isscalar(n) or isinstance(n, (str, bytes)) else tuple(n)
+    if len(ns) not in (1, len(PARAM_NAMES)):
+        raise ArgumentError(f"{name} = {n!r}: give one number of cells per axis or {len(PARAM_NAMES)}")
+    ns = tuple(need_int(name, v, minimum=2) for v in ns)
+    for v in ns:
+        if not halved and (v < 4 or v % 2):
+            raise ArgumentError(f"{name} = {v}: must be an even number >= 4 (as tmd-bayes grid --n: the convergence "
+                                f"check halves the spacing)")
+    require_memory(grid_bytes(max(ns)) * (np.prod(ns) / max(ns) ** 3), f"{name} = {n!r}", error=ArgumentError)
+    return ns[0] if len(ns) == 1 else ns
+
+
 def grid_posterior(model, n=64, bounds=None, *, likelihood: Likelihood | None = None, prior=None,
-                   edge_tol: float = 1e-6, chunk: int = 4096) -> GridPosterior:
+                   edge_tol: float = 1e-6, chunk: int = 4096, halved: bool = False) -> GridPosterior:
     """The model's posterior (its priors x its misfit likelihood) on a grid.
 
     Parameters
@@ -340,12 +368,34 @@ def grid_posterior(model, n=64, bounds=None, *, likelihood: Likelihood | None = 
         Default ``Likelihood.from_model(model)`` (e.g. pass one on a record segment).
     prior : JointPrior, optional
         Default ``JointPrior.from_config(model.priors)``.
+    halved : bool
+        The coarse grid of a convergence check (:func:`convergence_check`): ``n`` may then be odd or 2.
 
     Returns
     -------
     GridPosterior
         With ``log_likelihood`` and ``log_prior`` kept; ``attrs`` records the provenance.
+
+    Raises
+    ------
+    TypeError
+        ``model`` is not a ModelConfig, ``n`` not an integer, ``prior`` not a JointPrior.
+    ValueError
+        (:class:`~tmd_bayes.errors.ArgumentError`) ``n`` odd or below 4 (:func:`check_grid_n`), a prior that
+        misses a parameter, ``bounds`` not (3, 2).
     """
+    from tmd_bayes.argcheck import need_model, need_prior
+    from tmd_bayes.errors import ArgumentError
+
+    need_model("model", model)
+    n = check_grid_n(n, halved=halved)
+    if prior is not None:
+        need_prior("prior", prior, PARAM_NAMES)
+    if bounds is not None:
+        b = np.asarray(bounds, dtype=float)
+        if b.shape != (len(PARAM_NAMES), 2) or not np.all(np.isfinite(b)) or not np.all(b[:, 1] > b[:, 0]):
+            raise ArgumentError(f"bounds = {np.asarray(bounds).tolist()}: must be {len(PARAM_NAMES)} finite "
+                                f"(lower, upper) pairs with upper > lower")
     L, prior = _parts(model, likelihood, prior)
     if bounds is None:
         bounds = posterior_bounds(model, likelihood=L, prior=prior, edge_tol=edge_tol)
@@ -390,7 +440,8 @@ def convergence_check(make_grid, n, *, tol: float = 0.01) -> ConvergenceCheck:
     Parameters
     ----------
     make_grid : callable
-        ``n -> GridPosterior`` over a fixed box (e.g. ``lambda n: grid_posterior(model, n)``).
+        ``k -> GridPosterior`` over a fixed box, called with ``n // 2`` and ``n`` (e.g.
+        ``lambda k: grid_posterior(model, k, box, halved=k != n)``).
     n : int or sequence of ints
         Cells per axis of the fine grid (even, so the coarse grid has exactly twice the spacing).
     tol : float

@@ -112,6 +112,14 @@ class Likelihood:
     objective: Objective | None = None
 
     def __post_init__(self):
+        from tmd_bayes.argcheck import describe, need_int, need_number
+
+        if not isinstance(self.building, Building):
+            raise TypeError(f"building must be a tmd_bayes.Building, got {describe(self.building)}")
+        if not isinstance(self.record, GroundMotion):
+            raise TypeError(f"record must be a tmd_bayes.GroundMotion, got {describe(self.record)}")
+        need_number("sigma", self.sigma, 0.0, lo_open=True)
+        need_int("substeps", self.substeps, minimum=1)
         if self.engine not in ENGINES:
             raise ValueError(f"engine must be one of {', '.join(ENGINES)}, got {self.engine!r}")
         if self.method not in METHODS:
@@ -146,7 +154,10 @@ class Likelihood:
 
     @classmethod
     def from_model(cls, model, engine: str = "fast") -> "Likelihood":
-        """From a :class:`~tmd_bayes.config.ModelConfig`."""
+        """From a :class:`~tmd_bayes.config.ModelConfig` (TypeError naming ``model`` for anything else)."""
+        from tmd_bayes.argcheck import need_model
+
+        need_model("model", model)
         return cls(model.building, model.record(), model.sigma, model.tmd_floor, model.substeps, engine,
                    model.method, getattr(model, "rho_inf", DEFAULT_RHO_INF), getattr(model, "objective", None))
 

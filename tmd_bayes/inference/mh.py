@@ -644,14 +644,45 @@ def sample_mh(model, *, likelihood=None, prior=None, chains=None, iterations=Non
     -------
     arviz.InferenceData
         The run-file layout of :mod:`tmd_bayes.inference.runfile`.
+
+    Raises
+    ------
+    TypeError
+        ``model`` is not a ModelConfig (a path: load it with :func:`tmd_bayes.load_model`), or another argument
+        has the wrong type (``seed=1.5``), naming it.
+    ValueError
+        (:class:`~tmd_bayes.errors.ArgumentError`) a bad value: ``processes=0``, ``chains=0``, a prior that
+        misses a parameter, a start outside the prior, naming it.
     """
     from datetime import datetime, timezone
 
     from tmd_bayes._version import __version__
+    from tmd_bayes.argcheck import need_int, need_model, need_number, need_prior, need_processes, need_seed
+    from tmd_bayes.errors import ArgumentError
+    from tmd_bayes.inference.params import PARAM_NAMES
     from tmd_bayes.inference.priors import JointPrior
     from tmd_bayes.inference.runfile import to_inference_data
     from tmd_bayes.inference.suite import likelihood_for
 
+    need_model("model", model)
+    if likelihood is not None and not callable(getattr(likelihood, "evaluate", None)):
+        raise TypeError(f"likelihood must be a tmd_bayes.Likelihood (Likelihood.from_model(model)), got "
+                        f"{type(likelihood).__name__}")
+    if prior is not None:
+        need_prior("prior", prior, PARAM_NAMES)
+    chains = None if chains is None else need_int("chains", chains, minimum=1)
+    iterations = None if iterations is None else need_int("iterations", iterations, minimum=1)
+    thin = None if thin is None else need_int("thin", thin, minimum=1)
+    burn = None if burn is None else need_number("burn", burn, 0.0, 1.0, hi_open=True)
+    seed = None if seed is None else need_seed("seed", seed)
+    processes = need_processes("processes", processes)
+    if init is not None and init not in INIT_METHODS:
+        raise ArgumentError(f"init = {init!r}: must be one of {', '.join(INIT_METHODS)}")
+    if initial is not None:
+        ini = np.asarray(initial, dtype=float)
+        if ini.shape != (len(PARAM_NAMES),) or not np.all(np.isfinite(ini)):
+            raise ArgumentError(f"initial = {initial!r}: must be {len(PARAM_NAMES)} finite numbers "
+                                f"({', '.join(PARAM_NAMES)})")
     sm = model.sampler
     lk = likelihood if likelihood is not None else likelihood_for(model)
     pr = prior if prior is not None else JointPrior.from_config(model.priors)
@@ -660,12 +691,12 @@ def sample_mh(model, *, likelihood=None, prior=None, chains=None, iterations=Non
                           step=sm.step if step is None else step,
                           adapt=getattr(sm, "adapt", False) if adapt is None else adapt,
                           prior_only_acceptance=prior_only_acceptance, keep_accepted_only=keep_accepted_only)
-    chains = sm.chains if chains is None else int(chains)
-    seed = sm.seed if seed is None else int(seed)
-    start = sm.initial if initial is None else tuple(initial)
-    if chains < 1:
-        raise ValueError(f"chains = {chains}: must be >= 1")
+    chains = sm.chains if chains is None else chains
+    seed = sm.seed if seed is None else seed
+    start = sm.initial if initial is None else tuple(float(x) for x in initial)
     init = default_init(chains) if init is None else init
+    if not pr.logpdf(np.asarray(start, dtype=float)) > -math.inf:
+        raise ArgumentError(f"initial = {tuple(start)}: outside the prior's support")
     starts = tuple(start) if init == "paper" else initial_points(init, pr, lk.evaluate, start, seed, chains)
     results = run_chains(lk.evaluate, pr, starts, settings, seed, chains, processes=processes, progress=progress)
     attrs = run_attrs(model, lk, pr, settings, seed, chains, starts, results, init=init)

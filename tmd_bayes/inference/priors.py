@@ -423,8 +423,23 @@ class JointPrior:
     def __init__(self, priors: Mapping[str, _Prior]):
         from tmd_bayes.inference.params import PARAM_NAMES
 
+        if not hasattr(priors, "items") or not hasattr(priors, "keys"):
+            raise TypeError(f"priors must be a mapping name -> prior (e.g. {{'m_d': make_prior('uniform', "
+                            f"lower=0, upper=0.1), ...}}), got {type(priors).__name__}")
         if not priors:
             raise PriorError("priors", "no parameters")
+        for name, p in priors.items():
+            if not isinstance(name, str):
+                raise TypeError(f"priors: parameter names must be str, got {type(name).__name__} {name!r}")
+            if not (callable(getattr(p, "logpdf1", None)) and callable(getattr(p, "logpdf", None))):
+                raise TypeError(f"priors[{name!r}] must be a prior (tb.make_prior(family, ...)), got "
+                                f"{type(p).__name__} {p!r:.60}")
+        tmd = [n for n in priors if n in PARAM_NAMES]
+        if tmd and set(priors) != set(PARAM_NAMES):  # the damper's parameters come as a set
+            missing = [n for n in PARAM_NAMES if n not in priors]
+            extra = [n for n in priors if n not in PARAM_NAMES]
+            raise PriorError("priors", f"no prior for {', '.join(missing)}" if missing else
+                             f"{', '.join(extra)} beside the damper's {', '.join(PARAM_NAMES)}")
         names = PARAM_NAMES if set(priors) == set(PARAM_NAMES) else tuple(priors)
         self.names: tuple[str, ...] = tuple(names)
         self.priors: dict[str, _Prior] = {n: priors[n] for n in self.names}

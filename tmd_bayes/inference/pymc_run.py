@@ -160,8 +160,16 @@ def sample_pymc(model, *, sampler: str = "nuts", chains: int | None = None, draw
         attrs as the MH run (``sampler``, ``seed``, ``model_toml``, ``record_sha256``,
         ``n_unstable``, ...) plus ``tune``, ``draws``, ``cores``, ``wall_time_s``.
     """
+    from tmd_bayes.argcheck import need_int, need_model, need_seed
+
+    need_model("model", model)
     if sampler not in SAMPLERS:
         raise UsageError(f"--sampler {sampler}: unknown (known: mh, {', '.join(SAMPLERS)})")
+    for name, v, lo in (("chains", chains, 1), ("draws", draws, 1), ("tune", tune, 0), ("cores", cores, 1)):
+        if v is not None:
+            need_int(name, v, minimum=lo)
+    if seed is not None:
+        need_seed("seed", seed)
     defaults = pymc_defaults(model)
     chains = int(chains if chains is not None else model.sampler.chains)
     draws = int(draws if draws is not None else defaults["draws"])

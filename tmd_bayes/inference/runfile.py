@@ -35,7 +35,7 @@ from tmd_bayes.fileio import check_input_file, write_bytes_atomic
 from tmd_bayes.procs import signals_deferred
 
 __all__ = ["to_inference_data", "save_run", "load_run", "upgrade_layout", "clean_attrs", "run_attrs_of", "LP_DATA",
-           "netcdf_bytes", "idata_groups", "MAX_SEED", "check_seed"]
+           "netcdf_bytes", "idata_groups", "MAX_SEED", "check_seed", "run_bytes"]
 
 #: seeds must fit the run file's 64-bit integer attribute
 MAX_SEED = 2 ** 63 - 1
@@ -190,16 +190,54 @@ def _netcdf_bytes(groups) -> bytes:
     return buf.getvalue()
 
 
-def save_run(idata, path: str | Path) -> Path:
+def run_bytes(idata) -> bytes:
+    """The bytes of the run file :func:`save_run` writes (netCDF built in memory), for callers that store them
+    elsewhere (a study's case file); no output rule applies, nothing is written."""
+    _need_idata(idata)
+    return netcdf_bytes(idata_groups(idata))
+
+
+def _need_idata(idata) -> None:
+    if not (hasattr(idata, "groups") and callable(idata.groups) and "posterior" in idata.groups()):
+        from tmd_bayes.argcheck import describe
+
+        raise TypeError(f"idata must be an arviz.InferenceData with a posterior group (what tb.sample_mh returns), "
+                        f"got {describe(idata)}")
+
+
+def save_run(idata, path: str | Path, *, resumes: str | Path | None = None) -> Path:
     """Write ``idata`` to ``path`` (netCDF via h5netcdf): built in memory, then written atomically
     (temporary file, fsync, rename) with Ctrl-C/SIGTERM/SIGHUP held back until the file is in place.
 
+    The output rules of the commands hold here (:func:`tmd_bayes.fileio.check_output_path` with the run-file
+    kind): an existing ``path`` is replaced only when it is a finished tmd-bayes run file, never a model file, a
+    record, an interrupted run or anything else; the run's own model file is never the output.
+
+    Parameters
+    ----------
+    idata : arviz.InferenceData
+        A run (:func:`tmd_bayes.sample_mh`, :func:`tmd_bayes.sample_pymc`).
+    path : str or Path
+    resumes : str or Path, optional
+        The interrupted run file this finished run continues (``sample --resume``): the one non-finished run
+        file ``path`` may replace.
+
     Raises
     ------
+    TypeError
+        ``idata`` is not an InferenceData with a posterior, or ``path`` is not a path.
+    UsageError
+        ``path`` may not be replaced (one line naming it and why).
     OutputError
         ``no space left writing RUN.nc`` (or another write failure); ``path`` is then left as it was.
     """
-    path = Path(path)
+    from tmd_bayes.argcheck import need_path
+    from tmd_bayes.fileio import RUN, check_output_path
+
+    _need_idata(idata)
+    path = Path(need_path("path", path))
+    model_path = idata.posterior.attrs.get("model_path")
+    check_output_path(path, "path", kind=RUN, inputs=[model_path] if model_path else [], continues=resumes)
     with signals_deferred():
         write_bytes_atomic(path, netcdf_bytes(idata_groups(idata)))
     return path
@@ -215,7 +253,9 @@ def load_run(path: str | Path):
     """
     import arviz as az
 
-    p = Path(path)
+    from tmd_bayes.argcheck import need_path
+
+    p = Path(need_path("path", path))
     if not p.exists():
         raise UsageError(f"{p}: not a netCDF run file (no such file)")
     check_input_file(p, "netCDF run file", error=UsageError)

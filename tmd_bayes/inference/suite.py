@@ -312,6 +312,9 @@ class SuiteLikelihood:
 def likelihood_for(model, engine: str = "fast", **kw):
     """The model's likelihood: a :class:`SuiteLikelihood` when ``[record] suite`` is set, else
     ``Likelihood.from_model``."""
+    from tmd_bayes.argcheck import need_model
+
+    need_model("model", model)
     if getattr(model, "is_suite", False):
         return SuiteLikelihood.from_model(model, engine, **kw)
     return Likelihood.from_model(model, engine=engine)

@@ -6,6 +6,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from tmd_bayes.argcheck import describe, need_int, need_number
+from tmd_bayes.errors import ArgumentError
 from tmd_bayes.physics.integrators import foh_map, rk4_map, rk4_spectral_radius, run_map
 from tmd_bayes.physics.quantities import UNITS, QuantitySummary, plain_quantity, row_labels, summarize
 from tmd_bayes.physics.records import GroundMotion
@@ -31,26 +33,39 @@ class UnstableIntegrationError(ArithmeticError):
 CUBES_PER_S = 1.0e9
 SQUARES_PER_S = 5.0e8
 LOOP_STEP_S = 1.0e-5
+#: one substep of the RK4 map's composition loop (three small products in Python)
+MAP_STEP_S = 3.0e-6
+#: one substep of one mode in the compiled scalar RK4 map (the RK4 accuracy check)
+SCALAR_STEP_S = 5.0e-9
 
 
-def estimate_seconds(method: str, ndof: int, n_samples: int, substeps: int = 1, *, loop: bool = False) -> float:
+def estimate_seconds(method: str, ndof: int, n_samples: int, substeps: int = 1, *, loop: bool = False,
+                     accuracy: bool = False) -> float:
     """Estimated CPU seconds of one :func:`simulate` call (``loop``: RK4 as the plain per-step loop
     ``rk4_reference``, as ``tmd-bayes integrators`` runs it).
 
     ``ndof`` is the number of DOF (floors, plus one with a damper), ``n_samples`` the record's length. The model
     (see :data:`CUBES_PER_S`): ``exact`` ~ 25 d³ (eigenvalues, the augmented matrix exponential) + N d²;
     ``rk4`` ~ 9 d³ + 2 S d³ (the one-step map composed over the substeps) + N d²; the structural integrators
-    ~ 25 (3n)³ (the amplification matrix's eigenvalues) + N S (12 n² + loop overhead); d = 2 ndof.
+    ~ 10 (3n)³ (the amplification matrix's eigenvalues) + N S (12 n² + loop overhead); d = 2 ndof. With
+    ``accuracy``, the integrator's accuracy check of the bare building (:mod:`tmd_bayes.physics.accuracy`) is
+    added: RK4's compiled scalar map per mode and substep, the structural integrators' modal run.
     """
     n, N, S = float(ndof), float(n_samples), float(substeps)
     d = 2.0 * n
+    if accuracy:
+        if method == "exact":
+            return 0.0
+        if method == "rk4":  # rk4_modal_error at S, and substeps_for_accuracy's 1..32
+            return n * (S + 32 * 33 / 2) * SCALAR_STEP_S + 33 * N * n * 4e-8
+        return 40 * N * (n * 1e-7 + LOOP_STEP_S) + 10 * n * n / CUBES_PER_S  # per mode: a 3 x 3 map
     if method == "exact":
         return 25 * d ** 3 / CUBES_PER_S + N * 2 * d * d / SQUARES_PER_S
-    if method == "rk4" and not loop:
-        return (9 + 2 * S) * d ** 3 / CUBES_PER_S + N * 2 * d * d / SQUARES_PER_S + N * LOOP_STEP_S
+    if method == "rk4" and not loop:  # the map is composed substep by substep (integrators.rk4_map)
+        return (9 + 2 * S) * d ** 3 / CUBES_PER_S + S * MAP_STEP_S + N * 2 * d * d / SQUARES_PER_S + N * LOOP_STEP_S
     if method == "rk4":
         return 9 * d ** 3 / CUBES_PER_S + N * S * (8 * d * d / SQUARES_PER_S + 4 * LOOP_STEP_S)
-    return 25 * (3 * n) ** 3 / CUBES_PER_S + N * S * (12 * n * n / SQUARES_PER_S + LOOP_STEP_S)
+    return 10 * (3 * n) ** 3 / CUBES_PER_S + N * S * (12 * n * n / SQUARES_PER_S + LOOP_STEP_S)
 
 
 def check_work(seconds: float, what: str) -> None:
@@ -61,38 +76,21 @@ def check_work(seconds: float, what: str) -> None:
     require_time(seconds, what)
 
 
-def _int_arg(name: str, value, minimum: int = 1) -> int:
-    """``value`` as an int >= ``minimum``: TypeError for a non-integer type, ValueError for a bad value."""
-    if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
-        if isinstance(value, (float, np.floating)) and float(value).is_integer():
-            value = int(value)
-        else:
-            raise TypeError(f"{name} must be an integer, got {type(value).__name__} {value!r}")
-    if value < minimum:
-        raise ValueError(f"{name} must be >= {minimum}, got {value!r}")
-    return int(value)
-
-
 def check_simulate_args(building, tmd, record, method, substeps, rho_inf) -> tuple[int, float]:
     """The argument checks of :func:`simulate` (TypeError / ValueError naming the argument); returns
     (substeps, rho_inf) as int and float."""
     if not isinstance(building, Building):
         raise TypeError(f"building must be a tmd_bayes.Building (e.g. tb.load_model(path).building), got "
-                        f"{type(building).__name__} {building!r:.60}")
+                        f"{describe(building)}")
     if tmd is not None and not isinstance(tmd, TMD):
         raise TypeError(f"tmd must be a tmd_bayes.TMD or None (e.g. model.tmd('reference') or "
-                        f"TMD.from_paper_units(md, kd, cd, building)), got {type(tmd).__name__} {tmd!r:.60}")
+                        f"TMD.from_paper_units(md, kd, cd, building)), got {describe(tmd)}")
     if not isinstance(record, GroundMotion):
         raise TypeError(f"record must be a tmd_bayes.GroundMotion (e.g. tb.load_record(path) or model.record()), "
-                        f"got {type(record).__name__} {record!r:.60}")
+                        f"got {describe(record)}")
     if not isinstance(method, str) or method not in METHODS:
-        raise ValueError(f"method must be one of {', '.join(METHODS)}, got {method!r}")
-    substeps = _int_arg("substeps", substeps)
-    if isinstance(rho_inf, bool) or not isinstance(rho_inf, (int, float, np.integer, np.floating)):
-        raise TypeError(f"rho_inf must be a number in [0, 1], got {type(rho_inf).__name__} {rho_inf!r}")
-    if not 0.0 <= float(rho_inf) <= 1.0:
-        raise ValueError(f"rho_inf must be in [0, 1], got {rho_inf!r}")
-    return substeps, float(rho_inf)
+        raise ArgumentError(f"method must be one of {', '.join(METHODS)}, got {method!r}")
+    return need_int("substeps", substeps, minimum=1), need_number("rho_inf", rho_inf, 0.0, 1.0)
 
 
 @dataclass(frozen=True, eq=False)

@@ -330,7 +330,7 @@ def run_sample(req: SampleRequest, *, announce: Callable[[SamplePlan], None] | N
         from tmd_bayes.inference.runfile import save_run
 
         idata.posterior.attrs["wall_time_s"] = float(wall)
-        save_run(idata, plan.out)
+        save_run(idata, plan.out, resumes=req.resume)
     return result
 
 

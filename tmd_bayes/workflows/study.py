@@ -480,10 +480,7 @@ def run_case(case_id: str, model_text: str, model_path: str, overrides: dict, sa
     run file (netCDF bytes; posterior attrs ``study_case_id``, ``study_case_key``, ``study_summary``
     (JSON) and ``wall_time_s``) for the client to write.
     """
-    import os
-    import tempfile
-
-    from tmd_bayes.inference.runfile import save_run
+    from tmd_bayes.inference.runfile import run_bytes
 
     t0 = time.perf_counter()
     model = load_model_text(model_text, model_path, overrides=overrides)
@@ -510,16 +507,10 @@ def run_case(case_id: str, model_text: str, model_path: str, overrides: dict, sa
             idata[g].attrs.update(extra)
     import dask
 
-    fd, tmp = tempfile.mkstemp(suffix=".nc")
-    os.close(fd)
-    try:
-        # inside a Dask worker xarray would guard the write with a distributed lock named after the file
-        # object, which fails for the in-memory buffer save_run writes through; a local lock is what we need
-        with dask.config.set(scheduler="synchronous"):
-            save_run(idata, tmp)
-        data = Path(tmp).read_bytes()
-    finally:
-        os.unlink(tmp)
+    # inside a Dask worker xarray would guard the write with a distributed lock named after the file
+    # object, which fails for the in-memory buffer the run file is built in; a local lock is what we need
+    with dask.config.set(scheduler="synchronous"):
+        data = run_bytes(idata)
     return CaseResult(case_id, data, summary)
 
 
