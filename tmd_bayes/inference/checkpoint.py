@@ -63,7 +63,8 @@ from tmd_bayes.inference.mh import (_N_STATUS, ChainResult, ChainState, MHSettin
 
 __all__ = ["CHECKPOINT_GROUP", "FORMAT", "state_to_dict", "state_from_dict", "settings_to_dict",
            "settings_from_dict", "Checkpoint", "write_checkpoint", "read_checkpoint", "holds_checkpoint", "StopOnSignal",
-           "run_chains_resumable", "RunOutcome", "sample_mh_resumable", "DEFAULT_CHECKPOINT_SECONDS", "verify_checkpoint"]
+           "run_chains_resumable", "RunOutcome", "sample_mh_resumable", "DEFAULT_CHECKPOINT_SECONDS", "verify_checkpoint",
+           "checkpoint_from_parts"]
 
 CHECKPOINT_GROUP = "checkpoint"
 FORMAT = 1
@@ -268,34 +269,64 @@ def read_checkpoint(path: str | Path) -> Checkpoint:
         raise UsageError(f"{path}: the run is {state} (no checkpoint in it); nothing to resume")
     try:
         ck = xr.open_dataset(str(path), group=CHECKPOINT_GROUP, engine="h5netcdf").load()
-        if int(ck.attrs["format"]) != FORMAT:
-            raise ValueError(f"checkpoint format {ck.attrs['format']}, this version reads {FORMAT}")
-        settings = settings_from_dict(json.loads(ck.attrs["settings"]))
-        states = json.loads(ck.attrs["states"])
-        metas = json.loads(ck.attrs["metas"])
-        chains = int(ck.attrs["chains"])
-        if len(states) != chains or ck["n_kept"].shape != (chains,):
+        arrays = {k: ck[k].values for k in ("draws", "accepted", "log_likelihood", "log_prior", "status", "n_kept")}
+    except (KeyError, ValueError, TypeError, AttributeError, IndexError, OverflowError) as e:
+        raise UsageError(f"{path}: damaged checkpoint ({type(e).__name__}: {e})") from None
+    return checkpoint_from_parts(path, attrs, dict(ck.attrs), arrays)
+
+
+def checkpoint_from_parts(path: str | Path, attrs: dict, ck_attrs: dict, arrays: dict) -> Checkpoint:
+    """The :class:`Checkpoint` of a run file's parts, every field checked against the others and against the
+    run's attributes (what :func:`read_checkpoint` does once it has read them).
+
+    Parameters
+    ----------
+    path : path
+        For the messages.
+    attrs : dict
+        The run's posterior attributes.
+    ck_attrs : dict
+        The checkpoint group's attributes (``format``, ``states``, ``settings``, ``seed``, ...).
+    arrays : dict
+        ``draws`` (chain, kept, param), ``accepted``, ``log_likelihood``, ``log_prior``, ``status`` (chain,
+        kept) and ``n_kept`` (chain,).
+
+    Raises
+    ------
+    UsageError
+        ``RUN.nc: damaged checkpoint (...)`` naming the field that does not match.
+    """
+    path = Path(path)
+    try:
+        if int(ck_attrs["format"]) != FORMAT:
+            raise ValueError(f"checkpoint format {ck_attrs['format']}, this version reads {FORMAT}")
+        settings = settings_from_dict(json.loads(ck_attrs["settings"]))
+        states = json.loads(ck_attrs["states"])
+        metas = json.loads(ck_attrs["metas"])
+        chains = int(ck_attrs["chains"])
+        n_kept = np.asarray(arrays["n_kept"])
+        if len(states) != chains or n_kept.shape != (chains,):
             raise ValueError(f"{len(states)} chain states for {chains} chains")
         partials = []
         for k, sd in enumerate(states):
             if sd is None:
                 partials.append(None)
                 continue
-            n = int(ck["n_kept"].values[k])
+            n = int(n_kept[k])
             st = state_from_dict(sd)
             if st.n_stored != n:
                 raise ValueError(f"chain {k}: state says {st.n_stored} kept draws, the file holds {n}")
             partials.append(ChainResult(
-                np.array(ck["draws"].values[k, :n], dtype=float), np.array(ck["accepted"].values[k, :n], dtype=bool),
-                np.array(ck["log_likelihood"].values[k, :n], dtype=float),
-                np.array(ck["log_prior"].values[k, :n], dtype=float),
-                np.array(ck["status"].values[k, :n], dtype=np.int8), st, settings, dict(metas[k] or {})))
-        ini = np.asarray(json.loads(ck.attrs["initial"]), dtype=float)  # one start (d,) or one per chain (chains, d)
+                np.array(arrays["draws"][k, :n], dtype=float), np.array(arrays["accepted"][k, :n], dtype=bool),
+                np.array(arrays["log_likelihood"][k, :n], dtype=float),
+                np.array(arrays["log_prior"][k, :n], dtype=float),
+                np.array(arrays["status"][k, :n], dtype=np.int8), st, settings, dict(metas[k] or {})))
+        ini = np.asarray(json.loads(ck_attrs["initial"]), dtype=float)  # one start (d,) or one per chain (chains, d)
         initial = tuple(float(x) for x in ini) if ini.ndim == 1 else tuple(tuple(float(x) for x in r) for r in ini)
-        seed = int(ck.attrs["seed"])
+        seed = int(ck_attrs["seed"])
         _check_fields(attrs, settings, seed, chains, ini, partials)
         return Checkpoint(path, attrs, settings, seed, chains, initial, partials,
-                          str(ck.attrs.get("model_path_abs", "")))
+                          str(ck_attrs.get("model_path_abs", "")))
     except _Damaged as e:
         raise UsageError(f"{path}: damaged checkpoint ({e})") from None
     except (KeyError, ValueError, TypeError, AttributeError, IndexError, OverflowError) as e:
@@ -443,7 +474,7 @@ def verify_checkpoint(ck: Checkpoint, loglike: Callable, prior, *, n_draws: int 
             bad = np.flatnonzero(~(np.abs(lps - r.log_prior) <= 1e-9 * np.maximum(1.0, np.abs(lps))))
             if bad.size:
                 j = int(bad[0])
-                fail(f"{where}: kept draw {j} has log-prior {r.log_prior[j]!r}, the model's is {lps[j]!r}")
+                fail(f"{where}: kept draw {j} has log-prior {float(r.log_prior[j])!r}, the model's is {float(lps[j])!r}")
             for j in np.unique(np.linspace(0, r.n_kept - 1, min(n_draws, r.n_kept)).astype(int)):
                 ll_j, st_j = loglike(np.asarray(r.draws[j], dtype=float))
                 if st_j != STATUS_OK or not close(float(ll_j), float(r.log_likelihood[j])):

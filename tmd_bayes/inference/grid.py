@@ -348,7 +348,8 @@ def check_grid_n(n, name: str = "n", *, halved: bool = False) -> tuple[int, ...]
         if not halved and (v < 4 or v % 2):
             raise ArgumentError(f"{name} = {v}: must be an even number >= 4 (as tmd-bayes grid --n: the convergence "
                                 f"check halves the spacing)")
-    require_memory(grid_bytes(max(ns)) * (np.prod(ns) / max(ns) ** 3), f"{name} = {n!r}", error=ArgumentError)
+    cells = float(ns[0]) ** 3 if len(ns) == 1 else float(np.prod([float(v) for v in ns]))
+    require_memory(grid_bytes(1) * cells, f"{name} = {n!r}", error=ArgumentError)
     return ns[0] if len(ns) == 1 else ns
 
 

@@ -251,11 +251,11 @@ def load_run(path: str | Path):
     UsageError
         ``RUN.nc: not a netCDF run file (...)`` when it is missing, not netCDF, or has no posterior.
     """
-    import arviz as az
-
     from tmd_bayes.argcheck import need_path
 
-    p = Path(need_path("path", path))
+    p = Path(need_path("path", path))  # before arviz is imported: a wrong type costs nothing
+    import arviz as az
+
     if not p.exists():
         raise UsageError(f"{p}: not a netCDF run file (no such file)")
     check_input_file(p, "netCDF run file", error=UsageError)
