@@ -128,7 +128,8 @@ def test_the_substeps_named_meet_the_tolerance(method, coarse_elcentro):
     assert integrator_error(method, THREE, coarse_elcentro, s - 1) > ACCURACY_TOL
 
 
-def test_unstable_step_reports_an_infinite_error(paper_building, coarse_elcentro):
+@pytest.mark.parametrize("_case", [pytest.param(None, id="integrators-unstable-step-is-infinite-error")])
+def test_unstable_step_reports_an_infinite_error(_case, paper_building, coarse_elcentro):
     """Central difference beyond h < 2/ω_max: no number, inf (the command then names the substeps)."""
     assert integrator_error("central-difference", paper_building, coarse_elcentro, 1) == float("inf")
 
@@ -162,7 +163,8 @@ def test_simulate_prints_the_accuracy_and_the_substeps_that_meet_it(method, coar
     assert f"{label} accuracy" in out and "warning:" not in out
 
 
-def test_exact_prints_no_accuracy_line(coarse_files, capsys):
+@pytest.mark.parametrize("_case", [pytest.param(None, id="integrators-exact-has-no-accuracy-line")])
+def test_exact_prints_no_accuracy_line(_case, coarse_files, capsys):
     assert main(["simulate", str(coarse_files / "m.toml"), "--record", str(coarse_files / "c.txt"), "--units", "g",
                  "--dt", "0.2", "--method", "exact", "--tmd", "none"]) == 0
     assert "accuracy" not in capsys.readouterr().out
@@ -202,12 +204,14 @@ def test_unphysical_floor_values_are_refused_with_the_floor_named(tmp_path, case
     assert "\n" not in str(e.value)
 
 
-def test_uniform_huge_stiffness_is_refused_through_the_api():
+@pytest.mark.parametrize("_case", [pytest.param(None, id="bounds-uniform-1e300-stiffness-api")])
+def test_uniform_huge_stiffness_is_refused_through_the_api(_case):
     with pytest.raises(StructureError, match=r"stiffnesses\[0\] = 1e\+306 N/m \(story 1 stiffness\): outside"):
         Building.uniform(5, 360e3, 1e306, 6.2e6)
 
 
-def test_ordinary_and_small_si_buildings_still_pass():
+@pytest.mark.parametrize("_case", [pytest.param(None, id="bounds-toy-si-buildings-pass")])
+def test_ordinary_and_small_si_buildings_still_pass(_case):
     Building(np.array([1.0, 3.0]), np.array([1.0, 2.0]), np.array([0.0, 0.5]))  # the unit tests' toy sizes
     Building.uniform(10, 360e3, 650e6, 6.2e6)
 
@@ -242,7 +246,8 @@ def test_a_3000_floor_simulation_is_refused_with_its_estimate(method, elcentro):
         simulate(b, None, elcentro, method=method)
 
 
-def test_the_time_limit_is_an_environment_setting(monkeypatch, elcentro):
+@pytest.mark.parametrize("_case", [pytest.param(None, id="bounds-time-limit-environment")])
+def test_the_time_limit_is_an_environment_setting(_case, monkeypatch, elcentro):
     b = Building.uniform(3, 360e3, 650e6, 6.2e6)
     monkeypatch.setenv("TMD_BAYES_TIME_LIMIT_S", "0.000001")
     with pytest.raises(WorkError, match=r"the limit is 1e-06 s \(set TMD_BAYES_TIME_LIMIT_S"):
@@ -429,7 +434,8 @@ def test_a_hand_edited_checkpoint_file_resumes_as_one_line(tmp_path, monkeypatch
     assert out == "" and not (tmp_path / "out.nc").exists() and p.read_bytes() == before
 
 
-def test_an_untouched_checkpoint_still_resumes(tmp_path, monkeypatch, capsys, checkpoint_bytes):
+@pytest.mark.parametrize("_case", [pytest.param(None, id="checkpoints-untouched-resumes")])
+def test_an_untouched_checkpoint_still_resumes(_case, tmp_path, monkeypatch, capsys, checkpoint_bytes):
     monkeypatch.chdir(tmp_path)
     write_small_model(tmp_path, MODEL, name="m.toml")
     (tmp_path / "part.nc").write_bytes(checkpoint_bytes)
@@ -482,7 +488,8 @@ def test_a_special_file_matched_by_a_suite_glob_is_refused_by_name(tmp_path, cas
     assert str(e.value).startswith(f"{d / 'z.csv'}: {message}") and "suite pattern recs/*.csv" in str(e.value)
 
 
-def test_a_folder_matched_by_a_suite_glob_is_no_record(tmp_path):
+@pytest.mark.parametrize("_case", [pytest.param(None, id="suites-folder-matched-by-glob-skipped")])
+def test_a_folder_matched_by_a_suite_glob_is_no_record(_case, tmp_path):
     from tmd_bayes.physics.suites import load_glob
 
     d = _glob_folder(tmp_path)
@@ -502,7 +509,8 @@ def _robust_models(tmp_path, single_text):
     return suite, single
 
 
-def test_robust_single_of_another_building_is_refused_up_front(tmp_path, capsys):
+@pytest.mark.parametrize("_case", [pytest.param(None, id="robust-single-other-floors-cli")])
+def test_robust_single_of_another_building_is_refused_up_front(_case, tmp_path, capsys):
     suite, single = _robust_models(tmp_path, MODEL.replace("floors = 3", "floors = 4"))
     rc = main(["robust", str(suite), "--single", str(single), "--out", str(tmp_path / "rep"), "--no-progress"])
     _one_line_error(rc, capsys.readouterr().err, "robust", f"{single}: the single-record model's building (4 floors, "
@@ -521,7 +529,8 @@ def test_robust_single_with_other_floors_is_refused(tmp_path, edit, what):
         check_same_building(load_model(suite), load_model(single))
 
 
-def test_robust_samples_the_single_models_own_objective(tmp_path, monkeypatch):
+@pytest.mark.parametrize("_case", [pytest.param(None, id="robust-single-objective-and-stroke-used")])
+def test_robust_samples_the_single_models_own_objective(_case, tmp_path, monkeypatch):
     """The El Centro posterior of ``robust`` uses the single model's likelihood as written: its objective
     (here the drift, with a stroke limit), not the top displacement at the model's σ."""
     import tmd_bayes.workflows.robust as rb
@@ -547,8 +556,9 @@ def test_robust_samples_the_single_models_own_objective(tmp_path, monkeypatch):
     assert obj == sm.objective and obj.stroke_limit == 0.5 and not obj.is_paper
 
 
+@pytest.mark.parametrize("_case", [pytest.param(None, id="robust-glob-suite-step-4")])
 @pytest.mark.slow
-def test_robust_runs_a_glob_suite_through_every_step(tmp_path):
+def test_robust_runs_a_glob_suite_through_every_step(_case, tmp_path):
     """A folder of files has no 'a'/'b' components: step 4 says so and the page is written (it failed there)."""
     import dataclasses
     import io
@@ -796,11 +806,3 @@ def test_python_api_in_this_process(local_api, monkeypatch, case, expr, kind, me
         r = {"type": type(e).__name__, "message": str(e), "valueerror": isinstance(e, ValueError)}
     _check_result(r, expr, kind, message)
     assert {n: (d / n).read_bytes() == b for n, b in before.items()} == {n: True for n in before}
-
-
-def test_the_catalogue_is_large_enough():
-    """Issue 26 asks for a catalogue by category; this file holds at least 120 cases of its own."""
-    n = (len(MAP_CASES) + len(ERROR_CASES) + len(STRUCTURAL_METHODS) + len(SIM_METHODS) + len(BOUND_CASES)
-         + len(WORK_CASES) + 2 + len(CHECKPOINT_CASES) + len(CLI_CHECKPOINT_CASES) + len(SUITE_CASES) + len(API_CASES)
-         + len(LOCAL_API_CASES))
-    assert n >= 120, n
