@@ -191,14 +191,15 @@ def substeps_for_accuracy(building: Building, record: GroundMotion, tol: float =
 def accuracy_lines(method: str, building: Building, record: GroundMotion, substeps: int, *,
                    rho_inf: float = DEFAULT_RHO_INF, tol: float = ACCURACY_TOL) -> list[str]:
     """What a command prints: the integrator's top-floor error on this record and, above ``tol``, a warning
-    naming the substeps that would meet it ([] for ``exact`` or when the check cannot be made)."""
+    naming the substeps that would meet it ([] for ``exact``; a "not checked" line when the check cannot be
+    made)."""
     if method == "exact":
         return []
+    label = "RK4" if method == "rk4" else method
     try:
         err = integrator_error(method, building, record, substeps, rho_inf=rho_inf)
-    except ValueError:
-        return []
-    label = "RK4" if method == "rk4" else method
+    except ValueError as e:  # RK4's overdamped bare modes (as before: nothing), a large non-proportional building
+        return [] if method == "rk4" else [f"{label} accuracy: not checked ({e})"]
     s_txt = f"{substeps} substep{'s' if substeps > 1 else ''}"
     lines = [f"{label} accuracy: top-floor error {err:.1e} against the exact discretization on this record (bare "
              f"building, {s_txt})"]
