@@ -267,6 +267,9 @@ def plan_run(req: SampleRequest, model: ModelConfig | None = None) -> SamplePlan
                          f"with (record_sha256); restore it or start a new run")
     plan.prior = JointPrior.from_config(model.priors)
     if ck is not None:
+        from tmd_bayes.inference.checkpoint import verify_checkpoint
+
+        verify_checkpoint(ck, plan.likelihood.evaluate, plan.prior)  # before anything is announced or run
         plan.init = str(ck.attrs.get("init", "paper"))
         if np.asarray(plan.initial).ndim == 1:
             check_initial(model, plan.likelihood, plan.prior, plan.initial)
@@ -334,7 +337,7 @@ def run_sample(req: SampleRequest, *, announce: Callable[[SamplePlan], None] | N
         from tmd_bayes.inference.runfile import save_run
 
         idata.posterior.attrs["wall_time_s"] = float(wall)
-        save_run(idata, plan.out)
+        save_run(idata, plan.out, resumes=req.resume)
     return result
 
 
