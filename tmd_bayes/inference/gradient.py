@@ -40,6 +40,7 @@ from __future__ import annotations
 import numpy as np
 
 from tmd_bayes.inference import _grad_kernels
+from tmd_bayes.physics.fast import FastStats
 from tmd_bayes.physics.integrators import rk4_map, rk4_spectral_radius
 from tmd_bayes.physics.quantities import output_rows
 from tmd_bayes.inference.likelihood import (STATUS_NONFINITE, STATUS_OK, STATUS_OUT_OF_SUPPORT, STATUS_STROKE,
@@ -47,7 +48,7 @@ from tmd_bayes.inference.likelihood import (STATUS_NONFINITE, STATUS_OK, STATUS_
 from tmd_bayes.physics.structure import MEGA, TMD, assemble, state_space, top_index
 
 __all__ = ["state_matrix_and_derivatives", "rk4_map_derivatives", "rk4_map_derivatives_blocks", "loglike_and_grad",
-           "in_support"]
+           "modal_loglike_and_grad", "dense_loglike_and_grad", "in_support", "GRADIENT_STATS"]
 
 
 def in_support(theta) -> bool:
@@ -193,23 +194,96 @@ def rk4_map_derivatives_blocks(A, B, dA, dt, substeps=1):
 
 _GRAD_WARM = False
 
+#: counts of the modal gradient's evaluations and of its fallbacks to :func:`dense_loglike_and_grad` (this
+#: process), by the fast path's reasons
+GRADIENT_STATS = FastStats()
+
 
 def loglike_and_grad(likelihood, theta, *, check_stability=True):
-    """Log-likelihood and its exact gradient (see :func:`_loglike_and_grad`); the first call in a process says
-    so on stderr if the gradient kernels compile (:func:`tmd_bayes.physics.compile_notice.compiling`)."""
+    """Log-likelihood and its exact gradient for the RK4 recurrence.
+
+    The modal gradient (:func:`modal_loglike_and_grad`) where the likelihood runs the fast modal path
+    (engine "fast", RK4); the dense adjoint (:func:`dense_loglike_and_grad`) otherwise and wherever the modal
+    path falls back (counted in :data:`GRADIENT_STATS`). The first call in a process says so on stderr if the
+    gradient kernels compile (:func:`tmd_bayes.physics.compile_notice.compiling`).
+
+    Parameters
+    ----------
+    likelihood : Likelihood
+    theta : array_like, shape (3,)
+        (m_d fraction, k_d MN/m, c_d MN·s/m).
+    check_stability : bool
+        Passed to the dense adjoint (the modal path decides stability from its eigenvalues anyway).
+
+    Returns
+    -------
+    loglike : float
+        Equal (to rounding) to ``likelihood.evaluate(theta)[0]``; -inf unless status is OK.
+    grad : ndarray, shape (3,)
+        d log L / dθ in paper units; zeros wherever loglike is -inf.
+    status : int
+        The likelihood's status code.
+    """
     global _GRAD_WARM
     if _GRAD_WARM:
-        return _loglike_and_grad(likelihood, theta, check_stability=check_stability)
+        return _dispatch(likelihood, theta, check_stability)
     from tmd_bayes.physics.compile_notice import compiling
 
     with compiling("the gradient kernels", key="gradient"):
-        out = _loglike_and_grad(likelihood, theta, check_stability=check_stability)
+        out = _dispatch(likelihood, theta, check_stability)
     _GRAD_WARM = True
     return out
 
 
-def _loglike_and_grad(likelihood, theta, *, check_stability=True):
-    """Log-likelihood and its exact gradient for the RK4 recurrence.
+def _dispatch(likelihood, theta, check_stability):
+    if getattr(likelihood, "engine", "fast") == "fast" and getattr(likelihood, "method", "rk4") == "rk4" \
+            and in_support(theta):
+        out = modal_loglike_and_grad(likelihood, theta)
+        if out is not None:
+            return out
+    return dense_loglike_and_grad(likelihood, theta, check_stability=check_stability)
+
+
+def modal_loglike_and_grad(likelihood, theta):
+    """The exact gradient through the fast modal path (see the module docstring), or None when the modal
+    path gives up for this θ (the caller then runs :func:`dense_loglike_and_grad`; counted in
+    :data:`GRADIENT_STATS`). θ must be in the support.
+
+    Returns (loglike, grad (3,), status) as :func:`loglike_and_grad`."""
+    objective = likelihood.objective
+    if not objective.is_paper:
+        return modal_general(likelihood, theta)
+    fm = likelihood.fast_model
+    th = np.asarray(theta, dtype=float) * likelihood._scale
+    grad = np.zeros(3)
+    ss = np.zeros(1)
+    rho = np.zeros(1)
+    factor = np.array([likelihood._ll_factor])
+    with np.errstate(all="ignore"):
+        fail = _grad_kernels.modal_grad(fm._args, fm._mf, th[0], th[1], th[2], np.array([fm._h]), fm._u,
+                                        np.array([0, fm._u.size], dtype=np.int64), fm._substeps, factor, fm._tol,
+                                        grad, ss, rho)
+    GRADIENT_STATS.add_one(int(fail))
+    if fail:
+        return None
+    zero = np.zeros(3)
+    if rho[0] > 1.0:
+        return -np.inf, zero, STATUS_UNSTABLE
+    ll = float(ss[0]) * likelihood._ll_factor
+    g = grad * likelihood._scale
+    if not (np.isfinite(ll) and np.all(np.isfinite(g))):
+        return -np.inf, zero, STATUS_NONFINITE
+    return ll, g, STATUS_OK
+
+
+def modal_general(likelihood, theta):
+    """:func:`modal_loglike_and_grad` for objectives other than the paper's (not modal yet: None)."""
+    return None
+
+
+def dense_loglike_and_grad(likelihood, theta, *, check_stability=True):
+    """Log-likelihood and its exact gradient for the RK4 recurrence by the dense adjoint (the reference
+    implementation, and the fallback of :func:`loglike_and_grad`).
 
     Parameters
     ----------

@@ -468,6 +468,14 @@ def eigen(lam, W, lo, hi, H, D, mf, md, kk, cc, roots, resid):
     anc = np.empty(n + 2, dtype=np.int64)
     cen = np.empty(n + 2, dtype=np.complex128)
     dl = np.empty(n + 2, dtype=np.complex128)
+    return eigen_anchored(lam, W, lo, hi, H, D, mf, md, kk, cc, roots, resid, anc, cen, dl)
+
+
+@_jit
+def eigen_anchored(lam, W, lo, hi, H, D, mf, md, kk, cc, roots, resid, anc, cen, dl):
+    """:func:`eigen` with the caller's work arrays: on success root i is cen[i] + dl[i], anchored on pole
+    anc[i] (cen[i] = lam[anc[i]], dl[i] its offset, kept to full precision) or unanchored (anc[i] = -1: the
+    root is roots[i]): what :func:`root_derivatives` needs."""
     work = np.empty((2, max(W.shape[0], 2)), dtype=np.complex128)
     b = cc / md
     disc = b * b - 4.0 * kk / md
@@ -489,3 +497,152 @@ def eigen(lam, W, lo, hi, H, D, mf, md, kk, cc, roots, resid):
                                      work)
         sweeps += s2
     return count, fail, sweeps
+
+
+# ---- derivatives of the eigen-solution with respect to the damper (the exact gradient) -------------------
+
+
+@_jit
+def _sums_d2(j, delta, mu, lam, W, lo, hi, H, D, rows, v0, v1, v2):
+    """For the weight rows ``rows``: the sums over all 2n poles except the anchor pole j (j < 0: over all of
+    them) of W_r,i / (mu - l_i) into v0[k], their first mu-derivative into v1[k] and second into v2[k]
+    (k indexing ``rows``); as :func:`_rest_sums`, near poles directly and the far ones by their Taylor series
+    where |delta| <= RHO_MAX D[j] (two terms more than the value needs: the derivatives' tails are longer)."""
+    n = lam.size
+    nr = rows.size
+    for k in range(nr):
+        v0[k] = 0j
+        v1[k] = 0j
+        v2[k] = 0j
+    if j < 0:
+        for s in range(2):
+            for i in range(n):
+                li = lam[i] if s == 0 else lam[i].conjugate()
+                t = _inv(mu - li)
+                t2 = t * t
+                for k in range(nr):
+                    c = W[rows[k], i] if s == 0 else W[rows[k], i].conjugate()
+                    v0[k] += c * t
+                    v1[k] -= c * t2
+                    v2[k] += 2.0 * c * t2 * t
+        return
+    for i in range(lo[j], hi[j] + 1):
+        if i == j:
+            continue
+        t = _inv((lam[j] - lam[i]) + delta)
+        t2 = t * t
+        for k in range(nr):
+            c = W[rows[k], i]
+            v0[k] += c * t
+            v1[k] -= c * t2
+            v2[k] += 2.0 * c * t2 * t
+    ad = np.sqrt(_abs2(delta))
+    if ad <= RHO_MAX * D[j]:
+        x = -delta
+        P = min(_taylor_terms(ad / D[j] if ad > 0.0 else 0.0) + 2, NTAY)
+        for k in range(nr):
+            r = rows[k]
+            # S(x) = sum_p H_p x^p, x = -delta: dS/dmu = -S'(x), d2S/dmu2 = S''(x)
+            acc = H[j, r, P - 1]
+            d1 = (P - 1) * H[j, r, P - 1]
+            d2 = (P - 1) * (P - 2) * H[j, r, P - 1]
+            for p in range(P - 2, -1, -1):
+                acc = acc * x + H[j, r, p]
+                if p >= 1:
+                    d1 = d1 * x + p * H[j, r, p]
+                if p >= 2:
+                    d2 = d2 * x + p * (p - 1) * H[j, r, p]
+            v0[k] += acc
+            v1[k] -= d1
+            v2[k] += d2
+    else:
+        for s in range(2):
+            for i in range(n):
+                if s == 0 and lo[j] <= i <= hi[j]:
+                    continue
+                if s == 0:
+                    t = _inv((lam[j] - lam[i]) + delta)
+                else:
+                    t = _inv(mu - lam[i].conjugate())
+                t2 = t * t
+                for k in range(nr):
+                    c = W[rows[k], i] if s == 0 else W[rows[k], i].conjugate()
+                    v0[k] += c * t
+                    v1[k] -= c * t2
+                    v2[k] += 2.0 * c * t2 * t
+
+
+@_jit
+def root_derivatives(lam, W, lo, hi, H, D, md, kk, cc, roots, anc, dl, count, dlam, dres):
+    """Derivatives of the representative roots and their residues with respect to (md, kk, cc) (SI).
+
+    Implicit differentiation of the secular equation F(l; θ) = 0: dl/dθ = -F_θ / F'(l). The residue of
+    output row r is R = h_r(l) (h_p(l) - 1/l^2) / F'(l; θ) (as :func:`solve`); its total derivative is
+    dR/dθ = R_l dl/dθ + R_θ, which needs h_r', h_p' and F'' (the same near/far sums as the solver, with
+    their first and second derivatives: :func:`_sums_d2`). For a root anchored on pole j with offset
+    delta, every factor is written with the anchor's term multiplied through by delta (A_r = delta h_r,
+    delta^2 F'), as the solver writes the residues: no 1/delta terms that cancel when the damper barely
+    moves the pole.
+
+    Parameters
+    ----------
+    lam, W, lo, hi, H, D : the bare building's data; W rows 0 (w), 1 (q), 2.. outputs.
+    md, kk, cc : the damper (SI).
+    roots, anc, dl, count : :func:`eigen_anchored`'s solution.
+    dlam (count, 3) complex, output: dl_i / d(md, kk, cc).
+    dres (nw - 2, count, 3) complex, output: dR_r,i / d(md, kk, cc) for every output row r.
+    """
+    nw = W.shape[0]
+    rows = np.arange(nw)
+    v0 = np.empty(nw, dtype=np.complex128)
+    v1 = np.empty(nw, dtype=np.complex128)
+    v2 = np.empty(nw, dtype=np.complex128)
+    Ft = np.empty(3, dtype=np.complex128)
+    Fpt = np.empty(3, dtype=np.complex128)
+    for i in range(count):
+        j = anc[i]
+        mu = roots[i]
+        delta = dl[i] if j >= 0 else 0j
+        if j >= 0:
+            mu = lam[j] + delta
+        _sums_d2(j, delta, mu, lam, W, lo, hi, H, D, rows, v0, v1, v2)
+        k = cc * mu + kk
+        ik = _inv(k)
+        il = _inv(mu)
+        imd = 1.0 / md
+        # damper terms D(l) = 1/k + 1/(md l^2) and their l-derivatives
+        Dp = -cc * ik * ik - 2.0 * imd * il * il * il
+        Dpp = 2.0 * cc * cc * ik * ik * ik + 6.0 * imd * il * il * il * il
+        # F_θ and F'_θ, θ = (md, kk, cc)
+        Ft[0] = -imd * imd * il * il
+        Ft[1] = -ik * ik
+        Ft[2] = -mu * ik * ik
+        Fpt[0] = 2.0 * imd * imd * il * il * il
+        Fpt[1] = 2.0 * cc * ik * ik * ik
+        Fpt[2] = -ik * ik + 2.0 * cc * mu * ik * ik * ik
+        if j >= 0:
+            s2 = delta * delta
+            Bf = -W[0, j] + s2 * (v1[0] + Dp)
+            Bfl = 2.0 * delta * (v1[0] + Dp) + s2 * (v2[0] + Dpp)
+            Ap = W[1, j] + delta * (v0[1] - il * il)
+            Apl = v0[1] + delta * v1[1] - il * il + 2.0 * delta * il * il * il
+        else:
+            s2 = 1.0 + 0j
+            Bf = v1[0] + Dp
+            Bfl = v2[0] + Dpp
+            Ap = v0[1] - il * il
+            Apl = v1[1] + 2.0 * il * il * il
+        iB = _inv(Bf)
+        for t in range(3):
+            dlam[i, t] = -s2 * Ft[t] * iB
+        for r in range(2, nw):
+            if j >= 0:
+                Ar = W[r, j] + delta * v0[r]
+                Arl = v0[r] + delta * v1[r]
+            else:
+                Ar = v0[r]
+                Arl = v1[r]
+            R = Ar * Ap * iB
+            Rl = (Arl * Ap + Ar * Apl) * iB - R * Bfl * iB
+            for t in range(3):
+                dres[r - 2, i, t] = Rl * dlam[i, t] - R * s2 * Fpt[t] * iB
