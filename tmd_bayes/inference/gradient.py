@@ -48,7 +48,7 @@ from tmd_bayes.inference.likelihood import (STATUS_NONFINITE, STATUS_OK, STATUS_
 from tmd_bayes.physics.structure import MEGA, TMD, assemble, state_space, top_index
 
 __all__ = ["state_matrix_and_derivatives", "rk4_map_derivatives", "rk4_map_derivatives_blocks", "loglike_and_grad",
-           "modal_loglike_and_grad", "dense_loglike_and_grad", "in_support", "GRADIENT_STATS"]
+           "modal_loglike_and_grad", "modal_suite_grad", "dense_loglike_and_grad", "in_support", "GRADIENT_STATS"]
 
 
 def in_support(theta) -> bool:
@@ -272,6 +272,40 @@ def modal_loglike_and_grad(likelihood, theta):
     ll = float(ss[0]) * likelihood._ll_factor
     g = grad * likelihood._scale
     if not (np.isfinite(ll) and np.all(np.isfinite(g))):
+        return -np.inf, zero, STATUS_NONFINITE
+    return ll, g, STATUS_OK
+
+
+def modal_suite_grad(suite_likelihood, theta):
+    """:meth:`SuiteLikelihood.loglike_and_grad <tmd_bayes.inference.suite.SuiteLikelihood.loglike_and_grad>`
+    through the fast modal path: one eigen-solve and one set of eigen-derivatives for every record, each
+    record's recurrence and adjoint at its own step, the records' terms weighted as the suite's aggregate.
+    None when the modal path gives up for this θ (counted in :data:`GRADIENT_STATS`)."""
+    zero = np.zeros(3)
+    if not in_support(theta):
+        return -np.inf, zero, STATUS_OUT_OF_SUPPORT
+    fs = suite_likelihood.fast_suite
+    first = suite_likelihood.members[0]
+    th = np.asarray(theta, dtype=float) * first._scale
+    w = np.asarray(suite_likelihood.weights, dtype=float)
+    R = w.size
+    grad = np.zeros(3)
+    ss = np.zeros(R)
+    rho = np.zeros(R)
+    with np.errstate(all="ignore"):
+        fail = _grad_kernels.modal_grad(fs._args, fs._mf, th[0], th[1], th[2], fs._h, fs._U, fs._off,
+                                        int(fs.substeps), first._ll_factor * w, fs._tol, grad, ss, rho)
+    GRADIENT_STATS.add_one(int(fail))
+    if fail:
+        return None
+    if np.any(rho > 1.0):
+        # the status of the first record not OK, as the likelihood reports it
+        return -np.inf, zero, int(suite_likelihood.evaluate(theta)[1])
+    with np.errstate(all="ignore"):
+        terms = ss * first._ll_factor * w
+        ll = float(np.sum(terms))
+    g = grad * first._scale
+    if not (np.all(np.isfinite(terms)) and np.isfinite(ll) and np.all(np.isfinite(g))):
         return -np.inf, zero, STATUS_NONFINITE
     return ll, g, STATUS_OK
 

@@ -35,6 +35,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from tmd_bayes.inference.gradient import loglike_and_grad as _record_grad
+from tmd_bayes.inference.gradient import modal_suite_grad as _suite_grad
 from tmd_bayes.inference.likelihood import (ENGINES, STATUS_NONFINITE, STATUS_OK, STATUS_OUT_OF_SUPPORT, Likelihood,
                                             theta_to_si)
 from tmd_bayes.physics.fast import FastSuite, balanced_groups, compute_threads
@@ -283,8 +284,19 @@ class SuiteLikelihood:
         return tot, status
 
     def loglike_and_grad(self, theta, *, check_stability=True):
-        """(log-likelihood, gradient (3,), status): Σ_r w_r (log L_r, ∇ log L_r) with the exact adjoint
-        gradient of each record's RK4 recurrence (:func:`tmd_bayes.inference.gradient.loglike_and_grad`)."""
+        """(log-likelihood, gradient (3,), status): Σ_r w_r (log L_r, ∇ log L_r), exact for the RK4 recurrences.
+
+        With the fast engine, one eigen-solve and one set of eigen-derivatives per θ shared by every record
+        (:func:`tmd_bayes.inference.gradient.modal_suite_grad`); otherwise, and where the modal path gives up,
+        each record's own :func:`tmd_bayes.inference.gradient.loglike_and_grad`."""
+        if self.fast_suite is not None:
+            out = _suite_grad(self, theta)
+            if out is not None:
+                return out
+        return self.record_loglike_and_grad(theta, check_stability=check_stability)
+
+    def record_loglike_and_grad(self, theta, *, check_stability=True):
+        """:meth:`loglike_and_grad` record by record (each record's own gradient; the suite-level fallback)."""
         w = self.weights
         res = self.map_records(lambda i: _record_grad(self.members[i], theta, check_stability=check_stability))
         for _, _, st in res:
