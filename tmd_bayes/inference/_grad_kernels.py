@@ -346,3 +346,288 @@ def modal_grad(bare, mf, md, kk, cc, hs, U, off, substeps, factors, tol, grad, s
         for t in range(3):
             grad[t] += (abar_l[i] * dlam[i, t] + abar_R[i] * dres[0, i, t]).real
     return _kern.FAIL_NONE
+
+
+# ---- the modal gradient of any objective's output rows ---------------------------------------------------
+from tmd_bayes.physics import _output_kernels as _okern  # noqa: E402
+
+
+@_jit_sum
+def outputs_forward(coef, nm, A, Bm, e, sA, sB, stroke, u, G, MW):  # pragma: no cover - compiled
+    """The forward sweep of :func:`tmd_bayes.physics._output_kernels.modal_outputs_run` (same recurrences,
+    rows y_r[t] = sum_k (A_rk Re w_k[t] + Bm_rk Im w_k[t]) + e_r u[t]), also keeping the log-likelihood's
+    output sensitivities G (R, N) = -y (log L = -sum y^2 / 2) and MW (2, R, nm): sum_t G_r[t] w_k[t] (real,
+    imaginary parts). Returns (sum of squares, peak stroke)."""
+    R = A.shape[0]
+    npad, mr, mi, cr, ci, zr, zi = _kern.padded_modes(coef, nm, u[0])
+    K2 = 2 * npad
+    RR = R + 1 if stroke else R
+    M = np.zeros((RR, K2))
+    for k in range(nm):
+        for r in range(R):
+            M[r, k] = A[r, k]
+            M[r, npad + k] = Bm[r, k]
+        if stroke:
+            M[R, k] = sA[k]
+            M[R, npad + k] = sB[k]
+    N = u.size
+    TB = _okern.OUT_BLOCK
+    ZT = np.zeros((K2, TB))
+    Y = np.empty(TB)
+    acc = np.zeros((R, K2))
+    ss = 0.0
+    peak = 0.0
+    t0 = 0
+    while t0 < N:
+        T = min(TB, N - t0)
+        for j in range(T):
+            t = t0 + j
+            if t > 0:
+                up = u[t - 1]
+                for k in range(npad):
+                    xr = mr[k] * zr[k] - mi[k] * zi[k] + cr[k] * up
+                    zi[k] = mr[k] * zi[k] + mi[k] * zr[k] + ci[k] * up
+                    zr[k] = xr
+            for k in range(npad):
+                ZT[k, j] = zr[k]
+                ZT[npad + k, j] = zi[k]
+        for r in range(RR):
+            er = e[r]
+            for j in range(T):
+                Y[j] = er * u[t0 + j]
+            for k in range(K2):
+                m0 = M[r, k]
+                for j in range(T):
+                    Y[j] += m0 * ZT[k, j]
+            if r < R:
+                s = 0.0
+                for j in range(T):
+                    s += Y[j] * Y[j]
+                    G[r, t0 + j] = -Y[j]
+                ss += s
+                for k in range(K2):
+                    a = 0.0
+                    for j in range(T):
+                        a -= Y[j] * ZT[k, j]
+                    acc[r, k] += a
+            else:
+                for j in range(T):
+                    s = abs(Y[j])
+                    if s > peak or not s == s:
+                        peak = s
+        t0 += T
+    for r in range(R):
+        for k in range(nm):
+            MW[0, r, k] = acc[r, k]
+            MW[1, r, k] = acc[r, npad + k]
+    return ss, peak
+
+
+@_jit_sum
+def outputs_adjoint(coef, nm, A, Bm, G, u, out):  # pragma: no cover - compiled
+    """:func:`modal_adjoint` for output rows: the input of mode k's adjoint is the complex
+    gamma_k[t] = sum_r G_r[t] (A_rk - i Bm_rk) (so that sum_r G_r dy_r = Re sum_k gamma_k dw_k + ...), formed a
+    block of samples at a time. Fills out (8, nm) as :func:`modal_adjoint`."""
+    R = A.shape[0]
+    npad = ((nm + _kern.MODE_PAD - 1) // _kern.MODE_PAD) * _kern.MODE_PAD
+    mr = np.zeros(npad)
+    mi = np.zeros(npad)
+    for k in range(nm):
+        mr[k] = coef[0, k]
+        mi[k] = coef[1, k]
+    Ac = np.zeros((R, npad))
+    Bc = np.zeros((R, npad))
+    for r in range(R):
+        for k in range(nm):
+            Ac[r, k] = A[r, k]
+            Bc[r, k] = -Bm[r, k]
+    pr = np.zeros(npad)
+    pi = np.zeros(npad)
+    qr = np.zeros(npad)
+    qi = np.zeros(npad)
+    Sr = np.zeros(npad)
+    Si = np.zeros(npad)
+    Tr = np.zeros(npad)
+    Ti = np.zeros(npad)
+    N = u.size
+    TB = _okern.OUT_BLOCK
+    GR = np.zeros((TB, npad))
+    GI = np.zeros((TB, npad))
+    t1 = N
+    while t1 > 0:
+        t0 = max(0, t1 - TB)
+        T = t1 - t0
+        for j in range(T):
+            for k in range(npad):
+                GR[j, k] = 0.0
+                GI[j, k] = 0.0
+        for r in range(R):
+            for j in range(T):
+                g = G[r, t0 + j]
+                for k in range(npad):
+                    GR[j, k] += g * Ac[r, k]
+                    GI[j, k] += g * Bc[r, k]
+        for j in range(T - 1, -1, -1):
+            ut = u[t0 + j]
+            for k in range(npad):
+                m_r = mr[k]
+                m_i = mi[k]
+                p_r = pr[k]
+                p_i = pi[k]
+                q_r = qr[k]
+                q_i = qi[k]
+                Sr[k] += p_r * ut
+                Si[k] += p_i * ut
+                Tr[k] += q_r * ut
+                Ti[k] += q_i * ut
+                qr[k] = m_r * q_r - m_i * q_i + p_r
+                qi[k] = m_r * q_i + m_i * q_r + p_i
+                pr[k] = m_r * p_r - m_i * p_i + GR[j, k]
+                pi[k] = m_r * p_i + m_i * p_r + GI[j, k]
+        t1 = t0
+    for k in range(nm):
+        out[0, k] = Sr[k]
+        out[1, k] = Si[k]
+        out[2, k] = Tr[k]
+        out[3, k] = Ti[k]
+        out[4, k] = pr[k]
+        out[5, k] = pi[k]
+        out[6, k] = qr[k]
+        out[7, k] = qi[k]
+
+
+@_jit
+def outputs_grad(bare, mf, md, kk, cc, h, substeps, E0, E1, E2, D, rf, tol, stroke, u, grad, res):  # pragma: no cover
+    """log L = -sum_t sum_r y_r[t]^2 / 2 for output rows (:class:`tmd_bayes.physics.fast_outputs.FastOutputs`'
+    E0, E1, E2, D, rf) and its exact gradient d log L / d(md, kk, cc) (SI) into grad, through the modal path.
+
+    Returns fail (FAIL_*; nonzero: the modal path gave up). res gets (sum of squares, peak stroke, RK4 radius);
+    the sums are 0 where RK4 is unstable (radius > 1).
+
+    Chain rule: with unit-input modes (c = mu g1 + g0, w[0] = -g1 u0) and per-row coefficients
+    cr_rk = sum_j X_jk kappa_rj(l_k), kappa = E0 + l E1 + l^2 E2 (X_jk the residue of floor column j, the
+    damper's X_f k/(k + md l^2)), y_r = Re sum_k wt cr_rk (w_k + g1_k u) + D_r u; the adjoint of w_k is driven by
+    gamma_k = wt sum_r G_r cr_rk (:func:`outputs_adjoint`), the cr by MW + g1 sum_t G u (:func:`outputs_forward`).
+    """
+    lam_b = bare[0]
+    W = bare[1]
+    n = lam_b.size
+    for t in range(3):
+        grad[t] = 0.0
+    res[0] = 0.0
+    res[1] = 0.0
+    res[2] = -1.0
+    if n == 0:
+        return _kern.FAIL_NO_BARE_MODES
+    m = n + 2
+    nf = W.shape[0] - 2
+    lam = np.empty(m, dtype=np.complex128)
+    resid = np.empty((nf, m), dtype=np.complex128)
+    anc = np.empty(m, dtype=np.int64)
+    cen = np.empty(m, dtype=np.complex128)
+    dl = np.empty(m, dtype=np.complex128)
+    count, fl, _ = _sec.eigen_anchored(lam_b, W, bare[2], bare[3], bare[4], bare[5], mf, md, kk, cc, lam, resid,
+                                       anc, cen, dl)
+    if fl == _sec.NOT_CONVERGED:
+        return _kern.FAIL_NOT_CONVERGED
+    if fl == _sec.IDENTITY:
+        return _kern.FAIL_EIGEN_IDENTITY
+    if fl != _sec.OK:
+        return _kern.FAIL_NONFINITE
+    rho = _kern.rk4_radius(lam, count, h, substeps)
+    if not np.isfinite(rho):
+        return _kern.FAIL_NONFINITE
+    res[2] = rho
+    if rho > 1.0:
+        return _kern.FAIL_NONE
+    if not _kern.distinct_neighbours(lam, count, tol[0]):
+        return _kern.FAIL_CLOSE_EIGENVALUES
+    R = E0.shape[0]
+    ncol = E0.shape[1]
+    has_d = ncol > nf
+    coef = np.empty((6, m))
+    A = np.empty((R, m))
+    Bm = np.empty((R, m))
+    e = np.empty(R + 1)
+    sA = np.zeros(m)
+    sB = np.zeros(m)
+    fl = _okern.modal_outputs_coef(lam, resid, count, md, kk, cc, h, substeps, E0, E1, E2, D, rf, tol, coef, A, Bm,
+                                   e, sA, sB)
+    if fl != _kern.FAIL_NONE:
+        return fl
+    N = u.size
+    G = np.empty((R, N))
+    MW = np.empty((2, R, count))
+    ss, peak = outputs_forward(coef, count, A, Bm, e, sA, sB, stroke, u, G, MW)
+    res[0] = ss
+    res[1] = peak
+    if not np.isfinite(ss):
+        return _kern.FAIL_NONE
+    Gu = np.zeros(R)
+    for r in range(R):
+        s = 0.0
+        for t in range(N):
+            s += G[r, t] * u[t]
+        Gu[r] = s
+    adj = np.empty((8, m))
+    outputs_adjoint(coef, count, A, Bm, G, u, adj)
+    dlam = np.empty((count, 3), dtype=np.complex128)
+    dres = np.empty((nf, count, 3), dtype=np.complex128)
+    _sec.root_derivatives(lam_b, W, bare[2], bare[3], bare[4], bare[5], md, kk, cc, lam, anc, dl, count, dlam, dres)
+    X = np.empty(ncol, dtype=np.complex128)
+    aX = np.empty(ncol, dtype=np.complex128)
+    u0 = u[0]
+    for i in range(count):
+        li = lam[i]
+        real = li.imag == 0.0
+        wt = 1.0 if real else 2.0
+        for j in range(nf):
+            X[j] = resid[j, i]
+            if real:
+                X[j] = complex(X[j].real, 0.0)
+        kl = cc * li + kk
+        den = kl + md * li * li
+        rq = kl / den
+        if has_d:
+            X[nf] = X[rf] * rq
+        mu, g0, g1 = _kern.rk4_scalar_map(h * li, h, substeps)
+        dmu, dg0, dg1 = rk4_scalar_map_d(h * li, h, substeps)
+        c = complex(coef[2, i], coef[3, i])
+        P0 = complex(adj[0, i], adj[1, i])
+        Q0 = complex(adj[2, i], adj[3, i])
+        p0 = complex(adj[4, i], adj[5, i])
+        q0 = complex(adj[6, i], adj[7, i])
+        beta = -g1 * u0
+        a_mu = c * Q0 + beta * q0 + P0 * g1
+        a_g1 = P0 * mu - u0 * p0
+        a_l = 0j
+        for j in range(ncol):
+            aX[j] = 0j
+        l2 = li * li
+        for r in range(R):
+            cr = 0j
+            crl = 0j
+            for j in range(ncol):
+                cr += X[j] * (E0[r, j] + li * E1[r, j] + l2 * E2[r, j])
+                crl += X[j] * (E1[r, j] + 2.0 * li * E2[r, j])
+            a_g1 += wt * cr * Gu[r]
+            acr = wt * (complex(MW[0, r, i], MW[1, r, i]) + g1 * Gu[r])
+            a_l += acr * crl
+            for j in range(ncol):
+                aX[j] += acr * (E0[r, j] + li * E1[r, j] + l2 * E2[r, j])
+        a_l += a_mu * dmu + a_g1 * dg1 + P0 * dg0
+        if has_d:
+            # X_d = X_f rq(l, θ), rq = k / (k + md l^2), k = cc l + kk
+            aX[rf] += aX[nf] * rq
+            i2 = 1.0 / (den * den)
+            a_l += aX[nf] * X[rf] * md * li * (cc * li - 2.0 * kl) * i2
+            xf = aX[nf] * X[rf]
+            grad[0] += (xf * (-kl * l2 * i2)).real
+            grad[1] += (xf * (md * l2 * i2)).real
+            grad[2] += (xf * (md * l2 * li * i2)).real
+        for t in range(3):
+            gt = a_l * dlam[i, t]
+            for j in range(nf):
+                gt += aX[j] * dres[j, i, t]
+            grad[t] += gt.real
+    return _kern.FAIL_NONE

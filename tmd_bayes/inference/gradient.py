@@ -311,8 +311,33 @@ def modal_suite_grad(suite_likelihood, theta):
 
 
 def modal_general(likelihood, theta):
-    """:func:`modal_loglike_and_grad` for objectives other than the paper's (not modal yet: None)."""
-    return None
+    """:func:`modal_loglike_and_grad` for any other objective (several quantities, the stroke limit): the
+    modal output rows of :class:`~tmd_bayes.physics.fast_outputs.FastOutputs`, differentiated
+    (:func:`_grad_kernels.outputs_grad`). None when the modal path gives up (counted)."""
+    fo = likelihood.fast_outputs
+    th = np.asarray(theta, dtype=float) * likelihood._scale
+    grad = np.zeros(3)
+    res = np.zeros(3)
+    with np.errstate(all="ignore"):
+        fail = _grad_kernels.outputs_grad(fo._args, fo._mf, th[0], th[1], th[2], fo._h, int(fo.substeps), fo._E0,
+                                          fo._E1, fo._E2, fo._D, fo._rf, fo._tol, bool(fo.stroke), fo._u, grad, res)
+    GRADIENT_STATS.add_one(int(fail))
+    if fail:
+        return None
+    zero = np.zeros(3)
+    ss, peak, rho = (float(x) for x in res)
+    if rho > 1.0:
+        return -np.inf, zero, STATUS_UNSTABLE
+    limit = likelihood.objective.stroke_limit
+    if not (np.isfinite(ss) and (limit is None or np.isfinite(peak))):
+        return -np.inf, zero, STATUS_NONFINITE
+    if limit is not None and peak > limit:
+        return -np.inf, zero, STATUS_STROKE
+    ll = -0.5 * ss
+    g = grad * likelihood._scale
+    if not (np.isfinite(ll) and np.all(np.isfinite(g))):
+        return -np.inf, zero, STATUS_NONFINITE
+    return ll, g, STATUS_OK
 
 
 def dense_loglike_and_grad(likelihood, theta, *, check_stability=True):

@@ -101,6 +101,17 @@ def modal_outputs_setup(bare, mf, md, kk, cc, h, substeps, E0, E1, E2, D, rf, to
         return 0, FAIL_NONE, rho, sweeps
     if not distinct_neighbours(lam, count, tol[0]):
         return 0, FAIL_CLOSE_EIGENVALUES, rho, sweeps
+    fl = modal_outputs_coef(lam, resid, count, md, kk, cc, h, substeps, E0, E1, E2, D, rf, tol, coef, A, Bm, e,
+                            sA, sB)
+    return (count if fl == FAIL_NONE else 0), fl, rho, sweeps
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def modal_outputs_coef(lam, resid, count, md, kk, cc, h, substeps, E0, E1, E2, D, rf, tol,
+                       coef, A, Bm, e, sA, sB):  # pragma: no cover - compiled
+    """The per-mode output coefficients of :func:`modal_outputs_setup` from an eigen-solution (lam, resid,
+    count; neighbours already checked); returns FAIL_NONE, FAIL_NONFINITE or FAIL_MODAL_IDENTITY."""
+    nf = resid.shape[0]
     R = E0.shape[0]
     ncol = E0.shape[1]  # nf output floors (+ 1: the damper)
     has_d = ncol > nf
@@ -124,7 +135,7 @@ def modal_outputs_setup(bare, mf, md, kk, cc, h, substeps, E0, E1, E2, D, rf, to
             if real:
                 X[j] = complex(X[j].real, 0.0)
             if not (np.isfinite(X[j].real) and np.isfinite(X[j].imag)):
-                return 0, FAIL_NONFINITE, rho, sweeps
+                return FAIL_NONFINITE
             s0[j] += w * X[j].real
             s1[j] += w * (li * X[j]).real
             g0s[j] += w * abs(X[j])
@@ -148,8 +159,8 @@ def modal_outputs_setup(bare, mf, md, kk, cc, h, substeps, E0, E1, E2, D, rf, to
             e[R] += w * (cs * g1).real
     for j in range(ncol):
         if g1s[j] > tol[2] or abs(s0[j]) > tol[1] * g0s[j] or abs(s1[j] + 1.0) > tol[1] * g1s[j]:
-            return 0, FAIL_MODAL_IDENTITY, rho, sweeps
-    return count, FAIL_NONE, rho, sweeps
+            return FAIL_MODAL_IDENTITY
+    return FAIL_NONE
 
 
 #: samples per block of :func:`modal_outputs_run` (the modal states of a block are kept, then projected)
