@@ -373,7 +373,7 @@ def test_bench_prints_units_and_ratios(capsys):
     from tmd_bayes.cli import main
 
     assert main(["bench", "--repeats", "1", "--iterations", "300", "--batch", "40", "--heights", "5,10",
-                 "--batch-sizes", "1,10", "--suite", "none"]) == 0
+                 "--batch-sizes", "1,10", "--suite", "none", "--gradient-heights", "none", "--nuts-draws", "0"]) == 0
     out = capsys.readouterr().out
     # the height sweep against the compiled tridiagonal RK4 loop, and the batch sizes, with their targets
     rows = [ln.split() for ln in out.splitlines() if "(sum y² agrees to" in ln]
@@ -393,6 +393,12 @@ def test_bench_prints_units_and_ratios(capsys):
     line = next(ln for ln in out.splitlines() if ln.startswith("response quantities"))
     assert "modal output rows" in line and "dense RK4 map" in line and "CPU per evaluation" in line
     assert float(line.split("agrees to ")[1].split(";")[0]) < 1e-10
+    # the gradient's cost against the likelihood's, and its agreement with the dense adjoint
+    line = next(ln for ln in out.splitlines() if "(the model's building)" in ln)
+    assert "gradient" in line and "likelihood" in line and "ratio" in line
+    assert float(line.split("dense adjoint to ")[1]) < 1e-9
+    assert "target gradient ≤ 5× the likelihood's CPU in every case:" in out and "fallbacks to the dense adjoint 0" in out
+    assert "NUTS against MH: skipped (--nuts-draws 0)" in out
 
 
 def test_bench_bad_option_is_a_usage_error(capsys):
@@ -404,3 +410,5 @@ def test_bench_bad_option_is_a_usage_error(capsys):
     assert "--heights '5,x': need comma-separated integers or 'none'" in capsys.readouterr().err
     assert main(["bench", "--batch-sizes", "0"]) == 2
     assert "--batch-sizes '0': 0 is not in 1..100,000" in capsys.readouterr().err
+    assert main(["bench", "--nuts-draws", "-1"]) == 2
+    assert "--nuts-draws -1: must be >= 0" in capsys.readouterr().err

@@ -8,7 +8,10 @@ file's building and record (default: the paper's 10-story building under El Cent
 * the time of one ``loglike_batch`` call on 1,000 parameter sets drawn from the model's priors;
 * the wall time of one Metropolis-Hastings chain (:func:`tmd_bayes.inference.mh.run_chain`, ``--iterations``);
 * peak memory: Python allocations (tracemalloc) of a batch and of a chain segment, the stored chain's size,
-  and the process's maximum resident set size.
+  and the process's maximum resident set size;
+* the exact gradient's CPU time against the likelihood's (model's building, 50 and 100 floors, the suite) and
+  NUTS's bulk ESS per second beside adapted MH's, quiet and under a competing load
+  (:mod:`tmd_bayes.workflows.gradient_bench`).
 """
 
 from __future__ import annotations
@@ -84,7 +87,8 @@ def _max_rss_bytes() -> int:
 
 def run_bench(model_path=None, *, repeats: int = 7, iterations: int = 100_000, batch: int = 1000,
               seed: int = 12345, out=print, suite: str | None = "fema-p695-farfield", heights=HEIGHTS,
-              batch_sizes_=BATCH_SIZES) -> dict:
+              batch_sizes_=BATCH_SIZES, gradient_heights=(50, 100), nuts_draws: int = 1000,
+              nuts_loaded: bool = True) -> dict:
     """Run the benchmark and print it line by line through ``out``; returns the numbers (s, bytes).
 
     Parameters
@@ -106,6 +110,14 @@ def run_bench(model_path=None, *, repeats: int = 7, iterations: int = 100_000, b
         empty skips it.
     batch_sizes_ : sequence of int
         Batch sizes of the per-set timing (:func:`batch_sizes`); empty skips it.
+    gradient_heights : sequence of int
+        Floors of the height family where the gradient's cost is timed besides the model's building
+        (:func:`tmd_bayes.workflows.gradient_bench.gradient_cost`).
+    nuts_draws : int
+        NUTS tuning and kept draws per chain of the NUTS-against-MH lines (:func:`~tmd_bayes.workflows.
+        gradient_bench.nuts_vs_mh`); 0 skips them.
+    nuts_loaded : bool
+        Also rerun NUTS with one competing CPU-bound process per core.
     """
     from tmd_bayes.inference.priors import JointPrior
 
@@ -220,6 +232,15 @@ def run_bench(model_path=None, *, repeats: int = 7, iterations: int = 100_000, b
         from tmd_bayes.workflows.suite_bench import suite_bench
 
         res.update(suite_bench(model, fast, theta, suite, repeats=repeats, out=out))
+
+    # ---- the exact gradient: its cost, and NUTS with it ---------------------------------------------
+    from tmd_bayes.workflows.gradient_bench import gradient_cost, nuts_vs_mh
+
+    res.update(gradient_cost(model, theta, heights=gradient_heights, suite=suite, out=out))
+    if nuts_draws > 0:
+        res.update(nuts_vs_mh(model, draws=nuts_draws, tune=nuts_draws, seed=seed, loaded=nuts_loaded, out=out))
+    else:
+        out("NUTS against MH: skipped (--nuts-draws 0)")
     return res
 
 
@@ -464,6 +485,14 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--batch-sizes", default=",".join(map(str, BATCH_SIZES)),
                    help="batch sizes of the per-set timing, comma-separated (default 1,10,100,1000,10000; "
                         "'none' skips)")
+    p.add_argument("--gradient-heights", default="50,100",
+                   help="floors of the height family where the gradient's cost is timed besides the model's "
+                        "building, comma-separated (default 50,100; 'none': the model's building only)")
+    p.add_argument("--nuts-draws", type=int, default=1000,
+                   help="NUTS tuning and kept draws per chain of the NUTS-against-adapted-MH lines (default 1000; "
+                        "0 skips them)")
+    p.add_argument("--no-load", action="store_true",
+                   help="skip rerunning NUTS with a competing CPU-bound process on each core")
     p.add_argument("--suite", default="fema-p695-farfield",
                    help="record suite timed against the model's record, 1 and 2 threads (default "
                         "fema-p695-farfield; 'none' skips)")
@@ -478,7 +507,9 @@ def check_arguments(args) -> None:
         raise UsageError(f"--iterations {args.iterations}: must be >= 0")
     if args.batch < 1:
         raise UsageError(f"--batch {args.batch}: must be >= 1")
-    for opt in ("heights", "batch_sizes"):
+    if args.nuts_draws < 0:
+        raise UsageError(f"--nuts-draws {args.nuts_draws}: must be >= 0")
+    for opt in ("heights", "batch_sizes", "gradient_heights"):
         setattr(args, opt + "_list", parse_int_list(getattr(args, opt), "--" + opt.replace("_", "-"), hi=100_000))
 
 
@@ -508,7 +539,8 @@ def main(argv=None) -> int:
         check_arguments(args)
         run_bench(args.model, repeats=args.repeats, iterations=args.iterations, batch=args.batch, seed=args.seed,
                   suite=None if args.suite == "none" else args.suite, heights=args.heights_list,
-                  batch_sizes_=args.batch_sizes_list)
+                  batch_sizes_=args.batch_sizes_list, gradient_heights=args.gradient_heights_list,
+                  nuts_draws=args.nuts_draws, nuts_loaded=not args.no_load)
     except USER_ERRORS as e:
         print(f"{p.prog}: error: {e}", file=sys.stderr)
         return 2
