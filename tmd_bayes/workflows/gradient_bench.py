@@ -62,9 +62,10 @@ def gradient_cost(model, theta, *, heights=GRADIENT_HEIGHTS, suite=None, out=pri
         from tmd_bayes.physics.suites import RecordSuite, load_suite
 
         s = suite if isinstance(suite, RecordSuite) else load_suite(suite, progress=True)
-        S = SuiteLikelihood(model.building, s, model.sigma, model.tmd_floor, model.substeps)
+        # one thread: a second thread's spin-wait between evaluations would count as the likelihood's CPU
+        S = SuiteLikelihood(model.building, s, model.sigma, model.tmd_floor, model.substeps, threads=1)
         S.evaluate(theta)  # the no-TMD weights, outside the timing
-        cases.append((f"suite {s.name} ({len(s)} records, {s.n:,} samples)", S, np.asarray(theta, dtype=float)))
+        cases.append((f"suite {s.name} ({len(s)} records, one thread)", S, np.asarray(theta, dtype=float)))
     out(f"gradient (log-likelihood + exact gradient) against the log-likelihood alone, CPU per call, interleaved "
         f"(target ≤ {TARGET_GRAD_RATIO:g}×); record {record.name}:")
     res = {}
@@ -88,7 +89,7 @@ def gradient_cost(model, theta, *, heights=GRADIENT_HEIGHTS, suite=None, out=pri
             with threadpool_limits(1):
                 gd = G.dense_loglike_and_grad(L, th)[1]
             extra = f"; equals the dense adjoint to {np.max(np.abs(g - gd)) / np.max(np.abs(gd)):.0e}"
-        out(f"  {label:<52} gradient {format_time(t_grad):>9}  likelihood {format_time(t_like):>9}  "
+        out(f"  {label:<54} gradient {format_time(t_grad):>9}  likelihood {format_time(t_like):>9}  "
             f"ratio {ratio:4.1f}×{extra}")
     fb = G.GRADIENT_STATS.fallbacks - fb0
     out(f"  target gradient ≤ {TARGET_GRAD_RATIO:g}× the likelihood's CPU in every case: "
