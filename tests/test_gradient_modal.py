@@ -216,3 +216,21 @@ def test_scalar_rk4_map_derivative_matches_finite_differences():
             fd = (np.array(rk4_scalar_map(h * (lam + eps), h, sub)) - np.array(rk4_scalar_map(h * (lam - eps), h, sub))) \
                 / (2 * eps)
             np.testing.assert_allclose(d, fd, rtol=1e-7, atol=1e-12 * np.max(np.abs(fd)))
+
+
+def test_value_and_grad_value_is_evaluate_bit_for_bit(paper_building, elcentro, fema):
+    """What PyMC's Op returns: the likelihood's own value and status (the modal gradient's one pass runs the
+    likelihood's kernels in the same order), and the gradient of loglike_and_grad."""
+    like = Likelihood(paper_building, elcentro, 0.2)
+    S = SuiteLikelihood(paper_building, fema.select(component="b").segment(5.0), 0.2)
+    thetas = np.vstack([prior_draws(25, seed=99), [[0.001, 3.0, 5.0], [0.0, 1.0, 1.0]]])
+    seen = set()
+    for L in (like, S):
+        for th in thetas:
+            ll, g, st = G.value_and_grad(L, th)
+            ref, ref_st = L.evaluate(th)
+            assert st == ref_st and ll == ref
+            seen.add(st)
+            g_ref = (L.loglike_and_grad(th) if L is S else G.loglike_and_grad(L, th))[1]
+            np.testing.assert_array_equal(g, g_ref if st == STATUS_OK else np.zeros(3))
+    assert {STATUS_OK, STATUS_UNSTABLE, STATUS_OUT_OF_SUPPORT} <= seen

@@ -37,6 +37,8 @@ the d × d recurrence (numba) plus three (2d × 2d) ``rk4_map`` calls.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from tmd_bayes.inference import _grad_kernels
@@ -48,13 +50,16 @@ from tmd_bayes.inference.likelihood import (STATUS_NONFINITE, STATUS_OK, STATUS_
 from tmd_bayes.physics.structure import MEGA, TMD, assemble, state_space, top_index
 
 __all__ = ["state_matrix_and_derivatives", "rk4_map_derivatives", "rk4_map_derivatives_blocks", "loglike_and_grad",
-           "modal_loglike_and_grad", "modal_suite_grad", "dense_loglike_and_grad", "in_support", "GRADIENT_STATS"]
+           "modal_loglike_and_grad", "modal_suite_grad", "value_and_grad", "dense_loglike_and_grad", "in_support", "GRADIENT_STATS"]
 
 
 def in_support(theta) -> bool:
     """The likelihood's support: shape (3,), finite, every component > 0 (as ``Likelihood``)."""
     t = np.asarray(theta, dtype=float)
-    return t.shape == (3,) and bool(np.all(np.isfinite(t))) and bool(np.all(t > 0))
+    if t.shape != (3,):
+        return False
+    a, b, c = float(t[0]), float(t[1]), float(t[2])
+    return a > 0.0 and b > 0.0 and c > 0.0 and math.isfinite(a + b + c)
 
 
 def state_matrix_and_derivatives(building, theta, tmd_floor=None):
@@ -254,26 +259,49 @@ def modal_loglike_and_grad(likelihood, theta):
     if not objective.is_paper:
         return modal_general(likelihood, theta)
     fm = likelihood.fast_model
+    consts = fm.__dict__.get("_grad_consts")
+    if consts is None:  # per FastModel (not pickled with the likelihood): the kernel's constant arguments
+        consts = (np.array([fm._h]), np.array([0, fm._u.size], dtype=np.int64), np.array([likelihood._ll_factor]))
+        object.__setattr__(fm, "_grad_consts", consts)
     th = np.asarray(theta, dtype=float) * likelihood._scale
     grad = np.zeros(3)
-    ss = np.zeros(1)
-    rho = np.zeros(1)
-    factor = np.array([likelihood._ll_factor])
-    with np.errstate(all="ignore"):
-        fail = _grad_kernels.modal_grad(fm._args, fm._mf, th[0], th[1], th[2], np.array([fm._h]), fm._u,
-                                        np.array([0, fm._u.size], dtype=np.int64), fm._substeps, factor, fm._tol,
-                                        grad, ss, rho)
+    out = np.zeros(2)  # sum y^2, RK4 radius
+    fail = _grad_kernels.modal_grad(fm._args, fm._mf, th[0], th[1], th[2], consts[0], fm._u, consts[1],
+                                    fm._substeps, consts[2], fm._tol, grad, out[:1], out[1:])
     GRADIENT_STATS.add_one(int(fail))
     if fail:
         return None
-    zero = np.zeros(3)
-    if rho[0] > 1.0:
-        return -np.inf, zero, STATUS_UNSTABLE
-    ll = float(ss[0]) * likelihood._ll_factor
+    if out[1] > 1.0:
+        return -np.inf, np.zeros(3), STATUS_UNSTABLE
+    ll = float(out[0]) * likelihood._ll_factor
     g = grad * likelihood._scale
-    if not (np.isfinite(ll) and np.all(np.isfinite(g))):
-        return -np.inf, zero, STATUS_NONFINITE
+    if not (math.isfinite(ll) and math.isfinite(g[0] + g[1] + g[2])):
+        return -np.inf, np.zeros(3), STATUS_NONFINITE
     return ll, g, STATUS_OK
+
+
+def value_and_grad(likelihood, theta):
+    """(log-likelihood, gradient (3,), status) with the value and status exactly ``likelihood.evaluate(theta)``'s
+    (what PyMC's Op returns): on the fast path of the paper's objective and of a record suite the modal
+    gradient's own value, which runs the likelihood's kernels in the same order (bit-identical; one eigen-solve
+    and one recurrence for both); otherwise ``evaluate`` and then :func:`loglike_and_grad`."""
+    if getattr(likelihood, "engine", "") == "fast" and getattr(likelihood, "method", "") == "rk4" and \
+            in_support(theta):
+        if hasattr(likelihood, "record_loglike_and_grad"):  # a SuiteLikelihood
+            out = modal_suite_grad(likelihood, theta) if likelihood.fast_suite is not None else None
+        elif likelihood.objective.is_paper:
+            out = modal_loglike_and_grad(likelihood, theta)
+        else:
+            out = None
+        if out is not None and out[2] == STATUS_OK:
+            return out
+    ll, status = likelihood.evaluate(theta)
+    if status != STATUS_OK:
+        return ll, np.zeros(3), status
+    g_fn = getattr(likelihood, "loglike_and_grad", None)
+    _, g, st2 = g_fn(theta, check_stability=False) if g_fn is not None else \
+        loglike_and_grad(likelihood, theta, check_stability=False)
+    return ll, g, status
 
 
 def modal_suite_grad(suite_likelihood, theta):

@@ -36,7 +36,7 @@ from pytensor.graph.basic import Apply
 from pytensor.graph.op import Op
 
 from tmd_bayes.inference.params import PARAM_NAMES, PARAM_UNITS
-from tmd_bayes.inference.gradient import loglike_and_grad
+from tmd_bayes.inference.gradient import value_and_grad
 from tmd_bayes.inference.likelihood import STATUS_NAMES, STATUS_OK, Likelihood
 from tmd_bayes.inference.suite import likelihood_for
 from tmd_bayes.inference.priors import JointPrior
@@ -161,16 +161,8 @@ class LogLikeGradOp(_MemoOp):
         return [pt.dscalar(), pt.dvector()]
 
     def _compute(self, theta):
-        ll, status = self.likelihood.evaluate(theta)
-        if status != STATUS_OK:
-            return ll, np.zeros(theta.shape), status
-        # the likelihood found θ stable: skip the second eigenvalue test (st2 != OK -> g = 0)
-        suite_grad = getattr(self.likelihood, "loglike_and_grad", None)  # a SuiteLikelihood sums its records'
-        if suite_grad is not None:
-            _, g, st2 = suite_grad(theta, check_stability=False)
-        else:
-            _, g, st2 = loglike_and_grad(self.likelihood, theta, check_stability=False)
-        return ll, g, status
+        # the value and status are Likelihood.evaluate's exactly; on the modal path one pass gives both
+        return value_and_grad(self.likelihood, theta)
 
     def evaluate(self, theta) -> tuple[float, np.ndarray, int]:
         """(log-likelihood, gradient (3,), status), memoised."""
