@@ -28,5 +28,5 @@ def run(args: argparse.Namespace) -> int:
     run_bench(args.model, repeats=args.repeats, iterations=args.iterations, batch=args.batch, seed=args.seed,
               suite=None if args.suite == "none" else args.suite, heights=args.heights_list,
               batch_sizes_=args.batch_sizes_list, gradient_heights=args.gradient_heights_list,
-              nuts_draws=args.nuts_draws, nuts_loaded=not args.no_load)
+              nuts_draws=args.nuts_draws, nuts_loaded=not args.no_load, nuts_metric=args.nuts_metric)
     return 0

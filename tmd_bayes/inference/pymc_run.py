@@ -43,7 +43,7 @@ from tmd_bayes.inference.priors import JointPrior
 from tmd_bayes.inference.pymc_model import StatusCounter, build_model, initial_values
 from tmd_bayes.inference.runfile import clean_attrs
 
-__all__ = ["SAMPLERS", "sample_pymc", "pymc_defaults", "PYMC_KEYS"]
+__all__ = ["SAMPLERS", "sample_pymc", "pymc_defaults", "PYMC_KEYS", "NUTS_METRICS"]
 
 #: sampler name -> (needs the gradient, how ``accepted`` is defined)
 SAMPLERS = {
@@ -111,7 +111,11 @@ def pymc_defaults(model) -> dict:
     return dict(getattr(model, "extra", {}).get("pymc") or {k: d for k, (d, _) in PYMC_KEYS.items()})
 
 
-def _run(pm_model, sampler, *, chains, draws, tune, seed, cores, progress, initvals):
+#: NUTS mass-matrix adaptation (``metric``): PyMC's diagonal (the default) or a dense one (with start jitter)
+NUTS_METRICS = {"diag": None, "full": "jitter+adapt_full"}
+
+
+def _run(pm_model, sampler, *, chains, draws, tune, seed, cores, progress, initvals, metric="diag"):
     from tmd_bayes.physics.fast import THREADS_ENV, available_cores
     from tmd_bayes.procs import parent_bound_context
 
@@ -123,13 +127,16 @@ def _run(pm_model, sampler, *, chains, draws, tune, seed, cores, progress, initv
     with pm_model:
         if sampler == "smc":
             return pm.sample_smc(**kw)
+        if sampler == "nuts" and NUTS_METRICS[metric] is not None:
+            # PyMC assigns NUTS itself and adapts a dense mass matrix during tuning
+            return pm.sample(tune=tune, init=NUTS_METRICS[metric], initvals=initvals, **kw)
         step = {"nuts": pm.NUTS, "demetropolisz": pm.DEMetropolisZ, "metropolis": pm.Metropolis}[sampler]()
         return pm.sample(tune=tune, step=step, initvals=initvals, **kw)
 
 
 def sample_pymc(model, *, sampler: str = "nuts", chains: int | None = None, draws: int | None = None,
                 tune: int | None = None, seed: int | None = None, cores: int | None = None,
-                likelihood: Likelihood | None = None, progress: bool = True):
+                likelihood: Likelihood | None = None, progress: bool = True, metric: str = "diag"):
     """Sample the model TOML's posterior with a PyMC sampler.
 
     Parameters
@@ -151,6 +158,9 @@ def sample_pymc(model, *, sampler: str = "nuts", chains: int | None = None, draw
         Default ``Likelihood.from_model(model)`` (pass one on a record segment for quick runs).
     progress : bool
         PyMC's progress bar.
+    metric : {"diag", "full"}
+        NUTS's mass-matrix adaptation during tuning: diagonal (PyMC's default) or dense ("full", PyMC's
+        ``jitter+adapt_full``: fewer leapfrog steps and more effective draws on a correlated posterior).
 
     Returns
     -------
@@ -162,6 +172,8 @@ def sample_pymc(model, *, sampler: str = "nuts", chains: int | None = None, draw
     """
     if sampler not in SAMPLERS:
         raise UsageError(f"--sampler {sampler}: unknown (known: mh, {', '.join(SAMPLERS)})")
+    if metric not in NUTS_METRICS:
+        raise UsageError(f"metric {metric!r}: unknown (known: {', '.join(NUTS_METRICS)})")
     defaults = pymc_defaults(model)
     chains = int(chains if chains is not None else model.sampler.chains)
     draws = int(draws if draws is not None else defaults["draws"])
@@ -183,7 +195,7 @@ def sample_pymc(model, *, sampler: str = "nuts", chains: int | None = None, draw
         with warnings.catch_warnings():
             warnings.filterwarnings("ignore", category=FutureWarning)
             idata = _run(pm_model, sampler, chains=chains, draws=draws, tune=tune, seed=seed, cores=cores,
-                         progress=progress, initvals=initial_values(model))
+                         progress=progress, initvals=initial_values(model), metric=metric)
         wall = time.perf_counter() - t0
         counts = counter.collect()
     return _to_layout(idata, model, likelihood, prior, sampler=sampler, accepted_meaning=accepted_meaning,

@@ -88,7 +88,7 @@ def _max_rss_bytes() -> int:
 def run_bench(model_path=None, *, repeats: int = 7, iterations: int = 100_000, batch: int = 1000,
               seed: int = 12345, out=print, suite: str | None = "fema-p695-farfield", heights=HEIGHTS,
               batch_sizes_=BATCH_SIZES, gradient_heights=(50, 100), nuts_draws: int = 1000,
-              nuts_loaded: bool = True) -> dict:
+              nuts_loaded: bool = True, nuts_metric: str = "full") -> dict:
     """Run the benchmark and print it line by line through ``out``; returns the numbers (s, bytes).
 
     Parameters
@@ -118,6 +118,8 @@ def run_bench(model_path=None, *, repeats: int = 7, iterations: int = 100_000, b
         gradient_bench.nuts_vs_mh`); 0 skips them.
     nuts_loaded : bool
         Also rerun NUTS with one competing CPU-bound process per core.
+    nuts_metric : {"full", "diag"}
+        NUTS's mass-matrix adaptation there (:data:`tmd_bayes.inference.pymc_run.NUTS_METRICS`).
     """
     from tmd_bayes.inference.priors import JointPrior
 
@@ -238,7 +240,8 @@ def run_bench(model_path=None, *, repeats: int = 7, iterations: int = 100_000, b
 
     res.update(gradient_cost(model, theta, heights=gradient_heights, suite=suite, out=out))
     if nuts_draws > 0:
-        res.update(nuts_vs_mh(model, draws=nuts_draws, tune=nuts_draws, seed=seed, loaded=nuts_loaded, out=out))
+        res.update(nuts_vs_mh(model, draws=nuts_draws, tune=nuts_draws, seed=seed, loaded=nuts_loaded,
+                              metric=nuts_metric, out=out))
     else:
         out("NUTS against MH: skipped (--nuts-draws 0)")
     return res
@@ -491,6 +494,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--nuts-draws", type=int, default=1000,
                    help="NUTS tuning and kept draws per chain of the NUTS-against-adapted-MH lines (default 1000; "
                         "0 skips them)")
+    p.add_argument("--nuts-metric", choices=("diag", "full"), default="full",
+                   help="NUTS mass-matrix adaptation in those lines: diagonal (PyMC's default) or dense "
+                        "(default full)")
     p.add_argument("--no-load", action="store_true",
                    help="skip rerunning NUTS with a competing CPU-bound process on each core")
     p.add_argument("--suite", default="fema-p695-farfield",
@@ -540,7 +546,7 @@ def main(argv=None) -> int:
         run_bench(args.model, repeats=args.repeats, iterations=args.iterations, batch=args.batch, seed=args.seed,
                   suite=None if args.suite == "none" else args.suite, heights=args.heights_list,
                   batch_sizes_=args.batch_sizes_list, gradient_heights=args.gradient_heights_list,
-                  nuts_draws=args.nuts_draws, nuts_loaded=not args.no_load)
+                  nuts_draws=args.nuts_draws, nuts_loaded=not args.no_load, nuts_metric=args.nuts_metric)
     except USER_ERRORS as e:
         print(f"{p.prog}: error: {e}", file=sys.stderr)
         return 2

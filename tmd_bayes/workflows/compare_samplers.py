@@ -47,7 +47,7 @@ class SamplerRun:
 
 
 def run_sampler(name, model, likelihood, *, chains, cores, seed, draws, tune, demz_draws, demz_tune,
-                mh_iterations, mh_burn) -> SamplerRun:
+                mh_iterations, mh_burn, metric="diag") -> SamplerRun:
     """Run one sampler by name; see the module docstring."""
     t0 = time.perf_counter()
     if name in ("mh", "mh-adapt"):
@@ -62,8 +62,8 @@ def run_sampler(name, model, likelihood, *, chains, cores, seed, draws, tune, de
 
         d, t = (demz_draws, demz_tune) if name == "demetropolisz" else (draws, tune)
         idata = sample_pymc(model, sampler=name, chains=chains, draws=d, tune=t, seed=seed, cores=cores,
-                            likelihood=likelihood, progress=False)
-        settings = f"{t} tune + {d} draws"
+                            likelihood=likelihood, progress=False, metric=metric if name == "nuts" else "diag")
+        settings = f"{t} tune + {d} draws" + (f", {metric} mass matrix" if name == "nuts" else "")
     return SamplerRun(name, idata, time.perf_counter() - t0, settings)
 
 

@@ -141,10 +141,29 @@ def _max_rhat(idata) -> float:
     return float(max(float(r[n]) for n in PARAM_NAMES))
 
 
+def _cpu_now() -> float:
+    """CPU seconds of this process and of its finished children (PyMC's and MH's worker processes)."""
+    import resource
+
+    own = resource.getrusage(resource.RUSAGE_SELF)
+    kids = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return own.ru_utime + own.ru_stime + kids.ru_utime + kids.ru_stime
+
+
+def _timed(fn):
+    """(fn(), CPU seconds it took in this process and the worker processes it started and joined)."""
+    c0 = _cpu_now()
+    r = fn()
+    return r, _cpu_now() - c0
+
+
 def nuts_vs_mh(model, *, chains: int = 2, cores: int = 2, draws: int = 1000, tune: int = 1000,
-               mh_iterations: int | None = None, seed: int | None = None, loaded: bool = True, out=print) -> dict:
-    """NUTS and the adapted MH on the model in one run (bulk ESS per wall second), then NUTS again under a
-    competing CPU-bound process per core. Prints three lines; returns the numbers."""
+               mh_iterations: int | None = None, seed: int | None = None, loaded: bool = True, metric: str = "full",
+               out=print) -> dict:
+    """NUTS and the adapted MH on the model in one run (bulk ESS per wall second, and per CPU second of the
+    processes that ran it), then NUTS again under a competing CPU-bound process per core. ``metric`` is NUTS's
+    mass-matrix adaptation (:data:`tmd_bayes.inference.pymc_run.NUTS_METRICS`). Prints three lines; returns
+    the numbers."""
     from tmd_bayes.inference.pymc_run import sample_pymc
     from tmd_bayes.physics.fast import available_cores
     from tmd_bayes.workflows.compare_samplers import run_sampler
@@ -154,17 +173,20 @@ def nuts_vs_mh(model, *, chains: int = 2, cores: int = 2, draws: int = 1000, tun
     mh_iterations = int(mh_iterations or model.sampler.iterations)
     kw = dict(chains=chains, cores=cores, seed=seed, draws=draws, tune=tune, demz_draws=0, demz_tune=0,
               mh_iterations=mh_iterations, mh_burn=model.sampler.burn)
+    nkw = dict(kw, metric=metric)
     # warm-up: the PyMC graph and the kernels, not charged to the timing
     sample_pymc(model, sampler="nuts", chains=1, draws=5, tune=5, seed=seed, cores=1, likelihood=likelihood,
                 progress=False)
-    runs = {name: run_sampler(name, model, likelihood, **kw) for name in ("nuts", "mh-adapt")}
+    runs = {"nuts": _timed(lambda: run_sampler("nuts", model, likelihood, **nkw)),
+            "mh-adapt": _timed(lambda: run_sampler("mh-adapt", model, likelihood, **kw))}
     res = {}
     line = []
-    for name, r in runs.items():
+    for name, (r, cpu) in runs.items():
         e = _min_ess(r.idata)
-        res[name] = dict(wall_s=r.wall_s, min_ess=e, ess_per_s=e / r.wall_s, max_rhat=_max_rhat(r.idata))
-        line.append(f"{name} {e:,.0f} ESS in {r.wall_s:.1f} s = {e / r.wall_s:,.1f} ESS/s "
-                    f"(R-hat {res[name]['max_rhat']:.3f}; {r.settings})")
+        res[name] = dict(wall_s=r.wall_s, cpu_s=cpu, min_ess=e, ess_per_s=e / r.wall_s, max_rhat=_max_rhat(r.idata))
+        line.append(f"{name} {e:,.0f} ESS in {r.wall_s:.1f} s wall = {e / r.wall_s:,.1f} ESS/s "
+                    f"[{e / cpu:,.1f} per CPU second of all its processes] (R-hat {res[name]['max_rhat']:.3f}; "
+                    f"{r.settings})")
     nuts = res["nuts"]
     out(f"NUTS against adapted MH, {chains} chains on {cores} processes, min bulk ESS over m_d, k_d, c_d per "
         f"second of wall time: " + "; ".join(line))
@@ -174,10 +196,10 @@ def nuts_vs_mh(model, *, chains: int = 2, cores: int = 2, draws: int = 1000, tun
     if loaded:
         k = available_cores()
         with competing_load(k):
-            r = run_sampler("nuts", model, likelihood, **kw)
+            r, _ = _timed(lambda: run_sampler("nuts", model, likelihood, **nkw))
         ratio = r.wall_s / nuts["wall_s"]
         res["nuts_loaded"] = dict(wall_s=r.wall_s, min_ess=_min_ess(r.idata), ratio=ratio)
-        out(f"NUTS under load ({k} competing CPU-bound processes, one per core): wall {nuts['wall_s']:.1f} s quiet, "
-            f"{r.wall_s:.1f} s loaded -> {ratio:.2f}× (target ≤ {TARGET_LOADED_RATIO:g}×: "
+        out(f"NUTS under load ({k} competing CPU-bound processes, one per core): wall {nuts['wall_s']:.1f} s without, "
+            f"{r.wall_s:.1f} s with the added load -> {ratio:.2f}× (target ≤ {TARGET_LOADED_RATIO:g}×: "
             f"{'met' if ratio <= TARGET_LOADED_RATIO else 'NOT met'}); min ESS {res['nuts_loaded']['min_ess']:,.0f}")
     return {"nuts_vs_mh": res}
