@@ -1,6 +1,60 @@
 """Exact gradient of the RK4 log-likelihood with respect to θ = (m_d fraction, k_d MN/m, c_d MN·s/m).
 
-"Exact" means exact for the discrete recurrence the likelihood evaluates, not for the ODE::
+"Exact" means exact for the discrete recurrence the likelihood evaluates, not for the ODE. Two
+implementations of the same number:
+
+* :func:`loglike_and_grad` (what NUTS and ``SuiteLikelihood.loglike_and_grad`` call): through the fast
+  modal path of the likelihood (:mod:`tmd_bayes.physics.fast`), compiled (:mod:`._grad_kernels`), no BLAS;
+* :func:`dense_loglike_and_grad`: the dense adjoint of the d x d RK4 map (d = 2 (n + 1)), the reference
+  implementation, and the fallback wherever the modal path falls back (counted in :data:`GRADIENT_STATS`).
+
+The modal gradient (why this route)
+-----------------------------------
+The likelihood already runs, per θ, an eigen-solve of building + damper (the damper as a rank-one secular
+update of the bare building's modes, :mod:`tmd_bayes.physics._secular`) and then one scalar complex RK4
+recurrence per mode, summed into the output on the fly::
+
+    w_i[0] = -b_i u0,   w_i[t+1] = mu_i w_i[t] + c_i u[t],   y[t] = Re sum_i w_i[t] + (sum_i Re b_i) u[t]
+
+with mu_i = R(h l_i)^substeps, b_i = wt R_i g1(h l_i), c_i = mu_i b_i + wt R_i g0(h l_i) (R_i the residue of
+the output row, wt = 2 for a conjugate pair). Reverse mode through this is the cheap-gradient route: its
+adjoint has the same shape as the forward sweep (one scalar recurrence per mode), and everything the
+recurrence depends on is a handful of numbers per mode. So, per θ:
+
+1. Forward: the likelihood's own kernels (same order; the value is bit-identical to ``evaluate``'s), the
+   output y[t] kept, gb[t] = d log L / d y[t] = 2 factor y[t].
+2. Adjoint, per mode and backwards in time (vectorised over modes, four steps per pass): p[t] = gb[t] +
+   mu p[t+1] and its mu-derivative q[t] = p[t+1] + mu q[t+1]; the sums P0 = sum p[t+1] u[t],
+   Q0 = sum q[t+1] u[t] and p[0], q[0] give d log L / d(mu_i, c_i, b_i) exactly (sum_t gb w = c P0 + beta p0,
+   its mu-derivative c Q0 + beta q0). About three forward sweeps' work; no state history stored.
+3. Chain rule to each mode's eigenvalue and residue: through the scalar RK4 map and its l-derivative
+   (forward mode through the same polynomials and substeps, :func:`._grad_kernels.rk4_scalar_map_d`).
+4. Chain rule to θ: implicit differentiation of the secular equation F(l; θ) = 0 (dl/dθ = -F_θ / F'(l)) and
+   of the residues R = h_r(l) (h_p(l) - 1/l^2) / F'(l; θ) (needs h_r', h_p', F''), with the solver's own
+   near/far split sums and their derivatives, and every anchor-pole term multiplied through by its offset
+   as the solver writes the residues (:func:`tmd_bayes.physics._secular.root_derivatives`). O(n) per θ
+   beside the O(n N) sweeps.
+
+Any objective (several quantities with their σ, the stroke wall): the modal output rows of
+:mod:`tmd_bayes.physics.fast_outputs` (one coefficient cr_ri per row and unit-input mode) differentiated the
+same way: the forward sweep also keeps sum_t gb_r[t] w_i[t] (the rows' coefficients' adjoint), the adjoint
+of mode i is driven by gamma_i[t] = wt sum_r gb_r[t] cr_ri, and cr_ri = sum_j X_ji (E0 + l E1 + l^2 E2)_rj
+chains to the residues X_ji of the floors the rows touch and to l_i (the damper's column X_f k/(k + md l^2)
+included). A record suite shares one eigen-solve and one set of eigen-derivatives: each record's sweeps add
+its weighted adjoints to the same per-mode sums, and the chain to θ is done once.
+
+The old route (below) costs O(d^2) per sample and d^3 matrix products per θ (BLAS): 36x the likelihood at
+10 floors; the modal gradient costs 2-3x the likelihood at 10 to 100 floors and on the FEMA suite
+(``tmd-bayes bench`` prints it). Checked (tests/test_gradient_modal.py) against central finite differences
+of ``Likelihood.evaluate`` and against :func:`dense_loglike_and_grad` to rounding.
+
+Statuses: out of support, RK4 unstable (decided from the eigenvalues, as the likelihood does), non-finite
+and the stroke wall give -inf and a zero gradient, with the likelihood's status code; where the modal path
+gives up (its acceptance tests, as the likelihood's), the dense adjoint answers.
+
+The dense adjoint (the reference)
+---------------------------------
+The state-space recurrence::
 
     z[n+1] = Phi z[n] + G0 u[n] + G1 u[n+1],   z[0] = 0,   y[n] = z[n][top]
     log L  = -Σ_{n=0}^{N-1} y[n]^2 / (2 σ^2)
