@@ -102,6 +102,7 @@ from tmd_bayes.physics.quantities import output_rows
 from tmd_bayes.inference.likelihood import (STATUS_NONFINITE, STATUS_OK, STATUS_OUT_OF_SUPPORT, STATUS_STROKE,
                                             STATUS_UNSTABLE, theta_to_si)
 from tmd_bayes.physics.structure import MEGA, TMD, assemble, state_space, top_index
+from tmd_bayes.procs import single_threaded_linalg
 
 __all__ = ["state_matrix_and_derivatives", "rk4_map_derivatives", "rk4_map_derivatives_blocks", "loglike_and_grad",
            "modal_loglike_and_grad", "modal_suite_grad", "value_and_grad", "dense_loglike_and_grad", "in_support", "GRADIENT_STATS"]
@@ -284,6 +285,7 @@ def loglike_and_grad(likelihood, theta, *, check_stability=True):
         The likelihood's status code.
     """
     global _GRAD_WARM
+    single_threaded_linalg()
     if _GRAD_WARM:
         return _dispatch(likelihood, theta, check_stability)
     from tmd_bayes.physics.compile_notice import compiling
