@@ -341,6 +341,7 @@ def value_and_grad(likelihood, theta):
     (what PyMC's Op returns): on the fast path of the paper's objective and of a record suite the modal
     gradient's own value, which runs the likelihood's kernels in the same order (bit-identical; one eigen-solve
     and one recurrence for both); otherwise ``evaluate`` and then :func:`loglike_and_grad`."""
+    single_threaded_linalg()
     if getattr(likelihood, "engine", "") == "fast" and getattr(likelihood, "method", "") == "rk4" and \
             in_support(theta):
         if hasattr(likelihood, "record_loglike_and_grad"):  # a SuiteLikelihood
@@ -366,6 +367,7 @@ def modal_suite_grad(suite_likelihood, theta):
     record's recurrence and adjoint at its own step, the records' terms weighted as the suite's aggregate.
     None when the modal path gives up for this θ (counted in :data:`GRADIENT_STATS`)."""
     zero = np.zeros(3)
+    single_threaded_linalg()
     if not in_support(theta):
         return -np.inf, zero, STATUS_OUT_OF_SUPPORT
     fs = suite_likelihood.fast_suite
