@@ -100,7 +100,7 @@ from tmd_bayes.physics.fast import FastStats
 from tmd_bayes.physics.integrators import rk4_map, rk4_spectral_radius
 from tmd_bayes.physics.quantities import output_rows
 from tmd_bayes.inference.likelihood import (STATUS_NONFINITE, STATUS_OK, STATUS_OUT_OF_SUPPORT, STATUS_STROKE,
-                                            STATUS_UNSTABLE, theta_to_si)
+                                            STATUS_UNSTABLE, Likelihood, theta_to_si)
 from tmd_bayes.physics.structure import MEGA, TMD, assemble, state_space, top_index
 from tmd_bayes.procs import single_threaded_linalg
 
@@ -342,9 +342,13 @@ def value_and_grad(likelihood, theta):
     gradient's own value, which runs the likelihood's kernels in the same order (bit-identical; one eigen-solve
     and one recurrence for both); otherwise ``evaluate`` and then :func:`loglike_and_grad`."""
     single_threaded_linalg()
-    if getattr(likelihood, "engine", "") == "fast" and getattr(likelihood, "method", "") == "rk4" and \
+    from tmd_bayes.inference.suite import SuiteLikelihood
+
+    # the package's own likelihoods only (a wrapper's evaluate may do more than the kernels)
+    kind = type(likelihood)
+    if kind in (Likelihood, SuiteLikelihood) and likelihood.engine == "fast" and likelihood.method == "rk4" and \
             in_support(theta):
-        if hasattr(likelihood, "record_loglike_and_grad"):  # a SuiteLikelihood
+        if kind is SuiteLikelihood:
             out = modal_suite_grad(likelihood, theta) if likelihood.fast_suite is not None else None
         elif likelihood.objective.is_paper:
             out = modal_loglike_and_grad(likelihood, theta)
