@@ -129,7 +129,9 @@ def _run(pm_model, sampler, *, chains, draws, tune, seed, cores, progress, initv
             return pm.sample_smc(**kw)
         if sampler == "nuts" and NUTS_METRICS[metric] is not None:
             # PyMC assigns NUTS itself and adapts a dense mass matrix during tuning
-            return pm.sample(tune=tune, init=NUTS_METRICS[metric], initvals=initvals, **kw)
+            with warnings.catch_warnings():
+                warnings.filterwarnings("ignore", message="QuadPotentialFullAdapt is an experimental feature")
+                return pm.sample(tune=tune, init=NUTS_METRICS[metric], initvals=initvals, **kw)
         step = {"nuts": pm.NUTS, "demetropolisz": pm.DEMetropolisZ, "metropolis": pm.Metropolis}[sampler]()
         return pm.sample(tune=tune, step=step, initvals=initvals, **kw)
 
