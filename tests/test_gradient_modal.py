@@ -227,7 +227,7 @@ def test_value_and_grad_value_is_evaluate_bit_for_bit(paper_building, elcentro, 
     seen = set()
     for L in (like, S):
         for th in thetas:
-            ll, g, st = G.value_and_grad(L, th)
+            ll, g, st = S.value_and_grad(th) if L is S else G.value_and_grad(L, th)
             ref, ref_st = L.evaluate(th)
             assert st == ref_st and ll == ref
             seen.add(st)

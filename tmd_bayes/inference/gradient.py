@@ -336,26 +336,32 @@ def modal_loglike_and_grad(likelihood, theta):
     return ll, g, STATUS_OK
 
 
-def value_and_grad(likelihood, theta):
+def value_and_grad(likelihood, theta, *, modal=None):
     """(log-likelihood, gradient (3,), status) with the value and status exactly ``likelihood.evaluate(theta)``'s
-    (what PyMC's Op returns): on the fast path of the paper's objective and of a record suite the modal
-    gradient's own value, which runs the likelihood's kernels in the same order (bit-identical; one eigen-solve
-    and one recurrence for both); otherwise ``evaluate`` and then :func:`loglike_and_grad`."""
-    single_threaded_linalg()
-    from tmd_bayes.inference.suite import SuiteLikelihood
+    (what PyMC's Op returns): on the fast path of the paper's objective the modal gradient's own value, which
+    runs the likelihood's kernels in the same order (bit-identical; one eigen-solve and one recurrence for
+    both); otherwise ``evaluate`` and then the gradient.
 
-    # the package's own likelihoods only (a wrapper's evaluate may do more than the kernels)
-    kind = type(likelihood)
-    if kind in (Likelihood, SuiteLikelihood) and likelihood.engine == "fast" and likelihood.method == "rk4" and \
-            in_support(theta):
-        if kind is SuiteLikelihood:
-            out = modal_suite_grad(likelihood, theta) if likelihood.fast_suite is not None else None
-        elif likelihood.objective.is_paper:
-            out = modal_loglike_and_grad(likelihood, theta)
-        else:
-            out = None
-        if out is not None and out[2] == STATUS_OK:
-            return out
+    Parameters
+    ----------
+    likelihood : Likelihood or SuiteLikelihood (or any object with ``evaluate``)
+        The one-pass shortcut is taken for the package's own :class:`Likelihood` only (a wrapper's
+        ``evaluate`` may do more than the kernels); a suite passes its own as ``modal``
+        (:meth:`SuiteLikelihood.value_and_grad <tmd_bayes.inference.suite.SuiteLikelihood.value_and_grad>`).
+    theta : array_like, shape (3,)
+    modal : callable, optional
+        θ -> (loglike, grad, status) or None, with the value bit-identical to ``evaluate``'s where the status
+        is OK.
+    """
+    single_threaded_linalg()
+    out = None
+    if modal is not None:
+        out = modal(theta)
+    elif type(likelihood) is Likelihood and likelihood.engine == "fast" and likelihood.method == "rk4" and \
+            likelihood.objective.is_paper and in_support(theta):
+        out = modal_loglike_and_grad(likelihood, theta)
+    if out is not None and out[2] == STATUS_OK:
+        return out
     ll, status = likelihood.evaluate(theta)
     if status != STATUS_OK:
         return ll, np.zeros(3), status

@@ -37,6 +37,7 @@ from pytensor.graph.op import Op
 
 from tmd_bayes.inference.params import PARAM_NAMES, PARAM_UNITS
 from tmd_bayes.inference.gradient import value_and_grad
+from tmd_bayes.inference.suite import SuiteLikelihood
 from tmd_bayes.inference.likelihood import STATUS_NAMES, STATUS_OK, Likelihood
 from tmd_bayes.inference.suite import likelihood_for
 from tmd_bayes.inference.priors import JointPrior
@@ -162,6 +163,8 @@ class LogLikeGradOp(_MemoOp):
 
     def _compute(self, theta):
         # the value and status are Likelihood.evaluate's exactly; on the modal path one pass gives both
+        if type(self.likelihood) is SuiteLikelihood:
+            return self.likelihood.value_and_grad(theta)
         return value_and_grad(self.likelihood, theta)
 
     def evaluate(self, theta) -> tuple[float, np.ndarray, int]:

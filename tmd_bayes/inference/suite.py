@@ -35,7 +35,9 @@ from dataclasses import dataclass
 import numpy as np
 
 from tmd_bayes.inference.gradient import loglike_and_grad as _record_grad
+from tmd_bayes.inference.gradient import in_support
 from tmd_bayes.inference.gradient import modal_suite_grad as _suite_grad
+from tmd_bayes.inference.gradient import value_and_grad as _value_and_grad
 from tmd_bayes.inference.likelihood import (ENGINES, STATUS_NONFINITE, STATUS_OK, STATUS_OUT_OF_SUPPORT, Likelihood,
                                             theta_to_si)
 from tmd_bayes.physics.fast import FastSuite, balanced_groups, compute_threads
@@ -295,6 +297,15 @@ class SuiteLikelihood:
             if out is not None:
                 return out
         return self.record_loglike_and_grad(theta, check_stability=check_stability)
+
+    def value_and_grad(self, theta):
+        """(log-likelihood, gradient (3,), status) with the value and status exactly :meth:`evaluate`'s (what
+        PyMC's Op returns); with the fast engine both from one modal pass
+        (:func:`tmd_bayes.inference.gradient.value_and_grad`)."""
+        modal = None
+        if type(self) is SuiteLikelihood and self.fast_suite is not None:
+            modal = lambda t: _suite_grad(self, t) if in_support(t) else None  # noqa: E731
+        return _value_and_grad(self, theta, modal=modal)
 
     def record_loglike_and_grad(self, theta, *, check_stability=True):
         """:meth:`loglike_and_grad` record by record (each record's own gradient; the suite-level fallback)."""

@@ -28,6 +28,8 @@ from numba import njit
 
 from tmd_bayes.config import load_model
 from tmd_bayes.inference.likelihood import STATUS_NAMES, STATUS_OK, Likelihood
+from tmd_bayes.workflows.timing import format_time
+from tmd_bayes.workflows.timing import interleaved_cpu as _interleaved_cpu
 
 __all__ = ["run_bench", "format_time", "format_bytes", "main", "add_arguments"]
 
@@ -36,14 +38,6 @@ HEIGHTS = (5, 10, 20, 50, 100, 200, 500, 1000)
 BATCH_SIZES = (1, 10, 100, 1000, 10000)
 TARGET_BATCH_S = 0.030
 TARGET_CHAIN_S = 15.0
-
-
-def format_time(seconds: float) -> str:
-    """A time with its unit: ns, µs, ms or s, 3 significant digits."""
-    for unit, scale in (("s", 1.0), ("ms", 1e-3), ("µs", 1e-6), ("ns", 1e-9)):
-        if seconds >= scale or unit == "ns":
-            return f"{seconds / scale:.3g} {unit}"
-    return f"{seconds:.3g} s"  # pragma: no cover
 
 
 def format_bytes(n: float) -> str:
@@ -399,25 +393,6 @@ def height_sweep(record, heights=HEIGHTS, *, sets: int = 20, seed: int = 12345, 
             f"{'met' if t10 <= TARGET_10_FLOORS_S else 'NOT met'} ({format_time(t10)})")
     out(f"  fallbacks in the sweep: {sum(r[3] for r in rows)}")
     return res
-
-
-def _interleaved_cpu(fns, min_seconds: float = 0.1, repeats: int = 5) -> list[float]:
-    """Median CPU seconds per call of each of ``fns``, their blocks interleaved and in alternating order
-    (a b, b a, a b, ...) so that all see the same machine load and none is always first after a pause."""
-    number = []
-    for fn in fns:
-        c0 = time.process_time()
-        fn()
-        number.append(max(1, int(min_seconds / max(time.process_time() - c0, 1e-6))))
-    cpus = [[] for _ in fns]
-    for rep in range(repeats):
-        order = list(enumerate(fns)) if rep % 2 == 0 else list(enumerate(fns))[::-1]
-        for k, fn in order:
-            c0 = time.process_time()
-            for _ in range(number[k]):
-                fn()
-            cpus[k].append((time.process_time() - c0) / number[k])
-    return [statistics.median(c) for c in cpus]
 
 
 def batch_sizes(fast, prior, theta, sizes=BATCH_SIZES, *, seed: int = 12345, out=print) -> dict:

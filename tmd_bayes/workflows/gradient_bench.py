@@ -49,7 +49,7 @@ def gradient_cost(model, theta, *, heights=GRADIENT_HEIGHTS, suite=None, out=pri
     from threadpoolctl import threadpool_limits
 
     from tmd_bayes.inference import gradient as G
-    from tmd_bayes.workflows.bench import _interleaved_cpu, format_time
+    from tmd_bayes.workflows.timing import format_time, interleaved_cpu
 
     record = model.record()
     fast = Likelihood.from_model(model)
@@ -80,7 +80,7 @@ def gradient_cost(model, theta, *, heights=GRADIENT_HEIGHTS, suite=None, out=pri
         if st != STATUS_OK or L.evaluate(th)[1] != STATUS_OK:
             out(f"  {label}: status {st} at θ: skipped")
             continue
-        t_like, t_grad = _interleaved_cpu([lambda L=L, th=th: L.evaluate(th), g_call])
+        t_like, t_grad = interleaved_cpu([lambda L=L, th=th: L.evaluate(th), g_call])
         ratio = t_grad / t_like
         worst = max(worst, ratio)
         res[label] = (t_grad, t_like)
