@@ -1,6 +1,60 @@
 """Exact gradient of the RK4 log-likelihood with respect to θ = (m_d fraction, k_d MN/m, c_d MN·s/m).
 
-"Exact" means exact for the discrete recurrence the likelihood evaluates, not for the ODE::
+"Exact" means exact for the discrete recurrence the likelihood evaluates, not for the ODE. Two
+implementations of the same number:
+
+* :func:`loglike_and_grad` (what NUTS and ``SuiteLikelihood.loglike_and_grad`` call): through the fast
+  modal path of the likelihood (:mod:`tmd_bayes.physics.fast`), compiled (:mod:`._grad_kernels`), no BLAS;
+* :func:`dense_loglike_and_grad`: the dense adjoint of the d x d RK4 map (d = 2 (n + 1)), the reference
+  implementation, and the fallback wherever the modal path falls back (counted in :data:`GRADIENT_STATS`).
+
+The modal gradient (why this route)
+-----------------------------------
+The likelihood already runs, per θ, an eigen-solve of building + damper (the damper as a rank-one secular
+update of the bare building's modes, :mod:`tmd_bayes.physics._secular`) and then one scalar complex RK4
+recurrence per mode, summed into the output on the fly::
+
+    w_i[0] = -b_i u0,   w_i[t+1] = mu_i w_i[t] + c_i u[t],   y[t] = Re sum_i w_i[t] + (sum_i Re b_i) u[t]
+
+with mu_i = R(h l_i)^substeps, b_i = wt R_i g1(h l_i), c_i = mu_i b_i + wt R_i g0(h l_i) (R_i the residue of
+the output row, wt = 2 for a conjugate pair). Reverse mode through this is the cheap-gradient route: its
+adjoint has the same shape as the forward sweep (one scalar recurrence per mode), and everything the
+recurrence depends on is a handful of numbers per mode. So, per θ:
+
+1. Forward: the likelihood's own kernels (same order; the value is bit-identical to ``evaluate``'s), the
+   output y[t] kept, gb[t] = d log L / d y[t] = 2 factor y[t].
+2. Adjoint, per mode and backwards in time (vectorised over modes, four steps per pass): p[t] = gb[t] +
+   mu p[t+1] and its mu-derivative q[t] = p[t+1] + mu q[t+1]; the sums P0 = sum p[t+1] u[t],
+   Q0 = sum q[t+1] u[t] and p[0], q[0] give d log L / d(mu_i, c_i, b_i) exactly (sum_t gb w = c P0 + beta p0,
+   its mu-derivative c Q0 + beta q0). About three forward sweeps' work; no state history stored.
+3. Chain rule to each mode's eigenvalue and residue: through the scalar RK4 map and its l-derivative
+   (forward mode through the same polynomials and substeps, :func:`._grad_kernels.rk4_scalar_map_d`).
+4. Chain rule to θ: implicit differentiation of the secular equation F(l; θ) = 0 (dl/dθ = -F_θ / F'(l)) and
+   of the residues R = h_r(l) (h_p(l) - 1/l^2) / F'(l; θ) (needs h_r', h_p', F''), with the solver's own
+   near/far split sums and their derivatives, and every anchor-pole term multiplied through by its offset
+   as the solver writes the residues (:func:`tmd_bayes.physics._secular.root_derivatives`). O(n) per θ
+   beside the O(n N) sweeps.
+
+Any objective (several quantities with their σ, the stroke wall): the modal output rows of
+:mod:`tmd_bayes.physics.fast_outputs` (one coefficient cr_ri per row and unit-input mode) differentiated the
+same way: the forward sweep also keeps sum_t gb_r[t] w_i[t] (the rows' coefficients' adjoint), the adjoint
+of mode i is driven by gamma_i[t] = wt sum_r gb_r[t] cr_ri, and cr_ri = sum_j X_ji (E0 + l E1 + l^2 E2)_rj
+chains to the residues X_ji of the floors the rows touch and to l_i (the damper's column X_f k/(k + md l^2)
+included). A record suite shares one eigen-solve and one set of eigen-derivatives: each record's sweeps add
+its weighted adjoints to the same per-mode sums, and the chain to θ is done once.
+
+The old route (below) costs O(d^2) per sample and d^3 matrix products per θ (BLAS): 36x the likelihood at
+10 floors; the modal gradient costs 2-3x the likelihood at 10 to 100 floors and on the FEMA suite
+(``tmd-bayes bench`` prints it). Checked (tests/test_gradient_modal.py) against central finite differences
+of ``Likelihood.evaluate`` and against :func:`dense_loglike_and_grad` to rounding.
+
+Statuses: out of support, RK4 unstable (decided from the eigenvalues, as the likelihood does), non-finite
+and the stroke wall give -inf and a zero gradient, with the likelihood's status code; where the modal path
+gives up (its acceptance tests, as the likelihood's), the dense adjoint answers.
+
+The dense adjoint (the reference)
+---------------------------------
+The state-space recurrence::
 
     z[n+1] = Phi z[n] + G0 u[n] + G1 u[n+1],   z[0] = 0,   y[n] = z[n][top]
     log L  = -Σ_{n=0}^{N-1} y[n]^2 / (2 σ^2)
@@ -37,24 +91,30 @@ the d × d recurrence (numba) plus three (2d × 2d) ``rk4_map`` calls.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from tmd_bayes.inference import _grad_kernels
+from tmd_bayes.physics.fast import FastStats
 from tmd_bayes.physics.integrators import rk4_map, rk4_spectral_radius
 from tmd_bayes.physics.quantities import output_rows
 from tmd_bayes.inference.likelihood import (STATUS_NONFINITE, STATUS_OK, STATUS_OUT_OF_SUPPORT, STATUS_STROKE,
-                                            STATUS_UNSTABLE, theta_to_si)
+                                            STATUS_UNSTABLE, Likelihood, theta_to_si)
 from tmd_bayes.physics.structure import MEGA, TMD, assemble, state_space, top_index
 from tmd_bayes.procs import single_threaded_linalg
 
 __all__ = ["state_matrix_and_derivatives", "rk4_map_derivatives", "rk4_map_derivatives_blocks", "loglike_and_grad",
-           "in_support"]
+           "modal_loglike_and_grad", "modal_suite_grad", "value_and_grad", "dense_loglike_and_grad", "in_support", "GRADIENT_STATS"]
 
 
 def in_support(theta) -> bool:
     """The likelihood's support: shape (3,), finite, every component > 0 (as ``Likelihood``)."""
     t = np.asarray(theta, dtype=float)
-    return t.shape == (3,) and bool(np.all(np.isfinite(t))) and bool(np.all(t > 0))
+    if t.shape != (3,):
+        return False
+    a, b, c = float(t[0]), float(t[1]), float(t[2])
+    return a > 0.0 and b > 0.0 and c > 0.0 and math.isfinite(a + b + c)
 
 
 def state_matrix_and_derivatives(building, theta, tmd_floor=None):
@@ -194,24 +254,191 @@ def rk4_map_derivatives_blocks(A, B, dA, dt, substeps=1):
 
 _GRAD_WARM = False
 
+#: counts of the modal gradient's evaluations and of its fallbacks to :func:`dense_loglike_and_grad` (this
+#: process), by the fast path's reasons
+GRADIENT_STATS = FastStats()
+
 
 def loglike_and_grad(likelihood, theta, *, check_stability=True):
-    """Log-likelihood and its exact gradient (see :func:`_loglike_and_grad`); the first call in a process says
-    so on stderr if the gradient kernels compile (:func:`tmd_bayes.physics.compile_notice.compiling`)."""
+    """Log-likelihood and its exact gradient for the RK4 recurrence.
+
+    The modal gradient (:func:`modal_loglike_and_grad`) where the likelihood runs the fast modal path
+    (engine "fast", RK4); the dense adjoint (:func:`dense_loglike_and_grad`) otherwise and wherever the modal
+    path falls back (counted in :data:`GRADIENT_STATS`). The first call in a process says so on stderr if the
+    gradient kernels compile (:func:`tmd_bayes.physics.compile_notice.compiling`).
+
+    Parameters
+    ----------
+    likelihood : Likelihood
+    theta : array_like, shape (3,)
+        (m_d fraction, k_d MN/m, c_d MN·s/m).
+    check_stability : bool
+        Passed to the dense adjoint (the modal path decides stability from its eigenvalues anyway).
+
+    Returns
+    -------
+    loglike : float
+        Equal (to rounding) to ``likelihood.evaluate(theta)[0]``; -inf unless status is OK.
+    grad : ndarray, shape (3,)
+        d log L / dθ in paper units; zeros wherever loglike is -inf.
+    status : int
+        The likelihood's status code.
+    """
     global _GRAD_WARM
     single_threaded_linalg()
     if _GRAD_WARM:
-        return _loglike_and_grad(likelihood, theta, check_stability=check_stability)
+        return _dispatch(likelihood, theta, check_stability)
     from tmd_bayes.physics.compile_notice import compiling
 
     with compiling("the gradient kernels", key="gradient"):
-        out = _loglike_and_grad(likelihood, theta, check_stability=check_stability)
+        out = _dispatch(likelihood, theta, check_stability)
     _GRAD_WARM = True
     return out
 
 
-def _loglike_and_grad(likelihood, theta, *, check_stability=True):
-    """Log-likelihood and its exact gradient for the RK4 recurrence.
+def _dispatch(likelihood, theta, check_stability):
+    if getattr(likelihood, "engine", "fast") == "fast" and getattr(likelihood, "method", "rk4") == "rk4" \
+            and in_support(theta):
+        out = modal_loglike_and_grad(likelihood, theta)
+        if out is not None:
+            return out
+    return dense_loglike_and_grad(likelihood, theta, check_stability=check_stability)
+
+
+def modal_loglike_and_grad(likelihood, theta):
+    """The exact gradient through the fast modal path (see the module docstring), or None when the modal
+    path gives up for this θ (the caller then runs :func:`dense_loglike_and_grad`; counted in
+    :data:`GRADIENT_STATS`). θ must be in the support.
+
+    Returns (loglike, grad (3,), status) as :func:`loglike_and_grad`."""
+    objective = likelihood.objective
+    if not objective.is_paper:
+        return modal_general(likelihood, theta)
+    fm = likelihood.fast_model
+    consts = fm.__dict__.get("_grad_consts")
+    if consts is None:  # per FastModel (not pickled with the likelihood): the kernel's constant arguments
+        consts = (np.array([fm._h]), np.array([0, fm._u.size], dtype=np.int64), np.array([likelihood._ll_factor]))
+        object.__setattr__(fm, "_grad_consts", consts)
+    th = np.asarray(theta, dtype=float) * likelihood._scale
+    grad = np.zeros(3)
+    out = np.zeros(2)  # sum y^2, RK4 radius
+    fail = _grad_kernels.modal_grad(fm._args, fm._mf, th[0], th[1], th[2], consts[0], fm._u, consts[1],
+                                    fm._substeps, consts[2], fm._tol, grad, out[:1], out[1:])
+    GRADIENT_STATS.add_one(int(fail))
+    if fail:
+        return None
+    if out[1] > 1.0:
+        return -np.inf, np.zeros(3), STATUS_UNSTABLE
+    ll = float(out[0]) * likelihood._ll_factor
+    g = grad * likelihood._scale
+    if not (math.isfinite(ll) and math.isfinite(g[0] + g[1] + g[2])):
+        return -np.inf, np.zeros(3), STATUS_NONFINITE
+    return ll, g, STATUS_OK
+
+
+def value_and_grad(likelihood, theta, *, modal=None):
+    """(log-likelihood, gradient (3,), status) with the value and status exactly ``likelihood.evaluate(theta)``'s
+    (what PyMC's Op returns): on the fast path of the paper's objective the modal gradient's own value, which
+    runs the likelihood's kernels in the same order (bit-identical; one eigen-solve and one recurrence for
+    both); otherwise ``evaluate`` and then the gradient.
+
+    Parameters
+    ----------
+    likelihood : Likelihood or SuiteLikelihood (or any object with ``evaluate``)
+        The one-pass shortcut is taken for the package's own :class:`Likelihood` only (a wrapper's
+        ``evaluate`` may do more than the kernels); a suite passes its own as ``modal``
+        (:meth:`SuiteLikelihood.value_and_grad <tmd_bayes.inference.suite.SuiteLikelihood.value_and_grad>`).
+    theta : array_like, shape (3,)
+    modal : callable, optional
+        θ -> (loglike, grad, status) or None, with the value bit-identical to ``evaluate``'s where the status
+        is OK.
+    """
+    single_threaded_linalg()
+    out = None
+    if modal is not None:
+        out = modal(theta)
+    elif type(likelihood) is Likelihood and likelihood.engine == "fast" and likelihood.method == "rk4" and \
+            likelihood.objective.is_paper and in_support(theta):
+        out = modal_loglike_and_grad(likelihood, theta)
+    if out is not None and out[2] == STATUS_OK:
+        return out
+    ll, status = likelihood.evaluate(theta)
+    if status != STATUS_OK:
+        return ll, np.zeros(3), status
+    g_fn = getattr(likelihood, "loglike_and_grad", None)
+    _, g, st2 = g_fn(theta, check_stability=False) if g_fn is not None else \
+        loglike_and_grad(likelihood, theta, check_stability=False)
+    return ll, g, status
+
+
+def modal_suite_grad(suite_likelihood, theta):
+    """:meth:`SuiteLikelihood.loglike_and_grad <tmd_bayes.inference.suite.SuiteLikelihood.loglike_and_grad>`
+    through the fast modal path: one eigen-solve and one set of eigen-derivatives for every record, each
+    record's recurrence and adjoint at its own step, the records' terms weighted as the suite's aggregate.
+    None when the modal path gives up for this θ (counted in :data:`GRADIENT_STATS`)."""
+    zero = np.zeros(3)
+    single_threaded_linalg()
+    if not in_support(theta):
+        return -np.inf, zero, STATUS_OUT_OF_SUPPORT
+    fs = suite_likelihood.fast_suite
+    first = suite_likelihood.members[0]
+    th = np.asarray(theta, dtype=float) * first._scale
+    w = np.asarray(suite_likelihood.weights, dtype=float)
+    R = w.size
+    grad = np.zeros(3)
+    ss = np.zeros(R)
+    rho = np.zeros(R)
+    with np.errstate(all="ignore"):
+        fail = _grad_kernels.modal_grad(fs._args, fs._mf, th[0], th[1], th[2], fs._h, fs._U, fs._off,
+                                        int(fs.substeps), first._ll_factor * w, fs._tol, grad, ss, rho)
+    GRADIENT_STATS.add_one(int(fail))
+    if fail:
+        return None
+    if np.any(rho > 1.0):
+        # the status of the first record not OK, as the likelihood reports it
+        return -np.inf, zero, int(suite_likelihood.evaluate(theta)[1])
+    with np.errstate(all="ignore"):
+        terms = ss * first._ll_factor * w
+        ll = float(np.sum(terms))
+    g = grad * first._scale
+    if not (np.all(np.isfinite(terms)) and np.isfinite(ll) and np.all(np.isfinite(g))):
+        return -np.inf, zero, STATUS_NONFINITE
+    return ll, g, STATUS_OK
+
+
+def modal_general(likelihood, theta):
+    """:func:`modal_loglike_and_grad` for any other objective (several quantities, the stroke limit): the
+    modal output rows of :class:`~tmd_bayes.physics.fast_outputs.FastOutputs`, differentiated
+    (:func:`_grad_kernels.outputs_grad`). None when the modal path gives up (counted)."""
+    fo = likelihood.fast_outputs
+    th = np.asarray(theta, dtype=float) * likelihood._scale
+    grad = np.zeros(3)
+    res = np.zeros(3)
+    with np.errstate(all="ignore"):
+        fail = _grad_kernels.outputs_grad(fo._args, fo._mf, th[0], th[1], th[2], fo._h, int(fo.substeps), fo._E0,
+                                          fo._E1, fo._E2, fo._D, fo._rf, fo._tol, bool(fo.stroke), fo._u, grad, res)
+    GRADIENT_STATS.add_one(int(fail))
+    if fail:
+        return None
+    zero = np.zeros(3)
+    ss, peak, rho = (float(x) for x in res)
+    if rho > 1.0:
+        return -np.inf, zero, STATUS_UNSTABLE
+    limit = likelihood.objective.stroke_limit
+    if not (np.isfinite(ss) and (limit is None or np.isfinite(peak))):
+        return -np.inf, zero, STATUS_NONFINITE
+    if limit is not None and peak > limit:
+        return -np.inf, zero, STATUS_STROKE
+    ll = -0.5 * ss
+    g = grad * likelihood._scale
+    if not (np.isfinite(ll) and np.all(np.isfinite(g))):
+        return -np.inf, zero, STATUS_NONFINITE
+    return ll, g, STATUS_OK
+
+
+def dense_loglike_and_grad(likelihood, theta, *, check_stability=True):
+    """Log-likelihood and its exact gradient for the RK4 recurrence by the dense adjoint (the reference
+    implementation, and the fallback of :func:`loglike_and_grad`).
 
     Parameters
     ----------

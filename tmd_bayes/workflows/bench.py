@@ -8,7 +8,10 @@ file's building and record (default: the paper's 10-story building under El Cent
 * the time of one ``loglike_batch`` call on 1,000 parameter sets drawn from the model's priors;
 * the wall time of one Metropolis-Hastings chain (:func:`tmd_bayes.inference.mh.run_chain`, ``--iterations``);
 * peak memory: Python allocations (tracemalloc) of a batch and of a chain segment, the stored chain's size,
-  and the process's maximum resident set size.
+  and the process's maximum resident set size;
+* the exact gradient's CPU time against the likelihood's (model's building, 50 and 100 floors, the suite) and
+  NUTS's bulk ESS per second beside adapted MH's, quiet and under a competing load
+  (:mod:`tmd_bayes.workflows.gradient_bench`).
 """
 
 from __future__ import annotations
@@ -25,6 +28,8 @@ from numba import njit
 
 from tmd_bayes.config import load_model
 from tmd_bayes.inference.likelihood import STATUS_NAMES, STATUS_OK, Likelihood
+from tmd_bayes.workflows.timing import format_time
+from tmd_bayes.workflows.timing import interleaved_cpu as _interleaved_cpu
 
 __all__ = ["run_bench", "format_time", "format_bytes", "main", "add_arguments"]
 
@@ -33,14 +38,6 @@ HEIGHTS = (5, 10, 20, 50, 100, 200, 500, 1000)
 BATCH_SIZES = (1, 10, 100, 1000, 10000)
 TARGET_BATCH_S = 0.030
 TARGET_CHAIN_S = 15.0
-
-
-def format_time(seconds: float) -> str:
-    """A time with its unit: ns, µs, ms or s, 3 significant digits."""
-    for unit, scale in (("s", 1.0), ("ms", 1e-3), ("µs", 1e-6), ("ns", 1e-9)):
-        if seconds >= scale or unit == "ns":
-            return f"{seconds / scale:.3g} {unit}"
-    return f"{seconds:.3g} s"  # pragma: no cover
 
 
 def format_bytes(n: float) -> str:
@@ -84,7 +81,8 @@ def _max_rss_bytes() -> int:
 
 def run_bench(model_path=None, *, repeats: int = 7, iterations: int = 100_000, batch: int = 1000,
               seed: int = 12345, out=print, suite: str | None = "fema-p695-farfield", heights=HEIGHTS,
-              batch_sizes_=BATCH_SIZES, buildings=(10, 50)) -> dict:
+              batch_sizes_=BATCH_SIZES, buildings=(10, 50), gradient_heights=(50, 100), nuts_draws: int = 1000,
+              nuts_loaded: bool = True, nuts_metric: str = "full") -> dict:
     """Run the benchmark and print it line by line through ``out``; returns the numbers (s, bytes).
 
     Parameters
@@ -109,6 +107,16 @@ def run_bench(model_path=None, *, repeats: int = 7, iterations: int = 100_000, b
     buildings : sequence of int
         Floors of the uncertain-building line (:func:`tmd_bayes.workflows.uncertain_bench.building_bench`);
         empty skips it.
+    gradient_heights : sequence of int
+        Floors of the height family where the gradient's cost is timed besides the model's building
+        (:func:`tmd_bayes.workflows.gradient_bench.gradient_cost`).
+    nuts_draws : int
+        NUTS tuning and kept draws per chain of the NUTS-against-MH lines (:func:`~tmd_bayes.workflows.
+        gradient_bench.nuts_vs_mh`); 0 skips them.
+    nuts_loaded : bool
+        Also rerun NUTS with one competing CPU-bound process per core.
+    nuts_metric : {"full", "diag"}
+        NUTS's mass-matrix adaptation there (:data:`tmd_bayes.inference.pymc_run.NUTS_METRICS`).
     """
     from tmd_bayes.inference.priors import JointPrior
 
@@ -227,6 +235,16 @@ def run_bench(model_path=None, *, repeats: int = 7, iterations: int = 100_000, b
         from tmd_bayes.workflows.suite_bench import suite_bench
 
         res.update(suite_bench(model, fast, theta, suite, repeats=repeats, out=out))
+
+    # ---- the exact gradient: its cost, and NUTS with it ---------------------------------------------
+    from tmd_bayes.workflows.gradient_bench import gradient_cost, nuts_vs_mh
+
+    res.update(gradient_cost(model, theta, heights=gradient_heights, suite=suite, out=out))
+    if nuts_draws > 0:
+        res.update(nuts_vs_mh(model, draws=nuts_draws, tune=nuts_draws, seed=seed, loaded=nuts_loaded,
+                              metric=nuts_metric, out=out))
+    else:
+        out("NUTS against MH: skipped (--nuts-draws 0)")
     return res
 
 
@@ -384,25 +402,6 @@ def height_sweep(record, heights=HEIGHTS, *, sets: int = 20, seed: int = 12345, 
     return res
 
 
-def _interleaved_cpu(fns, min_seconds: float = 0.1, repeats: int = 5) -> list[float]:
-    """Median CPU seconds per call of each of ``fns``, their blocks interleaved and in alternating order
-    (a b, b a, a b, ...) so that all see the same machine load and none is always first after a pause."""
-    number = []
-    for fn in fns:
-        c0 = time.process_time()
-        fn()
-        number.append(max(1, int(min_seconds / max(time.process_time() - c0, 1e-6))))
-    cpus = [[] for _ in fns]
-    for rep in range(repeats):
-        order = list(enumerate(fns)) if rep % 2 == 0 else list(enumerate(fns))[::-1]
-        for k, fn in order:
-            c0 = time.process_time()
-            for _ in range(number[k]):
-                fn()
-            cpus[k].append((time.process_time() - c0) / number[k])
-    return [statistics.median(c) for c in cpus]
-
-
 def batch_sizes(fast, prior, theta, sizes=BATCH_SIZES, *, seed: int = 12345, out=print) -> dict:
     """Per-set CPU time of ``loglike_batch`` at each batch size B against ``evaluate`` called once per set on
     the same B parameter sets (drawn from the prior), the two timed in interleaved blocks; CPU of all
@@ -474,6 +473,17 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--buildings", default="10,50",
                    help="floors of the uncertain-building line: per (θ, building draw) cost against one "
                         "single-building evaluation, comma-separated (default 10,50; 'none' skips)")
+    p.add_argument("--gradient-heights", default="50,100",
+                   help="floors of the height family where the gradient's cost is timed besides the model's "
+                        "building, comma-separated (default 50,100; 'none': the model's building only)")
+    p.add_argument("--nuts-draws", type=int, default=1000,
+                   help="NUTS tuning and kept draws per chain of the NUTS-against-adapted-MH lines (default 1000; "
+                        "0 skips them)")
+    p.add_argument("--nuts-metric", choices=("diag", "full"), default="full",
+                   help="NUTS mass-matrix adaptation in those lines: diagonal (PyMC's default) or dense "
+                        "(default full)")
+    p.add_argument("--no-load", action="store_true",
+                   help="skip rerunning NUTS with a competing CPU-bound process on each core")
     p.add_argument("--suite", default="fema-p695-farfield",
                    help="record suite timed against the model's record, 1 and 2 threads (default "
                         "fema-p695-farfield; 'none' skips)")
@@ -488,7 +498,9 @@ def check_arguments(args) -> None:
         raise UsageError(f"--iterations {args.iterations}: must be >= 0")
     if args.batch < 1:
         raise UsageError(f"--batch {args.batch}: must be >= 1")
-    for opt in ("heights", "batch_sizes", "buildings"):
+    if args.nuts_draws < 0:
+        raise UsageError(f"--nuts-draws {args.nuts_draws}: must be >= 0")
+    for opt in ("heights", "batch_sizes", "buildings", "gradient_heights"):
         setattr(args, opt + "_list", parse_int_list(getattr(args, opt), "--" + opt.replace("_", "-"), hi=100_000))
 
 
@@ -518,7 +530,9 @@ def main(argv=None) -> int:
         check_arguments(args)
         run_bench(args.model, repeats=args.repeats, iterations=args.iterations, batch=args.batch, seed=args.seed,
                   suite=None if args.suite == "none" else args.suite, heights=args.heights_list,
-                  batch_sizes_=args.batch_sizes_list, buildings=args.buildings_list)
+                  batch_sizes_=args.batch_sizes_list, buildings=args.buildings_list,
+                  gradient_heights=args.gradient_heights_list,
+                  nuts_draws=args.nuts_draws, nuts_loaded=not args.no_load, nuts_metric=args.nuts_metric)
     except USER_ERRORS as e:
         print(f"{p.prog}: error: {e}", file=sys.stderr)
         return 2
