@@ -451,7 +451,15 @@ def solve(lam, W, lo, hi, H, D, mf, md, kk, cc, mode, c0, anc, cen, dl, roots, r
             den = -W[0, j] + d * d * (der[0] + fdp)
             num_p = W[1, j] + d * (val[1] - _inv(mu * mu))
             for r in range(2, nw):
-                resid[r - 2, i] = (W[r, j] + d * val[r]) * num_p * _inv(den)
+                num = (W[r, j] + d * val[r]) * num_p
+                if den == 0.0 and num == 0.0:
+                    # the root is its pole to the last bit (d = 0) because the pole's weight underflowed: a
+                    # mode of a tall tapering building that lives in its lower part, with |phi_f|^2 < 1e-308
+                    # |a| at the damper floor; it is decoupled from the damper and its residue in a row with
+                    # zero weight is below 1e-154 (the row of the damper floor itself: |phi_f (m phi) / a|)
+                    resid[r - 2, i] = 0j
+                else:
+                    resid[r - 2, i] = num * _inv(den)
         else:
             _all_sums(mu, lam, W, nw, val, der)
             beta = (val[1] - _inv(mu * mu)) * _inv(der[0] + fdp)
