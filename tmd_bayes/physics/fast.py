@@ -26,7 +26,10 @@ Method (per parameter set θ; O(n) for the eigen-solve, O(n) per record sample f
    coincide, or the modal identities sum_i R_i = 0 and sum_i l_i R_i = -1 (the displacement rows of B and
    A B) fail or cancel heavily (sum |l_i R_i| > 20: near a defective state matrix), the RK4 is run as the
    compiled tridiagonal loop :func:`_kernels.tridiag_rk4` (O(n) per step; no dense map, no LAPACK per call);
-   :class:`FastStats` counts the fallbacks.
+   :class:`FastStats` counts the fallbacks. So does every θ of a building without usable bare modes
+   (:func:`bare_modes`: overdamped, or non-proportionally damped and nearly defective). A fallback's RK4
+   stability is decided by an O(n) bound of the eigenvalues (:mod:`tmd_bayes.physics._stability`) when
+   that certifies it, else by the compiled Aberth iteration on det T(l); LAPACK only if that fails.
 
 :class:`FastModel` holds what does not depend on θ.
 """
@@ -45,6 +48,7 @@ from threadpoolctl import threadpool_limits
 
 from tmd_bayes.physics import _kernels as kern
 from tmd_bayes.physics import _secular as sec
+from tmd_bayes.physics import _stability as stab
 from tmd_bayes.physics.integrators import rk4_map, rk4_spectral_radius
 from tmd_bayes.physics.records import GroundMotion
 from tmd_bayes.physics.structure import TMD, Building, assemble, state_space, top_index
@@ -94,17 +98,41 @@ class BareModes:
     f: int
     outputs: tuple
     proportional: bool
+    #: all 2n damped eigenvalues of the bare building when they were computed (also when the modes are not
+    #: usable), else empty; the fallback's stability test starts from them (no eigen-solve of its own)
+    spectrum: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.complex128))
+    #: why there are no modes ("" when there are)
+    reason: str = ""
+    #: largest eigenvalue condition number of the bare damped modes (non-proportional damping), else nan
+    condition: float = float("nan")
 
     @property
     def kernel_args(self) -> tuple:
         return (self.lam, self.W, self.lo, self.hi, self.H, self.D)
 
 
-def _empty_bare(f, outputs) -> BareModes:
+def _empty_bare(f, outputs, reason="", spectrum=None, condition=float("nan")) -> BareModes:
     z = np.zeros(0, dtype=np.complex128)
+    spectrum = z if spectrum is None else np.ascontiguousarray(spectrum, dtype=np.complex128)
     return BareModes(z, np.zeros((2 + len(outputs), 0), dtype=np.complex128), np.zeros(0, dtype=np.int64),
                      np.zeros(0, dtype=np.int64), np.zeros((0, 2 + len(outputs), sec.NTAY), dtype=np.complex128),
-                     np.zeros(0), f, tuple(outputs), False)
+                     np.zeros(0), f, tuple(outputs), False, spectrum, reason, condition)
+
+
+#: message of a bare building whose damped modes do not pass the partial-fraction identities
+ILL_CONDITIONED = "bare damped modes ill-conditioned"
+OVERDAMPED = "bare building has real (overdamped) modes"
+
+
+def mode_condition(lam, phi, m, C, K) -> np.ndarray:
+    """Eigenvalue condition numbers of damped modes of the pencil l^2 M + l C + K (Tisseur 2000):
+    (|l|^2 ||M|| + |l| ||C|| + ||K||) ||x||^2 / (|l| |x^T (2 l M + C) x|), 2-norms bounded by row sums.
+    Large values (1e8 and more) mean the mode is nearly defective: its eigenvalue moves by that times a
+    relative perturbation of the building's data, and no modal expansion in double precision is exact."""
+    nm, nc, nk = float(np.max(m)), float(np.max(np.abs(C).sum(axis=1))), float(np.max(np.abs(K).sum(axis=1)))
+    a = np.abs(np.einsum("ij,ij->j", phi, 2.0 * lam[None, :] * m[:, None] * phi + C @ phi))
+    al = np.abs(lam)
+    return (al * al * nm + al * nc + nk) * np.sum(np.abs(phi) ** 2, axis=0) / np.maximum(al * a, 1e-300)
 
 
 def bare_modes(building: Building, f: int, outputs=None) -> BareModes:
@@ -120,9 +148,19 @@ def bare_modes(building: Building, f: int, outputs=None) -> BareModes:
 
     Story damping proportional to story stiffness (c_j / k_j the same for every story, as in the paper and
     the height family of the model files) has the undamped mode shapes: the symmetric tridiagonal
-    eigenproblem of M^-1/2 K M^-1/2 (scipy ``eigh_tridiagonal``, O(n^2)) gives them. Otherwise the modes come
-    from the 2n x 2n state matrix (LAPACK, once per building). Linear algebra here runs on one thread.
-    A bare building with real (overdamped) eigenvalues has no data (n = 0): every θ then takes the fallback.
+    eigenproblem of M^-1/2 K M^-1/2 (scipy ``eigh_tridiagonal``, O(n^2)) gives them, at any height and for
+    any masses and stiffnesses (a tapering building included). Otherwise the modes come from the 2n x 2n
+    state matrix (LAPACK, once per building). Linear algebra here runs on one thread.
+
+    The modes are used only if their weights pass the partial-fraction identities of T_b^-1 at the damper
+    floor (sum of w = 0, sum of l w = 1/m_f over all 2n poles, to 1e-8 of sum |l w|). A bare building with
+    real (overdamped) eigenvalues, or whose damped modes fail the identities, has no data (n = 0): every θ
+    then takes the fallback, and ``reason`` says why. The identities fail when the damping is
+    non-proportional and the modes are nearly defective: in a tall building whose story properties change
+    smoothly with height (tapering) the closely spaced high modes are coupled by the damping much more
+    strongly than they are apart, and their eigenvalue condition numbers (``condition``,
+    :func:`mode_condition`) reach 1e15 at 300 floors; no modal expansion in double precision is exact
+    there, whatever the eigen-solver (docs/guide/tall-buildings.md).
     """
     outputs = (building.n_floors - 1,) if outputs is None else tuple(int(o) for o in outputs)
     m, k, c = building.masses, building.stiffnesses, building.dampings
@@ -142,7 +180,7 @@ def bare_modes(building: Building, f: int, outputs=None) -> BareModes:
             phi = (psi / sq[:, None]).astype(np.complex128)
             disc = w2 - 0.25 * a * a * w2 * w2
             if np.any(disc <= 0.0):
-                return _empty_bare(f, outputs)
+                return _empty_bare(f, outputs, OVERDAMPED)
             lam = -0.5 * a * w2 + 1j * np.sqrt(disc)
             anorm = 2.0 * lam + a * w2  # phi^T (2 l M + C) phi with phi^T M phi = 1, phi^T C phi = a w^2
         else:
@@ -150,10 +188,11 @@ def bare_modes(building: Building, f: int, outputs=None) -> BareModes:
             ev, V = np.linalg.eig(A)
             up = ev.imag > 0
             if int(up.sum()) != n:
-                return _empty_bare(f, outputs)
+                return _empty_bare(f, outputs, OVERDAMPED, ev)
             lam = ev[up]
             phi = V[:n, up]
             anorm = np.einsum("ij,ij->j", phi, 2.0 * lam[None, :] * m[:, None] * phi + C @ phi)
+            spectrum = ev
     o = np.argsort(lam.imag, kind="stable")
     lam, phi, anorm = np.ascontiguousarray(lam[o]), phi[:, o], anorm[o]
     pf = phi[f] / anorm
@@ -167,7 +206,11 @@ def bare_modes(building: Building, f: int, outputs=None) -> BareModes:
     s1 = 2.0 * (lam * W[0]).real.sum()
     scale = 2.0 * np.abs(lam * W[0]).sum()
     if not (np.all(np.isfinite(W)) and abs(s0) <= 1e-8 * scale and abs(s1 * m[f] - 1.0) <= 1e-8 * scale * m[f]):
-        return _empty_bare(f, outputs)
+        kappa = float(np.max(mode_condition(lam, phi, m, C, K))) if not prop else float("nan")
+        off = max(abs(s0), abs(s1 - 1.0 / m[f])) / scale
+        return _empty_bare(f, outputs, f"{ILL_CONDITIONED} (partial-fraction identities off by {off:.1e}, 1e-8 "
+                           f"allowed; largest eigenvalue condition number {kappa:.1e})",
+                           None if prop else spectrum, kappa)
     idx = np.arange(n)
     lo = np.maximum(idx - sec.KWIN, 0).astype(np.int64)
     hi = np.minimum(idx + sec.KWIN, n - 1).astype(np.int64)
@@ -176,7 +219,8 @@ def bare_modes(building: Building, f: int, outputs=None) -> BareModes:
     sec.far_field(lam, W, lo, hi, H, D)
     if n <= 2 * sec.KWIN + 1:
         D[:] = 0.0  # the far sum is the conjugates only: direct is cheaper than the series
-    return BareModes(lam, W, lo, hi, H, D, int(f), outputs, prop)
+    sp = np.concatenate([lam, lam.conj()]) if prop else spectrum
+    return BareModes(lam, W, lo, hi, H, D, int(f), outputs, prop, sp)
 
 
 @dataclass
@@ -186,6 +230,19 @@ class FastStats:
     evaluations: int = 0
     fallbacks: int = 0
     reasons: dict = field(default_factory=dict)
+    #: fallbacks whose RK4 stability the O(n) bound decided (:func:`_stability.rk4_bound`: no eigenvalues)
+    certified: int = 0
+    #: dense (LAPACK) eigen-solves of a fallback's stability test (the compiled Aberth iteration did not
+    #: converge); 0 in normal use
+    dense_eigensolves: int = 0
+    #: the name counted for FAIL_NO_BARE_MODES: why the bare building has no modes (:attr:`BareModes.reason`,
+    #: set by the model; "" keeps the generic name)
+    bare_reason: str = ""
+
+    def _name(self, code: int) -> str:
+        if code == kern.FAIL_NO_BARE_MODES and self.bare_reason:
+            return self.bare_reason
+        return FAIL_NAMES[code]
 
     def add(self, fails: np.ndarray) -> None:
         fails = np.asarray(fails)
@@ -193,14 +250,14 @@ class FastStats:
         bad = fails[fails != kern.FAIL_NONE]
         self.fallbacks += bad.size
         for code in bad.tolist():
-            name = FAIL_NAMES[code]
+            name = self._name(code)
             self.reasons[name] = self.reasons.get(name, 0) + 1
 
     def add_one(self, fail: int) -> None:
         self.evaluations += 1
         if fail != kern.FAIL_NONE:
             self.fallbacks += 1
-            name = FAIL_NAMES[fail]
+            name = self._name(fail)
             self.reasons[name] = self.reasons.get(name, 0) + 1
 
     @property
@@ -263,6 +320,7 @@ class FastModel:
         object.__setattr__(self, "_f", TMD(1.0, 1.0, 0.0, self.tmd_floor).floor_index(b))
         object.__setattr__(self, "_bare", bare_modes(b, self._f))
         object.__setattr__(self, "_args", self._bare.kernel_args)
+        self.stats.bare_reason = self._bare.reason.split(" (")[0]
         object.__setattr__(self, "_mf", float(b.masses[self._f]))
         object.__setattr__(self, "_u", np.ascontiguousarray(self.record.acc, dtype=float))
         object.__setattr__(self, "_dt", float(self.record.dt))
@@ -320,20 +378,48 @@ class FastModel:
             return None, kern.ST_NONFINITE, ss, rho
         return (y if want_y else None), kern.ST_OK, ss, rho
 
+    def _building_array(self) -> np.ndarray:
+        if "_bld" not in self.__dict__:
+            object.__setattr__(self, "_bld", building_arrays(self.building))
+        return self._bld
+
+    def rk4_bound(self, theta_si) -> float:
+        """An upper bound of the RK4 spectral radius for one θ (SI), O(n), no eigenvalues
+        (:func:`_stability.rk4_bound`); a value of 1 certifies that RK4 is stable."""
+        md, kk, cc = (float(x) for x in theta_si)
+        return float(stab.rk4_bound(self._building_array(), self._f, md, kk, cc, self._h, self._substeps))
+
+    def fallback_radius(self, theta_si, rho: float = -1.0) -> float:
+        """The RK4 stability decision of a fallback: ``rho`` when known (>= 0), else the O(n) bound
+        (:meth:`rk4_bound`) when it certifies stability (then 1.0 is returned: RK4 is stable), else the
+        spectral radius (:meth:`spectral_radius`). Never a dense eigen-solve unless the compiled iteration
+        of :meth:`spectral_radius` fails (counted in ``stats.dense_eigensolves``)."""
+        if rho >= 0.0:
+            return rho
+        b = self.rk4_bound(theta_si)
+        if b <= 1.0:
+            self.stats.certified += 1
+            return b
+        return self.spectral_radius(theta_si)
+
     def spectral_radius(self, theta_si) -> float:
         """RK4 spectral radius for one θ without the modal path: the compact compiled Aberth iteration on
-        det T(l) (O(n^2) per sweep), and LAPACK on one thread only if that does not converge."""
+        det T(l) (O(n^2) per sweep) from the bare building's eigenvalues (:attr:`BareModes.spectrum`; LAPACK
+        once per building only when :func:`bare_modes` did not compute them), and LAPACK on one thread only if
+        the iteration does not converge (counted in ``stats.dense_eigensolves``)."""
         md, kk, cc = (float(x) for x in theta_si)
-        if "_bld" not in self.__dict__:
-            M, C, K = assemble(self.building)
-            A, _ = state_space(M, C, K)
-            with threadpool_limits(1):
-                lam_b = np.ascontiguousarray(np.linalg.eigvals(A), dtype=np.complex128)
-            object.__setattr__(self, "_bld", building_arrays(self.building))
-            object.__setattr__(self, "_lam_b", lam_b)
+        if "_lam_b" not in self.__dict__:
+            lam_b = self._bare.spectrum
+            if lam_b.size != 2 * self.building.n_floors:
+                M, C, K = assemble(self.building)
+                A, _ = state_space(M, C, K)
+                with threadpool_limits(1):
+                    lam_b = np.linalg.eigvals(A)
+            object.__setattr__(self, "_lam_b", np.ascontiguousarray(lam_b, dtype=np.complex128))
         lam = np.empty(self._lam_b.size + 2, dtype=np.complex128)
-        sweeps = kern.eigenvalues(self._lam_b, md, kk, cc, self._bld, self._f, lam)
+        sweeps = kern.eigenvalues(self._lam_b, md, kk, cc, self._building_array(), self._f, lam)
         if sweeps < 0:
+            self.stats.dense_eigensolves += 1
             M, C, K = assemble(self.building, TMD(md, kk, cc, self.tmd_floor))
             A, _ = state_space(M, C, K)
             with threadpool_limits(1):
@@ -344,11 +430,10 @@ class FastModel:
 
     def tridiagonal(self, theta_si, want_y: bool = True, rho: float = -1.0):
         """The fallback for one θ (SI): the compiled tridiagonal RK4 loop, O(n) per step.
-        ``rho`` is the RK4 spectral radius if known (< 0: computed by :meth:`spectral_radius`).
-        Returns (y or None, status, sum y^2, rho)."""
+        ``rho`` is the RK4 spectral radius if known (< 0: decided by :meth:`fallback_radius`, which returns
+        1.0 when the O(n) bound certifies stability). Returns (y or None, status, sum y^2, rho)."""
         md, kk, cc = (float(x) for x in theta_si)
-        if rho < 0.0:
-            rho = self.spectral_radius(theta_si)
+        rho = self.fallback_radius(theta_si, rho)
         if rho > 1.0:
             return None, kern.ST_UNSTABLE, 0.0, rho
         m, k, c = self._mkc
@@ -621,6 +706,7 @@ class FastSuite:
         object.__setattr__(self, "_f", f)
         object.__setattr__(self, "_bare", bare_modes(b, f))
         object.__setattr__(self, "_args", self._bare.kernel_args)
+        self.stats.bare_reason = self._bare.reason.split(" (")[0]
         object.__setattr__(self, "_mf", float(b.masses[f]))
         sizes = [int(r.n) for r in recs]
         off = np.zeros(len(recs) + 1, dtype=np.int64)

@@ -117,8 +117,7 @@ class FastOutputs:
     def tridiagonal(self, theta_si, rho: float = -1.0):
         """The fallback for one θ (SI): (status, Σ y², peak stroke) by the compiled tridiagonal RK4 loop."""
         md, kk, cc = (float(x) for x in theta_si)
-        if rho < 0.0:
-            rho = self.fast_model.spectral_radius(theta_si)
+        rho = self.fast_model.fallback_radius(theta_si, rho)
         if rho > 1.0:
             return kern.ST_UNSTABLE, 0.0, np.nan
         m, k, c = self._mkc

@@ -1,0 +1,117 @@
+"""Compiled (numba) O(n) certificate of RK4 stability for a shear building + damper, without eigenvalues.
+
+For an eigenpair (l, x) of l^2 M + l C + K (M diagonal positive, C and K symmetric positive semidefinite,
+x^H M x = 1), l is a root of the real quadratic l^2 + g l + s = 0 with g = x^H C x in [0, c1] and
+s = x^H K x in (0, k1], c1 and k1 the largest eigenvalues of the mass-scaled M^-1/2 C M^-1/2 and
+M^-1/2 K M^-1/2 or any upper bounds of them (here their Gershgorin row-sum bounds, O(n)). So every
+eigenvalue lies in
+
+    D = {z : -c1/2 <= Re z <= 0, |z|^2 <= k1}  (complex roots: Re l = -g/2, |l|^2 = s)
+        union the real segment [-c1, 0]        (real roots of a quadratic with g^2 >= 4 s lie in [-g, 0]).
+
+The RK4 stability polynomial R is analytic, so max |R(h z)| over D is taken on its boundary (maximum
+modulus): the imaginary segment, the segment Re z = -c1/2, the arc |z| = sqrt(k1) between them, and the
+real segment. :func:`rk4_bound` samples that boundary and adds the Lipschitz margin of R between samples,
+so the value returned is an upper bound of the RK4 spectral radius max |R(h l)|^substeps. When it is at
+most 1 RK4 is stable for certain; when it is above 1 nothing is decided (the eigenvalues are needed).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numba import njit
+
+_jit = njit(cache=True, nogil=True, error_model="numpy")
+
+SAMPLES = 512  # boundary samples per piece
+
+
+@_jit
+def _absR(x):
+    P = 1.0 + x * (1.0 + x * (0.5 + x * (1.0 / 6.0 + x / 24.0)))
+    return np.sqrt(P.real * P.real + P.imag * P.imag)
+
+
+@_jit
+def _piece(z0, z1, h, lip):
+    """max |R(h z)| over the segment z0 -> z1 (sampled), plus the Lipschitz margin between samples."""
+    best = 0.0
+    for i in range(SAMPLES + 1):
+        z = z0 + (z1 - z0) * (i / SAMPLES)
+        best = max(best, _absR(h * z))
+    return best + lip * h * np.sqrt((z1 - z0).real ** 2 + (z1 - z0).imag ** 2) / (2.0 * SAMPLES)
+
+
+@_jit
+def scaled_bounds(bld, f, md, kk, cc):
+    """Gershgorin upper bounds (c1, k1) of the largest eigenvalues of the mass-scaled damping and stiffness
+    of building + damper (``bld`` the building array of :func:`tmd_bayes.physics.fast.building_arrays`,
+    damper md, kk, cc on floor f, SI)."""
+    n = bld.shape[1]
+    sf = bld[4, f]
+    kd = kk / (sf * np.sqrt(md))
+    cd = cc / (sf * np.sqrt(md))
+    k1 = kk / md + kd
+    c1 = cc / md + cd
+    for j in range(n):
+        kr = bld[5, j]
+        cr = bld[6, j]
+        if j == f:
+            kr += kk / (sf * sf) + kd
+            cr += cc / (sf * sf) + cd
+        k1 = max(k1, kr)
+        c1 = max(c1, cr)
+    return c1, k1
+
+
+#: the real critical point of R (the real root of R'(x) = 1 + x + x^2/2 + x^3/6)
+X_CRIT = -1.5960716379833189
+
+
+@_jit
+def _imaginary_max(y):
+    """max |R(i t)| over t in [0, y], exact: |R(i t)|^2 = 1 - t^6/72 + t^8/576 (in t^2 decreasing up to
+    t^2 = 6, then increasing), so the maximum is at an end."""
+    t = y * y
+    return max(1.0, np.sqrt(max(1.0 - t * t * t / 72.0 + t * t * t * t / 576.0, 0.0)))
+
+
+@_jit
+def _real_max(a):
+    """max |R(x)| over x in [-a, 0], exact: at an end or at the critical point of R."""
+    best = max(1.0, _absR(complex(-a, 0.0)))
+    if -a < X_CRIT:
+        best = max(best, _absR(complex(X_CRIT, 0.0)))
+    return best
+
+
+@_jit
+def rk4_bound(bld, f, md, kk, cc, h, substeps):
+    """An upper bound of the RK4 spectral radius max |R(h l)|^substeps of building + damper (module
+    docstring); O(n) for the bounds and O(SAMPLES) for the boundary of the eigenvalue region. It is never
+    below 1 (the region reaches z = 0, where R = 1), so a value of exactly 1 certifies stability."""
+    c1, k1 = scaled_bounds(bld, f, md, kk, cc)
+    r = np.sqrt(k1)
+    # |R'(x)| <= 1 + |x| + |x|^2/2 + |x|^3/6 on |x| <= h max(r, c1)
+    a = h * max(r, c1)
+    lip = 1.0 + a + a * a / 2.0 + a * a * a / 6.0
+    half = 0.5 * c1
+    best = max(_real_max(h * c1), _imaginary_max(h * r))  # the real and the imaginary segment, exactly
+    if half < r:
+        top = np.sqrt(k1 - half * half)
+        best = max(best, _piece(complex(-half, 0.0), complex(-half, top), h, lip))  # Re z = -c1/2
+        t0 = 0.5 * np.pi
+        t1 = np.arctan2(top, -half)
+    else:
+        # the strip holds the whole left half-disc |z| <= r: its boundary is the imaginary segment and the arc
+        t0 = 0.5 * np.pi
+        t1 = np.pi
+    # the arc |z| = r from angle t0 to t1; a point of the arc is within half a sample's arc length of a sample
+    arc = r * (t1 - t0) / SAMPLES
+    za = complex(0.0, r)
+    for i in range(1, SAMPLES + 1):
+        t = t0 + (t1 - t0) * i / SAMPLES
+        zb = r * complex(np.cos(t), np.sin(t))
+        best = max(best, max(_absR(h * za), _absR(h * zb)) + lip * h * arc / 2.0)
+        za = zb
+    return best ** substeps
