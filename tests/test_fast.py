@@ -373,11 +373,15 @@ def test_bench_prints_units_and_ratios(capsys):
     from tmd_bayes.cli import main
 
     assert main(["bench", "--repeats", "1", "--iterations", "300", "--batch", "40", "--heights", "5,10",
-                 "--batch-sizes", "1,10", "--suite", "none"]) == 0
+                 "--batch-sizes", "1,10", "--suite", "none", "--taper-heights", "20"]) == 0
     out = capsys.readouterr().out
     # the height sweep against the compiled tridiagonal RK4 loop, and the batch sizes, with their targets
-    rows = [ln.split() for ln in out.splitlines() if "(sum y² agrees to" in ln]
+    rows = [ln.split() for ln in out.splitlines() if "(sum y² agrees to" in ln and ln.split()[0].isdigit()]
     assert [r[0] for r in rows] == ["5", "10"]
+    # the tapering buildings: both dampings at 20 floors, on the modal path, no fallback, the target line
+    taper = [ln for ln in out.splitlines() if "(sum y² agrees to" in ln and not ln.split()[0].isdigit()]
+    assert len(taper) == 2 and all(" 20 modal " in ln and " 0 of 11 " in ln for ln in taper)
+    assert "target: tapering buildings ≥ 1× the tridiagonal RK4 at every height, no fallback:" in out
     for ln in out.splitlines():
         if "(sum y² agrees to" in ln:
             assert float(ln.rsplit("to", 1)[1].strip(" )")) < 1e-10

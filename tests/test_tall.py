@@ -111,7 +111,10 @@ def test_tridiagonal_fallback_equals_reference_loop(elcentro, n, floor, substeps
         A, B = state_space(M, C, K)
         yr = rk4_reference(A, B, rec.acc, rec.dt, substeps)[:, n - 1]
         assert st == STATUS_OK and rel_err(y, yr) < 1e-12 and ss == pytest.approx(yr @ yr, rel=1e-12)
-        assert rho == pytest.approx(rk4_spectral_radius(A, rec.dt, substeps), rel=1e-9)
+        exact = rk4_spectral_radius(A, rec.dt, substeps)
+        assert fm.spectral_radius(th) == pytest.approx(exact, rel=1e-9)
+        # the fallback's own decision: the O(n) bound certifies stability (returned as 1.0) or the radius
+        assert (rho == 1.0 and exact <= 1.0) or rho == pytest.approx(exact, rel=1e-9)
     # unstable: detected from the eigenvalues, no response
     md = 1e-5 * b.total_mass
     y, st, _, rho = fm.tridiagonal(np.array([md, 1e3, 3000.0 * md]))

@@ -27,5 +27,5 @@ def run(args: argparse.Namespace) -> int:
     require_memory(args.batch * 64e3, f"--batch {args.batch}")  # per θ: its trajectory and work arrays
     run_bench(args.model, repeats=args.repeats, iterations=args.iterations, batch=args.batch, seed=args.seed,
               suite=None if args.suite == "none" else args.suite, heights=args.heights_list,
-              batch_sizes_=args.batch_sizes_list)
+              batch_sizes_=args.batch_sizes_list, taper_heights=args.taper_heights_list)
     return 0

@@ -392,14 +392,19 @@ class FastModel:
     def fallback_radius(self, theta_si, rho: float = -1.0) -> float:
         """The RK4 stability decision of a fallback: ``rho`` when known (>= 0), else the O(n) bound
         (:meth:`rk4_bound`) when it certifies stability (then 1.0 is returned: RK4 is stable), else the
-        spectral radius (:meth:`spectral_radius`). Never a dense eigen-solve unless the compiled iteration
-        of :meth:`spectral_radius` fails (counted in ``stats.dense_eigensolves``)."""
+        spectral radius from the secular eigenvalues (:meth:`eigenvalues`, when the bare modes exist and
+        the iteration converges), else :meth:`spectral_radius`. Never a dense eigen-solve unless the
+        compiled iteration of :meth:`spectral_radius` fails (counted in ``stats.dense_eigensolves``)."""
         if rho >= 0.0:
             return rho
         b = self.rk4_bound(theta_si)
         if b <= 1.0:
             self.stats.certified += 1
             return b
+        if self._bare.lam.size:
+            lam, sweeps = self.eigenvalues(theta_si)
+            if sweeps > 0 and np.all(np.isfinite(lam)):
+                return float(kern.rk4_radius(lam, lam.size, self._h, self._substeps))
         return self.spectral_radius(theta_si)
 
     def spectral_radius(self, theta_si) -> float:

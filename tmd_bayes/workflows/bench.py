@@ -25,12 +25,14 @@ from numba import njit
 
 from tmd_bayes.config import load_model
 from tmd_bayes.inference.likelihood import STATUS_NAMES, STATUS_OK, Likelihood
+from tmd_bayes.physics.structure import MEGA, TONNE, Building
 
-__all__ = ["run_bench", "format_time", "format_bytes", "main", "add_arguments"]
+__all__ = ["run_bench", "format_time", "format_bytes", "main", "add_arguments", "taper_sweep", "tapering_building"]
 
 TARGET_RATIO = 200.0
 HEIGHTS = (5, 10, 20, 50, 100, 200, 500, 1000)
 BATCH_SIZES = (1, 10, 100, 1000, 10000)
+TAPER_HEIGHTS = (100, 300, 1000)
 TARGET_BATCH_S = 0.030
 TARGET_CHAIN_S = 15.0
 
@@ -84,7 +86,7 @@ def _max_rss_bytes() -> int:
 
 def run_bench(model_path=None, *, repeats: int = 7, iterations: int = 100_000, batch: int = 1000,
               seed: int = 12345, out=print, suite: str | None = "fema-p695-farfield", heights=HEIGHTS,
-              batch_sizes_=BATCH_SIZES) -> dict:
+              batch_sizes_=BATCH_SIZES, taper_heights=TAPER_HEIGHTS) -> dict:
     """Run the benchmark and print it line by line through ``out``; returns the numbers (s, bytes).
 
     Parameters
@@ -106,6 +108,9 @@ def run_bench(model_path=None, *, repeats: int = 7, iterations: int = 100_000, b
         empty skips it.
     batch_sizes_ : sequence of int
         Batch sizes of the per-set timing (:func:`batch_sizes`); empty skips it.
+    taper_heights : sequence of int
+        Floors of the tapering buildings timed against the compiled tridiagonal RK4 loop
+        (:func:`taper_sweep`); empty skips them.
     """
     from tmd_bayes.inference.priors import JointPrior
 
@@ -168,6 +173,8 @@ def run_bench(model_path=None, *, repeats: int = 7, iterations: int = 100_000, b
         res.update(batch_sizes(fast, prior, theta, batch_sizes_, seed=seed, out=out))
     if heights:
         res.update(height_sweep(record, heights, seed=seed, out=out))
+    if taper_heights:
+        res.update(taper_sweep(record, taper_heights, seed=seed, out=out))
 
     # ---- MH chain ---------------------------------------------------------------------------------
     try:
@@ -377,6 +384,97 @@ def height_sweep(record, heights=HEIGHTS, *, sets: int = 20, seed: int = 12345, 
     return res
 
 
+def tapering_building(n: int, proportional: bool = False, *, mass_top: float = 0.6, stiffness_top: float = 0.5,
+                      damping_top: float = 0.7) -> Building:
+    """The tapering building of issue 24: the height family's floors at the base (360 t, 6.2 MN·s/m, story
+    stiffness for T1 = 0.1 n s), masses, stiffnesses and dampings linear in height down to ``mass_top``,
+    ``stiffness_top`` and ``damping_top`` times the base values at the top floor. ``proportional``: the
+    dampings are the base c/k times the stiffnesses instead (damping proportional to stiffness)."""
+    base = Building.with_period(n, 360 * TONNE, 0.1 * n, 6.2 * MEGA)
+    s = np.linspace(0.0, 1.0, n) if n > 1 else np.zeros(1)
+    m = base.masses * (1.0 - (1.0 - mass_top) * s)
+    k = base.stiffnesses * (1.0 - (1.0 - stiffness_top) * s)
+    if proportional:
+        c = (base.dampings[0] / base.stiffnesses[0]) * k
+    else:
+        c = base.dampings * (1.0 - (1.0 - damping_top) * s)
+    return Building(m, k, c)
+
+
+def _cpu_and_wall(fn, min_seconds: float = 0.2, repeats: int = 3) -> tuple[float, float]:
+    """Median (CPU, wall) seconds per call of ``fn`` over ``repeats`` blocks of about ``min_seconds``."""
+    c0 = time.process_time()
+    fn()
+    number = max(1, int(min_seconds / max(time.process_time() - c0, 1e-6)))
+    cpu: list = []
+    wall = _median_per_call(fn, repeats, number, cpu)
+    return cpu[0], wall
+
+
+def taper_sweep(record, heights=TAPER_HEIGHTS, *, sets: int = 10, seed: int = 12345, out=print) -> dict:
+    """Tapering buildings (:func:`tapering_building`) against the compiled tridiagonal RK4 loop
+    (:func:`tmd_bayes.physics._kernels.tridiag_rk4`, the fast path's own fallback), one thread: damping
+    proportional to stiffness and the issue's non-proportional taper, at each height: CPU and wall time per
+    evaluation of each, their ratio, the fallbacks over ``sets`` dampers within ±50 % of Den Hartog's (3 %
+    of the mass, top floor) plus the timed one, the fallbacks' dense eigen-solves, and the setup time."""
+    from threadpoolctl import threadpool_limits
+
+    from tmd_bayes.design.baselines import classical_tmd
+    from tmd_bayes.physics import _kernels as kern
+    from tmd_bayes.physics.fast import FastModel
+
+    rng = np.random.default_rng(seed)
+    u = np.ascontiguousarray(record.acc, dtype=float)
+    y = np.empty(u.size)
+    out(f"tapering buildings (one thread; per evaluation; {record.name}, {record.n} samples; mass to 0.6×, "
+        f"stiffness to 0.5× at the top, damping to 0.7× or proportional to stiffness; Den Hartog damper 3 % on "
+        f"the top floor) against the compiled tridiagonal RK4 (_kernels.tridiag_rk4):")
+    out(f"  {'damping':<16} {'floors':>6} {'path':<9} {'fast CPU':>9} {'wall':>9} {'tridiag CPU':>11} {'wall':>9} "
+        f"{'ratio':>7} {'fallbacks':>10} {'dense eig':>9} {'setup':>8}")
+    rows = []
+    with threadpool_limits(1):
+        for prop in (True, False):
+            for n in heights:
+                b = tapering_building(n, proportional=prop)
+                t0 = time.perf_counter()
+                fm = FastModel(b, record, threads=1)
+                setup = time.perf_counter() - t0
+                dh = classical_tmd(b, 0.03 * b.total_mass, "den_hartog")
+                th = np.array([dh.mass, dh.stiffness, dh.damping])
+                m, k, c = (np.ascontiguousarray(a) for a in (b.masses, b.stiffnesses, b.dampings))
+                f = n - 1
+                _, _, ss_fast, _ = fm.run(th, want_y=False)
+                ss_peer = kern.tridiag_rk4(m, k, c, f, th[0], th[1], th[2], record.dt, 1, u, y, False)
+                agree = abs(ss_fast - ss_peer) / ss_peer
+                cf, wf = _cpu_and_wall(lambda: fm.run(th, want_y=False))
+                cp, wp = _cpu_and_wall(lambda: kern.tridiag_rk4(m, k, c, f, th[0], th[1], th[2], record.dt, 1, u, y,
+                                                                False))
+                ev0, fb0 = fm.stats.evaluations, fm.stats.fallbacks
+                fm.run(th, want_y=False)
+                fm.run_batch(th * rng.uniform(0.5, 1.5, size=(sets, 3)))
+                nfb = fm.stats.fallbacks - fb0
+                nev = fm.stats.evaluations - ev0
+                path = "modal" if fm.bare.lam.size else "fallback"
+                name = "∝ stiffness" if prop else "to 0.7× (non-p.)"
+                rows.append(dict(proportional=prop, n=n, cpu_fast=cf, wall_fast=wf, cpu_peer=cp, wall_peer=wp,
+                                 fallbacks=nfb, evaluations=nev, dense=fm.stats.dense_eigensolves, agree=agree,
+                                 setup=setup, reason=fm.bare.reason))
+                out(f"  {name:<16} {n:>6} {path:<9} {format_time(cf):>9} {format_time(wf):>9} {format_time(cp):>11} "
+                    f"{format_time(wp):>9} {cp / cf:>6.2f}× {nfb:>4} of {nev:<3} {fm.stats.dense_eigensolves:>9} "
+                    f"{format_time(setup):>8}   (sum y² agrees to {agree:.0e})")
+    for r in rows:
+        if r["reason"]:
+            out(f"  {r['n']} floors, damping {'∝ stiffness' if r['proportional'] else 'to 0.7×'}: {r['reason']}")
+    ratio = np.array([r["cpu_peer"] / r["cpu_fast"] for r in rows])
+    ok = bool(np.all(ratio >= 1.0)) and all(r["fallbacks"] == 0 for r in rows)
+    i = int(np.argmin(ratio))
+    out(f"  target: tapering buildings ≥ 1× the tridiagonal RK4 at every height, no fallback: "
+        f"{'met' if ok else 'NOT met'} (lowest {ratio[i]:.2f}× at {rows[i]['n']} floors, "
+        f"{'proportional' if rows[i]['proportional'] else 'non-proportional'}; fallbacks "
+        f"{sum(r['fallbacks'] for r in rows)}, dense eigen-solves {sum(r['dense'] for r in rows)})")
+    return {"taper": rows}
+
+
 def _interleaved_cpu(fns, min_seconds: float = 0.1, repeats: int = 5) -> list[float]:
     """Median CPU seconds per call of each of ``fns``, their blocks interleaved and in alternating order
     (a b, b a, a b, ...) so that all see the same machine load and none is always first after a pause."""
@@ -461,6 +559,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--heights", default=",".join(map(str, HEIGHTS)),
                    help="floors of the height sweep against the compiled tridiagonal RK4 loop, comma-separated "
                         "(default 5,10,20,50,100,200,500,1000; 'none' skips)")
+    p.add_argument("--taper-heights", default=",".join(map(str, TAPER_HEIGHTS)),
+                   help="floors of the tapering buildings (proportional and non-proportional damping) timed "
+                        "against the compiled tridiagonal RK4 loop, comma-separated (default 100,300,1000; "
+                        "'none' skips)")
     p.add_argument("--batch-sizes", default=",".join(map(str, BATCH_SIZES)),
                    help="batch sizes of the per-set timing, comma-separated (default 1,10,100,1000,10000; "
                         "'none' skips)")
@@ -478,7 +580,7 @@ def check_arguments(args) -> None:
         raise UsageError(f"--iterations {args.iterations}: must be >= 0")
     if args.batch < 1:
         raise UsageError(f"--batch {args.batch}: must be >= 1")
-    for opt in ("heights", "batch_sizes"):
+    for opt in ("heights", "batch_sizes", "taper_heights"):
         setattr(args, opt + "_list", parse_int_list(getattr(args, opt), "--" + opt.replace("_", "-"), hi=100_000))
 
 
@@ -508,7 +610,7 @@ def main(argv=None) -> int:
         check_arguments(args)
         run_bench(args.model, repeats=args.repeats, iterations=args.iterations, batch=args.batch, seed=args.seed,
                   suite=None if args.suite == "none" else args.suite, heights=args.heights_list,
-                  batch_sizes_=args.batch_sizes_list)
+                  batch_sizes_=args.batch_sizes_list, taper_heights=args.taper_heights_list)
     except USER_ERRORS as e:
         print(f"{p.prog}: error: {e}", file=sys.stderr)
         return 2
