@@ -173,9 +173,10 @@ def test_stability_bound_is_an_upper_bound_and_decisions_agree(elcentro, n, prop
 @pytest.mark.slow
 def test_stability_decisions_near_the_limit_on_a_nearly_defective_building(elcentro):
     """300 floors, the issue's non-proportional taper (no bare modes): the fallback's decisions agree with
-    rk4_spectral_radius on dampers on both sides of the RK4 limit. Where the O(n) bound does not certify
-    stability, the compiled Aberth iteration does not converge on this building's nearly defective modes
-    and the decision is LAPACK's (counted; about a second each at 300 floors)."""
+    rk4_spectral_radius on dampers on both sides of the RK4 limit. The unstable ones are proven so in O(n)
+    by the damper's root, the stable ones certified by the bound, except in a narrow band just inside the
+    limit: there the compiled Aberth iteration does not converge on this building's nearly defective modes
+    and the decision is LAPACK's (counted; about half a second each at 300 floors)."""
     n = 300
     b = tapering_building(n, proportional=False)
     fm = FastModel(b, elcentro.segment(1.0))
@@ -185,4 +186,4 @@ def test_stability_decisions_near_the_limit_on_a_nearly_defective_building(elcen
         with threadpool_limits(1):
             exact = rk4_spectral_radius(state_space(M, C, K)[0], elcentro.dt)
         assert (fm.fallback_radius(t) > 1.0) == (exact > 1.0), (t, exact)
-    assert fm.stats.certified + fm.stats.dense_eigensolves <= 6
+    assert fm.stats.certified == 5 and fm.stats.dense_eigensolves <= 1

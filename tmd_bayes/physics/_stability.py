@@ -13,13 +13,17 @@ The RK4 stability polynomial R is analytic, so max |R(h z)| over D is taken on i
 modulus): the imaginary segment, the segment Re z = -c1/2, the arc |z| = sqrt(k1) between them, and the
 real segment. :func:`rk4_bound` samples that boundary and adds the Lipschitz margin of R between samples,
 so the value returned is an upper bound of the RK4 spectral radius max |R(h l)|^substeps. When it is at
-most 1 RK4 is stable for certain; when it is above 1 nothing is decided (the eigenvalues are needed).
+most 1 RK4 is stable for certain; when it is above 1 nothing is decided. Then :func:`damper_root_radius`
+may prove the opposite: Newton's method on det T(l) from the damper's own root finds the root through which
+a light, heavily damped or stiff damper makes RK4 unstable.
 """
 
 from __future__ import annotations
 
 import numpy as np
 from numba import njit
+
+from tmd_bayes.physics import _pencil as pen
 
 _jit = njit(cache=True, nogil=True, error_model="numpy")
 
@@ -115,3 +119,42 @@ def rk4_bound(bld, f, md, kk, cc, h, substeps):
         best = max(best, max(_absR(h * za), _absR(h * zb)) + lip * h * arc / 2.0)
         za = zb
     return best ** substeps
+
+
+NEWTON_MAXIT = 60
+NEWTON_TOL = 1e-13
+
+
+@_jit
+def damper_root_radius(m, k, c, f, md, kk, cc, h, substeps):
+    """RK4 growth factor |R(h l)|^substeps at the damper's root l of building + damper: Newton's method on
+    the damper's secular function F(l) = 1/(cc l + kk) + 1/(md l^2) + g(l), g(l) = [T_b(l)^-1]_ff of the
+    bare building by a tridiagonal solve (:func:`_pencil.resolvent_column`, O(n) per step;
+    g'(l) = -v^T T_b'(l) v), from the damper's fixed-base root (the fast real one when the damper alone is
+    overdamped, else the upper complex one). A light, heavily damped or stiff damper makes RK4 unstable
+    through this root: a value above 1 proves that RK4 is unstable (the root is a root of det T, whatever
+    the building's other roots). Returns -1 when Newton does not converge."""
+    n = m.size
+    p = np.empty(n, dtype=np.complex128)
+    q = np.empty(n, dtype=np.complex128)
+    v = np.empty(n, dtype=np.complex128)
+    b = cc / md
+    disc = b * b - 4.0 * kk / md
+    if disc >= 0.0:
+        z = complex(-0.5 * (b + np.sqrt(disc)), 0.0)
+    else:
+        z = complex(-0.5 * b, 0.5 * np.sqrt(-disc))
+    for _ in range(NEWTON_MAXIT):
+        g = pen.resolvent_column(z, m, k, c, f, p, q, v)
+        a2, a1, _ = pen.quadratic_forms(v, m, k, c)
+        ik = pen._inv(cc * z + kk)
+        im = pen._inv(md * z * z)
+        F = ik + im + g
+        Fp = -cc * ik * ik - 2.0 * im * pen._inv(z) - (2.0 * z * a2 + a1)
+        corr = F * pen._inv(Fp)
+        z = z - corr
+        if not (np.isfinite(z.real) and np.isfinite(z.imag)):
+            return -1.0
+        if corr.real * corr.real + corr.imag * corr.imag <= NEWTON_TOL * NEWTON_TOL * (z.real * z.real + z.imag * z.imag):
+            return _absR(h * z) ** substeps
+    return -1.0

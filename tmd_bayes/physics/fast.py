@@ -47,6 +47,7 @@ import scipy.linalg
 from threadpoolctl import threadpool_limits
 
 from tmd_bayes.physics import _kernels as kern
+from tmd_bayes.physics import _pencil as pen
 from tmd_bayes.physics import _secular as sec
 from tmd_bayes.physics import _stability as stab
 from tmd_bayes.physics.integrators import rk4_map, rk4_spectral_radius
@@ -124,17 +125,6 @@ ILL_CONDITIONED = "bare damped modes ill-conditioned"
 OVERDAMPED = "bare building has real (overdamped) modes"
 
 
-def mode_condition(lam, phi, m, C, K) -> np.ndarray:
-    """Eigenvalue condition numbers of damped modes of the pencil l^2 M + l C + K (Tisseur 2000):
-    (|l|^2 ||M|| + |l| ||C|| + ||K||) ||x||^2 / (|l| |x^T (2 l M + C) x|), 2-norms bounded by row sums.
-    Large values (1e8 and more) mean the mode is nearly defective: its eigenvalue moves by that times a
-    relative perturbation of the building's data, and no modal expansion in double precision is exact."""
-    nm, nc, nk = float(np.max(m)), float(np.max(np.abs(C).sum(axis=1))), float(np.max(np.abs(K).sum(axis=1)))
-    a = np.abs(np.einsum("ij,ij->j", phi, 2.0 * lam[None, :] * m[:, None] * phi + C @ phi))
-    al = np.abs(lam)
-    return (al * al * nm + al * nc + nk) * np.sum(np.abs(phi) ** 2, axis=0) / np.maximum(al * a, 1e-300)
-
-
 def bare_modes(building: Building, f: int, outputs=None) -> BareModes:
     """The bare building's damped modes and the secular solver's data for a damper on floor ``f`` (0-based).
 
@@ -149,8 +139,10 @@ def bare_modes(building: Building, f: int, outputs=None) -> BareModes:
     Story damping proportional to story stiffness (c_j / k_j the same for every story, as in the paper and
     the height family of the model files) has the undamped mode shapes: the symmetric tridiagonal
     eigenproblem of M^-1/2 K M^-1/2 (scipy ``eigh_tridiagonal``, O(n^2)) gives them, at any height and for
-    any masses and stiffnesses (a tapering building included). Otherwise the modes come from the 2n x 2n
-    state matrix (LAPACK, once per building). Linear algebra here runs on one thread.
+    any masses and stiffnesses (a tapering building included). Otherwise the eigenvalues come from the 2n x 2n
+    state matrix (LAPACK ``eigvals``, once per building) and the vectors and weights from twisted
+    factorizations of the tridiagonal pencil at each eigenvalue (:mod:`tmd_bayes.physics._pencil`, O(n) per
+    mode). Linear algebra here runs on one thread.
 
     The modes are used only if their weights pass the partial-fraction identities of T_b^-1 at the damper
     floor (sum of w = 0, sum of l w = 1/m_f over all 2n poles, to 1e-8 of sum |l w|). A bare building with
@@ -159,7 +151,7 @@ def bare_modes(building: Building, f: int, outputs=None) -> BareModes:
     non-proportional and the modes are nearly defective: in a tall building whose story properties change
     smoothly with height (tapering) the closely spaced high modes are coupled by the damping much more
     strongly than they are apart, and their eigenvalue condition numbers (``condition``,
-    :func:`mode_condition`) reach 1e15 at 300 floors; no modal expansion in double precision is exact
+    :func:`_pencil.mode_weights`) reach 1e15 at 300 floors; no modal expansion in double precision is exact
     there, whatever the eigen-solver (docs/guide/tall-buildings.md).
     """
     outputs = (building.n_floors - 1,) if outputs is None else tuple(int(o) for o in outputs)
@@ -168,8 +160,11 @@ def bare_modes(building: Building, f: int, outputs=None) -> BareModes:
     ratio = c / k
     M, C, K = assemble(building)
     prop = bool(np.all(np.abs(ratio - ratio[0]) <= 1e-12 * max(ratio[0], 1e-300)))
-    with threadpool_limits(1):
-        if prop:
+    W = np.empty((2 + len(outputs), n), dtype=np.complex128)
+    kappa = float("nan")
+    spectrum = None
+    if prop:
+        with threadpool_limits(1):  # (the product m @ phi too: the same rounding as on one thread always)
             a = float(ratio[0])
             sq = np.sqrt(m)
             d = (k + np.append(k[1:], 0.0)) / m
@@ -183,34 +178,38 @@ def bare_modes(building: Building, f: int, outputs=None) -> BareModes:
                 return _empty_bare(f, outputs, OVERDAMPED)
             lam = -0.5 * a * w2 + 1j * np.sqrt(disc)
             anorm = 2.0 * lam + a * w2  # phi^T (2 l M + C) phi with phi^T M phi = 1, phi^T C phi = a w^2
-        else:
-            A, _ = state_space(M, C, K)
-            ev, V = np.linalg.eig(A)
-            up = ev.imag > 0
-            if int(up.sum()) != n:
-                return _empty_bare(f, outputs, OVERDAMPED, ev)
-            lam = ev[up]
-            phi = V[:n, up]
-            anorm = np.einsum("ij,ij->j", phi, 2.0 * lam[None, :] * m[:, None] * phi + C @ phi)
-            spectrum = ev
-    o = np.argsort(lam.imag, kind="stable")
-    lam, phi, anorm = np.ascontiguousarray(lam[o]), phi[:, o], anorm[o]
-    pf = phi[f] / anorm
-    W = np.empty((2 + len(outputs), n), dtype=np.complex128)
-    W[0] = phi[f] * pf
-    W[1] = (m @ phi) * pf
-    for i, r in enumerate(outputs):
-        W[2 + i] = phi[r] * pf
+            o = np.argsort(lam.imag, kind="stable")
+            lam, phi, anorm = np.ascontiguousarray(lam[o]), phi[:, o], anorm[o]
+            pf = phi[f] / anorm
+            W[0] = phi[f] * pf
+            W[1] = (m @ phi) * pf
+            for i, r in enumerate(outputs):
+                W[2 + i] = phi[r] * pf
+    else:
+        # the eigenvalues from the state matrix (LAPACK, once per building, no eigenvectors), the vectors and
+        # weights from twisted factorizations of the tridiagonal pencil, O(n) per mode (_pencil)
+        A, _ = state_space(M, C, K)
+        with threadpool_limits(1):
+            spectrum = np.linalg.eigvals(A)
+        up = spectrum.imag > 0
+        if int(up.sum()) != n:
+            return _empty_bare(f, outputs, OVERDAMPED, spectrum)
+        lam = spectrum[up]
+        lam = np.ascontiguousarray(lam[np.argsort(lam.imag, kind="stable")])
+        norms = np.array([float(np.max(m)), float(np.max(np.abs(C).sum(axis=1))), float(np.max(np.abs(K).sum(axis=1)))])
+        cond = np.empty(n)
+        pen.mode_weights(lam, np.ascontiguousarray(m), np.ascontiguousarray(k), np.ascontiguousarray(c), int(f),
+                         np.array(outputs, dtype=np.int64), norms, W, cond)
+        kappa = float(np.max(cond))
     # partial fractions of T_b^-1 at the damper floor: sum over all 2n poles of w is 0, of l w is 1/m_f
     s0 = 2.0 * W[0].real.sum()
     s1 = 2.0 * (lam * W[0]).real.sum()
     scale = 2.0 * np.abs(lam * W[0]).sum()
     if not (np.all(np.isfinite(W)) and abs(s0) <= 1e-8 * scale and abs(s1 * m[f] - 1.0) <= 1e-8 * scale * m[f]):
-        kappa = float(np.max(mode_condition(lam, phi, m, C, K))) if not prop else float("nan")
         off = max(abs(s0), abs(s1 - 1.0 / m[f])) / scale
         return _empty_bare(f, outputs, f"{ILL_CONDITIONED} (partial-fraction identities off by {off:.1e}, 1e-8 "
                            f"allowed; largest eigenvalue condition number {kappa:.1e})",
-                           None if prop else spectrum, kappa)
+                           spectrum, kappa)
     idx = np.arange(n)
     lo = np.maximum(idx - sec.KWIN, 0).astype(np.int64)
     hi = np.minimum(idx + sec.KWIN, n - 1).astype(np.int64)
@@ -220,7 +219,7 @@ def bare_modes(building: Building, f: int, outputs=None) -> BareModes:
     if n <= 2 * sec.KWIN + 1:
         D[:] = 0.0  # the far sum is the conjugates only: direct is cheaper than the series
     sp = np.concatenate([lam, lam.conj()]) if prop else spectrum
-    return BareModes(lam, W, lo, hi, H, D, int(f), outputs, prop, sp)
+    return BareModes(lam, W, lo, hi, H, D, int(f), outputs, prop, sp, "", kappa)
 
 
 @dataclass
@@ -230,7 +229,8 @@ class FastStats:
     evaluations: int = 0
     fallbacks: int = 0
     reasons: dict = field(default_factory=dict)
-    #: fallbacks whose RK4 stability the O(n) bound decided (:func:`_stability.rk4_bound`: no eigenvalues)
+    #: fallbacks whose RK4 stability was decided in O(n) without the eigenvalues: stable by the bound
+    #: (:func:`_stability.rk4_bound`), or unstable by the damper's root (:func:`_stability.damper_root_radius`)
     certified: int = 0
     #: dense (LAPACK) eigen-solves of a fallback's stability test (the compiled Aberth iteration did not
     #: converge); 0 in normal use
@@ -392,7 +392,8 @@ class FastModel:
     def fallback_radius(self, theta_si, rho: float = -1.0) -> float:
         """The RK4 stability decision of a fallback: ``rho`` when known (>= 0), else the O(n) bound
         (:meth:`rk4_bound`) when it certifies stability (then 1.0 is returned: RK4 is stable), else the
-        spectral radius from the secular eigenvalues (:meth:`eigenvalues`, when the bare modes exist and
+        growth factor at the damper's root (:func:`_stability.damper_root_radius`) when that proves
+        instability (> 1: the radius is at least this), else the spectral radius from the secular eigenvalues (:meth:`eigenvalues`, when the bare modes exist and
         the iteration converges), else :meth:`spectral_radius`. Never a dense eigen-solve unless the
         compiled iteration of :meth:`spectral_radius` fails (counted in ``stats.dense_eigensolves``)."""
         if rho >= 0.0:
@@ -401,6 +402,12 @@ class FastModel:
         if b <= 1.0:
             self.stats.certified += 1
             return b
+        md, kk, cc = (float(x) for x in theta_si)
+        m, k, c = self._mkc
+        r = float(stab.damper_root_radius(m, k, c, self._f, md, kk, cc, self._h, self._substeps))
+        if r > 1.0:
+            self.stats.certified += 1
+            return r  # a root with |R(h l)|^s > 1: unstable for certain (the radius is at least this)
         if self._bare.lam.size:
             lam, sweeps = self.eigenvalues(theta_si)
             if sweeps > 0 and np.all(np.isfinite(lam)):

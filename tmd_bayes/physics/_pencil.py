@@ -1,0 +1,179 @@
+"""Compiled (numba) weights of the bare shear building's damped modes from their eigenvalues, O(n) per mode.
+
+The bare building's quadratic pencil T(mu) = mu^2 M + mu C + K is complex symmetric and tridiagonal (floor j,
+0-based, is tied to floor j - 1 by story j, and floor 0 to the ground):
+
+    T[j, j]     = t_j(mu) = mu^2 m_j + mu (c_j + c_(j+1)) + (k_j + k_(j+1))     (c_n = k_n = 0)
+    T[j, j - 1] = o_j(mu) = -(mu c_j + k_j)                                     (j >= 1)
+
+Given an eigenvalue lam (LAPACK's, of the state matrix, once per building), its eigenvector comes from the
+twisted factorization of T(lam): the pivots from below p_j = t_j - o_j^2 / p_(j-1) and from above
+q_j = t_j - o_(j+1)^2 / q_(j+1), the twisted pivots gamma_r = p_r + q_r - t_r, and x with x_r = 1 at the twist
+r of smallest |gamma_r| (where the mode is largest; Dhillon & Parlett's choice for the symmetric tridiagonal
+problem): x_j = -o_(j+1) x_(j+1) / p_j below r and x_j = -o_j x_(j-1) / q_j above it. Solving outwards from
+the floor where the mode lives keeps a mode that is exponentially small on part of the building accurate
+where it is small (the high modes of a tall tapering building live in its stiff lower floors), which an
+eigenvector of the dense state matrix is not: its tiny entries carry an absolute error of the largest one.
+It is O(n) per mode (O(n^2) for the building), against O(n^3) for LAPACK's eigenvectors.
+
+The quadratic forms are those of a shear building: x^T K x = sum_j k_j (x_j - x_(j-1))^2 (the same for C),
+x^T M x = sum_j m_j x_j^2 (no conjugation: the pencil is complex symmetric).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numba import njit
+
+from tmd_bayes.physics._secular import _abs2, _inv
+
+_jit = njit(cache=True, nogil=True, error_model="numpy")
+
+TINY = 1e-300
+
+
+@_jit
+def _pivot(p):
+    """A pivot that is exactly zero is replaced by a tiny one (the next pivot then takes its o^2 / p as the
+    limit; the standard remedy of the tridiagonal recurrences)."""
+    if p.real == 0.0 and p.imag == 0.0:
+        return complex(TINY, 0.0)
+    return p
+
+
+@_jit
+def twisted_vector(mu, m, k, c, p, q, x):
+    """The null vector of T(mu) by the twisted factorization (module docstring) into x (n,), x_r = 1 at the
+    twist r of smallest |gamma_r|; p, q (n,) complex scratch. Returns (r, eta): eta the backward error of
+    (mu, x), |gamma_r| / sum_j s_j |x_j| (T(mu) x = gamma_r e_r exactly; s_j the absolute row sum of
+    row j of T(mu)): rounding level (about 1e-16) at an eigenvalue, whatever its condition."""
+    n = m.size
+    # pivots from below
+    for j in range(n):
+        cu = c[j + 1] if j + 1 < n else 0.0
+        ku = k[j + 1] if j + 1 < n else 0.0
+        t = mu * mu * m[j] + mu * (c[j] + cu) + (k[j] + ku)
+        if j > 0:
+            o = -(mu * c[j] + k[j])
+            t = t - o * o * _inv(p[j - 1])
+        p[j] = _pivot(t)
+    # pivots from above and the twisted pivots
+    best = n - 1
+    bg = np.inf
+    for j in range(n - 1, -1, -1):
+        cu = c[j + 1] if j + 1 < n else 0.0
+        ku = k[j + 1] if j + 1 < n else 0.0
+        t = mu * mu * m[j] + mu * (c[j] + cu) + (k[j] + ku)
+        tq = t
+        if j + 1 < n:
+            o = -(mu * c[j + 1] + k[j + 1])
+            tq = t - o * o * _inv(q[j + 1])
+        q[j] = _pivot(tq)
+        g = _abs2(p[j] + q[j] - t)
+        if g < bg:
+            bg = g
+            best = j
+    r = best
+    x[r] = 1.0 + 0j
+    for j in range(r - 1, -1, -1):
+        x[j] = (mu * c[j + 1] + k[j + 1]) * x[j + 1] * _inv(p[j])
+    for j in range(r + 1, n):
+        x[j] = (mu * c[j] + k[j]) * x[j - 1] * _inv(q[j])
+    am = np.sqrt(_abs2(mu))
+    scale = 0.0
+    for j in range(n):
+        cu = c[j + 1] if j + 1 < n else 0.0
+        ku = k[j + 1] if j + 1 < n else 0.0
+        s = am * am * m[j] + am * (c[j] + cu) + (k[j] + ku)
+        if j > 0:
+            s += np.sqrt(_abs2(mu * c[j] + k[j]))
+        if j + 1 < n:
+            s += np.sqrt(_abs2(mu * cu + ku))
+        scale += s * np.sqrt(_abs2(x[j]))
+    return r, np.sqrt(bg) / scale
+
+
+@_jit
+def quadratic_forms(x, m, k, c):
+    """(x^T M x, x^T C x, x^T K x) of the shear building (no conjugation: the pencil is complex symmetric)."""
+    a2 = 0j
+    a1 = 0j
+    a0 = 0j
+    prev = 0j
+    for j in range(x.size):
+        d = x[j] - prev
+        dd = d * d
+        a2 += m[j] * x[j] * x[j]
+        a1 += c[j] * dd
+        a0 += k[j] * dd
+        prev = x[j]
+    return a2, a1, a0
+
+
+@_jit
+def mode_weights(lam, m, k, c, f, outputs, norms, W, cond):
+    """The secular solver's weight rows of the damped modes ``lam`` (n,) for a damper on floor f: the
+    vector x of each (:func:`twisted_vector`), its norm a = x^T T'(lam) x = 2 lam x^T M x + x^T C x, and
+    W[0] = x_f^2 / a, W[1] = (sum_j m_j x_j) x_f / a, W[2 + i] = x_(outputs[i]) x_f / a.
+
+    cond (n,) gets each eigenvalue's condition number (Tisseur 2000),
+    (|l|^2 ||M|| + |l| ||C|| + ||K||) ||x||^2 / (|l| |a|), with ``norms`` = (||M||, ||C||, ||K||): values of
+    1e8 and more mark a nearly defective mode, whose eigenvalue moves by that times a relative perturbation
+    of the building's data. Returns the largest backward error of the pairs (:func:`twisted_vector`)."""
+    n = m.size
+    p = np.empty(n, dtype=np.complex128)
+    q = np.empty(n, dtype=np.complex128)
+    x = np.empty(n, dtype=np.complex128)
+    worst = 0.0
+    for i in range(lam.size):
+        mu = lam[i]
+        _, eta = twisted_vector(mu, m, k, c, p, q, x)
+        worst = max(worst, eta)
+        a2, a1, _ = quadratic_forms(x, m, k, c)
+        a = 2.0 * mu * a2 + a1
+        pf = x[f] * _inv(a)
+        mx = 0j
+        xx = 0.0
+        for j in range(n):
+            mx += m[j] * x[j]
+            xx += _abs2(x[j])
+        W[0, i] = x[f] * pf
+        W[1, i] = mx * pf
+        for r in range(outputs.size):
+            W[2 + r, i] = x[outputs[r]] * pf
+        al = np.sqrt(_abs2(mu))
+        cond[i] = (al * al * norms[0] + al * norms[1] + norms[2]) * xx / max(al * np.sqrt(_abs2(a)), 1e-300)
+    return worst
+
+
+@_jit
+def resolvent_column(mu, m, k, c, f, p, q, v):
+    """v = T(mu)^-1 e_f of the bare pencil by the factorization twisted at f (pivots from below up to f,
+    from above down to f; p, q (n,) scratch): O(n), stable away from the eigenvalues. Returns v_f, the
+    bare building's g(mu) = [T(mu)^-1]_ff of the secular equation."""
+    n = m.size
+    for j in range(f + 1):
+        cu = c[j + 1] if j + 1 < n else 0.0
+        ku = k[j + 1] if j + 1 < n else 0.0
+        t = mu * mu * m[j] + mu * (c[j] + cu) + (k[j] + ku)
+        if j > 0:
+            o = -(mu * c[j] + k[j])
+            t = t - o * o * _inv(p[j - 1])
+        p[j] = _pivot(t)
+    tf = 0j
+    for j in range(n - 1, f - 1, -1):
+        cu = c[j + 1] if j + 1 < n else 0.0
+        ku = k[j + 1] if j + 1 < n else 0.0
+        t = mu * mu * m[j] + mu * (c[j] + cu) + (k[j] + ku)
+        if j == f:
+            tf = t
+        if j + 1 < n:
+            o = -(mu * c[j + 1] + k[j + 1])
+            t = t - o * o * _inv(q[j + 1])
+        q[j] = _pivot(t)
+    v[f] = _inv(_pivot(p[f] + q[f] - tf))
+    for j in range(f - 1, -1, -1):
+        v[j] = (mu * c[j + 1] + k[j + 1]) * v[j + 1] * _inv(p[j])
+    for j in range(f + 1, n):
+        v[j] = (mu * c[j] + k[j]) * v[j - 1] * _inv(q[j])
+    return v[f]
