@@ -155,6 +155,6 @@ def damper_root_radius(m, k, c, f, md, kk, cc, h, substeps):
         z = z - corr
         if not (np.isfinite(z.real) and np.isfinite(z.imag)):
             return -1.0
-        if corr.real * corr.real + corr.imag * corr.imag <= NEWTON_TOL * NEWTON_TOL * (z.real * z.real + z.imag * z.imag):
+        if pen._abs2(corr) <= NEWTON_TOL * NEWTON_TOL * pen._abs2(z):
             return _absR(h * z) ** substeps
     return -1.0

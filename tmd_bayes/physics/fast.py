@@ -28,8 +28,10 @@ Method (per parameter set θ; O(n) for the eigen-solve, O(n) per record sample f
    compiled tridiagonal loop :func:`_kernels.tridiag_rk4` (O(n) per step; no dense map, no LAPACK per call);
    :class:`FastStats` counts the fallbacks. So does every θ of a building without usable bare modes
    (:func:`bare_modes`: overdamped, or non-proportionally damped and nearly defective). A fallback's RK4
-   stability is decided by an O(n) bound of the eigenvalues (:mod:`tmd_bayes.physics._stability`) when
-   that certifies it, else by the compiled Aberth iteration on det T(l); LAPACK only if that fails.
+   stability is decided in O(n) (:mod:`tmd_bayes.physics._stability`) by a bound of the eigenvalues when
+   that certifies it, or by the damper's root when that proves instability; else from the eigenvalues (the
+   secular ones, or the compiled Aberth iteration on det T(l)); LAPACK only if that fails
+   (:meth:`FastModel.fallback_radius`).
 
 :class:`FastModel` holds what does not depend on θ.
 """
@@ -392,10 +394,11 @@ class FastModel:
     def fallback_radius(self, theta_si, rho: float = -1.0) -> float:
         """The RK4 stability decision of a fallback: ``rho`` when known (>= 0), else the O(n) bound
         (:meth:`rk4_bound`) when it certifies stability (then 1.0 is returned: RK4 is stable), else the
-        growth factor at the damper's root (:func:`_stability.damper_root_radius`) when that proves
-        instability (> 1: the radius is at least this), else the spectral radius from the secular eigenvalues (:meth:`eigenvalues`, when the bare modes exist and
-        the iteration converges), else :meth:`spectral_radius`. Never a dense eigen-solve unless the
-        compiled iteration of :meth:`spectral_radius` fails (counted in ``stats.dense_eigensolves``)."""
+        growth factor at the damper's root (:func:`_stability.damper_root_radius`, O(n) per Newton step)
+        when that proves instability (> 1: the radius is at least this), else the spectral radius from the
+        secular eigenvalues (:meth:`eigenvalues`, when the bare modes exist and the iteration converges),
+        else :meth:`spectral_radius`. Never a dense eigen-solve unless the compiled iteration of
+        :meth:`spectral_radius` fails (counted in ``stats.dense_eigensolves``)."""
         if rho >= 0.0:
             return rho
         b = self.rk4_bound(theta_si)

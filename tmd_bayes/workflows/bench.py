@@ -6,6 +6,8 @@ file's building and record (default: the paper's 10-story building under El Cent
 * median wall time of one log-likelihood evaluation with the reference per-step numpy RK4 loop
   (:func:`integrators.rk4_reference`) and with the fast path, and their ratio;
 * the time of one ``loglike_batch`` call on 1,000 parameter sets drawn from the model's priors;
+* tapering buildings (:func:`taper_sweep`: damping proportional to stiffness and not) at 100, 300 and 1,000
+  floors against the compiled tridiagonal RK4 loop, with their fallbacks;
 * the wall time of one Metropolis-Hastings chain (:func:`tmd_bayes.inference.mh.run_chain`, ``--iterations``);
 * peak memory: Python allocations (tracemalloc) of a batch and of a chain segment, the stored chain's size,
   and the process's maximum resident set size.
