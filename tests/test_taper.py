@@ -187,3 +187,35 @@ def test_stability_decisions_near_the_limit_on_a_nearly_defective_building(elcen
             exact = rk4_spectral_radius(state_space(M, C, K)[0], elcentro.dt)
         assert (fm.fallback_radius(t) > 1.0) == (exact > 1.0), (t, exact)
     assert fm.stats.certified == 5 and fm.stats.dense_eigensolves <= 1
+
+
+def test_twisted_factorization_weights_and_resolvent_against_dense_linear_algebra():
+    """The pencil's O(n) kernels against dense numpy on a random non-proportionally damped building: the
+    weight rows from twisted factorizations equal those from LAPACK's eigenvectors of the state matrix, and
+    the resolvent column T(mu)^-1 e_f equals a dense solve."""
+    from tmd_bayes.physics import _pencil as pen
+
+    rng = np.random.default_rng(SEED + 5)
+    n, f = 12, 7
+    b = Building(360 * TONNE * rng.uniform(0.7, 1.3, n), 650 * MEGA * rng.uniform(0.7, 1.3, n),
+                 6.2 * MEGA * rng.uniform(0.5, 1.5, n))
+    m, k, c = b.masses, b.stiffnesses, b.dampings
+    M, C, K = assemble(b)
+    ev, V = np.linalg.eig(state_space(M, C, K)[0])
+    up = ev.imag > 0
+    lam, phi = ev[up], V[:n, up]
+    a = np.einsum("ij,ij->j", phi, 2.0 * lam[None, :] * m[:, None] * phi + C @ phi)
+    ref = np.vstack([phi[f] ** 2 / a, (m @ phi) * phi[f] / a, phi[n - 1] * phi[f] / a, phi[2] * phi[f] / a])
+    W = np.empty((4, n), dtype=complex)
+    cond = np.empty(n)
+    norms = np.array([m.max(), np.abs(C).sum(axis=1).max(), np.abs(K).sum(axis=1).max()])
+    eta = pen.mode_weights(np.ascontiguousarray(lam), m, k, c, f, np.array([n - 1, 2]), norms, W, cond)
+    assert np.max(np.abs(W - ref)) < 1e-10 * np.max(np.abs(ref)) and eta < 1e-14
+    assert np.all((cond >= 1.0) & (cond < 1e3))  # a well-conditioned building
+    p, q, v = (np.empty(n, dtype=complex) for _ in range(3))
+    for mu in (0.3 + 2.0j, -5.0 + 40.0j, 10.0j):
+        g = pen.resolvent_column(mu, m, k, c, f, p, q, v)
+        e = np.zeros(n)
+        e[f] = 1.0
+        x = np.linalg.solve(mu * mu * M + mu * C + K, e)
+        assert np.max(np.abs(v - x)) < 1e-12 * np.max(np.abs(x)) and g == v[f]
