@@ -374,13 +374,17 @@ def test_bench_prints_units_and_ratios(capsys):
 
     assert main(["bench", "--repeats", "1", "--iterations", "300", "--batch", "40", "--heights", "5,10",
                  "--batch-sizes", "1,10", "--suite", "none", "--buildings", "10", "--gradient-heights", "none",
-                 "--nuts-draws", "0"]) == 0
+                 "--nuts-draws", "0", "--taper-heights", "20"]) == 0
     out = capsys.readouterr().out
     line = next(ln for ln in out.splitlines() if ln.startswith("uncertain building, 10 floors"))
     assert "per (θ, building draw) CPU" in line and "(target ≤ 1.2×" in line
     # the height sweep against the compiled tridiagonal RK4 loop, and the batch sizes, with their targets
-    rows = [ln.split() for ln in out.splitlines() if "(sum y² agrees to" in ln]
+    rows = [ln.split() for ln in out.splitlines() if "(sum y² agrees to" in ln and ln.split()[0].isdigit()]
     assert [r[0] for r in rows] == ["5", "10"]
+    # the tapering buildings: both dampings at 20 floors, on the modal path, no fallback, the target line
+    taper = [ln for ln in out.splitlines() if "(sum y² agrees to" in ln and not ln.split()[0].isdigit()]
+    assert len(taper) == 2 and all(" 20 modal " in ln and " 0 of 11 " in ln for ln in taper)
+    assert "target: tapering buildings ≥ 1× the tridiagonal RK4 at every height, no fallback:" in out
     for ln in out.splitlines():
         if "(sum y² agrees to" in ln:
             assert float(ln.rsplit("to", 1)[1].strip(" )")) < 1e-10
