@@ -5,28 +5,28 @@ Values are written in the paper's units, with the unit in the key name (``floor_
 strictly: an unknown key (a typo such as ``sigma`` for ``sd``) is an error naming the file,
 the section and the key. See ``models/paper_10story.toml`` for the format.
 
-Sections
---------
-``[building]``      floors, floor_mass_t, story_stiffness_MN_per_m, story_damping_MNs_per_m
-                    (numbers for a uniform building, or lists of length ``floors``); optional
-                    story_height_m (number or list) for drift ratios; or, instead of
-                    story_stiffness_MN_per_m, the height rule period_per_floor_s (T1 = period_per_floor_s ·
-                    floors, one story stiffness for all stories: ``Building.with_period``)
-``[record]``        name = "elcentro"  or  path = "...", with optional units, dt, format;  or a suite:
-                    suite = "fema-p695-farfield" | "fema-p695-nearfield" | "folder/*.AT2" (glob), with
-                    components = "both" | "a" | "b" and scaling = "normalized" | "recorded" (FEMA sets)
-``[simulation]``    method = "rk4" | "exact" | "newmark" | "newmark-linear" | "central-difference" |
-                    "generalized-alpha", substeps, rho_inf (generalized-α's ρ∞ in [0, 1])
-``[tmd]``           floor (optional, default top); sub-tables are named cases, each with
-                    mass_t or mass_fraction, stiffness_MN_per_m, damping_MNs_per_m, source
-``[likelihood]``    sigma_m (σ_data in m, the paper's top-displacement objective), or
-                    quantity = "NAME" | ["NAME", ...] with a table [likelihood.NAME] per quantity holding
-                    its σ: sigma_m (top_displacement, displacement, stroke; drift in m), sigma_ratio
-                    (drift ratio, needs story_height_m), sigma_m_per_s2 (acceleration), sigma_MN
-                    (base_shear); optional stroke_limit_m (peak damper stroke allowed, m);
-                    aggregate = "normalized" | "sum" (suites only)
-``[priors.NAME]``   family + the family's parameters, for NAME in m_d, k_d, c_d
-``[sampler]``       iterations, burn, thin, chains, seed, adapt, bins, initial.{m_d,k_d,c_d}, step.{...}
+The sections::
+
+    [building]          floors, floor_mass_t, story_stiffness_MN_per_m, story_damping_MNs_per_m
+                        (numbers for a uniform building, or lists of length floors); optional
+                        story_height_m (number or list) for drift ratios; or, instead of
+                        story_stiffness_MN_per_m, the height rule period_per_floor_s (T1 = period_per_floor_s ·
+                        floors, one story stiffness for all stories: Building.with_period)
+    [record]            name = "elcentro"  or  path = "...", with optional units, dt, format;  or a suite:
+                        suite = "fema-p695-farfield" | "fema-p695-nearfield" | "folder/*.AT2" (glob), with
+                        components = "both" | "a" | "b" and scaling = "normalized" | "recorded" (FEMA sets)
+    [simulation]        method = "rk4" | "exact" | "newmark" | "newmark-linear" | "central-difference" |
+                        "generalized-alpha", substeps, rho_inf (generalized-α's ρ∞ in [0, 1])
+    [tmd]               floor (optional, default top); sub-tables are named cases, each with
+                        mass_t or mass_fraction, stiffness_MN_per_m, damping_MNs_per_m, source
+    [likelihood]        sigma_m (σ_data in m, the paper's top-displacement objective), or
+                        quantity = "NAME" | ["NAME", ...] with a table [likelihood.NAME] per quantity holding
+                        its σ: sigma_m (top_displacement, displacement, stroke; drift in m), sigma_ratio
+                        (drift ratio, needs story_height_m), sigma_m_per_s2 (acceleration), sigma_MN
+                        (base_shear); optional stroke_limit_m (peak damper stroke allowed, m);
+                        aggregate = "normalized" | "sum" (suites only)
+    [priors.NAME]       family + the family's parameters, for NAME in m_d, k_d, c_d
+    [sampler]           iterations, burn, thin, chains, seed, adapt, bins, initial.{m_d,k_d,c_d}, step.{...}
 """
 
 from __future__ import annotations

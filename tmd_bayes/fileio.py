@@ -202,7 +202,7 @@ class OutputKind:
     """What an output is, and how to tell an existing file of ours of that kind.
 
     ``refusal(path)`` returns None when the existing ``path`` may be replaced, else the reason (the text
-    after ``--out PATH: ``).
+    after ``--out PATH:``).
     """
 
     name: str

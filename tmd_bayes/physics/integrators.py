@@ -24,7 +24,7 @@ __all__ = ["rk4", "rk4_reference", "rk4_map", "foh_map", "run_map", "rk4_polynom
 
 
 def rk4(f, y0, t, args=()):
-    """Classic RK4 for y' = f(t, y, *args) on the grid t.
+    """Classic RK4 for y' = f(t, y, ``*args``) on the grid t.
 
     Parameters
     ----------

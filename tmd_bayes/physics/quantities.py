@@ -15,14 +15,16 @@ quantity                  rows                                                  
 ``top_displacement``      x_n (the paper's objective)                                   m
 ``displacement``          x_j, every floor j = 1..n                                     m
 ``drift``                 x_j - x_(j-1), every story (x_0 = 0, the ground); divided     m (ratio: -)
-                          by the story height h_j where heights are given (drift ratio)
+                          by the story height h_j where heights are given (the drift
+                          ratio)
 ``acceleration``          absolute floor acceleration x_j'' + a_g, every floor: P       m/s^2
                           picks x_j'' = (A z + B u)_j' and d = 1 adds the ground; the
                           relative acceleration's feed-through (B_j' = -1) and the
                           ground (+1) cancel, so D = 0 -- the floor's absolute
                           acceleration is its spring and damper forces over its mass
 ``base_shear``            k_1 x_1 + c_1 x_1': the first story's force on the ground     N
-                          (= -sum_i m_i (x_i'' + a_g) over every mass, damper included)
+                          (= -sum_i m_i (x_i'' + a_g) over every mass, the damper
+                          included)
 ``stroke``                x_d - x_f: the damper's travel relative to the floor it       m
                           hangs from (needs a damper)
 ========================  ===========================================================  ======================

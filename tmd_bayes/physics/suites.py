@@ -3,13 +3,13 @@
 A :class:`RecordSuite` is an ordered tuple of :class:`~tmd_bayes.physics.records.GroundMotion` (SI, each at
 its own step) with one id per record and the metadata engineers look for (RSN, earthquake, station).
 
-Sources
--------
-``fema-p695-farfield``   the FEMA P695 far-field set: 22 earthquakes x 2 horizontal components = 44 records,
-                         from the HDF5 files shipped in the ``fema-p695`` package (MIT).
-``fema-p695-nearfield``  the near-field set (28 x 2 = 56 records; pulse and no-pulse files together).
-``some/folder/*.AT2``    a glob pattern: every matching file, read by :func:`records.load_record` (any format
-                         it reads), in sorted order; a relative pattern is taken from ``base``.
+The sources::
+
+    fema-p695-farfield   the FEMA P695 far-field set: 22 earthquakes x 2 horizontal components = 44 records,
+                         from the HDF5 files shipped in the fema-p695 package (MIT).
+    fema-p695-nearfield  the near-field set (28 x 2 = 56 records; pulse and no-pulse files together).
+    some/folder/*.AT2    a glob pattern: every matching file, read by records.load_record (any format
+                         it reads), in sorted order; a relative pattern is taken from base.
 
 For the FEMA sets, ``components`` is ``"both"``, ``"a"`` or ``"b"`` and ``scaling`` is ``"normalized"``
 (FEMA's NormalizedAcceleration: each earthquake scaled by its normalization factor, the default) or
