@@ -5,6 +5,7 @@ Build from the repository root (warnings are errors, as in .ci/run)::
     .venv/bin/python -m sphinx -W --keep-going -b html docs docs/_build/html
 """
 
+import logging
 import re
 import sys
 from pathlib import Path
@@ -71,5 +72,15 @@ def _plain_bars(app, what, name, obj, options, lines):
         lines[i] = _ABS.sub(lambda m: "\\|" + m.group(1) + "\\|", line)
 
 
+class _GuideGlobMayBeEmpty(logging.Filter):
+    """The user guide's toctree lists its pages in reading order, then globs ``guide/*`` so that a page added later
+    appears without an edit here; that glob matching nothing new (every page already listed) is no fault. Sphinx
+    gives this warning no type to suppress it by, so it is filtered by its text: only for ``guide/*``."""
+
+    def filter(self, record):
+        return not ("toctree glob pattern" in str(record.msg) and record.args and record.args[0] == "guide/*")
+
+
 def setup(app):
     app.connect("autodoc-process-docstring", _plain_bars)
+    logging.getLogger("sphinx.sphinx.directives.other").addFilter(_GuideGlobMayBeEmpty())
