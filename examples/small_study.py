@@ -5,10 +5,12 @@ Run from the repository root::
     .venv/bin/python examples/small_study.py
 
 It runs ``examples/small_study.toml`` (the same as ``.venv/bin/tmd-bayes study examples/small_study.toml --out
-runs/small_study``) on a local Dask cluster of one worker, writes ``runs/small_study/study.nc`` and
+runs/small_study`` once the folder ``runs`` exists) on a local Dask cluster of one worker, writes ``runs/small_study/study.nc`` and
 ``runs/small_study/index.html``, and prints each case's posterior mean of k_d with its R-hat and bulk ESS.
 A second run into the same folder finds every case done and samples nothing.
 """
+
+from pathlib import Path
 
 import xarray as xr
 
@@ -18,6 +20,7 @@ from tmd_bayes.workflows.study import load_study, run_study
 def main():
     """Run the study (Dask starts its workers with spawn: the script body must sit under the main guard)."""
     study = load_study("examples/small_study.toml")
+    Path("runs").mkdir(exist_ok=True)
     run_study(study, "runs/small_study", workers=1, progress=False, log=lambda *a, **k: None)
 
     with xr.open_dataset("runs/small_study/study.nc", engine="h5netcdf") as ds:

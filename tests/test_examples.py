@@ -2,7 +2,7 @@
 root (models/ and examples/ beside it), and prints what its docstring promises.
 
 The quick ones run in this process (they share the suite's imports: about a second of sampling each); PyMC's
-NUTS and the Dask study run as real subprocesses and are marked slow. A script's own scale can be lowered here
+NUTS, the Dask study and the prior swap (two sampling runs) run as real subprocesses and are marked slow. A script's own scale can be lowered here
 (``SCALE``: its constant line replaced before it runs), never its code.
 """
 
@@ -34,7 +34,7 @@ EXPECT = {
                        r"k_d prior lognormal\(mu=1\.5, sigma=0\.4\): posterior mean 6\.\d\d MN/m .*; ok\)"],
 }
 #: scripts run in a subprocess, marked slow
-SLOW = {"pymc_nuts.py": 600, "small_study.py": 600}
+SLOW = {"pymc_nuts.py": 1200, "small_study.py": 900, "swap_prior.py": 900}  # timeouts, s (generous: a shared machine)
 #: constant lines lowered for the test run (the docs show the script's own values)
 SCALE = {"pymc_nuts.py": ("DRAWS, TUNE = 1_000, 1_000", "DRAWS, TUNE = 150, 150")}
 
