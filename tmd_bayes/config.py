@@ -31,6 +31,7 @@ Sections
 
 from __future__ import annotations
 
+import dataclasses
 import difflib
 import tomllib
 from dataclasses import dataclass, field
@@ -125,6 +126,9 @@ class ModelConfig:
         return "suite" in self.record_spec
     objective: Objective | None = None
     story_heights: tuple | None = None
+    #: two or more dampers ([dampers], :class:`tmd_bayes.dampers_config.DamperSet`); None for one damper (a
+    #: [dampers] section with one damper is read into tmd_floor, cases and priors)
+    dampers: Any = None
 
     def record(self) -> GroundMotion:
         """Load the record this model names (a suite model: see :meth:`suite`)."""
@@ -175,6 +179,19 @@ class ModelConfig:
             case = self.cases[case]
         theta = case.theta if isinstance(case, TMDCase) else tuple(case)
         return TMD.from_paper_units(*theta, self.building, floor=self.tmd_floor)
+
+    def damper_tmds(self, case) -> tuple:
+        """The dampers (SI, a tuple of TMD) of a model with several dampers, from a design name (a case every
+        damper has) or θ (K, 3) in the paper's units."""
+        ds = self.dampers
+        if ds is None:
+            raise ConfigError(f"{self.path}: the model has one damper ([tmd]); use tmd()")
+        if isinstance(case, str):
+            if case not in ds.case_names:
+                raise ConfigError(f"{self.path}: no design {case!r} shared by every damper of [dampers]; known: "
+                                  f"{', '.join(ds.case_names) or 'none'}")
+            case = ds.thetas(case)
+        return ds.tmds(self.building, case)
 
 
 def default_model_path() -> Path:
@@ -422,44 +439,53 @@ def _read_cases(path, doc, building) -> tuple[int | None, dict[str, TMDCase]]:
                     what=f"must be a floor number 1..{building.n_floors}")
     cases = {}
     for name in [k for k in sec.table if k != "floor"]:
-        cs = sec.sub(name)
-        if cs.has("mass_t") == cs.has("mass_fraction"):
-            raise ConfigError(f"{path}: [tmd.{name}] give exactly one of mass_t, mass_fraction")
-        pos = dict(check=lambda v: v > 0, what="must be > 0")
-        if cs.has("mass_t"):
-            frac = cs.get("mass_t", float, **pos) * TONNE / building.total_mass
-        else:
-            frac = cs.get("mass_fraction", float, **pos)
-        kd = cs.get("stiffness_MN_per_m", float, **pos)
-        cd = cs.get("damping_MNs_per_m", float, check=lambda v: v >= 0, what="must be >= 0")
-        src = cs.get("source", str, "")
-        cs.finish()
-        cases[name] = TMDCase(name, frac, kd, cd, src)
+        cases[name] = _read_case(sec.sub(name), name, building)
     sec.finish()
     return floor, cases
+
+
+def _read_case(cs: _Section, name: str, building) -> TMDCase:
+    """One damper case (a table with mass_t or mass_fraction, stiffness_MN_per_m, damping_MNs_per_m, source)."""
+    if cs.has("mass_t") == cs.has("mass_fraction"):
+        raise ConfigError(f"{cs.path}: [{cs.name}] give exactly one of mass_t, mass_fraction")
+    pos = dict(check=lambda v: v > 0, what="must be > 0")
+    if cs.has("mass_t"):
+        frac = cs.get("mass_t", float, **pos) * TONNE / building.total_mass
+    else:
+        frac = cs.get("mass_fraction", float, **pos)
+    kd = cs.get("stiffness_MN_per_m", float, **pos)
+    cd = cs.get("damping_MNs_per_m", float, check=lambda v: v >= 0, what="must be >= 0")
+    src = cs.get("source", str, "")
+    cs.finish()
+    return TMDCase(name, frac, kd, cd, src)
 
 
 def _read_priors(path, doc) -> dict[str, dict]:
     if "priors" not in doc:
         return {}
-    sec = _Section(path, "priors", doc["priors"])
+    return _read_priors_table(path, doc["priors"], "priors")
+
+
+def _read_priors_table(path, table, where: str) -> dict[str, dict]:
+    """A priors table (``[priors]``, or a damper's ``[dampers.NAME.priors]``: ``where`` names it)."""
+    sec = _Section(path, where, table)
     out = {}
     for name in list(sec.table):
         if name not in PARAM_NAMES:
-            raise ConfigError(f"{path}: [priors.{name}]: unknown parameter (known: {', '.join(PARAM_NAMES)})")
+            raise ConfigError(f"{path}: [{where}.{name}]: unknown parameter (known: {', '.join(PARAM_NAMES)})")
         ps = sec.sub(name)
         params = dict(ps.table)
         if "family" not in params:
-            raise ConfigError(f"{path}: [priors.{name}] family: missing (required)")
+            raise ConfigError(f"{path}: [{where}.{name}] family: missing (required)")
         fam = params.pop("family")
         try:
             make_prior(fam, **params)  # validate once; unknown keys and bad values are errors
         except PriorError as e:
-            raise ConfigError(f"{path}: [priors.{name}] {e}") from None
+            raise ConfigError(f"{path}: [{where}.{name}] {e}") from None
         out[name] = {"family": fam, **params}
     for name in PARAM_NAMES:
         if out and name not in out:
-            raise ConfigError(f"{path}: missing section [priors.{name}]")
+            raise ConfigError(f"{path}: missing section [{where}.{name}]")
     return out
 
 
@@ -519,10 +545,11 @@ def _read_pymc(path, doc) -> dict:
     return out
 
 
-KNOWN_SECTIONS = ("building", "record", "simulation", "tmd", "likelihood", "priors", "sampler", "pymc")
+KNOWN_SECTIONS = ("building", "record", "simulation", "tmd", "likelihood", "priors", "sampler", "pymc", "dampers")
 
 
-def load_model(path: str | Path | None = None, *, overrides: dict | None = None) -> ModelConfig:
+def load_model(path: str | Path | None = None, *, overrides: dict | None = None,
+               dampers_ok: bool = False) -> ModelConfig:
     """Read and validate a model file (default: ``models/paper_10story.toml``).
 
     Parameters
@@ -532,6 +559,8 @@ def load_model(path: str | Path | None = None, *, overrides: dict | None = None)
     overrides : dict, optional
         Dotted key -> value (``{"building.floors": 20}``), applied before validation
         (see :func:`apply_overrides`).
+    dampers_ok : bool
+        Accept a model with two or more dampers (``[dampers]``; :attr:`ModelConfig.dampers`).
 
     Raises
     ------
@@ -544,7 +573,7 @@ def load_model(path: str | Path | None = None, *, overrides: dict | None = None)
     if path.is_dir():
         raise ConfigError(f"{path}: is a folder, not a model file")
     text = read_input_text(path, "model file", max_bytes=MAX_MODEL_BYTES, error=ConfigError)  # FIFO, device: refused
-    return load_model_text(text, path, overrides=overrides)
+    return load_model_text(text, path, overrides=overrides, dampers_ok=dampers_ok)
 
 
 def parse_model_text(text: str, path: str | Path) -> dict:
@@ -555,7 +584,8 @@ def parse_model_text(text: str, path: str | Path) -> dict:
         raise ConfigError(f"{path}: TOML syntax error: {e}") from None
 
 
-def load_model_text(text: str, path: str | Path, *, overrides: dict | None = None) -> ModelConfig:
+def load_model_text(text: str, path: str | Path, *, overrides: dict | None = None,
+                    dampers_ok: bool = False) -> ModelConfig:
     """A model from the text of a model file; ``path`` names it in errors and anchors relative record paths.
 
     With ``overrides`` (dotted key -> value) the document is changed first and the model's ``text`` is the
@@ -565,7 +595,7 @@ def load_model_text(text: str, path: str | Path, *, overrides: dict | None = Non
     if overrides:
         doc = apply_overrides(doc, overrides, path)
         text = dump_toml(doc)
-    return load_model_dict(doc, path, text=text)
+    return load_model_dict(doc, path, text=text, dampers_ok=dampers_ok)
 
 
 def apply_overrides(doc: dict, overrides: dict, path: str | Path = "model") -> dict:
@@ -660,10 +690,12 @@ def dump_toml(doc: dict) -> str:
     return "\n".join(lines).rstrip("\n") + "\n"
 
 
-def load_model_dict(doc: dict, path: str | Path, *, text: str | None = None) -> ModelConfig:
+def load_model_dict(doc: dict, path: str | Path, *, text: str | None = None, dampers_ok: bool = False) -> ModelConfig:
     """Validate a model file's TOML document (``tomllib`` output); ``path`` names it in errors.
 
-    ``text`` is kept as the model's ``text`` (default: the document written back as TOML).
+    ``text`` is kept as the model's ``text`` (default: the document written back as TOML). A model with two or
+    more dampers (``[dampers]``) is an error unless ``dampers_ok`` (the commands that handle several dampers
+    pass it).
 
     Raises
     ------
@@ -689,8 +721,32 @@ def load_model_dict(doc: dict, path: str | Path, *, text: str | None = None) -> 
     priors = _read_priors(path, doc)
     sampler = _read_sampler(path, doc)
     pymc = _read_pymc(path, doc)
+    dampers = _read_damper_set(path, doc, building, sampler, priors)
+    if dampers is not None and dampers.k == 1:  # one damper: today's single-damper fields, nothing else
+        d = dampers.dampers[0]
+        floor, cases, priors = d.floor, dict(d.cases), (d.priors if d.priors is not None else priors)
+        sampler = dataclasses.replace(sampler, initial=d.initial, step=d.step)
+        dampers = None
+    if dampers is not None and not dampers_ok:
+        raise ConfigError(f"{path}: [dampers] has {dampers.k} dampers; this command models one damper ([tmd]) "
+                          f"so far (several dampers: simulate, sample with the MH sampler, bench)")
     return ModelConfig(str(path), text, building, record_spec, method, substeps, floor, cases, sigma, priors,
-                       sampler, {"pymc": pymc}, rho_inf, aggregate, objective, story_heights)
+                       sampler, {"pymc": pymc}, rho_inf, aggregate, objective, story_heights, dampers)
+
+
+def _read_damper_set(path, doc, building, sampler, priors):
+    """``[dampers]`` (:mod:`tmd_bayes.dampers_config`), read with this module's strict readers; a damper
+    without its own priors takes the model's ``[priors]``."""
+
+    from tmd_bayes.dampers_config import read_dampers
+
+    ds = read_dampers(path, doc, building, section_cls=_Section,
+                      case_reader=lambda cs, name: _read_case(cs, name, building),
+                      priors_reader=_read_priors_table, triple_reader=_triple, sampler=sampler, error=ConfigError)
+    if ds is None:
+        return None
+    specs = tuple(d if d.priors is not None else dataclasses.replace(d, priors=priors) for d in ds.dampers)
+    return dataclasses.replace(ds, dampers=specs)
 
 
 def model_from_text(text: str, path: str | Path) -> ModelConfig:

@@ -155,7 +155,7 @@ def _rk4_accuracy_note(building, record, substeps) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    model = load_model(args.model)
+    model = load_model(args.model, dampers_ok=True)
     inputs = model.input_files() + ([args.record] if args.record and args.record not in NAMED_RECORDS else [])
     if args.out and args.plot and same_target(args.out, args.plot):
         raise UsageError(f"--plot {args.plot}: is also --out {args.out}; give two different files")
@@ -168,6 +168,10 @@ def run(args: argparse.Namespace) -> int:
         kind = SIMULATE_CSV
     out = check_output_path(args.out, "--out", kind=kind, inputs=inputs) if args.out else None
     plot = check_output_path(args.plot, "--plot", kind=PNG, inputs=inputs) if args.plot else None
+    if model.dampers is not None:  # two or more dampers ([dampers])
+        from tmd_bayes.commands.simulate_multi import run_multi
+
+        return run_multi(args, model, out, plot)
     if suite:
         return run_suite(args, model, out, plot)
     record = resolve_record(args.record, units=args.units, dt=args.dt) if args.record else model.record()

@@ -70,13 +70,18 @@ def simulate_opensees(building: Building, tmd: TMD | None, record: GroundMotion,
                       gamma: float = 0.5, beta: float = 0.25) -> np.ndarray:
     """Displacements (N, ndof) in m, relative to the ground, at the record's sample times (floors, then damper).
 
+    ``tmd`` is None, one :class:`TMD`, or a sequence of them (several dampers, their nodes in order).
+
     Raises ImportError when OpenSeesPy is not available, RuntimeError when an analysis step fails.
     """
     ops = _import()
     if int(substeps) != substeps or substeps < 1:
         raise ValueError(f"substeps must be a positive integer, got {substeps!r}")
+    from tmd_bayes.physics.multi import as_dampers
+
+    dampers = as_dampers(tmd)  # None, one TMD, or several (their nodes after the floors, in order)
     n = building.n_floors
-    ndof = n + (tmd is not None)
+    ndof = n + len(dampers)
     ops.wipe()
     try:
         ops.model("basic", "-ndm", 1, "-ndf", 1)
@@ -87,9 +92,9 @@ def simulate_opensees(building: Building, tmd: TMD | None, record: GroundMotion,
         for i in range(n):
             ops.mass(i + 1, float(building.masses[i]))
         links = [(j, j + 1, building.stiffnesses[j], building.dampings[j]) for j in range(n)]
-        if tmd is not None:
-            ops.mass(ndof, float(tmd.mass))
-            links.append((tmd.floor_index(building) + 1, ndof, tmd.stiffness, tmd.damping))
+        for i, d in enumerate(dampers):
+            ops.mass(n + 1 + i, float(d.mass))
+            links.append((d.floor_index(building) + 1, n + 1 + i, d.stiffness, d.damping))
         for e, (i, j, k, c) in enumerate(links):
             tag = 3 * e + 1
             ops.uniaxialMaterial("Elastic", tag, float(k))

@@ -72,8 +72,9 @@ def _heights(story_heights, n):
     return h
 
 
-def row_labels(name: str, n_floors: int) -> list[str]:
-    """What each output row is: ``floor j`` or ``story j`` (1-based), or one label for a single row."""
+def row_labels(name: str, n_floors: int, damper_labels=None) -> list[str]:
+    """What each output row is: ``floor j`` or ``story j`` (1-based), or one label for a single row;
+    ``damper_labels`` (one per damper) name the stroke rows of several dampers."""
     if name == "top_displacement":
         return [f"floor {n_floors}"]
     if name in ("displacement", "acceleration"):
@@ -82,7 +83,7 @@ def row_labels(name: str, n_floors: int) -> list[str]:
         return [f"story {j + 1}" for j in range(n_floors)]
     if name == "base_shear":
         return ["story 1"]
-    return ["damper"]
+    return list(damper_labels) if damper_labels else ["damper"]
 
 
 @dataclass(frozen=True, eq=False)
@@ -207,6 +208,10 @@ def plain_quantity(name: str, building: Building, tmd: TMD | None, disp, vel, ac
     if name == "base_shear":
         return (building.stiffnesses[0] * disp[:, 0] + building.dampings[0] * vel[:, 0])[:, None]
     if name == "stroke":
+        if isinstance(tmd, (tuple, list)):  # several dampers: one row each
+            from tmd_bayes.physics.multi import stroke_histories
+
+            return stroke_histories(building, tmd, disp)
         f = tmd.floor_index(building)
         return (disp[:, n] - disp[:, f])[:, None]
     M, C, K = assemble(building, tmd)

@@ -73,7 +73,12 @@ class Response:
         """Peak and RMS per row of a quantity, with the floor or story of the peak."""
         y = self.quantity(name, story_heights)
         unit = "-" if name == "drift" and story_heights is not None else UNITS[name]
-        return summarize(name, y, row_labels(name, self.building.n_floors), unit)
+        dl = None
+        if name == "stroke" and isinstance(self.tmd, (tuple, list)):  # several dampers
+            from tmd_bayes.physics.multi import damper_labels
+
+            dl = damper_labels(self.building, self.tmd)
+        return summarize(name, y, row_labels(name, self.building.n_floors, dl), unit)
 
     def __post_init__(self):
         if not self.stable:  # an unstable integration keeps no (NaN) arrays
@@ -130,7 +135,8 @@ def simulate(building: Building, tmd: TMD | None, record: GroundMotion, *, metho
     Parameters
     ----------
     building : Building
-    tmd : TMD or None
+    tmd : TMD, tuple of TMD, or None
+        A tuple (or list) is several dampers (:mod:`tmd_bayes.physics.multi`; DOFs floors then dampers).
     record : GroundMotion
         Ground acceleration in m/s^2.
     method : {"rk4", "exact", "newmark", "newmark-linear", "central-difference", "generalized-alpha"}

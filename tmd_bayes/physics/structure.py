@@ -176,11 +176,18 @@ def top_index(building: Building) -> int:
 def assemble(building: Building, tmd: TMD | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Mass, damping and stiffness matrices (Fig. 4).
 
+    ``tmd`` may also be a tuple or list of dampers (:func:`tmd_bayes.physics.multi.assemble_dampers`: the
+    dampers last, in order).
+
     Returns
     -------
     M, C, K : ndarray, shape (ndof, ndof)
         ndof = n floors (+1 with a TMD, the damper last). kg, N s/m, N/m.
     """
+    if isinstance(tmd, (tuple, list)):  # several dampers: tmd_bayes.physics.multi
+        from tmd_bayes.physics.multi import assemble_dampers
+
+        return assemble_dampers(building, tmd)
     n = building.n_floors
     ndof = n + (tmd is not None)
     M = np.zeros((ndof, ndof))
