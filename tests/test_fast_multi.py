@@ -1,0 +1,101 @@
+"""The rank-K modal path (physics/fast_multi.py, _multi_kernels.py) against the reference RK4 loop."""
+
+import numpy as np
+import pytest
+
+from tmd_bayes.physics import _kernels as kern
+from tmd_bayes.physics.fast import FastModel
+from tmd_bayes.physics.fast_multi import FastMultiModel
+from tmd_bayes.physics.integrators import rk4_reference
+from tmd_bayes.physics.structure import TMD, Building, state_space
+
+from test_multi import independent_matrices
+
+
+def _tuned(b, floors, rng, spread=0.15):
+    """K dampers sharing 3 % of the mass, tuned around the first mode with a spread of frequencies."""
+    K = len(floors)
+    w1 = 2 * np.pi / (0.1 * b.n_floors)
+    md = 0.03 * b.total_mass / K
+    w = w1 * rng.uniform(1 - spread, 1 + spread, K) * 0.97
+    return np.column_stack([np.full(K, md), md * w ** 2, 2 * 0.08 * md * w * rng.uniform(0.5, 1.5, K)])
+
+
+@pytest.mark.parametrize("n,k", [(10, 2), (10, 3), (40, 2), (40, 3)])
+@pytest.mark.parametrize("kind", ["tuned", "random"])
+def test_rank_k_modal_path_equals_the_reference_loop(n, k, kind, elcentro):
+    rng = np.random.default_rng(1000 * n + 10 * k + (kind == "random"))
+    b = Building.with_period(n, 360e3, 0.1 * n, 6.2e6)
+    floors = tuple(int(f) for f in rng.integers(1, n + 1, k))
+    if kind == "tuned":
+        th = _tuned(b, floors, rng)
+    else:
+        th = np.column_stack([rng.uniform(0.005, 0.02, k) * b.total_mass, rng.uniform(0.5, 3.0, k) * 1e6 * 10 / n,
+                              rng.uniform(0.01, 0.05, k) * 1e6])
+    rec = elcentro.segment(8.0)
+    fm = FastMultiModel(b, rec, floors, substeps=2)
+    y, st, ss, fail = fm.run(th)
+    assert fail == 0 and st == kern.ST_OK
+    A, B = state_space(*independent_matrices(b, fm.tmds(th)))
+    z = rk4_reference(A, B, rec.acc, rec.dt, 2)[:, n - 1]
+    assert np.max(np.abs(y - z)) < 1e-10 * np.max(np.abs(z))
+    assert ss == pytest.approx(float(np.dot(z, z)), rel=1e-9)
+    lam, _ = fm.eigenvalues(th)
+    ev = np.linalg.eigvals(A)
+    ev = ev[ev.imag > 0]
+    assert lam.size == ev.size == n + k
+    for x in ev:  # every eigenvalue of the state matrix is found, to rounding
+        assert np.min(np.abs(lam - x)) < 1e-9 * abs(x)
+
+
+def test_rank_k_solver_with_one_damper_equals_the_rank_one_path(elcentro, paper_building):
+    for f in (10, 6):
+        fm1 = FastModel(paper_building, elcentro, f, threads=1)
+        fmk = FastMultiModel(paper_building, elcentro, (f,))
+        th = np.array([108e3, 3.7129e6, 0.197e6])
+        y1, _, ss1, fail1 = fm1.run(th)
+        yk, _, ssk, failk = fmk.run(th[None, :])
+        assert fail1 == failk == 0
+        assert np.max(np.abs(yk - y1)) < 1e-12 * np.max(np.abs(y1))
+        lam1, _ = fm1.eigenvalues(th)
+        lamk, _ = fmk.eigenvalues(th[None, :])
+        up = np.sort_complex(lam1[lam1.imag > 0])
+        np.testing.assert_allclose(np.sort_complex(lamk), up, rtol=1e-12)
+
+
+def test_two_equal_dampers_on_one_floor_equal_one_damper_of_the_sums(elcentro, paper_building):
+    rec = elcentro.segment(10.0)
+    half = np.array([54e3, 1.85e6, 0.1e6])
+    fm2 = FastMultiModel(paper_building, rec, (9, 9))
+    y2, _, _, _ = fm2.run(np.vstack([half, half]))  # a repeated eigenvalue: the dense fallback if need be
+    y1, _, _, _ = FastModel(paper_building, rec, 9, threads=1).run(2 * half)
+    assert np.max(np.abs(y2 - y1)) < 1e-10 * np.max(np.abs(y1))
+
+
+def test_a_damper_overdamped_on_its_own_takes_the_dense_fallback(elcentro, paper_building):
+    rec = elcentro.segment(5.0)
+    th = np.array([[54e3, 1.85e6, 0.1e6], [20e3, 0.5e6, 0.5e6]])  # (c/m)^2 > 4 k/m: a real pair
+    fm = FastMultiModel(paper_building, rec, (10, 7))
+    y, st, ss, fail = fm.run(th)
+    assert fail == kern.FAIL_NOT_CONVERGED and fm.stats.fallbacks == 1
+    yd, _, _, _ = fm.run(th, force_dense=True)
+    np.testing.assert_array_equal(y, yd)
+    A, B = state_space(*independent_matrices(paper_building, fm.tmds(th)))
+    z = rk4_reference(A, B, rec.acc, rec.dt)[:, 9]
+    assert np.max(np.abs(y - z)) < 1e-10 * np.max(np.abs(z))
+
+
+def test_unstable_rk4_is_reported_not_integrated(elcentro):
+    b = Building.uniform(10, 360e3, 650e6, 6.2e6)
+    rec = elcentro.segment(2.0)
+    stiff = np.array([[54e3, 54e3 * 400.0 ** 2, 0.0], [54e3, 1.85e6, 0.1e6]])  # a 400 rad/s damper: h w > 2.8
+    _, st, _, fail = FastMultiModel(b, rec, (10, 3)).run(stiff)
+    assert st == kern.ST_UNSTABLE and fail == 0
+
+
+def test_bad_floor_is_an_error(elcentro, paper_building):
+    from tmd_bayes.physics.structure import StructureError
+
+    with pytest.raises(StructureError, match="the building has 10 floors"):
+        FastMultiModel(paper_building, elcentro, (3, 11))
+    assert TMD(1.0, 1.0, 0.0, 3).floor_index(paper_building) == 2

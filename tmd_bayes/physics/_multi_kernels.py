@@ -1,0 +1,568 @@
+"""Compiled (numba) eigen-solver of the fast path with K dampers: the rank-K secular equation on the bare
+building's damped modes. See :mod:`tmd_bayes.physics.fast_multi` for where it is used, and
+:mod:`tmd_bayes.physics._secular` for the one-damper solver this generalises (its far-field Taylor data,
+:func:`_secular.far_field`, and its constants are reused).
+
+Bare building: upper poles l_i (n), eigenvectors phi_i normalised by a_i = phi_i^T T_b'(l_i) phi_i, so that
+T_b(mu)^-1 = sum over all 2n poles of phi_i phi_i^T / (a_i (mu - l_i)). With s_i = sqrt(a_i) write
+U[a, i] = phi_i[f_a] / s_i (damper a's floor f_a), P[i] = phi_i[top] / s_i, Q[i] = phi_i^T M r / s_i.
+
+Damper a (mass md_a, link k_a(mu) = cc_a mu + kk_a to floor f_a) seen from its floor is the dynamic stiffness
+1 / s_a(mu), s_a = 1/k_a(mu) + 1/(md_a mu^2). Eliminating the K dampers, the damped eigenvalues of building +
+dampers are the 2(n + K) roots of det E(mu), the K x K secular matrix
+
+    E(mu) = diag(s_a(mu)) + G(mu),     G_ab(mu) = sum_i U[a, i] U[b, i] / (mu - l_i),
+
+(det T(mu) = det T_b(mu) prod_a k_a(mu) md_a mu^2 det E(mu)). For a root mu and a null vector y of E, the
+floors' displacement is x = -T_b(mu)^-1 F y (F = the damper floors' columns), damper a's is y_a / (md_a mu^2),
+v^T T'(mu) v = -y^T E'(mu) y, and v^T M r = -sum_a y_a (q_a(mu) - 1/mu^2), q_a = sum_i Q_i U[a, i] / (mu - l_i):
+the residue of the top floor's displacement is
+
+    R = x_top (sum_a y_a (q_a - 1/mu^2)) / (-y^T E' y),    x_top = -sum_a h_a(mu) y_a,
+    h_a = sum_i P_i U[a, i] / (mu - l_i).
+
+(For K = 1 this is :mod:`_secular`'s R = h_r (h_p - 1/mu^2) / F'.)
+
+A root anchored at pole l_j, mu = l_j + d, is a root of the bordered determinant
+
+    p(d) = -det B(d),   B = [[E_r(mu), u], [u^T, -d]],   u = U[:, j],
+
+E_r the secular matrix without pole j's term (G = u u^T / d + G_r): p is analytic at d = 0 and the null vector
+(y, t) of B gives y and t = u^T y / d without a division by d (x_top = -(P_j t + sum_a h_r,a y_a), and the same
+for q; y^T E' y = -t^2 + y^T E_r' y). The log-derivative p'/p = tr(B^-1 B') comes from one LU of B.
+
+Roots are found by the local Ehrlich-Aberth iteration of :mod:`_secular` (near poles divided out, nearby roots
+deflated), the pole-anchored ones started from the first-order shift d = -u^T E_r(l_j)^-1 u and the damper ones
+from each damper's fixed-base root. The trace and determinant identities
+
+    sum(roots) - sum(poles) = -sum_a (cc_a/md_a + cc_a/m_f(a)),   prod(roots) / prod(poles) = prod_a kk_a/md_a
+
+are checked. A damper that is overdamped on its own (a real root pair) is not handled here (the caller falls
+back to the dense RK4 map).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from tmd_bayes.physics import _kernels as kern
+from tmd_bayes.physics import _secular as sec
+
+_jit = sec._jit
+_abs2 = sec._abs2
+_inv = sec._inv
+
+OK = 0
+NOT_CONVERGED = 1
+OVERDAMPED_DAMPER = 2
+IDENTITY = 5
+NONFINITE = 6
+
+MAXIT = sec.MAXIT
+STEP_MAX = 0.1  # largest Aberth step, relative to |mu|
+
+
+@_jit
+def rest_sums(j, delta, mu, lam, W, lo, hi, H, D, nrows, nder, val, der):
+    """Sums over every pole but the anchor j at mu = l_j + delta (near poles directly, far ones by the Taylor
+    series of :func:`_secular.far_field` where it holds): rows 0..nrows-1 into val, the mu-derivative of
+    rows 0..nder-1 into der; returns the sum of 1/(mu - l_i) over the near poles i != j."""
+    n = lam.size
+    for r in range(nrows):
+        val[r] = 0j
+    for r in range(nder):
+        der[r] = 0j
+    sn = 0j
+    for i in range(lo[j], hi[j] + 1):
+        if i == j:
+            continue
+        t = _inv((lam[j] - lam[i]) + delta)
+        sn += t
+        t2 = t * t
+        for r in range(nrows):
+            val[r] += W[r, i] * t
+        for r in range(nder):
+            der[r] -= W[r, i] * t2
+    ad = np.sqrt(_abs2(delta))
+    if ad <= sec.RHO_MAX * D[j]:
+        x = -delta
+        P = min(sec._taylor_terms(ad / D[j] if ad > 0.0 else 0.0) + 1, sec.NTAY)
+        for r in range(nrows):
+            acc = H[j, r, P - 1]
+            if r < nder:
+                dac = (P - 1) * H[j, r, P - 1]
+                for p in range(P - 2, 0, -1):
+                    acc = acc * x + H[j, r, p]
+                    dac = dac * x + p * H[j, r, p]
+                acc = acc * x + H[j, r, 0]
+                der[r] -= dac
+            else:
+                for p in range(P - 2, -1, -1):
+                    acc = acc * x + H[j, r, p]
+            val[r] += acc
+    else:
+        for s in range(2):
+            for i in range(n):
+                if s == 0 and lo[j] <= i <= hi[j]:
+                    continue
+                if s == 0:
+                    t = _inv((lam[j] - lam[i]) + delta)
+                else:
+                    t = _inv(mu - lam[i].conjugate())
+                t2 = t * t
+                for r in range(nrows):
+                    c = W[r, i] if s == 0 else W[r, i].conjugate()
+                    val[r] += c * t
+                    if r < nder:
+                        der[r] -= c * t2
+    return sn
+
+
+@_jit
+def all_sums(mu, lam, W, nrows, nder, val, der):
+    """Sums over all 2n poles at mu directly (the damper roots, which have no anchor pole)."""
+    n = lam.size
+    for r in range(nrows):
+        val[r] = 0j
+    for r in range(nder):
+        der[r] = 0j
+    for s in range(2):
+        for i in range(n):
+            li = lam[i] if s == 0 else lam[i].conjugate()
+            t = _inv(mu - li)
+            t2 = t * t
+            for r in range(nrows):
+                c = W[r, i] if s == 0 else W[r, i].conjugate()
+                val[r] += c * t
+                if r < nder:
+                    der[r] -= c * t2
+
+
+@_jit
+def lu(A, m, piv):
+    """In-place LU with partial pivoting of A[:m, :m]; returns False when a pivot is exactly zero."""
+    ok = True
+    for k in range(m):
+        p = k
+        best = _abs2(A[k, k])
+        for i in range(k + 1, m):
+            v = _abs2(A[i, k])
+            if v > best:
+                best = v
+                p = i
+        piv[k] = p
+        if p != k:
+            for c in range(m):
+                tmp = A[k, c]
+                A[k, c] = A[p, c]
+                A[p, c] = tmp
+        if best == 0.0:
+            ok = False
+            continue
+        inv = _inv(A[k, k])
+        for i in range(k + 1, m):
+            A[i, k] *= inv
+            f = A[i, k]
+            for c in range(k + 1, m):
+                A[i, c] -= f * A[k, c]
+    return ok
+
+
+@_jit
+def lu_solve(A, m, piv, b):
+    """Solve with the factors of :func:`lu`, in place in b[:m]."""
+    for k in range(m):
+        p = piv[k]
+        if p != k:
+            tmp = b[k]
+            b[k] = b[p]
+            b[p] = tmp
+    for i in range(m):
+        acc = b[i]
+        for c in range(i):
+            acc -= A[i, c] * b[c]
+        b[i] = acc
+    for i in range(m - 1, -1, -1):
+        acc = b[i]
+        for c in range(i + 1, m):
+            acc -= A[i, c] * b[c]
+        b[i] = acc * _inv(A[i, i])
+
+
+@_jit
+def trace_inv_prod(A, Ap, m, piv, col):
+    """tr(A^-1 A') for A[:m, :m] (overwritten by its LU); (value, ok): ok False when A is exactly singular."""
+    if not lu(A, m, piv):
+        return 0j, False
+    t = 0j
+    for c in range(m):
+        for i in range(m):
+            col[i] = Ap[i, c]
+        lu_solve(A, m, piv, col)
+        t += col[c]
+    return t, True
+
+
+@_jit
+def null_vector(A, m, piv, z):
+    """A null vector of the (numerically) singular A[:m, :m] (overwritten) by two steps of inverse iteration,
+    into z[:m], scaled to max |z| = 1; returns False when it is not finite."""
+    scale = 0.0
+    for i in range(m):
+        for c in range(m):
+            scale = max(scale, _abs2(A[i, c]))
+    tiny = 1e-300 + 1e-30 * np.sqrt(scale)
+    lu(A, m, piv)
+    for k in range(m):
+        if _abs2(A[k, k]) < tiny * tiny:
+            A[k, k] = complex(tiny, 0.0)
+    for i in range(m):
+        z[i] = complex(1.0 + 0.1 * i, 0.05 * i)
+    for _ in range(2):
+        lu_solve(A, m, piv, z)
+        zm = 0.0
+        for i in range(m):
+            zm = max(zm, _abs2(z[i]))
+        if not (zm > 0.0 and np.isfinite(zm)):
+            return False
+        s = 1.0 / np.sqrt(zm)
+        for i in range(m):
+            z[i] *= s
+    return True
+
+
+@_jit
+def _matrices(K, gi, val, der, mu, md, kk, cc, A, Ap):
+    """A[:K, :K] = E_r (or E) from the G rows in val and the dampers' s_a; Ap its mu-derivative."""
+    for a in range(K):
+        for b in range(K):
+            r = gi[a, b]
+            A[a, b] = val[r]
+            Ap[a, b] = der[r]
+        sd, sdp = sec._damper_terms(mu, md[a], kk[a], cc[a])
+        A[a, a] += sd
+        Ap[a, a] += sdp
+
+
+@_jit
+def _evaluate(i, anc, cen, dl, lam, W, lo, hi, H, D, U, gi, md, kk, cc, dlo, dhi, ng, val, der, A, Ap, piv, col):
+    """Log-derivative of root i's local function f = det E prod_(window poles) (mu - l_q) prod_a k_a(mu) md_a mu^2
+    (for an anchored root p(d) instead of det E (mu - l_j)): (value, ok). Its zeros near the window are the
+    roots anchored at the window's poles and the K damper roots with their conjugates, which is what
+    :func:`solve` deflates (a balanced local Aberth: f over those zeros tends to a constant at infinity)."""
+    K = md.size
+    d = dl[i]
+    mu = cen[i] + d
+    j = anc[i]
+    # the factor prod_a k_a(mu) md_a mu^2 of det T / (det T_b det E): its zeros cancel det E's poles
+    fac = 0j
+    for a in range(K):
+        fac += cc[a] * _inv(cc[a] * mu + kk[a]) + 2.0 * _inv(mu)
+    if j >= 0:
+        sn = rest_sums(j, d, mu, lam, W, lo, hi, H, D, ng, ng, val, der)
+        _matrices(K, gi, val, der, mu, md, kk, cc, A, Ap)
+        for a in range(K):
+            A[a, K] = U[a, j]
+            A[K, a] = U[a, j]
+            Ap[a, K] = 0j
+            Ap[K, a] = 0j
+        A[K, K] = -d
+        Ap[K, K] = -1.0 + 0j
+        t, ok = trace_inv_prod(A, Ap, K + 1, piv, col)
+        return t + sn + fac, ok
+    all_sums(mu, lam, W, ng, ng, val, der)
+    _matrices(K, gi, val, der, mu, md, kk, cc, A, Ap)
+    t, ok = trace_inv_prod(A, Ap, K, piv, col)
+    for q in range(dlo[i], dhi[i] + 1):
+        t += _inv(mu - lam[q])
+    return t + fac, ok
+
+
+@_jit
+def solve(lam, W, lo, hi, H, D, U, Pt, Qv, gi, mf, md, kk, cc, roots, resid):
+    """All damped eigenvalues of building + K dampers and the top floor's residues.
+
+    Parameters
+    ----------
+    lam, W, lo, hi, H, D : the bare building's poles and far-field data; W rows: the ng = K(K+1)/2 products
+        U_a U_b (index gi[a, b]), then Q U_a (K rows), then P U_a (K rows).
+    U (K, n), Pt (n,), Qv (n,) : the scaled mode components (module doc).
+    gi (K, K) int : row of W holding U_a U_b.
+    mf (K,) : mass of each damper's floor; md, kk, cc (K,) : the dampers, SI.
+    roots (n+K,) complex, output : the upper roots, by frequency.
+    resid (1, n+K) complex, output : the top floor's residue of each root.
+
+    Returns
+    -------
+    (count, fail, sweeps)
+    """
+    n = lam.size
+    K = md.size
+    ng = K * (K + 1) // 2
+    nw = W.shape[0]
+    nr = n + K
+    val = np.empty(nw, dtype=np.complex128)
+    der = np.empty(nw, dtype=np.complex128)
+    A = np.empty((K + 1, K + 1), dtype=np.complex128)
+    Ap = np.empty((K + 1, K + 1), dtype=np.complex128)
+    piv = np.empty(K + 1, dtype=np.int64)
+    col = np.empty(K + 1, dtype=np.complex128)
+    anc = np.empty(nr, dtype=np.int64)
+    cen = np.empty(nr, dtype=np.complex128)
+    dl = np.empty(nr, dtype=np.complex128)
+    dlo = np.zeros(nr, dtype=np.int64)
+    dhi = np.zeros(nr, dtype=np.int64)
+    # ---- the dampers' fixed-base roots, by frequency ----------------------------------------------------------
+    c0 = np.empty(K, dtype=np.complex128)
+    for a in range(K):
+        b = cc[a] / md[a]
+        disc = b * b - 4.0 * kk[a] / md[a]
+        if not disc < 0.0:
+            return 0, OVERDAMPED_DAMPER, 0
+        c0[a] = complex(-0.5 * b, 0.5 * np.sqrt(-disc))
+    order = np.argsort(c0.imag)
+    # nudge equal starts apart (identical dampers): Aberth's deflation needs distinct iterates
+    for q in range(1, K):
+        a = order[q]
+        p = order[q - 1]
+        if _abs2(c0[a] - c0[p]) < 1e-12 * _abs2(c0[a]):
+            c0[a] = c0[a] * (1.0 + 1e-4 * q * 1j)
+    # ---- starts ------------------------------------------------------------------------------------------
+    k = 0
+    q = 0
+    for i in range(nr):
+        take_damper = q < K and (k >= n or c0[order[q]].imag < lam[k].imag)
+        if take_damper:
+            a = order[q]
+            q += 1
+            anc[i] = -1
+            cen[i] = c0[a]
+            dl[i] = 0j
+            jd = sec._nearest_pole(lam, c0[a])
+            dlo[i] = max(0, jd - sec.KWIN)
+            dhi[i] = min(n - 1, jd + sec.KWIN)
+            continue
+        j = k
+        k += 1
+        anc[i] = j
+        cen[i] = lam[j]
+        # first-order shift d = -u^T E_r(l_j)^-1 u, at most half the gap to a neighbour
+        rest_sums(j, 0j, lam[j], lam, W, lo, hi, H, D, ng, 0, val, der)
+        for a in range(K):
+            for b in range(K):
+                A[a, b] = val[gi[a, b]]
+            sd, _ = sec._damper_terms(lam[j], md[a], kk[a], cc[a])
+            A[a, a] += sd
+        d1 = 0j
+        if lu(A, K, piv):
+            for a in range(K):
+                col[a] = U[a, j]
+            lu_solve(A, K, piv, col)
+            for a in range(K):
+                d1 -= U[a, j] * col[a]
+        gap = lam[j].imag
+        if j > 0:
+            gap = min(gap, np.sqrt(_abs2(lam[j] - lam[j - 1])))
+        if j < n - 1:
+            gap = min(gap, np.sqrt(_abs2(lam[j + 1] - lam[j])))
+        a1 = np.sqrt(_abs2(d1))
+        if not np.isfinite(a1):
+            d1 = 0j
+        elif a1 > 0.5 * gap:
+            d1 = d1 * (0.5 * gap / a1)
+        dl[i] = d1
+    # ---- local Aberth ------------------------------------------------------------------------------------
+    pos = np.empty(n, dtype=np.int64)    # root index of the root anchored at pole j
+    didx = np.empty(K, dtype=np.int64)   # root indices of the damper roots
+    q = 0
+    for i in range(nr):
+        if anc[i] >= 0:
+            pos[anc[i]] = i
+        else:
+            didx[q] = i
+            q += 1
+    sweeps = -1
+    repairs = 0
+    kroot = sec.KROOT + K
+    done = np.zeros(nr, dtype=np.bool_)
+    for it in range(MAXIT):
+        left = 0
+        for i in range(nr):
+            if done[i]:
+                continue
+            lg, ok = _evaluate(i, anc, cen, dl, lam, W, lo, hi, H, D, U, gi, md, kk, cc, dlo, dhi, ng, val, der,
+                               A, Ap, piv, col)
+            if not ok:  # exactly on a root
+                done[i] = True
+                continue
+            d = dl[i]
+            mu = cen[i] + d
+            # deflation balanced with the local function: the roots anchored at the window's poles, every
+            # damper root and every damper root's conjugate (the local function's zeros, see _evaluate)
+            j = anc[i]
+            l0 = pos[lo[j]] if j >= 0 else pos[dlo[i]]
+            l1 = pos[hi[j]] if j >= 0 else pos[dhi[i]]
+            S = lg
+            for l in range(l0, l1 + 1):
+                if l != i:
+                    S -= _inv((cen[i] - cen[l]) + (d - dl[l]))
+            for q in range(K):
+                l = didx[q]
+                z = cen[l] + dl[l]
+                if l != i and (l < l0 or l > l1):
+                    S -= _inv(mu - z)
+                S -= _inv(mu - z.conjugate())
+            corr = _inv(S)
+            if not (np.isfinite(corr.real) and np.isfinite(corr.imag)):
+                return 0, NONFINITE, it
+            # a step of at most STEP_MAX |mu| (in a cluster of roots the local function is no polynomial, and an
+            # undamped Aberth step can throw an iterate out of the window it is deflated in)
+            ac = np.sqrt(_abs2(corr))
+            lim = STEP_MAX * np.sqrt(_abs2(cen[i] + d))
+            if ac > lim:
+                corr = corr * (lim / ac)
+            dn = d - corr
+            dl[i] = dn
+            mu = cen[i] + dn
+            if anc[i] < 0 and mu.imag <= 1e-6 * np.sqrt(_abs2(mu)):
+                return 0, NOT_CONVERGED, it  # a damper root heads for the real axis
+            if _abs2(corr) <= sec.CONV_TOL * sec.CONV_TOL * _abs2(mu):
+                done[i] = True
+            else:
+                left += 1
+        if left == 0:
+            redo = False
+            if repairs < sec.MAX_REPAIRS:
+                for i in range(nr):
+                    for l in range(i + 1, min(nr, i + kroot + 1)):
+                        dd2 = _abs2((cen[i] - cen[l]) + (dl[i] - dl[l]))
+                        if dd2 < sec.DUP_TOL * sec.DUP_TOL * _abs2(cen[i] + dl[i]):
+                            qq = l if _abs2(dl[l]) >= _abs2(dl[i]) else i
+                            if anc[qq] >= 0:
+                                dl[qq] = -0.5 * dl[qq]
+                            else:
+                                dl[qq] = dl[qq] + 0.1 * (cen[qq] + dl[qq])
+                            done[qq] = False
+                            redo = True
+            if redo:
+                repairs += 1
+                continue
+            sweeps = it + 1
+            break
+    if sweeps < 0:
+        return 0, NOT_CONVERGED, MAXIT
+    # ---- identities ----------------------------------------------------------------------------------------
+    tr = 0.0
+    sscale = 0.0
+    lp = 0.0
+    lref = 0.0
+    for a in range(K):
+        tr += cc[a] / md[a] + cc[a] / mf[a]
+        sscale += cc[a] / md[a] + cc[a] / mf[a]
+        lref += np.log(kk[a] / md[a])
+    for i in range(nr):
+        if anc[i] >= 0:
+            z = dl[i] / lam[anc[i]]
+            tr += 2.0 * dl[i].real
+            lp += np.log1p(2.0 * z.real + _abs2(z))
+            sscale += 2.0 * np.sqrt(_abs2(dl[i]))
+        else:
+            z = cen[i] + dl[i]
+            tr += 2.0 * z.real
+            sscale += 2.0 * np.sqrt(_abs2(z))
+            lp += np.log(_abs2(z))
+    if abs(tr) > sec.IDENT_TOL * sscale or abs(lp - lref) > sec.IDENT_TOL * (1.0 + abs(lref)):
+        return 0, IDENTITY, sweeps
+    # ---- residues of the top floor ----------------------------------------------------------------------------
+    z = np.empty(K + 1, dtype=np.complex128)
+    for i in range(nr):
+        d = dl[i]
+        mu = cen[i] + d
+        j = anc[i]
+        im2 = _inv(mu * mu)
+        if j >= 0:
+            rest_sums(j, d, mu, lam, W, lo, hi, H, D, nw, ng, val, der)
+            _matrices(K, gi, val, der, mu, md, kk, cc, A, Ap)
+            for a in range(K):
+                A[a, K] = U[a, j]
+                A[K, a] = U[a, j]
+            A[K, K] = -d
+            # Ap (E_r') is kept: null_vector overwrites A only
+            if not null_vector(A, K + 1, piv, z):
+                return 0, NONFINITE, sweeps
+            t = z[K]
+            xt = Pt[j] * t
+            qs = Qv[j] * t
+            ee = -t * t
+        else:
+            all_sums(mu, lam, W, nw, ng, val, der)
+            _matrices(K, gi, val, der, mu, md, kk, cc, A, Ap)
+            if not null_vector(A, K, piv, z):
+                return 0, NONFINITE, sweeps
+            xt = 0j
+            qs = 0j
+            ee = 0j
+        for a in range(K):
+            xt += val[ng + K + a] * z[a]
+            qs += (val[ng + a] - im2) * z[a]
+            acc = 0j
+            for b in range(K):
+                acc += Ap[a, b] * z[b]
+            ee += z[a] * acc
+        roots[i] = mu
+        resid[0, i] = (-xt) * qs * _inv(-ee)
+    # ---- by frequency (the neighbour test of the modal checks) ----------------------------------------------
+    for i in range(1, nr):
+        r = roots[i]
+        s = resid[0, i]
+        l = i - 1
+        while l >= 0 and roots[l].imag > r.imag:
+            roots[l + 1] = roots[l]
+            resid[0, l + 1] = resid[0, l]
+            l -= 1
+        roots[l + 1] = r
+        resid[0, l + 1] = s
+    return nr, OK, sweeps
+
+
+@_jit
+def modal_eigen(bare, extra, mf, md, kk, cc, roots, resid):
+    """:func:`solve` with its failures as the FAIL_* codes of :mod:`_kernels`: (count, fail, sweeps)."""
+    lam, W, lo, hi, H, D = bare
+    U, Pt, Qv, gi = extra
+    if lam.size == 0:
+        return 0, kern.FAIL_NO_BARE_MODES, 0
+    count, fl, sweeps = solve(lam, W, lo, hi, H, D, U, Pt, Qv, gi, mf, md, kk, cc, roots, resid)
+    if fl == NOT_CONVERGED or fl == OVERDAMPED_DAMPER:
+        return 0, kern.FAIL_NOT_CONVERGED, sweeps
+    if fl == IDENTITY:
+        return 0, kern.FAIL_EIGEN_IDENTITY, sweeps
+    if fl != OK:
+        return 0, kern.FAIL_NONFINITE, sweeps
+    return count, kern.FAIL_NONE, sweeps
+
+
+@_jit
+def fast_one(md, kk, cc, bare, extra, mf, h, substeps, u, y, want_y, tol):
+    """K dampers (md, kk, cc (K,), SI): (status, fail, sum y^2, rho, sweeps) of the top floor's RK4 response,
+    as :func:`_kernels.fast_one` for one damper (the same modal checks, coefficients and recurrence)."""
+    m = bare[0].size + md.size
+    roots = np.empty(m, dtype=np.complex128)
+    resid = np.empty((1, m), dtype=np.complex128)
+    count, fail, sweeps = modal_eigen(bare, extra, mf, md, kk, cc, roots, resid)
+    if fail != kern.FAIL_NONE:
+        return kern.ST_OK, fail, 0.0, -1.0, sweeps
+    rho = kern.rk4_radius(roots, count, h, substeps)
+    if not np.isfinite(rho):
+        return kern.ST_OK, kern.FAIL_NONFINITE, 0.0, -1.0, sweeps
+    if rho > 1.0:
+        return kern.ST_UNSTABLE, kern.FAIL_NONE, 0.0, rho, sweeps
+    fail = kern.modal_checks(roots, resid, count, 0, tol)
+    if fail != kern.FAIL_NONE:
+        return kern.ST_OK, fail, 0.0, rho, sweeps
+    coef = np.empty((6, m))
+    kern.modal_coef(roots, resid, count, 0, h, substeps, coef)
+    ss = kern.modal_run(coef, count, u, y, want_y)
+    if not np.isfinite(ss):
+        return kern.ST_NONFINITE, kern.FAIL_NONE, ss, rho, sweeps
+    return kern.ST_OK, kern.FAIL_NONE, ss, rho, sweeps

@@ -1,0 +1,197 @@
+"""The fast RK4 path with K dampers: the bare building's damped modes and a rank-K secular solve per θ.
+
+Each damper adds one degree of freedom coupled to one floor, so the eigenvalues of building + K dampers are the
+roots of the K x K secular determinant on the bare building's modes (:mod:`tmd_bayes.physics._multi_kernels`),
+found by the same local Ehrlich-Aberth iteration as the one-damper solver and checked by the trace and
+determinant identities; then the RK4 modal coefficients, checks and recurrence of the one-damper path
+(:mod:`tmd_bayes.physics._kernels`) give the top floor's displacement, O(n + K) per record sample. Where the
+modal path gives up (no convergence, an identity or a modal check fails, a damper overdamped on its own) the dense
+RK4 map of the assembled system is run (:meth:`FastMultiModel.dense`); :class:`~tmd_bayes.physics.fast.FastStats`
+counts those fallbacks.
+
+One damper is the single-damper path's job (:class:`~tmd_bayes.physics.fast.FastModel`): the likelihood sends
+K = 1 there, bit for bit as before. :class:`FastMultiModel` also accepts K = 1 (a cross-check of the rank-K
+solver against the rank-one one).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+from threadpoolctl import threadpool_limits
+
+from tmd_bayes.physics import _kernels as kern
+from tmd_bayes.physics import _multi_kernels as mk
+from tmd_bayes.physics import _secular as sec
+from tmd_bayes.physics.fast import FastStats, bare_modes
+from tmd_bayes.physics.integrators import rk4_map, rk4_spectral_radius
+from tmd_bayes.physics.multi import assemble_dampers, damper_floors
+from tmd_bayes.physics.records import GroundMotion
+from tmd_bayes.physics.structure import TMD, Building, state_space, top_index
+
+__all__ = ["FastMultiModel", "multi_bare"]
+
+
+def multi_bare(building: Building, floors0) -> tuple:
+    """The rank-K solver's θ-independent data for dampers on the 0-based ``floors0``: (bare, extra) for
+    :func:`_multi_kernels.fast_one` — bare = (lam, W, lo, hi, H, D) with W's rows U_a U_b (a <= b), Q U_a,
+    P U_a and their far-field Taylor data (:func:`_secular.far_field`); extra = (U, P, Q, gi).
+
+    The modes are :func:`tmd_bayes.physics.fast.bare_modes`' (top floor as its damper floor, the damper floors
+    as outputs): phi_i[r] / sqrt(a_i) = W[2 + r] / sqrt(W[0]) (a common sign per mode, which every product
+    here cancels; a shear building's modes never vanish at the top floor).
+    """
+    floors0 = tuple(int(f) for f in floors0)
+    K = len(floors0)
+    n = building.n_floors
+    top = n - 1
+    bm = bare_modes(building, top, outputs=floors0)
+    lam = bm.lam
+    gi = np.zeros((K, K), dtype=np.int64)
+    r = 0
+    for a in range(K):
+        for b in range(a, K):
+            gi[a, b] = gi[b, a] = r
+            r += 1
+    ng = r
+    if lam.size == 0:
+        W = np.zeros((ng + 2 * K, 0), dtype=np.complex128)
+        z = np.zeros(0, dtype=np.complex128)
+        zi = np.zeros(0, dtype=np.int64)
+        bare = (z, W, zi, zi, np.zeros((0, W.shape[0], sec.NTAY), dtype=np.complex128), np.zeros(0))
+        return bare, (np.zeros((K, 0), dtype=np.complex128), z, z, gi)
+    s = np.sqrt(bm.W[0])
+    U = np.ascontiguousarray(bm.W[2:2 + K] / s)
+    Pt = np.ascontiguousarray(s.copy())  # phi[top] / sqrt(a) = W[0] / s = s
+    Qv = np.ascontiguousarray(bm.W[1] / s)
+    W = np.empty((ng + 2 * K, n), dtype=np.complex128)
+    for a in range(K):
+        for b in range(a, K):
+            W[gi[a, b]] = U[a] * U[b]
+        W[ng + a] = Qv * U[a]
+        W[ng + K + a] = Pt * U[a]
+    H = np.zeros((n, W.shape[0], sec.NTAY), dtype=np.complex128)
+    D = np.zeros(n)
+    sec.far_field(lam, W, bm.lo, bm.hi, H, D)
+    if n <= 2 * sec.KWIN + 1:
+        D[:] = 0.0
+    return (lam, W, bm.lo, bm.hi, H, D), (U, Pt, Qv, gi)
+
+
+@dataclass(frozen=True, eq=False)
+class FastMultiModel:
+    """θ-independent data of the fast RK4 path for one building, record and set of damper floors.
+
+    Parameters
+    ----------
+    building : Building
+    record : GroundMotion
+    floors : sequence of int or None
+        1-based floor of each damper (None = top).
+    substeps : int
+        RK4 steps per record sample.
+    tolerances : tuple of 3 floats
+        The modal path's acceptance tests (as :class:`tmd_bayes.physics.fast.FastModel`).
+    """
+
+    building: Building
+    record: GroundMotion
+    floors: tuple
+    substeps: int = 1
+    tolerances: tuple = tuple(kern.DEFAULT_TOL)
+    stats: FastStats = field(default_factory=FastStats, compare=False)
+
+    def __post_init__(self):
+        b = self.building
+        probe = tuple(TMD(1.0, 1.0, 0.0, f) for f in self.floors)
+        f0 = damper_floors(b, probe)
+        if f0.size == 0:
+            raise ValueError("FastMultiModel: need at least one damper floor")
+        object.__setattr__(self, "floors", tuple(int(f) + 1 for f in f0))
+        bare, extra = multi_bare(b, f0)
+        object.__setattr__(self, "_bare", bare)
+        object.__setattr__(self, "_extra", extra)
+        object.__setattr__(self, "_mf", np.ascontiguousarray(b.masses[f0], dtype=float))
+        object.__setattr__(self, "_u", np.ascontiguousarray(self.record.acc, dtype=float))
+        object.__setattr__(self, "_h", float(self.record.dt) / int(self.substeps))
+        tol = np.array(self.tolerances, dtype=float)
+        if tol.shape != (3,):
+            raise ValueError(f"tolerances: need 3 values, got {self.tolerances!r}")
+        object.__setattr__(self, "_tol", tol)
+
+    @property
+    def k(self) -> int:
+        """Number of dampers."""
+        return len(self.floors)
+
+    @property
+    def n_samples(self) -> int:
+        return self._u.size
+
+    def tmds(self, thetas_si) -> tuple:
+        """The dampers (TMD, SI) of θ (K, 3) = rows (m_d kg, k_d N/m, c_d N s/m) on this model's floors."""
+        th = np.asarray(thetas_si, dtype=float).reshape(self.k, 3)
+        return tuple(TMD(float(t[0]), float(t[1]), float(t[2]), f) for t, f in zip(th, self.floors))
+
+    def dense(self, thetas_si, want_y: bool = True):
+        """The fallback for one θ (K, 3), SI: the dense RK4 map of the assembled system, one thread.
+        Returns (y or None, status, sum y^2, spectral radius)."""
+        M, C, K = assemble_dampers(self.building, self.tmds(thetas_si))
+        A, B = state_space(M, C, K)
+        with threadpool_limits(1):
+            rho = rk4_spectral_radius(A, self.record.dt, self.substeps)
+            if rho > 1.0:
+                return None, kern.ST_UNSTABLE, 0.0, rho
+            Phi, G0, G1 = rk4_map(A, B, self.record.dt, self.substeps)
+        Z = np.empty((self.n_samples, Phi.shape[0]))
+        with np.errstate(all="ignore"):
+            kern.dense_states(np.ascontiguousarray(Phi.T), G0, G1, self._u, Z)
+            y = Z[:, top_index(self.building)].copy()
+            ss = float(np.dot(y, y))
+        if not (np.isfinite(ss) and np.all(np.isfinite(y))):
+            return None, kern.ST_NONFINITE, ss, rho
+        return (y if want_y else None), kern.ST_OK, ss, rho
+
+    def run(self, thetas_si, want_y: bool = True, force_dense: bool = False):
+        """One θ (K, 3) in SI (rows m_d kg, k_d N/m, c_d N s/m, in damper order), assumed in the support.
+
+        Returns
+        -------
+        y : ndarray (N,) or None
+            Top-floor displacement in m (None unless status is OK and ``want_y``).
+        status : int
+            0 ok, 2 RK4 unstable, 3 non-finite (likelihood status codes).
+        sumsq : float
+            sum_n y[n]^2 in m^2.
+        fail : int
+            Why the modal path fell back to the dense map (0 = it did not; -1 = ``force_dense``).
+        """
+        th = np.asarray(thetas_si, dtype=float).reshape(self.k, 3)
+        if force_dense:
+            y, st, ss, _ = self.dense(th, want_y)
+            return y, st, ss, -1
+        md, kk, cc = (np.ascontiguousarray(th[:, i]) for i in range(3))
+        y = np.empty(self.n_samples) if want_y else np.empty(0)
+        st, fail, ss, rho, _ = mk.fast_one(md, kk, cc, self._bare, self._extra, self._mf, self._h,
+                                           int(self.substeps), self._u, y, want_y, self._tol)
+        self.stats.add_one(fail)
+        if fail != kern.FAIL_NONE:
+            y, st, ss, _ = self.dense(th, want_y)
+            return y, st, ss, int(fail)
+        if st != kern.ST_OK:
+            return None, st, ss, 0
+        return (y if want_y else None), st, ss, 0
+
+    def eigenvalues(self, thetas_si):
+        """The upper damped eigenvalues (n + K,) by the rank-K secular solver, by frequency, and the top
+        floor's residues; (None, None) when the solver gives up."""
+        th = np.asarray(thetas_si, dtype=float).reshape(self.k, 3)
+        md, kk, cc = (np.ascontiguousarray(th[:, i]) for i in range(3))
+        m = self.building.n_floors + self.k
+        roots = np.empty(m, dtype=np.complex128)
+        resid = np.empty((1, m), dtype=np.complex128)
+        count, fail, _ = mk.modal_eigen(self._bare, self._extra, self._mf, md, kk, cc, roots, resid)
+        if fail != kern.FAIL_NONE:
+            return None, None
+        return roots[:count], resid[0, :count]
