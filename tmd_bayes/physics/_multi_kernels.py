@@ -139,8 +139,23 @@ def all_sums(mu, lam, W, nrows, nder, val, der):
 
 
 @_jit
-def lu(A, m, piv):
-    """In-place LU with partial pivoting of A[:m, :m]; returns False when a pivot is exactly zero."""
+def pole_sums(jd, mu, lam, W, lo, hi, H, D, nrows, nder, val, der):
+    """Sums over all 2n poles at mu (a damper root) written around its nearest pole jd: :func:`rest_sums` at
+    delta = mu - l_jd plus pole jd's own term (so the far poles come from the Taylor series, not O(n))."""
+    delta = mu - lam[jd]
+    rest_sums(jd, delta, mu, lam, W, lo, hi, H, D, nrows, nder, val, der)
+    t = _inv(delta)
+    t2 = t * t
+    for r in range(nrows):
+        val[r] += W[r, jd] * t
+    for r in range(nder):
+        der[r] -= W[r, jd] * t2
+
+
+@_jit
+def lu(A, m, piv, dinv):
+    """In-place LU with partial pivoting of A[:m, :m], the pivots' inverses into dinv; returns False when a pivot
+    is exactly zero."""
     ok = True
     for k in range(m):
         p = k
@@ -160,6 +175,7 @@ def lu(A, m, piv):
             ok = False
             continue
         inv = _inv(A[k, k])
+        dinv[k] = inv
         for i in range(k + 1, m):
             A[i, k] *= inv
             f = A[i, k]
@@ -169,7 +185,7 @@ def lu(A, m, piv):
 
 
 @_jit
-def lu_solve(A, m, piv, b):
+def lu_solve(A, m, piv, dinv, b):
     """Solve with the factors of :func:`lu`, in place in b[:m]."""
     for k in range(m):
         p = piv[k]
@@ -186,19 +202,21 @@ def lu_solve(A, m, piv, b):
         acc = b[i]
         for c in range(i + 1, m):
             acc -= A[i, c] * b[c]
-        b[i] = acc * _inv(A[i, i])
+        b[i] = acc * dinv[i]
 
 
 @_jit
 def trace_inv_prod(A, Ap, m, piv, col):
-    """tr(A^-1 A') for A[:m, :m] (overwritten by its LU); (value, ok): ok False when A is exactly singular."""
-    if not lu(A, m, piv):
+    """tr(A^-1 A') for A[:m, :m] (overwritten by its LU); (value, ok): ok False when A is exactly singular.
+    ``col`` (>= 2m) is scratch."""
+    dinv = col[m:]
+    if not lu(A, m, piv, dinv):
         return 0j, False
     t = 0j
     for c in range(m):
         for i in range(m):
             col[i] = Ap[i, c]
-        lu_solve(A, m, piv, col)
+        lu_solve(A, m, piv, dinv, col)
         t += col[c]
     return t, True
 
@@ -212,14 +230,16 @@ def null_vector(A, m, piv, z):
         for c in range(m):
             scale = max(scale, _abs2(A[i, c]))
     tiny = 1e-300 + 1e-30 * np.sqrt(scale)
-    lu(A, m, piv)
+    dinv = np.empty(m, dtype=np.complex128)
+    lu(A, m, piv, dinv)
     for k in range(m):
         if _abs2(A[k, k]) < tiny * tiny:
             A[k, k] = complex(tiny, 0.0)
+        dinv[k] = _inv(A[k, k])
     for i in range(m):
         z[i] = complex(1.0 + 0.1 * i, 0.05 * i)
     for _ in range(2):
-        lu_solve(A, m, piv, z)
+        lu_solve(A, m, piv, dinv, z)
         zm = 0.0
         for i in range(m):
             zm = max(zm, _abs2(z[i]))
@@ -245,7 +265,8 @@ def _matrices(K, gi, val, der, mu, md, kk, cc, A, Ap):
 
 
 @_jit
-def _evaluate(i, anc, cen, dl, lam, W, lo, hi, H, D, U, gi, md, kk, cc, dlo, dhi, ng, val, der, A, Ap, piv, col):
+def _evaluate(i, anc, cen, dl, lam, W, lo, hi, H, D, U, gi, md, kk, cc, dlo, dhi, jan, ng, val, der, A, Ap, piv,
+              col):
     """Log-derivative of root i's local function f = det E prod_(window poles) (mu - l_q) prod_a k_a(mu) md_a mu^2
     (for an anchored root p(d) instead of det E (mu - l_j)): (value, ok). Its zeros near the window are the
     roots anchored at the window's poles and the K damper roots with their conjugates, which is what
@@ -270,7 +291,7 @@ def _evaluate(i, anc, cen, dl, lam, W, lo, hi, H, D, U, gi, md, kk, cc, dlo, dhi
         Ap[K, K] = -1.0 + 0j
         t, ok = trace_inv_prod(A, Ap, K + 1, piv, col)
         return t + sn + fac, ok
-    all_sums(mu, lam, W, ng, ng, val, der)
+    pole_sums(jan[i], mu, lam, W, lo, hi, H, D, ng, ng, val, der)
     _matrices(K, gi, val, der, mu, md, kk, cc, A, Ap)
     t, ok = trace_inv_prod(A, Ap, K, piv, col)
     for q in range(dlo[i], dhi[i] + 1):
@@ -306,12 +327,14 @@ def solve(lam, W, lo, hi, H, D, U, Pt, Qv, gi, mf, md, kk, cc, roots, resid):
     A = np.empty((K + 1, K + 1), dtype=np.complex128)
     Ap = np.empty((K + 1, K + 1), dtype=np.complex128)
     piv = np.empty(K + 1, dtype=np.int64)
-    col = np.empty(K + 1, dtype=np.complex128)
+    col = np.empty(2 * (K + 1), dtype=np.complex128)  # a column and the pivots' inverses
     anc = np.empty(nr, dtype=np.int64)
     cen = np.empty(nr, dtype=np.complex128)
     dl = np.empty(nr, dtype=np.complex128)
     dlo = np.zeros(nr, dtype=np.int64)
     dhi = np.zeros(nr, dtype=np.int64)
+    dinv0 = np.empty(K + 1, dtype=np.complex128)
+    jan = np.zeros(nr, dtype=np.int64)  # a damper root's nearest pole (its sums are written around it)
     # ---- the dampers' fixed-base roots, by frequency ----------------------------------------------------------
     c0 = np.empty(K, dtype=np.complex128)
     for a in range(K):
@@ -339,8 +362,9 @@ def solve(lam, W, lo, hi, H, D, U, Pt, Qv, gi, mf, md, kk, cc, roots, resid):
             cen[i] = c0[a]
             dl[i] = 0j
             jd = sec._nearest_pole(lam, c0[a])
-            dlo[i] = max(0, jd - sec.KWIN)
-            dhi[i] = min(n - 1, jd + sec.KWIN)
+            jan[i] = jd
+            dlo[i] = lo[jd]
+            dhi[i] = hi[jd]
             continue
         j = k
         k += 1
@@ -354,10 +378,10 @@ def solve(lam, W, lo, hi, H, D, U, Pt, Qv, gi, mf, md, kk, cc, roots, resid):
             sd, _ = sec._damper_terms(lam[j], md[a], kk[a], cc[a])
             A[a, a] += sd
         d1 = 0j
-        if lu(A, K, piv):
+        if lu(A, K, piv, dinv0):
             for a in range(K):
                 col[a] = U[a, j]
-            lu_solve(A, K, piv, col)
+            lu_solve(A, K, piv, dinv0, col)
             for a in range(K):
                 d1 -= U[a, j] * col[a]
         gap = lam[j].imag
@@ -390,8 +414,8 @@ def solve(lam, W, lo, hi, H, D, U, Pt, Qv, gi, mf, md, kk, cc, roots, resid):
         for i in range(nr):
             if done[i]:
                 continue
-            lg, ok = _evaluate(i, anc, cen, dl, lam, W, lo, hi, H, D, U, gi, md, kk, cc, dlo, dhi, ng, val, der,
-                               A, Ap, piv, col)
+            lg, ok = _evaluate(i, anc, cen, dl, lam, W, lo, hi, H, D, U, gi, md, kk, cc, dlo, dhi, jan, ng, val,
+                               der, A, Ap, piv, col)
             if not ok:  # exactly on a root
                 done[i] = True
                 continue
@@ -495,7 +519,7 @@ def solve(lam, W, lo, hi, H, D, U, Pt, Qv, gi, mf, md, kk, cc, roots, resid):
             qs = Qv[j] * t
             ee = -t * t
         else:
-            all_sums(mu, lam, W, nw, ng, val, der)
+            pole_sums(jan[i], mu, lam, W, lo, hi, H, D, nw, ng, val, der)
             _matrices(K, gi, val, der, mu, md, kk, cc, A, Ap)
             if not null_vector(A, K, piv, z):
                 return 0, NONFINITE, sweeps

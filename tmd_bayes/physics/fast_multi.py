@@ -30,7 +30,11 @@ from tmd_bayes.physics.multi import assemble_dampers, damper_floors
 from tmd_bayes.physics.records import GroundMotion
 from tmd_bayes.physics.structure import TMD, Building, state_space, top_index
 
-__all__ = ["FastMultiModel", "multi_bare"]
+__all__ = ["FastMultiModel", "multi_bare", "KWIN"]
+
+#: near poles each side of a root's anchor, summed directly (the rest from the far-field Taylor series); fewer than
+#: the one-damper solver's because each pole here costs K(K+1)/2 + 2K sums
+KWIN = 4
 
 
 def multi_bare(building: Building, floors0) -> tuple:
@@ -71,12 +75,13 @@ def multi_bare(building: Building, floors0) -> tuple:
             W[gi[a, b]] = U[a] * U[b]
         W[ng + a] = Qv * U[a]
         W[ng + K + a] = Pt * U[a]
+    idx = np.arange(n)
+    lo = np.maximum(idx - KWIN, 0).astype(np.int64)
+    hi = np.minimum(idx + KWIN, n - 1).astype(np.int64)
     H = np.zeros((n, W.shape[0], sec.NTAY), dtype=np.complex128)
     D = np.zeros(n)
-    sec.far_field(lam, W, bm.lo, bm.hi, H, D)
-    if n <= 2 * sec.KWIN + 1:
-        D[:] = 0.0
-    return (lam, W, bm.lo, bm.hi, H, D), (U, Pt, Qv, gi)
+    sec.far_field(lam, W, lo, hi, H, D)
+    return (lam, W, lo, hi, H, D), (U, Pt, Qv, gi)
 
 
 @dataclass(frozen=True, eq=False)
