@@ -99,3 +99,24 @@ def test_bad_floor_is_an_error(elcentro, paper_building):
     with pytest.raises(StructureError, match="the building has 10 floors"):
         FastMultiModel(paper_building, elcentro, (3, 11))
     assert TMD(1.0, 1.0, 0.0, 3).floor_index(paper_building) == 2
+
+
+def test_bench_peer_is_the_rk4_of_the_same_system_and_the_lines_print(elcentro):
+    from tmd_bayes.workflows.bench_multi import multi_sweep, plain_rk4_peer, spread_design
+
+    rec = elcentro.segment(4.0)
+    b = Building.with_period(10, 360e3, 1.0, 6.2e6)
+    th = spread_design(b, 3)
+    assert th[:, 0].sum() == pytest.approx(0.03 * b.total_mass)
+    f0 = np.array([9, 8, 4])
+    ss = plain_rk4_peer(b.masses, b.stiffnesses, b.dampings, f0, *(np.ascontiguousarray(th[:, i]) for i in range(3)),
+                        rec.dt, np.ascontiguousarray(rec.acc))
+    tm = tuple(TMD(*t, floor=int(f) + 1) for t, f in zip(th, f0))
+    A, B = state_space(*independent_matrices(b, tm))
+    z = rk4_reference(A, B, rec.acc, rec.dt)[:, 9]
+    assert ss == pytest.approx(float(np.dot(z[1:], z[1:])), rel=1e-12)
+    lines = []
+    res = multi_sweep(rec, (2,), (10,), out=lines.append)
+    assert res[(10, 2)][3] == 0 and res[(10, 2)][4] < 1e-10
+    assert any("cost with K dampers" in x for x in lines) and any("plain RK4 at ≤ 50 floors" in x or
+                                                                   "compiled plain RK4" in x for x in lines)

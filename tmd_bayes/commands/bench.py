@@ -7,7 +7,7 @@ import argparse
 from tmd_bayes.fileio import require_memory
 from tmd_bayes.inference.runfile import check_seed
 from tmd_bayes.workflows.sampling import BYTES_PER_DRAW_MH
-from tmd_bayes.workflows.bench import add_arguments, check_arguments, run_bench
+from tmd_bayes.workflows.bench import add_arguments, check_arguments, run_bench, run_multi_lines
 
 
 def register(sub):
@@ -28,4 +28,5 @@ def run(args: argparse.Namespace) -> int:
     run_bench(args.model, repeats=args.repeats, iterations=args.iterations, batch=args.batch, seed=args.seed,
               suite=None if args.suite == "none" else args.suite, heights=args.heights_list,
               batch_sizes_=args.batch_sizes_list)
+    run_multi_lines(args)
     return 0

@@ -35,6 +35,8 @@ __all__ = ["FastMultiModel", "multi_bare", "KWIN"]
 #: near poles each side of a root's anchor, summed directly (the rest from the far-field Taylor series); fewer than
 #: the one-damper solver's because each pole here costs K(K+1)/2 + 2K sums
 KWIN = 4
+#: up to this many floors the far poles are summed directly (2n - 9 terms per row against up to NTAY)
+DIRECT_FLOORS = 16
 
 
 def multi_bare(building: Building, floors0) -> tuple:
@@ -81,6 +83,8 @@ def multi_bare(building: Building, floors0) -> tuple:
     H = np.zeros((n, W.shape[0], sec.NTAY), dtype=np.complex128)
     D = np.zeros(n)
     sec.far_field(lam, W, lo, hi, H, D)
+    if n <= DIRECT_FLOORS:
+        D[:] = 0.0  # few far poles: summing them directly is cheaper than the series
     return (lam, W, lo, hi, H, D), (U, Pt, Qv, gi)
 
 

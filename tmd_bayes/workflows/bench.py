@@ -464,6 +464,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--batch-sizes", default=",".join(map(str, BATCH_SIZES)),
                    help="batch sizes of the per-set timing, comma-separated (default 1,10,100,1000,10000; "
                         "'none' skips)")
+    p.add_argument("--dampers", default="none",
+                   help="numbers of dampers K of the several-dampers lines (tmd_bayes.workflows.bench_multi), "
+                        "comma-separated, e.g. 2,3,5 (default none: skipped)")
+    p.add_argument("--dampers-heights", default="10,20,50,100",
+                   help="floors of the several-dampers lines, comma-separated (default 10,20,50,100)")
     p.add_argument("--suite", default="fema-p695-farfield",
                    help="record suite timed against the model's record, 1 and 2 threads (default "
                         "fema-p695-farfield; 'none' skips)")
@@ -478,8 +483,9 @@ def check_arguments(args) -> None:
         raise UsageError(f"--iterations {args.iterations}: must be >= 0")
     if args.batch < 1:
         raise UsageError(f"--batch {args.batch}: must be >= 1")
-    for opt in ("heights", "batch_sizes"):
-        setattr(args, opt + "_list", parse_int_list(getattr(args, opt), "--" + opt.replace("_", "-"), hi=100_000))
+    for opt in ("heights", "batch_sizes", "dampers", "dampers_heights"):
+        setattr(args, opt + "_list", parse_int_list(getattr(args, opt), "--" + opt.replace("_", "-"),
+                                                    hi=16 if opt == "dampers" else 100_000))
 
 
 def parse_int_list(text: str, option: str, *, hi: int) -> tuple:
@@ -498,6 +504,16 @@ def parse_int_list(text: str, option: str, *, hi: int) -> tuple:
     return vals
 
 
+def run_multi_lines(args, out=print) -> None:
+    """The several-dampers lines (:func:`tmd_bayes.workflows.bench_multi.multi_sweep`) when ``--dampers`` names
+    some K, on the model's record."""
+    if not args.dampers_list:
+        return
+    from tmd_bayes.workflows.bench_multi import multi_sweep
+
+    multi_sweep(load_model(args.model).record(), args.dampers_list, args.dampers_heights_list, out=out)
+
+
 def main(argv=None) -> int:
     from tmd_bayes.errors import USER_ERRORS
 
@@ -509,6 +525,7 @@ def main(argv=None) -> int:
         run_bench(args.model, repeats=args.repeats, iterations=args.iterations, batch=args.batch, seed=args.seed,
                   suite=None if args.suite == "none" else args.suite, heights=args.heights_list,
                   batch_sizes_=args.batch_sizes_list)
+        run_multi_lines(args)
     except USER_ERRORS as e:
         print(f"{p.prog}: error: {e}", file=sys.stderr)
         return 2
