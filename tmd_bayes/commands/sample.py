@@ -233,6 +233,14 @@ def request_from_args(args: argparse.Namespace) -> SampleRequest:
 
 def run(args: argparse.Namespace) -> int:
     _check_args(args)
+    if not args.resume:
+        from tmd_bayes.config import load_model
+
+        peek = load_model(args.model, dampers_ok=True)
+        if peek.dampers is not None:  # two or more dampers ([dampers])
+            from tmd_bayes.commands.sample_multi import run_multi
+
+            return run_multi(args, peek)
     result = run_sample(request_from_args(args), announce=announce)
     plan, out = result.plan, result.plan.out
     if not result.finished:

@@ -1,0 +1,288 @@
+"""Likelihood, prior and Metropolis-Hastings run with K dampers (``[dampers]``, K >= 2).
+
+Parameters (the paper's units, one block per damper, in the model file's order)::
+
+    without a mass budget:  θ = (m_d,1, k_d,1, c_d,1, ..., m_d,K, k_d,K, c_d,K)        3K parameters
+    with mass_budget = b:   θ = (v_1, ..., v_(K-1), k_d,1, c_d,1, ..., k_d,K, c_d,K)    3K - 1 parameters
+
+m_d as a fraction of the building's mass, k_d in MN/m, c_d in MN·s/m. With a budget the masses are
+m_d,i = b s_i with the stick-breaking shares s_1 = v_1, s_i = v_i prod_(j<i) (1 - v_j), s_K = prod_(j<K) (1 - v_j)
+(:func:`shares`); the prior v_i ~ Beta(α, (K - i) α) makes the shares Dirichlet(α, ..., α) (α the model's
+``share_concentration``), and the dampers' own m_d priors are not used. The run stores each m_d,i too
+(derived, posterior variables ``m_d_<name>``).
+
+The likelihood is the paper's top-displacement one, log L = -sum_t x_top[t]^2 / (2 σ^2), computed by the
+rank-K fast path (:class:`~tmd_bayes.physics.fast_multi.FastMultiModel`) with its dense fallback.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from tmd_bayes.errors import UserError
+from tmd_bayes.inference.likelihood import STATUS_OK, STATUS_OUT_OF_SUPPORT
+from tmd_bayes.inference.priors import JointPrior
+from tmd_bayes.physics.fast_multi import FastMultiModel
+from tmd_bayes.physics.records import GroundMotion
+from tmd_bayes.physics.structure import MEGA, Building
+
+__all__ = ["shares", "share_fractions", "MultiLikelihood", "MultiPrior", "parameter_names", "initial_theta",
+           "initial_step", "sample_mh_multi", "likelihood_from_model", "prior_from_model", "masses_of",
+           "MultiDamperError", "SHARE_STEP"]
+
+#: default MH proposal sd of a stick-breaking fraction v_i
+SHARE_STEP = 0.05
+
+
+class MultiDamperError(UserError):
+    """A model with several dampers asks for something not available with them."""
+
+
+def shares(v) -> np.ndarray:
+    """Stick-breaking: K - 1 fractions v in (0, 1) -> K shares on the simplex (s_K the rest)."""
+    v = np.asarray(v, dtype=float)
+    out = np.empty(v.size + 1)
+    rest = 1.0
+    for i, x in enumerate(v):
+        out[i] = x * rest
+        rest *= 1.0 - x
+    out[-1] = rest
+    return out
+
+
+def share_fractions(s) -> np.ndarray:
+    """The inverse of :func:`shares`: K shares (positive, summing to 1) -> K - 1 fractions v."""
+    s = np.asarray(s, dtype=float)
+    s = s / s.sum()
+    v = np.empty(s.size - 1)
+    rest = 1.0
+    for i in range(s.size - 1):
+        v[i] = s[i] / rest
+        rest -= s[i]
+    return v
+
+
+def parameter_names(ds) -> tuple:
+    """The run's parameter names for the damper set ``ds`` (:class:`tmd_bayes.dampers_config.DamperSet`)."""
+    if ds.mass_budget is None:
+        return tuple(f"{p}_{d.name}" for d in ds.dampers for p in ("m_d", "k_d", "c_d"))
+    return tuple(f"v_{i + 1}" for i in range(ds.k - 1)) + tuple(f"{p}_{d.name}" for d in ds.dampers
+                                                                for p in ("k_d", "c_d"))
+
+
+def masses_of(theta, k: int, budget) -> np.ndarray:
+    """The K mass fractions of θ (module doc); θ may be (..., d) for many draws."""
+    th = np.asarray(theta, dtype=float)
+    if budget is None:
+        return th[..., 0::3][..., :k]
+    v = th[..., :k - 1]
+    flat = v.reshape(-1, k - 1)
+    out = np.array([shares(row) for row in flat]) * budget
+    return out.reshape(v.shape[:-1] + (k,))
+
+
+def _blocks(theta, k: int, budget):
+    """(m fractions (K,), k_d MN/m (K,), c_d MN s/m (K,)) of one θ."""
+    th = np.asarray(theta, dtype=float)
+    if budget is None:
+        b = th.reshape(k, 3)
+        return b[:, 0], b[:, 1], b[:, 2]
+    kc = th[k - 1:].reshape(k, 2)
+    return masses_of(th, k, budget), kc[:, 0], kc[:, 1]
+
+
+@dataclass(frozen=True, eq=False)
+class MultiLikelihood:
+    """log L(θ) = -sum x_top^2 / (2 σ^2) for K dampers on ``floors`` (1-based), θ as in the module doc.
+
+    Parameters
+    ----------
+    building : Building
+    record : GroundMotion
+    floors : tuple of int
+    sigma : float
+        σ_data, m.
+    substeps : int
+    mass_budget : float or None
+        Total mass fraction of the dampers (then θ holds K - 1 stick-breaking fractions instead of K masses).
+    """
+
+    building: Building
+    record: GroundMotion
+    floors: tuple
+    sigma: float
+    substeps: int = 1
+    mass_budget: float | None = None
+    fast: FastMultiModel = field(init=False, repr=False)
+
+    def __post_init__(self):
+        object.__setattr__(self, "floors", tuple(int(f) for f in self.floors))
+        object.__setattr__(self, "fast", FastMultiModel(self.building, self.record, self.floors, self.substeps))
+
+    @property
+    def k(self) -> int:
+        return len(self.floors)
+
+    @property
+    def objective(self):
+        return None
+
+    def theta_si(self, theta) -> np.ndarray | None:
+        """(K, 3) SI (kg, N/m, N s/m) of θ, or None outside the support (a mass or stiffness <= 0, a damping
+        < 0, a fraction outside (0, 1))."""
+        th = np.asarray(theta, dtype=float)
+        if not np.all(np.isfinite(th)):
+            return None
+        if self.mass_budget is not None and not np.all((th[:self.k - 1] > 0) & (th[:self.k - 1] < 1)):
+            return None
+        m, kd, cd = _blocks(th, self.k, self.mass_budget)
+        if not (np.all(m > 0) and np.all(kd > 0) and np.all(cd >= 0)):
+            return None
+        return np.column_stack([m * self.building.total_mass, kd * MEGA, cd * MEGA])
+
+    def evaluate(self, theta) -> tuple[float, int]:
+        """(log-likelihood, status) of θ; -inf with a status other than STATUS_OK when it does not exist."""
+        si = self.theta_si(theta)
+        if si is None:
+            return -math.inf, STATUS_OUT_OF_SUPPORT
+        _, st, ss, _ = self.fast.run(si, want_y=False)
+        if st != STATUS_OK:
+            return -math.inf, int(st)
+        return -ss / (2.0 * self.sigma * self.sigma), STATUS_OK
+
+    def __call__(self, theta) -> float:
+        return self.evaluate(theta)[0]
+
+    def top_response(self, theta):
+        """(top-floor displacement (N,) m or None, status) of θ."""
+        si = self.theta_si(theta)
+        if si is None:
+            return None, STATUS_OUT_OF_SUPPORT
+        y, st, _, _ = self.fast.run(si, want_y=True)
+        return y, int(st)
+
+
+@dataclass(frozen=True, eq=False)
+class MultiPrior:
+    """The prior of θ (module doc): each damper's (m_d, k_d, c_d) prior, or with a mass budget its k_d and
+    c_d priors and Beta(α, (K - i) α) for the stick-breaking fraction v_i (Dirichlet(α) shares)."""
+
+    priors: tuple  # one JointPrior per damper
+    mass_budget: float | None = None
+    concentration: float = 1.0
+
+    @property
+    def k(self) -> int:
+        return len(self.priors)
+
+    def logpdf(self, theta) -> float:
+        th = np.asarray(theta, dtype=float)
+        k = self.k
+        if self.mass_budget is None:
+            return float(sum(p.logpdf(th[3 * i:3 * i + 3]) for i, p in enumerate(self.priors)))
+        from scipy.stats import beta
+
+        v = th[:k - 1]
+        if not np.all((v > 0) & (v < 1)):
+            return -math.inf
+        a = self.concentration
+        lp = float(sum(beta.logpdf(x, a, (k - 1 - i) * a) for i, x in enumerate(v)))
+        kc = th[k - 1:].reshape(k, 2)
+        for p, (kd, cd) in zip(self.priors, kc):
+            lp += p.priors["k_d"].logpdf1(float(kd)) + p.priors["c_d"].logpdf1(float(cd))
+        return lp
+
+    def describe(self) -> dict:
+        out = {}
+        for i, p in enumerate(self.priors):
+            for n, d in p.describe().items():
+                if self.mass_budget is not None and n == "m_d":
+                    continue
+                out[f"{n}[{i + 1}]"] = d
+        if self.mass_budget is not None:
+            out["shares"] = f"Dirichlet({self.concentration:g}) by stick-breaking, budget {self.mass_budget:g}"
+        return out
+
+
+def likelihood_from_model(model) -> MultiLikelihood:
+    """The likelihood of a model with several dampers (one record, the top-displacement objective)."""
+    ds = model.dampers
+    if ds is None:
+        raise MultiDamperError(f"{model.path}: one damper: use tmd_bayes.inference.likelihood.Likelihood")
+    if model.is_suite:
+        raise MultiDamperError(f"{model.path}: [record] suite with several dampers is not supported yet")
+    obj = model.objective
+    if obj is not None and not (len(obj.terms) == 1 and obj.terms[0].quantity == "top_displacement"
+                                and obj.stroke_limit is None):
+        raise MultiDamperError(f"{model.path}: [likelihood]: several dampers take the paper's objective "
+                               f"(sigma_m on the top displacement) only, so far")
+    if model.method != "rk4":
+        raise MultiDamperError(f"{model.path}: [simulation] method = {model.method}: several dampers sample with "
+                               f"RK4 only")
+    return MultiLikelihood(model.building, model.record(), ds.floors, model.sigma, model.substeps, ds.mass_budget)
+
+
+def prior_from_model(model) -> MultiPrior:
+    """The prior of a model with several dampers (each damper's priors; the model's [priors] by default)."""
+    ds = model.dampers
+    return MultiPrior(tuple(JointPrior.from_config(d.priors) for d in ds.dampers), ds.mass_budget,
+                      ds.share_concentration)
+
+
+def initial_theta(ds) -> np.ndarray:
+    """The MH start of every chain from each damper's ``initial`` (its masses normalised into the budget)."""
+    ini = np.array([d.initial for d in ds.dampers], dtype=float)
+    if ds.mass_budget is None:
+        return ini.ravel()
+    return np.concatenate([share_fractions(ini[:, 0]), ini[:, 1:].ravel()])
+
+
+def initial_step(ds) -> np.ndarray:
+    """Proposal sd per parameter: each damper's ``step``; :data:`SHARE_STEP` for a stick-breaking fraction."""
+    st = np.array([d.step for d in ds.dampers], dtype=float)
+    if ds.mass_budget is None:
+        return st.ravel()
+    return np.concatenate([np.full(ds.k - 1, SHARE_STEP), st[:, 1:].ravel()])
+
+
+def sample_mh_multi(model, *, chains=None, iterations=None, burn=None, thin=None, seed=None, adapt=None,
+                    processes=None, progress=True):
+    """Sample a model with several dampers by the hand-written MH (:func:`tmd_bayes.inference.mh.run_chains`);
+    returns ``arviz.InferenceData`` (posterior variables :func:`parameter_names`, plus the derived ``m_d_<name>``
+    with a mass budget). Every chain starts at :func:`initial_theta` (each with its own seed)."""
+    from datetime import datetime, timezone
+
+    from tmd_bayes._version import __version__
+    from tmd_bayes.inference.mh import MHSettings, run_attrs, run_chains
+    from tmd_bayes.inference.runfile import to_inference_data
+
+    ds = model.dampers
+    lk = likelihood_from_model(model)
+    pr = prior_from_model(model)
+    sm = model.sampler
+    settings = MHSettings(iterations=sm.iterations if iterations is None else iterations,
+                          burn=sm.burn if burn is None else burn, thin=sm.thin if thin is None else thin,
+                          step=tuple(initial_step(ds)), adapt=sm.adapt if adapt is None else adapt)
+    chains = sm.chains if chains is None else int(chains)
+    seed = sm.seed if seed is None else int(seed)
+    start = initial_theta(ds)
+    if not np.isfinite(pr.logpdf(start)) or lk.evaluate(start)[1] != STATUS_OK:
+        raise MultiDamperError(f"{model.path}: the dampers' initial values (θ = {np.round(start, 6).tolist()}) are "
+                               f"outside the prior's support or give no finite likelihood")
+    results = run_chains(lk.evaluate, pr, tuple(start), settings, seed, chains, processes=processes,
+                         progress=progress)
+    attrs = run_attrs(model, lk, pr, settings, seed, chains, start, results, init="paper")
+    attrs.update(created=datetime.now(timezone.utc).isoformat(timespec="seconds"), tmd_bayes_version=__version__,
+                 dampers=", ".join(f"{d.name}@{d.floor}" for d in ds.dampers),
+                 mass_budget=float(ds.mass_budget) if ds.mass_budget is not None else -1.0)
+    names = parameter_names(ds)
+    idata = to_inference_data(results, attrs, names)
+    if ds.mass_budget is not None:
+        draws = np.stack([idata.posterior[n].values for n in names], axis=-1)
+        m = masses_of(draws, ds.k, ds.mass_budget)
+        for i, d in enumerate(ds.dampers):
+            idata.posterior[f"m_d_{d.name}"] = (("chain", "draw"), m[..., i])
+    return idata
