@@ -132,3 +132,27 @@ def test_sample_with_no_damper_is_an_error(tmp_path, capsys):
     assert main(["sample", str(p), "--no-progress"]) == 2
     err = capsys.readouterr().err
     assert "[dampers] has no damper" in err and len(err.strip().splitlines()) == 1
+
+
+@pytest.mark.parametrize("budget,floors", [(None, (10, 7)), (0.03, (10, 7)), (None, (9, 9, 4)), (0.03, (3, 10, 6))])
+def test_exact_gradient_for_every_damper_parameter_against_finite_differences(elcentro, budget, floors):
+    from tmd_bayes.inference.multi_gradient import loglike_and_grad_multi
+
+    b = Building.paper()
+    rec = elcentro.segment(5.0)
+    K = len(floors)
+    lk = MultiLikelihood(b, rec, floors, 0.05, 1, budget)
+    rng = np.random.default_rng(K + (budget is not None))
+    m = rng.uniform(0.008, 0.02, K)
+    kd, cd = rng.uniform(1.2, 2.5, K), rng.uniform(0.05, 0.15, K)
+    theta = np.column_stack([m, kd, cd]).ravel() if budget is None else \
+        np.concatenate([share_fractions(m), np.column_stack([kd, cd]).ravel()])
+    ll, g, st = loglike_and_grad_multi(lk, theta)
+    assert st == STATUS_OK and g.shape == theta.shape
+    assert ll == pytest.approx(lk.evaluate(theta)[0], rel=1e-10)  # the dense adjoint's forward = the fast path
+    for j in range(theta.size):
+        h = 1e-5 * abs(theta[j])
+        e = np.zeros_like(theta)
+        e[j] = h
+        fd = (lk.evaluate(theta + e)[0] - lk.evaluate(theta - e)[0]) / (2 * h)
+        assert g[j] == pytest.approx(fd, rel=2e-5, abs=1e-6 * np.abs(g).max()), j
