@@ -101,6 +101,7 @@ def test_bad_floor_is_an_error(elcentro, paper_building):
     assert TMD(1.0, 1.0, 0.0, 3).floor_index(paper_building) == 2
 
 
+@pytest.mark.slow
 def test_bench_peer_is_the_rk4_of_the_same_system_and_the_lines_print(elcentro):
     from tmd_bayes.workflows.bench_multi import multi_sweep, plain_rk4_peer, spread_design
 

@@ -83,7 +83,8 @@ def test_simulate_rk4_equals_the_reference_loop_on_the_independent_matrices(n, k
 
 
 @pytest.mark.skipif(not OPS_OK, reason=f"OpenSeesPy not available: {OPS_INFO}")
-@pytest.mark.parametrize("n,k", CASES)
+@pytest.mark.parametrize("n,k", [(10, 2), (10, 3), pytest.param(40, 2, marks=pytest.mark.slow),
+                                 pytest.param(40, 3, marks=pytest.mark.slow)])
 def test_several_dampers_equal_opensees(n, k, elcentro):
     rng = np.random.default_rng(31 * n + k)
     b = Building.with_period(n, 360e3, 0.1 * n, 6.2e6)

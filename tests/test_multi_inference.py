@@ -103,6 +103,7 @@ def test_prior_is_each_dampers_prior(tmp_path):
     assert isinstance(prb, MultiPrior) and initial_theta(mb.dampers)[0] == pytest.approx(0.5)
 
 
+@pytest.mark.slow
 def test_sample_command_with_two_dampers(tmp_path, capsys):
     import arviz as az
 
@@ -134,7 +135,8 @@ def test_sample_with_no_damper_is_an_error(tmp_path, capsys):
     assert "[dampers] has no damper" in err and len(err.strip().splitlines()) == 1
 
 
-@pytest.mark.parametrize("budget,floors", [(None, (10, 7)), (0.03, (10, 7)), (None, (9, 9, 4)), (0.03, (3, 10, 6))])
+@pytest.mark.parametrize("budget,floors", [(None, (10, 7)), pytest.param(0.03, (10, 7), marks=pytest.mark.slow),
+                                           pytest.param(None, (9, 9, 4), marks=pytest.mark.slow), (0.03, (3, 10, 6))])
 def test_exact_gradient_for_every_damper_parameter_against_finite_differences(elcentro, budget, floors):
     from tmd_bayes.inference.multi_gradient import loglike_and_grad_multi
 

@@ -722,14 +722,15 @@ def load_model_dict(doc: dict, path: str | Path, *, text: str | None = None, dam
     sampler = _read_sampler(path, doc)
     pymc = _read_pymc(path, doc)
     dampers = _read_damper_set(path, doc, building, sampler, priors)
-    if dampers is not None and dampers.k == 1:  # one damper: today's single-damper fields, nothing else
+    if dampers is not None and dampers.k == 1 and not dampers.placed:  # one damper: today's single-damper fields
         d = dampers.dampers[0]
         floor, cases, priors = d.floor, dict(d.cases), (d.priors if d.priors is not None else priors)
         sampler = dataclasses.replace(sampler, initial=d.initial, step=d.step)
         dampers = None
     if dampers is not None and not dampers_ok:
-        raise ConfigError(f"{path}: [dampers] has {dampers.k} dampers; this command models one damper ([tmd]) "
-                          f"so far (several dampers: simulate, sample with the MH sampler, bench)")
+        what = f"has {dampers.k} dampers" if dampers.k > 1 else "places its damper (floors = ...)"
+        raise ConfigError(f"{path}: [dampers] {what}; this command models one damper on a fixed floor ([tmd]) "
+                          f"so far (several or placed dampers: simulate, sample with the MH sampler, bench)")
     return ModelConfig(str(path), text, building, record_spec, method, substeps, floor, cases, sigma, priors,
                        sampler, {"pymc": pymc}, rho_inf, aggregate, objective, story_heights, dampers)
 

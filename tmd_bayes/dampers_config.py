@@ -8,6 +8,8 @@ Format (units in the key names, converted to SI once, when read)::
 
     [dampers.upper]               # one sub-table per damper; its name is the table's name
     floor = 10                    # 1-based floor it hangs from (default: the top floor)
+    floors = [6, 7, 8, 9, 10]     # optional: candidate floors ("all": every floor): the floor becomes a discrete
+                                  # parameter of the MH sampler (placement), started at ``floor``
     initial = { m_d = 0.015, k_d = 1.8, c_d = 0.06 }   # optional: MH start (default: [sampler] initial)
     step = { m_d = 0.002, k_d = 0.005, c_d = 0.005 }   # optional: MH proposal sd (default: [sampler] step)
 
@@ -57,6 +59,7 @@ class DamperSpec:
     priors: dict
     initial: tuple
     step: tuple
+    candidates: tuple | None = None  # 1-based candidate floors of a placed damper (None: the floor is fixed)
 
 
 @dataclass(frozen=True)
@@ -81,6 +84,11 @@ class DamperSet:
     def floors(self) -> tuple:
         """1-based floors, in damper order."""
         return tuple(d.floor for d in self.dampers)
+
+    @property
+    def placed(self) -> bool:
+        """True when some damper's floor is a parameter (``floors`` candidates)."""
+        return any(d.candidates is not None for d in self.dampers)
 
     @property
     def case_names(self) -> tuple:
@@ -139,8 +147,26 @@ def read_dampers(path, doc, building, *, section_cls, case_reader, priors_reader
     specs = []
     for nm in names:
         ds = sec.sub(nm)
-        floor = ds.get("floor", int, n, check=lambda v: 1 <= v <= n,
+        cand = None
+        if ds.has("floors"):
+            ds.used.add("floors")
+            raw = ds.table["floors"]
+            if raw == "all":
+                cand = tuple(range(1, n + 1))
+            elif isinstance(raw, list) and raw and all(isinstance(x, int) and not isinstance(x, bool) for x in raw):
+                bad = [x for x in raw if not 1 <= x <= n]
+                if bad:
+                    raise error(f"{ds.where('floors')}: floor {bad[0]}: no such floor: the building has floors 1..{n}")
+                if len(set(raw)) != len(raw):
+                    raise error(f"{ds.where('floors')}: a floor appears twice in {raw}")
+                cand = tuple(sorted(raw))
+            else:
+                raise error(f"{ds.where('floors')}: expected a list of floor numbers or \"all\", got {raw!r}")
+        default_floor = n if cand is None else cand[-1]
+        floor = ds.get("floor", int, default_floor, check=lambda v: 1 <= v <= n,
                        what=f"no such floor: the building has floors 1..{n}")
+        if cand is not None and floor not in cand:
+            raise error(f"{ds.where('floor')} = {floor}: not among the candidate floors {list(cand)}")
         cases = {}
         cs_all = ds.sub("cases", required=False)
         if cs_all is not None:
@@ -152,7 +178,7 @@ def read_dampers(path, doc, building, *, section_cls, case_reader, priors_reader
         initial = triple_reader(ds, "initial", sampler.initial, False)
         step = triple_reader(ds, "step", sampler.step, True)
         ds.finish()
-        specs.append(DamperSpec(nm, floor, cases, pri, initial, step))
+        specs.append(DamperSpec(nm, floor, cases, pri, initial, step, cand))
     sec.finish()
     if budget is not None and len(specs) < 2:
         raise error(f"{sec.where('mass_budget')}: needs two or more dampers (one damper's mass is its m_d)")

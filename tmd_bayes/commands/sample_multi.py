@@ -7,6 +7,7 @@ import time
 
 import numpy as np
 
+from tmd_bayes.commands.sample import print_summary
 from tmd_bayes.errors import UsageError
 from tmd_bayes.fileio import RUN, check_output_path
 
@@ -19,10 +20,10 @@ UNSUPPORTED = {"resume": "--resume", "scheduler": "--scheduler", "prior_only_acc
 
 
 def run_multi(args, model) -> int:
-    """Sample ``model`` (two or more dampers) with the options of ``tmd-bayes sample``."""
+    """Sample ``model`` (two or more dampers, or placed ones) with the options of ``tmd-bayes sample``."""
     import arviz as az
 
-    from tmd_bayes.commands.sample import print_sampler_stats, print_summary
+    from tmd_bayes.commands.sample import print_sampler_stats
     from tmd_bayes.inference.multi import masses_of, parameter_names, sample_mh_multi
     from tmd_bayes.inference.runfile import save_run
     from tmd_bayes.physics.simulate import simulate
@@ -41,6 +42,8 @@ def run_multi(args, model) -> int:
         raise UsageError(f"--init {args.init}: several dampers start every chain at the dampers' initial values "
                          f"(--init paper) so far")
     out = check_output_path(args.out, "--out", kind=RUN, inputs=model.input_files()) if args.out else None
+    if ds.placed:
+        return _run_placement(args, model, out)
     names = parameter_names(ds)
     print(f"Metropolis-Hastings with {ds.k} dampers on floors {', '.join(str(f) for f in ds.floors)} "
           f"({len(names)} parameters: {', '.join(names)})"
@@ -84,4 +87,60 @@ def run_multi(args, model) -> int:
     if out is not None:
         save_run(idata, out)
         print(f"wrote {out}")
+    return 0
+
+
+def _run_placement(args, model, out) -> int:
+    """The floors of the placed dampers as discrete parameters (:mod:`tmd_bayes.inference.placement`): summary,
+    the floor posterior per placed damper (table; with ``--out RUN.nc`` also a bar chart RUN.floors.png)."""
+    from pathlib import Path
+
+    import arviz as az
+
+    from tmd_bayes.fileio import PNG, atomic_path
+    from tmd_bayes.inference.placement import sample_placement
+    from tmd_bayes.inference.runfile import save_run
+    from tmd_bayes.report.placement import floor_tables, plot_floor_posterior
+    from tmd_bayes.workflows.sampling import convergence_warning
+
+    ds = model.dampers
+    if args.adapt or args.processes is not None:
+        raise UsageError("--adapt/--processes: not available when floors are sampled (placement) yet")
+    plot = None
+    if out is not None:
+        plot = check_output_path(str(Path(out).with_suffix(".floors.png")), "--out (its floor bar chart)", kind=PNG,
+                                 inputs=model.input_files())
+    placed = {d.name: d.candidates for d in ds.dampers if d.candidates is not None}
+    print(f"Metropolis-Hastings with the floor as a parameter: " + "; ".join(
+        f"damper {n} on one of floors {', '.join(map(str, c))}" for n, c in placed.items())
+        + " (uniform prior over them; floor moves and random-walk moves in the damper parameters)")
+    t0 = time.perf_counter()
+    idata = sample_placement(model, chains=args.chains, iterations=args.iterations, burn=args.burn, thin=args.thin,
+                             seed=args.seed)
+    print(f"sampling wall time: {time.perf_counter() - t0:.1f} s")
+    df = az.summary(idata, kind="all", hdi_prob=0.94, round_to="none")
+    warn = convergence_warning(df, "mh")
+    print()
+    if warn:
+        print(warn.replace("the numbers above", "the numbers below"))
+    print_summary(df)
+    a = idata.attrs
+    print("acceptance per chain: damper-parameter moves " + ", ".join(f"{x:.3f}" for x in
+                                                                     np.atleast_1d(a["acceptance_rate"]))
+          + "; floor moves " + ", ".join(f"{x:.3f}" for x in np.atleast_1d(a["floor_acceptance_rate"])))
+    print()
+    tables = floor_tables(idata, placed)
+    for name, tab in tables.items():
+        best = max(tab, key=tab.get)
+        print(("(not converged: not a finding) " if warn else "")
+              + f"floor posterior of damper {name}: most probable floor {best} ({100 * tab[best]:.1f} %)")
+        for f, p in tab.items():
+            print(f"  floor {f:>3}  {100 * p:6.2f} %  " + "#" * int(round(40 * p)))
+    if out is not None:
+        save_run(idata, out)
+        print(f"wrote {out}")
+        fig = plot_floor_posterior(tables, title=f"placement posterior ({model.record().name})")
+        with atomic_path(plot) as tmp:
+            fig.savefig(tmp, dpi=110, format="png")
+        print(f"wrote {plot}")
     return 0
