@@ -253,15 +253,22 @@ def null_vector(A, m, piv, z):
 
 @_jit
 def _matrices(K, gi, val, der, mu, md, kk, cc, A, Ap):
-    """A[:K, :K] = E_r (or E) from the G rows in val and the dampers' s_a; Ap its mu-derivative."""
+    """A[:K, :K] = E_r (or E) from the G rows in val and the dampers' s_a; Ap its mu-derivative. Returns
+    sum_a (cc_a / k_a(mu) + 2 / mu), the log-derivative of prod_a k_a(mu) md_a mu^2 (see :func:`_evaluate`)."""
+    imu = _inv(mu)
+    fac = 0j
     for a in range(K):
         for b in range(K):
             r = gi[a, b]
             A[a, b] = val[r]
             Ap[a, b] = der[r]
-        sd, sdp = sec._damper_terms(mu, md[a], kk[a], cc[a])
-        A[a, a] += sd
-        Ap[a, a] += sdp
+        # s_a = 1/k_a + 1/(md_a mu^2) and its derivative, as _secular._damper_terms, with 1/k_a kept for fac
+        ik = _inv(cc[a] * mu + kk[a])
+        im2 = imu * imu / md[a]
+        A[a, a] += ik + im2
+        Ap[a, a] += -cc[a] * ik * ik - 2.0 * im2 * imu
+        fac += cc[a] * ik + 2.0 * imu
+    return fac
 
 
 @_jit
@@ -275,13 +282,11 @@ def _evaluate(i, anc, cen, dl, lam, W, lo, hi, H, D, U, gi, md, kk, cc, dlo, dhi
     d = dl[i]
     mu = cen[i] + d
     j = anc[i]
-    # the factor prod_a k_a(mu) md_a mu^2 of det T / (det T_b det E): its zeros cancel det E's poles
-    fac = 0j
-    for a in range(K):
-        fac += cc[a] * _inv(cc[a] * mu + kk[a]) + 2.0 * _inv(mu)
+    # fac: the log-derivative of the factor prod_a k_a(mu) md_a mu^2 of det T / (det T_b det E) (its zeros
+    # cancel det E's poles), from _matrices
     if j >= 0:
         sn = rest_sums(j, d, mu, lam, W, lo, hi, H, D, ng, ng, val, der)
-        _matrices(K, gi, val, der, mu, md, kk, cc, A, Ap)
+        fac = _matrices(K, gi, val, der, mu, md, kk, cc, A, Ap)
         for a in range(K):
             A[a, K] = U[a, j]
             A[K, a] = U[a, j]
@@ -292,7 +297,7 @@ def _evaluate(i, anc, cen, dl, lam, W, lo, hi, H, D, U, gi, md, kk, cc, dlo, dhi
         t, ok = trace_inv_prod(A, Ap, K + 1, piv, col)
         return t + sn + fac, ok
     pole_sums(jan[i], mu, lam, W, lo, hi, H, D, ng, ng, val, der)
-    _matrices(K, gi, val, der, mu, md, kk, cc, A, Ap)
+    fac = _matrices(K, gi, val, der, mu, md, kk, cc, A, Ap)
     t, ok = trace_inv_prod(A, Ap, K, piv, col)
     for q in range(dlo[i], dhi[i] + 1):
         t += _inv(mu - lam[q])
