@@ -19,7 +19,7 @@ RANKS = {
     "physics": 2,
     "inference": 3,
     "design": 4,
-    "config": 5,
+    "config": 5, "dampers_config": 5,
     "report": 6,
     "workflows": 7,
     "commands": 8, "cli": 9, "__main__": 10,

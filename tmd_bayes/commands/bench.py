@@ -7,7 +7,8 @@ import argparse
 from tmd_bayes.fileio import require_memory
 from tmd_bayes.inference.runfile import check_seed
 from tmd_bayes.workflows.sampling import BYTES_PER_DRAW_MH
-from tmd_bayes.workflows.bench import add_arguments, check_arguments, run_bench, run_multi_lines
+from tmd_bayes.workflows.bench import add_arguments, check_arguments, run_bench
+from tmd_bayes.workflows.bench_multi import run_multi_lines
 
 
 def register(sub):

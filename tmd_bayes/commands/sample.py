@@ -240,7 +240,7 @@ def run(args: argparse.Namespace) -> int:
         if peek.dampers is not None:  # two or more dampers ([dampers])
             from tmd_bayes.commands.sample_multi import run_multi
 
-            return run_multi(args, peek)
+            return run_multi(args, peek, print_summary, print_sampler_stats)
     result = run_sample(request_from_args(args), announce=announce)
     plan, out = result.plan, result.plan.out
     if not result.finished:

@@ -7,7 +7,6 @@ import time
 
 import numpy as np
 
-from tmd_bayes.commands.sample import print_summary
 from tmd_bayes.errors import UsageError
 from tmd_bayes.fileio import RUN, check_output_path
 
@@ -19,11 +18,12 @@ UNSUPPORTED = {"resume": "--resume", "scheduler": "--scheduler", "prior_only_acc
                "draws": "--draws", "tune": "--tune", "bins": "--bins"}
 
 
-def run_multi(args, model) -> int:
-    """Sample ``model`` (two or more dampers, or placed ones) with the options of ``tmd-bayes sample``."""
+def run_multi(args, model, print_summary, print_sampler_stats) -> int:
+    """Sample ``model`` (two or more dampers, or placed ones) with the options of ``tmd-bayes sample``;
+    ``print_summary`` and ``print_sampler_stats`` are :mod:`tmd_bayes.commands.sample`'s (handed in so that the
+    two modules do not import each other)."""
     import arviz as az
 
-    from tmd_bayes.commands.sample import print_sampler_stats
     from tmd_bayes.inference.multi import masses_of, parameter_names, sample_mh_multi
     from tmd_bayes.inference.runfile import save_run
     from tmd_bayes.physics.simulate import simulate
@@ -43,7 +43,7 @@ def run_multi(args, model) -> int:
                          f"(--init paper) so far")
     out = check_output_path(args.out, "--out", kind=RUN, inputs=model.input_files()) if args.out else None
     if ds.placed:
-        return _run_placement(args, model, out)
+        return _run_placement(args, model, out, print_summary)
     names = parameter_names(ds)
     print(f"Metropolis-Hastings with {ds.k} dampers on floors {', '.join(str(f) for f in ds.floors)} "
           f"({len(names)} parameters: {', '.join(names)})"
@@ -90,7 +90,7 @@ def run_multi(args, model) -> int:
     return 0
 
 
-def _run_placement(args, model, out) -> int:
+def _run_placement(args, model, out, print_summary) -> int:
     """The floors of the placed dampers as discrete parameters (:mod:`tmd_bayes.inference.placement`): summary,
     the floor posterior per placed damper (table; with ``--out RUN.nc`` also a bar chart RUN.floors.png)."""
     from pathlib import Path

@@ -30,9 +30,14 @@ def design_lines(model, names) -> list[str]:
     return lines
 
 
-def run_multi(args, model, out, plot) -> int:
-    """``simulate`` for a model with two or more dampers (one record; the arguments of ``simulate``)."""
-    from tmd_bayes.commands.simulate import _quantities, _reduction, _rk4_accuracy_note, unstable_note
+def run_multi(args, model, out, plot, helpers) -> int:
+    """``simulate`` for a model with two or more dampers (one record; the arguments of ``simulate``).
+
+    ``helpers``: the tables of :mod:`tmd_bayes.commands.simulate` this reuses, as a dict (``quantities``,
+    ``reduction``, ``accuracy_note``, ``unstable_note``), handed in so that the two modules do not import
+    each other."""
+    _quantities, _reduction = helpers["quantities"], helpers["reduction"]
+    _rk4_accuracy_note, unstable_note = helpers["accuracy_note"], helpers["unstable_note"]
 
     ds = model.dampers
     if model.is_suite and not args.record:

@@ -15,7 +15,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from tmd_bayes.physics.structure import TMD, Building, StructureError
+from tmd_bayes.physics.structure import TMD, Building, StructureError, assemble
 
 __all__ = ["as_dampers", "damper_floors", "assemble_dampers", "is_damper_set", "n_dampers", "damper_labels",
            "stroke_histories"]
@@ -73,7 +73,8 @@ def damper_labels(building: Building, tmd) -> list[str]:
 
 
 def assemble_dampers(building: Building, tmd) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Mass, damping and stiffness matrices of the building with every damper of ``tmd``.
+    """Mass, damping and stiffness matrices of the building with every damper of ``tmd``
+    (:func:`tmd_bayes.physics.structure.assemble` on the damper tuple).
 
     Parameters
     ----------
@@ -86,29 +87,8 @@ def assemble_dampers(building: Building, tmd) -> tuple[np.ndarray, np.ndarray, n
         kg, N s/m, N/m; the dampers last, in the given order.
     """
     ds = as_dampers(tmd)
-    floors = damper_floors(building, ds)
-    n = building.n_floors
-    ndof = n + len(ds)
-    M = np.zeros((ndof, ndof))
-    C = np.zeros((ndof, ndof))
-    K = np.zeros((ndof, ndof))
-    M[np.arange(n), np.arange(n)] = building.masses
-
-    def link(mat, i, j, v):  # element between DOF i (or ground when i < 0) and DOF j
-        mat[j, j] += v
-        if i >= 0:
-            mat[i, i] += v
-            mat[i, j] -= v
-            mat[j, i] -= v
-
-    for j in range(n):
-        link(K, j - 1, j, building.stiffnesses[j])
-        link(C, j - 1, j, building.dampings[j])
-    for i, (d, f) in enumerate(zip(ds, floors)):
-        M[n + i, n + i] = d.mass
-        link(K, int(f), n + i, d.stiffness)
-        link(C, int(f), n + i, d.damping)
-    return M, C, K
+    damper_floors(building, ds)  # a bad floor fails here
+    return assemble(building, ds)
 
 
 def stroke_histories(building: Building, tmd, disp) -> np.ndarray:

@@ -176,20 +176,17 @@ def top_index(building: Building) -> int:
 def assemble(building: Building, tmd: TMD | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Mass, damping and stiffness matrices (Fig. 4).
 
-    ``tmd`` may also be a tuple or list of dampers (:func:`tmd_bayes.physics.multi.assemble_dampers`: the
-    dampers last, in order).
+    ``tmd`` may also be a tuple or list of dampers (several dampers, :mod:`tmd_bayes.physics.multi`): their
+    DOFs follow the floors, in order.
 
     Returns
     -------
     M, C, K : ndarray, shape (ndof, ndof)
-        ndof = n floors (+1 with a TMD, the damper last). kg, N s/m, N/m.
+        ndof = n floors (+1 per TMD, the dampers last). kg, N s/m, N/m.
     """
-    if isinstance(tmd, (tuple, list)):  # several dampers: tmd_bayes.physics.multi
-        from tmd_bayes.physics.multi import assemble_dampers
-
-        return assemble_dampers(building, tmd)
+    dampers = tuple(tmd) if isinstance(tmd, (tuple, list)) else (() if tmd is None else (tmd,))
     n = building.n_floors
-    ndof = n + (tmd is not None)
+    ndof = n + len(dampers)
     M = np.zeros((ndof, ndof))
     C = np.zeros((ndof, ndof))
     K = np.zeros((ndof, ndof))
@@ -205,11 +202,11 @@ def assemble(building: Building, tmd: TMD | None = None) -> tuple[np.ndarray, np
     for j in range(n):
         link(K, j - 1, j, building.stiffnesses[j])
         link(C, j - 1, j, building.dampings[j])
-    if tmd is not None:
-        f = tmd.floor_index(building)
-        M[n, n] = tmd.mass
-        link(K, f, n, tmd.stiffness)
-        link(C, f, n, tmd.damping)
+    for i, d in enumerate(dampers):  # each damper a "story" between its floor and its mass, DOF n + i
+        f = d.floor_index(building)
+        M[n + i, n + i] = d.mass
+        link(K, f, n + i, d.stiffness)
+        link(C, f, n + i, d.damping)
     return M, C, K
 
 

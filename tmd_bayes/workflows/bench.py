@@ -504,16 +504,6 @@ def parse_int_list(text: str, option: str, *, hi: int) -> tuple:
     return vals
 
 
-def run_multi_lines(args, out=print) -> None:
-    """The several-dampers lines (:func:`tmd_bayes.workflows.bench_multi.multi_sweep`) when ``--dampers`` names
-    some K, on the model's record."""
-    if not args.dampers_list:
-        return
-    from tmd_bayes.workflows.bench_multi import multi_sweep
-
-    multi_sweep(load_model(args.model).record(), args.dampers_list, args.dampers_heights_list, out=out)
-
-
 def main(argv=None) -> int:
     from tmd_bayes.errors import USER_ERRORS
 
@@ -525,7 +515,8 @@ def main(argv=None) -> int:
         run_bench(args.model, repeats=args.repeats, iterations=args.iterations, batch=args.batch, seed=args.seed,
                   suite=None if args.suite == "none" else args.suite, heights=args.heights_list,
                   batch_sizes_=args.batch_sizes_list)
-        run_multi_lines(args)
+        if args.dampers_list:
+            print("(--dampers: the several-dampers lines are printed by tmd-bayes bench)")
     except USER_ERRORS as e:
         print(f"{p.prog}: error: {e}", file=sys.stderr)
         return 2

@@ -15,7 +15,7 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-__all__ = ["multi_sweep", "plain_rk4_peer", "TARGET_PER_DAMPER", "TARGET_PEER", "DAMPER_HEIGHTS"]
+__all__ = ["multi_sweep", "run_multi_lines", "plain_rk4_peer", "TARGET_PER_DAMPER", "TARGET_PEER", "DAMPER_HEIGHTS"]
 
 TARGET_PER_DAMPER = 0.3   # cost with K dampers <= (1 + 0.3 K) x the single-damper cost
 TARGET_PEER = 5.0         # fast path >= 5 x the compiled plain RK4 at <= 50 floors
@@ -142,3 +142,12 @@ def multi_sweep(record, ks=(2, 3, 5), heights=DAMPER_HEIGHTS, *, out=print) -> d
     out(f"  exact: largest relative difference in sum y² from the plain RK4: "
         f"{max(r[-1] for r in rows):.0e}; fallbacks: {sum(r[-2] for r in rows)} of {len(rows)}")
     return res
+
+
+def run_multi_lines(args, out=print) -> None:
+    """The several-dampers lines (:func:`multi_sweep`) when ``--dampers`` names some K, on the model's record."""
+    if not args.dampers_list:
+        return
+    from tmd_bayes.config import load_model
+
+    multi_sweep(load_model(args.model).record(), args.dampers_list, args.dampers_heights_list, out=out)
