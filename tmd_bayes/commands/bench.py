@@ -8,6 +8,7 @@ from tmd_bayes.fileio import require_memory
 from tmd_bayes.inference.runfile import check_seed
 from tmd_bayes.workflows.sampling import BYTES_PER_DRAW_MH
 from tmd_bayes.workflows.bench import add_arguments, check_arguments, run_bench
+from tmd_bayes.workflows.bench_multi import run_multi_lines
 
 
 def register(sub):
@@ -30,4 +31,5 @@ def run(args: argparse.Namespace) -> int:
               batch_sizes_=args.batch_sizes_list, buildings=args.buildings_list,
               gradient_heights=args.gradient_heights_list, taper_heights=args.taper_heights_list,
               nuts_draws=args.nuts_draws, nuts_loaded=not args.no_load, nuts_metric=args.nuts_metric)
+    run_multi_lines(args)
     return 0

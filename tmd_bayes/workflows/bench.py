@@ -588,6 +588,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "(default full)")
     p.add_argument("--no-load", action="store_true",
                    help="skip rerunning NUTS with a competing CPU-bound process on each core")
+    p.add_argument("--dampers", default="none",
+                   help="numbers of dampers K of the several-dampers lines (tmd_bayes.workflows.bench_multi), "
+                        "comma-separated, e.g. 2,3,5 (default none: skipped)")
+    p.add_argument("--dampers-heights", default="10,20,50,100",
+                   help="floors of the several-dampers lines, comma-separated (default 10,20,50,100)")
     p.add_argument("--suite", default="fema-p695-farfield",
                    help="record suite timed against the model's record, 1 and 2 threads (default "
                         "fema-p695-farfield; 'none' skips)")
@@ -604,8 +609,10 @@ def check_arguments(args) -> None:
         raise UsageError(f"--batch {args.batch}: must be >= 1")
     if args.nuts_draws < 0:
         raise UsageError(f"--nuts-draws {args.nuts_draws}: must be >= 0")
-    for opt in ("heights", "batch_sizes", "buildings", "gradient_heights", "taper_heights"):
-        setattr(args, opt + "_list", parse_int_list(getattr(args, opt), "--" + opt.replace("_", "-"), hi=100_000))
+    for opt in ("heights", "batch_sizes", "buildings", "gradient_heights", "taper_heights", "dampers",
+                "dampers_heights"):
+        setattr(args, opt + "_list", parse_int_list(getattr(args, opt), "--" + opt.replace("_", "-"),
+                                                    hi=16 if opt == "dampers" else 100_000))
 
 
 def parse_int_list(text: str, option: str, *, hi: int) -> tuple:
@@ -637,6 +644,8 @@ def main(argv=None) -> int:
                   batch_sizes_=args.batch_sizes_list, buildings=args.buildings_list,
                   gradient_heights=args.gradient_heights_list, taper_heights=args.taper_heights_list,
                   nuts_draws=args.nuts_draws, nuts_loaded=not args.no_load, nuts_metric=args.nuts_metric)
+        if args.dampers_list:
+            print("(--dampers: the several-dampers lines are printed by tmd-bayes bench)")
     except USER_ERRORS as e:
         print(f"{p.prog}: error: {e}", file=sys.stderr)
         return 2
