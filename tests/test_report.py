@@ -167,8 +167,9 @@ def test_warnings_for_unconverged_run_not_for_converged(tmp_path):
     # and on the page
     index, rep = write_report(bad, tmp_path / "bad", dpi=40)
     text = index.read_text(encoding="utf-8")
-    assert text.count('class="warn"') == len(rep.warnings) >= 3
+    assert text.count('class="warn"') == len(rep.warnings) + 1 and len(rep.warnings) >= 3  # + the gate's banner
     assert "have not converged" in text and "No convergence warnings" not in text
+    assert text.index("NOT CONVERGED") < text.index("Convergence</h")  # the gate's verdict comes first
 
 
 def test_single_chain_rhat_is_a_warning():

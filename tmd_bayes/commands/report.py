@@ -111,6 +111,13 @@ def run(args: argparse.Namespace) -> int:
     index, rep = write_report(idata, out, run_name=run_path.name, model=model, bins=args.bins, dpi=args.dpi,
                               grid_marginals=grid)
     print(f"wrote {index} ({len(rep.files)} files in {out})")
+    if rep.gate is not None and not rep.gate.earned:
+        from tmd_bayes.report.sections import run_command
+
+        print(rep.gate.headline("the report's numbers"))
+        adv = rep.gate.advice(run_command(rep))
+        if adv:
+            print(adv)
     if rep.warnings:
         print(f"{len(rep.warnings)} convergence warning(s):")
         for w in rep.warnings:

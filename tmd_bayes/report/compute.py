@@ -24,10 +24,9 @@ __all__ = ["RHAT_MAX", "ESS_MIN", "HDI_PROB", "PAPER_DESIGN", "run_attrs", "summ
            "sampler_diagnostics", "convergence_warnings", "draws", "PointEstimates", "point_estimates",
            "ResponseRow", "response_table", "prior_curves", "model_from_run", "run_settings"]
 
-#: R-hat above this is reported as "not converged" (Vehtari et al. 2021 recommend 1.01)
-RHAT_MAX = 1.01
-#: bulk or tail ESS below this is reported as too few effective draws (Vehtari et al. 2021: 100 per chain, 4 chains)
-ESS_MIN = 400
+#: R-hat above this is reported as "not converged", bulk or tail ESS below ESS_MIN as too few effective draws
+#: (Vehtari et al. 2021); the one definition is the convergence gate's
+from tmd_bayes.inference.gate import ESS_MIN, RHAT_MAX  # noqa: E402
 #: credible mass of the HDI columns (ArviZ's default: hdi_3% .. hdi_97%)
 HDI_PROB = 0.94
 #: the paper's MCMC optimum (section IV.2): m_d fraction, k_d MN/m, c_d MN·s/m, for runs whose model has no
@@ -162,7 +161,7 @@ def sampler_diagnostics(idata) -> SamplerDiagnostics:
 def _rhat_advice(sampler: str) -> str:
     """What to try when the chains disagree, for this kind of sampler."""
     if sampler == "mh":
-        return "tune the proposal steps (--adapt, or other [sampler] step values)"
+        return "tune the proposal steps (--adapt if the run did not adapt, or other [sampler] step values)"
     if sampler == "nuts":
         return "tune longer (--tune) and check the divergences below"
     if sampler == "smc":
@@ -203,7 +202,7 @@ def convergence_warnings(summary, diagnostics: SamplerDiagnostics | None = None,
             out.append(s.replace(", tune", "; tune"))
     if diagnostics is not None and diagnostics.divergences:
         out.append(f"{diagnostics.divergences} divergent transitions: NUTS could not follow the posterior "
-                   f"everywhere; the draws may be biased (raise target_accept).")
+                   f"everywhere; the draws may be biased (raise --target-accept, e.g. 0.95).")
     return out
 
 

@@ -36,6 +36,12 @@ class RunReport:
     marks: dict = field(default_factory=dict)
     attrs: dict = field(default_factory=dict)
     files: list = field(default_factory=list)
+    gate: object = None              # tmd_bayes.inference.gate.Gate of the run
+
+    @property
+    def earned(self) -> bool:
+        """The run's numbers may be stated as findings (converged, no prior bound deciding)."""
+        return self.gate is not None and self.gate.earned
 
 
 def analyse_run(idata, *, model=None, compare: dict | None = None, bins=None) -> RunReport:
@@ -74,7 +80,12 @@ def analyse_run(idata, *, model=None, compare: dict | None = None, bins=None) ->
         cases[k] = v
     cases["mode bin"] = tuple(pts.mode_bin)
     resp = compute.response_table(model, cases)
-    return RunReport(summ, diag, warns, pts, resp, model, marks, attrs)
+    from tmd_bayes.inference.gate import check_run
+    from tmd_bayes.inference.priors import JointPrior
+
+    gate = check_run(idata, prior=JointPrior.from_config(model.priors), summary=summ,
+                     bins=bins if bins is not None else model.sampler.bins)
+    return RunReport(summ, diag, warns, pts, resp, model, marks, attrs, gate=gate)
 
 
 def versions() -> dict[str, str]:
@@ -183,6 +194,7 @@ def run_sections(page: Page, idata, folder: Path, *, prefix: str = "", model=Non
 
     if title:
         page.heading(title, level)
+    gate_banner(page, rep)
     page.para(f"Sampler {diag.sampler}, {diag.chains} chain(s) x {diag.draws:,} stored draws, seed "
               f"{attrs.get('seed', '?')}, record {attrs.get('record_name', '?')}. Parameters: "
               + "; ".join(f"{p} in {PARAM_UNITS[p]}" for p in PARAM_NAMES) + ".")
@@ -302,6 +314,28 @@ def run_sections(page: Page, idata, folder: Path, *, prefix: str = "", model=Non
     files.extend(page.images[n_images:])
     rep.files = files
     return rep
+
+
+def gate_banner(page: Page, rep: RunReport, *, command: str | None = None, what: str = "the numbers below"):
+    """The gate's verdict as the first words of a run's section: a warning with what to run, or one line
+    saying the chains pass."""
+    g = rep.gate
+    if g is None:
+        return
+    if g.earned:
+        page.ok(f"Converged: every R-hat <= {compute.RHAT_MAX} and every bulk ESS >= {compute.ESS_MIN}, and no "
+                f"parameter piles up at a prior bound; the numbers below may be read as results.")
+        return
+    cmd = command or run_command(rep)
+    page.warning(g.headline(what) + (" " + g.advice(cmd) if g.advice(cmd) else ""))
+
+
+def run_command(rep: RunReport) -> str:
+    """The ``tmd-bayes sample`` command that made a run, as far as the attrs tell (for the advice)."""
+    a = rep.attrs
+    model = shown_path(a.get("model_path", "")) or "MODEL.toml"
+    s = str(a.get("sampler", "mh"))
+    return f"tmd-bayes sample {model}" + ("" if s == "mh" else f" --sampler {s}")
 
 
 def one_line(pts: compute.PointEstimates) -> str:
