@@ -27,6 +27,8 @@ def register(sub):
                    help=f"output folder (default: {DEFAULT_OUT}); replaced when the study succeeds")
     p.add_argument("--quick", action="store_true", help="a small scale (1,200 suite iterations per chain)")
     p.add_argument("--iterations", type=int, default=None, help="MH iterations per chain of the suite posteriors")
+    p.add_argument("--elcentro-iterations", type=int, default=None,
+                   help="MH iterations per chain of El Centro's posterior (default 40,000; --quick 6,000)")
     p.add_argument("--segment", type=float, default=None, metavar="SECONDS",
                    help="cut every record at this time (for trying things out; default whole records)")
     p.add_argument("--seed", type=int, default=None, help="seed (default: the model's [sampler] seed)")
@@ -42,6 +44,8 @@ def run(args: argparse.Namespace) -> int:
 
     if args.iterations is not None and args.iterations < 20:
         raise UsageError(f"--iterations {args.iterations}: must be >= 20")
+    if args.elcentro_iterations is not None and args.elcentro_iterations < 20:
+        raise UsageError(f"--elcentro-iterations {args.elcentro_iterations}: must be >= 20")
     if args.segment is not None and not args.segment > 0:
         raise UsageError(f"--segment {args.segment}: must be > 0")
     from tmd_bayes.fileio import require_memory
@@ -57,10 +61,14 @@ def run(args: argparse.Namespace) -> int:
     if args.out is None:
         Path(DEFAULT_OUT).parent.mkdir(parents=True, exist_ok=True)
     out = check_out_dir(Path(args.out or DEFAULT_OUT), inputs=inputs)
-    cmd = "tmd-bayes robust " + " ".join(shlex.quote(a) for a in sys.argv[2:]) if len(sys.argv) > 1 else ""
+    from tmd_bayes.report.html import shown_path
+
+    # the command as typed, with any absolute path shown relative (a report never holds this machine's paths)
+    cmd = ("tmd-bayes robust " + " ".join(shlex.quote(shown_path(a) if Path(a).is_absolute() else a)
+                                          for a in sys.argv[2:])) if len(sys.argv) > 1 else ""
     index, res = run_robust(args.model, out, single_path=args.single, quick=args.quick, seed=args.seed,
                             iterations=args.iterations, segment=args.segment, progress=not args.no_progress,
-                            dpi=args.dpi, command=cmd.strip())
+                            dpi=args.dpi, command=cmd.strip(), elcentro_iterations=args.elcentro_iterations)
     from tmd_bayes.workflows.robust import DESIGN_HEADER, cv_table, CV_HEADER, plain_words
 
     from tmd_bayes.report.html import fmt
@@ -74,6 +82,10 @@ def run(args: argparse.Namespace) -> int:
             lines.append("  ".join(c.rjust(w[i]) if i else c.ljust(w[i]) for i, c in enumerate(cells)))
         return lines
 
+    from tmd_bayes.workflows.robust import gate_lines
+
+    for line in gate_lines(res):  # the verdict first: nothing below is a conclusion when it fails
+        print(line)
     print(f"robust design over {res.n_records} records of {res.suite_name} (aggregate {res.aggregate}); "
           f"{res.timings['total']:.0f} s")
     for line in table(DESIGN_HEADER, design_table(res)):

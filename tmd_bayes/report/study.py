@@ -92,7 +92,13 @@ def study_figures(ds):
                 ticks = None
                 for k, (llabel, sub) in enumerate(lines):
                     xv, ticks = _xvals(sub, x)
-                    draw(ax, xv, sub, f"C{k % 10}", llabel)
+                    ok = np.asarray(sub["status"].values).astype(str) == "ok"
+                    if ok.any():  # only converged cases are drawn as a trend
+                        draw(ax, xv[ok], sub.isel({sub[x].dims[0]: np.flatnonzero(ok)}), f"C{k % 10}", llabel)
+                    for xi in xv[~ok]:
+                        ax.axvline(xi, color="0.75", ls=":", lw=1.2)
+                if i == 0 and any((np.asarray(sub["status"].values).astype(str) != "ok").any() for _, sub in lines):
+                    ax.plot([], [], color="0.75", ls=":", label="not converged: not drawn")
                 if ticks is not None:
                     ax.set_xticks(np.arange(len(ticks)), ticks, rotation=30, ha="right", fontsize=8)
                 elif x.split("-")[-1] == "floors" or (ds[x].attrs.get("key", "").endswith("floors")):
@@ -115,12 +121,12 @@ def study_figures(ds):
     categorical = ds[x].values.dtype.kind not in "iuf"
     solid, dashed = ("o", "s") if categorical else ("o-", "s--")
 
-    def design_line(var, with_mode=True):
+    def design_line(var, with_mode=True, scale=1.0):
         def draw(ax, xv, sub, color, llabel):
-            y = sub[var].sel(design="mean").values
+            y = scale * sub[var].sel(design="mean").values
             ax.plot(xv, y, solid, color=color, label=("posterior mean" + (f" ({llabel})" if llabel else "")))
             if with_mode:
-                ax.plot(xv + (0.08 if categorical else 0), sub[var].sel(design="mode_bin").values, dashed,
+                ax.plot(xv + (0.08 if categorical else 0), scale * sub[var].sel(design="mode_bin").values, dashed,
                         color=color, mfc="none", alpha=0.8, label="mode bin" + (f" ({llabel})" if llabel else ""))
         return draw
 
@@ -149,7 +155,7 @@ def study_figures(ds):
                      "inter-story drift, the largest absolute floor acceleration and the damper's peak stroke "
                      "(travel relative to its floor) under the record, for the posterior-mean design (solid) and "
                      "the mode-bin pick (dashed); the no-TMD values are in study.nc.",
-                     grid([("peak drift [m]", design_line("peak_drift_m")),
+                     grid([("peak drift [mm]", design_line("peak_drift_m", scale=1e3)),
                            ("peak floor accel. [m/s²]", design_line("peak_accel_m_s2")),
                            ("peak stroke [m]", design_line("peak_stroke_m"))], "drift, acceleration, stroke")))
     figs.append(("study_parameters.png", "Posterior mean and 94 % HDI of k_d [MN/m] and c_d [MN·s/m]; open "
@@ -168,7 +174,11 @@ def _fmt_range(vals, names, unit=""):
 
 
 def study_sentences(ds) -> list[str]:
-    """Plain sentences on how the design moves along the x axis, per panel and line (from the numbers)."""
+    """Plain sentences on how the design moves along the x axis, per panel and line (from the numbers).
+
+    Only cases whose status is ``ok`` (their chains pass the convergence gate) enter a trend; a line with fewer
+    than two of them gets a sentence saying that it shows no trend, and which cases are left out.
+    """
     x, panel, others = study_layout(ds)
     if x is None:
         return []
@@ -177,6 +187,15 @@ def study_sentences(ds) -> list[str]:
     for plabel, lines in panels:
         for llabel, sub in lines:
             where = ", ".join(s for s in ((f"{panel} = {plabel}" if plabel else ""), llabel) if s)
+            ok = np.asarray(sub["status"].values).astype(str) == "ok"
+            left = [_label(v) for v, k in zip(sub[x].values, ok) if not k]
+            note = (f" ({', '.join(left)} left out: {'its' if len(left) == 1 else 'their'} chains have not "
+                    f"converged or the case did not finish)") if left else ""
+            if ok.sum() < 2:
+                out.append(f"Along {x}" + (f" ({where})" if where else "") + ": no trend can be read, fewer than two "
+                           f"cases pass the convergence gate{note}.")
+                continue
+            sub = sub.isel({sub[x].dims[0]: np.flatnonzero(ok)})
             xs = [_label(v) for v in sub[x].values]
             head = f"Along {x} = {', '.join(xs)}" + (f" ({where})" if where else "")
             mean = sub["mean"]
@@ -186,7 +205,85 @@ def study_sentences(ds) -> list[str]:
                 f"damping ratio {_fmt_range(sub['damping_ratio'].sel(design='mean'), xs)}; peak reduction "
                 f"{_fmt_range(sub['peak_reduction_pct'].sel(design='mean'), xs, ' %')}, RMS reduction "
                 f"{_fmt_range(sub['rms_reduction_pct'].sel(design='mean'), xs, ' %')}; max R-hat "
-                f"{_fmt_range(sub['r_hat'].max('param'), xs)}.")
+                f"{_fmt_range(sub['r_hat'].max('param'), xs)}{note}.")
+    return out
+
+
+def _cases(ds):
+    st = ds["status"]
+    for idx in np.ndindex(*st.shape):
+        yield ds.isel(dict(zip(st.dims, idx)))
+
+
+def gate_warnings(ds) -> list[str]:
+    """The study page's first words: the cases whose chains fail the convergence gate (with the
+    ``[study.set]`` line that should fix them) and those a prior bound decides."""
+    out = []
+    bad, need = [], 0
+    for c in _cases(ds):
+        if str(c["status"].values) != "not converged":
+            continue
+        r = c["r_hat"].values.astype(float)
+        e = c["ess_bulk"].values.astype(float)
+        bad.append(f"{c['case_id'].values} (max R-hat {np.nanmax(r):.3f}, min bulk ESS {np.nanmin(e):.0f})")
+        need = max(need, _iterations_for(ds, e, r))
+    if bad:
+        adv = (f' Set "sampler.iterations" = {need} in [study.set] and run the study again.' if need else "")
+        out.append(f"NOT CONVERGED: {len(bad)} case(s) fail the convergence gate (R-hat <= 1.01 and bulk ESS >= 400 "
+                   f"for every parameter; Vehtari et al. 2021): {'; '.join(bad)}. Their numbers are shown in the "
+                   f"table but draw no trend and are not conclusions.{adv}")
+    if "prior_bound" in ds:
+        hits = []
+        for c in _cases(ds):
+            sides = [(str(p), str(v)) for p, v in zip(c["param"].values, c["prior_bound"].values) if str(v)]
+            if sides:
+                hits.append(f"{c['case_id'].values}: " + ", ".join(f"{p} at the prior's {v} bound" for p, v in sides))
+        if hits:
+            out.append("THE PRIOR'S BOUND DECIDES: the posterior piles up at a bound of the prior in "
+                       + "; ".join(hits) + ". There the design is where the prior stops it (a budget, if the bound "
+                       "is one), not what the record asks.")
+    return out
+
+
+def _iterations_for(ds, ess, rhat) -> int:
+    """Iterations per chain the gate advises for a case, from the study's ``sampler.iterations``."""
+    from tmd_bayes.inference.gate import RHAT_MAX, iterations_needed
+
+    try:
+        import tomllib
+
+        it = int(tomllib.loads(str(ds.attrs.get("study_toml", ""))).get("study", {}).get("set", {})
+                 .get("sampler.iterations", 0))
+    except Exception:  # noqa: BLE001 - no number rather than a wrong one
+        it = 0
+    if not it:
+        return 0
+    rh_bad = bool(np.any(~np.isfinite(rhat)) or np.any(rhat > RHAT_MAX))
+    return iterations_needed(it, float(np.nanmin(ess)) if np.isfinite(ess).any() else float("nan"), rh_bad)
+
+
+def design_limits(ds) -> list[str]:
+    """Per finished case, what limits the design's damper mass: a prior bound (a budget), or - with no bound -
+    the prior's tail against a misfit that always prefers more mass (in prior sds above the prior mean)."""
+    if "prior_mean" not in ds:
+        return []
+    out = []
+    for c in _cases(ds):
+        if str(c["status"].values) not in ("ok", "not converged"):
+            continue
+        side = str(c["prior_bound"].sel(param="m_d").values) if "prior_bound" in c else ""
+        m = float(c["mean"].sel(param="m_d"))
+        mu, sd = float(c["prior_mean"].sel(param="m_d")), float(c["prior_sd"].sel(param="m_d"))
+        cid = str(c["case_id"].values)
+        if side == "upper":
+            out.append(f"{cid}: the m_d prior's upper bound (the mass budget) limits the design: m_d = {m:.4g}.")
+        elif np.isfinite(sd) and sd > 0 and (m - mu) / sd > 1:
+            out.append(f"{cid}: m_d = {m:.4g}, {(m - mu) / sd:.1f} prior sd above the prior mean {mu:.4g}: the misfit "
+                       f"prefers more mass and only the prior's tail holds it back, so the prior, not the record, sets "
+                       f"the damper's mass; give a mass budget (an upper bound on the m_d prior) to design for one.")
+        else:
+            out.append(f"{cid}: m_d = {m:.4g}, within one prior sd of the prior mean {mu:.4g}: the prior on m_d "
+                       f"limits the mass.")
     return out
 
 
@@ -201,15 +298,16 @@ def envelope_figure(ds):
         c = ds.isel(dict(zip(st.dims, idx)))
         label = str(c["case_id"].values)
         for ax, var in zip(axs, ("drift_envelope_m", "accel_envelope_m_s2")):
-            y = c[var].sel(design_or_none="mean").values
-            y0 = c[var].sel(design_or_none="none").values
+            f = 1e3 if var == "drift_envelope_m" else 1.0  # drift in mm, as in every report
+            y = f * c[var].sel(design_or_none="mean").values
+            y0 = f * c[var].sel(design_or_none="none").values
             ok = np.isfinite(y)
             if not ok.any():
                 continue
             floors = np.arange(1, int(ok.sum()) + 1)
             ax.plot(y[ok], floors, "-", color=f"C{k % 10}", label=label)
             ax.plot(y0[ok], floors, "--", color=f"C{k % 10}", alpha=0.6)
-    axs[0].set_xlabel("peak inter-story drift [m]")
+    axs[0].set_xlabel("peak inter-story drift [mm]")
     axs[1].set_xlabel("peak absolute floor acceleration [m/s²]")
     for ax in axs:
         ax.set_ylabel("story / floor")
@@ -273,15 +371,22 @@ def write_study_page(ds, out: str | Path, *, title="tmd-bayes study", descriptio
     out = Path(out)
     page = Page(title)
     n_ok, n = int(ds.attrs.get("n_ok", 0)), int(ds.attrs.get("n_cases", 0))
+    for w in gate_warnings(ds):  # what a reader must know before any number
+        page.warning(w)
     page.para(f"{n} cases, {n_ok} finished; sampler {ds.attrs.get('sampler')}, study seed {ds.attrs.get('seed')} "
               f"(each case's seed is derived from it and the case id). Data: study.nc; run files: cases/.")
     if description:
         page.note(description)
     if n_ok < n:
-        bad = [str(c) for c, s in zip(np.ravel(ds["case_id"].values), np.ravel(ds["status"].values)) if s != "ok"]
+        bad = [str(c) for c, s in zip(np.ravel(ds["case_id"].values), np.ravel(ds["status"].values))
+               if s in ("failed", "missing")]
         page.warning(f"{n - n_ok} case(s) not finished: {', '.join(bad)}")
     page.heading("How the design changes")
     page.bullets(study_sentences(ds))
+    limits = design_limits(ds)
+    if limits:
+        page.heading("What limits the design")
+        page.bullets(limits)
     page.heading("Plots")
     for name, caption, fig in study_figures(ds):
         page.figure(save_figure(fig, out, name, dpi=dpi), caption)

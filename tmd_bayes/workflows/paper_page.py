@@ -142,9 +142,9 @@ def _vs_grid(page: Page, rep, grid):
     if far:
         page.note("The sampler's mean is more than 4 MCSE from the grid mean for " + ", ".join(far) + ": the run "
                   "has not explored the posterior well enough (or its MCSE is too optimistic); see the warnings.")
-    elif rep.warnings:
-        page.note("Every sampler mean is within 4 MCSE of the grid mean, but only because this run's MCSE is "
-                  "large and itself unreliable (see the convergence warnings): this agreement proves little.")
+    elif not rep.earned:
+        page.warning("Every sampler mean is within 4 MCSE of the grid mean, but this run fails the convergence "
+                     "gate, so its MCSE is itself unreliable: this agreement proves little.")
     else:
         page.note("Every sampler mean is within 4 Monte Carlo standard errors of the grid mean and the run has no "
                   "convergence warnings: the sampler finds the same posterior as brute force.")
@@ -239,20 +239,37 @@ def _explain_mh(page: Page, rep, model, pri, listing: bool, grid=None, iteration
         page.note(w)
 
 
-def _explain_adapt(page: Page, rep, rep_mh, grid):
+def _explain_adapt(page: Page, rep, rep_mh, grid, command: str = "tmd-bayes reproduce"):
     inside = _pick_vs_paper(page, rep, "adapted MH")
     rh = max(float(v) for v in rep.summary["r_hat"])
     ess = min(float(v) for v in rep.summary["ess_bulk"])
     rh0 = max(float(v) for v in rep_mh.summary["r_hat"])
     ess0 = min(float(v) for v in rep_mh.summary["ess_bulk"])
-    page.note(f"Scaling the proposal to the posterior is what Table I's fixed steps lack: the largest R-hat goes "
-              f"from {rh0:.3f} to {rh:.3f} and the smallest bulk ESS from {ess0:,.0f} to {ess:,.0f} at the same "
-              f"number of iterations" + (" and" if rep.warnings else ", with no convergence warnings, and")
-              + " the means are compared with the grid below. This is the posterior that the paper's model, "
-              "priors and sigma imply when the record is in m/s^2. The paper's pick is "
-              + ", ".join(f"{n} {'inside' if ok else 'outside'}" for n, ok in zip(PARAM_NAMES, inside))
-              + " its 94 % HDI; the posterior is broad (k_d especially), so a single most-visited 20-bin cell "
-                "is a rough summary - the table of designs below gives the response of each candidate.")
+    better = rh < rh0 and ess > ess0
+    change = (f"the largest R-hat goes from {rh0:.3f} to {rh:.3f} and the smallest bulk ESS from {ess0:,.0f} to "
+              f"{ess:,.0f} at the same number of iterations")
+    if rep.earned:
+        page.note(f"Scaling the proposal to the posterior is what Table I's fixed steps lack: {change}, the chains "
+                  f"pass the convergence gate, and the means are compared with the grid below. This is the "
+                  f"posterior that the paper's model, priors and sigma imply when the record is in m/s^2. The "
+                  f"paper's pick is " + ", ".join(f"{n} {'inside' if ok else 'outside'}"
+                                                   for n, ok in zip(PARAM_NAMES, inside))
+                  + " its 94 % HDI; the posterior is broad (k_d especially), so a single most-visited 20-bin cell "
+                    "is a rough summary - the table of designs below gives the response of each candidate.")
+        return
+    g = rep.gate
+    page.warning(f"Adapting the proposal {'helps' if better else 'does not help here'} ({change}), but this run "
+                 + ("does not pass the convergence gate: " + "; ".join(g.problems()) if not g.converged else
+                    "is decided by a prior bound: " + "; ".join(b.sentence() for b in g.bounds))
+                 + ". So it is not yet the posterior the paper's model implies, and its HDI and mode bin are "
+                   "no conclusion (the paper's pick lies " + ", ".join(f"{n} {'inside' if ok else 'outside'}"
+                                                                       for n, ok in zip(PARAM_NAMES, inside))
+                 + " this run's 94 % HDI, which says little). " + (g.advice(command) if not g.converged else ""))
+
+
+def _reproduce_command(s) -> str:
+    """The reproduce command at this page's scale, for the gate's advice (which adds --iterations N)."""
+    return "tmd-bayes reproduce" + (" --quick" if getattr(s, "quick", False) else "")
 
 
 def _explain_pymc(page: Page, rep, mh_rep):
@@ -266,9 +283,10 @@ def _explain_pymc(page: Page, rep, mh_rep):
     page.table(["parameter", "adapted MH mean", "PyMC mean", "difference", "combined MCSE",
                 "difference / MCSE"], rows, caption="Posterior means of PyMC and the adapted MH (section 5)")
     far = [r[0] for r in rows if np.isfinite(r[5]) and abs(r[5]) > 4]
-    if not far and (rep.warnings or mh_rep.warnings):
-        page.note("The means agree within 4 combined MCSE, but at least one run has convergence warnings, so its "
-                  "MCSE is unreliable and the agreement proves little.")
+    if not far and not (rep.earned and mh_rep.earned):
+        page.warning("The means agree within 4 combined MCSE, but at least one of the two runs fails the "
+                     "convergence gate (or is decided by a prior bound), so its MCSE is unreliable and the agreement "
+                     "proves little.")
     elif far:
         page.note("The means differ by more than 4 combined Monte Carlo standard errors for " + ", ".join(far)
                   + ": at least one of the two runs has not converged (see the warnings); trust neither "
@@ -295,7 +313,7 @@ def mh_section(page: Page, folder: Path, kind: str, model, s, iters: str, idata,
                   "chain (scaled empirical covariance, 2.38^2 / d) and then frozen, so the stored draws come from a "
                   "fixed Metropolis-Hastings kernel.")
         page.heading("Compared with the paper", 3)
-        _explain_adapt(page, rep, rep_mh, grid)
+        _explain_adapt(page, rep, rep_mh, grid, command=_reproduce_command(s))
         _vs_grid(page, rep, grid)
     else:
         page.heading("6. The same with the appendix listing's options", anchor="listing")
@@ -392,6 +410,8 @@ def integrators_section(page: Page, folder: Path, wp, dpi: int) -> None:
 def overview(page: Page, model, s, tm, bd, runs, timings, total, gr=None):
     """Insert the overview (results beside the paper's) at the top of the page."""
     top = Page(page.title)
+    for line in gate_lines(runs, s):  # the gate's verdict is the first thing on the page
+        top.warning(line)
     top.heading("Overview: this reproduction beside the paper", anchor="overview")
     top.para(f"Model file {shown_path(model.path)}; scale: {'--quick' if s.quick else 'the paper'} ({s.chains} MH chains x "
              f"{s.iterations:,} iterations, seed {s.seed}); total wall time {total:.0f} s.")
@@ -417,7 +437,7 @@ def overview(page: Page, model, s, tm, bd, runs, timings, total, gr=None):
               "pymc": "PyMC"}
     for key, (idata, rep) in runs.items():
         p = rep.points
-        warn = f"{len(rep.warnings)} convergence warning(s)" if rep.warnings else "no convergence warnings"
+        warn = rep.gate.verdict() if rep.gate is not None else "not checked"
         rows.append([f"{labels[key]}: mode-bin pick", ", ".join(str(v) for v in PAPER_PICK),
                      ", ".join(fmt(v) for v in p.mode_bin), f"{warn}; see section "
                      + {"mh": "4", "adapt": "5", "listing": "6", "pymc": "7"}[key]])
@@ -429,6 +449,28 @@ def overview(page: Page, model, s, tm, bd, runs, timings, total, gr=None):
              "displacements in m.")
     page.blocks[:0] = top.blocks
     page.toc[:0] = top.toc
+
+
+_RUN_LABELS = {"mh": "MH with Table I", "adapt": "adapted MH", "listing": "listing-style MH", "pymc": "PyMC"}
+
+
+def gate_lines(runs, s=None) -> list[str]:
+    """Warnings for the top of the page: each run meant to find the posterior (adapted MH, PyMC) that fails the
+    convergence gate or is decided by a prior bound, with what to run (section 4's and 6's runs are shown not
+    to converge on purpose)."""
+    out = []
+    for k in ("adapt", "pymc"):
+        if k not in runs or runs[k][1].earned:
+            continue
+        g = runs[k][1].gate
+        cmd = (_reproduce_command(s) if k == "adapt" else
+               f"tmd-bayes sample {shown_path(runs[k][1].attrs.get('model_path', '')) or 'MODEL.toml'} --sampler "
+               f"{g.sampler}")
+        adv = g.advice(cmd) if not g.converged else ""
+        out.append(g.headline(f"the {_RUN_LABELS[k]} run's numbers on this page").replace(
+            "NOT CONVERGED:", f"NOT CONVERGED ({_RUN_LABELS[k]} run):") + " No finding on this page rests on them."
+            + (" " + adv if adv else ""))
+    return out
 
 
 def findings(bd, runs, gr=None) -> list[str]:
@@ -450,7 +492,7 @@ def findings(bd, runs, gr=None) -> list[str]:
             "values read as m/s^2 only by " + ", ".join(f"{n} {a:.2f}" for n, a in zip(PARAM_NAMES, gr["moved_g"]))
             + " prior sd: in the paper's likely units even a correct sampler would have returned nearly the prior "
               "(section 3).")
-    conv = [k for k in ("adapt", "pymc") if k in runs and not runs[k][1].warnings]
+    conv = [k for k in ("adapt", "pymc") if k in runs and runs[k][1].earned]
     if "mh" in runs:
         rep = runs["mh"][1]
         rh = max(float(v) for v in rep.summary["r_hat"])
@@ -459,7 +501,8 @@ def findings(bd, runs, gr=None) -> list[str]:
                    + (": the adapted MH" if "adapt" in conv else "")
                    + (" and" if len(conv) == 2 else "") + (" NUTS" if "pymc" in conv else "")
                    + (" converge" + ("" if len(conv) == 2 else "s") + " and agree with the grid posterior"
-                      if conv else "") + ".")
+                      if conv else "; neither the adapted MH nor the PyMC run passes the convergence gate here, "
+                                   "so this page states no posterior design") + ".")
     if conv:
         rep = runs[conv[0]][1]
         post = next(r for r in rep.responses if r.name == "mode bin")

@@ -89,6 +89,13 @@ class RobustResult:
     cv: dict                           # cross-validation: designs, evaluation on "b"
     loo: object = None                 # arviz ELPDData (pointwise) of the suite posterior
     timings: dict = field(default_factory=dict)
+    gates: dict = field(default_factory=dict)   # label (as posteriors) -> tmd_bayes.inference.gate.Gate
+    command: str = "tmd-bayes robust"           # how the run was asked for (the advice adds options to it)
+
+    @property
+    def earned(self) -> bool:
+        """Every posterior a design comes from passes the convergence gate and no prior bound decides it."""
+        return all(g.earned for g in self.gates.values())
 
 
 def _log(msg, stream):
@@ -212,11 +219,58 @@ def robust(model: ModelConfig, single: ModelConfig, s: RobustSettings, *, progre
     t["total"] = time.perf_counter() - t0
     posts = {"El Centro": _summary(id_ec), "suite": _summary(id_suite)}
     draws = {"El Centro": _pooled(id_ec), f"suite ({len(suite)} records)": _pooled(id_suite)}
+    runs = {"El Centro": id_ec, "suite": id_suite}
     for lab, idata in cv_runs.items():
         posts[f"'{lab}' components"] = _summary(idata)
         draws[f"'{lab}' components"] = _pooled(idata)
+        runs[f"'{lab}' components"] = idata
+    gates = posterior_gates(runs, posts, model, single)
     return RobustResult(s, suite.name, len(suite), suite.n, suite.steps, like.aggregate, designs, ev, ec, posts,
-                        draws, cv, loo, t)
+                        draws, cv, loo, t, gates)
+
+
+def posterior_gates(runs: dict, summaries: dict, model: ModelConfig, single: ModelConfig) -> dict:
+    """The convergence gate of each posterior (label -> Gate); El Centro's with the single-record model's priors."""
+    from tmd_bayes.inference.gate import check_run
+    from tmd_bayes.inference.priors import JointPrior
+
+    out = {}
+    for lab, idata in runs.items():
+        m = single if lab == "El Centro" else model
+        out[lab] = check_run(idata, prior=JointPrior.from_config(m.priors), summary=summaries[lab],
+                             bins=m.sampler.bins)
+    return out
+
+
+def gate_lines(res: RobustResult) -> list[str]:
+    """The warnings for the top of the page (and of the command's output): each posterior that fails the gate,
+    with the command that should fix it."""
+    out = []
+    for lab, g in res.gates.items():
+        if g.earned:
+            continue
+        opt = "--elcentro-iterations" if lab == "El Centro" else "--iterations"
+        n = g.iterations_advised
+        adv = f" Run `{res.command} {opt} {n}`." if n else ""
+        out.append(g.headline(f"the designs and reductions computed from the {lab} posterior").replace(
+            "NOT CONVERGED:", f"NOT CONVERGED ({lab} posterior):").replace(
+            "THE PRIOR'S BOUND DECIDES:", f"THE PRIOR'S BOUND DECIDES ({lab} posterior):") + adv)
+    return out
+
+
+def _pp(x: float) -> str:
+    """A difference of two fractions in percentage points, one decimal, without its sign."""
+    return f"{abs(100 * x):.1f}"
+
+
+def compare_sentence(a_name: str, a: float, b_name: str, b: float, what: str) -> str:
+    """``a_name``'s ``what`` (a reduction, a fraction) against ``b_name``'s, the direction taken from the numbers."""
+    d = a - b
+    if abs(100 * d) < 0.05:
+        return f"{a_name} and {b_name} give the same {what} ({_pct(a)})"
+    better, worse = (a_name, b_name) if d > 0 else (b_name, a_name)
+    return (f"{better} gives {_pp(d)} percentage points more {what} than {worse} ({_pct(max(a, b))} against "
+            f"{_pct(min(a, b))})")
 
 
 # ------------------------------------------------------------------------------------------- tables
@@ -267,43 +321,66 @@ CV_HEADER = ["design (fitted on)", "m_d [-]", "k_d [MN/m]", "c_d [MN·s/m]", "pe
 
 
 def plain_words(res: RobustResult) -> list[str]:
-    """How much a design for El Centro loses on the other earthquakes, in sentences."""
+    """How much a design for El Centro loses (or gains) on the other earthquakes, in sentences computed from the
+    numbers. When a posterior fails the convergence gate the comparisons are given as this run's numbers, not as
+    conclusions (:func:`gate_lines` says why first)."""
     summ = {r["design"]: r for r in res.evaluation.summary()}
     e, u = summ["El Centro posterior"], summ["suite posterior"]
     ec = res.elcentro["El Centro posterior"]
     ecu = res.elcentro["suite posterior"]
-    out = [f"On El Centro itself the El Centro design cuts the top-floor peak by {_pct(ec[2])} and the RMS by "
-           f"{_pct(ec[3])}; over the {res.n_records} records of the suite the median cut is {_pct(e['peak_reduction_median_of_records'])} "
-           f"(peak) and {_pct(e['rms_reduction_median_of_records'])} (RMS).",
-           f"The suite's design gives a median cut of {_pct(u['peak_reduction_median_of_records'])} (peak) and "
-           f"{_pct(u['rms_reduction_median_of_records'])} (RMS) over the same records, and {_pct(ecu[2])} / "
-           f"{_pct(ecu[3])} on El Centro.",
-           f"So the El Centro design loses {100 * (u['rms_reduction_median_of_records'] - e['rms_reduction_median_of_records']):.1f} "
-           f"percentage points of median RMS reduction and "
-           f"{100 * (u['peak_reduction_median_of_records'] - e['peak_reduction_median_of_records']):.1f} of median peak "
-           f"reduction against a design made for the suite (negative: it does better).",
-           f"Most of the drop from El Centro to the other records is the records, not the tuning: every design "
-           f"cuts El Centro's peak far more than the typical far-field record's (El Centro design "
-           f"{_pct(ec[2])} there against {_pct(e['peak_reduction_median_of_records'])} on the median record), "
-           f"and the suite design gains only the difference above.",
-           f"The designs differ in mass too: the suite posterior's mean damper is {res.designs['suite posterior'][0]:.4f} "
-           f"of the building mass against El Centro's {res.designs['El Centro posterior'][0]:.4f} (the classical "
-           f"designs are fixed at the literature's mass); the misfit rewards mass and only the prior on m_d holds it "
-           f"back, so " + ("part of the suite design's advantage is its heavier damper."
-                           if res.designs['suite posterior'][0] > res.designs['El Centro posterior'][0] else
-                           "the suite design's result is not bought with a heavier damper.")]
+    earned = res.earned
+    ke, ku = "rms_reduction_median_of_records", "peak_reduction_median_of_records"
+    out = []
+    if not earned:
+        out.append("The sentences below are this run's numbers, not conclusions: at least one posterior fails the "
+                   "convergence gate or is decided by a prior bound (see the warnings above), so the designs are "
+                   "not yet what the records ask.")
+    out.append(f"On El Centro itself the El Centro design cuts the top-floor peak by {_pct(ec[2])} and the RMS by "
+               f"{_pct(ec[3])}; over the {res.n_records} records of the suite the median cut is {_pct(e[ku])} "
+               f"(peak) and {_pct(e[ke])} (RMS).")
+    out.append(f"The suite's design gives a median cut of {_pct(u[ku])} (peak) and {_pct(u[ke])} (RMS) over the "
+               f"same records, and {_pct(ecu[2])} / {_pct(ecu[3])} on El Centro.")
+    rms = compare_sentence("the suite design", u[ke], "the El Centro design", e[ke], "median RMS reduction")
+    peak = compare_sentence("the suite design", u[ku], "the El Centro design", e[ku], "median peak reduction")
+    out.append(("So over the suite " if earned else "Over the suite, in this run, ") + rms + ", and " + peak + ".")
+    if u[ke] < e[ke] - 0.0005:
+        out.append("A design fitted to the suite should not do worse on the suite than one fitted to El Centro: "
+                   + ("the posterior mean is not the optimum of the median reduction (the likelihood's aggregate "
+                      f"'{res.aggregate}' weighs the records differently), so compare the designs record by record "
+                      "below." if earned else "here it does, which is what unconverged chains give."))
+    if earned:
+        out.append(f"Most of the drop from El Centro to the other records is the records, not the tuning: every "
+                   f"design cuts El Centro's peak far more than the typical far-field record's (El Centro design "
+                   f"{_pct(ec[2])} there against {_pct(e[ku])} on the median record)"
+                   if ec[2] > e[ku] else
+                   f"The El Centro design cuts El Centro's peak by {_pct(ec[2])}, no more than the median record's "
+                   f"{_pct(e[ku])}: El Centro is not an easy record for it")
+        out[-1] += "."
+    mu, me = res.designs["suite posterior"][0], res.designs["El Centro posterior"][0]
+    mass = (f"The designs differ in mass too: the suite posterior's mean damper is {mu:.4f} of the building mass "
+            f"against El Centro's {me:.4f} (the classical designs are fixed at the literature's mass); the misfit "
+            f"rewards mass and only the prior on m_d holds it back")
+    suite_better = u[ke] > e[ke]
+    if mu > me and suite_better:
+        mass += ", so part of the suite design's advantage may be its heavier damper."
+    elif mu > me:
+        mass += "; the suite design is heavier and still does not do better."
+    elif suite_better:
+        mass += "; the suite design's advantage is not bought with a heavier damper."
+    else:
+        mass += "."
+    out.append(mass)
     if res.cv:
         cvs = {r["design"]: r for r in res.cv["evaluation"].summary()}
         a, ecb = cvs["'a' posterior"], cvs["El Centro posterior"]
         line = (f"Cross-validation: designed on the {res.cv['n_a']} 'a' components and run on the {res.cv['n_b']} "
-                f"'b' components it never saw, the suite design keeps a median RMS cut of "
-                f"{_pct(a['rms_reduction_median_of_records'])} (peak {_pct(a['peak_reduction_median_of_records'])}); "
-                f"El Centro's design gets {_pct(ecb['rms_reduction_median_of_records'])} "
-                f"(peak {_pct(ecb['peak_reduction_median_of_records'])}) on the same records")
+                f"'b' components it never saw, the 'a' design has a median RMS cut of {_pct(a[ke])} (peak "
+                f"{_pct(a[ku])}); El Centro's design gets {_pct(ecb[ke])} (peak {_pct(ecb[ku])}) on the same "
+                f"records, so " + compare_sentence("the 'a' design", a[ke], "El Centro's", ecb[ke],
+                                                   "median RMS reduction on 'b'"))
         if "'b' posterior (in-sample)" in cvs:
             b = cvs["'b' posterior (in-sample)"]
-            line += (f", and a design fitted on the 'b' records themselves {_pct(b['rms_reduction_median_of_records'])} "
-                     f"(peak {_pct(b['peak_reduction_median_of_records'])})")
+            line += (f"; a design fitted on the 'b' records themselves gets {_pct(b[ke])} (peak {_pct(b[ku])})")
         out.append(line + ".")
     return out
 
@@ -396,6 +473,8 @@ def write_page(res: RobustResult, folder: Path, *, dpi: int = 90, command: str =
     s = res.settings
     page = Page(f"tmd-bayes robust: a damper designed for {res.n_records} records"
                 + (" (--quick scale)" if s.quick else ""))
+    for line in gate_lines(res):  # the gate's verdict is what a reader sees first
+        page.warning(line)
     page.para(f"Suite {res.suite_name}: {res.n_records} records, {res.n_samples:,} samples at steps "
               + ", ".join(f"{x:g}" for x in res.steps) + f" s; likelihood aggregate '{res.aggregate}'. "
               f"Posteriors by adapted Metropolis-Hastings ({s.chains} chains; suite: {s.iterations:,} iterations, "
@@ -403,6 +482,9 @@ def write_page(res: RobustResult, folder: Path, *, dpi: int = 90, command: str =
               f"the posterior mean. Whole run {res.timings.get('total', 0):.0f} s.")
     if command:
         page.pre(command, summary="command")
+    if res.gates and res.earned:
+        page.ok("Every posterior passes the convergence gate (R-hat <= 1.01, bulk ESS >= 400) and no prior bound "
+                "decides a design.")
     page.heading("In plain words")
     for line in plain_words(res):
         page.para(line)
@@ -462,8 +544,29 @@ def write_page(res: RobustResult, folder: Path, *, dpi: int = 90, command: str =
     return index
 
 
+def base_command(model_path=None, single_path=None, *, quick=False, seed=None, segment=None, out_dir=None,
+                 iterations=None, elcentro_iterations=None, skip=()) -> str:
+    """The ``tmd-bayes robust`` command of a run with paths as a report shows them, without the options in
+    ``skip`` (the gate's advice adds ``--iterations N`` / ``--elcentro-iterations N`` itself)."""
+    import shlex
+
+    from tmd_bayes.report.html import shown_path
+
+    parts = ["tmd-bayes", "robust"]
+    if model_path:
+        parts.append(shown_path(model_path))
+    for opt, v in (("--single", single_path and shown_path(single_path)), ("--out", out_dir and shown_path(out_dir)),
+                   ("--seed", seed), ("--segment", segment)):
+        if v is not None and v != "":
+            parts += [opt, str(v)]
+    if quick:
+        parts.append("--quick")
+    return " ".join(shlex.quote(p) for p in parts)
+
+
 def run_robust(model_path=None, out_dir="reports/fema", *, single_path=None, quick=False, seed=None,
-               iterations=None, segment=None, progress=True, dpi=90, stream=None, command="") -> Path:
+               iterations=None, segment=None, progress=True, dpi=90, stream=None, command="",
+               elcentro_iterations=None) -> Path:
     """Load the models, run :func:`robust`, write the page into ``out_dir`` (replaced only on success)."""
     from tmd_bayes.config import default_model_path
 
@@ -479,7 +582,11 @@ def run_robust(model_path=None, out_dir="reports/fema", *, single_path=None, qui
         s = replace(s, iterations=int(iterations))
     if segment is not None:
         s = replace(s, segment=float(segment))
+    if elcentro_iterations is not None:
+        s = replace(s, elcentro_iterations=int(elcentro_iterations))
     with atomic_dir(out_dir) as tmp:
         res = robust(model, single, s, progress=progress, stream=stream)
+        res.command = base_command(model_path, single_path, quick=quick, seed=seed, segment=segment,
+                                   out_dir=out_dir, iterations=iterations, elcentro_iterations=elcentro_iterations)
         write_page(res, tmp, dpi=dpi, command=command)
     return Path(out_dir) / "index.html", res

@@ -401,6 +401,13 @@ def _summary(model, idata, wall: float) -> dict:
            "mode_bin": [float(x) for x in ps.mode.center],
            "r_hat": [float(df.loc[p, "r_hat"]) for p in PARAMS],
            "ess_bulk": [float(df.loc[p, "ess_bulk"]) for p in PARAMS], "designs": {}}
+    from tmd_bayes.inference.gate import check_run
+    from tmd_bayes.inference.priors import JointPrior
+
+    joint = JointPrior.from_config(model.priors)
+    out["gate"] = check_run(idata, prior=joint, summary=df, bins=model.sampler.bins).to_dict()
+    out["prior_mean"] = [float(joint.priors[p].to_scipy().mean()) for p in PARAMS]
+    out["prior_sd"] = [float(joint.priors[p].to_scipy().std()) for p in PARAMS]
     picks = {name: tuple(float(x) for x in th) for name, th in (("mean", ps.mean), ("mode_bin", ps.mode.center))}
     if model.is_suite:  # medians over the records; the engineering quantities are the single-record report's
         response = {n: (*v, {}) for n, v in _suite_response(model, picks).items()}
@@ -572,6 +579,8 @@ def study_dataset(study: Study, summaries: dict, errors: dict | None = None):
     scalars = {k: arr() for k in ("run_time_s", "omega1_rad_s", "total_mass_t", "no_tmd_peak_m", "no_tmd_rms_m",
                                   "n_floors")}
     status, error, cid = arr(dtype=object), arr(dtype=object), arr(dtype=object)
+    bound = arr(P, dtype=object)
+    prior_stats = {k: arr(P) for k in ("prior_mean", "prior_sd")}
     per_design.update({k: arr(D) for k in ENGINEERING})
     nmax = max([int(s["n_floors"]) for s in summaries.values()] or [1])
     env = {k: arr(D + 1, nmax) for k in ("drift_envelope_m", "accel_envelope_m_s2")}
@@ -583,7 +592,12 @@ def study_dataset(study: Study, summaries: dict, errors: dict | None = None):
             status[pos] = "failed" if c.id in errors else "missing"
             error[pos] = errors.get(c.id, "")
             continue
-        status[pos], error[pos] = "ok", ""
+        g = case_gate(s)
+        status[pos], error[pos] = g.status, ""
+        bound[pos] = [next((b.side for b in g.bounds if b.param == p), "") for p in PARAMS]
+        for k in ("prior_mean", "prior_sd"):
+            if k in s:
+                prior_stats[k][pos] = s[k]
         for k in per_param:
             per_param[k][pos] = s[k]
         for k in per_design:
@@ -619,7 +633,14 @@ def study_dataset(study: Study, summaries: dict, errors: dict | None = None):
                    {"units": "m/s^2" if k.startswith("accel") else "m",
                     "description": "peak over time per story (drift, story 1 at the ground) or floor "
                                    "(acceleration); NaN above a case's top; single-record models only"})
-    data["status"] = (dims, status.astype(str), {"description": "ok | failed | missing"})
+    data["status"] = (dims, status.astype(str),
+                      {"description": "ok (the chains pass the convergence gate: R-hat <= 1.01, bulk ESS >= 400) | "
+                                      "not converged | failed | missing"})
+    data["prior_bound"] = (dims + ("param",), bound.astype(str),
+                           {"description": "upper | lower: the posterior piles up at that bound of the prior (the "
+                                           "prior's bound decides); empty: it does not"})
+    for k, v in prior_stats.items():
+        data[k] = (dims + ("param",), v, {"description": k.replace("_", " ") + " of the case's prior"})
     data["error"] = (dims, error.astype(str), {})
     data["case_id"] = (dims, cid.astype(str), {"description": "file DIR/cases/<case_id>.nc"})
     coords = {"param": list(PARAMS), "design": list(DESIGNS), "design_or_none": [*DESIGNS, "none"],
@@ -634,12 +655,39 @@ def study_dataset(study: Study, summaries: dict, errors: dict | None = None):
     ds = xr.Dataset(data, coords=coords)
     from tmd_bayes._version import __version__
 
-    ds.attrs.update(study_path=str(study.path), study_toml=study.text, model_path=study.model_path,
+    from tmd_bayes.report.html import shown_path
+
+    # no absolute path of this machine: the study file as the working folder sees it, the model relative to the
+    # study file's folder (as its [study] model key is)
+    ds.attrs.update(study_path=shown_path(study.path), study_toml=study.text,
+                    model_path=_relative_to(study.model_path, Path(study.path).parent),
+                    paths="study_path: relative to the folder the study ran from; model_path: relative to the "
+                          "study file's folder",
                     model_toml=study.model_text, sampler=study.sampler, seed=int(study.seed), zip=int(study.zip),
                     axes=json.dumps([a.key for a in study.axes]), n_cases=len(study.cases),
-                    n_ok=int(sum(1 for c in study.cases if c.id in summaries)), tmd_bayes_version=__version__,
+                    n_ok=int(sum(1 for c in study.cases if c.id in summaries)),
+                    n_converged=int(np.sum(status.astype(str) == "ok")), tmd_bayes_version=__version__,
                     hdi_prob=0.94)
     return ds
+
+
+def _relative_to(path, base) -> str:
+    """``path`` as stored in study.nc: relative to the study file's folder (no absolute path of this machine)."""
+    import os
+
+    try:
+        return Path(os.path.relpath(Path(path).resolve(), Path(base).resolve())).as_posix()
+    except ValueError:  # another drive
+        return Path(path).name
+
+
+def case_gate(summary: dict):
+    """The convergence gate of a finished case from its summary (older case files: from R-hat and ESS alone)."""
+    from tmd_bayes.inference.gate import check, gate_from_dict
+
+    if "gate" in summary:
+        return gate_from_dict(summary["gate"])
+    return check({p: {"r_hat": r, "ess_bulk": e} for p, r, e in zip(PARAMS, summary["r_hat"], summary["ess_bulk"])})
 
 
 def save_dataset(ds, path: Path):
