@@ -8,9 +8,10 @@ whether a run's numbers are earned:
   bulk effective sample size >= :data:`ESS_MIN` (400), the thresholds of Vehtari, Gelman, Simpson, Carpenter
   and Bürkner (2021), "Rank-normalization, folding, and localization: an improved R-hat", Bayesian Analysis
   16(2) (R-hat below 1.01; at least 100 effective draws per chain for four chains);
-* **not decided by a prior bound**: the most-visited bin of a parameter's marginal histogram (``bins`` bins over
-  the sampled range, the mode-bin pick's bins) lies within one bin width of a finite bound of its prior. Then
-  the posterior is piled against the bound and the design is where the prior stops it, not what the record
+* **not decided by a prior bound**: the draws reach a finite bound of a parameter's prior (the bound lies within
+  one bin of the sampled range's end, ``bins`` bins over that range as the mode-bin pick's) and the bin at the
+  bound holds at least :data:`PILE_RATIO` of the most-visited bin's draws: the posterior density is cut off by the
+  bound instead of falling to zero before it, so the design is where the prior stops it, not what the record
   asks: "the prior's bound decides".
 
 When a run fails, :class:`Gate` says so in one sentence meant for the top of a page (:meth:`Gate.headline`) and
@@ -30,7 +31,7 @@ import numpy as np
 from tmd_bayes.inference.params import PARAM_NAMES
 
 __all__ = ["RHAT_MAX", "ESS_MIN", "SAFETY", "BoundPile", "Gate", "check", "check_run", "bound_piles",
-           "iterations_needed", "gate_from_dict", "NOT_CONVERGED", "BOUND_DECIDES"]
+           "iterations_needed", "gate_from_dict", "NOT_CONVERGED", "BOUND_DECIDES", "PILE_RATIO"]
 
 #: R-hat above this: the chains have not converged (Vehtari et al. 2021)
 RHAT_MAX = 1.01
@@ -39,6 +40,8 @@ ESS_MIN = 400
 #: the advised run length has this margin over the plain ESS ratio (ESS grows about linearly with draws, but
 #: the estimate of a short run is itself noisy)
 SAFETY = 1.25
+#: the bin at a bound holding at least this share of the most-visited bin's draws is a pile-up at the bound
+PILE_RATIO = 0.5
 #: the word a study case's status carries when its chains fail the gate
 NOT_CONVERGED = "not converged"
 #: the words of a bound-decided parameter
@@ -107,13 +110,13 @@ class BoundPile:
 
     def sentence(self) -> str:
         return (f"{self.param}: {BOUND_DECIDES} - the posterior piles up at the prior's {self.side} bound "
-                f"{self.bound:.4g} (most-visited bin at {self.mode:.4g}, {100 * self.fraction:.0f} % of the draws "
+                f"{self.bound:.4g} (most-visited marginal bin at {self.mode:.4g}, {100 * self.fraction:.0f} % of the draws "
                 f"within one bin of it), so the design's {self.param} is where the prior stops it, not what the "
                 f"record asks; widen the prior or treat the bound as the design limit it is")
 
 
 def bound_piles(draws, supports, *, names=PARAM_NAMES, bins: int = 20) -> tuple[BoundPile, ...]:
-    """The parameters whose marginal posterior mode lies within one bin of a finite prior bound.
+    """The parameters whose marginal posterior piles up at a finite prior bound (see the module docstring).
 
     Parameters
     ----------
@@ -139,8 +142,8 @@ def bound_piles(draws, supports, *, names=PARAM_NAMES, bins: int = 20) -> tuple[
         w = edges[1] - edges[0]
         i = int(np.argmax(counts))
         lo, hi = (float(v) for v in sup[name])
-        for side, b, dist in (("upper", hi, hi - edges[i + 1]), ("lower", lo, edges[i] - lo)):
-            if math.isfinite(b) and dist <= w:
+        for side, b, dist, edge in (("upper", hi, hi - edges[-1], counts[-1]), ("lower", lo, edges[0] - lo, counts[0])):
+            if math.isfinite(b) and dist <= w and edge >= PILE_RATIO * counts[i]:
                 near = np.abs(col - b) <= w
                 out.append(BoundPile(name, side, b, float(0.5 * (edges[i] + edges[i + 1])), float(w),
                                      float(near.mean())))

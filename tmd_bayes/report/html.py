@@ -101,6 +101,12 @@ class Page:
     blocks: list = field(default_factory=list)
     images: list = field(default_factory=list)  # relative file names of every <img>
     toc: list = field(default_factory=list)
+    banners: list = field(default_factory=list)  # shown right under the title, before the table of contents
+
+    def banner(self, text: str, cls: str = "warn"):
+        """A paragraph shown first, under the title and above the table of contents (what a reader must know
+        before any number: e.g. the convergence gate's verdict)."""
+        self.banners.append(f'<p class="{html.escape(cls)}">{html.escape(text)}</p>')
 
     def heading(self, text: str, level: int = 2, anchor: str | None = None):
         a = anchor or f"s{len(self.blocks)}"
@@ -164,6 +170,8 @@ class Page:
             items = "".join(f'<li><a href="#{html.escape(a)}">{html.escape(t)}</a></li>' for a, t in self.toc)
             nav = f"<nav><ul>{items}</ul></nav>"
         body = scrub_paths("\n".join(self.blocks))  # no absolute paths of this machine in a report
+        if self.banners:
+            nav = scrub_paths("\n".join(self.banners)) + "\n" + nav
         return (f'<!DOCTYPE html>\n<html lang="en"><head><meta charset="utf-8">'
                 f'<meta name="generator" content="tmd-bayes">'
                 f"<title>{html.escape(self.title)}</title><style>{_CSS}</style></head>\n<body>\n"

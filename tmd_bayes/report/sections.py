@@ -194,7 +194,7 @@ def run_sections(page: Page, idata, folder: Path, *, prefix: str = "", model=Non
 
     if title:
         page.heading(title, level)
-    gate_banner(page, rep)
+    gate_banner(page, rep, top=not title)
     page.para(f"Sampler {diag.sampler}, {diag.chains} chain(s) x {diag.draws:,} stored draws, seed "
               f"{attrs.get('seed', '?')}, record {attrs.get('record_name', '?')}. Parameters: "
               + "; ".join(f"{p} in {PARAM_UNITS[p]}" for p in PARAM_NAMES) + ".")
@@ -316,18 +316,23 @@ def run_sections(page: Page, idata, folder: Path, *, prefix: str = "", model=Non
     return rep
 
 
-def gate_banner(page: Page, rep: RunReport, *, command: str | None = None, what: str = "the numbers below"):
-    """The gate's verdict as the first words of a run's section: a warning with what to run, or one line
-    saying the chains pass."""
+def gate_banner(page: Page, rep: RunReport, *, command: str | None = None, what: str = "the numbers below",
+                top: bool = False):
+    """The gate's verdict as the first words of a run's section (``top``: of the page, above its contents): a
+    warning with what to run, or one line saying the chains pass."""
     g = rep.gate
     if g is None:
         return
     if g.earned:
-        page.ok(f"Converged: every R-hat <= {compute.RHAT_MAX} and every bulk ESS >= {compute.ESS_MIN}, and no "
+        text = (f"Converged: every R-hat <= {compute.RHAT_MAX} and every bulk ESS >= {compute.ESS_MIN}, and no "
                 f"parameter piles up at a prior bound; the numbers below may be read as results.")
+        if top:
+            page.banner(text, "ok")
+        else:
+            page.ok(text)
         return
     cmd = command or run_command(rep)
-    page.warning(g.headline(what) + (" " + g.advice(cmd) if g.advice(cmd) else ""))
+    (page.banner if top else page.warning)(g.headline(what) + (" " + g.advice(cmd) if g.advice(cmd) else ""))
 
 
 def run_command(rep: RunReport) -> str:

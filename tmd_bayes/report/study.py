@@ -372,7 +372,7 @@ def write_study_page(ds, out: str | Path, *, title="tmd-bayes study", descriptio
     page = Page(title)
     n_ok, n = int(ds.attrs.get("n_ok", 0)), int(ds.attrs.get("n_cases", 0))
     for w in gate_warnings(ds):  # what a reader must know before any number
-        page.warning(w)
+        page.banner(w)
     page.para(f"{n} cases, {n_ok} finished; sampler {ds.attrs.get('sampler')}, study seed {ds.attrs.get('seed')} "
               f"(each case's seed is derived from it and the case id). Data: study.nc; run files: cases/.")
     if description:

@@ -411,7 +411,7 @@ def overview(page: Page, model, s, tm, bd, runs, timings, total, gr=None):
     """Insert the overview (results beside the paper's) at the top of the page."""
     top = Page(page.title)
     for line in gate_lines(runs, s):  # the gate's verdict is the first thing on the page
-        top.warning(line)
+        page.banner(line)
     top.heading("Overview: this reproduction beside the paper", anchor="overview")
     top.para(f"Model file {shown_path(model.path)}; scale: {'--quick' if s.quick else 'the paper'} ({s.chains} MH chains x "
              f"{s.iterations:,} iterations, seed {s.seed}); total wall time {total:.0f} s.")

@@ -474,7 +474,7 @@ def write_page(res: RobustResult, folder: Path, *, dpi: int = 90, command: str =
     page = Page(f"tmd-bayes robust: a damper designed for {res.n_records} records"
                 + (" (--quick scale)" if s.quick else ""))
     for line in gate_lines(res):  # the gate's verdict is what a reader sees first
-        page.warning(line)
+        page.banner(line)
     page.para(f"Suite {res.suite_name}: {res.n_records} records, {res.n_samples:,} samples at steps "
               + ", ".join(f"{x:g}" for x in res.steps) + f" s; likelihood aggregate '{res.aggregate}'. "
               f"Posteriors by adapted Metropolis-Hastings ({s.chains} chains; suite: {s.iterations:,} iterations, "

@@ -1,0 +1,303 @@
+"""The convergence gate (issue 25): every report states a number as a finding only when its chains pass (R-hat
+<= 1.01 and bulk ESS >= 400) and no prior bound decides it; otherwise the page says so first, with what to run.
+
+Each report (run report, paper page, robust page, study page) is fed an unconverged run and a run piled up at a
+prior bound, and the test reads what the page says.
+"""
+
+from __future__ import annotations
+
+import html
+import re
+import warnings
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+
+with warnings.catch_warnings():
+    warnings.simplefilter("ignore", FutureWarning)
+    import arviz as az
+
+from small_model import START_AND_STEPS, small_model_text, write_small_model
+from test_report import MU, SD, converged_draws, make_run, unconverged_draws
+
+from tmd_bayes.config import PARAM_NAMES, load_model
+from tmd_bayes.inference.gate import (ESS_MIN, RHAT_MAX, bound_piles, check, check_run, gate_from_dict,
+                                      iterations_needed)
+
+
+def piled_draws(chains=2, draws=2000, seed=3):
+    """Independent draws (so the chains agree) whose m_d piles up at the prior's lower bound 0."""
+    x = converged_draws(chains, draws, seed)
+    rng = np.random.default_rng(seed + 1)
+    x[..., 0] = np.abs(rng.normal(0.0, 0.004, size=(chains, draws)))
+    return x
+
+
+def body_text(index) -> str:
+    """The page's visible text (tags stripped, entities decoded), in order."""
+    t = index.read_text(encoding="utf-8") if hasattr(index, "read_text") else index
+    t = t.split("<body>", 1)[-1]
+    return html.unescape(re.sub(r"<[^>]+>", " ", t))
+
+
+def first_words(index, n=400) -> str:
+    """What a reader sees first: the text after the page's title."""
+    t = body_text(index)
+    return " ".join(t.split())[:n]
+
+
+# ------------------------------------------------------------------------------------------- the gate itself
+def test_thresholds_and_verdicts():
+    good = check(az.summary(make_run(converged_draws()), round_to="none"))
+    assert good.converged and good.earned and good.status == "ok" and good.options() == []
+    bad = check(az.summary(make_run(unconverged_draws()), round_to="none"), iterations=150, adapt=False)
+    assert not bad.converged and bad.status == "not converged" and set(bad.failing) == set(PARAM_NAMES)
+    assert max(bad.rhat.values()) > RHAT_MAX and min(bad.ess_bulk.values()) < ESS_MIN
+    # a number gated only on the parameters it depends on
+    one = {"k_d": {"r_hat": 1.005, "ess_bulk": 900.0}, "m_d": {"r_hat": 1.5, "ess_bulk": 3.0}}
+    assert check(one, params=("k_d",)).converged and not check(one, params=("k_d", "m_d")).converged
+    # exactly at the thresholds passes; just past fails
+    edge = {"m_d": {"r_hat": RHAT_MAX, "ess_bulk": ESS_MIN}}
+    assert check(edge, params=("m_d",)).converged
+    assert not check({"m_d": {"r_hat": 1.0101, "ess_bulk": 4000}}, params=("m_d",)).converged
+    assert not check({"m_d": {"r_hat": np.nan, "ess_bulk": 4000}}, params=("m_d",)).converged
+    assert gate_from_dict(bad.to_dict()) == bad
+
+
+def test_advised_iterations_come_from_the_ess_shortfall():
+    # ESS 100 of 400 at 10,000 iterations: 4 x 1.25 = 5 times as many
+    assert iterations_needed(10_000, 100.0, False) == 50_000
+    # ESS fine but R-hat fails: at least twice
+    assert iterations_needed(10_000, 5000.0, True) == 20_000
+    # rounded up to two significant digits, never below the run's own
+    assert iterations_needed(3_000, 37.0, True) == 41_000  # 3,000 x 1.25 x 400 / 37 = 40,541
+    assert iterations_needed(3_000, 5000.0, False) == 3_000   # converged: nothing more
+    g = check({"m_d": {"r_hat": 1.2, "ess_bulk": 80.0}}, params=("m_d",), iterations=8000, adapt=False)
+    assert g.options() == ["--iterations 50000", "--adapt"]
+    g = check({"m_d": {"r_hat": 1.2, "ess_bulk": 80.0}}, params=("m_d",), iterations=8000, adapt=True)
+    assert g.options() == ["--iterations 50000"]  # --adapt only when it was not on
+    g = check({"m_d": {"r_hat": 1.2, "ess_bulk": 80.0}}, params=("m_d",), iterations=1000, sampler="nuts",
+              divergences=3, target_accept=0.8)
+    assert g.options() == ["--draws 6300", "--target-accept 0.9"]
+    assert "`tmd-bayes sample m.toml --iterations 50000`" in check(
+        {"m_d": {"r_hat": 1.2, "ess_bulk": 80.0}}, params=("m_d",), iterations=8000, adapt=True).advice(
+        "tmd-bayes sample m.toml")
+
+
+def test_bound_piles_flag_only_mass_at_a_finite_bound():
+    rng = np.random.default_rng(0)
+    interior = rng.normal(5.0, 1.0, size=(4000, 1))
+    assert bound_piles(interior, {"k_d": (0.1, 12.0)}, names=("k_d",)) == ()
+    piled = 12.0 - np.abs(rng.normal(0.0, 0.3, size=(4000, 1)))     # the issue's k_d at 11.7 of 12
+    (b,) = bound_piles(piled, {"k_d": (0.1, 12.0)}, names=("k_d",))
+    assert b.side == "upper" and b.bound == 12.0 and b.mode > 11.5 and b.fraction > 0.1
+    # a posterior that falls to nothing before the bound is not decided by it, even when its draws reach it
+    tail = 12.0 - np.abs(rng.normal(3.0, 1.0, size=(4000, 1)))
+    assert bound_piles(np.minimum(tail, 12.0), {"k_d": (0.1, 12.0)}, names=("k_d",)) == ()
+    assert "the prior's bound decides" in b.sentence()
+    assert bound_piles(piled, {"k_d": (0.1, np.inf)}, names=("k_d",)) == ()  # no finite bound, nothing decides
+    low = np.abs(rng.normal(0.0, 0.01, size=(4000, 1)))
+    assert bound_piles(low, {"m_d": (0.0, np.inf)}, names=("m_d",))[0].side == "lower"
+
+
+# ------------------------------------------------------------------------------------------- run report
+def test_run_report_of_an_unconverged_run_says_so_first_with_the_command(tmp_path):
+    from tmd_bayes.report import write_report
+
+    index, rep = write_report(make_run(unconverged_draws()), tmp_path / "bad", dpi=30)
+    head = first_words(index)
+    assert head.startswith("tmd-bayes run report") and "NOT CONVERGED" in head[:80]
+    n = rep.gate.iterations_advised
+    assert n and n > 150 and f"--iterations {n} --adapt" in body_text(index)
+    assert "not conclusions" in body_text(index)
+    assert not rep.earned
+
+
+def test_run_report_of_a_bound_piled_run_says_the_prior_decides(tmp_path):
+    from tmd_bayes.report import write_report
+
+    index, rep = write_report(make_run(piled_draws()), tmp_path / "piled", dpi=30)
+    assert rep.gate.converged and not rep.earned
+    assert [b.param for b in rep.gate.bounds] == ["m_d"]
+    head = first_words(index, 600)
+    assert "THE PRIOR'S BOUND DECIDES" in head and "m_d" in head and "NOT CONVERGED" not in head
+    index, rep = write_report(make_run(converged_draws()), tmp_path / "good", dpi=30)
+    assert rep.earned and first_words(index).split("run report: run ")[1].startswith("Converged")
+
+
+def test_cli_report_prints_the_verdict(tmp_path, capsys):
+    from tmd_bayes.cli import main
+
+    run = tmp_path / "run.nc"
+    make_run(unconverged_draws()).to_netcdf(run, engine="h5netcdf")
+    assert main(["report", str(run), "--out", str(tmp_path / "rep"), "--dpi", "30"]) == 0
+    out = capsys.readouterr().out
+    assert "NOT CONVERGED" in out and re.search(r"--iterations \d+ --adapt", out)
+
+
+# ------------------------------------------------------------------------------------------- paper page
+@pytest.fixture(scope="module")
+def paper_parts():
+    from tmd_bayes.workflows.reproduce import ReproduceSettings, building
+
+    model = load_model()
+    return model, ReproduceSettings.quick_scale(model), building(model)
+
+
+def _paper_page(paper_parts, adapt_draws):
+    from tmd_bayes.report.html import Page
+    from tmd_bayes.report.sections import analyse_run
+    from tmd_bayes.workflows import paper_page as pp
+
+    model, s, bd = paper_parts
+    runs = {k: (idata, analyse_run(idata, model=model)) for k, idata in
+            (("mh", make_run(unconverged_draws())), ("adapt", make_run(adapt_draws, extra_attrs={"adapt": 1})))}
+    page = Page("tmd-bayes reproduce")
+    pp._explain_adapt(page, runs["adapt"][1], runs["mh"][1], None, command="tmd-bayes reproduce --quick")
+    pp.overview(page, model, s, {"max_diff": 1e-7}, bd, runs, {"x": 1.0}, 1.0)
+    return page.render(), runs
+
+
+def test_paper_page_states_no_posterior_from_unconverged_chains(paper_parts):
+    text, runs = _paper_page(paper_parts, unconverged_draws(seed=5))
+    head = first_words(text, 300)
+    assert "NOT CONVERGED (adapted MH run)" in head
+    n = runs["adapt"][1].gate.iterations_advised
+    assert f"`tmd-bayes reproduce --quick --iterations {n}`" in body_text(text)  # adapt was on: no --adapt
+    assert "--adapt`" not in body_text(text)
+    t = body_text(text)
+    assert "This is the posterior that the paper's model" not in t
+    assert "The posterior of the converged" not in t
+    assert "so this page states no posterior design" in t
+    assert "it is not yet the posterior the paper's model implies" in t
+
+
+def test_paper_page_flags_a_bound_decided_posterior(paper_parts):
+    text, runs = _paper_page(paper_parts, piled_draws())
+    head = first_words(text, 500)
+    assert "THE PRIOR'S BOUND DECIDES" in head and "NOT CONVERGED" not in head
+    assert "The posterior of the converged" not in body_text(text)
+
+
+def test_paper_page_states_the_converged_posterior(paper_parts):
+    text, runs = _paper_page(paper_parts, converged_draws())
+    assert "NOT CONVERGED (adapted" not in text and "The posterior of the converged adapted MH run" in body_text(text)
+    assert first_words(text).split(" reproduce ")[1].startswith("Overview")
+
+
+# ------------------------------------------------------------------------------------------- robust page
+def _robust_result(gates, *, suite_rms, ec_rms):
+    """A RobustResult over 3 fake records in which the suite design's median RMS reduction is ``suite_rms``
+    and the El Centro design's ``ec_rms`` (peak reductions 5 points lower)."""
+    from tmd_bayes.design.robust import SuiteEvaluation
+    from tmd_bayes.workflows.robust import RobustResult, RobustSettings
+
+    designs = {"El Centro posterior": (0.05, 3.0, 0.2), "suite posterior": (0.04, 2.9, 0.2),
+               "literature TMD": (0.03, 3.7, 0.2)}
+    names = ["none", *designs]
+    red = {"none": 0.0, "El Centro posterior": ec_rms, "suite posterior": suite_rms, "literature TMD": 0.1}
+    base = np.array([0.10, 0.20, 0.30])
+    rms = np.array([base * (1 - red[n]) for n in names])
+    peak = np.array([2 * base * (1 - red[n] + 0.05 * (n != "none")) for n in names])
+    recs = [SimpleNamespace(name=f"r{i}", meta={"earthquake": "q", "station": "s", "component": c}, dt=0.01, n=100)
+            for i, c in enumerate("aab")]
+    env = np.ones((len(names), 3, 2))
+    ev = SuiteEvaluation(names, [None, *designs.values()], recs, peak, rms, env, env, np.ones((len(names), 3)))
+    rng = np.random.default_rng(1)
+    draws = {"El Centro": MU + SD * rng.normal(size=(500, 3)), "suite (3 records)": MU + SD * rng.normal(size=(500, 3))}
+    ec = {n: (1.0, 1.0, 0.4, 0.3) for n in designs}
+    ec["none"] = (1.0, 1.0, 0.0, 0.0)
+    summ = az.summary(make_run(converged_draws()), round_to="none", hdi_prob=0.94)
+    return RobustResult(RobustSettings(quick=True), "fake", 3, 300, [0.01], "mean", designs, ev, ec,
+                        {"El Centro": summ, "suite": summ}, draws, {}, None, {"total": 1.0}, gates,
+                        command="tmd-bayes robust --quick")
+
+
+def _gate_of(x, **kw):
+    idata = make_run(x, extra_attrs=kw)
+    return check_run(idata)
+
+
+def test_robust_page_with_unconverged_suite_chains(tmp_path):
+    from tmd_bayes.workflows.robust import plain_words, write_page
+
+    bad = _gate_of(unconverged_draws(), iterations=1200, adapt=1)
+    res = _robust_result({"El Centro": _gate_of(converged_draws()), "suite": bad}, suite_rms=0.295, ec_rms=0.317)
+    index = write_page(res, tmp_path, dpi=30)
+    head = first_words(index, 200)
+    assert "NOT CONVERGED (suite posterior)" in head
+    t = body_text(index)
+    assert f"`tmd-bayes robust --quick --iterations {bad.iterations_advised}`" in t
+    words = " ".join(plain_words(res))
+    assert "not conclusions" in words and "advantage" not in words and "negative" not in words
+    # the comparison has the sign of the numbers: the El Centro design did better on the suite here
+    assert "the El Centro design gives 2.2 percentage points more median RMS reduction than the suite design " \
+           "(31.7 % against 29.5 %)" in words
+    assert "should not do worse" in words and "unconverged chains" in words
+
+
+def test_robust_page_comparison_sign_follows_the_numbers_and_flags_bounds(tmp_path):
+    from tmd_bayes.workflows.robust import plain_words, write_page
+
+    good = _gate_of(converged_draws())
+    res = _robust_result({"El Centro": good, "suite": good}, suite_rms=0.35, ec_rms=0.30)
+    words = " ".join(plain_words(res))
+    assert "So over the suite the suite design gives 5.0 percentage points more median RMS reduction than the El " \
+           "Centro design (35.0 % against 30.0 %)" in words
+    assert "not conclusions" not in words
+    assert "the suite design's advantage is not bought with a heavier damper" in words  # lighter and better
+    res = _robust_result({"El Centro": good, "suite": _gate_of(piled_draws())}, suite_rms=0.35, ec_rms=0.30)
+    index = write_page(res, tmp_path, dpi=30)
+    assert "THE PRIOR'S BOUND DECIDES (suite posterior)" in first_words(index, 200)
+    assert "not conclusions" in " ".join(plain_words(res))
+
+
+# ------------------------------------------------------------------------------------------- study page
+STUDY_SAMPLER = "iterations = 300\nburn = 0.2\nchains = 2\nseed = 1\nadapt = true\n" + START_AND_STEPS
+
+
+def _study(tmp_path, axes: str, iterations: int):
+    from tmd_bayes.workflows.study import load_study, run_case, study_dataset
+
+    write_small_model(tmp_path, small_model_text(STUDY_SAMPLER))
+    (tmp_path / "s.toml").write_text(f'[study]\nmodel = "small.toml"\nseed = 3\nzip = true\n[study.set]\n'
+                                     f'"sampler.iterations" = {iterations}\n[study.axes]\n{axes}\n')
+    study = load_study(tmp_path / "s.toml")
+    summaries = {c.id: run_case(c.id, study.model_text, study.model_path, c.overrides, study.sampler).summary
+                 for c in study.cases}
+    return study, study_dataset(study, summaries)
+
+
+def test_study_cases_that_do_not_converge_are_marked_and_draw_no_trend(tmp_path):
+    from tmd_bayes.report.study import study_sentences, write_study_page
+
+    study, ds = _study(tmp_path, '"building.floors" = [2, 3]', 300)
+    assert list(ds["status"].values) == ["not converged"] * 2
+    assert ds.attrs["n_converged"] == 0 and ds.attrs["model_path"] == "small.toml"
+    assert not str(ds.attrs["study_path"]).startswith("/")
+    (s,) = study_sentences(ds)
+    assert "no trend can be read" in s and "tuning ratio" not in s
+    (tmp_path / "page").mkdir()
+    index = write_study_page(ds, tmp_path / "page")
+    head = first_words(index, 300)
+    assert "NOT CONVERGED: 2 case(s) fail the convergence gate" in head
+    need = int(re.search(r'"sampler.iterations" = (\d+)', body_text(index)).group(1))
+    assert need > 300
+
+
+def test_study_case_at_a_mass_budget_says_the_bound_decides(tmp_path):
+    from tmd_bayes.report.study import design_limits, write_study_page
+
+    # a mass budget: m_d uniform up to 2 % of the building; the misfit prefers more mass, so it piles at 0.02
+    study, ds = _study(tmp_path, '"building.floors" = [3]\n"priors.m_d" = [{ family = "uniform", lower = 0.001, '
+                                 'upper = 0.02 }]\n"sampler.initial" = [{ m_d = 0.015, k_d = 3.0, c_d = 0.12 }]',
+                       3000)
+    assert list(ds["prior_bound"].sel(param="m_d").values.ravel()) == ["upper"]
+    (lim,) = design_limits(ds)
+    assert "upper bound (the mass budget) limits the design" in lim
+    (tmp_path / "page").mkdir()
+    index = write_study_page(ds, tmp_path / "page")
+    assert "THE PRIOR'S BOUND DECIDES" in first_words(index, 800)
+    assert "What limits the design" in body_text(index)
