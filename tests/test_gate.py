@@ -103,18 +103,35 @@ def test_bound_piles_flag_only_mass_at_a_finite_bound():
 
 
 # ------------------------------------------------------------------------------------------- run report
-def test_run_report_of_an_unconverged_run_says_so_first_with_the_command(tmp_path):
-    from tmd_bayes.report import write_report
+def _run_page(idata):
+    """The top of a run report (the gate's banner and the convergence section), without drawing figures."""
+    from tmd_bayes.report.html import Page
+    from tmd_bayes.report.sections import analyse_run, gate_banner
 
-    index, rep = write_report(make_run(unconverged_draws()), tmp_path / "bad", dpi=30)
-    head = first_words(index)
-    assert head.startswith("tmd-bayes run report") and "NOT CONVERGED" in head[:80]
+    rep = analyse_run(idata)
+    page = Page("tmd-bayes run report: run")
+    gate_banner(page, rep, top=True)
+    page.heading("Convergence")
+    for w in rep.warnings:
+        page.warning(w)
+    return page.render(), rep
+
+
+def test_run_report_top_for_unconverged_bound_piled_and_converged_runs():
+    text, rep = _run_page(make_run(unconverged_draws()))
+    assert first_words(text).startswith("tmd-bayes run report: run NOT CONVERGED")
     n = rep.gate.iterations_advised
-    assert n and n > 150 and f"--iterations {n} --adapt" in body_text(index)
-    assert "not conclusions" in body_text(index)
-    assert not rep.earned
+    assert n and n > 150 and f"`tmd-bayes sample models/paper_10story.toml --iterations {n} --adapt`" in body_text(text)
+    text, rep = _run_page(make_run(unconverged_draws(), extra_attrs={"adapt": 1}))
+    assert "--adapt`" not in body_text(text) and f"--iterations {rep.gate.iterations_advised}`" in body_text(text)
+    text, rep = _run_page(make_run(piled_draws()))
+    assert rep.gate.converged and not rep.earned and [b.param for b in rep.gate.bounds] == ["m_d"]
+    assert first_words(text).startswith("tmd-bayes run report: run THE PRIOR'S BOUND DECIDES: m_d")
+    text, rep = _run_page(make_run(converged_draws()))
+    assert rep.earned and first_words(text).startswith("tmd-bayes run report: run Converged")
 
 
+@pytest.mark.slow
 def test_run_report_of_a_bound_piled_run_says_the_prior_decides(tmp_path):
     from tmd_bayes.report import write_report
 
@@ -123,10 +140,9 @@ def test_run_report_of_a_bound_piled_run_says_the_prior_decides(tmp_path):
     assert [b.param for b in rep.gate.bounds] == ["m_d"]
     head = first_words(index, 600)
     assert "THE PRIOR'S BOUND DECIDES" in head and "m_d" in head and "NOT CONVERGED" not in head
-    index, rep = write_report(make_run(converged_draws()), tmp_path / "good", dpi=30)
-    assert rep.earned and first_words(index).split("run report: run ")[1].startswith("Converged")
 
 
+@pytest.mark.slow  # a whole page with its figures
 def test_cli_report_prints_the_verdict(tmp_path, capsys):
     from tmd_bayes.cli import main
 
@@ -135,6 +151,10 @@ def test_cli_report_prints_the_verdict(tmp_path, capsys):
     assert main(["report", str(run), "--out", str(tmp_path / "rep"), "--dpi", "30"]) == 0
     out = capsys.readouterr().out
     assert "NOT CONVERGED" in out and re.search(r"--iterations \d+ --adapt", out)
+    index = tmp_path / "rep" / "index.html"  # the whole page: the verdict before the contents and every figure
+    head = first_words(index)
+    assert head.startswith("tmd-bayes run report: run.nc NOT CONVERGED") and "not conclusions" in head
+    assert re.search(r"--iterations \d+ --adapt", head)
 
 
 # ------------------------------------------------------------------------------------------- paper page
@@ -220,16 +240,14 @@ def _gate_of(x, **kw):
     return check_run(idata)
 
 
-def test_robust_page_with_unconverged_suite_chains(tmp_path):
-    from tmd_bayes.workflows.robust import plain_words, write_page
+def test_robust_page_with_unconverged_suite_chains():
+    from tmd_bayes.workflows.robust import gate_lines, plain_words
 
     bad = _gate_of(unconverged_draws(), iterations=1200, adapt=1)
     res = _robust_result({"El Centro": _gate_of(converged_draws()), "suite": bad}, suite_rms=0.295, ec_rms=0.317)
-    index = write_page(res, tmp_path, dpi=30)
-    head = first_words(index, 200)
-    assert "NOT CONVERGED (suite posterior)" in head
-    t = body_text(index)
-    assert f"`tmd-bayes robust --quick --iterations {bad.iterations_advised}`" in t
+    (line,) = gate_lines(res)
+    assert line.startswith("NOT CONVERGED (suite posterior)")
+    assert line.endswith(f"Run `tmd-bayes robust --quick --iterations {bad.iterations_advised}`.")
     words = " ".join(plain_words(res))
     assert "not conclusions" in words and "advantage" not in words and "negative" not in words
     # the comparison has the sign of the numbers: the El Centro design did better on the suite here
@@ -238,8 +256,23 @@ def test_robust_page_with_unconverged_suite_chains(tmp_path):
     assert "should not do worse" in words and "unconverged chains" in words
 
 
-def test_robust_page_comparison_sign_follows_the_numbers_and_flags_bounds(tmp_path):
-    from tmd_bayes.workflows.robust import plain_words, write_page
+@pytest.mark.slow  # the whole page with its figures
+def test_robust_page_puts_the_verdict_first(tmp_path):
+    from tmd_bayes.workflows.robust import write_page
+
+    bad = _gate_of(unconverged_draws(), iterations=1200, adapt=1)
+    res = _robust_result({"El Centro": _gate_of(converged_draws()), "suite": bad}, suite_rms=0.295, ec_rms=0.317)
+    index = write_page(res, tmp_path, dpi=30)
+    assert first_words(index, 200).startswith("tmd-bayes robust: a damper designed for 3 records (--quick scale) "
+                                              "NOT CONVERGED (suite posterior)")
+    res = _robust_result({"El Centro": _gate_of(converged_draws()), "suite": _gate_of(piled_draws())},
+                         suite_rms=0.35, ec_rms=0.30)
+    index = write_page(res, tmp_path, dpi=30)
+    assert "THE PRIOR'S BOUND DECIDES (suite posterior)" in first_words(index, 200)
+
+
+def test_robust_page_comparison_sign_follows_the_numbers_and_flags_bounds():
+    from tmd_bayes.workflows.robust import gate_lines, plain_words
 
     good = _gate_of(converged_draws())
     res = _robust_result({"El Centro": good, "suite": good}, suite_rms=0.35, ec_rms=0.30)
@@ -249,8 +282,7 @@ def test_robust_page_comparison_sign_follows_the_numbers_and_flags_bounds(tmp_pa
     assert "not conclusions" not in words
     assert "the suite design's advantage is not bought with a heavier damper" in words  # lighter and better
     res = _robust_result({"El Centro": good, "suite": _gate_of(piled_draws())}, suite_rms=0.35, ec_rms=0.30)
-    index = write_page(res, tmp_path, dpi=30)
-    assert "THE PRIOR'S BOUND DECIDES (suite posterior)" in first_words(index, 200)
+    assert gate_lines(res)[0].startswith("THE PRIOR'S BOUND DECIDES (suite posterior)")
     assert "not conclusions" in " ".join(plain_words(res))
 
 
@@ -271,7 +303,7 @@ def _study(tmp_path, axes: str, iterations: int):
 
 
 def test_study_cases_that_do_not_converge_are_marked_and_draw_no_trend(tmp_path):
-    from tmd_bayes.report.study import study_sentences, write_study_page
+    from tmd_bayes.report.study import gate_warnings, study_sentences
 
     study, ds = _study(tmp_path, '"building.floors" = [2, 3]', 300)
     assert list(ds["status"].values) == ["not converged"] * 2
@@ -279,14 +311,23 @@ def test_study_cases_that_do_not_converge_are_marked_and_draw_no_trend(tmp_path)
     assert not str(ds.attrs["study_path"]).startswith("/")
     (s,) = study_sentences(ds)
     assert "no trend can be read" in s and "tuning ratio" not in s
-    (tmp_path / "page").mkdir()
-    index = write_study_page(ds, tmp_path / "page")
-    head = first_words(index, 300)
-    assert "NOT CONVERGED: 2 case(s) fail the convergence gate" in head
-    need = int(re.search(r'"sampler.iterations" = (\d+)', body_text(index)).group(1))
+    (w,) = gate_warnings(ds)
+    assert w.startswith("NOT CONVERGED: 2 case(s) fail the convergence gate")
+    need = int(re.search(r'"sampler.iterations" = (\d+)', w).group(1))
     assert need > 300
 
 
+@pytest.mark.slow  # the page's figures
+def test_study_page_puts_the_verdict_first(tmp_path):
+    from tmd_bayes.report.study import write_study_page
+
+    study, ds = _study(tmp_path, '"building.floors" = [2, 3]', 300)
+    (tmp_path / "page").mkdir()
+    index = write_study_page(ds, tmp_path / "page")
+    assert "NOT CONVERGED: 2 case(s) fail the convergence gate" in first_words(index, 300)
+
+
+@pytest.mark.slow
 def test_study_case_at_a_mass_budget_says_the_bound_decides(tmp_path):
     from tmd_bayes.report.study import design_limits, write_study_page
 
