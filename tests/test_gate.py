@@ -152,7 +152,7 @@ def test_cli_report_prints_the_verdict(tmp_path, capsys):
     out = capsys.readouterr().out
     assert "NOT CONVERGED" in out and re.search(r"--iterations \d+ --adapt", out)
     index = tmp_path / "rep" / "index.html"  # the whole page: the verdict before the contents and every figure
-    head = first_words(index)
+    head = first_words(index, 1000)
     assert head.startswith("tmd-bayes run report: run.nc NOT CONVERGED") and "not conclusions" in head
     assert re.search(r"--iterations \d+ --adapt", head)
 
