@@ -342,3 +342,79 @@ def test_study_case_at_a_mass_budget_says_the_bound_decides(tmp_path):
     index = write_study_page(ds, tmp_path / "page")
     assert "THE PRIOR'S BOUND DECIDES" in first_words(index, 800)
     assert "What limits the design" in body_text(index)
+
+
+# ------------------------------------------------------------------------------------------- tmd-bayes sample
+def _small(tmp_path, iterations=400):
+    sampler = f"iterations = {iterations}\nburn = 0.25\nchains = 2\nseed = 11\n" + START_AND_STEPS
+    return write_small_model(tmp_path, small_model_text(sampler))
+
+
+def test_sample_prints_the_verdict_before_the_numbers_and_what_to_run(tmp_path, capsys):
+    from tmd_bayes.cli import main
+
+    model = _small(tmp_path)
+    assert main(["sample", str(model), "--processes", "1", "--no-progress", "--chains", "2"]) == 0
+    out = capsys.readouterr().out
+    assert out.index("NOT CONVERGED") < out.index("ess_bulk")
+    m = re.search(r"Run `tmd-bayes sample (\S+) --processes 1 --no-progress --chains 2 --iterations (\d+) --adapt`",
+                  out)
+    assert m and not m.group(1).startswith("/") and int(m.group(2)) > 400
+    assert "--until-converged" in out
+
+
+@pytest.mark.slow  # several sampling rounds
+def test_until_converged_runs_longer_until_the_gate_passes_or_the_budget_ends(tmp_path, capsys):
+    from tmd_bayes.cli import main
+
+    model = _small(tmp_path, 400)
+    run = tmp_path / "run.nc"
+    assert main(["sample", str(model), "--processes", "1", "--no-progress", "--until-converged", "--budget", "30000",
+                 "--out", str(run)]) == 0
+    out = capsys.readouterr().out
+    rounds = re.findall(r"running again with (.*)", out)
+    assert rounds and "adapt = True" in rounds[0]
+    idata = az.from_netcdf(str(run))
+    g = check_run(idata)
+    if g.converged:
+        assert "convergence gate: passed" in out
+    else:  # the budget ran out first, and it says so
+        assert "the budget of 30,000 is used up" in out
+    assert int(idata.posterior.attrs["iterations"]) <= 30000 and int(idata.posterior.attrs["adapt"]) == 1
+    assert main(["sample", str(model), "--budget", "10"]) == 2
+    assert "--budget applies to --until-converged" in capsys.readouterr().err
+
+
+def test_nuts_settings_are_options_and_config_keys(tmp_path, capsys):
+    from tmd_bayes.cli import main
+    from tmd_bayes.config import ConfigError
+
+    model = _small(tmp_path)
+    for argv, msg in ((["--target-accept", "0.9"], "--target-accept applies to --sampler nuts only"),
+                      (["--sampler", "nuts", "--target-accept", "1.5"], "--target-accept 1.5: must be a number"),
+                      (["--sampler", "nuts", "--max-treedepth", "0"], "--max-treedepth 0: must be an integer"),
+                      (["--init", "adapt_full"], "--init adapt_full: a NUTS initialisation"),
+                      (["--sampler", "nuts", "--init", "dispersed"], "--init dispersed: an MH start")):
+        assert main(["sample", str(model), *argv]) == 2, argv
+        assert msg in capsys.readouterr().err, argv
+    bad = write_small_model(tmp_path, small_model_text("iterations = 10\n" + START_AND_STEPS)
+                            + "\n[pymc]\ntarget_accept = 2\n", "bad.toml")
+    with pytest.raises(ConfigError, match=r"\[pymc\] target_accept = 2: must be a number between 0 and 1"):
+        load_model(bad)
+    good = write_small_model(tmp_path, small_model_text("iterations = 10\n" + START_AND_STEPS)
+                             + "\n[pymc]\ntarget_accept = 0.95\nmax_treedepth = 6\ninit = \"adapt_diag\"\n", "g.toml")
+    assert load_model(good).extra["pymc"] == {"draws": 1000, "tune": 1000, "target_accept": 0.95,
+                                              "max_treedepth": 6, "init": "adapt_diag"}
+
+
+@pytest.mark.slow  # a real (tiny) NUTS run
+def test_nuts_run_uses_and_records_its_settings(tmp_path):
+    from tmd_bayes.inference.pymc_run import sample_pymc
+    from tmd_bayes.inference.suite import likelihood_for
+
+    model = load_model(_small(tmp_path))
+    idata = sample_pymc(model, sampler="nuts", chains=1, draws=20, tune=20, seed=1, cores=1, progress=False,
+                        likelihood=likelihood_for(model), target_accept=0.95, max_treedepth=4)
+    a = idata.posterior.attrs
+    assert a["target_accept"] == 0.95 and a["max_treedepth"] == 4
+    assert int(np.max(idata.sample_stats["tree_depth"].values)) <= 4

@@ -159,6 +159,7 @@ def main(argv: list[str] | None = None) -> int:
     with _safe_streams():
         parser = build_parser()
         args = parser.parse_args(argv)
+        args.argv = list(sys.argv[1:] if argv is None else argv)  # as typed (the gate's advice repeats it)
         if not getattr(args, "func", None):
             parser.print_help()
             return 2

@@ -40,7 +40,7 @@ from typing import Any
 from tmd_bayes.errors import UserError
 from tmd_bayes.fileio import read_input_text, require_memory
 from tmd_bayes.inference.objective import Objective, Term
-from tmd_bayes.inference.params import PARAM_NAMES, PARAM_UNITS, PYMC_KEYS
+from tmd_bayes.inference.params import NUTS_INITS, NUTS_KEYS, PARAM_NAMES, PARAM_UNITS, PYMC_KEYS
 from tmd_bayes.physics.quantities import QUANTITIES
 from tmd_bayes.inference.priors import PriorError, make_prior
 from tmd_bayes.physics.records import GroundMotion, RecordError, load_record, named_record
@@ -503,6 +503,22 @@ def _read_sampler(path, doc) -> SamplerSettings:
     return s
 
 
+def check_nuts_setting(key: str, v, where: str):
+    """A NUTS setting (``target_accept`` in (0, 1), ``max_treedepth`` an integer >= 1, ``init`` one of
+    :data:`~tmd_bayes.inference.params.NUTS_INITS`); ``where`` names it in the error."""
+    if key == "target_accept":
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not 0.0 < float(v) < 1.0:
+            raise ConfigError(f"{where} = {v!r}: must be a number between 0 and 1 (PyMC's default 0.8)")
+        return float(v)
+    if key == "max_treedepth":
+        if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+            raise ConfigError(f"{where} = {v!r}: must be an integer >= 1 (PyMC's default 10)")
+        return int(v)
+    if not isinstance(v, str) or v not in NUTS_INITS:
+        raise ConfigError(f"{where} = {v!r}: must be one of {', '.join(NUTS_INITS)}")
+    return v
+
+
 def _read_pymc(path, doc) -> dict:
     """``[pymc]``: draws and tune for the PyMC samplers, defaults filled in."""
     table = doc.get("pymc", {})
@@ -510,8 +526,11 @@ def _read_pymc(path, doc) -> dict:
         raise ConfigError(f"{path}: [pymc] must be a table")
     out = {key: default for key, (default, _) in PYMC_KEYS.items()}
     for key, v in table.items():
+        if key in NUTS_KEYS:
+            out[key] = check_nuts_setting(key, v, f"{path}: [pymc] {key}")
+            continue
         if key not in PYMC_KEYS:
-            raise ConfigError(f"{path}: [pymc] {key}: unknown key (known: {', '.join(PYMC_KEYS)})")
+            raise ConfigError(f"{path}: [pymc] {key}: unknown key (known: {', '.join((*PYMC_KEYS, *NUTS_KEYS))})")
         lo = PYMC_KEYS[key][1]
         if isinstance(v, bool) or not isinstance(v, int) or v < lo:
             raise ConfigError(f"{path}: [pymc] {key} = {v!r}: must be an integer >= {lo}")

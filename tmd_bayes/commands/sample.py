@@ -13,7 +13,7 @@ import numpy as np
 
 from tmd_bayes.errors import UsageError
 from tmd_bayes.inference.runfile import check_seed
-from tmd_bayes.inference.params import PARAM_UNITS
+from tmd_bayes.inference.params import NUTS_INITS, PARAM_UNITS
 from tmd_bayes.workflows.sampling import (SAMPLERS, SamplePlan, SampleRequest, convergence_warning,  # noqa: F401
                                           run_sample, summarise)
 SUMMARY_COLUMNS = ["mean", "sd", "hdi_3%", "hdi_97%", "mcse_mean", "mcse_sd", "ess_bulk", "ess_tail", "r_hat"]
@@ -41,10 +41,17 @@ def register(sub):
                    help="MH: accept on the prior ratio alone, as the paper's listing does (its p_factor cancels)")
     p.add_argument("--keep-accepted-only", action="store_true",
                    help="MH: store accepted states only, as the paper's listing does (biased; for comparison)")
-    p.add_argument("--init", choices=("paper", "prior", "dispersed"), default=None,
+    p.add_argument("--init", choices=("paper", "prior", "dispersed", *NUTS_INITS), default=None,
                    help="MH: where the chains start: paper = all at [sampler] initial (Table I), prior = each at its "
                         "own seeded prior draw, dispersed = spread over the prior, one stratum of every parameter per "
-                        "chain (default: dispersed with more than one chain, else paper)")
+                        "chain (default: dispersed with more than one chain, else paper). NUTS: PyMC's "
+                        "initialisation (" + ", ".join(NUTS_INITS) + "; default: start at [sampler] initial; "
+                        "config key [pymc] init)")
+    p.add_argument("--target-accept", type=float, default=None, metavar="P",
+                   help="NUTS: target acceptance of the step-size adaptation in (0, 1) (PyMC's default 0.8; raise it, "
+                        "e.g. to 0.95, when there are divergences; config key [pymc] target_accept)")
+    p.add_argument("--max-treedepth", type=int, default=None, metavar="N",
+                   help="NUTS: largest tree depth (PyMC's default 10; config key [pymc] max_treedepth)")
     p.add_argument("--bins", type=int, help="bins per parameter for the mode-bin pick (default: [sampler] bins)")
     p.add_argument("--processes", type=int, help="worker processes (default: min(chains, CPUs))")
     p.add_argument("--scheduler", metavar="ADDRESS",
@@ -53,6 +60,13 @@ def register(sub):
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
     p.add_argument("--draws", type=int, help="PyMC samplers: draws per chain after tuning")
     p.add_argument("--tune", type=int, help="PyMC samplers: tuning steps per chain")
+    p.add_argument("--until-converged", action="store_true",
+                   help="run again, longer, until the chains pass the convergence gate (R-hat <= 1.01, bulk ESS >= "
+                        "400): each round is a new run of the same seed at the length the gate advises (--iterations "
+                        "or --draws, and --adapt for MH), up to --budget")
+    p.add_argument("--budget", type=int, default=None, metavar="N",
+                   help="with --until-converged: the most iterations (MH) or draws (PyMC) per chain a round may use "
+                        "(default: 20 x the first run's)")
     p.add_argument("--resume", metavar="RUN.nc",
                    help="MH: continue the interrupted run in RUN.nc (model and settings from the file; the result "
                         "is bit-identical to an uninterrupted run); writes RUN.nc unless --out is given")
@@ -81,6 +95,23 @@ def _check_args(args):
         raise UsageError(f"--checkpoint-seconds {args.checkpoint_seconds:g}: must be >= 0")
     if args.scheduler and args.processes is not None:
         raise UsageError("--processes applies to local runs; with --scheduler the cluster's workers run the chains")
+    from tmd_bayes.config import ConfigError, check_nuts_setting
+
+    for name in ("target_accept", "max_treedepth"):
+        v = getattr(args, name)
+        if v is not None:
+            if args.sampler != "nuts":
+                raise UsageError(f"--{name.replace('_', '-')} applies to --sampler nuts only")
+            try:
+                check_nuts_setting(name, v, f"--{name.replace('_', '-')}")
+            except ConfigError as e:
+                raise UsageError(str(e).replace(" = ", " ", 1)) from None
+    if args.init in NUTS_INITS and args.sampler != "nuts":
+        raise UsageError(f"--init {args.init}: a NUTS initialisation; with --sampler {args.sampler} use --init "
+                         f"paper, prior or dispersed" if args.sampler == "mh" else
+                         f"--init {args.init}: applies to --sampler nuts only")
+    if args.sampler == "nuts" and args.init is not None and args.init not in NUTS_INITS:
+        raise UsageError(f"--init {args.init}: an MH start; NUTS takes --init {', '.join(NUTS_INITS)}")
     if args.sampler == "mh":
         for name in ("draws", "tune"):
             if getattr(args, name) is not None:
@@ -89,8 +120,8 @@ def _check_args(args):
         for name in ("iterations", "burn", "thin"):
             if getattr(args, name) is not None:
                 raise UsageError(f"--{name} applies to --sampler mh; for {args.sampler} use --draws and --tune")
-        for flag in ("adapt", "prior_only_acceptance", "keep_accepted_only", "resume", "checkpoint_seconds", "init",
-                     "scheduler"):
+        for flag in ("adapt", "prior_only_acceptance", "keep_accepted_only", "resume", "checkpoint_seconds",
+                     *(("init",) if args.sampler != "nuts" else ()), "scheduler"):
             if getattr(args, flag):
                 raise UsageError(f"--{flag.replace('_', '-')} applies to --sampler mh only")
         if args.checkpoint_every:
@@ -231,9 +262,87 @@ def request_from_args(args: argparse.Namespace) -> SampleRequest:
                             if f.name != "progress"}, progress=not args.no_progress)
 
 
+def advice_command(argv=None) -> str:
+    """The command the user ran, without the options the gate's advice sets (``--iterations``, ``--draws``,
+    ``--adapt``, ``--target-accept``, ``--until-converged``, ``--budget``), absolute paths shown relative."""
+    import shlex
+    from pathlib import Path
+
+    from tmd_bayes.report.html import shown_path
+
+    argv = list(sys.argv[2:] if argv is None else argv)
+    if argv[:1] == ["sample"]:
+        argv = argv[1:]
+    out, skip = [], False
+    for a in argv:
+        if skip:
+            skip = False
+            continue
+        name = a.split("=", 1)[0]
+        if name in ("--iterations", "--draws", "--target-accept", "--budget"):
+            skip = "=" not in a
+            continue
+        if name in ("--adapt", "--until-converged"):
+            continue
+        out.append(shown_path(a) if not a.startswith("-") and Path(a).is_absolute() else a)
+    return " ".join(["tmd-bayes", "sample", *(shlex.quote(a) for a in out)])
+
+
+def print_gate(gate, command: str) -> None:
+    """The convergence gate's verdict: what is wrong and what to run (nothing when the run is earned)."""
+    if gate is None or gate.earned:
+        if gate is not None:
+            print("convergence gate: passed (every R-hat <= 1.01, every bulk ESS >= 400, no prior bound deciding)")
+        return
+    print(gate.headline("the numbers above and below"))
+    adv = gate.advice(command)
+    if adv:
+        print(adv)
+
+
+def _until_converged(args, result, summary):
+    """Rounds of ``--until-converged``: rerun at the gate's advised length while it fails and the budget lasts."""
+    budget = args.budget
+    first = None
+    while summary.gate is not None and not summary.gate.converged:
+        g = summary.gate
+        n = g.iterations_advised
+        first = first or g.iterations
+        limit = budget if budget is not None else 20 * int(first or 0)
+        if not n or min(n, limit) <= int(g.iterations or 0):
+            print(f"--until-converged: the gate asks for {n:,} {'iterations' if g.sampler == 'mh' else 'draws'} per "
+                  f"chain; the budget of {limit:,} is used up; stopping here (raise --budget to go on)")
+            break
+        if n > limit:
+            print(f"--until-converged: the gate asks for {n:,} per chain, more than the budget of {limit:,}: a last "
+                  f"round at the budget")
+            n = limit
+        over = {"iterations": n} if g.sampler == "mh" else {"draws": n}
+        if g.sampler == "mh" and g.adapt is False:
+            over["adapt"] = True
+        print(f"--until-converged: not converged ({'; '.join(g.problems())}); running again with "
+              + ", ".join(f"{k} = {v}" for k, v in over.items()))
+        args = argparse.Namespace(**{**vars(args), **over})
+        result = run_sample(request_from_args(args), announce=announce)
+        if not result.finished or result.pymc_short:
+            return args, result, None
+        summary = summarise(result, bins=args.bins)
+    return args, result, summary
+
+
 def run(args: argparse.Namespace) -> int:
     _check_args(args)
+    if args.budget is not None and not args.until_converged:
+        raise UsageError("--budget applies to --until-converged")
+    if args.budget is not None and args.budget < 1:
+        raise UsageError(f"--budget {args.budget}: must be >= 1")
+    if args.until_converged and args.resume:
+        raise UsageError("--until-converged starts new runs; it cannot be combined with --resume")
     result = run_sample(request_from_args(args), announce=announce)
+    summary = None
+    if args.until_converged and result.finished and not result.pymc_short:
+        summary = summarise(result, bins=args.bins)
+        args, result, summary = _until_converged(args, result, summary)
     plan, out = result.plan, result.plan.out
     if not result.finished:
         name = signal.Signals(result.signum).name
@@ -251,7 +360,8 @@ def run(args: argparse.Namespace) -> int:
         return 130
     print(f"sampling wall time: {result.wall:.1f} s")
     print()
-    summary = summarise(result, bins=args.bins)
+    summary = summary if summary is not None else summarise(result, bins=args.bins)
+    print_gate(summary.gate, advice_command(getattr(args, "argv", None)))  # the verdict before any number
     print_summary(summary.summary)
     if summary.warning:
         print(summary.warning)

@@ -107,11 +107,12 @@ def _smc_stats(idata, chains: int) -> xr.Dataset:
 
 def pymc_defaults(model) -> dict:
     """``draws`` and ``tune`` from the model's optional ``[pymc]`` table (validated by
-    :func:`tmd_bayes.config.load_model`; defaults 1000 and 1000)."""
+    :func:`tmd_bayes.config.load_model`; defaults 1000 and 1000), and the NUTS settings it gives
+    (``target_accept``, ``max_treedepth``, ``init``; absent when not set)."""
     return dict(getattr(model, "extra", {}).get("pymc") or {k: d for k, (d, _) in PYMC_KEYS.items()})
 
 
-def _run(pm_model, sampler, *, chains, draws, tune, seed, cores, progress, initvals):
+def _run(pm_model, sampler, *, chains, draws, tune, seed, cores, progress, initvals, nuts=None):
     from tmd_bayes.physics.fast import THREADS_ENV, available_cores
     from tmd_bayes.procs import parent_bound_context
 
@@ -123,13 +124,20 @@ def _run(pm_model, sampler, *, chains, draws, tune, seed, cores, progress, initv
     with pm_model:
         if sampler == "smc":
             return pm.sample_smc(**kw)
-        step = {"nuts": pm.NUTS, "demetropolisz": pm.DEMetropolisZ, "metropolis": pm.Metropolis}[sampler]()
+        nuts = {k: v for k, v in (nuts or {}).items() if v is not None}
+        if sampler == "nuts" and nuts.get("init") is not None:  # PyMC's own initialisation, then NUTS
+            init = nuts.pop("init")
+            return pm.sample(tune=tune, init=init, initvals=initvals, nuts=nuts, **kw)
+        nuts.pop("init", None)
+        step = {"nuts": pm.NUTS, "demetropolisz": pm.DEMetropolisZ, "metropolis": pm.Metropolis}[sampler](
+            **(nuts if sampler == "nuts" else {}))
         return pm.sample(tune=tune, step=step, initvals=initvals, **kw)
 
 
 def sample_pymc(model, *, sampler: str = "nuts", chains: int | None = None, draws: int | None = None,
                 tune: int | None = None, seed: int | None = None, cores: int | None = None,
-                likelihood: Likelihood | None = None, progress: bool = True):
+                likelihood: Likelihood | None = None, progress: bool = True, target_accept: float | None = None,
+                max_treedepth: int | None = None, init: str | None = None):
     """Sample the model TOML's posterior with a PyMC sampler.
 
     Parameters
@@ -151,6 +159,13 @@ def sample_pymc(model, *, sampler: str = "nuts", chains: int | None = None, draw
         Default ``Likelihood.from_model(model)`` (pass one on a record segment for quick runs).
     progress : bool
         PyMC's progress bar.
+    target_accept, max_treedepth : optional
+        NUTS only: the step-size adaptation's target acceptance (PyMC's default 0.8; raise it, e.g. to 0.95, when
+        there are divergences) and the largest tree depth (default 10). Default: the model's ``[pymc]`` keys.
+    init : str, optional
+        NUTS only: PyMC's initialisation (``jitter+adapt_diag``, ``adapt_full``, ...; see
+        :data:`~tmd_bayes.inference.params.NUTS_INITS`). Default (also when ``[pymc] init`` is absent): start at
+        ``[sampler] initial`` with PyMC's default diagonal mass-matrix adaptation.
 
     Returns
     -------
@@ -163,6 +178,11 @@ def sample_pymc(model, *, sampler: str = "nuts", chains: int | None = None, draw
     if sampler not in SAMPLERS:
         raise UsageError(f"--sampler {sampler}: unknown (known: mh, {', '.join(SAMPLERS)})")
     defaults = pymc_defaults(model)
+    nuts = {"target_accept": target_accept if target_accept is not None else defaults.get("target_accept"),
+            "max_treedepth": max_treedepth if max_treedepth is not None else defaults.get("max_treedepth"),
+            "init": init if init is not None else defaults.get("init")}
+    if sampler != "nuts" and any(v is not None for v in (target_accept, max_treedepth, init)):
+        raise UsageError(f"--sampler {sampler}: target_accept, max_treedepth and init are NUTS settings")
     chains = int(chains if chains is not None else model.sampler.chains)
     draws = int(draws if draws is not None else defaults["draws"])
     tune = int(tune if tune is not None else defaults["tune"])
@@ -183,12 +203,19 @@ def sample_pymc(model, *, sampler: str = "nuts", chains: int | None = None, draw
         with warnings.catch_warnings():
             warnings.filterwarnings("ignore", category=FutureWarning)
             idata = _run(pm_model, sampler, chains=chains, draws=draws, tune=tune, seed=seed, cores=cores,
-                         progress=progress, initvals=initial_values(model))
+                         progress=progress, initvals=initial_values(model), nuts=nuts if sampler == "nuts" else None)
         wall = time.perf_counter() - t0
         counts = counter.collect()
-    return _to_layout(idata, model, likelihood, prior, sampler=sampler, accepted_meaning=accepted_meaning,
-                      counts=counts, chains=chains, draws=draws, tune=0 if sampler == "smc" else tune,
-                      seed=seed, cores=cores, wall=wall)
+    out = _to_layout(idata, model, likelihood, prior, sampler=sampler, accepted_meaning=accepted_meaning,
+                     counts=counts, chains=chains, draws=draws, tune=0 if sampler == "smc" else tune,
+                     seed=seed, cores=cores, wall=wall)
+    if sampler == "nuts":  # the settings the run used (the gate's advice raises target_accept from here)
+        used = {"target_accept": 0.8, "max_treedepth": 10, "init": "none ([sampler] initial)"}
+        used.update({k: v for k, v in nuts.items() if v is not None})
+        for g in ("posterior", "sample_stats"):
+            out[g].attrs.update(used)
+        out.attrs.update(used)
+    return out
 
 
 def _objective_text(likelihood) -> str:

@@ -52,7 +52,10 @@ class SampleRequest:
     checkpoint_every: int = 0
     checkpoint_seconds: float | None = None
     scheduler: str | None = None          # tcp://HOST:PORT: MH chains (in rounds) as Dask tasks there
-    init: str | None = None          # paper | prior | dispersed (MH); None: dispersed with > 1 chain, else paper
+    init: str | None = None          # paper | prior | dispersed (MH); None: dispersed with > 1 chain, else paper;
+    #                                  NUTS: PyMC's init method (params.NUTS_INITS)
+    target_accept: float | None = None   # NUTS (None: [pymc] target_accept, else PyMC's 0.8)
+    max_treedepth: int | None = None     # NUTS (None: [pymc] max_treedepth, else 10)
 
 
 @dataclass
@@ -96,6 +99,7 @@ class SampleSummary:
     base: tuple                          # (record name, method, no-TMD peak, no-TMD RMS)
     reductions: list = field(default_factory=list)   # (label, θ, peak, rms) with peak None when unstable
     suite_evaluation: object = None      # design.robust.SuiteEvaluation of the picks, for a suite model
+    gate: object = None                  # inference.gate.Gate of the run
 
 
 # ------------------------------------------------------------------------------------------- checks
@@ -315,8 +319,10 @@ def run_sample(req: SampleRequest, *, announce: Callable[[SamplePlan], None] | N
             from tmd_bayes.inference.pymc_run import sample_pymc
         except ImportError:
             raise UsageError(f"--sampler {plan.sampler}: the PyMC samplers are not installed in this build") from None
+        nuts = dict(target_accept=req.target_accept, max_treedepth=req.max_treedepth,
+                    init=req.init) if plan.sampler == "nuts" else {}
         idata = sample_pymc(plan.model, sampler=plan.sampler, chains=plan.chains, draws=req.draws, tune=req.tune,
-                            seed=plan.seed, cores=req.processes, progress=req.progress)
+                            seed=plan.seed, cores=req.processes, progress=req.progress, **nuts)
     wall = time.perf_counter() - t0
     if plan.model.is_suite:  # per-record terms for arviz.loo: the run file's log_likelihood group
         from tmd_bayes.inference.suite import attach_pointwise, likelihood_for
@@ -364,9 +370,14 @@ def summarise(result: SampleResult, bins: int | None = None) -> SampleSummary:
 
     from tmd_bayes.inference.modebin import point_summaries
 
+    from tmd_bayes.inference.gate import check_run
+    from tmd_bayes.inference.priors import JointPrior
+
     model = result.plan.model
     df = az.summary(result.idata, var_names=list(PARAM_NAMES), kind="all", hdi_prob=0.94, round_to="none")
     bins = bins if bins is not None else getattr(model.sampler, "bins", 20)
+    gate = check_run(result.idata, prior=result.plan.prior or JointPrior.from_config(model.priors), summary=df,
+                     bins=bins)
     ps = point_summaries(result.idata, bins=bins)
     picks = [("mode bin", ps.mode.center), ("mean", ps.mean), ("max lp draw", ps.max_lp)]
     if "paper" in model.cases:
@@ -379,6 +390,6 @@ def summarise(result: SampleResult, bins: int | None = None) -> SampleSummary:
         like = SuiteLikelihood.from_model(model)
         ev = evaluate_designs(like, {lbl: tuple(float(x) for x in th) for lbl, th in picks}, method=model.method)
         like.close()
-        return SampleSummary(df, convergence_warning(df, result.plan.sampler), ps, (), [], ev)
+        return SampleSummary(df, convergence_warning(df, result.plan.sampler), ps, (), [], ev, gate)
     base, rows = reductions(model, picks)
-    return SampleSummary(df, convergence_warning(df, result.plan.sampler), ps, base, rows)
+    return SampleSummary(df, convergence_warning(df, result.plan.sampler), ps, base, rows, gate=gate)
