@@ -151,7 +151,10 @@ def test_sample_default_dispersed_with_two_chains_reproducible_whatever_processe
     assert not np.array_equal(p["k_d"].values, a.posterior["k_d"].values)
 
 
-def test_init_is_mh_only(tmp_path, capsys):
+def test_init_values_fit_the_sampler(tmp_path, capsys):
+    """MH starts (paper, prior, dispersed) for mh; PyMC's initialisations for nuts (issue 25); nothing else."""
     model = _model(tmp_path)
     assert main(["sample", str(model), "--sampler", "nuts", "--init", "prior", "--no-progress"]) == 2
+    assert "--init prior: an MH start; NUTS takes --init auto, adapt_diag" in capsys.readouterr().err
+    assert main(["sample", str(model), "--sampler", "demetropolisz", "--init", "prior", "--no-progress"]) == 2
     assert "--init applies to --sampler mh only" in capsys.readouterr().err

@@ -345,6 +345,16 @@ def test_mh_run_on_a_suite_has_per_record_log_likelihood(tmp_path):
     np.testing.assert_allclose(pw.values[1, -1], L.pointwise(th)[0], rtol=1e-12)
     loo = az.loo(idata, pointwise=True)
     assert loo.loo_i.shape == (2,)
+    # the Python API gives the same InferenceData as the CLI's run file, before and after save_run/load_run
+    import tmd_bayes as tb
+
+    a = tb.sample_mh(model, init="dispersed", progress=False)
+    np.testing.assert_array_equal(a.log_likelihood[POINTWISE_VAR].values, pw.values)
+    assert sorted(a.groups()) == sorted(idata.groups())
+    tb.save_run(a, tmp_path / "api.nc")
+    b = tb.load_run(tmp_path / "api.nc")
+    np.testing.assert_array_equal(b.log_likelihood[POINTWISE_VAR].values, pw.values)
+    assert az.loo(b, pointwise=True).elpd_loo == pytest.approx(loo.elpd_loo, rel=1e-12)
 
 
 def test_grid_and_pymc_accept_a_suite_model(tmp_path):

@@ -617,7 +617,7 @@ def _worker_init(parent_pid: int, threads: int) -> None:
 
 def sample_mh(model, *, likelihood=None, prior=None, chains=None, iterations=None, burn=None, thin=None, seed=None,
               adapt=None, prior_only_acceptance=False, keep_accepted_only=False, processes=None, progress=True,
-              initial=None, step=None, init=None):
+              initial=None, step=None, init=None, pointwise=None):
     """Sample the model's posterior with :func:`run_chain`; returns ``arviz.InferenceData``.
 
     Parameters
@@ -639,6 +639,10 @@ def sample_mh(model, *, likelihood=None, prior=None, chains=None, iterations=Non
         Worker processes (default min(chains, CPUs)); results do not depend on it.
     progress : bool
         tqdm bars on stderr (only when stderr is a terminal).
+    pointwise : bool, optional
+        Add the per-record log-likelihood of every draw as the ``log_likelihood`` group
+        (:func:`tmd_bayes.inference.suite.attach_pointwise`), so that ``arviz.loo`` works over the records, as in the
+        run file of ``tmd-bayes sample``. Default: for a record suite (a single record has no pointwise terms).
 
     Returns
     -------
@@ -671,7 +675,14 @@ def sample_mh(model, *, likelihood=None, prior=None, chains=None, iterations=Non
     attrs = run_attrs(model, lk, pr, settings, seed, chains, starts, results, init=init)
     attrs["created"] = datetime.now(timezone.utc).isoformat(timespec="seconds")
     attrs["tmd_bayes_version"] = __version__
-    return to_inference_data(results, attrs)
+    idata = to_inference_data(results, attrs)
+    if pointwise is None:
+        pointwise = bool(getattr(model, "is_suite", False)) and hasattr(lk, "pointwise")
+    if pointwise:  # the CLI's run file has it too: the API and the CLI write the same InferenceData
+        from tmd_bayes.inference.suite import attach_pointwise
+
+        attach_pointwise(idata, lk, progress=progress)
+    return idata
 
 
 def _objective_text(likelihood) -> str:

@@ -106,7 +106,8 @@ def _posterior(model, likelihood, s: RobustSettings, *, iterations, seed, progre
     from tmd_bayes.inference.mh import sample_mh
 
     return sample_mh(model, likelihood=likelihood, chains=s.chains, iterations=iterations, burn=s.burn,
-                     seed=seed, adapt=True, processes=s.processes, progress=progress, step=step)
+                     seed=seed, adapt=True, processes=s.processes, progress=progress, step=step,
+                     pointwise=False)  # the suite posterior's is attached below; the others need none
 
 
 def _summary(idata):
