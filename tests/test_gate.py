@@ -418,3 +418,24 @@ def test_nuts_run_uses_and_records_its_settings(tmp_path):
     a = idata.posterior.attrs
     assert a["target_accept"] == 0.95 and a["max_treedepth"] == 4
     assert int(np.max(idata.sample_stats["tree_depth"].values)) <= 4
+
+
+def test_reproduce_says_first_that_it_replaces_the_committed_report(tmp_path, monkeypatch, capsys):
+    """The quick start's `tmd-bayes reproduce` writes reports/paper/ (as the README says); where a report is there
+    already (the committed one, in a clone) it says so before any work, and how to keep it."""
+    from tmd_bayes.cli import main
+    from tmd_bayes.fileio import REPORT_MARKER
+    from tmd_bayes.workflows import reproduce as rp
+
+    monkeypatch.chdir(tmp_path)
+    folder = tmp_path / "reports" / "paper"
+    folder.mkdir(parents=True)
+    for name in ("index.html", "results.csv", REPORT_MARKER):
+        (folder / name).write_text("x")
+    monkeypatch.setattr(rp, "reproduce", lambda *a, **k: folder / "index.html")
+    assert main(["reproduce", "--quick", "--no-progress"]) == 0
+    err = capsys.readouterr().err
+    assert "note: writing reports/paper/, which replaces the 2 files of the report there" in err
+    assert "give --out DIR to write elsewhere" in err
+    assert main(["reproduce", "--quick", "--no-progress", "--out", str(tmp_path / "mine")]) == 0
+    assert "note: writing" not in capsys.readouterr().err

@@ -76,6 +76,13 @@ def run(args: argparse.Namespace) -> int:
         if runs.is_dir():  # each run file replaces only a finished run file of ours
             for name in RUN_FILES:
                 check_output_path(runs / f"{name}.nc", "--runs", kind=RUN, inputs=inputs)
+    if args.out is None and (out / "index.html").is_file():  # say so before a minute of work replaces it
+        import sys
+
+        n = sum(1 for f in out.iterdir() if f.is_file() and not f.name.startswith("."))
+        print(f"note: writing {DEFAULT_OUT}/, which replaces the {n} files of the report there (in a fresh clone "
+              f"the committed copy; `git checkout {DEFAULT_OUT}` restores it); give --out DIR to write elsewhere",
+              file=sys.stderr, flush=True)
     s = (ReproduceSettings.quick_scale if args.quick else ReproduceSettings.paper)(model, seed=args.seed)
     over = {k: v for k, v in (("iterations", args.iterations), ("chains", args.chains),
                               ("processes", args.processes)) if v is not None}
