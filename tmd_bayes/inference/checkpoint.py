@@ -388,12 +388,10 @@ class _Worker:
         def stop():
             return (event is not None and event.is_set()) or time.monotonic() >= deadline
 
-        bar = None
-        if self.show:
-            from tqdm import tqdm
+        from tmd_bayes.progress import make_bar
 
-            bar = tqdm(total=self.settings.iterations, initial=0 if start is None else start.state.iteration,
-                       desc=f"chain {k}", position=k, file=sys.stderr, leave=False, mininterval=0.5, unit="it")
+        bar = make_bar(self.show, self.settings.iterations, f"chain {k}", position=k, leave=False,
+                       initial=0 if start is None else start.state.iteration)
         try:
             if start is None:
                 meta = {"chain": k, "seed_entropy": str(ss.entropy), "spawn_key": list(ss.spawn_key)}
@@ -462,7 +460,7 @@ def run_chains_resumable(loglike: Callable, prior, initial, settings: MHSettings
     stop_event : multiprocessing Event, optional
         Set (e.g. by :class:`StopOnSignal`) to stop every chain at its next poll.
     progress : bool
-        tqdm bars on stderr when it is a terminal.
+        tqdm bars on stderr when it is a terminal, else a progress line with an ETA every few seconds.
     mapper : callable(fn, jobs, stop_event) -> list, optional
         Runs the round's jobs elsewhere, e.g. as Dask tasks (:func:`tmd_bayes.workflows.cluster.dask_mapper`):
         ``fn`` is a picklable callable of one job returning the chain's partial result; the mapper returns one
@@ -480,7 +478,10 @@ def run_chains_resumable(loglike: Callable, prior, initial, settings: MHSettings
     if len(partials) != chains:
         raise ValueError(f"{len(partials)} partial chains for {chains} chains")
     event = stop_event if stop_event is not None else _mp_context().Event()
-    worker = _Worker(loglike, prior, initial, settings, event, bool(progress) and sys.stderr.isatty())
+    from tmd_bayes.progress import progress_mode
+
+    # a tqdm bar on a terminal; elsewhere (a log file, a pipe) a progress line with an ETA every few seconds
+    worker = _Worker(loglike, prior, initial, settings, event, progress_mode(progress))
     if processes is None:
         processes = min(chains, os.cpu_count() or 1)
     n_proc = max(1, min(int(processes), chains))

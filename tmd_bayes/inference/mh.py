@@ -570,12 +570,9 @@ def _chain_rng(ss: np.random.SeedSequence) -> np.random.Generator:
 def _run_one(args):
     """Worker: run chain k (top-level for pickling)."""
     loglike, prior, initial, settings, ss, k, show = args
-    bar = None
-    if show:
-        from tqdm import tqdm
+    from tmd_bayes.progress import make_bar
 
-        bar = tqdm(total=settings.iterations, desc=f"chain {k}", position=k, file=sys.stderr, leave=True,
-                   mininterval=0.5, unit="it")
+    bar = make_bar(show, settings.iterations, f"chain {k}", position=k)
     try:
         return run_chain(loglike, prior, initial, settings, _chain_rng(ss), progress=bar.update if bar else None,
                          meta={"chain": k, "seed_entropy": str(ss.entropy), "spawn_key": list(ss.spawn_key)})
@@ -589,8 +586,10 @@ def run_chains(loglike, prior, initial, settings: MHSettings, seed: int, chains:
     """Run ``chains`` chains, each seeded from ``SeedSequence(seed).spawn(chains)``, in up to
     ``processes`` worker processes (default min(chains, CPUs)). Results do not depend on
     ``processes``."""
+    from tmd_bayes.progress import progress_mode
+
     seeds = chain_seeds(seed, chains)
-    show = bool(progress) and sys.stderr.isatty()
+    show = progress_mode(progress)  # a tqdm bar on a terminal, a line with an ETA every few seconds elsewhere
     jobs = [(loglike, prior, chain_initial(initial, k), settings, ss, k, show) for k, ss in enumerate(seeds)]
     if processes is None:
         processes = min(chains, os.cpu_count() or 1)
@@ -638,7 +637,8 @@ def sample_mh(model, *, likelihood=None, prior=None, chains=None, iterations=Non
     processes : int, optional
         Worker processes (default min(chains, CPUs)); results do not depend on it.
     progress : bool
-        tqdm bars on stderr (only when stderr is a terminal).
+        tqdm bars on stderr when it is a terminal, else a progress line with an ETA every few seconds
+        (:mod:`tmd_bayes.progress`).
     pointwise : bool, optional
         Add the per-record log-likelihood of every draw as the ``log_likelihood`` group
         (:func:`tmd_bayes.inference.suite.attach_pointwise`), so that ``arviz.loo`` works over the records, as in the
