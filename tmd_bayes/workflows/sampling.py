@@ -319,8 +319,8 @@ def run_sample(req: SampleRequest, *, announce: Callable[[SamplePlan], None] | N
             from tmd_bayes.inference.pymc_run import sample_pymc
         except ImportError:
             raise UsageError(f"--sampler {plan.sampler}: the PyMC samplers are not installed in this build") from None
-        nuts = dict(target_accept=req.target_accept, max_treedepth=req.max_treedepth,
-                    init=req.init) if plan.sampler == "nuts" else {}
+        nuts = {k: v for k, v in (("target_accept", req.target_accept), ("max_treedepth", req.max_treedepth),
+                                  ("init", req.init)) if v is not None} if plan.sampler == "nuts" else {}
         idata = sample_pymc(plan.model, sampler=plan.sampler, chains=plan.chains, draws=req.draws, tune=req.tune,
                             seed=plan.seed, cores=req.processes, progress=req.progress, **nuts)
     wall = time.perf_counter() - t0
