@@ -439,3 +439,32 @@ def test_reproduce_says_first_that_it_replaces_the_committed_report(tmp_path, mo
     assert "give --out DIR to write elsewhere" in err
     assert main(["reproduce", "--quick", "--no-progress", "--out", str(tmp_path / "mine")]) == 0
     assert "note: writing" not in capsys.readouterr().err
+
+
+# ------------------------------------------------------------------------------------------- committed reports
+def test_no_committed_report_file_holds_an_absolute_path():
+    """Every file under reports/ that git tracks (HTML, CSV, netCDF attributes alike) is free of this machine's
+    paths and of any absolute POSIX home / work / temp path, so a clone elsewhere shows nothing stale."""
+    import subprocess
+    from pathlib import Path
+
+    from tmd_bayes.report.html import REPO_ROOT
+
+    try:
+        files = subprocess.run(["git", "ls-files", "reports"], cwd=REPO_ROOT, capture_output=True, text=True,
+                               check=True).stdout.split()
+    except (OSError, subprocess.CalledProcessError):
+        pytest.skip("not a git checkout")
+    assert files, "no committed reports"
+    pattern = re.compile(rb"(?<![A-Za-z0-9_.])/(?:work|home|tmp|Users|root|var/folders|mnt)/[A-Za-z0-9_.-]+")
+    bad = {}
+    for f in files:
+        if f.endswith(".png"):
+            continue
+        data = (REPO_ROOT / f).read_bytes()
+        hits = set(pattern.findall(data))
+        if str(REPO_ROOT).encode() in data:
+            hits.add(str(REPO_ROOT).encode())
+        if hits:
+            bad[f] = sorted(h.decode(errors="replace") for h in hits)[:3]
+    assert not bad, bad

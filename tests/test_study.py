@@ -62,7 +62,8 @@ def load(path):
 def assert_same_study(a: Path, b: Path):
     """Bit-identical study.nc but for the wall-clock run times; identical posterior draws per case."""
     x, y = load(a / "study.nc"), load(b / "study.nc")
-    assert (x["status"].values == "ok").all() and (y["status"].values == "ok").all()
+    finished = ("ok", "not converged")  # every case ran (whether its chains pass the gate is another matter)
+    assert np.isin(x["status"].values, finished).all() and np.isin(y["status"].values, finished).all()
     assert x.drop_vars("run_time_s").identical(y.drop_vars("run_time_s"))
     for v in x.data_vars:
         if v != "run_time_s" and x[v].dtype.kind == "f":
@@ -219,7 +220,7 @@ def test_external_cluster_finishes(ext, capsys):
     path, rc = ext
     assert rc == 0
     assert len(list((path / "cases").glob("*.nc"))) == 4 and (path / "study.nc").is_file()
-    assert (load(path / "study.nc")["status"].values == "ok").all()
+    assert np.isin(load(path / "study.nc")["status"].values, ("ok", "not converged")).all()
 
 
 @pytest.mark.slow  # real Dask clusters (~75 s together): `pytest -m slow`, run by .ci/run

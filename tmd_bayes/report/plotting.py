@@ -35,15 +35,35 @@ def plot_time_histories(time: np.ndarray, series: dict[str, np.ndarray], *, ylab
 
 
 def plot_two_mass(t: np.ndarray, y: dict[str, np.ndarray]):
-    """Displacements of the two masses of Eq. 1 (Fig. 6); ``y`` maps a label to an (N, 4) state."""
-    fig, ax = plt.subplots(figsize=(8, 3.4), constrained_layout=True)
-    for (name, z), ls in zip(y.items(), ("-", "--", ":")):
-        ax.plot(t, z[:, 0], ls, lw=1, label=f"$x_1$ ({name})")
-        ax.plot(t, z[:, 2], ls, lw=1, label=f"$x_2$ ({name})")
-    ax.set_xlabel("time [s]")
-    ax.set_ylabel("displacement from rest")
+    """Displacements of the two masses of Eq. 1 (Fig. 6); ``y`` maps a label to an (N, 4) state.
+
+    Top: the displacements, the first solver (odeint) as wide light lines and the others dashed over them, so both
+    are visible where they coincide. Bottom: each further solver's difference from the first, on a log scale.
+    The system of Eq. 5 has no units: displacements are in the unit of the initial pull x1(0) = 1, time in s.
+    """
+    names = list(y)
+    fig, (ax, ad) = plt.subplots(2, 1, figsize=(8, 5.0), sharex=True, constrained_layout=True,
+                                 gridspec_kw={"height_ratios": [2.2, 1]})
+    for k, name in enumerate(names):
+        z = y[name]
+        for j, (col, lab) in enumerate(((0, "$x_1$"), (2, "$x_2$"))):
+            if k == 0:
+                ax.plot(t, z[:, col], "-", lw=3.2, alpha=0.35, color=f"C{j}", label=f"{lab} ({name})")
+            else:
+                ax.plot(t, z[:, col], "--", lw=1.0, color=f"C{j}", label=f"{lab} ({name})")
+    ax.set_ylabel("displacement [unit of $x_1(0)$]")
     ax.legend(fontsize=8, ncol=2)
     ax.grid(alpha=0.3)
+    ref = y[names[0]]
+    for k, name in enumerate(names[1:], start=1):
+        for j, (col, lab) in enumerate(((0, "$x_1$"), (2, "$x_2$"))):
+            d = np.abs(y[name][:, col] - ref[:, col])
+            ad.semilogy(t, np.maximum(d, 1e-18), lw=0.8, color=f"C{j}", label=f"|{lab} {name} - {names[0]}|")
+    ad.set_xlabel("time [s]")
+    ad.set_ylabel("difference [unit of $x_1(0)$]")
+    if len(names) > 1:
+        ad.legend(fontsize=7, ncol=2)
+    ad.grid(alpha=0.3, which="both")
     return fig
 
 

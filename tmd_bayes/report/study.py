@@ -276,7 +276,8 @@ def design_limits(ds) -> list[str]:
         mu, sd = float(c["prior_mean"].sel(param="m_d")), float(c["prior_sd"].sel(param="m_d"))
         cid = str(c["case_id"].values)
         if side == "upper":
-            out.append(f"{cid}: the m_d prior's upper bound (the mass budget) limits the design: m_d = {m:.4g}.")
+            out.append(f"{cid}: the posterior of m_d is cut off by its prior's upper bound (a mass budget): the "
+                       f"upper bound (the mass budget) limits the design (posterior mean m_d = {m:.4g}).")
         elif np.isfinite(sd) and sd > 0 and (m - mu) / sd > 1:
             out.append(f"{cid}: m_d = {m:.4g}, {(m - mu) / sd:.1f} prior sd above the prior mean {mu:.4g}: the misfit "
                        f"prefers more mass and only the prior's tail holds it back, so the prior, not the record, sets "

@@ -412,9 +412,9 @@ def boxplot_figure(ev: SuiteEvaluation, order, *, title=None):
         ax.axhline(0, color="0.6", lw=0.8)
         ax.set_title(f"top-floor {lab} reduction vs no TMD, {ev.peak.shape[1]} records")
         ax.grid(axis="y", alpha=0.3)
-    axes[0].set_ylabel("reduction [%]  (box: quartiles, whiskers 5-95 %, triangle: mean)")
-    if title:
-        fig.suptitle(title)
+    axes[0].set_ylabel("reduction vs no TMD [%]")
+    fig.suptitle((title + ": " if title else "") + "box = quartiles, whiskers = 5-95 %, triangle = mean",
+                 fontsize=10)
     fig.tight_layout()
     return fig
 
@@ -430,11 +430,12 @@ def posterior_figure(draws: dict, designs: dict):
         for lab, d in draws.items():
             ax.hist(d[:, k], bins=bins, density=True, histtype="step", lw=1.3, label=lab)
         ax.set_xlabel(f"{n} [{PARAM_UNITS[n]}]")
-        for name in ("literature TMD", "H2", "Den Hartog"):
-            if name in designs:
-                ax.axvline(designs[name][k], color="0.4", ls=":", lw=0.9)
+        shown = [name for name in ("literature TMD", "H2", "Den Hartog") if name in designs]
+        for j, name in enumerate(shown):
+            ax.axvline(designs[name][k], color="0.4", ls=":", lw=0.9,
+                       label="dotted: " + ", ".join(shown) if j == 0 and k == 0 else None)
     axes[0].legend(fontsize=7)
-    axes[0].set_ylabel("posterior density (dotted: literature, H2, Den Hartog)")
+    axes[0].set_ylabel("posterior density")
     fig.tight_layout()
     return fig
 
