@@ -15,7 +15,7 @@ PKG = Path(__file__).resolve().parents[1] / "tmd_bayes"
 
 #: layer of each top-level name under tmd_bayes, lowest first; a module may import its own rank or lower
 RANKS = {
-    "_version": 0, "errors": 0, "fileio": 1, "procs": 1,
+    "_version": 0, "errors": 0, "fileio": 1, "procs": 1, "progress": 1,
     "physics": 2,
     "inference": 3,
     "design": 4,
