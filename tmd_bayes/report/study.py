@@ -275,16 +275,21 @@ def design_limits(ds) -> list[str]:
         m = float(c["mean"].sel(param="m_d"))
         mu, sd = float(c["prior_mean"].sel(param="m_d")), float(c["prior_sd"].sel(param="m_d"))
         cid = str(c["case_id"].values)
+        if str(c["status"].values) != "ok":
+            cid += " (not converged: no conclusion)"
         if side == "upper":
             out.append(f"{cid}: the posterior of m_d is cut off by its prior's upper bound (a mass budget): the "
                        f"upper bound (the mass budget) limits the design (posterior mean m_d = {m:.4g}).")
+        elif side == "lower":
+            out.append(f"{cid}: the posterior of m_d piles up at its prior's lower bound: the bound, not the record, "
+                       f"sets the damper's mass (posterior mean m_d = {m:.4g}).")
         elif np.isfinite(sd) and sd > 0 and (m - mu) / sd > 1:
             out.append(f"{cid}: m_d = {m:.4g}, {(m - mu) / sd:.1f} prior sd above the prior mean {mu:.4g}: the misfit "
                        f"prefers more mass and only the prior's tail holds it back, so the prior, not the record, sets "
                        f"the damper's mass; give a mass budget (an upper bound on the m_d prior) to design for one.")
         else:
-            out.append(f"{cid}: m_d = {m:.4g}, within one prior sd of the prior mean {mu:.4g}: the prior on m_d "
-                       f"limits the mass.")
+            out.append(f"{cid}: m_d = {m:.4g} lies inside its prior, away from its bounds and within one prior sd "
+                       f"of the prior mean {mu:.4g}: no budget or prior tail limits the mass here.")
     return out
 
 
