@@ -22,6 +22,8 @@ from tests.test_readme import PAGES, REPO, _code_blocks, prompt_blocks
 from tmd_bayes.cli import main
 
 DECIMAL = re.compile(r"\d\.\d")
+#: the last line of a console block whose command is refused: its exit status
+EXIT_LINE = re.compile(r"^\[exit status (\d+)\]$")
 #: how far above a block or table its label may be (lines)
 LABEL_LINES = 8
 LABEL = re.compile(r"\bexamples?\b|checked by `tests/", re.IGNORECASE)
@@ -57,7 +59,11 @@ def test_prompted_output_is_the_commands_output(cmd, shown, pages, capsys):
         f"{pages}: `$ {cmd}` is shown with its output, but only cheap commands without outputs are rerun here; "
         f"show another command's output in a ```text block labelled as an example from a named run")
     capsys.readouterr()
-    assert main(words[1:]) == 0
+    expected = 0
+    if shown and EXIT_LINE.match(shown[-1]):  # a refusal shown with its status: `[exit status 2]` last
+        expected = int(EXIT_LINE.match(shown[-1]).group(1))
+        shown = shown[:-1]
+    assert main(words[1:]) == expected
     out = capsys.readouterr()
     got = [line.rstrip() for line in (out.out + out.err).rstrip("\n").split("\n")]
     want = [line.rstrip() for line in shown]

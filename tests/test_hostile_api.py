@@ -587,7 +587,7 @@ API_CASES = [
     ("api-types-simulate-building-str", "tb.simulate('building', None, rec)", "TypeError",
      "building must be a tmd_bayes.Building"),
     ("api-types-simulate-tmd-tuple", "tb.simulate(m.building, (0.03, 3.7, 0.2), rec)", "TypeError",
-     "tmd must be a tmd_bayes.TMD or None"),
+     "tmd must be a tmd_bayes.TMD, a tuple of them (several dampers) or None"),
     ("api-types-simulate-record-str", "tb.simulate(m.building, None, 'elcentro')", "TypeError",
      "record must be a tmd_bayes.GroundMotion"),
     ("api-types-simulate-record-array", "tb.simulate(m.building, None, rec.acc)", "TypeError",

@@ -173,7 +173,7 @@ def run(args: argparse.Namespace) -> int:
         from tmd_bayes.commands.simulate_multi import run_multi
 
         return run_multi(args, model, out, plot, dict(quantities=_quantities, reduction=_reduction,
-                                                      accuracy_note=_rk4_accuracy_note, unstable_note=unstable_note))
+                                                      accuracy_note=accuracy_note, unstable_note=unstable_note))
     if suite:
         return run_suite(args, model, out, plot)
     record = resolve_record(args.record, units=args.units, dt=args.dt) if args.record else model.record()

@@ -37,7 +37,7 @@ def run_multi(args, model, out, plot, helpers) -> int:
     ``reduction``, ``accuracy_note``, ``unstable_note``), handed in so that the two modules do not import
     each other."""
     _quantities, _reduction = helpers["quantities"], helpers["reduction"]
-    _rk4_accuracy_note, unstable_note = helpers["accuracy_note"], helpers["unstable_note"]
+    accuracy_note, unstable_note = helpers["accuracy_note"], helpers["unstable_note"]
 
     ds = model.dampers
     if model.is_suite and not args.record:
@@ -65,8 +65,7 @@ def run_multi(args, model, out, plot, helpers) -> int:
           + (f" (mass budget {ds.mass_budget:g})" if ds.mass_budget is not None else "")
           + f"; record: {record.name} ({record.n} samples at {record.dt:g} s, PGA {record.pga:.3f} m/s^2); "
           f"method: {method}" + (f" x{substeps}" if substeps > 1 else ""))
-    if method == "rk4":
-        _rk4_accuracy_note(model.building, record, substeps)
+    accuracy_note(method, model.building, record, substeps, rho_inf)  # every integrator (bare building)
     designs = [n for n in names if n != "none"]
     if designs:
         for line in design_lines(model, designs):

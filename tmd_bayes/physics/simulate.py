@@ -82,9 +82,10 @@ def check_simulate_args(building, tmd, record, method, substeps, rho_inf) -> tup
     if not isinstance(building, Building):
         raise TypeError(f"building must be a tmd_bayes.Building (e.g. tb.load_model(path).building), got "
                         f"{describe(building)}")
-    if tmd is not None and not isinstance(tmd, TMD):
-        raise TypeError(f"tmd must be a tmd_bayes.TMD or None (e.g. model.tmd('reference') or "
-                        f"TMD.from_paper_units(md, kd, cd, building)), got {describe(tmd)}")
+    several = isinstance(tmd, (tuple, list)) and len(tmd) > 0 and all(isinstance(t, TMD) for t in tmd)
+    if tmd is not None and not isinstance(tmd, TMD) and not several:
+        raise TypeError(f"tmd must be a tmd_bayes.TMD, a tuple of them (several dampers) or None (e.g. "
+                        f"model.tmd('reference') or TMD.from_paper_units(md, kd, cd, building)), got {describe(tmd)}")
     if not isinstance(record, GroundMotion):
         raise TypeError(f"record must be a tmd_bayes.GroundMotion (e.g. tb.load_record(path) or model.record()), "
                         f"got {describe(record)}")
