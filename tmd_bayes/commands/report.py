@@ -56,6 +56,9 @@ def load(path: Path):
         raise UsageError(f"{path}: no such run file")
     idata = load_run(path)
     if any(v not in idata.posterior for v in ("m_d", "k_d", "c_d")):
+        if idata.posterior.attrs.get("kind") == "calibration":
+            raise UsageError(f"{path}: a calibration run (tmd-bayes calibrate); its report is written by "
+                             f"tmd-bayes calibrate-report {path}")
         raise UsageError(f"{path}: not a tmd-bayes run (needs posterior variables m_d, k_d, c_d)")
     if idata.posterior.sizes.get("draw", 0) < 2:
         from tmd_bayes.report.compute import run_attrs
