@@ -85,7 +85,7 @@ def _body(html):
 
 @pytest.fixture(scope="module")
 def converged(setup):
-    idata = _run(setup, sd=0.02, draws=400)
+    idata = _run(setup, sd=0.02, draws=250)
     assert int(idata.posterior.attrs["converged"]) == 1  # computed by to_idata from the draws
     return idata
 

@@ -83,7 +83,8 @@ def verdict(idata) -> dict:
         text = (f"Converged: max R-hat {rh:.3f} (<= {RHAT_MAX}), min bulk ESS {es:.0f} (>= {ESS_MIN}) over the "
                 f"multipliers and the noise σ.")
     else:
-        text = (f"NOT CONVERGED: max R-hat {fmt(rh, 4)} (need <= {RHAT_MAX}), min bulk ESS {fmt(es, 4)} (need >= "
+        text = (f"NOT CONVERGED: max R-hat {fmt(rh, 4)} (need <= {RHAT_MAX}), min bulk ESS "
+                f"{f'{es:.0f}' if np.isfinite(es) else 'nan'} (need >= "
                 f"{ESS_MIN}). The figures below show the chains as they are; they are not findings, and no "
                 f"conclusion is drawn (run longer with --iterations / --draws, or more chains).")
     return dict(converged=conv, rhat_max=rh, ess_bulk_min=es, text=text)
@@ -140,7 +141,7 @@ def pair_figure(idata, *, max_points=3000, bins=30):
     labels, x = _flat(idata, multiplier_names(idata), max_points)
     k = len(labels)
     size = min(1.6 * k + 1.5, 16)
-    from matplotlib.ticker import MaxNLocator
+    from matplotlib.ticker import MaxNLocator, NullLocator
 
     # a fixed layout: the constrained layout engine costs more than drawing the grid itself
     fig, axes = plt.subplots(k, k, figsize=(size, size), squeeze=False)
@@ -151,14 +152,13 @@ def pair_figure(idata, *, max_points=3000, bins=30):
             if j > i:
                 ax.set_axis_off()
                 continue
+            ax.xaxis.set_major_locator(MaxNLocator(3))
             if i == j:
                 ax.hist(x[:, i], bins=bins, color="0.35", density=True)
-                ax.set_yticks([])
+                ax.yaxis.set_major_locator(NullLocator())
             else:
                 ax.scatter(x[:, j], x[:, i], s=2, alpha=0.3, color="tab:blue", linewidths=0)
-            ax.axvline(1.0, color="tab:red", lw=0.6, ls=":")
-            ax.xaxis.set_major_locator(MaxNLocator(3))
-            ax.yaxis.set_major_locator(MaxNLocator(3))
+                ax.yaxis.set_major_locator(MaxNLocator(3))
             ax.tick_params(labelsize=6)
             if i == k - 1:
                 ax.set_xlabel(labels[j], fontsize=7)
@@ -168,7 +168,7 @@ def pair_figure(idata, *, max_points=3000, bins=30):
                 ax.set_ylabel(labels[i], fontsize=7)
             elif i != j or i > 0:
                 ax.tick_params(labelleft=False)
-    fig.suptitle("posterior of the building multipliers (dotted: nominal = 1)", fontsize=10)
+    fig.suptitle("posterior of the building multipliers (nominal = 1)", fontsize=10)
     return fig
 
 
@@ -180,11 +180,21 @@ def period_figure(idata, *, bins=50):
     keep = [i for i in range(len(modes)) if np.all(np.isfinite(post.isel(mode=i).values))]
     fig, axes = plt.subplots(1, max(len(keep), 1), figsize=(3.6 * max(len(keep), 1), 3.0),
                              constrained_layout=True, squeeze=False)
+    az = _az()
     for ax, i in zip(axes[0], keep):
         v = post.isel(mode=i).values.ravel()
         ax.hist(v, bins=bins, density=True, color="tab:blue", alpha=0.6, label="posterior")
+        lo, hi = (float(q) for q in az.hdi(v, hdi_prob=HDI_PROB))
+        top = ax.get_ylim()[1]
+        ax.plot([lo, hi], [0.5 * top] * 2, color="tab:blue", lw=3, label=f"{HDI_PROB:.0%} HDI")
+        ax.plot([float(np.mean(v))], [0.5 * top], "o", color="tab:blue", ms=5)
+        ends = [float(np.min(v)), float(np.max(v))]
         if i < nom.size:
             ax.axvline(float(nom[i]), color="k", lw=1.4, ls="--", label="nominal model")
+            ends.append(float(nom[i]))
+        a, b = min(ends), max(ends)
+        pad = 0.08 * (b - a) if b > a else 0.01 * abs(a) + 1e-9
+        ax.set_xlim(a - pad, b + pad)  # the posterior's narrow peak is never on the frame's edge
         ax.set_xlabel(f"$T_{modes[i]}$ [s]")
         ax.set_yticks([])
         ax.set_title(f"mode {modes[i]}", fontsize=9)
