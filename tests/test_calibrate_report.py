@@ -44,7 +44,7 @@ family = "halfnormal"
 sigma = 1.0
 
 [sampler]
-iterations = 300
+iterations = 200
 burn = 0.5
 thin = 1
 chains = 2
@@ -156,7 +156,7 @@ def test_predictive_band_covers_the_data(setup, converged):
 
 
 def test_cli_short_mh_run_unconverged_page_and_refusals(setup, tmp_path, capsys):
-    """A few hundred MH iterations through `calibrate` and `calibrate-report`: too short to converge (300 kept
+    """2 chains of 200 MH iterations through `calibrate` and `calibrate-report`: too short to converge (200 kept
     draws cannot reach a bulk ESS of 400), so the page says so first and concludes nothing."""
     import arviz as az
 
@@ -193,3 +193,28 @@ def test_cli_short_mh_run_unconverged_page_and_refusals(setup, tmp_path, capsys)
     assert not (tmp_path / "design_report").exists()
     assert main(["report", str(run), "--out", str(tmp_path / "x")]) == 2
     assert re.search(r"calibrate-report", capsys.readouterr().err)
+
+
+def test_modal_run_predictive_figure_shows_identified_against_posterior_frequencies():
+    """For a run from modal data the predictive figure draws each identified frequency ± 2 sd and the central
+    94 % interval of the posterior's 1 / period of that mode."""
+    import matplotlib.pyplot as plt
+
+    from tmd_bayes.inference.modal_calibration import ModalLikelihood, calibrate_modal, modal_data_of
+    from tmd_bayes.report.calibration import predictive_figure
+
+    m = load_model_text(MODEL, "m.toml")
+    sp = m.extra["structure"]
+    md = modal_data_of(sp, TRUTH, (1, 2), (1, 3), 0.005, 0.01, np.random.default_rng(0))
+    idata = calibrate_modal(ModalLikelihood(sp, md), chains=2, iterations=200, burn=0.5, thin=1, seed=1,
+                            processes=1, attrs=dict(model_toml=m.text))
+    fig = predictive_figure(idata)
+    ax = fig.axes[0]
+    bands = [ln for ln in ax.get_lines() if ln.get_linewidth() == 4]
+    assert len(bands) == 2
+    for j, mode in enumerate((1, 2)):
+        f = 1.0 / idata.posterior["period"].sel(mode=mode).values.ravel()
+        np.testing.assert_allclose(bands[j].get_xdata(), np.quantile(f, [0.03, 0.97]), rtol=1e-12)
+    marks = [ln for ln in ax.get_lines() if ln.get_marker() == "s"]
+    np.testing.assert_allclose([float(ln.get_xdata()[0]) for ln in marks], md.freq, rtol=1e-12)
+    plt.close(fig)
