@@ -343,7 +343,9 @@ def run_sample(req: SampleRequest, *, announce: Callable[[SamplePlan], None] | N
         from tmd_bayes.inference.runfile import save_run
 
         idata.posterior.attrs["wall_time_s"] = float(wall)
-        save_run(idata, plan.out, resumes=req.resume)
+        # an MH run's own checkpoints are in plan.out (plan_run refused any other interrupted run there)
+        own = req.resume or (plan.out if plan.sampler == "mh" else None)
+        save_run(idata, plan.out, resumes=own)
     return result
 
 
