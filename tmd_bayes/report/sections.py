@@ -194,7 +194,9 @@ def run_sections(page: Page, idata, folder: Path, *, prefix: str = "", model=Non
 
     if title:
         page.heading(title, level)
-    gate_banner(page, rep, top=not title)
+    # a run's own report (level 2): its verdict heads the page; a run inside a larger page (the paper page's
+    # sections, level 3): the verdict heads that run's section
+    gate_banner(page, rep, top=not title and level <= 2)
     page.para(f"Sampler {diag.sampler}, {diag.chains} chain(s) x {diag.draws:,} stored draws, seed "
               f"{attrs.get('seed', '?')}, record {attrs.get('record_name', '?')}. Parameters: "
               + "; ".join(f"{p} in {PARAM_UNITS[p]}" for p in PARAM_NAMES) + ".")
