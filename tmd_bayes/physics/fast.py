@@ -155,14 +155,6 @@ def classical_modes(building: Building):
 def bare_modes(building: Building, f: int, outputs=None) -> BareModes:
     """The bare building's damped modes and the secular solver's data for a damper on floor ``f`` (0-based).
 
-    Parameters
-    ----------
-    building : Building
-    f : int
-        0-based floor of the damper.
-    outputs : sequence of int, optional
-        0-based floors whose displacement is an output row (default: the top floor only).
-
     Story damping proportional to story stiffness (c_j / k_j the same for every story, as in the paper and
     the height family of the model files) has the undamped mode shapes: the symmetric tridiagonal
     eigenproblem of M^-1/2 K M^-1/2 (scipy ``eigh_tridiagonal``, O(n^2)) gives them, at any height and for
@@ -180,6 +172,14 @@ def bare_modes(building: Building, f: int, outputs=None) -> BareModes:
     strongly than they are apart, and their eigenvalue condition numbers (``condition``,
     :func:`_pencil.mode_weights`) reach 1e15 at 300 floors; no modal expansion in double precision is exact
     there, whatever the eigen-solver (docs/guide/tall-buildings.md).
+
+    Parameters
+    ----------
+    building : Building
+    f : int
+        0-based floor of the damper.
+    outputs : sequence of int, optional
+        0-based floors whose displacement is an output row (default: the top floor only).
     """
     outputs = (building.n_floors - 1,) if outputs is None else tuple(int(o) for o in outputs)
     m, k, c = building.masses, building.stiffnesses, building.dampings
