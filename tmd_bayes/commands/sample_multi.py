@@ -111,7 +111,7 @@ def _run_placement(args, model, out, print_summary) -> int:
         plot = check_output_path(str(Path(out).with_suffix(".floors.png")), "--out (its floor bar chart)", kind=PNG,
                                  inputs=model.input_files())
     placed = {d.name: d.candidates for d in ds.dampers if d.candidates is not None}
-    print(f"Metropolis-Hastings with the floor as a parameter: " + "; ".join(
+    print("Metropolis-Hastings with the floor as a parameter: " + "; ".join(
         f"damper {n} on one of floors {', '.join(map(str, c))}" for n, c in placed.items())
         + " (uniform prior over them; floor moves and random-walk moves in the damper parameters)")
     t0 = time.perf_counter()

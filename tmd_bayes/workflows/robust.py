@@ -34,7 +34,7 @@ from tmd_bayes.inference.params import PARAM_NAMES, PARAM_UNITS
 from tmd_bayes.inference.suite import POINTWISE_VAR, SuiteLikelihood, attach_pointwise
 from tmd_bayes.physics.simulate import simulate
 from tmd_bayes.physics.structure import MEGA, TONNE
-from tmd_bayes.report.html import Page, fmt, save_figure
+from tmd_bayes.report.html import Page, save_figure
 
 __all__ = ["RobustSettings", "RobustResult", "robust", "run_robust", "write_page", "DESIGN_ORDER"]
 
