@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import html
 import re
+from pathlib import Path
 import warnings
 from types import SimpleNamespace
 
@@ -468,3 +469,16 @@ def test_no_committed_report_file_holds_an_absolute_path():
         if hits:
             bad[f] = sorted(h.decode(errors="replace") for h in hits)[:3]
     assert not bad, bad
+
+
+def test_study_sentences_show_r_hat_to_the_gates_precision():
+    """R-hat is read against 1.01: the trend sentence gives three decimals (not "1 → 1"), equal to the data."""
+    import xarray as xr
+
+    from tmd_bayes.report.study import study_sentences
+
+    ds = xr.load_dataset(Path(__file__).resolve().parents[1] / "reports" / "heights" / "study.nc")
+    (s,) = study_sentences(ds)
+    shown = re.search(r"max R-hat ([0-9. →]+)", s).group(1).rstrip(". ").split(" → ")
+    want = [f"{v:.3f}" for v in ds["r_hat"].max("param").values.ravel() if np.isfinite(v)]
+    assert shown == want and all(len(v) == 5 for v in shown)

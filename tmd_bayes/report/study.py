@@ -165,13 +165,13 @@ def study_figures(ds):
     return figs
 
 
-def _fmt_range(vals, names, unit=""):
+def _fmt_range(vals, names, unit="", fmt=".3g"):
     vals = np.asarray(vals, float)
     ok = np.isfinite(vals)
     if not ok.any():
         return "n/a"
-    return " → ".join(f"{v:.3g}{unit}" for v in vals[ok]) if len(vals) <= 6 else \
-        f"{np.nanmin(vals):.3g}{unit} to {np.nanmax(vals):.3g}{unit}"
+    return " → ".join(f"{v:{fmt}}{unit}" for v in vals[ok]) if len(vals) <= 6 else \
+        f"{np.nanmin(vals):{fmt}}{unit} to {np.nanmax(vals):{fmt}}{unit}"
 
 
 def study_sentences(ds) -> list[str]:
@@ -206,7 +206,7 @@ def study_sentences(ds) -> list[str]:
                 f"damping ratio {_fmt_range(sub['damping_ratio'].sel(design='mean'), xs)}; peak reduction "
                 f"{_fmt_range(sub['peak_reduction_pct'].sel(design='mean'), xs, ' %')}, RMS reduction "
                 f"{_fmt_range(sub['rms_reduction_pct'].sel(design='mean'), xs, ' %')}; max R-hat "
-                f"{_fmt_range(sub['r_hat'].max('param'), xs)}{note}.")
+                f"{_fmt_range(sub['r_hat'].max('param'), xs, fmt='.3f')}{note}.")
     return out
 
 
