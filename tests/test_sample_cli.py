@@ -30,8 +30,10 @@ def test_sample_prints_summary_pick_and_reduction_and_saves_run(tmp_path, capsys
     text = capsys.readouterr().out
     for s in ("mean", "hdi_3%", "hdi_97%", "mcse_mean", "ess_bulk", "ess_tail", "r_hat", "acceptance rate per chain",
               "RK4-unstable", "non-finite", "out of support", "mode bin", "max lp draw", "peak red.", "RMS red.",
-              f"wrote {out}", "of 8x8x8", "warning: not converged (R-hat up to"):
+              f"wrote {out}", "of 8x8x8", "NOT CONVERGED: the chains fail the convergence gate"):
         assert s in text, s
+    assert text.count("not converged") + text.count("NOT CONVERGED") == 1  # said once, first, with the advice
+    assert text.index("NOT CONVERGED") < text.index("r_hat")
     idata = az.from_netcdf(str(out))
     assert idata.posterior["m_d"].shape == (2, 300)
     assert idata.posterior.attrs["seed"] == 11 and idata.posterior.attrs["sampler"] == "mh"

@@ -375,7 +375,7 @@ def run(args: argparse.Namespace) -> int:
     summary = summary if summary is not None else summarise(result, bins=args.bins)
     print_gate(summary.gate, advice_command(getattr(args, "argv", None)))  # the verdict before any number
     print_summary(summary.summary)
-    if summary.warning:
+    if summary.warning and summary.gate is None:  # the gate's verdict above already said it, with the advice
         print(summary.warning)
     print()
     print_sampler_stats(result.idata)
