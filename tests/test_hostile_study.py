@@ -924,3 +924,43 @@ def test_cluster_real_scheduler_killed(own_dask, capfd, case):
     lines = [ln for ln in err.splitlines() if ln.strip()]
     assert len(lines) == 1 and "error: scheduler lost" in lines[0] and "--resume" in lines[0], err
     st.check_out_dir(st.load_study(ws / "slow.toml"), ws / "o", resume=True)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("case", ["sample-real-no-workers", "sample-real-worker-killed"])
+def test_sample_on_a_real_scheduler_gives_up_in_bounded_time(dask_world, capfd, case):
+    """`sample --scheduler` waits on the cluster as a study does: no worker for --timeout seconds, or its only
+    worker killed mid-round, is one line and exit 2 (it used to wait for ever); the chains' rounds finished
+    before the fault stay in --out as a checkpoint that `--resume` continues."""
+    ws, d = dask_world
+    if case == "sample-real-worker-killed":
+        w = d.worker()
+        d.wait_workers(1)
+
+        def kill_after_a_round():
+            t = time.monotonic()
+            while not Path("run.nc").exists() and time.monotonic() - t < 60:
+                time.sleep(0.05)
+            _kill_group(w)
+
+        threading.Thread(target=kill_after_a_round, daemon=True).start()
+    t0 = time.monotonic()
+    rc = main(["sample", "small.toml", "--iterations", "3000000", "--scheduler", d.address, "--timeout", "4",
+               "--checkpoint-seconds", "1", "--out", "run.nc", "--no-progress"])
+    import gc
+
+    gc.collect()
+    err = capfd.readouterr().err
+    assert rc == 2, err
+    assert time.monotonic() - t0 < 120
+    lines = [ln for ln in err.splitlines() if ln.strip()]
+    assert len(lines) == 1 and lines[0].startswith("tmd-bayes sample: error: "), err
+    assert ("no workers: the scheduler" if case == "sample-real-no-workers" else "workers lost") in lines[0], err
+    assert "Traceback" not in err
+    if case == "sample-real-worker-killed":  # a round had finished: resumable
+        from tmd_bayes.inference.runfile import load_run
+
+        assert load_run("run.nc").posterior.attrs.get("complete") in (0, False)
+    from tmd_bayes.fileio import release_outputs
+
+    release_outputs()

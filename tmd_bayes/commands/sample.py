@@ -57,6 +57,10 @@ def register(sub):
     p.add_argument("--scheduler", metavar="ADDRESS",
                    help="MH: run the chains as tasks on a running Dask scheduler (tcp://HOST:PORT), in rounds of "
                         "--checkpoint-seconds; the result is the same as a local run")
+    p.add_argument("--timeout", type=float, default=None, metavar="SECONDS",
+                   help="with --scheduler: how long to wait for the scheduler to answer and for a usable worker "
+                        "(none there, all lost, or restarting in a loop) before giving up with exit status 2, the "
+                        "finished rounds kept in --out (default 60)")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
     p.add_argument("--draws", type=int, help="PyMC samplers: draws per chain after tuning")
     p.add_argument("--tune", type=int, help="PyMC samplers: tuning steps per chain")
@@ -99,6 +103,10 @@ def _check_args(args):
         check_scheduler_address(args.scheduler)
     if args.scheduler and args.processes is not None:
         raise UsageError("--processes applies to local runs; with --scheduler the cluster's workers run the chains")
+    if args.timeout is not None and not args.scheduler:
+        raise UsageError("--timeout applies to --scheduler (the waits on a Dask cluster)")
+    if args.timeout is not None and not args.timeout > 0:
+        raise UsageError(f"--timeout {args.timeout:g}: must be > 0 seconds")
     from tmd_bayes.config import ConfigError, check_nuts_setting
 
     for name in ("target_accept", "max_treedepth"):

@@ -360,28 +360,61 @@ def _prepare(client):
     return client
 
 
-def dask_mapper(client, poll: float = 0.1):
+def dask_mapper(client, poll: float = 0.1, *, timeout: float = DEFAULT_TIMEOUT, where: str = "the scheduler"):
     """A ``mapper(fn, jobs, stop_event)`` for :func:`tmd_bayes.inference.checkpoint.run_chains_resumable`: each job
     one Dask task (``client.submit(fn, job)``); returns the results in order. When ``stop_event`` is set
-    (Ctrl-C) the unfinished tasks are cancelled and their results are None. A task's error is raised."""
+    (Ctrl-C) the unfinished tasks are cancelled and their results are None. A task's error is raised.
+
+    The wait is bounded as a study's is (:class:`ClusterWatch`): :class:`ClusterError` once the cluster has had no
+    usable worker for ``timeout`` seconds (none came, all were lost, or they keep restarting), when the
+    connection to the scheduler closes, or when a task's worker died each time it ran it (``KilledWorker``).
+    """
 
     def mapper(fn, jobs, stop_event):
+        watch = ClusterWatch(where, timeout)
         futures = [client.submit(fn, job, pure=False) for job in jobs]
         try:
-            while not all(f.done() for f in futures):
+            last_poll, n_done = 0.0, 0
+            while True:
+                done = sum(1 for f in futures if f.done())
+                if done == len(futures):
+                    break
+                if done > n_done:
+                    n_done = done
+                    watch.progress()
                 if stop_event is not None and stop_event.is_set():
                     client.cancel([f for f in futures if not f.done()])
                     break
+                now = time.monotonic()
+                if now - last_poll > 1.0:
+                    last_poll = now
+                    if client.status != "running":
+                        raise ClusterError(f"scheduler lost: the connection to {where} closed while the chains ran")
+                    try:
+                        ex, joins = client.run_on_scheduler(cluster_state)
+                    except Exception:  # noqa: BLE001 - unreachable now: the next poll or the futures tell
+                        pass
+                    else:
+                        watch.poll(ex.keys(), joins)
                 time.sleep(poll)
             out = []
             for f in futures:
                 if f.status == "finished":
                     out.append(f.result())
                 elif f.status == "error":
-                    raise f.exception()
+                    exc = f.exception()
+                    if type(exc).__name__ == "KilledWorker":
+                        raise ClusterError("workers lost: a chain's task was running on a worker that died each "
+                                           "time it ran it (distributed's KilledWorker)")
+                    raise exc
+                elif f.status == "cancelled" and (stop_event is None or not stop_event.is_set()):
+                    raise ClusterError(f"scheduler lost: the connection to {where} closed while the chains ran")
                 else:
                     out.append(None)
             return out
+        except BaseException:
+            client.cancel([f for f in futures if not f.done()])
+            raise
         finally:
             for f in futures:
                 f.release()

@@ -52,6 +52,7 @@ class SampleRequest:
     checkpoint_every: int = 0
     checkpoint_seconds: float | None = None
     scheduler: str | None = None          # tcp://HOST:PORT: MH chains (in rounds) as Dask tasks there
+    timeout: float | None = None          # with scheduler: the bounded waits (None: cluster.DEFAULT_TIMEOUT)
     init: str | None = None          # paper | prior | dispersed (MH); None: dispersed with > 1 chain, else paper;
     #                                  NUTS: PyMC's init method (params.NUTS_INITS)
     target_accept: float | None = None   # NUTS (None: [pymc] target_accept, else PyMC's 0.8)
@@ -311,13 +312,14 @@ def run_sample(req: SampleRequest, *, announce: Callable[[SamplePlan], None] | N
                   processes=req.processes, progress=req.progress, checkpoint_every=req.checkpoint_every,
                   checkpoint_seconds=seconds, init=plan.init)
         if req.scheduler:
-            from tmd_bayes.workflows.cluster import dask_client, dask_mapper
+            from tmd_bayes.workflows.cluster import DEFAULT_TIMEOUT, dask_client, dask_mapper
 
-            with dask_client(req.scheduler) as (client, link):
+            wait = DEFAULT_TIMEOUT if req.timeout is None else float(req.timeout)
+            with dask_client(req.scheduler, timeout=wait) as (client, link):
                 if link and announce is not None:
                     print(f"Dask dashboard: {link}")
                 outcome = sample_mh_resumable(plan.model, plan.likelihood, plan.prior, plan.settings,
-                                              mapper=dask_mapper(client), **kw)
+                                              mapper=dask_mapper(client, timeout=wait, where=req.scheduler), **kw)
         else:
             outcome = sample_mh_resumable(plan.model, plan.likelihood, plan.prior, plan.settings, **kw)
         if not outcome.finished:
