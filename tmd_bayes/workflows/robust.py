@@ -51,7 +51,7 @@ class RobustSettings:
     seconds (None: whole records; tests use a few seconds).
     """
 
-    iterations: int = 6000
+    iterations: int = 12000
     chains: int = 2
     burn: float = 0.25
     elcentro_iterations: int = 40_000
