@@ -144,14 +144,15 @@ def _fmt(v, width=10):
 def print_summary(df):
     """The ArviZ summary table (mean, sd, 94 % HDI, MCSE, ESS, R-hat) of m_d, k_d, c_d."""
     cols = [c for c in SUMMARY_COLUMNS if c in df.columns]
-    print(f"{'':5}" + "".join(f"{c:>10}" for c in cols))
+    w = max([5] + [len(str(n)) for n in df.index])  # 5: m_d, k_d, c_d; longer names of several dampers
+    print(f"{'':{w}}" + "".join(f"{c:>10}" for c in cols))
     for name, row in df.iterrows():
         cells = []
         for c in cols:
             v = float(row[c])
             cells.append(f"{v:>10.0f}" if c.startswith("ess") and math.isfinite(v) else
                          f"{v:>10.3f}" if c == "r_hat" else _fmt(v))
-        print(f"{name:<5}" + "".join(cells))
+        print(f"{name:<{w}}" + "".join(cells))
 
 
 def print_sampler_stats(idata):
@@ -349,7 +350,8 @@ def run(args: argparse.Namespace) -> int:
         if peek.dampers is not None:  # two or more dampers ([dampers])
             from tmd_bayes.commands.sample_multi import run_multi
 
-            return run_multi(args, peek, print_summary, print_sampler_stats)
+            return run_multi(args, peek, print_summary, print_sampler_stats,
+                             lambda g: print_gate(g, advice_command(getattr(args, "argv", None))))
     result = run_sample(request_from_args(args), announce=announce)
     summary = None
     if args.until_converged and result.finished and not result.pymc_short:

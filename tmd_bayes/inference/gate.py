@@ -248,7 +248,7 @@ class Gate:
         out = []
         n = self.iterations_advised
         if n:
-            out.append(f"{'--iterations' if self.sampler == 'mh' else '--draws'} {n}")
+            out.append(f"{'--iterations' if self.sampler.startswith('mh') else '--draws'} {n}")
         if not self.converged and self.sampler == "mh" and self.adapt is False:
             out.append("--adapt")
         if self.divergences and self.sampler == "nuts":
@@ -316,7 +316,7 @@ def _num(v) -> float:
 
 def check(summary, *, params=PARAM_NAMES, draws=None, supports=None, bins: int = 20, sampler: str = "mh",
           iterations: int | None = None, adapt: bool | None = None, divergences: int = 0,
-          target_accept: float | None = None) -> Gate:
+          target_accept: float | None = None, draw_names=PARAM_NAMES) -> Gate:
     """The gate of a run from its ArviZ summary (and its draws and prior supports for the bound check).
 
     Parameters
@@ -333,6 +333,8 @@ def check(summary, *, params=PARAM_NAMES, draws=None, supports=None, bins: int =
         Marginal bins of the bound check.
     sampler, iterations, adapt, divergences, target_accept
         What the run was (for the advice).
+    draw_names : sequence of str
+        The parameters of the columns of ``draws`` (default :data:`PARAM_NAMES`; e.g. a K-damper run's).
     """
     rhat, ess, failing = {}, {}, []
     for p in params:
@@ -343,12 +345,14 @@ def check(summary, *, params=PARAM_NAMES, draws=None, supports=None, bins: int =
             failing.append(p)
     bounds = ()
     if draws is not None and supports is not None:
-        bounds = tuple(b for b in bound_piles(draws, supports, bins=bins) if b.param in params)
+        bounds = tuple(b for b in bound_piles(draws, supports, names=tuple(draw_names), bins=bins)
+                       if b.param in params)
     return Gate(tuple(params), rhat, ess, tuple(failing), bounds, str(sampler),
                 None if iterations is None else int(iterations), adapt, int(divergences or 0), target_accept)
 
 
-def check_run(idata, *, params=PARAM_NAMES, prior=None, bins: int | None = None, summary=None) -> Gate:
+def check_run(idata, *, params=PARAM_NAMES, prior=None, bins: int | None = None, summary=None,
+              draw_names=None, supports=None) -> Gate:
     """The gate of a run in the run-file layout (MH or PyMC); the sampler settings come from its attrs.
 
     Parameters
@@ -361,6 +365,10 @@ def check_run(idata, *, params=PARAM_NAMES, prior=None, bins: int | None = None,
         Default: the model's ``[sampler] bins`` (20).
     summary : DataFrame, optional
         The run's ``arviz.summary`` if the caller has it.
+    draw_names, supports : optional
+        A run whose parameters are not m_d, k_d, c_d (several dampers): the names of its continuous
+        parameters (their draws go to the bound check) and their prior supports {name: (lo, hi)}; ``prior``
+        is then not used.
     """
     import warnings
 
@@ -369,11 +377,13 @@ def check_run(idata, *, params=PARAM_NAMES, prior=None, bins: int | None = None,
         import arviz as az
 
         if summary is None:
-            summary = az.summary(idata, var_names=list(PARAM_NAMES), kind="all", round_to="none")
+            summary = az.summary(idata, var_names=list(params), kind="all", round_to="none")
     attrs = dict(idata.posterior.attrs)
     attrs.update(getattr(idata, "attrs", {}) or {})
     sampler = str(attrs.get("sampler", "mh"))
-    if prior is None and attrs.get("model_toml"):
+    if draw_names is not None:
+        prior = None
+    elif prior is None and attrs.get("model_toml"):
         try:
             import tomllib
 
@@ -385,16 +395,19 @@ def check_run(idata, *, params=PARAM_NAMES, prior=None, bins: int | None = None,
                 bins = int(tomllib.loads(str(attrs["model_toml"])).get("sampler", {}).get("bins", 20))
         except Exception:  # noqa: BLE001 - no bound check rather than a wrong one
             prior = None
-    draws = np.column_stack([np.asarray(idata.posterior[n].values, float).reshape(-1) for n in PARAM_NAMES])
+    names = PARAM_NAMES if draw_names is None else tuple(draw_names)
+    draws = np.column_stack([np.asarray(idata.posterior[n].values, float).reshape(-1) for n in names])
+    if prior is not None:
+        supports = prior.support
     div = 0
     if "sample_stats" in idata.groups() and "diverging" in idata.sample_stats:
         div = int(np.asarray(idata.sample_stats["diverging"].values, bool).sum())
-    if sampler == "mh":
-        iters, adapt = attrs.get("iterations"), bool(int(attrs.get("adapt", 0)))
+    if sampler.startswith("mh"):  # mh, or mh-placement (floors sampled; no --adapt there)
+        iters, adapt = attrs.get("iterations"), bool(int(attrs.get("adapt", 0))) if sampler == "mh" else None
     else:
         iters, adapt = attrs.get("draws", idata.posterior.sizes.get("draw")), None
     ta = attrs.get("target_accept")
-    return check(summary, params=params, draws=draws, supports=None if prior is None else prior.support,
+    return check(summary, params=params, draws=draws, supports=supports,
                  bins=20 if bins is None else int(bins), sampler=sampler,
                  iterations=None if iters is None else int(iters), adapt=adapt, divergences=div,
-                 target_accept=None if ta is None else float(ta))
+                 target_accept=None if ta is None else float(ta), draw_names=names)

@@ -364,7 +364,7 @@ def value_and_grad(likelihood, theta, *, modal=None):
         return out
     ll, status = likelihood.evaluate(theta)
     if status != STATUS_OK:
-        return ll, np.zeros(3), status
+        return ll, np.zeros(np.size(theta)), status
     g_fn = getattr(likelihood, "loglike_and_grad", None)
     _, g, st2 = g_fn(theta, check_stability=False) if g_fn is not None else \
         loglike_and_grad(likelihood, theta, check_stability=False)

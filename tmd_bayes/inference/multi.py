@@ -31,7 +31,7 @@ from tmd_bayes.physics.structure import MEGA, Building
 
 __all__ = ["shares", "share_fractions", "MultiLikelihood", "MultiPrior", "parameter_names", "initial_theta",
            "initial_step", "sample_mh_multi", "likelihood_from_model", "prior_from_model", "masses_of",
-           "MultiDamperError", "SHARE_STEP"]
+           "MultiDamperError", "SHARE_STEP", "run_names", "run_gate"]
 
 #: default MH proposal sd of a stick-breaking fraction v_i
 SHARE_STEP = 0.05
@@ -156,6 +156,21 @@ class MultiLikelihood:
     def __call__(self, theta) -> float:
         return self.evaluate(theta)[0]
 
+    def loglike_and_grad(self, theta, check_stability: bool = True):
+        """(log L, d log L / dθ, status) by the exact dense adjoint
+        (:func:`tmd_bayes.inference.multi_gradient.loglike_and_grad_multi`); what PyMC's gradient Op calls
+        (through :func:`tmd_bayes.inference.gradient.value_and_grad`). ``check_stability`` is accepted for the
+        single-damper interface (the adjoint always checks the RK4 map's spectral radius)."""
+        from tmd_bayes.inference.multi_gradient import loglike_and_grad_multi
+
+        return loglike_and_grad_multi(self, theta)
+
+    def loglike_batch(self, thetas) -> tuple[np.ndarray, np.ndarray]:
+        """(log-likelihoods (n,), statuses (n,)) of the rows of ``thetas`` (n, d)."""
+        th = np.atleast_2d(np.asarray(thetas, dtype=float))
+        out = [self.evaluate(row) for row in th]
+        return np.array([o[0] for o in out], dtype=float), np.array([o[1] for o in out], dtype=np.int64)
+
     def top_response(self, theta):
         """(top-floor displacement (N,) m or None, status) of θ."""
         si = self.theta_si(theta)
@@ -194,6 +209,23 @@ class MultiPrior:
         for p, (kd, cd) in zip(self.priors, kc):
             lp += p.priors["k_d"].logpdf1(float(kd)) + p.priors["c_d"].logpdf1(float(cd))
         return lp
+
+    def logpdf_batch(self, thetas) -> np.ndarray:
+        """:meth:`logpdf` of each row of ``thetas`` (n, d)."""
+        return np.array([self.logpdf(row) for row in np.atleast_2d(np.asarray(thetas, dtype=float))])
+
+    def supports(self, names) -> dict:
+        """{parameter name: (lo, hi)} of each damper's k_d, c_d (and m_d without a budget) prior, for the
+        convergence gate's prior-bound check; ``names`` are :func:`parameter_names` (a stick-breaking
+        fraction v_i has no prior bound of the user's choosing and is left out)."""
+        out = {}
+        per = 3 if self.mass_budget is None else 2
+        params = ("m_d", "k_d", "c_d") if self.mass_budget is None else ("k_d", "c_d")
+        dampers = list(names[len(names) - per * self.k:])
+        for i, p in enumerate(self.priors):
+            for j, q in enumerate(params):
+                out[dampers[per * i + j]] = tuple(float(x) for x in p.priors[q].support)
+        return out
 
     def describe(self) -> dict:
         out = {}
@@ -286,3 +318,31 @@ def sample_mh_multi(model, *, chains=None, iterations=None, burn=None, thin=None
         for i, d in enumerate(ds.dampers):
             idata.posterior[f"m_d_{d.name}"] = (("chain", "draw"), m[..., i])
     return idata
+
+
+def run_names(ds) -> tuple:
+    """(continuous parameter names, ``floor_<name>`` of each placed damper) of a run of the damper set ``ds``
+    (one placed damper: m_d, k_d, c_d)."""
+    from tmd_bayes.inference.params import PARAM_NAMES
+
+    cont = PARAM_NAMES if ds.k == 1 else parameter_names(ds)
+    return tuple(cont), tuple(f"floor_{d.name}" for d in ds.dampers if d.candidates is not None)
+
+
+def run_gate(idata, model, *, summary=None):
+    """The convergence gate (:func:`tmd_bayes.inference.gate.check_run`) of a run with several or placed
+    dampers (MH or PyMC): every continuous parameter and every placed damper's floor (a floor every chain kept
+    at one value throughout has no R-hat and is left out), the prior-bound check on each damper's k_d, c_d
+    (and m_d without a budget)."""
+    from tmd_bayes.inference.gate import check_run
+
+    ds = model.dampers
+    cont, floors = run_names(ds)
+    floors = tuple(f for f in floors if f in idata.posterior and np.ptp(idata.posterior[f].values) > 0)
+    if ds.k == 1:
+        jp = JointPrior.from_config(ds.dampers[0].priors)
+        supports = {n: tuple(s) for n, s in zip(cont, jp.support)}
+    else:
+        supports = prior_from_model(model).supports(cont)
+    return check_run(idata, params=cont + floors, summary=summary, draw_names=cont, supports=supports,
+                     bins=model.sampler.bins)

@@ -137,8 +137,10 @@ def _run(pm_model, sampler, *, chains, draws, tune, seed, cores, progress, initv
                 warnings.filterwarnings("ignore", message="QuadPotentialFullAdapt is an experimental feature")
                 return pm.sample(tune=tune, init=init, initvals=initvals, nuts=nuts, **kw)
         nuts.pop("init", None)
+        # a discrete variable (a damper's floor) is left to PyMC's own step (CategoricalGibbsMetropolis)
+        on = {"vars": pm_model.continuous_value_vars} if pm_model.discrete_value_vars else {}
         step = {"nuts": pm.NUTS, "demetropolisz": pm.DEMetropolisZ, "metropolis": pm.Metropolis}[sampler](
-            **(nuts if sampler == "nuts" else {}))
+            **(nuts if sampler == "nuts" else {}), **on)
         return pm.sample(tune=tune, step=step, initvals=initvals, **kw)
 
 
@@ -214,23 +216,36 @@ def sample_pymc(model, *, sampler: str = "nuts", chains: int | None = None, draw
     if sampler == "smc" and chains < 2:
         raise UsageError("--chains 1: SMC needs at least 2 chains for its diagnostics")
     cores = int(cores if cores is not None else min(chains, 2))
-    likelihood = likelihood if likelihood is not None else likelihood_for(model)
-    prior = JointPrior.from_config(model.priors)
+    problem = None
+    if getattr(model, "dampers", None) is not None:  # several or placed dampers (tmd_bayes.inference.pymc_multi)
+        from tmd_bayes.inference.pymc_multi import pymc_problem
+
+        if likelihood is not None:
+            raise UsageError("sample_pymc: a model with several or placed dampers builds its own likelihood")
+        problem = pymc_problem(model, sampler)
+        likelihood, prior = problem.likelihood, problem.prior
+    else:
+        likelihood = likelihood if likelihood is not None else likelihood_for(model)
+        prior = JointPrior.from_config(model.priors)
     needs_grad, accepted_meaning = SAMPLERS[sampler]
     with tempfile.TemporaryDirectory(prefix="tmd-bayes-status-") as folder:
         counter = StatusCounter(folder)
-        pm_model = build_model(model, likelihood=likelihood, prior=prior, gradient=needs_grad, counter=counter)
+        if problem is None:
+            pm_model = build_model(model, likelihood=likelihood, prior=prior, gradient=needs_grad, counter=counter)
+        else:
+            pm_model = problem.build(needs_grad, counter)
         t0 = time.perf_counter()
         with warnings.catch_warnings():
             warnings.filterwarnings("ignore", category=FutureWarning)
             idata = _run(pm_model, sampler, chains=chains, draws=draws, tune=tune, seed=seed, cores=cores,
-                         progress=progress, initvals=initial_values(model), metric=metric,
+                         progress=progress, initvals=initial_values(model) if problem is None else problem.initvals,
+                         metric=metric,
                          nuts=nuts if sampler == "nuts" else None)
         wall = time.perf_counter() - t0
         counts = counter.collect()
     out = _to_layout(idata, model, likelihood, prior, sampler=sampler, accepted_meaning=accepted_meaning,
                      counts=counts, chains=chains, draws=draws, tune=0 if sampler == "smc" else tune,
-                     seed=seed, cores=cores, wall=wall)
+                     seed=seed, cores=cores, wall=wall, problem=problem)
     if sampler == "nuts":  # the settings the run used (the gate's advice raises target_accept from here)
         used = {"target_accept": 0.8, "max_treedepth": 10, "init": "none ([sampler] initial)"}
         used.update({k: v for k, v in nuts.items() if v is not None})
@@ -247,15 +262,24 @@ def _objective_text(likelihood) -> str:
 
 
 def _to_layout(idata, model, likelihood, prior, *, sampler, accepted_meaning, counts, chains, draws, tune,
-               seed, cores, wall):
+               seed, cores, wall, problem=None):
     post = idata.posterior
-    theta = np.stack([post[n].values for n in PARAM_NAMES], axis=-1)  # (chain, draw, 3)
-    ll_flat, st_flat = likelihood.loglike_batch(theta.reshape(-1, 3))
-    ll = ll_flat.reshape(theta.shape[:2])
-    lprior = prior.logpdf_batch(theta.reshape(-1, 3)).reshape(theta.shape[:2])
-    posterior = xr.Dataset({n: post[n].assign_attrs(units=PARAM_UNITS[n]) for n in PARAM_NAMES},
-                           attrs=dict(post.attrs))
     dims = ("chain", "draw")
+    moved = None
+    if problem is None:
+        theta = np.stack([post[n].values for n in PARAM_NAMES], axis=-1)  # (chain, draw, 3)
+        ll_flat, st_flat = likelihood.loglike_batch(theta.reshape(-1, 3))
+        ll = ll_flat.reshape(theta.shape[:2])
+        lprior = prior.logpdf_batch(theta.reshape(-1, 3)).reshape(theta.shape[:2])
+        posterior = xr.Dataset({n: post[n].assign_attrs(units=PARAM_UNITS[n]) for n in PARAM_NAMES},
+                               attrs=dict(post.attrs))
+    else:  # several or placed dampers: the MH K-damper run's posterior variables
+        theta, ll, st_flat, lprior, extra, discrete = problem.pointwise(post)
+        posterior = xr.Dataset({n: post[n].assign_attrs(units=problem.units[n]) for n in problem.names},
+                               attrs=dict(post.attrs))
+        posterior = posterior.assign({n: (dims, v) for n, v in extra.items()})
+        if discrete is not None:
+            moved = _moved(np.concatenate([theta, discrete.astype(float)], axis=-1))
     coords = {"chain": post.chain.values, "draw": post.draw.values}
     if sampler == "smc":
         pm_stats = _smc_stats(idata, chains)
@@ -272,7 +296,7 @@ def _to_layout(idata, model, likelihood, prior, *, sampler, accepted_meaning, co
         if "accepted_dim_0" in stats.dims:
             stats = stats.drop_dims("accepted_dim_0", errors="ignore")
     else:
-        acc = _moved(theta)
+        acc = _moved(theta) if moved is None else moved
     stats = stats.assign(
         accepted=(dims, acc),
         lp_data=(dims, ll),
@@ -308,12 +332,14 @@ def _to_layout(idata, model, likelihood, prior, *, sampler, accepted_meaning, co
         "n_stroke_limit": int(counts.get(STATUS_STROKE, 0)),
         "objective": _objective_text(likelihood),
         "accepted_meaning": accepted_meaning,
-        "initial": np.asarray(model.sampler.initial, dtype=float),
+        "initial": np.asarray(model.sampler.initial if problem is None else problem.initial, dtype=float),
         "sigma_m": float(likelihood.sigma),
         "substeps": int(likelihood.substeps),
         "wall_time_s": float(wall),
         "created": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
     }
+    if problem is not None:
+        attrs.update(problem.attrs)
     attrs = clean_attrs(attrs)
     posterior.attrs.update(attrs)
     stats.attrs.update(attrs)
