@@ -112,14 +112,14 @@ def test_sample_command_with_two_dampers(tmp_path, capsys):
     assert main(["sample", str(p), "--no-progress", "--out", str(out)]) == 0
     text = capsys.readouterr().out
     assert "2 dampers on floors 10, 8 (5 parameters: v_1, k_d_a, c_d_a, k_d_b, c_d_b)" in text
-    assert "warning: not converged" in text.split("posterior-mean design")[0]  # 300 iterations: said first
+    assert "NOT CONVERGED" in text.split("posterior-mean design")[0]  # 300 iterations: said first
     idata = az.from_netcdf(out)
     assert set(idata.posterior.data_vars) >= {"v_1", "k_d_a", "c_d_b", "m_d_a", "m_d_b"}
     tot = idata.posterior["m_d_a"].values + idata.posterior["m_d_b"].values
     np.testing.assert_allclose(tot, 0.03, rtol=1e-12)
 
 
-@pytest.mark.parametrize("extra,msg", [(["--sampler", "nuts"], "sample with the hand-written MH only"),
+@pytest.mark.parametrize("extra,msg", [(["--until-converged"], "--until-converged: not available"),
                                        (["--init", "prior"], "--init prior")])
 def test_sample_bad_options_with_several_dampers_exit_2(tmp_path, capsys, extra, msg):
     p, _ = _model(tmp_path)

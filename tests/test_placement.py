@@ -91,7 +91,7 @@ def test_sample_command_places_the_damper_and_draws_the_bar_chart(tmp_path, caps
     assert main(["sample", str(p), "--no-progress", "--out", str(out)]) == 0
     text = capsys.readouterr().out
     assert "floor posterior of damper top" in text and "floor  10" in text
-    assert text.index("warning: not converged") < text.index("floor posterior")
+    assert text.index("NOT CONVERGED") < text.index("floor posterior")
     png = tmp_path / "run.floors.png"
     assert out.is_file() and png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     import arviz as az

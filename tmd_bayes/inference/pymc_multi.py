@@ -212,8 +212,9 @@ class PymcProblem:
         (chain, draw, K) or None, for the "draw moved" flag.
     attrs : dict
         Run attributes (``dampers``, ``mass_budget``, ``candidates``).
-    drop : tuple of str
-        PyMC's posterior variables not kept (the floor indices; ``floor_<name>`` is kept instead).
+
+    The run keeps the posterior variables ``names`` and ``extra``; PyMC's floor indices are replaced by the
+    floors.
     """
 
     names: tuple
@@ -225,7 +226,6 @@ class PymcProblem:
     initvals: dict
     pointwise: Callable
     attrs: dict = field(default_factory=dict)
-    drop: tuple = ()
 
 
 def pymc_problem(model, sampler: str) -> PymcProblem:
@@ -294,5 +294,4 @@ def pymc_problem(model, sampler: str) -> PymcProblem:
         names=names, units=parameter_units(names), initial=theta0, likelihood=lk, prior=prior,
         build=lambda gradient, counter: build_multi_model(model, likelihood=lk, prior=prior, gradient=gradient,
                                                           counter=counter),
-        initvals=initvals, pointwise=pointwise, attrs=attrs,
-        drop=tuple(f"floor_index_{d.name}" for _, d in placed))
+        initvals=initvals, pointwise=pointwise, attrs=attrs)
