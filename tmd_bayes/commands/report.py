@@ -55,7 +55,11 @@ def load(path: Path):
     if not path.exists():
         raise UsageError(f"{path}: no such run file")
     idata = load_run(path)
-    if any(v not in idata.posterior for v in ("m_d", "k_d", "c_d")):
+    from tmd_bayes.report.multi import is_multi_run
+
+    if is_multi_run(idata):  # several or placed dampers: their own parameters (tmd_bayes.report.multi)
+        pass
+    elif any(v not in idata.posterior for v in ("m_d", "k_d", "c_d")):
         if idata.posterior.attrs.get("kind") == "calibration":
             raise UsageError(f"{path}: a calibration run (tmd-bayes calibrate); its report is written by "
                              f"tmd-bayes calibrate-report {path}")
@@ -88,10 +92,14 @@ def run(args: argparse.Namespace) -> int:
         raise UsageError(f"--grid {args.grid}: need at least 4 cells per axis")
     if args.grid:
         require_memory(grid_bytes(args.grid), f"--grid {args.grid}")
-    model = load_model(args.model) if args.model else None
+    model = load_model(args.model, dampers_ok=True) if args.model else None
     inputs = [run_path, *(model.input_files() if model is not None else [])]
     out = check_out_dir(Path(args.out) if args.out else default_out_dir(run_path), inputs=inputs)
     idata = load(run_path)
+    from tmd_bayes.report.multi import is_multi_run
+
+    if is_multi_run(idata) or (model is not None and model.dampers is not None):
+        return _run_multi(args, run_path, out, idata, model)
     from tmd_bayes.report.compute import run_attrs
 
     if model is None and not run_attrs(idata).get("model_toml"):
@@ -128,3 +136,36 @@ def run(args: argparse.Namespace) -> int:
     else:
         print("no convergence warnings")
     return 0
+
+
+def _run_multi(args, run_path, out, idata, model) -> int:
+    """The report of a run with several or placed dampers (:mod:`tmd_bayes.report.multi`)."""
+    from tmd_bayes.report.multi import is_multi_run, multi_model_from_run, write_multi_report
+
+    if args.grid:
+        raise UsageError(f"--grid {args.grid}: the grid posterior is over one damper's (m_d, k_d, c_d); "
+                         f"{run_path} is a run with several or placed dampers")
+    model = model if model is not None else multi_model_from_run(idata)
+    if model.dampers is None or not is_multi_run(idata):
+        raise UsageError(f"{run_path}: the run and the model {model.path} disagree: one has several or placed "
+                         f"dampers ([dampers]), the other not")
+    missing = [n for n in _run_variables(model) if n not in idata.posterior]
+    if missing:
+        raise UsageError(f"{run_path}: no posterior variable {missing[0]} of the model {model.path}'s dampers "
+                         f"({', '.join(d.name for d in model.dampers.dampers)})")
+    index, rep = write_multi_report(idata, out, run_name=run_path.name, model=model, dpi=args.dpi)
+    print(f"wrote {index} ({len(rep.files)} files in {out})")
+    if not rep.gate.earned:
+        print(rep.gate.headline("the report's numbers"))
+    for name, tab in rep.floor_tables.items():
+        best = max(tab, key=tab.get)
+        print(("(not converged: not a finding) " if not rep.gate.earned else "")
+              + f"floor posterior of damper {name}: most probable floor {best} ({100 * tab[best]:.1f} %)")
+    return 0
+
+
+def _run_variables(model) -> tuple:
+    from tmd_bayes.inference.multi import run_names
+
+    cont, floors = run_names(model.dampers)
+    return cont + floors

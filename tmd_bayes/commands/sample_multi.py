@@ -89,23 +89,11 @@ def _summary_and_gate(idata, model, shows) -> bool:
 def _print_design(model, idata, earned: bool) -> None:
     """The posterior-mean design (each damper's mean m_d, k_d, c_d; a placed damper on its most probable floor)
     and its top-floor peak / RMS against no damper."""
-    from tmd_bayes.inference.multi import masses_of, run_names
+    from tmd_bayes.inference.multi import mean_design
     from tmd_bayes.physics.simulate import simulate
 
     ds = model.dampers
-    names = run_names(ds)[0]
-    draws = np.stack([idata.posterior[n].values for n in names], axis=-1).reshape(-1, len(names))
-    mean = draws.mean(axis=0)
-    if ds.mass_budget is None:
-        m, kd, cd = mean[0::3], mean[1::3], mean[2::3]
-    else:  # the mean of the derived masses (they sum to the budget), and of each k_d, c_d
-        m, kd, cd = masses_of(draws, ds.k, ds.mass_budget).mean(axis=0), mean[ds.k - 1::2], mean[ds.k::2]
-    th = np.column_stack([m, kd, cd])
-    floors = list(ds.floors)
-    for i, d in enumerate(ds.dampers):
-        if f"floor_{d.name}" in idata.posterior:
-            v, c = np.unique(idata.posterior[f"floor_{d.name}"].values, return_counts=True)
-            floors[i] = int(v[np.argmax(c)])
+    th, floors = mean_design(idata, ds)
     record = model.record()
     base = simulate(model.building, None, record, substeps=model.substeps)
     r = simulate(model.building, ds.tmds(model.building, th, floors), record, substeps=model.substeps)
@@ -116,8 +104,10 @@ def _print_design(model, idata, earned: bool) -> None:
     for d, f, row in zip(ds.dampers, floors, th):
         print(f"  {d.name:<12} floor {f:>3}  m_d {row[0]:.4f}  k_d {row[1]:.4f} MN/m  c_d {row[2]:.4f} MN·s/m")
     if r.stable:
-        print(f"  peak {r.peak():.4f} m ({100 * (1 - r.peak() / base.peak()):.1f} % less), RMS {r.rms():.4f} m "
-              f"({100 * (1 - r.rms() / base.rms()):.1f} % less)")
+        from tmd_bayes.report.multi import change_words
+
+        print(f"  peak {r.peak():.4f} m ({change_words(r.peak(), base.peak())}), RMS {r.rms():.4f} m "
+              f"({change_words(r.rms(), base.rms())})")
     else:
         print("  RK4 unstable for the posterior-mean design")
 

@@ -31,7 +31,8 @@ from tmd_bayes.physics.structure import MEGA, Building
 
 __all__ = ["shares", "share_fractions", "MultiLikelihood", "MultiPrior", "parameter_names", "initial_theta",
            "initial_step", "sample_mh_multi", "likelihood_from_model", "prior_from_model", "masses_of",
-           "MultiDamperError", "SHARE_STEP", "run_names", "run_gate"]
+           "MultiDamperError", "SHARE_STEP", "run_names", "run_gate",
+           "mean_design", "parameter_units"]
 
 #: default MH proposal sd of a stick-breaking fraction v_i
 SHARE_STEP = 0.05
@@ -346,3 +347,33 @@ def run_gate(idata, model, *, summary=None):
         supports = prior_from_model(model).supports(cont)
     return check_run(idata, params=cont + floors, summary=summary, draw_names=cont, supports=supports,
                      bins=model.sampler.bins)
+
+
+def mean_design(idata, ds) -> tuple[np.ndarray, tuple]:
+    """The posterior-mean design of a K-damper or placement run: ((K, 3) θ in the paper's units -- each
+    damper's mean m_d (with a budget: the mean of the derived masses, which sum to it), k_d, c_d --, the floors:
+    a fixed damper's own, a placed damper's most probable floor)."""
+    names = run_names(ds)[0]
+    draws = np.stack([np.asarray(idata.posterior[n].values, float) for n in names], axis=-1).reshape(-1, len(names))
+    mean = draws.mean(axis=0)
+    if ds.k == 1 or ds.mass_budget is None:
+        m, kd, cd = mean[0::3], mean[1::3], mean[2::3]
+    else:
+        m, kd, cd = masses_of(draws, ds.k, ds.mass_budget).mean(axis=0), mean[ds.k - 1::2], mean[ds.k::2]
+    floors = list(ds.floors)
+    for i, d in enumerate(ds.dampers):
+        if f"floor_{d.name}" in idata.posterior:
+            v, c = np.unique(idata.posterior[f"floor_{d.name}"].values, return_counts=True)
+            floors[i] = int(v[np.argmax(c)])
+    return np.column_stack([m, kd, cd]), tuple(floors)
+
+
+def parameter_units(names) -> dict:
+    """{name: units} of the run's parameters (``m_d_top`` -> the unit of m_d; ``v_i``: a share fraction)."""
+    from tmd_bayes.inference.params import PARAM_NAMES, PARAM_UNITS
+
+    out = {}
+    for n in names:
+        base = next((p for p in PARAM_NAMES if n == p or n.startswith(p + "_")), None)
+        out[n] = PARAM_UNITS[base] if base else "stick-breaking fraction of the mass budget"
+    return out

@@ -37,8 +37,8 @@ from pytensor.graph.basic import Apply
 from tmd_bayes.errors import UsageError
 from tmd_bayes.inference.gradient import value_and_grad
 from tmd_bayes.inference.multi import (initial_theta, likelihood_from_model, masses_of, parameter_names,
-                                       prior_from_model)
-from tmd_bayes.inference.params import PARAM_NAMES, PARAM_UNITS
+                                       parameter_units, prior_from_model)
+from tmd_bayes.inference.params import PARAM_NAMES
 from tmd_bayes.inference.placement import PlacementLikelihood
 from tmd_bayes.inference.priors import JointPrior
 from tmd_bayes.inference.pymc_model import LogLikeGradOp, LogLikeOp, StatusCounter, _MemoOp, pymc_prior
@@ -109,15 +109,6 @@ class PlacementOp(_MemoOp):
             return [pt.zeros_like(theta), DisconnectedType()()]
         _, grad = self(theta, floors)
         return [g_ll * grad, DisconnectedType()()]
-
-
-def parameter_units(names) -> dict:
-    """{name: units} of the run's parameters (``m_d_top`` -> the unit of m_d; ``v_i``: a share fraction)."""
-    out = {}
-    for n in names:
-        base = next((p for p in PARAM_NAMES if n == p or n.startswith(p + "_")), None)
-        out[n] = PARAM_UNITS[base] if base else "stick-breaking fraction of the mass budget"
-    return out
 
 
 def _prior_rvs(ds, prior, names):
