@@ -245,3 +245,99 @@ def test_sample_command_nuts_with_placement(tmp_path, elcentro, capsys):
     assert set(np.unique(idata.posterior["floor_tmd"].values)) <= {1, 2, 3}
     assert "floor_index_tmd" not in idata.posterior
     assert (tmp_path / "run.floors.png").read_bytes()[:4] == b"\x89PNG"
+
+
+@pytest.mark.parametrize("dampers", [pytest.param(TWO.format(budget="mass_budget = 0.03"), marks=pytest.mark.slow),
+                                     PLACED])
+def test_report_of_an_mh_run_with_two_or_placed_dampers(tmp_path, elcentro, capsys, dampers):
+    import csv
+
+    p = _write(tmp_path, elcentro, dampers.replace("floor = 3\ninitial", "floor = 2\ninitial"))
+    run = tmp_path / "run.nc"
+    assert main(["sample", str(p), "--no-progress", "--iterations", "400", "--out", str(run)]) == 0
+    capsys.readouterr()
+    assert main(["report", str(run), "--out", str(tmp_path / "rep")]) == 0
+    text = capsys.readouterr().out
+    assert "NOT CONVERGED" in text  # 400 iterations
+    page = (tmp_path / "rep" / "index.html").read_text()
+    assert page.index("NOT CONVERGED") < page.index("Convergence</h2>")
+    assert "Not a finding (the chains fail the gate)" in page
+    rows = list(csv.DictReader(open(tmp_path / "rep" / "designs.csv")))
+    assert rows[-1]["design" if "design" in rows[-1] else "damper"] == "none"
+    if "floors" in dampers:
+        assert "floor posterior of damper tmd" in text
+        fl = list(csv.DictReader(open(tmp_path / "rep" / "floors.csv")))
+        assert [int(r["floor"]) for r in fl] == [1, 2, 3]
+        assert sum(float(r["probability"]) for r in fl) == pytest.approx(1.0)
+        assert "floor of damper" not in page or (tmp_path / "rep" / "posterior.png").is_file()
+    else:
+        assert {r["damper"] for r in rows} == {"a", "b", "none"}
+    # a --grid is one damper's: refused with one line
+    assert main(["report", str(run), "--out", str(tmp_path / "rep2"), "--grid", "8"]) == 2
+    assert "--grid 8" in capsys.readouterr().err
+
+
+ONE = """
+[tmd]
+floor = 3
+[priors.m_d]
+family = "truncnormal"
+mu = 0.03
+sd = 0.01
+[priors.k_d]
+family = "truncnormal"
+mu = 3.7
+sd = 1.5
+[priors.c_d]
+family = "truncnormal"
+mu = 0.2
+sd = 0.1
+[sampler]
+iterations = 300
+burn = 0.2
+chains = 1
+seed = 3
+initial = { m_d = 0.03, k_d = 3.7, c_d = 0.2 }
+step = { m_d = 0.005, k_d = 0.5, c_d = 0.05 }
+"""
+
+
+def _study(tmp_path, elcentro, model_text, axes):
+    rec = elcentro.segment(2.5)
+    np.savetxt(tmp_path / "rec.txt", rec.acc)
+    (tmp_path / "m.toml").write_text(BUILDING.format(dt=rec.dt) + model_text)
+    p = tmp_path / "study.toml"
+    p.write_text('[study]\nmodel = "m.toml"\nseed = 4\n[study.axes]\n' + axes)
+    return p
+
+
+def test_study_floor_axis_all_is_every_floor_and_a_case_runs_on_its_floor(tmp_path, elcentro):
+    from tmd_bayes.workflows.study import load_study, run_case
+
+    st = load_study(_study(tmp_path, elcentro, ONE, '"tmd.floor" = "all"\n'))
+    assert [c.overrides["tmd.floor"] for c in st.cases] == [1, 2, 3]
+    c = st.cases[0]
+    res = run_case(c.id, st.model_text, st.model_path, c.overrides, st.sampler)
+    import json
+
+    from tmd_bayes.config import load_model_text
+    from tmd_bayes.inference.likelihood import Likelihood
+
+    m = load_model_text(st.model_text, st.model_path, overrides=c.overrides)
+    assert m.tmd_floor == 1
+    # the case's likelihood is the damper on floor 1: its start's log-likelihood differs from the top floor's
+    th = (0.03, 3.7, 0.2)
+    top = load_model_text(st.model_text, st.model_path, overrides=st.cases[2].overrides)
+    assert Likelihood.from_model(m)(th) != Likelihood.from_model(top)(th)
+    assert json.loads(json.dumps(res.summary))["mean"]
+
+
+def test_study_floor_axis_all_with_a_floors_axis_and_several_dampers_are_refused(tmp_path, elcentro, capsys):
+    from tmd_bayes.workflows.study import StudyError, load_study
+
+    with pytest.raises(StudyError, match='"tmd.floor" = "all" and the axis "building.floors"'):
+        load_study(_study(tmp_path, elcentro, ONE, '"tmd.floor" = "all"\n"building.floors" = [3, 4]\n'))
+    p = _study(tmp_path, elcentro, TWO.format(budget="") + PRIORS, '"dampers.a.floor" = "all"\n')
+    assert main(["study", str(p), "--out", str(tmp_path / "st"), "--no-progress"]) == 2
+    err = capsys.readouterr().err
+    assert "has 2 dampers" in err and len(err.strip().splitlines()) == 1

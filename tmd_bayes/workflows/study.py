@@ -368,7 +368,7 @@ def load_study(path: str | Path) -> Study:
         if key == "sampler.seed":
             raise StudyError(f'{path}: [study.axes] "sampler.seed": the case seeds come from [study] seed and '
                              f'the case id; vary [study] seed in separate studies')
-        vals = axes_t[key]
+        vals = _every_floor(path, key, axes_t, sets, base_doc)
         if not isinstance(vals, list) or not vals:
             raise StudyError(f'{path}: [study.axes] "{key}": expected a non-empty list of values')
         axes.append(Axis(key, tuple(vals), name, _axis_labels(path, key, vals, labels_t.get(key), not zipped)))
@@ -419,6 +419,21 @@ def load_study(path: str | Path) -> Study:
         cases.append(Case(cid, pos, values, overrides, cseed, case_key(model_text, overrides, sampler, cseed, data)))
     return Study(str(path), text, str(model_path), model_text, sampler, int(seed), zipped, dict(sets), tuple(axes),
                  tuple(cases), st.get("title", ""), st.get("description", ""))
+
+
+def _every_floor(path, key: str, axes_t: dict, sets: dict, base_doc: dict):
+    """An axis' values; a damper's floor axis (``"tmd.floor"`` or ``"dampers.NAME.floor"``) may be ``"all"``:
+    every floor of the building, 1 .. ``building.floors`` (which must not itself be an axis)."""
+    vals = axes_t[key]
+    if vals != "all" or not (key == "tmd.floor" or re.fullmatch(r"dampers\.[^.]+\.floor", key)):
+        return vals
+    if "building.floors" in axes_t:
+        raise StudyError(f'{path}: [study.axes] "{key}" = "all" and the axis "building.floors": give the floors as a '
+                         f'list (every building of the axis has its own floors)')
+    n = sets.get("building.floors", (base_doc.get("building") or {}).get("floors"))
+    if isinstance(n, bool) or not isinstance(n, int) or n < 1:
+        raise StudyError(f'{path}: [study.axes] "{key}" = "all": the model has no [building] floors = N to count')
+    return list(range(1, n + 1))
 
 
 def _strip_path(msg: str, model_path) -> str:
