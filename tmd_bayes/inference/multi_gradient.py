@@ -51,12 +51,12 @@ def state_matrix_and_derivatives_multi(building, tmds):
     return A, B, dA
 
 
-def share_jacobian(v) -> np.ndarray:
-    """ds/dv (K, K - 1) of the stick-breaking shares s(v) (:func:`tmd_bayes.inference.multi.shares`)."""
-    from tmd_bayes.inference.multi import shares
-
+def share_jacobian(v, s) -> np.ndarray:
+    """ds/dv (K, K - 1) of the stick-breaking shares s(v) (:func:`tmd_bayes.inference.multi.shares`), given
+    ``v`` and its shares ``s`` (handed in: :mod:`tmd_bayes.inference.multi` imports this module, not the other
+    way round)."""
     v = np.asarray(v, dtype=float)
-    s = shares(v)
+    s = np.asarray(s, dtype=float)
     K = s.size
     J = np.zeros((K, K - 1))
     for i in range(K):
@@ -104,7 +104,8 @@ def loglike_and_grad_multi(likelihood, theta):
         grad = g
     else:
         gm = g[0::3]
-        J = share_jacobian(th[:k - 1]) * likelihood.mass_budget
+        J = share_jacobian(th[:k - 1], si[:, 0] / (building.total_mass * likelihood.mass_budget)) * \
+            likelihood.mass_budget
         grad = np.concatenate([gm @ J, np.column_stack([g[1::3], g[2::3]]).ravel()])
     if not np.all(np.isfinite(grad)):
         return -np.inf, zero, STATUS_NONFINITE
