@@ -256,7 +256,7 @@ def test_report_of_an_mh_run_with_two_or_placed_dampers(tmp_path, elcentro, caps
     run = tmp_path / "run.nc"
     assert main(["sample", str(p), "--no-progress", "--iterations", "400", "--out", str(run)]) == 0
     capsys.readouterr()
-    assert main(["report", str(run), "--out", str(tmp_path / "rep")]) == 0
+    assert main(["report", str(run), "--out", str(tmp_path / "rep"), "--dpi", "30"]) == 0
     text = capsys.readouterr().out
     assert "NOT CONVERGED" in text  # 400 iterations
     page = (tmp_path / "rep" / "index.html").read_text()
