@@ -12,7 +12,10 @@ m_d,i = b s_i with the stick-breaking shares s_1 = v_1, s_i = v_i prod_(j<i) (1 
 (derived, posterior variables ``m_d_<name>``).
 
 The likelihood is the paper's top-displacement one, log L = -sum_t x_top[t]^2 / (2 σ^2), computed by the
-rank-K fast path (:class:`~tmd_bayes.physics.fast_multi.FastMultiModel`) with its dense fallback.
+rank-K fast path (:class:`~tmd_bayes.physics.fast_multi.FastMultiModel`) with its dense fallback; any other
+``[likelihood]`` objective (floor acceleration, drift, base shear, the strokes, a stroke limit: log L =
+-Σ_q Σ_n Σ_r y_q^2 / (2 σ_q^2), :mod:`tmd_bayes.inference.objective`) by the dense RK4 map of the assembled
+system with the rows of :mod:`tmd_bayes.physics.multi_outputs`; a stroke limit applies to every damper.
 """
 
 from __future__ import annotations
@@ -23,9 +26,10 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from tmd_bayes.errors import UserError
-from tmd_bayes.inference.likelihood import STATUS_OK, STATUS_OUT_OF_SUPPORT
+from tmd_bayes.inference.likelihood import STATUS_NONFINITE, STATUS_OK, STATUS_OUT_OF_SUPPORT, STATUS_STROKE
 from tmd_bayes.inference.priors import JointPrior
 from tmd_bayes.physics.fast_multi import FastMultiModel
+from tmd_bayes.physics.multi_outputs import MultiOutputs
 from tmd_bayes.physics.records import GroundMotion
 from tmd_bayes.physics.structure import MEGA, Building
 
@@ -108,6 +112,9 @@ class MultiLikelihood:
     substeps : int
     mass_budget : float or None
         Total mass fraction of the dampers (then θ holds K - 1 stick-breaking fractions instead of K masses).
+    objective : Objective, optional
+        :class:`tmd_bayes.inference.objective.Objective`; None or the paper's (top displacement, no stroke
+        limit) runs the rank-K fast path with ``sigma``, any other the dense rows (module doc).
     """
 
     building: Building
@@ -116,19 +123,22 @@ class MultiLikelihood:
     sigma: float
     substeps: int = 1
     mass_budget: float | None = None
+    objective: object = None
     fast: FastMultiModel = field(init=False, repr=False)
 
     def __post_init__(self):
         object.__setattr__(self, "floors", tuple(int(f) for f in self.floors))
+        if self.objective is not None and self.objective.is_paper:
+            object.__setattr__(self, "sigma", float(self.objective.terms[0].sigma))
+            object.__setattr__(self, "objective", None)
         object.__setattr__(self, "fast", FastMultiModel(self.building, self.record, self.floors, self.substeps))
+        if self.objective is not None:
+            object.__setattr__(self, "_outputs", MultiOutputs(self.building, self.record, self.floors,
+                                                              self.objective, self.substeps))
 
     @property
     def k(self) -> int:
         return len(self.floors)
-
-    @property
-    def objective(self):
-        return None
 
     def theta_si(self, theta) -> np.ndarray | None:
         """(K, 3) SI (kg, N/m, N s/m) of θ, or None outside the support (a mass or stiffness <= 0, a damping
@@ -148,6 +158,14 @@ class MultiLikelihood:
         si = self.theta_si(theta)
         if si is None:
             return -math.inf, STATUS_OUT_OF_SUPPORT
+        if self.objective is not None:
+            ss, peaks, st = self._outputs.run(si)
+            if st != STATUS_OK:
+                return -math.inf, int(st)
+            if self.objective.stroke_limit is not None and float(np.max(peaks)) > self.objective.stroke_limit:
+                return -math.inf, STATUS_STROKE
+            ll = -0.5 * ss
+            return (ll, STATUS_OK) if math.isfinite(ll) else (-math.inf, STATUS_NONFINITE)
         _, st, ss, _ = self.fast.run(si, want_y=False)
         if st != STATUS_OK:
             return -math.inf, int(st)
@@ -155,6 +173,17 @@ class MultiLikelihood:
 
     def __call__(self, theta) -> float:
         return self.evaluate(theta)[0]
+
+    def peak_stroke(self, theta) -> float:
+        """The largest peak stroke over the dampers at θ, m (nan where the response is not OK)."""
+        si = self.theta_si(theta)
+        if si is None:
+            return float("nan")
+        from tmd_bayes.physics.multi_outputs import multi_histories
+
+        out, st = multi_histories(self.building, self.fast.tmds(si), self.record, ["stroke"],
+                                  substeps=self.substeps)
+        return float(np.max(np.abs(out["stroke"]))) if st == STATUS_OK else float("nan")
 
     def top_response(self, theta):
         """(top-floor displacement (N,) m or None, status) of θ."""
@@ -208,21 +237,18 @@ class MultiPrior:
 
 
 def likelihood_from_model(model) -> MultiLikelihood:
-    """The likelihood of a model with several dampers (one record, the top-displacement objective)."""
+    """The likelihood of a model with several dampers (one record; the model's ``[likelihood]`` objective)."""
     ds = model.dampers
     if ds is None:
         raise MultiDamperError(f"{model.path}: one damper: use tmd_bayes.inference.likelihood.Likelihood")
     if model.is_suite:
         raise MultiDamperError(f"{model.path}: [record] suite with several dampers is not supported yet")
     obj = model.objective
-    if obj is not None and not (len(obj.terms) == 1 and obj.terms[0].quantity == "top_displacement"
-                                and obj.stroke_limit is None):
-        raise MultiDamperError(f"{model.path}: [likelihood]: several dampers take the paper's objective "
-                               f"(sigma_m on the top displacement) only, so far")
     if model.method != "rk4":
         raise MultiDamperError(f"{model.path}: [simulation] method = {model.method}: several dampers sample with "
                                f"RK4 only")
-    return MultiLikelihood(model.building, model.record(), ds.floors, model.sigma, model.substeps, ds.mass_budget)
+    return MultiLikelihood(model.building, model.record(), ds.floors, model.sigma, model.substeps, ds.mass_budget,
+                           obj)
 
 
 def prior_from_model(model) -> MultiPrior:

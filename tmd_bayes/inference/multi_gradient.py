@@ -70,7 +70,11 @@ def share_jacobian(v) -> np.ndarray:
 
 def loglike_and_grad_multi(likelihood, theta):
     """(log L, d log L / dθ, status) for a :class:`~tmd_bayes.inference.multi.MultiLikelihood` at θ (its
-    parameterisation: 3K, or 3K - 1 with a mass budget); the gradient is zero wherever log L is -inf."""
+    parameterisation: 3K, or 3K - 1 with a mass budget); the gradient is zero wherever log L is -inf.
+    The paper's top-displacement objective only (a likelihood with another objective raises ValueError)."""
+    if getattr(likelihood, "objective", None) is not None:
+        raise ValueError("loglike_and_grad_multi: the exact gradient with several dampers is the top-displacement "
+                         "objective's only (this likelihood has another [likelihood] objective)")
     th = np.asarray(theta, dtype=float)
     zero = np.zeros(th.size)
     si = likelihood.theta_si(th)

@@ -38,8 +38,10 @@ FLOOR_MOVE = 0.2
 
 @dataclass(frozen=True, eq=False)
 class PlacementLikelihood:
-    """log L(θ, floors): the top-displacement misfit for the dampers on ``floors`` (1-based, one per damper).
-    θ as :mod:`tmd_bayes.inference.multi` for K >= 2 dampers, (m_d, k_d, c_d) for one."""
+    """log L(θ, floors): the misfit for the dampers on ``floors`` (1-based, one per damper): the paper's top
+    displacement, or ``objective`` (:class:`tmd_bayes.inference.objective.Objective`, e.g. the floor
+    acceleration) where given. θ as :mod:`tmd_bayes.inference.multi` for K >= 2 dampers, (m_d, k_d, c_d) for
+    one."""
 
     building: object
     record: object
@@ -48,6 +50,7 @@ class PlacementLikelihood:
     substeps: int = 1
     mass_budget: float | None = None
     _cache: dict = field(default_factory=dict, repr=False)
+    objective: object = None
 
     def model(self, floors):
         """The likelihood of one floor set (cached)."""
@@ -55,9 +58,11 @@ class PlacementLikelihood:
         lk = self._cache.get(key)
         if lk is None:
             if self.k == 1:
-                lk = Likelihood(self.building, self.record, self.sigma, key[0], self.substeps)
+                lk = Likelihood(self.building, self.record, self.sigma, key[0], self.substeps,
+                                objective=self.objective)
             else:
-                lk = MultiLikelihood(self.building, self.record, key, self.sigma, self.substeps, self.mass_budget)
+                lk = MultiLikelihood(self.building, self.record, key, self.sigma, self.substeps, self.mass_budget,
+                                     self.objective)
             self._cache[key] = lk
         return lk
 
@@ -165,7 +170,8 @@ def sample_placement(model, *, chains=None, iterations=None, burn=None, thin=Non
 
     ds = model.dampers
     K = ds.k
-    lk = PlacementLikelihood(model.building, model.record(), model.sigma, K, model.substeps, ds.mass_budget)
+    lk = PlacementLikelihood(model.building, model.record(), model.sigma, K, model.substeps, ds.mass_budget,
+                             objective=model.objective)
     if K == 1:
         prior = JointPrior.from_config(ds.dampers[0].priors)
         names = ("m_d", "k_d", "c_d")
