@@ -19,7 +19,6 @@ from dataclasses import dataclass, field
 
 import numpy as np
 from numba import njit
-from threadpoolctl import threadpool_limits
 
 from tmd_bayes.physics import _kernels as kern
 from tmd_bayes.physics.integrators import rk4_map, rk4_spectral_radius
@@ -160,9 +159,8 @@ def dense_rows_misfit(PhiT, G0, G1, u, C, D, sd, sf, peaks):  # pragma: no cover
 def _maps(building, tmds, dt, substeps):
     M, Cm, Km = assemble_dampers(building, tmds)
     A, B = state_space(M, Cm, Km)
-    with threadpool_limits(1):
-        rho = rk4_spectral_radius(A, dt, substeps)
-        Phi, G0, G1 = rk4_map(A, B, dt, substeps)
+    rho = rk4_spectral_radius(A, dt, substeps)  # small matrices: the caller's single-threaded BLAS (no
+    Phi, G0, G1 = rk4_map(A, B, dt, substeps)   # threadpool_limits per θ: it costs more than the work)
     return A, B, Phi, G0, G1, rho
 
 
