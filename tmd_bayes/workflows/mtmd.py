@@ -69,7 +69,7 @@ class MTMDSettings:
 
     counts: tuple = (1, 2, 3, 5)
     mass_fraction: float = 0.03
-    iterations: int = 12_000
+    iterations: int = 6_000
     chains: int = 4
     burn: float = 0.25
     seed: int = 20230501
@@ -455,7 +455,7 @@ def _p(pse) -> str:
 
 
 def _pp(x) -> str:
-    return f"{100 * x:+.1f} points"
+    return f"{100 * x + 0.0:+.1f} points"  # + 0.0: no "-0.0"
 
 
 def finding_lines(designs, stats, worse, excluded, n_records: int, draws: int) -> list[str]:
@@ -477,16 +477,20 @@ def finding_lines(designs, stats, worse, excluded, n_records: int, draws: int) -
         if d.k == 1 and d.source == "tuned":
             continue
         r = stats[i + 1]
-        dp = r["peak_median_reduction"] - r0["peak_median_reduction"]
-        dr = r["rms_median_reduction"] - r0["rms_median_reduction"]
-        word = "more" if dp > 0 else ("less" if dp < 0 else "as much")
+        dp = round(r["peak_median_reduction"] - r0["peak_median_reduction"], 3)  # as printed: 0.1 points
+        dr = round(r["rms_median_reduction"] - r0["rms_median_reduction"], 3)
+        word = "more" if dp > 0 else ("less" if dp < 0 else "the same to 0.1 points")
         what = "the MH posterior-mean design (gate passed)" if d.source == "mh" else "the classical MTMD rule"
         pw, pw0 = worse[i]["peak_suite"], worse[ref]["peak_suite"]
+        gap = abs(pw[0] - pw0[0])
+        within = gap <= 2.0 * math.hypot(pw[1], pw0[1])
+        cmp_ = ("within two standard errors of each other: not distinguished by these draws" if within else
+                ("lower" if pw[0] < pw0[0] else "higher") + " by more than two standard errors")
         lines.append(f"{d.label} ({what}): over the {n_records} suite records the median peak drops "
                      f"{_pct(r['peak_median_reduction'])} ({_pp(dp)} vs the single tuned damper: {word}), the "
                      f"median RMS {_pct(r['rms_median_reduction'])} ({_pp(dr)}); on {draws} uncertain buildings, "
                      f"each under a suite record, P(peak worse than no damper) = {_p(pw)} (single tuned: "
-                     f"{_p(pw0)}).")
+                     f"{_p(pw0)}; {cmp_}).")
     return lines
 
 
@@ -703,7 +707,8 @@ def write_page(res: MTMDResult, model, folder: Path, *, dpi: int = 90, command: 
                 + [float(res.draws["peak"][d, i]) for d in range(len(names))]
                 for i in range(len(res.draws["x"]))])
     page.para("Files: comparison.csv (the table above), designs.csv, detuning.csv, suite_records.csv (one row per "
-              "record and design), stiffness_draws.csv (each draw's multiplier and peaks), placement_floors.csv; "
+              "record and design), stiffness_draws.csv (each draw's multiplier, its suite record and El Centro peaks), "
+              "placement_floors.csv; "
               "timings: " + ", ".join(f"{k} {v:.1f} s" for k, v in res.timings.items()), "note")
     index = folder / "index.html"
     index.write_text(page.render(), encoding="utf-8")
