@@ -67,7 +67,7 @@ def run(args: argparse.Namespace) -> int:
     from tmd_bayes.report.html import fmt
 
     rows = main_table(res)
-    cols = [0, 1, 3, 4, 5, 6, 7, 8, 12]
+    cols = [0, 1, 3, 4, 5, 6, 7, 8, 11, 12, 14]
     head = [TABLE_HEADER[i] for i in cols]
     cells = [[c if isinstance(c, str) else fmt(c) for c in (r[i] for i in cols)] for r in rows]
     w = [max(len(h), *(len(c[j]) for c in cells)) for j, h in enumerate(head)]
