@@ -341,3 +341,22 @@ def test_study_floor_axis_all_with_a_floors_axis_and_several_dampers_are_refused
     assert main(["study", str(p), "--out", str(tmp_path / "st"), "--no-progress"]) == 2
     err = capsys.readouterr().err
     assert "has 2 dampers" in err and len(err.strip().splitlines()) == 1
+
+
+ACCEL = '[likelihood.acceleration]\nsigma_m_per_s2 = 6.0\n'
+
+
+@pytest.mark.parametrize("dampers,sampler", [(TWO.format(budget=""), "nuts"), (PLACED, "nuts"), (PLACED, "metropolis")])
+def test_another_objective_is_refused_where_the_gradient_or_the_placement_op_would_ignore_it(tmp_path, elcentro,
+                                                                                           capsys, dampers, sampler):
+    """The exact K-damper gradient and the placement Op are the top displacement's: with the acceleration
+    objective NUTS (any [dampers] model) and a PyMC placement run are refused (exit 2, one line), not run on
+    another objective than the file's; MH takes it."""
+    text = _write(tmp_path, elcentro, dampers).read_text()
+    text = text.replace("[likelihood]\nsigma_m = 0.01\n", '[likelihood]\nquantity = "acceleration"\n', 1) + ACCEL
+    p = tmp_path / "m.toml"
+    p.write_text(text)
+    assert main(["sample", str(p), "--sampler", sampler, "--no-progress"]) == 2
+    err = capsys.readouterr().err
+    assert "another [likelihood] objective" in err and "--sampler mh" in err
+    assert len(err.strip().splitlines()) == 1

@@ -236,8 +236,13 @@ def pymc_problem(model, sampler: str) -> PymcProblem:
         raise UsageError(f"--sampler {sampler}: a damper's floor is sampled (placement, [dampers.NAME] floors); "
                          f"PyMC takes it with --sampler {' or '.join(PLACEMENT_SAMPLERS)} (a compound step with "
                          f"CategoricalGibbsMetropolis on the floor)")
+    other = getattr(likelihood_from_model(model), "objective", None) is not None  # its refusals: suite, method
+    if other and (sampler == "nuts" or ds.placed):
+        raise UsageError(f"--sampler {sampler}: a [dampers] model (several or placed dampers) with another [likelihood] objective than the top-floor "
+                         f"displacement: the exact gradient{' and the placement Op' if ds.placed else ''} cover "
+                         f"the top displacement only; use --sampler mh"
+                         + ("" if ds.placed else " (or metropolis, demetropolisz, smc: no gradient)"))
     if ds.placed:
-        likelihood_from_model(model)  # the same refusals as the fixed-floor model (suite, objective, method)
         lk = PlacementLikelihood(model.building, model.record(), model.sigma, ds.k, model.substeps, ds.mass_budget)
         prior = JointPrior.from_config(ds.dampers[0].priors) if ds.k == 1 else prior_from_model(model)
     else:
