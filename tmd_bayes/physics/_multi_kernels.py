@@ -119,26 +119,6 @@ def rest_sums(j, delta, mu, lam, W, lo, hi, H, D, nrows, nder, val, der):
 
 
 @_jit
-def all_sums(mu, lam, W, nrows, nder, val, der):
-    """Sums over all 2n poles at mu directly (the damper roots, which have no anchor pole)."""
-    n = lam.size
-    for r in range(nrows):
-        val[r] = 0j
-    for r in range(nder):
-        der[r] = 0j
-    for s in range(2):
-        for i in range(n):
-            li = lam[i] if s == 0 else lam[i].conjugate()
-            t = _inv(mu - li)
-            t2 = t * t
-            for r in range(nrows):
-                c = W[r, i] if s == 0 else W[r, i].conjugate()
-                val[r] += c * t
-                if r < nder:
-                    der[r] -= c * t2
-
-
-@_jit
 def pole_sums(jd, mu, lam, W, lo, hi, H, D, nrows, nder, val, der):
     """Sums over all 2n poles at mu (a damper root) written around its nearest pole jd: :func:`rest_sums` at
     delta = mu - l_jd plus pole jd's own term (so the far poles come from the Taylor series, not O(n))."""
@@ -206,31 +186,52 @@ def lu_solve(A, m, piv, dinv, b):
 
 
 @_jit
-def trace_inv_prod(A, Ap, m, piv, col):
-    """tr(A^-1 A') for A[:m, :m] (overwritten by its LU); (value, ok): ok False when A is exactly singular.
-    ``col`` (>= 2m) is scratch."""
-    dinv = col[m:]
-    if not lu(A, m, piv, dinv):
-        return 0j, False
+def logdet_derivative(A, Ap, m, piv):
+    """d/dmu log det A for A[:m, :m] with derivative Ap[:m, :m] (both overwritten): Gaussian elimination with
+    partial pivoting carried in dual numbers (the derivative of every pivot along), the sum of pivot' / pivot.
+    (value, ok): ok False when a pivot is exactly zero (A singular: the iterate is on a root)."""
     t = 0j
-    for c in range(m):
-        for i in range(m):
-            col[i] = Ap[i, c]
-        lu_solve(A, m, piv, dinv, col)
-        t += col[c]
+    for k in range(m):
+        p = k
+        best = _abs2(A[k, k])
+        for i in range(k + 1, m):
+            v = _abs2(A[i, k])
+            if v > best:
+                best = v
+                p = i
+        piv[k] = p
+        if best == 0.0:
+            return 0j, False
+        if p != k:
+            for c in range(k, m):
+                tmp = A[k, c]
+                A[k, c] = A[p, c]
+                A[p, c] = tmp
+                tmp = Ap[k, c]
+                Ap[k, c] = Ap[p, c]
+                Ap[p, c] = tmp
+        inv = _inv(A[k, k])
+        dk = Ap[k, k]
+        t += dk * inv
+        for i in range(k + 1, m):
+            l = A[i, k] * inv
+            lp = (Ap[i, k] - l * dk) * inv
+            for c in range(k + 1, m):
+                akc = A[k, c]
+                A[i, c] -= l * akc
+                Ap[i, c] -= lp * akc + l * Ap[k, c]
     return t, True
 
 
 @_jit
-def null_vector(A, m, piv, z):
+def null_vector(A, m, piv, z, dinv):
     """A null vector of the (numerically) singular A[:m, :m] (overwritten) by two steps of inverse iteration,
-    into z[:m], scaled to max |z| = 1; returns False when it is not finite."""
+    into z[:m], scaled to max |z| = 1; returns False when it is not finite. ``dinv`` (>= m) is scratch."""
     scale = 0.0
     for i in range(m):
         for c in range(m):
             scale = max(scale, _abs2(A[i, c]))
     tiny = 1e-300 + 1e-30 * np.sqrt(scale)
-    dinv = np.empty(m, dtype=np.complex128)
     lu(A, m, piv, dinv)
     for k in range(m):
         if _abs2(A[k, k]) < tiny * tiny:
@@ -272,8 +273,7 @@ def _matrices(K, gi, val, der, mu, md, kk, cc, A, Ap):
 
 
 @_jit
-def _evaluate(i, anc, cen, dl, lam, W, lo, hi, H, D, U, gi, md, kk, cc, dlo, dhi, jan, ng, val, der, A, Ap, piv,
-              col):
+def _evaluate(i, anc, cen, dl, lam, W, lo, hi, H, D, U, gi, md, kk, cc, dlo, dhi, jan, ng, val, der, A, Ap, piv):
     """Log-derivative of root i's local function f = det E prod_(window poles) (mu - l_q) prod_a k_a(mu) md_a mu^2
     (for an anchored root p(d) instead of det E (mu - l_j)): (value, ok). Its zeros near the window are the
     roots anchored at the window's poles and the K damper roots with their conjugates, which is what
@@ -294,11 +294,11 @@ def _evaluate(i, anc, cen, dl, lam, W, lo, hi, H, D, U, gi, md, kk, cc, dlo, dhi
             Ap[K, a] = 0j
         A[K, K] = -d
         Ap[K, K] = -1.0 + 0j
-        t, ok = trace_inv_prod(A, Ap, K + 1, piv, col)
+        t, ok = logdet_derivative(A, Ap, K + 1, piv)
         return t + sn + fac, ok
     pole_sums(jan[i], mu, lam, W, lo, hi, H, D, ng, ng, val, der)
     fac = _matrices(K, gi, val, der, mu, md, kk, cc, A, Ap)
-    t, ok = trace_inv_prod(A, Ap, K, piv, col)
+    t, ok = logdet_derivative(A, Ap, K, piv)
     for q in range(dlo[i], dhi[i] + 1):
         t += _inv(mu - lam[q])
     return t + fac, ok
@@ -420,7 +420,7 @@ def solve(lam, W, lo, hi, H, D, U, Pt, Qv, gi, mf, md, kk, cc, roots, resid):
             if done[i]:
                 continue
             lg, ok = _evaluate(i, anc, cen, dl, lam, W, lo, hi, H, D, U, gi, md, kk, cc, dlo, dhi, jan, ng, val,
-                               der, A, Ap, piv, col)
+                               der, A, Ap, piv)
             if not ok:  # exactly on a root
                 done[i] = True
                 continue
@@ -517,7 +517,7 @@ def solve(lam, W, lo, hi, H, D, U, Pt, Qv, gi, mf, md, kk, cc, roots, resid):
                 A[K, a] = U[a, j]
             A[K, K] = -d
             # Ap (E_r') is kept: null_vector overwrites A only
-            if not null_vector(A, K + 1, piv, z):
+            if not null_vector(A, K + 1, piv, z, dinv0):
                 return 0, NONFINITE, sweeps
             t = z[K]
             xt = Pt[j] * t
@@ -526,7 +526,7 @@ def solve(lam, W, lo, hi, H, D, U, Pt, Qv, gi, mf, md, kk, cc, roots, resid):
         else:
             pole_sums(jan[i], mu, lam, W, lo, hi, H, D, nw, ng, val, der)
             _matrices(K, gi, val, der, mu, md, kk, cc, A, Ap)
-            if not null_vector(A, K, piv, z):
+            if not null_vector(A, K, piv, z, dinv0):
                 return 0, NONFINITE, sweeps
             xt = 0j
             qs = 0j
