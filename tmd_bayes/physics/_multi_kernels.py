@@ -59,6 +59,11 @@ IDENTITY = 5
 NONFINITE = 6
 
 MAXIT = sec.MAXIT
+#: relative Aberth correction below which a root leaves the iteration (the error left is about its square or
+#: cube); each root is then verified where its residue is computed (VERIFY_TOL, see :func:`solve`)
+CONV_TOL = 1e-7
+VERIFY_TOL = 1e-13
+VERIFY_TRIES = 2
 STEP_MAX = 0.1  # largest Aberth step, relative to |mu|
 
 
@@ -455,7 +460,7 @@ def solve(lam, W, lo, hi, H, D, U, Pt, Qv, gi, mf, md, kk, cc, roots, resid):
             mu = cen[i] + dn
             if anc[i] < 0 and mu.imag <= 1e-6 * np.sqrt(_abs2(mu)):
                 return 0, NOT_CONVERGED, it  # a damper root heads for the real axis
-            if _abs2(corr) <= sec.CONV_TOL * sec.CONV_TOL * _abs2(mu):
+            if _abs2(corr) <= CONV_TOL * CONV_TOL * _abs2(mu):
                 done[i] = True
             else:
                 left += 1
@@ -503,41 +508,65 @@ def solve(lam, W, lo, hi, H, D, U, Pt, Qv, gi, mf, md, kk, cc, roots, resid):
     if abs(tr) > sec.IDENT_TOL * sscale or abs(lp - lref) > sec.IDENT_TOL * (1.0 + abs(lref)):
         return 0, IDENTITY, sweeps
     # ---- residues of the top floor ----------------------------------------------------------------------------
+    # each root is checked where its residue is computed: the Newton correction of the Rayleigh quotient of
+    # its null vector z, delta = z^T B z / z^T B' z (B complex symmetric), must be below VERIFY_TOL |mu|, else
+    # it is applied and the residue computed again (the iteration stops at CONV_TOL, which leaves an error of
+    # about CONV_TOL^2 to CONV_TOL^3: below VERIFY_TOL but for a root in a tight cluster)
     z = np.empty(K + 1, dtype=np.complex128)
+    B0 = np.empty((K + 1, K + 1), dtype=np.complex128)
     for i in range(nr):
-        d = dl[i]
-        mu = cen[i] + d
         j = anc[i]
-        im2 = _inv(mu * mu)
-        if j >= 0:
-            rest_sums(j, d, mu, lam, W, lo, hi, H, D, nw, ng, val, der)
-            _matrices(K, gi, val, der, mu, md, kk, cc, A, Ap)
-            for a in range(K):
-                A[a, K] = U[a, j]
-                A[K, a] = U[a, j]
-            A[K, K] = -d
+        m = K + 1 if j >= 0 else K
+        for attempt in range(VERIFY_TRIES + 1):
+            d = dl[i]
+            mu = cen[i] + d
+            im2 = _inv(mu * mu)
+            if j >= 0:
+                rest_sums(j, d, mu, lam, W, lo, hi, H, D, nw, ng, val, der)
+                _matrices(K, gi, val, der, mu, md, kk, cc, A, Ap)
+                for a in range(K):
+                    A[a, K] = U[a, j]
+                    A[K, a] = U[a, j]
+                A[K, K] = -d
+            else:
+                pole_sums(jan[i], mu, lam, W, lo, hi, H, D, nw, ng, val, der)
+                _matrices(K, gi, val, der, mu, md, kk, cc, A, Ap)
+            for a in range(m):
+                for b in range(m):
+                    B0[a, b] = A[a, b]
             # Ap (E_r') is kept: null_vector overwrites A only
-            if not null_vector(A, K + 1, piv, z, dinv0):
+            if not null_vector(A, m, piv, z, dinv0):
                 return 0, NONFINITE, sweeps
-            t = z[K]
-            xt = Pt[j] * t
-            qs = Qv[j] * t
-            ee = -t * t
-        else:
-            pole_sums(jan[i], mu, lam, W, lo, hi, H, D, nw, ng, val, der)
-            _matrices(K, gi, val, der, mu, md, kk, cc, A, Ap)
-            if not null_vector(A, K, piv, z, dinv0):
+            if j >= 0:
+                t = z[K]
+                xt = Pt[j] * t
+                qs = Qv[j] * t
+                ee = -t * t
+            else:
+                xt = 0j
+                qs = 0j
+                ee = 0j
+            for a in range(K):
+                xt += val[ng + K + a] * z[a]
+                qs += (val[ng + a] - im2) * z[a]
+                acc = 0j
+                for b in range(K):
+                    acc += Ap[a, b] * z[b]
+                ee += z[a] * acc
+            zbz = 0j
+            for a in range(m):
+                acc = 0j
+                for b in range(m):
+                    acc += B0[a, b] * z[b]
+                zbz += z[a] * acc
+            corr = zbz * _inv(ee)
+            if not (np.isfinite(corr.real) and np.isfinite(corr.imag)):
                 return 0, NONFINITE, sweeps
-            xt = 0j
-            qs = 0j
-            ee = 0j
-        for a in range(K):
-            xt += val[ng + K + a] * z[a]
-            qs += (val[ng + a] - im2) * z[a]
-            acc = 0j
-            for b in range(K):
-                acc += Ap[a, b] * z[b]
-            ee += z[a] * acc
+            if _abs2(corr) <= VERIFY_TOL * VERIFY_TOL * _abs2(mu):
+                break
+            if attempt == VERIFY_TRIES:
+                return 0, NOT_CONVERGED, sweeps
+            dl[i] = d - corr
         roots[i] = mu
         resid[0, i] = (-xt) * qs * _inv(-ee)
     # ---- by frequency (the neighbour test of the modal checks) ----------------------------------------------
@@ -595,3 +624,10 @@ def fast_one(md, kk, cc, bare, extra, mf, h, substeps, u, y, want_y, tol):
     if not np.isfinite(ss):
         return kern.ST_NONFINITE, kern.FAIL_NONE, ss, rho, sweeps
     return kern.ST_OK, kern.FAIL_NONE, ss, rho, sweeps
+
+
+@_jit
+def fast_theta(th, bare, extra, mf, h, substeps, u, y, want_y, tol):
+    """:func:`fast_one` for θ (K, 3) = rows (md, kk, cc), SI (one compiled call per evaluation: no per-call
+    column copies)."""
+    return fast_one(th[:, 0], th[:, 1], th[:, 2], bare, extra, mf, h, substeps, u, y, want_y, tol)

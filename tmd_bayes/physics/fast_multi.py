@@ -37,6 +37,7 @@ __all__ = ["FastMultiModel", "multi_bare", "KWIN"]
 KWIN = 4
 #: up to this many floors the far poles are summed directly (2n - 9 terms per row against up to NTAY)
 DIRECT_FLOORS = 16
+_NO_Y = np.empty(0)  # the y argument when no y is wanted (never written)
 
 
 def multi_bare(building: Building, floors0) -> tuple:
@@ -124,6 +125,7 @@ class FastMultiModel:
         object.__setattr__(self, "_mf", np.ascontiguousarray(b.masses[f0], dtype=float))
         object.__setattr__(self, "_u", np.ascontiguousarray(self.record.acc, dtype=float))
         object.__setattr__(self, "_h", float(self.record.dt) / int(self.substeps))
+        object.__setattr__(self, "_substeps", int(self.substeps))
         tol = np.array(self.tolerances, dtype=float)
         if tol.shape != (3,):
             raise ValueError(f"tolerances: need 3 values, got {self.tolerances!r}")
@@ -176,14 +178,13 @@ class FastMultiModel:
         fail : int
             Why the modal path fell back to the dense map (0 = it did not; -1 = ``force_dense``).
         """
-        th = np.asarray(thetas_si, dtype=float).reshape(self.k, 3)
+        th = np.ascontiguousarray(thetas_si, dtype=float).reshape(self.k, 3)
         if force_dense:
             y, st, ss, _ = self.dense(th, want_y)
             return y, st, ss, -1
-        md, kk, cc = (np.ascontiguousarray(th[:, i]) for i in range(3))
-        y = np.empty(self.n_samples) if want_y else np.empty(0)
-        st, fail, ss, rho, _ = mk.fast_one(md, kk, cc, self._bare, self._extra, self._mf, self._h,
-                                           int(self.substeps), self._u, y, want_y, self._tol)
+        y = np.empty(self.n_samples) if want_y else _NO_Y
+        st, fail, ss, rho, _ = mk.fast_theta(th, self._bare, self._extra, self._mf, self._h, self._substeps,
+                                             self._u, y, want_y, self._tol)
         self.stats.add_one(fail)
         if fail != kern.FAIL_NONE:
             y, st, ss, _ = self.dense(th, want_y)
