@@ -21,7 +21,7 @@ def _tuned(b, floors, rng, spread=0.15):
     return np.column_stack([np.full(K, md), md * w ** 2, 2 * 0.08 * md * w * rng.uniform(0.5, 1.5, K)])
 
 
-@pytest.mark.parametrize("n,k", [(10, 2), (10, 3), (40, 2), (40, 3)])
+@pytest.mark.parametrize("n,k", [(10, 2), (10, 3), (10, 5), (40, 2), (40, 3)])
 @pytest.mark.parametrize("kind", ["tuned", "random"])
 def test_rank_k_modal_path_equals_the_reference_loop(n, k, kind, elcentro):
     rng = np.random.default_rng(1000 * n + 10 * k + (kind == "random"))
@@ -103,7 +103,8 @@ def test_bad_floor_is_an_error(elcentro, paper_building):
 
 @pytest.mark.slow
 def test_bench_peer_is_the_rk4_of_the_same_system_and_the_lines_print(elcentro):
-    from tmd_bayes.workflows.bench_multi import multi_sweep, plain_rk4_peer, spread_design
+    from tmd_bayes.workflows.bench import tridiagonal_rk4_peer
+    from tmd_bayes.workflows.bench_multi import fused_rk4_peer, multi_sweep, plain_rk4_peer, spread_design
 
     rec = elcentro.segment(4.0)
     b = Building.with_period(10, 360e3, 1.0, 6.2e6)
@@ -116,6 +117,12 @@ def test_bench_peer_is_the_rk4_of_the_same_system_and_the_lines_print(elcentro):
     A, B = state_space(*independent_matrices(b, tm))
     z = rk4_reference(A, B, rec.acc, rec.dt)[:, 9]
     assert ss == pytest.approx(float(np.dot(z[1:], z[1:])), rel=1e-12)
+    args = (b.masses, b.stiffnesses, b.dampings, f0, *(np.ascontiguousarray(th[:, i]) for i in range(3)), rec.dt,
+            np.ascontiguousarray(rec.acc))
+    assert fused_rk4_peer(*args) == pytest.approx(ss, rel=1e-12)  # the stages fused: the same RK4 to rounding
+    one = (b.masses, b.stiffnesses, b.dampings, 9, *th[0], rec.dt, np.ascontiguousarray(rec.acc))
+    assert tridiagonal_rk4_peer(*one) == plain_rk4_peer(*one[:3], np.array([9]), *(th[:1, i] for i in range(3)),
+                                                        *one[7:])
     lines = []
     res = multi_sweep(rec, (2,), (10,), out=lines.append)
     assert res[(10, 2)][3] == 0 and res[(10, 2)][4] < 1e-10

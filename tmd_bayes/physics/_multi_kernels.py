@@ -29,7 +29,8 @@ A root anchored at pole l_j, mu = l_j + d, is a root of the bordered determinant
 
 E_r the secular matrix without pole j's term (G = u u^T / d + G_r): p is analytic at d = 0 and the null vector
 (y, t) of B gives y and t = u^T y / d without a division by d (x_top = -(P_j t + sum_a h_r,a y_a), and the same
-for q; y^T E' y = -t^2 + y^T E_r' y). The log-derivative p'/p = tr(B^-1 B') comes from one LU of B.
+for q; y^T E' y = -t^2 + y^T E_r' y). The log-derivative p'/p = tr(B^-1 B') comes from one Gaussian
+elimination of B carried in dual numbers (:func:`logdet_derivative`: the pivots' derivatives along, no solves).
 
 Roots are found by the local Ehrlich-Aberth iteration of :mod:`_secular` (near poles divided out, nearby roots
 deflated), the pole-anchored ones started from the first-order shift d = -u^T E_r(l_j)^-1 u and the damper ones
@@ -37,8 +38,11 @@ from each damper's fixed-base root. The trace and determinant identities
 
     sum(roots) - sum(poles) = -sum_a (cc_a/md_a + cc_a/m_f(a)),   prod(roots) / prod(poles) = prod_a kk_a/md_a
 
-are checked. A damper that is overdamped on its own (a real root pair) is not handled here (the caller falls
-back to the dense RK4 map).
+are checked. A root leaves the iteration at a relative correction of CONV_TOL (1e-7; the error left is about its
+square or cube) and is verified where its residue is computed: the Newton correction of the Rayleigh quotient of
+its null vector must be below VERIFY_TOL (1e-13) of |mu|, else it is applied and the residue computed again.
+The sums over the poles are :func:`_secular.rest_sums` (shared with the one-damper solver). A damper that is
+overdamped on its own (a real root pair) is not handled here (the caller falls back to the dense RK4 map).
 """
 
 from __future__ import annotations
@@ -67,60 +71,7 @@ VERIFY_TRIES = 2
 STEP_MAX = 0.1  # largest Aberth step, relative to |mu|
 
 
-@_jit
-def rest_sums(j, delta, mu, lam, W, lo, hi, H, D, nrows, nder, val, der):
-    """Sums over every pole but the anchor j at mu = l_j + delta (near poles directly, far ones by the Taylor
-    series of :func:`_secular.far_field` where it holds): rows 0..nrows-1 into val, the mu-derivative of
-    rows 0..nder-1 into der; returns the sum of 1/(mu - l_i) over the near poles i != j."""
-    n = lam.size
-    for r in range(nrows):
-        val[r] = 0j
-    for r in range(nder):
-        der[r] = 0j
-    sn = 0j
-    for i in range(lo[j], hi[j] + 1):
-        if i == j:
-            continue
-        t = _inv((lam[j] - lam[i]) + delta)
-        sn += t
-        t2 = t * t
-        for r in range(nrows):
-            val[r] += W[r, i] * t
-        for r in range(nder):
-            der[r] -= W[r, i] * t2
-    ad = np.sqrt(_abs2(delta))
-    if ad <= sec.RHO_MAX * D[j]:
-        x = -delta
-        P = min(sec._taylor_terms(ad / D[j] if ad > 0.0 else 0.0) + 1, sec.NTAY)
-        for r in range(nrows):
-            acc = H[j, r, P - 1]
-            if r < nder:
-                dac = (P - 1) * H[j, r, P - 1]
-                for p in range(P - 2, 0, -1):
-                    acc = acc * x + H[j, r, p]
-                    dac = dac * x + p * H[j, r, p]
-                acc = acc * x + H[j, r, 0]
-                der[r] -= dac
-            else:
-                for p in range(P - 2, -1, -1):
-                    acc = acc * x + H[j, r, p]
-            val[r] += acc
-    else:
-        for s in range(2):
-            for i in range(n):
-                if s == 0 and lo[j] <= i <= hi[j]:
-                    continue
-                if s == 0:
-                    t = _inv((lam[j] - lam[i]) + delta)
-                else:
-                    t = _inv(mu - lam[i].conjugate())
-                t2 = t * t
-                for r in range(nrows):
-                    c = W[r, i] if s == 0 else W[r, i].conjugate()
-                    val[r] += c * t
-                    if r < nder:
-                        der[r] -= c * t2
-    return sn
+rest_sums = sec.rest_sums
 
 
 @_jit
@@ -465,19 +416,7 @@ def solve(lam, W, lo, hi, H, D, U, Pt, Qv, gi, mf, md, kk, cc, roots, resid):
             else:
                 left += 1
         if left == 0:
-            redo = False
-            if repairs < sec.MAX_REPAIRS:
-                for i in range(nr):
-                    for l in range(i + 1, min(nr, i + kroot + 1)):
-                        dd2 = _abs2((cen[i] - cen[l]) + (dl[i] - dl[l]))
-                        if dd2 < sec.DUP_TOL * sec.DUP_TOL * _abs2(cen[i] + dl[i]):
-                            qq = l if _abs2(dl[l]) >= _abs2(dl[i]) else i
-                            if anc[qq] >= 0:
-                                dl[qq] = -0.5 * dl[qq]
-                            else:
-                                dl[qq] = dl[qq] + 0.1 * (cen[qq] + dl[qq])
-                            done[qq] = False
-                            redo = True
+            redo = repairs < sec.MAX_REPAIRS and sec.repair_duplicates(nr, kroot, cen, dl, anc, done)
             if redo:
                 repairs += 1
                 continue

@@ -133,14 +133,17 @@ def _taylor_terms(rho):
 
 
 @_jit
-def _rest_sums(j, delta, mu, lam, W, lo, hi, H, D, nrows, val, der):
-    """Sums over all 2n poles except the anchor pole j, at mu = l_j + delta, for rows 0..nrows-1 into
-    val; the mu-derivative of row 0 into der[0]; the sum of 1 / (mu - l_i) over the near poles (the
-    Aberth correction's own near term) into der[1]."""
+def rest_sums(j, delta, mu, lam, W, lo, hi, H, D, nrows, nder, val, der):
+    """Sums over all 2n poles except the anchor pole j, at mu = l_j + delta: rows 0..nrows-1 into val, the
+    mu-derivative of rows 0..nder-1 into der; returns the sum of 1 / (mu - l_i) over the near poles (the
+    Aberth correction's own near term). Near poles directly, the far ones by their Taylor series (H) where
+    |delta| <= RHO_MAX D[j], else directly. Shared by the one-damper solver (:func:`_rest_sums`, nder = 1)
+    and the rank-K one (:mod:`tmd_bayes.physics._multi_kernels`)."""
     n = lam.size
     for r in range(nrows):
         val[r] = 0j
-    d0 = 0j
+    for r in range(nder):
+        der[r] = 0j
     sn = 0j
     # near poles, directly (l_j - l_i + delta keeps delta's precision)
     for i in range(lo[j], hi[j] + 1):
@@ -150,23 +153,24 @@ def _rest_sums(j, delta, mu, lam, W, lo, hi, H, D, nrows, val, der):
         sn += t
         for r in range(nrows):
             val[r] += W[r, i] * t
-        d0 -= W[0, i] * t * t
-    der[1] = sn
+        for r in range(nder):
+            der[r] -= W[r, i] * t * t
     ad = np.sqrt(_abs2(delta))
     if ad <= RHO_MAX * D[j]:
         x = -delta
         # one term more than the value needs, for the derivative (its tail starts at P rho^(P-1))
         P = min(_taylor_terms(ad / D[j] if ad > 0.0 else 0.0) + 1, NTAY)
-        # value and derivative of row 0 in one loop (two independent Horner chains)
-        acc = H[j, 0, P - 1]
-        dac = (P - 1) * H[j, 0, P - 1]
-        for p in range(P - 2, 0, -1):
-            acc = acc * x + H[j, 0, p]
-            dac = dac * x + p * H[j, 0, p]
-        acc = acc * x + H[j, 0, 0]
-        val[0] += acc
-        d0 -= dac
-        for r in range(1, nrows):
+        # value and derivative of a row in one loop (two independent Horner chains)
+        for r in range(nder):
+            acc = H[j, r, P - 1]
+            dac = (P - 1) * H[j, r, P - 1]
+            for p in range(P - 2, 0, -1):
+                acc = acc * x + H[j, r, p]
+                dac = dac * x + p * H[j, r, p]
+            acc = acc * x + H[j, r, 0]
+            val[r] += acc
+            der[r] -= dac
+        for r in range(nder, nrows):
             acc = H[j, r, P - 1]
             for p in range(P - 2, -1, -1):
                 acc = acc * x + H[j, r, p]
@@ -183,8 +187,37 @@ def _rest_sums(j, delta, mu, lam, W, lo, hi, H, D, nrows, val, der):
                 for r in range(nrows):
                     c = W[r, i] if s == 0 else W[r, i].conjugate()
                     val[r] += c * t
-                d0 -= (W[0, i] if s == 0 else W[0, i].conjugate()) * t * t
-    der[0] = d0
+                for r in range(nder):
+                    der[r] -= (W[r, i] if s == 0 else W[r, i].conjugate()) * t * t
+    return sn
+
+
+@_jit
+def _rest_sums(j, delta, mu, lam, W, lo, hi, H, D, nrows, val, der):
+    """:func:`rest_sums` for the one-damper solver: rows 0..nrows-1 into val, the mu-derivative of row 0
+    into der[0], the near poles' sum of 1 / (mu - l_i) (the Aberth correction's own near term) into der[1]."""
+    der[1] = rest_sums(j, delta, mu, lam, W, lo, hi, H, D, nrows, 1, val, der)
+
+
+@_jit
+def repair_duplicates(nr, kroot, cen, dl, anc, done):
+    """Two iterates on one root (a root missed): restart the one that moved further from its anchor from the
+    far side of its pole (an unanchored one, anc = -1, 10 % away); the deflation of the other keeps it off that
+    root. Iterates i and l are compared for |i - l| <= kroot. Returns True when one was restarted (marked not
+    done)."""
+    redo = False
+    for i in range(nr):
+        for l in range(i + 1, min(nr, i + kroot + 1)):
+            dd2 = _abs2((cen[i] - cen[l]) + (dl[i] - dl[l]))
+            if dd2 < DUP_TOL * DUP_TOL * _abs2(cen[i] + dl[i]):
+                q = l if _abs2(dl[l]) >= _abs2(dl[i]) else i
+                if anc[q] >= 0:
+                    dl[q] = -0.5 * dl[q]
+                else:
+                    dl[q] = dl[q] + 0.1 * (cen[q] + dl[q])
+                done[q] = False
+                redo = True
+    return redo
 
 
 @_jit
@@ -359,21 +392,8 @@ def solve(lam, W, lo, hi, H, D, mf, md, kk, cc, mode, c0, anc, cen, dl, roots, r
             else:
                 left += 1
         if left == 0:
-            # two iterates on one root (a root missed): restart the one that moved further from its anchor
-            # from the far side of its pole; the deflation of the other keeps it off that root
-            redo = False
-            if repairs < MAX_REPAIRS:
-                for i in range(nr):
-                    for l in range(i + 1, min(nr, i + KROOT + 1)):
-                        dd2 = _abs2((cen[i] - cen[l]) + (dl[i] - dl[l]))
-                        if dd2 < DUP_TOL * DUP_TOL * _abs2(cen[i] + dl[i]):
-                            q = l if _abs2(dl[l]) >= _abs2(dl[i]) else i
-                            if anc[q] >= 0:
-                                dl[q] = -0.5 * dl[q]
-                            else:
-                                dl[q] = dl[q] + 0.1 * (cen[q] + dl[q])
-                            done[q] = False
-                            redo = True
+            # two iterates on one root (a root missed): restart one of them (repair_duplicates)
+            redo = repairs < MAX_REPAIRS and repair_duplicates(nr, KROOT, cen, dl, anc, done)
             if redo:
                 repairs += 1
                 continue

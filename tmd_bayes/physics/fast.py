@@ -57,7 +57,7 @@ from tmd_bayes.physics.records import GroundMotion
 from tmd_bayes.physics.structure import TMD, Building, assemble, state_space, top_index
 from tmd_bayes.procs import per_process
 
-__all__ = ["FastModel", "FastStats", "FastSuite", "FAIL_NAMES", "building_arrays", "bare_modes", "BareModes",
+__all__ = ["FastModel", "FastStats", "FastSuite", "dense_run", "FAIL_NAMES", "building_arrays", "bare_modes", "BareModes",
            "balanced_groups", "classical_modes", "compute_threads", "available_cores", "THREADS_ENV"]
 
 FAIL_NAMES = kern.FAIL_NAMES
@@ -84,6 +84,29 @@ def building_arrays(building: Building) -> np.ndarray:
     bld[6] = np.abs(bld[1]) + co + np.append(co[1:], 0.0)
     return bld
 
+
+def dense_run(matrices, record: GroundMotion, substeps: int, u, top: int, want_y: bool = True):
+    """The dense compiled RK4 map of an assembled system, one thread: (y or None, status, sum y^2, spectral
+    radius) of degree of freedom ``top``'s displacement under ``u`` (the record's acceleration, contiguous).
+
+    ``matrices`` = (M, C, K), SI (:func:`~tmd_bayes.physics.structure.assemble` for one damper,
+    :func:`~tmd_bayes.physics.multi.assemble_dampers` for several); the fallback and cross-check of the fast
+    paths (:meth:`FastModel.dense`, :meth:`~tmd_bayes.physics.fast_multi.FastMultiModel.dense`).
+    """
+    A, B = state_space(*matrices)
+    with threadpool_limits(1):
+        rho = rk4_spectral_radius(A, record.dt, substeps)
+        if rho > 1.0:
+            return None, kern.ST_UNSTABLE, 0.0, rho
+        Phi, G0, G1 = rk4_map(A, B, record.dt, substeps)
+    Z = np.empty((u.size, Phi.shape[0]))
+    with np.errstate(all="ignore"):
+        kern.dense_states(np.ascontiguousarray(Phi.T), G0, G1, u, Z)
+        y = Z[:, top].copy()
+        ss = float(np.dot(y, y))
+    if not (np.isfinite(ss) and np.all(np.isfinite(y))):
+        return None, kern.ST_NONFINITE, ss, rho
+    return (y if want_y else None), kern.ST_OK, ss, rho
 
 @dataclass(frozen=True, eq=False)
 class BareModes:
@@ -383,21 +406,8 @@ class FastModel:
         """The dense compiled RK4 map for one θ (SI): (y or None, status, sum y^2, spectral radius).
         ``engine="dense"`` (a cross-check); the fast path's fallback is :meth:`tridiagonal`."""
         md, kk, cc = (float(x) for x in theta_si)
-        M, C, K = assemble(self.building, TMD(md, kk, cc, self.tmd_floor))
-        A, B = state_space(M, C, K)
-        with threadpool_limits(1):
-            rho = rk4_spectral_radius(A, self.record.dt, self.substeps)
-            if rho > 1.0:
-                return None, kern.ST_UNSTABLE, 0.0, rho
-            Phi, G0, G1 = rk4_map(A, B, self.record.dt, self.substeps)
-        Z = np.empty((self.n_samples, Phi.shape[0]))
-        with np.errstate(all="ignore"):
-            kern.dense_states(np.ascontiguousarray(Phi.T), G0, G1, self._u, Z)
-            y = Z[:, top_index(self.building)].copy()
-            ss = float(np.dot(y, y))
-        if not (np.isfinite(ss) and np.all(np.isfinite(y))):
-            return None, kern.ST_NONFINITE, ss, rho
-        return (y if want_y else None), kern.ST_OK, ss, rho
+        return dense_run(assemble(self.building, TMD(md, kk, cc, self.tmd_floor)), self.record, self.substeps,
+                         self._u, top_index(self.building), want_y)
 
     def _building_array(self) -> np.ndarray:
         if "_bld" not in self.__dict__:

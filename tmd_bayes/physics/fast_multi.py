@@ -19,16 +19,14 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
-from threadpoolctl import threadpool_limits
 
 from tmd_bayes.physics import _kernels as kern
 from tmd_bayes.physics import _multi_kernels as mk
 from tmd_bayes.physics import _secular as sec
-from tmd_bayes.physics.fast import FastStats, bare_modes
-from tmd_bayes.physics.integrators import rk4_map, rk4_spectral_radius
+from tmd_bayes.physics.fast import FastStats, bare_modes, dense_run
 from tmd_bayes.physics.multi import assemble_dampers, damper_floors
 from tmd_bayes.physics.records import GroundMotion
-from tmd_bayes.physics.structure import TMD, Building, state_space, top_index
+from tmd_bayes.physics.structure import TMD, Building, top_index
 
 __all__ = ["FastMultiModel", "multi_bare", "KWIN"]
 
@@ -148,21 +146,8 @@ class FastMultiModel:
     def dense(self, thetas_si, want_y: bool = True):
         """The fallback for one θ (K, 3), SI: the dense RK4 map of the assembled system, one thread.
         Returns (y or None, status, sum y^2, spectral radius)."""
-        M, C, K = assemble_dampers(self.building, self.tmds(thetas_si))
-        A, B = state_space(M, C, K)
-        with threadpool_limits(1):
-            rho = rk4_spectral_radius(A, self.record.dt, self.substeps)
-            if rho > 1.0:
-                return None, kern.ST_UNSTABLE, 0.0, rho
-            Phi, G0, G1 = rk4_map(A, B, self.record.dt, self.substeps)
-        Z = np.empty((self.n_samples, Phi.shape[0]))
-        with np.errstate(all="ignore"):
-            kern.dense_states(np.ascontiguousarray(Phi.T), G0, G1, self._u, Z)
-            y = Z[:, top_index(self.building)].copy()
-            ss = float(np.dot(y, y))
-        if not (np.isfinite(ss) and np.all(np.isfinite(y))):
-            return None, kern.ST_NONFINITE, ss, rho
-        return (y if want_y else None), kern.ST_OK, ss, rho
+        return dense_run(assemble_dampers(self.building, self.tmds(thetas_si)), self.record, self.substeps, self._u,
+                         top_index(self.building), want_y)
 
     def run(self, thetas_si, want_y: bool = True, force_dense: bool = False):
         """One θ (K, 3) in SI (rows m_d kg, k_d N/m, c_d N s/m, in damper order), assumed in the support.

@@ -259,13 +259,17 @@ def run_bench(model_path=None, *, repeats: int = 7, iterations: int = 100_000, b
 
 
 # ---- the headline peer: the compiled tridiagonal RK4 loop, written plainly ------------------------------
-# A shear building's M, C, K are tridiagonal (the damper a border on its floor), so one RK4 step costs O(n):
-# this is the strongest simple compiled competitor of the fast path (the same RK4, no modal trick).
+# A shear building's M, C, K are tridiagonal (each damper a border on its floor), so one RK4 step costs
+# O(n + K): this is the strongest simple compiled competitor of the fast path (the same RK4, no modal trick).
+# One implementation for any number of dampers (:func:`rk4_peer`); :func:`tridiagonal_rk4_peer` is its
+# one-damper call, and :func:`fused_rk4_peer` the same arithmetic with the stages fused (the several-dampers
+# bench times both and measures against the faster).
 
 
 @njit(cache=True)
 def _peer_accel(x, v, m, k, c, f, md, kk, cc, ug, out):
-    """Accelerations of floors 0..n-1 and the damper (index n) for displacements x, velocities v."""
+    """Accelerations of floors 0..n-1 and dampers n..n+K-1 (damper a on floor f[a]) for displacements x,
+    velocities v."""
     n = m.size
     below_force = 0.0  # force in the story below floor i (story i), positive in tension
     for i in range(n):
@@ -276,16 +280,18 @@ def _peer_accel(x, v, m, k, c, f, md, kk, cc, ug, out):
             out[i - 1] = (story - below_force) / m[i - 1] - ug
         below_force = story
     out[n - 1] = -below_force / m[n - 1] - ug
-    fd = kk * (x[n] - x[f]) + cc * (v[n] - v[f])
-    out[f] += fd / m[f]
-    out[n] = -fd / md - ug
+    for a in range(md.size):
+        fd = kk[a] * (x[n + a] - x[f[a]]) + cc[a] * (v[n + a] - v[f[a]])
+        out[f[a]] += fd / m[f[a]]
+        out[n + a] = -fd / md[a] - ug
 
 
 @njit(cache=True)
-def tridiagonal_rk4_peer(m, k, c, f, md, kk, cc, dt, u):
-    """The paper's RK4 (input linearly interpolated) on building + damper, O(n) per step; returns
-    sum_t x_top[t]^2 (m^2)."""
-    d = m.size + 1
+def rk4_peer(m, k, c, f, md, kk, cc, dt, u):
+    """The paper's RK4 (input linearly interpolated) on building + K dampers (f, md, kk, cc arrays (K,), SI,
+    f 0-based floors), O(n + K) per step; returns sum_t x_top[t]^2 (m^2)."""
+    d = m.size + md.size
+    top = m.size - 1
     x = np.zeros(d)
     v = np.zeros(d)
     a1, a2, a3, a4 = np.empty(d), np.empty(d), np.empty(d), np.empty(d)
@@ -314,7 +320,94 @@ def tridiagonal_rk4_peer(m, k, c, f, md, kk, cc, dt, u):
         for i in range(d):
             x[i] += dt / 6.0 * (v[i] + 2.0 * v2[i] + 2.0 * v3[i] + v4[i])
             v[i] += dt / 6.0 * (a1[i] + 2.0 * a2[i] + 2.0 * a3[i] + a4[i])
-        ss += x[d - 2] * x[d - 2]
+        ss += x[top] * x[top]
+    return ss
+
+
+@njit(cache=True)
+def tridiagonal_rk4_peer(m, k, c, f, md, kk, cc, dt, u):
+    """:func:`rk4_peer` with one damper (floor f 0-based; md, kk, cc floats, SI)."""
+    return rk4_peer(m, k, c, np.array([f], dtype=np.int64), np.array([md]), np.array([kk]), np.array([cc]), dt, u)
+
+
+@njit(cache=True, fastmath={"contract"})
+def _fused_stage(x, v, xs, vs, m_inv, k, c, f, md_inv, kk, cc, ug, hs, wgt, sx, sv, last, fdx, fext):
+    """One RK4 stage at the stage state (xs, vs): its derivative (vs, acceleration) is added with weight
+    ``wgt`` into (sx, sv), and unless ``last`` the next stage state x + hs vs, v + hs acc is formed in place
+    (reciprocal masses; the dampers' forces on their floors gathered first into ``fext`` (n,), zero elsewhere;
+    ``fdx`` (K,) scratch)."""
+    n = m_inv.size
+    K = md_inv.size
+    s_prev = k[0] * xs[0] + c[0] * vs[0]
+    # the dampers' link forces first (they need the stage state of their floors before it is overwritten)
+    for a in range(K):
+        fdx[a] = kk[a] * (xs[n + a] - xs[f[a]]) + cc[a] * (vs[n + a] - vs[f[a]])
+        fext[f[a]] = 0.0
+    for a in range(K):
+        fext[f[a]] += fdx[a]
+    for i in range(n - 1):
+        s_next = k[i + 1] * (xs[i + 1] - xs[i]) + c[i + 1] * (vs[i + 1] - vs[i])
+        acc = (s_next - s_prev + fext[i]) * m_inv[i] - ug
+        vi = vs[i]
+        sx[i] += wgt * vi
+        sv[i] += wgt * acc
+        if not last:
+            xs[i] = x[i] + hs * vi
+            vs[i] = v[i] + hs * acc
+        s_prev = s_next
+    acc_top = (fext[n - 1] - s_prev) * m_inv[n - 1] - ug
+    vi = vs[n - 1]
+    sx[n - 1] += wgt * vi
+    sv[n - 1] += wgt * acc_top
+    if not last:
+        xs[n - 1] = x[n - 1] + hs * vi
+        vs[n - 1] = v[n - 1] + hs * acc_top
+    for a in range(K):
+        q = n + a
+        acc = -fdx[a] * md_inv[a] - ug
+        vi = vs[q]
+        sx[q] += wgt * vi
+        sv[q] += wgt * acc
+        if not last:
+            xs[q] = x[q] + hs * vi
+            vs[q] = v[q] + hs * acc
+
+
+@njit(cache=True, fastmath={"contract"})
+def fused_rk4_peer(m, k, c, f, md, kk, cc, dt, u):
+    """:func:`rk4_peer` with its four stages fused into the story loop (no stage arrays beyond the stage
+    state and the weighted sums, reciprocal masses, fused multiply-adds): the same RK4 to rounding, the
+    strongest plain compiled loop here. Returns sum_t x_top[t]^2 (m^2)."""
+    n = m.size
+    d = n + md.size
+    m_inv = 1.0 / m
+    md_inv = 1.0 / md
+    x = np.zeros(d)
+    v = np.zeros(d)
+    xs = np.empty(d)
+    vs = np.empty(d)
+    sx = np.empty(d)
+    sv = np.empty(d)
+    fdx = np.empty(md.size)
+    fext = np.zeros(n)
+    ss = 0.0
+    h6 = dt / 6.0
+    for t in range(u.size - 1):
+        ua, ub = u[t], u[t + 1]
+        um = 0.5 * (ua + ub)
+        for i in range(d):
+            xs[i] = x[i]
+            vs[i] = v[i]
+            sx[i] = 0.0
+            sv[i] = 0.0
+        _fused_stage(x, v, xs, vs, m_inv, k, c, f, md_inv, kk, cc, ua, 0.5 * dt, 1.0, sx, sv, False, fdx, fext)
+        _fused_stage(x, v, xs, vs, m_inv, k, c, f, md_inv, kk, cc, um, 0.5 * dt, 2.0, sx, sv, False, fdx, fext)
+        _fused_stage(x, v, xs, vs, m_inv, k, c, f, md_inv, kk, cc, um, dt, 2.0, sx, sv, False, fdx, fext)
+        _fused_stage(x, v, xs, vs, m_inv, k, c, f, md_inv, kk, cc, ub, dt, 1.0, sx, sv, True, fdx, fext)
+        for i in range(d):
+            x[i] += h6 * sx[i]
+            v[i] += h6 * sv[i]
+        ss += x[n - 1] * x[n - 1]
     return ss
 
 

@@ -5,78 +5,28 @@ the CPU time of one evaluation (sum of the top floor's squared RK4 displacement)
 the mass on the top K floors, tuned around Den Hartog's damper with frequencies spread ±10 %
 (:class:`~tmd_bayes.physics.fast_multi.FastMultiModel`), against the single-damper fast path with Den Hartog's
 damper (:class:`~tmd_bayes.physics.fast.FastModel`; target: at most (1 + 0.3 K) times its cost at 10-100
-floors) and against a compiled plain RK4 loop of the same K-damper system, O(n + K) per step
-(:func:`plain_rk4_peer`; target: at least 5 times faster at 50 floors and below). One thread; the timings are
-interleaved (:func:`tmd_bayes.workflows.bench._interleaved_cpu`). It prints; it never fails on time.
+floors) and against the compiled RK4 loops of the same K-damper system, O(n + K) per step: the plain one
+(:func:`plain_rk4_peer`, the bench's one-damper peer with K dampers) and the same with its stages fused
+(:func:`fused_rk4_peer`); target: at least 5 times faster than the faster of the two at 50 floors and below.
+One thread; the timings are interleaved (:func:`tmd_bayes.workflows.bench._interleaved_cpu`). It prints; it
+never fails on time.
 """
 
 from __future__ import annotations
 
 import numpy as np
-from numba import njit
 
-__all__ = ["multi_sweep", "run_multi_lines", "plain_rk4_peer", "TARGET_PER_DAMPER", "TARGET_PEER", "DAMPER_HEIGHTS"]
+from tmd_bayes.workflows.bench import fused_rk4_peer, rk4_peer
+
+__all__ = ["multi_sweep", "run_multi_lines", "plain_rk4_peer", "fused_rk4_peer", "spread_design", "TARGET_PER_DAMPER",
+           "TARGET_PEER", "DAMPER_HEIGHTS"]
+
+#: the plain compiled RK4 loop of building + K dampers (:func:`tmd_bayes.workflows.bench.rk4_peer`)
+plain_rk4_peer = rk4_peer
 
 TARGET_PER_DAMPER = 0.3   # cost with K dampers <= (1 + 0.3 K) x the single-damper cost
 TARGET_PEER = 5.0         # fast path >= 5 x the compiled plain RK4 at <= 50 floors
 DAMPER_HEIGHTS = (10, 20, 50, 100)
-
-
-@njit(cache=True)
-def _accel(x, v, m, k, c, f, md, kk, cc, ug, out):
-    """Accelerations of floors 0..n-1 and dampers n..n+K-1 (damper i on floor f[i])."""
-    n = m.size
-    below = 0.0
-    for i in range(n):
-        xb = x[i - 1] if i > 0 else 0.0
-        vb = v[i - 1] if i > 0 else 0.0
-        story = k[i] * (x[i] - xb) + c[i] * (v[i] - vb)
-        if i > 0:
-            out[i - 1] = (story - below) / m[i - 1] - ug
-        below = story
-    out[n - 1] = -below / m[n - 1] - ug
-    for a in range(md.size):
-        fd = kk[a] * (x[n + a] - x[f[a]]) + cc[a] * (v[n + a] - v[f[a]])
-        out[f[a]] += fd / m[f[a]]
-        out[n + a] = -fd / md[a] - ug
-
-
-@njit(cache=True)
-def plain_rk4_peer(m, k, c, f, md, kk, cc, dt, u):
-    """The paper's RK4 (input linearly interpolated) on building + K dampers, written plainly, O(n + K) per
-    step; returns sum_t x_top[t]^2 (m^2)."""
-    d = m.size + md.size
-    top = m.size - 1
-    x = np.zeros(d)
-    v = np.zeros(d)
-    a1, a2, a3, a4 = np.empty(d), np.empty(d), np.empty(d), np.empty(d)
-    xs, vs = np.empty(d), np.empty(d)
-    v2, v3, v4 = np.empty(d), np.empty(d), np.empty(d)
-    ss = 0.0
-    for t in range(u.size - 1):
-        ua, ub = u[t], u[t + 1]
-        um = 0.5 * (ua + ub)
-        _accel(x, v, m, k, c, f, md, kk, cc, ua, a1)
-        for i in range(d):
-            xs[i] = x[i] + 0.5 * dt * v[i]
-            vs[i] = v[i] + 0.5 * dt * a1[i]
-            v2[i] = vs[i]
-        _accel(xs, vs, m, k, c, f, md, kk, cc, um, a2)
-        for i in range(d):
-            xs[i] = x[i] + 0.5 * dt * v2[i]
-            vs[i] = v[i] + 0.5 * dt * a2[i]
-            v3[i] = vs[i]
-        _accel(xs, vs, m, k, c, f, md, kk, cc, um, a3)
-        for i in range(d):
-            xs[i] = x[i] + dt * v3[i]
-            vs[i] = v[i] + dt * a3[i]
-            v4[i] = vs[i]
-        _accel(xs, vs, m, k, c, f, md, kk, cc, ub, a4)
-        for i in range(d):
-            x[i] += dt / 6.0 * (v[i] + 2.0 * v2[i] + 2.0 * v3[i] + v4[i])
-            v[i] += dt / 6.0 * (a1[i] + 2.0 * a2[i] + 2.0 * a3[i] + a4[i])
-        ss += x[top] * x[top]
-    return ss
 
 
 def spread_design(building, k: int, total_fraction: float = 0.03, spread: float = 0.1) -> np.ndarray:
@@ -92,7 +42,8 @@ def spread_design(building, k: int, total_fraction: float = 0.03, spread: float 
 
 
 def multi_sweep(record, ks=(2, 3, 5), heights=DAMPER_HEIGHTS, *, out=print) -> dict:
-    """Print the K-damper lines (module doc); returns {(n, K): (cpu K, cpu single, cpu peer, fallback, agree)}."""
+    """Print the K-damper lines (module doc); returns {(n, K): (cpu K, cpu single, cpu peer, fallback, agree)}, the
+    peer's CPU the faster of the plain and the fused RK4 loop (both printed)."""
     from threadpoolctl import threadpool_limits
 
     from tmd_bayes.physics.fast import FastModel
@@ -105,7 +56,7 @@ def multi_sweep(record, ks=(2, 3, 5), heights=DAMPER_HEIGHTS, *, out=print) -> d
     out(f"several dampers (one thread; CPU per evaluation; {record.name}, {record.n} samples at {record.dt:g} s; "
         f"K dampers sharing 3 % of the mass on the top K floors, Den Hartog tuning spread ±10 %):")
     out(f"  {'floors':>6} {'K':>2} {'K dampers':>10} {'1 damper':>10} {'ratio':>6} {'target':>7} "
-        f"{'plain RK4':>10} {'speed-up':>8} {'fallback':>8}")
+        f"{'plain RK4':>10} {'fused RK4':>10} {'speed-up':>8} {'fallback':>8}")
     with threadpool_limits(1):
         for n in heights:
             b = Building.with_period(n, 360 * TONNE, 0.1 * n, 6.2 * MEGA)
@@ -120,14 +71,18 @@ def multi_sweep(record, ks=(2, 3, 5), heights=DAMPER_HEIGHTS, *, out=print) -> d
                 md, kk, cc = (np.ascontiguousarray(th[:, i]) for i in range(3))
                 _, _, ss, fail = fmk.run(th, want_y=False)
                 ss_peer = plain_rk4_peer(m, k, c, f0, md, kk, cc, record.dt, u)
-                agree = abs(ss - ss_peer) / ss_peer
-                tk, t1, tp = _interleaved_cpu([lambda: fmk.run(th, want_y=False), lambda: fm1.run(th1, want_y=False),
-                                               lambda: plain_rk4_peer(m, k, c, f0, md, kk, cc, record.dt, u)])
+                ss_fused = fused_rk4_peer(m, k, c, f0, md, kk, cc, record.dt, u)
+                agree = max(abs(ss - ss_peer), abs(ss_fused - ss_peer)) / ss_peer
+                tk, t1, tpl, tfu = _interleaved_cpu([
+                    lambda: fmk.run(th, want_y=False), lambda: fm1.run(th1, want_y=False),
+                    lambda: plain_rk4_peer(m, k, c, f0, md, kk, cc, record.dt, u),
+                    lambda: fused_rk4_peer(m, k, c, f0, md, kk, cc, record.dt, u)])
+                tp = min(tpl, tfu)
                 res[(n, K)] = (tk, t1, tp, int(fail), agree)
                 target = 1 + TARGET_PER_DAMPER * K
                 out(f"  {n:>6} {K:>2} {format_time(tk):>10} {format_time(t1):>10} {tk / t1:>5.2f}× {target:>6.1f}× "
-                    f"{format_time(tp):>10} {tp / tk:>7.1f}× {'yes' if fail else 'no':>8}   "
-                    f"(sum y² agrees with the plain RK4 to {agree:.0e})")
+                    f"{format_time(tpl):>10} {format_time(tfu):>10} {tp / tk:>7.1f}× {'yes' if fail else 'no':>8}   "
+                    f"(sum y² of the fast path and the fused loop agree with the plain RK4 to {agree:.0e})")
     out("targets (several dampers):")
     rows = [(n, K, *v) for (n, K), v in res.items()]
     bad = [(n, K, tk / t1) for n, K, tk, t1, *_ in rows if 10 <= n <= 100 and tk / t1 > 1 + TARGET_PER_DAMPER * K]
@@ -137,9 +92,10 @@ def multi_sweep(record, ks=(2, 3, 5), heights=DAMPER_HEIGHTS, *, out=print) -> d
     if low:
         worst = min(low, key=lambda r: r[2])
         ok = all(r[2] >= TARGET_PEER for r in low)
-        out(f"  ≥ {TARGET_PEER:g}× the compiled plain RK4 of the same system at ≤ 50 floors: "
+        out(f"  ≥ {TARGET_PEER:g}× the compiled plain RK4 of the same system (the faster of the plain and the "
+            f"fused loop) at ≤ 50 floors: "
             f"{'met' if ok else 'NOT met'} (lowest {worst[2]:.1f}× at {worst[0]} floors, K = {worst[1]})")
-    out(f"  exact: largest relative difference in sum y² from the plain RK4: "
+    out(f"  exact: largest relative difference in sum y² from the plain RK4 (fast path, fused loop): "
         f"{max(r[-1] for r in rows):.0e}; fallbacks: {sum(r[-2] for r in rows)} of {len(rows)}")
     return res
 
