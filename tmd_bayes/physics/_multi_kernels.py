@@ -94,13 +94,7 @@ def lu(A, m, piv, dinv):
     is exactly zero."""
     ok = True
     for k in range(m):
-        p = k
-        best = _abs2(A[k, k])
-        for i in range(k + 1, m):
-            v = _abs2(A[i, k])
-            if v > best:
-                best = v
-                p = i
+        p, best = _pivot(A, k, m)
         piv[k] = p
         if p != k:
             for c in range(m):
@@ -142,19 +136,26 @@ def lu_solve(A, m, piv, dinv, b):
 
 
 @_jit
+def _pivot(A, k, m):
+    """Partial pivoting: the row p >= k of the largest |A[p, k]| in A[k:m, k], and that |A[p, k]|^2."""
+    p = k
+    best = _abs2(A[k, k])
+    for i in range(k + 1, m):
+        v = _abs2(A[i, k])
+        if v > best:
+            best = v
+            p = i
+    return p, best
+
+
+@_jit
 def logdet_derivative(A, Ap, m, piv):
     """d/dmu log det A for A[:m, :m] with derivative Ap[:m, :m] (both overwritten): Gaussian elimination with
     partial pivoting carried in dual numbers (the derivative of every pivot along), the sum of pivot' / pivot.
     (value, ok): ok False when a pivot is exactly zero (A singular: the iterate is on a root)."""
     t = 0j
     for k in range(m):
-        p = k
-        best = _abs2(A[k, k])
-        for i in range(k + 1, m):
-            v = _abs2(A[i, k])
-            if v > best:
-                best = v
-                p = i
+        p, best = _pivot(A, k, m)
         piv[k] = p
         if best == 0.0:
             return 0j, False
@@ -345,17 +346,7 @@ def solve(lam, W, lo, hi, H, D, U, Pt, Qv, gi, mf, md, kk, cc, roots, resid):
             lu_solve(A, K, piv, dinv0, col)
             for a in range(K):
                 d1 -= U[a, j] * col[a]
-        gap = lam[j].imag
-        if j > 0:
-            gap = min(gap, np.sqrt(_abs2(lam[j] - lam[j - 1])))
-        if j < n - 1:
-            gap = min(gap, np.sqrt(_abs2(lam[j + 1] - lam[j])))
-        a1 = np.sqrt(_abs2(d1))
-        if not np.isfinite(a1):
-            d1 = 0j
-        elif a1 > 0.5 * gap:
-            d1 = d1 * (0.5 * gap / a1)
-        dl[i] = d1
+        dl[i] = sec.limit_shift(lam, j, d1)
     # ---- local Aberth ------------------------------------------------------------------------------------
     pos = np.empty(n, dtype=np.int64)    # root index of the root anchored at pole j
     didx = np.empty(K, dtype=np.int64)   # root indices of the damper roots

@@ -200,6 +200,23 @@ def _rest_sums(j, delta, mu, lam, W, lo, hi, H, D, nrows, val, der):
 
 
 @_jit
+def limit_shift(lam, j, d1):
+    """A start's shift d1 of pole j limited to half the gap to its neighbours (and to Im l_j); 0 if not finite."""
+    n = lam.size
+    gap = lam[j].imag
+    if j > 0:
+        gap = min(gap, np.sqrt(_abs2(lam[j] - lam[j - 1])))
+    if j < n - 1:
+        gap = min(gap, np.sqrt(_abs2(lam[j + 1] - lam[j])))
+    a1 = np.sqrt(_abs2(d1))
+    if not np.isfinite(a1):
+        return 0j
+    if a1 > 0.5 * gap:
+        return d1 * (0.5 * gap / a1)
+    return d1
+
+
+@_jit
 def repair_duplicates(nr, kroot, cen, dl, anc, done):
     """Two iterates on one root (a root missed): restart the one that moved further from its anchor from the
     far side of its pole (an unanchored one, anc = -1, 10 % away); the deflation of the other keeps it off that
@@ -309,18 +326,7 @@ def solve(lam, W, lo, hi, H, D, mf, md, kk, cc, mode, c0, anc, cen, dl, roots, r
         # first-order shift: F = w_j / delta + F_rest(l_j) = 0, limited to half the gap to a neighbour
         _rest_sums(j, 0j, lam[j], lam, W, lo, hi, H, D, 1, val, der)
         f0, _ = _damper_terms(lam[j], md, kk, cc)
-        d1 = -W[0, j] * _inv(val[0] + f0)
-        gap = lam[j].imag
-        if j > 0:
-            gap = min(gap, np.sqrt(_abs2(lam[j] - lam[j - 1])))
-        if j < n - 1:
-            gap = min(gap, np.sqrt(_abs2(lam[j + 1] - lam[j])))
-        a1 = np.sqrt(_abs2(d1))
-        if not np.isfinite(a1):
-            d1 = 0j
-        elif a1 > 0.5 * gap:
-            d1 = d1 * (0.5 * gap / a1)
-        dl[i] = d1
+        dl[i] = limit_shift(lam, j, -W[0, j] * _inv(val[0] + f0))
     # near windows of the damper root (poles by frequency)
     jd = _nearest_pole(lam, c0) if dcomplex else 0
     dlo = max(0, jd - KWIN)
