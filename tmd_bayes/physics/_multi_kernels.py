@@ -29,7 +29,8 @@ A root anchored at pole l_j, mu = l_j + d, is a root of the bordered determinant
 
 E_r the secular matrix without pole j's term (G = u u^T / d + G_r): p is analytic at d = 0 and the null vector
 (y, t) of B gives y and t = u^T y / d without a division by d (x_top = -(P_j t + sum_a h_r,a y_a), and the same
-for q; y^T E' y = -t^2 + y^T E_r' y). The log-derivative p'/p = tr(B^-1 B') comes from one LU of B.
+for q; y^T E' y = -t^2 + y^T E_r' y). The log-derivative p'/p = tr(B^-1 B') comes from one Gaussian
+elimination of B carried in dual numbers (:func:`logdet_derivative`: the pivots' derivatives along, no solves).
 
 Roots are found by the local Ehrlich-Aberth iteration of :mod:`_secular` (near poles divided out, nearby roots
 deflated), the pole-anchored ones started from the first-order shift d = -u^T E_r(l_j)^-1 u and the damper ones
@@ -37,8 +38,11 @@ from each damper's fixed-base root. The trace and determinant identities
 
     sum(roots) - sum(poles) = -sum_a (cc_a/md_a + cc_a/m_f(a)),   prod(roots) / prod(poles) = prod_a kk_a/md_a
 
-are checked. A damper that is overdamped on its own (a real root pair) is not handled here (the caller falls
-back to the dense RK4 map).
+are checked. A root leaves the iteration at a relative correction of CONV_TOL (1e-7; the error left is about its
+square or cube) and is verified where its residue is computed: the Newton correction of the Rayleigh quotient of
+its null vector must be below VERIFY_TOL (1e-13) of |mu|, else it is applied and the residue computed again.
+The sums over the poles are :func:`_secular.rest_sums` (shared with the one-damper solver). A damper that is
+overdamped on its own (a real root pair) is not handled here (the caller falls back to the dense RK4 map).
 """
 
 from __future__ import annotations
@@ -59,83 +63,15 @@ IDENTITY = 5
 NONFINITE = 6
 
 MAXIT = sec.MAXIT
+#: relative Aberth correction below which a root leaves the iteration (the error left is about its square or
+#: cube); each root is then verified where its residue is computed (VERIFY_TOL, see :func:`solve`)
+CONV_TOL = 1e-7
+VERIFY_TOL = 1e-13
+VERIFY_TRIES = 2
 STEP_MAX = 0.1  # largest Aberth step, relative to |mu|
 
 
-@_jit
-def rest_sums(j, delta, mu, lam, W, lo, hi, H, D, nrows, nder, val, der):
-    """Sums over every pole but the anchor j at mu = l_j + delta (near poles directly, far ones by the Taylor
-    series of :func:`_secular.far_field` where it holds): rows 0..nrows-1 into val, the mu-derivative of
-    rows 0..nder-1 into der; returns the sum of 1/(mu - l_i) over the near poles i != j."""
-    n = lam.size
-    for r in range(nrows):
-        val[r] = 0j
-    for r in range(nder):
-        der[r] = 0j
-    sn = 0j
-    for i in range(lo[j], hi[j] + 1):
-        if i == j:
-            continue
-        t = _inv((lam[j] - lam[i]) + delta)
-        sn += t
-        t2 = t * t
-        for r in range(nrows):
-            val[r] += W[r, i] * t
-        for r in range(nder):
-            der[r] -= W[r, i] * t2
-    ad = np.sqrt(_abs2(delta))
-    if ad <= sec.RHO_MAX * D[j]:
-        x = -delta
-        P = min(sec._taylor_terms(ad / D[j] if ad > 0.0 else 0.0) + 1, sec.NTAY)
-        for r in range(nrows):
-            acc = H[j, r, P - 1]
-            if r < nder:
-                dac = (P - 1) * H[j, r, P - 1]
-                for p in range(P - 2, 0, -1):
-                    acc = acc * x + H[j, r, p]
-                    dac = dac * x + p * H[j, r, p]
-                acc = acc * x + H[j, r, 0]
-                der[r] -= dac
-            else:
-                for p in range(P - 2, -1, -1):
-                    acc = acc * x + H[j, r, p]
-            val[r] += acc
-    else:
-        for s in range(2):
-            for i in range(n):
-                if s == 0 and lo[j] <= i <= hi[j]:
-                    continue
-                if s == 0:
-                    t = _inv((lam[j] - lam[i]) + delta)
-                else:
-                    t = _inv(mu - lam[i].conjugate())
-                t2 = t * t
-                for r in range(nrows):
-                    c = W[r, i] if s == 0 else W[r, i].conjugate()
-                    val[r] += c * t
-                    if r < nder:
-                        der[r] -= c * t2
-    return sn
-
-
-@_jit
-def all_sums(mu, lam, W, nrows, nder, val, der):
-    """Sums over all 2n poles at mu directly (the damper roots, which have no anchor pole)."""
-    n = lam.size
-    for r in range(nrows):
-        val[r] = 0j
-    for r in range(nder):
-        der[r] = 0j
-    for s in range(2):
-        for i in range(n):
-            li = lam[i] if s == 0 else lam[i].conjugate()
-            t = _inv(mu - li)
-            t2 = t * t
-            for r in range(nrows):
-                c = W[r, i] if s == 0 else W[r, i].conjugate()
-                val[r] += c * t
-                if r < nder:
-                    der[r] -= c * t2
+rest_sums = sec.rest_sums
 
 
 @_jit
@@ -158,13 +94,7 @@ def lu(A, m, piv, dinv):
     is exactly zero."""
     ok = True
     for k in range(m):
-        p = k
-        best = _abs2(A[k, k])
-        for i in range(k + 1, m):
-            v = _abs2(A[i, k])
-            if v > best:
-                best = v
-                p = i
+        p, best = _pivot(A, k, m)
         piv[k] = p
         if p != k:
             for c in range(m):
@@ -206,31 +136,59 @@ def lu_solve(A, m, piv, dinv, b):
 
 
 @_jit
-def trace_inv_prod(A, Ap, m, piv, col):
-    """tr(A^-1 A') for A[:m, :m] (overwritten by its LU); (value, ok): ok False when A is exactly singular.
-    ``col`` (>= 2m) is scratch."""
-    dinv = col[m:]
-    if not lu(A, m, piv, dinv):
-        return 0j, False
+def _pivot(A, k, m):
+    """Partial pivoting: the row p >= k of the largest |A[p, k]| in A[k:m, k], and that |A[p, k]|^2."""
+    p = k
+    best = _abs2(A[k, k])
+    for i in range(k + 1, m):
+        v = _abs2(A[i, k])
+        if v > best:
+            best = v
+            p = i
+    return p, best
+
+
+@_jit
+def logdet_derivative(A, Ap, m, piv):
+    """d/dmu log det A for A[:m, :m] with derivative Ap[:m, :m] (both overwritten): Gaussian elimination with
+    partial pivoting carried in dual numbers (the derivative of every pivot along), the sum of pivot' / pivot.
+    (value, ok): ok False when a pivot is exactly zero (A singular: the iterate is on a root)."""
     t = 0j
-    for c in range(m):
-        for i in range(m):
-            col[i] = Ap[i, c]
-        lu_solve(A, m, piv, dinv, col)
-        t += col[c]
+    for k in range(m):
+        p, best = _pivot(A, k, m)
+        piv[k] = p
+        if best == 0.0:
+            return 0j, False
+        if p != k:
+            for c in range(k, m):
+                tmp = A[k, c]
+                A[k, c] = A[p, c]
+                A[p, c] = tmp
+                tmp = Ap[k, c]
+                Ap[k, c] = Ap[p, c]
+                Ap[p, c] = tmp
+        inv = _inv(A[k, k])
+        dk = Ap[k, k]
+        t += dk * inv
+        for i in range(k + 1, m):
+            l = A[i, k] * inv
+            lp = (Ap[i, k] - l * dk) * inv
+            for c in range(k + 1, m):
+                akc = A[k, c]
+                A[i, c] -= l * akc
+                Ap[i, c] -= lp * akc + l * Ap[k, c]
     return t, True
 
 
 @_jit
-def null_vector(A, m, piv, z):
+def null_vector(A, m, piv, z, dinv):
     """A null vector of the (numerically) singular A[:m, :m] (overwritten) by two steps of inverse iteration,
-    into z[:m], scaled to max |z| = 1; returns False when it is not finite."""
+    into z[:m], scaled to max |z| = 1; returns False when it is not finite. ``dinv`` (>= m) is scratch."""
     scale = 0.0
     for i in range(m):
         for c in range(m):
             scale = max(scale, _abs2(A[i, c]))
     tiny = 1e-300 + 1e-30 * np.sqrt(scale)
-    dinv = np.empty(m, dtype=np.complex128)
     lu(A, m, piv, dinv)
     for k in range(m):
         if _abs2(A[k, k]) < tiny * tiny:
@@ -272,8 +230,7 @@ def _matrices(K, gi, val, der, mu, md, kk, cc, A, Ap):
 
 
 @_jit
-def _evaluate(i, anc, cen, dl, lam, W, lo, hi, H, D, U, gi, md, kk, cc, dlo, dhi, jan, ng, val, der, A, Ap, piv,
-              col):
+def _evaluate(i, anc, cen, dl, lam, W, lo, hi, H, D, U, gi, md, kk, cc, dlo, dhi, jan, ng, val, der, A, Ap, piv):
     """Log-derivative of root i's local function f = det E prod_(window poles) (mu - l_q) prod_a k_a(mu) md_a mu^2
     (for an anchored root p(d) instead of det E (mu - l_j)): (value, ok). Its zeros near the window are the
     roots anchored at the window's poles and the K damper roots with their conjugates, which is what
@@ -294,11 +251,11 @@ def _evaluate(i, anc, cen, dl, lam, W, lo, hi, H, D, U, gi, md, kk, cc, dlo, dhi
             Ap[K, a] = 0j
         A[K, K] = -d
         Ap[K, K] = -1.0 + 0j
-        t, ok = trace_inv_prod(A, Ap, K + 1, piv, col)
+        t, ok = logdet_derivative(A, Ap, K + 1, piv)
         return t + sn + fac, ok
     pole_sums(jan[i], mu, lam, W, lo, hi, H, D, ng, ng, val, der)
     fac = _matrices(K, gi, val, der, mu, md, kk, cc, A, Ap)
-    t, ok = trace_inv_prod(A, Ap, K, piv, col)
+    t, ok = logdet_derivative(A, Ap, K, piv)
     for q in range(dlo[i], dhi[i] + 1):
         t += _inv(mu - lam[q])
     return t + fac, ok
@@ -389,17 +346,7 @@ def solve(lam, W, lo, hi, H, D, U, Pt, Qv, gi, mf, md, kk, cc, roots, resid):
             lu_solve(A, K, piv, dinv0, col)
             for a in range(K):
                 d1 -= U[a, j] * col[a]
-        gap = lam[j].imag
-        if j > 0:
-            gap = min(gap, np.sqrt(_abs2(lam[j] - lam[j - 1])))
-        if j < n - 1:
-            gap = min(gap, np.sqrt(_abs2(lam[j + 1] - lam[j])))
-        a1 = np.sqrt(_abs2(d1))
-        if not np.isfinite(a1):
-            d1 = 0j
-        elif a1 > 0.5 * gap:
-            d1 = d1 * (0.5 * gap / a1)
-        dl[i] = d1
+        dl[i] = sec.limit_shift(lam, j, d1)
     # ---- local Aberth ------------------------------------------------------------------------------------
     pos = np.empty(n, dtype=np.int64)    # root index of the root anchored at pole j
     didx = np.empty(K, dtype=np.int64)   # root indices of the damper roots
@@ -420,7 +367,7 @@ def solve(lam, W, lo, hi, H, D, U, Pt, Qv, gi, mf, md, kk, cc, roots, resid):
             if done[i]:
                 continue
             lg, ok = _evaluate(i, anc, cen, dl, lam, W, lo, hi, H, D, U, gi, md, kk, cc, dlo, dhi, jan, ng, val,
-                               der, A, Ap, piv, col)
+                               der, A, Ap, piv)
             if not ok:  # exactly on a root
                 done[i] = True
                 continue
@@ -455,24 +402,12 @@ def solve(lam, W, lo, hi, H, D, U, Pt, Qv, gi, mf, md, kk, cc, roots, resid):
             mu = cen[i] + dn
             if anc[i] < 0 and mu.imag <= 1e-6 * np.sqrt(_abs2(mu)):
                 return 0, NOT_CONVERGED, it  # a damper root heads for the real axis
-            if _abs2(corr) <= sec.CONV_TOL * sec.CONV_TOL * _abs2(mu):
+            if _abs2(corr) <= CONV_TOL * CONV_TOL * _abs2(mu):
                 done[i] = True
             else:
                 left += 1
         if left == 0:
-            redo = False
-            if repairs < sec.MAX_REPAIRS:
-                for i in range(nr):
-                    for l in range(i + 1, min(nr, i + kroot + 1)):
-                        dd2 = _abs2((cen[i] - cen[l]) + (dl[i] - dl[l]))
-                        if dd2 < sec.DUP_TOL * sec.DUP_TOL * _abs2(cen[i] + dl[i]):
-                            qq = l if _abs2(dl[l]) >= _abs2(dl[i]) else i
-                            if anc[qq] >= 0:
-                                dl[qq] = -0.5 * dl[qq]
-                            else:
-                                dl[qq] = dl[qq] + 0.1 * (cen[qq] + dl[qq])
-                            done[qq] = False
-                            redo = True
+            redo = repairs < sec.MAX_REPAIRS and sec.repair_duplicates(nr, kroot, cen, dl, anc, done)
             if redo:
                 repairs += 1
                 continue
@@ -503,41 +438,65 @@ def solve(lam, W, lo, hi, H, D, U, Pt, Qv, gi, mf, md, kk, cc, roots, resid):
     if abs(tr) > sec.IDENT_TOL * sscale or abs(lp - lref) > sec.IDENT_TOL * (1.0 + abs(lref)):
         return 0, IDENTITY, sweeps
     # ---- residues of the top floor ----------------------------------------------------------------------------
+    # each root is checked where its residue is computed: the Newton correction of the Rayleigh quotient of
+    # its null vector z, delta = z^T B z / z^T B' z (B complex symmetric), must be below VERIFY_TOL |mu|, else
+    # it is applied and the residue computed again (the iteration stops at CONV_TOL, which leaves an error of
+    # about CONV_TOL^2 to CONV_TOL^3: below VERIFY_TOL but for a root in a tight cluster)
     z = np.empty(K + 1, dtype=np.complex128)
+    B0 = np.empty((K + 1, K + 1), dtype=np.complex128)
     for i in range(nr):
-        d = dl[i]
-        mu = cen[i] + d
         j = anc[i]
-        im2 = _inv(mu * mu)
-        if j >= 0:
-            rest_sums(j, d, mu, lam, W, lo, hi, H, D, nw, ng, val, der)
-            _matrices(K, gi, val, der, mu, md, kk, cc, A, Ap)
-            for a in range(K):
-                A[a, K] = U[a, j]
-                A[K, a] = U[a, j]
-            A[K, K] = -d
+        m = K + 1 if j >= 0 else K
+        for attempt in range(VERIFY_TRIES + 1):
+            d = dl[i]
+            mu = cen[i] + d
+            im2 = _inv(mu * mu)
+            if j >= 0:
+                rest_sums(j, d, mu, lam, W, lo, hi, H, D, nw, ng, val, der)
+                _matrices(K, gi, val, der, mu, md, kk, cc, A, Ap)
+                for a in range(K):
+                    A[a, K] = U[a, j]
+                    A[K, a] = U[a, j]
+                A[K, K] = -d
+            else:
+                pole_sums(jan[i], mu, lam, W, lo, hi, H, D, nw, ng, val, der)
+                _matrices(K, gi, val, der, mu, md, kk, cc, A, Ap)
+            for a in range(m):
+                for b in range(m):
+                    B0[a, b] = A[a, b]
             # Ap (E_r') is kept: null_vector overwrites A only
-            if not null_vector(A, K + 1, piv, z):
+            if not null_vector(A, m, piv, z, dinv0):
                 return 0, NONFINITE, sweeps
-            t = z[K]
-            xt = Pt[j] * t
-            qs = Qv[j] * t
-            ee = -t * t
-        else:
-            pole_sums(jan[i], mu, lam, W, lo, hi, H, D, nw, ng, val, der)
-            _matrices(K, gi, val, der, mu, md, kk, cc, A, Ap)
-            if not null_vector(A, K, piv, z):
+            if j >= 0:
+                t = z[K]
+                xt = Pt[j] * t
+                qs = Qv[j] * t
+                ee = -t * t
+            else:
+                xt = 0j
+                qs = 0j
+                ee = 0j
+            for a in range(K):
+                xt += val[ng + K + a] * z[a]
+                qs += (val[ng + a] - im2) * z[a]
+                acc = 0j
+                for b in range(K):
+                    acc += Ap[a, b] * z[b]
+                ee += z[a] * acc
+            zbz = 0j
+            for a in range(m):
+                acc = 0j
+                for b in range(m):
+                    acc += B0[a, b] * z[b]
+                zbz += z[a] * acc
+            corr = zbz * _inv(ee)
+            if not (np.isfinite(corr.real) and np.isfinite(corr.imag)):
                 return 0, NONFINITE, sweeps
-            xt = 0j
-            qs = 0j
-            ee = 0j
-        for a in range(K):
-            xt += val[ng + K + a] * z[a]
-            qs += (val[ng + a] - im2) * z[a]
-            acc = 0j
-            for b in range(K):
-                acc += Ap[a, b] * z[b]
-            ee += z[a] * acc
+            if _abs2(corr) <= VERIFY_TOL * VERIFY_TOL * _abs2(mu):
+                break
+            if attempt == VERIFY_TRIES:
+                return 0, NOT_CONVERGED, sweeps
+            dl[i] = d - corr
         roots[i] = mu
         resid[0, i] = (-xt) * qs * _inv(-ee)
     # ---- by frequency (the neighbour test of the modal checks) ----------------------------------------------
@@ -595,3 +554,10 @@ def fast_one(md, kk, cc, bare, extra, mf, h, substeps, u, y, want_y, tol):
     if not np.isfinite(ss):
         return kern.ST_NONFINITE, kern.FAIL_NONE, ss, rho, sweeps
     return kern.ST_OK, kern.FAIL_NONE, ss, rho, sweeps
+
+
+@_jit
+def fast_theta(th, bare, extra, mf, h, substeps, u, y, want_y, tol):
+    """:func:`fast_one` for θ (K, 3) = rows (md, kk, cc), SI (one compiled call per evaluation: no per-call
+    column copies)."""
+    return fast_one(th[:, 0], th[:, 1], th[:, 2], bare, extra, mf, h, substeps, u, y, want_y, tol)

@@ -19,16 +19,14 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
-from threadpoolctl import threadpool_limits
 
 from tmd_bayes.physics import _kernels as kern
 from tmd_bayes.physics import _multi_kernels as mk
 from tmd_bayes.physics import _secular as sec
-from tmd_bayes.physics.fast import FastStats, bare_modes
-from tmd_bayes.physics.integrators import rk4_map, rk4_spectral_radius
+from tmd_bayes.physics.fast import FastStats, bare_modes, dense_run
 from tmd_bayes.physics.multi import assemble_dampers, damper_floors
 from tmd_bayes.physics.records import GroundMotion
-from tmd_bayes.physics.structure import TMD, Building, state_space, top_index
+from tmd_bayes.physics.structure import TMD, Building, top_index
 
 __all__ = ["FastMultiModel", "multi_bare", "KWIN"]
 
@@ -37,6 +35,7 @@ __all__ = ["FastMultiModel", "multi_bare", "KWIN"]
 KWIN = 4
 #: up to this many floors the far poles are summed directly (2n - 9 terms per row against up to NTAY)
 DIRECT_FLOORS = 16
+_NO_Y = np.empty(0)  # the y argument when no y is wanted (never written)
 
 
 def multi_bare(building: Building, floors0) -> tuple:
@@ -124,6 +123,7 @@ class FastMultiModel:
         object.__setattr__(self, "_mf", np.ascontiguousarray(b.masses[f0], dtype=float))
         object.__setattr__(self, "_u", np.ascontiguousarray(self.record.acc, dtype=float))
         object.__setattr__(self, "_h", float(self.record.dt) / int(self.substeps))
+        object.__setattr__(self, "_substeps", int(self.substeps))
         tol = np.array(self.tolerances, dtype=float)
         if tol.shape != (3,):
             raise ValueError(f"tolerances: need 3 values, got {self.tolerances!r}")
@@ -146,21 +146,8 @@ class FastMultiModel:
     def dense(self, thetas_si, want_y: bool = True):
         """The fallback for one θ (K, 3), SI: the dense RK4 map of the assembled system, one thread.
         Returns (y or None, status, sum y^2, spectral radius)."""
-        M, C, K = assemble_dampers(self.building, self.tmds(thetas_si))
-        A, B = state_space(M, C, K)
-        with threadpool_limits(1):
-            rho = rk4_spectral_radius(A, self.record.dt, self.substeps)
-            if rho > 1.0:
-                return None, kern.ST_UNSTABLE, 0.0, rho
-            Phi, G0, G1 = rk4_map(A, B, self.record.dt, self.substeps)
-        Z = np.empty((self.n_samples, Phi.shape[0]))
-        with np.errstate(all="ignore"):
-            kern.dense_states(np.ascontiguousarray(Phi.T), G0, G1, self._u, Z)
-            y = Z[:, top_index(self.building)].copy()
-            ss = float(np.dot(y, y))
-        if not (np.isfinite(ss) and np.all(np.isfinite(y))):
-            return None, kern.ST_NONFINITE, ss, rho
-        return (y if want_y else None), kern.ST_OK, ss, rho
+        return dense_run(assemble_dampers(self.building, self.tmds(thetas_si)), self.record, self.substeps, self._u,
+                         top_index(self.building), want_y)
 
     def run(self, thetas_si, want_y: bool = True, force_dense: bool = False):
         """One θ (K, 3) in SI (rows m_d kg, k_d N/m, c_d N s/m, in damper order), assumed in the support.
@@ -176,14 +163,13 @@ class FastMultiModel:
         fail : int
             Why the modal path fell back to the dense map (0 = it did not; -1 = ``force_dense``).
         """
-        th = np.asarray(thetas_si, dtype=float).reshape(self.k, 3)
+        th = np.ascontiguousarray(thetas_si, dtype=float).reshape(self.k, 3)
         if force_dense:
             y, st, ss, _ = self.dense(th, want_y)
             return y, st, ss, -1
-        md, kk, cc = (np.ascontiguousarray(th[:, i]) for i in range(3))
-        y = np.empty(self.n_samples) if want_y else np.empty(0)
-        st, fail, ss, rho, _ = mk.fast_one(md, kk, cc, self._bare, self._extra, self._mf, self._h,
-                                           int(self.substeps), self._u, y, want_y, self._tol)
+        y = np.empty(self.n_samples) if want_y else _NO_Y
+        st, fail, ss, rho, _ = mk.fast_theta(th, self._bare, self._extra, self._mf, self._h, self._substeps,
+                                             self._u, y, want_y, self._tol)
         self.stats.add_one(fail)
         if fail != kern.FAIL_NONE:
             y, st, ss, _ = self.dense(th, want_y)
