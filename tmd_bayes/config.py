@@ -31,6 +31,8 @@ The sections::
                         multiplier per story): tmd_bayes.inference.structure_prior
     [calibration]       noise_sigma_m_per_s2 = {family, ...}: prior of each measured channel's noise σ, m/s^2
                         (tmd-bayes calibrate)
+    [ensemble]          draws (S, default 32), seed, from = "prior" | "calib.nc": sample/design the damper over S
+                        fixed draws of the [structure] building (tmd_bayes.inference.building_ensemble)
     [sampler]           iterations, burn, thin, chains, seed, adapt, bins, initial.{m_d,k_d,c_d}, step.{...}
 """
 
@@ -161,6 +163,9 @@ class ModelConfig:
                 files.extend(sorted(Path(f) for f in glob.glob(str(pat), recursive=True) if Path(f).is_file()))
         except (KeyError, RecordError):  # pragma: no cover - validated when read
             pass
+        ens = self.extra.get("ensemble")
+        if ens and ens.get("from") is not None:  # [ensemble] from = "calib.nc"
+            files.append(Path(ens["from"]))
         return files
 
     def suite(self, progress: bool = False) -> RecordSuite:
@@ -570,7 +575,7 @@ def _read_pymc(path, doc) -> dict:
 
 
 KNOWN_SECTIONS = ("building", "record", "simulation", "tmd", "likelihood", "priors", "sampler", "pymc", "structure",
-                  "calibration", "dampers")
+                  "calibration", "dampers", "ensemble")
 
 
 def _read_structure(path, doc, building) -> dict:
@@ -607,7 +612,32 @@ def _read_structure(path, doc, building) -> dict:
             cal["noise"] = prior
         sec.finish()
         out["calibration"] = cal
+    if "ensemble" in doc:
+        out["ensemble"] = _read_ensemble(path, doc, out.get("structure"))
     return out
+
+
+def _read_ensemble(path, doc, structure) -> dict:
+    """``[ensemble]``: design the damper over S fixed draws of the uncertain building
+    (:mod:`tmd_bayes.inference.building_ensemble`): ``{"draws": S, "seed": int, "from": None | Path}``
+    (``from`` = "prior", the default, is None; else a calibration run file, resolved beside the model file)."""
+    from tmd_bayes.inference.building_ensemble import DEFAULT_DRAWS, MAX_DRAWS
+
+    sec = _Section(path, "ensemble", doc["ensemble"])
+    if structure is None:
+        raise ConfigError(f"{path}: [ensemble]: needs [structure] (the priors of the uncertain building to draw from)")
+    draws = sec.get("draws", int, DEFAULT_DRAWS, check=lambda v: 1 <= v <= MAX_DRAWS,
+                    what=f"must be between 1 and {MAX_DRAWS}")
+    seed = sec.get("seed", int, 0, check=lambda v: v >= 0, what="must be >= 0")
+    src = sec.get("from", str, "prior", check=lambda v: v.strip() != "", what="must be \"prior\" or a run file")
+    sec.finish()
+    if src == "prior":
+        return {"draws": draws, "seed": seed, "from": None}
+    p = Path(src)
+    p = p if p.is_absolute() else Path(path).resolve().parent / p
+    if not p.is_file():
+        raise ConfigError(f"{path}: [ensemble] from = {src!r}: no such file ({p})")
+    return {"draws": draws, "seed": seed, "from": p, "from_text": src}
 
 
 def load_model(path: str | Path | None = None, *, overrides: dict | None = None,

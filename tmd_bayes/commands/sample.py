@@ -229,6 +229,13 @@ def announce(plan: SamplePlan) -> None:
     if plan.model.method != "rk4":
         print(f"note: [simulation] method = {plan.model.method}: the likelihood runs that method's plain per-step "
               f"loop (the fast path is RK4-only), tens of ms per evaluation")
+    if getattr(plan.likelihood, "is_ensemble", False):
+        from tmd_bayes.inference.building_ensemble import ensemble_attrs
+
+        ea = ensemble_attrs(plan.likelihood)
+        print(f"uncertain building ([ensemble]): the mean log-likelihood over {ea['ensemble_draws']} fixed building "
+              f"draws from {ea['ensemble_source']} (seed {ea['ensemble_seed']}; "
+              f"{', '.join(plan.likelihood.structure.names)})")
     if plan.sampler != "mh":
         print(f"PyMC {plan.sampler}: {plan.chains} chain(s), seed {plan.seed}")
         return

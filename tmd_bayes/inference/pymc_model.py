@@ -163,8 +163,8 @@ class LogLikeGradOp(_MemoOp):
 
     def _compute(self, theta):
         # the value and status are Likelihood.evaluate's exactly; on the modal path one pass gives both
-        if type(self.likelihood) is SuiteLikelihood:
-            return self.likelihood.value_and_grad(theta)
+        if type(self.likelihood) is SuiteLikelihood or getattr(self.likelihood, "is_ensemble", False):
+            return self.likelihood.value_and_grad(theta)  # a suite's one pass; a building ensemble's mean
         return value_and_grad(self.likelihood, theta)
 
     def evaluate(self, theta) -> tuple[float, np.ndarray, int]:

@@ -237,8 +237,8 @@ def plan_run(req: SampleRequest, model: ModelConfig | None = None) -> SamplePlan
                          f"is of the RK4 recurrence only; use method = rk4 or a gradient-free sampler")
     if model.is_suite:  # load (and check) the suite now, before anything runs
         model.suite(progress=req.progress)
+    from tmd_bayes.inference.building_ensemble import likelihood_for_model
     from tmd_bayes.inference.mh import MHSettings
-    from tmd_bayes.inference.suite import likelihood_for
     from tmd_bayes.inference.priors import JointPrior
 
     if req.sampler != "mh":
@@ -246,7 +246,7 @@ def plan_run(req: SampleRequest, model: ModelConfig | None = None) -> SamplePlan
             where = f"--chains {chains}" if req.chains is not None else f"{model.path}: [sampler] chains = {chains}"
             raise UsageError(f"{where}: SMC needs at least 2 chains for its diagnostics")
         check_sizes(plan, req)
-        plan.likelihood = likelihood_for(model)
+        plan.likelihood = likelihood_for_model(model)  # [ensemble]: the mean over building draws
         if req.sampler != "smc":  # SMC starts from prior draws, the others from [sampler] initial
             check_initial(model, plan.likelihood, JointPrior.from_config(model.priors), model.sampler.initial)
         return plan
@@ -265,7 +265,7 @@ def plan_run(req: SampleRequest, model: ModelConfig | None = None) -> SamplePlan
         except ValueError as e:
             raise UsageError(f"sampler settings: {e}") from None
     check_sizes(plan, req)
-    plan.likelihood = likelihood_for(model)
+    plan.likelihood = likelihood_for_model(model)  # [ensemble]: the mean over building draws
     if ck is not None and ck.attrs.get("record_sha256") and ck.attrs["record_sha256"] != plan.likelihood.record.sha256:
         raise UsageError(f"{ck.path}: the record {plan.likelihood.record.source} differs from the one the run started "
                          f"with (record_sha256); restore it or start a new run")
@@ -331,10 +331,15 @@ def run_sample(req: SampleRequest, *, announce: Callable[[SamplePlan], None] | N
             raise UsageError(f"--sampler {plan.sampler}: the PyMC samplers are not installed in this build") from None
         nuts = {k: v for k, v in (("target_accept", req.target_accept), ("max_treedepth", req.max_treedepth),
                                   ("init", req.init)) if v is not None} if plan.sampler == "nuts" else {}
+        ens = {"likelihood": plan.likelihood} if getattr(plan.likelihood, "is_ensemble", False) else {}
         idata = sample_pymc(plan.model, sampler=plan.sampler, chains=plan.chains, draws=req.draws, tune=req.tune,
-                            seed=plan.seed, cores=req.processes, progress=req.progress, **nuts)
+                            seed=plan.seed, cores=req.processes, progress=req.progress, **nuts, **ens)
     wall = time.perf_counter() - t0
-    if plan.model.is_suite:  # per-record terms for arviz.loo: the run file's log_likelihood group
+    if getattr(plan.likelihood, "is_ensemble", False):  # per-building terms for arviz.loo, the ensemble's attrs
+        from tmd_bayes.inference.building_ensemble import attach_pointwise as attach_ensemble
+
+        attach_ensemble(idata, plan.likelihood)
+    elif plan.model.is_suite:  # per-record terms for arviz.loo: the run file's log_likelihood group
         from tmd_bayes.inference.suite import attach_pointwise, likelihood_for
 
         attach_pointwise(idata, plan.likelihood or likelihood_for(plan.model), progress=req.progress)
