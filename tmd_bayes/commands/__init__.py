@@ -2,4 +2,4 @@
 
 #: module names under tmd_bayes.commands, in the order ``tmd-bayes --help`` lists them
 COMMANDS = ("simulate", "sample", "report", "reproduce", "robust", "grid", "baselines", "integrators", "bench", "compare_samplers",
-            "sbc", "study", "calibrate", "calibrate_report")
+            "sbc", "study", "calibrate", "calibrate_report", "uncertain")
