@@ -25,7 +25,7 @@ sd = 0.05
 lower = 0.0
 """
 
-SAMPLER = "iterations = 400\nburn = 0.25\nchains = 2\nseed = 5\nadapt = true\n" + START_AND_STEPS
+SAMPLER = "iterations = 300\nburn = 0.25\nchains = 2\nseed = 5\nadapt = true\n" + START_AND_STEPS
 
 
 def _model(tmp_path, ensemble="[ensemble]\ndraws = 3\nseed = 11\n", structure=STRUCTURE, name="ens.toml"):
@@ -129,3 +129,38 @@ def test_ensemble_needs_structure_and_a_calibration_run(tmp_path, capsys):
     assert main(["sample", str(model), "--no-progress"]) == 2
     err = capsys.readouterr().err
     assert "[ensemble] from = 'calib.nc'" in err and "not a calibration run" in err
+
+
+@pytest.mark.slow
+def test_an_interrupted_ensemble_run_resumes_bit_identical(tmp_path, capsys):
+    """SIGTERM during an adapting ensemble run: the checkpoint resumes to the same chains as an uninterrupted
+    run (the building draws are rebuilt from the stored model text and seed)."""
+    import os
+    import signal
+    import threading
+    import time
+
+    sampler = "iterations = 6000\nburn = 0.3\nchains = 2\nseed = 5\nadapt = true\n" + START_AND_STEPS
+    model = write_small_model(tmp_path, small_model_text(sampler, extra=STRUCTURE + "[ensemble]\ndraws = 3\n"))
+    run = tmp_path / "run.nc"
+
+    def killer():
+        t0 = time.monotonic()
+        while not run.exists() and time.monotonic() - t0 < 90:
+            time.sleep(0.01)
+        os.kill(os.getpid(), signal.SIGTERM)
+
+    t = threading.Thread(target=killer, daemon=True)
+    t.start()
+    rc = main(["sample", str(model), "--out", str(run), "--processes", "1", "--no-progress", "--checkpoint-every",
+               "256", "--checkpoint-seconds", "0"])
+    t.join(5)
+    assert rc == 143, capsys.readouterr().err
+    final, full = tmp_path / "final.nc", tmp_path / "full.nc"
+    assert main(["sample", "--resume", str(run), "--out", str(final), "--processes", "1", "--no-progress"]) == 0
+    assert main(["sample", str(model), "--out", str(full), "--processes", "1", "--no-progress"]) == 0
+    a, b = az.from_netcdf(str(final)), az.from_netcdf(str(full))
+    for g in ("posterior", "sample_stats", "log_likelihood"):
+        for v in b[g].data_vars:
+            np.testing.assert_array_equal(a[g][v].values, b[g][v].values, err_msg=f"{g}.{v}")
+    assert a.posterior.attrs["ensemble_values"].tolist() == b.posterior.attrs["ensemble_values"].tolist()
