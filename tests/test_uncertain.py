@@ -11,7 +11,7 @@ from tmd_bayes.inference.priors import JointPrior
 from tmd_bayes.physics.simulate import simulate
 from tmd_bayes.physics.structure import TMD
 from tmd_bayes.workflows.uncertain import (MULTIPLIERS, CaseResult, UncertainResult, UncertainSettings,
-                                           compare_p_worse, detuning, p_worse, scaled_building, write_page)
+                                           compare_means, compare_p_worse, detuning, p_worse, scaled_building, write_page)
 from small_model import START_AND_STEPS, small_model_text, write_small_model
 
 STRUCTURE = '[structure.stiffness_scale]\nfamily = "lognormal"\nmu = 0.0\nsigma = 0.4\n'
@@ -55,18 +55,20 @@ def test_p_worse_is_the_direct_count_over_the_buildings(model):
     structure = model.extra["structure"]
     x = structure.sample(np.random.default_rng(1), 12)
     designs = {"off": (0.1, 30.0, 0.05), "tuned": (0.05, 3.7, 0.2)}
-    worse, red = p_worse(model, structure, designs, x)
+    worse, red, red_rms = p_worse(model, structure, designs, x)
     for name, th in designs.items():
-        grows, cuts = [], []
+        grows, cuts, cuts_rms = [], [], []
         for xs in x:
             b = structure.building(xs)
-            p0, p = _plain(model, b, None)[0], _plain(model, b, th)[0]
+            (p0, r0, _), (p, r, _) = _plain(model, b, None), _plain(model, b, th)
             grows.append(p > p0)
             cuts.append(1 - p / p0)
+            cuts_rms.append(1 - r / r0)
         p_ref = np.mean(grows)
         assert worse[name][0] == pytest.approx(p_ref, abs=1e-12)
         assert worse[name][1] == pytest.approx(np.std(grows, ddof=1) / np.sqrt(len(x)), abs=1e-12)
         assert red[name][0] == pytest.approx(np.mean(cuts), rel=1e-8)
+        assert red_rms[name][0] == pytest.approx(np.mean(cuts_rms), rel=1e-8)
     assert 0 < worse["off"][0] < 1 and worse["tuned"][0] == 0  # the check is not vacuous
 
 
@@ -77,6 +79,10 @@ def test_compare_p_worse_takes_direction_and_resolution_from_the_numbers():
     assert "nominal is less likely to increase the peak than robust, by 0.200" in s
     s = compare_p_worse("robust", (0.10, 0.05), "nominal", (0.12, 0.05))
     assert "not resolved" in s and "robust is lower by 0.020" in s
+    s = compare_means("RMS", (0.36, 0.01), (0.30, 0.01), 400)
+    assert "the robust design gives 6.0 percentage points more RMS reduction" in s
+    s = compare_means("peak", (0.41, 0.01), (0.44, 0.01), 400)
+    assert "the robust design gives 3.0 percentage points less peak reduction" in s
 
 
 def _idata(converged: bool, seed=0):
@@ -103,7 +109,8 @@ def _case(model, converged: bool, p_robust, p_nominal):
     red = {n: (0.35 + 0.01 * k, 0.01) for k, n in enumerate(names)}
     designs = {n: (0.05, 3.7, 0.2) for n in names}
     summ = {n: az.summary(_idata(True), kind="all", round_to="none") for n in ("nominal", "robust")}
-    return CaseResult("elcentro", "the record elcentro", 1, 32, designs, gates, summ, mult, curves, worse, red, 100)
+    return CaseResult("elcentro", "the record elcentro", 1, 32, designs, gates, summ, mult, curves, worse, red, 100,
+                      mean_rms_reduction=red)
 
 
 @pytest.mark.parametrize("converged", [True, False])
@@ -116,6 +123,7 @@ def test_page_states_the_gate_first_and_marks_unconverged_comparisons(model, tmp
     first = body.split('<p class="', 1)[1]
     sentence = "robust is less likely to increase the peak than nominal, by 0.250"
     assert sentence in text
+    assert "the robust design gives 1.0 percentage points more peak reduction" in text  # 0.36 against 0.35
     if converged:
         assert "NOT CONVERGED" not in text and "Every posterior passes the convergence gate" in text
         assert "Not a conclusion" not in text

@@ -30,7 +30,7 @@ def register(sub):
     p.add_argument("--iterations", type=int, default=None,
                    help="MH iterations per chain of the one-record posteriors (default 40,000)")
     p.add_argument("--suite-iterations", type=int, default=None,
-                   help="MH iterations per chain of the suite posteriors (default 5,000)")
+                   help="MH iterations per chain of the suite posteriors (default 8,000)")
     p.add_argument("--suite-draws", type=int, default=None,
                    help="building draws S of the suite's robust design (default 8)")
     p.add_argument("--mc-draws", type=int, default=None,

@@ -43,9 +43,9 @@ from tmd_bayes.inference.suite import SuiteLikelihood
 from tmd_bayes.physics.structure import MEGA, Building
 
 __all__ = ["UncertainSettings", "CaseResult", "UncertainResult", "DESIGN_ORDER", "MULTIPLIERS", "scaled_building",
-           "case_likelihood", "response_table", "detuning", "p_worse", "compare_p_worse", "case_models",
-           "run_case", "uncertain", "write_page", "run_uncertain", "DEFAULT_MODEL", "DETUNING_COLUMNS",
-           "DESIGN_COLUMNS"]
+           "case_likelihood", "response_table", "detuning", "p_worse", "compare_p_worse", "compare_means",
+           "case_models", "run_case", "uncertain", "write_page", "run_uncertain", "DEFAULT_MODEL",
+           "DETUNING_COLUMNS", "DESIGN_COLUMNS"]
 
 #: the designs compared, in table order
 DESIGN_ORDER = ("nominal", "robust", "Den Hartog", "literature TMD")
@@ -59,7 +59,7 @@ DETUNING_COLUMNS = ("case", "design", "stiffness_multiplier", "peak_reduction", 
                     "peak_m", "rms_m")
 DESIGN_COLUMNS = ("case", "design", "m_d_fraction", "k_d_MN_per_m", "c_d_MNs_per_m", "peak_reduction_nominal",
                   "rms_reduction_nominal", "peak_drift_m_nominal", "mean_peak_reduction_uncertain",
-                  "p_worse_peak", "p_worse_se", "n_buildings", "posterior_gate")
+                  "mean_rms_reduction_uncertain", "p_worse_peak", "p_worse_se", "n_buildings", "posterior_gate")
 
 
 @dataclass(frozen=True)
@@ -73,7 +73,7 @@ class UncertainSettings:
     """
 
     iterations: int = 40_000
-    suite_iterations: int = 5_000
+    suite_iterations: int = 8_000
     chains: int = 2
     burn: float = 0.25
     suite_draws: int = 8
@@ -109,9 +109,10 @@ class CaseResult:
     curves: dict                          # design (and "none") -> {"peak_reduction", "rms_reduction", "peak_drift_m",
     #                                       "peak_m", "rms_m"}: arrays over the multipliers
     worse: dict                           # design -> (P, se)
-    mean_reduction: dict                  # design -> mean over buildings of the (median) peak reduction
+    mean_reduction: dict                  # design -> (mean over buildings of the (median) peak reduction, se)
     n_buildings: int
     seconds: float = 0.0
+    mean_rms_reduction: dict = field(default_factory=dict)   # the same for the RMS reduction
 
     def earned(self, design: str) -> bool:
         """True when the design does not rest on a posterior that fails the gate."""
@@ -173,7 +174,7 @@ def detuning(model: ModelConfig, designs: dict, multipliers=MULTIPLIERS) -> dict
     return out
 
 
-def p_worse(model: ModelConfig, structure, designs: dict, draws: np.ndarray) -> tuple[dict, dict]:
+def p_worse(model: ModelConfig, structure, designs: dict, draws: np.ndarray) -> tuple[dict, dict, dict]:
     """The probability over the buildings ``draws`` (flat multipliers of ``structure``) that each design
     increases the top-floor peak against no damper on the same building.
 
@@ -185,25 +186,30 @@ def p_worse(model: ModelConfig, structure, designs: dict, draws: np.ndarray) -> 
         their sd (ddof 1) / sqrt(N).
     mean_reduction : dict
         design -> (mean over the buildings of the median peak reduction over the records, its standard error).
+    mean_rms_reduction : dict
+        The same for the RMS reduction (the robust design's objective is a mean-square misfit).
     """
     names = list(designs)
     frac = np.empty((len(names), len(draws)))
     red = np.empty((len(names), len(draws)))
+    red_rms = np.empty((len(names), len(draws)))
     m_nom = model.building.total_mass
     for j, x in enumerate(np.atleast_2d(draws)):
         b = structure.building(x)
         r = m_nom / b.total_mass  # the same damper in kg on every building
         th = {n: (t[0] * r, t[1], t[2]) for n, t in designs.items()}
-        _, peak, _, _ = response_table(model, b, th)
+        _, peak, rms, _ = response_table(model, b, th)
         for d in range(len(names)):
             p = peak[d + 1]
             frac[d, j] = np.mean(~(p <= peak[0]))
             red[d, j] = np.median(1 - p / peak[0])
+            red_rms[d, j] = np.median(1 - rms[d + 1] / rms[0])
     n = frac.shape[1]
     se = (lambda v: float(np.std(v, ddof=1) / np.sqrt(n)) if n > 1 else float("nan"))
     worse = {nm: (float(np.mean(frac[d])), se(frac[d])) for d, nm in enumerate(names)}
     mean_red = {nm: (float(np.mean(red[d])), se(red[d])) for d, nm in enumerate(names)}
-    return worse, mean_red
+    mean_rms = {nm: (float(np.mean(red_rms[d])), se(red_rms[d])) for d, nm in enumerate(names)}
+    return worse, mean_red, mean_rms
 
 
 def compare_p_worse(a_name: str, a: tuple, b_name: str, b: tuple) -> str:
@@ -221,6 +227,19 @@ def compare_p_worse(a_name: str, a: tuple, b_name: str, b: tuple) -> str:
                        f"({2 * comb:.3f}): the difference is not resolved by these buildings.")
     return head + (f"{lower} is less likely to increase the peak than {higher}, by {abs(d):.3f} "
                    f"({abs(d) / comb:.1f} standard errors).")
+
+
+def compare_means(what: str, robust: tuple, nominal: tuple, n: int) -> str:
+    """The robust and nominal designs' mean ``what`` reduction over ``n`` buildings, (mean, se) each: which is
+    larger and by how much, from the numbers (the buildings are common to both, so the se of the difference is
+    not the two combined; the sentence gives each se)."""
+    (a, sa), (b, sb) = robust, nominal
+    d = a - b
+    if d == 0:
+        return f"Averaged over the {n} buildings both designs cut the {what} by {_pct(a)}."
+    return (f"Averaged over the {n} buildings the robust design cuts the {what} by {_pct(a)} (± {100 * sa:.1f}), the "
+            f"nominal design by {_pct(b)} (± {100 * sb:.1f}): the robust design gives {abs(100 * d):.1f} percentage "
+            f"points {'more' if d > 0 else 'less'} {what} reduction.")
 
 
 # ------------------------------------------------------------------------------------------- models
@@ -298,12 +317,12 @@ def run_case(model: ModelConfig, s: UncertainSettings, *, suite: bool, progress:
     n_mc = s.suite_mc_draws if suite else s.mc_draws
     _log(f"      {label}: P(worse) over {n_mc} buildings from the prior", stream)
     mc = structure.sample(np.random.default_rng(np.random.SeedSequence([int(s.seed), 4])), n_mc)
-    worse, mean_red = p_worse(nominal, structure, designs, mc)
+    worse, mean_red, mean_rms = p_worse(nominal, structure, designs, mc)
     n_rec = len(nominal.suite()) if suite else 1
     recs = (f"{n_rec} records of fema-p695-farfield (the 'a' components, FEMA-normalized)" if suite
             else f"the record {label}")
     return CaseResult(label, recs, n_rec, ens.n_draws, designs, gates, summaries, np.asarray(s.multipliers),
-                      curves, worse, mean_red, n_mc, time.perf_counter() - t0)
+                      curves, worse, mean_red, n_mc, time.perf_counter() - t0, mean_rms)
 
 
 def describe_structure(structure) -> str:
@@ -350,13 +369,14 @@ def design_rows(c: CaseResult) -> list[list]:
         g = c.gates.get(n)
         rows.append([n, th[0], th[1], th[2], _pct(cu["peak_reduction"][j]), _pct(cu["rms_reduction"][j]),
                      cu["peak_drift_m"][j], _pct(c.mean_reduction[n][0]),
+                     _pct(c.mean_rms_reduction[n][0]) if n in c.mean_rms_reduction else "n/a",
                      f"{c.worse[n][0]:.3f} ± {c.worse[n][1]:.3f}", g.verdict() if g is not None else "fixed design"])
     return rows
 
 
 DESIGN_HEADER = ["design", "m_d [fraction]", "k_d [MN/m]", "c_d [MN·s/m]", "peak red. (nominal)",
                  "RMS red. (nominal)", "peak drift (nominal) [m]", "mean peak red. (uncertain)",
-                 "P(peak grows) ± se", "posterior"]
+                 "mean RMS red. (uncertain)", "P(peak grows) ± se", "posterior"]
 
 
 def case_sentences(c: CaseResult) -> list[str]:
@@ -373,13 +393,10 @@ def case_sentences(c: CaseResult) -> list[str]:
     if "robust" in c.worse and "nominal" in c.worse:
         out.append(mark(["robust", "nominal"], compare_p_worse("robust", c.worse["robust"], "nominal",
                                                                c.worse["nominal"])))
-        a, b = c.mean_reduction["robust"][0], c.mean_reduction["nominal"][0]
-        d = a - b
-        word = "more" if d > 0 else "less"
-        out.append(mark(["robust", "nominal"],
-                        f"Averaged over the {c.n_buildings} buildings the robust design cuts the peak by {_pct(a)}, the "
-                        f"nominal design by {_pct(b)}: the robust design gives {abs(100 * d):.1f} percentage points "
-                        f"{word}." if d != 0 else f"Averaged over the buildings both cut the peak by {_pct(a)}."))
+        for what, means in (("peak", c.mean_reduction), ("RMS", c.mean_rms_reduction)):
+            if "robust" in means and "nominal" in means:
+                out.append(mark(["robust", "nominal"], compare_means(what, means["robust"], means["nominal"],
+                                                                     c.n_buildings)))
     j = int(np.argmin(np.abs(c.multipliers - 1.0)))
     lo, hi = 0, len(c.multipliers) - 1
     for n in [d for d in DESIGN_ORDER if d in c.curves]:
@@ -473,7 +490,8 @@ def write_page(res: UncertainResult, folder: Path, *, dpi: int = 90) -> Path:
             des_rows.append([c.label, r[0], *th, c.curves[r[0]]["peak_reduction"][int(np.argmin(
                 np.abs(c.multipliers - 1.0)))], c.curves[r[0]]["rms_reduction"][int(np.argmin(
                     np.abs(c.multipliers - 1.0)))], c.curves[r[0]]["peak_drift_m"][int(np.argmin(
-                        np.abs(c.multipliers - 1.0)))], c.mean_reduction[r[0]][0], c.worse[r[0]][0],
+                        np.abs(c.multipliers - 1.0)))], c.mean_reduction[r[0]][0],
+                c.mean_rms_reduction.get(r[0], (float("nan"),))[0], c.worse[r[0]][0],
                 c.worse[r[0]][1], c.n_buildings, r[-1]])
         for n, cu in c.curves.items():
             for j, m in enumerate(c.multipliers):
