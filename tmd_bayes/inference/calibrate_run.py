@@ -12,9 +12,12 @@
 * ``sample_stats`` (``lp``, ``log_prior``, ``status``, ``accepted``, or PyMC's) and the run's attrs
   (``kind = "calibration"``, the sampler, seed, model text, data file, nominal periods, convergence).
 
-Start: MH chains start from the maximum a posteriori point (a scan of one common stiffness multiplier, then
-L-BFGS-B on the log-parameters with the exact gradient), each jittered by the Laplace covariance there
-(drawn from the run's seed); the same covariance is the initial proposal. NUTS starts at the MAP.
+Start: both samplers start from the maximum a posteriori point (a scan of one common stiffness multiplier,
+then L-BFGS-B on the log-parameters with the exact gradient), each chain jittered by the Laplace covariance
+there (drawn from the run's seed). MH runs in whitened coordinates (:class:`WhitenedTarget`: θ = θ(û + L z),
+u = 1/θ for the stiffness multipliers and log θ for the rest, L L' the Laplace covariance of u), where the
+stories' correlated stiffness ridges are nearly round, with an isotropic proposal adapted during burn-in.
+NUTS uses the Laplace covariance of log θ as its dense mass matrix in PyMC's log-transformed space.
 """
 
 from __future__ import annotations
@@ -26,11 +29,12 @@ import numpy as np
 
 from tmd_bayes.errors import UsageError
 from tmd_bayes.inference.calibration import CalibrationLikelihood
-from tmd_bayes.inference.likelihood import STATUS_OK
+from tmd_bayes.inference.likelihood import STATUS_OK, STATUS_OUT_OF_SUPPORT
 from tmd_bayes.inference.priors import JointPrior
 from tmd_bayes.physics.structure import modal_analysis
 
-__all__ = ["full_prior", "find_map", "laplace_cov", "calibrate", "derived", "to_idata", "convergence",
+__all__ = ["full_prior", "find_map", "laplace_cov", "calibrate", "WhitenedTarget", "flexibility_mask", "to_theta",
+           "to_coords", "log_jacobian", "derived", "to_idata", "convergence",
            "SAMPLERS", "N_MODES", "RHAT_MAX", "ESS_MIN", "default_noise_prior"]
 
 SAMPLERS = ("mh", "nuts")
@@ -57,9 +61,42 @@ def full_prior(lik: CalibrationLikelihood, noise_prior) -> JointPrior:
     return JointPrior(pri)
 
 
-def _neg_log_post(lik, prior, v):
-    """-(log L + log prior + log Jacobian) in v = log θ, and its gradient (prior gradient by differences)."""
-    th = np.exp(v)
+def flexibility_mask(lik) -> np.ndarray:
+    """Which components of θ (``lik.names`` order) the whitened MH moves as flexibilities 1/x: the stiffness
+    multipliers (the rest, damping and mass multipliers and σ, as log x)."""
+    m = np.zeros(len(lik.names), dtype=bool)
+    g = lik.structure.group("stiffness_scale")
+    if g is not None:
+        m[g.slice] = True
+    return m
+
+
+def to_theta(u, flex) -> np.ndarray:
+    """θ of the sampling coordinates u: 1/u where ``flex``, exp(u) elsewhere (nan where 1/u is not > 0)."""
+    u = np.asarray(u, dtype=float)
+    with np.errstate(divide="ignore", over="ignore", invalid="ignore"):
+        return np.where(flex, np.where(u > 0, 1.0 / np.where(u > 0, u, 1.0), np.nan), np.exp(u))
+
+
+def to_coords(theta, flex) -> np.ndarray:
+    """The sampling coordinates u of θ (> 0): 1/θ where ``flex``, log θ elsewhere."""
+    th = np.asarray(theta, dtype=float)
+    return np.where(flex, 1.0 / th, np.log(th))
+
+
+def log_jacobian(theta, flex) -> float:
+    """log |dθ/du| at θ: 2 log θ per flexibility (θ = 1/u), log θ per log coordinate (θ = e^u)."""
+    lt = np.log(np.asarray(theta, dtype=float))
+    return float(np.sum(np.where(flex, 2.0 * lt, lt)))
+
+
+def _neg_log_post(lik, prior, v, flex=None):
+    """-(log L + log prior + log Jacobian) in the coordinates u = v (log θ; 1/θ where ``flex``), and its
+    gradient (prior gradient by differences)."""
+    flex = np.zeros(v.size, dtype=bool) if flex is None else flex
+    th = to_theta(v, flex)
+    if not np.all(np.isfinite(th)):
+        return 1e300, np.zeros_like(v)
     ll, g, st = lik.loglike_and_grad(th)
     lp = prior.logpdf(th)
     if st != STATUS_OK or not math.isfinite(lp) or not math.isfinite(ll):
@@ -70,8 +107,10 @@ def _neg_log_post(lik, prior, v):
         glp[i] = (p.logpdf1(th[i] + h) - p.logpdf1(th[i] - h)) / (2 * h)
     if not np.all(np.isfinite(glp)):
         glp = np.nan_to_num(glp, nan=0.0, posinf=0.0, neginf=0.0)
-    f = -(ll + lp + float(np.sum(v)))
-    grad = -((g + glp) * th + 1.0)
+    f = -(ll + lp + log_jacobian(th, flex))
+    dth = np.where(flex, -th ** 2, th)          # dθ/du
+    dlogj = np.where(flex, -2.0 * th, 1.0)      # d log|dθ/du| / du
+    grad = -((g + glp) * dth + dlogj)
     return f, grad
 
 
@@ -113,25 +152,29 @@ def find_map(lik: CalibrationLikelihood, prior: JointPrior, *, grid: int = 41) -
     return np.exp(res.x)
 
 
-def laplace_cov(lik: CalibrationLikelihood, prior: JointPrior, theta, *, log_scale: bool = False) -> np.ndarray:
+def laplace_cov(lik: CalibrationLikelihood, prior: JointPrior, theta, *, log_scale: bool = False,
+                flex=None) -> np.ndarray:
     """Covariance of θ from the Hessian of the log-posterior at ``theta`` (differences of the exact gradient,
-    symmetrised; made positive definite by clipping its eigenvalues); of log θ when ``log_scale``."""
+    symmetrised; made positive definite by clipping its eigenvalues); of log θ when ``log_scale``; of the
+    sampling coordinates u (1/θ where the boolean mask ``flex`` is set, log θ elsewhere; the log-Jacobian
+    included) when ``flex`` is given."""
     th = np.asarray(theta, dtype=float)
     d = th.size
     H = np.empty((d, d))
-    v = np.log(th)
+    fl = np.zeros(d, dtype=bool) if flex is None else np.asarray(flex, dtype=bool)
+    v = to_coords(th, fl)
     for i in range(d):
-        h = 1e-5
+        h = 1e-5 * (abs(v[i]) if fl[i] else 1.0)
         a = v.copy()
         a[i] += h
         b = v.copy()
         b[i] -= h
-        H[i] = (_neg_log_post(lik, prior, a)[1] - _neg_log_post(lik, prior, b)[1]) / (2 * h)
+        H[i] = (_neg_log_post(lik, prior, a, fl)[1] - _neg_log_post(lik, prior, b, fl)[1]) / (2 * h)
     H = 0.5 * (H + H.T)
     w, V = np.linalg.eigh(H)
     w = np.clip(w, 1e-8 * max(float(w.max()), 1e-300), None)
     cov_v = (V / w) @ V.T
-    if log_scale:
+    if log_scale or flex is not None:
         return cov_v
     return cov_v * np.outer(th, th)  # to θ's scale (delta method)
 
@@ -229,36 +272,110 @@ def to_idata(lik: CalibrationLikelihood, draws, stats: dict, attrs: dict):
     return idata
 
 
+class WhitenedTarget:
+    """The calibration posterior in whitened coordinates: θ = θ(û + L z), u = 1/θ for the stiffness
+    multipliers (flexibilities) and u = log θ for the rest.
+
+    ``L`` is the Cholesky factor of the Laplace covariance of u at the MAP û, so that where the posterior is
+    close to Gaussian in u, z is close to N(0, I) and a random walk in z with an isotropic step mixes at the
+    rate of a d-dimensional standard normal instead of that of the narrowest ridge. Flexibilities because a
+    sensor between floors a and b measures, to first order, the drift of that span: its flexibility
+    sum_j 1/k_j. Its level sets are planes in 1/k and curved ridges in log k (the adjacent unobserved stories'
+    stiffnesses trade along a hyperbola), and an affine metric can round only the planes.
+
+    :meth:`evaluate` is the likelihood ``(log L(θ(z)), status)`` and :meth:`logpdf` the prior density of z,
+    log p(θ(z)) + log|dθ/du| (the constant log|det L| is dropped): together the sampler's ``loglike`` /
+    ``prior`` interface of :func:`tmd_bayes.inference.mh.run_chain`, whose stationary distribution in z maps
+    to the posterior of θ exactly (any L and any coordinates: they change the mixing, not the target).
+
+    Parameters
+    ----------
+    loglike : callable
+        θ -> (log-likelihood, status), e.g. :meth:`CalibrationLikelihood.evaluate`.
+    prior : JointPrior
+        Of θ; every component's support must lie in (0, inf).
+    center : ndarray (d,)
+        θ̂ (> 0).
+    chol : ndarray (d, d)
+        Lower Cholesky factor L of the covariance of u.
+    flex : ndarray (d,) of bool, optional
+        The components moved as 1/θ (default none: all as log θ).
+    """
+
+    def __init__(self, loglike, prior, center, chol, flex=None):
+        self.loglike = loglike
+        self.prior = prior
+        self.chol = np.asarray(chol, dtype=float)
+        d = self.chol.shape[0]
+        self.flex = np.zeros(d, dtype=bool) if flex is None else np.asarray(flex, dtype=bool)
+        self.center = to_coords(center, self.flex)
+
+    def theta(self, z) -> np.ndarray:
+        """θ (..., d) of z (..., d) (nan where a flexibility is not > 0)."""
+        return to_theta(self.center + np.asarray(z, dtype=float) @ self.chol.T, self.flex)
+
+    def z_of(self, theta) -> np.ndarray:
+        """z (d,) of θ (d,) (inverse of :meth:`theta`)."""
+        import scipy.linalg
+
+        return scipy.linalg.solve_triangular(self.chol, to_coords(theta, self.flex) - self.center, lower=True)
+
+    def logpdf(self, z) -> float:
+        """log p(θ(z)) + log|dθ/du|: the prior density of z up to a constant (-inf outside the support)."""
+        u = self.center + self.chol @ np.asarray(z, dtype=float)
+        if not np.all(np.isfinite(u)) or np.any(u[~self.flex] > 700):
+            return -math.inf
+        th = to_theta(u, self.flex)
+        if not np.all(np.isfinite(th)):
+            return -math.inf
+        lp = float(self.prior.logpdf(th))
+        return lp + log_jacobian(th, self.flex) if math.isfinite(lp) else -math.inf
+
+    def evaluate(self, z) -> tuple[float, int]:
+        """(log-likelihood of θ(z), status)."""
+        th = self.theta(z)
+        if not np.all(np.isfinite(th)):
+            return -math.inf, STATUS_OUT_OF_SUPPORT
+        return self.loglike(th)
+
+
 def _run_mh(lik, prior, *, chains, iterations, burn, thin, seed, progress, processes=None):
+    """Adapted random-walk MH in whitened coordinates (:class:`WhitenedTarget`): started at the MAP jittered by
+    the Laplace covariance, proposal 2.38²/d · I in z, adapted (Haario) during burn-in."""
     from tmd_bayes.inference.mh import MHSettings, run_chains
 
     theta_map = find_map(lik, prior)
-    cov = laplace_cov(lik, prior, theta_map)
+    flex = flexibility_mask(lik)
+    cov_u = laplace_cov(lik, prior, theta_map, flex=flex)
+    target = WhitenedTarget(lik.evaluate, prior, theta_map, np.linalg.cholesky(cov_u), flex)
+    d = theta_map.size
     rng = np.random.default_rng(np.random.SeedSequence([int(seed), 1]))
     starts = []
-    L = np.linalg.cholesky(cov)
     for _ in range(chains):
         for _try in range(100):
-            s = theta_map + L @ rng.standard_normal(theta_map.size)
-            if math.isfinite(prior.logpdf(s)) and lik.evaluate(s)[1] == STATUS_OK:
+            z = rng.standard_normal(d)
+            if math.isfinite(target.logpdf(z)) and target.evaluate(z)[1] == STATUS_OK:
                 break
         else:
-            s = theta_map
-        starts.append(s)
-    d = theta_map.size
-    settings = MHSettings(iterations=iterations, burn=burn, thin=thin, cov=cov * 2.38 ** 2 / d, adapt=True,
-                          step=tuple(np.sqrt(np.diag(cov))))
-    res = run_chains(lik.evaluate, prior, np.array(starts), settings, seed, chains, processes=processes,
+            z = np.zeros(d)
+        starts.append(z)
+    settings = MHSettings(iterations=iterations, burn=burn, thin=thin, cov=np.eye(d) * 2.38 ** 2 / d,
+                          adapt=burn > 0, step=(1.0,) * d)
+    res = run_chains(target.evaluate, target, np.array(starts), settings, seed, chains, processes=processes,
                      progress=progress)
     n = min(r.draws.shape[0] for r in res)
-    draws = np.stack([r.draws[:n] for r in res])
+    zs = np.stack([r.draws[:n] for r in res])
+    draws = target.theta(zs)
     ll = np.stack([r.log_likelihood[:n] for r in res])
-    lp = np.stack([r.log_prior[:n] for r in res])
+    # the sampler's log prior is that of z (Jacobian included): the run file stores the prior of θ
+    lp = np.stack([r.log_prior[:n] for r in res]) - np.array(
+        [[log_jacobian(t, flex) for t in ch] for ch in draws])
     stats = {"lp": ll + lp, "log_prior": lp, "accepted": np.stack([r.accepted[:n] for r in res]),
              "status": np.stack([r.status[:n] for r in res]).astype(np.int8)}
     attrs = dict(sampler="mh", iterations=iterations, burn=burn, thin=thin,
                  acceptance_rate=float(np.mean([r.acceptance_rate_kept for r in res])),
-                 map_theta=theta_map.tolist())
+                 map_theta=theta_map.tolist(),
+                 mh_coordinates="whitened (Laplace covariance at the MAP) in 1/stiffness_scale and log of the rest")
     return draws, stats, attrs
 
 
