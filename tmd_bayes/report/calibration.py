@@ -20,7 +20,8 @@ from tmd_bayes.report.html import Page, fmt, save_figure, shown_path  # noqa: E4
 
 __all__ = ["HDI_PROB", "FIGURES", "check_calibration_run", "verdict", "conclusion", "weakest_story", "multiplier_names",
            "pair_figure", "period_figure", "predictive_figure", "story_figure", "predictive_draws",
-           "write_calibration_report", "CalibrationReport"]
+           "write_calibration_report", "CalibrationReport",
+           "truth_table", "demo_statements", "write_demo_report", "DEMO_FILES"]
 
 #: credible mass of every interval in the report
 HDI_PROB = 0.94
@@ -389,8 +390,14 @@ def conclusion(idata, converged: bool) -> tuple[str, str]:
 
 
 def write_calibration_report(idata, out_dir: str | Path, *, run_name: str = "run", dpi: int = 90,
-                             n_draws: int = PREDICTIVE_DRAWS) -> tuple[Path, CalibrationReport]:
+                             n_draws: int = PREDICTIVE_DRAWS, extra=None, title: str | None = None,
+                             notes=()) -> tuple[Path, CalibrationReport]:
     """Write ``index.html`` and the four PNG figures (:data:`FIGURES`) of a calibration run into ``out_dir``.
+
+    ``extra``, if given, is called as ``extra(page, folder)`` after the calibration's sections, with the
+    :class:`~tmd_bayes.report.html.Page` and the folder being written; it adds its own sections and files and
+    returns the names of the files it wrote (the calibration demonstration's design comparison uses it).
+    ``title`` replaces the page title; ``notes`` are (text, css class) paragraphs placed right after the verdict.
 
     The folder is written in a temporary place and moved onto ``out_dir`` at the end
     (:func:`tmd_bayes.fileio.atomic_dir`). The convergence verdict is the page's first block; the sentence
@@ -408,10 +415,12 @@ def write_calibration_report(idata, out_dir: str | Path, *, run_name: str = "run
     v = verdict(idata)
     sentence, cls = conclusion(idata, v["converged"])
     a = idata.posterior.attrs
-    page = Page(f"tmd-bayes calibration report: {run_name}")
+    page = Page(title or f"tmd-bayes calibration report: {run_name}")
     (page.ok if v["converged"] else page.warning)(v["text"])
     rep = CalibrationReport(v["converged"], v["text"], sentence if v["converged"] else "")
     page.para(sentence, cls)
+    for text, ncls in notes:
+        page.para(text, ncls)
     names = multiplier_names(idata)
     page.heading("Run", anchor="run")
     rows = [("data", "modal data" if a.get("data_kind") == "modal" else "time histories"),
@@ -444,7 +453,178 @@ def write_calibration_report(idata, out_dir: str | Path, *, run_name: str = "run
         page.figure(save_figure(story_figure(idata), tmp, FIGURES[3], dpi=dpi),
                     f"Posterior mean and {HDI_PROB:.0%} HDI of each story's stiffness multiplier; dashed: nominal.")
         page.para(sentence, cls)
+        extra_files = list(extra(page, tmp) or []) if extra is not None else []
         page.toc.clear()  # no table of contents above the verdict: the verdict is the page's first block
         (tmp / "index.html").write_text(page.render(), encoding="utf-8")
-    rep.files = list(FIGURES) + ["index.html"]
+    rep.files = list(FIGURES) + extra_files + ["index.html"]
     return out_dir / "index.html", rep
+
+
+# ------------------------------------------------------------------------------------------------ the demonstration
+
+#: the files the demonstration adds to the calibration page's folder
+DEMO_FILES = ("truth_vs_posterior.csv", "designs_true_building.csv", "detuning.csv", "detuning.png")
+
+
+def truth_table(idata, structure, truth, hdi_prob: float = HDI_PROB) -> list[dict]:
+    """One row per multiplier: its truth, posterior mean, sd, ``hdi_prob`` HDI and whether the HDI covers the
+    truth (``covered``) and the mean is within 2 sd of it (``within_2sd``)."""
+    az = _az()
+    rows = []
+    post = idata.posterior
+    for g in structure.groups:
+        v = post[g.name].stack(sample=("chain", "draw")).transpose("sample", ...).values
+        v = v[:, None] if v.ndim == 1 else v
+        for j in range(g.size):
+            x = v[:, j]
+            lo, hi = (float(q) for q in az.hdi(x, hdi_prob=hdi_prob))
+            t = float(truth[g.start + j])
+            mean, sd = float(np.mean(x)), float(np.std(x, ddof=1))
+            rows.append(dict(parameter=structure.names[g.start + j], truth=t, mean=mean, sd=sd, hdi_low=lo,
+                             hdi_high=hi, covered=bool(lo <= t <= hi), within_2sd=bool(abs(mean - t) <= 2 * sd)))
+    return rows
+
+
+def demo_statements(result) -> dict:
+    """The demonstration's sentences, each computed from the numbers and written as a finding only when its
+    gates pass: ``calibration`` (truth recovery and the weaker story), ``designs`` (the comparison on the true
+    building), ``notes`` ((text, css class) for the top of the page: the design runs' gate failures).
+
+    Parameters
+    ----------
+    result : tmd_bayes.inference.calibration_demo.DemoResult
+    """
+    cal = result.calibration
+    conv = verdict(cal)["converged"]
+    rows = truth_table(cal, result.structure, result.truth)
+    w = weakest_story(cal)
+    notes = []
+    for d in result.designs:
+        if not d.gate.earned:
+            notes.append((f"The {d.name} design's run fails the gate: {d.gate.headline('its numbers')} "
+                          f"The design comparison below is not a finding.", "warn"))
+    if conv:
+        n_cov = sum(r["covered"] for r in rows)
+        flagged = w is not None and w["separated"]
+        cal_text = (f"The calibration recovers the true building: the {HDI_PROB:.0%} HDI covers the truth for "
+                    f"{n_cov} of {len(rows)} multipliers, and the posterior mean is within 2 sd of it for "
+                    f"{sum(r['within_2sd'] for r in rows)} of {len(rows)}. "
+                    + (f"Story {w['story']} is flagged as weaker by the weaker-story rule (its HDI lies below "
+                       f"every other story's)." if flagged else
+                       "No story is flagged as weaker by the weaker-story rule (the lowest story's HDI overlaps "
+                       "another's)."))
+    else:
+        cal_text = "The calibration did not converge: no statement is made about the recovered building."
+    nom, calib = result.design("nominal"), result.design("calibrated")
+    if conv and nom.gate.earned and calib.gate.earned:
+        dp = 100 * (calib.peak_reduction - nom.peak_reduction)
+        dr = 100 * (calib.rms_reduction - nom.rms_reduction)
+
+        def word(x):
+            return "more" if x > 0 else "less" if x < 0 else "as much"
+
+        des_text = (f"On the true building, the design on the calibrated posterior reduces the top floor's peak "
+                    f"displacement by {100 * calib.peak_reduction:.1f} % and its RMS by "
+                    f"{100 * calib.rms_reduction:.1f} %; the design on the nominal model by "
+                    f"{100 * nom.peak_reduction:.1f} % and {100 * nom.rms_reduction:.1f} %: the calibrated design "
+                    f"reduces the peak {abs(dp):.1f} percentage points {word(dp)} and the RMS {abs(dr):.1f} points "
+                    f"{word(dr)} than the nominal one.")
+    else:
+        des_text = ("Not every run behind the comparison passed the gate (see above): the numbers below are "
+                    "shown as they are and no design is said to be better.")
+    return dict(calibration=(cal_text, "ok" if conv else "warn"), designs=des_text, notes=notes, rows=rows)
+
+
+def _write_csv(path, header, rows):
+    import csv
+
+    with open(path, "w", encoding="utf-8", newline="") as fh:
+        wr = csv.writer(fh)
+        wr.writerow(header)
+        for r in rows:
+            wr.writerow([f"{v:.6g}" if isinstance(v, float) else v for v in r])
+
+
+def _detuning_figure(result):
+    f = np.asarray(result.settings.detuning, dtype=float)
+    fig, axes = plt.subplots(1, 2, figsize=(9, 3.4), constrained_layout=True)
+    for ax, key, label in ((axes[0], "detuning_peak_reduction", "top peak reduction [%]"),
+                           (axes[1], "detuning_rms_reduction", "top RMS reduction [%]")):
+        for d, style in zip(result.designs, ("--", "-")):
+            ax.plot(f, 100 * getattr(d, key), style, marker="o", ms=3, label=f"{d.name} design")
+        ax.axvline(1.0, color="0.5", lw=0.8)
+        ax.set_xlabel("stiffness factor on the true building [-]")
+        ax.set_ylabel(label)
+        ax.grid(alpha=0.3)
+    axes[0].legend(fontsize=7)
+    return fig
+
+
+def write_demo_report(result, out_dir, *, dpi: int = 90, command: str = "") -> tuple[Path, CalibrationReport]:
+    """The calibration demonstration's page: the calibration report of ``result.calibration`` (verdict first)
+    with the design gates' failures after the verdict, then the truth-against-posterior table, the two
+    designs on the true building and the detuning view, plus their CSV files (:data:`DEMO_FILES`).
+
+    Parameters
+    ----------
+    result : tmd_bayes.inference.calibration_demo.DemoResult
+    out_dir : path
+    dpi : int
+    command : str
+        The command that regenerates the page (shown on it).
+
+    Returns
+    -------
+    (Path, CalibrationReport)
+    """
+    st = demo_statements(result)
+    s = result.settings
+
+    def extra(page, tmp):
+        page.heading("Demonstration: truth against posterior", anchor="truth")
+        page.para(f"Synthetic measurement: the true building's stiffness multipliers {list(s.truth)} (the "
+                  f"model's [structure] order), floors {', '.join(map(str, s.floors))} instrumented, noise "
+                  f"{100 * s.noise:g} % of each channel's RMS, the first {s.record_seconds:g} s of the design "
+                  f"record." + (f" Regenerated by: {command}" if command else ""))
+        page.para(*st["calibration"])
+        rows = st["rows"]
+        page.table(["parameter", "truth", "mean", "sd", f"hdi {HDI_PROB:.0%} low", "high", "HDI covers truth"],
+                   [[r["parameter"], r["truth"], r["mean"], r["sd"], r["hdi_low"], r["hdi_high"],
+                     "yes" if r["covered"] else "no"] for r in rows])
+        _write_csv(tmp / DEMO_FILES[0], list(rows[0].keys()),
+                   [[r[k] if not isinstance(r[k], bool) else int(r[k]) for k in rows[0]] for r in rows])
+        page.heading("Designs on the true building", anchor="designs")
+        page.para(f"Both designs: adapted MH, {s.design_chains} chains x {s.design_iterations} iterations "
+                  f"(burn-in {s.design_burn:g}), seed {s.design_seed}; design point = posterior mean. Nominal: "
+                  f"the design model's objective on the building as its file says. Calibrated: the same "
+                  f"objective averaged over {s.design_draws} posterior building draws of the calibration "
+                  f"(fixed for every θ). Evaluated by simulation of the true building under the design record.")
+        for d in result.designs:
+            (page.ok if d.gate.earned else page.warning)(f"{d.name} design run: {d.gate.verdict()}")
+        page.para(st["designs"], None)
+        header = ["design", "m_d_fraction", "k_d_MN_per_m", "c_d_MNs_per_m", "top_peak_m", "top_rms_m",
+                  "peak_reduction", "rms_reduction", "gate_passed"]
+        table = [["none", np.nan, np.nan, np.nan, result.none_peak, result.none_rms, 0.0, 0.0, 1]]
+        table += [[d.name, *map(float, d.theta), d.peak, d.rms, d.peak_reduction, d.rms_reduction,
+                   int(d.gate.earned)] for d in result.designs]
+        page.table(header, [[r[0]] + [float(v) for v in r[1:8]] + ["yes" if r[8] else "no"] for r in table])
+        _write_csv(tmp / DEMO_FILES[1], header, table)
+        page.heading("Detuning view", anchor="detuning")
+        f = list(map(float, s.detuning))
+        det = [[x, result.none_detuning_peak[i], result.none_detuning_rms[i]]
+               + [float(getattr(d, k)[i]) for d in result.designs
+                  for k in ("detuning_peak_reduction", "detuning_rms_reduction")] for i, x in enumerate(f)]
+        _write_csv(tmp / DEMO_FILES[2], ["stiffness_factor", "none_top_peak_m", "none_top_rms_m"]
+                   + [f"{d.name}_{k}" for d in result.designs for k in ("peak_reduction", "rms_reduction")], det)
+        page.figure(save_figure(_detuning_figure(result), tmp, DEMO_FILES[3], dpi=dpi),
+                    "Top peak and RMS reduction of each design on the true building with every story's stiffness "
+                    "further multiplied by the factor on the horizontal axis (1 = the true building).")
+        if result.timings:
+            page.heading("Run time", anchor="time")
+            page.table(["stage", "wall s", "CPU s"], [[k, float(w), float(c)] for k, (w, c) in
+                                                      result.timings.items()])
+        return list(DEMO_FILES)
+
+    return write_calibration_report(result.calibration, out_dir, run_name="calibration demonstration", dpi=dpi,
+                                    extra=extra, notes=st["notes"],
+                                    title="Calibration demonstration: the 10-story building with a weak story")
