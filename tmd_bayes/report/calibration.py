@@ -579,6 +579,7 @@ def write_demo_report(result, out_dir, *, dpi: int = 90, command: str = "") -> t
     """
     st = demo_statements(result)
     s = result.settings
+    Path(out_dir).parent.mkdir(parents=True, exist_ok=True)
 
     def extra(page, tmp):
         page.heading("Demonstration: truth against posterior", anchor="truth")
