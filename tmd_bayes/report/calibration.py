@@ -605,10 +605,11 @@ def write_demo_report(result, out_dir, *, dpi: int = 90, command: str = "") -> t
         page.para(st["designs"], None)
         header = ["design", "m_d_fraction", "k_d_MN_per_m", "c_d_MNs_per_m", "top_peak_m", "top_rms_m",
                   "peak_reduction", "rms_reduction", "gate_passed"]
-        table = [["none", np.nan, np.nan, np.nan, result.none_peak, result.none_rms, 0.0, 0.0, 1]]
+        table = [["none", "", "", "", result.none_peak, result.none_rms, 0.0, 0.0, ""]]
         table += [[d.name, *map(float, d.theta), d.peak, d.rms, d.peak_reduction, d.rms_reduction,
                    int(d.gate.earned)] for d in result.designs]
-        page.table(header, [[r[0]] + [float(v) for v in r[1:8]] + ["yes" if r[8] else "no"] for r in table])
+        page.table(header, [[r[0]] + [v if v == "" else float(v) for v in r[1:8]]
+                            + ["-" if r[8] == "" else "yes" if r[8] else "no"] for r in table])
         _write_csv(tmp / DEMO_FILES[1], header, table)
         page.heading("Detuning view", anchor="detuning")
         f = list(map(float, s.detuning))
