@@ -173,25 +173,6 @@ def _true_response(design_model, building, theta):
     return float(r.peak()), float(r.rms())
 
 
-class _EnsembleForMH:
-    """An :class:`~tmd_bayes.inference.building_ensemble.EnsembleLikelihood` with the record / σ / objective
-    attributes :func:`tmd_bayes.inference.mh.sample_mh` writes into the run file's attrs (those of its first
-    member: every member shares the design model's record and objective)."""
-
-    def __init__(self, ensemble):
-        self.ensemble = ensemble
-        m0 = ensemble.members[0]
-        self.record = m0.record
-        self.sigma = m0.sigma
-        self.objective = getattr(m0, "objective", None)
-
-    def evaluate(self, theta):
-        return self.ensemble.evaluate(theta)
-
-    def __call__(self, theta):
-        return self.ensemble.evaluate(theta)[0]
-
-
 def _detuned(building, factor):
     from tmd_bayes.physics.structure import Building
 
@@ -273,7 +254,7 @@ def run_demo(calibration_model, design_model, settings: DemoSettings = DemoSetti
             run = sample_mh(design_model, **kw)
         else:
             draws = draws_from_run(sp, run_path, s.design_draws, s.design_seed)
-            run = sample_mh(design_model, likelihood=_EnsembleForMH(EnsembleLikelihood(design_model, sp, draws)),
+            run = sample_mh(design_model, likelihood=EnsembleLikelihood(design_model, sp, draws),
                             **kw)
         wall, cpu = time.perf_counter() - t0, time.process_time() + _children_cpu() - c0
         theta = pooled_draws(run).mean(axis=0)
