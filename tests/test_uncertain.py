@@ -137,3 +137,12 @@ def test_page_states_the_gate_first_and_marks_unconverged_comparisons(model, tmp
     (tmp_path / "out" / "calibration").mkdir()
     (tmp_path / "out" / "calibration" / "index.html").write_text("x")
     assert 'href="calibration/index.html"' in write_page(res, tmp_path / "out", dpi=20).read_text()
+
+
+def test_a_p_worse_of_zero_is_an_upper_bound_not_a_certainty():
+    from tmd_bayes.workflows.uncertain import format_p
+
+    assert format_p(0.0, 0.0, 400) == "0 (none of 400 buildings; 95 % upper bound 0.007)"
+    assert format_p(0.12, 0.016, 400) == "0.120 ± 0.016"
+    s = compare_p_worse("robust", (0.0, 0.0), "nominal", (0.0, 0.0), 400)
+    assert "± 0.000" not in s and "upper bound 0.007" in s and "do not tell them apart" in s

@@ -212,15 +212,25 @@ def p_worse(model: ModelConfig, structure, designs: dict, draws: np.ndarray) -> 
     return worse, mean_red, mean_rms
 
 
-def compare_p_worse(a_name: str, a: tuple, b_name: str, b: tuple) -> str:
+def format_p(p: float, se: float, n: int | None = None) -> str:
+    """P ± se; a P of 0 (no building made it worse) as 0 with the 95 % upper bound 3/n (the rule of three),
+    not as "0.000 ± 0.000", which would claim certainty."""
+    if p == 0 and n:
+        return f"0 (none of {n} buildings; 95 % upper bound {3.0 / n:.3f})"
+    return f"{p:.3f} ± {se:.3f}"
+
+
+def compare_p_worse(a_name: str, a: tuple, b_name: str, b: tuple, n: int | None = None) -> str:
     """One sentence comparing two P(worse) estimates (P, se), the direction and the size from the numbers;
-    a difference within 2 combined standard errors is said to be not resolved."""
+    a difference within 2 combined standard errors is said to be not resolved. ``n``: the buildings (for the
+    upper bound of a P of 0)."""
     (pa, sa), (pb, sb) = a, b
     d = pa - pb
     comb = float(np.hypot(sa, sb)) if np.isfinite(sa) and np.isfinite(sb) else float("nan")
-    head = (f"{a_name}: P(peak grows) = {pa:.3f} ± {sa:.3f}; {b_name}: {pb:.3f} ± {sb:.3f}. ")
+    head = f"{a_name}: P(peak grows) = {format_p(pa, sa, n)}; {b_name}: {format_p(pb, sb, n)}. "
     if d == 0:
-        return head + f"The two are equal."
+        return head + ("Neither design made the peak grow on any building: the buildings do not tell them apart."
+                       if pa == 0 else "The two are equal.")
     lower, higher = (a_name, b_name) if d < 0 else (b_name, a_name)
     if not np.isfinite(comb) or abs(d) <= 2 * comb:
         return head + (f"{lower} is lower by {abs(d):.3f}, within 2 Monte Carlo standard errors "
@@ -370,7 +380,7 @@ def design_rows(c: CaseResult) -> list[list]:
         rows.append([n, th[0], th[1], th[2], _pct(cu["peak_reduction"][j]), _pct(cu["rms_reduction"][j]),
                      cu["peak_drift_m"][j], _pct(c.mean_reduction[n][0]),
                      _pct(c.mean_rms_reduction[n][0]) if n in c.mean_rms_reduction else "n/a",
-                     f"{c.worse[n][0]:.3f} ± {c.worse[n][1]:.3f}", g.verdict() if g is not None else "fixed design"])
+                     format_p(c.worse[n][0], c.worse[n][1], c.n_buildings), g.verdict() if g is not None else "fixed design"])
     return rows
 
 
@@ -392,7 +402,7 @@ def case_sentences(c: CaseResult) -> list[str]:
 
     if "robust" in c.worse and "nominal" in c.worse:
         out.append(mark(["robust", "nominal"], compare_p_worse("robust", c.worse["robust"], "nominal",
-                                                               c.worse["nominal"])))
+                                                               c.worse["nominal"], c.n_buildings)))
         for what, means in (("peak", c.mean_reduction), ("RMS", c.mean_rms_reduction)):
             if "robust" in means and "nominal" in means:
                 out.append(mark(["robust", "nominal"], compare_means(what, means["robust"], means["nominal"],
