@@ -407,8 +407,11 @@ def integrators_section(page: Page, folder: Path, wp, dpi: int) -> None:
     write_csv(wp, folder / "work_precision.csv")
 
 
-def overview(page: Page, model, s, tm, bd, runs, timings, total, gr=None):
-    """Insert the overview (results beside the paper's) at the top of the page."""
+def overview(page: Page, model, s, tm, bd, runs, timings, total, gr=None, background=None):
+    """Insert the overview (results beside the paper's) at the top of the page.
+
+    ``timings``: stage -> wall s in the main process; ``background``: stage -> (wall s, CPU s) of the stages
+    computed in background processes (:func:`tmd_bayes.workflows.reproduce.reproduce`)."""
     top = Page(page.title)
     for line in gate_lines(runs, s):  # the gate's verdict is the first thing on the page
         page.banner(line)
@@ -444,7 +447,17 @@ def overview(page: Page, model, s, tm, bd, runs, timings, total, gr=None):
     top.table(["result", "paper", "this run", "comment"], rows, cls="kv")
     top.heading("Findings in plain words", 3)
     top.bullets(findings(bd, runs, gr))
-    top.table(["stage", "wall time [s]"], [[k, f"{v:.1f}"] for k, v in timings.items()])
+    if background:
+        top.table(["stage", "wall time [s]", "computed in the background: wall [s]", "CPU [s]"],
+                  [[k, f"{v:.1f}", *((f"{background[k][0]:.1f}", f"{background[k][1]:.1f}") if k in background
+                                     else ("-", "-"))] for k, v in timings.items()])
+        top.para(f"Stages {', '.join(k for k in timings if k in background)} were computed in background "
+                 f"processes from the start, while this process ran the first stages and then analysed and drew "
+                 f"each result as it arrived: the wall times (this process's, waiting included) add up to the "
+                 f"total; the background columns are each computation's own wall and CPU time (CPU of its "
+                 f"processes, chain processes included).")
+    else:
+        top.table(["stage", "wall time [s]"], [[k, f"{v:.1f}"] for k, v in timings.items()])
     top.para("Units: m_d is a fraction of the total building mass (3,600 t), k_d in MN/m, c_d in MN·s/m; "
              "displacements in m.")
     page.blocks[:0] = top.blocks

@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import dataclasses
 import importlib
+import os
 import sys
 import time
 from dataclasses import dataclass
@@ -224,6 +225,113 @@ def integrators_stage(model, s: ReproduceSettings):
                           min_cpu=s.integrator_min_cpu)
 
 
+# --------------------------------------------------------------------------------------------- background
+def _lane(jobs, folder: Path, conn) -> None:
+    """A background process: run ``jobs`` [(key, fn)] in order, pickle each result to ``folder/key.pkl`` and
+    send ``(key, "ok", (wall s, CPU s))`` (CPU of this process and its finished children), or
+    ``(key, "error", (exception or None, traceback text))`` and stop."""
+    import pickle
+    import traceback
+
+    for key, fn in jobs:
+        w0, t0 = time.perf_counter(), os.times()
+        try:
+            out = fn()
+            with open(folder / f"{key}.pkl", "wb") as fh:
+                pickle.dump(out, fh, protocol=pickle.HIGHEST_PROTOCOL)
+        except BaseException as e:  # noqa: BLE001 - handed to the main process, which raises it
+            tb = traceback.format_exc()
+            try:
+                pickle.dumps(e)
+            except Exception:  # noqa: BLE001
+                e = None
+            conn.send((key, "error", (e, tb)))
+            conn.close()
+            return
+        t1 = os.times()
+        cpu = sum(t1[i] - t0[i] for i in range(4))
+        conn.send((key, "ok", (time.perf_counter() - w0, cpu)))
+    conn.close()
+
+
+class _Background:
+    """Stages computed in forked background processes ("lanes", each running its jobs in order) while the main
+    process goes on; :meth:`result` waits for one job and returns ``(result, (wall s, CPU s))``.
+
+    The results are the same as computed in the main process (every run is seeded; an MH run's chains do not
+    depend on the number of processes). Results come back through pickle files in a private temporary folder,
+    so a lane never waits for the main process. A lane's error is raised again by :meth:`result`.
+    """
+
+    def __init__(self, lanes):
+        import shutil
+        import tempfile
+
+        from tmd_bayes.physics.fast import THREADS_ENV
+        from tmd_bayes.procs import parent_bound_context
+
+        self._rm = shutil.rmtree
+        self.dir = Path(tempfile.mkdtemp(prefix="tmd-bayes-reproduce-"))
+        # each lane's likelihood uses one thread: the lanes share the cores
+        ctx = parent_bound_context("fork", env={THREADS_ENV: "1"})
+        self.procs, self.conns, self.where, self.msgs = [], [], {}, {}
+        try:
+            for i, jobs in enumerate(lanes):
+                r, w = ctx.Pipe(duplex=False)
+                proc = ctx.Process(target=_lane, args=(jobs, self.dir, w), name=f"tmd-bayes reproduce lane {i}")
+                proc.start()
+                w.close()
+                self.procs.append(proc)
+                self.conns.append(r)
+                for key, _ in jobs:
+                    self.where[key] = i
+        except BaseException:
+            self.close()
+            raise
+
+    def result(self, key: str):
+        import pickle
+
+        i = self.where[key]
+        while key not in self.msgs:
+            try:
+                k, status, info = self.conns[i].recv()
+            except EOFError:
+                self.procs[i].join(5)
+                raise RuntimeError(f"reproduce: the background process computing {key!r} ended without a result "
+                                   f"(exit code {self.procs[i].exitcode})") from None
+            self.msgs[k] = (status, info)
+        status, info = self.msgs.pop(key)
+        if status == "error":
+            exc, tb = info
+            if exc is not None:
+                raise exc from RuntimeError(f"in the background process computing {key!r}:\n{tb}")
+            raise RuntimeError(f"reproduce: {key!r} failed in a background process:\n{tb}")
+        path = self.dir / f"{key}.pkl"
+        with open(path, "rb") as fh:
+            out = pickle.load(fh)
+        path.unlink()
+        return out, info
+
+    def close(self) -> None:
+        for proc in self.procs:
+            if proc.is_alive():
+                proc.terminate()
+        for proc in self.procs:
+            proc.join(10)
+        for c in self.conns:
+            c.close()
+        self._rm(self.dir, ignore_errors=True)
+
+
+def background_possible(s: ReproduceSettings) -> bool:
+    """Whether :func:`reproduce` computes stages 4-8 in background processes: where processes can be forked,
+    unless ``processes == 1`` asks for everything in this process."""
+    import multiprocessing as mp
+
+    return s.processes != 1 and "fork" in mp.get_all_start_methods()
+
+
 # --------------------------------------------------------------------------------------------- pipeline
 def reproduce(model: ModelConfig, settings: ReproduceSettings, out_dir: str | Path, *, progress=True,
               dpi: int = 90, stream=None, runs_dir: str | Path | None = None) -> Path:
@@ -255,63 +363,97 @@ def reproduce(model: ModelConfig, settings: ReproduceSettings, out_dir: str | Pa
     page = Page("tmd-bayes reproduce: the paper's pipeline" + (" (--quick scale)" if s.quick else ""))
     timings = {}
     runs = {}
+    iters = f"{s.chains} chains x {s.iterations:,} iterations, {100 * s.burn:g} % burn-in, seed {s.seed}"
+    stages = (("mh", f"MH, Table I ({iters})", "MH (Table I)", {}),
+              ("adapt", f"MH with an adapted proposal ({iters}, covariance adapted during burn-in)",
+               "MH (adapted)", {"adapt": True}),
+              ("listing", f"MH with the listing's options ({iters}, prior-only acceptance, accepted states only)",
+               "MH (listing's options)", {"prior_only_acceptance": True, "keep_accepted_only": True}))
+    bg = None
+    if background_possible(s):
+        # stages 4-8 are computed in three background processes from the start (the two-core budget: the MH
+        # runs and the work-precision timings in two lanes, PyMC with its chain processes in a third), while
+        # this process computes stages 1-3 and then analyses and draws each run as it arrives
+        compute._az()  # imported once here, before the forks, rather than in every lane
+        one = dataclasses.replace(s, processes=1)
+        opts = {key: options for key, _, _, options in stages}
+        bg = _Background([
+            [("mh", lambda: mh_stage(model, one, False, **opts["mh"])),
+             ("listing", lambda: mh_stage(model, one, False, **opts["listing"]))],
+            [("adapt", lambda: mh_stage(model, one, False, **opts["adapt"])),
+             ("integrators", lambda: integrators_stage(model, s))],
+            [("pymc", lambda: pymc_stage(model, s, progress))]])
+        print(f"stages 4-8 computed in {len(bg.procs)} background processes while stages 1-3 run here",
+              file=stream, flush=True)
+
+    background = {}  # stage label -> (wall s, CPU s) of its computation in a background process
+
+    def computed(key, label, fn):
+        """(result, note): from the background process, else computed here."""
+        if bg is None:
+            return fn(), ""
+        out, (wall, cpu) = bg.result(key)
+        background[label] = (wall, cpu)
+        return out, f" (computed in a background process: {wall:.1f} s wall, {cpu:.1f} s CPU)"
+
     pri = prior_stats(model)
-    with atomic_dir(out_dir) as tmp:
-        log.start("two-mass system (Eq. 1, Fig. 6): odeint vs RK4")
-        tm = two_mass(s)
-        pp.two_mass_section(page, tmp, tm, s, dpi)
-        timings["two-mass system"] = log.done(f"max |odeint - RK4| = {tm['max_diff']:.2e}")
+    try:
+        with atomic_dir(out_dir) as tmp:
+            log.start("two-mass system (Eq. 1, Fig. 6): odeint vs RK4")
+            tm = two_mass(s)
+            pp.two_mass_section(page, tmp, tm, s, dpi)
+            timings["two-mass system"] = log.done(f"max |odeint - RK4| = {tm['max_diff']:.2e}")
 
-        log.start("building: no TMD / literature TMD / paper's optimum")
-        bd = building(model)
-        pp.building_section(page, tmp, model, bd, dpi)
-        timings["building"] = log.done(f"peak without TMD {bd['rows'][0].peak:.4f} m")
+            log.start("building: no TMD / literature TMD / paper's optimum")
+            bd = building(model)
+            pp.building_section(page, tmp, model, bd, dpi)
+            timings["building"] = log.done(f"peak without TMD {bd['rows'][0].peak:.4f} m")
 
-        log.start(f"ground-truth grid posterior ({s.grid_n}^3 cells)")
-        gr, note = grid_stage(model, s, pri)
-        pp.grid_section(page, s, gr, note, pri)
-        timings["grid posterior"] = log.done("means " + ", ".join(f"{n} = {fmt(v)}" for n, v in
-                                                                   zip(PARAM_NAMES, gr["means"]))
-                                             if gr else "not available")
+            log.start(f"ground-truth grid posterior ({s.grid_n}^3 cells)")
+            gr, note = grid_stage(model, s, pri)
+            pp.grid_section(page, s, gr, note, pri)
+            timings["grid posterior"] = log.done("means " + ", ".join(f"{n} = {fmt(v)}" for n, v in
+                                                                       zip(PARAM_NAMES, gr["means"]))
+                                                 if gr else "not available")
 
-        iters = f"{s.chains} chains x {s.iterations:,} iterations, {100 * s.burn:g} % burn-in, seed {s.seed}"
-        stages = (("mh", f"MH, Table I ({iters})", "MH (Table I)", {}),
-                  ("adapt", f"MH with an adapted proposal ({iters}, covariance adapted during burn-in)",
-                   "MH (adapted)", {"adapt": True}),
-                  ("listing", f"MH with the listing's options ({iters}, prior-only acceptance, accepted states only)",
-                   "MH (listing's options)", {"prior_only_acceptance": True, "keep_accepted_only": True}))
-        for key, what, label, options in stages:
-            log.start(what)
-            runs[key] = idata, rep = mh_stage(model, s, progress, **options)
-            pp.mh_section(page, tmp, key, model, s, iters, idata, rep, gr, pri, dpi,
-                          rep_mh=runs["mh"][1] if key != "mh" else None)
-            timings[label] = log.done(f"mode bin {one_line(rep.points)}")
+            for key, what, label, options in stages:
+                log.start(what)
+                (idata, rep), how = computed(key, label, lambda: mh_stage(model, s, progress, **options))
+                runs[key] = idata, rep
+                pp.mh_section(page, tmp, key, model, s, iters, idata, rep, gr, pri, dpi,
+                              rep_mh=runs["mh"][1] if key != "mh" else None)
+                timings[label] = log.done(f"mode bin {one_line(rep.points)}{how}")
 
-        log.start(f"PyMC ({s.pymc_sampler}, {s.pymc_chains} chains"
-                  + (f" x {s.pymc_draws} draws)" if s.pymc_draws else ", draws from the model)"))
-        py = pymc_stage(model, s, progress)
-        pp.pymc_section(page, tmp, s, py, runs["adapt"][1], gr, dpi)
-        if py is not None:
-            runs["pymc"] = py
-            timings[f"PyMC ({s.pymc_sampler})"] = log.done(f"mode bin {one_line(py[1].points)}")
-        else:
-            timings["PyMC"] = log.done("not available")
+            log.start(f"PyMC ({s.pymc_sampler}, {s.pymc_chains} chains"
+                      + (f" x {s.pymc_draws} draws)" if s.pymc_draws else ", draws from the model)"))
+            py_label = f"PyMC ({s.pymc_sampler})"
+            py, how = computed("pymc", py_label, lambda: pymc_stage(model, s, progress))
+            pp.pymc_section(page, tmp, s, py, runs["adapt"][1], gr, dpi)
+            if py is not None:
+                runs["pymc"] = py
+                timings[py_label] = log.done(f"mode bin {one_line(py[1].points)}{how}")
+            else:
+                timings["PyMC"] = log.done("not available")
 
-        log.start("integrators compared: work-precision of RK4, Newmark, central difference, generalized-alpha")
-        wp = integrators_stage(model, s)
-        pp.integrators_section(page, tmp, wp, dpi)
-        timings["integrators"] = log.done(f"RK4 at the record step: peak error {wp.paper_row.peak_rel_err:.1e}")
+            log.start("integrators compared: work-precision of RK4, Newmark, central difference, generalized-alpha")
+            wp, how = computed("integrators", "integrators", lambda: integrators_stage(model, s))
+            pp.integrators_section(page, tmp, wp, dpi)
+            timings["integrators"] = log.done(f"RK4 at the record step: peak error {wp.paper_row.peak_rel_err:.1e}"
+                                              f"{how}")
 
-        total = time.perf_counter() - t_start
-        pp.overview(page, model, s, tm, bd, runs, timings, total, gr)
-        (tmp / "index.html").write_text(page.render(), encoding="utf-8")
-        pp.write_overview_csv(tmp / "results.csv", bd, runs, gr)
-        if runs_dir is not None:
-            from tmd_bayes.inference.runfile import save_run
+            total = time.perf_counter() - t_start
+            pp.overview(page, model, s, tm, bd, runs, timings, total, gr, background=background)
+            (tmp / "index.html").write_text(page.render(), encoding="utf-8")
+            pp.write_overview_csv(tmp / "results.csv", bd, runs, gr)
+            if runs_dir is not None:
+                from tmd_bayes.inference.runfile import save_run
 
-            rd = Path(runs_dir)
-            rd.mkdir(parents=True, exist_ok=True)
-            for name, (idata, _) in runs.items():
-                save_run(idata, rd / f"{name}.nc")
+                rd = Path(runs_dir)
+                rd.mkdir(parents=True, exist_ok=True)
+                for name, (idata, _) in runs.items():
+                    save_run(idata, rd / f"{name}.nc")
+    finally:
+        if bg is not None:
+            bg.close()
     print(f"wrote {out_dir / 'index.html'} in {time.perf_counter() - t_start:.1f} s", file=stream, flush=True)
     return out_dir / "index.html"

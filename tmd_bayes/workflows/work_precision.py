@@ -22,8 +22,8 @@ import numpy as np
 from tmd_bayes.physics import opensees
 from tmd_bayes.physics.integrators import foh_map, rk4_reference, rk4_spectral_radius, run_map
 from tmd_bayes.physics.records import GroundMotion
-from tmd_bayes.physics.structural_integrators import (DEFAULT_RHO_INF, STRUCTURAL_METHODS, critical_step, integrate,
-                                                      omega_max, run_loop)
+from tmd_bayes.physics.structural_integrators import (_RHO_TOL, DEFAULT_RHO_INF, STRUCTURAL_METHODS, critical_step,
+                                                      integrate, omega_max, run_loop, spectral_radius)
 from tmd_bayes.physics.structure import TMD, Building, assemble, state_space, top_index
 
 __all__ = ["WP_METHODS", "DEFAULT_SUBSTEPS", "OPENSEES", "WPRow", "WorkPrecision", "work_precision",
@@ -140,13 +140,17 @@ def work_precision(building: Building, tmd: TMD | None, record: GroundMotion, *,
                 z, cpu, wall = _timed(lambda: rk4_reference(A, B, u, dt, s), min_cpu=min_cpu)
                 add(method, s, z[:, top], cpu, wall, True, "the paper's RK4 at the record step" if s == 1 else "")
             else:
-                r = integrate(method, M, C, K, u, dt, s, rho_inf=rho_inf)  # stability check + result
-                cpu = wall = 0.0
-                if r.stable:  # time the loop alone, as for RK4
-                    _, cpu, wall = _timed(lambda: run_loop(method, M, C, K, u, dt, s, rho_inf=rho_inf),
-                                          min_cpu=min_cpu)
                 note = f"rho_inf {rho_inf:g}" if method == "generalized-alpha" else ""
-                add(method, s, r.x[:, top] if r.stable else None, cpu, wall, r.stable, r.reason or note)
+                if spectral_radius(method, M, C, K, dt / s, rho_inf) > 1.0 + _RHO_TOL:
+                    r = integrate(method, M, C, K, u, dt, s, rho_inf=rho_inf)  # unstable: the reason, no loop
+                    add(method, s, None, 0.0, 0.0, False, r.reason)
+                    continue
+                # integrate()'s stability check passed: the timed loop alone (as for RK4) is the result
+                (x, v, _), cpu, wall = _timed(lambda: run_loop(method, M, C, K, u, dt, s, rho_inf=rho_inf),
+                                              min_cpu=min_cpu)
+                ok_ = bool(np.all(np.isfinite(x)) and np.all(np.isfinite(v)))
+                add(method, s, x[:, top] if ok_ else None, cpu if ok_ else 0.0, wall if ok_ else 0.0, ok_,
+                    note if ok_ else f"{method}: non-finite response at h = {dt / s:g} s")
     if ok:
         for s in substeps:
             x, cpu, wall = _timed(lambda: opensees.simulate_opensees(building, tmd, record, substeps=s),
