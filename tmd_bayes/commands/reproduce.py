@@ -33,7 +33,8 @@ def register(sub):
     p.add_argument("--seed", type=int, default=None, help="seed of every run (default: the model's [sampler] seed)")
     p.add_argument("--iterations", type=int, default=None, help="MH iterations per chain (overrides the scale)")
     p.add_argument("--chains", type=int, default=None, help="MH chains (>= 2; default 2)")
-    p.add_argument("--processes", type=int, default=None, help="MH worker processes (default: one per chain)")
+    p.add_argument("--processes", type=int, default=None, help="1: every stage in this process, one after the other (default: the MH runs, PyMC and the "
+                        "work-precision stage in three background processes, each MH run's chains in sequence)")
     p.add_argument("--runs", metavar="DIR", default=None,
                    help="also save the runs as DIR/mh.nc, adapt.nc, listing.nc, pymc.nc (for `tmd-bayes report`)")
     p.add_argument("--no-progress", action="store_true", help="no progress bars (stage lines still print)")

@@ -102,6 +102,15 @@ class Page:
     images: list = field(default_factory=list)  # relative file names of every <img>
     toc: list = field(default_factory=list)
     banners: list = field(default_factory=list)  # shown right under the title, before the table of contents
+    anchor_prefix: str = ""  # of the automatic anchors (parts of one page joined by :meth:`extend` stay apart)
+
+    def extend(self, part: "Page"):
+        """Append another page's blocks, images, table-of-contents entries and banners (a part of this page
+        built on its own, e.g. with another ``anchor_prefix``)."""
+        self.blocks.extend(part.blocks)
+        self.images.extend(part.images)
+        self.toc.extend(part.toc)
+        self.banners.extend(part.banners)
 
     def banner(self, text: str, cls: str = "warn"):
         """A paragraph shown first, under the title and above the table of contents (what a reader must know
@@ -109,7 +118,7 @@ class Page:
         self.banners.append(f'<p class="{html.escape(cls)}">{html.escape(text)}</p>')
 
     def heading(self, text: str, level: int = 2, anchor: str | None = None):
-        a = anchor or f"s{len(self.blocks)}"
+        a = anchor or f"{self.anchor_prefix}s{len(self.blocks)}"
         if level == 2:
             self.toc.append((a, text))
         self.blocks.append(f'<h{level} id="{html.escape(a)}">{html.escape(text)}</h{level}>')

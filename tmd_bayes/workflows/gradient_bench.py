@@ -7,8 +7,12 @@
 * :func:`nuts_vs_mh`: PyMC NUTS (with that gradient) and the adapted hand-written MH on the model, in one run:
   the lowest bulk ESS over the parameters per second of wall time of each (target for NUTS
   :data:`TARGET_NUTS_ESS_PER_S`); then the same NUTS run again with one CPU-bound competing process per core
-  (real subprocesses, started and stopped here, each bounded in time), quiet against loaded wall time
-  (target at most :data:`TARGET_LOADED_RATIO` ×).
+  (real subprocesses, started and stopped here, each bounded in time), then quiet again: the loaded wall time
+  against the mean of the quiet runs before and after it (target at most :data:`TARGET_LOADED_RATIO` ×; with as
+  many chains as cores and one competitor per core, a fully parallel run is exactly 2×), with the CPU time of
+  the runs' processes and the load average beside it. PyMC's parallel sampler hands every draw from a chain
+  process to the main process and waits for its reply before the chain goes on, so under a competing load each
+  draw also waits for two processes to be scheduled, which can take the ratio above 2×.
 """
 
 from __future__ import annotations
@@ -141,6 +145,16 @@ def _max_rhat(idata) -> float:
     return float(max(float(r[n]) for n in PARAM_NAMES))
 
 
+def _load1() -> float:
+    """The 1-minute load average (nan where the platform has none)."""
+    import os
+
+    try:
+        return float(os.getloadavg()[0])
+    except (OSError, AttributeError):  # pragma: no cover
+        return float("nan")
+
+
 def _cpu_now() -> float:
     """CPU seconds of this process and of its finished children (PyMC's and MH's worker processes)."""
     import resource
@@ -195,11 +209,23 @@ def nuts_vs_mh(model, *, chains: int = 2, cores: int = 2, draws: int = 1000, tun
         f"NUTS / MH {nuts['ess_per_s'] / res['mh-adapt']['ess_per_s']:.1f}×")
     if loaded:
         k = available_cores()
+        load0 = _load1()
         with competing_load(k):
-            r, _ = _timed(lambda: run_sampler("nuts", model, likelihood, **nkw))
-        ratio = r.wall_s / nuts["wall_s"]
-        res["nuts_loaded"] = dict(wall_s=r.wall_s, min_ess=_min_ess(r.idata), ratio=ratio)
-        out(f"NUTS under load ({k} competing CPU-bound processes, one per core): wall {nuts['wall_s']:.1f} s without, "
-            f"{r.wall_s:.1f} s with the added load -> {ratio:.2f}× (target ≤ {TARGET_LOADED_RATIO:g}×: "
-            f"{'met' if ratio <= TARGET_LOADED_RATIO else 'NOT met'}); min ESS {res['nuts_loaded']['min_ess']:,.0f}")
+            load1 = _load1()
+            r, cpu_l = _timed(lambda: run_sampler("nuts", model, likelihood, **nkw))
+        # quiet again after the loaded run: the reference is the mean of the quiet runs before and after, so a
+        # change in the machine's other work during the bench does not pass for the competing load's effect
+        r2, cpu_q2 = _timed(lambda: run_sampler("nuts", model, likelihood, **nkw))
+        load2 = _load1()
+        quiet = 0.5 * (nuts["wall_s"] + r2.wall_s)
+        ratio = r.wall_s / quiet
+        res["nuts_loaded"] = dict(wall_s=r.wall_s, cpu_s=cpu_l, min_ess=_min_ess(r.idata), ratio=ratio,
+                                  quiet_wall_s=(nuts["wall_s"], r2.wall_s), load_average=(load0, load1, load2))
+        out(f"NUTS under load ({k} competing CPU-bound processes, one per core): wall {quiet:.1f} s without "
+            f"(mean of {nuts['wall_s']:.1f} s before and {r2.wall_s:.1f} s after), {r.wall_s:.1f} s with the added "
+            f"load -> {ratio:.2f}× (target ≤ {TARGET_LOADED_RATIO:g}×: "
+            f"{'met' if ratio <= TARGET_LOADED_RATIO else 'NOT met'}; {k} chains + {k} competitors on {k} cores "
+            f"is 2× when fully parallel); CPU of NUTS's processes {nuts['cpu_s']:.1f} / {cpu_q2:.1f} s quiet, "
+            f"{cpu_l:.1f} s loaded; 1-min load average {load0:.2f} before, {load1:.2f} at the start of the "
+            f"loaded run, {load2:.2f} after; min ESS {res['nuts_loaded']['min_ess']:,.0f}")
     return {"nuts_vs_mh": res}

@@ -452,10 +452,10 @@ def overview(page: Page, model, s, tm, bd, runs, timings, total, gr=None, backgr
                   [[k, f"{v:.1f}", *((f"{background[k][0]:.1f}", f"{background[k][1]:.1f}") if k in background
                                      else ("-", "-"))] for k, v in timings.items()])
         top.para(f"Stages {', '.join(k for k in timings if k in background)} were computed in background "
-                 f"processes from the start, while this process ran the first stages and then analysed and drew "
-                 f"each result as it arrived: the wall times (this process's, waiting included) add up to the "
-                 f"total; the background columns are each computation's own wall and CPU time (CPU of its "
-                 f"processes, chain processes included).")
+                 f"processes from the start, while this process ran the first stages and then drew each result as "
+                 f"it arrived: their wall time here is the drawing (and waiting for what the stage needs), the "
+                 f"background columns are each computation's own wall and CPU time (CPU of its processes, chain "
+                 f"processes included); the stages overlap, so the rows add up to more than the total.")
     else:
         top.table(["stage", "wall time [s]"], [[k, f"{v:.1f}"] for k, v in timings.items()])
     top.para("Units: m_d is a fraction of the total building mass (3,600 t), k_d in MN/m, c_d in MN·s/m; "

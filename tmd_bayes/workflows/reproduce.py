@@ -12,6 +12,8 @@ Stages (each prints one line with its wall time):
 6. the same with the appendix listing's options (prior-only acceptance, accepted states only);
 7. a PyMC run (:func:`tmd_bayes.inference.pymc_run.sample_pymc`) when that module is installed.
 
+Stages 4-8 are computed in forked background processes from the start while stages 1-3 run, and each
+section is drawn as soon as its results are there (``processes=1``: all in order in this process).
 This module computes each stage and returns its results; :mod:`tmd_bayes.workflows.paper_page` writes them
 onto the page (it reuses :func:`tmd_bayes.report.sections.run_sections` for every run). Everything is written into a
 temporary folder that replaces the output folder only when the whole pipeline succeeded.
@@ -66,7 +68,10 @@ class ReproduceSettings:
     quick : bool
         Marks the page as the --quick scale.
     processes : int or None
-        MH worker processes (None: one per chain up to the CPU count).
+        1: every stage in the calling process, one after the other (each MH run's chains in sequence).
+        Otherwise, where processes can be forked, stages 4-8 run in background processes (:func:`reproduce`),
+        each MH run's chains in sequence in its process; where they cannot, MH worker processes per run
+        (None: one per chain up to the CPU count).
     integrator_substeps : tuple of int
         Substeps of the work-precision diagram (section 8).
     integrator_min_cpu : float
@@ -110,8 +115,8 @@ class _Log:
     def __init__(self, stream, n):
         self.stream, self.n, self.k, self.t0 = stream, n, 0, time.perf_counter()
 
-    def start(self, what):
-        self.k += 1
+    def start(self, what, k=None):
+        self.k = self.k + 1 if k is None else k
         self.t = time.perf_counter()
         print(f"[{self.k}/{self.n}] {what} ...", file=self.stream, flush=True)
 
@@ -289,18 +294,39 @@ class _Background:
             self.close()
             raise
 
+    def _take(self, i: int) -> None:
+        try:
+            k, status, info = self.conns[i].recv()
+        except EOFError:
+            self.procs[i].join(5)
+            keys = [k for k, j in self.where.items() if j == i and k not in self.msgs]
+            raise RuntimeError(f"reproduce: the background process computing {', '.join(map(repr, keys))} ended "
+                               f"without a result (exit code {self.procs[i].exitcode})") from None
+        self.msgs[k] = (status, info)
+
+    def arrived(self, key: str) -> bool:
+        """Whether ``key``'s result (or error) is here, without waiting."""
+        return key in self.msgs
+
+    def wait_any(self, keys) -> None:
+        """Wait until one more of ``keys`` (not yet arrived) arrives."""
+        from multiprocessing.connection import wait
+
+        lanes = {self.where[k] for k in keys if k not in self.msgs}
+        if not lanes:
+            return
+        ready = wait([self.conns[i] for i in lanes])
+        for i in lanes:
+            if self.conns[i] in ready:
+                self._take(i)
+                return
+
     def result(self, key: str):
         import pickle
 
         i = self.where[key]
         while key not in self.msgs:
-            try:
-                k, status, info = self.conns[i].recv()
-            except EOFError:
-                self.procs[i].join(5)
-                raise RuntimeError(f"reproduce: the background process computing {key!r} ended without a result "
-                                   f"(exit code {self.procs[i].exitcode})") from None
-            self.msgs[k] = (status, info)
+            self._take(i)
         status, info = self.msgs.pop(key)
         if status == "error":
             exc, tb = info
@@ -416,30 +442,55 @@ def reproduce(model: ModelConfig, settings: ReproduceSettings, out_dir: str | Pa
                                                                        zip(PARAM_NAMES, gr["means"]))
                                                  if gr else "not available")
 
-            for key, what, label, options in stages:
-                log.start(what)
-                (idata, rep), how = computed(key, label, lambda: mh_stage(model, s, progress, **options))
-                runs[key] = idata, rep
-                pp.mh_section(page, tmp, key, model, s, iters, idata, rep, gr, pri, dpi,
-                              rep_mh=runs["mh"][1] if key != "mh" else None)
-                timings[label] = log.done(f"mode bin {one_line(rep.points)}{how}")
-
-            log.start(f"PyMC ({s.pymc_sampler}, {s.pymc_chains} chains"
-                      + (f" x {s.pymc_draws} draws)" if s.pymc_draws else ", draws from the model)"))
+            # stages 4-8: each drawn in its own part of the page (joined in order at the end), as soon as the results
+            # it needs are there (in the background case in the order they arrive; else computed here in order)
             py_label = f"PyMC ({s.pymc_sampler})"
-            py, how = computed("pymc", py_label, lambda: pymc_stage(model, s, progress))
-            pp.pymc_section(page, tmp, s, py, runs["adapt"][1], gr, dpi)
-            if py is not None:
-                runs["pymc"] = py
-                timings[py_label] = log.done(f"mode bin {one_line(py[1].points)}{how}")
-            else:
-                timings["PyMC"] = log.done("not available")
-
-            log.start("integrators compared: work-precision of RK4, Newmark, central difference, generalized-alpha")
-            wp, how = computed("integrators", "integrators", lambda: integrators_stage(model, s))
-            pp.integrators_section(page, tmp, wp, dpi)
-            timings["integrators"] = log.done(f"RK4 at the record step: peak error {wp.paper_row.peak_rel_err:.1e}"
+            wp_what = "integrators compared: work-precision of RK4, Newmark, central difference, generalized-alpha"
+            py_what = (f"PyMC ({s.pymc_sampler}, {s.pymc_chains} chains"
+                       + (f" x {s.pymc_draws} draws)" if s.pymc_draws else ", draws from the model)"))
+            todo = [(key, what, label, (key, "mh"), 4 + i) for i, (key, what, label, _) in enumerate(stages)]
+            todo += [("pymc", py_what, py_label, ("pymc", "adapt"), 7),
+                     ("integrators", wp_what, "integrators", ("integrators",), 8)]
+            funcs = {key: (lambda o=o: mh_stage(model, s, progress, **o)) for key, _, _, o in stages}
+            funcs["pymc"] = lambda: pymc_stage(model, s, progress)
+            funcs["integrators"] = lambda: integrators_stage(model, s)
+            got, parts, hows = {}, {}, {}
+            labels = {t[0]: t[2] for t in todo}
+            while todo:
+                item = next((t for t in todo if bg is None or all(bg.arrived(k) or k in got for k in t[3])), None)
+                if item is None:
+                    bg.wait_any([k for t in todo for k in t[3] if k not in got])
+                    continue
+                todo.remove(item)
+                key, what, label, needs, number = item
+                log.start(what, number)
+                for k in needs:
+                    if k not in got:
+                        got[k], hows[k] = computed(k, labels[k], funcs[k])
+                how = hows[key]
+                part = parts[key] = Page(page.title, anchor_prefix=f"{key}-")
+                if key == "pymc":
+                    py = got["pymc"]
+                    pp.pymc_section(part, tmp, s, py, got["adapt"][1], gr, dpi)
+                    timings[label if py is not None else "PyMC"] = log.done(
+                        f"mode bin {one_line(py[1].points)}{how}" if py is not None else "not available")
+                elif key == "integrators":
+                    wp = got["integrators"]
+                    pp.integrators_section(part, tmp, wp, dpi)
+                    timings[label] = log.done(f"RK4 at the record step: peak error {wp.paper_row.peak_rel_err:.1e}"
                                               f"{how}")
+                else:
+                    idata, rep = got[key]
+                    pp.mh_section(part, tmp, key, model, s, iters, idata, rep, gr, pri, dpi,
+                                  rep_mh=got["mh"][1] if key != "mh" else None)
+                    timings[label] = log.done(f"mode bin {one_line(rep.points)}{how}")
+            for key in ("mh", "adapt", "listing", "pymc", "integrators"):
+                page.extend(parts[key])
+                if key in got and key != "integrators" and got[key] is not None:
+                    runs[key] = got[key]
+            order = ["two-mass system", "building", "grid posterior", "MH (Table I)", "MH (adapted)",
+                     "MH (listing's options)", py_label, "PyMC", "integrators"]
+            timings = {k: timings[k] for k in order if k in timings}
 
             total = time.perf_counter() - t_start
             pp.overview(page, model, s, tm, bd, runs, timings, total, gr, background=background)
