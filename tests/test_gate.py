@@ -447,7 +447,6 @@ def test_no_committed_report_file_holds_an_absolute_path():
     """Every file under reports/ that git tracks (HTML, CSV, netCDF attributes alike) is free of this machine's
     paths and of any absolute POSIX home / work / temp path, so a clone elsewhere shows nothing stale."""
     import subprocess
-    from pathlib import Path
 
     from tmd_bayes.report.html import REPO_ROOT
 

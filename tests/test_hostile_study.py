@@ -13,7 +13,6 @@ no Dask cluster started (``dask_client`` is replaced by a tripwire). Finished ca
 from __future__ import annotations
 
 import json
-import math
 import os
 import shutil
 import signal

@@ -10,7 +10,6 @@ from tmd_bayes.design.baselines import classical_tmd, first_mode
 from tmd_bayes.inference.gate import check
 from tmd_bayes.inference.likelihood import STATUS_OK
 from tmd_bayes.inference.multi import MultiLikelihood
-from tmd_bayes.physics.structure import MEGA
 from tmd_bayes.workflows.mtmd import (EqualShareLikelihood, KCPrior, MTMDDesign, classical_mtmd, finding_lines,
                                       p_worse, placement_lines, reduction_stats, sort_blocks)
 

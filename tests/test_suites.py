@@ -16,7 +16,7 @@ from tmd_bayes.inference.suite import SuiteLikelihood, likelihood_for, partition
 from tmd_bayes.physics.records import G, RecordError, data_dir
 from tmd_bayes.physics.simulate import simulate
 from tmd_bayes.physics.structure import Building
-from tmd_bayes.physics.suites import RecordSuite, load_fema, load_glob, load_suite
+from tmd_bayes.physics.suites import load_fema, load_glob, load_suite
 
 SEED = 20231205
 POINTS = [[0.03, 3.7129, 0.197], [0.0453, 2.7758, 0.2124], [0.05, 5.0, 0.3]]
