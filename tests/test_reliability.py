@@ -979,6 +979,13 @@ def processes(tmp_path_factory):
         write_small_model(d, MODEL, name="m.toml")
         (d / "long.toml").write_text(LONG)
         dirs[name] = d
+    # the kernels these processes run, compiled once first (a fresh clone's cold numba cache would otherwise be
+    # compiled by seven processes at once, each past the scenarios' waits): a short run of the same model
+    warm = tmp_path_factory.mktemp("warm")
+    write_small_model(warm, LONG.replace("iterations = 2000000", "iterations = 200"), name="long.toml")
+    subprocess.run([*TOOL, "sample", "long.toml", "--no-progress", "--processes", "1", "--out", "w.nc"], cwd=warm,
+                   capture_output=True, timeout=600)
+    subprocess.run([*TOOL, "simulate", "long.toml", "--tmd", "none"], cwd=warm, capture_output=True, timeout=600)
     with ThreadPoolExecutor(len(SCENARIOS)) as ex:
         futs = {n: ex.submit(f, str(dirs[n])) for n, f in SCENARIOS.items()}
         return {n: (f.result(), dirs[n]) for n, f in futs.items()}

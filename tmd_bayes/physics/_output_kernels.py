@@ -17,23 +17,26 @@ from tmd_bayes.physics._kernels import (FAIL_CLOSE_EIGENVALUES, FAIL_MODAL_IDENT
                                          distinct_neighbours, modal_eigen, padded_modes, rk4_radius,
                                          rk4_scalar_map, store_mode)
 
-__all__ = ["dense_misfit", "modal_outputs_setup", "modal_outputs_run", "tridiag_misfit"]
+__all__ = ["dense_misfit", "dense_rows_misfit", "modal_outputs_setup", "modal_outputs_run", "tridiag_misfit"]
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
-def dense_misfit(PhiT, G0, G1, u, C, D, sd, sf):  # pragma: no cover - compiled
-    """z[0] = 0, z[n+1] = Phi z[n] + G0 u[n] + G1 u[n+1]; returns (Σ_n Σ_r (C z[n] + D u[n])_r², peak stroke).
+def dense_rows_misfit(PhiT, G0, G1, u, C, D, sd, sf, peaks):  # pragma: no cover - compiled
+    """z[0] = 0, z[n+1] = Phi z[n] + G0 u[n] + G1 u[n+1]; returns Σ_n Σ_r (C z[n] + D u[n])_r² and writes
+    peaks[i] = max_n |z[n]_sd[i] - z[n]_sf[i]| (each damper's peak stroke; sd, sf int arrays of length K,
+    K = 0: no stroke). One damper or several (:mod:`tmd_bayes.physics.multi_outputs`).
 
-    PhiT (d, d) Phi transposed, C-contiguous; C (r, d), D (r,); the stroke is |z_sd - z_sf| (sd < 0: none,
-    the peak is then 0). A non-finite state makes the sum non-finite (the caller checks).
+    PhiT (d, d) Phi transposed, C-contiguous; C (r, d), D (r,). A non-finite state makes the sum non-finite.
     """
     d = PhiT.shape[0]
     N = u.shape[0]
     R = C.shape[0]
+    K = sd.shape[0]
     x = np.zeros(d)
     xn = np.empty(d)
     ss = 0.0
-    peak = 0.0
+    for i in range(K):
+        peaks[i] = 0.0
     for r in range(R):
         y = D[r] * u[0]
         ss += y * y
@@ -53,11 +56,23 @@ def dense_misfit(PhiT, G0, G1, u, C, D, sd, sf):  # pragma: no cover - compiled
             for i in range(d):
                 y += C[r, i] * x[i]
             ss += y * y
-        if sd >= 0:
-            s = abs(x[sd] - x[sf])
-            if s > peak or not s == s:
-                peak = s
-    return ss, peak
+        for i in range(K):
+            s = abs(x[sd[i]] - x[sf[i]])
+            if s > peaks[i] or not s == s:
+                peaks[i] = s
+    return ss
+
+
+def dense_misfit(PhiT, G0, G1, u, C, D, sd, sf):
+    """(Σ_n Σ_r (C z[n] + D u[n])_r², peak stroke) of one damper: :func:`dense_rows_misfit` with the stroke
+    |z_sd - z_sf| (sd < 0: none, the peak is then 0). A non-finite state makes the sum non-finite (the caller
+    checks)."""
+    k = 1 if sd >= 0 else 0
+    sds = np.full(k, sd, dtype=np.int64)
+    sfs = np.full(k, sf, dtype=np.int64)
+    peaks = np.zeros(max(k, 1))
+    ss = dense_rows_misfit(PhiT, G0, G1, u, C, D, sds, sfs, peaks)
+    return ss, peaks[0]
 
 
 # ---- the modal fast path for output rows ---------------------------------------------------------------

@@ -18,9 +18,9 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
-from numba import njit
 
 from tmd_bayes.physics import _kernels as kern
+from tmd_bayes.physics._output_kernels import dense_rows_misfit
 from tmd_bayes.physics.integrators import rk4_map, rk4_spectral_radius
 from tmd_bayes.physics.multi import as_dampers, assemble_dampers, damper_floors, damper_labels
 from tmd_bayes.physics.quantities import UNITS, OutputRows, QuantityError, _check, _heights, row_labels
@@ -112,48 +112,6 @@ def weighted_multi_rows(objective, building: Building, floors) -> OutputRows:
     dd = np.concatenate([r.d for r in rows]) * w
     labels = [f"{t.quantity} {lab}" for r, t in zip(rows, objective.terms) for lab in r.labels]
     return OutputRows("objective", S, P, dd, labels, "-")
-
-
-@njit(cache=True, nogil=True, error_model="numpy")
-def dense_rows_misfit(PhiT, G0, G1, u, C, D, sd, sf, peaks):  # pragma: no cover - compiled
-    """z[0] = 0, z[n+1] = Phi z[n] + G0 u[n] + G1 u[n+1]; returns Σ_n Σ_r (C z[n] + D u[n])_r² and writes
-    peaks[i] = max_n |z[n]_sd[i] - z[n]_sf[i]| (each damper's peak stroke; sd, sf int arrays of length K).
-
-    PhiT (d, d) Phi transposed, C-contiguous; C (r, d), D (r,). A non-finite state makes the sum non-finite.
-    """
-    d = PhiT.shape[0]
-    N = u.shape[0]
-    R = C.shape[0]
-    K = sd.shape[0]
-    x = np.zeros(d)
-    xn = np.empty(d)
-    ss = 0.0
-    for i in range(K):
-        peaks[i] = 0.0
-    for r in range(R):
-        y = D[r] * u[0]
-        ss += y * y
-    for n in range(N - 1):
-        un = u[n]
-        un1 = u[n + 1]
-        for i in range(d):
-            xn[i] = G0[i] * un + G1[i] * un1
-        for j in range(d):
-            xj = x[j]
-            for i in range(d):
-                xn[i] += PhiT[j, i] * xj
-        for i in range(d):
-            x[i] = xn[i]
-        for r in range(R):
-            y = D[r] * un1
-            for i in range(d):
-                y += C[r, i] * x[i]
-            ss += y * y
-        for i in range(K):
-            s = abs(x[sd[i]] - x[sf[i]])
-            if s > peaks[i] or not s == s:
-                peaks[i] = s
-    return ss
 
 
 def _maps(building, tmds, dt, substeps):
