@@ -35,7 +35,7 @@ import numpy as np
 from tmd_bayes.errors import UserError
 from tmd_bayes.fileio import read_input_text
 from tmd_bayes.inference import _grad_kernels
-from tmd_bayes.inference.gradient import rk4_map_derivatives
+from tmd_bayes.inference.gradient import block_map_derivatives, rk4_map_derivatives
 from tmd_bayes.inference.likelihood import STATUS_NONFINITE, STATUS_OK, STATUS_OUT_OF_SUPPORT, STATUS_UNSTABLE
 from tmd_bayes.inference.structure_prior import StructurePrior
 from tmd_bayes.physics.integrators import foh_map, rk4_map, rk4_spectral_radius
@@ -226,24 +226,8 @@ def state_matrix_derivatives(structure: StructurePrior, x, derivatives: bool = T
 
 
 def _foh_map_derivatives(A, B, dA, dt):
-    """foh_map and its derivatives along each dA[p] from the block-triangular identity (exact)."""
-    d = A.shape[0]
-    Phi, G0, G1 = foh_map(A, B, dt)
-    p = dA.shape[0]
-    dPhi = np.empty((p, d, d))
-    dG0 = np.empty((p, d))
-    dG1 = np.empty((p, d))
-    Aaug = np.zeros((2 * d, 2 * d))
-    Aaug[:d, :d] = A
-    Aaug[d:, d:] = A
-    Baug = np.concatenate([np.zeros(d), B])
-    for j in range(p):
-        Aaug[:d, d:] = dA[j]
-        P_, g0, g1 = foh_map(Aaug, Baug, dt)
-        dPhi[j] = P_[:d, d:]
-        dG0[j] = g0[:d]
-        dG1[j] = g1[:d]
-    return Phi, G0, G1, dPhi, dG0, dG1
+    """foh_map and its derivatives along each dA[p] (exact: :func:`~tmd_bayes.inference.gradient.block_map_derivatives`)."""
+    return block_map_derivatives(lambda a, b: foh_map(a, b, dt), A, B, dA)
 
 
 @dataclass(frozen=True, eq=False)

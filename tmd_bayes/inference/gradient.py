@@ -104,7 +104,7 @@ from tmd_bayes.inference.likelihood import (STATUS_NONFINITE, STATUS_OK, STATUS_
 from tmd_bayes.physics.structure import MEGA, TMD, assemble, state_space, top_index
 from tmd_bayes.procs import single_threaded_linalg
 
-__all__ = ["state_matrix_and_derivatives", "rk4_map_derivatives", "rk4_map_derivatives_blocks", "loglike_and_grad",
+__all__ = ["state_matrix_and_derivatives", "rk4_map_derivatives", "rk4_map_derivatives_blocks", "block_map_derivatives", "loglike_and_grad",
            "modal_loglike_and_grad", "modal_suite_grad", "value_and_grad", "dense_loglike_and_grad", "in_support", "GRADIENT_STATS"]
 
 
@@ -225,17 +225,19 @@ def rk4_map_derivatives(A, B, dA, dt, substeps=1):
     return Phi, G0, G1, dPhi, dG0, dG1
 
 
-def rk4_map_derivatives_blocks(A, B, dA, dt, substeps=1):
-    """:func:`rk4_map_derivatives` from ``rk4_map`` on block-triangular pairs (slower; a check).
+def block_map_derivatives(step_map, A, B, dA):
+    """(Phi, G0, G1, dPhi, dG0, dG1) of a one-step map ``step_map(A, B) -> (Phi, G0, G1)`` that is a polynomial
+    or an analytic function of A (RK4, the first-order hold), with its derivatives along each dA[p].
 
-    For any polynomial f, f([[A, E], [0, A]]) = [[f(A), Df(A)[E]], [0, f(A)]]; so ``rk4_map`` of
-    ([[A, dA_j], [0, A]], [0; B]) holds (dPhi_j, dG0_j, dG1_j) in its upper blocks.
+    For such an f, f([[A, E], [0, A]]) = [[f(A), Df(A)[E]], [0, f(A)]]; so ``step_map`` of
+    ([[A, dA_j], [0, A]], [0; B]) holds (dPhi_j, dG0_j, dG1_j) in its upper blocks (exact; p + 1 maps of twice
+    the size).
     """
     A = np.asarray(A, dtype=float)
     B = np.asarray(B, dtype=float)
     d = A.shape[0]
     p = dA.shape[0]
-    Phi, G0, G1 = rk4_map(A, B, dt, substeps)
+    Phi, G0, G1 = step_map(A, B)
     dPhi = np.empty((p, d, d))
     dG0 = np.empty((p, d))
     dG1 = np.empty((p, d))
@@ -245,11 +247,17 @@ def rk4_map_derivatives_blocks(A, B, dA, dt, substeps=1):
     Baug = np.concatenate([np.zeros(d), B])
     for j in range(p):
         Aaug[:d, d:] = dA[j]
-        P, g0, g1 = rk4_map(Aaug, Baug, dt, substeps)
+        P, g0, g1 = step_map(Aaug, Baug)
         dPhi[j] = P[:d, d:]
         dG0[j] = g0[:d]
         dG1[j] = g1[:d]
     return Phi, G0, G1, dPhi, dG0, dG1
+
+
+def rk4_map_derivatives_blocks(A, B, dA, dt, substeps=1):
+    """:func:`rk4_map_derivatives` from ``rk4_map`` on block-triangular pairs (:func:`block_map_derivatives`;
+    slower; a check)."""
+    return block_map_derivatives(lambda a, b: rk4_map(a, b, dt, substeps), A, B, dA)
 
 
 _GRAD_WARM = False

@@ -29,7 +29,7 @@ from tmd_bayes.inference.multi import (MultiLikelihood, MultiPrior, initial_step
                                        parameter_names)
 from tmd_bayes.inference.priors import JointPrior
 
-__all__ = ["PlacementLikelihood", "PlacementChain", "run_placement_chain", "sample_placement",
+__all__ = ["PlacementLikelihood", "PlacementChain", "placement_likelihood", "run_placement_chain", "sample_placement",
            "floor_posterior", "FLOOR_MOVE"]
 
 #: probability that an iteration is a floor move (when some damper is placed)
@@ -158,6 +158,14 @@ def floor_posterior(floors, candidates) -> dict:
     return {int(c): float(np.mean(f == c)) for c in candidates}
 
 
+def placement_likelihood(model) -> "PlacementLikelihood":
+    """The :class:`PlacementLikelihood` of a model with placed dampers: its building, record, σ, substeps, mass
+    budget and ``[likelihood]`` objective (what the hand-written MH and PyMC's placement Op both evaluate)."""
+    ds = model.dampers
+    return PlacementLikelihood(model.building, model.record(), model.sigma, ds.k, model.substeps, ds.mass_budget,
+                               objective=model.objective)
+
+
 def sample_placement(model, *, chains=None, iterations=None, burn=None, thin=None, seed=None,
                      floor_move: float = FLOOR_MOVE):
     """Sample a model whose dampers' floors are parameters (``[dampers.NAME] floors``); returns
@@ -170,8 +178,7 @@ def sample_placement(model, *, chains=None, iterations=None, burn=None, thin=Non
 
     ds = model.dampers
     K = ds.k
-    lk = PlacementLikelihood(model.building, model.record(), model.sigma, K, model.substeps, ds.mass_budget,
-                             objective=model.objective)
+    lk = placement_likelihood(model)
     if K == 1:
         prior = JointPrior.from_config(ds.dampers[0].priors)
         names = ("m_d", "k_d", "c_d")

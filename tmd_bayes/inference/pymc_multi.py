@@ -39,7 +39,7 @@ from tmd_bayes.inference.gradient import value_and_grad
 from tmd_bayes.inference.multi import (initial_theta, likelihood_from_model, masses_of, parameter_names,
                                        parameter_units, prior_from_model)
 from tmd_bayes.inference.params import PARAM_NAMES
-from tmd_bayes.inference.placement import PlacementLikelihood
+from tmd_bayes.inference.placement import PlacementLikelihood, placement_likelihood
 from tmd_bayes.inference.priors import JointPrior
 from tmd_bayes.inference.pymc_model import LogLikeGradOp, LogLikeOp, StatusCounter, _MemoOp, pymc_prior
 
@@ -243,7 +243,7 @@ def pymc_problem(model, sampler: str) -> PymcProblem:
                          f"the top displacement only; use --sampler mh"
                          + ("" if ds.placed else " (or metropolis, demetropolisz, smc: no gradient)"))
     if ds.placed:
-        lk = PlacementLikelihood(model.building, model.record(), model.sigma, ds.k, model.substeps, ds.mass_budget)
+        lk = placement_likelihood(model)
         prior = JointPrior.from_config(ds.dampers[0].priors) if ds.k == 1 else prior_from_model(model)
     else:
         lk = likelihood_from_model(model)
