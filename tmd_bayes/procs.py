@@ -31,7 +31,7 @@ import sys
 import threading
 import time
 
-__all__ = ["die_with_parent", "parent_bound_context", "signals_deferred", "per_process", "STOP_SIGNALS",
+__all__ = ["cpu_seconds", "die_with_parent", "parent_bound_context", "signals_deferred", "per_process", "STOP_SIGNALS",
            "single_threaded_linalg", "LINALG_THREAD_ENV"]
 
 #: environment variables that size the thread pools of BLAS / OpenMP libraries when they load (set to 1 by
@@ -86,6 +86,16 @@ def die_with_parent(parent_pid: int | None = None, *, interval: float = 0.5) -> 
         os._exit(1)
     threading.Thread(target=_watch_parent, args=(ppid, interval), daemon=True, name="die-with-parent").start()
     return "watchdog"
+
+
+def cpu_seconds() -> float:
+    """CPU seconds (user + system) of this process and of its finished, waited-for children (MH's and PyMC's
+    worker processes): what a timing beside the wall time should report."""
+    import resource
+
+    own = resource.getrusage(resource.RUSAGE_SELF)
+    kids = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return own.ru_utime + own.ru_stime + kids.ru_utime + kids.ru_stime
 
 
 def single_threaded_linalg() -> bool:

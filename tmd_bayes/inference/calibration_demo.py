@@ -29,6 +29,8 @@ from pathlib import Path
 
 import numpy as np
 
+from tmd_bayes.procs import cpu_seconds
+
 __all__ = ["DemoSettings", "DesignOutcome", "DemoResult", "run_demo", "DEMO_TRUTH_10STORY"]
 
 #: the demonstration's true building: every story at 0.9x nominal stiffness, story 3 at 0.7x; nominal damping
@@ -152,13 +154,6 @@ class DemoResult:
         return next(d for d in self.designs if d.name == name)
 
 
-def _children_cpu() -> float:
-    import resource
-
-    r = resource.getrusage(resource.RUSAGE_CHILDREN)
-    return r.ru_utime + r.ru_stime
-
-
 def _true_response(design_model, building, theta):
     """(peak, rms) of the top floor of ``building`` with the damper θ (None: none) under the design record."""
     from tmd_bayes.inference.likelihood import Likelihood
@@ -223,7 +218,7 @@ def run_demo(calibration_model, design_model, settings: DemoSettings = DemoSetti
         raise UserError(f"truth has {truth.size} multipliers, {calibration_model.path} declares {sp.ndim}")
     timings = {}
     record = design_model.record()
-    t0, c0 = time.perf_counter(), time.process_time() + _children_cpu()
+    t0, c0 = time.perf_counter(), cpu_seconds()
     data = simulate_measurement(sp, truth, record.segment(s.record_seconds), s.floors, s.noise,
                                 np.random.default_rng(s.data_seed), method=calibration_model.method,
                                 substeps=calibration_model.substeps)
@@ -239,7 +234,7 @@ def run_demo(calibration_model, design_model, settings: DemoSettings = DemoSetti
     workdir.mkdir(parents=True, exist_ok=True)
     run_path = workdir / "calibration.nc"
     save_run(cal, run_path)
-    timings["calibration"] = (time.perf_counter() - t0, time.process_time() + _children_cpu() - c0)
+    timings["calibration"] = (time.perf_counter() - t0, cpu_seconds() - c0)
 
     b_true = sp.building(truth)
     none_peak, none_rms = _true_response(design_model, b_true, None)
@@ -249,14 +244,14 @@ def run_demo(calibration_model, design_model, settings: DemoSettings = DemoSetti
     kw = dict(chains=s.design_chains, iterations=s.design_iterations, burn=s.design_burn, thin=1, adapt=True,
               seed=s.design_seed, progress=progress, processes=s.processes)
     for name in ("nominal", "calibrated"):
-        t0, c0 = time.perf_counter(), time.process_time() + _children_cpu()
+        t0, c0 = time.perf_counter(), cpu_seconds()
         if name == "nominal":
             run = sample_mh(design_model, **kw)
         else:
             draws = draws_from_run(sp, run_path, s.design_draws, s.design_seed)
             run = sample_mh(design_model, likelihood=EnsembleLikelihood(design_model, sp, draws),
                             **kw)
-        wall, cpu = time.perf_counter() - t0, time.process_time() + _children_cpu() - c0
+        wall, cpu = time.perf_counter() - t0, cpu_seconds() - c0
         theta = pooled_draws(run).mean(axis=0)
         peak, rms = _true_response(design_model, b_true, theta)
         dt = [_true_response(design_model, _detuned(b_true, f), theta) for f in s.detuning]

@@ -25,6 +25,7 @@ import numpy as np
 
 from tmd_bayes.inference.likelihood import STATUS_OK, Likelihood
 from tmd_bayes.physics.structure import MEGA, TONNE, Building
+from tmd_bayes.procs import cpu_seconds
 
 __all__ = ["gradient_cost", "nuts_vs_mh", "competing_load", "TARGET_GRAD_RATIO", "TARGET_NUTS_ESS_PER_S",
            "TARGET_LOADED_RATIO", "GRADIENT_HEIGHTS"]
@@ -155,20 +156,11 @@ def _load1() -> float:
         return float("nan")
 
 
-def _cpu_now() -> float:
-    """CPU seconds of this process and of its finished children (PyMC's and MH's worker processes)."""
-    import resource
-
-    own = resource.getrusage(resource.RUSAGE_SELF)
-    kids = resource.getrusage(resource.RUSAGE_CHILDREN)
-    return own.ru_utime + own.ru_stime + kids.ru_utime + kids.ru_stime
-
-
 def _timed(fn):
     """(fn(), CPU seconds it took in this process and the worker processes it started and joined)."""
-    c0 = _cpu_now()
+    c0 = cpu_seconds()
     r = fn()
-    return r, _cpu_now() - c0
+    return r, cpu_seconds() - c0
 
 
 def nuts_vs_mh(model, *, chains: int = 2, cores: int = 2, draws: int = 1000, tune: int = 1000,
