@@ -55,7 +55,7 @@ from tmd_bayes.physics import _stability as stab
 from tmd_bayes.physics.integrators import rk4_map, rk4_spectral_radius
 from tmd_bayes.physics.records import GroundMotion
 from tmd_bayes.physics.structure import TMD, Building, assemble, state_space, top_index
-from tmd_bayes.procs import per_process
+from tmd_bayes.procs import per_process, single_threaded_linalg
 
 __all__ = ["FastModel", "FastStats", "FastSuite", "dense_run", "FAIL_NAMES", "building_arrays", "bare_modes", "BareModes",
            "balanced_groups", "classical_modes", "compute_threads", "available_cores", "THREADS_ENV"]
@@ -94,11 +94,11 @@ def dense_run(matrices, record: GroundMotion, substeps: int, u, top: int, want_y
     paths (:meth:`FastModel.dense`, :meth:`~tmd_bayes.physics.fast_multi.FastMultiModel.dense`).
     """
     A, B = state_space(*matrices)
-    with threadpool_limits(1):
-        rho = rk4_spectral_radius(A, record.dt, substeps)
-        if rho > 1.0:
-            return None, kern.ST_UNSTABLE, 0.0, rho
-        Phi, G0, G1 = rk4_map(A, B, record.dt, substeps)
+    single_threaded_linalg()  # once per process; a threadpool_limits block per θ cost more than the map (ms)
+    rho = rk4_spectral_radius(A, record.dt, substeps)
+    if rho > 1.0:
+        return None, kern.ST_UNSTABLE, 0.0, rho
+    Phi, G0, G1 = rk4_map(A, B, record.dt, substeps)
     Z = np.empty((u.size, Phi.shape[0]))
     with np.errstate(all="ignore"):
         kern.dense_states(np.ascontiguousarray(Phi.T), G0, G1, u, Z)
@@ -466,8 +466,8 @@ class FastModel:
             self.stats.dense_eigensolves += 1
             M, C, K = assemble(self.building, TMD(md, kk, cc, self.tmd_floor))
             A, _ = state_space(M, C, K)
-            with threadpool_limits(1):
-                return rk4_spectral_radius(A, self.record.dt, self.substeps)
+            single_threaded_linalg()
+            return rk4_spectral_radius(A, self.record.dt, self.substeps)
         x = self._h * lam
         P = 1 + x * (1 + x * (1 / 2 + x * (1 / 6 + x / 24)))
         return float(np.max(np.abs(P)) ** self.substeps)
