@@ -16,7 +16,7 @@ from tmd_bayes.report import plotting  # noqa: F401  (selects the Agg backend be
 import matplotlib.pyplot as plt  # noqa: E402
 
 from tmd_bayes.errors import UsageError  # noqa: E402
-from tmd_bayes.report.html import Page, fmt, save_figure, shown_path  # noqa: E402
+from tmd_bayes.report.html import Page, fmt, save_figure, shown_path, write_table_csv  # noqa: E402
 
 __all__ = ["HDI_PROB", "FIGURES", "check_calibration_run", "verdict", "conclusion", "weakest_story", "multiplier_names",
            "pair_figure", "period_figure", "predictive_figure", "story_figure", "predictive_draws",
@@ -535,16 +535,6 @@ def demo_statements(result) -> dict:
     return dict(calibration=(cal_text, "ok" if conv else "warn"), designs=des_text, notes=notes, rows=rows)
 
 
-def _write_csv(path, header, rows):
-    import csv
-
-    with open(path, "w", encoding="utf-8", newline="") as fh:
-        wr = csv.writer(fh)
-        wr.writerow(header)
-        for r in rows:
-            wr.writerow([f"{v:.6g}" if isinstance(v, float) else v for v in r])
-
-
 def _detuning_figure(result):
     f = np.asarray(result.settings.detuning, dtype=float)
     fig, axes = plt.subplots(1, 2, figsize=(9, 3.4), constrained_layout=True)
@@ -592,8 +582,8 @@ def write_demo_report(result, out_dir, *, dpi: int = 90, command: str = "") -> t
         page.table(["parameter", "truth", "mean", "sd", f"hdi {HDI_PROB:.0%} low", "high", "HDI covers truth"],
                    [[r["parameter"], r["truth"], r["mean"], r["sd"], r["hdi_low"], r["hdi_high"],
                      "yes" if r["covered"] else "no"] for r in rows])
-        _write_csv(tmp / DEMO_FILES[0], list(rows[0].keys()),
-                   [[r[k] if not isinstance(r[k], bool) else int(r[k]) for k in rows[0]] for r in rows])
+        write_table_csv(tmp / DEMO_FILES[0], list(rows[0].keys()),
+                   [[r[k] if not isinstance(r[k], bool) else int(r[k]) for k in rows[0]] for r in rows], number=".6g")
         page.heading("Designs on the true building", anchor="designs")
         page.para(f"Both designs: adapted MH, {s.design_chains} chains x {s.design_iterations} iterations "
                   f"(burn-in {s.design_burn:g}), seed {s.design_seed}; design point = posterior mean. Nominal: "
@@ -610,14 +600,14 @@ def write_demo_report(result, out_dir, *, dpi: int = 90, command: str = "") -> t
                    int(d.gate.earned)] for d in result.designs]
         page.table(header, [[r[0]] + [v if v == "" else float(v) for v in r[1:8]]
                             + ["-" if r[8] == "" else "yes" if r[8] else "no"] for r in table])
-        _write_csv(tmp / DEMO_FILES[1], header, table)
+        write_table_csv(tmp / DEMO_FILES[1], header, table, number=".6g")
         page.heading("Detuning view", anchor="detuning")
         f = list(map(float, s.detuning))
         det = [[x, result.none_detuning_peak[i], result.none_detuning_rms[i]]
                + [float(getattr(d, k)[i]) for d in result.designs
                   for k in ("detuning_peak_reduction", "detuning_rms_reduction")] for i, x in enumerate(f)]
-        _write_csv(tmp / DEMO_FILES[2], ["stiffness_factor", "none_top_peak_m", "none_top_rms_m"]
-                   + [f"{d.name}_{k}" for d in result.designs for k in ("peak_reduction", "rms_reduction")], det)
+        write_table_csv(tmp / DEMO_FILES[2], ["stiffness_factor", "none_top_peak_m", "none_top_rms_m"]
+                   + [f"{d.name}_{k}" for d in result.designs for k in ("peak_reduction", "rms_reduction")], det, number=".6g")
         page.figure(save_figure(_detuning_figure(result), tmp, DEMO_FILES[3], dpi=dpi),
                     "Top peak and RMS reduction of each design on the true building with every story's stiffness "
                     "further multiplied by the factor on the horizontal axis (1 = the true building).")

@@ -11,7 +11,7 @@ import html
 from dataclasses import dataclass, field
 from pathlib import Path
 
-__all__ = ["Page", "save_figure", "fmt"]
+__all__ = ["Page", "save_figure", "fmt", "write_table_csv"]
 
 _CSS = """
 body{font-family:system-ui,-apple-system,"Segoe UI",Roboto,sans-serif;max-width:1150px;margin:1.5em auto;
@@ -64,6 +64,18 @@ def scrub_paths(text: str) -> str:
         if base != "/":
             text = text.replace(base + "/", "")
     return text
+
+
+def write_table_csv(path, header, rows, number: str = ".9g") -> None:
+    """A report's table as CSV (UTF-8: the headers carry units such as MN·s/m): ``header``, then ``rows``, each
+    float written with the format ``number``, everything else as it is."""
+    import csv
+
+    with open(path, "w", encoding="utf-8", newline="") as fh:
+        wr = csv.writer(fh)
+        wr.writerow(header)
+        for r in rows:
+            wr.writerow([f"{v:{number}}" if isinstance(v, float) else v for v in r])
 
 
 def fmt(v, digits=4) -> str:

@@ -32,7 +32,6 @@ shares as parameters give a ridge that random-walk MH does not cross in this bud
 
 from __future__ import annotations
 
-import csv
 import math
 import sys
 import time
@@ -551,14 +550,6 @@ def main_table(res: MTMDResult) -> list[list]:
     return rows
 
 
-def _write_csv(path, header, rows):
-    with open(path, "w", newline="") as fh:
-        wr = csv.writer(fh)
-        wr.writerow(header)
-        for r in rows:
-            wr.writerow([f"{v:.9g}" if isinstance(v, float) else v for v in r])
-
-
 def _figures(res: MTMDResult, folder: Path, dpi: int):
     import matplotlib
 
@@ -612,7 +603,7 @@ def _figures(res: MTMDResult, folder: Path, dpi: int):
 
 def write_page(res: MTMDResult, model, folder: Path, *, dpi: int = 90, command: str = "") -> Path:
     """index.html with its figures and CSVs in ``folder``."""
-    from tmd_bayes.report.html import Page, save_figure
+    from tmd_bayes.report.html import Page, save_figure, write_table_csv
     from tmd_bayes.report.placement import plot_floor_posterior
 
     folder = Path(folder)
@@ -688,20 +679,20 @@ def write_page(res: MTMDResult, model, folder: Path, *, dpi: int = 90, command: 
         page.table(["param", "mean", "sd", "ess bulk", "r_hat"],
                    [[n, summ.loc[n, "mean"], summ.loc[n, "sd"], summ.loc[n, "ess_bulk"], summ.loc[n, "r_hat"]]
                     for n in summ.index], caption="placement run")
-        _write_csv(folder / "placement_floors.csv", ["damper", "floor", "posterior_probability"],
+        write_table_csv(folder / "placement_floors.csv", ["damper", "floor", "posterior_probability"],
                    [[nm, f, p] for nm, tab in pl["tables"].items() for f, p in tab.items()])
     # CSVs
-    _write_csv(folder / "comparison.csv", TABLE_HEADER, rows)
-    _write_csv(folder / "designs.csv", DESIGN_HEADER, design_rows(res, b))
-    _write_csv(folder / "detuning.csv", ["multiplier", "design", "peak_reduction", "rms_reduction"],
+    write_table_csv(folder / "comparison.csv", TABLE_HEADER, rows)
+    write_table_csv(folder / "designs.csv", DESIGN_HEADER, design_rows(res, b))
+    write_table_csv(folder / "detuning.csv", ["multiplier", "design", "peak_reduction", "rms_reduction"],
                [[m, d.label, float(v[0][i]), float(v[1][i])] for m, v in res.detuning.items()
                 for i, d in enumerate(res.designs)])
     names = ["none"] + [d.label for d in res.designs]
-    _write_csv(folder / "suite_records.csv", ["record", "design", "peak_m", "rms_m", "peak_acceleration_m_per_s2",
+    write_table_csv(folder / "suite_records.csv", ["record", "design", "peak_m", "rms_m", "peak_acceleration_m_per_s2",
                                               "peak_stroke_m"],
                [[res.record_ids[r], names[d], res.suite["peak"][d, r], res.suite["rms"][d, r], res.suite["acc"][d, r],
                  res.suite["stroke"][d, r]] for d in range(len(names)) for r in range(res.n_records)])
-    _write_csv(folder / "stiffness_draws.csv", ["draw", "stiffness_scale", "suite_record"]
+    write_table_csv(folder / "stiffness_draws.csv", ["draw", "stiffness_scale", "suite_record"]
                + [f"peak_m[{n}]" for n in names],
                [[i, float(res.draws["x"][i, 0]), res.record_ids[int(res.draws["record"][i])]]
                 + [float(res.draws["peak"][d, i]) for d in range(len(names))]

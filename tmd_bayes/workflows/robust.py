@@ -34,7 +34,7 @@ from tmd_bayes.inference.params import PARAM_NAMES, PARAM_UNITS
 from tmd_bayes.inference.suite import POINTWISE_VAR, SuiteLikelihood, attach_pointwise
 from tmd_bayes.physics.simulate import simulate
 from tmd_bayes.physics.structure import MEGA, TONNE
-from tmd_bayes.report.html import Page, save_figure
+from tmd_bayes.report.html import Page, save_figure, write_table_csv
 
 __all__ = ["RobustSettings", "RobustResult", "robust", "run_robust", "write_page", "DESIGN_ORDER"]
 
@@ -508,14 +508,6 @@ def quantity_section(page: Page, ev: SuiteEvaluation, folder: Path, *, dpi: int 
                 "median over the records, per design.")
 
 
-def _write_csv(path, header, rows):
-    with open(path, "w", newline="") as fh:
-        w = csv.writer(fh)
-        w.writerow(header)
-        for r in rows:
-            w.writerow([f"{v:.9g}" if isinstance(v, float) else v for v in r])
-
-
 def write_page(res: RobustResult, folder: Path, *, dpi: int = 90, command: str = "") -> Path:
     """index.html with its figures and CSVs in ``folder``."""
     folder = Path(folder)
@@ -577,9 +569,9 @@ def write_page(res: RobustResult, folder: Path, *, dpi: int = 90, command: str =
                 *[f"peak red. {n}" for n in names[1:]], "RMS, no TMD [m]", *[f"RMS red. {n}" for n in names[1:]]],
                rows)
     # CSVs
-    _write_csv(folder / "designs.csv", DESIGN_HEADER, design_table(res))
-    _write_csv(folder / "cv.csv", CV_HEADER, cv_table(res))
-    _write_csv(folder / "loo.csv", ["record", "earthquake", "station", "pareto_k", "elpd_i"], loo_rows(res, 10 ** 6))
+    write_table_csv(folder / "designs.csv", DESIGN_HEADER, design_table(res))
+    write_table_csv(folder / "cv.csv", CV_HEADER, cv_table(res))
+    write_table_csv(folder / "loo.csv", ["record", "earthquake", "station", "pareto_k", "elpd_i"], loo_rows(res, 10 ** 6))
     with open(folder / "records.csv", "w", newline="") as fh:
         w = csv.DictWriter(fh, fieldnames=list(CSV_COLUMNS))
         w.writeheader()

@@ -26,7 +26,6 @@ gate (:mod:`tmd_bayes.inference.gate`) is preceded by the gate's verdict and mar
 
 from __future__ import annotations
 
-import csv
 import shutil
 import sys
 import time
@@ -446,18 +445,10 @@ def detuning_figure(c: CaseResult):
     return fig
 
 
-def _write_csv(path, header, rows):
-    with open(path, "w", newline="") as fh:
-        w = csv.writer(fh)
-        w.writerow(header)
-        for r in rows:
-            w.writerow([f"{v:.9g}" if isinstance(v, float) else v for v in r])
-
-
 def write_page(res: UncertainResult, folder: Path, *, dpi: int = 90) -> Path:
     """index.html with its figures and CSVs (designs.csv, detuning.csv) in ``folder``; a link to
     ``calibration/index.html`` when that page exists there."""
-    from tmd_bayes.report.html import Page, save_figure, shown_path
+    from tmd_bayes.report.html import Page, save_figure, shown_path, write_table_csv
 
     folder = Path(folder)
     s = res.settings
@@ -518,8 +509,8 @@ def write_page(res: UncertainResult, folder: Path, *, dpi: int = 90) -> Path:
                            'calibrated posterior: <a href="calibration/index.html">calibration/index.html</a>.</p>')
     else:
         page.para("Not written yet: the calibration demonstration goes in calibration/index.html beside this page.")
-    _write_csv(folder / "designs.csv", DESIGN_COLUMNS, des_rows)
-    _write_csv(folder / "detuning.csv", DETUNING_COLUMNS, det_rows)
+    write_table_csv(folder / "designs.csv", DESIGN_COLUMNS, des_rows)
+    write_table_csv(folder / "detuning.csv", DETUNING_COLUMNS, det_rows)
     page.para("Files: designs.csv (the tables above), detuning.csv (every curve: one row per case, design and "
               "multiplier; 'none' is no damper).", "note")
     index = folder / "index.html"
