@@ -168,12 +168,16 @@ def test_mh_posterior_means_lie_within_4_mcse_of_the_grid_means(segment_grid):
     np.testing.assert_allclose(sd, g.sds, rtol=0.15)
 
 
-def test_nuts_posterior_means_lie_within_4_mcse_of_the_grid_means(paper_model, segment_grid):
-    from tmd_bayes.inference.pymc_run import sample_pymc
+@pytest.mark.parametrize("sampler", ["nuts", "nutpie"])
+def test_nuts_posterior_means_lie_within_4_mcse_of_the_grid_means(paper_model, segment_grid, sampler):
+    """PyMC's NUTS and nutpie's (the same PyMC model and Op) against the grid's exact means."""
+    from tmd_bayes.inference.pymc_run import nutpie_version, sample_pymc
 
+    if sampler == "nutpie" and nutpie_version() is None:
+        pytest.skip("nutpie is not installed (pip install nutpie; .ci/run installs it with the test extra)")
     L, _, _, chk = segment_grid
     g = chk.fine
-    idata = sample_pymc(paper_model, sampler="nuts", chains=2, draws=300, tune=300, seed=SEED, cores=1,
+    idata = sample_pymc(paper_model, sampler=sampler, chains=2, draws=300, tune=300, seed=SEED, cores=1,
                         likelihood=L, progress=False)
     summ = az.summary(idata, var_names=list(g.names), stat_focus="mean")
     assert np.all(summ["ess_bulk"].to_numpy() > 100), summ

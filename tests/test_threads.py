@@ -131,6 +131,40 @@ def test_pymc_chain_processes_single_threaded(tmp_path):
         assert _all_one(state["before"]) and _all_one(state["after"]), (pid, state)
 
 
+@pytest.mark.slow
+def test_nutpie_sampler_threads_single_threaded(tmp_path):
+    """nutpie's chains are threads of one process: the gradient each of them calls sees one-thread pools,
+    though the environment and the process asked for two before the run."""
+    pytest.importorskip("nutpie", reason="nutpie is not installed (.ci/run installs it with the test extra)")
+    path = _model(tmp_path)
+    seen = _run(tmp_path, f"""
+        import json, threading
+        import tmd_bayes as tb
+        import tmd_bayes.inference.pymc_model as pmod
+        from tmd_bayes.inference.suite import likelihood_for
+        from probe_mod import pools
+        from threadpoolctl import threadpool_limits
+        threadpool_limits(2)
+        before = pools()
+        inner, calls = pmod.value_and_grad, []
+        def probe(like, theta):
+            if len(calls) < 4:
+                calls.append([threading.current_thread().name, pools()])
+            return inner(like, theta)
+        pmod.value_and_grad = probe
+        model = tb.load_model({str(path)!r})
+        idata = tb.sample_pymc(model, sampler="nutpie", chains=2, cores=2, draws=10, tune=10, seed=1,
+                               likelihood=likelihood_for(model), progress=False)
+        assert idata.posterior.sizes["chain"] == 2
+        (OUT / "1.json").write_text(json.dumps({{"before": before, "calls": calls, "main": threading.main_thread().name}}))
+    """)
+    state = seen[1]
+    assert state["before"] and not _all_one(state["before"]), state  # the check can fail
+    assert len(state["calls"]) == 4, state
+    assert all(name != state["main"] for name, _ in state["calls"]), state  # called from nutpie's threads
+    assert all(_all_one(p) for _, p in state["calls"]), state
+
+
 def test_suite_and_cli_single_threaded(tmp_path):
     """A record suite's evaluation (its compute threads share the process's pools) and the command line."""
     seen = _run(tmp_path, """

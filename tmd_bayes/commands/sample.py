@@ -27,7 +27,8 @@ def register(sub):
     p.add_argument("model", nargs="?", default=None, metavar="MODEL.toml",
                    help="model file (default: models/paper_10story.toml)")
     p.add_argument("--sampler", choices=SAMPLERS, default="mh",
-                   help="mh = the hand-written Metropolis-Hastings (default); the others run PyMC")
+                   help="mh = the hand-written Metropolis-Hastings (default); the others run PyMC (nutpie: nutpie's compiled "
+                        "NUTS on the PyMC model, an optional install)")
     p.add_argument("--chains", type=int, help="chains (default: [sampler] chains)")
     p.add_argument("--iterations", type=int, help="MH iterations per chain, burn-in included (default: [sampler])")
     p.add_argument("--burn", type=float, help="MH burn-in fraction in [0, 1) (default: [sampler] burn)")
@@ -112,8 +113,8 @@ def _check_args(args):
     for name in ("target_accept", "max_treedepth"):
         v = getattr(args, name)
         if v is not None:
-            if args.sampler != "nuts":
-                raise UsageError(f"--{name.replace('_', '-')} applies to --sampler nuts only")
+            if args.sampler not in ("nuts", "nutpie"):
+                raise UsageError(f"--{name.replace('_', '-')} applies to --sampler nuts or nutpie only")
             try:
                 check_nuts_setting(name, v, f"--{name.replace('_', '-')}")
             except ConfigError as e:

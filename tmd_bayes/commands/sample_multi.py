@@ -196,7 +196,7 @@ def _run_pymc(args, model, out, shows) -> int:
                               f"uniform prior; compound step: CategoricalGibbsMetropolis on the floor)"
                               for d in ds.dampers if d.candidates is not None) if ds.placed else ""))
     nuts = {k: v for k, v in (("target_accept", args.target_accept), ("max_treedepth", args.max_treedepth),
-                              ("init", args.init)) if v is not None} if args.sampler == "nuts" else {}
+                              ("init", args.init)) if v is not None} if args.sampler in ("nuts", "nutpie") else {}
     t0 = time.perf_counter()
     idata = sample_pymc(model, sampler=args.sampler, chains=args.chains, draws=args.draws, tune=args.tune,
                         seed=args.seed, cores=args.processes, progress=not args.no_progress, **nuts)

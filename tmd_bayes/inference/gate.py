@@ -251,7 +251,7 @@ class Gate:
             out.append(f"{'--iterations' if self.sampler.startswith('mh') else '--draws'} {n}")
         if not self.converged and self.sampler == "mh" and self.adapt is False:
             out.append("--adapt")
-        if self.divergences and self.sampler == "nuts":
+        if self.divergences and self.sampler in ("nuts", "nutpie"):
             ta = self.target_accept or 0.8
             out.append(f"--target-accept {min(0.99, round(ta + (1 - ta) / 2, 3)):g}")
         return out

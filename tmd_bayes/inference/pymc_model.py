@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import math
 import os
+import threading
 from collections import OrderedDict
 from pathlib import Path
 
@@ -99,26 +100,35 @@ class _MemoOp(Op):
         self.counter = counter if counter is not None else StatusCounter()
         self._memo: OrderedDict = OrderedDict()
         self.memo_hits = 0
+        # nutpie runs its chains as threads of one process, and the compiled kernels release the GIL: one
+        # evaluation at a time (the likelihood's scratch buffers and counters are not shared-safe)
+        self._lock = threading.Lock()
 
     def __getstate__(self):
         state = self.__dict__.copy()
         state["_memo"] = OrderedDict()
         state["memo_hits"] = 0
+        state.pop("_lock", None)
         return state
+
+    def __setstate__(self, state):
+        self.__dict__.update(state)
+        self._lock = threading.Lock()
 
     def _cached(self, theta: np.ndarray, compute):
         key = theta.tobytes()
-        hit = self._memo.get(key)
-        if hit is not None:
-            self._memo.move_to_end(key)
-            self.memo_hits += 1
-            return hit
-        value = compute(theta)
-        self.counter.add(value[-1])
-        self._memo[key] = value
-        if len(self._memo) > self.memo_size:
-            self._memo.popitem(last=False)
-        return value
+        with self._lock:
+            hit = self._memo.get(key)
+            if hit is not None:
+                self._memo.move_to_end(key)
+                self.memo_hits += 1
+                return hit
+            value = compute(theta)
+            self.counter.add(value[-1])
+            self._memo[key] = value
+            if len(self._memo) > self.memo_size:
+                self._memo.popitem(last=False)
+            return value
 
     def make_node(self, theta):
         theta = pt.as_tensor_variable(theta)

@@ -237,7 +237,7 @@ def pymc_problem(model, sampler: str) -> PymcProblem:
                          f"PyMC takes it with --sampler {' or '.join(PLACEMENT_SAMPLERS)} (a compound step with "
                          f"CategoricalGibbsMetropolis on the floor)")
     other = getattr(likelihood_from_model(model), "objective", None) is not None  # its refusals: suite, method
-    if other and (sampler == "nuts" or ds.placed):
+    if other and (sampler in ("nuts", "nutpie") or ds.placed):
         raise UsageError(f"--sampler {sampler}: a [dampers] model (several or placed dampers) with another [likelihood] objective than the top-floor "
                          f"displacement: the exact gradient{' and the placement Op' if ds.placed else ''} cover "
                          f"the top displacement only; use --sampler mh"

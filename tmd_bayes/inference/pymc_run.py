@@ -1,7 +1,9 @@
 """Run PyMC's samplers on the model TOML and return InferenceData in the project's run-file layout.
 
 Samplers, by name (:data:`SAMPLERS`): ``nuts`` (gradient from the exact RK4 adjoint),
-``demetropolisz``, ``metropolis`` and ``smc``. The result has the same posterior variables
+``demetropolisz``, ``metropolis`` and ``smc``; and ``nutpie``, the compiled NUTS of the nutpie package (an
+optional dependency: ``pip install nutpie``) on the same PyMC model and the same Op, its chains in threads of
+this process instead of PyMC's chain processes. The result has the same posterior variables
 (m_d, k_d, c_d in paper units, with ``units`` attrs), the same sample_stats where they overlap
 with the hand-written MH run (``accepted``, ``lp_data``, ``log_prior``, ``lp``,
 ``status``) beside PyMC's own (diverging, step_size, energy, ... for NUTS), and the same attrs,
@@ -43,7 +45,7 @@ from tmd_bayes.inference.priors import JointPrior
 from tmd_bayes.inference.pymc_model import StatusCounter, build_model, initial_values
 from tmd_bayes.inference.runfile import clean_attrs
 
-__all__ = ["SAMPLERS", "sample_pymc", "pymc_defaults", "PYMC_KEYS", "NUTS_METRICS"]
+__all__ = ["SAMPLERS", "NUTS_FAMILY", "sample_pymc", "pymc_defaults", "PYMC_KEYS", "NUTS_METRICS", "nutpie_version"]
 
 #: sampler name -> (needs the gradient, how ``accepted`` is defined)
 SAMPLERS = {
@@ -51,7 +53,11 @@ SAMPLERS = {
     "demetropolisz": (False, "PyMC DEMetropolisZ 'accepted'"),
     "metropolis": (False, "PyMC Metropolis 'accepted' (any coordinate moved)"),
     "smc": (False, "draw differs from the previous draw of the chain"),
+    "nutpie": (True, "draw differs from the previous draw of the chain"),
 }
+
+#: the NUTS-family samplers (they take target_accept and max_treedepth)
+NUTS_FAMILY = ("nuts", "nutpie")
 
 
 def _moved(x: np.ndarray) -> np.ndarray:
@@ -125,6 +131,9 @@ def _run(pm_model, sampler, *, chains, draws, tune, seed, cores, progress, initv
     kw = dict(draws=draws, chains=chains, cores=cores, random_seed=seed, progressbar=progress,
               compute_convergence_checks=False, return_inferencedata=True,
               mp_ctx=parent_bound_context(env=env))
+    if sampler == "nutpie":
+        return _run_nutpie(pm_model, chains=chains, draws=draws, tune=tune, seed=seed, cores=cores,
+                           progress=progress, initvals=initvals, nuts=nuts or {})
     with pm_model:
         if sampler == "smc":
             return pm.sample_smc(**kw)
@@ -142,6 +151,44 @@ def _run(pm_model, sampler, *, chains, draws, tune, seed, cores, progress, initv
         step = {"nuts": pm.NUTS, "demetropolisz": pm.DEMetropolisZ, "metropolis": pm.Metropolis}[sampler](
             **(nuts if sampler == "nuts" else {}), **on)
         return pm.sample(tune=tune, step=step, initvals=initvals, **kw)
+
+
+def nutpie_version() -> str | None:
+    """The installed nutpie's version, or None when it is not installed."""
+    try:
+        from importlib.metadata import PackageNotFoundError, version
+    except ImportError:  # pragma: no cover
+        return None
+    try:
+        return version("nutpie")
+    except PackageNotFoundError:
+        return None
+
+
+def _run_nutpie(pm_model, *, chains, draws, tune, seed, cores, progress, initvals, nuts):
+    """nutpie's NUTS on ``pm_model``: pytensor's numba backend compiles the model's log density and gradient
+    (the likelihood Op runs its own compiled kernels, called from numba's object mode), and nutpie's chains
+    run in ``cores`` threads of this process. Same seed, same draws, whatever ``cores`` (nutpie seeds each
+    chain from the seed and its index)."""
+    if nutpie_version() is None:
+        raise UsageError("--sampler nutpie: the nutpie package is not installed; install it with "
+                         "`.venv/bin/pip install nutpie` (or the extra: pip install -e '.[nutpie]')")
+    import nutpie
+
+    from tmd_bayes.procs import single_threaded_linalg
+
+    single_threaded_linalg()  # the chains are threads of this process: one BLAS thread for all of them
+    settings = {}
+    if nuts.get("target_accept") is not None:
+        settings["target_accept"] = float(nuts["target_accept"])
+    if nuts.get("max_treedepth") is not None:
+        settings["maxdepth"] = int(nuts["max_treedepth"])
+    with warnings.catch_warnings():
+        # the Op has no numba implementation of its own: numba calls its perform in object mode, by design
+        warnings.filterwarnings("ignore", message="Numba will use object mode")
+        compiled = nutpie.compile_pymc_model(pm_model, backend="numba", initial_points=initvals)
+        return nutpie.sample(compiled, draws=draws, tune=tune, chains=chains, cores=cores, seed=seed,
+                             progress_bar=progress, save_warmup=False, **settings)
 
 
 def sample_pymc(model, *, sampler: str = "nuts", chains: int | None = None, draws: int | None = None,
@@ -204,8 +251,11 @@ def sample_pymc(model, *, sampler: str = "nuts", chains: int | None = None, draw
     nuts = {"target_accept": target_accept if target_accept is not None else defaults.get("target_accept"),
             "max_treedepth": max_treedepth if max_treedepth is not None else defaults.get("max_treedepth"),
             "init": init if init is not None else defaults.get("init")}
-    if sampler != "nuts" and any(v is not None for v in (target_accept, max_treedepth, init)):
+    if sampler not in NUTS_FAMILY and any(v is not None for v in (target_accept, max_treedepth, init)):
         raise UsageError(f"--sampler {sampler}: target_accept, max_treedepth and init are NUTS settings")
+    if sampler == "nutpie" and (init is not None or metric != "diag"):
+        raise UsageError("--sampler nutpie: nutpie adapts its own mass matrix from its own start; init and "
+                         "metric are PyMC NUTS settings")
     chains = int(chains if chains is not None else model.sampler.chains)
     draws = int(draws if draws is not None else defaults["draws"])
     tune = int(tune if tune is not None else defaults["tune"])
@@ -240,14 +290,17 @@ def sample_pymc(model, *, sampler: str = "nuts", chains: int | None = None, draw
             idata = _run(pm_model, sampler, chains=chains, draws=draws, tune=tune, seed=seed, cores=cores,
                          progress=progress, initvals=initial_values(model) if problem is None else problem.initvals,
                          metric=metric,
-                         nuts=nuts if sampler == "nuts" else None)
+                         nuts=nuts if sampler in NUTS_FAMILY else None)
         wall = time.perf_counter() - t0
         counts = counter.collect()
     out = _to_layout(idata, model, likelihood, prior, sampler=sampler, accepted_meaning=accepted_meaning,
                      counts=counts, chains=chains, draws=draws, tune=0 if sampler == "smc" else tune,
                      seed=seed, cores=cores, wall=wall, problem=problem)
-    if sampler == "nuts":  # the settings the run used (the gate's advice raises target_accept from here)
+    if sampler in NUTS_FAMILY:  # the settings the run used (the gate's advice raises target_accept from here)
         used = {"target_accept": 0.8, "max_treedepth": 10, "init": "none ([sampler] initial)"}
+        if sampler == "nutpie":
+            used["init"] = "nutpie's own (jittered [sampler] initial)"
+            used["nutpie_version"] = nutpie_version()
         used.update({k: v for k, v in nuts.items() if v is not None})
         for g in ("posterior", "sample_stats"):
             out[g].attrs.update(used)

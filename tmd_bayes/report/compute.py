@@ -162,7 +162,7 @@ def _rhat_advice(sampler: str) -> str:
     """What to try when the chains disagree, for this kind of sampler."""
     if sampler == "mh":
         return "tune the proposal steps (--adapt if the run did not adapt, or other [sampler] step values)"
-    if sampler == "nuts":
+    if sampler in ("nuts", "nutpie"):
         return "tune longer (--tune) and check the divergences below"
     if sampler == "smc":
         return "use more particles (--draws)"

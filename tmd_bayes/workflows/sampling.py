@@ -25,7 +25,7 @@ from tmd_bayes.inference.params import PARAM_NAMES
 __all__ = ["SAMPLERS", "SampleRequest", "SamplePlan", "SampleResult", "SampleSummary", "run_sample", "summarise",
            "convergence_warning"]
 
-SAMPLERS = ("mh", "nuts", "demetropolisz", "metropolis", "smc")
+SAMPLERS = ("mh", "nuts", "demetropolisz", "metropolis", "smc", "nutpie")
 
 
 @dataclass(frozen=True)
@@ -233,7 +233,7 @@ def plan_run(req: SampleRequest, model: ModelConfig | None = None) -> SamplePlan
     seed = req.seed if req.seed is not None else model.sampler.seed
     plan = SamplePlan(model=model, sampler=req.sampler, chains=chains, seed=seed, out=out, checkpoint=ck,
                       notes=notes)
-    if req.sampler == "nuts" and model.method != "rk4":
+    if req.sampler in ("nuts", "nutpie") and model.method != "rk4":
         raise UsageError(f"{model.path}: [simulation] method = {model.method}: NUTS needs the exact gradient, which "
                          f"is of the RK4 recurrence only; use method = rk4 or a gradient-free sampler")
     if model.is_suite:  # load (and check) the suite now, before anything runs
@@ -332,7 +332,7 @@ def run_sample(req: SampleRequest, *, announce: Callable[[SamplePlan], None] | N
         except ImportError:
             raise UsageError(f"--sampler {plan.sampler}: the PyMC samplers are not installed in this build") from None
         nuts = {k: v for k, v in (("target_accept", req.target_accept), ("max_treedepth", req.max_treedepth),
-                                  ("init", req.init)) if v is not None} if plan.sampler == "nuts" else {}
+                                  ("init", req.init)) if v is not None} if plan.sampler in ("nuts", "nutpie") else {}
         ens = {"likelihood": plan.likelihood} if getattr(plan.likelihood, "is_ensemble", False) else {}
         idata = sample_pymc(plan.model, sampler=plan.sampler, chains=plan.chains, draws=req.draws, tune=req.tune,
                             seed=plan.seed, cores=req.processes, progress=req.progress, **nuts, **ens)

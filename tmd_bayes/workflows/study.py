@@ -71,7 +71,7 @@ __all__ = ["Axis", "Case", "Study", "CaseResult", "load_study", "case_seed", "ru
            "local_workers"]
 
 #: the samplers a case can use (as ``tmd-bayes sample --sampler``)
-SAMPLERS = ("mh", "nuts", "demetropolisz", "metropolis", "smc")
+SAMPLERS = ("mh", "nuts", "demetropolisz", "metropolis", "smc", "nutpie")
 #: bumped when what a case computes changes (part of every case key)
 STUDY_VERSION = 2
 #: the most cases a study may have (each is checked in this process before anything runs, then one Dask task)
