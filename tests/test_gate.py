@@ -391,7 +391,7 @@ def test_nuts_settings_are_options_and_config_keys(tmp_path, capsys):
     from tmd_bayes.config import ConfigError
 
     model = _small(tmp_path)
-    for argv, msg in ((["--target-accept", "0.9"], "--target-accept applies to --sampler nuts only"),
+    for argv, msg in ((["--target-accept", "0.9"], "--target-accept applies to --sampler nuts or nutpie only"),
                       (["--sampler", "nuts", "--target-accept", "1.5"], "--target-accept 1.5: must be a number"),
                       (["--sampler", "nuts", "--max-treedepth", "0"], "--max-treedepth 0: must be an integer"),
                       (["--init", "adapt_full"], "--init adapt_full: a NUTS initialisation"),

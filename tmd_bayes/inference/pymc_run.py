@@ -186,9 +186,13 @@ def _run_nutpie(pm_model, *, chains, draws, tune, seed, cores, progress, initval
     with warnings.catch_warnings():
         # the Op has no numba implementation of its own: numba calls its perform in object mode, by design
         warnings.filterwarnings("ignore", message="Numba will use object mode")
+        t0 = time.perf_counter()
         compiled = nutpie.compile_pymc_model(pm_model, backend="numba", initial_points=initvals)
-        return nutpie.sample(compiled, draws=draws, tune=tune, chains=chains, cores=cores, seed=seed,
-                             progress_bar=progress, save_warmup=False, **settings)
+        compile_s = time.perf_counter() - t0
+        idata = nutpie.sample(compiled, draws=draws, tune=tune, chains=chains, cores=cores, seed=seed,
+                              progress_bar=progress, save_warmup=False, **settings)
+    idata.posterior.attrs["nutpie_compile_s"] = compile_s  # once per run (the run's wall time includes it)
+    return idata
 
 
 def sample_pymc(model, *, sampler: str = "nuts", chains: int | None = None, draws: int | None = None,

@@ -10,6 +10,8 @@ Samplers (``--samplers``, comma separated):
 * ``nuts``           PyMC NUTS with the exact adjoint gradient of the RK4 recurrence;
 * ``demetropolisz``  PyMC DEMetropolisZ (gradient-free);
 * ``metropolis``     PyMC Metropolis (one coordinate at a time);
+* ``nutpie``         nutpie's compiled NUTS on the same PyMC model and Op (optional: ``pip install nutpie``);
+  its model is compiled at every run, and that compile is left out of its wall time like the others';
 * ``mh``             the hand-written MH with the paper's step 0.005 per parameter;
 * ``mh-adapt``       the same with covariance adaptation during burn-in.
 
@@ -34,6 +36,15 @@ from tmd_bayes.inference.likelihood import Likelihood
 __all__ = ["SamplerRun", "run_sampler", "ess_table", "summary_table", "main"]
 
 DEFAULT_SAMPLERS = ("nuts", "demetropolisz", "mh", "mh-adapt")
+
+
+def default_samplers() -> tuple[str, ...]:
+    """:data:`DEFAULT_SAMPLERS`, with ``nutpie`` after ``nuts`` where nutpie is installed."""
+    import importlib.util
+
+    if importlib.util.find_spec("nutpie") is None:
+        return DEFAULT_SAMPLERS
+    return DEFAULT_SAMPLERS[:1] + ("nutpie",) + DEFAULT_SAMPLERS[1:]
 
 
 @dataclass(frozen=True)
@@ -64,6 +75,10 @@ def run_sampler(name, model, likelihood, *, chains, cores, seed, draws, tune, de
         idata = sample_pymc(model, sampler=name, chains=chains, draws=d, tune=t, seed=seed, cores=cores,
                             likelihood=likelihood, progress=False, metric=metric if name == "nuts" else "diag")
         settings = f"{t} tune + {d} draws" + (f", {metric} mass matrix" if name == "nuts" else "")
+        compile_s = float(idata.posterior.attrs.get("nutpie_compile_s", 0.0))
+        if compile_s:  # nutpie compiles its model at every run; the others' compile is in the warm-up
+            settings += f" (its {compile_s:.1f} s model compile left out)"
+            t0 += compile_s
     return SamplerRun(name, idata, time.perf_counter() - t0, settings)
 
 
@@ -119,8 +134,9 @@ def summary_table(runs, reference=None) -> str:
 def add_arguments(p: argparse.ArgumentParser) -> None:
     """The options of ``tmd-bayes compare-samplers`` (also ``python -m tmd_bayes.workflows.compare_samplers``)."""
     p.add_argument("model", nargs="?", default=None, help="model TOML (default models/paper_10story.toml)")
-    p.add_argument("--samplers", default=",".join(DEFAULT_SAMPLERS),
-                   help="comma-separated: nuts, demetropolisz, metropolis, mh, mh-adapt")
+    p.add_argument("--samplers", default=",".join(default_samplers()),
+                   help="comma-separated: nuts, nutpie, demetropolisz, metropolis, mh, mh-adapt (default: "
+                        "nuts, nutpie where installed, demetropolisz, mh, mh-adapt)")
     p.add_argument("--chains", type=int, default=2)
     p.add_argument("--cores", type=int, default=2, help="worker processes for every sampler")
     p.add_argument("--seed", type=int, default=None, help="default: the model's [sampler] seed")
@@ -148,7 +164,7 @@ def run(args: argparse.Namespace) -> int:
     if args.segment is not None:
         likelihood = likelihood.with_record(likelihood.record.segment(args.segment))
     names = [s.strip() for s in args.samplers.split(",") if s.strip()]
-    known = ("nuts", "demetropolisz", "metropolis", "mh", "mh-adapt")
+    known = ("nuts", "demetropolisz", "metropolis", "nutpie", "mh", "mh-adapt")
     bad = [s for s in names if s not in known]
     if bad:
         print(f"compare_samplers: error: --samplers {bad[0]}: unknown (known: {', '.join(known)})", file=sys.stderr)
