@@ -183,8 +183,11 @@ def nuts_vs_mh(model, *, chains: int = 2, cores: int = 2, draws: int = 1000, tun
     # warm-up: the PyMC graph and the kernels, not charged to the timing
     sample_pymc(model, sampler="nuts", chains=1, draws=5, tune=5, seed=seed, cores=1, likelihood=likelihood,
                 progress=False)
-    runs = {"nuts": _timed(lambda: run_sampler("nuts", model, likelihood, **nkw)),
-            "mh-adapt": _timed(lambda: run_sampler("mh-adapt", model, likelihood, **kw))}
+    from tmd_bayes.inference.pymc_run import nutpie_version
+
+    nuts_names = ("nuts", "nutpie") if nutpie_version() is not None else ("nuts",)
+    runs = {name: _timed(lambda name=name: run_sampler(name, model, likelihood, **nkw)) for name in nuts_names}
+    runs["mh-adapt"] = _timed(lambda: run_sampler("mh-adapt", model, likelihood, **kw))
     res = {}
     line = []
     for name, (r, cpu) in runs.items():
@@ -198,26 +201,32 @@ def nuts_vs_mh(model, *, chains: int = 2, cores: int = 2, draws: int = 1000, tun
         f"second of wall time: " + "; ".join(line))
     out(f"  target NUTS ≥ {TARGET_NUTS_ESS_PER_S:g} ESS/s: "
         f"{'met' if nuts['ess_per_s'] >= TARGET_NUTS_ESS_PER_S else 'NOT met'} ({nuts['ess_per_s']:,.1f}); "
-        f"NUTS / MH {nuts['ess_per_s'] / res['mh-adapt']['ess_per_s']:.1f}×")
+        f"NUTS / MH {nuts['ess_per_s'] / res['mh-adapt']['ess_per_s']:.1f}×"
+        + (f"; nutpie {res['nutpie']['ess_per_s']:,.1f} ESS/s" if "nutpie" in res else ""))
     if loaded:
         k = available_cores()
-        load0 = _load1()
-        with competing_load(k):
-            load1 = _load1()
-            r, cpu_l = _timed(lambda: run_sampler("nuts", model, likelihood, **nkw))
-        # quiet again after the loaded run: the reference is the mean of the quiet runs before and after, so a
-        # change in the machine's other work during the bench does not pass for the competing load's effect
-        r2, cpu_q2 = _timed(lambda: run_sampler("nuts", model, likelihood, **nkw))
-        load2 = _load1()
-        quiet = 0.5 * (nuts["wall_s"] + r2.wall_s)
-        ratio = r.wall_s / quiet
-        res["nuts_loaded"] = dict(wall_s=r.wall_s, cpu_s=cpu_l, min_ess=_min_ess(r.idata), ratio=ratio,
-                                  quiet_wall_s=(nuts["wall_s"], r2.wall_s), load_average=(load0, load1, load2))
-        out(f"NUTS under load ({k} competing CPU-bound processes, one per core): wall {quiet:.1f} s without "
-            f"(mean of {nuts['wall_s']:.1f} s before and {r2.wall_s:.1f} s after), {r.wall_s:.1f} s with the added "
-            f"load -> {ratio:.2f}× (target ≤ {TARGET_LOADED_RATIO:g}×: "
-            f"{'met' if ratio <= TARGET_LOADED_RATIO else 'NOT met'}; {k} chains + {k} competitors on {k} cores "
-            f"is 2× when fully parallel); CPU of NUTS's processes {nuts['cpu_s']:.1f} / {cpu_q2:.1f} s quiet, "
-            f"{cpu_l:.1f} s loaded; 1-min load average {load0:.2f} before, {load1:.2f} at the start of the "
-            f"loaded run, {load2:.2f} after; min ESS {res['nuts_loaded']['min_ess']:,.0f}")
+        for name in nuts_names:
+            load0 = _load1()
+            with competing_load(k):
+                load1 = _load1()
+                r, cpu_l = _timed(lambda name=name: run_sampler(name, model, likelihood, **nkw))
+            # quiet again after the loaded run: the reference is the mean of the quiet runs before and after, so
+            # a change in the machine's other work during the bench does not pass for the competing load's effect
+            r2, cpu_q2 = _timed(lambda name=name: run_sampler(name, model, likelihood, **nkw))
+            load2 = _load1()
+            q1 = res[name]
+            quiet = 0.5 * (q1["wall_s"] + r2.wall_s)
+            ratio = r.wall_s / quiet
+            res[f"{name}_loaded"] = dict(wall_s=r.wall_s, cpu_s=cpu_l, min_ess=_min_ess(r.idata), ratio=ratio,
+                                         quiet_wall_s=(q1["wall_s"], r2.wall_s), load_average=(load0, load1, load2))
+            label = "NUTS" if name == "nuts" else "nutpie"
+            how = (f"{k} chains + {k} competitors on {k} cores is 2× when fully parallel" if name == "nuts" else
+                   "its chains are threads of one process, its likelihood calls one at a time")
+            out(f"{label} under load ({k} competing CPU-bound processes, one per core): wall {quiet:.1f} s without "
+                f"(mean of {q1['wall_s']:.1f} s before and {r2.wall_s:.1f} s after), {r.wall_s:.1f} s with the "
+                f"added load -> {ratio:.2f}× (target ≤ {TARGET_LOADED_RATIO:g}×: "
+                f"{'met' if ratio <= TARGET_LOADED_RATIO else 'NOT met'}; {how}); CPU of its processes "
+                f"{q1['cpu_s']:.1f} / {cpu_q2:.1f} s quiet, {cpu_l:.1f} s loaded; 1-min load average {load0:.2f} "
+                f"before, {load1:.2f} at the start of the loaded run, {load2:.2f} after; min ESS "
+                f"{res[f'{name}_loaded']['min_ess']:,.0f}")
     return {"nuts_vs_mh": res}
