@@ -288,6 +288,11 @@ def sample_pymc(model, *, sampler: str = "nuts", chains: int | None = None, draw
             pm_model = build_model(model, likelihood=likelihood, prior=prior, gradient=needs_grad, counter=counter)
         else:
             pm_model = problem.build(needs_grad, counter)
+        op = getattr(pm_model, "tmd_op", None)
+        if needs_grad and op is not None and cores > 1 and chains > 1:
+            # the gradient's kernels compiled (a first run) or loaded here once, before the chain processes
+            # start: they inherit them (fork) or load them from the cache, instead of each compiling them
+            op._compute(np.asarray(model.sampler.initial, dtype=float))  # not counted, not memoised
         t0 = time.perf_counter()
         with warnings.catch_warnings():
             warnings.filterwarnings("ignore", category=FutureWarning)

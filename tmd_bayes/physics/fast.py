@@ -57,7 +57,7 @@ from tmd_bayes.physics.records import GroundMotion
 from tmd_bayes.physics.structure import TMD, Building, assemble, state_space, top_index
 from tmd_bayes.procs import per_process, single_threaded_linalg
 
-__all__ = ["FastModel", "FastStats", "FastSuite", "dense_run", "FAIL_NAMES", "building_arrays", "bare_modes", "BareModes",
+__all__ = ["FastModel", "warm_up", "FastStats", "FastSuite", "dense_run", "FAIL_NAMES", "building_arrays", "bare_modes", "BareModes",
            "balanced_groups", "classical_modes", "compute_threads", "available_cores", "THREADS_ENV"]
 
 FAIL_NAMES = kern.FAIL_NAMES
@@ -312,9 +312,10 @@ class FastStats:
 _WARM = False
 
 
-def _warm_up() -> None:
+def warm_up() -> None:
     """Run every kernel of the fast path once on a tiny system, inside :func:`~tmd_bayes.physics.compile_notice.
-    compiling`, so the first (possibly compiling) use says so; once per process."""
+    compiling`, so the first (possibly compiling) use says so; once per process. A parent that will fork
+    workers calls it first, so that the workers inherit the compiled kernels instead of each compiling them."""
     global _WARM
     if _WARM:
         return
@@ -377,7 +378,7 @@ class FastModel:
         object.__setattr__(self, "_noy", np.empty((1, 0)))
         object.__setattr__(self, "_mkc", (np.ascontiguousarray(b.masses), np.ascontiguousarray(b.stiffnesses),
                                           np.ascontiguousarray(b.dampings)))
-        _warm_up()
+        warm_up()
 
     @property
     def n_samples(self) -> int:
@@ -764,7 +765,7 @@ class FastSuite:
         if tol.shape != (3,):
             raise ValueError(f"tolerances: need 3 values, got {self.tolerances!r}")
         object.__setattr__(self, "_tol", tol)
-        _warm_up()
+        warm_up()
 
     def __getstate__(self):
         state = dict(self.__dict__)

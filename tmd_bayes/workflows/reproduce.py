@@ -401,6 +401,9 @@ def reproduce(model: ModelConfig, settings: ReproduceSettings, out_dir: str | Pa
         # runs and the work-precision timings in two lanes, PyMC with its chain processes in a third), while
         # this process computes stages 1-3 and then analyses and draws each run as it arrives
         compute._az()  # imported once here, before the forks, rather than in every lane
+        from tmd_bayes.physics.fast import warm_up
+
+        warm_up()  # the fast path's kernels compiled (first run) or loaded once here: the lanes inherit them
         one = dataclasses.replace(s, processes=1)
         opts = {key: options for key, _, _, options in stages}
         bg = _Background([
