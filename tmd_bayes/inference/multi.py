@@ -28,12 +28,13 @@ import numpy as np
 from tmd_bayes.errors import UserError
 from tmd_bayes.inference.likelihood import STATUS_NONFINITE, STATUS_OK, STATUS_OUT_OF_SUPPORT, STATUS_STROKE
 from tmd_bayes.inference.priors import JointPrior
+from tmd_bayes.inference.suite import SuiteLikelihood
 from tmd_bayes.physics.fast_multi import FastMultiModel
 from tmd_bayes.physics.multi_outputs import MultiOutputs
 from tmd_bayes.physics.records import GroundMotion
-from tmd_bayes.physics.structure import MEGA, Building
+from tmd_bayes.physics.structure import MEGA, TMD, Building
 
-__all__ = ["shares", "share_fractions", "MultiLikelihood", "MultiPrior", "parameter_names", "initial_theta",
+__all__ = ["shares", "share_fractions", "MultiLikelihood", "MultiSuiteLikelihood", "MultiPrior", "parameter_names", "initial_theta",
            "initial_step", "sample_mh_multi", "likelihood_from_model", "prior_from_model", "masses_of",
            "MultiDamperError", "SHARE_STEP", "run_names", "run_gate",
            "mean_design", "parameter_units"]
@@ -269,17 +270,92 @@ class MultiPrior:
         return out
 
 
-def likelihood_from_model(model) -> MultiLikelihood:
-    """The likelihood of a model with several dampers (one record; the model's ``[likelihood]`` objective)."""
+@dataclass(frozen=True, eq=False)
+class MultiSuiteLikelihood(SuiteLikelihood):
+    """The top-displacement likelihood of K dampers over every record of a suite: one
+    :class:`MultiLikelihood` per record (each on the rank-K fast path at the record's own step, with its dense
+    fallback), aggregated over the records by :class:`~tmd_bayes.inference.suite.SuiteLikelihood`'s own code
+    (``aggregate`` "sum" or "normalized", the per-record terms of :meth:`pointwise`, the thread pool over the
+    records, the gradient summed over the records).
+
+    θ is :class:`MultiLikelihood`'s (3K, or 3K - 1 with ``mass_budget``); ``floors`` the dampers' 1-based floors.
+    ``tmd_floor`` and ``engine`` play no part (every record runs the rank-K path); the method is RK4.
+    """
+
+    floors: tuple = ()
+    mass_budget: float | None = None
+
+    def __post_init__(self):
+        object.__setattr__(self, "floors", tuple(int(f) for f in self.floors))
+        if not self.floors:
+            raise ValueError("MultiSuiteLikelihood: need at least one damper floor")
+        if self.method != "rk4":
+            raise ValueError(f"MultiSuiteLikelihood: RK4 only, got method {self.method!r}")
+        super().__post_init__()
+
+    @classmethod
+    def from_model(cls, model, engine: str = "fast", *, suite=None, aggregate=None,
+                   threads: int = 2) -> "MultiSuiteLikelihood":
+        """From a model with several dampers that names a suite (or any such model plus ``suite``)."""
+        ds = model.dampers
+        suite = suite if suite is not None else model.suite()
+        return cls(model.building, suite, model.sigma, None, model.substeps, engine,
+                   aggregate or model.aggregate, threads, "rk4", floors=ds.floors, mass_budget=ds.mass_budget)
+
+    @property
+    def k(self) -> int:
+        return len(self.floors)
+
+    @property
+    def n_params(self) -> int:
+        return 3 * self.k - (self.mass_budget is not None)
+
+    def _member(self, record):
+        return MultiLikelihood(self.building, record, self.floors, self.sigma, self.substeps, self.mass_budget)
+
+    def in_support(self, t) -> bool:
+        return t.shape == (self.n_params,) and self.members[0].theta_si(t) is not None
+
+    def _member_grad(self, i, theta, check_stability):
+        return self.members[i].loglike_and_grad(theta)
+
+    @property
+    def fast_suite(self):
+        """None: each record runs its own rank-K fast path (:class:`MultiLikelihood`)."""
+        return None
+
+    def tmd(self, theta):
+        raise TypeError("MultiSuiteLikelihood: several dampers; use tmds()")
+
+    def tmds(self, thetas) -> tuple:
+        """The dampers (SI) of a design (K, 3) in the paper's units (m_d fraction, k_d MN/m, c_d MN s/m), on
+        this likelihood's floors."""
+        th = np.asarray(thetas, dtype=float).reshape(self.k, 3)
+        b = self.building
+        return tuple(TMD(float(t[0]) * b.total_mass, float(t[1]) * MEGA, float(t[2]) * MEGA, f)
+                     for t, f in zip(th, self.floors))
+
+    def top_responses(self, theta) -> list:
+        t = np.asarray(theta, dtype=float)
+        return self.map_records(lambda i: self.members[i].top_response(t)[0])
+
+
+def likelihood_from_model(model):
+    """The likelihood of a model with several dampers: :class:`MultiLikelihood` on one record (the model's
+    ``[likelihood]`` objective), :class:`MultiSuiteLikelihood` over a ``[record] suite`` (the top displacement,
+    the model's ``aggregate``)."""
     ds = model.dampers
     if ds is None:
         raise MultiDamperError(f"{model.path}: one damper: use tmd_bayes.inference.likelihood.Likelihood")
-    if model.is_suite:
-        raise MultiDamperError(f"{model.path}: [record] suite with several dampers is not supported yet")
-    obj = model.objective
     if model.method != "rk4":
         raise MultiDamperError(f"{model.path}: [simulation] method = {model.method}: several dampers sample with "
                                f"RK4 only")
+    if model.is_suite:
+        if ds.placed:
+            raise MultiDamperError(f"{model.path}: [record] suite with a placed damper ([dampers.NAME] floors) is "
+                                   f"not supported yet (fixed floors take a suite)")
+        return MultiSuiteLikelihood.from_model(model)
+    obj = model.objective
     return MultiLikelihood(model.building, model.record(), ds.floors, model.sigma, model.substeps, ds.mass_budget,
                            obj)
 
@@ -308,10 +384,15 @@ def initial_step(ds) -> np.ndarray:
 
 
 def sample_mh_multi(model, *, chains=None, iterations=None, burn=None, thin=None, seed=None, adapt=None,
-                    processes=None, progress=True):
+                    processes=None, progress=True, likelihood=None, pointwise=None):
     """Sample a model with several dampers by the hand-written MH (:func:`tmd_bayes.inference.mh.run_chains`);
     returns ``arviz.InferenceData`` (posterior variables :func:`parameter_names`, plus the derived ``m_d_<name>``
-    with a mass budget). Every chain starts at :func:`initial_theta` (each with its own seed)."""
+    with a mass budget). Every chain starts at :func:`initial_theta` (each with its own seed).
+
+    ``likelihood``: default :func:`likelihood_from_model` (over a ``[record] suite`` a
+    :class:`MultiSuiteLikelihood`). Over a suite the run file also holds the per-record log-likelihood of every
+    draw (the ``log_likelihood`` group of :func:`tmd_bayes.inference.suite.attach_pointwise`, for
+    ``arviz.loo``) unless ``pointwise`` is False."""
     from datetime import datetime, timezone
 
     from tmd_bayes._version import __version__
@@ -319,7 +400,7 @@ def sample_mh_multi(model, *, chains=None, iterations=None, burn=None, thin=None
     from tmd_bayes.inference.runfile import to_inference_data
 
     ds = model.dampers
-    lk = likelihood_from_model(model)
+    lk = likelihood_from_model(model) if likelihood is None else likelihood
     pr = prior_from_model(model)
     sm = model.sampler
     settings = MHSettings(iterations=sm.iterations if iterations is None else iterations,
@@ -337,6 +418,9 @@ def sample_mh_multi(model, *, chains=None, iterations=None, burn=None, thin=None
     attrs.update(created=datetime.now(timezone.utc).isoformat(timespec="seconds"), tmd_bayes_version=__version__,
                  dampers=", ".join(f"{d.name}@{d.floor}" for d in ds.dampers),
                  mass_budget=float(ds.mass_budget) if ds.mass_budget is not None else -1.0)
+    suite = isinstance(lk, SuiteLikelihood)
+    if suite:
+        attrs.update(aggregate=lk.aggregate, suite_records=len(lk.members))
     names = parameter_names(ds)
     idata = to_inference_data(results, attrs, names)
     if ds.mass_budget is not None:
@@ -344,6 +428,10 @@ def sample_mh_multi(model, *, chains=None, iterations=None, burn=None, thin=None
         m = masses_of(draws, ds.k, ds.mass_budget)
         for i, d in enumerate(ds.dampers):
             idata.posterior[f"m_d_{d.name}"] = (("chain", "draw"), m[..., i])
+    if suite and pointwise is not False:
+        from tmd_bayes.inference.suite import attach_pointwise
+
+        attach_pointwise(idata, lk, progress=progress, names=names)
     return idata
 
 

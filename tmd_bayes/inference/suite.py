@@ -106,10 +106,25 @@ class SuiteLikelihood:
             raise ValueError(f"engine must be one of {', '.join(ENGINES)}, got {self.engine!r}")
         if int(self.threads) < 1:
             raise ValueError(f"threads must be >= 1, got {self.threads!r}")
-        members = tuple(Likelihood(self.building, r, self.sigma, self.tmd_floor, self.substeps, self.engine,
-                                   self.method, self.rho_inf) for r in self.suite)
-        object.__setattr__(self, "members", members)
+        object.__setattr__(self, "members", tuple(self._member(r) for r in self.suite))
         object.__setattr__(self, "_weights", None)
+
+    # ---- what a suite over other members changes (tmd_bayes.inference.multi.MultiSuiteLikelihood: K dampers)
+    #: length of θ
+    n_params = 3
+
+    def _member(self, record):
+        """The likelihood of one record."""
+        return Likelihood(self.building, record, self.sigma, self.tmd_floor, self.substeps, self.engine,
+                          self.method, self.rho_inf)
+
+    def in_support(self, t) -> bool:
+        """θ (an array) is in the likelihood's support (shape (3,), finite, every component > 0)."""
+        return t.shape == (3,) and bool(np.all(np.isfinite(t))) and bool(np.all(t > 0))
+
+    def _member_grad(self, i, theta, check_stability):
+        """(log L_i, ∇ log L_i, status) of record i alone (unweighted)."""
+        return _record_grad(self.members[i], theta, check_stability=check_stability)
 
     # ---- plumbing -------------------------------------------------------------------------------
     def __getstate__(self):
@@ -139,11 +154,9 @@ class SuiteLikelihood:
 
     def with_suite(self, suite: RecordSuite, **changes) -> "SuiteLikelihood":
         """The same likelihood over other records (e.g. one component, or short segments)."""
-        kw = dict(building=self.building, suite=suite, sigma=self.sigma, tmd_floor=self.tmd_floor,
-                  substeps=self.substeps, engine=self.engine, aggregate=self.aggregate, threads=self.threads,
-                  method=self.method, rho_inf=self.rho_inf)
-        kw.update(changes)
-        return SuiteLikelihood(**kw)
+        import dataclasses
+
+        return dataclasses.replace(self, suite=suite, **changes)  # every field kept (a subclass's too)
 
     @property
     def record(self) -> RecordSuite:
@@ -231,7 +244,7 @@ class SuiteLikelihood:
         single_threaded_linalg()
         t = np.asarray(theta, dtype=float)
         R = len(self.members)
-        if not (t.shape == (3,) and np.all(np.isfinite(t)) and np.all(t > 0)):
+        if not self.in_support(t):
             return np.full(R, -np.inf), STATUS_OUT_OF_SUPPORT
         fast = self._fast_terms(t)
         if fast is not None:
@@ -259,8 +272,8 @@ class SuiteLikelihood:
         return self.evaluate(theta)[0]
 
     def pointwise_batch(self, thetas) -> tuple[np.ndarray, np.ndarray]:
-        """Rows of ``thetas`` (B, 3) -> (terms (B, R), status (B,) int8); rows not OK are -inf."""
-        t = np.asarray(thetas, dtype=float).reshape(-1, 3)
+        """Rows of ``thetas`` (B, d) -> (terms (B, R), status (B,) int8); rows not OK are -inf."""
+        t = np.asarray(thetas, dtype=float).reshape(-1, self.n_params)
         if self.fast_suite is not None:
             # row by row on the shared eigen-solve (one per θ instead of one per θ and record)
             R = len(self.members)
@@ -310,10 +323,10 @@ class SuiteLikelihood:
     def record_loglike_and_grad(self, theta, *, check_stability=True):
         """:meth:`loglike_and_grad` record by record (each record's own gradient; the suite-level fallback)."""
         w = self.weights
-        res = self.map_records(lambda i: _record_grad(self.members[i], theta, check_stability=check_stability))
+        res = self.map_records(lambda i: self._member_grad(i, theta, check_stability))
         for _, _, st in res:
             if st != STATUS_OK:
-                return -np.inf, np.zeros(3), int(st)
+                return -np.inf, np.zeros(np.size(theta)), int(st)
         ll = float(sum(wi * r[0] for wi, r in zip(w, res)))
         g = np.sum([wi * r[1] for wi, r in zip(w, res)], axis=0)
         return ll, g, STATUS_OK
@@ -346,11 +359,11 @@ def likelihood_for(model, engine: str = "fast", **kw):
 
 def pointwise_for_draws(likelihood: SuiteLikelihood, draws: np.ndarray, *, progress: bool = False,
                         chunk: int = 256) -> tuple[np.ndarray, np.ndarray]:
-    """Per-record log-likelihood terms of posterior draws (chain, draw, 3) -> (chain, draw, R), status.
+    """Per-record log-likelihood terms of posterior draws (chain, draw, d) -> (chain, draw, R), status.
 
     Repeated rows (a rejected MH proposal repeats the state) are evaluated once."""
     d = np.asarray(draws, dtype=float)
-    flat = d.reshape(-1, 3)
+    flat = d.reshape(-1, d.shape[-1])
     uniq, inv = np.unique(flat, axis=0, return_inverse=True)
     inv = np.ravel(inv)
     R = len(likelihood.members)
@@ -368,12 +381,14 @@ def pointwise_for_draws(likelihood: SuiteLikelihood, draws: np.ndarray, *, progr
     return out[inv].reshape(d.shape[:-1] + (R,)), st[inv].reshape(d.shape[:-1])
 
 
-def attach_pointwise(idata, likelihood: SuiteLikelihood, *, progress: bool = False):
+def attach_pointwise(idata, likelihood: SuiteLikelihood, *, progress: bool = False, names=None):
     """Add the per-record log-likelihood of every posterior draw as the ``log_likelihood`` group.
 
     Variable :data:`POINTWISE_VAR` with dims (chain, draw, record), coordinate ``record`` = the suite's ids;
     summed over ``record`` it equals ``sample_stats.lp_data`` (the per-draw total the sampler saw), so
-    ``arviz.loo(idata)`` works with the records as observations. Returns ``idata`` (changed in place).
+    ``arviz.loo(idata)`` works with the records as observations. ``names``: the posterior variables of θ, in
+    θ's order (default m_d, k_d, c_d; K dampers: :func:`tmd_bayes.inference.multi.parameter_names`). Returns
+    ``idata`` (changed in place).
     """
     import warnings
 
@@ -382,7 +397,7 @@ def attach_pointwise(idata, likelihood: SuiteLikelihood, *, progress: bool = Fal
     from tmd_bayes.inference.params import PARAM_NAMES
 
     post = idata.posterior
-    theta = np.stack([post[n].values for n in PARAM_NAMES], axis=-1)
+    theta = np.stack([post[n].values for n in (PARAM_NAMES if names is None else names)], axis=-1)
     ll, _ = pointwise_for_draws(likelihood, theta, progress=progress)
     ds = xr.Dataset({POINTWISE_VAR: (("chain", "draw", "record"), ll)},
                     coords={"chain": post.chain.values, "draw": post.draw.values, "record": likelihood.ids})

@@ -1,0 +1,113 @@
+"""Several dampers over a record suite: the K-damper suite likelihood (MH and PyMC), simulate over a suite,
+and ``tmd-bayes robust`` with [dampers]."""
+
+import csv
+
+import numpy as np
+import pytest
+
+from tmd_bayes.cli import main
+from tmd_bayes.config import load_model
+from tmd_bayes.inference.likelihood import STATUS_OK, STATUS_OUT_OF_SUPPORT
+from tmd_bayes.inference.multi import MultiLikelihood, MultiSuiteLikelihood, share_fractions
+from tmd_bayes.inference.suite import SuiteLikelihood
+from tmd_bayes.physics.integrators import rk4_reference
+from tmd_bayes.physics.records import GroundMotion
+from tmd_bayes.physics.structure import MEGA, TMD, Building, state_space
+from tmd_bayes.physics.suites import RecordSuite
+
+from test_multi import independent_matrices
+
+
+def _records(seed=7, k=3):
+    """Short synthetic records at different steps and lengths (filtered noise, m/s^2)."""
+    rng = np.random.default_rng(seed)
+    out = []
+    for i, (dt, n) in enumerate(zip((0.01, 0.02, 0.005), (500, 300, 800))):
+        a = np.convolve(rng.standard_normal(n), np.hanning(15), mode="same")
+        out.append(GroundMotion(a / np.max(np.abs(a)) * 3.0, dt, f"rec{i}"))
+    return RecordSuite("synthetic", tuple(out[:k]))
+
+
+def _dense_ll(b, tmds, rec, sigma):
+    """-Σ x_top² / (2σ²) of the reference RK4 loop on an independently assembled M, C, K."""
+    A, B = state_space(*independent_matrices(b, tmds))
+    z = rk4_reference(A, B, rec.acc, rec.dt, 1)[:, b.n_floors - 1]
+    return -float(np.dot(z, z)) / (2 * sigma ** 2)
+
+
+B6 = Building.with_period(6, 360e3, 0.6, 6.2e6)
+
+
+@pytest.mark.parametrize("aggregate", ["sum", "normalized"])
+@pytest.mark.parametrize("budget", [None, 0.03])
+def test_k_damper_suite_likelihood_is_the_aggregate_of_independent_dense_records(aggregate, budget):
+    suite = _records()
+    floors = (6, 3)
+    L = MultiSuiteLikelihood(B6, suite, 0.05, aggregate=aggregate, threads=2, floors=floors, mass_budget=budget)
+    one = SuiteLikelihood(B6, suite, 0.05, aggregate=aggregate, threads=1)  # its J0 (the no-damper misfit)
+    m = np.array([0.012, 0.018])
+    kd, cd = np.array([1.7, 2.1]), np.array([0.09, 0.12])
+    theta = np.column_stack([m, kd, cd]).ravel() if budget is None else \
+        np.concatenate([share_fractions(m / m.sum()), np.column_stack([kd, cd]).ravel()])
+    if budget is not None:
+        m = m / m.sum() * budget
+    tmds = [TMD(mi * B6.total_mass, k * MEGA, c * MEGA, f) for mi, k, c, f in zip(m, kd, cd, floors)]
+    dense = np.array([_dense_ll(B6, tmds, r, 0.05) for r in suite])
+    w = np.ones(3) if aggregate == "sum" else 1.0 / one.no_tmd_misfit
+    pw, st = L.pointwise(theta)
+    assert st == STATUS_OK
+    np.testing.assert_allclose(pw, dense * w, rtol=1e-9)
+    ll, st = L.evaluate(theta)
+    assert st == STATUS_OK and ll == pytest.approx(float(np.sum(dense * w)), rel=1e-9)
+    # each record's term is its own MultiLikelihood's, weighted: the aggregate is the suite's own
+    for i, r in enumerate(suite):
+        assert pw[i] == MultiLikelihood(B6, r, floors, 0.05, 1, budget).evaluate(theta)[0] * L.weights[i]
+    tot, sts = L.loglike_batch(np.vstack([theta, theta * 0 - 1]))
+    assert tot[0] == ll and sts[1] == STATUS_OUT_OF_SUPPORT and tot[1] == -np.inf
+    assert L.evaluate(theta[:-1])[1] == STATUS_OUT_OF_SUPPORT
+
+
+@pytest.mark.parametrize("aggregate", ["sum", "normalized"])
+def test_two_identical_halves_reproduce_the_single_damper_suite_likelihood(aggregate):
+    suite = _records()
+    half = np.array([0.015, 1.85645, 0.0985])
+    L2 = MultiSuiteLikelihood(B6, suite, 0.2, aggregate=aggregate, floors=(5, 5))
+    L1 = SuiteLikelihood(B6, suite, 0.2, tmd_floor=5, aggregate=aggregate)
+    for scale in (1.0, 0.8, 1.3):
+        th = half * [1.0, scale, scale]
+        ll2, st2 = L2.evaluate(np.concatenate([th, th]))
+        ll1, st1 = L1.evaluate(2 * th)
+        assert st1 == st2 == STATUS_OK
+        assert ll2 == pytest.approx(ll1, rel=1e-9)
+        np.testing.assert_allclose(L2.pointwise(np.concatenate([th, th]))[0], L1.pointwise(2 * th)[0], rtol=1e-9)
+
+
+def test_k_damper_suite_gradient_is_the_weighted_sum_and_matches_finite_differences():
+    suite = _records(k=2)
+    L = MultiSuiteLikelihood(B6, suite, 0.05, aggregate="normalized", floors=(6, 2), mass_budget=0.03)
+    theta = np.array([0.4, 1.6, 0.08, 2.2, 0.12])
+    ll, g, st = L.loglike_and_grad(theta)
+    assert st == STATUS_OK and g.shape == (5,)
+    assert ll == pytest.approx(L.evaluate(theta)[0], rel=1e-10)
+    parts = [m.loglike_and_grad(theta) for m in L.members]
+    np.testing.assert_allclose(g, sum(w * p[1] for w, p in zip(L.weights, parts)), rtol=1e-12)
+    for j in range(theta.size):
+        h = 1e-5 * abs(theta[j])
+        e = np.zeros_like(theta)
+        e[j] = h
+        fd = (L.evaluate(theta + e)[0] - L.evaluate(theta - e)[0]) / (2 * h)
+        assert g[j] == pytest.approx(fd, rel=2e-5, abs=1e-6 * np.abs(g).max()), j
+    v, g2, st2 = L.value_and_grad(theta)
+    assert st2 == STATUS_OK and v == L.evaluate(theta)[0]
+    np.testing.assert_allclose(g2, g, rtol=1e-12)
+    assert L.loglike_and_grad(-theta)[2] == STATUS_OUT_OF_SUPPORT
+
+
+def test_with_suite_keeps_the_dampers():
+    suite = _records()
+    L = MultiSuiteLikelihood(B6, suite, 0.2, floors=(6, 3), mass_budget=0.03)
+    sub = L.with_suite(RecordSuite("two", tuple(suite)[:2]))
+    assert type(sub) is MultiSuiteLikelihood and sub.floors == (6, 3) and sub.mass_budget == 0.03
+    th = np.array([0.5, 1.8, 0.1, 1.9, 0.1])
+    assert sub.pointwise(th)[0].shape == (2,)
