@@ -111,3 +111,111 @@ def test_with_suite_keeps_the_dampers():
     assert type(sub) is MultiSuiteLikelihood and sub.floors == (6, 3) and sub.mass_budget == 0.03
     th = np.array([0.5, 1.8, 0.1, 1.9, 0.1])
     assert sub.pointwise(th)[0].shape == (2,)
+
+
+# ---- the commands on a model file with two dampers and a small suite ----------------------------------------
+SUITE_TWO = """
+[building]
+floors = 4
+floor_mass_t = 360.0
+story_stiffness_MN_per_m = 650.0
+story_damping_MNs_per_m = 6.2
+
+[record]
+suite = "recs/*.AT2"
+
+[dampers]
+mass_budget = 0.03
+
+[dampers.top]
+floor = 4
+initial = {{ m_d = 0.015, k_d = 3.0, c_d = 0.1 }}
+[dampers.top.cases.split]
+mass_fraction = 0.015
+stiffness_MN_per_m = 3.1
+damping_MNs_per_m = 0.1
+
+[dampers.low]
+floor = {low}
+initial = {{ m_d = 0.015, k_d = 3.0, c_d = 0.1 }}
+[dampers.low.cases.split]
+mass_fraction = 0.015
+stiffness_MN_per_m = 3.3
+damping_MNs_per_m = 0.12
+
+[likelihood]
+sigma_m = 0.2
+{likelihood}
+
+[priors.m_d]
+family = "truncnormal"
+mu = 0.015
+sd = 0.01
+[priors.k_d]
+family = "truncnormal"
+mu = 3.0
+sd = 1.0
+[priors.c_d]
+family = "truncnormal"
+mu = 0.1
+sd = 0.05
+
+[sampler]
+iterations = 200
+burn = 0.25
+chains = 2
+seed = 11
+step = {{ m_d = 0.002, k_d = 0.05, c_d = 0.01 }}
+"""
+
+
+def _suite_two(tmp_path, low=2, likelihood=""):
+    from test_suites import _short_at2
+
+    _short_at2(tmp_path / "recs")
+    p = tmp_path / "two.toml"
+    p.write_text(SUITE_TWO.format(low=low, likelihood=likelihood))
+    return p
+
+
+def test_simulate_two_dampers_over_a_suite(tmp_path, capsys):
+    from tmd_bayes.physics.multi_outputs import multi_histories
+
+    p = _suite_two(tmp_path)
+    out = tmp_path / "long.csv"
+    assert main(["simulate", str(p), "--out", str(out)]) == 0
+    text = capsys.readouterr().out
+    assert "2 records" in text and "median" in text and "d1@fl4" in text and "d2@fl2" in text
+    rows = list(csv.DictReader(out.open()))
+    assert len(rows) == 2 * 2  # none, split on each record
+    from tmd_bayes.design.robust import CSV_COLUMNS
+
+    head = out.read_text().splitlines()[0].split(",")
+    assert head[:len(CSV_COLUMNS)] == list(CSV_COLUMNS)  # the single-damper suite's columns first
+    assert "peak_stroke_m[d1@fl4]" in head and "k_d_MN_per_m[d2@fl2]" in head
+    model = load_model(p, dampers_ok=True)
+    for i, rec in enumerate(model.suite()):
+        tmds = model.damper_tmds("split")
+        A, B = state_space(*independent_matrices(model.building, tmds))
+        z = rk4_reference(A, B, rec.acc, rec.dt, 1)
+        top = z[:, model.building.n_floors - 1]
+        row = next(r for r in rows if r["record"] == rec.name and r["design"] == "split")
+        assert float(row["peak_m"]) == pytest.approx(np.max(np.abs(top)), rel=1e-8)
+        assert float(row["rms_m"]) == pytest.approx(np.sqrt(np.mean(top ** 2)), rel=1e-8)
+        for j, (lab, t) in enumerate(zip(("d1@fl4", "d2@fl2"), tmds)):  # stroke x_d,j - x_f(j)
+            st = np.max(np.abs(z[:, 4 + j] - z[:, t.floor - 1]))
+            assert float(row[f"peak_stroke_m[{lab}]"]) == pytest.approx(st, rel=1e-8)
+        assert float(row["m_d_fraction"]) == pytest.approx(0.03) and row["k_d_MN_per_m"] == ""
+        assert float(row["peak_stroke_m"]) == pytest.approx(max(float(row["peak_stroke_m[d1@fl4]"]),
+                                                                float(row["peak_stroke_m[d2@fl2]"])), rel=1e-12)
+        none = next(r for r in rows if r["record"] == rec.name and r["design"] == "none")
+        out0, _ = multi_histories(model.building, None, rec, ["top_displacement"])
+        assert float(none["peak_m"]) == pytest.approx(np.max(np.abs(out0["top_displacement"])), rel=1e-8)
+    peaks = [float(r["peak_m"]) for r in rows if r["design"] == "split"]
+    line = next(ln for ln in text.splitlines() if ln.startswith("split ") and "%" in ln)
+    assert f"{np.median(peaks):9.4f}" in line
+    # the same CSV may be written again (it is ours), a plot is refused
+    assert main(["simulate", str(p), "--out", str(out)]) == 0
+    capsys.readouterr()
+    assert main(["simulate", str(p), "--plot", str(tmp_path / "x.png")]) == 2
+    assert "--plot" in capsys.readouterr().err

@@ -173,7 +173,8 @@ def run(args: argparse.Namespace) -> int:
         from tmd_bayes.commands.simulate_multi import run_multi
 
         return run_multi(args, model, out, plot, dict(quantities=_quantities, reduction=_reduction,
-                                                      accuracy_note=accuracy_note, unstable_note=unstable_note))
+                                                      accuracy_note=accuracy_note, unstable_note=unstable_note,
+                                                      write_long_csv=write_long_csv))
     if suite:
         return run_suite(args, model, out, plot)
     record = resolve_record(args.record, units=args.units, dt=args.dt) if args.record else model.record()
@@ -334,11 +335,10 @@ def suite_summary_lines(ev, total_mass) -> list[str]:
 
 
 def write_long_csv(path, ev) -> None:
-    """One row per record and design (``design.robust.CSV_COLUMNS``), written atomically."""
-    from tmd_bayes.design.robust import CSV_COLUMNS
-
+    """One row per record and design (``design.robust.CSV_COLUMNS``; several dampers: and their per-damper
+    columns, ``SuiteEvaluation.columns``), written atomically."""
     with atomic_path(path) as tmp, open(tmp, "w", newline="") as fh:
-        w = csv.DictWriter(fh, fieldnames=list(CSV_COLUMNS))
+        w = csv.DictWriter(fh, fieldnames=list(ev.columns))
         w.writeheader()
         for row in ev.long_rows():
             w.writerow({k: (f"{v:.9g}" if isinstance(v, float) else v) for k, v in row.items()})

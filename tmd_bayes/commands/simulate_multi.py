@@ -5,6 +5,8 @@ from __future__ import annotations
 
 import csv
 
+import numpy as np
+
 from tmd_bayes.errors import UsageError
 from tmd_bayes.fileio import atomic_path
 from tmd_bayes.physics.records import resolve_record
@@ -41,7 +43,7 @@ def run_multi(args, model, out, plot, helpers) -> int:
 
     ds = model.dampers
     if model.is_suite and not args.record:
-        raise UsageError(f"{model.path}: a record suite with several dampers is not supported yet; give --record")
+        return run_suite_multi(args, model, out, plot, helpers)
     if plot:
         raise UsageError(f"--plot {plot}: not yet for several dampers (use --out FILE.csv)")
     record = resolve_record(args.record, units=args.units, dt=args.dt) if args.record else model.record()
@@ -113,3 +115,89 @@ def run_multi(args, model, out, plot, helpers) -> int:
                 w.writerow([f"{t:.6g}"] + [f"{series[n][i]:.9e}" for n in series])
         print(f"wrote {out}")
     return 0
+
+
+def run_suite_multi(args, model, out, plot, helpers) -> int:
+    """``simulate`` of a model with several dampers over its record suite: per design of the set (a case name
+    every damper has), the median and 84th percentile over the records of the top-floor peak and RMS, their
+    reductions against no damper and every damper's peak stroke (median over the records); ``--out`` the long
+    format of the single-damper suite (one row per record and design, ``design.robust.CSV_COLUMNS``) with each
+    damper's parameters and peak stroke in columns ``...[d<i>@fl<f>]``. RK4 (the rank-K path's) only."""
+    from tmd_bayes.design.robust import evaluate_designs
+    from tmd_bayes.inference.multi import MultiSuiteLikelihood
+
+    ds = model.dampers
+    if ds.placed:
+        raise UsageError(f"{model.path}: a placed damper ([dampers.NAME] floors) over a record suite is not "
+                         f"supported yet (fix its floor)")
+    if plot:
+        raise UsageError(f"--plot {plot}: time histories are for one record; on a suite use --out FILE.csv")
+    if args.units or args.dt:
+        raise UsageError("--units/--dt: only with --record")
+    method = args.method or model.method
+    if method != "rk4":
+        raise UsageError(f"--method {method}: several dampers over a record suite run RK4 only so far")
+    substeps = args.substeps if args.substeps is not None else model.substeps
+    if substeps < 1:
+        raise UsageError(f"--substeps {substeps}: must be >= 1")
+    names = args.tmd or ["none", *ds.case_names]
+    for n in names:
+        if n != "none" and n not in ds.case_names:
+            raise UsageError(f"--tmd {n}: not a design of the model's {ds.k} dampers; use none or "
+                             f"{', '.join(ds.case_names) or '(no design: add [dampers.NAME.cases.DESIGN])'}")
+    suite = model.suite(progress=True)
+    like = MultiSuiteLikelihood(model.building, suite, model.sigma, None, substeps, floors=ds.floors,
+                                mass_budget=ds.mass_budget)
+    designs = {n: (None if n == "none" else ds.thetas(n)) for n in dict.fromkeys(names)}
+    ev = evaluate_designs(like, designs, progress=True)
+    like.close()
+    steps = ", ".join(f"{s:g}" for s in suite.steps)
+    print(f"building: {model.building.n_floors} floors, {model.building.total_mass / TONNE:g} t; {ds.k} dampers on "
+          f"floors {', '.join(str(f) for f in ds.floors)}"
+          + (f" (mass budget {ds.mass_budget:g})" if ds.mass_budget is not None else "")
+          + f"; suite: {suite.name} ({len(suite)} records, {suite.n:,} samples at steps {steps} s"
+          + (f", {suite.components} components, {suite.scaling}" if suite.scaling else "") + "); method: rk4"
+          + (f" x{substeps}" if substeps > 1 else ""))
+    shown = [n for n in ev.designs if n != "none"]
+    if shown:
+        for line in design_lines(model, shown):
+            print(line)
+        print()
+    for line in suite_lines(ev):
+        print(line)
+    if out:
+        helpers["write_long_csv"](out, ev)
+        print(f"wrote {out} ({len(ev.designs) * len(suite)} rows: one per record and design)")
+    return 0
+
+
+def suite_lines(ev) -> list[str]:
+    """The per-design table of a K-damper suite evaluation: total damper mass, median and 84th percentile over
+    the records of the top-floor peak and RMS with their reductions against no damper, then each damper's
+    peak stroke (median over the records)."""
+    hdr = (f"{'case':<12} {'m_d total':>9} {'records':>8} {'peak med':>9} {'peak p84':>9} {'RMS med':>9} "
+           f"{'RMS p84':>9} {'red. pk med':>11} {'pk p84':>7} {'RMS med':>7} {'RMS p84':>7}")
+    lines = [f"top-floor displacement over {len(ev.records)} records [m]: median and 84th percentile over the "
+             f"records; reductions of those against no damper", hdr, "-" * len(hdr)]
+    for row in ev.summary():
+        th = row["theta"]
+        mt = "-" if th is None else f"{sum(t[0] for t in th):.4f}"
+        line = (f"{row['design']:<12} {mt:>9} {row['records']:>8d} {row['peak_median_m']:9.4f} "
+                f"{row['peak_p84_m']:9.4f} {row['rms_median_m']:9.4f} {row['rms_p84_m']:9.4f}")
+        if th is not None:
+            line += (f" {100 * row['peak_median_reduction']:10.1f}% {100 * row['peak_p84_reduction']:6.1f}% "
+                     f"{100 * row['rms_median_reduction']:6.1f}% {100 * row['rms_p84_reduction']:6.1f}%")
+        if row["unstable"]:
+            line += f"  ({row['unstable']} records RK4-unstable, left out)"
+        lines.append(line)
+    lines.append("")
+    lines.append("peak stroke per damper [m], median over the records (largest record in brackets)")
+    for d, name in enumerate(ev.designs):
+        if ev.thetas[d] is None:
+            continue
+        with np.errstate(all="ignore"):
+            med = np.nanmedian(ev.strokes[d], axis=0)
+            big = np.nanmax(ev.strokes[d], axis=0)
+        lines.append(f"  {name:<12} " + "  ".join(f"{lab} {m:.4f} ({b:.4f})"
+                                                  for lab, m, b in zip(ev.damper_labels, med, big)))
+    return lines

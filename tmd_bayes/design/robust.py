@@ -13,17 +13,24 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from tmd_bayes.inference.likelihood import STATUS_OK
+from tmd_bayes.inference.multi import MultiSuiteLikelihood
 from tmd_bayes.inference.suite import SuiteLikelihood
+from tmd_bayes.physics.multi import damper_labels
+from tmd_bayes.physics.multi_outputs import multi_histories
 from tmd_bayes.physics.quantities import plain_quantity
 from tmd_bayes.physics.simulate import simulate
+from tmd_bayes.physics.structure import TMD
 from tmd_bayes.physics.suites import META_COLUMNS
 
-__all__ = ["SuiteEvaluation", "evaluate_designs", "CSV_COLUMNS"]
+__all__ = ["SuiteEvaluation", "evaluate_designs", "CSV_COLUMNS", "PER_DAMPER_COLUMNS"]
 
 #: columns of the long-format table (one row per record and design)
 CSV_COLUMNS = ("record", "component", "dt", "n", "design", "peak_m", "rms_m", "peak_reduction", "rms_reduction",
                "m_d_fraction", "k_d_MN_per_m", "c_d_MNs_per_m", "rsn", "earthquake", "year", "magnitude", "station",
                "peak_drift_m", "peak_acceleration_m_per_s2", "peak_stroke_m")
+#: with several dampers, per damper (label L, e.g. ``d1@fl10``): ``m_d_fraction[L]`` ... after CSV_COLUMNS
+PER_DAMPER_COLUMNS = ("m_d_fraction", "k_d_MN_per_m", "c_d_MNs_per_m")
 
 
 @dataclass(frozen=True, eq=False)
@@ -42,7 +49,14 @@ class SuiteEvaluation:
     drift_env, acc_env : ndarray (D, R, n)
         Peak inter-story drift of every story (m) and peak absolute acceleration of every floor (m/s^2).
     stroke : ndarray (D, R)
-        The damper's peak stroke, m (NaN for no damper).
+        The damper's peak stroke, m (NaN for no damper); with several dampers the largest over them.
+    strokes : ndarray (D, R, K) or None
+        Several dampers: each damper's peak stroke, m (None for one damper).
+    damper_labels : list of str or None
+        Several dampers: their labels (``d<i>@fl<f>``, :func:`tmd_bayes.physics.multi.damper_labels`), the
+        per-damper columns of :meth:`long_rows`.
+
+    With several dampers a design's θ is K rows (m_d fraction, k_d MN/m, c_d MN·s/m).
     """
 
     designs: list
@@ -53,6 +67,17 @@ class SuiteEvaluation:
     drift_env: np.ndarray | None = None
     acc_env: np.ndarray | None = None
     stroke: np.ndarray | None = None
+    strokes: np.ndarray | None = None
+    damper_labels: list | None = None
+
+    @property
+    def columns(self) -> tuple:
+        """The columns of :meth:`long_rows`: :data:`CSV_COLUMNS`, and with several dampers per damper
+        (label L) ``m_d_fraction[L]``, ``k_d_MN_per_m[L]``, ``c_d_MNs_per_m[L]``, ``peak_stroke_m[L]``."""
+        if not self.damper_labels:
+            return CSV_COLUMNS
+        return CSV_COLUMNS + tuple(f"{c}[{lab}]" for lab in self.damper_labels
+                                   for c in PER_DAMPER_COLUMNS + ("peak_stroke_m",))
 
     def quantity_summary(self) -> list[dict]:
         """Per design, the median over the records of the peak drift (over the stories), the peak floor
@@ -118,22 +143,35 @@ class SuiteEvaluation:
         return rows
 
     def long_rows(self) -> list[dict]:
-        """One row per record and design (columns :data:`CSV_COLUMNS`)."""
+        """One row per record and design (columns :attr:`columns`). With several dampers ``m_d_fraction`` is
+        the dampers' total mass, ``k_d_MN_per_m`` and ``c_d_MNs_per_m`` are empty (each damper's are in its
+        own columns) and ``peak_stroke_m`` is the largest over the dampers."""
         rows = []
         pr, rr = self.peak_reduction, self.rms_reduction
+        multi = bool(self.damper_labels)
         for d, name in enumerate(self.designs):
             th = self.thetas[d]
+            if th is None:
+                params = {"m_d_fraction": "", "k_d_MN_per_m": "", "c_d_MNs_per_m": ""}
+            elif multi:
+                params = {"m_d_fraction": float(sum(t[0] for t in th)), "k_d_MN_per_m": "", "c_d_MNs_per_m": ""}
+                for lab, t in zip(self.damper_labels, th):
+                    params.update({f"{c}[{lab}]": v for c, v in zip(PER_DAMPER_COLUMNS, t)})
+            else:
+                params = {"m_d_fraction": th[0], "k_d_MN_per_m": th[1], "c_d_MNs_per_m": th[2]}
             for i, rec in enumerate(self.records):
                 row = {"record": rec.name, "component": rec.meta.get("component", ""), "dt": rec.dt, "n": rec.n,
                        "design": name, "peak_m": self.peak[d, i], "rms_m": self.rms[d, i],
-                       "peak_reduction": pr[d, i] if d else 0.0, "rms_reduction": rr[d, i] if d else 0.0,
-                       "m_d_fraction": "" if th is None else th[0], "k_d_MN_per_m": "" if th is None else th[1],
-                       "c_d_MNs_per_m": "" if th is None else th[2]}
+                       "peak_reduction": pr[d, i] if d else 0.0, "rms_reduction": rr[d, i] if d else 0.0}
+                row.update(params)
                 row.update({k: rec.meta.get(k, "") for k in META_COLUMNS if k != "component"})
                 if self.drift_env is not None:
                     row.update(peak_drift_m=float(np.max(self.drift_env[d, i])),
                                peak_acceleration_m_per_s2=float(np.max(self.acc_env[d, i])),
                                peak_stroke_m="" if th is None else self.stroke[d, i])
+                    if multi:
+                        row.update({f"peak_stroke_m[{lab}]": "" if th is None else float(self.strokes[d, i, j])
+                                    for j, lab in enumerate(self.damper_labels)})
                 rows.append(row)
         return rows
 
@@ -145,7 +183,11 @@ def evaluate_designs(likelihood: SuiteLikelihood, designs, *, method: str = "rk4
     Parameters
     ----------
     likelihood : SuiteLikelihood
-        Its building, damper floor, substeps and records (the aggregate plays no part).
+        Its building, damper floor, substeps and records (the aggregate plays no part). A
+        :class:`~tmd_bayes.inference.multi.MultiSuiteLikelihood` (several dampers): its floors; each design is
+        then K rows (m_d fraction, k_d MN/m, c_d MN·s/m), its response the dense RK4 map of building + K dampers
+        (:func:`tmd_bayes.physics.multi_outputs.multi_histories`, the rank-K path's fallback RK4), and the
+        evaluation has every damper's peak stroke (``strokes``, ``damper_labels``).
     designs : dict name -> θ (m_d fraction, k_d MN/m, c_d MN·s/m) or None
         ``"none"`` (no damper) is added first when missing.
     method : {"rk4", "exact"}
@@ -172,8 +214,33 @@ def evaluate_designs(likelihood: SuiteLikelihood, designs, *, method: str = "rk4
     drift = np.full((D, R, n), np.nan)
     acc = np.full((D, R, n), np.nan)
     stroke = np.full((D, R), np.nan)
+    multi = isinstance(likelihood, MultiSuiteLikelihood)
+    strokes = np.full((D, R, likelihood.k), np.nan) if multi else None
     for d in it:
         th = items[d][1]
+        if multi:
+            if method != "rk4":
+                raise ValueError(f"evaluate_designs: several dampers run RK4 only, got method {method!r}")
+            tmds = None if th is None else likelihood.tmds(th)
+
+            def one_multi(i, tmds=tmds):
+                out, st = multi_histories(likelihood.building, tmds, recs[i],
+                                          ["top_displacement", "drift", "acceleration"]
+                                          + ([] if tmds is None else ["stroke"]), substeps=likelihood.substeps)
+                if st != STATUS_OK:
+                    return None
+                pk = {q: np.max(np.abs(out[q]), axis=0) for q in out}
+                st_k = pk["stroke"] if tmds is not None else np.full(likelihood.k, np.nan)
+                return out["top_displacement"][:, 0], pk["drift"], pk["acceleration"], st_k
+
+            for i, res in enumerate(likelihood.map_records(one_multi)):
+                if res is not None:
+                    y = res[0]
+                    peak[d, i] = float(np.max(np.abs(y)))
+                    rms[d, i] = float(np.sqrt(np.mean(y * y)))
+                    drift[d, i], acc[d, i], strokes[d, i] = res[1], res[2], res[3]
+                    stroke[d, i] = float(np.max(res[3])) if th is not None else np.nan
+            continue
         tmd = None if th is None else likelihood.tmd(th)
 
         def one(i, tmd=tmd, th=th):
@@ -201,6 +268,13 @@ def evaluate_designs(likelihood: SuiteLikelihood, designs, *, method: str = "rk4
                 peak[d, i] = float(np.max(np.abs(y)))
                 rms[d, i] = float(np.sqrt(np.mean(y * y)))
                 drift[d, i], acc[d, i], stroke[d, i] = res[1], res[2], res[3]
+    if multi:
+        thetas = [None if th is None else tuple(tuple(float(x) for x in row)
+                                                 for row in np.asarray(th, dtype=float).reshape(-1, 3))
+                  for _, th in items]
+        probe = tuple(TMD(1.0, 1.0, 0.0, f) for f in likelihood.floors)
+        return SuiteEvaluation(names, thetas, recs, peak, rms, drift, acc, stroke, strokes,
+                               list(damper_labels(likelihood.building, probe)))
     thetas = [None if th is None else tuple(float(x) for x in th) for _, th in items]
     return SuiteEvaluation(names, thetas, recs, peak, rms, drift, acc, stroke)
 
