@@ -219,3 +219,26 @@ def test_simulate_two_dampers_over_a_suite(tmp_path, capsys):
     capsys.readouterr()
     assert main(["simulate", str(p), "--plot", str(tmp_path / "x.png")]) == 2
     assert "--plot" in capsys.readouterr().err
+
+
+def test_sample_two_dampers_over_a_suite_mh(tmp_path, capsys):
+    import arviz as az
+
+    from tmd_bayes.inference.multi import likelihood_from_model, parameter_names
+
+    p = _suite_two(tmp_path)
+    out = tmp_path / "run.nc"
+    assert main(["sample", str(p), "--iterations", "120", "--chains", "2", "--processes", "1", "--out", str(out),
+                 "--no-progress"]) == 0
+    text = capsys.readouterr().out
+    assert "posterior-mean design over the 2 records" in text and "peak median" in text
+    idata = az.from_netcdf(out)
+    model = load_model(p, dampers_ok=True)
+    names = parameter_names(model.dampers)
+    ll = idata.log_likelihood["top_displacement"].values
+    assert ll.shape[-1] == 2 and list(idata.log_likelihood.record.values) == model.suite().ids
+    np.testing.assert_allclose(ll.sum(axis=-1), idata.sample_stats["lp_data"].values, rtol=1e-12)
+    lk = likelihood_from_model(model)
+    assert isinstance(lk, MultiSuiteLikelihood)
+    th = np.array([float(idata.posterior[n].values[0, -1]) for n in names])
+    assert lk.evaluate(th)[0] == pytest.approx(float(idata.sample_stats["lp_data"].values[0, -1]), rel=1e-12)

@@ -94,6 +94,8 @@ def _print_design(model, idata, earned: bool) -> None:
 
     ds = model.dampers
     th, floors = mean_design(idata, ds)
+    if model.is_suite:
+        return _print_suite_design(model, th, earned)
     record = model.record()
     base = simulate(model.building, None, record, substeps=model.substeps)
     r = simulate(model.building, ds.tmds(model.building, th, floors), record, substeps=model.substeps)
@@ -110,6 +112,31 @@ def _print_design(model, idata, earned: bool) -> None:
               f"({change_words(r.rms(), base.rms())})")
     else:
         print("  RK4 unstable for the posterior-mean design")
+
+
+def _print_suite_design(model, th, earned: bool) -> None:
+    """The posterior-mean design of a K-damper suite run and its top-floor peak / RMS over the records (median
+    and 84th percentile, :func:`tmd_bayes.design.robust.evaluate_designs`) against no damper."""
+    from tmd_bayes.design.robust import evaluate_designs
+    from tmd_bayes.inference.multi import MultiSuiteLikelihood
+
+    ds = model.dampers
+    like = MultiSuiteLikelihood.from_model(model)
+    ev = evaluate_designs(like, {"posterior mean": th})
+    like.close()
+    base, row = ev.summary()
+    print(("(not converged: the design below is not a finding) " if not earned else "")
+          + f"posterior-mean design over the {len(ev.records)} records of {like.suite.name}: no damper peak "
+          f"median {base['peak_median_m']:.4f} m (84th pct. {base['peak_p84_m']:.4f} m), RMS median "
+          f"{base['rms_median_m']:.4f} m")
+    for d, t in zip(ds.dampers, th):
+        print(f"  {d.name:<12} floor {d.floor:>3}  m_d {t[0]:.4f}  k_d {t[1]:.4f} MN/m  c_d {t[2]:.4f} MN·s/m")
+    from tmd_bayes.report.multi import change_words
+
+    print(f"  peak median {row['peak_median_m']:.4f} m ({change_words(row['peak_median_m'], base['peak_median_m'])}), "
+          f"84th pct. {row['peak_p84_m']:.4f} m ({change_words(row['peak_p84_m'], base['peak_p84_m'])}); RMS median "
+          f"{row['rms_median_m']:.4f} m ({change_words(row['rms_median_m'], base['rms_median_m'])})"
+          + (f"; {row['unstable']} records RK4-unstable, left out" if row["unstable"] else ""))
 
 
 def _floor_chart_path(model, out):
