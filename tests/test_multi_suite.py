@@ -242,3 +242,43 @@ def test_sample_two_dampers_over_a_suite_mh(tmp_path, capsys):
     assert isinstance(lk, MultiSuiteLikelihood)
     th = np.array([float(idata.posterior[n].values[0, -1]) for n in names])
     assert lk.evaluate(th)[0] == pytest.approx(float(idata.sample_stats["lp_data"].values[0, -1]), rel=1e-12)
+
+
+def test_pymc_op_on_a_k_damper_suite_has_the_summed_exact_gradient(tmp_path):
+    import pytensor
+    import pytensor.tensor as pt
+
+    from tmd_bayes.inference.pymc_model import LogLikeGradOp
+    from tmd_bayes.inference.pymc_multi import pymc_problem
+
+    model = load_model(_suite_two(tmp_path), dampers_ok=True)
+    pr = pymc_problem(model, "nuts")
+    assert isinstance(pr.likelihood, MultiSuiteLikelihood)
+    x = pt.dvector("x")
+    ll = LogLikeGradOp(pr.likelihood)(x)[0]
+    f = pytensor.function([x], [ll, pytensor.grad(ll, x)])
+    th = np.array(pr.initial, dtype=float)
+    v, g = f(th)
+    assert float(v) == pr.likelihood.evaluate(th)[0]  # the value is the suite's (rank-K fast path per record)
+    fd = np.empty_like(th)
+    for j in range(th.size):
+        e = np.zeros_like(th)
+        e[j] = 1e-5 * abs(th[j])
+        fd[j] = (pr.likelihood.evaluate(th + e)[0] - pr.likelihood.evaluate(th - e)[0]) / (2 * e[j])
+    np.testing.assert_allclose(g, fd, rtol=2e-5, atol=1e-6 * np.abs(fd).max())
+
+
+@pytest.mark.parametrize("sampler", ["metropolis", pytest.param("nuts", marks=pytest.mark.slow)])
+def test_sample_pymc_on_a_k_damper_suite(tmp_path, capsys, sampler):
+    import arviz as az
+
+    p = _suite_two(tmp_path)
+    out = tmp_path / "run.nc"
+    assert main(["sample", str(p), "--sampler", sampler, "--draws", "20", "--tune", "20", "--chains", "2",
+                 "--processes", "1", "--out", str(out), "--no-progress"]) == 0
+    assert "posterior-mean design over the 2 records" in capsys.readouterr().out
+    idata = az.from_netcdf(out)
+    ll = idata.log_likelihood["top_displacement"].values
+    np.testing.assert_allclose(ll.sum(axis=-1), idata.sample_stats["lp_data"].values, rtol=1e-12)
+    np.testing.assert_allclose(idata.posterior["m_d_top"].values + idata.posterior["m_d_low"].values, 0.03,
+                               rtol=1e-12)

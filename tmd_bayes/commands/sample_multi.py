@@ -233,6 +233,11 @@ def _run_pymc(args, model, out, shows) -> int:
         print(f"tmd-bayes sample: interrupted: PyMC returned {got} of {want} draws per chain; nothing saved",
               file=sys.stderr)
         return 130
+    if model.is_suite:  # per-record terms for arviz.loo, as the MH suite run's
+        from tmd_bayes.inference.multi import likelihood_from_model
+        from tmd_bayes.inference.suite import attach_pointwise
+
+        attach_pointwise(idata, likelihood_from_model(model), progress=not args.no_progress, names=cont)
     earned = _summary_and_gate(idata, model, shows)
     if ds.placed:
         _print_floors(model, idata, earned, plot)
