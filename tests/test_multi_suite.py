@@ -282,3 +282,112 @@ def test_sample_pymc_on_a_k_damper_suite(tmp_path, capsys, sampler):
     np.testing.assert_allclose(ll.sum(axis=-1), idata.sample_stats["lp_data"].values, rtol=1e-12)
     np.testing.assert_allclose(idata.posterior["m_d_top"].values + idata.posterior["m_d_low"].values, 0.03,
                                rtol=1e-12)
+
+
+# ---- tmd-bayes robust with [dampers] --------------------------------------------------------------------------
+def _single_of(tmp_path, text):
+    """The same model on one record of its suite (recs/r0.AT2)."""
+    p = tmp_path / "single.toml"
+    p.write_text(text.replace('suite = "recs/*.AT2"', 'path = "recs/r0.AT2"'))
+    return p
+
+
+def _with_components(model):
+    """The model's suite with the records labelled as components 'a' and 'b' (the cross-validation's split)."""
+    from tmd_bayes.physics.records import GroundMotion as GM
+
+    recs = tuple(GM(r.acc, r.dt, r.name, r.source, r.units_in, r.sha256, {"component": c})
+                 for r, c in zip(model.suite(), "ab"))
+    object.__setattr__(model, "_suite", RecordSuite("labelled", recs))
+    return model
+
+
+def test_robust_with_two_dampers(tmp_path):
+    from tmd_bayes.design.robust import evaluate_designs
+    from tmd_bayes.inference.multi import mean_design, sample_mh_multi
+    from tmd_bayes.workflows.mtmd import classical_mtmd
+    from tmd_bayes.workflows.robust import (MTMD_RULE, RobustSettings, design_table, plain_words, robust,
+                                            write_page)
+
+    p = _suite_two(tmp_path)
+    model = _with_components(load_model(p, dampers_ok=True))
+    single = load_model(_single_of(tmp_path, p.read_text()), dampers_ok=True)
+    s = RobustSettings(iterations=80, chains=2, elcentro_iterations=80, seed=3, processes=1, threads=1)
+    res = robust(model, single, s, progress=False)
+    assert res.k == 2 and res.names == ("v_1", "k_d_top", "c_d_top", "k_d_low", "c_d_low")
+    assert list(res.designs) == ["El Centro posterior", "suite posterior", "split", MTMD_RULE]
+    # the suite design is the posterior mean of the K-damper suite MH with the study's seed
+    like = MultiSuiteLikelihood.from_model(model, threads=1)
+    again = sample_mh_multi(model, likelihood=like, chains=2, iterations=80, burn=s.burn, seed=s.seed + 1, adapt=True,
+                            processes=1, progress=False, pointwise=False)
+    np.testing.assert_array_equal(np.array(res.designs["suite posterior"]), mean_design(again, model.dampers)[0])
+    assert sum(t[0] for t in res.designs["suite posterior"]) == pytest.approx(0.03, rel=1e-12)
+    rule = classical_mtmd(model.building, 0.03, 2, 4)
+    np.testing.assert_allclose(np.array(res.designs[MTMD_RULE])[:, 1], [t.stiffness / MEGA for t in rule], rtol=1e-12)
+    ev = res.evaluation
+    for d, name in enumerate(ev.designs[1:], start=1):  # every design on every record: the dense reference
+        tmds = model.dampers.tmds(model.building, res.designs[name])
+        for i, rec in enumerate(model.suite()):
+            A, B = state_space(*independent_matrices(model.building, tmds))
+            top = rk4_reference(A, B, rec.acc, rec.dt, 1)[:, 3]
+            assert ev.peak[d, i] == pytest.approx(np.max(np.abs(top)), rel=1e-8)
+    assert set(res.cv["designs"]) == {"'a' posterior", "El Centro posterior", "'b' posterior (in-sample)", "split",
+                                      MTMD_RULE}
+    assert set(res.gates) == {"El Centro", "suite", "'a' components", "'b' components"}
+    rows = design_table(res)
+    assert rows[2][0] == "suite posterior" and " / " in rows[2][2]
+    assert any("share the same total mass" in line for line in plain_words(res))
+    folder = tmp_path / "page"
+    folder.mkdir()
+    write_page(res, folder)
+    head = (folder / "records.csv").read_text().splitlines()[0]
+    assert "peak_stroke_m[d2@fl2]" in head and (folder / "dampers.csv").is_file()
+    assert "computed for the highest of the dampers" in (folder / "index.html").read_text()
+
+
+ONE_TMD = """
+[tmd]
+floor = 4
+[tmd.reference]
+mass_fraction = 0.03
+stiffness_MN_per_m = 6.0
+damping_MNs_per_m = 0.2
+"""
+
+ONE_DAMPERS = """
+[dampers.top]
+floor = 4
+[dampers.top.cases.reference]
+mass_fraction = 0.03
+stiffness_MN_per_m = 6.0
+damping_MNs_per_m = 0.2
+"""
+
+
+def test_robust_with_one_damper_in_dampers_is_the_single_damper_study_bit_for_bit(tmp_path):
+    from test_suites import _short_at2
+
+    from tmd_bayes.workflows.robust import RobustSettings, design_table, robust
+
+    _short_at2(tmp_path / "recs")
+    head, rest = SUITE_TWO.split("[dampers]", 1)
+    tail = "[likelihood]" + rest.split("[likelihood]", 1)[1].format(likelihood="")
+    tail = tail.replace("[sampler]", "[sampler]\ninitial = { m_d = 0.03, k_d = 6.0, c_d = 0.2 }")
+    out = {}
+    for label, section in (("tmd", ONE_TMD), ("dampers", ONE_DAMPERS)):
+        text = head + section + tail
+        p = tmp_path / f"{label}.toml"
+        p.write_text(text)
+        model = _with_components(load_model(p, dampers_ok=True))
+        assert model.dampers is None  # one damper on a fixed floor: today's single-damper model
+        single = load_model(_single_of(tmp_path, text), dampers_ok=True)
+        s = RobustSettings(iterations=60, chains=2, elcentro_iterations=60, seed=5, processes=1, threads=1)
+        out[label] = robust(model, single, s, progress=False)
+    a, b = out["tmd"], out["dampers"]
+    assert a.designs == b.designs and list(a.designs) == ["El Centro posterior", "suite posterior", "literature TMD",
+                                                          "H2", "Den Hartog"]
+    for f in ("peak", "rms", "drift_env", "acc_env", "stroke"):
+        np.testing.assert_array_equal(getattr(a.evaluation, f), getattr(b.evaluation, f))
+    np.testing.assert_array_equal(a.draws["El Centro"], b.draws["El Centro"])
+    assert design_table(a) == design_table(b) and a.elcentro == b.elcentro
+    assert a.cv["designs"] == b.cv["designs"]

@@ -56,8 +56,9 @@ def run(args: argparse.Namespace) -> int:
     check_dpi(args.dpi)
     if args.iterations is not None:  # a few suite posteriors are held at once
         require_memory(4 * 2 * args.iterations * BYTES_PER_DRAW_MH, f"--iterations {args.iterations}")
-    inputs = load_model(args.model or Path(default_model_path()).parent / "fema_farfield.toml").input_files()
-    inputs += load_model(args.single).input_files()
+    inputs = load_model(args.model or Path(default_model_path()).parent / "fema_farfield.toml",
+                        dampers_ok=True).input_files()
+    inputs += load_model(args.single, dampers_ok=True).input_files()
     if args.out is None:
         Path(DEFAULT_OUT).parent.mkdir(parents=True, exist_ok=True)
     out = check_out_dir(Path(args.out or DEFAULT_OUT), inputs=inputs)

@@ -40,6 +40,8 @@ __all__ = ["RobustSettings", "RobustResult", "robust", "run_robust", "write_page
 
 #: the designs compared, in table order
 DESIGN_ORDER = ("El Centro posterior", "suite posterior", "literature TMD", "H2", "Den Hartog")
+#: with several dampers: the classical MTMD rule's design (:func:`tmd_bayes.workflows.mtmd.classical_mtmd`)
+MTMD_RULE = "MTMD rule"
 
 
 @dataclass(frozen=True)
@@ -91,6 +93,10 @@ class RobustResult:
     timings: dict = field(default_factory=dict)
     gates: dict = field(default_factory=dict)   # label (as posteriors) -> tmd_bayes.inference.gate.Gate
     command: str = "tmd-bayes robust"           # how the run was asked for (the advice adds options to it)
+    names: tuple = PARAM_NAMES                  # θ's parameters (several dampers: multi.parameter_names)
+    order: tuple = DESIGN_ORDER                 # the designs compared, in table order
+    k: int = 1                                  # number of dampers
+    damper_labels: list | None = None           # several dampers: d<i>@fl<f>
 
     @property
     def earned(self) -> bool:
@@ -135,6 +141,138 @@ def classical_designs(model: ModelConfig) -> dict:
     return out
 
 
+class _OneDamper:
+    """What :func:`robust` does with the one damper of a ``[tmd]`` model (and of a one-damper ``[dampers]``
+    model, read as ``[tmd]``): θ = (m_d, k_d, c_d), the single-damper likelihoods, MH and gate, the literature
+    TMD, H2 and Den Hartog."""
+
+    k = 1
+    names = PARAM_NAMES
+    order = DESIGN_ORDER
+    labels = None
+
+    def __init__(self, model, single):
+        self.model, self.single = model, single
+
+    def suite_likelihood(self, suite, threads):
+        return SuiteLikelihood.from_model(self.model, suite=suite, threads=threads)
+
+    def elcentro_likelihood(self, rec):
+        from tmd_bayes.inference.likelihood import Likelihood
+
+        return Likelihood.from_model(self.single).with_record(rec)  # the single model's objective, stroke limit
+
+    def sample(self, model, likelihood, s, *, iterations, seed, progress, step=None):
+        return _posterior(model, likelihood, s, iterations=iterations, seed=seed, progress=progress, step=step)
+
+    def summary(self, idata):
+        return _summary(idata)
+
+    def pooled(self, idata):
+        return _pooled(idata)
+
+    def design(self, idata):
+        return tuple(_pooled(idata).mean(axis=0))
+
+    def baselines(self, designs):
+        return classical_designs(self.model)
+
+    def tmds(self, building, th):
+        return self.single.tmd(th)
+
+    def gates(self, runs, summaries):
+        return posterior_gates(runs, summaries, self.model, self.single)
+
+
+class _SeveralDampers(_OneDamper):
+    """:func:`robust` with the K >= 2 dampers of a ``[dampers]`` suite model: θ of
+    :mod:`tmd_bayes.inference.multi` (3K, or 3K - 1 with a mass budget), the K-damper suite likelihood
+    (:class:`~tmd_bayes.inference.multi.MultiSuiteLikelihood`) and MH (:func:`~tmd_bayes.inference.multi.sample_mh_multi`,
+    adapted), the El Centro posterior of the suite model's dampers and priors on the single-record model's record
+    and σ, the posterior-mean design (:func:`~tmd_bayes.inference.multi.mean_design`), the gate of
+    :func:`~tmd_bayes.inference.multi.run_gate`, and as baselines the model's own designs of the set and the
+    classical MTMD rule (:func:`tmd_bayes.workflows.mtmd.classical_mtmd`)."""
+
+    def __init__(self, model, single):
+        from tmd_bayes.inference.multi import parameter_names
+        from tmd_bayes.physics.multi import damper_labels
+
+        super().__init__(model, single)
+        self.ds = model.dampers
+        self.k = self.ds.k
+        self.names = parameter_names(self.ds)
+        self.order = ("El Centro posterior", "suite posterior", *self.ds.case_names, MTMD_RULE)
+        self.labels = damper_labels(model.building, self.ds.tmds(model.building, np.ones((self.k, 3))))
+
+    def suite_likelihood(self, suite, threads):
+        from tmd_bayes.inference.multi import MultiSuiteLikelihood
+
+        return MultiSuiteLikelihood.from_model(self.model, suite=suite, threads=threads)
+
+    def elcentro_likelihood(self, rec):
+        from tmd_bayes.inference.multi import MultiLikelihood
+
+        sg = self.single
+        return MultiLikelihood(self.model.building, rec, self.ds.floors, sg.sigma, sg.substeps, self.ds.mass_budget,
+                               sg.objective)
+
+    def sample(self, model, likelihood, s, *, iterations, seed, progress, step=None):
+        from tmd_bayes.inference.multi import sample_mh_multi
+
+        return sample_mh_multi(self.model, likelihood=likelihood, chains=s.chains, iterations=iterations,
+                               burn=s.burn, seed=seed, adapt=True, processes=s.processes, progress=progress,
+                               pointwise=False)
+
+    def summary(self, idata):
+        import arviz as az
+
+        return az.summary(idata, var_names=list(self.names), kind="all", hdi_prob=0.94, round_to="none")
+
+    def pooled(self, idata):
+        return np.column_stack([idata.posterior[n].values.ravel() for n in self.names])
+
+    def design(self, idata):
+        from tmd_bayes.inference.multi import mean_design
+
+        return tuple(tuple(float(x) for x in row) for row in mean_design(idata, self.ds)[0])
+
+    def baselines(self, designs):
+        """The model's designs of the set, and the classical MTMD rule at the mass budget (without one: the suite
+        posterior's total mass), computed for the highest of the dampers' floors, damper i (in file order) the
+        i-th lowest frequency on its own floor."""
+        from tmd_bayes.workflows.mtmd import classical_mtmd
+
+        b = self.model.building
+        out = {c: tuple(tuple(float(x) for x in row) for row in self.ds.thetas(c)) for c in self.ds.case_names}
+        mass = self.ds.mass_budget if self.ds.mass_budget is not None else \
+            float(sum(t[0] for t in designs["suite posterior"]))
+        rule = classical_mtmd(b, mass, self.k, max(self.ds.floors))
+        out[MTMD_RULE] = tuple((t.mass / b.total_mass, t.stiffness / MEGA, t.damping / MEGA) for t in rule)
+        return out
+
+    def tmds(self, building, th):
+        return self.ds.tmds(building, th)
+
+    def gates(self, runs, summaries):
+        from tmd_bayes.inference.multi import run_gate
+
+        return {lab: run_gate(idata, self.model, summary=summaries[lab]) for lab, idata in runs.items()}
+
+
+def problem_of(model: ModelConfig, single: ModelConfig) -> _OneDamper:
+    """The damper problem of the study: one damper (``[tmd]``, or ``[dampers]`` with one damper on a fixed floor)
+    or K >= 2 dampers (``[dampers]``)."""
+    if model.dampers is None:
+        if single.dampers is not None:
+            raise ConfigError(f"{single.path}: the single-record model has several dampers ([dampers]) and the suite "
+                              f"model {model.path} one; give a single-record model with one damper (--single)")
+        return _OneDamper(model, single)
+    if model.dampers.placed:
+        raise ConfigError(f"{model.path}: [dampers] places a damper (floors = ...); tmd-bayes robust takes dampers "
+                          f"on fixed floors only so far")
+    return _SeveralDampers(model, single)
+
+
 def check_same_building(model: ModelConfig, single: ModelConfig) -> None:
     """Refuse a single-record model of another building than the suite model's: the designs are compared as
     fractions of one building's mass, on one building.
@@ -161,7 +299,7 @@ def check_same_building(model: ModelConfig, single: ModelConfig) -> None:
                 i = int(np.argmax(bad))
                 why = f"{what} {i + 1} is {y[i]:g} against {x[i]:g} (SI)"
                 break
-        if why is None and model.tmd_floor != single.tmd_floor:
+        if why is None and model.dampers is None and single.dampers is None and model.tmd_floor != single.tmd_floor:
             why = f"the damper is on floor {single.tmd_floor} against {model.tmd_floor}"
     if why is not None:
         raise ConfigError(f"{single.path}: the single-record model's building ({desc(single)}) is not the suite "
@@ -176,8 +314,14 @@ def robust(model: ModelConfig, single: ModelConfig, s: RobustSettings, *, progre
     ``single`` (the one-record model, El Centro by default) must describe the same building as ``model``
     (:func:`check_same_building`); its likelihood is its own, as written (objective, stroke limit, method).
     A suite without 'a'/'b' components (a folder of files) has no cross-validation (step 4 is skipped).
+
+    With several dampers (``model.dampers``, fixed floors) every posterior is the K-damper one of ``model``'s
+    dampers, priors and mass budget (El Centro's on ``single``'s record, σ and objective; ``single``'s own
+    damper section plays no part), the designs are the posterior means, the model's designs of the set and the
+    classical MTMD rule (:class:`_SeveralDampers`).
     """
     check_same_building(model, single)
+    pb = problem_of(model, single)
     stream = stream or sys.stderr
     t = {}
     t0 = time.perf_counter()
@@ -185,28 +329,26 @@ def robust(model: ModelConfig, single: ModelConfig, s: RobustSettings, *, progre
     suite = model.suite(progress=progress)
     if s.segment is not None:
         suite = suite.segment(s.segment)
-    like = SuiteLikelihood.from_model(model, suite=suite, threads=s.threads)
+    like = pb.suite_likelihood(suite, s.threads)
     like.weights  # the no-TMD runs of the normalized aggregate, once, before the workers fork
     t["load"] = time.perf_counter() - t0
     _log(f"      {len(suite)} records, {suite.n:,} samples; aggregate {like.aggregate} ({t['load']:.1f} s)", stream)
-
-    from tmd_bayes.inference.likelihood import Likelihood
 
     t1 = time.perf_counter()
     _log(f"[2/5] El Centro posterior: adapted MH, {s.chains} x {s.elcentro_iterations:,} iterations", stream)
     rec = single.record()
     if s.segment is not None:
         rec = rec.segment(s.segment)
-    lk_ec = Likelihood.from_model(single).with_record(rec)  # the single model's objective and stroke limit
-    id_ec = _posterior(single, lk_ec, s, iterations=s.elcentro_iterations, seed=s.seed, progress=progress,
-                       step=model.sampler.step)
+    lk_ec = pb.elcentro_likelihood(rec)
+    id_ec = pb.sample(single, lk_ec, s, iterations=s.elcentro_iterations, seed=s.seed, progress=progress,
+                      step=model.sampler.step)
     t["elcentro"] = time.perf_counter() - t1
 
     t1 = time.perf_counter()
     _log(f"[3/5] suite posterior: adapted MH, {s.chains} x {s.iterations:,} iterations over {len(suite)} records",
          stream)
-    id_suite = _posterior(model, like, s, iterations=s.iterations, seed=s.seed + 1, progress=progress)
-    attach_pointwise(id_suite, like, progress=progress)
+    id_suite = pb.sample(model, like, s, iterations=s.iterations, seed=s.seed + 1, progress=progress)
+    attach_pointwise(id_suite, like, progress=progress, names=pb.names)
     loo = None
     try:
         import warnings
@@ -235,29 +377,28 @@ def robust(model: ModelConfig, single: ModelConfig, s: RobustSettings, *, progre
         if len(sub) == 0:
             continue
         lk_sub = like.with_suite(sub)
-        cv_runs[lab] = _posterior(model, lk_sub, s, iterations=s.iterations, seed=s.seed + 2 + k, progress=progress)
+        cv_runs[lab] = pb.sample(model, lk_sub, s, iterations=s.iterations, seed=s.seed + 2 + k, progress=progress)
         lk_sub.close()
     t["cv"] = time.perf_counter() - t1
 
     t1 = time.perf_counter()
     _log("[5/5] every design on every record", stream)
-    designs = {"El Centro posterior": tuple(_pooled(id_ec).mean(axis=0)),
-               "suite posterior": tuple(_pooled(id_suite).mean(axis=0))}
-    designs.update(classical_designs(model))
+    designs = {"El Centro posterior": pb.design(id_ec), "suite posterior": pb.design(id_suite)}
+    designs.update(pb.baselines(designs))
     ev = evaluate_designs(like, designs, method="rk4", progress=progress)
     ec = {}
     base = simulate(single.building, None, rec, substeps=single.substeps)
     for name, th in designs.items():
-        r = simulate(single.building, single.tmd(th), rec, substeps=single.substeps)
+        r = simulate(single.building, pb.tmds(single.building, th), rec, substeps=single.substeps)
         ec[name] = (r.peak(), r.rms(), 1 - r.peak() / base.peak(), 1 - r.rms() / base.rms()) if r.stable else None
     ec["none"] = (base.peak(), base.rms(), 0.0, 0.0)
     cv = {}
     if "a" in cv_runs and len(suite_b):
-        cv_designs = {"'a' posterior": tuple(_pooled(cv_runs["a"]).mean(axis=0)),
+        cv_designs = {"'a' posterior": pb.design(cv_runs["a"]),
                       "El Centro posterior": designs["El Centro posterior"]}
         if "b" in cv_runs:
-            cv_designs["'b' posterior (in-sample)"] = tuple(_pooled(cv_runs["b"]).mean(axis=0))
-        cv_designs.update(classical_designs(model))
+            cv_designs["'b' posterior (in-sample)"] = pb.design(cv_runs["b"])
+        cv_designs.update({n: th for n, th in designs.items() if n not in ("El Centro posterior", "suite posterior")})
         lk_b = like.with_suite(suite_b)
         cv = {"designs": cv_designs, "evaluation": evaluate_designs(lk_b, cv_designs), "n_a": len(suite_a),
               "n_b": len(suite_b)}
@@ -265,16 +406,17 @@ def robust(model: ModelConfig, single: ModelConfig, s: RobustSettings, *, progre
     t["designs"] = time.perf_counter() - t1
     like.close()
     t["total"] = time.perf_counter() - t0
-    posts = {"El Centro": _summary(id_ec), "suite": _summary(id_suite)}
-    draws = {"El Centro": _pooled(id_ec), f"suite ({len(suite)} records)": _pooled(id_suite)}
+    posts = {"El Centro": pb.summary(id_ec), "suite": pb.summary(id_suite)}
+    draws = {"El Centro": pb.pooled(id_ec), f"suite ({len(suite)} records)": pb.pooled(id_suite)}
     runs = {"El Centro": id_ec, "suite": id_suite}
     for lab, idata in cv_runs.items():
-        posts[f"'{lab}' components"] = _summary(idata)
-        draws[f"'{lab}' components"] = _pooled(idata)
+        posts[f"'{lab}' components"] = pb.summary(idata)
+        draws[f"'{lab}' components"] = pb.pooled(idata)
         runs[f"'{lab}' components"] = idata
-    gates = posterior_gates(runs, posts, model, single)
+    gates = pb.gates(runs, posts)
     return RobustResult(s, suite.name, len(suite), suite.n, suite.steps, like.aggregate, designs, ev, ec, posts,
-                        draws, cv, loo, t, gates)
+                        draws, cv, loo, t, gates, names=tuple(pb.names), order=tuple(pb.order), k=pb.k,
+                        damper_labels=pb.labels)
 
 
 def posterior_gates(runs: dict, summaries: dict, model: ModelConfig, single: ModelConfig) -> dict:
@@ -322,15 +464,30 @@ def compare_sentence(a_name: str, a: float, b_name: str, b: float, what: str) ->
 
 
 # ------------------------------------------------------------------------------------------- tables
+def theta_cells(th) -> list:
+    """The m_d, k_d, c_d cells of a design: its three numbers (one damper), or with several dampers (θ as K
+    rows) the total mass and each damper's k_d and c_d joined by " / " (in the model file's damper order)."""
+    if np.ndim(th) == 1:
+        return [th[0], th[1], th[2]]
+    rows = np.asarray(th, dtype=float)
+    return [float(rows[:, 0].sum()), " / ".join(f"{x:.4g}" for x in rows[:, 1]),
+            " / ".join(f"{x:.4g}" for x in rows[:, 2])]
+
+
+def total_mass(th) -> float:
+    """A design's damper mass (fraction of the building's): m_d, or with several dampers the sum."""
+    return float(th[0]) if np.ndim(th) == 1 else float(np.sum(np.asarray(th, dtype=float)[:, 0]))
+
+
 def design_table(res: RobustResult) -> list[list]:
     """The robust-design table: θ, then median / 84th-percentile reductions over the records, then El Centro."""
     rows = []
     summ = {r["design"]: r for r in res.evaluation.summary()}
-    for name in ["none", *[d for d in DESIGN_ORDER if d in res.designs]]:
+    for name in ["none", *[d for d in res.order if d in res.designs]]:
         r = summ[name]
         th = r["theta"]
         ec = res.elcentro.get(name)
-        rows.append([name, *(["-"] * 3 if th is None else [th[0], th[1], th[2]]),
+        rows.append([name, *(["-"] * 3 if th is None else theta_cells(th)),
                      r["peak_median_m"], r["rms_median_m"],
                      "-" if th is None else _pct(r["peak_reduction_median_of_records"]),
                      "-" if th is None else _pct(r["rms_reduction_median_of_records"]),
@@ -358,7 +515,7 @@ def cv_table(res: RobustResult) -> list[list]:
         th = r["theta"]
         if th is None:
             continue
-        rows.append([r["design"], th[0], th[1], th[2], _pct(r["peak_reduction_median_of_records"]),
+        rows.append([r["design"], *theta_cells(th), _pct(r["peak_reduction_median_of_records"]),
                      _pct(r["rms_reduction_median_of_records"]), _pct(r["peak_p84_reduction"]),
                      _pct(r["rms_p84_reduction"])])
     return rows
@@ -404,10 +561,19 @@ def plain_words(res: RobustResult) -> list[str]:
                    f"The El Centro design cuts El Centro's peak by {_pct(ec[2])}, no more than the median record's "
                    f"{_pct(e[ku])}: El Centro is not an easy record for it")
         out[-1] += "."
-    mu, me = res.designs["suite posterior"][0], res.designs["El Centro posterior"][0]
-    mass = (f"The designs differ in mass too: the suite posterior's mean damper is {mu:.4f} of the building mass "
-            f"against El Centro's {me:.4f} (the classical designs are fixed at the literature's mass); the misfit "
-            f"rewards mass and only the prior on m_d holds it back")
+    mu, me = total_mass(res.designs["suite posterior"]), total_mass(res.designs["El Centro posterior"])
+    if res.k == 1:
+        mass = (f"The designs differ in mass too: the suite posterior's mean damper is {mu:.4f} of the building "
+                f"mass against El Centro's {me:.4f} (the classical designs are fixed at the literature's mass); the "
+                f"misfit rewards mass and only the prior on m_d holds it back")
+    else:
+        mass = (f"The designs differ in mass too: the suite posterior's {res.k} dampers weigh {mu:.4f} of the "
+                f"building mass in all against El Centro's {me:.4f}; the misfit rewards mass and only the priors "
+                f"on the dampers' masses hold it back") if abs(mu - me) > 5e-5 else None
+    if mass is None:  # several dampers sharing a mass budget: every design has the same total
+        out.append(f"Every posterior design's {res.k} dampers share the same total mass ({mu:.4f} of the "
+                   f"building's, the mass budget), so the designs differ in the split and the tuning only.")
+        return _cv_words(res, out, ke, ku)
     suite_better = u[ke] > e[ke]
     if mu > me and suite_better:
         mass += ", so part of the suite design's advantage may be its heavier damper."
@@ -418,6 +584,11 @@ def plain_words(res: RobustResult) -> list[str]:
     else:
         mass += "."
     out.append(mass)
+    return _cv_words(res, out, ke, ku)
+
+
+def _cv_words(res: RobustResult, out: list, ke: str, ku: str) -> list[str]:
+    """:func:`plain_words`' cross-validation sentence (appended to ``out``)."""
     if res.cv:
         cvs = {r["design"]: r for r in res.cv["evaluation"].summary()}
         a, ecb = cvs["'a' posterior"], cvs["El Centro posterior"]
@@ -466,17 +637,27 @@ def boxplot_figure(ev: SuiteEvaluation, order, *, title=None):
     return fig
 
 
-def posterior_figure(draws: dict, designs: dict):
+def posterior_figure(draws: dict, designs: dict, names=PARAM_NAMES):
     import matplotlib.pyplot as plt
 
-    fig, axes = plt.subplots(1, 3, figsize=(12, 3.4))
-    for k, (ax, n) in enumerate(zip(axes, PARAM_NAMES)):
+    from tmd_bayes.inference.multi import parameter_units
+
+    units = PARAM_UNITS if tuple(names) == PARAM_NAMES else parameter_units(names)
+    cols = min(3, len(names))
+    rows = -(-len(names) // cols)
+    fig, axes = plt.subplots(rows, cols, figsize=(12, 3.4 * rows), squeeze=False)
+    for ax in axes.ravel()[len(names):]:
+        ax.set_visible(False)
+    axes = axes.ravel()
+    for k, (ax, n) in enumerate(zip(axes, names)):
         allx = np.concatenate([d[:, k] for d in draws.values()])
         lo, hi = np.quantile(allx, [0.002, 0.998])
         bins = np.linspace(lo, hi, 60)
         for lab, d in draws.items():
             ax.hist(d[:, k], bins=bins, density=True, histtype="step", lw=1.3, label=lab)
-        ax.set_xlabel(f"{n} [{PARAM_UNITS[n]}]")
+        ax.set_xlabel(f"{n} [{units[n]}]")
+        if tuple(names) != PARAM_NAMES:  # several dampers: the designs' θ are not in these coordinates
+            continue
         shown = [name for name in ("literature TMD", "H2", "Den Hartog") if name in designs]
         for j, name in enumerate(shown):
             ax.axvline(designs[name][k], color="0.4", ls=":", lw=0.9,
@@ -508,6 +689,40 @@ def quantity_section(page: Page, ev: SuiteEvaluation, folder: Path, *, dpi: int 
                 "median over the records, per design.")
 
 
+def damper_rows(res: RobustResult) -> list[list]:
+    """Several dampers: per design and damper its floor, m_d, k_d, c_d and peak stroke (median and largest over
+    the records)."""
+    ev = res.evaluation
+    floors = [int(lab.rsplit("@fl", 1)[1]) for lab in ev.damper_labels]
+    rows = []
+    for d, name in enumerate(ev.designs):
+        th = ev.thetas[d]
+        if th is None:
+            continue
+        with np.errstate(all="ignore"):
+            med, big = np.nanmedian(ev.strokes[d], axis=0), np.nanmax(ev.strokes[d], axis=0)
+        for j, (lab, f, t) in enumerate(zip(ev.damper_labels, floors, th)):
+            rows.append([name, lab, f, t[0], t[1], t[2], float(med[j]), float(big[j])])
+    return rows
+
+
+DAMPER_HEADER = ["design", "damper", "floor", "m_d [-]", "k_d [MN/m]", "c_d [MN·s/m]", "peak stroke, median [m]",
+                 "peak stroke, largest [m]"]
+
+
+def damper_section(page: Page, res: RobustResult) -> None:
+    """Several dampers: each design's dampers and their strokes (the design table shows the total mass and the
+    k_d / c_d of the dampers joined)."""
+    page.heading("Each design's dampers", 3)
+    rule = (f" '{MTMD_RULE}': the classical MTMD rule of the mtmd report (frequencies spread uniformly over "
+            f"sqrt(μ) around Den Hartog's frequency of the total mass ratio μ, each damper Den Hartog's damping of "
+            f"μ/K), computed for the highest of the dampers' floors and each damper on its own floor; a stated "
+            f"rule, not an optimum.") if MTMD_RULE in res.designs else ""
+    page.table(DAMPER_HEADER, damper_rows(res),
+               caption=f"{res.k} dampers; the posterior designs are the posterior means (with a mass budget the "
+                       f"mean of the derived masses, which add up to it)." + rule)
+
+
 def write_page(res: RobustResult, folder: Path, *, dpi: int = 90, command: str = "") -> Path:
     """index.html with its figures and CSVs in ``folder``."""
     folder = Path(folder)
@@ -533,9 +748,10 @@ def write_page(res: RobustResult, folder: Path, *, dpi: int = 90, command: str =
     page.table(DESIGN_HEADER, design_table(res),
                caption=f"median over the {res.n_records} records of the per-record reduction vs no TMD; 'of the 84th "
                        f"pct.': reduction of the 84th-percentile response over the records; El Centro: the paper's record")
-    page.figure(save_figure(boxplot_figure(res.evaluation, ["El Centro posterior", "suite posterior", "literature TMD",
-                                                             "H2", "Den Hartog"]), folder, "boxplots.png", dpi=dpi),
+    page.figure(save_figure(boxplot_figure(res.evaluation, list(res.order)), folder, "boxplots.png", dpi=dpi),
                 "peak and RMS reduction per design over the records")
+    if res.k > 1:
+        damper_section(page, res)
     quantity_section(page, res.evaluation, folder, dpi=dpi)
     page.heading("Cross-validation: design on 'a', evaluate on 'b'")
     if res.cv:
@@ -549,8 +765,8 @@ def write_page(res: RobustResult, folder: Path, *, dpi: int = 90, command: str =
     for lab, df in res.posteriors.items():
         page.table(["param", "mean", "sd", "hdi 3 %", "hdi 97 %", "ess bulk", "r_hat"],
                    [[n, df.loc[n, "mean"], df.loc[n, "sd"], df.loc[n, "hdi_3%"], df.loc[n, "hdi_97%"],
-                     df.loc[n, "ess_bulk"], df.loc[n, "r_hat"]] for n in PARAM_NAMES], caption=lab)
-    page.figure(save_figure(posterior_figure(res.draws, res.designs), folder, "posteriors.png", dpi=dpi),
+                     df.loc[n, "ess_bulk"], df.loc[n, "r_hat"]] for n in res.names], caption=lab)
+    page.figure(save_figure(posterior_figure(res.draws, res.designs, res.names), folder, "posteriors.png", dpi=dpi),
                 "marginal posteriors: El Centro, the suite, each component")
     page.heading("Which records drive the suite design (arviz.loo over the records)")
     if res.loo is not None:
@@ -571,9 +787,11 @@ def write_page(res: RobustResult, folder: Path, *, dpi: int = 90, command: str =
     # CSVs
     write_table_csv(folder / "designs.csv", DESIGN_HEADER, design_table(res))
     write_table_csv(folder / "cv.csv", CV_HEADER, cv_table(res))
+    if res.k > 1:
+        write_table_csv(folder / "dampers.csv", DAMPER_HEADER, damper_rows(res))
     write_table_csv(folder / "loo.csv", ["record", "earthquake", "station", "pareto_k", "elpd_i"], loo_rows(res, 10 ** 6))
     with open(folder / "records.csv", "w", newline="") as fh:
-        w = csv.DictWriter(fh, fieldnames=list(CSV_COLUMNS))
+        w = csv.DictWriter(fh, fieldnames=list(ev.columns))
         w.writeheader()
         for row in ev.long_rows():
             w.writerow({k: (f"{v:.9g}" if isinstance(v, float) else v) for k, v in row.items()})
@@ -611,13 +829,14 @@ def run_robust(model_path=None, out_dir="reports/fema", *, single_path=None, qui
     """Load the models, run :func:`robust`, write the page into ``out_dir`` (replaced only on success)."""
     from tmd_bayes.config import default_model_path
 
-    model = load_model(model_path or Path(default_model_path()).parent / "fema_farfield.toml")
+    model = load_model(model_path or Path(default_model_path()).parent / "fema_farfield.toml", dampers_ok=True)
     if not model.is_suite:
         raise ConfigError(f"{model.path}: [record] names one record; tmd-bayes robust needs a suite ([record] suite)")
-    single = load_model(single_path)
+    single = load_model(single_path, dampers_ok=True)
     if single.is_suite:
         raise ConfigError(f"{single.path}: the single-record model must name one record, not a suite")
     check_same_building(model, single)
+    problem_of(model, single)  # a placed damper is refused here
     model.suite(progress=progress)  # a bad suite fails here, before anything runs
     s = RobustSettings.from_model(model, quick=quick, seed=seed)
     if iterations is not None:
