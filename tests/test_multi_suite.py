@@ -303,7 +303,6 @@ def _with_components(model):
 
 
 def test_robust_with_two_dampers(tmp_path):
-    from tmd_bayes.design.robust import evaluate_designs
     from tmd_bayes.inference.multi import mean_design, sample_mh_multi
     from tmd_bayes.workflows.mtmd import classical_mtmd
     from tmd_bayes.workflows.robust import (MTMD_RULE, RobustSettings, design_table, plain_words, robust,
@@ -391,3 +390,35 @@ def test_robust_with_one_damper_in_dampers_is_the_single_damper_study_bit_for_bi
     np.testing.assert_array_equal(a.draws["El Centro"], b.draws["El Centro"])
     assert design_table(a) == design_table(b) and a.elcentro == b.elcentro
     assert a.cv["designs"] == b.cv["designs"]
+
+
+
+@pytest.mark.parametrize("command, msg", [
+    (["sample", "--iterations", "50"], "suite with a placed damper"),
+    (["sample", "--sampler", "metropolis", "--draws", "5", "--tune", "5"], "suite with a placed damper"),
+    (["simulate"], "placed damper"),
+    (["robust", "--iterations", "50"], "fixed floors only"),
+])
+def test_a_placed_damper_over_a_suite_is_refused_with_exit_2(tmp_path, capsys, command, msg):
+    p = _suite_two(tmp_path)
+    p.write_text(p.read_text().replace("[dampers.low]\nfloor = 2\n", "[dampers.low]\nfloor = 2\nfloors = [1, 2, 3]\n"))
+    args = [command[0], str(p), *command[1:]]
+    if command[0] == "robust":
+        args += ["--single", str(_single_of(tmp_path, p.read_text())), "--out", str(tmp_path / "rb")]
+    assert main(args) == 2
+    err = capsys.readouterr().err
+    assert msg in err and len(err.strip().splitlines()) == 1
+    assert not (tmp_path / "rb").exists()
+
+
+def test_robust_cli_with_two_dampers_writes_the_page(tmp_path, capsys):
+    p = _suite_two(tmp_path)
+    single = _single_of(tmp_path, p.read_text())
+    out = tmp_path / "rb"
+    assert main(["robust", str(p), "--single", str(single), "--iterations", "40", "--elcentro-iterations", "40",
+                 "--out", str(out), "--no-progress"]) == 0
+    text = capsys.readouterr().out
+    assert "MTMD rule" in text and "suite posterior" in text and "NOT CONVERGED" in text
+    rows = list(csv.DictReader((out / "designs.csv").open()))
+    assert [r["design"] for r in rows] == ["none", "El Centro posterior", "suite posterior", "split", "MTMD rule"]
+    assert float(rows[3]["m_d [-]"]) == pytest.approx(0.03) and rows[3]["k_d [MN/m]"] == "3.1 / 3.3"

@@ -829,7 +829,8 @@ def load_model_dict(doc: dict, path: str | Path, *, text: str | None = None, dam
     if dampers is not None and not dampers_ok:
         what = f"has {dampers.k} dampers" if dampers.k > 1 else "places its damper (floors = ...)"
         raise ConfigError(f"{path}: [dampers] {what}; this command models one damper on a fixed floor ([tmd]) "
-                          f"so far (several or placed dampers: simulate, sample, report, bench; a study takes one damper's floor "
+                          f"so far (several or placed dampers: simulate, sample, report, bench; several on fixed floors: "
+                          f"robust; a study takes one damper's floor "
                           f"as an axis, \"tmd.floor\" = \"all\")")
     return ModelConfig(str(path), text, building, record_spec, method, substeps, floor, cases, sigma, priors,
                        sampler, {"pymc": pymc, **structure}, rho_inf, aggregate, objective, story_heights,

@@ -34,7 +34,8 @@ from tmd_bayes.physics.multi_outputs import MultiOutputs
 from tmd_bayes.physics.records import GroundMotion
 from tmd_bayes.physics.structure import MEGA, TMD, Building
 
-__all__ = ["shares", "share_fractions", "MultiLikelihood", "MultiSuiteLikelihood", "MultiPrior", "parameter_names", "initial_theta",
+__all__ = ["shares", "share_fractions", "MultiLikelihood", "MultiSuiteLikelihood", "MultiPrior", "parameter_names",
+           "initial_theta",
            "initial_step", "sample_mh_multi", "likelihood_from_model", "prior_from_model", "masses_of",
            "MultiDamperError", "SHARE_STEP", "run_names", "run_gate",
            "mean_design", "parameter_units"]

@@ -25,8 +25,8 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from tmd_bayes.inference.likelihood import STATUS_OK, Likelihood
-from tmd_bayes.inference.multi import (MultiLikelihood, MultiPrior, initial_step, initial_theta, masses_of,
-                                       parameter_names)
+from tmd_bayes.inference.multi import (MultiDamperError, MultiLikelihood, MultiPrior, initial_step, initial_theta,
+                                       masses_of, parameter_names)
 from tmd_bayes.inference.priors import JointPrior
 
 __all__ = ["PlacementLikelihood", "PlacementChain", "placement_likelihood", "run_placement_chain", "sample_placement",
@@ -162,6 +162,9 @@ def placement_likelihood(model) -> "PlacementLikelihood":
     """The :class:`PlacementLikelihood` of a model with placed dampers: its building, record, σ, substeps, mass
     budget and ``[likelihood]`` objective (what the hand-written MH and PyMC's placement Op both evaluate)."""
     ds = model.dampers
+    if model.is_suite:
+        raise MultiDamperError(f"{model.path}: [record] suite with a placed damper ([dampers.NAME] floors) is not "
+                               f"supported yet (dampers on fixed floors take a suite)")
     return PlacementLikelihood(model.building, model.record(), model.sigma, ds.k, model.substeps, ds.mass_budget,
                                objective=model.objective)
 

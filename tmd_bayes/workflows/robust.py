@@ -28,7 +28,7 @@ import numpy as np
 
 from tmd_bayes.config import ConfigError, ModelConfig, load_model
 from tmd_bayes.design.baselines import classical_tmd, h2_optimum
-from tmd_bayes.design.robust import CSV_COLUMNS, SuiteEvaluation, evaluate_designs
+from tmd_bayes.design.robust import SuiteEvaluation, evaluate_designs
 from tmd_bayes.fileio import atomic_dir
 from tmd_bayes.inference.params import PARAM_NAMES, PARAM_UNITS
 from tmd_bayes.inference.suite import POINTWISE_VAR, SuiteLikelihood, attach_pointwise
@@ -187,8 +187,8 @@ class _OneDamper:
 class _SeveralDampers(_OneDamper):
     """:func:`robust` with the K >= 2 dampers of a ``[dampers]`` suite model: θ of
     :mod:`tmd_bayes.inference.multi` (3K, or 3K - 1 with a mass budget), the K-damper suite likelihood
-    (:class:`~tmd_bayes.inference.multi.MultiSuiteLikelihood`) and MH (:func:`~tmd_bayes.inference.multi.sample_mh_multi`,
-    adapted), the El Centro posterior of the suite model's dampers and priors on the single-record model's record
+    (:class:`~tmd_bayes.inference.multi.MultiSuiteLikelihood`) and MH
+    (:func:`~tmd_bayes.inference.multi.sample_mh_multi`, adapted), the El Centro posterior of the suite model's dampers and priors on the single-record model's record
     and σ, the posterior-mean design (:func:`~tmd_bayes.inference.multi.mean_design`), the gate of
     :func:`~tmd_bayes.inference.multi.run_gate`, and as baselines the model's own designs of the set and the
     classical MTMD rule (:func:`tmd_bayes.workflows.mtmd.classical_mtmd`)."""
