@@ -242,6 +242,20 @@ def test_sample_two_dampers_over_a_suite_mh(tmp_path, capsys):
     assert isinstance(lk, MultiSuiteLikelihood)
     th = np.array([float(idata.posterior[n].values[0, -1]) for n in names])
     assert lk.evaluate(th)[0] == pytest.approx(float(idata.sample_stats["lp_data"].values[0, -1]), rel=1e-12)
+    # the report of the run: the posterior-mean design's medians over the records
+    from tmd_bayes.inference.multi import mean_design
+
+    assert main(["report", str(out), "--out", str(tmp_path / "rep")]) == 0
+    capsys.readouterr()
+    rows = list(csv.DictReader((tmp_path / "rep" / "designs.csv").open()))
+    design, _ = mean_design(idata, model.dampers)
+    tmds = model.dampers.tmds(model.building, design)
+    peaks = []
+    for rec in model.suite():
+        A, B = state_space(*independent_matrices(model.building, tmds))
+        peaks.append(np.max(np.abs(rk4_reference(A, B, rec.acc, rec.dt, 1)[:, 3])))
+    assert float(rows[0]["peak_m"]) == pytest.approx(np.median(peaks), rel=1e-9)
+    assert "record suite" in (tmp_path / "rep" / "index.html").read_text()
 
 
 def test_pymc_op_on_a_k_damper_suite_has_the_summed_exact_gradient(tmp_path):
@@ -422,3 +436,20 @@ def test_robust_cli_with_two_dampers_writes_the_page(tmp_path, capsys):
     rows = list(csv.DictReader((out / "designs.csv").open()))
     assert [r["design"] for r in rows] == ["none", "El Centro posterior", "suite posterior", "split", "MTMD rule"]
     assert float(rows[3]["m_d [-]"]) == pytest.approx(0.03) and rows[3]["k_d [MN/m]"] == "3.1 / 3.3"
+
+
+@pytest.mark.parametrize("method", ["exact", "newmark"])
+def test_simulate_two_dampers_over_a_suite_with_another_integrator(tmp_path, capsys, method):
+    from tmd_bayes.physics.simulate import simulate
+
+    p = _suite_two(tmp_path)
+    out = tmp_path / "long.csv"
+    assert main(["simulate", str(p), "--method", method, "--out", str(out)]) == 0
+    assert f"method: {method}" in capsys.readouterr().out
+    rows = list(csv.DictReader(out.open()))
+    model = load_model(p, dampers_ok=True)
+    rec = model.suite()[1]
+    r = simulate(model.building, model.damper_tmds("split"), rec, method=method)
+    row = next(x for x in rows if x["record"] == rec.name and x["design"] == "split")
+    assert float(row["peak_m"]) == pytest.approx(r.peak(), rel=1e-8)
+    assert float(row["peak_stroke_m[d2@fl2]"]) == pytest.approx(np.max(np.abs(r.quantity("stroke")[:, 1])), rel=1e-8)

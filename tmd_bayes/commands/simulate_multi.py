@@ -122,7 +122,7 @@ def run_suite_multi(args, model, out, plot, helpers) -> int:
     every damper has), the median and 84th percentile over the records of the top-floor peak and RMS, their
     reductions against no damper and every damper's peak stroke (median over the records); ``--out`` the long
     format of the single-damper suite (one row per record and design, ``design.robust.CSV_COLUMNS``) with each
-    damper's parameters and peak stroke in columns ``...[d<i>@fl<f>]``. RK4 (the rank-K path's) only."""
+    damper's parameters and peak stroke in columns ``...[d<i>@fl<f>]``; every integrator (``--method``)."""
     from tmd_bayes.design.robust import evaluate_designs
     from tmd_bayes.inference.multi import MultiSuiteLikelihood
 
@@ -135,28 +135,29 @@ def run_suite_multi(args, model, out, plot, helpers) -> int:
     if args.units or args.dt:
         raise UsageError("--units/--dt: only with --record")
     method = args.method or model.method
-    if method != "rk4":
-        raise UsageError(f"--method {method}: several dampers over a record suite run RK4 only so far")
     substeps = args.substeps if args.substeps is not None else model.substeps
     if substeps < 1:
         raise UsageError(f"--substeps {substeps}: must be >= 1")
+    rho_inf = args.rho_inf if args.rho_inf is not None else model.rho_inf
+    if not 0 <= rho_inf <= 1:
+        raise UsageError(f"--rho-inf {rho_inf:g}: must be in [0, 1]")
     names = args.tmd or ["none", *ds.case_names]
     for n in names:
         if n != "none" and n not in ds.case_names:
             raise UsageError(f"--tmd {n}: not a design of the model's {ds.k} dampers; use none or "
                              f"{', '.join(ds.case_names) or '(no design: add [dampers.NAME.cases.DESIGN])'}")
     suite = model.suite(progress=True)
-    like = MultiSuiteLikelihood(model.building, suite, model.sigma, None, substeps, floors=ds.floors,
-                                mass_budget=ds.mass_budget)
+    like = MultiSuiteLikelihood(model.building, suite, model.sigma, None, substeps, rho_inf=rho_inf,
+                                floors=ds.floors, mass_budget=ds.mass_budget)
     designs = {n: (None if n == "none" else ds.thetas(n)) for n in dict.fromkeys(names)}
-    ev = evaluate_designs(like, designs, progress=True)
+    ev = evaluate_designs(like, designs, method=method, progress=True)
     like.close()
     steps = ", ".join(f"{s:g}" for s in suite.steps)
     print(f"building: {model.building.n_floors} floors, {model.building.total_mass / TONNE:g} t; {ds.k} dampers on "
           f"floors {', '.join(str(f) for f in ds.floors)}"
           + (f" (mass budget {ds.mass_budget:g})" if ds.mass_budget is not None else "")
           + f"; suite: {suite.name} ({len(suite)} records, {suite.n:,} samples at steps {steps} s"
-          + (f", {suite.components} components, {suite.scaling}" if suite.scaling else "") + "); method: rk4"
+          + (f", {suite.components} components, {suite.scaling}" if suite.scaling else "") + f"); method: {method}"
           + (f" x{substeps}" if substeps > 1 else ""))
     shown = [n for n in ev.designs if n != "none"]
     if shown:

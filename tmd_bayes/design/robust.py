@@ -186,8 +186,9 @@ def evaluate_designs(likelihood: SuiteLikelihood, designs, *, method: str = "rk4
         Its building, damper floor, substeps and records (the aggregate plays no part). A
         :class:`~tmd_bayes.inference.multi.MultiSuiteLikelihood` (several dampers): its floors; each design is
         then K rows (m_d fraction, k_d MN/m, c_d MN·s/m), its response the dense RK4 map of building + K dampers
-        (:func:`tmd_bayes.physics.multi_outputs.multi_histories`, the rank-K path's fallback RK4), and the
-        evaluation has every damper's peak stroke (``strokes``, ``damper_labels``).
+        (:func:`tmd_bayes.physics.multi_outputs.multi_histories`, the rank-K path's fallback RK4; another
+        ``method``: :func:`~tmd_bayes.physics.simulate.simulate` of building + K dampers), and the evaluation has
+        every damper's peak stroke (``strokes``, ``damper_labels``).
     designs : dict name -> θ (m_d fraction, k_d MN/m, c_d MN·s/m) or None
         ``"none"`` (no damper) is added first when missing.
     method : {"rk4", "exact"}
@@ -219,16 +220,20 @@ def evaluate_designs(likelihood: SuiteLikelihood, designs, *, method: str = "rk4
     for d in it:
         th = items[d][1]
         if multi:
-            if method != "rk4":
-                raise ValueError(f"evaluate_designs: several dampers run RK4 only, got method {method!r}")
             tmds = None if th is None else likelihood.tmds(th)
 
             def one_multi(i, tmds=tmds):
-                out, st = multi_histories(likelihood.building, tmds, recs[i],
-                                          ["top_displacement", "drift", "acceleration"]
-                                          + ([] if tmds is None else ["stroke"]), substeps=likelihood.substeps)
-                if st != STATUS_OK:
-                    return None
+                qs = ["top_displacement", "drift", "acceleration"] + ([] if tmds is None else ["stroke"])
+                if method == "rk4":
+                    out, st = multi_histories(likelihood.building, tmds, recs[i], qs, substeps=likelihood.substeps)
+                    if st != STATUS_OK:
+                        return None
+                else:  # another integrator of building + K dampers
+                    r = simulate(likelihood.building, tmds, recs[i], method=method, substeps=likelihood.substeps,
+                                 rho_inf=likelihood.rho_inf)
+                    if not r.stable:
+                        return None
+                    out = {q: r.quantity(q) for q in qs}
                 pk = {q: np.max(np.abs(out[q]), axis=0) for q in out}
                 st_k = pk["stroke"] if tmds is not None else np.full(likelihood.k, np.nan)
                 return out["top_displacement"][:, 0], pk["drift"], pk["acceleration"], st_k

@@ -85,6 +85,34 @@ def _marginals_and_floors(idata, cont, tables):
     return fig
 
 
+class _Medians:
+    """The median peak and RMS over a suite's records, with the methods of a Response that the report reads."""
+
+    def __init__(self, peak, rms):
+        self._peak, self._rms = float(peak), float(rms)
+        self.stable = bool(np.isfinite(self._peak))
+
+    def peak(self):
+        return self._peak
+
+    def rms(self):
+        return self._rms
+
+
+def _suite_medians(model, th):
+    """(the suite, no damper's medians, the design's medians) over the records of a K-damper suite model
+    (:func:`tmd_bayes.design.robust.evaluate_designs`, RK4)."""
+    from tmd_bayes.design.robust import evaluate_designs
+    from tmd_bayes.inference.multi import MultiSuiteLikelihood
+
+    like = MultiSuiteLikelihood.from_model(model)
+    ev = evaluate_designs(like, {"posterior mean": th})
+    like.close()
+    base, row = ev.summary()
+    return (model.suite(), _Medians(base["peak_median_m"], base["rms_median_m"]),
+            _Medians(row["peak_median_m"], row["rms_median_m"]))
+
+
 def write_multi_report(idata, out_dir, *, run_name: str = "run", model=None, dpi: int = 90):
     """Write ``index.html``, ``summary.csv``, ``designs.csv`` (and ``floors.csv`` for placed dampers) and the
     PNG figures of a K-damper or placement run into ``out_dir`` (written in a temporary place and moved there
@@ -135,8 +163,10 @@ def write_multi_report(idata, out_dir, *, run_name: str = "run", model=None, dpi
             page.banner(gate.headline("the numbers below") + (" " + adv if adv else ""))
         units = parameter_units(cont)
         page.para(f"Sampler {sampler}, {idata.posterior.sizes['chain']} chain(s) x "
-                  f"{idata.posterior.sizes['draw']:,} stored draws, seed {a.get('seed', '?')}, record "
-                  f"{model.record().name}, σ_data {model.sigma:g} m. {ds.k} damper(s): "
+                  f"{idata.posterior.sizes['draw']:,} stored draws, seed {a.get('seed', '?')}, "
+                  + (f"record suite {model.suite().name} ({len(model.suite())} records, aggregate "
+                     f"'{model.aggregate}')" if model.is_suite else f"record {model.record().name}")
+                  + f", σ_data {model.sigma:g} m. {ds.k} damper(s): "
                   + ", ".join(f"{d.name} on " + (f"one of floors {', '.join(map(str, d.candidates))}"
                                                  if d.candidates else f"floor {d.floor}") for d in ds.dampers)
                   + (f"; mass budget {ds.mass_budget:g} of the building's mass, shared by Dirichlet("
@@ -176,9 +206,12 @@ def write_multi_report(idata, out_dir, *, run_name: str = "run", model=None, dpi
                 page.para(txt if gate.earned else "Not a finding (the chains fail the gate): " + txt)
 
         page.heading("Posterior-mean design", 2)
-        record = model.record()
-        base = simulate(model.building, None, record, substeps=model.substeps)
-        r = simulate(model.building, ds.tmds(model.building, th, fl), record, substeps=model.substeps)
+        if model.is_suite:
+            record, base, r = _suite_medians(model, th)
+        else:
+            record = model.record()
+            base = simulate(model.building, None, record, substeps=model.substeps)
+            r = simulate(model.building, ds.tmds(model.building, th, fl), record, substeps=model.substeps)
         rows = [[d.name, str(f), float(t[0]), float(t[1]), float(t[2])] for d, f, t in zip(ds.dampers, fl, th)]
         page.table(["damper", "floor", "m_d", "k_d [MN/m]", "c_d [MN·s/m]"], rows,
                    caption="each damper's posterior-mean m_d, k_d, c_d"
@@ -191,7 +224,12 @@ def write_multi_report(idata, out_dir, *, run_name: str = "run", model=None, dpi
                             repr(float(r.peak())) if r.stable else "", repr(float(r.rms())) if r.stable else ""])
             w.writerow(["none", "", "", "", "", repr(float(base.peak())), repr(float(base.rms()))])
         files.append("designs.csv")
-        if r.stable:
+        if model.is_suite:
+            txt = (f"Top floor over the {len(model.suite())} records of {record.name} (medians over the records; "
+                   f"designs.csv holds them): peak {r.peak():.4f} m ({change_words(r.peak(), base.peak())} than no "
+                   f"damper's {base.peak():.4f} m), RMS {r.rms():.4f} m ({change_words(r.rms(), base.rms())} than "
+                   f"{base.rms():.4f} m).")
+        elif r.stable:
             txt = (f"Top floor under {record.name}: peak {r.peak():.4f} m ({change_words(r.peak(), base.peak())} "
                    f"than no damper's {base.peak():.4f} m), RMS {r.rms():.4f} m ({change_words(r.rms(), base.rms())} "
                    f"than {base.rms():.4f} m).")
