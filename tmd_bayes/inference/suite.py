@@ -22,6 +22,10 @@ first), one compiled call per group without the GIL. Other engines, and any θ w
 evaluate each record on its own ``Likelihood`` on a persistent thread pool over the same groups. The answer
 does not depend on the number of threads (each record's term is computed alone and the terms are summed in
 record order).
+
+Several dampers: :class:`tmd_bayes.inference.multi.MultiSuiteLikelihood` is this class over one K-damper
+likelihood per record (the hooks ``_member``, ``in_support``, ``_member_grad``, ``n_params``); the aggregation,
+the per-record terms, the thread pool and the gradient's sum over the records are this class's.
 """
 
 from __future__ import annotations

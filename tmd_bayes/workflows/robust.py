@@ -13,6 +13,11 @@ Stages (each prints a line; the samplers and the suite loading show tqdm bars on
    reduction per record (box plots, record-by-record table), median and 84th percentile over the records.
 
 The posterior design is the posterior mean (the mode-bin pick of the paper is noisy on a broad posterior).
+
+Several dampers (a ``[dampers]`` suite model with K >= 2 dampers on fixed floors): the same stages with the
+K-damper posteriors and designs, the model's own designs of the set and the classical MTMD rule instead of the
+single damper's literature TMD, H2 and Den Hartog (:class:`_SeveralDampers`); one damper (``[tmd]``, or
+``[dampers]`` with one damper on a fixed floor) runs exactly the single-damper calls (:class:`_OneDamper`).
 Compute functions return data; :func:`write_page` only writes the page.
 """
 
