@@ -104,6 +104,34 @@ def test_k_damper_suite_gradient_is_the_weighted_sum_and_matches_finite_differen
     assert L.loglike_and_grad(-theta)[2] == STATUS_OUT_OF_SUPPORT
 
 
+def test_the_shared_eigen_solve_is_bit_identical_to_each_records_own_path_fallbacks_included():
+    from tmd_bayes.physics.fast_multi_suite import FastMultiSuite
+
+    suite = _records()
+    floors = (6, 3)
+    L = MultiSuiteLikelihood(B6, suite, 0.05, aggregate="sum", threads=2, floors=floors)
+    singles = [MultiLikelihood(B6, r, floors, 0.05) for r in suite]
+    mt = B6.total_mass
+    thetas = [np.array([0.012, 1.7, 0.09, 0.018, 2.1, 0.12]),
+              np.array([0.02, 0.5 * mt / 1e6 / 180, 0.5, 0.01, 1.9, 0.1]),   # overdamped on its own: the fallback
+              np.array([0.0005, 40.0, 0.01, 0.01, 1.9, 0.1])]               # a stiff, light damper: RK4-unstable
+    seen = set()
+    for th in thetas:
+        fs = FastMultiSuite(B6, tuple(suite), floors)
+        shared = fs.sumsq(L.members[0].theta_si(th))
+        own = [m.evaluate(th) for m in singles]
+        pw, st = L.pointwise(th)
+        first_bad = next((s for _, s in own if s != STATUS_OK), STATUS_OK)
+        assert st == first_bad
+        if st == STATUS_OK:
+            np.testing.assert_array_equal(pw, [v for v, _ in own])  # bit for bit
+        seen.add("fallback" if shared is None else int(np.max(shared[0])))
+        assert L.evaluate(th)[0] == (sum(v for v, _ in own) if st == STATUS_OK else -np.inf)
+    assert seen == {0, "fallback", 2}  # the shared path, the fallback and an RK4-unstable record were all met
+    tot, sts = L.loglike_batch(np.vstack(thetas))
+    assert tot[0] == L.evaluate(thetas[0])[0] and sts[2] == 2
+
+
 def test_with_suite_keeps_the_dampers():
     suite = _records()
     L = MultiSuiteLikelihood(B6, suite, 0.2, floors=(6, 3), mass_budget=0.03)

@@ -30,6 +30,7 @@ from tmd_bayes.inference.likelihood import STATUS_NONFINITE, STATUS_OK, STATUS_O
 from tmd_bayes.inference.priors import JointPrior
 from tmd_bayes.inference.suite import SuiteLikelihood
 from tmd_bayes.physics.fast_multi import FastMultiModel
+from tmd_bayes.physics.fast_multi_suite import FastMultiSuite
 from tmd_bayes.physics.multi_outputs import MultiOutputs
 from tmd_bayes.physics.records import GroundMotion
 from tmd_bayes.physics.structure import MEGA, TMD, Building
@@ -280,7 +281,10 @@ class MultiSuiteLikelihood(SuiteLikelihood):
     records, the gradient summed over the records).
 
     θ is :class:`MultiLikelihood`'s (3K, or 3K - 1 with ``mass_budget``); ``floors`` the dampers' 1-based floors.
-    ``tmd_floor`` and ``engine`` play no part (every record runs the rank-K path); the method is RK4.
+    ``tmd_floor`` and ``engine`` play no part (every record runs the rank-K path); the method is RK4. One
+    θ costs one rank-K eigen-solve shared by every record (:attr:`fast_multi`), then each record's recurrence
+    at its own step, bit-identical to the record's own :class:`MultiLikelihood`; where the modal path gives up
+    each record runs its own :class:`MultiLikelihood` (its dense fallback).
     """
 
     floors: tuple = ()
@@ -320,10 +324,33 @@ class MultiSuiteLikelihood(SuiteLikelihood):
     def _member_grad(self, i, theta, check_stability):
         return self.members[i].loglike_and_grad(theta)
 
+    _shared_solve = True
+
     @property
     def fast_suite(self):
-        """None: each record runs its own rank-K fast path (:class:`MultiLikelihood`)."""
+        """None: the single damper's shared path does not apply (see :meth:`_fast_terms`)."""
         return None
+
+    @property
+    def fast_multi(self) -> FastMultiSuite:
+        """The rank-K path over all records with one eigen-solve per θ
+        (:class:`~tmd_bayes.physics.fast_multi_suite.FastMultiSuite`), built on first use."""
+        fs = self.__dict__.get("_fast")
+        if fs is None:
+            fs = FastMultiSuite(self.building, tuple(self.suite), self.floors, self.substeps)
+            object.__setattr__(self, "_fast", fs)
+        return fs
+
+    def _fast_terms(self, t):
+        """Each record's unweighted log-likelihood with one rank-K eigen-solve for all records (bit-identical to
+        each record's own :class:`MultiLikelihood`): (ll (R,), status (R,)), or None when the modal path gives
+        up for θ (each record then runs its own fast path and dense fallback)."""
+        out = self.fast_multi.sumsq(self.members[0].theta_si(t), self.map_records)
+        if out is None:
+            return None
+        status, ss = out
+        ll = -ss / (2.0 * self.sigma * self.sigma)
+        return ll, status
 
     def tmd(self, theta):
         raise TypeError("MultiSuiteLikelihood: several dampers; use tmds()")

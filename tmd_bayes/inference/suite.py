@@ -116,6 +116,9 @@ class SuiteLikelihood:
     # ---- what a suite over other members changes (tmd_bayes.inference.multi.MultiSuiteLikelihood: K dampers)
     #: length of θ
     n_params = 3
+    #: True when :meth:`_fast_terms` shares one eigen-solve between the records without :attr:`fast_suite`
+    #: (then :meth:`pointwise_batch` goes row by row through :meth:`pointwise`, as with the fast suite)
+    _shared_solve = False
 
     def _member(self, record):
         """The likelihood of one record."""
@@ -278,7 +281,7 @@ class SuiteLikelihood:
     def pointwise_batch(self, thetas) -> tuple[np.ndarray, np.ndarray]:
         """Rows of ``thetas`` (B, d) -> (terms (B, R), status (B,) int8); rows not OK are -inf."""
         t = np.asarray(thetas, dtype=float).reshape(-1, self.n_params)
-        if self.fast_suite is not None:
+        if self.fast_suite is not None or self._shared_solve:
             # row by row on the shared eigen-solve (one per θ instead of one per θ and record)
             R = len(self.members)
             ll = np.empty((t.shape[0], R))
