@@ -18,7 +18,9 @@ def register(sub):
                        description="The suite posterior; El Centro's posterior design, the suite's, the literature "
                                    "TMD, H2 and Den Hartog on every record (box plots, record-by-record table); a "
                                    "cross-validation (design on the 'a' components, evaluate on 'b'); arviz.loo over "
-                                   "the records. Writes DIR/index.html with figures and CSVs.")
+                                   "the records. A [dampers] suite model (dampers on fixed floors): the K-damper "
+                                   "posteriors, the model's designs of the set and the classical MTMD rule. Writes "
+                                   "DIR/index.html with figures and CSVs.")
     p.add_argument("model", nargs="?", default=None, metavar="MODEL.toml",
                    help="suite model file (default: models/fema_farfield.toml)")
     p.add_argument("--single", metavar="MODEL.toml", default=None,
