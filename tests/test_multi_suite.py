@@ -483,8 +483,7 @@ def test_simulate_two_dampers_over_a_suite_with_another_integrator(tmp_path, cap
     assert float(row["peak_stroke_m[d2@fl2]"]) == pytest.approx(np.max(np.abs(r.quantity("stroke")[:, 1])), rel=1e-8)
 
 
-@pytest.mark.parametrize("sample", [False, pytest.param(True, marks=pytest.mark.slow)])
-def test_one_damper_in_dampers_over_a_suite_simulates_and_samples_as_tmd_bit_for_bit(tmp_path, capsys, sample):
+def test_one_damper_in_dampers_over_a_suite_simulates_and_samples_as_tmd_bit_for_bit(tmp_path, capsys):
     import arviz as az
     from test_suites import _short_at2
 
@@ -498,16 +497,12 @@ def test_one_damper_in_dampers_over_a_suite_simulates_and_samples_as_tmd_bit_for
         p.write_text(head + section + tail)
         assert main(["simulate", str(p), "--out", str(tmp_path / f"{label}.csv")]) == 0
         texts[label] = capsys.readouterr().out
-        if not sample:
-            continue
         assert main(["sample", str(p), "--iterations", "60", "--processes", "1", "--no-progress",
                      "--out", str(tmp_path / f"{label}.nc")]) == 0
         capsys.readouterr()
         runs[label] = az.from_netcdf(tmp_path / f"{label}.nc")
     assert (tmp_path / "tmd.csv").read_text() == (tmp_path / "dampers.csv").read_text()
     assert texts["tmd"].splitlines()[1:-1] == texts["dampers"].splitlines()[1:-1]
-    if not sample:
-        return
     a, b = runs["tmd"], runs["dampers"]
     for n in ("m_d", "k_d", "c_d"):
         np.testing.assert_array_equal(a.posterior[n].values, b.posterior[n].values)
