@@ -18,7 +18,9 @@ def register(sub):
                        description="The suite posterior; El Centro's posterior design, the suite's, the literature "
                                    "TMD, H2 and Den Hartog on every record (box plots, record-by-record table); a "
                                    "cross-validation (design on the 'a' components, evaluate on 'b'); arviz.loo over "
-                                   "the records. Writes DIR/index.html with figures and CSVs.")
+                                   "the records. A [dampers] suite model (dampers on fixed floors): the K-damper "
+                                   "posteriors, the model's designs of the set and the classical MTMD rule. Writes "
+                                   "DIR/index.html with figures and CSVs.")
     p.add_argument("model", nargs="?", default=None, metavar="MODEL.toml",
                    help="suite model file (default: models/fema_farfield.toml)")
     p.add_argument("--single", metavar="MODEL.toml", default=None,
@@ -56,8 +58,9 @@ def run(args: argparse.Namespace) -> int:
     check_dpi(args.dpi)
     if args.iterations is not None:  # a few suite posteriors are held at once
         require_memory(4 * 2 * args.iterations * BYTES_PER_DRAW_MH, f"--iterations {args.iterations}")
-    inputs = load_model(args.model or Path(default_model_path()).parent / "fema_farfield.toml").input_files()
-    inputs += load_model(args.single).input_files()
+    inputs = load_model(args.model or Path(default_model_path()).parent / "fema_farfield.toml",
+                        dampers_ok=True).input_files()
+    inputs += load_model(args.single, dampers_ok=True).input_files()
     if args.out is None:
         Path(DEFAULT_OUT).parent.mkdir(parents=True, exist_ok=True)
     out = check_out_dir(Path(args.out or DEFAULT_OUT), inputs=inputs)
