@@ -851,7 +851,7 @@ def _read_damper_set(path, doc, building, sampler, priors):
     return dataclasses.replace(ds, dampers=specs)
 
 
-def model_from_text(text: str, path: str | Path) -> ModelConfig:
+def model_from_text(text: str, path: str | Path, *, dampers_ok: bool = False) -> ModelConfig:
     """The model whose file text is ``text``, as if it were read from ``path`` (which need not exist any more).
 
     For a run whose model file has moved or gone (``tmd-bayes sample --resume``, reports): the run file stores
@@ -860,7 +860,7 @@ def model_from_text(text: str, path: str | Path) -> ModelConfig:
     Raises
     ------
     ConfigError
-        As :func:`load_model`, naming ``path`` "(as stored in the run)".
+        As :func:`load_model`, naming ``path`` "(as stored in the run)"; ``dampers_ok`` as there.
     """
     import dataclasses
     import tempfile
@@ -870,7 +870,7 @@ def model_from_text(text: str, path: str | Path) -> ModelConfig:
         tmp = Path(d) / (path.name or "model.toml")
         tmp.write_text(text, encoding="utf-8")
         try:
-            model = load_model(tmp)
+            model = load_model(tmp, dampers_ok=dampers_ok)
         except ConfigError as e:
             raise ConfigError(str(e).replace(str(tmp), f"{path} (as stored in the run)")) from None
     return dataclasses.replace(model, path=str(path))

@@ -6,7 +6,6 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import math
-import signal
 import sys
 
 import numpy as np
@@ -321,33 +320,23 @@ def print_gate(gate, command: str) -> None:
 
 
 def _until_converged(args, result, summary):
-    """Rounds of ``--until-converged``: rerun at the gate's advised length while it fails and the budget lasts."""
-    budget = args.budget
-    first = None
-    while summary.gate is not None and not summary.gate.converged:
-        g = summary.gate
-        n = g.iterations_advised
-        first = first or g.iterations
-        limit = budget if budget is not None else 20 * int(first or 0)
-        if not n or min(n, limit) <= int(g.iterations or 0):
-            print(f"--until-converged: the gate asks for {n:,} {'iterations' if g.sampler == 'mh' else 'draws'} per "
-                  f"chain; the budget of {limit:,} is used up; stopping here (raise --budget to go on)")
-            break
-        if n > limit:
-            print(f"--until-converged: the gate asks for {n:,} per chain, more than the budget of {limit:,}: a last "
-                  f"round at the budget")
-            n = limit
-        over = {"iterations": n} if g.sampler == "mh" else {"draws": n}
-        if g.sampler == "mh" and g.adapt is False:
-            over["adapt"] = True
-        print(f"--until-converged: not converged ({'; '.join(g.problems())}); running again with "
-              + ", ".join(f"{k} = {v}" for k, v in over.items()))
-        args = argparse.Namespace(**{**vars(args), **over})
-        result = run_sample(request_from_args(args), announce=announce)
-        if not result.finished or result.pymc_short:
-            return args, result, None
-        summary = summarise(result, bins=args.bins)
-    return args, result, summary
+    """Rounds of ``--until-converged``: rerun at the gate's advised length while it fails and the budget lasts
+    (:func:`tmd_bayes.workflows.sampling.converge_rounds`)."""
+    from tmd_bayes.workflows.sampling import converge_rounds
+
+    now = {"args": args, "result": result, "summary": summary}
+
+    def rerun(over):
+        a = argparse.Namespace(**{**vars(now["args"]), **over})
+        r = run_sample(request_from_args(a), announce=announce)
+        now.update(args=a, result=r, summary=None)
+        if not r.finished or r.pymc_short:
+            return None
+        now["summary"] = summarise(r, bins=a.bins)
+        return now["summary"].gate
+
+    converge_rounds(summary.gate, args.budget, rerun)
+    return now["args"], now["result"], now["summary"]
 
 
 def run(args: argparse.Namespace) -> int:
@@ -358,15 +347,21 @@ def run(args: argparse.Namespace) -> int:
         raise UsageError(f"--budget {args.budget}: must be >= 1")
     if args.until_converged and args.resume:
         raise UsageError("--until-converged starts new runs; it cannot be combined with --resume")
+    peek = None
     if not args.resume:
         from tmd_bayes.config import load_model
 
         peek = load_model(args.model, dampers_ok=True)
-        if peek.dampers is not None:  # two or more dampers ([dampers])
-            from tmd_bayes.commands.sample_multi import run_multi
+    else:  # a checkpoint of several or placed dampers resumes there
+        from tmd_bayes.inference.checkpoint import read_checkpoint
+        from tmd_bayes.workflows.sampling_multi import is_multi_checkpoint
 
-            return run_multi(args, peek, print_summary, print_sampler_stats,
-                             lambda g: print_gate(g, advice_command(getattr(args, "argv", None))))
+        multi = is_multi_checkpoint(read_checkpoint(args.resume))
+    if (peek is not None and peek.dampers is not None) or (peek is None and multi):  # [dampers]
+        from tmd_bayes.commands.sample_multi import run_multi
+
+        return run_multi(args, peek, print_summary, print_sampler_stats,
+                         lambda g: print_gate(g, advice_command(getattr(args, "argv", None))))
     result = run_sample(request_from_args(args), announce=announce)
     summary = None
     if args.until_converged and result.finished and not result.pymc_short:
@@ -374,12 +369,9 @@ def run(args: argparse.Namespace) -> int:
         args, result, summary = _until_converged(args, result, summary)
     plan, out = result.plan, result.plan.out
     if not result.finished:
-        name = signal.Signals(result.signum).name
-        where = ", ".join(str(i) for i in result.iterations_done)
-        msg = (f"checkpoint written to {out}; continue with: tmd-bayes sample --resume {out}" if out is not None
-               else "nothing saved (no --out RUN.nc)")
-        print(f"tmd-bayes sample: {name}: stopped at iteration {where} of {plan.settings.iterations}; {msg}",
-              file=sys.stderr)
+        from tmd_bayes.workflows.sampling import stopped_text
+
+        print(stopped_text(result.signum, result.iterations_done, plan.settings.iterations, out), file=sys.stderr)
         return 128 + int(result.signum)
     if result.pymc_short:
         got, want = result.pymc_short

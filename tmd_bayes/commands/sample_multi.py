@@ -16,73 +16,152 @@ from tmd_bayes.fileio import RUN, check_output_path
 __all__ = ["run_multi", "UNSUPPORTED"]
 
 #: options of ``sample`` that several dampers do not take yet (option -> what it is)
-UNSUPPORTED = {"resume": "--resume", "scheduler": "--scheduler", "prior_only_acceptance": "--prior-only-acceptance",
-               "keep_accepted_only": "--keep-accepted-only", "checkpoint_seconds": "--checkpoint-seconds",
-               "bins": "--bins", "until_converged": "--until-converged"}
+UNSUPPORTED = {"scheduler": "--scheduler", "prior_only_acceptance": "--prior-only-acceptance",
+               "keep_accepted_only": "--keep-accepted-only", "bins": "--bins"}
 
 
 def run_multi(args, model, print_summary, print_sampler_stats, print_gate=None) -> int:
     """Sample ``model`` (two or more dampers, or placed ones) with the options of ``tmd-bayes sample``;
     ``print_summary``, ``print_sampler_stats`` and ``print_gate`` (gate -> None: the verdict and the command
     that fixes the run) are :mod:`tmd_bayes.commands.sample`'s (handed in so that the two modules do not import
-    each other)."""
-    from tmd_bayes.inference.multi import parameter_names, sample_mh_multi
-    from tmd_bayes.inference.runfile import save_run
-
+    each other). ``model`` is None with ``--resume`` (the run file holds it)."""
     shows = (print_summary, print_sampler_stats, print_gate or (lambda g: print(g.headline() or "gate passed")))
 
-    ds = model.dampers
     for key, opt in UNSUPPORTED.items():
         if getattr(args, key, None):
             raise UsageError(f"{opt}: not available with several dampers yet")
-    if args.checkpoint_every:
-        raise UsageError("--checkpoint-every: not available with several dampers yet")
     if args.sampler == "mh" and args.init not in (None, "paper"):
         raise UsageError(f"--init {args.init}: several dampers start every chain at the dampers' initial values "
                          f"(--init paper) so far")
-    out = check_output_path(args.out, "--out", kind=RUN, inputs=model.input_files()) if args.out else None
     if args.sampler != "mh":
+        if args.until_converged:
+            raise UsageError(f"--until-converged: with several dampers the hand-written MH only so far (not "
+                             f"--sampler {args.sampler})")
+        out = check_output_path(args.out, "--out", kind=RUN, inputs=model.input_files()) if args.out else None
         return _run_pymc(args, model, out, shows)
-    if ds.placed:
-        return _run_placement(args, model, out, shows)
-    names = parameter_names(ds)
-    print(f"Metropolis-Hastings with {ds.k} dampers on floors {', '.join(str(f) for f in ds.floors)} "
-          f"({len(names)} parameters: {', '.join(names)})"
-          + (f"; mass budget {ds.mass_budget:g} shared by Dirichlet({ds.share_concentration:g}) shares"
-             if ds.mass_budget is not None else ""))
-    t0 = time.perf_counter()
-    idata = sample_mh_multi(model, chains=args.chains, iterations=args.iterations, burn=args.burn, thin=args.thin,
-                            seed=args.seed, adapt=args.adapt, processes=args.processes,
-                            progress=not args.no_progress)
-    print(f"sampling wall time: {time.perf_counter() - t0:.1f} s")
-    earned = _summary_and_gate(idata, model, shows)
-    _print_design(model, idata, earned)
-    if out is not None:
-        save_run(idata, out)
-        print(f"wrote {out}")
+    return _run_mh(args, model, shows)
+
+
+def _request(args, **over):
+    """The parsed options as a :class:`tmd_bayes.workflows.sampling.SampleRequest` (``over`` replaces some)."""
+    import dataclasses
+
+    from tmd_bayes.workflows.sampling import SampleRequest
+
+    v = {**vars(args), **over}
+    return SampleRequest(**{f.name: v.get(f.name) for f in dataclasses.fields(SampleRequest) if f.name != "progress"},
+                         progress=not v.get("no_progress"))
+
+
+def _announce(plan) -> None:
+    """The run's header (K dampers or placement), and where a resumed run continues."""
+    ds, spec = plan.model.dampers, plan.spec
+    for note in plan.notes:
+        print(note)
+    s = spec.settings
+    if spec.placement:
+        placed = {d.name: d.candidates for d in ds.dampers if d.candidates is not None}
+        print("Metropolis-Hastings with the floor as a parameter: " + "; ".join(
+            f"damper {n} on one of floors {', '.join(map(str, c))}" for n, c in placed.items())
+            + " (uniform prior over them; floor moves and random-walk moves in the damper parameters)")
+    else:
+        print(f"Metropolis-Hastings with {ds.k} dampers on floors {', '.join(str(f) for f in ds.floors)} "
+              f"({len(spec.names)} parameters: {', '.join(spec.names)})"
+              + (f"; mass budget {ds.mass_budget:g} shared by Dirichlet({ds.share_concentration:g}) shares"
+                 if ds.mass_budget is not None else ""))
+    print(f"{plan.chains} chain(s) x {s.iterations} iterations, burn-in {s.burn:g} ({s.n_burn}), thin {s.thin}, "
+          f"seed {plan.seed}" + (", adapt" if s.adapt else ""))
+    ck = plan.checkpoint
+    if ck is not None:
+        print(f"resuming {ck.path} at iteration " + ", ".join(str(i) for i in ck.iterations_done)
+              + f" of {s.iterations}")
+
+
+def _run_mh(args, model, shows) -> int:
+    """The hand-written MH on K dampers or with placed dampers (:mod:`tmd_bayes.workflows.sampling_multi`):
+    checkpointed to ``--out`` (``--checkpoint-every``, ``--checkpoint-seconds``, on SIGINT/SIGTERM/SIGHUP),
+    ``--resume``, ``--until-converged``; then the gate, summary, floor posterior and posterior-mean design."""
+    from tmd_bayes.workflows.sampling import converge_rounds, stopped_text
+    from tmd_bayes.workflows.sampling_multi import plan_multi, run_multi_sample
+
+    req = _request(args)
+    plan = plan_multi(req, model)
+    if plan.spec.placement and args.adapt:
+        raise UsageError("--adapt: not available when floors are sampled (placement) yet")
+    _announce(plan)
+    res = run_multi_sample(plan, req)
+    if not res.finished:
+        print(stopped_text(res.signum, res.iterations_done, plan.spec.settings.iterations, plan.out),
+              file=sys.stderr)
+        return 128 + int(res.signum)
+    df, gate = _gate(res.idata, plan.model)
+    if args.until_converged:
+        now = {"res": res, "df": df}
+
+        def rerun(over):
+            r_plan = plan_multi(_request(args, **over), plan.model)
+            _announce(r_plan)
+            r = run_multi_sample(r_plan, req)
+            now["res"] = r
+            if not r.finished:
+                return None
+            now["df"], g = _gate(r.idata, r_plan.model)
+            return g
+
+        gate = converge_rounds(gate, args.budget, rerun)
+        res, df = now["res"], now["df"]
+        if gate is None:
+            print(stopped_text(res.signum, res.iterations_done, res.plan.spec.settings.iterations, res.plan.out),
+                  file=sys.stderr)
+            return 128 + int(res.signum)
+    plan, idata = res.plan, res.idata
+    print(f"sampling wall time: {res.wall:.1f} s")
+    _print_summary_and_gate(idata, df, gate, shows)
+    if plan.spec.placement:
+        a = idata.posterior.attrs
+        print("acceptance per chain: damper-parameter moves " + ", ".join(
+            f"{x:.3f}" for x in np.atleast_1d(a["acceptance_rate"])) + "; floor moves " + ", ".join(
+            f"{x:.3f}" for x in np.atleast_1d(a["floor_acceptance_rate"])))
+        print()
+        _print_floors(plan.model, idata, gate.earned, plan.plot)
+    _print_design(plan.model, idata, gate.earned)
+    if plan.out is not None:
+        print(f"wrote {plan.out}")
+        if plan.plot is not None:
+            print(f"wrote {plan.plot}")
     return 0
 
 
-def _summary_and_gate(idata, model, shows) -> bool:
-    """Print the convergence gate's verdict (first: what follows is not a finding when it fails), the ArviZ
-    summary and the sampler's statistics of a K-damper or placement run; True when the gate passes."""
+def _gate(idata, model):
+    """(ArviZ summary, convergence gate) of a K-damper or placement run."""
     import arviz as az
 
     from tmd_bayes.inference.multi import run_gate, run_names
 
-    print_summary, print_sampler_stats, print_gate = shows
     ds = model.dampers
     cont, floors = run_names(ds)
     show = list(cont) + ([f"m_d_{d.name}" for d in ds.dampers] if ds.mass_budget is not None else []) + \
         [f for f in floors if f in idata.posterior]
     df = az.summary(idata, var_names=show, kind="all", hdi_prob=0.94, round_to="none")
-    gate = run_gate(idata, model, summary=df)
+    return df, run_gate(idata, model, summary=df)
+
+
+def _print_summary_and_gate(idata, df, gate, shows) -> None:
+    """The gate's verdict (first: what follows is not a finding when it fails), the summary, the statistics."""
+    print_summary, print_sampler_stats, print_gate = shows
     print()
     print_gate(gate)
     print_summary(df)
     print()
     print_sampler_stats(idata)
     print()
+
+
+def _summary_and_gate(idata, model, shows) -> bool:
+    """Print the convergence gate's verdict, the ArviZ summary and the sampler's statistics of a K-damper or
+    placement run; True when the gate passes."""
+    df, gate = _gate(idata, model)
+    _print_summary_and_gate(idata, df, gate, shows)
     return gate.earned
 
 
@@ -114,14 +193,9 @@ def _print_design(model, idata, earned: bool) -> None:
 
 def _floor_chart_path(model, out):
     """RUN.floors.png beside ``--out RUN.nc`` for a placement run (checked before sampling), else None."""
-    from pathlib import Path
+    from tmd_bayes.workflows.sampling_multi import floor_chart_path
 
-    from tmd_bayes.fileio import PNG
-
-    if out is None or not model.dampers.placed:
-        return None
-    return check_output_path(str(Path(out).with_suffix(".floors.png")), "--out (its floor bar chart)", kind=PNG,
-                             inputs=model.input_files())
+    return floor_chart_path(model, out)
 
 
 def _print_floors(model, idata, earned: bool, plot) -> None:
@@ -141,39 +215,6 @@ def _print_floors(model, idata, earned: bool, plot) -> None:
         fig = plot_floor_posterior(tables, title=f"placement posterior ({model.record().name})")
         with atomic_path(plot) as tmp:
             fig.savefig(tmp, dpi=110, format="png")
-
-
-def _run_placement(args, model, out, shows) -> int:
-    """The floors of the placed dampers as discrete parameters (:mod:`tmd_bayes.inference.placement`): summary,
-    the floor posterior per placed damper (table; with ``--out RUN.nc`` also a bar chart RUN.floors.png)."""
-    from tmd_bayes.inference.placement import sample_placement
-    from tmd_bayes.inference.runfile import save_run
-
-    ds = model.dampers
-    if args.adapt or args.processes is not None:
-        raise UsageError("--adapt/--processes: not available when floors are sampled (placement) yet")
-    plot = _floor_chart_path(model, out)
-    placed = {d.name: d.candidates for d in ds.dampers if d.candidates is not None}
-    print("Metropolis-Hastings with the floor as a parameter: " + "; ".join(
-        f"damper {n} on one of floors {', '.join(map(str, c))}" for n, c in placed.items())
-        + " (uniform prior over them; floor moves and random-walk moves in the damper parameters)")
-    t0 = time.perf_counter()
-    idata = sample_placement(model, chains=args.chains, iterations=args.iterations, burn=args.burn, thin=args.thin,
-                             seed=args.seed)
-    print(f"sampling wall time: {time.perf_counter() - t0:.1f} s")
-    earned = _summary_and_gate(idata, model, shows)
-    a = idata.attrs
-    print("acceptance per chain: damper-parameter moves " + ", ".join(f"{x:.3f}" for x in
-                                                                     np.atleast_1d(a["acceptance_rate"]))
-          + "; floor moves " + ", ".join(f"{x:.3f}" for x in np.atleast_1d(a["floor_acceptance_rate"])))
-    print()
-    _print_floors(model, idata, earned, plot)
-    _print_design(model, idata, earned)
-    if out is not None:
-        save_run(idata, out)
-        print(f"wrote {out}")
-        print(f"wrote {plot}")
-    return 0
 
 
 def _run_pymc(args, model, out, shows) -> int:

@@ -56,6 +56,7 @@ from typing import Callable, Sequence
 import numpy as np
 
 from tmd_bayes.errors import UsageError
+from tmd_bayes.inference.params import PARAM_NAMES
 from tmd_bayes.procs import STOP_SIGNALS
 from tmd_bayes.inference.mh import (_N_STATUS, ChainResult, ChainState, MHSettings, chain_initial, chain_seeds, run_attrs,
                                     run_chain)
@@ -91,8 +92,14 @@ def _jsonable(x):
 
 
 def state_to_dict(state: ChainState) -> dict:
-    """A :class:`~tmd_bayes.inference.mh.ChainState` as plain JSON-able values (exact for floats and ints)."""
-    return {f.name: _jsonable(getattr(state, f.name)) for f in fields(state)}
+    """A :class:`~tmd_bayes.inference.mh.ChainState` as plain JSON-able values (exact for floats and ints); the
+    placement fields (``floors``, ``moves``) only where the chain has them."""
+    return {f.name: _jsonable(getattr(state, f.name)) for f in fields(state)
+            if not (f.name in _PLACEMENT_FIELDS and getattr(state, f.name) is None)}
+
+
+#: the fields of a placement chain's state (absent from every other chain's)
+_PLACEMENT_FIELDS = ("floors", "moves")
 
 
 def state_from_dict(d: dict) -> ChainState:
@@ -105,7 +112,9 @@ def state_from_dict(d: dict) -> ChainState:
         adapt_n=int(d["adapt_n"]), adapt_mean=np.array(d["adapt_mean"], dtype=float),
         adapt_m2=np.array(d["adapt_m2"], dtype=float), n_accepted=int(d["n_accepted"]),
         n_accepted_kept=int(d["n_accepted_kept"]), n_stored=int(d["n_stored"]),
-        status_counts=_pad_counts(d["status_counts"]))
+        status_counts=_pad_counts(d["status_counts"]),
+        floors=None if d.get("floors") is None else tuple(int(f) for f in d["floors"]),
+        moves=None if d.get("moves") is None else tuple(int(m) for m in d["moves"]))
 
 
 def _pad_counts(counts) -> tuple:
@@ -146,6 +155,12 @@ class Checkpoint:
     partials : list of ChainResult or None, length ``chains``
         None for a chain that had not started.
     model_path_abs : str
+    names : tuple of str
+        The parameter names (m_d, k_d, c_d for one damper; :func:`tmd_bayes.inference.multi.parameter_names` for
+        several), in θ's order.
+    floor_names : tuple of str
+        ``floor_<name>`` of each damper of a placement run (its chains' states hold every damper's floor, in
+        the model's order; empty for every other run).
     """
 
     path: Path
@@ -156,6 +171,13 @@ class Checkpoint:
     initial: tuple
     partials: list
     model_path_abs: str
+    names: tuple = ("m_d", "k_d", "c_d")
+    floor_names: tuple = ()
+
+    @property
+    def placement(self) -> bool:
+        """True for a run of the placement sampler (floors as parameters)."""
+        return bool(self.floor_names)
 
     @property
     def iterations_done(self) -> list[int]:
@@ -188,7 +210,8 @@ def _padded(partials: Sequence[ChainResult | None], d: int, n_max: int) -> dict:
 
 def write_checkpoint(path: str | Path, partials: Sequence[ChainResult | None], attrs: dict, *,
                      settings: MHSettings, seed: int, initial, model_path_abs: str = "",
-                     names: Sequence[str] | None = None) -> Path:
+                     names: Sequence[str] | None = None, floor_names: Sequence[str] = (),
+                     posterior_extra: Callable | None = None) -> Path:
     """Write an unfinished run to ``path`` atomically (see the module docstring for the layout).
 
     Parameters
@@ -203,7 +226,15 @@ def write_checkpoint(path: str | Path, partials: Sequence[ChainResult | None], a
     model_path_abs : str
         The model file, absolute (where ``--resume`` looks for it).
     names : sequence of str, optional
-        Parameter names (default m_d, k_d, c_d).
+        Parameter names (default m_d, k_d, c_d); stored (attrs ``names``), so that a resume can refuse a run of
+        another model or another number of dampers.
+    floor_names : sequence of str
+        A placement run: ``floor_<name>`` of every damper (the chains' floors, array ``floors`` (chain, kept, K)
+        in the checkpoint group and the placed dampers' ``floor_<name>`` in the posterior).
+    posterior_extra : callable(draws (chain, draw, d), floors (chain, draw, K) or None) -> {name: (chain, draw)
+        array}, optional
+        More posterior variables of the common draws: derived ones (the masses of a mass budget), the placed
+        dampers' ``floor_<name>``.
     """
     import xarray as xr
 
@@ -224,20 +255,34 @@ def write_checkpoint(path: str | Path, partials: Sequence[ChainResult | None], a
     with warnings.catch_warnings():  # "more chains than draws" while few draws are kept: expected here
         warnings.simplefilter("ignore", UserWarning)
         idata = to_inference_data(rows, a, names=names).isel(draw=slice(0, n_common))
+    K = len(floor_names)
+    floors = np.zeros((len(partials), n_max, K), dtype=np.int64)
+    for k, r in enumerate(partials):
+        if K and r is not None and r.floors is not None:
+            floors[k, :r.n_kept] = r.floors
+    if posterior_extra is not None:
+        common = arrays["draws"][:, :n_common]
+        for nm, v in posterior_extra(common, floors[:, :n_common] if K else None).items():
+            idata.posterior[nm] = (("chain", "draw"), np.asarray(v))
     a.update(draws_per_chain=kept, draws_common=n_common)
     a = clean_attrs(a)
     for g in ("posterior", "sample_stats"):
         idata[g].attrs.clear()
         idata[g].attrs.update(a)
+    data = {"draws": (("chain", "kept", "param"), arrays["draws"][:, :n_max]),
+            "accepted": (("chain", "kept"), arrays["accepted"][:, :n_max]),
+            "log_likelihood": (("chain", "kept"), arrays["log_likelihood"][:, :n_max]),
+            "log_prior": (("chain", "kept"), arrays["log_prior"][:, :n_max]),
+            "status": (("chain", "kept"), arrays["status"][:, :n_max]),
+            "n_kept": (("chain",), np.array(kept, dtype=np.int64))}
+    extra = {"names": json.dumps(list(names or PARAM_NAMES))}
+    if K:
+        data["floors"] = (("chain", "kept", "damper"), floors)
+        extra["floor_names"] = json.dumps(list(floor_names))
     ck = xr.Dataset(
-        {"draws": (("chain", "kept", "param"), arrays["draws"][:, :n_max]),
-         "accepted": (("chain", "kept"), arrays["accepted"][:, :n_max]),
-         "log_likelihood": (("chain", "kept"), arrays["log_likelihood"][:, :n_max]),
-         "log_prior": (("chain", "kept"), arrays["log_prior"][:, :n_max]),
-         "status": (("chain", "kept"), arrays["status"][:, :n_max]),
-         "n_kept": (("chain",), np.array(kept, dtype=np.int64))},
+        data,
         coords={"chain": np.arange(len(partials))},
-        attrs={"format": FORMAT,
+        attrs={**extra, "format": FORMAT,
                "states": json.dumps([None if r is None else state_to_dict(r.state) for r in partials]),
                "metas": json.dumps([None if r is None else _jsonable(r.meta) for r in partials]),
                "settings": json.dumps(settings_to_dict(settings)), "seed": int(seed), "chains": len(partials),
@@ -269,6 +314,8 @@ def read_checkpoint(path: str | Path) -> Checkpoint:
     try:
         ck = xr.open_dataset(str(path), group=CHECKPOINT_GROUP, engine="h5netcdf").load()
         arrays = {k: ck[k].values for k in ("draws", "accepted", "log_likelihood", "log_prior", "status", "n_kept")}
+        if "floors" in ck:  # a placement run's floors
+            arrays["floors"] = ck["floors"].values
     except (KeyError, ValueError, TypeError, AttributeError, IndexError, OverflowError) as e:
         raise UsageError(f"{path}: damaged checkpoint ({type(e).__name__}: {e})") from None
     return checkpoint_from_parts(path, attrs, dict(ck.attrs), arrays)
@@ -288,7 +335,7 @@ def checkpoint_from_parts(path: str | Path, attrs: dict, ck_attrs: dict, arrays:
         The checkpoint group's attributes (``format``, ``states``, ``settings``, ``seed``, ...).
     arrays : dict
         ``draws`` (chain, kept, param), ``accepted``, ``log_likelihood``, ``log_prior``, ``status`` (chain,
-        kept) and ``n_kept`` (chain,).
+        kept) and ``n_kept`` (chain,); a placement run's ``floors`` (chain, kept, damper).
 
     Raises
     ------
@@ -306,6 +353,12 @@ def checkpoint_from_parts(path: str | Path, attrs: dict, ck_attrs: dict, arrays:
         n_kept = np.asarray(arrays["n_kept"])
         if len(states) != chains or n_kept.shape != (chains,):
             raise ValueError(f"{len(states)} chain states for {chains} chains")
+        names = tuple(str(x) for x in json.loads(ck_attrs["names"])) if "names" in ck_attrs else PARAM_NAMES
+        floor_names = tuple(str(x) for x in json.loads(ck_attrs["floor_names"])) if "floor_names" in ck_attrs else ()
+        if len(names) != settings.ndim:
+            raise _Damaged(f"{len(names)} parameter names for {settings.ndim} parameters")
+        if bool(floor_names) != ("floors" in arrays):
+            raise _Damaged("floor names without floors" if floor_names else "floors without floor names")
         partials = []
         for k, sd in enumerate(states):
             if sd is None:
@@ -315,17 +368,27 @@ def checkpoint_from_parts(path: str | Path, attrs: dict, ck_attrs: dict, arrays:
             st = state_from_dict(sd)
             if st.n_stored != n:
                 raise ValueError(f"chain {k}: state says {st.n_stored} kept draws, the file holds {n}")
+            fl = None
+            if floor_names:
+                fl = np.asarray(arrays["floors"])[k, :n]
+                if fl.shape != (n, len(floor_names)) or not np.issubdtype(fl.dtype, np.integer):
+                    raise _Damaged(f"chain {k}: kept floors of shape {fl.shape} ({fl.dtype}), expected "
+                                   f"({n}, {len(floor_names)}) integers")
+                fl = np.array(fl, dtype=np.int64)
+            if bool(floor_names) != (st.floors is not None and st.moves is not None):
+                raise _Damaged(f"chain {k}: " + ("a placement run's state without floors or move counts"
+                                                 if floor_names else "floors in the state of a run without floors"))
             partials.append(ChainResult(
                 np.array(arrays["draws"][k, :n], dtype=float), np.array(arrays["accepted"][k, :n], dtype=bool),
                 np.array(arrays["log_likelihood"][k, :n], dtype=float),
                 np.array(arrays["log_prior"][k, :n], dtype=float),
-                np.array(arrays["status"][k, :n], dtype=np.int8), st, settings, dict(metas[k] or {})))
+                np.array(arrays["status"][k, :n], dtype=np.int8), st, settings, dict(metas[k] or {}), floors=fl))
         ini = np.asarray(json.loads(ck_attrs["initial"]), dtype=float)  # one start (d,) or one per chain (chains, d)
         initial = tuple(float(x) for x in ini) if ini.ndim == 1 else tuple(tuple(float(x) for x in r) for r in ini)
         seed = int(ck_attrs["seed"])
         _check_fields(attrs, settings, seed, chains, ini, partials)
         return Checkpoint(path, attrs, settings, seed, chains, initial, partials,
-                          str(ck_attrs.get("model_path_abs", "")))
+                          str(ck_attrs.get("model_path_abs", "")), names, floor_names)
     except _Damaged as e:
         raise UsageError(f"{path}: damaged checkpoint ({e})") from None
     except (KeyError, ValueError, TypeError, AttributeError, IndexError, OverflowError) as e:
@@ -410,12 +473,16 @@ def _check_fields(attrs: dict, s: MHSettings, seed: int, chains: int, ini: np.nd
         _finite(f"{where}: adaptation M2", st.adapt_m2, (d, d))
         if st.bit_generator != "PCG64":
             raise _Damaged(f"{where}: bit generator {st.bit_generator!r}, the runs use PCG64")
-        try:
-            expect = _expected_rng_state(seed, chains, k, i, d)
-        except Exception as e:  # noqa: BLE001 - a seed that cannot seed is damage too
-            raise _Damaged(f"{where}: the seed cannot be replayed ({type(e).__name__})") from None
-        if json.dumps(_jsonable(st.rng_state), sort_keys=True) != json.dumps(_jsonable(expect), sort_keys=True):
-            raise _Damaged(f"{where}: the random generator's state is not the one seed {seed} gives at iteration {i}")
+        if st.floors is not None:  # a placement chain: its noise is drawn per iteration, not replayable from the seed
+            _check_placement_state(st, r, where)
+        else:
+            try:
+                expect = _expected_rng_state(seed, chains, k, i, d)
+            except Exception as e:  # noqa: BLE001 - a seed that cannot seed is damage too
+                raise _Damaged(f"{where}: the seed cannot be replayed ({type(e).__name__})") from None
+            if json.dumps(_jsonable(st.rng_state), sort_keys=True) != json.dumps(_jsonable(expect), sort_keys=True):
+                raise _Damaged(f"{where}: the random generator's state is not the one seed {seed} gives at "
+                               f"iteration {i}")
         n = r.n_kept
         _finite(f"{where}: kept draws", r.draws, (n, d))
         _finite(f"{where}: kept log-likelihoods", r.log_likelihood, (n,))
@@ -425,6 +492,26 @@ def _check_fields(attrs: dict, s: MHSettings, seed: int, chains: int, ini: np.nd
         if not s.keep_accepted_only and int(np.sum(r.accepted)) > st.n_accepted_kept:
             raise _Damaged(f"{where}: {int(np.sum(r.accepted))} kept draws marked accepted, but "
                            f"{st.n_accepted_kept} acceptances after burn-in")
+
+
+def _check_placement_state(st, r, where) -> None:
+    """The fields of a placement chain's state (:mod:`tmd_bayes.inference.placement`): floors >= 1, move counts
+    that add up (every iteration is one move), a generator state that a PCG64 takes. Which floors a damper may take
+    is the model's and is checked on resume (:func:`verify_checkpoint` evaluates the stored floors)."""
+    fl = np.asarray(st.floors)
+    if fl.ndim != 1 or not np.all(fl >= 1) or (r.floors is not None and r.floors.size and np.any(r.floors < 1)):
+        raise _Damaged(f"{where}: floors {list(st.floors)} are not 1-based floor numbers")
+    if r.floors is not None and r.floors.shape[1:] != fl.shape:
+        raise _Damaged(f"{where}: kept floors of {r.floors.shape[1:]} dampers, the state has {fl.size}")
+    m = [int(x) for x in st.moves]
+    if len(m) != 4 or min(m) < 0 or m[1] > m[0] or m[3] > m[2] or m[0] + m[2] > st.iteration or \
+            m[1] + m[3] != st.n_accepted:
+        raise _Damaged(f"{where}: move counts {m} do not fit {st.iteration} iterations and {st.n_accepted} "
+                       f"acceptances")
+    try:
+        np.random.PCG64().state = st.rng_state
+    except Exception as e:  # noqa: BLE001 - any refusal of the state is damage
+        raise _Damaged(f"{where}: the random generator's state is not a PCG64 state ({type(e).__name__})") from None
 
 
 def verify_checkpoint(ck: Checkpoint, loglike: Callable, prior, *, n_draws: int = 8) -> None:
@@ -440,6 +527,9 @@ def verify_checkpoint(ck: Checkpoint, loglike: Callable, prior, *, n_draws: int 
     UsageError
         ``RUN.nc: damaged checkpoint (chain 0: the stored log-likelihood 1000 is not the model's -12.3 at the
         stored θ)``.
+
+    A placement run's ``loglike`` is ``loglike(theta, floors)`` (:meth:`~tmd_bayes.inference.placement.
+    PlacementLikelihood.evaluate`): each θ is evaluated on its stored floors.
     """
     from tmd_bayes.inference.likelihood import STATUS_NAMES, STATUS_OK
 
@@ -461,7 +551,7 @@ def verify_checkpoint(ck: Checkpoint, loglike: Callable, prior, *, n_draws: int 
             fail(f"{where}: the stored θ {th.tolist()} is outside the prior's support")
         if not close(lp, st.log_prior):
             fail(f"{where}: the stored log-prior {st.log_prior!r} is not the model's {lp!r} at the stored θ")
-        ll, status = loglike(th)
+        ll, status = loglike(th) if st.floors is None else loglike(th, list(st.floors))
         if status != STATUS_OK or not math.isfinite(float(ll)):
             fail(f"{where}: the stored θ {th.tolist()} has no likelihood ({STATUS_NAMES.get(int(status), status)})")
         if not close(float(ll), st.log_likelihood):
@@ -475,7 +565,8 @@ def verify_checkpoint(ck: Checkpoint, loglike: Callable, prior, *, n_draws: int 
                 j = int(bad[0])
                 fail(f"{where}: kept draw {j} has log-prior {float(r.log_prior[j])!r}, the model's is {float(lps[j])!r}")
             for j in np.unique(np.linspace(0, r.n_kept - 1, min(n_draws, r.n_kept)).astype(int)):
-                ll_j, st_j = loglike(np.asarray(r.draws[j], dtype=float))
+                x = np.asarray(r.draws[j], dtype=float)
+                ll_j, st_j = loglike(x) if r.floors is None else loglike(x, [int(f) for f in r.floors[j]])
                 if st_j != STATUS_OK or not close(float(ll_j), float(r.log_likelihood[j])):
                     fail(f"{where}: kept draw {j} has log-likelihood {float(r.log_likelihood[j])!r}, the model's is "
                          f"{float(ll_j)!r}")
@@ -557,9 +648,10 @@ class StopOnSignal:
 class _Worker:
     """Runs one round of one chain; holds what is the same for every round (set once per process)."""
 
-    def __init__(self, loglike, prior, initial, settings, event, show_progress):
+    def __init__(self, loglike, prior, initial, settings, event, show_progress, runner=None):
         self.loglike, self.prior, self.initial, self.settings = loglike, prior, initial, settings
         self.event, self.show = event, show_progress
+        self.runner = run_chain if runner is None else runner  # run_chain, or a PlacementRunner
 
     def __call__(self, job):
         k, start, ss, stop_after, seconds = job
@@ -578,11 +670,11 @@ class _Worker:
         try:
             if start is None:
                 meta = {"chain": k, "seed_entropy": str(ss.entropy), "spawn_key": list(ss.spawn_key)}
-                return run_chain(self.loglike, self.prior, chain_initial(self.initial, k), self.settings,
-                                 np.random.Generator(np.random.PCG64(ss)), progress=bar.update if bar else None,
-                                 stop=stop, stop_after=stop_after, meta=meta)
-            return run_chain(self.loglike, self.prior, None, self.settings, None, start=start,
-                             progress=bar.update if bar else None, stop=stop, stop_after=stop_after)
+                return self.runner(self.loglike, self.prior, chain_initial(self.initial, k), self.settings,
+                                   np.random.Generator(np.random.PCG64(ss)), progress=bar.update if bar else None,
+                                   stop=stop, stop_after=stop_after, meta=meta)
+            return self.runner(self.loglike, self.prior, None, self.settings, None, start=start,
+                               progress=bar.update if bar else None, stop=stop, stop_after=stop_after)
         finally:
             if bar is not None:
                 bar.close()
@@ -622,7 +714,8 @@ def run_chains_resumable(loglike: Callable, prior, initial, settings: MHSettings
                          start: Sequence[ChainResult | None] | None = None, processes: int | None = None,
                          checkpoint: Callable[[list], None] | None = None, checkpoint_every: int = 0,
                          checkpoint_seconds: float = 0.0, stop_event=None,
-                         progress: bool = False, mapper: Callable | None = None) -> tuple[list, bool]:
+                         progress: bool = False, mapper: Callable | None = None,
+                         runner: Callable | None = None) -> tuple[list, bool]:
     """Run (or continue) ``chains`` MH chains in rounds, checkpointing between rounds.
 
     Parameters
@@ -649,6 +742,9 @@ def run_chains_resumable(loglike: Callable, prior, initial, settings: MHSettings
         Runs the round's jobs elsewhere, e.g. as Dask tasks (:func:`tmd_bayes.workflows.cluster.dask_mapper`):
         ``fn`` is a picklable callable of one job returning the chain's partial result; the mapper returns one
         result per job, None for a job it did not finish (stopped). ``processes`` is then ignored.
+    runner : callable, optional
+        One chain's round, with the signature of :func:`tmd_bayes.inference.mh.run_chain` (the default); the
+        placement sampler's :class:`tmd_bayes.inference.placement.PlacementRunner`.
 
     Returns
     -------
@@ -665,7 +761,7 @@ def run_chains_resumable(loglike: Callable, prior, initial, settings: MHSettings
     from tmd_bayes.progress import progress_mode
 
     # a tqdm bar on a terminal; elsewhere (a log file, a pipe) a progress line with an ETA every few seconds
-    worker = _Worker(loglike, prior, initial, settings, event, progress_mode(progress))
+    worker = _Worker(loglike, prior, initial, settings, event, progress_mode(progress), runner)
     if processes is None:
         processes = min(chains, os.cpu_count() or 1)
     n_proc = max(1, min(int(processes), chains))
@@ -685,7 +781,7 @@ def run_chains_resumable(loglike: Callable, prior, initial, settings: MHSettings
                 checkpoint(list(partials))
 
     if mapper is not None:
-        remote = _Worker(loglike, prior, initial, settings, None, False)
+        remote = _Worker(loglike, prior, initial, settings, None, False, runner)
         rounds(lambda jobs: mapper(remote, jobs, event))
     elif n_proc <= 1:
         rounds(lambda jobs: [worker(j) for j in jobs])
@@ -726,7 +822,9 @@ def sample_mh_resumable(model, likelihood, prior, settings: MHSettings, *, seed:
                         out: str | Path | None = None, start: Checkpoint | None = None, processes=None,
                         progress=False, checkpoint_every: int = 0,
                         checkpoint_seconds: float = DEFAULT_CHECKPOINT_SECONDS, init: str = "paper",
-                        mapper=None) -> RunOutcome:
+                        mapper=None, names: Sequence[str] | None = None, floor_names: Sequence[str] = (),
+                        runner: Callable | None = None, extra_attrs: Callable | None = None,
+                        posterior_extra: Callable | None = None, finish: Callable | None = None) -> RunOutcome:
     """Run MH like :func:`tmd_bayes.inference.mh.sample_mh`, checkpointing to ``out`` and stopping cleanly on a signal.
 
     The finished InferenceData is the one :func:`~tmd_bayes.inference.mh.sample_mh` gives for the same inputs (plus
@@ -734,6 +832,12 @@ def sample_mh_resumable(model, likelihood, prior, settings: MHSettings, *, seed:
     With ``out`` None nothing is written and an interrupted run is lost. ``initial`` is one start for every
     chain or one per chain (:func:`~tmd_bayes.inference.mh.initial_points`); ``init`` names how it was chosen
     (stored in attrs).
+
+    Several dampers (:mod:`tmd_bayes.inference.multi_run`) use the same rounds and the same file with: ``names``
+    (the parameter names, stored in the checkpoint), ``floor_names`` and ``runner`` (a placement run: its chains'
+    floors, :class:`~tmd_bayes.inference.placement.PlacementRunner`), ``extra_attrs(parts) -> dict`` (more run
+    attributes), ``posterior_extra`` (as :func:`write_checkpoint`'s) and ``finish(parts, attrs) -> InferenceData``
+    (the finished run's layout; default :func:`~tmd_bayes.inference.runfile.to_inference_data`).
     """
     from datetime import datetime, timezone
 
@@ -753,21 +857,25 @@ def sample_mh_resumable(model, likelihood, prior, settings: MHSettings, *, seed:
         a["created"] = created
         a["tmd_bayes_version"] = __version__
         a["resumed"] = resumed
+        if extra_attrs is not None:
+            a.update(extra_attrs(started))
         return a
 
     def save_checkpoint(parts):
         if out is not None:
             write_checkpoint(out, parts, attrs_of(parts), settings=settings, seed=seed, initial=initial,
-                             model_path_abs=model_abs)
+                             model_path_abs=model_abs, names=names, floor_names=floor_names,
+                             posterior_extra=posterior_extra)
 
     with StopOnSignal() as stopper:
         parts, finished = run_chains_resumable(
             likelihood.evaluate, prior, initial, settings, seed, chains,
             start=start.partials if start is not None else None, processes=processes,
             checkpoint=save_checkpoint if out is not None else None, checkpoint_every=checkpoint_every,
-            checkpoint_seconds=checkpoint_seconds, stop_event=stopper.event, progress=progress, mapper=mapper)
+            checkpoint_seconds=checkpoint_seconds, stop_event=stopper.event, progress=progress, mapper=mapper,
+            runner=runner)
     if not finished:
         return RunOutcome(None, parts, False, stopper.signum or signal.SIGINT, Path(out) if out else None)
     a = attrs_of(parts)
     a["complete"] = 1
-    return RunOutcome(to_inference_data(parts, a), parts, True, None, None)
+    return RunOutcome(to_inference_data(parts, a) if finish is None else finish(parts, a), parts, True, None, None)

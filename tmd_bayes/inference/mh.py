@@ -173,6 +173,11 @@ class ChainState:
 
     ``rng_state`` is the bit generator's state at the start of the noise block containing
     ``iteration`` (see the module docstring); ``bit_generator`` its class name.
+
+    A chain of the placement sampler (:mod:`tmd_bayes.inference.placement`: the floors of some dampers are
+    parameters) also has ``floors`` (its dampers' current 1-based floors) and ``moves`` (tried and accepted
+    random-walk moves, tried and accepted floor moves); its ``rng_state`` is the generator's state at
+    ``iteration`` itself (that sampler draws its noise per iteration). None for every other chain.
     """
 
     iteration: int
@@ -190,6 +195,8 @@ class ChainState:
     n_accepted_kept: int
     n_stored: int
     status_counts: tuple
+    floors: tuple | None = None
+    moves: tuple | None = None
 
     def rng(self) -> np.random.Generator:
         """A generator positioned at ``rng_state``."""
@@ -214,6 +221,8 @@ class ChainResult:
     state : ChainState
         Where the chain is (``state.iteration < settings.iterations`` for a partial result).
     settings : MHSettings
+    floors : ndarray (n_kept, K) int64 or None
+        The dampers' floors of each kept draw (placement chains only).
     """
 
     draws: np.ndarray
@@ -224,6 +233,7 @@ class ChainResult:
     state: ChainState
     settings: MHSettings
     meta: dict = field(default_factory=dict)
+    floors: np.ndarray | None = None
 
     @property
     def n_kept(self) -> int:

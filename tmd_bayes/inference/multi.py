@@ -309,42 +309,17 @@ def initial_step(ds) -> np.ndarray:
 
 def sample_mh_multi(model, *, chains=None, iterations=None, burn=None, thin=None, seed=None, adapt=None,
                     processes=None, progress=True):
-    """Sample a model with several dampers by the hand-written MH (:func:`tmd_bayes.inference.mh.run_chains`);
-    returns ``arviz.InferenceData`` (posterior variables :func:`parameter_names`, plus the derived ``m_d_<name>``
-    with a mass budget). Every chain starts at :func:`initial_theta` (each with its own seed)."""
-    from datetime import datetime, timezone
+    """Sample a model with several dampers by the hand-written MH (:func:`tmd_bayes.inference.mh.run_chain` per
+    chain); returns ``arviz.InferenceData`` (posterior variables :func:`parameter_names`, plus the derived
+    ``m_d_<name>`` with a mass budget). Every chain starts at :func:`initial_theta` (each with its own seed). The
+    same run with checkpoints and ``--resume``: :func:`tmd_bayes.inference.multi_run.sample_multi_resumable`."""
+    from tmd_bayes.inference.multi_run import multi_run_spec, run_spec_chains
 
-    from tmd_bayes._version import __version__
-    from tmd_bayes.inference.mh import MHSettings, run_attrs, run_chains
-    from tmd_bayes.inference.runfile import to_inference_data
-
-    ds = model.dampers
-    lk = likelihood_from_model(model)
-    pr = prior_from_model(model)
+    spec = multi_run_spec(model, iterations=iterations, burn=burn, thin=thin, adapt=adapt)
     sm = model.sampler
-    settings = MHSettings(iterations=sm.iterations if iterations is None else iterations,
-                          burn=sm.burn if burn is None else burn, thin=sm.thin if thin is None else thin,
-                          step=tuple(initial_step(ds)), adapt=sm.adapt if adapt is None else adapt)
-    chains = sm.chains if chains is None else int(chains)
-    seed = sm.seed if seed is None else int(seed)
-    start = initial_theta(ds)
-    if not np.isfinite(pr.logpdf(start)) or lk.evaluate(start)[1] != STATUS_OK:
-        raise MultiDamperError(f"{model.path}: the dampers' initial values (θ = {np.round(start, 6).tolist()}) are "
-                               f"outside the prior's support or give no finite likelihood")
-    results = run_chains(lk.evaluate, pr, tuple(start), settings, seed, chains, processes=processes,
-                         progress=progress)
-    attrs = run_attrs(model, lk, pr, settings, seed, chains, start, results, init="paper")
-    attrs.update(created=datetime.now(timezone.utc).isoformat(timespec="seconds"), tmd_bayes_version=__version__,
-                 dampers=", ".join(f"{d.name}@{d.floor}" for d in ds.dampers),
-                 mass_budget=float(ds.mass_budget) if ds.mass_budget is not None else -1.0)
-    names = parameter_names(ds)
-    idata = to_inference_data(results, attrs, names)
-    if ds.mass_budget is not None:
-        draws = np.stack([idata.posterior[n].values for n in names], axis=-1)
-        m = masses_of(draws, ds.k, ds.mass_budget)
-        for i, d in enumerate(ds.dampers):
-            idata.posterior[f"m_d_{d.name}"] = (("chain", "draw"), m[..., i])
-    return idata
+    return run_spec_chains(spec, seed=sm.seed if seed is None else int(seed),
+                           chains=sm.chains if chains is None else int(chains), processes=processes,
+                           progress=progress)
 
 
 def run_names(ds) -> tuple:

@@ -24,13 +24,12 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from tmd_bayes.inference.likelihood import STATUS_OK, Likelihood
-from tmd_bayes.inference.multi import (MultiLikelihood, MultiPrior, initial_step, initial_theta, masses_of,
-                                       parameter_names)
-from tmd_bayes.inference.priors import JointPrior
+from tmd_bayes.inference.likelihood import STATUS_OK, STATUS_OUT_OF_SUPPORT, Likelihood
+from tmd_bayes.inference.mh import _N_STATUS
+from tmd_bayes.inference.multi import MultiLikelihood
 
 __all__ = ["PlacementLikelihood", "PlacementChain", "placement_likelihood", "run_placement_chain", "sample_placement",
-           "floor_posterior", "FLOOR_MOVE"]
+           "floor_posterior", "FLOOR_MOVE", "PlacementRunner"]
 
 #: probability that an iteration is a floor move (when some damper is placed)
 FLOOR_MOVE = 0.2
@@ -103,53 +102,162 @@ def run_placement_chain(lk: PlacementLikelihood, prior, theta0, floors0, candida
     move_theta : bool
         False keeps θ fixed (only floor moves): the floor posterior at that θ (a check of the sampler).
     """
-    theta = np.array(theta0, dtype=float)
-    floors = [int(f) for f in floors0]
-    placed = [i for i, c in enumerate(candidates) if c is not None and len(c) > 1]
-    step = np.asarray(step, dtype=float)
-    lp = prior.logpdf(theta)
-    ll, st = lk.evaluate(theta, floors)
-    if not (np.isfinite(lp) and st == STATUS_OK and np.isfinite(ll)):
-        raise ValueError(f"the start θ = {theta.tolist()} on floors {floors} has no finite posterior density")
     n_burn = int(burn * iterations)
-    n_keep = -(-(iterations - n_burn) // thin)
-    d, K = theta.size, len(floors)
-    draws = np.empty((n_keep, d))
-    fl = np.empty((n_keep, K), dtype=np.int64)
-    acc = np.zeros(n_keep, dtype=bool)
-    lls = np.empty(n_keep)
-    lps = np.empty(n_keep)
-    tried = [0, 0]
-    took = [0, 0]
-    j = 0
-    for it in range(iterations):
-        floor_step = bool(placed) and (not move_theta or rng.random() < floor_move)
-        ok = False
-        if floor_step:
-            a = placed[int(rng.integers(len(placed)))]
-            others = [f for f in candidates[a] if f != floors[a]]
-            new = list(floors)
-            new[a] = others[int(rng.integers(len(others)))]
-            ll2, st2 = lk.evaluate(theta, new)
-            tried[1] += 1
-            if st2 == STATUS_OK and math.log(rng.random()) < ll2 - ll:
-                floors, ll, ok = new, ll2, True
-                took[1] += 1
-        elif move_theta:
-            th2 = theta + step * rng.standard_normal(d)
-            lp2 = prior.logpdf(th2)
-            logu = math.log(rng.random())
-            tried[0] += 1
-            if np.isfinite(lp2):
-                ll2, st2 = lk.evaluate(th2, floors)
-                if st2 == STATUS_OK and logu < (ll2 + lp2) - (ll + lp):
-                    theta, ll, lp, ok = th2, ll2, lp2, True
-                    took[0] += 1
-        if it >= n_burn and (it - n_burn) % thin == 0:
-            draws[j], fl[j], acc[j], lls[j], lps[j] = theta, floors, ok, ll, lp
-            j += 1
-    rate = [took[i] / tried[i] if tried[i] else float("nan") for i in range(2)]
-    return PlacementChain(draws, fl, acc, lls, lps, rate[0], rate[1])
+    c = _PlacementCore(lk.evaluate, prior, np.asarray(step, dtype=float), int(iterations), n_burn, int(thin),
+                       float(floor_move), bool(move_theta), candidates)
+    c.begin(theta0, floors0, rng)
+    c.run(int(iterations))
+    rate = [c.took[i] / c.tried[i] if c.tried[i] else float("nan") for i in range(2)]
+    n = c.n
+    return PlacementChain(c.draws[:n], c.fl[:n], c.acc[:n], c.lls[:n], c.lps[:n], rate[0], rate[1])
+
+
+class _PlacementCore:
+    """The loop of :func:`run_placement_chain`, resumable: the whole chain state is in the attributes (θ, floors,
+    their log-likelihood and log-prior, the generator, the move and status counters, the kept draws), and
+    :meth:`run` continues it to any iteration. The noise is drawn per iteration, in the same order as ever,
+    so a chain cut anywhere and continued from its state draws exactly what an uncut one draws."""
+
+    def __init__(self, loglike, prior, step, n_iter, n_burn, thin, floor_move, move_theta, candidates):
+        self.loglike, self.prior, self.step = loglike, prior, step
+        self.n_iter, self.n_burn, self.thin = n_iter, n_burn, thin
+        self.floor_move, self.move_theta = floor_move, move_theta
+        self.candidates = [None if c is None else tuple(int(f) for f in c) for c in candidates]
+        self.placed = [i for i, c in enumerate(self.candidates) if c is not None and len(c) > 1]
+        self.n_keep = max(0, -(-(n_iter - n_burn) // thin))
+
+    def _alloc(self, d, K):
+        n = self.n_keep
+        self.draws, self.fl = np.empty((n, d)), np.empty((n, K), dtype=np.int64)
+        self.acc, self.lls, self.lps = np.zeros(n, dtype=bool), np.empty(n), np.empty(n)
+        self.status = np.zeros(n, dtype=np.int8)
+
+    def begin(self, theta0, floors0, rng):
+        """The state before iteration 0 (ValueError: a start without a finite posterior density)."""
+        self.theta = np.array(theta0, dtype=float)
+        self.floors = [int(f) for f in floors0]
+        self.lp = self.prior.logpdf(self.theta)
+        self.ll, st = self.loglike(self.theta, self.floors)
+        if not (np.isfinite(self.lp) and st == STATUS_OK and np.isfinite(self.ll)):
+            raise ValueError(f"the start θ = {self.theta.tolist()} on floors {self.floors} has no finite posterior "
+                             f"density")
+        self.rng = rng
+        self.i, self.n, self.n_acc_kept = 0, 0, 0
+        self.tried, self.took = [0, 0], [0, 0]
+        self.counts = [0] * _N_STATUS
+        self._alloc(self.theta.size, len(self.floors))
+
+    def resume(self, part):
+        """Continue the partial chain ``part`` (a :class:`~tmd_bayes.inference.mh.ChainResult` of this sampler)."""
+        st = part.state
+        self.theta, self.floors = np.array(st.theta, dtype=float), [int(f) for f in st.floors]
+        self.ll, self.lp, self.rng = float(st.log_likelihood), float(st.log_prior), st.rng()
+        self.i, self.n, self.n_acc_kept = int(st.iteration), int(st.n_stored), int(st.n_accepted_kept)
+        m = [int(x) for x in st.moves]
+        self.tried, self.took = [m[0], m[2]], [m[1], m[3]]
+        self.counts = list(st.status_counts)
+        self._alloc(self.theta.size, len(self.floors))
+        n = self.n
+        self.draws[:n], self.fl[:n], self.acc[:n] = part.draws, part.floors, part.accepted
+        self.lls[:n], self.lps[:n], self.status[:n] = part.log_likelihood, part.log_prior, part.status
+
+    def run(self, end, stop=None, progress=None) -> None:
+        """Iterations up to ``end`` (or until ``stop()``, polled every TICK iterations)."""
+        from tmd_bayes.inference.mh import TICK
+
+        lk, prior, rng, step = self.loglike, self.prior, self.rng, self.step
+        placed, candidates, floor_move, move_theta = self.placed, self.candidates, self.floor_move, self.move_theta
+        n_burn, thin = self.n_burn, self.thin
+        theta, floors, ll, lp = self.theta, self.floors, self.ll, self.lp
+        tried, took, counts = self.tried, self.took, self.counts
+        d = theta.size
+        it = self.i
+        last = it
+        while it < end:
+            floor_step = bool(placed) and (not move_theta or rng.random() < floor_move)
+            ok = False
+            st = STATUS_OK
+            if floor_step:
+                a = placed[int(rng.integers(len(placed)))]
+                others = [f for f in candidates[a] if f != floors[a]]
+                new = list(floors)
+                new[a] = others[int(rng.integers(len(others)))]
+                ll2, st = lk(theta, new)
+                tried[1] += 1
+                if st == STATUS_OK and math.log(rng.random()) < ll2 - ll:
+                    floors, ll, ok = new, ll2, True
+                    took[1] += 1
+            elif move_theta:
+                th2 = theta + step * rng.standard_normal(d)
+                lp2 = prior.logpdf(th2)
+                logu = math.log(rng.random())
+                tried[0] += 1
+                if np.isfinite(lp2):
+                    ll2, st = lk(th2, floors)
+                    if st == STATUS_OK and logu < (ll2 + lp2) - (ll + lp):
+                        theta, ll, lp, ok = th2, ll2, lp2, True
+                        took[0] += 1
+                else:
+                    st = STATUS_OUT_OF_SUPPORT
+            counts[int(st)] += 1
+            if it >= n_burn:
+                self.n_acc_kept += int(ok)
+                if (it - n_burn) % thin == 0:
+                    j = self.n
+                    self.draws[j], self.fl[j], self.acc[j], self.lls[j], self.lps[j] = theta, floors, ok, ll, lp
+                    self.status[j] = st
+                    self.n = j + 1
+            it += 1
+            if it % TICK == 0:
+                if progress is not None:
+                    progress(it - last)
+                    last = it
+                if stop is not None and stop():
+                    break
+        if progress is not None and it > last:
+            progress(it - last)
+        self.theta, self.floors, self.ll, self.lp, self.i = theta, floors, float(ll), float(lp), it
+
+    def result(self, settings, meta):
+        """The chain so far as a :class:`~tmd_bayes.inference.mh.ChainResult` (the state a checkpoint stores)."""
+        from tmd_bayes.inference.mh import ChainResult, ChainState
+
+        prop = settings.proposal()
+        d = self.theta.size
+        state = ChainState(self.i, self.theta.copy(), self.ll, self.lp, self.rng.bit_generator.state,
+                           type(self.rng.bit_generator).__name__, np.array(prop.chol), prop.diagonal, 0,
+                           np.zeros(d), np.zeros((d, d)), self.took[0] + self.took[1], self.n_acc_kept, self.n,
+                           tuple(self.counts), floors=tuple(self.floors),
+                           moves=(self.tried[0], self.took[0], self.tried[1], self.took[1]))
+        n = self.n
+        return ChainResult(self.draws[:n].copy(), self.acc[:n].copy(), self.lls[:n].copy(), self.lps[:n].copy(),
+                           self.status[:n].copy(), state, settings, dict(meta), floors=self.fl[:n].copy())
+
+
+@dataclass(frozen=True)
+class PlacementRunner:
+    """One chain of the placement sampler with the signature of :func:`tmd_bayes.inference.mh.run_chain`, for the
+    checkpointed rounds of :func:`tmd_bayes.inference.checkpoint.run_chains_resumable`: ``loglike(theta, floors)``
+    is :meth:`PlacementLikelihood.evaluate`, ``settings`` the run's :class:`~tmd_bayes.inference.mh.MHSettings`
+    (iterations, burn, thin, step), and the result a ``ChainResult`` with the kept floors and a state with the
+    current floors and move counters."""
+
+    candidates: tuple
+    floors0: tuple
+    floor_move: float = FLOOR_MOVE
+
+    def __call__(self, loglike, prior, initial, settings, rng, progress=None, *, start=None, stop=None,
+                 stop_after=None, meta=None):
+        core = _PlacementCore(loglike, prior, np.asarray(settings.step, dtype=float), settings.iterations,
+                              settings.n_burn, settings.thin, float(self.floor_move), True, self.candidates)
+        if start is not None:
+            core.resume(start)
+            meta = {**start.meta, **(meta or {})}
+        else:
+            core.begin(initial, self.floors0, rng)
+        end = settings.iterations if stop_after is None else max(min(int(stop_after), settings.iterations), core.i)
+        core.run(end, stop=stop, progress=progress)
+        return core.result(settings, meta or {})
 
 
 def floor_posterior(floors, candidates) -> dict:
@@ -167,52 +275,16 @@ def placement_likelihood(model) -> "PlacementLikelihood":
 
 
 def sample_placement(model, *, chains=None, iterations=None, burn=None, thin=None, seed=None,
-                     floor_move: float = FLOOR_MOVE):
+                     floor_move: float = FLOOR_MOVE, processes: int | None = 1, progress: bool = False):
     """Sample a model whose dampers' floors are parameters (``[dampers.NAME] floors``); returns
     ``arviz.InferenceData``: the continuous parameters (names of :func:`tmd_bayes.inference.multi.parameter_names`,
-    or m_d, k_d, c_d for one damper), the derived masses with a budget, and ``floor_<name>`` per placed damper."""
-    import arviz as az
+    or m_d, k_d, c_d for one damper), the derived masses with a budget, and ``floor_<name>`` per placed damper.
+    Chains run one after the other unless ``processes`` says otherwise (the result does not depend on it). The
+    same run with checkpoints and ``--resume``: :func:`tmd_bayes.inference.multi_run.sample_multi_resumable`."""
+    from tmd_bayes.inference.multi_run import multi_run_spec, run_spec_chains
 
-    from tmd_bayes.inference.mh import chain_seeds
-    from tmd_bayes.inference.runfile import clean_attrs
-
-    ds = model.dampers
-    K = ds.k
-    lk = placement_likelihood(model)
-    if K == 1:
-        prior = JointPrior.from_config(ds.dampers[0].priors)
-        names = ("m_d", "k_d", "c_d")
-        theta0, step = np.array(ds.dampers[0].initial), np.array(ds.dampers[0].step)
-    else:
-        prior = MultiPrior(tuple(JointPrior.from_config(d.priors) for d in ds.dampers), ds.mass_budget,
-                           ds.share_concentration)
-        names = parameter_names(ds)
-        theta0, step = initial_theta(ds), initial_step(ds)
+    spec = multi_run_spec(model, iterations=iterations, burn=burn, thin=thin, floor_move=floor_move)
     sm = model.sampler
-    iterations = sm.iterations if iterations is None else int(iterations)
-    burn = sm.burn if burn is None else float(burn)
-    thin = sm.thin if thin is None else int(thin)
-    chains = sm.chains if chains is None else int(chains)
-    seed = sm.seed if seed is None else int(seed)
-    cands = [d.candidates for d in ds.dampers]
-    runs = [run_placement_chain(lk, prior, theta0, ds.floors, cands, step, iterations, burn, thin,
-                                np.random.default_rng(ss), floor_move=floor_move) for ss in chain_seeds(seed, chains)]
-    n = min(r.draws.shape[0] for r in runs)
-    draws = np.stack([r.draws[:n] for r in runs])
-    post = {nm: draws[:, :, i] for i, nm in enumerate(names)}
-    if ds.mass_budget is not None:
-        m = masses_of(draws, K, ds.mass_budget)
-        for i, d in enumerate(ds.dampers):
-            post[f"m_d_{d.name}"] = m[..., i]
-    for i, d in enumerate(ds.dampers):
-        if d.candidates is not None:
-            post[f"floor_{d.name}"] = np.stack([r.floors[:n, i] for r in runs])
-    stats = {"accepted": np.stack([r.accepted[:n] for r in runs]), "lp": np.stack([r.log_likelihood[:n] +
-                                                                                    r.log_prior[:n] for r in runs])}
-    attrs = clean_attrs(dict(sampler="mh-placement", model_toml=model.text, model_path=str(model.path), seed=seed,
-                             chains=chains, iterations=iterations, burn=burn, thin=thin, floor_move=floor_move,
-                             acceptance_rate=[r.rate_theta for r in runs],
-                             floor_acceptance_rate=[r.rate_floor for r in runs],
-                             candidates="; ".join(f"{d.name}: {list(d.candidates) if d.candidates else d.floor}"
-                                                  for d in ds.dampers)))
-    return az.from_dict(posterior=post, sample_stats=stats, attrs=attrs)
+    return run_spec_chains(spec, seed=sm.seed if seed is None else int(seed),
+                           chains=sm.chains if chains is None else int(chains), processes=processes,
+                           progress=progress)

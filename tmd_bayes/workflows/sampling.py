@@ -23,7 +23,7 @@ from tmd_bayes.fileio import RUN, check_output_path, require_memory
 from tmd_bayes.inference.params import PARAM_NAMES
 
 __all__ = ["SAMPLERS", "SampleRequest", "SamplePlan", "SampleResult", "SampleSummary", "run_sample", "summarise",
-           "convergence_warning"]
+           "convergence_warning", "converge_rounds", "stopped_text"]
 
 SAMPLERS = ("mh", "nuts", "demetropolisz", "metropolis", "smc")
 
@@ -123,12 +123,13 @@ def _check_resume(req: SampleRequest, ck) -> None:
                              f"keeps its settings")
 
 
-def _resume_model(req: SampleRequest, ck) -> tuple[ModelConfig, list[str]]:
+def _resume_model(req: SampleRequest, ck, *, dampers_ok: bool = False) -> tuple[ModelConfig, list[str]]:
     """The run's model and what to tell the user about it.
 
     MODEL.toml if given, else the file the run was started with; its text must equal the text stored in
     the run (attrs ``model_toml``). When that file is gone, the model is rebuilt from the stored text (a
-    relative record path still resolves beside the original path) and a note says so.
+    relative record path still resolves beside the original path) and a note says so. ``dampers_ok``: a model
+    with several or placed dampers is accepted (:mod:`tmd_bayes.workflows.sampling_multi`).
     """
     stored = ck.attrs.get("model_toml")
     if req.model is not None:
@@ -139,10 +140,10 @@ def _resume_model(req: SampleRequest, ck) -> tuple[ModelConfig, list[str]]:
             if not stored:
                 raise UsageError(f"{ck.path}: the run's model file {path} is missing and the run stores no model "
                                  f"text; give it as MODEL.toml")
-            model = model_from_text(str(stored), path)
+            model = model_from_text(str(stored), path, dampers_ok=dampers_ok)
             return model, [f"note: the run's model file {path} is gone; the model was rebuilt from the text stored "
                            f"in {ck.path} (model_toml)"]
-    model = load_model(path)
+    model = load_model(path, dampers_ok=dampers_ok)
     if model.text != stored:
         raise UsageError(f"{ck.path}: model file {path} differs from the one the run started with (model_toml in "
                          f"the run file); restore it or start a new run")
@@ -293,6 +294,17 @@ def plan_run(req: SampleRequest, model: ModelConfig | None = None) -> SamplePlan
     return plan
 
 
+def stopped_text(signum: int, iterations_done, iterations: int, out) -> str:
+    """The one line an MH run stopped by a signal prints on stderr: where it stopped and how to continue."""
+    import signal
+
+    name = signal.Signals(signum).name
+    where = ", ".join(str(i) for i in iterations_done)
+    msg = (f"checkpoint written to {out}; continue with: tmd-bayes sample --resume {out}" if out is not None
+           else "nothing saved (no --out RUN.nc)")
+    return f"tmd-bayes sample: {name}: stopped at iteration {where} of {iterations}; {msg}"
+
+
 def run_sample(req: SampleRequest, *, announce: Callable[[SamplePlan], None] | None = None) -> SampleResult:
     """Plan, run and save one sampling run.
 
@@ -354,6 +366,42 @@ def run_sample(req: SampleRequest, *, announce: Callable[[SamplePlan], None] | N
         own = req.resume or (plan.out if plan.sampler == "mh" else None)
         save_run(idata, plan.out, resumes=own)
     return result
+
+
+def converge_rounds(gate, budget: int | None, rerun: Callable[[dict], object], say: Callable[[str], None] = print):
+    """The rounds of ``--until-converged``: while ``gate`` (:class:`tmd_bayes.inference.gate.Gate`) fails and the
+    budget lasts, ``rerun(over)`` runs again with the options ``over`` (``{"iterations": N}`` for MH, with
+    ``"adapt": True`` when an MH run did not adapt; ``{"draws": N}`` for PyMC) and returns the new run's gate, or
+    None when that round was stopped. ``budget``: the most iterations (draws) per chain of a round (default 20 x
+    the first run's). ``say`` gets one line per decision: why a round runs, that the budget is used up, that
+    the gate passes. Returns the last gate (None: a round was stopped)."""
+    first, rounds = None, 0
+    while gate is not None and not gate.converged:
+        mh = gate.sampler.startswith("mh")
+        unit = "iterations" if mh else "draws"
+        n = gate.iterations_advised
+        first = first or gate.iterations
+        limit = budget if budget is not None else 20 * int(first or 0)
+        if not n or min(n, limit) <= int(gate.iterations or 0):
+            ask = f"asks for {n:,} {unit} per chain" if n else "gives no length to run"
+            say(f"--until-converged: the gate {ask}; the budget of {limit:,} is used up; stopping here (raise "
+                f"--budget to go on)")
+            return gate
+        if n > limit:
+            say(f"--until-converged: the gate asks for {n:,} per chain, more than the budget of {limit:,}: a last "
+                f"round at the budget")
+            n = limit
+        over = {"iterations": n} if mh else {"draws": n}
+        if gate.sampler == "mh" and gate.adapt is False:
+            over["adapt"] = True
+        say(f"--until-converged: not converged ({'; '.join(gate.problems())}); running again with "
+            + ", ".join(f"{k} = {v}" for k, v in over.items()))
+        gate = rerun(over)
+        rounds += 1
+    if gate is not None and rounds:
+        say(f"--until-converged: the gate passes after {rounds} more round(s), at {int(gate.iterations or 0):,} "
+            f"{'iterations' if gate.sampler.startswith('mh') else 'draws'} per chain")
+    return gate
 
 
 # ------------------------------------------------------------------------------------------- summary
