@@ -119,7 +119,9 @@ def test_sample_command_with_two_dampers(tmp_path, capsys):
     np.testing.assert_allclose(tot, 0.03, rtol=1e-12)
 
 
-@pytest.mark.parametrize("extra,msg", [(["--until-converged"], "--until-converged: not available"),
+@pytest.mark.parametrize("extra,msg", [(["--sampler", "nuts", "--until-converged"],
+                                        "--until-converged: with several dampers the hand-written MH only"),
+                                       (["--scheduler", "tcp://127.0.0.1:1"], "--scheduler: not available"),
                                        (["--init", "prior"], "--init prior")])
 def test_sample_bad_options_with_several_dampers_exit_2(tmp_path, capsys, extra, msg):
     p, _ = _model(tmp_path)

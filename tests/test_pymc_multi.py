@@ -174,7 +174,7 @@ def test_bad_damper_input_with_a_pymc_sampler_exits_2(tmp_path, elcentro, capsys
 def test_nuts_with_two_dampers_gives_the_mh_run_layout(tmp_path, elcentro):
     import arviz as az
 
-    from tmd_bayes.inference.multi import sample_mh_multi
+    from tmd_bayes.inference.multi_run import sample_mh_multi
     from tmd_bayes.inference.pymc_run import sample_pymc
     from tmd_bayes.inference.runfile import load_run, save_run
 
@@ -206,7 +206,7 @@ def test_pymc_placement_posterior_agrees_with_the_hand_written_mh(tmp_path, elce
     posterior: each floor's probability within four Monte Carlo standard errors (of the two runs combined)."""
     import arviz as az
 
-    from tmd_bayes.inference.placement import sample_placement
+    from tmd_bayes.inference.multi_run import sample_placement
     from tmd_bayes.inference.pymc_run import sample_pymc
 
     m = _model(tmp_path, elcentro, PLACED)

@@ -34,7 +34,7 @@ from tmd_bayes.physics.records import GroundMotion
 from tmd_bayes.physics.structure import MEGA, Building
 
 __all__ = ["shares", "share_fractions", "MultiLikelihood", "MultiPrior", "parameter_names", "initial_theta",
-           "initial_step", "sample_mh_multi", "likelihood_from_model", "prior_from_model", "masses_of",
+           "initial_step", "likelihood_from_model", "prior_from_model", "masses_of",
            "MultiDamperError", "SHARE_STEP", "run_names", "run_gate",
            "mean_design", "parameter_units"]
 
@@ -305,21 +305,6 @@ def initial_step(ds) -> np.ndarray:
     if ds.mass_budget is None:
         return st.ravel()
     return np.concatenate([np.full(ds.k - 1, SHARE_STEP), st[:, 1:].ravel()])
-
-
-def sample_mh_multi(model, *, chains=None, iterations=None, burn=None, thin=None, seed=None, adapt=None,
-                    processes=None, progress=True):
-    """Sample a model with several dampers by the hand-written MH (:func:`tmd_bayes.inference.mh.run_chain` per
-    chain); returns ``arviz.InferenceData`` (posterior variables :func:`parameter_names`, plus the derived
-    ``m_d_<name>`` with a mass budget). Every chain starts at :func:`initial_theta` (each with its own seed). The
-    same run with checkpoints and ``--resume``: :func:`tmd_bayes.inference.multi_run.sample_multi_resumable`."""
-    from tmd_bayes.inference.multi_run import multi_run_spec, run_spec_chains
-
-    spec = multi_run_spec(model, iterations=iterations, burn=burn, thin=thin, adapt=adapt)
-    sm = model.sampler
-    return run_spec_chains(spec, seed=sm.seed if seed is None else int(seed),
-                           chains=sm.chains if chains is None else int(chains), processes=processes,
-                           progress=progress)
 
 
 def run_names(ds) -> tuple:

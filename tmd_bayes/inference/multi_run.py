@@ -22,7 +22,8 @@ from typing import Callable
 
 import numpy as np
 
-__all__ = ["MultiRunSpec", "multi_run_spec", "run_spec_chains", "sample_multi_resumable", "checkpoint_names_error"]
+__all__ = ["MultiRunSpec", "multi_run_spec", "run_spec_chains", "sample_multi_resumable", "checkpoint_names_error",
+           "sample_mh_multi", "sample_placement"]
 
 
 @dataclass(frozen=True, eq=False)
@@ -219,3 +220,31 @@ def checkpoint_names_error(ck, spec: MultiRunSpec) -> str | None:
                     if int(f) not in allowed:
                         return f"chain {k}: damper {d.name} on floor {int(f)}, not among its floors {list(allowed)}"
     return None
+
+
+def sample_mh_multi(model, *, chains=None, iterations=None, burn=None, thin=None, seed=None, adapt=None,
+                    processes=None, progress=True):
+    """Sample a model with several dampers by the hand-written MH (:func:`tmd_bayes.inference.mh.run_chain` per
+    chain); returns ``arviz.InferenceData`` (posterior variables :func:`~tmd_bayes.inference.multi.parameter_names`,
+    plus the derived ``m_d_<name>`` with a mass budget). Every chain starts at the dampers' ``initial`` values (each
+    with its own seed). The same run with checkpoints and resumption: :func:`sample_multi_resumable`."""
+    spec = multi_run_spec(model, iterations=iterations, burn=burn, thin=thin, adapt=adapt)
+    sm = model.sampler
+    return run_spec_chains(spec, seed=sm.seed if seed is None else int(seed),
+                           chains=sm.chains if chains is None else int(chains), processes=processes,
+                           progress=progress)
+
+
+def sample_placement(model, *, chains=None, iterations=None, burn=None, thin=None, seed=None,
+                     floor_move: float | None = None, processes: int | None = 1, progress: bool = False):
+    """Sample a model whose dampers' floors are parameters (``[dampers.NAME] floors``) by the placement MH
+    (:mod:`tmd_bayes.inference.placement`); returns ``arviz.InferenceData``: the continuous parameters (names of
+    :func:`tmd_bayes.inference.multi.parameter_names`, or m_d, k_d, c_d for one damper), the derived masses with a
+    budget, and ``floor_<name>`` per placed damper. ``floor_move``: the probability of a floor move (default
+    :data:`~tmd_bayes.inference.placement.FLOOR_MOVE`). Chains run one after the other unless ``processes`` says
+    otherwise (the result does not depend on it). The same run with checkpoints: :func:`sample_multi_resumable`."""
+    spec = multi_run_spec(model, iterations=iterations, burn=burn, thin=thin, floor_move=floor_move)
+    sm = model.sampler
+    return run_spec_chains(spec, seed=sm.seed if seed is None else int(seed),
+                           chains=sm.chains if chains is None else int(chains), processes=processes,
+                           progress=progress)

@@ -28,8 +28,8 @@ from tmd_bayes.inference.likelihood import STATUS_OK, STATUS_OUT_OF_SUPPORT, Lik
 from tmd_bayes.inference.mh import _N_STATUS
 from tmd_bayes.inference.multi import MultiLikelihood
 
-__all__ = ["PlacementLikelihood", "PlacementChain", "placement_likelihood", "run_placement_chain", "sample_placement",
-           "floor_posterior", "FLOOR_MOVE", "PlacementRunner"]
+__all__ = ["PlacementLikelihood", "PlacementChain", "placement_likelihood", "run_placement_chain", "floor_posterior",
+           "FLOOR_MOVE", "PlacementRunner"]
 
 #: probability that an iteration is a floor move (when some damper is placed)
 FLOOR_MOVE = 0.2
@@ -272,19 +272,3 @@ def placement_likelihood(model) -> "PlacementLikelihood":
     ds = model.dampers
     return PlacementLikelihood(model.building, model.record(), model.sigma, ds.k, model.substeps, ds.mass_budget,
                                objective=model.objective)
-
-
-def sample_placement(model, *, chains=None, iterations=None, burn=None, thin=None, seed=None,
-                     floor_move: float = FLOOR_MOVE, processes: int | None = 1, progress: bool = False):
-    """Sample a model whose dampers' floors are parameters (``[dampers.NAME] floors``); returns
-    ``arviz.InferenceData``: the continuous parameters (names of :func:`tmd_bayes.inference.multi.parameter_names`,
-    or m_d, k_d, c_d for one damper), the derived masses with a budget, and ``floor_<name>`` per placed damper.
-    Chains run one after the other unless ``processes`` says otherwise (the result does not depend on it). The
-    same run with checkpoints and ``--resume``: :func:`tmd_bayes.inference.multi_run.sample_multi_resumable`."""
-    from tmd_bayes.inference.multi_run import multi_run_spec, run_spec_chains
-
-    spec = multi_run_spec(model, iterations=iterations, burn=burn, thin=thin, floor_move=floor_move)
-    sm = model.sampler
-    return run_spec_chains(spec, seed=sm.seed if seed is None else int(seed),
-                           chains=sm.chains if chains is None else int(chains), processes=processes,
-                           progress=progress)

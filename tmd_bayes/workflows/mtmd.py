@@ -423,7 +423,7 @@ def mtmd(model, s: MTMDSettings, *, placement_model=None, progress=False, stream
 def run_placement(model, s: MTMDSettings) -> dict:
     """The placement posterior of ``model`` (its [dampers] with candidate floors): the run, each placed damper's
     floor table, the gate over its continuous parameters and floors."""
-    from tmd_bayes.inference.placement import sample_placement
+    from tmd_bayes.inference.multi_run import sample_placement
     from tmd_bayes.report.placement import floor_tables
 
     idata = sample_placement(model, chains=s.placement_chains, iterations=s.placement_iterations, seed=s.seed,
