@@ -23,7 +23,7 @@ from typing import Callable
 import numpy as np
 
 __all__ = ["MultiRunSpec", "multi_run_spec", "run_spec_chains", "sample_multi_resumable", "checkpoint_names_error",
-           "sample_mh_multi", "sample_placement"]
+           "sample_mh_multi", "sample_placement", "candidates_text"]
 
 
 @dataclass(frozen=True, eq=False)
@@ -61,12 +61,11 @@ class MultiRunSpec:
         a = {"dampers": ", ".join(f"{d.name}@{d.floor}" for d in ds.dampers),
              "mass_budget": float(ds.mass_budget) if ds.mass_budget is not None else -1.0}
         if self.placement:
+            a["candidates"] = candidates_text(ds)
             rates = [[m[1] / m[0] if m[0] else float("nan"), m[3] / m[2] if m[2] else float("nan")]
                      for m in (r.state.moves for r in parts)]
             a.update(sampler="mh-placement", floor_move=float(self.floor_move),
-                     acceptance_rate=[x[0] for x in rates], floor_acceptance_rate=[x[1] for x in rates],
-                     candidates="; ".join(f"{d.name}: {list(d.candidates) if d.candidates else d.floor}"
-                                          for d in ds.dampers))
+                     acceptance_rate=[x[0] for x in rates], floor_acceptance_rate=[x[1] for x in rates])
         return a
 
     def posterior_extra(self, draws, floors) -> dict:
@@ -97,6 +96,11 @@ class MultiRunSpec:
         for nm, v in self.posterior_extra(draws, floors).items():
             idata.posterior[nm] = (("chain", "draw"), v)
         return idata
+
+
+def candidates_text(ds) -> str:
+    """Each damper's candidate floors (a fixed damper: its floor), as the run's attrs ``candidates`` hold them."""
+    return "; ".join(f"{d.name}: {list(d.candidates) if d.candidates else d.floor}" for d in ds.dampers)
 
 
 def multi_run_spec(model, *, iterations=None, burn=None, thin=None, adapt=None, floor_move=None) -> MultiRunSpec:
@@ -208,6 +212,9 @@ def checkpoint_names_error(ck, spec: MultiRunSpec) -> str | None:
                 + ": a run of another model")
     if spec.placement:
         ds = spec.model.dampers
+        if "candidates" in ck.attrs and str(ck.attrs["candidates"]) != candidates_text(ds):
+            return (f"the checkpoint's dampers take the floors {ck.attrs['candidates']}, the model's "
+                    f"{candidates_text(ds)}: a run of another model")
         for k, r in enumerate(ck.partials):
             if r is None:
                 continue
