@@ -27,7 +27,7 @@ def _axes_of(ds):
     keys = json.loads(ds.attrs.get("axes", "[]"))
     out = []
     for name in ds.coords:
-        if name in ("param", "design", "units_param") or name.endswith("_value"):
+        if name in ("param", "design", "units_param", "damper") or name.endswith("_value"):
             continue
         key = ds.coords[name].attrs.get("key")
         if key in keys:
@@ -130,16 +130,45 @@ def study_figures(ds):
                         color=color, mfc="none", alpha=0.8, label="mode bin" + (f" ({llabel})" if llabel else ""))
         return draw
 
-    def param_line(p):
+    def param_line(p, with_mode=True):
         def draw(ax, xv, sub, color, llabel):
             m = sub["mean"].sel(param=p).values
             lo, hi = sub["hdi_low"].sel(param=p).values, sub["hdi_high"].sel(param=p).values
             # a mean outside its own HDI (a stuck chain) draws no bar on that side rather than failing the page
             ax.errorbar(xv, m, yerr=[np.fmax(m - lo, 0), np.fmax(hi - m, 0)], fmt=solid, color=color, capsize=3,
                         label="mean, 94 % HDI" + (f" ({llabel})" if llabel else ""))
-            ax.plot(xv + (0.08 if categorical else 0), sub["mode_bin"].sel(param=p).values, dashed, color=color,
-                    mfc="none", alpha=0.8, label="mode bin")
+            if with_mode:
+                ax.plot(xv + (0.08 if categorical else 0), sub["mode_bin"].sel(param=p).values, dashed, color=color,
+                        mfc="none", alpha=0.8, label="mode bin")
         return draw
+
+    if "damper" in ds.dims:  # several dampers: the posterior-mean design only (no mode-bin pick), per damper
+        def damper_line(var, name):
+            def draw(ax, xv, sub, color, llabel):
+                ax.plot(xv, sub[var].sel(damper=name).values, solid, color=color,
+                        label="posterior mean" + (f" ({llabel})" if llabel else ""))
+            return draw
+
+        names = [str(n) for n in ds["damper"].values]
+        figs.append(("study_dampers.png", "Each damper of the posterior-mean design against the study's axis: tuning "
+                     "ratio sqrt(k_d/m_d)/ω₁ (ω₁ the bare building's first mode) and damping ratio "
+                     "c_d/(2 sqrt(k_d m_d)), one row per damper.",
+                     grid([(f"f ({n})", damper_line("damper_tuning_ratio", n)) for n in names]
+                          + [(f"ζ_d ({n})", damper_line("damper_damping_ratio", n)) for n in names], "dampers")))
+        figs.append(("study_reduction.png", "Top-floor peak and RMS displacement reduction against no TMD, for the "
+                     "posterior-mean design of the dampers.",
+                     grid([("peak reduction [%]", design_line("peak_reduction_pct", False)),
+                           ("RMS reduction [%]", design_line("rms_reduction_pct", False))], "reduction")))
+        figs.append(("study_engineering.png", "The largest inter-story drift, the largest absolute floor acceleration "
+                     "and the largest damper stroke (over the dampers) under the record, for the posterior-mean "
+                     "design.",
+                     grid([("peak drift [mm]", design_line("peak_drift_m", False, scale=1e3)),
+                           ("peak floor accel. [m/s²]", design_line("peak_accel_m_s2", False)),
+                           ("peak stroke [m]", design_line("peak_stroke_m", False))], "drift, acceleration, stroke")))
+        params = [str(p) for p in ds["param"].values]
+        figs.append(("study_parameters.png", "Posterior mean and 94 % HDI of every parameter (units in study.nc's "
+                     "units_param).", grid([(p, param_line(p, False)) for p in params], "parameters")))
+        return figs
 
     figs.append(("study_design.png", "The chosen damper against the study's axis: tuning ratio "
                  "sqrt(k_d/m_d)/ω₁ (ω₁ the bare building's first mode), mass (fraction of the building's mass, "
@@ -200,6 +229,15 @@ def study_sentences(ds) -> list[str]:
             xs = [_label(v) for v in sub[x].values]
             head = f"Along {x} = {', '.join(xs)}" + (f" ({where})" if where else "")
             mean = sub["mean"]
+            if "damper" in sub.dims:  # several dampers: each damper's tuning and the reductions
+                per = "; ".join(
+                    f"damper {n}: tuning ratio {_fmt_range(sub['damper_tuning_ratio'].sel(damper=n), xs)}, m_d "
+                    f"{_fmt_range(sub['damper_m_d'].sel(damper=n), xs)}" for n in (str(v) for v in sub["damper"].values))
+                out.append(f"{head}: posterior-mean design {per}; peak reduction "
+                           f"{_fmt_range(sub['peak_reduction_pct'].sel(design='mean'), xs, ' %')}, RMS reduction "
+                           f"{_fmt_range(sub['rms_reduction_pct'].sel(design='mean'), xs, ' %')}; max R-hat "
+                           f"{_fmt_range(sub['r_hat'].max('param'), xs, fmt='.3f')}{note}.")
+                continue
             out.append(
                 f"{head}: tuning ratio of the mean design {_fmt_range(sub['tuning_ratio'].sel(design='mean'), xs)}; "
                 f"m_d {_fmt_range(mean.sel(param='m_d'), xs)}; k_d {_fmt_range(mean.sel(param='k_d'), xs)} MN/m; "
@@ -266,7 +304,7 @@ def _iterations_for(ds, ess, rhat) -> int:
 def design_limits(ds) -> list[str]:
     """Per finished case, what limits the design's damper mass: a prior bound (a budget), or - with no bound -
     the prior's tail against a misfit that always prefers more mass (in prior sds above the prior mean)."""
-    if "prior_mean" not in ds:
+    if "prior_mean" not in ds or "damper" in ds.dims:  # several dampers: the prior-bound banner says it
         return []
     out = []
     for c in _cases(ds):
@@ -324,6 +362,22 @@ def envelope_figure(ds):
     return fig
 
 
+def _rows_multi(ds):
+    """One table row per case of a study of several dampers: every parameter's mean, each damper's tuning ratio,
+    the reductions of the posterior-mean design, the gate's numbers."""
+    st = ds["status"]
+    rows = []
+    for idx in np.ndindex(*st.shape):
+        c = ds.isel(dict(zip(st.dims, idx)))
+        r, e = c["r_hat"].values.astype(float), c["ess_bulk"].values.astype(float)
+        rows.append([str(c["case_id"].values), str(c["status"].values)] + [float(v) for v in c["mean"].values]
+                    + [float(v) for v in c["damper_tuning_ratio"].values]
+                    + [float(c["peak_reduction_pct"].sel(design="mean")), float(c["rms_reduction_pct"].sel(design="mean")),
+                       float(np.nanmax(r)) if np.isfinite(r).any() else np.nan,
+                       float(np.nanmin(e)) if np.isfinite(e).any() else np.nan, float(c["run_time_s"])])
+    return rows
+
+
 def _rows(ds):
     """One table row per case, in the study's order."""
     st = ds["status"]
@@ -345,12 +399,15 @@ def _rows(ds):
 
 
 def plot_marginals(marginals):
-    """One row of panels (m_d, k_d, c_d) per case: the posterior histogram with the prior's density over it.
+    """One row of panels (m_d, k_d, c_d; with several dampers every parameter) per case: the posterior histogram
+    with the prior's density over it.
 
     ``marginals``: [(case id, {param: (edges, density, x, prior density)})]."""
     units = {"m_d": "m_d [fraction]", "k_d": "k_d [MN/m]", "c_d": "c_d [MN·s/m]"}
     n = len(marginals)
-    fig, axs = plt.subplots(n, 3, figsize=(10, 1.9 * n + 0.6), squeeze=False, constrained_layout=True)
+    ncol = max(len(panel) for _, panel in marginals)
+    fig, axs = plt.subplots(n, ncol, figsize=(10 if ncol == 3 else 2.4 * ncol + 1, 1.9 * n + 0.6), squeeze=False,
+                            constrained_layout=True)
     for i, (cid, panel) in enumerate(marginals):
         for j, (p, (edges, dens, x, pp)) in enumerate(panel.items()):
             ax = axs[i, j]
@@ -408,11 +465,18 @@ def write_study_page(ds, out: str | Path, *, title="tmd-bayes study", descriptio
                     "Posterior marginals of each case (histogram of the pooled kept draws) with the case's prior "
                     "density (red): one panel row per case.")
     page.heading("Every case")
-    page.table(["case", "status", "m_d mean", "k_d mean", "c_d mean", "m_d mode", "k_d mode", "c_d mode",
-                "tuning ratio", "ζ_d", "peak red. %", "RMS red. %", "peak red. % (mode)", "max R-hat",
-                "min ESS", "run time s"], _rows(ds),
-               caption="posterior mean and mode-bin pick (m_d fraction, k_d MN/m, c_d MN·s/m); tuning ratio, "
-                       "damping ratio and reductions of the posterior-mean design")
+    if "damper" in ds.dims:
+        names = [str(n) for n in ds["damper"].values]
+        page.table(["case", "status"] + [f"{p} mean" for p in ds["param"].values] + [f"f ({n})" for n in names]
+                   + ["peak red. %", "RMS red. %", "max R-hat", "min ESS", "run time s"], _rows_multi(ds),
+                   caption="posterior mean of every parameter (units: study.nc's units_param); each damper's tuning "
+                           "ratio and the reductions of the posterior-mean design")
+    else:
+        page.table(["case", "status", "m_d mean", "k_d mean", "c_d mean", "m_d mode", "k_d mode", "c_d mode",
+                    "tuning ratio", "ζ_d", "peak red. %", "RMS red. %", "peak red. % (mode)", "max R-hat",
+                    "min ESS", "run time s"], _rows(ds),
+                   caption="posterior mean and mode-bin pick (m_d fraction, k_d MN/m, c_d MN·s/m); tuning ratio, "
+                           "damping ratio and reductions of the posterior-mean design")
     page.heading("Study file")
     page.pre(str(ds.attrs.get("study_toml", "")), summary=f"{ds.attrs.get('study_path', '')}")
     page.pre(str(ds.attrs.get("model_toml", "")), summary=f"base model {ds.attrs.get('model_path', '')}")

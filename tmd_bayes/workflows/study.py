@@ -194,6 +194,8 @@ class Study:
     cases: tuple
     title: str = ""
     description: str = ""
+    params: tuple = ("m_d", "k_d", "c_d")   # the cases' parameters (several dampers: study_params)
+    damper_names: tuple = ()                 # several dampers: their names (the "damper" dimension of study.nc)
 
     @property
     def dims(self) -> tuple:
@@ -213,7 +215,8 @@ class Study:
 _RESERVED = {"param", "design", "units_param", "mean", "sd", "hdi_low", "hdi_high", "mode_bin", "r_hat",
              "ess_bulk", "tuning_ratio", "damping_ratio", "peak_reduction_pct", "rms_reduction_pct", "peak_m",
              "rms_m", "run_time_s", "omega1_rad_s", "total_mass_t", "no_tmd_peak_m", "no_tmd_rms_m", "n_floors",
-             "status", "error", "case_id", "case"}
+             "status", "error", "case_id", "case", "damper", "damper_floor", "damper_m_d", "damper_k_d",
+             "damper_c_d", "damper_tuning_ratio", "damper_damping_ratio"}
 
 
 def _short_names(keys: list[str]) -> list[str]:
@@ -394,6 +397,7 @@ def load_study(path: str | Path) -> Study:
     cases = []
     seen = {}
     hashes = {}
+    shape_of = None  # (params, damper names, case id) of the first case: every case must have the same
     for ix, pos in zip(grid, positions):
         cid = "__".join(f"{a.name}={_slug(a.labels[i])}" for a, i in zip(axes[:id_axes], ix)) or "base"
         if len(cid.encode()) > MAX_ID_CHARS:
@@ -411,14 +415,49 @@ def load_study(path: str | Path) -> Study:
             values[a.name] = a.labels[i]
         overrides["sampler.seed"] = cseed
         try:
-            cmodel = load_model_text(model_text, model_path, overrides=overrides)
+            cmodel = load_model_text(model_text, model_path, overrides=overrides, dampers_ok=True)
+            _check_multi_case(cmodel, sampler)
             data = inputs_sha256(cmodel, hashes)
         except UserError as e:
             culprit = _culprit(str(e), sets, axes, overrides)
             raise StudyError(f"{path}: {culprit} (case {cid}): {_strip_path(str(e), model_path)}") from None
+        here = (study_params(cmodel), cmodel.dampers.names if cmodel.dampers is not None else ())
+        if shape_of is None:
+            shape_of = (*here, cid)
+        elif here != shape_of[:2]:
+            raise StudyError(f"{path}: case {cid} has the parameters ({', '.join(here[0])}), case {shape_of[2]} "
+                             f"({', '.join(shape_of[0])}): the cases of a study share one set of parameters (an axis "
+                             f"may not change the number of dampers or add or remove the mass budget)")
         cases.append(Case(cid, pos, values, overrides, cseed, case_key(model_text, overrides, sampler, cseed, data)))
     return Study(str(path), text, str(model_path), model_text, sampler, int(seed), zipped, dict(sets), tuple(axes),
-                 tuple(cases), st.get("title", ""), st.get("description", ""))
+                 tuple(cases), st.get("title", ""), st.get("description", ""), shape_of[0], shape_of[1])
+
+
+def study_params(model) -> tuple:
+    """The parameters a case of ``model`` reports: m_d, k_d, c_d for one damper; with several dampers the run's
+    parameters (:func:`tmd_bayes.inference.multi.parameter_names`) and, with a mass budget, the derived masses
+    ``m_d_<name>``."""
+    ds = model.dampers
+    if ds is None:
+        return PARAMS
+    from tmd_bayes.inference.multi import parameter_names
+
+    return tuple(parameter_names(ds)) + (tuple(f"m_d_{d.name}" for d in ds.dampers)
+                                         if ds.mass_budget is not None else ())
+
+
+def _check_multi_case(model, sampler: str) -> None:
+    """A case with several dampers: sampled by the hand-written MH on fixed floors (ConfigError otherwise)."""
+    ds = model.dampers
+    if ds is None:
+        return
+    placed = [d.name for d in ds.dampers if d.candidates is not None]
+    if placed:
+        raise ConfigError(f"{model.path}: [dampers.{placed[0]}] floors: a study compares fixed floors case by case; "
+                          f"give the floor as an axis (\"dampers.{placed[0]}.floor\" = [...] or \"all\") instead")
+    if sampler != "mh":
+        raise ConfigError(f"{model.path}: [dampers]: a study of several dampers runs the hand-written MH "
+                          f"(sampler = \"mh\") so far, not {sampler}")
 
 
 def _every_floor(path, key: str, axes_t: dict, sets: dict, base_doc: dict):
@@ -569,6 +608,82 @@ def _suite_response(model, picks) -> dict:
     return out
 
 
+def _prior_moments(model, names) -> tuple[list, list]:
+    """(prior mean, prior sd) of each of ``names`` (:func:`study_params`) for a model with several dampers: a
+    damper's m_d, k_d, c_d from its own priors; a stick-breaking fraction v_i ~ Beta(α, (K - i) α); a derived mass
+    m_d,i = b s_i with Dirichlet(α) shares: mean b / K, sd b sqrt((K - 1) / (K^2 (K α + 1)))."""
+    from scipy.stats import beta
+
+    from tmd_bayes.inference.priors import JointPrior
+
+    ds = model.dampers
+    k, a = ds.k, ds.share_concentration
+    mus, sds = [], []
+    for n in names:
+        if n.startswith("v_"):
+            dist = beta(a, (k - int(n[2:])) * a)
+            mu, sd = float(dist.mean()), float(dist.std())
+        else:
+            q, dname = n[:3], n[4:]
+            d = ds.dampers[ds.names.index(dname)]
+            if q == "m_d" and ds.mass_budget is not None:
+                b = ds.mass_budget
+                mu, sd = b / k, b * math.sqrt((k - 1) / (k * k * (k * a + 1)))
+            else:
+                dist = JointPrior.from_config(d.priors).priors[q].to_scipy()
+                mu, sd = float(dist.mean()), float(dist.std())
+        mus.append(mu)
+        sds.append(sd)
+    return mus, sds
+
+
+def _summary_multi(model, idata, wall: float) -> dict:
+    """The case summary of a run with several dampers (as :func:`_summary`, keyed by :func:`study_params`): mean,
+    sd, 94 % HDI, R-hat, bulk ESS and prior moments per parameter, the gate, and the posterior-mean design
+    (:func:`tmd_bayes.inference.multi.mean_design`): its top-floor peak / RMS reduction and engineering quantities
+    under the record, each damper's floor, m_d, k_d, c_d, tuning ratio sqrt(k_d/m_d)/ω₁ and damping ratio. A
+    mode-bin pick is not made (a histogram of 3K dimensions): its entries are NaN."""
+    import arviz as az
+
+    from tmd_bayes.inference.multi import mean_design, run_gate
+    from tmd_bayes.physics.simulate import simulate
+    from tmd_bayes.physics.structure import modal_analysis
+
+    ds = model.dampers
+    names = study_params(model)
+    df = az.summary(idata, var_names=list(names), kind="all", hdi_prob=0.94, round_to="none")
+    b = model.building
+    w1 = float(modal_analysis(b).omega[0])
+    col = (lambda c: [float(df.loc[p, c]) for p in names])
+    out = {"params": list(names), "n_floors": int(b.n_floors), "total_mass_t": float(b.total_mass / 1e3),
+           "omega1_rad_s": w1, "run_time_s": float(wall), "mean": col("mean"), "sd": col("sd"),
+           "hdi_low": col("hdi_3%"), "hdi_high": col("hdi_97%"), "mode_bin": [math.nan] * len(names),
+           "r_hat": col("r_hat"), "ess_bulk": col("ess_bulk"), "designs": {}}
+    out["gate"] = run_gate(idata, model, summary=df).to_dict()
+    out["prior_mean"], out["prior_sd"] = _prior_moments(model, names)
+    record = model.record()
+    kw = dict(method=model.method, substeps=model.substeps, rho_inf=model.rho_inf)
+    base = simulate(b, None, record, **kw)
+    out["no_tmd_peak_m"], out["no_tmd_rms_m"], out["no_tmd_engineering"] = base.peak(), base.rms(), _engineering(base)
+    th, floors = mean_design(idata, ds)
+    tmds = ds.tmds(b, th, floors)
+    nan = {"tuning_ratio": math.nan, "damping_ratio": math.nan, "peak_reduction_pct": math.nan,
+           "rms_reduction_pct": math.nan, "peak_m": math.nan, "rms_m": math.nan}
+    mean = dict(nan)
+    r = simulate(b, tmds, record, **kw)
+    if r.stable:
+        pk, rm = r.peak(), r.rms()
+        mean.update(peak_m=pk, rms_m=rm, peak_reduction_pct=100 * (1 - pk / out["no_tmd_peak_m"]),
+                    rms_reduction_pct=100 * (1 - rm / out["no_tmd_rms_m"]), engineering=_engineering(r))
+    out["designs"] = {"mean": mean, "mode_bin": dict(nan)}
+    out["dampers"] = {"name": list(ds.names), "floor": [int(f) for f in floors],
+                      "m_d": [float(x) for x in th[:, 0]], "k_d": [float(x) for x in th[:, 1]],
+                      "c_d": [float(x) for x in th[:, 2]],
+                      "tuning_ratio": [math.sqrt(t.stiffness / t.mass) / w1 for t in tmds],
+                      "damping_ratio": [t.damping / (2 * math.sqrt(t.stiffness * t.mass)) for t in tmds]}
+    return out
+
+
 def run_case(case_id: str, model_text: str, model_path: str, overrides: dict, sampler: str) -> CaseResult:
     """Run one case: the model text with ``overrides`` (its seed among them) sampled by ``sampler``.
 
@@ -581,8 +696,13 @@ def run_case(case_id: str, model_text: str, model_path: str, overrides: dict, sa
 
     single_threaded_linalg()  # a Dask worker of any cluster, started by whoever started it
     t0 = time.perf_counter()
-    model = load_model_text(model_text, model_path, overrides=overrides)
-    if sampler == "mh":
+    model = load_model_text(model_text, model_path, overrides=overrides, dampers_ok=True)
+    params = study_params(model)
+    if model.dampers is not None:  # several dampers: the K-damper MH (every chain at the dampers' initial values)
+        from tmd_bayes.inference.multi_run import sample_mh_multi
+
+        idata = sample_mh_multi(model, processes=1, progress=False)
+    elif sampler == "mh":
         from tmd_bayes.inference.mh import sample_mh
         from tmd_bayes.inference.suite import likelihood_for
 
@@ -596,10 +716,10 @@ def run_case(case_id: str, model_text: str, model_path: str, overrides: dict, sa
 
         idata = sample_pymc(model, sampler=sampler, cores=1, progress=False)
     sampling = time.perf_counter() - t0
-    summary = _summary(model, idata, sampling)
+    summary = _summary(model, idata, sampling) if model.dampers is None else _summary_multi(model, idata, sampling)
     key = case_key(model_text, overrides, sampler, int(overrides["sampler.seed"]), inputs_sha256(model))
     summary_json = json.dumps(summary)
-    digest = case_digest(key, summary_json, {p: idata.posterior[p].values for p in PARAMS})
+    digest = case_digest(key, summary_json, {p: idata.posterior[p].values for p in params}, params)
     extra = {"study_case_id": case_id, "study_case_key": key, "study_summary": summary_json,
              "study_case_digest": digest, "study_overrides": json.dumps(overrides), "wall_time_s": float(sampling)}
     for g in ("posterior", "sample_stats"):
@@ -622,12 +742,12 @@ def case_path(out: Path, case: Case) -> Path:
     return Path(out) / "cases" / f"{case.id}.nc"
 
 
-def case_digest(key: str, summary_json: str, draws: dict) -> str:
-    """sha256 of a case file's key, its stored summary (the JSON text) and its posterior draws (float64): what ties
-    the summary a study reads to the draws it was computed from."""
+def case_digest(key: str, summary_json: str, draws: dict, params: tuple = PARAMS) -> str:
+    """sha256 of a case file's key, its stored summary (the JSON text) and its posterior draws (float64) of
+    ``params``: what ties the summary a study reads to the draws it was computed from."""
     h = hashlib.sha256(key.encode())
     h.update(b"\0" + summary_json.encode() + b"\0")
-    for p in PARAMS:
+    for p in params:
         a = np.ascontiguousarray(np.asarray(draws[p], dtype="<f8"))
         h.update(str(a.shape).encode())
         h.update(a.tobytes())
@@ -645,16 +765,27 @@ def read_case_attrs(path: Path) -> dict | None:
             a = dict(g.attrs)
             if "study_case_key" not in a or "study_summary" not in a:
                 return None
-            draws = {p: np.asarray(g.variables[p][...]) for p in PARAMS if p in g.variables}
+            params = _summary_params(str(a["study_summary"]))
+            draws = {p: np.asarray(g.variables[p][...]) for p in params if p in g.variables}
     except Exception:  # noqa: BLE001 - an unreadable file is not a finished case
         return None
     key, text = str(a["study_case_key"]), str(a["study_summary"])
-    intact = len(draws) == len(PARAMS) and str(a.get("study_case_digest", "")) == case_digest(key, text, draws)
+    intact = len(draws) == len(params) and str(a.get("study_case_digest", "")) == case_digest(key, text, draws,
+                                                                                              params)
     try:
         summary = json.loads(text)
     except ValueError:
         summary, intact = {}, False
     return {"key": key, "summary": summary, "intact": intact}
+
+
+def _summary_params(text: str) -> tuple:
+    """The parameters a case summary is of: its ``params`` (several dampers), else m_d, k_d, c_d."""
+    try:
+        p = json.loads(text).get("params")
+    except (ValueError, AttributeError):
+        return PARAMS
+    return tuple(str(x) for x in p) if isinstance(p, list) and p else PARAMS
 
 
 def _coord_values(axis: Axis):
@@ -674,7 +805,8 @@ def study_dataset(study: Study, summaries: dict, errors: dict | None = None):
 
     errors = errors or {}
     dims, shape = study.dims, study.shape
-    P, D = len(PARAMS), len(DESIGNS)
+    params = tuple(study.params)
+    P, D = len(params), len(DESIGNS)
 
     def arr(*extra, dtype=float):
         return np.full(shape + extra, np.nan if dtype is float else "", dtype=dtype)
@@ -690,6 +822,8 @@ def study_dataset(study: Study, summaries: dict, errors: dict | None = None):
     per_design.update({k: arr(D) for k in ENGINEERING})
     nmax = max([int(s["n_floors"]) for s in summaries.values()] or [1])
     env = {k: arr(D + 1, nmax) for k in ("drift_envelope_m", "accel_envelope_m_s2")}
+    n_d = len(study.damper_names)
+    per_damper = {k: arr(n_d) for k in ("floor", "m_d", "k_d", "c_d", "tuning_ratio", "damping_ratio")} if n_d else {}
     for c in study.cases:
         pos = c.index
         cid[pos] = c.id
@@ -700,7 +834,7 @@ def study_dataset(study: Study, summaries: dict, errors: dict | None = None):
             continue
         g = case_gate(s)
         status[pos], error[pos] = g.status, ""
-        bound[pos] = [next((b.side for b in g.bounds if b.param == p), "") for p in PARAMS]
+        bound[pos] = [next((b.side for b in g.bounds if b.param == p), "") for p in params]
         for k in ("prior_mean", "prior_sd"):
             if k in s:
                 prior_stats[k][pos] = s[k]
@@ -716,6 +850,8 @@ def study_dataset(study: Study, summaries: dict, errors: dict | None = None):
                 env[k][pos + (j, slice(0, len(v)))] = v
         for k in scalars:
             scalars[k][pos] = s[k]
+        for k in per_damper:
+            per_damper[k][pos] = s["dampers"][k]
     units = {"tuning_ratio": "sqrt(k_d/m_d)/omega_1", "damping_ratio": "c_d/(2 sqrt(k_d m_d))",
              "peak_reduction_pct": "% (top floor, vs no TMD)", "rms_reduction_pct": "% (top floor, vs no TMD)",
              "peak_m": "m", "rms_m": "m", "run_time_s": "s (sampling wall time on its worker)",
@@ -747,11 +883,23 @@ def study_dataset(study: Study, summaries: dict, errors: dict | None = None):
                                            "prior's bound decides); empty: it does not"})
     for k, v in prior_stats.items():
         data[k] = (dims + ("param",), v, {"description": k.replace("_", " ") + " of the case's prior"})
+    damper_units = {"floor": "1-based floor it hangs from", "m_d": "fraction of the building's mass", "k_d": "MN/m",
+                    "c_d": "MN·s/m", "tuning_ratio": "sqrt(k_d/m_d)/omega_1", "damping_ratio": "c_d/(2 sqrt(k_d m_d))"}
+    for k, v in per_damper.items():
+        data[f"damper_{k}"] = (dims + ("damper",), v, {"units": damper_units[k],
+                                                       "description": "of each damper in the posterior-mean design"})
     data["error"] = (dims, error.astype(str), {})
     data["case_id"] = (dims, cid.astype(str), {"description": "file DIR/cases/<case_id>.nc"})
-    coords = {"param": list(PARAMS), "design": list(DESIGNS), "design_or_none": [*DESIGNS, "none"],
-              "story": np.arange(1, nmax + 1),
-              "units_param": ("param", [PARAM_UNITS.get(p, "") for p in PARAMS])}
+    if n_d:
+        from tmd_bayes.inference.multi import parameter_units
+
+        units_param = [parameter_units(params)[p] for p in params]
+    else:
+        units_param = [PARAM_UNITS.get(p, "") for p in params]
+    coords = {"param": list(params), "design": list(DESIGNS), "design_or_none": [*DESIGNS, "none"],
+              "story": np.arange(1, nmax + 1), "units_param": ("param", units_param)}
+    if n_d:
+        coords["damper"] = list(study.damper_names)
     for a in study.axes:
         dim = dims[0] if study.zip else a.name
         coords[a.name] = (dim, _coord_values(a) if a.numeric else np.array(a.labels, dtype=str), {"key": a.key})
@@ -808,32 +956,54 @@ def save_dataset(ds, path: Path):
 
 def case_marginals(study: Study, out: Path, summaries: dict, *, bins: int = 40, max_cases: int = 12) -> list:
     """[(case id, {param: (bin edges, posterior density, x, prior density)})] of the finished cases (at most
-    ``max_cases``), from their run files: what the report draws as one panel row per case."""
+    ``max_cases``), from their run files: what the report draws as one panel row per case. With several dampers
+    the panels are the study's parameters (a derived mass of a mass budget has no prior density of its own: NaN)."""
     from tmd_bayes.inference.priors import JointPrior
 
+    params = tuple(study.params)
     rows = []
     for c in study.cases:
         if c.id not in summaries or len(rows) >= max_cases:
             continue
         try:
             with xr_open(case_path(out, c), "posterior") as post:
-                draws = {p: np.asarray(post[p].values, float).ravel() for p in PARAMS}
+                draws = {p: np.asarray(post[p].values, float).ravel() for p in params}
         except Exception:  # noqa: BLE001 - a plot is not worth failing the study
             continue
-        model = load_model_text(study.model_text, study.model_path, overrides=c.overrides)
-        prior = JointPrior.from_config(model.priors)
+        model = load_model_text(study.model_text, study.model_path, overrides=c.overrides, dampers_ok=True)
+        prior = JointPrior.from_config(model.priors) if model.dampers is None else None
         panel = {}
-        for k, p in enumerate(PARAMS):
+        for k, p in enumerate(params):
             x = draws[p]
             lo, hi = np.percentile(x, [0.1, 99.9])
             pad = 0.15 * (hi - lo) or 1e-3
             edges = np.linspace(lo, hi, bins + 1)
             dens, _ = np.histogram(x, bins=edges, density=True)
             grid = np.linspace(max(lo - pad, 0.0), hi + pad, 200)
-            pp = np.exp(np.asarray(prior.priors[p].logpdf(grid), float))
+            if prior is not None:
+                pp = np.exp(np.asarray(prior.priors[p].logpdf(grid), float))
+            else:
+                pp = _multi_prior_density(model, p, grid)
             panel[p] = (edges, dens, grid, pp)
         rows.append((c.id, panel))
     return rows
+
+
+def _multi_prior_density(model, name: str, grid) -> np.ndarray:
+    """The prior density of one parameter of a model with several dampers on ``grid`` (NaN for a derived mass)."""
+    from scipy.stats import beta
+
+    from tmd_bayes.inference.priors import JointPrior
+
+    ds = model.dampers
+    if name.startswith("v_"):
+        a = ds.share_concentration
+        return beta(a, (ds.k - int(name[2:])) * a).pdf(grid)
+    q, dname = name[:3], name[4:]
+    if q == "m_d" and ds.mass_budget is not None:
+        return np.full(np.shape(grid), np.nan)
+    jp = JointPrior.from_config(ds.dampers[ds.names.index(dname)].priors)
+    return np.exp(np.asarray(jp.priors[q].logpdf(grid), float))
 
 
 def xr_open(path, group):
@@ -968,8 +1138,13 @@ def check_cases(study: Study, cases=None) -> None:
     for c in cases:
         lk = None
         try:
-            model = load_model_text(study.model_text, study.model_path, overrides=c.overrides)
-            lk = plan_run(req, model=model).likelihood
+            model = load_model_text(study.model_text, study.model_path, overrides=c.overrides, dampers_ok=True)
+            if model.dampers is not None:  # several dampers: sample's own checks of a K-damper MH run
+                from tmd_bayes.workflows.sampling_multi import plan_multi
+
+                plan_multi(req, model)
+            else:
+                lk = plan_run(req, model=model).likelihood
         except UserError as e:
             culprit = _culprit(str(e), study.set, study.axes, c.overrides)
             raise StudyError(f"{study.path}: {culprit} (case {c.id}): {_strip_path(str(e), study.model_path)}") \
