@@ -345,3 +345,28 @@ def test_sigterm_subprocess_of_a_placement_run_resumes_bit_identical(tmp_path, c
     assert "floor_a" in ck.posterior and "floor_b" not in ck.posterior  # only the placed damper's floor
     assert set(np.unique(res.posterior["floor_a"].values)) <= {6, 8, 10}
     assert ck.checkpoint["floors"].dims == ("chain", "kept", "damper")
+
+
+@pytest.mark.slow  # ~17 s: three rounds up to 110,000 iterations per chain
+def test_until_converged_runs_a_placement_model_until_the_gate_passes(tmp_path, capsys):
+    """One damper placed on floor 8 or 10: the rounds lengthen the run until the gate passes, say so, and the run
+    file is the last round's, whose own gate (computed again from the file) passes."""
+    from test_placement import PLACED
+
+    from tmd_bayes.inference.multi import run_gate
+
+    p = tmp_path / "pl.toml"
+    p.write_text(PLACED.format(floors="[8, 10]", floor="floor = 10"))
+    out = tmp_path / "run.nc"
+    assert main(["sample", str(p), "--until-converged", "--budget", "200000", "--out", str(out), "--no-progress",
+                 "--processes", "2"]) == 0
+    text = capsys.readouterr().out
+    assert text.count("--until-converged: not converged") == 2
+    said = [ln for ln in text.splitlines() if ln.startswith("--until-converged: the gate passes after 2 more round(s)")]
+    assert len(said) == 1
+    n = int(said[0].split(" at ")[1].split(" ")[0].replace(",", ""))
+    idata = az.from_netcdf(str(out))
+    assert int(idata.posterior.attrs["iterations"]) == n
+    g = run_gate(idata, load_model_text(p.read_text(), p, dampers_ok=True))
+    assert g.converged and "floor_top" in g.params
+    assert "convergence gate: passed" in text
