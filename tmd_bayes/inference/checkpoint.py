@@ -35,7 +35,13 @@ attrs ``format`` (1), ``states`` (JSON: one :class:`~tmd_bayes.inference.mh.Chai
     chain not started: iteration, θ, its log-likelihood and log-prior, the bit generator's state,
     proposal Cholesky factor, adaptation mean/M2/count, counters), ``metas`` (JSON), ``settings`` (JSON:
     all :class:`~tmd_bayes.inference.mh.MHSettings` fields), ``seed``, ``chains``, ``initial`` (JSON: one start, or one per chain),
-    ``model_path_abs``.
+    ``model_path_abs``, ``names`` (JSON: the parameter names; m_d, k_d, c_d for one damper, the K-damper run's
+    for several: a resume refuses a model whose names differ);
+``floors`` (chain, kept, damper), attrs ``floor_names`` (JSON)
+    only in a placement run (:mod:`tmd_bayes.inference.placement`, the floors as parameters): every kept draw's
+    floors; its chains' states also hold ``floors`` and ``moves`` (see :class:`~tmd_bayes.inference.mh.ChainState`),
+    and their generator state is the exact one where the chain stopped (that sampler draws its noise per
+    iteration, so the state is checked as a PCG64 state, not replayed from the seed).
 
 Floats go through JSON as ``repr`` (shortest round-trip), so θ and the log densities are restored
 exactly. The finished run file has the usual layout only, with ``complete = 1``.
@@ -275,7 +281,9 @@ def write_checkpoint(path: str | Path, partials: Sequence[ChainResult | None], a
             "log_prior": (("chain", "kept"), arrays["log_prior"][:, :n_max]),
             "status": (("chain", "kept"), arrays["status"][:, :n_max]),
             "n_kept": (("chain",), np.array(kept, dtype=np.int64))}
-    extra = {"names": json.dumps(list(names or PARAM_NAMES))}
+    # the parameter names (a resume refuses a model whose names differ); unnamed runs of another size store none
+    extra = {"names": json.dumps(list(names))} if names is not None else \
+        ({"names": json.dumps(list(PARAM_NAMES))} if d == len(PARAM_NAMES) else {})
     if K:
         data["floors"] = (("chain", "kept", "damper"), floors)
         extra["floor_names"] = json.dumps(list(floor_names))
@@ -353,7 +361,8 @@ def checkpoint_from_parts(path: str | Path, attrs: dict, ck_attrs: dict, arrays:
         n_kept = np.asarray(arrays["n_kept"])
         if len(states) != chains or n_kept.shape != (chains,):
             raise ValueError(f"{len(states)} chain states for {chains} chains")
-        names = tuple(str(x) for x in json.loads(ck_attrs["names"])) if "names" in ck_attrs else PARAM_NAMES
+        names = tuple(str(x) for x in json.loads(ck_attrs["names"])) if "names" in ck_attrs else \
+            (PARAM_NAMES if settings.ndim == len(PARAM_NAMES) else tuple(f"theta_{i}" for i in range(settings.ndim)))
         floor_names = tuple(str(x) for x in json.loads(ck_attrs["floor_names"])) if "floor_names" in ck_attrs else ()
         if len(names) != settings.ndim:
             raise _Damaged(f"{len(names)} parameter names for {settings.ndim} parameters")
