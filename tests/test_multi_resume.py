@@ -110,11 +110,11 @@ def test_placement_chain_cut_anywhere_continues_to_the_uncut_chain_and_to_run_pl
 # ----------------------------------------------------------------------------- interrupted and resumed, in-process
 
 
-@pytest.mark.parametrize("kind", ["placed", "free"])
-def test_sigterm_in_process_checkpoints_and_resume_is_bit_identical(tmp_path, capsys, kind):
-    """SIGTERM to this process while a serial K-damper (free masses) or placement run checkpoints every 256
-    iterations: exit 143 and a checkpoint (names, floors); resumed to another --out it equals the uninterrupted
-    run of the same seed bit for bit."""
+@pytest.mark.parametrize("kind,extra", [("placed", []), ("free", []), ("budget", ["--adapt"])])
+def test_sigterm_in_process_checkpoints_and_resume_is_bit_identical(tmp_path, capsys, kind, extra):
+    """SIGTERM to this process while a serial K-damper (free masses; a budget with an adapted proposal) or placement
+    run checkpoints every 256 iterations: exit 143 and a checkpoint (names, floors); resumed to another --out it
+    equals the uninterrupted run of the same seed bit for bit."""
     model = _write(tmp_path, kind, 2000)
     run = tmp_path / "run.nc"
 
@@ -125,7 +125,7 @@ def test_sigterm_in_process_checkpoints_and_resume_is_bit_identical(tmp_path, ca
     t = threading.Thread(target=killer, daemon=True)
     t.start()
     rc = main(["sample", str(model), "--out", str(run), "--processes", "1", "--no-progress", "--checkpoint-every",
-               "256", "--checkpoint-seconds", "0"])
+               "256", "--checkpoint-seconds", "0", *extra])
     t.join(5)
     err = capsys.readouterr().err
     assert rc == 143, err
@@ -139,19 +139,22 @@ def test_sigterm_in_process_checkpoints_and_resume_is_bit_identical(tmp_path, ca
         assert ck.floor_names == ("floor_a", "floor_b") and ck.placement
         assert all(r is None or (len(r.state.floors) == 2 and r.floors.shape == (r.n_kept, 2)) for r in ck.partials)
         assert all(r is None or r.state.floors[1] == 8 for r in ck.partials)  # damper b is fixed on floor 8
-    else:
+    elif kind == "free":
         assert ck.names == ("m_d_a", "k_d_a", "c_d_a", "m_d_b", "k_d_b", "c_d_b") and not ck.placement
+    else:  # adapted at the end of the burn-in (iteration 40): the stored proposal is no longer the diagonal one
+        assert ck.settings.adapt and all(not r.state.proposal_diagonal for r in ck.partials if r is not None)
     final = tmp_path / "final.nc"
     assert main(["sample", "--resume", str(run), "--out", str(final), "--processes", "2", "--no-progress"]) == 0
     text = capsys.readouterr().out
     assert f"resuming {run} at iteration " + ", ".join(map(str, done)) in text and f"wrote {final}" in text
     full = tmp_path / "full.nc"
-    assert main(["sample", str(model), "--out", str(full), "--no-progress"]) == 0
+    assert main(["sample", str(model), "--out", str(full), "--no-progress", *extra]) == 0
     a, b = az.from_netcdf(str(final)), az.from_netcdf(str(full))
     _same(a, b)
     assert int(a.posterior.attrs["resumed"]) == 1 and int(a.posterior.attrs["complete"]) == 1
     # the library's run (no checkpoints, no signals) is the same run
-    lib = (sample_placement if kind == "placed" else sample_mh_multi)(spec.model, progress=False)
+    lib = sample_placement(spec.model) if kind == "placed" else \
+        sample_mh_multi(spec.model, progress=False, adapt=bool(extra))
     for v in b.posterior.data_vars:
         np.testing.assert_array_equal(lib.posterior[v].values, b.posterior[v].values, err_msg=v)
 
