@@ -223,6 +223,27 @@ def test_a_checkpoint_of_another_model_or_another_number_of_dampers_is_refused(t
     assert before != run.read_bytes()
 
 
+def test_a_single_damper_checkpoint_is_refused_for_a_model_of_several_dampers(tmp_path, capsys):
+    from small_model import START_AND_STEPS, small_model_text, write_small_model
+
+    small = write_small_model(tmp_path, small_model_text("iterations = 3000\nburn = 0.02\nchains = 2\nseed = 7\n"
+                                                         + START_AND_STEPS))
+    run = tmp_path / "one.nc"
+    t = threading.Thread(target=lambda: (_wait_for(run, None), os.kill(os.getpid(), signal.SIGTERM)), daemon=True)
+    t.start()
+    assert main(["sample", str(small), "--out", str(run), "--processes", "1", "--no-progress",
+                 "--checkpoint-every", "256", "--checkpoint-seconds", "0"]) == 143
+    t.join(5)
+    assert read_checkpoint(run).names == ("m_d", "k_d", "c_d")
+    two = _write(tmp_path, "budget", 3000)
+    _refused(capsys, ["sample", "--resume", str(run), str(two), "--no-progress"],
+             f"model file {two} differs from the one the run started with")
+    _set_model_text(run, two.read_text())
+    _refused(capsys, ["sample", "--resume", str(run), str(two), "--no-progress"],
+             f"--resume {run}: the checkpoint is of one damper (m_d, k_d, c_d), the model {two} has several or placed "
+             f"dampers: a run of another model")
+
+
 def test_a_placement_checkpoint_is_refused_for_other_floors_or_without_them(tmp_path, capsys):
     model, run = _checkpoint(tmp_path, "placed")
     wider = model.read_text().replace("floors = [6, 8, 10]", "floors = [6, 8, 9, 10]")

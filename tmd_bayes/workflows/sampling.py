@@ -223,7 +223,10 @@ def plan_run(req: SampleRequest, model: ModelConfig | None = None) -> SamplePlan
 
         ck = read_checkpoint(req.resume)
         _check_resume(req, ck)
-        model, notes = _resume_model(req, ck)
+        model, notes = _resume_model(req, ck, dampers_ok=True)  # another model's text is refused there
+        if model.dampers is not None:
+            raise UsageError(f"--resume {ck.path}: the checkpoint is of one damper ({', '.join(ck.names)}), the model "
+                             f"{model.path} has several or placed dampers: a run of another model")
         out = check_output_path(req.out or req.resume, "--out", kind=RUN,
                                 inputs=[*model.input_files(), req.resume], continues=req.resume)
     else:
