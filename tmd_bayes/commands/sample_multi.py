@@ -1,7 +1,8 @@
 """``tmd-bayes sample`` on a model with several dampers (``[dampers]``): the hand-written Metropolis-Hastings on
-the 3K damper parameters (:mod:`tmd_bayes.inference.multi`), or a PyMC sampler
-(:mod:`tmd_bayes.inference.pymc_multi`); the convergence gate, summary, posterior-mean design; with placed
-dampers the floor posterior."""
+the 3K damper parameters (:mod:`tmd_bayes.inference.multi`) or with placed dampers
+(:mod:`tmd_bayes.inference.placement`), checkpointed, resumable and with ``--until-converged``
+(:mod:`tmd_bayes.workflows.sampling_multi`), or a PyMC sampler (:mod:`tmd_bayes.inference.pymc_multi`); the
+convergence gate, summary, posterior-mean design; with placed dampers the floor posterior."""
 
 from __future__ import annotations
 
