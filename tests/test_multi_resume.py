@@ -258,6 +258,14 @@ def test_a_placement_checkpoint_is_refused_for_other_floors_or_without_them(tmp_
              "the checkpoint samples the floors floor_a, floor_b, the model of no damper")
 
 
+@pytest.mark.parametrize("kind", ["budget", "placed"])
+def test_a_run_too_big_for_memory_is_refused_before_any_work(tmp_path, capsys, kind):
+    p = _write(tmp_path, kind, 300)
+    _refused(capsys, ["sample", str(p), "--iterations", "100000000000", "--no-progress", "--out",
+                      str(tmp_path / "r.nc")], "--iterations 100000000000 (2 chains x ", "of memory; this machine has")
+    assert not (tmp_path / "r.nc").exists()
+
+
 def test_placement_still_refuses_adapt(tmp_path, capsys):
     p = _write(tmp_path, "placed", 300)
     _refused(capsys, ["sample", str(p), "--adapt", "--no-progress"], "--adapt: not available when floors are sampled")

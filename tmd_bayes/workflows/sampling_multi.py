@@ -116,7 +116,21 @@ def plan_multi(req, model=None) -> MultiPlan:
         plan = MultiPlan(model, spec, req.chains if req.chains is not None else model.sampler.chains,
                          req.seed if req.seed is not None else model.sampler.seed, out)
     plan.plot = floor_chart_path(model, plan.out)
+    _check_memory(plan, req)
     return plan
+
+
+def _check_memory(plan: MultiPlan, req) -> None:
+    """Refuse, before any work, a run whose kept draws cannot fit in memory (as
+    :func:`tmd_bayes.workflows.sampling.check_sizes` for one damper: five copies of each kept row, θ of d
+    parameters, the floors of a placement run, log-likelihood, log-prior, status and the accepted flag)."""
+    from tmd_bayes.fileio import require_memory
+
+    s = plan.spec.settings
+    row = 8 * (len(plan.spec.names) + len(plan.spec.floor_names)) + 18
+    what = (f"--iterations {s.iterations}" if req.iterations is not None
+            else f"{plan.model.path}: [sampler] iterations = {s.iterations}")
+    require_memory(plan.chains * s.n_keep * 5 * row, f"{what} ({plan.chains} chains x {s.n_keep:,} kept draws)")
 
 
 def run_multi_sample(plan: MultiPlan, req) -> MultiResult:
