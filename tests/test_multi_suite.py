@@ -345,7 +345,8 @@ def _with_components(model):
 
 
 def test_robust_with_two_dampers(tmp_path):
-    from tmd_bayes.inference.multi import mean_design, sample_mh_multi
+    from tmd_bayes.inference.multi import mean_design
+    from tmd_bayes.inference.multi_run import sample_mh_multi
     from tmd_bayes.workflows.mtmd import classical_mtmd
     from tmd_bayes.workflows.robust import (MTMD_RULE, RobustSettings, design_table, plain_words, robust,
                                             write_page)

@@ -174,7 +174,7 @@ def test_bad_damper_input_with_a_pymc_sampler_exits_2(tmp_path, elcentro, capsys
 def test_nuts_with_two_dampers_gives_the_mh_run_layout(tmp_path, elcentro):
     import arviz as az
 
-    from tmd_bayes.inference.multi import sample_mh_multi
+    from tmd_bayes.inference.multi_run import sample_mh_multi
     from tmd_bayes.inference.pymc_run import sample_pymc
     from tmd_bayes.inference.runfile import load_run, save_run
 
@@ -206,7 +206,7 @@ def test_pymc_placement_posterior_agrees_with_the_hand_written_mh(tmp_path, elce
     posterior: each floor's probability within four Monte Carlo standard errors (of the two runs combined)."""
     import arviz as az
 
-    from tmd_bayes.inference.placement import sample_placement
+    from tmd_bayes.inference.multi_run import sample_placement
     from tmd_bayes.inference.pymc_run import sample_pymc
 
     m = _model(tmp_path, elcentro, PLACED)
@@ -332,15 +332,12 @@ def test_study_floor_axis_all_is_every_floor_and_a_case_runs_on_its_floor(tmp_pa
     assert json.loads(json.dumps(res.summary))["mean"]
 
 
-def test_study_floor_axis_all_with_a_floors_axis_and_several_dampers_are_refused(tmp_path, elcentro, capsys):
+def test_study_floor_axis_all_with_a_floors_axis_is_refused(tmp_path, elcentro):
+    """(A study of several dampers, with "dampers.NAME.floor" axes, runs: tests/test_multi_study.py.)"""
     from tmd_bayes.workflows.study import StudyError, load_study
 
     with pytest.raises(StudyError, match='"tmd.floor" = "all" and the axis "building.floors"'):
         load_study(_study(tmp_path, elcentro, ONE, '"tmd.floor" = "all"\n"building.floors" = [3, 4]\n'))
-    p = _study(tmp_path, elcentro, TWO.format(budget="") + PRIORS, '"dampers.a.floor" = "all"\n')
-    assert main(["study", str(p), "--out", str(tmp_path / "st"), "--no-progress"]) == 2
-    err = capsys.readouterr().err
-    assert "has 2 dampers" in err and len(err.strip().splitlines()) == 1
 
 
 ACCEL = '[likelihood.acceleration]\nsigma_m_per_s2 = 6.0\n'

@@ -222,7 +222,7 @@ class _SeveralDampers(_OneDamper):
                                sg.objective)
 
     def sample(self, model, likelihood, s, *, iterations, seed, progress, step=None):
-        from tmd_bayes.inference.multi import sample_mh_multi
+        from tmd_bayes.inference.multi_run import sample_mh_multi
 
         return sample_mh_multi(self.model, likelihood=likelihood, chains=s.chains, iterations=iterations,
                                burn=s.burn, seed=seed, adapt=True, processes=s.processes, progress=progress,
