@@ -11,7 +11,7 @@ from tmd_bayes.inference.gate import check
 from tmd_bayes.inference.likelihood import STATUS_OK
 from tmd_bayes.inference.multi import MultiLikelihood
 from tmd_bayes.workflows.mtmd import (EqualShareLikelihood, KCPrior, MTMDDesign, classical_mtmd, finding_lines,
-                                      p_worse, placement_lines, reduction_stats, sort_blocks)
+                                      p_worse, paired_difference, placement_lines, reduction_stats, sort_blocks)
 
 
 def test_p_worse_and_its_standard_error_are_the_direct_fraction():
@@ -91,34 +91,75 @@ def _stats(values):
     return [{}] + [{"peak_median_reduction": p, "rms_median_reduction": r} for p, r in values]
 
 
+def _w(where, n=400):
+    """The worse-entry of a design that makes the peak worse on the draws ``where`` of ``n``."""
+    ind = np.zeros(n, dtype=bool)
+    ind[list(where)] = True
+    return {"peak_suite": p_worse(np.where(ind, 2.0, 0.5), np.ones(n)), "peak_suite_worse": ind}
+
+
 def test_sentences_of_a_converged_mh_design_compare_with_the_sign_computed(paper_building):
     tuned, mh, rule = _designs(paper_building, True)
     assert mh.usable
-    worse = [{"peak_suite": (0.1, 0.02)}, {"peak_suite": (0.05, 0.01)}, {"peak_suite": (0.0, 0.0)}]
+    # the tuned damper worse on 40 of 400 draws, the MH design on 20 of those, the rule on none
+    worse = [_w(range(40)), _w(range(20)), _w([])]
     lines = finding_lines([tuned, mh, rule], _stats([(0.15, 0.30), (0.18, 0.29), (0.12, 0.31)]), worse, [], 44, 400)
     assert len(lines) == 2
     assert "K=2 MH (the MH posterior-mean design (gate passed))" in lines[0]
     assert "18.0 % (+3.0 points vs the single tuned damper: more)" in lines[0] and "(-1.0 points)" in lines[0]
-    assert "0.050 ± 0.010 (single tuned: 0.100 ± 0.020; lower by more than two standard errors)" in lines[0]
+    se = math.sqrt(0.05 * 0.95 / 400)  # the per-draw difference is -1 on 20 draws, 0 elsewhere
+    assert (f"0.050 ± 0.011 (single tuned: 0.100 ± 0.015; difference -0.050 ± {se:.3f} (paired: the same draws), "
+            f"lower by more than two paired standard errors)") in lines[0]
     assert "classical MTMD rule" in lines[1] and "12.0 % (-3.0 points vs the single tuned damper: less)" in lines[1]
-    assert "0 (none of the draws" in lines[1] and "lower by more than two" in lines[1]
+    assert "0 (none of the draws" in lines[1] and "lower by more than two paired" in lines[1]
     assert not any("NOT" in x for x in lines)
 
 
 def test_sentences_of_an_unconverged_mh_design_say_so_and_state_no_finding(paper_building):
     tuned, mh, rule = _designs(paper_building, False)
     assert not mh.usable
-    worse = [{"peak_suite": (0.1, 0.02)}, {"peak_suite": (0.05, 0.01)}]
+    worse = [_w(range(40)), _w(range(20))]
     lines = finding_lines([tuned, rule], _stats([(0.15, 0.30), (0.16, 0.31)]), worse, [mh], 44, 400)
     assert lines[0].startswith("K = 2: the MH design did NOT pass the convergence gate")
     assert "not a finding" in lines[0] and "max R-hat 1.050" in lines[0] and "min bulk ESS 150" in lines[0]
     assert not any("MH posterior-mean" in x for x in lines)
     assert "classical MTMD rule" in lines[1] and "(+1.0 points vs the single tuned damper: more)" in lines[1]
-    assert "0.050 ± 0.010 (single tuned: 0.100 ± 0.020; lower by more" in lines[1]
+    assert "0.050 ± 0.011 (single tuned: 0.100 ± 0.015; difference -0.050" in lines[1]
     same = finding_lines([tuned, rule], _stats([(0.15, 0.30), (0.15 - 1e-4, 0.3)]),
-                         [{"peak_suite": (0.1, 0.02)}, {"peak_suite": (0.12, 0.02)}], [], 44, 400)
+                         [_w(range(40)), _w(range(30, 78))], [], 44, 400)
     assert "(+0.0 points vs the single tuned damper: the same to 0.1 points)" in same[0]
-    assert "within two standard errors of each other" in same[0]
+    assert "within two paired standard errors" in same[0]
+
+
+def test_paired_difference_is_the_standard_error_of_the_per_draw_difference():
+    rng = np.random.default_rng(5)
+    a, b = rng.random(400) < 0.2, rng.random(400) < 0.3
+    diff, se = paired_difference(a, b)
+    d = a.astype(float) - b.astype(float)
+    assert diff == pytest.approx(a.mean() - b.mean(), abs=1e-15)
+    assert se == pytest.approx(math.sqrt(np.sum((d - d.mean()) ** 2) / 400 / 400), rel=1e-12)
+    with pytest.raises(ValueError, match="one shape"):
+        paired_difference(a, b[:10])
+
+
+@pytest.mark.parametrize("case", ["same draws", "different draws"])
+def test_the_paired_comparison_changes_the_verdict_of_the_unpaired_one(paper_building, case):
+    tuned, _, rule = _designs(paper_building, True)
+    if case == "same draws":
+        # the rule is worse on the tuned damper's 40 draws and 12 more: 0.13 vs 0.10
+        w0, w1 = _w(range(40)), _w(range(52))
+    else:
+        # worse on disjoint draws, 0.40 vs 0.32: the difference varies more than the two fractions
+        w0, w1 = _w(range(160)), _w(range(160, 288))
+    (p1, s1), (p0, s0) = w1["peak_suite"], w0["peak_suite"]
+    unpaired_within = abs(p1 - p0) <= 2 * math.hypot(s1, s0)
+    (line,) = finding_lines([tuned, rule], _stats([(0.15, 0.3), (0.15, 0.3)]), [w0, w1], [], 44, 400)
+    if case == "same draws":
+        assert unpaired_within  # hypot says: not distinguished
+        assert "higher by more than two paired standard errors" in line  # 0.03 ± 0.0085
+    else:
+        assert not unpaired_within  # hypot says: lower by more than two standard errors
+        assert "within two paired standard errors: not distinguished" in line  # -0.08 ± 0.042
 
 
 @pytest.mark.parametrize("ok", [True, False])
@@ -134,3 +175,74 @@ def test_placement_sentence_is_a_finding_only_when_the_gate_passes(ok):
     pl["tables"] = {"tmd": {18: 0.5, 19: 0.3, 20: 0.2}}
     (line,) = placement_lines(pl)
     assert ("floor 18, not the top floor (20)" in line) == ok
+
+
+def test_suite_detuning_is_the_suite_reductions_on_the_scaled_building(elcentro):
+    from tmd_bayes.physics.records import GroundMotion
+    from tmd_bayes.physics.structure import Building
+    from tmd_bayes.workflows.mtmd import response, suite_detuning
+
+    b = Building.uniform(3, 360e3, 650e6, 6.2e6)
+    t = np.arange(0, 4, 0.02)
+    recs = [elcentro.segment(4.0), GroundMotion(0.3 * np.sin(2 * np.pi * 1.5 * t), 0.02, "sine"),
+            GroundMotion(0.2 * np.sin(2 * np.pi * 2.5 * t), 0.02, "sine 2")]
+    designs = [MTMDDesign("one", 1, "rule", classical_mtmd(b, 0.03, 1)),
+               MTMDDesign("two", 2, "rule", classical_mtmd(b, 0.03, 2))]
+    got = suite_detuning(b, designs, recs, (0.8, 1.0, 1.25))
+    assert list(got) == [0.8, 1.0, 1.25]
+    for m, rows in got.items():
+        bm = Building.uniform(3, 360e3, 650e6 * m, 6.2e6)  # built independently of the multiplier path
+        peaks = np.array([[response(bm, tm, r)["peak"] for r in recs] for tm in [()] + [d.tmds for d in designs]])
+        rms = np.array([[response(bm, tm, r)["rms"] for r in recs] for tm in [()] + [d.tmds for d in designs]])
+        assert len(rows) == 2
+        for i in (1, 2):
+            for q, lab in ((50, "median"), (84, "p84")):
+                want = 1.0 - np.percentile(peaks[i], q) / np.percentile(peaks[0], q)
+                assert rows[i - 1][f"peak_{lab}_reduction"] == pytest.approx(want, rel=1e-9)
+                want = 1.0 - np.percentile(rms[i], q) / np.percentile(rms[0], q)
+                assert rows[i - 1][f"rms_{lab}_reduction"] == pytest.approx(want, rel=1e-9)
+    # detuned, the single damper's median reduction drops below its nominal one on these records
+    assert got[1.0][0]["peak_median_reduction"] != got[0.8][0]["peak_median_reduction"]
+
+
+def test_sort_placed_labels_exchangeable_dampers_by_mass_and_the_set_table_is_unordered():
+    from tmd_bayes.workflows.mtmd import floor_set_table, sort_placed
+
+    floors = np.array([[[20, 7], [7, 20], [20, 20], [19, 20]]])
+    mass = np.array([[[0.027, 0.003], [0.003, 0.027], [0.01, 0.02], [0.015, 0.015]]])
+    k = np.array([[[1.8, 1.7], [1.7, 1.8], [1.0, 2.0], [1.5, 1.6]]])
+    sf, sv = sort_placed(floors, {"m_d": mass, "k_d": k})
+    np.testing.assert_array_equal(sf, [[[20, 7], [20, 7], [20, 20], [19, 20]]])
+    np.testing.assert_array_equal(sv["m_d"], [[[0.027, 0.003], [0.027, 0.003], [0.02, 0.01], [0.015, 0.015]]])
+    np.testing.assert_array_equal(sv["k_d"], [[[1.8, 1.7], [1.8, 1.7], [2.0, 1.0], [1.5, 1.6]]])
+    assert floor_set_table(floors) == {(7, 20): 0.5, (19, 20): 0.25, (20, 20): 0.25}
+
+
+def test_two_placed_dampers_go_to_the_top_floor_in_a_known_case():
+    # first mode dominant, largest at the top; a narrow-band record at the first natural frequency: two dampers
+    # sharing 3 % of the mass, each floor a parameter (candidates 1..10), both start low
+    from tmd_bayes.inference.multi import MultiPrior
+    from tmd_bayes.inference.placement import PlacementLikelihood, run_placement_chain
+    from tmd_bayes.inference.priors import JointPrior
+    from tmd_bayes.physics.records import GroundMotion
+    from tmd_bayes.physics.structure import Building
+    from tmd_bayes.workflows.mtmd import floor_set_table, sort_placed
+
+    b = Building.paper()
+    t = np.arange(0, 30, 0.02)
+    rec = GroundMotion(0.5 * np.sin(2 * np.pi / 0.989 * t) * np.minimum(1.0, t / 5.0), 0.02, "sine at mode 1")
+    lk = PlacementLikelihood(b, rec, 0.05, 2, mass_budget=0.03)
+    jp = JointPrior.from_config({"m_d": {"family": "truncnormal", "mu": 0.015, "sd": 0.005},
+                                 "k_d": {"family": "truncnormal", "mu": 2.0, "sd": 0.8},
+                                 "c_d": {"family": "truncnormal", "mu": 0.1, "sd": 0.05}})
+    ch = run_placement_chain(lk, MultiPrior((jp, jp), 0.03, 1.0), np.array([0.5, 2.0, 0.1, 2.0, 0.1]), (4, 6),
+                             [tuple(range(1, 11))] * 2, np.array([0.05, 0.05, 0.01, 0.05, 0.01]), 8000, 0.5, 1,
+                             np.random.default_rng(7), adapt=True)
+    sets = floor_set_table(ch.floors)
+    assert next(iter(sets)) == (10, 10), sets
+    on_top = np.mean(np.any(ch.floors == 10, axis=1))
+    assert on_top > 0.8 and np.all(ch.floors >= 6), (on_top, sets)
+    m = np.column_stack([0.03 * ch.draws[:, 0], 0.03 * (1 - ch.draws[:, 0])])
+    sf, _ = sort_placed(ch.floors, {"m_d": m})
+    assert np.mean(sf[:, 0] == 10) > 0.6  # the heavier damper hangs from the top floor
+    assert ch.rate_floor > 0 and ch.rate_theta > 0.01

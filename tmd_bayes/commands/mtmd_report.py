@@ -27,7 +27,9 @@ def register(sub):
                    help="the building and record (default: models/paper_10story.toml)")
     p.add_argument("--placement-model", metavar="MODEL.toml", default=None,
                    help="the placement study's model (default: models/paper_20story_placement.toml)")
-    p.add_argument("--no-placement", action="store_true", help="skip the placement study")
+    p.add_argument("--pair-placement-model", metavar="MODEL.toml", default=None,
+                   help="the two-damper placement study's model (default: models/paper_20story_two_placement.toml)")
+    p.add_argument("--no-placement", action="store_true", help="skip the placement studies")
     p.add_argument("--out", metavar="DIR", default=None,
                    help=f"output folder (default: {DEFAULT_OUT}); replaced when the report succeeds")
     p.add_argument("--quick", action="store_true", help="a small scale (1,500 MH iterations per chain)")
@@ -43,7 +45,8 @@ def run(args: argparse.Namespace) -> int:
     from tmd_bayes.config import load_model
     from tmd_bayes.inference.runfile import check_seed
     from tmd_bayes.report.html import shown_path
-    from tmd_bayes.workflows.mtmd import TABLE_HEADER, finding_lines, main_table, placement_lines, run_mtmd
+    from tmd_bayes.workflows.mtmd import (TABLE_HEADER, finding_lines, main_table, placement_lines, run_mtmd,
+                                          set_placement_lines)
 
     if args.iterations is not None and args.iterations < 100:
         raise UsageError(f"--iterations {args.iterations}: must be >= 100")
@@ -56,13 +59,20 @@ def run(args: argparse.Namespace) -> int:
     inputs = model.input_files()
     if args.placement_model and not args.no_placement:
         inputs += load_model(args.placement_model, dampers_ok=True).input_files()
+    if args.pair_placement_model and not args.no_placement:
+        pm2 = load_model(args.pair_placement_model, dampers_ok=True)
+        if pm2.dampers is None or pm2.dampers.k < 2 or not all(d.candidates for d in pm2.dampers.dampers):
+            raise UsageError(f"--pair-placement-model {args.pair_placement_model}: needs two or more dampers, each "
+                             f"with candidate floors ([dampers.NAME] floors)")
+        inputs += pm2.input_files()
     if args.out is None:
         Path(DEFAULT_OUT).parent.mkdir(parents=True, exist_ok=True)
     out = check_out_dir(Path(args.out or DEFAULT_OUT), inputs=inputs)
     cmd = ("tmd-bayes mtmd-report " + " ".join(shlex.quote(shown_path(a) if Path(a).is_absolute() else a)
                                                for a in sys.argv[2:])) if len(sys.argv) > 1 else ""
     index, res = run_mtmd(args.model, out, quick=args.quick, seed=args.seed, iterations=args.iterations,
-                          placement_path=args.placement_model, placement=not args.no_placement, dpi=args.dpi,
+                          placement_path=args.placement_model, pair_placement_path=args.pair_placement_model,
+                          placement=not args.no_placement, dpi=args.dpi,
                           command=cmd.strip())
     from tmd_bayes.report.html import fmt
 
@@ -80,6 +90,9 @@ def run(args: argparse.Namespace) -> int:
         print(line)
     if res.placement is not None:
         for line in placement_lines(res.placement):
+            print(line)
+    if res.pair_placement is not None:
+        for line in set_placement_lines(res.pair_placement):
             print(line)
     print(f"{res.timings['total']:.0f} s; open {index}")
     return 0

@@ -52,18 +52,22 @@ from tmd_bayes.physics.multi_outputs import MultiOutputs, multi_histories
 from tmd_bayes.physics.structure import MEGA, TMD, Building
 
 __all__ = ["MTMDSettings", "MTMDDesign", "EqualShareLikelihood", "KCPrior", "classical_mtmd", "sort_blocks",
-           "p_worse", "reduction_stats", "finding_lines", "placement_lines", "mtmd", "write_page", "run_mtmd",
-           "DEFAULT_OUT", "PLACEMENT_MODEL"]
+           "suite_detuning", "p_worse", "worse_indicator", "paired_difference", "reduction_stats", "finding_lines", "placement_lines",
+           "mtmd", "write_page", "run_mtmd",
+           "DEFAULT_OUT", "PLACEMENT_MODEL", "PAIR_PLACEMENT_MODEL", "sort_placed", "floor_set_table",
+           "run_set_placement", "set_placement_lines"]
 
 DEFAULT_OUT = "reports/mtmd"
 PLACEMENT_MODEL = "paper_20story_placement.toml"
+PAIR_PLACEMENT_MODEL = "paper_20story_two_placement.toml"
 
 
 @dataclass(frozen=True)
 class MTMDSettings:
     """Scale of the report: damper counts, total mass fraction, MH (iterations per chain for K <= 2, times K / 2
     beyond: 2K parameters mix more slowly; burn-in, chains), the uncertain building (draws, σ of the log
-    stiffness multiplier), the detuning grid, the placement run (iterations per chain, chains, the probability
+    stiffness multiplier), the detuning grids (El Centro: fine; the suite: coarse, every point is the whole suite
+    for every design), the placement run (iterations per chain, chains, the probability
     of a floor move)."""
 
     counts: tuple = (1, 2, 3, 5)
@@ -75,9 +79,11 @@ class MTMDSettings:
     draws: int = 400
     stiffness_sigma: float = 0.15
     multipliers: tuple = tuple(float(x) for x in np.round(np.linspace(0.7, 1.3, 25), 6))
+    suite_multipliers: tuple = (0.7, 0.8, 0.9, 1.0, 1.1, 1.2, 1.3)
     placement_iterations: int = 30_000
     placement_chains: int = 4
     placement_floor_move: float = 0.5
+    pair_placement_burn: float = 0.5
     quick: bool = False
     processes: int | None = None
 
@@ -88,6 +94,7 @@ class MTMDSettings:
     def quick_scale(self) -> "MTMDSettings":
         """A small run (tests, trying things out): nothing of it is a finding unless its gate passes."""
         return replace(self, iterations=1500, draws=40, multipliers=(0.7, 0.85, 1.0, 1.15, 1.3),
+                       suite_multipliers=(0.7, 1.0, 1.3),
                        placement_iterations=600, placement_chains=2, quick=True)
 
 
@@ -306,14 +313,45 @@ def _evaluate(building_of, designs, records):
     return out
 
 
+def worse_indicator(with_damper, without) -> np.ndarray:
+    """Per draw: True where the response with the damper exceeds the response without it on the same draw (NaN
+    draws, RK4 unstable, count as worse)."""
+    a = np.asarray(with_damper, dtype=float)
+    b = np.asarray(without, dtype=float)
+    return ~(a <= b)
+
+
+def suite_detuning(building: Building, designs, records, multipliers) -> dict:
+    """The detuning curve under a record suite: {multiplier: :func:`reduction_stats` rows of the designs (no
+    damper's row dropped)} when the building's story stiffnesses are ``multiplier`` times ``building``'s, every
+    design (tuned to the nominal building) and no damper on every record."""
+    out = {}
+    for m in multipliers:
+        bm = Building(building.masses, building.stiffnesses * float(m), building.dampings)
+        e = _evaluate(lambda r: bm, designs, records)
+        out[float(m)] = reduction_stats(e["peak"], e["rms"])[1:]
+    return out
+
+
 def p_worse(with_damper, without) -> tuple[float, float]:
     """(P, its Monte Carlo standard error) that the response with the damper exceeds the response without it on
     the same draw: the fraction of draws, sqrt(P (1 - P) / S); NaN draws (RK4 unstable) count as worse."""
-    a = np.asarray(with_damper, dtype=float)
-    b = np.asarray(without, dtype=float)
-    worse = ~(a <= b)
+    worse = worse_indicator(with_damper, without)
     p = float(np.mean(worse))
     return p, math.sqrt(p * (1.0 - p) / worse.size)
+
+
+def paired_difference(worse_a, worse_b) -> tuple[float, float]:
+    """(P_a - P_b, its paired Monte Carlo standard error) of two designs' worse-indicators on the SAME draws
+    (buildings and records): the mean of the per-draw difference w_a - w_b and sd(w_a - w_b) / sqrt(S) (sd with
+    divisor S, as sqrt(P (1 - P) / S)). Designs that fail on the same draws have a difference that varies less
+    than the two fractions do, so this is the comparison's standard error, not hypot of the two."""
+    a = np.asarray(worse_a, dtype=float)
+    b = np.asarray(worse_b, dtype=float)
+    if a.shape != b.shape or a.ndim != 1:
+        raise ValueError(f"paired indicators need one shape (S,): got {a.shape} and {b.shape}")
+    d = a - b
+    return float(d.mean()), float(d.std() / math.sqrt(d.size))
 
 
 def reduction_stats(peak, rms) -> list[dict]:
@@ -344,13 +382,16 @@ class MTMDResult:
     placement: dict | None
     timings: dict = field(default_factory=dict)
     command: str = ""
+    suite_detuning: dict = field(default_factory=dict)
+    pair_placement: dict | None = None
 
 
 def _log(msg, stream):
     print(msg, file=stream or sys.stdout, flush=True)
 
 
-def mtmd(model, s: MTMDSettings, *, placement_model=None, progress=False, stream=None) -> MTMDResult:
+def mtmd(model, s: MTMDSettings, *, placement_model=None, pair_placement_model=None, progress=False,
+         stream=None) -> MTMDResult:
     """Run every stage of the module doc for ``model`` (the paper's 10-story model: building and record)."""
     from tmd_bayes.inference.building_ensemble import building_draws
     from tmd_bayes.inference.structure_prior import structure_prior_from_config
@@ -382,6 +423,11 @@ def mtmd(model, s: MTMDSettings, *, placement_model=None, progress=False, stream
     stats = reduction_stats(ev["peak"], ev["rms"])
     timings["suite"] = time.time() - t
     _log(f"suite: {len(designs)} designs on {len(suite.records)} records in {timings['suite']:.0f} s", stream)
+    t = time.time()
+    sdet = suite_detuning(b, designs, suite.records, s.suite_multipliers)
+    timings["suite detuning"] = time.time() - t
+    _log(f"suite detuning: {len(s.suite_multipliers)} multipliers x {len(suite.records)} records in "
+         f"{timings['suite detuning']:.0f} s", stream)
 
     t = time.time()
     sp = structure_prior_from_config({"stiffness_scale": {"family": "lognormal", "mu": 0.0,
@@ -396,7 +442,8 @@ def mtmd(model, s: MTMDSettings, *, placement_model=None, progress=False, stream
                                                                                       size=len(blds))
     ds_ = _evaluate(lambda r: blds[r], designs, [suite.records[i] for i in pick])
     worse = [{"peak": p_worse(dr["peak"][d], dr["peak"][0]), "rms": p_worse(dr["rms"][d], dr["rms"][0]),
-              "peak_suite": p_worse(ds_["peak"][d], ds_["peak"][0]), "rms_suite": p_worse(ds_["rms"][d], ds_["rms"][0])}
+              "peak_suite": p_worse(ds_["peak"][d], ds_["peak"][0]), "rms_suite": p_worse(ds_["rms"][d], ds_["rms"][0]),
+              "peak_suite_worse": worse_indicator(ds_["peak"][d], ds_["peak"][0])}
              for d in range(1, len(designs) + 1)]
     curve = {}
     for m in s.multipliers:
@@ -414,10 +461,18 @@ def mtmd(model, s: MTMDSettings, *, placement_model=None, progress=False, stream
         timings["placement"] = time.time() - t
         _log(f"placement: {placement['model']} in {timings['placement']:.0f} s: {placement['gate'].verdict()}",
              stream)
+    pair = None
+    if pair_placement_model is not None:
+        t = time.time()
+        pair = run_set_placement(pair_placement_model, s)
+        timings["placement K=2"] = time.time() - t
+        _log(f"placement of {pair['k']} dampers: {pair['model']} in {timings['placement K=2']:.0f} s: "
+             f"{pair['gate'].verdict()}", stream)
     timings["total"] = time.time() - t0
     return MTMDResult(s, designs, excluded, summaries, suite.name, len(suite.records),
                       [r.name for r in suite.records], ev, stats,
-                      {"x": x, "record": pick, **dr}, dstats, worse, curve, placement, timings)
+                      {"x": x, "record": pick, **dr}, dstats, worse, curve, placement, timings,
+                      suite_detuning=sdet, pair_placement=pair)
 
 
 def run_placement(model, s: MTMDSettings) -> dict:
@@ -437,6 +492,88 @@ def run_placement(model, s: MTMDSettings) -> dict:
     return {"model": Path(model.path).name, "idata": idata, "tables": floor_tables(idata, cands), "gate": g,
             "summary": summ, "objective": model.objective.describe(), "n_floors": model.building.n_floors,
             "names": names}
+
+
+def sort_placed(floors, values: dict) -> tuple:
+    """Exchangeable placed dampers labelled by order: each draw's K dampers sorted by the first entry of
+    ``values`` (the mass), heaviest first, and on equal masses by floor (lowest first). ``floors`` (..., K);
+    ``values`` {name: (..., K)}. Returns (the sorted floors, {name: sorted values}). (Sorting by floor instead
+    would mix the dampers' roles, a heavy first-mode damper and a light one, wherever both hang high.)"""
+    f = np.asarray(floors)
+    keys = list(values)
+    key = -np.asarray(values[keys[0]], dtype=float) if keys else np.zeros(f.shape)
+    idx = np.lexsort((f, key), axis=-1)
+    return (np.take_along_axis(f, idx, axis=-1),
+            {k: np.take_along_axis(np.asarray(v), idx, axis=-1) for k, v in values.items()})
+
+
+def floor_set_table(floors) -> dict:
+    """{(f_1 <= ... <= f_K): posterior probability} of the unordered floor sets of the kept draws (``floors``
+    (..., K), the dampers in any order; all chains pooled), most probable first (ties: lower floors first); only
+    sets that some draw visited."""
+    f = np.sort(np.asarray(floors).reshape(-1, np.shape(floors)[-1]), axis=1)
+    sets, counts = np.unique(f, axis=0, return_counts=True)
+    order = sorted(range(len(sets)), key=lambda i: (-counts[i], tuple(sets[i])))
+    return {tuple(int(x) for x in sets[i]): float(counts[i] / f.shape[0]) for i in order}
+
+
+ORDER_NAMES = ("heavier", "lighter")
+
+
+def order_names(k: int) -> tuple:
+    """Labels of the sorted dampers: heavier, lighter for two; d1 (heaviest) .. dK beyond."""
+    return ORDER_NAMES if k == 2 else tuple(f"d{i + 1}" for i in range(k))
+
+
+def run_set_placement(model, s: MTMDSettings) -> dict:
+    """The joint placement posterior of a model whose K >= 2 dampers all have candidate floors and are
+    exchangeable (the same candidates and priors): the mixed MH run (θ move adapted during burn-in); each draw's
+    dampers sorted by mass (:func:`sort_placed`); the table of the unordered floor sets
+    (:func:`floor_set_table`); each sorted damper's floor marginal; the gate over the sorted parameters and
+    floors (a gate over the labelled ones would fail on label switching, which is no failure)."""
+    import arviz as az
+
+    from tmd_bayes.inference.placement import floor_posterior, sample_placement
+
+    ds = model.dampers
+    if ds.k < 2 or not all(d.candidates for d in ds.dampers):
+        raise ValueError(f"{model.path}: the set placement needs two or more dampers, each with candidate floors")
+    d0 = ds.dampers[0]
+    if any(d.candidates != d0.candidates or d.priors != d0.priors for d in ds.dampers[1:]):
+        raise ValueError(f"{model.path}: the dampers are not exchangeable (their candidate floors or priors "
+                         f"differ), so their unordered floor set is not their posterior")
+    idata = sample_placement(model, chains=s.placement_chains, iterations=s.placement_iterations, seed=s.seed,
+                             floor_move=s.placement_floor_move, adapt=True, burn=s.pair_placement_burn)
+    post = idata.posterior
+    nm = [d.name for d in ds.dampers]
+    fl = np.stack([post[f"floor_{n}"].values for n in nm], axis=-1)
+    vals = {q: np.stack([post[f"{q}_{n}"].values for n in nm], axis=-1) for q in ("m_d", "k_d", "c_d")
+            if f"{q}_{nm[0]}" in post}
+    sfl, svals = sort_placed(fl, vals)
+    labels = order_names(ds.k)
+    sp = {f"floor_{lab}": sfl[..., i] for i, lab in enumerate(labels)}
+    for q, v in svals.items():
+        for i, lab in enumerate(labels):
+            sp[f"{q}_{lab}"] = v[..., i]
+    sorted_idata = az.from_dict(posterior=sp)
+    names = [v for v in sp if not v.startswith("floor_")]
+    floors = [f"floor_{lab}" for lab in labels]
+    summ = _summary(sorted_idata, names + floors)
+    g = check(summ, params=tuple(names + floors), sampler="mh", iterations=int(s.placement_iterations), adapt=False)
+    sets = floor_set_table(sfl)
+    tables = {lab: floor_posterior(sfl[..., i], d0.candidates) for i, lab in enumerate(labels)}
+    # each floor set's conditional posterior means of the sorted dampers' parameters
+    flat = sfl.reshape(-1, ds.k)
+    cond = {}
+    for key in list(sets)[:10]:
+        sel = np.all(np.sort(flat, axis=1) == np.array(key), axis=1)
+        cond[key] = {q: v.reshape(-1, ds.k)[sel].mean(axis=0) for q, v in svals.items()}
+        ordered, n_o = np.unique(flat[sel], axis=0, return_counts=True)  # the heavier damper's floor first
+        cond[key]["floor"] = tuple(int(f) for f in ordered[int(np.argmax(n_o))])
+    return {"model": Path(model.path).name, "idata": idata, "sorted": sorted_idata, "sets": sets,
+            "tables": tables, "conditional": cond, "gate": g, "summary": summ,
+            "objective": model.objective.describe(), "n_floors": model.building.n_floors, "k": ds.k,
+            "labels": labels, "mass_budget": ds.mass_budget}
 
 
 # ---- the page's sentences ---------------------------------------------------------------------------------
@@ -461,7 +598,9 @@ def finding_lines(designs, stats, worse, excluded, n_records: int, draws: int) -
     """The page's plain sentences: each design with K > 1 against the single tuned damper (suite median peak and
     RMS reductions, P(worse) on the uncertain building), signs computed; for an MH design excluded by the gate,
     that it is not a finding. ``stats``: :func:`reduction_stats` rows (row 0 no damper), ``worse``: per design
-    {"peak": (p, se), "rms": (p, se)}."""
+    {"peak_suite": (p, se), "peak_suite_worse": its per-draw worse-indicator (S,)}: the comparison of P(peak
+    worse) with the single tuned damper's is paired (:func:`paired_difference`), since both are on the same
+    draws."""
     lines = []
     for d in excluded:
         g = d.gate
@@ -481,10 +620,12 @@ def finding_lines(designs, stats, worse, excluded, n_records: int, draws: int) -
         word = "more" if dp > 0 else ("less" if dp < 0 else "the same to 0.1 points")
         what = "the MH posterior-mean design (gate passed)" if d.source == "mh" else "the classical MTMD rule"
         pw, pw0 = worse[i]["peak_suite"], worse[ref]["peak_suite"]
-        gap = abs(pw[0] - pw0[0])
-        within = gap <= 2.0 * math.hypot(pw[1], pw0[1])
-        cmp_ = ("within two standard errors of each other: not distinguished by these draws" if within else
-                ("lower" if pw[0] < pw0[0] else "higher") + " by more than two standard errors")
+        diff, se = paired_difference(worse[i]["peak_suite_worse"], worse[ref]["peak_suite_worse"])
+        within = abs(diff) <= 2.0 * se
+        cmp_ = ("worse on exactly the same draws (paired difference 0)" if diff == 0.0 and se == 0.0 else
+                f"difference {diff:+.3f} ± {se:.3f} (paired: the same draws), "
+                + ("within two paired standard errors: not distinguished by these draws" if within else
+                   ("lower" if diff < 0 else "higher") + " by more than two paired standard errors"))
         lines.append(f"{d.label} ({what}): over the {n_records} suite records the median peak drops "
                      f"{_pct(r['peak_median_reduction'])} ({_pp(dp)} vs the single tuned damper: {word}), the "
                      f"median RMS {_pct(r['rms_median_reduction'])} ({_pp(dr)}); on {draws} uncertain buildings, "
@@ -512,13 +653,44 @@ def placement_lines(pl: dict) -> list[str]:
     return out
 
 
+def _set_text(key) -> str:
+    return " and ".join(str(f) for f in key) if len(set(key)) > 1 else f"{key[0]} (all {len(key)} dampers)"
+
+
+def set_placement_lines(pl: dict) -> list[str]:
+    """The K-damper placement's sentences: the most probable unordered floor set (and the next ones) as a
+    finding only where the gate (over the sorted dampers' parameters and floors) is earned."""
+    g = pl["gate"]
+    sets = list(pl["sets"].items())
+    best, pb = sets[0]
+    k = pl["k"]
+    if not g.earned:
+        return [f"The {k} dampers: NOT CONVERGED ({g.verdict()}; max R-hat {g.max_rhat:.3f}, min bulk ESS "
+                f"{g.min_ess:.0f}): the table and bar charts describe the draws, not the placement posterior; the "
+                f"most-visited floors ({_set_text(best)}, {pb:.3f} of the draws) are not a finding."]
+    nxt = "; ".join(f"floors {_set_text(key)}: {p:.3f}" for key, p in sets[1:4])
+    out = [f"The {k} dampers (exchangeable: the posterior of the unordered set of floors): the most probable "
+           f"placement is floors {_set_text(best)}, P = {pb:.3f}" + (f"; next {nxt}." if nxt else ".")]
+    cond = pl.get("conditional", {}).get(best)
+    if cond is not None and "m_d" in cond:
+        out.append(f"On floors {_set_text(best)} the posterior-mean masses are "
+                   + ", ".join(f"{m:.4f}" for m in cond["m_d"]) + " of the building's (heavier first; floors "
+                   + ", ".join(str(f) for f in cond["floor"]) + "), "
+                   "stiffnesses " + ", ".join(f"{x:.3f}" for x in cond["k_d"]) + " MN/m.")
+    for lab, tab in pl["tables"].items():
+        fb = max(tab, key=tab.get)
+        out.append(f"The {lab} damper's most probable floor: {fb} (P = {tab[fb]:.3f}).")
+    return out
+
+
 # ---- the page ---------------------------------------------------------------------------------------------
 
 DESIGN_HEADER = ["K", "design", "source", "gate", "floor", "m_d each [-]", "k_d [MN/m]", "c_d [MN·s/m]",
                  "f_d / f_1 [-]"]
 TABLE_HEADER = ["K", "design", "source", "suite peak red. (median)", "suite peak red. (84th)",
                 "suite RMS red. (median)", "suite RMS red. (84th)", "P(peak worse)", "se", "P(RMS worse)", "se",
-                "P(peak worse), El Centro", "se", "uncertain peak red. (median)", "gate"]
+                "P(peak worse), El Centro", "se", "uncertain peak red. (median)", "gate",
+                "P(peak worse) - tuned's (paired)", "paired se"]
 
 
 def design_rows(res: MTMDResult, b: Building) -> list[list]:
@@ -540,13 +712,16 @@ def _source(d) -> str:
 
 def main_table(res: MTMDResult) -> list[list]:
     rows = []
+    ref = next((i for i, d in enumerate(res.designs) if d.source == "tuned"), None)
     for i, d in enumerate(res.designs):
         r, u, w = res.suite_stats[i + 1], res.draw_stats[i + 1], res.worse[i]
+        pd = (paired_difference(w["peak_suite_worse"], res.worse[ref]["peak_suite_worse"]) if ref is not None
+              else (np.nan, np.nan))
         rows.append([d.k, d.label, _source(d), _pct(r["peak_median_reduction"]), _pct(r["peak_p84_reduction"]),
                      _pct(r["rms_median_reduction"]), _pct(r["rms_p84_reduction"]), w["peak_suite"][0],
                      w["peak_suite"][1], w["rms_suite"][0], w["rms_suite"][1], w["peak"][0], w["peak"][1],
                      _pct(u["peak_median_reduction"]),
-                     "-" if d.gate is None else d.gate.verdict()])
+                     "-" if d.gate is None else d.gate.verdict(), pd[0], pd[1]])
     return rows
 
 
@@ -598,7 +773,24 @@ def _figures(res: MTMDResult, folder: Path, dpi: int):
     ax.set_title(f"{res.settings.draws} buildings, stiffness × lognormal(0, {res.settings.stiffness_sigma:g})")
     ax.grid(alpha=0.3, axis="y")
     f3 = save_figure(fig, folder, "p_worse.png", dpi=dpi)
-    return f1, f2, f3
+
+    f4 = None
+    if res.suite_detuning:
+        ms = np.array(list(res.suite_detuning))
+        fig, axes = plt.subplots(1, 2, figsize=(11, 3.8), constrained_layout=True)
+        for ax, key, q in ((axes[0], "peak_median_reduction", "median"), (axes[1], "peak_p84_reduction",
+                                                                           "84th percentile")):
+            for i, lab in enumerate(labels):
+                ax.plot(ms, [100 * res.suite_detuning[m][i][key] for m in ms], marker="o", label=lab,
+                        ls="-" if res.designs[i].source != "rule" else "--")
+            ax.axhline(0, color="k", lw=0.8)
+            ax.set_xlabel("building stiffness multiplier [-]")
+            ax.set_ylabel(f"suite peak reduction, {q} [%]")
+            ax.set_title(f"FEMA far-field ({res.n_records} records): {q} of the peak")
+            ax.grid(alpha=0.3)
+        axes[1].legend(fontsize=7)
+        f4 = save_figure(fig, folder, "detuning_suite.png", dpi=dpi)
+    return f1, f2, f3, f4
 
 
 def write_page(res: MTMDResult, model, folder: Path, *, dpi: int = 90, command: str = "") -> Path:
@@ -615,6 +807,8 @@ def write_page(res: MTMDResult, model, folder: Path, *, dpi: int = 90, command: 
         page.banner(f"K = {d.k}: " + d.gate.headline(f"the K = {d.k} MH design"))
     if res.placement is not None and not res.placement["gate"].earned:
         page.banner("Placement study: " + res.placement["gate"].headline("the placement posterior"))
+    if res.pair_placement is not None and not res.pair_placement["gate"].earned:
+        page.banner("Placement of two dampers: " + res.pair_placement["gate"].headline("the joint placement posterior"))
     mh_ok = [d for d in res.designs if d.source == "mh"]
     if mh_ok:
         page.ok("Converged (R-hat <= 1.01, bulk ESS >= 400, no prior bound deciding): the MH designs of K = "
@@ -642,12 +836,20 @@ def write_page(res: MTMDResult, model, folder: Path, *, dpi: int = 90, command: 
                        f"record drawn uniformly (and, separately, all under El Centro), where the damper makes the "
                        f"response larger than no damper on the same building and record, with its Monte Carlo "
                        f"standard error sqrt(P (1 - P) / S); 0 means none of the S draws (95 % upper bound about 3/S); "
-                       f"uncertain peak red.: of the median peak over the El Centro draws")
-    f1, f2, f3 = _figures(res, folder, dpi)
+                       f"uncertain peak red.: of the median peak over the El Centro draws; P(peak worse) - tuned's: "
+                       f"the design's P(peak worse) (a suite record each) minus the single tuned damper's, with the "
+                       f"paired standard error sd(w - w_tuned) / sqrt(S) of the per-draw worse-indicators (both on "
+                       f"the same buildings and records)")
+    f1, f2, f3, f4 = _figures(res, folder, dpi)
     page.figure(f1, "suite: median and 84th-percentile reductions per design")
     page.heading("Detuning and the uncertain building")
     page.figure(f2, "El Centro reductions when the building's stiffness is off by the multiplier (dashed: the "
                     "classical rule)")
+    if f4 is not None:
+        page.figure(f4, f"the detuning curve under the suite: reduction of the median and of the 84th percentile of "
+                        f"the top-floor peak over the {res.n_records} records when the building's stiffness is off "
+                        f"by the multiplier, on a coarse grid ({len(res.suite_detuning)} multipliers: every point "
+                        f"is the whole suite for every design; dashed: the classical rule; detuning_suite.csv)")
     page.figure(f3, "probability of making the peak worse than no damper on the same building, with its Monte "
                     "Carlo standard error: each building draw under one suite record (drawn from the seed), and "
                     "under El Centro")
@@ -681,8 +883,53 @@ def write_page(res: MTMDResult, model, folder: Path, *, dpi: int = 90, command: 
                     for n in summ.index], caption="placement run")
         write_table_csv(folder / "placement_floors.csv", ["damper", "floor", "posterior_probability"],
                    [[nm, f, p] for nm, tab in pl["tables"].items() for f, p in tab.items()])
+    pp = res.pair_placement
+    if pp is not None:
+        labs = pp["labels"]
+        page.heading(f"Placement of {pp['k']} dampers: where they go (floor acceleration)")
+        page.para(f"Model {pp['model']} ({pp['n_floors']} floors), objective {pp['objective']}; {pp['k']} dampers "
+                  f"sharing {100 * pp['mass_budget']:g} % of the building's mass (Dirichlet shares), each floor a "
+                  f"parameter (every floor a candidate, uniform prior); mixed discrete/continuous MH "
+                  f"({s.placement_chains} chains x {s.placement_iterations:,} iterations, the θ move adapted during "
+                  f"the burn-in, the first {100 * s.pair_placement_burn:g} %). The dampers are exchangeable (the same candidates and priors), so each draw's dampers "
+                  f"are sorted by mass ({', '.join(labs)}) and the table gives the unordered set of floors; the gate "
+                  f"is over the sorted dampers' parameters and floors.")
+        for line in set_placement_lines(pp):
+            page.para(line, None if pp["gate"].earned else "warn")
+        set_rows = []
+        for key, pr in list(pp["sets"].items())[:10]:
+            c = pp["conditional"].get(key, {})
+            set_rows.append([" & ".join(str(f) for f in key), pr,
+                             "; ".join(str(f) for f in c.get("floor", ())),
+                             "; ".join(f"{x:.4f}" for x in c.get("m_d", ())),
+                             "; ".join(f"{x:.3f}" for x in c.get("k_d", ())),
+                             "; ".join(f"{x:.4f}" for x in c.get("c_d", ()))])
+        set_head = ["floors (unordered)", "posterior probability", f"floors ({', '.join(labs)})",
+                    "m_d [-] (mean)", "k_d [MN/m] (mean)", "c_d [MN·s/m] (mean)"]
+        page.table(set_head, set_rows, caption="the 10 most probable floor sets, with the posterior means of the "
+                                               "dampers' parameters given the set (heavier first)")
+        page.figure(save_figure(plot_floor_posterior(pp["tables"], title=f"placement posterior of {pp['k']} "
+                                                                         f"dampers (sorted by mass)"),
+                                folder, "placement_pair.png", dpi=dpi),
+                    "each damper's marginal posterior over floors (the dampers sorted by mass)")
+        summ = pp["summary"]
+        page.table(["param", "mean", "sd", "ess bulk", "r_hat"],
+                   [[n, summ.loc[n, "mean"], summ.loc[n, "sd"], summ.loc[n, "ess_bulk"], summ.loc[n, "r_hat"]]
+                    for n in summ.index], caption="placement run of the dampers (sorted by mass)")
+        write_table_csv(folder / "placement_pair_sets.csv",
+                        [f"floor_{i + 1}" for i in range(pp["k"])] + ["posterior_probability"],
+                        [list(key) + [pr] for key, pr in pp["sets"].items()])
+        write_table_csv(folder / "placement_pair_floors.csv", ["damper", "floor", "posterior_probability"],
+                        [[nm, f, p] for nm, tab in pp["tables"].items() for f, p in tab.items()])
     # CSVs
     write_table_csv(folder / "comparison.csv", TABLE_HEADER, rows)
+    if res.suite_detuning:
+        write_table_csv(folder / "detuning_suite.csv",
+                        ["multiplier", "design", "peak_median_reduction", "peak_p84_reduction", "rms_median_reduction",
+                         "rms_p84_reduction"],
+                        [[m, d.label] + [float(v[i][q]) for q in ("peak_median_reduction", "peak_p84_reduction",
+                                                                 "rms_median_reduction", "rms_p84_reduction")]
+                         for m, v in res.suite_detuning.items() for i, d in enumerate(res.designs)])
     write_table_csv(folder / "designs.csv", DESIGN_HEADER, design_rows(res, b))
     write_table_csv(folder / "detuning.csv", ["multiplier", "design", "peak_reduction", "rms_reduction"],
                [[m, d.label, float(v[0][i]), float(v[1][i])] for m, v in res.detuning.items()
@@ -697,26 +944,30 @@ def write_page(res: MTMDResult, model, folder: Path, *, dpi: int = 90, command: 
                [[i, float(res.draws["x"][i, 0]), res.record_ids[int(res.draws["record"][i])]]
                 + [float(res.draws["peak"][d, i]) for d in range(len(names))]
                 for i in range(len(res.draws["x"]))])
-    page.para("Files: comparison.csv (the table above), designs.csv, detuning.csv, suite_records.csv (one row per "
+    page.para("Files: comparison.csv (the table above), designs.csv, detuning.csv (El Centro), detuning_suite.csv "
+              "(the suite's median and 84th-percentile reductions per multiplier), suite_records.csv (one row per "
               "record and design), stiffness_draws.csv (each draw's multiplier, its suite record and El Centro peaks), "
-              "placement_floors.csv; "
-              "timings: " + ", ".join(f"{k} {v:.1f} s" for k, v in res.timings.items()), "note")
+              "placement_floors.csv, placement_pair_sets.csv and placement_pair_floors.csv (the two-damper "
+              "placement); timings: " + ", ".join(f"{k} {v:.1f} s" for k, v in res.timings.items()), "note")
     index = folder / "index.html"
     index.write_text(page.render(), encoding="utf-8")
     return index
 
 
 def run_mtmd(model_path=None, out_dir=DEFAULT_OUT, *, quick=False, seed=None, iterations=None,
-             placement_path=None, placement=True, progress=False, dpi=90, stream=None, command=""):
+             placement_path=None, pair_placement_path=None, placement=True, progress=False, dpi=90, stream=None,
+             command=""):
     """Load the models, run :func:`mtmd`, write the page into ``out_dir`` (replaced only on success).
     Returns (index path, result)."""
     from tmd_bayes.config import default_model_path, load_model
     from tmd_bayes.fileio import atomic_dir
 
     model = load_model(model_path)
-    pm = None
+    pm = pm2 = None
     if placement:
         pm = load_model(placement_path or Path(default_model_path()).parent / PLACEMENT_MODEL, dampers_ok=True)
+        pm2 = load_model(pair_placement_path or Path(default_model_path()).parent / PAIR_PLACEMENT_MODEL,
+                         dampers_ok=True)
     s = MTMDSettings()
     if quick:
         s = s.quick_scale()
@@ -725,6 +976,6 @@ def run_mtmd(model_path=None, out_dir=DEFAULT_OUT, *, quick=False, seed=None, it
     if iterations is not None:
         s = replace(s, iterations=int(iterations))
     with atomic_dir(out_dir) as tmp:
-        res = mtmd(model, s, placement_model=pm, progress=progress, stream=stream)
+        res = mtmd(model, s, placement_model=pm, pair_placement_model=pm2, progress=progress, stream=stream)
         write_page(res, model, tmp, dpi=dpi, command=command)
     return Path(out_dir) / "index.html", res
