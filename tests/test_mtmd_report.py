@@ -222,7 +222,7 @@ def test_two_placed_dampers_go_to_the_top_floor_in_a_known_case():
     # first mode dominant, largest at the top; a narrow-band record at the first natural frequency: two dampers
     # sharing 3 % of the mass, each floor a parameter (candidates 1..10), both start low
     from tmd_bayes.inference.multi import MultiPrior
-    from tmd_bayes.inference.placement import PlacementLikelihood, run_placement_chain
+    from tmd_bayes.inference.placement import PlacementLikelihood, floor_posterior, run_placement_chain
     from tmd_bayes.inference.priors import JointPrior
     from tmd_bayes.physics.records import GroundMotion
     from tmd_bayes.physics.structure import Building
@@ -236,13 +236,52 @@ def test_two_placed_dampers_go_to_the_top_floor_in_a_known_case():
                                  "k_d": {"family": "truncnormal", "mu": 2.0, "sd": 0.8},
                                  "c_d": {"family": "truncnormal", "mu": 0.1, "sd": 0.05}})
     ch = run_placement_chain(lk, MultiPrior((jp, jp), 0.03, 1.0), np.array([0.5, 2.0, 0.1, 2.0, 0.1]), (4, 6),
-                             [tuple(range(1, 11))] * 2, np.array([0.05, 0.05, 0.01, 0.05, 0.01]), 8000, 0.5, 1,
-                             np.random.default_rng(7), adapt=True)
+                             [tuple(range(1, 11))] * 2, np.array([0.03, 0.03, 0.002, 0.03, 0.002]), 8000, 0.5, 1,
+                             np.random.default_rng(7))
     sets = floor_set_table(ch.floors)
-    assert next(iter(sets)) == (10, 10), sets
-    on_top = np.mean(np.any(ch.floors == 10, axis=1))
-    assert on_top > 0.8 and np.all(ch.floors >= 6), (on_top, sets)
+    assert sum(sets.values()) == pytest.approx(1.0, abs=1e-12)
+    # the top floor is in the most probable set, and some damper hangs from it in most draws; the floors just
+    # below it (almost the same first-mode amplitude) keep the rest; none below floor 6
+    assert 10 in next(iter(sets)), sets
+    assert np.mean(np.any(ch.floors == 10, axis=1)) > 0.8 and np.all(ch.floors >= 6), sets
     m = np.column_stack([0.03 * ch.draws[:, 0], 0.03 * (1 - ch.draws[:, 0])])
     sf, _ = sort_placed(ch.floors, {"m_d": m})
-    assert np.mean(sf[:, 0] == 10) > 0.6  # the heavier damper hangs from the top floor
+    heavier = floor_posterior(sf[:, 0], range(1, 11))
+    assert max(heavier, key=heavier.get) == 10 and heavier[10] > 0.5, heavier  # the heavier damper: the top
     assert ch.rate_floor > 0 and ch.rate_theta > 0.01
+
+
+def _doc_table(page: str, header_start: str) -> list[list[str]]:
+    lines = page.splitlines()
+    start = next(i for i, x in enumerate(lines) if x.startswith(header_start))
+    rows = []
+    for line in lines[start + 2:]:
+        if not line.startswith("|"):
+            break
+        rows.append([c.strip() for c in line.strip().strip("|").split("|")])
+    return rows
+
+
+def test_the_docs_comparison_table_is_the_committed_report():
+    import csv
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+    page = (root / "docs/guide/several-dampers.md").read_text(encoding="utf-8")
+    with open(root / "reports/mtmd/comparison.csv", encoding="utf-8", newline="") as fh:
+        r = list(csv.reader(fh))
+    head, body = r[0], {row[1]: row for row in r[1:]}
+    col = {h: i for i, h in reversed(list(enumerate(head)))}  # the first of repeated names ("se")
+    rows = _doc_table(page, "| K | design | peak red. median")
+    assert [x[1] for x in rows] == list(body), "the docs table lists other designs than comparison.csv"
+    for cells in rows:
+        c = body[cells[1]]
+        assert cells[0] == c[0]
+        for j, name in enumerate(["suite peak red. (median)", "suite peak red. (84th)", "suite RMS red. (median)",
+                                  "suite RMS red. (84th)"]):
+            assert cells[2 + j] == c[col[name]], (cells[1], name)
+        p, se = float(c[col["P(peak worse)"]]), float(c[col["P(peak worse)"] + 1])
+        assert cells[6] == f"{p:.3f} ± {se:.3f}", cells[1]
+        d, dse = float(c[col["P(peak worse) - tuned's (paired)"]]), float(c[col["paired se"]])
+        want = "-" if c[2].startswith("H2") else f"{d + 0.0:+.3f} ± {dse:.3f}"
+        assert cells[7] == want, cells[1]

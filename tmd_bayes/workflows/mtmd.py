@@ -83,7 +83,6 @@ class MTMDSettings:
     placement_iterations: int = 30_000
     placement_chains: int = 4
     placement_floor_move: float = 0.5
-    pair_placement_burn: float = 0.5
     quick: bool = False
     processes: int | None = None
 
@@ -527,8 +526,7 @@ def order_names(k: int) -> tuple:
 
 def run_set_placement(model, s: MTMDSettings) -> dict:
     """The joint placement posterior of a model whose K >= 2 dampers all have candidate floors and are
-    exchangeable (the same candidates and priors): the mixed MH run (θ move adapted during burn-in); each draw's
-    dampers sorted by mass (:func:`sort_placed`); the table of the unordered floor sets
+    exchangeable (the same candidates and priors): the mixed MH run; each draw's dampers sorted by mass (:func:`sort_placed`); the table of the unordered floor sets
     (:func:`floor_set_table`); each sorted damper's floor marginal; the gate over the sorted parameters and
     floors (a gate over the labelled ones would fail on label switching, which is no failure)."""
     import arviz as az
@@ -543,7 +541,7 @@ def run_set_placement(model, s: MTMDSettings) -> dict:
         raise ValueError(f"{model.path}: the dampers are not exchangeable (their candidate floors or priors "
                          f"differ), so their unordered floor set is not their posterior")
     idata = sample_placement(model, chains=s.placement_chains, iterations=s.placement_iterations, seed=s.seed,
-                             floor_move=s.placement_floor_move, adapt=True, burn=s.pair_placement_burn)
+                             floor_move=s.placement_floor_move)
     post = idata.posterior
     nm = [d.name for d in ds.dampers]
     fl = np.stack([post[f"floor_{n}"].values for n in nm], axis=-1)
@@ -890,8 +888,7 @@ def write_page(res: MTMDResult, model, folder: Path, *, dpi: int = 90, command: 
         page.para(f"Model {pp['model']} ({pp['n_floors']} floors), objective {pp['objective']}; {pp['k']} dampers "
                   f"sharing {100 * pp['mass_budget']:g} % of the building's mass (Dirichlet shares), each floor a "
                   f"parameter (every floor a candidate, uniform prior); mixed discrete/continuous MH "
-                  f"({s.placement_chains} chains x {s.placement_iterations:,} iterations, the θ move adapted during "
-                  f"the burn-in, the first {100 * s.pair_placement_burn:g} %). The dampers are exchangeable (the same candidates and priors), so each draw's dampers "
+                  f"({s.placement_chains} chains x {s.placement_iterations:,} iterations). The dampers are exchangeable (the same candidates and priors), so each draw's dampers "
                   f"are sorted by mass ({', '.join(labs)}) and the table gives the unordered set of floors; the gate "
                   f"is over the sorted dampers' parameters and floors.")
         for line in set_placement_lines(pp):
