@@ -99,3 +99,50 @@ def test_sample_command_places_the_damper_and_draws_the_bar_chart(tmp_path, caps
     idata = az.from_netcdf(out)
     fl = idata.posterior["floor_top"].values
     assert fl.shape == (2, 300) and set(np.unique(fl)) <= set(range(1, 11))
+
+
+class _GaussianFloors:
+    """A known joint posterior: floors f (two dampers on 1..3) with log-weights w[f1] + w[f2], and θ | f a
+    correlated Gaussian (correlation 0.98) whose mean moves with the floors."""
+
+    w = {1: 0.0, 2: 0.7, 3: 1.2}
+    cov = np.array([[1.0, 0.98 * 0.5], [0.98 * 0.5, 0.25]])
+
+    def mean(self, floors):
+        return np.array([0.1 * floors[0], -0.05 * floors[1]])
+
+    def evaluate(self, theta, floors):
+        r = np.asarray(theta) - self.mean(floors)
+        q = float(r @ np.linalg.solve(self.cov, r))
+        return self.w[floors[0]] + self.w[floors[1]] - 0.5 * q, 0
+
+
+class _Everywhere:
+    def logpdf(self, theta):
+        return 0.0
+
+
+def test_the_adapted_theta_move_samples_the_known_posterior():
+    lk = _GaussianFloors()
+    args = (lk, _Everywhere(), np.array([3.0, 3.0]), (1, 1), [(1, 2, 3), (1, 2, 3)], np.array([0.5, 0.5]))
+    ch = run_placement_chain(*args, 40000, 0.25, 1, np.random.default_rng(3), floor_move=0.3, adapt=True)
+    fixed = run_placement_chain(*args, 10000, 0.25, 1, np.random.default_rng(3), floor_move=0.3)
+    p = np.exp(np.array(list(lk.w.values())))
+    p /= p.sum()
+    for i in (0, 1):  # each floor's marginal: the normalised weights (θ | f integrates to the same constant)
+        got = floor_posterior(ch.floors[:, i], (1, 2, 3))
+        np.testing.assert_allclose([got[f] for f in (1, 2, 3)], p, atol=0.03)
+    mean = np.mean([lk.mean(f) for f in ch.floors], axis=0)
+    np.testing.assert_allclose(ch.draws.mean(axis=0), mean, atol=0.1)
+    # the draws' covariance: the Gaussian's plus the spread of its mean over the floors
+    want = lk.cov + np.cov(np.array([lk.mean(f) for f in ch.floors]).T)
+    np.testing.assert_allclose(np.cov(ch.draws.T), want, atol=0.08)
+    # the adapted move follows the correlation: the kept draws jump further than with the fixed steps
+    jump = [float(np.mean(np.sum(np.diff(c.draws, axis=0) ** 2, axis=1))) for c in (ch, fixed)]
+    assert jump[0] > 1.5 * jump[1], jump
+
+
+def test_adapt_needs_a_burn_in():
+    with pytest.raises(ValueError, match="adapt needs a burn-in"):
+        run_placement_chain(_GaussianFloors(), _Everywhere(), np.zeros(2), (1, 1), [(1, 2, 3)] * 2, np.ones(2), 100,
+                            0.0, 1, np.random.default_rng(0), adapt=True)

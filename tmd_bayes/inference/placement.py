@@ -86,7 +86,7 @@ class PlacementChain:
 
 def run_placement_chain(lk: PlacementLikelihood, prior, theta0, floors0, candidates, step, iterations: int,
                         burn: float, thin: int, rng: np.random.Generator, *, floor_move: float = FLOOR_MOVE,
-                        move_theta: bool = True) -> PlacementChain:
+                        move_theta: bool = True, adapt: bool = False, adapt_every: int = 256) -> PlacementChain:
     """Run one mixed discrete/continuous MH chain (module doc).
 
     Parameters
@@ -102,6 +102,12 @@ def run_placement_chain(lk: PlacementLikelihood, prior, theta0, floors0, candida
         Probability of a floor move in an iteration.
     move_theta : bool
         False keeps θ fixed (only floor moves): the floor posterior at that θ (a check of the sampler).
+    adapt : bool
+        Adapt the θ move in the second half of the burn-in only: the chain's states from iteration burn-in / 2 on
+        (the first half, where the chain finds its way from the start, is left out) give, every ``adapt_every``
+        iterations and once at the end of the burn-in, the proposal covariance 2.38²/d (Σ + 1e-3 diag(step²))
+        (Haario et al. 2001, as :mod:`tmd_bayes.inference.mh`); frozen after the burn-in, so the kept part is a
+        time-homogeneous Markov chain. False (the default) keeps ``step`` throughout.
     """
     theta = np.array(theta0, dtype=float)
     floors = [int(f) for f in floors0]
@@ -122,7 +128,20 @@ def run_placement_chain(lk: PlacementLikelihood, prior, theta0, floors0, candida
     tried = [0, 0]
     took = [0, 0]
     j = 0
+    chol = None
+    if adapt:
+        from tmd_bayes.inference.proposals import GaussianProposal, haario_scale
+
+        if n_burn < 2:
+            raise ValueError("adapt needs a burn-in (burn > 0): the θ move adapts during the burn-in only")
+        a_from, a_n, a_mean, a_m2 = n_burn // 2, 0, np.zeros(d), np.zeros((d, d))
     for it in range(iterations):
+        if adapt and a_n > d and (it == n_burn or (it < n_burn and it % adapt_every == 0)):
+            cand = haario_scale(d) * (a_m2 / (a_n - 1) + 1e-3 * np.diag(step ** 2))
+            try:
+                chol = GaussianProposal.from_cov(0.5 * (cand + cand.T)).chol
+            except ValueError:
+                pass  # keep the previous proposal
         floor_step = bool(placed) and (not move_theta or rng.random() < floor_move)
         ok = False
         if floor_step:
@@ -136,7 +155,8 @@ def run_placement_chain(lk: PlacementLikelihood, prior, theta0, floors0, candida
                 floors, ll, ok = new, ll2, True
                 took[1] += 1
         elif move_theta:
-            th2 = theta + step * rng.standard_normal(d)
+            z = rng.standard_normal(d)
+            th2 = theta + (step * z if chol is None else chol @ z)
             lp2 = prior.logpdf(th2)
             logu = math.log(rng.random())
             tried[0] += 1
@@ -145,6 +165,11 @@ def run_placement_chain(lk: PlacementLikelihood, prior, theta0, floors0, candida
                 if st2 == STATUS_OK and logu < (ll2 + lp2) - (ll + lp):
                     theta, ll, lp, ok = th2, ll2, lp2, True
                     took[0] += 1
+        if adapt and a_from <= it < n_burn:
+            a_n += 1
+            delta = theta - a_mean
+            a_mean += delta / a_n
+            a_m2 += np.outer(delta, theta - a_mean)
         if it >= n_burn and (it - n_burn) % thin == 0:
             draws[j], fl[j], acc[j], lls[j], lps[j] = theta, floors, ok, ll, lp
             j += 1
@@ -167,7 +192,7 @@ def placement_likelihood(model) -> "PlacementLikelihood":
 
 
 def sample_placement(model, *, chains=None, iterations=None, burn=None, thin=None, seed=None,
-                     floor_move: float = FLOOR_MOVE):
+                     floor_move: float = FLOOR_MOVE, adapt: bool = False):
     """Sample a model whose dampers' floors are parameters (``[dampers.NAME] floors``); returns
     ``arviz.InferenceData``: the continuous parameters (names of :func:`tmd_bayes.inference.multi.parameter_names`,
     or m_d, k_d, c_d for one damper), the derived masses with a budget, and ``floor_<name>`` per placed damper."""
@@ -196,7 +221,8 @@ def sample_placement(model, *, chains=None, iterations=None, burn=None, thin=Non
     seed = sm.seed if seed is None else int(seed)
     cands = [d.candidates for d in ds.dampers]
     runs = [run_placement_chain(lk, prior, theta0, ds.floors, cands, step, iterations, burn, thin,
-                                np.random.default_rng(ss), floor_move=floor_move) for ss in chain_seeds(seed, chains)]
+                                np.random.default_rng(ss), floor_move=floor_move, adapt=adapt)
+            for ss in chain_seeds(seed, chains)]
     n = min(r.draws.shape[0] for r in runs)
     draws = np.stack([r.draws[:n] for r in runs])
     post = {nm: draws[:, :, i] for i, nm in enumerate(names)}
@@ -211,6 +237,7 @@ def sample_placement(model, *, chains=None, iterations=None, burn=None, thin=Non
                                                                                     r.log_prior[:n] for r in runs])}
     attrs = clean_attrs(dict(sampler="mh-placement", model_toml=model.text, model_path=str(model.path), seed=seed,
                              chains=chains, iterations=iterations, burn=burn, thin=thin, floor_move=floor_move,
+                             adapt=int(adapt),
                              acceptance_rate=[r.rate_theta for r in runs],
                              floor_acceptance_rate=[r.rate_floor for r in runs],
                              candidates="; ".join(f"{d.name}: {list(d.candidates) if d.candidates else d.floor}"

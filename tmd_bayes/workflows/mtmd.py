@@ -83,6 +83,8 @@ class MTMDSettings:
     placement_iterations: int = 30_000
     placement_chains: int = 4
     placement_floor_move: float = 0.5
+    pair_placement_burn: float = 0.5
+    pair_placement_adapt: bool = True
     quick: bool = False
     processes: int | None = None
 
@@ -541,7 +543,8 @@ def run_set_placement(model, s: MTMDSettings) -> dict:
         raise ValueError(f"{model.path}: the dampers are not exchangeable (their candidate floors or priors "
                          f"differ), so their unordered floor set is not their posterior")
     idata = sample_placement(model, chains=s.placement_chains, iterations=s.placement_iterations, seed=s.seed,
-                             floor_move=s.placement_floor_move)
+                             floor_move=s.placement_floor_move, burn=s.pair_placement_burn,
+                             adapt=s.pair_placement_adapt)
     post = idata.posterior
     nm = [d.name for d in ds.dampers]
     fl = np.stack([post[f"floor_{n}"].values for n in nm], axis=-1)
