@@ -285,3 +285,103 @@ def test_the_docs_comparison_table_is_the_committed_report():
         d, dse = float(c[col["P(peak worse) - tuned's (paired)"]]), float(c[col["paired se"]])
         want = "-" if c[2].startswith("H2") else f"{d + 0.0:+.3f} ± {dse:.3f}"
         assert cells[7] == want, cells[1]
+
+
+def test_the_docs_suite_detuning_table_and_paired_sentences_are_the_committed_report():
+    import csv
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+    page = (root / "docs/guide/several-dampers.md").read_text(encoding="utf-8")
+    with open(root / "reports/mtmd/detuning_suite.csv", encoding="utf-8", newline="") as fh:
+        det = list(csv.DictReader(fh))
+    rows = _doc_table(page, "| design | 0.7 |")
+    head = page.splitlines()[next(i for i, x in enumerate(page.splitlines()) if x.startswith("| design | 0.7 |"))]
+    ms = [float(x) for x in head.strip("|").split("|")[1:]]
+    assert ms == sorted({float(r["multiplier"]) for r in det})
+    assert [x[0] for x in rows] == list(dict.fromkeys(r["design"] for r in det))
+    for cells in rows:
+        for m, cell in zip(ms, cells[1:]):
+            (r,) = [r for r in det if r["design"] == cells[0] and float(r["multiplier"]) == m]
+            assert cell == f"{100 * float(r['peak_median_reduction']):.1f} %", (cells[0], m)
+    # the sentences on the paired comparison: which designs differ from the tuned damper by more than two paired
+    # standard errors, and that the unpaired (hypot) errors would distinguish none
+    with open(root / "reports/mtmd/comparison.csv", encoding="utf-8", newline="") as fh:
+        r = list(csv.reader(fh))
+    col = {h: i for i, h in reversed(list(enumerate(r[0])))}
+    ref = next(c for c in r[1:] if c[2].startswith("H2"))
+    p0, s0 = float(ref[col["P(peak worse)"]]), float(ref[col["P(peak worse)"] + 1])
+    lower, unpaired = [], []
+    for c in r[1:]:
+        if c is ref:
+            continue
+        d, se = float(c[col["P(peak worse) - tuned's (paired)"]]), float(c[col["paired se"]])
+        p, s = float(c[col["P(peak worse)"]]), float(c[col["P(peak worse)"] + 1])
+        assert d == pytest.approx(p - p0, abs=1e-9)
+        if abs(d) > 2 * se:
+            assert d < 0
+            lower.append(c[1])
+        unpaired.append(math.hypot(s, s0))
+        assert abs(p - p0) <= 2 * math.hypot(s, s0)
+    assert lower == ["K=2 rule", "K=3 rule", "K=5 MH"]
+    text = " ".join(page.split())
+    assert "the K = 2 rule, the K = 3 rule and the K = 5 MH design are lower" in text
+    assert f"tuned damper are {min(unpaired):.3f} to {max(unpaired):.3f}, and no design would be distinguished" in text
+
+
+def test_the_second_mode_of_the_20_story_model_is_largest_near_floor_7_and_at_the_top():
+    # what the docs say of the two-damper placement: the light damper's floors are the second mode's antinodes
+    from pathlib import Path
+
+    import scipy.linalg as sl
+
+    from tmd_bayes.config import load_model
+
+    root = Path(__file__).resolve().parents[1]
+    b = load_model(root / "models/paper_20story_two_placement.toml", dampers_ok=True).building
+    n, k = b.n_floors, b.stiffnesses
+    K = np.zeros((n, n))  # the shear building's stiffness, assembled here from the story stiffnesses
+    for i in range(n):
+        K[i, i] += k[i]
+        if i + 1 < n:
+            K[i, i] += k[i + 1]
+            K[i, i + 1] = K[i + 1, i] = -k[i + 1]
+    w2, V = sl.eigh(K, np.diag(b.masses))
+    f = np.sqrt(w2[:2]) / (2 * np.pi)
+    assert f[0] == pytest.approx(0.5, abs=5e-4) and f[1] == pytest.approx(1.497, abs=5e-4)
+    phi = np.abs(V[:, 1]) / np.abs(V[:, 1]).max()
+    assert list(np.argsort(-phi)[:4] + 1) == [7, 20, 6, 8] and phi[19] > 0.99
+
+
+def test_the_docs_two_damper_placement_numbers_are_the_committed_report():
+    import csv
+    import re
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+    page = (root / "docs/guide/several-dampers.md").read_text(encoding="utf-8")
+    with open(root / "reports/mtmd/placement_pair_sets.csv", encoding="utf-8", newline="") as fh:
+        sets = [(f"{r['floor_1']} & {r['floor_2']}", float(r["posterior_probability"])) for r in csv.DictReader(fh)]
+    rows = _doc_table(page, "| floors | posterior probability |")
+    assert [c[0] for c in rows] == [s[0] for s in sets[:len(rows)]]
+    for c, (_, p) in zip(rows, sets):
+        assert c[1] == f"{p:.3f}"
+    with open(root / "reports/mtmd/placement_pair_floors.csv", encoding="utf-8", newline="") as fh:
+        fl = {(r["damper"], int(r["floor"])): float(r["posterior_probability"]) for r in csv.DictReader(fh)}
+    text = " ".join(page.split())
+    m = re.search(r"P\(floor 20\) = ([\d.]+), P\(floor 19\) = ([\d.]+), P\(floor 18\) = ([\d.]+)\. The lighter", text)
+    assert m and [float(x) for x in m.groups()] == [round(fl[("heavier", f)], 3) for f in (20, 19, 18)]
+    m = re.search(r"floors 5 to 8 \(P = ([\d.]+), ([\d.]+), ([\d.]+), ([\d.]+)\).* floors 19 and 20 \(([\d.]+), "
+                  r"([\d.]+)\)", text)
+    assert m and [float(x) for x in m.groups()] == [round(fl[("lighter", f)], 3) for f in (5, 6, 7, 8, 19, 20)]
+
+
+def test_a_pair_placement_model_without_two_placed_dampers_is_refused(tmp_path, capsys):
+    from pathlib import Path
+
+    from tmd_bayes.cli import main
+
+    one = Path(__file__).resolve().parents[1] / "models/paper_20story_placement.toml"
+    assert main(["mtmd-report", "--pair-placement-model", str(one), "--out", str(tmp_path / "out")]) == 2
+    assert "needs two or more dampers, each with candidate floors" in capsys.readouterr().err
+    assert not (tmp_path / "out").exists()

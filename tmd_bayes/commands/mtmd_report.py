@@ -21,8 +21,9 @@ def register(sub):
                                    "its chains pass the convergence gate, the classical MTMD rule), each on the FEMA "
                                    "P695 far-field suite (median and 84th-percentile reductions), on buildings of "
                                    "uncertain stiffness (probability of making the response worse, detuning curve); "
-                                   "and the placement posterior of a damper on the 20-story model with the "
-                                   "floor-acceleration objective. Writes DIR/index.html with figures and CSVs.")
+                                   "and the placement posteriors of one damper and of two dampers on the 20-story "
+                                   "model with the floor-acceleration objective. Writes DIR/index.html with figures "
+                                   "and CSVs.")
     p.add_argument("model", nargs="?", default=None, metavar="MODEL.toml",
                    help="the building and record (default: models/paper_10story.toml)")
     p.add_argument("--placement-model", metavar="MODEL.toml", default=None,

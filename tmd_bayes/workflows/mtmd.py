@@ -52,8 +52,8 @@ from tmd_bayes.physics.multi_outputs import MultiOutputs, multi_histories
 from tmd_bayes.physics.structure import MEGA, TMD, Building
 
 __all__ = ["MTMDSettings", "MTMDDesign", "EqualShareLikelihood", "KCPrior", "classical_mtmd", "sort_blocks",
-           "suite_detuning", "p_worse", "worse_indicator", "paired_difference", "reduction_stats", "finding_lines", "placement_lines",
-           "mtmd", "write_page", "run_mtmd",
+           "suite_detuning", "p_worse", "worse_indicator", "paired_difference", "reduction_stats", "finding_lines",
+           "placement_lines", "mtmd", "write_page", "run_mtmd",
            "DEFAULT_OUT", "PLACEMENT_MODEL", "PAIR_PLACEMENT_MODEL", "sort_placed", "floor_set_table",
            "run_set_placement", "set_placement_lines"]
 
@@ -67,8 +67,8 @@ class MTMDSettings:
     """Scale of the report: damper counts, total mass fraction, MH (iterations per chain for K <= 2, times K / 2
     beyond: 2K parameters mix more slowly; burn-in, chains), the uncertain building (draws, σ of the log
     stiffness multiplier), the detuning grids (El Centro: fine; the suite: coarse, every point is the whole suite
-    for every design), the placement run (iterations per chain, chains, the probability
-    of a floor move)."""
+    for every design), the placement runs (iterations per chain, chains, the probability of a floor move; the
+    two-damper run's burn-in fraction and whether its θ move adapts)."""
 
     counts: tuple = (1, 2, 3, 5)
     mass_fraction: float = 0.03
@@ -528,7 +528,9 @@ def order_names(k: int) -> tuple:
 
 def run_set_placement(model, s: MTMDSettings) -> dict:
     """The joint placement posterior of a model whose K >= 2 dampers all have candidate floors and are
-    exchangeable (the same candidates and priors): the mixed MH run; each draw's dampers sorted by mass (:func:`sort_placed`); the table of the unordered floor sets
+    exchangeable (the same candidates and priors): the mixed MH run (burn-in ``pair_placement_burn`` of the run,
+    the θ move adapted in its second half, :func:`tmd_bayes.inference.placement.run_placement_chain`); each draw's
+    dampers sorted by mass (:func:`sort_placed`); the table of the unordered floor sets
     (:func:`floor_set_table`); each sorted damper's floor marginal; the gate over the sorted parameters and
     floors (a gate over the labelled ones would fail on label switching, which is no failure)."""
     import arviz as az
@@ -891,7 +893,10 @@ def write_page(res: MTMDResult, model, folder: Path, *, dpi: int = 90, command: 
         page.para(f"Model {pp['model']} ({pp['n_floors']} floors), objective {pp['objective']}; {pp['k']} dampers "
                   f"sharing {100 * pp['mass_budget']:g} % of the building's mass (Dirichlet shares), each floor a "
                   f"parameter (every floor a candidate, uniform prior); mixed discrete/continuous MH "
-                  f"({s.placement_chains} chains x {s.placement_iterations:,} iterations). The dampers are exchangeable (the same candidates and priors), so each draw's dampers "
+                  f"({s.placement_chains} chains x {s.placement_iterations:,} iterations, burn-in "
+                  f"{s.pair_placement_burn:g}" + (", the θ move adapted in the burn-in's second half" if
+                                                   s.pair_placement_adapt else "") + "). The dampers are "
+                  f"exchangeable (the same candidates and priors), so each draw's dampers "
                   f"are sorted by mass ({', '.join(labs)}) and the table gives the unordered set of floors; the gate "
                   f"is over the sorted dampers' parameters and floors.")
         for line in set_placement_lines(pp):
