@@ -11,7 +11,7 @@ from tmd_bayes.inference.gate import check
 from tmd_bayes.inference.likelihood import STATUS_OK
 from tmd_bayes.inference.multi import MultiLikelihood
 from tmd_bayes.workflows.mtmd import (EqualShareLikelihood, KCPrior, MTMDDesign, classical_mtmd, finding_lines,
-                                      p_worse, placement_lines, reduction_stats, sort_blocks)
+                                      p_worse, paired_difference, placement_lines, reduction_stats, sort_blocks)
 
 
 def test_p_worse_and_its_standard_error_are_the_direct_fraction():
@@ -91,34 +91,75 @@ def _stats(values):
     return [{}] + [{"peak_median_reduction": p, "rms_median_reduction": r} for p, r in values]
 
 
+def _w(where, n=400):
+    """The worse-entry of a design that makes the peak worse on the draws ``where`` of ``n``."""
+    ind = np.zeros(n, dtype=bool)
+    ind[list(where)] = True
+    return {"peak_suite": p_worse(np.where(ind, 2.0, 0.5), np.ones(n)), "peak_suite_worse": ind}
+
+
 def test_sentences_of_a_converged_mh_design_compare_with_the_sign_computed(paper_building):
     tuned, mh, rule = _designs(paper_building, True)
     assert mh.usable
-    worse = [{"peak_suite": (0.1, 0.02)}, {"peak_suite": (0.05, 0.01)}, {"peak_suite": (0.0, 0.0)}]
+    # the tuned damper worse on 40 of 400 draws, the MH design on 20 of those, the rule on none
+    worse = [_w(range(40)), _w(range(20)), _w([])]
     lines = finding_lines([tuned, mh, rule], _stats([(0.15, 0.30), (0.18, 0.29), (0.12, 0.31)]), worse, [], 44, 400)
     assert len(lines) == 2
     assert "K=2 MH (the MH posterior-mean design (gate passed))" in lines[0]
     assert "18.0 % (+3.0 points vs the single tuned damper: more)" in lines[0] and "(-1.0 points)" in lines[0]
-    assert "0.050 ± 0.010 (single tuned: 0.100 ± 0.020; lower by more than two standard errors)" in lines[0]
+    se = math.sqrt(0.05 * 0.95 / 400)  # the per-draw difference is -1 on 20 draws, 0 elsewhere
+    assert (f"0.050 ± 0.011 (single tuned: 0.100 ± 0.015; difference -0.050 ± {se:.3f} (paired: the same draws), "
+            f"lower by more than two paired standard errors)") in lines[0]
     assert "classical MTMD rule" in lines[1] and "12.0 % (-3.0 points vs the single tuned damper: less)" in lines[1]
-    assert "0 (none of the draws" in lines[1] and "lower by more than two" in lines[1]
+    assert "0 (none of the draws" in lines[1] and "lower by more than two paired" in lines[1]
     assert not any("NOT" in x for x in lines)
 
 
 def test_sentences_of_an_unconverged_mh_design_say_so_and_state_no_finding(paper_building):
     tuned, mh, rule = _designs(paper_building, False)
     assert not mh.usable
-    worse = [{"peak_suite": (0.1, 0.02)}, {"peak_suite": (0.05, 0.01)}]
+    worse = [_w(range(40)), _w(range(20))]
     lines = finding_lines([tuned, rule], _stats([(0.15, 0.30), (0.16, 0.31)]), worse, [mh], 44, 400)
     assert lines[0].startswith("K = 2: the MH design did NOT pass the convergence gate")
     assert "not a finding" in lines[0] and "max R-hat 1.050" in lines[0] and "min bulk ESS 150" in lines[0]
     assert not any("MH posterior-mean" in x for x in lines)
     assert "classical MTMD rule" in lines[1] and "(+1.0 points vs the single tuned damper: more)" in lines[1]
-    assert "0.050 ± 0.010 (single tuned: 0.100 ± 0.020; lower by more" in lines[1]
+    assert "0.050 ± 0.011 (single tuned: 0.100 ± 0.015; difference -0.050" in lines[1]
     same = finding_lines([tuned, rule], _stats([(0.15, 0.30), (0.15 - 1e-4, 0.3)]),
-                         [{"peak_suite": (0.1, 0.02)}, {"peak_suite": (0.12, 0.02)}], [], 44, 400)
+                         [_w(range(40)), _w(range(30, 78))], [], 44, 400)
     assert "(+0.0 points vs the single tuned damper: the same to 0.1 points)" in same[0]
-    assert "within two standard errors of each other" in same[0]
+    assert "within two paired standard errors" in same[0]
+
+
+def test_paired_difference_is_the_standard_error_of_the_per_draw_difference():
+    rng = np.random.default_rng(5)
+    a, b = rng.random(400) < 0.2, rng.random(400) < 0.3
+    diff, se = paired_difference(a, b)
+    d = a.astype(float) - b.astype(float)
+    assert diff == pytest.approx(a.mean() - b.mean(), abs=1e-15)
+    assert se == pytest.approx(math.sqrt(np.sum((d - d.mean()) ** 2) / 400 / 400), rel=1e-12)
+    with pytest.raises(ValueError, match="one shape"):
+        paired_difference(a, b[:10])
+
+
+@pytest.mark.parametrize("case", ["same draws", "different draws"])
+def test_the_paired_comparison_changes_the_verdict_of_the_unpaired_one(paper_building, case):
+    tuned, _, rule = _designs(paper_building, True)
+    if case == "same draws":
+        # the rule is worse on the tuned damper's 40 draws and 12 more: 0.13 vs 0.10
+        w0, w1 = _w(range(40)), _w(range(52))
+    else:
+        # worse on disjoint draws, 0.40 vs 0.32: the difference varies more than the two fractions
+        w0, w1 = _w(range(160)), _w(range(160, 288))
+    (p1, s1), (p0, s0) = w1["peak_suite"], w0["peak_suite"]
+    unpaired_within = abs(p1 - p0) <= 2 * math.hypot(s1, s0)
+    (line,) = finding_lines([tuned, rule], _stats([(0.15, 0.3), (0.15, 0.3)]), [w0, w1], [], 44, 400)
+    if case == "same draws":
+        assert unpaired_within  # hypot says: not distinguished
+        assert "higher by more than two paired standard errors" in line  # 0.03 ± 0.0085
+    else:
+        assert not unpaired_within  # hypot says: lower by more than two standard errors
+        assert "within two paired standard errors: not distinguished" in line  # -0.08 ± 0.042
 
 
 @pytest.mark.parametrize("ok", [True, False])
@@ -134,3 +175,213 @@ def test_placement_sentence_is_a_finding_only_when_the_gate_passes(ok):
     pl["tables"] = {"tmd": {18: 0.5, 19: 0.3, 20: 0.2}}
     (line,) = placement_lines(pl)
     assert ("floor 18, not the top floor (20)" in line) == ok
+
+
+def test_suite_detuning_is_the_suite_reductions_on_the_scaled_building(elcentro):
+    from tmd_bayes.physics.records import GroundMotion
+    from tmd_bayes.physics.structure import Building
+    from tmd_bayes.workflows.mtmd import response, suite_detuning
+
+    b = Building.uniform(3, 360e3, 650e6, 6.2e6)
+    t = np.arange(0, 4, 0.02)
+    recs = [elcentro.segment(4.0), GroundMotion(0.3 * np.sin(2 * np.pi * 1.5 * t), 0.02, "sine"),
+            GroundMotion(0.2 * np.sin(2 * np.pi * 2.5 * t), 0.02, "sine 2")]
+    designs = [MTMDDesign("one", 1, "rule", classical_mtmd(b, 0.03, 1)),
+               MTMDDesign("two", 2, "rule", classical_mtmd(b, 0.03, 2))]
+    got = suite_detuning(b, designs, recs, (0.8, 1.0, 1.25))
+    assert list(got) == [0.8, 1.0, 1.25]
+    for m, rows in got.items():
+        bm = Building.uniform(3, 360e3, 650e6 * m, 6.2e6)  # built independently of the multiplier path
+        peaks = np.array([[response(bm, tm, r)["peak"] for r in recs] for tm in [()] + [d.tmds for d in designs]])
+        rms = np.array([[response(bm, tm, r)["rms"] for r in recs] for tm in [()] + [d.tmds for d in designs]])
+        assert len(rows) == 2
+        for i in (1, 2):
+            for q, lab in ((50, "median"), (84, "p84")):
+                want = 1.0 - np.percentile(peaks[i], q) / np.percentile(peaks[0], q)
+                assert rows[i - 1][f"peak_{lab}_reduction"] == pytest.approx(want, rel=1e-9)
+                want = 1.0 - np.percentile(rms[i], q) / np.percentile(rms[0], q)
+                assert rows[i - 1][f"rms_{lab}_reduction"] == pytest.approx(want, rel=1e-9)
+    # detuned, the single damper's median reduction drops below its nominal one on these records
+    assert got[1.0][0]["peak_median_reduction"] != got[0.8][0]["peak_median_reduction"]
+
+
+def test_sort_placed_labels_exchangeable_dampers_by_mass_and_the_set_table_is_unordered():
+    from tmd_bayes.workflows.mtmd import floor_set_table, sort_placed
+
+    floors = np.array([[[20, 7], [7, 20], [20, 20], [19, 20]]])
+    mass = np.array([[[0.027, 0.003], [0.003, 0.027], [0.01, 0.02], [0.015, 0.015]]])
+    k = np.array([[[1.8, 1.7], [1.7, 1.8], [1.0, 2.0], [1.5, 1.6]]])
+    sf, sv = sort_placed(floors, {"m_d": mass, "k_d": k})
+    np.testing.assert_array_equal(sf, [[[20, 7], [20, 7], [20, 20], [19, 20]]])
+    np.testing.assert_array_equal(sv["m_d"], [[[0.027, 0.003], [0.027, 0.003], [0.02, 0.01], [0.015, 0.015]]])
+    np.testing.assert_array_equal(sv["k_d"], [[[1.8, 1.7], [1.8, 1.7], [2.0, 1.0], [1.5, 1.6]]])
+    assert floor_set_table(floors) == {(7, 20): 0.5, (19, 20): 0.25, (20, 20): 0.25}
+
+
+def test_two_placed_dampers_go_to_the_top_floor_in_a_known_case():
+    # first mode dominant, largest at the top; a narrow-band record at the first natural frequency: two dampers
+    # sharing 3 % of the mass, each floor a parameter (candidates 1..10), both start low
+    from tmd_bayes.inference.multi import MultiPrior
+    from tmd_bayes.inference.placement import PlacementLikelihood, floor_posterior, run_placement_chain
+    from tmd_bayes.inference.priors import JointPrior
+    from tmd_bayes.physics.records import GroundMotion
+    from tmd_bayes.physics.structure import Building
+    from tmd_bayes.workflows.mtmd import floor_set_table, sort_placed
+
+    b = Building.paper()
+    t = np.arange(0, 30, 0.02)
+    rec = GroundMotion(0.5 * np.sin(2 * np.pi / 0.989 * t) * np.minimum(1.0, t / 5.0), 0.02, "sine at mode 1")
+    lk = PlacementLikelihood(b, rec, 0.05, 2, mass_budget=0.03)
+    jp = JointPrior.from_config({"m_d": {"family": "truncnormal", "mu": 0.015, "sd": 0.005},
+                                 "k_d": {"family": "truncnormal", "mu": 2.0, "sd": 0.8},
+                                 "c_d": {"family": "truncnormal", "mu": 0.1, "sd": 0.05}})
+    ch = run_placement_chain(lk, MultiPrior((jp, jp), 0.03, 1.0), np.array([0.5, 2.0, 0.1, 2.0, 0.1]), (4, 6),
+                             [tuple(range(1, 11))] * 2, np.array([0.03, 0.03, 0.002, 0.03, 0.002]), 8000, 0.5, 1,
+                             np.random.default_rng(7))
+    sets = floor_set_table(ch.floors)
+    assert sum(sets.values()) == pytest.approx(1.0, abs=1e-12)
+    # the top floor is in the most probable set, and some damper hangs from it in most draws; the floors just
+    # below it (almost the same first-mode amplitude) keep the rest; none below floor 6
+    assert 10 in next(iter(sets)), sets
+    assert np.mean(np.any(ch.floors == 10, axis=1)) > 0.8 and np.all(ch.floors >= 6), sets
+    m = np.column_stack([0.03 * ch.draws[:, 0], 0.03 * (1 - ch.draws[:, 0])])
+    sf, _ = sort_placed(ch.floors, {"m_d": m})
+    heavier = floor_posterior(sf[:, 0], range(1, 11))
+    assert max(heavier, key=heavier.get) == 10 and heavier[10] > 0.5, heavier  # the heavier damper: the top
+    assert ch.rate_floor > 0 and ch.rate_theta > 0.01
+
+
+def _doc_table(page: str, header_start: str) -> list[list[str]]:
+    lines = page.splitlines()
+    start = next(i for i, x in enumerate(lines) if x.startswith(header_start))
+    rows = []
+    for line in lines[start + 2:]:
+        if not line.startswith("|"):
+            break
+        rows.append([c.strip() for c in line.strip().strip("|").split("|")])
+    return rows
+
+
+def test_the_docs_comparison_table_is_the_committed_report():
+    import csv
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+    page = (root / "docs/guide/several-dampers.md").read_text(encoding="utf-8")
+    with open(root / "reports/mtmd/comparison.csv", encoding="utf-8", newline="") as fh:
+        r = list(csv.reader(fh))
+    head, body = r[0], {row[1]: row for row in r[1:]}
+    col = {h: i for i, h in reversed(list(enumerate(head)))}  # the first of repeated names ("se")
+    rows = _doc_table(page, "| K | design | peak red. median")
+    assert [x[1] for x in rows] == list(body), "the docs table lists other designs than comparison.csv"
+    for cells in rows:
+        c = body[cells[1]]
+        assert cells[0] == c[0]
+        for j, name in enumerate(["suite peak red. (median)", "suite peak red. (84th)", "suite RMS red. (median)",
+                                  "suite RMS red. (84th)"]):
+            assert cells[2 + j] == c[col[name]], (cells[1], name)
+        p, se = float(c[col["P(peak worse)"]]), float(c[col["P(peak worse)"] + 1])
+        assert cells[6] == f"{p:.3f} ± {se:.3f}", cells[1]
+        d, dse = float(c[col["P(peak worse) - tuned's (paired)"]]), float(c[col["paired se"]])
+        want = "-" if c[2].startswith("H2") else f"{d + 0.0:+.3f} ± {dse:.3f}"
+        assert cells[7] == want, cells[1]
+
+
+def test_the_docs_suite_detuning_table_and_paired_sentences_are_the_committed_report():
+    import csv
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+    page = (root / "docs/guide/several-dampers.md").read_text(encoding="utf-8")
+    with open(root / "reports/mtmd/detuning_suite.csv", encoding="utf-8", newline="") as fh:
+        det = list(csv.DictReader(fh))
+    rows = _doc_table(page, "| design | 0.7 |")
+    head = page.splitlines()[next(i for i, x in enumerate(page.splitlines()) if x.startswith("| design | 0.7 |"))]
+    ms = [float(x) for x in head.strip("|").split("|")[1:]]
+    assert ms == sorted({float(r["multiplier"]) for r in det})
+    assert [x[0] for x in rows] == list(dict.fromkeys(r["design"] for r in det))
+    for cells in rows:
+        for m, cell in zip(ms, cells[1:]):
+            (r,) = [r for r in det if r["design"] == cells[0] and float(r["multiplier"]) == m]
+            assert cell == f"{100 * float(r['peak_median_reduction']):.1f} %", (cells[0], m)
+    # the sentences on the paired comparison: which designs differ from the tuned damper by more than two paired
+    # standard errors, and that the unpaired (hypot) errors would distinguish none
+    with open(root / "reports/mtmd/comparison.csv", encoding="utf-8", newline="") as fh:
+        r = list(csv.reader(fh))
+    col = {h: i for i, h in reversed(list(enumerate(r[0])))}
+    ref = next(c for c in r[1:] if c[2].startswith("H2"))
+    p0, s0 = float(ref[col["P(peak worse)"]]), float(ref[col["P(peak worse)"] + 1])
+    lower, unpaired = [], []
+    for c in r[1:]:
+        if c is ref:
+            continue
+        d, se = float(c[col["P(peak worse) - tuned's (paired)"]]), float(c[col["paired se"]])
+        p, s = float(c[col["P(peak worse)"]]), float(c[col["P(peak worse)"] + 1])
+        assert d == pytest.approx(p - p0, abs=1e-9)
+        if abs(d) > 2 * se:
+            assert d < 0
+            lower.append(c[1])
+        unpaired.append(math.hypot(s, s0))
+        assert abs(p - p0) <= 2 * math.hypot(s, s0)
+    assert lower == ["K=2 rule", "K=3 rule", "K=5 MH"]
+    text = " ".join(page.split())
+    assert "the K = 2 rule, the K = 3 rule and the K = 5 MH design are lower" in text
+    assert f"tuned damper are {min(unpaired):.3f} to {max(unpaired):.3f}, and no design would be distinguished" in text
+
+
+def test_the_second_mode_of_the_20_story_model_is_largest_near_floor_7_and_at_the_top():
+    # what the docs say of the two-damper placement: the light damper's floors are the second mode's antinodes
+    from pathlib import Path
+
+    import scipy.linalg as sl
+
+    from tmd_bayes.config import load_model
+
+    root = Path(__file__).resolve().parents[1]
+    b = load_model(root / "models/paper_20story_two_placement.toml", dampers_ok=True).building
+    n, k = b.n_floors, b.stiffnesses
+    K = np.zeros((n, n))  # the shear building's stiffness, assembled here from the story stiffnesses
+    for i in range(n):
+        K[i, i] += k[i]
+        if i + 1 < n:
+            K[i, i] += k[i + 1]
+            K[i, i + 1] = K[i + 1, i] = -k[i + 1]
+    w2, V = sl.eigh(K, np.diag(b.masses))
+    f = np.sqrt(w2[:2]) / (2 * np.pi)
+    assert f[0] == pytest.approx(0.5, abs=5e-4) and f[1] == pytest.approx(1.497, abs=5e-4)
+    phi = np.abs(V[:, 1]) / np.abs(V[:, 1]).max()
+    assert list(np.argsort(-phi)[:4] + 1) == [7, 20, 6, 8] and phi[19] > 0.99
+
+
+def test_the_docs_two_damper_placement_numbers_are_the_committed_report():
+    import csv
+    import re
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+    page = (root / "docs/guide/several-dampers.md").read_text(encoding="utf-8")
+    with open(root / "reports/mtmd/placement_pair_sets.csv", encoding="utf-8", newline="") as fh:
+        sets = [(f"{r['floor_1']} & {r['floor_2']}", float(r["posterior_probability"])) for r in csv.DictReader(fh)]
+    rows = _doc_table(page, "| floors | posterior probability |")
+    assert [c[0] for c in rows] == [s[0] for s in sets[:len(rows)]]
+    for c, (_, p) in zip(rows, sets):
+        assert c[1] == f"{p:.3f}"
+    with open(root / "reports/mtmd/placement_pair_floors.csv", encoding="utf-8", newline="") as fh:
+        fl = {(r["damper"], int(r["floor"])): float(r["posterior_probability"]) for r in csv.DictReader(fh)}
+    text = " ".join(page.split())
+    m = re.search(r"P\(floor 20\) = ([\d.]+), P\(floor 19\) = ([\d.]+), P\(floor 18\) = ([\d.]+)\. The lighter", text)
+    assert m and [float(x) for x in m.groups()] == [round(fl[("heavier", f)], 3) for f in (20, 19, 18)]
+    m = re.search(r"floors 5 to 8 \(P = ([\d.]+), ([\d.]+), ([\d.]+), ([\d.]+)\).* floors 19 and 20 \(([\d.]+), "
+                  r"([\d.]+)\)", text)
+    assert m and [float(x) for x in m.groups()] == [round(fl[("lighter", f)], 3) for f in (5, 6, 7, 8, 19, 20)]
+
+
+def test_a_pair_placement_model_without_two_placed_dampers_is_refused(tmp_path, capsys):
+    from pathlib import Path
+
+    from tmd_bayes.cli import main
+
+    one = Path(__file__).resolve().parents[1] / "models/paper_20story_placement.toml"
+    assert main(["mtmd-report", "--pair-placement-model", str(one), "--out", str(tmp_path / "out")]) == 2
+    assert "needs two or more dampers, each with candidate floors" in capsys.readouterr().err
+    assert not (tmp_path / "out").exists()

@@ -146,8 +146,6 @@ def multi_run_spec(model, *, iterations=None, burn=None, thin=None, adapt=None, 
     kw = dict(iterations=sm.iterations if iterations is None else int(iterations),
               burn=sm.burn if burn is None else float(burn), thin=sm.thin if thin is None else int(thin))
     if ds.placed:
-        if adapt:
-            raise MultiDamperError("--adapt: not available when floors are sampled (placement) yet")
         lk = placement_likelihood(model)
         if ds.k == 1:
             prior = JointPrior.from_config(ds.dampers[0].priors)
@@ -166,7 +164,8 @@ def multi_run_spec(model, *, iterations=None, burn=None, thin=None, adapt=None, 
         return MultiRunSpec(model, lk, prior, settings, tuple(float(x) for x in theta0), tuple(names),
                             tuple(f"floor_{d.name}" for d in ds.dampers),
                             tuple(d.candidates is not None for d in ds.dampers),
-                            PlacementRunner(tuple(d.candidates for d in ds.dampers), tuple(ds.floors), fm), fm)
+                            PlacementRunner(tuple(d.candidates for d in ds.dampers), tuple(ds.floors), fm,
+                                            adapt=bool(adapt)), fm)
     lk = likelihood_from_model(model) if likelihood is None else likelihood
     pr = prior_from_model(model)
     settings = MHSettings(step=tuple(initial_step(ds)), adapt=sm.adapt if adapt is None else bool(adapt), **kw)
@@ -264,14 +263,15 @@ def sample_mh_multi(model, *, chains=None, iterations=None, burn=None, thin=None
 
 
 def sample_placement(model, *, chains=None, iterations=None, burn=None, thin=None, seed=None,
-                     floor_move: float | None = None, processes: int | None = 1, progress: bool = False):
+                     floor_move: float | None = None, processes: int | None = 1, progress: bool = False,
+                     adapt: bool = False):
     """Sample a model whose dampers' floors are parameters (``[dampers.NAME] floors``) by the placement MH
     (:mod:`tmd_bayes.inference.placement`); returns ``arviz.InferenceData``: the continuous parameters (names of
     :func:`tmd_bayes.inference.multi.parameter_names`, or m_d, k_d, c_d for one damper), the derived masses with a
     budget, and ``floor_<name>`` per placed damper. ``floor_move``: the probability of a floor move (default
     :data:`~tmd_bayes.inference.placement.FLOOR_MOVE`). Chains run one after the other unless ``processes`` says
     otherwise (the result does not depend on it). The same run with checkpoints: :func:`sample_multi_resumable`."""
-    spec = multi_run_spec(model, iterations=iterations, burn=burn, thin=thin, floor_move=floor_move)
+    spec = multi_run_spec(model, iterations=iterations, burn=burn, thin=thin, floor_move=floor_move, adapt=adapt)
     sm = model.sampler
     return run_spec_chains(spec, seed=sm.seed if seed is None else int(seed),
                            chains=sm.chains if chains is None else int(chains), processes=processes,

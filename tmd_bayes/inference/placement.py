@@ -85,7 +85,7 @@ class PlacementChain:
 
 def run_placement_chain(lk: PlacementLikelihood, prior, theta0, floors0, candidates, step, iterations: int,
                         burn: float, thin: int, rng: np.random.Generator, *, floor_move: float = FLOOR_MOVE,
-                        move_theta: bool = True) -> PlacementChain:
+                        move_theta: bool = True, adapt: bool = False, adapt_every: int = 256) -> PlacementChain:
     """Run one mixed discrete/continuous MH chain (module doc).
 
     Parameters
@@ -101,10 +101,16 @@ def run_placement_chain(lk: PlacementLikelihood, prior, theta0, floors0, candida
         Probability of a floor move in an iteration.
     move_theta : bool
         False keeps θ fixed (only floor moves): the floor posterior at that θ (a check of the sampler).
+    adapt : bool
+        Adapt the θ move in the second half of the burn-in only: the chain's states from iteration burn-in / 2 on
+        (the first half, where the chain finds its way from the start, is left out) give, every ``adapt_every``
+        iterations and once at the end of the burn-in, the proposal covariance 2.38²/d (Σ + 1e-3 diag(step²))
+        (Haario et al. 2001, as :mod:`tmd_bayes.inference.mh`); frozen after the burn-in, so the kept part is a
+        time-homogeneous Markov chain. False (the default) keeps ``step`` throughout.
     """
     n_burn = int(burn * iterations)
     c = _PlacementCore(lk.evaluate, prior, np.asarray(step, dtype=float), int(iterations), n_burn, int(thin),
-                       float(floor_move), bool(move_theta), candidates)
+                       float(floor_move), bool(move_theta), candidates, adapt=adapt, adapt_every=adapt_every)
     c.begin(theta0, floors0, rng)
     c.run(int(iterations))
     rate = [c.took[i] / c.tried[i] if c.tried[i] else float("nan") for i in range(2)]
@@ -118,9 +124,13 @@ class _PlacementCore:
     :meth:`run` continues it to any iteration. The noise is drawn per iteration, in the same order as ever,
     so a chain cut anywhere and continued from its state draws exactly what an uncut one draws."""
 
-    def __init__(self, loglike, prior, step, n_iter, n_burn, thin, floor_move, move_theta, candidates):
+    def __init__(self, loglike, prior, step, n_iter, n_burn, thin, floor_move, move_theta, candidates, *,
+                 adapt=False, adapt_every=256):
         self.loglike, self.prior, self.step = loglike, prior, step
         self.n_iter, self.n_burn, self.thin = n_iter, n_burn, thin
+        self.adapt, self.adapt_every = bool(adapt), int(adapt_every)
+        if self.adapt and n_burn < 2:
+            raise ValueError("adapt needs a burn-in (burn > 0): the θ move adapts during the burn-in only")
         self.floor_move, self.move_theta = floor_move, move_theta
         self.candidates = [None if c is None else tuple(int(f) for f in c) for c in candidates]
         self.placed = [i for i, c in enumerate(self.candidates) if c is not None and len(c) > 1]
@@ -145,7 +155,9 @@ class _PlacementCore:
         self.i, self.n, self.n_acc_kept = 0, 0, 0
         self.tried, self.took = [0, 0], [0, 0]
         self.counts = [0] * _N_STATUS
-        self._alloc(self.theta.size, len(self.floors))
+        d = self.theta.size
+        self.chol, self.a_n, self.a_mean, self.a_m2 = None, 0, np.zeros(d), np.zeros((d, d))
+        self._alloc(d, len(self.floors))
 
     def resume(self, part):
         """Continue the partial chain ``part`` (a :class:`~tmd_bayes.inference.mh.ChainResult` of this sampler)."""
@@ -156,6 +168,10 @@ class _PlacementCore:
         m = [int(x) for x in st.moves]
         self.tried, self.took = [m[0], m[2]], [m[1], m[3]]
         self.counts = list(st.status_counts)
+        # the adapted θ move (a state without one stores the diagonal step proposal)
+        self.chol = None if st.proposal_diagonal else np.array(st.proposal_chol, dtype=float)
+        self.a_n, self.a_mean = int(st.adapt_n), np.array(st.adapt_mean, dtype=float)
+        self.a_m2 = np.array(st.adapt_m2, dtype=float)
         self._alloc(self.theta.size, len(self.floors))
         n = self.n
         self.draws[:n], self.fl[:n], self.acc[:n] = part.draws, part.floors, part.accepted
@@ -173,7 +189,16 @@ class _PlacementCore:
         d = theta.size
         it = self.i
         last = it
+        adapt, every, a_from = self.adapt, self.adapt_every, n_burn // 2
+        if adapt:
+            from tmd_bayes.inference.proposals import GaussianProposal, haario_scale
         while it < end:
+            if adapt and self.a_n > d and (it == n_burn or (it < n_burn and it % every == 0)):
+                cand = haario_scale(d) * (self.a_m2 / (self.a_n - 1) + 1e-3 * np.diag(step ** 2))
+                try:
+                    self.chol = GaussianProposal.from_cov(0.5 * (cand + cand.T)).chol
+                except ValueError:
+                    pass  # keep the previous proposal
             floor_step = bool(placed) and (not move_theta or rng.random() < floor_move)
             ok = False
             st = STATUS_OK
@@ -188,7 +213,8 @@ class _PlacementCore:
                     floors, ll, ok = new, ll2, True
                     took[1] += 1
             elif move_theta:
-                th2 = theta + step * rng.standard_normal(d)
+                z = rng.standard_normal(d)
+                th2 = theta + (step * z if self.chol is None else self.chol @ z)
                 lp2 = prior.logpdf(th2)
                 logu = math.log(rng.random())
                 tried[0] += 1
@@ -200,6 +226,11 @@ class _PlacementCore:
                 else:
                     st = STATUS_OUT_OF_SUPPORT
             counts[int(st)] += 1
+            if adapt and a_from <= it < n_burn:  # Welford's running mean and scatter of the second half
+                self.a_n += 1
+                delta = theta - self.a_mean
+                self.a_mean += delta / self.a_n
+                self.a_m2 += np.outer(delta, theta - self.a_mean)
             if it >= n_burn:
                 self.n_acc_kept += int(ok)
                 if (it - n_burn) % thin == 0:
@@ -223,10 +254,10 @@ class _PlacementCore:
         from tmd_bayes.inference.mh import ChainResult, ChainState
 
         prop = settings.proposal()
-        d = self.theta.size
+        chol, diagonal = (np.array(prop.chol), prop.diagonal) if self.chol is None else (self.chol.copy(), False)
         state = ChainState(self.i, self.theta.copy(), self.ll, self.lp, self.rng.bit_generator.state,
-                           type(self.rng.bit_generator).__name__, np.array(prop.chol), prop.diagonal, 0,
-                           np.zeros(d), np.zeros((d, d)), self.took[0] + self.took[1], self.n_acc_kept, self.n,
+                           type(self.rng.bit_generator).__name__, chol, diagonal, self.a_n,
+                           self.a_mean.copy(), self.a_m2.copy(), self.took[0] + self.took[1], self.n_acc_kept, self.n,
                            tuple(self.counts), floors=tuple(self.floors),
                            moves=(self.tried[0], self.took[0], self.tried[1], self.took[1]))
         n = self.n
@@ -245,11 +276,13 @@ class PlacementRunner:
     candidates: tuple
     floors0: tuple
     floor_move: float = FLOOR_MOVE
+    adapt: bool = False  # the θ move adapted in the burn-in's second half (run_placement_chain)
 
     def __call__(self, loglike, prior, initial, settings, rng, progress=None, *, start=None, stop=None,
                  stop_after=None, meta=None):
         core = _PlacementCore(loglike, prior, np.asarray(settings.step, dtype=float), settings.iterations,
-                              settings.n_burn, settings.thin, float(self.floor_move), True, self.candidates)
+                              settings.n_burn, settings.thin, float(self.floor_move), True, self.candidates,
+                              adapt=self.adapt)
         if start is not None:
             core.resume(start)
             meta = {**start.meta, **(meta or {})}
