@@ -48,6 +48,7 @@ overdamped on its own (a real root pair) is not handled here (the caller falls b
 from __future__ import annotations
 
 import numpy as np
+from numba import njit
 
 from tmd_bayes.physics import _kernels as kern
 from tmd_bayes.physics import _secular as sec
@@ -71,15 +72,77 @@ VERIFY_TRIES = 2
 STEP_MAX = 0.1  # largest Aberth step, relative to |mu|
 
 
-rest_sums = sec.rest_sums
+#: the direct sums: their reductions over the poles may be reassociated (rounding-level differences only), so
+#: that they vectorise
+_jitr = njit(cache=True, nogil=True, error_model="numpy", fastmath={"reassoc", "contract"})
+
+
+@_jitr
+def direct_sums(j, delta, mu, lam, Vr, Vi, lo, hi, nrows, nder, val, der, tb):
+    """:func:`_secular.rest_sums` with every far pole summed directly (its branch for |delta| beyond the Taylor
+    radius, and every θ of a low building): all upper poles but j, all conjugate poles with the conjugate
+    weights, each row one reduction over the poles (weights Vr + i Vi (nw, n); the poles' terms first into tb
+    (8, >= n)), so that it vectorises. Returns the near poles' sum of 1 / (mu - l_i) (window lo[j]..hi[j])."""
+    n = lam.size
+    sn = 0j
+    l0 = lo[j]
+    l1 = hi[j]
+    for i in range(n):
+        if i == j:
+            tb[0, i] = 0.0
+            tb[1, i] = 0.0
+            tb[2, i] = 0.0
+            tb[3, i] = 0.0
+        else:
+            t = _inv((lam[j] - lam[i]) + delta)
+            if l0 <= i <= l1:
+                sn += t
+            tb[0, i] = t.real
+            tb[1, i] = t.imag
+            tb[2, i] = t.imag * t.imag - t.real * t.real  # -t^2
+            tb[3, i] = -2.0 * t.real * t.imag
+        t = _inv(mu - lam[i].conjugate())
+        tb[4, i] = t.real
+        tb[5, i] = t.imag
+        tb[6, i] = t.imag * t.imag - t.real * t.real
+        tb[7, i] = -2.0 * t.real * t.imag
+    for r in range(nrows):
+        vr = 0.0
+        vi = 0.0
+        for i in range(n):
+            a = Vr[r, i]
+            b = Vi[r, i]
+            vr += a * tb[0, i] - b * tb[1, i] + a * tb[4, i] + b * tb[5, i]
+            vi += a * tb[1, i] + b * tb[0, i] + a * tb[5, i] - b * tb[4, i]
+        val[r] = complex(vr, vi)
+    for r in range(nder):
+        dr = 0.0
+        di = 0.0
+        for i in range(n):
+            a = Vr[r, i]
+            b = Vi[r, i]
+            dr += a * tb[2, i] - b * tb[3, i] + a * tb[6, i] + b * tb[7, i]
+            di += a * tb[3, i] + b * tb[2, i] + a * tb[7, i] - b * tb[6, i]
+        der[r] = complex(dr, di)
+    return sn
 
 
 @_jit
-def pole_sums(jd, mu, lam, W, lo, hi, H, D, nrows, nder, val, der):
+def rest_sums(j, delta, mu, lam, W, Vr, Vi, lo, hi, H, D, nrows, nder, val, der, tb, direct):
+    """:func:`_secular.rest_sums` (the sums over all 2n poles but the anchor pole j at mu = l_j + delta, near
+    poles directly and far ones by their Taylor series), or with ``direct`` (a low building, every far pole
+    summed directly) :func:`direct_sums`."""
+    if direct:
+        return direct_sums(j, delta, mu, lam, Vr, Vi, lo, hi, nrows, nder, val, der, tb)
+    return sec.rest_sums(j, delta, mu, lam, W, lo, hi, H, D, nrows, nder, val, der)
+
+
+@_jit
+def pole_sums(jd, mu, lam, W, Vr, Vi, lo, hi, H, D, nrows, nder, val, der, tb, direct):
     """Sums over all 2n poles at mu (a damper root) written around its nearest pole jd: :func:`rest_sums` at
     delta = mu - l_jd plus pole jd's own term (so the far poles come from the Taylor series, not O(n))."""
     delta = mu - lam[jd]
-    rest_sums(jd, delta, mu, lam, W, lo, hi, H, D, nrows, nder, val, der)
+    rest_sums(jd, delta, mu, lam, W, Vr, Vi, lo, hi, H, D, nrows, nder, val, der, tb, direct)
     t = _inv(delta)
     t2 = t * t
     for r in range(nrows):
@@ -230,7 +293,8 @@ def _matrices(K, gi, val, der, mu, md, kk, cc, A, Ap):
 
 
 @_jit
-def _evaluate(i, anc, cen, dl, lam, W, lo, hi, H, D, U, gi, md, kk, cc, dlo, dhi, jan, ng, val, der, A, Ap, piv):
+def _evaluate(i, anc, cen, dl, lam, W, Vr, Vi, lo, hi, H, D, U, gi, md, kk, cc, dlo, dhi, jan, ng, val, der, tb,
+              direct, A, Ap, piv):
     """Log-derivative of root i's local function f = det E prod_(window poles) (mu - l_q) prod_a k_a(mu) md_a mu^2
     (for an anchored root p(d) instead of det E (mu - l_j)): (value, ok). Its zeros near the window are the
     roots anchored at the window's poles and the K damper roots with their conjugates, which is what
@@ -242,7 +306,7 @@ def _evaluate(i, anc, cen, dl, lam, W, lo, hi, H, D, U, gi, md, kk, cc, dlo, dhi
     # fac: the log-derivative of the factor prod_a k_a(mu) md_a mu^2 of det T / (det T_b det E) (its zeros
     # cancel det E's poles), from _matrices
     if j >= 0:
-        sn = rest_sums(j, d, mu, lam, W, lo, hi, H, D, ng, ng, val, der)
+        sn = rest_sums(j, d, mu, lam, W, Vr, Vi, lo, hi, H, D, ng, ng, val, der, tb, direct)
         fac = _matrices(K, gi, val, der, mu, md, kk, cc, A, Ap)
         for a in range(K):
             A[a, K] = U[a, j]
@@ -253,7 +317,7 @@ def _evaluate(i, anc, cen, dl, lam, W, lo, hi, H, D, U, gi, md, kk, cc, dlo, dhi
         Ap[K, K] = -1.0 + 0j
         t, ok = logdet_derivative(A, Ap, K + 1, piv)
         return t + sn + fac, ok
-    pole_sums(jan[i], mu, lam, W, lo, hi, H, D, ng, ng, val, der)
+    pole_sums(jan[i], mu, lam, W, Vr, Vi, lo, hi, H, D, ng, ng, val, der, tb, direct)
     fac = _matrices(K, gi, val, der, mu, md, kk, cc, A, Ap)
     t, ok = logdet_derivative(A, Ap, K, piv)
     for q in range(dlo[i], dhi[i] + 1):
@@ -262,15 +326,16 @@ def _evaluate(i, anc, cen, dl, lam, W, lo, hi, H, D, U, gi, md, kk, cc, dlo, dhi
 
 
 @_jit
-def solve(lam, W, lo, hi, H, D, U, Pt, Qv, gi, mf, md, kk, cc, roots, resid):
+def solve(lam, W, Vr, Vi, lo, hi, H, D, U, Pt, Qv, gi, qi, pi, mf, md, kk, cc, roots, resid):
     """All damped eigenvalues of building + K dampers and the top floor's residues.
 
     Parameters
     ----------
-    lam, W, lo, hi, H, D : the bare building's poles and far-field data; W rows: the ng = K(K+1)/2 products
-        U_a U_b (index gi[a, b]), then Q U_a (K rows), then P U_a (K rows).
+    lam, W, lo, hi, H, D : the bare building's poles and far-field data; W rows: the ng products U_a U_b of the
+        distinct pairs of damper floors (row gi[a, b]), then Q U_a (row qi[a]) and P U_a (row pi[a]) of the
+        distinct damper floors (dampers on one floor share their rows); Vr, Vi: W's real and imaginary parts.
     U (K, n), Pt (n,), Qv (n,) : the scaled mode components (module doc).
-    gi (K, K) int : row of W holding U_a U_b.
+    gi (K, K), qi (K,), pi (K,) int : the rows of W of damper (pair) a (, b).
     mf (K,) : mass of each damper's floor; md, kk, cc (K,) : the dampers, SI.
     roots (n+K,) complex, output : the upper roots, by frequency.
     resid (1, n+K) complex, output : the top floor's residue of each root.
@@ -281,8 +346,15 @@ def solve(lam, W, lo, hi, H, D, U, Pt, Qv, gi, mf, md, kk, cc, roots, resid):
     """
     n = lam.size
     K = md.size
-    ng = K * (K + 1) // 2
+    ng = 0
+    for a in range(K):
+        for b in range(K):
+            ng = max(ng, gi[a, b] + 1)
     nw = W.shape[0]
+    tb = np.empty((8, n))
+    direct = True  # every far pole summed directly (D = 0: a low building, multi_bare)
+    for j in range(n):
+        direct = direct and D[j] == 0.0
     nr = n + K
     val = np.empty(nw, dtype=np.complex128)
     der = np.empty(nw, dtype=np.complex128)
@@ -333,7 +405,7 @@ def solve(lam, W, lo, hi, H, D, U, Pt, Qv, gi, mf, md, kk, cc, roots, resid):
         anc[i] = j
         cen[i] = lam[j]
         # first-order shift d = -u^T E_r(l_j)^-1 u, at most half the gap to a neighbour
-        rest_sums(j, 0j, lam[j], lam, W, lo, hi, H, D, ng, 0, val, der)
+        rest_sums(j, 0j, lam[j], lam, W, Vr, Vi, lo, hi, H, D, ng, 0, val, der, tb, direct)
         for a in range(K):
             for b in range(K):
                 A[a, b] = val[gi[a, b]]
@@ -366,8 +438,8 @@ def solve(lam, W, lo, hi, H, D, U, Pt, Qv, gi, mf, md, kk, cc, roots, resid):
         for i in range(nr):
             if done[i]:
                 continue
-            lg, ok = _evaluate(i, anc, cen, dl, lam, W, lo, hi, H, D, U, gi, md, kk, cc, dlo, dhi, jan, ng, val,
-                               der, A, Ap, piv)
+            lg, ok = _evaluate(i, anc, cen, dl, lam, W, Vr, Vi, lo, hi, H, D, U, gi, md, kk, cc, dlo, dhi, jan, ng,
+                               val, der, tb, direct, A, Ap, piv)
             if not ok:  # exactly on a root
                 done[i] = True
                 continue
@@ -452,14 +524,14 @@ def solve(lam, W, lo, hi, H, D, U, Pt, Qv, gi, mf, md, kk, cc, roots, resid):
             mu = cen[i] + d
             im2 = _inv(mu * mu)
             if j >= 0:
-                rest_sums(j, d, mu, lam, W, lo, hi, H, D, nw, ng, val, der)
+                rest_sums(j, d, mu, lam, W, Vr, Vi, lo, hi, H, D, nw, ng, val, der, tb, direct)
                 _matrices(K, gi, val, der, mu, md, kk, cc, A, Ap)
                 for a in range(K):
                     A[a, K] = U[a, j]
                     A[K, a] = U[a, j]
                 A[K, K] = -d
             else:
-                pole_sums(jan[i], mu, lam, W, lo, hi, H, D, nw, ng, val, der)
+                pole_sums(jan[i], mu, lam, W, Vr, Vi, lo, hi, H, D, nw, ng, val, der, tb, direct)
                 _matrices(K, gi, val, der, mu, md, kk, cc, A, Ap)
             for a in range(m):
                 for b in range(m):
@@ -477,8 +549,8 @@ def solve(lam, W, lo, hi, H, D, U, Pt, Qv, gi, mf, md, kk, cc, roots, resid):
                 qs = 0j
                 ee = 0j
             for a in range(K):
-                xt += val[ng + K + a] * z[a]
-                qs += (val[ng + a] - im2) * z[a]
+                xt += val[pi[a]] * z[a]
+                qs += (val[qi[a]] - im2) * z[a]
                 acc = 0j
                 for b in range(K):
                     acc += Ap[a, b] * z[b]
@@ -516,11 +588,11 @@ def solve(lam, W, lo, hi, H, D, U, Pt, Qv, gi, mf, md, kk, cc, roots, resid):
 @_jit
 def modal_eigen(bare, extra, mf, md, kk, cc, roots, resid):
     """:func:`solve` with its failures as the FAIL_* codes of :mod:`_kernels`: (count, fail, sweeps)."""
-    lam, W, lo, hi, H, D = bare
-    U, Pt, Qv, gi = extra
+    lam, W, Vr, Vi, lo, hi, H, D = bare
+    U, Pt, Qv, gi, qi, pi = extra
     if lam.size == 0:
         return 0, kern.FAIL_NO_BARE_MODES, 0
-    count, fl, sweeps = solve(lam, W, lo, hi, H, D, U, Pt, Qv, gi, mf, md, kk, cc, roots, resid)
+    count, fl, sweeps = solve(lam, W, Vr, Vi, lo, hi, H, D, U, Pt, Qv, gi, qi, pi, mf, md, kk, cc, roots, resid)
     if fl == NOT_CONVERGED or fl == OVERDAMPED_DAMPER:
         return 0, kern.FAIL_NOT_CONVERGED, sweeps
     if fl == IDENTITY:

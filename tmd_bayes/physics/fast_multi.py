@@ -34,14 +34,17 @@ __all__ = ["FastMultiModel", "multi_bare", "KWIN"]
 #: the one-damper solver's because each pole here costs K(K+1)/2 + 2K sums
 KWIN = 4
 #: up to this many floors the far poles are summed directly (2n - 9 terms per row against up to NTAY)
-DIRECT_FLOORS = 16
+DIRECT_FLOORS = 24
 _NO_Y = np.empty(0)  # the y argument when no y is wanted (never written)
 
 
 def multi_bare(building: Building, floors0) -> tuple:
     """The rank-K solver's θ-independent data for dampers on the 0-based ``floors0``: (bare, extra) for
-    :func:`_multi_kernels.fast_one` — bare = (lam, W, lo, hi, H, D) with W's rows U_a U_b (a <= b), Q U_a,
-    P U_a and their far-field Taylor data (:func:`_secular.far_field`); extra = (U, P, Q, gi).
+    :func:`_multi_kernels.fast_one` — bare = (lam, W, Wr, Wi, lo, hi, H, D) with W's rows U_p U_q for the
+    distinct pairs of damper floors p <= q, then Q U_p and P U_p for each distinct damper floor (dampers on one
+    floor share their rows: the sums are per floor, not per damper), Wr and Wi its real and imaginary parts,
+    and their far-field Taylor data (:func:`_secular.far_field`); extra = (U, P, Q, gi, qi, pi), U (K, n) per
+    damper and gi[a, b], qi[a], pi[a] the rows of W of dampers a, b.
 
     The modes are :func:`tmd_bayes.physics.fast.bare_modes`' (top floor as its damper floor, the damper floors
     as outputs): phi_i[r] / sqrt(a_i) = W[2 + r] / sqrt(W[0]) (a common sign per mode, which every product
@@ -51,31 +54,40 @@ def multi_bare(building: Building, floors0) -> tuple:
     K = len(floors0)
     n = building.n_floors
     top = n - 1
-    bm = bare_modes(building, top, outputs=floors0)
-    lam = bm.lam
-    gi = np.zeros((K, K), dtype=np.int64)
+    distinct = sorted(set(floors0))
+    kd = len(distinct)
+    fa = np.array([distinct.index(f) for f in floors0], dtype=np.int64)
+    pair = np.zeros((kd, kd), dtype=np.int64)
     r = 0
-    for a in range(K):
-        for b in range(a, K):
-            gi[a, b] = gi[b, a] = r
+    for p in range(kd):
+        for q in range(p, kd):
+            pair[p, q] = pair[q, p] = r
             r += 1
     ng = r
+    gi = np.ascontiguousarray(pair[fa[:, None], fa[None, :]])
+    qi = ng + fa
+    pi = ng + kd + fa
+    nw = ng + 2 * kd
+    bm = bare_modes(building, top, outputs=distinct)
+    lam = bm.lam
     if lam.size == 0:
-        W = np.zeros((ng + 2 * K, 0), dtype=np.complex128)
+        W = np.zeros((nw, 0), dtype=np.complex128)
         z = np.zeros(0, dtype=np.complex128)
         zi = np.zeros(0, dtype=np.int64)
-        bare = (z, W, zi, zi, np.zeros((0, W.shape[0], sec.NTAY), dtype=np.complex128), np.zeros(0))
-        return bare, (np.zeros((K, 0), dtype=np.complex128), z, z, gi)
+        bare = (z, W, W.real.copy(), W.imag.copy(), zi, zi, np.zeros((0, nw, sec.NTAY), dtype=np.complex128),
+                np.zeros(0))
+        return bare, (np.zeros((K, 0), dtype=np.complex128), z, z, gi, qi, pi)
     s = np.sqrt(bm.W[0])
-    U = np.ascontiguousarray(bm.W[2:2 + K] / s)
+    Ud = bm.W[2:2 + kd] / s
+    U = np.ascontiguousarray(Ud[fa])
     Pt = np.ascontiguousarray(s.copy())  # phi[top] / sqrt(a) = W[0] / s = s
     Qv = np.ascontiguousarray(bm.W[1] / s)
-    W = np.empty((ng + 2 * K, n), dtype=np.complex128)
-    for a in range(K):
-        for b in range(a, K):
-            W[gi[a, b]] = U[a] * U[b]
-        W[ng + a] = Qv * U[a]
-        W[ng + K + a] = Pt * U[a]
+    W = np.empty((nw, n), dtype=np.complex128)
+    for p in range(kd):
+        for q in range(p, kd):
+            W[pair[p, q]] = Ud[p] * Ud[q]
+        W[ng + p] = Qv * Ud[p]
+        W[ng + kd + p] = Pt * Ud[p]
     idx = np.arange(n)
     lo = np.maximum(idx - KWIN, 0).astype(np.int64)
     hi = np.minimum(idx + KWIN, n - 1).astype(np.int64)
@@ -83,8 +95,9 @@ def multi_bare(building: Building, floors0) -> tuple:
     D = np.zeros(n)
     sec.far_field(lam, W, lo, hi, H, D)
     if n <= DIRECT_FLOORS:
-        D[:] = 0.0  # few far poles: summing them directly is cheaper than the series
-    return (lam, W, lo, hi, H, D), (U, Pt, Qv, gi)
+        D[:] = 0.0  # few far poles: summing them directly (vectorised) is cheaper than the series
+    bare = (lam, W, np.ascontiguousarray(W.real), np.ascontiguousarray(W.imag), lo, hi, H, D)
+    return bare, (U, Pt, Qv, gi, qi, pi)
 
 
 @dataclass(frozen=True, eq=False)
