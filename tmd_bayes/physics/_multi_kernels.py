@@ -75,6 +75,8 @@ STEP_MAX = 0.1  # largest Aberth step, relative to |mu|
 #: the direct sums: their reductions over the poles may be reassociated (rounding-level differences only), so
 #: that they vectorise
 _jitr = njit(cache=True, nogil=True, error_model="numpy", fastmath={"reassoc", "contract"})
+#: the Taylor-branch sums: contracted multiply-adds only
+_jitf = njit(cache=True, nogil=True, error_model="numpy", fastmath={"contract"})
 
 
 @_jitr
@@ -127,28 +129,70 @@ def direct_sums(j, delta, mu, lam, Vr, Vi, lo, hi, nrows, nder, val, der, tb):
     return sn
 
 
+@_jitf
+def taylor_sums(j, delta, lam, Wt, lo, hi, H, D, nrows, nder, val, der):
+    """:func:`_secular.rest_sums` where |delta| is within the Taylor radius (the caller checks): the near poles
+    directly, the far ones by their series (the same window and terms), with the weights' rows last (Wt (n, nw),
+    each pole's update of all rows one contiguous loop). Returns the near poles' sum of 1 / (mu - l_i)."""
+    for r in range(nrows):
+        val[r] = 0j
+    for r in range(nder):
+        der[r] = 0j
+    sn = 0j
+    for i in range(lo[j], hi[j] + 1):
+        if i == j:
+            continue
+        t = _inv((lam[j] - lam[i]) + delta)
+        sn += t
+        t2 = t * t
+        for r in range(nder):
+            w = Wt[i, r]
+            val[r] += w * t
+            der[r] -= w * t2
+        for r in range(nder, nrows):
+            val[r] += Wt[i, r] * t
+    ad = np.sqrt(_abs2(delta))
+    x = -delta
+    P = min(sec._taylor_terms(ad / D[j] if ad > 0.0 else 0.0) + 1, sec.NTAY)
+    for r in range(nder):
+        acc = H[j, r, P - 1]
+        dac = (P - 1) * H[j, r, P - 1]
+        for p in range(P - 2, 0, -1):
+            acc = acc * x + H[j, r, p]
+            dac = dac * x + p * H[j, r, p]
+        acc = acc * x + H[j, r, 0]
+        val[r] += acc
+        der[r] -= dac
+    for r in range(nder, nrows):
+        acc = H[j, r, P - 1]
+        for p in range(P - 2, -1, -1):
+            acc = acc * x + H[j, r, p]
+        val[r] += acc
+    return sn
+
+
 @_jit
-def rest_sums(j, delta, mu, lam, W, Vr, Vi, lo, hi, H, D, nrows, nder, val, der, tb, direct):
+def rest_sums(j, delta, mu, lam, Wt, Vr, Vi, lo, hi, H, D, nrows, nder, val, der, tb, direct):
     """:func:`_secular.rest_sums` (the sums over all 2n poles but the anchor pole j at mu = l_j + delta, near
-    poles directly and far ones by their Taylor series), or with ``direct`` (a low building, every far pole
-    summed directly) :func:`direct_sums`."""
-    if direct:
-        return direct_sums(j, delta, mu, lam, Vr, Vi, lo, hi, nrows, nder, val, der, tb)
-    return sec.rest_sums(j, delta, mu, lam, W, lo, hi, H, D, nrows, nder, val, der)
+    poles directly and far ones by their Taylor series where |delta| is within its radius): :func:`taylor_sums`,
+    else (and always with ``direct``, a low building) every pole directly, :func:`direct_sums`."""
+    if not direct and np.sqrt(_abs2(delta)) <= sec.RHO_MAX * D[j]:
+        return taylor_sums(j, delta, lam, Wt, lo, hi, H, D, nrows, nder, val, der)
+    return direct_sums(j, delta, mu, lam, Vr, Vi, lo, hi, nrows, nder, val, der, tb)
 
 
 @_jit
-def pole_sums(jd, mu, lam, W, Vr, Vi, lo, hi, H, D, nrows, nder, val, der, tb, direct):
+def pole_sums(jd, mu, lam, Wt, Vr, Vi, lo, hi, H, D, nrows, nder, val, der, tb, direct):
     """Sums over all 2n poles at mu (a damper root) written around its nearest pole jd: :func:`rest_sums` at
     delta = mu - l_jd plus pole jd's own term (so the far poles come from the Taylor series, not O(n))."""
     delta = mu - lam[jd]
-    rest_sums(jd, delta, mu, lam, W, Vr, Vi, lo, hi, H, D, nrows, nder, val, der, tb, direct)
+    rest_sums(jd, delta, mu, lam, Wt, Vr, Vi, lo, hi, H, D, nrows, nder, val, der, tb, direct)
     t = _inv(delta)
     t2 = t * t
     for r in range(nrows):
-        val[r] += W[r, jd] * t
+        val[r] += Wt[jd, r] * t
     for r in range(nder):
-        der[r] -= W[r, jd] * t2
+        der[r] -= Wt[jd, r] * t2
 
 
 @_jit
@@ -293,7 +337,7 @@ def _matrices(K, gi, val, der, mu, md, kk, cc, A, Ap):
 
 
 @_jit
-def _evaluate(i, anc, cen, dl, lam, W, Vr, Vi, lo, hi, H, D, U, gi, md, kk, cc, dlo, dhi, jan, ng, val, der, tb,
+def _evaluate(i, anc, cen, dl, lam, Wt, Vr, Vi, lo, hi, H, D, U, gi, md, kk, cc, dlo, dhi, jan, ng, val, der, tb,
               direct, A, Ap, piv):
     """Log-derivative of root i's local function f = det E prod_(window poles) (mu - l_q) prod_a k_a(mu) md_a mu^2
     (for an anchored root p(d) instead of det E (mu - l_j)): (value, ok). Its zeros near the window are the
@@ -306,7 +350,7 @@ def _evaluate(i, anc, cen, dl, lam, W, Vr, Vi, lo, hi, H, D, U, gi, md, kk, cc, 
     # fac: the log-derivative of the factor prod_a k_a(mu) md_a mu^2 of det T / (det T_b det E) (its zeros
     # cancel det E's poles), from _matrices
     if j >= 0:
-        sn = rest_sums(j, d, mu, lam, W, Vr, Vi, lo, hi, H, D, ng, ng, val, der, tb, direct)
+        sn = rest_sums(j, d, mu, lam, Wt, Vr, Vi, lo, hi, H, D, ng, ng, val, der, tb, direct)
         fac = _matrices(K, gi, val, der, mu, md, kk, cc, A, Ap)
         for a in range(K):
             A[a, K] = U[a, j]
@@ -317,7 +361,7 @@ def _evaluate(i, anc, cen, dl, lam, W, Vr, Vi, lo, hi, H, D, U, gi, md, kk, cc, 
         Ap[K, K] = -1.0 + 0j
         t, ok = logdet_derivative(A, Ap, K + 1, piv)
         return t + sn + fac, ok
-    pole_sums(jan[i], mu, lam, W, Vr, Vi, lo, hi, H, D, ng, ng, val, der, tb, direct)
+    pole_sums(jan[i], mu, lam, Wt, Vr, Vi, lo, hi, H, D, ng, ng, val, der, tb, direct)
     fac = _matrices(K, gi, val, der, mu, md, kk, cc, A, Ap)
     t, ok = logdet_derivative(A, Ap, K, piv)
     for q in range(dlo[i], dhi[i] + 1):
@@ -326,16 +370,17 @@ def _evaluate(i, anc, cen, dl, lam, W, Vr, Vi, lo, hi, H, D, U, gi, md, kk, cc, 
 
 
 @_jit
-def solve(lam, W, Vr, Vi, lo, hi, H, D, U, Pt, Qv, gi, qi, pi, mf, md, kk, cc, roots, resid):
+def solve(lam, Wt, Vr, Vi, lo, hi, H, D, U, Pt, Qv, gi, qi, pi, mf, md, kk, cc, roots, resid):
     """All damped eigenvalues of building + K dampers and the top floor's residues.
 
     Parameters
     ----------
-    lam, W, lo, hi, H, D : the bare building's poles and far-field data; W rows: the ng products U_a U_b of the
-        distinct pairs of damper floors (row gi[a, b]), then Q U_a (row qi[a]) and P U_a (row pi[a]) of the
-        distinct damper floors (dampers on one floor share their rows); Vr, Vi: W's real and imaginary parts.
+    lam, Wt, Vr, Vi, lo, hi, H, D : the bare building's poles and far-field data (:func:`rest_sums`); the weight
+        rows: the ng products U_a U_b of the distinct pairs of damper floors (row gi[a, b]), then Q U_a (row
+        qi[a]) and P U_a (row pi[a]) of the distinct damper floors (dampers on one floor share their rows);
+        Wt (n, rows) complex, Vr, Vi (rows, n) its real and imaginary parts transposed.
     U (K, n), Pt (n,), Qv (n,) : the scaled mode components (module doc).
-    gi (K, K), qi (K,), pi (K,) int : the rows of W of damper (pair) a (, b).
+    gi (K, K), qi (K,), pi (K,) int : the weight rows of damper (pair) a (, b).
     mf (K,) : mass of each damper's floor; md, kk, cc (K,) : the dampers, SI.
     roots (n+K,) complex, output : the upper roots, by frequency.
     resid (1, n+K) complex, output : the top floor's residue of each root.
@@ -350,7 +395,7 @@ def solve(lam, W, Vr, Vi, lo, hi, H, D, U, Pt, Qv, gi, qi, pi, mf, md, kk, cc, r
     for a in range(K):
         for b in range(K):
             ng = max(ng, gi[a, b] + 1)
-    nw = W.shape[0]
+    nw = Wt.shape[1]
     tb = np.empty((8, n))
     direct = True  # every far pole summed directly (D = 0: a low building, multi_bare)
     for j in range(n):
@@ -405,7 +450,7 @@ def solve(lam, W, Vr, Vi, lo, hi, H, D, U, Pt, Qv, gi, qi, pi, mf, md, kk, cc, r
         anc[i] = j
         cen[i] = lam[j]
         # first-order shift d = -u^T E_r(l_j)^-1 u, at most half the gap to a neighbour
-        rest_sums(j, 0j, lam[j], lam, W, Vr, Vi, lo, hi, H, D, ng, 0, val, der, tb, direct)
+        rest_sums(j, 0j, lam[j], lam, Wt, Vr, Vi, lo, hi, H, D, ng, 0, val, der, tb, direct)
         for a in range(K):
             for b in range(K):
                 A[a, b] = val[gi[a, b]]
@@ -438,7 +483,7 @@ def solve(lam, W, Vr, Vi, lo, hi, H, D, U, Pt, Qv, gi, qi, pi, mf, md, kk, cc, r
         for i in range(nr):
             if done[i]:
                 continue
-            lg, ok = _evaluate(i, anc, cen, dl, lam, W, Vr, Vi, lo, hi, H, D, U, gi, md, kk, cc, dlo, dhi, jan, ng,
+            lg, ok = _evaluate(i, anc, cen, dl, lam, Wt, Vr, Vi, lo, hi, H, D, U, gi, md, kk, cc, dlo, dhi, jan, ng,
                                val, der, tb, direct, A, Ap, piv)
             if not ok:  # exactly on a root
                 done[i] = True
@@ -524,14 +569,14 @@ def solve(lam, W, Vr, Vi, lo, hi, H, D, U, Pt, Qv, gi, qi, pi, mf, md, kk, cc, r
             mu = cen[i] + d
             im2 = _inv(mu * mu)
             if j >= 0:
-                rest_sums(j, d, mu, lam, W, Vr, Vi, lo, hi, H, D, nw, ng, val, der, tb, direct)
+                rest_sums(j, d, mu, lam, Wt, Vr, Vi, lo, hi, H, D, nw, ng, val, der, tb, direct)
                 _matrices(K, gi, val, der, mu, md, kk, cc, A, Ap)
                 for a in range(K):
                     A[a, K] = U[a, j]
                     A[K, a] = U[a, j]
                 A[K, K] = -d
             else:
-                pole_sums(jan[i], mu, lam, W, Vr, Vi, lo, hi, H, D, nw, ng, val, der, tb, direct)
+                pole_sums(jan[i], mu, lam, Wt, Vr, Vi, lo, hi, H, D, nw, ng, val, der, tb, direct)
                 _matrices(K, gi, val, der, mu, md, kk, cc, A, Ap)
             for a in range(m):
                 for b in range(m):
@@ -588,11 +633,11 @@ def solve(lam, W, Vr, Vi, lo, hi, H, D, U, Pt, Qv, gi, qi, pi, mf, md, kk, cc, r
 @_jit
 def modal_eigen(bare, extra, mf, md, kk, cc, roots, resid):
     """:func:`solve` with its failures as the FAIL_* codes of :mod:`_kernels`: (count, fail, sweeps)."""
-    lam, W, Vr, Vi, lo, hi, H, D = bare
+    lam, Wt, Vr, Vi, lo, hi, H, D = bare
     U, Pt, Qv, gi, qi, pi = extra
     if lam.size == 0:
         return 0, kern.FAIL_NO_BARE_MODES, 0
-    count, fl, sweeps = solve(lam, W, Vr, Vi, lo, hi, H, D, U, Pt, Qv, gi, qi, pi, mf, md, kk, cc, roots, resid)
+    count, fl, sweeps = solve(lam, Wt, Vr, Vi, lo, hi, H, D, U, Pt, Qv, gi, qi, pi, mf, md, kk, cc, roots, resid)
     if fl == NOT_CONVERGED or fl == OVERDAMPED_DAMPER:
         return 0, kern.FAIL_NOT_CONVERGED, sweeps
     if fl == IDENTITY:

@@ -40,7 +40,7 @@ _NO_Y = np.empty(0)  # the y argument when no y is wanted (never written)
 
 def multi_bare(building: Building, floors0) -> tuple:
     """The rank-K solver's θ-independent data for dampers on the 0-based ``floors0``: (bare, extra) for
-    :func:`_multi_kernels.fast_one` — bare = (lam, W, Wr, Wi, lo, hi, H, D) with W's rows U_p U_q for the
+    :func:`_multi_kernels.fast_one` — bare = (lam, W.T, Wr, Wi, lo, hi, H, D) with W's rows U_p U_q for the
     distinct pairs of damper floors p <= q, then Q U_p and P U_p for each distinct damper floor (dampers on one
     floor share their rows: the sums are per floor, not per damper), Wr and Wi its real and imaginary parts,
     and their far-field Taylor data (:func:`_secular.far_field`); extra = (U, P, Q, gi, qi, pi), U (K, n) per
@@ -74,7 +74,7 @@ def multi_bare(building: Building, floors0) -> tuple:
         W = np.zeros((nw, 0), dtype=np.complex128)
         z = np.zeros(0, dtype=np.complex128)
         zi = np.zeros(0, dtype=np.int64)
-        bare = (z, W, W.real.copy(), W.imag.copy(), zi, zi, np.zeros((0, nw, sec.NTAY), dtype=np.complex128),
+        bare = (z, np.ascontiguousarray(W.T), W.real.copy(), W.imag.copy(), zi, zi, np.zeros((0, nw, sec.NTAY), dtype=np.complex128),
                 np.zeros(0))
         return bare, (np.zeros((K, 0), dtype=np.complex128), z, z, gi, qi, pi)
     s = np.sqrt(bm.W[0])
@@ -96,7 +96,7 @@ def multi_bare(building: Building, floors0) -> tuple:
     sec.far_field(lam, W, lo, hi, H, D)
     if n <= DIRECT_FLOORS:
         D[:] = 0.0  # few far poles: summing them directly (vectorised) is cheaper than the series
-    bare = (lam, W, np.ascontiguousarray(W.real), np.ascontiguousarray(W.imag), lo, hi, H, D)
+    bare = (lam, np.ascontiguousarray(W.T), np.ascontiguousarray(W.real), np.ascontiguousarray(W.imag), lo, hi, H, D)
     return bare, (U, Pt, Qv, gi, qi, pi)
 
 
