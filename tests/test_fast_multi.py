@@ -128,3 +128,68 @@ def test_bench_peer_is_the_rk4_of_the_same_system_and_the_lines_print(elcentro):
     assert res[(10, 2)][3] == 0 and res[(10, 2)][4] < 1e-10
     assert any("cost with K dampers" in x for x in lines) and any("plain RK4 at ≤ 50 floors" in x or
                                                                    "compiled plain RK4" in x for x in lines)
+
+
+def _reference_top(b, tmds, rec, substeps=1):
+    A, B = state_space(*independent_matrices(b, tmds))
+    return rk4_reference(A, B, rec.acc, rec.dt, substeps)[:, b.n_floors - 1]
+
+
+@pytest.mark.parametrize("n", [10, 40])
+def test_dampers_sharing_a_floor_with_their_own_tuning_take_the_modal_path(n, elcentro):
+    # K = 3 on one floor and K = 4 on two floors (shared weight rows), every damper tuned differently: no merge,
+    # no fallback, the reference loop to 1e-10
+    rng = np.random.default_rng(7 + n)
+    b = Building.with_period(n, 360e3, 0.1 * n, 6.2e6)
+    rec = elcentro.segment(6.0)
+    for floors in ((n, n, n), (n - 2, n, n - 2, n)):
+        th = _tuned(b, floors, rng)
+        fm = FastMultiModel(b, rec, floors)
+        assert fm.merged(th) is None
+        y, st, _, fail = fm.run(th)
+        assert fail == 0 and st == kern.ST_OK and fm.stats.fallbacks == 0
+        z = _reference_top(b, fm.tmds(th), rec)
+        assert np.max(np.abs(y - z)) < 1e-10 * np.max(np.abs(z))
+
+
+def test_three_like_dampers_on_one_floor_are_one_damper_of_the_sums(elcentro, paper_building):
+    # one frequency and damping ratio, different masses: exactly the single-damper path of the sums
+    rec = elcentro.segment(10.0)
+    base = np.array([36e3, 1.2e6, 0.066e6])
+    th = np.vstack([base, 0.5 * base, 1.5 * base])
+    fm3 = FastMultiModel(paper_building, rec, (9, 9, 9))
+    floors, thm = fm3.merged(th)
+    assert floors == (9,) and np.allclose(thm[0], 3 * base, rtol=1e-15)
+    y3, st, ss3, fail = fm3.run(th)
+    assert fail == 0 and st == kern.ST_OK and fm3.stats.fallbacks == 0
+    fm1 = FastModel(paper_building, rec, 9, threads=1)
+    y1, _, ss1, _ = fm1.run(th.sum(axis=0))
+    np.testing.assert_array_equal(y3, y1)
+    assert ss3 == ss1
+    z = _reference_top(paper_building, fm3.tmds(th), rec)  # the three dampers assembled as three
+    assert np.max(np.abs(y3 - z)) < 1e-10 * np.max(np.abs(z))
+    # the same without the merge: the dense map of the three, which agrees
+    yd, _, _, _ = fm3.run(th, force_dense=True)
+    assert np.max(np.abs(yd - y1)) < 1e-10 * np.max(np.abs(y1))
+
+
+def test_a_merge_leaving_several_dampers_runs_the_rank_k_path(elcentro):
+    n = 40
+    b = Building.with_period(n, 360e3, 0.1 * n, 6.2e6)
+    rec = elcentro.segment(8.0)
+    half = np.array([0.005 * b.total_mass, 0.0, 0.0])
+    w, zeta = 2 * np.pi / (0.1 * n) * 0.97, 0.08
+    half[1], half[2] = half[0] * w ** 2, 2 * zeta * half[0] * w
+    other = np.array([0.01 * b.total_mass, 0.01 * b.total_mass * (1.1 * w) ** 2, 2 * zeta * 0.01 * b.total_mass * w])
+    th = np.vstack([half, other, 2 * half])          # dampers 1 and 3 alike on floor 40, damper 2 on floor 37
+    fm = FastMultiModel(b, rec, (n, n - 3, n))
+    floors, thm = fm.merged(th)
+    assert floors == (n, n - 3) and np.allclose(thm, [3 * half, other], rtol=1e-15)
+    y, st, _, fail = fm.run(th)
+    assert fail == 0 and st == kern.ST_OK and fm.stats.fallbacks == 0
+    z = _reference_top(b, fm.tmds(th), rec)
+    assert np.max(np.abs(y - z)) < 1e-10 * np.max(np.abs(z))
+    # dampers whose ratios differ are not merged
+    th2 = th.copy()
+    th2[2, 1] *= 1.001
+    assert fm.merged(th2) is None

@@ -23,12 +23,12 @@ import numpy as np
 from tmd_bayes.physics import _kernels as kern
 from tmd_bayes.physics import _multi_kernels as mk
 from tmd_bayes.physics import _secular as sec
-from tmd_bayes.physics.fast import FastStats, bare_modes, dense_run
+from tmd_bayes.physics.fast import FastModel, FastStats, bare_modes, dense_run
 from tmd_bayes.physics.multi import assemble_dampers, damper_floors
 from tmd_bayes.physics.records import GroundMotion
 from tmd_bayes.physics.structure import TMD, Building, top_index
 
-__all__ = ["FastMultiModel", "multi_bare", "KWIN"]
+__all__ = ["FastMultiModel", "multi_bare", "KWIN", "MERGE_RTOL"]
 
 #: near poles each side of a root's anchor, summed directly (the rest from the far-field Taylor series); fewer than
 #: the one-damper solver's because each pole here costs K(K+1)/2 + 2K sums
@@ -74,8 +74,8 @@ def multi_bare(building: Building, floors0) -> tuple:
         W = np.zeros((nw, 0), dtype=np.complex128)
         z = np.zeros(0, dtype=np.complex128)
         zi = np.zeros(0, dtype=np.int64)
-        bare = (z, np.ascontiguousarray(W.T), W.real.copy(), W.imag.copy(), zi, zi, np.zeros((0, nw, sec.NTAY), dtype=np.complex128),
-                np.zeros(0))
+        bare = (z, np.ascontiguousarray(W.T), W.real.copy(), W.imag.copy(), zi, zi,
+                np.zeros((0, nw, sec.NTAY), dtype=np.complex128), np.zeros(0))
         return bare, (np.zeros((K, 0), dtype=np.complex128), z, z, gi, qi, pi)
     s = np.sqrt(bm.W[0])
     Ud = bm.W[2:2 + kd] / s
@@ -98,6 +98,18 @@ def multi_bare(building: Building, floors0) -> tuple:
         D[:] = 0.0  # few far poles: summing them directly (vectorised) is cheaper than the series
     bare = (lam, np.ascontiguousarray(W.T), np.ascontiguousarray(W.real), np.ascontiguousarray(W.imag), lo, hi, H, D)
     return bare, (U, Pt, Qv, gi, qi, pi)
+
+
+#: relative tolerance on k_d / m_d and c_d / m_d under which dampers on one floor are merged
+#: (:meth:`FastMultiModel.merged`)
+MERGE_RTOL = 1e-12
+
+
+def _same_ratios(a, b) -> bool:
+    """Two dampers (m, k, c) with the same k / m and c / m to MERGE_RTOL."""
+    wa, wb = a[1] / a[0], b[1] / b[0]
+    ga, gb = a[2] / a[0], b[2] / b[0]
+    return abs(wa - wb) <= MERGE_RTOL * max(abs(wa), abs(wb)) and abs(ga - gb) <= MERGE_RTOL * max(abs(ga), abs(gb))
 
 
 @dataclass(frozen=True, eq=False)
@@ -141,6 +153,10 @@ class FastMultiModel:
         if tol.shape != (3,):
             raise ValueError(f"tolerances: need 3 values, got {self.tolerances!r}")
         object.__setattr__(self, "_tol", tol)
+        # dampers sharing a floor: θ whose dampers there have one frequency and damping ratio are merged
+        # (:meth:`merged`), on the models of the merged floors (made when first needed)
+        object.__setattr__(self, "_shared", len(set(self.floors)) < len(self.floors))
+        object.__setattr__(self, "_sub", {})
 
     @property
     def k(self) -> int:
@@ -162,6 +178,43 @@ class FastMultiModel:
         return dense_run(assemble_dampers(self.building, self.tmds(thetas_si)), self.record, self.substeps, self._u,
                          top_index(self.building), want_y)
 
+    def merged(self, thetas_si):
+        """Dampers on one floor with the same k_d / m_d and c_d / m_d (to MERGE_RTOL relative) as one damper of
+        their sums: (floors, θ (K', 3)) with K' < K, or None when no two dampers merge.
+
+        Exact, not an approximation: given the floor's motion every such damper obeys the same equation
+        x_d'' + (c_d/m_d)(x_d' - x_f') + (k_d/m_d)(x_d - x_f) = -a_g from rest, so they move alike (in every RK4
+        stage too) and pull on the floor as one damper of the summed mass, stiffness and damping. Their
+        difference motions are modes at the damper's fixed-base frequency that the building does not feel
+        (repeated eigenvalues, which the modal path would refuse)."""
+        if not self._shared:
+            return None
+        th = np.asarray(thetas_si, dtype=float).reshape(self.k, 3)
+        groups: list[list[int]] = []
+        for a in range(self.k):
+            for g in groups:
+                b = g[0]
+                if self.floors[b] == self.floors[a] and _same_ratios(th[a], th[b]):
+                    g.append(a)
+                    break
+            else:
+                groups.append([a])
+        if len(groups) == self.k:
+            return None
+        return tuple(self.floors[g[0]] for g in groups), np.array([th[g].sum(axis=0) for g in groups])
+
+    def _merged_model(self, floors):
+        """The fast model of the merged dampers' floors: the one-damper path for one floor, else this class."""
+        sub = self._sub.get(floors)
+        if sub is None:
+            if len(floors) == 1:
+                sub = FastModel(self.building, self.record, floors[0], self.substeps, threads=1,
+                                tolerances=self.tolerances)
+            else:
+                sub = FastMultiModel(self.building, self.record, floors, self.substeps, self.tolerances)
+            self._sub[floors] = sub
+        return sub
+
     def run(self, thetas_si, want_y: bool = True, force_dense: bool = False):
         """One θ (K, 3) in SI (rows m_d kg, k_d N/m, c_d N s/m, in damper order), assumed in the support.
 
@@ -175,11 +228,23 @@ class FastMultiModel:
             sum_n y[n]^2 in m^2.
         fail : int
             Why the modal path fell back to the dense map (0 = it did not; -1 = ``force_dense``).
+
+        Dampers on one floor with one frequency and damping ratio run as one damper of their sums
+        (:meth:`merged`; one damper left: the single-damper path, :class:`~tmd_bayes.physics.fast.FastModel`,
+        whose fallback is its tridiagonal RK4 loop).
         """
         th = np.ascontiguousarray(thetas_si, dtype=float).reshape(self.k, 3)
         if force_dense:
             y, st, ss, _ = self.dense(th, want_y)
             return y, st, ss, -1
+        if self._shared:
+            mg = self.merged(th)
+            if mg is not None:
+                floors, thm = mg
+                sub = self._merged_model(floors)
+                y, st, ss, fail = sub.run(thm[0] if len(floors) == 1 else thm, want_y)
+                self.stats.add_one(fail)
+                return y, st, ss, fail
         y = np.empty(self.n_samples) if want_y else _NO_Y
         st, fail, ss, rho, _ = mk.fast_theta(th, self._bare, self._extra, self._mf, self._h, self._substeps,
                                              self._u, y, want_y, self._tol)
