@@ -69,6 +69,9 @@ MAXIT = sec.MAXIT
 CONV_TOL = 1e-7
 VERIFY_TOL = 1e-13
 VERIFY_TRIES = 2
+#: smallest LU pivot of E_r, relative to its largest entry, for the Schur-complement null vector of a root
+#: anchored at a pole (else inverse iteration on the bordered matrix, :func:`null_vector`)
+SCHUR_PIVOT = 1e-6
 STEP_MAX = 0.1  # largest Aberth step, relative to |mu|
 
 
@@ -568,22 +571,54 @@ def solve(lam, Wt, Vr, Vi, lo, hi, H, D, U, Pt, Qv, gi, qi, pi, mf, md, kk, cc, 
             d = dl[i]
             mu = cen[i] + d
             im2 = _inv(mu * mu)
+            schur = False
             if j >= 0:
                 rest_sums(j, d, mu, lam, Wt, Vr, Vi, lo, hi, H, D, nw, ng, val, der, tb, direct)
                 _matrices(K, gi, val, der, mu, md, kk, cc, A, Ap)
+                # the null vector (-w, 1), w = E_r^-1 u, from the Schur complement of B's border, where E_r is
+                # well conditioned (its pivots within SCHUR_PIVOT of its largest entry); z^T B z is then
+                # -(u^T w + d) (E_r w = u)
+                scale = 0.0
                 for a in range(K):
-                    A[a, K] = U[a, j]
-                    A[K, a] = U[a, j]
-                A[K, K] = -d
+                    for b in range(K):
+                        scale = max(scale, _abs2(A[a, b]))
+                if lu(A, K, piv, dinv0):
+                    pmin = np.inf
+                    for a in range(K):
+                        pmin = min(pmin, _abs2(A[a, a]))
+                    if pmin >= SCHUR_PIVOT * SCHUR_PIVOT * scale:
+                        for a in range(K):
+                            z[a] = U[a, j]
+                        lu_solve(A, K, piv, dinv0, z)
+                        uw = 0j
+                        for a in range(K):
+                            uw += U[a, j] * z[a]
+                            z[a] = -z[a]
+                        z[K] = 1.0 + 0j
+                        zbz = -(uw + d)
+                        schur = True
+                if not schur:
+                    _matrices(K, gi, val, der, mu, md, kk, cc, A, Ap)
+                    for a in range(K):
+                        A[a, K] = U[a, j]
+                        A[K, a] = U[a, j]
+                    A[K, K] = -d
             else:
                 pole_sums(jan[i], mu, lam, Wt, Vr, Vi, lo, hi, H, D, nw, ng, val, der, tb, direct)
                 _matrices(K, gi, val, der, mu, md, kk, cc, A, Ap)
-            for a in range(m):
-                for b in range(m):
-                    B0[a, b] = A[a, b]
-            # Ap (E_r') is kept: null_vector overwrites A only
-            if not null_vector(A, m, piv, z, dinv0):
-                return 0, NONFINITE, sweeps
+            if not schur:
+                for a in range(m):
+                    for b in range(m):
+                        B0[a, b] = A[a, b]
+                # Ap (E_r') is kept: null_vector overwrites A only
+                if not null_vector(A, m, piv, z, dinv0):
+                    return 0, NONFINITE, sweeps
+                zbz = 0j
+                for a in range(m):
+                    acc = 0j
+                    for b in range(m):
+                        acc += B0[a, b] * z[b]
+                    zbz += z[a] * acc
             if j >= 0:
                 t = z[K]
                 xt = Pt[j] * t
@@ -600,12 +635,6 @@ def solve(lam, Wt, Vr, Vi, lo, hi, H, D, U, Pt, Qv, gi, qi, pi, mf, md, kk, cc, 
                 for b in range(K):
                     acc += Ap[a, b] * z[b]
                 ee += z[a] * acc
-            zbz = 0j
-            for a in range(m):
-                acc = 0j
-                for b in range(m):
-                    acc += B0[a, b] * z[b]
-                zbz += z[a] * acc
             corr = zbz * _inv(ee)
             if not (np.isfinite(corr.real) and np.isfinite(corr.imag)):
                 return 0, NONFINITE, sweeps
