@@ -8,11 +8,14 @@ damper (:class:`~tmd_bayes.physics.fast.FastModel`; target: at most (1 + 0.3 K) 
 floors) and against the compiled RK4 loops of the same K-damper system, O(n + K) per step: the plain one
 (:func:`plain_rk4_peer`, the bench's one-damper peer with K dampers) and the same with its stages fused
 (:func:`fused_rk4_peer`); target: at least 5 times faster than the faster of the two at 50 floors and below.
-One thread; the timings are interleaved (:func:`tmd_bayes.workflows.bench._interleaved_cpu`). It prints; it
-never fails on time.
+One thread; the timings are interleaved (:func:`tmd_bayes.workflows.bench._interleaved_cpu`): CPU times, with the
+wall-clock ratio of the K-damper to the single-damper evaluation beside them and the load average at the start and
+end. It prints; it never fails on time.
 """
 
 from __future__ import annotations
+
+import os
 
 import numpy as np
 
@@ -54,9 +57,10 @@ def multi_sweep(record, ks=(2, 3, 5), heights=DAMPER_HEIGHTS, *, out=print) -> d
     u = np.ascontiguousarray(record.acc, dtype=float)
     res = {}
     out(f"several dampers (one thread; CPU per evaluation; {record.name}, {record.n} samples at {record.dt:g} s; "
-        f"K dampers sharing 3 % of the mass on the top K floors, Den Hartog tuning spread ±10 %):")
+        f"K dampers sharing 3 % of the mass on the top K floors, Den Hartog tuning spread ±10 %; "
+        f"1-min load average {os.getloadavg()[0]:.2f} on {os.cpu_count()} CPUs):")
     out(f"  {'floors':>6} {'K':>2} {'K dampers':>10} {'1 damper':>10} {'ratio':>6} {'target':>7} "
-        f"{'plain RK4':>10} {'fused RK4':>10} {'speed-up':>8} {'fallback':>8}")
+        f"{'plain RK4':>10} {'fused RK4':>10} {'speed-up':>8} {'fallback':>8} {'wall ratio':>10}")
     with threadpool_limits(1):
         for n in heights:
             b = Building.with_period(n, 360 * TONNE, 0.1 * n, 6.2 * MEGA)
@@ -73,17 +77,20 @@ def multi_sweep(record, ks=(2, 3, 5), heights=DAMPER_HEIGHTS, *, out=print) -> d
                 ss_peer = plain_rk4_peer(m, k, c, f0, md, kk, cc, record.dt, u)
                 ss_fused = fused_rk4_peer(m, k, c, f0, md, kk, cc, record.dt, u)
                 agree = max(abs(ss - ss_peer), abs(ss_fused - ss_peer)) / ss_peer
+                wall: list = []
                 tk, t1, tpl, tfu = _interleaved_cpu([
                     lambda: fmk.run(th, want_y=False), lambda: fm1.run(th1, want_y=False),
                     lambda: plain_rk4_peer(m, k, c, f0, md, kk, cc, record.dt, u),
-                    lambda: fused_rk4_peer(m, k, c, f0, md, kk, cc, record.dt, u)])
+                    lambda: fused_rk4_peer(m, k, c, f0, md, kk, cc, record.dt, u)], wall=wall)
                 tp = min(tpl, tfu)
                 res[(n, K)] = (tk, t1, tp, int(fail), agree)
                 target = 1 + TARGET_PER_DAMPER * K
                 out(f"  {n:>6} {K:>2} {format_time(tk):>10} {format_time(t1):>10} {tk / t1:>5.2f}× {target:>6.1f}× "
-                    f"{format_time(tpl):>10} {format_time(tfu):>10} {tp / tk:>7.1f}× {'yes' if fail else 'no':>8}   "
+                    f"{format_time(tpl):>10} {format_time(tfu):>10} {tp / tk:>7.1f}× {'yes' if fail else 'no':>8} "
+                    f"{wall[0] / wall[1]:>9.2f}×   "
                     f"(sum y² of the fast path and the fused loop agree with the plain RK4 to {agree:.0e})")
-    out("targets (several dampers):")
+    out(f"targets (several dampers; 1-min load average {os.getloadavg()[0]:.2f} at the end; the ratios are of CPU "
+        f"times, the wall ratio of the K-damper to the single-damper evaluation beside them):")
     rows = [(n, K, *v) for (n, K), v in res.items()]
     bad = [(n, K, tk / t1) for n, K, tk, t1, *_ in rows if 10 <= n <= 100 and tk / t1 > 1 + TARGET_PER_DAMPER * K]
     out(f"  cost with K dampers ≤ (1 + {TARGET_PER_DAMPER:g} K)× the single damper's at 10-100 floors: "
