@@ -215,7 +215,8 @@ def sample_pymc(model, *, sampler: str = "nuts", chains: int | None = None, draw
     seed : int, optional
         Default ``model.sampler.seed``. Same seed -> same draws.
     cores : int, optional
-        Worker processes; default min(chains, 2). Chains run in separate processes when > 1.
+        Worker processes; default min(chains, 2). Chains run in separate processes when > 1. For ``nutpie``
+        the number of its sampler threads, default 1 (its chains share the likelihood Op, one θ at a time).
     likelihood : Likelihood, optional
         Default ``Likelihood.from_model(model)`` (pass one on a record segment for quick runs).
     progress : bool
@@ -269,7 +270,9 @@ def sample_pymc(model, *, sampler: str = "nuts", chains: int | None = None, draw
             raise UsageError(f"{opt} {v}: must be >= {lo}")
     if sampler == "smc" and chains < 2:
         raise UsageError("--chains 1: SMC needs at least 2 chains for its diagnostics")
-    cores = int(cores if cores is not None else min(chains, 2))
+    # nutpie: one thread by default; its chains share the Op, which takes one θ at a time, and two threads
+    # contending for it took 8 s against 5.5 s for one (2 chains x 8,000 iterations of the paper problem)
+    cores = int(cores if cores is not None else (1 if sampler == "nutpie" else min(chains, 2)))
     problem = None
     if getattr(model, "dampers", None) is not None:  # several or placed dampers (tmd_bayes.inference.pymc_multi)
         from tmd_bayes.inference.pymc_multi import pymc_problem
@@ -289,7 +292,7 @@ def sample_pymc(model, *, sampler: str = "nuts", chains: int | None = None, draw
         else:
             pm_model = problem.build(needs_grad, counter)
         op = getattr(pm_model, "tmd_op", None)
-        if needs_grad and op is not None and cores > 1 and chains > 1:
+        if needs_grad and op is not None and cores > 1 and chains > 1 and sampler != "nutpie":
             # the gradient's kernels compiled (a first run) or loaded here once, before the chain processes
             # start: they inherit them (fork) or load them from the cache, instead of each compiling them
             op._compute(np.asarray(model.sampler.initial, dtype=float))  # not counted, not memoised

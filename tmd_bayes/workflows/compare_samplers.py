@@ -72,9 +72,12 @@ def run_sampler(name, model, likelihood, *, chains, cores, seed, draws, tune, de
         from tmd_bayes.inference.pymc_run import sample_pymc
 
         d, t = (demz_draws, demz_tune) if name == "demetropolisz" else (draws, tune)
-        idata = sample_pymc(model, sampler=name, chains=chains, draws=d, tune=t, seed=seed, cores=cores,
+        # nutpie's chains are threads sharing one Op that takes one θ at a time: one thread is its fastest
+        idata = sample_pymc(model, sampler=name, chains=chains, draws=d, tune=t, seed=seed,
+                            cores=1 if name == "nutpie" else cores,
                             likelihood=likelihood, progress=False, metric=metric if name == "nuts" else "diag")
-        settings = f"{t} tune + {d} draws" + (f", {metric} mass matrix" if name == "nuts" else "")
+        settings = f"{t} tune + {d} draws" + (f", {metric} mass matrix" if name == "nuts" else "") + \
+            (", 1 thread" if name == "nutpie" else "")
         compile_s = float(idata.posterior.attrs.get("nutpie_compile_s", 0.0))
         if compile_s:  # nutpie compiles its model at every run; the others' compile is in the warm-up
             settings += f" (its {compile_s:.1f} s model compile left out)"

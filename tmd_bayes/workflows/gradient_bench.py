@@ -221,7 +221,7 @@ def nuts_vs_mh(model, *, chains: int = 2, cores: int = 2, draws: int = 1000, tun
                                          quiet_wall_s=(q1["wall_s"], r2.wall_s), load_average=(load0, load1, load2))
             label = "NUTS" if name == "nuts" else "nutpie"
             how = (f"{k} chains + {k} competitors on {k} cores is 2× when fully parallel" if name == "nuts" else
-                   "its chains are threads of one process, its likelihood calls one at a time")
+                   "its chains in one thread of one process")
             out(f"{label} under load ({k} competing CPU-bound processes, one per core): wall {quiet:.1f} s without "
                 f"(mean of {q1['wall_s']:.1f} s before and {r2.wall_s:.1f} s after), {r.wall_s:.1f} s with the "
                 f"added load -> {ratio:.2f}× (target ≤ {TARGET_LOADED_RATIO:g}×: "
