@@ -316,6 +316,8 @@ def _quantities(args, model, record, method, results, quantities, out, plot) -> 
 
 def suite_summary_lines(ev, total_mass) -> list[str]:
     """The per-design table of a suite evaluation (median and 84th percentile over the records)."""
+    from tmd_bayes.design.robust import suite_row_text
+
     hdr = (f"{'case':<12} {'m_d [-]':>8} {'k_d MN/m':>9} {'c_d MN·s/m':>10} {'records':>8} "
            f"{'peak med':>9} {'peak p84':>9} {'RMS med':>9} {'RMS p84':>9} "
            f"{'red. pk med':>11} {'pk p84':>7} {'RMS med':>7} {'RMS p84':>7}")
@@ -323,14 +325,7 @@ def suite_summary_lines(ev, total_mass) -> list[str]:
     for row in ev.summary():
         th = row["theta"]
         params = f"{'-':>8} {'-':>9} {'-':>10}" if th is None else f"{th[0]:8.4f} {th[1]:9.4f} {th[2]:10.4f}"
-        line = (f"{row['design']:<12} {params} {row['records']:>8d} {row['peak_median_m']:9.4f} "
-                f"{row['peak_p84_m']:9.4f} {row['rms_median_m']:9.4f} {row['rms_p84_m']:9.4f}")
-        if th is not None:
-            line += (f" {100 * row['peak_median_reduction']:10.1f}% {100 * row['peak_p84_reduction']:6.1f}% "
-                     f"{100 * row['rms_median_reduction']:6.1f}% {100 * row['rms_p84_reduction']:6.1f}%")
-        if row["unstable"]:
-            line += f"  ({row['unstable']} records RK4-unstable, left out)"
-        lines.append(line)
+        lines.append(f"{row['design']:<12} {params} " + suite_row_text(row))
     return lines
 
 

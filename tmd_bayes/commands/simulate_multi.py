@@ -32,6 +32,24 @@ def design_lines(model, names) -> list[str]:
     return lines
 
 
+def _run_options(args, model):
+    """(method, substeps, ρ∞, design names) of a K-damper ``simulate`` from its options and the model, checked."""
+    ds = model.dampers
+    method = args.method or model.method
+    substeps = args.substeps if args.substeps is not None else model.substeps
+    if substeps < 1:
+        raise UsageError(f"--substeps {substeps}: must be >= 1")
+    rho_inf = args.rho_inf if args.rho_inf is not None else model.rho_inf
+    if not 0 <= rho_inf <= 1:
+        raise UsageError(f"--rho-inf {rho_inf:g}: must be in [0, 1]")
+    names = args.tmd or ["none", *ds.case_names]
+    for n in names:
+        if n != "none" and n not in ds.case_names:
+            raise UsageError(f"--tmd {n}: not a design of the model's {ds.k} dampers; use none or "
+                             f"{', '.join(ds.case_names) or '(no design: add [dampers.NAME.cases.DESIGN])'}")
+    return method, substeps, rho_inf, names
+
+
 def run_multi(args, model, out, plot, helpers) -> int:
     """``simulate`` for a model with two or more dampers (one record; the arguments of ``simulate``).
 
@@ -47,18 +65,7 @@ def run_multi(args, model, out, plot, helpers) -> int:
     if plot:
         raise UsageError(f"--plot {plot}: not yet for several dampers (use --out FILE.csv)")
     record = resolve_record(args.record, units=args.units, dt=args.dt) if args.record else model.record()
-    method = args.method or model.method
-    substeps = args.substeps if args.substeps is not None else model.substeps
-    if substeps < 1:
-        raise UsageError(f"--substeps {substeps}: must be >= 1")
-    rho_inf = args.rho_inf if args.rho_inf is not None else model.rho_inf
-    if not 0 <= rho_inf <= 1:
-        raise UsageError(f"--rho-inf {rho_inf:g}: must be in [0, 1]")
-    names = args.tmd or ["none", *ds.case_names]
-    for n in names:
-        if n != "none" and n not in ds.case_names:
-            raise UsageError(f"--tmd {n}: not a design of the model's {ds.k} dampers; use none or "
-                             f"{', '.join(ds.case_names) or '(no design: add [dampers.NAME.cases.DESIGN])'}")
+    method, substeps, rho_inf, names = _run_options(args, model)
     if "none" not in names:
         names = ["none", *names]
     names = list(dict.fromkeys(names))
@@ -134,18 +141,7 @@ def run_suite_multi(args, model, out, plot, helpers) -> int:
         raise UsageError(f"--plot {plot}: time histories are for one record; on a suite use --out FILE.csv")
     if args.units or args.dt:
         raise UsageError("--units/--dt: only with --record")
-    method = args.method or model.method
-    substeps = args.substeps if args.substeps is not None else model.substeps
-    if substeps < 1:
-        raise UsageError(f"--substeps {substeps}: must be >= 1")
-    rho_inf = args.rho_inf if args.rho_inf is not None else model.rho_inf
-    if not 0 <= rho_inf <= 1:
-        raise UsageError(f"--rho-inf {rho_inf:g}: must be in [0, 1]")
-    names = args.tmd or ["none", *ds.case_names]
-    for n in names:
-        if n != "none" and n not in ds.case_names:
-            raise UsageError(f"--tmd {n}: not a design of the model's {ds.k} dampers; use none or "
-                             f"{', '.join(ds.case_names) or '(no design: add [dampers.NAME.cases.DESIGN])'}")
+    method, substeps, rho_inf, names = _run_options(args, model)
     suite = model.suite(progress=True)
     like = MultiSuiteLikelihood(model.building, suite, model.sigma, None, substeps, rho_inf=rho_inf,
                                 floors=ds.floors, mass_budget=ds.mass_budget)
@@ -176,6 +172,8 @@ def suite_lines(ev) -> list[str]:
     """The per-design table of a K-damper suite evaluation: total damper mass, median and 84th percentile over
     the records of the top-floor peak and RMS with their reductions against no damper, then each damper's
     peak stroke (median over the records)."""
+    from tmd_bayes.design.robust import suite_row_text
+
     hdr = (f"{'case':<12} {'m_d total':>9} {'records':>8} {'peak med':>9} {'peak p84':>9} {'RMS med':>9} "
            f"{'RMS p84':>9} {'red. pk med':>11} {'pk p84':>7} {'RMS med':>7} {'RMS p84':>7}")
     lines = [f"top-floor displacement over {len(ev.records)} records [m]: median and 84th percentile over the "
@@ -183,14 +181,7 @@ def suite_lines(ev) -> list[str]:
     for row in ev.summary():
         th = row["theta"]
         mt = "-" if th is None else f"{sum(t[0] for t in th):.4f}"
-        line = (f"{row['design']:<12} {mt:>9} {row['records']:>8d} {row['peak_median_m']:9.4f} "
-                f"{row['peak_p84_m']:9.4f} {row['rms_median_m']:9.4f} {row['rms_p84_m']:9.4f}")
-        if th is not None:
-            line += (f" {100 * row['peak_median_reduction']:10.1f}% {100 * row['peak_p84_reduction']:6.1f}% "
-                     f"{100 * row['rms_median_reduction']:6.1f}% {100 * row['rms_p84_reduction']:6.1f}%")
-        if row["unstable"]:
-            line += f"  ({row['unstable']} records RK4-unstable, left out)"
-        lines.append(line)
+        lines.append(f"{row['design']:<12} {mt:>9} " + suite_row_text(row))
     lines.append("")
     lines.append("peak stroke per damper [m], median over the records (largest record in brackets)")
     for d, name in enumerate(ev.designs):

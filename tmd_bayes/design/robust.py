@@ -23,7 +23,7 @@ from tmd_bayes.physics.simulate import simulate
 from tmd_bayes.physics.structure import TMD
 from tmd_bayes.physics.suites import META_COLUMNS
 
-__all__ = ["SuiteEvaluation", "evaluate_designs", "CSV_COLUMNS", "PER_DAMPER_COLUMNS"]
+__all__ = ["SuiteEvaluation", "evaluate_designs", "suite_row_text", "CSV_COLUMNS", "PER_DAMPER_COLUMNS"]
 
 #: columns of the long-format table (one row per record and design)
 CSV_COLUMNS = ("record", "component", "dt", "n", "design", "peak_m", "rms_m", "peak_reduction", "rms_reduction",
@@ -174,6 +174,20 @@ class SuiteEvaluation:
                                     for j, lab in enumerate(self.damper_labels)})
                 rows.append(row)
         return rows
+
+
+def suite_row_text(row: dict) -> str:
+    """A :meth:`SuiteEvaluation.summary` row as the suite tables of ``simulate`` print it after the design's
+    columns: records, the median and 84th percentile of the peak and RMS [m], their reductions against no
+    damper (for a design), and the records where RK4 was unstable."""
+    line = (f"{row['records']:>8d} {row['peak_median_m']:9.4f} {row['peak_p84_m']:9.4f} {row['rms_median_m']:9.4f} "
+            f"{row['rms_p84_m']:9.4f}")
+    if row["theta"] is not None:
+        line += (f" {100 * row['peak_median_reduction']:10.1f}% {100 * row['peak_p84_reduction']:6.1f}% "
+                 f"{100 * row['rms_median_reduction']:6.1f}% {100 * row['rms_p84_reduction']:6.1f}%")
+    if row["unstable"]:
+        line += f"  ({row['unstable']} records RK4-unstable, left out)"
+    return line
 
 
 def evaluate_designs(likelihood: SuiteLikelihood, designs, *, method: str = "rk4", progress: bool = False
