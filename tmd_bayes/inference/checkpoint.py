@@ -531,14 +531,15 @@ def verify_checkpoint(ck: Checkpoint, loglike: Callable, prior, *, n_draws: int 
     a hand-edited θ outside the prior's support, a stored log-likelihood that is not the model's (a chain that
     would never move), draws that are not the model's.
 
+    A placement run's ``loglike`` is ``loglike(theta, floors)``
+    (:meth:`~tmd_bayes.inference.placement.PlacementLikelihood.evaluate`): each θ is evaluated on its stored
+    floors.
+
     Raises
     ------
     UsageError
         ``RUN.nc: damaged checkpoint (chain 0: the stored log-likelihood 1000 is not the model's -12.3 at the
         stored θ)``.
-
-    A placement run's ``loglike`` is ``loglike(theta, floors)`` (:meth:`~tmd_bayes.inference.placement.
-    PlacementLikelihood.evaluate`): each θ is evaluated on its stored floors.
     """
     from tmd_bayes.inference.likelihood import STATUS_NAMES, STATUS_OK
 

@@ -313,9 +313,11 @@ _WARM = False
 
 
 def warm_up() -> None:
-    """Run every kernel of the fast path once on a tiny system, inside :func:`~tmd_bayes.physics.compile_notice.
-    compiling`, so the first (possibly compiling) use says so; once per process. A parent that will fork
-    workers calls it first, so that the workers inherit the compiled kernels instead of each compiling them."""
+    """Run every kernel of the fast path once on a tiny system (once per process).
+
+    It runs inside :func:`~tmd_bayes.physics.compile_notice.compiling`, so the first (possibly compiling) use
+    says so. A parent that will fork workers calls it first, so that the workers inherit the compiled kernels
+    instead of each compiling them."""
     global _WARM
     if _WARM:
         return
