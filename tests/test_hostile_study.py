@@ -646,13 +646,15 @@ def test_a_stop_signal_while_running_is_ctrl_c(ws, capsys, monkeypatch, sig):
 
     monkeypatch.setattr(st, "_run_cases", running)
     index = (ws / "done" / "index.html").read_bytes()
+    # what the process had before (SIG_IGN for SIGINT where pytest was started in the background by a shell)
+    handler = signal.getsignal(signum)
     rc = main(["study", "s.toml", "--out", "done", "--no-progress"])
     err = capsys.readouterr().err
     assert rc == 128 + signum, err
     assert f"tmd-bayes study: {sig}: interrupted: 1 of 2 cases finished" in err and "--resume" in err
     assert "Traceback" not in err and err.count("\n") == 1
     assert not (ws / ".done.lock").exists() and (ws / "done" / "index.html").read_bytes() == index
-    assert signal.getsignal(signum) in (signal.default_int_handler, signal.SIG_DFL)  # handlers restored
+    assert signal.getsignal(signum) is handler  # handlers restored
 
 
 @pytest.mark.parametrize("case", ["signals-sigterm-during-checks"])
