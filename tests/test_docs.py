@@ -134,12 +134,12 @@ def _page_text():
     return " ".join(text.split())
 
 
-def _close(shown: str, value: float, source_digits: int | None = None) -> bool:
+def _close(shown: str, value: float, source_digits: int | None = None, mc: float = 0.0) -> bool:
     """``shown`` is ``value`` rounded as printed (half a unit of its last digit), plus the rounding of the source
-    when that was printed with ``source_digits`` decimals."""
+    when that was printed with ``source_digits`` decimals, plus ``mc`` (a Monte Carlo tolerance)."""
     s = shown.strip().rstrip("%").strip()
     decimals = len(s.split(".")[1]) if "." in s else 0
-    tol = 0.5 * 10 ** -decimals + (0.5 * 10 ** -source_digits if source_digits is not None else 0) + 1e-12
+    tol = 0.5 * 10 ** -decimals + (0.5 * 10 ** -source_digits if source_digits is not None else 0) + mc + 1e-12
     return math.isfinite(value) and abs(float(s) - value) <= tol
 
 
@@ -147,6 +147,11 @@ def _answer_rows():
     adapt = _csv_rows("adapt_designs.csv", "design")
     means = {k: {r["parameter"]: float(r["mean"]) for r in _csv_rows(f"{k}_summary.csv", "parameter").values()}
              for k in ("adapt", "pymc")}
+    mcse = {r["parameter"]: float(r["mcse_mean"]) for r in _csv_rows("pymc_summary.csv", "parameter").values()}
+    # NUTS's trajectories amplify last-bit differences of the likelihood, which depend on the CPU's vector width:
+    # a rerun on another machine (the quick start rewrites reports/paper) moves its means within their Monte
+    # Carlo error; two runs differ by sqrt(2) MCSE in sd, so the shown value may be 4 of those off
+    nuts = {n: (means["pymc"][n], 4 * math.sqrt(2) * mcse[n]) for n in ("m_d", "k_d", "c_d")}
     grid = re.search(r"grid mean ([\d.]+) ([\d.]+) ([\d.]+)", _page_text())
     assert grid, "reports/paper/index.html: no 'grid mean' row"
     g = [float(x) for x in grid.groups()]
@@ -160,9 +165,7 @@ def _answer_rows():
         "paper's MCMC optimum": design("paper"),
         "literature TMD (Hadi & Arfiadi)": design("literature TMD"),
         "posterior mean, grid (ground truth)": [[g[0]], [g[1]], [g[2]], []],
-        "posterior mean, adapted MH / NUTS": [[means["adapt"]["m_d"], means["pymc"]["m_d"]],
-                                              [means["adapt"]["k_d"], means["pymc"]["k_d"]],
-                                              [means["adapt"]["c_d"], means["pymc"]["c_d"]], []],
+        "posterior mean, adapted MH / NUTS": [[means["adapt"][n], nuts[n]] for n in ("m_d", "k_d", "c_d")] + [[]],
         "most-visited bin, adapted MH (Fig. 10 rule)": design("mode bin"),
     }
 
@@ -188,10 +191,12 @@ def test_the_answer_table_is_the_committed_reports(page):
             shown = [s for s in re.split(r"\s*/\s*", cell) if s]
             assert len(shown) == len(want), f"{page}: {label!r} column {col + 1}: {cell!r}, expected {len(want)} values"
             for s, v in zip(shown, want):
-                src = None
+                src, mc = None, 0.0
+                if isinstance(v, tuple):  # (value, Monte Carlo tolerance)
+                    v, mc = v
                 if label.startswith("posterior mean, grid"):
                     src = grid_digits - 1 - int(math.floor(math.log10(abs(v))))
-                assert _close(s, v, src), f"{page}: {label!r} shows {s}, the committed report has {v:.6g}"
+                assert _close(s, v, src, mc), f"{page}: {label!r} shows {s}, the committed report has {v:.6g}"
 
 
 def test_the_answer_pages_sentences_are_the_committed_reports():
