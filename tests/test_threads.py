@@ -165,6 +165,24 @@ def test_nutpie_sampler_threads_single_threaded(tmp_path):
     assert all(_all_one(p) for _, p in state["calls"]), state
 
 
+def test_suite_no_damper_misfit_single_threaded(tmp_path):
+    """A suite's no-damper misfits (the normalized likelihood's weights) are simulated with one-thread pools
+    wherever they are first asked for, so their last bit does not depend on the caller."""
+    seen = _run(tmp_path, """
+        import json
+        from tmd_bayes.config import load_model
+        from tmd_bayes.inference.suite import likelihood_for
+        from probe_mod import pools
+        from threadpoolctl import threadpool_limits
+        like = likelihood_for(load_model("%s"))
+        threadpool_limits(2)
+        before = pools()
+        assert like.no_tmd_misfit.size == 44
+        (OUT / "1.json").write_text(json.dumps({"before": before, "after": pools()}))
+    """ % (ROOT / "models" / "fema_farfield.toml"))
+    assert not _all_one(seen[1]["before"]) and _all_one(seen[1]["after"]), seen[1]
+
+
 def test_suite_and_cli_single_threaded(tmp_path):
     """A record suite's evaluation (its compute threads share the process's pools) and the command line."""
     seen = _run(tmp_path, """

@@ -221,6 +221,10 @@ class SuiteLikelihood:
         record's step), shape (R,)."""
         w = self.__dict__.get("_j0")
         if w is None:
+            # one-thread BLAS before the first simulation, wherever this is first asked for: J0 is part of every
+            # normalized likelihood, so a multi-threaded sum's other rounding would change its last bit
+            single_threaded_linalg()
+
             def one(i):
                 r = simulate(self.building, None, self.suite[i], method=self.method, substeps=self.substeps,
                              rho_inf=self.rho_inf)
@@ -247,8 +251,8 @@ class SuiteLikelihood:
     def pointwise(self, theta) -> tuple[np.ndarray, int]:
         """Each record's weighted log-likelihood term, shape (R,), and one status (the first non-OK one in
         record order); all -inf unless status is OK."""
-        w = self.weights
         single_threaded_linalg()
+        w = self.weights
         t = np.asarray(theta, dtype=float)
         R = len(self.members)
         if not self.in_support(t):
