@@ -8,6 +8,7 @@ import argparse
 import csv
 import textwrap
 
+from tmd_bayes.commands.simulate_multi import integrator_options
 from tmd_bayes.config import TMDCase, load_model
 from tmd_bayes.errors import UsageError
 from tmd_bayes.fileio import PNG, atomic_path, check_output_path, csv_kind, same_target
@@ -178,13 +179,7 @@ def run(args: argparse.Namespace) -> int:
     if suite:
         return run_suite(args, model, out, plot)
     record = resolve_record(args.record, units=args.units, dt=args.dt) if args.record else model.record()
-    method = args.method or model.method
-    substeps = args.substeps if args.substeps is not None else model.substeps
-    if substeps < 1:
-        raise UsageError(f"--substeps {substeps}: must be >= 1")
-    rho_inf = args.rho_inf if args.rho_inf is not None else model.rho_inf
-    if not 0 <= rho_inf <= 1:
-        raise UsageError(f"--rho-inf {rho_inf:g}: must be in [0, 1]")
+    method, substeps, rho_inf = integrator_options(args, model)
     names = args.tmd or list(DEFAULT_CASES)
     cases = [(n, parse_case(n, model)) for n in names]
     if not any(c is None for _, c in cases):
@@ -349,16 +344,10 @@ def run_suite(args, model, out, plot) -> int:
                          f"(or tmd-bayes robust for box plots)")
     if args.units or args.dt:
         raise UsageError("--units/--dt: only with --record")
-    method = args.method or model.method
-    substeps = args.substeps if args.substeps is not None else model.substeps
-    if substeps < 1:
-        raise UsageError(f"--substeps {substeps}: must be >= 1")
+    method, substeps, rho_inf = integrator_options(args, model)
     names = args.tmd or ["none", *model.cases]  # default: every case of the model file
     cases = [(n, parse_case(n, model)) for n in names]
     suite = model.suite(progress=True)
-    rho_inf = args.rho_inf if args.rho_inf is not None else model.rho_inf
-    if not 0 <= rho_inf <= 1:
-        raise UsageError(f"--rho-inf {rho_inf:g}: must be in [0, 1]")
     like = SuiteLikelihood(model.building, suite, model.sigma, model.tmd_floor, substeps,
                            method="rk4" if method == "exact" else method, rho_inf=rho_inf)
     designs = {n: (None if c is None else c.theta) for n, c in cases}

@@ -13,7 +13,7 @@ from tmd_bayes.physics.records import resolve_record
 from tmd_bayes.physics.simulate import simulate
 from tmd_bayes.physics.structure import TONNE
 
-__all__ = ["run_multi", "design_lines"]
+__all__ = ["run_multi", "design_lines", "integrator_options"]
 
 
 def design_lines(model, names) -> list[str]:
@@ -32,9 +32,9 @@ def design_lines(model, names) -> list[str]:
     return lines
 
 
-def _run_options(args, model):
-    """(method, substeps, ρ∞, design names) of a K-damper ``simulate`` from its options and the model, checked."""
-    ds = model.dampers
+def integrator_options(args, model):
+    """(method, substeps, ρ∞) of ``simulate`` from its options, else the model's; checked (exit 2 naming the
+    option). Every ``simulate`` path (one or K dampers, one record or a suite) reads them here."""
     method = args.method or model.method
     substeps = args.substeps if args.substeps is not None else model.substeps
     if substeps < 1:
@@ -42,6 +42,13 @@ def _run_options(args, model):
     rho_inf = args.rho_inf if args.rho_inf is not None else model.rho_inf
     if not 0 <= rho_inf <= 1:
         raise UsageError(f"--rho-inf {rho_inf:g}: must be in [0, 1]")
+    return method, substeps, rho_inf
+
+
+def _run_options(args, model):
+    """(method, substeps, ρ∞, design names) of a K-damper ``simulate`` from its options and the model, checked."""
+    ds = model.dampers
+    method, substeps, rho_inf = integrator_options(args, model)
     names = args.tmd or ["none", *ds.case_names]
     for n in names:
         if n != "none" and n not in ds.case_names:

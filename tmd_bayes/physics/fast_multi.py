@@ -105,6 +105,26 @@ def multi_bare(building: Building, floors0) -> tuple:
 MERGE_RTOL = 1e-12
 
 
+def damper_setup(obj, building: Building, floors, tolerances, what: str):
+    """The θ-independent fields a rank-K model (:class:`FastMultiModel`, and the suite's
+    :class:`~tmd_bayes.physics.fast_multi_suite.FastMultiSuite`) sets on the frozen ``obj``: ``floors`` resolved
+    to 1-based, ``_bare``, ``_extra`` (:func:`multi_bare`), ``_mf`` (the damper floors' masses), ``_tol``.
+    Returns the 0-based damper floors. ``what`` names the class in errors."""
+    f0 = damper_floors(building, tuple(TMD(1.0, 1.0, 0.0, f) for f in floors))
+    if f0.size == 0:
+        raise ValueError(f"{what}: need at least one damper floor")
+    object.__setattr__(obj, "floors", tuple(int(f) + 1 for f in f0))
+    bare, extra = multi_bare(building, f0)
+    object.__setattr__(obj, "_bare", bare)
+    object.__setattr__(obj, "_extra", extra)
+    object.__setattr__(obj, "_mf", np.ascontiguousarray(building.masses[f0], dtype=float))
+    tol = np.array(tolerances, dtype=float)
+    if tol.shape != (3,):
+        raise ValueError(f"tolerances: need 3 values, got {tolerances!r}")
+    object.__setattr__(obj, "_tol", tol)
+    return f0
+
+
 def _same_ratios(a, b) -> bool:
     """Two dampers (m, k, c) with the same k / m and c / m to MERGE_RTOL."""
     wa, wb = a[1] / a[0], b[1] / b[0]
@@ -136,23 +156,10 @@ class FastMultiModel:
     stats: FastStats = field(default_factory=FastStats, compare=False)
 
     def __post_init__(self):
-        b = self.building
-        probe = tuple(TMD(1.0, 1.0, 0.0, f) for f in self.floors)
-        f0 = damper_floors(b, probe)
-        if f0.size == 0:
-            raise ValueError("FastMultiModel: need at least one damper floor")
-        object.__setattr__(self, "floors", tuple(int(f) + 1 for f in f0))
-        bare, extra = multi_bare(b, f0)
-        object.__setattr__(self, "_bare", bare)
-        object.__setattr__(self, "_extra", extra)
-        object.__setattr__(self, "_mf", np.ascontiguousarray(b.masses[f0], dtype=float))
+        damper_setup(self, self.building, self.floors, self.tolerances, "FastMultiModel")
         object.__setattr__(self, "_u", np.ascontiguousarray(self.record.acc, dtype=float))
         object.__setattr__(self, "_h", float(self.record.dt) / int(self.substeps))
         object.__setattr__(self, "_substeps", int(self.substeps))
-        tol = np.array(self.tolerances, dtype=float)
-        if tol.shape != (3,):
-            raise ValueError(f"tolerances: need 3 values, got {self.tolerances!r}")
-        object.__setattr__(self, "_tol", tol)
         # dampers sharing a floor: θ whose dampers there have one frequency and damping ratio are merged
         # (:meth:`merged`), on the models of the merged floors (made when first needed)
         object.__setattr__(self, "_shared", len(set(self.floors)) < len(self.floors))

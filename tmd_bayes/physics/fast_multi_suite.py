@@ -19,9 +19,8 @@ import numpy as np
 from tmd_bayes.physics import _kernels as kern
 from tmd_bayes.physics import _multi_kernels as mk
 from tmd_bayes.physics.fast import FastStats
-from tmd_bayes.physics.fast_multi import multi_bare
-from tmd_bayes.physics.multi import damper_floors
-from tmd_bayes.physics.structure import TMD, Building
+from tmd_bayes.physics.fast_multi import damper_setup
+from tmd_bayes.physics.structure import Building
 
 __all__ = ["FastMultiSuite"]
 
@@ -49,24 +48,12 @@ class FastMultiSuite:
     stats: FastStats = field(default_factory=FastStats, compare=False)
 
     def __post_init__(self):
-        b = self.building
-        f0 = damper_floors(b, tuple(TMD(1.0, 1.0, 0.0, f) for f in self.floors))
-        if f0.size == 0:
-            raise ValueError("FastMultiSuite: need at least one damper floor")
-        object.__setattr__(self, "floors", tuple(int(f) + 1 for f in f0))
-        bare, extra = multi_bare(b, f0)
-        object.__setattr__(self, "_bare", bare)
-        object.__setattr__(self, "_extra", extra)
-        object.__setattr__(self, "_mf", np.ascontiguousarray(b.masses[f0], dtype=float))
+        damper_setup(self, self.building, self.floors, self.tolerances, "FastMultiSuite")
         us = [np.ascontiguousarray(r.acc, dtype=float) for r in self.records]
         object.__setattr__(self, "_U", np.ascontiguousarray(np.concatenate(us)))
         object.__setattr__(self, "_off", np.concatenate([[0], np.cumsum([u.size for u in us])]).astype(np.int64))
         object.__setattr__(self, "_h", np.array([float(r.dt) / int(self.substeps) for r in self.records]))
         object.__setattr__(self, "_one", tuple(np.array([i], dtype=np.int64) for i in range(len(self.records))))
-        tol = np.array(self.tolerances, dtype=float)
-        if tol.shape != (3,):
-            raise ValueError(f"tolerances: need 3 values, got {self.tolerances!r}")
-        object.__setattr__(self, "_tol", tol)
 
     @property
     def k(self) -> int:
