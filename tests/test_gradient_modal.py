@@ -190,17 +190,21 @@ def test_statuses_equal_the_likelihood_and_the_dense_gradient(paper_building, el
     assert G.loglike_and_grad(unstable_wall, [0.001, 3.0, 5.0])[2] == STATUS_UNSTABLE
 
 
-def test_fallback_is_the_dense_gradient_and_is_counted(paper_building, elcentro):
+def test_fallback_is_the_tridiagonal_adjoint_and_is_counted(paper_building, elcentro):
     like = Likelihood(paper_building, elcentro.segment(10.0), 0.2)
     # acceptance tests no θ passes (neighbouring eigenvalues must be 100 % apart): every θ falls back
     object.__setattr__(like, "_fast", FastModel(paper_building, like.record, tolerances=(1.0, 1e-9, 20.0)))
     th = np.array([0.05, 3.7, 0.197])
     before = G.GRADIENT_STATS.fallbacks
+    routes = dict(G.FALLBACK_ROUTES)
     ll, g, st = G.loglike_and_grad(like, th)
     assert G.GRADIENT_STATS.fallbacks == before + 1
     assert "nearly repeated eigenvalues" in G.GRADIENT_STATS.reasons
+    assert G.FALLBACK_ROUTES["tridiagonal"] == routes["tridiagonal"] + 1  # O(n) per step, not the dense map
+    assert ll == like.evaluate(th)[0]
     lld, gd, std = G.dense_loglike_and_grad(like, th)
-    assert st == std == STATUS_OK and ll == lld and np.array_equal(g, gd)
+    assert st == std == STATUS_OK and abs(ll - lld) <= 1e-12 * abs(ll)
+    assert np.max(np.abs(g - gd) / np.abs(gd)) <= DENSE_RTOL
 
 
 def test_scalar_rk4_map_derivative_matches_finite_differences():

@@ -631,3 +631,191 @@ def outputs_grad(bare, mf, md, kk, cc, h, substeps, E0, E1, E2, D, rf, tol, stro
                 gt += aX[j] * dres[j, i, t]
             grad[t] += gt.real
     return _kern.FAIL_NONE
+
+
+# ---- the tridiagonal adjoint (where the modal path gives up): O(n) per step, no dense map, no BLAS ----------
+# The forward pass is the fallback's own loop (:func:`tmd_bayes.physics._kernels.tridiag_rk4`, the same
+# arithmetic), keeping the state at the start of every RK4 step; the reverse pass recomputes a step's four
+# stage states from it and runs the transposed stages backwards. The damper's parameters enter only its link
+# force fd = kk (x_d - x_f) + cc (v_d - v_f) and the damper's acceleration -fd / md, so their adjoints are
+# sums over the stages of every step of a few products at floor f and at the damper.
+
+
+@_jit
+def _tri_accel(m, k, c, f, md, kk, cc, xs, vs, ug, st, kv):
+    """The fallback's stage acceleration (as in tridiag_rk4): kv (n+1,) for the stage state xs, vs; returns
+    the damper's link force."""
+    n = m.size
+    st[0] = k[0] * xs[0] + c[0] * vs[0]
+    for i in range(1, n):
+        st[i] = k[i] * (xs[i] - xs[i - 1]) + c[i] * (vs[i] - vs[i - 1])
+    st[n] = 0.0
+    fd = kk * (xs[n] - xs[f]) + cc * (vs[n] - vs[f])
+    for i in range(n):
+        kv[i] = (st[i + 1] - st[i]) / m[i] - ug
+    kv[f] += fd / m[f]
+    kv[n] = -fd / md - ug
+    return fd
+
+
+@_jit
+def _tri_accel_adjoint(minv, k, c, f, mdinv, kk, cc, xs, vs, fd, ab, sb, xb, vb, pb):
+    """Adjoint of :func:`_tri_accel` at the stage state (xs, vs; fd its link force): for the acceleration's
+    adjoint ab (n+1,), adds its pull-back to xb, vb (n+1,) and to pb (3,) = (md, kk, cc); minv, mdinv the
+    reciprocal masses; sb (n+1,) scratch."""
+    n = minv.size
+    sb[0] = -ab[0] * minv[0]
+    for i in range(1, n):
+        sb[i] = ab[i - 1] * minv[i - 1] - ab[i] * minv[i]
+    fdb = ab[f] * minv[f] - ab[n] * mdinv
+    pb[0] += ab[n] * fd * (mdinv * mdinv)
+    pb[1] += fdb * (xs[n] - xs[f])
+    pb[2] += fdb * (vs[n] - vs[f])
+    # st[i] = k_i (xs_i - xs_{i-1}) + c_i (vs_i - vs_{i-1}), xs_{-1} = 0 (st[n] = 0 has no adjoint)
+    for i in range(n - 1):
+        xb[i] += k[i] * sb[i] - k[i + 1] * sb[i + 1]
+        vb[i] += c[i] * sb[i] - c[i + 1] * sb[i + 1]
+    xb[n - 1] += k[n - 1] * sb[n - 1]
+    vb[n - 1] += c[n - 1] * sb[n - 1]
+    xb[n] += kk * fdb
+    xb[f] -= kk * fdb
+    vb[n] += cc * fdb
+    vb[f] -= cc * fdb
+
+
+@_jit
+def _tri_stage_input(j, substeps, stage, u0, du):
+    if stage == 0:
+        fr = j / substeps
+    elif stage == 3:
+        fr = (j + 1.0) / substeps
+    else:
+        fr = (j + 0.5) / substeps
+    return u0 + fr * du
+
+
+@_jit
+def tridiag_grad(m, k, c, f, md, kk, cc, dt, substeps, u, factor, grad):
+    """sum_t y[t]^2 of the fallback's RK4 (:func:`tmd_bayes.physics._kernels.tridiag_rk4`, the same arithmetic)
+    and the exact gradient of factor * sum_t y[t]^2 with respect to (md, kk, cc) in SI, added into grad (3,).
+    y[t] is the top floor's displacement at sample t. O(n) per step forward and back; the state at the start
+    of every step is kept ((N - 1) substeps + 1 rows of 2 (n + 1) numbers).
+    """
+    n = m.size
+    d = n + 1
+    h = dt / substeps
+    N = u.size
+    S = (N - 1) * substeps
+    X = np.zeros((S + 1, d))
+    V = np.zeros((S + 1, d))
+    xs = np.empty((4, d))
+    vs = np.empty((4, d))
+    kv = np.empty((4, d))
+    fds = np.empty(4)
+    st = np.empty(n + 1)
+    wts = np.array([1.0, 2.0, 2.0, 1.0])
+    a = np.array([0.5 * h, 0.5 * h, h])   # stage s + 1's state is x + a[s] * (stage s's derivative)
+    x = np.zeros(d)
+    v = np.zeros(d)
+    ax = np.empty(d)
+    av = np.empty(d)
+    y = np.zeros(N)
+    ss = 0.0
+    # forward: tridiag_rk4's arithmetic, the state kept at the start of each step
+    for t in range(N - 1):
+        u0 = u[t]
+        du = u[t + 1] - u[t]
+        for j in range(substeps):
+            r = t * substeps + j
+            for q in range(d):
+                X[r, q] = x[q]
+                V[r, q] = v[q]
+                ax[q] = 0.0
+                av[q] = 0.0
+                xs[0, q] = x[q]
+                vs[0, q] = v[q]
+            for stage in range(4):
+                ug = _tri_stage_input(j, substeps, stage, u0, du)
+                _tri_accel(m, k, c, f, md, kk, cc, xs[0], vs[0], ug, st, kv[0])
+                wgt = wts[stage]
+                if stage < 3:
+                    a2 = a[stage]
+                    for q in range(d):
+                        ax[q] += wgt * vs[0, q]
+                        av[q] += wgt * kv[0, q]
+                        xn = x[q] + a2 * vs[0, q]
+                        vs[0, q] = v[q] + a2 * kv[0, q]
+                        xs[0, q] = xn
+                else:
+                    for q in range(d):
+                        ax[q] += vs[0, q]
+                        av[q] += kv[0, q]
+            for q in range(d):
+                x[q] += h / 6.0 * ax[q]
+                v[q] += h / 6.0 * av[q]
+        yt = x[n - 1]
+        y[t + 1] = yt
+        ss += yt * yt
+    if not np.isfinite(ss):
+        return ss
+    # reverse
+    xb = np.zeros(d)   # adjoint of the state at the end of the current step
+    vb = np.zeros(d)
+    Kb = np.empty(d)   # adjoint of the stage acceleration kv_s
+    Vb = np.empty(d)   # adjoint of the stage velocity vs_s
+    Xb = np.empty(d)   # adjoint of the stage displacement xs_s
+    Xn = np.zeros(d)   # the same of the stage after
+    Vn = np.zeros(d)
+    SX = np.empty(d)
+    SV = np.empty(d)
+    sb = np.empty(d)
+    pb = np.zeros(3)
+    minv = 1.0 / m
+    mdinv = 1.0 / md
+    for t in range(N - 2, -1, -1):
+        xb[n - 1] += 2.0 * factor * y[t + 1]
+        u0 = u[t]
+        du = u[t + 1] - u[t]
+        for j in range(substeps - 1, -1, -1):
+            r = t * substeps + j
+            # recompute the step's four stage states
+            for q in range(d):
+                xs[0, q] = X[r, q]
+                vs[0, q] = V[r, q]
+            for stage in range(4):
+                ug = _tri_stage_input(j, substeps, stage, u0, du)
+                fds[stage] = _tri_accel(m, k, c, f, md, kk, cc, xs[stage], vs[stage], ug, st, kv[stage])
+                if stage < 3:
+                    a2 = a[stage]
+                    for q in range(d):
+                        xs[stage + 1, q] = X[r, q] + a2 * vs[stage, q]
+                        vs[stage + 1, q] = V[r, q] + a2 * kv[stage, q]
+            # the transposed stages, last first. The step's start state enters every stage state
+            # (xs_s = x + a vs_(s-1), vs_s = v + a kv_(s-1)) and the update (x' = x + sum w_s vs_s, v' likewise)
+            for q in range(d):
+                SX[q] = 0.0
+                SV[q] = 0.0
+            for stage in range(3, -1, -1):
+                ws = h / 6.0 * wts[stage]
+                for q in range(d):
+                    Kb[q] = ws * vb[q]
+                    Vb[q] = ws * xb[q]
+                    Xb[q] = 0.0
+                if stage < 3:
+                    a2 = a[stage]
+                    for q in range(d):
+                        Kb[q] += a2 * Vn[q]
+                        Vb[q] += a2 * Xn[q]
+                _tri_accel_adjoint(minv, k, c, f, mdinv, kk, cc, xs[stage], vs[stage], fds[stage], Kb, sb, Xb, Vb, pb)
+                for q in range(d):
+                    Xn[q] = Xb[q]
+                    Vn[q] = Vb[q]
+                    SX[q] += Xb[q]
+                    SV[q] += Vb[q]
+            for q in range(d):
+                xb[q] += SX[q]
+                vb[q] += SV[q]
+    grad[0] += pb[0]
+    grad[1] += pb[1]
+    grad[2] += pb[2]
+    return ss

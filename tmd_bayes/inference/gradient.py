@@ -5,8 +5,11 @@ implementations of the same number:
 
 * :func:`loglike_and_grad` (what NUTS and ``SuiteLikelihood.loglike_and_grad`` call): through the fast
   modal path of the likelihood (:mod:`tmd_bayes.physics.fast`), compiled (:mod:`._grad_kernels`), no BLAS;
+* :func:`tridiagonal_loglike_and_grad`: for the paper's objective wherever the modal path gives up (or the
+  building has no usable modes), the adjoint of the likelihood's own fallback, the tridiagonal RK4 loop:
+  O(n) per step, compiled, no BLAS (counted in :data:`GRADIENT_STATS` and :data:`FALLBACK_ROUTES`);
 * :func:`dense_loglike_and_grad`: the dense adjoint of the d x d RK4 map (d = 2 (n + 1)), the reference
-  implementation, and the fallback wherever the modal path falls back (counted in :data:`GRADIENT_STATS`).
+  implementation, and the fallback of the other objectives.
 
 The modal gradient (why this route)
 -----------------------------------
@@ -50,7 +53,8 @@ of ``Likelihood.evaluate`` and against :func:`dense_loglike_and_grad` to roundin
 
 Statuses: out of support, RK4 unstable (decided from the eigenvalues, as the likelihood does), non-finite
 and the stroke wall give -inf and a zero gradient, with the likelihood's status code; where the modal path
-gives up (its acceptance tests, as the likelihood's), the dense adjoint answers.
+gives up (its acceptance tests, as the likelihood's), the tridiagonal adjoint answers (the paper's objective)
+or the dense one (any other).
 
 The dense adjoint (the reference)
 ---------------------------------
@@ -105,7 +109,7 @@ from tmd_bayes.physics.structure import MEGA, TMD, assemble, state_space, top_in
 from tmd_bayes.procs import single_threaded_linalg
 
 __all__ = ["state_matrix_and_derivatives", "rk4_map_derivatives", "rk4_map_derivatives_blocks", "block_map_derivatives", "loglike_and_grad",
-           "modal_loglike_and_grad", "modal_suite_grad", "value_and_grad", "dense_loglike_and_grad", "in_support", "GRADIENT_STATS"]
+           "modal_loglike_and_grad", "modal_suite_grad", "tridiagonal_loglike_and_grad", "FALLBACK_ROUTES", "value_and_grad", "dense_loglike_and_grad", "in_support", "GRADIENT_STATS"]
 
 
 def in_support(theta) -> bool:
@@ -271,8 +275,9 @@ def loglike_and_grad(likelihood, theta, *, check_stability=True):
     """Log-likelihood and its exact gradient for the RK4 recurrence.
 
     The modal gradient (:func:`modal_loglike_and_grad`) where the likelihood runs the fast modal path
-    (engine "fast", RK4); the dense adjoint (:func:`dense_loglike_and_grad`) otherwise and wherever the modal
-    path falls back (counted in :data:`GRADIENT_STATS`). The first call in a process says so on stderr if the
+    (engine "fast", RK4); where it falls back (counted in :data:`GRADIENT_STATS`), the tridiagonal adjoint
+    (:func:`tridiagonal_loglike_and_grad`) for the paper's objective; the dense adjoint
+    (:func:`dense_loglike_and_grad`) otherwise. The first call in a process says so on stderr if the
     gradient kernels compile (:func:`tmd_bayes.physics.compile_notice.compiling`).
 
     Parameters
@@ -304,13 +309,48 @@ def loglike_and_grad(likelihood, theta, *, check_stability=True):
     return out
 
 
+#: where the modal gradient gave up (this process): answered by the tridiagonal adjoint or the dense one
+FALLBACK_ROUTES = {"tridiagonal": 0, "dense": 0}
+
+
 def _dispatch(likelihood, theta, check_stability):
     if getattr(likelihood, "engine", "fast") == "fast" and getattr(likelihood, "method", "rk4") == "rk4" \
             and in_support(theta):
         out = modal_loglike_and_grad(likelihood, theta)
         if out is not None:
             return out
+        if likelihood.objective.is_paper:
+            FALLBACK_ROUTES["tridiagonal"] += 1
+            return tridiagonal_loglike_and_grad(likelihood, theta, check_stability=check_stability)
+    FALLBACK_ROUTES["dense"] += 1
     return dense_loglike_and_grad(likelihood, theta, check_stability=check_stability)
+
+
+def tridiagonal_loglike_and_grad(likelihood, theta, *, check_stability=True):
+    """The paper's objective (the top floor's displacement) where the modal path gives up for θ or the building
+    has no usable modes (e.g. a tall tapering building with non-proportional damping): the adjoint of the
+    fast path's own fallback, the tridiagonal RK4 loop (:func:`._grad_kernels.tridiag_grad`). O(n) per step
+    forward and back, no dense map and no BLAS; the value is the fallback's, bit for bit (so
+    ``likelihood.evaluate``'s). Stability is decided as the fallback decides it
+    (:meth:`~tmd_bayes.physics.fast.FastModel.fallback_radius`: an O(n) bound, never a dense eigen-solve
+    in normal use). Returns (loglike, grad (3,), status) as :func:`loglike_and_grad`."""
+    zero = np.zeros(3)
+    if not in_support(theta):
+        return -np.inf, zero, STATUS_OUT_OF_SUPPORT
+    fm = likelihood.fast_model
+    th = np.asarray(theta, dtype=float) * likelihood._scale
+    if check_stability and fm.fallback_radius(th) > 1.0:
+        return -np.inf, zero, STATUS_UNSTABLE
+    m, k, c = fm._mkc
+    grad = np.zeros(3)
+    with np.errstate(all="ignore"):
+        ss = _grad_kernels.tridiag_grad(m, k, c, fm._f, th[0], th[1], th[2], fm._dt, int(fm.substeps), fm._u,
+                                        likelihood._ll_factor, grad)
+    ll = float(ss) * likelihood._ll_factor
+    g = grad * likelihood._scale
+    if not (math.isfinite(ll) and np.all(np.isfinite(g))):
+        return -np.inf, zero, STATUS_NONFINITE
+    return ll, g, STATUS_OK
 
 
 def modal_loglike_and_grad(likelihood, theta):

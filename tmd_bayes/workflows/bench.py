@@ -540,6 +540,8 @@ def taper_sweep(record, heights=TAPER_HEIGHTS, *, sets: int = 10, seed: int = 12
     from threadpoolctl import threadpool_limits
 
     from tmd_bayes.design.baselines import classical_tmd
+    from tmd_bayes.inference import gradient as G
+    from tmd_bayes.inference.likelihood import Likelihood
     from tmd_bayes.physics import _kernels as kern
     from tmd_bayes.physics.fast import FastModel
 
@@ -550,7 +552,7 @@ def taper_sweep(record, heights=TAPER_HEIGHTS, *, sets: int = 10, seed: int = 12
         f"stiffness to 0.5× at the top, damping to 0.7× or proportional to stiffness; Den Hartog damper 3 % on "
         f"the top floor) against the compiled tridiagonal RK4 (_kernels.tridiag_rk4):")
     out(f"  {'damping':<16} {'floors':>6} {'path':<9} {'fast CPU':>9} {'wall':>9} {'tridiag CPU':>11} {'wall':>9} "
-        f"{'ratio':>7} {'fallbacks':>10} {'dense eig':>9} {'setup':>8}")
+        f"{'ratio':>7} {'fallbacks':>10} {'dense eig':>9} {'setup':>8} {'gradient':>9} {'/ eval':>6} {'adjoint':<8}")
     rows = []
     with threadpool_limits(1):
         for prop in (True, False):
@@ -576,12 +578,21 @@ def taper_sweep(record, heights=TAPER_HEIGHTS, *, sets: int = 10, seed: int = 12
                 nev = fm.stats.evaluations - ev0
                 path = "modal" if fm.bare.lam.size else "fallback"
                 name = "∝ stiffness" if prop else "to 0.7× (non-p.)"
+                # the exact gradient (NUTS) on this building: the modal adjoint, or where the building has no
+                # usable modes the tridiagonal one (O(n) per step); CPU per call against the evaluation's
+                like = Likelihood(b, record, 0.2)
+                object.__setattr__(like, "_fast", fm)
+                thp = th / like._scale
+                routes0 = dict(G.FALLBACK_ROUTES)
+                cg = _cpu_per_call(lambda: G.loglike_and_grad(like, thp), repeats=3)
+                route = "tridiag." if G.FALLBACK_ROUTES["tridiagonal"] > routes0["tridiagonal"] else "modal"
                 rows.append(dict(proportional=prop, n=n, cpu_fast=cf, wall_fast=wf, cpu_peer=cp, wall_peer=wp,
                                  fallbacks=nfb, evaluations=nev, dense=fm.stats.dense_eigensolves, agree=agree,
-                                 setup=setup, reason=fm.bare.reason))
+                                 setup=setup, reason=fm.bare.reason, cpu_grad=cg, grad_route=route))
                 out(f"  {name:<16} {n:>6} {path:<9} {format_time(cf):>9} {format_time(wf):>9} {format_time(cp):>11} "
                     f"{format_time(wp):>9} {cp / cf:>6.2f}× {nfb:>4} of {nev:<3} {fm.stats.dense_eigensolves:>9} "
-                    f"{format_time(setup):>8}   (sum y² agrees to {agree:.0e})")
+                    f"{format_time(setup):>8} {format_time(cg):>9} {cg / cf:>5.1f}× {route:<8}"
+                    f"   (sum y² agrees to {agree:.0e})")
     for r in rows:
         if r["reason"]:
             out(f"  {r['n']} floors, damping {'∝ stiffness' if r['proportional'] else 'to 0.7×'}: {r['reason']}")

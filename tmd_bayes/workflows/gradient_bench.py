@@ -75,6 +75,7 @@ def gradient_cost(model, theta, *, heights=GRADIENT_HEIGHTS, suite=None, out=pri
         f"(target ≤ {TARGET_GRAD_RATIO:g}×); record {record.name}:")
     res = {}
     fb0 = G.GRADIENT_STATS.fallbacks
+    routes0 = dict(G.FALLBACK_ROUTES)
     worst = 0.0
     for label, L, th in cases:
         if hasattr(L, "loglike_and_grad"):  # a suite: its own (one eigen-solve for all records)
@@ -97,9 +98,11 @@ def gradient_cost(model, theta, *, heights=GRADIENT_HEIGHTS, suite=None, out=pri
         out(f"  {label:<54} gradient {format_time(t_grad):>9}  likelihood {format_time(t_like):>9}  "
             f"ratio {ratio:4.1f}×{extra}")
     fb = G.GRADIENT_STATS.fallbacks - fb0
+    routes = {k: v - routes0[k] for k, v in G.FALLBACK_ROUTES.items()}
     out(f"  target gradient ≤ {TARGET_GRAD_RATIO:g}× the likelihood's CPU in every case: "
-        f"{'met' if res and worst <= TARGET_GRAD_RATIO else 'NOT met'} (highest {worst:.1f}×); fallbacks to the "
-        f"dense adjoint {fb}")
+        f"{'met' if res and worst <= TARGET_GRAD_RATIO else 'NOT met'} (highest {worst:.1f}×); fallbacks of the "
+        f"modal gradient {fb} (to the tridiagonal adjoint {routes['tridiagonal']}, to the dense one "
+        f"{routes['dense']})")
     return {"gradient_cost": res}
 
 
