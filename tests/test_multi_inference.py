@@ -119,8 +119,8 @@ def test_sample_command_with_two_dampers(tmp_path, capsys):
     np.testing.assert_allclose(tot, 0.03, rtol=1e-12)
 
 
-@pytest.mark.parametrize("extra,msg", [(["--sampler", "nuts", "--until-converged"],
-                                        "--until-converged: with several dampers the hand-written MH only"),
+@pytest.mark.parametrize("extra,msg", [(["--sampler", "nuts", "--until-converged", "--budget", "0"],
+                                        "--budget 0: must be >= 1"),
                                        (["--scheduler", "tcp://127.0.0.1:1"], "--scheduler: not available"),
                                        (["--init", "prior"], "--init prior")])
 def test_sample_bad_options_with_several_dampers_exit_2(tmp_path, capsys, extra, msg):

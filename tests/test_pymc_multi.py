@@ -247,6 +247,65 @@ def test_sample_command_nuts_with_placement(tmp_path, elcentro, capsys):
     assert (tmp_path / "run.floors.png").read_bytes()[:4] == b"\x89PNG"
 
 
+def _first_round_advice(tmp_path, p, sampler, length, capsys):
+    """The length the gate advises after one run of ``sampler`` at ``length`` (its run file's own gate)."""
+    import arviz as az
+
+    from tmd_bayes.inference.multi import run_gate
+
+    first = tmp_path / "first.nc"
+    assert main(["sample", str(p), "--sampler", sampler, *length, "--processes", "1", "--no-progress",
+                 "--out", str(first)]) == 0
+    capsys.readouterr()
+    gate = run_gate(az.from_netcdf(first), load_model(p, dampers_ok=True))
+    assert not gate.converged and gate.iterations == int(length[1])
+    return gate.iterations_advised
+
+
+def _until_converged(tmp_path, p, sampler, length, budget, capsys):
+    import arviz as az
+
+    out = tmp_path / "run.nc"
+    assert main(["sample", str(p), "--sampler", sampler, *length, "--processes", "1", "--no-progress",
+                 "--until-converged", "--budget", str(budget), "--out", str(out)]) == 0
+    return capsys.readouterr().out, az.from_netcdf(out)
+
+
+def test_until_converged_with_two_dampers_and_pymc_stops_at_the_budget(tmp_path, elcentro, capsys):
+    """PyMC Metropolis, two dampers sharing a budget: round one (30 draws) fails the gate, the rounds ask for
+    the gate's advised length (that of the same run's own file), which is over --budget 50: one last round at
+    50 draws, then "used up"; the run file is that round's."""
+    p = _write(tmp_path, elcentro, TWO.format(budget="mass_budget = 0.03"))
+    length = ["--draws", "30", "--tune", "30"]
+    n = _first_round_advice(tmp_path, p, "metropolis", length, capsys)
+    assert n > 50
+    text, idata = _until_converged(tmp_path, p, "metropolis", length, 50, capsys)
+    assert f"--until-converged: the gate asks for {n:,} per chain, more than the budget of 50: a last round at " \
+           f"the budget" in text
+    assert "running again with draws = 50\n" in text and text.count("sampling wall time") == 2
+    assert "; 50 draws, 30 tune per chain" in text
+    assert "draws per chain; the budget of 50 is used up; stopping here (raise --budget to go on)" in text
+    assert text.index("budget of 50 is used up") < text.index("NOT CONVERGED") < text.index("posterior-mean design")
+    assert idata.posterior.sizes["draw"] == 50 and int(idata.posterior.attrs["draws"]) == 50
+
+
+@pytest.mark.slow  # ~25 s: a NUTS round at the advised length (about 1,600 draws)
+def test_until_converged_with_two_dampers_and_nuts_reruns_at_the_advised_draws(tmp_path, elcentro, capsys):
+    """NUTS, two dampers sharing a budget: round one (150 draws) fails the gate; with the budget at the advised
+    length the second round runs at exactly that many draws, and no third (the budget is used up or the gate
+    passes)."""
+    p = _write(tmp_path, elcentro, TWO.format(budget="mass_budget = 0.03"))
+    length = ["--draws", "150", "--tune", "150"]
+    n = _first_round_advice(tmp_path, p, "nuts", length, capsys)
+    assert n > 150
+    text, idata = _until_converged(tmp_path, p, "nuts", length, n, capsys)
+    assert "more than the budget" not in text
+    assert f"running again with draws = {n}\n" in text and text.count("sampling wall time") == 2
+    assert idata.posterior.sizes["draw"] == n and int(idata.posterior.attrs["draws"]) == n
+    assert ("the budget of {:,} is used up".format(n) in text) != ("the gate passes after 1 more round(s), at "
+                                                                    f"{n:,} draws per chain" in text)
+
+
 @pytest.mark.parametrize("dampers", [pytest.param(TWO.format(budget="mass_budget = 0.03"), marks=pytest.mark.slow),
                                      PLACED])
 def test_report_of_an_mh_run_with_two_or_placed_dampers(tmp_path, elcentro, capsys, dampers):

@@ -1,8 +1,9 @@
 """``tmd-bayes sample`` on a model with several dampers (``[dampers]``): the hand-written Metropolis-Hastings on
 the 3K damper parameters (:mod:`tmd_bayes.inference.multi`) or with placed dampers
 (:mod:`tmd_bayes.inference.placement`), checkpointed, resumable and with ``--until-converged``
-(:mod:`tmd_bayes.workflows.sampling_multi`), or a PyMC sampler (:mod:`tmd_bayes.inference.pymc_multi`); the
-convergence gate, summary, posterior-mean design; with placed dampers the floor posterior."""
+(:mod:`tmd_bayes.workflows.sampling_multi`), or a PyMC sampler (:mod:`tmd_bayes.inference.pymc_multi`), also
+with ``--until-converged``; the convergence gate, summary, posterior-mean design; with placed dampers the floor
+posterior."""
 
 from __future__ import annotations
 
@@ -35,9 +36,6 @@ def run_multi(args, model, print_summary, print_sampler_stats, print_gate=None) 
         raise UsageError(f"--init {args.init}: several dampers start every chain at the dampers' initial values "
                          f"(--init paper) so far")
     if args.sampler != "mh":
-        if args.until_converged:
-            raise UsageError(f"--until-converged: with several dampers the hand-written MH only so far (not "
-                             f"--sampler {args.sampler})")
         out = check_output_path(args.out, "--out", kind=RUN, inputs=model.input_files()) if args.out else None
         return _run_pymc(args, model, out, shows)
     return _run_mh(args, model, shows)
@@ -158,14 +156,6 @@ def _print_summary_and_gate(idata, df, gate, shows) -> None:
     print()
 
 
-def _summary_and_gate(idata, model, shows) -> bool:
-    """Print the convergence gate's verdict, the ArviZ summary and the sampler's statistics of a K-damper or
-    placement run; True when the gate passes."""
-    df, gate = _gate(idata, model)
-    _print_summary_and_gate(idata, df, gate, shows)
-    return gate.earned
-
-
 def _print_design(model, idata, earned: bool) -> None:
     """The posterior-mean design (each damper's mean m_d, k_d, c_d; a placed damper on its most probable floor)
     and its top-floor peak / RMS against no damper."""
@@ -246,24 +236,71 @@ def _print_floors(model, idata, earned: bool, plot) -> None:
 
 
 def _run_pymc(args, model, out, shows) -> int:
-    """A PyMC sampler on the K-damper (or placement) posterior (:mod:`tmd_bayes.inference.pymc_multi`): the
-    gate, summary, sampler statistics, floor posterior (placed dampers) and the posterior-mean design."""
+    """A PyMC sampler on the K-damper (or placement) posterior (:mod:`tmd_bayes.inference.pymc_multi`), with
+    ``--until-converged`` rounds at the gate's advised draws up to ``--budget``
+    (:func:`tmd_bayes.workflows.sampling.converge_rounds`, as one damper's); then the gate, summary, sampler
+    statistics, floor posterior (placed dampers) and the posterior-mean design of the last round."""
     from tmd_bayes.inference.multi import run_names
     from tmd_bayes.inference.runfile import save_run
+
+    ds = model.dampers
+    plot = _floor_chart_path(model, out)
+    cont, _ = run_names(ds)
+    now = {"idata": _pymc_round(args, model)}
+    if now["idata"] is not None:
+        now["df"], gate = _gate(now["idata"], model)
+        if args.until_converged:
+            from argparse import Namespace
+
+            from tmd_bayes.workflows.sampling import converge_rounds
+
+            def rerun(over):
+                now["idata"] = _pymc_round(Namespace(**{**vars(args), **over}), model)
+                if now["idata"] is None:
+                    return None
+                now["df"], g = _gate(now["idata"], model)
+                return g
+
+            gate = converge_rounds(gate, args.budget, rerun)
+    idata = now["idata"]
+    if idata is None:
+        return 130
+    if model.is_suite:  # per-record terms for arviz.loo, as the MH suite run's
+        from tmd_bayes.inference.multi import likelihood_from_model
+        from tmd_bayes.inference.suite import attach_pointwise
+
+        attach_pointwise(idata, likelihood_from_model(model), progress=not args.no_progress, names=cont)
+    _print_summary_and_gate(idata, now["df"], gate, shows)
+    if ds.placed:
+        _print_floors(model, idata, gate.earned, plot)
+    _print_design(model, idata, gate.earned)
+    if out is not None:
+        save_run(idata, out)
+        print(f"wrote {out}")
+        if plot is not None:
+            print(f"wrote {plot}")
+    return 0
+
+
+def _pymc_round(args, model):
+    """One PyMC run of ``args``' sampler, draws and tune (announced): its InferenceData, or None (said on
+    stderr) when PyMC returned fewer draws than asked (interrupted)."""
+    from tmd_bayes.inference.multi import run_names
 
     try:
         from tmd_bayes.inference.pymc_run import sample_pymc
     except ImportError:
         raise UsageError(f"--sampler {args.sampler}: the PyMC samplers are not installed in this build") from None
     ds = model.dampers
-    plot = _floor_chart_path(model, out)
-    cont, floors = run_names(ds)
+    cont, _ = run_names(ds)
+    length = ", ".join(f"{v} {k}" for k, v in (("draws", args.draws), ("tune", args.tune)) if v is not None)
     print(f"PyMC {args.sampler} with {ds.k} damper(s) ({len(cont)} continuous parameters: {', '.join(cont)})"
           + (f"; mass budget {ds.mass_budget:g} shared by Dirichlet({ds.share_concentration:g}) shares"
              if ds.mass_budget is not None else "")
           + ("; " + "; ".join(f"damper {d.name} on one of floors {', '.join(map(str, d.candidates))} (a categorical, "
                               f"uniform prior; compound step: CategoricalGibbsMetropolis on the floor)"
-                              for d in ds.dampers if d.candidates is not None) if ds.placed else ""))
+                              for d in ds.dampers if d.candidates is not None) if ds.placed else "")
+          + (f"; {length} per chain" if length else ""))
     nuts = {k: v for k, v in (("target_accept", args.target_accept), ("max_treedepth", args.max_treedepth),
                               ("init", args.init)) if v is not None} if args.sampler in ("nuts", "nutpie") else {}
     t0 = time.perf_counter()
@@ -274,19 +311,5 @@ def _run_pymc(args, model, out, shows) -> int:
     if got < want:
         print(f"tmd-bayes sample: interrupted: PyMC returned {got} of {want} draws per chain; nothing saved",
               file=sys.stderr)
-        return 130
-    if model.is_suite:  # per-record terms for arviz.loo, as the MH suite run's
-        from tmd_bayes.inference.multi import likelihood_from_model
-        from tmd_bayes.inference.suite import attach_pointwise
-
-        attach_pointwise(idata, likelihood_from_model(model), progress=not args.no_progress, names=cont)
-    earned = _summary_and_gate(idata, model, shows)
-    if ds.placed:
-        _print_floors(model, idata, earned, plot)
-    _print_design(model, idata, earned)
-    if out is not None:
-        save_run(idata, out)
-        print(f"wrote {out}")
-        if plot is not None:
-            print(f"wrote {plot}")
-    return 0
+        return None
+    return idata
