@@ -348,8 +348,8 @@ def test_robust_with_two_dampers(tmp_path):
     from tmd_bayes.inference.multi import mean_design
     from tmd_bayes.inference.multi_run import sample_mh_multi
     from tmd_bayes.workflows.mtmd import classical_mtmd
-    from tmd_bayes.workflows.robust import (MTMD_RULE, RobustSettings, design_table, plain_words, robust,
-                                            write_page)
+    from tmd_bayes.workflows.robust import (DEN_HARTOG_ONE, H2_ONE, MTMD_RULE, RobustSettings, design_table,
+                                            plain_words, robust, write_page)
 
     p = _suite_two(tmp_path)
     model = _with_components(load_model(p, dampers_ok=True))
@@ -357,7 +357,8 @@ def test_robust_with_two_dampers(tmp_path):
     s = RobustSettings(iterations=80, chains=2, elcentro_iterations=80, seed=3, processes=1, threads=1)
     res = robust(model, single, s, progress=False)
     assert res.k == 2 and res.names == ("v_1", "k_d_top", "c_d_top", "k_d_low", "c_d_low")
-    assert list(res.designs) == ["El Centro posterior", "suite posterior", "split", MTMD_RULE]
+    assert list(res.designs) == ["El Centro posterior", "suite posterior", "split", MTMD_RULE, H2_ONE,
+                                 DEN_HARTOG_ONE]
     # the suite design is the posterior mean of the K-damper suite MH with the study's seed
     like = MultiSuiteLikelihood.from_model(model, threads=1)
     again = sample_mh_multi(model, likelihood=like, chains=2, iterations=80, burn=s.burn, seed=s.seed + 1, adapt=True,
@@ -368,13 +369,14 @@ def test_robust_with_two_dampers(tmp_path):
     np.testing.assert_allclose(np.array(res.designs[MTMD_RULE])[:, 1], [t.stiffness / MEGA for t in rule], rtol=1e-12)
     ev = res.evaluation
     for d, name in enumerate(ev.designs[1:], start=1):  # every design on every record: the dense reference
-        tmds = model.dampers.tmds(model.building, res.designs[name])
+        th = np.array(res.designs[name])
+        tmds = [t for t, row in zip(model.dampers.tmds(model.building, np.where(th == 0, 1.0, th)), th) if row.any()]
         for i, rec in enumerate(model.suite()):
             A, B = state_space(*independent_matrices(model.building, tmds))
             top = rk4_reference(A, B, rec.acc, rec.dt, 1)[:, 3]
             assert ev.peak[d, i] == pytest.approx(np.max(np.abs(top)), rel=1e-8)
     assert set(res.cv["designs"]) == {"'a' posterior", "El Centro posterior", "'b' posterior (in-sample)", "split",
-                                      MTMD_RULE}
+                                      MTMD_RULE, H2_ONE, DEN_HARTOG_ONE}
     assert set(res.gates) == {"El Centro", "suite", "'a' components", "'b' components"}
     rows = design_table(res)
     assert rows[2][0] == "suite posterior" and " / " in rows[2][2]
@@ -436,6 +438,63 @@ def test_robust_with_one_damper_in_dampers_is_the_single_damper_study_bit_for_bi
 
 
 
+def test_robust_with_two_dampers_has_the_one_damper_classical_rows_of_the_single_damper_study(tmp_path):
+    """The K-damper robust table's "H2 (one damper)" and "Den Hartog (one damper)" rows: one damper of the
+    dampers' whole mass budget (3 %) on their highest floor (4), equal to the rows "H2" and "Den Hartog" of the
+    single-damper study of a [tmd] model with that damper (mass 3 %, floor 4): the same θ, and responses (the
+    dense K-damper RK4 map with one damper against the single damper's compiled RK4) equal to rounding, record by
+    record, over all records, on the 'b' components and on El Centro's record."""
+    from test_suites import _short_at2
+
+    from tmd_bayes.workflows.robust import (CV_HEADER, DEN_HARTOG_ONE, DESIGN_HEADER, H2_ONE, RobustSettings,
+                                            cv_table, damper_rows, design_table, robust, write_page)
+
+    p = _suite_two(tmp_path)
+    model = _with_components(load_model(p, dampers_ok=True))
+    single = load_model(_single_of(tmp_path, p.read_text()), dampers_ok=True)
+    s = RobustSettings(iterations=40, chains=2, elcentro_iterations=40, seed=3, processes=1, threads=1)
+    k_res = robust(model, single, s, progress=False)
+    head, rest = SUITE_TWO.split("[dampers]", 1)
+    text = head + ONE_TMD + "[likelihood]" + rest.split("[likelihood]", 1)[1].format(likelihood="").replace(
+        "[sampler]", "[sampler]\ninitial = { m_d = 0.03, k_d = 6.0, c_d = 0.2 }")
+    (tmp_path / "one").mkdir()
+    p1 = tmp_path / "one" / "tmd.toml"
+    _short_at2(tmp_path / "one" / "recs")
+    p1.write_text(text)
+    one = robust(_with_components(load_model(p1)), load_model(_single_of(tmp_path / "one", text)),
+                 RobustSettings(iterations=20, chains=2, elcentro_iterations=20, seed=3, processes=1, threads=1),
+                 progress=False)
+    k_rows = {r[0]: r for r in design_table(k_res)}
+    one_rows = {r[0]: r for r in design_table(one)}
+    k_cv = {r[0]: r for r in cv_table(k_res)}
+    one_cv = {r[0]: r for r in cv_table(one)}
+    for multi, plain in ((H2_ONE, "H2"), (DEN_HARTOG_ONE, "Den Hartog")):
+        assert k_res.designs[multi] == (one.designs[plain], (0.0, 0.0, 0.0))  # the damper on floor 4, none on 2
+        assert one.designs[plain][0] == 0.03
+        a, b = k_res.evaluation, one.evaluation
+        i, j = a.index(multi), b.index(plain)
+        for f in ("peak", "rms", "stroke"):
+            np.testing.assert_allclose(getattr(a, f)[i], getattr(b, f)[j], rtol=1e-9, err_msg=f)
+        np.testing.assert_allclose(a.strokes[i, :, 0], b.stroke[j], rtol=1e-9)
+        assert np.isnan(a.strokes[i, :, 1]).all()  # no damper on floor 2
+        # the table row: the same mass, the top damper's k_d and c_d, "-" for the other, the same numbers after
+        kr, orow = k_rows[multi], one_rows[plain]
+        assert kr[1] == orow[1] and kr[2] == f"{orow[2]:.4g} / -" and kr[3] == f"{orow[3]:.4g} / -"
+        assert DESIGN_HEADER[4:6] == ["peak median [m]", "RMS median [m]"]
+        np.testing.assert_allclose(kr[4:6], orow[4:6], rtol=1e-9)
+        assert kr[6:] == orow[6:]  # median and 84th-percentile reductions, El Centro: as printed
+        assert k_res.elcentro[multi] == pytest.approx(one.elcentro[plain], rel=1e-9)
+        assert CV_HEADER[4] == "peak red. on 'b' (median)" and k_cv[multi][4:] == one_cv[plain][4:]
+    assert [r[:3] for r in damper_rows(k_res) if r[0] == H2_ONE] == [[H2_ONE, "d1@fl4", 4]]
+    folder = tmp_path / "page"
+    folder.mkdir()
+    write_page(k_res, folder)
+    rows = [r for r in csv.DictReader((folder / "records.csv").open()) if r["design"] == DEN_HARTOG_ONE]
+    assert len(rows) == len(model.suite()) and all(r["k_d_MN_per_m[d2@fl2]"] == "" == r["peak_stroke_m[d2@fl2]"]
+                                                    and float(r["m_d_fraction[d1@fl4]"]) == 0.03 for r in rows)
+    assert "ONE damper of the same total mass" in (folder / "index.html").read_text()
+
+
 @pytest.mark.parametrize("command, msg", [
     (["sample", "--iterations", "50"], "suite with a placed damper"),
     (["sample", "--sampler", "metropolis", "--draws", "5", "--tune", "5"], "suite with a placed damper"),
@@ -463,7 +522,8 @@ def test_robust_cli_with_two_dampers_writes_the_page(tmp_path, capsys):
     text = capsys.readouterr().out
     assert "MTMD rule" in text and "suite posterior" in text and "NOT CONVERGED" in text
     rows = list(csv.DictReader((out / "designs.csv").open()))
-    assert [r["design"] for r in rows] == ["none", "El Centro posterior", "suite posterior", "split", "MTMD rule"]
+    assert [r["design"] for r in rows] == ["none", "El Centro posterior", "suite posterior", "split", "MTMD rule",
+                                           "H2 (one damper)", "Den Hartog (one damper)"]
     assert float(rows[3]["m_d [-]"]) == pytest.approx(0.03) and rows[3]["k_d [MN/m]"] == "3.1 / 3.3"
 
 

@@ -19,7 +19,8 @@ def register(sub):
                                    "TMD, H2 and Den Hartog on every record (box plots, record-by-record table); a "
                                    "cross-validation (design on the 'a' components, evaluate on 'b'); arviz.loo over "
                                    "the records. A [dampers] suite model (dampers on fixed floors): the K-damper "
-                                   "posteriors, the model's designs of the set and the classical MTMD rule. Writes "
+                                   "posteriors, the model's designs of the set, the classical MTMD rule and one "
+                                   "damper of the same total mass (H2, Den Hartog). Writes "
                                    "DIR/index.html with figures and CSVs.")
     p.add_argument("model", nargs="?", default=None, metavar="MODEL.toml",
                    help="suite model file (default: models/fema_farfield.toml)")

@@ -20,10 +20,11 @@ from tmd_bayes.physics.multi import damper_labels
 from tmd_bayes.physics.multi_outputs import multi_histories
 from tmd_bayes.physics.quantities import plain_quantity
 from tmd_bayes.physics.simulate import simulate
-from tmd_bayes.physics.structure import TMD
+from tmd_bayes.physics.structure import MEGA, TMD
 from tmd_bayes.physics.suites import META_COLUMNS
 
-__all__ = ["SuiteEvaluation", "evaluate_designs", "suite_row_text", "CSV_COLUMNS", "PER_DAMPER_COLUMNS"]
+__all__ = ["SuiteEvaluation", "evaluate_designs", "suite_row_text", "CSV_COLUMNS", "PER_DAMPER_COLUMNS",
+           "present_rows", "design_dampers"]
 
 #: columns of the long-format table (one row per record and design)
 CSV_COLUMNS = ("record", "component", "dt", "n", "design", "peak_m", "rms_m", "peak_reduction", "rms_reduction",
@@ -31,6 +32,22 @@ CSV_COLUMNS = ("record", "component", "dt", "n", "design", "peak_m", "rms_m", "p
                "peak_drift_m", "peak_acceleration_m_per_s2", "peak_stroke_m")
 #: with several dampers, per damper (label L, e.g. ``d1@fl10``): ``m_d_fraction[L]`` ... after CSV_COLUMNS
 PER_DAMPER_COLUMNS = ("m_d_fraction", "k_d_MN_per_m", "c_d_MNs_per_m")
+
+
+def present_rows(th) -> list[int]:
+    """The dampers a K-row design (m_d fraction, k_d MN/m, c_d MN·s/m per row) has: the indices of its rows that
+    are not all zero. A row of zeros is no damper at that place (a comparison of K dampers against one damper of
+    their total mass writes the single damper as K rows, the others zero)."""
+    rows = np.asarray(th, dtype=float).reshape(-1, 3)
+    return [j for j in range(rows.shape[0]) if np.any(rows[j] != 0.0)]
+
+
+def design_dampers(building, floors, th) -> tuple:
+    """The dampers (SI) of a K-row design on ``floors`` (1-based, one per row), rows of zeros left out
+    (:func:`present_rows`)."""
+    rows = np.asarray(th, dtype=float).reshape(len(floors), 3)
+    return tuple(TMD(float(rows[j, 0]) * building.total_mass, float(rows[j, 1]) * MEGA, float(rows[j, 2]) * MEGA,
+                     int(floors[j])) for j in present_rows(rows))
 
 
 @dataclass(frozen=True, eq=False)
@@ -155,8 +172,9 @@ class SuiteEvaluation:
                 params = {"m_d_fraction": "", "k_d_MN_per_m": "", "c_d_MNs_per_m": ""}
             elif multi:
                 params = {"m_d_fraction": float(sum(t[0] for t in th)), "k_d_MN_per_m": "", "c_d_MNs_per_m": ""}
-                for lab, t in zip(self.damper_labels, th):
-                    params.update({f"{c}[{lab}]": v for c, v in zip(PER_DAMPER_COLUMNS, t)})
+                here = present_rows(th)
+                for j, (lab, t) in enumerate(zip(self.damper_labels, th)):  # "" where the design has no damper
+                    params.update({f"{c}[{lab}]": v if j in here else "" for c, v in zip(PER_DAMPER_COLUMNS, t)})
             else:
                 params = {"m_d_fraction": th[0], "k_d_MN_per_m": th[1], "c_d_MNs_per_m": th[2]}
             for i, rec in enumerate(self.records):
@@ -170,7 +188,8 @@ class SuiteEvaluation:
                                peak_acceleration_m_per_s2=float(np.max(self.acc_env[d, i])),
                                peak_stroke_m="" if th is None else self.stroke[d, i])
                     if multi:
-                        row.update({f"peak_stroke_m[{lab}]": "" if th is None else float(self.strokes[d, i, j])
+                        here = () if th is None else present_rows(th)
+                        row.update({f"peak_stroke_m[{lab}]": float(self.strokes[d, i, j]) if j in here else ""
                                     for j, lab in enumerate(self.damper_labels)})
                 rows.append(row)
         return rows
@@ -199,7 +218,8 @@ def evaluate_designs(likelihood: SuiteLikelihood, designs, *, method: str = "rk4
     likelihood : SuiteLikelihood
         Its building, damper floor, substeps and records (the aggregate plays no part). A
         :class:`~tmd_bayes.inference.multi.MultiSuiteLikelihood` (several dampers): its floors; each design is
-        then K rows (m_d fraction, k_d MN/m, c_d MN·s/m), its response the dense RK4 map of building + K dampers
+        then K rows (m_d fraction, k_d MN/m, c_d MN·s/m; a row of zeros: no damper there, :func:`present_rows`,
+        its stroke NaN), its response the dense RK4 map of building + K dampers
         (:func:`tmd_bayes.physics.multi_outputs.multi_histories`, the rank-K path's fallback RK4; another
         ``method``: :func:`~tmd_bayes.physics.simulate.simulate` of building + K dampers), and the evaluation has
         every damper's peak stroke (``strokes``, ``damper_labels``).
@@ -234,9 +254,10 @@ def evaluate_designs(likelihood: SuiteLikelihood, designs, *, method: str = "rk4
     for d in it:
         th = items[d][1]
         if multi:
-            tmds = None if th is None else likelihood.tmds(th)
+            tmds = None if th is None else design_dampers(likelihood.building, likelihood.floors, th)
+            here = [] if th is None else present_rows(th)
 
-            def one_multi(i, tmds=tmds):
+            def one_multi(i, tmds=tmds, here=here):
                 qs = ["top_displacement", "drift", "acceleration"] + ([] if tmds is None else ["stroke"])
                 if method == "rk4":
                     out, st = multi_histories(likelihood.building, tmds, recs[i], qs, substeps=likelihood.substeps)
@@ -249,7 +270,9 @@ def evaluate_designs(likelihood: SuiteLikelihood, designs, *, method: str = "rk4
                         return None
                     out = {q: r.quantity(q) for q in qs}
                 pk = {q: np.max(np.abs(out[q]), axis=0) for q in out}
-                st_k = pk["stroke"] if tmds is not None else np.full(likelihood.k, np.nan)
+                st_k = np.full(likelihood.k, np.nan)
+                if tmds is not None:
+                    st_k[here] = pk["stroke"]
                 return out["top_displacement"][:, 0], pk["drift"], pk["acceleration"], st_k
 
             for i, res in enumerate(likelihood.map_records(one_multi)):
@@ -258,7 +281,7 @@ def evaluate_designs(likelihood: SuiteLikelihood, designs, *, method: str = "rk4
                     peak[d, i] = float(np.max(np.abs(y)))
                     rms[d, i] = float(np.sqrt(np.mean(y * y)))
                     drift[d, i], acc[d, i], strokes[d, i] = res[1], res[2], res[3]
-                    stroke[d, i] = float(np.max(res[3])) if th is not None else np.nan
+                    stroke[d, i] = float(np.nanmax(res[3])) if th is not None else np.nan
             continue
         tmd = None if th is None else likelihood.tmd(th)
 

@@ -15,8 +15,9 @@ Stages (each prints a line; the samplers and the suite loading show tqdm bars on
 The posterior design is the posterior mean (the mode-bin pick of the paper is noisy on a broad posterior).
 
 Several dampers (a ``[dampers]`` suite model with K >= 2 dampers on fixed floors): the same stages with the
-K-damper posteriors and designs, the model's own designs of the set and the classical MTMD rule instead of the
-single damper's literature TMD, H2 and Den Hartog (:class:`_SeveralDampers`); one damper (``[tmd]``, or
+K-damper posteriors and designs, the model's own designs of the set, the classical MTMD rule and ONE damper of
+the same total mass (H2-optimal and Den Hartog's, the single damper's classical designs) instead of the single
+damper's literature TMD, H2 and Den Hartog (:class:`_SeveralDampers`); one damper (``[tmd]``, or
 ``[dampers]`` with one damper on a fixed floor) runs exactly the single-damper calls (:class:`_OneDamper`).
 Compute functions return data; :func:`write_page` only writes the page.
 """
@@ -26,6 +27,7 @@ from __future__ import annotations
 import csv
 import sys
 import time
+import warnings
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
@@ -47,6 +49,8 @@ __all__ = ["RobustSettings", "RobustResult", "robust", "run_robust", "write_page
 DESIGN_ORDER = ("El Centro posterior", "suite posterior", "literature TMD", "H2", "Den Hartog")
 #: with several dampers: the classical MTMD rule's design (:func:`tmd_bayes.workflows.mtmd.classical_mtmd`)
 MTMD_RULE = "MTMD rule"
+#: with several dampers: ONE damper of their total mass on the highest of their floors, H2-optimal and Den Hartog
+H2_ONE, DEN_HARTOG_ONE = "H2 (one damper)", "Den Hartog (one damper)"
 
 
 @dataclass(frozen=True)
@@ -135,15 +139,21 @@ def classical_designs(model: ModelConfig) -> dict:
     """The literature TMD (the model's ``reference`` case), H2 and Den Hartog at the same damper mass."""
     ref = model.cases.get("reference")
     md_frac = ref.md_frac if ref is not None else 0.03
-    b, floor = model.building, model.tmd_floor
-    md_kg = md_frac * b.total_mass
     out = {}
     if ref is not None:
         out["literature TMD"] = ref.theta
-    out["H2"] = tuple(float(x) for x in h2_optimum(b, md_kg, floor).theta)
-    dh = classical_tmd(b, md_kg, "den_hartog", floor)
-    out["Den Hartog"] = (md_frac, dh.stiffness / MEGA, dh.damping / MEGA)
+    out.update(one_damper_designs(model.building, md_frac, model.tmd_floor))
     return out
+
+
+def one_damper_designs(building, md_frac: float, floor) -> dict:
+    """``{"H2": θ, "Den Hartog": θ}``: one damper of mass ``md_frac`` (of the building's) on ``floor``, H2-optimal
+    (:func:`~tmd_bayes.design.baselines.h2_optimum`) and Den Hartog's tuning to the first mode (θ in the paper's
+    units)."""
+    md_kg = md_frac * building.total_mass
+    dh = classical_tmd(building, md_kg, "den_hartog", floor)
+    return {"H2": tuple(float(x) for x in h2_optimum(building, md_kg, floor).theta),
+            "Den Hartog": (md_frac, dh.stiffness / MEGA, dh.damping / MEGA)}
 
 
 class _OneDamper:
@@ -206,7 +216,8 @@ class _SeveralDampers(_OneDamper):
         self.ds = model.dampers
         self.k = self.ds.k
         self.names = parameter_names(self.ds)
-        self.order = ("El Centro posterior", "suite posterior", *self.ds.case_names, MTMD_RULE)
+        self.order = ("El Centro posterior", "suite posterior", *self.ds.case_names, MTMD_RULE, H2_ONE,
+                      DEN_HARTOG_ONE)
         self.labels = damper_labels(model.building, self.ds.tmds(model.building, np.ones((self.k, 3))))
 
     def suite_likelihood(self, suite, threads):
@@ -242,21 +253,30 @@ class _SeveralDampers(_OneDamper):
         return tuple(tuple(float(x) for x in row) for row in mean_design(idata, self.ds)[0])
 
     def baselines(self, designs):
-        """The model's designs of the set, and the classical MTMD rule at the mass budget (without one: the suite
+        """The model's designs of the set; the classical MTMD rule at the mass budget (without one: the suite
         posterior's total mass), computed for the highest of the dampers' floors, damper i (in file order) the
-        i-th lowest frequency on its own floor."""
+        i-th lowest frequency on its own floor; and ONE damper of that total mass on that highest floor, H2-optimal
+        and Den Hartog's (:func:`one_damper_designs`, the single damper's classical designs), written as K rows:
+        the first damper on that floor carries it, the other rows are zeros (no damper there,
+        :func:`tmd_bayes.design.robust.present_rows`)."""
         from tmd_bayes.workflows.mtmd import classical_mtmd
 
         b = self.model.building
         out = {c: tuple(tuple(float(x) for x in row) for row in self.ds.thetas(c)) for c in self.ds.case_names}
         mass = self.ds.mass_budget if self.ds.mass_budget is not None else \
             float(sum(t[0] for t in designs["suite posterior"]))
-        rule = classical_mtmd(b, mass, self.k, max(self.ds.floors))
+        top = max(self.ds.floors)
+        rule = classical_mtmd(b, mass, self.k, top)
         out[MTMD_RULE] = tuple((t.mass / b.total_mass, t.stiffness / MEGA, t.damping / MEGA) for t in rule)
+        at = self.ds.floors.index(top)
+        for label, th in zip((H2_ONE, DEN_HARTOG_ONE), one_damper_designs(b, mass, top).values()):
+            out[label] = tuple(tuple(float(x) for x in th) if j == at else (0.0, 0.0, 0.0) for j in range(self.k))
         return out
 
     def tmds(self, building, th):
-        return self.ds.tmds(building, th)
+        from tmd_bayes.design.robust import design_dampers
+
+        return design_dampers(building, self.ds.floors, th)
 
     def gates(self, runs, summaries):
         from tmd_bayes.inference.multi import run_gate
@@ -322,8 +342,8 @@ def robust(model: ModelConfig, single: ModelConfig, s: RobustSettings, *, progre
 
     With several dampers (``model.dampers``, fixed floors) every posterior is the K-damper one of ``model``'s
     dampers, priors and mass budget (El Centro's on ``single``'s record, σ and objective; ``single``'s own
-    damper section plays no part), the designs are the posterior means, the model's designs of the set and the
-    classical MTMD rule (:class:`_SeveralDampers`).
+    damper section plays no part), the designs are the posterior means, the model's designs of the set, the
+    classical MTMD rule and one damper of the total mass, H2 and Den Hartog (:class:`_SeveralDampers`).
     """
     check_same_building(model, single)
     pb = problem_of(model, single)
@@ -471,12 +491,16 @@ def compare_sentence(a_name: str, a: float, b_name: str, b: float, what: str) ->
 # ------------------------------------------------------------------------------------------- tables
 def theta_cells(th) -> list:
     """The m_d, k_d, c_d cells of a design: its three numbers (one damper), or with several dampers (θ as K
-    rows) the total mass and each damper's k_d and c_d joined by " / " (in the model file's damper order)."""
+    rows) the total mass and each damper's k_d and c_d joined by " / " (in the model file's damper order; "-"
+    where the design has no damper, a row of zeros)."""
+    from tmd_bayes.design.robust import present_rows
+
     if np.ndim(th) == 1:
         return [th[0], th[1], th[2]]
     rows = np.asarray(th, dtype=float)
-    return [float(rows[:, 0].sum()), " / ".join(f"{x:.4g}" for x in rows[:, 1]),
-            " / ".join(f"{x:.4g}" for x in rows[:, 2])]
+    here = present_rows(rows)
+    return [float(rows[:, 0].sum()), *(" / ".join(f"{x:.4g}" if j in here else "-" for j, x in enumerate(rows[:, c]))
+                                       for c in (1, 2))]
 
 
 def total_mass(th) -> float:
@@ -697,6 +721,8 @@ def quantity_section(page: Page, ev: SuiteEvaluation, folder: Path, *, dpi: int 
 def damper_rows(res: RobustResult) -> list[list]:
     """Several dampers: per design and damper its floor, m_d, k_d, c_d and peak stroke (median and largest over
     the records)."""
+    from tmd_bayes.design.robust import present_rows
+
     ev = res.evaluation
     floors = [int(lab.rsplit("@fl", 1)[1]) for lab in ev.damper_labels]
     rows = []
@@ -704,10 +730,13 @@ def damper_rows(res: RobustResult) -> list[list]:
         th = ev.thetas[d]
         if th is None:
             continue
-        with np.errstate(all="ignore"):
+        here = present_rows(th)  # a one-damper design: only its damper (the others' strokes are NaN)
+        with np.errstate(all="ignore"), warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)  # an all-NaN column: a record set RK4-unstable
             med, big = np.nanmedian(ev.strokes[d], axis=0), np.nanmax(ev.strokes[d], axis=0)
         for j, (lab, f, t) in enumerate(zip(ev.damper_labels, floors, th)):
-            rows.append([name, lab, f, t[0], t[1], t[2], float(med[j]), float(big[j])])
+            if j in here:
+                rows.append([name, lab, f, t[0], t[1], t[2], float(med[j]), float(big[j])])
     return rows
 
 
@@ -723,6 +752,10 @@ def damper_section(page: Page, res: RobustResult) -> None:
             f"sqrt(μ) around Den Hartog's frequency of the total mass ratio μ, each damper Den Hartog's damping of "
             f"μ/K), computed for the highest of the dampers' floors and each damper on its own floor; a stated "
             f"rule, not an optimum.") if MTMD_RULE in res.designs else ""
+    if H2_ONE in res.designs:
+        rule += (f" '{H2_ONE}', '{DEN_HARTOG_ONE}': ONE damper of the same total mass on the highest of the "
+                 f"dampers' floors, H2-optimal and Den Hartog's tuning to the first mode (the single damper's "
+                 f"classical designs); it is the only damper of its design.")
     page.table(DAMPER_HEADER, damper_rows(res),
                caption=f"{res.k} dampers; the posterior designs are the posterior means (with a mass budget the "
                        f"mean of the derived masses, which add up to it)." + rule)
