@@ -496,7 +496,6 @@ def test_robust_with_two_dampers_has_the_one_damper_classical_rows_of_the_single
 
 
 @pytest.mark.parametrize("command, msg", [
-    (["sample", "--iterations", "50"], "suite with a placed damper"),
     (["sample", "--sampler", "metropolis", "--draws", "5", "--tune", "5"], "suite with a placed damper"),
     (["simulate"], "placed damper"),
     (["robust", "--iterations", "50"], "fixed floors only"),

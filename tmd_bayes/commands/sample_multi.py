@@ -165,7 +165,7 @@ def _print_design(model, idata, earned: bool) -> None:
     ds = model.dampers
     th, floors = mean_design(idata, ds)
     if model.is_suite:
-        return _print_suite_design(model, th, earned)
+        return _print_suite_design(model, th, floors, earned)
     record = model.record()
     base = simulate(model.building, None, record, substeps=model.substeps)
     r = simulate(model.building, ds.tmds(model.building, th, floors), record, substeps=model.substeps)
@@ -184,23 +184,27 @@ def _print_design(model, idata, earned: bool) -> None:
         print("  RK4 unstable for the posterior-mean design")
 
 
-def _print_suite_design(model, th, earned: bool) -> None:
-    """The posterior-mean design of a K-damper suite run and its top-floor peak / RMS over the records (median
-    and 84th percentile, :func:`tmd_bayes.design.robust.evaluate_designs`) against no damper."""
+def _print_suite_design(model, th, floors, earned: bool) -> None:
+    """The posterior-mean design of a K-damper (or placement) suite run, each damper on ``floors`` (a placed one on
+    its most probable floor), and its top-floor peak / RMS over the records (median and 84th percentile,
+    :func:`tmd_bayes.design.robust.evaluate_designs`) against no damper."""
+    import dataclasses
+
     from tmd_bayes.design.robust import evaluate_designs
     from tmd_bayes.inference.multi import MultiSuiteLikelihood
 
     ds = model.dampers
-    like = MultiSuiteLikelihood.from_model(model)
+    like = dataclasses.replace(MultiSuiteLikelihood.from_model(model), floors=tuple(floors))
     ev = evaluate_designs(like, {"posterior mean": th})
     like.close()
     base, row = ev.summary()
     print(("(not converged: the design below is not a finding) " if not earned else "")
-          + f"posterior-mean design over the {len(ev.records)} records of {like.suite.name}: no damper peak "
+          + "posterior-mean design" + (" (a placed damper on its most probable floor)" if ds.placed else "")
+          + f" over the {len(ev.records)} records of {like.suite.name}: no damper peak "
           f"median {base['peak_median_m']:.4f} m (84th pct. {base['peak_p84_m']:.4f} m), RMS median "
           f"{base['rms_median_m']:.4f} m")
-    for d, t in zip(ds.dampers, th):
-        print(f"  {d.name:<12} floor {d.floor:>3}  m_d {t[0]:.4f}  k_d {t[1]:.4f} MN/m  c_d {t[2]:.4f} MN·s/m")
+    for d, f, t in zip(ds.dampers, floors, th):
+        print(f"  {d.name:<12} floor {f:>3}  m_d {t[0]:.4f}  k_d {t[1]:.4f} MN/m  c_d {t[2]:.4f} MN·s/m")
     from tmd_bayes.report.multi import change_words
 
     print(f"  peak median {row['peak_median_m']:.4f} m ({change_words(row['peak_median_m'], base['peak_median_m'])}), "
@@ -230,7 +234,8 @@ def _print_floors(model, idata, earned: bool, plot) -> None:
         for f, p in tab.items():
             print(f"  floor {f:>3}  {100 * p:6.2f} %  " + "#" * int(round(40 * p)))
     if plot is not None:
-        fig = plot_floor_posterior(tables, title=f"placement posterior ({model.record().name})")
+        where = model.suite().name if model.is_suite else model.record().name
+        fig = plot_floor_posterior(tables, title=f"placement posterior ({where})")
         with atomic_path(plot) as tmp:
             fig.savefig(tmp, dpi=110, format="png")
 

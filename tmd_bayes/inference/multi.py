@@ -379,8 +379,9 @@ def likelihood_from_model(model):
                                f"RK4 only")
     if model.is_suite:
         if ds.placed:
-            raise MultiDamperError(f"{model.path}: [record] suite with a placed damper ([dampers.NAME] floors) is "
-                                   f"not supported yet (fixed floors take a suite)")
+            raise MultiDamperError(f"{model.path}: [record] suite with a placed damper ([dampers.NAME] floors): "
+                                   f"the hand-written MH takes it (tmd_bayes.inference.placement."
+                                   f"placement_likelihood, --sampler mh), PyMC not yet")
         return MultiSuiteLikelihood.from_model(model)
     obj = model.objective
     return MultiLikelihood(model.building, model.record(), ds.floors, model.sigma, model.substeps, ds.mass_budget,

@@ -52,10 +52,12 @@ class MultiRunSpec:
 
     @property
     def suite(self) -> bool:
-        """Whether the likelihood is over a record suite (a :class:`~tmd_bayes.inference.multi.MultiSuiteLikelihood`)."""
+        """Whether the likelihood is over a record suite (a :class:`~tmd_bayes.inference.multi.MultiSuiteLikelihood`,
+        or placement's :class:`~tmd_bayes.inference.placement.SuitePlacementLikelihood`)."""
+        from tmd_bayes.inference.placement import SuitePlacementLikelihood
         from tmd_bayes.inference.suite import SuiteLikelihood
 
-        return isinstance(self.likelihood, SuiteLikelihood)
+        return isinstance(self.likelihood, (SuiteLikelihood, SuitePlacementLikelihood))
 
     @property
     def loglike(self):
@@ -69,7 +71,7 @@ class MultiRunSpec:
         a = {"dampers": ", ".join(f"{d.name}@{d.floor}" for d in ds.dampers),
              "mass_budget": float(ds.mass_budget) if ds.mass_budget is not None else -1.0}
         if self.suite:
-            a.update(aggregate=self.likelihood.aggregate, suite_records=len(self.likelihood.members))
+            a.update(aggregate=self.likelihood.aggregate, suite_records=len(self.likelihood.record))
         if self.placement:
             a["candidates"] = candidates_text(ds)
             rates = [[m[1] / m[0] if m[0] else float("nan"), m[3] / m[2] if m[2] else float("nan")]
@@ -105,7 +107,11 @@ class MultiRunSpec:
         floors = np.stack([r.floors[:n] for r in parts]) if self.placement else None
         for nm, v in self.posterior_extra(draws, floors).items():
             idata.posterior[nm] = (("chain", "draw"), v)
-        if self.suite and self.pointwise:
+        if self.suite and self.pointwise and self.placement:  # each draw on its own floors
+            from tmd_bayes.inference.placement import placement_pointwise
+
+            placement_pointwise(idata, self.likelihood, self.model.dampers, self.names)
+        elif self.suite and self.pointwise:
             from tmd_bayes.inference.suite import attach_pointwise
 
             attach_pointwise(idata, self.likelihood, progress=False, names=self.names)

@@ -12,8 +12,11 @@ is one of two Metropolis moves, both with symmetric proposals:
 
 Every iteration is a draw; burn-in is discarded, then every ``thin``-th draw is kept. The likelihood for a set of
 floors is the model's: one damper runs the single-damper :class:`~tmd_bayes.inference.likelihood.Likelihood`
-(on that floor), several :class:`~tmd_bayes.inference.multi.MultiLikelihood`; each floor set's θ-independent data
-is built once and cached. Randomness: one ``numpy.random.Generator`` per chain from
+(on that floor), several :class:`~tmd_bayes.inference.multi.MultiLikelihood`; over a record suite
+(:class:`SuitePlacementLikelihood`) the suite likelihood of the dampers on those floors
+(:class:`~tmd_bayes.inference.suite.SuiteLikelihood` on that floor, or
+:class:`~tmd_bayes.inference.multi.MultiSuiteLikelihood`), the model's aggregate over the records; each floor
+set's θ-independent data is built once and cached. Randomness: one ``numpy.random.Generator`` per chain from
 ``SeedSequence(seed).spawn(chains)`` (:func:`tmd_bayes.inference.mh.chain_seeds`).
 """
 
@@ -26,10 +29,11 @@ import numpy as np
 
 from tmd_bayes.inference.likelihood import STATUS_OK, STATUS_OUT_OF_SUPPORT, Likelihood
 from tmd_bayes.inference.mh import _N_STATUS
-from tmd_bayes.inference.multi import MultiDamperError, MultiLikelihood
+from tmd_bayes.inference.multi import MultiDamperError, MultiLikelihood, MultiSuiteLikelihood
+from tmd_bayes.inference.suite import SuiteLikelihood, pointwise_for_draws
 
-__all__ = ["PlacementLikelihood", "PlacementChain", "placement_likelihood", "run_placement_chain", "floor_posterior",
-           "FLOOR_MOVE", "PlacementRunner"]
+__all__ = ["PlacementLikelihood", "SuitePlacementLikelihood", "PlacementChain", "placement_likelihood",
+           "run_placement_chain", "floor_posterior", "FLOOR_MOVE", "PlacementRunner", "placement_pointwise"]
 
 #: probability that an iteration is a floor move (when some damper is placed)
 FLOOR_MOVE = 0.2
@@ -67,6 +71,56 @@ class PlacementLikelihood:
 
     def evaluate(self, theta, floors) -> tuple[float, int]:
         return self.model(floors).evaluate(np.asarray(theta, dtype=float))
+
+
+@dataclass(frozen=True, eq=False)
+class SuitePlacementLikelihood(PlacementLikelihood):
+    """log L(θ, floors) over a record suite (``record`` is the :class:`~tmd_bayes.physics.suites.RecordSuite`):
+    for each floor set the suite likelihood of the dampers on those floors, the records' top-displacement misfits
+    combined by ``aggregate`` ("normalized": each record's log-likelihood over its no-damper misfit J0_r; "sum")
+    -- one damper :class:`~tmd_bayes.inference.suite.SuiteLikelihood` on that floor, several
+    :class:`~tmd_bayes.inference.multi.MultiSuiteLikelihood` -- so the likelihood of (θ, floors) is the product
+    over the records of each record's likelihood on those floors (raised to the weight 1 / J0_r when normalized).
+    The J0_r do not depend on the floors: computed once, by the first floor set's likelihood, and shared by the
+    others. ``threads``: each floor set's thread pool over the records."""
+
+    aggregate: str = "normalized"
+    threads: int = 2
+    _shared: dict = field(default_factory=dict, repr=False)
+
+    @property
+    def suite(self):
+        return self.record
+
+    @property
+    def ids(self) -> list:
+        return self.record.ids
+
+    def model(self, floors):
+        """The suite likelihood of one floor set (cached)."""
+        key = tuple(int(f) for f in floors)
+        lk = self._cache.get(key)
+        if lk is None:
+            if self.k == 1:
+                lk = SuiteLikelihood(self.building, self.record, self.sigma, key[0], self.substeps, "fast",
+                                     self.aggregate, self.threads)
+            else:
+                lk = MultiSuiteLikelihood(self.building, self.record, self.sigma, None, self.substeps, "fast",
+                                          self.aggregate, self.threads, "rk4", floors=key,
+                                          mass_budget=self.mass_budget)
+            if self.aggregate == "normalized":
+                j0 = self._shared.get("j0")
+                if j0 is None:
+                    self._shared["j0"] = lk.no_tmd_misfit
+                else:
+                    object.__setattr__(lk, "_j0", j0)
+            self._cache[key] = lk
+        return lk
+
+    def close(self) -> None:
+        """Close every floor set's thread pool."""
+        for lk in self._cache.values():
+            lk.close()
 
 
 @dataclass
@@ -299,12 +353,33 @@ def floor_posterior(floors, candidates) -> dict:
     return {int(c): float(np.mean(f == c)) for c in candidates}
 
 
-def placement_likelihood(model) -> "PlacementLikelihood":
+def placement_likelihood(model, *, threads: int = 2) -> "PlacementLikelihood":
     """The :class:`PlacementLikelihood` of a model with placed dampers: its building, record, σ, substeps, mass
-    budget and ``[likelihood]`` objective (what the hand-written MH and PyMC's placement Op both evaluate)."""
+    budget and ``[likelihood]`` objective (what the hand-written MH and PyMC's placement Op both evaluate); over
+    a ``[record] suite`` the :class:`SuitePlacementLikelihood` of the model's aggregate (``threads`` over the
+    records)."""
     ds = model.dampers
     if model.is_suite:
-        raise MultiDamperError(f"{model.path}: [record] suite with a placed damper ([dampers.NAME] floors) is not "
-                               f"supported yet (dampers on fixed floors take a suite)")
+        return SuitePlacementLikelihood(model.building, model.suite(), model.sigma, ds.k, model.substeps,
+                                        ds.mass_budget, aggregate=model.aggregate, threads=threads)
     return PlacementLikelihood(model.building, model.record(), model.sigma, ds.k, model.substeps, ds.mass_budget,
                                objective=model.objective)
+
+
+def placement_pointwise(idata, likelihood: SuitePlacementLikelihood, ds, names, *, progress: bool = False):
+    """Add the per-record log-likelihood of every draw of a placement run over a suite as the ``log_likelihood``
+    group (the layout of :func:`tmd_bayes.inference.suite.attach_pointwise`): each draw's θ on its own floors
+    (``floor_<name>`` of a placed damper, a fixed damper's floor), so that the terms sum to ``lp_data``. ``ds``:
+    the model's damper set; ``names``: θ's posterior variables. Returns ``idata`` (changed in place)."""
+    from tmd_bayes.inference.suite import attach_pointwise
+
+    post = idata.posterior
+    theta = np.stack([post[n].values for n in names], axis=-1)
+    floors = np.stack([post[f"floor_{d.name}"].values if f"floor_{d.name}" in post
+                       else np.full(theta.shape[:2], d.floor) for d in ds.dampers], axis=-1).astype(np.int64)
+    flat_t, flat_f = theta.reshape(-1, theta.shape[-1]), floors.reshape(-1, floors.shape[-1])
+    ll = np.empty((flat_t.shape[0], len(likelihood.record)))
+    for fl in np.unique(flat_f, axis=0):
+        rows = np.all(flat_f == fl, axis=1)
+        ll[rows] = pointwise_for_draws(likelihood.model(tuple(fl)), flat_t[rows][None], progress=progress)[0][0]
+    return attach_pointwise(idata, likelihood, names=names, terms=ll.reshape(theta.shape[:2] + (ll.shape[-1],)))

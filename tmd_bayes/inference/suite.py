@@ -392,14 +392,15 @@ def pointwise_for_draws(likelihood: SuiteLikelihood, draws: np.ndarray, *, progr
     return out[inv].reshape(d.shape[:-1] + (R,)), st[inv].reshape(d.shape[:-1])
 
 
-def attach_pointwise(idata, likelihood: SuiteLikelihood, *, progress: bool = False, names=None):
+def attach_pointwise(idata, likelihood: SuiteLikelihood, *, progress: bool = False, names=None, terms=None):
     """Add the per-record log-likelihood of every posterior draw as the ``log_likelihood`` group.
 
     Variable :data:`POINTWISE_VAR` with dims (chain, draw, record), coordinate ``record`` = the suite's ids;
     summed over ``record`` it equals ``sample_stats.lp_data`` (the per-draw total the sampler saw), so
     ``arviz.loo(idata)`` works with the records as observations. ``names``: the posterior variables of θ, in
-    θ's order (default m_d, k_d, c_d; K dampers: :func:`tmd_bayes.inference.multi.parameter_names`). Returns
-    ``idata`` (changed in place).
+    θ's order (default m_d, k_d, c_d; K dampers: :func:`tmd_bayes.inference.multi.parameter_names`). ``terms``:
+    the terms (chain, draw, record) when computed elsewhere (a placement run's, each draw on its own floors:
+    :func:`tmd_bayes.inference.placement.placement_pointwise`). Returns ``idata`` (changed in place).
     """
     import warnings
 
@@ -408,8 +409,11 @@ def attach_pointwise(idata, likelihood: SuiteLikelihood, *, progress: bool = Fal
     from tmd_bayes.inference.params import PARAM_NAMES
 
     post = idata.posterior
-    theta = np.stack([post[n].values for n in (PARAM_NAMES if names is None else names)], axis=-1)
-    ll, _ = pointwise_for_draws(likelihood, theta, progress=progress)
+    if terms is None:
+        theta = np.stack([post[n].values for n in (PARAM_NAMES if names is None else names)], axis=-1)
+        ll, _ = pointwise_for_draws(likelihood, theta, progress=progress)
+    else:
+        ll = np.asarray(terms, dtype=float)
     ds = xr.Dataset({POINTWISE_VAR: (("chain", "draw", "record"), ll)},
                     coords={"chain": post.chain.values, "draw": post.draw.values, "record": likelihood.ids})
     ds.attrs.update(aggregate=likelihood.aggregate, suite=likelihood.suite.name,

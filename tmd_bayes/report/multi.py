@@ -99,13 +99,18 @@ class _Medians:
         return self._rms
 
 
-def _suite_medians(model, th):
-    """(the suite, no damper's medians, the design's medians) over the records of a K-damper suite model
+def _suite_medians(model, th, floors=None):
+    """(the suite, no damper's medians, the design's medians) over the records of a K-damper suite model, the
+    dampers on ``floors`` (default theirs; a placed one on its most probable floor)
     (:func:`tmd_bayes.design.robust.evaluate_designs`, RK4)."""
+    import dataclasses
+
     from tmd_bayes.design.robust import evaluate_designs
     from tmd_bayes.inference.multi import MultiSuiteLikelihood
 
     like = MultiSuiteLikelihood.from_model(model)
+    if floors is not None:
+        like = dataclasses.replace(like, floors=tuple(int(f) for f in floors))
     ev = evaluate_designs(like, {"posterior mean": th})
     like.close()
     base, row = ev.summary()
@@ -207,7 +212,7 @@ def write_multi_report(idata, out_dir, *, run_name: str = "run", model=None, dpi
 
         page.heading("Posterior-mean design", 2)
         if model.is_suite:
-            record, base, r = _suite_medians(model, th)
+            record, base, r = _suite_medians(model, th, fl)
         else:
             record = model.record()
             base = simulate(model.building, None, record, substeps=model.substeps)
