@@ -1,8 +1,9 @@
 """``tmd-bayes sample`` on a model with several dampers (``[dampers]``): the hand-written Metropolis-Hastings on
 the 3K damper parameters (:mod:`tmd_bayes.inference.multi`) or with placed dampers
 (:mod:`tmd_bayes.inference.placement`), checkpointed, resumable and with ``--until-converged``
-(:mod:`tmd_bayes.workflows.sampling_multi`), or a PyMC sampler (:mod:`tmd_bayes.inference.pymc_multi`); the
-convergence gate, summary, posterior-mean design; with placed dampers the floor posterior."""
+(:mod:`tmd_bayes.workflows.sampling_multi`), or a PyMC sampler (:mod:`tmd_bayes.inference.pymc_multi`), also
+with ``--until-converged``; the convergence gate, summary, posterior-mean design; with placed dampers the floor
+posterior."""
 
 from __future__ import annotations
 
@@ -35,9 +36,6 @@ def run_multi(args, model, print_summary, print_sampler_stats, print_gate=None) 
         raise UsageError(f"--init {args.init}: several dampers start every chain at the dampers' initial values "
                          f"(--init paper) so far")
     if args.sampler != "mh":
-        if args.until_converged:
-            raise UsageError(f"--until-converged: with several dampers the hand-written MH only so far (not "
-                             f"--sampler {args.sampler})")
         out = check_output_path(args.out, "--out", kind=RUN, inputs=model.input_files()) if args.out else None
         return _run_pymc(args, model, out, shows)
     return _run_mh(args, model, shows)
@@ -158,14 +156,6 @@ def _print_summary_and_gate(idata, df, gate, shows) -> None:
     print()
 
 
-def _summary_and_gate(idata, model, shows) -> bool:
-    """Print the convergence gate's verdict, the ArviZ summary and the sampler's statistics of a K-damper or
-    placement run; True when the gate passes."""
-    df, gate = _gate(idata, model)
-    _print_summary_and_gate(idata, df, gate, shows)
-    return gate.earned
-
-
 def _print_design(model, idata, earned: bool) -> None:
     """The posterior-mean design (each damper's mean m_d, k_d, c_d; a placed damper on its most probable floor)
     and its top-floor peak / RMS against no damper."""
@@ -175,7 +165,7 @@ def _print_design(model, idata, earned: bool) -> None:
     ds = model.dampers
     th, floors = mean_design(idata, ds)
     if model.is_suite:
-        return _print_suite_design(model, th, earned)
+        return _print_suite_design(model, th, floors, earned)
     record = model.record()
     base = simulate(model.building, None, record, substeps=model.substeps)
     r = simulate(model.building, ds.tmds(model.building, th, floors), record, substeps=model.substeps)
@@ -194,23 +184,27 @@ def _print_design(model, idata, earned: bool) -> None:
         print("  RK4 unstable for the posterior-mean design")
 
 
-def _print_suite_design(model, th, earned: bool) -> None:
-    """The posterior-mean design of a K-damper suite run and its top-floor peak / RMS over the records (median
-    and 84th percentile, :func:`tmd_bayes.design.robust.evaluate_designs`) against no damper."""
+def _print_suite_design(model, th, floors, earned: bool) -> None:
+    """The posterior-mean design of a K-damper (or placement) suite run, each damper on ``floors`` (a placed one on
+    its most probable floor), and its top-floor peak / RMS over the records (median and 84th percentile,
+    :func:`tmd_bayes.design.robust.evaluate_designs`) against no damper."""
+    import dataclasses
+
     from tmd_bayes.design.robust import evaluate_designs
     from tmd_bayes.inference.multi import MultiSuiteLikelihood
 
     ds = model.dampers
-    like = MultiSuiteLikelihood.from_model(model)
+    like = dataclasses.replace(MultiSuiteLikelihood.from_model(model), floors=tuple(floors))
     ev = evaluate_designs(like, {"posterior mean": th})
     like.close()
     base, row = ev.summary()
     print(("(not converged: the design below is not a finding) " if not earned else "")
-          + f"posterior-mean design over the {len(ev.records)} records of {like.suite.name}: no damper peak "
+          + "posterior-mean design" + (" (a placed damper on its most probable floor)" if ds.placed else "")
+          + f" over the {len(ev.records)} records of {like.suite.name}: no damper peak "
           f"median {base['peak_median_m']:.4f} m (84th pct. {base['peak_p84_m']:.4f} m), RMS median "
           f"{base['rms_median_m']:.4f} m")
-    for d, t in zip(ds.dampers, th):
-        print(f"  {d.name:<12} floor {d.floor:>3}  m_d {t[0]:.4f}  k_d {t[1]:.4f} MN/m  c_d {t[2]:.4f} MN·s/m")
+    for d, f, t in zip(ds.dampers, floors, th):
+        print(f"  {d.name:<12} floor {f:>3}  m_d {t[0]:.4f}  k_d {t[1]:.4f} MN/m  c_d {t[2]:.4f} MN·s/m")
     from tmd_bayes.report.multi import change_words
 
     print(f"  peak median {row['peak_median_m']:.4f} m ({change_words(row['peak_median_m'], base['peak_median_m'])}), "
@@ -240,30 +234,78 @@ def _print_floors(model, idata, earned: bool, plot) -> None:
         for f, p in tab.items():
             print(f"  floor {f:>3}  {100 * p:6.2f} %  " + "#" * int(round(40 * p)))
     if plot is not None:
-        fig = plot_floor_posterior(tables, title=f"placement posterior ({model.record().name})")
+        where = model.suite().name if model.is_suite else model.record().name
+        fig = plot_floor_posterior(tables, title=f"placement posterior ({where})")
         with atomic_path(plot) as tmp:
             fig.savefig(tmp, dpi=110, format="png")
 
 
 def _run_pymc(args, model, out, shows) -> int:
-    """A PyMC sampler on the K-damper (or placement) posterior (:mod:`tmd_bayes.inference.pymc_multi`): the
-    gate, summary, sampler statistics, floor posterior (placed dampers) and the posterior-mean design."""
+    """A PyMC sampler on the K-damper (or placement) posterior (:mod:`tmd_bayes.inference.pymc_multi`), with
+    ``--until-converged`` rounds at the gate's advised draws up to ``--budget``
+    (:func:`tmd_bayes.workflows.sampling.converge_rounds`, as one damper's); then the gate, summary, sampler
+    statistics, floor posterior (placed dampers) and the posterior-mean design of the last round."""
     from tmd_bayes.inference.multi import run_names
     from tmd_bayes.inference.runfile import save_run
+
+    ds = model.dampers
+    plot = _floor_chart_path(model, out)
+    cont, _ = run_names(ds)
+    now = {"idata": _pymc_round(args, model)}
+    if now["idata"] is not None:
+        now["df"], gate = _gate(now["idata"], model)
+        if args.until_converged:
+            from argparse import Namespace
+
+            from tmd_bayes.workflows.sampling import converge_rounds
+
+            def rerun(over):
+                now["idata"] = _pymc_round(Namespace(**{**vars(args), **over}), model)
+                if now["idata"] is None:
+                    return None
+                now["df"], g = _gate(now["idata"], model)
+                return g
+
+            gate = converge_rounds(gate, args.budget, rerun)
+    idata = now["idata"]
+    if idata is None:
+        return 130
+    if model.is_suite:  # per-record terms for arviz.loo, as the MH suite run's
+        from tmd_bayes.inference.multi import likelihood_from_model
+        from tmd_bayes.inference.suite import attach_pointwise
+
+        attach_pointwise(idata, likelihood_from_model(model), progress=not args.no_progress, names=cont)
+    _print_summary_and_gate(idata, now["df"], gate, shows)
+    if ds.placed:
+        _print_floors(model, idata, gate.earned, plot)
+    _print_design(model, idata, gate.earned)
+    if out is not None:
+        save_run(idata, out)
+        print(f"wrote {out}")
+        if plot is not None:
+            print(f"wrote {plot}")
+    return 0
+
+
+def _pymc_round(args, model):
+    """One PyMC run of ``args``' sampler, draws and tune (announced): its InferenceData, or None (said on
+    stderr) when PyMC returned fewer draws than asked (interrupted)."""
+    from tmd_bayes.inference.multi import run_names
 
     try:
         from tmd_bayes.inference.pymc_run import sample_pymc
     except ImportError:
         raise UsageError(f"--sampler {args.sampler}: the PyMC samplers are not installed in this build") from None
     ds = model.dampers
-    plot = _floor_chart_path(model, out)
-    cont, floors = run_names(ds)
+    cont, _ = run_names(ds)
+    length = ", ".join(f"{v} {k}" for k, v in (("draws", args.draws), ("tune", args.tune)) if v is not None)
     print(f"PyMC {args.sampler} with {ds.k} damper(s) ({len(cont)} continuous parameters: {', '.join(cont)})"
           + (f"; mass budget {ds.mass_budget:g} shared by Dirichlet({ds.share_concentration:g}) shares"
              if ds.mass_budget is not None else "")
           + ("; " + "; ".join(f"damper {d.name} on one of floors {', '.join(map(str, d.candidates))} (a categorical, "
                               f"uniform prior; compound step: CategoricalGibbsMetropolis on the floor)"
-                              for d in ds.dampers if d.candidates is not None) if ds.placed else ""))
+                              for d in ds.dampers if d.candidates is not None) if ds.placed else "")
+          + (f"; {length} per chain" if length else ""))
     nuts = {k: v for k, v in (("target_accept", args.target_accept), ("max_treedepth", args.max_treedepth),
                               ("init", args.init)) if v is not None} if args.sampler in ("nuts", "nutpie") else {}
     t0 = time.perf_counter()
@@ -274,19 +316,5 @@ def _run_pymc(args, model, out, shows) -> int:
     if got < want:
         print(f"tmd-bayes sample: interrupted: PyMC returned {got} of {want} draws per chain; nothing saved",
               file=sys.stderr)
-        return 130
-    if model.is_suite:  # per-record terms for arviz.loo, as the MH suite run's
-        from tmd_bayes.inference.multi import likelihood_from_model
-        from tmd_bayes.inference.suite import attach_pointwise
-
-        attach_pointwise(idata, likelihood_from_model(model), progress=not args.no_progress, names=cont)
-    earned = _summary_and_gate(idata, model, shows)
-    if ds.placed:
-        _print_floors(model, idata, earned, plot)
-    _print_design(model, idata, earned)
-    if out is not None:
-        save_run(idata, out)
-        print(f"wrote {out}")
-        if plot is not None:
-            print(f"wrote {plot}")
-    return 0
+        return None
+    return idata
