@@ -85,6 +85,7 @@ def warm_up() -> None:
 # ---- the modal gradient (the fast path's recurrences, differentiated) ------------------------------------
 from tmd_bayes.physics import _kernels as _kern  # noqa: E402
 from tmd_bayes.physics import _secular as _sec  # noqa: E402
+from tmd_bayes.physics._output_kernels import _accel  # noqa: E402  (the fallback loop's stage acceleration)
 
 _jit = numba.njit(cache=True, nogil=True, error_model="numpy")
 _jit_sum = numba.njit(cache=True, nogil=True, error_model="numpy", fastmath={"reassoc", "contract"})
@@ -642,25 +643,8 @@ def outputs_grad(bare, mf, md, kk, cc, h, substeps, E0, E1, E2, D, rf, tol, stro
 
 
 @_jit
-def _tri_accel(m, k, c, f, md, kk, cc, xs, vs, ug, st, kv):
-    """The fallback's stage acceleration (as in tridiag_rk4): kv (n+1,) for the stage state xs, vs; returns
-    the damper's link force."""
-    n = m.size
-    st[0] = k[0] * xs[0] + c[0] * vs[0]
-    for i in range(1, n):
-        st[i] = k[i] * (xs[i] - xs[i - 1]) + c[i] * (vs[i] - vs[i - 1])
-    st[n] = 0.0
-    fd = kk * (xs[n] - xs[f]) + cc * (vs[n] - vs[f])
-    for i in range(n):
-        kv[i] = (st[i + 1] - st[i]) / m[i] - ug
-    kv[f] += fd / m[f]
-    kv[n] = -fd / md - ug
-    return fd
-
-
-@_jit
 def _tri_accel_adjoint(minv, k, c, f, mdinv, kk, cc, xs, vs, fd, ab, sb, xb, vb, pb):
-    """Adjoint of :func:`_tri_accel` at the stage state (xs, vs; fd its link force): for the acceleration's
+    """Adjoint of :func:`tmd_bayes.physics._output_kernels._accel` at the stage state (xs, vs; fd its link force): for the acceleration's
     adjoint ab (n+1,), adds its pull-back to xb, vb (n+1,) and to pb (3,) = (md, kk, cc); minv, mdinv the
     reciprocal masses; sb (n+1,) scratch."""
     n = minv.size
@@ -736,7 +720,7 @@ def tridiag_grad(m, k, c, f, md, kk, cc, dt, substeps, u, factor, grad):
                 vs[0, q] = v[q]
             for stage in range(4):
                 ug = _tri_stage_input(j, substeps, stage, u0, du)
-                _tri_accel(m, k, c, f, md, kk, cc, xs[0], vs[0], ug, st, kv[0])
+                _accel(m, k, c, f, md, kk, cc, xs[0], vs[0], ug, st, kv[0])
                 wgt = wts[stage]
                 if stage < 3:
                     a2 = a[stage]
@@ -784,7 +768,7 @@ def tridiag_grad(m, k, c, f, md, kk, cc, dt, substeps, u, factor, grad):
                 vs[0, q] = V[r, q]
             for stage in range(4):
                 ug = _tri_stage_input(j, substeps, stage, u0, du)
-                fds[stage] = _tri_accel(m, k, c, f, md, kk, cc, xs[stage], vs[stage], ug, st, kv[stage])
+                fds[stage] = _accel(m, k, c, f, md, kk, cc, xs[stage], vs[stage], ug, st, kv[stage])
                 if stage < 3:
                     a2 = a[stage]
                     for q in range(d):
