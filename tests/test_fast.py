@@ -404,7 +404,7 @@ def test_bench_prints_units_and_ratios(capsys):
     line = next(ln for ln in out.splitlines() if "(the model's building)" in ln)
     assert "gradient" in line and "likelihood" in line and "ratio" in line
     assert float(line.split("dense adjoint to ")[1]) < 1e-9
-    assert "target gradient ≤ 5× the likelihood's CPU in every case:" in out and "fallbacks to the dense adjoint 0" in out
+    assert "target gradient ≤ 5× the likelihood's CPU in every case:" in out and "fallbacks of the modal gradient 0 (to the tridiagonal adjoint 0, to the dense one 0)" in out
     assert "NUTS against MH: skipped (--nuts-draws 0)" in out
 
 

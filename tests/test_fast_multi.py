@@ -72,14 +72,15 @@ def test_two_equal_dampers_on_one_floor_equal_one_damper_of_the_sums(elcentro, p
     assert np.max(np.abs(y2 - y1)) < 1e-10 * np.max(np.abs(y1))
 
 
-def test_a_damper_overdamped_on_its_own_takes_the_dense_fallback(elcentro, paper_building):
+def test_a_damper_overdamped_on_its_own_takes_the_tridiagonal_fallback(elcentro, paper_building):
     rec = elcentro.segment(5.0)
     th = np.array([[54e3, 1.85e6, 0.1e6], [20e3, 0.5e6, 0.5e6]])  # (c/m)^2 > 4 k/m: a real pair
     fm = FastMultiModel(paper_building, rec, (10, 7))
     y, st, ss, fail = fm.run(th)
     assert fail == kern.FAIL_NOT_CONVERGED and fm.stats.fallbacks == 1
+    assert fm.stats.certified == 1  # the O(n) bound decided stability: the tridiagonal loop, no dense map
     yd, _, _, _ = fm.run(th, force_dense=True)
-    np.testing.assert_array_equal(y, yd)
+    assert np.max(np.abs(y - yd)) < 1e-12 * np.max(np.abs(yd))
     A, B = state_space(*independent_matrices(paper_building, fm.tmds(th)))
     z = rk4_reference(A, B, rec.acc, rec.dt)[:, 9]
     assert np.max(np.abs(y - z)) < 1e-10 * np.max(np.abs(z))
@@ -193,3 +194,58 @@ def test_a_merge_leaving_several_dampers_runs_the_rank_k_path(elcentro):
     th2 = th.copy()
     th2[2, 1] *= 1.001
     assert fm.merged(th2) is None
+
+
+@pytest.mark.parametrize("n,floors,substeps", [(6, (6, 2), 1), (12, (12, 7, 12), 2), (40, (40, 31), 1)])
+def test_tridiagonal_fallback_with_k_dampers_equals_the_reference_loop(n, floors, substeps, elcentro):
+    """The K-damper fallback loop (no modes: any building) against the reference RK4 on independently assembled
+    matrices, dampers on random floors (two on one floor with their own tuning); with one damper the
+    arithmetic of the single damper's fallback, bit for bit."""
+    from tmd_bayes.workflows.bench import tapering_building
+
+    rec = elcentro.segment(6.0)
+    b = tapering_building(n, proportional=False)
+    rng = np.random.default_rng(n)
+    th = _tuned(b, floors, rng, spread=0.3)
+    fm = FastMultiModel(b, rec, floors, substeps)
+    y, st, ss, rho = fm.tridiagonal(th)
+    assert st == kern.ST_OK and rho == 1.0 and fm.stats.certified == 1
+    A, B = state_space(*independent_matrices(b, fm.tmds(th)))
+    z = rk4_reference(A, B, rec.acc, rec.dt, substeps)[:, n - 1]
+    assert np.max(np.abs(y - z)) < 1e-10 * np.max(np.abs(z))
+    assert ss == pytest.approx(float(np.dot(y, y)), rel=1e-14)
+    one = FastModel(b, rec, floors[0], substeps)
+    m, k, c = one._mkc
+    y1 = np.empty(rec.n)
+    ss1 = kern.tridiag_rk4(m, k, c, floors[0] - 1, *th[0], rec.dt, substeps, one._u, y1, True)
+    ym = np.empty(rec.n)
+    none = np.zeros((0, n + 1))
+    ssm = kern.tridiag_rk4_multi(m, k, c, np.array([floors[0] - 1]), th[:1, 0].copy(), th[:1, 1].copy(),
+                                 th[:1, 2].copy(), rec.dt, substeps, one._u, ym, True, none, none)
+    assert ssm == ss1 and np.array_equal(ym, y1)
+
+
+def test_k_damper_stability_bound_is_an_upper_bound(elcentro):
+    """rk4_bound_multi never below the RK4 spectral radius (dense eigenvalues), random dampers (some sharing a
+    floor, light and stiff ones included), and equal to the one-damper bound for K = 1."""
+    from tmd_bayes.physics import _stability as stab
+    from tmd_bayes.physics.fast import building_arrays
+    from tmd_bayes.physics.integrators import rk4_spectral_radius
+    from tmd_bayes.workflows.bench import tapering_building
+
+    b = tapering_building(12, proportional=False)
+    bld = building_arrays(b)
+    rng = np.random.default_rng(7)
+    certified = 0
+    for _ in range(150):
+        K = int(rng.integers(1, 4))
+        f = rng.integers(0, 12, size=K)
+        md, kk, cc = 10 ** rng.uniform(2, 5, K), 10 ** rng.uniform(5, 9, K), 10 ** rng.uniform(3, 7, K)
+        bound = stab.rk4_bound_multi(bld, f, md, kk, cc, 0.02, 1)
+        A, _ = state_space(*independent_matrices(b, tuple(TMD(md[a], kk[a], cc[a], int(f[a]) + 1)
+                                                          for a in range(K))))
+        assert rk4_spectral_radius(A, 0.02, 1) <= bound * (1 + 1e-12)
+        certified += bound <= 1.0
+        if K == 1:
+            assert bound == stab.rk4_bound(bld, int(f[0]), md[0], kk[0], cc[0], 0.02, 1)
+    assert 20 <= certified <= 130  # both outcomes occur

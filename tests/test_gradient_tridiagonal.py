@@ -104,3 +104,66 @@ def test_tridiagonal_kernel_value_is_the_fallback_loop(elcentro):
         g = np.zeros(3)
         ss = tridiag_grad(m, k, c, f, *th, elcentro.dt, sub, u, -1.0, g)
         assert ss == kern.tridiag_rk4(m, k, c, f, *th, elcentro.dt, sub, u, np.empty(u.size), False)
+
+
+# ---- K dampers ---------------------------------------------------------------------------------------------
+
+def _multi_case(n, floors, budget, record):
+    from tmd_bayes.inference.multi import MultiLikelihood
+
+    b = tapering_building(n, proportional=False)
+    return MultiLikelihood(b, record, floors, 0.2, 1, budget)
+
+
+@pytest.mark.parametrize("n, floors, budget", [(20, (20, 14), 0.03), (24, (24, 24, 9), None),
+                                               (30, (30, 21, 12), 0.03)])
+def test_k_damper_tridiagonal_adjoint_against_the_dense_one_and_finite_differences(elcentro, n, floors, budget):
+    """From TRIDIAGONAL_FROM_FLOORS floors the K-damper gradient is the tridiagonal adjoint: equal to the dense
+    adjoint to rounding and to finite differences of the likelihood (with and without the mass budget's
+    stick-breaking fractions; two dampers on one floor with their own tuning)."""
+    from tmd_bayes.inference import multi_gradient as MG
+
+    assert n >= MG.TRIDIAGONAL_FROM_FLOORS
+    like = _multi_case(n, floors, budget, elcentro.segment(12.0))
+    K = len(floors)
+    rng = np.random.default_rng(n)
+    kc = np.column_stack([rng.uniform(0.04, 0.1, K), rng.uniform(0.004, 0.012, K)]) * (0.03 * 3.6 * n)
+    if budget is None:
+        th = np.column_stack([np.full(K, 0.03 / K), kc]).ravel()
+    else:
+        th = np.concatenate([rng.uniform(0.3, 0.6, K - 1), kc.ravel()])
+    si = like.theta_si(th)
+    t = MG._tridiagonal(like, si)
+    d = MG._dense(like, si)
+    assert t is not None and t[2] == d[2] == STATUS_OK
+    assert abs(t[0] - d[0]) <= 1e-12 * abs(d[0])
+    assert np.max(np.abs(t[1] - d[1]) / np.max(np.abs(d[1]))) <= DENSE_RTOL
+    ll, g, st = like.loglike_and_grad(th)
+    assert st == STATUS_OK and abs(ll - like.evaluate(th)[0]) <= 1e-10 * abs(ll)
+    h = 1e-5 * np.maximum(np.abs(th), 1e-3)
+    fd = np.empty(th.size)
+    for j in range(th.size):  # central differences with one Richardson step
+        def cd(hh):
+            e = np.zeros(th.size)
+            e[j] = hh
+            return (like.evaluate(th + e)[0] - like.evaluate(th - e)[0]) / (2 * hh)
+        fd[j] = (4 * cd(h[j] / 2) - cd(h[j])) / 3
+    err = np.abs(g - fd) / np.maximum(np.abs(fd), 1e-6 * np.max(np.abs(fd)))
+    assert np.max(err) <= FD_RTOL, (g, fd, err)
+
+
+def test_k_damper_gradient_on_a_building_without_usable_modes(elcentro):
+    """The 300-floor taper with two dampers: the likelihood's fallback is the K-damper tridiagonal loop (the O(n)
+    bound decides stability, no dense map) and the gradient its adjoint, checked against finite differences."""
+    like = _multi_case(300, (300, 240), 0.03, elcentro)
+    th = np.array([0.5, 0.4 * 0.03 * 1080 * 0.044, 0.06 * 0.03 * 1080 * 0.21 * 0.5,
+                   0.4 * 0.03 * 1080 * 0.044, 0.06 * 0.03 * 1080 * 0.21 * 0.5])
+    ll, st = like.evaluate(th)
+    assert st == STATUS_OK
+    assert like.fast.stats.fallbacks == 1 and like.fast.stats.certified == 1
+    ll2, g, st2 = like.loglike_and_grad(th)
+    assert st2 == STATUS_OK and abs(ll2 - ll) <= 1e-12 * abs(ll)
+    h = 1e-5 * np.abs(th)
+    fd = np.array([(like.evaluate(th + e)[0] - like.evaluate(th - e)[0]) / (2 * hj)
+                   for e, hj in ((np.eye(5)[j] * h[j], h[j]) for j in range(5))])
+    assert np.max(np.abs(g - fd) / np.max(np.abs(fd))) <= 1e-5

@@ -85,7 +85,6 @@ def warm_up() -> None:
 # ---- the modal gradient (the fast path's recurrences, differentiated) ------------------------------------
 from tmd_bayes.physics import _kernels as _kern  # noqa: E402
 from tmd_bayes.physics import _secular as _sec  # noqa: E402
-from tmd_bayes.physics._output_kernels import _accel  # noqa: E402  (the fallback loop's stage acceleration)
 
 _jit = numba.njit(cache=True, nogil=True, error_model="numpy")
 _jit_sum = numba.njit(cache=True, nogil=True, error_model="numpy", fastmath={"reassoc", "contract"})
@@ -643,106 +642,72 @@ def outputs_grad(bare, mf, md, kk, cc, h, substeps, E0, E1, E2, D, rf, tol, stro
 
 
 @_jit
-def _tri_accel_adjoint(minv, k, c, f, mdinv, kk, cc, xs, vs, fd, ab, sb, xb, vb, pb):
-    """Adjoint of :func:`tmd_bayes.physics._output_kernels._accel` at the stage state (xs, vs; fd its link force): for the acceleration's
-    adjoint ab (n+1,), adds its pull-back to xb, vb (n+1,) and to pb (3,) = (md, kk, cc); minv, mdinv the
-    reciprocal masses; sb (n+1,) scratch."""
+def _accel_adjoint(minv, k, c, f, mdinv, kk, cc, xs, vs, fd, ab, sb, xb, vb, pb):
+    """Adjoint of :func:`tmd_bayes.physics._kernels.accel_multi` (K dampers, damper a on floor f[a], DOF n + a)
+    at the stage state (xs, vs; fd its link forces): for the acceleration's adjoint ab (n+K,), adds its
+    pull-back to xb, vb (n+K,) and to pb (K, 3) = per damper (md, kk, cc); minv, mdinv the reciprocal masses;
+    sb (n+1,) scratch."""
     n = minv.size
     sb[0] = -ab[0] * minv[0]
     for i in range(1, n):
         sb[i] = ab[i - 1] * minv[i - 1] - ab[i] * minv[i]
-    fdb = ab[f] * minv[f] - ab[n] * mdinv
-    pb[0] += ab[n] * fd * (mdinv * mdinv)
-    pb[1] += fdb * (xs[n] - xs[f])
-    pb[2] += fdb * (vs[n] - vs[f])
     # st[i] = k_i (xs_i - xs_{i-1}) + c_i (vs_i - vs_{i-1}), xs_{-1} = 0 (st[n] = 0 has no adjoint)
     for i in range(n - 1):
         xb[i] += k[i] * sb[i] - k[i + 1] * sb[i + 1]
         vb[i] += c[i] * sb[i] - c[i + 1] * sb[i + 1]
     xb[n - 1] += k[n - 1] * sb[n - 1]
     vb[n - 1] += c[n - 1] * sb[n - 1]
-    xb[n] += kk * fdb
-    xb[f] -= kk * fdb
-    vb[n] += cc * fdb
-    vb[f] -= cc * fdb
-
-
-@_jit
-def _tri_stage_input(j, substeps, stage, u0, du):
-    if stage == 0:
-        fr = j / substeps
-    elif stage == 3:
-        fr = (j + 1.0) / substeps
-    else:
-        fr = (j + 0.5) / substeps
-    return u0 + fr * du
+    for a in range(mdinv.size):
+        fa = f[a]
+        q = n + a
+        fdb = ab[fa] * minv[fa] - ab[q] * mdinv[a]
+        pb[a, 0] += ab[q] * fd[a] * (mdinv[a] * mdinv[a])
+        pb[a, 1] += fdb * (xs[q] - xs[fa])
+        pb[a, 2] += fdb * (vs[q] - vs[fa])
+        xb[q] += kk[a] * fdb
+        xb[fa] -= kk[a] * fdb
+        vb[q] += cc[a] * fdb
+        vb[fa] -= cc[a] * fdb
 
 
 @_jit
 def tridiag_grad(m, k, c, f, md, kk, cc, dt, substeps, u, factor, grad):
-    """sum_t y[t]^2 of the fallback's RK4 (:func:`tmd_bayes.physics._kernels.tridiag_rk4`, the same arithmetic)
-    and the exact gradient of factor * sum_t y[t]^2 with respect to (md, kk, cc) in SI, added into grad (3,).
-    y[t] is the top floor's displacement at sample t. O(n) per step forward and back; the state at the start
-    of every step is kept ((N - 1) substeps + 1 rows of 2 (n + 1) numbers).
-    """
+    """:func:`tridiag_grad_multi` with one damper (f int, md, kk, cc floats, grad (3,)): sum_t y[t]^2 of the
+    fallback's RK4 (:func:`tmd_bayes.physics._kernels.tridiag_rk4`, the same arithmetic) and the gradient of
+    factor * sum_t y[t]^2 in SI added into grad."""
+    g = np.zeros((1, 3))
+    ss = tridiag_grad_multi(m, k, c, np.array([f]), np.array([md]), np.array([kk]), np.array([cc]), dt, substeps,
+                            u, factor, g)
+    for j in range(3):
+        grad[j] += g[0, j]
+    return ss
+
+
+@_jit
+def tridiag_grad_multi(m, k, c, f, md, kk, cc, dt, substeps, u, factor, grad):
+    """sum_t y[t]^2 of the K-damper fallback loop (:func:`tmd_bayes.physics._kernels.tridiag_rk4_multi`;
+    f, md, kk, cc (K,), SI, f 0-based) and the exact gradient of factor * sum_t y[t]^2 with respect to each
+    damper's (md, kk, cc), added into grad (K, 3). y[t] is the top floor's displacement at sample t. O(n + K)
+    per step forward and back; the state at the start of every step is kept ((N - 1) substeps + 1 rows of
+    2 (n + K) numbers)."""
     n = m.size
-    d = n + 1
+    K = md.size
+    d = n + K
     h = dt / substeps
     N = u.size
-    S = (N - 1) * substeps
-    X = np.zeros((S + 1, d))
-    V = np.zeros((S + 1, d))
+    X = np.zeros(((N - 1) * substeps + 1, d))
+    V = np.zeros(((N - 1) * substeps + 1, d))
+    y = np.empty(N)
+    ss = _kern.tridiag_rk4_multi(m, k, c, f, md, kk, cc, dt, substeps, u, y, True, X, V)
+    if not np.isfinite(ss):
+        return ss
     xs = np.empty((4, d))
     vs = np.empty((4, d))
     kv = np.empty((4, d))
-    fds = np.empty(4)
+    fds = np.empty((4, K))
     st = np.empty(n + 1)
     wts = np.array([1.0, 2.0, 2.0, 1.0])
     a = np.array([0.5 * h, 0.5 * h, h])   # stage s + 1's state is x + a[s] * (stage s's derivative)
-    x = np.zeros(d)
-    v = np.zeros(d)
-    ax = np.empty(d)
-    av = np.empty(d)
-    y = np.zeros(N)
-    ss = 0.0
-    # forward: tridiag_rk4's arithmetic, the state kept at the start of each step
-    for t in range(N - 1):
-        u0 = u[t]
-        du = u[t + 1] - u[t]
-        for j in range(substeps):
-            r = t * substeps + j
-            for q in range(d):
-                X[r, q] = x[q]
-                V[r, q] = v[q]
-                ax[q] = 0.0
-                av[q] = 0.0
-                xs[0, q] = x[q]
-                vs[0, q] = v[q]
-            for stage in range(4):
-                ug = _tri_stage_input(j, substeps, stage, u0, du)
-                _accel(m, k, c, f, md, kk, cc, xs[0], vs[0], ug, st, kv[0])
-                wgt = wts[stage]
-                if stage < 3:
-                    a2 = a[stage]
-                    for q in range(d):
-                        ax[q] += wgt * vs[0, q]
-                        av[q] += wgt * kv[0, q]
-                        xn = x[q] + a2 * vs[0, q]
-                        vs[0, q] = v[q] + a2 * kv[0, q]
-                        xs[0, q] = xn
-                else:
-                    for q in range(d):
-                        ax[q] += vs[0, q]
-                        av[q] += kv[0, q]
-            for q in range(d):
-                x[q] += h / 6.0 * ax[q]
-                v[q] += h / 6.0 * av[q]
-        yt = x[n - 1]
-        y[t + 1] = yt
-        ss += yt * yt
-    if not np.isfinite(ss):
-        return ss
-    # reverse
     xb = np.zeros(d)   # adjoint of the state at the end of the current step
     vb = np.zeros(d)
     Kb = np.empty(d)   # adjoint of the stage acceleration kv_s
@@ -752,8 +717,8 @@ def tridiag_grad(m, k, c, f, md, kk, cc, dt, substeps, u, factor, grad):
     Vn = np.zeros(d)
     SX = np.empty(d)
     SV = np.empty(d)
-    sb = np.empty(d)
-    pb = np.zeros(3)
+    sb = np.empty(n + 1)
+    pb = np.zeros((K, 3))
     minv = 1.0 / m
     mdinv = 1.0 / md
     for t in range(N - 2, -1, -1):
@@ -762,13 +727,19 @@ def tridiag_grad(m, k, c, f, md, kk, cc, dt, substeps, u, factor, grad):
         du = u[t + 1] - u[t]
         for j in range(substeps - 1, -1, -1):
             r = t * substeps + j
-            # recompute the step's four stage states
+            # recompute the step's four stage states (the forward loop's arithmetic)
             for q in range(d):
                 xs[0, q] = X[r, q]
                 vs[0, q] = V[r, q]
             for stage in range(4):
-                ug = _tri_stage_input(j, substeps, stage, u0, du)
-                fds[stage] = _accel(m, k, c, f, md, kk, cc, xs[stage], vs[stage], ug, st, kv[stage])
+                if stage == 0:
+                    fr = j / substeps
+                elif stage == 3:
+                    fr = (j + 1.0) / substeps
+                else:
+                    fr = (j + 0.5) / substeps
+                _kern.accel_multi(m, k, c, f, md, kk, cc, xs[stage], vs[stage], u0 + fr * du, st, kv[stage],
+                                  fds[stage])
                 if stage < 3:
                     a2 = a[stage]
                     for q in range(d):
@@ -790,7 +761,7 @@ def tridiag_grad(m, k, c, f, md, kk, cc, dt, substeps, u, factor, grad):
                     for q in range(d):
                         Kb[q] += a2 * Vn[q]
                         Vb[q] += a2 * Xn[q]
-                _tri_accel_adjoint(minv, k, c, f, mdinv, kk, cc, xs[stage], vs[stage], fds[stage], Kb, sb, Xb, Vb, pb)
+                _accel_adjoint(minv, k, c, f, mdinv, kk, cc, xs[stage], vs[stage], fds[stage], Kb, sb, Xb, Vb, pb)
                 for q in range(d):
                     Xn[q] = Xb[q]
                     Vn[q] = Vb[q]
@@ -799,7 +770,7 @@ def tridiag_grad(m, k, c, f, md, kk, cc, dt, substeps, u, factor, grad):
             for q in range(d):
                 xb[q] += SX[q]
                 vb[q] += SV[q]
-    grad[0] += pb[0]
-    grad[1] += pb[1]
-    grad[2] += pb[2]
+    for a_ in range(K):
+        for j in range(3):
+            grad[a_, j] += pb[a_, j]
     return ss

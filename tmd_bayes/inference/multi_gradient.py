@@ -7,7 +7,10 @@ The dense adjoint of :mod:`tmd_bayes.inference.gradient`, generalised: the state
     dA/dk_d,i : -M^-1 (e_f - e_(n+i)) (e_f - e_(n+i))^T in the displacement block
     dA/dc_d,i : the same pattern in the velocity block
 
-(times the building's mass for a fraction, 1e6 for MN), the RK4 map's derivatives along all 3K directions come
+(times the building's mass for a fraction, 1e6 for MN); from :data:`TRIDIAGONAL_FROM_FLOORS` floors up, where an
+O(n) bound certifies RK4 stable, the adjoint of the K-damper tridiagonal RK4 loop instead (O(n + K) per step, no
+dense map, no BLAS: :func:`tmd_bayes.inference._grad_kernels.tridiag_grad_multi`). In the dense adjoint, the RK4
+map's derivatives along all 3K directions come
 from :func:`tmd_bayes.inference.gradient.rk4_map_derivatives`, and one forward and one adjoint pass of the
 recurrence (:mod:`tmd_bayes.inference._grad_kernels`) give d log L / dθ. With a mass budget the masses are
 m_d,i = b s_i(v) (stick-breaking, :func:`tmd_bayes.inference.multi.shares`) and the chain rule through
@@ -80,29 +83,13 @@ def loglike_and_grad_multi(likelihood, theta):
     si = likelihood.theta_si(th)
     if si is None:
         return -np.inf, zero, STATUS_OUT_OF_SUPPORT
-    building, record = likelihood.building, likelihood.record
-    tmds = likelihood.fast.tmds(si)
-    A, B, dA = state_matrix_and_derivatives_multi(building, tmds)
-    dt, substeps = record.dt, likelihood.substeps
-    if rk4_spectral_radius(A, dt, substeps) > 1.0:
-        return -np.inf, zero, STATUS_UNSTABLE
-    Phi, G0, G1, dPhi, dG0, dG1 = rk4_map_derivatives(A, B, dA, dt, substeps)
-    u = np.ascontiguousarray(record.acc, dtype=float)
-    N, d = u.size, A.shape[0]
-    Z = np.empty((N, d))
-    with np.errstate(over="ignore", invalid="ignore"):
-        _grad_kernels.forward_states(np.ascontiguousarray(Phi.T), G0, G1, u, Z)
-        top = top_index(building)
-        y = np.ascontiguousarray(Z[:, top])
-        scale = 1.0 / likelihood.sigma ** 2
-        ll = -0.5 * scale * float(np.dot(y, y))
-        if not (np.all(np.isfinite(y)) and np.isfinite(ll)):
-            return -np.inf, zero, STATUS_NONFINITE
-        Lam = np.empty((N, d))
-        _grad_kernels.adjoint_states(np.ascontiguousarray(Phi), y, top, scale, Lam)
-        L1 = Lam[1:]
-        S = L1.T @ Z[:-1]
-        g = np.einsum("jab,ab->j", dPhi, S) + dG0 @ (L1.T @ u[:-1]) + dG1 @ (L1.T @ u[1:])  # (3K,) per damper
+    building = likelihood.building
+    out = _tridiagonal(likelihood, si) if building.n_floors >= TRIDIAGONAL_FROM_FLOORS else None
+    if out is None:
+        out = _dense(likelihood, si)
+    ll, g, status = out
+    if status != STATUS_OK:
+        return -np.inf, zero, status
     k = likelihood.k
     if likelihood.mass_budget is None:
         grad = g
@@ -114,3 +101,67 @@ def loglike_and_grad_multi(likelihood, theta):
     if not np.all(np.isfinite(grad)):
         return -np.inf, zero, STATUS_NONFINITE
     return ll, grad, STATUS_OK
+
+
+#: from this many floors the K-damper gradient is the tridiagonal adjoint (O(n + K) per step) where the O(n)
+#: bound certifies RK4 stable; below, the dense adjoint (O(d^2) per step) is faster. Measured (CPU per call, one
+#: thread, two dampers, El Centro, height family): dense 0.66 / 1.1 / 1.5 / 12.7 ms at 10 / 16 / 20 / 50 floors,
+#: tridiagonal 1.4 / 1.5 / 1.6 / 1.9 ms
+TRIDIAGONAL_FROM_FLOORS = 20
+
+
+def _tridiagonal(likelihood, si):
+    """(log L, g (3K,) per damper in paper units, status) by the adjoint of the K-damper tridiagonal RK4 loop
+    (:func:`tmd_bayes.inference._grad_kernels.tridiag_grad_multi`), or None where the O(n) stability bound does
+    not certify RK4 stable (the dense adjoint then decides from the eigenvalues)."""
+    from tmd_bayes.physics import _stability as stab
+    from tmd_bayes.physics.fast import building_arrays
+
+    fm = likelihood.fast
+    b = likelihood.building
+    md, kk, cc = (np.ascontiguousarray(si[:, i]) for i in range(3))
+    f0 = np.array(fm.floors, dtype=np.int64) - 1
+    bld = fm.__dict__.get("_bld")
+    if bld is None:
+        bld = building_arrays(b)
+        object.__setattr__(fm, "_bld", bld)
+    if stab.rk4_bound_multi(bld, f0, md, kk, cc, fm._h, fm._substeps) > 1.0:
+        return None
+    m, k, c = (np.ascontiguousarray(a, dtype=float) for a in (b.masses, b.stiffnesses, b.dampings))
+    factor = -1.0 / (2.0 * likelihood.sigma ** 2)
+    grad = np.zeros((md.size, 3))
+    with np.errstate(all="ignore"):
+        ss = _grad_kernels.tridiag_grad_multi(m, k, c, f0, md, kk, cc, float(likelihood.record.dt), fm._substeps,
+                                              fm._u, factor, grad)
+    ll = factor * float(ss)
+    if not (np.isfinite(ll) and np.all(np.isfinite(grad))):
+        return -np.inf, None, STATUS_NONFINITE
+    return ll, (grad * np.array([b.total_mass, MEGA, MEGA])).ravel(), STATUS_OK
+
+
+def _dense(likelihood, si):
+    """(log L, g (3K,) per damper in paper units, status) by the dense adjoint (module docstring)."""
+    building, record = likelihood.building, likelihood.record
+    tmds = likelihood.fast.tmds(si)
+    A, B, dA = state_matrix_and_derivatives_multi(building, tmds)
+    dt, substeps = record.dt, likelihood.substeps
+    if rk4_spectral_radius(A, dt, substeps) > 1.0:
+        return -np.inf, None, STATUS_UNSTABLE
+    Phi, G0, G1, dPhi, dG0, dG1 = rk4_map_derivatives(A, B, dA, dt, substeps)
+    u = np.ascontiguousarray(record.acc, dtype=float)
+    N, d = u.size, A.shape[0]
+    Z = np.empty((N, d))
+    with np.errstate(over="ignore", invalid="ignore"):
+        _grad_kernels.forward_states(np.ascontiguousarray(Phi.T), G0, G1, u, Z)
+        top = top_index(building)
+        y = np.ascontiguousarray(Z[:, top])
+        scale = 1.0 / likelihood.sigma ** 2
+        ll = -0.5 * scale * float(np.dot(y, y))
+        if not (np.all(np.isfinite(y)) and np.isfinite(ll)):
+            return -np.inf, None, STATUS_NONFINITE
+        Lam = np.empty((N, d))
+        _grad_kernels.adjoint_states(np.ascontiguousarray(Phi), y, top, scale, Lam)
+        L1 = Lam[1:]
+        S = L1.T @ Z[:-1]
+        g = np.einsum("jab,ab->j", dPhi, S) + dG0 @ (L1.T @ u[:-1]) + dG1 @ (L1.T @ u[1:])  # (3K,) per damper
+    return ll, g, STATUS_OK

@@ -737,6 +737,98 @@ def tridiag_rk4(m, k, c, f, md, kk, cc, dt, substeps, u, y, want_y):
 
 
 @_jit
+def accel_multi(m, k, c, f, md, kk, cc, xs, vs, ug, st, kv, fd):
+    """The stage acceleration of building + K dampers (damper a on floor f[a], DOF n + a): kv (n+K,) at the stage
+    state (xs, vs) and ground acceleration ug, the link forces into fd (K,); with K = 1 the arithmetic of
+    :func:`tridiag_rk4`'s stages."""
+    n = m.size
+    st[0] = k[0] * xs[0] + c[0] * vs[0]
+    for i in range(1, n):
+        st[i] = k[i] * (xs[i] - xs[i - 1]) + c[i] * (vs[i] - vs[i - 1])
+    st[n] = 0.0
+    for a in range(md.size):
+        fd[a] = kk[a] * (xs[n + a] - xs[f[a]]) + cc[a] * (vs[n + a] - vs[f[a]])
+    for i in range(n):
+        kv[i] = (st[i + 1] - st[i]) / m[i] - ug
+    for a in range(md.size):
+        kv[f[a]] += fd[a] / m[f[a]]
+        kv[n + a] = -fd[a] / md[a] - ug
+
+
+@_jit
+def tridiag_rk4_multi(m, k, c, f, md, kk, cc, dt, substeps, u, y, want_y, X, V):
+    """:func:`tridiag_rk4` with K dampers (f, md, kk, cc (K,), SI, f 0-based floors): the paper's RK4 (input
+    linearly interpolated, ``substeps`` steps per sample), O(n + K) per step; with K = 1 the same arithmetic
+    as :func:`tridiag_rk4` (which stays a loop of its own: measured interleaved, it is 7 % faster at 100-300
+    floors and a third faster at 10). Fills y (N,) with the top floor's displacement when ``want_y``; when X, V have
+    (N - 1) substeps + 1 rows, the state at the start of every step goes into them (the adjoint's forward
+    pass; zero rows: not kept). Returns sum_t y[t]^2."""
+    n = m.size
+    K = md.size
+    d = n + K
+    h = dt / substeps
+    keep = X.shape[0] > 0
+    x = np.zeros(d)
+    v = np.zeros(d)
+    xs = np.empty(d)
+    vs = np.empty(d)
+    ax = np.empty(d)
+    av = np.empty(d)
+    kv = np.empty(d)
+    st = np.empty(n + 1)
+    fd = np.empty(K)
+    N = u.size
+    ss = 0.0
+    if want_y:
+        y[0] = 0.0
+    for t in range(N - 1):
+        u0 = u[t]
+        du = u[t + 1] - u[t]
+        for j in range(substeps):
+            if keep:
+                r = t * substeps + j
+                for q in range(d):
+                    X[r, q] = x[q]
+                    V[r, q] = v[q]
+            for q in range(d):
+                ax[q] = 0.0
+                av[q] = 0.0
+                xs[q] = x[q]
+                vs[q] = v[q]
+            for stage in range(4):
+                if stage == 0:
+                    fr = j / substeps
+                    wgt = 1.0
+                elif stage == 3:
+                    fr = (j + 1.0) / substeps
+                    wgt = 1.0
+                else:
+                    fr = (j + 0.5) / substeps
+                    wgt = 2.0
+                accel_multi(m, k, c, f, md, kk, cc, xs, vs, u0 + fr * du, st, kv, fd)
+                if stage < 3:
+                    a2 = 0.5 * h if stage < 2 else h
+                    for q in range(d):
+                        ax[q] += wgt * vs[q]
+                        av[q] += wgt * kv[q]
+                        xn = x[q] + a2 * vs[q]
+                        vs[q] = v[q] + a2 * kv[q]
+                        xs[q] = xn
+                else:
+                    for q in range(d):
+                        ax[q] += vs[q]
+                        av[q] += kv[q]
+            for q in range(d):
+                x[q] += h / 6.0 * ax[q]
+                v[q] += h / 6.0 * av[q]
+        yt = x[n - 1]
+        if want_y:
+            y[t + 1] = yt
+        ss += yt * yt
+    return ss
+
+
+@_jit
 def dense_states(PhiT, G0, G1, u, Z):
     """The dense RK4 map: fill Z (N, d) with z[0] = 0, z[n+1] = Phi z[n] + G0 u[n] + G1 u[n+1].
 

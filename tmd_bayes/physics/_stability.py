@@ -90,11 +90,48 @@ def _real_max(a):
 
 
 @_jit
+def scaled_bounds_multi(bld, f, md, kk, cc):
+    """:func:`scaled_bounds` for K dampers (f, md, kk, cc (K,), SI; several may share a floor): each damper's
+    own row, and each floor's row with the terms of every damper on it."""
+    n = bld.shape[1]
+    k1 = 0.0
+    c1 = 0.0
+    for a in range(md.size):
+        sf = bld[4, f[a]]
+        k1 = max(k1, kk[a] / md[a] + kk[a] / (sf * np.sqrt(md[a])))
+        c1 = max(c1, cc[a] / md[a] + cc[a] / (sf * np.sqrt(md[a])))
+    for j in range(n):
+        kr = bld[5, j]
+        cr = bld[6, j]
+        for a in range(md.size):
+            if f[a] == j:
+                sf = bld[4, j]
+                kr += kk[a] / (sf * sf) + kk[a] / (sf * np.sqrt(md[a]))
+                cr += cc[a] / (sf * sf) + cc[a] / (sf * np.sqrt(md[a]))
+        k1 = max(k1, kr)
+        c1 = max(c1, cr)
+    return c1, k1
+
+
+@_jit
 def rk4_bound(bld, f, md, kk, cc, h, substeps):
     """An upper bound of the RK4 spectral radius max |R(h l)|^substeps of building + damper (module
     docstring); O(n) for the bounds and O(SAMPLES) for the boundary of the eigenvalue region. It is never
     below 1 (the region reaches z = 0, where R = 1), so a value of exactly 1 certifies stability."""
     c1, k1 = scaled_bounds(bld, f, md, kk, cc)
+    return region_bound(c1, k1, h, substeps)
+
+
+@_jit
+def rk4_bound_multi(bld, f, md, kk, cc, h, substeps):
+    """:func:`rk4_bound` for K dampers (:func:`scaled_bounds_multi`)."""
+    c1, k1 = scaled_bounds_multi(bld, f, md, kk, cc)
+    return region_bound(c1, k1, h, substeps)
+
+
+@_jit
+def region_bound(c1, k1, h, substeps):
+    """max |R(h z)|^substeps over the eigenvalue region of bounds (c1, k1) (module docstring), bounded above."""
     r = np.sqrt(k1)
     # |R'(x)| <= 1 + |x| + |x|^2/2 + |x|^3/6 on |x| <= h max(r, c1)
     a = h * max(r, c1)

@@ -5,9 +5,10 @@ roots of the K x K secular determinant on the bare building's modes (:mod:`tmd_b
 found by the same local Ehrlich-Aberth iteration as the one-damper solver and checked by the trace and
 determinant identities; then the RK4 modal coefficients, checks and recurrence of the one-damper path
 (:mod:`tmd_bayes.physics._kernels`) give the top floor's displacement, O(n + K) per record sample. Where the
-modal path gives up (no convergence, an identity or a modal check fails, a damper overdamped on its own) the dense
-RK4 map of the assembled system is run (:meth:`FastMultiModel.dense`); :class:`~tmd_bayes.physics.fast.FastStats`
-counts those fallbacks.
+modal path gives up (no convergence, an identity or a modal check fails, a damper overdamped on its own, a
+building without usable modes) the compiled tridiagonal RK4 loop with K dampers is run, O(n + K) per step, where an
+O(n) bound certifies RK4 stable, else the dense RK4 map of the assembled system (:meth:`FastMultiModel.tridiagonal`,
+:meth:`FastMultiModel.dense`); :class:`~tmd_bayes.physics.fast.FastStats` counts those fallbacks.
 
 One damper is the single-damper path's job (:class:`~tmd_bayes.physics.fast.FastModel`): the likelihood sends
 K = 1 there, bit for bit as before. :class:`FastMultiModel` also accepts K = 1 (a cross-check of the rank-K
@@ -23,7 +24,8 @@ import numpy as np
 from tmd_bayes.physics import _kernels as kern
 from tmd_bayes.physics import _multi_kernels as mk
 from tmd_bayes.physics import _secular as sec
-from tmd_bayes.physics.fast import FastModel, FastStats, bare_modes, dense_run
+from tmd_bayes.physics import _stability as stab
+from tmd_bayes.physics.fast import FastModel, FastStats, bare_modes, building_arrays, dense_run
 from tmd_bayes.physics.multi import assemble_dampers, damper_floors
 from tmd_bayes.physics.records import GroundMotion
 from tmd_bayes.physics.structure import TMD, Building, top_index
@@ -185,6 +187,33 @@ class FastMultiModel:
         return dense_run(assemble_dampers(self.building, self.tmds(thetas_si)), self.record, self.substeps, self._u,
                          top_index(self.building), want_y)
 
+    def tridiagonal(self, thetas_si, want_y: bool = True):
+        """The fallback for one θ (K, 3), SI: the compiled tridiagonal RK4 loop of building + K dampers
+        (:func:`tmd_bayes.physics._kernels.tridiag_rk4_multi`, O(n + K) per step, no dense map) where the O(n)
+        bound certifies RK4 stable (:func:`tmd_bayes.physics._stability.rk4_bound_multi`, counted in
+        ``stats.certified``); otherwise the dense map, whose spectral radius decides (:meth:`dense`).
+        Returns (y or None, status, sum y^2, spectral radius or 1.0 when certified)."""
+        th = np.ascontiguousarray(thetas_si, dtype=float).reshape(self.k, 3)
+        md, kk, cc = (np.ascontiguousarray(th[:, i]) for i in range(3))
+        f0 = np.array(self.floors, dtype=np.int64) - 1
+        bld = self.__dict__.get("_bld")
+        if bld is None:
+            bld = building_arrays(self.building)
+            object.__setattr__(self, "_bld", bld)
+        if stab.rk4_bound_multi(bld, f0, md, kk, cc, self._h, self._substeps) > 1.0:
+            return self.dense(th, want_y)
+        self.stats.certified += 1
+        b = self.building
+        m, k, c = (np.ascontiguousarray(a, dtype=float) for a in (b.masses, b.stiffnesses, b.dampings))
+        y = np.empty(self.n_samples)
+        none = np.zeros((0, b.n_floors + self.k))
+        with np.errstate(all="ignore"):
+            ss = kern.tridiag_rk4_multi(m, k, c, f0, md, kk, cc, float(self.record.dt), self._substeps, self._u, y,
+                                        True, none, none)
+        if not (np.isfinite(ss) and np.all(np.isfinite(y))):
+            return None, kern.ST_NONFINITE, ss, 1.0
+        return (y if want_y else None), kern.ST_OK, float(ss), 1.0
+
     def merged(self, thetas_si):
         """Dampers on one floor with the same k_d / m_d and c_d / m_d (to MERGE_RTOL relative) as one damper of
         their sums: (floors, θ (K', 3)) with K' < K, or None when no two dampers merge.
@@ -234,7 +263,7 @@ class FastMultiModel:
         sumsq : float
             sum_n y[n]^2 in m^2.
         fail : int
-            Why the modal path fell back to the dense map (0 = it did not; -1 = ``force_dense``).
+            Why the modal path fell back (to :meth:`tridiagonal`; 0 = it did not; -1 = ``force_dense``).
 
         Dampers on one floor with one frequency and damping ratio run as one damper of their sums
         (:meth:`merged`; one damper left: the single-damper path, :class:`~tmd_bayes.physics.fast.FastModel`,
@@ -257,7 +286,7 @@ class FastMultiModel:
                                              self._u, y, want_y, self._tol)
         self.stats.add_one(fail)
         if fail != kern.FAIL_NONE:
-            y, st, ss, _ = self.dense(th, want_y)
+            y, st, ss, _ = self.tridiagonal(th, want_y)
             return y, st, ss, int(fail)
         if st != kern.ST_OK:
             return None, st, ss, 0
