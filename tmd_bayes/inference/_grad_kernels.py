@@ -642,11 +642,12 @@ def outputs_grad(bare, mf, md, kk, cc, h, substeps, E0, E1, E2, D, rf, tol, stro
 
 
 @_jit
-def _accel_adjoint(minv, k, c, f, mdinv, kk, cc, xs, vs, fd, ab, sb, xb, vb, pb):
+def _accel_adjoint(minv, k, c, f, mdinv, kk, cc, XS, VS, s, FD, ab, sb, xb, vb, pb):
     """Adjoint of :func:`tmd_bayes.physics._kernels.accel_multi` (K dampers, damper a on floor f[a], DOF n + a)
-    at the stage state (xs, vs; fd its link forces): for the acceleration's adjoint ab (n+K,), adds its
-    pull-back to xb, vb (n+K,) and to pb (K, 3) = per damper (md, kk, cc); minv, mdinv the reciprocal masses;
-    sb (n+1,) scratch."""
+    at the stage state XS[s], VS[s] (FD[s] its link forces; whole arrays and an index, not row views, which
+    cost more than the work at 10 floors): for the acceleration's adjoint ab (n+K,), adds its pull-back to xb,
+    vb (n+K,) and to pb (K, 3) = per damper (md, kk, cc); minv, mdinv the reciprocal masses; sb (n+1,)
+    scratch."""
     n = minv.size
     sb[0] = -ab[0] * minv[0]
     for i in range(1, n):
@@ -661,13 +662,30 @@ def _accel_adjoint(minv, k, c, f, mdinv, kk, cc, xs, vs, fd, ab, sb, xb, vb, pb)
         fa = f[a]
         q = n + a
         fdb = ab[fa] * minv[fa] - ab[q] * mdinv[a]
-        pb[a, 0] += ab[q] * fd[a] * (mdinv[a] * mdinv[a])
-        pb[a, 1] += fdb * (xs[q] - xs[fa])
-        pb[a, 2] += fdb * (vs[q] - vs[fa])
+        pb[a, 0] += ab[q] * FD[s, a] * (mdinv[a] * mdinv[a])
+        pb[a, 1] += fdb * (XS[s, q] - XS[s, fa])
+        pb[a, 2] += fdb * (VS[s, q] - VS[s, fa])
         xb[q] += kk[a] * fdb
         xb[fa] -= kk[a] * fdb
         vb[q] += cc[a] * fdb
         vb[fa] -= cc[a] * fdb
+
+
+@_jit
+def _accel_row(m, k, c, f, md, kk, cc, XS, VS, s, ug, st, KV, FD):
+    """:func:`tmd_bayes.physics._kernels.accel_multi` (the same arithmetic) on row s of the stage arrays."""
+    n = m.size
+    st[0] = k[0] * XS[s, 0] + c[0] * VS[s, 0]
+    for i in range(1, n):
+        st[i] = k[i] * (XS[s, i] - XS[s, i - 1]) + c[i] * (VS[s, i] - VS[s, i - 1])
+    st[n] = 0.0
+    for a in range(md.size):
+        FD[s, a] = kk[a] * (XS[s, n + a] - XS[s, f[a]]) + cc[a] * (VS[s, n + a] - VS[s, f[a]])
+    for i in range(n):
+        KV[s, i] = (st[i + 1] - st[i]) / m[i] - ug
+    for a in range(md.size):
+        KV[s, f[a]] += FD[s, a] / m[f[a]]
+        KV[s, n + a] = -FD[s, a] / md[a] - ug
 
 
 @_jit
@@ -738,8 +756,7 @@ def tridiag_grad_multi(m, k, c, f, md, kk, cc, dt, substeps, u, factor, grad):
                     fr = (j + 1.0) / substeps
                 else:
                     fr = (j + 0.5) / substeps
-                _kern.accel_multi(m, k, c, f, md, kk, cc, xs[stage], vs[stage], u0 + fr * du, st, kv[stage],
-                                  fds[stage])
+                _accel_row(m, k, c, f, md, kk, cc, xs, vs, stage, u0 + fr * du, st, kv, fds)
                 if stage < 3:
                     a2 = a[stage]
                     for q in range(d):
@@ -761,7 +778,7 @@ def tridiag_grad_multi(m, k, c, f, md, kk, cc, dt, substeps, u, factor, grad):
                     for q in range(d):
                         Kb[q] += a2 * Vn[q]
                         Vb[q] += a2 * Xn[q]
-                _accel_adjoint(minv, k, c, f, mdinv, kk, cc, xs[stage], vs[stage], fds[stage], Kb, sb, Xb, Vb, pb)
+                _accel_adjoint(minv, k, c, f, mdinv, kk, cc, xs, vs, stage, fds, Kb, sb, Xb, Vb, pb)
                 for q in range(d):
                     Xn[q] = Xb[q]
                     Vn[q] = Vb[q]

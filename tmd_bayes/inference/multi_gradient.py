@@ -105,8 +105,8 @@ def loglike_and_grad_multi(likelihood, theta):
 
 #: from this many floors the K-damper gradient is the tridiagonal adjoint (O(n + K) per step) where the O(n)
 #: bound certifies RK4 stable; below, the dense adjoint (O(d^2) per step) is faster. Measured (CPU per call, one
-#: thread, two dampers, El Centro, height family): dense 0.66 / 1.1 / 1.5 / 12.7 ms at 10 / 16 / 20 / 50 floors,
-#: tridiagonal 1.4 / 1.5 / 1.6 / 1.9 ms
+#: thread, two dampers, El Centro, height family): dense 0.61 / 1.0 / 1.6 / 11.0 ms at 10 / 16 / 20 / 50 floors,
+#: tridiagonal 1.0 / 1.1 / 1.2 / 1.4 ms
 TRIDIAGONAL_FROM_FLOORS = 20
 
 
