@@ -25,6 +25,7 @@ from tmd_bayes.physics import _kernels as kern
 from tmd_bayes.physics import _multi_kernels as mk
 from tmd_bayes.physics import _secular as sec
 from tmd_bayes.physics import _stability as stab
+from tmd_bayes.physics.compile_notice import compiling
 from tmd_bayes.physics.fast import FastModel, FastStats, bare_modes, building_arrays, dense_run
 from tmd_bayes.physics.multi import assemble_dampers, damper_floors
 from tmd_bayes.physics.records import GroundMotion
@@ -125,6 +126,18 @@ def damper_setup(obj, building: Building, floors, tolerances, what: str):
         raise ValueError(f"tolerances: need 3 values, got {tolerances!r}")
     object.__setattr__(obj, "_tol", tol)
     return f0
+
+
+_CALLED: list = []
+
+
+def first_call() -> bool:
+    """True once per process: the first K-damper evaluation (it compiles or loads the numba kernels; wrapped in
+    :func:`tmd_bayes.physics.compile_notice.compiling` so that a first run does not sit silent)."""
+    if _CALLED:
+        return False
+    _CALLED.append(True)
+    return True
 
 
 def _same_ratios(a, b) -> bool:
@@ -269,6 +282,9 @@ class FastMultiModel:
         (:meth:`merged`; one damper left: the single-damper path, :class:`~tmd_bayes.physics.fast.FastModel`,
         whose fallback is its tridiagonal RK4 loop).
         """
+        if first_call():  # the first evaluation in a process may compile the kernels: say so
+            with compiling("the several-dampers kernels", key="multi"):
+                return self.run(thetas_si, want_y, force_dense)
         th = np.ascontiguousarray(thetas_si, dtype=float).reshape(self.k, 3)
         if force_dense:
             y, st, ss, _ = self.dense(th, want_y)

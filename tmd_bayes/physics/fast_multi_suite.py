@@ -19,7 +19,8 @@ import numpy as np
 from tmd_bayes.physics import _kernels as kern
 from tmd_bayes.physics import _multi_kernels as mk
 from tmd_bayes.physics.fast import FastStats
-from tmd_bayes.physics.fast_multi import damper_setup
+from tmd_bayes.physics.compile_notice import compiling
+from tmd_bayes.physics.fast_multi import damper_setup, first_call
 from tmd_bayes.physics.structure import Building
 
 __all__ = ["FastMultiSuite"]
@@ -88,6 +89,9 @@ class FastMultiSuite:
         status as :meth:`FastMultiModel.run <tmd_bayes.physics.fast_multi.FastMultiModel.run>`'s: ST_OK,
         ST_UNSTABLE (at that record's step), ST_NONFINITE. ``map_records(fn)`` runs fn(i) for every record
         (default: in order, in this thread)."""
+        if first_call():  # the first evaluation in a process may compile the kernels: say so
+            with compiling("the several-dampers kernels", key="multi"):
+                return self.sumsq(thetas_si, map_records)
         eig = self.eigen(thetas_si)
         if eig is None:
             return None

@@ -238,7 +238,8 @@ def run_bench(model_path=None, *, repeats: int = 7, iterations: int = 100_000, b
     out(f"peak memory: Python allocations (tracemalloc) {'; '.join(parts)}; process max RSS "
         f"{format_bytes(res['max_rss_bytes'])}")
     fs = fast.fast_stats
-    out(f"fast path: {fs.evaluations:,} modal evaluations in this run, {fs.fallbacks} fallbacks to the tridiagonal loop"
+    out(f"fast path of the model's likelihood ({model.building.n_floors} floors; the sweeps above count their own): "
+        f"{fs.evaluations:,} modal evaluations in this run, {fs.fallbacks} fallbacks to the tridiagonal loop"
         + (f" ({', '.join(f'{k}: {v}' for k, v in fs.reasons.items())})" if fs.reasons else ""))
     if suite:
         from tmd_bayes.workflows.suite_bench import suite_bench
