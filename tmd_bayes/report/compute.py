@@ -21,7 +21,7 @@ from tmd_bayes.inference.likelihood import (STATUS_NAMES, STATUS_NONFINITE, STAT
                                             STATUS_UNSTABLE)
 
 __all__ = ["RHAT_MAX", "ESS_MIN", "HDI_PROB", "PAPER_DESIGN", "run_attrs", "summary_table", "SamplerDiagnostics",
-           "sampler_diagnostics", "convergence_warnings", "draws", "PointEstimates", "point_estimates",
+           "sampler_diagnostics", "convergence_warnings", "warning_topics", "draws", "PointEstimates", "point_estimates",
            "ResponseRow", "response_table", "prior_curves", "model_from_run", "run_settings"]
 
 #: R-hat above this is reported as "not converged", bulk or tail ESS below ESS_MIN as too few effective draws
@@ -203,6 +203,27 @@ def convergence_warnings(summary, diagnostics: SamplerDiagnostics | None = None,
     if diagnostics is not None and diagnostics.divergences:
         out.append(f"{diagnostics.divergences} divergent transitions: NUTS could not follow the posterior "
                    f"everywhere; the draws may be biased (raise --target-accept, e.g. 0.95).")
+    return out
+
+
+def warning_topics(summary, diagnostics: SamplerDiagnostics | None = None, *, rhat_max=RHAT_MAX,
+                   ess_min=ESS_MIN) -> list[str]:
+    """What :func:`convergence_warnings` warns about, in a few words each (for a table cell or a verdict):
+    ``["tail ESS of c_d"]``, ``["R-hat of k_d", "bulk ESS of k_d, c_d", "3 divergences"]``; empty when it warns
+    about nothing. Same thresholds and tests as :func:`convergence_warnings`."""
+    kinds: dict[str, list[str]] = {"R-hat": [], "bulk ESS": [], "tail ESS": []}
+    for name, row in summary.iterrows():
+        r = float(row["r_hat"])
+        if not np.isfinite(r) or r > rhat_max:
+            kinds["R-hat"].append(str(name))
+        for col, what in (("ess_bulk", "bulk ESS"), ("ess_tail", "tail ESS")):
+            e = float(row[col])
+            if not np.isfinite(e) or e < ess_min:
+                kinds[what].append(str(name))
+    out = [f"{k} of {', '.join(v)}" for k, v in kinds.items() if v]
+    if diagnostics is not None and diagnostics.divergences:
+        n = int(diagnostics.divergences)
+        out.append(f"{n} divergence{'s' if n != 1 else ''}")
     return out
 
 

@@ -43,6 +43,29 @@ class RunReport:
         """The run's numbers may be stated as findings (converged, no prior bound deciding)."""
         return self.gate is not None and self.gate.earned
 
+    def warning_note(self) -> str:
+        """The convergence warnings this run's page shows, in a few words (empty when there are none):
+        ``1 warning: tail ESS of c_d``. The gate (R-hat, bulk ESS, prior bounds) may pass with warnings left,
+        e.g. a tail ESS below 400; every sentence about the gate names them so as not to contradict them."""
+        if not self.warnings:
+            return ""
+        topics = compute.warning_topics(self.summary, self.diagnostics)
+        if int(self.attrs.get("complete", 1)) == 0:
+            topics.insert(0, "interrupted run")
+        n = len(self.warnings)
+        return f"{n} warning{'s' if n != 1 else ''}" + (": " + "; ".join(topics) if topics else "")
+
+    def verdict(self) -> str:
+        """The gate's verdict for a table cell, with the warnings left when it passes:
+        ``converged (gate passed; 1 warning: tail ESS of c_d)``."""
+        if self.gate is None:
+            return "not checked"
+        v = self.gate.verdict()
+        note = self.warning_note()
+        if self.gate.converged and note:
+            v = v.replace("converged", f"converged (gate passed; {note})", 1)
+        return v
+
 
 def analyse_run(idata, *, model=None, compare: dict | None = None, bins=None) -> RunReport:
     """Every number of a run report, nothing drawn or written.
@@ -328,6 +351,12 @@ def gate_banner(page: Page, rep: RunReport, *, command: str | None = None, what:
     if g.earned:
         text = (f"Converged: every R-hat <= {compute.RHAT_MAX} and every bulk ESS >= {compute.ESS_MIN}, and no "
                 f"parameter piles up at a prior bound; the numbers below may be read as results.")
+        note = rep.warning_note()
+        if note:  # the gate passes, but the convergence section warns: say so here, not only there
+            text = (f"Converged (the gate passes: every R-hat <= {compute.RHAT_MAX} and every bulk ESS >= "
+                    f"{compute.ESS_MIN}, and no parameter piles up at a prior bound), with {note} in the "
+                    f"convergence section below: read the numbers below as results subject to "
+                    f"{'that warning' if len(rep.warnings) == 1 else 'those warnings'}.")
         if top:
             page.banner(text, "ok")
         else:

@@ -145,6 +145,10 @@ def _vs_grid(page: Page, rep, grid):
     elif not rep.earned:
         page.warning("Every sampler mean is within 4 MCSE of the grid mean, but this run fails the convergence "
                      "gate, so its MCSE is itself unreliable: this agreement proves little.")
+    elif rep.warnings:
+        page.note("Every sampler mean is within 4 Monte Carlo standard errors of the grid mean and the run passes "
+                  f"the convergence gate, with {rep.warning_note()} (see the convergence section below): the "
+                  "sampler finds the same posterior means as brute force.")
     else:
         page.note("Every sampler mean is within 4 Monte Carlo standard errors of the grid mean and the run has no "
                   "convergence warnings: the sampler finds the same posterior as brute force.")
@@ -440,7 +444,7 @@ def overview(page: Page, model, s, tm, bd, runs, timings, total, gr=None, backgr
               "pymc": "PyMC"}
     for key, (idata, rep) in runs.items():
         p = rep.points
-        warn = rep.gate.verdict() if rep.gate is not None else "not checked"
+        warn = rep.verdict()
         rows.append([f"{labels[key]}: mode-bin pick", ", ".join(str(v) for v in PAPER_PICK),
                      ", ".join(fmt(v) for v in p.mode_bin), f"{warn}; see section "
                      + {"mh": "4", "adapt": "5", "listing": "6", "pymc": "7"}[key]])
