@@ -230,3 +230,17 @@ def test_code_blocks_parse():
         fences = [line for line in text.splitlines() if line.startswith("```")]
         assert len(fences) % 2 == 0, f"{page}: an unclosed ``` fence"
         assert _code_blocks(text) is not None
+
+
+def test_commands_page_lists_every_subcommand():
+    """docs/guide/commands.md has a table row for every subcommand of ``tmd-bayes --help``."""
+    import argparse
+
+    from tmd_bayes.cli import build_parser
+
+    sub = next(a for a in build_parser()._actions if isinstance(a, argparse._SubParsersAction))
+    names = list(sub.choices)
+    assert len(names) >= 16
+    page = (REPO / "docs" / "guide" / "commands.md").read_text(encoding="utf-8")
+    listed = set(re.findall(r"^\| `\.venv/bin/tmd-bayes ([a-z][a-z-]*)", page, re.MULTILINE))
+    assert not set(names) - listed, f"docs/guide/commands.md lacks {sorted(set(names) - listed)}"
