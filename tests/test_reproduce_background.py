@@ -66,3 +66,41 @@ def test_page_parts_keep_their_order_and_anchors_apart():
     assert html.index('id="one"') < html.index('id="two"')
     assert 'id="a-s1"' in html and 'id="b-s1"' in html
     assert page.images == ["a.png"] and [t for _, t in page.toc] == ["first", "second"]
+
+
+def _noisy(tag):
+    """A job that prints the way PyMC does: Python's stderr and stdout, a logging handler, the raw file
+    descriptor and a child process."""
+    import logging
+    import subprocess
+    import sys
+
+    print(f"{tag} on stdout")
+    print(f"{tag} on stderr", file=sys.stderr)
+    log = logging.getLogger(f"tmd-bayes-test-{tag}")
+    log.addHandler(logging.StreamHandler())
+    log.warning(f"{tag} via logging")
+    os.write(2, f"{tag} on fd 2\n".encode())
+    subprocess.run([sys.executable, "-c", f"import sys; print('{tag} from a child', file=sys.stderr)"], check=True)
+    return tag
+
+
+def test_a_jobs_console_output_is_kept_for_its_own_stage(capfd):
+    bg = rp._Background([[("p", lambda: _noisy("PPP")), ("q", lambda: _noisy("QQQ"))]])
+    try:
+        assert bg.result("p")[0] == "PPP" and bg.result("q")[0] == "QQQ"
+        out_p, out_q = bg.output("p"), bg.output("q")
+        assert bg.output("p") == ""  # handed out once
+    finally:
+        bg.close()
+    seen = capfd.readouterr()
+    assert "PPP" not in seen.out + seen.err and "QQQ" not in seen.out + seen.err  # nothing on the terminal
+    for tag, out in (("PPP", out_p), ("QQQ", out_q)):
+        for where in ("on stdout", "on stderr", "via logging", "on fd 2", "from a child"):
+            assert f"{tag} {where}" in out
+    assert "QQQ" not in out_p and "PPP" not in out_q
+    import io
+
+    buf = io.StringIO()
+    rp._print_output("Sampling 2 chains\nbar 10%\rbar 100%\n\n", "PyMC (nuts)", buf)
+    assert buf.getvalue() == "  [PyMC (nuts)] Sampling 2 chains\n  [PyMC (nuts)] bar 100%\n"

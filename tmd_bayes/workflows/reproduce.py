@@ -231,17 +231,42 @@ def integrators_stage(model, s: ReproduceSettings):
 
 
 # --------------------------------------------------------------------------------------------- background
+def _to_file(path: Path) -> None:
+    """Send this process's standard output and error (file descriptors 1 and 2, so also what its child processes
+    and C code write, e.g. PyMC's chain processes) to ``path``."""
+    for f in (sys.stdout, sys.stderr):
+        try:
+            f.flush()
+        except (AttributeError, ValueError, OSError):
+            pass
+    fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_APPEND, 0o600)
+    try:
+        os.dup2(fd, 1)
+        os.dup2(fd, 2)
+    finally:
+        os.close(fd)
+
+
 def _lane(jobs, folder: Path, conn) -> None:
     """A background process: run ``jobs`` [(key, fn)] in order, pickle each result to ``folder/key.pkl`` and
     send ``(key, "ok", (wall s, CPU s))`` (CPU of this process and its finished children), or
-    ``(key, "error", (exception or None, traceback text))`` and stop."""
+    ``(key, "error", (exception or None, traceback text))`` and stop.
+
+    What a job prints (its console output, e.g. PyMC's log lines) goes to ``folder/key.log``, not to the
+    terminal, where it would land under whatever stage the main process is showing; the main process prints it
+    with the job's own stage (:meth:`_Background.output`)."""
     import pickle
     import traceback
 
-    for key, fn in jobs:
+    for i, (key, fn) in enumerate(jobs):
+        _to_file(folder / f"{key}.log")
+        if i == 0:  # Python's own streams onto descriptors 1 and 2 too (they may be other objects, e.g. under pytest)
+            sys.stdout = open(1, "w", encoding="utf-8", errors="replace", buffering=1, closefd=False)
+            sys.stderr = open(2, "w", encoding="utf-8", errors="replace", buffering=1, closefd=False)
         w0, t0 = time.perf_counter(), os.times()
         try:
             out = fn()
+            _to_file(folder / f"{key}.log")  # flushes what the job left in Python's buffers
             with open(folder / f"{key}.pkl", "wb") as fh:
                 pickle.dump(out, fh, protocol=pickle.HIGHEST_PROTOCOL)
         except BaseException as e:  # noqa: BLE001 - handed to the main process, which raises it
@@ -257,6 +282,15 @@ def _lane(jobs, folder: Path, conn) -> None:
         cpu = sum(t1[i] - t0[i] for i in range(4))
         conn.send((key, "ok", (time.perf_counter() - w0, cpu)))
     conn.close()
+
+
+def _print_output(text: str, label: str, stream) -> None:
+    """A background job's console output, under its own stage: each line prefixed with ``  [label] ``
+    (progress-bar redraws, separated by carriage returns, reduced to their last state)."""
+    for line in text.split("\n"):
+        line = line.rstrip("\r").rsplit("\r", 1)[-1].rstrip()
+        if line:
+            print(f"  [{label}] {line}", file=stream, flush=True)
 
 
 class _Background:
@@ -339,6 +373,17 @@ class _Background:
         path.unlink()
         return out, info
 
+    def output(self, key: str) -> str:
+        """What ``key``'s job printed (standard output and error of its lane while it ran), once: the log is
+        removed. Empty when it printed nothing (or its lane has not started it)."""
+        path = self.dir / f"{key}.log"
+        try:
+            text = path.read_text(encoding="utf-8", errors="replace")
+        except FileNotFoundError:
+            return ""
+        path.unlink()
+        return text
+
     def close(self) -> None:
         for proc in self.procs:
             if proc.is_alive():
@@ -411,7 +456,7 @@ def reproduce(model: ModelConfig, settings: ReproduceSettings, out_dir: str | Pa
              ("listing", lambda: mh_stage(model, one, False, **opts["listing"]))],
             [("adapt", lambda: mh_stage(model, one, False, **opts["adapt"])),
              ("integrators", lambda: integrators_stage(model, s))],
-            [("pymc", lambda: pymc_stage(model, s, progress))]])
+            [("pymc", lambda: pymc_stage(model, s, False))]])  # no progress bar in a log
         print(f"stages 4-8 computed in {len(bg.procs)} background processes while stages 1-3 run here",
               file=stream, flush=True)
 
@@ -423,6 +468,7 @@ def reproduce(model: ModelConfig, settings: ReproduceSettings, out_dir: str | Pa
             return fn(), ""
         out, (wall, cpu) = bg.result(key)
         background[label] = (wall, cpu)
+        _print_output(bg.output(key), label, stream)
         return out, f" (computed in a background process: {wall:.1f} s wall, {cpu:.1f} s CPU)"
 
     pri = prior_stats(model)
