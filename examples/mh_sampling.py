@@ -6,8 +6,8 @@ Run from the repository root::
 
 Two chains from dispersed starts, the proposal covariance adapted during burn-in (``adapt=True``, then frozen),
 saved as an ArviZ run file and read back. The script prints ArviZ's summary and says whether the chains pass the
-convergence thresholds (R-hat <= 1.01 and bulk ESS >= 400 for every parameter, Vehtari et al. 2021) before it
-reports a design. ``ITERATIONS`` is small so that the script runs in seconds; the paper's scale is 100,000.
+convergence thresholds (R-hat <= 1.01 and bulk ESS >= 400 for every parameter, Vehtari et al. 2021, tested on
+the unrounded values) before it reports a design. ``ITERATIONS`` is small so that the script runs in seconds; the paper's scale is 100,000.
 """
 
 from pathlib import Path
@@ -24,8 +24,10 @@ idata = tb.sample_mh(model, chains=2, iterations=ITERATIONS, adapt=True, seed=20
 Path("runs").mkdir(exist_ok=True)
 tb.save_run(idata, "runs/mh_sampling.nc")              # netCDF; `tmd-bayes report runs/mh_sampling.nc` reads it
 idata = tb.load_run("runs/mh_sampling.nc")
-summary = az.summary(idata, var_names=["m_d", "k_d", "c_d"])
-print(summary.to_string())
+# round_to="none": the thresholds are tested on the exact values (by default ArviZ rounds R-hat to two decimals,
+# so 1.0149 would show as 1.01 and pass)
+summary = az.summary(idata, var_names=["m_d", "k_d", "c_d"], round_to="none")
+print(summary.to_string(float_format="{:.4g}".format, formatters={"r_hat": "{:.4f}".format}))
 
 converged = bool((summary["r_hat"] <= 1.01).all() and (summary["ess_bulk"] >= 400).all())
 if converged:

@@ -19,10 +19,12 @@ DRAWS, TUNE = 1_000, 1_000
 
 model = tb.load_model("models/paper_10story.toml")
 idata = tb.sample_pymc(model, sampler="nuts", chains=2, draws=DRAWS, tune=TUNE, seed=20230501, progress=False)
-summary = az.summary(idata, var_names=["m_d", "k_d", "c_d"])
-print(summary.to_string())
+summary = az.summary(idata, var_names=["m_d", "k_d", "c_d"], round_to="none")  # unrounded: tested below
+print(summary.to_string(float_format="{:.4g}".format, formatters={"r_hat": "{:.4f}".format}))
 print(f"divergences: {int(idata.sample_stats['diverging'].sum())}, "
       f"mean step size {float(idata.sample_stats['step_size'].mean()):.3f}")
 ok = bool((summary["r_hat"] <= 1.01).all() and (summary["ess_bulk"] >= 400).all())
-print("converged (R-hat <= 1.01, bulk ESS >= 400)" if ok else
-      "not converged by R-hat <= 1.01 and bulk ESS >= 400: raise DRAWS and TUNE before reading a design off it")
+worst = f"max R-hat {summary['r_hat'].max():.4f}, min bulk ESS {summary['ess_bulk'].min():.0f}"
+print(f"converged (R-hat <= 1.01, bulk ESS >= 400; {worst})" if ok else
+      f"not converged by R-hat <= 1.01 and bulk ESS >= 400 ({worst}): raise DRAWS and TUNE before reading a "
+      "design off it")

@@ -21,10 +21,10 @@ lognormal = tb.JointPrior({**table1.priors, "k_d": tb.make_prior("lognormal", mu
 
 for label, prior in (("Table I truncnormal", table1), ("lognormal(1.5, 0.4)", lognormal)):
     idata = tb.sample_mh(model, prior=prior, chains=2, iterations=ITERATIONS, adapt=True, seed=1, progress=False)
-    s = az.summary(idata, var_names=["k_d"])
+    s = az.summary(idata, var_names=["k_d"], round_to="none")  # unrounded: 1.0149 must not pass as 1.01
     r_hat, ess = float(s["r_hat"].iloc[0]), float(s["ess_bulk"].iloc[0])
     if r_hat <= 1.01 and ess >= 400:
         print(f"k_d prior {label}: posterior mean {s['mean'].iloc[0]:.2f} MN/m, "
-              f"94 % HDI [{s['hdi_3%'].iloc[0]:.2f}, {s['hdi_97%'].iloc[0]:.2f}] (R-hat {r_hat:.3f}, ESS {ess:.0f})")
+              f"94 % HDI [{s['hdi_3%'].iloc[0]:.2f}, {s['hdi_97%'].iloc[0]:.2f}] (R-hat {r_hat:.4f}, ESS {ess:.0f})")
     else:
-        print(f"k_d prior {label}: not converged (R-hat {r_hat:.3f}, ESS {ess:.0f}); raise ITERATIONS")
+        print(f"k_d prior {label}: not converged (R-hat {r_hat:.4f}, ESS {ess:.0f}); raise ITERATIONS")

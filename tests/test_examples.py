@@ -91,3 +91,15 @@ def test_slow_script_runs_as_a_program(name, tmp_path):
                        text=True, timeout=SLOW[name], env=env)
     assert r.returncode == 0, r.stderr[-3000:]
     _check(name, r.stdout)
+
+
+def test_scripts_test_convergence_on_unrounded_values():
+    """ArviZ's summary rounds R-hat to two decimals by default (1.0149 shows as 1.01 and passes R-hat <= 1.01):
+    every script that reads a summary asks for the unrounded one."""
+    calls = 0
+    for path in sorted(EXAMPLES.glob("*.py")):
+        text = path.read_text(encoding="utf-8")
+        for m in re.finditer(r"az\.summary\(([^()]|\([^()]*\))*\)", text):
+            calls += 1
+            assert 'round_to="none"' in m.group(0), f"{path.name}: {m.group(0)} rounds R-hat; add round_to=\"none\""
+    assert calls >= 3
