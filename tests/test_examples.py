@@ -26,7 +26,8 @@ EXPECT = {
                                    r"peak stroke 0\.285 m", r"saved runs/simulate_paper_building\.png"],
     "mh_sampling.py": [r"r_hat", r"converged: posterior-mean design m_d 0\.04\d\d, k_d 5\.\d\d MN/m",
                        r"acceptance rate 0\.\d\d"],
-    "grid_posterior.py": [r"m_d: mean 0\.042\d", r"k_d: mean 5\.3\d", r"largest change from halving the spacing"],
+    "grid_posterior.py": [r"m_d: mean 0\.042\d", r"k_d: mean 5\.3\d",
+                          r"largest change from halving the spacing: .* tolerance 0\.01 sd: converged"],
     "swap_prior.py": [r"k_d prior Table I truncnormal: posterior mean 5\.\d\d MN/m",
                       r"k_d prior lognormal\(1\.5, 0\.4\): posterior mean 6\.\d\d MN/m"],
     "pymc_nuts.py": [r"r_hat", r"divergences: \d+, mean step size", r"(converged|not converged)"],
@@ -103,3 +104,12 @@ def test_scripts_test_convergence_on_unrounded_values():
             calls += 1
             assert 'round_to="none"' in m.group(0), f"{path.name}: {m.group(0)} rounds R-hat; add round_to=\"none\""
     assert calls >= 3
+
+
+def test_grid_script_uses_the_commands_tolerance():
+    """examples/grid_posterior.py's verdict uses `tmd-bayes grid`'s default --tol (the same constant)."""
+    from tmd_bayes.cli import build_parser
+    from tmd_bayes.inference.grid import CONVERGENCE_TOL
+
+    assert build_parser().parse_args(["grid"]).tol == CONVERGENCE_TOL == 0.01
+    assert "tol=CONVERGENCE_TOL" in (EXAMPLES / "grid_posterior.py").read_text(encoding="utf-8")

@@ -11,12 +11,13 @@ import numpy as np
 from tmd_bayes.config import PARAM_NAMES, PARAM_UNITS, load_model
 from tmd_bayes.errors import UsageError
 from tmd_bayes.fileio import check_output_path, netcdf_kind, npz_kind, require_memory
-from tmd_bayes.inference.grid import convergence_check, grid_bytes, grid_posterior, posterior_bounds, save_grid
+from tmd_bayes.inference.grid import (CONVERGENCE_TOL, convergence_check, grid_bytes, grid_posterior,
+                                     posterior_bounds, save_grid)
 from tmd_bayes.inference.likelihood import Likelihood
 from tmd_bayes.inference.priors import JointPrior
 
 DEFAULT_N = 64
-DEFAULT_TOL = 0.01
+DEFAULT_TOL = CONVERGENCE_TOL
 #: what ``--out`` writes (an existing file is replaced only when it is a grid file of ours)
 GRID_KINDS = {".nc": netcdf_kind("grid", "tmd_bayes_kind", "grid"), ".npz": npz_kind("grid", ("log_density", "attrs_keys"))}
 

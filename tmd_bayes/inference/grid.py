@@ -29,9 +29,8 @@ from tmd_bayes.inference.params import PARAM_NAMES, PARAM_UNITS
 from tmd_bayes.inference.likelihood import STATUS_NAMES, STATUS_OK, Likelihood
 from tmd_bayes.inference.suite import likelihood_for
 
-__all__ = ["GridPosterior", "grid_from_log_density", "grid_posterior", "default_bounds", "extend_bounds",
-           "posterior_bounds", "fit_bounds", "log_posterior_batch",
-           "convergence_check",
+__all__ = ["CONVERGENCE_TOL", "GridPosterior", "grid_from_log_density", "grid_posterior", "default_bounds",
+           "extend_bounds", "posterior_bounds", "fit_bounds", "log_posterior_batch", "convergence_check",
            "ConvergenceCheck", "save_grid", "load_grid"]
 
 
@@ -435,7 +434,11 @@ class ConvergenceCheck:
         return bool(np.max(self.dmean) < self.tol and np.max(self.dsd) < self.tol)
 
 
-def convergence_check(make_grid, n, *, tol: float = 0.01) -> ConvergenceCheck:
+#: the convergence check's default tolerance, in posterior sds (``tmd-bayes grid --tol``)
+CONVERGENCE_TOL = 0.01
+
+
+def convergence_check(make_grid, n, *, tol: float = CONVERGENCE_TOL) -> ConvergenceCheck:
     """Compare ``make_grid(n // 2)`` with ``make_grid(n)`` (the spacing halved).
 
     Parameters
