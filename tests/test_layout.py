@@ -122,3 +122,20 @@ def test_the_checker_catches_an_upward_import(tmp_path):
     assert all((rank(i) or 0) <= RANKS["physics"] for i in tree_imports)
     assert rank("tmd_bayes.cli") > rank("tmd_bayes.physics.records")
     assert "tmd_bayes.errors" in tree_imports
+
+
+def test_facade_exports_the_errors_its_functions_raise():
+    """``tb.simulate``'s unstable Response raises ``tb.UnstableIntegrationError``, ``tb.load_model`` raises
+    ``tb.ConfigError``: both catchable through the facade (docs/guide/python-api.md says so)."""
+    import tmd_bayes as tb
+    from tmd_bayes.config import ConfigError
+    from tmd_bayes.physics.simulate import UnstableIntegrationError
+
+    assert tb.UnstableIntegrationError is UnstableIntegrationError and tb.ConfigError is ConfigError
+    assert {"UnstableIntegrationError", "ConfigError"} <= set(tb.__all__)
+    try:
+        tb.load_model("no/such/model.toml")
+    except tb.ConfigError as e:
+        assert "model.toml" in str(e)
+    else:
+        raise AssertionError("load_model of a missing file did not raise ConfigError")

@@ -26,6 +26,7 @@ from tmd_bayes._version import __version__
 _EXPORTS = {
     "load_model": "tmd_bayes.config",
     "ModelConfig": "tmd_bayes.config",
+    "ConfigError": "tmd_bayes.config",
     "Building": "tmd_bayes.physics.structure",
     "TMD": "tmd_bayes.physics.structure",
     "GroundMotion": "tmd_bayes.physics.records",
@@ -33,6 +34,7 @@ _EXPORTS = {
     "named_record": "tmd_bayes.physics.records",
     "simulate": "tmd_bayes.physics.simulate",
     "Response": "tmd_bayes.physics.simulate",
+    "UnstableIntegrationError": "tmd_bayes.physics.simulate",
     "Likelihood": "tmd_bayes.inference.likelihood",
     "JointPrior": "tmd_bayes.inference.priors",
     "make_prior": "tmd_bayes.inference.priors",
