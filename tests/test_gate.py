@@ -358,6 +358,11 @@ def test_sample_prints_the_verdict_before_the_numbers_and_what_to_run(tmp_path, 
     assert main(["sample", str(model), "--processes", "1", "--no-progress", "--chains", "2"]) == 0
     out = capsys.readouterr().out
     assert out.index("NOT CONVERGED") < out.index("ess_bulk")
+    # the line says what it speaks of, and all of that is below it (above it: only the sampling wall time)
+    above, line = out[:out.index("NOT CONVERGED")], out[out.index("NOT CONVERGED"):].split("\n", 1)[0]
+    assert "above" not in line and "The summary, the sampler statistics and the design below describe the draws" \
+        in line
+    assert [x for x in above.splitlines() if x.strip()][-1].startswith("sampling wall time")
     m = re.search(r"Run `tmd-bayes sample (\S+) --processes 1 --no-progress --chains 2 --iterations (\d+) --adapt`",
                   out)
     assert m and not m.group(1).startswith("/") and int(m.group(2)) > 400

@@ -308,13 +308,19 @@ def advice_command(argv=None) -> str:
     return " ".join(["tmd-bayes", "sample", *(shlex.quote(a) for a in out)])
 
 
+#: what the NOT CONVERGED line of ``tmd-bayes sample`` speaks of (all of it printed below that line)
+GATE_WHAT = "the summary, the sampler statistics and the design below"
+
+
 def print_gate(gate, command: str) -> None:
     """The convergence gate's verdict: what is wrong and what to run (nothing when the run is earned)."""
     if gate is None or gate.earned:
         if gate is not None:
             print("convergence gate: passed (every R-hat <= 1.01, every bulk ESS >= 400, no prior bound deciding)")
         return
-    print(gate.headline("the numbers above and below"))
+    # only the sampling wall time is above this line: the summary, the sampler statistics, the design and its
+    # response follow it
+    print(gate.headline(GATE_WHAT))
     adv = gate.advice(command)
     if adv:
         print(adv)
