@@ -506,10 +506,11 @@ def height_sweep(record, heights=HEIGHTS, *, sets: int = 20, seed: int = 12345, 
 
 def tapering_building(n: int, proportional: bool = False, *, mass_top: float = 0.6, stiffness_top: float = 0.5,
                       damping_top: float = 0.7) -> Building:
-    """The tapering building of issue 24: the height family's floors at the base (360 t, 6.2 MN·s/m, story
-    stiffness for T1 = 0.1 n s), masses, stiffnesses and dampings linear in height down to ``mass_top``,
-    ``stiffness_top`` and ``damping_top`` times the base values at the top floor. ``proportional``: the
-    dampings are the base c/k times the stiffnesses instead (damping proportional to stiffness)."""
+    """The tapering building the bench times (its ``--taper-heights`` lines): the height family's floors at the
+    base (360 t, 6.2 MN·s/m, story stiffness for T1 = 0.1 n s), masses, stiffnesses and dampings linear in height
+    down to ``mass_top``, ``stiffness_top`` and ``damping_top`` times the base values at the top floor.
+    ``proportional``: the dampings are the base c/k times the stiffnesses instead (damping proportional to
+    stiffness)."""
     base = Building.with_period(n, 360 * TONNE, 0.1 * n, 6.2 * MEGA)
     s = np.linspace(0.0, 1.0, n) if n > 1 else np.zeros(1)
     m = base.masses * (1.0 - (1.0 - mass_top) * s)
