@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import io
+from pathlib import Path
 import re
 import struct
 import warnings
@@ -140,3 +141,12 @@ def test_cli_rejects_bad_options_before_work(tmp_path, capsys):
     assert main(["reproduce", "--quick", "--chains", "1", "--out", str(tmp_path / "o")]) == 2
     assert "--chains 1" in capsys.readouterr().err
     assert not (tmp_path / "o").exists()
+
+
+@pytest.mark.skipif(not Path("/proc/self").is_dir(), reason="no /proc here")
+def test_cli_says_the_outputs_folder_is_not_writable(capsys):
+    """--out in a folder nobody can write to (/proc, even for root): the message names that folder, exit 2."""
+    assert main(["reproduce", "--quick", "--out", "/proc/nope"]) == 2
+    err = capsys.readouterr().err
+    assert "--out /proc/nope: the folder it would be written in, /proc, is not writable" in err
+    assert "cannot create its lock file" not in err

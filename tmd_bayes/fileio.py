@@ -442,7 +442,13 @@ def _acquire(target: Path, option: str) -> None:
         try:
             fd = os.open(lock, os.O_RDWR | os.O_CREAT, 0o666)
         except OSError as e:
-            raise UsageError(f"{option} {target}: cannot create its lock file {lock} ({describe_os_error(e)})") from None
+            where = lock.parent
+            if not where.is_dir():
+                raise UsageError(f"{option} {target}: the folder it would be written in, {where}, does not exist") \
+                    from None
+            raise UsageError(f"{option} {target}: the folder it would be written in, {where}, is not writable "
+                             f"(cannot create the lock file {lock.name} there: {describe_os_error(e)}); choose an "
+                             f"output in a folder you can write to") from None
         try:
             fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except OSError:
