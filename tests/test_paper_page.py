@@ -3,7 +3,6 @@ prior bounds) but has a tail ESS below 400 is not called free of convergence war
 
 from __future__ import annotations
 
-import pytest
 
 from test_gate import body_text, paper_parts  # noqa: F401  (the fixture)
 from test_report import converged_draws, make_run
