@@ -29,7 +29,7 @@ import numpy as np
 
 from tmd_bayes.inference.likelihood import STATUS_OK, STATUS_OUT_OF_SUPPORT, Likelihood
 from tmd_bayes.inference.mh import _N_STATUS
-from tmd_bayes.inference.multi import MultiDamperError, MultiLikelihood, MultiSuiteLikelihood
+from tmd_bayes.inference.multi import MultiLikelihood, MultiSuiteLikelihood
 from tmd_bayes.inference.suite import SuiteLikelihood, pointwise_for_draws
 
 __all__ = ["PlacementLikelihood", "SuitePlacementLikelihood", "PlacementChain", "placement_likelihood",

@@ -378,7 +378,7 @@ def integrators_section(page: Page, folder: Path, wp, dpi: int) -> None:
         + (f"it needs {reach} substeps to be as accurate in peak as RK4 is at the record step. " if reach else
            f"even {subs[-1]} substeps do not make it as accurate in peak as RK4 at the record step. ")
         + "Each halving of the step divides the Newmark, central-difference and generalized-alpha errors by "
-        f"about 4 (second order) and RK4's by about 16 (fourth order), and a step of each plain loop costs "
+        "about 4 (second order) and RK4's by about 16 (fourth order), and a step of each plain loop costs "
         f"the same order of CPU time, so at equal CPU time RK4 is the most accurate method on this smooth, lightly damped, "
         f"linear problem; the structural methods earn their place elsewhere (nonlinear springs, stiff systems, "
         f"unconditional stability). Central difference is explicit and only conditionally stable: "
