@@ -379,9 +379,9 @@ def integrators_section(page: Page, folder: Path, wp, dpi: int) -> None:
            f"even {subs[-1]} substeps do not make it as accurate in peak as RK4 at the record step. ")
         + "Each halving of the step divides the Newmark, central-difference and generalized-alpha errors by "
         "about 4 (second order) and RK4's by about 16 (fourth order), and a step of each plain loop costs "
-        f"the same order of CPU time, so at equal CPU time RK4 is the most accurate method on this smooth, lightly damped, "
-        f"linear problem; the structural methods earn their place elsewhere (nonlinear springs, stiff systems, "
-        f"unconditional stability). Central difference is explicit and only conditionally stable: "
+        "the same order of CPU time, so at equal CPU time RK4 is the most accurate method on this smooth, lightly damped, "
+        "linear problem; the structural methods earn their place elsewhere (nonlinear springs, stiff systems, "
+        "unconditional stability). Central difference is explicit and only conditionally stable: "
         + (f"{hc}. " if hc else f"at {cd.h_s:g} s it is inside its limit h < 2/omega_max = {wp.cd_h_crit:.4f} s "
            f"(omega_max = {wp.omega_max:.1f} rad/s, the building's highest mode), with a margin of only "
            f"{100 * (wp.cd_h_crit / cd.h_s - 1):.0f} %; a much stiffer building or a very light damper breaks it, and "
