@@ -21,7 +21,7 @@ def _tuned(b, floors, rng, spread=0.15):
     return np.column_stack([np.full(K, md), md * w ** 2, 2 * 0.08 * md * w * rng.uniform(0.5, 1.5, K)])
 
 
-@pytest.mark.parametrize("n,k", [(10, 2), (10, 3), (10, 5), (40, 2), (40, 3)])
+@pytest.mark.parametrize("n,k", [(10, 2), (10, 3), (10, 5), (40, 2), (40, 3), (40, 5)])
 @pytest.mark.parametrize("kind", ["tuned", "random"])
 def test_rank_k_modal_path_equals_the_reference_loop(n, k, kind, elcentro):
     rng = np.random.default_rng(1000 * n + 10 * k + (kind == "random"))

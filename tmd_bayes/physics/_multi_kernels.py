@@ -372,8 +372,90 @@ def _evaluate(i, anc, cen, dl, lam, Wt, Vr, Vi, lo, hi, H, D, U, gi, md, kk, cc,
     return t + fac, ok
 
 
+#: a pole-anchored root whose start series (:func:`series_start`) leaves an estimated error below this (relative to
+#: |l_j|) starts converged: it skips the Aberth iteration and goes straight to the residues, whose verification
+#: (VERIFY_TOL) checks it like every root
+SERIES_TOL = 1e-15
+#: the series' terms must fall at least this fast (|a2 d^2| <= SERIES_RATIO |d|) for its error estimate to be
+#: trusted
+SERIES_RATIO = 0.05
+
+
 @_jit
-def solve(lam, Wt, Vr, Vi, lo, hi, H, D, U, Pt, Qv, gi, qi, pi, mf, md, kk, cc, roots, resid):
+def _symv(C, sd, k, j, gi, K, x, out):
+    """out[:K] = C_k x for the start series' coefficient C_k[a, b] = C[k, j, gi[a, b]] + sd[k, a] (a = b)."""
+    for a in range(K):
+        acc = sd[k, a] * x[a]
+        for b in range(K):
+            acc += C[k, j, gi[a, b]] * x[b]
+        out[a] = acc
+
+
+@_jit
+def series_start(j, lam, U, C, gi, md, kk, cc, A, piv, dinv, w0, v1, t1, t2, sd):
+    """The start of the root anchored at pole j from the Taylor series of f(d) = d + u^T E_r(l_j + d)^-1 u
+    (u = U[:, j]; its zeros are the roots anchored at l_j, module doc) to d^2:
+
+        E_r(l_j + d) = C0 + d C1 + d^2 C2 + ...,   f(d) = a0 + (1 + a1) d + a2 d^2 + ...,
+
+    with w0 = C0^-1 u, v1 = C0^-1 C1 w0: a0 = u^T w0, a1 = -w0^T C1 w0, a2 = w0^T C1 v1 - w0^T C2 w0 (the C_k
+    are symmetric). The G part of the C_k is the building's (``C`` (3, n, ng),
+    :func:`tmd_bayes.physics.fast_multi.start_series`), the dampers' s_a part their exact Taylor coefficients at
+    l_j. One LU of C0 and two solves, no sums over the poles.
+
+    Returns (d1, d, err): d1 = -a0 the first-order shift (the Aberth start), d the quadratic's root by Newton
+    from -a0 / (1 + a1), err an estimate of |d - root| (the next term taken geometric, |a2 d^2|^2 / |d|; inf when
+    the terms do not fall by SERIES_RATIO or C0 is singular). An estimate only: the root is verified, and given
+    its last Newton correction, where its residue is computed (:func:`solve`). ``A`` (>= K, >= K), piv, dinv,
+    w0, v1, t1, t2 (>= K) and sd (3, >= K) are scratch."""
+    K = md.size
+    mu = lam[j]
+    x = -_inv(mu)
+    for a in range(K):
+        # s_a(l_j + d) = 1/(k0 + cc d) + 1/(md (l_j + d)^2): coefficient k = (1/k0) (-cc/k0)^k + (k+1) x^k / (md l_j^2)
+        ik = _inv(cc[a] * mu + kk[a])
+        r = -cc[a] * ik
+        m2 = x * x / md[a]
+        sd[0, a] = ik + m2
+        sd[1, a] = ik * r + 2.0 * m2 * x
+        sd[2, a] = ik * r * r + 3.0 * m2 * x * x
+    for a in range(K):
+        for b in range(K):
+            A[a, b] = C[0, j, gi[a, b]]
+        A[a, a] += sd[0, a]
+    if not lu(A, K, piv, dinv):
+        return 0j, 0j, np.inf
+    for a in range(K):
+        w0[a] = U[a, j]
+    lu_solve(A, K, piv, dinv, w0)
+    _symv(C, sd, 1, j, gi, K, w0, t1)       # C1 w0
+    a0 = 0j
+    a1 = 0j
+    for a in range(K):
+        a0 += U[a, j] * w0[a]
+        a1 -= w0[a] * t1[a]
+        v1[a] = t1[a]
+    lu_solve(A, K, piv, dinv, v1)            # v1 = C0^-1 C1 w0
+    _symv(C, sd, 2, j, gi, K, w0, t2)       # C2 w0
+    a2 = 0j
+    for a in range(K):
+        a2 += t1[a] * v1[a] - w0[a] * t2[a]
+    d1 = -a0
+    b1 = 1.0 + a1
+    d = -a0 * _inv(b1)
+    for _ in range(2):
+        d = d - (a0 + d * (b1 + d * a2)) * _inv(b1 + 2.0 * d * a2)
+    e1 = _abs2(d)
+    e2 = _abs2(a2 * d * d)
+    if not (e1 < np.inf and e2 < np.inf):  # also false for nan
+        return d1, d, np.inf
+    if e2 > SERIES_RATIO * SERIES_RATIO * e1:
+        return d1, d, np.inf
+    return d1, d, (e2 / np.sqrt(e1) if e1 > 0.0 else 0.0)
+
+
+@_jit
+def solve(lam, Wt, Vr, Vi, lo, hi, H, D, U, Pt, Qv, gi, qi, pi, C, mf, md, kk, cc, roots, resid):
     """All damped eigenvalues of building + K dampers and the top floor's residues.
 
     Parameters
@@ -417,6 +499,11 @@ def solve(lam, Wt, Vr, Vi, lo, hi, H, D, U, Pt, Qv, gi, qi, pi, mf, md, kk, cc, 
     dhi = np.zeros(nr, dtype=np.int64)
     dinv0 = np.empty(K + 1, dtype=np.complex128)
     jan = np.zeros(nr, dtype=np.int64)  # a damper root's nearest pole (its sums are written around it)
+    pre = np.zeros(nr, dtype=np.bool_)  # converged from the start series (series_start)
+    z0 = np.empty(K, dtype=np.complex128)
+    t1 = np.empty(K, dtype=np.complex128)
+    t2 = np.empty(K, dtype=np.complex128)
+    sd = np.empty((3, K), dtype=np.complex128)
     # ---- the dampers' fixed-base roots, by frequency ----------------------------------------------------------
     c0 = np.empty(K, dtype=np.complex128)
     for a in range(K):
@@ -452,21 +539,14 @@ def solve(lam, Wt, Vr, Vi, lo, hi, H, D, U, Pt, Qv, gi, qi, pi, mf, md, kk, cc, 
         k += 1
         anc[i] = j
         cen[i] = lam[j]
-        # first-order shift d = -u^T E_r(l_j)^-1 u, at most half the gap to a neighbour
-        rest_sums(j, 0j, lam[j], lam, Wt, Vr, Vi, lo, hi, H, D, ng, 0, val, der, tb, direct)
-        for a in range(K):
-            for b in range(K):
-                A[a, b] = val[gi[a, b]]
-            sd, _ = sec._damper_terms(lam[j], md[a], kk[a], cc[a])
-            A[a, a] += sd
-        d1 = 0j
-        if lu(A, K, piv, dinv0):
-            for a in range(K):
-                col[a] = U[a, j]
-            lu_solve(A, K, piv, dinv0, col)
-            for a in range(K):
-                d1 -= U[a, j] * col[a]
-        dl[i] = sec.limit_shift(lam, j, d1)
+        # first-order shift d = -u^T E_r(l_j)^-1 u, at most half the gap to a neighbour; a root whose start series
+        # converges to SERIES_TOL starts there, converged (series_start)
+        d1, ds, err = series_start(j, lam, U, C, gi, md, kk, cc, A, piv, dinv0, col, z0, t1, t2, sd)
+        if err <= SERIES_TOL * np.sqrt(_abs2(lam[j])):
+            dl[i] = ds
+            pre[i] = True
+        else:
+            dl[i] = sec.limit_shift(lam, j, d1)
     # ---- local Aberth ------------------------------------------------------------------------------------
     pos = np.empty(n, dtype=np.int64)    # root index of the root anchored at pole j
     didx = np.empty(K, dtype=np.int64)   # root indices of the damper roots
@@ -480,7 +560,7 @@ def solve(lam, Wt, Vr, Vi, lo, hi, H, D, U, Pt, Qv, gi, qi, pi, mf, md, kk, cc, 
     sweeps = -1
     repairs = 0
     kroot = sec.KROOT + K
-    done = np.zeros(nr, dtype=np.bool_)
+    done = pre.copy()
     for it in range(MAXIT):
         left = 0
         for i in range(nr):
@@ -643,7 +723,10 @@ def solve(lam, Wt, Vr, Vi, lo, hi, H, D, U, Pt, Qv, gi, qi, pi, mf, md, kk, cc, 
             if attempt == VERIFY_TRIES:
                 return 0, NOT_CONVERGED, sweeps
             dl[i] = d - corr
-        roots[i] = mu
+        # the root with its last Newton correction (below VERIFY_TOL |mu|: the residue at mu stands, the root
+        # gains the correction's accuracy; a start from the series is within about 1e-13 of it, series_start)
+        dl[i] = d - corr
+        roots[i] = cen[i] + dl[i]
         resid[0, i] = (-xt) * qs * _inv(-ee)
     # ---- by frequency (the neighbour test of the modal checks) ----------------------------------------------
     for i in range(1, nr):
@@ -663,10 +746,10 @@ def solve(lam, Wt, Vr, Vi, lo, hi, H, D, U, Pt, Qv, gi, qi, pi, mf, md, kk, cc, 
 def modal_eigen(bare, extra, mf, md, kk, cc, roots, resid):
     """:func:`solve` with its failures as the FAIL_* codes of :mod:`_kernels`: (count, fail, sweeps)."""
     lam, Wt, Vr, Vi, lo, hi, H, D = bare
-    U, Pt, Qv, gi, qi, pi = extra
+    U, Pt, Qv, gi, qi, pi, C = extra
     if lam.size == 0:
         return 0, kern.FAIL_NO_BARE_MODES, 0
-    count, fl, sweeps = solve(lam, Wt, Vr, Vi, lo, hi, H, D, U, Pt, Qv, gi, qi, pi, mf, md, kk, cc, roots, resid)
+    count, fl, sweeps = solve(lam, Wt, Vr, Vi, lo, hi, H, D, U, Pt, Qv, gi, qi, pi, C, mf, md, kk, cc, roots, resid)
     if fl == NOT_CONVERGED or fl == OVERDAMPED_DAMPER:
         return 0, kern.FAIL_NOT_CONVERGED, sweeps
     if fl == IDENTITY:

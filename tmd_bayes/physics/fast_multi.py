@@ -43,8 +43,9 @@ def multi_bare(building: Building, floors0) -> tuple:
     :func:`_multi_kernels.fast_one` — bare = (lam, W.T, Wr, Wi, lo, hi, H, D) with W's rows U_p U_q for the
     distinct pairs of damper floors p <= q, then Q U_p and P U_p for each distinct damper floor (dampers on one
     floor share their rows: the sums are per floor, not per damper), Wr and Wi its real and imaginary parts,
-    and their far-field Taylor data (:func:`_secular.far_field`); extra = (U, P, Q, gi, qi, pi), U (K, n) per
-    damper and gi[a, b], qi[a], pi[a] the rows of W of dampers a, b.
+    and their far-field Taylor data (:func:`_secular.far_field`); extra = (U, P, Q, gi, qi, pi, C), U (K, n) per
+    damper and gi[a, b], qi[a], pi[a] the rows of W of dampers a, b, C the pole-anchored roots' start series
+    (:func:`start_series`).
 
     The modes are :func:`tmd_bayes.physics.fast.bare_modes`' (top floor as its damper floor, the damper floors
     as outputs): phi_i[r] / sqrt(a_i) = W[2 + r] / sqrt(W[0]) (a common sign per mode, which every product
@@ -76,7 +77,7 @@ def multi_bare(building: Building, floors0) -> tuple:
         zi = np.zeros(0, dtype=np.int64)
         bare = (z, np.ascontiguousarray(W.T), W.real.copy(), W.imag.copy(), zi, zi,
                 np.zeros((0, nw, sec.NTAY), dtype=np.complex128), np.zeros(0))
-        return bare, (np.zeros((K, 0), dtype=np.complex128), z, z, gi, qi, pi)
+        return bare, (np.zeros((K, 0), dtype=np.complex128), z, z, gi, qi, pi, np.zeros((3, 0, ng), dtype=np.complex128))
     s = np.sqrt(bm.W[0])
     Ud = bm.W[2:2 + kd] / s
     U = np.ascontiguousarray(Ud[fa])
@@ -97,7 +98,26 @@ def multi_bare(building: Building, floors0) -> tuple:
     if n <= DIRECT_FLOORS:
         D[:] = 0.0  # few far poles: summing them directly (vectorised) is cheaper than the series
     bare = (lam, np.ascontiguousarray(W.T), np.ascontiguousarray(W.real), np.ascontiguousarray(W.imag), lo, hi, H, D)
-    return bare, (U, Pt, Qv, gi, qi, pi)
+    return bare, (U, Pt, Qv, gi, qi, pi, start_series(lam, W[:ng]))
+
+
+def start_series(lam, G) -> np.ndarray:
+    """C (3, n, ng): the first 3 Taylor coefficients in d of the G rows ``G`` (ng, n) summed over all 2n poles but
+    the anchor pole l_j, at l_j + d: C[k, j, r] = (-1)^k sum' G[r, i] / (l_j - l_i)^(k+1) (the conjugate poles with
+    the conjugate weights). They do not depend on the dampers: the per-θ start of every pole-anchored root
+    (:func:`_multi_kernels.series_start`) needs no sum over the poles."""
+    n = lam.size
+    dd = lam[:, None] - lam[None, :]
+    np.fill_diagonal(dd, np.inf)  # the anchor pole's own term left out
+    t = 1.0 / dd
+    tc = 1.0 / (lam[:, None] - lam.conj()[None, :])
+    C = np.empty((3, n, G.shape[0]), dtype=np.complex128)
+    pk, pc = t.copy(), tc.copy()
+    for k in range(3):
+        C[k] = (-1) ** k * (pk @ G.T + pc @ G.conj().T)
+        pk *= t
+        pc *= tc
+    return np.ascontiguousarray(C)
 
 
 #: relative tolerance on k_d / m_d and c_d / m_d under which dampers on one floor are merged
