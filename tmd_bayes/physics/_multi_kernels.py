@@ -394,20 +394,22 @@ def _symv(C, sd, k, j, gi, K, x, out):
 @_jit
 def series_start(j, lam, U, C, gi, md, kk, cc, A, piv, dinv, w0, v1, t1, t2, sd):
     """The start of the root anchored at pole j from the Taylor series of f(d) = d + u^T E_r(l_j + d)^-1 u
-    (u = U[:, j]; its zeros are the roots anchored at l_j, module doc) to d^2:
+    (u = U[:, j]; its zeros are the roots anchored at l_j, module doc) to d^3:
 
-        E_r(l_j + d) = C0 + d C1 + d^2 C2 + ...,   f(d) = a0 + (1 + a1) d + a2 d^2 + ...,
+        E_r(l_j + d) = C0 + d C1 + d^2 C2 + d^3 C3 + ...,   f(d) = a0 + (1 + a1) d + a2 d^2 + a3 d^3 + ...,
 
-    with w0 = C0^-1 u, v1 = C0^-1 C1 w0: a0 = u^T w0, a1 = -w0^T C1 w0, a2 = w0^T C1 v1 - w0^T C2 w0 (the C_k
-    are symmetric). The G part of the C_k is the building's (``C`` (3, n, ng),
+    with w0 = C0^-1 u, v1 = C0^-1 C1 w0: a0 = u^T w0, a1 = -w0^T C1 w0, a2 = w0^T C1 v1 - w0^T C2 w0,
+    a3 = -w0^T C3 w0 + 2 v1^T C2 w0 - v1^T C1 v1 (the C_k are symmetric). The G part of the C_k is the
+    building's (``C`` (4, n, ng),
     :func:`tmd_bayes.physics.fast_multi.start_series`), the dampers' s_a part their exact Taylor coefficients at
     l_j. One LU of C0 and two solves, no sums over the poles.
 
-    Returns (d1, d, err): d1 = -a0 the first-order shift (the Aberth start), d the quadratic's root by Newton
-    from -a0 / (1 + a1), err an estimate of |d - root| (the next term taken geometric, |a2 d^2|^2 / |d|; inf when
-    the terms do not fall by SERIES_RATIO or C0 is singular). An estimate only: the root is verified, and given
-    its last Newton correction, where its residue is computed (:func:`solve`). ``A`` (>= K, >= K), piv, dinv,
-    w0, v1, t1, t2 (>= K) and sd (3, >= K) are scratch."""
+    Returns (d1, d, err): d1 = -a0 the first-order shift (the Aberth start), d the cubic's root by Newton from
+    -a0 / (1 + a1), err the size of its last term taken geometric from the first two, |a2 d^2|^2 / |d| (an upper
+    estimate of the quadratic's error, which the cubic term then removes; inf when the terms do not fall by
+    SERIES_RATIO or C0 is singular). An estimate only: the root is verified, and given its last Newton
+    correction, where its residue is computed (:func:`solve`). ``A`` (>= K, >= K), piv, dinv, w0, v1, t1, t2
+    (>= K) and sd (4, >= K) are scratch."""
     K = md.size
     mu = lam[j]
     x = -_inv(mu)
@@ -419,6 +421,7 @@ def series_start(j, lam, U, C, gi, md, kk, cc, A, piv, dinv, w0, v1, t1, t2, sd)
         sd[0, a] = ik + m2
         sd[1, a] = ik * r + 2.0 * m2 * x
         sd[2, a] = ik * r * r + 3.0 * m2 * x * x
+        sd[3, a] = ik * r * r * r + 4.0 * m2 * x * x * x
     for a in range(K):
         for b in range(K):
             A[a, b] = C[0, j, gi[a, b]]
@@ -438,13 +441,19 @@ def series_start(j, lam, U, C, gi, md, kk, cc, A, piv, dinv, w0, v1, t1, t2, sd)
     lu_solve(A, K, piv, dinv, v1)            # v1 = C0^-1 C1 w0
     _symv(C, sd, 2, j, gi, K, w0, t2)       # C2 w0
     a2 = 0j
+    a3 = 0j
     for a in range(K):
         a2 += t1[a] * v1[a] - w0[a] * t2[a]
+        a3 += 2.0 * v1[a] * t2[a]
+    _symv(C, sd, 1, j, gi, K, v1, t1)       # C1 v1
+    _symv(C, sd, 3, j, gi, K, w0, t2)       # C3 w0
+    for a in range(K):
+        a3 -= v1[a] * t1[a] + w0[a] * t2[a]
     d1 = -a0
     b1 = 1.0 + a1
     d = -a0 * _inv(b1)
-    for _ in range(2):
-        d = d - (a0 + d * (b1 + d * a2)) * _inv(b1 + 2.0 * d * a2)
+    for _ in range(3):
+        d = d - (a0 + d * (b1 + d * (a2 + d * a3))) * _inv(b1 + d * (2.0 * a2 + 3.0 * d * a3))
     e1 = _abs2(d)
     e2 = _abs2(a2 * d * d)
     if not (e1 < np.inf and e2 < np.inf):  # also false for nan
@@ -503,7 +512,7 @@ def solve(lam, Wt, Vr, Vi, lo, hi, H, D, U, Pt, Qv, gi, qi, pi, C, mf, md, kk, c
     z0 = np.empty(K, dtype=np.complex128)
     t1 = np.empty(K, dtype=np.complex128)
     t2 = np.empty(K, dtype=np.complex128)
-    sd = np.empty((3, K), dtype=np.complex128)
+    sd = np.empty((4, K), dtype=np.complex128)
     # ---- the dampers' fixed-base roots, by frequency ----------------------------------------------------------
     c0 = np.empty(K, dtype=np.complex128)
     for a in range(K):

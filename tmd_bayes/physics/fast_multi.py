@@ -77,7 +77,7 @@ def multi_bare(building: Building, floors0) -> tuple:
         zi = np.zeros(0, dtype=np.int64)
         bare = (z, np.ascontiguousarray(W.T), W.real.copy(), W.imag.copy(), zi, zi,
                 np.zeros((0, nw, sec.NTAY), dtype=np.complex128), np.zeros(0))
-        return bare, (np.zeros((K, 0), dtype=np.complex128), z, z, gi, qi, pi, np.zeros((3, 0, ng), dtype=np.complex128))
+        return bare, (np.zeros((K, 0), dtype=np.complex128), z, z, gi, qi, pi, np.zeros((4, 0, ng), dtype=np.complex128))
     s = np.sqrt(bm.W[0])
     Ud = bm.W[2:2 + kd] / s
     U = np.ascontiguousarray(Ud[fa])
@@ -102,7 +102,7 @@ def multi_bare(building: Building, floors0) -> tuple:
 
 
 def start_series(lam, G) -> np.ndarray:
-    """C (3, n, ng): the first 3 Taylor coefficients in d of the G rows ``G`` (ng, n) summed over all 2n poles but
+    """C (4, n, ng): the first 4 Taylor coefficients in d of the G rows ``G`` (ng, n) summed over all 2n poles but
     the anchor pole l_j, at l_j + d: C[k, j, r] = (-1)^k sum' G[r, i] / (l_j - l_i)^(k+1) (the conjugate poles with
     the conjugate weights). They do not depend on the dampers: the per-θ start of every pole-anchored root
     (:func:`_multi_kernels.series_start`) needs no sum over the poles."""
@@ -111,9 +111,9 @@ def start_series(lam, G) -> np.ndarray:
     np.fill_diagonal(dd, np.inf)  # the anchor pole's own term left out
     t = 1.0 / dd
     tc = 1.0 / (lam[:, None] - lam.conj()[None, :])
-    C = np.empty((3, n, G.shape[0]), dtype=np.complex128)
+    C = np.empty((4, n, G.shape[0]), dtype=np.complex128)
     pk, pc = t.copy(), tc.copy()
-    for k in range(3):
+    for k in range(4):
         C[k] = (-1) ** k * (pk @ G.T + pc @ G.conj().T)
         pk *= t
         pc *= tc
