@@ -132,11 +132,14 @@ def direct_sums(j, delta, mu, lam, Vr, Vi, lo, hi, nrows, nder, val, der, tb):
     return sn
 
 
-@_jitf
-def taylor_sums(j, delta, lam, Wt, lo, hi, H, D, nrows, nder, val, der):
+@_jitr
+def taylor_sums(j, delta, lam, Wt, lo, hi, H, D, nrows, nder, val, der, xp):
     """:func:`_secular.rest_sums` where |delta| is within the Taylor radius (the caller checks): the near poles
     directly, the far ones by their series (the same window and terms), with the weights' rows last (Wt (n, nw),
-    each pole's update of all rows one contiguous loop). Returns the near poles' sum of 1 / (mu - l_i)."""
+    each pole's update of all rows one contiguous loop). The series of a row is summed as a dot product of its
+    coefficients with the powers of x = -delta (H (2, n, nw, NTAY): their real and imaginary parts; the powers
+    x^p and p x^(p-1) first into xp (4, >= NTAY)), one reduction per row that vectorises, not a Horner chain.
+    Returns the near poles' sum of 1 / (mu - l_i)."""
     for r in range(nrows):
         val[r] = 0j
     for r in range(nder):
@@ -156,21 +159,39 @@ def taylor_sums(j, delta, lam, Wt, lo, hi, H, D, nrows, nder, val, der):
             val[r] += Wt[i, r] * t
     ad = np.sqrt(_abs2(delta))
     x = -delta
+    # one term more than the value needs, for the derivative (its tail starts at P rho^(P-1))
     P = min(sec._taylor_terms(ad / D[j] if ad > 0.0 else 0.0) + 1, sec.NTAY)
+    pr = 1.0
+    pim = 0.0
+    for p in range(P):
+        xp[0, p] = pr
+        xp[1, p] = pim
+        q = pr * x.real - pim * x.imag
+        pim = pr * x.imag + pim * x.real
+        pr = q
+    xp[2, 0] = 0.0
+    xp[3, 0] = 0.0
+    for p in range(1, P):
+        xp[2, p] = p * xp[0, p - 1]
+        xp[3, p] = p * xp[1, p - 1]
+    for r in range(nrows):
+        sr = 0.0
+        si = 0.0
+        for p in range(P):
+            a = H[0, j, r, p]
+            b = H[1, j, r, p]
+            sr += a * xp[0, p] - b * xp[1, p]
+            si += a * xp[1, p] + b * xp[0, p]
+        val[r] += complex(sr, si)
     for r in range(nder):
-        acc = H[j, r, P - 1]
-        dac = (P - 1) * H[j, r, P - 1]
-        for p in range(P - 2, 0, -1):
-            acc = acc * x + H[j, r, p]
-            dac = dac * x + p * H[j, r, p]
-        acc = acc * x + H[j, r, 0]
-        val[r] += acc
-        der[r] -= dac
-    for r in range(nder, nrows):
-        acc = H[j, r, P - 1]
-        for p in range(P - 2, -1, -1):
-            acc = acc * x + H[j, r, p]
-        val[r] += acc
+        sr = 0.0
+        si = 0.0
+        for p in range(1, P):
+            a = H[0, j, r, p]
+            b = H[1, j, r, p]
+            sr += a * xp[2, p] - b * xp[3, p]
+            si += a * xp[3, p] + b * xp[2, p]
+        der[r] -= complex(sr, si)
     return sn
 
 
@@ -180,7 +201,7 @@ def rest_sums(j, delta, mu, lam, Wt, Vr, Vi, lo, hi, H, D, nrows, nder, val, der
     poles directly and far ones by their Taylor series where |delta| is within its radius): :func:`taylor_sums`,
     else (and always with ``direct``, a low building) every pole directly, :func:`direct_sums`."""
     if not direct and np.sqrt(_abs2(delta)) <= sec.RHO_MAX * D[j]:
-        return taylor_sums(j, delta, lam, Wt, lo, hi, H, D, nrows, nder, val, der)
+        return taylor_sums(j, delta, lam, Wt, lo, hi, H, D, nrows, nder, val, der, tb)
     return direct_sums(j, delta, mu, lam, Vr, Vi, lo, hi, nrows, nder, val, der, tb)
 
 
@@ -472,7 +493,8 @@ def solve(lam, Wt, Vr, Vi, lo, hi, H, D, U, Pt, Qv, gi, qi, pi, C, mf, md, kk, c
     lam, Wt, Vr, Vi, lo, hi, H, D : the bare building's poles and far-field data (:func:`rest_sums`); the weight
         rows: the ng products U_a U_b of the distinct pairs of damper floors (row gi[a, b]), then Q U_a (row
         qi[a]) and P U_a (row pi[a]) of the distinct damper floors (dampers on one floor share their rows);
-        Wt (n, rows) complex, Vr, Vi (rows, n) its real and imaginary parts transposed.
+        Wt (n, rows) complex, Vr, Vi (rows, n) its real and imaginary parts transposed; H (2, n, rows, NTAY) real
+        the far field's Taylor coefficients, real and imaginary parts (:func:`taylor_sums`).
     U (K, n), Pt (n,), Qv (n,) : the scaled mode components (module doc).
     gi (K, K), qi (K,), pi (K,) int : the weight rows of damper (pair) a (, b).
     mf (K,) : mass of each damper's floor; md, kk, cc (K,) : the dampers, SI.
@@ -490,7 +512,7 @@ def solve(lam, Wt, Vr, Vi, lo, hi, H, D, U, Pt, Qv, gi, qi, pi, C, mf, md, kk, c
         for b in range(K):
             ng = max(ng, gi[a, b] + 1)
     nw = Wt.shape[1]
-    tb = np.empty((8, n))
+    tb = np.empty((8, max(n, sec.NTAY)))  # direct_sums' poles' terms, or taylor_sums' powers
     direct = True  # every far pole summed directly (D = 0: a low building, multi_bare)
     for j in range(n):
         direct = direct and D[j] == 0.0

@@ -43,7 +43,7 @@ def multi_bare(building: Building, floors0) -> tuple:
     :func:`_multi_kernels.fast_one` — bare = (lam, W.T, Wr, Wi, lo, hi, H, D) with W's rows U_p U_q for the
     distinct pairs of damper floors p <= q, then Q U_p and P U_p for each distinct damper floor (dampers on one
     floor share their rows: the sums are per floor, not per damper), Wr and Wi its real and imaginary parts,
-    and their far-field Taylor data (:func:`_secular.far_field`); extra = (U, P, Q, gi, qi, pi, C), U (K, n) per
+    and their far-field Taylor data (:func:`_secular.far_field`; H (2, n, nw, NTAY) its real and imaginary parts); extra = (U, P, Q, gi, qi, pi, C), U (K, n) per
     damper and gi[a, b], qi[a], pi[a] the rows of W of dampers a, b, C the pole-anchored roots' start series
     (:func:`start_series`).
 
@@ -76,7 +76,7 @@ def multi_bare(building: Building, floors0) -> tuple:
         z = np.zeros(0, dtype=np.complex128)
         zi = np.zeros(0, dtype=np.int64)
         bare = (z, np.ascontiguousarray(W.T), W.real.copy(), W.imag.copy(), zi, zi,
-                np.zeros((0, nw, sec.NTAY), dtype=np.complex128), np.zeros(0))
+                np.zeros((2, 0, nw, sec.NTAY)), np.zeros(0))
         return bare, (np.zeros((K, 0), dtype=np.complex128), z, z, gi, qi, pi, np.zeros((4, 0, ng), dtype=np.complex128))
     s = np.sqrt(bm.W[0])
     Ud = bm.W[2:2 + kd] / s
@@ -97,7 +97,8 @@ def multi_bare(building: Building, floors0) -> tuple:
     sec.far_field(lam, W, lo, hi, H, D)
     if n <= DIRECT_FLOORS:
         D[:] = 0.0  # few far poles: summing them directly (vectorised) is cheaper than the series
-    bare = (lam, np.ascontiguousarray(W.T), np.ascontiguousarray(W.real), np.ascontiguousarray(W.imag), lo, hi, H, D)
+    Hs = np.ascontiguousarray(np.stack([H.real, H.imag]))  # real and imaginary parts (_multi_kernels.taylor_sums)
+    bare = (lam, np.ascontiguousarray(W.T), np.ascontiguousarray(W.real), np.ascontiguousarray(W.imag), lo, hi, Hs, D)
     return bare, (U, Pt, Qv, gi, qi, pi, start_series(lam, W[:ng]))
 
 
