@@ -89,28 +89,59 @@ def direct_sums(j, delta, mu, lam, Vr, Vi, lo, hi, nrows, nder, val, der, tb):
     weights, each row one reduction over the poles (weights Vr + i Vi (nw, n); the poles' terms first into tb
     (8, >= n)), so that it vectorises. Returns the near poles' sum of 1 / (mu - l_i) (window lo[j]..hi[j])."""
     n = lam.size
-    sn = 0j
     l0 = lo[j]
     l1 = hi[j]
+    # the poles' reciprocals in real arithmetic, without branches (it vectorises); _inv's care with extreme
+    # magnitudes only where some |z|^2 leaves [1e-290, 1e290] (never for a building's poles)
+    ljr = lam[j].real + delta.real
+    lji = lam[j].imag + delta.imag
+    qmin = np.inf
+    qmax = 0.0
     for i in range(n):
-        if i == j:
-            tb[0, i] = 0.0
-            tb[1, i] = 0.0
-            tb[2, i] = 0.0
-            tb[3, i] = 0.0
-        else:
-            t = _inv((lam[j] - lam[i]) + delta)
-            if l0 <= i <= l1:
-                sn += t
-            tb[0, i] = t.real
-            tb[1, i] = t.imag
-            tb[2, i] = t.imag * t.imag - t.real * t.real  # -t^2
-            tb[3, i] = -2.0 * t.real * t.imag
-        t = _inv(mu - lam[i].conjugate())
-        tb[4, i] = t.real
-        tb[5, i] = t.imag
-        tb[6, i] = t.imag * t.imag - t.real * t.real
-        tb[7, i] = -2.0 * t.real * t.imag
+        ar = (lam[j].real - lam[i].real) + delta.real
+        ai = (lam[j].imag - lam[i].imag) + delta.imag
+        q = ar * ar + ai * ai
+        q = q if i != j else 1.0
+        r = 1.0 / q
+        tr = ar * r
+        ti = -ai * r
+        tb[0, i] = tr
+        tb[1, i] = ti
+        tb[2, i] = ti * ti - tr * tr  # -t^2
+        tb[3, i] = -2.0 * tr * ti
+        br = ljr - lam[i].real
+        bi = lji + lam[i].imag
+        q2 = br * br + bi * bi
+        r2 = 1.0 / q2
+        ur = br * r2
+        ui = -bi * r2
+        tb[4, i] = ur
+        tb[5, i] = ui
+        tb[6, i] = ui * ui - ur * ur
+        tb[7, i] = -2.0 * ur * ui
+        qmin = min(qmin, min(q, q2))
+        qmax = max(qmax, max(q, q2))
+    tb[0, j] = 0.0
+    tb[1, j] = 0.0
+    tb[2, j] = 0.0
+    tb[3, j] = 0.0
+    if not (qmin > 1e-290 and qmax < 1e290):
+        for i in range(n):
+            if i != j:
+                t = _inv((lam[j] - lam[i]) + delta)
+                tb[0, i] = t.real
+                tb[1, i] = t.imag
+                tb[2, i] = t.imag * t.imag - t.real * t.real
+                tb[3, i] = -2.0 * t.real * t.imag
+            t = _inv(mu - lam[i].conjugate())
+            tb[4, i] = t.real
+            tb[5, i] = t.imag
+            tb[6, i] = t.imag * t.imag - t.real * t.real
+            tb[7, i] = -2.0 * t.real * t.imag
+    sn = 0j
+    for i in range(l0, l1 + 1):
+        if i != j:
+            sn += complex(tb[0, i], tb[1, i])
     for r in range(nrows):
         vr = 0.0
         vi = 0.0
