@@ -435,11 +435,11 @@ SERIES_RATIO = 0.05
 
 @_jit
 def _symv(C, sd, k, j, gi, K, x, out):
-    """out[:K] = C_k x for the start series' coefficient C_k[a, b] = C[k, j, gi[a, b]] + sd[k, a] (a = b)."""
+    """out[:K] = C_k x for the start series' coefficient C_k[a, b] = C[k, j, a, b] + sd[k, a] (a = b)."""
     for a in range(K):
         acc = sd[k, a] * x[a]
         for b in range(K):
-            acc += C[k, j, gi[a, b]] * x[b]
+            acc += C[k, j, a, b] * x[b]
         out[a] = acc
 
 
@@ -476,7 +476,7 @@ def series_start(j, lam, U, C, gi, md, kk, cc, A, piv, dinv, w0, v1, t1, t2, sd)
         sd[3, a] = ik * r * r * r + 4.0 * m2 * x * x * x
     for a in range(K):
         for b in range(K):
-            A[a, b] = C[0, j, gi[a, b]]
+            A[a, b] = C[0, j, a, b]
         A[a, a] += sd[0, a]
     if not lu(A, K, piv, dinv):
         return 0j, 0j, np.inf
@@ -504,7 +504,7 @@ def series_start(j, lam, U, C, gi, md, kk, cc, A, piv, dinv, w0, v1, t1, t2, sd)
     d1 = -a0
     b1 = 1.0 + a1
     d = -a0 * _inv(b1)
-    for _ in range(3):
+    for _ in range(2):  # from an error ~ a2 d^2: two Newton steps reach rounding
         d = d - (a0 + d * (b1 + d * (a2 + d * a3))) * _inv(b1 + d * (2.0 * a2 + 3.0 * d * a3))
     e1 = _abs2(d)
     e2 = _abs2(a2 * d * d)
