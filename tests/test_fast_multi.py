@@ -193,3 +193,34 @@ def test_a_merge_leaving_several_dampers_runs_the_rank_k_path(elcentro):
     th2 = th.copy()
     th2[2, 1] *= 1.001
     assert fm.merged(th2) is None
+
+
+@pytest.mark.parametrize("n", [10, 40])
+def test_start_series_roots_are_the_state_matrix_eigenvalues(n):
+    # the pole-anchored starts that skip the Aberth iteration (series error estimate below SERIES_TOL |l_j|):
+    # each is an eigenvalue of the independently assembled state matrix, and most poles are started that way
+    from tmd_bayes.physics import _multi_kernels as mk
+
+    rng = np.random.default_rng(50 + n)
+    b = Building.with_period(n, 360e3, 0.1 * n, 6.2e6)
+    floors = tuple(int(f) for f in rng.choice(np.arange(1, n + 1), 5, replace=False))
+    th = _tuned(b, floors, rng)
+    from tmd_bayes.physics.fast_multi import multi_bare
+
+    bare, extra = multi_bare(b, tuple(f - 1 for f in floors))
+    lam = bare[0]
+    U, _, _, gi, _, _, C = extra
+    md, kk, cc = (np.ascontiguousarray(th[:, i]) for i in range(3))
+    A, _ = state_space(*independent_matrices(b, tuple(TMD(*t, floor=f) for t, f in zip(th, floors))))
+    ev = np.linalg.eigvals(A)
+    ev = ev[ev.imag > 0]
+    K = 5
+    scratch = [np.empty((K + 1, K + 1), complex), np.empty(K + 1, np.int64)] + \
+        [np.empty(K + 1, complex) for _ in range(5)] + [np.empty((4, K), complex)]
+    started = 0
+    for j in range(n):
+        d1, d, err = mk.series_start(j, lam, U, C, gi, md, kk, cc, *scratch)
+        if err <= mk.SERIES_TOL * abs(lam[j]):
+            started += 1
+            assert np.min(np.abs(ev - (lam[j] + d))) < 1e-12 * abs(lam[j])
+    assert started >= n // 2
