@@ -89,28 +89,59 @@ def direct_sums(j, delta, mu, lam, Vr, Vi, lo, hi, nrows, nder, val, der, tb):
     weights, each row one reduction over the poles (weights Vr + i Vi (nw, n); the poles' terms first into tb
     (8, >= n)), so that it vectorises. Returns the near poles' sum of 1 / (mu - l_i) (window lo[j]..hi[j])."""
     n = lam.size
-    sn = 0j
     l0 = lo[j]
     l1 = hi[j]
+    # the poles' reciprocals in real arithmetic, without branches (it vectorises); _inv's care with extreme
+    # magnitudes only where some |z|^2 leaves [1e-290, 1e290] (never for a building's poles)
+    ljr = lam[j].real + delta.real
+    lji = lam[j].imag + delta.imag
+    qmin = np.inf
+    qmax = 0.0
     for i in range(n):
-        if i == j:
-            tb[0, i] = 0.0
-            tb[1, i] = 0.0
-            tb[2, i] = 0.0
-            tb[3, i] = 0.0
-        else:
-            t = _inv((lam[j] - lam[i]) + delta)
-            if l0 <= i <= l1:
-                sn += t
-            tb[0, i] = t.real
-            tb[1, i] = t.imag
-            tb[2, i] = t.imag * t.imag - t.real * t.real  # -t^2
-            tb[3, i] = -2.0 * t.real * t.imag
-        t = _inv(mu - lam[i].conjugate())
-        tb[4, i] = t.real
-        tb[5, i] = t.imag
-        tb[6, i] = t.imag * t.imag - t.real * t.real
-        tb[7, i] = -2.0 * t.real * t.imag
+        ar = (lam[j].real - lam[i].real) + delta.real
+        ai = (lam[j].imag - lam[i].imag) + delta.imag
+        q = ar * ar + ai * ai
+        q = q if i != j else 1.0
+        r = 1.0 / q
+        tr = ar * r
+        ti = -ai * r
+        tb[0, i] = tr
+        tb[1, i] = ti
+        tb[2, i] = ti * ti - tr * tr  # -t^2
+        tb[3, i] = -2.0 * tr * ti
+        br = ljr - lam[i].real
+        bi = lji + lam[i].imag
+        q2 = br * br + bi * bi
+        r2 = 1.0 / q2
+        ur = br * r2
+        ui = -bi * r2
+        tb[4, i] = ur
+        tb[5, i] = ui
+        tb[6, i] = ui * ui - ur * ur
+        tb[7, i] = -2.0 * ur * ui
+        qmin = min(qmin, min(q, q2))
+        qmax = max(qmax, max(q, q2))
+    tb[0, j] = 0.0
+    tb[1, j] = 0.0
+    tb[2, j] = 0.0
+    tb[3, j] = 0.0
+    if not (qmin > 1e-290 and qmax < 1e290):
+        for i in range(n):
+            if i != j:
+                t = _inv((lam[j] - lam[i]) + delta)
+                tb[0, i] = t.real
+                tb[1, i] = t.imag
+                tb[2, i] = t.imag * t.imag - t.real * t.real
+                tb[3, i] = -2.0 * t.real * t.imag
+            t = _inv(mu - lam[i].conjugate())
+            tb[4, i] = t.real
+            tb[5, i] = t.imag
+            tb[6, i] = t.imag * t.imag - t.real * t.real
+            tb[7, i] = -2.0 * t.real * t.imag
+    sn = 0j
+    for i in range(l0, l1 + 1):
+        if i != j:
+            sn += complex(tb[0, i], tb[1, i])
     for r in range(nrows):
         vr = 0.0
         vi = 0.0
@@ -132,11 +163,14 @@ def direct_sums(j, delta, mu, lam, Vr, Vi, lo, hi, nrows, nder, val, der, tb):
     return sn
 
 
-@_jitf
-def taylor_sums(j, delta, lam, Wt, lo, hi, H, D, nrows, nder, val, der):
+@_jitr
+def taylor_sums(j, delta, lam, Wt, lo, hi, H, D, nrows, nder, val, der, xp):
     """:func:`_secular.rest_sums` where |delta| is within the Taylor radius (the caller checks): the near poles
     directly, the far ones by their series (the same window and terms), with the weights' rows last (Wt (n, nw),
-    each pole's update of all rows one contiguous loop). Returns the near poles' sum of 1 / (mu - l_i)."""
+    each pole's update of all rows one contiguous loop). The series of a row is summed as a dot product of its
+    coefficients with the powers of x = -delta (H (2, n, nw, NTAY): their real and imaginary parts; the powers
+    x^p and p x^(p-1) first into xp (4, >= NTAY)), one reduction per row that vectorises, not a Horner chain.
+    Returns the near poles' sum of 1 / (mu - l_i)."""
     for r in range(nrows):
         val[r] = 0j
     for r in range(nder):
@@ -156,21 +190,39 @@ def taylor_sums(j, delta, lam, Wt, lo, hi, H, D, nrows, nder, val, der):
             val[r] += Wt[i, r] * t
     ad = np.sqrt(_abs2(delta))
     x = -delta
+    # one term more than the value needs, for the derivative (its tail starts at P rho^(P-1))
     P = min(sec._taylor_terms(ad / D[j] if ad > 0.0 else 0.0) + 1, sec.NTAY)
+    pr = 1.0
+    pim = 0.0
+    for p in range(P):
+        xp[0, p] = pr
+        xp[1, p] = pim
+        q = pr * x.real - pim * x.imag
+        pim = pr * x.imag + pim * x.real
+        pr = q
+    xp[2, 0] = 0.0
+    xp[3, 0] = 0.0
+    for p in range(1, P):
+        xp[2, p] = p * xp[0, p - 1]
+        xp[3, p] = p * xp[1, p - 1]
+    for r in range(nrows):
+        sr = 0.0
+        si = 0.0
+        for p in range(P):
+            a = H[0, j, r, p]
+            b = H[1, j, r, p]
+            sr += a * xp[0, p] - b * xp[1, p]
+            si += a * xp[1, p] + b * xp[0, p]
+        val[r] += complex(sr, si)
     for r in range(nder):
-        acc = H[j, r, P - 1]
-        dac = (P - 1) * H[j, r, P - 1]
-        for p in range(P - 2, 0, -1):
-            acc = acc * x + H[j, r, p]
-            dac = dac * x + p * H[j, r, p]
-        acc = acc * x + H[j, r, 0]
-        val[r] += acc
-        der[r] -= dac
-    for r in range(nder, nrows):
-        acc = H[j, r, P - 1]
-        for p in range(P - 2, -1, -1):
-            acc = acc * x + H[j, r, p]
-        val[r] += acc
+        sr = 0.0
+        si = 0.0
+        for p in range(1, P):
+            a = H[0, j, r, p]
+            b = H[1, j, r, p]
+            sr += a * xp[2, p] - b * xp[3, p]
+            si += a * xp[3, p] + b * xp[2, p]
+        der[r] -= complex(sr, si)
     return sn
 
 
@@ -180,7 +232,7 @@ def rest_sums(j, delta, mu, lam, Wt, Vr, Vi, lo, hi, H, D, nrows, nder, val, der
     poles directly and far ones by their Taylor series where |delta| is within its radius): :func:`taylor_sums`,
     else (and always with ``direct``, a low building) every pole directly, :func:`direct_sums`."""
     if not direct and np.sqrt(_abs2(delta)) <= sec.RHO_MAX * D[j]:
-        return taylor_sums(j, delta, lam, Wt, lo, hi, H, D, nrows, nder, val, der)
+        return taylor_sums(j, delta, lam, Wt, lo, hi, H, D, nrows, nder, val, der, tb)
     return direct_sums(j, delta, mu, lam, Vr, Vi, lo, hi, nrows, nder, val, der, tb)
 
 
@@ -372,8 +424,99 @@ def _evaluate(i, anc, cen, dl, lam, Wt, Vr, Vi, lo, hi, H, D, U, gi, md, kk, cc,
     return t + fac, ok
 
 
+#: a pole-anchored root whose start series (:func:`series_start`) leaves an estimated error below this (relative to
+#: |l_j|) starts converged: it skips the Aberth iteration and goes straight to the residues, whose verification
+#: (VERIFY_TOL) checks it like every root
+SERIES_TOL = 1e-15
+#: the series' terms must fall at least this fast (|a2 d^2| <= SERIES_RATIO |d|) for its error estimate to be
+#: trusted
+SERIES_RATIO = 0.05
+
+
 @_jit
-def solve(lam, Wt, Vr, Vi, lo, hi, H, D, U, Pt, Qv, gi, qi, pi, mf, md, kk, cc, roots, resid):
+def _symv(C, sd, k, j, gi, K, x, out):
+    """out[:K] = C_k x for the start series' coefficient C_k[a, b] = C[k, j, a, b] + sd[k, a] (a = b)."""
+    for a in range(K):
+        acc = sd[k, a] * x[a]
+        for b in range(K):
+            acc += C[k, j, a, b] * x[b]
+        out[a] = acc
+
+
+@_jit
+def series_start(j, lam, U, C, gi, md, kk, cc, A, piv, dinv, w0, v1, t1, t2, sd):
+    """The start of the root anchored at pole j from the Taylor series of f(d) = d + u^T E_r(l_j + d)^-1 u
+    (u = U[:, j]; its zeros are the roots anchored at l_j, module doc) to d^3:
+
+        E_r(l_j + d) = C0 + d C1 + d^2 C2 + d^3 C3 + ...,   f(d) = a0 + (1 + a1) d + a2 d^2 + a3 d^3 + ...,
+
+    with w0 = C0^-1 u, v1 = C0^-1 C1 w0: a0 = u^T w0, a1 = -w0^T C1 w0, a2 = w0^T C1 v1 - w0^T C2 w0,
+    a3 = -w0^T C3 w0 + 2 v1^T C2 w0 - v1^T C1 v1 (the C_k are symmetric). The G part of the C_k is the
+    building's (``C`` (4, n, ng),
+    :func:`tmd_bayes.physics.fast_multi.start_series`), the dampers' s_a part their exact Taylor coefficients at
+    l_j. One LU of C0 and two solves, no sums over the poles.
+
+    Returns (d1, d, err): d1 = -a0 the first-order shift (the Aberth start), d the cubic's root by Newton from
+    -a0 / (1 + a1), err the size of its last term taken geometric from the first two, |a2 d^2|^2 / |d| (an upper
+    estimate of the quadratic's error, which the cubic term then removes; inf when the terms do not fall by
+    SERIES_RATIO or C0 is singular). An estimate only: the root is verified, and given its last Newton
+    correction, where its residue is computed (:func:`solve`). ``A`` (>= K, >= K), piv, dinv, w0, v1, t1, t2
+    (>= K) and sd (4, >= K) are scratch."""
+    K = md.size
+    mu = lam[j]
+    x = -_inv(mu)
+    for a in range(K):
+        # s_a(l_j + d) = 1/(k0 + cc d) + 1/(md (l_j + d)^2): coefficient k = (1/k0) (-cc/k0)^k + (k+1) x^k / (md l_j^2)
+        ik = _inv(cc[a] * mu + kk[a])
+        r = -cc[a] * ik
+        m2 = x * x / md[a]
+        sd[0, a] = ik + m2
+        sd[1, a] = ik * r + 2.0 * m2 * x
+        sd[2, a] = ik * r * r + 3.0 * m2 * x * x
+        sd[3, a] = ik * r * r * r + 4.0 * m2 * x * x * x
+    for a in range(K):
+        for b in range(K):
+            A[a, b] = C[0, j, a, b]
+        A[a, a] += sd[0, a]
+    if not lu(A, K, piv, dinv):
+        return 0j, 0j, np.inf
+    for a in range(K):
+        w0[a] = U[a, j]
+    lu_solve(A, K, piv, dinv, w0)
+    _symv(C, sd, 1, j, gi, K, w0, t1)       # C1 w0
+    a0 = 0j
+    a1 = 0j
+    for a in range(K):
+        a0 += U[a, j] * w0[a]
+        a1 -= w0[a] * t1[a]
+        v1[a] = t1[a]
+    lu_solve(A, K, piv, dinv, v1)            # v1 = C0^-1 C1 w0
+    _symv(C, sd, 2, j, gi, K, w0, t2)       # C2 w0
+    a2 = 0j
+    a3 = 0j
+    for a in range(K):
+        a2 += t1[a] * v1[a] - w0[a] * t2[a]
+        a3 += 2.0 * v1[a] * t2[a]
+    _symv(C, sd, 1, j, gi, K, v1, t1)       # C1 v1
+    _symv(C, sd, 3, j, gi, K, w0, t2)       # C3 w0
+    for a in range(K):
+        a3 -= v1[a] * t1[a] + w0[a] * t2[a]
+    d1 = -a0
+    b1 = 1.0 + a1
+    d = -a0 * _inv(b1)
+    for _ in range(2):  # from an error ~ a2 d^2: two Newton steps reach rounding
+        d = d - (a0 + d * (b1 + d * (a2 + d * a3))) * _inv(b1 + d * (2.0 * a2 + 3.0 * d * a3))
+    e1 = _abs2(d)
+    e2 = _abs2(a2 * d * d)
+    if not (e1 < np.inf and e2 < np.inf):  # also false for nan
+        return d1, d, np.inf
+    if e2 > SERIES_RATIO * SERIES_RATIO * e1:
+        return d1, d, np.inf
+    return d1, d, (e2 / np.sqrt(e1) if e1 > 0.0 else 0.0)
+
+
+@_jit
+def solve(lam, Wt, Vr, Vi, lo, hi, H, D, U, Pt, Qv, gi, qi, pi, C, mf, md, kk, cc, roots, resid):
     """All damped eigenvalues of building + K dampers and the top floor's residues.
 
     Parameters
@@ -381,7 +524,8 @@ def solve(lam, Wt, Vr, Vi, lo, hi, H, D, U, Pt, Qv, gi, qi, pi, mf, md, kk, cc, 
     lam, Wt, Vr, Vi, lo, hi, H, D : the bare building's poles and far-field data (:func:`rest_sums`); the weight
         rows: the ng products U_a U_b of the distinct pairs of damper floors (row gi[a, b]), then Q U_a (row
         qi[a]) and P U_a (row pi[a]) of the distinct damper floors (dampers on one floor share their rows);
-        Wt (n, rows) complex, Vr, Vi (rows, n) its real and imaginary parts transposed.
+        Wt (n, rows) complex, Vr, Vi (rows, n) its real and imaginary parts transposed; H (2, n, rows, NTAY) real
+        the far field's Taylor coefficients, real and imaginary parts (:func:`taylor_sums`).
     U (K, n), Pt (n,), Qv (n,) : the scaled mode components (module doc).
     gi (K, K), qi (K,), pi (K,) int : the weight rows of damper (pair) a (, b).
     mf (K,) : mass of each damper's floor; md, kk, cc (K,) : the dampers, SI.
@@ -399,7 +543,7 @@ def solve(lam, Wt, Vr, Vi, lo, hi, H, D, U, Pt, Qv, gi, qi, pi, mf, md, kk, cc, 
         for b in range(K):
             ng = max(ng, gi[a, b] + 1)
     nw = Wt.shape[1]
-    tb = np.empty((8, n))
+    tb = np.empty((8, max(n, sec.NTAY)))  # direct_sums' poles' terms, or taylor_sums' powers
     direct = True  # every far pole summed directly (D = 0: a low building, multi_bare)
     for j in range(n):
         direct = direct and D[j] == 0.0
@@ -417,6 +561,11 @@ def solve(lam, Wt, Vr, Vi, lo, hi, H, D, U, Pt, Qv, gi, qi, pi, mf, md, kk, cc, 
     dhi = np.zeros(nr, dtype=np.int64)
     dinv0 = np.empty(K + 1, dtype=np.complex128)
     jan = np.zeros(nr, dtype=np.int64)  # a damper root's nearest pole (its sums are written around it)
+    pre = np.zeros(nr, dtype=np.bool_)  # converged from the start series (series_start)
+    z0 = np.empty(K, dtype=np.complex128)
+    t1 = np.empty(K, dtype=np.complex128)
+    t2 = np.empty(K, dtype=np.complex128)
+    sd = np.empty((4, K), dtype=np.complex128)
     # ---- the dampers' fixed-base roots, by frequency ----------------------------------------------------------
     c0 = np.empty(K, dtype=np.complex128)
     for a in range(K):
@@ -452,21 +601,14 @@ def solve(lam, Wt, Vr, Vi, lo, hi, H, D, U, Pt, Qv, gi, qi, pi, mf, md, kk, cc, 
         k += 1
         anc[i] = j
         cen[i] = lam[j]
-        # first-order shift d = -u^T E_r(l_j)^-1 u, at most half the gap to a neighbour
-        rest_sums(j, 0j, lam[j], lam, Wt, Vr, Vi, lo, hi, H, D, ng, 0, val, der, tb, direct)
-        for a in range(K):
-            for b in range(K):
-                A[a, b] = val[gi[a, b]]
-            sd, _ = sec._damper_terms(lam[j], md[a], kk[a], cc[a])
-            A[a, a] += sd
-        d1 = 0j
-        if lu(A, K, piv, dinv0):
-            for a in range(K):
-                col[a] = U[a, j]
-            lu_solve(A, K, piv, dinv0, col)
-            for a in range(K):
-                d1 -= U[a, j] * col[a]
-        dl[i] = sec.limit_shift(lam, j, d1)
+        # first-order shift d = -u^T E_r(l_j)^-1 u, at most half the gap to a neighbour; a root whose start series
+        # converges to SERIES_TOL starts there, converged (series_start)
+        d1, ds, err = series_start(j, lam, U, C, gi, md, kk, cc, A, piv, dinv0, col, z0, t1, t2, sd)
+        if err <= SERIES_TOL * np.sqrt(_abs2(lam[j])):
+            dl[i] = ds
+            pre[i] = True
+        else:
+            dl[i] = sec.limit_shift(lam, j, d1)
     # ---- local Aberth ------------------------------------------------------------------------------------
     pos = np.empty(n, dtype=np.int64)    # root index of the root anchored at pole j
     didx = np.empty(K, dtype=np.int64)   # root indices of the damper roots
@@ -480,7 +622,7 @@ def solve(lam, Wt, Vr, Vi, lo, hi, H, D, U, Pt, Qv, gi, qi, pi, mf, md, kk, cc, 
     sweeps = -1
     repairs = 0
     kroot = sec.KROOT + K
-    done = np.zeros(nr, dtype=np.bool_)
+    done = pre.copy()
     for it in range(MAXIT):
         left = 0
         for i in range(nr):
@@ -643,7 +785,10 @@ def solve(lam, Wt, Vr, Vi, lo, hi, H, D, U, Pt, Qv, gi, qi, pi, mf, md, kk, cc, 
             if attempt == VERIFY_TRIES:
                 return 0, NOT_CONVERGED, sweeps
             dl[i] = d - corr
-        roots[i] = mu
+        # the root with its last Newton correction (below VERIFY_TOL |mu|: the residue at mu stands, the root
+        # gains the correction's accuracy; a start from the series is within about 1e-13 of it, series_start)
+        dl[i] = d - corr
+        roots[i] = cen[i] + dl[i]
         resid[0, i] = (-xt) * qs * _inv(-ee)
     # ---- by frequency (the neighbour test of the modal checks) ----------------------------------------------
     for i in range(1, nr):
@@ -663,10 +808,10 @@ def solve(lam, Wt, Vr, Vi, lo, hi, H, D, U, Pt, Qv, gi, qi, pi, mf, md, kk, cc, 
 def modal_eigen(bare, extra, mf, md, kk, cc, roots, resid):
     """:func:`solve` with its failures as the FAIL_* codes of :mod:`_kernels`: (count, fail, sweeps)."""
     lam, Wt, Vr, Vi, lo, hi, H, D = bare
-    U, Pt, Qv, gi, qi, pi = extra
+    U, Pt, Qv, gi, qi, pi, C = extra
     if lam.size == 0:
         return 0, kern.FAIL_NO_BARE_MODES, 0
-    count, fl, sweeps = solve(lam, Wt, Vr, Vi, lo, hi, H, D, U, Pt, Qv, gi, qi, pi, mf, md, kk, cc, roots, resid)
+    count, fl, sweeps = solve(lam, Wt, Vr, Vi, lo, hi, H, D, U, Pt, Qv, gi, qi, pi, C, mf, md, kk, cc, roots, resid)
     if fl == NOT_CONVERGED or fl == OVERDAMPED_DAMPER:
         return 0, kern.FAIL_NOT_CONVERGED, sweeps
     if fl == IDENTITY:
