@@ -250,6 +250,7 @@ def test_k_damper_stability_bound_is_an_upper_bound(elcentro):
             assert bound == stab.rk4_bound(bld, int(f[0]), md[0], kk[0], cc[0], 0.02, 1)
     assert 20 <= certified <= 130  # both outcomes occur
 
+
 @pytest.mark.parametrize("n", [10, 40])
 def test_start_series_roots_are_the_state_matrix_eigenvalues(n):
     # the pole-anchored starts that skip the Aberth iteration (series error estimate below SERIES_TOL |l_j|):
