@@ -328,7 +328,7 @@ def modal_grad(bare, mf, md, kk, cc, hs, U, off, substeps, factors, tol, grad, s
         N = u.size
         y = np.empty(N)
         _kern.modal_coef(lam, resid, count, 0, hs[r], substeps, coef)
-        s = _kern.modal_run(coef, count, u, y, True)
+        s = _kern.modal_run(coef, count, u, y, np.bool_(True))  # not a literal: the fast path's compiled signature
         ss[r] = s
         if not np.isfinite(s):
             return _kern.FAIL_NONE

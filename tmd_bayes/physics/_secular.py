@@ -312,7 +312,10 @@ def solve(lam, W, lo, hi, H, D, mf, md, kk, cc, mode, c0, anc, cen, dl, roots, r
         ins = 0
         while ins < n and lam[ins].imag < c0.imag:
             ins += 1
-    k = 0
+    # ints typed int64 from the start (np.int64, not a bare literal): numba compiles a callee once per argument
+    # type, and a literal such as 0 or 1 is a type of its own (Literal[int]), so one compile for every signature
+    k = np.int64(0)
+    one = np.int64(1)
     for i in range(nr):
         if dcomplex and i == ins:
             anc[i] = -1
@@ -324,17 +327,17 @@ def solve(lam, W, lo, hi, H, D, mf, md, kk, cc, mode, c0, anc, cen, dl, roots, r
         anc[i] = j
         cen[i] = lam[j]
         # first-order shift: F = w_j / delta + F_rest(l_j) = 0, limited to half the gap to a neighbour
-        _rest_sums(j, 0j, lam[j], lam, W, lo, hi, H, D, 1, val, der)
+        _rest_sums(j, 0j, lam[j], lam, W, lo, hi, H, D, one, val, der)
         f0, _ = _damper_terms(lam[j], md, kk, cc)
         dl[i] = limit_shift(lam, j, -W[0, j] * _inv(val[0] + f0))
     # near windows of the damper root (poles by frequency)
-    jd = _nearest_pole(lam, c0) if dcomplex else 0
+    jd = _nearest_pole(lam, c0) if dcomplex else np.int64(0)
     dlo = max(0, jd - KWIN)
     dhi = min(n - 1, jd + KWIN)
     if dcomplex:
         # the pole nearest the damper and the damper root split like a 2x2 problem (a tuned damper):
         # F ~ w/x + D'(c0) (x + l - c0) + G = 0 with x = mu - l, D = 1/k + 1/(md mu^2) vanishing at c0
-        _rest_sums(jd, 0j, lam[jd], lam, W, lo, hi, H, D, 1, val, der)
+        _rest_sums(jd, 0j, lam[jd], lam, W, lo, hi, H, D, one, val, der)
         _, dp = _damper_terms(c0, md, kk, cc)
         qa = dp
         qb = dp * (lam[jd] - c0) + val[0]
@@ -367,7 +370,7 @@ def solve(lam, W, lo, hi, H, D, mf, md, kk, cc, mode, c0, anc, cen, dl, roots, r
             fd, fdp = _damper_terms(mu, md, kk, cc)
             j = anc[i]
             if j >= 0:
-                _rest_sums(j, d, mu, lam, W, lo, hi, H, D, 1, val, der)
+                _rest_sums(j, d, mu, lam, W, lo, hi, H, D, one, val, der)
                 Fr = val[0] + fd
                 Frp = der[0] + fdp
                 # correction 1 / (F'/F + 1/delta + S) written as den / (num + den S): no cancellation in
@@ -376,7 +379,7 @@ def solve(lam, W, lo, hi, H, D, mf, md, kk, cc, mode, c0, anc, cen, dl, roots, r
                 den = W[0, j] + Fr * d
                 S = der[1]  # sum over the near poles q != j of 1 / (mu - l_q), from _rest_sums
             else:
-                _all_sums(mu, lam, W, 1, val, der)
+                _all_sums(mu, lam, W, one, val, der)
                 num = der[0] + fdp
                 den = val[0] + fd
                 S = 0j
@@ -440,7 +443,7 @@ def solve(lam, W, lo, hi, H, D, mf, md, kk, cc, mode, c0, anc, cen, dl, roots, r
             for it2 in range(MAXIT):
                 mu = complex(x, 0.0)
                 fd, fdp = _damper_terms(mu, md, kk, cc)
-                _all_sums(mu, lam, W, 1, val, der)
+                _all_sums(mu, lam, W, one, val, der)
                 L = (der[0] + fdp) * _inv(val[0] + fd) - _inv(mu - xo)
                 corr = _inv(L).real
                 if not np.isfinite(corr):
