@@ -57,7 +57,7 @@ from tmd_bayes.physics.records import GroundMotion
 from tmd_bayes.physics.structure import TMD, Building, assemble, state_space, top_index
 from tmd_bayes.procs import per_process, single_threaded_linalg
 
-__all__ = ["FastModel", "warm_up", "FastStats", "FastSuite", "dense_run", "FAIL_NAMES", "building_arrays", "bare_modes", "BareModes",
+__all__ = ["FastModel", "warm_up", "warm_up_fallbacks", "tiny_system", "FastStats", "FastSuite", "dense_run", "FAIL_NAMES", "building_arrays", "bare_modes", "BareModes",
            "balanced_groups", "classical_modes", "compute_threads", "available_cores", "THREADS_ENV"]
 
 FAIL_NAMES = kern.FAIL_NAMES
@@ -324,14 +324,50 @@ def warm_up() -> None:
     _WARM = True
     from tmd_bayes.physics.compile_notice import compiling
 
-    b = Building(np.full(2, 3.6e5), np.full(2, 6.5e8), np.full(2, 6.2e6))
-    rec = GroundMotion(np.sin(0.14 * np.arange(8.0)), 0.02, "warm-up")
+    b, rec, th = tiny_system()
     with compiling("the numba kernels", key="fast"):
         fm = FastModel(b, rec)
-        th = np.array([1.0e4, 4.0e6, 2.0e5])
         fm.run(th)
         fm.run(th, force_dense=True)
         fm.run_batch(np.tile(th, (2, 1)))
+
+
+def tiny_system():
+    """The warm-ups' system: (Building of 2 floors, GroundMotion of 8 samples, θ in SI (m_d kg, k_d N/m, c_d
+    N s/m)). The kernels' argument types are those of any building and record (the compiled signatures match)."""
+    b = Building(np.full(2, 3.6e5), np.full(2, 6.5e8), np.full(2, 6.2e6))
+    rec = GroundMotion(np.sin(0.14 * np.arange(8.0)), 0.02, "warm-up")
+    return b, rec, np.array([1.0e4, 4.0e6, 2.0e5])
+
+
+def warm_up_fallbacks(with_fast_path: bool = True) -> None:
+    """Run the kernels of the fast path's fallbacks once on :func:`tiny_system`: compiled (first run) or loaded
+    from numba's cache. They run only for the θ the modal path gives up on (:meth:`FastModel.tridiagonal`:
+    the O(n) stability bound, the growth factor at the damper's root, the compact eigenvalue iteration, the
+    tridiagonal RK4 loop; :meth:`FastModel.eigenvalues`), so a process that did not run them before would
+    compile them in the middle of sampling on a first run. A parent that will fork workers calls it first.
+
+    ``with_fast_path=False``: for a helper process that only fills numba's cache while its parent compiles
+    the fast path (:func:`tmd_bayes.workflows.reproduce.warm_up_kernels`): the fast path's kernels (and the
+    secular eigenvalues, one of them) are neither compiled nor loaded here, so the two processes compile
+    disjoint sets of kernels."""
+    global _WARM
+    b, rec, (md, kk, cc) = tiny_system()
+    was = _WARM
+    if not with_fast_path:
+        _WARM = True  # FastModel() would warm the fast path up
+    try:
+        fm = FastModel(b, rec)
+    finally:
+        _WARM = was
+    th = np.array([md, kk, cc])
+    fm.rk4_bound(th)
+    m, k, c = fm._mkc
+    stab.damper_root_radius(m, k, c, fm._f, float(md), float(kk), float(cc), fm._h, fm._substeps)
+    fm.spectral_radius(th)
+    fm.tridiagonal(th, rho=0.5)
+    if with_fast_path:
+        fm.eigenvalues(th)
 
 
 @dataclass(frozen=True, eq=False)

@@ -42,7 +42,7 @@ from tmd_bayes.workflows import paper_page as pp
 from tmd_bayes.workflows.paper_page import PAPER_FIG_PEAK, PAPER_PICK
 
 __all__ = ["PAPER_PICK", "PAPER_FIG_PEAK", "ReproduceSettings", "reproduce", "two_mass", "building", "grid_stage",
-           "prior_stats", "mh_stage", "pymc_stage", "integrators_stage"]
+           "prior_stats", "mh_stage", "pymc_stage", "integrators_stage", "warm_up_kernels"]
 
 
 @dataclass(frozen=True)
@@ -358,6 +358,52 @@ def background_possible(s: ReproduceSettings) -> bool:
     return s.processes != 1 and "fork" in mp.get_all_start_methods()
 
 
+def _fill_cache() -> None:
+    """The helper process of :func:`warm_up_kernels`: the fallbacks' kernels into numba's cache."""
+    from tmd_bayes.physics.fast import warm_up_fallbacks
+
+    warm_up_fallbacks(with_fast_path=False)
+
+
+def warm_up_kernels(helper: bool = True) -> None:
+    """Compile (first run) or load, in this process, every numba kernel the background processes run, so
+    that they inherit them (fork) instead of each compiling its own: the fast path
+    (:func:`tmd_bayes.physics.fast.warm_up`), the PyMC lane's modal gradient
+    (:func:`tmd_bayes.inference.gradient.warm_up`), the fast path's fallbacks
+    (:func:`tmd_bayes.physics.fast.warm_up_fallbacks`, which PyMC's chain processes otherwise compiled while
+    sampling) and ArviZ's variance kernel (not cached by ArviZ: else compiled in every lane).
+
+    ``helper``: a forked helper process compiles the fallbacks into numba's cache meanwhile (a disjoint set of
+    kernels: no compiled function is written by both processes), so that on a first run they cost the second
+    core rather than the time before the forks; this process then loads them from the cache (where there is
+    no cache it compiles them itself)."""
+    from tmd_bayes.inference import gradient
+    from tmd_bayes.physics import fast
+
+    proc = None
+    if helper and "fork" in __import__("multiprocessing").get_all_start_methods():
+        from tmd_bayes.procs import parent_bound_context
+
+        proc = parent_bound_context("fork").Process(target=_fill_cache, name="tmd-bayes reproduce warm-up",
+                                                    daemon=True)
+        proc.start()
+    try:
+        fast.warm_up()
+        gradient.warm_up()
+    finally:
+        if proc is not None:
+            proc.join(300)
+            if proc.is_alive():
+                proc.terminate()
+                proc.join()
+    fast.warm_up_fallbacks()
+    try:
+        from arviz.stats.stats_utils import stats_variance_1d
+    except ImportError:  # pragma: no cover - another ArviZ layout: its lanes compile it themselves
+        return
+    stats_variance_1d(np.zeros(4), 1)
+
+
 # --------------------------------------------------------------------------------------------- pipeline
 def reproduce(model: ModelConfig, settings: ReproduceSettings, out_dir: str | Path, *, progress=True,
               dpi: int = 90, stream=None, runs_dir: str | Path | None = None) -> Path:
@@ -401,9 +447,7 @@ def reproduce(model: ModelConfig, settings: ReproduceSettings, out_dir: str | Pa
         # runs and the work-precision timings in two lanes, PyMC with its chain processes in a third), while
         # this process computes stages 1-3 and then analyses and draws each run as it arrives
         compute._az()  # imported once here, before the forks, rather than in every lane
-        from tmd_bayes.physics.fast import warm_up
-
-        warm_up()  # the fast path's kernels compiled (first run) or loaded once here: the lanes inherit them
+        warm_up_kernels()  # compiled (first run) or loaded once here: the lanes inherit them
         one = dataclasses.replace(s, processes=1)
         opts = {key: options for key, _, _, options in stages}
         bg = _Background([
