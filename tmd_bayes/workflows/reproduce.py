@@ -359,10 +359,17 @@ def background_possible(s: ReproduceSettings) -> bool:
 
 
 def _fill_cache() -> None:
-    """The helper process of :func:`warm_up_kernels`: the fallbacks' kernels into numba's cache."""
+    """The helper process of :func:`warm_up_kernels`: the fallbacks' kernels into numba's cache, and ArviZ's
+    histogram (cached by ArviZ; compiled on a fresh environment's first run, where this process draws)."""
     from tmd_bayes.physics.fast import warm_up_fallbacks
 
     warm_up_fallbacks(with_fast_path=False)
+    try:
+        from arviz.stats.density_utils import histogram
+    except ImportError:  # pragma: no cover - another ArviZ layout
+        return
+    histogram(np.zeros(4), 2, (0.0, 1.0))  # the two signatures the page's plots use
+    histogram(np.zeros(4), np.linspace(0.0, 1.0, 3))
 
 
 def warm_up_kernels(helper: bool = True) -> None:
