@@ -3,8 +3,9 @@ it forks them (:func:`tmd_bayes.workflows.reproduce.warm_up_kernels`), so that t
 instead of each compiling its own on a fresh clone.
 
 Asserted from the dispatchers' own compiled signatures in a fresh interpreter, never by timing: after the warm-up,
-the work of the lanes on the paper's model (MH, the PyMC lane's gradient, the fast path's fallbacks) adds no
-signature to any kernel of the package. The slow test checks, with an empty numba cache, that the helper
+the MH lanes' work on the paper's model adds no signature to any kernel of the package, the PyMC lane's warm-up
+of its gradient (before it starts its chains) adds only the gradient's own kernels, and the chains' work
+(gradients, the fast path's fallbacks) adds none. The slow test checks, with an empty numba cache, that the helper
 process compiled the fallbacks and this process only loaded them, and that the secular solver's callees have
 one signature each (a literal argument such as 0, 1 or True would make numba compile another).
 """
@@ -64,11 +65,14 @@ def test_lanes_compile_nothing_after_the_warm_up():
         model = load_model("models/paper_10story.toml")
         lk = likelihood_for(model)
         theta = np.asarray(model.sampler.initial, dtype=float)
-        value_and_grad(lk, theta)  # the PyMC lane's Op
-        lk.evaluate(theta)
+        lk.evaluate(theta)  # the MH lanes
         sample_mh(model, chains=2, iterations=40, processes=1, progress=False, init="paper")
         sample_mh(model, chains=2, iterations=40, processes=1, progress=False, init="paper", adapt=True,
                   prior_only_acceptance=True, keep_accepted_only=True)
+        mh = snapshot()
+        value_and_grad(lk, theta)  # the PyMC lane's own warm-up of its Op, before it starts its chains
+        lane = snapshot()
+        value_and_grad(lk, 1.3 * theta)  # PyMC's chain processes
         fm = lk.fast_model
         th = theta_to_si(theta, model.building.total_mass)
         fm.fallback_radius(th)   # the fallbacks PyMC's chain processes ran
@@ -76,15 +80,26 @@ def test_lanes_compile_nothing_after_the_warm_up():
         fm.eigenvalues(th)
         fm.tridiagonal(th, rho=0.5)
         fm.run(th, force_dense=True)
-        print(json.dumps({"before": before, "after": snapshot()}))
+        print(json.dumps({"before": before, "mh": mh, "lane": lane, "after": snapshot()}))
     ''')
-    before, after = res["before"], res["after"]
-    new = {k: sorted(set(v) - set(before.get(k, []))) for k, v in after.items() if set(v) - set(before.get(k, []))}
-    assert not new, f"compiled after the warm-up (a lane would compile them on a first run): {new}"
-    for name in ("physics._kernels.fast_one", "physics._kernels.fast_batch", "inference._grad_kernels.modal_grad",
+
+    def added(a, b):
+        return {k: sorted(set(v) - set(a.get(k, []))) for k, v in b.items() if set(v) - set(a.get(k, []))}
+
+    mh = added(res["before"], res["mh"])
+    assert not mh, f"compiled in an MH lane after the warm-up: {mh}"
+    grad = {"tmd_bayes.inference._grad_kernels." + n for n in ("modal_grad", "modal_adjoint", "modal_chain",
+                                                               "rk4_scalar_map_d")}
+    grad |= {"tmd_bayes.physics._secular." + n for n in ("root_derivatives", "_sums_d2")}
+    lane = added(res["mh"], res["lane"])
+    assert set(lane) <= grad, f"the PyMC lane's warm-up compiled more than the gradient: {lane}"
+    assert res["lane"].get("tmd_bayes.inference._grad_kernels.modal_grad")
+    late = added(res["lane"], res["after"])
+    assert not late, f"compiled in a PyMC chain process (forked after the lane's warm-up): {late}"
+    for name in ("physics._kernels.fast_one", "physics._kernels.fast_batch",
                  "physics._stability.rk4_bound", "physics._stability.damper_root_radius",
                  "physics._kernels.eigenvalues", "physics._kernels.tridiag_rk4", "physics._secular.eigen"):
-        assert before.get("tmd_bayes." + name), f"{name} not warmed up"
+        assert res["before"].get("tmd_bayes." + name), f"{name} not warmed up"
 
 
 @pytest.mark.slow
@@ -110,7 +125,7 @@ def test_helper_compiles_the_fallbacks_on_an_empty_cache(tmp_path):
         print(json.dumps({"compiled_here": names, "after": snapshot()}))
     ''', env_extra={"NUMBA_CACHE_DIR": str(tmp_path)}, timeout=600)
     here = set(res["compiled_here"])
-    assert {"fast_one", "modal_grad"} <= here  # this process compiled the fast path and the gradient
+    assert {"fast_one", "fast_batch"} <= here  # this process compiled the fast path
     for name in ("rk4_bound", "damper_root_radius", "eigenvalues", "tridiag_rk4"):
         assert name not in here, f"{name} compiled here, not loaded from the helper's cache"
         assert any(k.endswith("." + name) and v for k, v in res["after"].items()), name

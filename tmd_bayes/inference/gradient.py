@@ -105,7 +105,7 @@ from tmd_bayes.physics.structure import MEGA, TMD, assemble, state_space, top_in
 from tmd_bayes.procs import single_threaded_linalg
 
 __all__ = ["state_matrix_and_derivatives", "rk4_map_derivatives", "rk4_map_derivatives_blocks", "block_map_derivatives", "loglike_and_grad",
-           "modal_loglike_and_grad", "modal_suite_grad", "value_and_grad", "dense_loglike_and_grad", "in_support", "GRADIENT_STATS", "warm_up"]
+           "modal_loglike_and_grad", "modal_suite_grad", "value_and_grad", "dense_loglike_and_grad", "in_support", "GRADIENT_STATS"]
 
 
 def in_support(theta) -> bool:
@@ -313,9 +313,15 @@ def _dispatch(likelihood, theta, check_stability):
     return dense_loglike_and_grad(likelihood, theta, check_stability=check_stability)
 
 
-def _modal_kernel(likelihood, theta):
-    """The modal gradient kernel at θ (paper units) for a :class:`Likelihood` of the paper's objective:
-    (fail code, the kernel's gradient (3,) per SI unit of θ, (sum y^2, RK4 radius))."""
+def modal_loglike_and_grad(likelihood, theta):
+    """The exact gradient through the fast modal path (see the module docstring), or None when the modal
+    path gives up for this θ (the caller then runs :func:`dense_loglike_and_grad`; counted in
+    :data:`GRADIENT_STATS`). θ must be in the support.
+
+    Returns (loglike, grad (3,), status) as :func:`loglike_and_grad`."""
+    objective = likelihood.objective
+    if not objective.is_paper:
+        return modal_general(likelihood, theta)
     fm = likelihood.fast_model
     consts = fm.__dict__.get("_grad_consts")
     if consts is None:  # per FastModel (not pickled with the likelihood): the kernel's constant arguments
@@ -326,32 +332,6 @@ def _modal_kernel(likelihood, theta):
     out = np.zeros(2)  # sum y^2, RK4 radius
     fail = _grad_kernels.modal_grad(fm._args, fm._mf, th[0], th[1], th[2], consts[0], fm._u, consts[1],
                                     fm._substeps, consts[2], fm._tol, grad, out[:1], out[1:])
-    return fail, grad, out
-
-
-def warm_up() -> None:
-    """Run the modal gradient's kernel once on :func:`tmd_bayes.physics.fast.tiny_system` (compiled on a first
-    run, else loaded from numba's cache), not counted in :data:`GRADIENT_STATS`. A parent that will fork
-    workers which take gradients calls it first: they inherit the compiled kernel."""
-    from tmd_bayes.physics.compile_notice import compiling
-    from tmd_bayes.physics.fast import tiny_system
-
-    b, rec, th_si = tiny_system()
-    lk = Likelihood(b, rec)
-    with compiling("the gradient kernels", key="gradient"):
-        _modal_kernel(lk, th_si / lk._scale)
-
-
-def modal_loglike_and_grad(likelihood, theta):
-    """The exact gradient through the fast modal path (see the module docstring), or None when the modal
-    path gives up for this θ (the caller then runs :func:`dense_loglike_and_grad`; counted in
-    :data:`GRADIENT_STATS`). θ must be in the support.
-
-    Returns (loglike, grad (3,), status) as :func:`loglike_and_grad`."""
-    objective = likelihood.objective
-    if not objective.is_paper:
-        return modal_general(likelihood, theta)
-    fail, grad, out = _modal_kernel(likelihood, theta)
     GRADIENT_STATS.add_one(int(fail))
     if fail:
         return None

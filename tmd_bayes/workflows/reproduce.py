@@ -375,16 +375,18 @@ def _fill_cache() -> None:
 def warm_up_kernels(helper: bool = True) -> None:
     """Compile (first run) or load, in this process, every numba kernel the background processes run, so
     that they inherit them (fork) instead of each compiling its own: the fast path
-    (:func:`tmd_bayes.physics.fast.warm_up`), the PyMC lane's modal gradient
-    (:func:`tmd_bayes.inference.gradient.warm_up`), the fast path's fallbacks
+    (:func:`tmd_bayes.physics.fast.warm_up`), the fast path's fallbacks
     (:func:`tmd_bayes.physics.fast.warm_up_fallbacks`, which PyMC's chain processes otherwise compiled while
-    sampling) and ArviZ's variance kernel (not cached by ArviZ: else compiled in every lane).
+    sampling) and ArviZ's variance kernel (not cached by ArviZ: else compiled in every lane). The PyMC lane
+    compiles its gradient itself before it starts its chains (:func:`tmd_bayes.inference.pymc_run.sample_pymc`):
+    there it runs beside the MH lanes, here it would delay them all (on a loaded machine the first run took
+    longer with it here).
 
-    ``helper``: a forked helper process compiles the fallbacks into numba's cache meanwhile (a disjoint set of
-    kernels: no compiled function is written by both processes), so that on a first run they cost the second
+    ``helper``: a forked helper process compiles the fallbacks into numba's cache meanwhile (kernels the fast
+    path does not run, but for the few the two share with the same signature, of which both write the same
+    cache entry), so that on a first run they cost the second
     core rather than the time before the forks; this process then loads them from the cache (where there is
     no cache it compiles them itself)."""
-    from tmd_bayes.inference import gradient
     from tmd_bayes.physics import fast
 
     proc = None
@@ -396,7 +398,6 @@ def warm_up_kernels(helper: bool = True) -> None:
         proc.start()
     try:
         fast.warm_up()
-        gradient.warm_up()
     finally:
         if proc is not None:
             proc.join(300)
