@@ -94,11 +94,17 @@ class ReproduceSettings:
     integrator_substeps: tuple = (1, 2, 4, 8, 16)
     integrator_min_cpu: float = 0.1
 
+    #: draws per chain of the paper-scale PyMC run: with 1000 (PyMC's default) c_d's tail ESS came to 288 on one
+    #: CPU (505 on another), under the 400 the convergence check asks for; 2000 give about twice that
+    PAPER_PYMC_DRAWS = 2000
+
     @classmethod
     def paper(cls, model: ModelConfig, seed: int | None = None) -> "ReproduceSettings":
-        """The paper's scale: the model's [sampler] (Table I: 1e5 iterations, 10 % burn-in), >= 2 chains."""
+        """The paper's scale: the model's [sampler] (Table I: 1e5 iterations, 10 % burn-in), >= 2 chains; the
+        PyMC run with :data:`PAPER_PYMC_DRAWS` draws per chain (tune: the model's [pymc] table)."""
         s = model.sampler
-        return cls(s.iterations, max(2, s.chains), s.burn, s.seed if seed is None else seed)
+        return cls(s.iterations, max(2, s.chains), s.burn, s.seed if seed is None else seed,
+                   pymc_draws=cls.PAPER_PYMC_DRAWS)
 
     @classmethod
     def quick_scale(cls, model: ModelConfig, seed: int | None = None) -> "ReproduceSettings":
