@@ -22,7 +22,7 @@ from tmd_bayes.workflows.sampling import converge_rounds
 
 from test_multi import TWO
 from test_multi_inference import PRIORS
-from test_resume import _wait_for
+from test_resume import _wait_for, sigterm_at_first_checkpoint
 
 SAMPLER = PRIORS.split("[sampler]")[0] + """
 [sampler]
@@ -118,15 +118,9 @@ def test_sigterm_in_process_checkpoints_and_resume_is_bit_identical(tmp_path, ca
     model = _write(tmp_path, kind, 2000)
     run = tmp_path / "run.nc"
 
-    def killer():
-        _wait_for(run, None)
-        os.kill(os.getpid(), signal.SIGTERM)
-
-    t = threading.Thread(target=killer, daemon=True)
-    t.start()
-    rc = main(["sample", str(model), "--out", str(run), "--processes", "1", "--no-progress", "--checkpoint-every",
-               "256", "--checkpoint-seconds", "0", *extra])
-    t.join(5)
+    rc = sigterm_at_first_checkpoint(run, ["sample", str(model), "--out", str(run), "--processes", "1",
+                                           "--no-progress", "--checkpoint-every", "256", "--checkpoint-seconds", "0",
+                                           *extra])
     err = capsys.readouterr().err
     assert rc == 143, err
     assert "tmd-bayes sample: SIGTERM: stopped at iteration" in err and f"--resume {run}" in err

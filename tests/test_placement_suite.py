@@ -138,12 +138,8 @@ def test_sample_command_places_a_damper_over_a_suite(tmp_path, capsys):
 def test_a_placement_run_over_a_suite_resumes_bit_identical(tmp_path, capsys):
     """SIGTERM to this process while a placement run over a suite checkpoints every 256 iterations: resumed, it
     is the uninterrupted run of the same seed bit for bit (the floors and the per-record log-likelihood too)."""
-    import os
-    import signal
-    import threading
-
     from test_multi_resume import _same
-    from test_resume import _wait_for
+    from test_resume import sigterm_at_first_checkpoint
 
     p = _suite_two(tmp_path)
     p.write_text(p.read_text().replace("[dampers.low]\nfloor = 2\n", "[dampers.low]\nfloor = 2\nfloors = [1, 2, 3]\n")
@@ -151,15 +147,8 @@ def test_a_placement_run_over_a_suite_resumes_bit_identical(tmp_path, capsys):
     assert load_model(p, dampers_ok=True).sampler.iterations == 3000
     run = tmp_path / "run.nc"
 
-    def killer():
-        _wait_for(run, None)
-        os.kill(os.getpid(), signal.SIGTERM)
-
-    t = threading.Thread(target=killer, daemon=True)
-    t.start()
-    rc = main(["sample", str(p), "--out", str(run), "--processes", "1", "--no-progress", "--checkpoint-every", "256",
-               "--checkpoint-seconds", "0"])
-    t.join(5)
+    rc = sigterm_at_first_checkpoint(run, ["sample", str(p), "--out", str(run), "--processes", "1", "--no-progress",
+                                           "--checkpoint-every", "256", "--checkpoint-seconds", "0"])
     assert rc == 143, capsys.readouterr().err
     final, full = tmp_path / "final.nc", tmp_path / "full.nc"
     assert main(["sample", "--resume", str(run), "--out", str(final), "--processes", "2", "--no-progress"]) == 0

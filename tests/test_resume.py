@@ -51,6 +51,20 @@ def _wait_for(path, proc, timeout=90.0):
         time.sleep(0.01)
 
 
+def sigterm_at_first_checkpoint(run, argv) -> int:
+    """Run ``main(argv)`` in this process and send this process SIGTERM once the checkpoint ``run`` exists;
+    returns main's exit code (143 when the run stopped there)."""
+    def killer():
+        _wait_for(run, None)
+        os.kill(os.getpid(), signal.SIGTERM)
+
+    t = threading.Thread(target=killer, daemon=True)
+    t.start()
+    rc = main(argv)
+    t.join(5)
+    return rc
+
+
 def test_sigint_subprocess_checkpoints_then_resume_is_bit_identical(tmp_path, capsys):
     """A real ``tmd-bayes sample`` with 2 worker processes, SIGINT after its first checkpoint, resumed with 1."""
     model = _model(tmp_path, iterations=16_000)
@@ -116,15 +130,8 @@ def test_sigterm_in_process_checkpoints_and_resume_with_adaptation_is_bit_identi
     model = _model(tmp_path, iterations=10_000, adapt=True, burn=0.3)  # stopped while the proposal adapts
     run = tmp_path / "run.nc"
 
-    def killer():
-        _wait_for(run, None)
-        os.kill(os.getpid(), signal.SIGTERM)
-
-    t = threading.Thread(target=killer, daemon=True)
-    t.start()
-    rc = main(["sample", str(model), "--out", str(run), "--processes", "1", "--no-progress", "--checkpoint-every",
-               "256", "--checkpoint-seconds", "0"])
-    t.join(5)
+    rc = sigterm_at_first_checkpoint(run, ["sample", str(model), "--out", str(run), "--processes", "1",
+                                           "--no-progress", "--checkpoint-every", "256", "--checkpoint-seconds", "0"])
     err = capsys.readouterr().err
     assert rc == 143, err
     assert "tmd-bayes sample: SIGTERM: stopped at iteration" in err
