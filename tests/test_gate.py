@@ -486,3 +486,28 @@ def test_study_sentences_show_r_hat_to_the_gates_precision():
     shown = re.search(r"max R-hat ([0-9. →]+)", s).group(1).rstrip(". ").split(" → ")
     want = [f"{v:.3f}" for v in ds["r_hat"].max("param").values.ravel() if np.isfinite(v)]
     assert shown == want and all(len(v) == 5 for v in shown)
+
+
+def test_a_passed_gate_names_the_tail_ess_warnings_it_leaves(capsys):
+    """`sample`'s verdict line: a run that passes the gate (R-hat, bulk ESS) but has a tail ESS below 400 says so
+    (the warning is not silently dropped), and a clean run says nothing more."""
+    import types
+
+    import pandas as pd
+
+    from tmd_bayes.commands.sample import gate_left, print_gate
+
+    df = pd.DataFrame({"r_hat": [1.002, 1.001, 1.003], "ess_bulk": [900.0, 1000.0, 800.0],
+                       "ess_tail": [700.0, 900.0, 288.0]}, index=["m_d", "k_d", "c_d"])
+    passed = types.SimpleNamespace(earned=True)
+    summary = types.SimpleNamespace(gate=passed, summary=df)
+    assert gate_left(summary) == ("tail ESS of c_d",)
+    print_gate(passed, "tmd-bayes sample", gate_left(summary))
+    line = capsys.readouterr().out
+    assert line.startswith("convergence gate: passed") and "warnings left: tail ESS of c_d" in line
+    clean = types.SimpleNamespace(gate=passed, summary=df.assign(ess_tail=[700.0, 900.0, 500.0]))
+    assert gate_left(clean) == ()
+    print_gate(passed, "tmd-bayes sample", gate_left(clean))
+    assert "warnings left" not in capsys.readouterr().out
+    failed = types.SimpleNamespace(gate=types.SimpleNamespace(earned=False), summary=df)
+    assert gate_left(failed) == ()  # a failed gate's own verdict speaks

@@ -308,15 +308,28 @@ def advice_command(argv=None) -> str:
     return " ".join(["tmd-bayes", "sample", *(shlex.quote(a) for a in out)])
 
 
+def gate_left(summary) -> tuple:
+    """The convergence warnings a passed gate leaves (tail ESS below 400, divergences): what
+    :func:`tmd_bayes.report.compute.warning_topics` names, less what the gate decides on (R-hat, bulk ESS)."""
+    if summary.gate is None or not summary.gate.earned or "ess_tail" not in summary.summary:
+        return ()
+    from tmd_bayes.report.compute import warning_topics
+
+    return tuple(t for t in warning_topics(summary.summary) if t.startswith("tail ESS"))
+
+
 #: what the NOT CONVERGED line of ``tmd-bayes sample`` speaks of (all of it printed below that line)
 GATE_WHAT = "the summary, the sampler statistics and the design below"
 
 
-def print_gate(gate, command: str) -> None:
-    """The convergence gate's verdict: what is wrong and what to run (nothing when the run is earned)."""
+def print_gate(gate, command: str, left: tuple = ()) -> None:
+    """The convergence gate's verdict: what is wrong and what to run (nothing when the run is earned; then
+    ``left`` names the convergence warnings the gate does not decide on, e.g. ``("tail ESS of c_d",)``)."""
     if gate is None or gate.earned:
         if gate is not None:
-            print("convergence gate: passed (every R-hat <= 1.01, every bulk ESS >= 400, no prior bound deciding)")
+            print("convergence gate: passed (every R-hat <= 1.01, every bulk ESS >= 400, no prior bound deciding)"
+                  + (f"; warnings left: {'; '.join(left)} (the HDI bounds are less precise; run longer to "
+                     f"clear them)" if left else ""))
         return
     # only the sampling wall time is above this line: the summary, the sampler statistics, the design and its
     # response follow it
@@ -389,7 +402,7 @@ def run(args: argparse.Namespace) -> int:
     print(f"sampling wall time: {result.wall:.1f} s")
     print()
     summary = summary if summary is not None else summarise(result, bins=args.bins)
-    print_gate(summary.gate, advice_command(getattr(args, "argv", None)))  # the verdict before any number
+    print_gate(summary.gate, advice_command(getattr(args, "argv", None)), gate_left(summary))  # before any number
     print_summary(summary.summary)
     if summary.warning and summary.gate is None:  # the gate's verdict above already said it, with the advice
         print(summary.warning)
