@@ -265,7 +265,7 @@ def test_start_series_roots_are_the_state_matrix_eigenvalues(n):
 
     bare, extra = multi_bare(b, tuple(f - 1 for f in floors))
     lam = bare[0]
-    U, _, _, gi, _, _, C = extra
+    U, _, _, gi, _, _, C, _ = extra
     md, kk, cc = (np.ascontiguousarray(th[:, i]) for i in range(3))
     A, _ = state_space(*independent_matrices(b, tuple(TMD(*t, floor=f) for t, f in zip(th, floors))))
     ev = np.linalg.eigvals(A)

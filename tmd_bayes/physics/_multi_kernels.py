@@ -516,7 +516,29 @@ def series_start(j, lam, U, C, gi, md, kk, cc, A, piv, dinv, w0, v1, t1, t2, sd)
 
 
 @_jit
-def solve(lam, Wt, Vr, Vi, lo, hi, H, D, U, Pt, Qv, gi, qi, pi, C, mf, md, kk, cc, roots, resid):
+def _series_rows(j, d, mu, C, CPQ, md, kk, cc, A, Ap, val, qi, pi):
+    """For a root mu = l_j + d that started converged from its series (:func:`series_start`): A[:K, :K] = E_r(mu)
+    and Ap its mu-derivative from the series' G coefficients C[:, j] plus the dampers' exact s_a (as
+    :func:`_matrices`), and val[qi[a]], val[pi[a]] the Q and P rows' rest sums from CPQ[:, j] (to d^3; the terms
+    left out are of the order of the series' own, below rounding where the start converged)."""
+    K = md.size
+    imu = _inv(mu)
+    d2 = d * d
+    d3 = d2 * d
+    for a in range(K):
+        for b in range(K):
+            A[a, b] = C[0, j, a, b] + d * C[1, j, a, b] + d2 * C[2, j, a, b] + d3 * C[3, j, a, b]
+            Ap[a, b] = C[1, j, a, b] + 2.0 * d * C[2, j, a, b] + 3.0 * d2 * C[3, j, a, b]
+        ik = _inv(cc[a] * mu + kk[a])
+        im2 = imu * imu / md[a]
+        A[a, a] += ik + im2
+        Ap[a, a] += -cc[a] * ik * ik - 2.0 * im2 * imu
+        val[qi[a]] = CPQ[0, j, 0, a] + d * CPQ[1, j, 0, a] + d2 * CPQ[2, j, 0, a] + d3 * CPQ[3, j, 0, a]
+        val[pi[a]] = CPQ[0, j, 1, a] + d * CPQ[1, j, 1, a] + d2 * CPQ[2, j, 1, a] + d3 * CPQ[3, j, 1, a]
+
+
+@_jit
+def solve(lam, Wt, Vr, Vi, lo, hi, H, D, U, Pt, Qv, gi, qi, pi, C, CPQ, mf, md, kk, cc, roots, resid):
     """All damped eigenvalues of building + K dampers and the top floor's residues.
 
     Parameters
@@ -714,9 +736,15 @@ def solve(lam, Wt, Vr, Vi, lo, hi, H, D, U, Pt, Qv, gi, qi, pi, C, mf, md, kk, c
             mu = cen[i] + d
             im2 = _inv(mu * mu)
             schur = False
-            if j >= 0:
+            series = j >= 0 and pre[i] and attempt == 0
+            if series:
+                # a root that started converged from its series (|d| tiny): E_r, E_r' and the Q and P rows at
+                # mu from the same series (the building's coefficients at l_j), not from sums over the poles
+                _series_rows(j, d, mu, C, CPQ, md, kk, cc, A, Ap, val, qi, pi)
+            elif j >= 0:
                 rest_sums(j, d, mu, lam, Wt, Vr, Vi, lo, hi, H, D, nw, ng, val, der, tb, direct)
                 _matrices(K, gi, val, der, mu, md, kk, cc, A, Ap)
+            if j >= 0:
                 # the null vector (-w, 1), w = E_r^-1 u, from the Schur complement of B's border, where E_r is
                 # well conditioned (its pivots within SCHUR_PIVOT of its largest entry); z^T B z is then
                 # -(u^T w + d) (E_r w = u)
@@ -740,6 +768,8 @@ def solve(lam, Wt, Vr, Vi, lo, hi, H, D, U, Pt, Qv, gi, qi, pi, C, mf, md, kk, c
                         zbz = -(uw + d)
                         schur = True
                 if not schur:
+                    if series:  # the bordered matrix from the sums, as for any other root
+                        rest_sums(j, d, mu, lam, Wt, Vr, Vi, lo, hi, H, D, nw, ng, val, der, tb, direct)
                     _matrices(K, gi, val, der, mu, md, kk, cc, A, Ap)
                     for a in range(K):
                         A[a, K] = U[a, j]
@@ -808,10 +838,11 @@ def solve(lam, Wt, Vr, Vi, lo, hi, H, D, U, Pt, Qv, gi, qi, pi, C, mf, md, kk, c
 def modal_eigen(bare, extra, mf, md, kk, cc, roots, resid):
     """:func:`solve` with its failures as the FAIL_* codes of :mod:`_kernels`: (count, fail, sweeps)."""
     lam, Wt, Vr, Vi, lo, hi, H, D = bare
-    U, Pt, Qv, gi, qi, pi, C = extra
+    U, Pt, Qv, gi, qi, pi, C, CPQ = extra
     if lam.size == 0:
         return 0, kern.FAIL_NO_BARE_MODES, 0
-    count, fl, sweeps = solve(lam, Wt, Vr, Vi, lo, hi, H, D, U, Pt, Qv, gi, qi, pi, C, mf, md, kk, cc, roots, resid)
+    count, fl, sweeps = solve(lam, Wt, Vr, Vi, lo, hi, H, D, U, Pt, Qv, gi, qi, pi, C, CPQ, mf, md, kk, cc, roots,
+                              resid)
     if fl == NOT_CONVERGED or fl == OVERDAMPED_DAMPER:
         return 0, kern.FAIL_NOT_CONVERGED, sweeps
     if fl == IDENTITY:

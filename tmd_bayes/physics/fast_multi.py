@@ -46,9 +46,10 @@ def multi_bare(building: Building, floors0) -> tuple:
     :func:`_multi_kernels.fast_one` — bare = (lam, W.T, Wr, Wi, lo, hi, H, D) with W's rows U_p U_q for the
     distinct pairs of damper floors p <= q, then Q U_p and P U_p for each distinct damper floor (dampers on one
     floor share their rows: the sums are per floor, not per damper), Wr and Wi its real and imaginary parts,
-    and their far-field Taylor data (:func:`_secular.far_field`; H (2, n, nw, NTAY) its real and imaginary parts); extra = (U, P, Q, gi, qi, pi, C), U (K, n) per
+    and their far-field Taylor data (:func:`_secular.far_field`; H (2, n, nw, NTAY) its real and imaginary parts); extra = (U, P, Q, gi, qi, pi, C, CPQ), U (K, n) per
     damper and gi[a, b], qi[a], pi[a] the rows of W of dampers a, b, C (4, n, K, K) the pole-anchored roots'
-    start series (:func:`start_series`) per pair of dampers.
+    start series (:func:`start_series`) per pair of dampers, CPQ (4, n, 2, K) the same series of each damper's
+    Q row and P row.
 
     The modes are :func:`tmd_bayes.physics.fast.bare_modes`' (top floor as its damper floor, the damper floors
     as outputs): phi_i[r] / sqrt(a_i) = W[2 + r] / sqrt(W[0]) (a common sign per mode, which every product
@@ -80,7 +81,8 @@ def multi_bare(building: Building, floors0) -> tuple:
         zi = np.zeros(0, dtype=np.int64)
         bare = (z, np.ascontiguousarray(W.T), W.real.copy(), W.imag.copy(), zi, zi,
                 np.zeros((2, 0, nw, sec.NTAY)), np.zeros(0))
-        return bare, (np.zeros((K, 0), dtype=np.complex128), z, z, gi, qi, pi, np.zeros((4, 0, K, K), dtype=np.complex128))
+        return bare, (np.zeros((K, 0), dtype=np.complex128), z, z, gi, qi, pi, np.zeros((4, 0, K, K), dtype=np.complex128),
+                      np.zeros((4, 0, 2, K), dtype=np.complex128))
     s = np.sqrt(bm.W[0])
     Ud = bm.W[2:2 + kd] / s
     U = np.ascontiguousarray(Ud[fa])
@@ -102,9 +104,12 @@ def multi_bare(building: Building, floors0) -> tuple:
         D[:] = 0.0  # few far poles: summing them directly (vectorised) is cheaper than the series
     Hs = np.ascontiguousarray(np.stack([H.real, H.imag]))  # real and imaginary parts (_multi_kernels.taylor_sums)
     bare = (lam, np.ascontiguousarray(W.T), np.ascontiguousarray(W.real), np.ascontiguousarray(W.imag), lo, hi, Hs, D)
-    # the series coefficients per damper pair (a, b), K x K per pole (no gathers in the kernel)
-    C = np.ascontiguousarray(start_series(lam, W[:ng])[:, :, gi])
-    return bare, (U, Pt, Qv, gi, qi, pi, C)
+    # the series coefficients per damper pair (a, b), K x K per pole (no gathers in the kernel), and of each
+    # damper's Q and P rows (the residues of the roots that start converged, _multi_kernels.solve)
+    S = start_series(lam, W)
+    C = np.ascontiguousarray(S[:, :, gi])
+    CPQ = np.ascontiguousarray(np.stack([S[:, :, qi], S[:, :, pi]], axis=2))
+    return bare, (U, Pt, Qv, gi, qi, pi, C, CPQ)
 
 
 def start_series(lam, G) -> np.ndarray:
