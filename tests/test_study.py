@@ -360,3 +360,61 @@ def test_local_cluster_workers_share_the_cores():
     share = max(1, available_cores() // 2)
     assert len(got) == 2
     assert all(v == (str(share), min(2, share)) for v in got.values())
+
+
+def test_a_case_whose_result_is_lost_after_it_finished_is_waited_for_not_failed(monkeypatch, tmp_path):
+    """distributed marks a finished task's key "lost" (pending again, rerun) when the worker holding its result
+    dies before the client fetched it. The study loop saw such a future done, then read its status: it must wait
+    for the rerun, not count the case as failed ("task finished"; a flake of the worker-kill test). Scripted
+    futures, no cluster."""
+    import contextlib
+    import types
+
+    import tmd_bayes.workflows.cluster as cl
+    import tmd_bayes.workflows.study as st
+
+    class LostThenFinished:
+        def __init__(self, key):
+            self.key = key
+            self.reads = 0
+
+        def done(self):  # done, then (lost, rerunning) not done once, then done again
+            self.reads += 1
+            return self.reads != 2
+
+        @property
+        def status(self):
+            return "lost" if self.reads == 1 else "finished"
+
+        def result(self):
+            return "result"
+
+        def exception(self):
+            return None
+
+        def release(self):
+            pass
+
+    class Client:
+        status = "running"
+
+        def submit(self, fn, *args, key, **kw):
+            return LostThenFinished(key)
+
+        def run_on_scheduler(self, fn):
+            return {}, {}
+
+    @contextlib.contextmanager
+    def fake_client(*a, **k):
+        yield Client(), None
+
+    monkeypatch.setattr(cl, "dask_client", fake_client)
+    monkeypatch.setattr(cl.ClusterWatch, "poll", lambda self, *a: None)
+    written = []
+    monkeypatch.setattr(st, "_write_case", lambda out, c, res: written.append((c.id, res)))
+    case = types.SimpleNamespace(id="a=1", key="0123456789abcdef0123", overrides={})
+    study = types.SimpleNamespace(cases=[case], model_text="", model_path=tmp_path / "m.toml", sampler="mh")
+    outcome = st.StudyOutcome(n_cases=1)
+    st._run_cases(study, tmp_path, [case], outcome, scheduler="tcp://127.0.0.1:1", workers=None, progress=False,
+                  log=lambda *a: None, timeout=5.0)
+    assert outcome.failed == {} and outcome.ran == ["a=1"] and written == [("a=1", "result")]

@@ -377,7 +377,9 @@ def dask_mapper(client, poll: float = 0.1, *, timeout: float = DEFAULT_TIMEOUT, 
             last_poll, n_done = 0.0, 0
             while True:
                 done = sum(1 for f in futures if f.done())
-                if done == len(futures):
+                # all done, each with its final status (a result lost with its worker after the task finished is
+                # pending again, rerun by the scheduler: the statuses are read below, so wait for the rerun)
+                if done == len(futures) and all(f.status in ("finished", "error", "cancelled") for f in futures):
                     break
                 if done > n_done:
                     n_done = done

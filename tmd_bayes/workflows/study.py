@@ -1372,7 +1372,15 @@ def _run_cases(study, out, todo, outcome, *, scheduler, workers, progress, log, 
                 pending.difference_update(done)
                 for f in done:
                     c, _ = by_key[f.key]
-                    if f.status == "finished":
+                    status = f.status  # read once: it can change under us
+                    if status not in ("finished", "error", "cancelled"):
+                        # its result was lost with a worker that died after the task finished: the scheduler
+                        # runs it again (distributed's "lost" key, pending again); wait for that run
+                        pending.add(f)
+                        continue
+                    if status == "error" and f.exception() is None:
+                        status = f.status  # it finished meanwhile (a rerun after such a loss)
+                    if status == "finished":
                         res = f.result()
                         _write_case(out, c, res)
                         outcome.ran.append(c.id)
