@@ -114,18 +114,11 @@ def _tridiagonal(likelihood, si):
     """(log L, g (3K,) per damper in paper units, status) by the adjoint of the K-damper tridiagonal RK4 loop
     (:func:`tmd_bayes.inference._grad_kernels.tridiag_grad_multi`), or None where the O(n) stability bound does
     not certify RK4 stable (the dense adjoint then decides from the eigenvalues)."""
-    from tmd_bayes.physics import _stability as stab
-    from tmd_bayes.physics.fast import building_arrays
-
     fm = likelihood.fast
     b = likelihood.building
     md, kk, cc = (np.ascontiguousarray(si[:, i]) for i in range(3))
     f0 = np.array(fm.floors, dtype=np.int64) - 1
-    bld = fm.__dict__.get("_bld")
-    if bld is None:
-        bld = building_arrays(b)
-        object.__setattr__(fm, "_bld", bld)
-    if stab.rk4_bound_multi(bld, f0, md, kk, cc, fm._h, fm._substeps) > 1.0:
+    if fm.rk4_bound(si) > 1.0:
         return None
     m, k, c = (np.ascontiguousarray(a, dtype=float) for a in (b.masses, b.stiffnesses, b.dampings))
     factor = -1.0 / (2.0 * likelihood.sigma ** 2)

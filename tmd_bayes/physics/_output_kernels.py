@@ -250,8 +250,7 @@ def modal_outputs_run(coef, nm, A, Bm, e, sA, sB, stroke, u):  # pragma: no cove
 
 @njit(cache=True, nogil=True, error_model="numpy")
 def _accel(m, k, c, f, md, kk, cc, xs, vs, ug, st, kv):  # pragma: no cover - compiled
-    """Relative accelerations kv (n+1,) of floors and damper at (xs, vs) and ground acceleration ug (the
-    arithmetic of :func:`tmd_bayes.physics._kernels.tridiag_rk4`'s stages); returns the damper's link force."""
+    """Relative accelerations kv (n+1,) of floors and damper at (xs, vs) and ground acceleration ug."""
     n = m.size
     st[0] = k[0] * xs[0] + c[0] * vs[0]
     for i in range(1, n):
@@ -262,7 +261,6 @@ def _accel(m, k, c, f, md, kk, cc, xs, vs, ug, st, kv):  # pragma: no cover - co
         kv[i] = (st[i + 1] - st[i]) / m[i] - ug
     kv[f] += fd / m[f]
     kv[n] = -fd / md - ug
-    return fd
 
 
 @njit(cache=True, nogil=True, error_model="numpy")

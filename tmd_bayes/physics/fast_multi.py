@@ -228,6 +228,18 @@ class FastMultiModel:
         return dense_run(assemble_dampers(self.building, self.tmds(thetas_si)), self.record, self.substeps, self._u,
                          top_index(self.building), want_y)
 
+    def rk4_bound(self, thetas_si) -> float:
+        """An upper bound of the RK4 spectral radius of building + K dampers for θ (K, 3), SI, O(n), no
+        eigenvalues (:func:`tmd_bayes.physics._stability.rk4_bound_multi`); a value of 1 certifies RK4 stable."""
+        th = np.asarray(thetas_si, dtype=float).reshape(self.k, 3)
+        bld = self.__dict__.get("_bld")
+        if bld is None:
+            bld = building_arrays(self.building)
+            object.__setattr__(self, "_bld", bld)
+        md, kk, cc = (np.ascontiguousarray(th[:, i]) for i in range(3))
+        return float(stab.rk4_bound_multi(bld, np.array(self.floors, dtype=np.int64) - 1, md, kk, cc, self._h,
+                                          self._substeps))
+
     def tridiagonal(self, thetas_si, want_y: bool = True):
         """The fallback for one θ (K, 3), SI: the compiled tridiagonal RK4 loop of building + K dampers
         (:func:`tmd_bayes.physics._kernels.tridiag_rk4_multi`, O(n + K) per step, no dense map) where the O(n)
@@ -237,11 +249,7 @@ class FastMultiModel:
         th = np.ascontiguousarray(thetas_si, dtype=float).reshape(self.k, 3)
         md, kk, cc = (np.ascontiguousarray(th[:, i]) for i in range(3))
         f0 = np.array(self.floors, dtype=np.int64) - 1
-        bld = self.__dict__.get("_bld")
-        if bld is None:
-            bld = building_arrays(self.building)
-            object.__setattr__(self, "_bld", bld)
-        if stab.rk4_bound_multi(bld, f0, md, kk, cc, self._h, self._substeps) > 1.0:
+        if self.rk4_bound(th) > 1.0:
             return self.dense(th, want_y)
         self.stats.certified += 1
         b = self.building
