@@ -500,14 +500,12 @@ def test_a_passed_gate_names_the_tail_ess_warnings_it_leaves(capsys):
     df = pd.DataFrame({"r_hat": [1.002, 1.001, 1.003], "ess_bulk": [900.0, 1000.0, 800.0],
                        "ess_tail": [700.0, 900.0, 288.0]}, index=["m_d", "k_d", "c_d"])
     passed = types.SimpleNamespace(earned=True)
-    summary = types.SimpleNamespace(gate=passed, summary=df)
-    assert gate_left(summary) == ("tail ESS of c_d",)
-    print_gate(passed, "tmd-bayes sample", gate_left(summary))
+    assert gate_left(passed, df) == ("tail ESS of c_d",)
+    print_gate(passed, "tmd-bayes sample", gate_left(passed, df))
     line = capsys.readouterr().out
     assert line.startswith("convergence gate: passed") and "warnings left: tail ESS of c_d" in line
-    clean = types.SimpleNamespace(gate=passed, summary=df.assign(ess_tail=[700.0, 900.0, 500.0]))
-    assert gate_left(clean) == ()
-    print_gate(passed, "tmd-bayes sample", gate_left(clean))
+    clean = df.assign(ess_tail=[700.0, 900.0, 500.0])
+    assert gate_left(passed, clean) == ()
+    print_gate(passed, "tmd-bayes sample", gate_left(passed, clean))
     assert "warnings left" not in capsys.readouterr().out
-    failed = types.SimpleNamespace(gate=types.SimpleNamespace(earned=False), summary=df)
-    assert gate_left(failed) == ()  # a failed gate's own verdict speaks
+    assert gate_left(types.SimpleNamespace(earned=False), df) == ()  # a failed gate's own verdict speaks

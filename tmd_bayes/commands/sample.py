@@ -308,14 +308,14 @@ def advice_command(argv=None) -> str:
     return " ".join(["tmd-bayes", "sample", *(shlex.quote(a) for a in out)])
 
 
-def gate_left(summary) -> tuple:
-    """The convergence warnings a passed gate leaves (tail ESS below 400, divergences): what
-    :func:`tmd_bayes.report.compute.warning_topics` names, less what the gate decides on (R-hat, bulk ESS)."""
-    if summary.gate is None or not summary.gate.earned or "ess_tail" not in summary.summary:
+def gate_left(gate, df) -> tuple:
+    """The convergence warnings a passed ``gate`` leaves in the ArviZ summary ``df`` (a tail ESS below 400):
+    what :func:`tmd_bayes.report.compute.warning_topics` names, less what the gate decides on (R-hat, bulk ESS)."""
+    if gate is None or not gate.earned or df is None or "ess_tail" not in df:
         return ()
     from tmd_bayes.report.compute import warning_topics
 
-    return tuple(t for t in warning_topics(summary.summary) if t.startswith("tail ESS"))
+    return tuple(t for t in warning_topics(df) if t.startswith("tail ESS"))
 
 
 #: what the NOT CONVERGED line of ``tmd-bayes sample`` speaks of (all of it printed below that line)
@@ -381,7 +381,8 @@ def run(args: argparse.Namespace) -> int:
         from tmd_bayes.commands.sample_multi import run_multi
 
         return run_multi(args, peek, print_summary, print_sampler_stats,
-                         lambda g: print_gate(g, advice_command(getattr(args, "argv", None))))
+                         lambda g, df=None: print_gate(g, advice_command(getattr(args, "argv", None)),
+                                                       gate_left(g, df)))
     result = run_sample(request_from_args(args), announce=announce)
     summary = None
     if args.until_converged and result.finished and not result.pymc_short:
@@ -402,7 +403,8 @@ def run(args: argparse.Namespace) -> int:
     print(f"sampling wall time: {result.wall:.1f} s")
     print()
     summary = summary if summary is not None else summarise(result, bins=args.bins)
-    print_gate(summary.gate, advice_command(getattr(args, "argv", None)), gate_left(summary))  # before any number
+    print_gate(summary.gate, advice_command(getattr(args, "argv", None)),  # before any number
+               gate_left(summary.gate, summary.summary))
     print_summary(summary.summary)
     if summary.warning and summary.gate is None:  # the gate's verdict above already said it, with the advice
         print(summary.warning)

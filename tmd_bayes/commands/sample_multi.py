@@ -24,10 +24,11 @@ UNSUPPORTED = {"scheduler": "--scheduler", "prior_only_acceptance": "--prior-onl
 
 def run_multi(args, model, print_summary, print_sampler_stats, print_gate=None) -> int:
     """Sample ``model`` (two or more dampers, or placed ones) with the options of ``tmd-bayes sample``;
-    ``print_summary``, ``print_sampler_stats`` and ``print_gate`` (gate -> None: the verdict and the command
+    ``print_summary``, ``print_sampler_stats`` and ``print_gate`` ((gate, summary) -> None: the verdict and the command
     that fixes the run) are :mod:`tmd_bayes.commands.sample`'s (handed in so that the two modules do not import
     each other). ``model`` is None with ``--resume`` (the run file holds it)."""
-    shows = (print_summary, print_sampler_stats, print_gate or (lambda g: print(g.headline() or "gate passed")))
+    shows = (print_summary, print_sampler_stats,
+             print_gate or (lambda g, df=None: print(g.headline() or "gate passed")))
 
     for key, opt in UNSUPPORTED.items():
         if getattr(args, key, None):
@@ -149,7 +150,7 @@ def _print_summary_and_gate(idata, df, gate, shows) -> None:
     """The gate's verdict (first: what follows is not a finding when it fails), the summary, the statistics."""
     print_summary, print_sampler_stats, print_gate = shows
     print()
-    print_gate(gate)
+    print_gate(gate, df)
     print_summary(df)
     print()
     print_sampler_stats(idata)
