@@ -34,13 +34,15 @@ def _forced_fallback(building, record, floor=None, substeps=1):
     return like
 
 
-def _check(like, th, *, dense=True):
+def _check(like, th, *, dense=True, value_rtol=0.0):
     before = dict(G.FALLBACK_ROUTES)
     ll, g, st = G.loglike_and_grad(like, th)
     assert G.FALLBACK_ROUTES["tridiagonal"] == before["tridiagonal"] + 1
     assert G.FALLBACK_ROUTES["dense"] == before["dense"]
     assert st == STATUS_OK
-    assert ll == like.evaluate(th)[0]  # the fallback's own value, bit for bit
+    # the fallback's own value, bit for bit (value_rtol 0); or the hybrid path's value, which the likelihood
+    # takes for a building with nearly defective modes, to rounding
+    assert abs(ll - like.evaluate(th)[0]) <= value_rtol * abs(ll)
     fd = richardson_fd(lambda t: like.evaluate(t)[0], th)
     err = np.abs(g - fd) / np.maximum(np.abs(fd), 1e-9 * np.max(np.abs(fd)))
     assert np.max(err) <= FD_RTOL, (g, fd, err)
@@ -74,11 +76,17 @@ def test_tridiagonal_adjoint_on_a_building_without_usable_modes(elcentro):
 
 def test_tall_non_proportional_tapering_building_takes_the_tridiagonal_adjoint(elcentro):
     """The gradient issue's 300-floor taper (bare modes ill-conditioned): O(n) per step, checked against
-    finite differences (the dense adjoint, 602 x 602 per step, is left out here)."""
+    finite differences of the likelihood (the dense adjoint, 602 x 602 per step, is left out here). The
+    likelihood's values come from the hybrid path (tests/test_hybrid.py); the gradient's value is the loop's,
+    equal to them to rounding, and bit for bit the loop's where the hybrid is switched off."""
     b = tapering_building(300, proportional=False)
     like = Likelihood(b, elcentro, 0.2)  # the whole record: the damper's effect needs the first mode's time
-    assert like.fast_model.bare.reason.startswith(ILL_CONDITIONED)
-    _check(like, _dh_theta(b), dense=False)
+    assert like.fast_model.bare.reason.startswith(ILL_CONDITIONED) and like.fast_model.path == "hybrid"
+    th = _dh_theta(b)
+    _check(like, th, dense=False, value_rtol=1e-12)
+    loop = Likelihood(b, elcentro, 0.2)
+    object.__setattr__(loop, "_fast", FastModel(b, loop.record, hybrid=False))
+    assert G.loglike_and_grad(loop, th)[0] == loop.evaluate(th)[0]
 
 
 def test_tridiagonal_adjoint_statuses(elcentro):

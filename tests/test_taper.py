@@ -99,11 +99,12 @@ def test_non_proportional_tall_tapering_building_is_nearly_defective(elcentro):
     """300 floors, the issue's taper: the bare damped modes are rejected, and rightly: perturbing the story
     stiffnesses by 1e-12 (relative) moves LAPACK's eigenvalues of the state matrix by more than 1e-4
     (relative), so they are not determined by the building's data in double precision, and the condition
-    number the package reports is above 1e10. Every θ then takes the tridiagonal loop, whose stability the
-    O(n) bound decides here (no dense eigen-solve, no Aberth iteration)."""
+    number the package reports is above 1e10. Without the hybrid path (tests/test_hybrid.py) every θ then
+    takes the tridiagonal loop, whose stability the O(n) bound decides here (no dense eigen-solve, no Aberth
+    iteration)."""
     n = 300
     b = tapering_building(n, proportional=False)
-    fm = FastModel(b, elcentro.segment(8.0))
+    fm = FastModel(b, elcentro.segment(8.0), hybrid=False)
     bm = fm.bare
     assert bm.lam.size == 0 and bm.reason.startswith(ILL_CONDITIONED) and bm.condition > 1e10
     assert bm.spectrum.size == 2 * n  # kept for the fallback's stability test

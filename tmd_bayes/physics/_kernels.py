@@ -48,13 +48,15 @@ FAIL_CONJUGATE_PAIRS = 4
 FAIL_MODAL_IDENTITY = 5
 FAIL_NONFINITE = 6
 FAIL_EIGEN_IDENTITY = 7
+FAIL_HYBRID_TAIL = 8  # the hybrid path's high-mode kernel had not decayed (tmd_bayes.physics.hybrid)
 FAIL_NAMES = {FAIL_NONE: "none", FAIL_NOT_CONVERGED: "eigen-iteration did not converge",
               FAIL_CLOSE_EIGENVALUES: "nearly repeated eigenvalues",
               FAIL_NO_BARE_MODES: "bare building has real (overdamped) modes",
               FAIL_CONJUGATE_PAIRS: "eigenvalues not in conjugate pairs",
               FAIL_MODAL_IDENTITY: "modal basis ill-conditioned",
               FAIL_NONFINITE: "non-finite eigen-solution",
-              FAIL_EIGEN_IDENTITY: "trace/determinant identity of the eigenvalues fails"}
+              FAIL_EIGEN_IDENTITY: "trace/determinant identity of the eigenvalues fails",
+              FAIL_HYBRID_TAIL: "hybrid path: the high modes' kernel had not decayed"}
 
 # status codes, the same numbers as tmd_bayes.inference.likelihood
 ST_OK = 0

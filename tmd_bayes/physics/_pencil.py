@@ -25,7 +25,7 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-from tmd_bayes.physics._secular import _abs2, _inv
+from tmd_bayes.physics._cplx import _abs2, _inv
 
 _jit = njit(cache=True, nogil=True, error_model="numpy")
 
@@ -177,3 +177,111 @@ def resolvent_column(mu, m, k, c, f, p, q, v):
     for j in range(f + 1, n):
         v[j] = (mu * c[j] + k[j]) * v[j - 1] * _inv(q[j])
     return v[f]
+
+
+@_jit
+def resolvent_column_springs(mu, m, k, c, f, p, q, v):
+    """v = T(mu)^-1 e_f as :func:`resolvent_column`, with the pivots written as impedances of springs in
+    series, so that no pivot is a difference of story stiffnesses: at low frequency in a tall building the
+    diagonal k_j + k_(j+1) + mu^2 m_j carries mu in its last digits, and the plain pivots t_j - o_j^2 / p_(j-1)
+    lose them (about 1e-10 relative at 1,000 floors). With z_j = mu c_j + k_j (story j, z_n = 0):
+    from below s_j = mu^2 m_j + z_j s_(j-1) / (s_(j-1) + z_j), s_0 = mu^2 m_0 + z_0 (the impedance of floors
+    0..j on the ground; the plain pivot is s_j + z_(j+1)); from above r_j = mu^2 m_j + z_(j+1) r_(j+1) /
+    (r_(j+1) + z_(j+1)), r_(n-1) = mu^2 m_(n-1) (floors j..n-1, free at the top); v_f = 1 / (s_f + r_f -
+    mu^2 m_f), v_j = z_(j+1) v_(j+1) / (s_j + z_(j+1)) below f and v_j = z_j v_(j-1) / (r_j + z_j) above.
+    p, q (n,) scratch (they get s and r). Returns v_f. The hybrid path's exact sums (:func:`_secular.exact_rows`)."""
+    n = m.size
+    mu2 = mu * mu
+    s = mu2 * m[0] + (mu * c[0] + k[0])
+    p[0] = s
+    for j in range(1, f + 1):
+        z = mu * c[j] + k[j]
+        s = mu2 * m[j] + z * s * _inv(s + z)
+        p[j] = s
+    r = mu2 * m[n - 1]
+    q[n - 1] = r
+    for j in range(n - 2, f - 1, -1):
+        z = mu * c[j + 1] + k[j + 1]
+        r = mu2 * m[j] + z * r * _inv(r + z)
+        q[j] = r
+    v[f] = _inv(_pivot(p[f] + q[f] - mu2 * m[f]))
+    for j in range(f - 1, -1, -1):
+        z = mu * c[j + 1] + k[j + 1]
+        v[j] = z * v[j + 1] * _inv(p[j] + z)
+    for j in range(f + 1, n):
+        z = mu * c[j] + k[j]
+        v[j] = z * v[j - 1] * _inv(q[j] + z)
+    return v[f]
+
+
+@_jit
+def _springs_twisted(mu, m, k, c, s, r, x):
+    """The twisted null vector of T(mu) with the series-spring pivots of :func:`resolvent_column_springs`
+    (s from below, r from above, all floors; x_t = 1 at the twist t of smallest |gamma_t|, gamma_t =
+    s_t + r_t - mu^2 m_t = [T(mu) x]_t). Returns gamma_t."""
+    n = m.size
+    mu2 = mu * mu
+    sj = mu2 * m[0] + (mu * c[0] + k[0])
+    s[0] = sj
+    for j in range(1, n):
+        z = mu * c[j] + k[j]
+        sj = mu2 * m[j] + z * sj * _inv(sj + z)
+        s[j] = sj
+    rj = mu2 * m[n - 1]
+    r[n - 1] = rj
+    for j in range(n - 2, -1, -1):
+        z = mu * c[j + 1] + k[j + 1]
+        rj = mu2 * m[j] + z * rj * _inv(rj + z)
+        r[j] = rj
+    t = n - 1
+    bg = np.inf
+    for j in range(n):
+        g = _abs2(s[j] + r[j] - mu2 * m[j])
+        if g < bg:
+            bg = g
+            t = j
+    x[t] = 1.0 + 0j
+    for j in range(t - 1, -1, -1):
+        z = mu * c[j + 1] + k[j + 1]
+        x[j] = z * x[j + 1] * _inv(s[j] + z)
+    for j in range(t + 1, n):
+        z = mu * c[j] + k[j]
+        x[j] = z * x[j - 1] * _inv(r[j] + z)
+    return s[t] + r[t] - mu2 * m[t]
+
+
+@_jit
+def refine_modes_springs(lam, m, k, c, f, outputs, W, iters):
+    """Eigenvalues ``lam`` refined in place and their weight rows (as :func:`mode_weights`) from the
+    series-spring twisted vectors (:func:`_springs_twisted`), accurate for the low modes of a tall building
+    where the plain pivots lose the frequency in cancellation. Each of ``iters`` steps is the Newton step of
+    the symmetric pencil, mu <- mu - x^T T(mu) x / x^T T'(mu) x = mu - gamma / a (x_t = 1). Returns the
+    largest last relative correction."""
+    n = m.size
+    s = np.empty(n, dtype=np.complex128)
+    r = np.empty(n, dtype=np.complex128)
+    x = np.empty(n, dtype=np.complex128)
+    worst = 0.0
+    for i in range(lam.size):
+        mu = lam[i]
+        last = 0.0
+        for it in range(iters + 1):
+            g = _springs_twisted(mu, m, k, c, s, r, x)
+            a2, a1, _ = quadratic_forms(x, m, k, c)
+            a = 2.0 * mu * a2 + a1
+            if it == iters:
+                break
+            d = g * _inv(a)
+            mu = mu - d
+            last = np.sqrt(_abs2(d) / _abs2(mu))
+        worst = max(worst, last)
+        lam[i] = mu
+        pf = x[f] * _inv(a)
+        mx = 0j
+        for j in range(n):
+            mx += m[j] * x[j]
+        W[0, i] = x[f] * pf
+        W[1, i] = mx * pf
+        for q in range(outputs.size):
+            W[2 + q, i] = x[outputs[q]] * pf
+    return worst

@@ -40,6 +40,9 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
+from tmd_bayes.physics import _pencil as pen
+from tmd_bayes.physics._cplx import _abs2, _inv
+
 _jit = njit(cache=True, nogil=True, error_model="numpy")
 
 KWIN = 12          # poles each side of the anchor summed directly
@@ -58,29 +61,6 @@ OK = 0
 NOT_CONVERGED = 1
 IDENTITY = 5
 NONFINITE = 6
-
-
-@_jit
-def _abs2(z):
-    return z.real * z.real + z.imag * z.imag
-
-
-@_jit
-def _inv(z):
-    """1/z for complex z; 1/0 = inf (numba raises on a complex division by zero)."""
-    d = z.real * z.real + z.imag * z.imag
-    if d > 1e-290 and d < 1e290:
-        r = 1.0 / d  # one division, two products (the division is the slow part of every sum here)
-        return complex(z.real * r, -z.imag * r)
-    a = max(abs(z.real), abs(z.imag))
-    if a == 0.0:
-        return complex(np.inf, 0.0)
-    if a == np.inf:
-        return 0j
-    zr = z.real / a
-    zi = z.imag / a
-    dd = zr * zr + zi * zi
-    return complex(zr / dd / a, -zi / dd / a)
 
 
 @_jit
@@ -256,6 +236,59 @@ def _all_sums(mu, lam, W, nrows, val, der):
 
 
 @_jit
+def exact_rows(mu, hyb, outs, hf, nrows, val, der, scr):
+    """The weight rows' sums over all 2n bare poles at mu, from the bare resolvent itself (no modes): one
+    tridiagonal solve v = T_b(mu)^-1 e_f (:func:`_pencil.resolvent_column_springs`, O(n)); val[0] = v_f, val[1] =
+    sum_j m_j v_j, val[2 + i] = v[outs[i]] (rows 0..nrows-1), der[0] = d v_f / dmu = -v^T T_b'(mu) v.
+    ``hyb`` (3, n) holds the building's m, k, c (SI), ``hf`` the damper floor, scr (3, n) complex scratch.
+    The hybrid solver's far sums (:func:`solve` with ``hyb``): exact whatever the high modes' conditioning."""
+    m = hyb[0]
+    k = hyb[1]
+    c = hyb[2]
+    g = pen.resolvent_column_springs(mu, m, k, c, hf, scr[0], scr[1], scr[2])
+    v = scr[2]
+    val[0] = g
+    if nrows > 1:
+        sm = 0j
+        for j in range(m.size):
+            sm += m[j] * v[j]
+        val[1] = sm
+    for r in range(2, nrows):
+        val[r] = v[outs[r - 2]]
+    a2, a1, _ = pen.quadratic_forms(v, m, k, c)
+    der[0] = -(2.0 * mu * a2 + a1)
+
+
+@_jit
+def _rest_sums_h(j, delta, mu, lam, W, lo, hi, H, D, nrows, val, der, hyb, outs, hf, scr):
+    """:func:`_rest_sums`; for the hybrid solver (``hyb`` not empty) where the far poles' Taylor series does
+    not hold (|delta| > RHO_MAX D[j]), the sums from :func:`exact_rows` less the anchor's own term (the
+    direct sum over poles would miss the high modes, which the hybrid does not have)."""
+    if hyb.shape[1] == 0 or np.sqrt(_abs2(delta)) <= RHO_MAX * D[j]:
+        _rest_sums(j, delta, mu, lam, W, lo, hi, H, D, nrows, val, der)
+        return
+    exact_rows(mu, hyb, outs, hf, nrows, val, der, scr)
+    t = _inv(delta)
+    for r in range(nrows):
+        val[r] -= W[r, j] * t
+    der[0] += W[0, j] * t * t
+    sn = 0j
+    for i in range(lo[j], hi[j] + 1):
+        if i != j:
+            sn += _inv((lam[j] - lam[i]) + delta)
+    der[1] = sn
+
+
+@_jit
+def _all_sums_h(mu, lam, W, nrows, val, der, hyb, outs, hf, scr):
+    """:func:`_all_sums`, or for the hybrid solver :func:`exact_rows`."""
+    if hyb.shape[1] == 0:
+        _all_sums(mu, lam, W, nrows, val, der)
+    else:
+        exact_rows(mu, hyb, outs, hf, nrows, val, der, scr)
+
+
+@_jit
 def _damper_terms(mu, md, kk, cc):
     """1/k(mu) + 1/(md mu^2) and its derivative."""
     k = cc * mu + kk
@@ -279,7 +312,7 @@ def _nearest_pole(lam, z):
 
 
 @_jit
-def solve(lam, W, lo, hi, H, D, mf, md, kk, cc, mode, c0, anc, cen, dl, roots, resid, work):
+def solve(lam, W, lo, hi, H, D, mf, md, kk, cc, mode, c0, anc, cen, dl, roots, resid, work, hyb, outs, hf):
     """All 2n + 2 damped eigenvalues of building + damper and the residues of output rows.
 
     Parameters
@@ -293,6 +326,12 @@ def solve(lam, W, lo, hi, H, D, mf, md, kk, cc, mode, c0, anc, cen, dl, roots, r
     resid (nw-2, n+2) complex, output: the residue of each output row for each representative root
         (conjugate roots have the conjugate residue).
     work (2, max(nw, 2)) complex scratch.
+    hyb (3, n_floors) float, outs (nw-2,) int, hf int: empty hyb (3, 0) for the modal path. Otherwise the
+        hybrid solver (:func:`eigen_hybrid`): ``lam`` are the bare building's low modes only, H their far
+        field including every other mode (from the resolvent, :func:`tmd_bayes.physics.hybrid.far_field_exact`),
+        and sums that the series does not cover come from the resolvent (:func:`exact_rows`: m, k, c = hyb,
+        output floors ``outs``, damper floor ``hf``). Only the roots near the low poles and the damper's
+        are found (mode 1 only); the trace and determinant identities are not checked (they hold over all).
 
     Returns
     -------
@@ -303,6 +342,9 @@ def solve(lam, W, lo, hi, H, D, mf, md, kk, cc, mode, c0, anc, cen, dl, roots, r
     nw = W.shape[0]
     val = work[0]
     der = work[1]
+    scr = np.empty((3, hyb.shape[1]), dtype=np.complex128)
+    if hyb.shape[1] > 0 and mode != 1:
+        return 0, IDENTITY, 0, 0j  # the hybrid solver: a real damper pair comes from the identities, not at hand
     # ---- starts --------------------------------------------------------------------------------------
     dcomplex = mode == 1
     nr = n + 1 if dcomplex else n
@@ -327,7 +369,7 @@ def solve(lam, W, lo, hi, H, D, mf, md, kk, cc, mode, c0, anc, cen, dl, roots, r
         anc[i] = j
         cen[i] = lam[j]
         # first-order shift: F = w_j / delta + F_rest(l_j) = 0, limited to half the gap to a neighbour
-        _rest_sums(j, 0j, lam[j], lam, W, lo, hi, H, D, one, val, der)
+        _rest_sums_h(j, 0j, lam[j], lam, W, lo, hi, H, D, one, val, der, hyb, outs, hf, scr)
         f0, _ = _damper_terms(lam[j], md, kk, cc)
         dl[i] = limit_shift(lam, j, -W[0, j] * _inv(val[0] + f0))
     # near windows of the damper root (poles by frequency)
@@ -337,7 +379,7 @@ def solve(lam, W, lo, hi, H, D, mf, md, kk, cc, mode, c0, anc, cen, dl, roots, r
     if dcomplex:
         # the pole nearest the damper and the damper root split like a 2x2 problem (a tuned damper):
         # F ~ w/x + D'(c0) (x + l - c0) + G = 0 with x = mu - l, D = 1/k + 1/(md mu^2) vanishing at c0
-        _rest_sums(jd, 0j, lam[jd], lam, W, lo, hi, H, D, one, val, der)
+        _rest_sums_h(jd, 0j, lam[jd], lam, W, lo, hi, H, D, one, val, der, hyb, outs, hf, scr)
         _, dp = _damper_terms(c0, md, kk, cc)
         qa = dp
         qb = dp * (lam[jd] - c0) + val[0]
@@ -370,7 +412,7 @@ def solve(lam, W, lo, hi, H, D, mf, md, kk, cc, mode, c0, anc, cen, dl, roots, r
             fd, fdp = _damper_terms(mu, md, kk, cc)
             j = anc[i]
             if j >= 0:
-                _rest_sums(j, d, mu, lam, W, lo, hi, H, D, one, val, der)
+                _rest_sums_h(j, d, mu, lam, W, lo, hi, H, D, one, val, der, hyb, outs, hf, scr)
                 Fr = val[0] + fd
                 Frp = der[0] + fdp
                 # correction 1 / (F'/F + 1/delta + S) written as den / (num + den S): no cancellation in
@@ -379,7 +421,7 @@ def solve(lam, W, lo, hi, H, D, mf, md, kk, cc, mode, c0, anc, cen, dl, roots, r
                 den = W[0, j] + Fr * d
                 S = der[1]  # sum over the near poles q != j of 1 / (mu - l_q), from _rest_sums
             else:
-                _all_sums(mu, lam, W, one, val, der)
+                _all_sums_h(mu, lam, W, one, val, der, hyb, outs, hf, scr)
                 num = der[0] + fdp
                 den = val[0] + fd
                 S = 0j
@@ -443,7 +485,7 @@ def solve(lam, W, lo, hi, H, D, mf, md, kk, cc, mode, c0, anc, cen, dl, roots, r
             for it2 in range(MAXIT):
                 mu = complex(x, 0.0)
                 fd, fdp = _damper_terms(mu, md, kk, cc)
-                _all_sums(mu, lam, W, one, val, der)
+                _all_sums_h(mu, lam, W, one, val, der, hyb, outs, hf, scr)
                 L = (der[0] + fdp) * _inv(val[0] + fd) - _inv(mu - xo)
                 corr = _inv(L).real
                 if not np.isfinite(corr):
@@ -466,7 +508,9 @@ def solve(lam, W, lo, hi, H, D, mf, md, kk, cc, mode, c0, anc, cen, dl, roots, r
             tr += wgt * z.real
             sscale += wgt * np.sqrt(_abs2(z))
             lp += wgt * 0.5 * np.log(_abs2(z))
-    if abs(tr) > IDENT_TOL * sscale or abs(lp - np.log(kk / md)) > IDENT_TOL * (1.0 + abs(np.log(kk / md))):
+    # (not for the hybrid solver: its roots are those of the low modes only, and the identities hold over all)
+    bad = abs(tr) > IDENT_TOL * sscale or abs(lp - np.log(kk / md)) > IDENT_TOL * (1.0 + abs(np.log(kk / md)))
+    if bad and hyb.shape[1] == 0:
         return 0, IDENTITY, sweeps, 0j
     # ---- residues: R = h_r(mu) beta, beta = (h_p(mu) - 1/mu^2) / F'(mu) ---------------------------------
     for i in range(count):
@@ -475,7 +519,7 @@ def solve(lam, W, lo, hi, H, D, mf, md, kk, cc, mode, c0, anc, cen, dl, roots, r
         fd, fdp = _damper_terms(mu, md, kk, cc)
         j = anc[i]
         if j >= 0:
-            _rest_sums(j, d, mu, lam, W, lo, hi, H, D, nw, val, der)
+            _rest_sums_h(j, d, mu, lam, W, lo, hi, H, D, nw, val, der, hyb, outs, hf, scr)
             # with the anchor pole's terms written over delta^2: no 0/0 when the damper barely moves it
             den = -W[0, j] + d * d * (der[0] + fdp)
             num_p = W[1, j] + d * (val[1] - _inv(mu * mu))
@@ -490,7 +534,7 @@ def solve(lam, W, lo, hi, H, D, mf, md, kk, cc, mode, c0, anc, cen, dl, roots, r
                 else:
                     resid[r - 2, i] = num * _inv(den)
         else:
-            _all_sums(mu, lam, W, nw, val, der)
+            _all_sums_h(mu, lam, W, nw, val, der, hyb, outs, hf, scr)
             beta = (val[1] - _inv(mu * mu)) * _inv(der[0] + fdp)
             for r in range(2, nw):
                 resid[r - 2, i] = val[r] * beta
@@ -522,8 +566,11 @@ def eigen_anchored(lam, W, lo, hi, H, D, mf, md, kk, cc, roots, resid, anc, cen,
     else:
         mode = 2
         c0 = 0j
+    hyb = np.empty((3, 0))
+    outs = np.empty(0, dtype=np.int64)
+    hf = np.int64(0)
     count, fail, sweeps, est = solve(lam, W, lo, hi, H, D, mf, md, kk, cc, mode, c0, anc, cen, dl, roots, resid,
-                                     work)
+                                     work, hyb, outs, hf)
     if fail == NOT_CONVERGED:
         if mode == 1:
             mode = 2
@@ -531,8 +578,28 @@ def eigen_anchored(lam, W, lo, hi, H, D, mf, md, kk, cc, roots, resid, anc, cen,
             mode = 1
             c0 = est if est.imag > 0.0 else complex(-0.5 * b, 0.5 * np.sqrt(kk / md))
         count, fail, s2, est = solve(lam, W, lo, hi, H, D, mf, md, kk, cc, mode, c0, anc, cen, dl, roots, resid,
-                                     work)
+                                     work, hyb, outs, hf)
         sweeps += s2
+    return count, fail, sweeps
+
+
+@_jit
+def eigen_hybrid(lam, W, lo, hi, H, D, hyb, outs, hf, mf, md, kk, cc, roots, resid):
+    """The roots of building + damper near the bare building's low modes ``lam`` and the damper's root
+    (complex damper pair only), with their residues: :func:`solve` in its hybrid form. Returns (count,
+    fail, sweeps); fail IDENTITY when the damper alone is overdamped (not handled here)."""
+    n = lam.size
+    b = cc / md
+    disc = b * b - 4.0 * kk / md
+    if disc >= 0.0:
+        return 0, IDENTITY, 0
+    anc = np.empty(n + 2, dtype=np.int64)
+    cen = np.empty(n + 2, dtype=np.complex128)
+    dl = np.empty(n + 2, dtype=np.complex128)
+    work = np.empty((2, max(W.shape[0], 2)), dtype=np.complex128)
+    c0 = complex(-0.5 * b, 0.5 * np.sqrt(-disc))
+    count, fail, sweeps, _ = solve(lam, W, lo, hi, H, D, mf, md, kk, cc, np.int64(1), c0, anc, cen, dl, roots,
+                                   resid, work, hyb, outs, np.int64(hf))
     return count, fail, sweeps
 
 

@@ -52,6 +52,7 @@ from tmd_bayes.physics import _kernels as kern
 from tmd_bayes.physics import _pencil as pen
 from tmd_bayes.physics import _secular as sec
 from tmd_bayes.physics import _stability as stab
+from tmd_bayes.physics import hybrid as _hybrid
 from tmd_bayes.physics.integrators import rk4_map, rk4_spectral_radius
 from tmd_bayes.physics.records import GroundMotion
 from tmd_bayes.physics.structure import TMD, Building, assemble, state_space, top_index
@@ -148,6 +149,10 @@ def _empty_bare(f, outputs, reason="", spectrum=None, condition=float("nan")) ->
 #: message of a bare building whose damped modes do not pass the partial-fraction identities
 ILL_CONDITIONED = "bare damped modes ill-conditioned"
 OVERDAMPED = "bare building has real (overdamped) modes"
+#: a non-proportionally damped building whose bare modes pass but reach this eigenvalue condition number also
+#: gets the hybrid path, for the θ whose coupled modes then fail the modal identities (about 115-130 floors of
+#: the tapering building)
+HYBRID_CONDITION = 1e8
 
 
 def classical_modes(building: Building):
@@ -279,6 +284,9 @@ class FastStats:
     #: dense (LAPACK) eigen-solves of a fallback's stability test (the compiled Aberth iteration did not
     #: converge); 0 in normal use
     dense_eigensolves: int = 0
+    #: evaluations of a building without usable bare modes served by the hybrid path
+    #: (:mod:`tmd_bayes.physics.hybrid`: low modes modal, high ones a short convolution), not counted as fallbacks
+    hybrid: int = 0
     #: the name counted for FAIL_NO_BARE_MODES: why the bare building has no modes (:attr:`BareModes.reason`,
     #: set by the model; "" keeps the generic name)
     bare_reason: str = ""
@@ -303,6 +311,15 @@ class FastStats:
             self.fallbacks += 1
             name = self._name(fail)
             self.reasons[name] = self.reasons.get(name, 0) + 1
+
+    def served_by_hybrid(self, fail: int) -> None:
+        """One evaluation counted as a fallback for ``fail`` was served by the hybrid path."""
+        name = self._name(fail)
+        self.fallbacks -= 1
+        self.reasons[name] -= 1
+        if not self.reasons[name]:
+            del self.reasons[name]
+        self.hybrid += 1
 
     @property
     def fallback_rate(self) -> float:
@@ -388,6 +405,9 @@ class FastModel:
     tolerances : tuple of 3 floats
         Acceptance tests of the modal path (``_kernels.DEFAULT_TOL``: neighbouring-eigenvalue separation,
         modal identities, cancellation growth); tighter values send more θ to the fallback.
+    hybrid : bool
+        For a building whose bare modes are not usable because the high ones are nearly defective: run the
+        hybrid path (:mod:`tmd_bayes.physics.hybrid`) where it applies (default), else the loop.
     """
 
     building: Building
@@ -397,6 +417,7 @@ class FastModel:
     threads: int = 2
     tolerances: tuple = tuple(kern.DEFAULT_TOL)
     stats: FastStats = field(default_factory=FastStats, compare=False)
+    hybrid: bool = True
 
     def __post_init__(self):
         b = self.building
@@ -416,7 +437,35 @@ class FastModel:
         object.__setattr__(self, "_noy", np.empty((1, 0)))
         object.__setattr__(self, "_mkc", (np.ascontiguousarray(b.masses), np.ascontiguousarray(b.stiffnesses),
                                           np.ascontiguousarray(b.dampings)))
+        hyb, why = None, ""
+        bm = self._bare
+        if self.hybrid and not bm.proportional and (bm.reason.startswith(ILL_CONDITIONED) or (
+                bm.lam.size and bm.condition > HYBRID_CONDITION)):
+            from tmd_bayes.physics.compile_notice import compiling
+
+            with compiling("the hybrid path's kernels", key="hybrid"):
+                hyb, why = _hybrid.hybrid_modes(b, self._f, self._h, self._substeps, self._u.size)
+        object.__setattr__(self, "_hyb", hyb)
+        object.__setattr__(self, "_hyb_reason", why)
         warm_up()
+
+    @property
+    def hybrid_modes(self):
+        """The hybrid path's data (:class:`~tmd_bayes.physics.hybrid.HybridModes`) when the bare building's
+        modes are not usable and the hybrid applies, else None (then :attr:`hybrid_reason` says why)."""
+        return self._hyb
+
+    @property
+    def hybrid_reason(self) -> str:
+        return self._hyb_reason
+
+    @property
+    def path(self) -> str:
+        """Which path evaluates a θ of this model: "modal", "hybrid", "modal/hybrid" (modal, the hybrid for the
+        θ whose coupled modes fail the modal identities) or "loop" (the tridiagonal RK4 loop)."""
+        if self._bare.lam.size:
+            return "modal/hybrid" if self._hyb is not None else "modal"
+        return "hybrid" if self._hyb is not None else "loop"
 
     @property
     def n_samples(self) -> int:
@@ -527,6 +576,40 @@ class FastModel:
             return None, kern.ST_NONFINITE, ss, rho
         return (y if want_y else None), kern.ST_OK, float(ss), rho
 
+    def _fallback(self, theta_si, want_y: bool, rho: float, fail: int):
+        """A θ the modal path gave up on (``fail``, already counted in :attr:`stats`): the hybrid path when the
+        building has no usable bare modes, or its nearly defective modes failed the modal identities, and the
+        hybrid applies (:meth:`hybrid_run`; counted in
+        ``stats.hybrid`` instead), else :meth:`tridiagonal`. Returns (y or None, status, sum y^2, rho)."""
+        if fail in (kern.FAIL_NO_BARE_MODES, kern.FAIL_MODAL_IDENTITY) and self._hyb is not None:
+            y, st, ss, rho, hfail = self.hybrid_run(theta_si, want_y, rho)
+            if hfail == kern.FAIL_NONE:
+                self.stats.served_by_hybrid(fail)
+                return y, st, ss, rho
+            name = FAIL_NAMES[hfail]
+            self.stats.reasons[name] = self.stats.reasons.get(name, 0) + 1
+        return self.tridiagonal(theta_si, want_y, rho)
+
+    def hybrid_run(self, theta_si, want_y: bool = True, rho: float = -1.0):
+        """One θ (SI) on the hybrid path (:mod:`tmd_bayes.physics.hybrid`), RK4 stability decided as the
+        fallback's (:meth:`fallback_radius`). Returns (y or None, status, sum y^2, rho, fail): fail != 0 when
+        the hybrid gave up for this θ (its eigen-solve, or the check that the high modes' kernel decayed);
+        then nothing is returned and the caller runs the loop."""
+        if self._hyb is None:
+            raise ValueError(f"no hybrid path for this building: {self._hyb_reason or self._bare.reason or 'it has modes'}")
+        md, kk, cc = (float(x) for x in theta_si)
+        rho = self.fallback_radius(theta_si, rho)
+        if rho > 1.0:
+            return None, kern.ST_UNSTABLE, 0.0, rho, kern.FAIL_NONE
+        y = np.empty(self.n_samples)
+        with np.errstate(all="ignore"):
+            ss, fail, _ = _hybrid.hybrid_eval(self._hyb, self._mf, md, kk, cc, self._dt, self._substeps, self._u, y)
+        if fail != kern.FAIL_NONE:
+            return None, kern.ST_OK, 0.0, rho, fail
+        if not (np.isfinite(ss) and np.all(np.isfinite(y))):
+            return None, kern.ST_OK, 0.0, rho, kern.FAIL_NONFINITE
+        return (y if want_y else None), kern.ST_OK, float(ss), rho, kern.FAIL_NONE
+
     def eigenvalues(self, theta_si):
         """Damped eigenvalues (1/s) of building + damper by the secular solver: (lam (2n+2,), sweeps);
         sweeps = -1 if it did not converge (or the identities failed)."""
@@ -567,7 +650,7 @@ class FastModel:
                                              want_y, self._tol)
         self.stats.add_one(fail)
         if fail != kern.FAIL_NONE:
-            y, st, ss, _ = self.tridiagonal(th, want_y, rho)
+            y, st, ss, _ = self._fallback(th, want_y, rho, fail)
             return y, st, ss, fail
         if st != kern.ST_OK:
             return None, st, ss, fail
@@ -591,7 +674,7 @@ class FastModel:
             return v, status
         self.stats.add(fail[status != kern.ST_OUT_OF_SUPPORT])
         for i in np.flatnonzero(fail):
-            _, st, ss, _ = self.tridiagonal(t[i] * scale, False, float(rho[i]))
+            _, st, ss, _ = self._fallback(t[i] * scale, False, float(rho[i]), int(fail[i]))
             x = ss * factor
             if st == kern.ST_OK and not np.isfinite(x):
                 st = kern.ST_NONFINITE
@@ -639,7 +722,7 @@ class FastModel:
                 fu.result()
         self.stats.add(fail)
         for i in np.flatnonzero(fail != kern.FAIL_NONE):
-            y, st, s, _ = self.tridiagonal(th[i], want_y, float(rho[i]))
+            y, st, s, _ = self._fallback(th[i], want_y, float(rho[i]), int(fail[i]))
             status[i] = st
             ss[i] = s
             if want_y:

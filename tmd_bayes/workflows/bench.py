@@ -538,7 +538,9 @@ def taper_sweep(record, heights=TAPER_HEIGHTS, *, sets: int = 10, seed: int = 12
     (:func:`tmd_bayes.physics._kernels.tridiag_rk4`, the fast path's own fallback), one thread: damping
     proportional to stiffness and the issue's non-proportional taper, at each height: CPU and wall time per
     evaluation of each, their ratio, the fallbacks over ``sets`` dampers within ±50 % of Den Hartog's (3 %
-    of the mass, top floor) plus the timed one, the fallbacks' dense eigen-solves, and the setup time."""
+    of the mass, top floor) plus the timed one, the fallbacks' dense eigen-solves, and the setup time. The path
+    is "modal", "hybrid" (:mod:`tmd_bayes.physics.hybrid`: buildings whose high modes are nearly defective;
+    not a fallback), "modal/hybrid" or "fallback" (the loop)."""
     from threadpoolctl import threadpool_limits
 
     from tmd_bayes.design.baselines import classical_tmd
@@ -578,7 +580,7 @@ def taper_sweep(record, heights=TAPER_HEIGHTS, *, sets: int = 10, seed: int = 12
                 fm.run_batch(th * rng.uniform(0.5, 1.5, size=(sets, 3)))
                 nfb = fm.stats.fallbacks - fb0
                 nev = fm.stats.evaluations - ev0
-                path = "modal" if fm.bare.lam.size else "fallback"
+                path = fm.path if fm.path != "loop" else "fallback"
                 name = "∝ stiffness" if prop else "to 0.7× (non-p.)"
                 # the exact gradient (NUTS) on this building: the modal adjoint, or where the building has no
                 # usable modes the tridiagonal one (O(n) per step); CPU per call against the evaluation's
@@ -590,7 +592,9 @@ def taper_sweep(record, heights=TAPER_HEIGHTS, *, sets: int = 10, seed: int = 12
                 route = "tridiag." if G.FALLBACK_ROUTES["tridiagonal"] > routes0["tridiagonal"] else "modal"
                 rows.append(dict(proportional=prop, n=n, cpu_fast=cf, wall_fast=wf, cpu_peer=cp, wall_peer=wp,
                                  fallbacks=nfb, evaluations=nev, dense=fm.stats.dense_eigensolves, agree=agree,
-                                 setup=setup, reason=fm.bare.reason, cpu_grad=cg, grad_route=route))
+                                 setup=setup, reason=fm.bare.reason, cpu_grad=cg, grad_route=route, path=path,
+                                 hybrid=fm.stats.hybrid, hybrid_modes=(fm.hybrid_modes.lam.size, fm.hybrid_modes.J)
+                                 if fm.hybrid_modes is not None else None))
                 out(f"  {name:<16} {n:>6} {path:<9} {format_time(cf):>9} {format_time(wf):>9} {format_time(cp):>11} "
                     f"{format_time(wp):>9} {cp / cf:>6.2f}× {nfb:>4} of {nev:<3} {fm.stats.dense_eigensolves:>9} "
                     f"{format_time(setup):>8} {format_time(cg):>9} {cg / cf:>5.1f}× {route:<8}"
@@ -598,6 +602,11 @@ def taper_sweep(record, heights=TAPER_HEIGHTS, *, sets: int = 10, seed: int = 12
     for r in rows:
         if r["reason"]:
             out(f"  {r['n']} floors, damping {'∝ stiffness' if r['proportional'] else 'to 0.7×'}: {r['reason']}")
+        if r["hybrid_modes"] is not None:
+            nl, J = r["hybrid_modes"]
+            out(f"  {r['n']} floors: hybrid path (tmd_bayes.physics.hybrid): the {nl} low modes of {r['n']} modal, the "
+                f"high ones a {J}-sample kernel from a {J}-step run of the loop; {r['hybrid']} of "
+                f"{r['evaluations']} evaluations")
     ratio = np.array([r["cpu_peer"] / r["cpu_fast"] for r in rows])
     ok = bool(np.all(ratio >= 1.0)) and all(r["fallbacks"] == 0 for r in rows)
     i = int(np.argmin(ratio))
