@@ -444,7 +444,10 @@ class FastModel:
             from tmd_bayes.physics.compile_notice import compiling
 
             with compiling("the hybrid path's kernels", key="hybrid"):
-                hyb, why = _hybrid.hybrid_modes(b, self._f, self._h, self._substeps, self._u.size)
+                hyb, why = _hybrid.hybrid_modes(b, self._f, self._h, self._substeps, self._u.size,
+                                                spectrum=bm.spectrum)
+                if hyb is not None:
+                    _hybrid.warm_up(hyb, self._mf, b.total_mass, self._dt, self._substeps)
         object.__setattr__(self, "_hyb", hyb)
         object.__setattr__(self, "_hyb_reason", why)
         warm_up()

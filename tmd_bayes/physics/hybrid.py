@@ -5,8 +5,8 @@ coordinates, the high ones as a short convolution. See docs/guide/tall-buildings
 Why. The modal path (:mod:`tmd_bayes.physics.fast`) needs every damped mode of the bare building. In such a
 building the high modes are coupled by the damping far more strongly than they are apart, their eigenvalue
 condition numbers reach 1e15, and no expansion in them is exact in double precision. But the low modes stay
-well conditioned (condition numbers below 1e2 for the lowest 40 % at 300 floors), and the high ones are
-heavily damped: RK4 at the record's step shrinks them by 1e-14 within one or two hundred steps.
+well conditioned (condition numbers below COND_MAX for the lowest 136 of 300 at 300 floors), and the high
+ones are heavily damped: RK4 at the record's step shrinks them by 1e-14 within one to three hundred steps.
 
 Method, per θ (the damper):
 
@@ -28,7 +28,12 @@ Method, per θ (the damper):
    the high part over; it also checks the low part, since a low mode with a wrong eigenvalue or residue
    leaves an undamped difference in d. A θ that fails it runs the loop (``FastStats.reasons``).
 
-Cost per θ: the low modes' eigen-solve and recurrence (about 40 % of the modes at 300 floors, 25 % at
+The low modes' eigenvalues and weights are refined from LAPACK's with series-spring pivots
+(:func:`_pencil.refine_modes_springs`), and the resolvent is solved the same way
+(:func:`_pencil.resolvent_column_springs`): at low frequency in a tall building the plain pivots lose the
+frequency to cancellation (relative errors of 1e-11 at 1,000 floors, against 1e-15 now).
+
+Cost per θ: the low modes' eigen-solve and recurrence (about 45 % of the modes at 300 floors, 25 % at
 1,000), J steps of the loop (once or twice), and an N x J convolution, against the loop's N steps.
 """
 
@@ -210,7 +215,7 @@ def _rk4_growth(lam, h, substeps):
     return np.abs(P) ** substeps
 
 
-def hybrid_modes(building, f: int, h: float, substeps: int, n_samples: int, outputs=None):
+def hybrid_modes(building, f: int, h: float, substeps: int, n_samples: int, outputs=None, spectrum=None):
     """The hybrid path's data, or (None, why not) when it does not apply or would not pay.
 
     The bare building's damped eigenvalues come from the state matrix (LAPACK, once), their weights and
@@ -227,9 +232,11 @@ def hybrid_modes(building, f: int, h: float, substeps: int, n_samples: int, outp
                                                                building.dampings))
     n = m.size
     M, C, K = assemble(building)
-    A, _ = state_space(M, C, K)
-    with threadpool_limits(1):
-        spectrum = np.linalg.eigvals(A)
+    if spectrum is None or np.asarray(spectrum).size != 2 * n:
+        A, _ = state_space(M, C, K)
+        with threadpool_limits(1):
+            spectrum = np.linalg.eigvals(A)
+    spectrum = np.asarray(spectrum)
     up = spectrum.imag > 0
     if int(up.sum()) != n:
         return None, "the bare building has real (overdamped) modes"
@@ -294,3 +301,12 @@ def hybrid_eval(hm: HybridModes, mf: float, md: float, kk: float, cc: float, dt:
         return ss, kern.FAIL_HYBRID_TAIL, tail
     return ss, kern.FAIL_NONE, tail
 
+
+def warm_up(hm: HybridModes, mf: float, total_mass: float, dt: float, substeps: int) -> None:
+    """Run :func:`hybrid_eval` once on a short zero record (its kernels compile or load from numba's cache
+    here, not at the first θ); a 1 % damper tuned to the first low mode."""
+    md = 0.01 * total_mass
+    w = abs(hm.lam[0])
+    u = np.zeros(hm.J + 4)
+    y = np.empty(u.size)
+    hybrid_eval(hm, mf, md, md * w * w, 0.2 * md * w, dt, substeps, u, y)

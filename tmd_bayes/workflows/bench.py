@@ -575,11 +575,12 @@ def taper_sweep(record, heights=TAPER_HEIGHTS, *, sets: int = 10, seed: int = 12
                 cf, wf = _cpu_and_wall(lambda: fm.run(th, want_y=False))
                 cp, wp = _cpu_and_wall(lambda: kern.tridiag_rk4(m, k, c, f, th[0], th[1], th[2], record.dt, 1, u, y,
                                                                 False))
-                ev0, fb0 = fm.stats.evaluations, fm.stats.fallbacks
+                ev0, fb0, hy0 = fm.stats.evaluations, fm.stats.fallbacks, fm.stats.hybrid
                 fm.run(th, want_y=False)
                 fm.run_batch(th * rng.uniform(0.5, 1.5, size=(sets, 3)))
                 nfb = fm.stats.fallbacks - fb0
                 nev = fm.stats.evaluations - ev0
+                nhy = fm.stats.hybrid - hy0
                 path = fm.path if fm.path != "loop" else "fallback"
                 name = "∝ stiffness" if prop else "to 0.7× (non-p.)"
                 # the exact gradient (NUTS) on this building: the modal adjoint, or where the building has no
@@ -593,7 +594,7 @@ def taper_sweep(record, heights=TAPER_HEIGHTS, *, sets: int = 10, seed: int = 12
                 rows.append(dict(proportional=prop, n=n, cpu_fast=cf, wall_fast=wf, cpu_peer=cp, wall_peer=wp,
                                  fallbacks=nfb, evaluations=nev, dense=fm.stats.dense_eigensolves, agree=agree,
                                  setup=setup, reason=fm.bare.reason, cpu_grad=cg, grad_route=route, path=path,
-                                 hybrid=fm.stats.hybrid, hybrid_modes=(fm.hybrid_modes.lam.size, fm.hybrid_modes.J)
+                                 hybrid=nhy, hybrid_modes=(fm.hybrid_modes.lam.size, fm.hybrid_modes.J)
                                  if fm.hybrid_modes is not None else None))
                 out(f"  {name:<16} {n:>6} {path:<9} {format_time(cf):>9} {format_time(wf):>9} {format_time(cp):>11} "
                     f"{format_time(wp):>9} {cp / cf:>6.2f}× {nfb:>4} of {nev:<3} {fm.stats.dense_eigensolves:>9} "
@@ -602,10 +603,10 @@ def taper_sweep(record, heights=TAPER_HEIGHTS, *, sets: int = 10, seed: int = 12
     for r in rows:
         if r["reason"]:
             out(f"  {r['n']} floors, damping {'∝ stiffness' if r['proportional'] else 'to 0.7×'}: {r['reason']}")
-        if r["hybrid_modes"] is not None:
+        if r["hybrid_modes"] is not None and r["hybrid"]:
             nl, J = r["hybrid_modes"]
             out(f"  {r['n']} floors: hybrid path (tmd_bayes.physics.hybrid): the {nl} low modes of {r['n']} modal, the "
-                f"high ones a {J}-sample kernel from a {J}-step run of the loop; {r['hybrid']} of "
+                f"high ones a {J}-sample kernel from a {J}-step run of the loop; it served {r['hybrid']} of the "
                 f"{r['evaluations']} evaluations")
     ratio = np.array([r["cpu_peer"] / r["cpu_fast"] for r in rows])
     ok = bool(np.all(ratio >= 1.0)) and all(r["fallbacks"] == 0 for r in rows)
