@@ -5,7 +5,7 @@ coordinates, the high ones as a short convolution. See docs/guide/tall-buildings
 Why. The modal path (:mod:`tmd_bayes.physics.fast`) needs every damped mode of the bare building. In such a
 building the high modes are coupled by the damping far more strongly than they are apart, their eigenvalue
 condition numbers reach 1e15, and no expansion in them is exact in double precision. But the low modes stay
-well conditioned (condition numbers below COND_MAX for the lowest 136 of 300 at 300 floors), and the high
+well conditioned (condition numbers below COND_MAX for the lowest 157 of 300 at 300 floors), and the high
 ones are heavily damped: RK4 at the record's step shrinks them by 1e-14 within one to three hundred steps.
 
 Method, per θ (the damper):
@@ -33,7 +33,7 @@ The low modes' eigenvalues and weights are refined from LAPACK's with series-spr
 (:func:`_pencil.resolvent_column_springs`): at low frequency in a tall building the plain pivots lose the
 frequency to cancellation (relative errors of 1e-11 at 1,000 floors, against 1e-15 now).
 
-Cost per θ: the low modes' eigen-solve and recurrence (about 45 % of the modes at 300 floors, 25 % at
+Cost per θ: the low modes' eigen-solve and recurrence (about 50 % of the modes at 300 floors, 30 % at
 1,000), J steps of the loop (once or twice), and an N x J convolution, against the loop's N steps.
 """
 
@@ -53,7 +53,7 @@ _jit = njit(cache=True, nogil=True, error_model="numpy")
 
 #: largest eigenvalue condition number of a bare mode on the modal side (the low modes are a prefix in
 #: frequency up to the first mode above it)
-COND_MAX = 1e5
+COND_MAX = 1e7
 #: contour points of the far field's Taylor coefficients (aliasing error (RADIUS / D)^NCONTOUR)
 NCONTOUR = 128
 #: what the high modes' kernel must have decayed to at its end, relative to the largest impulse response
