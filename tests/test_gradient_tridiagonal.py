@@ -75,18 +75,15 @@ def test_tridiagonal_adjoint_on_a_building_without_usable_modes(elcentro):
 
 
 def test_tall_non_proportional_tapering_building_takes_the_tridiagonal_adjoint(elcentro):
-    """The gradient issue's 300-floor taper (bare modes ill-conditioned): O(n) per step, checked against
-    finite differences of the likelihood (the dense adjoint, 602 x 602 per step, is left out here). The
-    likelihood's values come from the hybrid path (tests/test_hybrid.py); the gradient's value is the loop's,
-    equal to them to rounding, and bit for bit the loop's where the hybrid is switched off."""
+    """The gradient issue's 300-floor taper (bare modes ill-conditioned), its likelihood on the loop: O(n) per
+    step, checked against finite differences (the dense adjoint, 602 x 602 per step, is left out here)."""
     b = tapering_building(300, proportional=False)
-    like = Likelihood(b, elcentro, 0.2)  # the whole record: the damper's effect needs the first mode's time
-    assert like.fast_model.bare.reason.startswith(ILL_CONDITIONED) and like.fast_model.path == "hybrid"
-    th = _dh_theta(b)
-    _check(like, th, dense=False, value_rtol=1e-12)
-    loop = Likelihood(b, elcentro, 0.2)
-    object.__setattr__(loop, "_fast", FastModel(b, loop.record, hybrid=False))
-    assert G.loglike_and_grad(loop, th)[0] == loop.evaluate(th)[0]
+    # the whole record: the damper's effect needs the first mode's time; without the hybrid path (which has
+    # its own adjoint, tests/test_hybrid.py) the likelihood is the loop's
+    like = Likelihood(b, elcentro, 0.2)
+    object.__setattr__(like, "_fast", FastModel(b, like.record, hybrid=False))
+    assert like.fast_model.bare.reason.startswith(ILL_CONDITIONED) and like.fast_model.path == "loop"
+    _check(like, _dh_theta(b), dense=False)
 
 
 def test_tridiagonal_adjoint_statuses(elcentro):

@@ -249,3 +249,58 @@ def test_between_the_paths_at_120_floors(elcentro):
     assert fm.stats.hybrid == int(np.sum(fail == kern.FAIL_MODAL_IDENTITY)) > 0
     for i in range(4):
         assert rel_err(Y[i], _loop(b, th[i], rec)) < REL_TOL
+
+
+# ---- the hybrid's exact gradient (NUTS) ------------------------------------------------------------------
+
+
+def _theta(b, frac=0.03):
+    from tmd_bayes.physics.structure import MEGA
+
+    t = classical_tmd(b, frac * b.total_mass, "den_hartog")
+    return np.array([frac, t.stiffness / MEGA, t.damping / MEGA])
+
+
+@pytest.mark.parametrize("n, floor, substeps, shift", [(300, None, 1, 0.0), (300, 200, 1, 0.0), (300, None, 2, 0.0),
+                                                       (300, None, 1, 0.02), (120, None, 1, 0.0)])
+def test_hybrid_gradient(elcentro, n, floor, substeps, shift):
+    """The hybrid's adjoint against central finite differences of the likelihood (1e-6, the gradient issue's
+    bound) and against the tridiagonal adjoint of the loop (an independent exact gradient of the same RK4,
+    whose value the hybrid's equals to rounding: 1e-10); its value is evaluate's bit for bit; it is the route
+    taken (FALLBACK_ROUTES) and value_and_grad (PyMC's Op) takes it too."""
+    from test_gradient import richardson_fd
+
+    from tmd_bayes.inference import gradient as G
+    from tmd_bayes.inference.likelihood import STATUS_OK, Likelihood
+
+    b = tapering_building(n, proportional=False)
+    rec = elcentro.segment(15.0)
+    if shift:
+        rec = GroundMotion(np.asarray(rec.acc) + shift, rec.dt, "shifted")
+    like = Likelihood(b, rec, 0.2, tmd_floor=floor, substeps=substeps)
+    assert like.fast_model.path in ("hybrid", "modal/hybrid")
+    th = _theta(b) * np.array([1.1, 0.9, 1.2])
+    before = dict(G.FALLBACK_ROUTES)
+    ll, g, st = G.loglike_and_grad(like, th)
+    assert st == STATUS_OK and G.FALLBACK_ROUTES["hybrid"] == before["hybrid"] + 1
+    assert G.FALLBACK_ROUTES["tridiagonal"] == before["tridiagonal"]
+    assert ll == like.evaluate(th)[0]
+    fd = richardson_fd(lambda t: like.evaluate(t)[0], th)
+    assert np.max(np.abs(g - fd) / np.abs(fd)) <= 1e-6, (g, fd)
+    llt, gt, _ = G.tridiagonal_loglike_and_grad(like, th)
+    assert abs(llt - ll) <= 1e-12 * abs(ll)
+    assert np.max(np.abs(g - gt) / np.abs(gt)) <= 1e-10
+    v, gv, sv = G.value_and_grad(like, th)
+    assert sv == STATUS_OK and v == ll and np.array_equal(gv, g)
+
+
+def test_hybrid_gradient_statuses(taper300):
+    from tmd_bayes.inference import gradient as G
+    from tmd_bayes.inference.likelihood import STATUS_UNSTABLE, Likelihood
+
+    b, fm = taper300
+    like = Likelihood(b, fm.record, 0.2)
+    object.__setattr__(like, "_fast", fm)
+    th = [1e-5, 5e3, 1e-4]  # a light, very stiff damper: RK4 unstable at the record step
+    ll, g, st = G.loglike_and_grad(like, th)
+    assert st == STATUS_UNSTABLE and ll == -np.inf and np.array_equal(g, np.zeros(3))

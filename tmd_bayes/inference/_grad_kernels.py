@@ -719,6 +719,38 @@ def tridiag_grad_multi(m, k, c, f, md, kk, cc, dt, substeps, u, factor, grad):
     ss = _kern.tridiag_rk4_multi(m, k, c, f, md, kk, cc, dt, substeps, u, y, True, X, V)
     if not np.isfinite(ss):
         return ss
+    seed = np.empty(N)
+    for t in range(N):
+        seed[t] = 2.0 * factor * y[t]
+    _tridiag_adjoint(m, k, c, f, md, kk, cc, dt, substeps, u, X, V, seed, grad)
+    return ss
+
+
+@_jit
+def tridiag_linear_grad(m, k, c, f, md, kk, cc, dt, substeps, u, seed, grad):
+    """The gradient of the linear functional sum_t seed[t] y[t] of the K-damper loop's top-floor displacement
+    under input u (:func:`tridiag_grad_multi`'s adjoint with the seed given), added into grad (K, 3); returns
+    y (the hybrid gradient's kernel runs, :mod:`tmd_bayes.physics.hybrid`)."""
+    n = m.size
+    d = n + md.size
+    N = u.size
+    X = np.zeros(((N - 1) * substeps + 1, d))
+    V = np.zeros(((N - 1) * substeps + 1, d))
+    y = np.empty(N)
+    _kern.tridiag_rk4_multi(m, k, c, f, md, kk, cc, dt, substeps, u, y, True, X, V)
+    _tridiag_adjoint(m, k, c, f, md, kk, cc, dt, substeps, u, X, V, seed, grad)
+    return y
+
+
+@_jit
+def _tridiag_adjoint(m, k, c, f, md, kk, cc, dt, substeps, u, X, V, seed, grad):
+    """The backward pass of :func:`tridiag_grad_multi` from the kept states X, V and the output adjoint
+    seed[t] = d(functional)/d y[t] (t >= 1)."""
+    n = m.size
+    K = md.size
+    d = n + K
+    h = dt / substeps
+    N = u.size
     xs = np.empty((4, d))
     vs = np.empty((4, d))
     kv = np.empty((4, d))
@@ -740,7 +772,7 @@ def tridiag_grad_multi(m, k, c, f, md, kk, cc, dt, substeps, u, factor, grad):
     minv = 1.0 / m
     mdinv = 1.0 / md
     for t in range(N - 2, -1, -1):
-        xb[n - 1] += 2.0 * factor * y[t + 1]
+        xb[n - 1] += seed[t + 1]
         u0 = u[t]
         du = u[t + 1] - u[t]
         for j in range(substeps - 1, -1, -1):
@@ -790,4 +822,14 @@ def tridiag_grad_multi(m, k, c, f, md, kk, cc, dt, substeps, u, factor, grad):
     for a_ in range(K):
         for j in range(3):
             grad[a_, j] += pb[a_, j]
-    return ss
+
+
+@_jit_sum
+def cross_correlation(r, u, J, w):  # pragma: no cover - compiled
+    """w[j] = sum_(s >= 1) r[s + j] u[s] for j < J (the hybrid kernel's adjoint: the convolution's transpose)."""
+    N = u.size
+    for j in range(J):
+        acc = 0.0
+        for s in range(1, N - j):
+            acc += r[s + j] * u[s]
+        w[j] = acc

@@ -309,8 +309,9 @@ def loglike_and_grad(likelihood, theta, *, check_stability=True):
     return out
 
 
-#: where the modal gradient gave up (this process): answered by the tridiagonal adjoint or the dense one
-FALLBACK_ROUTES = {"tridiagonal": 0, "dense": 0}
+#: where the modal gradient gave up (this process): answered by the hybrid's adjoint (a building whose high
+#: modes are nearly defective), the tridiagonal adjoint or the dense one
+FALLBACK_ROUTES = {"tridiagonal": 0, "dense": 0, "hybrid": 0}
 
 
 def _dispatch(likelihood, theta, check_stability):
@@ -319,6 +320,11 @@ def _dispatch(likelihood, theta, check_stability):
         out = modal_loglike_and_grad(likelihood, theta)
         if out is not None:
             return out
+        if likelihood.objective.is_paper and likelihood.fast_model.hybrid_modes is not None:
+            out = hybrid_loglike_and_grad(likelihood, theta, check_stability=check_stability)
+            if out is not None:
+                FALLBACK_ROUTES["hybrid"] += 1
+                return out
         if likelihood.objective.is_paper:
             FALLBACK_ROUTES["tridiagonal"] += 1
             return tridiagonal_loglike_and_grad(likelihood, theta, check_stability=check_stability)
@@ -348,6 +354,93 @@ def tridiagonal_loglike_and_grad(likelihood, theta, *, check_stability=True):
                                         likelihood._ll_factor, grad)
     ll = float(ss) * likelihood._ll_factor
     g = grad * likelihood._scale
+    if not (math.isfinite(ll) and np.all(np.isfinite(g))):
+        return -np.inf, zero, STATUS_NONFINITE
+    return ll, g, STATUS_OK
+
+
+def hybrid_loglike_and_grad(likelihood, theta, *, check_stability=True):
+    """The paper's objective on the hybrid path (:mod:`tmd_bayes.physics.hybrid`: a building whose high damped
+    modes are nearly defective): the exact gradient of the hybrid's own value, or None when the hybrid gives
+    up for θ (the caller then takes the tridiagonal adjoint). With y = y_L + (kernel d) * u, log L =
+    f sum y^2 and r = 2 f y:
+
+    * the low modes' part: the modal adjoint of the recurrence under the record with seed r, under the
+      kernel's unit impulse with seed -w (w[j] = sum_s r[s + j] u[s], the convolution's transpose) and, when
+      the record's first sample is not 0, under the first sample's impulse with seed -r u[0]; their chain
+      rule to the roots and residues and those to θ (:func:`_secular.root_derivatives_h`, the far sums beyond
+      the series from the resolvent: three tridiagonal solves per evaluation);
+    * the kernel's loop part: the adjoint of the J-step tridiagonal loop with seed w (and r u[0])
+      (:func:`_grad_kernels.tridiag_linear_grad`).
+
+    O(n) per sample for the low modes and O(n) per kernel step, no dense map, no BLAS. Returns (loglike,
+    grad (3,), status) as :func:`loglike_and_grad`; the value is ``likelihood.evaluate``'s bit for bit."""
+    from tmd_bayes.physics import _kernels as kern
+    from tmd_bayes.physics import _secular as sec
+    from tmd_bayes.physics import hybrid as hy
+
+    fm = likelihood.fast_model
+    hm = fm.hybrid_modes
+    th = np.asarray(theta, dtype=float) * likelihood._scale
+    md, kk, cc = (float(x) for x in th)
+    zero = np.zeros(3)
+    rho = fm.fallback_radius(th) if check_stability else 1.0
+    if rho > 1.0:
+        return -np.inf, zero, STATUS_UNSTABLE
+    nl = hm.lam.size
+    roots = np.empty(nl + 2, dtype=np.complex128)
+    resid = np.empty((hm.W.shape[0] - 2, nl + 2), dtype=np.complex128)
+    anc = np.empty(nl + 2, dtype=np.int64)
+    cen = np.empty(nl + 2, dtype=np.complex128)
+    dl = np.empty(nl + 2, dtype=np.complex128)
+    count, fl, _ = sec.eigen_hybrid_anchored(*hm.solver_args, fm._mf, md, kk, cc, roots, resid, anc, cen, dl)
+    if fl != sec.OK or not np.all(np.isfinite(resid[:, :count])):
+        return None
+    h, S, dt, u = fm._h, fm._substeps, fm._dt, fm._u
+    N, J = u.size, hm.J
+    coef = np.empty((6, count))
+    kern.modal_coef(roots, resid, count, 0, h, S, coef)
+    y = np.empty(N)
+    m, k, c = (hm.hyb[0], hm.hyb[1], hm.hyb[2])
+    with np.errstate(all="ignore"):
+        ss, tail = hy.hybrid_run(coef, count, m, k, c, hm.f, md, kk, cc, dt, S, u, J, hm.check, y)
+    if not (tail <= hy.TAIL_TOL and math.isfinite(ss)):
+        return None
+    factor = likelihood._ll_factor
+    r = (2.0 * factor) * y
+    w = np.empty(J)
+    _grad_kernels.cross_correlation(r, u, J, w)
+    abar_l = np.zeros(count, dtype=np.complex128)
+    abar_R = np.zeros(count, dtype=np.complex128)
+    adj = np.empty((8, count))
+    _grad_kernels.modal_adjoint(coef, count, u, r, adj)
+    _grad_kernels.modal_chain(coef, count, adj, float(r @ u), float(u[0]), roots, resid, 0, h, S, 1.0, abar_l,
+                              abar_R)
+    e1 = np.zeros(J + 1)
+    e1[1] = 1.0
+    s1 = np.zeros(J + 1)
+    s1[1:] = w
+    _grad_kernels.modal_adjoint(coef, count, e1, -s1, adj)
+    _grad_kernels.modal_chain(coef, count, adj, -float(w[0]), 0.0, roots, resid, 0, h, S, 1.0, abar_l, abar_R)
+    fv, mdv, kkv, ccv = (np.array([hm.f]), np.array([md]), np.array([kk]), np.array([cc]))
+    gl = np.zeros((1, 3))
+    _grad_kernels.tridiag_linear_grad(m, k, c, fv, mdv, kkv, ccv, dt, S, e1, s1, gl)
+    u0 = float(u[0])
+    if u0 != 0.0:
+        e0 = np.zeros(J)
+        e0[0] = 1.0
+        s0 = r[:J] * u0
+        _grad_kernels.modal_adjoint(coef, count, e0, -s0, adj)
+        _grad_kernels.modal_chain(coef, count, adj, -float(s0[0]), 1.0, roots, resid, 0, h, S, 1.0, abar_l,
+                                  abar_R)
+        _grad_kernels.tridiag_linear_grad(m, k, c, fv, mdv, kkv, ccv, dt, S, e0, s0, gl)
+    dlam = np.empty((count, 3), dtype=np.complex128)
+    dres = np.empty((hm.W.shape[0] - 2, count, 3), dtype=np.complex128)
+    sec.root_derivatives_h(hm.lam, hm.W, hm.lo, hm.hi, hm.H, hm.D, md, kk, cc, roots, anc, dl, count, dlam, dres,
+                           hm.hyb, hm.outs, np.int64(hm.f))
+    g = (abar_l @ dlam + abar_R @ dres[0]).real + gl[0]
+    ll = float(ss) * factor
+    g = g * likelihood._scale
     if not (math.isfinite(ll) and np.all(np.isfinite(g))):
         return -np.inf, zero, STATUS_NONFINITE
     return ll, g, STATUS_OK
@@ -408,6 +501,8 @@ def value_and_grad(likelihood, theta, *, modal=None):
     elif type(likelihood) is Likelihood and likelihood.engine == "fast" and likelihood.method == "rk4" and \
             likelihood.objective.is_paper and in_support(theta):
         out = modal_loglike_and_grad(likelihood, theta)
+        if out is None and likelihood.fast_model.hybrid_modes is not None:
+            out = hybrid_loglike_and_grad(likelihood, theta)  # its value is evaluate's, bit for bit
     if out is not None and out[2] == STATUS_OK:
         return out
     ll, status = likelihood.evaluate(theta)

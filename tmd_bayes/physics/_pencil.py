@@ -285,3 +285,40 @@ def refine_modes_springs(lam, m, k, c, f, outputs, W, iters):
         for q in range(outputs.size):
             W[2 + q, i] = x[outputs[q]] * pf
     return worst
+
+
+@_jit
+def solve_springs(mu, m, k, c, rhs, s, x):
+    """x = T(mu)^-1 rhs (any right-hand side) by Gaussian elimination from the ground up, with the pivots in
+    series-spring form (:func:`resolvent_column_springs`: p_j = s_j + z_(j+1), no difference of story
+    stiffnesses); s (n,) complex scratch. O(n). The hybrid gradient's solves (:func:`_secular.exact_rows_d2`)."""
+    n = m.size
+    mu2 = mu * mu
+    sj = mu2 * m[0] + (mu * c[0] + k[0])
+    # forward: pivots p_j = s_j + z_(j+1) (s stored), the right-hand side eliminated into x
+    s[0] = sj
+    x[0] = rhs[0]
+    for j in range(1, n):
+        z = mu * c[j] + k[j]
+        pprev = s[j - 1] + z
+        x[j] = rhs[j] + z * x[j - 1] * _inv(pprev)
+        sj = mu2 * m[j] + z * s[j - 1] * _inv(pprev)
+        s[j] = sj
+    x[n - 1] = x[n - 1] * _inv(s[n - 1])
+    for j in range(n - 2, -1, -1):
+        z = mu * c[j + 1] + k[j + 1]
+        x[j] = (x[j] + z * x[j + 1]) * _inv(s[j] + z)
+    return x[n - 1]
+
+
+@_jit
+def damping_times(x, c, out):
+    """out = C x of the shear building (story by story, from the drifts)."""
+    n = x.size
+    prev = 0j
+    for j in range(n):
+        d = x[j] - prev
+        out[j] = c[j] * d
+        if j > 0:
+            out[j - 1] -= c[j] * d
+        prev = x[j]

@@ -589,13 +589,20 @@ def eigen_hybrid(lam, W, lo, hi, H, D, hyb, outs, hf, mf, md, kk, cc, roots, res
     (complex damper pair only), with their residues: :func:`solve` in its hybrid form. Returns (count,
     fail, sweeps); fail IDENTITY when the damper alone is overdamped (not handled here)."""
     n = lam.size
+    anc = np.empty(n + 2, dtype=np.int64)
+    cen = np.empty(n + 2, dtype=np.complex128)
+    dl = np.empty(n + 2, dtype=np.complex128)
+    return eigen_hybrid_anchored(lam, W, lo, hi, H, D, hyb, outs, hf, mf, md, kk, cc, roots, resid, anc, cen, dl)
+
+
+@_jit
+def eigen_hybrid_anchored(lam, W, lo, hi, H, D, hyb, outs, hf, mf, md, kk, cc, roots, resid, anc, cen, dl):
+    """:func:`eigen_hybrid` with the caller's work arrays (as :func:`eigen_anchored`: what
+    :func:`root_derivatives_h` needs)."""
     b = cc / md
     disc = b * b - 4.0 * kk / md
     if disc >= 0.0:
         return 0, IDENTITY, 0
-    anc = np.empty(n + 2, dtype=np.int64)
-    cen = np.empty(n + 2, dtype=np.complex128)
-    dl = np.empty(n + 2, dtype=np.complex128)
     work = np.empty((2, max(W.shape[0], 2)), dtype=np.complex128)
     c0 = complex(-0.5 * b, 0.5 * np.sqrt(-disc))
     count, fail, sweeps, _ = solve(lam, W, lo, hi, H, D, mf, md, kk, cc, np.int64(1), c0, anc, cen, dl, roots,
@@ -604,6 +611,71 @@ def eigen_hybrid(lam, W, lo, hi, H, D, hyb, outs, hf, mf, md, kk, cc, roots, res
 
 
 # ---- derivatives of the eigen-solution with respect to the damper (the exact gradient) -------------------
+
+
+@_jit
+def exact_rows_d2(mu, hyb, outs, hf, rows, v0, v1, v2, scr):
+    """The weight rows ``rows``' sums over all 2n bare poles at mu and their first two mu-derivatives, from
+    the bare resolvent (the hybrid gradient; as :func:`exact_rows`): with v = T^-1 e_f, a = T^-1 T' v and
+    e = T^-1 (T' a - M v) (three tridiagonal solves, :func:`_pencil.solve_springs`), row r with vector b_r
+    (e_f, the masses, e_out) is b_r.v, its derivative -b_r.a and its second derivative 2 b_r.e. scr (5, n)."""
+    m = hyb[0]
+    k = hyb[1]
+    c = hyb[2]
+    n = m.size
+    sp = scr[0]
+    v = scr[1]
+    a = scr[2]
+    e = scr[3]
+    w = scr[4]
+    for i in range(n):
+        w[i] = 0j
+    w[hf] = 1.0 + 0j
+    pen.solve_springs(mu, m, k, c, w, sp, v)
+    pen.damping_times(v, c, w)
+    for i in range(n):
+        w[i] += 2.0 * mu * m[i] * v[i]
+    pen.solve_springs(mu, m, k, c, w, sp, a)
+    pen.damping_times(a, c, w)
+    for i in range(n):
+        w[i] += 2.0 * mu * m[i] * a[i] - m[i] * v[i]
+    pen.solve_springs(mu, m, k, c, w, sp, e)
+    for q in range(rows.size):
+        r = rows[q]
+        if r == 1:
+            s0 = 0j
+            s1 = 0j
+            s2 = 0j
+            for i in range(n):
+                s0 += m[i] * v[i]
+                s1 += m[i] * a[i]
+                s2 += m[i] * e[i]
+        else:
+            i = hf if r == 0 else outs[r - 2]
+            s0 = v[i]
+            s1 = a[i]
+            s2 = e[i]
+        v0[q] = s0
+        v1[q] = -s1
+        v2[q] = 2.0 * s2
+
+
+@_jit
+def _sums_d2_h(j, delta, mu, lam, W, lo, hi, H, D, rows, v0, v1, v2, hyb, outs, hf, scr):
+    """:func:`_sums_d2`; for the hybrid (``hyb`` not empty) where the far series does not hold or for an
+    unanchored root (j < 0), the sums from the resolvent (:func:`exact_rows_d2`) less the anchor's terms."""
+    if hyb.shape[1] == 0 or (j >= 0 and np.sqrt(_abs2(delta)) <= RHO_MAX * D[j]):
+        _sums_d2(j, delta, mu, lam, W, lo, hi, H, D, rows, v0, v1, v2)
+        return
+    exact_rows_d2(mu, hyb, outs, hf, rows, v0, v1, v2, scr)
+    if j >= 0:
+        t = _inv(delta)
+        t2 = t * t
+        for q in range(rows.size):
+            c = W[rows[q], j]
+            v0[q] -= c * t
+            v1[q] += c * t2
+            v2[q] -= 2.0 * c * t2 * t
 
 
 @_jit
@@ -678,6 +750,13 @@ def _sums_d2(j, delta, mu, lam, W, lo, hi, H, D, rows, v0, v1, v2):
 
 @_jit
 def root_derivatives(lam, W, lo, hi, H, D, md, kk, cc, roots, anc, dl, count, dlam, dres):
+    """:func:`root_derivatives_h` of the modal path (no hybrid data)."""
+    root_derivatives_h(lam, W, lo, hi, H, D, md, kk, cc, roots, anc, dl, count, dlam, dres, np.empty((3, 0)),
+                       np.empty(0, dtype=np.int64), np.int64(0))
+
+
+@_jit
+def root_derivatives_h(lam, W, lo, hi, H, D, md, kk, cc, roots, anc, dl, count, dlam, dres, hyb, outs, hf):
     """Derivatives of the representative roots and their residues with respect to (md, kk, cc) (SI).
 
     Implicit differentiation of the secular equation F(l; θ) = 0: dl/dθ = -F_θ / F'(l). The residue of
@@ -695,6 +774,8 @@ def root_derivatives(lam, W, lo, hi, H, D, md, kk, cc, roots, anc, dl, count, dl
     roots, anc, dl, count : :func:`eigen_anchored`'s solution.
     dlam (count, 3) complex, output: dl_i / d(md, kk, cc).
     dres (nw - 2, count, 3) complex, output: dR_r,i / d(md, kk, cc) for every output row r.
+    hyb, outs, hf : empty hyb (3, 0) on the modal path; the hybrid's data (:func:`eigen_hybrid`) otherwise,
+        whose far sums beyond the series come from the resolvent (:func:`_sums_d2_h`).
     """
     nw = W.shape[0]
     rows = np.arange(nw)
@@ -703,13 +784,14 @@ def root_derivatives(lam, W, lo, hi, H, D, md, kk, cc, roots, anc, dl, count, dl
     v2 = np.empty(nw, dtype=np.complex128)
     Ft = np.empty(3, dtype=np.complex128)
     Fpt = np.empty(3, dtype=np.complex128)
+    scr = np.empty((5, hyb.shape[1]), dtype=np.complex128)
     for i in range(count):
         j = anc[i]
         mu = roots[i]
         delta = dl[i] if j >= 0 else 0j
         if j >= 0:
             mu = lam[j] + delta
-        _sums_d2(j, delta, mu, lam, W, lo, hi, H, D, rows, v0, v1, v2)
+        _sums_d2_h(j, delta, mu, lam, W, lo, hi, H, D, rows, v0, v1, v2, hyb, outs, hf, scr)
         k = cc * mu + kk
         ik = _inv(k)
         il = _inv(mu)

@@ -590,7 +590,8 @@ def taper_sweep(record, heights=TAPER_HEIGHTS, *, sets: int = 10, seed: int = 12
                 thp = th / like._scale
                 routes0 = dict(G.FALLBACK_ROUTES)
                 cg = _cpu_per_call(lambda: G.loglike_and_grad(like, thp), repeats=3)
-                route = "tridiag." if G.FALLBACK_ROUTES["tridiagonal"] > routes0["tridiagonal"] else "modal"
+                route = "tridiag." if G.FALLBACK_ROUTES["tridiagonal"] > routes0["tridiagonal"] else (
+                    "hybrid" if G.FALLBACK_ROUTES["hybrid"] > routes0["hybrid"] else "modal")
                 rows.append(dict(proportional=prop, n=n, cpu_fast=cf, wall_fast=wf, cpu_peer=cp, wall_peer=wp,
                                  fallbacks=nfb, evaluations=nev, dense=fm.stats.dense_eigensolves, agree=agree,
                                  setup=setup, reason=fm.bare.reason, cpu_grad=cg, grad_route=route, path=path,
