@@ -27,7 +27,10 @@ Method (per parameter set θ; O(n) for the eigen-solve, O(n) per record sample f
    A B) fail or cancel heavily (sum |l_i R_i| > 20: near a defective state matrix), the RK4 is run as the
    compiled tridiagonal loop :func:`_kernels.tridiag_rk4` (O(n) per step; no dense map, no LAPACK per call);
    :class:`FastStats` counts the fallbacks. So does every θ of a building without usable bare modes
-   (:func:`bare_modes`: overdamped, or non-proportionally damped and nearly defective). A fallback's RK4
+   (:func:`bare_modes`: overdamped), except where the hybrid path serves it (:mod:`tmd_bayes.physics.hybrid`:
+   a non-proportionally damped building whose high modes are nearly defective; its low modes modal, the high
+   ones a short convolution with a kernel from a short run of the loop; counted in ``FastStats.hybrid``,
+   not as fallbacks). A fallback's RK4
    stability is decided in O(n) (:mod:`tmd_bayes.physics._stability`) by a bound of the eigenvalues when
    that certifies it, or by the damper's root when that proves instability; else from the eigenvalues (the
    secular ones, or the compiled Aberth iteration on det T(l)); LAPACK only if that fails
