@@ -265,7 +265,7 @@ def test_start_series_roots_are_the_state_matrix_eigenvalues(n):
 
     bare, extra = multi_bare(b, tuple(f - 1 for f in floors))
     lam = bare[0]
-    U, _, _, gi, _, _, C, _ = extra
+    U, _, _, gi, _, _, C, _, _, _ = extra
     md, kk, cc = (np.ascontiguousarray(th[:, i]) for i in range(3))
     A, _ = state_space(*independent_matrices(b, tuple(TMD(*t, floor=f) for t, f in zip(th, floors))))
     ev = np.linalg.eigvals(A)
@@ -280,3 +280,96 @@ def test_start_series_roots_are_the_state_matrix_eigenvalues(n):
             started += 1
             assert np.min(np.abs(ev - (lam[j] + d))) < 1e-12 * abs(lam[j])
     assert started >= n // 2
+
+
+@pytest.mark.parametrize("n", [10, 40])
+def test_every_poles_start_series_at_once_equals_the_start_series_of_each_pole(n):
+    # series_starts (all poles at once, L D L^T without pivoting) against series_start (one pole, partial pivoting)
+    from tmd_bayes.physics import _multi_kernels as mk
+    from tmd_bayes.physics.fast_multi import multi_bare
+
+    rng = np.random.default_rng(70 + n)
+    b = Building.with_period(n, 360e3, 0.1 * n, 6.2e6)
+    K = 5
+    floors = tuple(int(f) for f in rng.choice(np.arange(1, n + 1), K, replace=False))
+    th = _tuned(b, floors, rng)
+    bare, extra = multi_bare(b, tuple(f - 1 for f in floors))
+    lam = bare[0]
+    U, _, _, gi, _, _, C, _, CT, UT = extra
+    md, kk, cc = (np.ascontiguousarray(th[:, i]) for i in range(3))
+    scratch = [np.empty((K + 1, K + 1), complex), np.empty(K + 1, np.int64)] + \
+        [np.empty(K + 1, complex) for _ in range(5)] + [np.empty((4, K), complex)]
+    Wk = np.empty((mk.starts_rows(K), n))
+    d1s, ds, errs, bad = np.empty(n, complex), np.empty(n, complex), np.empty(n), np.empty(n, bool)
+    mk.series_starts(lam, CT, UT, md, kk, cc, Wk, d1s, ds, errs, bad)
+    assert not bad.any()
+    for j in range(n):
+        d1, d, err = mk.series_start(j, lam, U, C, gi, md, kk, cc, *scratch)
+        assert abs(d1s[j] - d1) <= 1e-13 * abs(d1) and abs(ds[j] - d) <= 1e-12 * abs(d)
+        assert (err == errs[j] == np.inf) or errs[j] == pytest.approx(err, rel=1e-9, abs=1e-300)
+    # a pole whose C0 has a vanishing first pivot is marked bad (left to series_start, which pivots)
+    j = n // 2
+    x = -1.0 / lam[j]
+    sd0 = 1.0 / (cc[0] * lam[j] + kk[0]) + x * x / md[0]
+    CT2 = CT.copy()
+    CT2[0, 0, 0, j] = -sd0.real
+    CT2[1, 0, 0, j] = -sd0.imag
+    mk.series_starts(lam, CT2, UT, md, kk, cc, Wk, d1s, ds, errs, bad)
+    assert bad[j] and bad.sum() == 1
+
+
+def test_the_damper_clusters_model_starts_are_its_roots_and_near_the_eigenvalues():
+    # cluster_starts: the starts it gives are roots of the model determinant (checked by Newton on numpy's det of
+    # the K x K model matrix) and much nearer the eigenvalues of the assembled system than the fixed-base roots
+    from tmd_bayes.physics import _multi_kernels as mk
+    from tmd_bayes.physics.fast_multi import multi_bare
+    from tmd_bayes.workflows.bench_multi import spread_design
+
+    n, K = 20, 5
+    b = Building.with_period(n, 360e3, 0.1 * n, 6.2e6)
+    floors = tuple(n - i for i in range(K))
+    th = spread_design(b, K)
+    md, kk, cc = (np.ascontiguousarray(th[:, i]) for i in range(3))
+    bare, extra = multi_bare(b, tuple(f - 1 for f in floors))
+    lam, U = bare[0], extra[0]
+    c0 = -cc / (2 * md) + 1j * np.sqrt(kk / md - (cc / (2 * md)) ** 2)
+    nr = n + K
+    anc = np.concatenate([np.arange(n), -np.ones(K, int)])
+    cen = np.concatenate([lam, c0])
+    dl = np.zeros(nr, complex)
+    pre = np.zeros(nr, bool)
+    jan = np.concatenate([np.arange(n), np.zeros(K, int)])  # every damper nearest mode 1
+    dam = np.concatenate([np.zeros(n, int), np.arange(K)])
+    mk.cluster_starts(0, nr, anc, cen, dl, pre, jan, dam, lam, U, md, kk, cc, np.empty(K + 1, complex),
+                      np.empty(K + 1, bool), np.empty(K + 1, np.int64))
+    z = np.concatenate([cen[n:] + dl[n:], [cen[0] + dl[0]]])
+    assert np.all(cen[1:n] == lam[1:n]) and np.all(dl[1:n] == 0)  # the other poles' starts untouched
+    u = U[:, 0]
+
+    def det(mu):
+        s = 1 / (cc * mu + kk) + 1 / (md * mu * mu)
+        return np.linalg.det(np.diag(s) + np.outer(u, u) / (mu - lam[0]) + np.outer(u.conj(), u.conj()) /
+                             (mu - lam[0].conj()))
+
+    for x in z:
+        y = x
+        for _ in range(30):
+            h = 1e-7 * abs(y)
+            step = det(y) / ((det(y + h) - det(y - h)) / (2 * h))
+            y = y - step
+            if abs(step) < 1e-14 * abs(y):
+                break
+        assert abs(y - x) < 1e-5 * abs(x)
+    A, _ = state_space(*independent_matrices(b, tuple(TMD(*t, floor=f) for t, f in zip(th, floors))))
+    ev = np.linalg.eigvals(A)
+    ev = ev[ev.imag > 0]
+    err_new = max(np.min(np.abs(ev - x)) / abs(x) for x in z)
+    err_old = max(np.min(np.abs(ev - x)) / abs(x) for x in c0)
+    assert err_new < 0.2 * err_old and err_new < 5e-3
+    # and the solve from them takes fewer sweeps than the 5 it took from the fixed-base roots
+    roots = np.empty(nr, complex)
+    resid = np.empty((1, nr), complex)
+    count, fail, sweeps = mk.modal_eigen(bare, extra, b.masses[[f - 1 for f in floors]], md, kk, cc, roots, resid)
+    assert fail == kern.FAIL_NONE and count == nr and sweeps <= 3
+    for x in ev:
+        assert np.min(np.abs(roots - x)) < 1e-10 * abs(x)

@@ -33,8 +33,10 @@ for q; y^T E' y = -t^2 + y^T E_r' y). The log-derivative p'/p = tr(B^-1 B') come
 elimination of B carried in dual numbers (:func:`logdet_derivative`: the pivots' derivatives along, no solves).
 
 Roots are found by the local Ehrlich-Aberth iteration of :mod:`_secular` (near poles divided out, nearby roots
-deflated), the pole-anchored ones started from the first-order shift d = -u^T E_r(l_j)^-1 u and the damper ones
-from each damper's fixed-base root. The trace and determinant identities
+deflated), the pole-anchored ones started from the first-order shift d = -u^T E_r(l_j)^-1 u (or, where the start
+series converges, there and done: :func:`series_start`, for all poles at once :func:`series_starts`) and the
+damper ones from the roots of a small model of the dampers nearest a pole coupled to that mode alone
+(:func:`cluster_starts`; else each damper's fixed-base root). The trace and determinant identities
 
     sum(roots) - sum(poles) = -sum_a (cc_a/md_a + cc_a/m_f(a)),   prod(roots) / prod(poles) = prod_a kk_a/md_a
 
@@ -516,6 +518,413 @@ def series_start(j, lam, U, C, gi, md, kk, cc, A, piv, dinv, w0, v1, t1, t2, sd)
 
 
 @_jit
+def starts_rows(K):
+    """Rows (of n) of the real work array of :func:`series_starts` for K dampers: the factored matrix (K^2), the
+    dampers' series (4 K) and six vectors (6 K), each real and imaginary part, and 12 per-pole scalars."""
+    return 2 * (K * K + 4 * K + 6 * K) + 12
+
+
+@_jitf
+def series_starts(lam, CT, UT, md, kk, cc, Wk, d1, ds, err, bad):
+    """:func:`series_start` for every pole j at once, the poles in the innermost loops (real and imaginary parts
+    apart, so that they vectorise): the same series, with E_r(l_j) = C0 factored as L D L^T (complex symmetric)
+    without pivoting. A pole whose pivot falls below SCHUR_PIVOT of the largest entry of its C0 (or is not
+    finite) is marked in ``bad`` and left to :func:`series_start` (partial pivoting). d1, ds, err (n,) as
+    :func:`series_start`'s (d1 the first-order shift, ds the cubic's root, err its error estimate).
+
+    CT (2, 4, K*K, n) real : the series' coefficients C[k, j, a, b] (:func:`multi_bare`) at [., k, a*K + b, j],
+    real and imaginary parts; UT (2, K, n) : U's. Wk (starts_rows(K), >= n) real : scratch."""
+    n = lam.size
+    K = md.size
+    KK = K * K
+    # the rows of Wk: A (KK) real then imaginary, sd (4K), the vectors w0, t1, v1, t2, the pivots' inverses
+    # and one more (6K), then the scalars
+    o_ar = 0
+    o_ai = KK
+    o_sr = 2 * KK
+    o_si = o_sr + 4 * K
+    o_vr = o_si + 4 * K
+    o_vi = o_vr + 6 * K
+    o_s = o_vi + 6 * K
+    W0, T1, V1, T2, DV, XX = 0, K, 2 * K, 3 * K, 4 * K, 5 * K
+    SC, A0R, A0I, A1R, A1I, A2R, A2I, A3R, A3I, XR, XI = range(11)
+    for jj in range(n):
+        bad[jj] = False
+        Wk[o_s + SC, jj] = 0.0
+        # x = -1 / l_j
+        lr = lam[jj].real
+        li = lam[jj].imag
+        q = 1.0 / (lr * lr + li * li)
+        Wk[o_s + XR, jj] = -lr * q
+        Wk[o_s + XI, jj] = li * q
+    # the dampers' s_a series at l_j (series_start)
+    for a in range(K):
+        c = cc[a]
+        k0 = kk[a]
+        im = 1.0 / md[a]
+        for jj in range(n):
+            xr = Wk[o_s + XR, jj]
+            xi = Wk[o_s + XI, jj]
+            zr = c * lam[jj].real + k0
+            zi = c * lam[jj].imag
+            q = 1.0 / (zr * zr + zi * zi)
+            ikr = zr * q
+            iki = -zi * q
+            rr = -c * ikr
+            ri = -c * iki
+            m2r = (xr * xr - xi * xi) * im
+            m2i = 2.0 * xr * xi * im
+            # powers: ik r^p, m2 x^p
+            pr, pi_ = ikr, iki
+            mr, mi = m2r, m2i
+            for p in range(4):
+                Wk[o_sr + p * K + a, jj] = pr + (p + 1) * mr
+                Wk[o_si + p * K + a, jj] = pi_ + (p + 1) * mi
+                t = pr * rr - pi_ * ri
+                pi_ = pr * ri + pi_ * rr
+                pr = t
+                t = mr * xr - mi * xi
+                mi = mr * xi + mi * xr
+                mr = t
+    # C0 (lower triangle) and its scale
+    for a in range(K):
+        for b in range(a + 1):
+            r = a * K + b
+            for jj in range(n):
+                vr = CT[0, 0, r, jj]
+                vi = CT[1, 0, r, jj]
+                if a == b:
+                    vr += Wk[o_sr + a, jj]
+                    vi += Wk[o_si + a, jj]
+                Wk[o_ar + r, jj] = vr
+                Wk[o_ai + r, jj] = vi
+                Wk[o_s + SC, jj] = max(Wk[o_s + SC, jj], vr * vr + vi * vi)
+    # L D L^T without pivoting; L below the diagonal of A, the pivots' inverses into DV
+    tol2 = SCHUR_PIVOT * SCHUR_PIVOT
+    for k in range(K):
+        rk = k * K + k
+        for jj in range(n):
+            dr = Wk[o_ar + rk, jj]
+            di = Wk[o_ai + rk, jj]
+            q = dr * dr + di * di
+            bad[jj] = bad[jj] or not (q >= tol2 * Wk[o_s + SC, jj] and q < np.inf)
+            q = 1.0 / q if q > 0.0 else 0.0
+            Wk[o_vr + DV + k, jj] = dr * q
+            Wk[o_vi + DV + k, jj] = -di * q
+        for i in range(K - 1, k, -1):
+            rik = i * K + k
+            for jj in range(n):
+                ar = Wk[o_ar + rik, jj]
+                ai = Wk[o_ai + rik, jj]
+                pr = Wk[o_vr + DV + k, jj]
+                pi_ = Wk[o_vi + DV + k, jj]
+                Wk[o_vr + XX, jj] = ar * pr - ai * pi_  # l = A[i, k] / d_k
+                Wk[o_vi + XX, jj] = ar * pi_ + ai * pr
+            for c in range(k + 1, i + 1):
+                ric = i * K + c
+                rck = c * K + k
+                for jj in range(n):
+                    lr = Wk[o_vr + XX, jj]
+                    li = Wk[o_vi + XX, jj]
+                    br = Wk[o_ar + rck, jj]
+                    bi = Wk[o_ai + rck, jj]
+                    Wk[o_ar + ric, jj] -= lr * br - li * bi
+                    Wk[o_ai + ric, jj] -= lr * bi + li * br
+            for jj in range(n):
+                Wk[o_ar + rik, jj] = Wk[o_vr + XX, jj]
+                Wk[o_ai + rik, jj] = Wk[o_vi + XX, jj]
+    # w0 = C0^-1 u
+    for a in range(K):
+        for jj in range(n):
+            Wk[o_vr + W0 + a, jj] = UT[0, a, jj]
+            Wk[o_vi + W0 + a, jj] = UT[1, a, jj]
+    _ldl_solve(Wk, K, o_ar, o_ai, o_vr + W0, o_vi + W0, o_vr + DV, o_vi + DV, n)
+    # t1, t2, t3 = C1 w0, C2 w0, C3 w0 (C_k with the dampers' diagonal; t3 in the factorisation's scratch XX)
+    _series_symv3(CT, Wk, K, o_sr, o_si, o_vr + W0, o_vi + W0, o_vr, o_vi, T1, T2, XX, n)
+    for jj in range(n):
+        Wk[o_s + A0R, jj] = 0.0
+        Wk[o_s + A0I, jj] = 0.0
+        Wk[o_s + A1R, jj] = 0.0
+        Wk[o_s + A1I, jj] = 0.0
+        Wk[o_s + A2R, jj] = 0.0
+        Wk[o_s + A2I, jj] = 0.0
+        Wk[o_s + A3R, jj] = 0.0
+        Wk[o_s + A3I, jj] = 0.0
+    for a in range(K):
+        for jj in range(n):
+            ur = UT[0, a, jj]
+            ui = UT[1, a, jj]
+            wr = Wk[o_vr + W0 + a, jj]
+            wi = Wk[o_vi + W0 + a, jj]
+            tr = Wk[o_vr + T1 + a, jj]
+            ti = Wk[o_vi + T1 + a, jj]
+            Wk[o_s + A0R, jj] += ur * wr - ui * wi
+            Wk[o_s + A0I, jj] += ur * wi + ui * wr
+            Wk[o_s + A1R, jj] -= wr * tr - wi * ti
+            Wk[o_s + A1I, jj] -= wr * ti + wi * tr
+            Wk[o_vr + V1 + a, jj] = tr
+            Wk[o_vi + V1 + a, jj] = ti
+    _ldl_solve(Wk, K, o_ar, o_ai, o_vr + V1, o_vi + V1, o_vr + DV, o_vi + DV, n)   # v1 = C0^-1 C1 w0
+    for a in range(K):
+        for jj in range(n):
+            tr = Wk[o_vr + T1 + a, jj]
+            ti = Wk[o_vi + T1 + a, jj]
+            vr = Wk[o_vr + V1 + a, jj]
+            vi = Wk[o_vi + V1 + a, jj]
+            wr = Wk[o_vr + W0 + a, jj]
+            wi = Wk[o_vi + W0 + a, jj]
+            sr = Wk[o_vr + T2 + a, jj]
+            si = Wk[o_vi + T2 + a, jj]
+            Wk[o_s + A2R, jj] += (tr * vr - ti * vi) - (wr * sr - wi * si)
+            Wk[o_s + A2I, jj] += (tr * vi + ti * vr) - (wr * si + wi * sr)
+            Wk[o_s + A3R, jj] += 2.0 * (vr * sr - vi * si)
+            Wk[o_s + A3I, jj] += 2.0 * (vr * si + vi * sr)
+    _series_symv(CT, Wk, K, 1, o_sr, o_si, o_vr + V1, o_vi + V1, o_vr + T1, o_vi + T1, n)  # C1 v1
+    for a in range(K):
+        for jj in range(n):
+            tr = Wk[o_vr + T1 + a, jj]
+            ti = Wk[o_vi + T1 + a, jj]
+            vr = Wk[o_vr + V1 + a, jj]
+            vi = Wk[o_vi + V1 + a, jj]
+            wr = Wk[o_vr + W0 + a, jj]
+            wi = Wk[o_vi + W0 + a, jj]
+            sr = Wk[o_vr + XX + a, jj]
+            si = Wk[o_vi + XX + a, jj]
+            Wk[o_s + A3R, jj] -= (vr * tr - vi * ti) + (wr * sr - wi * si)
+            Wk[o_s + A3I, jj] -= (vr * ti + vi * tr) + (wr * si + wi * sr)
+    r2 = SERIES_RATIO * SERIES_RATIO
+    for jj in range(n):
+        a0 = complex(Wk[o_s + A0R, jj], Wk[o_s + A0I, jj])
+        b1 = 1.0 + complex(Wk[o_s + A1R, jj], Wk[o_s + A1I, jj])
+        a2 = complex(Wk[o_s + A2R, jj], Wk[o_s + A2I, jj])
+        a3 = complex(Wk[o_s + A3R, jj], Wk[o_s + A3I, jj])
+        d1[jj] = -a0
+        d = -a0 / b1
+        for _ in range(2):  # as series_start
+            d = d - (a0 + d * (b1 + d * (a2 + d * a3))) / (b1 + d * (2.0 * a2 + 3.0 * d * a3))
+        ds[jj] = d
+        e1 = d.real * d.real + d.imag * d.imag
+        t = a2 * d * d
+        e2 = t.real * t.real + t.imag * t.imag
+        ok = e1 < np.inf and e2 < np.inf and e2 <= r2 * e1
+        err[jj] = (e2 / np.sqrt(e1) if e1 > 0.0 else 0.0) if ok else np.inf
+
+
+@_jitf
+def _ldl_solve(Wk, K, o_ar, o_ai, o_br, o_bi, o_dr, o_di, n):
+    """Solve with :func:`series_starts`' L D L^T factors (rows o_ar, o_ai of Wk), in place in rows o_br, o_bi."""
+    for i in range(K):  # L y = b
+        for c in range(i):
+            r = i * K + c
+            for jj in range(n):
+                lr = Wk[o_ar + r, jj]
+                li = Wk[o_ai + r, jj]
+                yr = Wk[o_br + c, jj]
+                yi = Wk[o_bi + c, jj]
+                Wk[o_br + i, jj] -= lr * yr - li * yi
+                Wk[o_bi + i, jj] -= lr * yi + li * yr
+    for i in range(K):  # D^-1
+        for jj in range(n):
+            yr = Wk[o_br + i, jj]
+            yi = Wk[o_bi + i, jj]
+            pr = Wk[o_dr + i, jj]
+            pi_ = Wk[o_di + i, jj]
+            Wk[o_br + i, jj] = yr * pr - yi * pi_
+            Wk[o_bi + i, jj] = yr * pi_ + yi * pr
+    for i in range(K - 1, -1, -1):  # L^T w = y
+        for c in range(i + 1, K):
+            r = c * K + i
+            for jj in range(n):
+                lr = Wk[o_ar + r, jj]
+                li = Wk[o_ai + r, jj]
+                yr = Wk[o_br + c, jj]
+                yi = Wk[o_bi + c, jj]
+                Wk[o_br + i, jj] -= lr * yr - li * yi
+                Wk[o_bi + i, jj] -= lr * yi + li * yr
+
+
+@_jitf
+def _series_symv3(CT, Wk, K, o_sr, o_si, o_xr, o_xi, o_vr, o_vi, y1, y2, y3, n):
+    """:func:`_series_symv` for C1, C2 and C3 at once (one pass over x): into the vectors y1, y2, y3 (rows
+    o_vr + y, o_vi + y)."""
+    for a in range(K):
+        for jj in range(n):
+            xr = Wk[o_xr + a, jj]
+            xi = Wk[o_xi + a, jj]
+            sr = Wk[o_sr + K + a, jj]
+            si = Wk[o_si + K + a, jj]
+            Wk[o_vr + y1 + a, jj] = sr * xr - si * xi
+            Wk[o_vi + y1 + a, jj] = sr * xi + si * xr
+            sr = Wk[o_sr + 2 * K + a, jj]
+            si = Wk[o_si + 2 * K + a, jj]
+            Wk[o_vr + y2 + a, jj] = sr * xr - si * xi
+            Wk[o_vi + y2 + a, jj] = sr * xi + si * xr
+            sr = Wk[o_sr + 3 * K + a, jj]
+            si = Wk[o_si + 3 * K + a, jj]
+            Wk[o_vr + y3 + a, jj] = sr * xr - si * xi
+            Wk[o_vi + y3 + a, jj] = sr * xi + si * xr
+        for b in range(K):
+            r = a * K + b
+            for jj in range(n):
+                xr = Wk[o_xr + b, jj]
+                xi = Wk[o_xi + b, jj]
+                cr = CT[0, 1, r, jj]
+                ci = CT[1, 1, r, jj]
+                Wk[o_vr + y1 + a, jj] += cr * xr - ci * xi
+                Wk[o_vi + y1 + a, jj] += cr * xi + ci * xr
+                cr = CT[0, 2, r, jj]
+                ci = CT[1, 2, r, jj]
+                Wk[o_vr + y2 + a, jj] += cr * xr - ci * xi
+                Wk[o_vi + y2 + a, jj] += cr * xi + ci * xr
+                cr = CT[0, 3, r, jj]
+                ci = CT[1, 3, r, jj]
+                Wk[o_vr + y3 + a, jj] += cr * xr - ci * xi
+                Wk[o_vi + y3 + a, jj] += cr * xi + ci * xr
+
+
+@_jitf
+def _series_symv(CT, Wk, K, k, o_sr, o_si, o_xr, o_xi, o_yr, o_yi, n):
+    """y = C_k x for every pole (:func:`series_starts`; C_k with the dampers' diagonal sd[k])."""
+    for a in range(K):
+        for jj in range(n):
+            xr = Wk[o_xr + a, jj]
+            xi = Wk[o_xi + a, jj]
+            sr = Wk[o_sr + k * K + a, jj]
+            si = Wk[o_si + k * K + a, jj]
+            Wk[o_yr + a, jj] = sr * xr - si * xi
+            Wk[o_yi + a, jj] = sr * xi + si * xr
+        for b in range(K):
+            r = a * K + b
+            for jj in range(n):
+                cr = CT[0, k, r, jj]
+                ci = CT[1, k, r, jj]
+                xr = Wk[o_xr + b, jj]
+                xi = Wk[o_xi + b, jj]
+                Wk[o_yr + a, jj] += cr * xr - ci * xi
+                Wk[o_yi + a, jj] += cr * xi + ci * xr
+
+
+#: the cluster model's Aberth iteration (:func:`cluster_starts`): relative correction at which its roots are taken,
+#: and its most sweeps (else the starts stay the fixed-base roots and first-order shifts)
+MODEL_TOL = 1e-6
+MODEL_MAXIT = 12
+MODEL_NUDGE = 1e-2
+
+
+@_jit
+def cluster_starts(j, nr, anc, cen, dl, pre, jan, dam, lam, U, md, kk, cc, z, fixed, idx):
+    """Better starts for the roots near pole j that has dampers nearest to it (their fixed-base roots): the roots
+    of the small model of those m dampers coupled to mode j alone (its pole and the conjugate),
+
+        E_m(mu) = diag(s_a(mu)) + u u^T / (mu - l_j) + conj(u) conj(u)^T / (mu - conj(l_j)),   u = U[a, j],
+
+    whose determinant (by the matrix determinant lemma on the two rank-one terms, (d + A)(e + B) - X^2 with
+    d = mu - l_j, e = mu - conj(l_j), A = sum_a u_a^2 / s_a, B = conj, X = sum_a |u_a|^2 / s_a) times
+    prod_a (md_a mu^2 + cc_a mu + kk_a) is a polynomial of degree 2m + 2 with real coefficients: its m + 1 upper
+    roots (the dampers' and mode j's) and their conjugates are all its roots, so a plain Aberth iteration
+    with full deflation finds them, each evaluation O(m) with no sums over the poles. The model leaves out the
+    other modes (about 1e-3 relative error at a damper cluster on mode 1), so its roots are starts only: the
+    iteration on the full secular determinant takes them from there (fewer sweeps than from the fixed-base roots).
+    The root anchored at l_j takes part unless it started converged from its series (then it is held fixed).
+    Nothing changes when the model iteration does not converge within MODEL_MAXIT sweeps or a root leaves
+    the upper half-plane. z, idx (>= K + 1) and fixed (>= K + 1) are scratch."""
+    m = 0
+    ia = -1
+    for i in range(nr):
+        if anc[i] == j:
+            ia = i
+        elif anc[i] < 0 and jan[i] == j:
+            idx[m] = i
+            # off the fixed-base root, a pole of the model's A, B, X (cancelled in the polynomial, not in h'/h)
+            z[m] = (cen[i] + dl[i]) * (1.0 + MODEL_NUDGE * 1j)
+            fixed[m] = False
+            m += 1
+    if m == 0 or ia < 0:
+        return
+    idx[m] = ia
+    z[m] = cen[ia] + dl[ia]
+    fixed[m] = pre[ia]
+    nz = m + 1
+    lj = lam[j]
+    ljc = lj.conjugate()
+    ok = False
+    for it in range(MODEL_MAXIT):
+        worst = 0.0
+        for p in range(nz):
+            if fixed[p]:
+                continue
+            mu = z[p]
+            A = 0j
+            Ad = 0j
+            B = 0j
+            Bd = 0j
+            X = 0j
+            Xd = 0j
+            ps = 0j
+            for q in range(m):
+                a = dam[idx[q]]
+                ka = cc[a] * mu + kk[a]
+                mm = md[a] * mu * mu
+                qa = mm + ka
+                qd = 2.0 * md[a] * mu + cc[a]
+                iq = _inv(qa)
+                num = ka * mm
+                numd = cc[a] * mm + 2.0 * ka * md[a] * mu
+                g = num * iq
+                gd = (numd - g * qd) * iq
+                u = U[a, j]
+                u2 = u * u
+                uc2 = u2.conjugate()
+                ua = _abs2(u)
+                A += u2 * g
+                Ad += u2 * gd
+                B += uc2 * g
+                Bd += uc2 * gd
+                X += ua * g
+                Xd += ua * gd
+                ps += qd * iq
+            d = mu - lj
+            e = mu - ljc
+            h = (d + A) * (e + B) - X * X
+            hd = (1.0 + Ad) * (e + B) + (d + A) * (1.0 + Bd) - 2.0 * X * Xd
+            S = hd * _inv(h) + ps
+            for l in range(nz):
+                w = z[l]
+                if l == p:
+                    S -= _inv(mu - w.conjugate())
+                else:
+                    S -= (2.0 * mu - 2.0 * w.real) * _inv((mu - w) * (mu - w.conjugate()))
+            corr = _inv(S)
+            if not (np.isfinite(corr.real) and np.isfinite(corr.imag)):
+                return
+            ac = np.sqrt(_abs2(corr))
+            am = np.sqrt(_abs2(mu))
+            lim = STEP_MAX * am
+            if ac > lim:
+                corr = corr * (lim / ac)
+                ac = lim
+            zn = mu - corr
+            z[p] = zn
+            if not zn.imag > 0.0:
+                return
+            worst = max(worst, ac / am)
+        if worst <= MODEL_TOL:
+            ok = True
+            break
+    if not ok:
+        return
+    for p in range(nz):
+        if fixed[p]:
+            continue
+        i = idx[p]
+        if anc[i] >= 0:
+            dl[i] = z[p] - cen[i]
+        else:
+            cen[i] = z[p]
+            dl[i] = 0j
+
+
+@_jit
 def _series_rows(j, d, mu, C, CPQ, md, kk, cc, A, Ap, val, qi, pi):
     """For a root mu = l_j + d that started converged from its series (:func:`series_start`): A[:K, :K] = E_r(mu)
     and Ap its mu-derivative from the series' G coefficients C[:, j] plus the dampers' exact s_a (as
@@ -538,7 +947,7 @@ def _series_rows(j, d, mu, C, CPQ, md, kk, cc, A, Ap, val, qi, pi):
 
 
 @_jit
-def solve(lam, Wt, Vr, Vi, lo, hi, H, D, U, Pt, Qv, gi, qi, pi, C, CPQ, mf, md, kk, cc, roots, resid):
+def solve(lam, Wt, Vr, Vi, lo, hi, H, D, U, Pt, Qv, gi, qi, pi, C, CPQ, CT, UT, mf, md, kk, cc, roots, resid):
     """All damped eigenvalues of building + K dampers and the top floor's residues.
 
     Parameters
@@ -583,6 +992,7 @@ def solve(lam, Wt, Vr, Vi, lo, hi, H, D, U, Pt, Qv, gi, qi, pi, C, CPQ, mf, md, 
     dhi = np.zeros(nr, dtype=np.int64)
     dinv0 = np.empty(K + 1, dtype=np.complex128)
     jan = np.zeros(nr, dtype=np.int64)  # a damper root's nearest pole (its sums are written around it)
+    dam = np.zeros(nr, dtype=np.int64)  # a damper root's damper
     pre = np.zeros(nr, dtype=np.bool_)  # converged from the start series (series_start)
     z0 = np.empty(K, dtype=np.complex128)
     t1 = np.empty(K, dtype=np.complex128)
@@ -604,6 +1014,13 @@ def solve(lam, Wt, Vr, Vi, lo, hi, H, D, U, Pt, Qv, gi, qi, pi, C, CPQ, mf, md, 
         if _abs2(c0[a] - c0[p]) < 1e-12 * _abs2(c0[a]):
             c0[a] = c0[a] * (1.0 + 1e-4 * q * 1j)
     # ---- starts ------------------------------------------------------------------------------------------
+    # every pole's start series at once (series_starts), a pole it marks bad by series_start (partial pivoting)
+    Wk = np.empty((starts_rows(K), n))
+    sd1 = np.empty(n, dtype=np.complex128)
+    sds = np.empty(n, dtype=np.complex128)
+    serr = np.empty(n)
+    sbad = np.empty(n, dtype=np.bool_)
+    series_starts(lam, CT, UT, md, kk, cc, Wk, sd1, sds, serr, sbad)
     k = 0
     q = 0
     for i in range(nr):
@@ -612,6 +1029,7 @@ def solve(lam, Wt, Vr, Vi, lo, hi, H, D, U, Pt, Qv, gi, qi, pi, C, CPQ, mf, md, 
             a = order[q]
             q += 1
             anc[i] = -1
+            dam[i] = a
             cen[i] = c0[a]
             dl[i] = 0j
             jd = sec._nearest_pole(lam, c0[a])
@@ -625,12 +1043,26 @@ def solve(lam, Wt, Vr, Vi, lo, hi, H, D, U, Pt, Qv, gi, qi, pi, C, CPQ, mf, md, 
         cen[i] = lam[j]
         # first-order shift d = -u^T E_r(l_j)^-1 u, at most half the gap to a neighbour; a root whose start series
         # converges to SERIES_TOL starts there, converged (series_start)
-        d1, ds, err = series_start(j, lam, U, C, gi, md, kk, cc, A, piv, dinv0, col, z0, t1, t2, sd)
+        if sbad[j]:
+            d1, ds, err = series_start(j, lam, U, C, gi, md, kk, cc, A, piv, dinv0, col, z0, t1, t2, sd)
+        else:
+            d1, ds, err = sd1[j], sds[j], serr[j]
         if err <= SERIES_TOL * np.sqrt(_abs2(lam[j])):
             dl[i] = ds
             pre[i] = True
         else:
             dl[i] = sec.limit_shift(lam, j, d1)
+    # ---- the damper clusters' starts from their small model (cluster_starts), a pole at a time ----------------
+    zc = np.empty(K + 1, dtype=np.complex128)
+    fixc = np.empty(K + 1, dtype=np.bool_)
+    idc = np.empty(K + 1, dtype=np.int64)
+    for i in range(nr):
+        if anc[i] < 0:
+            first = True  # the first damper iterate of its pole
+            for l in range(i):
+                first = first and not (anc[l] < 0 and jan[l] == jan[i])
+            if first:
+                cluster_starts(jan[i], nr, anc, cen, dl, pre, jan, dam, lam, U, md, kk, cc, zc, fixc, idc)
     # ---- local Aberth ------------------------------------------------------------------------------------
     pos = np.empty(n, dtype=np.int64)    # root index of the root anchored at pole j
     didx = np.empty(K, dtype=np.int64)   # root indices of the damper roots
@@ -838,11 +1270,11 @@ def solve(lam, Wt, Vr, Vi, lo, hi, H, D, U, Pt, Qv, gi, qi, pi, C, CPQ, mf, md, 
 def modal_eigen(bare, extra, mf, md, kk, cc, roots, resid):
     """:func:`solve` with its failures as the FAIL_* codes of :mod:`_kernels`: (count, fail, sweeps)."""
     lam, Wt, Vr, Vi, lo, hi, H, D = bare
-    U, Pt, Qv, gi, qi, pi, C, CPQ = extra
+    U, Pt, Qv, gi, qi, pi, C, CPQ, CT, UT = extra
     if lam.size == 0:
         return 0, kern.FAIL_NO_BARE_MODES, 0
-    count, fl, sweeps = solve(lam, Wt, Vr, Vi, lo, hi, H, D, U, Pt, Qv, gi, qi, pi, C, CPQ, mf, md, kk, cc, roots,
-                              resid)
+    count, fl, sweeps = solve(lam, Wt, Vr, Vi, lo, hi, H, D, U, Pt, Qv, gi, qi, pi, C, CPQ, CT, UT, mf, md, kk, cc,
+                              roots, resid)
     if fl == NOT_CONVERGED or fl == OVERDAMPED_DAMPER:
         return 0, kern.FAIL_NOT_CONVERGED, sweeps
     if fl == IDENTITY:
