@@ -373,3 +373,42 @@ def test_the_damper_clusters_model_starts_are_its_roots_and_near_the_eigenvalues
     assert fail == kern.FAIL_NONE and count == nr and sweeps <= 3
     for x in ev:
         assert np.min(np.abs(roots - x)) < 1e-10 * abs(x)
+
+
+@pytest.mark.parametrize("n", [10, 40])
+def test_every_converged_start_s_residue_step_at_once_equals_the_one_pole_step(n):
+    # series_residues (all poles at once, L D L^T without pivoting) against the one-root step of solve: E_r, E_r'
+    # and the Q and P rows from _series_rows, w = E_r^-1 u by numpy, z = (-w, 1)
+    from tmd_bayes.physics import _multi_kernels as mk
+    from tmd_bayes.physics.fast_multi import multi_bare
+
+    rng = np.random.default_rng(90 + n)
+    b = Building.with_period(n, 360e3, 0.1 * n, 6.2e6)
+    K = 5
+    floors = tuple(int(f) for f in rng.choice(np.arange(1, n + 1), K, replace=False))
+    th = _tuned(b, floors, rng)
+    bare, extra = multi_bare(b, tuple(f - 1 for f in floors))
+    lam = bare[0]
+    U, Pt, Qv, gi, qi, pi, C, CPQ, CT, UT = extra
+    md, kk, cc = (np.ascontiguousarray(th[:, i]) for i in range(3))
+    dd = 1e-3 * lam * (rng.uniform(-1, 1, n) + 1j * rng.uniform(-1, 1, n))
+    use = rng.random(n) < 0.8
+    out = [np.empty(n, complex) for _ in range(4)]
+    bad = np.empty(n, bool)
+    mk.series_residues(lam, CT, UT, Pt, Qv, md, kk, cc, dd, use, np.empty((mk.residue_rows(K), n)), *out, bad)
+    corr, xt, qs, ee = out
+    assert not bad.any()
+    nw = bare[1].shape[1]
+    for j in np.flatnonzero(use):
+        d = dd[j]
+        mu = lam[j] + d
+        A = np.empty((K + 1, K + 1), complex)
+        Ap = np.empty((K + 1, K + 1), complex)
+        val = np.zeros(nw, complex)
+        mk._series_rows(j, d, mu, C, CPQ, md, kk, cc, A, Ap, val, qi, pi)
+        w = np.linalg.solve(A[:K, :K], U[:, j])
+        e = -1 + w @ Ap[:K, :K] @ w
+        assert corr[j] == pytest.approx(-(U[:, j] @ w + d) / e, rel=1e-10)
+        assert xt[j] == pytest.approx(Pt[j] - val[pi] @ w, rel=1e-10)
+        assert qs[j] == pytest.approx(Qv[j] - (val[qi] - 1 / mu ** 2) @ w, rel=1e-10)
+        assert ee[j] == pytest.approx(e, rel=1e-10)

@@ -42,7 +42,8 @@ damper ones from the roots of a small model of the dampers nearest a pole couple
 
 are checked. A root leaves the iteration at a relative correction of CONV_TOL (1e-7; the error left is about its
 square or cube) and is verified where its residue is computed: the Newton correction of the Rayleigh quotient of
-its null vector must be below VERIFY_TOL (1e-13) of |mu|, else it is applied and the residue computed again.
+its null vector must be below VERIFY_TOL (1e-13) of |mu|, else it is applied and the residue computed again (the
+roots that started converged from their series: that step for all of them at once, :func:`series_residues`).
 The sums over the poles are :func:`_secular.rest_sums` (shared with the one-damper solver). A damper that is
 overdamped on its own (a real root pair) is not handled here (the caller falls back to the dense RK4 map).
 """
@@ -532,7 +533,7 @@ def series_starts(lam, CT, UT, md, kk, cc, Wk, d1, ds, err, bad):
     finite) is marked in ``bad`` and left to :func:`series_start` (partial pivoting). d1, ds, err (n,) as
     :func:`series_start`'s (d1 the first-order shift, ds the cubic's root, err its error estimate).
 
-    CT (2, 4, K*K, n) real : the series' coefficients C[k, j, a, b] (:func:`multi_bare`) at [., k, a*K + b, j],
+    CT (2, 4, >= K*K, n) real : the series' coefficients C[k, j, a, b] (:func:`multi_bare`) at [., k, a*K + b, j],
     real and imaginary parts; UT (2, K, n) : U's. Wk (starts_rows(K), >= n) real : scratch."""
     n = lam.size
     K = md.size
@@ -804,9 +805,11 @@ def _series_symv(CT, Wk, K, k, o_sr, o_si, o_xr, o_xi, o_yr, o_yi, n):
                 Wk[o_yi + a, jj] += cr * xi + ci * xr
 
 
-#: the cluster model's Aberth iteration (:func:`cluster_starts`): relative correction at which its roots are taken,
-#: and its most sweeps (else the starts stay the fixed-base roots and first-order shifts)
-MODEL_TOL = 1e-6
+#: the cluster model's Aberth iteration (:func:`cluster_starts`): relative correction at which its roots are taken
+#: (the model itself is about 1e-3 off the system's roots, and a last correction of 1e-3 leaves its roots much
+#: nearer the model's than that), its most sweeps (else the starts stay the fixed-base roots and first-order
+#: shifts), and the relative nudge of a fixed-base start off the model's pole
+MODEL_TOL = 1e-3
 MODEL_MAXIT = 12
 MODEL_NUDGE = 1e-2
 
@@ -944,6 +947,220 @@ def _series_rows(j, d, mu, C, CPQ, md, kk, cc, A, Ap, val, qi, pi):
         Ap[a, a] += -cc[a] * ik * ik - 2.0 * im2 * imu
         val[qi[a]] = CPQ[0, j, 0, a] + d * CPQ[1, j, 0, a] + d2 * CPQ[2, j, 0, a] + d3 * CPQ[3, j, 0, a]
         val[pi[a]] = CPQ[0, j, 1, a] + d * CPQ[1, j, 1, a] + d2 * CPQ[2, j, 1, a] + d3 * CPQ[3, j, 1, a]
+
+
+@_jit
+def residue_rows(K):
+    """Rows (of n) of the real work array of :func:`series_residues` for K dampers: E_r and E_r' (K^2 each), the
+    dampers' s_a and s_a' (2 K) and four vectors (4 K), each real and imaginary part, and 16 per-pole scalars."""
+    return 2 * (2 * K * K + 6 * K) + 16
+
+
+@_jitf
+def series_residues(lam, CT, UT, Pt, Qv, md, kk, cc, dd, use, Wk, corr, xt, qs, ee, bad):
+    """The residue step of :func:`solve` for every root that started converged from its series (``use``; the
+    root anchored at pole j at l_j + dd[j]), all poles at once as :func:`series_starts`: E_r(mu) and E_r'(mu)
+    from the series (as :func:`_series_rows`), w = E_r^-1 u by L D L^T without pivoting, the null vector
+    z = (-w, 1) of the bordered matrix (the Schur complement of :func:`solve`), and into corr the Newton
+    correction z^T B z / z^T B' z = -(u^T w + d) / (-1 + w^T E_r' w), into xt, qs, ee the residue's factors
+    (R = -xt qs / -ee). A pole with a pivot below SCHUR_PIVOT of the largest entry of its E_r (or not finite) is
+    marked in ``bad``: its root takes :func:`solve`'s own path, as does every root whose correction is not
+    below VERIFY_TOL. CT (2, 4, K*K + 2K, n) : the series of the G rows then the Q and P rows; Wk
+    (residue_rows(K), >= n) : scratch."""
+    n = lam.size
+    K = md.size
+    KK = K * K
+    o_er = 0
+    o_ei = KK
+    o_pr = 2 * KK
+    o_pi = 3 * KK
+    o_sr = 4 * KK
+    o_si = o_sr + 2 * K
+    o_vr = o_si + 2 * K
+    o_vi = o_vr + 4 * K
+    o_s = o_vi + 4 * K
+    W, DV, XX, T = 0, K, 2 * K, 3 * K
+    MR, MI, DR, DI, D2R, D2I, D3R, D3I, IMR, IMI, SC = range(11)
+    for jj in range(n):
+        dr = dd[jj].real if use[jj] else 0.0
+        di = dd[jj].imag if use[jj] else 0.0
+        Wk[o_s + DR, jj] = dr
+        Wk[o_s + DI, jj] = di
+        Wk[o_s + MR, jj] = lam[jj].real + dr
+        Wk[o_s + MI, jj] = lam[jj].imag + di
+        Wk[o_s + D2R, jj] = dr * dr - di * di
+        Wk[o_s + D2I, jj] = 2.0 * dr * di
+        Wk[o_s + D3R, jj] = Wk[o_s + D2R, jj] * dr - Wk[o_s + D2I, jj] * di
+        Wk[o_s + D3I, jj] = Wk[o_s + D2R, jj] * di + Wk[o_s + D2I, jj] * dr
+        mr = Wk[o_s + MR, jj]
+        mi = Wk[o_s + MI, jj]
+        q = 1.0 / (mr * mr + mi * mi)
+        ir = mr * q  # 1 / mu
+        ii = -mi * q
+        Wk[o_s + IMR, jj] = ir * ir - ii * ii  # 1 / mu^2
+        Wk[o_s + IMI, jj] = 2.0 * ir * ii
+        Wk[o_s + SC, jj] = 0.0
+        bad[jj] = False
+    # s_a and s_a' at mu (as _matrices)
+    for a in range(K):
+        c = cc[a]
+        k0 = kk[a]
+        im = 1.0 / md[a]
+        for jj in range(n):
+            mr = Wk[o_s + MR, jj]
+            mi = Wk[o_s + MI, jj]
+            zr = c * mr + k0
+            zi = c * mi
+            q = 1.0 / (zr * zr + zi * zi)
+            ikr = zr * q
+            iki = -zi * q
+            i2r = Wk[o_s + IMR, jj] * im
+            i2i = Wk[o_s + IMI, jj] * im
+            Wk[o_sr + a, jj] = ikr + i2r
+            Wk[o_si + a, jj] = iki + i2i
+            # -cc ik^2 - 2 im2 / mu
+            q = 1.0 / (mr * mr + mi * mi)
+            ur = mr * q
+            ui = -mi * q
+            Wk[o_sr + K + a, jj] = -c * (ikr * ikr - iki * iki) - 2.0 * (i2r * ur - i2i * ui)
+            Wk[o_si + K + a, jj] = -c * (2.0 * ikr * iki) - 2.0 * (i2r * ui + i2i * ur)
+    # E_r (lower triangle) and E_r' (full) from the series
+    for a in range(K):
+        for b in range(K):
+            r = a * K + b
+            for jj in range(n):
+                dr = Wk[o_s + DR, jj]
+                di = Wk[o_s + DI, jj]
+                d2r = Wk[o_s + D2R, jj]
+                d2i = Wk[o_s + D2I, jj]
+                d3r = Wk[o_s + D3R, jj]
+                d3i = Wk[o_s + D3I, jj]
+                c0r = CT[0, 0, r, jj]
+                c0i = CT[1, 0, r, jj]
+                c1r = CT[0, 1, r, jj]
+                c1i = CT[1, 1, r, jj]
+                c2r = CT[0, 2, r, jj]
+                c2i = CT[1, 2, r, jj]
+                c3r = CT[0, 3, r, jj]
+                c3i = CT[1, 3, r, jj]
+                er = c0r + (dr * c1r - di * c1i) + (d2r * c2r - d2i * c2i) + (d3r * c3r - d3i * c3i)
+                ei = c0i + (dr * c1i + di * c1r) + (d2r * c2i + d2i * c2r) + (d3r * c3i + d3i * c3r)
+                pr = c1r + 2.0 * (dr * c2r - di * c2i) + 3.0 * (d2r * c3r - d2i * c3i)
+                pi_ = c1i + 2.0 * (dr * c2i + di * c2r) + 3.0 * (d2r * c3i + d2i * c3r)
+                if a == b:
+                    er += Wk[o_sr + a, jj]
+                    ei += Wk[o_si + a, jj]
+                    pr += Wk[o_sr + K + a, jj]
+                    pi_ += Wk[o_si + K + a, jj]
+                Wk[o_er + r, jj] = er
+                Wk[o_ei + r, jj] = ei
+                Wk[o_pr + r, jj] = pr
+                Wk[o_pi + r, jj] = pi_
+                Wk[o_s + SC, jj] = max(Wk[o_s + SC, jj], er * er + ei * ei)
+    # L D L^T of E_r without pivoting (as series_starts)
+    tol2 = SCHUR_PIVOT * SCHUR_PIVOT
+    for k in range(K):
+        rk = k * K + k
+        for jj in range(n):
+            dr = Wk[o_er + rk, jj]
+            di = Wk[o_ei + rk, jj]
+            q = dr * dr + di * di
+            bad[jj] = bad[jj] or not (q >= tol2 * Wk[o_s + SC, jj] and q < np.inf)
+            q = 1.0 / q if q > 0.0 else 0.0
+            Wk[o_vr + DV + k, jj] = dr * q
+            Wk[o_vi + DV + k, jj] = -di * q
+        for i in range(K - 1, k, -1):
+            rik = i * K + k
+            for jj in range(n):
+                ar = Wk[o_er + rik, jj]
+                ai = Wk[o_ei + rik, jj]
+                pr = Wk[o_vr + DV + k, jj]
+                pi_ = Wk[o_vi + DV + k, jj]
+                Wk[o_vr + XX, jj] = ar * pr - ai * pi_
+                Wk[o_vi + XX, jj] = ar * pi_ + ai * pr
+            for c in range(k + 1, i + 1):
+                ric = i * K + c
+                rck = c * K + k
+                for jj in range(n):
+                    lr = Wk[o_vr + XX, jj]
+                    li = Wk[o_vi + XX, jj]
+                    br = Wk[o_er + rck, jj]
+                    bi = Wk[o_ei + rck, jj]
+                    Wk[o_er + ric, jj] -= lr * br - li * bi
+                    Wk[o_ei + ric, jj] -= lr * bi + li * br
+            for jj in range(n):
+                Wk[o_er + rik, jj] = Wk[o_vr + XX, jj]
+                Wk[o_ei + rik, jj] = Wk[o_vi + XX, jj]
+    # w = E_r^-1 u
+    for a in range(K):
+        for jj in range(n):
+            Wk[o_vr + W + a, jj] = UT[0, a, jj]
+            Wk[o_vi + W + a, jj] = UT[1, a, jj]
+    _ldl_solve(Wk, K, o_er, o_ei, o_vr + W, o_vi + W, o_vr + DV, o_vi + DV, n)
+    # T = E_r' w
+    for a in range(K):
+        for jj in range(n):
+            Wk[o_vr + T + a, jj] = 0.0
+            Wk[o_vi + T + a, jj] = 0.0
+        for b in range(K):
+            r = a * K + b
+            for jj in range(n):
+                pr = Wk[o_pr + r, jj]
+                pi_ = Wk[o_pi + r, jj]
+                wr = Wk[o_vr + W + b, jj]
+                wi = Wk[o_vi + W + b, jj]
+                Wk[o_vr + T + a, jj] += pr * wr - pi_ * wi
+                Wk[o_vi + T + a, jj] += pr * wi + pi_ * wr
+    rq = KK
+    rp = KK + K
+    for jj in range(n):
+        uwr = 0.0
+        uwi = 0.0
+        xr = Pt[jj].real
+        xi = Pt[jj].imag
+        sr = Qv[jj].real
+        si = Qv[jj].imag
+        er = -1.0
+        ei = 0.0
+        dr = Wk[o_s + DR, jj]
+        di = Wk[o_s + DI, jj]
+        d2r = Wk[o_s + D2R, jj]
+        d2i = Wk[o_s + D2I, jj]
+        d3r = Wk[o_s + D3R, jj]
+        d3i = Wk[o_s + D3I, jj]
+        for a in range(K):
+            wr = Wk[o_vr + W + a, jj]
+            wi = Wk[o_vi + W + a, jj]
+            ur = UT[0, a, jj]
+            ui = UT[1, a, jj]
+            uwr += ur * wr - ui * wi
+            uwi += ur * wi + ui * wr
+            tr = Wk[o_vr + T + a, jj]
+            ti = Wk[o_vi + T + a, jj]
+            er += wr * tr - wi * ti
+            ei += wr * ti + wi * tr
+            # the P and Q rows' rest sums from their series (as _series_rows); z_a = -w_a
+            pr = CT[0, 0, rp + a, jj] + (dr * CT[0, 1, rp + a, jj] - di * CT[1, 1, rp + a, jj]) \
+                + (d2r * CT[0, 2, rp + a, jj] - d2i * CT[1, 2, rp + a, jj]) \
+                + (d3r * CT[0, 3, rp + a, jj] - d3i * CT[1, 3, rp + a, jj])
+            pi_ = CT[1, 0, rp + a, jj] + (dr * CT[1, 1, rp + a, jj] + di * CT[0, 1, rp + a, jj]) \
+                + (d2r * CT[1, 2, rp + a, jj] + d2i * CT[0, 2, rp + a, jj]) \
+                + (d3r * CT[1, 3, rp + a, jj] + d3i * CT[0, 3, rp + a, jj])
+            xr -= pr * wr - pi_ * wi
+            xi -= pr * wi + pi_ * wr
+            qr = CT[0, 0, rq + a, jj] + (dr * CT[0, 1, rq + a, jj] - di * CT[1, 1, rq + a, jj]) \
+                + (d2r * CT[0, 2, rq + a, jj] - d2i * CT[1, 2, rq + a, jj]) \
+                + (d3r * CT[0, 3, rq + a, jj] - d3i * CT[1, 3, rq + a, jj]) - Wk[o_s + IMR, jj]
+            qi_ = CT[1, 0, rq + a, jj] + (dr * CT[1, 1, rq + a, jj] + di * CT[0, 1, rq + a, jj]) \
+                + (d2r * CT[1, 2, rq + a, jj] + d2i * CT[0, 2, rq + a, jj]) \
+                + (d3r * CT[1, 3, rq + a, jj] + d3i * CT[0, 3, rq + a, jj]) - Wk[o_s + IMI, jj]
+            sr -= qr * wr - qi_ * wi
+            si -= qr * wi + qi_ * wr
+        xt[jj] = complex(xr, xi)
+        qs[jj] = complex(sr, si)
+        ee[jj] = complex(er, ei)
+        # z^T B z = -(u^T w + d) (E_r w = u), its Newton correction over z^T B' z
+        corr[jj] = -complex(uwr + dr, uwi + di) * _inv(complex(er, ei))
 
 
 @_jit
@@ -1160,9 +1377,35 @@ def solve(lam, Wt, Vr, Vi, lo, hi, H, D, U, Pt, Qv, gi, qi, pi, C, CPQ, CT, UT, 
     # about CONV_TOL^2 to CONV_TOL^3: below VERIFY_TOL but for a root in a tight cluster)
     z = np.empty(K + 1, dtype=np.complex128)
     B0 = np.empty((K + 1, K + 1), dtype=np.complex128)
+    # the roots that started converged from their series: their residue step for all poles at once
+    # (series_residues); a root it leaves (a small pivot, or a correction not below VERIFY_TOL) takes the path below
+    ddp = np.zeros(n, dtype=np.complex128)
+    usep = np.zeros(n, dtype=np.bool_)
+    npre = 0
+    for i in range(nr):
+        if anc[i] >= 0 and pre[i]:
+            ddp[anc[i]] = dl[i]
+            usep[anc[i]] = True
+            npre += 1
+    rcor = np.empty(n, dtype=np.complex128)
+    rxt = np.empty(n, dtype=np.complex128)
+    rqs = np.empty(n, dtype=np.complex128)
+    ree = np.empty(n, dtype=np.complex128)
+    rbad = np.ones(n, dtype=np.bool_)
+    if npre > 0:
+        Wr = np.empty((residue_rows(K), n))
+        series_residues(lam, CT, UT, Pt, Qv, md, kk, cc, ddp, usep, Wr, rcor, rxt, rqs, ree, rbad)
     for i in range(nr):
         j = anc[i]
         m = K + 1 if j >= 0 else K
+        if j >= 0 and pre[i] and not rbad[j]:
+            mu = cen[i] + dl[i]
+            corr = rcor[j]
+            if _abs2(corr) <= VERIFY_TOL * VERIFY_TOL * _abs2(mu):  # (else as any root, below)
+                dl[i] = dl[i] - corr
+                roots[i] = cen[i] + dl[i]
+                resid[0, i] = (-rxt[j]) * rqs[j] * _inv(-ree[j])
+                continue
         for attempt in range(VERIFY_TRIES + 1):
             d = dl[i]
             mu = cen[i] + d

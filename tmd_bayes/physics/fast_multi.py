@@ -49,8 +49,9 @@ def multi_bare(building: Building, floors0) -> tuple:
     and their far-field Taylor data (:func:`_secular.far_field`; H (2, n, nw, NTAY) its real and imaginary parts); extra = (U, P, Q, gi, qi, pi, C, CPQ, CT, UT), U (K, n) per
     damper and gi[a, b], qi[a], pi[a] the rows of W of dampers a, b, C (4, n, K, K) the pole-anchored roots'
     start series (:func:`start_series`) per pair of dampers, CPQ (4, n, 2, K) the same series of each damper's
-    Q row and P row, CT (2, 4, K*K, n) and UT (2, K, n) C and U with the poles last, real and imaginary parts
-    apart (:func:`_multi_kernels.series_starts`).
+    Q row and P row, CT (2, 4, K*K + 2K, n) C's rows then CPQ's (Q rows, P rows) and UT (2, K, n) U, with the
+    poles last and real and imaginary parts apart (:func:`_multi_kernels.series_starts`,
+    :func:`_multi_kernels.series_residues`).
 
     The modes are :func:`tmd_bayes.physics.fast.bare_modes`' (top floor as its damper floor, the damper floors
     as outputs): phi_i[r] / sqrt(a_i) = W[2 + r] / sqrt(W[0]) (a common sign per mode, which every product
@@ -83,7 +84,7 @@ def multi_bare(building: Building, floors0) -> tuple:
         bare = (z, np.ascontiguousarray(W.T), W.real.copy(), W.imag.copy(), zi, zi,
                 np.zeros((2, 0, nw, sec.NTAY)), np.zeros(0))
         return bare, (np.zeros((K, 0), dtype=np.complex128), z, z, gi, qi, pi, np.zeros((4, 0, K, K), dtype=np.complex128),
-                      np.zeros((4, 0, 2, K), dtype=np.complex128), np.zeros((2, 4, K * K, 0)), np.zeros((2, K, 0)))
+                      np.zeros((4, 0, 2, K), dtype=np.complex128), np.zeros((2, 4, K * K + 2 * K, 0)), np.zeros((2, K, 0)))
     s = np.sqrt(bm.W[0])
     Ud = bm.W[2:2 + kd] / s
     U = np.ascontiguousarray(Ud[fa])
@@ -112,7 +113,8 @@ def multi_bare(building: Building, floors0) -> tuple:
     CPQ = np.ascontiguousarray(np.stack([S[:, :, qi], S[:, :, pi]], axis=2))
     # the same series and U with the poles last, real and imaginary parts apart (every pole's start at once,
     # _multi_kernels.series_starts)
-    Ct = C.transpose(0, 2, 3, 1).reshape(4, K * K, n)
+    Ct = np.concatenate([C.transpose(0, 2, 3, 1).reshape(4, K * K, n), CPQ.transpose(0, 2, 3, 1).reshape(4, 2 * K, n)],
+                        axis=1)
     CT = np.ascontiguousarray(np.stack([Ct.real, Ct.imag]))
     UT = np.ascontiguousarray(np.stack([U.real, U.imag]))
     return bare, (U, Pt, Qv, gi, qi, pi, C, CPQ, CT, UT)
