@@ -46,10 +46,10 @@ def multi_bare(building: Building, floors0) -> tuple:
     :func:`_multi_kernels.fast_one` — bare = (lam, W.T, Wr, Wi, lo, hi, H, D) with W's rows U_p U_q for the
     distinct pairs of damper floors p <= q, then Q U_p and P U_p for each distinct damper floor (dampers on one
     floor share their rows: the sums are per floor, not per damper), Wr and Wi its real and imaginary parts,
-    and their far-field Taylor data (:func:`_secular.far_field`; H (2, n, nw, NTAY) its real and imaginary parts); extra = (U, P, Q, gi, qi, pi, C, CPQ, CT, UT), U (K, n) per
-    damper and gi[a, b], qi[a], pi[a] the rows of W of dampers a, b, C (4, n, K, K) the pole-anchored roots'
-    start series (:func:`start_series`) per pair of dampers, CPQ (4, n, 2, K) the same series of each damper's
-    Q row and P row, CT (2, 4, K*K + 2K, n) C's rows then CPQ's (Q rows, P rows) and UT (2, K, n) U, with the
+    and their far-field Taylor data (:func:`_secular.far_field`; H (2, n, nw, NTAY) its real and imaginary parts);
+    extra = (U, P, Q, gi, qi, pi, C, CPQ, CT, UT), U (K, n) per damper and gi[a, b], qi[a], pi[a] the rows of W
+    of dampers a, b, C (4, n, K, K) the pole-anchored roots' start series (:func:`start_series`) per pair of
+    dampers, CPQ (4, n, 2, K) the same series of each damper's Q row and P row, CT (2, 4, K*K + 2K, n) C's rows then CPQ's (Q rows, P rows) and UT (2, K, n) U, with the
     poles last and real and imaginary parts apart (:func:`_multi_kernels.series_starts`,
     :func:`_multi_kernels.series_residues`).
 
