@@ -49,9 +49,9 @@ def multi_bare(building: Building, floors0) -> tuple:
     and their far-field Taylor data (:func:`_secular.far_field`; H (2, n, nw, NTAY) its real and imaginary parts);
     extra = (U, P, Q, gi, qi, pi, C, CPQ, CT, UT), U (K, n) per damper and gi[a, b], qi[a], pi[a] the rows of W
     of dampers a, b, C (4, n, K, K) the pole-anchored roots' start series (:func:`start_series`) per pair of
-    dampers, CPQ (4, n, 2, K) the same series of each damper's Q row and P row, CT (2, 4, K*K + 2K, n) C's rows then CPQ's (Q rows, P rows) and UT (2, K, n) U, with the
-    poles last and real and imaginary parts apart (:func:`_multi_kernels.series_starts`,
-    :func:`_multi_kernels.series_residues`).
+    dampers, CPQ (4, n, 2, K) the same series of each damper's Q row and P row, CT (2, 4, K*K + 2K, n) C's rows
+    then CPQ's (Q rows, P rows) and UT (2, K, n) U, with the poles last and real and imaginary parts apart
+    (:func:`_multi_kernels.series_starts`, :func:`_multi_kernels.series_residues`).
 
     The modes are :func:`tmd_bayes.physics.fast.bare_modes`' (top floor as its damper floor, the damper floors
     as outputs): phi_i[r] / sqrt(a_i) = W[2 + r] / sqrt(W[0]) (a common sign per mode, which every product
