@@ -829,8 +829,8 @@ def cluster_starts(j, nr, anc, cen, dl, pre, jan, dam, lam, U, md, kk, cc, z, fi
     other modes (about 1e-3 relative error at a damper cluster on mode 1), so its roots are starts only: the
     iteration on the full secular determinant takes them from there (fewer sweeps than from the fixed-base roots).
     The root anchored at l_j takes part unless it started converged from its series (then it is held fixed).
-    Nothing changes when the model iteration does not converge within MODEL_MAXIT sweeps or a root leaves
-    the upper half-plane. z, idx (>= K + 1) and fixed (>= K + 1) are scratch."""
+    Nothing changes when the model iteration does not converge within MODEL_MAXIT sweeps, a root leaves
+    the upper half-plane or two iterates end on one root. z, idx (>= K + 1) and fixed (>= K + 1) are scratch."""
     m = 0
     ia = -1
     for i in range(nr):
@@ -916,6 +916,10 @@ def cluster_starts(j, nr, anc, cen, dl, pre, jan, dam, lam, U, md, kk, cc, z, fi
             break
     if not ok:
         return
+    for p in range(nz):  # two iterates on one model root: no use as starts (Aberth's deflation needs them apart)
+        for l in range(p):
+            if _abs2(z[p] - z[l]) <= sec.DUP_TOL * sec.DUP_TOL * _abs2(z[p]):
+                return
     for p in range(nz):
         if fixed[p]:
             continue
