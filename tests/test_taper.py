@@ -171,6 +171,43 @@ def test_stability_bound_is_an_upper_bound_and_decisions_agree(elcentro, n, prop
     assert building_arrays(b).tobytes() == bld.tobytes()
 
 
+def test_arc_maximum_is_exact():
+    """The bound's arc piece (|R(w)| on w = rho e^{it}, t from pi/2 to t1) against 20,001 samples of the arc:
+    never below them, and above them by no more than the rounding margin (it is the maximum, not a bound with
+    a sampling margin), for arcs up to the RK4 limit and short steps (rho small)."""
+    from tmd_bayes.physics import _stability as stab
+
+    rng = np.random.default_rng(SEED)
+    for i in range(400):
+        rho = rng.uniform(0.0, 3.2) if i % 2 else rng.uniform(0.0, 0.3)
+        t1 = rng.uniform(0.5 * np.pi, np.pi)
+        w = rho * np.exp(1j * np.linspace(0.5 * np.pi, t1, 20001))
+        sampled = np.abs(1 + w + w ** 2 / 2 + w ** 3 / 6 + w ** 4 / 24).max()
+        exact = stab._arc_max(rho, np.cos(t1))
+        assert sampled <= exact <= sampled + 1e-9 * max(1.0, rho ** 4), (rho, t1)
+
+
+@pytest.mark.parametrize("substeps", [1, 2, 4, 8])
+def test_bound_certifies_short_steps_on_a_tall_tapering_building(substeps):
+    """300 floors, the non-proportional taper (no bare modes: every θ's stability is the fallback's decision),
+    ordinary dampers (within ±50 % of Den Hartog's) at RK4 steps of 0.02 s down to 0.0025 s (the FEMA
+    records' steps): the O(n) bound certifies them. When the arc was sampled with a Lipschitz margin the
+    bound was above 1 from 0.005 s (1.0003), and each such θ took a dense eigen-solve (about 0.25 s at 300
+    floors) instead; RK4 is indeed stable there (the dense spectral radius, once)."""
+    from tmd_bayes.physics import _stability as stab
+
+    b = tapering_building(300, proportional=False)
+    bld = building_arrays(b)
+    h = 0.02 / substeps
+    th = _dampers(b, np.random.default_rng(SEED + substeps), 6)
+    for t in th:
+        assert stab.rk4_bound(bld, b.n_floors - 1, *t, h, substeps) == 1.0, t
+    if substeps == 8:
+        M, C, K = assemble(b, TMD(*th[0]))
+        with threadpool_limits(1):
+            assert rk4_spectral_radius(state_space(M, C, K)[0], 0.02, substeps) < 1.0
+
+
 @pytest.mark.slow
 def test_stability_decisions_near_the_limit_on_a_nearly_defective_building(elcentro):
     """300 floors, the issue's non-proportional taper (no bare modes): the fallback's decisions agree with

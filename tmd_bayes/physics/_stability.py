@@ -11,8 +11,9 @@ eigenvalue lies in
 
 The RK4 stability polynomial R is analytic, so max |R(h z)| over D is taken on its boundary (maximum
 modulus): the imaginary segment, the segment Re z = -c1/2, the arc |z| = sqrt(k1) between them, and the
-real segment. :func:`rk4_bound` samples that boundary and adds the Lipschitz margin of R between samples,
-so the value returned is an upper bound of the RK4 spectral radius max |R(h l)|^substeps. When it is at
+real segment. :func:`rk4_bound` takes the maximum exactly on the real and the imaginary segment and on the
+arc (there |R|^2 is a polynomial of degree 4 in cos t), and samples the segment Re z = -c1/2 with the
+Lipschitz margin of R between samples, so the value returned is an upper bound of the RK4 spectral radius max |R(h l)|^substeps. When it is at
 most 1 RK4 is stable for certain; when it is above 1 nothing is decided. Then :func:`damper_root_radius`
 may prove the opposite: Newton's method on det T(l) from the damper's own root finds the root through which
 a light, heavily damped or stiff damper makes RK4 unstable.
@@ -141,21 +142,41 @@ def region_bound(c1, k1, h, substeps):
     if half < r:
         top = np.sqrt(k1 - half * half)
         best = max(best, _piece(complex(-half, 0.0), complex(-half, top), h, lip))  # Re z = -c1/2
-        t0 = 0.5 * np.pi
         t1 = np.arctan2(top, -half)
     else:
         # the strip holds the whole left half-disc |z| <= r: its boundary is the imaginary segment and the arc
-        t0 = 0.5 * np.pi
         t1 = np.pi
-    # the arc |z| = r from angle t0 to t1; a point of the arc is within half a sample's arc length of a sample
-    arc = r * (t1 - t0) / SAMPLES
-    za = complex(0.0, r)
-    for i in range(1, SAMPLES + 1):
-        t = t0 + (t1 - t0) * i / SAMPLES
-        zb = r * complex(np.cos(t), np.sin(t))
-        best = max(best, max(_absR(h * za), _absR(h * zb)) + lip * h * arc / 2.0)
-        za = zb
+    best = max(best, _arc_max(h * r, np.cos(t1)))  # the arc |z| = r from angle pi/2 to t1, exactly
     return best ** substeps
+
+
+@_jit
+def _arc_max(rho, x_lo):
+    """max |R(w)| over the arc w = rho e^{i t}, cos t in [x_lo, 0] (t from pi/2 to arccos x_lo), exactly, plus
+    a rounding margin. |R(rho e^{i t})|^2 = sum_{j,k=0..4} rho^(j+k) cos((j-k) t) / (j! k!) is a polynomial of
+    degree 4 in x = cos t (cos(m t) = T_m(x), Chebyshev), so its maximum over [x_lo, 0] is at an end or where
+    its derivative (a cubic in x) vanishes: |R| is evaluated directly at those points of the arc. (Sampling
+    the arc with a Lipschitz margin between samples cannot certify small steps: near the imaginary axis
+    |R| = 1 - (h r)^6/144 + ..., closer to 1 than any practical margin.)"""
+    fac = np.array([1.0, 1.0, 2.0, 6.0, 24.0])
+    a = np.zeros(5)
+    for j in range(5):
+        for k in range(5):
+            m = abs(j - k)
+            a[m] += rho ** (j + k) / (fac[j] * fac[k])
+    # Chebyshev -> powers: T2 = 2x^2 - 1, T3 = 4x^3 - 3x, T4 = 8x^4 - 8x^2 + 1
+    c1 = a[1] - 3.0 * a[3]
+    c2 = 2.0 * a[2] - 8.0 * a[4]
+    c3 = 4.0 * a[3]
+    c4 = 8.0 * a[4]
+    best = max(_absR(complex(0.0, rho)), _absR(rho * complex(x_lo, np.sqrt(max(1.0 - x_lo * x_lo, 0.0)))))
+    roots = np.roots(np.array([4.0 * c4, 3.0 * c3, 2.0 * c2, c1], dtype=np.complex128))
+    for i in range(roots.size):
+        x = roots[i].real  # every root's real part: a near-real pair (nearly double root) costs one more point
+        if x_lo < x < 0.0:
+            best = max(best, _absR(rho * complex(x, np.sqrt(1.0 - x * x))))
+    # rounding of |R| (terms up to rho^4/24 summed in double precision)
+    return best + 8.0 * 2.220446049250313e-16 * (1.0 + rho + rho * rho / 2.0 + rho ** 3 / 6.0 + rho ** 4 / 24.0)
 
 
 NEWTON_MAXIT = 60
