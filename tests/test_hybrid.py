@@ -215,7 +215,8 @@ def test_tail_check_catches_a_wrong_low_mode(taper300, elcentro):
     object.__setattr__(fb, "_hyb", bad)
     yb, st, _, _ = fb.run(th)
     assert st == kern.ST_OK and fb.stats.fallbacks == 1 and fb.stats.hybrid == 0
-    assert fb.stats.reasons[kern.FAIL_NAMES[kern.FAIL_HYBRID_TAIL]] == 1
+    # the loop ran because the hybrid gave up: that is the one reason counted (the reasons sum to the fallbacks)
+    assert fb.stats.reasons == {kern.FAIL_NAMES[kern.FAIL_HYBRID_TAIL]: 1}
     assert np.array_equal(yb, _loop(b, th, elcentro))
 
 
@@ -247,3 +248,65 @@ def test_between_the_paths_at_120_floors(elcentro):
     assert fm.stats.hybrid == int(np.sum(fail == kern.FAIL_MODAL_IDENTITY)) > 0
     for i in range(4):
         assert rel_err(Y[i], _loop(b, th[i], rec)) < REL_TOL
+
+
+def test_other_objectives_take_their_own_path_and_say_so(taper300, elcentro):
+    """The hybrid serves the top-floor displacement only. A drift + acceleration objective on the same building
+    runs the compiled tridiagonal loop with the output rows for every θ: its path is "loop", its counters name
+    the building's reason (not "overdamped"), its value is the dense RK4 map's; the paper's objective says
+    "hybrid" and counts the evaluation as the hybrid's."""
+    from tmd_bayes.inference.likelihood import Likelihood
+    from tmd_bayes.inference.objective import Objective, Term
+
+    b, _ = taper300
+    th = _dh(b) / np.array([b.total_mass, 1e6, 1e6])
+    paper = Likelihood(b, elcentro, 0.2)
+    assert paper.path == "hybrid" and paper.evaluate(th)[1] == 0
+    assert paper.fast_stats.hybrid == 1 and paper.fast_stats.fallbacks == 0
+    note = paper.path_note
+    assert note.startswith("likelihood: the hybrid fast path (300 floors, bare damped modes ill-conditioned: the ")
+    assert f"{paper.fast_model.hybrid_modes.J}-sample kernel" in note
+    obj = Objective((Term("drift", 0.005, True), Term("acceleration", 3.0)), story_heights=(3.5,) * b.n_floors)
+    other = Likelihood(b, elcentro, 0.2, objective=obj)
+    ll, st = other.evaluate(th)
+    ll_dense, st_dense = Likelihood(b, elcentro, 0.2, engine="dense", objective=obj).evaluate(th)
+    assert st == st_dense == 0 and abs(ll - ll_dense) <= 1e-10 * abs(ll_dense)
+    assert other.path == "loop" and other.fast_outputs.path == "loop"
+    assert other.fast_outputs.stats.reasons == {ILL_CONDITIONED: 1}
+    assert other.path_note.startswith("likelihood (drift ratio (σ 0.005) + acceleration (σ 3 m/s^2)): every "
+                                      "evaluation runs the compiled tridiagonal RK4 loop with the output rows")
+    assert other.fast_model.stats.hybrid == 0  # the hybrid served nothing here
+
+
+def test_sample_says_which_path_the_likelihood_takes(tmp_path, capsys):
+    """`tmd-bayes sample` on a model file of the tall tapering building prints the hybrid path's line before
+    sampling; on the paper's building (modal path) it prints none."""
+    from pathlib import Path
+
+    from tmd_bayes.cli import main
+
+    b = tapering_building(300, proportional=False)
+    dh = _dh(b)
+
+    def flist(a):
+        return "[" + ", ".join(repr(float(x)) for x in a) + "]"
+
+    text = (Path(__file__).resolve().parents[1] / "models" / "paper_10story.toml").read_text()
+    for old, new in (("floors = 10\n", "floors = 300\n"), ("floor_mass_t = 360.0", f"floor_mass_t = {flist(b.masses / 1e3)}"),
+                     ("story_stiffness_MN_per_m = 650.0", f"story_stiffness_MN_per_m = {flist(b.stiffnesses / 1e6)}"),
+                     ("story_damping_MNs_per_m = 6.2", f"story_damping_MNs_per_m = {flist(b.dampings / 1e6)}"),
+                     ("floor = 10 ", "floor = 300 ")):
+        assert old in text
+        text = text.replace(old, new, 1)
+    start = f"initial = {{ m_d = 0.03, k_d = {dh[1] / 1e6:.6g}, c_d = {dh[2] / 1e6:.6g} }}"
+    text = "\n".join(start if ln.startswith("initial = ") else ln for ln in text.splitlines()) + "\n"
+    path = tmp_path / "taper300.toml"
+    path.write_text(text)
+    assert main(["sample", str(path), "--iterations", "60", "--chains", "1", "--no-progress", "--init", "paper"]) == 0
+    out = capsys.readouterr().out.splitlines()
+    assert out[0].startswith("likelihood: the hybrid fast path (300 floors, bare damped modes ill-conditioned:")
+    assert out[1].startswith("Metropolis-Hastings: 1 chain(s) x 60 iterations")
+    assert main(["sample", "--iterations", "60", "--chains", "1", "--no-progress", "--init", "paper"]) == 0
+    out = capsys.readouterr().out.splitlines()
+    assert out[0].startswith("Metropolis-Hastings: 1 chain(s) x 60 iterations")
+    assert not any(ln.startswith("likelihood:") for ln in out)

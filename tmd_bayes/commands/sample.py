@@ -238,6 +238,9 @@ def announce(plan: SamplePlan) -> None:
     if plan.model.method != "rk4":
         print(f"note: [simulation] method = {plan.model.method}: the likelihood runs that method's plain per-step "
               f"loop (the fast path is RK4-only), tens of ms per evaluation")
+    path_note = getattr(plan.likelihood, "path_note", "")
+    if path_note:
+        print(path_note)
     if getattr(plan.likelihood, "is_ensemble", False):
         from tmd_bayes.inference.building_ensemble import ensemble_attrs
 

@@ -183,6 +183,43 @@ class Likelihood:
                 f"gradient are RK4-only, so each evaluation takes tens of ms instead of ~40 µs")
 
     @property
+    def path(self) -> str:
+        """Which compiled path evaluates a θ (engine "fast", RK4): for the paper's objective
+        :attr:`FastModel.path <tmd_bayes.physics.fast.FastModel.path>` ("modal", "hybrid", "modal/hybrid" or
+        "loop"); for another objective :attr:`FastOutputs.path <tmd_bayes.physics.fast_outputs.FastOutputs.path>`
+        ("modal" or "loop": the hybrid path serves the top-floor displacement only). "" for another engine or
+        method."""
+        if self.engine != "fast" or self.method != "rk4":
+            return ""
+        return self.fast_model.path if self.objective.is_paper else self.fast_outputs.path
+
+    @property
+    def path_note(self) -> str:
+        """'' on the modal path (and for another engine or method); otherwise one line saying which path the
+        evaluations take and why (``tmd-bayes sample`` prints it before sampling)."""
+        path = self.path
+        if path in ("", "modal"):
+            return ""
+        fm = self.fast_model
+        n = self.building.n_floors
+        why = fm.bare.reason.split(" (")[0]
+        if not self.objective.is_paper:
+            return (f"likelihood ({self.objective.describe()}): every evaluation runs the compiled tridiagonal RK4 "
+                    f"loop with the output rows ({n} floors: {why or 'no usable bare modes'}; the hybrid path serves "
+                    f"the top-floor displacement only)")
+        hm = fm.hybrid_modes
+        if path == "loop":
+            hr = fm.hybrid_reason or ("the model was built with hybrid=False" if not fm.hybrid else "")
+            return (f"likelihood: every evaluation runs the compiled tridiagonal RK4 loop ({n} floors: {why}"
+                    + (f"; no hybrid path: {hr}" if hr and why not in hr else "") + ")")
+        what = (f"the {hm.lam.size} low modes of {n} modal, the high ones a {hm.J}-sample kernel from a "
+                f"{hm.J}-step run of the tridiagonal RK4 loop, checked per θ")
+        if path == "hybrid":
+            return f"likelihood: the hybrid fast path ({n} floors, {why}: {what}; docs/guide/tall-buildings.md)"
+        return (f"likelihood: the modal path, and the hybrid path for the θ whose nearly defective modes "
+                f"(condition number {fm.bare.condition:.0e}) fail the modal identities ({what})")
+
+    @property
     def fast_model(self) -> FastModel:
         """The θ-independent data of the compiled paths (built on first use, per process)."""
         fm = self.__dict__.get("_fast")

@@ -51,7 +51,7 @@ FAIL_EIGEN_IDENTITY = 7
 FAIL_HYBRID_TAIL = 8  # the hybrid path's high-mode kernel had not decayed (tmd_bayes.physics.hybrid)
 FAIL_NAMES = {FAIL_NONE: "none", FAIL_NOT_CONVERGED: "eigen-iteration did not converge",
               FAIL_CLOSE_EIGENVALUES: "nearly repeated eigenvalues",
-              FAIL_NO_BARE_MODES: "bare building has real (overdamped) modes",
+              FAIL_NO_BARE_MODES: "no usable bare modes (overdamped or ill-conditioned)",
               FAIL_CONJUGATE_PAIRS: "eigenvalues not in conjugate pairs",
               FAIL_MODAL_IDENTITY: "modal basis ill-conditioned",
               FAIL_NONFINITE: "non-finite eigen-solution",

@@ -312,14 +312,26 @@ class FastStats:
             name = self._name(fail)
             self.reasons[name] = self.reasons.get(name, 0) + 1
 
-    def served_by_hybrid(self, fail: int) -> None:
-        """One evaluation counted as a fallback for ``fail`` was served by the hybrid path."""
+    def _uncount(self, fail: int) -> None:
         name = self._name(fail)
-        self.fallbacks -= 1
         self.reasons[name] -= 1
         if not self.reasons[name]:
             del self.reasons[name]
+
+    def served_by_hybrid(self, fail: int) -> None:
+        """One evaluation counted as a fallback for ``fail`` was served by the hybrid path."""
+        self._uncount(fail)
+        self.fallbacks -= 1
         self.hybrid += 1
+
+    def hybrid_gave_up(self, fail: int, hfail: int) -> None:
+        """One evaluation counted as a fallback for ``fail`` went to the hybrid path, which gave up (``hfail``):
+        the loop ran because of the hybrid's reason, so the fallback is counted under that one instead (the
+        reasons still sum to the fallbacks), named "hybrid path: ..."."""
+        self._uncount(fail)
+        name = FAIL_NAMES[hfail]
+        name = name if name.startswith("hybrid path") else f"hybrid path: {name}"
+        self.reasons[name] = self.reasons.get(name, 0) + 1
 
     @property
     def fallback_rate(self) -> float:
@@ -589,8 +601,7 @@ class FastModel:
             if hfail == kern.FAIL_NONE:
                 self.stats.served_by_hybrid(fail)
                 return y, st, ss, rho
-            name = FAIL_NAMES[hfail]
-            self.stats.reasons[name] = self.stats.reasons.get(name, 0) + 1
+            self.stats.hybrid_gave_up(fail, hfail)
         return self.tridiagonal(theta_si, want_y, rho)
 
     def hybrid_run(self, theta_si, want_y: bool = True, rho: float = -1.0):

@@ -91,6 +91,7 @@ class FastOutputs:
         self._set("_f", f)
         self._set("_mf", float(b.masses[f]))
         self._set("_bare", bare_modes(b, f, outputs=floors))
+        self.stats.bare_reason = self._bare.reason.split(" (")[0]
         self._set("_args", self._bare.kernel_args)
         self._set("_u", np.ascontiguousarray(self.record.acc, dtype=float))
         self._set("_dt", float(self.record.dt))
@@ -108,6 +109,14 @@ class FastOutputs:
 
     def _set(self, name, value):
         object.__setattr__(self, name, value)
+
+    @property
+    def path(self) -> str:
+        """Which path evaluates a θ: "modal" (the modal output rows; a θ whose modes fail the checks runs the
+        loop) or "loop" (the bare building has no usable modes: every θ runs the compiled tridiagonal RK4 loop
+        with the rows, :func:`_output_kernels.tridiag_misfit`). The hybrid path of :class:`fast.FastModel`
+        serves the top-floor displacement only, never output rows."""
+        return "modal" if self._bare.lam.size else "loop"
 
     @property
     def floors(self) -> tuple:

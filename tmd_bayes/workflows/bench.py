@@ -156,7 +156,9 @@ def run_bench(model_path=None, *, repeats: int = 7, iterations: int = 100_000, b
     n_fast = max(1, int(0.05 / max(_median_per_call(lambda: fast.evaluate(theta), 1, 20), 1e-7)))
     t_fast = _median_per_call(lambda: fast.evaluate(theta), repeats, n_fast, cpu)
     res.update(t_ref=t_ref, t_fast=t_fast, ratio=t_ref / t_fast, cpu_ref=cpu[0], cpu_fast=cpu[1])
-    out(f"single evaluation: reference loop {format_time(t_ref)}, fast path {format_time(t_fast)} "
+    path = fast.path
+    out(f"single evaluation: reference loop {format_time(t_ref)}, fast path "
+        + (f"({path}) " if path not in ("", "modal") else "") + f"{format_time(t_fast)} "
         f"-> {t_ref / t_fast:,.0f}× faster (target ≥ {TARGET_RATIO:.0f}×); CPU {format_time(cpu[0])} vs "
         f"{format_time(cpu[1])} -> {cpu[0] / cpu[1]:,.0f}×; kernels loaded in {format_time(res['warmup_s'])}")
     out(f"  same answer: max |y_fast - y_ref| / max |y_ref| = {res['agreement']:.2e}")
@@ -239,7 +241,7 @@ def run_bench(model_path=None, *, repeats: int = 7, iterations: int = 100_000, b
         f"{format_bytes(res['max_rss_bytes'])}")
     fs = fast.fast_stats
     out(f"fast path of the model's likelihood ({model.building.n_floors} floors; the sweeps above count their own): "
-        f"{fs.evaluations:,} modal evaluations in this run, {fs.fallbacks} fallbacks to the tridiagonal loop"
+        + evaluation_counts(fs) + f", {fs.fallbacks} fallbacks to the tridiagonal loop"
         + (f" ({', '.join(f'{k}: {v}' for k, v in fs.reasons.items())})" if fs.reasons else ""))
     if suite:
         from tmd_bayes.workflows.suite_bench import suite_bench
@@ -505,6 +507,16 @@ def height_sweep(record, heights=HEIGHTS, *, sets: int = 20, seed: int = 12345, 
     return res
 
 
+def evaluation_counts(fs) -> str:
+    """The evaluations of a :class:`~tmd_bayes.physics.fast.FastStats` by the path that served them: "N modal
+    evaluations in this run", or with the hybrid path "N evaluations in this run (M modal, H hybrid)" (the
+    fallbacks are counted apart)."""
+    if not fs.hybrid:
+        return f"{fs.evaluations:,} modal evaluations in this run"
+    return (f"{fs.evaluations:,} evaluations in this run ({fs.evaluations - fs.fallbacks - fs.hybrid:,} modal, "
+            f"{fs.hybrid:,} hybrid)")
+
+
 def tapering_building(n: int, proportional: bool = False, *, mass_top: float = 0.6, stiffness_top: float = 0.5,
                       damping_top: float = 0.7) -> Building:
     """The tapering building the bench times (its ``--taper-heights`` lines): the height family's floors at the
@@ -665,8 +677,10 @@ def _quantity_bench(model, record, theta, repeats, out) -> dict:
     t_m = _median_per_call(lambda: modal.evaluate(theta), repeats, number, cpu)
     rows = modal._rows.n_rows
     fo = modal.fast_outputs.stats
-    out(f"response quantities (drift ratio + floor acceleration, {rows} rows, stroke ≤ 0.25 m): modal output "
-        f"rows {format_time(cpu[1])} CPU vs dense RK4 map {format_time(cpu[0])} CPU per evaluation -> "
+    what = ("modal output rows" if modal.fast_outputs.path == "modal" else
+            "tridiagonal RK4 loop with the rows (no usable bare modes)")
+    out(f"response quantities (drift ratio + floor acceleration, {rows} rows, stroke ≤ 0.25 m): {what} "
+        f"{format_time(cpu[1])} CPU vs dense RK4 map {format_time(cpu[0])} CPU per evaluation -> "
         f"{cpu[0] / cpu[1]:.1f}× (wall {format_time(t_m)} vs {format_time(t_d)}); status {st_m} = {st_d}, "
         f"sum y² agrees to {agree:.0e}; fallbacks {fo.fallbacks} of {fo.evaluations:,}")
     return dict(cpu_quantity_modal=cpu[1], cpu_quantity_dense=cpu[0], quantity_agreement=agree)
