@@ -310,3 +310,16 @@ def test_sample_says_which_path_the_likelihood_takes(tmp_path, capsys):
     out = capsys.readouterr().out.splitlines()
     assert out[0].startswith("Metropolis-Hastings: 1 chain(s) x 60 iterations")
     assert not any(ln.startswith("likelihood:") for ln in out)
+
+
+def test_rk4_accuracy_line_says_not_checked_on_a_nearly_defective_building(taper300, elcentro):
+    """`tmd-bayes simulate`'s RK4 accuracy line needs the bare building's modes: where they are not usable it
+    says the check was not made and why (it used to print nothing, and the error named overdamped modes)."""
+    from tmd_bayes.physics.accuracy import accuracy_lines
+    from tmd_bayes.physics.fast import rk4_modal_error
+
+    b, _ = taper300
+    with pytest.raises(ValueError, match="^bare damped modes ill-conditioned .*: no modal error estimate$"):
+        rk4_modal_error(b, elcentro, 1)
+    lines = accuracy_lines("rk4", b, elcentro, 1)
+    assert len(lines) == 1 and lines[0].startswith("RK4 accuracy: not checked (bare damped modes ill-conditioned")

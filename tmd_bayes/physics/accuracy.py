@@ -24,7 +24,7 @@ import math
 
 import numpy as np
 
-from tmd_bayes.physics.fast import classical_modes, rk4_modal_error
+from tmd_bayes.physics.fast import ILL_CONDITIONED, classical_modes, rk4_modal_error
 from tmd_bayes.physics.fast import substeps_for_accuracy as rk4_substeps
 from tmd_bayes.physics.integrators import foh_map
 from tmd_bayes.physics.records import GroundMotion
@@ -198,8 +198,11 @@ def accuracy_lines(method: str, building: Building, record: GroundMotion, subste
     label = "RK4" if method == "rk4" else method
     try:
         err = integrator_error(method, building, record, substeps, rho_inf=rho_inf)
-    except ValueError as e:  # RK4's overdamped bare modes (as before: nothing), a large non-proportional building
-        return [] if method == "rk4" else [f"{label} accuracy: not checked ({e})"]
+    except ValueError as e:  # RK4's overdamped bare modes (as before: nothing), its nearly defective ones (tall
+        # non-proportionally damped buildings: said), a large non-proportional building
+        if method == "rk4" and not str(e).startswith(ILL_CONDITIONED):
+            return []
+        return [f"{label} accuracy: not checked ({e})"]
     s_txt = f"{substeps} substep{'s' if substeps > 1 else ''}"
     lines = [f"{label} accuracy: top-floor error {err:.1e} against the exact discretization on this record (bare "
              f"building, {s_txt})"]

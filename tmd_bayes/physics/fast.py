@@ -985,7 +985,7 @@ def rk4_modal_error(building: Building, record: GroundMotion, substeps: int) -> 
     top = building.n_floors - 1
     bm = bare_modes(building, top)
     if bm.lam.size == 0:
-        raise ValueError("the bare building has overdamped modes: no modal error estimate")
+        raise ValueError(f"{bm.reason}: no modal error estimate")
     lam = bm.lam
     R = -bm.W[1]  # top-floor residue of each bare mode (damper floor = top: o = w)
     dt = float(record.dt)
