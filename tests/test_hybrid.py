@@ -323,3 +323,28 @@ def test_rk4_accuracy_line_says_not_checked_on_a_nearly_defective_building(taper
         rk4_modal_error(b, elcentro, 1)
     lines = accuracy_lines("rk4", b, elcentro, 1)
     assert len(lines) == 1 and lines[0].startswith("RK4 accuracy: not checked (bare damped modes ill-conditioned")
+
+
+def test_suite_likelihood_says_which_path_its_records_take(taper300, elcentro):
+    """Over a suite the shared modal solve gives up on such a building for every θ; each record then takes its
+    own path, which the suite's note counts and, for records on the loop, explains (a short record: the
+    hybrid's kernel would cost about as much as the loop). The paper's 10-story building: no note."""
+    from tmd_bayes.inference.suite import SuiteLikelihood
+    from tmd_bayes.physics.suites import RecordSuite
+
+    b, _ = taper300
+    short = GroundMotion(np.ascontiguousarray(elcentro.acc[:100]), elcentro.dt, name="short")
+    like = SuiteLikelihood(b, RecordSuite("two", (elcentro, short)), 0.2, aggregate="sum", threads=1)
+    assert like.path_note.endswith("gives up for every θ (300 floors: bare damped modes ill-conditioned); each "
+                                   "record takes its own path")
+    th = _dh(b) / np.array([b.total_mass, 1e6, 1e6])
+    assert like.evaluate(th)[1] == 0
+    assert [m.path for m in like.members] == ["hybrid", "loop"]
+    why = like.members[1].fast_model.hybrid_reason
+    assert why.startswith("the high modes' kernel would be too long (")
+    assert like.path_note.endswith(f"each record takes its own path: hybrid on 1, the tridiagonal RK4 loop on 1 "
+                                   f"(short: {why})")
+    like.close()
+    ten = SuiteLikelihood(Building.with_period(10, 3.6e5, 1.0, 6.2e6), RecordSuite("one", (elcentro,)), threads=1)
+    assert ten.path_note == ""
+    ten.close()

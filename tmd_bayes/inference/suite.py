@@ -201,6 +201,32 @@ class SuiteLikelihood:
             object.__setattr__(self, "_fast", fs)
         return fs
 
+    @property
+    def path_note(self) -> str:
+        """'' when the shared modal solve of :attr:`fast_suite` serves (and for another engine or method);
+        otherwise one line: why it gives up for every θ, and the path each record's own likelihood takes
+        (:attr:`Likelihood.path`, of the records evaluated so far: ``tmd-bayes sample`` prints it after the
+        start was checked)."""
+        fs = self.fast_suite
+        if fs is None or fs._bare.lam.size:
+            return ""
+        built = [(i, m.fast_model) for i, m in zip(self.ids, self.members) if "_fast" in m.__dict__]
+        text = (f"likelihood: the shared modal solve over the {len(self.members)} records gives up for every θ "
+                f"({self.building.n_floors} floors: {fs._bare.reason.split(' (')[0]}); each record takes its own "
+                f"path")
+        if not built:
+            return text
+        counts: dict = {}
+        for _, fm in built:
+            counts[fm.path] = counts.get(fm.path, 0) + 1
+        names = {"loop": "the tridiagonal RK4 loop"}
+        text += ": " + ", ".join(f"{names.get(p, p)} on {c}" for p, c in counts.items())
+        loops = [(i, fm) for i, fm in built if fm.path == "loop"]
+        if loops and counts.get("loop") != len(built):
+            text += (f" ({', '.join(i for i, _ in loops[:3])}{', ...' if len(loops) > 3 else ''}: "
+                     f"{loops[0][1].hybrid_reason or 'no hybrid path'})")
+        return text
+
     def _fast_terms(self, t):
         """Each record's unweighted log-likelihood by the fast suite path: (ll (R,), status (R,)), or None
         when the modal path gave up for this θ (each record then runs its own fast path and fallback)."""
