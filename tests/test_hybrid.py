@@ -275,7 +275,9 @@ def test_other_objectives_take_their_own_path_and_say_so(taper300, elcentro):
     assert other.fast_outputs.stats.reasons == {ILL_CONDITIONED: 1}
     assert other.path_note.startswith("likelihood (drift ratio (σ 0.005) + acceleration (σ 3 m/s^2)): every "
                                       "evaluation runs the compiled tridiagonal RK4 loop with the output rows")
-    assert other.fast_model.stats.hybrid == 0  # the hybrid served nothing here
+    assert other.fast_model.hybrid_modes is None  # not built: it would serve nothing here
+    y, st = other.top_response(th)
+    assert st == 0 and rel_err(y, _loop(b, _dh(b), elcentro)) < REL_TOL
 
 
 def test_sample_says_which_path_the_likelihood_takes(tmp_path, capsys):

@@ -221,10 +221,13 @@ class Likelihood:
 
     @property
     def fast_model(self) -> FastModel:
-        """The θ-independent data of the compiled paths (built on first use, per process)."""
+        """The θ-independent data of the compiled paths (built on first use, per process). For an objective
+        other than the paper's it serves only the stability test and :meth:`top_response`, so it is built
+        without the hybrid path (whose setup, 0.5 s at 300 floors, would serve nothing)."""
         fm = self.__dict__.get("_fast")
         if fm is None:
-            fm = FastModel(self.building, self.record, self.tmd_floor, int(self.substeps))
+            fm = FastModel(self.building, self.record, self.tmd_floor, int(self.substeps),
+                           hybrid=self.objective.is_paper)
             object.__setattr__(self, "_fast", fm)
         return fm
 
