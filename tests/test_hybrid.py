@@ -350,3 +350,21 @@ def test_suite_likelihood_says_which_path_its_records_take(taper300, elcentro):
     ten = SuiteLikelihood(Building.with_period(10, 3.6e5, 1.0, 6.2e6), RecordSuite("one", (elcentro,)), threads=1)
     assert ten.path_note == ""
     ten.close()
+
+
+def test_several_dampers_on_such_a_building_run_the_loop_and_say_so(taper300, elcentro):
+    """Two dampers on the 300-floor taper: no rank-K modal path (no usable bare modes) and no hybrid (it serves
+    one damper): every θ runs the K-damper tridiagonal loop, whose value is the dense RK4 map's; the counters
+    name the building's reason (they said "overdamped") and the likelihood's note says so."""
+    from tmd_bayes.inference.multi import MultiLikelihood
+
+    b, _ = taper300
+    dh = _dh(b)
+    like = MultiLikelihood(b, elcentro, (300, 290), 0.2)
+    th = np.array([0.015, dh[1] / 2e6, dh[2] / 2e6] * 2)
+    ll, st = like.evaluate(th)
+    _, st_d, ss_d, _ = like.fast.dense(like.theta_si(th), want_y=False)
+    assert st == st_d == 0 and abs(ll + ss_d / (2 * 0.2 ** 2)) <= 1e-10 * abs(ll)
+    assert like.fast.path == "loop" and like.fast.stats.reasons == {ILL_CONDITIONED: 1}
+    assert like.path_note == ("likelihood: every evaluation runs the compiled 2-damper tridiagonal RK4 loop (300 "
+                              "floors: bare damped modes ill-conditioned; the hybrid path serves one damper only)")

@@ -58,6 +58,9 @@ def _announce(plan) -> None:
     ds, spec = plan.model.dampers, plan.spec
     for note in plan.notes:
         print(note)
+    path_note = getattr(spec.likelihood, "path_note", "")
+    if path_note:
+        print(path_note)
     s = spec.settings
     if spec.placement:
         placed = {d.name: d.candidates for d in ds.dampers if d.candidates is not None}

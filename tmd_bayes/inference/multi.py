@@ -143,6 +143,16 @@ class MultiLikelihood:
     def k(self) -> int:
         return len(self.floors)
 
+    @property
+    def path_note(self) -> str:
+        """'' unless the paper's objective runs the K-damper tridiagonal RK4 loop for every θ (a building
+        without usable bare modes); then one line saying so and why (``tmd-bayes sample`` prints it)."""
+        if self.objective is not None or self.fast.path != "loop":
+            return ""
+        return (f"likelihood: every evaluation runs the compiled {self.k}-damper tridiagonal RK4 loop "
+                f"({self.building.n_floors} floors: {self.fast.stats.bare_reason or 'no usable bare modes'}; "
+                f"the hybrid path serves one damper only)")
+
     def theta_si(self, theta) -> np.ndarray | None:
         """(K, 3) SI (kg, N/m, N s/m) of θ, or None outside the support (a mass or stiffness <= 0, a damping
         < 0, a fraction outside (0, 1))."""

@@ -41,7 +41,7 @@ DIRECT_FLOORS = 24
 _NO_Y = np.empty(0)  # the y argument when no y is wanted (never written)
 
 
-def multi_bare(building: Building, floors0) -> tuple:
+def multi_bare(building: Building, floors0, *, with_reason: bool = False) -> tuple:
     """The rank-K solver's θ-independent data for dampers on the 0-based ``floors0``: (bare, extra) for
     :func:`_multi_kernels.fast_one` — bare = (lam, W.T, Wr, Wi, lo, hi, H, D) with W's rows U_p U_q for the
     distinct pairs of damper floors p <= q, then Q U_p and P U_p for each distinct damper floor (dampers on one
@@ -53,7 +53,8 @@ def multi_bare(building: Building, floors0) -> tuple:
 
     The modes are :func:`tmd_bayes.physics.fast.bare_modes`' (top floor as its damper floor, the damper floors
     as outputs): phi_i[r] / sqrt(a_i) = W[2 + r] / sqrt(W[0]) (a common sign per mode, which every product
-    here cancels; a shear building's modes never vanish at the top floor).
+    here cancels; a shear building's modes never vanish at the top floor). ``with_reason``: (bare, extra,
+    reason), reason the bare modes' :attr:`~tmd_bayes.physics.fast.BareModes.reason` ('' when they are used).
     """
     floors0 = tuple(int(f) for f in floors0)
     K = len(floors0)
@@ -81,8 +82,9 @@ def multi_bare(building: Building, floors0) -> tuple:
         zi = np.zeros(0, dtype=np.int64)
         bare = (z, np.ascontiguousarray(W.T), W.real.copy(), W.imag.copy(), zi, zi,
                 np.zeros((2, 0, nw, sec.NTAY)), np.zeros(0))
-        return bare, (np.zeros((K, 0), dtype=np.complex128), z, z, gi, qi, pi, np.zeros((4, 0, K, K), dtype=np.complex128),
-                      np.zeros((4, 0, 2, K), dtype=np.complex128))
+        extra = (np.zeros((K, 0), dtype=np.complex128), z, z, gi, qi, pi, np.zeros((4, 0, K, K), dtype=np.complex128),
+                 np.zeros((4, 0, 2, K), dtype=np.complex128))
+        return (bare, extra, bm.reason) if with_reason else (bare, extra)
     s = np.sqrt(bm.W[0])
     Ud = bm.W[2:2 + kd] / s
     U = np.ascontiguousarray(Ud[fa])
@@ -109,7 +111,8 @@ def multi_bare(building: Building, floors0) -> tuple:
     S = start_series(lam, W)
     C = np.ascontiguousarray(S[:, :, gi])
     CPQ = np.ascontiguousarray(np.stack([S[:, :, qi], S[:, :, pi]], axis=2))
-    return bare, (U, Pt, Qv, gi, qi, pi, C, CPQ)
+    extra = (U, Pt, Qv, gi, qi, pi, C, CPQ)
+    return (bare, extra, bm.reason) if with_reason else (bare, extra)
 
 
 def start_series(lam, G) -> np.ndarray:
@@ -145,7 +148,8 @@ def damper_setup(obj, building: Building, floors, tolerances, what: str):
     if f0.size == 0:
         raise ValueError(f"{what}: need at least one damper floor")
     object.__setattr__(obj, "floors", tuple(int(f) + 1 for f in f0))
-    bare, extra = multi_bare(building, f0)
+    bare, extra, reason = multi_bare(building, f0, with_reason=True)
+    obj.stats.bare_reason = reason.split(" (")[0]
     object.__setattr__(obj, "_bare", bare)
     object.__setattr__(obj, "_extra", extra)
     object.__setattr__(obj, "_mf", np.ascontiguousarray(building.masses[f0], dtype=float))
@@ -212,6 +216,14 @@ class FastMultiModel:
     def k(self) -> int:
         """Number of dampers."""
         return len(self.floors)
+
+    @property
+    def path(self) -> str:
+        """Which path evaluates a θ: "modal" (the rank-K modal path; a θ it gives up on runs the loop) or "loop"
+        (the bare building has no usable modes, :attr:`stats` ``bare_reason`` says why: every θ runs the
+        K-damper tridiagonal RK4 loop; the hybrid path of :class:`~tmd_bayes.physics.fast.FastModel` serves one
+        damper only)."""
+        return "modal" if self._bare[0].size else "loop"
 
     @property
     def n_samples(self) -> int:
