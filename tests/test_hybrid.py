@@ -217,7 +217,8 @@ def test_tail_check_catches_a_wrong_low_mode(taper300, elcentro):
     object.__setattr__(fb, "_hyb", bad)
     yb, st, _, _ = fb.run(th)
     assert st == kern.ST_OK and fb.stats.fallbacks == 1 and fb.stats.hybrid == 0
-    assert fb.stats.reasons[kern.FAIL_NAMES[kern.FAIL_HYBRID_TAIL]] == 1
+    # the loop ran because the hybrid gave up: that is the one reason counted (the reasons sum to the fallbacks)
+    assert fb.stats.reasons == {kern.FAIL_NAMES[kern.FAIL_HYBRID_TAIL]: 1}
     assert np.array_equal(yb, _loop(b, th, elcentro))
 
 
@@ -304,3 +305,123 @@ def test_hybrid_gradient_statuses(taper300):
     th = [1e-5, 5e3, 1e-4]  # a light, very stiff damper: RK4 unstable at the record step
     ll, g, st = G.loglike_and_grad(like, th)
     assert st == STATUS_UNSTABLE and ll == -np.inf and np.array_equal(g, np.zeros(3))
+
+
+def test_other_objectives_take_their_own_path_and_say_so(taper300, elcentro):
+    """The hybrid serves the top-floor displacement only. A drift + acceleration objective on the same building
+    runs the compiled tridiagonal loop with the output rows for every θ: its path is "loop", its counters name
+    the building's reason (not "overdamped"), its value is the dense RK4 map's; the paper's objective says
+    "hybrid" and counts the evaluation as the hybrid's."""
+    from tmd_bayes.inference.likelihood import Likelihood
+    from tmd_bayes.inference.objective import Objective, Term
+
+    b, _ = taper300
+    th = _dh(b) / np.array([b.total_mass, 1e6, 1e6])
+    paper = Likelihood(b, elcentro, 0.2)
+    assert paper.path == "hybrid" and paper.evaluate(th)[1] == 0
+    assert paper.fast_stats.hybrid == 1 and paper.fast_stats.fallbacks == 0
+    note = paper.path_note
+    assert note.startswith("likelihood: the hybrid fast path (300 floors, bare damped modes ill-conditioned: the ")
+    assert f"{paper.fast_model.hybrid_modes.J}-sample kernel" in note
+    obj = Objective((Term("drift", 0.005, True), Term("acceleration", 3.0)), story_heights=(3.5,) * b.n_floors)
+    other = Likelihood(b, elcentro, 0.2, objective=obj)
+    ll, st = other.evaluate(th)
+    ll_dense, st_dense = Likelihood(b, elcentro, 0.2, engine="dense", objective=obj).evaluate(th)
+    assert st == st_dense == 0 and abs(ll - ll_dense) <= 1e-10 * abs(ll_dense)
+    assert other.path == "loop" and other.fast_outputs.path == "loop"
+    assert other.fast_outputs.stats.reasons == {ILL_CONDITIONED: 1}
+    assert other.path_note.startswith("likelihood (drift ratio (σ 0.005) + acceleration (σ 3 m/s^2)): every "
+                                      "evaluation runs the compiled tridiagonal RK4 loop with the output rows")
+    assert other.fast_model.hybrid_modes is None  # not built: it would serve nothing here
+    y, st = other.top_response(th)
+    assert st == 0 and rel_err(y, _loop(b, _dh(b), elcentro)) < REL_TOL
+
+
+def test_sample_says_which_path_the_likelihood_takes(tmp_path, capsys):
+    """`tmd-bayes sample` on a model file of the tall tapering building prints the hybrid path's line before
+    sampling; on the paper's building (modal path) it prints none."""
+    from pathlib import Path
+
+    from tmd_bayes.cli import main
+
+    b = tapering_building(300, proportional=False)
+    dh = _dh(b)
+
+    def flist(a):
+        return "[" + ", ".join(repr(float(x)) for x in a) + "]"
+
+    text = (Path(__file__).resolve().parents[1] / "models" / "paper_10story.toml").read_text()
+    for old, new in (("floors = 10\n", "floors = 300\n"), ("floor_mass_t = 360.0", f"floor_mass_t = {flist(b.masses / 1e3)}"),
+                     ("story_stiffness_MN_per_m = 650.0", f"story_stiffness_MN_per_m = {flist(b.stiffnesses / 1e6)}"),
+                     ("story_damping_MNs_per_m = 6.2", f"story_damping_MNs_per_m = {flist(b.dampings / 1e6)}"),
+                     ("floor = 10 ", "floor = 300 ")):
+        assert old in text
+        text = text.replace(old, new, 1)
+    start = f"initial = {{ m_d = 0.03, k_d = {dh[1] / 1e6:.6g}, c_d = {dh[2] / 1e6:.6g} }}"
+    text = "\n".join(start if ln.startswith("initial = ") else ln for ln in text.splitlines()) + "\n"
+    path = tmp_path / "taper300.toml"
+    path.write_text(text)
+    assert main(["sample", str(path), "--iterations", "60", "--chains", "1", "--no-progress", "--init", "paper"]) == 0
+    out = capsys.readouterr().out.splitlines()
+    assert out[0].startswith("likelihood: the hybrid fast path (300 floors, bare damped modes ill-conditioned:")
+    assert out[1].startswith("Metropolis-Hastings: 1 chain(s) x 60 iterations")
+    assert main(["sample", "--iterations", "60", "--chains", "1", "--no-progress", "--init", "paper"]) == 0
+    out = capsys.readouterr().out.splitlines()
+    assert out[0].startswith("Metropolis-Hastings: 1 chain(s) x 60 iterations")
+    assert not any(ln.startswith("likelihood:") for ln in out)
+
+
+def test_rk4_accuracy_line_says_not_checked_on_a_nearly_defective_building(taper300, elcentro):
+    """`tmd-bayes simulate`'s RK4 accuracy line needs the bare building's modes: where they are not usable it
+    says the check was not made and why (it used to print nothing, and the error named overdamped modes)."""
+    from tmd_bayes.physics.accuracy import accuracy_lines
+    from tmd_bayes.physics.fast import rk4_modal_error
+
+    b, _ = taper300
+    with pytest.raises(ValueError, match="^bare damped modes ill-conditioned .*: no modal error estimate$"):
+        rk4_modal_error(b, elcentro, 1)
+    lines = accuracy_lines("rk4", b, elcentro, 1)
+    assert len(lines) == 1 and lines[0].startswith("RK4 accuracy: not checked (bare damped modes ill-conditioned")
+
+
+def test_suite_likelihood_says_which_path_its_records_take(taper300, elcentro):
+    """Over a suite the shared modal solve gives up on such a building for every θ; each record then takes its
+    own path, which the suite's note counts and, for records on the loop, explains (a short record: the
+    hybrid's kernel would cost about as much as the loop). The paper's 10-story building: no note."""
+    from tmd_bayes.inference.suite import SuiteLikelihood
+    from tmd_bayes.physics.suites import RecordSuite
+
+    b, _ = taper300
+    short = GroundMotion(np.ascontiguousarray(elcentro.acc[:100]), elcentro.dt, name="short")
+    like = SuiteLikelihood(b, RecordSuite("two", (elcentro, short)), 0.2, aggregate="sum", threads=1)
+    assert like.path_note.endswith("gives up for every θ (300 floors: bare damped modes ill-conditioned); each "
+                                   "record takes its own path")
+    th = _dh(b) / np.array([b.total_mass, 1e6, 1e6])
+    assert like.evaluate(th)[1] == 0
+    assert [m.path for m in like.members] == ["hybrid", "loop"]
+    why = like.members[1].fast_model.hybrid_reason
+    assert why.startswith("the high modes' kernel would be too long (")
+    assert like.path_note.endswith(f"each record takes its own path: hybrid on 1, the tridiagonal RK4 loop on 1 "
+                                   f"(short: {why})")
+    like.close()
+    ten = SuiteLikelihood(Building.with_period(10, 3.6e5, 1.0, 6.2e6), RecordSuite("one", (elcentro,)), threads=1)
+    assert ten.path_note == ""
+    ten.close()
+
+
+def test_several_dampers_on_such_a_building_run_the_loop_and_say_so(taper300, elcentro):
+    """Two dampers on the 300-floor taper: no rank-K modal path (no usable bare modes) and no hybrid (it serves
+    one damper): every θ runs the K-damper tridiagonal loop, whose value is the dense RK4 map's; the counters
+    name the building's reason (they said "overdamped") and the likelihood's note says so."""
+    from tmd_bayes.inference.multi import MultiLikelihood
+
+    b, _ = taper300
+    dh = _dh(b)
+    like = MultiLikelihood(b, elcentro, (300, 290), 0.2)
+    th = np.array([0.015, dh[1] / 2e6, dh[2] / 2e6] * 2)
+    ll, st = like.evaluate(th)
+    _, st_d, ss_d, _ = like.fast.dense(like.theta_si(th), want_y=False)
+    assert st == st_d == 0 and abs(ll + ss_d / (2 * 0.2 ** 2)) <= 1e-10 * abs(ll)
+    assert like.fast.path == "loop" and like.fast.stats.reasons == {ILL_CONDITIONED: 1}
+    assert like.path_note == ("likelihood: every evaluation runs the compiled 2-damper tridiagonal RK4 loop (300 "
+                              "floors: bare damped modes ill-conditioned; the hybrid path serves one damper only)")
