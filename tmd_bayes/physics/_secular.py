@@ -264,7 +264,10 @@ def _rest_sums_h(j, delta, mu, lam, W, lo, hi, H, D, nrows, val, der, hyb, outs,
     """:func:`_rest_sums`; for the hybrid solver (``hyb`` not empty) where the far poles' Taylor series does
     not hold (|delta| > RHO_MAX D[j]), the sums from :func:`exact_rows` less the anchor's own term (the
     direct sum over poles would miss the high modes, which the hybrid does not have)."""
-    if hyb.shape[1] == 0 or np.sqrt(_abs2(delta)) <= RHO_MAX * D[j]:
+    if hyb is None:  # the modal path (None-typed: numba prunes the rest when it compiles that signature)
+        _rest_sums(j, delta, mu, lam, W, lo, hi, H, D, nrows, val, der)
+        return
+    if np.sqrt(_abs2(delta)) <= RHO_MAX * D[j]:
         _rest_sums(j, delta, mu, lam, W, lo, hi, H, D, nrows, val, der)
         return
     exact_rows(mu, hyb, outs, hf, nrows, val, der, scr)
@@ -282,10 +285,10 @@ def _rest_sums_h(j, delta, mu, lam, W, lo, hi, H, D, nrows, val, der, hyb, outs,
 @_jit
 def _all_sums_h(mu, lam, W, nrows, val, der, hyb, outs, hf, scr):
     """:func:`_all_sums`, or for the hybrid solver :func:`exact_rows`."""
-    if hyb.shape[1] == 0:
+    if hyb is None:
         _all_sums(mu, lam, W, nrows, val, der)
-    else:
-        exact_rows(mu, hyb, outs, hf, nrows, val, der, scr)
+        return
+    exact_rows(mu, hyb, outs, hf, nrows, val, der, scr)
 
 
 @_jit
@@ -326,7 +329,8 @@ def solve(lam, W, lo, hi, H, D, mf, md, kk, cc, mode, c0, anc, cen, dl, roots, r
     resid (nw-2, n+2) complex, output: the residue of each output row for each representative root
         (conjugate roots have the conjugate residue).
     work (2, max(nw, 2)) complex scratch.
-    hyb (3, n_floors) float, outs (nw-2,) int, hf int: empty hyb (3, 0) for the modal path. Otherwise the
+    hyb (3, n_floors) float, outs (nw-2,) int, hf int: hyb = outs = None for the modal path (numba then
+        compiles solve without the hybrid's branches: ``if hyb is None`` on a None-typed argument). Otherwise the
         hybrid solver (:func:`eigen_hybrid`): ``lam`` are the bare building's low modes only, H their far
         field including every other mode (from the resolvent, :func:`tmd_bayes.physics.hybrid.far_field_exact`),
         and sums that the series does not cover come from the resolvent (:func:`exact_rows`: m, k, c = hyb,
@@ -342,9 +346,12 @@ def solve(lam, W, lo, hi, H, D, mf, md, kk, cc, mode, c0, anc, cen, dl, roots, r
     nw = W.shape[0]
     val = work[0]
     der = work[1]
-    scr = np.empty((3, hyb.shape[1]), dtype=np.complex128)
-    if hyb.shape[1] > 0 and mode != 1:
-        return 0, IDENTITY, 0, 0j  # the hybrid solver: a real damper pair comes from the identities, not at hand
+    if hyb is None:
+        scr = np.empty((3, 0), dtype=np.complex128)
+    else:
+        scr = np.empty((3, hyb.shape[1]), dtype=np.complex128)
+        if mode != 1:
+            return 0, IDENTITY, 0, 0j  # the hybrid solver: a real damper pair comes from the identities, not at hand
     # ---- starts --------------------------------------------------------------------------------------
     dcomplex = mode == 1
     nr = n + 1 if dcomplex else n
@@ -510,8 +517,9 @@ def solve(lam, W, lo, hi, H, D, mf, md, kk, cc, mode, c0, anc, cen, dl, roots, r
             lp += wgt * 0.5 * np.log(_abs2(z))
     # (not for the hybrid solver: its roots are those of the low modes only, and the identities hold over all)
     bad = abs(tr) > IDENT_TOL * sscale or abs(lp - np.log(kk / md)) > IDENT_TOL * (1.0 + abs(np.log(kk / md)))
-    if bad and hyb.shape[1] == 0:
-        return 0, IDENTITY, sweeps, 0j
+    if hyb is None:
+        if bad:
+            return 0, IDENTITY, sweeps, 0j
     # ---- residues: R = h_r(mu) beta, beta = (h_p(mu) - 1/mu^2) / F'(mu) ---------------------------------
     for i in range(count):
         d = dl[i]
@@ -566,8 +574,8 @@ def eigen_anchored(lam, W, lo, hi, H, D, mf, md, kk, cc, roots, resid, anc, cen,
     else:
         mode = 2
         c0 = 0j
-    hyb = np.empty((3, 0))
-    outs = np.empty(0, dtype=np.int64)
+    hyb = None  # the modal path: solve's hybrid branches are pruned when numba compiles it
+    outs = None
     hf = np.int64(0)
     count, fail, sweeps, est = solve(lam, W, lo, hi, H, D, mf, md, kk, cc, mode, c0, anc, cen, dl, roots, resid,
                                      work, hyb, outs, hf)
@@ -664,7 +672,10 @@ def exact_rows_d2(mu, hyb, outs, hf, rows, v0, v1, v2, scr):
 def _sums_d2_h(j, delta, mu, lam, W, lo, hi, H, D, rows, v0, v1, v2, hyb, outs, hf, scr):
     """:func:`_sums_d2`; for the hybrid (``hyb`` not empty) where the far series does not hold or for an
     unanchored root (j < 0), the sums from the resolvent (:func:`exact_rows_d2`) less the anchor's terms."""
-    if hyb.shape[1] == 0 or (j >= 0 and np.sqrt(_abs2(delta)) <= RHO_MAX * D[j]):
+    if hyb is None:
+        _sums_d2(j, delta, mu, lam, W, lo, hi, H, D, rows, v0, v1, v2)
+        return
+    if j >= 0 and np.sqrt(_abs2(delta)) <= RHO_MAX * D[j]:
         _sums_d2(j, delta, mu, lam, W, lo, hi, H, D, rows, v0, v1, v2)
         return
     exact_rows_d2(mu, hyb, outs, hf, rows, v0, v1, v2, scr)
@@ -751,8 +762,7 @@ def _sums_d2(j, delta, mu, lam, W, lo, hi, H, D, rows, v0, v1, v2):
 @_jit
 def root_derivatives(lam, W, lo, hi, H, D, md, kk, cc, roots, anc, dl, count, dlam, dres):
     """:func:`root_derivatives_h` of the modal path (no hybrid data)."""
-    root_derivatives_h(lam, W, lo, hi, H, D, md, kk, cc, roots, anc, dl, count, dlam, dres, np.empty((3, 0)),
-                       np.empty(0, dtype=np.int64), np.int64(0))
+    root_derivatives_h(lam, W, lo, hi, H, D, md, kk, cc, roots, anc, dl, count, dlam, dres, None, None, np.int64(0))
 
 
 @_jit
@@ -774,7 +784,7 @@ def root_derivatives_h(lam, W, lo, hi, H, D, md, kk, cc, roots, anc, dl, count, 
     roots, anc, dl, count : :func:`eigen_anchored`'s solution.
     dlam (count, 3) complex, output: dl_i / d(md, kk, cc).
     dres (nw - 2, count, 3) complex, output: dR_r,i / d(md, kk, cc) for every output row r.
-    hyb, outs, hf : empty hyb (3, 0) on the modal path; the hybrid's data (:func:`eigen_hybrid`) otherwise,
+    hyb, outs, hf : None, None on the modal path; the hybrid's data (:func:`eigen_hybrid`) otherwise,
         whose far sums beyond the series come from the resolvent (:func:`_sums_d2_h`).
     """
     nw = W.shape[0]
@@ -784,7 +794,10 @@ def root_derivatives_h(lam, W, lo, hi, H, D, md, kk, cc, roots, anc, dl, count, 
     v2 = np.empty(nw, dtype=np.complex128)
     Ft = np.empty(3, dtype=np.complex128)
     Fpt = np.empty(3, dtype=np.complex128)
-    scr = np.empty((5, hyb.shape[1]), dtype=np.complex128)
+    if hyb is None:
+        scr = np.empty((5, 0), dtype=np.complex128)
+    else:
+        scr = np.empty((5, hyb.shape[1]), dtype=np.complex128)
     for i in range(count):
         j = anc[i]
         mu = roots[i]
