@@ -257,3 +257,25 @@ def test_twisted_factorization_weights_and_resolvent_against_dense_linear_algebr
         e[f] = 1.0
         x = np.linalg.solve(mu * mu * M + mu * C + K, e)
         assert np.max(np.abs(v - x)) < 1e-12 * np.max(np.abs(x)) and g == v[f]
+
+
+def test_cubic_roots_in_an_interval():
+    """The arc maximum's cubic root finder (no LAPACK) against numpy's roots: every simple real root in the
+    interval is found, to 1e-9, on random cubics and on cubics with three roots inside."""
+    from tmd_bayes.physics._stability import _cubic_roots_in
+
+    rng = np.random.default_rng(SEED)
+    out = np.empty(3)
+    for i in range(2000):
+        if i % 2:
+            r = np.sort(rng.uniform(-1.0, 0.0, 3))
+            if np.min(np.diff(r)) < 1e-3:
+                continue
+            c = np.poly(r) * rng.uniform(0.1, 10.0)
+        else:
+            c = rng.standard_normal(4)
+        ref = np.roots(c)
+        ref = ref[(np.abs(ref.imag) < 1e-9) & (ref.real > -1.0) & (ref.real < 0.0)].real
+        n = _cubic_roots_in(*c, -1.0, 0.0, out)
+        for x in ref:
+            assert n > 0 and np.min(np.abs(out[:n] - x)) < 1e-9, (c, ref, out[:n])

@@ -151,6 +151,70 @@ def region_bound(c1, k1, h, substeps):
 
 
 @_jit
+def _cubic(a3, a2, a1, a0, x):
+    return ((a3 * x + a2) * x + a1) * x + a0
+
+
+@_jit
+def _cubic_roots_in(a3, a2, a1, a0, lo, hi, out):
+    """The real roots of a3 x^3 + a2 x^2 + a1 x + a0 in [lo, hi] into out (at most 3; returns their count): the
+    interval is cut at the cubic's turning points (the roots of its derivative, a quadratic) into pieces on
+    which it is monotone, and each piece with a sign change is bisected to the last bit. A root where the cubic
+    touches 0 without a sign change (a double root) is taken at its turning point, which is also returned when
+    |cubic| there is at rounding level. No LAPACK (numba's np.roots compiles its eigen-solver)."""
+    cuts = np.empty(4)
+    nc = 0
+    cuts[nc] = lo
+    nc += 1
+    qa = 3.0 * a3
+    qb = 2.0 * a2
+    qc = a1
+    if qa != 0.0:
+        disc = qb * qb - 4.0 * qa * qc
+        if disc >= 0.0:
+            sq = np.sqrt(disc)
+            r1 = (-qb - sq) / (2.0 * qa)
+            r2 = (-qb + sq) / (2.0 * qa)
+            if r1 > r2:
+                r1, r2 = r2, r1
+            for r in (r1, r2):
+                if lo < r < hi:
+                    cuts[nc] = r
+                    nc += 1
+    elif qb != 0.0:
+        r = -qc / qb
+        if lo < r < hi:
+            cuts[nc] = r
+            nc += 1
+    cuts[nc] = hi
+    nc += 1
+    scale = abs(a3) + abs(a2) + abs(a1) + abs(a0)
+    n = 0
+    for i in range(nc - 1):
+        a = cuts[i]
+        b = cuts[i + 1]
+        fa = _cubic(a3, a2, a1, a0, a)
+        fb = _cubic(a3, a2, a1, a0, b)
+        if fa == 0.0 or fb == 0.0 or (fa < 0.0) != (fb < 0.0):
+            for _ in range(200):
+                mid = 0.5 * (a + b)
+                if mid <= a or mid >= b:
+                    break
+                fm = _cubic(a3, a2, a1, a0, mid)
+                if (fm < 0.0) == (fa < 0.0) and fm != 0.0:
+                    a = mid
+                    fa = fm
+                else:
+                    b = mid
+            out[n] = 0.5 * (a + b)
+            n += 1
+        elif i > 0 and abs(fa) <= 1e-14 * scale:
+            out[n] = a  # a turning point on the axis: a double root
+            n += 1
+    return n
+
+
+@_jit
 def _arc_max(rho, x_lo):
     """max |R(w)| over the arc w = rho e^{i t}, cos t in [x_lo, 0] (t from pi/2 to arccos x_lo), exactly, plus
     a rounding margin. |R(rho e^{i t})|^2 = sum_{j,k=0..4} rho^(j+k) cos((j-k) t) / (j! k!) is a polynomial of
@@ -170,11 +234,11 @@ def _arc_max(rho, x_lo):
     c3 = 4.0 * a[3]
     c4 = 8.0 * a[4]
     best = max(_absR(complex(0.0, rho)), _absR(rho * complex(x_lo, np.sqrt(max(1.0 - x_lo * x_lo, 0.0)))))
-    roots = np.roots(np.array([4.0 * c4, 3.0 * c3, 2.0 * c2, c1], dtype=np.complex128))
-    for i in range(roots.size):
-        x = roots[i].real  # every root's real part: a near-real pair (nearly double root) costs one more point
-        if x_lo < x < 0.0:
-            best = max(best, _absR(rho * complex(x, np.sqrt(1.0 - x * x))))
+    xs = np.empty(3)
+    nx = _cubic_roots_in(4.0 * c4, 3.0 * c3, 2.0 * c2, c1, x_lo, 0.0, xs)
+    for i in range(nx):
+        x = xs[i]
+        best = max(best, _absR(rho * complex(x, np.sqrt(max(1.0 - x * x, 0.0)))))
     # rounding of |R| (terms up to rho^4/24 summed in double precision)
     return best + 8.0 * 2.220446049250313e-16 * (1.0 + rho + rho * rho / 2.0 + rho ** 3 / 6.0 + rho ** 4 / 24.0)
 
