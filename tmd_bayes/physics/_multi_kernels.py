@@ -602,38 +602,7 @@ def series_starts(lam, CT, UT, md, kk, cc, Wk, d1, ds, err, bad):
                 Wk[o_s + SC, jj] = max(Wk[o_s + SC, jj], vr * vr + vi * vi)
     # L D L^T without pivoting; L below the diagonal of A, the pivots' inverses into DV
     tol2 = SCHUR_PIVOT * SCHUR_PIVOT
-    for k in range(K):
-        rk = k * K + k
-        for jj in range(n):
-            dr = Wk[o_ar + rk, jj]
-            di = Wk[o_ai + rk, jj]
-            q = dr * dr + di * di
-            bad[jj] = bad[jj] or not (q >= tol2 * Wk[o_s + SC, jj] and q < np.inf)
-            q = 1.0 / q if q > 0.0 else 0.0
-            Wk[o_vr + DV + k, jj] = dr * q
-            Wk[o_vi + DV + k, jj] = -di * q
-        for i in range(K - 1, k, -1):
-            rik = i * K + k
-            for jj in range(n):
-                ar = Wk[o_ar + rik, jj]
-                ai = Wk[o_ai + rik, jj]
-                pr = Wk[o_vr + DV + k, jj]
-                pi_ = Wk[o_vi + DV + k, jj]
-                Wk[o_vr + XX, jj] = ar * pr - ai * pi_  # l = A[i, k] / d_k
-                Wk[o_vi + XX, jj] = ar * pi_ + ai * pr
-            for c in range(k + 1, i + 1):
-                ric = i * K + c
-                rck = c * K + k
-                for jj in range(n):
-                    lr = Wk[o_vr + XX, jj]
-                    li = Wk[o_vi + XX, jj]
-                    br = Wk[o_ar + rck, jj]
-                    bi = Wk[o_ai + rck, jj]
-                    Wk[o_ar + ric, jj] -= lr * br - li * bi
-                    Wk[o_ai + ric, jj] -= lr * bi + li * br
-            for jj in range(n):
-                Wk[o_ar + rik, jj] = Wk[o_vr + XX, jj]
-                Wk[o_ai + rik, jj] = Wk[o_vi + XX, jj]
+    _ldl_factor(Wk, K, o_ar, o_ai, o_vr + DV, o_vi + DV, o_vr + XX, o_vi + XX, o_s + SC, tol2, bad, n)
     # w0 = C0^-1 u
     for a in range(K):
         for jj in range(n):
@@ -709,6 +678,47 @@ def series_starts(lam, CT, UT, md, kk, cc, Wk, d1, ds, err, bad):
         e2 = t.real * t.real + t.imag * t.imag
         ok = e1 < np.inf and e2 < np.inf and e2 <= r2 * e1
         err[jj] = (e2 / np.sqrt(e1) if e1 > 0.0 else 0.0) if ok else np.inf
+
+
+@_jitf
+def _ldl_factor(Wk, K, o_ar, o_ai, o_dr, o_di, o_xr, o_xi, o_sc, tol2, bad, n):
+    """L D L^T without pivoting of the K x K complex symmetric matrices of every pole at once (rows o_ar, o_ai
+    of Wk: entry (i, c) in row i * K + c, the poles along the columns): L overwrites the lower triangle, the
+    pivots' inverses go to rows o_dr, o_di (+ k), rows o_xr, o_xi are scratch; a pole whose pivot is below
+    sqrt(tol2) of its scale (row o_sc) or not finite is flagged in bad (:func:`series_starts`,
+    :func:`series_residues`)."""
+    for k in range(K):
+        rk = k * K + k
+        for jj in range(n):
+            dr = Wk[o_ar + rk, jj]
+            di = Wk[o_ai + rk, jj]
+            q = dr * dr + di * di
+            bad[jj] = bad[jj] or not (q >= tol2 * Wk[o_sc, jj] and q < np.inf)
+            q = 1.0 / q if q > 0.0 else 0.0
+            Wk[o_dr + k, jj] = dr * q
+            Wk[o_di + k, jj] = -di * q
+        for i in range(K - 1, k, -1):
+            rik = i * K + k
+            for jj in range(n):
+                ar = Wk[o_ar + rik, jj]
+                ai = Wk[o_ai + rik, jj]
+                pr = Wk[o_dr + k, jj]
+                pi_ = Wk[o_di + k, jj]
+                Wk[o_xr, jj] = ar * pr - ai * pi_  # l = A[i, k] / d_k
+                Wk[o_xi, jj] = ar * pi_ + ai * pr
+            for c in range(k + 1, i + 1):
+                ric = i * K + c
+                rck = c * K + k
+                for jj in range(n):
+                    lr = Wk[o_xr, jj]
+                    li = Wk[o_xi, jj]
+                    br = Wk[o_ar + rck, jj]
+                    bi = Wk[o_ai + rck, jj]
+                    Wk[o_ar + ric, jj] -= lr * br - li * bi
+                    Wk[o_ai + ric, jj] -= lr * bi + li * br
+            for jj in range(n):
+                Wk[o_ar + rik, jj] = Wk[o_xr, jj]
+                Wk[o_ai + rik, jj] = Wk[o_xi, jj]
 
 
 @_jitf
@@ -1063,38 +1073,7 @@ def series_residues(lam, CT, UT, Pt, Qv, md, kk, cc, dd, use, Wk, corr, xt, qs, 
                 Wk[o_s + SC, jj] = max(Wk[o_s + SC, jj], er * er + ei * ei)
     # L D L^T of E_r without pivoting (as series_starts)
     tol2 = SCHUR_PIVOT * SCHUR_PIVOT
-    for k in range(K):
-        rk = k * K + k
-        for jj in range(n):
-            dr = Wk[o_er + rk, jj]
-            di = Wk[o_ei + rk, jj]
-            q = dr * dr + di * di
-            bad[jj] = bad[jj] or not (q >= tol2 * Wk[o_s + SC, jj] and q < np.inf)
-            q = 1.0 / q if q > 0.0 else 0.0
-            Wk[o_vr + DV + k, jj] = dr * q
-            Wk[o_vi + DV + k, jj] = -di * q
-        for i in range(K - 1, k, -1):
-            rik = i * K + k
-            for jj in range(n):
-                ar = Wk[o_er + rik, jj]
-                ai = Wk[o_ei + rik, jj]
-                pr = Wk[o_vr + DV + k, jj]
-                pi_ = Wk[o_vi + DV + k, jj]
-                Wk[o_vr + XX, jj] = ar * pr - ai * pi_
-                Wk[o_vi + XX, jj] = ar * pi_ + ai * pr
-            for c in range(k + 1, i + 1):
-                ric = i * K + c
-                rck = c * K + k
-                for jj in range(n):
-                    lr = Wk[o_vr + XX, jj]
-                    li = Wk[o_vi + XX, jj]
-                    br = Wk[o_er + rck, jj]
-                    bi = Wk[o_ei + rck, jj]
-                    Wk[o_er + ric, jj] -= lr * br - li * bi
-                    Wk[o_ei + ric, jj] -= lr * bi + li * br
-            for jj in range(n):
-                Wk[o_er + rik, jj] = Wk[o_vr + XX, jj]
-                Wk[o_ei + rik, jj] = Wk[o_vi + XX, jj]
+    _ldl_factor(Wk, K, o_er, o_ei, o_vr + DV, o_vi + DV, o_vr + XX, o_vi + XX, o_s + SC, tol2, bad, n)
     # w = E_r^-1 u
     for a in range(K):
         for jj in range(n):
