@@ -111,6 +111,20 @@ def quadratic_forms(x, m, k, c):
 
 
 @_jit
+def weight_rows(x, a, m, f, outputs, W, i):
+    """Column i of the secular solver's weight rows from a mode's vector x and norm a = x^T T'(l) x:
+    W[0] = x_f^2 / a, W[1] = (sum_j m_j x_j) x_f / a, W[2 + r] = x_(outputs[r]) x_f / a."""
+    pf = x[f] * _inv(a)
+    mx = 0j
+    for j in range(m.size):
+        mx += m[j] * x[j]
+    W[0, i] = x[f] * pf
+    W[1, i] = mx * pf
+    for r in range(outputs.size):
+        W[2 + r, i] = x[outputs[r]] * pf
+
+
+@_jit
 def mode_weights(lam, m, k, c, f, outputs, norms, W, cond):
     """The secular solver's weight rows of the damped modes ``lam`` (n,) for a damper on floor f: the
     vector x of each (:func:`twisted_vector`), its norm a = x^T T'(lam) x = 2 lam x^T M x + x^T C x, and
@@ -131,16 +145,10 @@ def mode_weights(lam, m, k, c, f, outputs, norms, W, cond):
         worst = max(worst, eta)
         a2, a1, _ = quadratic_forms(x, m, k, c)
         a = 2.0 * mu * a2 + a1
-        pf = x[f] * _inv(a)
-        mx = 0j
+        weight_rows(x, a, m, f, outputs, W, i)
         xx = 0.0
         for j in range(n):
-            mx += m[j] * x[j]
             xx += _abs2(x[j])
-        W[0, i] = x[f] * pf
-        W[1, i] = mx * pf
-        for r in range(outputs.size):
-            W[2 + r, i] = x[outputs[r]] * pf
         al = np.sqrt(_abs2(mu))
         cond[i] = (al * al * norms[0] + al * norms[1] + norms[2]) * xx / max(al * np.sqrt(_abs2(a)), 1e-300)
     return worst
@@ -276,14 +284,7 @@ def refine_modes_springs(lam, m, k, c, f, outputs, W, iters):
             last = np.sqrt(_abs2(d) / _abs2(mu))
         worst = max(worst, last)
         lam[i] = mu
-        pf = x[f] * _inv(a)
-        mx = 0j
-        for j in range(n):
-            mx += m[j] * x[j]
-        W[0, i] = x[f] * pf
-        W[1, i] = mx * pf
-        for q in range(outputs.size):
-            W[2 + q, i] = x[outputs[q]] * pf
+        weight_rows(x, a, m, f, outputs, W, i)
     return worst
 
 
